@@ -1,0 +1,56 @@
+cmake_minimum_required(VERSION 3.25)
+project(mps VERSION 0.1.0 LANGUAGES CXX)
+
+# Multiresolution point-set surfaces (Duranleau, Beaudoin, Poulin, GI 2008), served over gRPC.
+# One library target per folder: core (algorithms), proto (contract + wire codec), server, client.
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+option(MPS_BUILD_SERVICE "Build proto, server and client (needs gRPC and Draco)" ON)
+option(MPS_BUILD_TESTS "Build the GoogleTest suites" ON)
+option(MPS_BUILD_BENCH "Build the benchmark program" ON)
+option(MPS_SANITIZE "Build with AddressSanitizer and UBSan" OFF)
+
+find_program(CCACHE_PROGRAM ccache)
+if(CCACHE_PROGRAM)
+  set(CMAKE_CXX_COMPILER_LAUNCHER "${CCACHE_PROGRAM}")
+endif()
+
+add_compile_options(-Wall -Wextra -Wpedantic)
+if(MPS_SANITIZE)
+  add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer)
+  add_link_options(-fsanitize=address,undefined)
+endif()
+
+find_package(Eigen3 3.4 REQUIRED NO_MODULE)
+find_package(nanoflann REQUIRED)
+find_package(draco REQUIRED)
+find_package(OpenMP REQUIRED)
+find_package(Threads REQUIRED)
+
+add_subdirectory(core)
+
+if(MPS_BUILD_SERVICE)
+  find_package(Protobuf REQUIRED)
+  find_package(gRPC REQUIRED)
+  find_package(CLI11 REQUIRED)
+  add_subdirectory(proto)
+  add_subdirectory(server)
+  add_subdirectory(client)
+endif()
+
+if(MPS_BUILD_TESTS)
+  find_package(GTest REQUIRED)
+  enable_testing()
+  add_subdirectory(tests)
+endif()
+
+if(MPS_BUILD_BENCH)
+  add_subdirectory(bench)
+endif()

@@ -1,0 +1,48 @@
+#pragma once
+// Downsampling operator Lambda (Section 4.1): hierarchical clustering after Pauly, Gross, Kobbelt
+// (2002), refined until every centroid's k-neighbourhood among the centroids is a usable local
+// patch (no collapse of two facing sheets or of a thin crease, Figure 2).
+
+#include <cstddef>
+#include <vector>
+
+#include "mps/point_set.h"
+
+namespace mps {
+
+struct ClusteringOptions {
+  /// A cluster larger than this is split by the plane through its centroid normal to its largest
+  /// covariance eigenvector. Clusters end between about half this and this size; the default
+  /// gives about 1/3 of the points per level before refinement, as in the paper's Table 1.
+  std::size_t max_cluster_size = 4;
+  /// Neighbourhood size of the refinement test (same k as the MLS of the next level).
+  std::size_t k = 12;
+  /// tau: a neighbourhood passes when min_j n_j . n_i > tau ...
+  Scalar normal_agreement = 0.5;
+  /// ... or when lambda0 / lambda1 < nu (a flat, well-spread neighbourhood).
+  Scalar flatness = 0.05;
+  /// Rounds of the split-and-recheck loop; a round that tags nothing ends it.
+  int max_refinement_rounds = 16;
+};
+
+struct ClusteringResult {
+  /// Centroids, with normals = normalized average of their cluster's normals.
+  PointSet centroids;
+  /// cluster_of[i] = index of the centroid of input point i.
+  std::vector<Index> cluster_of;
+  int refinement_rounds = 0;
+  std::size_t clusters_split_by_refinement = 0;
+  /// Centroids whose neighbourhood still fails the test (single-point clusters cannot split).
+  std::size_t failing_after_refinement = 0;
+};
+
+/// Lambda(P). Needs normals on `points`. Deterministic. Throws InvalidInput if the set is empty
+/// or has no normals.
+ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOptions& options = {});
+
+/// The refinement condition of Section 4.1 evaluated on one centroid's neighbourhood: true when
+/// min normal agreement > tau or lambda0/lambda1 < nu. Exposed for tests.
+bool neighbourhood_condition_holds(const PointSet& centroids, Index i, std::size_t k,
+                                   Scalar normal_agreement, Scalar flatness);
+
+}  // namespace mps

@@ -1,0 +1,82 @@
+#pragma once
+// Detail extraction (Section 4.2): each point p of a finer level becomes a tuple
+// (t0, t1, t2, beta1, beta2, delta) over the MLS surface of the coarser level.
+
+#include <array>
+#include <cstddef>
+#include <cstdint>
+#include <vector>
+
+#include "mps/mls.h"
+#include "mps/stats.h"
+
+namespace mps {
+
+/// What the sixth component of a detail tuple stores (chosen at analysis, used by synthesis).
+enum class DetailScaling {
+  kNone,    ///< delta: details keep their length whatever the deformation
+  kArea,    ///< delta / area(T): details follow local stretching, as Boubekeur et al. (Section 5)
+  kLength,  ///< delta / sqrt(area(T)): details scale like lengths; a uniform scaling by s of the
+            ///< coarse level scales them by s (beyond the paper)
+};
+
+/// The details D^l of one level, struct-of-arrays; all arrays have size() entries except
+/// delta_tilde, which is empty when not stored.
+struct DetailLevel {
+  std::vector<std::array<Index, 3>> triangles;  ///< t0, t1, t2: indices into the coarser level
+  std::vector<DetailScalar> beta1;              ///< barycentric weight of t1
+  std::vector<DetailScalar> beta2;              ///< barycentric weight of t2
+  std::vector<DetailScalar> delta;              ///< n(q)^T (p - q), encoded per DetailScaling
+  std::vector<DetailScalar> delta_tilde;        ///< n(r)^T (q - r), for fast synthesis
+
+  std::size_t size() const { return triangles.size(); }
+  bool has_delta_tilde() const { return !delta_tilde.empty(); }
+  /// Bytes as stored in memory.
+  std::size_t bytes() const;
+};
+
+/// Bits of the per-point outcome flags.
+enum DetailOutcomeFlag : std::uint8_t {
+  kOutcomeConverged = 1 << 0,
+  kOutcomeDamped = 1 << 1,
+  kOutcomeJittered = 1 << 2,
+  kOutcomeGaveUp = 1 << 3,
+  kOutcomeOutsideTriangle = 1 << 4,
+  kOutcomeBoundaryCase = 1 << 5,
+  kOutcomeSphereRetry = 1 << 6,
+  kOutcomeProjectionFailed = 1 << 7,
+};
+
+struct DetailOptions {
+  /// Section 4.2.2: candidates whose projection on H lies closer than (1 + epsilon) r_min ...
+  /// (the paper's relative tolerance epsilon; it uses 0.1).
+  Scalar filter_epsilon = 0.1;
+  /// Eq. 14 tolerance epsilon on the non-orthogonal projection, relative to the kernel width h.
+  Scalar tolerance = 1e-12;
+  int max_iterations = 32;   ///< main iterations of Eq. 12 per (re)start
+  int max_backtracks = 8;    ///< Case 1: extra bisections of the damped direction
+  int max_jitters = 8;       ///< Case 2: restarts from a jittered r
+  /// Jitter amplitude relative to the triangle's mean edge length; seeded per point, so the
+  /// result does not depend on the thread count.
+  Scalar jitter_amplitude = 0.05;
+  std::uint64_t jitter_seed = 0x5eed;
+  bool store_delta_tilde = true;
+  DetailScaling scaling = DetailScaling::kNone;
+  /// Psi used for q (orthogonal keeps reconstruction exact: p - q is parallel to n(q)).
+  ProjectionKind projection = ProjectionKind::kOrthogonal;
+};
+
+struct DetailExtraction {
+  DetailLevel details;
+  std::vector<Vec3> projected;          ///< q for each fine point
+  std::vector<Vec3> projected_normals;  ///< n(q) for each fine point
+  std::vector<std::uint8_t> outcome;    ///< DetailOutcomeFlag bits per fine point
+  DetailOutcomeCounts counts;
+};
+
+/// D^l = P^l (-) P^{l-1}. `coarse` is S_{P^{l-1}}; `fine` the points of P^l. Parallel, and the
+/// result is identical for any thread count.
+DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface& coarse,
+                                 const DetailOptions& options = {});
+
+}  // namespace mps

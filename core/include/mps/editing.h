@@ -1,0 +1,60 @@
+#pragma once
+// Editing a level: deformations of the coarse points whose details ride along on synthesis
+// (Sections 5 and 6: Figures 7c and 9), and band scaling.
+
+#include <cstddef>
+#include <memory>
+#include <vector>
+
+#include "mps/hierarchy.h"
+
+namespace mps {
+
+/// x' = A x + t on every point; normals by the inverse transpose of A, renormalized.
+/// Throws InvalidInput if A is singular or not finite.
+void transform_points(PointSet& points, const Affine3x4& transform);
+
+/// Region transform with smooth fall-off: x' = x + w(|x - c| / radius) (A x + t - x), with
+/// w(s) = (1 - s^2)^3 for s < 1, else 0 (C2 at the rim). Normals are re-estimated by covariance
+/// on the edited points, oriented like the old ones. Returns the number of points moved.
+std::size_t transform_region(PointSet& points, const Affine3x4& transform, const Vec3& center,
+                             Scalar radius, std::size_t normal_k = 12);
+
+/// Explicit new positions for listed points; normals re-estimated as in transform_region.
+/// Throws InvalidInput on an out-of-range or repeated index, or a non-finite position.
+void set_positions(PointSet& points, const std::vector<Index>& indices,
+                   const std::vector<Vec3>& positions, std::size_t normal_k = 12);
+
+/// An immutable snapshot of an edited hierarchy: the stored details, the level the current
+/// synthesis starts from (0, or the last deformed level), the committed band factors and every
+/// level's current points. Copies share everything that an edit did not change, so keeping one
+/// snapshot per version is cheap.
+class Model {
+ public:
+  Model(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis = {});
+
+  const Hierarchy& hierarchy() const { return *hierarchy_; }
+  std::shared_ptr<const Hierarchy> hierarchy_ptr() const { return hierarchy_; }
+  int level_count() const { return static_cast<int>(levels_.size()); }
+  const PointSet& level(int level) const;
+  std::shared_ptr<const PointSet> level_ptr(int level) const;
+  /// Level the current finer levels are synthesized from.
+  int anchor_level() const { return anchor_level_; }
+  const SynthesisOptions& synthesis_options() const { return synthesis_; }
+
+  /// A new model whose level `level` is `points` (same count) and whose finer levels are
+  /// re-synthesized from it. Coarser levels are kept. An earlier deformation of a finer level is
+  /// replaced (its levels are re-synthesized from the stored details).
+  Model deformed(int level, PointSet points) const;
+  /// A new model with these committed band factors; the levels above the anchor are
+  /// re-synthesized (factors of bands below the anchor have no effect until it moves down).
+  Model with_band_factors(std::vector<Scalar> factors) const;
+
+ private:
+  std::shared_ptr<const Hierarchy> hierarchy_;
+  SynthesisOptions synthesis_;
+  int anchor_level_ = 0;
+  std::vector<std::shared_ptr<const PointSet>> levels_;
+};
+
+}  // namespace mps

@@ -1,0 +1,98 @@
+#pragma once
+// The multiresolution point-set surface: analysis of a point set into levels (Section 4) and
+// synthesis of the levels back from the coarsest one (Section 5).
+
+#include <cstddef>
+#include <functional>
+#include <string>
+#include <vector>
+
+#include "mps/details.h"
+#include "mps/levels.h"
+#include "mps/normals.h"
+#include "mps/stats.h"
+#include "mps/synthesis.h"
+
+namespace mps {
+
+struct AnalysisOptions {
+  /// Stop when the hierarchy has this many levels (input included) ...
+  int max_levels = 6;
+  /// ... or when the next coarser level would have fewer points than this.
+  std::size_t min_level_points = 300;
+  /// MLS of the detail extraction and of synthesis (stored in the hierarchy).
+  MlsOptions mls;
+  CoarseningOptions coarsening;
+  /// Normals of inputs that come without them.
+  NormalEstimationOptions normal_estimation;
+  DetailOptions details;
+  /// Worker threads; 0 uses every core. Results do not depend on it.
+  int threads = 0;
+};
+
+/// What analysis stores: the coarsest level and the details of every finer level. Everything else
+/// (the finer levels, their normals) is synthesized from it.
+struct Hierarchy {
+  PointSet base;                     ///< level 0, with normals
+  std::vector<DetailLevel> details;  ///< details[l] builds level l; details[0] is empty
+  DetailScaling scaling = DetailScaling::kNone;
+  MlsOptions mls;                    ///< the MLS every level's surface is built with
+  std::size_t normal_k = 12;         ///< k of synthesized covariance normals
+
+  /// Levels, level 0 included (L + 1).
+  int level_count() const { return static_cast<int>(details.size()); }
+  int finest_level() const { return level_count() - 1; }
+  std::size_t point_count(int level) const;
+  /// Bytes of level 0 (positions and normals, as float32) plus every detail tuple.
+  std::size_t structure_bytes() const;
+};
+
+/// Progress of a long computation; the callback returns false to cancel (the computation then
+/// throws Cancelled).
+struct Progress {
+  std::string stage;  ///< e.g. "normals", "coarsen", "details", "synthesize"
+  int level = 0;
+  double fraction = 0;  ///< of the whole computation, 0..1
+};
+using ProgressCallback = std::function<bool(const Progress&)>;
+
+struct AnalysisResult {
+  Hierarchy hierarchy;
+  /// Every level as analysed (positions with the normals synthesis reproduces); levels.back() is
+  /// the input positions.
+  std::vector<PointSet> levels;
+  AnalysisStats stats;
+};
+
+/// Analyses `input` (normals optional: estimated when absent). Throws InvalidInput on NaN/Inf,
+/// fewer than max(mls.k, 16) points, or inconsistent normals.
+AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options = {},
+                       const ProgressCallback& progress = {});
+
+struct SynthesisOptions {
+  SynthesisVariant variant = SynthesisVariant::kExact;
+  /// Band scaling, coarsest band first: band_factors[i] multiplies delta of the details that build
+  /// level i + 1 from level i. Missing entries are 1.
+  std::vector<Scalar> band_factors;
+  /// Worker threads; 0 uses every core.
+  int threads = 0;
+};
+
+/// Called with each synthesized level, coarse to fine; return false to stop early.
+using LevelCallback = std::function<bool(int level, const PointSet& points)>;
+
+/// Synthesizes levels start_level + 1 .. last_level from `start_points` (level start_level, with
+/// normals; possibly deformed). last_level = -1 means the finest. Returns the synthesized levels in
+/// order (start_level excluded). Throws InvalidInput on a bad level range or a start_points size
+/// that does not match the hierarchy.
+std::vector<PointSet> synthesize_levels(const Hierarchy& hierarchy, int start_level,
+                                        const PointSet& start_points,
+                                        const SynthesisOptions& options = {}, int last_level = -1,
+                                        const LevelCallback& on_level = {},
+                                        SynthesisStats* stats = nullptr);
+
+/// All levels 0 .. last_level from the stored base.
+std::vector<PointSet> synthesize(const Hierarchy& hierarchy, const SynthesisOptions& options = {},
+                                 int last_level = -1, SynthesisStats* stats = nullptr);
+
+}  // namespace mps

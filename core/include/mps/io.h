@@ -1,0 +1,53 @@
+#pragma once
+// Reading and writing point sets: PLY (ascii, binary little/big endian), OBJ, OFF, XYZ, Draco.
+// Every reader treats its input as hostile: a truncated or malformed file, a wrong count, NaN/Inf
+// coordinates all raise InvalidInput with a message that names the problem.
+
+#include <cstdint>
+#include <string>
+#include <string_view>
+
+#include "mps/point_set.h"
+
+namespace mps {
+
+enum class FileFormat { kPly, kObj, kOff, kXyz, kDraco };
+
+/// Picks the format from a path's extension (.ply .obj .off .xyz .drc, case-insensitive).
+/// Throws InvalidInput on an unknown extension.
+FileFormat format_from_path(const std::string& path);
+
+/// Reads a point set from a file, choosing the format by extension. Faces, colours and other
+/// properties are ignored; `nx ny nz` (PLY/XYZ with six columns/OBJ `vn` when counts match)
+/// become normals. Throws IoError if the file cannot be opened, InvalidInput if malformed.
+PointSet read_point_set(const std::string& path);
+
+/// Same, from bytes in memory (for uploads).
+PointSet read_point_set(std::string_view bytes, FileFormat format);
+
+struct PlyWriteOptions {
+  bool binary = true;          ///< binary little endian, else ascii
+  bool double_precision = false;  ///< float64 properties instead of float32
+};
+std::string encode_ply(const PointSet& points, const PlyWriteOptions& options = {});
+void write_ply(const std::string& path, const PointSet& points, const PlyWriteOptions& options = {});
+
+struct DracoWriteOptions {
+  /// Quantization bits for positions; 0 stores float32 losslessly.
+  int position_bits = 0;
+  /// Quantization bits for normals (ignored when position_bits is 0: lossless then too).
+  int normal_bits = 12;
+  /// Draco speed 0 (best) .. 10 (fastest).
+  int speed = 5;
+};
+/// Point order is kept (sequential encoding); duplicates are never merged.
+std::string encode_draco(const PointSet& points, const DracoWriteOptions& options = {});
+void write_draco(const std::string& path, const PointSet& points,
+                 const DracoWriteOptions& options = {});
+/// Decodes a Draco point cloud (or mesh: its vertices). Throws InvalidInput on a corrupted payload.
+PointSet decode_draco(std::string_view bytes);
+
+/// Writes by extension (.ply or .drc).
+void write_point_set(const std::string& path, const PointSet& points);
+
+}  // namespace mps

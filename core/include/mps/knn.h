@@ -1,0 +1,50 @@
+#pragma once
+// k-nearest-neighbour and radius queries over a fixed set of positions (nanoflann kd-tree).
+
+#include <cstddef>
+#include <memory>
+#include <vector>
+
+#include "mps/types.h"
+
+namespace mps {
+
+struct KnnOptions {
+  /// Maximum points per kd-tree leaf: smaller is faster to query, slower to build.
+  std::size_t leaf_max_size = 10;
+};
+
+/// A kd-tree over positions. Lifetime rule (as nanoflann's): the index references `positions`,
+/// which must outlive it and must not change. Const queries are safe to run concurrently.
+/// Results are sorted by increasing distance, ties broken by increasing index, so every query is
+/// a deterministic function of the query point and the positions.
+class KnnIndex {
+ public:
+  explicit KnnIndex(const std::vector<Vec3>& positions, const KnnOptions& options = {});
+  ~KnnIndex();
+  KnnIndex(KnnIndex&&) noexcept;
+  KnnIndex& operator=(KnnIndex&&) noexcept;
+  KnnIndex(const KnnIndex&) = delete;
+  KnnIndex& operator=(const KnnIndex&) = delete;
+
+  /// The min(k, size()) nearest neighbours of `query`. `indices` and `squared_distances` are
+  /// resized to the result count.
+  void knn(const Vec3& query, std::size_t k, std::vector<Index>& indices,
+           std::vector<Scalar>& squared_distances) const;
+
+  /// All points with |p - query| <= radius, sorted by distance.
+  void radius(const Vec3& query, Scalar radius, std::vector<Index>& indices,
+              std::vector<Scalar>& squared_distances) const;
+
+  std::size_t size() const;
+  const std::vector<Vec3>& positions() const;
+
+  /// Count of queries answered since construction (for the benchmark's "kNN per point").
+  std::size_t query_count() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace mps

@@ -1,0 +1,112 @@
+#pragma once
+// The MLS surface of Section 3 (Alexa-Adamson variant) over one point set: weighted centroid
+// a(x) (Eq. 3), normal n(x) by covariance (Eq. 1) or by weighted average of the points' normals
+// (Eq. 2), the implicit surface n(x)^T (x - a(x)) = 0, the projection Psi and the line
+// intersection of Eq. 15.
+//
+// Weights: phi(d) = exp(-d^2/h^2) - exp(-R^2/h^2) with R the distance to the k-th neighbour and
+// h = R/3 (Pauly et al.'s adaptive Gaussian). The paper's Gaussian is shifted by exp(-9) ~ 1.2e-4
+// so that the k-th neighbour weighs exactly zero: the surface is then continuous where the
+// neighbour set changes, which the fixed-point iterations of Sections 4.2.3 and 5 need to
+// converge to 1e-12 instead of stalling at a 1e-4 jump.
+
+#include <cstddef>
+#include <memory>
+
+#include "mps/knn.h"
+#include "mps/point_set.h"
+
+namespace mps {
+
+enum class NormalMode {
+  kAuto,             ///< weighted average when the set has normals, covariance otherwise
+  kCovariance,       ///< Eq. 1: smallest eigenvector of the weighted covariance (centroid-centred)
+  kWeightedAverage,  ///< Eq. 2: normalized weighted average of the points' normals
+};
+
+struct MlsOptions {
+  /// Neighbourhood size k of N_P(x).
+  std::size_t k = 12;
+  /// h = support_fraction * (distance to the k-th neighbour); the paper uses 1/3.
+  Scalar support_fraction = Scalar(1) / 3;
+  NormalMode normal_mode = NormalMode::kAuto;
+  /// Projection Psi: iterations and stop tolerance on the step length, relative to h.
+  int max_projection_iterations = 64;
+  Scalar projection_tolerance = 1e-13;
+  /// Eq. 15 line intersection: iterations and tolerance on |n^T(q - a)|, relative to h.
+  int max_intersection_iterations = 64;
+  Scalar intersection_tolerance = 1e-13;
+};
+
+/// a(x), n(x) and the neighbourhood statistics at one query point.
+struct LocalFrame {
+  Vec3 centroid = Vec3::Zero();  ///< a(x), Eq. 3
+  Vec3 normal = Vec3::UnitZ();   ///< n(x), unit
+  Scalar h = 0;                  ///< kernel width at x
+  Scalar radius = 0;             ///< distance to the k-th neighbour
+  /// Two smallest eigenvalues of the weighted covariance (lambda0 <= lambda1); zero in
+  /// weighted-average mode unless `with_covariance` was asked.
+  Scalar lambda0 = 0;
+  Scalar lambda1 = 0;
+  /// n(x)^T (x - a(x)): the implicit function, zero on the surface.
+  Scalar implicit = 0;
+};
+
+enum class ProjectionKind {
+  kOrthogonal,        ///< iterate x_{i+1} = p - n(x_i)^T (p - a(x_i)) n(x_i): p - q is parallel to n(q)
+  kAlmostOrthogonal,  ///< the paper's variant: always project the first iterate along its direction
+};
+
+struct ProjectionResult {
+  Vec3 point = Vec3::Zero();   ///< q on the surface
+  Vec3 normal = Vec3::UnitZ(); ///< n(q)
+  int iterations = 0;
+  bool converged = false;
+};
+
+struct IntersectionResult {
+  Vec3 point = Vec3::Zero();   ///< q on the surface along the line
+  Vec3 normal = Vec3::UnitZ(); ///< n(q)
+  Scalar t = 0;                ///< q = origin + t * direction
+  int iterations = 0;
+  bool converged = false;
+};
+
+/// The MLS surface S_P of one point set. Holds a kd-tree over the positions; the point set must
+/// outlive the surface and must not change. All queries are const and thread-safe.
+class MlsSurface {
+ public:
+  MlsSurface(const PointSet& points, const MlsOptions& options = {});
+  ~MlsSurface();
+  MlsSurface(MlsSurface&&) noexcept;
+  MlsSurface& operator=(MlsSurface&&) noexcept;
+
+  /// a(x), n(x), h at x. With `with_covariance` the covariance eigenvalues are filled even in
+  /// weighted-average mode. In covariance mode the eigenvector's sign is chosen to agree with the
+  /// weighted-average normal when the set has normals, else with `orientation_hint` if non-zero.
+  LocalFrame frame(const Vec3& x, bool with_covariance = false,
+                   const Vec3& orientation_hint = Vec3::Zero()) const;
+  Vec3 normal(const Vec3& x) const { return frame(x).normal; }
+
+  /// Psi(x): projection onto S_P.
+  ProjectionResult project(const Vec3& x, ProjectionKind kind = ProjectionKind::kOrthogonal) const;
+
+  /// Eq. 15: intersection of the line {origin + t direction} with S_P, starting from t = 0.
+  IntersectionResult intersect_line(const Vec3& origin, const Vec3& direction) const;
+
+  const PointSet& points() const;
+  const KnnIndex& index() const;
+  const MlsOptions& options() const;
+  /// Whether n(x) uses Eq. 2 (resolved from kAuto).
+  bool uses_weighted_average() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+/// Mean distance from each point to its k-th nearest neighbour (the "average radius of all
+/// points' k-neighbourhood" of Section 4.2.2's sphere retry).
+Scalar mean_knn_radius(const KnnIndex& index, std::size_t k);
+
+}  // namespace mps

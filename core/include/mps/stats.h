@@ -1,0 +1,55 @@
+#pragma once
+// Statistics a user can read: per-point outcomes, points per level, bytes, time per stage.
+
+#include <cstddef>
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace mps {
+
+/// Outcome of extracting one detail (Section 4.2). A point can carry several flags; each is
+/// counted separately.
+struct DetailOutcomeCounts {
+  std::size_t converged = 0;         ///< non-orthogonal projection met Eq. 14's tolerance
+  std::size_t damped = 0;            ///< needed the backtracking of Case 1
+  std::size_t jittered = 0;          ///< needed at least one jitter restart (Case 2)
+  std::size_t gave_up = 0;           ///< no restart met the tolerance; best iterate kept
+  std::size_t outside_triangle = 0;  ///< r has a negative barycentric coordinate
+  std::size_t boundary_case = 0;     ///< base triangle chosen by the boundary rule
+  std::size_t sphere_retry = 0;      ///< regular case succeeded only on the sphere neighbourhood
+  std::size_t projection_failed = 0; ///< Psi did not converge; q is its last iterate
+
+  DetailOutcomeCounts& operator+=(const DetailOutcomeCounts& o);
+};
+
+/// Wall-clock seconds of one named stage.
+struct StageTime {
+  std::string stage;
+  double seconds = 0;
+};
+
+struct LevelStats {
+  int level = 0;
+  std::size_t points = 0;
+  DetailOutcomeCounts outcomes;  ///< of the details of this level (empty for level 0)
+};
+
+struct AnalysisStats {
+  std::vector<LevelStats> levels;  ///< index = level, 0 coarsest
+  std::size_t input_points = 0;
+  std::size_t input_bytes = 0;      ///< positions (and normals) as float32
+  std::size_t structure_bytes = 0;  ///< level 0 plus all detail tuples, as stored
+  std::vector<StageTime> stages;
+  double total_seconds = 0;
+  DetailOutcomeCounts totals() const;
+};
+
+struct SynthesisStats {
+  std::size_t points = 0;
+  std::size_t intersection_failures = 0;  ///< Eq. 15 did not converge; last iterate used
+  std::vector<StageTime> stages;
+  double total_seconds = 0;
+};
+
+}  // namespace mps

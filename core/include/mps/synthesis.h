@@ -1,0 +1,39 @@
+#pragma once
+// Synthesis (Section 5): rebuild a finer level from the coarser one and the stored details.
+
+#include <cstddef>
+#include <vector>
+
+#include "mps/details.h"
+#include "mps/mls.h"
+#include "mps/stats.h"
+
+namespace mps {
+
+enum class SynthesisVariant {
+  kExact,  ///< q by intersecting the line (r, n(r)) with S_{P^{l-1}} (Eq. 15)
+  kFast,   ///< q = r + delta_tilde n(r) (needs stored delta_tilde)
+};
+
+struct LevelSynthesisOptions {
+  SynthesisVariant variant = SynthesisVariant::kExact;
+  /// Band scaling: multiplies delta of this level (1 reproduces the input, 0 puts the points on
+  /// the coarser MLS surface).
+  Scalar band_factor = 1;
+  DetailScaling scaling = DetailScaling::kNone;
+  /// k of the covariance normals computed on the synthesized points.
+  std::size_t normal_k = 12;
+};
+
+struct LevelSynthesis {
+  PointSet points;                 ///< positions and covariance normals of P^l
+  std::vector<Vec3> base_points;   ///< q for each point (on S_{P^{l-1}})
+  std::size_t intersection_failures = 0;
+};
+
+/// P^l from S_{P^{l-1}} and D^l. Throws InvalidInput if a triangle index is out of range of the
+/// coarse level, or kFast is asked without stored delta_tilde.
+LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& details,
+                                const LevelSynthesisOptions& options = {});
+
+}  // namespace mps

@@ -1,0 +1,1 @@
+// details: implementation pending.

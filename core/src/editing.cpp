@@ -1,0 +1,1 @@
+// editing: implementation pending.

@@ -1,0 +1,1 @@
+// io_draco: implementation pending.

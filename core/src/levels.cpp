@@ -1,0 +1,1 @@
+// levels: implementation pending.

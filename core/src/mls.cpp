@@ -1,0 +1,1 @@
+// mls: implementation pending.

@@ -1,0 +1,1 @@
+// normals: implementation pending.

@@ -1,0 +1,1 @@
+// point_set: implementation pending.

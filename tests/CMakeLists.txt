@@ -1,0 +1,30 @@
+include(GoogleTest)
+
+# Shared test helpers: generated analytic shapes (spheres, tori, height fields, facing sheets).
+add_library(mps_test_support STATIC support/shapes.cpp)
+target_include_directories(mps_test_support PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/support)
+target_link_libraries(mps_test_support PUBLIC mps_core)
+# Where the real scans live; tests that use them skip when the folder is absent.
+target_compile_definitions(mps_test_support PUBLIC
+  MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")
+
+function(mps_core_test name)
+  add_executable(${name} core/${name}.cpp)
+  target_link_libraries(${name} PRIVATE mps_test_support mps_core GTest::gtest_main)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES LABELS core)
+endfunction()
+
+mps_core_test(point_set_io_test)
+mps_core_test(knn_test)
+mps_core_test(mls_test)
+mps_core_test(normals_test)
+mps_core_test(clustering_test)
+mps_core_test(levels_test)
+mps_core_test(details_test)
+mps_core_test(synthesis_test)
+mps_core_test(reconstruction_test)
+mps_core_test(editing_test)
+
+if(MPS_BUILD_SERVICE)
+  add_subdirectory(service)
+endif()

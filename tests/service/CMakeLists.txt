@@ -1,0 +1,1 @@
+# Service tests: owned by the service work (issue 3).
