@@ -1,0 +1,36 @@
+#pragma once
+// Generated analytic shapes with known answers, for tests. Every generator is deterministic
+// (fixed seeds); normals are the analytic unit normals (outward on closed shapes).
+
+#include <cstdint>
+#include <string>
+
+#include "mps/point_set.h"
+
+namespace mps::test {
+
+/// n points on a sphere (Fibonacci lattice, near-uniform), optional Gaussian radial noise of
+/// standard deviation noise * radius.
+PointSet sphere(std::size_t n, Scalar radius = 1, const Vec3& center = Vec3::Zero(),
+                Scalar noise = 0, std::uint64_t seed = 1);
+
+/// Torus around z with major radius R and minor radius r, on a jittered nu x nv grid.
+PointSet torus(std::size_t nu, std::size_t nv, Scalar R = 1, Scalar r = 0.35,
+               std::uint64_t seed = 2);
+
+/// Height field z = amplitude * sin(fx x) cos(fy y) over [-1,1]^2 on a jittered n x n grid: an
+/// open surface with a boundary. Normals point to +z.
+PointSet height_field(std::size_t n, Scalar amplitude = 0.1, Scalar frequency = 3,
+                      std::uint64_t seed = 3);
+
+/// Two parallel square sheets [-1,1]^2 at z = +-gap/2, n x n points each, normals facing away
+/// from each other (the two sides of a thin plate, Figure 2a).
+PointSet facing_sheets(std::size_t n, Scalar gap, std::uint64_t seed = 4);
+
+/// Bumpy sphere: radius 1 + amplitude * product of sines (a closed detailed shape).
+PointSet bumpy_sphere(std::size_t n, Scalar amplitude = 0.05, int frequency = 6);
+
+/// Path of a file in ../shared/data, or empty if the folder or the file is absent.
+std::string shared_data_file(const std::string& name);
+
+}  // namespace mps::test
