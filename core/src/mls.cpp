@@ -1,1 +1,264 @@
-// mls: implementation pending.
+#include "mps/mls.h"
+
+#include <Eigen/Eigenvalues>
+#include <algorithm>
+#include <cmath>
+#include <numeric>
+
+namespace mps {
+namespace {
+
+/// One neighbour of a query: its index and squared distance, as computed here (never taken from
+/// the kd-tree, so that a cached and a fresh evaluation at the same x agree to the last bit).
+struct Neighbour {
+  Scalar d2;
+  Index index;
+  bool operator<(const Neighbour& o) const {
+    return d2 < o.d2 || (d2 == o.d2 && index < o.index);
+  }
+};
+
+/// Sum of the weighted quantities of Eqs. 1-3 over one sorted k-neighbourhood.
+LocalFrame evaluate_frame(const Vec3& x, const PointSet& points, const Neighbour* nb,
+                          std::size_t count, Scalar support_fraction, bool weighted_average,
+                          bool with_covariance, const Vec3& hint) {
+  LocalFrame f;
+  if (count == 0) return f;
+  const Scalar r2 = nb[count - 1].d2;
+  f.radius = std::sqrt(r2);
+  f.h = support_fraction * f.radius;
+  // phi(d) = exp(-d^2/h^2) - exp(-R^2/h^2): the adaptive Gaussian of Pauly et al. with its value
+  // at the k-th neighbour subtracted, so weights vanish continuously when the neighbour set
+  // changes (see mls.h). Computed as exp(-s d^2) - exp(-s R^2), s = 1/h^2.
+  Scalar weights[256];
+  const std::size_t n = std::min<std::size_t>(count, 256);
+  Scalar wsum = 0;
+  if (r2 > 0) {
+    const Scalar s = 1 / (f.h * f.h);
+    const Scalar tail = std::exp(-s * r2);
+    for (std::size_t i = 0; i < n; ++i) {
+      weights[i] = std::max(Scalar(0), std::exp(-s * nb[i].d2) - tail);
+      wsum += weights[i];
+    }
+  }
+  if (!(wsum > 0)) {
+    // All neighbours at the same distance (or all at x): uniform weights keep a(x) defined.
+    for (std::size_t i = 0; i < n; ++i) weights[i] = 1;
+    wsum = Scalar(n);
+  }
+  // Offsets relative to x keep the sums well conditioned far from the origin.
+  Vec3 centroid_offset = Vec3::Zero();
+  for (std::size_t i = 0; i < n; ++i)
+    centroid_offset += weights[i] * (points.positions[nb[i].index] - x);
+  centroid_offset /= wsum;
+  f.centroid = x + centroid_offset;
+
+  Vec3 average = Vec3::Zero();
+  const bool has_normals = points.has_normals();
+  if (has_normals) {
+    for (std::size_t i = 0; i < n; ++i) average += weights[i] * points.normals[nb[i].index];
+  }
+  const Scalar average_norm = average.norm();
+  const bool use_average = weighted_average && has_normals && average_norm > 1e-12 * wsum;
+
+  if (!use_average || with_covariance) {
+    Mat3 cov = Mat3::Zero();
+    for (std::size_t i = 0; i < n; ++i) {
+      const Vec3 y = points.positions[nb[i].index] - x - centroid_offset;
+      cov.noalias() += weights[i] * (y * y.transpose());
+    }
+    cov /= wsum;
+    Eigen::SelfAdjointEigenSolver<Mat3> eig;
+    eig.computeDirect(cov);
+    f.lambda0 = eig.eigenvalues()(0);
+    f.lambda1 = eig.eigenvalues()(1);
+    if (!use_average) {
+      Vec3 normal = eig.eigenvectors().col(0);
+      if (!(normal.squaredNorm() > 0.5) || !normal.allFinite()) normal = Vec3::UnitZ();
+      // Orientation: delta is signed, so the covariance normal takes the sign of the neighbours'
+      // normals when there are any, else of the caller's hint.
+      Vec3 reference = has_normals ? average : hint;
+      if (reference.squaredNorm() == 0 && has_normals) reference = points.normals[nb[0].index];
+      if (reference.dot(normal) < 0) normal = -normal;
+      f.normal = normal.normalized();
+    }
+  }
+  if (use_average) f.normal = average / average_norm;  // Eq. 2
+  f.implicit = f.normal.dot(x - f.centroid);
+  return f;
+}
+
+}  // namespace
+
+struct MlsSurface::Impl {
+  Impl(const PointSet& p, const MlsOptions& o) : points(p), options(o), index(p.positions) {
+    // Eqs. 1-3 are summed over at most 256 neighbours (a stack buffer in evaluate_frame).
+    k = std::max<std::size_t>(1, std::min({o.k, p.size(), std::size_t(256)}));
+    weighted_average = points.has_normals() && o.normal_mode != NormalMode::kCovariance;
+    // The cache of candidates around a moving iterate (see NeighbourCache) holds a margin of
+    // extra points so that small steps of the fixed-point iterations reuse one kd-tree query.
+    cache_size = std::min(p.size(), k + std::max<std::size_t>(8, k / 2));
+  }
+
+  const PointSet& points;
+  MlsOptions options;
+  KnnIndex index;
+  std::size_t k = 1;
+  std::size_t cache_size = 1;
+  bool weighted_average = false;
+
+  /// Candidates for the k-neighbourhoods of points near a centre c: the cache_size nearest points
+  /// of c. For x with |x - c| = s, every point outside the cache is at least R_K - s away from x,
+  /// so if the k-th nearest candidate is closer than that, the k nearest candidates are the true
+  /// k nearest neighbours of x. Evaluation is then identical to a fresh query.
+  struct NeighbourCache {
+    Vec3 center = Vec3::Constant(std::numeric_limits<Scalar>::quiet_NaN());
+    Scalar radius = -1;  ///< distance of the farthest candidate from the centre
+    bool complete = false;  ///< the cache holds the whole point set
+    std::vector<Index> candidates;
+    std::vector<Scalar> d2;
+    std::vector<Neighbour> scratch;
+  };
+
+  void fill(NeighbourCache& cache, const Vec3& x) const {
+    index.knn(x, cache_size, cache.candidates, cache.d2);
+    cache.center = x;
+    cache.complete = cache.candidates.size() >= points.size();
+    cache.radius = cache.d2.empty() ? 0 : std::sqrt(cache.d2.back());
+  }
+
+  /// Sorted k-neighbourhood of x from the cache, refilling it when it cannot vouch for x.
+  const Neighbour* neighbours(NeighbourCache& cache, const Vec3& x) const {
+    for (int attempt = 0; attempt < 2; ++attempt) {
+      if (attempt == 1 || !(cache.radius >= 0)) fill(cache, x);
+      cache.scratch.resize(cache.candidates.size());
+      for (std::size_t i = 0; i < cache.candidates.size(); ++i) {
+        const Index j = cache.candidates[i];
+        cache.scratch[i] = {(points.positions[j] - x).squaredNorm(), j};
+      }
+      const std::size_t kk = std::min(k, cache.scratch.size());
+      std::partial_sort(cache.scratch.begin(), cache.scratch.begin() + kk, cache.scratch.end());
+      if (cache.complete) return cache.scratch.data();
+      const Scalar shift = (x - cache.center).norm();
+      if (std::sqrt(cache.scratch[kk - 1].d2) + shift < cache.radius) return cache.scratch.data();
+    }
+    return cache.scratch.data();  // freshly filled at x: exact by construction
+  }
+
+  LocalFrame frame(NeighbourCache& cache, const Vec3& x, bool with_covariance,
+                   const Vec3& hint) const {
+    const Neighbour* nb = neighbours(cache, x);
+    return evaluate_frame(x, points, nb, std::min(k, cache.scratch.size()),
+                          options.support_fraction, weighted_average, with_covariance, hint);
+  }
+
+  static NeighbourCache& thread_cache() {
+    thread_local NeighbourCache cache;
+    return cache;
+  }
+};
+
+MlsSurface::MlsSurface(const PointSet& points, const MlsOptions& options)
+    : impl_(std::make_unique<Impl>(points, options)) {}
+MlsSurface::~MlsSurface() = default;
+MlsSurface::MlsSurface(MlsSurface&&) noexcept = default;
+MlsSurface& MlsSurface::operator=(MlsSurface&&) noexcept = default;
+
+LocalFrame MlsSurface::frame(const Vec3& x, bool with_covariance,
+                             const Vec3& orientation_hint) const {
+  if (impl_->points.empty()) return {};
+  // A fresh cache per call: the thread's cache may belong to another surface.
+  Impl::NeighbourCache& cache = Impl::thread_cache();
+  cache.radius = -1;
+  return impl_->frame(cache, x, with_covariance, orientation_hint);
+}
+
+ProjectionResult MlsSurface::project(const Vec3& p, ProjectionKind kind) const {
+  ProjectionResult result;
+  result.point = p;
+  if (impl_->points.empty() || !p.allFinite()) return result;
+  Impl::NeighbourCache& cache = Impl::thread_cache();
+  cache.radius = -1;
+  Vec3 x = p;
+  LocalFrame f = impl_->frame(cache, x, false, Vec3::Zero());
+  const int max_iterations = std::max(1, impl_->options.max_projection_iterations);
+  for (int it = 1; it <= max_iterations; ++it) {
+    Vec3 next;
+    if (kind == ProjectionKind::kAlmostOrthogonal) {
+      // Project the original point onto the plane (a(x_i), n(x_i)).
+      next = p - f.normal.dot(p - f.centroid) * f.normal;
+    } else {
+      next = x - f.implicit * f.normal;
+    }
+    const Scalar step = (next - x).norm();
+    x = next;
+    f = impl_->frame(cache, x, false, Vec3::Zero());
+    result.iterations = it;
+    if (step <= impl_->options.projection_tolerance * std::max(f.h, Scalar(1e-300))) {
+      result.converged = true;
+      break;
+    }
+  }
+  result.point = x;
+  result.normal = f.normal;
+  return result;
+}
+
+IntersectionResult MlsSurface::intersect_line(const Vec3& origin, const Vec3& direction) const {
+  IntersectionResult result;
+  result.point = origin;
+  if (impl_->points.empty() || !origin.allFinite() || !(direction.squaredNorm() > 0)) {
+    return result;
+  }
+  const Vec3 d = direction.normalized();
+  Impl::NeighbourCache& cache = Impl::thread_cache();
+  cache.radius = -1;
+  Scalar t = 0;
+  Vec3 x = origin;
+  LocalFrame f = impl_->frame(cache, x, false, Vec3::Zero());
+  const int max_iterations = std::max(1, impl_->options.max_intersection_iterations);
+  for (int it = 1; it <= max_iterations; ++it) {
+    // Eq. 15: intersect the line with the plane through a(q_t) normal to n(q_t).
+    const Scalar denom = f.normal.dot(d);
+    if (std::abs(denom) < 1e-8) break;  // line parallel to the local plane: no intersection here
+    const Scalar next_t = f.normal.dot(f.centroid - origin) / denom;
+    const Scalar step = std::abs(next_t - t);
+    t = next_t;
+    x = origin + t * d;
+    f = impl_->frame(cache, x, false, Vec3::Zero());
+    result.iterations = it;
+    if (step <= impl_->options.intersection_tolerance * std::max(f.h, Scalar(1e-300))) {
+      result.converged = true;
+      break;
+    }
+  }
+  result.point = x;
+  result.normal = f.normal;
+  result.t = t;
+  return result;
+}
+
+const PointSet& MlsSurface::points() const { return impl_->points; }
+const KnnIndex& MlsSurface::index() const { return impl_->index; }
+const MlsOptions& MlsSurface::options() const { return impl_->options; }
+bool MlsSurface::uses_weighted_average() const { return impl_->weighted_average; }
+
+Scalar mean_knn_radius(const KnnIndex& index, std::size_t k) {
+  const std::size_t n = index.size();
+  if (n == 0) return 0;
+  std::vector<Scalar> radii(n);
+#pragma omp parallel
+  {
+    std::vector<Index> idx;
+    std::vector<Scalar> d2;
+#pragma omp for schedule(static)
+    for (std::size_t i = 0; i < n; ++i) {
+      index.knn(index.positions()[i], k, idx, d2);
+      radii[i] = d2.empty() ? 0 : std::sqrt(d2.back());
+    }
+  }
+  // Summed in index order so the result does not depend on the thread count.
+  return std::accumulate(radii.begin(), radii.end(), Scalar(0)) / Scalar(n);
+}
+
+}  // namespace mps

@@ -1,1 +1,89 @@
+// KnnIndex against a brute-force oracle, including exact ties.
 #include <gtest/gtest.h>
+
+#include <algorithm>
+#include <random>
+
+#include "mps/knn.h"
+
+namespace mps {
+namespace {
+
+std::vector<Vec3> random_points(std::size_t n, std::uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::uniform_real_distribution<Scalar> u(-1, 1);
+  std::vector<Vec3> p(n);
+  for (auto& x : p) x = Vec3(u(rng), u(rng), u(rng));
+  return p;
+}
+
+std::vector<std::pair<Scalar, Index>> brute_force(const std::vector<Vec3>& p, const Vec3& q) {
+  std::vector<std::pair<Scalar, Index>> all;
+  for (Index i = 0; i < p.size(); ++i) all.emplace_back((p[i] - q).squaredNorm(), i);
+  std::sort(all.begin(), all.end());
+  return all;
+}
+
+TEST(KnnIndex, MatchesBruteForceKnn) {
+  const auto points = random_points(3000, 7);
+  const KnnIndex index(points);
+  const auto queries = random_points(200, 8);
+  std::vector<Index> idx;
+  std::vector<Scalar> d2;
+  for (const Vec3& q : queries) {
+    for (std::size_t k : {1, 5, 12, 40}) {
+      index.knn(q, k, idx, d2);
+      const auto oracle = brute_force(points, q);
+      ASSERT_EQ(idx.size(), k);
+      for (std::size_t j = 0; j < k; ++j) {
+        EXPECT_EQ(idx[j], oracle[j].second);
+        EXPECT_NEAR(d2[j], oracle[j].first, 1e-12);
+      }
+    }
+  }
+  EXPECT_EQ(index.query_count(), 800u);
+}
+
+TEST(KnnIndex, TiesResolvedByLowestIndex) {
+  // Eight duplicates of each corner of a cube: every query has exact ties.
+  std::vector<Vec3> points;
+  for (int copy = 0; copy < 8; ++copy)
+    for (int c = 0; c < 8; ++c) points.emplace_back(c & 1, (c >> 1) & 1, (c >> 2) & 1);
+  const KnnIndex index(points);
+  std::vector<Index> idx;
+  std::vector<Scalar> d2;
+  index.knn(Vec3(0.1, 0.1, 0.1), 5, idx, d2);
+  // Corner 0 appears at indices 0, 8, 16, ... : the five lowest must come back in order.
+  EXPECT_EQ(idx, (std::vector<Index>{0, 8, 16, 24, 32}));
+}
+
+TEST(KnnIndex, RadiusMatchesBruteForce) {
+  const auto points = random_points(2000, 9);
+  const KnnIndex index(points);
+  std::vector<Index> idx;
+  std::vector<Scalar> d2;
+  for (const Vec3& q : random_points(50, 10)) {
+    index.radius(q, 0.3, idx, d2);
+    const auto oracle = brute_force(points, q);
+    std::size_t expected = 0;
+    while (expected < oracle.size() && oracle[expected].first <= 0.09) ++expected;
+    ASSERT_EQ(idx.size(), expected);
+    for (std::size_t j = 0; j < expected; ++j) EXPECT_EQ(idx[j], oracle[j].second);
+  }
+}
+
+TEST(KnnIndex, FewerPointsThanKAndEmpty) {
+  const std::vector<Vec3> three = {Vec3(0, 0, 0), Vec3(1, 0, 0), Vec3(0, 1, 0)};
+  const KnnIndex index(three);
+  std::vector<Index> idx;
+  std::vector<Scalar> d2;
+  index.knn(Vec3(0, 0, 0), 10, idx, d2);
+  EXPECT_EQ(idx.size(), 3u);
+  const std::vector<Vec3> none;
+  const KnnIndex empty(none);
+  empty.knn(Vec3::Zero(), 4, idx, d2);
+  EXPECT_TRUE(idx.empty());
+}
+
+}  // namespace
+}  // namespace mps

@@ -62,8 +62,8 @@ struct DetailOptions {
   std::uint64_t jitter_seed = 0x5eed;
   bool store_delta_tilde = true;
   DetailScaling scaling = DetailScaling::kNone;
-  /// Psi used for q (orthogonal keeps reconstruction exact: p - q is parallel to n(q)).
-  ProjectionKind projection = ProjectionKind::kOrthogonal;
+  /// Psi used for q (almost orthogonal keeps reconstruction exact: p - q is parallel to n(q)).
+  ProjectionKind projection = ProjectionKind::kAlmostOrthogonal;
 };
 
 struct DetailExtraction {

@@ -25,17 +25,17 @@ enum class NormalMode {
 };
 
 struct MlsOptions {
-  /// Neighbourhood size k of N_P(x).
+  /// Neighbourhood size k of N_P(x) (at most 256).
   std::size_t k = 12;
   /// h = support_fraction * (distance to the k-th neighbour); the paper uses 1/3.
   Scalar support_fraction = Scalar(1) / 3;
   NormalMode normal_mode = NormalMode::kAuto;
   /// Projection Psi: iterations and stop tolerance on the step length, relative to h.
-  int max_projection_iterations = 64;
-  Scalar projection_tolerance = 1e-13;
+  int max_projection_iterations = 100;
+  Scalar projection_tolerance = 1e-10;
   /// Eq. 15 line intersection: iterations and tolerance on |n^T(q - a)|, relative to h.
-  int max_intersection_iterations = 64;
-  Scalar intersection_tolerance = 1e-13;
+  int max_intersection_iterations = 100;
+  Scalar intersection_tolerance = 1e-10;
 };
 
 /// a(x), n(x) and the neighbourhood statistics at one query point.
@@ -53,8 +53,16 @@ struct LocalFrame {
 };
 
 enum class ProjectionKind {
-  kOrthogonal,        ///< iterate x_{i+1} = p - n(x_i)^T (p - a(x_i)) n(x_i): p - q is parallel to n(q)
-  kAlmostOrthogonal,  ///< the paper's variant: always project the first iterate along its direction
+  /// The paper's "almost orthogonal" Psi (Section 3): always project the first point p onto the
+  /// plane of the current iterate, x_{i+1} = p - n(x_i)^T (p - a(x_i)) n(x_i). At the fixed point
+  /// q lies on S_P and p - q is parallel to n(q), so p = q + delta n(q) holds exactly: the
+  /// detail reconstruction of Section 5 relies on it.
+  kAlmostOrthogonal,
+  /// The plain iteration x_{i+1} = x_i - n(x_i)^T (x_i - a(x_i)) n(x_i): lands on S_P, but
+  /// p - q is not parallel to n(q) in general (used for smoothing, where only q matters).
+  kPlaneIteration,
+  /// Former name of kAlmostOrthogonal, kept while callers migrate.
+  kOrthogonal = kAlmostOrthogonal,
 };
 
 struct ProjectionResult {
@@ -89,7 +97,8 @@ class MlsSurface {
   Vec3 normal(const Vec3& x) const { return frame(x).normal; }
 
   /// Psi(x): projection onto S_P.
-  ProjectionResult project(const Vec3& x, ProjectionKind kind = ProjectionKind::kOrthogonal) const;
+  ProjectionResult project(const Vec3& x,
+                           ProjectionKind kind = ProjectionKind::kAlmostOrthogonal) const;
 
   /// Eq. 15: intersection of the line {origin + t direction} with S_P, starting from t = 0.
   IntersectionResult intersect_line(const Vec3& origin, const Vec3& direction) const;
