@@ -2,6 +2,8 @@
 
 #include <Eigen/Eigenvalues>
 #include <algorithm>
+#include <atomic>
+#include <limits>
 #include <cmath>
 #include <numeric>
 
@@ -91,7 +93,8 @@ LocalFrame evaluate_frame(const Vec3& x, const PointSet& points, const Neighbour
 }  // namespace
 
 struct MlsSurface::Impl {
-  Impl(const PointSet& p, const MlsOptions& o) : points(p), options(o), index(p.positions) {
+  Impl(const PointSet& p, const MlsOptions& o)
+      : points(p), options(o), index(p.positions), id(next_id.fetch_add(1) + 1) {
     // Eqs. 1-3 are summed over at most 256 neighbours (a stack buffer in evaluate_frame).
     k = std::max<std::size_t>(1, std::min({o.k, p.size(), std::size_t(256)}));
     weighted_average = points.has_normals() && o.normal_mode != NormalMode::kCovariance;
@@ -106,12 +109,16 @@ struct MlsSurface::Impl {
   std::size_t k = 1;
   std::size_t cache_size = 1;
   bool weighted_average = false;
+  /// Distinguishes surfaces in the per-thread cache (an address could be reused).
+  std::uint64_t id = 0;
+  static inline std::atomic<std::uint64_t> next_id{0};
 
   /// Candidates for the k-neighbourhoods of points near a centre c: the cache_size nearest points
   /// of c. For x with |x - c| = s, every point outside the cache is at least R_K - s away from x,
   /// so if the k-th nearest candidate is closer than that, the k nearest candidates are the true
   /// k nearest neighbours of x. Evaluation is then identical to a fresh query.
   struct NeighbourCache {
+    std::uint64_t owner = 0;  ///< id of the surface the candidates belong to
     Vec3 center = Vec3::Constant(std::numeric_limits<Scalar>::quiet_NaN());
     Scalar radius = -1;  ///< distance of the farthest candidate from the centre
     bool complete = false;  ///< the cache holds the whole point set
@@ -152,8 +159,15 @@ struct MlsSurface::Impl {
                           options.support_fraction, weighted_average, with_covariance, hint);
   }
 
-  static NeighbourCache& thread_cache() {
+  /// The calling thread's cache, kept across calls on the same surface: consecutive queries
+  /// (n(r) then the Eq. 15 intersection from r, say) usually need no new kd-tree query. The
+  /// validity test makes reuse exact, so results never depend on the call history.
+  NeighbourCache& thread_cache() const {
     thread_local NeighbourCache cache;
+    if (cache.owner != id) {
+      cache.owner = id;
+      cache.radius = -1;
+    }
     return cache;
   }
 };
@@ -167,9 +181,7 @@ MlsSurface& MlsSurface::operator=(MlsSurface&&) noexcept = default;
 LocalFrame MlsSurface::frame(const Vec3& x, bool with_covariance,
                              const Vec3& orientation_hint) const {
   if (impl_->points.empty()) return {};
-  // A fresh cache per call: the thread's cache may belong to another surface.
-  Impl::NeighbourCache& cache = Impl::thread_cache();
-  cache.radius = -1;
+  Impl::NeighbourCache& cache = impl_->thread_cache();
   return impl_->frame(cache, x, with_covariance, orientation_hint);
 }
 
@@ -177,8 +189,7 @@ ProjectionResult MlsSurface::project(const Vec3& p, ProjectionKind kind) const {
   ProjectionResult result;
   result.point = p;
   if (impl_->points.empty() || !p.allFinite()) return result;
-  Impl::NeighbourCache& cache = Impl::thread_cache();
-  cache.radius = -1;
+  Impl::NeighbourCache& cache = impl_->thread_cache();
   Vec3 x = p;
   LocalFrame f = impl_->frame(cache, x, false, Vec3::Zero());
   const int max_iterations = std::max(1, impl_->options.max_projection_iterations);
@@ -211,8 +222,7 @@ IntersectionResult MlsSurface::intersect_line(const Vec3& origin, const Vec3& di
     return result;
   }
   const Vec3 d = direction.normalized();
-  Impl::NeighbourCache& cache = Impl::thread_cache();
-  cache.radius = -1;
+  Impl::NeighbourCache& cache = impl_->thread_cache();
   Scalar t = 0;
   Vec3 x = origin;
   LocalFrame f = impl_->frame(cache, x, false, Vec3::Zero());
