@@ -1,1 +1,446 @@
-// io_ply: implementation pending.
+// PLY reader (ascii, binary little and big endian) and writer. The reader walks every element in
+// header order so that faces or other elements before or after the vertices are skipped
+// correctly, list properties included. Counts are checked against the bytes that follow the
+// header before anything is allocated: a header that claims 10^12 vertices fails at once.
+
+#include <algorithm>
+#include <bit>
+#include <charconv>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "io_internal.h"
+#include "mps/error.h"
+#include "mps/io.h"
+
+namespace mps {
+namespace {
+
+enum class PlyType { kInt8, kUint8, kInt16, kUint16, kInt32, kUint32, kFloat32, kFloat64 };
+enum class Encoding { kAscii, kBinaryLittleEndian, kBinaryBigEndian };
+
+struct Property {
+  std::string name;
+  PlyType type = PlyType::kFloat32;  // item type for lists
+  bool is_list = false;
+  PlyType count_type = PlyType::kUint8;
+};
+
+struct Element {
+  std::string name;
+  std::uint64_t count = 0;
+  std::vector<Property> properties;
+};
+
+struct Header {
+  Encoding encoding = Encoding::kAscii;
+  std::vector<Element> elements;
+  std::size_t body_offset = 0;
+};
+
+[[noreturn]] void fail(const std::string& message) { throw InvalidInput("PLY: " + message); }
+
+std::size_t type_size(PlyType t) {
+  switch (t) {
+    case PlyType::kInt8:
+    case PlyType::kUint8: return 1;
+    case PlyType::kInt16:
+    case PlyType::kUint16: return 2;
+    case PlyType::kInt32:
+    case PlyType::kUint32:
+    case PlyType::kFloat32: return 4;
+    case PlyType::kFloat64: return 8;
+  }
+  return 0;
+}
+
+std::optional<PlyType> parse_type(std::string_view s) {
+  if (s == "char" || s == "int8") return PlyType::kInt8;
+  if (s == "uchar" || s == "uint8") return PlyType::kUint8;
+  if (s == "short" || s == "int16") return PlyType::kInt16;
+  if (s == "ushort" || s == "uint16") return PlyType::kUint16;
+  if (s == "int" || s == "int32") return PlyType::kInt32;
+  if (s == "uint" || s == "uint32") return PlyType::kUint32;
+  if (s == "float" || s == "float32") return PlyType::kFloat32;
+  if (s == "double" || s == "float64") return PlyType::kFloat64;
+  return std::nullopt;
+}
+
+bool is_space(char c) { return c == ' ' || c == '\t' || c == '\r' || c == '\n' || c == '\v' || c == '\f'; }
+
+std::vector<std::string_view> split_words(std::string_view line) {
+  std::vector<std::string_view> words;
+  std::size_t i = 0;
+  while (i < line.size()) {
+    while (i < line.size() && is_space(line[i])) ++i;
+    const std::size_t start = i;
+    while (i < line.size() && !is_space(line[i])) ++i;
+    if (i > start) words.push_back(line.substr(start, i - start));
+  }
+  return words;
+}
+
+Header parse_header(std::string_view bytes) {
+  if (bytes.empty()) fail("the input is empty");
+  Header header;
+  std::size_t pos = 0;
+  int line_number = 0;
+  bool have_format = false;
+  bool ended = false;
+  while (pos < bytes.size()) {
+    const std::size_t eol = bytes.find('\n', pos);
+    const std::size_t end = eol == std::string_view::npos ? bytes.size() : eol;
+    std::string_view line = bytes.substr(pos, end - pos);
+    pos = eol == std::string_view::npos ? bytes.size() : eol + 1;
+    ++line_number;
+    if (!line.empty() && line.back() == '\r') line.remove_suffix(1);
+    const std::string where = "header line " + std::to_string(line_number);
+    if (line_number == 1) {
+      if (line != "ply") fail("not a PLY file (the first line is not 'ply')");
+      continue;
+    }
+    const std::vector<std::string_view> w = split_words(line);
+    if (w.empty()) continue;
+    if (w[0] == "comment" || w[0] == "obj_info") continue;
+    if (w[0] == "end_header") {
+      ended = true;
+      break;
+    }
+    if (w[0] == "format") {
+      if (w.size() != 3 || have_format) fail(where + ": bad or repeated 'format' line");
+      if (w[1] == "ascii") {
+        header.encoding = Encoding::kAscii;
+      } else if (w[1] == "binary_little_endian") {
+        header.encoding = Encoding::kBinaryLittleEndian;
+      } else if (w[1] == "binary_big_endian") {
+        header.encoding = Encoding::kBinaryBigEndian;
+      } else {
+        fail(where + ": unknown format '" + std::string(w[1]) + "'");
+      }
+      have_format = true;
+    } else if (w[0] == "element") {
+      if (w.size() != 3) fail(where + ": expected 'element <name> <count>'");
+      Element element;
+      element.name = std::string(w[1]);
+      const auto [ptr, ec] =
+          std::from_chars(w[2].data(), w[2].data() + w[2].size(), element.count);
+      if (ec != std::errc() || ptr != w[2].data() + w[2].size()) {
+        fail(where + ": bad element count '" + std::string(w[2]) + "'");
+      }
+      header.elements.push_back(std::move(element));
+    } else if (w[0] == "property") {
+      if (header.elements.empty()) fail(where + ": property before any element");
+      Property property;
+      if (w.size() == 5 && w[1] == "list") {
+        const auto count_type = parse_type(w[2]);
+        const auto item_type = parse_type(w[3]);
+        if (!count_type || !item_type) fail(where + ": unknown list property type");
+        if (*count_type == PlyType::kFloat32 || *count_type == PlyType::kFloat64) {
+          fail(where + ": a list count must have an integer type");
+        }
+        property.is_list = true;
+        property.count_type = *count_type;
+        property.type = *item_type;
+        property.name = std::string(w[4]);
+      } else if (w.size() == 3) {
+        const auto type = parse_type(w[1]);
+        if (!type) fail(where + ": unknown property type '" + std::string(w[1]) + "'");
+        property.type = *type;
+        property.name = std::string(w[2]);
+      } else {
+        fail(where + ": malformed property line");
+      }
+      header.elements.back().properties.push_back(std::move(property));
+    } else {
+      fail(where + ": unknown keyword '" + std::string(w[0]) + "'");
+    }
+  }
+  if (!ended) fail("the header has no 'end_header' line");
+  if (!have_format) fail("the header has no 'format' line");
+  header.body_offset = pos;
+  return header;
+}
+
+/// Reads binary values of any PLY scalar type, as double, bounds-checked.
+class BinaryCursor {
+ public:
+  BinaryCursor(std::string_view bytes, bool big_endian) : bytes_(bytes), big_endian_(big_endian) {}
+
+  std::size_t remaining() const { return bytes_.size() - pos_; }
+
+  void skip(std::uint64_t n, const std::string& what) {
+    if (n > remaining()) truncated(what);
+    pos_ += static_cast<std::size_t>(n);
+  }
+
+  double read(PlyType type, const std::string& what) {
+    const std::size_t n = type_size(type);
+    if (n > remaining()) truncated(what);
+    unsigned char raw[8];
+    std::memcpy(raw, bytes_.data() + pos_, n);
+    pos_ += n;
+    if (big_endian_ != (std::endian::native == std::endian::big)) std::reverse(raw, raw + n);
+    switch (type) {
+      case PlyType::kInt8: return as<std::int8_t>(raw);
+      case PlyType::kUint8: return as<std::uint8_t>(raw);
+      case PlyType::kInt16: return as<std::int16_t>(raw);
+      case PlyType::kUint16: return as<std::uint16_t>(raw);
+      case PlyType::kInt32: return as<std::int32_t>(raw);
+      case PlyType::kUint32: return as<std::uint32_t>(raw);
+      case PlyType::kFloat32: return as<float>(raw);
+      case PlyType::kFloat64: return as<double>(raw);
+    }
+    return 0;
+  }
+
+ private:
+  template <class T>
+  static double as(const unsigned char* raw) {
+    T v;
+    std::memcpy(&v, raw, sizeof(T));
+    return static_cast<double>(v);
+  }
+  [[noreturn]] static void truncated(const std::string& what) {
+    fail("the file is truncated (in " + what + ")");
+  }
+
+  std::string_view bytes_;
+  bool big_endian_;
+  std::size_t pos_ = 0;
+};
+
+/// Reads whitespace-separated ascii values, parsed exactly in the declared type.
+class AsciiCursor {
+ public:
+  explicit AsciiCursor(std::string_view bytes) : bytes_(bytes) {}
+
+  std::size_t remaining() const { return bytes_.size() - pos_; }
+
+  double read(PlyType type, const std::string& what) {
+    while (pos_ < bytes_.size() && is_space(bytes_[pos_])) ++pos_;
+    std::size_t end = pos_;
+    while (end < bytes_.size() && !is_space(bytes_[end])) ++end;
+    if (end == pos_) fail("the file is truncated (in " + what + ")");
+    const std::string_view token = bytes_.substr(pos_, end - pos_);
+    const char* first = token.data();
+    const char* last = token.data() + token.size();
+    if (*first == '+') ++first;  // from_chars does not take a leading '+'
+    pos_ = end;
+    double value = 0;
+    std::from_chars_result r{};
+    if (type == PlyType::kFloat32) {
+      float f = 0;
+      r = std::from_chars(first, last, f);
+      value = f;
+    } else if (type == PlyType::kFloat64) {
+      r = std::from_chars(first, last, value);
+    } else {
+      std::int64_t i = 0;
+      r = std::from_chars(first, last, i);
+      value = static_cast<double>(i);
+    }
+    if (r.ec != std::errc() || r.ptr != last) {
+      fail("bad number '" + std::string(token.substr(0, 40)) + "' in " + what);
+    }
+    return value;
+  }
+
+ private:
+  std::string_view bytes_;
+  std::size_t pos_ = 0;
+};
+
+/// The fewest bytes one instance of `element` can take; for ascii every value is at least one
+/// character and one separator.
+std::uint64_t min_instance_bytes(const Element& element, Encoding encoding) {
+  std::uint64_t n = 0;
+  for (const Property& p : element.properties) {
+    if (encoding == Encoding::kAscii) {
+      n += 2;
+    } else {
+      n += p.is_list ? type_size(p.count_type) : type_size(p.type);
+    }
+  }
+  return n;
+}
+
+/// Rejects counts that the bytes after the header cannot hold, before any allocation.
+void check_counts_fit(const Header& header, std::size_t body_bytes) {
+  // One trailing separator may be missing at the end of an ascii file.
+  const std::uint64_t available = static_cast<std::uint64_t>(body_bytes) +
+                                  (header.encoding == Encoding::kAscii ? 1 : 0);
+  std::uint64_t total = 0;
+  for (const Element& e : header.elements) {
+    const std::uint64_t per = min_instance_bytes(e, header.encoding);
+    if (per == 0) continue;
+    if (e.count > available / per || total + e.count * per > available) {
+      fail("the header declares " + std::to_string(e.count) + " '" + e.name +
+           "' elements, more than the " + std::to_string(body_bytes) +
+           " bytes after the header can hold");
+    }
+    total += e.count * per;
+  }
+}
+
+template <class Cursor>
+void read_body(const Header& header, Cursor& cursor, PointSet& out) {
+  bool have_vertices = false;
+  for (const Element& element : header.elements) {
+    if (element.properties.empty()) continue;  // nothing stored, whatever the count
+    const bool is_vertex = element.name == "vertex" && !have_vertices;
+    int px = -1, py = -1, pz = -1, pnx = -1, pny = -1, pnz = -1;
+    if (is_vertex) {
+      for (std::size_t i = 0; i < element.properties.size(); ++i) {
+        const Property& p = element.properties[i];
+        int* slot = nullptr;
+        if (p.name == "x") slot = &px;
+        if (p.name == "y") slot = &py;
+        if (p.name == "z") slot = &pz;
+        if (p.name == "nx") slot = &pnx;
+        if (p.name == "ny") slot = &pny;
+        if (p.name == "nz") slot = &pnz;
+        if (slot == nullptr) continue;
+        if (p.is_list) fail("vertex property '" + p.name + "' is a list");
+        if (*slot < 0) *slot = static_cast<int>(i);
+      }
+      if (px < 0 || py < 0 || pz < 0) fail("the vertex element lacks an x, y or z property");
+      have_vertices = true;
+      const bool normals = pnx >= 0 && pny >= 0 && pnz >= 0;
+      out.positions.resize(static_cast<std::size_t>(element.count));
+      if (normals) out.normals.resize(static_cast<std::size_t>(element.count));
+    }
+    const bool normals = is_vertex && !out.normals.empty();
+    const std::string what = "element '" + element.name + "'";
+    double values[6] = {0, 0, 0, 0, 0, 0};
+    for (std::uint64_t n = 0; n < element.count; ++n) {
+      for (std::size_t i = 0; i < element.properties.size(); ++i) {
+        const Property& p = element.properties[i];
+        if (p.is_list) {
+          const double count = cursor.read(p.count_type, what);
+          if (!(count >= 0) || count > double(cursor.remaining())) {
+            fail("bad list length " + std::to_string(count) + " in " + what);
+          }
+          if constexpr (std::is_same_v<Cursor, BinaryCursor>) {
+            cursor.skip(static_cast<std::uint64_t>(count) * type_size(p.type), what);
+          } else {
+            for (std::uint64_t j = 0; j < static_cast<std::uint64_t>(count); ++j) {
+              cursor.read(p.type, what);
+            }
+          }
+          continue;
+        }
+        const double v = cursor.read(p.type, what);
+        if (!is_vertex) continue;
+        const int k = static_cast<int>(i);
+        if (k == px) values[0] = v;
+        if (k == py) values[1] = v;
+        if (k == pz) values[2] = v;
+        if (k == pnx) values[3] = v;
+        if (k == pny) values[4] = v;
+        if (k == pnz) values[5] = v;
+      }
+      if (is_vertex) {
+        const auto idx = static_cast<std::size_t>(n);
+        out.positions[idx] = Vec3(values[0], values[1], values[2]);
+        if (normals) out.normals[idx] = Vec3(values[3], values[4], values[5]);
+      }
+    }
+  }
+  if (!have_vertices) fail("the file has no 'vertex' element");
+}
+
+void append(std::string& out, std::string_view s) { out.append(s.data(), s.size()); }
+
+template <class T>
+void append_binary(std::string& out, T value) {
+  char raw[sizeof(T)];
+  std::memcpy(raw, &value, sizeof(T));
+  if constexpr (std::endian::native == std::endian::big) std::reverse(raw, raw + sizeof(T));
+  out.append(raw, sizeof(T));
+}
+
+template <class T>
+void append_ascii(std::string& out, T value) {
+  // Shortest representation that parses back to the same value: ascii round trips are exact.
+  char buf[64];
+  const auto r = std::to_chars(buf, buf + sizeof(buf), value);
+  out.append(buf, r.ptr);
+}
+
+}  // namespace
+
+namespace io_detail {
+
+PointSet read_ply(std::string_view bytes) {
+  const Header header = parse_header(bytes);
+  const std::string_view body = bytes.substr(header.body_offset);
+  check_counts_fit(header, body.size());
+  PointSet out;
+  if (header.encoding == Encoding::kAscii) {
+    AsciiCursor cursor(body);
+    read_body(header, cursor, out);
+  } else {
+    BinaryCursor cursor(body, header.encoding == Encoding::kBinaryBigEndian);
+    read_body(header, cursor, out);
+  }
+  finish_read(out, "PLY");
+  return out;
+}
+
+}  // namespace io_detail
+
+std::string encode_ply(const PointSet& points, const PlyWriteOptions& options) {
+  validate_point_set(points, 0, "PLY output");
+  const bool normals = points.has_normals();
+  const char* type = options.double_precision ? "double" : "float";
+  std::string out;
+  append(out, "ply\nformat ");
+  append(out, options.binary ? "binary_little_endian" : "ascii");
+  append(out, " 1.0\ncomment written by mps\nelement vertex ");
+  append(out, std::to_string(points.size()));
+  append(out, "\n");
+  for (const char* name : {"x", "y", "z", "nx", "ny", "nz"}) {
+    if (!normals && name[0] == 'n') break;
+    append(out, "property ");
+    append(out, type);
+    append(out, " ");
+    append(out, name);
+    append(out, "\n");
+  }
+  append(out, "end_header\n");
+  const std::size_t per_point = normals ? 6 : 3;
+  out.reserve(out.size() + points.size() * per_point * (options.binary ? 8 : 16));
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    double v[6];
+    for (int c = 0; c < 3; ++c) v[c] = points.positions[i][c];
+    if (normals) {
+      for (int c = 0; c < 3; ++c) v[3 + c] = points.normals[i][c];
+    }
+    for (std::size_t c = 0; c < per_point; ++c) {
+      if (options.binary) {
+        if (options.double_precision) {
+          append_binary(out, v[c]);
+        } else {
+          append_binary(out, static_cast<float>(v[c]));
+        }
+      } else {
+        if (c > 0) out.push_back(' ');
+        if (options.double_precision) {
+          append_ascii(out, v[c]);
+        } else {
+          append_ascii(out, static_cast<float>(v[c]));
+        }
+      }
+    }
+    if (!options.binary) out.push_back('\n');
+  }
+  return out;
+}
+
+}  // namespace mps

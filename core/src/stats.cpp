@@ -1,1 +1,23 @@
-// stats: implementation pending.
+#include "mps/stats.h"
+
+namespace mps {
+
+DetailOutcomeCounts& DetailOutcomeCounts::operator+=(const DetailOutcomeCounts& o) {
+  converged += o.converged;
+  damped += o.damped;
+  jittered += o.jittered;
+  gave_up += o.gave_up;
+  outside_triangle += o.outside_triangle;
+  boundary_case += o.boundary_case;
+  sphere_retry += o.sphere_retry;
+  projection_failed += o.projection_failed;
+  return *this;
+}
+
+DetailOutcomeCounts AnalysisStats::totals() const {
+  DetailOutcomeCounts sum;
+  for (const LevelStats& level : levels) sum += level.outcomes;
+  return sum;
+}
+
+}  // namespace mps
