@@ -26,6 +26,13 @@ using Tree = nanoflann::KDTreeSingleIndexAdaptor<
     nanoflann::L2_Simple_Adaptor<Scalar, PositionsAdaptor, Scalar, Index>, PositionsAdaptor, 3,
     Index>;
 
+/// Process-wide count (total_knn_query_count), on its own cache line so that its updates do not
+/// invalidate the trees' data that concurrent queries read.
+struct alignas(64) TotalQueries {
+  std::atomic<std::size_t> count{0};
+};
+TotalQueries total_queries;
+
 }  // namespace
 
 struct KnnIndex::Impl {
@@ -50,6 +57,7 @@ KnnIndex& KnnIndex::operator=(KnnIndex&&) noexcept = default;
 void KnnIndex::knn(const Vec3& query, std::size_t k, std::vector<Index>& indices,
                    std::vector<Scalar>& squared_distances) const {
   impl_->queries.fetch_add(1, std::memory_order_relaxed);
+  total_queries.count.fetch_add(1, std::memory_order_relaxed);
   const std::size_t count = std::min(k, impl_->positions.size());
   indices.resize(count);
   squared_distances.resize(count);
@@ -62,6 +70,7 @@ void KnnIndex::knn(const Vec3& query, std::size_t k, std::vector<Index>& indices
 void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indices,
                       std::vector<Scalar>& squared_distances) const {
   impl_->queries.fetch_add(1, std::memory_order_relaxed);
+  total_queries.count.fetch_add(1, std::memory_order_relaxed);
   indices.clear();
   squared_distances.clear();
   if (impl_->positions.empty() || !(radius >= 0)) return;
@@ -86,5 +95,10 @@ const std::vector<Vec3>& KnnIndex::positions() const { return impl_->positions; 
 std::size_t KnnIndex::query_count() const {
   return impl_->queries.load(std::memory_order_relaxed);
 }
+
+std::size_t total_knn_query_count() {
+  return total_queries.count.load(std::memory_order_relaxed);
+}
+void reset_total_knn_query_count() { total_queries.count.store(0, std::memory_order_relaxed); }
 
 }  // namespace mps

@@ -47,4 +47,10 @@ class KnnIndex {
   std::unique_ptr<Impl> impl_;
 };
 
+/// Queries answered by every KnnIndex of this process (kNN and radius) since start or the last
+/// reset. Lets a profiler count the queries of computations whose indices are internal (analyze,
+/// synthesize); the benchmark reports it as "kNN queries per input point".
+std::size_t total_knn_query_count();
+void reset_total_knn_query_count();
+
 }  // namespace mps
