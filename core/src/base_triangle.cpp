@@ -1,1 +1,311 @@
-// base_triangle: implementation pending.
+#include "base_triangle.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <numbers>
+
+// Section 4.2.2 of the paper, with the NOTES.md errata (the fan aims at 2*pi/3). Every decision is
+// made on the projections of the candidates on the reference plane H through q normal to n(q),
+// in a fixed 2D basis of H, so the selection is a deterministic function of q, n(q) and P^{l-1}.
+//
+// The candidate filter. The extracted text reads "filter out of N(q) all points for which their
+// projection on H is closer than (1+eps) r from q, where r is the distance of the farthest point
+// in N(q)", which as written removes every point. We implement its two stated purposes:
+//  - Figure 4(a) drops a point "considered too close" to q: its BSP half-plane would pass next to
+//    q and cut away half of the fan (a false boundary). We drop projections closer than eps * r.
+//  - "to help keep n_T close to its constraints" (n_T close to the normals of S near q): we drop
+//    points well off H, those whose projection is shorter than their distance by more than a
+//    factor (1 + eps) (elevation above H beyond acos(1/1.1) ~ 24.6 degrees: the other side of a
+//    thin part, or the far side of a crease).
+//
+// Beyond the paper: when the heuristic fan triangle (first = closest, second nearest 2*pi/3,
+// third nearest the bisector of the rest) does not enclose q, or when the BSP neighbourhood looks
+// like a boundary although the filtered N(q) surrounds q, we search the candidates exhaustively
+// for the enclosing triangle whose largest angular gap around q is smallest. A triangle encloses
+// q exactly when none of its three angular gaps around q exceeds pi.
+
+namespace mps::detail {
+namespace {
+
+constexpr Scalar kPi = std::numbers::pi_v<Scalar>;
+constexpr Scalar kTwoPi = 2 * kPi;
+/// Candidates whose projection is closer than this fraction of r to q have no usable angle.
+constexpr Scalar kCoincident = 1e-9;
+/// A triangle whose doubled area is below this fraction of its longest squared edge is a sliver.
+constexpr Scalar kSliver = 1e-10;
+/// The exhaustive search looks at no more than this many candidates (the nearest ones).
+constexpr std::size_t kExhaustiveLimit = 24;
+
+using Candidate = BaseTriangleScratch::Candidate;
+
+void tangent_basis(const Vec3& n, Vec3& u, Vec3& v) {
+  const Vec3 axis = std::abs(n.x()) < Scalar(0.9) ? Vec3::UnitX() : Vec3::UnitY();
+  u = (axis - axis.dot(n) * n).normalized();
+  v = n.cross(u);
+}
+
+/// Projects the points `indices` on H; keeps those passing the filter (see the top comment).
+/// `close_radius` is eps * r for the closeness test (0 disables it).
+void gather(const std::vector<Vec3>& positions, const std::vector<Index>& indices, const Vec3& q,
+            const Vec3& u, const Vec3& v, Scalar epsilon, Scalar close_radius, Scalar coincident,
+            std::vector<Candidate>& out) {
+  out.clear();
+  for (const Index i : indices) {
+    const Vec3 d = positions[i] - q;
+    const Scalar x = d.dot(u);
+    const Scalar y = d.dot(v);
+    const Scalar rho = std::hypot(x, y);
+    if (rho <= coincident || rho < close_radius) continue;
+    if ((1 + epsilon) * rho < d.norm()) continue;  // well off H
+    out.push_back({i, x, y, rho, 0});
+  }
+}
+
+bool by_distance(const Candidate& a, const Candidate& b) {
+  return a.rho < b.rho || (a.rho == b.rho && a.index < b.index);
+}
+
+bool by_angle(const Candidate& a, const Candidate& b) {
+  return a.angle < b.angle || (a.angle == b.angle && a.index < b.index);
+}
+
+/// Angles around q measured from `reference` (which gets exactly 0), in [0, 2 pi); sorts by them.
+void sort_by_angle(std::vector<Candidate>& fan, const Candidate& reference) {
+  const Scalar a0 = std::atan2(reference.y, reference.x);
+  for (Candidate& c : fan) {
+    if (c.index == reference.index) {
+      c.angle = 0;
+      continue;
+    }
+    Scalar a = std::atan2(c.y, c.x) - a0;
+    while (a < 0) a += kTwoPi;
+    while (a >= kTwoPi) a -= kTwoPi;
+    c.angle = a;
+  }
+  std::sort(fan.begin(), fan.end(), by_angle);
+}
+
+/// Largest angular gap between consecutive candidates of a fan sorted by angle; `after` receives
+/// the index of the candidate the gap starts at.
+Scalar largest_gap(const std::vector<Candidate>& fan, std::size_t* after = nullptr) {
+  Scalar best = -1;
+  for (std::size_t i = 0; i < fan.size(); ++i) {
+    const Scalar next = i + 1 < fan.size() ? fan[i + 1].angle : fan[0].angle + kTwoPi;
+    const Scalar gap = next - fan[i].angle;
+    if (gap > best) {
+      best = gap;
+      if (after) *after = i;
+    }
+  }
+  return best;
+}
+
+bool is_sliver(const Candidate& a, const Candidate& b, const Candidate& c) {
+  const Scalar e0x = b.x - a.x, e0y = b.y - a.y;
+  const Scalar e1x = c.x - a.x, e1y = c.y - a.y;
+  const Scalar e2x = c.x - b.x, e2y = c.y - b.y;
+  const Scalar area2 = std::abs(e0x * e1y - e0y * e1x);
+  const Scalar longest = std::max({e0x * e0x + e0y * e0y, e1x * e1x + e1y * e1y,
+                                   e2x * e2x + e2y * e2y});
+  return !(area2 > kSliver * longest);
+}
+
+/// Largest angular gap of the triangle (i < j < k in a fan sorted by angle).
+Scalar triangle_gap(const std::vector<Candidate>& fan, std::size_t i, std::size_t j,
+                    std::size_t k) {
+  return std::max({fan[j].angle - fan[i].angle, fan[k].angle - fan[j].angle,
+                   kTwoPi - fan[k].angle + fan[i].angle});
+}
+
+/// Exhaustive search of a fan sorted by angle: the enclosing, non-sliver triangle of smallest
+/// largest gap. Only the kExhaustiveLimit nearest candidates take part.
+bool exhaustive(const std::vector<Candidate>& fan, BaseTriangle& out) {
+  const std::size_t n = fan.size();
+  if (n < 3) return false;
+  Scalar limit_rho = std::numeric_limits<Scalar>::infinity();
+  if (n > kExhaustiveLimit) {
+    std::vector<Scalar> rhos;
+    rhos.reserve(n);
+    for (const Candidate& c : fan) rhos.push_back(c.rho);
+    std::nth_element(rhos.begin(), rhos.begin() + (kExhaustiveLimit - 1), rhos.end());
+    limit_rho = rhos[kExhaustiveLimit - 1];
+  }
+  Scalar best = kPi * (1 + 1e-12);  // an enclosing triangle has every gap <= pi
+  bool found = false;
+  for (std::size_t i = 0; i < n; ++i) {
+    if (fan[i].rho > limit_rho) continue;
+    for (std::size_t j = i + 1; j < n; ++j) {
+      if (fan[j].rho > limit_rho) continue;
+      for (std::size_t k = j + 1; k < n; ++k) {
+        if (fan[k].rho > limit_rho) continue;
+        const Scalar gap = triangle_gap(fan, i, j, k);
+        if (gap < best && !is_sliver(fan[i], fan[j], fan[k])) {
+          best = gap;
+          out.vertices = {fan[i].index, fan[j].index, fan[k].index};
+          found = true;
+        }
+      }
+    }
+  }
+  return found;
+}
+
+/// The regular case on candidates sorted by distance: BSP neighbourhood, angular fan, selection.
+/// Returns false when it detects a boundary (fewer than 3 BSP neighbours, or a gap above pi).
+bool regular_case(const std::vector<Candidate>& candidates, std::vector<Candidate>& fan,
+                  BaseTriangle& out) {
+  // BSP neighbourhood (Figure 4b): each kept point a removes the half-plane beyond the line
+  // through a perpendicular to a - q.
+  fan.clear();
+  for (const Candidate& c : candidates) {
+    bool keep = true;
+    for (const Candidate& a : fan) {
+      if ((c.x - a.x) * a.x + (c.y - a.y) * a.y > 0) {
+        keep = false;
+        break;
+      }
+    }
+    if (keep) fan.push_back(c);
+  }
+  if (fan.size() < 3) return false;
+  const Candidate closest = fan[0];
+  sort_by_angle(fan, closest);
+  if (largest_gap(fan) > kPi) return false;
+
+  // Figure 4(c): the closest point at angle 0, then the one nearest 2 pi / 3, then the one after
+  // it nearest the bisector of the remaining angle (2 pi - theta) / 2.
+  std::size_t second = 0;
+  Scalar best = std::numeric_limits<Scalar>::infinity();
+  for (std::size_t i = 1; i < fan.size(); ++i) {
+    const Scalar d = std::abs(fan[i].angle - kTwoPi / 3);
+    if (d < best) {
+      best = d;
+      second = i;
+    }
+  }
+  const Scalar theta = fan[second].angle;
+  const Scalar target = theta + (kTwoPi - theta) / 2;
+  std::size_t third = 0;
+  best = std::numeric_limits<Scalar>::infinity();
+  for (std::size_t i = second + 1; i < fan.size(); ++i) {
+    const Scalar d = std::abs(fan[i].angle - target);
+    if (d < best) {
+      best = d;
+      third = i;
+    }
+  }
+  if (third > second && triangle_gap(fan, 0, second, third) <= kPi &&
+      !is_sliver(fan[0], fan[second], fan[third])) {
+    out.vertices = {fan[0].index, fan[second].index, fan[third].index};
+    return true;
+  }
+  return exhaustive(fan, out);
+}
+
+/// Figure 4(d): the two candidates bounding the largest angular gap, and the one farthest from
+/// the segment between them, on the far side from q when there is one.
+bool boundary_case(std::vector<Candidate>& fan, BaseTriangle& out) {
+  if (fan.size() < 3) return false;
+  std::sort(fan.begin(), fan.end(), by_distance);
+  const Candidate closest = fan[0];
+  sort_by_angle(fan, closest);
+  std::size_t i0 = 0;
+  largest_gap(fan, &i0);
+  const Candidate& a = fan[i0];
+  const Candidate& b = fan[(i0 + 1) % fan.size()];
+  const Scalar ex = b.x - a.x, ey = b.y - a.y;
+  const Scalar len = std::hypot(ex, ey);
+  if (!(len > 0)) return false;
+  const Scalar mx = -ey / len, my = ex / len;
+  // Side of q (the origin) relative to the segment's line.
+  const Scalar side_q = -(a.x * mx + a.y * my);
+  const Scalar sign = side_q > 0 ? Scalar(-1) : Scalar(1);  // prefer the side opposite to q
+  std::size_t far = fan.size();
+  std::size_t any = fan.size();
+  Scalar best_far = 0, best_any = 0;
+  for (std::size_t i = 0; i < fan.size(); ++i) {
+    if (fan[i].index == a.index || fan[i].index == b.index) continue;
+    const Scalar d = (fan[i].x - a.x) * mx + (fan[i].y - a.y) * my;
+    if (sign * d > best_far) {
+      best_far = sign * d;
+      far = i;
+    }
+    if (std::abs(d) > best_any) {
+      best_any = std::abs(d);
+      any = i;
+    }
+  }
+  const std::size_t c = far < fan.size() ? far : any;
+  if (c >= fan.size() || is_sliver(a, b, fan[c])) return false;
+  out.vertices = {a.index, b.index, fan[c].index};
+  return true;
+}
+
+}  // namespace
+
+Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScaling scaling) {
+  if (scaling == DetailScaling::kNone) return 1;
+  const Scalar longest2 =
+      std::max({(p1 - p0).squaredNorm(), (p2 - p0).squaredNorm(), (p2 - p1).squaredNorm()});
+  if (!(longest2 > 0)) return 1;
+  const Scalar floor = Scalar(1e-6) * std::sqrt(longest2);
+  const Scalar area = std::max(Scalar(0.5) * (p1 - p0).cross(p2 - p0).norm(), floor * floor);
+  return scaling == DetailScaling::kArea ? area : std::sqrt(area);
+}
+
+BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Vec3& n,
+                                  const BaseTriangleOptions& options,
+                                  BaseTriangleScratch& scratch) {
+  BaseTriangle out;
+  const std::vector<Vec3>& positions = index.positions();
+  const Scalar eps = options.filter_epsilon;
+  Vec3 u, v;
+  tangent_basis(n, u, v);
+
+  index.knn(q, options.k, scratch.indices, scratch.squared_distances);
+  if (scratch.indices.empty()) {
+    out.fallback = true;
+    return out;
+  }
+  const Scalar r = std::sqrt(scratch.squared_distances.back());
+  gather(positions, scratch.indices, q, u, v, eps, eps * r, kCoincident * r,
+         scratch.candidates);
+  std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
+  if (regular_case(scratch.candidates, scratch.fan, out)) return out;
+
+  // Sphere-neighbourhood retry: sampling-density jumps of the downsampling fake boundaries.
+  if (options.sphere_radius > 0) {
+    const Scalar radius = options.sphere_radius;
+    index.radius(q, radius, scratch.sphere_indices, scratch.squared_distances);
+    gather(positions, scratch.sphere_indices, q, u, v, eps, eps * radius, kCoincident * radius,
+           scratch.candidates);
+    std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
+    if (regular_case(scratch.candidates, scratch.fan, out)) {
+      out.sphere_retry = true;
+      return out;
+    }
+  }
+
+  // The filtered N(q) may surround q although its BSP neighbourhood does not.
+  gather(positions, scratch.indices, q, u, v, eps, 0, kCoincident * r, scratch.fan);
+  if (scratch.fan.size() >= 3) {
+    std::sort(scratch.fan.begin(), scratch.fan.end(), by_distance);
+    const Candidate closest = scratch.fan[0];
+    sort_by_angle(scratch.fan, closest);
+    if (largest_gap(scratch.fan) <= kPi && exhaustive(scratch.fan, out)) return out;
+  }
+
+  out.boundary_case = true;
+  if (boundary_case(scratch.fan, out)) return out;
+
+  // Nothing usable (collinear or coincident neighbours, or the filter removed everything): the
+  // nearest points of N(q), unfiltered; the caller checks whether they span an area.
+  out.fallback = true;
+  const std::size_t m = scratch.indices.size();
+  out.vertices = {scratch.indices[0], scratch.indices[std::min<std::size_t>(1, m - 1)],
+                  scratch.indices[std::min<std::size_t>(2, m - 1)]};
+  return out;
+}
+
+}  // namespace mps::detail

@@ -1,1 +1,247 @@
-// hierarchy: implementation pending.
+#include "mps/hierarchy.h"
+
+#include <Eigen/Eigenvalues>
+#include <algorithm>
+#include <chrono>
+#include <string>
+#include <utility>
+
+#include "mps/error.h"
+#include "parallel.h"
+
+// Full analysis (Section 4, Eqs. 4-5, for l = L .. 1) and full synthesis (Section 5, for
+// l = 1 .. L). Analysis assigns every level 1..L the normals that synthesis will compute for it
+// (covariance normals oriented by n(q), Section 5) before that level's surface is used, so
+// synthesis rebuilds exactly the surfaces the details were extracted on.
+
+namespace mps {
+
+std::size_t Hierarchy::point_count(int level) const {
+  if (level < 0 || level >= level_count()) {
+    throw InvalidInput("level " + std::to_string(level) + " out of range (the hierarchy has " +
+                       std::to_string(level_count()) + " levels)");
+  }
+  return level == 0 ? base.size() : details[static_cast<std::size_t>(level)].size();
+}
+
+std::size_t Hierarchy::structure_bytes() const {
+  std::size_t bytes = base.size() * 3 * sizeof(float) * (base.has_normals() ? 2 : 1);
+  for (const DetailLevel& d : details) bytes += d.bytes();
+  return bytes;
+}
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+double seconds_since(Clock::time_point start) {
+  return std::chrono::duration<double>(Clock::now() - start).count();
+}
+
+void add_stage(std::vector<StageTime>& stages, const std::string& name, double seconds) {
+  for (StageTime& s : stages) {
+    if (s.stage == name) {
+      s.seconds += seconds;
+      return;
+    }
+  }
+  stages.push_back({name, seconds});
+}
+
+void report(const ProgressCallback& progress, const std::string& stage, int level,
+            double fraction) {
+  if (progress && !progress({stage, level, std::clamp(fraction, 0.0, 1.0)})) throw Cancelled();
+}
+
+/// Collinear or coincident inputs have no surface: no normal, no base triangle. Coplanar ones are
+/// fine (a flat surface).
+void check_spans_a_surface(const std::vector<Vec3>& positions) {
+  Vec3 mean = Vec3::Zero();
+  for (const Vec3& p : positions) mean += p;
+  mean /= Scalar(positions.size());
+  Mat3 cov = Mat3::Zero();
+  for (const Vec3& p : positions) cov.noalias() += (p - mean) * (p - mean).transpose();
+  Eigen::SelfAdjointEigenSolver<Mat3> eig(cov, Eigen::EigenvaluesOnly);
+  const Vec3 lambda = eig.eigenvalues();  // ascending
+  if (!(lambda(2) > 0)) throw InvalidInput("input: all points coincide");
+  if (!(lambda(1) > 1e-12 * lambda(2))) {
+    throw InvalidInput("input: the points are collinear (they span no surface)");
+  }
+}
+
+std::size_t float_bytes(const PointSet& points) {
+  return points.size() * 3 * sizeof(float) * (points.has_normals() ? 2 : 1);
+}
+
+}  // namespace
+
+AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
+                       const ProgressCallback& progress) {
+  const Clock::time_point start = Clock::now();
+  const std::size_t min_points = std::max<std::size_t>(options.mls.k, 16);
+  validate_point_set(input, min_points, "input");
+  check_spans_a_surface(input.positions);
+  if (options.max_levels < 1) throw InvalidInput("analysis: max_levels must be at least 1");
+  const detail::ScopedThreads threads(options.threads);
+
+  AnalysisResult result;
+  AnalysisStats& stats = result.stats;
+  stats.input_points = input.size();
+  stats.input_bytes = float_bytes(input);
+
+  // Progress fractions: normals 0.1 (when estimated), coarsening 0.4, details 0.5, the
+  // coarsening and detail shares spread by points (about 4/3 of the input in all).
+  const bool estimate = !input.has_normals();
+  const double normals_share = estimate ? 0.1 : 0.0;
+  const double coarsen_share = 0.4;
+  const double details_share = 1.0 - normals_share - coarsen_share;
+  const double total_points = 4.0 / 3.0 * double(input.size());
+  // Progress::level: for "normals" and "coarsen", the number of levels built so far; for
+  // "details", the level whose details are extracted (0 = coarsest).
+  report(progress, "normals", 0, 0);
+
+  // Levels, finest first while they are built.
+  std::vector<PointSet> fine_first;
+  fine_first.push_back(input);
+  {
+    const Clock::time_point t = Clock::now();
+    if (estimate) {
+      estimate_normals(fine_first.back(), options.normal_estimation);
+    } else {
+      normalize_normals(fine_first.back());
+    }
+    add_stage(stats.stages, "normals", seconds_since(t));
+  }
+
+  // Eq. 4: P^{l-1} = Lambda(Phi(P^l)), until max_levels or min_level_points.
+  double coarsened = 0;
+  while (static_cast<int>(fine_first.size()) < options.max_levels) {
+    report(progress, "coarsen", static_cast<int>(fine_first.size()),
+           normals_share + coarsen_share * coarsened / total_points);
+    const Clock::time_point t = Clock::now();
+    CoarseningResult step = coarsen(fine_first.back(), options.coarsening);
+    add_stage(stats.stages, "coarsen", seconds_since(t));
+    coarsened += double(fine_first.back().size());
+    PointSet& coarse = step.coarse.centroids;
+    if (coarse.size() < options.min_level_points || coarse.size() >= fine_first.back().size()) {
+      break;
+    }
+    fine_first.push_back(std::move(coarse));
+  }
+  std::vector<PointSet>& levels = result.levels;
+  levels.assign(std::make_move_iterator(fine_first.rbegin()),
+                std::make_move_iterator(fine_first.rend()));
+  fine_first.clear();
+  const int level_count = static_cast<int>(levels.size());
+
+  Hierarchy& hierarchy = result.hierarchy;
+  hierarchy.scaling = options.details.scaling;
+  hierarchy.mls = options.mls;
+  hierarchy.normal_k = options.mls.k;
+  hierarchy.details.resize(static_cast<std::size_t>(level_count));
+  stats.levels.resize(static_cast<std::size_t>(level_count));
+  stats.levels[0] = {0, levels[0].size(), {}};
+
+  // Eq. 5 for l = 1 .. L, coarse to fine, each on the final normals of level l - 1.
+  double extracted = 0;
+  for (int l = 1; l < level_count; ++l) {
+    const std::size_t ul = static_cast<std::size_t>(l);
+    report(progress, "details", l,
+           normals_share + coarsen_share + details_share * extracted / total_points);
+    Clock::time_point t = Clock::now();
+    const MlsSurface coarse(levels[ul - 1], options.mls);
+    DetailExtraction extraction = extract_details(levels[ul].positions, coarse, options.details);
+    add_stage(stats.stages, "details", seconds_since(t));
+    stats.levels[ul] = {l, levels[ul].size(), extraction.counts};
+    hierarchy.details[ul] = std::move(extraction.details);
+
+    // Section 5's normals of a synthesized level, so that the next level's details are taken
+    // over the surface synthesis will rebuild.
+    t = Clock::now();
+    const KnnIndex index(levels[ul].positions);
+    levels[ul].normals = covariance_normals(levels[ul].positions, index,
+                                            extraction.projected_normals, hierarchy.normal_k);
+    add_stage(stats.stages, "level normals", seconds_since(t));
+    extracted += double(levels[ul].size());
+  }
+  hierarchy.base = levels[0];
+
+  stats.structure_bytes = hierarchy.structure_bytes();
+  stats.total_seconds = seconds_since(start);
+  report(progress, "done", level_count - 1, 1);
+  return result;
+}
+
+std::vector<PointSet> synthesize_levels(const Hierarchy& hierarchy, int start_level,
+                                        const PointSet& start_points,
+                                        const SynthesisOptions& options, int last_level,
+                                        const LevelCallback& on_level, SynthesisStats* stats) {
+  const Clock::time_point start = Clock::now();
+  const int finest = hierarchy.finest_level();
+  if (start_level < 0 || start_level > finest) {
+    throw InvalidInput("synthesis: start level " + std::to_string(start_level) +
+                       " out of range 0.." + std::to_string(finest));
+  }
+  const int last = last_level < 0 ? finest : last_level;
+  if (last > finest || last < start_level) {
+    throw InvalidInput("synthesis: last level " + std::to_string(last_level) +
+                       " out of range " + std::to_string(start_level) + ".." +
+                       std::to_string(finest));
+  }
+  if (start_points.size() != hierarchy.point_count(start_level)) {
+    throw InvalidInput("synthesis: level " + std::to_string(start_level) + " has " +
+                       std::to_string(hierarchy.point_count(start_level)) + " points, got " +
+                       std::to_string(start_points.size()));
+  }
+  if (!start_points.has_normals()) {
+    throw InvalidInput("synthesis: the start level needs normals");
+  }
+  validate_point_set(start_points, 1, "synthesis start level");
+  for (const Scalar f : options.band_factors) {
+    if (!std::isfinite(f)) throw InvalidInput("synthesis: non-finite band factor");
+  }
+  const detail::ScopedThreads threads(options.threads);
+
+  std::vector<PointSet> out;
+  out.reserve(static_cast<std::size_t>(last - start_level));  // keeps `current` valid
+  const PointSet* current = &start_points;
+  for (int l = start_level + 1; l <= last; ++l) {
+    const Clock::time_point t = Clock::now();
+    const std::size_t band = static_cast<std::size_t>(l - 1);
+    LevelSynthesisOptions level_options;
+    level_options.variant = options.variant;
+    level_options.band_factor = band < options.band_factors.size() ? options.band_factors[band] : 1;
+    level_options.scaling = hierarchy.scaling;
+    level_options.normal_k = hierarchy.normal_k;
+    LevelSynthesis level;
+    {
+      const MlsSurface coarse(*current, hierarchy.mls);
+      level = synthesize_level(coarse, hierarchy.details[static_cast<std::size_t>(l)],
+                               level_options);
+    }
+    out.push_back(std::move(level.points));
+    current = &out.back();
+    if (stats) {
+      stats->points += current->size();
+      stats->intersection_failures += level.intersection_failures;
+      add_stage(stats->stages, "synthesize level " + std::to_string(l), seconds_since(t));
+    }
+    if (on_level && !on_level(l, *current)) break;
+  }
+  if (stats) stats->total_seconds += seconds_since(start);
+  return out;
+}
+
+std::vector<PointSet> synthesize(const Hierarchy& hierarchy, const SynthesisOptions& options,
+                                 int last_level, SynthesisStats* stats) {
+  if (hierarchy.level_count() < 1) throw InvalidInput("synthesis: empty hierarchy");
+  std::vector<PointSet> levels;
+  levels.push_back(hierarchy.base);
+  if (stats) stats->points += hierarchy.base.size();
+  std::vector<PointSet> finer =
+      synthesize_levels(hierarchy, 0, hierarchy.base, options, last_level, {}, stats);
+  for (PointSet& p : finer) levels.push_back(std::move(p));
+  return levels;
+}
+
+}  // namespace mps

@@ -1,1 +1,100 @@
-// synthesis: implementation pending.
+#include "mps/synthesis.h"
+
+#include <omp.h>
+
+#include <algorithm>
+#include <cmath>
+#include <string>
+
+#include "base_triangle.h"
+#include "mps/error.h"
+#include "mps/normals.h"
+
+// Synthesis of one level, Section 5: for each detail tuple (Eq. 6),
+//   r = (1 - beta1 - beta2) p_t0 + beta1 p_t1 + beta2 p_t2     (step 2, NOTES' signs)
+//   q = line (r, n(r)) meets S_{P^{l-1}} (Eq. 15)             (step 3, exact variant)
+//     or q = r + delta_tilde n(r)                              (step 3, fast variant)
+//   p = q + delta n(q), delta rescaled by the area or length of T' and by the band factor (step 4)
+// then covariance normals (Eq. 1) of the new points, oriented like n(q). Points are independent:
+// the loop is parallel and the result does not depend on the thread count.
+
+namespace mps {
+
+LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& details,
+                                const LevelSynthesisOptions& options) {
+  const std::size_t n = details.size();
+  const std::vector<Vec3>& coarse_positions = coarse.points().positions;
+  if (details.beta1.size() != n || details.beta2.size() != n || details.delta.size() != n ||
+      (details.has_delta_tilde() && details.delta_tilde.size() != n)) {
+    throw InvalidInput("synthesize_level: detail arrays of different sizes");
+  }
+  if (options.variant == SynthesisVariant::kFast && !details.has_delta_tilde() && n > 0) {
+    throw InvalidInput("synthesize_level: the fast variant needs stored delta_tilde");
+  }
+  if (!std::isfinite(options.band_factor)) {
+    throw InvalidInput("synthesize_level: non-finite band factor");
+  }
+  const std::size_t coarse_size = coarse_positions.size();
+  for (const auto& t : details.triangles) {
+    if (t[0] >= coarse_size || t[1] >= coarse_size || t[2] >= coarse_size) {
+      throw InvalidInput("synthesize_level: triangle index " +
+                         std::to_string(std::max({t[0], t[1], t[2]})) +
+                         " out of range of the coarse level (" + std::to_string(coarse_size) +
+                         " points)");
+    }
+  }
+
+  LevelSynthesis out;
+  out.points.positions.resize(n);
+  out.base_points.resize(n);
+  std::vector<Vec3> normals_q(n);
+  std::vector<std::uint8_t> failed(n, 0);
+  const bool fast = options.variant == SynthesisVariant::kFast;
+
+#pragma omp parallel for schedule(dynamic, 512)
+  for (std::ptrdiff_t signed_i = 0; signed_i < static_cast<std::ptrdiff_t>(n); ++signed_i) {
+    const std::size_t i = static_cast<std::size_t>(signed_i);
+    const auto& t = details.triangles[i];
+    const Vec3& p0 = coarse_positions[t[0]];
+    const Vec3& p1 = coarse_positions[t[1]];
+    const Vec3& p2 = coarse_positions[t[2]];
+    const Scalar beta1 = details.beta1[i];
+    const Scalar beta2 = details.beta2[i];
+    const Vec3 r = (1 - beta1 - beta2) * p0 + beta1 * p1 + beta2 * p2;
+    const Vec3 normal_r = coarse.frame(r).normal;
+
+    Vec3 q;
+    Vec3 normal_q;
+    bool ok = true;
+    if (!fast) {
+      const IntersectionResult hit = coarse.intersect_line(r, normal_r);
+      q = hit.point;
+      normal_q = hit.normal;
+      ok = hit.converged;
+    }
+    if (fast || !q.allFinite() || !normal_q.allFinite()) {
+      // The fast variant, and the fallback of a diverged intersection (never a NaN).
+      const Scalar offset = details.has_delta_tilde() ? Scalar(details.delta_tilde[i]) : 0;
+      q = r + offset * normal_r;
+      normal_q = coarse.frame(q).normal;
+      if (!fast) ok = false;
+    }
+    const Scalar delta = Scalar(details.delta[i]) * options.band_factor *
+                         detail::detail_scale(p0, p1, p2, options.scaling);
+    out.points.positions[i] = q + delta * normal_q;
+    out.base_points[i] = q;
+    normals_q[i] = normal_q;
+    failed[i] = ok ? 0 : 1;
+  }
+  for (const std::uint8_t f : failed) out.intersection_failures += f;
+
+  // Section 5: normals by covariance (Eq. 1) on the new points, oriented like n(q).
+  if (n > 0) {
+    const KnnIndex index(out.points.positions);
+    out.points.normals = covariance_normals(out.points.positions, index, normals_q,
+                                            options.normal_k);
+  }
+  return out;
+}
+
+}  // namespace mps

@@ -1,0 +1,60 @@
+#pragma once
+// Base-triangle selection of Section 4.2.2 (internal to mps_core): three points of the coarser
+// level P^{l-1} around q = Psi(p), chosen on the reference plane H through q normal to n(q).
+
+#include <array>
+#include <cstddef>
+#include <vector>
+
+#include "mps/details.h"
+#include "mps/knn.h"
+#include "mps/types.h"
+
+namespace mps::detail {
+
+struct BaseTriangleOptions {
+  /// k of N(q) (the MLS k of the coarser level).
+  std::size_t k = 12;
+  /// The paper's relative tolerance epsilon of the candidate filter (0.1).
+  Scalar filter_epsilon = 0.1;
+  /// Radius of the sphere-neighbourhood retry: the mean k-neighbourhood radius of P^{l-1}.
+  Scalar sphere_radius = 0;
+};
+
+struct BaseTriangle {
+  std::array<Index, 3> vertices{0, 0, 0};
+  bool boundary_case = false;  ///< chosen by the boundary rule (Figure 4d)
+  bool sphere_retry = false;   ///< the regular case succeeded on the sphere neighbourhood only
+  /// No rule found three usable candidates: the vertices are the nearest points of N(q) (repeated
+  /// when the coarse level has fewer than 3 points); the caller checks the area.
+  bool fallback = false;
+};
+
+/// Reusable buffers of one worker thread (no allocation per point once warm).
+struct BaseTriangleScratch {
+  struct Candidate {
+    Index index = 0;
+    Scalar x = 0;      ///< coordinates of the projection on H, in a basis of H
+    Scalar y = 0;
+    Scalar rho = 0;    ///< distance of the projection from q
+    Scalar angle = 0;  ///< angle around q, from the fan's first vertex
+  };
+  std::vector<Index> indices;         ///< N(q)
+  std::vector<Index> sphere_indices;  ///< the sphere neighbourhood of the retry
+  std::vector<Scalar> squared_distances;
+  std::vector<Candidate> candidates;
+  std::vector<Candidate> fan;
+};
+
+/// The factor the stored delta is divided by at analysis and multiplied by at synthesis (Section 5,
+/// step 4): 1, the area of T, or its square root (kLength). The area is floored at
+/// (1e-6 * longest edge)^2 so that a sliver never divides by zero; a triangle collapsed to a
+/// point gives 1. The same function of the vertices on both sides keeps reconstruction exact.
+Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScaling scaling);
+
+/// Selects T for q with reference normal n (unit). `positions` are those of `index`.
+BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Vec3& n,
+                                  const BaseTriangleOptions& options,
+                                  BaseTriangleScratch& scratch);
+
+}  // namespace mps::detail
