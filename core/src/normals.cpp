@@ -1,1 +1,239 @@
-// normals: implementation pending.
+// Normal estimation: covariance normals (Eq. 1, the MlsSurface kernel) and the consistent
+// orientation of Hoppe et al. (1992) along a minimum spanning tree of the kNN graph.
+
+#include "mps/normals.h"
+
+#include <algorithm>
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <queue>
+#include <string>
+#include <vector>
+
+#include "mps/error.h"
+#include "weighted_covariance.h"
+
+namespace mps {
+namespace {
+
+/// The paper's (and MlsOptions') h = R / 3.
+constexpr Scalar kSupportFraction = Scalar(1) / 3;
+
+/// Covariance normal at positions[i] over its k-neighbourhood, oriented by `reference` when it is
+/// non-zero, exactly as MlsSurface::frame in covariance mode with that hint.
+Vec3 covariance_normal(const KnnIndex& index, const Vec3& x, std::size_t k, const Vec3& reference,
+                       std::vector<Index>& scratch_indices, std::vector<Scalar>& scratch_d2,
+                       std::vector<detail::Neighbour>& nb) {
+  detail::gather_neighbours(index, x, k, scratch_indices, scratch_d2, nb);
+  const detail::CovarianceFit fit =
+      detail::weighted_covariance_fit(x, index.positions(), nb.data(), nb.size(), kSupportFraction);
+  Vec3 normal = fit.normal;
+  if (reference.dot(normal) < 0) normal = -normal;
+  return normal.normalized();
+}
+
+/// Undirected kNN graph in compressed rows: the neighbours of i are adj[begin[i] .. begin[i+1]).
+struct Graph {
+  std::vector<std::size_t> begin;
+  std::vector<Index> adj;
+};
+
+/// Symmetrizes the directed lists knn[i * stride .. + count[i]) (self excluded).
+Graph symmetric_graph(const std::vector<Index>& knn, const std::vector<std::uint8_t>& count,
+                      std::size_t stride) {
+  const std::size_t n = count.size();
+  const auto lists = [&](std::size_t i) {
+    return std::pair(knn.begin() + std::ptrdiff_t(i * stride),
+                     knn.begin() + std::ptrdiff_t(i * stride + count[i]));
+  };
+  // An edge j -> i is added to i's list unless i already lists j.
+  const auto has = [&](std::size_t i, Index j) {
+    const auto [b, e] = lists(i);
+    return std::find(b, e, j) != e;
+  };
+  std::vector<std::size_t> degree(n, 0);
+  for (std::size_t i = 0; i < n; ++i) {
+    degree[i] += count[i];
+    const auto [b, e] = lists(i);
+    for (auto it = b; it != e; ++it) {
+      if (!has(*it, Index(i))) ++degree[*it];
+    }
+  }
+  Graph g;
+  g.begin.assign(n + 1, 0);
+  for (std::size_t i = 0; i < n; ++i) g.begin[i + 1] = g.begin[i] + degree[i];
+  g.adj.resize(g.begin[n]);
+  std::vector<std::size_t> fill(g.begin.begin(), g.begin.end() - 1);
+  for (std::size_t i = 0; i < n; ++i) {
+    const auto [b, e] = lists(i);
+    for (auto it = b; it != e; ++it) g.adj[fill[i]++] = *it;
+  }
+  for (std::size_t i = 0; i < n; ++i) {
+    const auto [b, e] = lists(i);
+    for (auto it = b; it != e; ++it) {
+      if (!has(*it, Index(i))) g.adj[fill[*it]++] = Index(i);
+    }
+  }
+  return g;
+}
+
+/// Propagates a consistent orientation over each connected component (Hoppe et al. 1992): Prim's
+/// minimum spanning tree with edge cost 1 - |n_i . n_j| visits nearly parallel neighbours first,
+/// and each visited normal is flipped to agree with its tree parent.
+void orient_components(const std::vector<Vec3>& positions, std::vector<Vec3>& normals,
+                       const Graph& g) {
+  const std::size_t n = positions.size();
+  constexpr Index kUnvisited = ~Index(0);
+  std::vector<Index> component(n, kUnvisited);
+
+  // Components by breadth-first search, in order of their lowest index.
+  std::vector<Index> order;
+  order.reserve(n);
+  std::vector<std::size_t> component_begin;
+  for (std::size_t s = 0; s < n; ++s) {
+    if (component[s] != kUnvisited) continue;
+    const Index c = Index(component_begin.size());
+    component_begin.push_back(order.size());
+    component[s] = c;
+    order.push_back(Index(s));
+    for (std::size_t head = component_begin.back(); head < order.size(); ++head) {
+      const Index u = order[head];
+      for (std::size_t e = g.begin[u]; e < g.begin[u + 1]; ++e) {
+        const Index v = g.adj[e];
+        if (component[v] == kUnvisited) {
+          component[v] = c;
+          order.push_back(v);
+        }
+      }
+    }
+  }
+  component_begin.push_back(order.size());
+
+  struct Edge {
+    Scalar cost;
+    Index to;
+    Index from;
+    bool operator>(const Edge& o) const {
+      if (cost != o.cost) return cost > o.cost;
+      if (to != o.to) return to > o.to;
+      return from > o.from;
+    }
+  };
+  std::vector<bool> visited(n, false);
+  std::priority_queue<Edge, std::vector<Edge>, std::greater<Edge>> heap;
+  for (std::size_t c = 0; c + 1 < component_begin.size(); ++c) {
+    const auto first = order.begin() + std::ptrdiff_t(component_begin[c]);
+    const auto last = order.begin() + std::ptrdiff_t(component_begin[c + 1]);
+    // Seed: the highest point (lowest index on ties), its normal turned to +z.
+    Index seed = *first;
+    for (auto it = first; it != last; ++it) {
+      const Index i = *it;
+      if (positions[i].z() > positions[seed].z() ||
+          (positions[i].z() == positions[seed].z() && i < seed)) {
+        seed = i;
+      }
+    }
+    if (normals[seed].z() < 0) normals[seed] = -normals[seed];
+    const auto visit = [&](Index u) {
+      visited[u] = true;
+      for (std::size_t e = g.begin[u]; e < g.begin[u + 1]; ++e) {
+        const Index v = g.adj[e];
+        if (!visited[v]) heap.push({1 - std::abs(normals[u].dot(normals[v])), v, u});
+      }
+    };
+    visit(seed);
+    while (!heap.empty()) {
+      const Edge e = heap.top();
+      heap.pop();
+      if (visited[e.to]) continue;
+      if (normals[e.from].dot(normals[e.to]) < 0) normals[e.to] = -normals[e.to];
+      visit(e.to);
+    }
+
+    // Outward on closed shapes: most normals should point away from the component's centroid.
+    Vec3 centroid = Vec3::Zero();
+    for (auto it = first; it != last; ++it) centroid += positions[*it];
+    centroid /= Scalar(last - first);
+    std::size_t away = 0;
+    for (auto it = first; it != last; ++it) {
+      if ((positions[*it] - centroid).dot(normals[*it]) > 0) ++away;
+    }
+    if (2 * away < std::size_t(last - first)) {
+      for (auto it = first; it != last; ++it) normals[*it] = -normals[*it];
+    }
+  }
+}
+
+}  // namespace
+
+std::vector<Vec3> covariance_normals(const std::vector<Vec3>& positions, const KnnIndex& index,
+                                     const std::vector<Vec3>& reference, std::size_t k) {
+  if (index.size() != positions.size()) {
+    throw InvalidInput("covariance_normals: the index holds " + std::to_string(index.size()) +
+                       " points, not " + std::to_string(positions.size()));
+  }
+  if (!reference.empty() && reference.size() != positions.size()) {
+    throw InvalidInput("covariance_normals: " + std::to_string(reference.size()) +
+                       " reference normals for " + std::to_string(positions.size()) + " points");
+  }
+  const auto n = static_cast<std::ptrdiff_t>(positions.size());
+  std::vector<Vec3> normals(positions.size(), Vec3::UnitZ());
+  // Each normal depends on its own neighbourhood only: the result is the same for any thread
+  // count and schedule.
+#pragma omp parallel
+  {
+    std::vector<Index> idx;
+    std::vector<Scalar> d2;
+    std::vector<detail::Neighbour> nb;
+#pragma omp for schedule(dynamic, 512)
+    for (std::ptrdiff_t i = 0; i < n; ++i) {
+      const Vec3 hint = reference.empty() ? Vec3::Zero() : reference[std::size_t(i)];
+      normals[std::size_t(i)] =
+          covariance_normal(index, positions[std::size_t(i)], k, hint, idx, d2, nb);
+    }
+  }
+  return normals;
+}
+
+void estimate_normals(PointSet& points, const NormalEstimationOptions& options) {
+  if (points.size() < 3) {
+    throw InvalidInput("estimate_normals: " + std::to_string(points.size()) +
+                       " points; at least 3 are needed");
+  }
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    if (!points.positions[i].allFinite()) {
+      throw InvalidInput("estimate_normals: point " + std::to_string(i) +
+                         " has a non-finite coordinate");
+    }
+  }
+  if (options.k < 3) throw InvalidInput("estimate_normals: k must be at least 3");
+  const KnnIndex index(points.positions);
+  const std::size_t n = points.size();
+  // The orientation graph uses the same k-neighbourhoods as the fit (self excluded), at most 255.
+  const std::size_t stride = std::min<std::size_t>({options.k, detail::kMaxNeighbours - 1, 255});
+  std::vector<Index> knn(n * stride);
+  std::vector<std::uint8_t> count(n, 0);
+  std::vector<Vec3> normals(n);
+#pragma omp parallel
+  {
+    std::vector<Index> idx;
+    std::vector<Scalar> d2;
+    std::vector<detail::Neighbour> nb;
+#pragma omp for schedule(dynamic, 512)
+    for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
+      const auto i = std::size_t(si);
+      normals[i] = covariance_normal(index, points.positions[i], options.k, Vec3::Zero(), idx, d2,
+                                     nb);
+      std::size_t c = 0;
+      for (const detail::Neighbour& m : nb) {
+        if (m.index != Index(i) && c < stride) knn[i * stride + c++] = m.index;
+      }
+      count[i] = std::uint8_t(c);
+    }
+  }
+  orient_components(points.positions, normals, symmetric_graph(knn, count, stride));
+  points.normals = std::move(normals);
+}
+
+}  // namespace mps

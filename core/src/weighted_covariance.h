@@ -1,0 +1,105 @@
+#pragma once
+// The weighted centroid (Eq. 3) and covariance (Eq. 1) of one k-neighbourhood, with the kernel of
+// MlsSurface (mls.h): phi(d) = exp(-d^2/h^2) - exp(-R^2/h^2), R the distance to the k-th
+// neighbour, h = support_fraction * R. Internal to mps_core. covariance_normals and the clustering
+// refinement test use it; the arithmetic is written in the same order as mls.cpp's evaluate_frame
+// so that a level's covariance normals equal the MLS covariance normal at its points to the bit
+// (normals_test checks this against MlsSurface).
+
+#include <Eigen/Eigenvalues>
+#include <algorithm>
+#include <cmath>
+#include <cstddef>
+#include <vector>
+
+#include "mps/knn.h"
+#include "mps/types.h"
+
+namespace mps::detail {
+
+/// One neighbour of a query, with its squared distance recomputed here (never taken from the
+/// kd-tree), sorted by distance then index as KnnIndex promises.
+struct Neighbour {
+  Scalar d2;
+  Index index;
+  bool operator<(const Neighbour& o) const {
+    return d2 < o.d2 || (d2 == o.d2 && index < o.index);
+  }
+};
+
+/// MlsSurface sums over at most this many neighbours; so do we.
+inline constexpr std::size_t kMaxNeighbours = 256;
+
+/// The min(k, n, 256) nearest neighbours of x in `index`, sorted, distances recomputed.
+inline void gather_neighbours(const KnnIndex& index, const Vec3& x, std::size_t k,
+                              std::vector<Index>& scratch_indices,
+                              std::vector<Scalar>& scratch_d2, std::vector<Neighbour>& out) {
+  const std::size_t kk = std::max<std::size_t>(1, std::min(k, kMaxNeighbours));
+  index.knn(x, kk, scratch_indices, scratch_d2);
+  const std::vector<Vec3>& positions = index.positions();
+  out.resize(scratch_indices.size());
+  for (std::size_t i = 0; i < scratch_indices.size(); ++i) {
+    const Index j = scratch_indices[i];
+    out[i] = {(positions[j] - x).squaredNorm(), j};
+  }
+  std::sort(out.begin(), out.end());
+}
+
+struct CovarianceFit {
+  Vec3 centroid = Vec3::Zero();    ///< a(x), Eq. 3
+  Vec3 normal = Vec3::UnitZ();     ///< smallest eigenvector (unoriented), unit
+  Scalar lambda0 = 0;              ///< smallest eigenvalue
+  Scalar lambda1 = 0;              ///< middle eigenvalue
+  Scalar radius = 0;               ///< distance to the k-th neighbour
+};
+
+/// Eq. 1 at x over the sorted neighbourhood nb[0..count).
+inline CovarianceFit weighted_covariance_fit(const Vec3& x, const std::vector<Vec3>& positions,
+                                             const Neighbour* nb, std::size_t count,
+                                             Scalar support_fraction) {
+  CovarianceFit fit;
+  fit.centroid = x;
+  if (count == 0) return fit;
+  const std::size_t n = std::min(count, kMaxNeighbours);
+  const Scalar r2 = nb[count - 1].d2;
+  fit.radius = std::sqrt(r2);
+  const Scalar h = support_fraction * fit.radius;
+  Scalar weights[kMaxNeighbours];
+  Scalar wsum = 0;
+  if (r2 > 0) {
+    const Scalar s = 1 / (h * h);
+    const Scalar tail = std::exp(-s * r2);
+    for (std::size_t i = 0; i < n; ++i) {
+      weights[i] = std::max(Scalar(0), std::exp(-s * nb[i].d2) - tail);
+      wsum += weights[i];
+    }
+  }
+  if (!(wsum > 0)) {
+    // All neighbours at one distance: uniform weights keep the fit defined (as MlsSurface).
+    for (std::size_t i = 0; i < n; ++i) weights[i] = 1;
+    wsum = Scalar(n);
+  }
+  // Offsets relative to x keep the sums well conditioned far from the origin.
+  Vec3 centroid_offset = Vec3::Zero();
+  for (std::size_t i = 0; i < n; ++i) centroid_offset += weights[i] * (positions[nb[i].index] - x);
+  centroid_offset /= wsum;
+  fit.centroid = x + centroid_offset;
+  Mat3 cov = Mat3::Zero();
+  for (std::size_t i = 0; i < n; ++i) {
+    const Vec3 y = positions[nb[i].index] - x - centroid_offset;
+    cov.noalias() += weights[i] * (y * y.transpose());
+  }
+  cov /= wsum;
+  // computeDirect (closed form) as MlsSurface; normals_test bounds its error against the
+  // iterative solver.
+  Eigen::SelfAdjointEigenSolver<Mat3> eig;
+  eig.computeDirect(cov);
+  fit.lambda0 = eig.eigenvalues()(0);
+  fit.lambda1 = eig.eigenvalues()(1);
+  Vec3 normal = eig.eigenvectors().col(0);
+  if (!(normal.squaredNorm() > 0.5) || !normal.allFinite()) normal = Vec3::UnitZ();
+  fit.normal = normal;
+  return fit;
+}
+
+}  // namespace mps::detail
