@@ -1,1 +1,13 @@
-# server: pending
+# server: the gRPC service (mps_server_lib, testable without a network) and mps-server.
+add_library(mps_server_lib STATIC
+  src/registry.cpp
+  src/logic.cpp
+  src/service.cpp
+)
+target_include_directories(mps_server_lib PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_link_libraries(mps_server_lib PUBLIC mps_wire mps_proto mps_core gRPC::grpc++)
+
+add_executable(mps-server src/main.cpp)
+target_link_libraries(mps-server PRIVATE mps_server_lib gRPC::grpc++_reflection CLI11::CLI11
+                                         Threads::Threads)
+install(TARGETS mps-server RUNTIME DESTINATION bin)

@@ -1,0 +1,54 @@
+#pragma once
+// Client side of StreamLevels: reassembles each level's chunks, decodes the Draco payloads and,
+// in details mode, synthesizes the finer levels locally with mps_core, exactly as the server
+// would. Plain code without a network, so tests can feed it messages directly.
+
+#include <cstddef>
+#include <cstdint>
+#include <optional>
+#include <string>
+
+#include "mps/hierarchy.h"
+#include "mps/v1/mps.pb.h"
+
+namespace mps::wire {
+
+struct ReceivedLevel {
+  std::uint64_t version = 0;
+  int level = 0;
+  PointSet points;
+  v1::LevelEncoding encoding = v1::LEVEL_ENCODING_UNSPECIFIED;
+  std::size_t payload_bytes = 0;   ///< bytes of this level's payload on the wire
+  double ready_ms = 0;             ///< server: level ready, since its part of the stream began
+  double server_synthesis_ms = 0;  ///< server: time synthesizing it for this stream
+  double client_synthesis_ms = 0;  ///< client: time synthesizing it from details
+};
+
+class StreamAssembler {
+ public:
+  /// Feeds the next message of a stream. Returns the level this message completed, if any.
+  /// Throws InvalidInput on a message out of order, a level of a different version than its
+  /// header, or a payload that does not decode.
+  std::optional<ReceivedLevel> add(const v1::StreamLevelsResponse& message);
+
+  /// The header of the version being received (default before the first one).
+  const v1::StreamHeader& header() const { return header_; }
+  std::uint64_t version() const { return version_; }
+  /// Payload bytes received so far (chunks' data only).
+  std::size_t payload_bytes() const { return payload_bytes_; }
+
+ private:
+  v1::StreamHeader header_;
+  std::uint64_t version_ = 0;
+  bool have_header_ = false;
+  Hierarchy synthesis_hierarchy_;  // MLS parameters, scaling and normal k of the stream
+  SynthesisOptions synthesis_;
+  int last_level_ = -1;            // last completed level of this version
+  PointSet last_points_;           // its points (the coarse level of the next details)
+  int pending_level_ = -1;
+  std::uint32_t pending_chunks_ = 0;
+  std::string pending_;
+  std::size_t payload_bytes_ = 0;
+};
+
+}  // namespace mps::wire

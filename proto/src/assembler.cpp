@@ -1,0 +1,99 @@
+#include "mps/wire/assembler.h"
+
+#include <chrono>
+#include <string>
+#include <utility>
+
+#include "mps/error.h"
+#include "mps/wire/codec.h"
+#include "mps/wire/convert.h"
+
+namespace mps::wire {
+
+std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse& message) {
+  if (message.has_header()) {
+    if (pending_level_ >= 0) throw InvalidInput("stream: header in the middle of a level");
+    header_ = message.header();
+    version_ = message.version();
+    have_header_ = true;
+    synthesis_hierarchy_ = Hierarchy{};
+    synthesis_ = SynthesisOptions{};
+    from_proto(header_.synthesis(), &synthesis_hierarchy_, &synthesis_);
+    last_level_ = -1;
+    last_points_ = PointSet{};
+    return std::nullopt;
+  }
+  if (!message.has_chunk()) throw InvalidInput("stream: empty message");
+  if (!have_header_) throw InvalidInput("stream: level data before the header");
+  if (message.version() != version_) {
+    throw InvalidInput("stream: level of version " + std::to_string(message.version()) +
+                       " inside version " + std::to_string(version_));
+  }
+  const v1::LevelChunk& chunk = message.chunk();
+  const int level = static_cast<int>(chunk.level());
+  if (chunk.chunk_index() == 0) {
+    if (pending_level_ >= 0) throw InvalidInput("stream: a level started before the last ended");
+    pending_level_ = level;
+    pending_chunks_ = 0;
+    pending_.clear();
+    pending_.reserve(chunk.payload_bytes());
+  } else if (pending_level_ != level || chunk.chunk_index() != pending_chunks_) {
+    throw InvalidInput("stream: chunk out of order");
+  }
+  pending_.append(chunk.data());
+  payload_bytes_ += chunk.data().size();
+  ++pending_chunks_;
+  if (pending_chunks_ < chunk.chunk_count()) return std::nullopt;
+
+  pending_level_ = -1;
+  if (pending_.size() != chunk.payload_bytes()) {
+    throw InvalidInput("stream: level " + std::to_string(level) + " payload has " +
+                       std::to_string(pending_.size()) + " bytes, expected " +
+                       std::to_string(chunk.payload_bytes()));
+  }
+  ReceivedLevel out;
+  out.version = version_;
+  out.level = level;
+  out.encoding = chunk.encoding();
+  out.payload_bytes = pending_.size();
+  out.ready_ms = chunk.ready_ms();
+  out.server_synthesis_ms = chunk.synthesis_ms();
+  if (chunk.encoding() == v1::LEVEL_ENCODING_POINTS) {
+    out.points = decode_points(pending_);
+  } else if (chunk.encoding() == v1::LEVEL_ENCODING_DETAILS) {
+    if (last_level_ != level - 1) {
+      throw InvalidInput("stream: details of level " + std::to_string(level) +
+                         " without level " + std::to_string(level - 1));
+    }
+    const auto start = std::chrono::steady_clock::now();
+    // Level l - 1 becomes the base of a two-level hierarchy; band factor l - 1 becomes band 0.
+    Hierarchy step = synthesis_hierarchy_;
+    step.base = std::move(last_points_);
+    step.details.resize(2);
+    step.details[1] = decode_details(pending_, step.base.size());
+    SynthesisOptions options = synthesis_;
+    options.band_factors.clear();
+    if (static_cast<std::size_t>(level - 1) < synthesis_.band_factors.size()) {
+      options.band_factors.push_back(synthesis_.band_factors[level - 1]);
+    }
+    std::vector<PointSet> levels = synthesize_levels(step, 0, step.base, options, 1);
+    if (levels.size() != 1) throw InvalidInput("stream: local synthesis produced no level");
+    out.points = std::move(levels.front());
+    out.client_synthesis_ms =
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
+            .count();
+  } else {
+    throw InvalidInput("stream: unknown level encoding");
+  }
+  if (out.points.size() != chunk.point_count()) {
+    throw InvalidInput("stream: level " + std::to_string(level) + " has " +
+                       std::to_string(out.points.size()) + " points, expected " +
+                       std::to_string(chunk.point_count()));
+  }
+  last_level_ = level;
+  last_points_ = out.points;
+  pending_.clear();
+  return out;
+}
+
+}  // namespace mps::wire

@@ -1,0 +1,319 @@
+#include "logic.h"
+
+#include <algorithm>
+#include <chrono>
+#include <new>
+#include <utility>
+
+#include "mps/error.h"
+#include "mps/io.h"
+#include "mps/wire/convert.h"
+
+namespace mps::server {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+double ms_since(Clock::time_point start) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - start).count();
+}
+
+int checked_level(const Model& model, std::int64_t level, const char* what) {
+  if (level < 0 || level >= model.level_count()) {
+    throw InvalidInput(std::string(what) + " " + std::to_string(level) +
+                       " is out of range: the hierarchy has levels 0.." +
+                       std::to_string(model.level_count() - 1));
+  }
+  return static_cast<int>(level);
+}
+
+}  // namespace
+
+grpc::Status to_status(std::exception_ptr error) {
+  try {
+    std::rethrow_exception(std::move(error));
+  } catch (const ServiceError& e) {
+    return {e.code(), e.what()};
+  } catch (const Cancelled&) {
+    return {grpc::StatusCode::CANCELLED, "cancelled"};
+  } catch (const InvalidInput& e) {
+    return {grpc::StatusCode::INVALID_ARGUMENT, e.what()};
+  } catch (const std::bad_alloc&) {
+    return {grpc::StatusCode::RESOURCE_EXHAUSTED, "the server ran out of memory"};
+  } catch (const std::exception& e) {
+    return {grpc::StatusCode::INTERNAL, std::string("internal error: ") + e.what()};
+  } catch (...) {
+    return {grpc::StatusCode::INTERNAL, "internal error"};
+  }
+}
+
+PointSet decode_upload(std::string_view bytes, v1::PayloadFormat format, const Limits& limits) {
+  if (bytes.empty()) throw InvalidInput("the upload is empty");
+  PointSet points;
+  switch (format) {
+    case v1::PAYLOAD_FORMAT_UNSPECIFIED:
+    case v1::PAYLOAD_FORMAT_DRACO: points = wire::decode_points(bytes); break;
+    case v1::PAYLOAD_FORMAT_PLY: points = read_point_set(bytes, FileFormat::kPly); break;
+    default: throw InvalidInput("unknown payload format " + std::to_string(int(format)));
+  }
+  if (points.size() > limits.max_upload_points) {
+    throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                       "the upload has " + std::to_string(points.size()) +
+                           " points; the server's limit is " +
+                           std::to_string(limits.max_upload_points));
+  }
+  validate_point_set(points, 16, "uploaded point set");
+  return points;
+}
+
+std::size_t estimated_model_bytes(const PointSet& input) {
+  // Levels shrink by about 3 each: sum ~1.5 N points of positions + normals (48 bytes), plus the
+  // structure (~28 bytes per point).
+  return input.size() * (3 * sizeof(Vec3) / 2 * 2 + 28);
+}
+
+AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,
+                             const ProgressCallback& progress) {
+  const AnalysisOptions core_options = wire::analysis_options(options);
+  SynthesisOptions synthesis;
+  synthesis.variant = wire::synthesis_variant(options.variant());
+  const auto start = Clock::now();
+  AnalysisResult result = analyze(input, core_options, progress);
+  auto hierarchy = std::make_shared<const Hierarchy>(std::move(result.hierarchy));
+  const auto build = Clock::now();
+  auto model = std::make_shared<const Model>(hierarchy, synthesis);
+  AnalysisOutcome out;
+  out.model = std::move(model);
+  out.stats = std::move(result.stats);
+  out.stats.stages.push_back({"build version", ms_since(build) / 1000});
+  out.stats.total_seconds = ms_since(start) / 1000;
+  return out;
+}
+
+EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
+  EditOutcome out;
+  switch (request.operation_case()) {
+    case v1::EditRequest::kAffine: {
+      const int level = checked_level(model, request.affine().level(), "level");
+      PointSet points = model.level(level);
+      transform_points(points, wire::affine(request.affine().transform()));
+      out.points_moved = points.size();
+      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      break;
+    }
+    case v1::EditRequest::kRegion: {
+      const v1::RegionEdit& edit = request.region();
+      const int level = checked_level(model, edit.level(), "level");
+      if (!(edit.radius() > 0) || !std::isfinite(edit.radius())) {
+        throw InvalidInput("region radius must be a positive number");
+      }
+      PointSet points = model.level(level);
+      out.points_moved = transform_region(points, wire::affine(edit.transform()),
+                                          wire::vec3(edit.center(), "center"), edit.radius(),
+                                          model.hierarchy().normal_k);
+      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      break;
+    }
+    case v1::EditRequest::kPositions: {
+      const v1::PositionsEdit& edit = request.positions();
+      const int level = checked_level(model, edit.level(), "level");
+      if (edit.positions_size() != 3 * edit.indices_size()) {
+        throw InvalidInput("positions needs 3 numbers per index");
+      }
+      std::vector<Index> indices(edit.indices().begin(), edit.indices().end());
+      std::vector<Vec3> positions(indices.size());
+      for (std::size_t i = 0; i < indices.size(); ++i) {
+        positions[i] = Vec3(edit.positions(int(3 * i)), edit.positions(int(3 * i + 1)),
+                            edit.positions(int(3 * i + 2)));
+      }
+      PointSet points = model.level(level);
+      set_positions(points, indices, positions, model.hierarchy().normal_k);
+      out.points_moved = indices.size();
+      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      break;
+    }
+    case v1::EditRequest::kBandScaling: {
+      std::vector<Scalar> factors = wire::band_factors(
+          request.band_scaling().factors(), static_cast<std::size_t>(model.level_count() - 1));
+      out.model = std::make_shared<const Model>(model.with_band_factors(std::move(factors)));
+      break;
+    }
+    case v1::EditRequest::OPERATION_NOT_SET:
+      throw InvalidInput("the edit names no operation");
+  }
+  return out;
+}
+
+StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& request) {
+  StreamPlan plan;
+  plan.start_level = checked_level(model, request.start_level(), "start level");
+  plan.target_level = request.has_target_level()
+                          ? checked_level(model, request.target_level(), "target level")
+                          : model.level_count() - 1;
+  if (plan.target_level < plan.start_level) {
+    throw InvalidInput("target level " + std::to_string(plan.target_level) +
+                       " is below the start level " + std::to_string(plan.start_level));
+  }
+  plan.mode = request.mode();
+  if (plan.mode != v1::TRANSFER_MODE_POINTS && plan.mode != v1::TRANSFER_MODE_DETAILS) {
+    throw InvalidInput("unknown transfer mode " + std::to_string(int(plan.mode)));
+  }
+  const int anchor = model.anchor_level();
+  plan.last_points_level = plan.mode == v1::TRANSFER_MODE_POINTS
+                               ? plan.target_level
+                               : std::min(plan.target_level, std::max(plan.start_level, anchor));
+
+  // Effective band factors: committed times requested.
+  plan.synthesis = model.synthesis_options();
+  const std::size_t bands = static_cast<std::size_t>(model.level_count() - 1);
+  const std::vector<Scalar> requested = wire::band_factors(request.band_factors(), bands);
+  plan.live = !requested.empty();
+  if (plan.live) {
+    std::vector<Scalar>& f = plan.synthesis.band_factors;
+    f.resize(std::max(f.size(), requested.size()), Scalar(1));
+    for (std::size_t i = 0; i < requested.size(); ++i) f[i] *= requested[i];
+  }
+
+  const v1::Quantization& q = request.quantization();
+  plan.quantization.set_lossless(q.lossless());
+  if (q.lossless()) {
+    plan.points.precision = wire::Precision::kFloat64;
+    plan.details.lossless = true;
+  } else {
+    plan.points.precision = wire::Precision::kQuantized;
+    plan.points.position_bits = q.position_bits() != 0 ? int(q.position_bits()) : 14;
+    plan.points.normal_bits = q.normal_bits() != 0 ? int(q.normal_bits()) : 10;
+    plan.details.bits =
+        q.detail_bits() != 0 ? int(q.detail_bits()) : std::min(30, plan.points.position_bits + 2);
+    for (int bits : {plan.points.position_bits, plan.points.normal_bits, plan.details.bits}) {
+      if (bits < 1 || bits > 30) throw InvalidInput("quantization bits must be in 1..30");
+    }
+    plan.quantization.set_position_bits(std::uint32_t(plan.points.position_bits));
+    plan.quantization.set_normal_bits(std::uint32_t(plan.points.normal_bits));
+    plan.quantization.set_detail_bits(std::uint32_t(plan.details.bits));
+  }
+  plan.details.with_delta_tilde = plan.synthesis.variant == SynthesisVariant::kFast;
+  constexpr std::size_t kMaxChunk = std::size_t(1) << 20;
+  plan.chunk_bytes = request.max_chunk_bytes() == 0
+                         ? kMaxChunk
+                         : std::clamp<std::size_t>(request.max_chunk_bytes(), 1024, kMaxChunk);
+  return plan;
+}
+
+bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
+                    const Emit& emit, const std::function<bool()>& cancelled) {
+  const Model& model = *snapshot.model;
+  const Hierarchy& hierarchy = model.hierarchy();
+  const auto start = Clock::now();
+  const int anchor = model.anchor_level();
+
+  v1::StreamLevelsResponse message;
+  message.set_id(id);
+  message.set_version(snapshot.version);
+  v1::StreamHeader* header = message.mutable_header();
+  header->set_level_count(std::uint32_t(model.level_count()));
+  header->set_start_level(std::uint32_t(plan.start_level));
+  header->set_target_level(std::uint32_t(plan.target_level));
+  header->set_mode(plan.mode);
+  for (int l = 0; l < model.level_count(); ++l) header->add_level_points(model.level(l).size());
+  header->set_anchor_level(std::uint32_t(anchor));
+  header->set_last_points_level(std::uint32_t(plan.last_points_level));
+  wire::to_proto(hierarchy, plan.synthesis, header->mutable_synthesis());
+  *header->mutable_quantization() = plan.quantization;
+  if (!emit(message)) return false;
+
+  const auto send = [&](int level, v1::LevelEncoding encoding, std::size_t points,
+                        const std::string& payload, double ready_ms, double synthesis_ms) {
+    const auto chunks = wire::split_chunks(payload, plan.chunk_bytes);
+    v1::StreamLevelsResponse out;
+    out.set_id(id);
+    out.set_version(snapshot.version);
+    v1::LevelChunk* chunk = out.mutable_chunk();
+    chunk->set_level(std::uint32_t(level));
+    chunk->set_encoding(encoding);
+    chunk->set_point_count(points);
+    chunk->set_chunk_count(std::uint32_t(chunks.size()));
+    chunk->set_payload_bytes(payload.size());
+    chunk->set_ready_ms(ready_ms);
+    chunk->set_synthesis_ms(synthesis_ms);
+    for (std::size_t i = 0; i < chunks.size(); ++i) {
+      chunk->set_chunk_index(std::uint32_t(i));
+      chunk->set_data(chunks[i].data(), chunks[i].size());
+      if (!emit(out)) return false;
+    }
+    return true;
+  };
+
+  // Live synthesis starts from the anchor (the last level the snapshot holds as such).
+  const int first = plan.live ? std::min(plan.start_level, std::max(anchor, 0)) : plan.start_level;
+  std::shared_ptr<const PointSet> previous;
+  for (int level = first; level <= plan.target_level; ++level) {
+    if (cancelled()) return false;
+    if (level > plan.last_points_level) {
+      const std::string payload = wire::encode_details(hierarchy.details[level], plan.details);
+      if (!send(level, v1::LEVEL_ENCODING_DETAILS, hierarchy.details[level].size(), payload,
+                ms_since(start), 0)) {
+        return false;
+      }
+      continue;
+    }
+    std::shared_ptr<const PointSet> points;
+    double synthesis_ms = 0;
+    if (!plan.live || level <= anchor) {
+      points = model.level_ptr(level);
+    } else {
+      const auto t = Clock::now();
+      std::vector<PointSet> next =
+          synthesize_levels(hierarchy, level - 1, *previous, plan.synthesis, level);
+      points = std::make_shared<const PointSet>(std::move(next.back()));
+      synthesis_ms = ms_since(t);
+    }
+    previous = points;
+    if (level < plan.start_level) continue;
+    const double ready_ms = ms_since(start);
+    const std::string payload = wire::encode_points(*points, plan.points);
+    if (!send(level, v1::LEVEL_ENCODING_POINTS, points->size(), payload, ready_ms, synthesis_ms)) {
+      return false;
+    }
+  }
+  return true;
+}
+
+void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis) {
+  out->set_id(view.id);
+  out->set_name(view.name);
+  out->set_version(view.snapshot.version);
+  out->set_input_points(view.input->size());
+  out->set_input_has_normals(view.input->has_normals());
+  out->set_held_bytes(view.held_bytes);
+  const BoundingBox box = bounding_box(view.input->positions);
+  for (int c = 0; c < 3; ++c) out->add_bbox(box.min[c]);
+  for (int c = 0; c < 3; ++c) out->add_bbox(box.max[c]);
+  if (const Model* model = view.snapshot.model.get()) {
+    for (int l = 0; l < model->level_count(); ++l) {
+      v1::LevelSummary* level = out->add_levels();
+      level->set_level(std::uint32_t(l));
+      level->set_points(model->level(l).size());
+      if (view.analysis && std::size_t(l) < view.analysis->levels.size()) {
+        wire::to_proto(view.analysis->levels[l].outcomes, level->mutable_outcomes());
+      }
+    }
+    out->set_anchor_level(std::uint32_t(model->anchor_level()));
+    for (Scalar f : model->synthesis_options().band_factors) out->add_band_factors(f);
+    out->set_structure_bytes(model->hierarchy().structure_bytes());
+  }
+  if (with_analysis && view.analysis) {
+    wire::to_proto(*view.analysis, out->mutable_analysis());
+    out->mutable_analysis()->set_id(view.id);
+  }
+}
+
+std::string export_level(const Model& model, int level, bool ascii, bool double_precision) {
+  level = checked_level(model, level, "level");
+  PlyWriteOptions options;
+  options.binary = !ascii;
+  options.double_precision = double_precision;
+  return encode_ply(model.level(level), options);
+}
+
+}  // namespace mps::server

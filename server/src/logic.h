@@ -1,0 +1,81 @@
+#pragma once
+// The service's logic as plain functions over core types and proto messages: no gRPC server, no
+// network, so tests call them directly. The gRPC service class (service.h) only moves messages.
+
+#include <grpcpp/support/status.h>
+
+#include <cstdint>
+#include <exception>
+#include <functional>
+#include <memory>
+#include <string>
+#include <string_view>
+
+#include "mps/editing.h"
+#include "mps/hierarchy.h"
+#include "mps/v1/mps.pb.h"
+#include "mps/wire/codec.h"
+#include "registry.h"
+
+namespace mps::server {
+
+/// The one mapping from exceptions to gRPC status: ServiceError keeps its code,
+/// mps::InvalidInput -> INVALID_ARGUMENT, mps::Cancelled -> CANCELLED, std::bad_alloc ->
+/// RESOURCE_EXHAUSTED, anything else -> INTERNAL.
+grpc::Status to_status(std::exception_ptr error);
+
+/// Decodes an uploaded payload and checks it: RESOURCE_EXHAUSTED over the point limit,
+/// INVALID_ARGUMENT for a malformed payload, NaN/Inf, or fewer than 16 points.
+PointSet decode_upload(std::string_view bytes, v1::PayloadFormat format, const Limits& limits);
+
+/// Bytes an analysis of `input` will hold (for the memory budget): every level's points plus the
+/// structure, about 1.5x the input's points.
+std::size_t estimated_model_bytes(const PointSet& input);
+
+struct AnalysisOutcome {
+  std::shared_ptr<const Model> model;
+  AnalysisStats stats;  ///< total_seconds includes building the Model's levels
+};
+/// Analyses `input` and builds version's Model. Throws InvalidInput, or Cancelled when `progress`
+/// returns false.
+AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,
+                             const ProgressCallback& progress = {});
+
+struct EditOutcome {
+  std::shared_ptr<const Model> model;
+  std::size_t points_moved = 0;
+};
+/// The Model after one edit of `model`. INVALID_ARGUMENT for a bad level, transform or index.
+EditOutcome apply_edit(const Model& model, const v1::EditRequest& request);
+
+/// A validated StreamLevels request against one Model.
+struct StreamPlan {
+  int start_level = 0;
+  int target_level = 0;
+  v1::TransferMode mode = v1::TRANSFER_MODE_POINTS;
+  /// Levels up to this one go as points; finer ones as details (details mode).
+  int last_points_level = 0;
+  /// The request's band factors make the levels above the anchor synthesized for this stream.
+  bool live = false;
+  SynthesisOptions synthesis;  ///< effective: committed factors times requested ones
+  wire::PointEncoding points;
+  wire::DetailEncoding details;
+  v1::Quantization quantization;  ///< defaults resolved
+  std::size_t chunk_bytes = std::size_t(1) << 20;
+};
+StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& request);
+
+/// Sends one version's part of a stream: header, then each level's chunks, coarse to fine, each
+/// level as soon as it is ready. `emit` returns false when the client is gone; `cancelled` is
+/// polled between levels. Returns false if stopped early.
+using Emit = std::function<bool(const v1::StreamLevelsResponse&)>;
+bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
+                    const Emit& emit, const std::function<bool()>& cancelled);
+
+/// Fills Info's message from a registry view.
+void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis = true);
+
+/// One level of a model as a PLY file.
+std::string export_level(const Model& model, int level, bool ascii, bool double_precision);
+
+}  // namespace mps::server

@@ -1,0 +1,42 @@
+#pragma once
+// The gRPC face of the server: a thin synchronous service. Each handler converts its request in
+// one place, calls the plain functions of logic.h and maps errors with to_status().
+//
+// Why the synchronous API rather than callback reactors: every long RPC (Analyze, StreamLevels)
+// is CPU-bound synthesis or analysis that needs a thread of its own anyway; in a sync handler it
+// runs on gRPC's thread, blocking writes give natural back-pressure, and cancellation is a poll of
+// ServerContext::IsCancelled() between levels (and inside analysis through the progress callback).
+
+#include "mps/v1/mps.grpc.pb.h"
+#include "registry.h"
+
+namespace mps::server {
+
+class MpsService final : public v1::Mps::Service {
+ public:
+  explicit MpsService(Registry& registry) : registry_(registry) {}
+
+  grpc::Status Upload(grpc::ServerContext* context,
+                      grpc::ServerReader<v1::UploadRequest>* reader,
+                      v1::UploadResponse* response) override;
+  grpc::Status Analyze(grpc::ServerContext* context, const v1::AnalyzeRequest* request,
+                       grpc::ServerWriter<v1::AnalyzeResponse>* writer) override;
+  grpc::Status StreamLevels(grpc::ServerContext* context,
+                            const v1::StreamLevelsRequest* request,
+                            grpc::ServerWriter<v1::StreamLevelsResponse>* writer) override;
+  grpc::Status Edit(grpc::ServerContext* context, const v1::EditRequest* request,
+                    v1::EditResponse* response) override;
+  grpc::Status GetInfo(grpc::ServerContext* context, const v1::GetInfoRequest* request,
+                       v1::HierarchyInfo* response) override;
+  grpc::Status List(grpc::ServerContext* context, const v1::ListRequest* request,
+                    v1::ListResponse* response) override;
+  grpc::Status Delete(grpc::ServerContext* context, const v1::DeleteRequest* request,
+                      v1::DeleteResponse* response) override;
+  grpc::Status ExportLevel(grpc::ServerContext* context, const v1::ExportLevelRequest* request,
+                           grpc::ServerWriter<v1::ExportLevelResponse>* writer) override;
+
+ private:
+  Registry& registry_;
+};
+
+}  // namespace mps::server
