@@ -32,8 +32,12 @@ constexpr Scalar kPi = std::numbers::pi_v<Scalar>;
 constexpr Scalar kTwoPi = 2 * kPi;
 /// Candidates whose projection is closer than this fraction of r to q have no usable angle.
 constexpr Scalar kCoincident = 1e-9;
-/// A triangle whose doubled area is below this fraction of its longest squared edge is a sliver.
-constexpr Scalar kSliver = 1e-10;
+/// A triangle whose projected doubled area is below this fraction of its longest squared
+/// projected edge is a sliver.
+constexpr Scalar kSliver = 1e-6;
+/// n_T must stay within 60 degrees of n(q): Eqs. 11-13 divide by n_T^T n, and a triangle standing
+/// across H (three points along a boundary curve, say) makes the iteration useless.
+constexpr Scalar kMinNormalCosine = 0.5;
 /// The exhaustive search looks at no more than this many candidates (the nearest ones).
 constexpr std::size_t kExhaustiveLimit = 24;
 
@@ -48,17 +52,18 @@ void tangent_basis(const Vec3& n, Vec3& u, Vec3& v) {
 /// Projects the points `indices` on H; keeps those passing the filter (see the top comment).
 /// `close_radius` is eps * r for the closeness test (0 disables it).
 void gather(const std::vector<Vec3>& positions, const std::vector<Index>& indices, const Vec3& q,
-            const Vec3& u, const Vec3& v, Scalar epsilon, Scalar close_radius, Scalar coincident,
+            const Vec3& n, const Vec3& u, const Vec3& v, Scalar epsilon, Scalar close_radius, Scalar coincident,
             std::vector<Candidate>& out) {
   out.clear();
   for (const Index i : indices) {
     const Vec3 d = positions[i] - q;
     const Scalar x = d.dot(u);
     const Scalar y = d.dot(v);
+    const Scalar z = d.dot(n);
     const Scalar rho = std::hypot(x, y);
     if (rho <= coincident || rho < close_radius) continue;
     if ((1 + epsilon) * rho < d.norm()) continue;  // well off H
-    out.push_back({i, x, y, rho, 0});
+    out.push_back({i, x, y, z, rho, 0});
   }
 }
 
@@ -101,14 +106,16 @@ Scalar largest_gap(const std::vector<Candidate>& fan, std::size_t* after = nullp
   return best;
 }
 
+/// A sliver in projection, or a triangle whose normal leaves n(q) by more than 60 degrees.
 bool is_sliver(const Candidate& a, const Candidate& b, const Candidate& c) {
-  const Scalar e0x = b.x - a.x, e0y = b.y - a.y;
-  const Scalar e1x = c.x - a.x, e1y = c.y - a.y;
-  const Scalar e2x = c.x - b.x, e2y = c.y - b.y;
-  const Scalar area2 = std::abs(e0x * e1y - e0y * e1x);
-  const Scalar longest = std::max({e0x * e0x + e0y * e0y, e1x * e1x + e1y * e1y,
-                                   e2x * e2x + e2y * e2y});
-  return !(area2 > kSliver * longest);
+  const Vec3 e0(b.x - a.x, b.y - a.y, b.z - a.z);
+  const Vec3 e1(c.x - a.x, c.y - a.y, c.z - a.z);
+  const Vec3 e2(c.x - b.x, c.y - b.y, c.z - b.z);
+  const Vec3 normal = e0.cross(e1);  // in the frame (u, v, n(q))
+  const Scalar area2 = std::abs(normal.z());
+  const Scalar longest = std::max({e0.head<2>().squaredNorm(), e1.head<2>().squaredNorm(),
+                                   e2.head<2>().squaredNorm()});
+  return !(area2 > kSliver * longest) || !(area2 >= kMinNormalCosine * normal.norm());
 }
 
 /// Largest angular gap of the triangle (i < j < k in a fan sorted by angle).
@@ -226,6 +233,7 @@ bool boundary_case(std::vector<Candidate>& fan, BaseTriangle& out) {
   Scalar best_far = 0, best_any = 0;
   for (std::size_t i = 0; i < fan.size(); ++i) {
     if (fan[i].index == a.index || fan[i].index == b.index) continue;
+    if (is_sliver(a, b, fan[i])) continue;
     const Scalar d = (fan[i].x - a.x) * mx + (fan[i].y - a.y) * my;
     if (sign * d > best_far) {
       best_far = sign * d;
@@ -237,7 +245,7 @@ bool boundary_case(std::vector<Candidate>& fan, BaseTriangle& out) {
     }
   }
   const std::size_t c = far < fan.size() ? far : any;
-  if (c >= fan.size() || is_sliver(a, b, fan[c])) return false;
+  if (c >= fan.size()) return false;
   out.vertices = {a.index, b.index, fan[c].index};
   return true;
 }
@@ -269,7 +277,7 @@ BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Ve
     return out;
   }
   const Scalar r = std::sqrt(scratch.squared_distances.back());
-  gather(positions, scratch.indices, q, u, v, eps, eps * r, kCoincident * r,
+  gather(positions, scratch.indices, q, n, u, v, eps, eps * r, kCoincident * r,
          scratch.candidates);
   std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
   if (regular_case(scratch.candidates, scratch.fan, out)) return out;
@@ -278,7 +286,7 @@ BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Ve
   if (options.sphere_radius > 0) {
     const Scalar radius = options.sphere_radius;
     index.radius(q, radius, scratch.sphere_indices, scratch.squared_distances);
-    gather(positions, scratch.sphere_indices, q, u, v, eps, eps * radius, kCoincident * radius,
+    gather(positions, scratch.sphere_indices, q, n, u, v, eps, eps * radius, kCoincident * radius,
            scratch.candidates);
     std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
     if (regular_case(scratch.candidates, scratch.fan, out)) {
@@ -288,7 +296,7 @@ BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Ve
   }
 
   // The filtered N(q) may surround q although its BSP neighbourhood does not.
-  gather(positions, scratch.indices, q, u, v, eps, 0, kCoincident * r, scratch.fan);
+  gather(positions, scratch.indices, q, n, u, v, eps, 0, kCoincident * r, scratch.fan);
   if (scratch.fan.size() >= 3) {
     std::sort(scratch.fan.begin(), scratch.fan.end(), by_distance);
     const Candidate closest = scratch.fan[0];

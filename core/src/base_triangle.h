@@ -2,6 +2,7 @@
 // Base-triangle selection of Section 4.2.2 (internal to mps_core): three points of the coarser
 // level P^{l-1} around q = Psi(p), chosen on the reference plane H through q normal to n(q).
 
+#include <Eigen/Geometry>
 #include <array>
 #include <cstddef>
 #include <vector>
@@ -36,6 +37,7 @@ struct BaseTriangleScratch {
     Index index = 0;
     Scalar x = 0;      ///< coordinates of the projection on H, in a basis of H
     Scalar y = 0;
+    Scalar z = 0;      ///< height above H
     Scalar rho = 0;    ///< distance of the projection from q
     Scalar angle = 0;  ///< angle around q, from the fan's first vertex
   };

@@ -1,5 +1,6 @@
 #include "mps/details.h"
 
+#include <Eigen/Geometry>
 #include <omp.h>
 
 #include <algorithm>

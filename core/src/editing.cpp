@@ -1,5 +1,7 @@
 #include "mps/editing.h"
 
+#include <Eigen/Geometry>
+#include <Eigen/LU>
 #include <omp.h>
 
 #include <cmath>
