@@ -1,0 +1,673 @@
+#include "commands.h"
+
+#include <grpcpp/grpcpp.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <iterator>
+#include <memory>
+#include <sstream>
+
+#include "generate.h"
+#include "grpc/health/v1/health.grpc.pb.h"
+#include "json.h"
+#include "mps/error.h"
+#include "mps/io.h"
+#include "mps/v1/mps.grpc.pb.h"
+#include "mps/wire/assembler.h"
+#include "mps/wire/codec.h"
+
+namespace mps::client {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+namespace fs = std::filesystem;
+
+double ms_since(Clock::time_point start) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - start).count();
+}
+
+const char* code_name(grpc::StatusCode code) {
+  switch (code) {
+    case grpc::StatusCode::OK: return "OK";
+    case grpc::StatusCode::CANCELLED: return "CANCELLED";
+    case grpc::StatusCode::UNKNOWN: return "UNKNOWN";
+    case grpc::StatusCode::INVALID_ARGUMENT: return "INVALID_ARGUMENT";
+    case grpc::StatusCode::DEADLINE_EXCEEDED: return "DEADLINE_EXCEEDED";
+    case grpc::StatusCode::NOT_FOUND: return "NOT_FOUND";
+    case grpc::StatusCode::ALREADY_EXISTS: return "ALREADY_EXISTS";
+    case grpc::StatusCode::PERMISSION_DENIED: return "PERMISSION_DENIED";
+    case grpc::StatusCode::RESOURCE_EXHAUSTED: return "RESOURCE_EXHAUSTED";
+    case grpc::StatusCode::FAILED_PRECONDITION: return "FAILED_PRECONDITION";
+    case grpc::StatusCode::ABORTED: return "ABORTED";
+    case grpc::StatusCode::OUT_OF_RANGE: return "OUT_OF_RANGE";
+    case grpc::StatusCode::UNIMPLEMENTED: return "UNIMPLEMENTED";
+    case grpc::StatusCode::INTERNAL: return "INTERNAL";
+    case grpc::StatusCode::UNAVAILABLE: return "UNAVAILABLE";
+    case grpc::StatusCode::DATA_LOSS: return "DATA_LOSS";
+    case grpc::StatusCode::UNAUTHENTICATED: return "UNAUTHENTICATED";
+    default: return "UNKNOWN";
+  }
+}
+
+void check(const grpc::Status& status) {
+  if (!status.ok()) {
+    throw CommandError(std::string(code_name(status.error_code())) + ": " +
+                       status.error_message());
+  }
+}
+
+// One channel per process; every call gets its own context with the global deadline.
+class Connection {
+ public:
+  explicit Connection(const GlobalOptions& g) : timeout_(g.timeout_seconds) {
+    grpc::ChannelArguments args;
+    args.SetMaxReceiveMessageSize(8 << 20);
+    channel_ = grpc::CreateCustomChannel(g.server, grpc::InsecureChannelCredentials(), args);
+    stub_ = v1::Mps::NewStub(channel_);
+  }
+  v1::Mps::Stub& stub() { return *stub_; }
+  std::shared_ptr<grpc::Channel> channel() { return channel_; }
+  std::unique_ptr<grpc::ClientContext> context() const {
+    auto context = std::make_unique<grpc::ClientContext>();
+    context->set_deadline(std::chrono::system_clock::now() +
+                          std::chrono::microseconds(static_cast<long long>(timeout_ * 1e6)));
+    return context;
+  }
+
+ private:
+  double timeout_;
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<v1::Mps::Stub> stub_;
+};
+
+std::string read_file(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw CommandError("cannot open '" + path + "'");
+  return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
+}
+
+void write_file(const std::string& path, const std::string& bytes) {
+  std::ofstream out(path, std::ios::binary);
+  out.write(bytes.data(), std::streamsize(bytes.size()));
+  if (!out) throw CommandError("cannot write '" + path + "'");
+}
+
+std::string lower_extension(const std::string& path) {
+  std::string ext = fs::path(path).extension().string();
+  for (char& c : ext) c = char(std::tolower(static_cast<unsigned char>(c)));
+  return ext;
+}
+
+void print(const GlobalOptions& g, const Json& json, const std::string& text) {
+  if (g.json) {
+    std::cout << json.dump() << std::endl;
+  } else {
+    std::cout << text << std::flush;
+  }
+}
+
+std::string human_bytes(double bytes) {
+  char buf[32];
+  if (bytes >= 1 << 20) {
+    std::snprintf(buf, sizeof buf, "%.2f MiB", bytes / (1 << 20));
+  } else if (bytes >= 1 << 10) {
+    std::snprintf(buf, sizeof buf, "%.1f KiB", bytes / (1 << 10));
+  } else {
+    std::snprintf(buf, sizeof buf, "%.0f B", bytes);
+  }
+  return buf;
+}
+
+Json outcomes_json(const v1::OutcomeCounts& c) {
+  return Json::object()
+      .set("converged", c.converged())
+      .set("damped", c.damped())
+      .set("jittered", c.jittered())
+      .set("gave_up", c.gave_up())
+      .set("outside_triangle", c.outside_triangle())
+      .set("boundary_case", c.boundary_case())
+      .set("sphere_retry", c.sphere_retry())
+      .set("projection_failed", c.projection_failed());
+}
+
+Json info_json(const v1::HierarchyInfo& info) {
+  Json levels = Json::array();
+  for (const auto& l : info.levels()) {
+    levels.push(Json::object().set("level", l.level()).set("points", l.points()));
+  }
+  Json factors = Json::array();
+  for (double f : info.band_factors()) factors.push(f);
+  Json bbox = Json::array();
+  for (double v : info.bbox()) bbox.push(v);
+  Json out = Json::object()
+                 .set("id", info.id())
+                 .set("name", info.name())
+                 .set("version", info.version())
+                 .set("input_points", info.input_points())
+                 .set("input_has_normals", info.input_has_normals())
+                 .set("levels", std::move(levels))
+                 .set("anchor_level", info.anchor_level())
+                 .set("band_factors", std::move(factors))
+                 .set("structure_bytes", info.structure_bytes())
+                 .set("held_bytes", info.held_bytes())
+                 .set("bbox", std::move(bbox));
+  if (info.has_analysis()) out.set("outcomes", outcomes_json(info.analysis().totals()));
+  return out;
+}
+
+std::string info_text(const v1::HierarchyInfo& info) {
+  std::ostringstream s;
+  s << info.id() << "  " << (info.name().empty() ? "-" : info.name()) << "  version "
+    << info.version() << "  input " << info.input_points() << " points";
+  if (info.levels_size() > 0) {
+    s << "  levels";
+    for (const auto& l : info.levels()) s << " " << l.points();
+    s << "  anchor " << info.anchor_level() << "  structure "
+      << human_bytes(double(info.structure_bytes()));
+  } else {
+    s << "  (not analysed)";
+  }
+  s << "\n";
+  return s.str();
+}
+
+v1::StreamLevelsRequest stream_request(const std::string& id, int start, int target,
+                                       const TransferOptions& t) {
+  v1::StreamLevelsRequest request;
+  request.set_id(id);
+  request.set_start_level(std::uint32_t(std::max(0, start)));
+  if (target >= 0) request.set_target_level(std::uint32_t(target));
+  if (t.mode == "points") {
+    request.set_mode(v1::TRANSFER_MODE_POINTS);
+  } else if (t.mode == "details") {
+    request.set_mode(v1::TRANSFER_MODE_DETAILS);
+  } else {
+    throw CommandError("--mode must be points or details, got '" + t.mode + "'");
+  }
+  request.mutable_quantization()->set_lossless(t.lossless);
+  if (!t.lossless) request.mutable_quantization()->set_position_bits(t.bits);
+  for (double f : t.scale) request.add_band_factors(f);
+  return request;
+}
+
+int finest_level(Connection& connection, const std::string& id) {
+  v1::GetInfoRequest request;
+  request.set_id(id);
+  v1::HierarchyInfo info;
+  auto context = connection.context();
+  check(connection.stub().GetInfo(context.get(), request, &info));
+  if (info.levels_size() == 0) {
+    throw CommandError("FAILED_PRECONDITION: hierarchy '" + id + "' is not analysed yet");
+  }
+  return info.levels_size() - 1;
+}
+
+// Writes a point set by extension: .ply (float64 when lossless) or .drc (float32 when lossless,
+// else quantized; readable by draco_decoder).
+void write_points(const std::string& path, const PointSet& points, const TransferOptions& t) {
+  const std::string ext = lower_extension(path);
+  if (ext == ".ply") {
+    PlyWriteOptions options;
+    options.double_precision = t.lossless;
+    write_ply(path, points, options);
+  } else if (ext == ".drc") {
+    wire::PointEncoding encoding;
+    encoding.precision = t.lossless ? wire::Precision::kFloat32 : wire::Precision::kQuantized;
+    encoding.position_bits = int(t.bits);
+    write_file(path, wire::encode_points(points, encoding));
+  } else {
+    throw CommandError("--out must end in .ply or .drc, got '" + path + "'");
+  }
+}
+
+}  // namespace
+
+int run_upload(const GlobalOptions& g, const UploadOptions& o) {
+  const std::string ext = lower_extension(o.file);
+  v1::UploadHeader header;
+  header.set_name(o.name.empty() ? fs::path(o.file).stem().string() : o.name);
+  std::string payload;
+  if (ext == ".drc" || (o.raw && ext == ".ply")) {
+    payload = read_file(o.file);
+    header.set_format(ext == ".drc" ? v1::PAYLOAD_FORMAT_DRACO : v1::PAYLOAD_FORMAT_PLY);
+  } else if (o.raw) {
+    throw CommandError("--raw needs a .ply or .drc file");
+  } else {
+    const PointSet points = read_point_set(o.file);
+    wire::PointEncoding encoding;
+    encoding.precision = o.bits > 0 ? wire::Precision::kQuantized : wire::Precision::kFloat32;
+    encoding.position_bits = o.bits > 0 ? o.bits : 14;
+    payload = wire::encode_points(points, encoding);
+    header.set_format(v1::PAYLOAD_FORMAT_DRACO);
+  }
+  header.set_total_bytes(payload.size());
+
+  Connection connection(g);
+  auto context = connection.context();
+  v1::UploadResponse response;
+  auto writer = connection.stub().Upload(context.get(), &response);
+  v1::UploadRequest message;
+  *message.mutable_header() = header;
+  bool ok = writer->Write(message);
+  for (const std::string_view chunk : wire::split_chunks(payload, std::size_t(1) << 20)) {
+    if (!ok) break;
+    message.set_chunk(chunk.data(), chunk.size());
+    ok = writer->Write(message);
+  }
+  writer->WritesDone();
+  check(writer->Finish());
+  print(g,
+        Json::object()
+            .set("id", response.id())
+            .set("version", 0)
+            .set("points", response.points())
+            .set("has_normals", response.has_normals())
+            .set("bytes", response.bytes_received()),
+        response.id() + "\n");
+  if (!g.json) {
+    std::cerr << "uploaded " << response.points() << " points ("
+              << human_bytes(double(response.bytes_received())) << ") as " << response.id()
+              << "\n";
+  }
+  return 0;
+}
+
+int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
+  v1::AnalyzeRequest request;
+  request.set_id(o.id);
+  v1::AnalysisOptions* options = request.mutable_options();
+  options->set_max_levels(o.levels);
+  options->set_min_level_points(o.min_points);
+  options->set_mls_k(o.k);
+  if (o.scaling == "none") options->set_scaling(v1::DETAIL_SCALING_NONE);
+  else if (o.scaling == "area") options->set_scaling(v1::DETAIL_SCALING_AREA);
+  else if (o.scaling == "length") options->set_scaling(v1::DETAIL_SCALING_LENGTH);
+  else throw CommandError("--scaling must be none, area or length");
+  if (o.variant == "exact") options->set_variant(v1::SYNTHESIS_VARIANT_EXACT);
+  else if (o.variant == "fast") options->set_variant(v1::SYNTHESIS_VARIANT_FAST);
+  else throw CommandError("--variant must be exact or fast");
+
+  Connection connection(g);
+  auto context = connection.context();
+  auto reader = connection.stub().Analyze(context.get(), request);
+  const bool bar = !g.json && isatty(STDERR_FILENO);
+  v1::AnalyzeResponse message;
+  v1::AnalysisSummary summary;
+  bool have_summary = false;
+  while (reader->Read(&message)) {
+    if (message.has_progress() && bar) {
+      const auto& p = message.progress();
+      const int width = 30;
+      const int filled = std::clamp(int(p.fraction() * width + 0.5), 0, width);
+      std::fprintf(stderr, "\r[%s%s] %3.0f%%  %-12s level %d ", std::string(filled, '#').c_str(),
+                   std::string(width - filled, ' ').c_str(), 100 * p.fraction(),
+                   p.stage().c_str(), p.level());
+      std::fflush(stderr);
+    } else if (message.has_summary()) {
+      summary = message.summary();
+      have_summary = true;
+    }
+  }
+  if (bar) std::fprintf(stderr, "\r%*s\r", 70, "");
+  check(reader->Finish());
+  if (!have_summary) throw CommandError("INTERNAL: the analysis ended without a summary");
+
+  Json levels = Json::array();
+  std::ostringstream text;
+  text << summary.id() << " version " << summary.version() << ": " << summary.levels_size()
+       << " levels in " << summary.total_seconds() << " s\n";
+  for (const auto& l : summary.levels()) {
+    levels.push(Json::object()
+                    .set("level", l.level())
+                    .set("points", l.points())
+                    .set("outcomes", outcomes_json(l.outcomes())));
+    text << "  level " << l.level() << ": " << l.points() << " points\n";
+  }
+  Json stages = Json::array();
+  for (const auto& s : summary.stages()) {
+    stages.push(Json::object().set("stage", s.stage()).set("seconds", s.seconds()));
+  }
+  text << "  structure " << human_bytes(double(summary.structure_bytes())) << " for input "
+       << human_bytes(double(summary.input_bytes())) << "; outside triangle "
+       << summary.totals().outside_triangle() << ", gave up " << summary.totals().gave_up()
+       << "\n";
+  print(g,
+        Json::object()
+            .set("id", summary.id())
+            .set("version", summary.version())
+            .set("levels", std::move(levels))
+            .set("input_points", summary.input_points())
+            .set("input_bytes", summary.input_bytes())
+            .set("structure_bytes", summary.structure_bytes())
+            .set("outcomes", outcomes_json(summary.totals()))
+            .set("stages", std::move(stages))
+            .set("seconds", summary.total_seconds()),
+        text.str());
+  return 0;
+}
+
+int run_info(const GlobalOptions& g, const std::string& id) {
+  Connection connection(g);
+  v1::GetInfoRequest request;
+  request.set_id(id);
+  v1::HierarchyInfo info;
+  auto context = connection.context();
+  check(connection.stub().GetInfo(context.get(), request, &info));
+  print(g, info_json(info), info_text(info));
+  return 0;
+}
+
+int run_list(const GlobalOptions& g) {
+  Connection connection(g);
+  v1::ListResponse response;
+  auto context = connection.context();
+  check(connection.stub().List(context.get(), v1::ListRequest{}, &response));
+  Json all = Json::array();
+  std::string text;
+  for (const auto& info : response.hierarchies()) {
+    all.push(info_json(info));
+    text += info_text(info);
+  }
+  if (response.hierarchies_size() == 0) text = "no hierarchies\n";
+  print(g, Json::object().set("hierarchies", std::move(all)), text);
+  return 0;
+}
+
+int run_delete(const GlobalOptions& g, const std::string& id) {
+  Connection connection(g);
+  v1::DeleteRequest request;
+  request.set_id(id);
+  v1::DeleteResponse response;
+  auto context = connection.context();
+  check(connection.stub().Delete(context.get(), request, &response));
+  print(g, Json::object().set("id", id).set("deleted", true), "deleted " + id + "\n");
+  return 0;
+}
+
+int run_fetch(const GlobalOptions& g, const FetchOptions& o) {
+  Connection connection(g);
+  const int level = o.level >= 0 ? o.level : finest_level(connection, o.id);
+  // Points mode needs the level alone; details mode starts from the coarsest level.
+  const int start = o.transfer.mode == "details" ? 0 : level;
+  const v1::StreamLevelsRequest request = stream_request(o.id, start, level, o.transfer);
+  const auto begin = Clock::now();
+  auto context = connection.context();
+  auto reader = connection.stub().StreamLevels(context.get(), request);
+  wire::StreamAssembler assembler;
+  v1::StreamLevelsResponse message;
+  std::optional<wire::ReceivedLevel> result;
+  Json levels = Json::array();
+  try {
+    while (reader->Read(&message)) {
+      if (auto received = assembler.add(message)) {
+        levels.push(Json::object()
+                        .set("level", received->level)
+                        .set("points", received->points.size())
+                        .set("bytes", received->payload_bytes));
+        if (received->level == level) result = std::move(received);
+      }
+    }
+  } catch (const InvalidInput& e) {
+    context->TryCancel();
+    reader->Finish();
+    throw CommandError(std::string("DATA_LOSS: ") + e.what());
+  }
+  check(reader->Finish());
+  if (!result) throw CommandError("INTERNAL: the stream ended before level " +
+                                  std::to_string(level));
+  const double seconds = ms_since(begin) / 1000;
+  write_points(o.out, result->points, o.transfer);
+  std::ostringstream text;
+  text << "level " << level << " of " << o.id << " version " << result->version << ": "
+       << result->points.size() << " points, " << human_bytes(double(assembler.payload_bytes()))
+       << " in " << o.transfer.mode << " mode, " << seconds * 1000 << " ms -> " << o.out << "\n";
+  print(g,
+        Json::object()
+            .set("id", o.id)
+            .set("version", result->version)
+            .set("level", level)
+            .set("points", result->points.size())
+            .set("mode", o.transfer.mode)
+            .set("bytes", assembler.payload_bytes())
+            .set("seconds", seconds)
+            .set("out", o.out)
+            .set("levels", std::move(levels)),
+        text.str());
+  return 0;
+}
+
+int run_stream(const GlobalOptions& g, const StreamOptions& o) {
+  if (!o.no_write) fs::create_directories(o.out_dir);
+  Connection connection(g);
+  const v1::StreamLevelsRequest request = [&] {
+    v1::StreamLevelsRequest r = stream_request(o.id, o.start, o.target, o.transfer);
+    r.set_follow(o.follow);
+    return r;
+  }();
+  const auto begin = Clock::now();
+  auto context = connection.context();
+  auto reader = connection.stub().StreamLevels(context.get(), request);
+  wire::StreamAssembler assembler;
+  v1::StreamLevelsResponse message;
+  Json levels = Json::array();
+  Json versions = Json::array();
+  double first_level_ms = -1;
+  std::uint64_t last_version = 0;
+  unsigned versions_seen = 0;
+  bool stopped_by_us = false;
+  std::size_t level_count = 0;
+  try {
+    while (reader->Read(&message)) {
+      if (message.has_header()) {
+        // A new version starts: the previous one is complete.
+        if (o.follow && o.versions > 0 && versions_seen == o.versions) {
+          stopped_by_us = true;
+          context->TryCancel();
+          break;
+        }
+        ++versions_seen;
+        last_version = message.version();
+        versions.push(Json(message.version()));
+      }
+      auto received = assembler.add(message);
+      if (!received) continue;
+      const double arrival_ms = ms_since(begin);
+      if (first_level_ms < 0) first_level_ms = arrival_ms;
+      ++level_count;
+      std::string file;
+      if (!o.no_write) {
+        const std::string name =
+            (o.follow ? "v" + std::to_string(received->version) + "_" : std::string()) +
+            "level_" + std::to_string(received->level) + ".ply";
+        file = (fs::path(o.out_dir) / name).string();
+        PlyWriteOptions options;
+        options.double_precision = o.transfer.lossless;
+        write_ply(file, received->points, options);
+      }
+      levels.push(Json::object()
+                      .set("version", received->version)
+                      .set("level", received->level)
+                      .set("points", received->points.size())
+                      .set("bytes", received->payload_bytes)
+                      .set("encoding", received->encoding == v1::LEVEL_ENCODING_DETAILS
+                                           ? "details"
+                                           : "points")
+                      .set("arrival_ms", arrival_ms)
+                      .set("server_ready_ms", received->ready_ms)
+                      .set("server_synthesis_ms", received->server_synthesis_ms)
+                      .set("client_synthesis_ms", received->client_synthesis_ms)
+                      .set("file", file));
+      if (!g.json) {
+        std::printf("v%llu level %d: %8zu points  %10s  arrived %8.1f ms", 
+                    static_cast<unsigned long long>(received->version), received->level,
+                    received->points.size(), human_bytes(double(received->payload_bytes)).c_str(),
+                    arrival_ms);
+        if (received->server_synthesis_ms > 0) {
+          std::printf("  (server synthesis %.1f ms)", received->server_synthesis_ms);
+        }
+        if (received->client_synthesis_ms > 0) {
+          std::printf("  (local synthesis %.1f ms)", received->client_synthesis_ms);
+        }
+        std::printf("\n");
+        std::fflush(stdout);
+      }
+      // With --versions N, stop as soon as the N-th version's last level is in.
+      if (o.follow && o.versions > 0 && versions_seen == o.versions &&
+          received->level == int(assembler.header().target_level())) {
+        stopped_by_us = true;
+        context->TryCancel();
+        break;
+      }
+    }
+  } catch (const InvalidInput& e) {
+    context->TryCancel();
+    reader->Finish();
+    throw CommandError(std::string("DATA_LOSS: ") + e.what());
+  }
+  const grpc::Status status = reader->Finish();
+  if (!stopped_by_us) check(status);
+  const double seconds = ms_since(begin) / 1000;
+  if (!g.json) {
+    std::printf("%zu levels, %s in %.1f ms (first level after %.1f ms)\n", level_count,
+                human_bytes(double(assembler.payload_bytes())).c_str(), seconds * 1000,
+                first_level_ms);
+  }
+  print(g,
+        Json::object()
+            .set("id", o.id)
+            .set("version", last_version)
+            .set("versions", std::move(versions))
+            .set("mode", o.transfer.mode)
+            .set("bytes", assembler.payload_bytes())
+            .set("seconds", seconds)
+            .set("first_level_ms", first_level_ms)
+            .set("levels", std::move(levels)),
+        "");
+  return 0;
+}
+
+int run_deform(const GlobalOptions& g, const DeformOptions& o) {
+  if (o.transform.size() != 12) {
+    throw CommandError("--transform needs 12 numbers (row-major 3x4), got " +
+                       std::to_string(o.transform.size()));
+  }
+  v1::EditRequest request;
+  request.set_id(o.id);
+  request.set_expected_version(o.expect_version);
+  if (!o.center.empty() || o.radius > 0) {
+    if (o.center.size() != 3 || !(o.radius > 0)) {
+      throw CommandError("a region needs --center x,y,z and --radius r > 0");
+    }
+    v1::RegionEdit* region = request.mutable_region();
+    region->set_level(std::uint32_t(o.level));
+    for (double v : o.transform) region->add_transform(v);
+    for (double v : o.center) region->add_center(v);
+    region->set_radius(o.radius);
+  } else {
+    v1::AffineEdit* affine = request.mutable_affine();
+    affine->set_level(std::uint32_t(o.level));
+    for (double v : o.transform) affine->add_transform(v);
+  }
+  Connection connection(g);
+  v1::EditResponse response;
+  auto context = connection.context();
+  check(connection.stub().Edit(context.get(), request, &response));
+  print(g,
+        Json::object()
+            .set("id", response.id())
+            .set("version", response.version())
+            .set("points_moved", response.points_moved())
+            .set("seconds", response.seconds()),
+        response.id() + " version " + std::to_string(response.version()) + ": " +
+            std::to_string(response.points_moved()) + " points moved\n");
+  return 0;
+}
+
+int run_scale(const GlobalOptions& g, const ScaleOptions& o) {
+  v1::EditRequest request;
+  request.set_id(o.id);
+  request.set_expected_version(o.expect_version);
+  for (double f : o.factors) request.mutable_band_scaling()->add_factors(f);
+  if (o.factors.empty()) request.mutable_band_scaling();
+  Connection connection(g);
+  v1::EditResponse response;
+  auto context = connection.context();
+  check(connection.stub().Edit(context.get(), request, &response));
+  print(g,
+        Json::object()
+            .set("id", response.id())
+            .set("version", response.version())
+            .set("seconds", response.seconds()),
+        response.id() + " version " + std::to_string(response.version()) + "\n");
+  return 0;
+}
+
+int run_export(const GlobalOptions& g, const ExportOptions& o) {
+  Connection connection(g);
+  const int level = o.level >= 0 ? o.level : finest_level(connection, o.id);
+  v1::ExportLevelRequest request;
+  request.set_id(o.id);
+  request.set_level(std::uint32_t(level));
+  request.set_ascii(o.ascii);
+  auto context = connection.context();
+  auto reader = connection.stub().ExportLevel(context.get(), request);
+  v1::ExportLevelResponse message;
+  std::string ply;
+  std::uint64_t version = 0;
+  std::uint64_t points = 0;
+  while (reader->Read(&message)) {
+    ply += message.data();
+    version = message.version();
+    points = message.point_count();
+  }
+  check(reader->Finish());
+  write_file(o.out, ply);
+  print(g,
+        Json::object()
+            .set("id", o.id)
+            .set("version", version)
+            .set("level", level)
+            .set("points", points)
+            .set("bytes", ply.size())
+            .set("out", o.out),
+        "level " + std::to_string(level) + " -> " + o.out + "\n");
+  return 0;
+}
+
+int run_generate(const GlobalOptions& g, const GenerateOptions& o) {
+  const PointSet points = generate_shape(o.shape, o.points);
+  const std::string ext = lower_extension(o.out);
+  if (ext == ".ply") {
+    PlyWriteOptions options;
+    options.double_precision = true;
+    write_ply(o.out, points, options);
+  } else if (ext == ".drc") {
+    wire::PointEncoding encoding;
+    encoding.precision = wire::Precision::kFloat32;
+    write_file(o.out, wire::encode_points(points, encoding));
+  } else {
+    throw CommandError("--out must end in .ply or .drc");
+  }
+  print(g, Json::object().set("shape", o.shape).set("points", points.size()).set("out", o.out),
+        o.shape + ": " + std::to_string(points.size()) + " points -> " + o.out + "\n");
+  return 0;
+}
+
+int run_health(const GlobalOptions& g) {
+  Connection connection(g);
+  auto stub = grpc::health::v1::Health::NewStub(connection.channel());
+  grpc::health::v1::HealthCheckRequest request;
+  grpc::health::v1::HealthCheckResponse response;
+  auto context = connection.context();
+  check(stub->Check(context.get(), request, &response));
+  const bool serving = response.status() == grpc::health::v1::HealthCheckResponse::SERVING;
+  print(g, Json::object().set("serving", serving), serving ? "SERVING\n" : "NOT_SERVING\n");
+  return serving ? 0 : 1;
+}
+
+}  // namespace mps::client

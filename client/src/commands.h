@@ -1,0 +1,108 @@
+#pragma once
+// The client's subcommands as functions of their options. Each returns the process exit code and
+// prints its result (text, or one JSON object with --json) on stdout; errors are thrown as
+// CommandError and printed by main as one line.
+
+#include <cstdint>
+#include <optional>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace mps::client {
+
+class CommandError : public std::runtime_error {
+ public:
+  using std::runtime_error::runtime_error;
+};
+
+struct GlobalOptions {
+  std::string server = "127.0.0.1:50051";  ///< HOST:PORT (or $MPS_SERVER)
+  double timeout_seconds = 60;             ///< deadline of every call
+  bool json = false;                       ///< machine-readable output
+};
+
+struct UploadOptions {
+  std::string file;
+  std::string name;           ///< default: the file's stem
+  bool raw = false;           ///< send a .ply or .drc file's bytes unchanged
+  int bits = 0;               ///< 0: lossless float32 Draco, else quantized
+};
+int run_upload(const GlobalOptions& g, const UploadOptions& o);
+
+struct AnalyzeOptions {
+  std::string id;
+  unsigned levels = 0;        ///< 0: server default
+  unsigned min_points = 0;
+  unsigned k = 0;
+  std::string scaling = "none";   ///< none | area | length
+  std::string variant = "exact";  ///< exact | fast
+};
+int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o);
+
+int run_info(const GlobalOptions& g, const std::string& id);
+int run_list(const GlobalOptions& g);
+int run_delete(const GlobalOptions& g, const std::string& id);
+
+struct TransferOptions {
+  std::string mode = "points";  ///< points | details
+  bool lossless = false;
+  unsigned bits = 14;           ///< position bits when not lossless
+  std::vector<double> scale;    ///< band factors for this transfer
+};
+
+struct FetchOptions {
+  std::string id;
+  int level = -1;               ///< -1: finest
+  std::string out;              ///< .ply or .drc
+  TransferOptions transfer;
+};
+int run_fetch(const GlobalOptions& g, const FetchOptions& o);
+
+struct StreamOptions {
+  std::string id;
+  std::string out_dir;
+  int start = 0;
+  int target = -1;              ///< -1: finest
+  bool follow = false;
+  unsigned versions = 0;        ///< with follow: stop after this many versions (0: never)
+  bool no_write = false;        ///< measure only
+  TransferOptions transfer;
+};
+int run_stream(const GlobalOptions& g, const StreamOptions& o);
+
+struct DeformOptions {
+  std::string id;
+  int level = 0;
+  std::vector<double> transform;  ///< 12 numbers, row-major 3x4
+  std::vector<double> center;     ///< with radius: region with fall-off
+  double radius = 0;
+  std::uint64_t expect_version = 0;
+};
+int run_deform(const GlobalOptions& g, const DeformOptions& o);
+
+struct ScaleOptions {
+  std::string id;
+  std::vector<double> factors;
+  std::uint64_t expect_version = 0;
+};
+int run_scale(const GlobalOptions& g, const ScaleOptions& o);
+
+struct ExportOptions {
+  std::string id;
+  int level = -1;
+  std::string out;
+  bool ascii = false;
+};
+int run_export(const GlobalOptions& g, const ExportOptions& o);
+
+struct GenerateOptions {
+  std::string shape = "bumps";  ///< bumps | blob
+  std::size_t points = 20000;
+  std::string out;              ///< .ply or .drc
+};
+int run_generate(const GlobalOptions& g, const GenerateOptions& o);
+
+int run_health(const GlobalOptions& g);
+
+}  // namespace mps::client

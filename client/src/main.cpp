@@ -1,0 +1,161 @@
+// mps: command-line client of mps-server.
+//
+//   mps [--server HOST:PORT] [--timeout S] [--json] <command> ...
+//
+// Every call carries a deadline (--timeout). On any error the exit status is non-zero and one
+// line "mps: error: CODE: reason" goes to stderr.
+
+#include <CLI/CLI.hpp>
+#include <cstdlib>
+#include <exception>
+#include <iostream>
+
+#include "commands.h"
+
+using namespace mps::client;
+
+int main(int argc, char** argv) {
+  CLI::App app{"mps: multiresolution point-set surfaces, client of mps-server"};
+  app.require_subcommand(1);
+  app.fallthrough();
+  GlobalOptions g;
+  if (const char* env = std::getenv("MPS_SERVER")) g.server = env;
+  app.add_option("--server", g.server, "server HOST:PORT (default $MPS_SERVER or 127.0.0.1:50051)");
+  app.add_option("--timeout", g.timeout_seconds, "deadline of every call, seconds")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  app.add_flag("--json", g.json, "machine-readable output: one JSON object on stdout");
+
+  UploadOptions upload;
+  auto* c_upload = app.add_subcommand("upload", "upload a point set (.ply .drc .obj .off .xyz)");
+  c_upload->add_option("FILE", upload.file, "point set file")->required();
+  c_upload->add_option("--name", upload.name, "name shown by list (default: the file's stem)");
+  c_upload->add_flag("--raw", upload.raw,
+                     "send a .ply or .drc file's bytes unchanged (default: read it here and send "
+                     "lossless Draco; .drc files always go unchanged)");
+  c_upload->add_option("--bits", upload.bits, "quantize positions to B bits (default lossless)")
+      ->check(CLI::Range(0, 30));
+
+  AnalyzeOptions analyze;
+  auto* c_analyze = app.add_subcommand("analyze", "analyse an uploaded point set into levels");
+  c_analyze->add_option("ID", analyze.id, "hierarchy id")->required();
+  c_analyze->add_option("--levels", analyze.levels, "levels, input included (default 6)");
+  c_analyze->add_option("--min-points", analyze.min_points,
+                        "stop before a level gets fewer points (default 300)");
+  c_analyze->add_option("--k", analyze.k, "MLS neighbourhood size (default 12)");
+  c_analyze->add_option("--scaling", analyze.scaling, "details: none | area | length")
+      ->capture_default_str();
+  c_analyze->add_option("--variant", analyze.variant, "synthesis: exact | fast")
+      ->capture_default_str();
+
+  std::string info_id;
+  auto* c_info = app.add_subcommand("info", "describe a hierarchy");
+  c_info->add_option("ID", info_id, "hierarchy id")->required();
+
+  auto* c_list = app.add_subcommand("list", "list the server's hierarchies");
+
+  const auto add_transfer = [](CLI::App* c, TransferOptions& t) {
+    c->add_option("--mode", t.mode, "points | details")->capture_default_str();
+    auto* lossless = c->add_flag("--lossless", t.lossless, "exact values (float64)");
+    c->add_option("--bits", t.bits, "position quantization bits")
+        ->capture_default_str()
+        ->check(CLI::Range(1, 30))
+        ->excludes(lossless);
+    c->add_option("--scale", t.scale, "band factors f0,f1,... for this transfer")
+        ->delimiter(',');
+  };
+
+  FetchOptions fetch;
+  auto* c_fetch = app.add_subcommand("fetch", "fetch one level into a .ply or .drc file");
+  c_fetch->add_option("ID", fetch.id, "hierarchy id")->required();
+  c_fetch->add_option("--level", fetch.level, "level (default: the finest)");
+  c_fetch->add_option("--out", fetch.out, "FILE.ply or FILE.drc")->required();
+  add_transfer(c_fetch, fetch.transfer);
+
+  StreamOptions stream;
+  auto* c_stream = app.add_subcommand(
+      "stream", "stream levels coarse to fine, writing each as it arrives (DIR/level_L.ply)");
+  c_stream->add_option("ID", stream.id, "hierarchy id")->required();
+  c_stream->add_option("--out", stream.out_dir, "output folder")->required();
+  c_stream->add_option("--start", stream.start, "first level")->capture_default_str();
+  c_stream->add_option("--target", stream.target, "last level (default: the finest)");
+  c_stream->add_flag("--follow", stream.follow,
+                     "stay open and receive the levels again after each edit");
+  c_stream->add_option("--versions", stream.versions,
+                       "with --follow: stop after this many versions");
+  c_stream->add_flag("--no-write", stream.no_write, "do not write files (measure only)");
+  add_transfer(c_stream, stream.transfer);
+
+  DeformOptions deform;
+  auto* c_deform = app.add_subcommand(
+      "deform", "deform a level by an affine transform, optionally in a region with fall-off");
+  c_deform->add_option("ID", deform.id, "hierarchy id")->required();
+  c_deform->add_option("--level", deform.level, "level to deform")->required();
+  c_deform->add_option("--transform", deform.transform, "m00,m01,m02,m03,m10,...,m23 (3x4)")
+      ->delimiter(',')
+      ->required();
+  c_deform->add_option("--center", deform.center, "region centre x,y,z")->delimiter(',');
+  c_deform->add_option("--radius", deform.radius, "region radius");
+  c_deform->add_option("--expect-version", deform.expect_version,
+                       "refuse unless the current version is V");
+
+  ScaleOptions scale;
+  auto* c_scale = app.add_subcommand("scale", "commit band-scaling factors");
+  c_scale->add_option("ID", scale.id, "hierarchy id")->required();
+  c_scale->add_option("--factors", scale.factors, "f0,f1,... coarsest band first")
+      ->delimiter(',')
+      ->required();
+  c_scale->add_option("--expect-version", scale.expect_version,
+                      "refuse unless the current version is V");
+
+  std::string delete_id;
+  auto* c_delete = app.add_subcommand("delete", "delete a hierarchy");
+  c_delete->add_option("ID", delete_id, "hierarchy id")->required();
+
+  ExportOptions export_options;
+  auto* c_export = app.add_subcommand("export", "export a level as PLY, written by the server");
+  c_export->add_option("ID", export_options.id, "hierarchy id")->required();
+  c_export->add_option("--level", export_options.level, "level (default: the finest)");
+  c_export->add_option("--out", export_options.out, "FILE.ply")->required();
+  c_export->add_flag("--ascii", export_options.ascii, "ascii PLY");
+
+  GenerateOptions generate;
+  auto* c_generate = app.add_subcommand(
+      "generate", "write a built-in model: bumps (open, with a boundary) or blob (closed)");
+  c_generate->add_option("--shape", generate.shape, "bumps | blob")->capture_default_str();
+  c_generate->add_option("--points", generate.points, "about this many points")
+      ->capture_default_str();
+  c_generate->add_option("--out", generate.out, "FILE.ply or FILE.drc")->required();
+
+  auto* c_health = app.add_subcommand("health", "query the server's standard health service");
+
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::CallForHelp& e) {
+    return app.exit(e);
+  } catch (const CLI::CallForAllHelp& e) {
+    return app.exit(e);
+  } catch (const CLI::ParseError& e) {
+    std::cerr << "mps: error: " << e.what() << " (see --help)\n";
+    return 2;
+  }
+
+  try {
+    if (c_upload->parsed()) return run_upload(g, upload);
+    if (c_analyze->parsed()) return run_analyze(g, analyze);
+    if (c_info->parsed()) return run_info(g, info_id);
+    if (c_list->parsed()) return run_list(g);
+    if (c_fetch->parsed()) return run_fetch(g, fetch);
+    if (c_stream->parsed()) return run_stream(g, stream);
+    if (c_deform->parsed()) return run_deform(g, deform);
+    if (c_scale->parsed()) return run_scale(g, scale);
+    if (c_delete->parsed()) return run_delete(g, delete_id);
+    if (c_export->parsed()) return run_export(g, export_options);
+    if (c_generate->parsed()) return run_generate(g, generate);
+    if (c_health->parsed()) return run_health(g);
+  } catch (const std::exception& e) {
+    std::cerr << "mps: error: " << e.what() << "\n";
+    return 1;
+  }
+  return 2;
+}
