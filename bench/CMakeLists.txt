@@ -1,1 +1,37 @@
-# bench: pending
+# mps-bench: reproduces the paper's Tables 1 and 2 beside our implementation of the multiscale
+# representation it compares against (Pauly, Kobbelt, Gross 2006), plus scaling, threads and a
+# per-stage breakdown. See bench/RESULTS.md.
+
+add_executable(mps-bench
+  main.cpp
+  multiscale.cpp
+  report.cpp
+  sysinfo.cpp
+)
+target_include_directories(mps-bench PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(mps-bench PRIVATE mps_core OpenMP::OpenMP_CXX Threads::Threads)
+
+# The results file names the compiler and the flags it was built with, and the commit configured
+# (the program prefers `git rev-parse HEAD` at run time, which cannot go stale).
+string(TOUPPER "${CMAKE_BUILD_TYPE}" _mps_bench_build_type)
+set(_mps_bench_flags "${CMAKE_CXX_FLAGS} ${CMAKE_CXX_FLAGS_${_mps_bench_build_type}}")
+string(STRIP "${_mps_bench_flags}" _mps_bench_flags)
+execute_process(COMMAND git rev-parse HEAD
+                WORKING_DIRECTORY ${CMAKE_SOURCE_DIR}
+                OUTPUT_VARIABLE _mps_bench_commit OUTPUT_STRIP_TRAILING_WHITESPACE
+                ERROR_QUIET)
+target_compile_definitions(mps-bench PRIVATE
+  MPS_BENCH_COMPILER="${CMAKE_CXX_COMPILER_ID} ${CMAKE_CXX_COMPILER_VERSION}"
+  MPS_BENCH_CXX_FLAGS="${_mps_bench_flags}"
+  MPS_BENCH_BUILD_TYPE="${CMAKE_BUILD_TYPE}"
+  MPS_BENCH_CONFIGURED_COMMIT="${_mps_bench_commit}"
+  MPS_BENCH_SOURCE_DIR="${CMAKE_SOURCE_DIR}"
+  MPS_BENCH_DEFAULT_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")
+
+# Smoke run of the program (not of the timings): one small model, or a generated shape when
+# ../shared/data is absent; checks that the JSON parses and carries the expected keys.
+if(MPS_BUILD_TESTS)
+  add_test(NAME bench_smoke
+           COMMAND ${CMAKE_SOURCE_DIR}/scripts/bench-smoke.sh $<TARGET_FILE:mps-bench>)
+  set_tests_properties(bench_smoke PROPERTIES LABELS bench TIMEOUT 300)
+endif()

@@ -1,0 +1,998 @@
+// mps-bench: the paper's Tables 1 and 2 beside our implementation of the multiscale baseline
+// (Pauly, Kobbelt, Gross 2006), fidelity and size, scaling with input size (time and peak memory,
+// each size in a child process), 1 vs 2 threads, and where the time goes. Markdown on stdout (and
+// --markdown FILE), JSON into --json FILE. `mps-bench --help` lists the options.
+
+#include <malloc.h>
+#include <sys/resource.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <iomanip>
+#include <iostream>
+#include <map>
+#include <numeric>
+#include <optional>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "mps/error.h"
+#include "mps/hierarchy.h"
+#include "mps/io.h"
+#include "mps/knn.h"
+#include "mps/normals.h"
+#include "multiscale.h"
+#include "report.h"
+#include "sysinfo.h"
+
+namespace fs = std::filesystem;
+using namespace mps;
+using namespace mps::bench;
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double seconds_since(Clock::time_point start) {
+  return std::chrono::duration<double>(Clock::now() - start).count();
+}
+
+// The paper's Igea has 134,345 points; our stand-in is a fixed random subset of happy-1m.
+constexpr std::size_t kIgeaPoints = 134345;
+constexpr std::uint64_t kSubsetSeed = 20080528;  // GI 2008
+const char* const kNotesMarker = "<!-- notes below are hand-written; regenerating keeps them -->";
+
+struct Options {
+  std::string data_dir;
+  bool use_data_dir = true;
+  std::vector<std::string> models;  ///< names (file stems) to keep from the data dir; empty = all
+  std::vector<std::string> extra_files;
+  bool generated = false;
+  std::size_t generated_points = 20000;
+  bool igea = true;
+  bool baseline = true;
+  std::size_t baseline_max_points = 200000;
+  bool scaling = true;
+  std::vector<double> scaling_fractions{0.1, 0.3, 1.0};
+  std::string scaling_model;  ///< path, "generated", or "" = happy-1m when present
+  bool threads_run = true;
+  std::vector<int> threads_list{1, 2};
+  int threads = 0;  ///< for everything but the threads table; 0 = every core
+  int repeat = 3;
+  bool quick = false;
+  std::string json_path;
+  std::string markdown_path;
+  std::string plot_dir;  ///< where time_vs_points.{dat,png} go; "" = no plot
+  std::string exe;
+};
+
+void usage() {
+  std::cout <<
+R"(usage: mps-bench [options] [extra.ply ...]
+  --data-dir DIR          scans to benchmark (default: $MPS_DATA_DIR, /work/shared/data or
+                          <repo>/../shared/data, the first that exists); skipped when absent
+  --no-data               do not use the data dir
+  --models a,b            only these models of the data dir (file stems, e.g. bunny,fandisk)
+  --generated[=N]         add a generated bumpy sphere of N points (default 20000)
+  --no-igea               skip the Igea stand-in (134,345-point subset of happy-1m)
+  --no-baseline           skip the multiscale baseline
+  --baseline-max-points N run the baseline on models up to N points (default 200000)
+  --no-scaling            skip the scaling runs
+  --scaling-fractions f,g fractions of the scaling model (default 0.1,0.3,1)
+  --scaling-model PATH    model of the scaling runs (default happy-1m; "generated" allowed)
+  --no-threads            skip the 1-vs-2-threads table
+  --threads-list a,b      thread counts of that table (default 1,2)
+  --threads N             threads of every other run (default 0 = every core)
+  --repeat N              timed repetitions, best kept (default 3; 1 above 500k points)
+  --quick                 repeat 1, no happy-1m full model, scaling fractions 0.3,1 only
+  --json FILE             write the JSON results
+  --markdown FILE         write the Markdown report (text after the notes marker is kept)
+  --plot-dir DIR          write time_vs_points.dat/.png there (needs gnuplot)
+)";
+}
+
+std::vector<std::string> split_list(const std::string& s) {
+  std::vector<std::string> out;
+  std::stringstream in(s);
+  std::string item;
+  while (std::getline(in, item, ',')) {
+    if (!item.empty()) out.push_back(item);
+  }
+  return out;
+}
+
+std::string default_data_dir() {
+  if (const char* env = std::getenv("MPS_DATA_DIR")) return env;
+  for (const std::string& d : {std::string("/work/shared/data"), std::string(MPS_BENCH_DEFAULT_DATA_DIR),
+                              std::string("../shared/data")}) {
+    if (fs::is_directory(d)) return d;
+  }
+  return MPS_BENCH_DEFAULT_DATA_DIR;
+}
+
+Options parse(int argc, char** argv) {
+  Options o;
+  o.exe = fs::read_symlink("/proc/self/exe").string();
+  o.data_dir = default_data_dir();
+  auto need = [&](int& i) -> std::string {
+    if (i + 1 >= argc) throw InvalidInput(std::string("missing value after ") + argv[i]);
+    return argv[++i];
+  };
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    if (a == "--help" || a == "-h") { usage(); std::exit(0); }
+    else if (a == "--data-dir") o.data_dir = need(i);
+    else if (a == "--no-data") o.use_data_dir = false;
+    else if (a == "--models") o.models = split_list(need(i));
+    else if (a == "--generated") o.generated = true;
+    else if (a.rfind("--generated=", 0) == 0) { o.generated = true; o.generated_points = std::stoul(a.substr(12)); }
+    else if (a == "--no-igea") o.igea = false;
+    else if (a == "--no-baseline") o.baseline = false;
+    else if (a == "--baseline-max-points") o.baseline_max_points = std::stoul(need(i));
+    else if (a == "--no-scaling") o.scaling = false;
+    else if (a == "--scaling-fractions") {
+      o.scaling_fractions.clear();
+      for (const auto& f : split_list(need(i))) o.scaling_fractions.push_back(std::stod(f));
+    }
+    else if (a == "--scaling-model") o.scaling_model = need(i);
+    else if (a == "--no-threads") o.threads_run = false;
+    else if (a == "--threads-list") {
+      o.threads_list.clear();
+      for (const auto& t : split_list(need(i))) o.threads_list.push_back(std::stoi(t));
+    }
+    else if (a == "--threads") o.threads = std::stoi(need(i));
+    else if (a == "--repeat") o.repeat = std::max(1, std::stoi(need(i)));
+    else if (a == "--quick") o.quick = true;
+    else if (a == "--json") o.json_path = need(i);
+    else if (a == "--markdown") o.markdown_path = need(i);
+    else if (a == "--plot-dir") o.plot_dir = need(i);
+    else if (!a.empty() && a[0] == '-') throw InvalidInput("unknown option " + a + " (see --help)");
+    else o.extra_files.push_back(a);
+  }
+  if (o.quick) {
+    o.repeat = 1;
+    std::vector<double> kept;
+    for (double f : o.scaling_fractions) if (f >= 0.3) kept.push_back(f);
+    o.scaling_fractions = kept.empty() ? std::vector<double>{1.0} : kept;
+  }
+  return o;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Inputs
+
+/// splitmix64: a fixed, portable generator (std::shuffle's algorithm is implementation-defined).
+std::uint64_t splitmix64(std::uint64_t& state) {
+  std::uint64_t z = (state += 0x9e3779b97f4a7c15ULL);
+  z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+  z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+  return z ^ (z >> 31);
+}
+
+/// `count` points of `full` drawn without replacement by a seeded partial Fisher-Yates shuffle,
+/// kept in file order (a random thinning keeps the sampling isotropic; every k-th point of a range
+/// scan would thin only along scan lines).
+PointSet random_subset(const PointSet& full, std::size_t count, std::uint64_t seed) {
+  const std::size_t n = full.size();
+  count = std::min(count, n);
+  std::vector<Index> order(n);
+  std::iota(order.begin(), order.end(), Index(0));
+  std::uint64_t state = seed;
+  for (std::size_t i = 0; i < count; ++i) {
+    const std::size_t j = i + static_cast<std::size_t>(splitmix64(state) % (n - i));
+    std::swap(order[i], order[j]);
+  }
+  order.resize(count);
+  std::sort(order.begin(), order.end());
+  PointSet out;
+  out.positions.reserve(count);
+  for (Index i : order) out.positions.push_back(full.positions[i]);
+  if (full.has_normals()) {
+    out.normals.reserve(count);
+    for (Index i : order) out.normals.push_back(full.normals[i]);
+  }
+  return out;
+}
+
+/// A closed bumpy sphere on a Fibonacci lattice, without normals (so analysis estimates them).
+PointSet generated_shape(std::size_t n) {
+  PointSet p;
+  p.positions.reserve(n);
+  const Scalar golden = M_PI * (3 - std::sqrt(Scalar(5)));
+  for (std::size_t i = 0; i < n; ++i) {
+    const Scalar z = 1 - 2 * (Scalar(i) + Scalar(0.5)) / Scalar(n);
+    const Scalar r = std::sqrt(std::max(Scalar(0), 1 - z * z));
+    const Scalar phi = golden * Scalar(i);
+    const Vec3 d(r * std::cos(phi), r * std::sin(phi), z);
+    const Scalar bump = 1 + 0.05 * std::sin(6 * d.x()) * std::sin(6 * d.y()) * std::sin(6 * d.z());
+    p.positions.push_back(bump * d);
+  }
+  return p;
+}
+
+struct ModelInput {
+  std::string name;
+  std::string source;  ///< path, or how it was made
+  PointSet points;
+};
+
+/// Loads a model spec: a path, "generated:N", or "igea:<happy path>".
+PointSet load_spec(const std::string& spec) {
+  if (spec.rfind("generated:", 0) == 0) return generated_shape(std::stoul(spec.substr(10)));
+  return read_point_set(spec);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Measurements
+
+struct Timed {
+  double best = INFINITY;
+  std::vector<double> runs;
+  void add(double s) {
+    runs.push_back(s);
+    best = std::min(best, s);
+  }
+};
+
+Json timed_json(const Timed& t) {
+  Json j = Json::object();
+  j["best_seconds"] = t.best;
+  Json runs = Json::array();
+  for (double r : t.runs) runs.push(r);
+  j["runs_seconds"] = runs;
+  return j;
+}
+
+Json stages_json(const std::vector<StageTime>& stages, std::size_t points) {
+  Json arr = Json::array();
+  for (const StageTime& s : stages) {
+    Json j = Json::object();
+    j["stage"] = s.stage;
+    j["seconds"] = s.seconds;
+    j["input_points_per_second"] = s.seconds > 0 ? double(points) / s.seconds : 0.0;
+    arr.push(j);
+  }
+  return arr;
+}
+
+Json outcomes_json(const DetailOutcomeCounts& c) {
+  Json j = Json::object();
+  j["converged"] = c.converged;
+  j["damped"] = c.damped;
+  j["jittered"] = c.jittered;
+  j["gave_up"] = c.gave_up;
+  j["outside_triangle"] = c.outside_triangle;
+  j["boundary_case"] = c.boundary_case;
+  j["sphere_retry"] = c.sphere_retry;
+  j["projection_failed"] = c.projection_failed;
+  return j;
+}
+
+/// Input with normals, estimated (and timed) when the file has none: both representations are
+/// timed from the same oriented input.
+struct Prepared {
+  PointSet input;
+  bool had_normals = false;
+  double normals_seconds = 0;
+  Scalar unit = 1;  ///< bounding box's largest side
+};
+
+Prepared prepare(const PointSet& raw, int threads) {
+  Prepared p;
+  p.input = raw;
+  p.had_normals = raw.has_normals();
+  p.unit = bounding_box(raw.positions).largest_side();
+  if (!p.had_normals) {
+    (void)threads;  // estimate_normals has no thread option: it uses OpenMP's current count
+    const auto start = Clock::now();
+    estimate_normals(p.input);
+    p.normals_seconds = seconds_since(start);
+  }
+  return p;
+}
+
+struct OursRun {
+  AnalysisResult analysis;
+  Timed analysis_time;
+  std::size_t analysis_knn = 0;
+  Timed synthesis_time[2];  ///< [0] exact, [1] fast
+  std::size_t synthesis_knn[2] = {0, 0};
+  SynthesisStats synthesis_stats[2];
+  PointError error[2];
+  std::vector<Vec3> finest[2];  ///< synthesized finest level (kept for the thread check)
+};
+
+OursRun run_ours(const Prepared& p, int threads, int repeat, bool keep_finest) {
+  OursRun run;
+  AnalysisOptions ao;
+  ao.threads = threads;
+  for (int r = 0; r < repeat; ++r) {
+    reset_total_knn_query_count();
+    const auto start = Clock::now();
+    AnalysisResult result = analyze(p.input, ao);
+    run.analysis_time.add(seconds_since(start));
+    run.analysis_knn = total_knn_query_count();
+    if (r + 1 == repeat) run.analysis = std::move(result);
+  }
+  for (int v = 0; v < 2; ++v) {
+    SynthesisOptions so;
+    so.variant = v == 0 ? SynthesisVariant::kExact : SynthesisVariant::kFast;
+    so.threads = threads;
+    for (int r = 0; r < repeat; ++r) {
+      reset_total_knn_query_count();
+      SynthesisStats stats;
+      const auto start = Clock::now();
+      std::vector<PointSet> levels = synthesize(run.analysis.hierarchy, so, -1, &stats);
+      run.synthesis_time[v].add(seconds_since(start));
+      run.synthesis_knn[v] = total_knn_query_count();
+      if (r + 1 == repeat) {
+        run.synthesis_stats[v] = stats;
+        run.error[v] = point_error(p.input.positions, levels.back().positions, p.unit);
+        if (keep_finest) run.finest[v] = std::move(levels.back().positions);
+      }
+    }
+  }
+  return run;
+}
+
+struct BaselineRun {
+  MultiscaleAnalysis analysis;
+  Timed analysis_time;
+  Timed synthesis_time;
+  std::size_t analysis_knn = 0, synthesis_knn = 0;
+  std::vector<StageTime> synthesis_stages;
+  PointError error;
+  bool reproduces_analysis = false;  ///< synthesis == what analysis predicted, bit for bit
+  std::vector<Vec3> finest;
+};
+
+MultiscaleOptions baseline_options(const Hierarchy& h, int threads) {
+  const AnalysisOptions ao;
+  MultiscaleOptions mo;
+  mo.levels = h.level_count();
+  mo.clustering = ao.coarsening.clustering;
+  mo.smoothing = ao.coarsening.smoothing;
+  mo.mls = ao.mls;
+  mo.threads = threads;
+  return mo;
+}
+
+BaselineRun run_baseline(const Prepared& p, const MultiscaleOptions& mo, int repeat) {
+  BaselineRun run;
+  for (int r = 0; r < repeat; ++r) {
+    reset_total_knn_query_count();
+    const auto start = Clock::now();
+    MultiscaleAnalysis a = analyze_multiscale(p.input, mo);
+    run.analysis_time.add(seconds_since(start));
+    run.analysis_knn = total_knn_query_count();
+    if (r + 1 == repeat) run.analysis = std::move(a);
+  }
+  for (int r = 0; r < repeat; ++r) {
+    reset_total_knn_query_count();
+    std::vector<StageTime> stages;
+    const auto start = Clock::now();
+    PointSet finest = synthesize_multiscale(run.analysis.representation, mo, &stages);
+    run.synthesis_time.add(seconds_since(start));
+    run.synthesis_knn = total_knn_query_count();
+    if (r + 1 == repeat) {
+      run.synthesis_stages = stages;
+      run.error = point_error(p.input.positions, finest.positions, p.unit);
+      run.reproduces_analysis = finest.positions == run.analysis.reconstructed.positions;
+      run.finest = std::move(finest.positions);
+    }
+  }
+  return run;
+}
+
+// ---------------------------------------------------------------------------------------------
+// One model: Table 1, fidelity and size, Table 2, stages.
+
+struct ModelReport {
+  std::string name;
+  Json json = Json::object();
+  // For the Markdown tables.
+  std::size_t points = 0;
+  std::vector<std::size_t> level_points;
+  PointError error[2];
+  double elements_ratio = NAN, bytes_ratio = NAN, outside_fraction = NAN;
+  double normals_seconds = 0;
+  double ours_analysis = NAN, ours_synthesis[2] = {NAN, NAN};
+  double base_analysis = NAN, base_synthesis = NAN;
+  PointError base_error{NAN, NAN};
+  double base_bytes_ratio = NAN;
+  double knn_analysis_per_point = NAN, knn_synthesis_per_point = NAN;
+  std::vector<StageTime> analysis_stages, synthesis_stages, base_analysis_stages,
+      base_synthesis_stages;
+  std::string error_message;
+};
+
+ModelReport run_model(const ModelInput& model, const Options& o) {
+  ModelReport rep;
+  rep.name = model.name;
+  rep.points = model.points.size();
+  Json& j = rep.json;
+  j["name"] = model.name;
+  j["source"] = model.source;
+  j["points"] = model.points.size();
+  const int repeat = model.points.size() > 500000 ? 1 : o.repeat;
+  j["repeat"] = repeat;
+  std::cerr << "[mps-bench] " << model.name << " (" << model.points.size() << " points, repeat "
+            << repeat << ")\n";
+  try {
+    const Prepared p = prepare(model.points, o.threads);
+    rep.normals_seconds = p.normals_seconds;
+    j["had_normals"] = p.had_normals;
+    j["normal_estimation_seconds"] = p.normals_seconds;
+    j["bbox_largest_side"] = p.unit;
+
+    OursRun ours = run_ours(p, o.threads, repeat, false);
+    const Hierarchy& h = ours.analysis.hierarchy;
+    const AnalysisStats& st = ours.analysis.stats;
+    Json levels = Json::array();
+    std::size_t elements = 0;
+    for (int l = 0; l <= h.finest_level(); ++l) {
+      rep.level_points.push_back(h.point_count(l));
+      levels.push(h.point_count(l));
+    }
+    elements = h.base.size();
+    for (const DetailLevel& d : h.details) elements += d.size();
+    const DetailOutcomeCounts totals = st.totals();
+    const std::size_t detail_points = elements - h.base.size();
+
+    Json& our = j["ours"];
+    our["level_points"] = levels;
+    our["levels"] = h.level_count();
+    our["analysis"] = timed_json(ours.analysis_time);
+    our["analysis_stats_total_seconds"] = st.total_seconds;
+    our["analysis_stages"] = stages_json(st.stages, model.points.size());
+    our["analysis_knn_queries"] = ours.analysis_knn;
+    our["analysis_knn_queries_per_input_point"] = double(ours.analysis_knn) / double(model.points.size());
+    our["outcomes"] = outcomes_json(totals);
+    our["outside_triangle_fraction"] =
+        detail_points > 0 ? double(totals.outside_triangle) / double(detail_points) : 0.0;
+    our["structure_elements"] = elements;
+    our["structure_elements_ratio"] = double(elements) / double(model.points.size());
+    our["structure_bytes"] = st.structure_bytes;
+    our["input_bytes"] = st.input_bytes;
+    our["structure_bytes_ratio"] = st.input_bytes > 0 ? double(st.structure_bytes) / double(st.input_bytes) : 0.0;
+    for (int v = 0; v < 2; ++v) {
+      Json& s = our[v == 0 ? "synthesis_exact" : "synthesis_fast"];
+      s = timed_json(ours.synthesis_time[v]);
+      s["stats_total_seconds"] = ours.synthesis_stats[v].total_seconds;
+      s["stages"] = stages_json(ours.synthesis_stats[v].stages, model.points.size());
+      s["intersection_failures"] = ours.synthesis_stats[v].intersection_failures;
+      s["knn_queries"] = ours.synthesis_knn[v];
+      s["knn_queries_per_output_point"] = double(ours.synthesis_knn[v]) / double(model.points.size());
+      s["rms_error"] = ours.error[v].rms;
+      s["max_error"] = ours.error[v].max;
+      rep.error[v] = ours.error[v];
+      rep.ours_synthesis[v] = ours.synthesis_time[v].best;
+    }
+    rep.ours_analysis = ours.analysis_time.best;
+    rep.elements_ratio = double(elements) / double(model.points.size());
+    rep.bytes_ratio = st.input_bytes > 0 ? double(st.structure_bytes) / double(st.input_bytes) : NAN;
+    rep.outside_fraction = detail_points > 0 ? double(totals.outside_triangle) / double(detail_points) : NAN;
+    rep.knn_analysis_per_point = double(ours.analysis_knn) / double(model.points.size());
+    rep.knn_synthesis_per_point = double(ours.synthesis_knn[0]) / double(model.points.size());
+    rep.analysis_stages = st.stages;
+    rep.synthesis_stages = ours.synthesis_stats[0].stages;
+
+    if (o.baseline && model.points.size() <= o.baseline_max_points) {
+      const MultiscaleOptions mo = baseline_options(h, o.threads);
+      BaselineRun base = run_baseline(p, mo, repeat);
+      Json& b = j["multiscale"];
+      b["levels"] = mo.levels;
+      Json sets = Json::array();
+      for (std::size_t n : base.analysis.smoothing_set_points) sets.push(n);
+      b["smoothing_set_points"] = sets;
+      b["analysis"] = timed_json(base.analysis_time);
+      b["analysis_stages"] = stages_json(base.analysis.stages, model.points.size());
+      b["analysis_knn_queries_per_input_point"] = double(base.analysis_knn) / double(model.points.size());
+      b["synthesis"] = timed_json(base.synthesis_time);
+      b["synthesis_stages"] = stages_json(base.synthesis_stages, model.points.size());
+      b["synthesis_knn_queries_per_output_point"] = double(base.synthesis_knn) / double(model.points.size());
+      b["rms_error"] = base.error.rms;
+      b["max_error"] = base.error.max;
+      b["synthesis_reproduces_analysis"] = base.reproduces_analysis;
+      b["structure_elements"] = base.analysis.representation.elements();
+      b["structure_bytes"] = base.analysis.representation.bytes();
+      rep.base_analysis = base.analysis_time.best;
+      rep.base_synthesis = base.synthesis_time.best;
+      rep.base_error = base.error;
+      rep.base_bytes_ratio = st.input_bytes > 0 ? double(base.analysis.representation.bytes()) / double(st.input_bytes) : NAN;
+      rep.base_analysis_stages = base.analysis.stages;
+      rep.base_synthesis_stages = base.synthesis_stages;
+      Json& ratio = j["ratio_ours_over_multiscale"];
+      ratio["analysis"] = rep.ours_analysis / rep.base_analysis;
+      ratio["synthesis_exact"] = rep.ours_synthesis[0] / rep.base_synthesis;
+      ratio["synthesis_fast"] = rep.ours_synthesis[1] / rep.base_synthesis;
+    }
+  } catch (const std::exception& e) {
+    rep.error_message = e.what();
+    j["error"] = e.what();
+    std::cerr << "[mps-bench]   failed: " << e.what() << "\n";
+  }
+  return rep;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Threads: the same model at each thread count; results must be identical.
+
+struct ThreadsRow {
+  int threads = 0;
+  double ours_analysis = NAN, ours_synthesis = NAN, base_analysis = NAN, base_synthesis = NAN;
+  bool identical = true;
+};
+
+std::vector<ThreadsRow> run_threads(const ModelInput& model, const Options& o, Json& out) {
+  std::vector<ThreadsRow> rows;
+  out["model"] = model.name;
+  out["points"] = model.points.size();
+  Json arr = Json::array();
+  std::cerr << "[mps-bench] threads on " << model.name << "\n";
+  try {
+    const Prepared p = prepare(model.points, 0);
+    std::vector<Vec3> reference, base_reference;
+    for (int t : o.threads_list) {
+      ThreadsRow row;
+      row.threads = t;
+      OursRun ours = run_ours(p, t, 1, true);
+      row.ours_analysis = ours.analysis_time.best;
+      row.ours_synthesis = ours.synthesis_time[0].best;
+      if (reference.empty()) reference = ours.finest[0];
+      row.identical = ours.finest[0] == reference;
+      Json j = Json::object();
+      j["threads"] = t;
+      j["ours_analysis_seconds"] = row.ours_analysis;
+      j["ours_synthesis_exact_seconds"] = row.ours_synthesis;
+      if (o.baseline) {
+        BaselineRun base = run_baseline(p, baseline_options(ours.analysis.hierarchy, t), 1);
+        row.base_analysis = base.analysis_time.best;
+        row.base_synthesis = base.synthesis_time.best;
+        if (base_reference.empty()) base_reference = base.finest;
+        row.identical = row.identical && base.finest == base_reference;
+        j["multiscale_analysis_seconds"] = row.base_analysis;
+        j["multiscale_synthesis_seconds"] = row.base_synthesis;
+      }
+      j["identical_to_first"] = row.identical;
+      arr.push(j);
+      rows.push_back(row);
+    }
+  } catch (const std::exception& e) {
+    out["error"] = e.what();
+    std::cerr << "[mps-bench]   failed: " << e.what() << "\n";
+  }
+  out["runs"] = arr;
+  return rows;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Scaling: each size in a child process, so that its peak memory is its own.
+
+using KeyValues = std::map<std::string, std::string>;
+
+/// The child: loads the spec, keeps `fraction` of it, analyses and synthesizes, prints key value
+/// lines. Peak memory is VmHWM, reset (clear_refs) after loading so that the full file read for a
+/// 10% subset does not count.
+int child_scaling(const std::string& spec, double fraction, int threads) {
+  PointSet input;
+  {
+    PointSet full = load_spec(spec);
+    const auto count = static_cast<std::size_t>(std::llround(fraction * double(full.size())));
+    input = fraction >= 1 ? std::move(full) : random_subset(full, count, kSubsetSeed);
+  }
+  malloc_trim(0);
+  std::cout << "points " << input.size() << "\n";
+  const std::size_t rss_input = current_rss_bytes();
+  const bool reset = reset_peak_rss();
+  const Prepared p = prepare(input, threads);
+  input = PointSet{};
+  std::cout << "normal_estimation_seconds " << p.normals_seconds << "\n";
+  AnalysisOptions ao;
+  ao.threads = threads;
+  reset_total_knn_query_count();
+  auto start = Clock::now();
+  AnalysisResult a = analyze(p.input, ao);
+  std::cout << "analysis_seconds " << seconds_since(start) << "\n";
+  std::cout << "analysis_knn_queries_per_input_point "
+            << double(total_knn_query_count()) / double(p.input.size()) << "\n";
+  std::cout << "peak_rss_analysis_bytes " << peak_rss_bytes() << "\n";
+  std::cout << "levels " << a.hierarchy.level_count() << "\n";
+  Hierarchy h = std::move(a.hierarchy);
+  a = AnalysisResult{};
+  malloc_trim(0);
+  reset_peak_rss();
+  for (int v = 0; v < 2; ++v) {
+    SynthesisOptions so;
+    so.variant = v == 0 ? SynthesisVariant::kExact : SynthesisVariant::kFast;
+    so.threads = threads;
+    start = Clock::now();
+    std::vector<PointSet> levels = synthesize(h, so);
+    std::cout << (v == 0 ? "synthesis_exact_seconds " : "synthesis_fast_seconds ")
+              << seconds_since(start) << "\n";
+  }
+  std::cout << "peak_rss_synthesis_bytes " << peak_rss_bytes() << "\n";
+  std::cout << "rss_after_load_bytes " << rss_input << "\n";
+  std::cout << "peak_reset_supported " << (reset ? 1 : 0) << "\n";
+  rusage usage{};
+  getrusage(RUSAGE_SELF, &usage);
+  std::cout << "ru_maxrss_bytes " << static_cast<std::size_t>(usage.ru_maxrss) * 1024 << "\n";
+  std::cout << "ok 1\n";
+  return 0;
+}
+
+KeyValues run_child(const Options& o, const std::string& spec, double fraction) {
+  std::ostringstream cmd;
+  cmd << "'" << o.exe << "' --child-scaling '" << spec << "' " << fraction << " " << o.threads;
+  const std::string out = run_command(cmd.str());
+  KeyValues kv;
+  std::istringstream in(out);
+  std::string key, value;
+  while (in >> key >> value) kv[key] = value;
+  return kv;
+}
+
+double num(const KeyValues& kv, const std::string& key) {
+  const auto it = kv.find(key);
+  return it == kv.end() ? NAN : std::stod(it->second);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Markdown
+
+std::string stage_table(const std::vector<StageTime>& stages, std::size_t points) {
+  double total = 0;
+  for (const StageTime& s : stages) total += s.seconds;
+  MarkdownTable t({"stage", "seconds", "share", "input points / s"});
+  for (const StageTime& s : stages) {
+    t.add({s.stage, fmt("%.3f", s.seconds), fmt("%.0f %%", total > 0 ? 100 * s.seconds / total : 0),
+           s.seconds > 0 ? thousands(static_cast<std::size_t>(double(points) / s.seconds)) : "—"});
+  }
+  t.add({"**sum**", fmt("%.3f", total), "100 %", total > 0 ? thousands(static_cast<std::size_t>(double(points) / total)) : "—"});
+  return t.str();
+}
+
+std::string join_levels(const std::vector<std::size_t>& v) {
+  std::string s;
+  for (std::size_t i = 0; i < v.size(); ++i) s += (i ? " · " : "") + thousands(v[i]);
+  return s;
+}
+
+std::string mean_factor(const std::vector<std::size_t>& v) {
+  if (v.size() < 2) return "—";
+  return fmt("%.2f", std::pow(double(v.back()) / double(v.front()), 1.0 / double(v.size() - 1)));
+}
+
+void write_markdown_file(const std::string& path, const std::string& generated) {
+  std::string notes;
+  {
+    std::ifstream in(path);
+    if (in) {
+      std::stringstream buf;
+      buf << in.rdbuf();
+      const std::string old = buf.str();
+      const auto at = old.find(kNotesMarker);
+      if (at != std::string::npos) notes = old.substr(at);
+    }
+  }
+  std::ofstream out(path);
+  out << generated;
+  if (!notes.empty()) out << "\n" << notes;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  if (argc == 5 && std::string(argv[1]) == "--child-scaling") {
+    try {
+      return child_scaling(argv[2], std::stod(argv[3]), std::stoi(argv[4]));
+    } catch (const std::exception& e) {
+      std::cout << "error " << std::quoted(e.what()) << "\n";
+      return 1;
+    }
+  }
+  Options o;
+  try {
+    o = parse(argc, argv);
+  } catch (const std::exception& e) {
+    std::cerr << "mps-bench: " << e.what() << "\n";
+    return 2;
+  }
+
+  const SystemInfo sys = collect_system_info();
+  const std::string load_before = load_average();
+  const auto run_start = Clock::now();
+  Json root = Json::object();
+  {
+    Json& m = root["machine"];
+    m["cpu_model"] = sys.cpu_model;
+    m["logical_cpus"] = sys.logical_cpus;
+    m["memory_bytes"] = sys.memory_bytes;
+    m["hostname"] = sys.hostname;
+    Json& b = root["build"];
+    b["compiler"] = sys.compiler;
+    b["cxx_flags"] = sys.cxx_flags;
+    b["build_type"] = sys.build_type;
+    root["commit"] = sys.commit;
+    root["uncommitted_changes_in_core_or_bench"] = sys.local_changes;
+    root["date_utc"] = sys.date_utc;
+    root["threads"] = o.threads;
+    root["repeat"] = o.repeat;
+    root["quick"] = o.quick;
+  }
+
+  // Models: the data dir (sorted), the Igea stand-in, extra files, a generated shape.
+  std::vector<ModelInput> models;
+  std::string happy_path;
+  const bool have_data = o.use_data_dir && fs::is_directory(o.data_dir);
+  root["data_dir"] = have_data ? o.data_dir : std::string();
+  if (have_data) {
+    std::vector<fs::path> files;
+    for (const auto& e : fs::directory_iterator(o.data_dir)) {
+      if (e.path().extension() == ".ply") files.push_back(e.path());
+    }
+    std::sort(files.begin(), files.end());
+    for (const auto& f : files) {
+      const std::string stem = f.stem().string();
+      if (stem == "happy-1m") happy_path = f.string();
+      if (!o.models.empty() && std::find(o.models.begin(), o.models.end(), stem) == o.models.end()) continue;
+      if (o.quick && stem == "happy-1m") continue;
+      try {
+        models.push_back({stem, f.string(), read_point_set(f.string())});
+      } catch (const std::exception& e) {
+        std::cerr << "[mps-bench] skipping " << f << ": " << e.what() << "\n";
+      }
+    }
+  } else {
+    std::cerr << "[mps-bench] no data dir (" << o.data_dir << "): scans skipped\n";
+  }
+  int igea_index = -1;
+  if (o.igea && !happy_path.empty()) {
+    try {
+      ModelInput igea{"happy-134k (Igea stand-in)",
+                      "seeded random subset (splitmix64 seed " + std::to_string(kSubsetSeed) +
+                          ") of 134,345 points of " + happy_path,
+                      random_subset(read_point_set(happy_path), kIgeaPoints, kSubsetSeed)};
+      models.push_back(std::move(igea));
+      igea_index = static_cast<int>(models.size()) - 1;
+    } catch (const std::exception& e) {
+      std::cerr << "[mps-bench] no Igea stand-in: " << e.what() << "\n";
+    }
+  }
+  for (const std::string& f : o.extra_files) {
+    try {
+      models.push_back({fs::path(f).stem().string(), f, read_point_set(f)});
+    } catch (const std::exception& e) {
+      std::cerr << "[mps-bench] skipping " << f << ": " << e.what() << "\n";
+    }
+  }
+  if (o.generated) {
+    models.push_back({"generated-bumpy-sphere",
+                      "generated: Fibonacci bumpy sphere, " + std::to_string(o.generated_points) + " points, no normals",
+                      generated_shape(o.generated_points)});
+  }
+
+  std::vector<ModelReport> reports;
+  Json models_json = Json::array();
+  for (const ModelInput& m : models) {
+    reports.push_back(run_model(m, o));
+    models_json.push(reports.back().json);
+  }
+  root["models"] = models_json;
+  const ModelReport* igea = igea_index >= 0 ? &reports[static_cast<std::size_t>(igea_index)] : nullptr;
+
+  // Threads table on the Igea stand-in, else on the largest model of at most 200k points.
+  std::vector<ThreadsRow> threads_rows;
+  std::string threads_model;
+  if (o.threads_run && !models.empty()) {
+    const ModelInput* pick = igea_index >= 0 ? &models[static_cast<std::size_t>(igea_index)] : nullptr;
+    if (pick == nullptr) {
+      for (const ModelInput& m : models) {
+        if (m.points.size() <= 200000 && (pick == nullptr || m.points.size() > pick->points.size())) pick = &m;
+      }
+    }
+    if (pick != nullptr) {
+      threads_model = pick->name;
+      threads_rows = run_threads(*pick, o, root["threads_scaling"]);
+    }
+  }
+
+  // Scaling.
+  struct ScalingRow { double fraction; KeyValues kv; };
+  std::vector<ScalingRow> scaling_rows;
+  std::string scaling_spec = o.scaling_model;
+  if (scaling_spec.empty()) scaling_spec = happy_path;
+  if (scaling_spec == "generated") scaling_spec = "generated:" + std::to_string(o.generated_points);
+  if (o.scaling && !scaling_spec.empty()) {
+    Json& s = root["scaling"];
+    s["model"] = scaling_spec;
+    s["subset"] = "seeded random subset, splitmix64 seed " + std::to_string(kSubsetSeed);
+    s["peak_memory"] = "VmHWM of a child process, reset after loading (clear_refs); includes the input";
+    Json arr = Json::array();
+    for (double f : o.scaling_fractions) {
+      std::cerr << "[mps-bench] scaling " << f << " of " << scaling_spec << "\n";
+      KeyValues kv = run_child(o, scaling_spec, f);
+      Json j = Json::object();
+      j["fraction"] = f;
+      if (kv.count("ok") == 0) {
+        j["error"] = kv.count("error") ? kv["error"] : std::string("child failed");
+      }
+      for (const auto& [k, v] : kv) {
+        if (k == "ok" || k == "error") continue;
+        j[k] = std::stod(v);
+      }
+      arr.push(j);
+      scaling_rows.push_back({f, kv});
+    }
+    s["runs"] = arr;
+  }
+  root["load_average_before"] = load_before;
+  root["load_average_after"] = load_average();
+  root["wall_seconds"] = seconds_since(run_start);
+
+  // ----------------------------------------------------------------------------- Markdown
+  std::ostringstream md;
+  md << "# mps benchmark results\n\n";
+  md << "Generated by `mps-bench` (bench/main.cpp); the tables above the notes marker are "
+        "regenerated on every run.\n\n";
+  md << "| | |\n|---|---|\n";
+  md << "| machine | " << sys.cpu_model << ", " << sys.logical_cpus << " logical CPUs, "
+     << mib(sys.memory_bytes) << " |\n";
+  md << "| compiler | " << sys.compiler << ", " << sys.build_type << " `" << sys.cxx_flags << "` |\n";
+  md << "| commit | `" << sys.commit << "`"
+     << (sys.local_changes.empty() ? "" : " (uncommitted: `" + sys.local_changes + "`)") << " |\n";
+  md << "| date | " << sys.date_utc << " |\n";
+  md << "| load average (1/5/15 min) | before " << load_before << ", after " << load_average() << " |\n";
+  md << "| threads | " << (o.threads == 0 ? std::string("all (") + std::to_string(sys.logical_cpus) + ")" : std::to_string(o.threads))
+     << ", best of " << o.repeat << " runs (1 above 500k points)" << (o.quick ? ", quick mode" : "") << " |\n\n";
+
+  md << "## Table 1: points per level (level 0 = coarsest)\n\n";
+  {
+    MarkdownTable t({"model", "input points", "levels", "points per level, 0 → finest", "mean factor"});
+    for (const ModelReport& r : reports) {
+      if (!r.error_message.empty()) { t.add({r.name, thousands(r.points), "—", "failed: " + r.error_message, "—"}); continue; }
+      t.add({r.name, thousands(r.points), std::to_string(r.level_points.size()), join_levels(r.level_points), mean_factor(r.level_points)});
+    }
+    t.add({"*paper: Igea*", "134,345", "6", "500 · 1,512 · 4,551 · 14,503 · 43,636 · 134,345", "3.06"});
+    t.add({"*paper: Armadillo*", "172,974", "4", "6,510 · 15,218 · 48,312 · 172,974", "2.98"});
+    md << t.str() << "\n";
+  }
+
+  md << "## Fidelity and size\n\n"
+        "Errors are |input − synthesized| over the bounding box's largest side. Size: level 0 plus "
+        "every detail tuple, against the input (elements = points or tuples; bytes as stored in "
+        "memory, input as float32 positions and normals).\n\n";
+  {
+    MarkdownTable t({"model", "RMS exact", "max exact", "RMS fast", "max fast", "elements", "bytes",
+                     "r outside T", "multiscale RMS", "multiscale bytes"});
+    for (const ModelReport& r : reports) {
+      if (!r.error_message.empty()) continue;
+      t.add({r.name, fmt("%.2e", r.error[0].rms), fmt("%.2e", r.error[0].max), fmt("%.2e", r.error[1].rms),
+             fmt("%.2e", r.error[1].max), fmt("%.0f %%", 100 * r.elements_ratio), fmt("%.0f %%", 100 * r.bytes_ratio),
+             fmt("%.2f %%", 100 * r.outside_fraction), fmt("%.2e", r.base_error.rms), fmt("%.0f %%", 100 * r.base_bytes_ratio)});
+    }
+    t.add({"*paper*", "9.5e-5 … 4.9e-4", "", "", "", "≈ 133 %", "", "≤ 2 %", "", ""});
+    md << t.str() << "\n";
+  }
+
+  md << "## Table 2: analysis and synthesis seconds, ours beside the multiscale baseline\n\n"
+        "Both from the same input with oriented normals (estimated once when the file has none: "
+        "the \"normals\" column, not included in either). Multiscale = our implementation of Pauly, "
+        "Kobbelt, Gross 2006 (bench/multiscale.h): all points on every level, same levels, Λ, k and "
+        "MlsSurface.\n\n";
+  {
+    MarkdownTable t({"model", "points", "normals s", "analysis ours", "analysis multiscale", "ratio",
+                     "synthesis ours exact", "synthesis ours fast", "synthesis multiscale", "ratio exact", "ratio fast"});
+    for (const ModelReport& r : reports) {
+      if (!r.error_message.empty()) continue;
+      t.add({r.name, thousands(r.points), fmt("%.3f", r.normals_seconds), fmt("%.3f", r.ours_analysis),
+             fmt("%.3f", r.base_analysis), fmt("%.2f", r.ours_analysis / r.base_analysis),
+             fmt("%.3f", r.ours_synthesis[0]), fmt("%.3f", r.ours_synthesis[1]), fmt("%.3f", r.base_synthesis),
+             fmt("%.2f", r.ours_synthesis[0] / r.base_synthesis), fmt("%.2f", r.ours_synthesis[1] / r.base_synthesis)});
+    }
+    t.add({"*paper: Igea (2008 laptop)*", "134,345", "", "27.4", "60.1", "0.46", "7.6", "", "12.2", "0.62", ""});
+    t.add({"*paper: Armadillo*", "172,974", "", "137.4", "—", "", "9.5", "", "—", "", ""});
+    md << t.str() << "\n";
+    md << "Targets (issues 2 and 4): on 134k–200k points analysis ≤ 1.0 s and synthesis ≤ 0.25 s; "
+          "ratio ours / multiscale ≤ 0.4 (analysis) and ≤ 0.5 (synthesis).\n\n";
+  }
+
+  if (!scaling_rows.empty()) {
+    md << "## Scaling with input size\n\n"
+          "Each row in its own child process (" << scaling_spec << ", seeded random subsets). Peak "
+          "memory: VmHWM, reset after loading the file, so it counts the input, its normals and the "
+          "computation.\n\n";
+    MarkdownTable t({"fraction", "points", "normals s", "analysis s", "µs / point", "synthesis exact s",
+                     "synthesis fast s", "peak analysis", "peak synthesis", "kNN / point"});
+    for (const ScalingRow& r : scaling_rows) {
+      if (r.kv.count("ok") == 0) {
+        t.add({fmt("%.0f %%", 100 * r.fraction), "failed", r.kv.count("error") ? r.kv.at("error") : ""});
+        continue;
+      }
+      const double pts = num(r.kv, "points");
+      t.add({fmt("%.0f %%", 100 * r.fraction), thousands(static_cast<std::size_t>(pts)),
+             fmt("%.3f", num(r.kv, "normal_estimation_seconds")), fmt("%.3f", num(r.kv, "analysis_seconds")),
+             fmt("%.2f", 1e6 * num(r.kv, "analysis_seconds") / pts), fmt("%.3f", num(r.kv, "synthesis_exact_seconds")),
+             fmt("%.3f", num(r.kv, "synthesis_fast_seconds")), mib(static_cast<std::size_t>(num(r.kv, "peak_rss_analysis_bytes"))),
+             mib(static_cast<std::size_t>(num(r.kv, "peak_rss_synthesis_bytes"))), fmt("%.1f", num(r.kv, "analysis_knn_queries_per_input_point"))});
+    }
+    md << t.str() << "\nTarget (issue 2): happy-1m analysed in ≤ 10 s with peak memory ≤ 1 GiB.\n\n";
+  }
+
+  if (!threads_rows.empty()) {
+    md << "## Threads (" << threads_model << ")\n\n";
+    MarkdownTable t({"threads", "analysis ours", "synthesis ours exact", "analysis multiscale",
+                     "synthesis multiscale", "speed-up ours (analysis / synthesis)", "output identical to 1 thread"});
+    for (const ThreadsRow& r : threads_rows) {
+      const ThreadsRow& first = threads_rows.front();
+      t.add({std::to_string(r.threads), fmt("%.3f", r.ours_analysis), fmt("%.3f", r.ours_synthesis),
+             fmt("%.3f", r.base_analysis), fmt("%.3f", r.base_synthesis),
+             fmt("%.2f", first.ours_analysis / r.ours_analysis) + " / " + fmt("%.2f", first.ours_synthesis / r.ours_synthesis),
+             r.identical ? "yes" : "**no**"});
+    }
+    md << t.str() << "\n";
+  }
+
+  const ModelReport* focus = igea;
+  if (focus == nullptr) {
+    for (const ModelReport& r : reports) if (r.error_message.empty() && (focus == nullptr || r.points > focus->points)) focus = &r;
+  }
+  if (focus != nullptr && focus->error_message.empty()) {
+    md << "## Where the time goes (" << focus->name << ")\n\n";
+    md << "kNN queries per input point: analysis " << fmt("%.1f", focus->knn_analysis_per_point)
+       << ", exact synthesis " << fmt("%.1f", focus->knn_synthesis_per_point) << " (per synthesized finest point).\n\n";
+    md << "### Ours, analysis (AnalysisStats::stages)\n\n" << stage_table(focus->analysis_stages, focus->points) << "\n";
+    md << "### Ours, exact synthesis (SynthesisStats::stages)\n\n" << stage_table(focus->synthesis_stages, focus->points) << "\n";
+    if (!focus->base_analysis_stages.empty()) {
+      md << "### Multiscale baseline, analysis\n\n" << stage_table(focus->base_analysis_stages, focus->points) << "\n";
+      md << "### Multiscale baseline, synthesis\n\n" << stage_table(focus->base_synthesis_stages, focus->points) << "\n";
+    }
+    md << "Per-stage figures of every model are in the JSON file.\n\n";
+  }
+
+  std::cout << md.str();
+  if (!o.markdown_path.empty()) write_markdown_file(o.markdown_path, md.str());
+  if (!o.json_path.empty()) {
+    std::ofstream out(o.json_path);
+    out << root.dump();
+    if (!out) { std::cerr << "mps-bench: cannot write " << o.json_path << "\n"; return 1; }
+  }
+
+  // Plot: time against points (scaling runs, and every model's analysis, ours and baseline).
+  if (!o.plot_dir.empty()) {
+    fs::create_directories(o.plot_dir);
+    const std::string scaling_dat = o.plot_dir + "/time_vs_points_scaling.dat";
+    const std::string models_dat = o.plot_dir + "/time_vs_points_models.dat";
+    {
+      std::ofstream s(scaling_dat);
+      s << "# points analysis_s synthesis_exact_s synthesis_fast_s peak_analysis_MiB\n";
+      for (const ScalingRow& r : scaling_rows) {
+        if (r.kv.count("ok") == 0) continue;
+        s << num(r.kv, "points") << ' ' << num(r.kv, "analysis_seconds") << ' ' << num(r.kv, "synthesis_exact_seconds")
+          << ' ' << num(r.kv, "synthesis_fast_seconds") << ' ' << num(r.kv, "peak_rss_analysis_bytes") / (1 << 20) << "\n";
+      }
+      std::ofstream m(models_dat);
+      m << "# points ours_analysis_s ours_synthesis_exact_s multiscale_analysis_s multiscale_synthesis_s name\n";
+      for (const ModelReport& r : reports) {
+        if (!r.error_message.empty()) continue;
+        auto v = [](double x) { return std::isfinite(x) ? std::to_string(x) : std::string("NaN"); };
+        std::string name = r.name.substr(0, r.name.find(' '));
+        m << r.points << ' ' << v(r.ours_analysis) << ' ' << v(r.ours_synthesis[0]) << ' ' << v(r.base_analysis)
+          << ' ' << v(r.base_synthesis) << ' ' << name << "\n";
+      }
+    }
+    const std::string script = std::string(MPS_BENCH_SOURCE_DIR) + "/bench/plot.gnuplot";
+    const std::string png = o.plot_dir + "/time_vs_points.png";
+    const std::string cmd = "gnuplot -e \"scaling='" + scaling_dat + "'; models='" + models_dat +
+                            "'; outfile='" + png + "'\" '" + script + "' 2>&1";
+    if (std::system(cmd.c_str()) != 0) std::cerr << "[mps-bench] gnuplot failed or missing; no plot\n";
+  }
+  return 0;
+}
