@@ -79,7 +79,9 @@ R"(usage: mps-bench [options] [extra.ply ...]
   --data-dir DIR          scans to benchmark (default: $MPS_DATA_DIR, /work/shared/data or
                           <repo>/../shared/data, the first that exists); skipped when absent
   --no-data               do not use the data dir
-  --models a,b            only these models of the data dir (file stems, e.g. bunny,fandisk)
+  --models a,b            only these models of the data dir (file stems, e.g. bunny,fandisk;
+                          the Igea stand-in is added unless --no-igea, so --models none
+                          leaves only it)
   --generated[=N]         add a generated bumpy sphere of N points (default 20000)
   --no-igea               skip the Igea stand-in (134,345-point subset of happy-1m)
   --no-baseline           skip the multiscale baseline
@@ -407,13 +409,14 @@ struct ModelReport {
   double base_analysis = NAN, base_synthesis = NAN;
   PointError base_error{NAN, NAN};
   double base_bytes_ratio = NAN;
+  double base_plain_analysis = NAN;  ///< baseline with Lambda's refinement rounds off
   double knn_analysis_per_point = NAN, knn_synthesis_per_point = NAN;
   std::vector<StageTime> analysis_stages, synthesis_stages, base_analysis_stages,
       base_synthesis_stages;
   std::string error_message;
 };
 
-ModelReport run_model(const ModelInput& model, const Options& o) {
+ModelReport run_model(const ModelInput& model, const Options& o, bool plain_lambda_too) {
   ModelReport rep;
   rep.name = model.name;
   rep.points = model.points.size();
@@ -509,6 +512,20 @@ ModelReport run_model(const ModelInput& model, const Options& o) {
       rep.base_bytes_ratio = st.input_bytes > 0 ? double(base.analysis.representation.bytes()) / double(st.input_bytes) : NAN;
       rep.base_analysis_stages = base.analysis.stages;
       rep.base_synthesis_stages = base.synthesis_stages;
+      if (plain_lambda_too) {
+        // Pauly et al.'s own downsampling does not enforce the neighbourhood condition (paper,
+        // Section 6): the same baseline with Lambda's refinement rounds off, a cheaper baseline.
+        MultiscaleOptions plain = mo;
+        plain.clustering.max_refinement_rounds = 0;
+        Timed t;
+        for (int r = 0; r < repeat; ++r) {
+          const auto start = Clock::now();
+          (void)analyze_multiscale(p.input, plain);
+          t.add(seconds_since(start));
+        }
+        b["analysis_without_refinement"] = timed_json(t);
+        rep.base_plain_analysis = t.best;
+      }
       Json& ratio = j["ratio_ours_over_multiscale"];
       ratio["analysis"] = rep.ours_analysis / rep.base_analysis;
       ratio["synthesis_exact"] = rep.ours_synthesis[0] / rep.base_synthesis;
@@ -782,7 +799,8 @@ int main(int argc, char** argv) {
   std::vector<ModelReport> reports;
   Json models_json = Json::array();
   for (const ModelInput& m : models) {
-    reports.push_back(run_model(m, o));
+    const bool is_igea = igea_index >= 0 && &m == &models[static_cast<std::size_t>(igea_index)];
+    reports.push_back(run_model(m, o, is_igea));
     models_json.push(reports.back().json);
   }
   root["models"] = models_json;
@@ -900,6 +918,14 @@ int main(int argc, char** argv) {
     t.add({"*paper: Igea (2008 laptop)*", "134,345", "", "27.4", "60.1", "0.46", "7.6", "", "12.2", "0.62", ""});
     t.add({"*paper: Armadillo*", "172,974", "", "137.4", "—", "", "9.5", "", "—", "", ""});
     md << t.str() << "\n";
+    for (const ModelReport& r : reports) {
+      if (std::isfinite(r.base_plain_analysis)) {
+        md << "Multiscale analysis of " << r.name << " with Λ's refinement rounds off (Pauly et al.'s "
+              "downsampling does not enforce the neighbourhood condition): "
+           << fmt("%.3f", r.base_plain_analysis) << " s, ratio ours / that "
+           << fmt("%.2f", r.ours_analysis / r.base_plain_analysis) << ".\n\n";
+      }
+    }
     md << "Targets (issues 2 and 4): on 134k–200k points analysis ≤ 1.0 s and synthesis ≤ 0.25 s; "
           "ratio ours / multiscale ≤ 0.4 (analysis) and ≤ 0.5 (synthesis).\n\n";
   }
