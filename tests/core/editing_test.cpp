@@ -1,1 +1,182 @@
+// Editing helpers and the immutable Model (editing.h): transforms, region fall-off, explicit
+// positions, deformations carried up the hierarchy, band factors, sharing between snapshots.
 #include <gtest/gtest.h>
+
+#include <Eigen/Geometry>
+#include <cmath>
+
+#include "mps/editing.h"
+#include "mps/error.h"
+#include "shapes.h"
+
+namespace mps {
+namespace {
+
+Affine3x4 rotation_about_z(Scalar angle, const Vec3& translation = Vec3::Zero()) {
+  Affine3x4 m;
+  m.leftCols<3>() = Eigen::AngleAxis<Scalar>(angle, Vec3::UnitZ()).toRotationMatrix();
+  m.col(3) = translation;
+  return m;
+}
+
+TEST(TransformPoints, MovesPositionsAndNormals) {
+  PointSet s = test::sphere(500, 2, Vec3(1, 0, 0));
+  const PointSet before = s;
+  const Affine3x4 m = rotation_about_z(0.5, Vec3(0, 1, 2));
+  transform_points(s, m);
+  for (std::size_t i = 0; i < s.size(); ++i) {
+    EXPECT_LE((s.positions[i] - (m.leftCols<3>() * before.positions[i] + m.col(3))).norm(), 1e-12);
+    EXPECT_LE((s.normals[i] - m.leftCols<3>() * before.normals[i]).norm(), 1e-12);
+  }
+  // A non-uniform scaling maps normals by the inverse transpose: still normal to the surface.
+  PointSet e = test::sphere(500);
+  Affine3x4 stretch = identity_affine();
+  stretch(0, 0) = 3;
+  transform_points(e, stretch);
+  for (std::size_t i = 0; i < e.size(); ++i) {
+    const Vec3& p = e.positions[i];
+    const Vec3 gradient(p.x() / 9, p.y(), p.z());  // of x^2/9 + y^2 + z^2
+    EXPECT_GT(e.normals[i].dot(gradient.normalized()), 1 - 1e-12) << i;
+    EXPECT_NEAR(e.normals[i].norm(), 1, 1e-12);
+  }
+}
+
+TEST(TransformPoints, RejectsSingularAndNonFinite) {
+  PointSet s = test::sphere(100);
+  Affine3x4 flat = identity_affine();
+  flat(2, 2) = 0;
+  EXPECT_THROW(transform_points(s, flat), InvalidInput);
+  Affine3x4 nan = identity_affine();
+  nan(0, 3) = std::nan("");
+  EXPECT_THROW(transform_points(s, nan), InvalidInput);
+}
+
+TEST(TransformRegion, FallsOffSmoothlyAndLeavesTheRestAlone) {
+  PointSet s = test::height_field(60, 0.0);
+  const PointSet before = s;
+  Affine3x4 lift = identity_affine();
+  lift.col(3) = Vec3(0, 0, 0.3);
+  const Vec3 center(0.2, -0.1, 0);
+  const Scalar radius = 0.5;
+  const std::size_t moved = transform_region(s, lift, center, radius);
+  std::size_t inside = 0;
+  for (std::size_t i = 0; i < s.size(); ++i) {
+    const Scalar d = (before.positions[i] - center).norm();
+    const Scalar w = d < radius ? std::pow(1 - (d / radius) * (d / radius), 3) : 0;
+    EXPECT_NEAR(s.positions[i].z(), 0.3 * w, 1e-12) << i;
+    EXPECT_EQ(s.positions[i].head<2>(), before.positions[i].head<2>());
+    inside += w > 0 ? 1 : 0;
+    // Normals: unchanged far away, still unit and upward everywhere (the bump is gentle).
+    EXPECT_NEAR(s.normals[i].norm(), 1, 1e-9);
+    EXPECT_GT(s.normals[i].z(), 0.5) << i;
+    if (d > radius + 0.2) {
+      EXPECT_EQ(s.normals[i], before.normals[i]) << i;
+    }
+  }
+  EXPECT_EQ(moved, inside);
+  EXPECT_GT(moved, 100u);
+  EXPECT_THROW(transform_region(s, lift, center, -1), InvalidInput);
+}
+
+TEST(SetPositions, ValidatesIndicesAndPositions) {
+  PointSet s = test::sphere(300);
+  EXPECT_THROW(set_positions(s, {1, 2}, {Vec3::Zero()}), InvalidInput);
+  EXPECT_THROW(set_positions(s, {300}, {Vec3::Zero()}), InvalidInput);
+  EXPECT_THROW(set_positions(s, {4, 4}, {Vec3::Zero(), Vec3::Zero()}), InvalidInput);
+  EXPECT_THROW(set_positions(s, {4}, {Vec3(std::nan(""), 0, 0)}), InvalidInput);
+  const Vec3 target = 1.05 * s.positions[7];
+  set_positions(s, {7}, {target});
+  EXPECT_EQ(s.positions[7], target);
+  EXPECT_GT(s.normals[7].dot(target.normalized()), 0.9);
+}
+
+class ModelTest : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    input_ = new PointSet(test::bumpy_sphere(12000, 0.05, 6));
+    analysis_ = new AnalysisResult(analyze(*input_));
+  }
+  static void TearDownTestSuite() {
+    delete analysis_;
+    delete input_;
+  }
+  static std::shared_ptr<const Hierarchy> hierarchy() {
+    return std::make_shared<const Hierarchy>(analysis_->hierarchy);
+  }
+  static Scalar unit() { return bounding_box(input_->positions).largest_side(); }
+  static PointSet* input_;
+  static AnalysisResult* analysis_;
+};
+PointSet* ModelTest::input_ = nullptr;
+AnalysisResult* ModelTest::analysis_ = nullptr;
+
+TEST_F(ModelTest, FreshModelIsTheReconstruction) {
+  const Model m(hierarchy());
+  ASSERT_EQ(m.level_count(), analysis_->hierarchy.level_count());
+  EXPECT_EQ(m.anchor_level(), 0);
+  EXPECT_LE(point_error(m.level(m.level_count() - 1).positions, input_->positions, unit()).rms,
+            1e-6);
+  EXPECT_THROW(m.level(m.level_count()), InvalidInput);
+  EXPECT_THROW(m.level(-1), InvalidInput);
+}
+
+TEST_F(ModelTest, DeformationRidesUpAndSharesCoarserLevels) {
+  const Model m(hierarchy());
+  const int level = 1;
+  PointSet rotated = m.level(level);
+  const Affine3x4 motion = rotation_about_z(1.1, Vec3(0.5, 0, -0.25));
+  transform_points(rotated, motion);
+  const Model d = m.deformed(level, rotated);
+  EXPECT_EQ(d.anchor_level(), level);
+  EXPECT_EQ(d.level_ptr(0), m.level_ptr(0));  // shared, not copied
+  EXPECT_NE(d.level_ptr(level), m.level_ptr(level));
+  // A rigid motion of level 1 moves every finer level alike.
+  const PointSet& finest = d.level(d.level_count() - 1);
+  std::vector<Vec3> expected;
+  for (const Vec3& p : input_->positions) expected.push_back(motion.leftCols<3>() * p + motion.col(3));
+  EXPECT_LE(point_error(finest.positions, expected, unit()).rms, 1e-6);
+  // The original snapshot is untouched.
+  EXPECT_LE(point_error(m.level(m.level_count() - 1).positions, input_->positions, unit()).rms,
+            1e-6);
+
+  // Deforming a coarser level afterwards replaces the earlier deformation's levels.
+  const Model back = d.deformed(0, m.level(0));
+  EXPECT_EQ(back.anchor_level(), 0);
+  EXPECT_LE(
+      point_error(back.level(back.level_count() - 1).positions, input_->positions, unit()).rms,
+      1e-6);
+
+  PointSet wrong = m.level(level);
+  wrong.positions.pop_back();
+  wrong.normals.pop_back();
+  EXPECT_THROW(m.deformed(level, wrong), InvalidInput);
+  EXPECT_THROW(m.deformed(m.level_count(), m.level(0)), InvalidInput);
+}
+
+TEST_F(ModelTest, DeformedLevelWithoutNormalsGetsCovarianceNormals) {
+  const Model m(hierarchy());
+  PointSet bare;
+  bare.positions = m.level(1).positions;
+  const Model d = m.deformed(1, bare);
+  ASSERT_TRUE(d.level(1).has_normals());
+  for (std::size_t i = 0; i < bare.size(); ++i) {
+    EXPECT_GT(d.level(1).normals[i].dot(m.level(1).normals[i]), 0) << i;
+  }
+}
+
+TEST_F(ModelTest, BandFactorsResynthesizeAboveTheAnchor) {
+  const Model m(hierarchy());
+  std::vector<Scalar> factors(static_cast<std::size_t>(m.level_count() - 1), 1);
+  factors.back() = 0;
+  const Model smooth = m.with_band_factors(factors);
+  EXPECT_EQ(smooth.synthesis_options().band_factors, factors);
+  const int finest = m.level_count() - 1;
+  EXPECT_EQ(smooth.level_ptr(finest - 1)->positions, m.level(finest - 1).positions);
+  EXPECT_GT(point_error(smooth.level(finest).positions, input_->positions, unit()).rms, 1e-4);
+  const Model again = smooth.with_band_factors({});
+  EXPECT_LE(point_error(again.level(finest).positions, input_->positions, unit()).rms, 1e-6);
+  EXPECT_THROW(m.with_band_factors({std::nan("")}), InvalidInput);
+}
+
+}  // namespace
+}  // namespace mps

@@ -1,1 +1,354 @@
+// Full analysis and synthesis (Sections 4 and 5): exact reconstruction, level sizes, invariance
+// under rigid motions (and uniform scaling with DetailScaling::kLength), band scaling, edge cases,
+// thread-count independence, and the real scans of ../shared/data when present.
 #include <gtest/gtest.h>
+
+#include <Eigen/Geometry>
+#include <cmath>
+#include <string>
+
+#include "mps/editing.h"
+#include "mps/error.h"
+#include "mps/hierarchy.h"
+#include "mps/io.h"
+#include "shapes.h"
+
+namespace mps {
+namespace {
+
+/// The issue's bar: RMS error <= 1e-6 of the bounding box's largest side.
+constexpr Scalar kExact = 1e-6;
+
+Scalar unit_of(const PointSet& p) { return bounding_box(p.positions).largest_side(); }
+
+bool all_finite(const std::vector<Vec3>& v) {
+  for (const Vec3& x : v) {
+    if (!x.allFinite()) return false;
+  }
+  return true;
+}
+
+SynthesisOptions variant(SynthesisVariant v) {
+  SynthesisOptions o;
+  o.variant = v;
+  return o;
+}
+
+struct ShapeCase {
+  std::string name;
+  PointSet points;
+};
+
+std::vector<ShapeCase> shapes() {
+  return {
+      {"sphere", test::sphere(20000)},
+      {"torus", test::torus(220, 80)},
+      {"height_field", test::height_field(130)},        // open: boundary all round
+      {"bumpy_sphere", test::bumpy_sphere(20000, 0.05, 6)},  // no normals: estimated
+  };
+}
+
+class Reconstruction : public ::testing::TestWithParam<std::size_t> {};
+
+TEST_P(Reconstruction, BothVariantsReproduceTheInput) {
+  const ShapeCase shape = shapes()[GetParam()];
+  const AnalysisResult a = analyze(shape.points);
+  const Hierarchy& h = a.hierarchy;
+  ASSERT_GE(h.level_count(), 3) << shape.name;
+  ASSERT_EQ(h.point_count(h.finest_level()), shape.points.size());
+  const Scalar unit = unit_of(shape.points);
+  for (const SynthesisVariant v : {SynthesisVariant::kExact, SynthesisVariant::kFast}) {
+    SynthesisStats stats;
+    const std::vector<PointSet> levels = synthesize(h, variant(v), -1, &stats);
+    ASSERT_EQ(static_cast<int>(levels.size()), h.level_count());
+    ASSERT_TRUE(all_finite(levels.back().positions));
+    const PointError err = point_error(levels.back().positions, shape.points.positions, unit);
+    EXPECT_LE(err.rms, kExact) << shape.name << " variant " << int(v) << " max " << err.max;
+    // Every intermediate level is the one analysis used, normals included.
+    for (int l = 1; l < h.level_count(); ++l) {
+      const auto ul = static_cast<std::size_t>(l);
+      EXPECT_LE(point_error(levels[ul].positions, a.levels[ul].positions, unit).rms, kExact)
+          << shape.name << " level " << l;
+      std::size_t flipped = 0;
+      for (std::size_t i = 0; i < levels[ul].size(); ++i) {
+        flipped += levels[ul].normals[i].dot(a.levels[ul].normals[i]) < 0.99 ? 1 : 0;
+      }
+      EXPECT_EQ(flipped, 0u) << shape.name << " level " << l;
+    }
+    EXPECT_EQ(stats.points, [&] {
+      std::size_t n = 0;
+      for (const PointSet& p : levels) n += p.size();
+      return n;
+    }());
+  }
+}
+
+TEST_P(Reconstruction, EachCoarserLevelHasAThirdToAFifthOfThePoints) {
+  const ShapeCase shape = shapes()[GetParam()];
+  const AnalysisResult a = analyze(shape.points);
+  const Hierarchy& h = a.hierarchy;
+  for (int l = 1; l < h.level_count(); ++l) {
+    const Scalar ratio = Scalar(h.point_count(l)) / Scalar(h.point_count(l - 1));
+    // "About 1/3 to 1/5" (issue 2): ratios of 2.5 .. 5.5 between consecutive levels.
+    EXPECT_GE(ratio, 2.5) << shape.name << " level " << l;
+    EXPECT_LE(ratio, 5.5) << shape.name << " level " << l;
+  }
+  EXPECT_GE(h.point_count(0), AnalysisOptions{}.min_level_points);
+  ASSERT_EQ(a.stats.levels.size(), static_cast<std::size_t>(h.level_count()));
+  for (int l = 0; l < h.level_count(); ++l) {
+    EXPECT_EQ(a.stats.levels[static_cast<std::size_t>(l)].points, h.point_count(l));
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P(Shapes, Reconstruction, ::testing::Range<std::size_t>(0, 4),
+                         [](const auto& info) { return shapes()[info.param].name; });
+
+Affine3x4 rigid_motion() {
+  Affine3x4 m;
+  const Mat3 rotation =
+      (Eigen::AngleAxis<Scalar>(0.7, Vec3(1, 2, -0.5).normalized()) *
+       Eigen::AngleAxis<Scalar>(-1.9, Vec3::UnitZ()))
+          .toRotationMatrix();
+  m.leftCols<3>() = rotation;
+  m.col(3) = Vec3(3.5, -1.25, 0.8);
+  return m;
+}
+
+std::vector<Vec3> undo(const std::vector<Vec3>& points, const Affine3x4& m) {
+  const Mat3 inverse = m.leftCols<3>().inverse();
+  std::vector<Vec3> out;
+  out.reserve(points.size());
+  for (const Vec3& p : points) out.push_back(inverse * (p - m.col(3)));
+  return out;
+}
+
+TEST(Invariance, RigidMotionOfLevelZeroMovesTheFinestLevelAlike) {
+  const PointSet input = test::torus(200, 70);
+  const AnalysisResult a = analyze(input);
+  const Affine3x4 motion = rigid_motion();
+  PointSet moved = a.hierarchy.base;
+  transform_points(moved, motion);
+  const Scalar unit = unit_of(input);
+  for (const SynthesisVariant v : {SynthesisVariant::kExact, SynthesisVariant::kFast}) {
+    const std::vector<PointSet> levels = synthesize_levels(a.hierarchy, 0, moved, variant(v));
+    const std::vector<Vec3> back = undo(levels.back().positions, motion);
+    EXPECT_LE(point_error(back, input.positions, unit).rms, kExact) << int(v);
+  }
+}
+
+TEST(Invariance, UniformScalingWithLengthScalingScalesTheFinestLevel) {
+  const PointSet input = test::bumpy_sphere(15000, 0.05, 6);
+  const Scalar s = 3;
+  const Scalar unit = unit_of(input);
+  std::vector<Vec3> expected;
+  for (const Vec3& p : input.positions) expected.push_back(s * p);
+  for (const DetailScaling mode : {DetailScaling::kLength, DetailScaling::kNone}) {
+    AnalysisOptions options;
+    options.details.scaling = mode;
+    const AnalysisResult a = analyze(input, options);
+    PointSet scaled = a.hierarchy.base;
+    Affine3x4 m = identity_affine();
+    m.leftCols<3>() *= s;
+    transform_points(scaled, m);
+    const std::vector<PointSet> levels = synthesize_levels(a.hierarchy, 0, scaled);
+    const Scalar rms = point_error(levels.back().positions, expected, s * unit).rms;
+    if (mode == DetailScaling::kLength) {
+      EXPECT_LE(rms, kExact);
+    } else {
+      // Details that keep their length do not follow the scaling: the check above can fail.
+      EXPECT_GT(rms, 100 * kExact);
+    }
+  }
+}
+
+TEST(BandScaling, FactorsOneZeroAndTwoOnTheFinestBand) {
+  const PointSet input = test::bumpy_sphere(15000, 0.05, 6);
+  const AnalysisResult a = analyze(input);
+  const Hierarchy& h = a.hierarchy;
+  const int finest = h.finest_level();
+  SynthesisOptions ones, zero, two;
+  ones.band_factors.assign(static_cast<std::size_t>(finest), 1);
+  zero.band_factors = ones.band_factors;
+  zero.band_factors.back() = 0;
+  two.band_factors = ones.band_factors;
+  two.band_factors.back() = 2;
+  const std::vector<PointSet> p1 = synthesize(h, ones);
+  const std::vector<PointSet> p0 = synthesize(h, zero);
+  const std::vector<PointSet> p2 = synthesize(h, two);
+  const Scalar unit = unit_of(input);
+  EXPECT_LE(point_error(p1.back().positions, input.positions, unit).rms, kExact);
+  // Coarser levels do not see the finest band's factor.
+  EXPECT_EQ(p0[static_cast<std::size_t>(finest - 1)].positions,
+            p1[static_cast<std::size_t>(finest - 1)].positions);
+  // Factor 0: the finest points are q, on the MLS surface of the level below.
+  const MlsSurface below(p1[static_cast<std::size_t>(finest - 1)], h.mls);
+  for (std::size_t i = 0; i < p0.back().size(); i += 3) {
+    const LocalFrame f = below.frame(p0.back().positions[i]);
+    ASSERT_LT(std::abs(f.implicit), 1e-8 * f.h) << i;
+  }
+  // Factor 2: p - q doubles, i.e. p2 - p1 = p1 - p0 for every point.
+  Scalar worst = 0;
+  for (std::size_t i = 0; i < p1.back().size(); ++i) {
+    const Vec3 d1 = p1.back().positions[i] - p0.back().positions[i];
+    const Vec3 d2 = p2.back().positions[i] - p0.back().positions[i];
+    worst = std::max(worst, (d2 - 2 * d1).norm());
+  }
+  EXPECT_LE(worst, 1e-12 * unit);
+}
+
+TEST(Threads, OneAndTwoThreadsGiveBitIdenticalHierarchies) {
+  const PointSet input = test::bumpy_sphere(12000, 0.05, 6);
+  AnalysisOptions one, two;
+  one.threads = 1;
+  two.threads = 2;
+  const AnalysisResult a1 = analyze(input, one);
+  const AnalysisResult a2 = analyze(input, two);
+  const Hierarchy& h1 = a1.hierarchy;
+  const Hierarchy& h2 = a2.hierarchy;
+  ASSERT_EQ(h1.level_count(), h2.level_count());
+  EXPECT_EQ(h1.base.positions, h2.base.positions);
+  EXPECT_EQ(h1.base.normals, h2.base.normals);
+  for (int l = 1; l < h1.level_count(); ++l) {
+    const DetailLevel& d1 = h1.details[static_cast<std::size_t>(l)];
+    const DetailLevel& d2 = h2.details[static_cast<std::size_t>(l)];
+    EXPECT_EQ(d1.triangles, d2.triangles) << l;
+    EXPECT_EQ(d1.beta1, d2.beta1) << l;
+    EXPECT_EQ(d1.beta2, d2.beta2) << l;
+    EXPECT_EQ(d1.delta, d2.delta) << l;
+    EXPECT_EQ(d1.delta_tilde, d2.delta_tilde) << l;
+  }
+  SynthesisOptions s1, s2;
+  s1.threads = 1;
+  s2.threads = 2;
+  EXPECT_EQ(synthesize(h1, s1).back().positions, synthesize(h1, s2).back().positions);
+}
+
+TEST(EdgeCases, ManyExactDuplicatesReconstruct) {
+  // Every fourth point of a sphere repeated four times: clusters and neighbourhoods full of
+  // coincident points. Duplicates get identical details and are rebuilt where they were.
+  const PointSet sphere = test::sphere(6000);
+  PointSet input;
+  for (std::size_t i = 0; i < sphere.size(); ++i) {
+    const int copies = i % 4 == 0 ? 4 : 1;
+    for (int c = 0; c < copies; ++c) input.positions.push_back(sphere.positions[i]);
+  }
+  const AnalysisResult a = analyze(input);
+  const std::vector<PointSet> levels = synthesize(a.hierarchy);
+  ASSERT_TRUE(all_finite(levels.back().positions));
+  ASSERT_TRUE(all_finite(levels.back().normals));
+  EXPECT_LE(point_error(levels.back().positions, input.positions, unit_of(input)).rms, kExact);
+}
+
+TEST(EdgeCases, CoplanarSetReconstructs) {
+  const PointSet flat = test::height_field(100, 0.0);
+  const AnalysisResult a = analyze(flat);
+  for (const SynthesisVariant v : {SynthesisVariant::kExact, SynthesisVariant::kFast}) {
+    const std::vector<PointSet> levels = synthesize(a.hierarchy, variant(v));
+    EXPECT_LE(point_error(levels.back().positions, flat.positions, unit_of(flat)).rms, kExact);
+  }
+}
+
+TEST(EdgeCases, DegenerateAndInvalidInputsAreRejected) {
+  PointSet collinear;
+  for (int i = 0; i < 500; ++i) collinear.positions.emplace_back(0.01 * i, 2 * 0.01 * i, -1);
+  EXPECT_THROW(analyze(collinear), InvalidInput);
+
+  PointSet coincident;
+  coincident.positions.assign(100, Vec3(1, 2, 3));
+  EXPECT_THROW(analyze(coincident), InvalidInput);
+
+  const PointSet few = test::sphere(10);
+  EXPECT_THROW(analyze(few), InvalidInput);
+
+  PointSet with_nan = test::sphere(1000);
+  with_nan.positions[123].y() = std::nan("");
+  EXPECT_THROW(analyze(with_nan), InvalidInput);
+
+  PointSet bad_normals = test::sphere(1000);
+  bad_normals.normals.pop_back();
+  EXPECT_THROW(analyze(bad_normals), InvalidInput);
+}
+
+TEST(EdgeCases, SmallInputIsASingleLevel) {
+  // Too small to coarsen above min_level_points: the hierarchy is the input itself.
+  const PointSet small = test::sphere(200);
+  const AnalysisResult a = analyze(small);
+  ASSERT_EQ(a.hierarchy.level_count(), 1);
+  const std::vector<PointSet> levels = synthesize(a.hierarchy);
+  ASSERT_EQ(levels.size(), 1u);
+  EXPECT_EQ(levels[0].positions, small.positions);
+}
+
+TEST(EdgeCases, SynthesisRejectsBadRanges) {
+  const AnalysisResult a = analyze(test::sphere(5000));
+  const Hierarchy& h = a.hierarchy;
+  EXPECT_THROW(synthesize_levels(h, -1, h.base), InvalidInput);
+  EXPECT_THROW(synthesize_levels(h, h.level_count(), h.base), InvalidInput);
+  EXPECT_THROW(synthesize_levels(h, 1, h.base), InvalidInput);  // wrong point count
+  EXPECT_THROW(synthesize_levels(h, 0, h.base, {}, h.level_count()), InvalidInput);
+  PointSet no_normals = h.base;
+  no_normals.normals.clear();
+  EXPECT_THROW(synthesize_levels(h, 0, no_normals), InvalidInput);
+  // Up to a requested level, and early stop from the callback.
+  EXPECT_EQ(synthesize(h, {}, 1).size(), 2u);
+  int seen = 0;
+  const auto out = synthesize_levels(h, 0, h.base, {}, -1, [&](int, const PointSet&) {
+    ++seen;
+    return false;
+  });
+  EXPECT_EQ(seen, 1);
+  EXPECT_EQ(out.size(), 1u);
+}
+
+TEST(Analysis, ProgressIsMonotoneAndCancelThrows) {
+  const PointSet input = test::sphere(8000);
+  double last = -1;
+  bool monotone = true;
+  std::size_t calls = 0;
+  const AnalysisResult a = analyze(input, {}, [&](const Progress& p) {
+    monotone = monotone && p.fraction >= last;
+    last = p.fraction;
+    ++calls;
+    return true;
+  });
+  EXPECT_TRUE(monotone);
+  EXPECT_EQ(last, 1.0);
+  EXPECT_GE(calls, static_cast<std::size_t>(2 * a.hierarchy.level_count()));
+  std::size_t until_cancel = 0;
+  EXPECT_THROW(analyze(input, {},
+                       [&](const Progress&) { return ++until_cancel < 3; }),
+               Cancelled);
+
+  // Statistics: sizes and the structure's bytes.
+  EXPECT_EQ(a.stats.input_points, input.size());
+  EXPECT_EQ(a.stats.input_bytes, input.size() * 24);
+  EXPECT_EQ(a.stats.structure_bytes, a.hierarchy.structure_bytes());
+  EXPECT_GT(a.stats.total_seconds, 0);
+  EXPECT_FALSE(a.stats.stages.empty());
+}
+
+// --- Real scans (skipped when ../shared/data is absent) ------------------------------------
+
+void reconstruct_scan(const std::string& name, Scalar max_outside_fraction) {
+  const std::string path = test::shared_data_file(name);
+  if (path.empty()) GTEST_SKIP() << name << " not present";
+  const PointSet input = read_point_set(path);
+  const AnalysisResult a = analyze(input);
+  const Scalar unit = unit_of(input);
+  for (const SynthesisVariant v : {SynthesisVariant::kExact, SynthesisVariant::kFast}) {
+    const std::vector<PointSet> levels = synthesize(a.hierarchy, variant(v));
+    const PointError err = point_error(levels.back().positions, input.positions, unit);
+    EXPECT_LE(err.rms, kExact) << name << " variant " << int(v) << " max " << err.max;
+  }
+  const DetailOutcomeCounts totals = a.stats.totals();
+  std::size_t detail_points = 0;
+  for (int l = 1; l < a.hierarchy.level_count(); ++l) detail_points += a.hierarchy.point_count(l);
+  EXPECT_LE(Scalar(totals.outside_triangle), max_outside_fraction * Scalar(detail_points))
+      << name;
+}
+
+TEST(Scans, Bunny) { reconstruct_scan("bunny.ply", 0.02); }
+TEST(Scans, OpenBunnyScan) { reconstruct_scan("bunny-scan-000.ply", 0.02); }
+
+}  // namespace
+}  // namespace mps
