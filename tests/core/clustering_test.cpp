@@ -1,1 +1,225 @@
+// Lambda (Section 4.1): downsampling ratios, the neighbourhood condition after refinement, the
+// collapse cases of Figure 2, and the partition invariants.
+
 #include <gtest/gtest.h>
+#include <omp.h>
+
+#include <algorithm>
+#include <cmath>
+#include <numbers>
+#include <random>
+
+#include "mps/clustering.h"
+#include "mps/error.h"
+#include "shapes.h"
+
+namespace mps {
+namespace {
+
+/// Every point in exactly one cluster, no empty cluster, centroids the means of their members and
+/// centroid normals their normalized average normals.
+void expect_partition(const PointSet& points, const ClusteringResult& r) {
+  const std::size_t m = r.centroids.size();
+  ASSERT_EQ(r.cluster_of.size(), points.size());
+  ASSERT_EQ(r.centroids.normals.size(), m);
+  std::vector<std::size_t> members(m, 0);
+  std::vector<Vec3> sum(m, Vec3::Zero()), normal(m, Vec3::Zero());
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    ASSERT_LT(r.cluster_of[i], m);
+    ++members[r.cluster_of[i]];
+    sum[r.cluster_of[i]] += points.positions[i];
+    normal[r.cluster_of[i]] += points.normals[i];
+  }
+  const Scalar unit = bounding_box(points.positions).largest_side();
+  for (std::size_t c = 0; c < m; ++c) {
+    ASSERT_GT(members[c], 0u) << "empty cluster " << c;
+    ASSERT_LT((sum[c] / Scalar(members[c]) - r.centroids.positions[c]).norm(),
+              1e-12 * std::max(unit, Scalar(1)));
+    ASSERT_LT((normal[c].normalized() - r.centroids.normals[c]).norm(), 1e-9);
+  }
+}
+
+/// Recounts the failing centroids by brute force and checks each is a singleton cluster.
+void expect_condition_everywhere(const ClusteringResult& r, const ClusteringOptions& o) {
+  std::vector<std::size_t> members(r.centroids.size(), 0);
+  for (const Index c : r.cluster_of) ++members[c];
+  std::size_t failing = 0;
+  for (std::size_t c = 0; c < r.centroids.size(); ++c) {
+    if (neighbourhood_condition_holds(r.centroids, Index(c), o.k, o.normal_agreement, o.flatness)) {
+      continue;
+    }
+    ++failing;
+    EXPECT_EQ(members[c], 1u) << "centroid " << c << " fails but its cluster could split";
+  }
+  EXPECT_EQ(failing, r.failing_after_refinement);
+  EXPECT_LT(r.refinement_rounds, o.max_refinement_rounds);
+}
+
+/// Two half-planes meeting along the y axis at an opening angle (a thin crease, Figure 2b), with
+/// outward normals; spacing about 2 / n.
+PointSet wedge(std::size_t n, Scalar opening, std::uint64_t seed = 9) {
+  PointSet out;
+  std::mt19937_64 rng(seed);
+  std::uniform_real_distribution<Scalar> jitter(-0.3, 0.3);
+  const Scalar step = 2 / Scalar(n - 1);
+  for (const Scalar side : {Scalar(1), Scalar(-1)}) {
+    const Scalar a = side * opening / 2;
+    const Vec3 along(std::cos(a), 0, std::sin(a));
+    const Vec3 normal(-std::sin(a) * side, 0, std::cos(a) * side);
+    for (std::size_t i = 0; i < n / 2; ++i) {
+      for (std::size_t j = 0; j < n; ++j) {
+        const Scalar s = step * (Scalar(i) + 0.5 + jitter(rng));
+        const Scalar y = -1 + step * (Scalar(j) + jitter(rng));
+        out.positions.push_back(s * along + Vec3(0, y, 0));
+        out.normals.push_back(normal);
+      }
+    }
+  }
+  return out;
+}
+
+TEST(Clustering, EachLevelKeepsAThirdToAFifthOnSmoothShapes) {
+  const ClusteringOptions o;
+  for (PointSet p : {test::sphere(30000), test::torus(240, 90), test::height_field(170)}) {
+    for (int level = 0; p.size() >= 1000; ++level) {
+      const ClusteringResult r = cluster_downsample(p, o);
+      const Scalar ratio = Scalar(p.size()) / Scalar(r.centroids.size());
+      EXPECT_GE(ratio, 3) << p.size() << " points, level " << level;
+      EXPECT_LE(ratio, 5) << p.size() << " points, level " << level;
+      expect_partition(p, r);
+      expect_condition_everywhere(r, o);
+      p = r.centroids;
+    }
+  }
+}
+
+TEST(Clustering, ClustersRespectTheTargetSize) {
+  const PointSet p = test::sphere(5000);
+  for (const std::size_t size : {1u, 2u, 5u, 9u}) {
+    ClusteringOptions o;
+    o.max_cluster_size = size;
+    o.max_refinement_rounds = 0;
+    const ClusteringResult r = cluster_downsample(p, o);
+    std::vector<std::size_t> members(r.centroids.size(), 0);
+    for (const Index c : r.cluster_of) ++members[c];
+    EXPECT_LE(*std::max_element(members.begin(), members.end()), size);
+    if (size == 1) {
+      EXPECT_EQ(r.centroids.size(), p.size());
+    }
+  }
+}
+
+TEST(Clustering, RefinementSplitsAThinCreaseUntilTheConditionHolds) {
+  const PointSet p = wedge(80, 0.35);  // 20 degrees
+  const ClusteringOptions o;
+  ClusteringOptions none = o;
+  none.max_refinement_rounds = 0;
+  const ClusteringResult before = cluster_downsample(p, none);
+  std::size_t failing_before = 0;
+  for (std::size_t c = 0; c < before.centroids.size(); ++c) {
+    failing_before +=
+        !neighbourhood_condition_holds(before.centroids, Index(c), o.k, o.normal_agreement,
+                                       o.flatness);
+  }
+  ASSERT_GT(failing_before, 0u) << "the crease should trouble plain clustering";
+  EXPECT_EQ(failing_before, before.failing_after_refinement);
+  const ClusteringResult r = cluster_downsample(p, o);
+  EXPECT_GT(r.clusters_split_by_refinement, 0u);
+  EXPECT_GT(r.centroids.size(), before.centroids.size());
+  expect_partition(p, r);
+  expect_condition_everywhere(r, o);
+}
+
+TEST(Clustering, CloseFacingSheetsDoNotCollapse) {
+  // Spacing 2/39 ~ 0.05; gap 0.005 is a tenth of the spacing and far below spacing * k.
+  const Scalar gap = 0.005;
+  const PointSet p = test::facing_sheets(40, gap);
+  const ClusteringOptions o;
+  const ClusteringResult r = cluster_downsample(p, o);
+  expect_partition(p, r);
+  expect_condition_everywhere(r, o);
+  // No cluster mixes the sheets: every centroid sits on one sheet, with that sheet's normal, and
+  // agrees with every member of its cluster.
+  std::size_t up = 0;
+  for (std::size_t c = 0; c < r.centroids.size(); ++c) {
+    const Vec3& x = r.centroids.positions[c];
+    const Vec3& n = r.centroids.normals[c];
+    ASSERT_NEAR(std::abs(x.z()), gap / 2, 1e-12) << "centroid " << c << " between the sheets";
+    ASSERT_GT(n.dot(Vec3(0, 0, x.z() > 0 ? 1 : -1)), 1 - 1e-12) << "centroid " << c;
+    up += x.z() > 0;
+  }
+  for (std::size_t i = 0; i < p.size(); ++i) {
+    ASSERT_GT(p.normals[i].dot(r.centroids.normals[r.cluster_of[i]]), 0.99) << "point " << i;
+  }
+  // Both sheets keep their share of the points.
+  const Scalar share = Scalar(up) / Scalar(r.centroids.size());
+  EXPECT_GT(share, 0.4);
+  EXPECT_LT(share, 0.6);
+  // And each centroid's own-sheet neighbours agree with it: the k nearest centroids on its side.
+  for (std::size_t c = 0; c < r.centroids.size(); c += 5) {
+    const Vec3& x = r.centroids.positions[c];
+    for (std::size_t j = 0; j < r.centroids.size(); ++j) {
+      const Vec3& y = r.centroids.positions[j];
+      if ((x - y).norm() < 0.2 && (x.z() > 0) == (y.z() > 0)) {
+        ASSERT_GT(r.centroids.normals[j].dot(r.centroids.normals[c]), 0.99);
+      }
+    }
+  }
+}
+
+TEST(Clustering, DeterministicForAnyThreadCount) {
+  const PointSet p = wedge(120, 0.3);
+  const int before = omp_get_max_threads();
+  omp_set_num_threads(1);
+  const ClusteringResult one = cluster_downsample(p);
+  for (const int threads : {2, 5}) {
+    omp_set_num_threads(threads);
+    const ClusteringResult many = cluster_downsample(p);
+    ASSERT_EQ(one.cluster_of, many.cluster_of);
+    ASSERT_EQ(one.centroids.positions, many.centroids.positions);
+    ASSERT_EQ(one.centroids.normals, many.centroids.normals);
+    EXPECT_EQ(one.refinement_rounds, many.refinement_rounds);
+    EXPECT_EQ(one.failing_after_refinement, many.failing_after_refinement);
+  }
+  omp_set_num_threads(before);
+}
+
+TEST(Clustering, DuplicatesAndTinySets) {
+  PointSet same;
+  same.positions.assign(37, Vec3(1, 2, 3));
+  same.normals.assign(37, Vec3(0, 1, 0));
+  const ClusteringResult r = cluster_downsample(same);
+  expect_partition(same, r);
+  std::vector<std::size_t> members(r.centroids.size(), 0);
+  for (const Index c : r.cluster_of) ++members[c];
+  EXPECT_LE(*std::max_element(members.begin(), members.end()), ClusteringOptions{}.max_cluster_size);
+  PointSet one;
+  one.positions = {Vec3(0, 0, 0)};
+  one.normals = {Vec3(0, 0, 1)};
+  EXPECT_EQ(cluster_downsample(one).centroids.size(), 1u);
+}
+
+TEST(Clustering, RejectsBadInput) {
+  EXPECT_THROW(cluster_downsample(PointSet{}), InvalidInput);
+  PointSet bare = test::sphere(100);
+  bare.normals.clear();
+  EXPECT_THROW(cluster_downsample(bare), InvalidInput);
+  const PointSet p = test::sphere(100);
+  EXPECT_THROW(neighbourhood_condition_holds(p, 100, 12, 0.5, 0.05), InvalidInput);
+}
+
+TEST(NeighbourhoodCondition, FlatPassesOpposedCurvedFails) {
+  // A flat patch with one flipped normal still passes (lambda0 / lambda1 ~ 0); the same patch bent
+  // into a tight ridge fails once a normal disagrees.
+  const PointSet flat = test::height_field(10, 0);
+  PointSet flipped = flat;
+  flipped.normals[45] = -flipped.normals[45];
+  EXPECT_TRUE(neighbourhood_condition_holds(flipped, 44, 12, 0.5, 0.05));
+  PointSet ridge = test::height_field(10, 0.6, 4);
+  EXPECT_TRUE(neighbourhood_condition_holds(ridge, 44, 12, -1, 0.0));  // tau = -1: always agrees
+  ridge.normals[45] = -ridge.normals[45];
+  EXPECT_FALSE(neighbourhood_condition_holds(ridge, 44, 12, 0.5, 0.0));
+}
+
+}  // namespace
+}  // namespace mps

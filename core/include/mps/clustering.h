@@ -13,8 +13,10 @@ namespace mps {
 struct ClusteringOptions {
   /// A cluster larger than this is split by the plane through its centroid normal to its largest
   /// covariance eigenvector. Clusters end between about half this and this size; the default
-  /// gives about 1/3 of the points per level before refinement, as in the paper's Table 1.
-  std::size_t max_cluster_size = 4;
+  /// gives 1/3.7 to 1/4 of the points per level before refinement on smooth shapes (the paper's
+  /// "factor of 4 or 5"; 4 gave 1/2.9 to 1/3.3), and refinement brings it nearer the paper's
+  /// factor of about 3 (Table 1).
+  std::size_t max_cluster_size = 5;
   /// Neighbourhood size of the refinement test (same k as the MLS of the next level).
   std::size_t k = 12;
   /// tau: a neighbourhood passes when min_j n_j . n_i > tau ...
