@@ -1,1 +1,47 @@
-// levels: implementation pending.
+// One analysis step of Section 4.1 (Eq. 4): P^{l-1} = Lambda(Phi(P^l)).
+
+#include "mps/levels.h"
+
+#include <cstddef>
+
+#include "mps/error.h"
+
+namespace mps {
+
+CoarseningResult coarsen(const PointSet& fine, const CoarseningOptions& options) {
+  validate_point_set(fine, 1, "coarsen input");
+  if (!fine.has_normals()) throw InvalidInput("coarsen: the finer level needs normals");
+
+  // Phi: project every point of P^l onto the MLS surface of Lambda(P^l). The paper downsamples
+  // before smoothing so that a constant k gives a kernel that widens level by level (about 3x the
+  // area each time), which is what removes one frequency band per level.
+  const ClusteringResult support = cluster_downsample(fine, options.clustering);
+  const MlsSurface surface(support.centroids, options.smoothing);
+
+  CoarseningResult result;
+  const std::size_t n = fine.size();
+  result.smoothed.positions.resize(n);
+  result.smoothed.normals.resize(n);
+  // Each projection depends only on its own point and the fixed surface (MlsSurface's per-thread
+  // cache is exact), so the result does not depend on the thread count.
+#pragma omp parallel for schedule(dynamic, 256)
+  for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
+    const auto i = std::size_t(si);
+    const ProjectionResult q = surface.project(fine.positions[i], ProjectionKind::kOrthogonal);
+    if (q.point.allFinite() && q.normal.allFinite() && q.normal.squaredNorm() > 0) {
+      result.smoothed.positions[i] = q.point;
+      result.smoothed.normals[i] = q.normal.normalized();
+    } else {
+      // Not reachable with a finite surface; keeps the level finite if it ever happens.
+      result.smoothed.positions[i] = fine.positions[i];
+      result.smoothed.normals[i] = fine.normals[i].normalized();
+    }
+  }
+
+  // Lambda of the smoothed set, not the set used for smoothing: it reduces sampling artifacts
+  // (the paper, after Pauly et al. 2006).
+  result.coarse = cluster_downsample(result.smoothed, options.clustering);
+  return result;
+}
+
+}  // namespace mps
