@@ -1,0 +1,378 @@
+// End-to-end: a real mps-server on loopback, driven by the mps client binary.
+
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+
+#include "harness.h"
+#include "mps/io.h"
+#include "mps/point_set.h"
+#include "mps/wire/codec.h"
+#include "shapes.h"
+
+namespace mps::test {
+namespace {
+
+namespace fs = std::filesystem;
+
+// Bbox-normalized RMS between two point sets of equal size.
+double normalized_rms(const PointSet& a, const PointSet& b, const PointSet& reference) {
+  EXPECT_EQ(a.size(), b.size());
+  if (a.size() != b.size()) return 1e9;
+  return point_error(a.positions, b.positions, bounding_box(reference.positions).largest_side())
+      .rms;
+}
+
+PointSet transformed(const PointSet& in, const Affine3x4& m) {
+  PointSet out = in;
+  for (Vec3& p : out.positions) p = m.leftCols<3>() * p + m.col(3);
+  return out;
+}
+
+std::string join(const std::vector<double>& v) {
+  std::string s;
+  char buf[40];
+  for (std::size_t i = 0; i < v.size(); ++i) {
+    std::snprintf(buf, sizeof buf, "%s%.17g", i ? "," : "", v[i]);
+    s += buf;
+  }
+  return s;
+}
+
+class ServiceE2E : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
+    dir_ = scratch_dir(info->name());
+    server_ = std::make_unique<Server>(dir_);
+    client_ = std::make_unique<Client>(*server_, dir_);
+  }
+  void TearDown() override {
+    if (server_) EXPECT_EQ(server_->stop(), 0) << "server did not stop cleanly";
+    fs::remove_all(dir_);
+  }
+
+  std::string path(const std::string& name) const { return (dir_ / name).string(); }
+
+  // Generates a built-in model, uploads it, analyses it; returns the id.
+  std::string prepare(const std::string& shape, std::size_t points, PointSet* model = nullptr,
+                      int levels = 5) {
+    const std::string file = path(shape + std::to_string(points) + ".ply");
+    client_->ok({"generate", "--shape", shape, "--points", std::to_string(points), "--out", file});
+    if (model) *model = read_point_set(file);
+    const JsonValue up = client_->ok({"upload", file});
+    const std::string id = up["id"].str();
+    const JsonValue an = client_->ok({"analyze", id, "--levels", std::to_string(levels),
+                                      "--min-points", "100"});
+    EXPECT_EQ(an["version"].integer(), 1);
+    return id;
+  }
+
+  PointSet fetch(const std::string& id, const std::vector<std::string>& options,
+                 const std::string& name, JsonValue* json = nullptr) {
+    std::vector<std::string> args = {"fetch", id, "--out", path(name)};
+    args.insert(args.end(), options.begin(), options.end());
+    const JsonValue j = client_->ok(args);
+    if (json) *json = j;
+    return read_point_set(path(name));
+  }
+
+  fs::path dir_;
+  std::unique_ptr<Server> server_;
+  std::unique_ptr<Client> client_;
+};
+
+TEST_F(ServiceE2E, HealthServiceAnswersServing) {
+  const JsonValue health = client_->ok({"health"});
+  EXPECT_TRUE(health["serving"].boolean());
+}
+
+TEST_F(ServiceE2E, RoundTripLosslessInBothModes) {
+  PointSet input;
+  const std::string id = prepare("bumps", 4000, &input);
+  for (const std::string mode : {"points", "details"}) {
+    JsonValue j;
+    const PointSet finest = fetch(id, {"--mode", mode, "--lossless"}, mode + ".ply", &j);
+    const double rms = normalized_rms(finest, input, input);
+    std::printf("lossless %s mode: RMS %.3g (bbox-normalized), %lld bytes\n", mode.c_str(), rms,
+                j["bytes"].integer());
+    EXPECT_LE(rms, 1e-6) << mode;
+    EXPECT_EQ(j["version"].integer(), 1);
+  }
+}
+
+TEST_F(ServiceE2E, RoundTripQuantizedWithinTheBound) {
+  PointSet input;
+  const std::string id = prepare("blob", 4000, &input);
+  const int bits = 12;
+  // Points mode: each coordinate within half a quantization step of the level's largest side.
+  const double step = 1.0 / ((1 << bits) - 1);
+  const double points_bound = std::sqrt(3.0) * 0.5 * step + 1e-6;
+  const PointSet finest = fetch(id, {"--mode", "points", "--bits", std::to_string(bits)}, "q.ply");
+  const double rms = normalized_rms(finest, input, input);
+  std::printf("%d-bit points mode: RMS %.3g, bound %.3g\n", bits, rms, points_bound);
+  EXPECT_LE(rms, points_bound);
+  // Details mode: the coarsest level carries that error, and every level's quantized tuples add
+  // at most about one more step each (beta and delta at bits + 2): bound = levels x the above.
+  const PointSet synthesized =
+      fetch(id, {"--mode", "details", "--bits", std::to_string(bits)}, "qd.ply");
+  const double rms_details = normalized_rms(synthesized, input, input);
+  std::printf("%d-bit details mode: RMS %.3g, bound %.3g\n", bits, rms_details, 5 * points_bound);
+  EXPECT_LE(rms_details, 5 * points_bound);
+}
+
+TEST_F(ServiceE2E, DetailsModeMovesFewerBytesThanPointsMode) {
+  const std::string id = prepare("blob", 8000);
+  const JsonValue points =
+      client_->ok({"stream", id, "--out", path("p"), "--no-write", "--mode", "points"});
+  const JsonValue details =
+      client_->ok({"stream", id, "--out", path("d"), "--no-write", "--mode", "details"});
+  const long long pb = points["bytes"].integer();
+  const long long db = details["bytes"].integer();
+  std::printf("full stream, 14 bits, 8000 points: points mode %lld bytes, details mode %lld bytes "
+              "(%.0f%%)\n",
+              pb, db, 100.0 * double(db) / double(pb));
+  RecordProperty("points_mode_bytes", std::to_string(pb));
+  RecordProperty("details_mode_bytes", std::to_string(db));
+  EXPECT_LT(db, pb);
+  EXPECT_EQ(points["levels"].size(), details["levels"].size());
+}
+
+TEST_F(ServiceE2E, LevelsArriveCoarseToFineAndTheCoarsestBeforeTheFinestIsSynthesized) {
+  const std::string id = prepare("bumps", 16000);
+  // Band factors make the server synthesize every level live for this stream.
+  const JsonValue s = client_->ok(
+      {"stream", id, "--out", path("s"), "--scale", "1,1,1,1", "--mode", "points"});
+  const auto& levels = s["levels"];
+  ASSERT_EQ(levels.size(), 5u);
+  for (std::size_t i = 0; i < levels.size(); ++i) {
+    EXPECT_EQ(levels[i]["level"].integer(), static_cast<long long>(i));
+    if (i > 0) EXPECT_GE(levels[i]["arrival_ms"].num(), levels[i - 1]["arrival_ms"].num());
+    EXPECT_TRUE(fs::exists(levels[i]["file"].str()));
+  }
+  // The server's clock starts after the request left the client, so the finest level's server
+  // ready time is a lower bound of when it was synthesized on the client's clock.
+  const double first = levels[0]["arrival_ms"].num();
+  const double finest_ready = levels[4]["server_ready_ms"].num();
+  std::printf("time to first level %.2f ms; finest synthesized at >= %.2f ms (%.2f ms of "
+              "synthesis); full stream %.1f ms\n",
+              first, finest_ready, levels[4]["server_synthesis_ms"].num(),
+              s["seconds"].num() * 1000);
+  EXPECT_GT(levels[4]["server_synthesis_ms"].num(), 0);
+  EXPECT_LT(first, finest_ready);
+}
+
+TEST_F(ServiceE2E, RigidEditOfTheCoarsestLevelMovesTheFinestAndStaleVersionsAreRefused) {
+  PointSet input;
+  const std::string id = prepare("blob", 4000, &input);
+  const double c = std::cos(0.6), s = std::sin(0.6);
+  Affine3x4 m;
+  m << c, -s, 0, 0.3,  //
+      s, c, 0, -1.2,   //
+      0, 0, 1, 0.5;
+  std::vector<double> numbers;
+  for (int r = 0; r < 3; ++r)
+    for (int k = 0; k < 4; ++k) numbers.push_back(m(r, k));
+  const JsonValue edit = client_->ok(
+      {"deform", id, "--level", "0", "--transform", join(numbers), "--expect-version", "1"});
+  EXPECT_EQ(edit["version"].integer(), 2);
+  const PointSet finest = fetch(id, {"--lossless"}, "edited.ply");
+  const double rms = normalized_rms(finest, transformed(input, m), input);
+  std::printf("rigid edit of level 0: finest level RMS %.3g from the transformed input\n", rms);
+  EXPECT_LE(rms, 1e-6);
+
+  // A stale expected version is refused and changes nothing.
+  const Result stale = client_->run(
+      {"deform", id, "--level", "0", "--transform", join(numbers), "--expect-version", "1"});
+  EXPECT_NE(stale.code, 0);
+  EXPECT_NE(stale.err.find("FAILED_PRECONDITION"), std::string::npos) << stale.err;
+  EXPECT_NE(stale.err.find("current version is 2"), std::string::npos) << stale.err;
+  EXPECT_EQ(client_->ok({"info", id})["version"].integer(), 2);
+  const Result stale_scale = client_->run({"scale", id, "--factors", "1,2", "--expect-version", "1"});
+  EXPECT_NE(stale_scale.code, 0);
+  EXPECT_NE(stale_scale.err.find("FAILED_PRECONDITION"), std::string::npos);
+}
+
+TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
+  PointSet input;
+  const std::string id = prepare("bumps", 4000, &input);
+  const PointSet v1 = fetch(id, {"--lossless"}, "v1.ply");
+  auto follower = client_->start(
+      {"stream", id, "--out", path("f"), "--follow", "--versions", "2", "--lossless"});
+  // Wait for the follower's first version to be complete before editing.
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(30);
+  while (!fs::exists(path("f/v1_level_4.ply")) && std::chrono::steady_clock::now() < deadline) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  client_->ok({"deform", id, "--level", "0", "--transform", "1,0,0,2,0,1,0,0,0,0,1,0"});
+  ASSERT_EQ(follower->wait(), 0) << follower->err();
+  const JsonValue j = JsonValue::parse(follower->out());
+  ASSERT_EQ(j["versions"].size(), 2u);
+  EXPECT_EQ(j["versions"][0].integer(), 1);
+  EXPECT_EQ(j["versions"][1].integer(), 2);
+  const PointSet first = read_point_set(path("f/v1_level_4.ply"));
+  const PointSet second = read_point_set(path("f/v2_level_4.ply"));
+  EXPECT_EQ(point_error(first.positions, v1.positions).max, 0);
+  Affine3x4 shift = identity_affine();
+  shift(0, 3) = 2;
+  EXPECT_LE(normalized_rms(second, transformed(v1, shift), input), 1e-6);
+}
+
+TEST_F(ServiceE2E, SixteenClientsStreamWhileAnotherEdits) {
+  PointSet input;
+  const std::string id = prepare("blob", 3000, &input, 4);
+  std::vector<PointSet> reference;  // version 1's levels
+  for (int l = 0; l < 4; ++l) {
+    reference.push_back(fetch(id, {"--lossless", "--level", std::to_string(l)},
+                              "ref" + std::to_string(l) + ".ply"));
+  }
+  std::vector<std::unique_ptr<Child>> streams;
+  for (int i = 0; i < 16; ++i) {
+    streams.push_back(client_->start(
+        {"stream", id, "--out", path("c" + std::to_string(i)), "--lossless"}));
+  }
+  // Each edit translates level 0 by +0.5 in x: version v is version 1 shifted by 0.5 (v - 1).
+  for (int e = 0; e < 3; ++e) {
+    client_->ok({"deform", id, "--level", "0", "--transform", "1,0,0,0.5,0,1,0,0,0,0,1,0"});
+  }
+  for (int i = 0; i < 16; ++i) {
+    ASSERT_EQ(streams[i]->wait(), 0) << streams[i]->err();
+    const JsonValue j = JsonValue::parse(streams[i]->out());
+    ASSERT_EQ(j["levels"].size(), 4u);
+    const long long version = j["levels"][0]["version"].integer();
+    for (const auto& level : j["levels"].arr()) {
+      EXPECT_EQ(level["version"].integer(), version) << "a stream mixed versions";
+      // Not torn: the whole level is one version's level.
+      Affine3x4 shift = identity_affine();
+      shift(0, 3) = 0.5 * double(version - 1);
+      const PointSet got = read_point_set(level["file"].str());
+      const int l = static_cast<int>(level["level"].integer());
+      EXPECT_LE(normalized_rms(got, transformed(reference[l], shift), input), 1e-6)
+          << "client " << i << " level " << l << " version " << version;
+    }
+  }
+  EXPECT_EQ(client_->ok({"info", id})["version"].integer(), 4);
+}
+
+TEST_F(ServiceE2E, BadInputGetsTheRightStatusAndTheServerServesOthersUnchanged) {
+  const std::string good = prepare("bumps", 3000);
+  const PointSet before = fetch(good, {"--lossless"}, "before.ply");
+  const auto expect_error = [&](const std::vector<std::string>& args, const std::string& code,
+                                const std::string& words) {
+    const Result r = client_->run(args);
+    EXPECT_NE(r.code, 0) << args[0];
+    EXPECT_NE(r.err.find(code), std::string::npos) << r.err;
+    EXPECT_NE(r.err.find(words), std::string::npos) << r.err;
+    EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1) << "one line: " << r.err;
+  };
+
+  // Truncated and corrupted Draco.
+  const std::string drc = path("good.drc");
+  client_->ok({"generate", "--shape", "blob", "--points", "2000", "--out", drc});
+  const std::string bytes = slurp(drc);
+  std::ofstream(path("truncated.drc"), std::ios::binary) << bytes.substr(0, bytes.size() / 2);
+  std::string corrupted = bytes;
+  for (std::size_t i = 0; i < 16; ++i) corrupted[i] = char(0x5A ^ i);
+  std::ofstream(path("corrupted.drc"), std::ios::binary) << corrupted;
+  expect_error({"upload", path("truncated.drc")}, "INVALID_ARGUMENT", "Draco");
+  expect_error({"upload", path("corrupted.drc")}, "INVALID_ARGUMENT", "Draco");
+  // Malformed PLY and NaN coordinates, sent unchanged for the server to judge.
+  std::ofstream(path("malformed.ply"))
+      << "ply\nformat ascii 1.0\nelement vertex 40\nproperty float x\nproperty float y\n"
+         "property float z\nend_header\n0 0 0\n1 1\n";
+  expect_error({"upload", "--raw", path("malformed.ply")}, "INVALID_ARGUMENT", "");
+  {
+    std::ofstream nan(path("nan.ply"));
+    nan << "ply\nformat ascii 1.0\nelement vertex 40\nproperty float x\nproperty float y\n"
+           "property float z\nend_header\n";
+    for (int i = 0; i < 40; ++i) nan << i << " " << (i == 17 ? "nan" : "0.5") << " 1\n";
+  }
+  expect_error({"upload", "--raw", path("nan.ply")}, "INVALID_ARGUMENT", "");
+  // Unknown ids.
+  expect_error({"info", "h999"}, "NOT_FOUND", "h999");
+  expect_error({"analyze", "h999"}, "NOT_FOUND", "h999");
+  expect_error({"fetch", "h999", "--level", "0", "--out", path("x.ply")}, "NOT_FOUND", "h999");
+  // Out-of-range level.
+  expect_error({"fetch", good, "--level", "42", "--out", path("x.ply")}, "INVALID_ARGUMENT",
+               "level");
+  // A cancelled stream: the client hangs up after the first version of a followed stream.
+  const Result cancelled = client_->run({"stream", good, "--out", path("cancel"), "--follow",
+                                         "--versions", "1", "--no-write"});
+  EXPECT_EQ(cancelled.code, 0) << cancelled.err;
+  // A deadline that expires mid-follow.
+  const Result expired = client_->run(
+      {"--timeout", "0.5", "stream", good, "--out", path("exp"), "--follow", "--no-write"});
+  EXPECT_NE(expired.code, 0);
+  EXPECT_NE(expired.err.find("DEADLINE_EXCEEDED"), std::string::npos) << expired.err;
+
+  // The other hierarchy is unchanged and still served.
+  EXPECT_TRUE(client_->ok({"health"})["serving"].boolean());
+  const JsonValue info = client_->ok({"info", good});
+  EXPECT_EQ(info["version"].integer(), 1);
+  const PointSet after = fetch(good, {"--lossless"}, "after.ply");
+  EXPECT_EQ(point_error(after.positions, before.positions).max, 0);
+  EXPECT_EQ(client_->ok({"list"})["hierarchies"].size(), 1u);
+}
+
+TEST_F(ServiceE2E, LimitsAnswerResourceExhausted) {
+  Server limited(dir_, {"--max-upload-points", "1000", "--max-hierarchies", "1", "--max-streams",
+                        "1"},
+                 "limited");
+  Client client(limited, dir_);
+  client.ok({"generate", "--shape", "bumps", "--points", "2000", "--out", path("big.ply")});
+  client.ok({"generate", "--shape", "bumps", "--points", "900", "--out", path("small.ply")});
+  Result r = client.run({"upload", path("big.ply")});
+  EXPECT_NE(r.code, 0);
+  EXPECT_NE(r.err.find("RESOURCE_EXHAUSTED"), std::string::npos) << r.err;
+  const std::string id = client.ok({"upload", path("small.ply")})["id"].str();
+  r = client.run({"upload", path("small.ply")});
+  EXPECT_NE(r.err.find("RESOURCE_EXHAUSTED"), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("hierarchies"), std::string::npos) << r.err;
+  client.ok({"analyze", id, "--levels", "3", "--min-points", "50"});
+  auto follower = client.start({"stream", id, "--out", path("one"), "--follow", "--no-write"});
+  // Once the follower holds the only stream slot, another stream is refused.
+  Result second;
+  for (int attempt = 0; attempt < 200; ++attempt) {
+    second = client.run({"stream", id, "--out", path("two"), "--no-write"});
+    if (second.code != 0) break;
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+  EXPECT_NE(second.err.find("RESOURCE_EXHAUSTED"), std::string::npos) << second.err;
+  // SIGTERM with a followed stream open: the server cancels it and exits cleanly.
+  EXPECT_EQ(limited.stop(), 0);
+  EXPECT_NE(follower->wait(), 0);
+}
+
+TEST_F(ServiceE2E, InteropWithDracoCommandLineTools) {
+  if (std::string(MPS_DRACO_ENCODER).empty() || std::string(MPS_DRACO_DECODER).empty()) {
+    GTEST_SKIP() << "draco_encoder/draco_decoder not installed";
+  }
+  // A file encoded by Debian's draco_encoder (kd-tree point cloud encoding) uploads fine.
+  const PointSet model = bumpy_sphere(3000);
+  PlyWriteOptions float32;
+  write_ply(path("model.ply"), model, float32);
+  Child encoder({MPS_DRACO_ENCODER, "-point_cloud", "-i", path("model.ply"), "-o",
+                 path("model.drc"), "-qp", "16"},
+                path("enc.out"), path("enc.err"));
+  ASSERT_EQ(encoder.wait(), 0) << encoder.err();
+  const JsonValue up = client_->ok({"upload", path("model.drc")});
+  EXPECT_EQ(up["points"].integer(), static_cast<long long>(model.size()));
+  const std::string id = up["id"].str();
+  client_->ok({"analyze", id, "--levels", "4", "--min-points", "100"});
+  // A .drc the client writes decodes with draco_decoder.
+  const JsonValue f = client_->ok({"fetch", id, "--out", path("finest.drc"), "--bits", "14"});
+  Child decoder({MPS_DRACO_DECODER, "-i", path("finest.drc"), "-o", path("finest.ply")},
+                path("dec.out"), path("dec.err"));
+  ASSERT_EQ(decoder.wait(), 0) << decoder.err();
+  const PointSet decoded = read_point_set(path("finest.ply"));
+  EXPECT_EQ(decoded.size(), model.size());
+  const PointSet ours = wire::decode_points(slurp(path("finest.drc")));
+  EXPECT_LE(point_error(decoded.positions, ours.positions).max, 1e-6);
+}
+
+}  // namespace
+}  // namespace mps::test

@@ -1,0 +1,301 @@
+#pragma once
+// End-to-end harness: starts mps-server as a child process on a free loopback port, runs the mps
+// client binary with captured output, and parses its --json output.
+
+#include <fcntl.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+#include <map>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <thread>
+#include <variant>
+#include <vector>
+
+extern char** environ;
+
+namespace mps::test {
+
+// --- a small JSON reader (objects, arrays, numbers, strings, booleans, null) ------------------
+
+class JsonValue {
+ public:
+  using Object = std::map<std::string, JsonValue>;
+  using Array = std::vector<JsonValue>;
+
+  bool is_null() const { return std::holds_alternative<std::nullptr_t>(v_); }
+  double num() const { return std::get<double>(v_); }
+  long long integer() const { return static_cast<long long>(num()); }
+  const std::string& str() const { return std::get<std::string>(v_); }
+  bool boolean() const { return std::get<bool>(v_); }
+  const Array& arr() const { return std::get<Array>(v_); }
+  const Object& obj() const { return std::get<Object>(v_); }
+  bool has(const std::string& key) const {
+    return std::holds_alternative<Object>(v_) && obj().count(key) > 0;
+  }
+  const JsonValue& operator[](const std::string& key) const {
+    const auto it = obj().find(key);
+    if (it == obj().end()) throw std::runtime_error("json: no key '" + key + "'");
+    return it->second;
+  }
+  const JsonValue& operator[](std::size_t i) const { return arr().at(i); }
+  std::size_t size() const { return arr().size(); }
+
+  static JsonValue parse(const std::string& text) {
+    std::size_t pos = 0;
+    JsonValue v = parse_value(text, pos);
+    skip(text, pos);
+    if (pos != text.size()) throw std::runtime_error("json: trailing characters in: " + text);
+    return v;
+  }
+
+ private:
+  static void skip(const std::string& s, std::size_t& p) {
+    while (p < s.size() && std::isspace(static_cast<unsigned char>(s[p]))) ++p;
+  }
+  static std::string parse_string(const std::string& s, std::size_t& p) {
+    std::string out;
+    ++p;  // opening quote
+    while (p < s.size() && s[p] != '"') {
+      if (s[p] == '\\') {
+        ++p;
+        switch (s.at(p)) {
+          case 'n': out += '\n'; break;
+          case 't': out += '\t'; break;
+          case 'r': out += '\r'; break;
+          case 'u': out += '?'; p += 4; break;
+          default: out += s[p];
+        }
+        ++p;
+      } else {
+        out += s[p++];
+      }
+    }
+    ++p;
+    return out;
+  }
+  static JsonValue parse_value(const std::string& s, std::size_t& p) {
+    skip(s, p);
+    if (p >= s.size()) throw std::runtime_error("json: unexpected end");
+    JsonValue v;
+    const char c = s[p];
+    if (c == '{') {
+      Object o;
+      ++p;
+      skip(s, p);
+      if (s.at(p) == '}') { ++p; v.v_ = o; return v; }
+      for (;;) {
+        skip(s, p);
+        std::string key = parse_string(s, p);
+        skip(s, p);
+        if (s.at(p++) != ':') throw std::runtime_error("json: expected ':'");
+        o[key] = parse_value(s, p);
+        skip(s, p);
+        if (s.at(p) == ',') { ++p; continue; }
+        if (s.at(p++) != '}') throw std::runtime_error("json: expected '}'");
+        break;
+      }
+      v.v_ = std::move(o);
+    } else if (c == '[') {
+      Array a;
+      ++p;
+      skip(s, p);
+      if (s.at(p) == ']') { ++p; v.v_ = a; return v; }
+      for (;;) {
+        a.push_back(parse_value(s, p));
+        skip(s, p);
+        if (s.at(p) == ',') { ++p; continue; }
+        if (s.at(p++) != ']') throw std::runtime_error("json: expected ']'");
+        break;
+      }
+      v.v_ = std::move(a);
+    } else if (c == '"') {
+      v.v_ = parse_string(s, p);
+    } else if (s.compare(p, 4, "true") == 0) {
+      v.v_ = true; p += 4;
+    } else if (s.compare(p, 5, "false") == 0) {
+      v.v_ = false; p += 5;
+    } else if (s.compare(p, 4, "null") == 0) {
+      v.v_ = nullptr; p += 4;
+    } else {
+      std::size_t used = 0;
+      v.v_ = std::stod(s.substr(p), &used);
+      p += used;
+    }
+    return v;
+  }
+  std::variant<std::nullptr_t, bool, double, std::string, Object, Array> v_ = nullptr;
+};
+
+// --- processes --------------------------------------------------------------------------------
+
+inline std::string slurp(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
+}
+
+/// A child process with stdout and stderr redirected to files.
+class Child {
+ public:
+  Child(const std::vector<std::string>& argv, const std::string& out_path,
+        const std::string& err_path)
+      : out_path_(out_path), err_path_(err_path) {
+    posix_spawn_file_actions_t actions;
+    posix_spawn_file_actions_init(&actions);
+    posix_spawn_file_actions_addopen(&actions, 1, out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC,
+                                     0644);
+    posix_spawn_file_actions_addopen(&actions, 2, err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC,
+                                     0644);
+    std::vector<char*> args;
+    for (const std::string& a : argv) args.push_back(const_cast<char*>(a.c_str()));
+    args.push_back(nullptr);
+    if (posix_spawn(&pid_, args[0], &actions, nullptr, args.data(), environ) != 0) {
+      posix_spawn_file_actions_destroy(&actions);
+      throw std::runtime_error("cannot start " + argv[0]);
+    }
+    posix_spawn_file_actions_destroy(&actions);
+  }
+  Child(const Child&) = delete;
+  Child& operator=(const Child&) = delete;
+  ~Child() {
+    if (pid_ > 0) {
+      kill(pid_, SIGKILL);
+      waitpid(pid_, nullptr, 0);
+    }
+  }
+
+  /// Waits for the exit; returns the exit status (128 + signal if killed).
+  int wait() {
+    int status = 0;
+    waitpid(pid_, &status, 0);
+    pid_ = -1;
+    return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+  }
+  /// Waits up to `timeout`; -1 if still running.
+  int wait_for(std::chrono::milliseconds timeout) {
+    const auto end = std::chrono::steady_clock::now() + timeout;
+    while (std::chrono::steady_clock::now() < end) {
+      int status = 0;
+      const pid_t r = waitpid(pid_, &status, WNOHANG);
+      if (r == pid_) {
+        pid_ = -1;
+        return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(10));
+    }
+    return -1;
+  }
+  void signal(int sig) const { kill(pid_, sig); }
+  std::string out() const { return slurp(out_path_); }
+  std::string err() const { return slurp(err_path_); }
+
+ private:
+  pid_t pid_ = -1;
+  std::string out_path_, err_path_;
+};
+
+struct Result {
+  int code = -1;
+  std::string out;
+  std::string err;
+  JsonValue json() const { return JsonValue::parse(out); }
+};
+
+/// A per-test scratch folder.
+inline std::filesystem::path scratch_dir(const std::string& name) {
+  const auto dir = std::filesystem::temp_directory_path() /
+                   ("mps-service-" + std::to_string(getpid()) + "-" + name);
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  return dir;
+}
+
+/// mps-server on 127.0.0.1, port 0; the address is read from its first stdout line.
+class Server {
+ public:
+  explicit Server(const std::filesystem::path& dir, std::vector<std::string> extra = {},
+                  const std::string& tag = "server") {
+    std::vector<std::string> argv = {MPS_SERVER_BIN, "--listen", "127.0.0.1:0"};
+    argv.insert(argv.end(), extra.begin(), extra.end());
+    out_ = (dir / (tag + ".out")).string();
+    child_ = std::make_unique<Child>(argv, out_, (dir / (tag + ".err")).string());
+    const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(20);
+    while (std::chrono::steady_clock::now() < end) {
+      const std::string text = slurp(out_);
+      const auto nl = text.find('\n');
+      if (nl != std::string::npos) {
+        const std::string line = text.substr(0, nl);
+        const std::string prefix = "listening on ";
+        if (line.rfind(prefix, 0) != 0) throw std::runtime_error("server said: " + line);
+        address_ = line.substr(prefix.size());
+        return;
+      }
+      if (child_->wait_for(std::chrono::milliseconds(20)) >= 0) {
+        throw std::runtime_error("mps-server exited: " + child_->err());
+      }
+    }
+    throw std::runtime_error("mps-server did not report its port");
+  }
+  const std::string& address() const { return address_; }
+  Child& process() { return *child_; }
+  /// SIGTERM, then the exit status (-1 if it did not stop within `timeout`).
+  int stop(std::chrono::milliseconds timeout = std::chrono::seconds(10)) {
+    child_->signal(SIGTERM);
+    return child_->wait_for(timeout);
+  }
+
+ private:
+  std::string out_;
+  std::string address_;
+  std::unique_ptr<Child> child_;
+};
+
+/// Runs the client against `server` with --json, waits, captures output.
+class Client {
+ public:
+  Client(const Server& server, std::filesystem::path dir)
+      : address_(server.address()), dir_(std::move(dir)) {}
+
+  std::unique_ptr<Child> start(const std::vector<std::string>& args, bool json = true) {
+    std::vector<std::string> argv = {MPS_CLIENT_BIN, "--server", address_, "--timeout", "60"};
+    if (json) argv.push_back("--json");
+    argv.insert(argv.end(), args.begin(), args.end());
+    const std::string stem = (dir_ / ("client-" + std::to_string(next_++))).string();
+    return std::make_unique<Child>(argv, stem + ".out", stem + ".err");
+  }
+  Result run(const std::vector<std::string>& args, bool json = true) {
+    auto child = start(args, json);
+    Result r;
+    r.code = child->wait();
+    r.out = child->out();
+    r.err = child->err();
+    return r;
+  }
+  /// Runs and requires success; returns the parsed JSON.
+  JsonValue ok(const std::vector<std::string>& args) {
+    const Result r = run(args);
+    if (r.code != 0) {
+      std::string joined;
+      for (const auto& a : args) joined += a + " ";
+      throw std::runtime_error("mps " + joined + "failed (" + std::to_string(r.code) +
+                               "): " + r.err);
+    }
+    return r.json();
+  }
+
+ private:
+  std::string address_;
+  std::filesystem::path dir_;
+  int next_ = 0;
+};
+
+}  // namespace mps::test

@@ -1,0 +1,251 @@
+// The service's logic without a network: error mapping, the registry's versions and limits, and
+// streams fed straight into the client's assembler.
+
+#include <gtest/gtest.h>
+
+#include <thread>
+
+#include "logic.h"
+#include "mps/error.h"
+#include "mps/wire/assembler.h"
+#include "registry.h"
+#include "shapes.h"
+
+namespace mps::server {
+namespace {
+
+grpc::StatusCode code_of(const std::function<void()>& f) {
+  try {
+    f();
+  } catch (...) {
+    return to_status(std::current_exception()).error_code();
+  }
+  return grpc::StatusCode::OK;
+}
+
+TEST(ErrorMapping, OneFunctionMapsEveryKind) {
+  const auto status = [](auto e) { return to_status(std::make_exception_ptr(e)); };
+  EXPECT_EQ(status(InvalidInput("x")).error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+  EXPECT_EQ(status(InvalidInput("bad level")).error_message(), "bad level");
+  EXPECT_EQ(status(Cancelled()).error_code(), grpc::StatusCode::CANCELLED);
+  EXPECT_EQ(status(std::bad_alloc()).error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_EQ(status(ServiceError(grpc::StatusCode::ABORTED, "a")).error_code(),
+            grpc::StatusCode::ABORTED);
+  EXPECT_EQ(status(std::runtime_error("boom")).error_code(), grpc::StatusCode::INTERNAL);
+}
+
+TEST(Registry, LimitsAnswerResourceExhausted) {
+  Limits limits;
+  limits.max_hierarchies = 2;
+  Registry registry(limits);
+  registry.add("a", test::sphere(100));
+  registry.add("b", test::sphere(100));
+  EXPECT_EQ(code_of([&] { registry.add("c", test::sphere(100)); }),
+            grpc::StatusCode::RESOURCE_EXHAUSTED);
+
+  Limits small;
+  small.memory_budget_bytes = 1000;
+  Registry tight(small);
+  EXPECT_EQ(code_of([&] { tight.add("big", test::sphere(1000)); }),
+            grpc::StatusCode::RESOURCE_EXHAUSTED);
+
+  Limits one_stream;
+  one_stream.max_concurrent_streams = 1;
+  Registry streams(one_stream);
+  {
+    auto slot = streams.acquire_stream();
+    EXPECT_EQ(code_of([&] { streams.acquire_stream(); }), grpc::StatusCode::RESOURCE_EXHAUSTED);
+  }
+  EXPECT_EQ(code_of([&] { streams.acquire_stream(); }), grpc::StatusCode::OK);
+}
+
+TEST(Registry, UnknownIdsAndUnanalysedHierarchies) {
+  Registry registry(Limits{});
+  EXPECT_EQ(code_of([&] { registry.view("nope"); }), grpc::StatusCode::NOT_FOUND);
+  EXPECT_EQ(code_of([&] { registry.remove("nope"); }), grpc::StatusCode::NOT_FOUND);
+  const std::string id = registry.add("a", test::sphere(100));
+  EXPECT_EQ(code_of([&] { registry.snapshot(id); }), grpc::StatusCode::FAILED_PRECONDITION);
+  registry.remove(id);
+  EXPECT_EQ(code_of([&] { registry.view(id); }), grpc::StatusCode::NOT_FOUND);
+}
+
+TEST(DecodeUpload, RefusesBadPayloadsWithReasons) {
+  Limits limits;
+  limits.max_upload_points = 100;
+  const std::string ok = wire::encode_points(test::sphere(50));
+  EXPECT_EQ(decode_upload(ok, v1::PAYLOAD_FORMAT_DRACO, limits).size(), 50u);
+  EXPECT_EQ(code_of([&] {
+              decode_upload(wire::encode_points(test::sphere(500)), v1::PAYLOAD_FORMAT_DRACO,
+                            limits);
+            }),
+            grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_EQ(code_of([&] { decode_upload(ok.substr(0, ok.size() / 2), v1::PAYLOAD_FORMAT_DRACO, limits); }),
+            grpc::StatusCode::INVALID_ARGUMENT);
+  PointSet nan = test::sphere(50);
+  nan.positions[7].x() = std::nan("");
+  EXPECT_EQ(code_of([&] {
+              decode_upload(wire::encode_points(nan, {.precision = wire::Precision::kFloat64}),
+                            v1::PAYLOAD_FORMAT_DRACO, limits);
+            }),
+            grpc::StatusCode::INVALID_ARGUMENT);
+  EXPECT_EQ(code_of([&] { decode_upload("ply\nformat ascii 1.0\nelement vertex 3\n", v1::PAYLOAD_FORMAT_PLY, limits); }),
+            grpc::StatusCode::INVALID_ARGUMENT);
+}
+
+// One analysed model shared by the tests below (analysis is the slow part).
+class ServiceLogic : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    input_ = new PointSet(test::height_field(70, 0.1));
+    v1::AnalysisOptions options;
+    options.set_max_levels(4);
+    options.set_min_level_points(100);
+    outcome_ = new AnalysisOutcome(run_analysis(*input_, options));
+  }
+  static void TearDownTestSuite() {
+    delete outcome_;
+    delete input_;
+  }
+
+  // Streams `snapshot` with `request` through the assembler; returns the received levels.
+  static std::vector<wire::ReceivedLevel> receive(const Snapshot& snapshot,
+                                                  const v1::StreamLevelsRequest& request,
+                                                  std::size_t* bytes = nullptr,
+                                                  const std::function<void()>& after_first = {}) {
+    wire::StreamAssembler assembler;
+    std::vector<wire::ReceivedLevel> levels;
+    const StreamPlan plan = plan_stream(*snapshot.model, request);
+    const bool done = stream_version(
+        "h1", snapshot, plan,
+        [&](const v1::StreamLevelsResponse& m) {
+          EXPECT_EQ(m.version(), snapshot.version);
+          if (auto level = assembler.add(m)) {
+            levels.push_back(std::move(*level));
+            if (levels.size() == 1 && after_first) after_first();
+          }
+          return true;
+        },
+        [] { return false; });
+    EXPECT_TRUE(done);
+    if (bytes) *bytes = assembler.payload_bytes();
+    return levels;
+  }
+
+  static PointSet* input_;
+  static AnalysisOutcome* outcome_;
+};
+PointSet* ServiceLogic::input_ = nullptr;
+AnalysisOutcome* ServiceLogic::outcome_ = nullptr;
+
+TEST_F(ServiceLogic, LosslessStreamsReproduceTheServersLevelsExactlyInBothModes) {
+  const Model& model = *outcome_->model;
+  const Snapshot snapshot{outcome_->model, 1};
+  for (auto mode : {v1::TRANSFER_MODE_POINTS, v1::TRANSFER_MODE_DETAILS}) {
+    v1::StreamLevelsRequest request;
+    request.set_mode(mode);
+    request.mutable_quantization()->set_lossless(true);
+    const auto levels = receive(snapshot, request);
+    ASSERT_EQ(int(levels.size()), model.level_count());
+    for (int l = 0; l < model.level_count(); ++l) {
+      EXPECT_EQ(levels[l].level, l);
+      ASSERT_EQ(levels[l].points.size(), model.level(l).size());
+      const PointError e = point_error(levels[l].points.positions, model.level(l).positions);
+      EXPECT_EQ(e.max, 0) << "mode " << mode << " level " << l;
+    }
+  }
+}
+
+TEST_F(ServiceLogic, DetailsModeMovesFewerBytesThanPointsMode) {
+  const Snapshot snapshot{outcome_->model, 1};
+  std::size_t points_bytes = 0, details_bytes = 0;
+  v1::StreamLevelsRequest request;
+  request.set_mode(v1::TRANSFER_MODE_POINTS);
+  receive(snapshot, request, &points_bytes);
+  request.set_mode(v1::TRANSFER_MODE_DETAILS);
+  receive(snapshot, request, &details_bytes);
+  std::printf("14-bit stream of %zu points: points mode %zu bytes, details mode %zu bytes\n",
+              input_->size(), points_bytes, details_bytes);
+  EXPECT_LT(details_bytes, points_bytes);
+}
+
+TEST_F(ServiceLogic, StreamStaysOnItsVersionWhileAnEditLands) {
+  Registry registry(Limits{});
+  const std::string id = registry.add("h", *input_);
+  registry.install(id, 0, outcome_->model);
+  const Snapshot before = registry.snapshot(id);
+  v1::StreamLevelsRequest request;
+  request.mutable_quantization()->set_lossless(true);
+  const auto levels = receive(before, request, nullptr, [&] {
+    // An edit lands after the first level went out.
+    v1::EditRequest edit;
+    edit.mutable_affine()->set_level(0);
+    for (double v : {1., 0., 0., 5., 0., 1., 0., 0., 0., 0., 1., 0.}) {
+      edit.mutable_affine()->add_transform(v);
+    }
+    registry.install(id, 1, apply_edit(*before.model, edit).model);
+  });
+  EXPECT_EQ(registry.snapshot(id).version, 2u);
+  for (const auto& level : levels) {
+    EXPECT_EQ(level.version, 1u);
+    EXPECT_EQ(point_error(level.points.positions, before.model->level(level.level).positions).max,
+              0);
+  }
+}
+
+TEST_F(ServiceLogic, LiveBandFactorsMatchACommittedScaling) {
+  const Model& model = *outcome_->model;
+  const std::vector<Scalar> factors = {1, 1.5, 0.5};
+  const Model committed = model.with_band_factors(factors);
+  v1::StreamLevelsRequest request;
+  request.mutable_quantization()->set_lossless(true);
+  for (Scalar f : factors) request.add_band_factors(f);
+  for (auto mode : {v1::TRANSFER_MODE_POINTS, v1::TRANSFER_MODE_DETAILS}) {
+    request.set_mode(mode);
+    const auto levels = receive(Snapshot{outcome_->model, 1}, request);
+    ASSERT_EQ(int(levels.size()), model.level_count());
+    for (int l = 0; l < model.level_count(); ++l) {
+      EXPECT_LE(point_error(levels[l].points.positions, committed.level(l).positions).max, 1e-12)
+          << "mode " << mode << " level " << l;
+    }
+  }
+}
+
+TEST_F(ServiceLogic, BadRequestsAreInvalidArgument) {
+  const Model& model = *outcome_->model;
+  v1::StreamLevelsRequest stream;
+  stream.set_start_level(99);
+  EXPECT_EQ(code_of([&] { plan_stream(model, stream); }), grpc::StatusCode::INVALID_ARGUMENT);
+  stream.set_start_level(2);
+  stream.set_target_level(1);
+  EXPECT_EQ(code_of([&] { plan_stream(model, stream); }), grpc::StatusCode::INVALID_ARGUMENT);
+  v1::EditRequest edit;
+  EXPECT_EQ(code_of([&] { apply_edit(model, edit); }), grpc::StatusCode::INVALID_ARGUMENT);
+  edit.mutable_affine()->set_level(0);
+  for (int i = 0; i < 11; ++i) edit.mutable_affine()->add_transform(1);
+  EXPECT_EQ(code_of([&] { apply_edit(model, edit); }), grpc::StatusCode::INVALID_ARGUMENT);
+  edit.mutable_affine()->set_level(42);
+  edit.mutable_affine()->add_transform(1);
+  EXPECT_EQ(code_of([&] { apply_edit(model, edit); }), grpc::StatusCode::INVALID_ARGUMENT);
+}
+
+TEST_F(ServiceLogic, FollowersWakeOnANewVersionAndOnDelete) {
+  Registry registry(Limits{});
+  const std::string id = registry.add("h", *input_);
+  registry.install(id, 0, outcome_->model);
+  EXPECT_FALSE(registry.wait_for_change(id, 1, std::chrono::milliseconds(1)).has_value());
+  std::thread editor([&] {
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    registry.install(id, 1, outcome_->model);
+  });
+  const auto next = registry.wait_for_change(id, 1, std::chrono::seconds(10));
+  editor.join();
+  ASSERT_TRUE(next.has_value());
+  EXPECT_EQ(next->version, 2u);
+  registry.remove(id);
+  EXPECT_EQ(code_of([&] { registry.wait_for_change(id, 2, std::chrono::seconds(1)); }),
+            grpc::StatusCode::NOT_FOUND);
+  EXPECT_EQ(code_of([&] { registry.install(id, 2, outcome_->model); }), grpc::StatusCode::ABORTED);
+}
+
+}  // namespace
+}  // namespace mps::server

@@ -1,0 +1,155 @@
+// The wire codec: Draco round trips of point sets and detail tuples, point order, error paths.
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+
+#include "mps/error.h"
+#include "mps/wire/codec.h"
+#include "shapes.h"
+
+namespace mps::wire {
+namespace {
+
+DetailLevel random_details(std::size_t n, std::size_t coarse, bool tilde, std::uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::uniform_int_distribution<Index> index(0, Index(coarse - 1));
+  std::uniform_real_distribution<float> beta(-0.2f, 1.2f);
+  std::normal_distribution<float> delta(0, 0.01f);
+  DetailLevel d;
+  for (std::size_t i = 0; i < n; ++i) {
+    d.triangles.push_back({index(rng), index(rng), index(rng)});
+    d.beta1.push_back(beta(rng));
+    d.beta2.push_back(beta(rng));
+    d.delta.push_back(delta(rng));
+    if (tilde) d.delta_tilde.push_back(delta(rng));
+  }
+  return d;
+}
+
+TEST(WireCodec, Float64PointsAreBitExactAndKeepOrder) {
+  const PointSet in = test::sphere(2000, 1.5, Vec3(0.1, -2, 3), 0.01);
+  const PointSet out = decode_points(encode_points(in, {.precision = Precision::kFloat64}));
+  ASSERT_EQ(out.size(), in.size());
+  ASSERT_TRUE(out.has_normals());
+  for (std::size_t i = 0; i < in.size(); ++i) {
+    EXPECT_EQ(out.positions[i], in.positions[i]) << i;
+    EXPECT_EQ(out.normals[i], in.normals[i]) << i;
+  }
+}
+
+TEST(WireCodec, Float32PointsWithinFloatRounding) {
+  const PointSet in = test::torus(40, 20);
+  const PointSet out = decode_points(encode_points(in, {.precision = Precision::kFloat32}));
+  ASSERT_EQ(out.size(), in.size());
+  for (std::size_t i = 0; i < in.size(); ++i) {
+    EXPECT_LE((out.positions[i] - in.positions[i]).norm(), 2e-7 * in.positions[i].norm() + 1e-30);
+  }
+}
+
+TEST(WireCodec, QuantizedPointsWithinTheStatedBound) {
+  const PointSet in = test::height_field(60, 0.2);
+  const Scalar side = bounding_box(in.positions).largest_side();
+  for (int bits : {8, 11, 14}) {
+    const PointSet out = decode_points(
+        encode_points(in, {.precision = Precision::kQuantized, .position_bits = bits}));
+    ASSERT_EQ(out.size(), in.size());
+    // Each coordinate within half a step of the largest side's 2^bits - 1 steps (float slack).
+    const Scalar bound = 0.5 * side / Scalar((1 << bits) - 1) * (1 + 1e-3) + 1e-6 * side;
+    for (std::size_t i = 0; i < in.size(); ++i) {
+      for (int c = 0; c < 3; ++c) {
+        ASSERT_LE(std::abs(out.positions[i][c] - in.positions[i][c]), bound)
+            << "bits " << bits << " point " << i;
+      }
+      EXPECT_NEAR(out.normals[i].dot(in.normals[i]), 1, 1e-3);
+    }
+  }
+}
+
+TEST(WireCodec, DuplicatesAreNeverMerged) {
+  PointSet in;
+  for (int i = 0; i < 50; ++i) {
+    in.positions.emplace_back(1, 2, 3);  // all identical
+    in.positions.emplace_back(i, 0, 0);
+  }
+  for (Precision p : {Precision::kFloat64, Precision::kFloat32, Precision::kQuantized}) {
+    const PointSet out = decode_points(encode_points(in, {.precision = p}));
+    ASSERT_EQ(out.size(), in.size());
+    EXPECT_FALSE(out.has_normals());
+    for (std::size_t i = 0; i < in.size(); ++i) {
+      EXPECT_NEAR((out.positions[i] - in.positions[i]).norm(), 0, 1e-2) << i;
+    }
+  }
+}
+
+TEST(WireCodec, LosslessDetailsAreBitExact) {
+  for (bool tilde : {false, true}) {
+    const DetailLevel in = random_details(3000, 800, tilde, 11);
+    const DetailLevel out =
+        decode_details(encode_details(in, {.lossless = true, .with_delta_tilde = tilde}), 800);
+    ASSERT_EQ(out.size(), in.size());
+    EXPECT_EQ(out.has_delta_tilde(), tilde);
+    EXPECT_EQ(out.triangles, in.triangles);
+    EXPECT_EQ(out.beta1, in.beta1);
+    EXPECT_EQ(out.beta2, in.beta2);
+    EXPECT_EQ(out.delta, in.delta);
+    EXPECT_EQ(out.delta_tilde, in.delta_tilde);
+  }
+}
+
+TEST(WireCodec, QuantizedDetailsWithinTheirRangeStep) {
+  const DetailLevel in = random_details(3000, 800, false, 12);
+  const int bits = 12;
+  const DetailLevel out = decode_details(encode_details(in, {.bits = bits}), 800);
+  EXPECT_EQ(out.triangles, in.triangles);  // indices are always exact
+  const auto range = [](const std::vector<float>& a, const std::vector<float>& b) {
+    float lo = a[0], hi = a[0];
+    for (float v : a) lo = std::min(lo, v), hi = std::max(hi, v);
+    for (float v : b) lo = std::min(lo, v), hi = std::max(hi, v);
+    return hi - lo;
+  };
+  const double beta_step = range(in.beta1, in.beta2) / ((1 << bits) - 1);
+  const double delta_step = range(in.delta, in.delta) / ((1 << bits) - 1);
+  for (std::size_t i = 0; i < in.size(); ++i) {
+    ASSERT_LE(std::abs(out.beta1[i] - in.beta1[i]), 0.5 * beta_step * 1.01) << i;
+    ASSERT_LE(std::abs(out.beta2[i] - in.beta2[i]), 0.5 * beta_step * 1.01) << i;
+    ASSERT_LE(std::abs(out.delta[i] - in.delta[i]), 0.5 * delta_step * 1.01) << i;
+  }
+}
+
+TEST(WireCodec, DetailIndicesOutsideTheCoarseLevelAreRefused) {
+  const DetailLevel in = random_details(100, 800, false, 13);
+  const std::string bytes = encode_details(in, {.lossless = true});
+  EXPECT_THROW(decode_details(bytes, 10), InvalidInput);
+}
+
+TEST(WireCodec, PointsPayloadIsNotADetailPayload) {
+  const std::string bytes = encode_points(test::sphere(100));
+  EXPECT_THROW(decode_details(bytes, 100), InvalidInput);
+}
+
+TEST(WireCodec, TruncatedAndCorruptedPayloadsRaiseInvalidInput) {
+  const std::string good = encode_points(test::sphere(500), {.precision = Precision::kQuantized});
+  EXPECT_THROW(decode_points(""), InvalidInput);
+  // Every truncation fails cleanly (no crash), at any cut.
+  for (std::size_t cut = 0; cut < good.size(); cut += 7) {
+    EXPECT_THROW(decode_points(std::string_view(good).substr(0, cut)), InvalidInput) << cut;
+  }
+  std::string bad = good;
+  for (std::size_t i = 0; i < 12 && i < bad.size(); ++i) bad[i] = char(0xA5 ^ i);
+  EXPECT_THROW(decode_points(bad), InvalidInput);
+  EXPECT_THROW(decode_points("definitely not draco"), InvalidInput);
+}
+
+TEST(WireCodec, SplitChunksCoversThePayloadInOrder) {
+  const std::string payload(2500, 'x');
+  const auto chunks = split_chunks(payload, 1000);
+  ASSERT_EQ(chunks.size(), 3u);
+  EXPECT_EQ(chunks[0].size(), 1000u);
+  EXPECT_EQ(chunks[2].size(), 500u);
+  EXPECT_EQ(split_chunks("", 1000).size(), 1u);
+}
+
+}  // namespace
+}  // namespace mps::wire
