@@ -316,4 +316,52 @@ BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Ve
   return out;
 }
 
+void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
+                           const BaseTriangleOptions& options, std::size_t max_count,
+                           BaseTriangleScratch& scratch, std::vector<std::array<Index, 3>>& out) {
+  out.clear();
+  Vec3 u, v;
+  tangent_basis(n, u, v);
+  index.knn(q, options.k, scratch.indices, scratch.squared_distances);
+  if (scratch.indices.empty()) return;
+  const Scalar r = std::sqrt(scratch.squared_distances.back());
+  gather(index.positions(), scratch.indices, q, n, u, v, options.filter_epsilon, 0,
+         kCoincident * r, scratch.fan);
+  std::sort(scratch.fan.begin(), scratch.fan.end(), by_distance);
+  const std::size_t m = std::min<std::size_t>(scratch.fan.size(), 8);
+  struct Scored {
+    Scalar score;
+    std::array<Index, 3> vertices;
+  };
+  std::vector<Scored> scored;
+  for (std::size_t i = 0; i < m; ++i) {
+    for (std::size_t j = i + 1; j < m; ++j) {
+      for (std::size_t k = j + 1; k < m; ++k) {
+        const Candidate& a = scratch.fan[i];
+        const Candidate& b = scratch.fan[j];
+        const Candidate& c = scratch.fan[k];
+        if (is_sliver(a, b, c)) continue;
+        const Vec3 pa(a.x, a.y, a.z), pb(b.x, b.y, b.z), pc(c.x, c.y, c.z);
+        const Vec3 normal = (pb - pa).cross(pc - pa).normalized();
+        // q is the origin of this frame: its height above the plane, per unit of edge.
+        const Scalar size = ((pb - pa).norm() + (pc - pa).norm() + (pc - pb).norm()) / 3;
+        const Scalar height = std::abs(normal.dot(pa)) / size;
+        // Enclosing in projection: the origin on the same side of all three edges.
+        const auto side = [](const Candidate& p0, const Candidate& p1) {
+          return p0.x * p1.y - p0.y * p1.x;
+        };
+        const Scalar s0 = side(a, b), s1 = side(b, c), s2 = side(c, a);
+        const bool encloses = (s0 >= 0 && s1 >= 0 && s2 >= 0) || (s0 <= 0 && s1 <= 0 && s2 <= 0);
+        scored.push_back({height + (encloses ? 0 : 10), {a.index, b.index, c.index}});
+      }
+    }
+  }
+  std::sort(scored.begin(), scored.end(), [](const Scored& x, const Scored& y) {
+    return x.score < y.score || (x.score == y.score && x.vertices < y.vertices);
+  });
+  for (std::size_t i = 0; i < scored.size() && out.size() < max_count; ++i) {
+    out.push_back(scored[i].vertices);
+  }
+}
+
 }  // namespace mps::detail

@@ -59,4 +59,12 @@ BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Ve
                                   const BaseTriangleOptions& options,
                                   BaseTriangleScratch& scratch);
 
+/// Further triangles for a point whose non-orthogonal projection did not converge on the first
+/// (beyond the paper, which only jitters): non-sliver triangles of the nearest candidates of the
+/// filtered N(q), those enclosing q first, then by the height of q above their plane relative to
+/// their size (a shorter q - r makes Eq. 11 contract faster). At most `max_count`.
+void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
+                           const BaseTriangleOptions& options, std::size_t max_count,
+                           BaseTriangleScratch& scratch, std::vector<std::array<Index, 3>>& out);
+
 }  // namespace mps::detail

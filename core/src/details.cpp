@@ -35,6 +35,8 @@ constexpr Scalar kMinDirectionCosine = 0.05;
 constexpr Scalar kOutsideTolerance = 1e-9;
 /// Relative area under which T has no usable plane (collinear or coincident vertices).
 constexpr Scalar kDegenerateArea = 1e-12;
+/// Triangles tried after the selected one when its projection does not converge.
+constexpr std::size_t kAlternativeTriangles = 6;
 
 std::uint64_t splitmix64(std::uint64_t x) {
   x += 0x9e3779b97f4a7c15ULL;
@@ -162,6 +164,32 @@ NonOrthogonalResult non_orthogonal_projection(const MlsSurface& surface, const V
   return result;
 }
 
+/// Psi with damping, for the points where the plain fixed-point iteration of the almost-orthogonal
+/// projection (x <- p - n(x)^T (p - a(x)) n(x)) oscillates (far from S, or where n(x) turns fast):
+/// x <- x + w (F(x) - x), with w halved whenever |F(x) - x| grows. Its fixed point is the same q,
+/// with p - q parallel to n(q), so reconstruction stays exact. False if it does not converge.
+bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& normal_q,
+                       int max_iterations, Scalar tolerance) {
+  Vec3 x = q.allFinite() ? q : p;
+  Scalar weight = 0.5;
+  Scalar previous = std::numeric_limits<Scalar>::infinity();
+  for (int it = 0; it < max_iterations; ++it) {
+    const LocalFrame f = surface.frame(x);
+    const Vec3 target = p - f.normal.dot(p - f.centroid) * f.normal;
+    const Scalar step = (target - x).norm();
+    if (!std::isfinite(step)) return false;
+    if (step <= tolerance * f.h) {
+      q = target;
+      normal_q = surface.frame(q).normal;
+      return true;
+    }
+    if (step > previous) weight = std::max(weight * 0.5, 1.0 / 64);
+    previous = step;
+    x += weight * (target - x);
+  }
+  return false;
+}
+
 /// Barycentric coordinates (beta1, beta2) of r in (p0, p1, p2), least squares when degenerate.
 void barycentric(const Vec3& r, const Vec3& p0, const Vec3& p1, const Vec3& p2, Scalar& beta1,
                  Scalar& beta2) {
@@ -181,6 +209,54 @@ void barycentric(const Vec3& r, const Vec3& p0, const Vec3& p1, const Vec3& p2, 
   } else if (d22 > 0) {
     beta2 = d2 / d22;
   }
+}
+
+/// The outcome of Section 4.2.3 on one triangle.
+struct Solution {
+  std::array<Index, 3> vertices{0, 0, 0};
+  Vec3 r = Vec3::Zero();
+  Vec3 normal_r = Vec3::UnitZ();
+  Scalar beta1 = 0, beta2 = 0;
+  Scalar error2 = std::numeric_limits<Scalar>::infinity();
+  bool converged = false, damped = false, jittered = false;
+  bool degenerate = false;  ///< collinear or coincident vertices: no plane H_T
+};
+
+Solution solve_on_triangle(const MlsSurface& coarse, const std::vector<Vec3>& positions,
+                           const std::array<Index, 3>& vertices, const Vec3& q,
+                           const Vec3& normal_q, std::uint64_t seed,
+                           const DetailOptions& options) {
+  Solution s;
+  s.vertices = vertices;
+  const Vec3& p0 = positions[vertices[0]];
+  const Vec3& p1 = positions[vertices[1]];
+  const Vec3& p2 = positions[vertices[2]];
+  Vec3 normal_t = (p1 - p0).cross(p2 - p0);
+  const Scalar longest2 =
+      std::max({(p1 - p0).squaredNorm(), (p2 - p0).squaredNorm(), (p2 - p1).squaredNorm()});
+  s.degenerate = !(normal_t.norm() > kDegenerateArea * longest2);
+  if (s.degenerate) {
+    // No plane: keep the representable point nearest to q (on the longest edge, or p0).
+    barycentric(q, p0, p1, p2, s.beta1, s.beta2);
+    s.r = (1 - s.beta1 - s.beta2) * p0 + s.beta1 * p1 + s.beta2 * p2;
+    s.normal_r = coarse.frame(s.r).normal;
+    s.error2 = (q - s.r).cross(s.normal_r).squaredNorm();
+    return s;
+  }
+  normal_t.normalize();
+  if (normal_t.dot(normal_q) < 0) normal_t = -normal_t;
+  const PlaneOfT plane{p0, normal_t};
+  const Scalar mean_edge = ((p1 - p0).norm() + (p2 - p0).norm() + (p2 - p1).norm()) / Scalar(3);
+  const NonOrthogonalResult solved = non_orthogonal_projection(
+      coarse, q, normal_q, plane, options.jitter_amplitude * mean_edge, seed, options);
+  s.r = solved.best.r;
+  s.normal_r = solved.best.normal;
+  s.error2 = solved.best.error2;
+  s.converged = solved.converged;
+  s.damped = solved.damped;
+  s.jittered = solved.jittered;
+  barycentric(s.r, p0, p1, p2, s.beta1, s.beta2);
+  return s;
 }
 
 }  // namespace
@@ -214,6 +290,7 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
 #pragma omp parallel
   {
     detail::BaseTriangleScratch scratch;
+    std::vector<std::array<Index, 3>> alternatives;
 #pragma omp for schedule(dynamic, 256)
     for (std::ptrdiff_t signed_i = 0; signed_i < static_cast<std::ptrdiff_t>(n); ++signed_i) {
       const std::size_t i = static_cast<std::size_t>(signed_i);
@@ -224,7 +301,12 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
       const ProjectionResult projection = coarse.project(p, options.projection);
       Vec3 q = projection.point;
       Vec3 normal_q = projection.normal;
-      if (!projection.converged) flags |= kOutcomeProjectionFailed;
+      if (!projection.converged &&
+          !(options.projection == ProjectionKind::kAlmostOrthogonal &&
+            damped_projection(coarse, p, q, normal_q, 4 * coarse.options().max_projection_iterations,
+                              coarse.options().projection_tolerance))) {
+        flags |= kOutcomeProjectionFailed;
+      }
       if (!q.allFinite() || !normal_q.allFinite()) {  // never propagate a NaN
         const LocalFrame frame = coarse.frame(p);
         q = p - frame.implicit * frame.normal;
@@ -238,42 +320,38 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
           detail::select_base_triangle(coarse.index(), q, normal_q, triangle_options, scratch);
       if (triangle.boundary_case) flags |= kOutcomeBoundaryCase;
       if (triangle.sphere_retry) flags |= kOutcomeSphereRetry;
-      const Vec3& p0 = coarse_positions[triangle.vertices[0]];
-      const Vec3& p1 = coarse_positions[triangle.vertices[1]];
-      const Vec3& p2 = coarse_positions[triangle.vertices[2]];
-      Vec3 normal_t = (p1 - p0).cross(p2 - p0);
-      const Scalar longest2 =
-          std::max({(p1 - p0).squaredNorm(), (p2 - p0).squaredNorm(), (p2 - p1).squaredNorm()});
-      const bool degenerate = !(normal_t.norm() > kDegenerateArea * longest2);
-
       // Section 4.2.3: r on H_T with q - r parallel to n(r).
-      Vec3 r;
-      Vec3 normal_r;
-      Scalar beta1 = 0, beta2 = 0;
-      if (!degenerate) {
-        normal_t.normalize();
-        if (normal_t.dot(normal_q) < 0) normal_t = -normal_t;
-        const PlaneOfT plane{p0, normal_t};
-        const Scalar mean_edge =
-            ((p1 - p0).norm() + (p2 - p0).norm() + (p2 - p1).norm()) / Scalar(3);
-        const NonOrthogonalResult solved = non_orthogonal_projection(
-            coarse, q, normal_q, plane, options.jitter_amplitude * mean_edge,
-            options.jitter_seed ^ (static_cast<std::uint64_t>(i) * 0xd1b54a32d192ed03ULL),
-            options);
-        r = solved.best.r;
-        normal_r = solved.best.normal;
-        if (solved.converged) flags |= kOutcomeConverged;
-        else flags |= kOutcomeGaveUp;
-        if (solved.damped) flags |= kOutcomeDamped;
-        if (solved.jittered) flags |= kOutcomeJittered;
-        barycentric(r, p0, p1, p2, beta1, beta2);
-      } else {
-        // No plane: keep the representable point nearest to q (on the longest edge, or p0).
-        barycentric(q, p0, p1, p2, beta1, beta2);
-        r = (1 - beta1 - beta2) * p0 + beta1 * p1 + beta2 * p2;
-        normal_r = coarse.frame(r).normal;
-        flags |= kOutcomeGaveUp;
+      const std::uint64_t seed =
+          options.jitter_seed ^ (static_cast<std::uint64_t>(i) * 0xd1b54a32d192ed03ULL);
+      Solution best = solve_on_triangle(coarse, coarse_positions, triangle.vertices, q, normal_q,
+                                        seed, options);
+      if (!best.converged && !best.degenerate) {
+        // Beyond the paper: other triangles of N(q) before giving up (noisy, multi-layered
+        // parts where n(x) turns too fast for Eq. 11 on the first plane).
+        detail::alternative_triangles(coarse.index(), q, normal_q, triangle_options,
+                                      kAlternativeTriangles, scratch, alternatives);
+        for (const auto& vertices : alternatives) {
+          if (vertices == triangle.vertices) continue;
+          const Solution s = solve_on_triangle(coarse, coarse_positions, vertices, q, normal_q,
+                                               seed, options);
+          if (s.degenerate || !(s.error2 < best.error2)) continue;
+          const bool damped = best.damped, jittered = best.jittered;
+          best = s;
+          best.damped = best.damped || damped;
+          best.jittered = best.jittered || jittered;
+          if (best.converged) break;
+        }
       }
+      if (best.converged) flags |= kOutcomeConverged;
+      else flags |= kOutcomeGaveUp;
+      if (best.damped) flags |= kOutcomeDamped;
+      if (best.jittered) flags |= kOutcomeJittered;
+      const Vec3& r = best.r;
+      const Vec3& normal_r = best.normal_r;
+      const Scalar beta1 = best.beta1, beta2 = best.beta2;
+      const Vec3& p0 = coarse_positions[best.vertices[0]];
+      const Vec3& p1 = coarse_positions[best.vertices[1]];
+      const Vec3& p2 = coarse_positions[best.vertices[2]];
       const Scalar beta0 = 1 - beta1 - beta2;
       if (beta0 < -kOutsideTolerance || beta1 < -kOutsideTolerance ||
           beta2 < -kOutsideTolerance) {
@@ -281,7 +359,7 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
       }
 
       // Eq. 6, with the optional delta_tilde and the scaled delta of Section 5.
-      details.triangles[i] = triangle.vertices;
+      details.triangles[i] = best.vertices;
       details.beta1[i] = static_cast<DetailScalar>(beta1);
       details.beta2[i] = static_cast<DetailScalar>(beta2);
       details.delta[i] =

@@ -19,6 +19,54 @@
 // the loop is parallel and the result does not depend on the thread count.
 
 namespace mps {
+namespace {
+
+struct Crossing {
+  Vec3 point;
+  Vec3 normal;
+  bool converged = false;
+};
+
+/// Eq. 15 on the line {origin + t d}, from t = t0, stopping as the paper says when
+/// |n(q)^T (q - a(q))| < epsilon (relative to h). Each step is the Eq. 15 step (the crossing of
+/// the line with the plane through a(q_t) normal to n(q_t)), halved while it does not decrease
+/// |n^T (q - a)|: where the line is nearly tangent to S, or n turns quickly along it, the bare
+/// iteration walks off to another crossing even when it starts on S.
+Crossing intersect(const MlsSurface& surface, const Vec3& origin, const Vec3& d, Scalar t0) {
+  const MlsOptions& options = surface.options();
+  Crossing out;
+  Scalar t = t0;
+  Vec3 x = origin + t * d;
+  LocalFrame f = surface.frame(x);
+  Scalar g = std::abs(f.implicit);
+  for (int it = 0; it < options.max_intersection_iterations; ++it) {
+    if (g <= options.intersection_tolerance * f.h) {
+      out.converged = true;
+      break;
+    }
+    const Scalar denominator = f.normal.dot(d);
+    if (!(std::abs(denominator) > 1e-8)) break;
+    Scalar step = -f.implicit / denominator;
+    bool improved = false;
+    for (int halving = 0; halving < 12 && !improved; ++halving, step *= 0.5) {
+      const Vec3 y = origin + (t + step) * d;
+      const LocalFrame fy = surface.frame(y);
+      if (std::abs(fy.implicit) < g) {
+        t += step;
+        x = y;
+        f = fy;
+        g = std::abs(fy.implicit);
+        improved = true;
+      }
+    }
+    if (!improved) break;
+  }
+  out.point = x;
+  out.normal = f.normal;
+  return out;
+}
+
+}  // namespace
 
 LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& details,
                                 const LevelSynthesisOptions& options) {
@@ -67,7 +115,12 @@ LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& det
     Vec3 normal_q;
     bool ok = true;
     if (!fast) {
-      const IntersectionResult hit = coarse.intersect_line(r, normal_r);
+      // Eq. 15 on the line (r, n(r)). It starts from r + delta_tilde n(r) when delta_tilde is
+      // stored rather than from r: the same line, but the iteration then settles on the crossing
+      // of S near the analysed q, not on another sheet of a thin or multi-layered part. Under a
+      // deformation it is still the crossing nearest the fast variant's estimate.
+      const Scalar t0 = details.has_delta_tilde() ? Scalar(details.delta_tilde[i]) : 0;
+      const Crossing hit = intersect(coarse, r, normal_r, t0);
       q = hit.point;
       normal_q = hit.normal;
       ok = hit.converged;
