@@ -340,11 +340,17 @@ void reconstruct_scan(const std::string& name, Scalar max_outside_fraction) {
     const PointError err = point_error(levels.back().positions, input.positions, unit);
     EXPECT_LE(err.rms, kExact) << name << " variant " << int(v) << " max " << err.max;
   }
+  // Section 4.2.3's bound, over the scan's own points (the finest level's details). The coarser
+  // levels are not held to it: cluster centroids sit up to half a cluster inside the boundary of
+  // the level they summarize, so the strip of fine points beyond the coarse hull, where r is
+  // necessarily outside T, widens relative to the spacing level after level.
+  const int finest = a.hierarchy.finest_level();
+  const std::size_t outside =
+      a.stats.levels[static_cast<std::size_t>(finest)].outcomes.outside_triangle;
+  EXPECT_LE(Scalar(outside), max_outside_fraction * Scalar(input.size())) << name;
   const DetailOutcomeCounts totals = a.stats.totals();
-  std::size_t detail_points = 0;
-  for (int l = 1; l < a.hierarchy.level_count(); ++l) detail_points += a.hierarchy.point_count(l);
-  EXPECT_LE(Scalar(totals.outside_triangle), max_outside_fraction * Scalar(detail_points))
-      << name;
+  EXPECT_EQ(totals.gave_up, 0u) << name;
+  EXPECT_EQ(totals.projection_failed, 0u) << name;
 }
 
 TEST(Scans, Bunny) { reconstruct_scan("bunny.ply", 0.02); }
