@@ -24,8 +24,8 @@ namespace {
 // Role tags stored as the attributes' unique ids, so a decoder can check the layout instead of
 // trusting attribute order.
 enum DetailAttribute : std::uint32_t {
-  kAttrT0 = 1,
-  kAttrEdges = 2,
+  kAttrRanks = 1,
+  kAttrExplicit = 2,
   kAttrBetas = 3,
   kAttrDelta = 4,
   kAttrDeltaTilde = 5,
@@ -114,6 +114,33 @@ const draco::PointAttribute& attribute_by_role(const draco::PointCloud& pc, std:
   throw InvalidInput(std::string("detail payload: attribute ") + what + " is missing");
 }
 
+// Move-to-front list of recently used coarse indices, replayed identically by the decoder.
+class RecentIndices {
+ public:
+  static constexpr std::size_t kSize = 32;
+  /// 1-based rank of `index` in the list, 0 if absent.
+  int rank(Index index) const {
+    for (std::size_t i = 0; i < list_.size(); ++i) {
+      if (list_[i] == index) return int(i) + 1;
+    }
+    return 0;
+  }
+  Index at(int rank) const { return list_.at(std::size_t(rank - 1)); }
+  std::size_t size() const { return list_.size(); }
+  void use(Index index) {
+    const int r = rank(index);
+    if (r > 0) {
+      list_.erase(list_.begin() + (r - 1));
+    } else if (list_.size() == kSize) {
+      list_.pop_back();
+    }
+    list_.insert(list_.begin(), index);
+  }
+
+ private:
+  std::vector<Index> list_;
+};
+
 }  // namespace
 
 std::string encode_points(const PointSet& points, const PointEncoding& encoding) {
@@ -190,20 +217,29 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
   draco::PointCloud pc;
   pc.set_num_points(static_cast<draco::PointIndex::ValueType>(n));
   const auto generic = draco::GeometryAttribute::GENERIC;
-  const int t0_id = add_attribute<std::int32_t>(
-      pc, generic, 1, draco::DT_INT32, kAttrT0,
-      [&](auto i, std::int32_t* v) { v[0] = static_cast<std::int32_t>(details.triangles[i][0]); });
-  // t1 and t2 are neighbours of t0 in the coarse level: their offsets from t0 are small, but
-  // unrelated from one point to the next, so they are entropy-coded without delta prediction.
-  const int edges_id =
-      add_attribute<std::int32_t>(pc, generic, 2, draco::DT_INT32, kAttrEdges,
-                                  [&](auto i, std::int32_t* v) {
-                                    const auto& t = details.triangles[i];
-                                    v[0] = static_cast<std::int32_t>(t[1]) -
-                                           static_cast<std::int32_t>(t[0]);
-                                    v[1] = static_cast<std::int32_t>(t[2]) -
-                                           static_cast<std::int32_t>(t[0]);
-                                  });
+  // Ranks and explicit indices, computed in point order as the decoder will replay them.
+  std::vector<std::array<std::int32_t, 3>> ranks(n), explicit_values(n);
+  {
+    RecentIndices recent;
+    std::int64_t previous = 0;
+    for (std::size_t i = 0; i < n; ++i) {
+      for (int k = 0; k < 3; ++k) {
+        const Index index = details.triangles[i][k];
+        const int r = recent.rank(index);
+        ranks[i][k] = r;
+        explicit_values[i][k] = r > 0 ? 0 : static_cast<std::int32_t>(std::int64_t(index) - previous);
+        if (r == 0) previous = index;
+        recent.use(index);
+      }
+    }
+  }
+  const int ranks_id = add_attribute<std::int32_t>(
+      pc, generic, 3, draco::DT_INT32, kAttrRanks,
+      [&](auto i, std::int32_t* v) { std::copy(ranks[i].begin(), ranks[i].end(), v); });
+  const int explicit_id = add_attribute<std::int32_t>(
+      pc, generic, 3, draco::DT_INT32, kAttrExplicit, [&](auto i, std::int32_t* v) {
+        std::copy(explicit_values[i].begin(), explicit_values[i].end(), v);
+      });
   const int betas_id = add_attribute<float>(pc, generic, 2, draco::DT_FLOAT32, kAttrBetas,
                                             [&](auto i, float* v) {
                                               v[0] = details.beta1[i];
@@ -217,21 +253,23 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
             : -1;
 
   draco::ExpertEncoder encoder(pc);
-  encoder.SetAttributePredictionScheme(t0_id, draco::PREDICTION_DIFFERENCE);
-  encoder.SetAttributePredictionScheme(edges_id, draco::PREDICTION_NONE);
+  // Both index attributes are already decorrelated; delta prediction would only add entropy.
+  encoder.SetAttributePredictionScheme(ranks_id, draco::PREDICTION_NONE);
+  encoder.SetAttributePredictionScheme(explicit_id, draco::PREDICTION_NONE);
   if (!encoding.lossless) {
-    const int bits = clamp_bits(encoding.bits, "detail");
-    encoder.SetAttributeQuantization(betas_id, bits);
-    encoder.SetAttributeQuantization(delta_id, bits);
-    if (tilde_id >= 0) encoder.SetAttributeQuantization(tilde_id, bits);
+    const int beta_bits = clamp_bits(encoding.beta_bits, "beta");
+    const int delta_bits = clamp_bits(encoding.delta_bits, "delta");
+    encoder.SetAttributeQuantization(betas_id, beta_bits);
+    encoder.SetAttributeQuantization(delta_id, delta_bits);
+    if (tilde_id >= 0) encoder.SetAttributeQuantization(tilde_id, delta_bits);
   }
   return encode(pc, encoder, encoding.speed);
 }
 
 DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
   const auto pc = decode_cloud(bytes, "detail payload");
-  const auto& t0 = attribute_by_role(*pc, kAttrT0, 1, "t0");
-  const auto& edges = attribute_by_role(*pc, kAttrEdges, 2, "t1-t0, t2-t0");
+  const auto& ranks = attribute_by_role(*pc, kAttrRanks, 3, "index ranks");
+  const auto& explicit_values = attribute_by_role(*pc, kAttrExplicit, 3, "explicit indices");
   const auto& betas = attribute_by_role(*pc, kAttrBetas, 2, "beta");
   const auto& delta = attribute_by_role(*pc, kAttrDelta, 1, "delta");
   const draco::PointAttribute* tilde = nullptr;
@@ -250,21 +288,34 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
   const auto in_range = [&](std::int64_t index) {
     return index >= 0 && static_cast<std::uint64_t>(index) < coarse_points;
   };
-  std::int32_t a = 0;
-  std::array<std::int32_t, 2> e{};
+  std::array<std::int32_t, 3> r{};
+  std::array<std::int32_t, 3> e{};
   std::array<float, 2> b{};
   float d = 0;
+  RecentIndices recent;
+  std::int64_t previous = 0;
   for (draco::PointIndex::ValueType i = 0; i < n; ++i) {
-    read_value(t0, i, 1, &a, "detail payload");
-    read_value(edges, i, 2, e.data(), "detail payload");
-    const std::int64_t i1 = std::int64_t(a) + e[0];
-    const std::int64_t i2 = std::int64_t(a) + e[1];
-    if (!in_range(a) || !in_range(i1) || !in_range(i2)) {
-      throw InvalidInput("detail payload: triangle of point " + std::to_string(i) +
-                         " references a point outside the coarser level (" +
-                         std::to_string(coarse_points) + " points)");
+    read_value(ranks, i, 3, r.data(), "detail payload");
+    read_value(explicit_values, i, 3, e.data(), "detail payload");
+    for (int k = 0; k < 3; ++k) {
+      std::int64_t index = 0;
+      if (r[k] > 0) {
+        if (std::size_t(r[k]) > recent.size()) {
+          throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
+        }
+        index = recent.at(r[k]);
+      } else {
+        index = previous + e[k];
+        previous = index;
+      }
+      if (!in_range(index)) {
+        throw InvalidInput("detail payload: triangle of point " + std::to_string(i) +
+                           " references a point outside the coarser level (" +
+                           std::to_string(coarse_points) + " points)");
+      }
+      out.triangles[i][k] = static_cast<Index>(index);
+      recent.use(static_cast<Index>(index));
     }
-    out.triangles[i] = {static_cast<Index>(a), static_cast<Index>(i1), static_cast<Index>(i2)};
     read_value(betas, i, 2, b.data(), "detail payload");
     out.beta1[i] = b[0];
     out.beta2[i] = b[1];
@@ -279,6 +330,39 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
       throw InvalidInput("detail payload: non-finite detail scalar at point " + std::to_string(i));
     }
   }
+  return out;
+}
+
+DetailEncoding matched_detail_encoding(const DetailLevel& details, const PointSet& coarse,
+                                       Scalar side, int position_bits) {
+  DetailEncoding out;
+  const std::size_t n = details.size();
+  if (n == 0 || !(side > 0)) return out;
+  const Scalar step = side / Scalar((std::uint64_t(1) << clamp_bits(position_bits, "position")) - 1);
+  Scalar edge = 0;
+  float beta_lo = details.beta1[0], beta_hi = details.beta1[0];
+  float delta_lo = details.delta[0], delta_hi = details.delta[0];
+  for (std::size_t i = 0; i < n; ++i) {
+    const auto& t = details.triangles[i];
+    if (t[1] < coarse.size() && t[0] < coarse.size()) {
+      edge += (coarse.positions[t[1]] - coarse.positions[t[0]]).norm();
+    }
+    beta_lo = std::min({beta_lo, details.beta1[i], details.beta2[i]});
+    beta_hi = std::max({beta_hi, details.beta1[i], details.beta2[i]});
+    delta_lo = std::min(delta_lo, details.delta[i]);
+    delta_hi = std::max(delta_hi, details.delta[i]);
+    if (details.has_delta_tilde()) {
+      delta_lo = std::min(delta_lo, details.delta_tilde[i]);
+      delta_hi = std::max(delta_hi, details.delta_tilde[i]);
+    }
+  }
+  edge /= Scalar(n);  // mean edge: the bound holds on average (RMS), not for every point
+  // Levels of quantization so that one step moves a point by at most about `step`, plus a bit.
+  const auto bits_for = [](Scalar span) {
+    return std::clamp(int(std::ceil(std::log2(std::max(span, Scalar(1)) + 1))) + 1, 4, 30);
+  };
+  out.beta_bits = bits_for(Scalar(beta_hi - beta_lo) * edge / step);
+  out.delta_bits = bits_for(Scalar(delta_hi - delta_lo) / step);
   return out;
 }
 

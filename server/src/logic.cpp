@@ -183,14 +183,15 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
     plan.points.precision = wire::Precision::kQuantized;
     plan.points.position_bits = q.position_bits() != 0 ? int(q.position_bits()) : 14;
     plan.points.normal_bits = q.normal_bits() != 0 ? int(q.normal_bits()) : 10;
-    plan.details.bits =
-        q.detail_bits() != 0 ? int(q.detail_bits()) : std::min(30, plan.points.position_bits + 2);
-    for (int bits : {plan.points.position_bits, plan.points.normal_bits, plan.details.bits}) {
+    plan.detail_bits = int(q.detail_bits());
+    plan.details.beta_bits = plan.details.delta_bits = plan.detail_bits;
+    for (int bits : {plan.points.position_bits, plan.points.normal_bits}) {
       if (bits < 1 || bits > 30) throw InvalidInput("quantization bits must be in 1..30");
     }
+    if (plan.detail_bits > 30) throw InvalidInput("detail bits must be in 0..30");
     plan.quantization.set_position_bits(std::uint32_t(plan.points.position_bits));
     plan.quantization.set_normal_bits(std::uint32_t(plan.points.normal_bits));
-    plan.quantization.set_detail_bits(std::uint32_t(plan.details.bits));
+    plan.quantization.set_detail_bits(std::uint32_t(plan.detail_bits));
   }
   plan.details.with_delta_tilde = plan.synthesis.variant == SynthesisVariant::kFast;
   constexpr std::size_t kMaxChunk = std::size_t(1) << 20;
@@ -250,7 +251,17 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
   for (int level = first; level <= plan.target_level; ++level) {
     if (cancelled()) return false;
     if (level > plan.last_points_level) {
-      const std::string payload = wire::encode_details(hierarchy.details[level], plan.details);
+      wire::DetailEncoding encoding = plan.details;
+      if (!encoding.lossless && plan.detail_bits == 0) {
+        // Match the detail scalars' precision to the positions' (see matched_detail_encoding).
+        const PointSet& coarse = model.level(level - 1);
+        const wire::DetailEncoding matched = wire::matched_detail_encoding(
+            hierarchy.details[level], coarse, bounding_box(coarse.positions).largest_side(),
+            plan.points.position_bits);
+        encoding.beta_bits = matched.beta_bits;
+        encoding.delta_bits = matched.delta_bits;
+      }
+      const std::string payload = wire::encode_details(hierarchy.details[level], encoding);
       if (!send(level, v1::LEVEL_ENCODING_DETAILS, hierarchy.details[level].size(), payload,
                 ms_since(start), 0)) {
         return false;

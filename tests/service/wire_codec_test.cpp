@@ -101,7 +101,7 @@ TEST(WireCodec, LosslessDetailsAreBitExact) {
 TEST(WireCodec, QuantizedDetailsWithinTheirRangeStep) {
   const DetailLevel in = random_details(3000, 800, false, 12);
   const int bits = 12;
-  const DetailLevel out = decode_details(encode_details(in, {.bits = bits}), 800);
+  const DetailLevel out = decode_details(encode_details(in, {.beta_bits = bits, .delta_bits = bits}), 800);
   EXPECT_EQ(out.triangles, in.triangles);  // indices are always exact
   const auto range = [](const std::vector<float>& a, const std::vector<float>& b) {
     float lo = a[0], hi = a[0];

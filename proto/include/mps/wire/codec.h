@@ -45,9 +45,10 @@ PointSet decode_points(std::string_view bytes);
 struct DetailEncoding {
   /// Float32 scalars stored raw: decoding gives back the stored tuples bit for bit.
   bool lossless = false;
-  /// Quantization bits of beta1, beta2 (together), delta and delta_tilde (each over its range),
-  /// when not lossless (1..30).
-  int bits = 16;
+  /// Quantization bits of beta1, beta2 (together, over their range), when not lossless (1..30).
+  int beta_bits = 16;
+  /// Quantization bits of delta and delta_tilde (each over its range), when not lossless (1..30).
+  int delta_bits = 16;
   /// Send delta_tilde (only the fast synthesis variant needs it).
   bool with_delta_tilde = false;
   /// Draco's encoding speed, 0 .. 10.
@@ -55,8 +56,11 @@ struct DetailEncoding {
 };
 
 /// The tuples of one level as a Draco point cloud of generic attributes, one entry per fine
-/// point: t0 (delta-coded between consecutive points), (t1 - t0, t2 - t0), (beta1, beta2), delta,
-/// and delta_tilde when asked (and stored).
+/// point. Triangle indices go through a move-to-front list of recently used coarse points
+/// (consecutive fine points share base-triangle vertices, so most indices are a small rank):
+/// per point the 3 ranks (0 = not in the list) and the 3 explicit indices where the rank is 0
+/// (delta-coded against the previous explicit index, else 0). Then (beta1, beta2), delta, and
+/// delta_tilde when asked (and stored). Indices are always exact.
 std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding = {});
 
 /// Decodes detail tuples; every triangle index must be below `coarse_points` (the size of the
@@ -65,6 +69,14 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points);
 
 /// Splits a payload into consecutive slices of at most `max_bytes` (at least one slice, possibly
 /// empty).
+/// Bits that quantize detail scalars to about the precision of positions quantized with
+/// `position_bits` over a box of largest side `side`: a beta error moves r by beta_step times the
+/// triangle's edge (the mean edge is used: the bound holds for the RMS), a delta error moves the
+/// point by itself. `coarse` is the level the triangles
+/// index.
+DetailEncoding matched_detail_encoding(const DetailLevel& details, const PointSet& coarse,
+                                       Scalar side, int position_bits);
+
 std::vector<std::string_view> split_chunks(std::string_view payload, std::size_t max_bytes);
 
 }  // namespace mps::wire
