@@ -113,7 +113,7 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     add_stage(stats.stages, "normals", seconds_since(t));
   }
 
-  // Eq. 4: P^{l-1} = Lambda(Phi(P^l)), until max_levels or min_level_points.
+  // Eq. 4: P^{l-1} = Lambda(Phi(P^l)), until max_levels, min_level_points or min_level_reduction.
   double coarsened = 0;
   while (static_cast<int>(fine_first.size()) < options.max_levels) {
     report(progress, "coarsen", static_cast<int>(fine_first.size()),
@@ -123,7 +123,9 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     add_stage(stats.stages, "coarsen", seconds_since(t));
     coarsened += double(fine_first.back().size());
     PointSet& coarse = step.coarse.centroids;
-    if (coarse.size() < options.min_level_points || coarse.size() >= fine_first.back().size()) {
+    const Scalar reduction =
+        Scalar(fine_first.back().size()) / Scalar(std::max<std::size_t>(1, coarse.size()));
+    if (coarse.size() < options.min_level_points || !(reduction >= options.min_level_reduction)) {
       break;
     }
     fine_first.push_back(std::move(coarse));

@@ -18,8 +18,12 @@ namespace mps {
 struct AnalysisOptions {
   /// Stop when the hierarchy has this many levels (input included) ...
   int max_levels = 6;
-  /// ... or when the next coarser level would have fewer points than this.
+  /// ... or when the next coarser level would have fewer points than this ...
   std::size_t min_level_points = 300;
+  /// ... or when it would keep more than 1/min_level_reduction of the finer level's points (the
+  /// refinement of Section 4.1 split nearly every cluster: the shape is too thin for the spacing,
+  /// and such a level would add structure without removing a frequency band).
+  Scalar min_level_reduction = 2.5;
   /// MLS of the detail extraction and of synthesis (stored in the hierarchy).
   MlsOptions mls;
   CoarseningOptions coarsening;
