@@ -20,10 +20,12 @@ int main(int argc, char** argv) {
   app.fallthrough();
   GlobalOptions g;
   if (const char* env = std::getenv("MPS_SERVER")) g.server = env;
-  app.add_option("--server", g.server, "server HOST:PORT (default $MPS_SERVER or 127.0.0.1:50051)");
+  app.add_option("--server", g.server, "server HOST:PORT (default $MPS_SERVER or 127.0.0.1:50051)")
+      ->multi_option_policy(CLI::MultiOptionPolicy::TakeLast);
   app.add_option("--timeout", g.timeout_seconds, "deadline of every call, seconds")
       ->capture_default_str()
-      ->check(CLI::PositiveNumber);
+      ->check(CLI::PositiveNumber)
+      ->multi_option_policy(CLI::MultiOptionPolicy::TakeLast);
   app.add_flag("--json", g.json, "machine-readable output: one JSON object on stdout");
 
   UploadOptions upload;

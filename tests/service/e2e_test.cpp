@@ -69,6 +69,7 @@ class ServiceE2E : public ::testing::Test {
     const JsonValue an = client_->ok({"analyze", id, "--levels", std::to_string(levels),
                                       "--min-points", "100"});
     EXPECT_EQ(an["version"].integer(), 1);
+    levels_ = static_cast<int>(an["levels"].size());
     return id;
   }
 
@@ -81,6 +82,7 @@ class ServiceE2E : public ::testing::Test {
     return read_point_set(path(name));
   }
 
+  int levels_ = 0;  // levels of the last prepared hierarchy
   fs::path dir_;
   std::unique_ptr<Server> server_;
   std::unique_ptr<Client> client_;
@@ -148,10 +150,13 @@ TEST_F(ServiceE2E, DetailsModeMovesFewerBytesThanPointsMode) {
 TEST_F(ServiceE2E, LevelsArriveCoarseToFineAndTheCoarsestBeforeTheFinestIsSynthesized) {
   const std::string id = prepare("bumps", 16000);
   // Band factors make the server synthesize every level live for this stream.
+  ASSERT_GE(levels_, 3);
+  std::vector<double> ones(std::size_t(levels_ - 1), 1.0);
   const JsonValue s = client_->ok(
-      {"stream", id, "--out", path("s"), "--scale", "1,1,1,1", "--mode", "points"});
+      {"stream", id, "--out", path("s"), "--scale", join(ones), "--mode", "points"});
   const auto& levels = s["levels"];
-  ASSERT_EQ(levels.size(), 5u);
+  ASSERT_EQ(levels.size(), std::size_t(levels_));
+  const std::size_t finest = levels.size() - 1;
   for (std::size_t i = 0; i < levels.size(); ++i) {
     EXPECT_EQ(levels[i]["level"].integer(), static_cast<long long>(i));
     if (i > 0) EXPECT_GE(levels[i]["arrival_ms"].num(), levels[i - 1]["arrival_ms"].num());
@@ -160,12 +165,12 @@ TEST_F(ServiceE2E, LevelsArriveCoarseToFineAndTheCoarsestBeforeTheFinestIsSynthe
   // The server's clock starts after the request left the client, so the finest level's server
   // ready time is a lower bound of when it was synthesized on the client's clock.
   const double first = levels[0]["arrival_ms"].num();
-  const double finest_ready = levels[4]["server_ready_ms"].num();
+  const double finest_ready = levels[finest]["server_ready_ms"].num();
   std::printf("time to first level %.2f ms; finest synthesized at >= %.2f ms (%.2f ms of "
               "synthesis); full stream %.1f ms\n",
-              first, finest_ready, levels[4]["server_synthesis_ms"].num(),
+              first, finest_ready, levels[finest]["server_synthesis_ms"].num(),
               s["seconds"].num() * 1000);
-  EXPECT_GT(levels[4]["server_synthesis_ms"].num(), 0);
+  EXPECT_GT(levels[finest]["server_synthesis_ms"].num(), 0);
   EXPECT_LT(first, finest_ready);
 }
 
@@ -208,7 +213,8 @@ TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
       {"stream", id, "--out", path("f"), "--follow", "--versions", "2", "--lossless"});
   // Wait for the follower's first version to be complete before editing.
   const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(30);
-  while (!fs::exists(path("f/v1_level_4.ply")) && std::chrono::steady_clock::now() < deadline) {
+  const std::string last = "level_" + std::to_string(levels_ - 1) + ".ply";
+  while (!fs::exists(path("f/v1_" + last)) && std::chrono::steady_clock::now() < deadline) {
     std::this_thread::sleep_for(std::chrono::milliseconds(10));
   }
   client_->ok({"deform", id, "--level", "0", "--transform", "1,0,0,2,0,1,0,0,0,0,1,0"});
@@ -217,8 +223,8 @@ TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
   ASSERT_EQ(j["versions"].size(), 2u);
   EXPECT_EQ(j["versions"][0].integer(), 1);
   EXPECT_EQ(j["versions"][1].integer(), 2);
-  const PointSet first = read_point_set(path("f/v1_level_4.ply"));
-  const PointSet second = read_point_set(path("f/v2_level_4.ply"));
+  const PointSet first = read_point_set(path("f/v1_" + last));
+  const PointSet second = read_point_set(path("f/v2_" + last));
   EXPECT_EQ(point_error(first.positions, v1.positions).max, 0);
   Affine3x4 shift = identity_affine();
   shift(0, 3) = 2;
@@ -229,7 +235,7 @@ TEST_F(ServiceE2E, SixteenClientsStreamWhileAnotherEdits) {
   PointSet input;
   const std::string id = prepare("blob", 3000, &input, 4);
   std::vector<PointSet> reference;  // version 1's levels
-  for (int l = 0; l < 4; ++l) {
+  for (int l = 0; l < levels_; ++l) {
     reference.push_back(fetch(id, {"--lossless", "--level", std::to_string(l)},
                               "ref" + std::to_string(l) + ".ply"));
   }
@@ -245,7 +251,7 @@ TEST_F(ServiceE2E, SixteenClientsStreamWhileAnotherEdits) {
   for (int i = 0; i < 16; ++i) {
     ASSERT_EQ(streams[i]->wait(), 0) << streams[i]->err();
     const JsonValue j = JsonValue::parse(streams[i]->out());
-    ASSERT_EQ(j["levels"].size(), 4u);
+    ASSERT_EQ(j["levels"].size(), std::size_t(levels_));
     const long long version = j["levels"][0]["version"].integer();
     for (const auto& level : j["levels"].arr()) {
       EXPECT_EQ(level["version"].integer(), version) << "a stream mixed versions";
