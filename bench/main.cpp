@@ -4,7 +4,6 @@
 // --markdown FILE), JSON into --json FILE. `mps-bench --help` lists the options.
 
 #include <malloc.h>
-#include <sys/resource.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -487,7 +486,9 @@ ModelReport run_model(const ModelInput& model, const Options& o, bool plain_lamb
     rep.analysis_stages = st.stages;
     rep.synthesis_stages = ours.synthesis_stats[0].stages;
 
-    if (o.baseline && model.points.size() <= o.baseline_max_points) {
+    if (o.baseline && h.level_count() < 2) {
+      j["multiscale"]["skipped"] = "our hierarchy has a single level: nothing to compare";
+    } else if (o.baseline && model.points.size() <= o.baseline_max_points) {
       const MultiscaleOptions mo = baseline_options(h, o.threads);
       BaselineRun base = run_baseline(p, mo, repeat);
       Json& b = j["multiscale"];
@@ -569,7 +570,7 @@ std::vector<ThreadsRow> run_threads(const ModelInput& model, const Options& o, J
       j["threads"] = t;
       j["ours_analysis_seconds"] = row.ours_analysis;
       j["ours_synthesis_exact_seconds"] = row.ours_synthesis;
-      if (o.baseline) {
+      if (o.baseline && ours.analysis.hierarchy.level_count() >= 2) {
         BaselineRun base = run_baseline(p, baseline_options(ours.analysis.hierarchy, t), 1);
         row.base_analysis = base.analysis_time.best;
         row.base_synthesis = base.synthesis_time.best;
@@ -638,9 +639,6 @@ int child_scaling(const std::string& spec, double fraction, int threads) {
   std::cout << "peak_rss_synthesis_bytes " << peak_rss_bytes() << "\n";
   std::cout << "rss_after_load_bytes " << rss_input << "\n";
   std::cout << "peak_reset_supported " << (reset ? 1 : 0) << "\n";
-  rusage usage{};
-  getrusage(RUSAGE_SELF, &usage);
-  std::cout << "ru_maxrss_bytes " << static_cast<std::size_t>(usage.ru_maxrss) * 1024 << "\n";
   std::cout << "ok 1\n";
   return 0;
 }
