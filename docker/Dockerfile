@@ -1,0 +1,30 @@
+# Multi-stage Debian 12 image of mps-server and the mps client. The build stage runs exactly the
+# tested path: scripts/install-deps.sh, then the same cmake configure and build commands.
+#
+#   docker build -f docker/Dockerfile -t mps .
+#   docker run --rm -p 50051:50051 mps
+FROM debian:12 AS build
+ENV DEBIAN_FRONTEND=noninteractive
+WORKDIR /src
+COPY scripts/install-deps.sh scripts/install-deps.sh
+RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends sudo ca-certificates \
+    && scripts/install-deps.sh && rm -rf /var/lib/apt/lists/*
+COPY . .
+RUN cmake -S . -B build -G Ninja -DCMAKE_BUILD_TYPE=Release -DMPS_BUILD_BENCH=OFF \
+    && cmake --build build -j"$(nproc)" --target mps-server mps \
+    && cmake --install build --prefix /opt/mps --component Unspecified
+
+FROM debian:12 AS runtime
+ENV DEBIAN_FRONTEND=noninteractive
+# Runtime libraries only (the -dev packages of the build stage pull these in there).
+RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends \
+      libgrpc++1.51 libprotobuf32 libdraco7 libgomp1 ca-certificates \
+    && rm -rf /var/lib/apt/lists/*
+COPY --from=build /opt/mps/bin/mps-server /opt/mps/bin/mps /usr/local/bin/
+RUN useradd --system --no-create-home mps
+USER mps
+EXPOSE 50051
+# SIGTERM (docker stop) shuts the server down cleanly.
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["mps-server"]
+CMD ["--listen", "0.0.0.0:50051"]

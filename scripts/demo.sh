@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# The main job: start mps-server on a free loopback port, generate the two built-in models (a
+# bumpy surface with a boundary, a closed detailed blob), upload, analyse, stream every level,
+# deform one and band-scale the other, write the levels as PLY files and print a summary.
+#
+#   scripts/demo.sh [BUILD_DIR] [OUT_DIR]      (defaults: build, demo-out)
+set -euo pipefail
+
+build=${1:-build}
+out=${2:-demo-out}
+server_bin="$build/server/mps-server"
+mps_bin="$build/client/mps"
+for b in "$server_bin" "$mps_bin"; do
+  [[ -x $b ]] || { echo "demo: $b not built (cmake --build $build)" >&2; exit 1; }
+done
+rm -rf "$out"
+mkdir -p "$out"
+
+"$server_bin" --listen 127.0.0.1:0 >"$out/server.log" 2>&1 &
+server_pid=$!
+trap 'kill -TERM $server_pid 2>/dev/null || true; wait $server_pid 2>/dev/null || true' EXIT
+for _ in $(seq 100); do
+  grep -q '^listening on ' "$out/server.log" 2>/dev/null && break
+  sleep 0.05
+done
+address=$(sed -n 's/^listening on //p' "$out/server.log" | head -1)
+[[ -n $address ]] || { echo "demo: the server did not start" >&2; cat "$out/server.log" >&2; exit 1; }
+mps() { "$mps_bin" --server "$address" --timeout 120 "$@"; }
+echo "== server listening on $address"
+
+"$mps_bin" generate --shape bumps --points 40000 --out "$out/bumps.ply" >/dev/null
+"$mps_bin" generate --shape blob --points 40000 --out "$out/blob.ply" >/dev/null
+
+declare -A ids
+for model in bumps blob; do
+  ids[$model]=$(mps upload "$out/$model.ply" --name "$model" 2>/dev/null)
+  echo "== $model: uploaded as ${ids[$model]}"
+  mps analyze "${ids[$model]}"
+  echo "== $model: streaming every level (points mode)"
+  mps stream "${ids[$model]}" --out "$out/$model/original"
+  echo "== $model: streaming every level (details mode, synthesized here)"
+  mps stream "${ids[$model]}" --out "$out/$model/details" --mode details
+done
+
+# A twist of the bumpy surface's level-0 region around (0.5, 0, 0) with fall-off, and a band
+# scaling of the blob that doubles its finest details and flattens the middle band.
+c=$(awk 'BEGIN{printf "%.12g", cos(0.5)}'); s=$(awk 'BEGIN{printf "%.12g", sin(0.5)}')
+echo "== bumps: region deform of level 0"
+mps deform "${ids[bumps]}" --level 0 --transform "$c,-$s,0,0,$s,$c,0,0,0,0,1,0.25" \
+  --center 0.5,0,0 --radius 0.6 --expect-version 1
+mps stream "${ids[bumps]}" --out "$out/bumps/deformed"
+echo "== blob: band scaling"
+levels=$(mps --json info "${ids[blob]}" | grep -o '"level":' | wc -l)
+factors=$(awk -v n=$((levels - 1)) 'BEGIN{for(i=0;i<n;i++){f=(i==n-1)?2:(i==n-2?0.5:1); printf "%s%s", (i?",":""), f}}')
+mps scale "${ids[blob]}" --factors "$factors" --expect-version 1
+mps stream "${ids[blob]}" --out "$out/blob/scaled"
+
+echo "== summary"
+mps list
+for model in bumps blob; do
+  for d in "$out/$model"/*/; do
+    printf '%-28s %s\n' "$d" "$(ls "$d" | tr '\n' ' ')"
+  done
+done
+echo "== PLY files are in $out/"
