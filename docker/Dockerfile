@@ -7,8 +7,7 @@ FROM debian:12 AS build
 ENV DEBIAN_FRONTEND=noninteractive
 WORKDIR /src
 COPY scripts/install-deps.sh scripts/install-deps.sh
-RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends sudo ca-certificates \
-    && scripts/install-deps.sh && rm -rf /var/lib/apt/lists/*
+RUN scripts/install-deps.sh && rm -rf /var/lib/apt/lists/*
 COPY . .
 RUN cmake -S . -B build -G Ninja -DCMAKE_BUILD_TYPE=Release -DMPS_BUILD_BENCH=OFF \
     && cmake --build build -j"$(nproc)" --target mps-server mps \
