@@ -171,7 +171,9 @@ TEST_F(ServiceLogic, DetailsModeBytesAgainstPointsMode) {
                 lossless ? "lossless" : "14-bit", input_->size(), points_bytes, details_bytes);
     // Known gap (see the service report): at 14 bits details mode is not yet below points mode;
     // lossless it is far below.
-    if (lossless) EXPECT_LT(details_bytes, points_bytes);
+    if (lossless) {
+      EXPECT_LT(details_bytes, points_bytes);
+    }
   }
 }
 
