@@ -12,9 +12,12 @@
 #include <algorithm>
 #include <cmath>
 #include <cstddef>
+#include <memory>
 #include <string>
 #include <utility>
 #include <vector>
+
+#include <omp.h>
 
 #include "mps/error.h"
 #include "mps/knn.h"
@@ -27,6 +30,10 @@ namespace {
 constexpr Scalar kSupportFraction = Scalar(1) / 3;
 
 struct Item {
+  // Left uninitialized on purpose: the array of 10^6 items is filled in parallel right away, and
+  // zero-filling it first costs as much as a clustering level.
+  Item() {}  // NOLINT(modernize-use-equals-default)
+  Item(const Vec3& p_, const Vec3& n_, Index id_) : p(p_), n(n_), id(id_) {}
   Vec3 p;
   Vec3 n;
   Index id;
@@ -47,18 +54,18 @@ Vec3 principal_axis(const Mat3& m) {
   return axis;
 }
 
-/// Whether the normals of a small cluster agree: min_i n_i . n_mean > tau (the same tolerance as
-/// the neighbourhood test). A cluster whose normals disagree straddles two sheets or a crease; its
-/// normalized average normal would be meaningless (zero for two facing sheets), so it is split
-/// whatever its size.
-bool normals_coherent(const Item* first, const Item* last, Scalar tau) {
+/// Whether a small cluster's normals can be averaged: no member's normal is opposed to the mean
+/// (n_i . n_mean > 0). A cluster that straddles two facing sheets, or an inconsistently oriented
+/// noisy patch, would get a meaningless normalized average (zero for two facing sheets, Figure
+/// 2a), so it is split whatever its size. Milder disagreement (a crease) is left to refinement.
+bool normals_coherent(const Item* first, const Item* last) {
   Vec3 sum = Vec3::Zero();
   for (const Item* it = first; it != last; ++it) sum += it->n;
   const Scalar len = sum.norm();
   if (!(len > 0)) return false;
   const Vec3 mean = sum / len;
   for (const Item* it = first; it != last; ++it) {
-    if (!(it->n.dot(mean) > tau)) return false;
+    if (!(it->n.dot(mean) > 0)) return false;
   }
   return true;
 }
@@ -106,7 +113,7 @@ std::size_t split(std::vector<Item>& items, Range r, bool by_normals) {
 bool is_leaf(const std::vector<Item>& items, Range r, const ClusteringOptions& o) {
   if (r.size() <= 1) return true;
   if (r.size() > o.max_cluster_size) return false;
-  return normals_coherent(items.data() + r.begin, items.data() + r.end, o.normal_agreement);
+  return normals_coherent(items.data() + r.begin, items.data() + r.end);
 }
 
 /// One binary split of a range, spatial unless its normals disagree.
@@ -114,7 +121,7 @@ std::pair<Range, Range> split_cluster(std::vector<Item>& items, Range r,
                                       const ClusteringOptions& o) {
   const bool by_normals =
       r.size() <= o.max_cluster_size &&
-      !normals_coherent(items.data() + r.begin, items.data() + r.end, o.normal_agreement);
+      !normals_coherent(items.data() + r.begin, items.data() + r.end);
   const std::size_t mid = split(items, r, by_normals);
   return {Range{r.begin, mid}, Range{mid, r.end}};
 }
@@ -193,19 +200,162 @@ Centroid centroid_of(const std::vector<Item>& items, Range r) {
   return c;
 }
 
-/// The test of Section 4.1 on a sorted neighbourhood of centroid i:
-/// min_j n_j . n_i > tau, or lambda0 / lambda1 < nu (written lambda0 < nu lambda1, so that a
+/// The test of Section 4.1 at x (normal n_x) over its sorted neighbourhood nb in `positions`:
+/// min_j n_j . n_x > tau, or lambda0 / lambda1 < nu (written lambda0 < nu lambda1, so that a
 /// degenerate lambda1 = 0 fails).
-bool condition_holds(const std::vector<Vec3>& positions, const std::vector<Vec3>& normals, Index i,
-                     const std::vector<detail::Neighbour>& nb, Scalar tau, Scalar nu) {
+bool condition_holds(const Vec3& x, const Vec3& n_x, const std::vector<Vec3>& positions,
+                     const std::vector<Vec3>& normals, const std::vector<detail::Neighbour>& nb,
+                     Scalar tau, Scalar nu) {
   Scalar min_agreement = 1;
   for (const detail::Neighbour& m : nb) {
-    min_agreement = std::min(min_agreement, normals[m.index].dot(normals[i]));
+    min_agreement = std::min(min_agreement, normals[m.index].dot(n_x));
   }
   if (min_agreement > tau) return true;
-  const detail::CovarianceFit fit = detail::weighted_covariance_fit(
-      positions[i], positions, nb.data(), nb.size(), kSupportFraction);
+  const detail::CovarianceFit fit =
+      detail::weighted_covariance_fit(x, positions, nb.data(), nb.size(), kSupportFraction);
   return fit.lambda0 < nu * fit.lambda1;
+}
+
+/// Scratch of input_holds, one per thread.
+struct InputScratch {
+  std::vector<std::pair<Scalar, Index>> candidates;  // (d2, input id), then sorted
+  std::vector<Vec3> positions;
+  std::vector<Vec3> normals;
+  std::vector<detail::Neighbour> nb;
+};
+
+/// The test on the input around cluster c (see ClusteringOptions::refine_only_where_input_holds):
+/// at the member nearest the centroid (lowest id on ties), over its k nearest input points (by
+/// distance, then id) among the members of the clusters in nb, c's neighbourhood among the
+/// centroids. Those clusters cover a much larger region than the member's own k-neighbourhood,
+/// so this is the input's k-neighbourhood but for pathological samplings, at no kd-tree cost.
+bool input_holds(const std::vector<Item>& items, const std::vector<Range>& clusters, Range own,
+                 const Vec3& centroid, const std::vector<detail::Neighbour>& nb, std::size_t k,
+                 Scalar tau, Scalar nu, InputScratch& s) {
+  std::size_t rep = own.begin;
+  Scalar best = (items[rep].p - centroid).squaredNorm();
+  for (std::size_t i = own.begin + 1; i < own.end; ++i) {
+    const Scalar d2 = (items[i].p - centroid).squaredNorm();
+    if (d2 < best || (d2 == best && items[i].id < items[rep].id)) {
+      best = d2;
+      rep = i;
+    }
+  }
+  const Vec3 x = items[rep].p;
+  // Candidate slots index items; sorted by (d2, id) like a KnnIndex query on the input.
+  s.candidates.clear();
+  for (const detail::Neighbour& m : nb) {
+    const Range r = clusters[m.index];
+    for (std::size_t i = r.begin; i < r.end; ++i) {
+      s.candidates.emplace_back((items[i].p - x).squaredNorm(), Index(i));
+    }
+  }
+  const auto by_distance_then_id = [&](const std::pair<Scalar, Index>& a,
+                                       const std::pair<Scalar, Index>& b) {
+    return a.first < b.first || (a.first == b.first && items[a.second].id < items[b.second].id);
+  };
+  const std::size_t kk = std::min({k, s.candidates.size(), detail::kMaxNeighbours});
+  std::partial_sort(s.candidates.begin(), s.candidates.begin() + std::ptrdiff_t(kk),
+                    s.candidates.end(), by_distance_then_id);
+  s.positions.resize(kk);
+  s.normals.resize(kk);
+  s.nb.resize(kk);
+  for (std::size_t j = 0; j < kk; ++j) {
+    const Item& it = items[s.candidates[j].second];
+    s.positions[j] = it.p;
+    s.normals[j] = it.n;
+    s.nb[j] = {s.candidates[j].first, Index(j)};
+  }
+  return condition_holds(x, items[rep].n, s.positions, s.normals, s.nb, tau, nu);
+}
+
+/// The untagged centroids j that some tagged (about to split) cluster s reaches:
+/// |c_j - c_s| <= R_j + r_s (see the refinement comment in cluster_downsample). Found from the
+/// split clusters, by radius queries of r_s + R_cap around c_s in the current centroid trees, for
+/// every j with R_j <= R_cap (the 99th percentile); the few j beyond it query a tree of the split
+/// centres themselves. Both directions test the same inequality, so the set is exact.
+std::vector<char> near_split_clusters(const std::vector<char>& tagged,
+                                      const std::vector<Centroid>& info,
+                                      const std::vector<Scalar>& knn_radius,
+                                      const std::vector<Vec3>& positions, const KnnIndex& base,
+                                      const std::vector<Index>& base_to_current,
+                                      const KnnIndex& extra,
+                                      const std::vector<Index>& extra_to_current) {
+  constexpr Index kNone = ~Index(0);
+  constexpr Scalar kSlack = 1 + 1e-9;
+  const std::size_t m = tagged.size();
+  std::vector<char> near(m, 0);
+  std::vector<Index> split_ids;
+  Scalar max_split_radius = 0;
+  for (std::size_t c = 0; c < m; ++c) {
+    if (!tagged[c]) continue;
+    split_ids.push_back(Index(c));
+    max_split_radius = std::max(max_split_radius, info[c].radius);
+  }
+  if (split_ids.empty()) return near;
+  std::vector<Scalar> radii(knn_radius);
+  const std::size_t q = std::min(m - 1, m * 99 / 100);
+  std::nth_element(radii.begin(), radii.begin() + std::ptrdiff_t(q), radii.end());
+  const Scalar cap = radii[q];
+  const auto reaches = [&](std::size_t j, Index s, Scalar d2) {
+    return !tagged[j] && std::sqrt(d2) <= (knn_radius[j] + info[s].radius) * kSlack;
+  };
+  // From the split clusters, for j with R_j <= cap. Per-thread hits, merged after.
+  std::vector<std::vector<Index>> hits;
+#pragma omp parallel
+  {
+#pragma omp single
+    hits.resize(std::size_t(omp_get_num_threads()));
+    std::vector<Index>& mine = hits[std::size_t(omp_get_thread_num())];
+    std::vector<Index> idx;
+    std::vector<Scalar> d2;
+#pragma omp for schedule(dynamic, 64)
+    for (std::ptrdiff_t t = 0; t < std::ptrdiff_t(split_ids.size()); ++t) {
+      const Index s = split_ids[std::size_t(t)];
+      const Scalar reach = (cap + info[s].radius) * kSlack + 1e-300;
+      base.radius(info[s].p, reach, idx, d2);
+      for (std::size_t h = 0; h < idx.size(); ++h) {
+        const Index j = base_to_current[idx[h]];
+        if (j != kNone && knn_radius[j] <= cap && reaches(j, s, (positions[j] - info[s].p).squaredNorm())) {
+          mine.push_back(j);
+        }
+      }
+      if (extra.size() == 0) continue;
+      extra.radius(info[s].p, reach, idx, d2);
+      for (std::size_t h = 0; h < idx.size(); ++h) {
+        const Index j = extra_to_current[idx[h]];
+        if (knn_radius[j] <= cap && reaches(j, s, (positions[j] - info[s].p).squaredNorm())) {
+          mine.push_back(j);
+        }
+      }
+    }
+  }
+  for (const auto& list : hits) {
+    for (const Index j : list) near[j] = 1;
+  }
+  // From the centroids with a neighbourhood wider than the cap.
+  std::vector<Vec3> split_centres(split_ids.size());
+  for (std::size_t t = 0; t < split_ids.size(); ++t) split_centres[t] = info[split_ids[t]].p;
+  const KnnIndex split_index(split_centres);
+#pragma omp parallel
+  {
+    std::vector<Index> idx;
+    std::vector<Scalar> d2;
+#pragma omp for schedule(dynamic, 256)
+    for (std::ptrdiff_t sj = 0; sj < std::ptrdiff_t(m); ++sj) {
+      const auto j = std::size_t(sj);
+      if (tagged[j] || !(knn_radius[j] > cap)) continue;
+      split_index.radius(positions[j], (knn_radius[j] + max_split_radius) * kSlack + 1e-300, idx,
+                         d2);
+      for (std::size_t h = 0; h < idx.size(); ++h) {
+        if (reaches(j, split_ids[idx[h]], (positions[j] - split_centres[idx[h]]).squaredNorm())) {
+          near[j] = 1;
+          break;
+        }
+      }
+    }
+  }
+  return near;
 }
 
 }  // namespace
@@ -228,8 +378,8 @@ bool neighbourhood_condition_holds(const PointSet& centroids, Index i, std::size
   const std::size_t kk = std::min({std::max<std::size_t>(k, 1), all.size(), detail::kMaxNeighbours});
   std::partial_sort(all.begin(), all.begin() + std::ptrdiff_t(kk), all.end());
   all.resize(kk);
-  return condition_holds(centroids.positions, centroids.normals, i, all, normal_agreement,
-                         flatness);
+  return condition_holds(x, centroids.normals[i], centroids.positions, centroids.normals, all,
+                         normal_agreement, flatness);
 }
 
 ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOptions& options) {
@@ -244,8 +394,8 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
   std::vector<Item> items(n);
 #pragma omp parallel for schedule(static)
   for (std::ptrdiff_t i = 0; i < std::ptrdiff_t(n); ++i) {
-    items[std::size_t(i)] = {points.positions[std::size_t(i)], points.normals[std::size_t(i)],
-                             Index(i)};
+    items[std::size_t(i)] =
+        Item(points.positions[std::size_t(i)], points.normals[std::size_t(i)], Index(i));
   }
   std::vector<Range> clusters = hierarchical_clustering(items, options);
 
@@ -265,8 +415,20 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
   const std::size_t k = std::max<std::size_t>(1, options.k);
   std::vector<char> dirty(clusters.size(), 1);
   std::vector<char> fails(clusters.size(), 0);
+  std::vector<char> input_fails(clusters.size(), 0);
   std::vector<Scalar> knn_radius(clusters.size(), 0);
   PointSet centroids;
+  // kNN among the current centroids without rebuilding a kd-tree over all of them every round:
+  // the round-0 tree (whose split entries are skipped) plus a small tree over the centroids
+  // created since, merged by (distance, current index).
+  constexpr Index kNone = ~Index(0);
+  std::vector<Vec3> base_positions;
+  std::unique_ptr<KnnIndex> base;
+  std::vector<Index> base_of(clusters.size());  // round-0 tree entry of a cluster, or kNone
+  for (std::size_t c = 0; c < clusters.size(); ++c) base_of[c] = Index(c);
+  std::vector<Index> base_to_current;
+  std::vector<Vec3> extra_positions;
+  std::vector<Index> extra_to_current;
   for (int round = 0;; ++round) {
     const std::size_t m = clusters.size();
     centroids.positions.resize(m);
@@ -275,27 +437,75 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
       centroids.positions[c] = info[c].p;
       centroids.normals[c] = info[c].n;
     }
-    const KnnIndex index(centroids.positions);
+    if (round == 0) {
+      base_positions = centroids.positions;
+      base = std::make_unique<KnnIndex>(base_positions);
+    }
+    base_to_current.assign(base_positions.size(), kNone);
+    extra_positions.clear();
+    extra_to_current.clear();
+    for (std::size_t c = 0; c < m; ++c) {
+      if (base_of[c] != kNone) {
+        base_to_current[base_of[c]] = Index(c);
+      } else {
+        extra_positions.push_back(centroids.positions[c]);
+        extra_to_current.push_back(Index(c));
+      }
+    }
+    const KnnIndex extra(extra_positions);
+    const std::size_t dead = base_positions.size() - (m - extra_positions.size());
+    const auto neighbours = [&](const Vec3& x, std::vector<Index>& idx, std::vector<Scalar>& d2,
+                                std::vector<detail::Neighbour>& nb) {
+      nb.clear();
+      // Enough entries of the round-0 tree to hold k live ones: any live entry among the true k
+      // nearest is then among them.
+      for (std::size_t want = dead == 0 ? k : k + 8;; want *= 2) {
+        base->knn(x, want, idx, d2);
+        std::size_t live = 0;
+        for (const Index a : idx) live += base_to_current[a] != kNone;
+        if (live >= k || idx.size() >= base_positions.size()) break;
+      }
+      for (const Index a : idx) {
+        const Index c = base_to_current[a];
+        if (c != kNone) nb.push_back({(centroids.positions[c] - x).squaredNorm(), c});
+      }
+      if (!extra_positions.empty()) {
+        extra.knn(x, k, idx, d2);
+        for (const Index e : idx) {
+          const Index c = extra_to_current[e];
+          nb.push_back({(centroids.positions[c] - x).squaredNorm(), c});
+        }
+      }
+      const std::size_t kk = std::min({k, nb.size(), detail::kMaxNeighbours});
+      std::partial_sort(nb.begin(), nb.begin() + std::ptrdiff_t(kk), nb.end());
+      nb.resize(kk);
+    };
 #pragma omp parallel
     {
       std::vector<Index> idx;
       std::vector<Scalar> d2;
       std::vector<detail::Neighbour> nb;
+      InputScratch scratch;
 #pragma omp for schedule(dynamic, 256)
       for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
         const auto c = std::size_t(sc);
         if (!dirty[c]) continue;
-        detail::gather_neighbours(index, centroids.positions[c], k, idx, d2, nb);
+        neighbours(centroids.positions[c], idx, d2, nb);
         knn_radius[c] = std::sqrt(nb.back().d2);
-        fails[c] = !condition_holds(centroids.positions, centroids.normals, Index(c), nb,
+        fails[c] = !condition_holds(centroids.positions[c], centroids.normals[c],
+                                    centroids.positions, centroids.normals, nb,
                                     options.normal_agreement, options.flatness);
+        input_fails[c] = fails[c] && clusters[c].size() > 1 &&
+                         options.refine_only_where_input_holds &&
+                         !input_holds(items, clusters, clusters[c], centroids.positions[c], nb, k,
+                                      options.normal_agreement, options.flatness, scratch);
       }
     }
     std::vector<char> tagged(m, 0);
     std::size_t tag_count = 0;
     for (std::size_t c = 0; c < m; ++c) {
       // Single-point clusters cannot split (the paper's |C_i| = 1 exception).
-      tagged[c] = fails[c] && clusters[c].size() > 1;
+      tagged[c] = fails[c] && clusters[c].size() > 1 && !input_fails[c];
       tag_count += tagged[c];
     }
     if (tag_count == 0 || round >= options.max_refinement_rounds) break;
@@ -303,61 +513,46 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     // Split every tagged cluster once, in place in the cluster order.
     std::vector<Range> next_clusters;
     std::vector<Centroid> next_info;
-    std::vector<char> next_dirty, next_fails;
+    std::vector<char> next_dirty, next_fails, next_input_fails;
+    std::vector<Index> next_base_of;
     std::vector<Scalar> next_radius;
     next_clusters.reserve(m + tag_count);
     next_info.reserve(m + tag_count);
     std::vector<Index> split_ids;
-    std::vector<std::pair<Range, Range>> halves(m);
-#pragma omp parallel for schedule(dynamic, 64)
-    for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
-      const auto c = std::size_t(sc);
-      if (tagged[c]) halves[c] = split_cluster(items, clusters[c], options);
+    std::vector<Index> tagged_ids;
+    tagged_ids.reserve(tag_count);
+    for (std::size_t c = 0; c < m; ++c) {
+      if (tagged[c]) tagged_ids.push_back(Index(c));
     }
+    std::vector<std::pair<Range, Range>> halves(tag_count);
+#pragma omp parallel for schedule(dynamic, 64)
+    for (std::ptrdiff_t t = 0; t < std::ptrdiff_t(tag_count); ++t) {
+      halves[std::size_t(t)] = split_cluster(items, clusters[tagged_ids[std::size_t(t)]], options);
+    }
+    const std::vector<char> near_split = near_split_clusters(
+        tagged, info, knn_radius, centroids.positions, *base, base_to_current, extra,
+        extra_to_current);
     for (std::size_t c = 0; c < m; ++c) {
       if (!tagged[c]) {
         next_clusters.push_back(clusters[c]);
         next_info.push_back(info[c]);
-        next_dirty.push_back(0);
+        next_dirty.push_back(near_split[c]);
         next_fails.push_back(fails[c]);
+        next_input_fails.push_back(input_fails[c]);
         next_radius.push_back(knn_radius[c]);
+        next_base_of.push_back(base_of[c]);
         continue;
       }
+      const auto& pair = halves[split_ids.size()];
       split_ids.push_back(Index(c));
-      for (const Range& half : {halves[c].first, halves[c].second}) {
+      for (const Range& half : {pair.first, pair.second}) {
         next_clusters.push_back(half);
         next_info.push_back(centroid_of(items, half));
         next_dirty.push_back(1);
         next_fails.push_back(0);
+        next_input_fails.push_back(0);
         next_radius.push_back(0);
-      }
-    }
-    // Old centroids near a split cluster are rechecked (see above).
-    std::vector<Vec3> split_centres(split_ids.size());
-    Scalar max_split_radius = 0;
-    for (std::size_t s = 0; s < split_ids.size(); ++s) {
-      split_centres[s] = info[split_ids[s]].p;
-      max_split_radius = std::max(max_split_radius, info[split_ids[s]].radius);
-    }
-    const KnnIndex split_index(split_centres);
-#pragma omp parallel
-    {
-      std::vector<Index> idx;
-      std::vector<Scalar> d2;
-#pragma omp for schedule(dynamic, 256)
-      for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(next_clusters.size()); ++sc) {
-        const auto c = std::size_t(sc);
-        if (next_dirty[c]) continue;
-        const Scalar reach = next_radius[c];
-        split_index.radius(next_info[c].p, reach + max_split_radius * (1 + 1e-9) + 1e-300, idx,
-                           d2);
-        for (std::size_t j = 0; j < idx.size(); ++j) {
-          const Scalar slack = reach + info[split_ids[idx[j]]].radius;
-          if (std::sqrt(d2[j]) <= slack * (1 + 1e-9)) {
-            next_dirty[c] = 1;
-            break;
-          }
-        }
+        next_base_of.push_back(kNone);
       }
     }
     result.clusters_split_by_refinement += split_ids.size();
@@ -366,11 +561,15 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     info = std::move(next_info);
     dirty = std::move(next_dirty);
     fails = std::move(next_fails);
+    input_fails = std::move(next_input_fails);
+    base_of = std::move(next_base_of);
     knn_radius = std::move(next_radius);
   }
 
   result.failing_after_refinement =
       static_cast<std::size_t>(std::count(fails.begin(), fails.end(), char(1)));
+  result.failing_in_input =
+      static_cast<std::size_t>(std::count(input_fails.begin(), input_fails.end(), char(1)));
   result.centroids = std::move(centroids);
   result.cluster_of.assign(n, 0);
   for (std::size_t c = 0; c < clusters.size(); ++c) {

@@ -39,19 +39,61 @@ void expect_partition(const PointSet& points, const ClusteringResult& r) {
   }
 }
 
-/// Recounts the failing centroids by brute force and checks each is a singleton cluster.
-void expect_condition_everywhere(const ClusteringResult& r, const ClusteringOptions& o) {
-  std::vector<std::size_t> members(r.centroids.size(), 0);
-  for (const Index c : r.cluster_of) ++members[c];
+/// Brute-force replica of the input test of ClusteringOptions::refine_only_where_input_holds:
+/// the condition at cluster c's member nearest its centroid, over the members of the clusters of
+/// c's k nearest centroids.
+bool input_fails_there(const PointSet& points, const ClusteringResult& r,
+                       const std::vector<std::vector<Index>>& members, std::size_t c,
+                       const ClusteringOptions& o) {
+  const Vec3& x = r.centroids.positions[c];
+  std::vector<std::pair<Scalar, Index>> order;
+  for (std::size_t j = 0; j < r.centroids.size(); ++j) {
+    order.emplace_back((r.centroids.positions[j] - x).squaredNorm(), Index(j));
+  }
+  const std::size_t kk = std::min(o.k, order.size());
+  std::partial_sort(order.begin(), order.begin() + std::ptrdiff_t(kk), order.end());
+  std::vector<Index> ids;
+  for (std::size_t m = 0; m < kk; ++m) {
+    ids.insert(ids.end(), members[order[m].second].begin(), members[order[m].second].end());
+  }
+  std::sort(ids.begin(), ids.end());
+  Index rep = members[c].front();
+  for (const Index i : members[c]) {
+    const Scalar d = (points.positions[i] - x).squaredNorm();
+    const Scalar best = (points.positions[rep] - x).squaredNorm();
+    if (d < best || (d == best && i < rep)) rep = i;
+  }
+  PointSet local;
+  Index local_rep = 0;
+  for (const Index i : ids) {
+    if (i == rep) local_rep = Index(local.size());
+    local.positions.push_back(points.positions[i]);
+    local.normals.push_back(points.normals[i]);
+  }
+  return !neighbourhood_condition_holds(local, local_rep, o.k, o.normal_agreement, o.flatness);
+}
+
+/// Recounts the failing centroids by brute force and checks that each is a singleton cluster or
+/// sits where the input fails the test too.
+void expect_condition_everywhere(const PointSet& points, const ClusteringResult& r,
+                                 const ClusteringOptions& o) {
+  std::vector<std::vector<Index>> members(r.centroids.size());
+  for (std::size_t i = 0; i < r.cluster_of.size(); ++i) members[r.cluster_of[i]].push_back(Index(i));
   std::size_t failing = 0;
+  std::size_t failing_in_input = 0;
   for (std::size_t c = 0; c < r.centroids.size(); ++c) {
     if (neighbourhood_condition_holds(r.centroids, Index(c), o.k, o.normal_agreement, o.flatness)) {
       continue;
     }
     ++failing;
-    EXPECT_EQ(members[c], 1u) << "centroid " << c << " fails but its cluster could split";
+    if (members[c].size() == 1) continue;
+    const bool input_fails = o.refine_only_where_input_holds &&
+                             input_fails_there(points, r, members, c, o);
+    failing_in_input += input_fails;
+    EXPECT_TRUE(input_fails) << "centroid " << c << " fails but its cluster could split";
   }
   EXPECT_EQ(failing, r.failing_after_refinement);
+  EXPECT_EQ(failing_in_input, r.failing_in_input);
   EXPECT_LT(r.refinement_rounds, o.max_refinement_rounds);
 }
 
@@ -87,7 +129,7 @@ TEST(Clustering, EachLevelKeepsAThirdToAFifthOnSmoothShapes) {
       EXPECT_GE(ratio, 3) << p.size() << " points, level " << level;
       EXPECT_LE(ratio, 5) << p.size() << " points, level " << level;
       expect_partition(p, r);
-      expect_condition_everywhere(r, o);
+      expect_condition_everywhere(p, r, o);
       p = r.centroids;
     }
   }
@@ -109,9 +151,12 @@ TEST(Clustering, ClustersRespectTheTargetSize) {
   }
 }
 
-TEST(Clustering, RefinementSplitsAThinCreaseUntilTheConditionHolds) {
+class ThinCrease : public ::testing::TestWithParam<bool> {};
+
+TEST_P(ThinCrease, RefinementSplitsUntilTheConditionHolds) {
   const PointSet p = wedge(80, 0.35);  // 20 degrees
-  const ClusteringOptions o;
+  ClusteringOptions o;
+  o.refine_only_where_input_holds = GetParam();
   ClusteringOptions none = o;
   none.max_refinement_rounds = 0;
   const ClusteringResult before = cluster_downsample(p, none);
@@ -127,7 +172,40 @@ TEST(Clustering, RefinementSplitsAThinCreaseUntilTheConditionHolds) {
   EXPECT_GT(r.clusters_split_by_refinement, 0u);
   EXPECT_GT(r.centroids.size(), before.centroids.size());
   expect_partition(p, r);
-  expect_condition_everywhere(r, o);
+  expect_condition_everywhere(p, r, o);
+  if (o.refine_only_where_input_holds) {
+    // Splitting stops where the input fails too, instead of cutting the apex into singletons.
+    EXPECT_LT(r.failing_after_refinement, failing_before);
+  } else {
+    EXPECT_EQ(r.failing_in_input, 0u);
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P(BothRules, ThinCrease, ::testing::Bool());
+
+TEST(Clustering, NoiseThickerThanTheSpacingIsNotSplitToSingletons) {
+  // A sheet whose points scatter across its plane by twice the spacing and whose normals are
+  // random within 70 degrees: the input fails the test nearly everywhere, and splitting cannot
+  // help. The paper's rule then shrinks the level towards singletons; the input-aware rule keeps
+  // the downsampling factor.
+  PointSet p = test::height_field(100, 0);
+  std::mt19937_64 rng(21);
+  std::normal_distribution<Scalar> gauss(0, 1);
+  for (std::size_t i = 0; i < p.size(); ++i) {
+    p.positions[i].z() += 0.04 * gauss(rng);
+    p.normals[i] = (Vec3(0, 0, 1) + 0.7 * Vec3(gauss(rng), gauss(rng), 0)).normalized();
+  }
+  ClusteringOptions paper;
+  paper.refine_only_where_input_holds = false;
+  const ClusteringResult plain = cluster_downsample(p, paper);
+  const ClusteringResult aware = cluster_downsample(p, ClusteringOptions{});
+  expect_partition(p, aware);
+  expect_condition_everywhere(p, aware, ClusteringOptions{});
+  EXPECT_GT(aware.failing_in_input, 0u);
+  const Scalar ratio_aware = Scalar(p.size()) / Scalar(aware.centroids.size());
+  const Scalar ratio_plain = Scalar(p.size()) / Scalar(plain.centroids.size());
+  EXPECT_GT(ratio_aware, 2.5);
+  EXPECT_LT(ratio_plain, ratio_aware);
 }
 
 TEST(Clustering, CloseFacingSheetsDoNotCollapse) {
@@ -137,7 +215,7 @@ TEST(Clustering, CloseFacingSheetsDoNotCollapse) {
   const ClusteringOptions o;
   const ClusteringResult r = cluster_downsample(p, o);
   expect_partition(p, r);
-  expect_condition_everywhere(r, o);
+  expect_condition_everywhere(p, r, o);
   // No cluster mixes the sheets: every centroid sits on one sheet, with that sheet's normal, and
   // agrees with every member of its cluster.
   std::size_t up = 0;

@@ -25,6 +25,13 @@ struct ClusteringOptions {
   Scalar flatness = 0.05;
   /// Rounds of the split-and-recheck loop; a round that tags nothing ends it.
   int max_refinement_rounds = 16;
+  /// Split a failing cluster only where the input itself passes the test around it (at the
+  /// cluster's member nearest its centroid, over that member's k nearest input points among the
+  /// members of the centroid's k neighbouring clusters). Splitting repairs failures that
+  /// downsampling caused (Figure 2), not an input whose neighbourhoods already fail (noise thicker
+  /// than the spacing, as in the merged Happy Buddha scans), where it would only shrink the level
+  /// towards singletons. false: the paper's rule (split every failing cluster of 2+ points).
+  bool refine_only_where_input_holds = true;
 };
 
 struct ClusteringResult {
@@ -36,6 +43,9 @@ struct ClusteringResult {
   std::size_t clusters_split_by_refinement = 0;
   /// Centroids whose neighbourhood still fails the test (single-point clusters cannot split).
   std::size_t failing_after_refinement = 0;
+  /// Of those, the ones left unsplit because the input fails there too
+  /// (refine_only_where_input_holds).
+  std::size_t failing_in_input = 0;
 };
 
 /// Lambda(P). Needs normals on `points`. Deterministic. Throws InvalidInput if the set is empty
