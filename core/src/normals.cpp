@@ -6,8 +6,7 @@
 #include <algorithm>
 #include <cstddef>
 #include <cstdint>
-#include <functional>
-#include <queue>
+#include <limits>
 #include <string>
 #include <vector>
 
@@ -110,18 +109,56 @@ void orient_components(const std::vector<Vec3>& positions, std::vector<Vec3>& no
   }
   component_begin.push_back(order.size());
 
-  struct Edge {
-    Scalar cost;
-    Index to;
-    Index from;
-    bool operator>(const Edge& o) const {
-      if (cost != o.cost) return cost > o.cost;
-      if (to != o.to) return to > o.to;
-      return from > o.from;
-    }
+  // Prim with an indexed binary heap of frontier vertices keyed by (cost to the tree, index):
+  // each vertex enters and leaves the heap once, several times faster than pushing every edge on
+  // 10^6-point scans.
+  constexpr Index kNone = ~Index(0);
+  std::vector<Scalar> key(n, std::numeric_limits<Scalar>::infinity());
+  std::vector<Index> parent(n, kNone);
+  std::vector<Index> slot(n, kNone);  // position in the heap, kNone when not in it
+  std::vector<char> in_tree(n, 0);
+  std::vector<Index> heap;
+  const auto less = [&](Index a, Index b) {
+    return key[a] < key[b] || (key[a] == key[b] && a < b);
   };
-  std::vector<bool> visited(n, false);
-  std::priority_queue<Edge, std::vector<Edge>, std::greater<Edge>> heap;
+  const auto place = [&](std::size_t at, Index v) {
+    heap[at] = v;
+    slot[v] = Index(at);
+  };
+  const auto sift_up = [&](std::size_t at) {
+    const Index v = heap[at];
+    while (at > 0) {
+      const std::size_t up = (at - 1) / 2;
+      if (!less(v, heap[up])) break;
+      place(at, heap[up]);
+      at = up;
+    }
+    place(at, v);
+  };
+  const auto sift_down = [&](std::size_t at) {
+    const Index v = heap[at];
+    const std::size_t size = heap.size();
+    for (;;) {
+      std::size_t child = 2 * at + 1;
+      if (child >= size) break;
+      if (child + 1 < size && less(heap[child + 1], heap[child])) ++child;
+      if (!less(heap[child], v)) break;
+      place(at, heap[child]);
+      at = child;
+    }
+    place(at, v);
+  };
+  const auto pop = [&]() {
+    const Index top = heap.front();
+    slot[top] = kNone;
+    const Index last = heap.back();
+    heap.pop_back();
+    if (!heap.empty()) {
+      place(0, last);
+      sift_down(0);
+    }
+    return top;
+  };
   for (std::size_t c = 0; c + 1 < component_begin.size(); ++c) {
     const auto first = order.begin() + std::ptrdiff_t(component_begin[c]);
     const auto last = order.begin() + std::ptrdiff_t(component_begin[c + 1]);
@@ -135,20 +172,27 @@ void orient_components(const std::vector<Vec3>& positions, std::vector<Vec3>& no
       }
     }
     if (normals[seed].z() < 0) normals[seed] = -normals[seed];
-    const auto visit = [&](Index u) {
-      visited[u] = true;
+    key[seed] = 0;
+    heap.push_back(seed);
+    slot[seed] = 0;
+    while (!heap.empty()) {
+      const Index u = pop();
+      in_tree[u] = 1;
+      // Orientation propagates from the tree parent (Hoppe et al.).
+      if (parent[u] != kNone && normals[parent[u]].dot(normals[u]) < 0) normals[u] = -normals[u];
       for (std::size_t e = g.begin[u]; e < g.begin[u + 1]; ++e) {
         const Index v = g.adj[e];
-        if (!visited[v]) heap.push({1 - std::abs(normals[u].dot(normals[v])), v, u});
+        if (in_tree[v]) continue;
+        const Scalar cost = 1 - std::abs(normals[u].dot(normals[v]));
+        if (!(cost < key[v])) continue;
+        key[v] = cost;
+        parent[v] = u;
+        if (slot[v] == kNone) {
+          heap.push_back(v);
+          slot[v] = Index(heap.size() - 1);
+        }
+        sift_up(slot[v]);
       }
-    };
-    visit(seed);
-    while (!heap.empty()) {
-      const Edge e = heap.top();
-      heap.pop();
-      if (visited[e.to]) continue;
-      if (normals[e.from].dot(normals[e.to]) < 0) normals[e.to] = -normals[e.to];
-      visit(e.to);
     }
 
     // Outward on closed shapes: most normals should point away from the component's centroid.
