@@ -29,15 +29,18 @@ namespace {
 /// The MLS kernel width of the refinement test's covariance (Eq. 1, h = R / 3).
 constexpr Scalar kSupportFraction = Scalar(1) / 3;
 
+/// A point as the splits move it: position and input index (32 bytes; the normals stay in the
+/// input, read through id, so that the partitions move less memory).
 struct Item {
   // Left uninitialized on purpose: the array of 10^6 items is filled in parallel right away, and
   // zero-filling it first costs as much as a clustering level.
   Item() {}  // NOLINT(modernize-use-equals-default)
-  Item(const Vec3& p_, const Vec3& n_, Index id_) : p(p_), n(n_), id(id_) {}
+  Item(const Vec3& p_, Index id_) : p(p_), id(id_) {}
   Vec3 p;
-  Vec3 n;
   Index id;
 };
+
+using Normals = std::vector<Vec3>;
 
 struct Range {
   std::size_t begin;
@@ -58,14 +61,14 @@ Vec3 principal_axis(const Mat3& m) {
 /// (n_i . n_mean > 0). A cluster that straddles two facing sheets, or an inconsistently oriented
 /// noisy patch, would get a meaningless normalized average (zero for two facing sheets, Figure
 /// 2a), so it is split whatever its size. Milder disagreement (a crease) is left to refinement.
-bool normals_coherent(const Item* first, const Item* last) {
+bool normals_coherent(const Item* first, const Item* last, const Normals& normals) {
   Vec3 sum = Vec3::Zero();
-  for (const Item* it = first; it != last; ++it) sum += it->n;
+  for (const Item* it = first; it != last; ++it) sum += normals[it->id];
   const Scalar len = sum.norm();
   if (!(len > 0)) return false;
   const Vec3 mean = sum / len;
   for (const Item* it = first; it != last; ++it) {
-    if (!(it->n.dot(mean) > 0)) return false;
+    if (!(normals[it->id].dot(mean) > 0)) return false;
   }
   return true;
 }
@@ -75,11 +78,11 @@ bool normals_coherent(const Item* first, const Item* last) {
 /// when `by_normals`, by the plane through the mean normal normal to the normals' principal axis
 /// (separating the two sheets or the two sides of a crease). Falls back to halving by rank along
 /// the axis when the plane leaves one side empty (duplicates), so every split makes progress.
-std::size_t split(std::vector<Item>& items, Range r, bool by_normals) {
+std::size_t split(std::vector<Item>& items, const Normals& normals, Range r, bool by_normals) {
   Item* first = items.data() + r.begin;
   Item* last = items.data() + r.end;
-  const auto key_of = [by_normals](const Item& it) -> const Vec3& {
-    return by_normals ? it.n : it.p;
+  const auto key_of = [by_normals, &normals](const Item& it) -> const Vec3& {
+    return by_normals ? normals[it.id] : it.p;
   };
   // Sums relative to the first item keep the covariance well conditioned far from the origin.
   const Vec3 origin = key_of(*first);
@@ -110,64 +113,75 @@ std::size_t split(std::vector<Item>& items, Range r, bool by_normals) {
 }
 
 /// Whether a range is a final cluster of the hierarchical phase.
-bool is_leaf(const std::vector<Item>& items, Range r, const ClusteringOptions& o) {
+bool is_leaf(const std::vector<Item>& items, const Normals& normals, Range r,
+             const ClusteringOptions& o) {
   if (r.size() <= 1) return true;
   if (r.size() > o.max_cluster_size) return false;
-  return normals_coherent(items.data() + r.begin, items.data() + r.end);
+  return normals_coherent(items.data() + r.begin, items.data() + r.end, normals);
 }
 
 /// One binary split of a range, spatial unless its normals disagree.
-std::pair<Range, Range> split_cluster(std::vector<Item>& items, Range r,
+std::pair<Range, Range> split_cluster(std::vector<Item>& items, const Normals& normals, Range r,
                                       const ClusteringOptions& o) {
   const bool by_normals =
       r.size() <= o.max_cluster_size &&
-      !normals_coherent(items.data() + r.begin, items.data() + r.end);
-  const std::size_t mid = split(items, r, by_normals);
+      !normals_coherent(items.data() + r.begin, items.data() + r.end, normals);
+  const std::size_t mid = split(items, normals, r, by_normals);
   return {Range{r.begin, mid}, Range{mid, r.end}};
 }
 
 /// Recursive splitting of one range into leaves, depth first, left half first.
-void cluster_range(std::vector<Item>& items, Range root, const ClusteringOptions& o,
+void cluster_range(std::vector<Item>& items, const Normals& normals, Range root,
+                   const ClusteringOptions& o,
                    std::vector<Range>& out) {
   std::vector<Range> stack{root};
   while (!stack.empty()) {
     const Range r = stack.back();
     stack.pop_back();
-    if (is_leaf(items, r, o)) {
+    if (is_leaf(items, normals, r, o)) {
       out.push_back(r);
       continue;
     }
-    const auto [left, right] = split_cluster(items, r, o);
+    const auto [left, right] = split_cluster(items, normals, r, o);
     stack.push_back(right);
     stack.push_back(left);
   }
 }
 
-std::vector<Range> hierarchical_clustering(std::vector<Item>& items, const ClusteringOptions& o) {
+std::vector<Range> hierarchical_clustering(std::vector<Item>& items, const Normals& normals,
+                                           const ClusteringOptions& o) {
   // Split breadth first until there is enough independent work for every thread, then finish
   // each range in parallel; leaves are concatenated in range order.
   std::vector<Range> frontier{Range{0, items.size()}};
   constexpr std::size_t kTasks = 64;
   for (int depth = 0; depth < 16 && frontier.size() < kTasks; ++depth) {
+    // The ranges of one depth are disjoint: split them in parallel, assemble in order.
+    std::vector<char> splits(frontier.size(), 0);
+    std::vector<std::pair<Range, Range>> halves(frontier.size());
+#pragma omp parallel for schedule(dynamic, 1)
+    for (std::ptrdiff_t t = 0; t < std::ptrdiff_t(frontier.size()); ++t) {
+      const Range r = frontier[std::size_t(t)];
+      if (r.size() <= 4 * o.max_cluster_size || is_leaf(items, normals, r, o)) continue;
+      halves[std::size_t(t)] = split_cluster(items, normals, r, o);
+      splits[std::size_t(t)] = 1;
+    }
     std::vector<Range> next;
-    bool grew = false;
-    for (const Range& r : frontier) {
-      if (r.size() <= 4 * o.max_cluster_size || is_leaf(items, r, o)) {
-        next.push_back(r);
+    for (std::size_t t = 0; t < frontier.size(); ++t) {
+      if (!splits[t]) {
+        next.push_back(frontier[t]);
         continue;
       }
-      const auto [left, right] = split_cluster(items, r, o);
-      next.push_back(left);
-      next.push_back(right);
-      grew = true;
+      next.push_back(halves[t].first);
+      next.push_back(halves[t].second);
     }
+    const bool grew = next.size() > frontier.size();
     frontier = std::move(next);
     if (!grew) break;
   }
   std::vector<std::vector<Range>> parts(frontier.size());
 #pragma omp parallel for schedule(dynamic, 1)
   for (std::ptrdiff_t t = 0; t < std::ptrdiff_t(frontier.size()); ++t) {
-    cluster_range(items, frontier[std::size_t(t)], o, parts[std::size_t(t)]);
+    cluster_range(items, normals, frontier[std::size_t(t)], o, parts[std::size_t(t)]);
   }
   std::vector<Range> clusters;
   for (const auto& part : parts) clusters.insert(clusters.end(), part.begin(), part.end());
@@ -181,18 +195,18 @@ struct Centroid {
   Scalar radius;
 };
 
-Centroid centroid_of(const std::vector<Item>& items, Range r) {
+Centroid centroid_of(const std::vector<Item>& items, const Normals& normals, Range r) {
   Vec3 origin = items[r.begin].p;
   Vec3 sum = Vec3::Zero();
   Vec3 normal = Vec3::Zero();
   for (std::size_t i = r.begin; i < r.end; ++i) {
     sum += items[i].p - origin;
-    normal += items[i].n;
+    normal += normals[items[i].id];
   }
   Centroid c;
   c.p = origin + sum / Scalar(r.size());
   const Scalar len = normal.norm();
-  c.n = len > 0 ? Vec3(normal / len) : items[r.begin].n;
+  c.n = len > 0 ? Vec3(normal / len) : normals[items[r.begin].id];
   c.radius = 0;
   for (std::size_t i = r.begin; i < r.end; ++i) {
     c.radius = std::max(c.radius, (items[i].p - c.p).norm());
@@ -229,7 +243,8 @@ struct InputScratch {
 /// distance, then id) among the members of the clusters in nb, c's neighbourhood among the
 /// centroids. Those clusters cover a much larger region than the member's own k-neighbourhood,
 /// so this is the input's k-neighbourhood but for pathological samplings, at no kd-tree cost.
-bool input_holds(const std::vector<Item>& items, const std::vector<Range>& clusters, Range own,
+bool input_holds(const std::vector<Item>& items, const Normals& normals,
+                 const std::vector<Range>& clusters, Range own,
                  const Vec3& centroid, const std::vector<detail::Neighbour>& nb, std::size_t k,
                  Scalar tau, Scalar nu, InputScratch& s) {
   std::size_t rep = own.begin;
@@ -263,10 +278,10 @@ bool input_holds(const std::vector<Item>& items, const std::vector<Range>& clust
   for (std::size_t j = 0; j < kk; ++j) {
     const Item& it = items[s.candidates[j].second];
     s.positions[j] = it.p;
-    s.normals[j] = it.n;
+    s.normals[j] = normals[it.id];
     s.nb[j] = {s.candidates[j].first, Index(j)};
   }
-  return condition_holds(x, items[rep].n, s.positions, s.normals, s.nb, tau, nu);
+  return condition_holds(x, normals[items[rep].id], s.positions, s.normals, s.nb, tau, nu);
 }
 
 /// The untagged centroids j that some tagged (about to split) cluster s reaches:
@@ -394,16 +409,16 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
   std::vector<Item> items(n);
 #pragma omp parallel for schedule(static)
   for (std::ptrdiff_t i = 0; i < std::ptrdiff_t(n); ++i) {
-    items[std::size_t(i)] =
-        Item(points.positions[std::size_t(i)], points.normals[std::size_t(i)], Index(i));
+    items[std::size_t(i)] = Item(points.positions[std::size_t(i)], Index(i));
   }
-  std::vector<Range> clusters = hierarchical_clustering(items, options);
+  const Normals& normals = points.normals;
+  std::vector<Range> clusters = hierarchical_clustering(items, normals, options);
 
   ClusteringResult result;
   std::vector<Centroid> info(clusters.size());
 #pragma omp parallel for schedule(static)
   for (std::ptrdiff_t c = 0; c < std::ptrdiff_t(clusters.size()); ++c) {
-    info[std::size_t(c)] = centroid_of(items, clusters[std::size_t(c)]);
+    info[std::size_t(c)] = centroid_of(items, normals, clusters[std::size_t(c)]);
   }
 
   // Refinement (Section 4.1). Round 0 checks every centroid. Later rounds recheck only the
@@ -497,7 +512,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
                                     options.normal_agreement, options.flatness);
         input_fails[c] = fails[c] && clusters[c].size() > 1 &&
                          options.refine_only_where_input_holds &&
-                         !input_holds(items, clusters, clusters[c], centroids.positions[c], nb, k,
+                         !input_holds(items, normals, clusters, clusters[c], centroids.positions[c], nb, k,
                                       options.normal_agreement, options.flatness, scratch);
       }
     }
@@ -527,7 +542,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     std::vector<std::pair<Range, Range>> halves(tag_count);
 #pragma omp parallel for schedule(dynamic, 64)
     for (std::ptrdiff_t t = 0; t < std::ptrdiff_t(tag_count); ++t) {
-      halves[std::size_t(t)] = split_cluster(items, clusters[tagged_ids[std::size_t(t)]], options);
+      halves[std::size_t(t)] = split_cluster(items, normals, clusters[tagged_ids[std::size_t(t)]], options);
     }
     const std::vector<char> near_split = near_split_clusters(
         tagged, info, knn_radius, centroids.positions, *base, base_to_current, extra,
@@ -547,7 +562,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
       split_ids.push_back(Index(c));
       for (const Range& half : {pair.first, pair.second}) {
         next_clusters.push_back(half);
-        next_info.push_back(centroid_of(items, half));
+        next_info.push_back(centroid_of(items, normals, half));
         next_dirty.push_back(1);
         next_fails.push_back(0);
         next_input_fails.push_back(0);
@@ -571,8 +586,10 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
   result.failing_in_input =
       static_cast<std::size_t>(std::count(input_fails.begin(), input_fails.end(), char(1)));
   result.centroids = std::move(centroids);
-  result.cluster_of.assign(n, 0);
-  for (std::size_t c = 0; c < clusters.size(); ++c) {
+  result.cluster_of.resize(n);
+#pragma omp parallel for schedule(static)
+  for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(clusters.size()); ++sc) {
+    const auto c = std::size_t(sc);
     for (std::size_t i = clusters[c].begin; i < clusters[c].end; ++i) {
       result.cluster_of[items[i].id] = Index(c);
     }
