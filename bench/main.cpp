@@ -738,6 +738,8 @@ int main(int argc, char** argv) {
     root["commit"] = sys.commit;
     root["uncommitted_changes_in_core_or_bench"] = sys.local_changes;
     root["date_utc"] = sys.date_utc;
+    const char* wait_policy = std::getenv("OMP_WAIT_POLICY");
+    root["omp_wait_policy"] = wait_policy != nullptr ? wait_policy : "(unset: libgomp spins, then sleeps)";
     root["threads"] = o.threads;
     root["repeat"] = o.repeat;
     root["quick"] = o.quick;
@@ -867,7 +869,11 @@ int main(int argc, char** argv) {
   md << "| date | " << sys.date_utc << " |\n";
   md << "| load average (1/5/15 min) | before " << load_before << ", after " << load_average() << " |\n";
   md << "| threads | " << (o.threads == 0 ? std::string("all (") + std::to_string(sys.logical_cpus) + ")" : std::to_string(o.threads))
-     << ", best of " << o.repeat << " runs (1 above 500k points)" << (o.quick ? ", quick mode" : "") << " |\n\n";
+     << ", best of " << o.repeat << " runs (1 above 500k points)" << (o.quick ? ", quick mode" : "") << " |\n";
+  {
+    const char* wait_policy = std::getenv("OMP_WAIT_POLICY");
+    md << "| OMP_WAIT_POLICY | " << (wait_policy != nullptr ? wait_policy : "unset") << " |\n\n";
+  }
 
   md << "## Table 1: points per level (level 0 = coarsest)\n\n";
   {

@@ -21,6 +21,7 @@ plot scaling using 1:2 with linespoints lw 2 pt 7 lc rgb '#1f77b4' title 'analys
      scaling using 1:3 with linespoints lw 2 pt 5 lc rgb '#ff7f0e' title 'synthesis, exact (subsets)', \
      scaling using 1:4 with linespoints lw 2 pt 9 lc rgb '#2ca02c' title 'synthesis, fast (subsets)', \
      models using 1:2 with points pt 6 ps 1.5 lc rgb '#1f77b4' title 'analysis, ours (each model)', \
+     models using 1:3 with points pt 10 ps 1.5 lc rgb '#ff7f0e' title 'synthesis exact, ours (each model)', \
      models using 1:4 with points pt 4 ps 1.5 lc rgb '#d62728' title 'analysis, multiscale baseline', \
      models using 1:5 with points pt 8 ps 1.5 lc rgb '#9467bd' title 'synthesis, multiscale baseline', \
      scaling using 1:($1 * 1e-5) with lines dt 2 lc rgb '#777777' title 'linear reference (10 µs / point)'
