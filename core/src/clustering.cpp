@@ -402,6 +402,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
   if (points.normals.size() != points.size()) {
     throw InvalidInput("cluster_downsample: the point set needs one normal per point");
   }
+  validate_point_set(points, 1, "cluster_downsample input");
   if (options.max_cluster_size < 1) {
     throw InvalidInput("cluster_downsample: max_cluster_size must be at least 1");
   }

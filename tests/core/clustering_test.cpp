@@ -6,6 +6,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <numbers>
 #include <random>
 
@@ -284,6 +285,12 @@ TEST(Clustering, RejectsBadInput) {
   EXPECT_THROW(cluster_downsample(bare), InvalidInput);
   const PointSet p = test::sphere(100);
   EXPECT_THROW(neighbourhood_condition_holds(p, 100, 12, 0.5, 0.05), InvalidInput);
+  PointSet nan = p;
+  nan.positions[3].x() = std::numeric_limits<Scalar>::quiet_NaN();
+  EXPECT_THROW(cluster_downsample(nan), InvalidInput);
+  ClusteringOptions zero;
+  zero.max_cluster_size = 0;
+  EXPECT_THROW(cluster_downsample(p, zero), InvalidInput);
 }
 
 TEST(NeighbourhoodCondition, FlatPassesOpposedCurvedFails) {
