@@ -56,6 +56,7 @@ struct Options {
   bool generated = false;
   std::size_t generated_points = 20000;
   bool igea = true;
+  bool igea6 = true;  ///< also the Igea stand-in forced to the paper's 6 levels
   bool baseline = true;
   std::size_t baseline_max_points = 200000;
   bool scaling = true;
@@ -83,6 +84,7 @@ R"(usage: mps-bench [options] [extra.ply ...]
                           leaves only it)
   --generated[=N]         add a generated bumpy sphere of N points (default 20000)
   --no-igea               skip the Igea stand-in (134,345-point subset of happy-1m)
+  --no-igea6              skip the Igea stand-in forced to the paper's 6 levels
   --no-baseline           skip the multiscale baseline
   --baseline-max-points N run the baseline on models up to N points (default 200000)
   --no-scaling            skip the scaling runs
@@ -135,6 +137,7 @@ Options parse(int argc, char** argv) {
     else if (a == "--generated") o.generated = true;
     else if (a.rfind("--generated=", 0) == 0) { o.generated = true; o.generated_points = std::stoul(a.substr(12)); }
     else if (a == "--no-igea") o.igea = false;
+    else if (a == "--no-igea6") o.igea6 = false;
     else if (a == "--no-baseline") o.baseline = false;
     else if (a == "--baseline-max-points") o.baseline_max_points = std::stoul(need(i));
     else if (a == "--no-scaling") o.scaling = false;
@@ -159,6 +162,7 @@ Options parse(int argc, char** argv) {
   }
   if (o.quick) {
     o.repeat = 1;
+    o.igea6 = false;
     std::vector<double> kept;
     for (double f : o.scaling_fractions) if (f >= 0.3) kept.push_back(f);
     o.scaling_fractions = kept.empty() ? std::vector<double>{1.0} : kept;
@@ -222,6 +226,8 @@ struct ModelInput {
   std::string name;
   std::string source;  ///< path, or how it was made
   PointSet points;
+  /// Analysis options of this entry (threads are set by the harness).
+  AnalysisOptions analysis;
 };
 
 /// Loads a model spec: a path, "generated:N", or "igea:<happy path>".
@@ -310,9 +316,8 @@ struct OursRun {
   std::vector<Vec3> finest[2];  ///< synthesized finest level (kept for the thread check)
 };
 
-OursRun run_ours(const Prepared& p, int threads, int repeat, bool keep_finest) {
+OursRun run_ours(const Prepared& p, AnalysisOptions ao, int threads, int repeat, bool keep_finest) {
   OursRun run;
-  AnalysisOptions ao;
   ao.threads = threads;
   for (int r = 0; r < repeat; ++r) {
     reset_total_knn_query_count();
@@ -354,8 +359,7 @@ struct BaselineRun {
   std::vector<Vec3> finest;
 };
 
-MultiscaleOptions baseline_options(const Hierarchy& h, int threads) {
-  const AnalysisOptions ao;
+MultiscaleOptions baseline_options(const Hierarchy& h, const AnalysisOptions& ao, int threads) {
   MultiscaleOptions mo;
   mo.levels = h.level_count();
   mo.clustering = ao.coarsening.clustering;
@@ -434,7 +438,7 @@ ModelReport run_model(const ModelInput& model, const Options& o, bool plain_lamb
     j["normal_estimation_seconds"] = p.normals_seconds;
     j["bbox_largest_side"] = p.unit;
 
-    OursRun ours = run_ours(p, o.threads, repeat, false);
+    OursRun ours = run_ours(p, model.analysis, o.threads, repeat, false);
     const Hierarchy& h = ours.analysis.hierarchy;
     const AnalysisStats& st = ours.analysis.stats;
     Json levels = Json::array();
@@ -489,7 +493,7 @@ ModelReport run_model(const ModelInput& model, const Options& o, bool plain_lamb
     if (o.baseline && h.level_count() < 2) {
       j["multiscale"]["skipped"] = "our hierarchy has a single level: nothing to compare";
     } else if (o.baseline && model.points.size() <= o.baseline_max_points) {
-      const MultiscaleOptions mo = baseline_options(h, o.threads);
+      const MultiscaleOptions mo = baseline_options(h, model.analysis, o.threads);
       BaselineRun base = run_baseline(p, mo, repeat);
       Json& b = j["multiscale"];
       b["levels"] = mo.levels;
@@ -561,7 +565,7 @@ std::vector<ThreadsRow> run_threads(const ModelInput& model, const Options& o, J
     for (int t : o.threads_list) {
       ThreadsRow row;
       row.threads = t;
-      OursRun ours = run_ours(p, t, 1, true);
+      OursRun ours = run_ours(p, model.analysis, t, 1, true);
       row.ours_analysis = ours.analysis_time.best;
       row.ours_synthesis = ours.synthesis_time[0].best;
       if (reference.empty()) reference = ours.finest[0];
@@ -571,7 +575,7 @@ std::vector<ThreadsRow> run_threads(const ModelInput& model, const Options& o, J
       j["ours_analysis_seconds"] = row.ours_analysis;
       j["ours_synthesis_exact_seconds"] = row.ours_synthesis;
       if (o.baseline && ours.analysis.hierarchy.level_count() >= 2) {
-        BaselineRun base = run_baseline(p, baseline_options(ours.analysis.hierarchy, t), 1);
+        BaselineRun base = run_baseline(p, baseline_options(ours.analysis.hierarchy, model.analysis, t), 1);
         row.base_analysis = base.analysis_time.best;
         row.base_synthesis = base.synthesis_time.best;
         if (base_reference.empty()) base_reference = base.finest;
@@ -762,7 +766,7 @@ int main(int argc, char** argv) {
       if (!o.models.empty() && std::find(o.models.begin(), o.models.end(), stem) == o.models.end()) continue;
       if (o.quick && stem == "happy-1m") continue;
       try {
-        models.push_back({stem, f.string(), read_point_set(f.string())});
+        models.push_back({stem, f.string(), read_point_set(f.string()), {}});
       } catch (const std::exception& e) {
         std::cerr << "[mps-bench] skipping " << f << ": " << e.what() << "\n";
       }
@@ -776,16 +780,22 @@ int main(int argc, char** argv) {
       ModelInput igea{"happy-134k (Igea stand-in)",
                       "seeded random subset (splitmix64 seed " + std::to_string(kSubsetSeed) +
                           ") of 134,345 points of " + happy_path,
-                      random_subset(read_point_set(happy_path), kIgeaPoints, kSubsetSeed)};
+                      random_subset(read_point_set(happy_path), kIgeaPoints, kSubsetSeed), {}};
+      // The paper's level count: the same subset with the early stop on weak reductions off, so
+      // that both representations get 6 levels as in Table 1 (the baseline's cost grows with L).
+      ModelInput igea6{"happy-134k, 6 levels", igea.source + "; AnalysisOptions::min_level_reduction = 1",
+                       igea.points, {}};
+      igea6.analysis.min_level_reduction = 1;
       models.push_back(std::move(igea));
       igea_index = static_cast<int>(models.size()) - 1;
+      if (o.igea6) models.push_back(std::move(igea6));
     } catch (const std::exception& e) {
       std::cerr << "[mps-bench] no Igea stand-in: " << e.what() << "\n";
     }
   }
   for (const std::string& f : o.extra_files) {
     try {
-      models.push_back({fs::path(f).stem().string(), f, read_point_set(f)});
+      models.push_back({fs::path(f).stem().string(), f, read_point_set(f), {}});
     } catch (const std::exception& e) {
       std::cerr << "[mps-bench] skipping " << f << ": " << e.what() << "\n";
     }
@@ -793,7 +803,7 @@ int main(int argc, char** argv) {
   if (o.generated) {
     models.push_back({"generated-bumpy-sphere",
                       "generated: Fibonacci bumpy sphere, " + std::to_string(o.generated_points) + " points, no normals",
-                      generated_shape(o.generated_points)});
+                      generated_shape(o.generated_points), {}});
   }
 
   std::vector<ModelReport> reports;

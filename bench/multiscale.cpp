@@ -43,7 +43,7 @@ void add_stage(std::vector<StageTime>& stages, const std::string& name, double s
 /// `target` (analysis) d_i = n(q_i)^T (target_i - q_i) is computed, rounded to float as stored,
 /// and written to `encoded`; otherwise (synthesis) d_i is read from `stored`. Both paths apply
 /// the float d_i, so synthesis reproduces analysis bit for bit.
-PointSet step_up(const PointSet& coarse, const MlsOptions& mls, const std::vector<Vec3>* target,
+PointSet step_up(int level, const PointSet& coarse, const MlsOptions& mls, const std::vector<Vec3>* target,
                  const std::vector<float>* stored, std::vector<float>* encoded,
                  std::vector<StageTime>& stages) {
   const std::size_t n = coarse.size();
@@ -69,7 +69,8 @@ PointSet step_up(const PointSet& coarse, const MlsOptions& mls, const std::vecto
     fine.positions[i] = q.point + static_cast<Scalar>(d) * q.normal;
     fine.normals[i] = q.normal;
   }
-  add_stage(stages, target != nullptr ? "details" : "project", seconds_since(start));
+  add_stage(stages, (target != nullptr ? "details level " : "project level ") + std::to_string(level),
+            seconds_since(start));
   return fine;
 }
 
@@ -130,7 +131,7 @@ MultiscaleAnalysis analyze_multiscale(const PointSet& input, const MultiscaleOpt
   rep.displacements.assign(options.levels, {});
   PointSet current = rep.base;
   for (int l = 1; l <= finest; ++l) {
-    current = step_up(current, options.mls, &levels[l].positions, nullptr, &rep.displacements[l],
+    current = step_up(l, current, options.mls, &levels[l].positions, nullptr, &rep.displacements[l],
                       result.stages);
     if (l < finest) levels[l] = PointSet{};  // release what is no longer needed
   }
@@ -145,7 +146,7 @@ PointSet synthesize_multiscale(const MultiscaleRepresentation& representation,
   std::vector<StageTime> local;
   PointSet current = representation.base;
   for (int l = 1; l < representation.level_count(); ++l) {
-    current = step_up(current, options.mls, nullptr, &representation.displacements[l], nullptr,
+    current = step_up(l, current, options.mls, nullptr, &representation.displacements[l], nullptr,
                       local);
   }
   if (stages != nullptr) *stages = std::move(local);
