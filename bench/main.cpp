@@ -6,6 +6,8 @@
 #include <malloc.h>
 #include <unistd.h>
 
+#include <time.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -239,12 +241,26 @@ PointSet load_spec(const std::string& spec) {
 // ---------------------------------------------------------------------------------------------
 // Measurements
 
+/// Wall-clock and process CPU seconds since construction (CPU time sums every thread: it shows the
+/// work done even when other jobs share the cores and inflate the wall-clock time).
+struct Stopwatch {
+  Clock::time_point wall = Clock::now();
+  double cpu = process_cpu_seconds();
+  static double process_cpu_seconds() {
+    timespec t{};
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
+    return double(t.tv_sec) + 1e-9 * double(t.tv_nsec);
+  }
+};
+
 struct Timed {
   double best = INFINITY;
   std::vector<double> runs;
-  void add(double s) {
-    runs.push_back(s);
-    best = std::min(best, s);
+  std::vector<double> cpu_runs;
+  void add(const Stopwatch& w) {
+    runs.push_back(seconds_since(w.wall));
+    cpu_runs.push_back(Stopwatch::process_cpu_seconds() - w.cpu);
+    best = std::min(best, runs.back());
   }
 };
 
@@ -254,6 +270,9 @@ Json timed_json(const Timed& t) {
   Json runs = Json::array();
   for (double r : t.runs) runs.push(r);
   j["runs_seconds"] = runs;
+  Json cpu = Json::array();
+  for (double r : t.cpu_runs) cpu.push(r);
+  j["runs_cpu_seconds"] = cpu;
   return j;
 }
 
@@ -321,9 +340,9 @@ OursRun run_ours(const Prepared& p, AnalysisOptions ao, int threads, int repeat,
   ao.threads = threads;
   for (int r = 0; r < repeat; ++r) {
     reset_total_knn_query_count();
-    const auto start = Clock::now();
+    const Stopwatch watch;
     AnalysisResult result = analyze(p.input, ao);
-    run.analysis_time.add(seconds_since(start));
+    run.analysis_time.add(watch);
     run.analysis_knn = total_knn_query_count();
     if (r + 1 == repeat) run.analysis = std::move(result);
   }
@@ -334,9 +353,9 @@ OursRun run_ours(const Prepared& p, AnalysisOptions ao, int threads, int repeat,
     for (int r = 0; r < repeat; ++r) {
       reset_total_knn_query_count();
       SynthesisStats stats;
-      const auto start = Clock::now();
+      const Stopwatch watch;
       std::vector<PointSet> levels = synthesize(run.analysis.hierarchy, so, -1, &stats);
-      run.synthesis_time[v].add(seconds_since(start));
+      run.synthesis_time[v].add(watch);
       run.synthesis_knn[v] = total_knn_query_count();
       if (r + 1 == repeat) {
         run.synthesis_stats[v] = stats;
@@ -373,18 +392,18 @@ BaselineRun run_baseline(const Prepared& p, const MultiscaleOptions& mo, int rep
   BaselineRun run;
   for (int r = 0; r < repeat; ++r) {
     reset_total_knn_query_count();
-    const auto start = Clock::now();
+    const Stopwatch watch;
     MultiscaleAnalysis a = analyze_multiscale(p.input, mo);
-    run.analysis_time.add(seconds_since(start));
+    run.analysis_time.add(watch);
     run.analysis_knn = total_knn_query_count();
     if (r + 1 == repeat) run.analysis = std::move(a);
   }
   for (int r = 0; r < repeat; ++r) {
     reset_total_knn_query_count();
     std::vector<StageTime> stages;
-    const auto start = Clock::now();
+    const Stopwatch watch;
     PointSet finest = synthesize_multiscale(run.analysis.representation, mo, &stages);
-    run.synthesis_time.add(seconds_since(start));
+    run.synthesis_time.add(watch);
     run.synthesis_knn = total_knn_query_count();
     if (r + 1 == repeat) {
       run.synthesis_stages = stages;
@@ -524,9 +543,9 @@ ModelReport run_model(const ModelInput& model, const Options& o, bool plain_lamb
         plain.clustering.max_refinement_rounds = 0;
         Timed t;
         for (int r = 0; r < repeat; ++r) {
-          const auto start = Clock::now();
+          const Stopwatch watch;
           (void)analyze_multiscale(p.input, plain);
-          t.add(seconds_since(start));
+          t.add(watch);
         }
         b["analysis_without_refinement"] = timed_json(t);
         rep.base_plain_analysis = t.best;
