@@ -97,7 +97,8 @@ MultiscaleAnalysis analyze_multiscale(const PointSet& input, const MultiscaleOpt
   const int finest = options.levels - 1;
   const std::size_t n = input.size();
 
-  // Smoothing chain, fine to coarse: P^{l-1} = Psi(P^l) onto S_{Lambda^j(P^l)}, j = L - l + 1.
+  // Smoothing chain, fine to coarse: P^{l-1} = Psi(P^l) onto S_{Lambda^j(P^l)}, j = L - l + 1,
+  // with the projection kind and options of our coarsen() (core/src/levels.cpp).
   std::vector<PointSet> levels(options.levels);
   levels[finest] = input;
   result.smoothing_set_points.assign(options.levels, 0);
@@ -118,7 +119,7 @@ MultiscaleAnalysis analyze_multiscale(const PointSet& input, const MultiscaleOpt
     const PointSet& fine = levels[l];
 #pragma omp parallel for schedule(dynamic, 256)
     for (std::size_t i = 0; i < n; ++i) {
-      const ProjectionResult q = surface.project(fine.positions[i], ProjectionKind::kPlaneIteration);
+      const ProjectionResult q = surface.project(fine.positions[i], ProjectionKind::kAlmostOrthogonal);
       smoothed.positions[i] = q.point;
       smoothed.normals[i] = q.normal;
     }
