@@ -98,9 +98,8 @@ std::size_t split(std::vector<Item>& items, const Normals& normals, Range r, boo
   const Mat3 cov = sum2 / count - mean * mean.transpose();
   const Vec3 axis = principal_axis(cov);
   const Vec3 center = origin + mean;
-  Item* mid = std::partition(first, last, [&](const Item& it) {
-    return (key_of(it) - center).dot(axis) < 0;
-  });
+  Item* mid = std::partition(first, last,
+                             [&](const Item& it) { return (key_of(it) - center).dot(axis) < 0; });
   if (mid == first || mid == last) {
     mid = first + r.size() / 2;
     std::nth_element(first, mid, last, [&](const Item& a, const Item& b) {
@@ -123,17 +122,15 @@ bool is_leaf(const std::vector<Item>& items, const Normals& normals, Range r,
 /// One binary split of a range, spatial unless its normals disagree.
 std::pair<Range, Range> split_cluster(std::vector<Item>& items, const Normals& normals, Range r,
                                       const ClusteringOptions& o) {
-  const bool by_normals =
-      r.size() <= o.max_cluster_size &&
-      !normals_coherent(items.data() + r.begin, items.data() + r.end, normals);
+  const bool by_normals = r.size() <= o.max_cluster_size &&
+                          !normals_coherent(items.data() + r.begin, items.data() + r.end, normals);
   const std::size_t mid = split(items, normals, r, by_normals);
   return {Range{r.begin, mid}, Range{mid, r.end}};
 }
 
 /// Recursive splitting of one range into leaves, depth first, left half first.
 void cluster_range(std::vector<Item>& items, const Normals& normals, Range root,
-                   const ClusteringOptions& o,
-                   std::vector<Range>& out) {
+                   const ClusteringOptions& o, std::vector<Range>& out) {
   std::vector<Range> stack{root};
   while (!stack.empty()) {
     const Range r = stack.back();
@@ -244,9 +241,9 @@ struct InputScratch {
 /// centroids. Those clusters cover a much larger region than the member's own k-neighbourhood,
 /// so this is the input's k-neighbourhood but for pathological samplings, at no kd-tree cost.
 bool input_holds(const std::vector<Item>& items, const Normals& normals,
-                 const std::vector<Range>& clusters, Range own,
-                 const Vec3& centroid, const std::vector<detail::Neighbour>& nb, std::size_t k,
-                 Scalar tau, Scalar nu, InputScratch& s) {
+                 const std::vector<Range>& clusters, Range own, const Vec3& centroid,
+                 const std::vector<detail::Neighbour>& nb, std::size_t k, Scalar tau, Scalar nu,
+                 InputScratch& s) {
   std::size_t rep = own.begin;
   Scalar best = (items[rep].p - centroid).squaredNorm();
   for (std::size_t i = own.begin + 1; i < own.end; ++i) {
@@ -331,7 +328,8 @@ std::vector<char> near_split_clusters(const std::vector<char>& tagged,
       base.radius(info[s].p, reach, idx, d2);
       for (std::size_t h = 0; h < idx.size(); ++h) {
         const Index j = base_to_current[idx[h]];
-        if (j != kNone && knn_radius[j] <= cap && reaches(j, s, (positions[j] - info[s].p).squaredNorm())) {
+        if (j != kNone && knn_radius[j] <= cap &&
+            reaches(j, s, (positions[j] - info[s].p).squaredNorm())) {
           mine.push_back(j);
         }
       }
@@ -390,7 +388,8 @@ bool neighbourhood_condition_holds(const PointSet& centroids, Index i, std::size
   for (std::size_t j = 0; j < centroids.size(); ++j) {
     all[j] = {(centroids.positions[j] - x).squaredNorm(), Index(j)};
   }
-  const std::size_t kk = std::min({std::max<std::size_t>(k, 1), all.size(), detail::kMaxNeighbours});
+  const std::size_t kk =
+      std::min({std::max<std::size_t>(k, 1), all.size(), detail::kMaxNeighbours});
   std::partial_sort(all.begin(), all.begin() + std::ptrdiff_t(kk), all.end());
   all.resize(kk);
   return condition_holds(x, centroids.normals[i], centroids.positions, centroids.normals, all,
@@ -508,13 +507,13 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
         if (!dirty[c]) continue;
         neighbours(centroids.positions[c], idx, d2, nb);
         knn_radius[c] = std::sqrt(nb.back().d2);
-        fails[c] = !condition_holds(centroids.positions[c], centroids.normals[c],
-                                    centroids.positions, centroids.normals, nb,
-                                    options.normal_agreement, options.flatness);
+        fails[c] =
+            !condition_holds(centroids.positions[c], centroids.normals[c], centroids.positions,
+                             centroids.normals, nb, options.normal_agreement, options.flatness);
         input_fails[c] = fails[c] && clusters[c].size() > 1 &&
                          options.refine_only_where_input_holds &&
-                         !input_holds(items, normals, clusters, clusters[c], centroids.positions[c], nb, k,
-                                      options.normal_agreement, options.flatness, scratch);
+                         !input_holds(items, normals, clusters, clusters[c], centroids.positions[c],
+                                      nb, k, options.normal_agreement, options.flatness, scratch);
       }
     }
     std::vector<char> tagged(m, 0);
@@ -543,11 +542,12 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     std::vector<std::pair<Range, Range>> halves(tag_count);
 #pragma omp parallel for schedule(dynamic, 64)
     for (std::ptrdiff_t t = 0; t < std::ptrdiff_t(tag_count); ++t) {
-      halves[std::size_t(t)] = split_cluster(items, normals, clusters[tagged_ids[std::size_t(t)]], options);
+      halves[std::size_t(t)] =
+          split_cluster(items, normals, clusters[tagged_ids[std::size_t(t)]], options);
     }
-    const std::vector<char> near_split = near_split_clusters(
-        tagged, info, knn_radius, centroids.positions, *base, base_to_current, extra,
-        extra_to_current);
+    const std::vector<char> near_split =
+        near_split_clusters(tagged, info, knn_radius, centroids.positions, *base, base_to_current,
+                            extra, extra_to_current);
     for (std::size_t c = 0; c < m; ++c) {
       if (!tagged[c]) {
         next_clusters.push_back(clusters[c]);

@@ -88,11 +88,16 @@ PointSet read_point_set(const std::string& path) {
 
 PointSet read_point_set(std::string_view bytes, FileFormat format) {
   switch (format) {
-    case FileFormat::kPly: return io_detail::read_ply(bytes);
-    case FileFormat::kObj: return io_detail::read_obj(bytes);
-    case FileFormat::kOff: return io_detail::read_off(bytes);
-    case FileFormat::kXyz: return io_detail::read_xyz(bytes);
-    case FileFormat::kDraco: return decode_draco(bytes);
+    case FileFormat::kPly:
+      return io_detail::read_ply(bytes);
+    case FileFormat::kObj:
+      return io_detail::read_obj(bytes);
+    case FileFormat::kOff:
+      return io_detail::read_off(bytes);
+    case FileFormat::kXyz:
+      return io_detail::read_xyz(bytes);
+    case FileFormat::kDraco:
+      return decode_draco(bytes);
   }
   throw InvalidInput("unknown file format");
 }
@@ -108,8 +113,12 @@ void write_draco(const std::string& path, const PointSet& points,
 
 void write_point_set(const std::string& path, const PointSet& points) {
   switch (format_from_path(path)) {
-    case FileFormat::kPly: write_ply(path, points); return;
-    case FileFormat::kDraco: write_draco(path, points); return;
+    case FileFormat::kPly:
+      write_ply(path, points);
+      return;
+    case FileFormat::kDraco:
+      write_draco(path, points);
+      return;
     default:
       throw InvalidInput("cannot write '" + path + "': only .ply and .drc are written");
   }

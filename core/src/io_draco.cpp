@@ -66,8 +66,8 @@ std::string encode_draco(const PointSet& points, const DracoWriteOptions& option
   const auto n = static_cast<std::uint32_t>(points.size());
   draco::PointCloudBuilder builder;
   builder.Start(n);
-  const int position_id = builder.AddAttribute(draco::GeometryAttribute::POSITION, 3,
-                                               draco::DT_FLOAT32);
+  const int position_id =
+      builder.AddAttribute(draco::GeometryAttribute::POSITION, 3, draco::DT_FLOAT32);
   int normal_id = -1;
   if (points.has_normals()) {
     normal_id = builder.AddAttribute(draco::GeometryAttribute::NORMAL, 3, draco::DT_FLOAT32);

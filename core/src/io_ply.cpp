@@ -49,13 +49,17 @@ struct Header {
 std::size_t type_size(PlyType t) {
   switch (t) {
     case PlyType::kInt8:
-    case PlyType::kUint8: return 1;
+    case PlyType::kUint8:
+      return 1;
     case PlyType::kInt16:
-    case PlyType::kUint16: return 2;
+    case PlyType::kUint16:
+      return 2;
     case PlyType::kInt32:
     case PlyType::kUint32:
-    case PlyType::kFloat32: return 4;
-    case PlyType::kFloat64: return 8;
+    case PlyType::kFloat32:
+      return 4;
+    case PlyType::kFloat64:
+      return 8;
   }
   return 0;
 }
@@ -72,7 +76,9 @@ std::optional<PlyType> parse_type(std::string_view s) {
   return std::nullopt;
 }
 
-bool is_space(char c) { return c == ' ' || c == '\t' || c == '\r' || c == '\n' || c == '\v' || c == '\f'; }
+bool is_space(char c) {
+  return c == ' ' || c == '\t' || c == '\r' || c == '\n' || c == '\v' || c == '\f';
+}
 
 std::vector<std::string_view> split_words(std::string_view line) {
   std::vector<std::string_view> words;
@@ -128,8 +134,7 @@ Header parse_header(std::string_view bytes) {
       if (w.size() != 3) fail(where + ": expected 'element <name> <count>'");
       Element element;
       element.name = std::string(w[1]);
-      const auto [ptr, ec] =
-          std::from_chars(w[2].data(), w[2].data() + w[2].size(), element.count);
+      const auto [ptr, ec] = std::from_chars(w[2].data(), w[2].data() + w[2].size(), element.count);
       if (ec != std::errc() || ptr != w[2].data() + w[2].size()) {
         fail(where + ": bad element count '" + std::string(w[2]) + "'");
       }
@@ -187,14 +192,22 @@ class BinaryCursor {
     pos_ += n;
     if (big_endian_ != (std::endian::native == std::endian::big)) std::reverse(raw, raw + n);
     switch (type) {
-      case PlyType::kInt8: return as<std::int8_t>(raw);
-      case PlyType::kUint8: return as<std::uint8_t>(raw);
-      case PlyType::kInt16: return as<std::int16_t>(raw);
-      case PlyType::kUint16: return as<std::uint16_t>(raw);
-      case PlyType::kInt32: return as<std::int32_t>(raw);
-      case PlyType::kUint32: return as<std::uint32_t>(raw);
-      case PlyType::kFloat32: return as<float>(raw);
-      case PlyType::kFloat64: return as<double>(raw);
+      case PlyType::kInt8:
+        return as<std::int8_t>(raw);
+      case PlyType::kUint8:
+        return as<std::uint8_t>(raw);
+      case PlyType::kInt16:
+        return as<std::int16_t>(raw);
+      case PlyType::kUint16:
+        return as<std::uint16_t>(raw);
+      case PlyType::kInt32:
+        return as<std::int32_t>(raw);
+      case PlyType::kUint32:
+        return as<std::uint32_t>(raw);
+      case PlyType::kFloat32:
+        return as<float>(raw);
+      case PlyType::kFloat64:
+        return as<double>(raw);
     }
     return 0;
   }
@@ -273,8 +286,8 @@ std::uint64_t min_instance_bytes(const Element& element, Encoding encoding) {
 /// Rejects counts that the bytes after the header cannot hold, before any allocation.
 void check_counts_fit(const Header& header, std::size_t body_bytes) {
   // One trailing separator may be missing at the end of an ascii file.
-  const std::uint64_t available = static_cast<std::uint64_t>(body_bytes) +
-                                  (header.encoding == Encoding::kAscii ? 1 : 0);
+  const std::uint64_t available =
+      static_cast<std::uint64_t>(body_bytes) + (header.encoding == Encoding::kAscii ? 1 : 0);
   std::uint64_t total = 0;
   for (const Element& e : header.elements) {
     const std::uint64_t per = min_instance_bytes(e, header.encoding);

@@ -27,7 +27,8 @@ CoarseningResult coarsen(const PointSet& fine, const CoarseningOptions& options)
 #pragma omp parallel for schedule(dynamic, 256)
   for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
     const auto i = std::size_t(si);
-    const ProjectionResult q = surface.project(fine.positions[i], ProjectionKind::kAlmostOrthogonal);
+    const ProjectionResult q =
+        surface.project(fine.positions[i], ProjectionKind::kAlmostOrthogonal);
     if (q.point.allFinite() && q.normal.allFinite() && q.normal.squaredNorm() > 0) {
       result.smoothed.positions[i] = q.point;
       result.smoothed.normals[i] = q.normal.normalized();

@@ -267,8 +267,8 @@ void estimate_normals(PointSet& points, const NormalEstimationOptions& options) 
 #pragma omp for schedule(dynamic, 512)
     for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
       const auto i = std::size_t(si);
-      normals[i] = covariance_normal(index, points.positions[i], options.k, Vec3::Zero(), idx, d2,
-                                     nb);
+      normals[i] =
+          covariance_normal(index, points.positions[i], options.k, Vec3::Zero(), idx, d2, nb);
       std::size_t c = 0;
       for (const detail::Neighbour& m : nb) {
         if (m.index != Index(i) && c < stride) knn[i * stride + c++] = m.index;

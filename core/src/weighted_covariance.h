@@ -22,9 +22,7 @@ namespace mps::detail {
 struct Neighbour {
   Scalar d2;
   Index index;
-  bool operator<(const Neighbour& o) const {
-    return d2 < o.d2 || (d2 == o.d2 && index < o.index);
-  }
+  bool operator<(const Neighbour& o) const { return d2 < o.d2 || (d2 == o.d2 && index < o.index); }
 };
 
 /// MlsSurface sums over at most this many neighbours; so do we.
@@ -32,8 +30,8 @@ inline constexpr std::size_t kMaxNeighbours = 256;
 
 /// The min(k, n, 256) nearest neighbours of x in `index`, sorted, distances recomputed.
 inline void gather_neighbours(const KnnIndex& index, const Vec3& x, std::size_t k,
-                              std::vector<Index>& scratch_indices,
-                              std::vector<Scalar>& scratch_d2, std::vector<Neighbour>& out) {
+                              std::vector<Index>& scratch_indices, std::vector<Scalar>& scratch_d2,
+                              std::vector<Neighbour>& out) {
   const std::size_t kk = std::max<std::size_t>(1, std::min(k, kMaxNeighbours));
   index.knn(x, kk, scratch_indices, scratch_d2);
   const std::vector<Vec3>& positions = index.positions();
@@ -46,11 +44,11 @@ inline void gather_neighbours(const KnnIndex& index, const Vec3& x, std::size_t 
 }
 
 struct CovarianceFit {
-  Vec3 centroid = Vec3::Zero();    ///< a(x), Eq. 3
-  Vec3 normal = Vec3::UnitZ();     ///< smallest eigenvector (unoriented), unit
-  Scalar lambda0 = 0;              ///< smallest eigenvalue
-  Scalar lambda1 = 0;              ///< middle eigenvalue
-  Scalar radius = 0;               ///< distance to the k-th neighbour
+  Vec3 centroid = Vec3::Zero();  ///< a(x), Eq. 3
+  Vec3 normal = Vec3::UnitZ();   ///< smallest eigenvector (unoriented), unit
+  Scalar lambda0 = 0;            ///< smallest eigenvalue
+  Scalar lambda1 = 0;            ///< middle eigenvalue
+  Scalar radius = 0;             ///< distance to the k-th neighbour
 };
 
 /// Eq. 1 at x over the sorted neighbourhood nb[0..count).

@@ -79,7 +79,8 @@ bool input_fails_there(const PointSet& points, const ClusteringResult& r,
 void expect_condition_everywhere(const PointSet& points, const ClusteringResult& r,
                                  const ClusteringOptions& o) {
   std::vector<std::vector<Index>> members(r.centroids.size());
-  for (std::size_t i = 0; i < r.cluster_of.size(); ++i) members[r.cluster_of[i]].push_back(Index(i));
+  for (std::size_t i = 0; i < r.cluster_of.size(); ++i)
+    members[r.cluster_of[i]].push_back(Index(i));
   std::size_t failing = 0;
   std::size_t failing_in_input = 0;
   for (std::size_t c = 0; c < r.centroids.size(); ++c) {
@@ -88,8 +89,8 @@ void expect_condition_everywhere(const PointSet& points, const ClusteringResult&
     }
     ++failing;
     if (members[c].size() == 1) continue;
-    const bool input_fails = o.refine_only_where_input_holds &&
-                             input_fails_there(points, r, members, c, o);
+    const bool input_fails =
+        o.refine_only_where_input_holds && input_fails_there(points, r, members, c, o);
     failing_in_input += input_fails;
     EXPECT_TRUE(input_fails) << "centroid " << c << " fails but its cluster could split";
   }
@@ -163,9 +164,8 @@ TEST_P(ThinCrease, RefinementSplitsUntilTheConditionHolds) {
   const ClusteringResult before = cluster_downsample(p, none);
   std::size_t failing_before = 0;
   for (std::size_t c = 0; c < before.centroids.size(); ++c) {
-    failing_before +=
-        !neighbourhood_condition_holds(before.centroids, Index(c), o.k, o.normal_agreement,
-                                       o.flatness);
+    failing_before += !neighbourhood_condition_holds(before.centroids, Index(c), o.k,
+                                                     o.normal_agreement, o.flatness);
   }
   ASSERT_GT(failing_before, 0u) << "the crease should trouble plain clustering";
   EXPECT_EQ(failing_before, before.failing_after_refinement);
@@ -271,7 +271,8 @@ TEST(Clustering, DuplicatesAndTinySets) {
   expect_partition(same, r);
   std::vector<std::size_t> members(r.centroids.size(), 0);
   for (const Index c : r.cluster_of) ++members[c];
-  EXPECT_LE(*std::max_element(members.begin(), members.end()), ClusteringOptions{}.max_cluster_size);
+  EXPECT_LE(*std::max_element(members.begin(), members.end()),
+            ClusteringOptions{}.max_cluster_size);
   PointSet one;
   one.positions = {Vec3(0, 0, 0)};
   one.normals = {Vec3(0, 0, 1)};

@@ -45,7 +45,8 @@ std::pair<Scalar, std::size_t> compare(const std::vector<Vec3>& estimated,
 TEST(EstimateNormals, SphereAndTorusMatchAnalyticOutwardNormals) {
   for (const PointSet& shape :
        {test::sphere(4000), moved(test::sphere(3000, 2.0), some_rotation(), Vec3(10, -5, 3)),
-        test::torus(80, 30), moved(test::torus(100, 32, 2, 0.6), some_rotation(), Vec3(-4, 1, 0))}) {
+        test::torus(80, 30),
+        moved(test::torus(100, 32, 2, 0.6), some_rotation(), Vec3(-4, 1, 0))}) {
     PointSet p = shape;
     p.normals.clear();
     estimate_normals(p);

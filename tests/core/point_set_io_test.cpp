@@ -159,8 +159,9 @@ TEST(PlyIo, RejectsMalformedHeaders) {
   bad("ply\nformat ascii 1.0\nelement vertex 1\nproperty float128 x\nend_header\n0\n");
   bad("ply\nformat ascii 1.0\nproperty float x\nelement vertex 1\nend_header\n0\n");
   bad("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n"
-      "0 0\n");  // no z
-  bad("ply\nformat ascii 1.0\nelement face 0\nproperty list uchar int i\nend_header\n");  // no vertex
+      "0 0\n");                                                                           // no z
+  bad("ply\nformat ascii 1.0\nelement face 0\nproperty list uchar int i\nend_header\n");  // no
+                                                                                          // vertex
   bad("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
       "property float z\nend_header\n0 zero 0\n");  // bad number
   bad("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
@@ -311,7 +312,8 @@ TEST(DracoIo, RejectsCorruptedPayloads) {
     } catch (const InvalidInput&) {
     }
   };
-  for (std::size_t len = 0; len < good.size(); len += 7) check(std::string_view(good).substr(0, len));
+  for (std::size_t len = 0; len < good.size(); len += 7)
+    check(std::string_view(good).substr(0, len));
   for (int trial = 0; trial < 300; ++trial) {
     std::string bad = good;
     bad[rng() % bad.size()] = static_cast<char>(rng());
@@ -330,12 +332,11 @@ TEST(TextIo, ObjOffXyzRead) {
   // Normals that do not match the vertex count are not per-vertex normals.
   EXPECT_FALSE(read_point_set("v 0 0 0\nv 1 1 1\nvn 0 0 1\n", FileFormat::kObj).has_normals());
 
-  const PointSet off = read_point_set("OFF\n# cube corner\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
-                                      FileFormat::kOff);
+  const PointSet off =
+      read_point_set("OFF\n# cube corner\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n", FileFormat::kOff);
   ASSERT_EQ(off.size(), 3u);
   EXPECT_EQ(off.positions[2], Vec3(0, 1, 0));
-  const PointSet noff =
-      read_point_set("NOFF 2 0 0\n0 0 0 0 0 1\n1 1 1 0 3 0\n", FileFormat::kOff);
+  const PointSet noff = read_point_set("NOFF 2 0 0\n0 0 0 0 0 1\n1 1 1 0 3 0\n", FileFormat::kOff);
   ASSERT_TRUE(noff.has_normals());
   EXPECT_EQ(noff.normals[1], Vec3(0, 1, 0));
   const PointSet coff =
@@ -351,8 +352,8 @@ TEST(TextIo, ObjOffXyzRead) {
 }
 
 TEST(TextIo, RejectsMalformedText) {
-  for (const FileFormat f :
-       {FileFormat::kPly, FileFormat::kObj, FileFormat::kOff, FileFormat::kXyz, FileFormat::kDraco}) {
+  for (const FileFormat f : {FileFormat::kPly, FileFormat::kObj, FileFormat::kOff, FileFormat::kXyz,
+                             FileFormat::kDraco}) {
     EXPECT_THROW(read_point_set("", f), InvalidInput) << int(f);
   }
   EXPECT_THROW(read_point_set("0 0 0 1\n", FileFormat::kXyz), InvalidInput);
