@@ -3,11 +3,20 @@
 # bumpy surface with a boundary, a closed detailed blob), upload, analyse, stream every level,
 # deform one and band-scale the other, write the levels as PLY files and print a summary.
 #
-#   scripts/demo.sh [BUILD_DIR] [OUT_DIR]      (defaults: build, demo-out)
+#   scripts/demo.sh [BUILD_DIR] [OUT_DIR]      (defaults: build, mps-demo-output)
+#
+# On a fresh Debian 12 machine it first installs the packages and builds the two programs it
+# needs (set MPS_DEMO_SKIP_BUILD=1 to use an existing build as it is).
 set -euo pipefail
+cd "$(dirname "$0")/.."
 
 build=${1:-build}
-out=${2:-demo-out}
+out=${2:-mps-demo-output}
+if [[ -z ${MPS_DEMO_SKIP_BUILD:-} ]]; then
+  bash scripts/install-deps.sh
+  cmake -S . -B "$build" -G Ninja -DCMAKE_BUILD_TYPE=Release >/dev/null
+  cmake --build "$build" -j"$(nproc)" --target mps-server mps
+fi
 server_bin="$build/server/mps-server"
 mps_bin="$build/client/mps"
 for b in "$server_bin" "$mps_bin"; do
