@@ -1,11 +1,16 @@
 #include "mps/wire/codec.h"
 
+#include <Eigen/Geometry>
 #include <draco/attributes/point_attribute.h>
 #include <draco/compression/config/compression_shared.h>
 #include <draco/compression/decode.h>
 #include <draco/compression/expert_encode.h>
 #include <draco/core/decoder_buffer.h>
 #include <draco/core/encoder_buffer.h>
+#include <draco/core/varint_decoding.h>
+#include <draco/core/varint_encoding.h>
+#include <draco/compression/entropy/symbol_decoding.h>
+#include <draco/compression/entropy/symbol_encoding.h>
 #include <draco/point_cloud/point_cloud.h>
 
 #include <algorithm>
@@ -20,16 +25,6 @@
 
 namespace mps::wire {
 namespace {
-
-// Role tags stored as the attributes' unique ids, so a decoder can check the layout instead of
-// trusting attribute order.
-enum DetailAttribute : std::uint32_t {
-  kAttrRanks = 1,
-  kAttrExplicit = 2,
-  kAttrBetas = 3,
-  kAttrDelta = 4,
-  kAttrDeltaTilde = 5,
-};
 
 int clamp_bits(int bits, const char* what) {
   if (bits < 1 || bits > 30) {
@@ -98,48 +93,120 @@ void read_value(const draco::PointAttribute& attribute, draco::PointIndex::Value
   }
 }
 
-const draco::PointAttribute& attribute_by_role(const draco::PointCloud& pc, std::uint32_t role,
-                                               int components, const char* what) {
-  for (int a = 0; a < pc.num_attributes(); ++a) {
-    const draco::PointAttribute* attribute = pc.attribute(a);
-    if (attribute != nullptr && attribute->unique_id() == role) {
-      if (attribute->num_components() != components ||
-          attribute->attribute_type() != draco::GeometryAttribute::GENERIC) {
-        throw InvalidInput(std::string("detail payload: attribute ") + what +
-                           " has the wrong layout");
-      }
-      return *attribute;
-    }
-  }
-  throw InvalidInput(std::string("detail payload: attribute ") + what + " is missing");
+// --- the detail payload ---------------------------------------------------------------------
+// "MPD2", a flags byte, the point count (varint), the quantization steps when quantized, then
+// symbol streams, each a varint count and Draco's entropy coding (draco::EncodeSymbols: rANS
+// over a per-stream frequency table, tagged for wide alphabets).
+constexpr char kDetailMagic[4] = {'M', 'P', 'D', '2'};
+constexpr std::uint8_t kFlagLossless = 1;
+constexpr std::uint8_t kFlagTilde = 2;
+
+std::uint32_t zigzag(std::int64_t v) {
+  return static_cast<std::uint32_t>((static_cast<std::uint64_t>(v) << 1) ^
+                                    static_cast<std::uint64_t>(v >> 63));
+}
+std::int64_t unzigzag(std::uint32_t s) {
+  return static_cast<std::int64_t>(s >> 1) ^ -static_cast<std::int64_t>(s & 1);
 }
 
-// Move-to-front list of recently used coarse indices, replayed identically by the decoder.
-class RecentIndices {
+void write_stream(const std::vector<std::uint32_t>& symbols, draco::EncoderBuffer& out) {
+  draco::EncodeVarint<std::uint64_t>(symbols.size(), &out);
+  if (symbols.empty()) return;
+  if (!draco::EncodeSymbols(symbols.data(), static_cast<int>(symbols.size()), 1, nullptr, &out)) {
+    throw InvalidInput("detail payload: entropy coding failed");
+  }
+}
+
+std::vector<std::uint32_t> read_stream(draco::DecoderBuffer& in, std::uint64_t expected) {
+  std::uint64_t count = 0;
+  if (!draco::DecodeVarint(&count, &in) || count != expected) {
+    throw InvalidInput("detail payload: corrupted or truncated (symbol count)");
+  }
+  std::vector<std::uint32_t> symbols(count);
+  if (count > 0 && !draco::DecodeSymbols(static_cast<std::uint32_t>(count), 1, &in,
+                                         symbols.data())) {
+    throw InvalidInput("detail payload: corrupted or truncated (entropy-coded symbols)");
+  }
+  return symbols;
+}
+
+// Context of the triangle indices, replayed identically by the decoder. Consecutive fine points
+// are near each other in most orders (scans, grids, clustering), and a coarse point is a vertex of
+// the triangles of about nine fine points: each coarse point keeps a move-to-front list of the
+// coarse points it shared a triangle with. t0 is coded as its rank among the previous triangle's
+// vertices and t0's neighbours, t1 and t2 as their ranks among t0's neighbours; rank 0 escapes to
+// an explicit index (t0 against the previous t0, t1 and t2 against t0).
+class TriangleContext {
  public:
-  static constexpr std::size_t kSize = 32;
-  /// 1-based rank of `index` in the list, 0 if absent.
-  int rank(Index index) const {
-    for (std::size_t i = 0; i < list_.size(); ++i) {
-      if (list_[i] == index) return int(i) + 1;
+  static constexpr std::size_t kNeighbours = 12;
+  explicit TriangleContext(std::size_t coarse_points) : lists_(coarse_points), sizes_(coarse_points, 0) {}
+
+  /// The t0 candidates after `previous` (distinct, in a fixed order).
+  const std::vector<Index>& t0_candidates(const std::array<Index, 3>& previous, bool first) {
+    candidates_.clear();
+    if (first) return candidates_;
+    const auto add = [&](Index c) {
+      if (std::find(candidates_.begin(), candidates_.end(), c) == candidates_.end()) {
+        candidates_.push_back(c);
+      }
+    };
+    for (Index c : previous) add(c);
+    const std::size_t p = previous[0];
+    for (std::size_t k = 0; k < sizes_[p]; ++k) add(lists_[p][k]);
+    return candidates_;
+  }
+  std::size_t neighbour_count(Index a) const { return sizes_[a]; }
+  Index neighbour(Index a, std::size_t rank) const { return lists_[a][rank - 1]; }
+  /// 1-based rank of b among a's neighbours, 0 if absent.
+  std::uint32_t rank(Index a, Index b) const {
+    for (std::size_t k = 0; k < sizes_[a]; ++k) {
+      if (lists_[a][k] == b) return static_cast<std::uint32_t>(k + 1);
     }
     return 0;
   }
-  Index at(int rank) const { return list_.at(std::size_t(rank - 1)); }
-  std::size_t size() const { return list_.size(); }
-  void use(Index index) {
-    const int r = rank(index);
-    if (r > 0) {
-      list_.erase(list_.begin() + (r - 1));
-    } else if (list_.size() == kSize) {
-      list_.pop_back();
+  void use(const std::array<Index, 3>& t) {
+    for (int a = 0; a < 3; ++a) {
+      for (int b = 0; b < 3; ++b) {
+        if (t[a] != t[b]) touch(t[a], t[b]);
+      }
     }
-    list_.insert(list_.begin(), index);
   }
 
  private:
-  std::vector<Index> list_;
+  void touch(Index a, Index b) {
+    auto& list = lists_[a];
+    std::size_t& size = sizes_[a];
+    std::size_t k = 0;
+    while (k < size && list[k] != b) ++k;
+    if (k == size) {
+      if (size < kNeighbours) ++size;
+      k = size - 1;
+    }
+    for (; k > 0; --k) list[k] = list[k - 1];
+    list[0] = b;
+  }
+  std::vector<std::array<Index, kNeighbours>> lists_;
+  std::vector<std::size_t> sizes_;
+  std::vector<Index> candidates_;
 };
+
+std::uint32_t float_bits(float v) {
+  std::uint32_t u = 0;
+  std::memcpy(&u, &v, sizeof u);
+  return u;
+}
+float bits_float(std::uint32_t u) {
+  float v = 0;
+  std::memcpy(&v, &u, sizeof v);
+  return v;
+}
+
+void check_step(Scalar step, const char* what) {
+  if (!(step > 0) || !std::isfinite(step)) {
+    throw InvalidInput(std::string("detail quantization: the ") + what +
+                       " step must be positive and finite");
+  }
+}
 
 }  // namespace
 
@@ -209,160 +276,246 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
   if (tilde && details.delta_tilde.size() != n) {
     throw InvalidInput("encode_details: delta_tilde requested but not stored");
   }
+  Index coarse_points = 0;
   for (const auto& t : details.triangles) {
-    if (std::max({t[0], t[1], t[2]}) > static_cast<Index>(std::numeric_limits<std::int32_t>::max())) {
-      throw InvalidInput("encode_details: triangle index beyond int32");
-    }
+    coarse_points = std::max({coarse_points, t[0] + 1, t[1] + 1, t[2] + 1});
   }
-  draco::PointCloud pc;
-  pc.set_num_points(static_cast<draco::PointIndex::ValueType>(n));
-  const auto generic = draco::GeometryAttribute::GENERIC;
-  // Ranks and explicit indices, computed in point order as the decoder will replay them.
-  std::vector<std::array<std::int32_t, 3>> ranks(n), explicit_values(n);
-  {
-    RecentIndices recent;
-    std::int64_t previous = 0;
-    for (std::size_t i = 0; i < n; ++i) {
-      for (int k = 0; k < 3; ++k) {
-        const Index index = details.triangles[i][k];
-        const int r = recent.rank(index);
-        ranks[i][k] = r;
-        explicit_values[i][k] = r > 0 ? 0 : static_cast<std::int32_t>(std::int64_t(index) - previous);
-        if (r == 0) previous = index;
-        recent.use(index);
+  if (coarse_points > static_cast<Index>(std::numeric_limits<std::int32_t>::max())) {
+    throw InvalidInput("encode_details: triangle index beyond int32");
+  }
+  if (!encoding.lossless) {
+    check_step(encoding.beta_step, "beta");
+    check_step(encoding.delta_step, "delta");
+    if (tilde) check_step(encoding.tilde_step, "delta_tilde");
+  }
+
+  draco::EncoderBuffer out;
+  out.Encode(kDetailMagic, sizeof kDetailMagic);
+  const std::uint8_t flags = (encoding.lossless ? kFlagLossless : 0) | (tilde ? kFlagTilde : 0);
+  out.Encode(flags);
+  draco::EncodeVarint<std::uint64_t>(n, &out);
+  if (!encoding.lossless) {
+    out.Encode(encoding.beta_step);
+    out.Encode(encoding.delta_step);
+    if (tilde) out.Encode(encoding.tilde_step);
+  }
+
+  // Triangle indices: ranks in their contexts, and the explicit indices of rank 0.
+  std::array<std::vector<std::uint32_t>, 3> ranks, explicit_values;
+  for (auto& r : ranks) r.reserve(n);
+  TriangleContext context(coarse_points);
+  std::array<Index, 3> previous{0, 0, 0};
+  for (std::size_t i = 0; i < n; ++i) {
+    const auto& t = details.triangles[i];
+    const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
+    const auto found = std::find(candidates.begin(), candidates.end(), t[0]);
+    const std::uint32_t r0 =
+        found == candidates.end() ? 0 : static_cast<std::uint32_t>(found - candidates.begin() + 1);
+    ranks[0].push_back(r0);
+    if (r0 == 0) explicit_values[0].push_back(zigzag(std::int64_t(t[0]) - previous[0]));
+    for (int k = 1; k < 3; ++k) {
+      const std::uint32_t r = context.rank(t[0], t[k]);
+      ranks[k].push_back(r);
+      if (r == 0) explicit_values[k].push_back(zigzag(std::int64_t(t[k]) - t[0]));
+    }
+    context.use(t);
+    previous = t;
+  }
+  for (int k = 0; k < 3; ++k) {
+    write_stream(ranks[k], out);
+    write_stream(explicit_values[k], out);
+  }
+
+  // Scalars: raw float bits split in two 16-bit symbols (lossless), or quantized and zigzagged.
+  const auto scalars = [&](const std::vector<DetailScalar>& values, Scalar step) {
+    std::vector<std::uint32_t> a(n), b;
+    if (encoding.lossless) {
+      b.resize(n);
+      for (std::size_t i = 0; i < n; ++i) {
+        const std::uint32_t u = float_bits(values[i]);
+        a[i] = u >> 16;
+        b[i] = u & 0xffffu;
+      }
+    } else {
+      for (std::size_t i = 0; i < n; ++i) {
+        const Scalar q = std::round(Scalar(values[i]) / step);
+        if (!(std::abs(q) < Scalar(1 << 30))) {
+          throw InvalidInput("encode_details: quantization step too small for the values");
+        }
+        a[i] = zigzag(static_cast<std::int64_t>(q));
       }
     }
-  }
-  const int ranks_id = add_attribute<std::int32_t>(
-      pc, generic, 3, draco::DT_INT32, kAttrRanks,
-      [&](auto i, std::int32_t* v) { std::copy(ranks[i].begin(), ranks[i].end(), v); });
-  const int explicit_id = add_attribute<std::int32_t>(
-      pc, generic, 3, draco::DT_INT32, kAttrExplicit, [&](auto i, std::int32_t* v) {
-        std::copy(explicit_values[i].begin(), explicit_values[i].end(), v);
-      });
-  const int betas_id = add_attribute<float>(pc, generic, 2, draco::DT_FLOAT32, kAttrBetas,
-                                            [&](auto i, float* v) {
-                                              v[0] = details.beta1[i];
-                                              v[1] = details.beta2[i];
-                                            });
-  const int delta_id = add_attribute<float>(pc, generic, 1, draco::DT_FLOAT32, kAttrDelta,
-                                            [&](auto i, float* v) { v[0] = details.delta[i]; });
-  const int tilde_id =
-      tilde ? add_attribute<float>(pc, generic, 1, draco::DT_FLOAT32, kAttrDeltaTilde,
-                                   [&](auto i, float* v) { v[0] = details.delta_tilde[i]; })
-            : -1;
-
-  draco::ExpertEncoder encoder(pc);
-  // Both index attributes are already decorrelated; delta prediction would only add entropy.
-  encoder.SetAttributePredictionScheme(ranks_id, draco::PREDICTION_NONE);
-  encoder.SetAttributePredictionScheme(explicit_id, draco::PREDICTION_NONE);
-  if (!encoding.lossless) {
-    const int beta_bits = clamp_bits(encoding.beta_bits, "beta");
-    const int delta_bits = clamp_bits(encoding.delta_bits, "delta");
-    encoder.SetAttributeQuantization(betas_id, beta_bits);
-    encoder.SetAttributeQuantization(delta_id, delta_bits);
-    if (tilde_id >= 0) encoder.SetAttributeQuantization(tilde_id, delta_bits);
-  }
-  return encode(pc, encoder, encoding.speed);
+    write_stream(a, out);
+    if (encoding.lossless) write_stream(b, out);
+  };
+  scalars(details.beta1, encoding.beta_step);
+  scalars(details.beta2, encoding.beta_step);
+  scalars(details.delta, encoding.delta_step);
+  if (tilde) scalars(details.delta_tilde, encoding.tilde_step);
+  // The payload's length closes it: a truncation the entropy decoder would not notice is refused.
+  draco::EncodeVarint<std::uint64_t>(out.size(), &out);
+  return std::string(out.data(), out.size());
 }
 
 DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
-  const auto pc = decode_cloud(bytes, "detail payload");
-  const auto& ranks = attribute_by_role(*pc, kAttrRanks, 3, "index ranks");
-  const auto& explicit_values = attribute_by_role(*pc, kAttrExplicit, 3, "explicit indices");
-  const auto& betas = attribute_by_role(*pc, kAttrBetas, 2, "beta");
-  const auto& delta = attribute_by_role(*pc, kAttrDelta, 1, "delta");
-  const draco::PointAttribute* tilde = nullptr;
-  for (int a = 0; a < pc->num_attributes(); ++a) {
-    if (pc->attribute(a)->unique_id() == kAttrDeltaTilde) {
-      tilde = &attribute_by_role(*pc, kAttrDeltaTilde, 1, "delta_tilde");
-    }
+  if (bytes.size() < sizeof kDetailMagic + 1 ||
+      std::memcmp(bytes.data(), kDetailMagic, sizeof kDetailMagic) != 0) {
+    throw InvalidInput("detail payload: not a detail payload (bad magic)");
   }
-  const auto n = pc->num_points();
+  draco::DecoderBuffer in;
+  in.Init(bytes.data(), bytes.size());
+  in.set_bitstream_version(draco::kDracoPointCloudBitstreamVersion);
+  in.Advance(sizeof kDetailMagic);
+  std::uint8_t flags = 0;
+  std::uint64_t n = 0;
+  if (!in.Decode(&flags) || (flags & ~(kFlagLossless | kFlagTilde)) != 0 ||
+      !draco::DecodeVarint(&n, &in)) {
+    throw InvalidInput("detail payload: corrupted or truncated header");
+  }
+  // Every point costs at least a few bits: a count beyond the payload's size is corrupt.
+  if (n > 8 * std::uint64_t(bytes.size()) + 64) {
+    throw InvalidInput("detail payload: point count beyond the payload's size");
+  }
+  const bool lossless = (flags & kFlagLossless) != 0;
+  const bool tilde = (flags & kFlagTilde) != 0;
+  Scalar beta_step = 0, delta_step = 0, tilde_step = 0;
+  if (!lossless) {
+    if (!in.Decode(&beta_step) || !in.Decode(&delta_step) || (tilde && !in.Decode(&tilde_step))) {
+      throw InvalidInput("detail payload: corrupted or truncated header");
+    }
+    check_step(beta_step, "beta");
+    check_step(delta_step, "delta");
+    if (tilde) check_step(tilde_step, "delta_tilde");
+  }
+  std::array<std::vector<std::uint32_t>, 3> ranks, explicit_values;
+  for (int k = 0; k < 3; ++k) {
+    ranks[k] = read_stream(in, n);
+    const auto escapes = static_cast<std::uint64_t>(std::count(ranks[k].begin(), ranks[k].end(), 0u));
+    explicit_values[k] = read_stream(in, escapes);
+  }
+
   DetailLevel out;
   out.triangles.resize(n);
-  out.beta1.resize(n);
-  out.beta2.resize(n);
-  out.delta.resize(n);
-  if (tilde != nullptr) out.delta_tilde.resize(n);
-  const auto in_range = [&](std::int64_t index) {
-    return index >= 0 && static_cast<std::uint64_t>(index) < coarse_points;
+  TriangleContext context(coarse_points);
+  std::array<Index, 3> previous{0, 0, 0};
+  std::array<std::size_t, 3> next_explicit{0, 0, 0};
+  const auto checked = [&](std::int64_t index, std::size_t i) {
+    if (index < 0 || static_cast<std::uint64_t>(index) >= coarse_points) {
+      throw InvalidInput("detail payload: triangle of point " + std::to_string(i) +
+                         " references a point outside the coarser level (" +
+                         std::to_string(coarse_points) + " points)");
+    }
+    return static_cast<Index>(index);
   };
-  std::array<std::int32_t, 3> r{};
-  std::array<std::int32_t, 3> e{};
-  std::array<float, 2> b{};
-  float d = 0;
-  RecentIndices recent;
-  std::int64_t previous = 0;
-  for (draco::PointIndex::ValueType i = 0; i < n; ++i) {
-    read_value(ranks, i, 3, r.data(), "detail payload");
-    read_value(explicit_values, i, 3, e.data(), "detail payload");
-    for (int k = 0; k < 3; ++k) {
-      std::int64_t index = 0;
-      if (r[k] > 0) {
-        if (std::size_t(r[k]) > recent.size()) {
-          throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
-        }
-        index = recent.at(r[k]);
+  for (std::size_t i = 0; i < n; ++i) {
+    std::array<Index, 3> t{};
+    const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
+    const std::uint32_t r0 = ranks[0][i];
+    if (r0 == 0) {
+      t[0] = checked(std::int64_t(previous[0]) + unzigzag(explicit_values[0][next_explicit[0]++]), i);
+    } else if (r0 <= candidates.size()) {
+      t[0] = candidates[r0 - 1];
+    } else {
+      throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
+    }
+    for (int k = 1; k < 3; ++k) {
+      const std::uint32_t r = ranks[k][i];
+      if (r == 0) {
+        t[k] = checked(std::int64_t(t[0]) + unzigzag(explicit_values[k][next_explicit[k]++]), i);
+      } else if (r <= context.neighbour_count(t[0])) {
+        t[k] = context.neighbour(t[0], r);
       } else {
-        index = previous + e[k];
-        previous = index;
+        throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
       }
-      if (!in_range(index)) {
-        throw InvalidInput("detail payload: triangle of point " + std::to_string(i) +
-                           " references a point outside the coarser level (" +
-                           std::to_string(coarse_points) + " points)");
+    }
+    out.triangles[i] = t;
+    context.use(t);
+    previous = t;
+  }
+
+  const auto scalars = [&](std::vector<DetailScalar>& values, Scalar step, const char* what) {
+    const std::vector<std::uint32_t> a = read_stream(in, n);
+    values.resize(n);
+    if (lossless) {
+      const std::vector<std::uint32_t> b = read_stream(in, n);
+      for (std::size_t i = 0; i < n; ++i) {
+        if (a[i] > 0xffffu || b[i] > 0xffffu) {
+          throw InvalidInput("detail payload: corrupted scalar bits");
+        }
+        values[i] = bits_float((a[i] << 16) | b[i]);
       }
-      out.triangles[i][k] = static_cast<Index>(index);
-      recent.use(static_cast<Index>(index));
+    } else {
+      for (std::size_t i = 0; i < n; ++i) {
+        values[i] = static_cast<DetailScalar>(Scalar(unzigzag(a[i])) * step);
+      }
     }
-    read_value(betas, i, 2, b.data(), "detail payload");
-    out.beta1[i] = b[0];
-    out.beta2[i] = b[1];
-    read_value(delta, i, 1, &d, "detail payload");
-    out.delta[i] = d;
-    if (tilde != nullptr) {
-      read_value(*tilde, i, 1, &d, "detail payload");
-      out.delta_tilde[i] = d;
+    for (std::size_t i = 0; i < n; ++i) {
+      if (!std::isfinite(values[i])) {
+        throw InvalidInput(std::string("detail payload: non-finite ") + what + " at point " +
+                           std::to_string(i));
+      }
     }
-    if (!std::isfinite(out.beta1[i]) || !std::isfinite(out.beta2[i]) ||
-        !std::isfinite(out.delta[i])) {
-      throw InvalidInput("detail payload: non-finite detail scalar at point " + std::to_string(i));
-    }
+  };
+  scalars(out.beta1, beta_step, "beta1");
+  scalars(out.beta2, beta_step, "beta2");
+  scalars(out.delta, delta_step, "delta");
+  if (tilde) scalars(out.delta_tilde, tilde_step, "delta_tilde");
+  const std::uint64_t body = bytes.size() - in.remaining_size();
+  std::uint64_t length = 0;
+  if (!draco::DecodeVarint(&length, &in) || length != body || in.remaining_size() != 0) {
+    throw InvalidInput("detail payload: corrupted or truncated (length mismatch)");
   }
   return out;
 }
 
-DetailEncoding matched_detail_encoding(const DetailLevel& details, const PointSet& coarse,
-                                       Scalar side, int position_bits) {
+DetailEncoding detail_encoding_for_bits(const DetailLevel& details, int bits) {
   DetailEncoding out;
-  const std::size_t n = details.size();
-  if (n == 0 || !(side > 0)) return out;
-  const Scalar step = side / Scalar((std::uint64_t(1) << clamp_bits(position_bits, "position")) - 1);
-  Scalar edge = 0;
-  float beta_lo = details.beta1[0], beta_hi = details.beta1[0];
-  float delta_lo = details.delta[0], delta_hi = details.delta[0];
-  for (std::size_t i = 0; i < n; ++i) {
-    const auto& t = details.triangles[i];
-    if (t[1] < coarse.size() && t[0] < coarse.size()) {
-      edge += (coarse.positions[t[1]] - coarse.positions[t[0]]).norm();
+  const int b = clamp_bits(bits, "detail");
+  const auto span = [&](std::initializer_list<const std::vector<DetailScalar>*> arrays) {
+    Scalar lo = 0, hi = 0;
+    for (const auto* a : arrays) {
+      for (const DetailScalar v : *a) lo = std::min(lo, Scalar(v)), hi = std::max(hi, Scalar(v));
     }
-    beta_lo = std::min({beta_lo, details.beta1[i], details.beta2[i]});
-    beta_hi = std::max({beta_hi, details.beta1[i], details.beta2[i]});
-    delta_lo = std::min(delta_lo, details.delta[i]);
-    delta_hi = std::max(delta_hi, details.delta[i]);
-    if (details.has_delta_tilde()) {
-      delta_lo = std::min(delta_lo, details.delta_tilde[i]);
-      delta_hi = std::max(delta_hi, details.delta_tilde[i]);
-    }
-  }
-  edge /= Scalar(n);  // mean edge: the bound holds on average (RMS), not for every point
-  // Levels of quantization so that one step moves a point by at most about `step`, plus a bit.
-  const auto bits_for = [](Scalar span) {
-    return std::clamp(int(std::ceil(std::log2(std::max(span, Scalar(1)) + 1))) + 1, 4, 30);
+    return std::max(hi - lo, Scalar(1e-30)) / Scalar((std::uint64_t(1) << b) - 1);
   };
-  out.beta_bits = bits_for(Scalar(beta_hi - beta_lo) * edge / step);
-  out.delta_bits = bits_for(Scalar(delta_hi - delta_lo) / step);
+  out.beta_step = span({&details.beta1, &details.beta2});
+  out.delta_step = span({&details.delta});
+  out.tilde_step = details.has_delta_tilde() ? span({&details.delta_tilde}) : out.delta_step;
+  return out;
+}
+
+DetailEncoding matched_detail_encoding(const DetailLevel& details, const PointSet& coarse,
+                                       DetailScaling scaling, Scalar rms) {
+  DetailEncoding out = detail_encoding_for_bits(details, 16);
+  const std::size_t n = details.size();
+  if (n == 0 || !(rms > 0) || !std::isfinite(rms)) return out;
+  Scalar edges = 0;  // mean of |p1 - p0|^2 + |p2 - p0|^2
+  Scalar scale2 = 0;  // mean square of delta's scale factor
+  for (const auto& t : details.triangles) {
+    if (std::max({t[0], t[1], t[2]}) >= coarse.size()) {
+      throw InvalidInput("matched_detail_encoding: triangle outside the coarse level");
+    }
+    const Vec3& p0 = coarse.positions[t[0]];
+    const Vec3 e1 = coarse.positions[t[1]] - p0;
+    const Vec3 e2 = coarse.positions[t[2]] - p0;
+    edges += e1.squaredNorm() + e2.squaredNorm();
+    const Scalar area = 0.5 * e1.cross(e2).norm();
+    const Scalar s = scaling == DetailScaling::kArea     ? area
+                     : scaling == DetailScaling::kLength ? std::sqrt(area)
+                                                         : 1;
+    scale2 += s * s;
+  }
+  edges /= Scalar(n);
+  scale2 /= Scalar(n);
+  // A uniform quantization step q has variance q^2 / 12. r = p0 + beta1 e1 + beta2 e2 moves
+  // tangentially by a variance q_beta^2 / 12 (|e1|^2 + |e2|^2), p along n(q) by q_delta^2 / 12
+  // (times delta's scale): the three directions get a third of the variance each.
+  const Scalar variance = rms * rms;
+  if (edges > 0) out.beta_step = std::sqrt(12 * (2 * variance / 3) / edges);
+  if (scale2 > 0) out.delta_step = std::sqrt(12 * (variance / 3) / scale2);
+  // delta_tilde only seeds the intersection of Eq. 15 with q's neighbourhood on the line: a
+  // coarser step keeps it on the right sheet.
+  out.tilde_step = out.delta_step * kTildeStepFactor;
   return out;
 }
 

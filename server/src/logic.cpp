@@ -27,6 +27,55 @@ int checked_level(const Model& model, std::int64_t level, const char* what) {
   return static_cast<int>(level);
 }
 
+// The error budget of a quantized details-mode stream with detail_bits 0: the finest level
+// should carry the error points mode has at position_bits, E = half a step of the finest level's
+// box in RMS (3D). The errors of the levels add up (a coarse error rides along with the details,
+// each level's quantization adds its own), so the variance E^2 is shared; the rate is smallest
+// when each level's share is proportional to its point count. The points level the details start
+// from gets the position bits that fit its share, the detail levels share what is left.
+struct DetailsBudget {
+  int base_bits = 0;              ///< bits of the last points level; 0 keeps position_bits
+  int normal_bits = 0;            ///< at least these normal bits on that level
+  std::vector<Scalar> level_rms;  ///< per level: the RMS its detail quantization may add
+};
+
+DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
+  DetailsBudget out;
+  out.level_rms.assign(std::size_t(model.level_count()), 0);
+  if (plan.mode != v1::TRANSFER_MODE_DETAILS || plan.details.lossless || plan.detail_bits != 0 ||
+      plan.target_level <= plan.last_points_level) {
+    return out;
+  }
+  const auto half_step = [](Scalar side, int bits) {
+    return 0.5 * side / Scalar((std::uint64_t(1) << bits) - 1);
+  };
+  const Scalar target = half_step(
+      bounding_box(model.level(plan.target_level).positions).largest_side(),
+      plan.points.position_bits);
+  const Scalar variance = target * target;
+  Scalar total = 0;
+  for (int l = plan.last_points_level; l <= plan.target_level; ++l) {
+    total += Scalar(model.level(l).size());
+  }
+  const PointSet& base = model.level(plan.last_points_level);
+  const Scalar base_side = bounding_box(base.positions).largest_side();
+  const Scalar base_rms = std::sqrt(variance * Scalar(base.size()) / total);
+  int bits = plan.points.position_bits;
+  while (bits < 30 && half_step(base_side, bits) > base_rms) ++bits;
+  out.base_bits = bits;
+  // The MLS surfaces of synthesis weigh the base's normals: an angular error theta moves the
+  // surface by about theta times the neighbourhood's size, so normals get about the position
+  // precision too (measured: 10-bit normals tripled the error of the first detail level).
+  out.normal_bits = std::min(bits - 2, 20);
+  const Scalar base_error = half_step(base_side, bits);
+  const Scalar left = std::max(variance - base_error * base_error, 0.01 * variance);
+  const Scalar detail_points = total - Scalar(base.size());
+  for (int l = plan.last_points_level + 1; l <= plan.target_level; ++l) {
+    out.level_rms[std::size_t(l)] = std::sqrt(left * Scalar(model.level(l).size()) / detail_points);
+  }
+  return out;
+}
+
 }  // namespace
 
 grpc::Status to_status(std::exception_ptr error) {
@@ -184,7 +233,6 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
     plan.points.position_bits = q.position_bits() != 0 ? int(q.position_bits()) : 14;
     plan.points.normal_bits = q.normal_bits() != 0 ? int(q.normal_bits()) : 10;
     plan.detail_bits = int(q.detail_bits());
-    plan.details.beta_bits = plan.details.delta_bits = plan.detail_bits;
     for (int bits : {plan.points.position_bits, plan.points.normal_bits}) {
       if (bits < 1 || bits > 30) throw InvalidInput("quantization bits must be in 1..30");
     }
@@ -245,25 +293,32 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
     return true;
   };
 
+  // Quantized details mode aims at the finest level's error of points mode (see DetailsBudget).
+  const DetailsBudget budget = details_budget(model, plan);
+
   // Live synthesis starts from the anchor (the last level the snapshot holds as such).
   const int first = plan.live ? std::min(plan.start_level, std::max(anchor, 0)) : plan.start_level;
   std::shared_ptr<const PointSet> previous;
   for (int level = first; level <= plan.target_level; ++level) {
     if (cancelled()) return false;
     if (level > plan.last_points_level) {
+      const DetailLevel& details = hierarchy.details[std::size_t(level)];
       wire::DetailEncoding encoding = plan.details;
-      if (!encoding.lossless && plan.detail_bits == 0) {
-        // Match the detail scalars' precision to the positions' (see matched_detail_encoding).
-        const PointSet& coarse = model.level(level - 1);
-        const wire::DetailEncoding matched = wire::matched_detail_encoding(
-            hierarchy.details[level], coarse, bounding_box(coarse.positions).largest_side(),
-            plan.points.position_bits);
-        encoding.beta_bits = matched.beta_bits;
-        encoding.delta_bits = matched.delta_bits;
+      if (!encoding.lossless) {
+        const wire::DetailEncoding steps =
+            plan.detail_bits != 0
+                ? wire::detail_encoding_for_bits(details, plan.detail_bits)
+                : wire::matched_detail_encoding(details, model.level(level - 1),
+                                                hierarchy.scaling, budget.level_rms[level]);
+        encoding.beta_step = steps.beta_step;
+        encoding.delta_step = steps.delta_step;
+        encoding.tilde_step = steps.tilde_step;
       }
-      const std::string payload = wire::encode_details(hierarchy.details[level], encoding);
-      if (!send(level, v1::LEVEL_ENCODING_DETAILS, hierarchy.details[level].size(), payload,
-                ms_since(start), 0)) {
+      // The exact variant starts Eq. 15 from delta_tilde when it is stored: send it too, or the
+      // client's intersection starts elsewhere (and may end on another sheet).
+      encoding.with_delta_tilde = plan.details.with_delta_tilde || details.has_delta_tilde();
+      const std::string payload = wire::encode_details(details, encoding);
+      if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), payload, ms_since(start), 0)) {
         return false;
       }
       continue;
@@ -282,7 +337,12 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
     previous = points;
     if (level < plan.start_level) continue;
     const double ready_ms = ms_since(start);
-    const std::string payload = wire::encode_points(*points, plan.points);
+    wire::PointEncoding encoding = plan.points;
+    if (level == plan.last_points_level && budget.base_bits > 0) {
+      encoding.position_bits = budget.base_bits;
+      encoding.normal_bits = std::max(encoding.normal_bits, budget.normal_bits);
+    }
+    const std::string payload = wire::encode_points(*points, encoding);
     if (!send(level, v1::LEVEL_ENCODING_POINTS, points->size(), payload, ready_ms, synthesis_ms)) {
       return false;
     }

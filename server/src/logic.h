@@ -60,7 +60,8 @@ struct StreamPlan {
   SynthesisOptions synthesis;  ///< effective: committed factors times requested ones
   wire::PointEncoding points;
   wire::DetailEncoding details;
-  /// Bits of detail scalars; 0 matches them per level to the position precision.
+  /// Bits of detail scalars over their range; 0 shares points mode's finest-level error over the
+  /// levels (see DetailsBudget in logic.cpp).
   int detail_bits = 0;
   v1::Quantization quantization;  ///< defaults resolved
   std::size_t chunk_bytes = std::size_t(1) << 20;

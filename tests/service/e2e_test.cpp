@@ -118,13 +118,14 @@ TEST_F(ServiceE2E, RoundTripQuantizedWithinTheBound) {
   const double rms = normalized_rms(finest, input, input);
   std::printf("%d-bit points mode: RMS %.3g, bound %.3g\n", bits, rms, points_bound);
   EXPECT_LE(rms, points_bound);
-  // Details mode: the coarsest level carries that error, and every level's quantized tuples add
-  // at most about one more step each (beta and delta at bits + 2): bound = levels x the above.
+  // Details mode shares the same error budget (points mode's RMS, half a step) over its levels;
+  // the analysis' own reconstruction error (<= 1e-6) comes on top.
   const PointSet synthesized =
       fetch(id, {"--mode", "details", "--bits", std::to_string(bits)}, "qd.ply");
   const double rms_details = normalized_rms(synthesized, input, input);
-  std::printf("%d-bit details mode: RMS %.3g, bound %.3g\n", bits, rms_details, 5 * points_bound);
-  EXPECT_LE(rms_details, 5 * points_bound);
+  std::printf("%d-bit details mode: RMS %.3g, points mode RMS %.3g, bound %.3g\n", bits,
+              rms_details, rms, points_bound);
+  EXPECT_LE(rms_details, points_bound);
 }
 
 TEST_F(ServiceE2E, DetailsModeMovesFewerBytesThanPointsMode) {
@@ -141,8 +142,9 @@ TEST_F(ServiceE2E, DetailsModeMovesFewerBytesThanPointsMode) {
                 precision.c_str(), pb, db, 100.0 * double(db) / double(pb));
     RecordProperty("points_mode_bytes" + precision, std::to_string(pb));
     RecordProperty("details_mode_bytes" + precision, std::to_string(db));
-    // Known gap: quantized details mode is not yet below points mode (see the service report).
-    if (precision == "--lossless") EXPECT_LT(db, pb);
+    // Blob's points come in random order (no Draco prediction helps points mode): details mode is
+    // below points mode lossless and quantized at equal error.
+    EXPECT_LT(db, pb);
     EXPECT_EQ(points["levels"].size(), details["levels"].size());
   }
 }

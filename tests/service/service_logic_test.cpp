@@ -149,30 +149,53 @@ TEST_F(ServiceLogic, LosslessStreamsReproduceTheServersLevelsExactlyInBothModes)
     for (int l = 0; l < model.level_count(); ++l) {
       EXPECT_EQ(levels[l].level, l);
       ASSERT_EQ(levels[l].points.size(), model.level(l).size());
-      const PointError e = point_error(levels[l].points.positions, model.level(l).positions);
-      // Points mode sends the stored doubles; details mode re-runs the same synthesis on the
-      // client, equal to round-off (the bar is 1e-6 of the bounding box).
-      EXPECT_LE(e.max, 1e-9) << "mode " << mode << " level " << l;
+      // Points mode sends the stored doubles; details mode sends the stored tuples (delta_tilde
+      // included: the exact variant starts Eq. 15 from it) and re-runs the same synthesis.
+      EXPECT_EQ(levels[l].points.positions, model.level(l).positions)
+          << "mode " << mode << " level " << l;
+      EXPECT_EQ(levels[l].points.normals, model.level(l).normals)
+          << "mode " << mode << " level " << l;
     }
   }
 }
 
-TEST_F(ServiceLogic, DetailsModeBytesAgainstPointsMode) {
+TEST_F(ServiceLogic, DetailsModeBytesAgainstPointsModeAtAboutEqualError) {
+  const Model& model = *outcome_->model;
   const Snapshot snapshot{outcome_->model, 1};
+  const int finest = model.level_count() - 1;
+  const Scalar side = bounding_box(model.level(finest).positions).largest_side();
   for (bool lossless : {true, false}) {
     std::size_t points_bytes = 0, details_bytes = 0;
     v1::StreamLevelsRequest request;
     request.mutable_quantization()->set_lossless(lossless);
     request.set_mode(v1::TRANSFER_MODE_POINTS);
-    receive(snapshot, request, &points_bytes);
+    const auto points = receive(snapshot, request, &points_bytes);
     request.set_mode(v1::TRANSFER_MODE_DETAILS);
-    receive(snapshot, request, &details_bytes);
-    std::printf("%s stream of %zu points: points mode %zu bytes, details mode %zu bytes\n",
-                lossless ? "lossless" : "14-bit", input_->size(), points_bytes, details_bytes);
-    // Known gap (see the service report): at 14 bits details mode is not yet below points mode;
-    // lossless it is far below.
+    const auto details = receive(snapshot, request, &details_bytes);
+    const Scalar points_rms =
+        point_error(points.back().points.positions, model.level(finest).positions, side).rms;
+    const Scalar details_rms =
+        point_error(details.back().points.positions, model.level(finest).positions, side).rms;
+    std::printf("%s stream of %zu points: points mode %zu bytes (finest RMS %.3g), details mode "
+                "%zu bytes (finest RMS %.3g)\n",
+                lossless ? "lossless" : "14-bit", input_->size(), points_bytes, points_rms,
+                details_bytes, details_rms);
+    RecordProperty(lossless ? "details_lossless_bytes" : "details_14bit_bytes",
+                   std::to_string(details_bytes));
+    RecordProperty(lossless ? "points_lossless_bytes" : "points_14bit_bytes",
+                   std::to_string(points_bytes));
     if (lossless) {
       EXPECT_LT(details_bytes, points_bytes);
+      EXPECT_EQ(points_rms, 0);
+      EXPECT_EQ(details_rms, 0);
+    } else {
+      // Points mode's RMS is half a quantization step of the box (3D); details mode spends the
+      // same error budget over its levels (the error model is approximate: 25% slack).
+      EXPECT_NEAR(points_rms, 0.5 / ((1 << 14) - 1), 0.1 * 0.5 / ((1 << 14) - 1));
+      EXPECT_LE(details_rms, 1.25 * points_rms);
+      // Known gap (bench/SERVICE_RESULTS.md): on this grid-ordered height field Draco's
+      // sequential delta coding of points beats the detail tuples at equal error, so bytes are
+      // reported, not asserted.
     }
   }
 }
@@ -214,7 +237,7 @@ TEST_F(ServiceLogic, LiveBandFactorsMatchACommittedScaling) {
     const auto levels = receive(Snapshot{outcome_->model, 1}, request);
     ASSERT_EQ(int(levels.size()), model.level_count());
     for (int l = 0; l < model.level_count(); ++l) {
-      EXPECT_LE(point_error(levels[l].points.positions, committed.level(l).positions).max, 1e-9)
+      EXPECT_EQ(levels[l].points.positions, committed.level(l).positions)
           << "mode " << mode << " level " << l;
     }
   }

@@ -98,23 +98,100 @@ TEST(WireCodec, LosslessDetailsAreBitExact) {
   }
 }
 
-TEST(WireCodec, QuantizedDetailsWithinTheirRangeStep) {
-  const DetailLevel in = random_details(3000, 800, false, 12);
-  const int bits = 12;
-  const DetailLevel out = decode_details(encode_details(in, {.beta_bits = bits, .delta_bits = bits}), 800);
-  EXPECT_EQ(out.triangles, in.triangles);  // indices are always exact
-  const auto range = [](const std::vector<float>& a, const std::vector<float>& b) {
-    float lo = a[0], hi = a[0];
-    for (float v : a) lo = std::min(lo, v), hi = std::max(hi, v);
-    for (float v : b) lo = std::min(lo, v), hi = std::max(hi, v);
-    return hi - lo;
-  };
-  const double beta_step = range(in.beta1, in.beta2) / ((1 << bits) - 1);
-  const double delta_step = range(in.delta, in.delta) / ((1 << bits) - 1);
+TEST(WireCodec, QuantizedDetailsWithinHalfTheirStep) {
+  for (bool tilde : {false, true}) {
+    const DetailLevel in = random_details(3000, 800, tilde, 12);
+    DetailEncoding encoding = detail_encoding_for_bits(in, 12);
+    encoding.with_delta_tilde = tilde;
+    const DetailLevel out = decode_details(encode_details(in, encoding), 800);
+    EXPECT_EQ(out.triangles, in.triangles);  // indices are always exact, in order
+    EXPECT_EQ(out.has_delta_tilde(), tilde);
+    const auto bound = [](Scalar step) { return 0.5 * step * (1 + 1e-6) + 1e-7; };
+    for (std::size_t i = 0; i < in.size(); ++i) {
+      ASSERT_LE(std::abs(out.beta1[i] - in.beta1[i]), bound(encoding.beta_step)) << i;
+      ASSERT_LE(std::abs(out.beta2[i] - in.beta2[i]), bound(encoding.beta_step)) << i;
+      ASSERT_LE(std::abs(out.delta[i] - in.delta[i]), bound(encoding.delta_step)) << i;
+      if (tilde) {
+        ASSERT_LE(std::abs(out.delta_tilde[i] - in.delta_tilde[i]), bound(encoding.tilde_step))
+            << i;
+      }
+    }
+  }
+}
+
+TEST(WireCodec, CoherentTrianglesCostFewBitsAndStayExact) {
+  // Fine points walking along a strip of coarse points, as in a scan: most triangles reuse the
+  // previous one's vertices, and the index context must make them cheap (well under 16 bits).
+  DetailLevel in;
+  const std::size_t n = 20000;
+  for (std::size_t i = 0; i < n; ++i) {
+    const Index a = Index(i / 3);
+    in.triangles.push_back({a + Index(i % 2), a + 2, a + 3 + Index(i % 3 == 0)});
+    in.beta1.push_back(0.25f);
+    in.beta2.push_back(0.25f);
+    in.delta.push_back(0.f);
+  }
+  const std::string bytes = encode_details(in, {.lossless = true});
+  const DetailLevel out = decode_details(bytes, n / 3 + 5);
+  EXPECT_EQ(out.triangles, in.triangles);
+  EXPECT_LT(8.0 * double(bytes.size()) / double(n), 16.0);
+}
+
+TEST(WireCodec, MatchedStepsGiveTheRequestedError) {
+  // Tangential and normal errors of the matched steps on a flat coarse grid: r moves by
+  // beta errors times the edges, p by the delta error; together about `rms`.
+  PointSet coarse;
+  for (int y = 0; y < 30; ++y)
+    for (int x = 0; x < 30; ++x) coarse.positions.emplace_back(x * 0.1, y * 0.1, 0);
+  std::mt19937_64 rng(5);
+  std::uniform_int_distribution<int> cell(0, 28);
+  std::uniform_real_distribution<float> beta(0, 0.5f), delta(-0.05f, 0.05f);
+  DetailLevel in;
+  for (int i = 0; i < 20000; ++i) {
+    const Index a = Index(cell(rng) * 30 + cell(rng));
+    in.triangles.push_back({a, a + 1, a + 30});
+    in.beta1.push_back(beta(rng));
+    in.beta2.push_back(beta(rng));
+    in.delta.push_back(delta(rng));
+  }
+  const Scalar rms = 1e-4;
+  const DetailEncoding encoding = matched_detail_encoding(in, coarse, DetailScaling::kNone, rms);
+  const DetailLevel out = decode_details(encode_details(in, encoding), coarse.size());
+  Scalar sum = 0;
   for (std::size_t i = 0; i < in.size(); ++i) {
-    ASSERT_LE(std::abs(out.beta1[i] - in.beta1[i]), 0.5 * beta_step * 1.01) << i;
-    ASSERT_LE(std::abs(out.beta2[i] - in.beta2[i]), 0.5 * beta_step * 1.01) << i;
-    ASSERT_LE(std::abs(out.delta[i] - in.delta[i]), 0.5 * delta_step * 1.01) << i;
+    const auto& t = in.triangles[i];
+    const auto point = [&](const DetailLevel& d) {
+      const Vec3& p0 = coarse.positions[t[0]];
+      return Vec3(p0 + Scalar(d.beta1[i]) * (coarse.positions[t[1]] - p0) +
+                  Scalar(d.beta2[i]) * (coarse.positions[t[2]] - p0) +
+                  Vec3(0, 0, Scalar(d.delta[i])));
+    };
+    sum += (point(out) - point(in)).squaredNorm();
+  }
+  EXPECT_NEAR(std::sqrt(sum / Scalar(in.size())), rms, 0.1 * rms);
+}
+
+TEST(WireCodec, TruncatedAndCorruptedDetailPayloadsRaiseInvalidInput) {
+  const DetailLevel in = random_details(500, 200, true, 14);
+  for (bool lossless : {true, false}) {
+    DetailEncoding encoding = lossless ? DetailEncoding{.lossless = true}
+                                       : detail_encoding_for_bits(in, 10);
+    encoding.with_delta_tilde = true;
+    const std::string good = encode_details(in, encoding);
+    for (std::size_t cut = 0; cut < good.size(); cut += 5) {
+      EXPECT_THROW(decode_details(std::string_view(good).substr(0, cut), 200), InvalidInput)
+          << cut;
+    }
+    // Flipped bytes either decode to in-range tuples or raise InvalidInput, never crash.
+    for (std::size_t i = 4; i < good.size(); i += 37) {
+      std::string bad = good;
+      bad[i] = char(bad[i] ^ 0x5a);
+      try {
+        const DetailLevel out = decode_details(bad, 200);
+        for (const auto& t : out.triangles) ASSERT_LT(std::max({t[0], t[1], t[2]}), 200u);
+      } catch (const InvalidInput&) {
+      }
+    }
   }
 }
 

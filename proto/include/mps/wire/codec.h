@@ -1,7 +1,8 @@
 #pragma once
-// Draco encoding of what travels on the wire: point sets (a level's positions and normals) and
-// detail levels (the tuples of Section 4.2). Sequential encoding only, so the i-th point stays the
-// i-th point (details reference coarse-level indices), and nothing is ever deduplicated.
+// Draco encoding of what travels on the wire: point sets (a level's positions and normals, Draco
+// point clouds) and detail levels (the tuples of Section 4.2, symbol streams entropy-coded with
+// Draco's rANS coder). Sequential encoding only, so the i-th point stays the i-th point (details
+// reference coarse-level indices), and nothing is ever deduplicated.
 //
 // Every decoder treats its input as hostile: a truncated or corrupted payload, a wrong attribute
 // layout or an out-of-range index raises mps::InvalidInput with a message naming the problem.
@@ -43,40 +44,51 @@ std::string encode_points(const PointSet& points, const PointEncoding& encoding 
 PointSet decode_points(std::string_view bytes);
 
 struct DetailEncoding {
-  /// Float32 scalars stored raw: decoding gives back the stored tuples bit for bit.
+  /// Float32 scalars stored as they are: decoding gives back the stored tuples bit for bit.
   bool lossless = false;
-  /// Quantization bits of beta1, beta2 (together, over their range), when not lossless (1..30).
-  int beta_bits = 16;
-  /// Quantization bits of delta and delta_tilde (each over its range), when not lossless (1..30).
-  int delta_bits = 16;
-  /// Send delta_tilde (only the fast synthesis variant needs it).
+  /// Quantization steps of beta1 and beta2 (unitless), of delta (as stored: a length, or per
+  /// DetailScaling a length per area or per length) and of delta_tilde, when not lossless. A
+  /// value v travels as round(v / step) and decodes as that integer times the step: the error is
+  /// within step / 2.
+  Scalar beta_step = 1.0 / 4096;
+  Scalar delta_step = 1e-4;
+  Scalar tilde_step = 1e-4;
+  /// Send delta_tilde (the fast variant needs it; the exact one starts Eq. 15's intersection
+  /// from it, so lossless streams send it whenever it is stored).
   bool with_delta_tilde = false;
-  /// Draco's encoding speed, 0 .. 10.
-  int speed = 5;
 };
 
-/// The tuples of one level as a Draco point cloud of generic attributes, one entry per fine
-/// point. Triangle indices go through a move-to-front list of recently used coarse points
-/// (consecutive fine points share base-triangle vertices, so most indices are a small rank):
-/// per point the 3 ranks (0 = not in the list) and the 3 explicit indices where the rank is 0
-/// (delta-coded against the previous explicit index, else 0). Then (beta1, beta2), delta, and
-/// delta_tilde when asked (and stored). Indices are always exact.
+/// The tuples of one level: a small header ("MPD2", flags, point count, steps) and symbol streams
+/// entropy-coded by Draco's rANS symbol coder (draco::EncodeSymbols). Triangle indices go through
+/// a context replayed by the decoder: every coarse point keeps a move-to-front list of the coarse
+/// points it shared a base triangle with; t0 is coded as its rank among the previous triangle's
+/// vertices and t0's neighbours, t1 and t2 as ranks among t0's neighbours, rank 0 escaping to an
+/// explicit difference (t0 against the previous t0, t1 and t2 against t0). Indices are always
+/// exact and point order is kept. Scalars are quantized with the encoding's steps, or stored as
+/// their float32 bits when lossless.
 std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding = {});
 
 /// Decodes detail tuples; every triangle index must be below `coarse_points` (the size of the
 /// coarser level they reference).
 DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points);
 
+/// Steps of 2^bits - 1 levels over each scalar's range (beta1 and beta2 together), 1..30 bits.
+DetailEncoding detail_encoding_for_bits(const DetailLevel& details, int bits);
+
+/// delta_tilde's step relative to delta's in matched_detail_encoding.
+inline constexpr Scalar kTildeStepFactor = 1;
+
+/// Steps such that this level's quantization alone moves the synthesized points by `rms`
+/// (absolute length, root mean square), shared equally between the three directions: a beta
+/// error moves r by beta_step times the triangle's edges (their mean square over the level is
+/// used), a delta error moves the point along the normal by itself (times delta's scale factor
+/// of `scaling`). `coarse` is the level the triangles index. delta_tilde gets kTildeStepFactor
+/// times delta's step: it only seeds the intersection.
+DetailEncoding matched_detail_encoding(const DetailLevel& details, const PointSet& coarse,
+                                       DetailScaling scaling, Scalar rms);
+
 /// Splits a payload into consecutive slices of at most `max_bytes` (at least one slice, possibly
 /// empty).
-/// Bits that quantize detail scalars to about the precision of positions quantized with
-/// `position_bits` over a box of largest side `side`: a beta error moves r by beta_step times the
-/// triangle's edge (the mean edge is used: the bound holds for the RMS), a delta error moves the
-/// point by itself. `coarse` is the level the triangles
-/// index.
-DetailEncoding matched_detail_encoding(const DetailLevel& details, const PointSet& coarse,
-                                       Scalar side, int position_bits);
-
 std::vector<std::string_view> split_chunks(std::string_view payload, std::size_t max_bytes);
 
 }  // namespace mps::wire
