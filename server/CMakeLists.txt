@@ -11,3 +11,11 @@ add_executable(mps-server src/main.cpp)
 target_link_libraries(mps-server PRIVATE mps_server_lib gRPC::grpc++_reflection CLI11::CLI11
                                          Threads::Threads)
 install(TARGETS mps-server RUNTIME DESTINATION bin)
+
+# mps-service-bench: streaming figures (time to first level, full stream, bytes against Draco);
+# a benchmark, not a test.
+add_executable(mps-service-bench bench/service_bench.cpp)
+target_link_libraries(mps-service-bench PRIVATE mps_server_lib draco::draco CLI11::CLI11
+                                                Threads::Threads)
+target_compile_definitions(mps-service-bench PRIVATE
+  MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")

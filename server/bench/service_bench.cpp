@@ -1,0 +1,285 @@
+// mps-service-bench: the service's performance figures of issue 3, measured, not asserted.
+// Analyses a model in-process, serves it from an in-process gRPC server on loopback, and streams
+// it back through a real channel: time to first level, the whole stream (request to last level
+// decoded), bytes per mode, and details-mode bytes against Draco-compressing the input once at
+// equal error. Prints JSON, then a Markdown table.
+
+#include <grpcpp/grpcpp.h>
+#include <sys/utsname.h>
+
+#include <CLI/CLI.hpp>
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <random>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include <draco/compression/encode.h>
+#include <draco/point_cloud/point_cloud_builder.h>
+
+#include "logic.h"
+#include "mps/io.h"
+#include "mps/v1/mps.grpc.pb.h"
+#include "mps/wire/assembler.h"
+#include "registry.h"
+#include "service.h"
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+using namespace mps;
+
+double ms_since(Clock::time_point t) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t).count();
+}
+
+double median(std::vector<double> v) {
+  std::sort(v.begin(), v.end());
+  return v.empty() ? 0 : v[v.size() / 2];
+}
+
+// A closed bumpy shape (fallback when the shared data is absent): n points on a sphere with
+// radial bumps, in random order.
+PointSet bumpy_sphere(std::size_t n) {
+  std::mt19937_64 rng(7);
+  std::normal_distribution<double> g;
+  PointSet out;
+  for (std::size_t i = 0; i < n; ++i) {
+    Vec3 d(g(rng), g(rng), g(rng));
+    d.normalize();
+    const double r = 1 + 0.08 * std::sin(7 * d.x()) * std::sin(5 * d.y()) * std::sin(6 * d.z());
+    out.positions.push_back(r * d);
+  }
+  return out;
+}
+
+struct StreamRun {
+  double first_ms = 0;  // request to first level decoded
+  double last_ms = 0;   // request to last level decoded
+  std::size_t bytes = 0;
+  std::vector<wire::ReceivedLevel> levels;
+};
+
+StreamRun stream(v1::Mps::Stub& stub, const std::string& id, v1::TransferMode mode, bool lossless,
+                 int bits) {
+  v1::StreamLevelsRequest request;
+  request.set_id(id);
+  request.set_mode(mode);
+  request.mutable_quantization()->set_lossless(lossless);
+  if (!lossless) request.mutable_quantization()->set_position_bits(std::uint32_t(bits));
+  grpc::ClientContext context;
+  context.set_deadline(std::chrono::system_clock::now() + std::chrono::minutes(5));
+  StreamRun run;
+  const auto start = Clock::now();
+  auto reader = stub.StreamLevels(&context, request);
+  wire::StreamAssembler assembler;
+  v1::StreamLevelsResponse message;
+  while (reader->Read(&message)) {
+    if (auto level = assembler.add(message)) {
+      run.last_ms = ms_since(start);
+      if (run.levels.empty()) run.first_ms = run.last_ms;
+      run.levels.push_back(std::move(*level));
+    }
+  }
+  const grpc::Status status = reader->Finish();
+  if (!status.ok()) throw std::runtime_error("stream failed: " + status.error_message());
+  run.bytes = assembler.payload_bytes();
+  return run;
+}
+
+struct DracoPoint {
+  int bits = 0;
+  std::size_t bytes = 0;
+  double rms = 0;  // bbox-normalized, 3D: half a quantization step
+};
+
+// Draco once over the input positions (float32, as Draco stores them), kd-tree (reorders the
+// points: Draco's best) or sequential (keeps the order, as every payload of the service must).
+std::vector<DracoPoint> draco_single_shot(const PointSet& input, bool kd_tree) {
+  std::vector<DracoPoint> out;
+  draco::PointCloudBuilder builder;
+  builder.Start(static_cast<draco::PointIndex::ValueType>(input.size()));
+  const int position =
+      builder.AddAttribute(draco::GeometryAttribute::POSITION, 3, draco::DT_FLOAT32);
+  for (std::size_t i = 0; i < input.size(); ++i) {
+    const float v[3] = {float(input.positions[i].x()), float(input.positions[i].y()),
+                        float(input.positions[i].z())};
+    builder.SetAttributeValueForPoint(position, draco::PointIndex(draco::PointIndex::ValueType(i)),
+                                      v);
+  }
+  const auto cloud = builder.Finalize(false);
+  for (int bits = 8; bits <= 20; ++bits) {
+    draco::Encoder encoder;
+    encoder.SetAttributeQuantization(draco::GeometryAttribute::POSITION, bits);
+    encoder.SetSpeedOptions(0, 0);
+    encoder.SetEncodingMethod(kd_tree ? draco::POINT_CLOUD_KD_TREE_ENCODING
+                                      : draco::POINT_CLOUD_SEQUENTIAL_ENCODING);
+    draco::EncoderBuffer buffer;
+    if (!encoder.EncodePointCloudToBuffer(*cloud, &buffer).ok()) continue;
+    out.push_back({bits, buffer.size(), 0.5 / double((1 << bits) - 1)});
+  }
+  return out;
+}
+
+// Draco's bytes at a given RMS, interpolated linearly in log2(RMS) between quantization bits.
+double draco_bytes_at(const std::vector<DracoPoint>& curve, double rms) {
+  for (std::size_t i = 1; i < curve.size(); ++i) {
+    if (rms >= curve[i].rms) {
+      const double a = std::log2(curve[i - 1].rms), b = std::log2(curve[i].rms);
+      const double t = std::clamp((std::log2(rms) - a) / (b - a), 0.0, 1.0);
+      return double(curve[i - 1].bytes) + t * (double(curve[i].bytes) - double(curve[i - 1].bytes));
+    }
+  }
+  return curve.empty() ? 0 : double(curve.back().bytes);
+}
+
+std::string cpu_model() {
+  std::ifstream in("/proc/cpuinfo");
+  std::string line;
+  while (std::getline(in, line)) {
+    if (line.rfind("model name", 0) == 0) return line.substr(line.find(':') + 2);
+  }
+  return "unknown";
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"mps-service-bench: streaming figures of the mps service (issue 3)"};
+  std::string model_path = std::string(MPS_SHARED_DATA_DIR) + "/happy-1m.ply";
+  std::size_t every = 8;
+  std::size_t generated = 134000;
+  int bits = 14;
+  int repeats = 7;
+  app.add_option("--model", model_path, "PLY/Draco model; every --every-th point is kept")
+      ->capture_default_str();
+  app.add_option("--every", every, "keep every n-th point of the model")->capture_default_str();
+  app.add_option("--generate", generated, "points of the generated model when --model is absent")
+      ->capture_default_str();
+  app.add_option("--bits", bits, "position bits of the quantized streams")->capture_default_str();
+  app.add_option("--repeats", repeats, "streams per measurement (the median is reported)")
+      ->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+
+  PointSet input;
+  std::string model_name;
+  if (std::filesystem::exists(model_path)) {
+    const PointSet full = read_point_set(model_path);
+    for (std::size_t i = 0; i < full.size(); i += std::max<std::size_t>(every, 1)) {
+      input.positions.push_back(full.positions[i]);
+      if (full.has_normals()) input.normals.push_back(full.normals[i]);
+    }
+    model_name = std::filesystem::path(model_path).filename().string() + " every " +
+                 std::to_string(every) + "th point";
+  } else {
+    input = bumpy_sphere(generated);
+    model_name = "generated bumpy sphere";
+  }
+  std::fprintf(stderr, "%s: %zu points; analysing...\n", model_name.c_str(), input.size());
+
+  const auto analysis_start = Clock::now();
+  server::AnalysisOutcome outcome = server::run_analysis(input, v1::AnalysisOptions{});
+  const double analysis_s = ms_since(analysis_start) / 1000;
+  const Model& model = *outcome.model;
+  const int finest = model.level_count() - 1;
+
+  server::Limits limits;
+  server::Registry registry(limits);
+  const std::string id = registry.add("bench", input);
+  registry.install(id, 0, outcome.model, outcome.stats);
+  server::MpsService service(registry);
+  grpc::ServerBuilder builder;
+  int port = 0;
+  builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+  builder.SetMaxReceiveMessageSize(int(limits.max_message_bytes));
+  builder.SetMaxSendMessageSize(int(limits.max_message_bytes));
+  builder.RegisterService(&service);
+  const std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  grpc::ChannelArguments channel_args;
+  channel_args.SetMaxReceiveMessageSize(int(limits.max_message_bytes));
+  const auto channel = grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(port),
+                                                 grpc::InsecureChannelCredentials(), channel_args);
+  const auto stub = v1::Mps::NewStub(channel);
+
+  const Scalar finest_side = bounding_box(model.level(finest).positions).largest_side();
+  struct Row {
+    std::string name;
+    v1::TransferMode mode;
+    bool lossless;
+    double first_ms = 0, last_ms = 0;
+    std::size_t bytes = 0;
+    double rms_server = 0, rms_input = 0;
+  };
+  std::vector<Row> rows = {{"points, quantized", v1::TRANSFER_MODE_POINTS, false},
+                           {"details, quantized", v1::TRANSFER_MODE_DETAILS, false},
+                           {"points, lossless", v1::TRANSFER_MODE_POINTS, true},
+                           {"details, lossless", v1::TRANSFER_MODE_DETAILS, true}};
+  stream(*stub, id, v1::TRANSFER_MODE_POINTS, false, bits);  // warm the channel
+  for (Row& row : rows) {
+    std::vector<double> first, last;
+    StreamRun run;
+    for (int r = 0; r < std::max(repeats, 1); ++r) {
+      run = stream(*stub, id, row.mode, row.lossless, bits);
+      first.push_back(run.first_ms);
+      last.push_back(run.last_ms);
+    }
+    row.first_ms = median(first);
+    row.last_ms = median(last);
+    row.bytes = run.bytes;
+    const PointSet& got = run.levels.back().points;
+    row.rms_server = point_error(got.positions, model.level(finest).positions, finest_side).rms;
+    row.rms_input = point_error(got.positions, input.positions, finest_side).rms;
+  }
+  server->Shutdown();
+
+  const auto kd = draco_single_shot(input, true);
+  const auto seq = draco_single_shot(input, false);
+  const Row& details = rows[1];
+  const double kd_eq = draco_bytes_at(kd, details.rms_server);
+  const double seq_eq = draco_bytes_at(seq, details.rms_server);
+
+  utsname un{};
+  uname(&un);
+  std::string levels_json, levels_md;
+  for (int l = 0; l <= finest; ++l) {
+    levels_json += (l ? "," : "") + std::to_string(model.level(l).size());
+    levels_md += (l ? ", " : "") + std::to_string(model.level(l).size());
+  }
+  std::printf("{\n  \"model\": \"%s\", \"points\": %zu, \"levels\": [%s], \"analysis_s\": %.2f,\n",
+              model_name.c_str(), input.size(), levels_json.c_str(), analysis_s);
+  std::printf("  \"machine\": {\"nproc\": %u, \"cpu\": \"%s\", \"kernel\": \"%s\", "
+              "\"compiler\": \"%s\"},\n  \"bits\": %d, \"repeats\": %d,\n  \"streams\": [\n",
+              std::thread::hardware_concurrency(), cpu_model().c_str(), un.release, __VERSION__,
+              bits, repeats);
+  for (std::size_t i = 0; i < rows.size(); ++i) {
+    const Row& r = rows[i];
+    std::printf("    {\"stream\": \"%s\", \"first_level_ms\": %.2f, \"last_level_ms\": %.2f, "
+                "\"bytes\": %zu, \"finest_rms_vs_server\": %.3g, \"finest_rms_vs_input\": %.3g}%s\n",
+                r.name.c_str(), r.first_ms, r.last_ms, r.bytes, r.rms_server, r.rms_input,
+                i + 1 < rows.size() ? "," : "");
+  }
+  std::printf("  ],\n  \"draco_single_shot_at_details_error\": {\"kd_tree_bytes\": %.0f, "
+              "\"sequential_bytes\": %.0f, \"details_over_kd_tree\": %.3f, "
+              "\"details_over_sequential\": %.3f}\n}\n",
+              kd_eq, seq_eq, double(details.bytes) / kd_eq, double(details.bytes) / seq_eq);
+
+  std::printf("\n%s, %zu points, levels %s (analysis %.1f s, not part of the streams)\n\n",
+              model_name.c_str(), input.size(), levels_md.c_str(), analysis_s);
+  std::printf("| stream (%d bits when quantized) | first level | last level decoded | bytes | "
+              "finest RMS vs server | vs input |\n|---|---|---|---|---|---|\n", bits);
+  for (const Row& r : rows) {
+    std::printf("| %s | %.1f ms | %.1f ms | %zu | %.3g | %.3g |\n", r.name.c_str(), r.first_ms,
+                r.last_ms, r.bytes, r.rms_server, r.rms_input);
+  }
+  std::printf("\n| Draco once over the input (positions) at details mode's RMS %.3g | bytes | "
+              "details / Draco |\n|---|---|---|\n", details.rms_server);
+  std::printf("| kd-tree (reorders points) | %.0f | %.2f |\n", kd_eq, double(details.bytes) / kd_eq);
+  std::printf("| sequential (keeps order) | %.0f | %.2f |\n", seq_eq,
+              double(details.bytes) / seq_eq);
+  return 0;
+}
