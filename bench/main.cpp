@@ -257,6 +257,10 @@ struct Timed {
   double best = INFINITY;
   std::vector<double> runs;
   std::vector<double> cpu_runs;
+  /// Least CPU seconds of the runs.
+  double best_cpu() const {
+    return cpu_runs.empty() ? NAN : *std::min_element(cpu_runs.begin(), cpu_runs.end());
+  }
   void add(const Stopwatch& w) {
     runs.push_back(seconds_since(w.wall));
     cpu_runs.push_back(Stopwatch::process_cpu_seconds() - w.cpu);
@@ -273,6 +277,7 @@ Json timed_json(const Timed& t) {
   Json cpu = Json::array();
   for (double r : t.cpu_runs) cpu.push(r);
   j["runs_cpu_seconds"] = cpu;
+  j["best_cpu_seconds"] = t.best_cpu();
   return j;
 }
 
@@ -428,6 +433,8 @@ struct ModelReport {
   double elements_ratio = NAN, bytes_ratio = NAN, outside_fraction = NAN;
   double normals_seconds = 0;
   double ours_analysis = NAN, ours_synthesis[2] = {NAN, NAN};
+  double ours_analysis_cpu = NAN, ours_synthesis_cpu = NAN, base_analysis_cpu = NAN,
+         base_synthesis_cpu = NAN;  ///< process CPU seconds (exact synthesis)
   double base_analysis = NAN, base_synthesis = NAN;
   PointError base_error{NAN, NAN};
   double base_bytes_ratio = NAN;
@@ -501,6 +508,8 @@ ModelReport run_model(const ModelInput& model, const Options& o, bool plain_lamb
       rep.ours_synthesis[v] = ours.synthesis_time[v].best;
     }
     rep.ours_analysis = ours.analysis_time.best;
+    rep.ours_analysis_cpu = ours.analysis_time.best_cpu();
+    rep.ours_synthesis_cpu = ours.synthesis_time[0].best_cpu();
     rep.elements_ratio = double(elements) / double(model.points.size());
     rep.bytes_ratio = st.input_bytes > 0 ? double(st.structure_bytes) / double(st.input_bytes) : NAN;
     rep.outside_fraction = detail_points > 0 ? double(totals.outside_triangle) / double(detail_points) : NAN;
@@ -532,6 +541,8 @@ ModelReport run_model(const ModelInput& model, const Options& o, bool plain_lamb
       b["structure_bytes"] = base.analysis.representation.bytes();
       rep.base_analysis = base.analysis_time.best;
       rep.base_synthesis = base.synthesis_time.best;
+      rep.base_analysis_cpu = base.analysis_time.best_cpu();
+      rep.base_synthesis_cpu = base.synthesis_time.best_cpu();
       rep.base_error = base.error;
       rep.base_bytes_ratio = st.input_bytes > 0 ? double(base.analysis.representation.bytes()) / double(st.input_bytes) : NAN;
       rep.base_analysis_stages = base.analysis.stages;
@@ -554,6 +565,8 @@ ModelReport run_model(const ModelInput& model, const Options& o, bool plain_lamb
       ratio["analysis"] = rep.ours_analysis / rep.base_analysis;
       ratio["synthesis_exact"] = rep.ours_synthesis[0] / rep.base_synthesis;
       ratio["synthesis_fast"] = rep.ours_synthesis[1] / rep.base_synthesis;
+      ratio["analysis_cpu"] = rep.ours_analysis_cpu / rep.base_analysis_cpu;
+      ratio["synthesis_exact_cpu"] = rep.ours_synthesis_cpu / rep.base_synthesis_cpu;
     }
   } catch (const std::exception& e) {
     rep.error_message = e.what();
@@ -937,18 +950,21 @@ int main(int argc, char** argv) {
         "Both from the same input with oriented normals (estimated once when the file has none: "
         "the \"normals\" column, not included in either). Multiscale = our implementation of Pauly, "
         "Kobbelt, Gross 2006 (bench/multiscale.h): all points on every level, same levels, Λ, k and "
-        "MlsSurface.\n\n";
+        "MlsSurface. Seconds are wall-clock, best of the runs; the last column divides process CPU "
+        "seconds (all threads), which other jobs on the cores disturb less.\n\n";
   {
     MarkdownTable t({"model", "points", "normals s", "analysis ours", "analysis multiscale", "ratio",
-                     "synthesis ours exact", "synthesis ours fast", "synthesis multiscale", "ratio exact", "ratio fast"});
+                     "synthesis ours exact", "synthesis ours fast", "synthesis multiscale", "ratio exact", "ratio fast",
+                     "CPU-time ratio analysis / exact synthesis"});
     for (const ModelReport& r : reports) {
       if (!r.error_message.empty()) continue;
       t.add({r.name, thousands(r.points), fmt("%.3f", r.normals_seconds), fmt("%.3f", r.ours_analysis),
              fmt("%.3f", r.base_analysis), fmt("%.2f", r.ours_analysis / r.base_analysis),
              fmt("%.3f", r.ours_synthesis[0]), fmt("%.3f", r.ours_synthesis[1]), fmt("%.3f", r.base_synthesis),
-             fmt("%.2f", r.ours_synthesis[0] / r.base_synthesis), fmt("%.2f", r.ours_synthesis[1] / r.base_synthesis)});
+             fmt("%.2f", r.ours_synthesis[0] / r.base_synthesis), fmt("%.2f", r.ours_synthesis[1] / r.base_synthesis),
+             fmt("%.2f", r.ours_analysis_cpu / r.base_analysis_cpu) + " / " + fmt("%.2f", r.ours_synthesis_cpu / r.base_synthesis_cpu)});
     }
-    t.add({"*paper: Igea (2008 laptop)*", "134,345", "", "27.4", "60.1", "0.46", "7.6", "", "12.2", "0.62", ""});
+    t.add({"*paper: Igea (2008 laptop)*", "134,345", "", "27.4", "60.1", "0.46", "7.6", "", "12.2", "0.62", "", ""});
     t.add({"*paper: Armadillo*", "172,974", "", "137.4", "—", "", "9.5", "", "—", "", ""});
     md << t.str() << "\n";
     for (const ModelReport& r : reports) {
