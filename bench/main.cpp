@@ -597,7 +597,7 @@ std::vector<ThreadsRow> run_threads(const ModelInput& model, const Options& o, J
     for (int t : o.threads_list) {
       ThreadsRow row;
       row.threads = t;
-      OursRun ours = run_ours(p, model.analysis, t, 1, true);
+      OursRun ours = run_ours(p, model.analysis, t, o.repeat, true);
       row.ours_analysis = ours.analysis_time.best;
       row.ours_synthesis = ours.synthesis_time[0].best;
       if (reference.empty()) reference = ours.finest[0];
@@ -607,7 +607,7 @@ std::vector<ThreadsRow> run_threads(const ModelInput& model, const Options& o, J
       j["ours_analysis_seconds"] = row.ours_analysis;
       j["ours_synthesis_exact_seconds"] = row.ours_synthesis;
       if (o.baseline && ours.analysis.hierarchy.level_count() >= 2) {
-        BaselineRun base = run_baseline(p, baseline_options(ours.analysis.hierarchy, model.analysis, t), 1);
+        BaselineRun base = run_baseline(p, baseline_options(ours.analysis.hierarchy, model.analysis, t), o.repeat);
         row.base_analysis = base.analysis_time.best;
         row.base_synthesis = base.synthesis_time.best;
         if (base_reference.empty()) base_reference = base.finest;
@@ -1002,7 +1002,7 @@ int main(int argc, char** argv) {
   }
 
   if (!threads_rows.empty()) {
-    md << "## Threads (" << threads_model << ")\n\n";
+    md << "## Threads (" << threads_model << ")\n\nBest of " << o.repeat << " runs per cell.\n\n";
     MarkdownTable t({"threads", "analysis ours", "synthesis ours exact", "analysis multiscale",
                      "synthesis multiscale", "speed-up ours (analysis / synthesis)", "output identical to 1 thread"});
     for (const ThreadsRow& r : threads_rows) {
