@@ -16,6 +16,7 @@ option(MPS_BUILD_SERVICE "Build proto, server and client (needs gRPC and Draco)"
 option(MPS_BUILD_TESTS "Build the GoogleTest suites" ON)
 option(MPS_BUILD_BENCH "Build the benchmark program" ON)
 option(MPS_SANITIZE "Build with AddressSanitizer and UBSan" OFF)
+option(MPS_BUILD_FUZZERS "Build the libFuzzer target mps-fuzz (clang only)" OFF)
 
 find_program(CCACHE_PROGRAM ccache)
 if(CCACHE_PROGRAM)
@@ -49,6 +50,10 @@ if(MPS_BUILD_TESTS)
   find_package(GTest REQUIRED)
   enable_testing()
   add_subdirectory(tests)
+endif()
+
+if(MPS_BUILD_SERVICE)
+  add_subdirectory(fuzz)
 endif()
 
 if(MPS_BUILD_BENCH)

@@ -1,0 +1,31 @@
+// Fuzz entry point for everything that decodes bytes from outside: the point-set readers (PLY,
+// OBJ, OFF, XYZ, Draco) and the wire decoders (Draco point payloads, detail payloads). The first
+// byte picks the decoder; the rest is the payload. A decoder may only return or throw
+// mps::InvalidInput: a crash, a hang, a sanitizer report or another exception is a bug.
+
+#include <cstddef>
+#include <cstdint>
+#include <string_view>
+
+#include "mps/error.h"
+#include "mps/io.h"
+#include "mps/wire/codec.h"
+
+extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
+  if (size == 0) return 0;
+  const std::string_view bytes(reinterpret_cast<const char*>(data) + 1, size - 1);
+  try {
+    switch (data[0] % 7) {
+      case 0: mps::read_point_set(bytes, mps::FileFormat::kPly); break;
+      case 1: mps::read_point_set(bytes, mps::FileFormat::kObj); break;
+      case 2: mps::read_point_set(bytes, mps::FileFormat::kOff); break;
+      case 3: mps::read_point_set(bytes, mps::FileFormat::kXyz); break;
+      case 4: mps::read_point_set(bytes, mps::FileFormat::kDraco); break;
+      case 5: mps::wire::decode_points(bytes); break;
+      case 6: mps::wire::decode_details(bytes, 1000); break;
+    }
+  } catch (const mps::InvalidInput&) {
+    // The expected answer to a malformed input.
+  }
+  return 0;
+}
