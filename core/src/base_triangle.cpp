@@ -40,6 +40,8 @@ constexpr Scalar kSliver = 1e-6;
 constexpr Scalar kMinNormalCosine = 0.5;
 /// The exhaustive search looks at no more than this many candidates (the nearest ones).
 constexpr std::size_t kExhaustiveLimit = 24;
+/// alternative_triangles() combines the triangles of this many nearest points of q.
+constexpr std::size_t kAlternativeCandidates = 16;
 
 using Candidate = BaseTriangleScratch::Candidate;
 
@@ -52,8 +54,8 @@ void tangent_basis(const Vec3& n, Vec3& u, Vec3& v) {
 /// Projects the points `indices` on H; keeps those passing the filter (see the top comment).
 /// `close_radius` is eps * r for the closeness test (0 disables it).
 void gather(const std::vector<Vec3>& positions, const std::vector<Index>& indices, const Vec3& q,
-            const Vec3& n, const Vec3& u, const Vec3& v, Scalar epsilon, Scalar close_radius, Scalar coincident,
-            std::vector<Candidate>& out) {
+            const Vec3& n, const Vec3& u, const Vec3& v, Scalar epsilon, Scalar close_radius,
+            Scalar coincident, std::vector<Candidate>& out) {
   out.clear();
   for (const Index i : indices) {
     const Vec3 d = positions[i] - q;
@@ -113,8 +115,8 @@ bool is_sliver(const Candidate& a, const Candidate& b, const Candidate& c) {
   const Vec3 e2(c.x - b.x, c.y - b.y, c.z - b.z);
   const Vec3 normal = e0.cross(e1);  // in the frame (u, v, n(q))
   const Scalar area2 = std::abs(normal.z());
-  const Scalar longest = std::max({e0.head<2>().squaredNorm(), e1.head<2>().squaredNorm(),
-                                   e2.head<2>().squaredNorm()});
+  const Scalar longest = std::max(
+      {e0.head<2>().squaredNorm(), e1.head<2>().squaredNorm(), e2.head<2>().squaredNorm()});
   return !(area2 > kSliver * longest) || !(area2 >= kMinNormalCosine * normal.norm());
 }
 
@@ -277,8 +279,7 @@ BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Ve
     return out;
   }
   const Scalar r = std::sqrt(scratch.squared_distances.back());
-  gather(positions, scratch.indices, q, n, u, v, eps, eps * r, kCoincident * r,
-         scratch.candidates);
+  gather(positions, scratch.indices, q, n, u, v, eps, eps * r, kCoincident * r, scratch.candidates);
   std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
   if (regular_case(scratch.candidates, scratch.fan, out)) return out;
 
@@ -322,45 +323,64 @@ void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
   out.clear();
   Vec3 u, v;
   tangent_basis(n, u, v);
-  index.knn(q, options.k, scratch.indices, scratch.squared_distances);
+  const std::size_t m = std::max<std::size_t>(options.k, kAlternativeCandidates);
+  index.knn(q, m, scratch.indices, scratch.squared_distances);
   if (scratch.indices.empty()) return;
-  const Scalar r = std::sqrt(scratch.squared_distances.back());
-  gather(index.positions(), scratch.indices, q, n, u, v, options.filter_epsilon, 0,
-         kCoincident * r, scratch.fan);
+  const Scalar radius = std::sqrt(scratch.squared_distances.back());
+  if (!(radius > 0)) return;
+  // No (1 + epsilon) filter here: the points above and below H are what lets a plane pass
+  // through q.
+  const std::vector<Vec3>& positions = index.positions();
+  scratch.fan.clear();
+  for (const Index i : scratch.indices) {
+    const Vec3 d = positions[i] - q;
+    const Scalar x = d.dot(u), y = d.dot(v);
+    const Scalar rho = std::hypot(x, y);
+    if (rho <= kCoincident * radius) continue;
+    scratch.fan.push_back({i, x, y, d.dot(n), rho, 0});
+  }
   std::sort(scratch.fan.begin(), scratch.fan.end(), by_distance);
-  const std::size_t m = std::min<std::size_t>(scratch.fan.size(), 8);
+  const std::size_t count = std::min(scratch.fan.size(), kAlternativeCandidates);
   struct Scored {
     Scalar score;
+    bool encloses;
     std::array<Index, 3> vertices;
   };
   std::vector<Scored> scored;
-  for (std::size_t i = 0; i < m; ++i) {
-    for (std::size_t j = i + 1; j < m; ++j) {
-      for (std::size_t k = j + 1; k < m; ++k) {
+  for (std::size_t i = 0; i < count; ++i) {
+    for (std::size_t j = i + 1; j < count; ++j) {
+      for (std::size_t k = j + 1; k < count; ++k) {
         const Candidate& a = scratch.fan[i];
         const Candidate& b = scratch.fan[j];
         const Candidate& c = scratch.fan[k];
-        if (is_sliver(a, b, c)) continue;
+        if (is_sliver(a, b, c)) continue;  // also: n_T within 60 degrees of n(q)
         const Vec3 pa(a.x, a.y, a.z), pb(b.x, b.y, b.z), pc(c.x, c.y, c.z);
         const Vec3 normal = (pb - pa).cross(pc - pa).normalized();
-        // q is the origin of this frame: its height above the plane, per unit of edge.
-        const Scalar size = ((pb - pa).norm() + (pc - pa).norm() + (pc - pb).norm()) / 3;
-        const Scalar height = std::abs(normal.dot(pa)) / size;
-        // Enclosing in projection: the origin on the same side of all three edges.
+        // q is the origin of this frame. |q - r| is about its height over H_T along n(q), and
+        // the fixed point of Eq. 11 contracts by about |q - r| |dn/dr|: the lower, the safer.
+        const Scalar along_n = std::abs(normal.dot(pa)) / std::abs(normal.z());
         const auto side = [](const Candidate& p0, const Candidate& p1) {
           return p0.x * p1.y - p0.y * p1.x;
         };
         const Scalar s0 = side(a, b), s1 = side(b, c), s2 = side(c, a);
         const bool encloses = (s0 >= 0 && s1 >= 0 && s2 >= 0) || (s0 <= 0 && s1 <= 0 && s2 <= 0);
-        scored.push_back({height + (encloses ? 0 : 10), {a.index, b.index, c.index}});
+        scored.push_back({along_n / radius, encloses, {a.index, b.index, c.index}});
       }
     }
   }
-  std::sort(scored.begin(), scored.end(), [](const Scored& x, const Scored& y) {
+  const auto by_score = [](const Scored& x, const Scored& y) {
     return x.score < y.score || (x.score == y.score && x.vertices < y.vertices);
-  });
-  for (std::size_t i = 0; i < scored.size() && out.size() < max_count; ++i) {
-    out.push_back(scored[i].vertices);
+  };
+  std::sort(scored.begin(), scored.end(), by_score);
+  // Half of the list from the triangles that enclose q (r then stays inside T, as Section
+  // 4.2.3 wants), the rest from all, lowest first.
+  for (const Scored& t : scored) {
+    if (out.size() >= (max_count + 1) / 2) break;
+    if (t.encloses) out.push_back(t.vertices);
+  }
+  for (const Scored& t : scored) {
+    if (out.size() >= max_count) break;
+    if (std::find(out.begin(), out.end(), t.vertices) == out.end()) out.push_back(t.vertices);
   }
 }
 

@@ -35,7 +35,7 @@ struct BaseTriangle {
 struct BaseTriangleScratch {
   struct Candidate {
     Index index = 0;
-    Scalar x = 0;      ///< coordinates of the projection on H, in a basis of H
+    Scalar x = 0;  ///< coordinates of the projection on H, in a basis of H
     Scalar y = 0;
     Scalar z = 0;      ///< height above H
     Scalar rho = 0;    ///< distance of the projection from q
@@ -56,13 +56,15 @@ Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScalin
 
 /// Selects T for q with reference normal n (unit). `positions` are those of `index`.
 BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Vec3& n,
-                                  const BaseTriangleOptions& options,
-                                  BaseTriangleScratch& scratch);
+                                  const BaseTriangleOptions& options, BaseTriangleScratch& scratch);
 
 /// Further triangles for a point whose non-orthogonal projection did not converge on the first
-/// (beyond the paper, which only jitters): non-sliver triangles of the nearest candidates of the
-/// filtered N(q), those enclosing q first, then by the height of q above their plane relative to
-/// their size (a shorter q - r makes Eq. 11 contract faster). At most `max_count`.
+/// (beyond the paper, which only jitters): non-sliver triangles (n_T within 60 degrees of n) of
+/// the 16 nearest points of q, unfiltered, whose plane passes closest to q along n (relative to
+/// the neighbourhood's radius). Where the normals of the coarse surface turn fast (noise, layers,
+/// creases) the curve of points whose normal line passes through q stays short, and only a plane
+/// near q meets it: there r is close to q and Eq. 11 contracts. The first half of the list holds
+/// triangles that enclose q in projection on H, the rest the lowest of all. At most `max_count`.
 void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
                            const BaseTriangleOptions& options, std::size_t max_count,
                            BaseTriangleScratch& scratch, std::vector<std::array<Index, 3>>& out);

@@ -1,7 +1,8 @@
 #include "mps/details.h"
 
-#include <Eigen/Geometry>
 #include <omp.h>
+#include <Eigen/Geometry>
+#include <Eigen/LU>
 
 #include <algorithm>
 #include <cmath>
@@ -17,6 +18,17 @@
 //   d = (t0, t1, t2, beta1, beta2, delta [, delta_tilde])             (Eq. 6)
 // Every point is independent: the loop is parallel and its result does not depend on the thread
 // count (the jitter of Case 2 is seeded by the point's index).
+//
+// Beyond the paper, for exact reconstruction on noisy, multi-layered or creased scans, where the
+// normals of the coarse MLS surface turn by a radian within a fraction of h (each counted in
+// DetailOutcomeCounts):
+//  - Psi that does not converge gets a damped iteration, then Newton's method and continuations
+//    on the same fixed-point equation (ProjectionSolver): p - q stays parallel to n(q).
+//  - Eqs. 8-9 that Eqs. 11-12 cannot solve get Newton's method on H_T (PlaneSolver).
+//  - Where no r exists on the selected T at all (the curve of points whose normal line passes
+//    through q ends before it reaches H_T), triangles whose plane passes near q
+//    (detail::alternative_triangles).
+// None of this runs for the points the paper's iterations handle.
 
 namespace mps {
 
@@ -36,7 +48,7 @@ constexpr Scalar kOutsideTolerance = 1e-9;
 /// Relative area under which T has no usable plane (collinear or coincident vertices).
 constexpr Scalar kDegenerateArea = 1e-12;
 /// Triangles tried after the selected one when its projection does not converge.
-constexpr std::size_t kAlternativeTriangles = 6;
+constexpr std::size_t kAlternativeTriangles = 8;
 
 std::uint64_t splitmix64(std::uint64_t x) {
   x += 0x9e3779b97f4a7c15ULL;
@@ -67,12 +79,13 @@ bool line_on_plane(const Vec3& q, const Vec3& d, const PlaneOfT& plane, Vec3& r)
 
 struct Iterate {
   Vec3 r = Vec3::Zero();
-  Vec3 normal = Vec3::UnitZ();  ///< n(r)
+  Vec3 normal = Vec3::UnitZ();                              ///< n(r)
   Scalar error2 = std::numeric_limits<Scalar>::infinity();  ///< Eq. 14's left-hand side
 };
 
 struct NonOrthogonalResult {
   Iterate best;
+  Scalar tolerance2 = 0;  ///< Eq. 14's epsilon^2 (epsilon relative to h at the first iterate)
   bool converged = false;
   bool damped = false;
   bool jittered = false;
@@ -160,8 +173,135 @@ NonOrthogonalResult non_orthogonal_projection(const MlsSurface& surface, const V
     current = evaluate(result.best.r + jitter_length * (a * t1 + b * t2));
     keep_best(current);
   }
+  result.tolerance2 = tolerance2;
   result.converged = result.best.error2 <= tolerance2;
   return result;
+}
+
+/// Beyond the paper: Newton's method for Eqs. 8-9 on H_T, for the points where the fixed-point
+/// iteration of Eqs. 11-12 fails (noisy, multi-layered or creased coarse surfaces, where
+/// |q - r| |dn/dr| > 1 and Eq. 11 diverges or cycles, and neither damping nor jitter helps).
+///
+/// In coordinates s of H_T, r(s) = f + s1 e1 + s2 e2 with f the foot of q on H_T and (e1, e2) a
+/// basis of H_T. The line (q, n(r)) meets H_T at c(s) = -(h_q / n_T^T n(r)) (e1^T n, e2^T n),
+/// h_q = n_T^T (q - p_t0) being the height of q, and Eq. 8 holds where R(s) = c(s) - s vanishes
+/// (Eq. 11 is the iteration s <- c(s)). Newton on R uses a forward-difference Jacobian (two more
+/// evaluations of n, cheap with MlsSurface's neighbour cache) and a backtracking line search on
+/// |R|: it converges quadratically near a root whatever the contraction factor of Eq. 11.
+class PlaneSolver {
+ public:
+  using Vec2 = Eigen::Matrix<Scalar, 2, 1>;
+
+  PlaneSolver(const MlsSurface& surface, const Vec3& q, const PlaneOfT& plane)
+      : surface_(surface), q_(q), normal_t_(plane.normal) {
+    const Vec3 axis = std::abs(normal_t_.x()) < Scalar(0.9) ? Vec3::UnitX() : Vec3::UnitY();
+    e1_ = (axis - axis.dot(normal_t_) * normal_t_).normalized();
+    e2_ = normal_t_.cross(e1_);
+    height_ = normal_t_.dot(q - plane.origin);
+    foot_ = q - height_ * normal_t_;
+  }
+
+  struct Point {
+    Vec2 s = Vec2::Zero();
+    Vec2 residual = Vec2::Zero();  ///< R(s)
+    Iterate iterate;               ///< r(s), n(r), Eq. 14's error
+    Scalar h = 0;                  ///< kernel width at r
+    bool valid = false;            ///< n(r) crosses H_T (as line_on_plane() requires)
+  };
+
+  Point evaluate(const Vec2& s) const {
+    Point out;
+    out.s = s;
+    const Vec3 r = foot_ + s.x() * e1_ + s.y() * e2_;
+    const LocalFrame frame = surface_.frame(r);
+    const Vec3& n = frame.normal;
+    out.h = frame.h;
+    out.iterate.r = r;
+    out.iterate.normal = n;
+    out.iterate.error2 = (q_ - r).cross(n).squaredNorm();
+    const Scalar denominator = n.dot(normal_t_);
+    out.valid = r.allFinite() && n.allFinite() && std::isfinite(out.iterate.error2) &&
+                std::abs(denominator) >= kMinDirectionCosine;
+    if (!out.valid) {
+      out.iterate.error2 = std::numeric_limits<Scalar>::infinity();
+      return out;
+    }
+    const Scalar scale = -height_ / denominator;
+    out.residual = Vec2(scale * n.dot(e1_), scale * n.dot(e2_)) - s;
+    return out;
+  }
+
+  /// Coordinates of a point of H_T.
+  Vec2 coordinates(const Vec3& r) const { return {(r - foot_).dot(e1_), (r - foot_).dot(e2_)}; }
+
+  /// Newton from `x` (valid) until error2 <= tolerance2; `x` ends at the last accepted point.
+  /// False when the line search finds no decrease of |R| or the iterations run out.
+  bool newton(Point& x, Scalar tolerance2) const {
+    const Scalar h0 = x.h;
+    for (int it = 0; it < kIterations; ++it) {
+      if (x.iterate.error2 <= tolerance2) return true;
+      // Forward differences at a step small against h (n varies on the scale of h) and large
+      // against the round-off of the coordinates.
+      const Scalar step = kJacobianStep * x.h + kJacobianFloor * x.iterate.r.norm();
+      Eigen::Matrix<Scalar, 2, 2> jacobian;
+      bool ok = step > 0;
+      for (int c = 0; c < 2 && ok; ++c) {
+        Vec2 s = x.s;
+        s(c) += step;
+        const Point y = evaluate(s);
+        ok = y.valid;
+        jacobian.col(c) = (y.residual - x.residual) / step;
+      }
+      Vec2 direction = x.residual;  // the Eq. 11 step, if the Jacobian is unusable
+      const Scalar det = jacobian.determinant();
+      if (ok && std::isfinite(det) && std::abs(det) > 1e-12 * jacobian.squaredNorm()) {
+        direction = jacobian.partialPivLu().solve(-x.residual);
+      }
+      if (!direction.allFinite()) return false;
+      // At most kMaxStep h per step, so that one poor Jacobian cannot throw r far off.
+      const Scalar length = direction.norm();
+      Scalar t = length > kMaxStep * x.h ? kMaxStep * x.h / length : Scalar(1);
+      const Scalar r2 = x.residual.squaredNorm();
+      bool improved = false;
+      for (int b = 0; b < kMaxBacktracks && !improved; ++b, t *= 0.5) {
+        const Vec2 s = x.s + t * direction;
+        if (!(s.norm() <= std::max(kReach * h0, x.s.norm()))) continue;  // never farther out
+        const Point y = evaluate(s);
+        if (y.valid && (y.residual.squaredNorm() < r2 || y.iterate.error2 <= tolerance2)) {
+          x = y;
+          improved = true;
+        }
+      }
+      if (!improved) return false;
+    }
+    return x.iterate.error2 <= tolerance2;
+  }
+
+ private:
+  static constexpr Scalar kJacobianStep = 1e-7;    ///< relative to h
+  static constexpr Scalar kJacobianFloor = 1e-11;  ///< relative to |r|
+  static constexpr Scalar kMaxStep = 4;            ///< relative to h
+  static constexpr int kMaxBacktracks = 12;
+  static constexpr int kIterations = 16;
+  /// r does not leave this many h (at the start) from the foot of q: a root farther away belongs
+  /// to another part of the surface, and a plane nearer q (alternative_triangles) does better.
+  static constexpr Scalar kReach = 2;
+
+  const MlsSurface& surface_;
+  Vec3 q_;
+  Vec3 normal_t_, e1_, e2_, foot_;
+  Scalar height_ = 0;
+};
+
+/// Newton from the best iterate of Eqs. 11-12 (PlaneSolver). Replaces `result.best` when it does
+/// better; true when it met the tolerance.
+bool newton_on_plane(const MlsSurface& surface, const Vec3& q, const PlaneOfT& plane,
+                     NonOrthogonalResult& result) {
+  const PlaneSolver solver(surface, q, plane);
+  PlaneSolver::Point x = solver.evaluate(solver.coordinates(result.best.r));
+  const bool converged = x.valid && solver.newton(x, result.tolerance2);
+  if (x.valid && x.iterate.error2 < result.best.error2) result.best = x.iterate;
+  return converged;
 }
 
 /// Psi with damping, for the points where the plain fixed-point iteration of the almost-orthogonal
@@ -189,6 +329,179 @@ bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& 
   }
   return false;
 }
+
+/// Beyond the paper: the last resort of Psi, for the few points where neither the plain nor the
+/// damped fixed-point iteration converges (a noisy coarse surface whose normals turn faster than
+/// 1/|p - q|). The almost-orthogonal projection's q is the root of
+///   G_p(x) = x - F_p(x),  F_p(x) = p - n(x)^T (p - a(x)) n(x),
+/// and q = F_p(x) there lies on S_P with p - q parallel to n(q) (p = q + delta n(q) exactly).
+/// Newton's method on G_p with a forward-difference Jacobian (three more frames per step) and a
+/// backtracking line search on |G_p|, first from the last iterate; then a continuation from a
+/// point q0 of S_P (the plane iteration of p), where x = q0 solves G_{q0}, along
+/// p_lambda = q0 + lambda (p - q0) to lambda = 1, Newton correcting each step.
+class ProjectionSolver {
+ public:
+  ProjectionSolver(const MlsSurface& surface, Scalar tolerance)
+      : surface_(surface), tolerance_(tolerance) {}
+
+  struct Point {
+    Vec3 x = Vec3::Zero();
+    Vec3 target = Vec3::Zero();    ///< F_p(x)
+    Vec3 residual = Vec3::Zero();  ///< G_p(x)
+    Scalar h = 0;
+    bool valid = false;
+  };
+
+  Point evaluate(const Vec3& p, const Vec3& x) const {
+    Point out;
+    out.x = x;
+    const LocalFrame f = surface_.frame(x);
+    out.h = f.h;
+    out.target = p - f.normal.dot(p - f.centroid) * f.normal;
+    out.residual = x - out.target;
+    out.valid = out.residual.allFinite() && f.h > 0;
+    return out;
+  }
+
+  bool converged(const Point& x, Scalar tolerance) const {
+    return x.residual.norm() <= tolerance * x.h;
+  }
+
+  bool newton(const Vec3& p, Point& x, Scalar tolerance, int max_iterations) const {
+    for (int it = 0; it < max_iterations; ++it) {
+      if (converged(x, tolerance)) return true;
+      const Scalar step = kJacobianStep * x.h + kJacobianFloor * x.x.norm();
+      Mat3 jacobian;
+      bool ok = true;
+      for (int c = 0; c < 3 && ok; ++c) {
+        Vec3 y = x.x;
+        y(c) += step;
+        const Point e = evaluate(p, y);
+        ok = e.valid;
+        jacobian.col(c) = (e.residual - x.residual) / step;
+      }
+      Vec3 direction = -x.residual;  // the fixed-point step, if the Jacobian is unusable
+      if (ok && jacobian.allFinite()) {
+        const Eigen::PartialPivLU<Mat3> lu(jacobian);
+        const Scalar det = lu.determinant();
+        if (std::isfinite(det) && std::abs(det) > 1e-12 * std::pow(jacobian.norm(), 3)) {
+          direction = lu.solve(-x.residual);
+        }
+      }
+      if (!direction.allFinite()) return false;
+      const Scalar length = direction.norm();
+      Scalar t = length > kMaxStep * x.h ? kMaxStep * x.h / length : Scalar(1);
+      const Scalar r2 = x.residual.squaredNorm();
+      bool improved = false;
+      for (int b = 0; b < kMaxBacktracks && !improved; ++b, t *= 0.5) {
+        const Point y = evaluate(p, x.x + t * direction);
+        if (y.valid && y.residual.squaredNorm() < r2) {
+          x = y;
+          improved = true;
+        }
+      }
+      if (!improved) return false;
+    }
+    return converged(x, tolerance);
+  }
+
+  /// q and n(q) for p, from the start x0. False when nothing converged.
+  bool solve(const Vec3& p, const Vec3& x0, Vec3& q, Vec3& normal_q) const {
+    for (const Vec3& start : {x0, p}) {
+      if (!start.allFinite()) continue;
+      Point x = evaluate(p, start);
+      if (x.valid && newton(p, x, tolerance_, kNewtonIterations)) return accept(x, q, normal_q);
+    }
+    // Starts on S_P: the plane iteration of p, then of its nearest points of P. Where S_P
+    // folds (the multi-layered parts of a scan, a boundary that curls) there may be no q near
+    // p's foot at all, but another part of S_P whose normal line passes through p: any such q
+    // reconstructs p exactly.
+    std::vector<Vec3> seeds;
+    std::vector<Index> neighbours;
+    std::vector<Scalar> d2;
+    surface_.index().knn(p, kSeeds, neighbours, d2);
+    seeds.reserve(neighbours.size() + 1);
+    for (std::size_t i = 0; i <= neighbours.size(); ++i) {
+      const Vec3& seed = i == 0 ? p : surface_.points().positions[neighbours[i - 1]];
+      const ProjectionResult start = surface_.project(seed, ProjectionKind::kPlaneIteration);
+      if (start.converged && start.point.allFinite()) seeds.push_back(start.point);
+    }
+    // 1. The path from p's foot (the q that is connected to it).
+    Point x;
+    if (!seeds.empty() && continuation(p, seeds.front(), x)) return accept(x, q, normal_q);
+    // 2. Newton from every seed; the solution nearest p.
+    bool found = false;
+    Point nearest;
+    for (const Vec3& seed : seeds) {
+      Point y = evaluate(p, seed);
+      if (!y.valid || !newton(p, y, tolerance_, kNewtonIterations)) continue;
+      if (!found || (y.target - p).squaredNorm() < (nearest.target - p).squaredNorm()) {
+        nearest = y;
+        found = true;
+      }
+    }
+    if (found) return accept(nearest, q, normal_q);
+    // 3. Paths from the other seeds.
+    for (std::size_t i = 1; i < seeds.size() && i <= kContinuationStarts; ++i) {
+      if (continuation(p, seeds[i], x)) return accept(x, q, normal_q);
+    }
+    return false;
+  }
+
+  /// From q0 on S_P, where x = q0 solves G_{q0}, along p_lambda = q0 + lambda (p - q0).
+  bool continuation(const Vec3& p, const Vec3& q0, Point& out) const {
+    Point current = evaluate(q0, q0);
+    if (!current.valid) return false;
+    Scalar lambda = 0, step = kInitialLambdaStep;
+    Vec3 previous_x = current.x;
+    Scalar previous_step = 0;
+    for (int n = 0; n < kMaxContinuationSteps && lambda < 1; ++n) {
+      const Scalar target = std::min<Scalar>(1, lambda + step);
+      const Vec3 p_lambda = target < 1 ? Vec3(q0 + target * (p - q0)) : p;
+      Vec3 guess = current.x;
+      if (previous_step > 0) guess += (current.x - previous_x) * (target - lambda) / previous_step;
+      Point y = evaluate(p_lambda, guess);
+      const Scalar stage_tolerance =
+          target < 1 ? std::max(tolerance_, kStageTolerance) : tolerance_;
+      if (y.valid && newton(p_lambda, y, stage_tolerance, kCorrectorIterations)) {
+        previous_x = current.x;
+        previous_step = target - lambda;
+        current = y;
+        lambda = target;
+        step = std::min<Scalar>(2 * step, kMaxLambdaStep);
+      } else {
+        step *= 0.5;
+        if (step < kMinLambdaStep) return false;
+      }
+    }
+    out = current;
+    return lambda >= 1 && converged(current, tolerance_);
+  }
+
+ private:
+  bool accept(const Point& x, Vec3& q, Vec3& normal_q) const {
+    q = x.target;
+    normal_q = surface_.frame(q).normal;
+    return q.allFinite() && normal_q.allFinite();
+  }
+
+  static constexpr Scalar kJacobianStep = 1e-7;  ///< relative to h
+  static constexpr Scalar kJacobianFloor = 1e-11;
+  static constexpr Scalar kMaxStep = 4;  ///< relative to h
+  static constexpr int kMaxBacktracks = 12;
+  static constexpr int kNewtonIterations = 24;
+  static constexpr int kCorrectorIterations = 8;
+  static constexpr Scalar kStageTolerance = 1e-6;  ///< relative to h
+  static constexpr Scalar kInitialLambdaStep = 0.125;
+  static constexpr Scalar kMaxLambdaStep = 0.25;
+  static constexpr Scalar kMinLambdaStep = 1.0 / 4096;
+  static constexpr int kMaxContinuationSteps = 200;
+  static constexpr std::size_t kContinuationStarts = 6;
+  static constexpr std::size_t kSeeds = 24;
+
+  const MlsSurface& surface_;
+  Scalar tolerance_;
+};
 
 /// Barycentric coordinates (beta1, beta2) of r in (p0, p1, p2), least squares when degenerate.
 void barycentric(const Vec3& r, const Vec3& p0, const Vec3& p1, const Vec3& p2, Scalar& beta1,
@@ -219,13 +532,13 @@ struct Solution {
   Scalar beta1 = 0, beta2 = 0;
   Scalar error2 = std::numeric_limits<Scalar>::infinity();
   bool converged = false, damped = false, jittered = false;
+  bool newton = false;      ///< r comes from the robust solver (PlaneSolver)
   bool degenerate = false;  ///< collinear or coincident vertices: no plane H_T
 };
 
 Solution solve_on_triangle(const MlsSurface& coarse, const std::vector<Vec3>& positions,
                            const std::array<Index, 3>& vertices, const Vec3& q,
-                           const Vec3& normal_q, std::uint64_t seed,
-                           const DetailOptions& options) {
+                           const Vec3& normal_q, std::uint64_t seed, const DetailOptions& options) {
   Solution s;
   s.vertices = vertices;
   const Vec3& p0 = positions[vertices[0]];
@@ -255,6 +568,14 @@ Solution solve_on_triangle(const MlsSurface& coarse, const std::vector<Vec3>& po
   s.converged = solved.converged;
   s.damped = solved.damped;
   s.jittered = solved.jittered;
+  if (!solved.converged) {
+    NonOrthogonalResult robust = solved;
+    s.converged = newton_on_plane(coarse, q, plane, robust);
+    s.newton = s.converged;
+    s.r = robust.best.r;
+    s.normal_r = robust.best.normal;
+    s.error2 = robust.best.error2;
+  }
   barycentric(s.r, p0, p1, p2, s.beta1, s.beta2);
   return s;
 }
@@ -295,17 +616,21 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
     for (std::ptrdiff_t signed_i = 0; signed_i < static_cast<std::ptrdiff_t>(n); ++signed_i) {
       const std::size_t i = static_cast<std::size_t>(signed_i);
       const Vec3& p = fine[i];
-      std::uint8_t flags = 0;
+      std::uint16_t flags = 0;
 
       // Section 4.2.1: q = Psi(p), delta = n(q)^T (p - q).
       const ProjectionResult projection = coarse.project(p, options.projection);
       Vec3 q = projection.point;
       Vec3 normal_q = projection.normal;
-      if (!projection.converged &&
-          !(options.projection == ProjectionKind::kAlmostOrthogonal &&
-            damped_projection(coarse, p, q, normal_q, 4 * coarse.options().max_projection_iterations,
-                              coarse.options().projection_tolerance))) {
-        flags |= kOutcomeProjectionFailed;
+      if (!projection.converged) {
+        const bool almost_orthogonal = options.projection == ProjectionKind::kAlmostOrthogonal;
+        const Scalar tolerance = coarse.options().projection_tolerance;
+        const bool solved =
+            almost_orthogonal &&
+            (damped_projection(coarse, p, q, normal_q,
+                               4 * coarse.options().max_projection_iterations, tolerance) ||
+             ProjectionSolver(coarse, tolerance).solve(p, q, q, normal_q));
+        flags |= solved ? kOutcomeProjectionRescued : kOutcomeProjectionFailed;
       }
       if (!q.allFinite() || !normal_q.allFinite()) {  // never propagate a NaN
         const LocalFrame frame = coarse.frame(p);
@@ -325,15 +650,15 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
           options.jitter_seed ^ (static_cast<std::uint64_t>(i) * 0xd1b54a32d192ed03ULL);
       Solution best = solve_on_triangle(coarse, coarse_positions, triangle.vertices, q, normal_q,
                                         seed, options);
-      if (!best.converged && !best.degenerate) {
-        // Beyond the paper: other triangles of N(q) before giving up (noisy, multi-layered
-        // parts where n(x) turns too fast for Eq. 11 on the first plane).
+      if (!best.converged) {
+        // Beyond the paper: triangles whose plane passes near q, before giving up (noisy,
+        // multi-layered or creased parts, where no r exists on the first plane).
         detail::alternative_triangles(coarse.index(), q, normal_q, triangle_options,
                                       kAlternativeTriangles, scratch, alternatives);
         for (const auto& vertices : alternatives) {
           if (vertices == triangle.vertices) continue;
-          const Solution s = solve_on_triangle(coarse, coarse_positions, vertices, q, normal_q,
-                                               seed, options);
+          const Solution s =
+              solve_on_triangle(coarse, coarse_positions, vertices, q, normal_q, seed, options);
           if (s.degenerate || !(s.error2 < best.error2)) continue;
           const bool damped = best.damped, jittered = best.jittered;
           best = s;
@@ -342,10 +667,14 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
           if (best.converged) break;
         }
       }
-      if (best.converged) flags |= kOutcomeConverged;
-      else flags |= kOutcomeGaveUp;
+      if (best.converged)
+        flags |= kOutcomeConverged;
+      else
+        flags |= kOutcomeGaveUp;
       if (best.damped) flags |= kOutcomeDamped;
       if (best.jittered) flags |= kOutcomeJittered;
+      if (best.newton) flags |= kOutcomeRobustSolve;
+      if (best.vertices != triangle.vertices) flags |= kOutcomeAlternativeTriangle;
       const Vec3& r = best.r;
       const Vec3& normal_r = best.normal_r;
       const Scalar beta1 = best.beta1, beta2 = best.beta2;
@@ -353,8 +682,7 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
       const Vec3& p1 = coarse_positions[best.vertices[1]];
       const Vec3& p2 = coarse_positions[best.vertices[2]];
       const Scalar beta0 = 1 - beta1 - beta2;
-      if (beta0 < -kOutsideTolerance || beta1 < -kOutsideTolerance ||
-          beta2 < -kOutsideTolerance) {
+      if (beta0 < -kOutsideTolerance || beta1 < -kOutsideTolerance || beta2 < -kOutsideTolerance) {
         flags |= kOutcomeOutsideTriangle;
       }
 
@@ -373,7 +701,7 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
     }
   }
 
-  for (const std::uint8_t flags : out.outcome) {
+  for (const std::uint16_t flags : out.outcome) {
     DetailOutcomeCounts& c = out.counts;
     c.converged += (flags & kOutcomeConverged) != 0;
     c.damped += (flags & kOutcomeDamped) != 0;
@@ -383,6 +711,9 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
     c.boundary_case += (flags & kOutcomeBoundaryCase) != 0;
     c.sphere_retry += (flags & kOutcomeSphereRetry) != 0;
     c.projection_failed += (flags & kOutcomeProjectionFailed) != 0;
+    c.robust_solve += (flags & kOutcomeRobustSolve) != 0;
+    c.alternative_triangle += (flags & kOutcomeAlternativeTriangle) != 0;
+    c.projection_rescued += (flags & kOutcomeProjectionRescued) != 0;
   }
   return out;
 }

@@ -11,6 +11,9 @@ DetailOutcomeCounts& DetailOutcomeCounts::operator+=(const DetailOutcomeCounts& 
   boundary_case += o.boundary_case;
   sphere_retry += o.sphere_retry;
   projection_failed += o.projection_failed;
+  robust_solve += o.robust_solve;
+  alternative_triangle += o.alternative_triangle;
+  projection_rescued += o.projection_rescued;
   return *this;
 }
 

@@ -36,7 +36,7 @@ struct DetailLevel {
 };
 
 /// Bits of the per-point outcome flags.
-enum DetailOutcomeFlag : std::uint8_t {
+enum DetailOutcomeFlag : std::uint16_t {
   kOutcomeConverged = 1 << 0,
   kOutcomeDamped = 1 << 1,
   kOutcomeJittered = 1 << 2,
@@ -45,6 +45,14 @@ enum DetailOutcomeFlag : std::uint8_t {
   kOutcomeBoundaryCase = 1 << 5,
   kOutcomeSphereRetry = 1 << 6,
   kOutcomeProjectionFailed = 1 << 7,
+  /// Beyond the paper: r solves Eqs. 8-9 by Newton's method, Eqs. 11-12 with damping and jitter
+  /// having failed on its triangle.
+  kOutcomeRobustSolve = 1 << 8,
+  /// Beyond the paper: T is not Section 4.2.2's choice but a triangle whose plane passes near q
+  /// (no r existed on the selected one).
+  kOutcomeAlternativeTriangle = 1 << 9,
+  /// Beyond the paper: Psi converged only with damping, Newton's method or a continuation.
+  kOutcomeProjectionRescued = 1 << 10,
 };
 
 struct DetailOptions {
@@ -53,9 +61,9 @@ struct DetailOptions {
   Scalar filter_epsilon = 0.1;
   /// Eq. 14 tolerance epsilon on the non-orthogonal projection, relative to the kernel width h.
   Scalar tolerance = 1e-12;
-  int max_iterations = 32;   ///< main iterations of Eq. 12 per (re)start
-  int max_backtracks = 8;    ///< Case 1: extra bisections of the damped direction
-  int max_jitters = 8;       ///< Case 2: restarts from a jittered r
+  int max_iterations = 32;  ///< main iterations of Eq. 12 per (re)start
+  int max_backtracks = 8;   ///< Case 1: extra bisections of the damped direction
+  int max_jitters = 8;      ///< Case 2: restarts from a jittered r
   /// Jitter amplitude relative to the triangle's mean edge length; seeded per point, so the
   /// result does not depend on the thread count.
   Scalar jitter_amplitude = 0.05;
@@ -70,7 +78,7 @@ struct DetailExtraction {
   DetailLevel details;
   std::vector<Vec3> projected;          ///< q for each fine point
   std::vector<Vec3> projected_normals;  ///< n(q) for each fine point
-  std::vector<std::uint8_t> outcome;    ///< DetailOutcomeFlag bits per fine point
+  std::vector<std::uint16_t> outcome;   ///< DetailOutcomeFlag bits per fine point
   DetailOutcomeCounts counts;
 };
 

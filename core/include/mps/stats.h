@@ -19,6 +19,10 @@ struct DetailOutcomeCounts {
   std::size_t boundary_case = 0;     ///< base triangle chosen by the boundary rule
   std::size_t sphere_retry = 0;      ///< regular case succeeded only on the sphere neighbourhood
   std::size_t projection_failed = 0; ///< Psi did not converge; q is its last iterate
+  // Beyond the paper (each point also counts in `converged` or `gave_up` above):
+  std::size_t robust_solve = 0;          ///< Eqs. 8-9 needed Newton's method or a continuation
+  std::size_t alternative_triangle = 0;  ///< T replaced by a triangle whose plane passes near q
+  std::size_t projection_rescued = 0;    ///< Psi needed damping, Newton or a continuation
 
   DetailOutcomeCounts& operator+=(const DetailOutcomeCounts& o);
 };
