@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <string>
 
 #include "base_triangle.h"
@@ -26,6 +27,95 @@ struct Crossing {
   Vec3 normal;
   bool converged = false;
 };
+
+/// Beyond the paper: the fallback of Eq. 15 where its steps stall (the line nearly tangent to S,
+/// or n turning fast along it, as on noisy multi-layered scans): g(t) = n(x)^T (x - a(x)) at
+/// x = origin + t d is continuous (see mls.h), so a sign change of g brackets a crossing. The
+/// bracket is searched outwards from the best t of the iteration (the crossing nearest it, which
+/// is the analysed q: the iteration starts at delta_tilde), by steps that double from the local
+/// estimate |g| / |n^T d|, then narrowed by the Illinois variant of regula falsi until
+/// |g| < epsilon h. `t` and `f` (the frame at t) are updated to the best point found.
+bool bracketed_crossing(const MlsSurface& surface, const Vec3& origin, const Vec3& d, Scalar& t,
+                        LocalFrame& f) {
+  const MlsOptions& options = surface.options();
+  constexpr int kMaxExpansions = 48;
+  constexpr int kMaxNarrowing = 200;
+  constexpr Scalar kMaxReach = 4;  ///< how far the bracket is searched, in units of h
+  constexpr Scalar kNarrowingFactor = 1e-3;
+  const Scalar h0 = f.h;
+  if (!(h0 > 0) || !std::isfinite(f.implicit)) return false;
+  auto done = [&](const LocalFrame& frame) {
+    return std::abs(frame.implicit) <= options.intersection_tolerance * frame.h;
+  };
+  // The narrowing aims lower than epsilon: here the line is nearly tangent to S, and an error
+  // of g moves the crossing by g / |n^T d|.
+  auto close = [&](const LocalFrame& frame) {
+    return std::abs(frame.implicit) <= kNarrowingFactor * options.intersection_tolerance * frame.h;
+  };
+  Scalar a = t, b = t;
+  LocalFrame fa = f, fb = f;
+  const Scalar slope = std::max(std::abs(f.normal.dot(d)), Scalar(1e-3));
+  Scalar step = std::clamp(2 * std::abs(f.implicit) / slope, Scalar(1e-12) * h0, h0);
+  bool bracketed = false;
+  for (int e = 0; e < kMaxExpansions && step <= kMaxReach * h0 && !bracketed; ++e, step *= 2) {
+    for (const Scalar sign : {Scalar(1), Scalar(-1)}) {
+      const Scalar u = t + sign * step;
+      const LocalFrame fu = surface.frame(origin + u * d);
+      if (!std::isfinite(fu.implicit)) continue;
+      if (done(fu)) {
+        t = u;
+        f = fu;
+        return true;
+      }
+      if ((fu.implicit > 0) != (f.implicit > 0)) {
+        b = u;
+        fb = fu;
+        bracketed = true;
+        break;
+      }
+    }
+  }
+  if (!bracketed) return false;
+  // Illinois: regula falsi, halving the weight of an end that is kept twice in a row.
+  Scalar ga = fa.implicit, gb = fb.implicit;
+  int kept = 0;
+  for (int it = 0; it < kMaxNarrowing; ++it) {
+    Scalar c = (a * gb - b * ga) / (gb - ga);
+    if (!std::isfinite(c) || c <= std::min(a, b) || c >= std::max(a, b)) c = (a + b) / 2;
+    const LocalFrame fc = surface.frame(origin + c * d);
+    if (!std::isfinite(fc.implicit)) return false;
+    if (close(fc)) {
+      t = c;
+      f = fc;
+      return true;
+    }
+    if ((fc.implicit > 0) == (gb > 0)) {
+      b = c;
+      gb = fc.implicit;
+      fb = fc;
+      if (kept == -1) ga *= 0.5;
+      kept = -1;
+    } else {
+      a = c;
+      ga = fc.implicit;
+      fa = fc;
+      if (kept == 1) gb *= 0.5;
+      kept = 1;
+    }
+    if (std::abs(b - a) <= std::numeric_limits<Scalar>::epsilon() * (std::abs(a) + std::abs(b))) {
+      break;
+    }
+  }
+  // Out of iterations or a bracket at the resolution of t: the better end.
+  if (std::abs(fa.implicit) <= std::abs(fb.implicit)) {
+    t = a;
+    f = fa;
+  } else {
+    t = b;
+    f = fb;
+  }
+  return done(f);
+}
 
 /// Eq. 15 on the line {origin + t d}, from t = t0, stopping as the paper says when
 /// |n(q)^T (q - a(q))| < epsilon (relative to h). Each step is the Eq. 15 step (the crossing of
@@ -61,6 +151,10 @@ Crossing intersect(const MlsSurface& surface, const Vec3& origin, const Vec3& d,
     }
     if (!improved) break;
   }
+  if (!out.converged) {
+    out.converged = bracketed_crossing(surface, origin, d, t, f);
+    x = origin + t * d;
+  }
   out.point = x;
   out.normal = f.normal;
   return out;
@@ -85,10 +179,9 @@ LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& det
   const std::size_t coarse_size = coarse_positions.size();
   for (const auto& t : details.triangles) {
     if (t[0] >= coarse_size || t[1] >= coarse_size || t[2] >= coarse_size) {
-      throw InvalidInput("synthesize_level: triangle index " +
-                         std::to_string(std::max({t[0], t[1], t[2]})) +
-                         " out of range of the coarse level (" + std::to_string(coarse_size) +
-                         " points)");
+      throw InvalidInput(
+          "synthesize_level: triangle index " + std::to_string(std::max({t[0], t[1], t[2]})) +
+          " out of range of the coarse level (" + std::to_string(coarse_size) + " points)");
     }
   }
 
@@ -144,8 +237,8 @@ LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& det
   // Section 5: normals by covariance (Eq. 1) on the new points, oriented like n(q).
   if (n > 0) {
     const KnnIndex index(out.points.positions);
-    out.points.normals = covariance_normals(out.points.positions, index, normals_q,
-                                            options.normal_k);
+    out.points.normals =
+        covariance_normals(out.points.positions, index, normals_q, options.normal_k);
   }
   return out;
 }
