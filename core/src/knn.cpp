@@ -1,51 +1,163 @@
 #include "mps/knn.h"
 
 #include <algorithm>
+#include <array>
 #include <atomic>
+#include <cmath>
+#include <limits>
 
-// Ties at equal distance are resolved by the lower index, so a query's result is a function of
-// the query point and the positions only (not of the tree's traversal order).
-#define NANOFLANN_FIRST_MATCH 1
 #include <nanoflann.hpp>
+
+// Query speed. nanoflann's leaves are ranges of its permutation vAcc; read through it, a leaf scan
+// jumps across the whole positions array (one cache miss per point on 10^5+ points). After the
+// build we copy the positions in tree order and make vAcc the identity, so a leaf is one
+// contiguous run of doubles; results are mapped back to the caller's indices by the result sets
+// below. The tree itself (its splits and leaves) is nanoflann's, unchanged.
+//
+// Ties. nanoflann's own KNNResultSet keeps the first point met at the k-th distance (its leaf
+// test is dist < worst), so which of several equidistant points is returned would depend on the
+// traversal order. KnnResult orders by (squared distance, caller's index) and reports a worst
+// distance a hair above its k-th, so equidistant points still reach it: a query returns the k
+// lexicographically smallest (d2, index), whatever the tree's shape.
 
 namespace mps {
 namespace {
 
-/// nanoflann dataset adaptor over a vector of Vec3 (referenced, not copied).
-struct PositionsAdaptor {
-  const std::vector<Vec3>* positions;
-  std::size_t kdtree_get_point_count() const { return positions->size(); }
-  Scalar kdtree_get_pt(std::size_t i, std::size_t dim) const { return (*positions)[i][dim]; }
+/// nanoflann dataset adaptor over a flat array of xyz doubles. It points at the caller's positions
+/// while the tree is built, then at the tree-order copy.
+struct FlatAdaptor {
+  const Scalar* xyz = nullptr;
+  std::size_t count = 0;
+  std::size_t kdtree_get_point_count() const { return count; }
+  Scalar kdtree_get_pt(std::size_t i, std::size_t dim) const { return xyz[3 * i + dim]; }
   template <class BBox>
   bool kdtree_get_bbox(BBox& /*bb*/) const {
     return false;
   }
 };
+static_assert(sizeof(Vec3) == 3 * sizeof(Scalar), "Vec3 must be three packed scalars");
 
-using Tree = nanoflann::KDTreeSingleIndexAdaptor<
-    nanoflann::L2_Simple_Adaptor<Scalar, PositionsAdaptor, Scalar, Index>, PositionsAdaptor, 3,
-    Index>;
+using Tree =
+    nanoflann::KDTreeSingleIndexAdaptor<nanoflann::L2_Simple_Adaptor<Scalar, FlatAdaptor, Scalar, Index>,
+                                        FlatAdaptor, 3, Index>;
 
-/// Process-wide count (total_knn_query_count), on its own cache line so that its updates do not
-/// invalidate the trees' data that concurrent queries read.
-struct alignas(64) TotalQueries {
+/// Upper bound nanoflann compares candidates and cells against: a little above the k-th squared
+/// distance d (2^-40 relative, thousands of ulps), so that a point at exactly d (a tie) is still
+/// offered to addPoint, and a cell that rounding puts a few ulps beyond d is still visited.
+inline Scalar tie_margin(Scalar d) {
+  return d + d * Scalar(0x1p-40) + std::numeric_limits<Scalar>::min();
+}
+
+/// k nearest by (d2, original index), sorted; `original` maps tree order to the caller's indices.
+class KnnResult {
+ public:
+  KnnResult(std::size_t capacity, Index* indices, Scalar* d2, const Index* original)
+      : indices_(indices), d2_(d2), original_(original), capacity_(capacity) {}
+  std::size_t size() const { return count_; }
+  bool full() const { return count_ == capacity_; }
+  Scalar worstDist() const { return worst_; }
+  bool addPoint(Scalar dist, Index tree_index) {
+    const Index index = original_[tree_index];
+    if (count_ == capacity_ &&
+        !(dist < d2_[count_ - 1] || (dist == d2_[count_ - 1] && index < indices_[count_ - 1]))) {
+      return true;
+    }
+    std::size_t i = count_ < capacity_ ? count_++ : count_ - 1;
+    for (; i > 0; --i) {
+      const Scalar d = d2_[i - 1];
+      if (!(d > dist || (d == dist && indices_[i - 1] > index))) break;
+      d2_[i] = d;
+      indices_[i] = indices_[i - 1];
+    }
+    d2_[i] = dist;
+    indices_[i] = index;
+    if (count_ == capacity_) worst_ = tie_margin(d2_[count_ - 1]);
+    return true;
+  }
+
+ private:
+  Index* indices_;
+  Scalar* d2_;
+  const Index* original_;
+  std::size_t capacity_;
+  std::size_t count_ = 0;
+  Scalar worst_ = std::numeric_limits<Scalar>::infinity();
+};
+
+/// Every point with d2 <= radius2, in the caller's indices (unsorted).
+class RadiusResult {
+ public:
+  RadiusResult(Scalar radius2, std::vector<std::pair<Scalar, Index>>& out, const Index* original)
+      : radius2_(radius2), bound_(tie_margin(radius2)), out_(out), original_(original) {}
+  std::size_t size() const { return out_.size(); }
+  bool full() const { return true; }
+  Scalar worstDist() const { return bound_; }
+  bool addPoint(Scalar dist, Index tree_index) {
+    if (dist <= radius2_) out_.emplace_back(dist, original_[tree_index]);
+    return true;
+  }
+
+ private:
+  Scalar radius2_;
+  Scalar bound_;
+  std::vector<std::pair<Scalar, Index>>& out_;
+  const Index* original_;
+};
+
+/// Query counters without a shared cache line per query: each thread adds to one of kSlots
+/// padded slots (threads beyond kSlots share, still exactly, through the atomics); a read sums
+/// them. Two threads incrementing one atomic on every query cost ~10% of a query.
+constexpr std::size_t kSlots = 16;
+struct alignas(64) Slot {
   std::atomic<std::size_t> count{0};
 };
-TotalQueries total_queries;
+struct Counters {
+  std::array<Slot, kSlots> slots;
+  void add() {
+    static std::atomic<std::size_t> next_thread{0};
+    thread_local const std::size_t mine = next_thread.fetch_add(1) % kSlots;
+    slots[mine].count.fetch_add(1, std::memory_order_relaxed);
+  }
+  std::size_t total() const {
+    std::size_t sum = 0;
+    for (const Slot& s : slots) sum += s.count.load(std::memory_order_relaxed);
+    return sum;
+  }
+  void reset() {
+    for (Slot& s : slots) s.count.store(0, std::memory_order_relaxed);
+  }
+};
+Counters total_queries;
 
 }  // namespace
 
 struct KnnIndex::Impl {
   Impl(const std::vector<Vec3>& p, const KnnOptions& options)
       : positions(p),
-        adaptor{&positions},
-        tree(3, adaptor, nanoflann::KDTreeSingleIndexAdaptorParams(options.leaf_max_size)) {
-    if (!positions.empty()) tree.buildIndex();
+        adaptor{p.empty() ? nullptr : p.front().data(), p.size()},
+        tree(3, adaptor,
+             nanoflann::KDTreeSingleIndexAdaptorParams(std::max<std::size_t>(1, options.leaf_max_size))) {
+    if (positions.empty()) return;
+    tree.buildIndex();
+    // Tree order: leaf [left, right) becomes ordered[left .. right).
+    std::vector<Index>& order = tree.vAcc;
+    original.assign(order.begin(), order.end());
+    ordered.resize(3 * positions.size());
+    for (std::size_t i = 0; i < original.size(); ++i) {
+      const Vec3& x = positions[original[i]];
+      ordered[3 * i] = x.x();
+      ordered[3 * i + 1] = x.y();
+      ordered[3 * i + 2] = x.z();
+      order[i] = Index(i);
+    }
+    adaptor.xyz = ordered.data();
   }
   const std::vector<Vec3>& positions;
-  PositionsAdaptor adaptor;
+  std::vector<Scalar> ordered;  ///< positions in tree order, xyz interleaved
+  std::vector<Index> original;  ///< tree order -> index into positions
+  FlatAdaptor adaptor;
   Tree tree;
-  mutable std::atomic<std::size_t> queries{0};
+  Counters queries;
 };
 
 KnnIndex::KnnIndex(const std::vector<Vec3>& positions, const KnnOptions& options)
@@ -56,35 +168,32 @@ KnnIndex& KnnIndex::operator=(KnnIndex&&) noexcept = default;
 
 void KnnIndex::knn(const Vec3& query, std::size_t k, std::vector<Index>& indices,
                    std::vector<Scalar>& squared_distances) const {
-  impl_->queries.fetch_add(1, std::memory_order_relaxed);
-  total_queries.count.fetch_add(1, std::memory_order_relaxed);
+  impl_->queries.add();
+  total_queries.add();
   const std::size_t count = std::min(k, impl_->positions.size());
   indices.resize(count);
   squared_distances.resize(count);
   if (count == 0) return;
-  nanoflann::KNNResultSet<Scalar, Index, std::size_t> result(count);
-  result.init(indices.data(), squared_distances.data());
+  KnnResult result(count, indices.data(), squared_distances.data(), impl_->original.data());
   impl_->tree.findNeighbors(result, query.data(), nanoflann::SearchParams());
 }
 
 void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indices,
                       std::vector<Scalar>& squared_distances) const {
-  impl_->queries.fetch_add(1, std::memory_order_relaxed);
-  total_queries.count.fetch_add(1, std::memory_order_relaxed);
+  impl_->queries.add();
+  total_queries.add();
   indices.clear();
   squared_distances.clear();
   if (impl_->positions.empty() || !(radius >= 0)) return;
-  std::vector<std::pair<Index, Scalar>> matches;
-  nanoflann::SearchParams params;
-  params.sorted = false;
+  thread_local std::vector<std::pair<Scalar, Index>> matches;
+  matches.clear();
   // L2_Simple_Adaptor compares squared distances.
-  impl_->tree.radiusSearch(query.data(), radius * radius, matches, params);
-  std::sort(matches.begin(), matches.end(), [](const auto& a, const auto& b) {
-    return a.second < b.second || (a.second == b.second && a.first < b.first);
-  });
+  RadiusResult result(radius * radius, matches, impl_->original.data());
+  impl_->tree.findNeighbors(result, query.data(), nanoflann::SearchParams());
+  std::sort(matches.begin(), matches.end());
   indices.reserve(matches.size());
   squared_distances.reserve(matches.size());
-  for (const auto& [i, d] : matches) {
+  for (const auto& [d, i] : matches) {
     indices.push_back(i);
     squared_distances.push_back(d);
   }
@@ -92,13 +201,9 @@ void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indi
 
 std::size_t KnnIndex::size() const { return impl_->positions.size(); }
 const std::vector<Vec3>& KnnIndex::positions() const { return impl_->positions; }
-std::size_t KnnIndex::query_count() const {
-  return impl_->queries.load(std::memory_order_relaxed);
-}
+std::size_t KnnIndex::query_count() const { return impl_->queries.total(); }
 
-std::size_t total_knn_query_count() {
-  return total_queries.count.load(std::memory_order_relaxed);
-}
-void reset_total_knn_query_count() { total_queries.count.store(0, std::memory_order_relaxed); }
+std::size_t total_knn_query_count() { return total_queries.total(); }
+void reset_total_knn_query_count() { total_queries.reset(); }
 
 }  // namespace mps

@@ -5,25 +5,30 @@
 #include <atomic>
 #include <limits>
 #include <cmath>
+#include <cstdint>
 #include <numeric>
 
 namespace mps {
 namespace {
 
-/// One neighbour of a query: its index and squared distance, as computed here (never taken from
-/// the kd-tree, so that a cached and a fresh evaluation at the same x agree to the last bit).
+/// One neighbour of a query: its squared distance, as computed here (never taken from the
+/// kd-tree, so that a cached and a fresh evaluation at the same x agree to the last bit), its index
+/// in the point set, and its slot in the cache's contiguous copy of the candidates.
 struct Neighbour {
   Scalar d2;
   Index index;
+  std::uint32_t slot;
   bool operator<(const Neighbour& o) const {
     return d2 < o.d2 || (d2 == o.d2 && index < o.index);
   }
 };
 
 /// Sum of the weighted quantities of Eqs. 1-3 over one sorted k-neighbourhood.
-LocalFrame evaluate_frame(const Vec3& x, const PointSet& points, const Neighbour* nb,
-                          std::size_t count, Scalar support_fraction, bool weighted_average,
-                          bool with_covariance, const Vec3& hint) {
+/// positions[slot] and normals[slot] (normals null when the set has none) are the candidates'
+/// coordinates, copied contiguously by the cache.
+LocalFrame evaluate_frame(const Vec3& x, const Vec3* positions, const Vec3* normals,
+                          const Neighbour* nb, std::size_t count, Scalar support_fraction,
+                          bool weighted_average, bool with_covariance, const Vec3& hint) {
   LocalFrame f;
   if (count == 0) return f;
   const Scalar r2 = nb[count - 1].d2;
@@ -51,14 +56,14 @@ LocalFrame evaluate_frame(const Vec3& x, const PointSet& points, const Neighbour
   // Offsets relative to x keep the sums well conditioned far from the origin.
   Vec3 centroid_offset = Vec3::Zero();
   for (std::size_t i = 0; i < n; ++i)
-    centroid_offset += weights[i] * (points.positions[nb[i].index] - x);
+    centroid_offset += weights[i] * (positions[nb[i].slot] - x);
   centroid_offset /= wsum;
   f.centroid = x + centroid_offset;
 
   Vec3 average = Vec3::Zero();
-  const bool has_normals = points.has_normals();
+  const bool has_normals = normals != nullptr;
   if (has_normals) {
-    for (std::size_t i = 0; i < n; ++i) average += weights[i] * points.normals[nb[i].index];
+    for (std::size_t i = 0; i < n; ++i) average += weights[i] * normals[nb[i].slot];
   }
   const Scalar average_norm = average.norm();
   const bool use_average = weighted_average && has_normals && average_norm > 1e-12 * wsum;
@@ -66,7 +71,7 @@ LocalFrame evaluate_frame(const Vec3& x, const PointSet& points, const Neighbour
   if (!use_average || with_covariance) {
     Mat3 cov = Mat3::Zero();
     for (std::size_t i = 0; i < n; ++i) {
-      const Vec3 y = points.positions[nb[i].index] - x - centroid_offset;
+      const Vec3 y = positions[nb[i].slot] - x - centroid_offset;
       cov.noalias() += weights[i] * (y * y.transpose());
     }
     cov /= wsum;
@@ -80,7 +85,7 @@ LocalFrame evaluate_frame(const Vec3& x, const PointSet& points, const Neighbour
       // Orientation: delta is signed, so the covariance normal takes the sign of the neighbours'
       // normals when there are any, else of the caller's hint.
       Vec3 reference = has_normals ? average : hint;
-      if (reference.squaredNorm() == 0 && has_normals) reference = points.normals[nb[0].index];
+      if (reference.squaredNorm() == 0 && has_normals) reference = normals[nb[0].slot];
       if (reference.dot(normal) < 0) normal = -normal;
       f.normal = normal.normalized();
     }
@@ -124,7 +129,14 @@ struct MlsSurface::Impl {
     bool complete = false;  ///< the cache holds the whole point set
     std::vector<Index> candidates;
     std::vector<Scalar> d2;
-    std::vector<Neighbour> scratch;
+    /// The candidates' positions and normals, contiguous (slot order = kd-tree result order), so
+    /// that the many evaluations between two refills read no scattered memory.
+    std::vector<Vec3> positions;
+    std::vector<Vec3> normals;
+    /// Every candidate, sorted by (d2, index) at the last evaluation point. Successive points of
+    /// an iteration are close, so the order barely changes and re-sorting it is nearly linear;
+    /// the order is total, so the result does not depend on the previous order.
+    std::vector<Neighbour> sorted;
   };
 
   void fill(NeighbourCache& cache, const Vec3& x) const {
@@ -132,31 +144,54 @@ struct MlsSurface::Impl {
     cache.center = x;
     cache.complete = cache.candidates.size() >= points.size();
     cache.radius = cache.d2.empty() ? 0 : std::sqrt(cache.d2.back());
+    const std::size_t m = cache.candidates.size();
+    cache.positions.resize(m);
+    cache.sorted.resize(m);
+    for (std::size_t i = 0; i < m; ++i) {
+      cache.positions[i] = points.positions[cache.candidates[i]];
+      cache.sorted[i] = {0, cache.candidates[i], std::uint32_t(i)};
+    }
+    if (points.has_normals()) {
+      cache.normals.resize(m);
+      for (std::size_t i = 0; i < m; ++i) cache.normals[i] = points.normals[cache.candidates[i]];
+    } else {
+      cache.normals.clear();
+    }
   }
 
   /// Sorted k-neighbourhood of x from the cache, refilling it when it cannot vouch for x.
   const Neighbour* neighbours(NeighbourCache& cache, const Vec3& x) const {
     for (int attempt = 0; attempt < 2; ++attempt) {
       if (attempt == 1 || !(cache.radius >= 0)) fill(cache, x);
-      cache.scratch.resize(cache.candidates.size());
-      for (std::size_t i = 0; i < cache.candidates.size(); ++i) {
-        const Index j = cache.candidates[i];
-        cache.scratch[i] = {(points.positions[j] - x).squaredNorm(), j};
+      Neighbour* nb = cache.sorted.data();
+      const std::size_t m = cache.sorted.size();
+      for (std::size_t i = 0; i < m; ++i) nb[i].d2 = (cache.positions[nb[i].slot] - x).squaredNorm();
+      // Insertion sort: nearly linear on the previous evaluation's order.
+      for (std::size_t i = 1; i < m; ++i) {
+        if (!(nb[i] < nb[i - 1])) continue;
+        const Neighbour moving = nb[i];
+        std::size_t j = i;
+        do {
+          nb[j] = nb[j - 1];
+          --j;
+        } while (j > 0 && moving < nb[j - 1]);
+        nb[j] = moving;
       }
-      const std::size_t kk = std::min(k, cache.scratch.size());
-      std::partial_sort(cache.scratch.begin(), cache.scratch.begin() + kk, cache.scratch.end());
-      if (cache.complete) return cache.scratch.data();
+      const std::size_t kk = std::min(k, m);
+      if (cache.complete) return nb;
       const Scalar shift = (x - cache.center).norm();
-      if (std::sqrt(cache.scratch[kk - 1].d2) + shift < cache.radius) return cache.scratch.data();
+      if (std::sqrt(nb[kk - 1].d2) + shift < cache.radius) return nb;
     }
-    return cache.scratch.data();  // freshly filled at x: exact by construction
+    return cache.sorted.data();  // freshly filled at x: exact by construction
   }
 
   LocalFrame frame(NeighbourCache& cache, const Vec3& x, bool with_covariance,
                    const Vec3& hint) const {
     const Neighbour* nb = neighbours(cache, x);
-    return evaluate_frame(x, points, nb, std::min(k, cache.scratch.size()),
-                          options.support_fraction, weighted_average, with_covariance, hint);
+    return evaluate_frame(x, cache.positions.data(),
+                          cache.normals.empty() ? nullptr : cache.normals.data(), nb,
+                          std::min(k, cache.sorted.size()), options.support_fraction,
+                          weighted_average, with_covariance, hint);
   }
 
   /// The calling thread's cache, kept across calls on the same surface: consecutive queries
