@@ -5,6 +5,7 @@
 
 #include <Eigen/Geometry>
 
+#include <algorithm>
 #include <cmath>
 
 #include "mps/details.h"
@@ -157,6 +158,79 @@ TEST(Details, PointsOnCoarsePointsAndOffTheSurfaceAreHandled) {
   }
   EXPECT_EQ(e.counts.gave_up, 0u);
   EXPECT_EQ(e.counts.boundary_case, 0u);
+}
+
+/// A coarse level without normals whose points are off the sphere by a quarter of their spacing:
+/// covariance normals that turn by tens of degrees between neighbours, as on a noisy scan. Eq. 11
+/// fails for some points there, and the fallbacks of details.cpp have to keep the tuples exact.
+struct NoisyCase {
+  PointSet coarse = [] {
+    PointSet p = test::sphere(2000, 1, Vec3::Zero(), 0.02, 11);
+    p.normals.clear();
+    return p;
+  }();
+  std::vector<Vec3> fine = test::sphere(10000, 1, Vec3::Zero(), 0.02, 12).positions;
+  Scalar spacing = std::sqrt(4 * M_PI / 2000);
+};
+
+TEST(Details, NoisyCoarseSurfaceKeepsEveryTupleExact) {
+  const NoisyCase c;
+  const MlsSurface surface(c.coarse);
+  const DetailExtraction e = extract_details(c.fine, surface);
+  const std::size_t n = c.fine.size();
+  EXPECT_EQ(e.counts.gave_up, 0u);
+  EXPECT_EQ(e.counts.projection_failed, 0u);
+  EXPECT_EQ(e.counts.converged, n);
+  // The fallbacks ran (this case is here to exercise them), and stay the exception.
+  const std::size_t fallbacks =
+      e.counts.robust_solve + e.counts.alternative_triangle + e.counts.projection_rescued;
+  EXPECT_GT(fallbacks, 0u);
+  EXPECT_LE(fallbacks, n / 50);
+  Scalar worst_split = 0, worst_surface = 0, worst_base = 0;
+  std::size_t flagged = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    const Vec3& q = e.projected[i];
+    const Vec3& nq = e.projected_normals[i];
+    const Scalar split = (c.fine[i] - (q + Scalar(e.details.delta[i]) * nq)).norm();
+    const LocalFrame f = surface.frame(q);
+    const Vec3 r = base_point(e.details, i, c.coarse.positions);
+    const Scalar base = (r + Scalar(e.details.delta_tilde[i]) * surface.normal(r) - q).norm();
+    worst_split = std::max(worst_split, split);
+    worst_surface = std::max(worst_surface, std::abs(f.implicit) / f.h);
+    worst_base = std::max(worst_base, base);
+    flagged += (e.outcome[i] & (kOutcomeRobustSolve | kOutcomeAlternativeTriangle |
+                                kOutcomeProjectionRescued)) != 0;
+  }
+  // A point can carry several of the flags.
+  EXPECT_GT(flagged, 0u);
+  EXPECT_LE(flagged, fallbacks);
+  EXPECT_LT(worst_split, 1e-8);
+  EXPECT_LT(worst_surface, 1e-8);
+  // Float betas move r by ~1e-7 of an edge; here n turns fast, so allow ten times more.
+  EXPECT_LT(worst_base, 1e-5 * c.spacing);
+}
+
+TEST(Details, AlternativeTrianglesPassNearQ) {
+  const NoisyCase c;
+  const MlsSurface surface(c.coarse);
+  const DetailExtraction e = extract_details(c.fine, surface);
+  std::size_t checked = 0;
+  for (std::size_t i = 0; i < c.fine.size(); ++i) {
+    if (!(e.outcome[i] & kOutcomeAlternativeTriangle)) continue;
+    ++checked;
+    const auto& t = e.details.triangles[i];
+    const std::vector<Vec3>& P = c.coarse.positions;
+    ASSERT_NE(t[0], t[1]);
+    ASSERT_NE(t[1], t[2]);
+    ASSERT_NE(t[0], t[2]);
+    const Vec3& q = e.projected[i];
+    const Vec3 nt = (P[t[1]] - P[t[0]]).cross(P[t[2]] - P[t[0]]).normalized();
+    // Within 60 degrees of n(q), near q, and r near q too.
+    EXPECT_GE(std::abs(nt.dot(e.projected_normals[i])), 0.5) << i;
+    for (const Index v : t) EXPECT_LT((P[v] - q).norm(), 3 * c.spacing) << i;
+    EXPECT_LT((base_point(e.details, i, P) - q).norm(), c.spacing) << i;
+  }
+  EXPECT_EQ(checked, e.counts.alternative_triangle);
 }
 
 TEST(Details, EmptyCoarseLevelIsInvalid) {

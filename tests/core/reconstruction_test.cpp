@@ -43,7 +43,7 @@ std::vector<ShapeCase> shapes() {
   return {
       {"sphere", test::sphere(20000)},
       {"torus", test::torus(220, 80)},
-      {"height_field", test::height_field(130)},        // open: boundary all round
+      {"height_field", test::height_field(130)},             // open: boundary all round
       {"bumpy_sphere", test::bumpy_sphere(20000, 0.05, 6)},  // no normals: estimated
   };
 }
@@ -105,10 +105,9 @@ INSTANTIATE_TEST_SUITE_P(Shapes, Reconstruction, ::testing::Range<std::size_t>(0
 
 Affine3x4 rigid_motion() {
   Affine3x4 m;
-  const Mat3 rotation =
-      (Eigen::AngleAxis<Scalar>(0.7, Vec3(1, 2, -0.5).normalized()) *
-       Eigen::AngleAxis<Scalar>(-1.9, Vec3::UnitZ()))
-          .toRotationMatrix();
+  const Mat3 rotation = (Eigen::AngleAxis<Scalar>(0.7, Vec3(1, 2, -0.5).normalized()) *
+                         Eigen::AngleAxis<Scalar>(-1.9, Vec3::UnitZ()))
+                            .toRotationMatrix();
   m.leftCols<3>() = rotation;
   m.col(3) = Vec3(3.5, -1.25, 0.8);
   return m;
@@ -315,9 +314,7 @@ TEST(Analysis, ProgressIsMonotoneAndCancelThrows) {
   EXPECT_EQ(last, 1.0);
   EXPECT_GE(calls, static_cast<std::size_t>(2 * a.hierarchy.level_count()));
   std::size_t until_cancel = 0;
-  EXPECT_THROW(analyze(input, {},
-                       [&](const Progress&) { return ++until_cancel < 3; }),
-               Cancelled);
+  EXPECT_THROW(analyze(input, {}, [&](const Progress&) { return ++until_cancel < 3; }), Cancelled);
 
   // Statistics: sizes and the structure's bytes.
   EXPECT_EQ(a.stats.input_points, input.size());
@@ -329,32 +326,110 @@ TEST(Analysis, ProgressIsMonotoneAndCancelThrows) {
 
 // --- Real scans (skipped when ../shared/data is absent) ------------------------------------
 
-void reconstruct_scan(const std::string& name, Scalar max_outside_fraction) {
+/// Every point reconstructed to 1e-5 of the bounding box: ten times below the paper's RMS
+/// errors (9.5e-5 .. 4.9e-4). The few points above 1e-7 sit where the line (r, n(r)) is nearly
+/// tangent to the coarse surface, which amplifies the 1e-9 differences between the analysed and
+/// the synthesized coarser levels.
+constexpr Scalar kExactMax = 1e-5;
+
+struct ScanCase {
+  std::string file;
+  /// Keep every `every`-th point (a deterministic subset of the big scans, for a fast suite).
+  std::size_t every = 1;
+  /// Section 4.2.3's bound on r outside T over the scan's own points, or a negative number where
+  /// it does not apply (see camelhead).
+  Scalar max_outside_fraction = -1;
+  /// Also analyse on one thread and compare the hierarchies bit for bit (the fallbacks included).
+  bool compare_threads = false;
+};
+
+PointSet every_nth(const PointSet& full, std::size_t every) {
+  if (every <= 1) return full;
+  PointSet out;
+  for (std::size_t i = 0; i < full.size(); i += every) {
+    out.positions.push_back(full.positions[i]);
+    if (full.has_normals()) out.normals.push_back(full.normals[i]);
+  }
+  return out;
+}
+
+void reconstruct_scan(const ScanCase& scan) {
+  const std::string& name = scan.file;
   const std::string path = test::shared_data_file(name);
   if (path.empty()) GTEST_SKIP() << name << " not present";
-  const PointSet input = read_point_set(path);
+  const PointSet input = every_nth(read_point_set(path), scan.every);
   const AnalysisResult a = analyze(input);
   const Scalar unit = unit_of(input);
   for (const SynthesisVariant v : {SynthesisVariant::kExact, SynthesisVariant::kFast}) {
-    const std::vector<PointSet> levels = synthesize(a.hierarchy, variant(v));
+    SynthesisStats stats;
+    const std::vector<PointSet> levels = synthesize(a.hierarchy, variant(v), -1, &stats);
+    ASSERT_TRUE(all_finite(levels.back().positions)) << name;
     const PointError err = point_error(levels.back().positions, input.positions, unit);
     EXPECT_LE(err.rms, kExact) << name << " variant " << int(v) << " max " << err.max;
+    EXPECT_LE(err.max, kExactMax) << name << " variant " << int(v);
+    EXPECT_EQ(stats.intersection_failures, 0u) << name << " variant " << int(v);
   }
   // Section 4.2.3's bound, over the scan's own points (the finest level's details). The coarser
   // levels are not held to it: cluster centroids sit up to half a cluster inside the boundary of
   // the level they summarize, so the strip of fine points beyond the coarse hull, where r is
   // necessarily outside T, widens relative to the spacing level after level.
   const int finest = a.hierarchy.finest_level();
-  const std::size_t outside =
-      a.stats.levels[static_cast<std::size_t>(finest)].outcomes.outside_triangle;
-  EXPECT_LE(Scalar(outside), max_outside_fraction * Scalar(input.size())) << name;
+  const DetailOutcomeCounts& own = a.stats.levels[static_cast<std::size_t>(finest)].outcomes;
+  if (scan.max_outside_fraction >= 0) {
+    EXPECT_LE(Scalar(own.outside_triangle), scan.max_outside_fraction * Scalar(input.size()))
+        << name;
+  }
+  // Wherever the scan's boundary is: r is outside T almost only where the boundary rule chose T
+  // (q beyond the coarse hull). Elsewhere "the point is never far outside" and rarely outside.
+  EXPECT_LE(Scalar(own.outside_triangle), Scalar(own.boundary_case) + 0.005 * Scalar(input.size()))
+      << name;
+  // Every tuple is exact, and the beyond-the-paper fallbacks (Newton, triangles whose plane passes
+  // near q, rescued projections) stay the exception: the paper's iterations do the work.
   const DetailOutcomeCounts totals = a.stats.totals();
+  std::size_t details = 0;
+  for (int l = 1; l < a.hierarchy.level_count(); ++l) details += a.hierarchy.point_count(l);
   EXPECT_EQ(totals.gave_up, 0u) << name;
   EXPECT_EQ(totals.projection_failed, 0u) << name;
+  EXPECT_EQ(totals.converged, details) << name;
+  EXPECT_LE(Scalar(totals.robust_solve + totals.alternative_triangle + totals.projection_rescued),
+            0.02 * Scalar(details))
+      << name;
+  if (scan.compare_threads) {
+    AnalysisOptions one;
+    one.threads = 1;
+    const Hierarchy h1 = analyze(input, one).hierarchy;
+    const Hierarchy& h = a.hierarchy;
+    ASSERT_EQ(h1.level_count(), h.level_count()) << name;
+    EXPECT_EQ(h1.base.positions, h.base.positions) << name;
+    for (int l = 1; l < h.level_count(); ++l) {
+      const DetailLevel& d1 = h1.details[static_cast<std::size_t>(l)];
+      const DetailLevel& d = h.details[static_cast<std::size_t>(l)];
+      EXPECT_EQ(d1.triangles, d.triangles) << name << " level " << l;
+      EXPECT_EQ(d1.beta1, d.beta1) << name << " level " << l;
+      EXPECT_EQ(d1.beta2, d.beta2) << name << " level " << l;
+      EXPECT_EQ(d1.delta, d.delta) << name << " level " << l;
+      EXPECT_EQ(d1.delta_tilde, d.delta_tilde) << name << " level " << l;
+    }
+  }
 }
 
-TEST(Scans, Bunny) { reconstruct_scan("bunny.ply", 0.02); }
-TEST(Scans, OpenBunnyScan) { reconstruct_scan("bunny-scan-000.ply", 0.02); }
+TEST(Scans, Bunny) { reconstruct_scan({"bunny.ply", 1, 0.02}); }
+TEST(Scans, OpenBunnyScan) { reconstruct_scan({"bunny-scan-000.ply", 1, 0.02}); }
+// Thin fingers and ears; the scan's own normals (Eq. 2 on the finest level). Closed, but the
+// boundary rule fires across the thin parts (2.8% of the points have r outside T): the 2%
+// is for open scans, and the boundary-case bound in reconstruct_scan() holds.
+TEST(Scans, Armadillo) { reconstruct_scan({"armadillo-38k.ply"}); }
+TEST(Scans, OpenFaceScan) { reconstruct_scan({"face.ply", 1, 0.02}); }
+// Open, with a boundary loop that is long for its 11k points: the boundary rule picks T for 6.7%
+// of them, and r is outside T for those (6.4%), so the paper's 2% does not apply here. Small, and
+// 0.7% of its points need the fallbacks: the thread-count check runs on it.
+TEST(Scans, OpenCamelHead) { reconstruct_scan({"camelhead.ply", 1, -1, true}); }
+// Sharp creases: the coarse normals turn by 90 degrees within a kernel width, and the (1 + eps)
+// filter empties the far side of a crease, which looks like a boundary (4.9% outside T).
+TEST(Scans, FandiskCreases) { reconstruct_scan({"fandisk.ply"}); }
+// 15 registered range scans: noisy, multi-layered, thin parts, many holes. Every 8th point
+// (137,376, about the paper's Igea); the full 1.1M points take too long for the suite.
+TEST(Scans, HappyBuddhaEvery8th) { reconstruct_scan({"happy-1m.ply", 8}); }
 
 }  // namespace
 }  // namespace mps

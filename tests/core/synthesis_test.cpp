@@ -58,6 +58,27 @@ TEST(Synthesis, BothVariantsGiveTheFinePointsBack) {
   }
 }
 
+TEST(Synthesis, NoisyCoarseSurfaceBothVariantsGiveThePointsBack) {
+  // Covariance normals of a coarse level a quarter of its spacing off the sphere turn fast: Eq. 11
+  // needs the fallbacks of details.cpp for some points, and Eq. 15 its bracketed fallback for
+  // some lines that are nearly tangent to the surface.
+  PointSet coarse = test::sphere(2000, 1, Vec3::Zero(), 0.02, 11);
+  coarse.normals.clear();
+  const std::vector<Vec3> fine = test::sphere(10000, 1, Vec3::Zero(), 0.02, 12).positions;
+  const MlsSurface surface(coarse);
+  const DetailExtraction e = extract_details(fine, surface);
+  const Scalar unit = bounding_box(fine).largest_side();
+  for (const SynthesisVariant v : {SynthesisVariant::kExact, SynthesisVariant::kFast}) {
+    LevelSynthesisOptions options;
+    options.variant = v;
+    const LevelSynthesis s = synthesize_level(surface, e.details, options);
+    const PointError err = point_error(s.points.positions, fine, unit);
+    EXPECT_LE(err.rms, 1e-7) << int(v);
+    EXPECT_LE(err.max, 1e-6) << int(v);
+    EXPECT_EQ(s.intersection_failures, 0u) << int(v);
+  }
+}
+
 TEST(Synthesis, NormalsAreUnitCovarianceNormalsOrientedOutward) {
   const Extracted e;
   const LevelSynthesis s = synthesize(e.coarse, e.details.details, SynthesisVariant::kExact);
