@@ -336,9 +336,10 @@ bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& 
 ///   G_p(x) = x - F_p(x),  F_p(x) = p - n(x)^T (p - a(x)) n(x),
 /// and q = F_p(x) there lies on S_P with p - q parallel to n(q) (p = q + delta n(q) exactly).
 /// Newton's method on G_p with a forward-difference Jacobian (three more frames per step) and a
-/// backtracking line search on |G_p|, first from the last iterate; then a continuation from a
-/// point q0 of S_P (the plane iteration of p), where x = q0 solves G_{q0}, along
-/// p_lambda = q0 + lambda (p - q0) to lambda = 1, Newton correcting each step.
+/// backtracking line search on |G_p|, from the last iterate and from p; then a continuation from
+/// p's foot q0 on S_P (its plane iteration), where x = q0 solves G_{q0}, along
+/// p_lambda = q0 + lambda (p - q0) to lambda = 1, Newton correcting each step; then Newton from
+/// the feet of p's nearest points of P (the solution nearest p); then continuations from those.
 class ProjectionSolver {
  public:
   ProjectionSolver(const MlsSurface& surface, Scalar tolerance)
