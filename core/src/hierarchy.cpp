@@ -3,10 +3,12 @@
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <chrono>
+#include <memory>
 #include <string>
 #include <utility>
 
 #include "mps/error.h"
+#include "normals_internal.h"
 #include "parallel.h"
 
 // Full analysis (Section 4, Eqs. 4-5, for l = L .. 1) and full synthesis (Section 5, for
@@ -103,10 +105,16 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
   // Levels, finest first while they are built.
   std::vector<PointSet> fine_first;
   fine_first.push_back(input);
+  // The estimate's covariance normals before orientation: with the same k they are the input
+  // level's final normals up to sign (Section 5's normals of the finest level), so that stage
+  // needs no kd-tree of its own.
+  std::vector<Vec3> input_raw_normals;
   {
     const Clock::time_point t = Clock::now();
     if (estimate) {
-      estimate_normals(fine_first.back(), options.normal_estimation);
+      detail::estimate_normals(fine_first.back(), options.normal_estimation,
+                               options.normal_estimation.k == options.mls.k ? &input_raw_normals
+                                                                            : nullptr);
     } else {
       normalize_normals(fine_first.back());
     }
@@ -146,12 +154,18 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
 
   // Eq. 5 for l = 1 .. L, coarse to fine, each on the final normals of level l - 1.
   double extracted = 0;
+  // The kd-tree of level l - 1, built for its normals and reused by its MLS surface (and the
+  // mean k-neighbourhood radius that covariance_normals recorded in it).
+  std::shared_ptr<const KnnIndex> previous_index;
   for (int l = 1; l < level_count; ++l) {
     const std::size_t ul = static_cast<std::size_t>(l);
     report(progress, "details", l,
            normals_share + coarsen_share + details_share * extracted / total_points);
     Clock::time_point t = Clock::now();
-    const MlsSurface coarse(levels[ul - 1], options.mls);
+    const MlsSurface coarse = previous_index
+                                  ? MlsSurface(levels[ul - 1], std::move(previous_index), options.mls)
+                                  : MlsSurface(levels[ul - 1], options.mls);
+    previous_index = nullptr;
     DetailExtraction extraction = extract_details(levels[ul].positions, coarse, options.details);
     add_stage(stats.stages, "details", seconds_since(t));
     stats.levels[ul] = {l, levels[ul].size(), extraction.counts};
@@ -160,9 +174,16 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     // Section 5's normals of a synthesized level, so that the next level's details are taken
     // over the surface synthesis will rebuild.
     t = Clock::now();
-    const KnnIndex index(levels[ul].positions);
-    levels[ul].normals = covariance_normals(levels[ul].positions, index,
-                                            extraction.projected_normals, hierarchy.normal_k);
+    if (l == level_count - 1 && !input_raw_normals.empty()) {
+      levels[ul].normals =
+          detail::orient_raw_normals(input_raw_normals, extraction.projected_normals);
+      input_raw_normals = {};
+    } else {
+      auto index = std::make_shared<const KnnIndex>(levels[ul].positions);
+      levels[ul].normals = covariance_normals(levels[ul].positions, *index,
+                                              extraction.projected_normals, hierarchy.normal_k);
+      previous_index = std::move(index);
+    }
     add_stage(stats.stages, "level normals", seconds_since(t));
     extracted += double(levels[ul].size());
   }

@@ -5,6 +5,9 @@
 #include <atomic>
 #include <cmath>
 #include <limits>
+#include <mutex>
+#include <numeric>
+#include <utility>
 
 #include <nanoflann.hpp>
 
@@ -158,6 +161,27 @@ struct KnnIndex::Impl {
   FlatAdaptor adaptor;
   Tree tree;
   Counters queries;
+  /// mean_knn_radius results by k.
+  mutable std::mutex memo_mutex;
+  mutable std::vector<std::pair<std::size_t, Scalar>> mean_radius_memo;
+
+  bool recall(std::size_t k, Scalar& mean) const {
+    const std::lock_guard<std::mutex> lock(memo_mutex);
+    for (const auto& [kk, m] : mean_radius_memo) {
+      if (kk == k) {
+        mean = m;
+        return true;
+      }
+    }
+    return false;
+  }
+  void remember(std::size_t k, Scalar mean) const {
+    const std::lock_guard<std::mutex> lock(memo_mutex);
+    for (const auto& entry : mean_radius_memo) {
+      if (entry.first == k) return;
+    }
+    mean_radius_memo.emplace_back(k, mean);
+  }
 };
 
 KnnIndex::KnnIndex(const std::vector<Vec3>& positions, const KnnOptions& options)
@@ -202,6 +226,32 @@ void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indi
 std::size_t KnnIndex::size() const { return impl_->positions.size(); }
 const std::vector<Vec3>& KnnIndex::positions() const { return impl_->positions; }
 std::size_t KnnIndex::query_count() const { return impl_->queries.total(); }
+
+Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
+  const std::size_t n = size();
+  if (n == 0) return 0;
+  Scalar mean = 0;
+  if (impl_->recall(k, mean)) return mean;
+  std::vector<Scalar> radii(n);
+#pragma omp parallel
+  {
+    std::vector<Index> idx;
+    std::vector<Scalar> d2;
+#pragma omp for schedule(static)
+    for (std::size_t i = 0; i < n; ++i) {
+      knn(impl_->positions[i], k, idx, d2);
+      radii[i] = d2.empty() ? 0 : std::sqrt(d2.back());
+    }
+  }
+  // Summed in index order so the result does not depend on the thread count.
+  mean = std::accumulate(radii.begin(), radii.end(), Scalar(0)) / Scalar(n);
+  impl_->remember(k, mean);
+  return mean;
+}
+
+void detail::remember_mean_knn_radius(const KnnIndex& index, std::size_t k, Scalar mean) {
+  if (index.size() > 0) index.impl_->remember(k, mean);
+}
 
 std::size_t total_knn_query_count() { return total_queries.total(); }
 void reset_total_knn_query_count() { total_queries.reset(); }

@@ -1,5 +1,7 @@
 #include "mps/mls.h"
 
+#include "mps/error.h"
+
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <atomic>
@@ -98,8 +100,12 @@ LocalFrame evaluate_frame(const Vec3& x, const Vec3* positions, const Vec3* norm
 }  // namespace
 
 struct MlsSurface::Impl {
-  Impl(const PointSet& p, const MlsOptions& o)
-      : points(p), options(o), index(p.positions), id(next_id.fetch_add(1) + 1) {
+  Impl(const PointSet& p, std::shared_ptr<const KnnIndex> shared, const MlsOptions& o)
+      : points(p),
+        options(o),
+        index_owner(shared ? std::move(shared) : std::make_shared<const KnnIndex>(p.positions)),
+        index(*index_owner),
+        id(next_id.fetch_add(1) + 1) {
     // Eqs. 1-3 are summed over at most 256 neighbours (a stack buffer in evaluate_frame).
     k = std::max<std::size_t>(1, std::min({o.k, p.size(), std::size_t(256)}));
     weighted_average = points.has_normals() && o.normal_mode != NormalMode::kCovariance;
@@ -110,7 +116,8 @@ struct MlsSurface::Impl {
 
   const PointSet& points;
   MlsOptions options;
-  KnnIndex index;
+  std::shared_ptr<const KnnIndex> index_owner;
+  const KnnIndex& index;
   std::size_t k = 1;
   std::size_t cache_size = 1;
   bool weighted_average = false;
@@ -208,7 +215,15 @@ struct MlsSurface::Impl {
 };
 
 MlsSurface::MlsSurface(const PointSet& points, const MlsOptions& options)
-    : impl_(std::make_unique<Impl>(points, options)) {}
+    : impl_(std::make_unique<Impl>(points, nullptr, options)) {}
+
+MlsSurface::MlsSurface(const PointSet& points, std::shared_ptr<const KnnIndex> index,
+                       const MlsOptions& options) {
+  if (!index || &index->positions() != &points.positions) {
+    throw InvalidInput("MlsSurface: the shared kd-tree must index this point set's positions");
+  }
+  impl_ = std::make_unique<Impl>(points, std::move(index), options);
+}
 MlsSurface::~MlsSurface() = default;
 MlsSurface::MlsSurface(MlsSurface&&) noexcept = default;
 MlsSurface& MlsSurface::operator=(MlsSurface&&) noexcept = default;
@@ -288,22 +303,6 @@ const KnnIndex& MlsSurface::index() const { return impl_->index; }
 const MlsOptions& MlsSurface::options() const { return impl_->options; }
 bool MlsSurface::uses_weighted_average() const { return impl_->weighted_average; }
 
-Scalar mean_knn_radius(const KnnIndex& index, std::size_t k) {
-  const std::size_t n = index.size();
-  if (n == 0) return 0;
-  std::vector<Scalar> radii(n);
-#pragma omp parallel
-  {
-    std::vector<Index> idx;
-    std::vector<Scalar> d2;
-#pragma omp for schedule(static)
-    for (std::size_t i = 0; i < n; ++i) {
-      index.knn(index.positions()[i], k, idx, d2);
-      radii[i] = d2.empty() ? 0 : std::sqrt(d2.back());
-    }
-  }
-  // Summed in index order so the result does not depend on the thread count.
-  return std::accumulate(radii.begin(), radii.end(), Scalar(0)) / Scalar(n);
-}
+Scalar mean_knn_radius(const KnnIndex& index, std::size_t k) { return index.mean_knn_radius(k); }
 
 }  // namespace mps

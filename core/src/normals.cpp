@@ -6,11 +6,14 @@
 #include <algorithm>
 #include <cstddef>
 #include <cstdint>
+#include <cmath>
 #include <limits>
+#include <numeric>
 #include <string>
 #include <vector>
 
 #include "mps/error.h"
+#include "normals_internal.h"
 #include "weighted_covariance.h"
 
 namespace mps {
@@ -19,15 +22,20 @@ namespace {
 /// The paper's (and MlsOptions') h = R / 3.
 constexpr Scalar kSupportFraction = Scalar(1) / 3;
 
-/// Covariance normal at positions[i] over its k-neighbourhood, oriented by `reference` when it is
-/// non-zero, exactly as MlsSurface::frame in covariance mode with that hint.
-Vec3 covariance_normal(const KnnIndex& index, const Vec3& x, std::size_t k, const Vec3& reference,
-                       std::vector<Index>& scratch_indices, std::vector<Scalar>& scratch_d2,
-                       std::vector<detail::Neighbour>& nb) {
+/// The covariance fit's normal at x over its k-neighbourhood (Eq. 1, the MlsSurface kernel), as
+/// the eigen solver returns it: not yet oriented nor renormalized.
+Vec3 raw_covariance_normal(const KnnIndex& index, const Vec3& x, std::size_t k,
+                           std::vector<Index>& scratch_indices, std::vector<Scalar>& scratch_d2,
+                           std::vector<detail::Neighbour>& nb) {
   detail::gather_neighbours(index, x, k, scratch_indices, scratch_d2, nb);
-  const detail::CovarianceFit fit =
-      detail::weighted_covariance_fit(x, index.positions(), nb.data(), nb.size(), kSupportFraction);
-  Vec3 normal = fit.normal;
+  return detail::weighted_covariance_fit(x, index.positions(), nb.data(), nb.size(),
+                                         kSupportFraction)
+      .normal;
+}
+
+/// A raw normal oriented by `reference` (kept when reference is zero), exactly as
+/// MlsSurface::frame in covariance mode with that hint.
+Vec3 oriented(Vec3 normal, const Vec3& reference) {
   if (reference.dot(normal) < 0) normal = -normal;
   return normal.normalized();
 }
@@ -223,6 +231,10 @@ std::vector<Vec3> covariance_normals(const std::vector<Vec3>& positions, const K
   }
   const auto n = static_cast<std::ptrdiff_t>(positions.size());
   std::vector<Vec3> normals(positions.size(), Vec3::UnitZ());
+  // The queries are those of index.mean_knn_radius(k) (k-th distance as the tree reports it):
+  // recorded, the detail extraction on this level reuses them.
+  const bool record_radius = k >= 1 && k <= detail::kMaxNeighbours && n > 0;
+  std::vector<Scalar> radii(record_radius ? positions.size() : 0);
   // Each normal depends on its own neighbourhood only: the result is the same for any thread
   // count and schedule.
 #pragma omp parallel
@@ -234,13 +246,38 @@ std::vector<Vec3> covariance_normals(const std::vector<Vec3>& positions, const K
     for (std::ptrdiff_t i = 0; i < n; ++i) {
       const Vec3 hint = reference.empty() ? Vec3::Zero() : reference[std::size_t(i)];
       normals[std::size_t(i)] =
-          covariance_normal(index, positions[std::size_t(i)], k, hint, idx, d2, nb);
+          oriented(raw_covariance_normal(index, positions[std::size_t(i)], k, idx, d2, nb), hint);
+      if (record_radius) radii[std::size_t(i)] = std::sqrt(d2.back());
     }
+  }
+  if (record_radius) {
+    // Summed in index order, as KnnIndex::mean_knn_radius.
+    detail::remember_mean_knn_radius(
+        index, k, std::accumulate(radii.begin(), radii.end(), Scalar(0)) / Scalar(n));
+  }
+  return normals;
+}
+
+std::vector<Vec3> detail::orient_raw_normals(const std::vector<Vec3>& raw,
+                                             const std::vector<Vec3>& reference) {
+  if (reference.size() != raw.size()) {
+    throw InvalidInput("orient_raw_normals: " + std::to_string(reference.size()) +
+                       " reference normals for " + std::to_string(raw.size()) + " points");
+  }
+  std::vector<Vec3> normals(raw.size());
+#pragma omp parallel for schedule(static)
+  for (std::ptrdiff_t i = 0; i < std::ptrdiff_t(raw.size()); ++i) {
+    normals[std::size_t(i)] = oriented(raw[std::size_t(i)], reference[std::size_t(i)]);
   }
   return normals;
 }
 
 void estimate_normals(PointSet& points, const NormalEstimationOptions& options) {
+  detail::estimate_normals(points, options, nullptr);
+}
+
+void detail::estimate_normals(PointSet& points, const NormalEstimationOptions& options,
+                              std::vector<Vec3>* raw_normals) {
   if (points.size() < 3) {
     throw InvalidInput("estimate_normals: " + std::to_string(points.size()) +
                        " points; at least 3 are needed");
@@ -259,6 +296,7 @@ void estimate_normals(PointSet& points, const NormalEstimationOptions& options) 
   std::vector<Index> knn(n * stride);
   std::vector<std::uint8_t> count(n, 0);
   std::vector<Vec3> normals(n);
+  if (raw_normals) raw_normals->resize(n);
 #pragma omp parallel
   {
     std::vector<Index> idx;
@@ -267,8 +305,9 @@ void estimate_normals(PointSet& points, const NormalEstimationOptions& options) 
 #pragma omp for schedule(dynamic, 512)
     for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
       const auto i = std::size_t(si);
-      normals[i] =
-          covariance_normal(index, points.positions[i], options.k, Vec3::Zero(), idx, d2, nb);
+      const Vec3 raw = raw_covariance_normal(index, points.positions[i], options.k, idx, d2, nb);
+      if (raw_normals) (*raw_normals)[i] = raw;
+      normals[i] = oriented(raw, Vec3::Zero());
       std::size_t c = 0;
       for (const detail::Neighbour& m : nb) {
         if (m.index != Index(i) && c < stride) knn[i * stride + c++] = m.index;

@@ -57,6 +57,32 @@ TEST(KnnIndex, TiesResolvedByLowestIndex) {
   EXPECT_EQ(idx, (std::vector<Index>{0, 8, 16, 24, 32}));
 }
 
+TEST(KnnIndex, TiesAtTheKthDistanceResolvedByLowestIndex) {
+  // Many copies of a few points in shuffled order, spread over the kd-tree's leaves: the k-th
+  // distance is shared by several points, and the k lexicographically smallest (d2, index) must
+  // come back whatever the traversal meets first.
+  std::vector<Vec3> points;
+  std::mt19937_64 rng(3);
+  std::uniform_int_distribution<int> corner(0, 7);
+  for (int i = 0; i < 400; ++i) {
+    const int c = corner(rng);
+    points.emplace_back(c & 1, (c >> 1) & 1, (c >> 2) & 1);
+  }
+  for (const std::size_t leaf : {1u, 4u, 10u, 64u}) {
+    const KnnIndex index(points, KnnOptions{leaf});
+    std::vector<Index> idx;
+    std::vector<Scalar> d2;
+    for (const Vec3& q : random_points(50, 4)) {
+      for (const std::size_t k : {3u, 30u, 77u}) {
+        index.knn(q, k, idx, d2);
+        const auto oracle = brute_force(points, q);
+        ASSERT_EQ(idx.size(), k);
+        for (std::size_t j = 0; j < k; ++j) ASSERT_EQ(idx[j], oracle[j].second) << "leaf " << leaf;
+      }
+    }
+  }
+}
+
 TEST(KnnIndex, RadiusMatchesBruteForce) {
   const auto points = random_points(2000, 9);
   const KnnIndex index(points);

@@ -4,7 +4,9 @@
 #include <cmath>
 #include <random>
 
+#include "mps/error.h"
 #include "mps/mls.h"
+#include "mps/normals.h"
 #include "shapes.h"
 
 namespace mps {
@@ -132,6 +134,40 @@ TEST(MlsSurface, MeanKnnRadiusOfRegularGrid) {
   const Scalar r = mean_knn_radius(index, 5);
   EXPECT_GT(r, 0.99);
   EXPECT_LT(r, 1.1);
+}
+
+TEST(MlsSurface, SharedIndexGivesTheSameSurface) {
+  const PointSet s = test::torus(60, 30);
+  const MlsSurface own(s);
+  const auto index = std::make_shared<const KnnIndex>(s.positions);
+  const MlsSurface shared(s, index);
+  std::mt19937_64 rng(5);
+  std::normal_distribution<Scalar> g(0, 0.05);
+  for (std::size_t i = 0; i < s.size(); i += 17) {
+    const Vec3 p = s.positions[i] + Vec3(g(rng), g(rng), g(rng));
+    const ProjectionResult a = own.project(p);
+    const ProjectionResult b = shared.project(p);
+    EXPECT_EQ(a.point, b.point);
+    EXPECT_EQ(a.normal, b.normal);
+  }
+  const PointSet other = s;
+  EXPECT_THROW(MlsSurface(other, index), InvalidInput);
+  EXPECT_THROW(MlsSurface(s, nullptr), InvalidInput);
+}
+
+TEST(MlsSurface, MeanKnnRadiusIsRememberedExactly) {
+  const PointSet s = test::sphere(3000, 1, Vec3::Zero(), 0.01, 4);
+  const KnnIndex fresh(s.positions);
+  const Scalar expected = mean_knn_radius(fresh, 12);
+  // covariance_normals runs the same queries and records the mean in its index.
+  const KnnIndex index(s.positions);
+  covariance_normals(s.positions, index, s.normals, 12);
+  const std::size_t before = index.query_count();
+  EXPECT_EQ(mean_knn_radius(index, 12), expected);
+  EXPECT_EQ(index.query_count(), before);
+  // Another k is computed, not recalled.
+  EXPECT_EQ(mean_knn_radius(index, 8), mean_knn_radius(fresh, 8));
+  EXPECT_EQ(index.query_count(), before + s.size());
 }
 
 }  // namespace

@@ -9,6 +9,13 @@
 
 namespace mps {
 
+class KnnIndex;
+namespace detail {
+/// Records mean_knn_radius(k) of `index` computed elsewhere, bit-identical to what it would
+/// compute (covariance_normals runs the same queries). Internal to mps_core.
+void remember_mean_knn_radius(const KnnIndex& index, std::size_t k, Scalar mean);
+}  // namespace detail
+
 struct KnnOptions {
   /// Maximum points per kd-tree leaf: smaller is faster to query, slower to build.
   std::size_t leaf_max_size = 10;
@@ -42,7 +49,13 @@ class KnnIndex {
   /// Count of queries answered since construction (for the benchmark's "kNN per point").
   std::size_t query_count() const;
 
+  /// Mean over the indexed points of the distance to their k-th nearest neighbour (the point
+  /// itself is the first), summed in index order. Computed (in parallel) on the first call for a
+  /// given k, then remembered, so that stages sharing an index pay for it once. Thread-safe.
+  Scalar mean_knn_radius(std::size_t k) const;
+
  private:
+  friend void detail::remember_mean_knn_radius(const KnnIndex&, std::size_t, Scalar);
   struct Impl;
   std::unique_ptr<Impl> impl_;
 };

@@ -85,6 +85,11 @@ struct IntersectionResult {
 class MlsSurface {
  public:
   MlsSurface(const PointSet& points, const MlsOptions& options = {});
+  /// The same surface over an existing kd-tree of `points.positions` (shared rather than built
+  /// again: analysis builds one per level for its normals). Throws InvalidInput if `index` is null
+  /// or indexes another positions array.
+  MlsSurface(const PointSet& points, std::shared_ptr<const KnnIndex> index,
+             const MlsOptions& options = {});
   ~MlsSurface();
   MlsSurface(MlsSurface&&) noexcept;
   MlsSurface& operator=(MlsSurface&&) noexcept;

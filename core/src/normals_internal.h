@@ -1,0 +1,22 @@
+#pragma once
+// Normal estimation pieces that analysis shares between stages. Internal to mps_core.
+
+#include <vector>
+
+#include "mps/normals.h"
+
+namespace mps::detail {
+
+/// estimate_normals, also returning each point's covariance normal before orientation (the
+/// eigenvector as the fit returns it) in `raw_normals` when it is not null.
+void estimate_normals(PointSet& points, const NormalEstimationOptions& options,
+                      std::vector<Vec3>* raw_normals);
+
+/// covariance_normals from raw normals computed on the same positions with the same k:
+/// orient_raw_normals(raw, reference) is bit-identical to covariance_normals(positions, index,
+/// reference, k), without a kd-tree query. Analysis uses it for the input level, whose raw normals
+/// estimate_normals already computed.
+std::vector<Vec3> orient_raw_normals(const std::vector<Vec3>& raw,
+                                     const std::vector<Vec3>& reference);
+
+}  // namespace mps::detail
