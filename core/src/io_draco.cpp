@@ -102,8 +102,57 @@ std::string encode_draco(const PointSet& points, const DracoWriteOptions& option
   return std::string(out.data(), out.size());
 }
 
+void check_draco_header(std::string_view bytes, const char* what) {
+  const std::string prefix = std::string(what) + ": ";
+  // Header (Draco bitstream 2.x): "DRACO", major, minor, encoder type, method, uint16 flags.
+  constexpr std::size_t kHeaderSize = 11;
+  if (bytes.size() < kHeaderSize || bytes.substr(0, 5) != "DRACO") {
+    throw InvalidInput(prefix + "not a Draco payload (no DRACO header)");
+  }
+  const auto byte = [&](std::size_t i) { return static_cast<std::uint8_t>(bytes[i]); };
+  const unsigned major = byte(5), minor = byte(6), type = byte(7), method = byte(8);
+  const unsigned flags = byte(9) | (unsigned(byte(10)) << 8);
+  if (flags & 0x8000u) throw InvalidInput(prefix + "Draco metadata is not supported");
+  const std::uint64_t limit = kDracoMaxElementsPerByte * bytes.size() + 64;
+  const auto check = [&](std::uint64_t count, const char* name) {
+    if (count > limit) {
+      throw InvalidInput(prefix + "the header claims " + std::to_string(count) + " " + name +
+                         ", more than a " + std::to_string(bytes.size()) +
+                         "-byte payload can hold");
+    }
+  };
+  std::size_t at = kHeaderSize;
+  const auto varint = [&]() {
+    std::uint64_t value = 0;
+    for (int shift = 0; shift < 64; shift += 7) {
+      if (at >= bytes.size()) throw InvalidInput(prefix + "truncated Draco header");
+      const std::uint8_t b = byte(at++);
+      value |= std::uint64_t(b & 0x7f) << shift;
+      if (!(b & 0x80)) return value;
+    }
+    throw InvalidInput(prefix + "malformed Draco header");
+  };
+  if (type == 0) {  // point cloud: int32 point count (sequential and kd-tree methods)
+    if (bytes.size() < at + 4) throw InvalidInput(prefix + "truncated Draco header");
+    std::uint32_t count = 0;
+    for (int i = 3; i >= 0; --i) count = (count << 8) | byte(at + std::size_t(i));
+    check(count, "points");
+  } else if (type == 1) {  // triangle mesh
+    if (major < 2 || (major == 2 && minor < 2)) {
+      throw InvalidInput(prefix + "Draco mesh bitstream " + std::to_string(major) + "." +
+                         std::to_string(minor) + " is not supported (2.2 or later)");
+    }
+    if (method == 1) ++at;  // Edgebreaker: traversal type, then vertex and face counts
+    check(varint(), method == 1 ? "vertices" : "faces");
+    check(varint(), method == 1 ? "faces" : "points");
+  } else {
+    throw InvalidInput(prefix + "unknown Draco geometry type " + std::to_string(type));
+  }
+}
+
 PointSet decode_draco(std::string_view bytes) {
   if (bytes.empty()) throw InvalidInput("Draco: the input is empty");
+  check_draco_header(bytes);
   draco::DecoderBuffer buffer;
   buffer.Init(bytes.data(), bytes.size());
   draco::Decoder decoder;

@@ -1,5 +1,7 @@
 #include "mps/wire/codec.h"
 
+#include "mps/io.h"
+
 #include <Eigen/Geometry>
 #include <draco/attributes/point_attribute.h>
 #include <draco/compression/config/compression_shared.h>
@@ -70,6 +72,7 @@ std::string encode(const draco::PointCloud& pc, draco::ExpertEncoder& encoder, i
 
 std::unique_ptr<draco::PointCloud> decode_cloud(std::string_view bytes, const char* what) {
   if (bytes.empty()) throw InvalidInput(std::string(what) + ": empty Draco payload");
+  check_draco_header(bytes, what);
   draco::DecoderBuffer buffer;
   buffer.Init(bytes.data(), bytes.size());
   draco::Decoder decoder;

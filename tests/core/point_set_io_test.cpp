@@ -6,7 +6,10 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <cstdlib>
 #include <filesystem>
+#include <fstream>
+#include <iterator>
 #include <limits>
 #include <random>
 #include <string>
@@ -409,6 +412,73 @@ TEST(SharedData, ReadsTheArmadilloNormals) {
   EXPECT_EQ(a.size(), 38294u);
   ASSERT_TRUE(a.has_normals());
   for (const Vec3& n : a.normals) ASSERT_NEAR(n.norm(), 1, 1e-9);
+}
+
+}  // namespace
+}  // namespace mps
+
+namespace mps {
+namespace {
+
+std::string read_bytes(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+}
+
+// Found by fuzz/: a 130-byte Draco payload whose header claims billions of points made Draco
+// allocate (and zero) gigabytes before reading a value. The header check refuses it first.
+TEST(DracoHeader, RefusesACountThePayloadCannotHold) {
+  PointSet three;
+  three.positions = {Vec3(0, 0, 0), Vec3(1, 0, 0), Vec3(0, 1, 0)};
+  std::string bytes = encode_draco(three);
+  ASSERT_NO_THROW(check_draco_header(bytes));
+  // Sequential point cloud: the int32 point count follows the 11-byte header.
+  bytes[11] = '\xff';
+  bytes[12] = '\xff';
+  bytes[13] = '\xff';
+  bytes[14] = '\x7f';
+  try {
+    decode_draco(bytes);
+    FAIL() << "a claim of 2^31 points in " << bytes.size() << " bytes was decoded";
+  } catch (const InvalidInput& e) {
+    EXPECT_NE(std::string(e.what()).find("claims 2147483647 points"), std::string::npos)
+        << e.what();
+  }
+  EXPECT_THROW(check_draco_header("DRACO"), InvalidInput);
+  EXPECT_THROW(check_draco_header("NOTDRACO-------"), InvalidInput);
+}
+
+// Interop: meshes written by Debian's draco_encoder (Edgebreaker by default, sequential at -cl 0)
+// pass the header check with their real counts and decode to their vertices.
+TEST(DracoHeader, AcceptsMeshesFromDracoEncoder) {
+  if (std::system("command -v draco_encoder > /dev/null 2>&1") != 0) {
+    GTEST_SKIP() << "draco_encoder not installed";
+  }
+  const std::string dir = ::testing::TempDir();
+  {
+    std::ofstream ply(dir + "/grid.ply");
+    const int n = 12;
+    ply << "ply\nformat ascii 1.0\nelement vertex " << n * n
+        << "\nproperty float x\nproperty float y\nproperty float z\nelement face "
+        << 2 * (n - 1) * (n - 1) << "\nproperty list uchar int vertex_indices\nend_header\n";
+    for (int i = 0; i < n; ++i)
+      for (int j = 0; j < n; ++j) ply << i << " " << j << " " << (i * j) % 5 << "\n";
+    for (int i = 0; i + 1 < n; ++i)
+      for (int j = 0; j + 1 < n; ++j) {
+        const int a = i * n + j;
+        ply << "3 " << a << " " << a + 1 << " " << a + n << "\n";
+        ply << "3 " << a + 1 << " " << a + n + 1 << " " << a + n << "\n";
+      }
+  }
+  for (const std::string level : {"7", "0"}) {
+    const std::string drc = dir + "/grid_" + level + ".drc";
+    const std::string command = "draco_encoder -i " + dir + "/grid.ply -o " + drc + " -cl " +
+                                level + " -qp 0 > /dev/null 2>&1";
+    ASSERT_EQ(std::system(command.c_str()), 0) << command;
+    const std::string bytes = read_bytes(drc);
+    ASSERT_NO_THROW(check_draco_header(bytes)) << level;
+    EXPECT_EQ(decode_draco(bytes).size(), 144u) << level;
+  }
 }
 
 }  // namespace

@@ -44,8 +44,17 @@ struct DracoWriteOptions {
 std::string encode_draco(const PointSet& points, const DracoWriteOptions& options = {});
 void write_draco(const std::string& path, const PointSet& points,
                  const DracoWriteOptions& options = {});
-/// Decodes a Draco point cloud (or mesh: its vertices). Throws InvalidInput on a corrupted payload.
+/// Decodes a Draco point cloud (or mesh: its vertices). Throws InvalidInput on a corrupted payload,
+/// and first on one that fails check_draco_header.
 PointSet decode_draco(std::string_view bytes);
+
+/// Checks a Draco payload's header before Draco decodes it: the "DRACO" magic, no metadata, and
+/// counts (points; faces and vertices of a mesh) that the payload's size can hold, at most
+/// kDracoMaxElementsPerByte per byte. Draco allocates every attribute for the claimed count before
+/// it reads a value, so without this a 100-byte payload that claims 2^31 points costs gigabytes.
+/// Throws InvalidInput naming the problem; `what` prefixes the message.
+inline constexpr std::uint64_t kDracoMaxElementsPerByte = 16;
+void check_draco_header(std::string_view bytes, const char* what = "Draco");
 
 /// Writes by extension (.ply or .drc).
 void write_point_set(const std::string& path, const PointSet& points);
