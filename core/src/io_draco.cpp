@@ -35,12 +35,14 @@ bool read_attribute(const draco::PointCloud& cloud, draco::GeometryAttribute::Ty
   }
   const std::size_t n = cloud.num_points();
   out.resize(n);
-  std::array<double, 16> value{};
+  std::array<double, 3> value{};
   for (std::size_t i = 0; i < n; ++i) {
     const draco::AttributeValueIndex avi =
         attribute->mapped_index(draco::PointIndex(static_cast<std::uint32_t>(i)));
+    // Exactly three components: the payload decides num_components() (up to 127), and
+    // converting all of them overflowed a fixed buffer (found by fuzz/).
     if (avi.value() >= attribute->size() ||
-        !attribute->ConvertValue<double>(avi, attribute->num_components(), value.data())) {
+        !attribute->ConvertValue<double>(avi, 3, value.data())) {
       throw InvalidInput("Draco: the " + name + " of point " + std::to_string(i) +
                          " cannot be read");
     }
