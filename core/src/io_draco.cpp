@@ -33,6 +33,11 @@ bool read_attribute(const draco::PointCloud& cloud, draco::GeometryAttribute::Ty
                        std::to_string(int(attribute->num_components())) +
                        " components; 3 are needed");
   }
+  // Bool attributes hold raw payload bytes that need not be 0 or 1 (undefined behaviour to load
+  // as bool, found by fuzz/); no point set stores coordinates as booleans.
+  if (attribute->data_type() == draco::DT_BOOL || attribute->data_type() == draco::DT_INVALID) {
+    throw InvalidInput("Draco: the " + name + " attribute is not numeric");
+  }
   const std::size_t n = cloud.num_points();
   out.resize(n);
   std::array<double, 3> value{};

@@ -90,6 +90,11 @@ std::unique_ptr<draco::PointCloud> decode_cloud(std::string_view bytes, const ch
 template <typename OutT>
 void read_value(const draco::PointAttribute& attribute, draco::PointIndex::ValueType i,
                 int components, OutT* out, const char* what) {
+  // A bool attribute's bytes come from the payload and need not be 0 or 1: loading them as bool
+  // is undefined behaviour (found by fuzz/).
+  if (attribute.data_type() == draco::DT_BOOL || attribute.data_type() == draco::DT_INVALID) {
+    throw InvalidInput(std::string(what) + ": non-numeric attribute in Draco payload");
+  }
   if (!attribute.ConvertValue<OutT>(attribute.mapped_index(draco::PointIndex(i)),
                                     static_cast<std::int8_t>(components), out)) {
     throw InvalidInput(std::string(what) + ": unreadable attribute value in Draco payload");
