@@ -434,12 +434,12 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
   std::vector<Scalar> knn_radius(clusters.size(), 0);
   PointSet centroids;
   // kNN among the current centroids without rebuilding a kd-tree over all of them every round:
-  // the round-0 tree (whose split entries are skipped) plus a small tree over the centroids
-  // created since, merged by (distance, current index).
+  // a base tree (of round 0, or of the last round that rebuilt it; its split entries are skipped)
+  // plus a small tree over the centroids created since, merged by (distance, current index).
   constexpr Index kNone = ~Index(0);
   std::vector<Vec3> base_positions;
   std::unique_ptr<KnnIndex> base;
-  std::vector<Index> base_of(clusters.size());  // round-0 tree entry of a cluster, or kNone
+  std::vector<Index> base_of(clusters.size());  // base tree entry of a cluster, or kNone
   for (std::size_t c = 0; c < clusters.size(); ++c) base_of[c] = Index(c);
   std::vector<Index> base_to_current;
   std::vector<Vec3> extra_positions;
@@ -452,9 +452,16 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
       centroids.positions[c] = info[c].p;
       centroids.normals[c] = info[c].n;
     }
-    if (round == 0) {
+    // A dirty centroid costs a (k + 8)-query of the base tree plus a k-query of the extra one
+    // once the base has dead entries, against one k-query of a fresh tree. When many are dirty
+    // (the first rounds recheck half the centroids), a new base over all current centroids is
+    // cheaper than those queries: its build is about a third of a query per point.
+    std::size_t dirty_count = 0;
+    for (const char d : dirty) dirty_count += d != 0;
+    if (round == 0 || 4 * dirty_count > m) {
       base_positions = centroids.positions;
       base = std::make_unique<KnnIndex>(base_positions);
+      for (std::size_t c = 0; c < m; ++c) base_of[c] = Index(c);
     }
     base_to_current.assign(base_positions.size(), kNone);
     extra_positions.clear();
@@ -472,7 +479,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     const auto neighbours = [&](const Vec3& x, std::vector<Index>& idx, std::vector<Scalar>& d2,
                                 std::vector<detail::Neighbour>& nb) {
       nb.clear();
-      // Enough entries of the round-0 tree to hold k live ones: any live entry among the true k
+      // Enough entries of the base tree to hold k live ones: any live entry among the true k
       // nearest is then among them.
       for (std::size_t want = dead == 0 ? k : k + 8;; want *= 2) {
         base->knn(x, want, idx, d2);
