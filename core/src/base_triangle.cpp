@@ -40,8 +40,6 @@ constexpr Scalar kSliver = 1e-6;
 constexpr Scalar kMinNormalCosine = 0.5;
 /// The exhaustive search looks at no more than this many candidates (the nearest ones).
 constexpr std::size_t kExhaustiveLimit = 24;
-/// alternative_triangles() combines the triangles of this many nearest points of q.
-constexpr std::size_t kAlternativeCandidates = 16;
 
 using Candidate = BaseTriangleScratch::Candidate;
 
@@ -318,12 +316,13 @@ BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Ve
 }
 
 void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
-                           const BaseTriangleOptions& options, std::size_t max_count,
+                           const BaseTriangleOptions& options, const AlternativeOptions& search,
                            BaseTriangleScratch& scratch, std::vector<std::array<Index, 3>>& out) {
   out.clear();
   Vec3 u, v;
   tangent_basis(n, u, v);
-  const std::size_t m = std::max<std::size_t>(options.k, kAlternativeCandidates);
+  const std::size_t max_count = search.max_count;
+  const std::size_t m = std::max<std::size_t>(options.k, search.candidates);
   index.knn(q, m, scratch.indices, scratch.squared_distances);
   if (scratch.indices.empty()) return;
   const Scalar radius = std::sqrt(scratch.squared_distances.back());
@@ -340,7 +339,7 @@ void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
     scratch.fan.push_back({i, x, y, d.dot(n), rho, 0});
   }
   std::sort(scratch.fan.begin(), scratch.fan.end(), by_distance);
-  const std::size_t count = std::min(scratch.fan.size(), kAlternativeCandidates);
+  const std::size_t count = std::min(scratch.fan.size(), search.candidates);
   struct Scored {
     Scalar score;
     bool encloses;
@@ -353,9 +352,17 @@ void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
         const Candidate& a = scratch.fan[i];
         const Candidate& b = scratch.fan[j];
         const Candidate& c = scratch.fan[k];
-        if (is_sliver(a, b, c)) continue;  // also: n_T within 60 degrees of n(q)
         const Vec3 pa(a.x, a.y, a.z), pb(b.x, b.y, b.z), pc(c.x, c.y, c.z);
-        const Vec3 normal = (pb - pa).cross(pc - pa).normalized();
+        const Vec3 cross = (pb - pa).cross(pc - pa);
+        const Scalar longest =
+            std::max({(pb - pa).head<2>().squaredNorm(), (pc - pa).head<2>().squaredNorm(),
+                      (pc - pb).head<2>().squaredNorm()});
+        // Not a sliver in projection on H, and n_T within acos(min_cosine) of n(q).
+        if (!(std::abs(cross.z()) > kSliver * longest) ||
+            !(std::abs(cross.z()) >= search.min_cosine * cross.norm())) {
+          continue;
+        }
+        const Vec3 normal = cross.normalized();
         // q is the origin of this frame. |q - r| is about its height over H_T along n(q), and
         // the fixed point of Eq. 11 contracts by about |q - r| |dn/dr|: the lower, the safer.
         const Scalar along_n = std::abs(normal.dot(pa)) / std::abs(normal.z());

@@ -58,15 +58,22 @@ Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScalin
 BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Vec3& n,
                                   const BaseTriangleOptions& options, BaseTriangleScratch& scratch);
 
+/// How alternative_triangles() searches.
+struct AlternativeOptions {
+  std::size_t candidates = 16;  ///< triangles of this many nearest points of q
+  std::size_t max_count = 8;    ///< at most this many triangles returned
+  Scalar min_cosine = 0.5;      ///< |n_T^T n| at least this (0.5: within 60 degrees)
+};
+
 /// Further triangles for a point whose non-orthogonal projection did not converge on the first
-/// (beyond the paper, which only jitters): non-sliver triangles (n_T within 60 degrees of n) of
-/// the 16 nearest points of q, unfiltered, whose plane passes closest to q along n (relative to
+/// (beyond the paper, which only jitters): non-sliver triangles (n_T within acos(min_cosine) of
+/// n) of the nearest points of q, unfiltered, whose plane passes closest to q along n (relative to
 /// the neighbourhood's radius). Where the normals of the coarse surface turn fast (noise, layers,
 /// creases) the curve of points whose normal line passes through q stays short, and only a plane
 /// near q meets it: there r is close to q and Eq. 11 contracts. The first half of the list holds
-/// triangles that enclose q in projection on H, the rest the lowest of all. At most `max_count`.
+/// triangles that enclose q in projection on H, the rest the lowest of all.
 void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
-                           const BaseTriangleOptions& options, std::size_t max_count,
+                           const BaseTriangleOptions& options, const AlternativeOptions& search,
                            BaseTriangleScratch& scratch, std::vector<std::array<Index, 3>>& out);
 
 }  // namespace mps::detail

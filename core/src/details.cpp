@@ -47,8 +47,10 @@ constexpr Scalar kMinDirectionCosine = 0.05;
 constexpr Scalar kOutsideTolerance = 1e-9;
 /// Relative area under which T has no usable plane (collinear or coincident vertices).
 constexpr Scalar kDegenerateArea = 1e-12;
-/// Triangles tried after the selected one when its projection does not converge.
-constexpr std::size_t kAlternativeTriangles = 8;
+/// The searches for triangles tried after the selected one when no r is found on it, in order:
+/// planes near q among its 16 nearest points within 60 degrees of n(q), then among its 32
+/// nearest within 75 degrees (see detail::alternative_triangles).
+constexpr detail::AlternativeOptions kAlternativeSearches[] = {{16, 8, 0.5}, {32, 8, 0.25}};
 
 std::uint64_t splitmix64(std::uint64_t x) {
   x += 0x9e3779b97f4a7c15ULL;
@@ -339,7 +341,8 @@ bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& 
 /// backtracking line search on |G_p|, from the last iterate and from p; then a continuation from
 /// p's foot q0 on S_P (its plane iteration), where x = q0 solves G_{q0}, along
 /// p_lambda = q0 + lambda (p - q0) to lambda = 1, Newton correcting each step; then Newton from
-/// the feet of p's nearest points of P (the solution nearest p); then continuations from those.
+/// the feet of p's nearest points of P (the solution nearest p); then from the feet of points
+/// around p; then continuations from the feet of p's nearest points.
 class ProjectionSolver {
  public:
   ProjectionSolver(const MlsSurface& surface, Scalar tolerance)
@@ -442,7 +445,31 @@ class ProjectionSolver {
       }
     }
     if (found) return accept(nearest, q, normal_q);
-    // 3. Paths from the other seeds.
+    // 3. Newton from the feet of points around p, from 0.5 to 6 h away in the 26 directions of
+    // a cube's neighbours, the nearest ring first: where the feet of the points of P all lead to
+    // folds, the q that exists lies elsewhere on S_P (found on the full happy-1m).
+    const Scalar h = evaluate(p, p).h;
+    for (const Scalar radius :
+         {Scalar(0.5), Scalar(1), Scalar(2), Scalar(3), Scalar(4), Scalar(6)}) {
+      for (int dx = -1; dx <= 1; ++dx) {
+        for (int dy = -1; dy <= 1; ++dy) {
+          for (int dz = -1; dz <= 1; ++dz) {
+            if (dx == 0 && dy == 0 && dz == 0) continue;
+            const Vec3 seed = p + radius * h * Vec3(dx, dy, dz).normalized();
+            const ProjectionResult start = surface_.project(seed, ProjectionKind::kPlaneIteration);
+            if (!start.converged || !start.point.allFinite()) continue;
+            Point y = evaluate(p, start.point);
+            if (!y.valid || !newton(p, y, tolerance_, kNewtonIterations)) continue;
+            if (!found || (y.target - p).squaredNorm() < (nearest.target - p).squaredNorm()) {
+              nearest = y;
+              found = true;
+            }
+          }
+        }
+      }
+      if (found) return accept(nearest, q, normal_q);
+    }
+    // 4. Paths from the other seeds.
     for (std::size_t i = 1; i < seeds.size() && i <= kContinuationStarts; ++i) {
       if (continuation(p, seeds[i], x)) return accept(x, q, normal_q);
     }
@@ -612,7 +639,7 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
 #pragma omp parallel
   {
     detail::BaseTriangleScratch scratch;
-    std::vector<std::array<Index, 3>> alternatives;
+    std::vector<std::array<Index, 3>> alternatives, tried;
 #pragma omp for schedule(dynamic, 256)
     for (std::ptrdiff_t signed_i = 0; signed_i < static_cast<std::ptrdiff_t>(n); ++signed_i) {
       const std::size_t i = static_cast<std::size_t>(signed_i);
@@ -653,18 +680,25 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
                                         seed, options);
       if (!best.converged) {
         // Beyond the paper: triangles whose plane passes near q, before giving up (noisy,
-        // multi-layered or creased parts, where no r exists on the first plane).
-        detail::alternative_triangles(coarse.index(), q, normal_q, triangle_options,
-                                      kAlternativeTriangles, scratch, alternatives);
-        for (const auto& vertices : alternatives) {
-          if (vertices == triangle.vertices) continue;
-          const Solution s =
-              solve_on_triangle(coarse, coarse_positions, vertices, q, normal_q, seed, options);
-          if (s.degenerate || !(s.error2 < best.error2)) continue;
-          const bool damped = best.damped, jittered = best.jittered;
-          best = s;
-          best.damped = best.damped || damped;
-          best.jittered = best.jittered || jittered;
+        // multi-layered or creased parts, where no r exists on the first plane). A second, wider
+        // search (more points, planes tilted up to 75 degrees from n(q)) for the very few points
+        // where the normals turn by tens of degrees within h / 20 of q.
+        tried.assign(1, triangle.vertices);
+        for (const detail::AlternativeOptions& search : kAlternativeSearches) {
+          detail::alternative_triangles(coarse.index(), q, normal_q, triangle_options, search,
+                                        scratch, alternatives);
+          for (const auto& vertices : alternatives) {
+            if (std::find(tried.begin(), tried.end(), vertices) != tried.end()) continue;
+            tried.push_back(vertices);
+            const Solution s =
+                solve_on_triangle(coarse, coarse_positions, vertices, q, normal_q, seed, options);
+            if (s.degenerate || !(s.error2 < best.error2)) continue;
+            const bool damped = best.damped, jittered = best.jittered;
+            best = s;
+            best.damped = best.damped || damped;
+            best.jittered = best.jittered || jittered;
+            if (best.converged) break;
+          }
           if (best.converged) break;
         }
       }
