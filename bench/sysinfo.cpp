@@ -70,7 +70,10 @@ SystemInfo collect_system_info() {
   info.commit = run_command("git -C '" + source + "' rev-parse HEAD");
   if (info.commit.empty()) info.commit = MPS_BENCH_CONFIGURED_COMMIT;
   // The tree is shared with other work in progress: only changes to what is measured matter.
-  std::string changes = run_command("git -C '" + source + "' status --porcelain -- core bench");
+  // (bench's own outputs, RESULTS.md and the like, are not sources.)
+  std::string changes = run_command("git -C '" + source +
+                                    "' status --porcelain -- core bench/CMakeLists.txt "
+                                    "'bench/*.cpp' 'bench/*.h' bench/plot.gnuplot");
   for (char& c : changes) {
     if (c == '\n') c = ';';
   }

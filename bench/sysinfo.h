@@ -15,7 +15,7 @@ struct SystemInfo {
   std::string cxx_flags;         ///< CMAKE_CXX_FLAGS plus the build type's flags
   std::string build_type;
   std::string commit;            ///< git rev-parse HEAD at run time, else at configure time
-  /// Paths under core/ or bench/ with uncommitted changes at run time (empty: clean).
+  /// Sources under core/ or bench/ with uncommitted changes at run time (empty: clean).
   std::string local_changes;
   std::string date_utc;          ///< ISO 8601
   std::string hostname;
