@@ -9,7 +9,7 @@ packages=(
   libeigen3-dev libnanoflann-dev libdraco-dev draco
   libgtest-dev libgmock-dev libbenchmark-dev
   libcli11-dev
-  gnuplot-nox
+  gnuplot-nox jq
 )
 
 missing=()
