@@ -17,8 +17,10 @@ void remember_mean_knn_radius(const KnnIndex& index, std::size_t k, Scalar mean)
 }  // namespace detail
 
 struct KnnOptions {
-  /// Maximum points per kd-tree leaf: smaller is faster to query, slower to build.
-  std::size_t leaf_max_size = 10;
+  /// Maximum points per kd-tree leaf. Results do not depend on it. On 137k scan points 24 builds
+  /// 20% faster than 10 and answers k = 12..24 queries as fast (the traversal, not the leaf scans,
+  /// is the cost); much smaller leaves are slower for both.
+  std::size_t leaf_max_size = 24;
 };
 
 /// A kd-tree over positions. Lifetime rule (as nanoflann's): the index references `positions`,
