@@ -33,14 +33,13 @@ struct Crossing {
 /// x = origin + t d is continuous (see mls.h), so a sign change of g brackets a crossing. The
 /// bracket is searched outwards from the best t of the iteration (the crossing nearest it, which
 /// is the analysed q: the iteration starts at delta_tilde), by steps that double from the local
-/// estimate |g| / |n^T d|, then narrowed by the Illinois variant of regula falsi until
-/// |g| < epsilon h. `t` and `f` (the frame at t) are updated to the best point found.
+/// estimate |g| / |n^T d| up to `reach` h, then narrowed by the Illinois variant of regula falsi
+/// until |g| < epsilon h. `t` and `f` (the frame at t) are updated to the best point found.
 bool bracketed_crossing(const MlsSurface& surface, const Vec3& origin, const Vec3& d, Scalar& t,
-                        LocalFrame& f) {
+                        LocalFrame& f, Scalar reach) {
   const MlsOptions& options = surface.options();
   constexpr int kMaxExpansions = 48;
   constexpr int kMaxNarrowing = 200;
-  constexpr Scalar kMaxReach = 4;  ///< how far the bracket is searched, in units of h
   constexpr Scalar kNarrowingFactor = 1e-3;
   const Scalar h0 = f.h;
   if (!(h0 > 0) || !std::isfinite(f.implicit)) return false;
@@ -55,9 +54,9 @@ bool bracketed_crossing(const MlsSurface& surface, const Vec3& origin, const Vec
   Scalar a = t, b = t;
   LocalFrame fa = f, fb = f;
   const Scalar slope = std::max(std::abs(f.normal.dot(d)), Scalar(1e-3));
-  Scalar step = std::clamp(2 * std::abs(f.implicit) / slope, Scalar(1e-12) * h0, h0);
+  Scalar step = std::clamp(2 * std::abs(f.implicit) / slope, Scalar(1e-12) * h0, reach * h0);
   bool bracketed = false;
-  for (int e = 0; e < kMaxExpansions && step <= kMaxReach * h0 && !bracketed; ++e, step *= 2) {
+  for (int e = 0; e < kMaxExpansions && step <= reach * h0 && !bracketed; ++e, step *= 2) {
     for (const Scalar sign : {Scalar(1), Scalar(-1)}) {
       const Scalar u = t + sign * step;
       const LocalFrame fu = surface.frame(origin + u * d);
@@ -117,6 +116,53 @@ bool bracketed_crossing(const MlsSurface& surface, const Vec3& origin, const Vec
   return done(f);
 }
 
+/// Beyond the paper: where no crossing is near (bracketed_crossing() failed), the point of the
+/// line nearest S, as the minimum of |g| within kWindow h of the best t, by golden-section search.
+/// At a line tangent to S at q whose double root the synthesized surface lost (the 1e-9
+/// differences of the coarser level), that minimum is the tangency, where q was, while the
+/// iteration's last point is off by the square root of the difference. Still counted as a
+/// failure. (Searching it before the near bracket, to prefer a tangency over a crossing within
+/// 0.05 h, did worse on the full happy-1m: 1.3e-7 RMS against 2.9e-8.)
+void nearest_approach(const MlsSurface& surface, const Vec3& origin, const Vec3& d, Scalar& t,
+                      LocalFrame& f) {
+  constexpr Scalar kWindow = 0.05;
+  constexpr int kIterations = 64;
+  const Scalar golden = (std::sqrt(Scalar(5)) - 1) / 2;
+  const Scalar h0 = f.h;
+  if (!(h0 > 0)) return;
+  auto value = [&](Scalar u, LocalFrame& fu) {
+    fu = surface.frame(origin + u * d);
+    return std::isfinite(fu.implicit) ? std::abs(fu.implicit)
+                                      : std::numeric_limits<Scalar>::infinity();
+  };
+  Scalar a = t - kWindow * h0, b = t + kWindow * h0;
+  Scalar c = b - golden * (b - a), e = a + golden * (b - a);
+  LocalFrame fc, fe;
+  Scalar gc = value(c, fc), ge = value(e, fe);
+  for (int it = 0; it < kIterations; ++it) {
+    if (gc < ge) {
+      b = e;
+      e = c;
+      ge = gc;
+      fe = fc;
+      c = b - golden * (b - a);
+      gc = value(c, fc);
+    } else {
+      a = c;
+      c = e;
+      gc = ge;
+      fc = fe;
+      e = a + golden * (b - a);
+      ge = value(e, fe);
+    }
+  }
+  const bool c_better = gc < ge;
+  if ((c_better ? gc : ge) < std::abs(f.implicit) || !std::isfinite(f.implicit)) {
+    t = c_better ? c : e;
+    f = c_better ? fc : fe;
+  }
+}
+
 /// Eq. 15 on the line {origin + t d}, from t = t0, stopping as the paper says when
 /// |n(q)^T (q - a(q))| < epsilon (relative to h). Each step is the Eq. 15 step (the crossing of
 /// the line with the plane through a(q_t) normal to n(q_t)), halved while it does not decrease
@@ -152,7 +198,28 @@ Crossing intersect(const MlsSurface& surface, const Vec3& origin, const Vec3& d,
     if (!improved) break;
   }
   if (!out.converged) {
-    out.converged = bracketed_crossing(surface, origin, d, t, f);
+    // A crossing within h / 20 first. If there is none but the line touches S there (|g| within
+    // the size of the differences between the analysed and the synthesized coarser level), the
+    // tangency is where q was: the synthesized surface lost its double root. Only then a crossing
+    // up to 4 h away (a deformed coarse level moves it). 4 h at once walked to other sheets on
+    // the full happy-1m (errors up to 1e-3 of the bbox).
+    constexpr Scalar kNearReach = 0.05, kFarReach = 4, kTouching = 1e-5;
+    const Scalar t_best = t;
+    const LocalFrame f_best = f;
+    out.converged = bracketed_crossing(surface, origin, d, t, f, kNearReach);
+    if (!out.converged) {
+      Scalar tm = t;
+      LocalFrame fm = f;
+      nearest_approach(surface, origin, d, tm, fm);
+      if (std::abs(fm.implicit) <= kTouching * fm.h) {
+        t = tm;
+        f = fm;
+      } else {
+        t = t_best;
+        f = f_best;
+        out.converged = bracketed_crossing(surface, origin, d, t, f, kFarReach);
+      }
+    }
     x = origin + t * d;
   }
   out.point = x;
