@@ -46,41 +46,56 @@ struct Graph {
   std::vector<Index> adj;
 };
 
-/// Symmetrizes the directed lists knn[i * stride .. + count[i]) (self excluded).
+/// Symmetrizes the directed lists knn[i * stride .. + count[i]) (self excluded): i's row is its
+/// own list, then every j that lists i without i listing j, by increasing j. Built in parallel
+/// (the reverse edges land through atomic slots, then each row's tail is sorted back into that
+/// order): on 10^6 points the random accesses of the membership tests are most of the cost.
 Graph symmetric_graph(const std::vector<Index>& knn, const std::vector<std::uint8_t>& count,
                       std::size_t stride) {
   const std::size_t n = count.size();
-  const auto lists = [&](std::size_t i) {
-    return std::pair(knn.begin() + std::ptrdiff_t(i * stride),
-                     knn.begin() + std::ptrdiff_t(i * stride + count[i]));
-  };
-  // An edge j -> i is added to i's list unless i already lists j.
+  const auto sn = static_cast<std::ptrdiff_t>(n);
   const auto has = [&](std::size_t i, Index j) {
-    const auto [b, e] = lists(i);
+    const Index* b = knn.data() + i * stride;
+    const Index* e = b + count[i];
     return std::find(b, e, j) != e;
   };
-  std::vector<std::size_t> degree(n, 0);
-  for (std::size_t i = 0; i < n; ++i) {
-    degree[i] += count[i];
-    const auto [b, e] = lists(i);
-    for (auto it = b; it != e; ++it) {
-      if (!has(*it, Index(i))) ++degree[*it];
+  // reverse[i * stride + e]: i lists j = knn[i * stride + e] and j does not list i.
+  std::vector<std::uint8_t> reverse(n * stride, 0);
+  std::vector<std::uint32_t> incoming(n, 0);
+#pragma omp parallel for schedule(dynamic, 4096)
+  for (std::ptrdiff_t si = 0; si < sn; ++si) {
+    const auto i = std::size_t(si);
+    for (std::size_t e = 0; e < count[i]; ++e) {
+      const Index j = knn[i * stride + e];
+      if (has(j, Index(i))) continue;
+      reverse[i * stride + e] = 1;
+#pragma omp atomic
+      ++incoming[j];
     }
   }
   Graph g;
   g.begin.assign(n + 1, 0);
-  for (std::size_t i = 0; i < n; ++i) g.begin[i + 1] = g.begin[i] + degree[i];
+  for (std::size_t i = 0; i < n; ++i) g.begin[i + 1] = g.begin[i] + count[i] + incoming[i];
   g.adj.resize(g.begin[n]);
-  std::vector<std::size_t> fill(g.begin.begin(), g.begin.end() - 1);
-  for (std::size_t i = 0; i < n; ++i) {
-    const auto [b, e] = lists(i);
-    for (auto it = b; it != e; ++it) g.adj[fill[i]++] = *it;
-  }
-  for (std::size_t i = 0; i < n; ++i) {
-    const auto [b, e] = lists(i);
-    for (auto it = b; it != e; ++it) {
-      if (!has(*it, Index(i))) g.adj[fill[*it]++] = Index(i);
+  std::vector<std::uint32_t> filled(n, 0);
+#pragma omp parallel for schedule(dynamic, 4096)
+  for (std::ptrdiff_t si = 0; si < sn; ++si) {
+    const auto i = std::size_t(si);
+    for (std::size_t e = 0; e < count[i]; ++e) {
+      const Index j = knn[i * stride + e];
+      g.adj[g.begin[i] + e] = j;
+      if (!reverse[i * stride + e]) continue;
+      std::uint32_t slot;
+#pragma omp atomic capture
+      slot = filled[j]++;
+      g.adj[g.begin[j] + count[j] + slot] = Index(i);
     }
+  }
+#pragma omp parallel for schedule(dynamic, 4096)
+  for (std::ptrdiff_t sj = 0; sj < sn; ++sj) {
+    const auto j = std::size_t(sj);
+    std::sort(g.adj.begin() + std::ptrdiff_t(g.begin[j] + count[j]),
+              g.adj.begin() + std::ptrdiff_t(g.begin[j + 1]));
   }
   return g;
 }
