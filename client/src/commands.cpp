@@ -132,7 +132,10 @@ Json outcomes_json(const v1::OutcomeCounts& c) {
       .set("outside_triangle", c.outside_triangle())
       .set("boundary_case", c.boundary_case())
       .set("sphere_retry", c.sphere_retry())
-      .set("projection_failed", c.projection_failed());
+      .set("projection_failed", c.projection_failed())
+      .set("robust_solve", c.robust_solve())
+      .set("alternative_triangle", c.alternative_triangle())
+      .set("projection_rescued", c.projection_rescued());
 }
 
 Json info_json(const v1::HierarchyInfo& info) {

@@ -67,6 +67,9 @@ void to_proto(const DetailOutcomeCounts& c, v1::OutcomeCounts* out) {
   out->set_boundary_case(c.boundary_case);
   out->set_sphere_retry(c.sphere_retry);
   out->set_projection_failed(c.projection_failed);
+  out->set_robust_solve(c.robust_solve);
+  out->set_alternative_triangle(c.alternative_triangle);
+  out->set_projection_rescued(c.projection_rescued);
 }
 
 void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out) {
