@@ -416,7 +416,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
 
   ClusteringResult result;
   std::vector<Centroid> info(clusters.size());
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(dynamic, 2048)
   for (std::ptrdiff_t c = 0; c < std::ptrdiff_t(clusters.size()); ++c) {
     info[std::size_t(c)] = centroid_of(items, normals, clusters[std::size_t(c)]);
   }
@@ -595,7 +595,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
       static_cast<std::size_t>(std::count(input_fails.begin(), input_fails.end(), char(1)));
   result.centroids = std::move(centroids);
   result.cluster_of.resize(n);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(dynamic, 2048)
   for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(clusters.size()); ++sc) {
     const auto c = std::size_t(sc);
     for (std::size_t i = clusters[c].begin; i < clusters[c].end; ++i) {

@@ -237,7 +237,7 @@ Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
   {
     std::vector<Index> idx;
     std::vector<Scalar> d2;
-#pragma omp for schedule(static)
+#pragma omp for schedule(dynamic, 512)
     for (std::size_t i = 0; i < n; ++i) {
       knn(impl_->positions[i], k, idx, d2);
       radii[i] = d2.empty() ? 0 : std::sqrt(d2.back());
