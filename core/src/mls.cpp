@@ -1,6 +1,7 @@
 #include "mps/mls.h"
 
 #include "mps/error.h"
+#include "weighted_covariance.h"
 
 #include <Eigen/Eigenvalues>
 #include <algorithm>
@@ -39,22 +40,9 @@ LocalFrame evaluate_frame(const Vec3& x, const Vec3* positions, const Vec3* norm
   // phi(d) = exp(-d^2/h^2) - exp(-R^2/h^2): the adaptive Gaussian of Pauly et al. with its value
   // at the k-th neighbour subtracted, so weights vanish continuously when the neighbour set
   // changes (see mls.h). Computed as exp(-s d^2) - exp(-s R^2), s = 1/h^2.
-  Scalar weights[256];
-  const std::size_t n = std::min<std::size_t>(count, 256);
-  Scalar wsum = 0;
-  if (r2 > 0) {
-    const Scalar s = 1 / (f.h * f.h);
-    const Scalar tail = std::exp(-s * r2);
-    for (std::size_t i = 0; i < n; ++i) {
-      weights[i] = std::max(Scalar(0), std::exp(-s * nb[i].d2) - tail);
-      wsum += weights[i];
-    }
-  }
-  if (!(wsum > 0)) {
-    // All neighbours at the same distance (or all at x): uniform weights keep a(x) defined.
-    for (std::size_t i = 0; i < n; ++i) weights[i] = 1;
-    wsum = Scalar(n);
-  }
+  Scalar weights[detail::kMaxNeighbours];
+  const std::size_t n = std::min(count, detail::kMaxNeighbours);
+  const Scalar wsum = detail::kernel_weights(nb, n, r2, f.h, weights);
   // Offsets relative to x keep the sums well conditioned far from the origin.
   Vec3 centroid_offset = Vec3::Zero();
   for (std::size_t i = 0; i < n; ++i)

@@ -43,6 +43,30 @@ inline void gather_neighbours(const KnnIndex& index, const Vec3& x, std::size_t 
   std::sort(out.begin(), out.end());
 }
 
+/// The kernel of mls.h over a sorted neighbourhood nb[0..n) whose k-th neighbour is at squared
+/// distance r2: weights[i] = exp(-d_i^2/h^2) - exp(-r2/h^2), clamped at 0; uniform weights when
+/// they all vanish (every neighbour at one distance, or all at x). Returns their sum. MlsSurface
+/// and the fits below share it, so a level's surface and its covariance normals weigh their
+/// neighbours identically, to the bit.
+template <class NeighbourT>
+inline Scalar kernel_weights(const NeighbourT* nb, std::size_t n, Scalar r2, Scalar h,
+                             Scalar* weights) {
+  Scalar wsum = 0;
+  if (r2 > 0) {
+    const Scalar s = 1 / (h * h);
+    const Scalar tail = std::exp(-s * r2);
+    for (std::size_t i = 0; i < n; ++i) {
+      weights[i] = std::max(Scalar(0), std::exp(-s * nb[i].d2) - tail);
+      wsum += weights[i];
+    }
+  }
+  if (!(wsum > 0)) {
+    for (std::size_t i = 0; i < n; ++i) weights[i] = 1;
+    wsum = Scalar(n);
+  }
+  return wsum;
+}
+
 struct CovarianceFit {
   Vec3 centroid = Vec3::Zero();  ///< a(x), Eq. 3
   Vec3 normal = Vec3::UnitZ();   ///< smallest eigenvector (unoriented), unit
@@ -63,20 +87,7 @@ inline CovarianceFit weighted_covariance_fit(const Vec3& x, const std::vector<Ve
   fit.radius = std::sqrt(r2);
   const Scalar h = support_fraction * fit.radius;
   Scalar weights[kMaxNeighbours];
-  Scalar wsum = 0;
-  if (r2 > 0) {
-    const Scalar s = 1 / (h * h);
-    const Scalar tail = std::exp(-s * r2);
-    for (std::size_t i = 0; i < n; ++i) {
-      weights[i] = std::max(Scalar(0), std::exp(-s * nb[i].d2) - tail);
-      wsum += weights[i];
-    }
-  }
-  if (!(wsum > 0)) {
-    // All neighbours at one distance: uniform weights keep the fit defined (as MlsSurface).
-    for (std::size_t i = 0; i < n; ++i) weights[i] = 1;
-    wsum = Scalar(n);
-  }
+  const Scalar wsum = kernel_weights(nb, n, r2, h, weights);
   // Offsets relative to x keep the sums well conditioned far from the origin.
   Vec3 centroid_offset = Vec3::Zero();
   for (std::size_t i = 0; i < n; ++i) centroid_offset += weights[i] * (positions[nb[i].index] - x);

@@ -52,7 +52,9 @@ class ServiceE2E : public ::testing::Test {
     client_ = std::make_unique<Client>(*server_, dir_);
   }
   void TearDown() override {
-    if (server_) EXPECT_EQ(server_->stop(), 0) << "server did not stop cleanly";
+    if (server_) {
+      EXPECT_EQ(server_->stop(), 0) << "server did not stop cleanly";
+    }
     fs::remove_all(dir_);
   }
 
@@ -161,7 +163,9 @@ TEST_F(ServiceE2E, LevelsArriveCoarseToFineAndTheCoarsestBeforeTheFinestIsSynthe
   const std::size_t finest = levels.size() - 1;
   for (std::size_t i = 0; i < levels.size(); ++i) {
     EXPECT_EQ(levels[i]["level"].integer(), static_cast<long long>(i));
-    if (i > 0) EXPECT_GE(levels[i]["arrival_ms"].num(), levels[i - 1]["arrival_ms"].num());
+    if (i > 0) {
+      EXPECT_GE(levels[i]["arrival_ms"].num(), levels[i - 1]["arrival_ms"].num());
+    }
     EXPECT_TRUE(fs::exists(levels[i]["file"].str()));
   }
   // The server's clock starts after the request left the client, so the finest level's server
