@@ -22,6 +22,9 @@
 namespace mps {
 namespace {
 
+using io_detail::is_space;
+using io_detail::split_words;
+
 enum class PlyType { kInt8, kUint8, kInt16, kUint16, kInt32, kUint32, kFloat32, kFloat64 };
 enum class Encoding { kAscii, kBinaryLittleEndian, kBinaryBigEndian };
 
@@ -76,21 +79,7 @@ std::optional<PlyType> parse_type(std::string_view s) {
   return std::nullopt;
 }
 
-bool is_space(char c) {
-  return c == ' ' || c == '\t' || c == '\r' || c == '\n' || c == '\v' || c == '\f';
-}
 
-std::vector<std::string_view> split_words(std::string_view line) {
-  std::vector<std::string_view> words;
-  std::size_t i = 0;
-  while (i < line.size()) {
-    while (i < line.size() && is_space(line[i])) ++i;
-    const std::size_t start = i;
-    while (i < line.size() && !is_space(line[i])) ++i;
-    if (i > start) words.push_back(line.substr(start, i - start));
-  }
-  return words;
-}
 
 Header parse_header(std::string_view bytes) {
   if (bytes.empty()) fail("the input is empty");

@@ -14,9 +14,9 @@
 namespace mps {
 namespace {
 
-bool is_space(char c) {
-  return c == ' ' || c == '\t' || c == '\r' || c == '\n' || c == '\v' || c == '\f';
-}
+using io_detail::is_space;
+using io_detail::split_words;
+
 
 /// Splits `bytes` into lines, strips comments from `comment` on and surrounding space.
 class LineReader {
@@ -50,17 +50,6 @@ class LineReader {
   int number_ = 0;
 };
 
-std::vector<std::string_view> split_words(std::string_view line) {
-  std::vector<std::string_view> words;
-  std::size_t i = 0;
-  while (i < line.size()) {
-    while (i < line.size() && is_space(line[i])) ++i;
-    const std::size_t start = i;
-    while (i < line.size() && !is_space(line[i])) ++i;
-    if (i > start) words.push_back(line.substr(start, i - start));
-  }
-  return words;
-}
 
 [[noreturn]] void fail(const char* format, int line, const std::string& message) {
   throw InvalidInput(std::string(format) + ": line " + std::to_string(line) + ": " + message);
