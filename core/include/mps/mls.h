@@ -59,10 +59,8 @@ enum class ProjectionKind {
   /// detail reconstruction of Section 5 relies on it.
   kAlmostOrthogonal,
   /// The plain iteration x_{i+1} = x_i - n(x_i)^T (x_i - a(x_i)) n(x_i): lands on S_P, but
-  /// p - q is not parallel to n(q) in general (used for smoothing, where only q matters).
+  /// p - q is not parallel to n(q) in general (fine where only q matters, e.g. smoothing).
   kPlaneIteration,
-  /// Former name of kAlmostOrthogonal, kept while callers migrate.
-  kOrthogonal = kAlmostOrthogonal,
 };
 
 struct ProjectionResult {
