@@ -9,6 +9,7 @@
 #include <limits>
 
 #include "base_triangle.h"
+#include "spatial_order.h"
 #include "mps/error.h"
 
 // Detail extraction, Section 4.2: for each fine point p,
@@ -636,13 +637,17 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
   // Section 4.2.2: the retry's radius, once per coarse level.
   triangle_options.sphere_radius = mean_knn_radius(coarse.index(), coarse.options().k);
 
+  // Points in Morton order: consecutive ones are close, so the kd-tree's nodes stay in cache and
+  // MlsSurface's neighbour cache often serves the next point. Each result depends on its point
+  // alone (the jitter is seeded by the index), not on the order.
+  const std::vector<Index> order = detail::morton_order(fine);
 #pragma omp parallel
   {
     detail::BaseTriangleScratch scratch;
     std::vector<std::array<Index, 3>> alternatives, tried;
 #pragma omp for schedule(dynamic, 256)
     for (std::ptrdiff_t signed_i = 0; signed_i < static_cast<std::ptrdiff_t>(n); ++signed_i) {
-      const std::size_t i = static_cast<std::size_t>(signed_i);
+      const std::size_t i = order[static_cast<std::size_t>(signed_i)];
       const Vec3& p = fine[i];
       std::uint16_t flags = 0;
 

@@ -127,9 +127,15 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     report(progress, "coarsen", static_cast<int>(fine_first.size()),
            normals_share + coarsen_share * coarsened / total_points);
     const Clock::time_point t = Clock::now();
-    CoarseningResult step = coarsen(fine_first.back(), options.coarsening);
+    CoarseningOptions coarsening = options.coarsening;
+    if (options.min_support_reduction > 0) {
+      coarsening.min_support_reduction =
+          std::min(options.min_support_reduction, options.min_level_reduction);
+    }
+    CoarseningResult step = coarsen(fine_first.back(), coarsening);
     add_stage(stats.stages, "coarsen", seconds_since(t));
     coarsened += double(fine_first.back().size());
+    if (step.stopped_at_support) break;
     PointSet& coarse = step.coarse.centroids;
     const Scalar reduction =
         Scalar(fine_first.back().size()) / Scalar(std::max<std::size_t>(1, coarse.size()));

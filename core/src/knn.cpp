@@ -315,6 +315,7 @@ void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indi
 
 std::size_t KnnIndex::size() const { return impl_->positions.size(); }
 const std::vector<Vec3>& KnnIndex::positions() const { return impl_->positions; }
+const std::vector<Index>& KnnIndex::tree_order() const { return impl_->original; }
 std::size_t KnnIndex::query_count() const { return impl_->queries.total(); }
 
 Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
@@ -327,8 +328,10 @@ Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
   {
     std::vector<Index> idx;
     std::vector<Scalar> d2;
+    // In tree order, for locality.
 #pragma omp for schedule(dynamic, 512)
-    for (std::size_t i = 0; i < n; ++i) {
+    for (std::size_t t = 0; t < n; ++t) {
+      const Index i = impl_->original[t];
       knn(impl_->positions[i], k, idx, d2);
       radii[i] = d2.empty() ? 0 : std::sqrt(d2.back());
     }

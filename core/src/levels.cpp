@@ -5,6 +5,7 @@
 #include <cstddef>
 
 #include "mps/error.h"
+#include "spatial_order.h"
 
 namespace mps {
 
@@ -15,18 +16,27 @@ CoarseningResult coarsen(const PointSet& fine, const CoarseningOptions& options)
   // Phi: project every point of P^l onto the MLS surface of Lambda(P^l). The paper downsamples
   // before smoothing so that a constant k gives a kernel that widens level by level (about 3x the
   // area each time), which is what removes one frequency band per level.
-  const ClusteringResult support = cluster_downsample(fine, options.clustering);
+  ClusteringResult support = cluster_downsample(fine, options.clustering);
+  CoarseningResult result;
+  if (options.min_support_reduction > 0 &&
+      Scalar(fine.size()) < options.min_support_reduction * Scalar(support.centroids.size())) {
+    result.coarse = std::move(support);
+    result.stopped_at_support = true;
+    return result;
+  }
   const MlsSurface surface(support.centroids, options.smoothing);
 
-  CoarseningResult result;
   const std::size_t n = fine.size();
   result.smoothed.positions.resize(n);
   result.smoothed.normals.resize(n);
   // Each projection depends only on its own point and the fixed surface (MlsSurface's per-thread
-  // cache is exact), so the result does not depend on the thread count.
+  // cache is exact), so the result does not depend on the thread count or the order. Points run
+  // cluster by cluster: consecutive ones are close, and often share a kd-tree query.
+  const std::vector<Index> order = detail::grouped_order(
+      support.centroids.size(), n, [&](std::size_t i) { return support.cluster_of[i]; });
 #pragma omp parallel for schedule(dynamic, 256)
   for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
-    const auto i = std::size_t(si);
+    const auto i = std::size_t(order[std::size_t(si)]);
     const ProjectionResult q =
         surface.project(fine.positions[i], ProjectionKind::kAlmostOrthogonal);
     if (q.point.allFinite() && q.normal.allFinite() && q.normal.squaredNorm() > 0) {

@@ -251,14 +251,16 @@ std::vector<Vec3> covariance_normals(const std::vector<Vec3>& positions, const K
   const bool record_radius = k >= 1 && k <= detail::kMaxNeighbours && n > 0;
   std::vector<Scalar> radii(record_radius ? positions.size() : 0);
   // Each normal depends on its own neighbourhood only: the result is the same for any thread
-  // count and schedule.
+  // count, schedule and order. The tree's leaf order keeps consecutive queries close.
+  const std::vector<Index>& order = index.tree_order();
 #pragma omp parallel
   {
     std::vector<Index> idx;
     std::vector<Scalar> d2;
     std::vector<detail::Neighbour> nb;
 #pragma omp for schedule(dynamic, 512)
-    for (std::ptrdiff_t i = 0; i < n; ++i) {
+    for (std::ptrdiff_t t = 0; t < n; ++t) {
+      const auto i = std::ptrdiff_t(order[std::size_t(t)]);
       const Vec3 hint = reference.empty() ? Vec3::Zero() : reference[std::size_t(i)];
       normals[std::size_t(i)] =
           oriented(raw_covariance_normal(index, positions[std::size_t(i)], k, idx, d2, nb), hint);
@@ -317,9 +319,10 @@ void detail::estimate_normals(PointSet& points, const NormalEstimationOptions& o
     std::vector<Index> idx;
     std::vector<Scalar> d2;
     std::vector<detail::Neighbour> nb;
+    // In the tree's leaf order, for locality; each point's result depends on it alone.
 #pragma omp for schedule(dynamic, 512)
     for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
-      const auto i = std::size_t(si);
+      const auto i = std::size_t(index.tree_order()[std::size_t(si)]);
       const Vec3 raw = raw_covariance_normal(index, points.positions[i], options.k, idx, d2, nb);
       if (raw_normals) (*raw_normals)[i] = raw;
       normals[i] = oriented(raw, Vec3::Zero());

@@ -8,6 +8,7 @@
 #include <string>
 
 #include "base_triangle.h"
+#include "spatial_order.h"
 #include "mps/error.h"
 #include "mps/normals.h"
 
@@ -259,9 +260,13 @@ LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& det
   std::vector<std::uint8_t> failed(n, 0);
   const bool fast = options.variant == SynthesisVariant::kFast;
 
+  // Details grouped by their first base vertex: consecutive r are close, so MlsSurface's
+  // neighbour cache often serves the next one without a kd-tree query.
+  const std::vector<Index> order = detail::grouped_order(
+      coarse_size, n, [&](std::size_t i) { return details.triangles[i][0]; });
 #pragma omp parallel for schedule(dynamic, 512)
   for (std::ptrdiff_t signed_i = 0; signed_i < static_cast<std::ptrdiff_t>(n); ++signed_i) {
-    const std::size_t i = static_cast<std::size_t>(signed_i);
+    const std::size_t i = order[static_cast<std::size_t>(signed_i)];
     const auto& t = details.triangles[i];
     const Vec3& p0 = coarse_positions[t[0]];
     const Vec3& p1 = coarse_positions[t[1]];

@@ -24,6 +24,14 @@ struct AnalysisOptions {
   /// refinement of Section 4.1 split nearly every cluster: the shape is too thin for the spacing,
   /// and such a level would add structure without removing a frequency band).
   Scalar min_level_reduction = 2.5;
+  /// A shortcut of that test: when Lambda(P^l), the smoothing support that Eq. 4 computes first,
+  /// already keeps more than 1/min(min_support_reduction, min_level_reduction) of the points,
+  /// analysis stops there without smoothing and downsampling again. Smoothing shrinks the next
+  /// Lambda (on the Igea stand-in, Lambda(P^l) keeps 1/3.24, 1/2.42, 1/1.93 of the points and
+  /// Lambda(Phi(P^l)) 1/3.15, 1/2.63, 1/2.07), so the default stops only where the full step
+  /// would fail min_level_reduction too, and saves the two thirds of a coarsening that would be
+  /// thrown away. 0 turns the shortcut off.
+  Scalar min_support_reduction = 2;
   /// MLS of the detail extraction and of synthesis (stored in the hierarchy).
   MlsOptions mls;
   CoarseningOptions coarsening;

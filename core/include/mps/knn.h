@@ -47,6 +47,10 @@ class KnnIndex {
 
   std::size_t size() const;
   const std::vector<Vec3>& positions() const;
+  /// The indices of the points in the order of the tree's leaves: a spatially coherent order.
+  /// Batches of queries at the indexed points run faster in it (the nodes and leaves they read
+  /// stay in cache); results do not depend on it.
+  const std::vector<Index>& tree_order() const;
 
   /// Count of queries answered since construction (for the benchmark's "kNN per point").
   std::size_t query_count() const;

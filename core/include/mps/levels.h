@@ -19,11 +19,17 @@ struct CoarseningOptions {
   /// keep their sizes and refinement outcome (happy-1m/8: 44383 / 17113 points against 44424 /
   /// 17250 with 16 iterations).
   MlsOptions smoothing{.k = 16, .max_projection_iterations = 3, .projection_tolerance = 1e-6};
+  /// Stop after the first Lambda when Lambda(P^l) keeps more than 1/min_support_reduction of the
+  /// points (0: never): the caller is going to reject so weak a reduction (see
+  /// AnalysisOptions::min_support_reduction).
+  Scalar min_support_reduction = 0;
 };
 
 struct CoarseningResult {
-  PointSet smoothed;  ///< Phi(P^l), with the MLS normals at the projections
-  ClusteringResult coarse;  ///< Lambda(Phi(P^l)): its centroids are P^{l-1}
+  PointSet smoothed;  ///< Phi(P^l), with the MLS normals at the projections; empty if stopped
+  ClusteringResult coarse;  ///< Lambda(Phi(P^l)): its centroids are P^{l-1}; Lambda(P^l) if stopped
+  /// min_support_reduction stopped the step after Lambda(P^l): `coarse` is that clustering.
+  bool stopped_at_support = false;
 };
 
 /// One coarsening step. `fine` must have normals. Deterministic, parallel.
