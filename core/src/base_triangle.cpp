@@ -262,16 +262,21 @@ Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScalin
   return scaling == DetailScaling::kArea ? area : std::sqrt(area);
 }
 
-BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Vec3& n,
+BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, const Vec3& n,
                                   const BaseTriangleOptions& options,
                                   BaseTriangleScratch& scratch) {
   BaseTriangle out;
+  const KnnIndex& index = surface.index();
   const std::vector<Vec3>& positions = index.positions();
   const Scalar eps = options.filter_epsilon;
   Vec3 u, v;
   tangent_basis(n, u, v);
 
-  index.knn(q, options.k, scratch.indices, scratch.squared_distances);
+  if (options.k == surface.options().k) {
+    surface.neighbourhood(q, scratch.indices, scratch.squared_distances);
+  } else {
+    index.knn(q, options.k, scratch.indices, scratch.squared_distances);
+  }
   if (scratch.indices.empty()) {
     out.fallback = true;
     return out;

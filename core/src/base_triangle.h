@@ -9,6 +9,7 @@
 
 #include "mps/details.h"
 #include "mps/knn.h"
+#include "mps/mls.h"
 #include "mps/types.h"
 
 namespace mps::detail {
@@ -54,8 +55,10 @@ struct BaseTriangleScratch {
 /// point gives 1. The same function of the vertices on both sides keeps reconstruction exact.
 Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScaling scaling);
 
-/// Selects T for q with reference normal n (unit). `positions` are those of `index`.
-BaseTriangle select_base_triangle(const KnnIndex& index, const Vec3& q, const Vec3& n,
+/// Selects T for q with reference normal n (unit) among the points of `surface` (P^{l-1}). N(q)
+/// is surface.neighbourhood(q): right after Psi(p) = q, the MLS neighbour cache holds it, and no
+/// kd-tree query is needed. options.k must be the surface's k.
+BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, const Vec3& n,
                                   const BaseTriangleOptions& options, BaseTriangleScratch& scratch);
 
 /// How alternative_triangles() searches.

@@ -675,7 +675,7 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
 
       // Section 4.2.2: the base triangle.
       const detail::BaseTriangle triangle =
-          detail::select_base_triangle(coarse.index(), q, normal_q, triangle_options, scratch);
+          detail::select_base_triangle(coarse, q, normal_q, triangle_options, scratch);
       if (triangle.boundary_case) flags |= kOutcomeBoundaryCase;
       if (triangle.sphere_retry) flags |= kOutcomeSphereRetry;
       // Section 4.2.3: r on H_T with q - r parallel to n(r).

@@ -223,6 +223,22 @@ LocalFrame MlsSurface::frame(const Vec3& x, bool with_covariance,
   return impl_->frame(cache, x, with_covariance, orientation_hint);
 }
 
+void MlsSurface::neighbourhood(const Vec3& x, std::vector<Index>& indices,
+                               std::vector<Scalar>& squared_distances) const {
+  indices.clear();
+  squared_distances.clear();
+  if (impl_->points.empty()) return;
+  Impl::NeighbourCache& cache = impl_->thread_cache();
+  const Neighbour* nb = impl_->neighbours(cache, x);
+  const std::size_t count = std::min(impl_->k, cache.sorted.size());
+  indices.resize(count);
+  squared_distances.resize(count);
+  for (std::size_t i = 0; i < count; ++i) {
+    indices[i] = nb[i].index;
+    squared_distances[i] = nb[i].d2;
+  }
+}
+
 ProjectionResult MlsSurface::project(const Vec3& p, ProjectionKind kind) const {
   ProjectionResult result;
   result.point = p;

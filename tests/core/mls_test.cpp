@@ -155,6 +155,30 @@ TEST(MlsSurface, SharedIndexGivesTheSameSurface) {
   EXPECT_THROW(MlsSurface(s, nullptr), InvalidInput);
 }
 
+// N(x) from the neighbour cache (right after a projection, or cold) is the kd-tree's k-nearest
+// set, in the same order: the base-triangle selection takes it instead of a query.
+TEST(MlsSurface, NeighbourhoodMatchesTheKdTree) {
+  const PointSet shape = test::bumpy_sphere(5000);
+  const MlsSurface surface(shape);
+  std::mt19937 rng(7);
+  std::normal_distribution<Scalar> offset(0, 0.02);
+  std::vector<Index> from_cache, from_tree;
+  std::vector<Scalar> d2_cache, d2_tree;
+  for (std::size_t i = 0; i < shape.size(); i += 37) {
+    const Vec3 p = shape.positions[i] + Vec3(offset(rng), offset(rng), offset(rng));
+    const ProjectionResult q = surface.project(p);
+    for (const Vec3& x : {q.point, p, Vec3(p + Vec3::Constant(0.3))}) {
+      surface.neighbourhood(x, from_cache, d2_cache);
+      surface.index().knn(x, surface.options().k, from_tree, d2_tree);
+      ASSERT_EQ(from_cache, from_tree) << i;
+      ASSERT_EQ(d2_cache.size(), d2_tree.size());
+      for (std::size_t j = 0; j < d2_tree.size(); ++j) {
+        EXPECT_NEAR(d2_cache[j], d2_tree[j], 1e-15 * (1 + d2_tree[j])) << i;
+      }
+    }
+  }
+}
+
 TEST(MlsSurface, MeanKnnRadiusIsRememberedExactly) {
   const PointSet s = test::sphere(3000, 1, Vec3::Zero(), 0.01, 4);
   const KnnIndex fresh(s.positions);

@@ -12,6 +12,7 @@
 
 #include <cstddef>
 #include <memory>
+#include <vector>
 
 #include "mps/knn.h"
 #include "mps/point_set.h"
@@ -98,6 +99,13 @@ class MlsSurface {
   LocalFrame frame(const Vec3& x, bool with_covariance = false,
                    const Vec3& orientation_hint = Vec3::Zero()) const;
   Vec3 normal(const Vec3& x) const { return frame(x).normal; }
+
+  /// N(x): the min(k, size) nearest points of x, sorted by (squared distance, index), over which
+  /// frame(x) sums. Served by this thread's neighbour cache when it can vouch for x (right after
+  /// project() or frame() at x it can), else by one kd-tree query. The same set as
+  /// index().knn(x, k) but where two distances tie to within rounding.
+  void neighbourhood(const Vec3& x, std::vector<Index>& indices,
+                     std::vector<Scalar>& squared_distances) const;
 
   /// Psi(x): projection onto S_P.
   ProjectionResult project(const Vec3& x,
