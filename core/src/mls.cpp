@@ -14,6 +14,10 @@
 namespace mps {
 namespace {
 
+/// Bound on the Anderson weight of MlsSurface::project: beyond it the linear model of the
+/// residual is not to be trusted (near-parallel residuals), and the plain step is taken.
+constexpr Scalar kMaxAndersonWeight = 4;
+
 /// One neighbour of a query: its squared distance, as computed here (never taken from the
 /// kd-tree, so that a cached and a fresh evaluation at the same x agree to the last bit), its index
 /// in the point set, and its slot in the cache's contiguous copy of the candidates.
@@ -247,15 +251,41 @@ ProjectionResult MlsSurface::project(const Vec3& p, ProjectionKind kind) const {
   Vec3 x = p;
   LocalFrame f = impl_->frame(cache, x, false, Vec3::Zero());
   const int max_iterations = std::max(1, impl_->options.max_projection_iterations);
+  const bool accelerate =
+      impl_->options.accelerate_projection && kind == ProjectionKind::kAlmostOrthogonal;
+  // The previous iterate's map value F(x_{i-1}) and residual F(x_{i-1}) - x_{i-1} (Anderson).
+  Vec3 previous_map = Vec3::Zero(), previous_residual = Vec3::Zero();
+  Scalar previous_step = std::numeric_limits<Scalar>::infinity();
   for (int it = 1; it <= max_iterations; ++it) {
-    Vec3 next;
+    Vec3 mapped;
     if (kind == ProjectionKind::kAlmostOrthogonal) {
       // Project the original point onto the plane (a(x_i), n(x_i)).
-      next = p - f.normal.dot(p - f.centroid) * f.normal;
+      mapped = p - f.normal.dot(p - f.centroid) * f.normal;
     } else {
-      next = x - f.implicit * f.normal;
+      mapped = x - f.implicit * f.normal;
     }
-    const Scalar step = (next - x).norm();
+    const Vec3 residual = mapped - x;
+    const Scalar step = residual.norm();
+    Vec3 next = mapped;
+    // Anderson acceleration with one previous iterate (Walker and Ni 2011), while the residual
+    // decreases: x_{i+1} = F(x_i) - theta (F(x_i) - F(x_{i-1})), theta minimizing the linearized
+    // residual. The fixed point is the same; the last step below is always a plain F(x_i), so q
+    // lies on the plane of n(x_i) as without acceleration.
+    if (accelerate && it > 1 && step < previous_step &&
+        step > impl_->options.projection_tolerance * std::max(f.h, Scalar(1e-300))) {
+      const Vec3 change = residual - previous_residual;
+      const Scalar denominator = change.squaredNorm();
+      if (denominator > 0) {
+        const Scalar theta = residual.dot(change) / denominator;
+        const Vec3 candidate = mapped - theta * (mapped - previous_map);
+        if (std::isfinite(theta) && std::abs(theta) <= kMaxAndersonWeight && candidate.allFinite()) {
+          next = candidate;
+        }
+      }
+    }
+    previous_map = mapped;
+    previous_residual = residual;
+    previous_step = step;
     x = next;
     f = impl_->frame(cache, x, false, Vec3::Zero());
     result.iterations = it;

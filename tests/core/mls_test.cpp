@@ -1,6 +1,8 @@
 // MLS surface (Section 3) against analytic answers on spheres and planes.
 #include <gtest/gtest.h>
 
+#include <Eigen/Geometry>
+
 #include <cmath>
 #include <random>
 
@@ -153,6 +155,31 @@ TEST(MlsSurface, SharedIndexGivesTheSameSurface) {
   const PointSet other = s;
   EXPECT_THROW(MlsSurface(other, index), InvalidInput);
   EXPECT_THROW(MlsSurface(s, nullptr), InvalidInput);
+}
+
+// Anderson acceleration of Psi reaches the same fixed point as the plain iteration, in fewer
+// iterations.
+TEST(MlsSurface, AcceleratedProjectionHasTheSameFixedPoint) {
+  const PointSet shape = test::bumpy_sphere(5000, 0.08, 7);
+  MlsOptions plain_options;
+  plain_options.accelerate_projection = false;
+  const MlsSurface accelerated(shape), plain(shape, plain_options);
+  std::mt19937 rng(3);
+  std::normal_distribution<Scalar> offset(0, 0.03);
+  int accelerated_iterations = 0, plain_iterations = 0;
+  for (std::size_t i = 0; i < shape.size(); i += 23) {
+    const Vec3 p = shape.positions[i] + Vec3(offset(rng), offset(rng), offset(rng));
+    const ProjectionResult a = accelerated.project(p);
+    const ProjectionResult b = plain.project(p);
+    if (!b.converged) continue;  // a point too far off the bumps for Psi; rescued elsewhere
+    ASSERT_TRUE(a.converged) << i;
+    EXPECT_LT((a.point - b.point).norm(), 1e-9) << i;
+    // p - q parallel to n(q): the property exact reconstruction needs.
+    EXPECT_LT((p - a.point).cross(a.normal).norm(), 1e-9) << i;
+    accelerated_iterations += a.iterations;
+    plain_iterations += b.iterations;
+  }
+  EXPECT_LT(accelerated_iterations, plain_iterations);
 }
 
 // N(x) from the neighbour cache (right after a projection, or cold) is the kd-tree's k-nearest

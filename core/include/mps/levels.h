@@ -18,7 +18,10 @@ struct CoarseningOptions {
   /// on average and 56% converged within 16); three move a point most of the way, and the levels
   /// keep their sizes and refinement outcome (happy-1m/8: 44383 / 17113 points against 44424 /
   /// 17250 with 16 iterations).
-  MlsOptions smoothing{.k = 16, .max_projection_iterations = 3, .projection_tolerance = 1e-6};
+  MlsOptions smoothing{.k = 16,
+                       .max_projection_iterations = 3,
+                       .projection_tolerance = 1e-6,
+                       .accelerate_projection = false};
   /// Stop after the first Lambda when Lambda(P^l) keeps more than 1/min_support_reduction of the
   /// points (0: never): the caller is going to reject so weak a reduction (see
   /// AnalysisOptions::min_support_reduction).

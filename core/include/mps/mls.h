@@ -34,6 +34,8 @@ struct MlsOptions {
   /// Projection Psi: iterations and stop tolerance on the step length, relative to h.
   int max_projection_iterations = 100;
   Scalar projection_tolerance = 1e-10;
+  /// Anderson acceleration of the almost-orthogonal Psi (same fixed point, fewer iterations).
+  bool accelerate_projection = true;
   /// Eq. 15 line intersection: iterations and tolerance on |n^T(q - a)|, relative to h.
   int max_intersection_iterations = 100;
   Scalar intersection_tolerance = 1e-10;
