@@ -10,6 +10,7 @@
 #include "mps/error.h"
 #include "normals_internal.h"
 #include "parallel.h"
+#include "synthesis_internal.h"
 
 // Full analysis (Section 4, Eqs. 4-5, for l = L .. 1) and full synthesis (Section 5, for
 // l = 1 .. L). Analysis assigns every level 1..L the normals that synthesis will compute for it
@@ -232,8 +233,12 @@ std::vector<PointSet> synthesize_levels(const Hierarchy& hierarchy, int start_le
   const detail::ScopedThreads threads(options.threads);
 
   std::vector<PointSet> out;
-  out.reserve(static_cast<std::size_t>(last - start_level));  // keeps `current` valid
+  // Reserved, so that `current` and the positions `current_index` references stay in place.
+  out.reserve(static_cast<std::size_t>(last - start_level));
   const PointSet* current = &start_points;
+  // The kd-tree of the last synthesized level, built for its normals and reused by its MLS.
+  std::shared_ptr<const KnnIndex> current_index;
+  std::vector<Vec3> normals_q;
   for (int l = start_level + 1; l <= last; ++l) {
     const Clock::time_point t = Clock::now();
     const std::size_t band = static_cast<std::size_t>(l - 1);
@@ -242,17 +247,21 @@ std::vector<PointSet> synthesize_levels(const Hierarchy& hierarchy, int start_le
     level_options.band_factor = band < options.band_factors.size() ? options.band_factors[band] : 1;
     level_options.scaling = hierarchy.scaling;
     level_options.normal_k = hierarchy.normal_k;
-    LevelSynthesis level;
+    PointSet& level = out.emplace_back();
+    std::size_t failures = 0;
     {
-      const MlsSurface coarse(*current, hierarchy.mls);
-      level = synthesize_level(coarse, hierarchy.details[static_cast<std::size_t>(l)],
-                               level_options);
+      const MlsSurface coarse = current_index
+                                    ? MlsSurface(*current, std::move(current_index), hierarchy.mls)
+                                    : MlsSurface(*current, hierarchy.mls);
+      current_index = nullptr;
+      failures = detail::synthesize_positions(coarse, hierarchy.details[static_cast<std::size_t>(l)],
+                                              level_options, level.positions, nullptr, normals_q);
     }
-    out.push_back(std::move(level.points));
-    current = &out.back();
+    current_index = detail::synthesized_normals(level, normals_q, level_options.normal_k);
+    current = &level;
     if (stats) {
       stats->points += current->size();
-      stats->intersection_failures += level.intersection_failures;
+      stats->intersection_failures += failures;
       add_stage(stats->stages, "synthesize level " + std::to_string(l), seconds_since(t));
     }
     if (on_level && !on_level(l, *current)) break;

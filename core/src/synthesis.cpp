@@ -11,6 +11,7 @@
 #include "spatial_order.h"
 #include "mps/error.h"
 #include "mps/normals.h"
+#include "synthesis_internal.h"
 
 // Synthesis of one level, Section 5: for each detail tuple (Eq. 6),
 //   r = (1 - beta1 - beta2) p_t0 + beta1 p_t1 + beta2 p_t2     (step 2, NOTES' signs)
@@ -230,8 +231,11 @@ Crossing intersect(const MlsSurface& surface, const Vec3& origin, const Vec3& d,
 
 }  // namespace
 
-LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& details,
-                                const LevelSynthesisOptions& options) {
+std::size_t detail::synthesize_positions(const MlsSurface& coarse, const DetailLevel& details,
+                                         const LevelSynthesisOptions& options,
+                                         std::vector<Vec3>& positions,
+                                         std::vector<Vec3>* base_points,
+                                         std::vector<Vec3>& normals_q) {
   const std::size_t n = details.size();
   const std::vector<Vec3>& coarse_positions = coarse.points().positions;
   if (details.beta1.size() != n || details.beta2.size() != n || details.delta.size() != n ||
@@ -253,10 +257,9 @@ LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& det
     }
   }
 
-  LevelSynthesis out;
-  out.points.positions.resize(n);
-  out.base_points.resize(n);
-  std::vector<Vec3> normals_q(n);
+  positions.resize(n);
+  if (base_points) base_points->resize(n);
+  normals_q.resize(n);
   std::vector<std::uint8_t> failed(n, 0);
   const bool fast = options.variant == SynthesisVariant::kFast;
 
@@ -299,19 +302,37 @@ LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& det
     }
     const Scalar delta = Scalar(details.delta[i]) * options.band_factor *
                          detail::detail_scale(p0, p1, p2, options.scaling);
-    out.points.positions[i] = q + delta * normal_q;
-    out.base_points[i] = q;
+    positions[i] = q + delta * normal_q;
+    if (base_points) (*base_points)[i] = q;
     normals_q[i] = normal_q;
     failed[i] = ok ? 0 : 1;
   }
-  for (const std::uint8_t f : failed) out.intersection_failures += f;
+  std::size_t failures = 0;
+  for (const std::uint8_t f : failed) failures += f;
+  return failures;
+}
 
+std::shared_ptr<const KnnIndex> detail::synthesized_normals(PointSet& points,
+                                                            const std::vector<Vec3>& normals_q,
+                                                            std::size_t normal_k) {
   // Section 5: normals by covariance (Eq. 1) on the new points, oriented like n(q).
-  if (n > 0) {
-    const KnnIndex index(out.points.positions);
-    out.points.normals =
-        covariance_normals(out.points.positions, index, normals_q, options.normal_k);
+  if (points.empty()) {
+    points.normals.clear();
+    return nullptr;
   }
+  auto index = std::make_shared<const KnnIndex>(points.positions);
+  points.normals = covariance_normals(points.positions, *index, normals_q, normal_k);
+  return index;
+}
+
+LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& details,
+                                const LevelSynthesisOptions& options) {
+  LevelSynthesis out;
+  std::vector<Vec3> normals_q;
+  out.intersection_failures = detail::synthesize_positions(coarse, details, options,
+                                                           out.points.positions, &out.base_points,
+                                                           normals_q);
+  detail::synthesized_normals(out.points, normals_q, options.normal_k);
   return out;
 }
 
