@@ -185,6 +185,8 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
       levels[ul].normals =
           detail::orient_raw_normals(input_raw_normals, extraction.projected_normals);
       input_raw_normals = {};
+    } else if (l == level_count - 1 && !options.synthesize_input_normals) {
+      // The input's own (normalized) normals stay: nothing is built on the finest level.
     } else {
       auto index = std::make_shared<const KnnIndex>(levels[ul].positions);
       levels[ul].normals = covariance_normals(levels[ul].positions, *index,

@@ -48,6 +48,28 @@ std::vector<ShapeCase> shapes() {
   };
 }
 
+// The input level keeps the input's normals by default; on request it gets the covariance
+// normals synthesis computes for it. The hierarchy is the same either way.
+TEST(Reconstruction, InputNormalsOnRequestAreTheSynthesizedOnes) {
+  const PointSet input = test::torus(120, 50);  // analytic normals
+  ASSERT_TRUE(input.has_normals());
+  AnalysisOptions options;
+  const AnalysisResult kept = analyze(input, options);
+  options.synthesize_input_normals = true;
+  const AnalysisResult synthesized_normals = analyze(input, options);
+  const int finest = kept.hierarchy.finest_level();
+  const auto uf = static_cast<std::size_t>(finest);
+  for (std::size_t i = 0; i < input.size(); ++i) {
+    ASSERT_EQ(kept.levels[uf].normals[i], input.normals[i].normalized()) << i;
+  }
+  const std::vector<PointSet> levels = synthesize(synthesized_normals.hierarchy);
+  for (std::size_t i = 0; i < input.size(); ++i) {
+    ASSERT_GT(levels[uf].normals[i].dot(synthesized_normals.levels[uf].normals[i]), 0.99) << i;
+  }
+  ASSERT_EQ(kept.hierarchy.details[uf].delta, synthesized_normals.hierarchy.details[uf].delta);
+  ASSERT_EQ(kept.hierarchy.details[uf].triangles, synthesized_normals.hierarchy.details[uf].triangles);
+}
+
 class Reconstruction : public ::testing::TestWithParam<std::size_t> {};
 
 TEST_P(Reconstruction, BothVariantsReproduceTheInput) {
@@ -64,11 +86,13 @@ TEST_P(Reconstruction, BothVariantsReproduceTheInput) {
     ASSERT_TRUE(all_finite(levels.back().positions));
     const PointError err = point_error(levels.back().positions, shape.points.positions, unit);
     EXPECT_LE(err.rms, kExact) << shape.name << " variant " << int(v) << " max " << err.max;
-    // Every intermediate level is the one analysis used, normals included.
+    // Every intermediate level is the one analysis used, normals included (the finest level's
+    // normals are the input's: see InputNormalsOnRequestAreTheSynthesizedOnes).
     for (int l = 1; l < h.level_count(); ++l) {
       const auto ul = static_cast<std::size_t>(l);
       EXPECT_LE(point_error(levels[ul].positions, a.levels[ul].positions, unit).rms, kExact)
           << shape.name << " level " << l;
+      if (l == h.finest_level()) continue;
       std::size_t flipped = 0;
       for (std::size_t i = 0; i < levels[ul].size(); ++i) {
         flipped += levels[ul].normals[i].dot(a.levels[ul].normals[i]) < 0.99 ? 1 : 0;

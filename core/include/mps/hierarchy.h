@@ -37,6 +37,12 @@ struct AnalysisOptions {
   CoarseningOptions coarsening;
   /// Normals of inputs that come without them.
   NormalEstimationOptions normal_estimation;
+  /// The normals of AnalysisResult::levels.back() (the input level) when the input comes with
+  /// normals: false keeps them (normalized); true replaces them by the covariance normals that
+  /// synthesis computes for the finest level (one more kNN pass over the input, ~9% of analysis on
+  /// 134k points). No level is built on the finest one, so the hierarchy is the same either way.
+  /// Inputs without normals always get the synthesized ones, at no cost (the estimate's own fits).
+  bool synthesize_input_normals = false;
   DetailOptions details;
   /// Worker threads; 0 uses every core. Results do not depend on it.
   int threads = 0;
@@ -70,8 +76,8 @@ using ProgressCallback = std::function<bool(const Progress&)>;
 
 struct AnalysisResult {
   Hierarchy hierarchy;
-  /// Every level as analysed (positions with the normals synthesis reproduces); levels.back() is
-  /// the input positions.
+  /// Every level as analysed: positions and normals as synthesis reproduces them, except the
+  /// normals of levels.back() (the input positions), see AnalysisOptions::synthesize_input_normals.
   std::vector<PointSet> levels;
   AnalysisStats stats;
 };
