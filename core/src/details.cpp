@@ -5,6 +5,7 @@
 #include <Eigen/LU>
 
 #include <algorithm>
+#include <initializer_list>
 #include <cmath>
 #include <limits>
 
@@ -365,7 +366,22 @@ class ProjectionSolver {
     out.target = p - f.normal.dot(p - f.centroid) * f.normal;
     out.residual = x - out.target;
     out.valid = out.residual.allFinite() && f.h > 0;
+    if (out.valid && p == p_) {
+      const Scalar relative = out.residual.norm() / out.h;
+      if (relative < best_relative_) {
+        best_relative_ = relative;
+        best_ = out;
+      }
+    }
     return out;
+  }
+
+  /// Of every point evaluated for the p of the last solve() (continuations excluded), the one
+  /// with the smallest residual relative to h. False if there was none.
+  bool best_evaluated(Point& out) const {
+    if (!(best_relative_ < std::numeric_limits<Scalar>::infinity())) return false;
+    out = best_;
+    return true;
   }
 
   bool converged(const Point& x, Scalar tolerance) const {
@@ -412,6 +428,8 @@ class ProjectionSolver {
 
   /// q and n(q) for p, from the start x0. False when nothing converged.
   bool solve(const Vec3& p, const Vec3& x0, Vec3& q, Vec3& normal_q) const {
+    p_ = p;
+    best_relative_ = std::numeric_limits<Scalar>::infinity();
     for (const Vec3& start : {x0, p}) {
       if (!start.allFinite()) continue;
       Point x = evaluate(p, start);
@@ -530,7 +548,38 @@ class ProjectionSolver {
 
   const MlsSurface& surface_;
   Scalar tolerance_;
+  mutable Vec3 p_ = Vec3::Constant(std::numeric_limits<Scalar>::quiet_NaN());
+  mutable Point best_;
+  mutable Scalar best_relative_ = std::numeric_limits<Scalar>::infinity();
 };
+
+/// Beyond the paper: the last resort where no q with p - q parallel to n(q) was found. Each
+/// candidate (the given starts and p's nearest points of P) is taken to S_P by the plane
+/// iteration, and the foot whose normal line passes nearest p is kept: the detail then loses
+/// about |(p - q) x n(q)|. The oscillating iterate of Psi kept before lost up to 1e-3 of the
+/// bounding box on the three such points of happy-1m; this foot, 1.4e-4 to 8e-4.
+void nearest_normal_line_foot(const MlsSurface& surface, const Vec3& p,
+                              std::initializer_list<Vec3> starts, Vec3& q, Vec3& normal_q) {
+  // The given starts, then p's nearest points of P (as ProjectionSolver's seeds).
+  constexpr std::size_t kNearest = 24;
+  std::vector<Vec3> candidates(starts);
+  std::vector<Index> nearest;
+  std::vector<Scalar> d2;
+  surface.index().knn(p, kNearest, nearest, d2);
+  for (const Index j : nearest) candidates.push_back(surface.points().positions[j]);
+  Scalar best = std::numeric_limits<Scalar>::infinity();
+  for (const Vec3& c : candidates) {
+    if (!c.allFinite()) continue;
+    const ProjectionResult foot = surface.project(c, ProjectionKind::kPlaneIteration);
+    if (!foot.point.allFinite() || !foot.normal.allFinite()) continue;
+    const Scalar miss = (p - foot.point).cross(foot.normal).norm();
+    if (miss < best) {
+      best = miss;
+      q = foot.point;
+      normal_q = foot.normal;
+    }
+  }
+}
 
 /// Barycentric coordinates (beta1, beta2) of r in (p0, p1, p2), least squares when degenerate.
 void barycentric(const Vec3& r, const Vec3& p0, const Vec3& p1, const Vec3& p2, Scalar& beta1,
@@ -658,12 +707,19 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
       if (!projection.converged) {
         const bool almost_orthogonal = options.projection == ProjectionKind::kAlmostOrthogonal;
         const Scalar tolerance = coarse.options().projection_tolerance;
+        const ProjectionSolver solver(coarse, tolerance);
         const bool solved =
             almost_orthogonal &&
             (damped_projection(coarse, p, q, normal_q,
                                4 * coarse.options().max_projection_iterations, tolerance) ||
-             ProjectionSolver(coarse, tolerance).solve(p, q, q, normal_q));
+             solver.solve(p, q, q, normal_q));
         flags |= solved ? kOutcomeProjectionRescued : kOutcomeProjectionFailed;
+        if (!solved && almost_orthogonal) {
+          ProjectionSolver::Point nearest;
+          const Vec3 last = q;
+          const Vec3 best = solver.best_evaluated(nearest) ? nearest.target : last;
+          nearest_normal_line_foot(coarse, p, {last, best, p}, q, normal_q);
+        }
       }
       if (!q.allFinite() || !normal_q.allFinite()) {  // never propagate a NaN
         const LocalFrame frame = coarse.frame(p);
