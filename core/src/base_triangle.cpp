@@ -60,7 +60,7 @@ void gather(const std::vector<Vec3>& positions, const std::vector<Index>& indice
     const Scalar x = d.dot(u);
     const Scalar y = d.dot(v);
     const Scalar z = d.dot(n);
-    const Scalar rho = std::hypot(x, y);
+    const Scalar rho = std::sqrt(x * x + y * y);  // std::hypot is several times slower
     if (rho <= coincident || rho < close_radius) continue;
     if ((1 + epsilon) * rho < d.norm()) continue;  // well off H
     out.push_back({i, x, y, z, rho, 0});
@@ -222,7 +222,7 @@ bool boundary_case(std::vector<Candidate>& fan, BaseTriangle& out) {
   const Candidate& a = fan[i0];
   const Candidate& b = fan[(i0 + 1) % fan.size()];
   const Scalar ex = b.x - a.x, ey = b.y - a.y;
-  const Scalar len = std::hypot(ex, ey);
+  const Scalar len = std::sqrt(ex * ex + ey * ey);
   if (!(len > 0)) return false;
   const Scalar mx = -ey / len, my = ex / len;
   // Side of q (the origin) relative to the segment's line.
@@ -339,7 +339,7 @@ void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
   for (const Index i : scratch.indices) {
     const Vec3 d = positions[i] - q;
     const Scalar x = d.dot(u), y = d.dot(v);
-    const Scalar rho = std::hypot(x, y);
+    const Scalar rho = std::sqrt(x * x + y * y);  // std::hypot is several times slower
     if (rho <= kCoincident * radius) continue;
     scratch.fan.push_back({i, x, y, d.dot(n), rho, 0});
   }
