@@ -745,14 +745,18 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
         // search (more points, planes tilted up to 75 degrees from n(q)) for the very few points
         // where the normals turn by tens of degrees within h / 20 of q.
         tried.assign(1, triangle.vertices);
+        // The alternatives skip Case 2's jittered restarts: Newton follows Eqs. 11-12 on each,
+        // and the next plane does better than restarts on this one.
+        DetailOptions alternative_options = options;
+        alternative_options.max_jitters = 0;
         for (const detail::AlternativeOptions& search : kAlternativeSearches) {
           detail::alternative_triangles(coarse.index(), q, normal_q, triangle_options, search,
                                         scratch, alternatives);
           for (const auto& vertices : alternatives) {
             if (std::find(tried.begin(), tried.end(), vertices) != tried.end()) continue;
             tried.push_back(vertices);
-            const Solution s =
-                solve_on_triangle(coarse, coarse_positions, vertices, q, normal_q, seed, options);
+            const Solution s = solve_on_triangle(coarse, coarse_positions, vertices, q, normal_q,
+                                                 seed, alternative_options);
             if (s.degenerate || !(s.error2 < best.error2)) continue;
             const bool damped = best.damped, jittered = best.jittered;
             best = s;
