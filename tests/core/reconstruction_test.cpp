@@ -452,8 +452,33 @@ TEST(Scans, OpenCamelHead) { reconstruct_scan({"camelhead.ply", 1, -1, true}); }
 // filter empties the far side of a crease, which looks like a boundary (4.9% outside T).
 TEST(Scans, FandiskCreases) { reconstruct_scan({"fandisk.ply"}); }
 // 15 registered range scans: noisy, multi-layered, thin parts, many holes. Every 8th point
-// (137,376, about the paper's Igea); the full 1.1M points take too long for the suite.
+// (137,376, about the paper's Igea), held to every bound of reconstruct_scan().
 TEST(Scans, HappyBuddhaEvery8th) { reconstruct_scan({"happy-1m.ply", 8}); }
+
+// The full 1.1M points (about 20 s here): the RMS bar of 1e-6. At full density a handful
+// of points have no q with p - q parallel to n(q) near them at all (three at the time of
+// writing, each reconstructed to within 1e-3 of the bounding box), so the per-point bounds of
+// reconstruct_scan() are replaced by a count of such points.
+TEST(Scans, HappyBuddhaFullMeetsTheRmsBar) {
+  const std::string path = test::shared_data_file("happy-1m.ply");
+  if (path.empty()) GTEST_SKIP() << "happy-1m.ply not present";
+  const PointSet input = read_point_set(path);
+  const AnalysisResult a = analyze(input);
+  const Scalar unit = unit_of(input);
+  for (const SynthesisVariant v : {SynthesisVariant::kExact, SynthesisVariant::kFast}) {
+    const std::vector<PointSet> levels = synthesize(a.hierarchy, variant(v));
+    ASSERT_TRUE(all_finite(levels.back().positions));
+    const PointError err = point_error(levels.back().positions, input.positions, unit);
+    EXPECT_LE(err.rms, kExact) << "variant " << int(v) << " max " << err.max;
+    std::size_t above = 0;
+    for (std::size_t i = 0; i < input.size(); ++i) {
+      above += (levels.back().positions[i] - input.positions[i]).norm() > kExactMax * unit;
+    }
+    EXPECT_LE(above, 50u) << "variant " << int(v);
+  }
+  EXPECT_LE(a.stats.totals().projection_failed, 10u);
+  EXPECT_EQ(a.stats.totals().gave_up, 0u);
+}
 
 }  // namespace
 }  // namespace mps
