@@ -2,6 +2,7 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <cmath>
 #include <random>
 
 #include "mps/knn.h"
@@ -78,6 +79,30 @@ TEST(KnnIndex, TiesAtTheKthDistanceResolvedByLowestIndex) {
         const auto oracle = brute_force(points, q);
         ASSERT_EQ(idx.size(), k);
         for (std::size_t j = 0; j < k; ++j) ASSERT_EQ(idx[j], oracle[j].second) << "leaf " << leaf;
+      }
+    }
+  }
+}
+
+// Above 16k points the tree is built by parallel tasks; it must answer as the brute force does,
+// duplicates and coplanar points included (half the points on one spot, a coplanar grid).
+TEST(KnnIndex, ParallelBuildMatchesBruteForce) {
+  std::vector<Vec3> half_duplicates = random_points(40000, 31);
+  for (std::size_t i = 0; i < half_duplicates.size(); i += 2) half_duplicates[i] = Vec3(0.1, 0.2, 0.3);
+  std::vector<Vec3> grid = random_points(40000, 32);
+  for (Vec3& p : grid) p = Vec3(std::round(20 * p.x()), std::round(20 * p.y()), 0);
+  for (const auto& points : {half_duplicates, grid}) {
+    const KnnIndex index(points);
+    const auto queries = random_points(100, 33);
+    std::vector<Index> idx;
+    std::vector<Scalar> d2;
+    for (std::size_t q = 0; q < queries.size(); ++q) {
+      const Vec3 x = q % 2 ? points[q * 397] : Vec3(20 * queries[q]);
+      index.knn(x, 12, idx, d2);
+      const auto all = brute_force(points, x);
+      ASSERT_EQ(idx.size(), 12u);
+      for (std::size_t j = 0; j < 12; ++j) {
+        EXPECT_EQ(idx[j], all[j].second) << "query " << q << " rank " << j;
       }
     }
   }
