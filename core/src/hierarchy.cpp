@@ -188,10 +188,9 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     } else if (l == level_count - 1 && !options.synthesize_input_normals) {
       // The input's own (normalized) normals stay: nothing is built on the finest level.
     } else {
-      auto index = std::make_shared<const KnnIndex>(levels[ul].positions);
-      levels[ul].normals = covariance_normals(levels[ul].positions, *index,
-                                              extraction.projected_normals, hierarchy.normal_k);
-      previous_index = std::move(index);
+      // The very computation synthesis runs for this level.
+      previous_index =
+          detail::synthesized_normals(levels[ul], extraction.projected_normals, hierarchy.normal_k);
     }
     add_stage(stats.stages, "level normals", seconds_since(t));
     extracted += double(levels[ul].size());
