@@ -5,8 +5,8 @@
 #include <Eigen/LU>
 
 #include <algorithm>
-#include <initializer_list>
 #include <cmath>
+#include <initializer_list>
 #include <limits>
 
 #include "base_triangle.h"
@@ -388,6 +388,31 @@ class ProjectionSolver {
     return x.residual.norm() <= tolerance * x.h;
   }
 
+  /// Beyond the paper: the last resort after solve(p) failed, when no q with p - q parallel to
+  /// n(q) was found. The feet on S_P of `starts` (by the plane iteration) and those solve()
+  /// computed for its seeds (of p and of its nearest points of P) are compared, and the foot whose
+  /// normal line passes nearest p is kept: the detail then loses about |(p - q) x n(q)|. The
+  /// oscillating iterate of Psi kept before lost up to 1e-3 of the bounding box on the three
+  /// such points of happy-1m; this foot, 1.4e-4 to 8e-4.
+  void nearest_normal_line_foot(const Vec3& p, std::initializer_list<Vec3> starts, Vec3& q,
+                                Vec3& normal_q) const {
+    Scalar best = std::numeric_limits<Scalar>::infinity();
+    const auto consider = [&](const ProjectionResult& foot) {
+      const Scalar miss = (p - foot.point).cross(foot.normal).norm();
+      if (miss < best) {
+        best = miss;
+        q = foot.point;
+        normal_q = foot.normal;
+      }
+    };
+    for (const Vec3& start : starts) {
+      if (!start.allFinite()) continue;
+      const ProjectionResult foot = surface_.project(start, ProjectionKind::kPlaneIteration);
+      if (foot.point.allFinite() && foot.normal.allFinite()) consider(foot);
+    }
+    for (const ProjectionResult& foot : feet_) consider(foot);
+  }
+
   bool newton(const Vec3& p, Point& x, Scalar tolerance, int max_iterations) const {
     for (int it = 0; it < max_iterations; ++it) {
       if (converged(x, tolerance)) return true;
@@ -430,6 +455,7 @@ class ProjectionSolver {
   bool solve(const Vec3& p, const Vec3& x0, Vec3& q, Vec3& normal_q) const {
     p_ = p;
     best_relative_ = std::numeric_limits<Scalar>::infinity();
+    feet_.clear();
     for (const Vec3& start : {x0, p}) {
       if (!start.allFinite()) continue;
       Point x = evaluate(p, start);
@@ -447,6 +473,7 @@ class ProjectionSolver {
     for (std::size_t i = 0; i <= neighbours.size(); ++i) {
       const Vec3& seed = i == 0 ? p : surface_.points().positions[neighbours[i - 1]];
       const ProjectionResult start = surface_.project(seed, ProjectionKind::kPlaneIteration);
+      if (start.point.allFinite() && start.normal.allFinite()) feet_.push_back(start);
       if (start.converged && start.point.allFinite()) seeds.push_back(start.point);
     }
     // 1. The path from p's foot (the q that is connected to it).
@@ -551,35 +578,9 @@ class ProjectionSolver {
   mutable Vec3 p_ = Vec3::Constant(std::numeric_limits<Scalar>::quiet_NaN());
   mutable Point best_;
   mutable Scalar best_relative_ = std::numeric_limits<Scalar>::infinity();
+  /// The plane-iteration feet of solve()'s seeds (finite ones), for nearest_normal_line_foot().
+  mutable std::vector<ProjectionResult> feet_;
 };
-
-/// Beyond the paper: the last resort where no q with p - q parallel to n(q) was found. Each
-/// candidate (the given starts and p's nearest points of P) is taken to S_P by the plane
-/// iteration, and the foot whose normal line passes nearest p is kept: the detail then loses
-/// about |(p - q) x n(q)|. The oscillating iterate of Psi kept before lost up to 1e-3 of the
-/// bounding box on the three such points of happy-1m; this foot, 1.4e-4 to 8e-4.
-void nearest_normal_line_foot(const MlsSurface& surface, const Vec3& p,
-                              std::initializer_list<Vec3> starts, Vec3& q, Vec3& normal_q) {
-  // The given starts, then p's nearest points of P (as ProjectionSolver's seeds).
-  constexpr std::size_t kNearest = 24;
-  std::vector<Vec3> candidates(starts);
-  std::vector<Index> nearest;
-  std::vector<Scalar> d2;
-  surface.index().knn(p, kNearest, nearest, d2);
-  for (const Index j : nearest) candidates.push_back(surface.points().positions[j]);
-  Scalar best = std::numeric_limits<Scalar>::infinity();
-  for (const Vec3& c : candidates) {
-    if (!c.allFinite()) continue;
-    const ProjectionResult foot = surface.project(c, ProjectionKind::kPlaneIteration);
-    if (!foot.point.allFinite() || !foot.normal.allFinite()) continue;
-    const Scalar miss = (p - foot.point).cross(foot.normal).norm();
-    if (miss < best) {
-      best = miss;
-      q = foot.point;
-      normal_q = foot.normal;
-    }
-  }
-}
 
 /// Barycentric coordinates (beta1, beta2) of r in (p0, p1, p2), least squares when degenerate.
 void barycentric(const Vec3& r, const Vec3& p0, const Vec3& p1, const Vec3& p2, Scalar& beta1,
@@ -718,7 +719,7 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
           ProjectionSolver::Point nearest;
           const Vec3 last = q;
           const Vec3 best = solver.best_evaluated(nearest) ? nearest.target : last;
-          nearest_normal_line_foot(coarse, p, {last, best, p}, q, normal_q);
+          solver.nearest_normal_line_foot(p, {last, best}, q, normal_q);
         }
       }
       if (!q.allFinite() || !normal_q.allFinite()) {  // never propagate a NaN
