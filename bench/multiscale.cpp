@@ -1,10 +1,10 @@
 #include "multiscale.h"
 
-#include <omp.h>
-
 #include <chrono>
 #include <stdexcept>
 #include <string>
+
+#include "parallel.h"  // core/src: mps::detail::ScopedThreads
 
 namespace mps::bench {
 namespace {
@@ -13,30 +13,6 @@ using Clock = std::chrono::steady_clock;
 
 double seconds_since(Clock::time_point start) {
   return std::chrono::duration<double>(Clock::now() - start).count();
-}
-
-/// Sets OpenMP's thread count for a scope (0 leaves it) and restores it.
-class ScopedThreads {
- public:
-  explicit ScopedThreads(int threads) : previous_(omp_get_max_threads()) {
-    if (threads > 0) omp_set_num_threads(threads);
-  }
-  ~ScopedThreads() { omp_set_num_threads(previous_); }
-  ScopedThreads(const ScopedThreads&) = delete;
-  ScopedThreads& operator=(const ScopedThreads&) = delete;
-
- private:
-  int previous_;
-};
-
-void add_stage(std::vector<StageTime>& stages, const std::string& name, double seconds) {
-  for (StageTime& s : stages) {
-    if (s.stage == name) {
-      s.seconds += seconds;
-      return;
-    }
-  }
-  stages.push_back({name, seconds});
 }
 
 /// Level l from level l-1: q_i = Psi(p_i^{l-1}) on S_{P^{l-1}}, p_i^l = q_i + d_i n(q_i). With
@@ -91,7 +67,7 @@ std::size_t MultiscaleRepresentation::elements() const {
 MultiscaleAnalysis analyze_multiscale(const PointSet& input, const MultiscaleOptions& options) {
   if (!input.has_normals()) throw std::invalid_argument("analyze_multiscale: input needs normals");
   if (options.levels < 2) throw std::invalid_argument("analyze_multiscale: levels must be >= 2");
-  const ScopedThreads threads(options.threads);
+  const mps::detail::ScopedThreads threads(options.threads);
   const auto total_start = Clock::now();
   MultiscaleAnalysis result;
   const int finest = options.levels - 1;
@@ -143,7 +119,7 @@ MultiscaleAnalysis analyze_multiscale(const PointSet& input, const MultiscaleOpt
 
 PointSet synthesize_multiscale(const MultiscaleRepresentation& representation,
                                const MultiscaleOptions& options, std::vector<StageTime>* stages) {
-  const ScopedThreads threads(options.threads);
+  const mps::detail::ScopedThreads threads(options.threads);
   std::vector<StageTime> local;
   PointSet current = representation.base;
   for (int l = 1; l < representation.level_count(); ++l) {

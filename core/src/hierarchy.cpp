@@ -41,16 +41,6 @@ double seconds_since(Clock::time_point start) {
   return std::chrono::duration<double>(Clock::now() - start).count();
 }
 
-void add_stage(std::vector<StageTime>& stages, const std::string& name, double seconds) {
-  for (StageTime& s : stages) {
-    if (s.stage == name) {
-      s.seconds += seconds;
-      return;
-    }
-  }
-  stages.push_back({name, seconds});
-}
-
 void report(const ProgressCallback& progress, const std::string& stage, int level,
             double fraction) {
   if (progress && !progress({stage, level, std::clamp(fraction, 0.0, 1.0)})) throw Cancelled();

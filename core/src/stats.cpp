@@ -17,6 +17,16 @@ DetailOutcomeCounts& DetailOutcomeCounts::operator+=(const DetailOutcomeCounts& 
   return *this;
 }
 
+void add_stage(std::vector<StageTime>& stages, const std::string& stage, double seconds) {
+  for (StageTime& s : stages) {
+    if (s.stage == stage) {
+      s.seconds += seconds;
+      return;
+    }
+  }
+  stages.push_back({stage, seconds});
+}
+
 DetailOutcomeCounts AnalysisStats::totals() const {
   DetailOutcomeCounts sum;
   for (const LevelStats& level : levels) sum += level.outcomes;

@@ -33,6 +33,10 @@ struct StageTime {
   double seconds = 0;
 };
 
+/// Adds `seconds` to the entry of `stages` named `stage`, appending the entry on first use (so a
+/// stage run once per level sums over the levels).
+void add_stage(std::vector<StageTime>& stages, const std::string& stage, double seconds);
+
 struct LevelStats {
   int level = 0;
   std::size_t points = 0;
