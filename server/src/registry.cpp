@@ -37,10 +37,10 @@ std::string Registry::add(std::string name, PointSet input) {
   const std::uint64_t order = next_id_++;
   std::string id = "h" + std::to_string(order);
   Entry entry;
-  entry.id = id;
-  entry.name = std::move(name);
-  entry.input = std::make_shared<const PointSet>(std::move(input));
-  entry.held_bytes = bytes;
+  entry.view.id = id;
+  entry.view.name = std::move(name);
+  entry.view.input = std::make_shared<const PointSet>(std::move(input));
+  entry.view.held_bytes = bytes;
   entry.order = order;
   entries_.emplace(id, std::move(entry));
   return id;
@@ -54,13 +54,9 @@ const Registry::Entry& Registry::find(const std::string& id) const {
   return it->second;
 }
 
-EntryView Registry::view_of(const Entry& e) {
-  return EntryView{e.id, e.name, e.input, e.snapshot, e.analysis, e.held_bytes};
-}
-
 EntryView Registry::view(const std::string& id) const {
   std::lock_guard lock(mutex_);
-  return view_of(find(id));
+  return find(id).view;
 }
 
 std::vector<EntryView> Registry::list() const {
@@ -70,13 +66,13 @@ std::vector<EntryView> Registry::list() const {
   std::sort(ordered.begin(), ordered.end(),
             [](const Entry* a, const Entry* b) { return a->order < b->order; });
   std::vector<EntryView> out;
-  for (const Entry* e : ordered) out.push_back(view_of(*e));
+  for (const Entry* e : ordered) out.push_back(e->view);
   return out;
 }
 
 Snapshot Registry::snapshot(const std::string& id, std::uint64_t version) const {
   std::lock_guard lock(mutex_);
-  const Entry& e = find(id);
+  const EntryView& e = find(id).view;
   if (!e.snapshot.model) {
     throw ServiceError(grpc::StatusCode::FAILED_PRECONDITION,
                        "hierarchy '" + id + "' is not analysed yet; run analyze first");
@@ -102,7 +98,7 @@ Registry::WriterLock Registry::lock_writer(const std::string& id) {
 
 std::size_t Registry::held_bytes_locked() const {
   std::size_t total = 0;
-  for (const auto& [id, e] : entries_) total += e.held_bytes;
+  for (const auto& [id, e] : entries_) total += e.view.held_bytes;
   return total;
 }
 
@@ -128,7 +124,7 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
       throw ServiceError(grpc::StatusCode::ABORTED,
                          "hierarchy '" + id + "' was deleted while it was being changed");
     }
-    Entry& e = it->second;
+    EntryView& e = it->second.view;
     if (e.snapshot.version != based_on) {
       throw ServiceError(grpc::StatusCode::ABORTED,
                          "hierarchy '" + id + "' changed to version " +
@@ -159,7 +155,7 @@ std::optional<Snapshot> Registry::wait_for_change(const std::string& id, std::ui
   const auto ready = [&] {
     if (shutdown_.load()) return true;
     const auto it = entries_.find(id);
-    return it == entries_.end() || it->second.snapshot.version != version;
+    return it == entries_.end() || it->second.view.snapshot.version != version;
   };
   changed_.wait_for(lock, wait, ready);
   if (shutdown_.load()) {
@@ -169,7 +165,7 @@ std::optional<Snapshot> Registry::wait_for_change(const std::string& id, std::ui
   if (it == entries_.end()) {
     throw ServiceError(grpc::StatusCode::NOT_FOUND, "hierarchy '" + id + "' was deleted");
   }
-  if (it->second.snapshot.version != version) out = it->second.snapshot;
+  if (it->second.view.snapshot.version != version) out = it->second.view.snapshot;
   return out;
 }
 

@@ -131,18 +131,12 @@ class Registry {
 
  private:
   struct Entry {
-    std::string id;
-    std::string name;
-    std::shared_ptr<const PointSet> input;
-    Snapshot snapshot;
-    std::optional<AnalysisStats> analysis;
-    std::size_t held_bytes = 0;
+    EntryView view;  ///< what Info and List copy out
     std::shared_ptr<std::mutex> writer = std::make_shared<std::mutex>();
     std::uint64_t order = 0;
   };
   const Entry& find(const std::string& id) const;  // requires mutex_
   std::size_t held_bytes_locked() const;
-  static EntryView view_of(const Entry& e);
 
   Limits limits_;
   mutable std::mutex mutex_;
