@@ -10,6 +10,7 @@
 
 #include <Eigen/Eigenvalues>
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstddef>
 #include <memory>
@@ -227,6 +228,85 @@ bool condition_holds(const Vec3& x, const Vec3& n_x, const std::vector<Vec3>& po
   return fit.lambda0 < nu * fit.lambda1;
 }
 
+/// A monotone stand-in for the angle of (x, y) in [0, 2 pi): the "diamond angle" in [0, 4).
+inline Scalar diamond_angle(Scalar x, Scalar y) {
+  const Scalar t = y / (std::abs(x) + std::abs(y));
+  if (x >= 0) return y >= 0 ? t : 4 + t;
+  return 2 - t;
+}
+
+/// diamond_angle(cos(2 pi / 3), sin(2 pi / 3)).
+constexpr Scalar kTwoThirdsPiKey = Scalar(1.3660254037844);  // 2 - sin / (|cos| + sin), rounded down
+
+/// The outward direction of a centroid on the boundary of the sampled surface, or zero: the
+/// bisector of the largest angular gap of its neighbourhood nb (itself excluded) around x in the
+/// plane normal to n_x, when that gap exceeds the angle whose (cos, sin) has the diamond angle
+/// min_gap_key. `fan` is scratch. No trigonometry: the neighbours are sorted by diamond angle and
+/// the gaps compared by the diamond angle of their (cos, sin), both monotone in the true angle.
+Vec3 boundary_direction(const Vec3& x, const Vec3& n_x, const std::vector<Vec3>& positions,
+                        const std::vector<detail::Neighbour>& nb, Scalar min_gap_key,
+                        std::vector<std::array<Scalar, 3>>& fan) {
+  const Vec3 axis = std::abs(n_x.x()) < Scalar(0.9) ? Vec3::UnitX() : Vec3::UnitY();
+  const Vec3 u = (axis - axis.dot(n_x) * n_x).normalized();
+  const Vec3 v = n_x.cross(u);
+  const Scalar reach2 = nb.empty() ? 0 : nb.back().d2;
+  // Most centroids are inside the surface: a neighbour in each of the six 60-degree sectors
+  // around x bounds every gap below 2 pi / 3, with no sorting.
+  if (min_gap_key >= kTwoThirdsPiKey) {
+    constexpr Scalar kSqrt3 = Scalar(1.7320508075688772);
+    unsigned sectors = 0;
+    for (const detail::Neighbour& m : nb) {
+      const Vec3 d = positions[m.index] - x;
+      const Scalar dx = d.dot(u), dy = d.dot(v);
+      if (dx == 0 && dy == 0) continue;
+      const Scalar ay = std::abs(dy);
+      const unsigned half = ay < kSqrt3 * dx ? 0 : (ay >= kSqrt3 * std::abs(dx) ? 1 : 2);
+      sectors |= 1u << (dy >= 0 ? half : 5 - half);
+    }
+    if (sectors == 0x3f) return Vec3::Zero();
+  }
+  fan.clear();
+  for (const detail::Neighbour& m : nb) {
+    const Vec3 d = positions[m.index] - x;
+    const Scalar dx = d.dot(u), dy = d.dot(v);
+    const Scalar rho = std::sqrt(dx * dx + dy * dy);
+    if (!(rho > Scalar(1e-9) * std::sqrt(reach2))) continue;  // x itself, a duplicate, or above x
+    fan.push_back({diamond_angle(dx, dy), dx / rho, dy / rho});
+  }
+  if (fan.size() < 2) return Vec3::Zero();
+  std::sort(fan.begin(), fan.end(),
+            [](const std::array<Scalar, 3>& a, const std::array<Scalar, 3>& b) { return a[0] < b[0]; });
+  // The gap from fan[i] counter-clockwise to the next one, as (cos, sin) of its angle.
+  Scalar best_key = -1;
+  std::size_t best = 0;
+  for (std::size_t i = 0; i < fan.size(); ++i) {
+    const auto& a = fan[i];
+    const auto& b = fan[(i + 1) % fan.size()];
+    const Scalar c = a[1] * b[1] + a[2] * b[2];
+    // D(alpha + pi) = D(alpha) + 2, so the sorted keys' difference tells whether the gap is below
+    // or above pi exactly; it fixes the side of a rounded sin near 0 (a gap of about 0 is not one
+    // of about 2 pi; all neighbours on one ray make the wrap-around gap 2 pi).
+    const Scalar da = b[0] - a[0] + (i + 1 == fan.size() ? 4 : 0);
+    Scalar s = a[1] * b[2] - a[2] * b[1];
+    if ((da < 2 && s < 0) || (da > 2 && s > 0)) s = 0;
+    const Scalar key = s == 0 && c > 0 ? (da > 2 ? Scalar(4) : Scalar(0)) : diamond_angle(c, s);
+    if (key > best_key) {
+      best_key = key;
+      best = i;
+    }
+  }
+  if (!(best_key > min_gap_key)) return Vec3::Zero();
+  const auto& a = fan[best];
+  const auto& b = fan[(best + 1) % fan.size()];
+  // a + b = 2 cos(theta / 2) times the bisector: flip it for a gap above pi; at exactly pi it
+  // vanishes, and the bisector is a turned by pi / 2.
+  const Vec3 sum = (a[1] + b[1]) * u + (a[2] + b[2]) * v;
+  const Vec3 bisector = best_key < 2 ? sum : -sum;
+  const Scalar len = bisector.norm();
+  if (best_key == 2 || !(len > Scalar(1e-12))) return -a[2] * u + a[1] * v;
+  return bisector / len;
+}
+
 /// Scratch of input_holds, one per thread.
 struct InputScratch {
   std::vector<std::pair<Scalar, Index>> candidates;  // (d2, input id), then sorted
@@ -432,6 +512,13 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
   std::vector<char> fails(clusters.size(), 0);
   std::vector<char> input_fails(clusters.size(), 0);
   std::vector<Scalar> knn_radius(clusters.size(), 0);
+  // Outward direction of the centroids on the sampled surface's boundary (zero inside), from the
+  // neighbourhood of the round that last checked them: the others keep their neighbours.
+  const bool boundaries = options.boundary_gap > 0;
+  std::vector<Vec3> outward(boundaries ? clusters.size() : 0, Vec3::Zero());
+  const Scalar boundary_gap = std::min(options.boundary_gap, Scalar(6.283185307179586));
+  const Scalar gap_key = diamond_angle(std::cos(boundary_gap), std::sin(boundary_gap)) +
+                         (boundary_gap >= Scalar(6.283185307179586) ? 4 : 0);
   PointSet centroids;
   // kNN among the current centroids without rebuilding a kd-tree over all of them every round:
   // a base tree (of round 0, or of the last round that rebuilt it; its split entries are skipped)
@@ -448,9 +535,10 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     const std::size_t m = clusters.size();
     centroids.positions.resize(m);
     centroids.normals.resize(m);
-    for (std::size_t c = 0; c < m; ++c) {
-      centroids.positions[c] = info[c].p;
-      centroids.normals[c] = info[c].n;
+#pragma omp parallel for schedule(static)
+    for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
+      centroids.positions[std::size_t(sc)] = info[std::size_t(sc)].p;
+      centroids.normals[std::size_t(sc)] = info[std::size_t(sc)].n;
     }
     // A dirty centroid costs a (k + 8)-query of the base tree plus a k-query of the extra one
     // once the base has dead entries, against one k-query of a fresh tree. When many are dirty
@@ -507,6 +595,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
       std::vector<Index> idx;
       std::vector<Scalar> d2;
       std::vector<detail::Neighbour> nb;
+      std::vector<std::array<Scalar, 3>> fan;
       InputScratch scratch;
 #pragma omp for schedule(dynamic, 256)
       for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
@@ -514,6 +603,10 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
         if (!dirty[c]) continue;
         neighbours(centroids.positions[c], idx, d2, nb);
         knn_radius[c] = std::sqrt(nb.back().d2);
+        if (boundaries) {
+          outward[c] = boundary_direction(centroids.positions[c], centroids.normals[c],
+                                          centroids.positions, nb, gap_key, fan);
+        }
         fails[c] =
             !condition_holds(centroids.positions[c], centroids.normals[c], centroids.positions,
                              centroids.normals, nb, options.normal_agreement, options.flatness);
@@ -532,18 +625,16 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     }
     if (tag_count == 0 || round >= options.max_refinement_rounds) break;
 
-    // Split every tagged cluster once, in place in the cluster order.
-    std::vector<Range> next_clusters;
-    std::vector<Centroid> next_info;
-    std::vector<char> next_dirty, next_fails, next_input_fails;
-    std::vector<Index> next_base_of;
-    std::vector<Scalar> next_radius;
-    next_clusters.reserve(m + tag_count);
-    next_info.reserve(m + tag_count);
-    std::vector<Index> split_ids;
+    // Split every tagged cluster once, in place in the cluster order: cluster c moves to slot
+    // slot[c] of the next round (two slots when it splits). The slots come from one serial scan;
+    // the arrays are filled in parallel (this bookkeeping ran serially before, 0.16 s per
+    // clustering of happy-1m).
     std::vector<Index> tagged_ids;
     tagged_ids.reserve(tag_count);
-    for (std::size_t c = 0; c < m; ++c) {
+    std::vector<std::size_t> slot(m);
+    for (std::size_t c = 0, at = 0; c < m; ++c) {
+      slot[c] = at;
+      at += tagged[c] ? 2 : 1;
       if (tagged[c]) tagged_ids.push_back(Index(c));
     }
     std::vector<std::pair<Range, Range>> halves(tag_count);
@@ -555,30 +646,43 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     const std::vector<char> near_split =
         near_split_clusters(tagged, info, knn_radius, centroids.positions, *base, base_to_current,
                             extra, extra_to_current);
-    for (std::size_t c = 0; c < m; ++c) {
+    const std::size_t next_m = m + tag_count;
+    std::vector<Range> next_clusters(next_m);
+    std::vector<Centroid> next_info(next_m);
+    std::vector<char> next_dirty(next_m), next_fails(next_m), next_input_fails(next_m);
+    std::vector<Index> next_base_of(next_m);
+    std::vector<Scalar> next_radius(next_m);
+    std::vector<Vec3> next_outward(boundaries ? next_m : 0);
+#pragma omp parallel for schedule(dynamic, 1024)
+    for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
+      const auto c = std::size_t(sc);
+      const std::size_t at = slot[c];
       if (!tagged[c]) {
-        next_clusters.push_back(clusters[c]);
-        next_info.push_back(info[c]);
-        next_dirty.push_back(near_split[c]);
-        next_fails.push_back(fails[c]);
-        next_input_fails.push_back(input_fails[c]);
-        next_radius.push_back(knn_radius[c]);
-        next_base_of.push_back(base_of[c]);
+        next_clusters[at] = clusters[c];
+        next_info[at] = info[c];
+        next_dirty[at] = near_split[c];
+        next_fails[at] = fails[c];
+        next_input_fails[at] = input_fails[c];
+        next_radius[at] = knn_radius[c];
+        if (boundaries) next_outward[at] = outward[c];
+        next_base_of[at] = base_of[c];
         continue;
       }
-      const auto& pair = halves[split_ids.size()];
-      split_ids.push_back(Index(c));
+      const auto& pair = halves[at - c];  // at - c = the tagged clusters before c
+      std::size_t h = at;
       for (const Range& half : {pair.first, pair.second}) {
-        next_clusters.push_back(half);
-        next_info.push_back(centroid_of(items, normals, half));
-        next_dirty.push_back(1);
-        next_fails.push_back(0);
-        next_input_fails.push_back(0);
-        next_radius.push_back(0);
-        next_base_of.push_back(kNone);
+        next_clusters[h] = half;
+        next_info[h] = centroid_of(items, normals, half);
+        next_dirty[h] = 1;
+        next_fails[h] = 0;
+        next_input_fails[h] = 0;
+        next_radius[h] = 0;
+        if (boundaries) next_outward[h] = Vec3::Zero();
+        next_base_of[h] = kNone;
+        ++h;
       }
     }
-    result.clusters_split_by_refinement += split_ids.size();
+    result.clusters_split_by_refinement += tag_count;
     result.refinement_rounds = round + 1;
     clusters = std::move(next_clusters);
     info = std::move(next_info);
@@ -587,8 +691,96 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     input_fails = std::move(next_input_fails);
     base_of = std::move(next_base_of);
     knn_radius = std::move(next_radius);
+    outward = std::move(next_outward);
   }
 
+  if (boundaries) {
+    // A boundary cluster is represented at its outermost extent: the centroid moved along the
+    // outward direction b, in its tangent plane, by max over members of (p_i - c) . b. With plain
+    // centroids the coarse level ends about half a cluster inside the finer one's boundary, and
+    // every finer point beyond it has its r outside T (Section 4.2.3).
+    const std::size_t m = clusters.size();
+    std::vector<char> moved(m, 0);
+#pragma omp parallel for schedule(dynamic, 2048)
+    for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
+      const auto c = std::size_t(sc);
+      const Vec3& b = outward[c];
+      if (b.isZero() || clusters[c].size() < 2) continue;
+      Scalar reach = 0;
+      for (std::size_t i = clusters[c].begin; i < clusters[c].end; ++i) {
+        reach = std::max(reach, (items[i].p - info[c].p).dot(b));
+      }
+      centroids.positions[c] = info[c].p + reach * b;
+      moved[c] = reach > 0;
+    }
+    // The moves must keep what refinement established: every centroid passes the test of
+    // Section 4.1, is a singleton, or sits where the input fails it too. Recheck all of them on
+    // the final positions; around a centroid that now breaks this, the moves are undone, until
+    // none does (undoing every move gives back refinement's own final state).
+    std::vector<char> bad(m, 0);
+    std::vector<Vec3> original_positions;
+    std::unique_ptr<KnnIndex> original_index;
+    for (int pass = 0; pass < 8; ++pass) {
+      const KnnIndex final_index(centroids.positions);
+      std::size_t bad_count = 0;
+#pragma omp parallel reduction(+ : bad_count)
+      {
+        std::vector<Index> idx;
+        std::vector<Scalar> d2;
+        std::vector<detail::Neighbour> nb;
+        InputScratch scratch;
+#pragma omp for schedule(dynamic, 256)
+        for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
+          const auto c = std::size_t(sc);
+          final_index.knn(centroids.positions[c], k, idx, d2);
+          nb.resize(idx.size());
+          for (std::size_t h = 0; h < idx.size(); ++h) nb[h] = {d2[h], idx[h]};
+          fails[c] =
+              !condition_holds(centroids.positions[c], centroids.normals[c], centroids.positions,
+                               centroids.normals, nb, options.normal_agreement, options.flatness);
+          input_fails[c] = fails[c] && clusters[c].size() > 1 &&
+                           options.refine_only_where_input_holds &&
+                           !input_holds(items, normals, clusters, clusters[c],
+                                        centroids.positions[c], nb, k, options.normal_agreement,
+                                        options.flatness, scratch);
+          bad[c] = fails[c] && clusters[c].size() > 1 && !input_fails[c];
+          bad_count += bad[c];
+        }
+      }
+      if (bad_count == 0) break;
+      // Undo every move that can have changed c's neighbourhood: the moved centroids now in it,
+      // and those that left it, found by their unmoved positions (a move is at most max_move).
+      if (!original_index) {
+        original_positions.resize(m);
+        for (std::size_t c = 0; c < m; ++c) original_positions[c] = info[c].p;
+        original_index = std::make_unique<KnnIndex>(original_positions);
+      }
+      Scalar max_move = 0;
+      for (std::size_t c = 0; c < m; ++c) {
+        if (moved[c]) max_move = std::max(max_move, (centroids.positions[c] - info[c].p).norm());
+      }
+      std::size_t undone = 0;
+      std::vector<Index> idx, around;
+      std::vector<Scalar> d2;
+      for (std::size_t c = 0; c < m; ++c) {
+        if (!bad[c]) continue;
+        final_index.knn(centroids.positions[c], k, idx, d2);
+        const Scalar reach = std::sqrt(d2.back()) + 2 * max_move;
+        original_index->radius(centroids.positions[c], reach * (1 + 1e-9), around, d2);
+        idx.insert(idx.end(), around.begin(), around.end());
+        idx.push_back(Index(c));
+        for (const Index j : idx) {
+          if (!moved[j]) continue;
+          centroids.positions[j] = info[j].p;
+          moved[j] = 0;
+          ++undone;
+        }
+      }
+      if (undone == 0) break;  // refinement itself stopped at max_refinement_rounds
+    }
+    result.boundary_centroids =
+        static_cast<std::size_t>(std::count(moved.begin(), moved.end(), char(1)));
+  }
   result.failing_after_refinement =
       static_cast<std::size_t>(std::count(fails.begin(), fails.end(), char(1)));
   result.failing_in_input =

@@ -16,7 +16,12 @@ CoarseningResult coarsen(const PointSet& fine, const CoarseningOptions& options)
   // Phi: project every point of P^l onto the MLS surface of Lambda(P^l). The paper downsamples
   // before smoothing so that a constant k gives a kernel that widens level by level (about 3x the
   // area each time), which is what removes one frequency band per level.
-  ClusteringResult support = cluster_downsample(fine, options.clustering);
+  // Lambda(P^l) only carries Phi's kernel: the boundary representatives
+  // (ClusteringOptions::boundary_gap) serve the base triangles on P^{l-1}, so they are left to
+  // the second Lambda (they cost ~4% of a clustering).
+  ClusteringOptions support_options = options.clustering;
+  support_options.boundary_gap = 0;
+  ClusteringResult support = cluster_downsample(fine, support_options);
   CoarseningResult result;
   if (options.min_support_reduction > 0 &&
       Scalar(fine.size()) < options.min_support_reduction * Scalar(support.centroids.size())) {

@@ -17,8 +17,10 @@
 namespace mps {
 namespace {
 
-/// Every point in exactly one cluster, no empty cluster, centroids the means of their members and
-/// centroid normals their normalized average normals.
+/// Every point in exactly one cluster, no empty cluster, centroid normals the normalized average
+/// normals of their members, and centroids the means of their members, except the
+/// r.boundary_centroids ones moved from the mean in its tangent plane (normal to the centroid
+/// normal), by no more than the cluster's radius (ClusteringOptions::boundary_gap).
 void expect_partition(const PointSet& points, const ClusteringResult& r) {
   const std::size_t m = r.centroids.size();
   ASSERT_EQ(r.cluster_of.size(), points.size());
@@ -32,12 +34,25 @@ void expect_partition(const PointSet& points, const ClusteringResult& r) {
     normal[r.cluster_of[i]] += points.normals[i];
   }
   const Scalar unit = bounding_box(points.positions).largest_side();
+  const Scalar tolerance = 1e-12 * std::max(unit, Scalar(1));
+  std::vector<Scalar> radius(m, 0);
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    const Index c = r.cluster_of[i];
+    radius[c] =
+        std::max(radius[c], (points.positions[i] - sum[c] / Scalar(members[c])).norm());
+  }
+  std::size_t moved = 0;
   for (std::size_t c = 0; c < m; ++c) {
     ASSERT_GT(members[c], 0u) << "empty cluster " << c;
-    ASSERT_LT((sum[c] / Scalar(members[c]) - r.centroids.positions[c]).norm(),
-              1e-12 * std::max(unit, Scalar(1)));
+    const Vec3 offset = r.centroids.positions[c] - sum[c] / Scalar(members[c]);
     ASSERT_LT((normal[c].normalized() - r.centroids.normals[c]).norm(), 1e-9);
+    if (offset.norm() < tolerance) continue;
+    ++moved;
+    EXPECT_GT(members[c], 1u) << "moved singleton " << c;
+    EXPECT_LT(std::abs(offset.dot(r.centroids.normals[c])), 1e-9 * offset.norm() + tolerance);
+    EXPECT_LE(offset.norm(), radius[c] + tolerance);
   }
+  EXPECT_EQ(moved, r.boundary_centroids);
 }
 
 /// Brute-force replica of the input test of ClusteringOptions::refine_only_where_input_holds:
@@ -134,6 +149,55 @@ TEST(Clustering, EachLevelKeepsAThirdToAFifthOnSmoothShapes) {
       expect_condition_everywhere(p, r, o);
       p = r.centroids;
     }
+  }
+}
+
+TEST(Clustering, BoundaryClustersSitAtTheirOuterExtent) {
+  // The height field over [-1, 1]^2 is open: its outermost clusters move outwards, towards the
+  // square's sides; closed shapes have no boundary, and boundary_gap = 0 keeps plain centroids.
+  const PointSet field = test::height_field(150);
+  const ClusteringOptions o;
+  const ClusteringResult r = cluster_downsample(field, o);
+  expect_partition(field, r);
+  expect_condition_everywhere(field, r, o);
+  ClusteringOptions plain_options = o;
+  plain_options.boundary_gap = 0;
+  const ClusteringResult plain = cluster_downsample(field, plain_options);
+  EXPECT_EQ(plain.boundary_centroids, 0u);
+  expect_partition(field, plain);
+  ASSERT_EQ(plain.centroids.size(), r.centroids.size());  // moves come after the clustering
+  // About one centroid per cluster width along each of the four sides (clusters of 2.5 to 5
+  // points are about 2 spacings wide: 4 * 150 / 2 = 300).
+  EXPECT_GT(r.boundary_centroids, 200u);
+  EXPECT_LT(r.boundary_centroids, 450u);
+  const Scalar spacing = Scalar(2) / 149;
+  const auto distance_to_side = [](const Vec3& p) {
+    return 1 - std::max(std::abs(p.x()), std::abs(p.y()));
+  };
+  std::size_t moved = 0, beyond = 0;
+  Scalar plain_reach = 0, moved_reach = 0;  // mean distance of the moved ones to the side
+  for (std::size_t c = 0; c < r.centroids.size(); ++c) {
+    const Vec3& p = r.centroids.positions[c];
+    const Vec3& q = plain.centroids.positions[c];
+    if ((p - q).norm() == 0) continue;
+    ++moved;
+    EXPECT_LT(distance_to_side(q), 3 * spacing) << "an interior centroid moved: " << q.transpose();
+    EXPECT_LT(distance_to_side(p), distance_to_side(q)) << "moved inwards: " << q.transpose();
+    // The bisector of the gap is not exactly the side's normal: the move can end slightly past
+    // the outermost member, at a corner (diagonal bisector) by up to half a spacing.
+    EXPECT_GE(distance_to_side(p), -0.6 * spacing) << "moved far beyond the sampled surface";
+    beyond += distance_to_side(p) < -0.15 * spacing;
+    plain_reach += distance_to_side(q);
+    moved_reach += distance_to_side(p);
+  }
+  EXPECT_EQ(moved, r.boundary_centroids);
+  EXPECT_LE(beyond, 8u);  // near the four corners
+  // Plain centroids of the outer row sit about half a cluster (a spacing) inside the side; moved
+  // ones at their outermost member, within a third of a spacing of it.
+  EXPECT_GT(plain_reach / Scalar(moved), 0.5 * spacing);
+  EXPECT_LT(moved_reach / Scalar(moved), 0.35 * spacing);
+  for (const PointSet& closed : {test::sphere(20000), test::torus(200, 80)}) {
+    EXPECT_EQ(cluster_downsample(closed, o).boundary_centroids, 0u);
   }
 }
 

@@ -32,10 +32,17 @@ struct ClusteringOptions {
   /// than the spacing, as in the merged Happy Buddha scans), where it would only shrink the level
   /// towards singletons. false: the paper's rule (split every failing cluster of 2+ points).
   bool refine_only_where_input_holds = true;
+  /// Beyond the paper: a centroid whose k-neighbourhood among the centroids leaves an angular gap
+  /// above this (radians, in its tangent plane) lies on a boundary of the sampled surface, and its
+  /// cluster is represented at its outermost extent along the gap's bisector instead of at its
+  /// centroid. The coarser level then reaches the finer one's boundary, so the finer points there
+  /// keep r inside their base triangle (Section 4.2.3) instead of beyond it. 0: plain centroids.
+  Scalar boundary_gap = Scalar(2.0943951023931953);  // 2 pi / 3
 };
 
 struct ClusteringResult {
-  /// Centroids, with normals = normalized average of their cluster's normals.
+  /// Centroids (boundary clusters at their outer extent, see boundary_gap), with normals =
+  /// normalized average of their cluster's normals.
   PointSet centroids;
   /// cluster_of[i] = index of the centroid of input point i.
   std::vector<Index> cluster_of;
@@ -46,6 +53,8 @@ struct ClusteringResult {
   /// Of those, the ones left unsplit because the input fails there too
   /// (refine_only_where_input_holds).
   std::size_t failing_in_input = 0;
+  /// Centroids moved to their cluster's outer extent (ClusteringOptions::boundary_gap).
+  std::size_t boundary_centroids = 0;
 };
 
 /// Lambda(P). Needs normals on `points`. Deterministic. Throws InvalidInput if the set is empty
