@@ -38,6 +38,10 @@ constexpr Scalar kSliver = 1e-6;
 /// n_T must stay within 60 degrees of n(q): Eqs. 11-13 divide by n_T^T n, and a triangle standing
 /// across H (three points along a boundary curve, say) makes the iteration useless.
 constexpr Scalar kMinNormalCosine = 0.5;
+/// The wide retry keeps candidates up to acos(1 / (1 + this)) = 60 degrees off H instead of the
+/// filter's 24.6: near a sharp fold (an ear's rim, a crease) the points that enclose q lie on
+/// the other side of the fold. kMinNormalCosine still bounds the tilt of T.
+constexpr Scalar kWideElevation = 1;
 /// The exhaustive search looks at no more than this many candidates (the nearest ones).
 constexpr std::size_t kExhaustiveLimit = 24;
 
@@ -300,12 +304,32 @@ BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, cons
   }
 
   // The filtered N(q) may surround q although its BSP neighbourhood does not.
-  gather(positions, scratch.indices, q, n, u, v, eps, 0, kCoincident * r, scratch.fan);
-  if (scratch.fan.size() >= 3) {
+  const auto enclosing_search = [&](const std::vector<Index>& indices, Scalar radius,
+                                    Scalar elevation) {
+    gather(positions, indices, q, n, u, v, elevation, 0, kCoincident * radius, scratch.fan);
+    if (scratch.fan.size() < 3) return false;
     std::sort(scratch.fan.begin(), scratch.fan.end(), by_distance);
     const Candidate closest = scratch.fan[0];
     sort_by_angle(scratch.fan, closest);
-    if (largest_gap(scratch.fan) <= kPi && exhaustive(scratch.fan, out)) return out;
+    return largest_gap(scratch.fan) <= kPi && exhaustive(scratch.fan, out);
+  };
+  if (enclosing_search(scratch.indices, r, eps)) return out;
+
+  // The wider retry (BaseTriangleOptions::wide_k), in the same two steps, over candidates up to
+  // 60 degrees off H (kWideElevation).
+  if (options.wide_k > options.k && index.size() > scratch.indices.size()) {
+    index.knn(q, options.wide_k, scratch.sphere_indices, scratch.squared_distances);
+    const Scalar wide_r = std::sqrt(scratch.squared_distances.back());
+    gather(positions, scratch.sphere_indices, q, n, u, v, kWideElevation, eps * wide_r,
+           kCoincident * wide_r, scratch.candidates);
+    std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
+    if (regular_case(scratch.candidates, scratch.fan, out) ||
+        enclosing_search(scratch.sphere_indices, wide_r, kWideElevation)) {
+      out.sphere_retry = true;
+      return out;
+    }
+    // The boundary rule works on N(q).
+    gather(positions, scratch.indices, q, n, u, v, eps, 0, kCoincident * r, scratch.fan);
   }
 
   out.boundary_case = true;

@@ -21,12 +21,19 @@ struct BaseTriangleOptions {
   Scalar filter_epsilon = 0.1;
   /// Radius of the sphere-neighbourhood retry: the mean k-neighbourhood radius of P^{l-1}.
   Scalar sphere_radius = 0;
+  /// Beyond the paper: before the boundary rule, the regular case once more on the wide_k nearest
+  /// points, keeping those up to 60 degrees off H (0 or <= k: no such retry). Where the coarser
+  /// level is sampled in rows much denser along than across (remeshed or anisotropic models),
+  /// N(q) and the sphere can hold one row only and fake a boundary, and near a sharp fold the
+  /// enclosing points lie beyond it; the wider neighbourhood reaches both.
+  std::size_t wide_k = 0;
 };
 
 struct BaseTriangle {
   std::array<Index, 3> vertices{0, 0, 0};
   bool boundary_case = false;  ///< chosen by the boundary rule (Figure 4d)
-  bool sphere_retry = false;   ///< the regular case succeeded on the sphere neighbourhood only
+  /// The regular case succeeded only on a wider neighbourhood: the sphere, or the wide_k nearest.
+  bool sphere_retry = false;
   /// No rule found three usable candidates: the vertices are the nearest points of N(q) (repeated
   /// when the coarse level has fewer than 3 points); the caller checks the area.
   bool fallback = false;

@@ -686,6 +686,7 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
   triangle_options.filter_epsilon = options.filter_epsilon;
   // Section 4.2.2: the retry's radius, once per coarse level.
   triangle_options.sphere_radius = mean_knn_radius(coarse.index(), coarse.options().k);
+  triangle_options.wide_k = options.wide_neighbourhood_k;
 
   // Points in Morton order: consecutive ones are close, so the kd-tree's nodes stay in cache and
   // MlsSurface's neighbour cache often serves the next point. Each result depends on its point

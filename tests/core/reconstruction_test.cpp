@@ -360,9 +360,9 @@ struct ScanCase {
   std::string file;
   /// Keep every `every`-th point (a deterministic subset of the big scans, for a fast suite).
   std::size_t every = 1;
-  /// Section 4.2.3's bound on r outside T over the scan's own points, or a negative number where
-  /// it does not apply (see camelhead).
-  Scalar max_outside_fraction = -1;
+  /// Section 4.2.3's bound on r outside T, on every level, or a negative number where it does
+  /// not apply.
+  Scalar max_outside_fraction = 0.02;
   /// Also analyse on one thread and compare the hierarchies bit for bit (the fallbacks included).
   bool compare_threads = false;
 };
@@ -393,16 +393,20 @@ void reconstruct_scan(const ScanCase& scan) {
     EXPECT_LE(err.max, kExactMax) << name << " variant " << int(v);
     EXPECT_EQ(stats.intersection_failures, 0u) << name << " variant " << int(v);
   }
-  // Section 4.2.3's bound, over the scan's own points (the finest level's details). The coarser
-  // levels are not held to it: cluster centroids sit up to half a cluster inside the boundary of
-  // the level they summarize, so the strip of fine points beyond the coarse hull, where r is
-  // necessarily outside T, widens relative to the spacing level after level.
+  // Section 4.2.3's bound, on every level. It holds on open scans because Lambda represents a
+  // boundary cluster at its outer extent (ClusteringOptions::boundary_gap) and the base triangle
+  // has a wider retry before the boundary rule (DetailOptions::wide_neighbourhood_k); without them
+  // camelhead had 6.9% and bunny-scan-000 7.0% on its coarsest level.
+  for (int l = 1; l < a.hierarchy.level_count(); ++l) {
+    const std::size_t points = a.hierarchy.point_count(l);
+    const DetailOutcomeCounts& c = a.stats.levels[static_cast<std::size_t>(l)].outcomes;
+    if (scan.max_outside_fraction >= 0) {
+      EXPECT_LE(Scalar(c.outside_triangle), scan.max_outside_fraction * Scalar(points))
+          << name << " level " << l;
+    }
+  }
   const int finest = a.hierarchy.finest_level();
   const DetailOutcomeCounts& own = a.stats.levels[static_cast<std::size_t>(finest)].outcomes;
-  if (scan.max_outside_fraction >= 0) {
-    EXPECT_LE(Scalar(own.outside_triangle), scan.max_outside_fraction * Scalar(input.size()))
-        << name;
-  }
   // Wherever the scan's boundary is: r is outside T almost only where the boundary rule chose T
   // (q beyond the coarse hull). Elsewhere "the point is never far outside" and rarely outside.
   EXPECT_LE(Scalar(own.outside_triangle), Scalar(own.boundary_case) + 0.005 * Scalar(input.size()))
@@ -437,23 +441,23 @@ void reconstruct_scan(const ScanCase& scan) {
   }
 }
 
-TEST(Scans, Bunny) { reconstruct_scan({"bunny.ply", 1, 0.02}); }
-TEST(Scans, OpenBunnyScan) { reconstruct_scan({"bunny-scan-000.ply", 1, 0.02}); }
-// Thin fingers and ears; the scan's own normals (Eq. 2 on the finest level). Closed, but the
-// boundary rule fires across the thin parts (2.8% of the points have r outside T): the 2%
-// is for open scans, and the boundary-case bound in reconstruct_scan() holds.
+TEST(Scans, Bunny) { reconstruct_scan({"bunny.ply"}); }
+TEST(Scans, OpenBunnyScan) { reconstruct_scan({"bunny-scan-000.ply"}); }
+// Thin fingers and ears; the scan's own normals (Eq. 2 on the finest level).
 TEST(Scans, Armadillo) { reconstruct_scan({"armadillo-38k.ply"}); }
-TEST(Scans, OpenFaceScan) { reconstruct_scan({"face.ply", 1, 0.02}); }
-// Open, with a boundary loop that is long for its 11k points: the boundary rule picks T for 6.7%
-// of them, and r is outside T for those (6.4%), so the paper's 2% does not apply here. Small, and
-// 0.7% of its points need the fallbacks: the thread-count check runs on it.
-TEST(Scans, OpenCamelHead) { reconstruct_scan({"camelhead.ply", 1, -1, true}); }
+TEST(Scans, OpenFaceScan) { reconstruct_scan({"face.ply"}); }
+// Open, with a boundary loop that is long for its 11k points, thin ears and rows sampled far
+// denser along than across. Small, and it needs the fallbacks more than most: the thread-count
+// check runs on it.
+TEST(Scans, OpenCamelHead) { reconstruct_scan({"camelhead.ply", 1, 0.02, true}); }
 // Sharp creases: the coarse normals turn by 90 degrees within a kernel width, and the (1 + eps)
-// filter empties the far side of a crease, which looks like a boundary (4.9% outside T).
-TEST(Scans, FandiskCreases) { reconstruct_scan({"fandisk.ply"}); }
+// filter empties the far side of a crease, which looks like a boundary. The wide retry looks past
+// many of them, not all: 3.2% of its points have r outside T (5.5% before the retry). Closed, so
+// the 2% for open scans does not apply; the boundary-case bound below does.
+TEST(Scans, FandiskCreases) { reconstruct_scan({"fandisk.ply", 1, -1}); }
 // 15 registered range scans: noisy, multi-layered, thin parts, many holes. Every 8th point
 // (137,376, about the paper's Igea), held to every bound of reconstruct_scan().
-TEST(Scans, HappyBuddhaEvery8th) { reconstruct_scan({"happy-1m.ply", 8}); }
+TEST(Scans, HappyBuddhaEvery8th) { reconstruct_scan({"happy-1m.ply", 8, 0.02}); }
 
 // The full 1.1M points (about 20 s here): the RMS bar of 1e-6. At full density a handful
 // of points have no q with p - q parallel to n(q) near them at all (three at the time of

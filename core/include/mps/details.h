@@ -59,6 +59,13 @@ struct DetailOptions {
   /// Section 4.2.2: candidates whose projection on H lies closer than (1 + epsilon) r_min ...
   /// (the paper's relative tolerance epsilon; it uses 0.1).
   Scalar filter_epsilon = 0.1;
+  /// Beyond the paper: where N(q) and the sphere neighbourhood both look like a boundary, the
+  /// regular case is tried once more on this many nearest points of P^{l-1}, up to 60 degrees
+  /// off the plane of q instead of the filter's 24.6, before the boundary rule (0: no such
+  /// retry). It finds the next row of an anisotropically sampled level, where the k nearest all
+  /// lie in q's own row, and the far side of a sharp fold (a thin rim, a crease); a true boundary
+  /// still takes the boundary rule. Counted as a sphere retry.
+  std::size_t wide_neighbourhood_k = 36;
   /// Eq. 14 tolerance epsilon on the non-orthogonal projection, relative to the kernel width h.
   Scalar tolerance = 1e-12;
   int max_iterations = 32;  ///< main iterations of Eq. 12 per (re)start

@@ -17,7 +17,9 @@ struct DetailOutcomeCounts {
   std::size_t gave_up = 0;           ///< no restart met the tolerance; best iterate kept
   std::size_t outside_triangle = 0;  ///< r has a negative barycentric coordinate
   std::size_t boundary_case = 0;     ///< base triangle chosen by the boundary rule
-  std::size_t sphere_retry = 0;      ///< regular case succeeded only on the sphere neighbourhood
+  /// The regular case succeeded only on a wider neighbourhood: the sphere of the paper, or
+  /// DetailOptions::wide_neighbourhood_k nearest points.
+  std::size_t sphere_retry = 0;
   std::size_t projection_failed = 0; ///< Psi did not converge; q is its last iterate
   // Beyond the paper (each point also counts in `converged` or `gave_up` above):
   std::size_t robust_solve = 0;          ///< Eqs. 8-9 needed Newton's method or a continuation
