@@ -604,8 +604,16 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
         neighbours(centroids.positions[c], idx, d2, nb);
         knn_radius[c] = std::sqrt(nb.back().d2);
         if (boundaries) {
-          outward[c] = boundary_direction(centroids.positions[c], centroids.normals[c],
-                                          centroids.positions, nb, gap_key, fan);
+          // Only where the neighbourhood is a clean patch (every normal within acos(tau) of the
+          // centroid's): in noise thicker than the spacing a gap in the fan means little.
+          bool clean = true;
+          for (const detail::Neighbour& j : nb) {
+            clean = clean && centroids.normals[j.index].dot(centroids.normals[c]) >
+                                 options.normal_agreement;
+          }
+          outward[c] = clean ? boundary_direction(centroids.positions[c], centroids.normals[c],
+                                                  centroids.positions, nb, gap_key, fan)
+                             : Vec3::Zero();
         }
         fails[c] =
             !condition_holds(centroids.positions[c], centroids.normals[c], centroids.positions,
@@ -705,7 +713,9 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
       const auto c = std::size_t(sc);
       const Vec3& b = outward[c];
-      if (b.isZero() || clusters[c].size() < 2) continue;
+      // A centroid that fails the test (noise thicker than the spacing, where a gap in the fan
+      // means little) keeps its place: moving it would only unsettle its neighbours.
+      if (b.isZero() || clusters[c].size() < 2 || fails[c]) continue;
       Scalar reach = 0;
       for (std::size_t i = clusters[c].begin; i < clusters[c].end; ++i) {
         reach = std::max(reach, (items[i].p - info[c].p).dot(b));
@@ -714,13 +724,31 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
       moved[c] = reach > 0;
     }
     // The moves must keep what refinement established: every centroid passes the test of
-    // Section 4.1, is a singleton, or sits where the input fails it too. Recheck all of them on
-    // the final positions; around a centroid that now breaks this, the moves are undone, until
-    // none does (undoing every move gives back refinement's own final state).
+    // Section 4.1, is a singleton, or sits where the input fails it too. Only the centroids whose
+    // neighbourhood a move can have changed are rechecked (found as near_split_clusters finds
+    // those a split can reach, a move of d acting like a split cluster of radius d); around one
+    // that now breaks this, the moves are undone, and the check repeats around the undone ones
+    // until none breaks it (undoing every move gives back refinement's own final state).
+    std::vector<Vec3> unmoved(m);
+    std::vector<Centroid> reach_of(m);
+    for (std::size_t c = 0; c < m; ++c) {
+      unmoved[c] = info[c].p;
+      reach_of[c] = {info[c].p, info[c].n, (centroids.positions[c] - info[c].p).norm()};
+    }
+    const KnnIndex unmoved_index(unmoved);
+    const std::vector<Vec3> no_positions;
+    const KnnIndex no_index(no_positions);
+    std::vector<Index> identity(m);
+    for (std::size_t c = 0; c < m; ++c) identity[c] = Index(c);
+    Scalar max_move = 0;
+    for (std::size_t c = 0; c < m; ++c) max_move = std::max(max_move, reach_of[c].radius);
+    std::vector<char> changed = moved;
     std::vector<char> bad(m, 0);
-    std::vector<Vec3> original_positions;
-    std::unique_ptr<KnnIndex> original_index;
+    std::vector<Scalar> radius_now = knn_radius;
     for (int pass = 0; pass < 8; ++pass) {
+      std::vector<char> check = near_split_clusters(changed, reach_of, radius_now, unmoved,
+                                                    unmoved_index, identity, no_index, {});
+      for (std::size_t c = 0; c < m; ++c) check[c] |= changed[c] | moved[c];
       const KnnIndex final_index(centroids.positions);
       std::size_t bad_count = 0;
 #pragma omp parallel reduction(+ : bad_count)
@@ -732,9 +760,12 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
 #pragma omp for schedule(dynamic, 256)
         for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
           const auto c = std::size_t(sc);
+          bad[c] = 0;
+          if (!check[c]) continue;
           final_index.knn(centroids.positions[c], k, idx, d2);
           nb.resize(idx.size());
           for (std::size_t h = 0; h < idx.size(); ++h) nb[h] = {d2[h], idx[h]};
+          radius_now[c] = std::sqrt(nb.back().d2);
           fails[c] =
               !condition_holds(centroids.positions[c], centroids.normals[c], centroids.positions,
                                centroids.normals, nb, options.normal_agreement, options.flatness);
@@ -748,31 +779,28 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
         }
       }
       if (bad_count == 0) break;
-      // Undo every move that can have changed c's neighbourhood: the moved centroids now in it,
-      // and those that left it, found by their unmoved positions (a move is at most max_move).
-      if (!original_index) {
-        original_positions.resize(m);
-        for (std::size_t c = 0; c < m; ++c) original_positions[c] = info[c].p;
-        original_index = std::make_unique<KnnIndex>(original_positions);
-      }
-      Scalar max_move = 0;
-      for (std::size_t c = 0; c < m; ++c) {
-        if (moved[c]) max_move = std::max(max_move, (centroids.positions[c] - info[c].p).norm());
-      }
+      // Undo every move that can have changed a bad centroid's neighbourhood: the moved centroids
+      // now in it, and those whose unmoved position lies within its radius plus their move.
+      std::fill(changed.begin(), changed.end(), char(0));
       std::size_t undone = 0;
       std::vector<Index> idx, around;
       std::vector<Scalar> d2;
       for (std::size_t c = 0; c < m; ++c) {
         if (!bad[c]) continue;
-        final_index.knn(centroids.positions[c], k, idx, d2);
-        const Scalar reach = std::sqrt(d2.back()) + 2 * max_move;
-        original_index->radius(centroids.positions[c], reach * (1 + 1e-9), around, d2);
-        idx.insert(idx.end(), around.begin(), around.end());
+        const Vec3 x = centroids.positions[c];
+        final_index.knn(x, k, idx, d2);
+        const Scalar radius = std::sqrt(d2.back());
+        unmoved_index.radius(x, (radius + max_move) * (1 + 1e-9), around, d2);
+        for (std::size_t h = 0; h < around.size(); ++h) {
+          const Index j = around[h];
+          if (std::sqrt(d2[h]) <= (radius + reach_of[j].radius) * (1 + 1e-9)) idx.push_back(j);
+        }
         idx.push_back(Index(c));
         for (const Index j : idx) {
           if (!moved[j]) continue;
           centroids.positions[j] = info[j].p;
           moved[j] = 0;
+          changed[j] = 1;
           ++undone;
         }
       }

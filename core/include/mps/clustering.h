@@ -36,8 +36,12 @@ struct ClusteringOptions {
   /// above this (radians, in its tangent plane) lies on a boundary of the sampled surface, and its
   /// cluster is represented at its outermost extent along the gap's bisector instead of at its
   /// centroid. The coarser level then reaches the finer one's boundary, so the finer points there
-  /// keep r inside their base triangle (Section 4.2.3) instead of beyond it. 0: plain centroids.
-  Scalar boundary_gap = Scalar(2.0943951023931953);  // 2 pi / 3
+  /// keep r inside their base triangle (Section 4.2.3) instead of beyond it. Only centroids that
+  /// pass the refinement test, in a patch whose normals all agree within acos(tau), move; a move
+  /// that would make any centroid fail the test where refinement left none is undone, so the
+  /// neighbourhood condition holds as without the moves. 0: plain centroids. 5 pi / 6 moved about
+  /// as many as 2 pi / 3 on the open scans and fewer in happy-1m's noise.
+  Scalar boundary_gap = Scalar(2.6179938779914944);  // 5 pi / 6
 };
 
 struct ClusteringResult {
