@@ -144,12 +144,17 @@ bool exhaustive(const std::vector<Candidate>& fan, BaseTriangle& out) {
   }
   Scalar best = kPi * (1 + 1e-12);  // an enclosing triangle has every gap <= pi
   bool found = false;
+  // The fan is sorted by angle, so the gap i -> j grows with j and j -> k with k: once either
+  // reaches the best gap so far, no later j (or k) can beat it, and the loops stop there. The
+  // result is that of the full search in the same order.
   for (std::size_t i = 0; i < n; ++i) {
     if (fan[i].rho > limit_rho) continue;
     for (std::size_t j = i + 1; j < n; ++j) {
+      if (fan[j].angle - fan[i].angle >= best) break;
       if (fan[j].rho > limit_rho) continue;
       for (std::size_t k = j + 1; k < n; ++k) {
-        if (fan[k].rho > limit_rho) continue;
+        if (fan[k].angle - fan[j].angle >= best) break;
+        if (fan[k].rho > limit_rho || kTwoPi - fan[k].angle + fan[i].angle >= best) continue;
         const Scalar gap = triangle_gap(fan, i, j, k);
         if (gap < best && !is_sliver(fan[i], fan[j], fan[k])) {
           best = gap;
@@ -320,13 +325,15 @@ BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, cons
   if (options.wide_k > options.k && index.size() > scratch.indices.size()) {
     index.knn(q, options.wide_k, scratch.sphere_indices, scratch.squared_distances);
     const Scalar wide_r = std::sqrt(scratch.squared_distances.back());
-    gather(positions, scratch.sphere_indices, q, n, u, v, kWideElevation, eps * wide_r,
-           kCoincident * wide_r, scratch.candidates);
-    std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
-    if (regular_case(scratch.candidates, scratch.fan, out) ||
-        enclosing_search(scratch.sphere_indices, wide_r, kWideElevation)) {
-      out.sphere_retry = true;
-      return out;
+    for (const Scalar elevation : {eps, kWideElevation}) {
+      gather(positions, scratch.sphere_indices, q, n, u, v, elevation, eps * wide_r,
+             kCoincident * wide_r, scratch.candidates);
+      std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
+      if (regular_case(scratch.candidates, scratch.fan, out) ||
+          enclosing_search(scratch.sphere_indices, wide_r, elevation)) {
+        out.sphere_retry = true;
+        return out;
+      }
     }
     // The boundary rule works on N(q).
     gather(positions, scratch.indices, q, n, u, v, eps, 0, kCoincident * r, scratch.fan);
