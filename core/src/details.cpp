@@ -345,6 +345,11 @@ bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& 
 /// p_lambda = q0 + lambda (p - q0) to lambda = 1, Newton correcting each step; then Newton from
 /// the feet of p's nearest points of P (the solution nearest p); then from the feet of points
 /// around p; then continuations from the feet of p's nearest points.
+/// The compass search of ProjectionSolver::nearest_normal_line_foot: at most this many steps,
+/// down to this fraction of h.
+constexpr int kFootSearchSteps = 400;
+constexpr Scalar kFootSearchFloor = 1e-7;
+
 class ProjectionSolver {
  public:
   ProjectionSolver(const MlsSurface& surface, Scalar tolerance)
@@ -411,6 +416,31 @@ class ProjectionSolver {
       if (foot.point.allFinite() && foot.normal.allFinite()) consider(foot);
     }
     for (const ProjectionResult& foot : feet_) consider(foot);
+    if (!(best < std::numeric_limits<Scalar>::infinity())) return;
+    // Then a compass search on S_P around that foot: steps along the tangent plane, each
+    // projected back onto S_P, kept when the normal line passes nearer p; the step halves when
+    // no direction helps. The sampled feet are up to h apart, and the best q lies between them.
+    const Scalar h = surface_.frame(q).h;
+    if (!(h > 0)) return;
+    Scalar step = Scalar(0.5) * h;
+    for (int it = 0; it < kFootSearchSteps && step > kFootSearchFloor * h; ++it) {
+      const Vec3 axis = std::abs(normal_q.x()) < Scalar(0.9) ? Vec3::UnitX() : Vec3::UnitY();
+      const Vec3 t1 = (axis - axis.dot(normal_q) * normal_q).normalized();
+      const Vec3 t2 = normal_q.cross(t1);
+      bool improved = false;
+      for (const Vec3& direction : {t1, Vec3(-t1), t2, Vec3(-t2)}) {
+        const ProjectionResult foot =
+            surface_.project(q + step * direction, ProjectionKind::kPlaneIteration);
+        if (!foot.converged || !foot.point.allFinite() || !foot.normal.allFinite()) continue;
+        const Scalar before = best;
+        consider(foot);
+        if (best < before) {
+          improved = true;
+          break;
+        }
+      }
+      if (!improved) step *= Scalar(0.5);
+    }
   }
 
   bool newton(const Vec3& p, Point& x, Scalar tolerance, int max_iterations) const {
