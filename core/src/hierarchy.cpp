@@ -166,6 +166,19 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     DetailExtraction extraction = extract_details(levels[ul].positions, coarse, options.details);
     add_stage(stats.stages, "details", seconds_since(t));
     stats.levels[ul] = {l, levels[ul].size(), extraction.counts};
+    if (l < level_count - 1) {
+      // Where Psi found no q with p - q parallel to n(q) (a handful of points of a noisy
+      // multi-layer scan), synthesis rebuilds q + delta n(q), not p. An inner level is ours to
+      // choose: it becomes what synthesis rebuilds, so the finer details are taken over the very
+      // surface synthesis will see, and the miss does not spread to the points above it.
+      std::vector<Vec3>& positions = levels[ul].positions;
+      for (std::size_t i = 0; i < positions.size(); ++i) {
+        if (!(extraction.outcome[i] & kOutcomeProjectionFailed)) continue;
+        const Vec3& q = extraction.projected[i];
+        const Vec3& n = extraction.projected_normals[i];
+        positions[i] = q + n.dot(positions[i] - q) * n;
+      }
+    }
     hierarchy.details[ul] = std::move(extraction.details);
 
     // Section 5's normals of a synthesized level, so that the next level's details are taken
