@@ -348,13 +348,18 @@ TEST_F(ServiceE2E, LimitsAnswerResourceExhausted) {
   EXPECT_NE(r.err.find("RESOURCE_EXHAUSTED"), std::string::npos) << r.err;
   EXPECT_NE(r.err.find("hierarchies"), std::string::npos) << r.err;
   client.ok({"analyze", id, "--levels", "3", "--min-points", "50"});
-  auto follower = client.start({"stream", id, "--out", path("one"), "--follow", "--no-write"});
-  // Once the follower holds the only stream slot, another stream is refused.
+  const std::vector<std::string> follow = {"stream", id, "--out", path("one"), "--follow",
+                                           "--no-write"};
+  auto follower = client.start(follow);
+  // Once the follower holds the only stream slot, another stream is refused. On a loaded machine
+  // a probe can take the slot before the follower connects, and the follower is refused and
+  // exits: it is started again, and the next probe waits a little longer for it.
   Result second;
   for (int attempt = 0; attempt < 200; ++attempt) {
+    if (follower->wait_for(std::chrono::milliseconds(1)) != -1) follower = client.start(follow);
+    std::this_thread::sleep_for(std::chrono::milliseconds(20 + 5 * std::min(attempt, 20)));
     second = client.run({"stream", id, "--out", path("two"), "--no-write"});
     if (second.code != 0) break;
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));
   }
   EXPECT_NE(second.err.find("RESOURCE_EXHAUSTED"), std::string::npos) << second.err;
   // SIGTERM with a followed stream open: the server cancels it and exits cleanly.
