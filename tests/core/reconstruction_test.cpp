@@ -145,6 +145,37 @@ std::vector<Vec3> undo(const std::vector<Vec3>& points, const Affine3x4& m) {
   return out;
 }
 
+/// Share of the points of level l whose r fell outside T (Section 4.2.3).
+Scalar outside_share(const AnalysisResult& a, int l) {
+  return Scalar(a.stats.levels[static_cast<std::size_t>(l)].outcomes.outside_triangle) /
+         Scalar(a.hierarchy.point_count(l));
+}
+
+// Section 4.2.3's "no more than 2 % of all cases" on open surfaces, level by level, and what
+// each of the two boundary measures does: with plain centroids the coarse level ends half a
+// cluster inside the finer one's boundary (6.8 % outside T on the height field's first detail
+// level at the time of writing, 0.3 % with them); at a sharp fold the 12 nearest coarse points
+// lie on one side (3.8 % on the ridge's first detail level without the wide retry, 0.8 % with).
+TEST(OpenSurfaces, ROutsideTStaysWithinTwoPercentOnEveryLevel) {
+  const PointSet field = test::height_field(200);
+  const PointSet ridge = test::sharp_ridge(150, 1.7);
+  for (const PointSet* shape : {&field, &ridge}) {
+    const AnalysisResult a = analyze(*shape);
+    ASSERT_GE(a.hierarchy.level_count(), 3);
+    for (int l = 1; l < a.hierarchy.level_count(); ++l) {
+      EXPECT_LE(outside_share(a, l), 0.02) << "level " << l;
+    }
+    const std::vector<PointSet> levels = synthesize(a.hierarchy);
+    EXPECT_LE(point_error(levels.back().positions, shape->positions, unit_of(*shape)).rms, kExact);
+  }
+  AnalysisOptions plain_centroids;
+  plain_centroids.coarsening.clustering.boundary_gap = 0;
+  EXPECT_GT(outside_share(analyze(field, plain_centroids), 1), 0.04);
+  AnalysisOptions no_wide_retry;
+  no_wide_retry.details.wide_neighbourhood_k = 0;
+  EXPECT_GT(outside_share(analyze(ridge, no_wide_retry), 1), 0.025);
+}
+
 TEST(Invariance, RigidMotionOfLevelZeroMovesTheFinestLevelAlike) {
   const PointSet input = test::torus(200, 70);
   const AnalysisResult a = analyze(input);

@@ -66,6 +66,23 @@ PointSet height_field(std::size_t n, Scalar amplitude, Scalar frequency, std::ui
   return out;
 }
 
+PointSet sharp_ridge(std::size_t n, Scalar slope, std::uint64_t seed) {
+  PointSet out;
+  std::mt19937_64 rng(seed);
+  std::uniform_real_distribution<Scalar> jitter(-0.3, 0.3);
+  const Scalar step = 2 / Scalar(n - 1);
+  const Scalar c = 1 / std::sqrt(1 + slope * slope);
+  for (std::size_t i = 0; i < n; ++i) {
+    for (std::size_t j = 0; j < n; ++j) {
+      const Scalar s = -1 + step * (Scalar(i) + jitter(rng));  // arc length across the ridge
+      const Scalar y = -1 + step * (Scalar(j) + jitter(rng));
+      out.positions.emplace_back(s * c, y, -slope * std::abs(s) * c);
+      out.normals.push_back(Vec3(s > 0 ? slope : -slope, 0, 1).normalized());
+    }
+  }
+  return out;
+}
+
 PointSet facing_sheets(std::size_t n, Scalar gap, std::uint64_t seed) {
   PointSet out;
   std::mt19937_64 rng(seed);

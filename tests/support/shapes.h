@@ -23,6 +23,11 @@ PointSet torus(std::size_t nu, std::size_t nv, Scalar R = 1, Scalar r = 0.35,
 PointSet height_field(std::size_t n, Scalar amplitude = 0.1, Scalar frequency = 3,
                       std::uint64_t seed = 3);
 
+/// A roof z = -slope |x| over [-1,1]^2 in arc length across the ridge (so the n x n jittered
+/// samples are even on the surface), with the faces' normals: an open surface with a sharp fold
+/// along the y axis.
+PointSet sharp_ridge(std::size_t n, Scalar slope, std::uint64_t seed = 6);
+
 /// Two parallel square sheets [-1,1]^2 at z = +-gap/2, n x n points each, normals facing away
 /// from each other (the two sides of a thin plate, Figure 2a).
 PointSet facing_sheets(std::size_t n, Scalar gap, std::uint64_t seed = 4);
