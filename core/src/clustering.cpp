@@ -235,8 +235,8 @@ inline Scalar diamond_angle(Scalar x, Scalar y) {
   return 2 - t;
 }
 
-/// diamond_angle(cos(2 pi / 3), sin(2 pi / 3)).
-constexpr Scalar kTwoThirdsPiKey = Scalar(1.3660254037844);  // 2 - sin / (|cos| + sin), rounded down
+/// diamond_angle(cos(2 pi / 3), sin(2 pi / 3)) = 2 - sin / (|cos| + sin), rounded down.
+constexpr Scalar kTwoThirdsPiKey = Scalar(1.3660254037844);
 
 /// The outward direction of a centroid on the boundary of the sampled surface, or zero: the
 /// bisector of the largest angular gap of its neighbourhood nb (itself excluded) around x in the
@@ -274,8 +274,9 @@ Vec3 boundary_direction(const Vec3& x, const Vec3& n_x, const std::vector<Vec3>&
     fan.push_back({diamond_angle(dx, dy), dx / rho, dy / rho});
   }
   if (fan.size() < 2) return Vec3::Zero();
-  std::sort(fan.begin(), fan.end(),
-            [](const std::array<Scalar, 3>& a, const std::array<Scalar, 3>& b) { return a[0] < b[0]; });
+  std::sort(
+      fan.begin(), fan.end(),
+      [](const std::array<Scalar, 3>& a, const std::array<Scalar, 3>& b) { return a[0] < b[0]; });
   // The gap from fan[i] counter-clockwise to the next one, as (cos, sin) of its angle.
   Scalar best_key = -1;
   std::size_t best = 0;
@@ -608,8 +609,8 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
           // centroid's): in noise thicker than the spacing a gap in the fan means little.
           bool clean = true;
           for (const detail::Neighbour& j : nb) {
-            clean = clean && centroids.normals[j.index].dot(centroids.normals[c]) >
-                                 options.normal_agreement;
+            clean = clean &&
+                    centroids.normals[j.index].dot(centroids.normals[c]) > options.normal_agreement;
           }
           outward[c] = clean ? boundary_direction(centroids.positions[c], centroids.normals[c],
                                                   centroids.positions, nb, gap_key, fan)
@@ -769,11 +770,10 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
           fails[c] =
               !condition_holds(centroids.positions[c], centroids.normals[c], centroids.positions,
                                centroids.normals, nb, options.normal_agreement, options.flatness);
-          input_fails[c] = fails[c] && clusters[c].size() > 1 &&
-                           options.refine_only_where_input_holds &&
-                           !input_holds(items, normals, clusters, clusters[c],
-                                        centroids.positions[c], nb, k, options.normal_agreement,
-                                        options.flatness, scratch);
+          input_fails[c] =
+              fails[c] && clusters[c].size() > 1 && options.refine_only_where_input_holds &&
+              !input_holds(items, normals, clusters, clusters[c], centroids.positions[c], nb, k,
+                           options.normal_agreement, options.flatness, scratch);
           bad[c] = fails[c] && clusters[c].size() > 1 && !input_fails[c];
           bad_count += bad[c];
         }

@@ -39,8 +39,7 @@ void expect_partition(const PointSet& points, const ClusteringResult& r) {
   std::vector<Scalar> radius(m, 0);
   for (std::size_t i = 0; i < points.size(); ++i) {
     const Index c = r.cluster_of[i];
-    radius[c] =
-        std::max(radius[c], (points.positions[i] - sum[c] / Scalar(members[c])).norm());
+    radius[c] = std::max(radius[c], (points.positions[i] - sum[c] / Scalar(members[c])).norm());
   }
   std::size_t moved = 0;
   for (std::size_t c = 0; c < m; ++c) {
