@@ -258,7 +258,7 @@ Vec3 boundary_direction(const Vec3& x, const Vec3& n_x, const std::vector<Vec3>&
     for (const detail::Neighbour& m : nb) {
       const Vec3 d = positions[m.index] - x;
       const Scalar dx = d.dot(u), dy = d.dot(v);
-      if (dx == 0 && dy == 0) continue;
+      if (!(dx * dx + dy * dy > Scalar(1e-18) * reach2)) continue;  // as the fan below
       const Scalar ay = std::abs(dy);
       const unsigned half = ay < kSqrt3 * dx ? 0 : (ay >= kSqrt3 * std::abs(dx) ? 1 : 2);
       sectors |= 1u << (dy >= 0 ? half : 5 - half);
