@@ -1,5 +1,7 @@
 #include "base_triangle.h"
 
+#include "tangent_basis.h"
+
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -46,12 +48,6 @@ constexpr Scalar kWideElevation = 1;
 constexpr std::size_t kExhaustiveLimit = 24;
 
 using Candidate = BaseTriangleScratch::Candidate;
-
-void tangent_basis(const Vec3& n, Vec3& u, Vec3& v) {
-  const Vec3 axis = std::abs(n.x()) < Scalar(0.9) ? Vec3::UnitX() : Vec3::UnitY();
-  u = (axis - axis.dot(n) * n).normalized();
-  v = n.cross(u);
-}
 
 /// Projects the points `indices` on H; keeps those passing the filter (see the top comment).
 /// `close_radius` is eps * r for the closeness test (0 disables it).

@@ -22,6 +22,7 @@
 
 #include "mps/error.h"
 #include "mps/knn.h"
+#include "tangent_basis.h"
 #include "weighted_covariance.h"
 
 namespace mps {
@@ -246,9 +247,8 @@ constexpr Scalar kTwoThirdsPiKey = Scalar(1.3660254037844);
 Vec3 boundary_direction(const Vec3& x, const Vec3& n_x, const std::vector<Vec3>& positions,
                         const std::vector<detail::Neighbour>& nb, Scalar min_gap_key,
                         std::vector<std::array<Scalar, 3>>& fan) {
-  const Vec3 axis = std::abs(n_x.x()) < Scalar(0.9) ? Vec3::UnitX() : Vec3::UnitY();
-  const Vec3 u = (axis - axis.dot(n_x) * n_x).normalized();
-  const Vec3 v = n_x.cross(u);
+  Vec3 u, v;
+  detail::tangent_basis(n_x, u, v);
   const Scalar reach2 = nb.empty() ? 0 : nb.back().d2;
   // Most centroids are inside the surface: a neighbour in each of the six 60-degree sectors
   // around x bounds every gap below 2 pi / 3, with no sorting.

@@ -11,6 +11,7 @@
 
 #include "base_triangle.h"
 #include "spatial_order.h"
+#include "tangent_basis.h"
 #include "mps/error.h"
 
 // Detail extraction, Section 4.2: for each fine point p,
@@ -169,9 +170,8 @@ NonOrthogonalResult non_orthogonal_projection(const MlsSurface& surface, const V
     if (result.best.error2 <= tolerance2 || restart >= options.max_jitters) break;
     // Case 2: jitter the best iterate on H_T and start anew.
     result.jittered = true;
-    const Vec3 axis = std::abs(plane.normal.x()) < Scalar(0.9) ? Vec3::UnitX() : Vec3::UnitY();
-    const Vec3 t1 = (axis - axis.dot(plane.normal) * plane.normal).normalized();
-    const Vec3 t2 = plane.normal.cross(t1);
+    Vec3 t1, t2;
+    detail::tangent_basis(plane.normal, t1, t2);
     const Scalar a = unit_random(state);
     const Scalar b = unit_random(state);
     current = evaluate(result.best.r + jitter_length * (a * t1 + b * t2));
@@ -198,9 +198,7 @@ class PlaneSolver {
 
   PlaneSolver(const MlsSurface& surface, const Vec3& q, const PlaneOfT& plane)
       : surface_(surface), q_(q), normal_t_(plane.normal) {
-    const Vec3 axis = std::abs(normal_t_.x()) < Scalar(0.9) ? Vec3::UnitX() : Vec3::UnitY();
-    e1_ = (axis - axis.dot(normal_t_) * normal_t_).normalized();
-    e2_ = normal_t_.cross(e1_);
+    detail::tangent_basis(normal_t_, e1_, e2_);
     height_ = normal_t_.dot(q - plane.origin);
     foot_ = q - height_ * normal_t_;
   }
@@ -424,9 +422,8 @@ class ProjectionSolver {
     if (!(h > 0)) return;
     Scalar step = Scalar(0.5) * h;
     for (int it = 0; it < kFootSearchSteps && step > kFootSearchFloor * h; ++it) {
-      const Vec3 axis = std::abs(normal_q.x()) < Scalar(0.9) ? Vec3::UnitX() : Vec3::UnitY();
-      const Vec3 t1 = (axis - axis.dot(normal_q) * normal_q).normalized();
-      const Vec3 t2 = normal_q.cross(t1);
+      Vec3 t1, t2;
+      detail::tangent_basis(normal_q, t1, t2);
       bool improved = false;
       for (const Vec3& direction : {t1, Vec3(-t1), t2, Vec3(-t2)}) {
         const ProjectionResult foot =
