@@ -521,6 +521,22 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
   const Scalar gap_key = diamond_angle(std::cos(boundary_gap), std::sin(boundary_gap)) +
                          (boundary_gap >= Scalar(6.283185307179586) ? 4 : 0);
   PointSet centroids;
+  // The test of Section 4.1 at centroid c over its sorted neighbourhood nb, and where it fails,
+  // the test on the input (refine_only_where_input_holds). Refinement and the recheck after the
+  // boundary moves both run it.
+  const auto evaluate = [&](std::size_t c, const std::vector<detail::Neighbour>& nb,
+                            InputScratch& scratch) {
+    fails[c] = !condition_holds(centroids.positions[c], centroids.normals[c], centroids.positions,
+                                centroids.normals, nb, options.normal_agreement, options.flatness);
+    input_fails[c] = fails[c] && clusters[c].size() > 1 && options.refine_only_where_input_holds &&
+                     !input_holds(items, normals, clusters, clusters[c], centroids.positions[c], nb,
+                                  k, options.normal_agreement, options.flatness, scratch);
+  };
+  // Whether refinement would split c: it fails both tests and is not a singleton (the paper's
+  // |C_i| = 1 exception).
+  const auto splittable = [&](std::size_t c) {
+    return fails[c] && clusters[c].size() > 1 && !input_fails[c];
+  };
   // kNN among the current centroids without rebuilding a kd-tree over all of them every round:
   // a base tree (of round 0, or of the last round that rebuilt it; its split entries are skipped)
   // plus a small tree over the centroids created since, merged by (distance, current index).
@@ -616,20 +632,13 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
                                                   centroids.positions, nb, gap_key, fan)
                              : Vec3::Zero();
         }
-        fails[c] =
-            !condition_holds(centroids.positions[c], centroids.normals[c], centroids.positions,
-                             centroids.normals, nb, options.normal_agreement, options.flatness);
-        input_fails[c] = fails[c] && clusters[c].size() > 1 &&
-                         options.refine_only_where_input_holds &&
-                         !input_holds(items, normals, clusters, clusters[c], centroids.positions[c],
-                                      nb, k, options.normal_agreement, options.flatness, scratch);
+        evaluate(c, nb, scratch);
       }
     }
     std::vector<char> tagged(m, 0);
     std::size_t tag_count = 0;
     for (std::size_t c = 0; c < m; ++c) {
-      // Single-point clusters cannot split (the paper's |C_i| = 1 exception).
-      tagged[c] = fails[c] && clusters[c].size() > 1 && !input_fails[c];
+      tagged[c] = splittable(c);
       tag_count += tagged[c];
     }
     if (tag_count == 0 || round >= options.max_refinement_rounds) break;
@@ -763,18 +772,12 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
           const auto c = std::size_t(sc);
           bad[c] = 0;
           if (!check[c]) continue;
-          final_index.knn(centroids.positions[c], k, idx, d2);
-          nb.resize(idx.size());
-          for (std::size_t h = 0; h < idx.size(); ++h) nb[h] = {d2[h], idx[h]};
+          // Distances recomputed and sorted as refinement's neighbourhoods are (the covariance
+          // weights read them).
+          detail::gather_neighbours(final_index, centroids.positions[c], k, idx, d2, nb);
           radius_now[c] = std::sqrt(nb.back().d2);
-          fails[c] =
-              !condition_holds(centroids.positions[c], centroids.normals[c], centroids.positions,
-                               centroids.normals, nb, options.normal_agreement, options.flatness);
-          input_fails[c] =
-              fails[c] && clusters[c].size() > 1 && options.refine_only_where_input_holds &&
-              !input_holds(items, normals, clusters, clusters[c], centroids.positions[c], nb, k,
-                           options.normal_agreement, options.flatness, scratch);
-          bad[c] = fails[c] && clusters[c].size() > 1 && !input_fails[c];
+          evaluate(c, nb, scratch);
+          bad[c] = splittable(c);
           bad_count += bad[c];
         }
       }
