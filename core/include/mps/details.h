@@ -70,7 +70,11 @@ struct DetailOptions {
   Scalar tolerance = 1e-12;
   int max_iterations = 32;  ///< main iterations of Eq. 12 per (re)start
   int max_backtracks = 8;   ///< Case 1: extra bisections of the damped direction
-  int max_jitters = 8;      ///< Case 2: restarts from a jittered r
+  /// Case 2: restarts from a jittered r. One, not more: on happy-1m the eight restarts of
+  /// before converged 1,869 of the 26,783 points that reached them, at 6 of its 31 million MLS
+  /// evaluations; the robust solve and the alternative triangles that follow converge the same
+  /// points anyway (identical converged count and RMS, analysis 15.6 -> 14.7 s).
+  int max_jitters = 1;
   /// Jitter amplitude relative to the triangle's mean edge length; seeded per point, so the
   /// result does not depend on the thread count.
   Scalar jitter_amplitude = 0.05;

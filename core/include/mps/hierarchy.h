@@ -26,12 +26,15 @@ struct AnalysisOptions {
   Scalar min_level_reduction = 2.5;
   /// A shortcut of that test: when Lambda(P^l), the smoothing support that Eq. 4 computes first,
   /// already keeps more than 1/min(min_support_reduction, min_level_reduction) of the points,
-  /// analysis stops there without smoothing and downsampling again. Smoothing shrinks the next
-  /// Lambda (on the Igea stand-in, Lambda(P^l) keeps 1/3.24, 1/2.42, 1/1.93 of the points and
-  /// Lambda(Phi(P^l)) 1/3.15, 1/2.63, 1/2.07), so the default stops only where the full step
-  /// would fail min_level_reduction too, and saves the two thirds of a coarsening that would be
-  /// thrown away. 0 turns the shortcut off.
-  Scalar min_support_reduction = 2;
+  /// analysis stops there without smoothing and downsampling again, and saves the two thirds of a
+  /// coarsening that would be thrown away (0.6 s on happy-1m). Smoothing changes the next Lambda's
+  /// reduction by a factor of 0.88 to 1.14 on every step of the scans in ../shared/data (fandisk's
+  /// first step: 2.48 for Lambda(P^l), 2.84 for Lambda(Phi(P^l))), so 2.2 = 2.5 / 1.14 stops only
+  /// where the full step would fail min_level_reduction too; the lowest reduction of Lambda(P^l)
+  /// in a step that passes is 2.42 (the Igea stand-in's second), the highest in one that fails
+  /// 2.32 (camelhead's second). A shape whose smoothing shrinks Lambda by more than 1.14 could
+  /// lose a level to it. 0 turns the shortcut off.
+  Scalar min_support_reduction = 2.2;
   /// MLS of the detail extraction and of synthesis (stored in the hierarchy).
   MlsOptions mls;
   CoarseningOptions coarsening;
