@@ -17,6 +17,44 @@ namespace {
 /// Bound on the Anderson weight of MlsSurface::project: beyond it the linear model of the
 /// residual is not to be trusted (near-parallel residuals), and the plain step is taken.
 constexpr Scalar kMaxAndersonWeight = 4;
+/// Previous iterates that Anderson acceleration of Psi combines. Two instead of one: on happy-1m
+/// 36% fewer points need Psi's rescue (10,775 -> 6,887) and detail extraction takes 4% less; on
+/// the Igea stand-in the same time.
+constexpr int kAndersonMemory = 2;
+
+/// One accelerated step of MlsSurface::project from F(x_i) = `mapped` and its residual, over the
+/// `stored` (>= 1) previous maps and residuals, newest first. Uses the two previous iterates when
+/// their residual differences are well conditioned, else one; the plain F(x_i) when neither gives
+/// bounded finite weights.
+Vec3 anderson_step(const Vec3& mapped, const Vec3& residual, const Vec3* maps,
+                   const Vec3* residuals, int stored) {
+  if (stored >= 2) {
+    Eigen::Matrix<Scalar, 3, 2> dr, df;
+    dr.col(0) = residual - residuals[0];
+    dr.col(1) = residuals[0] - residuals[1];
+    df.col(0) = mapped - maps[0];
+    df.col(1) = maps[0] - maps[1];
+    const Eigen::Matrix<Scalar, 2, 2> gram = dr.transpose() * dr;
+    const Scalar det = gram.determinant();
+    if (det > Scalar(1e-14) * gram.squaredNorm()) {
+      const Eigen::Matrix<Scalar, 2, 1> gamma = gram.inverse() * (dr.transpose() * residual);
+      const Vec3 candidate = mapped - df * gamma;
+      if (gamma.allFinite() && gamma.cwiseAbs().maxCoeff() <= kMaxAndersonWeight &&
+          candidate.allFinite()) {
+        return candidate;
+      }
+    }
+  }
+  const Vec3 change = residual - residuals[0];
+  const Scalar denominator = change.squaredNorm();
+  if (!(denominator > 0)) return mapped;
+  const Scalar theta = residual.dot(change) / denominator;
+  const Vec3 candidate = mapped - theta * (mapped - maps[0]);
+  if (std::isfinite(theta) && std::abs(theta) <= kMaxAndersonWeight && candidate.allFinite()) {
+    return candidate;
+  }
+  return mapped;
+}
 
 /// One neighbour of a query: its squared distance, as computed here (never taken from the
 /// kd-tree, so that a cached and a fresh evaluation at the same x agree to the last bit), its index
@@ -253,8 +291,12 @@ ProjectionResult MlsSurface::project(const Vec3& p, ProjectionKind kind) const {
   const int max_iterations = std::max(1, impl_->options.max_projection_iterations);
   const bool accelerate =
       impl_->options.accelerate_projection && kind == ProjectionKind::kAlmostOrthogonal;
-  // The previous iterate's map value F(x_{i-1}) and residual F(x_{i-1}) - x_{i-1} (Anderson).
-  Vec3 previous_map = Vec3::Zero(), previous_residual = Vec3::Zero();
+  // Anderson acceleration (Walker and Ni 2011) over the last kAndersonMemory iterates, while the
+  // residual decreases: x_{i+1} = F(x_i) - sum_j gamma_j (F(x_{i-j+1}) - F(x_{i-j})), gamma
+  // minimizing the linearized residual. The fixed point is the same; the last step below is
+  // always a plain F(x_i), so q lies on the plane of n(x_i) as without acceleration.
+  Vec3 maps[kAndersonMemory], residuals[kAndersonMemory];  // F(x_{i-1}), F(x_{i-1}) - x_{i-1}, ...
+  int stored = 0;
   Scalar previous_step = std::numeric_limits<Scalar>::infinity();
   for (int it = 1; it <= max_iterations; ++it) {
     Vec3 mapped;
@@ -266,25 +308,19 @@ ProjectionResult MlsSurface::project(const Vec3& p, ProjectionKind kind) const {
     }
     const Vec3 residual = mapped - x;
     const Scalar step = residual.norm();
+    if (!(step < previous_step)) stored = 0;  // the linear model failed: start it anew
     Vec3 next = mapped;
-    // Anderson acceleration with one previous iterate (Walker and Ni 2011), while the residual
-    // decreases: x_{i+1} = F(x_i) - theta (F(x_i) - F(x_{i-1})), theta minimizing the linearized
-    // residual. The fixed point is the same; the last step below is always a plain F(x_i), so q
-    // lies on the plane of n(x_i) as without acceleration.
-    if (accelerate && it > 1 && step < previous_step &&
+    if (accelerate && stored > 0 &&
         step > impl_->options.projection_tolerance * std::max(f.h, Scalar(1e-300))) {
-      const Vec3 change = residual - previous_residual;
-      const Scalar denominator = change.squaredNorm();
-      if (denominator > 0) {
-        const Scalar theta = residual.dot(change) / denominator;
-        const Vec3 candidate = mapped - theta * (mapped - previous_map);
-        if (std::isfinite(theta) && std::abs(theta) <= kMaxAndersonWeight && candidate.allFinite()) {
-          next = candidate;
-        }
-      }
+      next = anderson_step(mapped, residual, maps, residuals, stored);
     }
-    previous_map = mapped;
-    previous_residual = residual;
+    for (int j = kAndersonMemory - 1; j > 0; --j) {
+      maps[j] = maps[j - 1];
+      residuals[j] = residuals[j - 1];
+    }
+    maps[0] = mapped;
+    residuals[0] = residual;
+    stored = std::min(stored + 1, kAndersonMemory);
     previous_step = step;
     x = next;
     f = impl_->frame(cache, x, false, Vec3::Zero());
