@@ -295,7 +295,10 @@ ProjectionResult MlsSurface::project(const Vec3& p, ProjectionKind kind) const {
   // residual decreases: x_{i+1} = F(x_i) - sum_j gamma_j (F(x_{i-j+1}) - F(x_{i-j})), gamma
   // minimizing the linearized residual. The fixed point is the same; the last step below is
   // always a plain F(x_i), so q lies on the plane of n(x_i) as without acceleration.
-  Vec3 maps[kAndersonMemory], residuals[kAndersonMemory];  // F(x_{i-1}), F(x_{i-1}) - x_{i-1}, ...
+  // F(x_{i-1}), F(x_{i-1}) - x_{i-1}, ...; zero-filled only so that no compiler sees them read
+  // uninitialized (`stored` counts the valid ones).
+  Vec3 maps[kAndersonMemory] = {Vec3::Zero(), Vec3::Zero()};
+  Vec3 residuals[kAndersonMemory] = {Vec3::Zero(), Vec3::Zero()};
   int stored = 0;
   Scalar previous_step = std::numeric_limits<Scalar>::infinity();
   for (int it = 1; it <= max_iterations; ++it) {
