@@ -35,7 +35,10 @@ std::string Registry::add(std::string name, PointSet input) {
                            std::to_string(limits_.memory_budget_bytes >> 20) + " MiB");
   }
   const std::uint64_t order = next_id_++;
-  std::string id = "h" + std::to_string(order);
+  // Appended rather than "h" + std::to_string(order): GCC 12 warns about that form
+  // (-Wrestrict, a false positive, GCC bug 105329).
+  std::string id = "h";
+  id += std::to_string(order);
   Entry entry;
   entry.view.id = id;
   entry.view.name = std::move(name);

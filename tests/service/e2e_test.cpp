@@ -248,7 +248,7 @@ TEST_F(ServiceE2E, SixteenClientsStreamWhileAnotherEdits) {
   std::vector<std::unique_ptr<Child>> streams;
   for (int i = 0; i < 16; ++i) {
     streams.push_back(client_->start(
-        {"stream", id, "--out", path("c" + std::to_string(i)), "--lossless"}));
+        {"stream", id, "--out", path(std::string("c") + std::to_string(i)), "--lossless"}));
   }
   // Each edit translates level 0 by +0.5 in x: version v is version 1 shifted by 0.5 (v - 1).
   for (int e = 0; e < 3; ++e) {
