@@ -67,7 +67,10 @@ struct DetailOptions {
   /// still takes the boundary rule. Counted as a sphere retry.
   std::size_t wide_neighbourhood_k = 36;
   /// Eq. 14 tolerance epsilon on the non-orthogonal projection, relative to the kernel width h.
-  Scalar tolerance = 1e-12;
+  /// 1e-10: r's barycentric coordinates are stored as float32 (~6e-8 relative) anyway. With 1e-12
+  /// (and Psi and Eq. 15 at 1e-10) happy-1m needed 18,679 robust solves instead of 14,412, for an
+  /// RMS of 6.05e-7 instead of 5.89e-7.
+  Scalar tolerance = 1e-10;
   int max_iterations = 32;  ///< main iterations of Eq. 12 per (re)start
   int max_backtracks = 8;   ///< Case 1: extra bisections of the damped direction
   /// Case 2: restarts from a jittered r. One, not more: on happy-1m the eight restarts of
