@@ -719,6 +719,10 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
   // MlsSurface's neighbour cache often serves the next point. Each result depends on its point
   // alone (the jitter is seeded by the index), not on the order.
   const std::vector<Index> order = detail::morton_order(fine);
+  // The alternative triangles skip Case 2's jittered restarts: Newton follows Eqs. 11-12 on each,
+  // and the next plane does better than restarts on this one.
+  DetailOptions alternative_options = options;
+  alternative_options.max_jitters = 0;
 #pragma omp parallel
   {
     detail::BaseTriangleScratch scratch;
@@ -774,10 +778,6 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
         // search (more points, planes tilted up to 75 degrees from n(q)) for the very few points
         // where the normals turn by tens of degrees within h / 20 of q.
         tried.assign(1, triangle.vertices);
-        // The alternatives skip Case 2's jittered restarts: Newton follows Eqs. 11-12 on each,
-        // and the next plane does better than restarts on this one.
-        DetailOptions alternative_options = options;
-        alternative_options.max_jitters = 0;
         for (const detail::AlternativeOptions& search : kAlternativeSearches) {
           detail::alternative_triangles(coarse.index(), q, normal_q, triangle_options, search,
                                         scratch, alternatives);

@@ -18,7 +18,7 @@ namespace {
 /// residual is not to be trusted (near-parallel residuals), and the plain step is taken.
 constexpr Scalar kMaxAndersonWeight = 4;
 /// Previous iterates that Anderson acceleration of Psi combines. Two instead of one: on happy-1m
-/// 36% fewer points need Psi's rescue (10,775 -> 6,887) and detail extraction takes 4% less; on
+/// 39% fewer points need Psi's rescue (10,775 -> 6,522) and detail extraction takes 4% less; on
 /// the Igea stand-in the same time.
 constexpr int kAndersonMemory = 2;
 
