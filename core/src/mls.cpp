@@ -68,6 +68,19 @@ struct Neighbour {
   }
 };
 
+/// Whether at least k of the m candidates lie within `bound` of the query (d2 holds their squared
+/// distances, in any order), with a relative margin of 1e-9: false means certainly fewer, so the
+/// cache's exact test (k-th distance + shift < radius) would fail too. One branch-free pass, where
+/// that test needs the candidates sorted first; most refills are decided here, without the sort,
+/// which is quadratic when the query has jumped from the last evaluation point to a new one.
+bool has_k_within(const Neighbour* nb, std::size_t m, std::size_t k, Scalar bound) {
+  if (!(bound > 0)) return false;
+  const Scalar bound2 = bound * bound * (1 + Scalar(1e-9));
+  std::size_t inside = 0;
+  for (std::size_t i = 0; i < m; ++i) inside += nb[i].d2 < bound2;
+  return inside >= k;
+}
+
 /// Sum of the weighted quantities of Eqs. 1-3 over one sorted k-neighbourhood.
 /// positions[slot] and normals[slot] (normals null when the set has none) are the candidates'
 /// coordinates, copied contiguously by the cache.
@@ -203,6 +216,11 @@ struct MlsSurface::Impl {
       Neighbour* nb = cache.sorted.data();
       const std::size_t m = cache.sorted.size();
       for (std::size_t i = 0; i < m; ++i) nb[i].d2 = (cache.positions[nb[i].slot] - x).squaredNorm();
+      const std::size_t kk = std::min(k, m);
+      const Scalar shift = (x - cache.center).norm();
+      if (attempt == 0 && !cache.complete && !has_k_within(nb, m, kk, cache.radius - shift)) {
+        continue;  // the cache cannot vouch for x: refill without sorting candidates for nothing
+      }
       // Insertion sort: nearly linear on the previous evaluation's order.
       for (std::size_t i = 1; i < m; ++i) {
         if (!(nb[i] < nb[i - 1])) continue;
@@ -214,9 +232,7 @@ struct MlsSurface::Impl {
         } while (j > 0 && moving < nb[j - 1]);
         nb[j] = moving;
       }
-      const std::size_t kk = std::min(k, m);
       if (cache.complete) return nb;
-      const Scalar shift = (x - cache.center).norm();
       if (std::sqrt(nb[kk - 1].d2) + shift < cache.radius) return nb;
     }
     return cache.sorted.data();  // freshly filled at x: exact by construction
