@@ -22,5 +22,19 @@ target_include_directories(mps_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
 target_link_libraries(mps_core
   PUBLIC Eigen3::Eigen
   PRIVATE nanoflann::nanoflann draco::draco OpenMP::OpenMP_CXX Threads::Threads)
+# glibc's vector math library (libmvec, part of libc6): the MLS kernel's exp two at a time.
+# Optional: without it (another libc, another architecture) the kernel calls std::exp.
+include(CheckCXXSourceCompiles)
+set(CMAKE_REQUIRED_LIBRARIES mvec)
+check_cxx_source_compiles([=[
+#include <emmintrin.h>
+extern "C" __m128d _ZGVbN2v_exp(__m128d);
+int main() { double out[2]; _mm_storeu_pd(out, _ZGVbN2v_exp(_mm_set1_pd(0.5))); return out[0] > 1 ? 0 : 1; }
+]=] MPS_HAVE_LIBMVEC)
+unset(CMAKE_REQUIRED_LIBRARIES)
+if(MPS_HAVE_LIBMVEC)
+  target_compile_definitions(mps_core PRIVATE MPS_HAVE_LIBMVEC=1)
+  target_link_libraries(mps_core PRIVATE mvec)
+endif()
 # Draco's exported include dir.
 target_compile_features(mps_core PUBLIC cxx_std_20)
