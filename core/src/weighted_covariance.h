@@ -60,26 +60,35 @@ inline Scalar kernel_weights(const NeighbourT* nb, std::size_t n, Scalar r2, Sca
   Scalar wsum = 0;
   if (r2 > 0) {
     const Scalar s = 1 / (h * h);
-    const Scalar tail = std::exp(-s * r2);
 #if MPS_HAVE_LIBMVEC
     // exp two at a time (glibc's vector exp, within 4 ulp of std::exp): 12 weights take 20 ns
     // instead of 45, and they are a tenth of an MLS evaluation. Every caller (the surface, the
     // level normals, the clustering test) goes through here, so they still agree to the bit.
+    // The tail exp(-s r2) is the last weight's own exp when the k-th neighbour is the last one
+    // summed (always, but past 256 neighbours), else it shares the call of an odd last weight.
+    const __m128d minus_s = _mm_set1_pd(-s);
     std::size_t i = 0;
     for (; i + 2 <= n; i += 2) {
       const __m128d d2 = _mm_set_pd(nb[i + 1].d2, nb[i].d2);
-      _mm_storeu_pd(weights + i, _ZGVbN2v_exp(_mm_mul_pd(_mm_set1_pd(-s), d2)));
+      _mm_storeu_pd(weights + i, _ZGVbN2v_exp(_mm_mul_pd(minus_s, d2)));
     }
-    if (i < n) {
+    Scalar tail = 0;
+    const bool tail_is_last = n > 0 && nb[n - 1].d2 == r2;
+    if (i < n || !tail_is_last) {
       Scalar pair[2];
-      _mm_storeu_pd(pair, _ZGVbN2v_exp(_mm_set1_pd(-s * nb[i].d2)));
-      weights[i] = pair[0];
+      const Scalar last = i < n ? nb[i].d2 : r2;
+      _mm_storeu_pd(pair, _ZGVbN2v_exp(_mm_mul_pd(minus_s, _mm_set_pd(r2, last))));
+      if (i < n) weights[i] = pair[0];
+      tail = pair[1];
+    } else {
+      tail = weights[n - 1];
     }
     for (i = 0; i < n; ++i) {
       weights[i] = std::max(Scalar(0), weights[i] - tail);
       wsum += weights[i];
     }
 #else
+    const Scalar tail = std::exp(-s * r2);
     for (std::size_t i = 0; i < n; ++i) {
       weights[i] = std::max(Scalar(0), std::exp(-s * nb[i].d2) - tail);
       wsum += weights[i];
