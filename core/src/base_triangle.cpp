@@ -377,7 +377,10 @@ void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
     bool encloses;
     std::array<Index, 3> vertices;
   };
-  std::vector<Scored> scored;
+  // Per thread, so that a call allocates nothing once warm (16 candidates make 560 triangles).
+  thread_local std::vector<Scored> scored;
+  thread_local std::vector<Scored> enclosing;
+  scored.clear();
   for (std::size_t i = 0; i < count; ++i) {
     for (std::size_t j = i + 1; j < count; ++j) {
       for (std::size_t k = j + 1; k < count; ++k) {
@@ -410,16 +413,26 @@ void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
   const auto by_score = [](const Scored& x, const Scored& y) {
     return x.score < y.score || (x.score == y.score && x.vertices < y.vertices);
   };
-  std::sort(scored.begin(), scored.end(), by_score);
   // Half of the list from the triangles that enclose q (r then stays inside T, as Section
-  // 4.2.3 wants), the rest from all, lowest first.
+  // 4.2.3 wants), the rest from all, lowest first. Only the best few of each are needed: the
+  // first max_count - h of all that are not among the h enclosing ones lie within the first
+  // max_count of all, so two partial sorts give what sorting everything would (the order is
+  // total: each triangle appears once).
+  const std::size_t half = (max_count + 1) / 2;
+  enclosing.clear();
   for (const Scored& t : scored) {
-    if (out.size() >= (max_count + 1) / 2) break;
-    if (t.encloses) out.push_back(t.vertices);
+    if (t.encloses) enclosing.push_back(t);
   }
-  for (const Scored& t : scored) {
-    if (out.size() >= max_count) break;
-    if (std::find(out.begin(), out.end(), t.vertices) == out.end()) out.push_back(t.vertices);
+  const std::size_t enclosing_kept = std::min(half, enclosing.size());
+  std::partial_sort(enclosing.begin(), enclosing.begin() + std::ptrdiff_t(enclosing_kept),
+                    enclosing.end(), by_score);
+  const std::size_t kept = std::min(max_count, scored.size());
+  std::partial_sort(scored.begin(), scored.begin() + std::ptrdiff_t(kept), scored.end(), by_score);
+  for (std::size_t i = 0; i < enclosing_kept; ++i) out.push_back(enclosing[i].vertices);
+  for (std::size_t i = 0; i < kept && out.size() < max_count; ++i) {
+    if (std::find(out.begin(), out.end(), scored[i].vertices) == out.end()) {
+      out.push_back(scored[i].vertices);
+    }
   }
 }
 
