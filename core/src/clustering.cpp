@@ -642,6 +642,10 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
       tag_count += tagged[c];
     }
     if (tag_count == 0 || round >= options.max_refinement_rounds) break;
+    if (options.max_centroids > 0 && m + tag_count > options.max_centroids) {
+      result.stopped_above_max_centroids = true;
+      break;
+    }
 
     // Split every tagged cluster once, in place in the cluster order: cluster c moves to slot
     // slot[c] of the next round (two slots when it splits). The slots come from one serial scan;
@@ -712,7 +716,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     outward = std::move(next_outward);
   }
 
-  if (boundaries) {
+  if (boundaries && !result.stopped_above_max_centroids) {
     // A boundary cluster is represented at its outermost extent: the centroid moved along the
     // outward direction b, in its tangent plane, by max over members of (p_i - c) . b. With plain
     // centroids the coarse level ends about half a cluster inside the finer one's boundary, and

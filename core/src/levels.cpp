@@ -2,6 +2,7 @@
 
 #include "mps/levels.h"
 
+#include <algorithm>
 #include <cstddef>
 
 #include "mps/error.h"
@@ -21,10 +22,22 @@ CoarseningResult coarsen(const PointSet& fine, const CoarseningOptions& options)
   // the second Lambda (they cost ~4% of a clustering).
   ClusteringOptions support_options = options.clustering;
   support_options.boundary_gap = 0;
+  if (options.min_support_reduction > 0) {
+    // A support of more centroids than this stops the step (below), so refinement may stop as
+    // soon as it gets there: it only adds centroids. The largest count the test below accepts,
+    // found on the same product the test computes rather than on a rounded quotient.
+    auto limit = static_cast<std::size_t>(Scalar(fine.size()) / options.min_support_reduction);
+    while (limit > 0 && Scalar(fine.size()) < options.min_support_reduction * Scalar(limit)) {
+      --limit;
+    }
+    while (!(Scalar(fine.size()) < options.min_support_reduction * Scalar(limit + 1))) ++limit;
+    support_options.max_centroids = std::max<std::size_t>(limit, 1);
+  }
   ClusteringResult support = cluster_downsample(fine, support_options);
   CoarseningResult result;
-  if (options.min_support_reduction > 0 &&
-      Scalar(fine.size()) < options.min_support_reduction * Scalar(support.centroids.size())) {
+  if (support.stopped_above_max_centroids ||
+      (options.min_support_reduction > 0 &&
+       Scalar(fine.size()) < options.min_support_reduction * Scalar(support.centroids.size()))) {
     result.coarse = std::move(support);
     result.stopped_at_support = true;
     return result;

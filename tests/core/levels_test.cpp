@@ -7,6 +7,7 @@
 #include <cmath>
 
 #include "mps/error.h"
+#include "mps/clustering.h"
 #include "mps/levels.h"
 #include "shapes.h"
 
@@ -84,6 +85,32 @@ TEST(Coarsen, IdenticalForAnyThreadCount) {
   ASSERT_EQ(one.smoothed.normals, two.smoothed.normals);
   ASSERT_EQ(one.coarse.centroids.positions, two.coarse.centroids.positions);
   ASSERT_EQ(one.coarse.cluster_of, two.coarse.cluster_of);
+}
+
+TEST(Coarsen, SupportReductionStopsOnlyTooWeakAStep) {
+  const PointSet level = test::torus(200, 70);
+  const CoarseningResult plain = coarsen(level);
+  const Scalar support_reduction =
+      Scalar(level.size()) / Scalar(cluster_downsample(level, [] {
+                                      ClusteringOptions o;
+                                      o.boundary_gap = 0;
+                                      return o;
+                                    }()).centroids.size());
+  // A bar below the support's reduction: the step runs, identical to no bar at all.
+  CoarseningOptions passes;
+  passes.min_support_reduction = support_reduction * 0.99;
+  const CoarseningResult run = coarsen(level, passes);
+  EXPECT_FALSE(run.stopped_at_support);
+  EXPECT_EQ(run.coarse.centroids.positions, plain.coarse.centroids.positions);
+  EXPECT_EQ(run.smoothed.positions, plain.smoothed.positions);
+  // Above it: the step stops after the first Lambda, its refinement cut short where it passes.
+  CoarseningOptions fails;
+  fails.min_support_reduction = support_reduction * 1.01;
+  const CoarseningResult stopped = coarsen(level, fails);
+  EXPECT_TRUE(stopped.stopped_at_support);
+  EXPECT_TRUE(stopped.smoothed.empty());
+  EXPECT_LT(Scalar(level.size()),
+            fails.min_support_reduction * Scalar(stopped.coarse.centroids.size()));
 }
 
 TEST(Coarsen, RejectsInputWithoutNormals) {

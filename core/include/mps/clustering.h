@@ -25,6 +25,11 @@ struct ClusteringOptions {
   Scalar flatness = 0.05;
   /// Rounds of the split-and-recheck loop; a round that tags nothing ends it.
   int max_refinement_rounds = 16;
+  /// Refinement also ends as soon as the centroids outnumber this (0: no limit), and the result
+  /// says so (ClusteringResult::stopped_above_max_centroids). Splits only add centroids, so a
+  /// caller that would refuse a level above this count (coarsen's min_support_reduction) learns
+  /// it without the remaining rounds; below it, the result is the same as without the limit.
+  std::size_t max_centroids = 0;
   /// Split a failing cluster only where the input itself passes the test around it (at the
   /// cluster's member nearest its centroid, over that member's k nearest input points among the
   /// members of the centroid's k neighbouring clusters). Splitting repairs failures that
@@ -59,6 +64,9 @@ struct ClusteringResult {
   std::size_t failing_in_input = 0;
   /// Centroids moved to their cluster's outer extent (ClusteringOptions::boundary_gap).
   std::size_t boundary_centroids = 0;
+  /// Refinement stopped early because the centroids outnumbered ClusteringOptions::max_centroids
+  /// (the centroids are then those of that round; the boundary moves were skipped).
+  bool stopped_above_max_centroids = false;
 };
 
 /// Lambda(P). Needs normals on `points`. Deterministic. Throws InvalidInput if the set is empty

@@ -24,14 +24,18 @@ struct CoarseningOptions {
                        .accelerate_projection = false};
   /// Stop after the first Lambda when Lambda(P^l) keeps more than 1/min_support_reduction of the
   /// points (0: never): the caller is going to reject so weak a reduction (see
-  /// AnalysisOptions::min_support_reduction).
+  /// AnalysisOptions::min_support_reduction). That Lambda's refinement stops as soon as it has
+  /// more centroids than that (ClusteringOptions::max_centroids): it could only add more.
   Scalar min_support_reduction = 0;
 };
 
 struct CoarseningResult {
   PointSet smoothed;  ///< Phi(P^l), with the MLS normals at the projections; empty if stopped
-  ClusteringResult coarse;  ///< Lambda(Phi(P^l)): its centroids are P^{l-1}; Lambda(P^l) if stopped
-  /// min_support_reduction stopped the step after Lambda(P^l): `coarse` is that clustering.
+  /// Lambda(Phi(P^l)): its centroids are P^{l-1}; if stopped, Lambda(P^l) as far as its
+  /// refinement went.
+  ClusteringResult coarse;
+  /// min_support_reduction stopped the step after Lambda(P^l): `coarse` is that clustering (its
+  /// refinement perhaps cut short, see ClusteringOptions::max_centroids).
   bool stopped_at_support = false;
 };
 
