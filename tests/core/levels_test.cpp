@@ -109,8 +109,11 @@ TEST(Coarsen, SupportReductionStopsOnlyTooWeakAStep) {
   const CoarseningResult stopped = coarsen(level, fails);
   EXPECT_TRUE(stopped.stopped_at_support);
   EXPECT_TRUE(stopped.smoothed.empty());
-  EXPECT_LT(Scalar(level.size()),
-            fails.min_support_reduction * Scalar(stopped.coarse.centroids.size()));
+  // Either the whole refinement ran and its count fails the bar, or refinement stopped at the
+  // round whose splits would have passed it (the centroids are then that round's).
+  EXPECT_TRUE(stopped.coarse.stopped_above_max_centroids ||
+              Scalar(level.size()) <
+                  fails.min_support_reduction * Scalar(stopped.coarse.centroids.size()));
 }
 
 TEST(Coarsen, RejectsInputWithoutNormals) {
