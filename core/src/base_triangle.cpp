@@ -372,14 +372,10 @@ void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
   }
   std::sort(scratch.fan.begin(), scratch.fan.end(), by_distance);
   const std::size_t count = std::min(scratch.fan.size(), search.candidates);
-  struct Scored {
-    Scalar score;
-    bool encloses;
-    std::array<Index, 3> vertices;
-  };
-  // Per thread, so that a call allocates nothing once warm (16 candidates make 560 triangles).
-  thread_local std::vector<Scored> scored;
-  thread_local std::vector<Scored> enclosing;
+  using Scored = BaseTriangleScratch::ScoredTriangle;
+  // In the scratch, so that a call allocates nothing once warm (16 candidates make 560 triangles).
+  std::vector<Scored>& scored = scratch.scored;
+  std::vector<Scored>& enclosing = scratch.enclosing;
   scored.clear();
   for (std::size_t i = 0; i < count; ++i) {
     for (std::size_t j = i + 1; j < count; ++j) {

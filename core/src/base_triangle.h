@@ -54,6 +54,14 @@ struct BaseTriangleScratch {
   std::vector<Scalar> squared_distances;
   std::vector<Candidate> candidates;
   std::vector<Candidate> fan;
+  /// A triangle of alternative_triangles(), with its score (lower is better).
+  struct ScoredTriangle {
+    Scalar score = 0;
+    bool encloses = false;  ///< encloses q in projection on H
+    std::array<Index, 3> vertices{0, 0, 0};
+  };
+  std::vector<ScoredTriangle> scored;     ///< every triangle of the candidates
+  std::vector<ScoredTriangle> enclosing;  ///< those that enclose q
 };
 
 /// The factor the stored delta is divided by at analysis and multiplied by at synthesis (Section 5,
