@@ -59,8 +59,15 @@ inline Scalar tie_margin(Scalar d) {
 /// k nearest by (d2, original index), sorted; `original` maps tree order to the caller's indices.
 class KnnResult {
  public:
-  KnnResult(std::size_t capacity, Index* indices, Scalar* d2, const Index* original)
-      : indices_(indices), d2_(d2), original_(original), capacity_(capacity) {}
+  /// `bound`: a squared distance within which at least `capacity` points are known to lie
+  /// (infinity when nothing is known); the search prunes by it until the set is full.
+  KnnResult(std::size_t capacity, Index* indices, Scalar* d2, const Index* original,
+            Scalar bound = std::numeric_limits<Scalar>::infinity())
+      : indices_(indices),
+        d2_(d2),
+        original_(original),
+        capacity_(capacity),
+        worst_(bound < std::numeric_limits<Scalar>::infinity() ? tie_margin(bound) : bound) {}
   std::size_t size() const { return count_; }
   bool full() const { return count_ == capacity_; }
   Scalar worstDist() const { return worst_; }
@@ -89,7 +96,7 @@ class KnnResult {
   const Index* original_;
   std::size_t capacity_;
   std::size_t count_ = 0;
-  Scalar worst_ = std::numeric_limits<Scalar>::infinity();
+  Scalar worst_;
 };
 
 /// Every point with d2 <= radius2, in the caller's indices (unsorted).
@@ -290,6 +297,26 @@ void KnnIndex::knn(const Vec3& query, std::size_t k, std::vector<Index>& indices
   if (count == 0) return;
   KnnResult result(count, indices.data(), squared_distances.data(), impl_->original.data());
   impl_->tree.findNeighbors(result, query.data(), nanoflann::SearchParams());
+}
+
+void KnnIndex::knn_within(const Vec3& query, std::size_t k, Scalar bound_squared,
+                          std::vector<Index>& indices,
+                          std::vector<Scalar>& squared_distances) const {
+  if (!(bound_squared >= 0) || !(bound_squared < std::numeric_limits<Scalar>::infinity())) {
+    knn(query, k, indices, squared_distances);
+    return;
+  }
+  impl_->queries.add();
+  total_queries.add();
+  const std::size_t count = std::min(k, impl_->positions.size());
+  indices.resize(count);
+  squared_distances.resize(count);
+  if (count == 0) return;
+  KnnResult result(count, indices.data(), squared_distances.data(), impl_->original.data(),
+                   bound_squared);
+  impl_->tree.findNeighbors(result, query.data(), nanoflann::SearchParams());
+  // A wrong hint (fewer than k points within it) leaves the set short: answer without it.
+  if (result.size() < count) knn(query, k, indices, squared_distances);
 }
 
 void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indices,

@@ -3,6 +3,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <random>
 
 #include "mps/knn.h"
@@ -82,6 +83,34 @@ TEST(KnnIndex, TiesAtTheKthDistanceResolvedByLowestIndex) {
       }
     }
   }
+}
+
+// knn_within answers as knn does: with a bound that holds exactly k points (ties at it included),
+// with a loose one, and with a wrong one (fewer than k within it), which falls back.
+TEST(KnnIndex, BoundedKnnMatchesKnn) {
+  std::vector<Vec3> points = random_points(5000, 17);
+  for (int c = 0; c < 200; ++c) points.push_back(points[std::size_t(c) * 7]);  // exact ties
+  const KnnIndex index(points, KnnOptions{8});
+  std::vector<Index> idx, bounded_idx;
+  std::vector<Scalar> d2, bounded_d2;
+  for (const Vec3& q : random_points(100, 18)) {
+    for (const std::size_t k : {1u, 12u, 20u, 64u}) {
+      index.knn(q, k, idx, d2);
+      const auto oracle = brute_force(points, q);
+      for (const Scalar factor : {1.0, 1.3, 4.0, 0.5, 0.0}) {
+        index.knn_within(q, k, oracle[k - 1].first * factor, bounded_idx, bounded_d2);
+        ASSERT_EQ(bounded_idx, idx) << "k " << k << " factor " << factor;
+        ASSERT_EQ(bounded_d2, d2);
+      }
+      index.knn_within(q, k, std::numeric_limits<Scalar>::quiet_NaN(), bounded_idx, bounded_d2);
+      ASSERT_EQ(bounded_idx, idx);
+    }
+  }
+  // A bound on a query at an indexed point: the point itself at distance 0, its duplicate too.
+  index.knn(points[7], 2, idx, d2);
+  index.knn_within(points[7], 2, 0, bounded_idx, bounded_d2);
+  EXPECT_EQ(bounded_idx, idx);
+  EXPECT_EQ(idx, (std::vector<Index>{7, 5001}));
 }
 
 // Above 16k points the tree is built by parallel tasks; it must answer as the brute force does,

@@ -41,6 +41,13 @@ class KnnIndex {
   void knn(const Vec3& query, std::size_t k, std::vector<Index>& indices,
            std::vector<Scalar>& squared_distances) const;
 
+  /// The same result as knn(query, k), found faster when at least k points are known to lie
+  /// within sqrt(bound_squared) of `query` (the farthest of k known points, say): the search
+  /// prunes by that bound from its start instead of from its first k points. A bound that holds
+  /// fewer than k points costs a second, unbounded query; the result is knn()'s either way.
+  void knn_within(const Vec3& query, std::size_t k, Scalar bound_squared,
+                  std::vector<Index>& indices, std::vector<Scalar>& squared_distances) const;
+
   /// All points with |p - query| <= radius, sorted by distance.
   void radius(const Vec3& query, Scalar radius, std::vector<Index>& indices,
               std::vector<Scalar>& squared_distances) const;
