@@ -213,6 +213,39 @@ Centroid centroid_of(const std::vector<Item>& items, const Normals& normals, Ran
   return c;
 }
 
+/// Per-cluster arrays of one refinement round, kept from round to round so that their buffers
+/// are reused (see cluster_downsample).
+struct RoundArrays {
+  std::vector<Range> clusters;
+  std::vector<Centroid> info;
+  std::vector<char> dirty, fails, input_fails;
+  std::vector<Index> base_of;
+  std::vector<Scalar> radius;
+  std::vector<Vec3> outward;
+  void resize(std::size_t m, bool with_outward) {
+    if (clusters.capacity() < m) {
+      // Refinement adds up to a quarter of the clusters over its rounds: one allocation for all.
+      const std::size_t room = m + m / 2;
+      clusters.reserve(room);
+      info.reserve(room);
+      dirty.reserve(room);
+      fails.reserve(room);
+      input_fails.reserve(room);
+      base_of.reserve(room);
+      radius.reserve(room);
+      if (with_outward) outward.reserve(room);
+    }
+    clusters.resize(m);
+    info.resize(m);
+    dirty.resize(m);
+    fails.resize(m);
+    input_fails.resize(m);
+    base_of.resize(m);
+    radius.resize(m);
+    outward.resize(with_outward ? m : 0);
+  }
+};
+
 /// The test of Section 4.1 at x (normal n_x) over its sorted neighbourhood nb in `positions`:
 /// min_j n_j . n_x > tau, or lambda0 / lambda1 < nu (written lambda0 < nu lambda1, so that a
 /// degenerate lambda1 = 0 fails).
@@ -376,6 +409,7 @@ std::vector<char> near_split_clusters(const std::vector<char>& tagged,
                                       const std::vector<Index>& extra_to_current) {
   constexpr Index kNone = ~Index(0);
   constexpr Scalar kSlack = 1 + 1e-9;
+  constexpr std::size_t kCapSample = 8192;
   const std::size_t m = tagged.size();
   std::vector<char> near(m, 0);
   std::vector<Index> split_ids;
@@ -386,8 +420,14 @@ std::vector<char> near_split_clusters(const std::vector<char>& tagged,
     max_split_radius = std::max(max_split_radius, info[c].radius);
   }
   if (split_ids.empty()) return near;
-  std::vector<Scalar> radii(knn_radius);
-  const std::size_t q = std::min(m - 1, m * 99 / 100);
+  // The cap only shares the work between the two searches below (each is exact for its j), so
+  // the 99th percentile of a strided sample serves: a copy and selection over all m centroids
+  // ran serially, a few ms per round.
+  const std::size_t stride = std::max<std::size_t>(1, m / kCapSample);
+  std::vector<Scalar> radii;
+  radii.reserve(m / stride + 1);
+  for (std::size_t j = 0; j < m; j += stride) radii.push_back(knn_radius[j]);
+  const std::size_t q = std::min(radii.size() - 1, radii.size() * 99 / 100);
   std::nth_element(radii.begin(), radii.begin() + std::ptrdiff_t(q), radii.end());
   const Scalar cap = radii[q];
   const auto reaches = [&](std::size_t j, Index s, Scalar d2) {
@@ -548,6 +588,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
   std::vector<Index> base_to_current;
   std::vector<Vec3> extra_positions;
   std::vector<Index> extra_to_current;
+  RoundArrays next;
   for (int round = 0;; ++round) {
     const std::size_t m = clusters.size();
     centroids.positions.resize(m);
@@ -668,13 +709,19 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     const std::vector<char> near_split =
         near_split_clusters(tagged, info, knn_radius, centroids.positions, *base, base_to_current,
                             extra, extra_to_current);
+    // The next round's arrays reuse the buffers of the round before (swapped below): every slot is
+    // written by the loop, and fresh allocations of this size would cost a serial zero-fill and
+    // page faults each round (0.15-0.25 s per clustering of happy-1m, whatever the thread count).
     const std::size_t next_m = m + tag_count;
-    std::vector<Range> next_clusters(next_m);
-    std::vector<Centroid> next_info(next_m);
-    std::vector<char> next_dirty(next_m), next_fails(next_m), next_input_fails(next_m);
-    std::vector<Index> next_base_of(next_m);
-    std::vector<Scalar> next_radius(next_m);
-    std::vector<Vec3> next_outward(boundaries ? next_m : 0);
+    next.resize(next_m, boundaries);
+    std::vector<Range>& next_clusters = next.clusters;
+    std::vector<Centroid>& next_info = next.info;
+    std::vector<char>& next_dirty = next.dirty;
+    std::vector<char>& next_fails = next.fails;
+    std::vector<char>& next_input_fails = next.input_fails;
+    std::vector<Index>& next_base_of = next.base_of;
+    std::vector<Scalar>& next_radius = next.radius;
+    std::vector<Vec3>& next_outward = next.outward;
 #pragma omp parallel for schedule(dynamic, 1024)
     for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
       const auto c = std::size_t(sc);
@@ -706,14 +753,14 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     }
     result.clusters_split_by_refinement += tag_count;
     result.refinement_rounds = round + 1;
-    clusters = std::move(next_clusters);
-    info = std::move(next_info);
-    dirty = std::move(next_dirty);
-    fails = std::move(next_fails);
-    input_fails = std::move(next_input_fails);
-    base_of = std::move(next_base_of);
-    knn_radius = std::move(next_radius);
-    outward = std::move(next_outward);
+    clusters.swap(next_clusters);
+    info.swap(next_info);
+    dirty.swap(next_dirty);
+    fails.swap(next_fails);
+    input_fails.swap(next_input_fails);
+    base_of.swap(next_base_of);
+    knn_radius.swap(next_radius);
+    outward.swap(next_outward);
   }
 
   if (boundaries && !result.stopped_above_max_centroids) {
