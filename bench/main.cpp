@@ -27,6 +27,7 @@
 
 #include "mps/error.h"
 #include "mps/hierarchy.h"
+#include "mps/huge_pages.h"
 #include "mps/io.h"
 #include "mps/knn.h"
 #include "mps/normals.h"
@@ -741,6 +742,9 @@ void write_markdown_file(const std::string& path, const std::string& generated) 
 }  // namespace
 
 int main(int argc, char** argv) {
+  // As mps-server does: malloc on transparent huge pages (see mps/huge_pages.h). The scaling
+  // children inherit the setting.
+  const bool huge_pages = mps::use_malloc_huge_pages(argv);
   if (argc == 5 && std::string(argv[1]) == "--child-scaling") {
     try {
       return child_scaling(argv[2], std::stod(argv[3]), std::stoi(argv[4]));
@@ -776,6 +780,7 @@ int main(int argc, char** argv) {
     root["date_utc"] = sys.date_utc;
     const char* wait_policy = std::getenv("OMP_WAIT_POLICY");
     root["omp_wait_policy"] = wait_policy != nullptr ? wait_policy : "(unset: libgomp spins, then sleeps)";
+    root["malloc_huge_pages"] = huge_pages;
     root["threads"] = o.threads;
     root["repeat"] = o.repeat;
     root["quick"] = o.quick;
@@ -914,7 +919,9 @@ int main(int argc, char** argv) {
      << ", best of " << o.repeat << " runs (1 above 500k points)" << (o.quick ? ", quick mode" : "") << " |\n";
   {
     const char* wait_policy = std::getenv("OMP_WAIT_POLICY");
-    md << "| OMP_WAIT_POLICY | " << (wait_policy != nullptr ? wait_policy : "unset") << " |\n\n";
+    md << "| OMP_WAIT_POLICY | " << (wait_policy != nullptr ? wait_policy : "unset") << " |\n";
+    md << "| malloc on transparent huge pages (mps/huge_pages.h) | "
+       << (huge_pages ? "yes" : "no") << " |\n\n";
   }
 
   md << "## Table 1: points per level (level 0 = coarsest)\n\n";

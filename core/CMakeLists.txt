@@ -16,6 +16,7 @@ add_library(mps_core
   src/hierarchy.cpp
   src/editing.cpp
   src/stats.cpp
+  src/huge_pages.cpp
 )
 target_include_directories(mps_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                     PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)

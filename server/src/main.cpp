@@ -19,10 +19,14 @@
 #include <string>
 #include <thread>
 
+#include "mps/huge_pages.h"
 #include "registry.h"
 #include "service.h"
 
 int main(int argc, char** argv) {
+  // Analyses touch hundreds of MiB of fresh memory; on huge pages that costs a small fraction of
+  // the page faults (see mps/huge_pages.h). Re-executes once, before any thread exists.
+  mps::use_malloc_huge_pages(argv);
   CLI::App app{"mps-server: multiresolution point-set surfaces over gRPC"};
   std::string listen = "127.0.0.1:50051";
   mps::server::Limits limits;
