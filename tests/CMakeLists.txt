@@ -24,6 +24,10 @@ mps_core_test(details_test)
 mps_core_test(synthesis_test)
 mps_core_test(reconstruction_test)
 mps_core_test(editing_test)
+# Its own main: run with --probe, the binary is the process that use_malloc_huge_pages re-executes.
+add_executable(huge_pages_test core/huge_pages_test.cpp)
+target_link_libraries(huge_pages_test PRIVATE mps_core GTest::gtest)
+gtest_discover_tests(huge_pages_test DISCOVERY_TIMEOUT 60 PROPERTIES LABELS core)
 
 if(MPS_BUILD_SERVICE)
   add_subdirectory(service)
