@@ -96,6 +96,10 @@ struct NonOrthogonalResult {
   bool jittered = false;
 };
 
+/// Bound on the weight of the accelerated step of non_orthogonal_projection: beyond it the two
+/// residuals are too nearly parallel for their secant to be trusted.
+constexpr Scalar kMaxAndersonWeight = 4;
+
 /// The non-orthogonal projection of q on H_T (Section 4.2.3). The main step is Eq. 11; when it
 /// does not decrease the error (Case 1) the direction is damped towards (q - r)/|q - r| by
 /// bisection (Eq. 12, repeated), and when the iterations run out (Case 2) r is jittered on H_T and
@@ -138,16 +142,43 @@ NonOrthogonalResult non_orthogonal_projection(const MlsSurface& surface, const V
 
   std::uint64_t state = splitmix64(seed);
   for (int restart = 0;; ++restart) {
+    // The previous iterate and its Eq. 11 image, for the accelerated step below.
+    bool have_previous = false;
+    Vec3 previous_r = Vec3::Zero(), previous_image = Vec3::Zero();
     for (int iteration = 0; iteration < options.max_iterations; ++iteration) {
       if (current.error2 <= tolerance2) break;
       Vec3 r_next;
       Iterate next;
       bool improved = false;
-      if (line_on_plane(q, current.normal, plane, r_next)) {  // Eq. 11
+      const bool mapped = line_on_plane(q, current.normal, plane, r_next);  // Eq. 11
+      if (mapped && have_previous && options.accelerate) {
+        // Anderson acceleration over one previous iterate (the secant step of the fixed point
+        // r = G(r) along the last two images, all on H_T): the same fixed point in fewer
+        // evaluations where Eq. 11 contracts slowly; kept only if it lowers the error, like any
+        // step here.
+        const Vec3 residual = r_next - current.r;
+        const Vec3 change = residual - (previous_image - previous_r);
+        const Scalar denominator = change.squaredNorm();
+        const Scalar theta = denominator > 0 ? residual.dot(change) / denominator : Scalar(0);
+        if (std::isfinite(theta) && theta != 0 && std::abs(theta) <= kMaxAndersonWeight) {
+          const Iterate accelerated = evaluate(r_next - theta * (r_next - previous_image));
+          if (accelerated.error2 < current.error2) {
+            next = accelerated;
+            improved = true;
+          }
+        }
+      }
+      if (mapped) {
+        have_previous = true;
+        previous_r = current.r;
+        previous_image = r_next;
+      }
+      if (mapped && !improved) {
         next = evaluate(r_next);
         improved = next.error2 < current.error2;
       }
       if (!improved) {
+        have_previous = false;
         // Case 1: backtrack along the bisecting direction (Eq. 12), again and again.
         result.damped = true;
         Vec3 towards_q = q - current.r;

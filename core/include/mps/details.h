@@ -72,6 +72,9 @@ struct DetailOptions {
   /// RMS of 6.05e-7 instead of 5.89e-7.
   Scalar tolerance = 1e-10;
   int max_iterations = 32;  ///< main iterations of Eq. 12 per (re)start
+  /// Anderson acceleration of Eq. 11 over one previous iterate (the same fixed point; a step is
+  /// kept only where it lowers the error of Eq. 14).
+  bool accelerate = true;
   int max_backtracks = 8;   ///< Case 1: extra bisections of the damped direction
   /// Case 2: restarts from a jittered r. One, not more: on happy-1m the eight restarts of
   /// before converged 1,869 of the 26,783 points that reached them, at 6 of its 31 million MLS
