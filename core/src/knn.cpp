@@ -13,9 +13,12 @@
 
 // Query speed. nanoflann's leaves are ranges of its permutation vAcc; read through it, a leaf scan
 // jumps across the whole positions array (one cache miss per point on 10^5+ points). After the
-// build we copy the positions in tree order and make vAcc the identity, so a leaf is one
-// contiguous run of doubles; results are mapped back to the caller's indices by the result sets
-// below. The tree itself (its splits and leaves) is nanoflann's, unchanged.
+// build we copy the positions in tree order, one array per coordinate, so a leaf is three
+// contiguous runs of doubles whose distances the compiler computes two at a time; results are
+// mapped back to the caller's indices by the result sets below. The tree itself (its splits and
+// leaves) is nanoflann's, unchanged; Impl::search walks it as nanoflann's searchLevel does, but
+// over that layout and with the result set's bound re-read after each insertion (k = 20 on
+// happy-1m: 1.32 -> 1.16 us per query, the same answers).
 //
 // Ties. nanoflann's own KNNResultSet keeps the first point met at the k-th distance (its leaf
 // test is dist < worst), so which of several equidistant points is returned would depend on the
@@ -26,8 +29,9 @@
 namespace mps {
 namespace {
 
-/// nanoflann dataset adaptor over a flat array of xyz doubles. It points at the caller's positions
-/// while the tree is built, then at the tree-order copy.
+/// nanoflann dataset adaptor over a flat array of xyz doubles: the caller's positions, which only
+/// the build reads (through vAcc). Searches run in Impl::find over the tree-order copy; nanoflann's
+/// own findNeighbors must not be called once vAcc is the identity.
 struct FlatAdaptor {
   const Scalar* xyz = nullptr;
   std::size_t count = 0;
@@ -156,20 +160,91 @@ struct KnnIndex::Impl {
                  nanoflann::KDTreeSingleIndexAdaptorFlags::SkipInitialBuildIndex)) {
     if (positions.empty()) return;
     build_tree();
-    // Tree order: leaf [left, right) becomes ordered[left .. right).
+    // Tree order: leaf [left, right) becomes coordinates[d][left .. right).
     std::vector<Index>& order = tree.vAcc;
     original.assign(order.begin(), order.end());
-    ordered.resize(3 * positions.size());
-#pragma omp parallel for schedule(static) if (positions.size() > kParallelBuildMinPoints)
-    for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(original.size()); ++si) {
+    const std::size_t n = positions.size();
+    ordered.resize(3 * n);
+    for (int d = 0; d < 3; ++d) coordinates[d] = ordered.data() + std::size_t(d) * n;
+#pragma omp parallel for schedule(static) if (n > kParallelBuildMinPoints)
+    for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
       const auto i = std::size_t(si);
       const Vec3& x = positions[original[i]];
-      ordered[3 * i] = x.x();
-      ordered[3 * i + 1] = x.y();
-      ordered[3 * i + 2] = x.z();
+      ordered[i] = x.x();
+      ordered[n + i] = x.y();
+      ordered[2 * n + i] = x.z();
       order[i] = Index(i);
     }
-    adaptor.xyz = ordered.data();
+  }
+
+  /// nanoflann's findNeighbors (computeInitialDistances, then searchLevel with eps = 0) over the
+  /// per-coordinate arrays. Distances are summed as L2_Simple_Adaptor sums them, so results are
+  /// bit for bit those of nanoflann's search.
+  template <class Result>
+  void find(Result& result, const Vec3& query) const {
+    Scalar dists[3] = {0, 0, 0};
+    Scalar mindist = 0;
+    for (int d = 0; d < 3; ++d) {
+      const Scalar v = query[d];
+      if (v < tree.root_bbox[d].low)
+        dists[d] = (v - tree.root_bbox[d].low) * (v - tree.root_bbox[d].low);
+      if (v > tree.root_bbox[d].high)
+        dists[d] = (v - tree.root_bbox[d].high) * (v - tree.root_bbox[d].high);
+      mindist += dists[d];
+    }
+    search(tree.root_node, query.data(), mindist, dists, result);
+  }
+
+  template <class Result>
+  void search(const Tree::Node* node, const Scalar* q, Scalar mindist, Scalar* dists,
+              Result& result) const {
+    if (node->child1 == nullptr && node->child2 == nullptr) {
+      // Distances of a whole chunk first (a loop the compiler vectorizes), then the few below
+      // the bound go to the result set, whose bound tightens as they arrive.
+      constexpr std::size_t kChunk = 32;
+      Scalar d2[kChunk];
+      for (std::size_t begin = node->node_type.lr.left; begin < node->node_type.lr.right;
+           begin += kChunk) {
+        const std::size_t count = std::min(kChunk, node->node_type.lr.right - begin);
+        const Scalar* x = coordinates[0] + begin;
+        const Scalar* y = coordinates[1] + begin;
+        const Scalar* z = coordinates[2] + begin;
+        for (std::size_t j = 0; j < count; ++j) {
+          const Scalar dx = q[0] - x[j], dy = q[1] - y[j], dz = q[2] - z[j];
+          d2[j] = dx * dx + dy * dy + dz * dz;
+        }
+        Scalar worst = result.worstDist();
+        for (std::size_t j = 0; j < count; ++j) {
+          if (d2[j] < worst) {
+            result.addPoint(d2[j], Index(begin + j));
+            worst = result.worstDist();
+          }
+        }
+      }
+      return;
+    }
+    const int cut = node->node_type.sub.divfeat;
+    const Scalar v = q[cut];
+    const Scalar diff_low = v - node->node_type.sub.divlow;
+    const Scalar diff_high = v - node->node_type.sub.divhigh;
+    const Tree::Node* near_child;
+    const Tree::Node* far_child;
+    Scalar cut_distance;
+    if (diff_low + diff_high < 0) {
+      near_child = node->child1;
+      far_child = node->child2;
+      cut_distance = diff_high * diff_high;
+    } else {
+      near_child = node->child2;
+      far_child = node->child1;
+      cut_distance = diff_low * diff_low;
+    }
+    search(near_child, q, mindist, dists, result);
+    const Scalar saved = dists[cut];
+    mindist = mindist + cut_distance - saved;
+    dists[cut] = cut_distance;
+    if (mindist <= result.worstDist()) search(far_child, q, mindist, dists, result);
+    dists[cut] = saved;
   }
 
   /// nanoflann's buildIndex(), with the subtrees of the first kParallelBuildDepth levels built as
@@ -251,7 +326,8 @@ struct KnnIndex::Impl {
   }
 
   const std::vector<Vec3>& positions;
-  std::vector<Scalar> ordered;  ///< positions in tree order, xyz interleaved
+  std::vector<Scalar> ordered;  ///< positions in tree order: all x, then all y, then all z
+  const Scalar* coordinates[3] = {nullptr, nullptr, nullptr};  ///< the three runs of `ordered`
   std::vector<Index> original;  ///< tree order -> index into positions
   FlatAdaptor adaptor;
   /// The tree's nodes (see build_tree); declared before the tree, so they outlive it.
@@ -296,7 +372,7 @@ void KnnIndex::knn(const Vec3& query, std::size_t k, std::vector<Index>& indices
   squared_distances.resize(count);
   if (count == 0) return;
   KnnResult result(count, indices.data(), squared_distances.data(), impl_->original.data());
-  impl_->tree.findNeighbors(result, query.data(), nanoflann::SearchParams());
+  impl_->find(result, query);
 }
 
 void KnnIndex::knn_within(const Vec3& query, std::size_t k, Scalar bound_squared,
@@ -314,7 +390,7 @@ void KnnIndex::knn_within(const Vec3& query, std::size_t k, Scalar bound_squared
   if (count == 0) return;
   KnnResult result(count, indices.data(), squared_distances.data(), impl_->original.data(),
                    bound_squared);
-  impl_->tree.findNeighbors(result, query.data(), nanoflann::SearchParams());
+  impl_->find(result, query);
   // A wrong hint (fewer than k points within it) leaves the set short: answer without it.
   if (result.size() < count) knn(query, k, indices, squared_distances);
 }
@@ -330,7 +406,7 @@ void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indi
   matches.clear();
   // L2_Simple_Adaptor compares squared distances.
   RadiusResult result(radius * radius, matches, impl_->original.data());
-  impl_->tree.findNeighbors(result, query.data(), nanoflann::SearchParams());
+  impl_->find(result, query);
   std::sort(matches.begin(), matches.end());
   indices.reserve(matches.size());
   squared_distances.reserve(matches.size());
