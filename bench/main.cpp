@@ -101,6 +101,9 @@ R"(usage: mps-bench [options] [extra.ply ...]
   --json FILE             write the JSON results
   --markdown FILE         write the Markdown report (text after the notes marker is kept)
   --plot-dir DIR          write time_vs_points.dat/.png there (needs gnuplot)
+Like mps-server, mps-bench re-executes itself once with GLIBC_TUNABLES=glibc.malloc.hugetlb=1
+(malloc on transparent huge pages; recorded in the results); MPS_NO_HUGE_PAGES=1 or
+GLIBC_TUNABLES=glibc.malloc.hugetlb=0 keeps it from doing so.
 )";
 }
 

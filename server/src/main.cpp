@@ -28,6 +28,10 @@ int main(int argc, char** argv) {
   // the page faults (see mps/huge_pages.h). Re-executes once, before any thread exists.
   mps::use_malloc_huge_pages(argv);
   CLI::App app{"mps-server: multiresolution point-set surfaces over gRPC"};
+  app.footer(
+      "At start the server re-executes itself once with GLIBC_TUNABLES=glibc.malloc.hugetlb=1 "
+      "(malloc on transparent huge pages); GLIBC_TUNABLES=glibc.malloc.hugetlb=0 or "
+      "MPS_NO_HUGE_PAGES=1 keeps it from doing so.");
   std::string listen = "127.0.0.1:50051";
   mps::server::Limits limits;
   std::size_t max_upload_mb = limits.max_upload_bytes >> 20;

@@ -41,8 +41,10 @@ TEST(HugePages, StaysOutWhenAskedOrUnderAPreload) {
   EXPECT_EQ(probe("GLIBC_TUNABLES=glibc.malloc.hugetlb=0"),
             "off GLIBC_TUNABLES=glibc.malloc.hugetlb=0\n");
   EXPECT_EQ(probe("MPS_NO_HUGE_PAGES=1"), "off GLIBC_TUNABLES=(unset)\n");
-  // A preload that exists but does nothing visible: the C library itself.
-  EXPECT_EQ(probe("LD_PRELOAD=libc.so.6"), "off GLIBC_TUNABLES=(unset)\n");
+  // A preload that exists but does nothing visible: the C library itself (ahead of the ASan
+  // runtime in a sanitized build, which ASan accepts when told not to check).
+  EXPECT_EQ(probe("ASAN_OPTIONS=verify_asan_link_order=0 LD_PRELOAD=libc.so.6"),
+            "off GLIBC_TUNABLES=(unset)\n");
 }
 
 }  // namespace
