@@ -28,6 +28,10 @@
 namespace mps {
 namespace {
 
+/// Refinement rebuilds its base kd-tree once more than 1/kRebuildDirtyFraction of the centroids
+/// are to be rechecked (see cluster_downsample).
+constexpr std::size_t kRebuildDirtyFraction = 24;
+
 /// The MLS kernel width of the refinement test's covariance (Eq. 1, h = R / 3).
 constexpr Scalar kSupportFraction = Scalar(1) / 3;
 
@@ -599,12 +603,14 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
       centroids.normals[std::size_t(sc)] = info[std::size_t(sc)].n;
     }
     // A dirty centroid costs a (k + 8)-query of the base tree plus a k-query of the extra one
-    // once the base has dead entries, against one k-query of a fresh tree. When many are dirty
-    // (the first rounds recheck half the centroids), a new base over all current centroids is
-    // cheaper than those queries: its build is about a third of a query per point.
+    // once the base has dead entries, against one k-query of a fresh tree: about 0.9 us more on
+    // 10^5+ centroids. A new base over all current centroids costs about 55 ns per centroid
+    // (the parallel build), so it pays once more than about 1/16 of them are dirty; rebuilding
+    // from 1/24 up measured 1-6 % faster per clustering of happy-1m than from 1/4 (the results
+    // are exact either way).
     std::size_t dirty_count = 0;
     for (const char d : dirty) dirty_count += d != 0;
-    if (round == 0 || 4 * dirty_count > m) {
+    if (round == 0 || kRebuildDirtyFraction * dirty_count > m) {
       base_positions = centroids.positions;
       base = std::make_unique<KnnIndex>(base_positions);
       for (std::size_t c = 0; c < m; ++c) base_of[c] = Index(c);
