@@ -210,6 +210,37 @@ TEST(Details, NoisyCoarseSurfaceKeepsEveryTupleExact) {
   EXPECT_LT(worst_base, 1e-5 * c.spacing);
 }
 
+// DetailOptions::accelerate (Anderson steps of Eq. 11) changes how r is reached, not which r:
+// with and without it every point converges, on the same triangle but where the iteration turns
+// back to another one, and r agrees to the tolerance of Eq. 14 (stored as float32 betas).
+TEST(Details, AcceleratedEq11ReachesTheSameR) {
+  for (const bool noisy : {false, true}) {
+    const SphereCase sphere;
+    const NoisyCase rough;
+    const PointSet& coarse = noisy ? rough.coarse : sphere.coarse;
+    const std::vector<Vec3>& fine = noisy ? rough.fine : sphere.fine;
+    const Scalar spacing = noisy ? rough.spacing : sphere.spacing;
+    const MlsSurface surface(coarse);
+    DetailOptions plain_options;
+    plain_options.accelerate = false;
+    const DetailExtraction plain = extract_details(fine, surface, plain_options);
+    const DetailExtraction fast = extract_details(fine, surface);
+    ASSERT_EQ(fast.counts.converged, plain.counts.converged) << "noisy " << noisy;
+    std::size_t same_triangle = 0;
+    Scalar worst = 0;
+    for (std::size_t i = 0; i < fine.size(); ++i) {
+      if (fast.details.triangles[i] != plain.details.triangles[i]) continue;
+      ++same_triangle;
+      worst = std::max(worst, (base_point(fast.details, i, coarse.positions) -
+                               base_point(plain.details, i, coarse.positions))
+                                  .norm());
+      EXPECT_EQ(fast.details.delta[i], plain.details.delta[i]);  // delta comes from Psi alone
+    }
+    EXPECT_GE(same_triangle, fine.size() * 99 / 100) << "noisy " << noisy;
+    EXPECT_LT(worst, 1e-6 * spacing) << "noisy " << noisy;
+  }
+}
+
 TEST(Details, AlternativeTrianglesPassNearQ) {
   const NoisyCase c;
   const MlsSurface surface(c.coarse);
