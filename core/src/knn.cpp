@@ -180,6 +180,21 @@ struct KnnIndex::Impl {
   /// nanoflann's findNeighbors (computeInitialDistances, then searchLevel with eps = 0) over the
   /// per-coordinate arrays. Distances are summed as L2_Simple_Adaptor sums them, so results are
   /// bit for bit those of nanoflann's search.
+  /// The min(k, size) nearest of `query` (one counted query), pruned from the start by `bound`
+  /// (a squared distance; infinity for none). False when fewer than that many lie within it.
+  bool nearest(const Vec3& query, std::size_t k, Scalar bound, std::vector<Index>& indices,
+               std::vector<Scalar>& squared_distances) {
+    queries.add();
+    total_queries.add();
+    const std::size_t count = std::min(k, positions.size());
+    indices.resize(count);
+    squared_distances.resize(count);
+    if (count == 0) return true;
+    KnnResult result(count, indices.data(), squared_distances.data(), original.data(), bound);
+    find(result, query);
+    return result.size() == count;
+  }
+
   template <class Result>
   void find(Result& result, const Vec3& query) const {
     Scalar dists[3] = {0, 0, 0};
@@ -365,34 +380,18 @@ KnnIndex& KnnIndex::operator=(KnnIndex&&) noexcept = default;
 
 void KnnIndex::knn(const Vec3& query, std::size_t k, std::vector<Index>& indices,
                    std::vector<Scalar>& squared_distances) const {
-  impl_->queries.add();
-  total_queries.add();
-  const std::size_t count = std::min(k, impl_->positions.size());
-  indices.resize(count);
-  squared_distances.resize(count);
-  if (count == 0) return;
-  KnnResult result(count, indices.data(), squared_distances.data(), impl_->original.data());
-  impl_->find(result, query);
+  impl_->nearest(query, k, std::numeric_limits<Scalar>::infinity(), indices, squared_distances);
 }
 
 void KnnIndex::knn_within(const Vec3& query, std::size_t k, Scalar bound_squared,
                           std::vector<Index>& indices,
                           std::vector<Scalar>& squared_distances) const {
-  if (!(bound_squared >= 0) || !(bound_squared < std::numeric_limits<Scalar>::infinity())) {
-    knn(query, k, indices, squared_distances);
-    return;
-  }
-  impl_->queries.add();
-  total_queries.add();
-  const std::size_t count = std::min(k, impl_->positions.size());
-  indices.resize(count);
-  squared_distances.resize(count);
-  if (count == 0) return;
-  KnnResult result(count, indices.data(), squared_distances.data(), impl_->original.data(),
-                   bound_squared);
-  impl_->find(result, query);
+  constexpr Scalar kNoBound = std::numeric_limits<Scalar>::infinity();
+  const Scalar bound = bound_squared >= 0 ? bound_squared : kNoBound;  // NaN and < 0: no bound
   // A wrong hint (fewer than k points within it) leaves the set short: answer without it.
-  if (result.size() < count) knn(query, k, indices, squared_distances);
+  if (!impl_->nearest(query, k, bound, indices, squared_distances) && bound < kNoBound) {
+    impl_->nearest(query, k, kNoBound, indices, squared_distances);
+  }
 }
 
 void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indices,
