@@ -9,6 +9,7 @@
 #include <initializer_list>
 #include <limits>
 
+#include "anderson.h"
 #include "base_triangle.h"
 #include "spatial_order.h"
 #include "tangent_basis.h"
@@ -96,10 +97,6 @@ struct NonOrthogonalResult {
   bool jittered = false;
 };
 
-/// Bound on the weight of the accelerated step of non_orthogonal_projection: beyond it the two
-/// residuals are too nearly parallel for their secant to be trusted.
-constexpr Scalar kMaxAndersonWeight = 4;
-
 /// The non-orthogonal projection of q on H_T (Section 4.2.3). The main step is Eq. 11; when it
 /// does not decrease the error (Case 1) the direction is damped towards (q - r)/|q - r| by
 /// bisection (Eq. 12, repeated), and when the iterations run out (Case 2) r is jittered on H_T and
@@ -156,12 +153,10 @@ NonOrthogonalResult non_orthogonal_projection(const MlsSurface& surface, const V
         // r = G(r) along the last two images, all on H_T): the same fixed point in fewer
         // evaluations where Eq. 11 contracts slowly; kept only if it lowers the error, like any
         // step here.
-        const Vec3 residual = r_next - current.r;
-        const Vec3 change = residual - (previous_image - previous_r);
-        const Scalar denominator = change.squaredNorm();
-        const Scalar theta = denominator > 0 ? residual.dot(change) / denominator : Scalar(0);
-        if (std::isfinite(theta) && theta != 0 && std::abs(theta) <= kMaxAndersonWeight) {
-          const Iterate accelerated = evaluate(r_next - theta * (r_next - previous_image));
+        Vec3 r_accelerated;
+        if (detail::secant_step(r_next, r_next - current.r, previous_image,
+                                previous_image - previous_r, r_accelerated)) {
+          const Iterate accelerated = evaluate(r_accelerated);
           if (accelerated.error2 < current.error2) {
             next = accelerated;
             improved = true;

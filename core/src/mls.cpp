@@ -1,5 +1,6 @@
 #include "mps/mls.h"
 
+#include "anderson.h"
 #include "mps/error.h"
 #include "weighted_covariance.h"
 
@@ -14,9 +15,7 @@
 namespace mps {
 namespace {
 
-/// Bound on the Anderson weight of MlsSurface::project: beyond it the linear model of the
-/// residual is not to be trusted (near-parallel residuals), and the plain step is taken.
-constexpr Scalar kMaxAndersonWeight = 4;
+using detail::kMaxAndersonWeight;
 /// Previous iterates that Anderson acceleration of Psi combines. Two instead of one: on happy-1m
 /// 39% fewer points need Psi's rescue (10,775 -> 6,522) and detail extraction takes 4% less; on
 /// the Igea stand-in the same time.
@@ -45,15 +44,9 @@ Vec3 anderson_step(const Vec3& mapped, const Vec3& residual, const Vec3* maps,
       }
     }
   }
-  const Vec3 change = residual - residuals[0];
-  const Scalar denominator = change.squaredNorm();
-  if (!(denominator > 0)) return mapped;
-  const Scalar theta = residual.dot(change) / denominator;
-  const Vec3 candidate = mapped - theta * (mapped - maps[0]);
-  if (std::isfinite(theta) && std::abs(theta) <= kMaxAndersonWeight && candidate.allFinite()) {
-    return candidate;
-  }
-  return mapped;
+  Vec3 candidate = mapped;
+  detail::secant_step(mapped, residual, maps[0], residuals[0], candidate);
+  return candidate;
 }
 
 /// One neighbour of a query: its squared distance, as computed here (never taken from the
