@@ -294,7 +294,7 @@ BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, cons
   // Sphere-neighbourhood retry: sampling-density jumps of the downsampling fake boundaries.
   if (options.sphere_radius > 0) {
     const Scalar radius = options.sphere_radius;
-    index.radius(q, radius, scratch.sphere_indices, scratch.squared_distances);
+    index.radius_unordered(q, radius, scratch.sphere_indices, scratch.squared_distances);
     gather(positions, scratch.sphere_indices, q, n, u, v, eps, eps * radius, kCoincident * radius,
            scratch.candidates);
     std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);

@@ -450,7 +450,7 @@ std::vector<char> near_split_clusters(const std::vector<char>& tagged,
     for (std::ptrdiff_t t = 0; t < std::ptrdiff_t(split_ids.size()); ++t) {
       const Index s = split_ids[std::size_t(t)];
       const Scalar reach = (cap + info[s].radius) * kSlack + 1e-300;
-      base.radius(info[s].p, reach, idx, d2);
+      base.radius_unordered(info[s].p, reach, idx, d2);
       for (std::size_t h = 0; h < idx.size(); ++h) {
         const Index j = base_to_current[idx[h]];
         if (j != kNone && knn_radius[j] <= cap &&
@@ -459,7 +459,7 @@ std::vector<char> near_split_clusters(const std::vector<char>& tagged,
         }
       }
       if (extra.size() == 0) continue;
-      extra.radius(info[s].p, reach, idx, d2);
+      extra.radius_unordered(info[s].p, reach, idx, d2);
       for (std::size_t h = 0; h < idx.size(); ++h) {
         const Index j = extra_to_current[idx[h]];
         if (knn_radius[j] <= cap && reaches(j, s, (positions[j] - info[s].p).squaredNorm())) {
@@ -483,8 +483,8 @@ std::vector<char> near_split_clusters(const std::vector<char>& tagged,
     for (std::ptrdiff_t sj = 0; sj < std::ptrdiff_t(m); ++sj) {
       const auto j = std::size_t(sj);
       if (tagged[j] || !(knn_radius[j] > cap)) continue;
-      split_index.radius(positions[j], (knn_radius[j] + max_split_radius) * kSlack + 1e-300, idx,
-                         d2);
+      split_index.radius_unordered(positions[j],
+                                   (knn_radius[j] + max_split_radius) * kSlack + 1e-300, idx, d2);
       for (std::size_t h = 0; h < idx.size(); ++h) {
         if (reaches(j, split_ids[idx[h]], (positions[j] - split_centres[idx[h]]).squaredNorm())) {
           near[j] = 1;
@@ -850,7 +850,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
         const Vec3 x = centroids.positions[c];
         final_index.knn(x, k, idx, d2);
         const Scalar radius = std::sqrt(d2.back());
-        unmoved_index.radius(x, (radius + max_move) * (1 + 1e-9), around, d2);
+        unmoved_index.radius_unordered(x, (radius + max_move) * (1 + 1e-9), around, d2);
         for (std::size_t h = 0; h < around.size(); ++h) {
           const Index j = around[h];
           if (std::sqrt(d2[h]) <= (radius + reach_of[j].radius) * (1 + 1e-9)) idx.push_back(j);

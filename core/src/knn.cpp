@@ -44,9 +44,8 @@ struct FlatAdaptor {
 };
 static_assert(sizeof(Vec3) == 3 * sizeof(Scalar), "Vec3 must be three packed scalars");
 
-using Tree =
-    nanoflann::KDTreeSingleIndexAdaptor<nanoflann::L2_Simple_Adaptor<Scalar, FlatAdaptor, Scalar, Index>,
-                                        FlatAdaptor, 3, Index>;
+using Tree = nanoflann::KDTreeSingleIndexAdaptor<
+    nanoflann::L2_Simple_Adaptor<Scalar, FlatAdaptor, Scalar, Index>, FlatAdaptor, 3, Index>;
 
 /// Trees over fewer points are built on one thread (a task costs more than it saves there).
 constexpr std::size_t kParallelBuildMinPoints = 16384;
@@ -103,23 +102,32 @@ class KnnResult {
   Scalar worst_;
 };
 
-/// Every point with d2 <= radius2, in the caller's indices (unsorted).
+/// Every point with d2 <= radius2, in the caller's indices, in traversal order.
 class RadiusResult {
  public:
-  RadiusResult(Scalar radius2, std::vector<std::pair<Scalar, Index>>& out, const Index* original)
-      : radius2_(radius2), bound_(tie_margin(radius2)), out_(out), original_(original) {}
-  std::size_t size() const { return out_.size(); }
+  RadiusResult(Scalar radius2, std::vector<Index>& indices, std::vector<Scalar>& d2,
+               const Index* original)
+      : radius2_(radius2),
+        bound_(tie_margin(radius2)),
+        indices_(indices),
+        d2_(d2),
+        original_(original) {}
+  std::size_t size() const { return indices_.size(); }
   bool full() const { return true; }
   Scalar worstDist() const { return bound_; }
   bool addPoint(Scalar dist, Index tree_index) {
-    if (dist <= radius2_) out_.emplace_back(dist, original_[tree_index]);
+    if (dist <= radius2_) {
+      indices_.push_back(original_[tree_index]);
+      d2_.push_back(dist);
+    }
     return true;
   }
 
  private:
   Scalar radius2_;
   Scalar bound_;
-  std::vector<std::pair<Scalar, Index>>& out_;
+  std::vector<Index>& indices_;
+  std::vector<Scalar>& d2_;
   const Index* original_;
 };
 
@@ -394,24 +402,29 @@ void KnnIndex::knn_within(const Vec3& query, std::size_t k, Scalar bound_squared
   }
 }
 
-void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indices,
-                      std::vector<Scalar>& squared_distances) const {
+void KnnIndex::radius_unordered(const Vec3& query, Scalar radius, std::vector<Index>& indices,
+                                std::vector<Scalar>& squared_distances) const {
   impl_->queries.add();
   total_queries.add();
   indices.clear();
   squared_distances.clear();
   if (impl_->positions.empty() || !(radius >= 0)) return;
-  thread_local std::vector<std::pair<Scalar, Index>> matches;
-  matches.clear();
   // L2_Simple_Adaptor compares squared distances.
-  RadiusResult result(radius * radius, matches, impl_->original.data());
+  RadiusResult result(radius * radius, indices, squared_distances, impl_->original.data());
   impl_->find(result, query);
+}
+
+void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indices,
+                      std::vector<Scalar>& squared_distances) const {
+  radius_unordered(query, radius, indices, squared_distances);
+  const std::size_t n = indices.size();
+  thread_local std::vector<std::pair<Scalar, Index>> matches;
+  matches.resize(n);
+  for (std::size_t i = 0; i < n; ++i) matches[i] = {squared_distances[i], indices[i]};
   std::sort(matches.begin(), matches.end());
-  indices.reserve(matches.size());
-  squared_distances.reserve(matches.size());
-  for (const auto& [d, i] : matches) {
-    indices.push_back(i);
-    squared_distances.push_back(d);
+  for (std::size_t i = 0; i < n; ++i) {
+    squared_distances[i] = matches[i].first;
+    indices[i] = matches[i].second;
   }
 }
 

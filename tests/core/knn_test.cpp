@@ -152,6 +152,33 @@ TEST(KnnIndex, RadiusMatchesBruteForce) {
   }
 }
 
+TEST(KnnIndex, UnorderedRadiusFindsTheSamePoints) {
+  const auto points = random_points(2000, 11);
+  const KnnIndex index(points);
+  std::vector<Index> sorted_idx, idx;
+  std::vector<Scalar> sorted_d2, d2;
+  for (const Vec3& q : random_points(50, 12)) {
+    index.radius(q, 0.3, sorted_idx, sorted_d2);
+    index.radius_unordered(q, 0.3, idx, d2);
+    ASSERT_EQ(idx.size(), sorted_idx.size());
+    ASSERT_FALSE(idx.empty());
+    for (std::size_t j = 0; j < idx.size(); ++j) {
+      EXPECT_DOUBLE_EQ(d2[j], (points[idx[j]] - q).squaredNorm());  // with its own point
+    }
+    std::vector<std::pair<Scalar, Index>> pairs;
+    for (std::size_t j = 0; j < idx.size(); ++j) pairs.emplace_back(d2[j], idx[j]);
+    std::sort(pairs.begin(), pairs.end());
+    for (std::size_t j = 0; j < pairs.size(); ++j) {
+      EXPECT_EQ(pairs[j].second, sorted_idx[j]);
+      EXPECT_EQ(pairs[j].first, sorted_d2[j]);
+    }
+  }
+  const std::vector<Vec3> none;
+  const KnnIndex empty(none);
+  empty.radius_unordered(Vec3::Zero(), 1, idx, d2);
+  EXPECT_TRUE(idx.empty() && d2.empty());
+}
+
 TEST(KnnIndex, FewerPointsThanKAndEmpty) {
   const std::vector<Vec3> three = {Vec3(0, 0, 0), Vec3(1, 0, 0), Vec3(0, 1, 0)};
   const KnnIndex index(three);

@@ -48,9 +48,15 @@ class KnnIndex {
   void knn_within(const Vec3& query, std::size_t k, Scalar bound_squared,
                   std::vector<Index>& indices, std::vector<Scalar>& squared_distances) const;
 
-  /// All points with |p - query| <= radius, sorted by distance.
+  /// All points with |p - query| <= radius, sorted by (squared distance, index).
   void radius(const Vec3& query, Scalar radius, std::vector<Index>& indices,
               std::vector<Scalar>& squared_distances) const;
+
+  /// The same points as radius(), in the tree's traversal order (deterministic for a given
+  /// index, but no order a caller may rely on): for callers that only test or re-sort the
+  /// points, which then skip radius()'s sort.
+  void radius_unordered(const Vec3& query, Scalar radius, std::vector<Index>& indices,
+                        std::vector<Scalar>& squared_distances) const;
 
   std::size_t size() const;
   const std::vector<Vec3>& positions() const;
