@@ -373,6 +373,10 @@ bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& 
 /// down to this fraction of h.
 constexpr int kFootSearchSteps = 400;
 constexpr Scalar kFootSearchFloor = 1e-7;
+/// The grid of seeds of ProjectionSolver::nearest_normal_line_foot: (2 n + 1)^3 points, this far
+/// apart (relative to h at p), around p.
+constexpr int kFootGridSteps = 6;
+constexpr Scalar kFootGridSpacing = 1;
 
 class ProjectionSolver {
  public:
@@ -440,6 +444,21 @@ class ProjectionSolver {
       if (foot.point.allFinite() && foot.normal.allFinite()) consider(foot);
     }
     for (const ProjectionResult& foot : feet_) consider(foot);
+    // And the feet of a grid of points around p: where S_P is noisy, the normal line through p
+    // passes near S_P in places that none of the seeds above reaches (on happy-1m, a foot 4 h
+    // from p missed by 0.01 h where the best seed's missed by 0.6 h).
+    const Scalar h_p = surface_.frame(p).h;
+    if (h_p > 0) {
+      for (int a = -kFootGridSteps; a <= kFootGridSteps; ++a) {
+        for (int b = -kFootGridSteps; b <= kFootGridSteps; ++b) {
+          for (int c = -kFootGridSteps; c <= kFootGridSteps; ++c) {
+            const Vec3 seed = p + kFootGridSpacing * h_p * Vec3(a, b, c);
+            const ProjectionResult foot = surface_.project(seed, ProjectionKind::kPlaneIteration);
+            if (foot.converged && foot.point.allFinite() && foot.normal.allFinite()) consider(foot);
+          }
+        }
+      }
+    }
     if (!(best < std::numeric_limits<Scalar>::infinity())) return;
     // Then a compass search on S_P around that foot: steps along the tangent plane, each
     // projected back onto S_P, kept when the normal line passes nearer p; the step halves when
@@ -557,6 +576,7 @@ class ProjectionSolver {
             const Vec3 seed = p + radius * h * Vec3(dx, dy, dz).normalized();
             const ProjectionResult start = surface_.project(seed, ProjectionKind::kPlaneIteration);
             if (!start.converged || !start.point.allFinite()) continue;
+            if (start.normal.allFinite()) feet_.push_back(start);
             Point y = evaluate(p, start.point);
             if (!y.valid || !newton(p, y, tolerance_, kNewtonIterations)) continue;
             if (!found || (y.target - p).squaredNorm() < (nearest.target - p).squaredNorm()) {
@@ -631,7 +651,8 @@ class ProjectionSolver {
   mutable Vec3 p_ = Vec3::Constant(std::numeric_limits<Scalar>::quiet_NaN());
   mutable Point best_;
   mutable Scalar best_relative_ = std::numeric_limits<Scalar>::infinity();
-  /// The plane-iteration feet of solve()'s seeds (finite ones), for nearest_normal_line_foot().
+  /// The plane-iteration feet of solve()'s seeds (finite ones): those of p and its nearest points
+  /// of P, and those of step 3's points around p, for nearest_normal_line_foot().
   mutable std::vector<ProjectionResult> feet_;
 };
 
