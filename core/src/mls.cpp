@@ -61,19 +61,6 @@ struct Neighbour {
   }
 };
 
-/// Whether at least k of the m candidates lie within `bound` of the query (d2 holds their squared
-/// distances, in any order), with a relative margin of 1e-9: false means certainly fewer, so the
-/// cache's exact test (k-th distance + shift < radius) would fail too. One branch-free pass, where
-/// that test needs the candidates sorted first; most refills are decided here, without the sort,
-/// which is quadratic when the query has jumped from the last evaluation point to a new one.
-bool has_k_within(const Neighbour* nb, std::size_t m, std::size_t k, Scalar bound) {
-  if (!(bound > 0)) return false;
-  const Scalar bound2 = bound * bound * (1 + Scalar(1e-9));
-  std::size_t inside = 0;
-  for (std::size_t i = 0; i < m; ++i) inside += nb[i].d2 < bound2;
-  return inside >= k;
-}
-
 /// Sum of the weighted quantities of Eqs. 1-3 over one sorted k-neighbourhood.
 /// positions[slot] and normals[slot] (normals null when the set has none) are the candidates'
 /// coordinates, copied contiguously by the cache.
@@ -214,15 +201,24 @@ struct MlsSurface::Impl {
       if (attempt == 1 || !(cache.radius >= 0)) fill(cache, x, farthest);
       Neighbour* nb = cache.sorted.data();
       const std::size_t m = cache.sorted.size();
+      const std::size_t kk = std::min(k, m);
+      const Scalar shift = (x - cache.center).norm();
+      // Whether at least kk candidates lie within radius - shift of x, with a relative margin of
+      // 1e-9: if not, certainly fewer do, so the exact test below (k-th distance + shift < radius)
+      // would fail too. Counted in the pass that computes the distances, where that test needs
+      // the candidates sorted first; most refills are decided here, without the sort, which is
+      // quadratic when the query has jumped from the last evaluation point to a new one.
+      const Scalar within = cache.radius - shift;
+      const Scalar within2 = within > 0 ? within * within * (1 + Scalar(1e-9)) : Scalar(-1);
       Scalar max_d2 = 0;
+      std::size_t inside = 0;
       for (std::size_t i = 0; i < m; ++i) {
         nb[i].d2 = (cache.positions[nb[i].slot] - x).squaredNorm();
         max_d2 = std::max(max_d2, nb[i].d2);
+        inside += nb[i].d2 < within2;
       }
       if (m == cache_size) farthest = max_d2;
-      const std::size_t kk = std::min(k, m);
-      const Scalar shift = (x - cache.center).norm();
-      if (attempt == 0 && !cache.complete && !has_k_within(nb, m, kk, cache.radius - shift)) {
+      if (attempt == 0 && !cache.complete && !(inside >= kk)) {
         continue;  // the cache cannot vouch for x: refill without sorting candidates for nothing
       }
       // Insertion sort: nearly linear on the previous evaluation's order.
