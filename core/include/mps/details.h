@@ -67,10 +67,12 @@ struct DetailOptions {
   /// still takes the boundary rule. Counted as a sphere retry.
   std::size_t wide_neighbourhood_k = 36;
   /// Eq. 14 tolerance epsilon on the non-orthogonal projection, relative to the kernel width h.
-  /// 1e-10: r's barycentric coordinates are stored as float32 (~6e-8 relative) anyway. With 1e-12
-  /// (and Psi and Eq. 15 at 1e-10) happy-1m needed 18,679 robust solves instead of 14,412, for an
-  /// RMS of 6.05e-7 instead of 5.89e-7.
-  Scalar tolerance = 1e-10;
+  /// 1e-8: r's barycentric coordinates are stored as float32 (~6e-8 of an edge, about 1e-7 h),
+  /// so synthesis starts from an r uncertain by ten times this anyway. Against 1e-10, happy-1m
+  /// needs 4,470 robust solves instead of 5,029 and 3.2 % fewer MLS evaluations in analysis and
+  /// synthesis, for an RMS of 1.751e-8 instead of 1.750e-8. (With 1e-12, and Psi and Eq. 15 at
+  /// 1e-10, it had needed 18,679 robust solves instead of 14,412.)
+  Scalar tolerance = 1e-8;
   int max_iterations = 32;  ///< main iterations of Eq. 12 per (re)start
   /// Anderson acceleration of Eq. 11 over one previous iterate (the same fixed point; a step is
   /// kept only where it lowers the error of Eq. 14).
