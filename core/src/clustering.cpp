@@ -261,8 +261,8 @@ bool condition_holds(const Vec3& x, const Vec3& n_x, const std::vector<Vec3>& po
     min_agreement = std::min(min_agreement, normals[m.index].dot(n_x));
   }
   if (min_agreement > tau) return true;
-  const detail::CovarianceFit fit =
-      detail::weighted_covariance_fit(x, positions, nb.data(), nb.size(), kSupportFraction);
+  const detail::CovarianceFit fit = detail::weighted_covariance_fit(
+      x, positions, nb.data(), nb.size(), kSupportFraction, /*with_normal=*/false);
   return fit.lambda0 < nu * fit.lambda1;
 }
 

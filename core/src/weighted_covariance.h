@@ -110,10 +110,12 @@ struct CovarianceFit {
   Scalar radius = 0;             ///< distance to the k-th neighbour
 };
 
-/// Eq. 1 at x over the sorted neighbourhood nb[0..count).
+/// Eq. 1 at x over the sorted neighbourhood nb[0..count). Without `with_normal` only the
+/// eigenvalues are computed (the same values: Eigen finds them before, and apart from, the
+/// eigenvectors), and `normal` stays UnitZ.
 inline CovarianceFit weighted_covariance_fit(const Vec3& x, const std::vector<Vec3>& positions,
                                              const Neighbour* nb, std::size_t count,
-                                             Scalar support_fraction) {
+                                             Scalar support_fraction, bool with_normal = true) {
   CovarianceFit fit;
   fit.centroid = x;
   if (count == 0) return fit;
@@ -137,9 +139,10 @@ inline CovarianceFit weighted_covariance_fit(const Vec3& x, const std::vector<Ve
   // computeDirect (closed form) as MlsSurface; normals_test bounds its error against the
   // iterative solver.
   Eigen::SelfAdjointEigenSolver<Mat3> eig;
-  eig.computeDirect(cov);
+  eig.computeDirect(cov, with_normal ? Eigen::ComputeEigenvectors : Eigen::EigenvaluesOnly);
   fit.lambda0 = eig.eigenvalues()(0);
   fit.lambda1 = eig.eigenvalues()(1);
+  if (!with_normal) return fit;
   Vec3 normal = eig.eigenvectors().col(0);
   if (!(normal.squaredNorm() > 0.5) || !normal.allFinite()) normal = Vec3::UnitZ();
   fit.normal = normal;
