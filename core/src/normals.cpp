@@ -10,6 +10,7 @@
 #include <limits>
 #include <numeric>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "mps/error.h"
@@ -100,135 +101,217 @@ Graph symmetric_graph(const std::vector<Index>& knn, const std::vector<std::uint
   return g;
 }
 
-/// Propagates a consistent orientation over each connected component (Hoppe et al. 1992): Prim's
-/// minimum spanning tree with edge cost 1 - |n_i . n_j| visits nearly parallel neighbours first,
-/// and each visited normal is flipped to agree with its tree parent.
-void orient_components(const std::vector<Vec3>& positions, std::vector<Vec3>& normals,
-                       const Graph& g) {
-  const std::size_t n = positions.size();
-  constexpr Index kUnvisited = ~Index(0);
-  std::vector<Index> component(n, kUnvisited);
+/// Edge (u, v) of the orientation graph with Hoppe et al.'s cost 1 - |n_u . n_v|, ordered by
+/// (cost, lower end, higher end): a strict total order, so the minimum spanning forest is unique
+/// and every algorithm that respects the order finds the same one.
+struct Edge {
+  Scalar cost = std::numeric_limits<Scalar>::infinity();
+  Index low = ~Index(0);
+  Index high = ~Index(0);
+  bool operator<(const Edge& o) const {
+    return cost < o.cost || (cost == o.cost && (low < o.low || (low == o.low && high < o.high)));
+  }
+  bool valid() const { return low != ~Index(0); }
+};
 
-  // Components by breadth-first search, in order of their lowest index.
-  std::vector<Index> order;
-  order.reserve(n);
-  std::vector<std::size_t> component_begin;
-  for (std::size_t s = 0; s < n; ++s) {
-    if (component[s] != kUnvisited) continue;
-    const Index c = Index(component_begin.size());
-    component_begin.push_back(order.size());
-    component[s] = c;
-    order.push_back(Index(s));
-    for (std::size_t head = component_begin.back(); head < order.size(); ++head) {
-      const Index u = order[head];
+Edge make_edge(const std::vector<Vec3>& normals, Index u, Index v) {
+  // |dot| does not depend on either normal's sign, so costs stay fixed while normals flip.
+  return {1 - std::abs(normals[u].dot(normals[v])), std::min(u, v), std::max(u, v)};
+}
+
+/// Union-find over vertex ids, path halving; used between Boruvka's parallel phases only.
+Index find_root(std::vector<Index>& up, Index x) {
+  while (up[x] != x) {
+    up[x] = up[up[x]];
+    x = up[x];
+  }
+  return x;
+}
+
+/// Minimum spanning forest of g (Boruvka): each round, every component takes its cheapest edge
+/// to another component, and those edges merge the components; a round at least halves their
+/// number. The order on the edges is strict, so this is the forest that Prim's algorithm grows
+/// from any seed under that order; it replaced a serial Prim (0.75 s of happy-1m's estimate on
+/// one core; the normals of all seven scans of ../shared/data came out bit for bit the same).
+/// Each vertex's edges are sorted once, cheapest first, in parallel; a round then advances a
+/// cursor past the edges that have become internal to the vertex's component (components only
+/// grow, so they stay internal), and the first edge left is the vertex's cheapest way out. `g`'s
+/// rows come back in that order. `label` receives each vertex's component (a root vertex).
+/// Edges whose cost is not a number are never taken.
+std::vector<std::pair<Index, Index>> minimum_spanning_forest(const std::vector<Vec3>& normals,
+                                                             Graph& g, std::vector<Index>& label) {
+  const std::size_t n = normals.size();
+  const auto sn = static_cast<std::ptrdiff_t>(n);
+  // Rows sorted by the edge order; `end[u]` stops before the first edge whose cost is NaN.
+  std::vector<std::size_t> cursor(n), end(n);
+#pragma omp parallel
+  {
+    std::vector<std::pair<Edge, Index>> row;
+#pragma omp for schedule(dynamic, 4096)
+    for (std::ptrdiff_t su = 0; su < sn; ++su) {
+      const auto u = Index(su);
+      row.clear();
       for (std::size_t e = g.begin[u]; e < g.begin[u + 1]; ++e) {
-        const Index v = g.adj[e];
-        if (component[v] == kUnvisited) {
-          component[v] = c;
-          order.push_back(v);
-        }
+        row.emplace_back(make_edge(normals, u, g.adj[e]), g.adj[e]);
+      }
+      // Insertion sort (a row holds k - 1 edges and the reverse ones, ~14 for k = 12), NaN costs
+      // last: the order's < is false both ways for them, and they are cut off below.
+      const auto before = [](const std::pair<Edge, Index>& x, const std::pair<Edge, Index>& y) {
+        const bool x_nan = !(x.first.cost == x.first.cost);
+        const bool y_nan = !(y.first.cost == y.first.cost);
+        if (x_nan != y_nan) return y_nan;
+        return x.first < y.first || (x_nan && x.second < y.second);
+      };
+      for (std::size_t i = 1; i < row.size(); ++i) {
+        const std::pair<Edge, Index> moving = row[i];
+        std::size_t j = i;
+        for (; j > 0 && before(moving, row[j - 1]); --j) row[j] = row[j - 1];
+        row[j] = moving;
+      }
+      std::size_t at = g.begin[u];
+      cursor[u] = at;
+      end[u] = at;
+      for (const auto& [edge, v] : row) {
+        g.adj[at++] = v;
+        if (edge.cost == edge.cost) end[u] = at;
       }
     }
   }
-  component_begin.push_back(order.size());
+  label.resize(n);
+  std::vector<Index> up(n);
+  for (std::size_t i = 0; i < n; ++i) label[i] = up[i] = Index(i);
+  std::vector<Edge> vertex_best(n);
+  std::vector<Edge> component_best(n);
+  std::vector<std::pair<Index, Index>> tree;
+  tree.reserve(n);
+  // Vertices that may still have an edge out of their component; one whose cursor reached the
+  // end of its row never has again. The serial passes below only visit these (and the components
+  // they reach), so later rounds cost little.
+  std::vector<Index> active(n);
+  for (std::size_t i = 0; i < n; ++i) active[i] = Index(i);
+  std::vector<Index> touched;
+  for (;;) {
+    const auto active_count = static_cast<std::ptrdiff_t>(active.size());
+    // Each vertex's cheapest edge leaving its component.
+#pragma omp parallel for schedule(dynamic, 4096)
+    for (std::ptrdiff_t sa = 0; sa < active_count; ++sa) {
+      const Index u = active[std::size_t(sa)];
+      std::size_t& c = cursor[u];
+      while (c < end[u] && label[g.adj[c]] == label[u]) ++c;
+      vertex_best[u] = c < end[u] ? make_edge(normals, u, g.adj[c]) : Edge{};
+    }
+    // Each component's: the cheapest of its vertices' (serial, one pass over the active ones).
+    std::size_t kept = 0;
+    touched.clear();
+    for (const Index u : active) {
+      const Edge& e = vertex_best[u];
+      if (!e.valid()) continue;
+      active[kept++] = u;
+      Edge& best = component_best[label[u]];
+      if (!best.valid()) {
+        touched.push_back(label[u]);
+        best = e;
+      } else if (e < best) {
+        best = e;
+      }
+    }
+    active.resize(kept);
+    if (touched.empty()) break;
+    // Merge along them. Two components may pick the same edge (the order is strict, so no other
+    // cycle can form): the second finds both ends already joined.
+    for (const Index c : touched) {
+      Edge& e = component_best[c];
+      const Index a = find_root(up, e.low);
+      const Index b = find_root(up, e.high);
+      if (a != b) {
+        up[std::max(a, b)] = std::min(a, b);
+        tree.emplace_back(e.low, e.high);
+      }
+      e = Edge{};
+    }
+    // Every vertex's component root (up is only read here), then up flattened to it.
+#pragma omp parallel for schedule(static)
+    for (std::ptrdiff_t su = 0; su < sn; ++su) {
+      Index x = label[std::size_t(su)];
+      while (up[x] != x) x = up[x];
+      label[std::size_t(su)] = x;
+    }
+#pragma omp parallel for schedule(static)
+    for (std::ptrdiff_t su = 0; su < sn; ++su) up[std::size_t(su)] = label[std::size_t(su)];
+  }
+  return tree;
+}
 
-  // Prim with an indexed binary heap of frontier vertices keyed by (cost to the tree, index):
-  // each vertex enters and leaves the heap once, several times faster than pushing every edge on
-  // 10^6-point scans.
+/// Propagates a consistent orientation over each connected component (Hoppe et al. 1992): along
+/// the minimum spanning tree with edge cost 1 - |n_i . n_j|, which joins nearly parallel
+/// neighbours first, each normal is flipped to agree with its tree parent, from the component's
+/// seed outwards.
+void orient_components(const std::vector<Vec3>& positions, std::vector<Vec3>& normals,
+                       Graph g) {
+  const std::size_t n = positions.size();
+  std::vector<Index> component;
+  const std::vector<std::pair<Index, Index>> tree = minimum_spanning_forest(normals, g, component);
+
+  // The tree in compressed rows.
+  std::vector<std::size_t> begin(n + 1, 0);
+  for (const auto& [a, b] : tree) {
+    ++begin[a + 1];
+    ++begin[b + 1];
+  }
+  for (std::size_t i = 0; i < n; ++i) begin[i + 1] += begin[i];
+  std::vector<Index> adj(begin[n]);
+  {
+    std::vector<std::size_t> at(begin.begin(), begin.end() - 1);
+    for (const auto& [a, b] : tree) {
+      adj[at[a]++] = b;
+      adj[at[b]++] = a;
+    }
+  }
+
+  // Seeds: the highest point of each component (lowest index on ties), its normal turned to +z.
   constexpr Index kNone = ~Index(0);
-  std::vector<Scalar> key(n, std::numeric_limits<Scalar>::infinity());
-  std::vector<Index> parent(n, kNone);
-  std::vector<Index> slot(n, kNone);  // position in the heap, kNone when not in it
-  std::vector<char> in_tree(n, 0);
-  std::vector<Index> heap;
-  const auto less = [&](Index a, Index b) {
-    return key[a] < key[b] || (key[a] == key[b] && a < b);
-  };
-  const auto place = [&](std::size_t at, Index v) {
-    heap[at] = v;
-    slot[v] = Index(at);
-  };
-  const auto sift_up = [&](std::size_t at) {
-    const Index v = heap[at];
-    while (at > 0) {
-      const std::size_t up = (at - 1) / 2;
-      if (!less(v, heap[up])) break;
-      place(at, heap[up]);
-      at = up;
+  std::vector<Index> seed(n, kNone);
+  for (std::size_t i = 0; i < n; ++i) {
+    Index& s = seed[component[i]];
+    if (s == kNone || positions[i].z() > positions[s].z()) s = Index(i);
+  }
+  // Orientation propagates from the tree parent (Hoppe et al.): breadth first from each seed.
+  std::vector<char> visited(n, 0);
+  std::vector<Index> queue;
+  queue.reserve(n);
+  for (std::size_t c = 0; c < n; ++c) {
+    const Index s = seed[c];
+    if (s == kNone) continue;
+    if (normals[s].z() < 0) normals[s] = -normals[s];
+    visited[s] = 1;
+    queue.push_back(s);
+  }
+  for (std::size_t head = 0; head < queue.size(); ++head) {
+    const Index u = queue[head];
+    for (std::size_t e = begin[u]; e < begin[u + 1]; ++e) {
+      const Index v = adj[e];
+      if (visited[v]) continue;
+      visited[v] = 1;
+      if (normals[u].dot(normals[v]) < 0) normals[v] = -normals[v];
+      queue.push_back(v);
     }
-    place(at, v);
-  };
-  const auto sift_down = [&](std::size_t at) {
-    const Index v = heap[at];
-    const std::size_t size = heap.size();
-    for (;;) {
-      std::size_t child = 2 * at + 1;
-      if (child >= size) break;
-      if (child + 1 < size && less(heap[child + 1], heap[child])) ++child;
-      if (!less(heap[child], v)) break;
-      place(at, heap[child]);
-      at = child;
-    }
-    place(at, v);
-  };
-  const auto pop = [&]() {
-    const Index top = heap.front();
-    slot[top] = kNone;
-    const Index last = heap.back();
-    heap.pop_back();
-    if (!heap.empty()) {
-      place(0, last);
-      sift_down(0);
-    }
-    return top;
-  };
-  for (std::size_t c = 0; c + 1 < component_begin.size(); ++c) {
-    const auto first = order.begin() + std::ptrdiff_t(component_begin[c]);
-    const auto last = order.begin() + std::ptrdiff_t(component_begin[c + 1]);
-    // Seed: the highest point (lowest index on ties), its normal turned to +z.
-    Index seed = *first;
-    for (auto it = first; it != last; ++it) {
-      const Index i = *it;
-      if (positions[i].z() > positions[seed].z() ||
-          (positions[i].z() == positions[seed].z() && i < seed)) {
-        seed = i;
-      }
-    }
-    if (normals[seed].z() < 0) normals[seed] = -normals[seed];
-    key[seed] = 0;
-    heap.push_back(seed);
-    slot[seed] = 0;
-    while (!heap.empty()) {
-      const Index u = pop();
-      in_tree[u] = 1;
-      // Orientation propagates from the tree parent (Hoppe et al.).
-      if (parent[u] != kNone && normals[parent[u]].dot(normals[u]) < 0) normals[u] = -normals[u];
-      for (std::size_t e = g.begin[u]; e < g.begin[u + 1]; ++e) {
-        const Index v = g.adj[e];
-        if (in_tree[v]) continue;
-        const Scalar cost = 1 - std::abs(normals[u].dot(normals[v]));
-        if (!(cost < key[v])) continue;
-        key[v] = cost;
-        parent[v] = u;
-        if (slot[v] == kNone) {
-          heap.push_back(v);
-          slot[v] = Index(heap.size() - 1);
-        }
-        sift_up(slot[v]);
-      }
-    }
+  }
 
-    // Outward on closed shapes: most normals should point away from the component's centroid.
-    Vec3 centroid = Vec3::Zero();
-    for (auto it = first; it != last; ++it) centroid += positions[*it];
-    centroid /= Scalar(last - first);
-    std::size_t away = 0;
-    for (auto it = first; it != last; ++it) {
-      if ((positions[*it] - centroid).dot(normals[*it]) > 0) ++away;
-    }
-    if (2 * away < std::size_t(last - first)) {
-      for (auto it = first; it != last; ++it) normals[*it] = -normals[*it];
-    }
+  // Outward on closed shapes: most normals of a component should point away from its centroid.
+  std::vector<Vec3> sum(n, Vec3::Zero());
+  std::vector<std::size_t> size(n, 0);
+  for (std::size_t i = 0; i < n; ++i) {
+    sum[component[i]] += positions[i];
+    ++size[component[i]];
+  }
+  std::vector<std::size_t> away(n, 0);
+  for (std::size_t i = 0; i < n; ++i) {
+    const Index c = component[i];
+    if ((positions[i] - sum[c] / Scalar(size[c])).dot(normals[i]) > 0) ++away[c];
+  }
+  for (std::size_t i = 0; i < n; ++i) {
+    const Index c = component[i];
+    if (2 * away[c] < size[c]) normals[i] = -normals[i];
   }
 }
 

@@ -7,8 +7,12 @@
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <cmath>
+#include <functional>
 #include <limits>
+#include <queue>
+#include <tuple>
 #include <utility>
+#include <vector>
 
 #include "mps/error.h"
 #include "mps/mls.h"
@@ -104,6 +108,98 @@ TEST(EstimateNormals, RejectsBadInput) {
     ASSERT_TRUE(n.allFinite());
     EXPECT_NEAR(n.norm(), 1, 1e-12);
   }
+}
+
+/// Brute-force oracle of the orientation (Hoppe et al. 1992), given unit normals of any sign:
+/// the symmetric graph of each point's k nearest (by distance, then index; itself excluded), a
+/// lazy Prim over it with edges ordered by (1 - |n_i . n_j|, lower end, higher end), from each
+/// component's highest point (lowest index on ties) turned to +z, each normal flipped to agree
+/// with its tree parent, then each component flipped if most of its normals point towards its
+/// centroid.
+std::vector<Vec3> oracle_orientation(const std::vector<Vec3>& p, std::vector<Vec3> normals,
+                                     std::size_t k) {
+  const std::size_t n = p.size();
+  std::vector<std::vector<std::size_t>> adj(n);
+  for (std::size_t i = 0; i < n; ++i) {
+    std::vector<std::pair<Scalar, std::size_t>> all;
+    for (std::size_t j = 0; j < n; ++j) all.emplace_back((p[j] - p[i]).squaredNorm(), j);
+    std::partial_sort(all.begin(), all.begin() + std::ptrdiff_t(k), all.end());
+    for (std::size_t m = 0; m < k; ++m) {
+      const std::size_t j = all[m].second;
+      if (j == i) continue;
+      adj[i].push_back(j);
+      adj[j].push_back(i);
+    }
+  }
+  using Edge = std::tuple<Scalar, std::size_t, std::size_t, std::size_t, std::size_t>;
+  const auto edge = [&](std::size_t from, std::size_t to) {
+    return Edge{1 - std::abs(normals[from].dot(normals[to])), std::min(from, to),
+                std::max(from, to), from, to};
+  };
+  std::vector<char> done(n, 0);
+  for (;;) {
+    // The next component's seed: its highest unvisited point. Components are found by Prim itself:
+    // the highest point of all that remain belongs to one not yet grown.
+    std::size_t seed = n;
+    for (std::size_t i = 0; i < n; ++i) {
+      if (!done[i] && (seed == n || p[i].z() > p[seed].z())) seed = i;
+    }
+    if (seed == n) break;
+    if (normals[seed].z() < 0) normals[seed] = -normals[seed];
+    std::vector<std::size_t> members{seed};
+    done[seed] = 1;
+    std::priority_queue<Edge, std::vector<Edge>, std::greater<>> frontier;
+    for (const std::size_t j : adj[seed]) frontier.push(edge(seed, j));
+    while (!frontier.empty()) {
+      const auto [cost, low, high, from, to] = frontier.top();
+      frontier.pop();
+      if (done[to]) continue;
+      done[to] = 1;
+      members.push_back(to);
+      if (normals[from].dot(normals[to]) < 0) normals[to] = -normals[to];
+      for (const std::size_t j : adj[to]) {
+        if (!done[j]) frontier.push(edge(to, j));
+      }
+    }
+    Vec3 centroid = Vec3::Zero();
+    for (const std::size_t i : members) centroid += p[i];
+    centroid /= Scalar(members.size());
+    std::size_t away = 0;
+    for (const std::size_t i : members) away += (p[i] - centroid).dot(normals[i]) > 0;
+    if (2 * away < members.size()) {
+      for (const std::size_t i : members) normals[i] = -normals[i];
+    }
+  }
+  return normals;
+}
+
+TEST(EstimateNormals, OrientationIsThatOfPrimsTreeOverTheKnnGraph) {
+  // A noisy torus (normals turn fast across its tube), and beside it a noisy sphere: two
+  // components, each grown from its own seed.
+  PointSet shape = test::torus(60, 24, 1, 0.3);
+  for (std::size_t i = 0; i < shape.size(); ++i) {
+    shape.positions[i] += Scalar(0.01 * std::sin(37.0 * double(i))) * shape.normals[i];
+  }
+  const PointSet ball = test::sphere(800, 0.4, Vec3(3, 0, 0.5), 0.01, 9);
+  shape.positions.insert(shape.positions.end(), ball.positions.begin(), ball.positions.end());
+  shape.normals.clear();
+  const int before = omp_get_max_threads();
+  for (const int threads : {1, 2, 3}) {
+    omp_set_num_threads(threads);
+    PointSet p = shape;
+    estimate_normals(p, {.k = 10});
+    // The oracle starts from the estimate's own normals with every other one reversed: the
+    // orientation may depend on the unsigned normals only.
+    std::vector<Vec3> unsigned_normals = p.normals;
+    for (std::size_t i = 0; i < unsigned_normals.size(); i += 2) {
+      unsigned_normals[i] = -unsigned_normals[i];
+    }
+    const std::vector<Vec3> expected = oracle_orientation(p.positions, unsigned_normals, 10);
+    std::size_t differ = 0;
+    for (std::size_t i = 0; i < p.size(); ++i) differ += p.normals[i] != expected[i];
+    EXPECT_EQ(differ, 0u) << threads << " threads";
+  }
+  omp_set_num_threads(before);
 }
 
 /// Brute-force oracle of the MLS covariance normal at p_i: k nearest by sorting all points,
