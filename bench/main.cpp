@@ -821,11 +821,11 @@ int main(int argc, char** argv) {
                       "seeded random subset (splitmix64 seed " + std::to_string(kSubsetSeed) +
                           ") of 134,345 points of " + happy_path,
                       random_subset(read_point_set(happy_path), kIgeaPoints, kSubsetSeed), {}};
-      // The paper's level count: the same subset with the early stop on weak reductions off, so
-      // that both representations get 6 levels as in Table 1 (the baseline's cost grows with L).
-      ModelInput igea6{"happy-134k, 6 levels", igea.source + "; AnalysisOptions::min_level_reduction = 1",
+      // The paper's level count: the same subset with 6 levels as in Table 1 (the baseline's cost
+      // grows with L).
+      ModelInput igea6{"happy-134k, 6 levels", igea.source + "; AnalysisOptions::levels = 6",
                        igea.points, {}};
-      igea6.analysis.min_level_reduction = 1;
+      igea6.analysis.levels = 6;
       models.push_back(std::move(igea));
       igea_index = static_cast<int>(models.size()) - 1;
       if (o.igea6) models.push_back(std::move(igea6));

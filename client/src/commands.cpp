@@ -135,7 +135,8 @@ Json outcomes_json(const v1::OutcomeCounts& c) {
       .set("projection_failed", c.projection_failed())
       .set("robust_solve", c.robust_solve())
       .set("alternative_triangle", c.alternative_triangle())
-      .set("projection_rescued", c.projection_rescued());
+      .set("projection_rescued", c.projection_rescued())
+      .set("corrected", c.corrected());
 }
 
 Json info_json(const v1::HierarchyInfo& info) {
@@ -284,7 +285,8 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
   v1::AnalyzeRequest request;
   request.set_id(o.id);
   v1::AnalysisOptions* options = request.mutable_options();
-  options->set_max_levels(o.levels);
+  options->set_levels(o.levels);
+  options->set_coarsest_points(o.coarsest);
   options->set_min_level_points(o.min_points);
   options->set_mls_k(o.k);
   if (o.scaling == "none") options->set_scaling(v1::DETAIL_SCALING_NONE);
@@ -328,8 +330,14 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
     levels.push(Json::object()
                     .set("level", l.level())
                     .set("points", l.points())
+                    .set("failing_neighbourhoods", l.failing_neighbourhoods())
                     .set("outcomes", outcomes_json(l.outcomes())));
-    text << "  level " << l.level() << ": " << l.points() << " points\n";
+    text << "  level " << l.level() << ": " << l.points() << " points";
+    if (l.outcomes().corrected() > 0) text << ", " << l.outcomes().corrected() << " corrected";
+    if (l.failing_neighbourhoods() > 0) {
+      text << ", " << l.failing_neighbourhoods() << " failing neighbourhoods";
+    }
+    text << "\n";
   }
   Json stages = Json::array();
   for (const auto& s : summary.stages()) {
@@ -337,13 +345,14 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
   }
   text << "  structure " << human_bytes(double(summary.structure_bytes())) << " for input "
        << human_bytes(double(summary.input_bytes())) << "; outside triangle "
-       << summary.totals().outside_triangle() << ", gave up " << summary.totals().gave_up()
-       << "\n";
+       << summary.totals().outside_triangle() << ", corrected " << summary.totals().corrected()
+       << "\n  depth: " << summary.depth() << "\n";
   print(g,
         Json::object()
             .set("id", summary.id())
             .set("version", summary.version())
             .set("levels", std::move(levels))
+            .set("depth", summary.depth())
             .set("input_points", summary.input_points())
             .set("input_bytes", summary.input_bytes())
             .set("structure_bytes", summary.structure_bytes())

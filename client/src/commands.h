@@ -32,7 +32,8 @@ int run_upload(const GlobalOptions& g, const UploadOptions& o);
 
 struct AnalyzeOptions {
   std::string id;
-  unsigned levels = 0;        ///< 0: server default
+  unsigned levels = 0;        ///< 0: automatic depth
+  std::uint64_t coarsest = 0; ///< 0: server default
   unsigned min_points = 0;
   unsigned k = 0;
   std::string scaling = "none";   ///< none | area | length

@@ -41,9 +41,14 @@ int main(int argc, char** argv) {
   AnalyzeOptions analyze;
   auto* c_analyze = app.add_subcommand("analyze", "analyse an uploaded point set into levels");
   c_analyze->add_option("ID", analyze.id, "hierarchy id")->required();
-  c_analyze->add_option("--levels", analyze.levels, "levels, input included (default 6)");
+  c_analyze->add_option("--levels", analyze.levels,
+                        "exactly N levels, input included (default: automatic depth, down to "
+                        "--coarsest); refused with the reason when the shape cannot have them");
+  c_analyze->add_option("--coarsest", analyze.coarsest,
+                        "automatic depth: coarsen until the coarsest level has at most POINTS "
+                        "(default 2000, or 1% of inputs above 200000 points)");
   c_analyze->add_option("--min-points", analyze.min_points,
-                        "stop before a level gets fewer points (default 300)");
+                        "no level gets fewer points (default 100)");
   c_analyze->add_option("--k", analyze.k, "MLS neighbourhood size (default 12)");
   c_analyze->add_option("--scaling", analyze.scaling, "details: none | area | length")
       ->capture_default_str();

@@ -690,8 +690,21 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     }
     if (tag_count == 0 || round >= options.max_refinement_rounds) break;
     if (options.max_centroids > 0 && m + tag_count > options.max_centroids) {
-      result.stopped_above_max_centroids = true;
-      break;
+      // The budget: split an evenly spread share of the tagged clusters (the j-th of them when
+      // floor(j room / tags) steps), so that no part of the shape takes all of it; the rest stay
+      // failing, counted in failing_after_refinement. The next round only rechecks.
+      result.refinement_budget_reached = true;
+      const std::size_t room = options.max_centroids > m ? options.max_centroids - m : 0;
+      if (room == 0) break;
+      std::size_t j = 0, kept = 0;
+      for (std::size_t c = 0; c < m; ++c) {
+        if (!tagged[c]) continue;
+        const bool keep = (j + 1) * room / tag_count != j * room / tag_count;
+        tagged[c] = keep;
+        kept += keep;
+        ++j;
+      }
+      tag_count = kept;
     }
 
     // Split every tagged cluster once, in place in the cluster order: cluster c moves to slot
@@ -769,13 +782,16 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
     outward.swap(next_outward);
   }
 
-  if (boundaries && !result.stopped_above_max_centroids) {
+  if (boundaries) {
     // A boundary cluster is represented at its outermost extent: the centroid moved along the
     // outward direction b, in its tangent plane, by max over members of (p_i - c) . b. With plain
     // centroids the coarse level ends about half a cluster inside the finer one's boundary, and
     // every finer point beyond it has its r outside T (Section 4.2.3).
     const std::size_t m = clusters.size();
     std::vector<char> moved(m, 0);
+    // What refinement left splittable (its budget or its rounds ran out) is no move's doing.
+    std::vector<char> settled(m, 0);
+    for (std::size_t c = 0; c < m; ++c) settled[c] = !splittable(c);
 #pragma omp parallel for schedule(dynamic, 2048)
     for (std::ptrdiff_t sc = 0; sc < std::ptrdiff_t(m); ++sc) {
       const auto c = std::size_t(sc);
@@ -834,7 +850,7 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
           detail::gather_neighbours(final_index, centroids.positions[c], k, idx, d2, nb);
           radius_now[c] = std::sqrt(nb.back().d2);
           evaluate(c, nb, scratch);
-          bad[c] = splittable(c);
+          bad[c] = settled[c] && splittable(c);
           bad_count += bad[c];
         }
       }

@@ -6,12 +6,13 @@
 
 #include <algorithm>
 #include <cmath>
-#include <initializer_list>
 #include <limits>
 
 #include "anderson.h"
 #include "base_triangle.h"
+#include "corrections.h"
 #include "spatial_order.h"
+#include "synthesis_internal.h"
 #include "tangent_basis.h"
 #include "mps/error.h"
 
@@ -23,22 +24,24 @@
 // Every point is independent: the loop is parallel and its result does not depend on the thread
 // count (the jitter of Case 2 is seeded by the point's index).
 //
-// Beyond the paper, for exact reconstruction on noisy, multi-layered or creased scans, where the
-// normals of the coarse MLS surface turn by a radian within a fraction of h (each counted in
-// DetailOutcomeCounts):
-//  - Psi that does not converge gets a damped iteration, then Newton's method and continuations
-//    on the same fixed-point equation (ProjectionSolver): p - q stays parallel to n(q).
+// Beyond the paper, for noisy, multi-layered or creased scans, where the normals of the coarse
+// MLS surface turn by a radian within a fraction of h (each counted in DetailOutcomeCounts):
+//  - Psi that does not converge gets one damped retry (damped_projection).
 //  - Eqs. 8-9 that Eqs. 11-12 cannot solve get Newton's method on H_T (PlaneSolver).
 //  - Where no r exists on the selected T at all (the curve of points whose normal line passes
 //    through q ends before it reaches H_T), triangles whose plane passes near q
 //    (detail::alternative_triangles).
+//  - Exactness by construction: every tuple is synthesized as synthesis will and, where it
+//    misses p, carries a correction (DetailLevel::corrected).
 // None of this runs for the points the paper's iterations handle.
 
 namespace mps {
 
 std::size_t DetailLevel::bytes() const {
   return triangles.size() * sizeof(std::array<Index, 3>) +
-         (beta1.size() + beta2.size() + delta.size() + delta_tilde.size()) * sizeof(DetailScalar);
+         (beta1.size() + beta2.size() + delta.size() + delta_tilde.size()) * sizeof(DetailScalar) +
+         corrected.size() * sizeof(Index) +
+         (correction.size() + fast_correction.size()) * sizeof(std::array<DetailScalar, 3>);
 }
 
 namespace {
@@ -358,304 +361,6 @@ bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& 
   return false;
 }
 
-/// Beyond the paper: the last resort of Psi, for the few points where neither the plain nor the
-/// damped fixed-point iteration converges (a noisy coarse surface whose normals turn faster than
-/// 1/|p - q|). The almost-orthogonal projection's q is the root of
-///   G_p(x) = x - F_p(x),  F_p(x) = p - n(x)^T (p - a(x)) n(x),
-/// and q = F_p(x) there lies on S_P with p - q parallel to n(q) (p = q + delta n(q) exactly).
-/// Newton's method on G_p with a forward-difference Jacobian (three more frames per step) and a
-/// backtracking line search on |G_p|, from the last iterate and from p; then a continuation from
-/// p's foot q0 on S_P (its plane iteration), where x = q0 solves G_{q0}, along
-/// p_lambda = q0 + lambda (p - q0) to lambda = 1, Newton correcting each step; then Newton from
-/// the feet of p's nearest points of P (the solution nearest p); then from the feet of points
-/// around p; then continuations from the feet of p's nearest points.
-/// The compass search of ProjectionSolver::nearest_normal_line_foot: at most this many steps,
-/// down to this fraction of h.
-constexpr int kFootSearchSteps = 400;
-constexpr Scalar kFootSearchFloor = 1e-7;
-/// The grid of seeds of ProjectionSolver::nearest_normal_line_foot: (2 n + 1)^3 points, this far
-/// apart (relative to h at p), around p.
-constexpr int kFootGridSteps = 6;
-constexpr Scalar kFootGridSpacing = 1;
-
-class ProjectionSolver {
- public:
-  ProjectionSolver(const MlsSurface& surface, Scalar tolerance)
-      : surface_(surface), tolerance_(tolerance) {}
-
-  struct Point {
-    Vec3 x = Vec3::Zero();
-    Vec3 target = Vec3::Zero();    ///< F_p(x)
-    Vec3 residual = Vec3::Zero();  ///< G_p(x)
-    Scalar h = 0;
-    bool valid = false;
-  };
-
-  Point evaluate(const Vec3& p, const Vec3& x) const {
-    Point out;
-    out.x = x;
-    const LocalFrame f = surface_.frame(x);
-    out.h = f.h;
-    out.target = p - f.normal.dot(p - f.centroid) * f.normal;
-    out.residual = x - out.target;
-    out.valid = out.residual.allFinite() && f.h > 0;
-    if (out.valid && p == p_) {
-      const Scalar relative = out.residual.norm() / out.h;
-      if (relative < best_relative_) {
-        best_relative_ = relative;
-        best_ = out;
-      }
-    }
-    return out;
-  }
-
-  /// Of every point evaluated for the p of the last solve() (continuations excluded), the one
-  /// with the smallest residual relative to h. False if there was none.
-  bool best_evaluated(Point& out) const {
-    if (!(best_relative_ < std::numeric_limits<Scalar>::infinity())) return false;
-    out = best_;
-    return true;
-  }
-
-  bool converged(const Point& x, Scalar tolerance) const {
-    return x.residual.norm() <= tolerance * x.h;
-  }
-
-  /// Beyond the paper: the last resort after solve(p) failed, when no q with p - q parallel to
-  /// n(q) was found. The feet on S_P of `starts` (by the plane iteration) and those solve()
-  /// computed for its seeds (of p and of its nearest points of P) are compared, and the foot whose
-  /// normal line passes nearest p is kept: the detail then loses about |(p - q) x n(q)|. The
-  /// oscillating iterate of Psi kept before lost up to 1e-3 of the bounding box on the three
-  /// such points of happy-1m; this foot, 1.4e-4 to 8e-4.
-  void nearest_normal_line_foot(const Vec3& p, std::initializer_list<Vec3> starts, Vec3& q,
-                                Vec3& normal_q) const {
-    Scalar best = std::numeric_limits<Scalar>::infinity();
-    const auto consider = [&](const ProjectionResult& foot) {
-      const Scalar miss = (p - foot.point).cross(foot.normal).norm();
-      if (miss < best) {
-        best = miss;
-        q = foot.point;
-        normal_q = foot.normal;
-      }
-    };
-    for (const Vec3& start : starts) {
-      if (!start.allFinite()) continue;
-      const ProjectionResult foot = surface_.project(start, ProjectionKind::kPlaneIteration);
-      if (foot.point.allFinite() && foot.normal.allFinite()) consider(foot);
-    }
-    for (const ProjectionResult& foot : feet_) consider(foot);
-    // And the feet of a grid of points around p: where S_P is noisy, the normal line through p
-    // passes near S_P in places that none of the seeds above reaches (on happy-1m, a foot 4 h
-    // from p missed by 0.01 h where the best seed's missed by 0.6 h).
-    const Scalar h_p = surface_.frame(p).h;
-    if (h_p > 0) {
-      for (int a = -kFootGridSteps; a <= kFootGridSteps; ++a) {
-        for (int b = -kFootGridSteps; b <= kFootGridSteps; ++b) {
-          for (int c = -kFootGridSteps; c <= kFootGridSteps; ++c) {
-            const Vec3 seed = p + kFootGridSpacing * h_p * Vec3(a, b, c);
-            const ProjectionResult foot = surface_.project(seed, ProjectionKind::kPlaneIteration);
-            if (foot.converged && foot.point.allFinite() && foot.normal.allFinite()) consider(foot);
-          }
-        }
-      }
-    }
-    if (!(best < std::numeric_limits<Scalar>::infinity())) return;
-    // Then a compass search on S_P around that foot: steps along the tangent plane, each
-    // projected back onto S_P, kept when the normal line passes nearer p; the step halves when
-    // no direction helps. The sampled feet are up to h apart, and the best q lies between them.
-    const Scalar h = surface_.frame(q).h;
-    if (!(h > 0)) return;
-    Scalar step = Scalar(0.5) * h;
-    for (int it = 0; it < kFootSearchSteps && step > kFootSearchFloor * h; ++it) {
-      Vec3 t1, t2;
-      detail::tangent_basis(normal_q, t1, t2);
-      bool improved = false;
-      for (const Vec3& direction : {t1, Vec3(-t1), t2, Vec3(-t2)}) {
-        const ProjectionResult foot =
-            surface_.project(q + step * direction, ProjectionKind::kPlaneIteration);
-        if (!foot.converged || !foot.point.allFinite() || !foot.normal.allFinite()) continue;
-        const Scalar before = best;
-        consider(foot);
-        if (best < before) {
-          improved = true;
-          break;
-        }
-      }
-      if (!improved) step *= Scalar(0.5);
-    }
-  }
-
-  bool newton(const Vec3& p, Point& x, Scalar tolerance, int max_iterations) const {
-    for (int it = 0; it < max_iterations; ++it) {
-      if (converged(x, tolerance)) return true;
-      const Scalar step = kJacobianStep * x.h + kJacobianFloor * x.x.norm();
-      Mat3 jacobian;
-      bool ok = true;
-      for (int c = 0; c < 3 && ok; ++c) {
-        Vec3 y = x.x;
-        y(c) += step;
-        const Point e = evaluate(p, y);
-        ok = e.valid;
-        jacobian.col(c) = (e.residual - x.residual) / step;
-      }
-      Vec3 direction = -x.residual;  // the fixed-point step, if the Jacobian is unusable
-      if (ok && jacobian.allFinite()) {
-        const Eigen::PartialPivLU<Mat3> lu(jacobian);
-        const Scalar det = lu.determinant();
-        if (std::isfinite(det) && std::abs(det) > 1e-12 * std::pow(jacobian.norm(), 3)) {
-          direction = lu.solve(-x.residual);
-        }
-      }
-      if (!direction.allFinite()) return false;
-      const Scalar length = direction.norm();
-      Scalar t = length > kMaxStep * x.h ? kMaxStep * x.h / length : Scalar(1);
-      const Scalar r2 = x.residual.squaredNorm();
-      bool improved = false;
-      for (int b = 0; b < kMaxBacktracks && !improved; ++b, t *= 0.5) {
-        const Point y = evaluate(p, x.x + t * direction);
-        if (y.valid && y.residual.squaredNorm() < r2) {
-          x = y;
-          improved = true;
-        }
-      }
-      if (!improved) return false;
-    }
-    return converged(x, tolerance);
-  }
-
-  /// q and n(q) for p, from the start x0. False when nothing converged.
-  bool solve(const Vec3& p, const Vec3& x0, Vec3& q, Vec3& normal_q) const {
-    p_ = p;
-    best_relative_ = std::numeric_limits<Scalar>::infinity();
-    feet_.clear();
-    for (const Vec3& start : {x0, p}) {
-      if (!start.allFinite()) continue;
-      Point x = evaluate(p, start);
-      if (x.valid && newton(p, x, tolerance_, kNewtonIterations)) return accept(x, q, normal_q);
-    }
-    // Starts on S_P: the plane iteration of p, then of its nearest points of P. Where S_P
-    // folds (the multi-layered parts of a scan, a boundary that curls) there may be no q near
-    // p's foot at all, but another part of S_P whose normal line passes through p: any such q
-    // reconstructs p exactly.
-    std::vector<Vec3> seeds;
-    std::vector<Index> neighbours;
-    std::vector<Scalar> d2;
-    surface_.index().knn(p, kSeeds, neighbours, d2);
-    seeds.reserve(neighbours.size() + 1);
-    for (std::size_t i = 0; i <= neighbours.size(); ++i) {
-      const Vec3& seed = i == 0 ? p : surface_.points().positions[neighbours[i - 1]];
-      const ProjectionResult start = surface_.project(seed, ProjectionKind::kPlaneIteration);
-      if (start.point.allFinite() && start.normal.allFinite()) feet_.push_back(start);
-      if (start.converged && start.point.allFinite()) seeds.push_back(start.point);
-    }
-    // 1. The path from p's foot (the q that is connected to it).
-    Point x;
-    if (!seeds.empty() && continuation(p, seeds.front(), x)) return accept(x, q, normal_q);
-    // 2. Newton from every seed; the solution nearest p.
-    bool found = false;
-    Point nearest;
-    for (const Vec3& seed : seeds) {
-      Point y = evaluate(p, seed);
-      if (!y.valid || !newton(p, y, tolerance_, kNewtonIterations)) continue;
-      if (!found || (y.target - p).squaredNorm() < (nearest.target - p).squaredNorm()) {
-        nearest = y;
-        found = true;
-      }
-    }
-    if (found) return accept(nearest, q, normal_q);
-    // 3. Newton from the feet of points around p, from 0.5 to 6 h away in the 26 directions of
-    // a cube's neighbours, the nearest ring first: where the feet of the points of P all lead to
-    // folds, the q that exists lies elsewhere on S_P (found on the full happy-1m).
-    const Scalar h = evaluate(p, p).h;
-    for (const Scalar radius :
-         {Scalar(0.5), Scalar(1), Scalar(2), Scalar(3), Scalar(4), Scalar(6)}) {
-      for (int dx = -1; dx <= 1; ++dx) {
-        for (int dy = -1; dy <= 1; ++dy) {
-          for (int dz = -1; dz <= 1; ++dz) {
-            if (dx == 0 && dy == 0 && dz == 0) continue;
-            const Vec3 seed = p + radius * h * Vec3(dx, dy, dz).normalized();
-            const ProjectionResult start = surface_.project(seed, ProjectionKind::kPlaneIteration);
-            if (!start.converged || !start.point.allFinite()) continue;
-            if (start.normal.allFinite()) feet_.push_back(start);
-            Point y = evaluate(p, start.point);
-            if (!y.valid || !newton(p, y, tolerance_, kNewtonIterations)) continue;
-            if (!found || (y.target - p).squaredNorm() < (nearest.target - p).squaredNorm()) {
-              nearest = y;
-              found = true;
-            }
-          }
-        }
-      }
-      if (found) return accept(nearest, q, normal_q);
-    }
-    // 4. Paths from the other seeds.
-    for (std::size_t i = 1; i < seeds.size() && i <= kContinuationStarts; ++i) {
-      if (continuation(p, seeds[i], x)) return accept(x, q, normal_q);
-    }
-    return false;
-  }
-
-  /// From q0 on S_P, where x = q0 solves G_{q0}, along p_lambda = q0 + lambda (p - q0).
-  bool continuation(const Vec3& p, const Vec3& q0, Point& out) const {
-    Point current = evaluate(q0, q0);
-    if (!current.valid) return false;
-    Scalar lambda = 0, step = kInitialLambdaStep;
-    Vec3 previous_x = current.x;
-    Scalar previous_step = 0;
-    for (int n = 0; n < kMaxContinuationSteps && lambda < 1; ++n) {
-      const Scalar target = std::min<Scalar>(1, lambda + step);
-      const Vec3 p_lambda = target < 1 ? Vec3(q0 + target * (p - q0)) : p;
-      Vec3 guess = current.x;
-      if (previous_step > 0) guess += (current.x - previous_x) * (target - lambda) / previous_step;
-      Point y = evaluate(p_lambda, guess);
-      const Scalar stage_tolerance =
-          target < 1 ? std::max(tolerance_, kStageTolerance) : tolerance_;
-      if (y.valid && newton(p_lambda, y, stage_tolerance, kCorrectorIterations)) {
-        previous_x = current.x;
-        previous_step = target - lambda;
-        current = y;
-        lambda = target;
-        step = std::min<Scalar>(2 * step, kMaxLambdaStep);
-      } else {
-        step *= 0.5;
-        if (step < kMinLambdaStep) return false;
-      }
-    }
-    out = current;
-    return lambda >= 1 && converged(current, tolerance_);
-  }
-
- private:
-  bool accept(const Point& x, Vec3& q, Vec3& normal_q) const {
-    q = x.target;
-    normal_q = surface_.frame(q).normal;
-    return q.allFinite() && normal_q.allFinite();
-  }
-
-  static constexpr Scalar kJacobianStep = 1e-7;  ///< relative to h
-  static constexpr Scalar kJacobianFloor = 1e-11;
-  static constexpr Scalar kMaxStep = 4;  ///< relative to h
-  static constexpr int kMaxBacktracks = 12;
-  static constexpr int kNewtonIterations = 24;
-  static constexpr int kCorrectorIterations = 8;
-  static constexpr Scalar kStageTolerance = 1e-6;  ///< relative to h
-  static constexpr Scalar kInitialLambdaStep = 0.125;
-  static constexpr Scalar kMaxLambdaStep = 0.25;
-  static constexpr Scalar kMinLambdaStep = 1.0 / 4096;
-  static constexpr int kMaxContinuationSteps = 200;
-  static constexpr std::size_t kContinuationStarts = 6;
-  static constexpr std::size_t kSeeds = 24;
-
-  const MlsSurface& surface_;
-  Scalar tolerance_;
-  mutable Vec3 p_ = Vec3::Constant(std::numeric_limits<Scalar>::quiet_NaN());
-  mutable Point best_;
-  mutable Scalar best_relative_ = std::numeric_limits<Scalar>::infinity();
-  /// The plane-iteration feet of solve()'s seeds (finite ones): those of p and its nearest points
-  /// of P, and those of step 3's points around p, for nearest_normal_line_foot().
-  mutable std::vector<ProjectionResult> feet_;
-};
-
 /// Barycentric coordinates (beta1, beta2) of r in (p0, p1, p2), least squares when degenerate.
 void barycentric(const Vec3& r, const Vec3& p0, const Vec3& p1, const Vec3& p2, Scalar& beta1,
                  Scalar& beta2) {
@@ -735,6 +440,71 @@ Solution solve_on_triangle(const MlsSurface& coarse, const std::vector<Vec3>& po
 
 }  // namespace
 
+std::array<DetailScalar, 3> detail::local_correction(const Mat3& frame, const Vec3& residual) {
+  // The frame's columns are orthogonal and of one length: its inverse is F^T / length^2.
+  const Scalar unit = frame.col(0).norm();
+  const Vec3 c = frame.transpose() * residual / (unit * unit);
+  return {DetailScalar(c(0)), DetailScalar(c(1)), DetailScalar(c(2))};
+}
+
+std::vector<Vec3> detail::fit_fast_corrections(const MlsSurface& exact_coarse,
+                                               const MlsSurface& fast_coarse,
+                                               const std::vector<Vec3>& fine,
+                                               const DetailOptions& options, DetailLevel& details,
+                                               std::vector<Vec3>& exact_synthesized,
+                                               std::vector<Vec3>& fast_normals_q) {
+  const std::size_t n = fine.size();
+  const std::vector<Vec3>& exact_positions = exact_coarse.points().positions;
+  const std::vector<Vec3>& fast_positions = fast_coarse.points().positions;
+  LevelSynthesisOptions fast;
+  fast.variant = SynthesisVariant::kFast;
+  fast.scaling = options.scaling;
+  std::vector<Vec3> out(n);
+  fast_normals_q.resize(n);
+  std::vector<char> miss(n, 0);
+  std::vector<std::array<DetailScalar, 3>> fast_correction(n);
+#pragma omp parallel for schedule(dynamic, 512)
+  for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
+    const auto i = std::size_t(si);
+    const auto& t = details.triangles[i];
+    const SynthesizedPoint s = synthesize_point(fast_coarse, details, i, fast);
+    const Mat3 frame =
+        correction_frame(fast_positions[t[0]], fast_positions[t[1]], fast_positions[t[2]]);
+    out[i] = s.p;
+    fast_normals_q[i] = s.normal_q;
+    miss[i] = !((fine[i] - s.p).norm() <= options.correction_tolerance * frame.col(0).norm());
+    fast_correction[i] = local_correction(frame, fine[i] - s.p);
+  }
+  // The corrected points: those of the exact variant, and those the fast one misses.
+  DetailLevel merged_from = details;
+  details.corrected.clear();
+  details.correction.clear();
+  details.fast_correction.clear();
+  std::size_t j = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    const bool exact_corrected =
+        j < merged_from.corrected.size() && merged_from.corrected[j] == Index(i);
+    if (!exact_corrected && !miss[i]) continue;
+    const auto& t = details.triangles[i];
+    std::array<DetailScalar, 3> exact_c;
+    if (exact_corrected) {
+      exact_c = merged_from.correction[j++];
+    } else {
+      const Mat3 frame =
+          correction_frame(exact_positions[t[0]], exact_positions[t[1]], exact_positions[t[2]]);
+      exact_c = local_correction(frame, fine[i] - exact_synthesized[i]);
+      exact_synthesized[i] = add_correction(exact_synthesized[i], frame, exact_c, 1);
+    }
+    details.corrected.push_back(Index(i));
+    details.correction.push_back(exact_c);
+    details.fast_correction.push_back(fast_correction[i]);
+    out[i] = add_correction(
+        out[i], correction_frame(fast_positions[t[0]], fast_positions[t[1]], fast_positions[t[2]]),
+        fast_correction[i], 1);
+  }
+  return out;
+}
+
 DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface& coarse,
                                  const DetailOptions& options) {
   const std::size_t n = fine.size();
@@ -753,7 +523,16 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
   if (options.store_delta_tilde) details.delta_tilde.resize(n);
   out.projected.resize(n);
   out.projected_normals.resize(n);
+  out.synthesized.resize(n);
   out.outcome.assign(n, 0);
+  // Per point until compacted into details.corrected after the loop.
+  std::vector<std::array<DetailScalar, 3>> correction(n), fast_correction;
+  if (options.store_delta_tilde) fast_correction.resize(n);
+  LevelSynthesisOptions exact_synthesis;
+  exact_synthesis.variant = SynthesisVariant::kExact;
+  exact_synthesis.scaling = options.scaling;
+  LevelSynthesisOptions fast_synthesis = exact_synthesis;
+  fast_synthesis.variant = SynthesisVariant::kFast;
 
   detail::BaseTriangleOptions triangle_options;
   triangle_options.k = coarse.options().k;
@@ -785,21 +564,13 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
       Vec3 q = projection.point;
       Vec3 normal_q = projection.normal;
       if (!projection.converged) {
-        const bool almost_orthogonal = options.projection == ProjectionKind::kAlmostOrthogonal;
-        const Scalar tolerance = coarse.options().projection_tolerance;
-        const ProjectionSolver solver(coarse, tolerance);
+        // One cheap retry (damping); where it fails too, q stays Psi's last iterate and the
+        // correction check below makes the detail exact all the same.
         const bool solved =
-            almost_orthogonal &&
-            (damped_projection(coarse, p, q, normal_q,
-                               4 * coarse.options().max_projection_iterations, tolerance) ||
-             solver.solve(p, q, q, normal_q));
+            options.projection == ProjectionKind::kAlmostOrthogonal &&
+            damped_projection(coarse, p, q, normal_q, 4 * coarse.options().max_projection_iterations,
+                              coarse.options().projection_tolerance);
         flags |= solved ? kOutcomeProjectionRescued : kOutcomeProjectionFailed;
-        if (!solved && almost_orthogonal) {
-          ProjectionSolver::Point nearest;
-          const Vec3 last = q;
-          const Vec3 best = solver.best_evaluated(nearest) ? nearest.target : last;
-          solver.nearest_normal_line_foot(p, {last, best}, q, normal_q);
-        }
       }
       if (!q.allFinite() || !normal_q.allFinite()) {  // never propagate a NaN
         const LocalFrame frame = coarse.frame(p);
@@ -871,14 +642,44 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
       if (options.store_delta_tilde) {
         details.delta_tilde[i] = static_cast<DetailScalar>(normal_r.dot(q - r));
       }
-      out.projected[i] = q;
-      out.projected_normals[i] = normal_q;
+      // Exactness by construction: the tuple as synthesis will read it (float32), synthesized by
+      // the same code, and a correction where it misses p.
+      const detail::SynthesizedPoint rebuilt =
+          detail::synthesize_point(coarse, details, i, exact_synthesis);
+      const Mat3 frame = detail::correction_frame(p0, p1, p2);
+      const Scalar unit = frame.col(0).norm();
+      const Scalar allowed = options.correction_tolerance * unit;
+      bool needs_correction = !((p - rebuilt.p).norm() <= allowed);
+      detail::SynthesizedPoint rebuilt_fast;
+      if (options.store_delta_tilde) {
+        rebuilt_fast = detail::synthesize_point(coarse, details, i, fast_synthesis);
+        needs_correction = needs_correction || !((p - rebuilt_fast.p).norm() <= allowed);
+      }
+      Vec3 synthesized = rebuilt.p;
+      if (needs_correction && options.correction_tolerance >= 0) {
+        correction[i] = detail::local_correction(frame, p - rebuilt.p);
+        synthesized = detail::add_correction(rebuilt.p, frame, correction[i], 1);
+        if (options.store_delta_tilde) {
+          fast_correction[i] = detail::local_correction(frame, p - rebuilt_fast.p);
+        }
+        flags |= kOutcomeCorrected;
+      }
+      out.synthesized[i] = synthesized;
+      out.projected[i] = rebuilt.q;
+      out.projected_normals[i] = rebuilt.normal_q;
       out.outcome[i] = flags;
     }
   }
 
+  for (std::size_t i = 0; i < n; ++i) {
+    if (!(out.outcome[i] & kOutcomeCorrected)) continue;
+    details.corrected.push_back(static_cast<Index>(i));
+    details.correction.push_back(correction[i]);
+    if (options.store_delta_tilde) details.fast_correction.push_back(fast_correction[i]);
+  }
   for (const std::uint16_t flags : out.outcome) {
     DetailOutcomeCounts& c = out.counts;
+    c.corrected += (flags & kOutcomeCorrected) != 0;
     c.converged += (flags & kOutcomeConverged) != 0;
     c.damped += (flags & kOutcomeDamped) != 0;
     c.jittered += (flags & kOutcomeJittered) != 0;

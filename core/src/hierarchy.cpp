@@ -10,6 +10,7 @@
 #include "mps/error.h"
 #include "normals_internal.h"
 #include "parallel.h"
+#include "corrections.h"
 #include "synthesis_internal.h"
 
 // Full analysis (Section 4, Eqs. 4-5, for l = L .. 1) and full synthesis (Section 5, for
@@ -68,12 +69,23 @@ std::size_t float_bytes(const PointSet& points) {
 
 }  // namespace
 
+std::size_t automatic_coarsest_points(std::size_t input_points) {
+  return input_points > 200000 ? input_points / 100 : 2000;
+}
+
 AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
                        const ProgressCallback& progress) {
   const Clock::time_point start = Clock::now();
   const std::size_t min_points = std::max<std::size_t>(options.mls.k, 16);
   validate_point_set(input, min_points, "input");
   check_spans_a_surface(input.positions);
+  if (options.levels < 0 || options.levels > 32) {
+    throw InvalidInput("analysis: levels must be in 1..32 (0: automatic), got " +
+                       std::to_string(options.levels));
+  }
+  if (options.levels > 0 && options.coarsest_points > 0) {
+    throw InvalidInput("analysis: set the number of levels or the coarsest level's size, not both");
+  }
   if (options.max_levels < 1) throw InvalidInput("analysis: max_levels must be at least 1");
   const detail::ScopedThreads threads(options.threads);
 
@@ -112,28 +124,56 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     add_stage(stats.stages, "normals", seconds_since(t));
   }
 
-  // Eq. 4: P^{l-1} = Lambda(Phi(P^l)), until max_levels, min_level_points or min_level_reduction.
+  // Eq. 4: P^{l-1} = Lambda(Phi(P^l)), down to the requested depth.
+  const bool requested = options.levels > 0;
+  const std::size_t target =
+      options.coarsest_points > 0 ? options.coarsest_points : automatic_coarsest_points(input.size());
+  const auto more = [&] {
+    if (requested) return static_cast<int>(fine_first.size()) < options.levels;
+    // At least one coarser level, where the input has the points for it: a hierarchy of the
+    // input alone would stream and edit nothing.
+    return (fine_first.size() < 2 || fine_first.back().size() > target) &&
+           static_cast<int>(fine_first.size()) < options.max_levels;
+  };
+  const auto count = [](std::size_t v) { return std::to_string(v); };
+  std::vector<std::size_t> failing_neighbourhoods{0};
   double coarsened = 0;
-  while (static_cast<int>(fine_first.size()) < options.max_levels) {
+  while (more()) {
     report(progress, "coarsen", static_cast<int>(fine_first.size()),
-           normals_share + coarsen_share * coarsened / total_points);
+           normals_share + coarsen_share * std::min(1.0, coarsened / total_points));
     const Clock::time_point t = Clock::now();
-    CoarseningOptions coarsening = options.coarsening;
-    if (options.min_support_reduction > 0) {
-      coarsening.min_support_reduction =
-          std::min(options.min_support_reduction, options.min_level_reduction);
-    }
-    CoarseningResult step = coarsen(fine_first.back(), coarsening);
+    CoarseningResult step = coarsen(fine_first.back(), options.coarsening);
     add_stage(stats.stages, "coarsen", seconds_since(t));
     coarsened += double(fine_first.back().size());
-    if (step.stopped_at_support) break;
     PointSet& coarse = step.coarse.centroids;
-    const Scalar reduction =
-        Scalar(fine_first.back().size()) / Scalar(std::max<std::size_t>(1, coarse.size()));
-    if (coarse.size() < options.min_level_points || !(reduction >= options.min_level_reduction)) {
+    const std::size_t fine_size = fine_first.back().size();
+    const std::string level_name = "level " + std::to_string(fine_first.size() + 1) + " of " +
+                                   (requested ? std::to_string(options.levels) : "the automatic depth");
+    std::string stop;
+    if (coarse.size() < options.min_level_points) {
+      stop = "coarsening the " + count(fine_size) + "-point level gives " + count(coarse.size()) +
+             " points, fewer than the minimum of " + count(options.min_level_points);
+    } else if (!(Scalar(fine_size) >= options.min_level_reduction * Scalar(coarse.size()))) {
+      stop = "the " + count(fine_size) + "-point level cannot be coarsened further (its clusters keep " +
+             count(coarse.size()) + " points)";
+    }
+    if (!stop.empty()) {
+      if (requested) {
+        throw InvalidInput("analysis: " + std::to_string(options.levels) + " levels requested, but " +
+                           stop + " (" + level_name + ")");
+      }
+      stats.depth = "stopped before the target of " + count(target) + " points: " + stop;
       break;
     }
+    failing_neighbourhoods.push_back(step.coarse.failing_after_refinement);
     fine_first.push_back(std::move(coarse));
+  }
+  if (stats.depth.empty()) {
+    stats.depth = requested ? std::to_string(options.levels) + " levels, as requested"
+                  : fine_first.back().size() <= target
+                          ? "coarsest level of " + count(fine_first.back().size()) +
+                                " points, at most the target of " + count(target)
+                          : "stopped at the cap of " + std::to_string(options.max_levels) + " levels";
   }
   std::vector<PointSet>& levels = result.levels;
   levels.assign(std::make_move_iterator(fine_first.rbegin()),
@@ -147,13 +187,17 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
   hierarchy.normal_k = options.mls.k;
   hierarchy.details.resize(static_cast<std::size_t>(level_count));
   stats.levels.resize(static_cast<std::size_t>(level_count));
-  stats.levels[0] = {0, levels[0].size(), {}};
+  stats.levels[0] = {0, levels[0].size(), {}, failing_neighbourhoods.back()};
 
   // Eq. 5 for l = 1 .. L, coarse to fine, each on the final normals of level l - 1.
   double extracted = 0;
   // The kd-tree of level l - 1, built for its normals and reused by its MLS surface (and the
   // mean k-neighbourhood radius that covariance_normals recorded in it).
   std::shared_ptr<const KnnIndex> previous_index;
+  // Level l - 1 as fast synthesis rebuilds it, and its kd-tree.
+  const bool fast_chain = options.details.store_delta_tilde;
+  PointSet fast_previous;
+  std::shared_ptr<const KnnIndex> fast_index;
   for (int l = 1; l < level_count; ++l) {
     const std::size_t ul = static_cast<std::size_t>(l);
     report(progress, "details", l,
@@ -165,20 +209,35 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     previous_index = nullptr;
     DetailExtraction extraction = extract_details(levels[ul].positions, coarse, options.details);
     add_stage(stats.stages, "details", seconds_since(t));
-    stats.levels[ul] = {l, levels[ul].size(), extraction.counts};
-    if (l < level_count - 1) {
-      // Where Psi found no q with p - q parallel to n(q) (a handful of points of a noisy
-      // multi-layer scan), synthesis rebuilds q + delta n(q), not p. An inner level is ours to
-      // choose: it becomes what synthesis rebuilds, so the finer details are taken over the very
-      // surface synthesis will see, and the miss does not spread to the points above it.
-      std::vector<Vec3>& positions = levels[ul].positions;
-      for (std::size_t i = 0; i < positions.size(); ++i) {
-        if (!(extraction.outcome[i] & kOutcomeProjectionFailed)) continue;
-        const Vec3& q = extraction.projected[i];
-        const Vec3& n = extraction.projected_normals[i];
-        positions[i] = q + n.dot(positions[i] - q) * n;
+    if (fast_chain) {
+      // The fast variant over the coarser level as it rebuilds it (which differs from the exact
+      // one by up to the correction tolerance), so that its corrections do not compound.
+      t = Clock::now();
+      // Level 0 is the same for both variants.
+      std::unique_ptr<MlsSurface> fast_surface;
+      if (l > 1) {
+        fast_surface = std::make_unique<MlsSurface>(fast_previous, std::move(fast_index), options.mls);
       }
+      fast_index = nullptr;
+      std::vector<Vec3> fast_normals_q;
+      std::vector<Vec3> fast_positions = detail::fit_fast_corrections(
+          coarse, fast_surface ? *fast_surface : coarse, levels[ul].positions, options.details,
+          extraction.details, extraction.synthesized, fast_normals_q);
+      fast_surface = nullptr;  // it references fast_previous
+      extraction.counts.corrected = extraction.details.corrected.size();
+      if (l < level_count - 1) {
+        // The kd-tree references the positions where they stay, in fast_previous.
+        fast_previous.positions = std::move(fast_positions);
+        fast_index = detail::synthesized_normals(fast_previous, fast_normals_q, hierarchy.normal_k);
+      }
+      add_stage(stats.stages, "fast variant", seconds_since(t));
     }
+    stats.levels[ul] = {l, levels[ul].size(), extraction.counts,
+                        failing_neighbourhoods[std::size_t(level_count - 1 - l)]};
+    // An inner level is ours to choose: it becomes what synthesis rebuilds, bit for bit (p, to
+    // within the correction tolerance), so the finer details are taken over the very surface
+    // synthesis will see.
+    if (l < level_count - 1) levels[ul].positions = std::move(extraction.synthesized);
     hierarchy.details[ul] = std::move(extraction.details);
 
     // Section 5's normals of a synthesized level, so that the next level's details are taken

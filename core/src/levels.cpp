@@ -20,28 +20,17 @@ CoarseningResult coarsen(const PointSet& fine, const CoarseningOptions& options)
   // Lambda(P^l) only carries Phi's kernel: the boundary representatives
   // (ClusteringOptions::boundary_gap) serve the base triangles on P^{l-1}, so they are left to
   // the second Lambda (they cost ~4% of a clustering).
-  ClusteringOptions support_options = options.clustering;
-  support_options.boundary_gap = 0;
-  if (options.min_support_reduction > 0) {
-    // A support of more centroids than this stops the step (below), so refinement may stop as
-    // soon as it gets there: it only adds centroids. The largest count the test below accepts,
-    // found on the same product the test computes rather than on a rounded quotient.
-    auto limit = static_cast<std::size_t>(Scalar(fine.size()) / options.min_support_reduction);
-    while (limit > 0 && Scalar(fine.size()) < options.min_support_reduction * Scalar(limit)) {
-      --limit;
-    }
-    while (!(Scalar(fine.size()) < options.min_support_reduction * Scalar(limit + 1))) ++limit;
-    support_options.max_centroids = std::max<std::size_t>(limit, 1);
+  // Both Lambdas refine within the same budget: at least min_reduction times fewer centroids
+  // than points, so that each level removes a frequency band whatever the shape.
+  ClusteringOptions clustering = options.clustering;
+  if (options.min_reduction > 0) {
+    clustering.max_centroids = std::max<std::size_t>(
+        1, static_cast<std::size_t>(Scalar(fine.size()) / options.min_reduction));
   }
+  ClusteringOptions support_options = clustering;
+  support_options.boundary_gap = 0;
   ClusteringResult support = cluster_downsample(fine, support_options);
   CoarseningResult result;
-  if (support.stopped_above_max_centroids ||
-      (options.min_support_reduction > 0 &&
-       Scalar(fine.size()) < options.min_support_reduction * Scalar(support.centroids.size()))) {
-    result.coarse = std::move(support);
-    result.stopped_at_support = true;
-    return result;
-  }
   const MlsSurface surface(support.centroids, options.smoothing);
 
   const std::size_t n = fine.size();
@@ -69,7 +58,7 @@ CoarseningResult coarsen(const PointSet& fine, const CoarseningOptions& options)
 
   // Lambda of the smoothed set, not the set used for smoothing: it reduces sampling artifacts
   // (the paper, after Pauly et al. 2006).
-  result.coarse = cluster_downsample(result.smoothed, options.clustering);
+  result.coarse = cluster_downsample(result.smoothed, clustering);
   return result;
 }
 

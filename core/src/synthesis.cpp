@@ -118,53 +118,6 @@ bool bracketed_crossing(const MlsSurface& surface, const Vec3& origin, const Vec
   return done(f);
 }
 
-/// Beyond the paper: where no crossing is near (bracketed_crossing() failed), the point of the
-/// line nearest S, as the minimum of |g| within kWindow h of the best t, by golden-section search.
-/// At a line tangent to S at q whose double root the synthesized surface lost (the 1e-9
-/// differences of the coarser level), that minimum is the tangency, where q was, while the
-/// iteration's last point is off by the square root of the difference. Still counted as a
-/// failure. (Searching it before the near bracket, to prefer a tangency over a crossing within
-/// 0.05 h, did worse on the full happy-1m: 1.3e-7 RMS against 2.9e-8.)
-void nearest_approach(const MlsSurface& surface, const Vec3& origin, const Vec3& d, Scalar& t,
-                      LocalFrame& f) {
-  constexpr Scalar kWindow = 0.05;
-  constexpr int kIterations = 64;
-  const Scalar golden = (std::sqrt(Scalar(5)) - 1) / 2;
-  const Scalar h0 = f.h;
-  if (!(h0 > 0)) return;
-  auto value = [&](Scalar u, LocalFrame& fu) {
-    fu = surface.frame(origin + u * d);
-    return std::isfinite(fu.implicit) ? std::abs(fu.implicit)
-                                      : std::numeric_limits<Scalar>::infinity();
-  };
-  Scalar a = t - kWindow * h0, b = t + kWindow * h0;
-  Scalar c = b - golden * (b - a), e = a + golden * (b - a);
-  LocalFrame fc, fe;
-  Scalar gc = value(c, fc), ge = value(e, fe);
-  for (int it = 0; it < kIterations; ++it) {
-    if (gc < ge) {
-      b = e;
-      e = c;
-      ge = gc;
-      fe = fc;
-      c = b - golden * (b - a);
-      gc = value(c, fc);
-    } else {
-      a = c;
-      c = e;
-      gc = ge;
-      fc = fe;
-      e = a + golden * (b - a);
-      ge = value(e, fe);
-    }
-  }
-  const bool c_better = gc < ge;
-  if ((c_better ? gc : ge) < std::abs(f.implicit) || !std::isfinite(f.implicit)) {
-    t = c_better ? c : e;
-    f = c_better ? fc : fe;
-  }
-}
-
 /// Eq. 15 on the line {origin + t d}, from t = t0, stopping as the paper says when
 /// |n(q)^T (q - a(q))| < epsilon (relative to h). Each step is the Eq. 15 step (the crossing of
 /// the line with the plane through a(q_t) normal to n(q_t)), halved while it does not decrease
@@ -200,27 +153,18 @@ Crossing intersect(const MlsSurface& surface, const Vec3& origin, const Vec3& d,
     if (!improved) break;
   }
   if (!out.converged) {
-    // A crossing within h / 20 first. If there is none but the line touches S there (|g| within
-    // the size of the differences between the analysed and the synthesized coarser level), the
-    // tangency is where q was: the synthesized surface lost its double root. Only then a crossing
-    // up to 4 h away (a deformed coarse level moves it). 4 h at once walked to other sheets on
-    // the full happy-1m (errors up to 1e-3 of the bbox).
-    constexpr Scalar kNearReach = 0.05, kFarReach = 4, kTouching = 1e-5;
+    // A crossing within h / 20 first, then one up to 4 h away (a deformed coarse level moves it).
+    // 4 h at once walked to other sheets on the full happy-1m (errors up to 1e-3 of the bbox).
+    // Analysis synthesizes every detail with this very code and corrects what it misses, so
+    // this only matters for the quality of deformed levels.
+    constexpr Scalar kNearReach = 0.05, kFarReach = 4;
     const Scalar t_best = t;
     const LocalFrame f_best = f;
     out.converged = bracketed_crossing(surface, origin, d, t, f, kNearReach);
     if (!out.converged) {
-      Scalar tm = t;
-      LocalFrame fm = f;
-      nearest_approach(surface, origin, d, tm, fm);
-      if (std::abs(fm.implicit) <= kTouching * fm.h) {
-        t = tm;
-        f = fm;
-      } else {
-        t = t_best;
-        f = f_best;
-        out.converged = bracketed_crossing(surface, origin, d, t, f, kFarReach);
-      }
+      t = t_best;
+      f = f_best;
+      out.converged = bracketed_crossing(surface, origin, d, t, f, kFarReach);
     }
     x = origin + t * d;
   }
@@ -230,6 +174,64 @@ Crossing intersect(const MlsSurface& surface, const Vec3& origin, const Vec3& d,
 }
 
 }  // namespace
+
+Mat3 detail::correction_frame(const Vec3& p0, const Vec3& p1, const Vec3& p2) {
+  const Vec3 a = p1 - p0, b = p2 - p0;
+  const Scalar la = a.norm(), lb = b.norm(), lc = (p2 - p1).norm();
+  const Vec3 c = a.cross(b);
+  const Scalar longest = std::max({la, lb, lc});
+  Mat3 frame;
+  if (c.norm() > 1e-12 * longest * longest && la > 0) {
+    const Vec3 n = c.normalized();
+    const Vec3 e1 = a / la;
+    frame.col(0) = e1;
+    frame.col(1) = n.cross(e1);
+    frame.col(2) = n;
+    frame *= (la + lb + lc) / 3;
+  } else {
+    frame = Mat3::Identity() * (longest > 0 ? longest : Scalar(1));
+  }
+  return frame;
+}
+
+detail::SynthesizedPoint detail::synthesize_point(const MlsSurface& coarse,
+                                                  const DetailLevel& details, std::size_t i,
+                                                  const LevelSynthesisOptions& options) {
+  const std::vector<Vec3>& coarse_positions = coarse.points().positions;
+  const auto& t = details.triangles[i];
+  const Vec3& p0 = coarse_positions[t[0]];
+  const Vec3& p1 = coarse_positions[t[1]];
+  const Vec3& p2 = coarse_positions[t[2]];
+  const Scalar beta1 = details.beta1[i];
+  const Scalar beta2 = details.beta2[i];
+  const Vec3 r = (1 - beta1 - beta2) * p0 + beta1 * p1 + beta2 * p2;
+  const Vec3 normal_r = coarse.frame(r).normal;
+  const bool fast = options.variant == SynthesisVariant::kFast;
+
+  SynthesizedPoint out;
+  if (!fast) {
+    // Eq. 15 on the line (r, n(r)). It starts from r + delta_tilde n(r) when delta_tilde is
+    // stored rather than from r: the same line, but the iteration then settles on the crossing
+    // of S near the analysed q, not on another sheet of a thin or multi-layered part. Under a
+    // deformation it is still the crossing nearest the fast variant's estimate.
+    const Scalar t0 = details.has_delta_tilde() ? Scalar(details.delta_tilde[i]) : 0;
+    const Crossing hit = intersect(coarse, r, normal_r, t0);
+    out.q = hit.point;
+    out.normal_q = hit.normal;
+    out.converged = hit.converged;
+  }
+  if (fast || !out.q.allFinite() || !out.normal_q.allFinite()) {
+    // The fast variant, and the fallback of a diverged intersection (never a NaN).
+    const Scalar offset = details.has_delta_tilde() ? Scalar(details.delta_tilde[i]) : 0;
+    out.q = r + offset * normal_r;
+    out.normal_q = coarse.frame(out.q).normal;
+    if (!fast) out.converged = false;
+  }
+  const Scalar delta = Scalar(details.delta[i]) * options.band_factor *
+                       detail::detail_scale(p0, p1, p2, options.scaling);
+  out.p = out.q + delta * out.normal_q;
+  return out;
+}
 
 std::size_t detail::synthesize_positions(const MlsSurface& coarse, const DetailLevel& details,
                                          const LevelSynthesisOptions& options,
@@ -248,6 +250,20 @@ std::size_t detail::synthesize_positions(const MlsSurface& coarse, const DetailL
   if (!std::isfinite(options.band_factor)) {
     throw InvalidInput("synthesize_level: non-finite band factor");
   }
+  const std::size_t m = details.corrected.size();
+  if (details.correction.size() != m ||
+      (!details.fast_correction.empty() && details.fast_correction.size() != m)) {
+    throw InvalidInput("synthesize_level: correction arrays of different sizes");
+  }
+  for (std::size_t j = 0; j < m; ++j) {
+    if (details.corrected[j] >= n || (j > 0 && details.corrected[j] <= details.corrected[j - 1])) {
+      throw InvalidInput("synthesize_level: corrected point indices not ascending within the level");
+    }
+  }
+  const bool fast = options.variant == SynthesisVariant::kFast;
+  if (fast && m > 0 && details.fast_correction.empty()) {
+    throw InvalidInput("synthesize_level: the fast variant needs its corrections");
+  }
   const std::size_t coarse_size = coarse_positions.size();
   for (const auto& t : details.triangles) {
     if (t[0] >= coarse_size || t[1] >= coarse_size || t[2] >= coarse_size) {
@@ -261,7 +277,8 @@ std::size_t detail::synthesize_positions(const MlsSurface& coarse, const DetailL
   if (base_points) base_points->resize(n);
   normals_q.resize(n);
   std::vector<std::uint8_t> failed(n, 0);
-  const bool fast = options.variant == SynthesisVariant::kFast;
+  const std::vector<std::array<DetailScalar, 3>>& corrections =
+      fast ? details.fast_correction : details.correction;
 
   // Details grouped by their first base vertex: consecutive r are close, so MlsSurface's
   // neighbour cache often serves the next one without a kd-tree query.
@@ -270,42 +287,22 @@ std::size_t detail::synthesize_positions(const MlsSurface& coarse, const DetailL
 #pragma omp parallel for schedule(dynamic, 512)
   for (std::ptrdiff_t signed_i = 0; signed_i < static_cast<std::ptrdiff_t>(n); ++signed_i) {
     const std::size_t i = order[static_cast<std::size_t>(signed_i)];
-    const auto& t = details.triangles[i];
-    const Vec3& p0 = coarse_positions[t[0]];
-    const Vec3& p1 = coarse_positions[t[1]];
-    const Vec3& p2 = coarse_positions[t[2]];
-    const Scalar beta1 = details.beta1[i];
-    const Scalar beta2 = details.beta2[i];
-    const Vec3 r = (1 - beta1 - beta2) * p0 + beta1 * p1 + beta2 * p2;
-    const Vec3 normal_r = coarse.frame(r).normal;
-
-    Vec3 q;
-    Vec3 normal_q;
-    bool ok = true;
-    if (!fast) {
-      // Eq. 15 on the line (r, n(r)). It starts from r + delta_tilde n(r) when delta_tilde is
-      // stored rather than from r: the same line, but the iteration then settles on the crossing
-      // of S near the analysed q, not on another sheet of a thin or multi-layered part. Under a
-      // deformation it is still the crossing nearest the fast variant's estimate.
-      const Scalar t0 = details.has_delta_tilde() ? Scalar(details.delta_tilde[i]) : 0;
-      const Crossing hit = intersect(coarse, r, normal_r, t0);
-      q = hit.point;
-      normal_q = hit.normal;
-      ok = hit.converged;
+    const SynthesizedPoint s = synthesize_point(coarse, details, i, options);
+    positions[i] = s.p;
+    if (m > 0) {
+      const auto found = std::lower_bound(details.corrected.begin(), details.corrected.end(),
+                                          static_cast<Index>(i));
+      if (found != details.corrected.end() && *found == i) {
+        const auto& t = details.triangles[i];
+        positions[i] = add_correction(
+            s.p, correction_frame(coarse_positions[t[0]], coarse_positions[t[1]],
+                                  coarse_positions[t[2]]),
+            corrections[std::size_t(found - details.corrected.begin())], options.band_factor);
+      }
     }
-    if (fast || !q.allFinite() || !normal_q.allFinite()) {
-      // The fast variant, and the fallback of a diverged intersection (never a NaN).
-      const Scalar offset = details.has_delta_tilde() ? Scalar(details.delta_tilde[i]) : 0;
-      q = r + offset * normal_r;
-      normal_q = coarse.frame(q).normal;
-      if (!fast) ok = false;
-    }
-    const Scalar delta = Scalar(details.delta[i]) * options.band_factor *
-                         detail::detail_scale(p0, p1, p2, options.scaling);
-    positions[i] = q + delta * normal_q;
-    if (base_points) (*base_points)[i] = q;
-    normals_q[i] = normal_q;
-    failed[i] = ok ? 0 : 1;
+    if (base_points) (*base_points)[i] = s.q;
+    normals_q[i] = s.normal_q;
+    failed[i] = s.converged ? 0 : 1;
   }
   std::size_t failures = 0;
   for (const std::uint8_t f : failed) failures += f;

@@ -13,6 +13,31 @@
 
 namespace mps::detail {
 
+/// The frame of a detail's correction (DetailLevel::corrected) on base triangle (p0, p1, p2):
+/// columns e1 = (p1 - p0) / |p1 - p0|, n_T x e1 and n_T, each times the mean edge length, so that
+/// a correction follows the triangle through a deformation. A degenerate triangle (no n_T) gives
+/// the coordinate axes times its longest edge (times 1 when its vertices coincide).
+Mat3 correction_frame(const Vec3& p0, const Vec3& p1, const Vec3& p2);
+
+/// One detail synthesized by steps 2-4 of Section 5, its correction not yet added.
+struct SynthesizedPoint {
+  Vec3 p = Vec3::Zero();         ///< q + f delta n(q)
+  Vec3 q = Vec3::Zero();         ///< on S_{P^{l-1}} (the exact variant), or r + delta_tilde n(r)
+  Vec3 normal_q = Vec3::UnitZ();
+  bool converged = true;         ///< Eq. 15 met its tolerance (always true for kFast)
+};
+
+/// Detail i of `details` over `coarse`, as synthesize_level computes it before the correction.
+/// The caller has checked the triangle indices.
+SynthesizedPoint synthesize_point(const MlsSurface& coarse, const DetailLevel& details,
+                                  std::size_t i, const LevelSynthesisOptions& options);
+
+/// p' + f F c: the synthesized point with its correction c in frame F (correction_frame).
+inline Vec3 add_correction(const Vec3& p, const Mat3& frame, const std::array<DetailScalar, 3>& c,
+                           Scalar band_factor) {
+  return p + band_factor * (frame * Vec3(Scalar(c[0]), Scalar(c[1]), Scalar(c[2])));
+}
+
 /// Steps 2-4 of Section 5 for every detail: P^l into `positions`, q into `base_points` (when not
 /// null) and n(q) into `normals_q`. Returns the count of failed Eq. 15 intersections. Throws as
 /// synthesize_level.

@@ -108,6 +108,10 @@ void read_value(const draco::PointAttribute& attribute, draco::PointIndex::Value
 constexpr char kDetailMagic[4] = {'M', 'P', 'D', '2'};
 constexpr std::uint8_t kFlagLossless = 1;
 constexpr std::uint8_t kFlagTilde = 2;
+/// Corrections follow the scalars (DetailLevel::corrected): their count, the gaps between
+/// ascending indices, then three component streams for the exact variant and, with kFlagTilde,
+/// three for the fast one. Components are in units of the base triangle's mean edge, as beta.
+constexpr std::uint8_t kFlagCorrections = 4;
 
 std::uint32_t zigzag(std::int64_t v) {
   return static_cast<std::uint32_t>((static_cast<std::uint64_t>(v) << 1) ^
@@ -299,7 +303,13 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
 
   draco::EncoderBuffer out;
   out.Encode(kDetailMagic, sizeof kDetailMagic);
-  const std::uint8_t flags = (encoding.lossless ? kFlagLossless : 0) | (tilde ? kFlagTilde : 0);
+  const std::size_t corrected = details.corrected.size();
+  if (details.correction.size() != corrected ||
+      (tilde && corrected > 0 && details.fast_correction.size() != corrected)) {
+    throw InvalidInput("encode_details: correction arrays differ in size");
+  }
+  const std::uint8_t flags = (encoding.lossless ? kFlagLossless : 0) | (tilde ? kFlagTilde : 0) |
+                             (corrected > 0 ? kFlagCorrections : 0);
   out.Encode(flags);
   draco::EncodeVarint<std::uint64_t>(n, &out);
   if (!encoding.lossless) {
@@ -336,16 +346,17 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
 
   // Scalars: raw float bits split in two 16-bit symbols (lossless), or quantized and zigzagged.
   const auto scalars = [&](const std::vector<DetailScalar>& values, Scalar step) {
-    std::vector<std::uint32_t> a(n), b;
+    const std::size_t count = values.size();
+    std::vector<std::uint32_t> a(count), b;
     if (encoding.lossless) {
-      b.resize(n);
-      for (std::size_t i = 0; i < n; ++i) {
+      b.resize(count);
+      for (std::size_t i = 0; i < count; ++i) {
         const std::uint32_t u = float_bits(values[i]);
         a[i] = u >> 16;
         b[i] = u & 0xffffu;
       }
     } else {
-      for (std::size_t i = 0; i < n; ++i) {
+      for (std::size_t i = 0; i < count; ++i) {
         const Scalar q = std::round(Scalar(values[i]) / step);
         if (!(std::abs(q) < Scalar(1 << 30))) {
           throw InvalidInput("encode_details: quantization step too small for the values");
@@ -360,6 +371,27 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
   scalars(details.beta2, encoding.beta_step);
   scalars(details.delta, encoding.delta_step);
   if (tilde) scalars(details.delta_tilde, encoding.tilde_step);
+  if (corrected > 0) {
+    draco::EncodeVarint<std::uint64_t>(corrected, &out);
+    std::vector<std::uint32_t> gaps(corrected);
+    for (std::size_t j = 0; j < corrected; ++j) {
+      const Index i = details.corrected[j];
+      if (i >= n || (j > 0 && i <= details.corrected[j - 1])) {
+        throw InvalidInput("encode_details: corrected indices not ascending within the level");
+      }
+      gaps[j] = j == 0 ? i : i - details.corrected[j - 1] - 1;
+    }
+    write_stream(gaps, out);
+    const auto components = [&](const std::vector<std::array<DetailScalar, 3>>& values) {
+      for (int c = 0; c < 3; ++c) {
+        std::vector<DetailScalar> column(corrected);
+        for (std::size_t j = 0; j < corrected; ++j) column[j] = values[j][std::size_t(c)];
+        scalars(column, encoding.beta_step);
+      }
+    };
+    components(details.correction);
+    if (tilde) components(details.fast_correction);
+  }
   // The payload's length closes it: a truncation the entropy decoder would not notice is refused.
   draco::EncodeVarint<std::uint64_t>(out.size(), &out);
   return std::string(out.data(), out.size());
@@ -376,7 +408,7 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
   in.Advance(sizeof kDetailMagic);
   std::uint8_t flags = 0;
   std::uint64_t n = 0;
-  if (!in.Decode(&flags) || (flags & ~(kFlagLossless | kFlagTilde)) != 0 ||
+  if (!in.Decode(&flags) || (flags & ~(kFlagLossless | kFlagTilde | kFlagCorrections)) != 0 ||
       !draco::DecodeVarint(&n, &in)) {
     throw InvalidInput("detail payload: corrupted or truncated header");
   }
@@ -441,33 +473,61 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
     previous = t;
   }
 
-  const auto scalars = [&](std::vector<DetailScalar>& values, Scalar step, const char* what) {
-    const std::vector<std::uint32_t> a = read_stream(in, n);
-    values.resize(n);
+  const auto scalars_of = [&](std::vector<DetailScalar>& values, std::size_t count, Scalar step,
+                              const char* what) {
+    const std::vector<std::uint32_t> a = read_stream(in, count);
+    values.resize(count);
     if (lossless) {
-      const std::vector<std::uint32_t> b = read_stream(in, n);
-      for (std::size_t i = 0; i < n; ++i) {
+      const std::vector<std::uint32_t> b = read_stream(in, count);
+      for (std::size_t i = 0; i < count; ++i) {
         if (a[i] > 0xffffu || b[i] > 0xffffu) {
           throw InvalidInput("detail payload: corrupted scalar bits");
         }
         values[i] = bits_float((a[i] << 16) | b[i]);
       }
     } else {
-      for (std::size_t i = 0; i < n; ++i) {
+      for (std::size_t i = 0; i < count; ++i) {
         values[i] = static_cast<DetailScalar>(Scalar(unzigzag(a[i])) * step);
       }
     }
-    for (std::size_t i = 0; i < n; ++i) {
+    for (std::size_t i = 0; i < count; ++i) {
       if (!std::isfinite(values[i])) {
         throw InvalidInput(std::string("detail payload: non-finite ") + what + " at point " +
                            std::to_string(i));
       }
     }
   };
+  const auto scalars = [&](std::vector<DetailScalar>& values, Scalar step, const char* what) {
+    scalars_of(values, n, step, what);
+  };
   scalars(out.beta1, beta_step, "beta1");
   scalars(out.beta2, beta_step, "beta2");
   scalars(out.delta, delta_step, "delta");
   if (tilde) scalars(out.delta_tilde, tilde_step, "delta_tilde");
+  if ((flags & kFlagCorrections) != 0) {
+    std::uint64_t corrected = 0;
+    if (!draco::DecodeVarint(&corrected, &in) || corrected == 0 || corrected > n) {
+      throw InvalidInput("detail payload: corrupted correction count");
+    }
+    const std::vector<std::uint32_t> gaps = read_stream(in, corrected);
+    out.corrected.resize(corrected);
+    std::uint64_t at = 0;
+    for (std::size_t j = 0; j < corrected; ++j) {
+      at += gaps[j] + (j == 0 ? 0 : 1);
+      if (at >= n) throw InvalidInput("detail payload: corrected index beyond the level");
+      out.corrected[j] = static_cast<Index>(at);
+    }
+    const auto components = [&](std::vector<std::array<DetailScalar, 3>>& values) {
+      values.resize(corrected);
+      std::vector<DetailScalar> column;
+      for (int c = 0; c < 3; ++c) {
+        scalars_of(column, corrected, beta_step, "correction");
+        for (std::size_t j = 0; j < corrected; ++j) values[j][std::size_t(c)] = column[j];
+      }
+    };
+    components(out.correction);
+    if (tilde) components(out.fast_correction);
+  }
   const std::uint64_t body = bytes.size() - in.remaining_size();
   std::uint64_t length = 0;
   if (!draco::DecodeVarint(&length, &in) || length != body || in.remaining_size() != 0) {

@@ -9,11 +9,16 @@ namespace mps::wire {
 
 AnalysisOptions analysis_options(const v1::AnalysisOptions& proto) {
   AnalysisOptions options;
-  if (proto.max_levels() != 0) {
-    if (proto.max_levels() < 2 || proto.max_levels() > 16) {
-      throw InvalidInput("max_levels must be in 2..16, got " + std::to_string(proto.max_levels()));
+  if (proto.levels() != 0) {
+    if (proto.levels() > 32) {
+      throw InvalidInput("levels must be in 1..32 (0: automatic), got " +
+                         std::to_string(proto.levels()));
     }
-    options.max_levels = static_cast<int>(proto.max_levels());
+    options.levels = static_cast<int>(proto.levels());
+  }
+  options.coarsest_points = proto.coarsest_points();
+  if (options.levels > 0 && options.coarsest_points > 0) {
+    throw InvalidInput("set levels or coarsest_points, not both");
   }
   if (proto.min_level_points() != 0) options.min_level_points = proto.min_level_points();
   if (proto.mls_k() != 0) {
@@ -70,6 +75,7 @@ void to_proto(const DetailOutcomeCounts& c, v1::OutcomeCounts* out) {
   out->set_robust_solve(c.robust_solve);
   out->set_alternative_triangle(c.alternative_triangle);
   out->set_projection_rescued(c.projection_rescued);
+  out->set_corrected(c.corrected);
 }
 
 void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out) {
@@ -80,6 +86,7 @@ void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out) {
     l->set_level(static_cast<std::uint32_t>(level.level));
     l->set_points(level.points);
     to_proto(level.outcomes, l->mutable_outcomes());
+    l->set_failing_neighbourhoods(level.failing_neighbourhoods);
     totals += level.outcomes;
   }
   out->set_input_points(stats.input_points);
@@ -93,6 +100,7 @@ void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out) {
     s->set_seconds(stage.seconds);
   }
   out->set_total_seconds(stats.total_seconds);
+  out->set_depth(stats.depth);
 }
 
 namespace {

@@ -313,18 +313,18 @@ TEST(Clustering, CloseFacingSheetsDoNotCollapse) {
   }
 }
 
-TEST(Clustering, MaxCentroidsStopsRefinementOnlyAboveIt) {
-  // The crease makes refinement split: with a limit at or above the final count the result is
-  // the unlimited one, to the bit; below it refinement stops at the first round that passes it.
+TEST(Clustering, MaxCentroidsBoundsRefinement) {
+  // The crease makes refinement split: with a budget at or above the final count the result is
+  // the unlimited one, to the bit; below it refinement makes exactly the budget's centroids.
   const PointSet p = wedge(80, 0.35);
   const ClusteringOptions unlimited;
   const ClusteringResult full = cluster_downsample(p, unlimited);
   ASSERT_GT(full.clusters_split_by_refinement, 0u);
-  EXPECT_FALSE(full.stopped_above_max_centroids);
+  EXPECT_FALSE(full.refinement_budget_reached);
   ClusteringOptions at = unlimited;
   at.max_centroids = full.centroids.size();
   const ClusteringResult same = cluster_downsample(p, at);
-  EXPECT_FALSE(same.stopped_above_max_centroids);
+  EXPECT_FALSE(same.refinement_budget_reached);
   EXPECT_EQ(same.cluster_of, full.cluster_of);
   EXPECT_EQ(same.centroids.positions, full.centroids.positions);
   EXPECT_EQ(same.boundary_centroids, full.boundary_centroids);
@@ -332,13 +332,14 @@ TEST(Clustering, MaxCentroidsStopsRefinementOnlyAboveIt) {
   ClusteringOptions none = unlimited;
   none.max_refinement_rounds = 0;
   const std::size_t unrefined = cluster_downsample(p, none).centroids.size();
+  ASSERT_GT(full.centroids.size(), unrefined + 3);
   ClusteringOptions below = unlimited;
-  below.max_centroids = unrefined + 1;  // the first round of splits passes it
+  below.max_centroids = unrefined + 3;
   const ClusteringResult cut = cluster_downsample(p, below);
-  EXPECT_TRUE(cut.stopped_above_max_centroids);
-  EXPECT_EQ(cut.centroids.size(), unrefined);
-  EXPECT_EQ(cut.clusters_split_by_refinement, 0u);
-  EXPECT_EQ(cut.boundary_centroids, 0u);
+  EXPECT_TRUE(cut.refinement_budget_reached);
+  EXPECT_EQ(cut.centroids.size(), unrefined + 3);
+  EXPECT_EQ(cut.clusters_split_by_refinement, 3u);
+  EXPECT_GT(cut.failing_after_refinement, 0u);
   expect_partition(p, cut);
 }
 

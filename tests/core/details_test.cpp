@@ -54,7 +54,9 @@ TEST(Details, SphereTuplesDecomposeEachPointExactly) {
     worst_base = std::max(worst_base, (q_again - q).norm());
   }
   // delta is float: 2^-24 of |delta| <= 0.02.
-  EXPECT_LT(worst_split, 1e-8);
+  // Within DetailOptions::correction_tolerance (1e-6) of the base triangle's mean edge, which is
+  // at most about two spacings here.
+  EXPECT_LT(worst_split, 2e-6 * c.spacing);
   EXPECT_LT(worst_surface, 1e-8);
   // Float betas move r by ~1e-7 of an edge.
   EXPECT_LT(worst_base, 1e-6 * c.spacing);
@@ -191,7 +193,9 @@ TEST(Details, NoisyCoarseSurfaceKeepsEveryTupleExact) {
   for (std::size_t i = 0; i < n; ++i) {
     const Vec3& q = e.projected[i];
     const Vec3& nq = e.projected_normals[i];
-    const Scalar split = (c.fine[i] - (q + Scalar(e.details.delta[i]) * nq)).norm();
+    // What synthesis rebuilds (the tuple, and its correction where it has one).
+    const Scalar split = (c.fine[i] - e.synthesized[i]).norm();
+    (void)nq;
     const LocalFrame f = surface.frame(q);
     const Vec3 r = base_point(e.details, i, c.coarse.positions);
     const Scalar base = (r + Scalar(e.details.delta_tilde[i]) * surface.normal(r) - q).norm();
@@ -204,7 +208,9 @@ TEST(Details, NoisyCoarseSurfaceKeepsEveryTupleExact) {
   // A point can carry several of the flags.
   EXPECT_GT(flagged, 0u);
   EXPECT_LE(flagged, fallbacks);
-  EXPECT_LT(worst_split, 1e-8);
+  // Within DetailOptions::correction_tolerance (1e-6) of the base triangle's mean edge, which is
+  // at most about two spacings here.
+  EXPECT_LT(worst_split, 2e-6 * c.spacing);
   EXPECT_LT(worst_surface, 1e-8);
   // Float betas move r by ~1e-7 of an edge; here n turns fast, so allow ten times more.
   EXPECT_LT(worst_base, 1e-5 * c.spacing);

@@ -87,33 +87,23 @@ TEST(Coarsen, IdenticalForAnyThreadCount) {
   ASSERT_EQ(one.coarse.cluster_of, two.coarse.cluster_of);
 }
 
-TEST(Coarsen, SupportReductionStopsOnlyTooWeakAStep) {
-  const PointSet level = test::torus(200, 70);
-  const CoarseningResult plain = coarsen(level);
-  const Scalar support_reduction =
-      Scalar(level.size()) / Scalar(cluster_downsample(level, [] {
-                                      ClusteringOptions o;
-                                      o.boundary_gap = 0;
-                                      return o;
-                                    }()).centroids.size());
-  // A bar below the support's reduction: the step runs, identical to no bar at all.
-  CoarseningOptions passes;
-  passes.min_support_reduction = support_reduction * 0.99;
-  const CoarseningResult run = coarsen(level, passes);
-  EXPECT_FALSE(run.stopped_at_support);
-  EXPECT_EQ(run.coarse.centroids.positions, plain.coarse.centroids.positions);
-  EXPECT_EQ(run.smoothed.positions, plain.smoothed.positions);
-  // Above it: the step stops after the first Lambda, its refinement cut short where it passes.
-  CoarseningOptions fails;
-  fails.min_support_reduction = support_reduction * 1.01;
-  const CoarseningResult stopped = coarsen(level, fails);
-  EXPECT_TRUE(stopped.stopped_at_support);
-  EXPECT_TRUE(stopped.smoothed.empty());
-  // Either the whole refinement ran and its count fails the bar, or refinement stopped at the
-  // round whose splits would have passed it (the centroids are then that round's).
-  EXPECT_TRUE(stopped.coarse.stopped_above_max_centroids ||
-              Scalar(level.size()) <
-                  fails.min_support_reduction * Scalar(stopped.coarse.centroids.size()));
+TEST(Coarsen, RefinementStaysWithinItsBudget) {
+  // Two facing sheets closer than the cluster size: the condition of Section 4.1 fails at many
+  // centroids. Refinement may add centroids up to a third of the points (min_reduction = 3) and
+  // no further; without a budget (the paper's refinement) the level keeps at least as many.
+  const PointSet level = test::facing_sheets(60, 0.02);
+  ClusteringOptions unrefined_options;
+  unrefined_options.max_refinement_rounds = 0;
+  unrefined_options.boundary_gap = 0;
+  const CoarseningResult budgeted = coarsen(level);
+  const std::size_t budget = level.size() / 3;
+  const std::size_t unrefined = cluster_downsample(budgeted.smoothed, unrefined_options).centroids.size();
+  EXPECT_LE(budgeted.coarse.centroids.size(), std::max(budget, unrefined));
+  CoarseningOptions unbounded;
+  unbounded.min_reduction = 0;
+  const CoarseningResult paper = coarsen(level, unbounded);
+  EXPECT_GE(paper.coarse.centroids.size(), budgeted.coarse.centroids.size());
+  EXPECT_FALSE(paper.coarse.refinement_budget_reached);
 }
 
 TEST(Coarsen, RejectsInputWithoutNormals) {

@@ -62,14 +62,17 @@ class ServiceE2E : public ::testing::Test {
 
   // Generates a built-in model, uploads it, analyses it; returns the id.
   std::string prepare(const std::string& shape, std::size_t points, PointSet* model = nullptr,
-                      int levels = 5) {
+                      int levels = 0) {
     const std::string file = path(shape + std::to_string(points) + ".ply");
     client_->ok({"generate", "--shape", shape, "--points", std::to_string(points), "--out", file});
     if (model) *model = read_point_set(file);
     const JsonValue up = client_->ok({"upload", file});
     const std::string id = up["id"].str();
-    const JsonValue an = client_->ok({"analyze", id, "--levels", std::to_string(levels),
-                                      "--min-points", "100"});
+    // The automatic depth down to a small coarsest level (4-5 levels on these sizes), or an
+    // exact count.
+    const JsonValue an =
+        levels > 0 ? client_->ok({"analyze", id, "--levels", std::to_string(levels)})
+                   : client_->ok({"analyze", id, "--coarsest", "300"});
     EXPECT_EQ(an["version"].integer(), 1);
     levels_ = static_cast<int>(an["levels"].size());
     return id;
@@ -239,7 +242,7 @@ TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
 
 TEST_F(ServiceE2E, SixteenClientsStreamWhileAnotherEdits) {
   PointSet input;
-  const std::string id = prepare("blob", 3000, &input, 4);
+  const std::string id = prepare("blob", 3000, &input, 3);
   std::vector<PointSet> reference;  // version 1's levels
   for (int l = 0; l < levels_; ++l) {
     reference.push_back(fetch(id, {"--lossless", "--level", std::to_string(l)},
@@ -382,7 +385,7 @@ TEST_F(ServiceE2E, InteropWithDracoCommandLineTools) {
   const JsonValue up = client_->ok({"upload", path("model.drc")});
   EXPECT_EQ(up["points"].integer(), static_cast<long long>(model.size()));
   const std::string id = up["id"].str();
-  client_->ok({"analyze", id, "--levels", "4", "--min-points", "100"});
+  client_->ok({"analyze", id, "--levels", "3"});
   // A .drc the client writes decodes with draco_decoder.
   const JsonValue f = client_->ok({"fetch", id, "--out", path("finest.drc"), "--bits", "14"});
   Child decoder({MPS_DRACO_DECODER, "-i", path("finest.drc"), "-o", path("finest.ply")},

@@ -98,7 +98,7 @@ class ServiceLogic : public ::testing::Test {
   static void SetUpTestSuite() {
     input_ = new PointSet(test::height_field(70, 0.1));
     v1::AnalysisOptions options;
-    options.set_max_levels(4);
+    options.set_levels(3);
     options.set_min_level_points(100);
     outcome_ = new AnalysisOutcome(run_analysis(*input_, options));
   }

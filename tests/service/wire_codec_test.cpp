@@ -98,6 +98,37 @@ TEST(WireCodec, LosslessDetailsAreBitExact) {
   }
 }
 
+TEST(WireCodec, CorrectionsTravelBitExactAndBadOnesAreRefused) {
+  for (bool tilde : {false, true}) {
+    DetailLevel in = random_details(3000, 800, tilde, 12);
+    for (Index i : {Index(0), Index(7), Index(8), Index(1999), Index(2999)}) {
+      in.corrected.push_back(i);
+      in.correction.push_back({DetailScalar(0.25) * DetailScalar(i), -1e-3f, 3.5f});
+      if (tilde) in.fast_correction.push_back({1e-7f, DetailScalar(i), -2.0f});
+    }
+    const DetailLevel out =
+        decode_details(encode_details(in, {.lossless = true, .with_delta_tilde = tilde}), 800);
+    EXPECT_EQ(out.corrected, in.corrected);
+    EXPECT_EQ(out.correction, in.correction);
+    EXPECT_EQ(out.fast_correction, in.fast_correction);
+    // Quantized: the corrections share beta's step.
+    const DetailEncoding coarse = detail_encoding_for_bits(in, 12);
+    const DetailLevel q = decode_details(encode_details(in, coarse), 800);
+    ASSERT_EQ(q.corrected, in.corrected);
+    for (std::size_t j = 0; j < in.corrected.size(); ++j) {
+      for (int c = 0; c < 3; ++c) {
+        EXPECT_LE(std::abs(q.correction[j][std::size_t(c)] - in.correction[j][std::size_t(c)]),
+                  0.5 * coarse.beta_step * (1 + 1e-6) + 1e-6);
+      }
+    }
+  }
+  // Indices that do not ascend are refused at encoding and never reach a decoder.
+  DetailLevel bad = random_details(100, 50, false, 13);
+  bad.corrected = {5, 5};
+  bad.correction = {{0, 0, 0}, {0, 0, 0}};
+  EXPECT_THROW(encode_details(bad, {.lossless = true}), InvalidInput);
+}
+
 TEST(WireCodec, QuantizedDetailsWithinHalfTheirStep) {
   for (bool tilde : {false, true}) {
     const DetailLevel in = random_details(3000, 800, tilde, 12);

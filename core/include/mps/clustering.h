@@ -25,10 +25,10 @@ struct ClusteringOptions {
   Scalar flatness = 0.05;
   /// Rounds of the split-and-recheck loop; a round that tags nothing ends it.
   int max_refinement_rounds = 16;
-  /// Refinement also ends as soon as the centroids outnumber this (0: no limit), and the result
-  /// says so (ClusteringResult::stopped_above_max_centroids). Splits only add centroids, so a
-  /// caller that would refuse a level above this count (coarsen's min_support_reduction) learns
-  /// it without the remaining rounds; below it, the result is the same as without the limit.
+  /// The refinement's budget (0: none): it never makes more centroids than this. Where more
+  /// clusters fail, an evenly spread share of them is split in the last round, and the rest keep
+  /// failing (ClusteringResult::failing_after_refinement). coarsen() sets it from
+  /// CoarseningOptions::min_reduction, so that refinement cannot decide the hierarchy's depth.
   std::size_t max_centroids = 0;
   /// Split a failing cluster only where the input itself passes the test around it (at the
   /// cluster's member nearest its centroid, over that member's k nearest input points among the
@@ -64,9 +64,8 @@ struct ClusteringResult {
   std::size_t failing_in_input = 0;
   /// Centroids moved to their cluster's outer extent (ClusteringOptions::boundary_gap).
   std::size_t boundary_centroids = 0;
-  /// Refinement stopped early because the centroids outnumbered ClusteringOptions::max_centroids
-  /// (the centroids are then those of that round; the boundary moves were skipped).
-  bool stopped_above_max_centroids = false;
+  /// Refinement stopped at ClusteringOptions::max_centroids with clusters still failing.
+  bool refinement_budget_reached = false;
 };
 
 /// Lambda(P). Needs normals on `points`. Deterministic. Throws InvalidInput if the set is empty

@@ -28,9 +28,20 @@ struct DetailLevel {
   std::vector<DetailScalar> beta2;              ///< barycentric weight of t2
   std::vector<DetailScalar> delta;              ///< n(q)^T (p - q), encoded per DetailScaling
   std::vector<DetailScalar> delta_tilde;        ///< n(r)^T (q - r), for fast synthesis
+  /// Beyond the paper, exactness by construction: the points (ascending indices) whose detail,
+  /// synthesized by the paper's steps, misses p by more than DetailOptions::correction_tolerance.
+  /// Each stores the residual p - p' in the base triangle's frame (detail::CorrectionFrame: an
+  /// edge, n_T x that edge and n_T, in units of the mean edge length), so that it rides on the
+  /// deformations and rigid motions of the coarser level like the rest of the detail, and scales
+  /// with the band factor like delta. Synthesis adds it: p = q + f (delta n(q) + residual).
+  std::vector<Index> corrected;
+  std::vector<std::array<DetailScalar, 3>> correction;  ///< exact variant, one per corrected
+  /// Fast variant (q = r + delta_tilde n(r)), one per corrected; empty without delta_tilde.
+  std::vector<std::array<DetailScalar, 3>> fast_correction;
 
   std::size_t size() const { return triangles.size(); }
   bool has_delta_tilde() const { return !delta_tilde.empty(); }
+  std::size_t corrected_count() const { return corrected.size(); }
   /// Bytes as stored in memory.
   std::size_t bytes() const;
 };
@@ -53,6 +64,9 @@ enum DetailOutcomeFlag : std::uint16_t {
   kOutcomeAlternativeTriangle = 1 << 9,
   /// Beyond the paper: Psi converged only with damping, Newton's method or a continuation.
   kOutcomeProjectionRescued = 1 << 10,
+  /// Beyond the paper: the synthesized detail missed p, and a correction is stored
+  /// (DetailLevel::corrected).
+  kOutcomeCorrected = 1 << 11,
 };
 
 struct DetailOptions {
@@ -91,12 +105,21 @@ struct DetailOptions {
   DetailScaling scaling = DetailScaling::kNone;
   /// Psi used for q (almost orthogonal keeps reconstruction exact: p - q is parallel to n(q)).
   ProjectionKind projection = ProjectionKind::kAlmostOrthogonal;
+  /// Every detail is synthesized as synthesis will (float32 tuple, Eq. 15 from delta_tilde) and
+  /// compared with p: a miss above this, relative to the base triangle's mean edge, stores a
+  /// correction (DetailLevel::corrected). 1e-6 lies well above the float32 rounding of the tuple
+  /// (about 1e-7 of an edge) and well below the reconstruction bar (1e-6 of the bounding box,
+  /// which is hundreds of edges). Negative: never correct (the paper's representation alone).
+  Scalar correction_tolerance = 1e-6;
 };
 
 struct DetailExtraction {
   DetailLevel details;
-  std::vector<Vec3> projected;          ///< q for each fine point
-  std::vector<Vec3> projected_normals;  ///< n(q) for each fine point
+  std::vector<Vec3> projected;          ///< q for each fine point, as synthesis finds it
+  std::vector<Vec3> projected_normals;  ///< n(q) for each fine point, as synthesis finds it
+  /// Each fine point as exact synthesis rebuilds it from the tuple and its correction: p to
+  /// within correction_tolerance, and bit for bit what synthesize_level() computes.
+  std::vector<Vec3> synthesized;
   std::vector<std::uint16_t> outcome;   ///< DetailOutcomeFlag bits per fine point
   DetailOutcomeCounts counts;
 };

@@ -16,25 +16,24 @@
 namespace mps {
 
 struct AnalysisOptions {
-  /// Stop when the hierarchy has this many levels (input included) ...
-  int max_levels = 6;
-  /// ... or when the next coarser level would have fewer points than this ...
-  std::size_t min_level_points = 300;
-  /// ... or when it would keep more than 1/min_level_reduction of the finer level's points (the
-  /// refinement of Section 4.1 split nearly every cluster: the shape is too thin for the spacing,
-  /// and such a level would add structure without removing a frequency band).
-  Scalar min_level_reduction = 2.5;
-  /// A shortcut of that test: when Lambda(P^l), the smoothing support that Eq. 4 computes first,
-  /// already keeps more than 1/min(min_support_reduction, min_level_reduction) of the points,
-  /// analysis stops there without smoothing and downsampling again, and saves the two thirds of a
-  /// coarsening that would be thrown away (0.6 s on happy-1m). Smoothing changes the next Lambda's
-  /// reduction by a factor of 0.88 to 1.14 on every step of the scans in ../shared/data (fandisk's
-  /// first step: 2.48 for Lambda(P^l), 2.84 for Lambda(Phi(P^l))), so 2.2 = 2.5 / 1.14 stops only
-  /// where the full step would fail min_level_reduction too; the lowest reduction of Lambda(P^l)
-  /// in a step that passes is 2.42 (the Igea stand-in's second), the highest in one that fails
-  /// 2.32 (camelhead's second). A shape whose smoothing shrinks Lambda by more than 1.14 could
-  /// lose a level to it. 0 turns the shortcut off.
-  Scalar min_support_reduction = 2.2;
+  /// Levels of the hierarchy, the input included. Analysis builds exactly this many, or throws
+  /// InvalidInput saying why (a level would have fewer than min_level_points, or the shape cannot
+  /// be coarsened further). 0: automatic depth, see coarsest_points.
+  int levels = 0;
+  /// Automatic depth: coarsen until the coarsest level has at most this many points, and at least
+  /// once (where min_level_points allows). 0: 2,000, or 1 % of the input when it has more than
+  /// 200,000 points. Setting both this and `levels` is an error.
+  std::size_t coarsest_points = 0;
+  /// No level is built with fewer points than this: the automatic depth stops above it, and a
+  /// requested depth that would need such a level is refused.
+  std::size_t min_level_points = 100;
+  /// A coarsening that keeps more than 1/min_level_reduction of the finer level's points means
+  /// the shape cannot be coarsened any further (its clusters are single points): the automatic
+  /// depth stops there, saying so in AnalysisStats::depth, and a requested depth is refused.
+  /// Refinement cannot cause it (CoarseningOptions::min_reduction bounds its splits).
+  Scalar min_level_reduction = 1.5;
+  /// The automatic depth's cap, input included.
+  int max_levels = 16;
   /// MLS of the detail extraction and of synthesis (stored in the hierarchy).
   MlsOptions mls;
   CoarseningOptions coarsening;
@@ -76,6 +75,10 @@ struct Progress {
   double fraction = 0;  ///< of the whole computation, 0..1
 };
 using ProgressCallback = std::function<bool(const Progress&)>;
+
+/// The coarsest level size the automatic depth aims at for an input of `input_points` (see
+/// AnalysisOptions::coarsest_points).
+std::size_t automatic_coarsest_points(std::size_t input_points);
 
 struct AnalysisResult {
   Hierarchy hierarchy;

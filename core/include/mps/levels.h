@@ -22,21 +22,19 @@ struct CoarseningOptions {
                        .max_projection_iterations = 3,
                        .projection_tolerance = 1e-6,
                        .accelerate_projection = false};
-  /// Stop after the first Lambda when Lambda(P^l) keeps more than 1/min_support_reduction of the
-  /// points (0: never): the caller is going to reject so weak a reduction (see
-  /// AnalysisOptions::min_support_reduction). That Lambda's refinement stops as soon as it has
-  /// more centroids than that (ClusteringOptions::max_centroids): it could only add more.
-  Scalar min_support_reduction = 0;
+  /// Refinement's budget (ClusteringOptions::max_centroids): each Lambda keeps at most
+  /// 1/min_reduction of the points it downsamples. Clusters of up to 5 points give 3.5 to 4
+  /// before refinement; Section 4.1's splits then bring that down to about the paper's factor of 3
+  /// (Table 1: 2.98 to 3.06 per level), and where more clusters fail the condition (thin parts,
+  /// noise thicker than the spacing, boundaries) the rest keep failing and are counted: the
+  /// details' corrections keep reconstruction exact over such a level. 0: no budget (the paper).
+  Scalar min_reduction = 3;
 };
 
 struct CoarseningResult {
-  PointSet smoothed;  ///< Phi(P^l), with the MLS normals at the projections; empty if stopped
-  /// Lambda(Phi(P^l)): its centroids are P^{l-1}; if stopped, Lambda(P^l) as far as its
-  /// refinement went.
+  PointSet smoothed;  ///< Phi(P^l), with the MLS normals at the projections
+  /// Lambda(Phi(P^l)): its centroids are P^{l-1}.
   ClusteringResult coarse;
-  /// min_support_reduction stopped the step after Lambda(P^l): `coarse` is that clustering (its
-  /// refinement perhaps cut short, see ClusteringOptions::max_centroids).
-  bool stopped_at_support = false;
 };
 
 /// One coarsening step. `fine` must have normals. Deterministic, parallel.

@@ -25,6 +25,9 @@ struct DetailOutcomeCounts {
   std::size_t robust_solve = 0;          ///< Eqs. 8-9 needed Newton's method or a continuation
   std::size_t alternative_triangle = 0;  ///< T replaced by a triangle whose plane passes near q
   std::size_t projection_rescued = 0;    ///< Psi needed damping, Newton or a continuation
+  /// The synthesized detail missed p by more than DetailOptions::correction_tolerance: the tuple
+  /// carries a correction (DetailLevel::corrected).
+  std::size_t corrected = 0;
 
   DetailOutcomeCounts& operator+=(const DetailOutcomeCounts& o);
 };
@@ -43,6 +46,9 @@ struct LevelStats {
   int level = 0;
   std::size_t points = 0;
   DetailOutcomeCounts outcomes;  ///< of the details of this level (empty for level 0)
+  /// Points of this level (a coarser one) whose k-neighbourhood still fails Section 4.1's
+  /// condition: refinement's budget ran out before it split them (CoarseningOptions::min_reduction).
+  std::size_t failing_neighbourhoods = 0;
 };
 
 struct AnalysisStats {
@@ -52,6 +58,8 @@ struct AnalysisStats {
   std::size_t structure_bytes = 0;  ///< level 0 plus all detail tuples, as stored
   std::vector<StageTime> stages;
   double total_seconds = 0;
+  /// Why the hierarchy has the depth it has, in one sentence.
+  std::string depth;
   DetailOutcomeCounts totals() const;
 };
 
