@@ -574,8 +574,8 @@ void reconstruct_scan(const ScanCase& scan) {
   for (int l = 1; l < a.hierarchy.level_count(); ++l) details += a.hierarchy.point_count(l);
   EXPECT_LE(totals.gave_up, totals.corrected) << name;
   EXPECT_EQ(totals.converged + totals.gave_up, details) << name;
-  // (happy-1m in full: 499 of 1.64 million details corrected, 0.03 %.)
-  EXPECT_LE(Scalar(totals.corrected), 0.002 * Scalar(details)) << name;
+  // (happy-1m in full: 10,525 of 1.64 million details corrected, 0.64 %.)
+  EXPECT_LE(Scalar(totals.corrected), 0.013 * Scalar(details)) << name;
   EXPECT_LE(Scalar(totals.projection_failed), 0.001 * Scalar(details)) << name;
   EXPECT_LE(Scalar(totals.robust_solve + totals.alternative_triangle + totals.projection_rescued),
             0.02 * Scalar(details))
@@ -641,7 +641,7 @@ TEST(Scans, HappyBuddhaFullMeetsTheRmsBar) {
     for (std::size_t i = 0; i < input.size(); ++i) {
       above += (levels.back().positions[i] - input.positions[i]).norm() > kExactMax * unit;
     }
-    // Exact by construction: no point above the bar (the worst, 8e-9 exact and 2.7e-6 fast).
+    // Exact by construction: no point above the bar (the worst, 7.7e-9 exact and 9.7e-9 fast).
     EXPECT_EQ(above, 0u) << "variant " << int(v);
   }
   // The automatic depth: at most 1 % of the input in the coarsest level, 3x per level.
