@@ -88,6 +88,11 @@ int main(int argc, char** argv) {
     std::cerr << "mps-server: cannot listen on " << listen << "\n";
     return 1;
   }
+  // The standard health service answers for the whole server ("") and for mps.v1.Mps; on
+  // shutdown both turn NOT_SERVING (Watch streams see it) before the server drains.
+  if (auto* health = server->GetHealthCheckService()) {
+    health->SetServingStatus(mps::v1::Mps::service_full_name(), true);
+  }
   std::cout << "listening on " << host << ":" << port << std::endl;
 
   std::thread stopper([&] {
@@ -95,6 +100,7 @@ int main(int argc, char** argv) {
     sigwait(&signals, &signal);
     std::cerr << "mps-server: " << (signal == SIGINT ? "SIGINT" : "SIGTERM")
               << ", shutting down\n";
+    // Every service NOT_SERVING first, so that health watchers learn of the drain.
     if (auto* health = server->GetHealthCheckService()) health->Shutdown();
     registry.shutdown();
     server->Shutdown(std::chrono::system_clock::now() +

@@ -8,6 +8,9 @@
 #include <filesystem>
 #include <fstream>
 
+#include <grpcpp/grpcpp.h>
+
+#include "grpc/health/v1/health.grpc.pb.h"
 #include "harness.h"
 #include "mps/io.h"
 #include "mps/point_set.h"
@@ -93,6 +96,50 @@ class ServiceE2E : public ::testing::Test {
 TEST_F(ServiceE2E, HealthServiceAnswersServing) {
   const JsonValue health = client_->ok({"health"});
   EXPECT_TRUE(health["serving"].boolean());
+}
+
+TEST_F(ServiceE2E, HealthAnswersForMpsV1AndTurnsNotServingOnShutdown) {
+  using grpc::health::v1::Health;
+  using grpc::health::v1::HealthCheckRequest;
+  using grpc::health::v1::HealthCheckResponse;
+  auto channel = grpc::CreateChannel(server_->address(), grpc::InsecureChannelCredentials());
+  auto stub = Health::NewStub(channel);
+  const auto deadline = [] { return std::chrono::system_clock::now() + std::chrono::seconds(20); };
+  for (const std::string service : {"", "mps.v1.Mps"}) {
+    grpc::ClientContext context;
+    context.set_deadline(deadline());
+    HealthCheckRequest request;
+    request.set_service(service);
+    HealthCheckResponse response;
+    const grpc::Status status = stub->Check(&context, request, &response);
+    ASSERT_TRUE(status.ok()) << "'" << service << "': " << status.error_message();
+    EXPECT_EQ(response.status(), HealthCheckResponse::SERVING) << "'" << service << "'";
+  }
+  {
+    grpc::ClientContext context;
+    context.set_deadline(deadline());
+    HealthCheckRequest request;
+    request.set_service("mps.v1.NoSuchService");
+    HealthCheckResponse response;
+    EXPECT_EQ(stub->Check(&context, request, &response).error_code(),
+              grpc::StatusCode::NOT_FOUND);
+  }
+  // A watcher of mps.v1.Mps sees SERVING, then NOT_SERVING once SIGTERM starts the drain.
+  grpc::ClientContext context;
+  context.set_deadline(deadline());
+  HealthCheckRequest request;
+  request.set_service("mps.v1.Mps");
+  auto watch = stub->Watch(&context, request);
+  HealthCheckResponse response;
+  ASSERT_TRUE(watch->Read(&response));
+  EXPECT_EQ(response.status(), HealthCheckResponse::SERVING);
+  server_->process().signal(SIGTERM);
+  ASSERT_TRUE(watch->Read(&response));
+  EXPECT_EQ(response.status(), HealthCheckResponse::NOT_SERVING);
+  context.TryCancel();
+  watch->Finish();
+  EXPECT_EQ(server_->stop(), 0) << "server did not stop cleanly";
+  server_.reset();  // stopped: TearDown must not signal it again
 }
 
 TEST_F(ServiceE2E, RoundTripLosslessInBothModes) {
