@@ -19,6 +19,7 @@ foreach(proto ${MPS_PROTO_FILES})
     OUTPUT ${generated}
     COMMAND protobuf::protoc
       --proto_path=${CMAKE_CURRENT_SOURCE_DIR}
+      --proto_path=${Protobuf_INCLUDE_DIRS}
       --cpp_out=${MPS_PROTO_OUT}
       --grpc_out=${MPS_PROTO_OUT}
       --plugin=protoc-gen-grpc=${MPS_GRPC_CPP_PLUGIN}
@@ -35,11 +36,12 @@ target_link_libraries(mps_proto PUBLIC protobuf::libprotobuf gRPC::grpc++)
 # Generated code is not ours to warn about.
 target_compile_options(mps_proto PRIVATE -w)
 
-# --- mps_wire: Draco codec of levels and details, proto <-> core conversions ---------------------
+# --- mps_wire: Draco and raw codecs of levels and details, proto <-> core conversions ---------------------
 add_library(mps_wire STATIC
   src/codec.cpp
   src/convert.cpp
   src/assembler.cpp
+  src/raw.cpp
 )
 target_include_directories(mps_wire PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(mps_wire PUBLIC mps_core mps_proto PRIVATE draco::draco)

@@ -20,6 +20,7 @@
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/assembler.h"
 #include "mps/wire/codec.h"
+#include "mps/wire/convert.h"
 
 namespace mps::client {
 namespace {
@@ -145,8 +146,10 @@ Json info_json(const v1::HierarchyInfo& info) {
   }
   Json factors = Json::array();
   for (double f : info.band_factors()) factors.push(f);
-  Json bbox = Json::array();
-  for (double v : info.bbox()) bbox.push(v);
+  Json bbox = Json::array();  // min x y z, max x y z
+  for (const v1::Vector3& v : {info.bounding_box().min(), info.bounding_box().max()}) {
+    bbox.push(v.x()).push(v.y()).push(v.z());
+  }
   Json out = Json::object()
                  .set("id", info.id())
                  .set("name", info.name())
@@ -195,7 +198,35 @@ v1::StreamLevelsRequest stream_request(const std::string& id, int start, int tar
   request.mutable_quantization()->set_lossless(t.lossless);
   if (!t.lossless) request.mutable_quantization()->set_position_bits(t.bits);
   for (double f : t.scale) request.add_band_factors(f);
+  // Draco is the default (an empty list); raw floats for points, details stay details.
+  if (t.encoding == "raw32" || t.encoding == "raw64") {
+    request.add_accepted_encodings(t.encoding == "raw64" ? v1::LEVEL_ENCODING_RAW_FLOAT64
+                                                         : v1::LEVEL_ENCODING_RAW_FLOAT32);
+    request.add_accepted_encodings(v1::LEVEL_ENCODING_DETAILS);
+  } else if (t.encoding != "draco") {
+    throw CommandError("--encoding must be draco, raw32 or raw64, got '" + t.encoding + "'");
+  }
   return request;
+}
+
+const char* encoding_name(v1::LevelEncoding encoding) {
+  switch (encoding) {
+    case v1::LEVEL_ENCODING_DRACO: return "draco";
+    case v1::LEVEL_ENCODING_DETAILS: return "details";
+    case v1::LEVEL_ENCODING_RAW_FLOAT32: return "raw32";
+    case v1::LEVEL_ENCODING_RAW_FLOAT64: return "raw64";
+    default: return "unknown";
+  }
+}
+
+v1::AffineTransform affine_transform(const std::vector<double>& row_major) {
+  Affine3x4 m;
+  for (int r = 0; r < 3; ++r) {
+    for (int c = 0; c < 4; ++c) m(r, c) = row_major[std::size_t(4 * r + c)];
+  }
+  v1::AffineTransform out;
+  wire::to_proto(m, &out);
+  return out;
 }
 
 int finest_level(Connection& connection, const std::string& id) {
@@ -211,7 +242,8 @@ int finest_level(Connection& connection, const std::string& id) {
 }
 
 // Writes a point set by extension: .ply (float64 when lossless) or .drc (float32 when lossless,
-// else quantized; readable by draco_decoder).
+// else quantized). Never float64 Draco: Debian's draco_decoder (1.5.5) writes no valid PLY from
+// float64 attributes.
 void write_points(const std::string& path, const PointSet& points, const TransferOptions& t) {
   const std::string ext = lower_extension(path);
   if (ext == ".ply") {
@@ -323,7 +355,7 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
   Json levels = Json::array();
   std::ostringstream text;
   text << summary.id() << " version " << summary.version() << ": " << summary.levels_size()
-       << " levels in " << summary.total_seconds() << " s\n";
+       << " levels in " << wire::seconds(summary.total_duration()) << " s\n";
   for (const auto& l : summary.levels()) {
     levels.push(Json::object()
                     .set("level", l.level())
@@ -333,7 +365,8 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
   }
   Json stages = Json::array();
   for (const auto& s : summary.stages()) {
-    stages.push(Json::object().set("stage", s.stage()).set("seconds", s.seconds()));
+    stages.push(
+        Json::object().set("stage", s.stage()).set("seconds", wire::seconds(s.duration())));
   }
   text << "  structure " << human_bytes(double(summary.structure_bytes())) << " for input "
        << human_bytes(double(summary.input_bytes())) << "; outside triangle "
@@ -349,7 +382,7 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
             .set("structure_bytes", summary.structure_bytes())
             .set("outcomes", outcomes_json(summary.totals()))
             .set("stages", std::move(stages))
-            .set("seconds", summary.total_seconds()),
+            .set("seconds", wire::seconds(summary.total_duration())),
         text.str());
   return 0;
 }
@@ -367,16 +400,22 @@ int run_info(const GlobalOptions& g, const std::string& id) {
 
 int run_list(const GlobalOptions& g) {
   Connection connection(g);
-  v1::ListResponse response;
-  auto context = connection.context();
-  check(connection.stub().List(context.get(), v1::ListRequest{}, &response));
   Json all = Json::array();
   std::string text;
-  for (const auto& info : response.hierarchies()) {
-    all.push(info_json(info));
-    text += info_text(info);
-  }
-  if (response.hierarchies_size() == 0) text = "no hierarchies\n";
+  std::size_t count = 0;
+  v1::ListRequest request;
+  do {  // every page
+    v1::ListResponse response;
+    auto context = connection.context();
+    check(connection.stub().List(context.get(), request, &response));
+    for (const auto& info : response.hierarchies()) {
+      all.push(info_json(info));
+      text += info_text(info);
+      ++count;
+    }
+    request.set_page_token(response.next_page_token());
+  } while (!request.page_token().empty());
+  if (count == 0) text = "no hierarchies\n";
   print(g, Json::object().set("hierarchies", std::move(all)), text);
   return 0;
 }
@@ -497,9 +536,7 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
                       .set("level", received->level)
                       .set("points", received->points.size())
                       .set("bytes", received->payload_bytes)
-                      .set("encoding", received->encoding == v1::LEVEL_ENCODING_DETAILS
-                                           ? "details"
-                                           : "points")
+                      .set("encoding", encoding_name(received->encoding))
                       .set("arrival_ms", arrival_ms)
                       .set("server_ready_ms", received->ready_ms)
                       .set("server_synthesis_ms", received->server_synthesis_ms)
@@ -568,13 +605,13 @@ int run_deform(const GlobalOptions& g, const DeformOptions& o) {
     }
     v1::RegionEdit* region = request.mutable_region();
     region->set_level(std::uint32_t(o.level));
-    for (double v : o.transform) region->add_transform(v);
-    for (double v : o.center) region->add_center(v);
+    *region->mutable_transform() = affine_transform(o.transform);
+    wire::to_proto(Vec3(o.center[0], o.center[1], o.center[2]), region->mutable_center());
     region->set_radius(o.radius);
   } else {
     v1::AffineEdit* affine = request.mutable_affine();
     affine->set_level(std::uint32_t(o.level));
-    for (double v : o.transform) affine->add_transform(v);
+    *affine->mutable_transform() = affine_transform(o.transform);
   }
   Connection connection(g);
   v1::EditResponse response;
@@ -585,7 +622,7 @@ int run_deform(const GlobalOptions& g, const DeformOptions& o) {
             .set("id", response.id())
             .set("version", response.version())
             .set("points_moved", response.points_moved())
-            .set("seconds", response.seconds()),
+            .set("seconds", wire::seconds(response.resynthesis_duration())),
         response.id() + " version " + std::to_string(response.version()) + ": " +
             std::to_string(response.points_moved()) + " points moved\n");
   return 0;
@@ -605,7 +642,7 @@ int run_scale(const GlobalOptions& g, const ScaleOptions& o) {
         Json::object()
             .set("id", response.id())
             .set("version", response.version())
-            .set("seconds", response.seconds()),
+            .set("seconds", wire::seconds(response.resynthesis_duration())),
         response.id() + " version " + std::to_string(response.version()) + "\n");
   return 0;
 }
@@ -661,10 +698,11 @@ int run_generate(const GlobalOptions& g, const GenerateOptions& o) {
   return 0;
 }
 
-int run_health(const GlobalOptions& g) {
+int run_health(const GlobalOptions& g, const std::string& service) {
   Connection connection(g);
   auto stub = grpc::health::v1::Health::NewStub(connection.channel());
   grpc::health::v1::HealthCheckRequest request;
+  request.set_service(service);
   grpc::health::v1::HealthCheckResponse response;
   auto context = connection.context();
   check(stub->Check(context.get(), request, &response));

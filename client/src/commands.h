@@ -49,6 +49,7 @@ struct TransferOptions {
   bool lossless = false;
   unsigned bits = 14;           ///< position bits when not lossless
   std::vector<double> scale;    ///< band factors for this transfer
+  std::string encoding = "draco";  ///< draco | raw32 | raw64: levels sent as points
 };
 
 struct FetchOptions {
@@ -103,6 +104,7 @@ struct GenerateOptions {
 };
 int run_generate(const GlobalOptions& g, const GenerateOptions& o);
 
-int run_health(const GlobalOptions& g);
+/// Checks `service` ("" for the whole server) with the standard health service.
+int run_health(const GlobalOptions& g, const std::string& service);
 
 }  // namespace mps::client

@@ -58,13 +58,20 @@ int main(int argc, char** argv) {
 
   const auto add_transfer = [](CLI::App* c, TransferOptions& t) {
     c->add_option("--mode", t.mode, "points | details")->capture_default_str();
-    auto* lossless = c->add_flag("--lossless", t.lossless, "exact values (float64)");
+    auto* lossless = c->add_flag("--lossless", t.lossless,
+                                 "exact values (float64 on the wire; .drc files are float32, "
+                                 "which Debian's draco_decoder turns into PLY)");
     c->add_option("--bits", t.bits, "position quantization bits")
         ->capture_default_str()
         ->check(CLI::Range(1, 30))
         ->excludes(lossless);
     c->add_option("--scale", t.scale, "band factors f0,f1,... for this transfer")
         ->delimiter(',');
+    c->add_option("--encoding", t.encoding,
+                  "how levels sent as points travel: draco | raw32 | raw64 (raw float32 or "
+                  "float64, little endian; raw32 cannot be lossless)")
+        ->capture_default_str()
+        ->check(CLI::IsMember({"draco", "raw32", "raw64"}));
   };
 
   FetchOptions fetch;
@@ -130,6 +137,10 @@ int main(int argc, char** argv) {
   c_generate->add_option("--out", generate.out, "FILE.ply or FILE.drc")->required();
 
   auto* c_health = app.add_subcommand("health", "query the server's standard health service");
+  std::string health_service = "mps.v1.Mps";
+  c_health->add_option("--service", health_service,
+                       "service to check; \"\" for the server as a whole")
+      ->capture_default_str();
 
   try {
     app.parse(argc, argv);
@@ -154,7 +165,7 @@ int main(int argc, char** argv) {
     if (c_delete->parsed()) return run_delete(g, delete_id);
     if (c_export->parsed()) return run_export(g, export_options);
     if (c_generate->parsed()) return run_generate(g, generate);
-    if (c_health->parsed()) return run_health(g);
+    if (c_health->parsed()) return run_health(g, health_service);
   } catch (const std::exception& e) {
     std::cerr << "mps: error: " << e.what() << "\n";
     return 1;

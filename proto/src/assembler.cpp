@@ -7,6 +7,7 @@
 #include "mps/error.h"
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
+#include "mps/wire/raw.h"
 
 namespace mps::wire {
 
@@ -56,10 +57,16 @@ std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse
   out.level = level;
   out.encoding = chunk.encoding();
   out.payload_bytes = pending_.size();
-  out.ready_ms = chunk.ready_ms();
-  out.server_synthesis_ms = chunk.synthesis_ms();
-  if (chunk.encoding() == v1::LEVEL_ENCODING_POINTS) {
+  out.ready_ms = 1000 * seconds(chunk.ready_after());
+  out.server_synthesis_ms = 1000 * seconds(chunk.synthesis_duration());
+  if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO) {
     out.points = decode_points(pending_);
+  } else if (chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT32 ||
+             chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64) {
+    out.points = decode_raw_points(pending_, chunk.point_count(), chunk.has_normals(),
+                                   chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64
+                                       ? RawPrecision::kFloat64
+                                       : RawPrecision::kFloat32);
   } else if (chunk.encoding() == v1::LEVEL_ENCODING_DETAILS) {
     if (last_level_ != level - 1) {
       throw InvalidInput("stream: details of level " + std::to_string(level) +

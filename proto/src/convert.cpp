@@ -29,6 +29,7 @@ AnalysisOptions analysis_options(const v1::AnalysisOptions& proto) {
 
 SynthesisVariant synthesis_variant(v1::SynthesisVariant proto) {
   switch (proto) {
+    case v1::SYNTHESIS_VARIANT_UNSPECIFIED:
     case v1::SYNTHESIS_VARIANT_EXACT: return SynthesisVariant::kExact;
     case v1::SYNTHESIS_VARIANT_FAST: return SynthesisVariant::kFast;
     default: throw InvalidInput("unknown synthesis variant " + std::to_string(int(proto)));
@@ -42,6 +43,7 @@ v1::SynthesisVariant to_proto(SynthesisVariant variant) {
 
 DetailScaling detail_scaling(v1::DetailScaling proto) {
   switch (proto) {
+    case v1::DETAIL_SCALING_UNSPECIFIED:
     case v1::DETAIL_SCALING_NONE: return DetailScaling::kNone;
     case v1::DETAIL_SCALING_AREA: return DetailScaling::kArea;
     case v1::DETAIL_SCALING_LENGTH: return DetailScaling::kLength;
@@ -56,6 +58,42 @@ v1::DetailScaling to_proto(DetailScaling scaling) {
     case DetailScaling::kNone: break;
   }
   return v1::DETAIL_SCALING_NONE;
+}
+
+NormalMode normal_mode(v1::NormalMode proto) {
+  switch (proto) {
+    case v1::NORMAL_MODE_UNSPECIFIED:
+    case v1::NORMAL_MODE_AUTO: return NormalMode::kAuto;
+    case v1::NORMAL_MODE_COVARIANCE: return NormalMode::kCovariance;
+    case v1::NORMAL_MODE_WEIGHTED_AVERAGE: return NormalMode::kWeightedAverage;
+    default: throw InvalidInput("unknown normal mode " + std::to_string(int(proto)));
+  }
+}
+
+v1::NormalMode to_proto(NormalMode mode) {
+  switch (mode) {
+    case NormalMode::kCovariance: return v1::NORMAL_MODE_COVARIANCE;
+    case NormalMode::kWeightedAverage: return v1::NORMAL_MODE_WEIGHTED_AVERAGE;
+    case NormalMode::kAuto: break;
+  }
+  return v1::NORMAL_MODE_AUTO;
+}
+
+void to_proto(double seconds, google::protobuf::Duration* out) {
+  // Durations here are non-negative elapsed times; nanos rounded to the nearest.
+  const double whole = std::floor(seconds);
+  std::int64_t s = static_cast<std::int64_t>(whole);
+  std::int32_t nanos = static_cast<std::int32_t>(std::lround((seconds - whole) * 1e9));
+  if (nanos >= 1'000'000'000) {
+    ++s;
+    nanos -= 1'000'000'000;
+  }
+  out->set_seconds(s);
+  out->set_nanos(nanos);
+}
+
+double seconds(const google::protobuf::Duration& duration) {
+  return double(duration.seconds()) + 1e-9 * double(duration.nanos());
 }
 
 void to_proto(const DetailOutcomeCounts& c, v1::OutcomeCounts* out) {
@@ -90,9 +128,9 @@ void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out) {
   for (const StageTime& stage : stats.stages) {
     v1::StageTiming* s = out->add_stages();
     s->set_stage(stage.stage);
-    s->set_seconds(stage.seconds);
+    to_proto(stage.seconds, s->mutable_duration());
   }
-  out->set_total_seconds(stats.total_seconds);
+  to_proto(stats.total_seconds, out->mutable_total_duration());
 }
 
 namespace {
@@ -101,28 +139,42 @@ void require_finite(const google::protobuf::RepeatedField<double>& values, const
     if (!std::isfinite(v)) throw InvalidInput(std::string(what) + " has a non-finite number");
   }
 }
+
+Vec3 finite_vec3(const v1::Vector3& v, const std::string& what) {
+  const Vec3 out(v.x(), v.y(), v.z());
+  if (!out.allFinite()) throw InvalidInput(what + " has a non-finite number");
+  return out;
+}
 }  // namespace
 
-Affine3x4 affine(const google::protobuf::RepeatedField<double>& values) {
-  if (values.size() != 12) {
-    throw InvalidInput("transform needs 12 numbers (row-major 3x4), got " +
-                       std::to_string(values.size()));
+Affine3x4 affine(const v1::AffineTransform& proto) {
+  if (!proto.has_row_x() || !proto.has_row_y() || !proto.has_row_z()) {
+    throw InvalidInput("transform needs the three rows row_x, row_y, row_z of its matrix");
   }
-  require_finite(values, "transform");
   Affine3x4 m;
-  for (int r = 0; r < 3; ++r) {
-    for (int c = 0; c < 4; ++c) m(r, c) = values[r * 4 + c];
-  }
+  m.row(0).head<3>() = finite_vec3(proto.row_x(), "transform").transpose();
+  m.row(1).head<3>() = finite_vec3(proto.row_y(), "transform").transpose();
+  m.row(2).head<3>() = finite_vec3(proto.row_z(), "transform").transpose();
+  m.col(3) = finite_vec3(proto.translation(), "transform");  // absent: zero
   return m;
 }
 
-Vec3 vec3(const google::protobuf::RepeatedField<double>& values, const char* what) {
-  if (values.size() != 3) {
-    throw InvalidInput(std::string(what) + " needs 3 numbers, got " +
-                       std::to_string(values.size()));
-  }
-  require_finite(values, what);
-  return Vec3(values[0], values[1], values[2]);
+void to_proto(const Affine3x4& m, v1::AffineTransform* out) {
+  to_proto(Vec3(m.row(0).head<3>().transpose()), out->mutable_row_x());
+  to_proto(Vec3(m.row(1).head<3>().transpose()), out->mutable_row_y());
+  to_proto(Vec3(m.row(2).head<3>().transpose()), out->mutable_row_z());
+  to_proto(Vec3(m.col(3)), out->mutable_translation());
+}
+
+Vec3 vec3(const v1::Vector3& proto, bool present, const char* what) {
+  if (!present) throw InvalidInput(std::string(what) + " is required");
+  return finite_vec3(proto, what);
+}
+
+void to_proto(const Vec3& v, v1::Vector3* out) {
+  out->set_x(v.x());
+  out->set_y(v.y());
+  out->set_z(v.z());
 }
 
 std::vector<Scalar> band_factors(const google::protobuf::RepeatedField<double>& values,
@@ -142,7 +194,7 @@ void to_proto(const Hierarchy& hierarchy, const SynthesisOptions& synthesis,
   v1::MlsParameters* mls = out->mutable_mls();
   mls->set_k(static_cast<std::uint32_t>(hierarchy.mls.k));
   mls->set_support_fraction(hierarchy.mls.support_fraction);
-  mls->set_normal_mode(static_cast<std::uint32_t>(hierarchy.mls.normal_mode));
+  mls->set_normal_mode(to_proto(hierarchy.mls.normal_mode));
   mls->set_max_projection_iterations(
       static_cast<std::uint32_t>(hierarchy.mls.max_projection_iterations));
   mls->set_projection_tolerance(hierarchy.mls.projection_tolerance);
@@ -158,12 +210,12 @@ void from_proto(const v1::SynthesisParameters& proto, Hierarchy* hierarchy,
                 SynthesisOptions* synthesis) {
   hierarchy->scaling = detail_scaling(proto.scaling());
   const v1::MlsParameters& mls = proto.mls();
-  if (mls.k() < 1 || mls.normal_mode() > 2 || proto.normal_k() < 1) {
+  if (mls.k() < 1 || proto.normal_k() < 1) {
     throw InvalidInput("stream header: invalid synthesis parameters");
   }
   hierarchy->mls.k = mls.k();
   hierarchy->mls.support_fraction = mls.support_fraction();
-  hierarchy->mls.normal_mode = static_cast<NormalMode>(mls.normal_mode());
+  hierarchy->mls.normal_mode = normal_mode(mls.normal_mode());
   hierarchy->mls.max_projection_iterations = static_cast<int>(mls.max_projection_iterations());
   hierarchy->mls.projection_tolerance = mls.projection_tolerance();
   hierarchy->mls.max_intersection_iterations =

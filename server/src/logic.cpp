@@ -8,6 +8,7 @@
 #include "mps/error.h"
 #include "mps/io.h"
 #include "mps/wire/convert.h"
+#include "mps/wire/raw.h"
 
 namespace mps::server {
 namespace {
@@ -74,6 +75,39 @@ DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
     out.level_rms[std::size_t(l)] = std::sqrt(left * Scalar(model.level(l).size()) / detail_points);
   }
   return out;
+}
+
+// The encoding of the levels sent as points: the first accepted one that fits (see
+// StreamLevelsRequest.accepted_encodings in mps.proto).
+v1::LevelEncoding negotiate_points_encoding(const v1::StreamLevelsRequest& request,
+                                            v1::TransferMode mode, bool lossless) {
+  if (request.accepted_encodings().empty()) return v1::LEVEL_ENCODING_DRACO;
+  v1::LevelEncoding chosen = v1::LEVEL_ENCODING_UNSPECIFIED;
+  bool details = false;
+  for (const int e : request.accepted_encodings()) {
+    switch (e) {
+      case v1::LEVEL_ENCODING_DRACO:
+      case v1::LEVEL_ENCODING_RAW_FLOAT64:
+        if (chosen == v1::LEVEL_ENCODING_UNSPECIFIED) chosen = v1::LevelEncoding(e);
+        break;
+      case v1::LEVEL_ENCODING_RAW_FLOAT32:
+        // float32 would round the stored doubles: never for a lossless stream.
+        if (chosen == v1::LEVEL_ENCODING_UNSPECIFIED && !lossless) chosen = v1::LevelEncoding(e);
+        break;
+      case v1::LEVEL_ENCODING_DETAILS: details = true; break;
+      default: throw InvalidInput("unknown level encoding " + std::to_string(e));
+    }
+  }
+  if (mode == v1::TRANSFER_MODE_DETAILS && !details) {
+    throw InvalidInput("details mode needs LEVEL_ENCODING_DETAILS among the accepted encodings");
+  }
+  if (chosen == v1::LEVEL_ENCODING_UNSPECIFIED) {
+    throw InvalidInput(lossless ? "a lossless stream needs LEVEL_ENCODING_DRACO or "
+                                  "LEVEL_ENCODING_RAW_FLOAT64 among the accepted encodings"
+                                : "no accepted encoding carries points: accept "
+                                  "LEVEL_ENCODING_DRACO, RAW_FLOAT64 or RAW_FLOAT32");
+  }
+  return chosen;
 }
 
 }  // namespace
@@ -158,7 +192,7 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
       }
       PointSet points = model.level(level);
       out.points_moved = transform_region(points, wire::affine(edit.transform()),
-                                          wire::vec3(edit.center(), "center"), edit.radius(),
+                                          wire::vec3(edit.center(), edit.has_center(), "center"), edit.radius(),
                                           model.hierarchy().normal_k);
       out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
       break;
@@ -203,7 +237,8 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
     throw InvalidInput("target level " + std::to_string(plan.target_level) +
                        " is below the start level " + std::to_string(plan.start_level));
   }
-  plan.mode = request.mode();
+  plan.mode = request.mode() == v1::TRANSFER_MODE_UNSPECIFIED ? v1::TRANSFER_MODE_POINTS
+                                                              : request.mode();
   if (plan.mode != v1::TRANSFER_MODE_POINTS && plan.mode != v1::TRANSFER_MODE_DETAILS) {
     throw InvalidInput("unknown transfer mode " + std::to_string(int(plan.mode)));
   }
@@ -241,6 +276,7 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
     plan.quantization.set_normal_bits(std::uint32_t(plan.points.normal_bits));
     plan.quantization.set_detail_bits(std::uint32_t(plan.detail_bits));
   }
+  plan.points_encoding = negotiate_points_encoding(request, plan.mode, q.lossless());
   plan.details.with_delta_tilde = plan.synthesis.variant == SynthesisVariant::kFast;
   constexpr std::size_t kMaxChunk = std::size_t(1) << 20;
   plan.chunk_bytes = request.max_chunk_bytes() == 0
@@ -269,10 +305,12 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
   header->set_last_points_level(std::uint32_t(plan.last_points_level));
   wire::to_proto(hierarchy, plan.synthesis, header->mutable_synthesis());
   *header->mutable_quantization() = plan.quantization;
+  header->set_points_encoding(plan.points_encoding);
   if (!emit(message)) return false;
 
   const auto send = [&](int level, v1::LevelEncoding encoding, std::size_t points,
-                        const std::string& payload, double ready_ms, double synthesis_ms) {
+                        bool has_normals, const std::string& payload, double ready_ms,
+                        double synthesis_ms) {
     const auto chunks = wire::split_chunks(payload, plan.chunk_bytes);
     v1::StreamLevelsResponse out;
     out.set_id(id);
@@ -283,8 +321,9 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
     chunk->set_point_count(points);
     chunk->set_chunk_count(std::uint32_t(chunks.size()));
     chunk->set_payload_bytes(payload.size());
-    chunk->set_ready_ms(ready_ms);
-    chunk->set_synthesis_ms(synthesis_ms);
+    chunk->set_has_normals(has_normals);
+    wire::to_proto(ready_ms / 1000, chunk->mutable_ready_after());
+    wire::to_proto(synthesis_ms / 1000, chunk->mutable_synthesis_duration());
     for (std::size_t i = 0; i < chunks.size(); ++i) {
       chunk->set_chunk_index(std::uint32_t(i));
       chunk->set_data(chunks[i].data(), chunks[i].size());
@@ -318,7 +357,8 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       // client's intersection starts elsewhere (and may end on another sheet).
       encoding.with_delta_tilde = plan.details.with_delta_tilde || details.has_delta_tilde();
       const std::string payload = wire::encode_details(details, encoding);
-      if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), payload, ms_since(start), 0)) {
+      if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), false, payload,
+                ms_since(start), 0)) {
         return false;
       }
       continue;
@@ -342,8 +382,15 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       encoding.position_bits = budget.base_bits;
       encoding.normal_bits = std::max(encoding.normal_bits, budget.normal_bits);
     }
-    const std::string payload = wire::encode_points(*points, encoding);
-    if (!send(level, v1::LEVEL_ENCODING_POINTS, points->size(), payload, ready_ms, synthesis_ms)) {
+    const std::string payload =
+        plan.points_encoding == v1::LEVEL_ENCODING_DRACO
+            ? wire::encode_points(*points, encoding)
+            : wire::encode_raw_points(*points,
+                                      plan.points_encoding == v1::LEVEL_ENCODING_RAW_FLOAT64
+                                          ? wire::RawPrecision::kFloat64
+                                          : wire::RawPrecision::kFloat32);
+    if (!send(level, plan.points_encoding, points->size(), points->has_normals(), payload,
+              ready_ms, synthesis_ms)) {
       return false;
     }
   }
@@ -358,8 +405,8 @@ void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis
   out->set_input_has_normals(view.input->has_normals());
   out->set_held_bytes(view.held_bytes);
   const BoundingBox box = bounding_box(view.input->positions);
-  for (int c = 0; c < 3; ++c) out->add_bbox(box.min[c]);
-  for (int c = 0; c < 3; ++c) out->add_bbox(box.max[c]);
+  wire::to_proto(box.min, out->mutable_bounding_box()->mutable_min());
+  wire::to_proto(box.max, out->mutable_bounding_box()->mutable_max());
   if (const Model* model = view.snapshot.model.get()) {
     for (int l = 0; l < model->level_count(); ++l) {
       v1::LevelSummary* level = out->add_levels();
@@ -376,6 +423,45 @@ void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis
   if (with_analysis && view.analysis) {
     wire::to_proto(*view.analysis, out->mutable_analysis());
     out->mutable_analysis()->set_id(view.id);
+  }
+}
+
+void list_page(const std::vector<EntryView>& views, const v1::ListRequest& request,
+               v1::ListResponse* response) {
+  constexpr int kDefaultPageSize = 100;
+  constexpr int kMaxPageSize = 1000;
+  if (request.page_size() < 0) throw InvalidInput("page_size must not be negative");
+  const int size = request.page_size() == 0 ? kDefaultPageSize
+                                            : std::min(request.page_size(), kMaxPageSize);
+  // The token is the creation order of the last hierarchy of the previous page: deletions and
+  // uploads in between neither repeat nor skip a hierarchy that stays.
+  std::uint64_t after = 0;
+  if (!request.page_token().empty()) {
+    const std::string& token = request.page_token();
+    bool ok = token.size() > 1 && token[0] == 'p' &&
+              token.find_first_not_of("0123456789", 1) == std::string::npos;
+    if (ok) {
+      try {
+        after = std::stoull(token.substr(1));
+      } catch (const std::exception&) {
+        ok = false;
+      }
+    }
+    if (!ok) throw InvalidInput("page_token '" + token + "' was not issued by this server");
+  }
+  int added = 0;
+  for (const EntryView& view : views) {
+    if (view.order <= after) continue;
+    if (added == size) {
+      // Appended, not "p" + std::to_string(after): GCC 12's -Wrestrict false positive.
+      std::string token = "p";
+      token += std::to_string(after);
+      response->set_next_page_token(token);
+      return;
+    }
+    fill_info(view, response->add_hierarchies(), false);
+    after = view.order;
+    ++added;
   }
 }
 

@@ -58,7 +58,10 @@ struct StreamPlan {
   /// The request's band factors make the levels above the anchor synthesized for this stream.
   bool live = false;
   SynthesisOptions synthesis;  ///< effective: committed factors times requested ones
-  wire::PointEncoding points;
+  /// How the levels sent as points travel (DRACO, RAW_FLOAT64 or RAW_FLOAT32), negotiated from
+  /// the request's accepted encodings.
+  v1::LevelEncoding points_encoding = v1::LEVEL_ENCODING_DRACO;
+  wire::PointEncoding points;  ///< Draco's settings, when points_encoding is DRACO
   wire::DetailEncoding details;
   /// Bits of detail scalars over their range; 0 shares points mode's finest-level error over the
   /// levels (see DetailsBudget in logic.cpp).
@@ -74,6 +77,11 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
 using Emit = std::function<bool(const v1::StreamLevelsResponse&)>;
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
                     const Emit& emit, const std::function<bool()>& cancelled);
+
+/// One page of List: at most page_size (0: 100, capped at 1000) of `views` (in creation order)
+/// after the one the token names. INVALID_ARGUMENT for a negative size or a token not issued here.
+void list_page(const std::vector<EntryView>& views, const v1::ListRequest& request,
+               v1::ListResponse* response);
 
 /// Fills Info's message from a registry view.
 void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis = true);

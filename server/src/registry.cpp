@@ -44,6 +44,7 @@ std::string Registry::add(std::string name, PointSet input) {
   entry.view.name = std::move(name);
   entry.view.input = std::make_shared<const PointSet>(std::move(input));
   entry.view.held_bytes = bytes;
+  entry.view.order = order;
   entry.order = order;
   entries_.emplace(id, std::move(entry));
   return id;

@@ -63,6 +63,7 @@ struct EntryView {
   Snapshot snapshot;
   std::optional<AnalysisStats> analysis;
   std::size_t held_bytes = 0;
+  std::uint64_t order = 0;  ///< creation order, 1, 2, ... (List's pages follow it)
 };
 
 class Registry {

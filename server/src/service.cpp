@@ -144,7 +144,8 @@ grpc::Status MpsService::Edit(grpc::ServerContext* /*context*/, const v1::EditRe
     auto writer_lock = registry_.lock_writer(request->id());
     const Snapshot snapshot = registry_.snapshot(request->id());
     if (request->expected_version() != 0 && request->expected_version() != snapshot.version) {
-      return grpc::Status(grpc::StatusCode::FAILED_PRECONDITION,
+      // A test-and-set conflict, like the one install() reports: ABORTED (see mps.proto).
+      return grpc::Status(grpc::StatusCode::ABORTED,
                           "expected version " + std::to_string(request->expected_version()) +
                               " of '" + request->id() + "', but the current version is " +
                               std::to_string(snapshot.version));
@@ -157,7 +158,7 @@ grpc::Status MpsService::Edit(grpc::ServerContext* /*context*/, const v1::EditRe
     response->set_id(request->id());
     response->set_version(version);
     response->set_points_moved(outcome.points_moved);
-    response->set_seconds(seconds);
+    wire::to_proto(seconds, response->mutable_resynthesis_duration());
     return grpc::Status::OK;
   });
 }
@@ -171,11 +172,9 @@ grpc::Status MpsService::GetInfo(grpc::ServerContext* /*context*/,
 }
 
 grpc::Status MpsService::List(grpc::ServerContext* /*context*/,
-                              const v1::ListRequest* /*request*/, v1::ListResponse* response) {
+                              const v1::ListRequest* request, v1::ListResponse* response) {
   return guarded([&] {
-    for (const EntryView& view : registry_.list()) {
-      fill_info(view, response->add_hierarchies(), false);
-    }
+    list_page(registry_.list(), *request, response);
     return grpc::Status::OK;
   });
 }

@@ -250,12 +250,12 @@ TEST_F(ServiceE2E, RigidEditOfTheCoarsestLevelMovesTheFinestAndStaleVersionsAreR
   const Result stale = client_->run(
       {"deform", id, "--level", "0", "--transform", join(numbers), "--expect-version", "1"});
   EXPECT_NE(stale.code, 0);
-  EXPECT_NE(stale.err.find("FAILED_PRECONDITION"), std::string::npos) << stale.err;
+  EXPECT_NE(stale.err.find("ABORTED"), std::string::npos) << stale.err;
   EXPECT_NE(stale.err.find("current version is 2"), std::string::npos) << stale.err;
   EXPECT_EQ(client_->ok({"info", id})["version"].integer(), 2);
   const Result stale_scale = client_->run({"scale", id, "--factors", "1,2", "--expect-version", "1"});
   EXPECT_NE(stale_scale.code, 0);
-  EXPECT_NE(stale_scale.err.find("FAILED_PRECONDITION"), std::string::npos);
+  EXPECT_NE(stale_scale.err.find("ABORTED"), std::string::npos);
 }
 
 TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
@@ -439,6 +439,43 @@ TEST_F(ServiceE2E, InteropWithDracoCommandLineTools) {
   EXPECT_EQ(decoded.size(), model.size());
   const PointSet ours = wire::decode_points(slurp(path("finest.drc")));
   EXPECT_LE(point_error(decoded.positions, ours.positions).max, 1e-6);
+
+  // A lossless .drc is float32 Draco (draco_decoder 1.5.5 writes no valid PLY from float64
+  // attributes): it decodes into a PLY whose points are the exact levels rounded to float32.
+  const PointSet exact = fetch(id, {"--lossless", "--encoding", "raw64"}, "exact.ply");
+  client_->ok({"fetch", id, "--out", path("lossless.drc"), "--lossless"});
+  Child lossless({MPS_DRACO_DECODER, "-i", path("lossless.drc"), "-o", path("lossless.ply")},
+                 path("dec2.out"), path("dec2.err"));
+  ASSERT_EQ(lossless.wait(), 0) << lossless.err();
+  const PointSet from_tool = read_point_set(path("lossless.ply"));
+  ASSERT_EQ(from_tool.size(), exact.size());
+  ASSERT_TRUE(from_tool.has_normals());
+  for (std::size_t i = 0; i < exact.size(); ++i) {
+    for (int c = 0; c < 3; ++c) {
+      ASSERT_EQ(from_tool.positions[i][c], double(float(exact.positions[i][c]))) << i;
+    }
+  }
+}
+
+TEST_F(ServiceE2E, RawEncodingsMatchDracoLosslessAndRefuseLosslessFloat32) {
+  const std::string id = prepare("blob", 3000);
+  JsonValue j;
+  const PointSet draco = fetch(id, {"--lossless"}, "draco.ply");
+  const PointSet raw64 = fetch(id, {"--lossless", "--encoding", "raw64"}, "raw64.ply", &j);
+  EXPECT_EQ(j["levels"][0]["bytes"].integer(), static_cast<long long>(48 * draco.size()));
+  EXPECT_EQ(raw64.positions, draco.positions);
+  EXPECT_EQ(raw64.normals, draco.normals);
+  const PointSet raw32 = fetch(id, {"--encoding", "raw32"}, "raw32.ply", &j);
+  EXPECT_EQ(j["levels"][0]["bytes"].integer(), static_cast<long long>(24 * draco.size()));
+  EXPECT_LE(point_error(raw32.positions, draco.positions).max, 1e-6);
+  const Result refused =
+      client_->run({"fetch", id, "--out", path("x.ply"), "--lossless", "--encoding", "raw32"});
+  EXPECT_NE(refused.code, 0);
+  EXPECT_NE(refused.err.find("INVALID_ARGUMENT"), std::string::npos) << refused.err;
+  // Details mode: the first level raw, the finer ones as details, the same levels.
+  const PointSet details =
+      fetch(id, {"--lossless", "--mode", "details", "--encoding", "raw64"}, "details.ply", &j);
+  EXPECT_EQ(details.positions, draco.positions);
 }
 
 }  // namespace

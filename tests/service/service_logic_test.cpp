@@ -3,16 +3,29 @@
 
 #include <gtest/gtest.h>
 
+#include <cmath>
+#include <cstring>
 #include <thread>
 
 #include "logic.h"
 #include "mps/error.h"
 #include "mps/wire/assembler.h"
+#include "mps/wire/convert.h"
+#include "mps/wire/raw.h"
 #include "registry.h"
 #include "shapes.h"
 
 namespace mps::server {
 namespace {
+
+// x' = x + t as a request's transform.
+v1::AffineTransform translation(double x, double y, double z) {
+  Affine3x4 m = identity_affine();
+  m.col(3) = Vec3(x, y, z);
+  v1::AffineTransform out;
+  wire::to_proto(m, &out);
+  return out;
+}
 
 grpc::StatusCode code_of(const std::function<void()>& f) {
   try {
@@ -211,9 +224,7 @@ TEST_F(ServiceLogic, StreamStaysOnItsVersionWhileAnEditLands) {
     // An edit lands after the first level went out.
     v1::EditRequest edit;
     edit.mutable_affine()->set_level(0);
-    for (double v : {1., 0., 0., 5., 0., 1., 0., 0., 0., 0., 1., 0.}) {
-      edit.mutable_affine()->add_transform(v);
-    }
+    *edit.mutable_affine()->mutable_transform() = translation(5, 0, 0);
     registry.install(id, 1, apply_edit(*before.model, edit).model);
   });
   EXPECT_EQ(registry.snapshot(id).version, 2u);
@@ -254,11 +265,145 @@ TEST_F(ServiceLogic, BadRequestsAreInvalidArgument) {
   v1::EditRequest edit;
   EXPECT_EQ(code_of([&] { apply_edit(model, edit); }), grpc::StatusCode::INVALID_ARGUMENT);
   edit.mutable_affine()->set_level(0);
-  for (int i = 0; i < 11; ++i) edit.mutable_affine()->add_transform(1);
+  // A transform without its rows is refused, not read as a zero matrix.
+  edit.mutable_affine()->mutable_transform()->mutable_translation()->set_x(1);
   EXPECT_EQ(code_of([&] { apply_edit(model, edit); }), grpc::StatusCode::INVALID_ARGUMENT);
+  *edit.mutable_affine()->mutable_transform() = translation(1, 0, 0);
+  edit.mutable_affine()->mutable_transform()->mutable_row_y()->set_z(std::nan(""));
+  EXPECT_EQ(code_of([&] { apply_edit(model, edit); }), grpc::StatusCode::INVALID_ARGUMENT);
+  *edit.mutable_affine()->mutable_transform() = translation(1, 0, 0);
+  EXPECT_EQ(code_of([&] { apply_edit(model, edit); }), grpc::StatusCode::OK);
   edit.mutable_affine()->set_level(42);
-  edit.mutable_affine()->add_transform(1);
   EXPECT_EQ(code_of([&] { apply_edit(model, edit); }), grpc::StatusCode::INVALID_ARGUMENT);
+  v1::EditRequest region;
+  region.mutable_region()->set_level(0);
+  *region.mutable_region()->mutable_transform() = translation(1, 0, 0);
+  region.mutable_region()->set_radius(1);
+  EXPECT_EQ(code_of([&] { apply_edit(model, region); }), grpc::StatusCode::INVALID_ARGUMENT)
+      << "a region needs its centre";
+}
+
+TEST_F(ServiceLogic, RawEncodingsCarryTheLevelsAsLittleEndianFloats) {
+  const Model& model = *outcome_->model;
+  const Snapshot snapshot{outcome_->model, 1};
+  v1::StreamLevelsRequest request;
+  request.mutable_quantization()->set_lossless(true);
+  request.add_accepted_encodings(v1::LEVEL_ENCODING_RAW_FLOAT32);  // skipped: lossless
+  request.add_accepted_encodings(v1::LEVEL_ENCODING_RAW_FLOAT64);
+  EXPECT_EQ(plan_stream(model, request).points_encoding, v1::LEVEL_ENCODING_RAW_FLOAT64);
+  std::size_t bytes = 0;
+  auto levels = receive(snapshot, request, &bytes);
+  ASSERT_EQ(int(levels.size()), model.level_count());
+  std::size_t expected_bytes = 0;
+  for (int l = 0; l < model.level_count(); ++l) {
+    EXPECT_EQ(levels[l].encoding, v1::LEVEL_ENCODING_RAW_FLOAT64);
+    EXPECT_EQ(levels[l].points.positions, model.level(l).positions) << "level " << l;
+    EXPECT_EQ(levels[l].points.normals, model.level(l).normals) << "level " << l;
+    expected_bytes += 48 * model.level(l).size();
+  }
+  EXPECT_EQ(bytes, expected_bytes);
+
+  // float32: every number the stored double rounded to nearest.
+  request.mutable_quantization()->set_lossless(false);
+  EXPECT_EQ(plan_stream(model, request).points_encoding, v1::LEVEL_ENCODING_RAW_FLOAT32);
+  levels = receive(snapshot, request, &bytes);
+  EXPECT_EQ(bytes, expected_bytes / 2);
+  for (int l = 0; l < model.level_count(); ++l) {
+    const PointSet& stored = model.level(l);
+    ASSERT_EQ(levels[l].points.size(), stored.size());
+    for (std::size_t i = 0; i < stored.size(); ++i) {
+      for (int c = 0; c < 3; ++c) {
+        ASSERT_EQ(levels[l].points.positions[i][c], double(float(stored.positions[i][c])));
+        ASSERT_EQ(levels[l].points.normals[i][c], double(float(stored.normals[i][c])));
+      }
+    }
+  }
+
+  // The layout byte by byte: x y z of each point, then the normals, little endian.
+  PointSet two;
+  two.positions = {Vec3(1, -2, 0.5), Vec3(3, 4, 5)};
+  two.normals = {Vec3(0, 0, 1), Vec3(1, 0, 0)};
+  const std::string raw = wire::encode_raw_points(two, wire::RawPrecision::kFloat32);
+  ASSERT_EQ(raw.size(), 48u);
+  const unsigned char minus_two[4] = {0x00, 0x00, 0x00, 0xC0};  // -2.0f
+  EXPECT_EQ(std::memcmp(raw.data() + 4, minus_two, 4), 0);
+  const unsigned char one[4] = {0x00, 0x00, 0x80, 0x3F};  // 1.0f: the first normal's z
+  EXPECT_EQ(std::memcmp(raw.data() + 24 + 8, one, 4), 0);
+  EXPECT_EQ(code_of([&] {
+              wire::decode_raw_points(std::string_view(raw).substr(1), 2, true,
+                                      wire::RawPrecision::kFloat32);
+            }),
+            grpc::StatusCode::INVALID_ARGUMENT);
+}
+
+TEST_F(ServiceLogic, EncodingNegotiationRefusesWhatCannotFit) {
+  const Model& model = *outcome_->model;
+  v1::StreamLevelsRequest request;
+  EXPECT_EQ(plan_stream(model, request).points_encoding, v1::LEVEL_ENCODING_DRACO);
+  request.mutable_quantization()->set_lossless(true);
+  request.add_accepted_encodings(v1::LEVEL_ENCODING_RAW_FLOAT32);
+  EXPECT_EQ(code_of([&] { plan_stream(model, request); }), grpc::StatusCode::INVALID_ARGUMENT)
+      << "float32 is not lossless";
+  request.add_accepted_encodings(v1::LEVEL_ENCODING_DRACO);
+  EXPECT_EQ(plan_stream(model, request).points_encoding, v1::LEVEL_ENCODING_DRACO);
+  request.set_mode(v1::TRANSFER_MODE_DETAILS);
+  EXPECT_EQ(code_of([&] { plan_stream(model, request); }), grpc::StatusCode::INVALID_ARGUMENT)
+      << "details mode needs DETAILS";
+  request.add_accepted_encodings(v1::LEVEL_ENCODING_DETAILS);
+  EXPECT_EQ(code_of([&] { plan_stream(model, request); }), grpc::StatusCode::OK);
+  request.add_accepted_encodings(v1::LevelEncoding(77));
+  EXPECT_EQ(code_of([&] { plan_stream(model, request); }), grpc::StatusCode::INVALID_ARGUMENT);
+}
+
+TEST_F(ServiceLogic, UnspecifiedEnumsMeanTheDocumentedDefaults) {
+  v1::StreamLevelsRequest request;
+  request.set_mode(v1::TRANSFER_MODE_UNSPECIFIED);
+  EXPECT_EQ(plan_stream(*outcome_->model, request).mode, v1::TRANSFER_MODE_POINTS);
+  EXPECT_EQ(wire::detail_scaling(v1::DETAIL_SCALING_UNSPECIFIED), DetailScaling::kNone);
+  EXPECT_EQ(wire::synthesis_variant(v1::SYNTHESIS_VARIANT_UNSPECIFIED), SynthesisVariant::kExact);
+  EXPECT_EQ(wire::normal_mode(v1::NORMAL_MODE_UNSPECIFIED), NormalMode::kAuto);
+  // What the server sends is always explicit.
+  v1::SynthesisParameters parameters;
+  wire::to_proto(outcome_->model->hierarchy(), outcome_->model->synthesis_options(), &parameters);
+  EXPECT_NE(parameters.scaling(), v1::DETAIL_SCALING_UNSPECIFIED);
+  EXPECT_NE(parameters.variant(), v1::SYNTHESIS_VARIANT_UNSPECIFIED);
+  EXPECT_NE(parameters.mls().normal_mode(), v1::NORMAL_MODE_UNSPECIFIED);
+}
+
+TEST(ListPages, EveryHierarchyOnceInCreationOrderAcrossPagesAndDeletes) {
+  Registry registry(Limits{});
+  std::vector<std::string> ids;
+  for (int i = 0; i < 7; ++i) ids.push_back(registry.add("h", test::sphere(20)));
+  v1::ListRequest request;
+  request.set_page_size(3);
+  std::vector<std::string> seen;
+  int pages = 0;
+  do {
+    v1::ListResponse page;
+    list_page(registry.list(), request, &page);
+    ++pages;
+    EXPECT_LE(page.hierarchies_size(), 3);
+    for (const auto& info : page.hierarchies()) seen.push_back(info.id());
+    if (pages == 1) registry.remove(ids[4]);  // deleted between pages: not listed
+    request.set_page_token(page.next_page_token());
+  } while (!request.page_token().empty());
+  std::vector<std::string> expected = ids;
+  expected.erase(expected.begin() + 4);
+  EXPECT_EQ(seen, expected);
+  EXPECT_EQ(pages, 2);
+  request.set_page_token("garbage");
+  v1::ListResponse page;
+  EXPECT_EQ(code_of([&] { list_page(registry.list(), request, &page); }),
+            grpc::StatusCode::INVALID_ARGUMENT);
+  request.clear_page_token();
+  request.set_page_size(-1);
+  EXPECT_EQ(code_of([&] { list_page(registry.list(), request, &page); }),
+            grpc::StatusCode::INVALID_ARGUMENT);
+  request.set_page_size(0);  // the default, 100
+  page.Clear();
+  list_page(registry.list(), request, &page);
+  EXPECT_EQ(page.hierarchies_size(), 6);
+  EXPECT_TRUE(page.next_page_token().empty());
 }
 
 TEST_F(ServiceLogic, FollowersWakeOnANewVersionAndOnDelete) {

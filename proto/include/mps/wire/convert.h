@@ -13,7 +13,8 @@
 
 namespace mps::wire {
 
-/// Analysis options from a request; zero fields keep mps::AnalysisOptions' defaults.
+/// Analysis options from a request; zero fields and UNSPECIFIED enums keep
+/// mps::AnalysisOptions' defaults.
 AnalysisOptions analysis_options(const v1::AnalysisOptions& proto);
 SynthesisVariant synthesis_variant(v1::SynthesisVariant proto);
 v1::SynthesisVariant to_proto(SynthesisVariant variant);
@@ -24,10 +25,19 @@ void to_proto(const DetailOutcomeCounts& counts, v1::OutcomeCounts* out);
 /// The summary of an analysis (levels, bytes, outcomes, timings).
 void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out);
 
-/// A row-major 3x4 affine from exactly 12 finite numbers.
-Affine3x4 affine(const google::protobuf::RepeatedField<double>& values);
-/// A point from exactly 3 finite numbers.
-Vec3 vec3(const google::protobuf::RepeatedField<double>& values, const char* what);
+/// The affine [A | t] of a request: every row of A present, every number finite.
+Affine3x4 affine(const v1::AffineTransform& proto);
+void to_proto(const Affine3x4& m, v1::AffineTransform* out);
+/// A point of a request (`what` names it in errors); the message must be present and finite.
+Vec3 vec3(const v1::Vector3& proto, bool present, const char* what);
+void to_proto(const Vec3& v, v1::Vector3* out);
+
+/// google.protobuf.Duration <-> seconds.
+void to_proto(double seconds, google::protobuf::Duration* out);
+double seconds(const google::protobuf::Duration& duration);
+
+NormalMode normal_mode(v1::NormalMode proto);
+v1::NormalMode to_proto(NormalMode mode);
 
 /// Band factors from a request: finite, at most `max_count` entries.
 std::vector<Scalar> band_factors(const google::protobuf::RepeatedField<double>& values,

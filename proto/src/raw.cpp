@@ -1,0 +1,92 @@
+#include "mps/wire/raw.h"
+
+#include <bit>
+#include <cstdint>
+#include <cstring>
+
+#include "mps/error.h"
+
+namespace mps::wire {
+namespace {
+
+// Little endian on the wire whatever the host's order.
+template <typename Float, typename Bits>
+void put(char* out, Scalar value) {
+  const Float f = static_cast<Float>(value);
+  Bits bits;
+  std::memcpy(&bits, &f, sizeof bits);
+  for (std::size_t i = 0; i < sizeof bits; ++i) out[i] = static_cast<char>((bits >> (8 * i)) & 0xFF);
+}
+
+template <typename Float, typename Bits>
+Scalar get(const char* in) {
+  Bits bits = 0;
+  for (std::size_t i = 0; i < sizeof bits; ++i) {
+    bits |= static_cast<Bits>(static_cast<unsigned char>(in[i])) << (8 * i);
+  }
+  Float f;
+  std::memcpy(&f, &bits, sizeof f);
+  return static_cast<Scalar>(f);
+}
+
+template <typename Float, typename Bits>
+void encode_block(const std::vector<Vec3>& values, char* out) {
+  for (const Vec3& v : values) {
+    for (int c = 0; c < 3; ++c, out += sizeof(Float)) put<Float, Bits>(out, v[c]);
+  }
+}
+
+template <typename Float, typename Bits>
+void decode_block(const char* in, std::vector<Vec3>& values) {
+  for (Vec3& v : values) {
+    for (int c = 0; c < 3; ++c, in += sizeof(Float)) v[c] = get<Float, Bits>(in);
+  }
+}
+
+std::size_t number_bytes(RawPrecision precision) {
+  return precision == RawPrecision::kFloat64 ? 8 : 4;
+}
+
+}  // namespace
+
+std::size_t raw_points_bytes(std::size_t points, bool has_normals, RawPrecision precision) {
+  return points * 3 * number_bytes(precision) * (has_normals ? 2 : 1);
+}
+
+std::string encode_raw_points(const PointSet& points, RawPrecision precision) {
+  const bool normals = points.has_normals();
+  std::string out(raw_points_bytes(points.size(), normals, precision), '\0');
+  const std::size_t block = points.size() * 3 * number_bytes(precision);
+  if (precision == RawPrecision::kFloat64) {
+    encode_block<double, std::uint64_t>(points.positions, out.data());
+    if (normals) encode_block<double, std::uint64_t>(points.normals, out.data() + block);
+  } else {
+    encode_block<float, std::uint32_t>(points.positions, out.data());
+    if (normals) encode_block<float, std::uint32_t>(points.normals, out.data() + block);
+  }
+  return out;
+}
+
+PointSet decode_raw_points(std::string_view bytes, std::size_t point_count, bool has_normals,
+                           RawPrecision precision) {
+  const std::size_t expected = raw_points_bytes(point_count, has_normals, precision);
+  if (bytes.size() != expected) {
+    throw InvalidInput("raw payload of " + std::to_string(point_count) + " points has " +
+                       std::to_string(bytes.size()) + " bytes, expected " +
+                       std::to_string(expected));
+  }
+  PointSet out;
+  out.positions.resize(point_count);
+  if (has_normals) out.normals.resize(point_count);
+  const std::size_t block = point_count * 3 * number_bytes(precision);
+  if (precision == RawPrecision::kFloat64) {
+    decode_block<double, std::uint64_t>(bytes.data(), out.positions);
+    if (has_normals) decode_block<double, std::uint64_t>(bytes.data() + block, out.normals);
+  } else {
+    decode_block<float, std::uint32_t>(bytes.data(), out.positions);
+    if (has_normals) decode_block<float, std::uint32_t>(bytes.data() + block, out.normals);
+  }
+  return out;
+}
+
+}  // namespace mps::wire
