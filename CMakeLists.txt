@@ -2,7 +2,8 @@ cmake_minimum_required(VERSION 3.25)
 project(mps VERSION 0.1.0 LANGUAGES CXX)
 
 # Multiresolution point-set surfaces (Duranleau, Beaudoin, Poulin, GI 2008), served over gRPC.
-# One library target per folder: core (algorithms), proto (contract + wire codec), server, client.
+# One library target per folder: core (algorithms), proto (contract + wire codec), server, client,
+# clients/python (the Python package, its stubs generated at build time).
 
 set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
@@ -54,6 +55,7 @@ endif()
 
 if(MPS_BUILD_SERVICE)
   add_subdirectory(fuzz)
+  add_subdirectory(clients/python)  # after enable_testing(): it adds tests
 endif()
 
 if(MPS_BUILD_BENCH)

@@ -9,6 +9,7 @@ packages=(
   libeigen3-dev libnanoflann-dev libdraco-dev draco
   libgtest-dev libgmock-dev libbenchmark-dev
   libcli11-dev
+  python3-grpcio python3-numpy python3-protobuf
   gnuplot-nox jq
 )
 

@@ -1,0 +1,11 @@
+"""Python client of the mps.v1 service (multiresolution point-set surfaces over gRPC).
+
+Uploads point sets, runs analyses, streams levels into numpy arrays and edits hierarchies. Needs
+only python3-grpcio and python3-numpy; levels travel as raw little-endian floats, so no Draco is
+needed. The stubs under mps_client._pb are generated at build time (see CMakeLists.txt).
+"""
+
+from .client import Client, Level, MpsError, UploadResult
+from .reflection import ReflectionClient
+
+__all__ = ["Client", "Level", "MpsError", "UploadResult", "ReflectionClient"]

@@ -1,0 +1,296 @@
+"""The mps.v1 client: upload, analyse, stream levels into numpy arrays, edit.
+
+Every call has a deadline (the client's `timeout`, seconds, unless a call is given its own);
+errors raise MpsError, which keeps the gRPC status code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Iterator, Optional, Sequence
+
+import grpc
+import numpy as np
+
+from ._pb import health_pb2, health_pb2_grpc, mps_pb2, mps_pb2_grpc
+
+#: Upload slice size: well under the server's message limit (--max-message-mb, default 4 MiB).
+UPLOAD_CHUNK_BYTES = 1 << 20
+
+_SCALING = {
+    "none": mps_pb2.DETAIL_SCALING_NONE,
+    "area": mps_pb2.DETAIL_SCALING_AREA,
+    "length": mps_pb2.DETAIL_SCALING_LENGTH,
+}
+_VARIANT = {"exact": mps_pb2.SYNTHESIS_VARIANT_EXACT, "fast": mps_pb2.SYNTHESIS_VARIANT_FAST}
+_RAW = {
+    mps_pb2.LEVEL_ENCODING_RAW_FLOAT32: np.dtype("<f4"),
+    mps_pb2.LEVEL_ENCODING_RAW_FLOAT64: np.dtype("<f8"),
+}
+
+
+class MpsError(Exception):
+    """A failed call: `code` is the grpc.StatusCode, `details` the server's one-line reason."""
+
+    def __init__(self, code: grpc.StatusCode, details: str):
+        super().__init__(f"{code.name}: {details}")
+        self.code = code
+        self.details = details
+
+
+@dataclasses.dataclass
+class Level:
+    """One level of one version: positions (n, 3) and normals (n, 3) or None, in level order."""
+
+    version: int
+    level: int
+    positions: np.ndarray
+    normals: Optional[np.ndarray]
+
+
+@dataclasses.dataclass
+class UploadResult:
+    id: str
+    points: int
+    has_normals: bool
+    bytes_received: int
+
+
+def _ply_bytes(positions: np.ndarray, normals: Optional[np.ndarray]) -> bytes:
+    """A binary little-endian PLY with float64 x y z (and nx ny nz): exact, and no Draco."""
+    columns = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals is not None else [])
+    header = "ply\nformat binary_little_endian 1.0\n"
+    header += f"element vertex {len(positions)}\n"
+    header += "".join(f"property double {c}\n" for c in columns)
+    header += "end_header\n"
+    table = positions if normals is None else np.hstack([positions, normals])
+    return header.encode("ascii") + np.ascontiguousarray(table, dtype="<f8").tobytes()
+
+
+def _points_array(values, name: str) -> np.ndarray:
+    array = np.asarray(values, dtype=np.float64)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got {array.shape}")
+    return array
+
+
+def _affine(transform) -> mps_pb2.AffineTransform:
+    m = np.asarray(transform, dtype=np.float64)
+    if m.shape != (3, 4):
+        raise ValueError(f"transform must be 3x4 [A | t], got shape {m.shape}")
+    rows = [mps_pb2.Vector3(x=r[0], y=r[1], z=r[2]) for r in m[:, :3]]
+    t = m[:, 3]
+    return mps_pb2.AffineTransform(row_x=rows[0], row_y=rows[1], row_z=rows[2],
+                                   translation=mps_pb2.Vector3(x=t[0], y=t[1], z=t[2]))
+
+
+class Client:
+    """A connection to an mps-server, e.g. Client("127.0.0.1:50051")."""
+
+    def __init__(self, target: str, timeout: float = 60.0):
+        self.timeout = timeout
+        self.channel = grpc.insecure_channel(
+            target, options=[("grpc.max_receive_message_length", 8 << 20)])
+        self.stub = mps_pb2_grpc.MpsStub(self.channel)
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _call(self, method, request, timeout: Optional[float] = None):
+        try:
+            return method(request, timeout=timeout or self.timeout)
+        except grpc.RpcError as e:
+            raise MpsError(e.code(), e.details()) from None
+
+    # --- health ----------------------------------------------------------------------------
+
+    def health(self, service: str = "mps.v1.Mps") -> bool:
+        """Whether the standard health service reports `service` ("" for the server) SERVING."""
+        stub = health_pb2_grpc.HealthStub(self.channel)
+        response = self._call(stub.Check, health_pb2.HealthCheckRequest(service=service))
+        return response.status == health_pb2.HealthCheckResponse.SERVING
+
+    # --- upload and analysis ---------------------------------------------------------------
+
+    def upload(self, positions, normals=None, name: str = "") -> UploadResult:
+        """Uploads points (n, 3) and optional normals (n, 3) as float64 PLY; version 0."""
+        positions = _points_array(positions, "positions")
+        if normals is not None:
+            normals = _points_array(normals, "normals")
+            if normals.shape != positions.shape:
+                raise ValueError("normals must match positions")
+        payload = _ply_bytes(positions, normals)
+
+        def messages():
+            yield mps_pb2.UploadRequest(header=mps_pb2.UploadHeader(
+                name=name, format=mps_pb2.PAYLOAD_FORMAT_PLY, total_bytes=len(payload)))
+            for start in range(0, len(payload), UPLOAD_CHUNK_BYTES):
+                yield mps_pb2.UploadRequest(chunk=payload[start:start + UPLOAD_CHUNK_BYTES])
+
+        r = self._call(self.stub.Upload, messages())
+        return UploadResult(r.id, r.points, r.has_normals, r.bytes_received)
+
+    def analyze(self, id: str, levels: int = 0, min_level_points: int = 0, k: int = 0,
+                scaling: str = "none", variant: str = "exact",
+                progress: Optional[Callable[[mps_pb2.AnalyzeProgress], None]] = None,
+                timeout: Optional[float] = None) -> mps_pb2.AnalysisSummary:
+        """Analyses `id` into levels (0 = the server's defaults); returns the summary."""
+        options = mps_pb2.AnalysisOptions(max_levels=levels, min_level_points=min_level_points,
+                                          mls_k=k, scaling=_SCALING[scaling],
+                                          variant=_VARIANT[variant])
+        summary = None
+        try:
+            for message in self.stub.Analyze(mps_pb2.AnalyzeRequest(id=id, options=options),
+                                             timeout=timeout or self.timeout):
+                if message.HasField("progress") and progress is not None:
+                    progress(message.progress)
+                elif message.HasField("summary"):
+                    summary = message.summary
+        except grpc.RpcError as e:
+            raise MpsError(e.code(), e.details()) from None
+        if summary is None:
+            raise MpsError(grpc.StatusCode.INTERNAL, "the analysis ended without a summary")
+        return summary
+
+    # --- reading ---------------------------------------------------------------------------
+
+    def info(self, id: str) -> mps_pb2.HierarchyInfo:
+        return self._call(self.stub.GetInfo, mps_pb2.GetInfoRequest(id=id))
+
+    def list_page(self, page_size: int = 0, page_token: str = "") -> mps_pb2.ListResponse:
+        """One page of List (page_size 0: the server's default)."""
+        return self._call(self.stub.List,
+                          mps_pb2.ListRequest(page_size=page_size, page_token=page_token))
+
+    def list(self, page_size: int = 0) -> list:
+        """Every hierarchy, in creation order, following the pages."""
+        out, token = [], ""
+        while True:
+            page = self.list_page(page_size, token)
+            out.extend(page.hierarchies)
+            token = page.next_page_token
+            if not token:
+                return out
+
+    def delete(self, id: str) -> None:
+        self._call(self.stub.Delete, mps_pb2.DeleteRequest(id=id))
+
+    def stream_levels(self, id: str, start: int = 0, target: Optional[int] = None,
+                      dtype=np.float64, follow: bool = False, band_factors: Sequence[float] = (),
+                      timeout: Optional[float] = None) -> Iterator[Level]:
+        """Yields levels start..target (default: the finest), coarse to fine, as they arrive.
+
+        float64 asks for a lossless stream (RAW_FLOAT64: the server's values exactly), float32
+        for RAW_FLOAT32 (rounded to nearest). With `follow`, the stream goes on with the newest
+        version after each one; versions created meanwhile are skipped (see mps.proto).
+        Closing the generator cancels the call.
+        """
+        dtype = np.dtype(dtype)
+        if dtype == np.float64:
+            encoding, lossless = mps_pb2.LEVEL_ENCODING_RAW_FLOAT64, True
+        elif dtype == np.float32:
+            encoding, lossless = mps_pb2.LEVEL_ENCODING_RAW_FLOAT32, False
+        else:
+            raise ValueError("dtype must be float64 or float32")
+        request = mps_pb2.StreamLevelsRequest(
+            id=id, start_level=start, mode=mps_pb2.TRANSFER_MODE_POINTS,
+            quantization=mps_pb2.Quantization(lossless=lossless), follow=follow,
+            band_factors=list(band_factors), accepted_encodings=[encoding])
+        if target is not None:
+            request.target_level = target
+        call = self.stub.StreamLevels(request, timeout=timeout or self.timeout)
+        try:
+            yield from _assemble(call)
+        except grpc.RpcError as e:
+            raise MpsError(e.code(), e.details()) from None
+        finally:
+            call.cancel()
+
+    def fetch_level(self, id: str, level: Optional[int] = None, dtype=np.float64) -> Level:
+        """One level (default: the finest) of the current version."""
+        if level is None:
+            level = len(self.info(id).levels) - 1
+            if level < 0:
+                raise MpsError(grpc.StatusCode.FAILED_PRECONDITION, f"'{id}' is not analysed")
+        for received in self.stream_levels(id, start=level, target=level, dtype=dtype):
+            return received
+        raise MpsError(grpc.StatusCode.INTERNAL, "the stream ended without the level")
+
+    # --- editing ---------------------------------------------------------------------------
+
+    def deform(self, id: str, level: int, transform, expected_version: int = 0,
+               center=None, radius: Optional[float] = None) -> mps_pb2.EditResponse:
+        """x' = A x + t on a level (transform: 3x4 [A | t]); with center and radius, inside a
+        sphere with smooth fall-off. A stale expected_version raises ABORTED."""
+        request = mps_pb2.EditRequest(id=id, expected_version=expected_version)
+        if center is not None or radius is not None:
+            c = np.asarray(center, dtype=np.float64)
+            request.region.level = level
+            request.region.transform.CopyFrom(_affine(transform))
+            request.region.center.CopyFrom(mps_pb2.Vector3(x=c[0], y=c[1], z=c[2]))
+            request.region.radius = float(radius)
+        else:
+            request.affine.level = level
+            request.affine.transform.CopyFrom(_affine(transform))
+        return self._call(self.stub.Edit, request)
+
+    def set_positions(self, id: str, level: int, indices, positions,
+                      expected_version: int = 0) -> mps_pb2.EditResponse:
+        """New positions (k, 3) for the listed points of a level."""
+        positions = _points_array(positions, "positions")
+        request = mps_pb2.EditRequest(id=id, expected_version=expected_version)
+        request.positions.level = level
+        request.positions.indices.extend(int(i) for i in indices)
+        request.positions.positions.extend(positions.ravel().tolist())
+        return self._call(self.stub.Edit, request)
+
+    def scale_bands(self, id: str, factors: Sequence[float],
+                    expected_version: int = 0) -> mps_pb2.EditResponse:
+        """Commits band-scaling factors (factors[i] scales the details that build level i+1)."""
+        request = mps_pb2.EditRequest(id=id, expected_version=expected_version)
+        request.band_scaling.factors.extend(float(f) for f in factors)
+        return self._call(self.stub.Edit, request)
+
+
+def _assemble(messages) -> Iterator[Level]:
+    """Reassembles each level's chunks and decodes raw payloads into arrays."""
+    version, pending, level = None, [], None
+    for m in messages:
+        kind = m.WhichOneof("kind")
+        if kind == "header":
+            if pending:
+                raise MpsError(grpc.StatusCode.DATA_LOSS, "header in the middle of a level")
+            version = m.version
+            continue
+        if kind != "chunk" or version is None or m.version != version:
+            raise MpsError(grpc.StatusCode.DATA_LOSS, "level data out of order")
+        chunk = m.chunk
+        if chunk.chunk_index == 0:
+            pending, level = [], chunk.level
+        elif chunk.level != level or chunk.chunk_index != len(pending):
+            raise MpsError(grpc.StatusCode.DATA_LOSS, "chunk out of order")
+        pending.append(chunk.data)
+        if len(pending) < chunk.chunk_count:
+            continue
+        payload = b"".join(pending)
+        pending = []
+        if chunk.encoding not in _RAW:
+            raise MpsError(grpc.StatusCode.DATA_LOSS,
+                           f"level {chunk.level}: encoding {chunk.encoding} is not raw")
+        dtype, n = _RAW[chunk.encoding], chunk.point_count
+        block = 3 * n
+        expected = block * dtype.itemsize * (2 if chunk.has_normals else 1)
+        if len(payload) != expected or len(payload) != chunk.payload_bytes:
+            raise MpsError(grpc.StatusCode.DATA_LOSS,
+                           f"level {chunk.level}: {len(payload)} bytes, expected {expected}")
+        numbers = np.frombuffer(payload, dtype=dtype)
+        positions = numbers[:block].reshape(n, 3).astype(dtype.newbyteorder("="))
+        normals = (numbers[block:].reshape(n, 3).astype(dtype.newbyteorder("="))
+                   if chunk.has_normals else None)
+        yield Level(version, chunk.level, positions, normals)
