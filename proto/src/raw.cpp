@@ -15,7 +15,9 @@ void put(char* out, Scalar value) {
   const Float f = static_cast<Float>(value);
   Bits bits;
   std::memcpy(&bits, &f, sizeof bits);
-  for (std::size_t i = 0; i < sizeof bits; ++i) out[i] = static_cast<char>((bits >> (8 * i)) & 0xFF);
+  for (std::size_t i = 0; i < sizeof bits; ++i) {
+    out[i] = static_cast<char>((bits >> (8 * i)) & 0xFF);
+  }
 }
 
 template <typename Float, typename Bits>

@@ -112,21 +112,42 @@ v1::LevelEncoding negotiate_points_encoding(const v1::StreamLevelsRequest& reque
 
 }  // namespace
 
+grpc::Status error_status(grpc::StatusCode code, const std::string& message,
+                          v1::ErrorInfo info) {
+  if (info.reason() == v1::ErrorInfo::REASON_UNSPECIFIED) {
+    using Info = v1::ErrorInfo;
+    switch (code) {
+      case grpc::StatusCode::INVALID_ARGUMENT: info.set_reason(Info::INVALID_REQUEST); break;
+      case grpc::StatusCode::NOT_FOUND: info.set_reason(Info::HIERARCHY_NOT_FOUND); break;
+      case grpc::StatusCode::ABORTED: info.set_reason(Info::CONCURRENT_CHANGE); break;
+      case grpc::StatusCode::RESOURCE_EXHAUSTED: info.set_reason(Info::LIMIT_EXCEEDED); break;
+      case grpc::StatusCode::CANCELLED:
+      case grpc::StatusCode::DEADLINE_EXCEEDED: info.set_reason(Info::CALL_CANCELLED); break;
+      default: info.set_reason(Info::SERVER_ERROR); break;
+    }
+  }
+  v1::RpcStatus status;
+  status.set_code(static_cast<int>(code));
+  status.set_message(message);
+  status.add_details()->PackFrom(info);
+  return {code, message, status.SerializeAsString()};
+}
+
 grpc::Status to_status(std::exception_ptr error) {
   try {
     std::rethrow_exception(std::move(error));
   } catch (const ServiceError& e) {
-    return {e.code(), e.what()};
+    return error_status(e.code(), e.what(), e.info());
   } catch (const Cancelled&) {
-    return {grpc::StatusCode::CANCELLED, "cancelled"};
+    return error_status(grpc::StatusCode::CANCELLED, "cancelled");
   } catch (const InvalidInput& e) {
-    return {grpc::StatusCode::INVALID_ARGUMENT, e.what()};
+    return error_status(grpc::StatusCode::INVALID_ARGUMENT, e.what());
   } catch (const std::bad_alloc&) {
-    return {grpc::StatusCode::RESOURCE_EXHAUSTED, "the server ran out of memory"};
+    return error_status(grpc::StatusCode::RESOURCE_EXHAUSTED, "the server ran out of memory");
   } catch (const std::exception& e) {
-    return {grpc::StatusCode::INTERNAL, std::string("internal error: ") + e.what()};
+    return error_status(grpc::StatusCode::INTERNAL, std::string("internal error: ") + e.what());
   } catch (...) {
-    return {grpc::StatusCode::INTERNAL, "internal error"};
+    return error_status(grpc::StatusCode::INTERNAL, "internal error");
   }
 }
 
@@ -143,7 +164,8 @@ PointSet decode_upload(std::string_view bytes, v1::PayloadFormat format, const L
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the upload has " + std::to_string(points.size()) +
                            " points; the server's limit is " +
-                           std::to_string(limits.max_upload_points));
+                           std::to_string(limits.max_upload_points),
+                       limit_info("max-upload-points", limits.max_upload_points));
   }
   validate_point_set(points, 16, "uploaded point set");
   return points;
@@ -191,9 +213,9 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
         throw InvalidInput("region radius must be a positive number");
       }
       PointSet points = model.level(level);
-      out.points_moved = transform_region(points, wire::affine(edit.transform()),
-                                          wire::vec3(edit.center(), edit.has_center(), "center"), edit.radius(),
-                                          model.hierarchy().normal_k);
+      const Vec3 center = wire::vec3(edit.center(), edit.has_center(), "center");
+      out.points_moved = transform_region(points, wire::affine(edit.transform()), center,
+                                          edit.radius(), model.hierarchy().normal_k);
       out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
       break;
     }

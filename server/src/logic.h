@@ -21,8 +21,14 @@ namespace mps::server {
 
 /// The one mapping from exceptions to gRPC status: ServiceError keeps its code,
 /// mps::InvalidInput -> INVALID_ARGUMENT, mps::Cancelled -> CANCELLED, std::bad_alloc ->
-/// RESOURCE_EXHAUSTED, anything else -> INTERNAL.
+/// RESOURCE_EXHAUSTED, anything else -> INTERNAL. Every status carries an ErrorInfo in its
+/// details (error_status).
 grpc::Status to_status(std::exception_ptr error);
+
+/// An error status whose details are a serialized v1::RpcStatus (google.rpc.Status) holding
+/// `info`; a REASON_UNSPECIFIED info gets the usual reason of `code`.
+grpc::Status error_status(grpc::StatusCode code, const std::string& message,
+                          v1::ErrorInfo info = {});
 
 /// Decodes an uploaded payload and checks it: RESOURCE_EXHAUSTED over the point limit,
 /// INVALID_ARGUMENT for a malformed payload, NaN/Inf, or fewer than 16 points.

@@ -27,12 +27,14 @@ std::string Registry::add(std::string name, PointSet input) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server holds its maximum of " +
                            std::to_string(limits_.max_hierarchies) +
-                           " hierarchies; delete one first");
+                           " hierarchies; delete one first",
+                       limit_info("max-hierarchies", limits_.max_hierarchies));
   }
   if (held_bytes_locked() + bytes > limits_.memory_budget_bytes) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the upload would exceed the server's memory budget of " +
-                           std::to_string(limits_.memory_budget_bytes >> 20) + " MiB");
+                           std::to_string(limits_.memory_budget_bytes >> 20) + " MiB",
+                       limit_info("memory-budget-mb", limits_.memory_budget_bytes >> 20));
   }
   const std::uint64_t order = next_id_++;
   // Appended rather than "h" + std::to_string(order): GCC 12 warns about that form
@@ -53,7 +55,8 @@ std::string Registry::add(std::string name, PointSet input) {
 const Registry::Entry& Registry::find(const std::string& id) const {
   const auto it = entries_.find(id);
   if (it == entries_.end()) {
-    throw ServiceError(grpc::StatusCode::NOT_FOUND, "no hierarchy with id '" + id + "'");
+    throw ServiceError(grpc::StatusCode::NOT_FOUND, "no hierarchy with id '" + id + "'",
+                       error_info(v1::ErrorInfo::HIERARCHY_NOT_FOUND, id));
   }
   return it->second;
 }
@@ -79,13 +82,15 @@ Snapshot Registry::snapshot(const std::string& id, std::uint64_t version) const 
   const EntryView& e = find(id).view;
   if (!e.snapshot.model) {
     throw ServiceError(grpc::StatusCode::FAILED_PRECONDITION,
-                       "hierarchy '" + id + "' is not analysed yet; run analyze first");
+                       "hierarchy '" + id + "' is not analysed yet; run analyze first",
+                       error_info(v1::ErrorInfo::NOT_ANALYSED, id));
   }
   if (version != 0 && version != e.snapshot.version) {
     throw ServiceError(grpc::StatusCode::FAILED_PRECONDITION,
                        "version " + std::to_string(version) + " of '" + id +
                            "' is not held; the current version is " +
-                           std::to_string(e.snapshot.version));
+                           std::to_string(e.snapshot.version),
+                       error_info(v1::ErrorInfo::VERSION_NOT_HELD, id, e.snapshot.version));
   }
   return e.snapshot;
 }
@@ -113,7 +118,8 @@ void Registry::reserve(std::size_t extra) const {
                        "the server's memory budget of " +
                            std::to_string(limits_.memory_budget_bytes >> 20) +
                            " MiB has no room for another " + std::to_string(extra >> 20) +
-                           " MiB");
+                           " MiB",
+                       limit_info("memory-budget-mb", limits_.memory_budget_bytes >> 20));
   }
 }
 
@@ -126,13 +132,15 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
     const auto it = entries_.find(id);
     if (it == entries_.end()) {
       throw ServiceError(grpc::StatusCode::ABORTED,
-                         "hierarchy '" + id + "' was deleted while it was being changed");
+                         "hierarchy '" + id + "' was deleted while it was being changed",
+                         error_info(v1::ErrorInfo::CONCURRENT_CHANGE, id));
     }
     EntryView& e = it->second.view;
     if (e.snapshot.version != based_on) {
       throw ServiceError(grpc::StatusCode::ABORTED,
                          "hierarchy '" + id + "' changed to version " +
-                             std::to_string(e.snapshot.version) + " meanwhile");
+                             std::to_string(e.snapshot.version) + " meanwhile",
+                         error_info(v1::ErrorInfo::CONCURRENT_CHANGE, id, e.snapshot.version));
     }
     e.held_bytes = input_bytes(*e.input) + model_bytes(*model);
     e.snapshot = Snapshot{std::move(model), based_on + 1};
@@ -167,7 +175,8 @@ std::optional<Snapshot> Registry::wait_for_change(const std::string& id, std::ui
   }
   const auto it = entries_.find(id);
   if (it == entries_.end()) {
-    throw ServiceError(grpc::StatusCode::NOT_FOUND, "hierarchy '" + id + "' was deleted");
+    throw ServiceError(grpc::StatusCode::NOT_FOUND, "hierarchy '" + id + "' was deleted",
+                       error_info(v1::ErrorInfo::HIERARCHY_NOT_FOUND, id));
   }
   if (it->second.view.snapshot.version != version) out = it->second.view.snapshot;
   return out;
@@ -188,7 +197,8 @@ Registry::StreamSlot Registry::acquire_stream() {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server already runs its maximum of " +
                            std::to_string(limits_.max_concurrent_streams) +
-                           " concurrent streams; try again later");
+                           " concurrent streams; try again later",
+                       limit_info("max-streams", std::uint64_t(limits_.max_concurrent_streams)));
   }
   return slot;
 }

@@ -21,19 +21,43 @@
 
 #include "mps/editing.h"
 #include "mps/stats.h"
+#include "mps/v1/mps.pb.h"
 
 namespace mps::server {
 
-/// An error that carries its gRPC status code (not-found, limits, version conflicts).
+/// An error that carries its gRPC status code (not-found, limits, version conflicts) and the
+/// ErrorInfo a client reads from the status details (a REASON_UNSPECIFIED one gets the code's
+/// usual reason in to_status).
 class ServiceError : public std::runtime_error {
  public:
-  ServiceError(grpc::StatusCode code, const std::string& message)
-      : std::runtime_error(message), code_(code) {}
+  ServiceError(grpc::StatusCode code, const std::string& message, v1::ErrorInfo info = {})
+      : std::runtime_error(message), code_(code), info_(std::move(info)) {}
   grpc::StatusCode code() const { return code_; }
+  const v1::ErrorInfo& info() const { return info_; }
 
  private:
   grpc::StatusCode code_;
+  v1::ErrorInfo info_;
 };
+
+/// ErrorInfo of a reason, with the hierarchy and its current version when they matter.
+inline v1::ErrorInfo error_info(v1::ErrorInfo::Reason reason, const std::string& id = {},
+                                std::uint64_t current_version = 0) {
+  v1::ErrorInfo info;
+  info.set_reason(reason);
+  info.set_id(id);
+  info.set_current_version(current_version);
+  return info;
+}
+
+/// ErrorInfo of an exceeded limit: its mps-server option and value.
+inline v1::ErrorInfo limit_info(const std::string& option, std::uint64_t value) {
+  v1::ErrorInfo info;
+  info.set_reason(v1::ErrorInfo::LIMIT_EXCEEDED);
+  info.set_limit(option);
+  info.set_limit_value(value);
+  return info;
+}
 
 struct Limits {
   /// Largest upload payload; also gRPC's receive limit is max_message_bytes per message.

@@ -13,11 +13,14 @@ namespace {
 
 using Clock = std::chrono::steady_clock;
 
-// Runs `body`, mapping whatever it throws to a status.
+// Runs `body`, mapping whatever it throws to a status; an error it returns without details
+// gets its code's ErrorInfo (see error_status).
 template <typename Body>
 grpc::Status guarded(Body&& body) {
   try {
-    return body();
+    const grpc::Status status = body();
+    if (status.ok() || !status.error_details().empty()) return status;
+    return error_status(status.error_code(), status.error_message());
   } catch (...) {
     return to_status(std::current_exception());
   }
@@ -37,10 +40,11 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
     }
     const v1::UploadHeader header = message.header();
     if (header.total_bytes() > limits.max_upload_bytes) {
-      return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+      return error_status(grpc::StatusCode::RESOURCE_EXHAUSTED,
                           "the upload has " + std::to_string(header.total_bytes()) +
                               " bytes; the server's limit is " +
-                              std::to_string(limits.max_upload_bytes));
+                              std::to_string(limits.max_upload_bytes),
+                          limit_info("max-upload-mb", limits.max_upload_bytes >> 20));
     }
     std::string payload;
     payload.reserve(header.total_bytes());
@@ -49,9 +53,10 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
         return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "a second upload header");
       }
       if (payload.size() + message.chunk().size() > limits.max_upload_bytes) {
-        return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+        return error_status(grpc::StatusCode::RESOURCE_EXHAUSTED,
                             "the upload exceeds the server's limit of " +
-                                std::to_string(limits.max_upload_bytes) + " bytes");
+                                std::to_string(limits.max_upload_bytes) + " bytes",
+                            limit_info("max-upload-mb", limits.max_upload_bytes >> 20));
       }
       payload += message.chunk();
     }
@@ -145,10 +150,12 @@ grpc::Status MpsService::Edit(grpc::ServerContext* /*context*/, const v1::EditRe
     const Snapshot snapshot = registry_.snapshot(request->id());
     if (request->expected_version() != 0 && request->expected_version() != snapshot.version) {
       // A test-and-set conflict, like the one install() reports: ABORTED (see mps.proto).
-      return grpc::Status(grpc::StatusCode::ABORTED,
+      return error_status(grpc::StatusCode::ABORTED,
                           "expected version " + std::to_string(request->expected_version()) +
                               " of '" + request->id() + "', but the current version is " +
-                              std::to_string(snapshot.version));
+                              std::to_string(snapshot.version),
+                          error_info(v1::ErrorInfo::VERSION_MISMATCH, request->id(),
+                                     snapshot.version));
     }
     const auto start = Clock::now();
     EditOutcome outcome = apply_edit(*snapshot.model, *request);

@@ -47,6 +47,56 @@ TEST(ErrorMapping, OneFunctionMapsEveryKind) {
   EXPECT_EQ(status(std::runtime_error("boom")).error_code(), grpc::StatusCode::INTERNAL);
 }
 
+// The ErrorInfo inside a status' details (a google.rpc.Status, here v1::RpcStatus).
+v1::ErrorInfo info_of(const grpc::Status& s) {
+  v1::RpcStatus status;
+  EXPECT_TRUE(status.ParseFromString(s.error_details()));
+  EXPECT_EQ(status.code(), static_cast<int>(s.error_code()));
+  EXPECT_EQ(status.message(), s.error_message());
+  v1::ErrorInfo info;
+  EXPECT_EQ(status.details_size(), 1);
+  if (status.details_size() == 1) {
+    EXPECT_EQ(status.details(0).type_url(), "type.googleapis.com/mps.v1.ErrorInfo");
+    EXPECT_TRUE(status.details(0).UnpackTo(&info));
+  }
+  return info;
+}
+
+grpc::Status status_of(const std::function<void()>& f) {
+  try {
+    f();
+  } catch (...) {
+    return to_status(std::current_exception());
+  }
+  return grpc::Status::OK;
+}
+
+TEST(ErrorMapping, EveryErrorCarriesAnErrorInfoInItsDetails) {
+  EXPECT_EQ(info_of(status_of([] { throw InvalidInput("x"); })).reason(),
+            v1::ErrorInfo::INVALID_REQUEST);
+  EXPECT_EQ(info_of(status_of([] { throw std::runtime_error("boom"); })).reason(),
+            v1::ErrorInfo::SERVER_ERROR);
+  EXPECT_EQ(info_of(status_of([] { throw Cancelled(); })).reason(),
+            v1::ErrorInfo::CALL_CANCELLED);
+  Limits limits;
+  limits.max_hierarchies = 1;
+  Registry registry(limits);
+  const std::string id = registry.add("a", test::sphere(100));
+  v1::ErrorInfo info = info_of(status_of([&] { registry.add("b", test::sphere(100)); }));
+  EXPECT_EQ(info.reason(), v1::ErrorInfo::LIMIT_EXCEEDED);
+  EXPECT_EQ(info.limit(), "max-hierarchies");
+  EXPECT_EQ(info.limit_value(), 1u);
+  info = info_of(status_of([&] { registry.view("nope"); }));
+  EXPECT_EQ(info.reason(), v1::ErrorInfo::HIERARCHY_NOT_FOUND);
+  EXPECT_EQ(info.id(), "nope");
+  info = info_of(status_of([&] { registry.snapshot(id); }));
+  EXPECT_EQ(info.reason(), v1::ErrorInfo::NOT_ANALYSED);
+  EXPECT_EQ(info.id(), id);
+  // A status built directly gets its code's reason.
+  EXPECT_EQ(info_of(error_status(grpc::StatusCode::ABORTED, "x")).reason(),
+            v1::ErrorInfo::CONCURRENT_CHANGE);
+}
+
 TEST(Registry, LimitsAnswerResourceExhausted) {
   Limits limits;
   limits.max_hierarchies = 2;
@@ -423,6 +473,10 @@ TEST_F(ServiceLogic, FollowersWakeOnANewVersionAndOnDelete) {
   EXPECT_EQ(code_of([&] { registry.wait_for_change(id, 2, std::chrono::seconds(1)); }),
             grpc::StatusCode::NOT_FOUND);
   EXPECT_EQ(code_of([&] { registry.install(id, 2, outcome_->model); }), grpc::StatusCode::ABORTED);
+  const v1::ErrorInfo deleted =
+      info_of(status_of([&] { registry.install(id, 2, outcome_->model); }));
+  EXPECT_EQ(deleted.reason(), v1::ErrorInfo::CONCURRENT_CHANGE);
+  EXPECT_EQ(deleted.id(), id);
 }
 
 }  // namespace

@@ -5,7 +5,8 @@ only python3-grpcio and python3-numpy; levels travel as raw little-endian floats
 needed. The stubs under mps_client._pb are generated at build time (see CMakeLists.txt).
 """
 
+from ._pb import mps_pb2 as pb
 from .client import Client, Level, MpsError, UploadResult
 from .reflection import ReflectionClient
 
-__all__ = ["Client", "Level", "MpsError", "UploadResult", "ReflectionClient"]
+__all__ = ["Client", "Level", "MpsError", "UploadResult", "ReflectionClient", "pb"]

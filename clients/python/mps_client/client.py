@@ -30,12 +30,28 @@ _RAW = {
 
 
 class MpsError(Exception):
-    """A failed call: `code` is the grpc.StatusCode, `details` the server's one-line reason."""
+    """A failed call: `code` is the grpc.StatusCode, `details` the server's one-line reason,
+    `info` the server's mps.v1.ErrorInfo (reason, id, current_version, limit) or None."""
 
-    def __init__(self, code: grpc.StatusCode, details: str):
+    def __init__(self, code: grpc.StatusCode, details: str,
+                 info: Optional[mps_pb2.ErrorInfo] = None):
         super().__init__(f"{code.name}: {details}")
         self.code = code
         self.details = details
+        self.info = info
+
+    @classmethod
+    def from_rpc(cls, error: grpc.RpcError) -> "MpsError":
+        """Reads the ErrorInfo from the status details (a google.rpc.Status in the
+        grpc-status-details-bin trailer)."""
+        info = None
+        for key, value in error.trailing_metadata() or ():
+            if key == "grpc-status-details-bin":
+                for detail in mps_pb2.RpcStatus.FromString(value).details:
+                    candidate = mps_pb2.ErrorInfo()
+                    if detail.Unpack(candidate):
+                        info = candidate
+        return cls(error.code(), error.details(), info)
 
 
 @dataclasses.dataclass
@@ -106,7 +122,7 @@ class Client:
         try:
             return method(request, timeout=timeout or self.timeout)
         except grpc.RpcError as e:
-            raise MpsError(e.code(), e.details()) from None
+            raise MpsError.from_rpc(e) from None
 
     # --- health ----------------------------------------------------------------------------
 
@@ -153,7 +169,7 @@ class Client:
                 elif message.HasField("summary"):
                     summary = message.summary
         except grpc.RpcError as e:
-            raise MpsError(e.code(), e.details()) from None
+            raise MpsError.from_rpc(e) from None
         if summary is None:
             raise MpsError(grpc.StatusCode.INTERNAL, "the analysis ended without a summary")
         return summary
@@ -208,7 +224,7 @@ class Client:
         try:
             yield from _assemble(call)
         except grpc.RpcError as e:
-            raise MpsError(e.code(), e.details()) from None
+            raise MpsError.from_rpc(e) from None
         finally:
             call.cancel()
 

@@ -1,4 +1,4 @@
-"""Starts mps-server ($MPS_SERVER_BIN) on a free loopback port for a test, as the C++ e2e tests do."""
+"""Starts mps-server ($MPS_SERVER_BIN) on a free loopback port, as the C++ e2e tests do."""
 
 import os
 import signal

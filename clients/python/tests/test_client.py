@@ -5,7 +5,7 @@ import unittest
 import grpc
 import numpy as np
 
-from mps_client import Client, MpsError
+from mps_client import Client, MpsError, pb
 from server_process import ServerProcess, bumpy_sphere
 
 POINTS = 3000
@@ -74,9 +74,26 @@ class ClientAgainstServer(unittest.TestCase):
         with self.assertRaises(MpsError) as e:
             self.client.info("h999")
         self.assertEqual(e.exception.code, grpc.StatusCode.NOT_FOUND)
+        self.assertEqual(e.exception.info.reason, pb.ErrorInfo.HIERARCHY_NOT_FOUND)
+        self.assertEqual(e.exception.info.id, "h999")
         with self.assertRaises(MpsError) as e:
             list(self.client.stream_levels(self.id, start=42))
         self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
+        self.assertEqual(e.exception.info.reason, pb.ErrorInfo.INVALID_REQUEST)
+
+    def test_limits_name_their_option(self):
+        limited = ServerProcess("--max-hierarchies", "1")
+        try:
+            with Client(limited.address) as client:
+                client.upload(self.input[:100])
+                with self.assertRaises(MpsError) as e:
+                    client.upload(self.input[:100])
+        finally:
+            self.assertEqual(limited.stop(), 0)
+        self.assertEqual(e.exception.code, grpc.StatusCode.RESOURCE_EXHAUSTED)
+        self.assertEqual(e.exception.info.reason, pb.ErrorInfo.LIMIT_EXCEEDED)
+        self.assertEqual(e.exception.info.limit, "max-hierarchies")
+        self.assertEqual(e.exception.info.limit_value, 1)
 
 
 class Editing(unittest.TestCase):
@@ -113,6 +130,11 @@ class Editing(unittest.TestCase):
             self.client.deform(id, 0, m, expected_version=1)
         self.assertEqual(e.exception.code, grpc.StatusCode.ABORTED)
         self.assertIn("current version is 2", e.exception.details)
+        # ... with the structured cause in the status details.
+        info = e.exception.info
+        self.assertEqual(info.reason, pb.ErrorInfo.VERSION_MISMATCH)
+        self.assertEqual(info.id, id)
+        self.assertEqual(info.current_version, 2)
         self.assertEqual(self.client.info(id).version, 2)
 
     def test_positions_region_and_band_scaling_each_make_a_version(self):
