@@ -1,6 +1,8 @@
 // Fuzz entry point for everything that decodes bytes from outside: the point-set readers (PLY,
-// OBJ, OFF, XYZ, Draco) and the wire decoders (Draco point payloads, detail payloads). The first
-// byte picks the decoder; the rest is the payload. A decoder may only return or throw
+// OBJ, OFF, XYZ, Draco) and the wire decoders (Draco and raw point payloads, detail payloads).
+// The first byte picks the decoder; the rest is the payload. The raw decoder shares Draco's case
+// (so the corpus keeps its mapping): its point count, from a chunk, is the payload's first 8
+// bytes, and that byte's low bits pick the precision and the normals. A decoder may only return or throw
 // mps::InvalidInput: a crash, a hang, a sanitizer report or another exception is a bug.
 
 #include <cstddef>
@@ -10,6 +12,23 @@
 #include "mps/error.h"
 #include "mps/io.h"
 #include "mps/wire/codec.h"
+#include "mps/wire/raw.h"
+
+namespace {
+
+void decode_raw(std::string_view bytes, std::uint8_t selector) {
+  if (bytes.size() < 8) return;
+  std::uint64_t count = 0;
+  for (int i = 0; i < 8; ++i) count |= std::uint64_t(std::uint8_t(bytes[i])) << (8 * i);
+  try {
+    mps::wire::decode_raw_points(bytes.substr(8), count, (selector & 8) != 0,
+                                 (selector & 16) != 0 ? mps::wire::RawPrecision::kFloat64
+                                                      : mps::wire::RawPrecision::kFloat32);
+  } catch (const mps::InvalidInput&) {
+  }
+}
+
+}  // namespace
 
 extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
   if (size == 0) return 0;
@@ -21,7 +40,10 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
       case 2: mps::read_point_set(bytes, mps::FileFormat::kOff); break;
       case 3: mps::read_point_set(bytes, mps::FileFormat::kXyz); break;
       case 4: mps::read_point_set(bytes, mps::FileFormat::kDraco); break;
-      case 5: mps::wire::decode_points(bytes); break;
+      case 5:
+        decode_raw(bytes, data[0]);
+        mps::wire::decode_points(bytes);
+        break;
       case 6: mps::wire::decode_details(bytes, 1000); break;
     }
   } catch (const mps::InvalidInput&) {

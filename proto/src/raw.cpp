@@ -71,8 +71,11 @@ std::string encode_raw_points(const PointSet& points, RawPrecision precision) {
 
 PointSet decode_raw_points(std::string_view bytes, std::size_t point_count, bool has_normals,
                            RawPrecision precision) {
-  const std::size_t expected = raw_points_bytes(point_count, has_normals, precision);
-  if (bytes.size() != expected) {
+  // point_count comes from outside too: compare by division, so a huge count cannot wrap the
+  // product around to the payload's size.
+  const std::size_t per_point = 3 * number_bytes(precision) * (has_normals ? 2 : 1);
+  const std::size_t expected = point_count * per_point;
+  if (bytes.size() % per_point != 0 || bytes.size() / per_point != point_count) {
     throw InvalidInput("raw payload of " + std::to_string(point_count) + " points has " +
                        std::to_string(bytes.size()) + " bytes, expected " +
                        std::to_string(expected));

@@ -384,6 +384,12 @@ TEST_F(ServiceLogic, RawEncodingsCarryTheLevelsAsLittleEndianFloats) {
                                       wire::RawPrecision::kFloat32);
             }),
             grpc::StatusCode::INVALID_ARGUMENT);
+  // A count whose byte size wraps around to the payload's (2^60 * 48 = 0 mod 2^64).
+  EXPECT_EQ(code_of([&] {
+              wire::decode_raw_points("", std::size_t(1) << 60, true,
+                                      wire::RawPrecision::kFloat64);
+            }),
+            grpc::StatusCode::INVALID_ARGUMENT);
 }
 
 TEST_F(ServiceLogic, EncodingNegotiationRefusesWhatCannotFit) {

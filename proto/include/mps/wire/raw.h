@@ -23,7 +23,8 @@ std::size_t raw_points_bytes(std::size_t points, bool has_normals, RawPrecision 
 std::string encode_raw_points(const PointSet& points, RawPrecision precision);
 
 /// The inverse. `point_count` and `has_normals` come from the level's chunk; InvalidInput when the
-/// payload's size does not match them. Does not check finiteness.
+/// payload's size does not match them (whatever the count, however large). Does not check
+/// finiteness.
 PointSet decode_raw_points(std::string_view bytes, std::size_t point_count, bool has_normals,
                            RawPrecision precision);
 
