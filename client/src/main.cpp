@@ -106,7 +106,7 @@ int main(int argc, char** argv) {
   c_deform->add_option("--center", deform.center, "region centre x,y,z")->delimiter(',');
   c_deform->add_option("--radius", deform.radius, "region radius");
   c_deform->add_option("--expect-version", deform.expect_version,
-                       "refuse unless the current version is V");
+                       "refuse (ABORTED) unless the current version is V");
 
   ScaleOptions scale;
   auto* c_scale = app.add_subcommand("scale", "commit band-scaling factors");
@@ -115,7 +115,7 @@ int main(int argc, char** argv) {
       ->delimiter(',')
       ->required();
   c_scale->add_option("--expect-version", scale.expect_version,
-                      "refuse unless the current version is V");
+                      "refuse (ABORTED) unless the current version is V");
 
   std::string delete_id;
   auto* c_delete = app.add_subcommand("delete", "delete a hierarchy");

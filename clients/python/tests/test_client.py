@@ -164,6 +164,17 @@ class Editing(unittest.TestCase):
         moved = first.positions + [2, 0, 0]
         self.assertLessEqual(normalized_rms(second.positions, moved, first.positions), 1e-6)
 
+    def test_uploaded_normals_are_kept(self):
+        normals = self.input / np.linalg.norm(self.input, axis=1)[:, None]
+        up = self.client.upload(self.input, normals, name="with normals")
+        self.assertTrue(up.has_normals)
+        info = self.client.info(up.id)
+        self.assertTrue(info.input_has_normals)
+        np.testing.assert_array_equal(
+            [info.bounding_box.min.x, info.bounding_box.min.y, info.bounding_box.min.z],
+            self.input.min(axis=0))
+        self.client.delete(up.id)
+
     def test_list_follows_its_pages_in_creation_order(self):
         ids = [self.client.upload(self.input[:200], name=f"n{i}").id for i in range(5)]
         page = self.client.list_page(page_size=2)
