@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The main job: start mps-server on a free loopback port, generate the two built-in models (a
 # bumpy surface with a boundary, a closed detailed blob), upload, analyse, stream every level,
-# deform one and band-scale the other, write the levels as PLY files and print a summary.
+# deform one and band-scale the other, write the levels as PLY files, draw each as a PNG beside
+# it (and one strip of levels per model and result), and print a summary.
 #
 #   scripts/demo.sh [BUILD_DIR] [OUT_DIR]      (defaults: build, mps-demo-output)
 #
@@ -40,7 +41,7 @@ echo "== server listening on $address"
 "$mps_bin" generate --shape bumps --points 40000 --out "$out/bumps.ply" >/dev/null
 "$mps_bin" generate --shape blob --points 40000 --out "$out/blob.ply" >/dev/null
 
-declare -A ids
+declare -A ids strip_levels
 for model in bumps blob; do
   ids[$model]=$(mps upload "$out/$model.ply" --name "$model" 2>/dev/null)
   echo "== $model: uploaded as ${ids[$model]}"
@@ -49,6 +50,10 @@ for model in bumps blob; do
   mps stream "${ids[$model]}" --out "$out/$model/original"
   echo "== $model: streaming every level (details mode, synthesized here)"
   mps stream "${ids[$model]}" --out "$out/$model/details" --mode details
+  n=$(mps --json info "${ids[$model]}" | grep -o '"level":' | wc -l)
+  strip_levels[$model]=$(seq -s, 0 $((n - 1)))
+  mps render "${ids[$model]}" --level "${strip_levels[$model]}" --width 256 --height 256 \
+    --out "$out/$model/original/strip.png"
 done
 
 # A twist of the bumpy surface's level-0 region around (0.5, 0, 0) with fall-off, and a band
@@ -64,6 +69,17 @@ factors=$(awk -v n=$((levels - 1)) 'BEGIN{for(i=0;i<n;i++){f=(i==n-1)?2:(i==n-2?
 mps scale "${ids[blob]}" --factors "$factors" --expect-version 1
 mps stream "${ids[blob]}" --out "$out/blob/scaled"
 
+# A picture beside every PLY file, and a strip of the levels of every result: the levels of both
+# models (the paper's Figures 6-7), the deformed bumps and the band-scaled blob (Figures 8-9).
+echo "== drawing every level (PNG beside each PLY)"
+for ply in "$out"/*/*/level_*.ply; do
+  mps render "$ply" --out "${ply%.ply}.png" --width 384 --height 384 >/dev/null
+done
+mps render "${ids[bumps]}" --level "${strip_levels[bumps]}" --width 256 --height 256 \
+  --out "$out/bumps/deformed/strip.png"
+mps render "${ids[blob]}" --level "${strip_levels[blob]}" --width 256 --height 256 \
+  --out "$out/blob/scaled/strip.png"
+
 echo "== summary"
 mps list
 for model in bumps blob; do
@@ -71,4 +87,4 @@ for model in bumps blob; do
     printf '%-28s %s\n' "$d" "$(ls "$d" | tr '\n' ' ')"
   done
 done
-echo "== PLY files are in $out/"
+echo "== PLY and PNG files are in $out/"

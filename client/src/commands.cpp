@@ -3,12 +3,14 @@
 #include <grpcpp/grpcpp.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
 #include <iterator>
+#include <map>
 #include <memory>
 #include <sstream>
 
@@ -20,6 +22,7 @@
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/assembler.h"
 #include "mps/wire/codec.h"
+#include "render.h"
 
 namespace mps::client {
 namespace {
@@ -671,6 +674,100 @@ int run_health(const GlobalOptions& g) {
   const bool serving = response.status() == grpc::health::v1::HealthCheckResponse::SERVING;
   print(g, Json::object().set("serving", serving), serving ? "SERVING\n" : "NOT_SERVING\n");
   return serving ? 0 : 1;
+}
+
+int run_render(const GlobalOptions& g, const RenderCommandOptions& o) {
+  if (lower_extension(o.out) != ".png") {
+    throw CommandError("--out must end in .png, got '" + o.out + "'");
+  }
+  const auto begin = Clock::now();
+  std::vector<PointSet> sets;
+  std::vector<int> levels;
+  std::uint64_t version = 0;
+  const bool local = fs::is_regular_file(o.source);
+  if (local) {
+    if (!o.levels.empty() || o.version != 0) {
+      throw CommandError("--level and --version name levels of a hierarchy, not of a file");
+    }
+    sets.push_back(read_point_set(o.source));
+  } else {
+    // One points-mode stream from the coarsest level asked for to the finest.
+    Connection connection(g);
+    levels = o.levels;
+    if (levels.empty()) levels.push_back(finest_level(connection, o.source));
+    for (int l : levels) {
+      if (l < 0) throw CommandError("--level must be >= 0, got " + std::to_string(l));
+    }
+    const auto [lo, hi] = std::minmax_element(levels.begin(), levels.end());
+    v1::StreamLevelsRequest request = stream_request(o.source, *lo, *hi, TransferOptions{});
+    request.set_version(o.version);
+    auto context = connection.context();
+    auto reader = connection.stub().StreamLevels(context.get(), request);
+    wire::StreamAssembler assembler;
+    v1::StreamLevelsResponse message;
+    std::map<int, PointSet> received;
+    try {
+      while (reader->Read(&message)) {
+        if (auto level = assembler.add(message)) {
+          version = level->version;
+          received[level->level] = std::move(level->points);
+        }
+      }
+    } catch (const InvalidInput& e) {
+      context->TryCancel();
+      reader->Finish();
+      throw CommandError(std::string("DATA_LOSS: ") + e.what());
+    }
+    check(reader->Finish());
+    for (int l : levels) {
+      const auto it = received.find(l);
+      if (it == received.end()) {
+        throw CommandError("INTERNAL: the stream ended before level " + std::to_string(l));
+      }
+      sets.push_back(it->second);
+    }
+  }
+  const double fetch_seconds = ms_since(begin) / 1000;
+
+  const auto draw_start = Clock::now();
+  RenderOptions options;
+  options.width = o.width;
+  options.height = o.height;
+  options.azimuth_deg = o.azimuth;
+  options.elevation_deg = o.elevation;
+  // One frame for every picture of a strip, so that the levels line up.
+  std::vector<const PointSet*> pointers;
+  for (const PointSet& s : sets) pointers.push_back(&s);
+  options.frame = fit_frame(pointers);
+  std::vector<Image> pictures;
+  std::size_t points = 0;
+  for (const PointSet& s : sets) {
+    pictures.push_back(render_splats(s, options));
+    points += s.size();
+  }
+  const Image image = pictures.size() == 1 ? std::move(pictures.front()) : hstack(pictures);
+  write_png(o.out, image);
+  const double render_seconds = ms_since(draw_start) / 1000;
+
+  Json level_list = Json::array();
+  for (int l : levels) level_list.push(l);
+  std::ostringstream text;
+  text << (local ? o.source : o.source + " version " + std::to_string(version)) << ": " << points
+       << " points drawn in " << render_seconds * 1000 << " ms -> " << o.out << " (" << image.width
+       << "x" << image.height << ")\n";
+  Json json = Json::object()
+                  .set("source", o.source)
+                  .set("local", local)
+                  .set("points", points)
+                  .set("width", image.width)
+                  .set("height", image.height)
+                  .set("covered_pixels", image.covered)
+                  .set("fetch_seconds", fetch_seconds)
+                  .set("render_seconds", render_seconds)
+                  .set("out", o.out);
+  if (!local) json.set("version", version).set("levels", std::move(level_list));
+  print(g, json, text.str());
+  return 0;
 }
 
 }  // namespace mps::client

@@ -105,4 +105,19 @@ int run_generate(const GlobalOptions& g, const GenerateOptions& o);
 
 int run_health(const GlobalOptions& g);
 
+struct RenderCommandOptions {
+  /// A hierarchy id, or a point-set file here (.ply .drc .obj .off .xyz): an existing file wins.
+  std::string source;
+  /// With an id: the levels to draw, side by side left to right in one PNG (default: the finest).
+  std::vector<int> levels;
+  std::uint64_t version = 0;  ///< with an id: the version to read (0: the current one)
+  std::string out;            ///< FILE.png
+  int width = 512;            ///< pixels per picture
+  int height = 512;
+  double azimuth = -60;       ///< degrees about +z, from +x
+  double elevation = 35;      ///< degrees above the xy plane
+};
+/// Draws levels (or a local file) as shaded splats into a PNG (render.h).
+int run_render(const GlobalOptions& g, const RenderCommandOptions& o);
+
 }  // namespace mps::client

@@ -131,6 +131,28 @@ int main(int argc, char** argv) {
 
   auto* c_health = app.add_subcommand("health", "query the server's standard health service");
 
+  RenderCommandOptions render;
+  auto* c_render = app.add_subcommand(
+      "render", "draw levels of a hierarchy, or a local point-set file, as shaded splats (PNG)");
+  c_render->add_option("SOURCE", render.source,
+                       "hierarchy id, or a point-set file (.ply .drc .obj .off .xyz)")
+      ->required();
+  c_render->add_option("--level", render.levels,
+                       "level L, or L1,L2,... side by side (default: the finest; ids only)")
+      ->delimiter(',');
+  c_render->add_option("--version", render.version, "version to read (default: the current)");
+  c_render->add_option("--out", render.out, "FILE.png")->required();
+  c_render->add_option("--width", render.width, "pixels per picture")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 8192));
+  c_render->add_option("--height", render.height, "pixels")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 8192));
+  c_render->add_option("--azimuth", render.azimuth, "view direction, degrees about +z from +x")
+      ->capture_default_str();
+  c_render->add_option("--elevation", render.elevation, "view direction, degrees above xy")
+      ->capture_default_str();
+
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp& e) {
@@ -155,6 +177,7 @@ int main(int argc, char** argv) {
     if (c_export->parsed()) return run_export(g, export_options);
     if (c_generate->parsed()) return run_generate(g, generate);
     if (c_health->parsed()) return run_health(g);
+    if (c_render->parsed()) return run_render(g, render);
   } catch (const std::exception& e) {
     std::cerr << "mps: error: " << e.what() << "\n";
     return 1;

@@ -19,3 +19,6 @@ target_compile_definitions(e2e_test PRIVATE
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>"
   MPS_DRACO_ENCODER="${MPS_DRACO_ENCODER}"
   MPS_DRACO_DECODER="${MPS_DRACO_DECODER}")
+
+# The client's splat renderer (no network).
+mps_service_test(render_test mps_render)

@@ -211,6 +211,36 @@ TEST_F(ServiceE2E, RigidEditOfTheCoarsestLevelMovesTheFinestAndStaleVersionsAreR
   EXPECT_NE(stale_scale.err.find("FAILED_PRECONDITION"), std::string::npos);
 }
 
+TEST_F(ServiceE2E, RenderDrawsLevelsOfAHierarchyAndLocalFiles) {
+  const std::string id = prepare("blob", 4000);
+  ASSERT_GE(levels_, 2);
+  const std::string strip = path("strip.png");
+  const JsonValue j = client_->ok({"render", id, "--level", "0," + std::to_string(levels_ - 1),
+                                   "--width", "96", "--height", "80", "--out", strip});
+  EXPECT_EQ(j["width"].integer(), 2 * 96);
+  EXPECT_EQ(j["height"].integer(), 80);
+  EXPECT_EQ(j["version"].integer(), 1);
+  EXPECT_GT(j["covered_pixels"].integer(), 2 * 96 * 80 / 10);
+  const std::string png = slurp(strip);
+  ASSERT_GT(png.size(), 8u);
+  EXPECT_EQ(png.substr(1, 3), "PNG");
+  // A local file: no server needed, the same picture as its level from the server.
+  const std::string file = path("coarse.ply");
+  client_->ok({"fetch", id, "--level", "0", "--out", file});
+  const JsonValue local = client_->ok({"render", file, "--out", path("local.png")});
+  EXPECT_TRUE(local["local"].boolean());
+  EXPECT_GT(local["covered_pixels"].integer(), 0);
+  // Errors: a version not held, a level out of range, a wrong extension.
+  for (const auto& args : std::vector<std::vector<std::string>>{
+           {"render", id, "--version", "7", "--out", path("x.png")},
+           {"render", id, "--level", "99", "--out", path("x.png")},
+           {"render", id, "--out", path("x.jpg")}}) {
+    const Result r = client_->run(args);
+    EXPECT_NE(r.code, 0) << args[2];
+    EXPECT_FALSE(fs::exists(path("x.png")));
+  }
+}
+
 TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
   PointSet input;
   const std::string id = prepare("bumps", 4000, &input);
