@@ -76,6 +76,23 @@ DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
   return out;
 }
 
+// Points whose position an edit changed (bit for bit: an identity moves none).
+std::size_t moved_points(const PointSet& before, const PointSet& after) {
+  std::size_t moved = 0;
+  for (std::size_t i = 0; i < before.size(); ++i) {
+    if (before.positions[i] != after.positions[i]) ++moved;
+  }
+  return moved;
+}
+
+// Band factors equal as committed: missing entries are 1.
+bool same_factors(const std::vector<Scalar>& a, const std::vector<Scalar>& b) {
+  for (std::size_t i = 0; i < std::max(a.size(), b.size()); ++i) {
+    if ((i < a.size() ? a[i] : 1) != (i < b.size() ? b[i] : 1)) return false;
+  }
+  return true;
+}
+
 }  // namespace
 
 grpc::Status to_status(std::exception_ptr error) {
@@ -146,8 +163,10 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
       const int level = checked_level(model, request.affine().level(), "level");
       PointSet points = model.level(level);
       transform_points(points, wire::affine(request.affine().transform()));
-      out.points_moved = points.size();
-      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      out.points_moved = moved_points(model.level(level), points);
+      if (out.points_moved > 0) {
+        out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      }
       break;
     }
     case v1::EditRequest::kRegion: {
@@ -157,10 +176,12 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
         throw InvalidInput("region radius must be a positive number");
       }
       PointSet points = model.level(level);
-      out.points_moved = transform_region(points, wire::affine(edit.transform()),
-                                          wire::vec3(edit.center(), "center"), edit.radius(),
-                                          model.hierarchy().normal_k);
-      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      transform_region(points, wire::affine(edit.transform()), wire::vec3(edit.center(), "center"),
+                       edit.radius(), model.hierarchy().normal_k);
+      out.points_moved = moved_points(model.level(level), points);
+      if (out.points_moved > 0) {
+        out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      }
       break;
     }
     case v1::EditRequest::kPositions: {
@@ -177,14 +198,18 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
       }
       PointSet points = model.level(level);
       set_positions(points, indices, positions, model.hierarchy().normal_k);
-      out.points_moved = indices.size();
-      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      out.points_moved = moved_points(model.level(level), points);
+      if (out.points_moved > 0) {
+        out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      }
       break;
     }
     case v1::EditRequest::kBandScaling: {
       std::vector<Scalar> factors = wire::band_factors(
           request.band_scaling().factors(), static_cast<std::size_t>(model.level_count() - 1));
-      out.model = std::make_shared<const Model>(model.with_band_factors(std::move(factors)));
+      if (!same_factors(factors, model.synthesis_options().band_factors)) {
+        out.model = std::make_shared<const Model>(model.with_band_factors(std::move(factors)));
+      }
       break;
     }
     case v1::EditRequest::OPERATION_NOT_SET:

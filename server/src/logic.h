@@ -42,7 +42,10 @@ AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& o
                              const ProgressCallback& progress = {});
 
 struct EditOutcome {
+  /// Null when the edit changes nothing (no point moves, or band factors equal to the committed
+  /// ones): it creates no version.
   std::shared_ptr<const Model> model;
+  /// Points of the edited level whose position changed (0 for band scaling).
   std::size_t points_moved = 0;
 };
 /// The Model after one edit of `model`. INVALID_ARGUMENT for a bad level, transform or index.

@@ -152,8 +152,10 @@ grpc::Status MpsService::Edit(grpc::ServerContext* /*context*/, const v1::EditRe
     const auto start = Clock::now();
     EditOutcome outcome = apply_edit(*snapshot.model, *request);
     const double seconds = std::chrono::duration<double>(Clock::now() - start).count();
+    // An edit that changes nothing is answered as what it is: the same version.
     const std::uint64_t version =
-        registry_.install(request->id(), snapshot.version, std::move(outcome.model));
+        outcome.model ? registry_.install(request->id(), snapshot.version, std::move(outcome.model))
+                      : snapshot.version;
     response->set_id(request->id());
     response->set_version(version);
     response->set_points_moved(outcome.points_moved);

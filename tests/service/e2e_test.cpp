@@ -241,6 +241,26 @@ TEST_F(ServiceE2E, RenderDrawsLevelsOfAHierarchyAndLocalFiles) {
   }
 }
 
+TEST_F(ServiceE2E, AnEditThatMovesNothingAnswersTheSameVersion) {
+  const std::string id = prepare("bumps", 3000, nullptr, 4);
+  const JsonValue same = client_->ok(
+      {"deform", id, "--level", "0", "--transform", "1,0,0,0,0,1,0,0,0,0,1,0", "--expect-version",
+       "1"});
+  EXPECT_EQ(same["version"].integer(), 1);
+  EXPECT_EQ(same["points_moved"].integer(), 0);
+  // A region around no point moves nothing either.
+  const JsonValue far = client_->ok({"deform", id, "--level", "0", "--transform",
+                                     "1,0,0,0,0,1,0,0,0,0,1,0.5", "--center", "40,40,40",
+                                     "--radius", "1"});
+  EXPECT_EQ(far["version"].integer(), 1);
+  EXPECT_EQ(far["points_moved"].integer(), 0);
+  EXPECT_EQ(client_->ok({"info", id})["version"].integer(), 1);
+  const JsonValue moved = client_->ok(
+      {"deform", id, "--level", "0", "--transform", "1,0,0,0,0,1,0,0,0,0,1,0.5"});
+  EXPECT_EQ(moved["version"].integer(), 2);
+  EXPECT_GT(moved["points_moved"].integer(), 0);
+}
+
 TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
   PointSet input;
   const std::string id = prepare("bumps", 4000, &input);

@@ -9,6 +9,7 @@
 #include "mps/error.h"
 #include "mps/wire/assembler.h"
 #include "registry.h"
+#include "service.h"
 #include "shapes.h"
 
 namespace mps::server {
@@ -278,6 +279,73 @@ TEST_F(ServiceLogic, FollowersWakeOnANewVersionAndOnDelete) {
   EXPECT_EQ(code_of([&] { registry.wait_for_change(id, 2, std::chrono::seconds(1)); }),
             grpc::StatusCode::NOT_FOUND);
   EXPECT_EQ(code_of([&] { registry.install(id, 2, outcome_->model); }), grpc::StatusCode::ABORTED);
+}
+
+v1::EditRequest affine_edit(const std::string& id, int level, const Affine3x4& m) {
+  v1::EditRequest edit;
+  edit.set_id(id);
+  edit.mutable_affine()->set_level(std::uint32_t(level));
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 4; ++c) edit.mutable_affine()->add_transform(m(r, c));
+  return edit;
+}
+
+TEST_F(ServiceLogic, AnEditThatMovesNothingCreatesNoVersion) {
+  const Model& model = *outcome_->model;
+  // apply_edit: every kind of edit that changes nothing says so.
+  const EditOutcome identity = apply_edit(model, affine_edit("h1", 1, identity_affine()));
+  EXPECT_EQ(identity.model, nullptr);
+  EXPECT_EQ(identity.points_moved, 0u);
+  v1::EditRequest region = affine_edit("h1", 0, identity_affine());
+  {
+    Affine3x4 shift = identity_affine();
+    shift(2, 3) = 0.3;
+    v1::RegionEdit* r = region.mutable_region();
+    r->set_level(0);
+    for (int i = 0; i < 12; ++i) r->add_transform(shift(i / 4, i % 4));
+    for (double c : {50.0, 50.0, 50.0}) r->add_center(c);  // far from every point
+    r->set_radius(0.5);
+  }
+  EXPECT_EQ(apply_edit(model, region).model, nullptr);
+  v1::EditRequest same_positions;
+  same_positions.mutable_positions()->set_level(0);
+  for (Index i : {Index(3), Index(7)}) {
+    same_positions.mutable_positions()->add_indices(i);
+    for (int c = 0; c < 3; ++c) same_positions.mutable_positions()->add_positions(model.level(0).positions[i][c]);
+  }
+  EXPECT_EQ(apply_edit(model, same_positions).model, nullptr);
+  v1::EditRequest ones;
+  for (int i = 0; i < model.level_count() - 1; ++i) ones.mutable_band_scaling()->add_factors(1);
+  EXPECT_EQ(apply_edit(model, ones).model, nullptr);
+  // A real move counts only the points that moved.
+  Affine3x4 lift = identity_affine();
+  lift(2, 3) = 0.01;
+  const EditOutcome moved = apply_edit(model, affine_edit("h1", 0, lift));
+  ASSERT_NE(moved.model, nullptr);
+  EXPECT_EQ(moved.points_moved, model.level(0).size());
+
+  // The service answers OK with points_moved 0 and the same version, and installs nothing.
+  Registry registry(Limits{});
+  const std::string id = registry.add("h", *input_);
+  registry.install(id, 0, outcome_->model);
+  MpsService service(registry);
+  v1::EditRequest request = affine_edit(id, 0, identity_affine());
+  request.set_expected_version(1);
+  v1::EditResponse response;
+  ASSERT_TRUE(service.Edit(nullptr, &request, &response).ok());
+  EXPECT_EQ(response.version(), 1u);
+  EXPECT_EQ(response.points_moved(), 0u);
+  EXPECT_EQ(registry.snapshot(id).version, 1u);
+  EXPECT_EQ(registry.snapshot(id).model, outcome_->model);
+  EXPECT_FALSE(registry.wait_for_change(id, 1, std::chrono::milliseconds(1)).has_value());
+  // A stale expected version is still refused, moving or not.
+  request.set_expected_version(5);
+  EXPECT_EQ(service.Edit(nullptr, &request, &response).error_code(),
+            grpc::StatusCode::FAILED_PRECONDITION);
+  v1::EditRequest real = affine_edit(id, 0, lift);
+  ASSERT_TRUE(service.Edit(nullptr, &real, &response).ok());
+  EXPECT_EQ(response.version(), 2u);
+  EXPECT_EQ(response.points_moved(), model.level(0).size());
 }
 
 }  // namespace
