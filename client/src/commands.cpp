@@ -453,6 +453,16 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
   const v1::StreamLevelsRequest request = [&] {
     v1::StreamLevelsRequest r = stream_request(o.id, o.start, o.target, o.transfer);
     r.set_follow(o.follow);
+    if (o.attributes == "positions") {
+      if (o.transfer.mode != "points") {
+        throw CommandError("--attributes positions needs --mode points (details mode "
+                           "synthesizes from normals)");
+      }
+      r.set_positions_only(true);
+    } else if (o.attributes != "positions,normals") {
+      throw CommandError("--attributes must be positions or positions,normals, got '" +
+                         o.attributes + "'");
+    }
     return r;
   }();
   const auto begin = Clock::now();
@@ -483,6 +493,11 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
       auto received = assembler.add(message);
       if (!received) continue;
       const double arrival_ms = ms_since(begin);
+      // The wall clock at which this level is decoded and in hand (before it is written out).
+      const long long received_unix_ms =
+          std::chrono::duration_cast<std::chrono::milliseconds>(
+              std::chrono::system_clock::now().time_since_epoch())
+              .count();
       if (first_level_ms < 0) first_level_ms = arrival_ms;
       ++level_count;
       std::string file;
@@ -504,6 +519,7 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
                                            ? "details"
                                            : "points")
                       .set("arrival_ms", arrival_ms)
+                      .set("received_unix_ms", received_unix_ms)
                       .set("server_ready_ms", received->ready_ms)
                       .set("server_synthesis_ms", received->server_synthesis_ms)
                       .set("client_synthesis_ms", received->client_synthesis_ms)

@@ -67,6 +67,8 @@ struct StreamOptions {
   bool follow = false;
   unsigned versions = 0;        ///< with follow: stop after this many versions (0: never)
   bool no_write = false;        ///< measure only
+  /// positions | positions,normals: points mode may leave the normals out.
+  std::string attributes = "positions,normals";
   TransferOptions transfer;
 };
 int run_stream(const GlobalOptions& g, const StreamOptions& o);

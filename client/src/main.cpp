@@ -86,6 +86,9 @@ int main(int argc, char** argv) {
   c_stream->add_option("--versions", stream.versions,
                        "with --follow: stop after this many versions");
   c_stream->add_flag("--no-write", stream.no_write, "do not write files (measure only)");
+  c_stream->add_option("--attributes", stream.attributes,
+                       "positions | positions,normals (positions alone: points mode only)")
+      ->capture_default_str();
   add_transfer(c_stream, stream.transfer);
 
   DeformOptions deform;

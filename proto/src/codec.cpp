@@ -237,8 +237,9 @@ std::string encode_points(const PointSet& points, const PointEncoding& encoding)
     });
   };
   const int position_id = add_vec3(draco::GeometryAttribute::POSITION, points.positions);
-  const int normal_id =
-      points.has_normals() ? add_vec3(draco::GeometryAttribute::NORMAL, points.normals) : -1;
+  const int normal_id = points.has_normals() && encoding.with_normals
+                            ? add_vec3(draco::GeometryAttribute::NORMAL, points.normals)
+                            : -1;
 
   draco::ExpertEncoder encoder(pc);
   if (encoding.precision == Precision::kQuantized) {

@@ -266,6 +266,12 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
     plan.quantization.set_normal_bits(std::uint32_t(plan.points.normal_bits));
     plan.quantization.set_detail_bits(std::uint32_t(plan.detail_bits));
   }
+  if (request.positions_only()) {
+    if (plan.mode != v1::TRANSFER_MODE_POINTS) {
+      throw InvalidInput("positions_only needs points mode: details mode synthesizes from normals");
+    }
+    plan.points.with_normals = false;
+  }
   plan.details.with_delta_tilde = plan.synthesis.variant == SynthesisVariant::kFast;
   constexpr std::size_t kMaxChunk = std::size_t(1) << 20;
   plan.chunk_bytes = request.max_chunk_bytes() == 0

@@ -261,6 +261,44 @@ TEST_F(ServiceE2E, AnEditThatMovesNothingAnswersTheSameVersion) {
   EXPECT_GT(moved["points_moved"].integer(), 0);
 }
 
+TEST_F(ServiceE2E, StreamJsonCarriesWallClockAndCanLeaveNormalsOut) {
+  const std::string id = prepare("blob", 3000, nullptr, 4);
+  const auto now_ms = [] {
+    return std::chrono::duration_cast<std::chrono::milliseconds>(
+               std::chrono::system_clock::now().time_since_epoch())
+        .count();
+  };
+  const long long before = now_ms();
+  const JsonValue full = client_->ok({"stream", id, "--out", path("full")});
+  const JsonValue bare =
+      client_->ok({"stream", id, "--out", path("bare"), "--attributes", "positions"});
+  const long long after = now_ms();
+  ASSERT_EQ(full["levels"].size(), std::size_t(levels_));
+  ASSERT_EQ(bare["levels"].size(), std::size_t(levels_));
+  long long previous = before;
+  for (const JsonValue* j : {&full, &bare}) {
+    for (std::size_t l = 0; l < j->operator[]("levels").size(); ++l) {
+      const long long at = (*j)["levels"][l]["received_unix_ms"].integer();
+      EXPECT_GE(at, previous);  // in order, within the two commands' run
+      EXPECT_LE(at, after);
+      previous = at;
+    }
+  }
+  for (int l = 0; l < levels_; ++l) {
+    const std::string name = "level_" + std::to_string(l) + ".ply";
+    const PointSet with = read_point_set(path("full/" + name));
+    const PointSet without = read_point_set(path("bare/" + name));
+    EXPECT_TRUE(with.has_normals());
+    EXPECT_FALSE(without.has_normals());
+    EXPECT_LT(bare["levels"][l]["bytes"].integer(), full["levels"][l]["bytes"].integer());
+  }
+  const Result details =
+      client_->run({"stream", id, "--out", path("d"), "--mode", "details", "--attributes",
+                    "positions"});
+  EXPECT_NE(details.code, 0);
+  EXPECT_NE(client_->run({"stream", id, "--out", path("d"), "--attributes", "normals"}).code, 0);
+}
+
 TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
   PointSet input;
   const std::string id = prepare("bumps", 4000, &input);

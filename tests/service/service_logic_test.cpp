@@ -348,5 +348,24 @@ TEST_F(ServiceLogic, AnEditThatMovesNothingCreatesNoVersion) {
   EXPECT_EQ(response.points_moved(), model.level(0).size());
 }
 
+TEST_F(ServiceLogic, PositionsOnlyStreamsLeaveTheNormalsOut) {
+  const Model& model = *outcome_->model;
+  const Snapshot snapshot{outcome_->model, 1};
+  v1::StreamLevelsRequest request;
+  std::size_t with_normals = 0, without = 0;
+  const auto full = receive(snapshot, request, &with_normals);
+  request.set_positions_only(true);
+  const auto bare = receive(snapshot, request, &without);
+  ASSERT_EQ(bare.size(), full.size());
+  for (std::size_t l = 0; l < bare.size(); ++l) {
+    EXPECT_FALSE(bare[l].points.has_normals());
+    EXPECT_TRUE(full[l].points.has_normals());
+    EXPECT_EQ(bare[l].points.positions, full[l].points.positions);
+  }
+  EXPECT_LT(without, with_normals);
+  request.set_mode(v1::TRANSFER_MODE_DETAILS);
+  EXPECT_EQ(code_of([&] { plan_stream(model, request); }), grpc::StatusCode::INVALID_ARGUMENT);
+}
+
 }  // namespace
 }  // namespace mps::server

@@ -33,9 +33,12 @@ struct PointEncoding {
   int normal_bits = 10;
   /// Draco's encoding speed, 0 (best compression) .. 10 (fastest).
   int speed = 5;
+  /// Send the set's normals, when it has them.
+  bool with_normals = true;
 };
 
-/// A Draco point cloud with POSITION and, when present, NORMAL, in point order.
+/// A Draco point cloud with POSITION and, when present and asked for, NORMAL, in point order.
+/// Deterministic: the same points and encoding give the same bytes.
 std::string encode_points(const PointSet& points, const PointEncoding& encoding = {});
 
 /// Decodes a Draco point cloud or mesh (its vertices, in the decoded order). Normals are kept when
