@@ -3,9 +3,17 @@
 // it back through a real channel: time to first level, the whole stream (request to last level
 // decoded), bytes per mode, and details-mode bytes against Draco-compressing the input once at
 // equal error. Prints JSON, then a Markdown table.
+//
+// With --viewers N (default 16), it first measures what each additional viewer costs the server:
+// a forked child serves the model (nothing else runs in it), and the child's process CPU time is
+// read around one stream and around N concurrent streams (one channel each, points mode at
+// --bits); (CPU of N - CPU of 1) / (N - 1) is the cost of an additional viewer.
 
 #include <grpcpp/grpcpp.h>
 #include <sys/utsname.h>
+#include <sys/wait.h>
+#include <time.h>
+#include <unistd.h>
 
 #include <CLI/CLI.hpp>
 #include <algorithm>
@@ -138,6 +146,142 @@ double draco_bytes_at(const std::vector<DracoPoint>& curve, double rms) {
   return curve.empty() ? 0 : double(curve.back().bytes);
 }
 
+// --- the server's CPU per additional viewer, from a forked child that serves the model --------
+
+std::int64_t process_cpu_ns() {
+  timespec t{};
+  clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
+  return std::int64_t(t.tv_sec) * 1'000'000'000 + t.tv_nsec;
+}
+
+bool read_all(int fd, void* data, std::size_t n) {
+  auto* p = static_cast<char*>(data);
+  while (n > 0) {
+    const ssize_t got = read(fd, p, n);
+    if (got <= 0) return false;
+    p += got;
+    n -= std::size_t(got);
+  }
+  return true;
+}
+
+struct ViewerCost {
+  int viewers = 0;
+  int rounds = 0;
+  double cold_first_ms = 0;  // server CPU of the very first stream (encodes everything)
+  double one_ms = 0;         // server CPU of one stream, median over rounds
+  double many_ms = 0;        // server CPU of `viewers` concurrent streams, median
+  double per_viewer_ms = 0;  // median of (many - one) / (viewers - 1)
+  double many_wall_ms = 0;   // wall time of the concurrent streams, median
+};
+
+// Streams every level in points mode; reads the messages without decoding them (the client's
+// CPU is not what is measured). Returns the payload bytes received.
+std::size_t drain_stream(v1::Mps::Stub& stub, const std::string& id, int bits) {
+  v1::StreamLevelsRequest request;
+  request.set_id(id);
+  request.mutable_quantization()->set_position_bits(std::uint32_t(bits));
+  grpc::ClientContext context;
+  context.set_deadline(std::chrono::system_clock::now() + std::chrono::minutes(5));
+  auto reader = stub.StreamLevels(&context, request);
+  v1::StreamLevelsResponse message;
+  std::size_t bytes = 0;
+  while (reader->Read(&message)) {
+    if (message.has_chunk()) bytes += message.chunk().data().size();
+  }
+  const grpc::Status status = reader->Finish();
+  if (!status.ok()) throw std::runtime_error("stream failed: " + status.error_message());
+  return bytes;
+}
+
+// Must run before this process starts gRPC: the child serves, the parent only connects.
+ViewerCost measure_viewers(const PointSet& input, const server::AnalysisOutcome& outcome,
+                           int viewers, int bits, int rounds) {
+  int to_child[2], from_child[2];
+  if (pipe(to_child) != 0 || pipe(from_child) != 0) throw std::runtime_error("pipe failed");
+  const pid_t pid = fork();
+  if (pid < 0) throw std::runtime_error("fork failed");
+  if (pid == 0) {
+    close(to_child[1]);
+    close(from_child[0]);
+    server::Limits limits;
+    server::Registry registry(limits);
+    const std::string id = registry.add("bench", input);
+    registry.install(id, 0, outcome.model, outcome.stats);
+    server::MpsService service(registry);
+    grpc::ServerBuilder builder;
+    int port = 0;
+    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+    builder.SetMaxSendMessageSize(int(limits.max_message_bytes));
+    builder.RegisterService(&service);
+    const std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+    if (write(from_child[1], &port, sizeof port) != sizeof port) _exit(1);
+    char command = 0;
+    while (read(to_child[0], &command, 1) == 1 && command == 'c') {
+      const std::int64_t ns = process_cpu_ns();
+      if (write(from_child[1], &ns, sizeof ns) != sizeof ns) break;
+    }
+    server->Shutdown();
+    _exit(0);
+  }
+  close(to_child[0]);
+  close(from_child[1]);
+  int port = 0;
+  if (!read_all(from_child[0], &port, sizeof port)) throw std::runtime_error("child failed");
+  const auto server_cpu_ms = [&] {
+    const char c = 'c';
+    std::int64_t ns = 0;
+    if (write(to_child[1], &c, 1) != 1 || !read_all(from_child[0], &ns, sizeof ns)) {
+      throw std::runtime_error("the serving child is gone");
+    }
+    return double(ns) / 1e6;
+  };
+  const std::string id = "h1";
+  std::vector<std::unique_ptr<v1::Mps::Stub>> stubs;
+  for (int v = 0; v < viewers; ++v) {
+    grpc::ChannelArguments args;
+    args.SetMaxReceiveMessageSize(8 << 20);
+    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);  // a connection per viewer
+    stubs.push_back(v1::Mps::NewStub(grpc::CreateCustomChannel(
+        "127.0.0.1:" + std::to_string(port), grpc::InsecureChannelCredentials(), args)));
+  }
+  ViewerCost cost;
+  cost.viewers = viewers;
+  cost.rounds = rounds;
+  double t0 = server_cpu_ms();
+  drain_stream(*stubs[0], id, bits);
+  cost.cold_first_ms = server_cpu_ms() - t0;
+  for (auto& stub : stubs) drain_stream(*stub, id, bits);  // connections up
+  std::vector<double> one, many, per, wall;
+  for (int r = 0; r < rounds; ++r) {
+    t0 = server_cpu_ms();
+    drain_stream(*stubs[0], id, bits);
+    const double a = server_cpu_ms() - t0;
+    t0 = server_cpu_ms();
+    const auto start = Clock::now();
+    std::vector<std::thread> threads;
+    for (auto& stub : stubs) threads.emplace_back([&, s = stub.get()] { drain_stream(*s, id, bits); });
+    for (auto& t : threads) t.join();
+    wall.push_back(ms_since(start));
+    const double b = server_cpu_ms() - t0;
+    one.push_back(a);
+    many.push_back(b);
+    per.push_back((b - a) / std::max(viewers - 1, 1));
+  }
+  const char quit = 'q';
+  if (write(to_child[1], &quit, 1) != 1) {
+    // the child exits on the closed pipe anyway
+  }
+  close(to_child[1]);
+  close(from_child[0]);
+  waitpid(pid, nullptr, 0);
+  cost.one_ms = median(one);
+  cost.many_ms = median(many);
+  cost.per_viewer_ms = median(per);
+  cost.many_wall_ms = median(wall);
+  return cost;
+}
+
 std::string cpu_model() {
   std::ifstream in("/proc/cpuinfo");
   std::string line;
@@ -164,6 +308,14 @@ int main(int argc, char** argv) {
   app.add_option("--bits", bits, "position bits of the quantized streams")->capture_default_str();
   app.add_option("--repeats", repeats, "streams per measurement (the median is reported)")
       ->capture_default_str();
+  int viewers = 16;
+  int viewer_rounds = 5;
+  app.add_option("--viewers", viewers,
+                 "concurrent points-mode streams of the server-CPU-per-viewer measurement (0: "
+                 "skip it)")
+      ->capture_default_str();
+  app.add_option("--viewer-rounds", viewer_rounds, "rounds of that measurement (median)")
+      ->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 
   PointSet input;
@@ -187,6 +339,12 @@ int main(int argc, char** argv) {
   const double analysis_s = ms_since(analysis_start) / 1000;
   const Model& model = *outcome.model;
   const int finest = model.level_count() - 1;
+
+  ViewerCost viewer_cost;
+  if (viewers > 1) {
+    std::fprintf(stderr, "server CPU of 1 and of %d concurrent streams...\n", viewers);
+    viewer_cost = measure_viewers(input, outcome, viewers, bits, std::max(viewer_rounds, 1));
+  }
 
   server::Limits limits;
   server::Registry registry(limits);
@@ -263,7 +421,13 @@ int main(int argc, char** argv) {
                 r.name.c_str(), r.first_ms, r.last_ms, r.bytes, r.rms_server, r.rms_input,
                 i + 1 < rows.size() ? "," : "");
   }
-  std::printf("  ],\n  \"draco_single_shot_at_details_error\": {\"kd_tree_bytes\": %.0f, "
+  std::printf("  ],\n  \"server_cpu_per_viewer\": {\"viewers\": %d, \"rounds\": %d, "
+              "\"cold_first_stream_ms\": %.2f, \"one_stream_ms\": %.2f, \"concurrent_ms\": %.2f, "
+              "\"per_additional_viewer_ms\": %.2f, \"concurrent_wall_ms\": %.1f},\n",
+              viewer_cost.viewers, viewer_cost.rounds, viewer_cost.cold_first_ms,
+              viewer_cost.one_ms, viewer_cost.many_ms, viewer_cost.per_viewer_ms,
+              viewer_cost.many_wall_ms);
+  std::printf("  \"draco_single_shot_at_details_error\": {\"kd_tree_bytes\": %.0f, "
               "\"sequential_bytes\": %.0f, \"details_over_kd_tree\": %.3f, "
               "\"details_over_sequential\": %.3f}\n}\n",
               kd_eq, seq_eq, double(details.bytes) / kd_eq, double(details.bytes) / seq_eq);
@@ -281,5 +445,13 @@ int main(int argc, char** argv) {
   std::printf("| kd-tree (reorders points) | %.0f | %.2f |\n", kd_eq, double(details.bytes) / kd_eq);
   std::printf("| sequential (keeps order) | %.0f | %.2f |\n", seq_eq,
               double(details.bytes) / seq_eq);
+  if (viewer_cost.viewers > 1) {
+    std::printf("\n| server CPU, points mode at %d bits | first stream (cold) | one stream | %d "
+                "concurrent | per additional viewer | wall of the %d |\n|---|---|---|---|---|---|\n",
+                bits, viewer_cost.viewers, viewer_cost.viewers);
+    std::printf("| median of %d rounds | %.1f ms | %.1f ms | %.1f ms | %.2f ms | %.0f ms |\n",
+                viewer_cost.rounds, viewer_cost.cold_first_ms, viewer_cost.one_ms,
+                viewer_cost.many_ms, viewer_cost.per_viewer_ms, viewer_cost.many_wall_ms);
+  }
   return 0;
 }
