@@ -1,6 +1,7 @@
 # server: the gRPC service (mps_server_lib, testable without a network) and mps-server.
 add_library(mps_server_lib STATIC
   src/registry.cpp
+  src/payload_cache.cpp
   src/logic.cpp
   src/service.cpp
 )

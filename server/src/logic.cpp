@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <cstdio>
 #include <new>
 #include <utility>
 
@@ -83,6 +84,21 @@ std::size_t moved_points(const PointSet& before, const PointSet& after) {
     if (before.positions[i] != after.positions[i]) ++moved;
   }
   return moved;
+}
+
+// Every parameter of an encoding, spelled out (doubles in hex: exact), as a cache key.
+std::string points_key(const wire::PointEncoding& e) {
+  char buf[96];
+  std::snprintf(buf, sizeof buf, "points p%d b%d n%d s%d %s", int(e.precision), e.position_bits,
+                e.normal_bits, e.speed, e.with_normals ? "+normals" : "-normals");
+  return buf;
+}
+
+std::string details_key(const wire::DetailEncoding& e) {
+  char buf[160];
+  std::snprintf(buf, sizeof buf, "details %s b%a d%a t%a %s", e.lossless ? "lossless" : "quantized",
+                e.beta_step, e.delta_step, e.tilde_step, e.with_delta_tilde ? "+tilde" : "-tilde");
+  return buf;
 }
 
 // Band factors equal as committed: missing entries are 1.
@@ -281,7 +297,8 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
 }
 
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
-                    const Emit& emit, const std::function<bool()>& cancelled) {
+                    const Emit& emit, const std::function<bool()>& cancelled,
+                    PayloadCache* cache) {
   const Model& model = *snapshot.model;
   const Hierarchy& hierarchy = model.hierarchy();
   const auto start = Clock::now();
@@ -327,6 +344,14 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
   // Quantized details mode aims at the finest level's error of points mode (see DetailsBudget).
   const DetailsBudget budget = details_budget(model, plan);
 
+  // Payloads of the snapshot's own levels are the same bytes for every stream that asks for the
+  // same encoding: encoded once, shared through the cache (encoding is deterministic).
+  const auto cached = [&](int level, std::string key,
+                          const std::function<std::string()>& encode) -> PayloadCache::Payload {
+    if (cache == nullptr) return std::make_shared<const std::string>(encode());
+    return cache->get({id, snapshot.version, level, std::move(key)}, encode);
+  };
+
   // Live synthesis starts from the anchor (the last level the snapshot holds as such).
   const int first = plan.live ? std::min(plan.start_level, std::max(anchor, 0)) : plan.start_level;
   std::shared_ptr<const PointSet> previous;
@@ -348,8 +373,9 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       // The exact variant starts Eq. 15 from delta_tilde when it is stored: send it too, or the
       // client's intersection starts elsewhere (and may end on another sheet).
       encoding.with_delta_tilde = plan.details.with_delta_tilde || details.has_delta_tilde();
-      const std::string payload = wire::encode_details(details, encoding);
-      if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), payload, ms_since(start), 0)) {
+      const auto encode = [&] { return wire::encode_details(details, encoding); };
+      const auto payload = cached(level, details_key(encoding), encode);
+      if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), *payload, ms_since(start), 0)) {
         return false;
       }
       continue;
@@ -373,8 +399,13 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       encoding.position_bits = budget.base_bits;
       encoding.normal_bits = std::max(encoding.normal_bits, budget.normal_bits);
     }
-    const std::string payload = wire::encode_points(*points, encoding);
-    if (!send(level, v1::LEVEL_ENCODING_POINTS, points->size(), payload, ready_ms, synthesis_ms)) {
+    const auto encode = [&] { return wire::encode_points(*points, encoding); };
+    // Levels synthesized for this stream alone (live band factors) are its own.
+    const auto payload = plan.live && level > anchor
+                             ? std::make_shared<const std::string>(encode())
+                             : cached(level, points_key(encoding), encode);
+    if (!send(level, v1::LEVEL_ENCODING_POINTS, points->size(), *payload, ready_ms,
+              synthesis_ms)) {
       return false;
     }
   }

@@ -73,10 +73,14 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
 
 /// Sends one version's part of a stream: header, then each level's chunks, coarse to fine, each
 /// level as soon as it is ready. `emit` returns false when the client is gone; `cancelled` is
-/// polled between levels. Returns false if stopped early.
+/// polled between levels. Returns false if stopped early. With a `cache`, the payloads of the
+/// snapshot's levels come from it (encoded once per version, level and encoding); levels
+/// synthesized for this stream alone (live band factors) are encoded for it. The bytes sent are
+/// the same either way.
 using Emit = std::function<bool(const v1::StreamLevelsResponse&)>;
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
-                    const Emit& emit, const std::function<bool()>& cancelled);
+                    const Emit& emit, const std::function<bool()>& cancelled,
+                    PayloadCache* cache = nullptr);
 
 /// Fills Info's message from a registry view.
 void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis = true);

@@ -20,8 +20,27 @@ std::size_t input_bytes(const PointSet& points) {
 }
 }  // namespace
 
+Registry::Registry(Limits limits) : limits_(limits) {
+  payloads_.set_room([this] {
+    std::lock_guard lock(mutex_);
+    const std::size_t held = held_bytes_locked();
+    return held < limits_.memory_budget_bytes ? limits_.memory_budget_bytes - held : 0;
+  });
+}
+
+void Registry::make_room(std::size_t extra) const {
+  std::size_t held = 0;
+  {
+    std::lock_guard lock(mutex_);
+    held = held_bytes_locked();
+  }
+  const std::size_t budget = limits_.memory_budget_bytes;
+  payloads_.trim(held + extra < budget ? budget - held - extra : 0);
+}
+
 std::string Registry::add(std::string name, PointSet input) {
   const std::size_t bytes = input_bytes(input);
+  make_room(bytes);
   std::lock_guard lock(mutex_);
   if (entries_.size() >= limits_.max_hierarchies) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
@@ -106,6 +125,7 @@ std::size_t Registry::held_bytes_locked() const {
 }
 
 void Registry::reserve(std::size_t extra) const {
+  make_room(extra);
   std::lock_guard lock(mutex_);
   if (held_bytes_locked() + extra > limits_.memory_budget_bytes) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
@@ -138,6 +158,7 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
     if (analysis) e.analysis = std::move(analysis);
     version = e.snapshot.version;
   }
+  payloads_.set_current(id, version);
   changed_.notify_all();
   return version;
 }
@@ -148,6 +169,7 @@ void Registry::remove(const std::string& id) {
     find(id);
     entries_.erase(id);
   }
+  payloads_.drop(id);
   changed_.notify_all();
 }
 

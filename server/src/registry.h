@@ -21,6 +21,7 @@
 
 #include "mps/editing.h"
 #include "mps/stats.h"
+#include "payload_cache.h"
 
 namespace mps::server {
 
@@ -67,9 +68,15 @@ struct EntryView {
 
 class Registry {
  public:
-  explicit Registry(Limits limits) : limits_(limits) {}
+  explicit Registry(Limits limits);
 
   const Limits& limits() const { return limits_; }
+
+  /// Encoded payloads of the current versions, shared by every stream. It holds at most what the
+  /// memory budget leaves beside the hierarchies, and gives way to them: an upload or analysis
+  /// that needs the room evicts payloads first. A version's payloads go when the version is
+  /// replaced, a hierarchy's when it is deleted.
+  PayloadCache& payloads() { return payloads_; }
 
   /// Adds an uploaded point set; RESOURCE_EXHAUSTED over max_hierarchies or the memory budget.
   std::string add(std::string name, PointSet input);
@@ -137,8 +144,11 @@ class Registry {
   };
   const Entry& find(const std::string& id) const;  // requires mutex_
   std::size_t held_bytes_locked() const;
+  // Evicts cached payloads so that `extra` more bytes fit in the budget beside the hierarchies.
+  void make_room(std::size_t extra) const;
 
   Limits limits_;
+  mutable PayloadCache payloads_;  // never locked inside mutex_
   mutable std::mutex mutex_;
   mutable std::condition_variable changed_;
   std::map<std::string, Entry> entries_;

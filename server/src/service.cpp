@@ -117,7 +117,7 @@ grpc::Status MpsService::StreamLevels(grpc::ServerContext* context,
     const Emit emit = [&](const v1::StreamLevelsResponse& m) { return writer->Write(m); };
     for (;;) {
       const StreamPlan plan = plan_stream(*snapshot.model, *request);
-      if (!stream_version(request->id(), snapshot, plan, emit, cancelled)) {
+      if (!stream_version(request->id(), snapshot, plan, emit, cancelled, &registry_.payloads())) {
         return grpc::Status(grpc::StatusCode::CANCELLED, "the stream was cancelled");
       }
       if (!request->follow()) return grpc::Status::OK;

@@ -112,7 +112,9 @@ class ServiceLogic : public ::testing::Test {
   static std::vector<wire::ReceivedLevel> receive(const Snapshot& snapshot,
                                                   const v1::StreamLevelsRequest& request,
                                                   std::size_t* bytes = nullptr,
-                                                  const std::function<void()>& after_first = {}) {
+                                                  const std::function<void()>& after_first = {},
+                                                  PayloadCache* cache = nullptr,
+                                                  std::string* wire_bytes = nullptr) {
     wire::StreamAssembler assembler;
     std::vector<wire::ReceivedLevel> levels;
     const StreamPlan plan = plan_stream(*snapshot.model, request);
@@ -120,13 +122,14 @@ class ServiceLogic : public ::testing::Test {
         "h1", snapshot, plan,
         [&](const v1::StreamLevelsResponse& m) {
           EXPECT_EQ(m.version(), snapshot.version);
+          if (wire_bytes && m.has_chunk()) *wire_bytes += m.chunk().data();
           if (auto level = assembler.add(m)) {
             levels.push_back(std::move(*level));
             if (levels.size() == 1 && after_first) after_first();
           }
           return true;
         },
-        [] { return false; });
+        [] { return false; }, cache);
     EXPECT_TRUE(done);
     if (bytes) *bytes = assembler.payload_bytes();
     return levels;
@@ -365,6 +368,91 @@ TEST_F(ServiceLogic, PositionsOnlyStreamsLeaveTheNormalsOut) {
   EXPECT_LT(without, with_normals);
   request.set_mode(v1::TRANSFER_MODE_DETAILS);
   EXPECT_EQ(code_of([&] { plan_stream(model, request); }), grpc::StatusCode::INVALID_ARGUMENT);
+}
+
+TEST_F(ServiceLogic, CachedPayloadsAreTheBytesAStreamEncodesItself) {
+  Registry registry(Limits{});
+  const std::string id = registry.add("h", *input_);
+  registry.install(id, 0, outcome_->model);
+  PayloadCache& cache = registry.payloads();
+  const Snapshot snapshot = registry.snapshot(id);
+  std::vector<v1::StreamLevelsRequest> requests(4);
+  requests[1].mutable_quantization()->set_lossless(true);
+  requests[2].set_mode(v1::TRANSFER_MODE_DETAILS);
+  requests[3].set_positions_only(true);
+  std::size_t encoded = 0;
+  for (const auto& request : requests) {
+    std::string uncached, first, second;
+    receive(snapshot, request, nullptr, {}, nullptr, &uncached);
+    receive(snapshot, request, nullptr, {}, &cache, &first);
+    const std::uint64_t misses = cache.encoded();
+    receive(snapshot, request, nullptr, {}, &cache, &second);
+    EXPECT_EQ(first, uncached);
+    EXPECT_EQ(second, uncached);
+    EXPECT_EQ(cache.encoded(), misses) << "the second stream encoded again";
+    encoded = misses;
+  }
+  // One entry per level and encoding: points (quantized, lossless, positions only) at every
+  // level, details mode's points level and its detail levels.
+  EXPECT_EQ(cache.entries(), encoded);
+  EXPECT_GT(cache.hits(), 0u);
+  EXPECT_GT(cache.bytes(), 0u);
+
+  // Concurrent first demands encode once.
+  Registry crowd_registry(Limits{});
+  const std::string crowd_id = crowd_registry.add("h", *input_);
+  crowd_registry.install(crowd_id, 0, outcome_->model);
+  std::vector<std::thread> viewers;
+  for (int v = 0; v < 8; ++v) {
+    viewers.emplace_back([&] {
+      receive(crowd_registry.snapshot(crowd_id), requests[0], nullptr, {},
+              &crowd_registry.payloads());
+    });
+  }
+  for (auto& t : viewers) t.join();
+  EXPECT_EQ(crowd_registry.payloads().encoded(), std::uint64_t(outcome_->model->level_count()));
+
+  // A new version drops the old one's payloads; payloads of a version no longer current are
+  // sent but not kept; a delete drops everything.
+  registry.install(id, 1, outcome_->model);
+  EXPECT_EQ(cache.entries(), 0u);
+  EXPECT_EQ(cache.bytes(), 0u);
+  receive(snapshot, requests[0], nullptr, {}, &cache);  // version 1, no longer held
+  EXPECT_EQ(cache.entries(), 0u);
+  receive(registry.snapshot(id), requests[0], nullptr, {}, &cache);
+  EXPECT_EQ(cache.entries(), std::size_t(outcome_->model->level_count()));
+  registry.remove(id);
+  EXPECT_EQ(cache.entries(), 0u);
+  EXPECT_EQ(cache.bytes(), 0u);
+}
+
+TEST_F(ServiceLogic, PayloadCacheStaysWithinTheMemoryBudget) {
+  // A budget that holds the hierarchy and a little more: the cache keeps what fits and gives way
+  // to the hierarchies.
+  Limits limits;
+  const std::size_t model = model_bytes(*outcome_->model) +
+                            (input_->positions.size() + input_->normals.size()) * sizeof(Vec3);
+  limits.memory_budget_bytes = model + 40'000;
+  Registry registry(limits);
+  const std::string id = registry.add("h", *input_);
+  registry.install(id, 0, outcome_->model);
+  v1::StreamLevelsRequest lossless;
+  lossless.mutable_quantization()->set_lossless(true);
+  std::string bytes;
+  receive(registry.snapshot(id), lossless, nullptr, {}, &registry.payloads(), &bytes);
+  ASSERT_GT(bytes.size(), 40'000u);  // the whole stream does not fit
+  EXPECT_LE(registry.payloads().bytes(), 40'000u);
+  EXPECT_LT(registry.payloads().entries(), std::size_t(outcome_->model->level_count()));
+  // Streams still get every byte, cached or not.
+  std::string again;
+  receive(registry.snapshot(id), lossless, nullptr, {}, &registry.payloads(), &again);
+  EXPECT_EQ(again, bytes);
+  // An upload that needs the room evicts the payloads.
+  PointSet small;
+  small.positions.assign(1000, Vec3(0, 0, 1));
+  EXPECT_GT(registry.payloads().bytes(), 0u);
+  registry.add("small", small);
+  EXPECT_LE(registry.payloads().bytes(), 40'000u - 1000 * sizeof(Vec3));
 }
 
 }  // namespace
