@@ -349,7 +349,7 @@ int main(int argc, char** argv) {
   server::Limits limits;
   server::Registry registry(limits);
   const std::string id = registry.add("bench", input);
-  registry.install(id, 0, outcome.model, outcome.stats);
+  std::uint64_t version = registry.install(id, 0, outcome.model, outcome.stats);
   server::MpsService service(registry);
   grpc::ServerBuilder builder;
   int port = 0;
@@ -382,6 +382,10 @@ int main(int argc, char** argv) {
     std::vector<double> first, last;
     StreamRun run;
     for (int r = 0; r < std::max(repeats, 1); ++r) {
+      // A new version of the same model before each stream: its payloads are not cached yet,
+      // so every stream measures a first viewer (encoding included), as before the cache.
+      registry.install(id, version, outcome.model);
+      ++version;
       run = stream(*stub, id, row.mode, row.lossless, bits);
       first.push_back(run.first_ms);
       last.push_back(run.last_ms);
