@@ -751,6 +751,10 @@ int run_render(const GlobalOptions& g, const RenderCommandOptions& o) {
   options.height = o.height;
   options.azimuth_deg = o.azimuth;
   options.elevation_deg = o.elevation;
+  if (o.up != "x" && o.up != "y" && o.up != "z") {
+    throw CommandError("--up must be x, y or z, got '" + o.up + "'");
+  }
+  options.up_axis = o.up[0] - 'x';
   // One frame for every picture of a strip, so that the levels line up.
   std::vector<const PointSet*> pointers;
   for (const PointSet& s : sets) pointers.push_back(&s);

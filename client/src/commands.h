@@ -116,8 +116,9 @@ struct RenderCommandOptions {
   std::string out;            ///< FILE.png
   int width = 512;            ///< pixels per picture
   int height = 512;
-  double azimuth = -60;       ///< degrees about +z, from +x
-  double elevation = 35;      ///< degrees above the xy plane
+  double azimuth = -60;       ///< degrees about the up axis (from +x when z is up)
+  double elevation = 35;      ///< degrees above the plane normal to the up axis
+  std::string up = "z";       ///< x | y | z
 };
 /// Draws levels (or a local file) as shaded splats into a PNG (render.h).
 int run_render(const GlobalOptions& g, const RenderCommandOptions& o);

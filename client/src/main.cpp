@@ -151,9 +151,14 @@ int main(int argc, char** argv) {
   c_render->add_option("--height", render.height, "pixels")
       ->capture_default_str()
       ->check(CLI::Range(1, 8192));
-  c_render->add_option("--azimuth", render.azimuth, "view direction, degrees about +z from +x")
+  c_render->add_option("--azimuth", render.azimuth,
+                       "view direction, degrees about the up axis (from +x when z is up, from +z "
+                       "when y is up)")
       ->capture_default_str();
-  c_render->add_option("--elevation", render.elevation, "view direction, degrees above xy")
+  c_render->add_option("--elevation", render.elevation,
+                       "view direction, degrees above the plane normal to the up axis")
+      ->capture_default_str();
+  c_render->add_option("--up", render.up, "axis that points up on the screen: x | y | z")
       ->capture_default_str();
 
   try {

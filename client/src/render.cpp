@@ -5,6 +5,7 @@
 #include <Eigen/Geometry>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <limits>
@@ -22,15 +23,18 @@ struct Camera {
   Vec3 right, up, eye;
 };
 
-Camera camera(Scalar azimuth_deg, Scalar elevation_deg) {
+Camera camera(Scalar azimuth_deg, Scalar elevation_deg, int up_axis) {
   const Scalar a = azimuth_deg * std::numbers::pi_v<Scalar> / 180;
   const Scalar e = elevation_deg * std::numbers::pi_v<Scalar> / 180;
+  const Vec3 up_world = Vec3::Unit(up_axis);
+  const Vec3 e1 = Vec3::Unit((up_axis + 1) % 3), e2 = Vec3::Unit((up_axis + 2) % 3);
+  const Vec3 level = std::cos(a) * e1 + std::sin(a) * e2;  // the azimuth's direction
   Camera c;
-  c.eye = Vec3(std::cos(e) * std::cos(a), std::cos(e) * std::sin(a), std::sin(e));
-  // Up is +z projected off the view direction; straight above or below, +y of the screen is the
-  // azimuth's direction turned away.
-  Vec3 up = Vec3::UnitZ() - c.eye.z() * c.eye;
-  if (up.norm() < 1e-9) up = -Vec3(std::cos(a), std::sin(a), 0) * (e > 0 ? 1 : -1);
+  c.eye = std::cos(e) * level + std::sin(e) * up_world;
+  // Up is the up axis projected off the view direction; straight above or below, the top of
+  // the screen is the azimuth's direction turned away.
+  Vec3 up = up_world - c.eye.dot(up_world) * c.eye;
+  if (up.norm() < 1e-9) up = -level * (e > 0 ? 1 : -1);
   c.up = up.normalized();
   c.right = c.up.cross(c.eye).normalized();
   return c;
@@ -59,25 +63,38 @@ void write_bytes(png_structp png, png_bytep data, png_size_t length) {
 }  // namespace
 
 RenderFrame fit_frame(const std::vector<const PointSet*>& sets) {
-  BoundingBox box;
-  bool first = true;
-  for (const PointSet* s : sets) {
-    if (s == nullptr || s->empty()) continue;
-    const BoundingBox b = bounding_box(s->positions);
-    box.min = first ? b.min : Vec3(box.min.cwiseMin(b.min));
-    box.max = first ? b.max : Vec3(box.max.cwiseMax(b.max));
-    first = false;
-  }
-  RenderFrame frame;
-  frame.center = box.center();
-  // The sphere about the box's centre through the farthest point encloses the points from every
-  // direction; a little margin around it.
-  Scalar farthest = 0;
+  // Scans carry a few stray points far from the surface: the frame ignores the outermost 0.1 %
+  // of every coordinate for its centre and the farthest 0.1 % of the points for its radius.
+  std::array<std::vector<Scalar>, 3> coords;
   for (const PointSet* s : sets) {
     if (s == nullptr) continue;
-    for (const Vec3& p : s->positions) farthest = std::max(farthest, (p - frame.center).norm());
+    for (const Vec3& p : s->positions) {
+      for (int c = 0; c < 3; ++c) coords[std::size_t(c)].push_back(p[c]);
+    }
   }
-  frame.radius = std::max(Scalar(1.04) * farthest, Scalar(1e-12));
+  RenderFrame frame;
+  const std::size_t n = coords[0].size();
+  if (n == 0) {
+    frame.radius = 1;
+    return frame;
+  }
+  const std::size_t trim = n / 1000;
+  const auto quantile = [](std::vector<Scalar>& v, std::size_t k) {
+    std::nth_element(v.begin(), v.begin() + std::ptrdiff_t(k), v.end());
+    return v[k];
+  };
+  for (std::size_t c = 0; c < 3; ++c) {
+    const Scalar lo = quantile(coords[c], trim), hi = quantile(coords[c], n - 1 - trim);
+    frame.center[int(c)] = (lo + hi) / 2;
+  }
+  std::vector<Scalar> distances;
+  distances.reserve(n);
+  for (const PointSet* s : sets) {
+    if (s == nullptr) continue;
+    for (const Vec3& p : s->positions) distances.push_back((p - frame.center).norm());
+  }
+  // A little margin around the sphere that holds the rest.
+  frame.radius = std::max(Scalar(1.04) * quantile(distances, n - 1 - trim), Scalar(1e-12));
   return frame;
 }
 
@@ -86,19 +103,24 @@ Image render_splats(const PointSet& input, const RenderOptions& o) {
   if (o.width < 1 || o.height < 1 || o.width > 8192 || o.height > 8192) {
     throw InvalidInput("render: width and height must be in 1..8192 pixels");
   }
+  if (o.up_axis < 0 || o.up_axis > 2) throw InvalidInput("render: up_axis must be 0, 1 or 2");
   PointSet estimated;
   const PointSet* points = &input;
   if (!input.has_normals()) {
     estimated.positions = input.positions;
     if (estimated.size() >= 3) {
-      estimate_normals(estimated);
+      // Unoriented covariance normals (Eq. 1) are enough: splats are turned to the camera anyway,
+      // and skipping estimate_normals' orientation pass is most of its time on a large scan.
+      const KnnIndex index(estimated.positions);
+      estimated.normals = covariance_normals(
+          estimated.positions, index, std::vector<Vec3>(estimated.size(), Vec3::UnitZ()), 12);
     } else {
       estimated.normals.assign(estimated.size(), Vec3::UnitZ());
     }
     points = &estimated;
   }
   const RenderFrame frame = o.frame.radius > 0 ? o.frame : fit_frame({points});
-  const Camera cam = camera(o.azimuth_deg, o.elevation_deg);
+  const Camera cam = camera(o.azimuth_deg, o.elevation_deg, o.up_axis);
   const Scalar scale = Scalar(std::min(o.width, o.height)) / (2 * frame.radius);  // px per unit
   const Scalar cx = Scalar(o.width) / 2, cy = Scalar(o.height) / 2;
   const Vec3 light = (Scalar(-0.45) * cam.right + Scalar(0.55) * cam.up + Scalar(0.7) * cam.eye)

@@ -20,10 +20,12 @@ struct RenderFrame {
 struct RenderOptions {
   int width = 512;   ///< pixels
   int height = 512;  ///< pixels
-  /// The camera looks at the frame's centre from this direction: azimuth about +z, counter-
-  /// clockwise from +x, and elevation above the xy plane, in degrees.
+  /// The camera looks at the frame's centre from this direction: azimuth about the up axis,
+  /// counter-clockwise from the next axis (+x for z up, +z for y up, +y for x up), and elevation
+  /// above the plane normal to the up axis, in degrees. The up axis points up on the screen.
   Scalar azimuth_deg = -60;
   Scalar elevation_deg = 35;
+  int up_axis = 2;  ///< 0 x, 1 y, 2 z
   RenderFrame frame;
   /// Splat radius of a point = splat_scale x the distance to its splat_k-th nearest neighbour, so
   /// coarse levels (larger spacing) get larger splats and still read as a closed surface.
@@ -31,7 +33,7 @@ struct RenderOptions {
   Scalar splat_scale = 0.8;
   /// Lambert shading, intensity = ambient + (1 - ambient) max(0, n . l), l towards the upper left
   /// of the viewer. Normals are flipped to face the camera (open surfaces are seen from both
-  /// sides). A point set without normals gets mps::estimate_normals first.
+  /// sides). A point set without normals gets covariance normals (mps::covariance_normals, k 12).
   Scalar ambient = 0.15;
   std::uint8_t background = 255;  ///< grey level of pixels no splat covers
 };
@@ -45,8 +47,9 @@ struct Image {
   std::size_t covered = 0;
 };
 
-/// The frame that holds all `sets` from every direction: centred on their bounding box, through
-/// the farthest point plus 4 % (one frame for pictures of several levels that line up).
+/// The frame that holds all `sets` from every direction (one frame for pictures of several
+/// levels that line up): centred on the box of their points, through the farthest point plus 4 %,
+/// leaving out stray points (the outermost 0.1 % of each coordinate, the farthest 0.1 %).
 RenderFrame fit_frame(const std::vector<const PointSet*>& sets);
 
 /// Draws `points` (at least one point; throws InvalidInput for an empty set or a size outside

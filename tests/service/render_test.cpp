@@ -142,6 +142,39 @@ TEST(Render, ShadingFollowsTheNormalsAndTheViewChangesThePicture) {
   EXPECT_NEAR(Scalar(render_splats(bare, o).covered) / Scalar(a.covered), 1, 0.01);
 }
 
+TEST(Render, TheFrameIgnoresStrayPointsAndTheUpAxisPointsUp) {
+  PointSet sphere = fibonacci_sphere(5000);
+  sphere.positions.push_back(Vec3(100, 0, 0));  // a stray point of a scan
+  sphere.normals.push_back(Vec3::UnitX());
+  const RenderFrame frame = fit_frame({&sphere});
+  EXPECT_NEAR(frame.center.norm(), 0, 1e-3);
+  EXPECT_NEAR(frame.radius, 1.04, 1e-3);
+  // A thin rod along each axis, seen from the side with that axis up, stands upright.
+  for (int axis = 0; axis < 3; ++axis) {
+    PointSet rod;
+    for (int i = 0; i <= 400; ++i) {
+      Vec3 p = Vec3::Zero();
+      p[axis] = -1 + i / 200.0;
+      rod.positions.push_back(p);
+      rod.normals.push_back(Vec3::Unit((axis + 1) % 3));
+    }
+    RenderOptions o = framed(100, 1.2);
+    o.up_axis = axis;
+    o.elevation_deg = 0;
+    o.azimuth_deg = 30;
+    const Image image = render_splats(rod, o);
+    int x0 = 100, x1 = -1, y0 = 100, y1 = -1;
+    for (int y = 0; y < 100; ++y) {
+      for (int x = 0; x < 100; ++x) {
+        if (image.rgb[3 * (std::size_t(y) * 100 + x) + 2] == 255) continue;
+        x0 = std::min(x0, x), x1 = std::max(x1, x), y0 = std::min(y0, y), y1 = std::max(y1, y);
+      }
+    }
+    EXPECT_GT(y1 - y0, 70) << "axis " << axis;
+    EXPECT_LT(x1 - x0, 10) << "axis " << axis;
+  }
+}
+
 TEST(Render, PngIsWellFormedAndErrorsAreInvalidInput) {
   const Image image = render_splats(fibonacci_sphere(300), framed(64, 1.5));
   const std::string png = encode_png(image);
@@ -156,6 +189,9 @@ TEST(Render, PngIsWellFormedAndErrorsAreInvalidInput) {
   RenderOptions huge;
   huge.width = 0;
   EXPECT_THROW(render_splats(fibonacci_sphere(10), huge), InvalidInput);
+  RenderOptions sideways;
+  sideways.up_axis = 3;
+  EXPECT_THROW(render_splats(fibonacci_sphere(10), sideways), InvalidInput);
   EXPECT_THROW(write_png("/nonexistent-dir/x.png", image), InvalidInput);
 }
 
