@@ -123,8 +123,8 @@ Image render_splats(const PointSet& input, const RenderOptions& o) {
   const Camera cam = camera(o.azimuth_deg, o.elevation_deg, o.up_axis);
   const Scalar scale = Scalar(std::min(o.width, o.height)) / (2 * frame.radius);  // px per unit
   const Scalar cx = Scalar(o.width) / 2, cy = Scalar(o.height) / 2;
-  const Vec3 light = (Scalar(-0.45) * cam.right + Scalar(0.55) * cam.up + Scalar(0.7) * cam.eye)
-                         .normalized();
+  const Vec3 light =
+      (Scalar(-0.45) * cam.right + Scalar(0.55) * cam.up + Scalar(0.7) * cam.eye).normalized();
   const Vec3 base(0.86, 0.78, 0.66);  // clay
 
   const std::vector<Scalar> radii = splat_radii(*points, o, frame.radius / 200);
@@ -138,8 +138,8 @@ Image render_splats(const PointSet& input, const RenderOptions& o) {
     Vec3 n(points->normals[i].dot(cam.right), points->normals[i].dot(cam.up),
            points->normals[i].dot(cam.eye));
     if (n.z() < 0) n = -n;  // seen from behind: light the side facing us
-    const Scalar lambert = std::max(Scalar(0), n.dot(Vec3(light.dot(cam.right), light.dot(cam.up),
-                                                          light.dot(cam.eye))));
+    const Scalar lambert = std::max(
+        Scalar(0), n.dot(Vec3(light.dot(cam.right), light.dot(cam.up), light.dot(cam.eye))));
     const float intensity = float(o.ambient + (1 - o.ambient) * lambert);
     // A disc of radius r in the plane through p normal to n: the pixel offset (du, dv) lies on
     // it at dw = -(n_u du + n_v dv) / n_w, inside while du^2 + dv^2 + dw^2 <= r^2. n_w is held
@@ -197,11 +197,11 @@ Image hstack(const std::vector<Image>& images) {
   int left = 0;
   for (const Image& im : images) {
     for (int y = 0; y < im.height; ++y) {
-      std::copy_n(im.rgb.begin() + std::ptrdiff_t(std::size_t(y) * std::size_t(im.width) * 3),
-                  std::size_t(im.width) * 3,
-                  out.rgb.begin() +
-                      std::ptrdiff_t((std::size_t(y) * std::size_t(out.width) + std::size_t(left)) *
-                                     3));
+      std::copy_n(
+          im.rgb.begin() + std::ptrdiff_t(std::size_t(y) * std::size_t(im.width) * 3),
+          std::size_t(im.width) * 3,
+          out.rgb.begin() +
+              std::ptrdiff_t((std::size_t(y) * std::size_t(out.width) + std::size_t(left)) * 3));
     }
     left += im.width;
   }
@@ -228,8 +228,8 @@ std::string encode_png(const Image& image) {
                PNG_FILTER_TYPE_DEFAULT);
   png_write_info(png, info);
   for (int y = 0; y < image.height; ++y) {
-    png_write_row(png, const_cast<png_bytep>(image.rgb.data() + std::size_t(y) *
-                                                                    std::size_t(image.width) * 3));
+    png_write_row(png, const_cast<png_bytep>(image.rgb.data() +
+                                             std::size_t(y) * std::size_t(image.width) * 3));
   }
   png_write_end(png, nullptr);
   png_destroy_write_struct(&png, &info);

@@ -260,7 +260,9 @@ ViewerCost measure_viewers(const PointSet& input, const server::AnalysisOutcome&
     t0 = server_cpu_ms();
     const auto start = Clock::now();
     std::vector<std::thread> threads;
-    for (auto& stub : stubs) threads.emplace_back([&, s = stub.get()] { drain_stream(*s, id, bits); });
+    for (auto& stub : stubs) {
+      threads.emplace_back([&, s = stub.get()] { drain_stream(*s, id, bits); });
+    }
     for (auto& t : threads) t.join();
     wall.push_back(ms_since(start));
     const double b = server_cpu_ms() - t0;
@@ -451,7 +453,8 @@ int main(int argc, char** argv) {
               double(details.bytes) / seq_eq);
   if (viewer_cost.viewers > 1) {
     std::printf("\n| server CPU, points mode at %d bits | first stream (cold) | one stream | %d "
-                "concurrent | per additional viewer | wall of the %d |\n|---|---|---|---|---|---|\n",
+                "concurrent | per additional viewer | wall of the %d |\n"
+                "|---|---|---|---|---|---|\n",
                 bits, viewer_cost.viewers, viewer_cost.viewers);
     std::printf("| median of %d rounds | %.1f ms | %.1f ms | %.1f ms | %.2f ms | %.0f ms |\n",
                 viewer_cost.rounds, viewer_cost.cold_first_ms, viewer_cost.one_ms,

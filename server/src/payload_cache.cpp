@@ -6,7 +6,8 @@
 
 namespace mps::server {
 
-PayloadCache::Payload PayloadCache::get(const Key& key, const std::function<std::string()>& encode) {
+PayloadCache::Payload PayloadCache::get(const Key& key,
+                                        const std::function<std::string()>& encode) {
   std::shared_ptr<Slot> slot;
   {
     std::lock_guard lock(mutex_);
@@ -70,7 +71,8 @@ void PayloadCache::set_room(std::function<std::size_t()> room) {
 void PayloadCache::set_current(const std::string& id, std::uint64_t version) {
   std::lock_guard lock(mutex_);
   current_[id] = version;
-  for (auto it = entries_.lower_bound(Key{id, 0, 0, {}}); it != entries_.end() && it->first.id == id;) {
+  for (auto it = entries_.lower_bound(Key{id, 0, 0, {}});
+       it != entries_.end() && it->first.id == id;) {
     const auto next = std::next(it);
     if (it->first.version != version) erase_locked(it);
     it = next;
@@ -80,7 +82,8 @@ void PayloadCache::set_current(const std::string& id, std::uint64_t version) {
 void PayloadCache::drop(const std::string& id) {
   std::lock_guard lock(mutex_);
   current_.erase(id);
-  for (auto it = entries_.lower_bound(Key{id, 0, 0, {}}); it != entries_.end() && it->first.id == id;) {
+  for (auto it = entries_.lower_bound(Key{id, 0, 0, {}});
+       it != entries_.end() && it->first.id == id;) {
     const auto next = std::next(it);
     erase_locked(it);
     it = next;

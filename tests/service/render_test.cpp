@@ -93,7 +93,8 @@ TEST(Render, CoarseSamplingsCoverTheSurfaceAsDenseOnesDo) {
     std::size_t inside = 0, covered = 0;
     for (int y = 0; y < image.height; ++y) {
       for (int x = 0; x < image.width; ++x) {
-        const Scalar u = (x + 0.5 - image.width / 2.0) / px, v = (y + 0.5 - image.height / 2.0) / px;
+        const Scalar u = (x + 0.5 - image.width / 2.0) / px,
+                     v = (y + 0.5 - image.height / 2.0) / px;
         if (std::abs(u) > 0.98 || std::abs(v) > 0.98) continue;
         ++inside;
         if (image.rgb[3 * (std::size_t(y) * image.width + x) + 2] != 255) ++covered;

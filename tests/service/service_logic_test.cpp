@@ -314,7 +314,9 @@ TEST_F(ServiceLogic, AnEditThatMovesNothingCreatesNoVersion) {
   same_positions.mutable_positions()->set_level(0);
   for (Index i : {Index(3), Index(7)}) {
     same_positions.mutable_positions()->add_indices(i);
-    for (int c = 0; c < 3; ++c) same_positions.mutable_positions()->add_positions(model.level(0).positions[i][c]);
+    for (int c = 0; c < 3; ++c) {
+      same_positions.mutable_positions()->add_positions(model.level(0).positions[i][c]);
+    }
   }
   EXPECT_EQ(apply_edit(model, same_positions).model, nullptr);
   v1::EditRequest ones;
