@@ -69,6 +69,8 @@ struct StreamOptions {
   bool follow = false;
   unsigned versions = 0;        ///< with follow: stop after this many versions (0: never)
   bool no_write = false;        ///< measure only
+  /// positions | positions,normals: points mode may leave the normals out.
+  std::string attributes = "positions,normals";
   TransferOptions transfer;
 };
 int run_stream(const GlobalOptions& g, const StreamOptions& o);
@@ -107,5 +109,21 @@ int run_generate(const GlobalOptions& g, const GenerateOptions& o);
 
 /// Checks `service` ("" for the whole server) with the standard health service.
 int run_health(const GlobalOptions& g, const std::string& service);
+
+struct RenderCommandOptions {
+  /// A hierarchy id, or a point-set file here (.ply .drc .obj .off .xyz): an existing file wins.
+  std::string source;
+  /// With an id: the levels to draw, side by side left to right in one PNG (default: the finest).
+  std::vector<int> levels;
+  std::uint64_t version = 0;  ///< with an id: the version to read (0: the current one)
+  std::string out;            ///< FILE.png
+  int width = 512;            ///< pixels per picture
+  int height = 512;
+  double azimuth = -60;       ///< degrees about the up axis (from +x when z is up)
+  double elevation = 35;      ///< degrees above the plane normal to the up axis
+  std::string up = "z";       ///< x | y | z
+};
+/// Draws levels (or a local file) as shaded splats into a PNG (render.h).
+int run_render(const GlobalOptions& g, const RenderCommandOptions& o);
 
 }  // namespace mps::client

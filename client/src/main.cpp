@@ -98,6 +98,9 @@ int main(int argc, char** argv) {
   c_stream->add_option("--versions", stream.versions,
                        "with --follow: stop after this many versions");
   c_stream->add_flag("--no-write", stream.no_write, "do not write files (measure only)");
+  c_stream->add_option("--attributes", stream.attributes,
+                       "positions | positions,normals (positions alone: points mode only)")
+      ->capture_default_str();
   add_transfer(c_stream, stream.transfer);
 
   DeformOptions deform;
@@ -147,6 +150,33 @@ int main(int argc, char** argv) {
                        "service to check; \"\" for the server as a whole")
       ->capture_default_str();
 
+  RenderCommandOptions render;
+  auto* c_render = app.add_subcommand(
+      "render", "draw levels of a hierarchy, or a local point-set file, as shaded splats (PNG)");
+  c_render->add_option("SOURCE", render.source,
+                       "hierarchy id, or a point-set file (.ply .drc .obj .off .xyz)")
+      ->required();
+  c_render->add_option("--level", render.levels,
+                       "level L, or L1,L2,... side by side (default: the finest; ids only)")
+      ->delimiter(',');
+  c_render->add_option("--version", render.version, "version to read (default: the current)");
+  c_render->add_option("--out", render.out, "FILE.png")->required();
+  c_render->add_option("--width", render.width, "pixels per picture")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 8192));
+  c_render->add_option("--height", render.height, "pixels")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 8192));
+  c_render->add_option("--azimuth", render.azimuth,
+                       "view direction, degrees about the up axis (from +x when z is up, from +z "
+                       "when y is up)")
+      ->capture_default_str();
+  c_render->add_option("--elevation", render.elevation,
+                       "view direction, degrees above the plane normal to the up axis")
+      ->capture_default_str();
+  c_render->add_option("--up", render.up, "axis that points up on the screen: x | y | z")
+      ->capture_default_str();
+
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp& e) {
@@ -171,6 +201,7 @@ int main(int argc, char** argv) {
     if (c_export->parsed()) return run_export(g, export_options);
     if (c_generate->parsed()) return run_generate(g, generate);
     if (c_health->parsed()) return run_health(g, health_service);
+    if (c_render->parsed()) return run_render(g, render);
   } catch (const std::exception& e) {
     std::cerr << "mps: error: " << e.what() << "\n";
     return 1;

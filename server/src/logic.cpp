@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <cstdio>
 #include <new>
 #include <utility>
 
@@ -110,6 +111,38 @@ v1::LevelEncoding negotiate_points_encoding(const v1::StreamLevelsRequest& reque
   return chosen;
 }
 
+// Points whose position an edit changed (bit for bit: an identity moves none).
+std::size_t moved_points(const PointSet& before, const PointSet& after) {
+  std::size_t moved = 0;
+  for (std::size_t i = 0; i < before.size(); ++i) {
+    if (before.positions[i] != after.positions[i]) ++moved;
+  }
+  return moved;
+}
+
+// Every parameter of an encoding, spelled out (doubles in hex: exact), as a cache key.
+std::string points_key(const wire::PointEncoding& e) {
+  char buf[96];
+  std::snprintf(buf, sizeof buf, "points p%d b%d n%d s%d %s", int(e.precision), e.position_bits,
+                e.normal_bits, e.speed, e.with_normals ? "+normals" : "-normals");
+  return buf;
+}
+
+std::string details_key(const wire::DetailEncoding& e) {
+  char buf[160];
+  std::snprintf(buf, sizeof buf, "details %s b%a d%a t%a %s", e.lossless ? "lossless" : "quantized",
+                e.beta_step, e.delta_step, e.tilde_step, e.with_delta_tilde ? "+tilde" : "-tilde");
+  return buf;
+}
+
+// Band factors equal as committed: missing entries are 1.
+bool same_factors(const std::vector<Scalar>& a, const std::vector<Scalar>& b) {
+  for (std::size_t i = 0; i < std::max(a.size(), b.size()); ++i) {
+    if ((i < a.size() ? a[i] : 1) != (i < b.size() ? b[i] : 1)) return false;
+  }
+  return true;
+}
+
 }  // namespace
 
 grpc::Status error_status(grpc::StatusCode code, const std::string& message,
@@ -202,8 +235,10 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
       const int level = checked_level(model, request.affine().level(), "level");
       PointSet points = model.level(level);
       transform_points(points, wire::affine(request.affine().transform()));
-      out.points_moved = points.size();
-      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      out.points_moved = moved_points(model.level(level), points);
+      if (out.points_moved > 0) {
+        out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      }
       break;
     }
     case v1::EditRequest::kRegion: {
@@ -213,10 +248,12 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
         throw InvalidInput("region radius must be a positive number");
       }
       PointSet points = model.level(level);
-      const Vec3 center = wire::vec3(edit.center(), edit.has_center(), "center");
-      out.points_moved = transform_region(points, wire::affine(edit.transform()), center,
-                                          edit.radius(), model.hierarchy().normal_k);
-      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      transform_region(points, wire::affine(edit.transform()), wire::vec3(edit.center(), edit.has_center(), "center"),
+                       edit.radius(), model.hierarchy().normal_k);
+      out.points_moved = moved_points(model.level(level), points);
+      if (out.points_moved > 0) {
+        out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      }
       break;
     }
     case v1::EditRequest::kPositions: {
@@ -233,14 +270,18 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
       }
       PointSet points = model.level(level);
       set_positions(points, indices, positions, model.hierarchy().normal_k);
-      out.points_moved = indices.size();
-      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      out.points_moved = moved_points(model.level(level), points);
+      if (out.points_moved > 0) {
+        out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      }
       break;
     }
     case v1::EditRequest::kBandScaling: {
       std::vector<Scalar> factors = wire::band_factors(
           request.band_scaling().factors(), static_cast<std::size_t>(model.level_count() - 1));
-      out.model = std::make_shared<const Model>(model.with_band_factors(std::move(factors)));
+      if (!same_factors(factors, model.synthesis_options().band_factors)) {
+        out.model = std::make_shared<const Model>(model.with_band_factors(std::move(factors)));
+      }
       break;
     }
     case v1::EditRequest::OPERATION_NOT_SET:
@@ -298,6 +339,12 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
     plan.quantization.set_normal_bits(std::uint32_t(plan.points.normal_bits));
     plan.quantization.set_detail_bits(std::uint32_t(plan.detail_bits));
   }
+  if (request.positions_only()) {
+    if (plan.mode != v1::TRANSFER_MODE_POINTS) {
+      throw InvalidInput("positions_only needs points mode: details mode synthesizes from normals");
+    }
+    plan.points.with_normals = false;
+  }
   plan.points_encoding = negotiate_points_encoding(request, plan.mode, q.lossless());
   plan.details.with_delta_tilde = plan.synthesis.variant == SynthesisVariant::kFast;
   constexpr std::size_t kMaxChunk = std::size_t(1) << 20;
@@ -308,7 +355,8 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
 }
 
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
-                    const Emit& emit, const std::function<bool()>& cancelled) {
+                    const Emit& emit, const std::function<bool()>& cancelled,
+                    PayloadCache* cache) {
   const Model& model = *snapshot.model;
   const Hierarchy& hierarchy = model.hierarchy();
   const auto start = Clock::now();
@@ -357,6 +405,14 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
   // Quantized details mode aims at the finest level's error of points mode (see DetailsBudget).
   const DetailsBudget budget = details_budget(model, plan);
 
+  // Payloads of the snapshot's own levels are the same bytes for every stream that asks for the
+  // same encoding: encoded once, shared through the cache (encoding is deterministic).
+  const auto cached = [&](int level, std::string key,
+                          const std::function<std::string()>& encode) -> PayloadCache::Payload {
+    if (cache == nullptr) return std::make_shared<const std::string>(encode());
+    return cache->get({id, snapshot.version, level, std::move(key)}, encode);
+  };
+
   // Live synthesis starts from the anchor (the last level the snapshot holds as such).
   const int first = plan.live ? std::min(plan.start_level, std::max(anchor, 0)) : plan.start_level;
   std::shared_ptr<const PointSet> previous;
@@ -378,8 +434,9 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       // The exact variant starts Eq. 15 from delta_tilde when it is stored: send it too, or the
       // client's intersection starts elsewhere (and may end on another sheet).
       encoding.with_delta_tilde = plan.details.with_delta_tilde || details.has_delta_tilde();
-      const std::string payload = wire::encode_details(details, encoding);
-      if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), false, payload,
+      const auto encode = [&] { return wire::encode_details(details, encoding); };
+      const auto payload = cached(level, details_key(encoding), encode);
+      if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), false, *payload,
                 ms_since(start), 0)) {
         return false;
       }
@@ -404,15 +461,27 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       encoding.position_bits = budget.base_bits;
       encoding.normal_bits = std::max(encoding.normal_bits, budget.normal_bits);
     }
-    const std::string payload =
-        plan.points_encoding == v1::LEVEL_ENCODING_DRACO
-            ? wire::encode_points(*points, encoding)
-            : wire::encode_raw_points(*points,
-                                      plan.points_encoding == v1::LEVEL_ENCODING_RAW_FLOAT64
-                                          ? wire::RawPrecision::kFloat64
-                                          : wire::RawPrecision::kFloat32);
-    if (!send(level, plan.points_encoding, points->size(), points->has_normals(), payload,
-              ready_ms, synthesis_ms)) {
+    const bool with_normals = points->has_normals() && encoding.with_normals;
+    const auto encode = [&] {
+      if (plan.points_encoding == v1::LEVEL_ENCODING_DRACO) {
+        return wire::encode_points(*points, encoding);
+      }
+      const auto precision = plan.points_encoding == v1::LEVEL_ENCODING_RAW_FLOAT64
+                                 ? wire::RawPrecision::kFloat64
+                                 : wire::RawPrecision::kFloat32;
+      if (with_normals) return wire::encode_raw_points(*points, precision);
+      PointSet positions;
+      positions.positions = points->positions;
+      return wire::encode_raw_points(positions, precision);
+    };
+    // Levels synthesized for this stream alone (live band factors) are its own.
+    const std::string key =
+        points_key(encoding) + " e" + std::to_string(int(plan.points_encoding));
+    const auto payload = plan.live && level > anchor
+                             ? std::make_shared<const std::string>(encode())
+                             : cached(level, key, encode);
+    if (!send(level, plan.points_encoding, points->size(), with_normals, *payload, ready_ms,
+              synthesis_ms)) {
       return false;
     }
   }

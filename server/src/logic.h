@@ -48,7 +48,10 @@ AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& o
                              const ProgressCallback& progress = {});
 
 struct EditOutcome {
+  /// Null when the edit changes nothing (no point moves, or band factors equal to the committed
+  /// ones): it creates no version.
   std::shared_ptr<const Model> model;
+  /// Points of the edited level whose position changed (0 for band scaling).
   std::size_t points_moved = 0;
 };
 /// The Model after one edit of `model`. INVALID_ARGUMENT for a bad level, transform or index.
@@ -79,10 +82,14 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
 
 /// Sends one version's part of a stream: header, then each level's chunks, coarse to fine, each
 /// level as soon as it is ready. `emit` returns false when the client is gone; `cancelled` is
-/// polled between levels. Returns false if stopped early.
+/// polled between levels. Returns false if stopped early. With a `cache`, the payloads of the
+/// snapshot's levels come from it (encoded once per version, level and encoding); levels
+/// synthesized for this stream alone (live band factors) are encoded for it. The bytes sent are
+/// the same either way.
 using Emit = std::function<bool(const v1::StreamLevelsResponse&)>;
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
-                    const Emit& emit, const std::function<bool()>& cancelled);
+                    const Emit& emit, const std::function<bool()>& cancelled,
+                    PayloadCache* cache = nullptr);
 
 /// One page of List: at most page_size (0: 100, capped at 1000) of `views` (in creation order)
 /// after the one the token names. INVALID_ARGUMENT for a negative size or a token not issued here.

@@ -122,7 +122,7 @@ grpc::Status MpsService::StreamLevels(grpc::ServerContext* context,
     const Emit emit = [&](const v1::StreamLevelsResponse& m) { return writer->Write(m); };
     for (;;) {
       const StreamPlan plan = plan_stream(*snapshot.model, *request);
-      if (!stream_version(request->id(), snapshot, plan, emit, cancelled)) {
+      if (!stream_version(request->id(), snapshot, plan, emit, cancelled, &registry_.payloads())) {
         return grpc::Status(grpc::StatusCode::CANCELLED, "the stream was cancelled");
       }
       if (!request->follow()) return grpc::Status::OK;
@@ -160,8 +160,10 @@ grpc::Status MpsService::Edit(grpc::ServerContext* /*context*/, const v1::EditRe
     const auto start = Clock::now();
     EditOutcome outcome = apply_edit(*snapshot.model, *request);
     const double seconds = std::chrono::duration<double>(Clock::now() - start).count();
+    // An edit that changes nothing is answered as what it is: the same version.
     const std::uint64_t version =
-        registry_.install(request->id(), snapshot.version, std::move(outcome.model));
+        outcome.model ? registry_.install(request->id(), snapshot.version, std::move(outcome.model))
+                      : snapshot.version;
     response->set_id(request->id());
     response->set_version(version);
     response->set_points_moved(outcome.points_moved);

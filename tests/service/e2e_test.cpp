@@ -261,6 +261,94 @@ TEST_F(ServiceE2E, RigidEditOfTheCoarsestLevelMovesTheFinestAndStaleVersionsAreR
   EXPECT_NE(stale_scale.err.find("ABORTED"), std::string::npos);
 }
 
+TEST_F(ServiceE2E, RenderDrawsLevelsOfAHierarchyAndLocalFiles) {
+  const std::string id = prepare("blob", 4000);
+  ASSERT_GE(levels_, 2);
+  const std::string strip = path("strip.png");
+  const JsonValue j = client_->ok({"render", id, "--level", "0," + std::to_string(levels_ - 1),
+                                   "--width", "96", "--height", "80", "--out", strip});
+  EXPECT_EQ(j["width"].integer(), 2 * 96);
+  EXPECT_EQ(j["height"].integer(), 80);
+  EXPECT_EQ(j["version"].integer(), 1);
+  EXPECT_GT(j["covered_pixels"].integer(), 2 * 96 * 80 / 10);
+  const std::string png = slurp(strip);
+  ASSERT_GT(png.size(), 8u);
+  EXPECT_EQ(png.substr(1, 3), "PNG");
+  // A local file: no server needed, the same picture as its level from the server.
+  const std::string file = path("coarse.ply");
+  client_->ok({"fetch", id, "--level", "0", "--out", file});
+  const JsonValue local = client_->ok({"render", file, "--out", path("local.png")});
+  EXPECT_TRUE(local["local"].boolean());
+  EXPECT_GT(local["covered_pixels"].integer(), 0);
+  // Errors: a version not held, a level out of range, a wrong extension.
+  for (const auto& args : std::vector<std::vector<std::string>>{
+           {"render", id, "--version", "7", "--out", path("x.png")},
+           {"render", id, "--level", "99", "--out", path("x.png")},
+           {"render", id, "--out", path("x.jpg")}}) {
+    const Result r = client_->run(args);
+    EXPECT_NE(r.code, 0) << args[2];
+    EXPECT_FALSE(fs::exists(path("x.png")));
+  }
+}
+
+TEST_F(ServiceE2E, AnEditThatMovesNothingAnswersTheSameVersion) {
+  const std::string id = prepare("bumps", 3000, nullptr, 3);
+  const JsonValue same = client_->ok(
+      {"deform", id, "--level", "0", "--transform", "1,0,0,0,0,1,0,0,0,0,1,0", "--expect-version",
+       "1"});
+  EXPECT_EQ(same["version"].integer(), 1);
+  EXPECT_EQ(same["points_moved"].integer(), 0);
+  // A region around no point moves nothing either.
+  const JsonValue far = client_->ok({"deform", id, "--level", "0", "--transform",
+                                     "1,0,0,0,0,1,0,0,0,0,1,0.5", "--center", "40,40,40",
+                                     "--radius", "1"});
+  EXPECT_EQ(far["version"].integer(), 1);
+  EXPECT_EQ(far["points_moved"].integer(), 0);
+  EXPECT_EQ(client_->ok({"info", id})["version"].integer(), 1);
+  const JsonValue moved = client_->ok(
+      {"deform", id, "--level", "0", "--transform", "1,0,0,0,0,1,0,0,0,0,1,0.5"});
+  EXPECT_EQ(moved["version"].integer(), 2);
+  EXPECT_GT(moved["points_moved"].integer(), 0);
+}
+
+TEST_F(ServiceE2E, StreamJsonCarriesWallClockAndCanLeaveNormalsOut) {
+  const std::string id = prepare("blob", 3000, nullptr, 3);
+  const auto now_ms = [] {
+    return std::chrono::duration_cast<std::chrono::milliseconds>(
+               std::chrono::system_clock::now().time_since_epoch())
+        .count();
+  };
+  const long long before = now_ms();
+  const JsonValue full = client_->ok({"stream", id, "--out", path("full")});
+  const JsonValue bare =
+      client_->ok({"stream", id, "--out", path("bare"), "--attributes", "positions"});
+  const long long after = now_ms();
+  ASSERT_EQ(full["levels"].size(), std::size_t(levels_));
+  ASSERT_EQ(bare["levels"].size(), std::size_t(levels_));
+  long long previous = before;
+  for (const JsonValue* j : {&full, &bare}) {
+    for (std::size_t l = 0; l < j->operator[]("levels").size(); ++l) {
+      const long long at = (*j)["levels"][l]["received_unix_ms"].integer();
+      EXPECT_GE(at, previous);  // in order, within the two commands' run
+      EXPECT_LE(at, after);
+      previous = at;
+    }
+  }
+  for (int l = 0; l < levels_; ++l) {
+    const std::string name = "level_" + std::to_string(l) + ".ply";
+    const PointSet with = read_point_set(path("full/" + name));
+    const PointSet without = read_point_set(path("bare/" + name));
+    EXPECT_TRUE(with.has_normals());
+    EXPECT_FALSE(without.has_normals());
+    EXPECT_LT(bare["levels"][l]["bytes"].integer(), full["levels"][l]["bytes"].integer());
+  }
+  const Result details =
+      client_->run({"stream", id, "--out", path("d"), "--mode", "details", "--attributes",
+                    "positions"});
+  EXPECT_NE(details.code, 0);
+  EXPECT_NE(client_->run({"stream", id, "--out", path("d"), "--attributes", "normals"}).code, 0);
+}
+
 TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
   PointSet input;
   const std::string id = prepare("bumps", 4000, &input);

@@ -13,6 +13,7 @@
 #include "mps/wire/convert.h"
 #include "mps/wire/raw.h"
 #include "registry.h"
+#include "service.h"
 #include "shapes.h"
 
 namespace mps::server {
@@ -174,7 +175,9 @@ class ServiceLogic : public ::testing::Test {
   static std::vector<wire::ReceivedLevel> receive(const Snapshot& snapshot,
                                                   const v1::StreamLevelsRequest& request,
                                                   std::size_t* bytes = nullptr,
-                                                  const std::function<void()>& after_first = {}) {
+                                                  const std::function<void()>& after_first = {},
+                                                  PayloadCache* cache = nullptr,
+                                                  std::string* wire_bytes = nullptr) {
     wire::StreamAssembler assembler;
     std::vector<wire::ReceivedLevel> levels;
     const StreamPlan plan = plan_stream(*snapshot.model, request);
@@ -182,13 +185,14 @@ class ServiceLogic : public ::testing::Test {
         "h1", snapshot, plan,
         [&](const v1::StreamLevelsResponse& m) {
           EXPECT_EQ(m.version(), snapshot.version);
+          if (wire_bytes && m.has_chunk()) *wire_bytes += m.chunk().data();
           if (auto level = assembler.add(m)) {
             levels.push_back(std::move(*level));
             if (levels.size() == 1 && after_first) after_first();
           }
           return true;
         },
-        [] { return false; });
+        [] { return false; }, cache);
     EXPECT_TRUE(done);
     if (bytes) *bytes = assembler.payload_bytes();
     return levels;
@@ -483,6 +487,180 @@ TEST_F(ServiceLogic, FollowersWakeOnANewVersionAndOnDelete) {
       info_of(status_of([&] { registry.install(id, 2, outcome_->model); }));
   EXPECT_EQ(deleted.reason(), v1::ErrorInfo::CONCURRENT_CHANGE);
   EXPECT_EQ(deleted.id(), id);
+}
+
+v1::EditRequest affine_edit(const std::string& id, int level, const Affine3x4& m) {
+  v1::EditRequest edit;
+  edit.set_id(id);
+  edit.mutable_affine()->set_level(std::uint32_t(level));
+  wire::to_proto(m, edit.mutable_affine()->mutable_transform());
+  return edit;
+}
+
+TEST_F(ServiceLogic, AnEditThatMovesNothingCreatesNoVersion) {
+  const Model& model = *outcome_->model;
+  // apply_edit: every kind of edit that changes nothing says so.
+  const EditOutcome identity = apply_edit(model, affine_edit("h1", 1, identity_affine()));
+  EXPECT_EQ(identity.model, nullptr);
+  EXPECT_EQ(identity.points_moved, 0u);
+  v1::EditRequest region = affine_edit("h1", 0, identity_affine());
+  {
+    Affine3x4 shift = identity_affine();
+    shift(2, 3) = 0.3;
+    v1::RegionEdit* r = region.mutable_region();
+    r->set_level(0);
+    wire::to_proto(shift, r->mutable_transform());
+    r->mutable_center()->set_x(50);  // far from every point
+    r->mutable_center()->set_y(50);
+    r->mutable_center()->set_z(50);
+    r->set_radius(0.5);
+  }
+  EXPECT_EQ(apply_edit(model, region).model, nullptr);
+  v1::EditRequest same_positions;
+  same_positions.mutable_positions()->set_level(0);
+  for (Index i : {Index(3), Index(7)}) {
+    same_positions.mutable_positions()->add_indices(i);
+    for (int c = 0; c < 3; ++c) {
+      same_positions.mutable_positions()->add_positions(model.level(0).positions[i][c]);
+    }
+  }
+  EXPECT_EQ(apply_edit(model, same_positions).model, nullptr);
+  v1::EditRequest ones;
+  for (int i = 0; i < model.level_count() - 1; ++i) ones.mutable_band_scaling()->add_factors(1);
+  EXPECT_EQ(apply_edit(model, ones).model, nullptr);
+  // A real move counts only the points that moved.
+  Affine3x4 lift = identity_affine();
+  lift(2, 3) = 0.01;
+  const EditOutcome moved = apply_edit(model, affine_edit("h1", 0, lift));
+  ASSERT_NE(moved.model, nullptr);
+  EXPECT_EQ(moved.points_moved, model.level(0).size());
+
+  // The service answers OK with points_moved 0 and the same version, and installs nothing.
+  Registry registry(Limits{});
+  const std::string id = registry.add("h", *input_);
+  registry.install(id, 0, outcome_->model);
+  MpsService service(registry);
+  v1::EditRequest request = affine_edit(id, 0, identity_affine());
+  request.set_expected_version(1);
+  v1::EditResponse response;
+  ASSERT_TRUE(service.Edit(nullptr, &request, &response).ok());
+  EXPECT_EQ(response.version(), 1u);
+  EXPECT_EQ(response.points_moved(), 0u);
+  EXPECT_EQ(registry.snapshot(id).version, 1u);
+  EXPECT_EQ(registry.snapshot(id).model, outcome_->model);
+  EXPECT_FALSE(registry.wait_for_change(id, 1, std::chrono::milliseconds(1)).has_value());
+  // A stale expected version is still refused, moving or not.
+  request.set_expected_version(5);
+  EXPECT_EQ(service.Edit(nullptr, &request, &response).error_code(),
+            grpc::StatusCode::ABORTED);
+  v1::EditRequest real = affine_edit(id, 0, lift);
+  ASSERT_TRUE(service.Edit(nullptr, &real, &response).ok());
+  EXPECT_EQ(response.version(), 2u);
+  EXPECT_EQ(response.points_moved(), model.level(0).size());
+}
+
+TEST_F(ServiceLogic, PositionsOnlyStreamsLeaveTheNormalsOut) {
+  const Model& model = *outcome_->model;
+  const Snapshot snapshot{outcome_->model, 1};
+  v1::StreamLevelsRequest request;
+  std::size_t with_normals = 0, without = 0;
+  const auto full = receive(snapshot, request, &with_normals);
+  request.set_positions_only(true);
+  const auto bare = receive(snapshot, request, &without);
+  ASSERT_EQ(bare.size(), full.size());
+  for (std::size_t l = 0; l < bare.size(); ++l) {
+    EXPECT_FALSE(bare[l].points.has_normals());
+    EXPECT_TRUE(full[l].points.has_normals());
+    EXPECT_EQ(bare[l].points.positions, full[l].points.positions);
+  }
+  EXPECT_LT(without, with_normals);
+  request.set_mode(v1::TRANSFER_MODE_DETAILS);
+  EXPECT_EQ(code_of([&] { plan_stream(model, request); }), grpc::StatusCode::INVALID_ARGUMENT);
+}
+
+TEST_F(ServiceLogic, CachedPayloadsAreTheBytesAStreamEncodesItself) {
+  Registry registry(Limits{});
+  const std::string id = registry.add("h", *input_);
+  registry.install(id, 0, outcome_->model);
+  PayloadCache& cache = registry.payloads();
+  const Snapshot snapshot = registry.snapshot(id);
+  std::vector<v1::StreamLevelsRequest> requests(4);
+  requests[1].mutable_quantization()->set_lossless(true);
+  requests[2].set_mode(v1::TRANSFER_MODE_DETAILS);
+  requests[3].set_positions_only(true);
+  std::size_t encoded = 0;
+  for (const auto& request : requests) {
+    std::string uncached, first, second;
+    receive(snapshot, request, nullptr, {}, nullptr, &uncached);
+    receive(snapshot, request, nullptr, {}, &cache, &first);
+    const std::uint64_t misses = cache.encoded();
+    receive(snapshot, request, nullptr, {}, &cache, &second);
+    EXPECT_EQ(first, uncached);
+    EXPECT_EQ(second, uncached);
+    EXPECT_EQ(cache.encoded(), misses) << "the second stream encoded again";
+    encoded = misses;
+  }
+  // One entry per level and encoding: points (quantized, lossless, positions only) at every
+  // level, details mode's points level and its detail levels.
+  EXPECT_EQ(cache.entries(), encoded);
+  EXPECT_GT(cache.hits(), 0u);
+  EXPECT_GT(cache.bytes(), 0u);
+
+  // Concurrent first demands encode once.
+  Registry crowd_registry(Limits{});
+  const std::string crowd_id = crowd_registry.add("h", *input_);
+  crowd_registry.install(crowd_id, 0, outcome_->model);
+  std::vector<std::thread> viewers;
+  for (int v = 0; v < 8; ++v) {
+    viewers.emplace_back([&] {
+      receive(crowd_registry.snapshot(crowd_id), requests[0], nullptr, {},
+              &crowd_registry.payloads());
+    });
+  }
+  for (auto& t : viewers) t.join();
+  EXPECT_EQ(crowd_registry.payloads().encoded(), std::uint64_t(outcome_->model->level_count()));
+
+  // A new version drops the old one's payloads; payloads of a version no longer current are
+  // sent but not kept; a delete drops everything.
+  registry.install(id, 1, outcome_->model);
+  EXPECT_EQ(cache.entries(), 0u);
+  EXPECT_EQ(cache.bytes(), 0u);
+  receive(snapshot, requests[0], nullptr, {}, &cache);  // version 1, no longer held
+  EXPECT_EQ(cache.entries(), 0u);
+  receive(registry.snapshot(id), requests[0], nullptr, {}, &cache);
+  EXPECT_EQ(cache.entries(), std::size_t(outcome_->model->level_count()));
+  registry.remove(id);
+  EXPECT_EQ(cache.entries(), 0u);
+  EXPECT_EQ(cache.bytes(), 0u);
+}
+
+TEST_F(ServiceLogic, PayloadCacheStaysWithinTheMemoryBudget) {
+  // A budget that holds the hierarchy and a little more: the cache keeps what fits and gives way
+  // to the hierarchies.
+  Limits limits;
+  const std::size_t model = model_bytes(*outcome_->model) +
+                            (input_->positions.size() + input_->normals.size()) * sizeof(Vec3);
+  limits.memory_budget_bytes = model + 40'000;
+  Registry registry(limits);
+  const std::string id = registry.add("h", *input_);
+  registry.install(id, 0, outcome_->model);
+  v1::StreamLevelsRequest lossless;
+  lossless.mutable_quantization()->set_lossless(true);
+  std::string bytes;
+  receive(registry.snapshot(id), lossless, nullptr, {}, &registry.payloads(), &bytes);
+  ASSERT_GT(bytes.size(), 40'000u);  // the whole stream does not fit
+  EXPECT_LE(registry.payloads().bytes(), 40'000u);
+  EXPECT_LT(registry.payloads().entries(), std::size_t(outcome_->model->level_count()));
+  // Streams still get every byte, cached or not.
+  std::string again;
+  receive(registry.snapshot(id), lossless, nullptr, {}, &registry.payloads(), &again);
+  EXPECT_EQ(again, bytes);
+  // An upload that needs the room evicts the payloads.
+  PointSet small;
+  small.positions.assign(1000, Vec3(0, 0, 1));
+  EXPECT_GT(registry.payloads().bytes(), 0u);
+  registry.add("small", small);
+  EXPECT_LE(registry.payloads().bytes(), 40'000u - 1000 * sizeof(Vec3));
 }
 
 }  // namespace

@@ -153,11 +153,14 @@ class Client:
         return UploadResult(r.id, r.points, r.has_normals, r.bytes_received)
 
     def analyze(self, id: str, levels: int = 0, min_level_points: int = 0, k: int = 0,
+                coarsest_points: int = 0,
                 scaling: str = "none", variant: str = "exact",
                 progress: Optional[Callable[[mps_pb2.AnalyzeProgress], None]] = None,
                 timeout: Optional[float] = None) -> mps_pb2.AnalysisSummary:
-        """Analyses `id` into levels (0 = the server's defaults); returns the summary."""
-        options = mps_pb2.AnalysisOptions(max_levels=levels, min_level_points=min_level_points,
+        """Analyses `id` into exactly `levels` levels, or down to `coarsest_points` (0 = the
+        server's automatic depth); returns the summary."""
+        options = mps_pb2.AnalysisOptions(levels=levels, coarsest_points=coarsest_points,
+                                          min_level_points=min_level_points,
                                           mls_k=k, scaling=_SCALING[scaling],
                                           variant=_VARIANT[variant])
         summary = None

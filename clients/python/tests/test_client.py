@@ -25,7 +25,7 @@ class ClientAgainstServer(unittest.TestCase):
         up = cls.client.upload(cls.input, name="sphere")
         cls.id = up.id
         assert up.points == POINTS and not up.has_normals, up
-        cls.summary = cls.client.analyze(cls.id, levels=4, min_level_points=100)
+        cls.summary = cls.client.analyze(cls.id, levels=3)
 
     @classmethod
     def tearDownClass(cls):
@@ -112,7 +112,7 @@ class Editing(unittest.TestCase):
 
     def analysed(self) -> str:
         id = self.client.upload(self.input).id
-        self.client.analyze(id, levels=4, min_level_points=100)
+        self.client.analyze(id, levels=3)
         return id
 
     def test_rigid_edit_of_the_coarsest_level_moves_the_finest_and_stale_versions_abort(self):
