@@ -19,6 +19,7 @@
 #include "mps/error.h"
 #include "mps/io.h"
 #include "shapes.h"
+#include "shared_data.h"
 
 namespace mps {
 namespace {
@@ -392,8 +393,7 @@ TEST(FileIo, WriteAndReadByExtension) {
 }
 
 TEST(SharedData, ReadsTheBunny) {
-  const std::string path = test::shared_data_file("bunny.ply");
-  if (path.empty()) GTEST_SKIP() << "../shared/data/bunny.ply is absent";
+  MPS_SHARED_DATA_FILE_OR_SKIP(path, "bunny.ply");
   const PointSet bunny = read_point_set(path);
   EXPECT_EQ(bunny.size(), 35947u);
   EXPECT_FALSE(bunny.has_normals());
@@ -406,8 +406,7 @@ TEST(SharedData, ReadsTheBunny) {
 }
 
 TEST(SharedData, ReadsTheArmadilloNormals) {
-  const std::string path = test::shared_data_file("armadillo-38k.ply");
-  if (path.empty()) GTEST_SKIP() << "../shared/data/armadillo-38k.ply is absent";
+  MPS_SHARED_DATA_FILE_OR_SKIP(path, "armadillo-38k.ply");
   const PointSet a = read_point_set(path);
   EXPECT_EQ(a.size(), 38294u);
   ASSERT_TRUE(a.has_normals());

@@ -1,6 +1,7 @@
 #include "shapes.h"
 
 #include <cmath>
+#include <cstdlib>
 #include <filesystem>
 #include <numbers>
 #include <random>
@@ -117,6 +118,13 @@ std::string shared_data_file(const std::string& name) {
   const std::filesystem::path path = std::filesystem::path(MPS_SHARED_DATA_DIR) / name;
   std::error_code ec;
   return std::filesystem::is_regular_file(path, ec) ? path.string() : std::string();
+}
+
+bool shared_data_required() {
+  const char* flag = std::getenv("MPS_REQUIRE_SHARED_DATA");
+  if (flag == nullptr || std::string(flag).empty() || std::string(flag) == "0") return false;
+  std::error_code ec;
+  return std::filesystem::is_directory(MPS_SHARED_DATA_DIR, ec);
 }
 
 }  // namespace mps::test

@@ -38,4 +38,9 @@ PointSet bumpy_sphere(std::size_t n, Scalar amplitude = 0.05, int frequency = 6)
 /// Path of a file in ../shared/data, or empty if the folder or the file is absent.
 std::string shared_data_file(const std::string& name);
 
+/// Whether a scan test must fail rather than skip when its file is absent: the environment sets
+/// MPS_REQUIRE_SHARED_DATA (to anything but "" or "0") and the ../shared/data folder exists. CI
+/// sets it, so that a renamed or missing scan cannot turn the scan tests into silent skips.
+bool shared_data_required();
+
 }  // namespace mps::test
