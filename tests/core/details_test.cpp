@@ -67,6 +67,35 @@ TEST(Details, SphereTuplesDecomposeEachPointExactly) {
   EXPECT_LE(e.counts.outside_triangle, n / 100);
 }
 
+// Analytic signs (issue 15 section 0): delta is signed along outward normals, so points outside
+// a sphere have delta > 0 and points inside delta < 0, with |delta| their distance to the
+// surface. A round trip cannot see a flipped normal (delta and n(q) flip together); this can.
+TEST(Details, DeltaIsPositiveOutsideTheSphereAndNegativeInside) {
+  const PointSet coarse = test::sphere(2000);  // analytic outward normals: Eq. 2
+  const MlsSurface surface(coarse);
+  ASSERT_TRUE(surface.uses_weighted_average());
+  const Scalar offset = 0.03;  // about 0.4 of the coarse spacing
+  for (const Scalar side : {Scalar(1), Scalar(-1)}) {
+    const std::vector<Vec3> fine = test::sphere(5000, 1 + side * offset, Vec3::Zero()).positions;
+    const DetailExtraction e = extract_details(fine, surface);
+    ASSERT_EQ(e.counts.converged, fine.size());
+    Scalar worst_normal = 1, worst_radius = 0, worst_delta = 0;
+    for (std::size_t i = 0; i < fine.size(); ++i) {
+      const Vec3& q = e.projected[i];
+      const Scalar delta = e.details.delta[i];
+      ASSERT_GT(side * delta, 0) << "side " << side << " point " << i;
+      worst_normal = std::min(worst_normal, e.projected_normals[i].dot(q.normalized()));
+      worst_radius = std::max(worst_radius, std::abs(q.norm() - 1));
+      // p - q is along n(q), nearly radial: delta = |p| - |q| to second order in n(q)'s tilt.
+      worst_delta = std::max(worst_delta, std::abs(delta - (fine[i].norm() - q.norm())));
+    }
+    // Outward unit normals at q, and q on the unit sphere to within the kernel's bias.
+    EXPECT_GT(worst_normal, std::cos(1.0 * M_PI / 180)) << side;
+    EXPECT_LT(worst_radius, 0.1 * offset) << side;
+    EXPECT_LT(worst_delta, 1e-3 * offset) << side;  // 1 degree: 1.5e-4
+  }
+}
+
 TEST(Details, TrianglesAreSmallAndFollowTheSurface) {
   const SphereCase c;
   const MlsSurface surface(c.coarse);
