@@ -7,10 +7,15 @@
 
 #include "mps/editing.h"
 #include "mps/error.h"
+#include "mps/mls.h"
 #include "shapes.h"
 
 namespace mps {
 namespace {
+
+/// Reconstruction error on generated shapes, relative to the bounding box: what is achieved, x2
+/// (as in reconstruction_test.cpp; RMS 8.0e-10 on this bumpy sphere at e6f365f).
+constexpr Scalar kExactGenerated = 2.5e-9;
 
 Affine3x4 rotation_about_z(Scalar angle, const Vec3& translation = Vec3::Zero()) {
   Affine3x4 m;
@@ -115,7 +120,7 @@ TEST_F(ModelTest, FreshModelIsTheReconstruction) {
   ASSERT_EQ(m.level_count(), analysis_->hierarchy.level_count());
   EXPECT_EQ(m.anchor_level(), 0);
   EXPECT_LE(point_error(m.level(m.level_count() - 1).positions, input_->positions, unit()).rms,
-            1e-6);
+            kExactGenerated);
   EXPECT_THROW(m.level(m.level_count()), InvalidInput);
   EXPECT_THROW(m.level(-1), InvalidInput);
 }
@@ -134,17 +139,17 @@ TEST_F(ModelTest, DeformationRidesUpAndSharesCoarserLevels) {
   const PointSet& finest = d.level(d.level_count() - 1);
   std::vector<Vec3> expected;
   for (const Vec3& p : input_->positions) expected.push_back(motion.leftCols<3>() * p + motion.col(3));
-  EXPECT_LE(point_error(finest.positions, expected, unit()).rms, 1e-6);
+  EXPECT_LE(point_error(finest.positions, expected, unit()).rms, kExactGenerated);
   // The original snapshot is untouched.
   EXPECT_LE(point_error(m.level(m.level_count() - 1).positions, input_->positions, unit()).rms,
-            1e-6);
+            kExactGenerated);
 
   // Deforming a coarser level afterwards replaces the earlier deformation's levels.
   const Model back = d.deformed(0, m.level(0));
   EXPECT_EQ(back.anchor_level(), 0);
   EXPECT_LE(
       point_error(back.level(back.level_count() - 1).positions, input_->positions, unit()).rms,
-      1e-6);
+      kExactGenerated);
 
   PointSet wrong = m.level(level);
   wrong.positions.pop_back();
@@ -174,8 +179,74 @@ TEST_F(ModelTest, BandFactorsResynthesizeAboveTheAnchor) {
   EXPECT_EQ(smooth.level_ptr(finest - 1)->positions, m.level(finest - 1).positions);
   EXPECT_GT(point_error(smooth.level(finest).positions, input_->positions, unit()).rms, 1e-4);
   const Model again = smooth.with_band_factors({});
-  EXPECT_LE(point_error(again.level(finest).positions, input_->positions, unit()).rms, 1e-6);
+  EXPECT_LE(point_error(again.level(finest).positions, input_->positions, unit()).rms, kExactGenerated);
   EXPECT_THROW(m.with_band_factors({std::nan("")}), InvalidInput);
+}
+
+// Band scaling above a deformed level >= 1 (issue 15 section 0). A round trip of analysis and
+// synthesis cannot see which factor scales which band when every factor is 1, and with the anchor
+// at level 0 a band index counted from the synthesis start is the right one by luck. Here the
+// anchor is level 1 and only the band that builds level 2 is zeroed, coarsest band first
+// ({1, 0, 1} on four levels): level 2 must lie on the MLS surface of the deformed level 1, the
+// levels up to the anchor must stay as they were, and the finer bands (factor 1) must be what plain
+// synthesis makes of the scaled level 2.
+TEST(BandScalingOfADeformedLevel, ZeroedBandLiesOnTheSurfaceBelowAndTheOthersAreUnscaled) {
+  const PointSet input = test::bumpy_sphere(12000, 0.05, 6);
+  AnalysisOptions options;
+  options.max_levels = 4;  // a fixed depth: the zeroed band and one finer band above the anchor
+  options.min_level_points = 100;
+  const auto hierarchy = std::make_shared<const Hierarchy>(analyze(input, options).hierarchy);
+  const Hierarchy& h = *hierarchy;
+  const int levels = h.level_count();
+  ASSERT_EQ(levels, 4);
+  const Scalar unit = bounding_box(input.positions).largest_side();
+
+  const int anchor = 1;
+  const Model original(hierarchy);
+  PointSet edited = original.level(anchor);
+  // A twist and a push of one cap: a deformation, not a rigid motion.
+  Affine3x4 twist = rotation_about_z(0.4, Vec3(0.15, 0, 0.1));
+  twist.leftCols<3>() *= 1.1;
+  ASSERT_GT(transform_region(edited, twist, Vec3(0.6, 0.3, 0.7), 0.9, h.normal_k), 50u);
+  const Model deformed = original.deformed(anchor, edited);
+  ASSERT_EQ(deformed.anchor_level(), anchor);
+
+  std::vector<Scalar> factors(static_cast<std::size_t>(levels - 1), 1);
+  factors[static_cast<std::size_t>(anchor)] = 0;  // the band that builds level anchor + 1
+  const Model scaled = deformed.with_band_factors(factors);
+  ASSERT_EQ(scaled.level_count(), levels);
+
+  // Up to the anchor nothing changes.
+  for (int l = 0; l <= anchor; ++l) {
+    EXPECT_EQ(scaled.level(l).positions, deformed.level(l).positions) << "level " << l;
+  }
+  // The zeroed band: p = q, on S of the deformed anchor level. Eq. 15 stops at |n^T(q - a)| <=
+  // 1e-8 h (MlsOptions::intersection_tolerance).
+  const PointSet& zeroed = scaled.level(anchor + 1);
+  const MlsSurface below(scaled.level(anchor), h.mls);
+  Scalar worst = 0;
+  for (const Vec3& p : zeroed.positions) {
+    const LocalFrame f = below.frame(p);
+    worst = std::max(worst, std::abs(f.implicit) / f.h);
+  }
+  EXPECT_LT(worst, 1e-8);
+  // ... and it did remove a band: the bumps are 0.05 high.
+  EXPECT_GT(point_error(zeroed.positions, deformed.level(anchor + 1).positions, unit).rms, 1e-3);
+  // The finer bands, factor 1: plain synthesis from the scaled level.
+  const std::vector<PointSet> plain = synthesize_levels(h, anchor + 1, zeroed);
+  ASSERT_EQ(static_cast<int>(plain.size()), levels - anchor - 2);
+  for (int l = anchor + 2; l < levels; ++l) {
+    const PointSet& expected = plain[static_cast<std::size_t>(l - anchor - 2)];
+    EXPECT_LE(point_error(scaled.level(l).positions, expected.positions, unit).max, 1e-12)
+        << "level " << l;
+  }
+  // A factor of a band below the anchor has no effect while the anchor stays.
+  std::vector<Scalar> below_anchor = factors;
+  below_anchor[0] = 3;
+  const Model ignored = deformed.with_band_factors(below_anchor);
+  for (int l = anchor + 1; l < levels; ++l) {
+    EXPECT_EQ(ignored.level(l).positions, scaled.level(l).positions) << "level " << l;
+  }
 }
 
 }  // namespace
