@@ -4,22 +4,37 @@
 #include <gtest/gtest.h>
 
 #include <Eigen/Geometry>
+#include <algorithm>
 #include <cmath>
+#include <cstdio>
 #include <string>
 
 #include "mps/editing.h"
 #include "mps/error.h"
 #include "mps/hierarchy.h"
 #include "mps/io.h"
+#include "mps/mls.h"
 #include "shapes.h"
+#include "shared_data.h"
 
 namespace mps {
 namespace {
 
-/// The issue's bar: RMS error <= 1e-6 of the bounding box's largest side.
+/// The issue's bar: RMS error <= 1e-6 of the bounding box's largest side. The floor for the scans
+/// and for comparisons of two analyses.
 constexpr Scalar kExact = 1e-6;
+/// What reconstruction achieves on the generated shapes, x2. Measured at e6f365f: RMS 3.2e-10 ..
+/// 8.5e-10 on the finest levels (sphere, torus, height field, bumpy sphere, duplicates, coplanar),
+/// 1.22e-9 on the sphere's level 1, in both variants.
+constexpr Scalar kExactGenerated = 2.5e-9;
 
 Scalar unit_of(const PointSet& p) { return bounding_box(p.positions).largest_side(); }
+
+/// Prints a measured RMS (the values kExactGenerated is derived from) and returns it.
+Scalar logged(const std::string& what, Scalar rms) {
+  std::printf("%s: RMS %.3g\n", what.c_str(), rms);
+  return rms;
+}
 
 bool all_finite(const std::vector<Vec3>& v) {
   for (const Vec3& x : v) {
@@ -85,12 +100,16 @@ TEST_P(Reconstruction, BothVariantsReproduceTheInput) {
     ASSERT_EQ(static_cast<int>(levels.size()), h.level_count());
     ASSERT_TRUE(all_finite(levels.back().positions));
     const PointError err = point_error(levels.back().positions, shape.points.positions, unit);
-    EXPECT_LE(err.rms, kExact) << shape.name << " variant " << int(v) << " max " << err.max;
+    std::printf("%s variant %d: RMS %.3g, max %.3g\n", shape.name.c_str(), int(v), err.rms,
+                err.max);
+    EXPECT_LE(err.rms, kExactGenerated) << shape.name << " variant " << int(v) << " max " << err.max;
     // Every intermediate level is the one analysis used, normals included (the finest level's
     // normals are the input's: see InputNormalsOnRequestAreTheSynthesizedOnes).
     for (int l = 1; l < h.level_count(); ++l) {
       const auto ul = static_cast<std::size_t>(l);
-      EXPECT_LE(point_error(levels[ul].positions, a.levels[ul].positions, unit).rms, kExact)
+      EXPECT_LE(logged(shape.name + " level " + std::to_string(l),
+                       point_error(levels[ul].positions, a.levels[ul].positions, unit).rms),
+                kExactGenerated)
           << shape.name << " level " << l;
       if (l == h.finest_level()) continue;
       std::size_t flipped = 0;
@@ -166,7 +185,9 @@ TEST(OpenSurfaces, ROutsideTStaysWithinTwoPercentOnEveryLevel) {
       EXPECT_LE(outside_share(a, l), 0.02) << "level " << l;
     }
     const std::vector<PointSet> levels = synthesize(a.hierarchy);
-    EXPECT_LE(point_error(levels.back().positions, shape->positions, unit_of(*shape)).rms, kExact);
+    EXPECT_LE(logged("open surface",
+                     point_error(levels.back().positions, shape->positions, unit_of(*shape)).rms),
+              kExactGenerated);
   }
   AnalysisOptions plain_centroids;
   plain_centroids.coarsening.clustering.boundary_gap = 0;
@@ -186,7 +207,37 @@ TEST(Invariance, RigidMotionOfLevelZeroMovesTheFinestLevelAlike) {
   for (const SynthesisVariant v : {SynthesisVariant::kExact, SynthesisVariant::kFast}) {
     const std::vector<PointSet> levels = synthesize_levels(a.hierarchy, 0, moved, variant(v));
     const std::vector<Vec3> back = undo(levels.back().positions, motion);
-    EXPECT_LE(point_error(back, input.positions, unit).rms, kExact) << int(v);
+    EXPECT_LE(logged("moved level 0", point_error(back, input.positions, unit).rms),
+              kExactGenerated)
+        << int(v);
+  }
+}
+
+// The whole pipeline commutes with a rigid motion: analysing R P + t reconstructs R P + t. The test
+// above moves level 0 after analysis; this one moves the input before it, with normals (torus) and
+// without (bumpy sphere: estimated). The hierarchy is the same up to rounding, not point for point:
+// the clusters' order follows the coordinates, and a few near-ties of the clustering go the other
+// way (the bumpy sphere's level 0 had 1025 points against 1027 unmoved, at the time of writing).
+TEST(Invariance, AnalysisOfAMovedInputReconstructsTheMovedInput) {
+  const Affine3x4 motion = rigid_motion();
+  for (const PointSet& input : {test::torus(200, 70), test::bumpy_sphere(15000, 0.05, 6)}) {
+    PointSet moved = input;
+    transform_points(moved, motion);
+    const AnalysisResult a = analyze(input);
+    const AnalysisResult b = analyze(moved);
+    ASSERT_EQ(b.hierarchy.level_count(), a.hierarchy.level_count());
+    for (int l = 0; l < a.hierarchy.level_count(); ++l) {
+      const auto na = static_cast<Scalar>(a.hierarchy.point_count(l));
+      const auto nb = static_cast<Scalar>(b.hierarchy.point_count(l));
+      EXPECT_LE(std::abs(nb - na), 0.01 * na) << "level " << l;
+    }
+    const Scalar unit = unit_of(input);
+    for (const SynthesisVariant v : {SynthesisVariant::kExact, SynthesisVariant::kFast}) {
+      const std::vector<PointSet> levels = synthesize(b.hierarchy, variant(v));
+      const Scalar rms = point_error(levels.back().positions, moved.positions, unit).rms;
+      EXPECT_LE(logged("moved input, variant " + std::to_string(int(v)), rms), kExactGenerated)
+          << int(v);
+    }
   }
 }
 
@@ -207,10 +258,64 @@ TEST(Invariance, UniformScalingWithLengthScalingScalesTheFinestLevel) {
     const std::vector<PointSet> levels = synthesize_levels(a.hierarchy, 0, scaled);
     const Scalar rms = point_error(levels.back().positions, expected, s * unit).rms;
     if (mode == DetailScaling::kLength) {
-      EXPECT_LE(rms, kExact);
+      EXPECT_LE(logged("scaled level 0, length scaling", rms), kExactGenerated);
     } else {
       // Details that keep their length do not follow the scaling: the check above can fail.
       EXPECT_GT(rms, 100 * kExact);
+    }
+  }
+}
+
+// Analytic signs (issue 15 section 0): the normals of every level, analysed and synthesized, point
+// out of a closed shape. A flipped normal leaves the round trip exact (delta flips with it).
+TEST(AnalyticSigns, EveryLevelOfASphereAndATorusHasOutwardNormals) {
+  const Vec3 center(0.4, -0.3, 0.2);
+  const PointSet ball = test::sphere(20000, 1, center);
+  const PointSet ring = test::torus(220, 80);
+  // Outward unit normals of the analytic shapes at x (the torus: R = 1 around z).
+  const auto ball_normal = [&](const Vec3& x) { return Vec3((x - center).normalized()); };
+  const auto ring_normal = [](const Vec3& x) {
+    const Vec3 around = Vec3(x.x(), x.y(), 0).normalized();
+    return Vec3((x - around).normalized());
+  };
+  const auto check = [](const std::vector<PointSet>& levels, const auto& outward,
+                        const std::string& what) {
+    for (std::size_t l = 0; l < levels.size(); ++l) {
+      ASSERT_TRUE(levels[l].has_normals()) << what << " level " << l;
+      Scalar worst = 1;
+      for (std::size_t i = 0; i < levels[l].size(); ++i) {
+        worst = std::min(worst, levels[l].normals[i].dot(outward(levels[l].positions[i])));
+      }
+      // Coarse levels are smoothed samples of the same shape: within 25 degrees of the analytic
+      // normal everywhere, and never inward.
+      EXPECT_GT(worst, std::cos(25.0 * M_PI / 180)) << what << " level " << l;
+    }
+  };
+  for (const bool with_normals : {true, false}) {
+    PointSet b = ball, r = ring;
+    if (!with_normals) {
+      b.normals.clear();
+      r.normals.clear();
+    }
+    const std::string tag = with_normals ? " (given normals)" : " (estimated normals)";
+    const AnalysisResult ab = analyze(b);
+    const AnalysisResult ar = analyze(r);
+    ASSERT_GE(ab.hierarchy.level_count(), 3);
+    ASSERT_GE(ar.hierarchy.level_count(), 3);
+    check(ab.levels, ball_normal, "analysed sphere" + tag);
+    check(synthesize(ab.hierarchy), ball_normal, "synthesized sphere" + tag);
+    check(ar.levels, ring_normal, "analysed torus" + tag);
+    check(synthesize(ar.hierarchy), ring_normal, "synthesized torus" + tag);
+    // The MLS surface of each coarser level, as synthesis evaluates it: outward n(q) at the
+    // finer level's points.
+    for (int l = 0; l + 1 < ab.hierarchy.level_count(); ++l) {
+      const auto ul = static_cast<std::size_t>(l);
+      const MlsSurface surface(ab.levels[ul], ab.hierarchy.mls);
+      Scalar worst = 1;
+      for (const Vec3& p : ab.levels[ul + 1].positions) {
+        worst = std::min(worst, surface.normal(p).dot(ball_normal(p)));
+      }
+      EXPECT_GT(worst, std::cos(25.0 * M_PI / 180)) << "MLS of sphere level " << l << tag;
     }
   }
 }
@@ -230,7 +335,8 @@ TEST(BandScaling, FactorsOneZeroAndTwoOnTheFinestBand) {
   const std::vector<PointSet> p0 = synthesize(h, zero);
   const std::vector<PointSet> p2 = synthesize(h, two);
   const Scalar unit = unit_of(input);
-  EXPECT_LE(point_error(p1.back().positions, input.positions, unit).rms, kExact);
+  EXPECT_LE(logged("band factors 1", point_error(p1.back().positions, input.positions, unit).rms),
+            kExactGenerated);
   // Coarser levels do not see the finest band's factor.
   EXPECT_EQ(p0[static_cast<std::size_t>(finest - 1)].positions,
             p1[static_cast<std::size_t>(finest - 1)].positions);
@@ -290,7 +396,9 @@ TEST(EdgeCases, ManyExactDuplicatesReconstruct) {
   const std::vector<PointSet> levels = synthesize(a.hierarchy);
   ASSERT_TRUE(all_finite(levels.back().positions));
   ASSERT_TRUE(all_finite(levels.back().normals));
-  EXPECT_LE(point_error(levels.back().positions, input.positions, unit_of(input)).rms, kExact);
+  EXPECT_LE(logged("duplicates",
+                   point_error(levels.back().positions, input.positions, unit_of(input)).rms),
+            kExactGenerated);
 }
 
 TEST(EdgeCases, CoplanarSetReconstructs) {
@@ -298,7 +406,9 @@ TEST(EdgeCases, CoplanarSetReconstructs) {
   const AnalysisResult a = analyze(flat);
   for (const SynthesisVariant v : {SynthesisVariant::kExact, SynthesisVariant::kFast}) {
     const std::vector<PointSet> levels = synthesize(a.hierarchy, variant(v));
-    EXPECT_LE(point_error(levels.back().positions, flat.positions, unit_of(flat)).rms, kExact);
+    EXPECT_LE(logged("coplanar",
+                     point_error(levels.back().positions, flat.positions, unit_of(flat)).rms),
+              kExactGenerated);
   }
 }
 
@@ -410,8 +520,7 @@ PointSet every_nth(const PointSet& full, std::size_t every) {
 
 void reconstruct_scan(const ScanCase& scan) {
   const std::string& name = scan.file;
-  const std::string path = test::shared_data_file(name);
-  if (path.empty()) GTEST_SKIP() << name << " not present";
+  MPS_SHARED_DATA_FILE_OR_SKIP(path, name);
   const PointSet input = every_nth(read_point_set(path), scan.every);
   const AnalysisResult a = analyze(input);
   const Scalar unit = unit_of(input);
@@ -420,6 +529,7 @@ void reconstruct_scan(const ScanCase& scan) {
     const std::vector<PointSet> levels = synthesize(a.hierarchy, variant(v), -1, &stats);
     ASSERT_TRUE(all_finite(levels.back().positions)) << name;
     const PointError err = point_error(levels.back().positions, input.positions, unit);
+    std::printf("%s variant %d: RMS %.3g, max %.3g\n", name.c_str(), int(v), err.rms, err.max);
     EXPECT_LE(err.rms, kExact) << name << " variant " << int(v) << " max " << err.max;
     EXPECT_LE(err.max, kExactMax) << name << " variant " << int(v);
     EXPECT_EQ(stats.intersection_failures, 0u) << name << " variant " << int(v);
@@ -494,9 +604,12 @@ TEST(Scans, HappyBuddhaEvery8th) { reconstruct_scan({"happy-1m.ply", 8, 0.02}); 
 // of points have no q with p - q parallel to n(q) near them at all (three at the time of
 // writing, each reconstructed to within 1e-3 of the bounding box), so the per-point bounds of
 // reconstruct_scan() are replaced by a count of such points.
+// Allowances of HappyBuddhaFullMeetsTheRmsBar: twice the counts observed (see there).
+constexpr std::size_t kHappyPointsAbove = 50;
+constexpr std::size_t kHappyProjectionFailures = 10;
+
 TEST(Scans, HappyBuddhaFullMeetsTheRmsBar) {
-  const std::string path = test::shared_data_file("happy-1m.ply");
-  if (path.empty()) GTEST_SKIP() << "happy-1m.ply not present";
+  MPS_SHARED_DATA_FILE_OR_SKIP(path, "happy-1m.ply");
   const PointSet input = read_point_set(path);
   const AnalysisResult a = analyze(input);
   const Scalar unit = unit_of(input);
@@ -509,9 +622,12 @@ TEST(Scans, HappyBuddhaFullMeetsTheRmsBar) {
     for (std::size_t i = 0; i < input.size(); ++i) {
       above += (levels.back().positions[i] - input.positions[i]).norm() > kExactMax * unit;
     }
-    EXPECT_LE(above, 50u) << "variant " << int(v);
+    std::printf("happy-1m variant %d: RMS %.3g, max %.3g, %zu points above %.0e\n", int(v),
+                err.rms, err.max, above, kExactMax);
+    EXPECT_LE(above, kHappyPointsAbove) << "variant " << int(v);
   }
-  EXPECT_LE(a.stats.totals().projection_failed, 10u);
+  std::printf("happy-1m: %zu projections failed\n", a.stats.totals().projection_failed);
+  EXPECT_LE(a.stats.totals().projection_failed, kHappyProjectionFailures);
   EXPECT_EQ(a.stats.totals().gave_up, 0u);
 }
 
