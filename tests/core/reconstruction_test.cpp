@@ -600,14 +600,15 @@ TEST(Scans, FandiskCreases) { reconstruct_scan({"fandisk.ply", 1, -1}); }
 // (137,376, about the paper's Igea), held to every bound of reconstruct_scan().
 TEST(Scans, HappyBuddhaEvery8th) { reconstruct_scan({"happy-1m.ply", 8, 0.02}); }
 
-// The full 1.1M points (about 20 s here): the RMS bar of 1e-6. At full density a handful
-// of points have no q with p - q parallel to n(q) near them at all (three at the time of
-// writing, each reconstructed to within 1e-3 of the bounding box), so the per-point bounds of
-// reconstruct_scan() are replaced by a count of such points.
-// Allowances of HappyBuddhaFullMeetsTheRmsBar: twice the counts observed (see there).
-constexpr std::size_t kHappyPointsAbove = 50;
-constexpr std::size_t kHappyProjectionFailures = 10;
+// Allowances of HappyBuddhaFullMeetsTheRmsBar: twice the counts observed at e6f365f (one point
+// above kExactMax in each variant, at 1.72e-5; one failed projection; RMS 1.7e-8 and 1.6e-8).
+constexpr std::size_t kHappyPointsAbove = 2;
+constexpr std::size_t kHappyProjectionFailures = 2;
 
+// The full 1.1M points (about 20 s here): the RMS bar of 1e-6. At full density a handful
+// of points have no q with p - q parallel to n(q) near them at all (three at some
+// point, each reconstructed to within 1e-3 of the bounding box; one, at 1.72e-5, at e6f365f), so
+// the per-point bounds of reconstruct_scan() are replaced by a count of such points.
 TEST(Scans, HappyBuddhaFullMeetsTheRmsBar) {
   MPS_SHARED_DATA_FILE_OR_SKIP(path, "happy-1m.ply");
   const PointSet input = read_point_set(path);
