@@ -9,7 +9,10 @@
 #include <fstream>
 
 #include "harness.h"
+#include "mps/editing.h"
+#include "mps/hierarchy.h"
 #include "mps/io.h"
+#include "mps/mls.h"
 #include "mps/point_set.h"
 #include "mps/wire/codec.h"
 #include "shapes.h"
@@ -209,6 +212,108 @@ TEST_F(ServiceE2E, RigidEditOfTheCoarsestLevelMovesTheFinestAndStaleVersionsAreR
   const Result stale_scale = client_->run({"scale", id, "--factors", "1,2", "--expect-version", "1"});
   EXPECT_NE(stale_scale.code, 0);
   EXPECT_NE(stale_scale.err.find("FAILED_PRECONDITION"), std::string::npos);
+}
+
+// Band scaling over the wire above a deformed level 1 (issue 15 section 0): a `stream --scale` in
+// both modes and a committed `scale`, against Model::with_band_factors on the same hierarchy
+// analysed here, and the zeroed band on the MLS surface of the received level below it. The
+// comparison with the Model alone would miss a band index that both sides count the same wrong
+// way; the surface check does not depend on the core's bookkeeping.
+TEST_F(ServiceE2E, BandScalingAboveADeformedLevelMatchesTheModelAndZeroesTheBand) {
+  PointSet input;
+  const int depth = 4;  // fixed: the zeroed band and one finer band above the anchor
+  const std::string id = prepare("bumps", 8000, &input, depth);
+  ASSERT_EQ(levels_, depth);
+  // The server's analysis, with the options prepare() sends (thread counts do not matter), of what
+  // it received: `upload` sends the file as lossless float32 Draco.
+  wire::PointEncoding float32;
+  float32.precision = wire::Precision::kFloat32;
+  const PointSet uploaded = wire::decode_points(wire::encode_points(input, float32));
+  AnalysisOptions options;
+  options.max_levels = depth;
+  options.min_level_points = 100;
+  const auto hierarchy = std::make_shared<const Hierarchy>(analyze(uploaded, options).hierarchy);
+  ASSERT_EQ(hierarchy->level_count(), depth);
+  const Model original(hierarchy);
+  const Scalar unit = bounding_box(input.positions).largest_side();
+  const auto read_levels = [&](const JsonValue& stream) {
+    std::vector<PointSet> out;
+    for (std::size_t i = 0; i < stream["levels"].size(); ++i) {
+      EXPECT_EQ(stream["levels"][i]["level"].integer(), static_cast<long long>(i));
+      out.push_back(read_point_set(stream["levels"][i]["file"].str()));
+    }
+    return out;
+  };
+  const auto expect_levels = [&](const std::vector<PointSet>& got, const Model& expected,
+                                 const std::string& what) {
+    ASSERT_EQ(static_cast<int>(got.size()), expected.level_count()) << what;
+    for (int l = 0; l < expected.level_count(); ++l) {
+      const PointSet& want = expected.level(l);
+      ASSERT_EQ(got[std::size_t(l)].size(), want.size()) << what << " level " << l;
+      EXPECT_LE(point_error(got[std::size_t(l)].positions, want.positions, unit).max, 1e-12)
+          << what << " level " << l;
+    }
+  };
+  expect_levels(read_levels(client_->ok({"stream", id, "--out", path("v1"), "--lossless"})),
+                original, "version 1");
+
+  // Version 2: a region of level 1 twisted, pushed and stretched.
+  const int anchor = 1;
+  const double c = std::cos(0.4), s = std::sin(0.4);
+  Affine3x4 m;
+  m << 1.1 * c, -1.1 * s, 0, 0.15,  //
+      1.1 * s, 1.1 * c, 0, 0,       //
+      0, 0, 1.1, 0.1;
+  std::vector<double> numbers;
+  for (int r = 0; r < 3; ++r)
+    for (int k = 0; k < 4; ++k) numbers.push_back(m(r, k));
+  const Vec3 center(0.6, 0.3, 0.7);
+  const double radius = 0.9;
+  const JsonValue edit = client_->ok({"deform", id, "--level", std::to_string(anchor),
+                                      "--transform", join(numbers), "--center",
+                                      join({center.x(), center.y(), center.z()}), "--radius",
+                                      join({radius}), "--expect-version", "1"});
+  ASSERT_EQ(edit["version"].integer(), 2);
+  PointSet edited = original.level(anchor);
+  EXPECT_EQ(transform_region(edited, m, center, radius, hierarchy->normal_k),
+            static_cast<std::size_t>(edit["points_moved"].integer()));
+  const Model deformed = original.deformed(anchor, edited);
+
+  std::vector<double> factors(std::size_t(depth - 1), 1);
+  factors[std::size_t(anchor)] = 0;  // {1, 0, 1}: the band that builds level 2
+  const Model expected = deformed.with_band_factors({factors.begin(), factors.end()});
+
+  // Live factors on version 2, levels sent as points (synthesized by the server level by level)
+  // and as details (synthesized by the client).
+  for (const std::string mode : {"points", "details"}) {
+    const JsonValue live = client_->ok({"stream", id, "--out", path("live-" + mode), "--scale",
+                                        join(factors), "--mode", mode, "--lossless"});
+    expect_levels(read_levels(live), expected, "stream --scale, " + mode + " mode");
+  }
+  // Committed factors: version 3, a plain stream.
+  const JsonValue scale =
+      client_->ok({"scale", id, "--factors", join(factors), "--expect-version", "2"});
+  ASSERT_EQ(scale["version"].integer(), 3);
+  const std::vector<PointSet> committed =
+      read_levels(client_->ok({"stream", id, "--out", path("v3"), "--lossless"}));
+  expect_levels(committed, expected, "committed scale");
+
+  // The zeroed band lies on S of the deformed level below it, as received (Eq. 15 stops at
+  // |n^T(q - a)| <= 1e-8 h).
+  ASSERT_EQ(committed.size(), std::size_t(depth));
+  ASSERT_TRUE(committed[std::size_t(anchor)].has_normals());
+  const MlsSurface below(committed[std::size_t(anchor)], hierarchy->mls);
+  Scalar worst = 0;
+  for (const Vec3& p : committed[std::size_t(anchor + 1)].positions) {
+    const LocalFrame f = below.frame(p);
+    worst = std::max(worst, std::abs(f.implicit) / f.h);
+  }
+  EXPECT_LT(worst, 1e-8);
+  // And it removed a band that is there: the received level moved off the unscaled one.
+  EXPECT_GT(point_error(committed[std::size_t(anchor + 1)].positions,
+                        deformed.level(anchor + 1).positions, unit)
+                .rms,
+            1e-4);
 }
 
 TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
