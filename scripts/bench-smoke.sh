@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Smoke test of the benchmark program (not of its timings): runs the already built mps-bench for a
 # few seconds on one small model (fandisk from ../shared/data when present, else a generated
-# shape), with the baseline, the threads table and one child-process scaling run, then checks
-# that the JSON parses and carries the expected keys and invariants. Exits non-zero on failure.
+# shape; with MPS_REQUIRE_SHARED_DATA set, a data folder without fandisk is a failure), with the
+# baseline, the threads table and one child-process scaling run, then checks that the JSON parses
+# and carries the expected keys and invariants. Exits non-zero on failure.
 #   usage: scripts/bench-smoke.sh [path/to/mps-bench]     (default build/bench/mps-bench)
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -10,6 +11,11 @@ bench="${1:-$root/build/bench/mps-bench}"
 [[ -x "$bench" ]] || { echo "bench-smoke: $bench is not an executable (build target mps-bench)" >&2; exit 1; }
 
 data="${MPS_DATA_DIR:-$root/../shared/data}"
+if [[ -d "$data" && ! -f "$data/fandisk.ply" && -n "${MPS_REQUIRE_SHARED_DATA:-}" &&
+      "${MPS_REQUIRE_SHARED_DATA}" != 0 ]]; then
+  echo "bench-smoke: $data has no fandisk.ply, and MPS_REQUIRE_SHARED_DATA makes that a failure" >&2
+  exit 1
+fi
 if [[ -f "$data/fandisk.ply" ]]; then
   models=(--data-dir "$data" --models fandisk --no-igea)
   echo "bench-smoke: model fandisk from $data"
@@ -29,6 +35,10 @@ for section in "## Table 1" "## Fidelity and size" "## Table 2" "## Scaling" "##
   grep -q "^$section" "$out/results.md" || { echo "bench-smoke: Markdown lacks '$section'" >&2; exit 1; }
 done
 
+# Reconstruction RMS of both synthesis variants, relative to the bounding box's largest side: the
+# issue's bar of 1e-6, the floor for scans (at e6f365f: fandisk 5.1e-10, the generated shape
+# 6.8e-10, in both variants).
+max_rms=1e-6
 # Expected keys and invariants that hold whatever the timings.
 checks='
   (.machine.cpu_model | type == "string") and (.machine.logical_cpus >= 1)
@@ -43,6 +53,8 @@ checks='
       and (.ours.analysis_knn_queries_per_input_point > 0)
       and (.ours.synthesis_exact.rms_error | type == "number")
       and (.ours.synthesis_fast.rms_error | type == "number")
+      and (.ours.synthesis_exact.rms_error <= $max_rms)
+      and (.ours.synthesis_fast.rms_error <= $max_rms)
       and (.ours.structure_bytes > 0)
       and (.multiscale.synthesis_reproduces_analysis == true)
       and (.ratio_ours_over_multiscale.analysis > 0)
@@ -55,13 +67,14 @@ checks='
   and (.scaling.runs[0].points < .scaling.runs[1].points)
 '
 if command -v jq >/dev/null; then
-  jq -e "$checks" "$out/results.json" >/dev/null || {
+  jq -e --argjson max_rms "$max_rms" "$checks" "$out/results.json" >/dev/null || {
     echo "bench-smoke: results.json misses expected keys or invariants:" >&2; cat "$out/results.json" >&2; exit 1; }
 elif command -v python3 >/dev/null; then
   # Without jq: parse and check the keys that matter most.
-  python3 - "$out/results.json" <<'PY'
+  python3 - "$out/results.json" "$max_rms" <<'PY'
 import json, sys
 r = json.load(open(sys.argv[1]))
+max_rms = float(sys.argv[2])
 assert r["machine"]["logical_cpus"] >= 1 and r["build"]["compiler"] and r["date_utc"]
 assert r["models"], "no model"
 for m in r["models"]:
@@ -71,6 +84,8 @@ for m in r["models"]:
     assert m["ours"]["analysis"]["best_seconds"] > 0 and m["ours"]["analysis_stages"]
     assert isinstance(m["ours"]["synthesis_exact"]["rms_error"], (int, float))
     assert isinstance(m["ours"]["synthesis_fast"]["rms_error"], (int, float))
+    for v in ("synthesis_exact", "synthesis_fast"):
+        assert m["ours"][v]["rms_error"] <= max_rms, (v, m["ours"][v]["rms_error"])
     assert m["multiscale"]["synthesis_reproduces_analysis"] is True
     assert m["ratio_ours_over_multiscale"]["analysis"] > 0
 assert len(r["threads_scaling"]["runs"]) == 2
@@ -81,4 +96,4 @@ PY
 else
   echo "bench-smoke: needs jq or python3 to check the JSON" >&2; exit 1
 fi
-echo "bench-smoke: ok ($(jq -r '.models[0].name' "$out/results.json" 2>/dev/null || echo model), $(wc -c <"$out/results.json") bytes of JSON)"
+echo "bench-smoke: ok ($(jq -r '.models[0] | "\(.name), RMS exact \(.ours.synthesis_exact.rms_error) fast \(.ours.synthesis_fast.rms_error)"' "$out/results.json" 2>/dev/null || echo model), $(wc -c <"$out/results.json") bytes of JSON)"
