@@ -218,7 +218,8 @@ TEST(BandScalingOfADeformedLevel, ZeroedBandLiesOnTheSurfaceBelowAndTheOthersAre
 
   // Up to the anchor nothing changes.
   for (int l = 0; l <= anchor; ++l) {
-    EXPECT_EQ(scaled.level(l).positions, deformed.level(l).positions) << "level " << l;
+    EXPECT_EQ(point_error(scaled.level(l).positions, deformed.level(l).positions).max, 0)
+        << "level " << l;
   }
   // The zeroed band: p = q, on S of the deformed anchor level. Eq. 15 stops at |n^T(q - a)| <=
   // 1e-8 h (MlsOptions::intersection_tolerance).
@@ -245,7 +246,8 @@ TEST(BandScalingOfADeformedLevel, ZeroedBandLiesOnTheSurfaceBelowAndTheOthersAre
   below_anchor[0] = 3;
   const Model ignored = deformed.with_band_factors(below_anchor);
   for (int l = anchor + 1; l < levels; ++l) {
-    EXPECT_EQ(ignored.level(l).positions, scaled.level(l).positions) << "level " << l;
+    EXPECT_EQ(point_error(ignored.level(l).positions, scaled.level(l).positions).max, 0)
+        << "level " << l;
   }
 }
 
