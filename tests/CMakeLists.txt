@@ -8,10 +8,15 @@ target_link_libraries(mps_test_support PUBLIC mps_core)
 target_compile_definitions(mps_test_support PUBLIC
   MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")
 
+# `core_tests` builds every test labelled core (and `service_tests`, in service/, those labelled
+# service): scripts/test.sh builds a label's executables, not the whole tree, in its sanitizer build.
+add_custom_target(core_tests)
+
 function(mps_core_test name)
   add_executable(${name} core/${name}.cpp)
   target_link_libraries(${name} PRIVATE mps_test_support mps_core GTest::gtest_main)
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES LABELS core)
+  add_dependencies(core_tests ${name})
 endfunction()
 
 mps_core_test(point_set_io_test)
@@ -28,6 +33,7 @@ mps_core_test(editing_test)
 add_executable(huge_pages_test core/huge_pages_test.cpp)
 target_link_libraries(huge_pages_test PRIVATE mps_core GTest::gtest)
 gtest_discover_tests(huge_pages_test DISCOVERY_TIMEOUT 60 PROPERTIES LABELS core)
+add_dependencies(core_tests huge_pages_test)
 
 if(MPS_BUILD_SERVICE)
   add_subdirectory(service)

@@ -1,10 +1,13 @@
 # Service tests (issue 3): the wire codec and the service logic without a network, and end-to-end
 # tests that drive the `mps` client binary against a real `mps-server` process on loopback.
 
+add_custom_target(service_tests)  # every test labelled service (see core_tests)
+
 function(mps_service_test name)
   add_executable(${name} ${name}.cpp)
   target_link_libraries(${name} PRIVATE ${ARGN} mps_test_support GTest::gtest_main)
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES LABELS service TIMEOUT 120)
+  add_dependencies(service_tests ${name})
 endfunction()
 
 mps_service_test(wire_codec_test mps_wire)
@@ -14,6 +17,7 @@ find_program(MPS_DRACO_ENCODER draco_encoder)
 find_program(MPS_DRACO_DECODER draco_decoder)
 mps_service_test(e2e_test mps_wire)
 add_dependencies(e2e_test mps mps-server)
+add_dependencies(service_tests mps mps-server)
 target_compile_definitions(e2e_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>"
