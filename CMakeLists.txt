@@ -25,8 +25,10 @@ endif()
 
 add_compile_options(-Wall -Wextra -Wpedantic)
 if(MPS_SANITIZE)
-  add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer)
-  add_link_options(-fsanitize=address,undefined)
+  # No recovery: a UBSan finding ends the process, so a test that hits one fails.
+  add_compile_options(-fsanitize=address,undefined -fno-sanitize-recover=undefined
+                      -fno-omit-frame-pointer)
+  add_link_options(-fsanitize=address,undefined -fno-sanitize-recover=undefined)
 endif()
 
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)

@@ -2,6 +2,15 @@
 # Installs the Debian packages, builds everything (core, service, benchmark) and runs every
 # test with ctest: core algorithms, wire codec, end-to-end service tests against a real
 # mps-server on loopback (started by the tests themselves), and the benchmark smoke run.
+# Then a second build with AddressSanitizer and UBSan (-DMPS_SANITIZE=ON, in build-asan/) runs
+# the fuzz corpus replay and the core tests again; any sanitizer finding fails the run.
+#   BUILD_DIR            main build folder (default build)
+#   SANITIZE_DIR         sanitizer build folder (default build-asan); SANITIZE=0 skips that stage
+#   SANITIZE_TARGETS     what the sanitizer build builds (default: core_tests mps-fuzz-replay;
+#                        add service_tests, and the label service below, for the service tests)
+#   SANITIZE_LABELS      ctest label regex run there (default: core|fuzz)
+#   MPS_REQUIRE_SHARED_DATA=1   scan tests fail instead of skipping when ../shared/data exists
+#                        (.ci/run sets it)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -10,3 +19,17 @@ BUILD_DIR=${BUILD_DIR:-build}
 cmake -S . -B "$BUILD_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release
 cmake --build "$BUILD_DIR" -j"$(nproc)"
 ctest --test-dir "$BUILD_DIR" --output-on-failure -j"$(nproc)" --timeout 900
+
+if [[ "${SANITIZE:-1}" != 0 ]]; then
+  SANITIZE_DIR=${SANITIZE_DIR:-build-asan}
+  SANITIZE_TARGETS=${SANITIZE_TARGETS:-core_tests mps-fuzz-replay}
+  SANITIZE_LABELS=${SANITIZE_LABELS:-core|fuzz}
+  cmake -S . -B "$SANITIZE_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DMPS_SANITIZE=ON \
+    -DMPS_BUILD_BENCH=OFF
+  # shellcheck disable=SC2086  # a list of targets
+  cmake --build "$SANITIZE_DIR" -j"$(nproc)" --target $SANITIZE_TARGETS
+  # UBSan stops at its first report (-fno-sanitize-recover, see CMakeLists.txt): a failure.
+  ASAN_OPTIONS=${ASAN_OPTIONS:-detect_leaks=1} UBSAN_OPTIONS=${UBSAN_OPTIONS:-print_stacktrace=1} \
+    ctest --test-dir "$SANITIZE_DIR" --output-on-failure -j"$(nproc)" --timeout 900 \
+      -L "$SANITIZE_LABELS"
+fi
