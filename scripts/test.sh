@@ -9,6 +9,8 @@
 #   SANITIZE_TARGETS     what the sanitizer build builds (default: core_tests mps-fuzz-replay;
 #                        add service_tests, and the label service below, for the service tests)
 #   SANITIZE_LABELS      ctest label regex run there (default: core|fuzz)
+#   SANITIZE_EXCLUDE     ctest name regex left out there (default: HappyBuddhaFull, the 1.1M-point
+#                        scan, minutes under ASan; its every-8th subset runs)
 #   MPS_REQUIRE_SHARED_DATA=1   scan tests fail instead of skipping when ../shared/data exists
 #                        (.ci/run sets it)
 set -euo pipefail
@@ -24,6 +26,7 @@ if [[ "${SANITIZE:-1}" != 0 ]]; then
   SANITIZE_DIR=${SANITIZE_DIR:-build-asan}
   SANITIZE_TARGETS=${SANITIZE_TARGETS:-core_tests mps-fuzz-replay}
   SANITIZE_LABELS=${SANITIZE_LABELS:-core|fuzz}
+  SANITIZE_EXCLUDE=${SANITIZE_EXCLUDE-HappyBuddhaFull}
   cmake -S . -B "$SANITIZE_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DMPS_SANITIZE=ON \
     -DMPS_BUILD_BENCH=OFF
   # shellcheck disable=SC2086  # a list of targets
@@ -31,5 +34,5 @@ if [[ "${SANITIZE:-1}" != 0 ]]; then
   # UBSan stops at its first report (-fno-sanitize-recover, see CMakeLists.txt): a failure.
   ASAN_OPTIONS=${ASAN_OPTIONS:-detect_leaks=1} UBSAN_OPTIONS=${UBSAN_OPTIONS:-print_stacktrace=1} \
     ctest --test-dir "$SANITIZE_DIR" --output-on-failure -j"$(nproc)" --timeout 900 \
-      -L "$SANITIZE_LABELS"
+      -L "$SANITIZE_LABELS" ${SANITIZE_EXCLUDE:+-E "$SANITIZE_EXCLUDE"}
 fi
