@@ -191,14 +191,17 @@ TEST_F(ModelTest, BandFactorsResynthesizeAboveTheAnchor) {
 // levels up to the anchor must stay as they were, and the finer bands (factor 1) must be what plain
 // synthesis makes of the scaled level 2.
 TEST(BandScalingOfADeformedLevel, ZeroedBandLiesOnTheSurfaceBelowAndTheOthersAreUnscaled) {
-  const PointSet input = test::bumpy_sphere(12000, 0.05, 6);
+  // At least four levels: the zeroed band and one finer band above the anchor. 40,000 points give
+  // four whether the depth stops at min_level_points (here) or at a coarsest level of at most
+  // 2,000 points; max_levels caps it at four either way.
+  const PointSet input = test::bumpy_sphere(40000, 0.05, 6);
   AnalysisOptions options;
-  options.max_levels = 4;  // a fixed depth: the zeroed band and one finer band above the anchor
+  options.max_levels = 4;
   options.min_level_points = 100;
   const auto hierarchy = std::make_shared<const Hierarchy>(analyze(input, options).hierarchy);
   const Hierarchy& h = *hierarchy;
   const int levels = h.level_count();
-  ASSERT_EQ(levels, 4);
+  ASSERT_GE(levels, 4);
   const Scalar unit = bounding_box(input.positions).largest_side();
 
   const int anchor = 1;
