@@ -1,0 +1,229 @@
+// The viewer in a real browser: starts mps-server on loopback, uploads and analyses a model with
+// the mps CLI, starts the bridge, and drives Debian's chromium headless with puppeteer-core.
+// Checks: the finest level arrives; the canvas is not blank and changes from level to level; a
+// shift-drag on one page sends a region edit of level 0, and a second page (the follower) shows
+// the new version; a band-factor slider previews a different finest level; Draco payloads
+// decode as raw ones do. Prints the browser's time to first pixels and to the finest level.
+//
+//   node test/viewer.test.mjs [--model FILE.ply [--subset N]] [--screenshot OUT.png]
+//
+// Environment: MPS_SERVER_BIN, MPS_CLIENT_BIN (default ../../build/...), CHROMIUM (default
+// chromium on PATH). Exits 77 when chromium or puppeteer-core is missing.
+import { spawn, execFileSync } from "node:child_process";
+import { mkdtempSync, readFileSync, rmSync, writeFileSync, existsSync } from "node:fs";
+import { tmpdir } from "node:os";
+import { dirname, join } from "node:path";
+import { fileURLToPath } from "node:url";
+
+const skip = 77;
+const web = join(dirname(fileURLToPath(import.meta.url)), "..");
+const repo = join(web, "..", "..");
+
+const args = { model: "", subset: 0, screenshot: "" };
+for (let i = 2; i < process.argv.length; i += 2) args[process.argv[i].replace(/^--/, "")] = process.argv[i + 1];
+
+function which(name) {
+  try {
+    return execFileSync("sh", ["-c", `command -v ${name}`]).toString().trim();
+  } catch {
+    return "";
+  }
+}
+const chromium = process.env.CHROMIUM || which("chromium");
+let puppeteer;
+try {
+  puppeteer = (await import("puppeteer-core")).default;
+} catch {
+  console.log("SKIP: puppeteer-core is not installed (npm ci in clients/web)");
+  process.exit(skip);
+}
+if (!chromium) {
+  console.log("SKIP: no chromium (apt-get install chromium)");
+  process.exit(skip);
+}
+const serverBin = process.env.MPS_SERVER_BIN || join(repo, "build", "server", "mps-server");
+const clientBin = process.env.MPS_CLIENT_BIN || join(repo, "build", "client", "mps");
+
+const children = [];
+const work = mkdtempSync(join(tmpdir(), "mps-web-"));
+let failed = false;
+function cleanup() {
+  for (const c of children) c.kill("SIGTERM");
+  rmSync(work, { recursive: true, force: true });
+}
+function check(condition, what) {
+  console.log(`${condition ? "ok  " : "FAIL"} ${what}`);
+  if (!condition) failed = true;
+  return condition;
+}
+
+// Starts a program whose first line on stdout is "listening on ADDRESS"; resolves to ADDRESS.
+function startListening(command, argv) {
+  const child = spawn(command, argv, { stdio: ["ignore", "pipe", "inherit"] });
+  children.push(child);
+  return new Promise((resolve, reject) => {
+    let out = "";
+    child.stdout.on("data", (d) => {
+      out += d;
+      const m = out.match(/listening on (\S+)/);
+      if (m) resolve(m[1]);
+    });
+    child.on("exit", (code) => reject(new Error(`${command} exited with ${code}`)));
+  });
+}
+
+// A seeded random subset of a binary little-endian PLY of float properties (the Igea stand-in).
+function subsetPly(path, count, out) {
+  const bytes = readFileSync(path);
+  const end = bytes.indexOf("end_header\n") + "end_header\n".length;
+  const header = bytes.subarray(0, end).toString();
+  const total = Number(header.match(/element vertex (\d+)/)[1]);
+  const properties = header.match(/^property float \w+$/gm).length;
+  if (!header.includes("binary_little_endian") || /property (?!float)/.test(header))
+    throw new Error(`${path}: only binary little-endian float PLY`);
+  const stride = properties * 4;
+  let state = 0x9e3779b97f4a7c15n;
+  const next = () => {
+    // splitmix64
+    state = (state + 0x9e3779b97f4a7c15n) & 0xffffffffffffffffn;
+    let z = state;
+    z = ((z ^ (z >> 30n)) * 0xbf58476d1ce4e5b9n) & 0xffffffffffffffffn;
+    z = ((z ^ (z >> 27n)) * 0x94d049bb133111ebn) & 0xffffffffffffffffn;
+    return z ^ (z >> 31n);
+  };
+  const index = Uint32Array.from({ length: total }, (_, i) => i);
+  for (let i = 0; i < count; i++) {
+    const j = i + Number(next() % BigInt(total - i));
+    [index[i], index[j]] = [index[j], index[i]];
+  }
+  const body = Buffer.alloc(count * stride);
+  for (let i = 0; i < count; i++) bytes.copy(body, i * stride, end + index[i] * stride, end + (index[i] + 1) * stride);
+  writeFileSync(out, Buffer.concat([Buffer.from(header.replace(/element vertex \d+/, `element vertex ${count}`)), body]));
+}
+
+function mps(address, ...argv) {
+  return execFileSync(clientBin, ["--server", address, "--timeout", "300", ...argv]).toString().trim();
+}
+
+const meanAbsDiff = (a, b) => a.reduce((s, x, i) => s + Math.abs(x - b[i]), 0) / a.length;
+
+async function openViewer(browser, url) {
+  const page = await browser.newPage();
+  await page.setViewport({ width: 1100, height: 720 });
+  page.on("pageerror", (e) => console.log(`page error: ${e.message}`));
+  page.on("console", (m) => m.type() === "error" && console.log(`page console: ${m.text()}`));
+  await page.goto(url);
+  return page;
+}
+
+const waitFor = (page, predicate, arg, timeout = 120_000) =>
+  page.waitForFunction(predicate, { timeout, polling: 50 }, arg);
+
+async function main() {
+  for (const b of [serverBin, clientBin])
+    if (!existsSync(b)) throw new Error(`${b} not built (cmake --build build --target mps-server mps)`);
+  const address = await startListening(serverBin, ["--listen", "127.0.0.1:0"]);
+  let model = args.model;
+  if (model && args.subset) {
+    const out = join(work, "subset.ply");
+    subsetPly(model, Number(args.subset), out);
+    model = out;
+  } else if (!model) {
+    model = join(work, "blob.ply");
+    mps(address, "generate", "--shape", "blob", "--points", "30000", "--out", model);
+  }
+  const id = mps(address, "upload", model, "--name", "web-test");
+  mps(address, "analyze", id);
+  const info = JSON.parse(mps(address, "--json", "info", id));
+  const levels = info.levels.length;
+  console.log(`model ${model}: ${info.levels.map((l) => l.points).join(" · ")} points`);
+
+  const bridge = await startListening(process.execPath, [join(web, "bridge", "bridge.mjs"), "--server", address, "--listen", "127.0.0.1:0"]);
+  const browser = await puppeteer.launch({
+    executablePath: chromium,
+    headless: true,
+    args: ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"],
+  });
+  try {
+    const url = `${bridge}/?id=${id}&probe=1`;
+    const editor = await openViewer(browser, url);
+    await waitFor(editor, () => window.mpsViewer.finest?.version === 1);
+    if (process.env.MPS_WEB_DEBUG) {
+      await editor.screenshot({ path: "/tmp/web-debug.png" });
+      console.log(await editor.evaluate(() => JSON.stringify({ w: document.getElementById("view").width, h: document.getElementById("view").height, f: window.mpsViewer.frames.map((f) => [f.nonBlank, f.digest.slice(1500, 1510)]) })));
+    }
+    const first = await editor.evaluate(() => ({ ...window.mpsViewer, frames: window.mpsViewer.frames.filter((f) => f.version === 1) }));
+    check(first.frames.length === levels && first.frames.every((f, i) => f.level === i), `every level shown, coarse to fine (${first.frames.map((f) => f.level)})`);
+    check(first.frames.at(-1).nonBlank > 0.02, `finest level not blank (${(100 * first.frames.at(-1).nonBlank).toFixed(1)} % covered)`);
+    const changes = first.frames.slice(1).map((f, i) => meanAbsDiff(f.digest, first.frames[i].digest));
+    check(changes.every((d) => d > 0), `the canvas changes between levels (mean grey change ${changes.map((d) => d.toFixed(2)).join(", ")})`);
+    check(first.errors.length === 0, `no errors (${first.errors})`);
+
+    const follower = await openViewer(browser, url);
+    await waitFor(follower, () => window.mpsViewer.finest?.version === 1);
+    const before = await follower.evaluate(() => window.mpsViewer.frames.at(-1).digest);
+
+    // The drag: shift, grab the level-0 point nearest the middle, pull it up and right.
+    const at = await editor.evaluate(() => window.mpsViewer.level0OnScreen());
+    await editor.keyboard.down("Shift");
+    await editor.mouse.move(at.x, at.y);
+    await editor.mouse.down();
+    await editor.mouse.move(at.x + 90, at.y - 70, { steps: 8 });
+    await editor.mouse.up();
+    await editor.keyboard.up("Shift");
+    await waitFor(editor, () => window.mpsViewer.edits.length > 0 || window.mpsViewer.errors.length > 0, undefined, 60_000);
+    const edit = await editor.evaluate(() => ({ edits: window.mpsViewer.edits, errors: window.mpsViewer.errors }));
+    check(edit.edits.length === 1 && edit.edits[0].version === 2 && edit.edits[0].pointsMoved > 0,
+      `drag sent a region edit (${JSON.stringify(edit)})`);
+    await waitFor(follower, () => window.mpsViewer.finest?.version === 2, undefined, 60_000);
+    const after = await follower.evaluate(() => window.mpsViewer.frames.at(-1));
+    check(after.version === 2 && meanAbsDiff(after.digest, before) > 0.05,
+      `the follower shows version 2, changed (mean grey change ${meanAbsDiff(after.digest, before).toFixed(2)})`);
+    await editor.bringToFront(); // a page in the background draws no frames
+    await waitFor(editor, () => window.mpsViewer.finest?.version === 2, undefined, 60_000);
+    if (args.screenshot) {
+      await follower.bringToFront();
+      await follower.screenshot({ path: args.screenshot });
+      console.log(`screenshot ${args.screenshot}`);
+    }
+
+    // Band preview: the finest band tripled, streamed with band_factors.
+    await editor.bringToFront();
+    const plain = await editor.evaluate(() => window.mpsViewer.frames.at(-1).digest);
+    await editor.evaluate(() => {
+      const inputs = document.querySelectorAll("#bands input");
+      const last = inputs[inputs.length - 1];
+      last.value = 3;
+      last.dispatchEvent(new Event("input"));
+    });
+    await waitFor(editor, () => window.mpsViewer.finest?.bandFactors.length > 0, undefined, 60_000);
+    const scaled = await editor.evaluate(() => ({ finest: window.mpsViewer.finest, digest: window.mpsViewer.frames.at(-1).digest }));
+    check(scaled.finest.bandFactors.at(-1) === 3 && meanAbsDiff(scaled.digest, plain) > 0.05,
+      `band slider previews factors ${scaled.finest.bandFactors} (mean grey change ${meanAbsDiff(scaled.digest, plain).toFixed(2)})`);
+
+    const dracoPage = await openViewer(browser, `${url}&encoding=draco`);
+    await waitFor(dracoPage, () => window.mpsViewer.finest?.version === 2);
+    const viaDraco = await dracoPage.evaluate(() => window.mpsViewer.frames.at(-1));
+    check(viaDraco.points === info.levels.at(-1).points && viaDraco.nonBlank > 0.02,
+      `Draco payloads decoded by draco3d (${viaDraco.points} points)`);
+
+    const t = first.timings;
+    const ms = (x) => `${x.toFixed(0)} ms`;
+    console.log(`timing: first pixels ${ms(t.firstPixelsMs)}, finest level ${ms(t.finestMs)} after navigation; ` +
+      `${ms(t.firstPixelsMs - t.streamStartMs)} and ${ms(t.finestMs - t.streamStartMs)} after the page called StreamLevels ` +
+      `(${info.levels.at(-1).points} points, ${levels} levels, raw float32)`);
+    console.log(JSON.stringify({ model, points: info.levels.map((l) => l.points), ...t }));
+  } finally {
+    await browser.close();
+  }
+}
+
+try {
+  await main();
+} catch (error) {
+  console.log(`FAIL ${error.stack ?? error}`);
+  failed = true;
+} finally {
+  cleanup();
+}
+process.exit(failed ? 1 : 0);
