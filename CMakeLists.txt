@@ -3,7 +3,8 @@ project(mps VERSION 0.1.0 LANGUAGES CXX)
 
 # Multiresolution point-set surfaces (Duranleau, Beaudoin, Poulin, GI 2008), served over gRPC.
 # One library target per folder: core (algorithms), proto (contract + wire codec), server, client,
-# clients/python (the Python package, its stubs generated at build time).
+# clients/python (the Python package, its stubs generated at build time), clients/web (the browser
+# viewer and its Node bridge, tested by ctest -L web).
 
 set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
@@ -56,6 +57,7 @@ endif()
 if(MPS_BUILD_SERVICE)
   add_subdirectory(fuzz)
   add_subdirectory(clients/python)  # after enable_testing(): it adds tests
+  add_subdirectory(clients/web)
 endif()
 
 if(MPS_BUILD_BENCH)

@@ -114,6 +114,9 @@ function main() {
   const handler = connectNodeAdapter({
     routes: (router) => router.service(Mps, forwarder(Mps, client, options.token)),
     fallback: serveStatic,
+    // Levels are floats, which gzip hardly shrinks: compressing them cost more time than it saved
+    // (a 30k-point stream through the bridge took 2.3x as long).
+    acceptCompression: [],
   });
   const at = options.listen.lastIndexOf(":");
   const server = http.createServer(handler);

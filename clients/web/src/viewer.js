@@ -32,7 +32,8 @@ const state = {
   levelCount: 0,
   shown: null, // { version, level, points }
   finest: null, // { version, points, bandFactors } of the last finest level shown
-  timings: {}, // ms since navigation: streamStartMs, firstPixelsMs, finestMs (first stream only)
+  timings: {}, // ms since navigation of the first stream: streamStartMs, headerMs,
+  // firstDrawMs (first level decoded), firstPixelsMs (presented), finestMs
   frames: [], // probe: { version, level, points, nonBlank, digest }
   edits: [], // { version, pointsMoved }
   errors: [],
@@ -119,6 +120,9 @@ function resize() {
 }
 new ResizeObserver(resize).observe(canvas.parentElement);
 resize();
+// Shaders compiled while the first level is still on its way, not when it is to be drawn.
+renderer.compile(scene, camera);
+renderer.render(scene, camera);
 
 let diagonal = 1;
 let cameraFitted = false;
@@ -241,6 +245,7 @@ function show(version, level, decoded) {
   state.shown = { version, level, points: n };
   // Drawn at once, so that every level reaches the canvas even when several arrive in one frame;
   // the time is taken at the next animation frame, the one that presents it.
+  state.timings.firstDrawMs ??= performance.now();
   renderer.render(scene, camera);
   if (probe) state.frames.push({ version, level, points: n, ...canvasDigest() });
   requestAnimationFrame(() => {
@@ -332,6 +337,7 @@ async function startStream() {
       if (message.kind.case === "header") {
         const header = message.kind.value;
         versionStart = performance.now();
+        state.timings.headerMs ??= versionStart;
         state.levelCount = header.levelCount;
         const sent = header.levelPoints.slice(header.startLevel, header.targetLevel + 1);
         expectedPoints = sent.reduce((a, b) => a + Number(b), 0);
@@ -584,5 +590,6 @@ $("bands-reset").addEventListener("click", () => {
   scheduleBandPreview();
 });
 
-listHierarchies();
+// The stream first: the list is not needed to show the model.
 if (state.id) startStream();
+listHierarchies();
