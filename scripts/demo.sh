@@ -7,13 +7,17 @@
 #
 # On a fresh Debian 12 machine it first installs the packages and builds the two programs it
 # needs (set MPS_DEMO_SKIP_BUILD=1 to use an existing build as it is).
+#
+# At the end it starts the browser viewer's bridge (clients/web, when node >= 20 is there) on
+# 127.0.0.1:${MPS_VIEWER_PORT:-8080} and prints the viewer's URL for each model; run from a terminal
+# it keeps the server and the viewer up until Enter is pressed, else it stops at once.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 build=${1:-build}
 out=${2:-mps-demo-output}
 if [[ -z ${MPS_DEMO_SKIP_BUILD:-} ]]; then
-  bash scripts/install-deps.sh
+  bash scripts/install-deps.sh --web
   cmake -S . -B "$build" -G Ninja -DCMAKE_BUILD_TYPE=Release >/dev/null
   cmake --build "$build" -j"$(nproc)" --target mps-server mps
 fi
@@ -27,7 +31,8 @@ mkdir -p "$out"
 
 "$server_bin" --listen 127.0.0.1:0 >"$out/server.log" 2>&1 &
 server_pid=$!
-trap 'kill -TERM $server_pid 2>/dev/null || true; wait $server_pid 2>/dev/null || true' EXIT
+viewer_pid=
+trap 'kill -TERM $server_pid $viewer_pid 2>/dev/null || true; wait $server_pid $viewer_pid 2>/dev/null || true' EXIT
 for _ in $(seq 100); do
   grep -q '^listening on ' "$out/server.log" 2>/dev/null && break
   sleep 0.05
@@ -72,3 +77,24 @@ for model in bumps blob; do
   done
 done
 echo "== PLY files are in $out/"
+
+viewer_port=${MPS_VIEWER_PORT:-8080}
+if command -v node >/dev/null && (($(node -p 'process.versions.node.split(".")[0]') >= 20)) &&
+  bash clients/web/scripts/npm-install.sh >"$out/viewer-install.log" 2>&1; then
+  node clients/web/bridge/bridge.mjs --server "$address" --listen "127.0.0.1:$viewer_port" \
+    >"$out/viewer.log" 2>&1 &
+  viewer_pid=$!
+  for _ in $(seq 100); do
+    grep -q '^listening on ' "$out/viewer.log" 2>/dev/null && break
+    sleep 0.05
+  done
+  viewer=$(sed -n 's/^listening on //p' "$out/viewer.log" | head -1)
+  if [[ -n $viewer ]]; then
+    for model in bumps blob; do echo "== viewer ($model): $viewer/?id=${ids[$model]}"; done
+    if [[ -t 0 ]]; then read -rp "== server and viewer up; press Enter to stop " _; fi
+  else
+    echo "== viewer did not start (see $out/viewer.log)"
+  fi
+else
+  echo "== viewer: needs node >= 20 and npm (scripts/viewer.sh, clients/web); see $out/viewer-install.log"
+fi

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Installs every Debian 12 package the project builds, tests and benchmarks with.
 # Idempotent: packages already present are skipped, so a second run costs a dpkg query.
+# --web adds what the browser viewer needs (clients/web): chromium for its test, and Debian's
+# nodejs and npm unless a node is already installed (the viewer needs node >= 20; Debian 12 has 18).
 set -euo pipefail
 
 packages=(
@@ -12,6 +14,11 @@ packages=(
   python3-grpcio python3-numpy python3-protobuf
   gnuplot-nox jq
 )
+
+if [[ ${1:-} == --web ]]; then
+  packages+=(chromium)
+  command -v node >/dev/null || packages+=(nodejs npm)
+fi
 
 missing=()
 for p in "${packages[@]}"; do
