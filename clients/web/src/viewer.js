@@ -120,9 +120,12 @@ function resize() {
 }
 new ResizeObserver(resize).observe(canvas.parentElement);
 resize();
-// Shaders compiled while the first level is still on its way, not when it is to be drawn.
-renderer.compile(scene, camera);
-renderer.render(scene, camera);
+// Shaders compiled while the first level is on its way (after the module has sent the stream's
+// request), not when it is to be drawn.
+setTimeout(() => {
+  renderer.compile(scene, camera);
+  renderer.render(scene, camera);
+}, 0);
 
 let diagonal = 1;
 let cameraFitted = false;
@@ -348,6 +351,7 @@ async function startStream() {
           ...header.levelPoints.map((p, l) => levelRow(l, Number(p))),
         );
         buildBandSliders(header.levelCount - 1);
+        listHierarchies(); // the list shows every hierarchy's current version
         continue;
       }
       const chunk = message.kind.value;

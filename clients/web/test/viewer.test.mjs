@@ -72,7 +72,9 @@ function startListening(command, argv) {
   });
 }
 
-// A seeded random subset of a binary little-endian PLY of float properties (the Igea stand-in).
+// The points of mps-bench's random_subset (splitmix64 from seed 20080528, a partial Fisher-Yates
+// shuffle, kept in file order) of a binary little-endian PLY of float properties: with happy-1m
+// and 134345, the Igea stand-in.
 function subsetPly(path, count, out) {
   const bytes = readFileSync(path);
   const end = bytes.indexOf("end_header\n") + "end_header\n".length;
@@ -82,7 +84,7 @@ function subsetPly(path, count, out) {
   if (!header.includes("binary_little_endian") || /property (?!float)/.test(header))
     throw new Error(`${path}: only binary little-endian float PLY`);
   const stride = properties * 4;
-  let state = 0x9e3779b97f4a7c15n;
+  let state = 20080528n;
   const next = () => {
     // splitmix64
     state = (state + 0x9e3779b97f4a7c15n) & 0xffffffffffffffffn;
@@ -96,8 +98,9 @@ function subsetPly(path, count, out) {
     const j = i + Number(next() % BigInt(total - i));
     [index[i], index[j]] = [index[j], index[i]];
   }
+  const chosen = index.subarray(0, count).sort();
   const body = Buffer.alloc(count * stride);
-  for (let i = 0; i < count; i++) bytes.copy(body, i * stride, end + index[i] * stride, end + (index[i] + 1) * stride);
+  for (let i = 0; i < count; i++) bytes.copy(body, i * stride, end + chosen[i] * stride, end + (chosen[i] + 1) * stride);
   writeFileSync(out, Buffer.concat([Buffer.from(header.replace(/element vertex \d+/, `element vertex ${count}`)), body]));
 }
 
@@ -162,6 +165,7 @@ async function main() {
     const follower = await openViewer(browser, url);
     await waitFor(follower, () => window.mpsViewer.finest?.version === 1);
     const before = await follower.evaluate(() => window.mpsViewer.frames.at(-1).digest);
+    const warm = await follower.evaluate(() => window.mpsViewer.timings);
 
     // The drag: shift, grab the level-0 point nearest the middle, pull it up and right.
     const at = await editor.evaluate(() => window.mpsViewer.level0OnScreen());
@@ -211,8 +215,10 @@ async function main() {
     const ms = (x) => `${x.toFixed(0)} ms`;
     console.log(`timing: first pixels ${ms(t.firstPixelsMs)}, finest level ${ms(t.finestMs)} after navigation; ` +
       `${ms(t.firstPixelsMs - t.streamStartMs)} and ${ms(t.finestMs - t.streamStartMs)} after the page called StreamLevels ` +
-      `(${info.levels.at(-1).points} points, ${levels} levels, raw float32)`);
-    console.log(JSON.stringify({ model, points: info.levels.map((l) => l.points), ...t }));
+      `(${info.levels.at(-1).points} points, ${levels} levels, raw float32; the browser's first page)`);
+    console.log(`timing: first pixels ${ms(warm.firstPixelsMs)}, finest level ${ms(warm.finestMs)} after navigation; ` +
+      `${ms(warm.firstPixelsMs - warm.streamStartMs)} and ${ms(warm.finestMs - warm.streamStartMs)} after StreamLevels (a second page)`);
+    console.log(JSON.stringify({ model, points: info.levels.map((l) => l.points), first: t, second: warm }));
   } finally {
     await browser.close();
   }
