@@ -76,7 +76,7 @@ const material = new THREE.ShaderMaterial({
       vec3 n = normalize(viewNormal);
       float light = abs(dot(n, normalize(vec3(0.35, 0.55, 1.0))));
       vec3 base = vec3(0.85, 0.78, 0.62);
-      gl_FragColor = vec4(base * (0.18 + 0.82 * light), 1.0);
+      gl_FragColor = vec4(base * (0.35 + 0.65 * light), 1.0);
     }`,
 });
 const points = new THREE.Points(new THREE.BufferGeometry(), material);
@@ -239,7 +239,7 @@ function show(version, level, decoded) {
   else geometry.setAttribute("normal", new THREE.BufferAttribute(new Float32Array(decoded.positions.length).fill(0.577), 3));
   if (!cameraFitted) fitCamera(geometry);
   const n = decoded.positions.length / 3;
-  material.uniforms.size.value = (1.3 * diagonal) / Math.sqrt(n);
+  material.uniforms.size.value = (2 * diagonal) / Math.sqrt(n);
   points.geometry.dispose();
   points.geometry = geometry;
   shownPositions = decoded.positions.slice();

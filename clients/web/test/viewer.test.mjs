@@ -47,12 +47,14 @@ const clientBin = process.env.MPS_CLIENT_BIN || join(repo, "build", "client", "m
 const children = [];
 const work = mkdtempSync(join(tmpdir(), "mps-web-"));
 let failed = false;
+const began = performance.now();
 function cleanup() {
   for (const c of children) c.kill("SIGTERM");
   rmSync(work, { recursive: true, force: true });
 }
 function check(condition, what) {
-  console.log(`${condition ? "ok  " : "FAIL"} ${what}`);
+  const seconds = ((performance.now() - began) / 1000).toFixed(1).padStart(5);
+  console.log(`${condition ? "ok  " : "FAIL"} ${seconds} s  ${what}`);
   if (!condition) failed = true;
   return condition;
 }
@@ -110,8 +112,9 @@ function mps(address, ...argv) {
 
 const meanAbsDiff = (a, b) => a.reduce((s, x, i) => s + Math.abs(x - b[i]), 0) / a.length;
 
+// Each page in a browser context of its own, its own window: a background tab draws no frames.
 async function openViewer(browser, url) {
-  const page = await browser.newPage();
+  const page = await (await browser.createBrowserContext()).newPage();
   await page.setViewport({ width: 1100, height: 720 });
   page.on("pageerror", (e) => console.log(`page error: ${e.message}`));
   page.on("console", (m) => m.type() === "error" && console.log(`page console: ${m.text()}`));
@@ -183,16 +186,13 @@ async function main() {
     const after = await follower.evaluate(() => window.mpsViewer.frames.at(-1));
     check(after.version === 2 && meanAbsDiff(after.digest, before) > 0.05,
       `the follower shows version 2, changed (mean grey change ${meanAbsDiff(after.digest, before).toFixed(2)})`);
-    await editor.bringToFront(); // a page in the background draws no frames
     await waitFor(editor, () => window.mpsViewer.finest?.version === 2, undefined, 60_000);
     if (args.screenshot) {
-      await follower.bringToFront();
       await follower.screenshot({ path: args.screenshot });
       console.log(`screenshot ${args.screenshot}`);
     }
 
     // Band preview: the finest band tripled, streamed with band_factors.
-    await editor.bringToFront();
     const plain = await editor.evaluate(() => window.mpsViewer.frames.at(-1).digest);
     await editor.evaluate(() => {
       const inputs = document.querySelectorAll("#bands input");
@@ -210,6 +210,12 @@ async function main() {
     const viaDraco = await dracoPage.evaluate(() => window.mpsViewer.frames.at(-1));
     check(viaDraco.points === info.levels.at(-1).points && viaDraco.nonBlank > 0.02,
       `Draco payloads decoded by draco3d (${viaDraco.points} points)`);
+
+    // Errors travel through the bridge with their ErrorInfo.
+    const missing = await openViewer(browser, `${bridge}/?id=no-such-id`);
+    await waitFor(missing, () => window.mpsViewer.errors.length > 0, undefined, 30_000);
+    const error = await missing.evaluate(() => window.mpsViewer.errors[0]);
+    check(error.startsWith("NotFound (HIERARCHY_NOT_FOUND)"), `an unknown id reads as the server's error (${error})`);
 
     const t = first.timings;
     const ms = (x) => `${x.toFixed(0)} ms`;
