@@ -120,9 +120,10 @@ function main() {
   });
   const at = options.listen.lastIndexOf(":");
   const server = http.createServer(handler);
-  server.listen(Number(options.listen.slice(at + 1)), options.listen.slice(0, at), () => {
+  const host = options.listen.slice(0, at).replace(/^\[(.*)\]$/, "$1"); // [::1] -> ::1
+  server.listen(Number(options.listen.slice(at + 1)), host, () => {
     const { address, port } = server.address();
-    console.log(`listening on http://${address}:${port}`);
+    console.log(`listening on http://${address.includes(":") ? `[${address}]` : address}:${port}`);
   });
   const stop = () => {
     server.close(() => process.exit(0));
