@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs the Debian packages, builds everything (core, service, benchmark) and runs every
 # test with ctest: core algorithms, wire codec, end-to-end service tests against a real
-# mps-server on loopback (started by the tests themselves), and the benchmark smoke run.
+# mps-server on loopback (started by the tests themselves), the browser viewer in headless
+# chromium (ctest -L web; skipped without node 20 or chromium), and the benchmark smoke run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

@@ -372,10 +372,17 @@ async function startStream() {
       state.version = Number(message.version);
       show(state.version, chunk.level, decoded);
     }
+    if (!abort.signal.aborted) setStatus("stream ended (the hierarchy was deleted?)");
   } catch (error) {
     if (abort.signal.aborted) return;
     const e = ConnectError.from(error);
     if (e.code === Code.DeadlineExceeded) return startStream();
+    if (e.code === Code.Unavailable) {
+      // The server or the bridge restarting: follow again once it answers.
+      setStatus(`stream: ${describeError(e)}; retrying`, true);
+      setTimeout(() => streamAbort === abort && startStream(), 2000);
+      return;
+    }
     state.errors.push(describeError(e));
     setStatus(`stream: ${describeError(e)}`, true);
   }
