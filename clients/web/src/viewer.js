@@ -454,8 +454,8 @@ function pointer(event) {
   return new THREE.Vector2(((event.clientX - r.left) / r.width) * 2 - 1, -((event.clientY - r.top) / r.height) * 2 + 1);
 }
 
-// The level-0 point under the cursor: nearest on screen within 16 px, the closest to the eye among
-// those.
+// The level-0 point under the cursor: the closest to the eye among those within 24 px on screen
+// (a coarse level 0 leaves gaps of that order between its points).
 function pick(ndc) {
   if (!level0) return null;
   const r = canvas.getBoundingClientRect();
@@ -468,7 +468,7 @@ function pick(ndc) {
     const dx = ((p.x - ndc.x) * r.width) / 2;
     const dy = ((p.y - ndc.y) * r.height) / 2;
     const d2 = dx * dx + dy * dy;
-    if (d2 > 16 * 16) continue;
+    if (d2 > 24 * 24) continue;
     const score = p.z + d2 * 1e-6;
     if (score < bestScore) {
       bestScore = score;
