@@ -33,7 +33,7 @@ const state = {
   shown: null, // { version, level, points }
   finest: null, // { version, points, bandFactors } of the last finest level shown
   timings: {}, // ms since navigation of the first stream: streamStartMs, headerMs,
-  // firstDrawMs (first level decoded), firstPixelsMs (presented), finestMs
+  // firstLevelMs (first level decoded), firstPixelsMs (drawn), finestMs
   frames: [], // probe: { version, level, points, nonBlank, digest }
   edits: [], // { version, pointsMoved }
   errors: [],
@@ -123,8 +123,10 @@ resize();
 // Shaders compiled while the first level is on its way (after the module has sent the stream's
 // request), not when it is to be drawn.
 setTimeout(() => {
-  renderer.compile(scene, camera);
-  renderer.render(scene, camera);
+  const begun = performance.now();
+  renderer.compileAsync(scene, camera).then(() => {
+    state.timings.compileMs = performance.now() - begun;
+  });
 }, 0);
 
 let diagonal = 1;
@@ -233,6 +235,7 @@ let level0 = null; // positions of the current version's level 0, for picking
 let shownPositions = null; // positions of the level on screen, before any drag preview
 
 function show(version, level, decoded) {
+  state.timings.firstLevelMs ??= performance.now();
   const geometry = new THREE.BufferGeometry();
   geometry.setAttribute("position", new THREE.BufferAttribute(decoded.positions, 3));
   if (decoded.normals) geometry.setAttribute("normal", new THREE.BufferAttribute(decoded.normals, 3));
@@ -246,12 +249,7 @@ function show(version, level, decoded) {
   if (level === 0) level0 = decoded.positions;
   const finest = level === state.levelCount - 1;
   state.shown = { version, level, points: n };
-  // Drawn at once, so that every level reaches the canvas even when several arrive in one frame;
-  // the time is taken at the next animation frame, the one that presents it.
-  state.timings.firstDrawMs ??= performance.now();
-  renderer.render(scene, camera);
-  if (probe) state.frames.push({ version, level, points: n, ...canvasDigest() });
-  requestAnimationFrame(() => {
+  const presented = () => {
     const at = performance.now();
     state.timings.firstPixelsMs ??= at;
     if (finest) {
@@ -259,7 +257,16 @@ function show(version, level, decoded) {
       state.finest = { version, points: n, bandFactors: [...state.bandFactors] };
     }
     showTimings();
-  });
+  };
+  if (probe) {
+    // Every level drawn at once and read back, even when several arrive within one frame; the
+    // time is taken at the next animation frame, the one that presents it.
+    renderer.render(scene, camera);
+    state.frames.push({ version, level, points: n, ...canvasDigest() });
+    requestAnimationFrame(presented);
+  } else {
+    requestRender(presented); // at the next frame, with whatever finer level came meanwhile
+  }
   for (const row of $("levels").tBodies[0].rows) row.classList.toggle("shown", Number(row.dataset.level) === level);
 }
 

@@ -168,7 +168,6 @@ async function main() {
     const follower = await openViewer(browser, url);
     await waitFor(follower, () => window.mpsViewer.finest?.version === 1);
     const before = await follower.evaluate(() => window.mpsViewer.frames.at(-1).digest);
-    const warm = await follower.evaluate(() => window.mpsViewer.timings);
 
     // The drag: shift, grab the level-0 point nearest the middle, pull it up and right.
     const at = await editor.evaluate(() => window.mpsViewer.level0OnScreen());
@@ -217,14 +216,20 @@ async function main() {
     const error = await missing.evaluate(() => window.mpsViewer.errors[0]);
     check(error.startsWith("NotFound (HIERARCHY_NOT_FOUND)"), `an unknown id reads as the server's error (${error})`);
 
+    // Timing on a page as users get it (no probe: levels that arrive within one frame are drawn
+    // once), with the browser warm.
+    const timed = await openViewer(browser, `${bridge}/?id=${id}`);
+    await waitFor(timed, () => window.mpsViewer.finest !== null);
+    const warm = await timed.evaluate(() => window.mpsViewer.timings);
+
     const t = first.timings;
     const ms = (x) => `${x.toFixed(0)} ms`;
     console.log(`timing: first pixels ${ms(t.firstPixelsMs)}, finest level ${ms(t.finestMs)} after navigation; ` +
       `${ms(t.firstPixelsMs - t.streamStartMs)} and ${ms(t.finestMs - t.streamStartMs)} after the page called StreamLevels ` +
-      `(${info.levels.at(-1).points} points, ${levels} levels, raw float32; the browser's first page)`);
+      `(${info.levels.at(-1).points} points, ${levels} levels, raw float32; the browser's first page, every level drawn and read back)`);
     console.log(`timing: first pixels ${ms(warm.firstPixelsMs)}, finest level ${ms(warm.finestMs)} after navigation; ` +
-      `${ms(warm.firstPixelsMs - warm.streamStartMs)} and ${ms(warm.finestMs - warm.streamStartMs)} after StreamLevels (a second page)`);
-    console.log(JSON.stringify({ model, points: info.levels.map((l) => l.points), first: t, second: warm }));
+      `${ms(warm.firstPixelsMs - warm.streamStartMs)} and ${ms(warm.finestMs - warm.streamStartMs)} after StreamLevels (a later page, as users get it)`);
+    console.log(JSON.stringify({ model, points: info.levels.map((l) => l.points), first: t, later: warm }));
   } finally {
     await browser.close();
   }
