@@ -11,6 +11,7 @@ add_library(mps_core
   src/clustering.cpp
   src/levels.cpp
   src/base_triangle.cpp
+  src/base_point.cpp
   src/details.cpp
   src/synthesis.cpp
   src/hierarchy.cpp
