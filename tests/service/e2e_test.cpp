@@ -516,6 +516,35 @@ TEST_F(ServiceE2E, SixteenClientsStreamWhileAnotherEdits) {
   EXPECT_EQ(client_->ok({"info", id})["version"].integer(), 4);
 }
 
+// The depth a client asks for, end to end: `--levels N` exactly, `--coarsest POINTS` at most, and
+// a depth the shape cannot have, or both at once, refused with the reason in one line.
+TEST_F(ServiceE2E, RequestedDepthIsHonouredOrRefusedWithTheReason) {
+  const std::string file = path("depth.ply");
+  client_->ok({"generate", "--shape", "bumps", "--points", "12000", "--out", file});
+  const std::string id = client_->ok({"upload", file})["id"].str();
+  const JsonValue three = client_->ok({"analyze", id, "--levels", "3"});
+  EXPECT_EQ(three["levels"].size(), 3u);
+  EXPECT_NE(three["depth"].str().find("as requested"), std::string::npos) << three["depth"].str();
+  const JsonValue small = client_->ok({"analyze", id, "--coarsest", "400"});
+  ASSERT_GE(small["levels"].size(), 3u);
+  EXPECT_LE(small["levels"][0]["points"].integer(), 400);
+  EXPECT_GT(small["levels"][1]["points"].integer(), 400);
+  const JsonValue automatic = client_->ok({"analyze", id});
+  EXPECT_LE(automatic["levels"][0]["points"].integer(), 2000);
+  for (const auto& [args, words] :
+       std::vector<std::pair<std::vector<std::string>, std::string>>{
+           {{"analyze", id, "--levels", "12"}, "fewer than the minimum"},
+           {{"analyze", id, "--levels", "3", "--coarsest", "400"}, "not both"},
+           {{"analyze", id, "--levels", "40"}, "levels must be in"}}) {
+    const Result r = client_->run(args);
+    EXPECT_NE(r.code, 0) << args[3];
+    EXPECT_NE(r.err.find("INVALID_ARGUMENT"), std::string::npos) << r.err;
+    EXPECT_NE(r.err.find(words), std::string::npos) << r.err;
+  }
+  // The refused requests left the last analysis in place.
+  EXPECT_EQ(client_->ok({"info", id})["levels"].size(), automatic["levels"].size());
+}
+
 TEST_F(ServiceE2E, BadInputGetsTheRightStatusAndTheServerServesOthersUnchanged) {
   const std::string good = prepare("bumps", 3000);
   const PointSet before = fetch(good, {"--lossless"}, "before.ply");
