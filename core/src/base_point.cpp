@@ -353,7 +353,7 @@ BasePoint solve_on_triangle(const MlsSurface& coarse, const std::vector<Vec3>& p
   s.converged = solved.converged;
   s.damped = solved.damped;
   s.jittered = solved.jittered;
-  if (!solved.converged) {
+  if (!solved.converged && options.fallbacks) {
     NonOrthogonalResult robust = solved;
     s.converged = newton_on_plane(coarse, q, plane, robust);
     s.newton = s.converged;

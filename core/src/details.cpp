@@ -109,7 +109,8 @@ std::vector<Vec3> detail::fit_fast_corrections(const MlsSurface& exact_coarse,
         correction_frame(fast_positions[t[0]], fast_positions[t[1]], fast_positions[t[2]]);
     out[i] = s.p;
     fast_normals_q[i] = s.normal_q;
-    miss[i] = !((fine[i] - s.p).norm() <= options.correction_tolerance * frame.col(0).norm());
+    miss[i] = options.correction_tolerance >= 0 &&
+              !((fine[i] - s.p).norm() <= options.correction_tolerance * frame.col(0).norm());
     fast_correction[i] = local_correction(frame, fine[i] - s.p);
   }
   // The corrected points: those of the exact variant, and those the fast one misses.
@@ -200,7 +201,7 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
       const ProjectionResult projection = coarse.project(p, options.projection);
       Vec3 q = projection.point;
       Vec3 normal_q = projection.normal;
-      if (!projection.converged) {
+      if (!projection.converged && options.fallbacks) {
         // One cheap retry (damping); where it fails too, q stays Psi's last iterate and the
         // correction check below makes the detail exact all the same.
         const bool solved =
@@ -227,7 +228,7 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
           options.jitter_seed ^ (static_cast<std::uint64_t>(i) * 0xd1b54a32d192ed03ULL);
       detail::BasePoint best = detail::solve_on_triangle(coarse, coarse_positions, triangle.vertices, q, normal_q,
                                         seed, options);
-      if (!best.converged) {
+      if (!best.converged && options.fallbacks) {
         // Beyond the paper: triangles whose plane passes near q, before giving up (noisy,
         // multi-layered or creased parts, where no r exists on the first plane). A second, wider
         // search (more points, planes tilted up to 75 degrees from n(q)) for the very few points

@@ -69,6 +69,17 @@ std::size_t float_bytes(const PointSet& points) {
 
 }  // namespace
 
+AnalysisOptions paper_analysis_options() {
+  AnalysisOptions o;
+  o.coarsening.min_reduction = 0;
+  o.coarsening.clustering.refine_only_where_input_holds = false;
+  o.coarsening.clustering.boundary_gap = 0;
+  o.details.wide_neighbourhood_k = 0;
+  o.details.fallbacks = false;
+  o.details.correction_tolerance = -1;
+  return o;
+}
+
 std::size_t automatic_coarsest_points(std::size_t input_points) {
   return input_points > 200000 ? input_points / 100 : 2000;
 }

@@ -298,6 +298,23 @@ TEST(Depth, RequestedLevelsAndCoarsestAreHonouredOrRefused) {
   }
 }
 
+// The paper's algorithm alone (no refinement budget, no boundary measures, no fallbacks, no
+// corrections) still reconstructs a smooth closed shape to the bar, and the switch really switches:
+// no detail carries a correction, and no fallback is counted.
+TEST(PaperAlone, ReconstructsASmoothShapeWithoutAnythingBeyondThePaper) {
+  const PointSet input = test::torus(160, 60);
+  const AnalysisResult a = analyze(input, paper_analysis_options());
+  ASSERT_GE(a.hierarchy.level_count(), 2);
+  const DetailOutcomeCounts t = a.stats.totals();
+  EXPECT_EQ(t.corrected, 0u);
+  EXPECT_EQ(t.robust_solve + t.alternative_triangle + t.projection_rescued, 0u);
+  for (int l = 1; l < a.hierarchy.level_count(); ++l) {
+    EXPECT_TRUE(a.hierarchy.details[std::size_t(l)].corrected.empty());
+  }
+  const std::vector<PointSet> levels = synthesize(a.hierarchy);
+  EXPECT_LE(point_error(levels.back().positions, input.positions, unit_of(input)).rms, 1e-6);
+}
+
 TEST(Invariance, RigidMotionOfLevelZeroMovesTheFinestLevelAlike) {
   const PointSet input = test::torus(200, 70);
   const AnalysisResult a = analyze(input);

@@ -105,6 +105,10 @@ struct DetailOptions {
   DetailScaling scaling = DetailScaling::kNone;
   /// Psi used for q (almost orthogonal keeps reconstruction exact: p - q is parallel to n(q)).
   ProjectionKind projection = ProjectionKind::kAlmostOrthogonal;
+  /// Beyond the paper, where its steps fail: a damped retry of Psi, Newton's method on H_T, and
+  /// triangles whose plane passes near q. false: the paper's steps alone (the corrections then
+  /// keep reconstruction exact; see also paper_analysis_options()).
+  bool fallbacks = true;
   /// Every detail is synthesized as synthesis will (float32 tuple, Eq. 15 from delta_tilde) and
   /// compared with p: a miss above this, relative to the base triangle's mean edge, stores a
   /// correction (DetailLevel::corrected). 1e-6 lies well above the float32 rounding of the tuple

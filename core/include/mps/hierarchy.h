@@ -76,6 +76,12 @@ struct Progress {
 };
 using ProgressCallback = std::function<bool(const Progress&)>;
 
+/// The paper's algorithm alone: refinement without a budget on every failing cluster of 2+ points,
+/// plain centroids, the base triangle without the wide retry, no fallbacks beyond Sections 4.2.1-
+/// 4.2.3 and no corrections (DetailOptions::correction_tolerance < 0). For comparisons: on noisy
+/// scans it reconstructs only to the paper's tolerance, and it gives shallower hierarchies.
+AnalysisOptions paper_analysis_options();
+
 /// The coarsest level size the automatic depth aims at for an input of `input_points` (see
 /// AnalysisOptions::coarsest_points).
 std::size_t automatic_coarsest_points(std::size_t input_points);
