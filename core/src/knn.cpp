@@ -200,7 +200,42 @@ struct KnnIndex::Impl {
     if (count == 0) return true;
     KnnResult result(count, indices.data(), squared_distances.data(), original.data(), bound);
     find(result, query);
-    return result.size() == count;
+    if (result.size() == count) return true;
+    if (bound < std::numeric_limits<Scalar>::infinity()) {
+      // Fewer than k within the caller's bound: the caller asks again without one. Never leave
+      // the slots past the result holding what an earlier query put there.
+      indices.resize(result.size());
+      squared_distances.resize(result.size());
+      return false;
+    }
+    // Unbounded and still short: some squared distances are not finite (+inf when a coordinate
+    // difference overflows, NaN from a non-finite query), which the search's `d2 < worst` never
+    // admits. The slots past result.size() would keep stale indices of an earlier query, which
+    // callers then read positions through (a heap-use-after-free in MlsSurface's cache). Rank
+    // every point instead.
+    rank_all(query, count, indices, squared_distances);
+    return true;
+  }
+
+  /// The `count` smallest (d2, index) over every point, NaN distances ranked as +inf: what the
+  /// search returns when all distances are finite, and a full, valid result when some are not.
+  void rank_all(const Vec3& q, std::size_t count, std::vector<Index>& indices,
+                std::vector<Scalar>& squared_distances) const {
+    const std::size_t n = positions.size();
+    std::vector<std::pair<Scalar, Index>> ranked(n);
+    for (std::size_t i = 0; i < n; ++i) {
+      const Scalar dx = q[0] - coordinates[0][i], dy = q[1] - coordinates[1][i],
+                   dz = q[2] - coordinates[2][i];
+      const Scalar d2 = dx * dx + dy * dy + dz * dz;
+      ranked[i] = {std::isnan(d2) ? std::numeric_limits<Scalar>::infinity() : d2, original[i]};
+    }
+    std::partial_sort(ranked.begin(), ranked.begin() + std::ptrdiff_t(count), ranked.end());
+    indices.resize(count);
+    squared_distances.resize(count);
+    for (std::size_t i = 0; i < count; ++i) {
+      squared_distances[i] = ranked[i].first;
+      indices[i] = ranked[i].second;
+    }
   }
 
   template <class Result>

@@ -192,5 +192,58 @@ TEST(KnnIndex, FewerPointsThanKAndEmpty) {
   EXPECT_TRUE(idx.empty());
 }
 
+
+// Squared distances that overflow (coordinates near 1e300) or are NaN (a non-finite query) never
+// pass the search's `d2 < worst`. The result must still be k valid indices, not whatever an
+// earlier query left in the caller's vectors: MlsSurface read positions through such stale
+// indices (issue 17, a heap-use-after-free under ASan).
+TEST(KnnIndex, NonFiniteDistancesStillGiveKValidIndices) {
+  const auto points = random_points(500, 11);
+  const KnnIndex index(points);
+  const Scalar inf = std::numeric_limits<Scalar>::infinity();
+  const Scalar nan = std::numeric_limits<Scalar>::quiet_NaN();
+  for (const Vec3& q : {Vec3(1e300, 0, 0), Vec3(-1e200, 1e200, 1e200), Vec3(nan, 0, 0),
+                        Vec3(inf, -inf, 0)}) {
+    for (std::size_t k : {1, 12, 40}) {
+      // What a query over a larger point set leaves behind.
+      std::vector<Index> idx(64, Index(1'000'000));
+      std::vector<Scalar> d2(64, 0);
+      index.knn(q, k, idx, d2);
+      ASSERT_EQ(idx.size(), k);
+      ASSERT_EQ(d2.size(), k);
+      for (std::size_t j = 0; j < k; ++j) {
+        ASSERT_LT(idx[j], points.size());
+        EXPECT_FALSE(std::isnan(d2[j]));
+        if (j > 0) {
+          EXPECT_TRUE(d2[j - 1] < d2[j] || (d2[j - 1] == d2[j] && idx[j - 1] < idx[j]));
+        }
+      }
+      std::vector<Index> bounded(64, Index(1'000'000));
+      index.knn_within(q, k, 1.0, bounded, d2);
+      EXPECT_EQ(bounded, idx);
+    }
+  }
+  // Finite but overflowing: every distance is +inf, so the result is the k smallest indices.
+  std::vector<Index> idx;
+  std::vector<Scalar> d2;
+  index.knn(Vec3(1e300, 1e300, 1e300), 5, idx, d2);
+  EXPECT_EQ(idx, (std::vector<Index>{0, 1, 2, 3, 4}));
+}
+
+// Points whose coordinates overflow each other's distances: a level translated by 1e300 and
+// queried from near the origin, or the reverse.
+TEST(KnnIndex, HugeCoordinatesGiveKValidIndices) {
+  auto points = random_points(300, 12);
+  for (std::size_t i = 0; i < points.size(); i += 2) points[i] *= 1e300;
+  const KnnIndex index(points);
+  std::vector<Index> idx(64, Index(1'000'000));
+  std::vector<Scalar> d2(64, 0);
+  for (const Vec3& q : {Vec3(0, 0, 0), Vec3(1e308, 1e308, -1e308), points[0]}) {
+    index.knn(q, 24, idx, d2);
+    ASSERT_EQ(idx.size(), 24u);
+    for (Index i : idx) ASSERT_LT(i, points.size());
+  }
+}
+
 }  // namespace
 }  // namespace mps
