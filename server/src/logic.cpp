@@ -2,7 +2,9 @@
 
 #include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <new>
+#include <string>
 #include <utility>
 
 #include "mps/error.h"
@@ -78,6 +80,53 @@ DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
 
 }  // namespace
 
+void check_edit_extent(const PointSet& points, const BoundingBox& reference, int level,
+                       const char* what) {
+  const Vec3 center = reference.center();
+  // A flat or single-point reference still gets a reach of kEditReachDiagonals length units.
+  const Scalar diagonal = std::max(reference.extent().norm(), Scalar(1));
+  const Scalar reach = kEditReachDiagonals * diagonal;
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    const Vec3& p = points.positions[i];
+    // Written so that NaN fails it too.
+    if (!(p.allFinite() && (p - center).lpNorm<Eigen::Infinity>() <= reach)) {
+      throw InvalidInput(std::string(what) + " would put point " + std::to_string(i) +
+                         " of level " + std::to_string(level) + " at (" +
+                         std::to_string(p.x()) + ", " + std::to_string(p.y()) + ", " +
+                         std::to_string(p.z()) + "), farther than " +
+                         std::to_string(int(kEditReachDiagonals)) +
+                         " bounding-box diagonals from the model's centre; the hierarchy is "
+                         "unchanged");
+    }
+    if (points.has_normals() && !points.normals[i].allFinite()) {
+      throw InvalidInput(std::string(what) + " leaves point " + std::to_string(i) +
+                         " of level " + std::to_string(level) +
+                         " without a finite normal; the hierarchy is unchanged");
+    }
+  }
+}
+
+namespace {
+
+// The box every edit's result is checked against: level 0 as analysed, which no edit changes
+// (the Model's levels carry the edits; the hierarchy it shares does not), so a series of edits
+// cannot walk the model away step by step.
+BoundingBox edit_reference(const Model& model) {
+  return bounding_box(model.hierarchy().base.positions);
+}
+
+// Every level of an edit's result passes check_edit_extent: a synthesized finer level can leave
+// the reach even when the edited level stays inside it (band factor 1e100).
+std::shared_ptr<const Model> checked_model(Model model, const BoundingBox& reference,
+                                           const char* what) {
+  for (int l = 0; l < model.level_count(); ++l) {
+    check_edit_extent(model.level(l), reference, l, what);
+  }
+  return std::make_shared<const Model>(std::move(model));
+}
+
+}  // namespace
+
 grpc::Status to_status(std::exception_ptr error) {
   try {
     std::rethrow_exception(std::move(error));
@@ -121,6 +170,8 @@ std::size_t estimated_model_bytes(const PointSet& input) {
   return input.size() * (3 * sizeof(Vec3) / 2 * 2 + 28);
 }
 
+std::size_t estimated_analysis_bytes(const PointSet& input) { return input.size() * 400; }
+
 AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,
                              const ProgressCallback& progress) {
   const AnalysisOptions core_options = wire::analysis_options(options);
@@ -141,13 +192,20 @@ AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& o
 
 EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
   EditOutcome out;
+  const BoundingBox reference = edit_reference(model);
+  // The edited level is checked before the finer levels are synthesized from it (no synthesis
+  // on absurd coordinates), the result's every level after.
+  const auto deform = [&](int level, PointSet points, const char* what) {
+    check_edit_extent(points, reference, level, what);
+    return checked_model(model.deformed(level, std::move(points)), reference, what);
+  };
   switch (request.operation_case()) {
     case v1::EditRequest::kAffine: {
       const int level = checked_level(model, request.affine().level(), "level");
       PointSet points = model.level(level);
       transform_points(points, wire::affine(request.affine().transform()));
       out.points_moved = points.size();
-      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      out.model = deform(level, std::move(points), "the transform");
       break;
     }
     case v1::EditRequest::kRegion: {
@@ -160,7 +218,7 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
       out.points_moved = transform_region(points, wire::affine(edit.transform()),
                                           wire::vec3(edit.center(), "center"), edit.radius(),
                                           model.hierarchy().normal_k);
-      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      out.model = deform(level, std::move(points), "the region transform");
       break;
     }
     case v1::EditRequest::kPositions: {
@@ -178,13 +236,14 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
       PointSet points = model.level(level);
       set_positions(points, indices, positions, model.hierarchy().normal_k);
       out.points_moved = indices.size();
-      out.model = std::make_shared<const Model>(model.deformed(level, std::move(points)));
+      out.model = deform(level, std::move(points), "the new positions");
       break;
     }
     case v1::EditRequest::kBandScaling: {
       std::vector<Scalar> factors = wire::band_factors(
           request.band_scaling().factors(), static_cast<std::size_t>(model.level_count() - 1));
-      out.model = std::make_shared<const Model>(model.with_band_factors(std::move(factors)));
+      out.model = checked_model(model.with_band_factors(std::move(factors)), reference,
+                                "the band factors");
       break;
     }
     case v1::EditRequest::OPERATION_NOT_SET:
@@ -236,7 +295,10 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
     for (int bits : {plan.points.position_bits, plan.points.normal_bits}) {
       if (bits < 1 || bits > 30) throw InvalidInput("quantization bits must be in 1..30");
     }
-    if (plan.detail_bits > 30) throw InvalidInput("detail bits must be in 0..30");
+    if (plan.detail_bits < 0 || plan.detail_bits > kMaxDetailBits) {
+      throw InvalidInput("detail bits must be in 0.." + std::to_string(kMaxDetailBits) +
+                         " (0: matched to the position bits)");
+    }
     plan.quantization.set_position_bits(std::uint32_t(plan.points.position_bits));
     plan.quantization.set_normal_bits(std::uint32_t(plan.points.normal_bits));
     plan.quantization.set_detail_bits(std::uint32_t(plan.detail_bits));
@@ -247,6 +309,21 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
                          ? kMaxChunk
                          : std::clamp<std::size_t>(request.max_chunk_bytes(), 1024, kMaxChunk);
   return plan;
+}
+
+std::size_t estimated_stream_bytes(const Model& model, const StreamPlan& plan) {
+  std::size_t points = 0;
+  for (int l = plan.start_level; l <= plan.target_level; ++l) {
+    points = std::max(points, model.level(l).size());
+  }
+  // Payload and chunk copies (~64 bytes a point at most, lossless), a live level (48), slack.
+  std::size_t bytes = points * 160;
+  if (plan.mode == v1::TRANSFER_MODE_DETAILS && !plan.details.lossless) {
+    // Symbols of up to 2^(bits + 1) after zigzag; matched steps stay near 16 bits.
+    const int bits = plan.detail_bits != 0 ? plan.detail_bits : 16;
+    bytes += std::size_t(16) << (bits + 1);
+  }
+  return bytes;
 }
 
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
@@ -333,6 +410,8 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
           synthesize_levels(hierarchy, level - 1, *previous, plan.synthesis, level);
       points = std::make_shared<const PointSet>(std::move(next.back()));
       synthesis_ms = ms_since(t);
+      // The request's band factors are an edit that is not stored: the same reach holds.
+      check_edit_extent(*points, edit_reference(model), level, "the requested band factors");
     }
     previous = points;
     if (level < plan.start_level) continue;

@@ -32,6 +32,11 @@ PointSet decode_upload(std::string_view bytes, v1::PayloadFormat format, const L
 /// structure, about 1.5x the input's points.
 std::size_t estimated_model_bytes(const PointSet& input);
 
+/// Working memory an analysis of `input` needs beside its result (for the memory budget): kd-trees,
+/// normals, clusters and every level's scratch. Measured: 452 MiB peak for the 1.1M points of
+/// happy-1m, input and result included; 400 bytes per point covers it.
+std::size_t estimated_analysis_bytes(const PointSet& input);
+
 struct AnalysisOutcome {
   std::shared_ptr<const Model> model;
   AnalysisStats stats;  ///< total_seconds includes building the Model's levels
@@ -41,11 +46,24 @@ struct AnalysisOutcome {
 AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,
                              const ProgressCallback& progress = {});
 
+/// How far an edit may move a model: every point of every level of an edit's result (and of a
+/// stream's live band scaling) must lie within this many bounding-box diagonals of the centre of
+/// level 0 as analysed, in each coordinate. Far enough for any deformation a user means, near
+/// enough that coordinates, their differences and squares stay finite and precise.
+inline constexpr double kEditReachDiagonals = 1000;
+
+/// INVALID_ARGUMENT (mps::InvalidInput, naming `what`, the point and the level) unless every
+/// position of `points` is finite and within kEditReachDiagonals of `reference`'s centre, and
+/// every normal is finite.
+void check_edit_extent(const PointSet& points, const BoundingBox& reference, int level,
+                       const char* what);
+
 struct EditOutcome {
   std::shared_ptr<const Model> model;
   std::size_t points_moved = 0;
 };
-/// The Model after one edit of `model`. INVALID_ARGUMENT for a bad level, transform or index.
+/// The Model after one edit of `model`. INVALID_ARGUMENT for a bad level, transform or index, or
+/// a result that check_edit_extent refuses; `model` is never changed.
 EditOutcome apply_edit(const Model& model, const v1::EditRequest& request);
 
 /// A validated StreamLevels request against one Model.
@@ -67,6 +85,15 @@ struct StreamPlan {
   std::size_t chunk_bytes = std::size_t(1) << 20;
 };
 StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& request);
+
+/// Memory one version's part of a stream holds while it encodes (for the memory budget): a level's
+/// payload and its chunks, a live-synthesized level, and the entropy coder's symbol tables, which
+/// grow with 2^detail_bits.
+std::size_t estimated_stream_bytes(const Model& model, const StreamPlan& plan);
+
+/// Most detail_bits a stream may ask for: the entropy coder's frequency table takes 16 bytes per
+/// symbol of the range (detail_bits 30 cost 8 GiB for one stream).
+inline constexpr int kMaxDetailBits = 20;
 
 /// Sends one version's part of a stream: header, then each level's chunks, coarse to fine, each
 /// level as soon as it is ready. `emit` returns false when the client is gone; `cancelled` is

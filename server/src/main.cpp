@@ -8,14 +8,19 @@
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
+#include <grpcpp/resource_quota.h>
 #include <pthread.h>
 #include <signal.h>
 
 #include <CLI/CLI.hpp>
+#include <algorithm>
 #include <chrono>
+#include <cmath>
+#include <cstdlib>
 #include <cstdio>
 #include <iostream>
 #include <memory>
+#include <stdexcept>
 #include <string>
 #include <thread>
 
@@ -37,27 +42,80 @@ int main(int argc, char** argv) {
   std::size_t max_upload_mb = limits.max_upload_bytes >> 20;
   std::size_t budget_mb = limits.memory_budget_bytes >> 20;
   std::size_t max_message_mb = limits.max_message_bytes >> 20;
+  double upload_idle_s = double(limits.upload_idle_timeout.count()) / 1000;
+  double upload_timeout_s = double(limits.upload_timeout.count()) / 1000;
   double grace_seconds = 1.0;
+  int max_threads = 256;
   app.add_option("--listen", listen, "HOST:PORT to listen on; port 0 picks a free port")
       ->capture_default_str();
   app.add_option("--max-upload-points", limits.max_upload_points, "most points per upload")
-      ->capture_default_str();
+      ->capture_default_str()
+      ->check(CLI::Range(std::size_t(16), std::size_t(1) << 32));
   app.add_option("--max-upload-mb", max_upload_mb, "largest upload payload, MiB")
-      ->capture_default_str();
-  app.add_option("--max-hierarchies", limits.max_hierarchies, "most hierarchies held at once")
-      ->capture_default_str();
-  app.add_option("--memory-budget-mb", budget_mb, "estimated memory for all hierarchies, MiB")
-      ->capture_default_str();
-  app.add_option("--max-streams", limits.max_concurrent_streams, "most concurrent level streams")
-      ->capture_default_str();
+      ->capture_default_str()
+      ->check(CLI::Range(std::size_t(1), std::size_t(1) << 20));
+  app.add_option("--max-hierarchies", limits.max_hierarchies,
+                 "most hierarchies held at once (List answers them all in one message)")
+      ->capture_default_str()
+      ->check(CLI::Range(std::size_t(1), std::size_t(1) << 20));
+  app.add_option("--memory-budget-mb", budget_mb,
+                 "memory for everything held and in flight (stored hierarchies, uploads, "
+                 "analyses, edits, stream encodings), MiB; work that does not fit answers "
+                 "RESOURCE_EXHAUSTED")
+      ->capture_default_str()
+      ->check(CLI::Range(std::size_t(1), std::size_t(1) << 30));
+  app.add_option("--max-streams", limits.max_concurrent_streams,
+                 "most concurrent level streams, followers included")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1 << 16));
+  CLI::Option* follow_option = app.add_option(
+      "--max-follow-streams", limits.max_follow_streams,
+      "most of those that follow new versions (0..--max-streams; default: 16 or --max-streams "
+      "if lower)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 1 << 16));
   app.add_option("--max-message-mb", max_message_mb, "largest gRPC message either way, MiB")
-      ->capture_default_str();
-  app.add_option("--grace", grace_seconds, "seconds in-flight calls get on shutdown")
-      ->capture_default_str();
-  CLI11_PARSE(app, argc, argv);
+      ->capture_default_str()
+      ->check(CLI::Range(std::size_t(1), std::size_t(2047)));
+  app.add_option("--max-name-bytes", limits.max_name_bytes, "longest hierarchy name, bytes")
+      ->capture_default_str()
+      ->check(CLI::Range(std::size_t(1), std::size_t(4096)));
+  app.add_option("--upload-idle-timeout", upload_idle_s,
+                 "seconds an upload may send nothing before it is cancelled")
+      ->capture_default_str()
+      ->check(CLI::Range(0.01, 86400.0));
+  app.add_option("--upload-timeout", upload_timeout_s,
+                 "seconds an upload may take in all before it is cancelled")
+      ->capture_default_str()
+      ->check(CLI::Range(0.01, 86400.0));
+  app.add_option("--max-threads", max_threads,
+                 "most threads serving calls; calls beyond answer RESOURCE_EXHAUSTED")
+      ->capture_default_str()
+      ->check(CLI::Range(16, 1 << 16));
+  app.add_option("--grace", grace_seconds,
+                 "seconds in-flight calls get on shutdown; the process exits by then")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 3600.0));
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    // --help prints and exits 0; every refused setting exits 2, as validate()'s do.
+    return app.exit(e) == 0 ? 0 : 2;
+  }
+  if (follow_option->count() == 0) {
+    limits.max_follow_streams = std::min(limits.max_follow_streams, limits.max_concurrent_streams);
+  }
   limits.max_upload_bytes = max_upload_mb << 20;
   limits.memory_budget_bytes = budget_mb << 20;
   limits.max_message_bytes = max_message_mb << 20;
+  limits.upload_idle_timeout = std::chrono::milliseconds(std::llround(upload_idle_s * 1000));
+  limits.upload_timeout = std::chrono::milliseconds(std::llround(upload_timeout_s * 1000));
+  try {
+    mps::server::validate(limits);
+  } catch (const std::invalid_argument& e) {
+    std::cerr << "mps-server: " << e.what() << "\n";
+    return 2;
+  }
 
   // Block the shutdown signals in every thread (gRPC's included); one thread waits for them.
   sigset_t signals;
@@ -80,8 +138,26 @@ int main(int argc, char** argv) {
   grpc::ServerBuilder builder;
   int port = 0;
   builder.AddListeningPort(listen, grpc::InsecureServerCredentials(), &port);
+  // No SO_REUSEPORT: with it gRPC 1.51 clones each listener, and a clone of HOST:0 binds a port of
+  // its own that nobody is told of (issue 17); a second server on the same port would also take
+  // half of this one's connections silently instead of failing to start.
+  builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   builder.SetMaxReceiveMessageSize(static_cast<int>(limits.max_message_bytes));
   builder.SetMaxSendMessageSize(static_cast<int>(limits.max_message_bytes));
+  // Dead peers: a ping every 30 s on an idle connection, gone after 10 s without an answer, so a
+  // follower whose client vanished releases its stream slot. Clients may ping every 10 s.
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, 30'000);
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, 10'000);
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_MAX_PINGS_WITHOUT_DATA, 0);
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS, 10'000);
+  // Connections with no call for 10 minutes are closed.
+  builder.AddChannelArgument(GRPC_ARG_MAX_CONNECTION_IDLE_MS, 600'000);
+  // One thread per call in the synchronous server: bound them, so that a flood of slow calls
+  // answers RESOURCE_EXHAUSTED instead of exhausting the process.
+  grpc::ResourceQuota quota("mps-server");
+  quota.SetMaxThreads(max_threads);
+  builder.SetResourceQuota(quota);
   builder.RegisterService(&service);
   std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
   if (!server || port == 0) {
@@ -90,18 +166,29 @@ int main(int argc, char** argv) {
   }
   std::cout << "listening on " << host << ":" << port << std::endl;
 
+  const auto grace = std::chrono::milliseconds(std::llround(grace_seconds * 1000));
+  std::chrono::steady_clock::time_point stop_by{};
   std::thread stopper([&] {
     int signal = 0;
     sigwait(&signals, &signal);
     std::cerr << "mps-server: " << (signal == SIGINT ? "SIGINT" : "SIGTERM")
               << ", shutting down\n";
+    stop_by = std::chrono::steady_clock::now() + grace;
     if (auto* health = server->GetHealthCheckService()) health->Shutdown();
+    // Followers and analyses answer CANCELLED at once (they poll this flag); the rest get the
+    // grace, then gRPC cancels them.
     registry.shutdown();
-    server->Shutdown(std::chrono::system_clock::now() +
-                     std::chrono::milliseconds(static_cast<int>(grace_seconds * 1000)));
+    server->Shutdown(std::chrono::system_clock::now() + grace);
   });
   server->Wait();
   stopper.join();
+  // Analyses whose calls have answered may still compute until the core's next progress report.
+  // Past the grace they are not waited for: the registry they read must outlive them, so the
+  // process ends here instead of unwinding it.
+  if (!service.wait_for_analyses(stop_by + std::chrono::milliseconds(100))) {
+    std::cerr << "mps-server: stopped (an analysis was still computing; not waited for)\n";
+    std::_Exit(0);
+  }
   std::cerr << "mps-server: stopped\n";
   return 0;
 }

@@ -1,9 +1,96 @@
 #include "registry.h"
 
 #include <algorithm>
+#include <climits>
+#include <stdexcept>
 #include <utility>
 
 namespace mps::server {
+
+void validate(const Limits& limits) {
+  const auto fail = [](const std::string& why) { throw std::invalid_argument(why); };
+  if (limits.max_upload_bytes == 0) fail("the upload limit must be at least 1 MiB");
+  if (limits.max_upload_points < 16) fail("the upload point limit must be at least 16");
+  if (limits.max_hierarchies == 0) fail("the hierarchy limit must be at least 1");
+  if (limits.memory_budget_bytes == 0) fail("the memory budget must be at least 1 MiB");
+  if (limits.max_concurrent_streams < 1) fail("the stream limit must be at least 1");
+  if (limits.max_follow_streams < 0 ||
+      limits.max_follow_streams > limits.max_concurrent_streams) {
+    fail("the follower limit must be in 0.." + std::to_string(limits.max_concurrent_streams) +
+         " (the stream limit)");
+  }
+  // gRPC takes message sizes as int.
+  if (limits.max_message_bytes < (std::size_t(1) << 20) ||
+      limits.max_message_bytes > std::size_t(INT_MAX)) {
+    fail("the message limit must be in 1..2047 MiB");
+  }
+  if (limits.max_name_bytes == 0 || limits.max_name_bytes > 4096) {
+    fail("the name limit must be in 1..4096 bytes");
+  }
+  // List answers every hierarchy in one message: it must fit for the most hierarchies held.
+  const std::size_t list_bytes =
+      limits.max_hierarchies * (kListEntryBytes + limits.max_name_bytes);
+  if (limits.max_hierarchies > limits.max_message_bytes ||
+      list_bytes > limits.max_message_bytes) {
+    fail("List's reply for " + std::to_string(limits.max_hierarchies) +
+         " hierarchies could reach " + std::to_string(list_bytes >> 10) +
+         " KiB, over the message limit of " + std::to_string(limits.max_message_bytes >> 20) +
+         " MiB: lower the hierarchy limit or raise the message limit");
+  }
+  if (limits.upload_idle_timeout.count() <= 0 || limits.upload_timeout.count() <= 0) {
+    fail("upload timeouts must be positive");
+  }
+}
+
+void MemoryBudget::Reservation::grow(std::size_t extra, const std::string& what) {
+  if (!state_) throw std::logic_error("MemoryBudget: growing an empty reservation");
+  std::lock_guard lock(state_->mutex);
+  if (extra > state_->limit || state_->used > state_->limit - extra) {
+    throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                       "the server's memory budget of " + std::to_string(state_->limit >> 20) +
+                           " MiB has no room for " + what + " (" +
+                           std::to_string((extra + (1 << 20) - 1) >> 20) + " MiB more, " +
+                           std::to_string(state_->used >> 20) + " MiB in use); try again later");
+  }
+  state_->used += extra;
+  bytes_ += extra;
+}
+
+void MemoryBudget::Reservation::resize(std::size_t bytes) {
+  if (!state_) throw std::logic_error("MemoryBudget: resizing an empty reservation");
+  std::lock_guard lock(state_->mutex);
+  state_->used = state_->used - bytes_ + bytes;
+  bytes_ = bytes;
+}
+
+void MemoryBudget::Reservation::release() {
+  if (!state_) return;
+  {
+    std::lock_guard lock(state_->mutex);
+    state_->used -= bytes_;
+  }
+  bytes_ = 0;
+  state_.reset();
+}
+
+MemoryBudget::Reservation MemoryBudget::reserve(std::size_t bytes, const std::string& what) {
+  Reservation r;
+  r.state_ = state_;
+  r.grow(bytes, what);
+  return r;
+}
+
+MemoryBudget::Reservation MemoryBudget::adopt(std::size_t bytes) {
+  Reservation r;
+  r.state_ = state_;
+  r.resize(bytes);
+  return r;
+}
+
+std::size_t MemoryBudget::used() const {
+  std::lock_guard lock(state_->mutex);
+  return state_->used;
+}
 
 std::size_t model_bytes(const Model& model) {
   std::size_t bytes = model.hierarchy().structure_bytes();
@@ -21,6 +108,12 @@ std::size_t input_bytes(const PointSet& points) {
 }  // namespace
 
 std::string Registry::add(std::string name, PointSet input) {
+  if (name.size() > limits_.max_name_bytes) {
+    throw ServiceError(grpc::StatusCode::INVALID_ARGUMENT,
+                       "the name has " + std::to_string(name.size()) +
+                           " bytes; the server's limit is " +
+                           std::to_string(limits_.max_name_bytes));
+  }
   const std::size_t bytes = input_bytes(input);
   std::lock_guard lock(mutex_);
   if (entries_.size() >= limits_.max_hierarchies) {
@@ -29,11 +122,8 @@ std::string Registry::add(std::string name, PointSet input) {
                            std::to_string(limits_.max_hierarchies) +
                            " hierarchies; delete one first");
   }
-  if (held_bytes_locked() + bytes > limits_.memory_budget_bytes) {
-    throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
-                       "the upload would exceed the server's memory budget of " +
-                           std::to_string(limits_.memory_budget_bytes >> 20) + " MiB");
-  }
+  MemoryBudget::Reservation held = budget_.reserve(
+      bytes, "an upload of " + std::to_string(input.size()) + " points");
   const std::uint64_t order = next_id_++;
   // Appended rather than "h" + std::to_string(order): GCC 12 warns about that form
   // (-Wrestrict, a false positive, GCC bug 105329).
@@ -44,6 +134,7 @@ std::string Registry::add(std::string name, PointSet input) {
   entry.view.name = std::move(name);
   entry.view.input = std::make_shared<const PointSet>(std::move(input));
   entry.view.held_bytes = bytes;
+  entry.input_bytes = std::move(held);
   entry.order = order;
   entries_.emplace(id, std::move(entry));
   return id;
@@ -99,15 +190,9 @@ Registry::WriterLock Registry::lock_writer(const std::string& id) {
   return out;
 }
 
-std::size_t Registry::held_bytes_locked() const {
-  std::size_t total = 0;
-  for (const auto& [id, e] : entries_) total += e.view.held_bytes;
-  return total;
-}
-
 void Registry::reserve(std::size_t extra) const {
-  std::lock_guard lock(mutex_);
-  if (held_bytes_locked() + extra > limits_.memory_budget_bytes) {
+  const std::size_t used = budget_.used();
+  if (extra > limits_.memory_budget_bytes || used > limits_.memory_budget_bytes - extra) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server's memory budget of " +
                            std::to_string(limits_.memory_budget_bytes >> 20) +
@@ -118,8 +203,11 @@ void Registry::reserve(std::size_t extra) const {
 
 std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
                                 std::shared_ptr<const Model> model,
-                                std::optional<AnalysisStats> analysis) {
+                                std::optional<AnalysisStats> analysis,
+                                MemoryBudget::Reservation reservation) {
   std::uint64_t version = 0;
+  const std::size_t bytes = model_bytes(*model);
+  if (reservation.bytes() == 0) reservation = budget_.adopt(0);
   {
     std::lock_guard lock(mutex_);
     const auto it = entries_.find(id);
@@ -133,7 +221,9 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
                          "hierarchy '" + id + "' changed to version " +
                              std::to_string(e.snapshot.version) + " meanwhile");
     }
-    e.held_bytes = input_bytes(*e.input) + model_bytes(*model);
+    reservation.resize(bytes);
+    it->second.model_bytes = std::move(reservation);
+    e.held_bytes = input_bytes(*e.input) + bytes;
     e.snapshot = Snapshot{std::move(model), based_on + 1};
     if (analysis) e.analysis = std::move(analysis);
     version = e.snapshot.version;
@@ -180,14 +270,21 @@ void Registry::shutdown() {
   changed_.notify_all();
 }
 
-Registry::StreamSlot Registry::acquire_stream() {
+Registry::StreamSlot Registry::acquire_stream(bool follow) {
   const int running = streams_.fetch_add(1);
-  StreamSlot slot(&streams_);
+  const int following = follow ? followers_.fetch_add(1) : 0;
+  StreamSlot slot(&streams_, follow ? &followers_ : nullptr);
   if (running >= limits_.max_concurrent_streams) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server already runs its maximum of " +
                            std::to_string(limits_.max_concurrent_streams) +
                            " concurrent streams; try again later");
+  }
+  if (follow && following >= limits_.max_follow_streams) {
+    throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                       "the server already runs its maximum of " +
+                           std::to_string(limits_.max_follow_streams) +
+                           " following streams; try again later, or stream without follow");
   }
   return slot;
 }

@@ -40,11 +40,88 @@ struct Limits {
   std::size_t max_upload_bytes = std::size_t(512) << 20;
   std::size_t max_upload_points = 5'000'000;
   std::size_t max_hierarchies = 64;
-  /// Estimated bytes of everything held (inputs, structures, synthesized levels).
+  /// Bytes everything may hold at once: stored inputs and models, uploads in flight, the working
+  /// memory of analyses and edits, and stream encodings, each reserved before the work starts.
   std::size_t memory_budget_bytes = std::size_t(4) << 30;
+  /// Most concurrent StreamLevels calls, followers included.
   int max_concurrent_streams = 64;
+  /// Most of those that follow (stay open for new versions); at most max_concurrent_streams, so
+  /// followers cannot take every slot.
+  int max_follow_streams = 16;
   /// Largest single gRPC message either way.
   std::size_t max_message_bytes = std::size_t(4) << 20;
+  /// Longest hierarchy name, bytes.
+  std::size_t max_name_bytes = 256;
+  /// An upload that receives nothing for this long, or is not complete after upload_timeout, is
+  /// cancelled and its memory released.
+  std::chrono::milliseconds upload_idle_timeout{10'000};
+  std::chrono::milliseconds upload_timeout{600'000};
+};
+
+/// A bound on the bytes one hierarchy adds to List's reply (a 256-byte name, up to 16 levels with
+/// their outcomes, the box and band factors take under 2 KiB).
+inline constexpr std::size_t kListEntryBytes = 4096;
+
+/// Throws std::invalid_argument, with a sentence naming the setting, unless `limits` are usable:
+/// every count at least 1, max_message_bytes within gRPC's int, List's largest reply within it,
+/// followers within the streams, timeouts positive.
+void validate(const Limits& limits);
+
+/// Reservations of bytes against one limit, made before the work they cover starts (admission)
+/// and released when it ends (RAII). The only admission point is reserve(); a reservation may be
+/// resized to what the work turned out to hold without a check (an estimate was corrected).
+class MemoryBudget {
+  struct State {
+    std::mutex mutex;
+    std::size_t limit = 0;
+    std::size_t used = 0;
+  };
+
+ public:
+  explicit MemoryBudget(std::size_t limit) : state_(std::make_shared<State>()) {
+    state_->limit = limit;
+  }
+
+  class Reservation {
+   public:
+    Reservation() = default;
+    Reservation(Reservation&& o) noexcept
+        : state_(std::move(o.state_)), bytes_(std::exchange(o.bytes_, 0)) {}
+    Reservation& operator=(Reservation&& o) noexcept {
+      if (this != &o) {
+        release();
+        state_ = std::move(o.state_);
+        bytes_ = std::exchange(o.bytes_, 0);
+      }
+      return *this;
+    }
+    Reservation(const Reservation&) = delete;
+    Reservation& operator=(const Reservation&) = delete;
+    ~Reservation() { release(); }
+
+    std::size_t bytes() const { return bytes_; }
+    /// Grows by `extra` bytes if they fit: RESOURCE_EXHAUSTED otherwise (naming `what`).
+    void grow(std::size_t extra, const std::string& what);
+    /// Sets the reservation to `bytes` without a check.
+    void resize(std::size_t bytes);
+    void release();
+
+   private:
+    friend class MemoryBudget;
+    std::shared_ptr<State> state_;
+    std::size_t bytes_ = 0;
+  };
+
+  /// Reserves `bytes` for `what` ("an analysis of 137000 points"), or RESOURCE_EXHAUSTED.
+  Reservation reserve(std::size_t bytes, const std::string& what);
+  /// A reservation of `bytes` made without a check (for what is already held).
+  Reservation adopt(std::size_t bytes);
+
+  std::size_t used() const;
+  std::size_t limit() const { return state_->limit; }
+
+ private:
+  std::shared_ptr<State> state_;
 };
 
 /// Bytes a Model holds: every level's positions and normals as double, plus the stored structure.
@@ -67,7 +144,7 @@ struct EntryView {
 
 class Registry {
  public:
-  explicit Registry(Limits limits) : limits_(limits) {}
+  explicit Registry(Limits limits) : limits_(limits), budget_(limits.memory_budget_bytes) {}
 
   const Limits& limits() const { return limits_; }
 
@@ -90,14 +167,20 @@ class Registry {
   };
   WriterLock lock_writer(const std::string& id);
 
-  /// RESOURCE_EXHAUSTED if `extra` more bytes would exceed the memory budget.
+  /// The budget everything reserves against (see MemoryBudget).
+  MemoryBudget& budget() { return budget_; }
+  /// RESOURCE_EXHAUSTED if `extra` more bytes would not fit the memory budget now; reserves
+  /// nothing (use budget().reserve() to hold them).
   void reserve(std::size_t extra) const;
 
   /// Installs `model` as version current + 1 (holding the writer lock). `based_on` is the version
-  /// it was computed from: ABORTED if the entry changed or was deleted meanwhile.
+  /// it was computed from: ABORTED if the entry changed or was deleted meanwhile. `reservation`
+  /// (made before the model was computed) becomes the entry's hold on the model's bytes, resized
+  /// to model_bytes(); without one, those bytes are adopted unchecked.
   std::uint64_t install(const std::string& id, std::uint64_t based_on,
                         std::shared_ptr<const Model> model,
-                        std::optional<AnalysisStats> analysis = std::nullopt);
+                        std::optional<AnalysisStats> analysis = std::nullopt,
+                        MemoryBudget::Reservation reservation = {});
 
   /// NOT_FOUND for an unknown id. Readers keep their snapshots.
   void remove(const std::string& id);
@@ -111,40 +194,49 @@ class Registry {
   void shutdown();
   bool shutting_down() const { return shutdown_.load(); }
 
-  /// A slot of the concurrent-stream limit, released on destruction.
+  /// A slot of the concurrent-stream limit (and of the followers' one), released on destruction.
   class StreamSlot {
    public:
-    explicit StreamSlot(std::atomic<int>* counter) : counter_(counter) {}
-    StreamSlot(StreamSlot&& o) noexcept : counter_(std::exchange(o.counter_, nullptr)) {}
+    StreamSlot(std::atomic<int>* counter, std::atomic<int>* followers)
+        : counter_(counter), followers_(followers) {}
+    StreamSlot(StreamSlot&& o) noexcept
+        : counter_(std::exchange(o.counter_, nullptr)),
+          followers_(std::exchange(o.followers_, nullptr)) {}
     StreamSlot(const StreamSlot&) = delete;
     StreamSlot& operator=(const StreamSlot&) = delete;
     StreamSlot& operator=(StreamSlot&&) = delete;
     ~StreamSlot() {
       if (counter_ != nullptr) counter_->fetch_sub(1);
+      if (followers_ != nullptr) followers_->fetch_sub(1);
     }
 
    private:
     std::atomic<int>* counter_;
+    std::atomic<int>* followers_;
   };
-  /// RESOURCE_EXHAUSTED when max_concurrent_streams streams run already.
-  StreamSlot acquire_stream();
+  /// RESOURCE_EXHAUSTED when max_concurrent_streams streams run already, or, for a follower,
+  /// max_follow_streams followers.
+  StreamSlot acquire_stream(bool follow = false);
 
  private:
   struct Entry {
     EntryView view;  ///< what Info and List copy out
+    MemoryBudget::Reservation input_bytes;  ///< the input's hold on the budget
+    MemoryBudget::Reservation model_bytes;  ///< the current version's
     std::shared_ptr<std::mutex> writer = std::make_shared<std::mutex>();
     std::uint64_t order = 0;
   };
   const Entry& find(const std::string& id) const;  // requires mutex_
-  std::size_t held_bytes_locked() const;
 
   Limits limits_;
+  MemoryBudget budget_;  // before entries_: their reservations release into it
   mutable std::mutex mutex_;
   mutable std::condition_variable changed_;
   std::map<std::string, Entry> entries_;
   std::uint64_t next_id_ = 1;
   std::atomic<bool> shutdown_{false};
   std::atomic<int> streams_{0};
+  std::atomic<int> followers_{0};
 };
 
 }  // namespace mps::server

@@ -1,11 +1,17 @@
 #include "service.h"
 
+#include <atomic>
 #include <chrono>
+#include <condition_variable>
+#include <memory>
 #include <mutex>
+#include <optional>
 #include <string>
+#include <thread>
 
 #include "logic.h"
 #include "mps/wire/codec.h"
+#include "mps/error.h"
 #include "mps/wire/convert.h"
 
 namespace mps::server {
@@ -30,21 +36,43 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
                                 v1::UploadResponse* response) {
   return guarded([&] {
     const Limits& limits = registry_.limits();
+    // A client that sends too slowly holds this thread: the watchdog cancels it.
+    const auto watch = watchdog_.watch(context, limits.upload_idle_timeout, limits.upload_timeout);
+    const auto timed_out = [&] {
+      return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED,
+                          std::string("the upload was cancelled: ") + watch->expired_reason() +
+                              " (the server's upload timeouts are " +
+                              std::to_string(limits.upload_idle_timeout.count() / 1000.0) +
+                              " s idle, " + std::to_string(limits.upload_timeout.count() / 1000.0) +
+                              " s in all)");
+    };
     v1::UploadRequest message;
     if (!reader->Read(&message) || !message.has_header()) {
+      if (*watch->expired_reason() != '\0') return timed_out();
       return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
                           "an upload must start with its header");
     }
+    watch->touch();
     const v1::UploadHeader header = message.header();
+    if (header.name().size() > limits.max_name_bytes) {
+      return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
+                          "the name has " + std::to_string(header.name().size()) +
+                              " bytes; the server's limit is " +
+                              std::to_string(limits.max_name_bytes));
+    }
     if (header.total_bytes() > limits.max_upload_bytes) {
       return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
                           "the upload has " + std::to_string(header.total_bytes()) +
                               " bytes; the server's limit is " +
                               std::to_string(limits.max_upload_bytes));
     }
+    // The payload in flight is held against the memory budget from its first byte.
+    const std::string what = "an upload of " + std::to_string(header.total_bytes()) + " bytes";
+    MemoryBudget::Reservation held = registry_.budget().reserve(header.total_bytes(), what);
     std::string payload;
     payload.reserve(header.total_bytes());
     while (reader->Read(&message)) {
+      watch->touch();
       if (!message.has_chunk()) {
         return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "a second upload header");
       }
@@ -53,8 +81,11 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
                             "the upload exceeds the server's limit of " +
                                 std::to_string(limits.max_upload_bytes) + " bytes");
       }
+      const std::size_t size = payload.size() + message.chunk().size();
+      if (size > held.bytes()) held.grow(size - held.bytes(), "an upload of more bytes");
       payload += message.chunk();
     }
+    if (*watch->expired_reason() != '\0') return timed_out();
     if (context->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
     PointSet points = decode_upload(payload, header.format(), limits);
     response->set_points(points.size());
@@ -65,42 +96,122 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
   });
 }
 
+namespace {
+
+// What an analysis's thread and its call share. The thread computes and installs; the call
+// relays progress and may give up (cancellation, shutdown) without waiting for it.
+struct AnalysisJob {
+  std::mutex mutex;
+  std::condition_variable changed;
+  bool done = false;
+  bool abandoned = false;          ///< the call returned: do not install
+  std::atomic<bool> stop{false};   ///< the progress callback answers false from now on
+  std::optional<Progress> progress;
+  bool fresh = false;              ///< progress not relayed yet
+  std::exception_ptr error;
+  AnalysisStats stats;
+  std::uint64_t version = 0;
+};
+
+}  // namespace
+
+bool MpsService::wait_for_analyses(std::chrono::steady_clock::time_point deadline) {
+  std::unique_lock lock(analyses_mutex_);
+  return analyses_done_.wait_until(lock, deadline, [&] { return analyses_running_ == 0; });
+}
+
 grpc::Status MpsService::Analyze(grpc::ServerContext* context, const v1::AnalyzeRequest* request,
                                  grpc::ServerWriter<v1::AnalyzeResponse>* writer) {
   return guarded([&] {
-    auto writer_lock = registry_.lock_writer(request->id());
-    const EntryView view = registry_.view(request->id());
-    registry_.reserve(estimated_model_bytes(*view.input));
+    const auto job = std::make_shared<AnalysisJob>();
+    {
+      std::lock_guard lock(analyses_mutex_);
+      ++analyses_running_;
+    }
+    // The thread holds the writer lock of the hierarchy (taken and released on that thread) and
+    // the memory it reserved until it ends, whether or not the call still waits for it.
+    std::thread([this, job, id = request->id(), options = request->options()] {
+      try {
+        auto writer_lock = registry_.lock_writer(id);
+        if (job->stop.load() || registry_.shutting_down()) throw Cancelled();
+        const EntryView view = registry_.view(id);
+        const std::size_t points = view.input->size();
+        MemoryBudget::Reservation work = registry_.budget().reserve(
+            estimated_analysis_bytes(*view.input),
+            "an analysis of " + std::to_string(points) + " points");
+        MemoryBudget::Reservation model = registry_.budget().reserve(
+            estimated_model_bytes(*view.input),
+            "the hierarchy of " + std::to_string(points) + " points");
+        const ProgressCallback progress = [&](const Progress& p) {
+          if (job->stop.load() || registry_.shutting_down()) return false;
+          std::lock_guard lock(job->mutex);
+          job->progress = p;
+          job->fresh = true;
+          job->changed.notify_all();
+          return true;
+        };
+        AnalysisOutcome outcome = run_analysis(*view.input, options, progress);
+        work.release();
+        std::lock_guard lock(job->mutex);
+        if (job->abandoned) throw Cancelled();
+        job->version = registry_.install(id, view.snapshot.version, outcome.model, outcome.stats,
+                                         std::move(model));
+        job->stats = std::move(outcome.stats);
+      } catch (...) {
+        std::lock_guard lock(job->mutex);
+        job->error = std::current_exception();
+      }
+      {
+        std::lock_guard lock(job->mutex);
+        job->done = true;
+      }
+      job->changed.notify_all();
+      {
+        std::lock_guard lock(analyses_mutex_);
+        --analyses_running_;
+      }
+      analyses_done_.notify_all();
+    }).detach();
 
-    // Analysis may report from worker threads; writes are serialized and throttled.
-    std::mutex write_mutex;
+    // Relays progress (throttled to one message per stage or per 50 ms) until the thread is done,
+    // and answers a cancellation or a shutdown within a poll of 20 ms.
     auto last_write = Clock::now() - std::chrono::seconds(1);
     std::string last_stage;
-    const ProgressCallback progress = [&](const Progress& p) {
-      if (context->IsCancelled() || registry_.shutting_down()) return false;
-      std::lock_guard lock(write_mutex);
-      const auto now = Clock::now();
-      if (p.stage != last_stage || now - last_write > std::chrono::milliseconds(50)) {
-        last_stage = p.stage;
-        last_write = now;
-        v1::AnalyzeResponse message;
-        v1::AnalyzeProgress* out = message.mutable_progress();
-        out->set_stage(p.stage);
-        out->set_level(p.level);
-        out->set_fraction(p.fraction);
-        writer->Write(message);
+    std::unique_lock lock(job->mutex);
+    for (;;) {
+      job->changed.wait_for(lock, std::chrono::milliseconds(20));
+      if (job->done) break;
+      const bool shutting_down = registry_.shutting_down();
+      if (context->IsCancelled() || shutting_down) {
+        job->abandoned = true;
+        job->stop.store(true);
+        return grpc::Status(grpc::StatusCode::CANCELLED,
+                            shutting_down ? "the server is shutting down"
+                                          : "the analysis was cancelled by the client");
       }
-      return true;
-    };
-    AnalysisOutcome outcome = run_analysis(*view.input, request->options(), progress);
-    if (context->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
-    const std::uint64_t version = registry_.install(request->id(), view.snapshot.version,
-                                                    outcome.model, outcome.stats);
+      if (!job->fresh) continue;
+      job->fresh = false;
+      const Progress p = *job->progress;
+      const auto now = Clock::now();
+      if (p.stage == last_stage && now - last_write < std::chrono::milliseconds(50)) continue;
+      last_stage = p.stage;
+      last_write = now;
+      v1::AnalyzeResponse message;
+      v1::AnalyzeProgress* out = message.mutable_progress();
+      out->set_stage(p.stage);
+      out->set_level(p.level);
+      out->set_fraction(p.fraction);
+      lock.unlock();
+      writer->Write(message);
+      lock.lock();
+    }
+    if (job->error) std::rethrow_exception(job->error);
     v1::AnalyzeResponse message;
     v1::AnalysisSummary* summary = message.mutable_summary();
-    wire::to_proto(outcome.stats, summary);
+    wire::to_proto(job->stats, summary);
     summary->set_id(request->id());
-    summary->set_version(version);
+    summary->set_version(job->version);
+    lock.unlock();
     writer->Write(message);
     return grpc::Status::OK;
   });
@@ -110,13 +221,16 @@ grpc::Status MpsService::StreamLevels(grpc::ServerContext* context,
                                       const v1::StreamLevelsRequest* request,
                                       grpc::ServerWriter<v1::StreamLevelsResponse>* writer) {
   return guarded([&] {
-    const Registry::StreamSlot slot = registry_.acquire_stream();
+    const Registry::StreamSlot slot = registry_.acquire_stream(request->follow());
     // The snapshot is taken once: this part of the stream reads one version whatever lands.
     Snapshot snapshot = registry_.snapshot(request->id(), request->version());
     const auto cancelled = [&] { return context->IsCancelled() || registry_.shutting_down(); };
     const Emit emit = [&](const v1::StreamLevelsResponse& m) { return writer->Write(m); };
     for (;;) {
       const StreamPlan plan = plan_stream(*snapshot.model, *request);
+      // Encoding memory is held for one version's part; a follower waiting holds none.
+      const MemoryBudget::Reservation encoding = registry_.budget().reserve(
+          estimated_stream_bytes(*snapshot.model, plan), "a stream of '" + request->id() + "'");
       if (!stream_version(request->id(), snapshot, plan, emit, cancelled)) {
         return grpc::Status(grpc::StatusCode::CANCELLED, "the stream was cancelled");
       }
@@ -149,11 +263,18 @@ grpc::Status MpsService::Edit(grpc::ServerContext* /*context*/, const v1::EditRe
                               " of '" + request->id() + "', but the current version is " +
                               std::to_string(snapshot.version));
     }
+    // The next version is built beside the current one: reserve its bytes (and the synthesis's
+    // working memory, about as much) before building it.
+    const std::size_t current = model_bytes(*snapshot.model);
+    MemoryBudget::Reservation held = registry_.budget().reserve(
+        current, "an edit of '" + request->id() + "'");
+    const MemoryBudget::Reservation work = registry_.budget().reserve(
+        current, "an edit of '" + request->id() + "'");
     const auto start = Clock::now();
     EditOutcome outcome = apply_edit(*snapshot.model, *request);
     const double seconds = std::chrono::duration<double>(Clock::now() - start).count();
-    const std::uint64_t version =
-        registry_.install(request->id(), snapshot.version, std::move(outcome.model));
+    const std::uint64_t version = registry_.install(
+        request->id(), snapshot.version, std::move(outcome.model), std::nullopt, std::move(held));
     response->set_id(request->id());
     response->set_version(version);
     response->set_points_moved(outcome.points_moved);

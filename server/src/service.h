@@ -7,14 +7,23 @@
 // runs on gRPC's thread, blocking writes give natural back-pressure, and cancellation is a poll of
 // ServerContext::IsCancelled() between levels (and inside analysis through the progress callback).
 
+#include <chrono>
+#include <condition_variable>
+#include <mutex>
+
 #include "mps/v1/mps.grpc.pb.h"
 #include "registry.h"
+#include "watchdog.h"
 
 namespace mps::server {
 
 class MpsService final : public v1::Mps::Service {
  public:
   explicit MpsService(Registry& registry) : registry_(registry) {}
+  /// Waits (up to `deadline`) for analyses still computing after their calls returned (a
+  /// cancelled analysis stops at its next progress report). False if some still run: the caller
+  /// must then not destroy the registry (exit the process instead).
+  bool wait_for_analyses(std::chrono::steady_clock::time_point deadline);
 
   grpc::Status Upload(grpc::ServerContext* context,
                       grpc::ServerReader<v1::UploadRequest>* reader,
@@ -37,6 +46,12 @@ class MpsService final : public v1::Mps::Service {
 
  private:
   Registry& registry_;
+  CallWatchdog watchdog_;
+  // Analyses run on threads of their own, so that their calls answer a cancellation or a
+  // shutdown at once whatever the core is doing; counted here for wait_for_analyses.
+  std::mutex analyses_mutex_;
+  std::condition_variable analyses_done_;
+  int analyses_running_ = 0;
 };
 
 }  // namespace mps::server

@@ -19,3 +19,10 @@ target_compile_definitions(e2e_test PRIVATE
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>"
   MPS_DRACO_ENCODER="${MPS_DRACO_ENCODER}"
   MPS_DRACO_DECODER="${MPS_DRACO_DECODER}")
+
+# Issue 17: hostile edits, configuration, resource holders and the memory budget.
+mps_service_test(hardening_test mps_server_lib mps_wire)
+add_dependencies(hardening_test mps mps-server)
+target_compile_definitions(hardening_test PRIVATE
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")

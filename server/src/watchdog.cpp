@@ -1,0 +1,65 @@
+#include "watchdog.h"
+
+namespace mps::server {
+
+CallWatchdog::CallWatchdog() : thread_([this] { run(); }) {}
+
+CallWatchdog::~CallWatchdog() {
+  {
+    std::lock_guard lock(mutex_);
+    stop_ = true;
+  }
+  wake_.notify_all();
+  thread_.join();
+}
+
+std::unique_ptr<CallWatchdog::Watch> CallWatchdog::watch(grpc::ServerContext* context,
+                                                         std::chrono::milliseconds idle,
+                                                         std::chrono::milliseconds total) {
+  std::lock_guard lock(mutex_);
+  calls_.emplace_back();
+  Call& call = calls_.back();
+  call.context = context;
+  call.start = Clock::now();
+  call.last.store(call.start.time_since_epoch().count());
+  call.idle = idle;
+  call.total = total;
+  return std::make_unique<Watch>(this, std::prev(calls_.end()));
+}
+
+CallWatchdog::Watch::~Watch() {
+  std::lock_guard lock(owner_->mutex_);
+  owner_->calls_.erase(call_);
+}
+
+void CallWatchdog::Watch::touch() {
+  call_->last.store(Clock::now().time_since_epoch().count(), std::memory_order_relaxed);
+}
+
+const char* CallWatchdog::Watch::expired_reason() const {
+  switch (call_->expired.load()) {
+    case 1: return "nothing arrived for too long";
+    case 2: return "it took too long";
+    default: return "";
+  }
+}
+
+void CallWatchdog::run() {
+  std::unique_lock lock(mutex_);
+  while (!stop_) {
+    // A tenth of a second: timeouts are seconds, so they are kept to within 100 ms.
+    wake_.wait_for(lock, std::chrono::milliseconds(100));
+    const auto now = Clock::now();
+    for (Call& call : calls_) {
+      if (call.expired.load() != 0) continue;
+      const Clock::time_point last{Clock::duration(call.last.load(std::memory_order_relaxed))};
+      const int why = now - last > call.idle ? 1 : now - call.start > call.total ? 2 : 0;
+      if (why != 0) {
+        call.expired.store(why);
+        call.context->TryCancel();
+      }
+    }
+  }
+}
+
+}  // namespace mps::server

@@ -1,0 +1,68 @@
+#pragma once
+// Cancels calls that hold a thread while waiting on a client that sends too slowly: a synchronous
+// handler blocked in Read() has no timeout of its own, so one thread watches every registered
+// call and cancels (ServerContext::TryCancel) those idle or open too long.
+
+#include <grpcpp/server_context.h>
+
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <list>
+#include <memory>
+#include <mutex>
+#include <thread>
+
+namespace mps::server {
+
+class CallWatchdog {
+  using Clock = std::chrono::steady_clock;
+  struct Call {
+    grpc::ServerContext* context = nullptr;
+    Clock::time_point start;
+    std::atomic<Clock::rep> last{0};  ///< Clock ticks of the last activity
+    std::chrono::milliseconds idle{0};
+    std::chrono::milliseconds total{0};
+    std::atomic<int> expired{0};  ///< 1: idle too long, 2: open too long
+  };
+
+ public:
+  CallWatchdog();
+  ~CallWatchdog();
+  CallWatchdog(const CallWatchdog&) = delete;
+  CallWatchdog& operator=(const CallWatchdog&) = delete;
+
+  /// A registered call; unregisters on destruction (before the handler returns, so the watchdog
+  /// never touches a finished call's context).
+  class Watch {
+   public:
+    Watch(CallWatchdog* owner, std::list<Call>::iterator call) : owner_(owner), call_(call) {}
+    Watch(const Watch&) = delete;
+    Watch& operator=(const Watch&) = delete;
+    ~Watch();
+    /// Records activity (a message arrived).
+    void touch();
+    /// Whether the watchdog cancelled the call, and why ("" if it did not).
+    const char* expired_reason() const;
+
+   private:
+    CallWatchdog* owner_;
+    std::list<Call>::iterator call_;
+  };
+
+  /// Watches `context` until the Watch ends: cancelled after `idle` without touch() or `total`
+  /// after the start.
+  std::unique_ptr<Watch> watch(grpc::ServerContext* context, std::chrono::milliseconds idle,
+                               std::chrono::milliseconds total);
+
+ private:
+  void run();
+
+  std::mutex mutex_;
+  std::condition_variable wake_;
+  std::list<Call> calls_;
+  bool stop_ = false;
+  std::thread thread_;  // last: starts after the members it reads exist
+};
+
+}  // namespace mps::server

@@ -1,0 +1,485 @@
+// Hostile input against the service (issue 17): absurd edits, bad configuration, clients that
+// hold resources, the memory budget. Logic without a network where it can be, an in-process
+// server on loopback where the behaviour is gRPC's.
+
+#include <grpcpp/grpcpp.h>
+#include <gtest/gtest.h>
+
+#include <chrono>
+#include <cmath>
+#include <limits>
+#include <stdexcept>
+#include <string>
+#include <thread>
+
+#include "harness.h"
+#include "logic.h"
+#include "mps/error.h"
+#include "mps/io.h"
+#include "mps/v1/mps.grpc.pb.h"
+#include "mps/wire/codec.h"
+#include "registry.h"
+#include "service.h"
+#include "shapes.h"
+
+namespace mps::server {
+namespace {
+
+grpc::Status status_of(const std::function<void()>& f) {
+  try {
+    f();
+  } catch (...) {
+    return to_status(std::current_exception());
+  }
+  return grpc::Status::OK;
+}
+
+// One analysed model shared by the edit tests (analysis is the slow part).
+class HostileEdits : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    input_ = new PointSet(test::height_field(50, 0.1));
+    v1::AnalysisOptions options;
+    options.set_max_levels(3);
+    options.set_min_level_points(100);
+    outcome_ = new AnalysisOutcome(run_analysis(*input_, options));
+  }
+  static void TearDownTestSuite() {
+    delete outcome_;
+    delete input_;
+  }
+  static v1::EditRequest translation(double t) {
+    v1::EditRequest edit;
+    edit.mutable_affine()->set_level(0);
+    for (double v : {1.0, 0.0, 0.0, t, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0}) {
+      edit.mutable_affine()->add_transform(v);
+    }
+    return edit;
+  }
+  static PointSet* input_;
+  static AnalysisOutcome* outcome_;
+};
+PointSet* HostileEdits::input_ = nullptr;
+AnalysisOutcome* HostileEdits::outcome_ = nullptr;
+
+// Issue 17: translations of 1e300 then 1e308 read freed memory in the MLS (the kd-tree left stale
+// indices where squared distances overflowed). Each is refused on its own, with a reason.
+TEST_F(HostileEdits, HugeTranslationsAreInvalidArgumentWithAReason) {
+  const Model& model = *outcome_->model;
+  for (double t : {1e300, 1e308, -1e308}) {
+    const grpc::Status s = status_of([&] { apply_edit(model, translation(t)); });
+    EXPECT_EQ(s.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << t;
+    EXPECT_NE(s.error_message().find("diagonals"), std::string::npos) << s.error_message();
+  }
+  // The same edits one after the other, the first forced through the core as if accepted: the
+  // core itself must not read out of bounds on such coordinates (ASan builds catch it).
+  const auto shift = [](double t) {
+    Affine3x4 m = identity_affine();
+    m(0, 3) = t;
+    return m;
+  };
+  PointSet far = model.level(0);
+  transform_points(far, shift(1e300));
+  const Model moved = model.deformed(0, far);
+  transform_points(far, shift(1e308));
+  const Model farther = moved.deformed(0, far);
+  EXPECT_EQ(farther.level_count(), model.level_count());
+  // A sane translation, well inside the reach, is accepted.
+  const EditOutcome ok = apply_edit(model, translation(3.0));
+  EXPECT_EQ(ok.model->level(0).size(), model.level(0).size());
+}
+
+TEST_F(HostileEdits, AbsurdBandFactorsAndPositionsAreRefused) {
+  const Model& model = *outcome_->model;
+  v1::EditRequest bands;
+  bands.mutable_band_scaling()->add_factors(1e100);
+  bands.mutable_band_scaling()->add_factors(1e100);
+  EXPECT_EQ(status_of([&] { apply_edit(model, bands); }).error_code(),
+            grpc::StatusCode::INVALID_ARGUMENT);
+  v1::EditRequest positions;
+  positions.mutable_positions()->set_level(0);
+  positions.mutable_positions()->add_indices(3);
+  for (double v : {1e308, 0.0, 0.0}) positions.mutable_positions()->add_positions(v);
+  EXPECT_EQ(status_of([&] { apply_edit(model, positions); }).error_code(),
+            grpc::StatusCode::INVALID_ARGUMENT);
+  // The same request a reasonable distance away is an edit like any other.
+  positions.mutable_positions()->set_positions(0, model.level(0).positions[3].x() + 0.01);
+  EXPECT_TRUE(status_of([&] { apply_edit(model, positions); }).ok());
+
+  // A stream's live band factors are checked the same way (they would fail Draco's encoding).
+  v1::StreamLevelsRequest stream;
+  stream.add_band_factors(1e100);
+  stream.add_band_factors(1e100);
+  const StreamPlan plan = plan_stream(model, stream);
+  const Snapshot snapshot{outcome_->model, 1};
+  EXPECT_EQ(status_of([&] {
+              stream_version(
+                  "h1", snapshot, plan, [](const v1::StreamLevelsResponse&) { return true; },
+                  [] { return false; });
+            }).error_code(),
+            grpc::StatusCode::INVALID_ARGUMENT);
+}
+
+// The registry keeps the version it had when an edit is refused: the refusal happens before
+// install, and the stored model still streams.
+TEST_F(HostileEdits, ARefusedEditLeavesTheStoredHierarchyStreamable) {
+  Registry registry(Limits{});
+  const std::string id = registry.add("h", *input_);
+  registry.install(id, 0, outcome_->model);
+  const Snapshot before = registry.snapshot(id);
+  EXPECT_FALSE(status_of([&] { apply_edit(*before.model, translation(1e300)); }).ok());
+  const Snapshot after = registry.snapshot(id);
+  EXPECT_EQ(after.version, before.version);
+  EXPECT_EQ(after.model, before.model);
+  const StreamPlan plan = plan_stream(*after.model, v1::StreamLevelsRequest{});
+  EXPECT_TRUE(stream_version(
+      id, after, plan, [](const v1::StreamLevelsResponse&) { return true; }, [] { return false; }));
+}
+
+
+// --- configuration ---------------------------------------------------------------------------
+
+TEST(Configuration, ValidateRefusesUnusableLimitsWithTheSettingNamed) {
+  EXPECT_NO_THROW(validate(Limits{}));
+  const auto refused = [](const std::function<void(Limits&)>& change) {
+    Limits limits;
+    change(limits);
+    try {
+      validate(limits);
+    } catch (const std::invalid_argument& e) {
+      return std::string(e.what());
+    }
+    return std::string();
+  };
+  EXPECT_NE(refused([](Limits& l) { l.max_concurrent_streams = 0; }).find("stream"),
+            std::string::npos);
+  EXPECT_NE(refused([](Limits& l) { l.max_concurrent_streams = -1; }), "");
+  EXPECT_NE(refused([](Limits& l) { l.max_follow_streams = 65; }).find("follower"),
+            std::string::npos);
+  EXPECT_NE(refused([](Limits& l) { l.max_message_bytes = std::size_t(4096) << 20; })
+                .find("message"),
+            std::string::npos);
+  EXPECT_NE(refused([](Limits& l) { l.max_hierarchies = 0; }), "");
+  // List's one reply must fit one message for the most hierarchies held.
+  EXPECT_NE(refused([](Limits& l) { l.max_hierarchies = 100'000; }).find("List"),
+            std::string::npos);
+  EXPECT_NE(refused([](Limits& l) { l.memory_budget_bytes = 0; }), "");
+  EXPECT_NE(refused([](Limits& l) { l.upload_idle_timeout = std::chrono::milliseconds(0); }), "");
+}
+
+// The server binary refuses bad flags with exit status 2 and a reason on stderr, before it
+// listens (issue 17: --max-message-mb 4096 overflowed and refused every upload).
+TEST(Configuration, TheServerRefusesBadFlagsAtStart) {
+  const auto dir = std::filesystem::temp_directory_path() / "mps_hardening_flags";
+  std::filesystem::create_directories(dir);
+  const std::vector<std::vector<std::string>> bad = {
+      {"--max-message-mb", "4096"}, {"--max-streams", "0"},      {"--max-streams", "-1"},
+      {"--max-hierarchies", "0"},   {"--grace", "-1"},           {"--memory-budget-mb", "0"},
+      {"--max-follow-streams", "100"}, {"--max-hierarchies", "100000"}};
+  for (const auto& flags : bad) {
+    std::vector<std::string> argv = {MPS_SERVER_BIN, "--listen", "127.0.0.1:0"};
+    argv.insert(argv.end(), flags.begin(), flags.end());
+    test::Child server(argv, (dir / "out").string(), (dir / "err").string());
+    const int status = server.wait();
+    EXPECT_EQ(status, 2) << flags[0] << " " << flags[1];
+    EXPECT_EQ(test::slurp((dir / "out").string()).find("listening"), std::string::npos);
+    EXPECT_FALSE(test::slurp((dir / "err").string()).empty()) << flags[0];
+  }
+}
+
+// --- the memory budget -----------------------------------------------------------------------
+
+TEST(MemoryBudget, ReservesBeforeTheWorkAndReleasesAfter) {
+  MemoryBudget budget(1000);
+  {
+    MemoryBudget::Reservation a = budget.reserve(600, "a");
+    EXPECT_EQ(budget.used(), 600u);
+    const grpc::Status s = status_of([&] { budget.reserve(600, "an analysis of 7 points"); });
+    EXPECT_EQ(s.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+    EXPECT_NE(s.error_message().find("an analysis of 7 points"), std::string::npos);
+    MemoryBudget::Reservation b = budget.reserve(400, "b");
+    EXPECT_EQ(status_of([&] { b.grow(1, "c"); }).error_code(),
+              grpc::StatusCode::RESOURCE_EXHAUSTED);
+    MemoryBudget::Reservation moved = std::move(a);
+    EXPECT_EQ(budget.used(), 1000u);
+    moved.resize(100);  // an estimate corrected
+    EXPECT_EQ(budget.used(), 500u);
+    EXPECT_EQ(status_of([&] { budget.reserve(std::numeric_limits<std::size_t>::max(), "x"); })
+                  .error_code(),
+              grpc::StatusCode::RESOURCE_EXHAUSTED);
+  }
+  EXPECT_EQ(budget.used(), 0u);
+}
+
+// Stored hierarchies hold their bytes in the budget until deleted, and names are capped.
+TEST(MemoryBudget, TheRegistryHoldsInputsAndModelsUntilDeleted) {
+  Limits limits;
+  limits.memory_budget_bytes = 1 << 20;
+  Registry registry(limits);
+  const PointSet sphere = test::sphere(2000);  // 96 KB of positions and normals
+  const std::string id = registry.add("s", sphere);
+  const std::size_t held = registry.budget().used();
+  EXPECT_GE(held, 2000 * 2 * sizeof(Vec3));
+  // A reservation for an analysis that does not fit is refused while the entry is held ...
+  EXPECT_EQ(status_of([&] { registry.budget().reserve(limits.memory_budget_bytes - held + 1, "a"); })
+                .error_code(),
+            grpc::StatusCode::RESOURCE_EXHAUSTED);
+  registry.remove(id);
+  EXPECT_EQ(registry.budget().used(), 0u);
+  // ... names beyond the limit are INVALID_ARGUMENT, whatever the payload.
+  EXPECT_EQ(status_of([&] { registry.add(std::string(limits.max_name_bytes + 1, 'n'), sphere); })
+                .error_code(),
+            grpc::StatusCode::INVALID_ARGUMENT);
+  EXPECT_EQ(registry.budget().used(), 0u);
+}
+
+TEST(Streams, FollowersCannotTakeEverySlot) {
+  Limits limits;
+  limits.max_concurrent_streams = 3;
+  limits.max_follow_streams = 1;
+  Registry registry(limits);
+  auto follower = registry.acquire_stream(true);
+  EXPECT_EQ(status_of([&] { registry.acquire_stream(true); }).error_code(),
+            grpc::StatusCode::RESOURCE_EXHAUSTED);
+  auto a = registry.acquire_stream(false);
+  auto b = registry.acquire_stream(false);
+  EXPECT_EQ(status_of([&] { registry.acquire_stream(false); }).error_code(),
+            grpc::StatusCode::RESOURCE_EXHAUSTED);
+}
+
+TEST_F(HostileEdits, DetailBitsAreCapped) {
+  v1::StreamLevelsRequest stream;
+  stream.set_mode(v1::TRANSFER_MODE_DETAILS);
+  stream.mutable_quantization()->set_detail_bits(30);
+  EXPECT_EQ(status_of([&] { plan_stream(*outcome_->model, stream); }).error_code(),
+            grpc::StatusCode::INVALID_ARGUMENT);
+  stream.mutable_quantization()->set_detail_bits(std::uint32_t(kMaxDetailBits));
+  const StreamPlan plan = plan_stream(*outcome_->model, stream);
+  EXPECT_LE(estimated_stream_bytes(*outcome_->model, plan), std::size_t(64) << 20);
+}
+
+// --- an in-process server on loopback --------------------------------------------------------
+
+class InProcess : public ::testing::Test {
+ protected:
+  void start(const Limits& limits) {
+    registry_ = std::make_unique<Registry>(limits);
+    service_ = std::make_unique<MpsService>(*registry_);
+    grpc::ServerBuilder builder;
+    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port_);
+    builder.RegisterService(service_.get());
+    server_ = builder.BuildAndStart();
+    ASSERT_NE(port_, 0);
+    channel_ = grpc::CreateChannel("127.0.0.1:" + std::to_string(port_),
+                                   grpc::InsecureChannelCredentials());
+    stub_ = v1::Mps::NewStub(channel_);
+  }
+  void TearDown() override {
+    if (!server_) return;
+    registry_->shutdown();
+    server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(1));
+    server_->Wait();
+    EXPECT_TRUE(service_->wait_for_analyses(std::chrono::steady_clock::now() +
+                                            std::chrono::seconds(30)));
+  }
+  static void deadline(grpc::ClientContext& context, double seconds) {
+    context.set_deadline(std::chrono::system_clock::now() +
+                         std::chrono::milliseconds(std::llround(seconds * 1000)));
+  }
+  // Uploads `points` whole; returns the status and the id.
+  grpc::Status upload(const PointSet& points, const std::string& name, std::string* id) {
+    grpc::ClientContext context;
+    deadline(context, 30);
+    v1::UploadResponse response;
+    auto writer = stub_->Upload(&context, &response);
+    const std::string payload =
+        wire::encode_points(points, {.precision = wire::Precision::kFloat64});
+    v1::UploadRequest header;
+    header.mutable_header()->set_name(name);
+    header.mutable_header()->set_total_bytes(payload.size());
+    writer->Write(header);
+    v1::UploadRequest chunk;
+    chunk.set_chunk(payload);
+    writer->Write(chunk);
+    writer->WritesDone();
+    const grpc::Status s = writer->Finish();
+    if (id) *id = response.id();
+    return s;
+  }
+
+  std::unique_ptr<Registry> registry_;
+  std::unique_ptr<MpsService> service_;
+  std::unique_ptr<grpc::Server> server_;
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<v1::Mps::Stub> stub_;
+  int port_ = 0;
+};
+
+// A slow-drip upload (a header, then nothing) is cancelled after the idle timeout, its thread
+// and memory released; the server serves others meanwhile and after.
+TEST_F(InProcess, ASlowDripUploadIsCancelledAndItsMemoryReleased) {
+  Limits limits;
+  limits.upload_idle_timeout = std::chrono::milliseconds(300);
+  start(limits);
+  grpc::ClientContext context;
+  deadline(context, 30);
+  v1::UploadResponse response;
+  auto writer = stub_->Upload(&context, &response);
+  v1::UploadRequest header;
+  header.mutable_header()->set_name("drip");
+  header.mutable_header()->set_total_bytes(1 << 20);
+  ASSERT_TRUE(writer->Write(header));
+  std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  EXPECT_GE(registry_->budget().used(), std::size_t(1) << 20);  // held while in flight
+  std::string other;
+  EXPECT_TRUE(upload(test::sphere(200), "other", &other).ok());
+  const auto start = std::chrono::steady_clock::now();
+  const grpc::Status s = writer->Finish();
+  const double waited =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  EXPECT_TRUE(s.error_code() == grpc::StatusCode::CANCELLED ||
+              s.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED)
+      << s.error_code() << " " << s.error_message();
+  EXPECT_LT(waited, 5.0);
+  // Only the finished upload is held, once the handler has returned (the client learns of the
+  // cancellation first).
+  const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(5);
+  while (registry_->budget().used() >= (std::size_t(1) << 20) &&
+         std::chrono::steady_clock::now() < until) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  EXPECT_LT(registry_->budget().used(), std::size_t(1) << 20);
+  EXPECT_EQ(registry_->list().size(), 1u);
+}
+
+TEST_F(InProcess, LongNamesAreRefusedAndListStaysSmall) {
+  Limits limits;
+  start(limits);
+  std::string id;
+  const grpc::Status s = upload(test::sphere(100), std::string(3 << 20, 'n'), &id);
+  // gRPC's own 4 MiB receive limit or the name cap: either way no hierarchy is created.
+  EXPECT_TRUE(s.error_code() == grpc::StatusCode::INVALID_ARGUMENT ||
+              s.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED)
+      << s.error_code();
+  EXPECT_EQ(upload(test::sphere(100), std::string(limits.max_name_bytes + 1, 'n'), &id)
+                .error_code(),
+            grpc::StatusCode::INVALID_ARGUMENT);
+  for (int i = 0; i < 8; ++i) {
+    ASSERT_TRUE(upload(test::sphere(100), std::string(limits.max_name_bytes, 'a' + i), &id).ok());
+  }
+  grpc::ClientContext context;
+  deadline(context, 10);
+  v1::ListResponse list;
+  ASSERT_TRUE(stub_->List(&context, v1::ListRequest{}, &list).ok());
+  EXPECT_EQ(list.hierarchies_size(), 8);
+  EXPECT_LE(list.ByteSizeLong(), 8 * kListEntryBytes);
+}
+
+// Two concurrent analyses that do not both fit the budget: one answers RESOURCE_EXHAUSTED at
+// once instead of both overshooting it.
+TEST_F(InProcess, ConcurrentAnalysesReserveBeforeTheyStart) {
+  const PointSet input = test::height_field(60, 0.1);
+  Limits limits;
+  // Room for both inputs and one analysis's reservation, not two.
+  limits.memory_budget_bytes = 2 * input.size() * 2 * sizeof(Vec3) +
+                               estimated_analysis_bytes(input) + estimated_model_bytes(input) +
+                               input.size() * 100;
+  start(limits);
+  std::string a, b;
+  ASSERT_TRUE(upload(input, "a", &a).ok());
+  ASSERT_TRUE(upload(input, "b", &b).ok());
+  const auto analyze = [&](const std::string& id) {
+    grpc::ClientContext context;
+    deadline(context, 60);
+    v1::AnalyzeRequest request;
+    request.set_id(id);
+    request.mutable_options()->set_max_levels(3);
+    request.mutable_options()->set_min_level_points(100);
+    auto reader = stub_->Analyze(&context, request);
+    v1::AnalyzeResponse message;
+    while (reader->Read(&message)) {
+    }
+    return reader->Finish();
+  };
+  grpc::Status first, second;
+  std::thread t([&] { first = analyze(a); });
+  second = analyze(b);
+  t.join();
+  const int ok = int(first.ok()) + int(second.ok());
+  const int refused = int(first.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED) +
+                      int(second.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_GE(ok, 1) << first.error_message() << " / " << second.error_message();
+  EXPECT_EQ(ok + refused, 2) << first.error_message() << " / " << second.error_message();
+  EXPECT_LE(registry_->budget().used(), limits.memory_budget_bytes);
+}
+
+// A cancelled analysis answers CANCELLED at once; a shutdown during one answers CANCELLED too.
+TEST_F(InProcess, AnalysesAnswerCancellationAndShutdownAtOnce) {
+  start(Limits{});
+  std::string id;
+  ASSERT_TRUE(upload(test::height_field(250, 0.1), "big", &id).ok());
+  const auto analyze = [&](double seconds, double* took) {
+    grpc::ClientContext context;
+    deadline(context, seconds);
+    v1::AnalyzeRequest request;
+    request.set_id(id);
+    const auto start = std::chrono::steady_clock::now();
+    auto reader = stub_->Analyze(&context, request);
+    v1::AnalyzeResponse message;
+    while (reader->Read(&message)) {
+    }
+    const grpc::Status s = reader->Finish();
+    *took = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    return s;
+  };
+  double took = 0;
+  const grpc::Status expired = analyze(0.05, &took);
+  EXPECT_EQ(expired.error_code(), grpc::StatusCode::DEADLINE_EXCEEDED);
+  EXPECT_LT(took, 1.0);
+
+  grpc::Status during;
+  std::thread t([&] { during = analyze(60, &took); });
+  std::this_thread::sleep_for(std::chrono::milliseconds(30));
+  const auto stop = std::chrono::steady_clock::now();
+  registry_->shutdown();
+  server_->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(500));
+  server_->Wait();
+  const double shutdown_s =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - stop).count();
+  t.join();
+  EXPECT_EQ(during.error_code(), grpc::StatusCode::CANCELLED) << during.error_message();
+  EXPECT_LT(shutdown_s, 0.9);
+  std::cerr << "shutdown during an analysis: " << shutdown_s << " s\n";
+  server_.reset();
+  EXPECT_TRUE(service_->wait_for_analyses(std::chrono::steady_clock::now() +
+                                          std::chrono::seconds(60)));
+}
+
+
+// --- the real binary ------------------------------------------------------------------------
+
+// SIGTERM while an analysis computes: its client gets CANCELLED (the proto's word for a
+// shutdown), and the process is gone within --grace plus scheduling slack (issue 17: 4.3 s
+// with --grace 1, answered UNAVAILABLE).
+TEST(ServerProcess, SigtermDuringAnAnalysisAnswersCancelledWithinTheGrace) {
+  const auto dir = test::scratch_dir("sigterm");
+  const std::string model = (dir / "big.ply").string();
+  write_point_set(model, test::height_field(400, 0.1));  // 160k points: seconds of analysis
+  test::Server server(dir, {"--grace", "0.5"});
+  test::Client client(server, dir);
+  const std::string id = client.ok({"upload", model})["id"].str();
+  auto analysis = client.start({"analyze", id});
+  std::this_thread::sleep_for(std::chrono::milliseconds(700));  // upload done, analysis running
+  const auto start = std::chrono::steady_clock::now();
+  const int status = server.stop(std::chrono::seconds(10));
+  const double took =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  std::cerr << "SIGTERM during an analysis: the server exited after " << took << " s\n";
+  EXPECT_EQ(status, 0);
+  EXPECT_LT(took, 0.5 + 0.7);
+  EXPECT_NE(analysis->wait(), 0);
+  EXPECT_NE(analysis->err().find("CANCELLED"), std::string::npos) << analysis->err();
+}
+
+}  // namespace
+}  // namespace mps::server
