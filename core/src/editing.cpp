@@ -148,6 +148,32 @@ Model::Model(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthe
   synthesize_above(*hierarchy_, synthesis_, anchor_level_, levels_);
 }
 
+Model Model::restored(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis,
+                      std::vector<PointSet> levels) {
+  if (!hierarchy || hierarchy->level_count() < 1) {
+    throw InvalidInput("Model::restored: empty hierarchy");
+  }
+  if (levels.empty() || int(levels.size()) > hierarchy->level_count()) {
+    throw InvalidInput("Model::restored: " + std::to_string(levels.size()) +
+                       " stored levels for a hierarchy of " +
+                       std::to_string(hierarchy->level_count()));
+  }
+  Model out;
+  out.hierarchy_ = std::move(hierarchy);
+  out.synthesis_ = std::move(synthesis);
+  for (std::size_t l = 0; l < levels.size(); ++l) {
+    if (levels[l].size() != out.hierarchy_->point_count(int(l))) {
+      throw InvalidInput("Model::restored: level " + std::to_string(l) + " has " +
+                         std::to_string(levels[l].size()) + " points, the hierarchy " +
+                         std::to_string(out.hierarchy_->point_count(int(l))));
+    }
+    out.levels_.push_back(std::make_shared<const PointSet>(std::move(levels[l])));
+  }
+  out.anchor_level_ = int(out.levels_.size()) - 1;
+  synthesize_above(*out.hierarchy_, out.synthesis_, out.anchor_level_, out.levels_);
+  return out;
+}
+
 const PointSet& Model::level(int level) const { return *level_ptr(level); }
 
 std::shared_ptr<const PointSet> Model::level_ptr(int level) const {

@@ -27,6 +27,7 @@
 #include "mps/huge_pages.h"
 #include "registry.h"
 #include "service.h"
+#include "store.h"
 
 int main(int argc, char** argv) {
   // Analyses touch hundreds of MiB of fresh memory; on huge pages that costs a small fraction of
@@ -46,8 +47,13 @@ int main(int argc, char** argv) {
   double upload_timeout_s = double(limits.upload_timeout.count()) / 1000;
   double grace_seconds = 1.0;
   int max_threads = 256;
+  std::string store_url;
   app.add_option("--listen", listen, "HOST:PORT to listen on; port 0 picks a free port")
       ->capture_default_str();
+  app.add_option("--store", store_url,
+                 "sqlite:PATH keeps every hierarchy (input, analysis, each edit's version) in an "
+                 "SQLite database, written before each change is acknowledged, read back after "
+                 "a restart; without it, nothing survives a restart");
   app.add_option("--max-upload-points", limits.max_upload_points, "most points per upload")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(16), std::size_t(1) << 32));
@@ -131,7 +137,26 @@ int main(int argc, char** argv) {
   }
   const std::string host = listen.substr(0, colon);
 
-  mps::server::Registry registry(limits);
+  std::unique_ptr<mps::server::Store> store;
+  if (!store_url.empty()) {
+    try {
+      store = mps::server::open_store(store_url);
+    } catch (const std::exception& e) {
+      std::cerr << "mps-server: " << e.what() << "\n";
+      return 2;
+    }
+  } else {
+    std::cerr << "mps-server: no --store: hierarchies are held in memory only, and nothing will "
+                 "survive a restart\n";
+  }
+  std::unique_ptr<mps::server::Registry> registry_holder;
+  try {
+    registry_holder = std::make_unique<mps::server::Registry>(limits, store.get());
+  } catch (const std::exception& e) {
+    std::cerr << "mps-server: cannot read the store: " << e.what() << "\n";
+    return 1;
+  }
+  mps::server::Registry& registry = *registry_holder;
   mps::server::MpsService service(registry);
   grpc::EnableDefaultHealthCheckService(true);
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();

@@ -107,6 +107,37 @@ std::size_t input_bytes(const PointSet& points) {
 }
 }  // namespace
 
+Registry::Registry(Limits limits, Store* store) : Registry(limits) {
+  store_ = store;
+  if (store_ == nullptr) return;
+  for (const StoredEntry& stored : store_->list()) {
+    Entry entry;
+    entry.view.id = stored.id;
+    entry.view.name = stored.name;
+    entry.view.snapshot.version = stored.version;
+    entry.order = stored.order;
+    entry.loaded = false;
+    entries_.emplace(stored.id, std::move(entry));
+  }
+  next_id_ = store_->last_order() + 1;
+}
+
+void Registry::load(Entry& entry) const {
+  if (entry.loaded) return;
+  // Under the registry's lock: simple, and a first read costs one decode and one synthesis.
+  auto input = std::make_shared<const PointSet>(store_->load_input(entry.view.id));
+  std::optional<StoredVersion> latest = store_->load_latest(entry.view.id);
+  entry.view.input = input;
+  entry.input_bytes = budget_.adopt(input_bytes(*input));
+  entry.view.held_bytes = entry.input_bytes.bytes();
+  if (latest) {
+    entry.model_bytes = budget_.adopt(model_bytes(*latest->model));
+    entry.view.held_bytes += entry.model_bytes.bytes();
+    entry.view.snapshot = Snapshot{std::move(latest->model), latest->version};
+  }
+  entry.loaded = true;
+}
+
 std::string Registry::add(std::string name, PointSet input) {
   if (name.size() > limits_.max_name_bytes) {
     throw ServiceError(grpc::StatusCode::INVALID_ARGUMENT,
@@ -136,6 +167,9 @@ std::string Registry::add(std::string name, PointSet input) {
   entry.view.held_bytes = bytes;
   entry.input_bytes = std::move(held);
   entry.order = order;
+  // Durable before it is acknowledged; a failed write leaves the registry as it was (the id is
+  // spent, never reused).
+  if (store_ != nullptr) store_->put_input({id, entry.view.name, order, 0}, *entry.view.input);
   entries_.emplace(id, std::move(entry));
   return id;
 }
@@ -145,6 +179,7 @@ const Registry::Entry& Registry::find(const std::string& id) const {
   if (it == entries_.end()) {
     throw ServiceError(grpc::StatusCode::NOT_FOUND, "no hierarchy with id '" + id + "'");
   }
+  load(it->second);
   return it->second;
 }
 
@@ -156,7 +191,10 @@ EntryView Registry::view(const std::string& id) const {
 std::vector<EntryView> Registry::list() const {
   std::lock_guard lock(mutex_);
   std::vector<const Entry*> ordered;
-  for (const auto& [id, e] : entries_) ordered.push_back(&e);
+  for (auto& [id, e] : entries_) {
+    load(e);
+    ordered.push_back(&e);
+  }
   std::sort(ordered.begin(), ordered.end(),
             [](const Entry* a, const Entry* b) { return a->order < b->order; });
   std::vector<EntryView> out;
@@ -215,12 +253,14 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
       throw ServiceError(grpc::StatusCode::ABORTED,
                          "hierarchy '" + id + "' was deleted while it was being changed");
     }
+    load(it->second);
     EntryView& e = it->second.view;
     if (e.snapshot.version != based_on) {
       throw ServiceError(grpc::StatusCode::ABORTED,
                          "hierarchy '" + id + "' changed to version " +
                              std::to_string(e.snapshot.version) + " meanwhile");
     }
+    if (store_ != nullptr) store_->put_version(id, based_on + 1, *model, analysis.has_value());
     reservation.resize(bytes);
     it->second.model_bytes = std::move(reservation);
     e.held_bytes = input_bytes(*e.input) + bytes;
@@ -235,7 +275,8 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
 void Registry::remove(const std::string& id) {
   {
     std::lock_guard lock(mutex_);
-    find(id);
+    if (entries_.count(id) == 0) find(id);  // NOT_FOUND
+    if (store_ != nullptr) store_->remove(id);
     entries_.erase(id);
   }
   changed_.notify_all();

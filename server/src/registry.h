@@ -21,6 +21,7 @@
 
 #include "mps/editing.h"
 #include "mps/stats.h"
+#include "store.h"
 
 namespace mps::server {
 
@@ -145,6 +146,10 @@ struct EntryView {
 class Registry {
  public:
   explicit Registry(Limits limits) : limits_(limits), budget_(limits.memory_budget_bytes) {}
+  /// With a store: every change is written to it before it is acknowledged, and what it holds
+  /// is listed now and read on first use (the analysis statistics of a restored version are not
+  /// kept). Ids continue after the highest the store ever handed out. `store` must outlive this.
+  Registry(Limits limits, Store* store);
 
   const Limits& limits() const { return limits_; }
 
@@ -221,18 +226,21 @@ class Registry {
  private:
   struct Entry {
     EntryView view;  ///< what Info and List copy out
+    bool loaded = true;  ///< false: listed from the store, not read yet
     MemoryBudget::Reservation input_bytes;  ///< the input's hold on the budget
     MemoryBudget::Reservation model_bytes;  ///< the current version's
     std::shared_ptr<std::mutex> writer = std::make_shared<std::mutex>();
     std::uint64_t order = 0;
   };
-  const Entry& find(const std::string& id) const;  // requires mutex_
+  const Entry& find(const std::string& id) const;  // requires mutex_; reads a stored entry
+  void load(Entry& entry) const;                   // requires mutex_
 
   Limits limits_;
-  MemoryBudget budget_;  // before entries_: their reservations release into it
+  mutable MemoryBudget budget_;  // before entries_: their reservations release into it
   mutable std::mutex mutex_;
   mutable std::condition_variable changed_;
-  std::map<std::string, Entry> entries_;
+  Store* store_ = nullptr;
+  mutable std::map<std::string, Entry> entries_;  // mutable: lazily loaded
   std::uint64_t next_id_ = 1;
   std::atomic<bool> shutdown_{false};
   std::atomic<int> streams_{0};

@@ -481,5 +481,50 @@ TEST(ServerProcess, SigtermDuringAnAnalysisAnswersCancelledWithinTheGrace) {
   EXPECT_NE(analysis->err().find("CANCELLED"), std::string::npos) << analysis->err();
 }
 
+
+// --store sqlite:PATH: what was acknowledged survives kill -9. Upload, analyse, deform, scale,
+// then SIGKILL; after a restart the hierarchy is listed with its version and name, its levels
+// fetch bit for bit as before, a deleted one stays deleted, and ids are not reused.
+TEST(ServerProcess, AStoreKeepsEveryAcknowledgedChangeThroughKill9) {
+  const auto dir = test::scratch_dir("store");
+  const std::vector<std::string> store = {"--store", "sqlite:" + (dir / "mps.db").string()};
+  const std::string model = (dir / "m.ply").string();
+  write_point_set(model, test::height_field(60, 0.1));
+  const auto file = [&](const std::string& name) { return (dir / name).string(); };
+  std::string id, gone;
+  {
+    test::Server server(dir, store, "first");
+    test::Client client(server, dir);
+    id = client.ok({"upload", model, "--name", "kept"})["id"].str();
+    client.ok({"analyze", id, "--levels", "3", "--min-points", "50"});
+    client.ok({"deform", id, "--level", "0", "--transform", "1,0,0,0.1,0,1,0,0,0,0,1,0"});
+    client.ok({"scale", id, "--factors", "1,2"});
+    client.ok({"fetch", id, "--out", file("before.drc"), "--lossless"});
+    client.ok({"fetch", id, "--level", "1", "--out", file("before1.drc"), "--lossless"});
+    gone = client.ok({"upload", model})["id"].str();
+    client.ok({"delete", gone});
+    server.process().signal(SIGKILL);
+    EXPECT_EQ(server.process().wait(), 128 + SIGKILL);
+  }
+  test::Server server(dir, store, "second");
+  test::Client client(server, dir);
+  const test::JsonValue list = client.ok({"list"})["hierarchies"];
+  ASSERT_EQ(list.size(), 1u);
+  EXPECT_EQ(list[0]["id"].str(), id);
+  EXPECT_EQ(list[0]["name"].str(), "kept");
+  EXPECT_EQ(list[0]["version"].integer(), 3);
+  client.ok({"fetch", id, "--out", file("after.drc"), "--lossless"});
+  client.ok({"fetch", id, "--level", "1", "--out", file("after1.drc"), "--lossless"});
+  const std::string before = test::slurp(file("before.drc"));
+  EXPECT_FALSE(before.empty());
+  EXPECT_TRUE(before == test::slurp(file("after.drc")));
+  EXPECT_TRUE(test::slurp(file("before1.drc")) == test::slurp(file("after1.drc")));
+  const std::string next = client.ok({"upload", model})["id"].str();
+  EXPECT_NE(next, id);
+  EXPECT_NE(next, gone);
+  // And an edit after the restart builds on the restored version.
+  EXPECT_EQ(client.ok({"scale", id, "--factors", "1,1"})["version"].integer(), 4);
+}
+
 }  // namespace
 }  // namespace mps::server

@@ -32,6 +32,12 @@ void set_positions(PointSet& points, const std::vector<Index>& indices,
 class Model {
  public:
   Model(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis = {});
+  /// The model whose levels 0..levels.size() - 1 are `levels` (the anchor is the last of them, as
+  /// level(0..anchor_level()) of a model read them) and whose finer levels are synthesized with
+  /// `synthesis`: what a store needs to bring a saved version back. Throws InvalidInput on a
+  /// level count or point count that does not fit `hierarchy`.
+  static Model restored(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis,
+                        std::vector<PointSet> levels);
 
   const Hierarchy& hierarchy() const { return *hierarchy_; }
   std::shared_ptr<const Hierarchy> hierarchy_ptr() const { return hierarchy_; }
@@ -51,6 +57,7 @@ class Model {
   Model with_band_factors(std::vector<Scalar> factors) const;
 
  private:
+  Model() = default;  // for restored()
   std::shared_ptr<const Hierarchy> hierarchy_;
   SynthesisOptions synthesis_;
   int anchor_level_ = 0;
