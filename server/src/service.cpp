@@ -1,5 +1,6 @@
 #include "service.h"
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
@@ -66,11 +67,14 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
                               " bytes; the server's limit is " +
                               std::to_string(limits.max_upload_bytes));
     }
-    // The payload in flight is held against the memory budget from its first byte.
+    // The payload in flight is held against the memory budget from its first byte, as it
+    // arrives: a client that announces 512 MiB and then drips holds only what it sent (and
+    // total_bytes is only a capacity hint, up to 16 MiB ahead).
     const std::string what = "an upload of " + std::to_string(header.total_bytes()) + " bytes";
-    MemoryBudget::Reservation held = registry_.budget().reserve(header.total_bytes(), what);
+    const std::size_t ahead = std::min<std::size_t>(header.total_bytes(), std::size_t(16) << 20);
+    MemoryBudget::Reservation held = registry_.budget().reserve(ahead, what);
     std::string payload;
-    payload.reserve(header.total_bytes());
+    payload.reserve(ahead);
     while (reader->Read(&message)) {
       watch->touch();
       if (!message.has_chunk()) {
