@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <new>
 #include <string>
 #include <utility>
@@ -80,6 +81,15 @@ DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
 
 }  // namespace
 
+namespace {
+// 1e+300 rather than std::to_string's 301 digits.
+std::string short_number(double v) {
+  char text[32];
+  std::snprintf(text, sizeof text, "%.6g", v);
+  return text;
+}
+}  // namespace
+
 void check_edit_extent(const PointSet& points, const BoundingBox& reference, int level,
                        const char* what) {
   const Vec3 center = reference.center();
@@ -91,9 +101,9 @@ void check_edit_extent(const PointSet& points, const BoundingBox& reference, int
     // Written so that NaN fails it too.
     if (!(p.allFinite() && (p - center).lpNorm<Eigen::Infinity>() <= reach)) {
       throw InvalidInput(std::string(what) + " would put point " + std::to_string(i) +
-                         " of level " + std::to_string(level) + " at (" +
-                         std::to_string(p.x()) + ", " + std::to_string(p.y()) + ", " +
-                         std::to_string(p.z()) + "), farther than " +
+                         " of level " + std::to_string(level) + " at (" + short_number(p.x()) +
+                         ", " + short_number(p.y()) + ", " + short_number(p.z()) +
+                         "), farther than " +
                          std::to_string(int(kEditReachDiagonals)) +
                          " bounding-box diagonals from the model's centre; the hierarchy is "
                          "unchanged");
