@@ -15,11 +15,13 @@
 #include <CLI/CLI.hpp>
 #include <algorithm>
 #include <chrono>
+#include <condition_variable>
 #include <cmath>
 #include <cstdlib>
 #include <cstdio>
 #include <iostream>
 #include <memory>
+#include <mutex>
 #include <stdexcept>
 #include <string>
 #include <thread>
@@ -192,7 +194,15 @@ int main(int argc, char** argv) {
   std::cout << "listening on " << host << ":" << port << std::endl;
 
   const auto grace = std::chrono::milliseconds(std::llround(grace_seconds * 1000));
+  // The grace bounds the shutdown: Server::Shutdown waits for every handler, and one that is
+  // computing (a large edit's synthesis, say) does not look at its cancellation until it is done,
+  // so past the grace (plus a little) the process exits without it. A store has committed each
+  // acknowledged change already, and SQLite's WAL survives an exit in the middle of a write.
   std::chrono::steady_clock::time_point stop_by{};
+  std::mutex stop_mutex;
+  std::condition_variable stop_changed;
+  bool stopped = false;
+  std::thread shutdown;
   std::thread stopper([&] {
     int signal = 0;
     sigwait(&signals, &signal);
@@ -203,14 +213,28 @@ int main(int argc, char** argv) {
     // Followers and analyses answer CANCELLED at once (they poll this flag); the rest get the
     // grace, then gRPC cancels them.
     registry.shutdown();
-    server->Shutdown(std::chrono::system_clock::now() + grace);
+    shutdown = std::thread(
+        [&] { server->Shutdown(std::chrono::system_clock::now() + grace); });
+    std::unique_lock lock(stop_mutex);
+    if (!stop_changed.wait_until(lock, stop_by + std::chrono::milliseconds(300),
+                                 [&] { return stopped; })) {
+      std::cerr << "mps-server: stopped (calls still computing after the grace were not waited "
+                   "for)\n";
+      std::_Exit(0);
+    }
   });
   server->Wait();
+  {
+    std::lock_guard lock(stop_mutex);
+    stopped = true;
+  }
+  stop_changed.notify_all();
   stopper.join();
+  if (shutdown.joinable()) shutdown.join();
   // Analyses whose calls have answered may still compute until the core's next progress report.
   // Past the grace they are not waited for: the registry they read must outlive them, so the
   // process ends here instead of unwinding it.
-  if (!service.wait_for_analyses(stop_by + std::chrono::milliseconds(100))) {
+  if (!service.wait_for_analyses(stop_by + std::chrono::milliseconds(300))) {
     std::cerr << "mps-server: stopped (an analysis was still computing; not waited for)\n";
     std::_Exit(0);
   }

@@ -134,6 +134,15 @@ grpc::Status MpsService::Analyze(grpc::ServerContext* context, const v1::Analyze
     }
     // The thread holds the writer lock of the hierarchy (taken and released on that thread) and
     // the memory it reserved until it ends, whether or not the call still waits for it.
+    struct Uncount {  // undoes the count if the thread cannot start
+      MpsService* service;
+      bool armed = true;
+      ~Uncount() {
+        if (!armed) return;
+        std::lock_guard lock(service->analyses_mutex_);
+        --service->analyses_running_;
+      }
+    } uncount{this};
     std::thread([this, job, id = request->id(), options = request->options()] {
       try {
         auto writer_lock = registry_.lock_writer(id);
@@ -176,6 +185,7 @@ grpc::Status MpsService::Analyze(grpc::ServerContext* context, const v1::Analyze
       }
       analyses_done_.notify_all();
     }).detach();
+    uncount.armed = false;
 
     // Relays progress (throttled to one message per stage or per 50 ms) until the thread is done,
     // and answers a cancellation or a shutdown within a poll of 20 ms.

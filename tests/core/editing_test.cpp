@@ -178,5 +178,23 @@ TEST_F(ModelTest, BandFactorsResynthesizeAboveTheAnchor) {
   EXPECT_THROW(m.with_band_factors({std::nan("")}), InvalidInput);
 }
 
+
+// Issue 17: level 0 translated by 1e300, then by 1e308 more. Synthesis then meets coordinates
+// whose differences and squares overflow; it read freed memory through stale kNN indices
+// (an ASan heap-use-after-free in MlsSurface's cache). Whatever it computes, it must stay in
+// bounds and keep every level's point count; ASan builds (MPS_SANITIZE) check the first part.
+TEST_F(ModelTest, AbsurdTranslationsStayInBounds) {
+  const Model m(hierarchy());
+  PointSet far = m.level(0);
+  Affine3x4 shift = identity_affine();
+  shift(0, 3) = 1e300;
+  transform_points(far, shift);
+  const Model moved = m.deformed(0, far);
+  shift(0, 3) = 1e308;
+  transform_points(far, shift);
+  const Model farther = moved.deformed(0, far);
+  for (int l = 0; l < m.level_count(); ++l) EXPECT_EQ(farther.level(l).size(), m.level(l).size());
+}
+
 }  // namespace
 }  // namespace mps
