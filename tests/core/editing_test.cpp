@@ -180,9 +180,11 @@ TEST_F(ModelTest, BandFactorsResynthesizeAboveTheAnchor) {
 
 
 // Issue 17: level 0 translated by 1e300, then by 1e308 more. Synthesis then meets coordinates
-// whose differences and squares overflow; it read freed memory through stale kNN indices
-// (an ASan heap-use-after-free in MlsSurface's cache). Whatever it computes, it must stay in
-// bounds and keep every level's point count; ASan builds (MPS_SANITIZE) check the first part.
+// whose differences and squares overflow; through the server it read freed memory through stale
+// kNN indices (an ASan heap-use-after-free in MlsSurface's cache). Whatever it computes, it must
+// keep every level's point count. This path passes under MPS_SANITIZE with and without the kNN
+// fix (the stale indices need a particular call history); KnnIndex.NonFiniteDistances... in
+// knn_test is the reproducer that fails without it.
 TEST_F(ModelTest, AbsurdTranslationsStayInBounds) {
   const Model m(hierarchy());
   PointSet far = m.level(0);
