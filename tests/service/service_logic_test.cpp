@@ -661,6 +661,11 @@ TEST_F(ServiceLogic, PayloadCacheStaysWithinTheMemoryBudget) {
   EXPECT_GT(registry.payloads().bytes(), 0u);
   registry.add("small", small);
   EXPECT_LE(registry.payloads().bytes(), 40'000u - 1000 * sizeof(Vec3));
+  // So does any other reservation against the one memory budget (an edit's, a stream's), and the
+  // cache keeps within what the reservations leave.
+  const MemoryBudget::Reservation held = registry.budget().reserve(10'000, "a test");
+  EXPECT_LE(registry.payloads().bytes(), 40'000u - 1000 * sizeof(Vec3) - 10'000);
+  EXPECT_LE(registry.budget().used() + registry.payloads().bytes(), limits.memory_budget_bytes);
 }
 
 }  // namespace
