@@ -26,3 +26,10 @@ target_compile_definitions(e2e_test PRIVATE
 
 # The client's splat renderer (no network).
 mps_service_test(render_test mps_render)
+
+# Issue 17: hostile edits, configuration, resource holders and the memory budget.
+mps_service_test(hardening_test mps_server_lib mps_wire)
+add_dependencies(hardening_test mps mps-server)
+target_compile_definitions(hardening_test PRIVATE
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
