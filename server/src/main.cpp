@@ -48,6 +48,7 @@ int main(int argc, char** argv) {
   double upload_idle_s = double(limits.upload_idle_timeout.count()) / 1000;
   double upload_timeout_s = double(limits.upload_timeout.count()) / 1000;
   double grace_seconds = 1.0;
+  double drain_seconds = 0;
   int max_threads = 256;
   std::string store_url;
   app.add_option("--listen", listen, "HOST:PORT to listen on; port 0 picks a free port")
@@ -100,6 +101,11 @@ int main(int argc, char** argv) {
                  "most threads serving calls; calls beyond answer RESOURCE_EXHAUSTED")
       ->capture_default_str()
       ->check(CLI::Range(16, 1 << 16));
+  app.add_option("--drain", drain_seconds,
+                 "seconds between SIGTERM and the grace during which calls are still served and "
+                 "health answers NOT_SERVING (for load balancers to move traffic away)")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 600.0));
   app.add_option("--grace", grace_seconds,
                  "seconds in-flight calls get on shutdown; the process exits by then")
       ->capture_default_str()
@@ -213,9 +219,13 @@ int main(int argc, char** argv) {
     sigwait(&signals, &signal);
     std::cerr << "mps-server: " << (signal == SIGINT ? "SIGINT" : "SIGTERM")
               << ", shutting down\n";
-    stop_by = std::chrono::steady_clock::now() + grace;
-    // Every service NOT_SERVING first, so that health watchers learn of the drain.
+    // Every service NOT_SERVING first, so that health checks and watchers learn of the drain;
+    // during --drain every call is still served.
     if (auto* health = server->GetHealthCheckService()) health->Shutdown();
+    if (drain_seconds > 0) {
+      std::this_thread::sleep_for(std::chrono::milliseconds(std::llround(drain_seconds * 1000)));
+    }
+    stop_by = std::chrono::steady_clock::now() + grace;
     // Followers and analyses answer CANCELLED at once (they poll this flag); the rest get the
     // grace, then gRPC cancels them.
     registry.shutdown();

@@ -148,6 +148,36 @@ TEST_F(ServiceE2E, HealthAnswersForMpsV1AndTurnsNotServingOnShutdown) {
   server_.reset();  // stopped: TearDown must not signal it again
 }
 
+// With --drain, a Check during the drain answers NOT_SERVING, and other calls are still served.
+TEST_F(ServiceE2E, HealthChecksAnswerNotServingDuringTheDrain) {
+  using grpc::health::v1::Health;
+  using grpc::health::v1::HealthCheckRequest;
+  using grpc::health::v1::HealthCheckResponse;
+  server_.reset();
+  server_ = std::make_unique<Server>(dir_, std::vector<std::string>{"--drain", "2"});
+  client_ = std::make_unique<Client>(*server_, dir_);
+  auto channel = grpc::CreateChannel(server_->address(), grpc::InsecureChannelCredentials());
+  auto stub = Health::NewStub(channel);
+  server_->process().signal(SIGTERM);
+  HealthCheckResponse response;
+  grpc::Status status;
+  for (int attempt = 0; attempt < 40; ++attempt) {
+    grpc::ClientContext context;
+    context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
+    HealthCheckRequest request;
+    request.set_service("mps.v1.Mps");
+    status = stub->Check(&context, request, &response);
+    if (status.ok() && response.status() == HealthCheckResponse::NOT_SERVING) break;
+    std::this_thread::sleep_for(std::chrono::milliseconds(25));
+  }
+  ASSERT_TRUE(status.ok()) << status.error_message();
+  EXPECT_EQ(response.status(), HealthCheckResponse::NOT_SERVING);
+  const Result listed = client_->run({"list"});  // still served during the drain
+  EXPECT_EQ(listed.code, 0) << listed.err;
+  EXPECT_EQ(server_->stop(), 0) << "server did not stop cleanly";
+  server_.reset();
+}
+
 TEST_F(ServiceE2E, RoundTripLosslessInBothModes) {
   PointSet input;
   const std::string id = prepare("bumps", 4000, &input);
