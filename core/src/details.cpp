@@ -9,7 +9,7 @@
 
 #include "base_point.h"
 #include "base_triangle.h"
-#include "corrections.h"
+#include "details_internal.h"
 #include "spatial_order.h"
 #include "synthesis_internal.h"
 #include "mps/error.h"
@@ -44,6 +44,14 @@ std::size_t DetailLevel::bytes() const {
 
 namespace {
 
+/// Residual p - p' in the frame of a correction (detail::correction_frame), as stored. The frame's
+/// columns are orthogonal and of one length: its inverse is F^T / length^2.
+std::array<DetailScalar, 3> local_correction(const Mat3& frame, const Vec3& residual) {
+  const Scalar unit = frame.col(0).norm();
+  const Vec3 c = frame.transpose() * residual / (unit * unit);
+  return {DetailScalar(c(0)), DetailScalar(c(1)), DetailScalar(c(2))};
+}
+
 /// The searches for triangles tried after the selected one when no r is found on it, in order:
 /// planes near q among its 16 nearest points within 60 degrees of n(q), then among its 32
 /// nearest within 75 degrees (see detail::alternative_triangles).
@@ -77,74 +85,14 @@ bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& 
 
 }  // namespace
 
-std::array<DetailScalar, 3> detail::local_correction(const Mat3& frame, const Vec3& residual) {
-  // The frame's columns are orthogonal and of one length: its inverse is F^T / length^2.
-  const Scalar unit = frame.col(0).norm();
-  const Vec3 c = frame.transpose() * residual / (unit * unit);
-  return {DetailScalar(c(0)), DetailScalar(c(1)), DetailScalar(c(2))};
-}
-
-std::vector<Vec3> detail::fit_fast_corrections(const MlsSurface& exact_coarse,
-                                               const MlsSurface& fast_coarse,
-                                               const std::vector<Vec3>& fine,
-                                               const DetailOptions& options, DetailLevel& details,
-                                               std::vector<Vec3>& exact_synthesized,
-                                               std::vector<Vec3>& fast_normals_q) {
-  const std::size_t n = fine.size();
-  const std::vector<Vec3>& exact_positions = exact_coarse.points().positions;
-  const std::vector<Vec3>& fast_positions = fast_coarse.points().positions;
-  LevelSynthesisOptions fast;
-  fast.variant = SynthesisVariant::kFast;
-  fast.scaling = options.scaling;
-  std::vector<Vec3> out(n);
-  fast_normals_q.resize(n);
-  std::vector<char> miss(n, 0);
-  std::vector<std::array<DetailScalar, 3>> fast_correction(n);
-#pragma omp parallel for schedule(dynamic, 512)
-  for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
-    const auto i = std::size_t(si);
-    const auto& t = details.triangles[i];
-    const SynthesizedPoint s = synthesize_point(fast_coarse, details, i, fast);
-    const Mat3 frame =
-        correction_frame(fast_positions[t[0]], fast_positions[t[1]], fast_positions[t[2]]);
-    out[i] = s.p;
-    fast_normals_q[i] = s.normal_q;
-    miss[i] = options.correction_tolerance >= 0 &&
-              !((fine[i] - s.p).norm() <= options.correction_tolerance * frame.col(0).norm());
-    fast_correction[i] = local_correction(frame, fine[i] - s.p);
-  }
-  // The corrected points: those of the exact variant, and those the fast one misses.
-  DetailLevel merged_from = details;
-  details.corrected.clear();
-  details.correction.clear();
-  details.fast_correction.clear();
-  std::size_t j = 0;
-  for (std::size_t i = 0; i < n; ++i) {
-    const bool exact_corrected =
-        j < merged_from.corrected.size() && merged_from.corrected[j] == Index(i);
-    if (!exact_corrected && !miss[i]) continue;
-    const auto& t = details.triangles[i];
-    std::array<DetailScalar, 3> exact_c;
-    if (exact_corrected) {
-      exact_c = merged_from.correction[j++];
-    } else {
-      const Mat3 frame =
-          correction_frame(exact_positions[t[0]], exact_positions[t[1]], exact_positions[t[2]]);
-      exact_c = local_correction(frame, fine[i] - exact_synthesized[i]);
-      exact_synthesized[i] = add_correction(exact_synthesized[i], frame, exact_c, 1);
-    }
-    details.corrected.push_back(Index(i));
-    details.correction.push_back(exact_c);
-    details.fast_correction.push_back(fast_correction[i]);
-    out[i] = add_correction(
-        out[i], correction_frame(fast_positions[t[0]], fast_positions[t[1]], fast_positions[t[2]]),
-        fast_correction[i], 1);
-  }
-  return out;
-}
-
 DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface& coarse,
                                  const DetailOptions& options) {
+  return detail::extract_details(fine, coarse, coarse, options);
+}
+
+DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const MlsSurface& coarse,
+                                         const MlsSurface& fast_coarse,
+                                         const DetailOptions& options) {
   const std::size_t n = fine.size();
   const std::vector<Vec3>& coarse_positions = coarse.points().positions;
   if (coarse_positions.empty()) throw InvalidInput("extract_details: the coarse level is empty");
@@ -162,7 +110,15 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
   out.projected.resize(n);
   out.projected_normals.resize(n);
   out.synthesized.resize(n);
+  if (options.store_delta_tilde) {
+    out.fast_synthesized.resize(n);
+    out.fast_projected_normals.resize(n);
+  }
   out.outcome.assign(n, 0);
+  const std::vector<Vec3>& fast_positions = fast_coarse.points().positions;
+  if (fast_positions.size() != coarse_positions.size()) {
+    throw InvalidInput("extract_details: the fast variant's coarse level differs in size");
+  }
   // Per point until compacted into details.corrected after the loop.
   std::vector<std::array<DetailScalar, 3>> correction(n), fast_correction;
   if (options.store_delta_tilde) fast_correction.resize(n);
@@ -284,23 +240,37 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
       // the same code, and a correction where it misses p.
       const detail::SynthesizedPoint rebuilt =
           detail::synthesize_point(coarse, details, i, exact_synthesis);
+      const auto misses = [&](const Vec3& rebuilt_p, const Mat3& frame) {
+        return options.correction_tolerance >= 0 &&
+               !((p - rebuilt_p).norm() <= options.correction_tolerance * frame.col(0).norm());
+      };
       const Mat3 frame = detail::correction_frame(p0, p1, p2);
-      const Scalar unit = frame.col(0).norm();
-      const Scalar allowed = options.correction_tolerance * unit;
-      bool needs_correction = !((p - rebuilt.p).norm() <= allowed);
+      bool needs_correction = misses(rebuilt.p, frame);
+      // The fast variant over the coarser level as fast synthesis rebuilds it (fast_coarse).
       detail::SynthesizedPoint rebuilt_fast;
+      Mat3 fast_frame;
       if (options.store_delta_tilde) {
-        rebuilt_fast = detail::synthesize_point(coarse, details, i, fast_synthesis);
-        needs_correction = needs_correction || !((p - rebuilt_fast.p).norm() <= allowed);
+        rebuilt_fast = detail::synthesize_point(fast_coarse, details, i, fast_synthesis);
+        const auto& t = best.vertices;
+        fast_frame = detail::correction_frame(fast_positions[t[0]], fast_positions[t[1]],
+                                              fast_positions[t[2]]);
+        needs_correction = needs_correction || misses(rebuilt_fast.p, fast_frame);
       }
       Vec3 synthesized = rebuilt.p;
-      if (needs_correction && options.correction_tolerance >= 0) {
-        correction[i] = detail::local_correction(frame, p - rebuilt.p);
+      Vec3 fast_synthesized = rebuilt_fast.p;
+      if (needs_correction) {
+        correction[i] = local_correction(frame, p - rebuilt.p);
         synthesized = detail::add_correction(rebuilt.p, frame, correction[i], 1);
         if (options.store_delta_tilde) {
-          fast_correction[i] = detail::local_correction(frame, p - rebuilt_fast.p);
+          fast_correction[i] = local_correction(fast_frame, p - rebuilt_fast.p);
+          fast_synthesized =
+              detail::add_correction(rebuilt_fast.p, fast_frame, fast_correction[i], 1);
         }
         flags |= kOutcomeCorrected;
+      }
+      if (options.store_delta_tilde) {
+        out.fast_synthesized[i] = fast_synthesized;
+        out.fast_projected_normals[i] = rebuilt_fast.normal_q;
       }
       out.synthesized[i] = synthesized;
       out.projected[i] = rebuilt.q;

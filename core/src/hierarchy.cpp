@@ -10,7 +10,7 @@
 #include "mps/error.h"
 #include "normals_internal.h"
 #include "parallel.h"
-#include "corrections.h"
+#include "details_internal.h"
 #include "synthesis_internal.h"
 
 // Full analysis (Section 4, Eqs. 4-5, for l = L .. 1) and full synthesis (Section 5, for
@@ -158,8 +158,6 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     coarsened += double(fine_first.back().size());
     PointSet& coarse = step.coarse.centroids;
     const std::size_t fine_size = fine_first.back().size();
-    const std::string level_name = "level " + std::to_string(fine_first.size() + 1) + " of " +
-                                   (requested ? std::to_string(options.levels) : "the automatic depth");
     std::string stop;
     if (coarse.size() < options.min_level_points) {
       stop = "coarsening the " + count(fine_size) + "-point level gives " + count(coarse.size()) +
@@ -171,7 +169,8 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     if (!stop.empty()) {
       if (requested) {
         throw InvalidInput("analysis: " + std::to_string(options.levels) + " levels requested, but " +
-                           stop + " (" + level_name + ")");
+                           stop + " (level " + std::to_string(fine_first.size() + 1) + " of " +
+                           std::to_string(options.levels) + ")");
       }
       stats.depth = "stopped before the target of " + count(target) + " points: " + stop;
       break;
@@ -218,31 +217,23 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
                                   ? MlsSurface(levels[ul - 1], std::move(previous_index), options.mls)
                                   : MlsSurface(levels[ul - 1], options.mls);
     previous_index = nullptr;
-    DetailExtraction extraction = extract_details(levels[ul].positions, coarse, options.details);
-    add_stage(stats.stages, "details", seconds_since(t));
-    if (fast_chain) {
-      // The fast variant over the coarser level as it rebuilds it (which differs from the exact
-      // one by up to the correction tolerance), so that its corrections do not compound.
-      t = Clock::now();
-      // Level 0 is the same for both variants.
-      std::unique_ptr<MlsSurface> fast_surface;
-      if (l > 1) {
-        fast_surface = std::make_unique<MlsSurface>(fast_previous, std::move(fast_index), options.mls);
-      }
-      fast_index = nullptr;
-      std::vector<Vec3> fast_normals_q;
-      std::vector<Vec3> fast_positions = detail::fit_fast_corrections(
-          coarse, fast_surface ? *fast_surface : coarse, levels[ul].positions, options.details,
-          extraction.details, extraction.synthesized, fast_normals_q);
-      fast_surface = nullptr;  // it references fast_previous
-      extraction.counts.corrected = extraction.details.corrected.size();
-      if (l < level_count - 1) {
-        // The kd-tree references the positions where they stay, in fast_previous.
-        fast_previous.positions = std::move(fast_positions);
-        fast_index = detail::synthesized_normals(fast_previous, fast_normals_q, hierarchy.normal_k);
-      }
-      add_stage(stats.stages, "fast variant", seconds_since(t));
+    // The fast variant is checked over the coarser level as it rebuilds it (level 0 is the same
+    // for both variants).
+    std::unique_ptr<MlsSurface> fast_surface;
+    if (fast_chain && l > 1) {
+      fast_surface = std::make_unique<MlsSurface>(fast_previous, std::move(fast_index), options.mls);
     }
+    fast_index = nullptr;
+    DetailExtraction extraction = detail::extract_details(
+        levels[ul].positions, coarse, fast_surface ? *fast_surface : coarse, options.details);
+    fast_surface = nullptr;  // it references fast_previous
+    if (fast_chain && l < level_count - 1) {
+      // The kd-tree references the positions where they stay, in fast_previous.
+      fast_previous.positions = std::move(extraction.fast_synthesized);
+      fast_index = detail::synthesized_normals(fast_previous, extraction.fast_projected_normals,
+                                               hierarchy.normal_k);
+    }
+    add_stage(stats.stages, "details", seconds_since(t));
     stats.levels[ul] = {l, levels[ul].size(), extraction.counts,
                         failing_neighbourhoods[std::size_t(level_count - 1 - l)]};
     // An inner level is ours to choose: it becomes what synthesis rebuilds, bit for bit (p, to

@@ -243,7 +243,9 @@ TEST(Exactness, CorrectionsAreAddedInTheTrianglesFrameAndFollowItsMotion) {
   const std::vector<PointSet> corrected = synthesize(h);
   EXPECT_LE((corrected[1].positions[i] - (plain[1].positions[i] + offset)).norm(), 1e-12);
   for (std::size_t j = 0; j < d.size(); ++j) {
-    if (j != i) ASSERT_EQ(corrected[1].positions[j], plain[1].positions[j]) << j;
+    if (j != i) {
+      ASSERT_EQ(corrected[1].positions[j], plain[1].positions[j]) << j;
+    }
   }
   SynthesisOptions zero;
   zero.band_factors = {0};

@@ -124,6 +124,10 @@ struct DetailExtraction {
   /// Each fine point as exact synthesis rebuilds it from the tuple and its correction: p to
   /// within correction_tolerance, and bit for bit what synthesize_level() computes.
   std::vector<Vec3> synthesized;
+  /// With delta_tilde: each fine point as fast synthesis rebuilds it (its correction included),
+  /// and its n(q) there; empty otherwise.
+  std::vector<Vec3> fast_synthesized;
+  std::vector<Vec3> fast_projected_normals;
   std::vector<std::uint16_t> outcome;   ///< DetailOutcomeFlag bits per fine point
   DetailOutcomeCounts counts;
 };
