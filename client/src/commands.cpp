@@ -158,6 +158,7 @@ Json info_json(const v1::HierarchyInfo& info) {
                  .set("id", info.id())
                  .set("name", info.name())
                  .set("version", info.version())
+                 .set("oldest_version", info.oldest_version())
                  .set("input_points", info.input_points())
                  .set("input_has_normals", info.input_has_normals())
                  .set("levels", std::move(levels))
@@ -179,6 +180,7 @@ std::string info_text(const v1::HierarchyInfo& info) {
     for (const auto& l : info.levels()) s << " " << l.points();
     s << "  anchor " << info.anchor_level() << "  structure "
       << human_bytes(double(info.structure_bytes()));
+    if (info.oldest_version() != 0) s << "  versions held from " << info.oldest_version();
   } else {
     s << "  (not analysed)";
   }
@@ -190,6 +192,7 @@ v1::StreamLevelsRequest stream_request(const std::string& id, int start, int tar
                                        const TransferOptions& t) {
   v1::StreamLevelsRequest request;
   request.set_id(id);
+  request.set_version(t.version);
   request.set_start_level(std::uint32_t(std::max(0, start)));
   if (target >= 0) request.set_target_level(std::uint32_t(target));
   if (t.mode == "points") {
@@ -233,9 +236,10 @@ v1::AffineTransform affine_transform(const std::vector<double>& row_major) {
   return out;
 }
 
-int finest_level(Connection& connection, const std::string& id) {
+int finest_level(Connection& connection, const std::string& id, std::uint64_t version = 0) {
   v1::GetInfoRequest request;
   request.set_id(id);
+  request.set_version(version);
   v1::HierarchyInfo info;
   auto context = connection.context();
   check(connection.stub().GetInfo(context.get(), request, &info));
@@ -399,10 +403,11 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
   return 0;
 }
 
-int run_info(const GlobalOptions& g, const std::string& id) {
+int run_info(const GlobalOptions& g, const std::string& id, std::uint64_t version) {
   Connection connection(g);
   v1::GetInfoRequest request;
   request.set_id(id);
+  request.set_version(version);
   v1::HierarchyInfo info;
   auto context = connection.context();
   check(connection.stub().GetInfo(context.get(), request, &info));
@@ -445,7 +450,7 @@ int run_delete(const GlobalOptions& g, const std::string& id) {
 
 int run_fetch(const GlobalOptions& g, const FetchOptions& o) {
   Connection connection(g);
-  const int level = o.level >= 0 ? o.level : finest_level(connection, o.id);
+  const int level = o.level >= 0 ? o.level : finest_level(connection, o.id, o.transfer.version);
   // Points mode needs the level alone; details mode starts from the coarsest level.
   const int start = o.transfer.mode == "details" ? 0 : level;
   const v1::StreamLevelsRequest request = stream_request(o.id, start, level, o.transfer);
@@ -675,11 +680,31 @@ int run_scale(const GlobalOptions& g, const ScaleOptions& o) {
   return 0;
 }
 
+int run_revert(const GlobalOptions& g, const RevertOptions& o) {
+  v1::RevertRequest request;
+  request.set_id(o.id);
+  request.set_to_version(o.to_version);
+  request.set_expected_version(o.expect_version);
+  Connection connection(g);
+  v1::RevertResponse response;
+  auto context = connection.context();
+  check(connection.stub().Revert(context.get(), request, &response));
+  print(g,
+        Json::object()
+            .set("id", response.id())
+            .set("version", response.version())
+            .set("reverted_to", o.to_version),
+        response.id() + " version " + std::to_string(response.version()) + " (= version " +
+            std::to_string(o.to_version) + ")\n");
+  return 0;
+}
+
 int run_export(const GlobalOptions& g, const ExportOptions& o) {
   Connection connection(g);
-  const int level = o.level >= 0 ? o.level : finest_level(connection, o.id);
+  const int level = o.level >= 0 ? o.level : finest_level(connection, o.id, o.version);
   v1::ExportLevelRequest request;
   request.set_id(o.id);
+  request.set_version(o.version);
   request.set_level(std::uint32_t(level));
   request.set_ascii(o.ascii);
   auto context = connection.context();

@@ -41,7 +41,8 @@ struct AnalyzeOptions {
 };
 int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o);
 
-int run_info(const GlobalOptions& g, const std::string& id);
+/// `version` 0: the current one.
+int run_info(const GlobalOptions& g, const std::string& id, std::uint64_t version = 0);
 int run_list(const GlobalOptions& g);
 int run_delete(const GlobalOptions& g, const std::string& id);
 
@@ -51,6 +52,7 @@ struct TransferOptions {
   unsigned bits = 14;           ///< position bits when not lossless
   std::vector<double> scale;    ///< band factors for this transfer
   std::string encoding = "draco";  ///< draco | raw32 | raw64: levels sent as points
+  std::uint64_t version = 0;    ///< version to read (0: the current one)
 };
 
 struct FetchOptions {
@@ -92,8 +94,17 @@ struct ScaleOptions {
 };
 int run_scale(const GlobalOptions& g, const ScaleOptions& o);
 
+struct RevertOptions {
+  std::string id;
+  std::uint64_t to_version = 0;
+  std::uint64_t expect_version = 0;
+};
+/// Makes a new version equal to an older one (undo).
+int run_revert(const GlobalOptions& g, const RevertOptions& o);
+
 struct ExportOptions {
   std::string id;
+  std::uint64_t version = 0;  ///< 0: the current one
   int level = -1;
   std::string out;
   bool ascii = false;

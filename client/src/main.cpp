@@ -56,8 +56,11 @@ int main(int argc, char** argv) {
       ->capture_default_str();
 
   std::string info_id;
+  std::uint64_t info_version = 0;
   auto* c_info = app.add_subcommand("info", "describe a hierarchy");
   c_info->add_option("ID", info_id, "hierarchy id")->required();
+  c_info->add_option("--version", info_version,
+                     "an older version still held (default: the current)");
 
   auto* c_list = app.add_subcommand("list", "list the server's hierarchies");
 
@@ -72,6 +75,9 @@ int main(int argc, char** argv) {
         ->excludes(lossless);
     c->add_option("--scale", t.scale, "band factors f0,f1,... for this transfer")
         ->delimiter(',');
+    c->add_option("--version", t.version,
+                  "version to read, the current one or an older one still held (default: the "
+                  "current)");
     c->add_option("--encoding", t.encoding,
                   "how levels sent as points travel: draco | raw32 | raw64 (raw float32 or "
                   "float64, little endian; raw32 cannot be lossless)")
@@ -125,6 +131,14 @@ int main(int argc, char** argv) {
   c_scale->add_option("--expect-version", scale.expect_version,
                       "refuse (ABORTED) unless the current version is V");
 
+  RevertOptions revert;
+  auto* c_revert = app.add_subcommand(
+      "revert", "make a new version equal to an older one still held (undo)");
+  c_revert->add_option("ID", revert.id, "hierarchy id")->required();
+  c_revert->add_option("--to-version", revert.to_version, "version to copy")->required();
+  c_revert->add_option("--expect-version", revert.expect_version,
+                       "refuse (ABORTED) unless the current version is V");
+
   std::string delete_id;
   auto* c_delete = app.add_subcommand("delete", "delete a hierarchy");
   c_delete->add_option("ID", delete_id, "hierarchy id")->required();
@@ -133,6 +147,8 @@ int main(int argc, char** argv) {
   auto* c_export = app.add_subcommand("export", "export a level as PLY, written by the server");
   c_export->add_option("ID", export_options.id, "hierarchy id")->required();
   c_export->add_option("--level", export_options.level, "level (default: the finest)");
+  c_export->add_option("--version", export_options.version,
+                       "an older version still held (default: the current)");
   c_export->add_option("--out", export_options.out, "FILE.ply")->required();
   c_export->add_flag("--ascii", export_options.ascii, "ascii PLY");
 
@@ -191,13 +207,14 @@ int main(int argc, char** argv) {
   try {
     if (c_upload->parsed()) return run_upload(g, upload);
     if (c_analyze->parsed()) return run_analyze(g, analyze);
-    if (c_info->parsed()) return run_info(g, info_id);
+    if (c_info->parsed()) return run_info(g, info_id, info_version);
     if (c_list->parsed()) return run_list(g);
     if (c_fetch->parsed()) return run_fetch(g, fetch);
     if (c_stream->parsed()) return run_stream(g, stream);
     if (c_deform->parsed()) return run_deform(g, deform);
     if (c_scale->parsed()) return run_scale(g, scale);
     if (c_delete->parsed()) return run_delete(g, delete_id);
+    if (c_revert->parsed()) return run_revert(g, revert);
     if (c_export->parsed()) return run_export(g, export_options);
     if (c_generate->parsed()) return run_generate(g, generate);
     if (c_health->parsed()) return run_health(g, health_service);

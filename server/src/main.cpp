@@ -89,6 +89,11 @@ int main(int argc, char** argv) {
   app.add_option("--max-name-bytes", limits.max_name_bytes, "longest hierarchy name, bytes")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(4096)));
+  app.add_option("--keep-versions", limits.keep_versions,
+                 "versions of each hierarchy held for reading and revert (in the store with "
+                 "--store, else in memory)")
+      ->capture_default_str()
+      ->check(CLI::Range(std::size_t(1), std::size_t(1000)));
   app.add_option("--upload-idle-timeout", upload_idle_s,
                  "seconds an upload may send nothing before it is cancelled")
       ->capture_default_str()

@@ -40,6 +40,9 @@ void validate(const Limits& limits) {
   if (limits.upload_idle_timeout.count() <= 0 || limits.upload_timeout.count() <= 0) {
     fail("upload timeouts must be positive");
   }
+  if (limits.keep_versions < 1 || limits.keep_versions > 1000) {
+    fail("the versions kept must be in 1..1000");
+  }
 }
 
 void MemoryBudget::Reservation::grow(std::size_t extra, const std::string& what) {
@@ -107,6 +110,21 @@ namespace {
 std::size_t input_bytes(const PointSet& points) {
   return (points.positions.size() + points.normals.size()) * sizeof(Vec3);
 }
+
+/// The oldest version kept once `version` is the newest.
+std::uint64_t oldest_kept(std::uint64_t version, std::size_t keep) {
+  return version > keep ? version - keep + 1 : 1;
+}
+
+ServiceError version_not_held(const std::string& id, std::uint64_t version,
+                              const EntryView& view) {
+  return ServiceError(grpc::StatusCode::FAILED_PRECONDITION,
+                      "version " + std::to_string(version) + " of '" + id +
+                          "' is not held; the server holds versions " +
+                          std::to_string(view.oldest_version) + " to " +
+                          std::to_string(view.snapshot.version),
+                      error_info(v1::ErrorInfo::VERSION_NOT_HELD, id, view.snapshot.version));
+}
 }  // namespace
 
 Registry::Registry(Limits limits) : limits_(limits), budget_(limits.memory_budget_bytes) {
@@ -116,7 +134,14 @@ Registry::Registry(Limits limits) : limits_(limits), budget_(limits.memory_budge
     const std::size_t used = budget_.used();
     return used < budget_.limit() ? budget_.limit() - used : 0;
   });
-  budget_.set_make_room([this](std::size_t extra) { make_room(extra); });
+  budget_.set_make_room([this](std::size_t extra) {
+    make_room(extra);
+    if (store_ != nullptr) {
+      // Every checked reservation is made without mutex_ held (see add()).
+      std::lock_guard lock(mutex_);
+      evict_locked(extra, nullptr);
+    }
+  });
 }
 
 void Registry::make_room(std::size_t extra) const {
@@ -136,27 +161,59 @@ Registry::Registry(Limits limits, Store* store) : Registry(limits) {
     entry.view.order = stored.order;
     entry.order = stored.order;
     entry.loaded = false;
+    entry.view.oldest_version = stored.version == 0 ? 0 : stored.version;  // set on load
     entries_.emplace(stored.id, std::move(entry));
   }
   next_id_ = store_->last_order() + 1;
 }
 
 void Registry::load(Entry& entry) const {
+  entry.last_used = ++use_clock_;
   if (entry.loaded) return;
   // Under the registry's lock: simple, and a first read costs one decode and one synthesis.
   auto input = std::make_shared<const PointSet>(store_->load_input(entry.view.id));
-  std::optional<StoredVersion> latest = store_->load_latest(entry.view.id);
+  std::optional<StoredVersion> latest = store_->load_version(entry.view.id, 0);
   entry.view.input = input;
   entry.input_bytes = budget_.adopt(input_bytes(*input));
   entry.view.held_bytes = entry.input_bytes.bytes();
   if (latest) {
+    const std::vector<std::uint64_t> held = store_->versions(entry.view.id);
     entry.model_bytes = budget_.adopt(model_bytes(*latest->model));
     entry.view.held_bytes += entry.model_bytes.bytes();
-    entry.view.snapshot = Snapshot{std::move(latest->model), latest->version};
+    entry.view.snapshot = Snapshot{std::move(latest->model), latest->version, nullptr};
+    entry.view.oldest_version = held.empty() ? latest->version : held.front();
+    entry.analysis_version = latest->analysis_version;
     // The cache's lock is never held while taking mutex_, so taking it here is safe.
     payloads_.set_current(entry.view.id, latest->version);
   }
   entry.loaded = true;
+  // What was read adopted its bytes unchecked: others give way, least recently used first.
+  evict_locked(0, &entry);
+}
+
+void Registry::evict_locked(std::size_t extra, const Entry* pinned) const {
+  if (store_ == nullptr) return;
+  const auto fits = [&] {
+    const std::size_t used = budget_.used();
+    return extra <= budget_.limit() && used <= budget_.limit() - extra;
+  };
+  while (!fits()) {
+    Entry* victim = nullptr;
+    for (auto& [id, e] : entries_) {
+      if (!e.loaded || &e == pinned) continue;
+      if (victim == nullptr || e.last_used < victim->last_used) victim = &e;
+    }
+    if (victim == nullptr) return;
+    // Readers keep their snapshots; a writer's install() reads the entry again. The bytes held
+    // by readers of an evicted version leave the budget before they leave memory.
+    victim->view.input.reset();
+    victim->view.snapshot.model.reset();
+    victim->view.held_bytes = 0;
+    victim->input_bytes.release();
+    victim->model_bytes.release();
+    victim->loaded = false;
+    payloads_.drop(victim->view.id);
+  }
 }
 
 std::string Registry::add(std::string name, PointSet input) {
@@ -168,6 +225,9 @@ std::string Registry::add(std::string name, PointSet input) {
                        name_limit_info(limits_.max_name_bytes));
   }
   const std::size_t bytes = input_bytes(input);
+  // Reserved before mutex_ is taken: with a store, making room evicts other hierarchies.
+  MemoryBudget::Reservation held = budget_.reserve(
+      bytes, "an upload of " + std::to_string(input.size()) + " points");
   std::lock_guard lock(mutex_);
   if (entries_.size() >= limits_.max_hierarchies) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
@@ -176,8 +236,6 @@ std::string Registry::add(std::string name, PointSet input) {
                            " hierarchies; delete one first",
                        limit_info("max-hierarchies", limits_.max_hierarchies));
   }
-  MemoryBudget::Reservation held = budget_.reserve(
-      bytes, "an upload of " + std::to_string(input.size()) + " points");
   const std::uint64_t order = next_id_++;
   // Appended rather than "h" + std::to_string(order): GCC 12 warns about that form
   // (-Wrestrict, a false positive, GCC bug 105329).
@@ -198,7 +256,7 @@ std::string Registry::add(std::string name, PointSet input) {
   return id;
 }
 
-const Registry::Entry& Registry::find(const std::string& id) const {
+Registry::Entry& Registry::find(const std::string& id) const {
   const auto it = entries_.find(id);
   if (it == entries_.end()) {
     throw ServiceError(grpc::StatusCode::NOT_FOUND, "no hierarchy with id '" + id + "'",
@@ -228,21 +286,67 @@ std::vector<EntryView> Registry::list() const {
 }
 
 Snapshot Registry::snapshot(const std::string& id, std::uint64_t version) const {
-  std::lock_guard lock(mutex_);
-  const EntryView& e = find(id).view;
+  std::unique_lock lock(mutex_);
+  Entry& entry = find(id);
+  const EntryView& e = entry.view;
   if (!e.snapshot.model) {
     throw ServiceError(grpc::StatusCode::FAILED_PRECONDITION,
                        "hierarchy '" + id + "' is not analysed yet; run analyze first",
                        error_info(v1::ErrorInfo::NOT_ANALYSED, id));
   }
-  if (version != 0 && version != e.snapshot.version) {
-    throw ServiceError(grpc::StatusCode::FAILED_PRECONDITION,
-                       "version " + std::to_string(version) + " of '" + id +
-                           "' is not held; the current version is " +
-                           std::to_string(e.snapshot.version),
-                       error_info(v1::ErrorInfo::VERSION_NOT_HELD, id, e.snapshot.version));
+  if (version == 0 || version == e.snapshot.version) return e.snapshot;
+  return older_version(lock, entry, version);
+}
+
+Snapshot Registry::older_version(std::unique_lock<std::mutex>& lock, Entry& entry,
+                                 std::uint64_t version) const {
+  const EntryView& e = entry.view;
+  const std::string id = e.id;
+  if (version > e.snapshot.version || version < e.oldest_version) {
+    throw version_not_held(id, version, e);
   }
-  return e.snapshot;
+  const std::size_t bytes = model_bytes(*e.snapshot.model);
+  Snapshot out;
+  out.version = version;
+  if (store_ != nullptr) {
+    const StoredVersion known{e.snapshot.version, e.snapshot.model, entry.analysis_version};
+    const EntryView copy = e;
+    lock.unlock();
+    auto hold = std::make_shared<MemoryBudget::Reservation>(
+        budget_.reserve(bytes, "version " + std::to_string(version) + " of '" + id + "'"));
+    std::optional<StoredVersion> stored = store_->load_version(id, version, &known);
+    if (!stored) throw version_not_held(id, version, copy);  // dropped meanwhile
+    out.model = std::move(stored->model);
+    hold->resize(model_bytes(*out.model));
+    out.hold = std::move(hold);
+    return out;
+  }
+  const auto it = entry.history.find(version);
+  if (it == entry.history.end()) throw version_not_held(id, version, e);
+  const VersionRecord& record = it->second;
+  std::shared_ptr<const Hierarchy> hierarchy = record.hierarchy;
+  SynthesisOptions synthesis = record.synthesis;
+  std::vector<std::shared_ptr<const PointSet>> levels = record.levels;
+  lock.unlock();
+  auto hold = std::make_shared<MemoryBudget::Reservation>(
+      budget_.reserve(bytes, "version " + std::to_string(version) + " of '" + id + "'"));
+  std::vector<PointSet> copies;
+  copies.reserve(levels.size());
+  for (const auto& level : levels) copies.push_back(*level);
+  out.model = std::make_shared<const Model>(
+      Model::restored(std::move(hierarchy), std::move(synthesis), std::move(copies)));
+  hold->resize(model_bytes(*out.model));
+  out.hold = std::move(hold);
+  return out;
+}
+
+EntryView Registry::view(const std::string& id, std::uint64_t version) const {
+  EntryView out = view(id);
+  if (version == 0 || version == out.snapshot.version) return out;
+  out.snapshot = snapshot(id, version);
+  // The analysis summary and bytes describe the current version only.
+  out.analysis.reset();
+  return out;
 }
 
 Registry::WriterLock Registry::lock_writer(const std::string& id) {
@@ -291,12 +395,46 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
                              std::to_string(e.snapshot.version) + " meanwhile",
                          error_info(v1::ErrorInfo::CONCURRENT_CHANGE, id, e.snapshot.version));
     }
-    if (store_ != nullptr) store_->put_version(id, based_on + 1, *model, analysis.has_value());
+    Entry& entry = it->second;
+    const std::shared_ptr<const Model> previous = e.snapshot.model;
+    // A hierarchy other than the current version's (an analysis, or a revert past one) is
+    // stored with the version; an edit stores only its own state.
+    const bool analysed =
+        analysis.has_value() || !previous || previous->hierarchy_ptr() != model->hierarchy_ptr();
+    const std::uint64_t next = based_on + 1;
+    if (store_ != nullptr) {
+      store_->put_version(id, next, *model, analysed, limits_.keep_versions);
+    } else if (previous) {
+      // Without a store the replaced version stays as its own levels.
+      VersionRecord record;
+      record.hierarchy = previous->hierarchy_ptr();
+      record.synthesis = previous->synthesis_options();
+      std::size_t held = 0;
+      for (int l = 0; l <= previous->anchor_level(); ++l) {
+        record.levels.push_back(previous->level_ptr(l));
+        held += input_bytes(previous->level(l));
+      }
+      record.bytes = budget_.adopt(held);
+      entry.history.emplace(based_on, std::move(record));
+    }
+    if (analysed) entry.analysis_version = next;
+    const std::uint64_t oldest =
+        std::max(e.oldest_version == 0 ? next : e.oldest_version,
+                 oldest_kept(next, limits_.keep_versions));
+    e.oldest_version = oldest;
+    entry.history.erase(entry.history.begin(), entry.history.lower_bound(oldest));
     reservation.resize(bytes);
-    it->second.model_bytes = std::move(reservation);
-    e.held_bytes = input_bytes(*e.input) + bytes;
-    e.snapshot = Snapshot{std::move(model), based_on + 1};
-    if (analysis) e.analysis = std::move(analysis);
+    entry.model_bytes = std::move(reservation);
+    std::size_t history_bytes = 0;
+    for (const auto& [v, record] : entry.history) history_bytes += record.bytes.bytes();
+    e.held_bytes = input_bytes(*e.input) + bytes + history_bytes;
+    e.snapshot = Snapshot{std::move(model), next, nullptr};
+    if (analysis) {
+      e.analysis = std::move(analysis);
+    } else if (analysed) {
+      e.analysis.reset();  // a revert past an analysis: its statistics are not held
+    }
+    evict_locked(0, &entry);
     version = e.snapshot.version;
   }
   payloads_.set_current(id, version);

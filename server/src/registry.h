@@ -91,6 +91,9 @@ struct Limits {
   /// cancelled and its memory released.
   std::chrono::milliseconds upload_idle_timeout{10'000};
   std::chrono::milliseconds upload_timeout{600'000};
+  /// Versions of each hierarchy held for reading and revert: the newest keep_versions (in the
+  /// store with --store, in memory as each version's own levels otherwise).
+  std::size_t keep_versions = 8;
 };
 
 /// A bound on the bytes one hierarchy adds to List's reply (a 256-byte name, up to 16 levels with
@@ -173,6 +176,9 @@ std::size_t model_bytes(const Model& model);
 struct Snapshot {
   std::shared_ptr<const Model> model;  ///< null before analysis
   std::uint64_t version = 0;
+  /// For an older version rebuilt on demand: its hold on the memory budget, released with the
+  /// last copy of the snapshot.
+  std::shared_ptr<const void> hold = nullptr;
 };
 
 /// What Info and List show of an entry.
@@ -184,6 +190,9 @@ struct EntryView {
   std::optional<AnalysisStats> analysis;
   std::size_t held_bytes = 0;
   std::uint64_t order = 0;  ///< creation order, 1, 2, ... (List's pages follow it)
+  /// Oldest version held (versions oldest_version .. snapshot.version can be read and reverted
+  /// to); 0 before analysis.
+  std::uint64_t oldest_version = 0;
 };
 
 class Registry {
@@ -192,6 +201,8 @@ class Registry {
   /// With a store: every change is written to it before it is acknowledged, and what it holds
   /// is listed now and read on first use (the analysis statistics of a restored version are not
   /// kept). Ids continue after the highest the store ever handed out. `store` must outlive this.
+  /// Hierarchies the store holds are evicted from memory, least recently used first, when the
+  /// memory budget needs their room, and read again on their next use.
   Registry(Limits limits, Store* store);
 
   const Limits& limits() const { return limits_; }
@@ -209,9 +220,13 @@ class Registry {
   EntryView view(const std::string& id) const;
   std::vector<EntryView> list() const;
 
-  /// The current version; FAILED_PRECONDITION before analysis. With `version` non-zero, it must
-  /// be the current one (older versions live on only inside the streams reading them).
+  /// The current version (`version` 0), or an older one still held (EntryView::oldest_version
+  /// on), rebuilt on demand: its levels are synthesized again from what the version stored, and
+  /// their bytes reserved (RESOURCE_EXHAUSTED if they do not fit). FAILED_PRECONDITION before
+  /// analysis, and VERSION_NOT_HELD for a version not held.
   Snapshot snapshot(const std::string& id, std::uint64_t version = 0) const;
+  /// view() of an older version (0: the current one), as snapshot() reads it.
+  EntryView view(const std::string& id, std::uint64_t version) const;
 
   /// Serializes the writers (analysis, edits) of one hierarchy; hold it while computing the next
   /// version. NOT_FOUND for an unknown id.
@@ -231,7 +246,9 @@ class Registry {
   void reserve(std::size_t extra) const;
 
   /// Installs `model` as version current + 1 (holding the writer lock). `based_on` is the version
-  /// it was computed from: ABORTED if the entry changed or was deleted meanwhile. `reservation`
+  /// it was computed from: ABORTED if the entry changed or was deleted meanwhile. A model whose
+  /// hierarchy is not the current version's (an analysis, a revert past one) is stored with its
+  /// structure. Versions older than the newest keep_versions go. `reservation`
   /// (made before the model was computed) becomes the entry's hold on the model's bytes, resized
   /// to model_bytes(); without one, those bytes are adopted unchecked.
   std::uint64_t install(const std::string& id, std::uint64_t based_on,
@@ -276,16 +293,33 @@ class Registry {
   StreamSlot acquire_stream(bool follow = false);
 
  private:
+  /// An older version without a store: what it held as its own (levels 0..anchor, the factors
+  /// and the hierarchy it reads); its finer levels are synthesized again when it is read.
+  struct VersionRecord {
+    std::shared_ptr<const Hierarchy> hierarchy;
+    SynthesisOptions synthesis;
+    std::vector<std::shared_ptr<const PointSet>> levels;
+    MemoryBudget::Reservation bytes;
+  };
   struct Entry {
     EntryView view;  ///< what Info and List copy out
-    bool loaded = true;  ///< false: listed from the store, not read yet
+    bool loaded = true;  ///< false: listed from the store (or evicted), not read yet
     MemoryBudget::Reservation input_bytes;  ///< the input's hold on the budget
     MemoryBudget::Reservation model_bytes;  ///< the current version's
     std::shared_ptr<std::mutex> writer = std::make_shared<std::mutex>();
     std::uint64_t order = 0;
+    std::uint64_t analysis_version = 0;  ///< with a store: see StoredVersion::analysis_version
+    std::map<std::uint64_t, VersionRecord> history;  ///< without a store: the older versions
+    std::uint64_t last_used = 0;  ///< for eviction, least recently used first
   };
-  const Entry& find(const std::string& id) const;  // requires mutex_; reads a stored entry
-  void load(Entry& entry) const;                   // requires mutex_
+  Entry& find(const std::string& id) const;  // requires mutex_; reads a stored entry
+  void load(Entry& entry) const;             // requires mutex_
+  /// With a store, evicts least recently used entries other than `pinned` until `extra` more
+  /// bytes fit the budget (or none is left to evict). Requires mutex_.
+  void evict_locked(std::size_t extra, const Entry* pinned) const;
+  /// An older version of `entry` (mutex_ held by `lock`, released while it is rebuilt).
+  Snapshot older_version(std::unique_lock<std::mutex>& lock, Entry& entry,
+                         std::uint64_t version) const;
 
   Limits limits_;
   mutable MemoryBudget budget_;  // before entries_: their reservations release into it
@@ -295,6 +329,7 @@ class Registry {
   Store* store_ = nullptr;
   mutable std::map<std::string, Entry> entries_;  // mutable: lazily loaded
   std::uint64_t next_id_ = 1;
+  mutable std::uint64_t use_clock_ = 0;
   std::atomic<bool> shutdown_{false};
   std::atomic<int> streams_{0};
   std::atomic<int> followers_{0};

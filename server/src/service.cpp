@@ -313,7 +313,7 @@ grpc::Status MpsService::Edit(grpc::ServerContext* /*context*/, const v1::EditRe
 grpc::Status MpsService::GetInfo(grpc::ServerContext* /*context*/,
                                  const v1::GetInfoRequest* request, v1::HierarchyInfo* response) {
   return guarded([&] {
-    fill_info(registry_.view(request->id()), response);
+    fill_info(registry_.view(request->id(), request->version()), response);
     return grpc::Status::OK;
   });
 }
@@ -335,11 +335,42 @@ grpc::Status MpsService::Delete(grpc::ServerContext* /*context*/,
   });
 }
 
+grpc::Status MpsService::Revert(grpc::ServerContext* /*context*/,
+                                const v1::RevertRequest* request, v1::RevertResponse* response) {
+  return guarded([&] {
+    if (request->to_version() == 0) {
+      throw InvalidInput("to_version must name a version (1 or more)");
+    }
+    auto writer_lock = registry_.lock_writer(request->id());
+    const Snapshot current = registry_.snapshot(request->id());
+    if (request->expected_version() != 0 && request->expected_version() != current.version) {
+      return error_status(grpc::StatusCode::ABORTED,
+                          "expected version " + std::to_string(request->expected_version()) +
+                              " of '" + request->id() + "', but the current version is " +
+                              std::to_string(current.version),
+                          error_info(v1::ErrorInfo::VERSION_MISMATCH, request->id(),
+                                     current.version));
+    }
+    response->set_id(request->id());
+    if (request->to_version() == current.version) {
+      response->set_version(current.version);
+      return grpc::Status::OK;
+    }
+    // The old version, synthesized again, becomes the new one as it is.
+    Snapshot old = registry_.snapshot(request->id(), request->to_version());
+    MemoryBudget::Reservation held = registry_.budget().reserve(
+        model_bytes(*old.model), "a revert of '" + request->id() + "'");
+    response->set_version(registry_.install(request->id(), current.version, std::move(old.model),
+                                            std::nullopt, std::move(held)));
+    return grpc::Status::OK;
+  });
+}
+
 grpc::Status MpsService::ExportLevel(grpc::ServerContext* context,
                                      const v1::ExportLevelRequest* request,
                                      grpc::ServerWriter<v1::ExportLevelResponse>* writer) {
   return guarded([&] {
-    const Snapshot snapshot = registry_.snapshot(request->id());
+    const Snapshot snapshot = registry_.snapshot(request->id(), request->version());
     const std::string ply = export_level(*snapshot.model, int(request->level()), request->ascii(),
                                          request->double_precision());
     const auto chunks = wire::split_chunks(ply, std::size_t(1) << 20);

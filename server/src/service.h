@@ -41,6 +41,8 @@ class MpsService final : public v1::Mps::Service {
                     v1::ListResponse* response) override;
   grpc::Status Delete(grpc::ServerContext* context, const v1::DeleteRequest* request,
                       v1::DeleteResponse* response) override;
+  grpc::Status Revert(grpc::ServerContext* context, const v1::RevertRequest* request,
+                      v1::RevertResponse* response) override;
   grpc::Status ExportLevel(grpc::ServerContext* context, const v1::ExportLevelRequest* request,
                            grpc::ServerWriter<v1::ExportLevelResponse>* writer) override;
 

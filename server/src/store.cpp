@@ -251,7 +251,7 @@ class SqliteStore final : public Store {
   }
 
   void put_version(const std::string& id, std::uint64_t version, const Model& model,
-                   bool analysed) override {
+                   bool analysed, std::uint64_t keep_versions) override {
     const std::string state = encode_version_state(model);
     const std::string structure =
         analysed ? encode_hierarchy(model.hierarchy(), model.synthesis_options()) : std::string();
@@ -265,6 +265,24 @@ class SqliteStore final : public Store {
       s.null(3);
     }
     s.blob(4, state).step();
+    // Keep the newest keep_versions, and the row whose structure the oldest of them reads (its
+    // own state is no longer listed: versions() starts at the oldest kept).
+    if (keep_versions > 0 && version > keep_versions) {
+      const std::uint64_t oldest = version - keep_versions + 1;
+      Statement(db_,
+                "DELETE FROM versions WHERE id = ?1 AND version < ?2 AND version IS NOT "
+                "(SELECT MAX(version) FROM versions WHERE id = ?1 AND version <= ?2 AND "
+                "structure IS NOT NULL)")
+          .bind(1, id)
+          .bind(2, oldest)
+          .step();
+      Statement(db_,
+                "INSERT INTO counters(name, value) VALUES('oldest:' || ?1, ?2) "
+                "ON CONFLICT(name) DO UPDATE SET value = MAX(value, excluded.value)")
+          .bind(1, id)
+          .bind(2, oldest)
+          .step();
+    }
     t.commit();
   }
 
@@ -273,6 +291,7 @@ class SqliteStore final : public Store {
     Transaction t(*this);
     Statement(db_, "DELETE FROM versions WHERE id = ?").bind(1, id).step();
     Statement(db_, "DELETE FROM hierarchies WHERE id = ?").bind(1, id).step();
+    Statement(db_, "DELETE FROM counters WHERE name = 'oldest:' || ?").bind(1, id).step();
     t.commit();
   }
 
@@ -284,29 +303,54 @@ class SqliteStore final : public Store {
     return wire::decode_points(s.text(0));
   }
 
-  std::optional<StoredVersion> load_latest(const std::string& id) override {
+  std::vector<std::uint64_t> versions(const std::string& id) override {
+    std::lock_guard lock(mutex_);
+    const std::uint64_t oldest = oldest_held(id);
+    Statement s(db_, "SELECT version FROM versions WHERE id = ? AND version >= ? ORDER BY version");
+    s.bind(1, id).bind(2, oldest);
+    std::vector<std::uint64_t> out;
+    while (s.step()) out.push_back(s.u64(0));
+    return out;
+  }
+
+  std::optional<StoredVersion> load_version(const std::string& id, std::uint64_t version,
+                                            const StoredVersion* known) override {
     std::string state, structure;
-    std::uint64_t version = 0;
+    StoredVersion out;
     {
       std::lock_guard lock(mutex_);
-      Statement latest(db_,
-                       "SELECT version, state FROM versions WHERE id = ? ORDER BY version DESC "
-                       "LIMIT 1");
-      latest.bind(1, id);
-      if (!latest.step()) return std::nullopt;
-      version = latest.u64(0);
-      state = latest.text(1);
+      Statement row(db_,
+                    version == 0
+                        ? "SELECT version, state FROM versions WHERE id = ?1 AND version >= ?2 "
+                          "ORDER BY version DESC LIMIT 1"
+                        : "SELECT version, state FROM versions WHERE id = ?1 AND version >= ?2 "
+                          "AND version = ?3");
+      row.bind(1, id).bind(2, oldest_held(id));
+      if (version != 0) row.bind(3, version);
+      if (!row.step()) return std::nullopt;
+      out.version = row.u64(0);
+      state = row.text(1);
       Statement analysed(db_,
-                         "SELECT structure FROM versions WHERE id = ? AND version <= ? AND "
+                         "SELECT version FROM versions WHERE id = ? AND version <= ? AND "
                          "structure IS NOT NULL ORDER BY version DESC LIMIT 1");
-      analysed.bind(1, id).bind(2, version);
+      analysed.bind(1, id).bind(2, out.version);
       if (!analysed.step()) throw StoreError("store: '" + id + "' has no analysed version");
-      structure = analysed.text(0);
+      out.analysis_version = analysed.u64(0);
+      if (known == nullptr || !known->model || known->analysis_version != out.analysis_version) {
+        Statement blob(db_, "SELECT structure FROM versions WHERE id = ? AND version = ?");
+        blob.bind(1, id).bind(2, out.analysis_version);
+        if (!blob.step()) throw StoreError("store: '" + id + "' lost its analysis");
+        structure = blob.text(0);
+      }
     }
+    std::shared_ptr<const Hierarchy> hierarchy;
     SynthesisOptions synthesis;
-    auto hierarchy = decode_hierarchy(structure, &synthesis);
-    StoredVersion out;
-    out.version = version;
+    if (structure.empty()) {
+      hierarchy = known->model->hierarchy_ptr();
+      synthesis = known->model->synthesis_options();
+    } else {
+      hierarchy = decode_hierarchy(structure, &synthesis);
+    }
     out.model = std::make_shared<const Model>(
         decode_version_state(state, std::move(hierarchy), std::move(synthesis)));
     return out;
@@ -329,6 +373,13 @@ class SqliteStore final : public Store {
     SqliteStore& store_;
     bool done_ = false;
   };
+
+  // The oldest version still listed (requires mutex_): put_version's pruning moves it up.
+  std::uint64_t oldest_held(const std::string& id) {
+    Statement s(db_, "SELECT value FROM counters WHERE name = 'oldest:' || ?");
+    s.bind(1, id);
+    return s.step() ? s.u64(0) : 0;
+  }
 
   void exec(const char* sql) {
     char* error = nullptr;

@@ -32,6 +32,9 @@ struct StoredEntry {
 struct StoredVersion {
   std::uint64_t version = 0;
   std::shared_ptr<const Model> model;
+  /// The version whose analysis `model` reads (the row that holds its structure): two versions
+  /// with the same one share a hierarchy.
+  std::uint64_t analysis_version = 0;
 };
 
 class Store {
@@ -45,15 +48,23 @@ class Store {
 
   /// Each write is durable when it returns (it throws StoreError otherwise, having changed nothing).
   virtual void put_input(const StoredEntry& entry, const PointSet& input) = 0;
-  /// `analysed` says whether `model`'s hierarchy is new (an analysis) rather than the previous
-  /// version's (an edit), so that an edit stores only its own state.
+  /// `analysed` says whether `model`'s hierarchy is new (an analysis, or a revert to an older
+  /// analysis) rather than the previous version's (an edit), so that an edit stores only its own
+  /// state. Versions older than the newest `keep_versions` are dropped in the same transaction
+  /// (the structure they share with a kept version stays).
   virtual void put_version(const std::string& id, std::uint64_t version, const Model& model,
-                           bool analysed) = 0;
+                           bool analysed, std::uint64_t keep_versions) = 0;
   virtual void remove(const std::string& id) = 0;
 
   virtual PointSet load_input(const std::string& id) = 0;
-  /// The latest version, or nullopt before analysis.
-  virtual std::optional<StoredVersion> load_latest(const std::string& id) = 0;
+  /// The versions held, oldest first (empty before analysis).
+  virtual std::vector<std::uint64_t> versions(const std::string& id) = 0;
+  /// One held version (0: the latest), or nullopt when it is not held. With `known` (a version
+  /// already in memory), a version of the same analysis shares its hierarchy instead of decoding
+  /// another copy.
+  virtual std::optional<StoredVersion> load_version(const std::string& id,
+                                                    std::uint64_t version,
+                                                    const StoredVersion* known = nullptr) = 0;
 };
 
 /// "sqlite:PATH": an embedded SQLite database (WAL, synchronous=FULL), created if absent.

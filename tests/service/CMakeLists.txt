@@ -33,3 +33,10 @@ add_dependencies(hardening_test mps mps-server)
 target_compile_definitions(hardening_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 17 §1: version history, revert, and eviction to the store.
+mps_service_test(versions_test mps_server_lib mps_wire)
+add_dependencies(versions_test mps mps-server)
+target_compile_definitions(versions_test PRIVATE
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")

@@ -179,8 +179,9 @@ class Client:
 
     # --- reading ---------------------------------------------------------------------------
 
-    def info(self, id: str) -> mps_pb2.HierarchyInfo:
-        return self._call(self.stub.GetInfo, mps_pb2.GetInfoRequest(id=id))
+    def info(self, id: str, version: int = 0) -> mps_pb2.HierarchyInfo:
+        """The hierarchy (version 0: the current one; else an older one still held)."""
+        return self._call(self.stub.GetInfo, mps_pb2.GetInfoRequest(id=id, version=version))
 
     def list_page(self, page_size: int = 0, page_token: str = "") -> mps_pb2.ListResponse:
         """One page of List (page_size 0: the server's default)."""
@@ -199,6 +200,11 @@ class Client:
 
     def delete(self, id: str) -> None:
         self._call(self.stub.Delete, mps_pb2.DeleteRequest(id=id))
+
+    def revert(self, id: str, to_version: int, expected_version: int = 0) -> int:
+        """Makes a new version equal to `to_version` (undo); returns the new version."""
+        return self._call(self.stub.Revert, mps_pb2.RevertRequest(
+            id=id, to_version=to_version, expected_version=expected_version)).version
 
     def stream_levels(self, id: str, start: int = 0, target: Optional[int] = None,
                       dtype=np.float64, follow: bool = False, band_factors: Sequence[float] = (),

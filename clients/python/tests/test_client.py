@@ -150,6 +150,11 @@ class Editing(unittest.TestCase):
         self.assertLess(region.points_moved, len(coarse.positions))
         self.assertEqual(self.client.scale_bands(id, [1, 2]).version, 4)
         self.assertEqual(list(self.client.info(id).band_factors)[:2], [1, 2])
+        # Undo the scaling: version 5 is version 3 again.
+        self.assertEqual(self.client.revert(id, 3), 5)
+        self.assertEqual(list(self.client.info(id).band_factors), [])
+        self.assertEqual(self.client.info(id, version=4).version, 4)
+        self.assertEqual(self.client.info(id).oldest_version, 1)
 
     def test_a_follower_gets_the_next_version(self):
         id = self.analysed()
