@@ -30,7 +30,8 @@ done
 rm -rf "$out"
 mkdir -p "$out"
 
-"$server_bin" --listen 127.0.0.1:0 >"$out/server.log" 2>&1 &
+# A durable store (mps.db in the output folder): what the demo makes survives a restart on it.
+"$server_bin" --listen 127.0.0.1:0 --store "sqlite:$out/mps.db" >"$out/server.log" 2>&1 &
 server_pid=$!
 viewer_pid=
 trap 'kill -TERM $server_pid $viewer_pid 2>/dev/null || true; wait $server_pid $viewer_pid 2>/dev/null || true' EXIT
@@ -68,6 +69,8 @@ echo "== bumps: region deform of level 0"
 mps deform "${ids[bumps]}" --level 0 --transform "$c,-$s,0,0,$s,$c,0,0,0,0,1,0.25" \
   --center 0.5,0,0 --radius 0.6 --expect-version 1
 mps stream "${ids[bumps]}" --out "$out/bumps/deformed"
+echo "== bumps: undo (version 3 = version 1); the deformed version 2 stays readable"
+mps revert "${ids[bumps]}" --to-version 1 --expect-version 2
 echo "== blob: band scaling"
 levels=$(mps --json info "${ids[blob]}" | grep -o '"level":' | wc -l)
 factors=$(awk -v n=$((levels - 1)) 'BEGIN{for(i=0;i<n;i++){f=(i==n-1)?2:(i==n-2?0.5:1); printf "%s%s", (i?",":""), f}}')
@@ -80,7 +83,7 @@ echo "== drawing every level (PNG beside each PLY)"
 for ply in "$out"/*/*/level_*.ply; do
   mps render "$ply" --out "${ply%.ply}.png" --width 384 --height 384 >/dev/null
 done
-mps render "${ids[bumps]}" --level "${strip_levels[bumps]}" --width 256 --height 256 \
+mps render "${ids[bumps]}" --version 2 --level "${strip_levels[bumps]}" --width 256 --height 256 \
   --out "$out/bumps/deformed/strip.png"
 mps render "${ids[blob]}" --level "${strip_levels[blob]}" --width 256 --height 256 \
   --out "$out/blob/scaled/strip.png"
