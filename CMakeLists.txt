@@ -59,6 +59,7 @@ endif()
 
 if(MPS_BUILD_SERVICE)
   add_subdirectory(fuzz)
+  add_subdirectory(clients/c)
   add_subdirectory(clients/python)  # after enable_testing(): it adds tests
   add_subdirectory(clients/web)
 endif()

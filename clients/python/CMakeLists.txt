@@ -17,7 +17,7 @@ endif()
 
 set(package_out ${CMAKE_CURRENT_BINARY_DIR}/mps_client)
 set(stage ${CMAKE_CURRENT_BINARY_DIR}/proto-stage)
-set(sources __init__.py client.py reflection.py)
+set(sources __init__.py client.py reflection.py native.py)
 set(generated)
 foreach(source ${sources})
   add_custom_command(
@@ -66,13 +66,15 @@ if(MPS_BUILD_TESTS)
                    "(apt-get install python3-grpcio python3-numpy)")
     return()
   endif()
-  foreach(test client reflection)
+  foreach(test client reflection native)
     add_test(NAME python_${test}
              COMMAND ${MPS_PYTHON3} -m unittest -v test_${test}
              WORKING_DIRECTORY ${CMAKE_CURRENT_SOURCE_DIR}/tests)
     set_tests_properties(python_${test} PROPERTIES
       LABELS service
       TIMEOUT 180
-      ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR};MPS_SERVER_BIN=$<TARGET_FILE:mps-server>;PYTHONDONTWRITEBYTECODE=1")
+      ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR};MPS_SERVER_BIN=$<TARGET_FILE:mps-server>;MPS_CLIENT_LIBRARY=$<TARGET_FILE:mps_client_c>;PYTHONDONTWRITEBYTECODE=1")
   endforeach()
+  # The ctypes module needs the C library built (clients/c).
+  add_dependencies(mps_python mps_client_c)
 endif()

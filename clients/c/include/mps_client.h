@@ -1,0 +1,111 @@
+/* mps_client.h: a small C API for reading levels from an mps-server, details mode included.
+ *
+ * Why a C API: details mode (TRANSFER_MODE_DETAILS) sends the finer levels as detail tuples that
+ * only the paper's synthesis turns back into points, and that synthesis is mps_core. Rather than
+ * have every language re-implement the codec and the MLS projection, this library links mps_core
+ * and mps_wire and hands out plain arrays: any language with a C FFI (Python's ctypes, say) gets
+ * every level, in either mode, bit for bit what the C++ client gets.
+ *
+ * Use:
+ *   mps_stream_options options;
+ *   mps_stream_options_init(&options);
+ *   options.mode = MPS_MODE_DETAILS;
+ *   mps_stream* stream = NULL;
+ *   if (mps_stream_open("127.0.0.1:50051", "h1", &options, &stream) != 0) {
+ *     fprintf(stderr, "%s\n", mps_stream_error(stream));   // a failed open still gives a stream
+ *   }
+ *   mps_level level;
+ *   while (mps_stream_next(stream, &level) == 1) { ... level.positions[3 * i + k] ... }
+ *   if (mps_stream_status(stream) != 0) fprintf(stderr, "%s\n", mps_stream_error(stream));
+ *   mps_stream_close(stream);
+ *
+ * Threads: one stream is used by one thread at a time; distinct streams are independent.
+ * Errors: functions return a negative value and the stream keeps a status (the gRPC status code,
+ * or MPS_ERROR_* below) and a readable message until it is closed. */
+#ifndef MPS_CLIENT_H
+#define MPS_CLIENT_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define MPS_CLIENT_API_VERSION 1
+
+#if defined(MPS_CLIENT_BUILDING)
+#define MPS_CLIENT_EXPORT __attribute__((visibility("default")))
+#else
+#define MPS_CLIENT_EXPORT
+#endif
+
+enum mps_mode {
+  MPS_MODE_POINTS = 0,  /* every level as points */
+  MPS_MODE_DETAILS = 1  /* the start level as points, finer ones as details synthesized here */
+};
+
+/* Status codes beside gRPC's (0 OK .. 16 UNAUTHENTICATED). */
+enum mps_error {
+  MPS_ERROR_INVALID_ARGUMENT = 3, /* a bad argument to this API (gRPC's INVALID_ARGUMENT) */
+  MPS_ERROR_DATA_LOSS = 15        /* a payload that does not decode (gRPC's DATA_LOSS) */
+};
+
+typedef struct mps_stream_options {
+  uint32_t start_level;     /* first level sent (default 0) */
+  int32_t target_level;     /* last level sent; -1 (default) the finest */
+  int32_t mode;             /* enum mps_mode (default MPS_MODE_POINTS) */
+  int32_t lossless;         /* non-zero: exact values (default 0: quantized) */
+  uint32_t position_bits;   /* quantization bits when not lossless (default 14) */
+  uint64_t version;         /* 0 (default): the current version; else an older one still held */
+  double timeout_seconds;   /* deadline of the whole stream (default 60) */
+  const char* token;        /* NULL or a bearer token, sent as "authorization: Bearer TOKEN" */
+  const char* ca_file;      /* NULL: plaintext; else TLS trusting this PEM root certificate */
+  const double* band_factors; /* NULL or band_factor_count live band factors for this stream */
+  size_t band_factor_count;
+} mps_stream_options;
+
+/* One level, owned by the stream: valid until the next mps_stream_next() or mps_stream_close(). */
+typedef struct mps_level {
+  uint32_t level;
+  uint64_t version;
+  uint64_t point_count;
+  const double* positions;  /* 3 * point_count: x0 y0 z0 x1 ... */
+  const double* normals;    /* 3 * point_count, or NULL when the level has none */
+  uint64_t payload_bytes;   /* bytes this level took on the wire */
+  double client_synthesis_ms; /* details mode: time synthesizing it here */
+} mps_level;
+
+typedef struct mps_stream mps_stream;
+
+/* The version of this API, MPS_CLIENT_API_VERSION. */
+MPS_CLIENT_EXPORT int mps_client_api_version(void);
+
+/* Fills `options` with the defaults above. */
+MPS_CLIENT_EXPORT void mps_stream_options_init(mps_stream_options* options);
+
+/* Starts StreamLevels on hierarchy `id` of the server at `address` (HOST:PORT). `*out` is set
+ * even on failure (free it with mps_stream_close), unless `out` itself is NULL. Returns 0, or the
+ * status code (>0) when the arguments are bad or the channel cannot be made; errors from the
+ * server arrive through mps_stream_next(). `options` may be NULL (the defaults). */
+MPS_CLIENT_EXPORT int mps_stream_open(const char* address, const char* id,
+                                      const mps_stream_options* options, mps_stream** out);
+
+/* Waits for the next level. Returns 1 with `*level` filled, 0 at the end of the stream (then
+ * mps_stream_status() says whether it ended well), or -1 on an error. */
+MPS_CLIENT_EXPORT int mps_stream_next(mps_stream* stream, mps_level* level);
+
+/* 0 while all is well, else a gRPC status code (or enum mps_error). */
+MPS_CLIENT_EXPORT int mps_stream_status(const mps_stream* stream);
+
+/* A readable message for the status ("" when OK). Valid until the stream is closed. */
+MPS_CLIENT_EXPORT const char* mps_stream_error(const mps_stream* stream);
+
+/* Cancels the stream if it is still running and frees it. NULL is allowed. */
+MPS_CLIENT_EXPORT void mps_stream_close(mps_stream* stream);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* MPS_CLIENT_H */

@@ -1,0 +1,123 @@
+"""Details mode from Python, through libmps_client (the C API of clients/c/include/mps_client.h).
+
+Details mode sends the finer levels as detail tuples that only the paper's synthesis (mps_core)
+turns into points. Instead of re-implementing it, this module loads the C library with ctypes:
+levels arrive as numpy arrays, bit for bit what the C++ client synthesizes. Points mode works too.
+
+The library is found from `library=`, else $MPS_CLIENT_LIBRARY, else "libmps_client.so.1" on the
+loader's path.
+"""
+
+import ctypes
+import os
+from typing import Iterator, Optional, Sequence
+
+import grpc
+import numpy as np
+
+from .client import Level, MpsError
+
+API_VERSION = 1
+
+
+class _Options(ctypes.Structure):
+    _fields_ = [
+        ("start_level", ctypes.c_uint32),
+        ("target_level", ctypes.c_int32),
+        ("mode", ctypes.c_int32),
+        ("lossless", ctypes.c_int32),
+        ("position_bits", ctypes.c_uint32),
+        ("version", ctypes.c_uint64),
+        ("timeout_seconds", ctypes.c_double),
+        ("token", ctypes.c_char_p),
+        ("ca_file", ctypes.c_char_p),
+        ("band_factors", ctypes.POINTER(ctypes.c_double)),
+        ("band_factor_count", ctypes.c_size_t),
+    ]
+
+
+class _Level(ctypes.Structure):
+    _fields_ = [
+        ("level", ctypes.c_uint32),
+        ("version", ctypes.c_uint64),
+        ("point_count", ctypes.c_uint64),
+        ("positions", ctypes.POINTER(ctypes.c_double)),
+        ("normals", ctypes.POINTER(ctypes.c_double)),
+        ("payload_bytes", ctypes.c_uint64),
+        ("client_synthesis_ms", ctypes.c_double),
+    ]
+
+
+def load(library: Optional[str] = None) -> ctypes.CDLL:
+    """The C library, with its functions' signatures declared."""
+    lib = ctypes.CDLL(library or os.environ.get("MPS_CLIENT_LIBRARY") or "libmps_client.so.1")
+    lib.mps_client_api_version.restype = ctypes.c_int
+    if lib.mps_client_api_version() != API_VERSION:
+        raise RuntimeError(f"libmps_client has API version {lib.mps_client_api_version()}, "
+                           f"this module expects {API_VERSION}")
+    lib.mps_stream_options_init.argtypes = [ctypes.POINTER(_Options)]
+    lib.mps_stream_open.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.POINTER(_Options),
+                                    ctypes.POINTER(ctypes.c_void_p)]
+    lib.mps_stream_open.restype = ctypes.c_int
+    lib.mps_stream_next.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Level)]
+    lib.mps_stream_next.restype = ctypes.c_int
+    lib.mps_stream_status.argtypes = [ctypes.c_void_p]
+    lib.mps_stream_status.restype = ctypes.c_int
+    lib.mps_stream_error.argtypes = [ctypes.c_void_p]
+    lib.mps_stream_error.restype = ctypes.c_char_p
+    lib.mps_stream_close.argtypes = [ctypes.c_void_p]
+    return lib
+
+
+def _error(lib, stream) -> MpsError:
+    code = lib.mps_stream_status(stream)
+    message = lib.mps_stream_error(stream).decode("utf-8", "replace")
+    status = next((s for s in grpc.StatusCode if s.value[0] == code), grpc.StatusCode.UNKNOWN)
+    # The C API's message starts with the code's name; MpsError adds it again.
+    prefix = status.name + ": "
+    return MpsError(status, message[len(prefix):] if message.startswith(prefix) else message)
+
+
+def stream_levels(address: str, id: str, mode: str = "details", lossless: bool = False,
+                  position_bits: int = 14, version: int = 0, start: int = 0,
+                  target: Optional[int] = None, band_factors: Sequence[float] = (),
+                  token: Optional[str] = None, ca_file: Optional[str] = None,
+                  timeout: float = 60, library: Optional[str] = None) -> Iterator[Level]:
+    """Yields each level, coarse to fine (float64 arrays, copied out of the library's buffers).
+    Raises MpsError with the stream's status code on failure."""
+    if mode not in ("points", "details"):
+        raise ValueError("mode must be 'points' or 'details'")
+    lib = load(library)
+    options = _Options()
+    lib.mps_stream_options_init(ctypes.byref(options))
+    options.start_level = start
+    options.target_level = -1 if target is None else target
+    options.mode = 1 if mode == "details" else 0
+    options.lossless = int(lossless)
+    options.position_bits = position_bits
+    options.version = version
+    options.timeout_seconds = timeout
+    options.token = token.encode() if token else None
+    options.ca_file = ca_file.encode() if ca_file else None
+    factors = (ctypes.c_double * len(band_factors))(*band_factors)
+    options.band_factors = factors if band_factors else None
+    options.band_factor_count = len(band_factors)
+    stream = ctypes.c_void_p()
+    try:
+        if lib.mps_stream_open(address.encode(), id.encode(), ctypes.byref(options),
+                               ctypes.byref(stream)) != 0:
+            raise _error(lib, stream)
+        level = _Level()
+        while True:
+            got = lib.mps_stream_next(stream, ctypes.byref(level))
+            if got == 0:
+                return
+            if got < 0:
+                raise _error(lib, stream)
+            n = level.point_count
+            positions = np.ctypeslib.as_array(level.positions, shape=(n, 3)).copy()
+            normals = (np.ctypeslib.as_array(level.normals, shape=(n, 3)).copy()
+                       if level.normals else None)
+            yield Level(level.version, level.level, positions, normals)
+    finally:
+        lib.mps_stream_close(stream)
