@@ -9,6 +9,11 @@ add_library(mps_core
   src/mls.cpp
   src/normals.cpp
   src/clustering.cpp
+  src/cluster_split.cpp
+  src/cluster_refinement.cpp
+  src/neighbourhood_condition.cpp
+  src/centroid_neighbours.cpp
+  src/boundary_centroids.cpp
   src/levels.cpp
   src/base_triangle.cpp
   src/base_point.cpp

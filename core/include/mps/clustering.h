@@ -6,6 +6,7 @@
 #include <cstddef>
 #include <vector>
 
+#include "mps/mls.h"
 #include "mps/point_set.h"
 
 namespace mps {
@@ -19,6 +20,9 @@ struct ClusteringOptions {
   std::size_t max_cluster_size = 5;
   /// Neighbourhood size of the refinement test (same k as the MLS of the next level).
   std::size_t k = 12;
+  /// Kernel width of the refinement test's covariance (Eq. 1), as MlsOptions::support_fraction:
+  /// the test judges the patch the next level's MLS will fit.
+  Scalar support_fraction = MlsOptions{}.support_fraction;
   /// tau: a neighbourhood passes when min_j n_j . n_i > tau ...
   Scalar normal_agreement = 0.5;
   /// ... or when lambda0 / lambda1 < nu (a flat, well-spread neighbourhood).
@@ -47,6 +51,16 @@ struct ClusteringOptions {
   /// neighbourhood condition holds as without the moves. 0: plain centroids. 5 pi / 6 moved about
   /// as many as 2 pi / 3 on the open scans and fewer in happy-1m's noise.
   Scalar boundary_gap = Scalar(2.6179938779914944);  // 5 pi / 6
+  /// Rounds of boundary_gap's recheck (each undoes the moves around the centroids the round
+  /// before found broken, and rechecks around those). Only a cap for pathological cascades: undoing
+  /// converges, since a move once undone is never made again.
+  int max_boundary_passes = 8;
+  /// Beyond the paper: a cluster of at most max_cluster_size points is split all the same, by
+  /// the plane through its mean normal normal to its normals' principal axis, when a member's
+  /// normal opposes their mean (two facing sheets, an inconsistently oriented noisy patch: the
+  /// normalized average of such normals means nothing, zero for two facing sheets, Figure 2a).
+  /// false: the paper's rule (a cluster small enough is a leaf; refinement alone splits it).
+  bool split_incoherent = true;
 };
 
 struct ClusteringResult {
@@ -64,6 +78,10 @@ struct ClusteringResult {
   std::size_t failing_in_input = 0;
   /// Centroids moved to their cluster's outer extent (ClusteringOptions::boundary_gap).
   std::size_t boundary_centroids = 0;
+  /// Moves undone because they made a centroid fail the test where refinement left none.
+  std::size_t boundary_moves_undone = 0;
+  /// Clusters split by their normals (ClusteringOptions::split_incoherent).
+  std::size_t incoherent_splits = 0;
   /// Refinement stopped at ClusteringOptions::max_centroids with clusters still failing.
   bool refinement_budget_reached = false;
 };
