@@ -8,6 +8,7 @@ add_library(mps_core
   src/knn.cpp
   src/mls.cpp
   src/normals.cpp
+  src/normal_orientation.cpp
   src/clustering.cpp
   src/cluster_split.cpp
   src/cluster_refinement.cpp

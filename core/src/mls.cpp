@@ -16,9 +16,7 @@ namespace mps {
 namespace {
 
 using detail::kMaxAndersonWeight;
-/// Previous iterates that Anderson acceleration of Psi combines. Two instead of one: on happy-1m
-/// 39% fewer points need Psi's rescue (10,775 -> 6,522) and detail extraction takes 4% less; on
-/// the Igea stand-in the same time.
+/// Most previous iterates Anderson acceleration of Psi combines (MlsOptions::anderson_memory).
 constexpr int kAndersonMemory = 2;
 
 /// One accelerated step of MlsSurface::project from F(x_i) = `mapped` and its residual, over the
@@ -49,17 +47,7 @@ Vec3 anderson_step(const Vec3& mapped, const Vec3& residual, const Vec3* maps,
   return candidate;
 }
 
-/// One neighbour of a query: its squared distance, as computed here (never taken from the
-/// kd-tree, so that a cached and a fresh evaluation at the same x agree to the last bit), its index
-/// in the point set, and its slot in the cache's contiguous copy of the candidates.
-struct Neighbour {
-  Scalar d2;
-  Index index;
-  std::uint32_t slot;
-  bool operator<(const Neighbour& o) const {
-    return d2 < o.d2 || (d2 == o.d2 && index < o.index);
-  }
-};
+using detail::Neighbour;
 
 /// Sum of the weighted quantities of Eqs. 1-3 over one sorted k-neighbourhood.
 /// positions[slot] and normals[slot] (normals null when the set has none) are the candidates'
@@ -316,6 +304,7 @@ ProjectionResult MlsSurface::project(const Vec3& p, ProjectionKind kind) const {
   Vec3 maps[kAndersonMemory] = {Vec3::Zero(), Vec3::Zero()};
   Vec3 residuals[kAndersonMemory] = {Vec3::Zero(), Vec3::Zero()};
   int stored = 0;
+  const int memory = std::clamp(impl_->options.anderson_memory, 1, kAndersonMemory);
   Scalar previous_step = std::numeric_limits<Scalar>::infinity();
   for (int it = 1; it <= max_iterations; ++it) {
     Vec3 mapped;
@@ -339,7 +328,7 @@ ProjectionResult MlsSurface::project(const Vec3& p, ProjectionKind kind) const {
     }
     maps[0] = mapped;
     residuals[0] = residual;
-    stored = std::min(stored + 1, kAndersonMemory);
+    stored = std::min(stored + 1, memory);
     previous_step = step;
     x = next;
     f = impl_->frame(cache, x, false, Vec3::Zero());

@@ -1,6 +1,8 @@
 #pragma once
 // Normal estimation pieces that analysis shares between stages. Internal to mps_core.
 
+#include <cstddef>
+#include <cstdint>
 #include <vector>
 
 #include "mps/normals.h"
@@ -18,5 +20,11 @@ void estimate_normals(PointSet& points, const NormalEstimationOptions& options,
 /// estimate_normals already computed.
 std::vector<Vec3> orient_raw_normals(const std::vector<Vec3>& raw,
                                      const std::vector<Vec3>& reference);
+
+/// Orients `normals` (unit, one per position) consistently (normal_orientation.cpp): knn[i * stride
+/// .. + count[i]) lists i's neighbours, itself excluded (at most `stride` of them).
+void orient_consistently(const std::vector<Vec3>& positions, std::vector<Vec3>& normals,
+                         const std::vector<Index>& knn, const std::vector<std::uint8_t>& count,
+                         std::size_t stride);
 
 }  // namespace mps::detail

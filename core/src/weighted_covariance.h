@@ -10,6 +10,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstddef>
+#include <cstdint>
 #include <vector>
 
 #include "mps/knn.h"
@@ -23,13 +24,18 @@ extern "C" __m128d _ZGVbN2v_exp(__m128d);
 
 namespace mps::detail {
 
-/// One neighbour of a query, with its squared distance recomputed here (never taken from the
-/// kd-tree), sorted by distance then index as KnnIndex promises.
+/// One neighbour of a query: its squared distance, recomputed by the caller (never taken from the
+/// kd-tree, so that a cached and a fresh evaluation at the same x agree to the last bit), its index
+/// in the point set, and where the caller keeps a contiguous copy of the candidates' coordinates
+/// (MlsSurface's neighbour cache), its slot there. Sorted by distance then index, as KnnIndex
+/// promises.
 struct Neighbour {
   Scalar d2;
   Index index;
+  std::uint32_t slot = 0;
   bool operator<(const Neighbour& o) const { return d2 < o.d2 || (d2 == o.d2 && index < o.index); }
 };
+static_assert(sizeof(Neighbour) == 16, "the slot fills the padding after the index");
 
 /// MlsSurface sums over at most this many neighbours; so do we.
 inline constexpr std::size_t kMaxNeighbours = 256;
@@ -54,8 +60,7 @@ inline void gather_neighbours(const KnnIndex& index, const Vec3& x, std::size_t 
 /// they all vanish (every neighbour at one distance, or all at x). Returns their sum. MlsSurface
 /// and the fits below share it, so a level's surface and its covariance normals weigh their
 /// neighbours identically, to the bit.
-template <class NeighbourT>
-inline Scalar kernel_weights(const NeighbourT* nb, std::size_t n, Scalar r2, Scalar h,
+inline Scalar kernel_weights(const Neighbour* nb, std::size_t n, Scalar r2, Scalar h,
                              Scalar* weights) {
   Scalar wsum = 0;
   if (r2 > 0) {

@@ -39,6 +39,10 @@ struct MlsOptions {
   Scalar projection_tolerance = 1e-8;
   /// Anderson acceleration of the almost-orthogonal Psi (same fixed point, fewer iterations).
   bool accelerate_projection = true;
+  /// Previous iterates the acceleration combines, 1 or 2. Two: on happy-1m 39 % fewer points
+  /// needed Psi's rescue than with one (10,775 -> 6,522) and detail extraction took 4 % less; on
+  /// the Igea stand-in the same time.
+  int anderson_memory = 2;
   /// Eq. 15 line intersection: iterations and tolerance on |n^T(q - a)|, relative to h. 1e-8 for
   /// the same reason: synthesis starts from r = sum beta_i p_ti with float32 betas, already
   /// uncertain by ~6e-8 h. Exact synthesis took 5 % less time than at 1e-10 (Igea stand-in,

@@ -4,6 +4,7 @@
 #include <cstddef>
 
 #include "mps/knn.h"
+#include "mps/mls.h"
 #include "mps/point_set.h"
 
 namespace mps {
@@ -11,6 +12,9 @@ namespace mps {
 struct NormalEstimationOptions {
   /// Neighbourhood for the covariance fit and for the orientation graph.
   std::size_t k = 12;
+  /// Kernel width of the covariance fit, h = support_fraction * R (R: distance to the k-th
+  /// neighbour), as MlsOptions::support_fraction: the fit is the MLS surface's own Eq. 1.
+  Scalar support_fraction = MlsOptions{}.support_fraction;
 };
 
 /// Covariance (Eq. 1) normals at every point, then a consistent orientation propagated along a
@@ -24,7 +28,9 @@ void estimate_normals(PointSet& points, const NormalEstimationOptions& options =
 /// points (over its own k nearest neighbours, same kernel as MlsSurface), sign chosen to agree
 /// with `reference[i]` (the coarser level's n(q) of that point). Analysis and synthesis both use
 /// this, so the normals of a level are a function of its positions and are reproduced exactly.
+/// `support_fraction`: the kernel's h = support_fraction * R, as MlsOptions.
 std::vector<Vec3> covariance_normals(const std::vector<Vec3>& positions, const KnnIndex& index,
-                                     const std::vector<Vec3>& reference, std::size_t k);
+                                     const std::vector<Vec3>& reference, std::size_t k,
+                                     Scalar support_fraction = MlsOptions{}.support_fraction);
 
 }  // namespace mps
