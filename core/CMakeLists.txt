@@ -17,6 +17,7 @@ add_library(mps_core
   src/boundary_centroids.cpp
   src/levels.cpp
   src/base_triangle.cpp
+  src/alternative_triangles.cpp
   src/base_point.cpp
   src/details.cpp
   src/synthesis.cpp

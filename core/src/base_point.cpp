@@ -16,10 +16,8 @@
 namespace mps::detail {
 namespace {
 
-/// A line whose direction makes an angle above ~87 degrees with n_T gives no usable intersection
-/// with H_T (Eqs. 10-13 divide by n_T^T n).
-constexpr Scalar kMinDirectionCosine = 0.05;
-/// Relative area under which T has no usable plane (collinear or coincident vertices).
+/// Relative area under which T has no usable plane (a rounding guard: collinear or coincident
+/// vertices).
 constexpr Scalar kDegenerateArea = 1e-12;
 
 std::uint64_t splitmix64(std::uint64_t x) {
@@ -41,10 +39,11 @@ struct PlaneOfT {
 };
 
 /// Eq. 10's left-hand side: the intersection of the line through q with direction d and H_T.
-/// False when d is almost parallel to H_T.
-bool line_on_plane(const Vec3& q, const Vec3& d, const PlaneOfT& plane, Vec3& r) {
+/// False when d is almost parallel to H_T (|n_T^T d| below min_cosine).
+bool line_on_plane(const Vec3& q, const Vec3& d, const PlaneOfT& plane, Scalar min_cosine,
+                   Vec3& r) {
   const Scalar denominator = plane.normal.dot(d);
-  if (!(std::abs(denominator) >= kMinDirectionCosine)) return false;
+  if (!(std::abs(denominator) >= min_cosine)) return false;
   r = q - (plane.normal.dot(q - plane.origin) / denominator) * d;
   return r.allFinite();
 }
@@ -97,7 +96,8 @@ NonOrthogonalResult non_orthogonal_projection(const MlsSurface& surface, const V
   // Eq. 13: start where the line (q, n(q)) meets H_T; the orthogonal projection on H_T if n(q)
   // is nearly parallel to the plane (it is not when T was chosen well).
   Vec3 r0;
-  if (!line_on_plane(q, normal_q, plane, r0)) {
+  const Scalar min_cosine = options.min_direction_cosine;
+  if (!line_on_plane(q, normal_q, plane, min_cosine, r0)) {
     r0 = q - plane.normal.dot(q - plane.origin) * plane.normal;
   }
   Iterate current = evaluate(r0);
@@ -113,7 +113,7 @@ NonOrthogonalResult non_orthogonal_projection(const MlsSurface& surface, const V
       Vec3 r_next;
       Iterate next;
       bool improved = false;
-      const bool mapped = line_on_plane(q, current.normal, plane, r_next);  // Eq. 11
+      const bool mapped = line_on_plane(q, current.normal, plane, min_cosine, r_next);  // Eq. 11
       if (mapped && have_previous && options.accelerate) {
         // Anderson acceleration over one previous iterate (the secant step of the fixed point
         // r = G(r) along the last two images, all on H_T): the same fixed point in fewer
@@ -150,7 +150,7 @@ NonOrthogonalResult non_orthogonal_projection(const MlsSurface& surface, const V
             towards_q.dot(current.normal) >= 0 ? current.normal : Vec3(-current.normal);
         for (int b = 0; b < options.max_backtracks && !improved; ++b) {
           direction = (towards_q + direction).normalized();
-          if (!line_on_plane(q, direction, plane, r_next)) continue;
+          if (!line_on_plane(q, direction, plane, min_cosine, r_next)) continue;
           next = evaluate(r_next);
           improved = next.error2 < current.error2;
         }
@@ -188,8 +188,13 @@ class PlaneSolver {
  public:
   using Vec2 = Eigen::Matrix<Scalar, 2, 1>;
 
-  PlaneSolver(const MlsSurface& surface, const Vec3& q, const PlaneOfT& plane)
-      : surface_(surface), q_(q), normal_t_(plane.normal) {
+  PlaneSolver(const MlsSurface& surface, const Vec3& q, const PlaneOfT& plane,
+              const DetailOptions& options)
+      : surface_(surface),
+        q_(q),
+        normal_t_(plane.normal),
+        newton_(options.newton),
+        min_cosine_(options.min_direction_cosine) {
     detail::tangent_basis(normal_t_, e1_, e2_);
     height_ = normal_t_.dot(q - plane.origin);
     foot_ = q - height_ * normal_t_;
@@ -215,7 +220,7 @@ class PlaneSolver {
     out.iterate.error2 = (q_ - r).cross(n).squaredNorm();
     const Scalar denominator = n.dot(normal_t_);
     out.valid = r.allFinite() && n.allFinite() && std::isfinite(out.iterate.error2) &&
-                std::abs(denominator) >= kMinDirectionCosine;
+                std::abs(denominator) >= min_cosine_;
     if (!out.valid) {
       out.iterate.error2 = std::numeric_limits<Scalar>::infinity();
       return out;
@@ -232,11 +237,11 @@ class PlaneSolver {
   /// False when the line search finds no decrease of |R| or the iterations run out.
   bool newton(Point& x, Scalar tolerance2) const {
     const Scalar h0 = x.h;
-    for (int it = 0; it < kIterations; ++it) {
+    for (int it = 0; it < newton_.max_iterations; ++it) {
       if (x.iterate.error2 <= tolerance2) return true;
       // Forward differences at a step small against h (n varies on the scale of h) and large
       // against the round-off of the coordinates.
-      const Scalar step = kJacobianStep * x.h + kJacobianFloor * x.iterate.r.norm();
+      const Scalar step = newton_.jacobian_step * x.h + newton_.jacobian_floor * x.iterate.r.norm();
       Eigen::Matrix<Scalar, 2, 2> jacobian;
       bool ok = step > 0;
       for (int c = 0; c < 2 && ok; ++c) {
@@ -252,14 +257,15 @@ class PlaneSolver {
         direction = jacobian.partialPivLu().solve(-x.residual);
       }
       if (!direction.allFinite()) return false;
-      // At most kMaxStep h per step, so that one poor Jacobian cannot throw r far off.
+      // At most max_step h per step, so that one poor Jacobian cannot throw r far off.
+      const Scalar max_step = newton_.max_step * x.h;
       const Scalar length = direction.norm();
-      Scalar t = length > kMaxStep * x.h ? kMaxStep * x.h / length : Scalar(1);
+      Scalar t = length > max_step ? max_step / length : Scalar(1);
       const Scalar r2 = x.residual.squaredNorm();
       bool improved = false;
-      for (int b = 0; b < kMaxBacktracks && !improved; ++b, t *= 0.5) {
+      for (int b = 0; b < newton_.max_backtracks && !improved; ++b, t *= 0.5) {
         const Vec2 s = x.s + t * direction;
-        if (!(s.norm() <= std::max(kReach * h0, x.s.norm()))) continue;  // never farther out
+        if (!(s.norm() <= std::max(newton_.reach * h0, x.s.norm()))) continue;  // never farther out
         const Point y = evaluate(s);
         if (y.valid && (y.residual.squaredNorm() < r2 || y.iterate.error2 <= tolerance2)) {
           x = y;
@@ -272,26 +278,19 @@ class PlaneSolver {
   }
 
  private:
-  static constexpr Scalar kJacobianStep = 1e-7;    ///< relative to h
-  static constexpr Scalar kJacobianFloor = 1e-11;  ///< relative to |r|
-  static constexpr Scalar kMaxStep = 4;            ///< relative to h
-  static constexpr int kMaxBacktracks = 12;
-  static constexpr int kIterations = 16;
-  /// r does not leave this many h (at the start) from the foot of q: a root farther away belongs
-  /// to another part of the surface, and a plane nearer q (alternative_triangles) does better.
-  static constexpr Scalar kReach = 2;
-
   const MlsSurface& surface_;
   Vec3 q_;
   Vec3 normal_t_, e1_, e2_, foot_;
+  PlaneNewtonOptions newton_;  // DetailOptions::newton
+  Scalar min_cosine_ = 0;      // DetailOptions::min_direction_cosine
   Scalar height_ = 0;
 };
 
 /// Newton from the best iterate of Eqs. 11-12 (PlaneSolver). Replaces `result.best` when it does
 /// better; true when it met the tolerance.
 bool newton_on_plane(const MlsSurface& surface, const Vec3& q, const PlaneOfT& plane,
-                     NonOrthogonalResult& result) {
-  const PlaneSolver solver(surface, q, plane);
+                     const DetailOptions& options, NonOrthogonalResult& result) {
+  const PlaneSolver solver(surface, q, plane, options);
   PlaneSolver::Point x = solver.evaluate(solver.coordinates(result.best.r));
   const bool converged = x.valid && solver.newton(x, result.tolerance2);
   if (x.valid && x.iterate.error2 < result.best.error2) result.best = x.iterate;
@@ -355,7 +354,7 @@ BasePoint solve_on_triangle(const MlsSurface& coarse, const std::vector<Vec3>& p
   s.jittered = solved.jittered;
   if (!solved.converged && options.fallbacks) {
     NonOrthogonalResult robust = solved;
-    s.converged = newton_on_plane(coarse, q, plane, robust);
+    s.converged = newton_on_plane(coarse, q, plane, options, robust);
     s.newton = s.converged;
     s.r = robust.best.r;
     s.normal_r = robust.best.normal;

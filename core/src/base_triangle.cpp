@@ -21,33 +21,18 @@
 //    factor (1 + eps) (elevation above H beyond acos(1/1.1) ~ 24.6 degrees: the other side of a
 //    thin part, or the far side of a crease).
 //
-// Beyond the paper: when the heuristic fan triangle (first = closest, second nearest 2*pi/3,
-// third nearest the bisector of the rest) does not enclose q, or when the BSP neighbourhood looks
-// like a boundary although the filtered N(q) surrounds q, we search the candidates exhaustively
-// for the enclosing triangle whose largest angular gap around q is smallest. A triangle encloses
-// q exactly when none of its three angular gaps around q exceeds pi.
+// Beyond the paper (DetailOptions::exhaustive_candidates): when the heuristic fan triangle (first =
+// closest, second nearest 2*pi/3, third nearest the bisector of the rest) does not enclose q, or
+// when the BSP neighbourhood looks like a boundary although the filtered N(q) surrounds q, we
+// search the candidates exhaustively for the enclosing triangle whose largest angular gap around q
+// is smallest. A triangle encloses q exactly when none of its three angular gaps around q exceeds
+// pi. The alternative triangles of the fallbacks are in alternative_triangles.cpp.
 
 namespace mps::detail {
 namespace {
 
 constexpr Scalar kPi = std::numbers::pi_v<Scalar>;
 constexpr Scalar kTwoPi = 2 * kPi;
-/// Candidates whose projection is closer than this fraction of r to q have no usable angle.
-constexpr Scalar kCoincident = 1e-9;
-/// A triangle whose projected doubled area is below this fraction of its longest squared
-/// projected edge is a sliver.
-constexpr Scalar kSliver = 1e-6;
-/// n_T must stay within 60 degrees of n(q): Eqs. 11-13 divide by n_T^T n, and a triangle standing
-/// across H (three points along a boundary curve, say) makes the iteration useless.
-constexpr Scalar kMinNormalCosine = 0.5;
-/// The wide retry keeps candidates up to acos(1 / (1 + this)) = 60 degrees off H instead of the
-/// filter's 24.6: near a sharp fold (an ear's rim, a crease) the points that enclose q lie on
-/// the other side of the fold. kMinNormalCosine still bounds the tilt of T.
-constexpr Scalar kWideElevation = 1;
-/// The exhaustive search looks at no more than this many candidates (the nearest ones).
-constexpr std::size_t kExhaustiveLimit = 24;
-
-using Candidate = BaseTriangleScratch::Candidate;
 
 /// Projects the points `indices` on H; keeps those passing the filter (see the top comment).
 /// `close_radius` is eps * r for the closeness test (0 disables it).
@@ -65,10 +50,6 @@ void gather(const std::vector<Vec3>& positions, const std::vector<Index>& indice
     if ((1 + epsilon) * rho < d.norm()) continue;  // well off H
     out.push_back({i, x, y, z, rho, 0});
   }
-}
-
-bool by_distance(const Candidate& a, const Candidate& b) {
-  return a.rho < b.rho || (a.rho == b.rho && a.index < b.index);
 }
 
 bool by_angle(const Candidate& a, const Candidate& b) {
@@ -106,8 +87,10 @@ Scalar largest_gap(const std::vector<Candidate>& fan, std::size_t* after = nullp
   return best;
 }
 
-/// A sliver in projection, or a triangle whose normal leaves n(q) by more than 60 degrees.
-bool is_sliver(const Candidate& a, const Candidate& b, const Candidate& c) {
+/// A sliver in projection, or a triangle whose normal leaves n(q) by more than
+/// acos(min_normal_cosine).
+bool is_sliver(const Candidate& a, const Candidate& b, const Candidate& c,
+               const BaseTriangleOptions& o) {
   const Vec3 e0(b.x - a.x, b.y - a.y, b.z - a.z);
   const Vec3 e1(c.x - a.x, c.y - a.y, c.z - a.z);
   const Vec3 e2(c.x - b.x, c.y - b.y, c.z - b.z);
@@ -115,7 +98,7 @@ bool is_sliver(const Candidate& a, const Candidate& b, const Candidate& c) {
   const Scalar area2 = std::abs(normal.z());
   const Scalar longest = std::max(
       {e0.head<2>().squaredNorm(), e1.head<2>().squaredNorm(), e2.head<2>().squaredNorm()});
-  return !(area2 > kSliver * longest) || !(area2 >= kMinNormalCosine * normal.norm());
+  return !(area2 > o.sliver_area * longest) || !(area2 >= o.min_normal_cosine * normal.norm());
 }
 
 /// Largest angular gap of the triangle (i < j < k in a fan sorted by angle).
@@ -126,17 +109,19 @@ Scalar triangle_gap(const std::vector<Candidate>& fan, std::size_t i, std::size_
 }
 
 /// Exhaustive search of a fan sorted by angle: the enclosing, non-sliver triangle of smallest
-/// largest gap. Only the kExhaustiveLimit nearest candidates take part.
-bool exhaustive(const std::vector<Candidate>& fan, BaseTriangle& out) {
+/// largest gap. Only the o.exhaustive_limit nearest candidates take part.
+bool exhaustive(const std::vector<Candidate>& fan, const BaseTriangleOptions& o,
+                BaseTriangle& out) {
   const std::size_t n = fan.size();
-  if (n < 3) return false;
+  const std::size_t limit = o.exhaustive_limit;
+  if (n < 3 || limit < 3) return false;
   Scalar limit_rho = std::numeric_limits<Scalar>::infinity();
-  if (n > kExhaustiveLimit) {
+  if (n > limit) {
     std::vector<Scalar> rhos;
     rhos.reserve(n);
     for (const Candidate& c : fan) rhos.push_back(c.rho);
-    std::nth_element(rhos.begin(), rhos.begin() + (kExhaustiveLimit - 1), rhos.end());
-    limit_rho = rhos[kExhaustiveLimit - 1];
+    std::nth_element(rhos.begin(), rhos.begin() + std::ptrdiff_t(limit - 1), rhos.end());
+    limit_rho = rhos[limit - 1];
   }
   Scalar best = kPi * (1 + 1e-12);  // an enclosing triangle has every gap <= pi
   bool found = false;
@@ -152,7 +137,7 @@ bool exhaustive(const std::vector<Candidate>& fan, BaseTriangle& out) {
         if (fan[k].angle - fan[j].angle >= best) break;
         if (fan[k].rho > limit_rho || kTwoPi - fan[k].angle + fan[i].angle >= best) continue;
         const Scalar gap = triangle_gap(fan, i, j, k);
-        if (gap < best && !is_sliver(fan[i], fan[j], fan[k])) {
+        if (gap < best && !is_sliver(fan[i], fan[j], fan[k], o)) {
           best = gap;
           out.vertices = {fan[i].index, fan[j].index, fan[k].index};
           found = true;
@@ -160,13 +145,14 @@ bool exhaustive(const std::vector<Candidate>& fan, BaseTriangle& out) {
       }
     }
   }
+  out.exhaustive = out.exhaustive || found;
   return found;
 }
 
 /// The regular case on candidates sorted by distance: BSP neighbourhood, angular fan, selection.
 /// Returns false when it detects a boundary (fewer than 3 BSP neighbours, or a gap above pi).
 bool regular_case(const std::vector<Candidate>& candidates, std::vector<Candidate>& fan,
-                  BaseTriangle& out) {
+                  const BaseTriangleOptions& o, BaseTriangle& out) {
   // BSP neighbourhood (Figure 4b): each kept point a removes the half-plane beyond the line
   // through a perpendicular to a - q.
   fan.clear();
@@ -207,17 +193,20 @@ bool regular_case(const std::vector<Candidate>& candidates, std::vector<Candidat
       third = i;
     }
   }
-  if (third > second && triangle_gap(fan, 0, second, third) <= kPi &&
-      !is_sliver(fan[0], fan[second], fan[third])) {
+  // The paper keeps the fan triangle whether or not it encloses q; beyond it, the exhaustive
+  // search replaces one that does not.
+  const bool searched = o.exhaustive_limit >= 3;
+  if (third > second && (!searched || triangle_gap(fan, 0, second, third) <= kPi) &&
+      !is_sliver(fan[0], fan[second], fan[third], o)) {
     out.vertices = {fan[0].index, fan[second].index, fan[third].index};
     return true;
   }
-  return exhaustive(fan, out);
+  return exhaustive(fan, o, out);
 }
 
 /// Figure 4(d): the two candidates bounding the largest angular gap, and the one farthest from
 /// the segment between them, on the far side from q when there is one.
-bool boundary_case(std::vector<Candidate>& fan, BaseTriangle& out) {
+bool boundary_case(std::vector<Candidate>& fan, const BaseTriangleOptions& o, BaseTriangle& out) {
   if (fan.size() < 3) return false;
   std::sort(fan.begin(), fan.end(), by_distance);
   const Candidate closest = fan[0];
@@ -238,7 +227,7 @@ bool boundary_case(std::vector<Candidate>& fan, BaseTriangle& out) {
   Scalar best_far = 0, best_any = 0;
   for (std::size_t i = 0; i < fan.size(); ++i) {
     if (fan[i].index == a.index || fan[i].index == b.index) continue;
-    if (is_sliver(a, b, fan[i])) continue;
+    if (is_sliver(a, b, fan[i], o)) continue;
     const Scalar d = (fan[i].x - a.x) * mx + (fan[i].y - a.y) * my;
     if (sign * d > best_far) {
       best_far = sign * d;
@@ -256,6 +245,18 @@ bool boundary_case(std::vector<Candidate>& fan, BaseTriangle& out) {
 }
 
 }  // namespace
+
+BaseTriangleOptions base_triangle_options(const DetailOptions& options, std::size_t k) {
+  BaseTriangleOptions o;
+  o.k = k;
+  o.filter_epsilon = options.filter_epsilon;
+  o.wide_k = options.wide_neighbourhood_k;
+  o.wide_elevation = options.wide_elevation;
+  o.min_normal_cosine = options.min_triangle_cosine;
+  o.sliver_area = options.sliver_area;
+  o.exhaustive_limit = options.exhaustive_candidates;
+  return o;
+}
 
 Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScaling scaling) {
   if (scaling == DetailScaling::kNone) return 1;
@@ -289,7 +290,7 @@ BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, cons
   const Scalar r = std::sqrt(scratch.squared_distances.back());
   gather(positions, scratch.indices, q, n, u, v, eps, eps * r, kCoincident * r, scratch.candidates);
   std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
-  if (regular_case(scratch.candidates, scratch.fan, out)) return out;
+  if (regular_case(scratch.candidates, scratch.fan, options, out)) return out;
 
   // Sphere-neighbourhood retry: sampling-density jumps of the downsampling fake boundaries.
   if (options.sphere_radius > 0) {
@@ -298,7 +299,7 @@ BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, cons
     gather(positions, scratch.sphere_indices, q, n, u, v, eps, eps * radius, kCoincident * radius,
            scratch.candidates);
     std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
-    if (regular_case(scratch.candidates, scratch.fan, out)) {
+    if (regular_case(scratch.candidates, scratch.fan, options, out)) {
       out.sphere_retry = true;
       return out;
     }
@@ -312,20 +313,21 @@ BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, cons
     std::sort(scratch.fan.begin(), scratch.fan.end(), by_distance);
     const Candidate closest = scratch.fan[0];
     sort_by_angle(scratch.fan, closest);
-    return largest_gap(scratch.fan) <= kPi && exhaustive(scratch.fan, out);
+    return largest_gap(scratch.fan) <= kPi && exhaustive(scratch.fan, options, out);
   };
   if (enclosing_search(scratch.indices, r, eps)) return out;
 
   // The wider retry (BaseTriangleOptions::wide_k), in the same two steps, over candidates up to
-  // 60 degrees off H (kWideElevation).
+  // 60 degrees off H (wide_elevation): near a sharp fold (an ear's rim, a crease) the points that
+  // enclose q lie on the other side of the fold.
   if (options.wide_k > options.k && index.size() > scratch.indices.size()) {
     index.knn(q, options.wide_k, scratch.sphere_indices, scratch.squared_distances);
     const Scalar wide_r = std::sqrt(scratch.squared_distances.back());
-    for (const Scalar elevation : {eps, kWideElevation}) {
+    for (const Scalar elevation : {eps, options.wide_elevation}) {
       gather(positions, scratch.sphere_indices, q, n, u, v, elevation, eps * wide_r,
              kCoincident * wide_r, scratch.candidates);
       std::sort(scratch.candidates.begin(), scratch.candidates.end(), by_distance);
-      if (regular_case(scratch.candidates, scratch.fan, out) ||
+      if (regular_case(scratch.candidates, scratch.fan, options, out) ||
           enclosing_search(scratch.sphere_indices, wide_r, elevation)) {
         out.sphere_retry = true;
         return out;
@@ -336,7 +338,7 @@ BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, cons
   }
 
   out.boundary_case = true;
-  if (boundary_case(scratch.fan, out)) return out;
+  if (boundary_case(scratch.fan, options, out)) return out;
 
   // Nothing usable (collinear or coincident neighbours, or the filter removed everything): the
   // nearest points of N(q), unfiltered; the caller checks whether they span an area.
@@ -345,91 +347,6 @@ BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, cons
   out.vertices = {scratch.indices[0], scratch.indices[std::min<std::size_t>(1, m - 1)],
                   scratch.indices[std::min<std::size_t>(2, m - 1)]};
   return out;
-}
-
-void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
-                           const BaseTriangleOptions& options, const AlternativeOptions& search,
-                           BaseTriangleScratch& scratch, std::vector<std::array<Index, 3>>& out) {
-  out.clear();
-  Vec3 u, v;
-  tangent_basis(n, u, v);
-  const std::size_t max_count = search.max_count;
-  const std::size_t m = std::max<std::size_t>(options.k, search.candidates);
-  index.knn(q, m, scratch.indices, scratch.squared_distances);
-  if (scratch.indices.empty()) return;
-  const Scalar radius = std::sqrt(scratch.squared_distances.back());
-  if (!(radius > 0)) return;
-  // No (1 + epsilon) filter here: the points above and below H are what lets a plane pass
-  // through q.
-  const std::vector<Vec3>& positions = index.positions();
-  scratch.fan.clear();
-  for (const Index i : scratch.indices) {
-    const Vec3 d = positions[i] - q;
-    const Scalar x = d.dot(u), y = d.dot(v);
-    const Scalar rho = std::sqrt(x * x + y * y);  // std::hypot is several times slower
-    if (rho <= kCoincident * radius) continue;
-    scratch.fan.push_back({i, x, y, d.dot(n), rho, 0});
-  }
-  std::sort(scratch.fan.begin(), scratch.fan.end(), by_distance);
-  const std::size_t count = std::min(scratch.fan.size(), search.candidates);
-  using Scored = BaseTriangleScratch::ScoredTriangle;
-  // In the scratch, so that a call allocates nothing once warm (16 candidates make 560 triangles).
-  std::vector<Scored>& scored = scratch.scored;
-  std::vector<Scored>& enclosing = scratch.enclosing;
-  scored.clear();
-  for (std::size_t i = 0; i < count; ++i) {
-    for (std::size_t j = i + 1; j < count; ++j) {
-      for (std::size_t k = j + 1; k < count; ++k) {
-        const Candidate& a = scratch.fan[i];
-        const Candidate& b = scratch.fan[j];
-        const Candidate& c = scratch.fan[k];
-        const Vec3 pa(a.x, a.y, a.z), pb(b.x, b.y, b.z), pc(c.x, c.y, c.z);
-        const Vec3 cross = (pb - pa).cross(pc - pa);
-        const Scalar longest =
-            std::max({(pb - pa).head<2>().squaredNorm(), (pc - pa).head<2>().squaredNorm(),
-                      (pc - pb).head<2>().squaredNorm()});
-        // Not a sliver in projection on H, and n_T within acos(min_cosine) of n(q).
-        if (!(std::abs(cross.z()) > kSliver * longest) ||
-            !(std::abs(cross.z()) >= search.min_cosine * cross.norm())) {
-          continue;
-        }
-        const Vec3 normal = cross.normalized();
-        // q is the origin of this frame. |q - r| is about its height over H_T along n(q), and
-        // the fixed point of Eq. 11 contracts by about |q - r| |dn/dr|: the lower, the safer.
-        const Scalar along_n = std::abs(normal.dot(pa)) / std::abs(normal.z());
-        const auto side = [](const Candidate& p0, const Candidate& p1) {
-          return p0.x * p1.y - p0.y * p1.x;
-        };
-        const Scalar s0 = side(a, b), s1 = side(b, c), s2 = side(c, a);
-        const bool encloses = (s0 >= 0 && s1 >= 0 && s2 >= 0) || (s0 <= 0 && s1 <= 0 && s2 <= 0);
-        scored.push_back({along_n / radius, encloses, {a.index, b.index, c.index}});
-      }
-    }
-  }
-  const auto by_score = [](const Scored& x, const Scored& y) {
-    return x.score < y.score || (x.score == y.score && x.vertices < y.vertices);
-  };
-  // Half of the list from the triangles that enclose q (r then stays inside T, as Section
-  // 4.2.3 wants), the rest from all, lowest first. Only the best few of each are needed: the
-  // first max_count - h of all that are not among the h enclosing ones lie within the first
-  // max_count of all, so two partial sorts give what sorting everything would (the order is
-  // total: each triangle appears once).
-  const std::size_t half = (max_count + 1) / 2;
-  enclosing.clear();
-  for (const Scored& t : scored) {
-    if (t.encloses) enclosing.push_back(t);
-  }
-  const std::size_t enclosing_kept = std::min(half, enclosing.size());
-  std::partial_sort(enclosing.begin(), enclosing.begin() + std::ptrdiff_t(enclosing_kept),
-                    enclosing.end(), by_score);
-  const std::size_t kept = std::min(max_count, scored.size());
-  std::partial_sort(scored.begin(), scored.begin() + std::ptrdiff_t(kept), scored.end(), by_score);
-  for (std::size_t i = 0; i < enclosing_kept; ++i) out.push_back(enclosing[i].vertices);
-  for (std::size_t i = 0; i < kept && out.size() < max_count; ++i) {
-    if (std::find(out.begin(), out.end(), scored[i].vertices) == out.end()) {
-      out.push_back(scored[i].vertices);
-    }
-  }
 }
 
 }  // namespace mps::detail

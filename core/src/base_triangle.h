@@ -27,13 +27,28 @@ struct BaseTriangleOptions {
   /// N(q) and the sphere can hold one row only and fake a boundary, and near a sharp fold the
   /// enclosing points lie beyond it; the wider neighbourhood reaches both.
   std::size_t wide_k = 0;
+  /// The candidates the wide retry keeps: up to acos(1 / (1 + wide_elevation)) off H.
+  Scalar wide_elevation = 1;
+  /// |n_T^T n(q)| of a usable triangle (DetailOptions::min_triangle_cosine).
+  Scalar min_normal_cosine = 0.5;
+  /// DetailOptions::sliver_area.
+  Scalar sliver_area = 1e-6;
+  /// Candidates of the exhaustive search of an enclosing triangle; below 3, no such search
+  /// (DetailOptions::exhaustive_candidates).
+  std::size_t exhaustive_limit = 24;
 };
+
+/// From the detail options, for the coarser level of `surface` (its k; the sphere radius is the
+/// caller's).
+BaseTriangleOptions base_triangle_options(const DetailOptions& options, std::size_t k);
 
 struct BaseTriangle {
   std::array<Index, 3> vertices{0, 0, 0};
   bool boundary_case = false;  ///< chosen by the boundary rule (Figure 4d)
   /// The regular case succeeded only on a wider neighbourhood: the sphere, or the wide_k nearest.
   bool sphere_retry = false;
+  /// Found by the exhaustive search of an enclosing triangle (beyond the paper).
+  bool exhaustive = false;
   /// No rule found three usable candidates: the vertices are the nearest points of N(q) (repeated
   /// when the coarse level has fewer than 3 points); the caller checks the area.
   bool fallback = false;
@@ -64,6 +79,17 @@ struct BaseTriangleScratch {
   std::vector<ScoredTriangle> enclosing;  ///< those that enclose q
 };
 
+/// Candidates whose projection on H is closer to q than this fraction of the neighbourhood's
+/// radius have no usable angle around q (a rounding guard: q itself, or a duplicate).
+constexpr Scalar kCoincident = 1e-9;
+
+/// Candidates by distance from q in projection, then index.
+inline bool by_distance(const BaseTriangleScratch::Candidate& a,
+                        const BaseTriangleScratch::Candidate& b) {
+  return a.rho < b.rho || (a.rho == b.rho && a.index < b.index);
+}
+using Candidate = BaseTriangleScratch::Candidate;
+
 /// The factor the stored delta is divided by at analysis and multiplied by at synthesis (Section 5,
 /// step 4): 1, the area of T, or its square root (kLength). The area is floored at
 /// (1e-6 * longest edge)^2 so that a sliver never divides by zero; a triangle collapsed to a
@@ -76,13 +102,6 @@ Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScalin
 BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, const Vec3& n,
                                   const BaseTriangleOptions& options, BaseTriangleScratch& scratch);
 
-/// How alternative_triangles() searches.
-struct AlternativeOptions {
-  std::size_t candidates = 16;  ///< triangles of this many nearest points of q
-  std::size_t max_count = 8;    ///< at most this many triangles returned
-  Scalar min_cosine = 0.5;      ///< |n_T^T n| at least this (0.5: within 60 degrees)
-};
-
 /// Further triangles for a point whose non-orthogonal projection did not converge on the first
 /// (beyond the paper, which only jitters): non-sliver triangles (n_T within acos(min_cosine) of
 /// n) of the nearest points of q, unfiltered, whose plane passes closest to q along n (relative to
@@ -91,7 +110,8 @@ struct AlternativeOptions {
 /// near q meets it: there r is close to q and Eq. 11 contracts. The first half of the list holds
 /// triangles that enclose q in projection on H, the rest the lowest of all.
 void alternative_triangles(const KnnIndex& index, const Vec3& q, const Vec3& n,
-                           const BaseTriangleOptions& options, const AlternativeOptions& search,
+                           const BaseTriangleOptions& options,
+                           const AlternativeTriangleSearch& search,
                            BaseTriangleScratch& scratch, std::vector<std::array<Index, 3>>& out);
 
 }  // namespace mps::detail

@@ -52,19 +52,16 @@ std::array<DetailScalar, 3> local_correction(const Mat3& frame, const Vec3& resi
   return {DetailScalar(c(0)), DetailScalar(c(1)), DetailScalar(c(2))};
 }
 
-/// The searches for triangles tried after the selected one when no r is found on it, in order:
-/// planes near q among its 16 nearest points within 60 degrees of n(q), then among its 32
-/// nearest within 75 degrees (see detail::alternative_triangles).
-constexpr detail::AlternativeOptions kAlternativeSearches[] = {{16, 8, 0.5}, {32, 8, 0.25}};
-
 /// Psi with damping, for the points where the plain fixed-point iteration of the almost-orthogonal
 /// projection (x <- p - n(x)^T (p - a(x)) n(x)) oscillates (far from S, or where n(x) turns fast):
 /// x <- x + w (F(x) - x), with w halved whenever |F(x) - x| grows. Its fixed point is the same q,
 /// with p - q parallel to n(q), so reconstruction stays exact. False if it does not converge.
 bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& normal_q,
-                       int max_iterations, Scalar tolerance) {
+                       const DampedProjectionOptions& options) {
+  const int max_iterations = options.iteration_factor * surface.options().max_projection_iterations;
+  const Scalar tolerance = surface.options().projection_tolerance;
   Vec3 x = q.allFinite() ? q : p;
-  Scalar weight = 0.5;
+  Scalar weight = options.initial_weight;
   Scalar previous = std::numeric_limits<Scalar>::infinity();
   for (int it = 0; it < max_iterations; ++it) {
     const LocalFrame f = surface.frame(x);
@@ -76,7 +73,7 @@ bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& 
       normal_q = surface.frame(q).normal;
       return true;
     }
-    if (step > previous) weight = std::max(weight * 0.5, 1.0 / 64);
+    if (step > previous) weight = std::max(weight * 0.5, options.min_weight);
     previous = step;
     x += weight * (target - x);
   }
@@ -128,12 +125,10 @@ DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const Ml
   LevelSynthesisOptions fast_synthesis = exact_synthesis;
   fast_synthesis.variant = SynthesisVariant::kFast;
 
-  detail::BaseTriangleOptions triangle_options;
-  triangle_options.k = coarse.options().k;
-  triangle_options.filter_epsilon = options.filter_epsilon;
+  detail::BaseTriangleOptions triangle_options =
+      detail::base_triangle_options(options, coarse.options().k);
   // Section 4.2.2: the retry's radius, once per coarse level.
   triangle_options.sphere_radius = mean_knn_radius(coarse.index(), coarse.options().k);
-  triangle_options.wide_k = options.wide_neighbourhood_k;
 
   // Points in Morton order: consecutive ones are close, so the kd-tree's nodes stay in cache and
   // MlsSurface's neighbour cache often serves the next point. Each result depends on its point
@@ -162,8 +157,7 @@ DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const Ml
         // correction check below makes the detail exact all the same.
         const bool solved =
             options.projection == ProjectionKind::kAlmostOrthogonal &&
-            damped_projection(coarse, p, q, normal_q, 4 * coarse.options().max_projection_iterations,
-                              coarse.options().projection_tolerance);
+            damped_projection(coarse, p, q, normal_q, options.damped_projection);
         flags |= solved ? kOutcomeProjectionRescued : kOutcomeProjectionFailed;
       }
       if (!q.allFinite() || !normal_q.allFinite()) {  // never propagate a NaN
@@ -179,6 +173,7 @@ DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const Ml
           detail::select_base_triangle(coarse, q, normal_q, triangle_options, scratch);
       if (triangle.boundary_case) flags |= kOutcomeBoundaryCase;
       if (triangle.sphere_retry) flags |= kOutcomeSphereRetry;
+      if (triangle.exhaustive) flags |= kOutcomeExhaustiveTriangle;
       // Section 4.2.3: r on H_T with q - r parallel to n(r).
       const std::uint64_t seed =
           options.jitter_seed ^ (static_cast<std::uint64_t>(i) * 0xd1b54a32d192ed03ULL);
@@ -190,7 +185,7 @@ DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const Ml
         // search (more points, planes tilted up to 75 degrees from n(q)) for the very few points
         // where the normals turn by tens of degrees within h / 20 of q.
         tried.assign(1, triangle.vertices);
-        for (const detail::AlternativeOptions& search : kAlternativeSearches) {
+        for (const AlternativeTriangleSearch& search : options.alternative_searches) {
           detail::alternative_triangles(coarse.index(), q, normal_q, triangle_options, search,
                                         scratch, alternatives);
           for (const auto& vertices : alternatives) {
@@ -299,6 +294,7 @@ DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const Ml
     c.robust_solve += (flags & kOutcomeRobustSolve) != 0;
     c.alternative_triangle += (flags & kOutcomeAlternativeTriangle) != 0;
     c.projection_rescued += (flags & kOutcomeProjectionRescued) != 0;
+    c.exhaustive_triangle += (flags & kOutcomeExhaustiveTriangle) != 0;
   }
   return out;
 }

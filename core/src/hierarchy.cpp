@@ -74,14 +74,18 @@ AnalysisOptions paper_analysis_options() {
   o.coarsening.min_reduction = 0;
   o.coarsening.clustering.refine_only_where_input_holds = false;
   o.coarsening.clustering.boundary_gap = 0;
+  o.coarsening.clustering.split_incoherent = false;
+  o.details.exhaustive_candidates = 0;
   o.details.wide_neighbourhood_k = 0;
   o.details.fallbacks = false;
   o.details.correction_tolerance = -1;
   return o;
 }
 
-std::size_t automatic_coarsest_points(std::size_t input_points) {
-  return input_points > 200000 ? input_points / 100 : 2000;
+std::size_t automatic_coarsest_points(std::size_t input_points, const AutomaticDepth& rule) {
+  return input_points > rule.large_input_points
+             ? input_points / std::max<std::size_t>(1, rule.large_input_divisor)
+             : rule.coarsest_points;
 }
 
 AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
@@ -126,9 +130,13 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
   {
     const Clock::time_point t = Clock::now();
     if (estimate) {
+      // Reusable when the estimate's fit is the one synthesis runs for the finest level
+      // (covariance_normals with k = mls.k and its default kernel).
+      const bool reusable = options.normal_estimation.k == options.mls.k &&
+                            options.normal_estimation.support_fraction ==
+                                NormalEstimationOptions{}.support_fraction;
       detail::estimate_normals(fine_first.back(), options.normal_estimation,
-                               options.normal_estimation.k == options.mls.k ? &input_raw_normals
-                                                                            : nullptr);
+                               reusable ? &input_raw_normals : nullptr);
     } else {
       normalize_normals(fine_first.back());
     }
@@ -138,7 +146,8 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
   // Eq. 4: P^{l-1} = Lambda(Phi(P^l)), down to the requested depth.
   const bool requested = options.levels > 0;
   const std::size_t target =
-      options.coarsest_points > 0 ? options.coarsest_points : automatic_coarsest_points(input.size());
+      options.coarsest_points > 0 ? options.coarsest_points
+                                 : automatic_coarsest_points(input.size(), options.automatic);
   const auto more = [&] {
     if (requested) return static_cast<int>(fine_first.size()) < options.levels;
     // At least one coarser level, where the input has the points for it: a hierarchy of the

@@ -14,6 +14,7 @@ DetailOutcomeCounts& DetailOutcomeCounts::operator+=(const DetailOutcomeCounts& 
   robust_solve += o.robust_solve;
   alternative_triangle += o.alternative_triangle;
   projection_rescued += o.projection_rescued;
+  exhaustive_triangle += o.exhaustive_triangle;
   corrected += o.corrected;
   return *this;
 }

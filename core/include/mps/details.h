@@ -67,6 +67,48 @@ enum DetailOutcomeFlag : std::uint16_t {
   /// Beyond the paper: the synthesized detail missed p, and a correction is stored
   /// (DetailLevel::corrected).
   kOutcomeCorrected = 1 << 11,
+  /// Beyond the paper: T was found by the exhaustive search of an enclosing triangle
+  /// (DetailOptions::exhaustive_candidates).
+  kOutcomeExhaustiveTriangle = 1 << 12,
+};
+
+/// One search of DetailOptions::alternative_searches: non-sliver triangles of the `candidates`
+/// nearest points of q whose normal lies within acos(min_cosine) of n(q), the `max_count` whose
+/// planes pass nearest q tried in turn.
+struct AlternativeTriangleSearch {
+  std::size_t candidates = 16;
+  std::size_t max_count = 8;
+  Scalar min_cosine = 0.5;
+};
+
+/// Beyond the paper: Newton's method for Eqs. 8-9 on H_T where Eqs. 11-12 fail (noisy,
+/// multi-layered or creased coarse surfaces). Lengths are relative to the kernel width h at r.
+struct PlaneNewtonOptions {
+  /// Newton converges quadratically near a root: a point still unsolved after this many steps is
+  /// not near one, and the alternative triangles do better than more steps.
+  int max_iterations = 16;
+  /// Halvings of a step that does not lower |R| (12: down to 1/4096 of the step).
+  int max_backtracks = 12;
+  /// A step is at most this long, so that one poor Jacobian cannot throw r far off.
+  Scalar max_step = 4;
+  /// r stays within this many h (at the start) of the foot of q on H_T: a root farther away
+  /// belongs to another part of the surface, and a plane nearer q does better.
+  Scalar reach = 2;
+  /// Forward differences of the Jacobian: a step of jacobian_step h (n varies on the scale of h)
+  /// plus jacobian_floor |r| (above the round-off of the coordinates far from the origin).
+  Scalar jacobian_step = 1e-7;
+  Scalar jacobian_floor = 1e-11;
+};
+
+/// Beyond the paper: the damped retry of Psi where its plain iteration oscillates,
+/// x <- x + w (F(x) - x), w halved whenever |F(x) - x| grows.
+struct DampedProjectionOptions {
+  /// Iterations, as a multiple of MlsOptions::max_projection_iterations (damping converges
+  /// linearly, so it is given more of them than the undamped iteration).
+  int iteration_factor = 4;
+  Scalar initial_weight = 0.5;
+  /// w is never halved below this: at 1/64 a step still moves, and the fixed point is the same.
+  Scalar min_weight = Scalar(1) / 64;
 };
 
 struct DetailOptions {
@@ -80,6 +122,25 @@ struct DetailOptions {
   /// lie in q's own row, and the far side of a sharp fold (a thin rim, a crease); a true boundary
   /// still takes the boundary rule. Counted as a sphere retry.
   std::size_t wide_neighbourhood_k = 36;
+  /// The wide retry keeps candidates up to acos(1 / (1 + wide_elevation)) off the plane of q: 1
+  /// is 60 degrees, enough to reach the far side of an ear's rim or a crease;
+  /// min_triangle_cosine still bounds the tilt of T.
+  Scalar wide_elevation = 1;
+  /// Section 4.2.2's T must have its normal within acos(this) of n(q) (60 degrees): Eqs. 11-13
+  /// divide by n_T^T n(q), and a triangle standing across the plane of q (three points along a
+  /// boundary curve, say) makes the iteration useless.
+  Scalar min_triangle_cosine = 0.5;
+  /// A triangle whose doubled area in projection on the plane of q is below this fraction of its
+  /// longest squared projected edge is a sliver, never chosen: its barycentric coordinates would
+  /// amplify the float32 rounding of the stored betas.
+  Scalar sliver_area = 1e-6;
+  /// Beyond the paper: where the fan triangle of Figure 4(c) does not enclose q, or the BSP
+  /// neighbourhood looks like a boundary although the filtered N(q) surrounds q, the enclosing
+  /// triangle with the smallest largest angular gap around q is searched exhaustively among the
+  /// nearest `exhaustive_candidates` candidates (0: never; the paper keeps the fan triangle or
+  /// takes the boundary rule). 24 holds N(q) and the first ring beyond it at k = 12, and bounds the
+  /// search at 2,024 triangles. Counted in DetailOutcomeCounts::exhaustive_triangle.
+  std::size_t exhaustive_candidates = 24;
   /// Eq. 14 tolerance epsilon on the non-orthogonal projection, relative to the kernel width h.
   /// 1e-8: r's barycentric coordinates are stored as float32 (~6e-8 of an edge, about 1e-7 h),
   /// so synthesis starts from an r uncertain by ten times this anyway. Against 1e-10, happy-1m
@@ -109,6 +170,16 @@ struct DetailOptions {
   /// triangles whose plane passes near q. false: the paper's steps alone (the corrections then
   /// keep reconstruction exact; see also paper_analysis_options()).
   bool fallbacks = true;
+  DampedProjectionOptions damped_projection;
+  PlaneNewtonOptions newton;
+  /// Eqs. 10-13 intersect lines with H_T: a direction d with |n_T^T d| below this (about 87
+  /// degrees off n_T) gives no usable intersection, and r is sought otherwise.
+  Scalar min_direction_cosine = 0.05;
+  /// The searches for triangles tried after the selected one when no r is found on it, in order:
+  /// planes near q among its 16 nearest points within 60 degrees of n(q), then, for the very few
+  /// points where the normals turn by tens of degrees within h / 20 of q, among its 32 nearest
+  /// within 75 degrees. Empty: none.
+  std::vector<AlternativeTriangleSearch> alternative_searches = {{16, 8, 0.5}, {32, 8, 0.25}};
   /// Every detail is synthesized as synthesis will (float32 tuple, Eq. 15 from delta_tilde) and
   /// compared with p: a miss above this, relative to the base triangle's mean edge, stores a
   /// correction (DetailLevel::corrected). 1e-6 lies well above the float32 rounding of the tuple

@@ -15,15 +15,29 @@
 
 namespace mps {
 
+/// The coarsest level the automatic depth aims at (AnalysisOptions::coarsest_points = 0): at most
+/// `coarsest_points` points, or 1 / large_input_divisor of inputs above large_input_points.
+struct AutomaticDepth {
+  /// 2,000: a coarsest level that streams at once as a preview and is a coarse editing handle
+  /// (issue 15; the paper's Igea ends at 500 of 134,345 points).
+  std::size_t coarsest_points = 2000;
+  /// Above 200,000 input points the target is 1 % of the input: a million-point scan then gets
+  /// about six levels at the paper's factor of three per level, as many as the paper's Igea.
+  std::size_t large_input_points = 200000;
+  std::size_t large_input_divisor = 100;
+};
+
 struct AnalysisOptions {
   /// Levels of the hierarchy, the input included. Analysis builds exactly this many, or throws
   /// InvalidInput saying why (a level would have fewer than min_level_points, or the shape cannot
   /// be coarsened further). 0: automatic depth, see coarsest_points.
   int levels = 0;
   /// Automatic depth: coarsen until the coarsest level has at most this many points, and at least
-  /// once (where min_level_points allows). 0: 2,000, or 1 % of the input when it has more than
-  /// 200,000 points. Setting both this and `levels` is an error.
+  /// once (where min_level_points allows). 0: automatic_coarsest_points(input size, automatic)
+  /// (2,000, or 1 % of the input when it has more than 200,000 points). Setting both this and
+  /// `levels` is an error.
   std::size_t coarsest_points = 0;
+  AutomaticDepth automatic;
   /// No level is built with fewer points than this: the automatic depth stops above it, and a
   /// requested depth that would need such a level is refused.
   std::size_t min_level_points = 100;
@@ -76,15 +90,16 @@ struct Progress {
 };
 using ProgressCallback = std::function<bool(const Progress&)>;
 
-/// The paper's algorithm alone: refinement without a budget on every failing cluster of 2+ points,
-/// plain centroids, the base triangle without the wide retry, no fallbacks beyond Sections 4.2.1-
-/// 4.2.3 and no corrections (DetailOptions::correction_tolerance < 0). For comparisons: on noisy
-/// scans it reconstructs only to the paper's tolerance, and it gives shallower hierarchies.
+/// The paper's algorithm alone: clusters split by size only, refinement without a budget on every
+/// failing cluster of 2+ points, plain centroids, the base triangle of Section 4.2.2 without the
+/// exhaustive search or the wide retry, no fallbacks beyond Sections 4.2.1-4.2.3 and no
+/// corrections (DetailOptions::correction_tolerance < 0). For comparisons: on noisy scans it
+/// reconstructs only to the paper's tolerance, and it gives shallower hierarchies.
 AnalysisOptions paper_analysis_options();
 
 /// The coarsest level size the automatic depth aims at for an input of `input_points` (see
 /// AnalysisOptions::coarsest_points).
-std::size_t automatic_coarsest_points(std::size_t input_points);
+std::size_t automatic_coarsest_points(std::size_t input_points, const AutomaticDepth& rule = {});
 
 struct AnalysisResult {
   Hierarchy hierarchy;

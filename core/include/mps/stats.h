@@ -25,6 +25,9 @@ struct DetailOutcomeCounts {
   std::size_t robust_solve = 0;          ///< Eqs. 8-9 needed Newton's method or a continuation
   std::size_t alternative_triangle = 0;  ///< T replaced by a triangle whose plane passes near q
   std::size_t projection_rescued = 0;    ///< Psi needed damping, Newton or a continuation
+  /// T was found by the exhaustive search of an enclosing triangle (each point also counts in
+  /// `sphere_retry` when that search ran on a wider neighbourhood).
+  std::size_t exhaustive_triangle = 0;
   /// The synthesized detail missed p by more than DetailOptions::correction_tolerance: the tuple
   /// carries a correction (DetailLevel::corrected).
   std::size_t corrected = 0;
