@@ -9,16 +9,14 @@
 #include <numeric>
 #include <utility>
 
-#include <nanoflann.hpp>
+#include "knn_tree.h"
 
-// Query speed. nanoflann's leaves are ranges of its permutation vAcc; read through it, a leaf scan
-// jumps across the whole positions array (one cache miss per point on 10^5+ points). After the
-// build we copy the positions in tree order, one array per coordinate, so a leaf is three
-// contiguous runs of doubles whose distances the compiler computes two at a time; results are
-// mapped back to the caller's indices by the result sets below. The tree itself (its splits and
-// leaves) is nanoflann's, unchanged; Impl::search walks it as nanoflann's searchLevel does, but
-// over that layout and with the result set's bound re-read after each insertion (k = 20 on
-// happy-1m: 1.32 -> 1.16 us per query, the same answers).
+// The queries of KnnIndex over nanoflann's tree (built in knn_tree.cpp). A leaf is three contiguous
+// runs of doubles of the tree-order copy (knn_tree.h), whose distances the compiler computes two
+// at a time; results are mapped back to the caller's indices by the result sets below.
+// Impl::search walks the tree as nanoflann's searchLevel does, but over that layout and with the
+// result set's bound re-read after each insertion (k = 20 on happy-1m: 1.32 -> 1.16 us per query,
+// the same answers).
 //
 // Ties. nanoflann's own KNNResultSet keeps the first point met at the k-th distance (its leaf
 // test is dist < worst), so which of several equidistant points is returned would depend on the
@@ -29,28 +27,6 @@
 namespace mps {
 namespace {
 
-/// nanoflann dataset adaptor over a flat array of xyz doubles: the caller's positions, which only
-/// the build reads (through vAcc). Searches run in Impl::find over the tree-order copy; nanoflann's
-/// own findNeighbors must not be called once vAcc is the identity.
-struct FlatAdaptor {
-  const Scalar* xyz = nullptr;
-  std::size_t count = 0;
-  std::size_t kdtree_get_point_count() const { return count; }
-  Scalar kdtree_get_pt(std::size_t i, std::size_t dim) const { return xyz[3 * i + dim]; }
-  template <class BBox>
-  bool kdtree_get_bbox(BBox& /*bb*/) const {
-    return false;
-  }
-};
-static_assert(sizeof(Vec3) == 3 * sizeof(Scalar), "Vec3 must be three packed scalars");
-
-using Tree = nanoflann::KDTreeSingleIndexAdaptor<
-    nanoflann::L2_Simple_Adaptor<Scalar, FlatAdaptor, Scalar, Index>, FlatAdaptor, 3, Index>;
-
-/// Trees over fewer points are built on one thread (a task costs more than it saves there).
-constexpr std::size_t kParallelBuildMinPoints = 16384;
-/// Levels of the tree whose two subtrees are built as separate tasks (up to 2^depth of them).
-constexpr int kParallelBuildDepth = 4;
 
 /// Upper bound nanoflann compares candidates and cells against: a little above the k-th squared
 /// distance d (2^-40 relative, thousands of ulps), so that a point at exactly d (a tie) is still
@@ -160,30 +136,8 @@ Counters total_queries;
 
 struct KnnIndex::Impl {
   Impl(const std::vector<Vec3>& p, const KnnOptions& options)
-      : positions(p),
-        adaptor{p.empty() ? nullptr : p.front().data(), p.size()},
-        tree(3, adaptor,
-             nanoflann::KDTreeSingleIndexAdaptorParams(
-                 std::max<std::size_t>(1, options.leaf_max_size),
-                 nanoflann::KDTreeSingleIndexAdaptorFlags::SkipInitialBuildIndex)) {
-    if (positions.empty()) return;
-    build_tree();
-    // Tree order: leaf [left, right) becomes coordinates[d][left .. right).
-    std::vector<Index>& order = tree.vAcc;
-    original.assign(order.begin(), order.end());
-    const std::size_t n = positions.size();
-    ordered.resize(3 * n);
-    for (int d = 0; d < 3; ++d) coordinates[d] = ordered.data() + std::size_t(d) * n;
-#pragma omp parallel for schedule(static) if (n > kParallelBuildMinPoints)
-    for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
-      const auto i = std::size_t(si);
-      const Vec3& x = positions[original[i]];
-      ordered[i] = x.x();
-      ordered[n + i] = x.y();
-      ordered[2 * n + i] = x.z();
-      order[i] = Index(i);
-    }
-  }
+      : positions(p), kd(p, options.leaf_max_size) {}
+
 
   /// nanoflann's findNeighbors (computeInitialDistances, then searchLevel with eps = 0) over the
   /// per-coordinate arrays. Distances are summed as L2_Simple_Adaptor sums them, so results are
@@ -198,7 +152,7 @@ struct KnnIndex::Impl {
     indices.resize(count);
     squared_distances.resize(count);
     if (count == 0) return true;
-    KnnResult result(count, indices.data(), squared_distances.data(), original.data(), bound);
+    KnnResult result(count, indices.data(), squared_distances.data(), kd.original.data(), bound);
     find(result, query);
     if (result.size() == count) return true;
     if (bound < std::numeric_limits<Scalar>::infinity()) {
@@ -224,10 +178,10 @@ struct KnnIndex::Impl {
     const std::size_t n = positions.size();
     std::vector<std::pair<Scalar, Index>> ranked(n);
     for (std::size_t i = 0; i < n; ++i) {
-      const Scalar dx = q[0] - coordinates[0][i], dy = q[1] - coordinates[1][i],
-                   dz = q[2] - coordinates[2][i];
+      const Scalar dx = q[0] - kd.coordinates[0][i], dy = q[1] - kd.coordinates[1][i],
+                   dz = q[2] - kd.coordinates[2][i];
       const Scalar d2 = dx * dx + dy * dy + dz * dz;
-      ranked[i] = {std::isnan(d2) ? std::numeric_limits<Scalar>::infinity() : d2, original[i]};
+      ranked[i] = {std::isnan(d2) ? std::numeric_limits<Scalar>::infinity() : d2, kd.original[i]};
     }
     std::partial_sort(ranked.begin(), ranked.begin() + std::ptrdiff_t(count), ranked.end());
     indices.resize(count);
@@ -244,17 +198,17 @@ struct KnnIndex::Impl {
     Scalar mindist = 0;
     for (int d = 0; d < 3; ++d) {
       const Scalar v = query[d];
-      if (v < tree.root_bbox[d].low)
-        dists[d] = (v - tree.root_bbox[d].low) * (v - tree.root_bbox[d].low);
-      if (v > tree.root_bbox[d].high)
-        dists[d] = (v - tree.root_bbox[d].high) * (v - tree.root_bbox[d].high);
+      if (v < kd.tree.root_bbox[d].low)
+        dists[d] = (v - kd.tree.root_bbox[d].low) * (v - kd.tree.root_bbox[d].low);
+      if (v > kd.tree.root_bbox[d].high)
+        dists[d] = (v - kd.tree.root_bbox[d].high) * (v - kd.tree.root_bbox[d].high);
       mindist += dists[d];
     }
-    search(tree.root_node, query.data(), mindist, dists, result);
+    search(kd.tree.root_node, query.data(), mindist, dists, result);
   }
 
   template <class Result>
-  void search(const Tree::Node* node, const Scalar* q, Scalar mindist, Scalar* dists,
+  void search(const detail::KdTree::Node* node, const Scalar* q, Scalar mindist, Scalar* dists,
               Result& result) const {
     if (node->child1 == nullptr && node->child2 == nullptr) {
       // Distances of a whole chunk first (a loop the compiler vectorizes), then the few below
@@ -264,9 +218,9 @@ struct KnnIndex::Impl {
       for (std::size_t begin = node->node_type.lr.left; begin < node->node_type.lr.right;
            begin += kChunk) {
         const std::size_t count = std::min(kChunk, node->node_type.lr.right - begin);
-        const Scalar* x = coordinates[0] + begin;
-        const Scalar* y = coordinates[1] + begin;
-        const Scalar* z = coordinates[2] + begin;
+        const Scalar* x = kd.coordinates[0] + begin;
+        const Scalar* y = kd.coordinates[1] + begin;
+        const Scalar* z = kd.coordinates[2] + begin;
         for (std::size_t j = 0; j < count; ++j) {
           const Scalar dx = q[0] - x[j], dy = q[1] - y[j], dz = q[2] - z[j];
           d2[j] = dx * dx + dy * dy + dz * dz;
@@ -285,8 +239,8 @@ struct KnnIndex::Impl {
     const Scalar v = q[cut];
     const Scalar diff_low = v - node->node_type.sub.divlow;
     const Scalar diff_high = v - node->node_type.sub.divhigh;
-    const Tree::Node* near_child;
-    const Tree::Node* far_child;
+    const detail::KdTree::Node* near_child;
+    const detail::KdTree::Node* far_child;
     Scalar cut_distance;
     if (diff_low + diff_high < 0) {
       near_child = node->child1;
@@ -305,92 +259,9 @@ struct KnnIndex::Impl {
     dists[cut] = saved;
   }
 
-  /// nanoflann's buildIndex(), with the subtrees of the first kParallelBuildDepth levels built as
-  /// OpenMP tasks. divide() repeats nanoflann 1.4's divideTree step for step (middleSplit_ on the
-  /// node's own range of vAcc, the same leaf and bounding-box rules), and a subtree depends only
-  /// on its range, so the tree is the one buildIndex() builds, for any thread count. Nodes come
-  /// from one pool per task (nanoflann's PooledAllocator is not thread-safe); the tree's own pool
-  /// stays empty.
-  void build_tree() {
-    tree.m_size = positions.size();
-    tree.m_size_at_index_build = tree.m_size;
-    tree.init_vind();
-    tree.computeBoundingBox(tree.root_bbox);
-    const bool parallel = positions.size() > kParallelBuildMinPoints;
-    pools.resize(parallel ? (std::size_t(1) << (kParallelBuildDepth + 1)) - 1 : 1);
-    for (auto& pool : pools) pool = std::make_unique<nanoflann::PooledAllocator>();
-    if (parallel) {
-#pragma omp parallel
-#pragma omp single
-      tree.root_node = divide(0, tree.m_size, tree.root_bbox, 0, 0);
-    } else {
-      tree.root_node = divide(0, tree.m_size, tree.root_bbox, kParallelBuildDepth, 0);
-    }
-  }
-
-  /// divideTree of nanoflann 1.4 over vAcc[left, right). While depth < kParallelBuildDepth,
-  /// `slot` numbers the node in a complete binary tree (children 2 slot + 1 and 2 slot + 2) and
-  /// picks the pool of its task; deeper nodes stay in their ancestor's pool. A serial build starts
-  /// at that depth, with one pool.
-  Tree::Node* divide(std::size_t left, std::size_t right, Tree::BoundingBox& bbox, int depth,
-                     std::size_t slot) {
-    nanoflann::PooledAllocator& pool = *pools[slot];
-    Tree::Node* node = pool.template allocate<Tree::Node>();
-    const std::vector<Index>& vacc = tree.vAcc;
-    if (right - left <= tree.m_leaf_max_size) {
-      node->child1 = node->child2 = nullptr;
-      node->node_type.lr.left = left;
-      node->node_type.lr.right = right;
-      for (int d = 0; d < 3; ++d) {
-        bbox[d].low = bbox[d].high = tree.dataset_get(tree, vacc[left], d);
-      }
-      for (std::size_t k = left + 1; k < right; ++k) {
-        for (int d = 0; d < 3; ++d) {
-          const Scalar v = tree.dataset_get(tree, vacc[k], d);
-          if (bbox[d].low > v) bbox[d].low = v;
-          if (bbox[d].high < v) bbox[d].high = v;
-        }
-      }
-      return node;
-    }
-    Tree::Offset idx = 0;
-    Tree::Dimension cutfeat = 0;
-    Scalar cutval = 0;
-    tree.middleSplit_(tree, left, right - left, idx, cutfeat, cutval, bbox);
-    node->node_type.sub.divfeat = cutfeat;
-    Tree::BoundingBox left_bbox(bbox);
-    left_bbox[cutfeat].high = cutval;
-    Tree::BoundingBox right_bbox(bbox);
-    right_bbox[cutfeat].low = cutval;
-    const bool spawn = depth < kParallelBuildDepth;
-    const std::size_t left_slot = spawn ? 2 * slot + 1 : slot;
-    const std::size_t right_slot = spawn ? 2 * slot + 2 : slot;
-    if (spawn && right - left > kParallelBuildMinPoints) {
-#pragma omp task default(shared)
-      node->child1 = divide(left, left + idx, left_bbox, depth + 1, left_slot);
-      node->child2 = divide(left + idx, right, right_bbox, depth + 1, right_slot);
-#pragma omp taskwait
-    } else {
-      node->child1 = divide(left, left + idx, left_bbox, depth + 1, left_slot);
-      node->child2 = divide(left + idx, right, right_bbox, depth + 1, right_slot);
-    }
-    node->node_type.sub.divlow = left_bbox[cutfeat].high;
-    node->node_type.sub.divhigh = right_bbox[cutfeat].low;
-    for (int d = 0; d < 3; ++d) {
-      bbox[d].low = std::min(left_bbox[d].low, right_bbox[d].low);
-      bbox[d].high = std::max(left_bbox[d].high, right_bbox[d].high);
-    }
-    return node;
-  }
 
   const std::vector<Vec3>& positions;
-  std::vector<Scalar> ordered;  ///< positions in tree order: all x, then all y, then all z
-  const Scalar* coordinates[3] = {nullptr, nullptr, nullptr};  ///< the three runs of `ordered`
-  std::vector<Index> original;  ///< tree order -> index into positions
-  FlatAdaptor adaptor;
-  /// The tree's nodes (see build_tree); declared before the tree, so they outlive it.
-  std::vector<std::unique_ptr<nanoflann::PooledAllocator>> pools;
-  Tree tree;
+  detail::OrderedKdTree kd;
   Counters queries;
   /// mean_knn_radius results by k.
   mutable std::mutex memo_mutex;
@@ -445,7 +316,7 @@ void KnnIndex::radius_unordered(const Vec3& query, Scalar radius, std::vector<In
   squared_distances.clear();
   if (impl_->positions.empty() || !(radius >= 0)) return;
   // L2_Simple_Adaptor compares squared distances.
-  RadiusResult result(radius * radius, indices, squared_distances, impl_->original.data());
+  RadiusResult result(radius * radius, indices, squared_distances, impl_->kd.original.data());
   impl_->find(result, query);
 }
 
@@ -465,7 +336,7 @@ void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indi
 
 std::size_t KnnIndex::size() const { return impl_->positions.size(); }
 const std::vector<Vec3>& KnnIndex::positions() const { return impl_->positions; }
-const std::vector<Index>& KnnIndex::tree_order() const { return impl_->original; }
+const std::vector<Index>& KnnIndex::tree_order() const { return impl_->kd.original; }
 std::size_t KnnIndex::query_count() const { return impl_->queries.total(); }
 
 Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
@@ -481,7 +352,7 @@ Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
     // In tree order, for locality.
 #pragma omp for schedule(dynamic, 512)
     for (std::size_t t = 0; t < n; ++t) {
-      const Index i = impl_->original[t];
+      const Index i = impl_->kd.original[t];
       knn(impl_->positions[i], k, idx, d2);
       radii[i] = d2.empty() ? 0 : std::sqrt(d2.back());
     }
