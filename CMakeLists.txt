@@ -46,6 +46,8 @@ if(MPS_BUILD_SERVICE)
   find_package(gRPC REQUIRED)
   find_package(CLI11 REQUIRED)
   find_package(SQLite3 REQUIRED)
+  # The server's token digests (SHA-256) and its check of the TLS files; gRPC links it anyway.
+  find_package(OpenSSL REQUIRED)
   add_subdirectory(proto)
   add_subdirectory(server)
   add_subdirectory(client)

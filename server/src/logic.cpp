@@ -158,6 +158,8 @@ grpc::Status error_status(grpc::StatusCode code, const std::string& message,
       case grpc::StatusCode::RESOURCE_EXHAUSTED: info.set_reason(Info::LIMIT_EXCEEDED); break;
       case grpc::StatusCode::CANCELLED:
       case grpc::StatusCode::DEADLINE_EXCEEDED: info.set_reason(Info::CALL_CANCELLED); break;
+      case grpc::StatusCode::UNAUTHENTICATED: info.set_reason(Info::AUTHENTICATION_REQUIRED); break;
+      case grpc::StatusCode::PERMISSION_DENIED: info.set_reason(Info::ROLE_NOT_PERMITTED); break;
       default: info.set_reason(Info::SERVER_ERROR); break;
     }
   }
