@@ -107,6 +107,13 @@ namespace {
 std::size_t input_bytes(const PointSet& points) {
   return (points.positions.size() + points.normals.size()) * sizeof(Vec3);
 }
+
+// The one answer for an id that is not the caller's to see, whether it was never issued, was
+// deleted, or is another tenant's.
+ServiceError not_found(const std::string& id) {
+  return ServiceError(grpc::StatusCode::NOT_FOUND, "no hierarchy with id '" + id + "'",
+                      error_info(v1::ErrorInfo::HIERARCHY_NOT_FOUND, id));
+}
 }  // namespace
 
 Registry::Registry(Limits limits) : limits_(limits), budget_(limits.memory_budget_bytes) {
@@ -135,6 +142,7 @@ Registry::Registry(Limits limits, Store* store) : Registry(limits) {
     entry.view.snapshot.version = stored.version;
     entry.view.order = stored.order;
     entry.order = stored.order;
+    entry.tenant = stored.tenant;
     entry.loaded = false;
     entries_.emplace(stored.id, std::move(entry));
   }
@@ -159,7 +167,7 @@ void Registry::load(Entry& entry) const {
   entry.loaded = true;
 }
 
-std::string Registry::add(std::string name, PointSet input) {
+std::string Registry::add(std::string name, PointSet input, std::string_view tenant) {
   if (name.size() > limits_.max_name_bytes) {
     throw ServiceError(grpc::StatusCode::INVALID_ARGUMENT,
                        "the name has " + std::to_string(name.size()) +
@@ -169,11 +177,13 @@ std::string Registry::add(std::string name, PointSet input) {
   }
   const std::size_t bytes = input_bytes(input);
   std::lock_guard lock(mutex_);
-  if (entries_.size() >= limits_.max_hierarchies) {
+  const auto owned = std::count_if(entries_.begin(), entries_.end(),
+                                   [&](const auto& e) { return e.second.tenant == tenant; });
+  if (std::size_t(owned) >= limits_.max_hierarchies) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server holds its maximum of " +
-                           std::to_string(limits_.max_hierarchies) +
-                           " hierarchies; delete one first",
+                           std::to_string(limits_.max_hierarchies) + " hierarchies for tenant '" +
+                           std::string(tenant) + "'; delete one first",
                        limit_info("max-hierarchies", limits_.max_hierarchies));
   }
   MemoryBudget::Reservation held = budget_.reserve(
@@ -191,21 +201,27 @@ std::string Registry::add(std::string name, PointSet input) {
   entry.input_bytes = std::move(held);
   entry.view.order = order;
   entry.order = order;
+  entry.tenant = std::string(tenant);
   // Durable before it is acknowledged; a failed write leaves the registry as it was (the id is
   // spent, never reused).
-  if (store_ != nullptr) store_->put_input({id, entry.view.name, order, 0}, *entry.view.input);
+  if (store_ != nullptr) {
+    store_->put_input({id, entry.view.name, order, 0, entry.tenant}, *entry.view.input);
+  }
   entries_.emplace(id, std::move(entry));
   return id;
 }
 
 const Registry::Entry& Registry::find(const std::string& id) const {
   const auto it = entries_.find(id);
-  if (it == entries_.end()) {
-    throw ServiceError(grpc::StatusCode::NOT_FOUND, "no hierarchy with id '" + id + "'",
-                       error_info(v1::ErrorInfo::HIERARCHY_NOT_FOUND, id));
-  }
+  if (it == entries_.end()) throw not_found(id);
   load(it->second);
   return it->second;
+}
+
+void Registry::check_owner(const std::string& id, std::string_view tenant) const {
+  std::lock_guard lock(mutex_);
+  const auto it = entries_.find(id);
+  if (it == entries_.end() || it->second.tenant != tenant) throw not_found(id);
 }
 
 EntryView Registry::view(const std::string& id) const {
@@ -213,10 +229,11 @@ EntryView Registry::view(const std::string& id) const {
   return find(id).view;
 }
 
-std::vector<EntryView> Registry::list() const {
+std::vector<EntryView> Registry::list(std::string_view tenant) const {
   std::lock_guard lock(mutex_);
   std::vector<const Entry*> ordered;
   for (auto& [id, e] : entries_) {
+    if (e.tenant != tenant) continue;
     load(e);
     ordered.push_back(&e);
   }
@@ -345,22 +362,33 @@ void Registry::shutdown() {
   changed_.notify_all();
 }
 
-Registry::StreamSlot Registry::acquire_stream(bool follow) {
-  const int running = streams_.fetch_add(1);
-  const int following = follow ? followers_.fetch_add(1) : 0;
-  StreamSlot slot(&streams_, follow ? &followers_ : nullptr);
+Registry::StreamSlot Registry::acquire_stream(bool follow, std::string_view tenant) {
+  StreamCounts* counts = nullptr;
+  {
+    std::lock_guard lock(streams_mutex_);
+    auto it = streams_.find(tenant);
+    if (it == streams_.end()) {
+      it = streams_.emplace(std::string(tenant), std::make_unique<StreamCounts>()).first;
+    }
+    counts = it->second.get();
+  }
+  const int running = counts->streams.fetch_add(1);
+  const int following = follow ? counts->followers.fetch_add(1) : 0;
+  StreamSlot slot(&counts->streams, follow ? &counts->followers : nullptr);
   if (running >= limits_.max_concurrent_streams) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server already runs its maximum of " +
                            std::to_string(limits_.max_concurrent_streams) +
-                           " concurrent streams; try again later",
+                           " concurrent streams for tenant '" + std::string(tenant) +
+                           "'; try again later",
                        limit_info("max-streams", std::uint64_t(limits_.max_concurrent_streams)));
   }
   if (follow && following >= limits_.max_follow_streams) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server already runs its maximum of " +
                            std::to_string(limits_.max_follow_streams) +
-                           " following streams; try again later, or stream without follow",
+                           " following streams for tenant '" + std::string(tenant) +
+                           "'; try again later, or stream without follow",
                        limit_info("max-follow-streams", std::uint64_t(limits_.max_follow_streams)));
   }
   return slot;

@@ -17,9 +17,11 @@
 #include <optional>
 #include <stdexcept>
 #include <string>
+#include <string_view>
 #include <utility>
 #include <vector>
 
+#include "auth.h"
 #include "mps/editing.h"
 #include "mps/stats.h"
 #include "mps/v1/mps.pb.h"
@@ -70,15 +72,18 @@ inline v1::ErrorInfo name_limit_info(std::size_t max_name_bytes) {
   return info;
 }
 
+/// Every count below (hierarchies, streams, followers) holds per tenant: without --tokens there is
+/// one tenant, so they bound the server; with tokens, one tenant cannot take another's share.
+/// The memory budget and the sizes are the server's.
 struct Limits {
   /// Largest upload payload; also gRPC's receive limit is max_message_bytes per message.
   std::size_t max_upload_bytes = std::size_t(512) << 20;
   std::size_t max_upload_points = 5'000'000;
-  std::size_t max_hierarchies = 64;
+  std::size_t max_hierarchies = 64;  ///< per tenant
   /// Bytes everything may hold at once: stored inputs and models, uploads in flight, the working
   /// memory of analyses and edits, and stream encodings, each reserved before the work starts.
   std::size_t memory_budget_bytes = std::size_t(4) << 30;
-  /// Most concurrent StreamLevels calls, followers included.
+  /// Most concurrent StreamLevels calls of one tenant, followers included.
   int max_concurrent_streams = 64;
   /// Most of those that follow (stay open for new versions); at most max_concurrent_streams, so
   /// followers cannot take every slot.
@@ -98,7 +103,8 @@ struct Limits {
 inline constexpr std::size_t kListEntryBytes = 4096;
 
 /// Throws std::invalid_argument, with a sentence naming the setting, unless `limits` are usable:
-/// every count at least 1, max_message_bytes within gRPC's int, List's largest reply within it,
+/// every count at least 1, max_message_bytes within gRPC's int, List's largest reply (one
+/// tenant's hierarchies) within it,
 /// followers within the streams, timeouts positive.
 void validate(const Limits& limits);
 
@@ -186,6 +192,9 @@ struct EntryView {
   std::uint64_t order = 0;  ///< creation order, 1, 2, ... (List's pages follow it)
 };
 
+/// Every hierarchy has an owner tenant, given at add() and kept by the store. The calls that take
+/// an id do not check it: the service calls check_owner() first (ids are never reused and an
+/// owner never changes, so the check holds for the rest of the call).
 class Registry {
  public:
   explicit Registry(Limits limits);
@@ -202,12 +211,18 @@ class Registry {
   /// when the version is replaced, a hierarchy's when it is deleted.
   PayloadCache& payloads() { return payloads_; }
 
-  /// Adds an uploaded point set; RESOURCE_EXHAUSTED over max_hierarchies or the memory budget.
-  std::string add(std::string name, PointSet input);
+  /// Adds an uploaded point set owned by `tenant`; RESOURCE_EXHAUSTED over the tenant's
+  /// max_hierarchies or the memory budget.
+  std::string add(std::string name, PointSet input, std::string_view tenant = kDefaultTenant);
+
+  /// NOT_FOUND unless hierarchy `id` exists and belongs to `tenant`: the same answer (code,
+  /// message, ErrorInfo) for another tenant's id as for one never issued, so ids do not leak.
+  void check_owner(const std::string& id, std::string_view tenant) const;
 
   /// NOT_FOUND for an unknown id.
   EntryView view(const std::string& id) const;
-  std::vector<EntryView> list() const;
+  /// The hierarchies of `tenant`, in creation order.
+  std::vector<EntryView> list(std::string_view tenant = kDefaultTenant) const;
 
   /// The current version; FAILED_PRECONDITION before analysis. With `version` non-zero, it must
   /// be the current one (older versions live on only inside the streams reading them).
@@ -271,13 +286,14 @@ class Registry {
     std::atomic<int>* counter_;
     std::atomic<int>* followers_;
   };
-  /// RESOURCE_EXHAUSTED when max_concurrent_streams streams run already, or, for a follower,
-  /// max_follow_streams followers.
-  StreamSlot acquire_stream(bool follow = false);
+  /// RESOURCE_EXHAUSTED when `tenant` runs max_concurrent_streams streams already, or, for a
+  /// follower, max_follow_streams followers.
+  StreamSlot acquire_stream(bool follow = false, std::string_view tenant = kDefaultTenant);
 
  private:
   struct Entry {
     EntryView view;  ///< what Info and List copy out
+    std::string tenant;  ///< the owner
     bool loaded = true;  ///< false: listed from the store, not read yet
     MemoryBudget::Reservation input_bytes;  ///< the input's hold on the budget
     MemoryBudget::Reservation model_bytes;  ///< the current version's
@@ -285,6 +301,10 @@ class Registry {
     std::uint64_t order = 0;
   };
   const Entry& find(const std::string& id) const;  // requires mutex_; reads a stored entry
+  struct StreamCounts {
+    std::atomic<int> streams{0};
+    std::atomic<int> followers{0};
+  };
   void load(Entry& entry) const;                   // requires mutex_
 
   Limits limits_;
@@ -296,8 +316,9 @@ class Registry {
   mutable std::map<std::string, Entry> entries_;  // mutable: lazily loaded
   std::uint64_t next_id_ = 1;
   std::atomic<bool> shutdown_{false};
-  std::atomic<int> streams_{0};
-  std::atomic<int> followers_{0};
+  // Per tenant; a tenant's counts live as long as the registry (their slots point at them).
+  std::mutex streams_mutex_;
+  std::map<std::string, std::unique_ptr<StreamCounts>, std::less<>> streams_;
 };
 
 }  // namespace mps::server

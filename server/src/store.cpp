@@ -7,6 +7,7 @@
 #include <string_view>
 #include <utility>
 
+#include "auth.h"
 #include "mps/error.h"
 #include "mps/v1/mps.pb.h"
 #include "mps/wire/codec.h"
@@ -206,23 +207,18 @@ class SqliteStore final : public Store {
     // so an acknowledged change survives kill -9 and power loss.
     exec("PRAGMA journal_mode=WAL");
     exec("PRAGMA synchronous=FULL");
-    exec("CREATE TABLE IF NOT EXISTS counters(name TEXT PRIMARY KEY, value INTEGER NOT NULL)");
-    exec("CREATE TABLE IF NOT EXISTS hierarchies(id TEXT PRIMARY KEY, ord INTEGER NOT NULL, "
-         "name TEXT NOT NULL, input BLOB NOT NULL)");
-    // One row per version; `structure` (the analysed hierarchy) only on versions an analysis
-    // made, an edit's row holds its own state.
-    exec("CREATE TABLE IF NOT EXISTS versions(id TEXT NOT NULL, version INTEGER NOT NULL, "
-         "structure BLOB, state BLOB NOT NULL, PRIMARY KEY(id, version))");
+    migrate(path);
   }
   ~SqliteStore() override { sqlite3_close(db_); }
 
   std::vector<StoredEntry> list() override {
     std::lock_guard lock(mutex_);
     Statement s(db_,
-                "SELECT h.id, h.name, h.ord, COALESCE(MAX(v.version), 0) FROM hierarchies h "
-                "LEFT JOIN versions v ON v.id = h.id GROUP BY h.id ORDER BY h.ord");
+                "SELECT h.id, h.name, h.ord, COALESCE(MAX(v.version), 0), h.tenant "
+                "FROM hierarchies h LEFT JOIN versions v ON v.id = h.id GROUP BY h.id "
+                "ORDER BY h.ord");
     std::vector<StoredEntry> out;
-    while (s.step()) out.push_back({s.text(0), s.text(1), s.u64(2), s.u64(3)});
+    while (s.step()) out.push_back({s.text(0), s.text(1), s.u64(2), s.u64(3), s.text(4)});
     return out;
   }
 
@@ -236,11 +232,12 @@ class SqliteStore final : public Store {
     const std::string bytes = wire::encode_points(input, kLossless);
     std::lock_guard lock(mutex_);
     Transaction t(*this);
-    Statement(db_, "INSERT INTO hierarchies(id, ord, name, input) VALUES(?, ?, ?, ?)")
+    Statement(db_, "INSERT INTO hierarchies(id, ord, name, input, tenant) VALUES(?, ?, ?, ?, ?)")
         .bind(1, entry.id)
         .bind(2, entry.order)
         .bind(3, entry.name)
         .blob(4, bytes)
+        .bind(5, entry.tenant)
         .step();
     Statement(db_,
               "INSERT INTO counters(name, value) VALUES('last_order', ?) "
@@ -313,6 +310,54 @@ class SqliteStore final : public Store {
   }
 
  private:
+  // The schema's version, in SQLite's user_version: 0 (files of servers before owners, and new
+  // files), 2 with hierarchies.tenant. An older file is upgraded in place, in one transaction:
+  // its hierarchies belong to the default tenant. A newer one is refused, not guessed at.
+  static constexpr std::uint64_t kSchemaVersion = 2;
+
+  void migrate(const std::string& path) {
+    std::uint64_t found = 0;
+    {
+      Statement s(db_, "PRAGMA user_version");
+      if (s.step()) found = s.u64(0);
+    }
+    if (found > kSchemaVersion) {
+      throw StoreError("store: " + path + " has schema version " + std::to_string(found) +
+                       ", newer than this mps-server's " + std::to_string(kSchemaVersion));
+    }
+    Transaction t(*this);
+    exec("CREATE TABLE IF NOT EXISTS counters(name TEXT PRIMARY KEY, value INTEGER NOT NULL)");
+    // Appended, not "'" + ...: GCC 12's -Wrestrict false positive (bug 105329).
+    std::string default_tenant = "'";
+    default_tenant += kDefaultTenant;
+    default_tenant += "'";
+    std::string create = "CREATE TABLE IF NOT EXISTS hierarchies(id TEXT PRIMARY KEY, "
+                         "ord INTEGER NOT NULL, name TEXT NOT NULL, input BLOB NOT NULL, "
+                         "tenant TEXT NOT NULL DEFAULT ";
+    create += default_tenant;
+    create += ")";
+    exec(create.c_str());
+    // One row per version; `structure` (the analysed hierarchy) only on versions an analysis
+    // made, an edit's row holds its own state.
+    exec("CREATE TABLE IF NOT EXISTS versions(id TEXT NOT NULL, version INTEGER NOT NULL, "
+         "structure BLOB, state BLOB NOT NULL, PRIMARY KEY(id, version))");
+    bool has_tenant = false;
+    {
+      Statement columns(db_, "SELECT 1 FROM pragma_table_info('hierarchies') "
+                             "WHERE name = 'tenant'");
+      has_tenant = columns.step();
+    }
+    if (!has_tenant) {
+      std::string add = "ALTER TABLE hierarchies ADD COLUMN tenant TEXT NOT NULL DEFAULT ";
+      add += default_tenant;
+      exec(add.c_str());
+    }
+    std::string version = "PRAGMA user_version = ";
+    version += std::to_string(kSchemaVersion);
+    exec(version.c_str());
+    t.commit();
+  }
+
   // BEGIN IMMEDIATE .. COMMIT; rolled back if not committed.
   class Transaction {
    public:

@@ -26,6 +26,7 @@ struct StoredEntry {
   std::string name;
   std::uint64_t order = 0;    ///< creation order; ids are "h" + order
   std::uint64_t version = 0;  ///< latest stored version (0: not analysed)
+  std::string tenant;         ///< the owner (kDefaultTenant for hierarchies stored before owners)
 };
 
 /// A stored version: the hierarchy it reads (its analysis) and its own state.
