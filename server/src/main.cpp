@@ -4,6 +4,9 @@
 //
 // The first line on stdout is "listening on HOST:PORT". SIGTERM or SIGINT shuts down cleanly:
 // followers are woken, in-flight calls get a short grace period and are then cancelled.
+// --tls-cert/--tls-key serve TLS (--tls-client-ca: mutual TLS), --tokens turns on bearer tokens,
+// tenants and roles; without --tokens only a loopback address is served unless
+// --insecure-no-auth says otherwise.
 
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
@@ -11,6 +14,7 @@
 #include <grpcpp/resource_quota.h>
 #include <pthread.h>
 #include <signal.h>
+#include <sys/stat.h>
 
 #include <CLI/CLI.hpp>
 #include <algorithm>
@@ -26,10 +30,12 @@
 #include <string>
 #include <thread>
 
+#include "auth.h"
 #include "mps/huge_pages.h"
 #include "registry.h"
 #include "service.h"
 #include "store.h"
+#include "tls.h"
 
 int main(int argc, char** argv) {
   // Analyses touch hundreds of MiB of fresh memory; on huge pages that costs a small fraction of
@@ -51,8 +57,37 @@ int main(int argc, char** argv) {
   double drain_seconds = 0;
   int max_threads = 256;
   std::string store_url;
-  app.add_option("--listen", listen, "HOST:PORT to listen on; port 0 picks a free port")
+  mps::server::TlsFiles tls;
+  std::string tokens_path;
+  bool insecure_no_auth = false;
+  app.add_option("--listen", listen,
+                 "HOST:PORT to listen on; port 0 picks a free port. Without --tokens only a "
+                 "loopback address (127.0.0.0/8, ::1, localhost) unless --insecure-no-auth")
       ->capture_default_str();
+  CLI::Option* cert_option =
+      app.add_option("--tls-cert", tls.cert,
+                     "serve TLS with this PEM certificate chain (the server's first); needs "
+                     "--tls-key");
+  CLI::Option* key_option =
+      app.add_option("--tls-key", tls.key, "PEM private key of --tls-cert (unencrypted)");
+  cert_option->needs(key_option);
+  key_option->needs(cert_option);
+  app.add_option("--tls-client-ca", tls.client_ca,
+                 "mutual TLS: require a client certificate signed by these PEM roots (needs "
+                 "--tls-cert)")
+      ->needs(cert_option);
+  CLI::Option* tokens_option = app.add_option(
+      "--tokens", tokens_path,
+      "turn on authentication: FILE has one 'TOKEN TENANT ROLE' a line (ROLE reader or editor; "
+      "blank lines and # comments skipped). Every call of mps.v1.Mps then needs "
+      "'authorization: Bearer TOKEN' (UNAUTHENTICATED otherwise); readers may not upload, "
+      "analyse, edit or delete (PERMISSION_DENIED); a tenant sees only its own hierarchies, and "
+      "--max-hierarchies, --max-streams and --max-follow-streams hold per tenant. Health and "
+      "reflection stay open");
+  app.add_flag("--insecure-no-auth", insecure_no_auth,
+               "without --tokens, listen on a non-loopback address all the same: anyone who "
+               "reaches it may read, change and delete every hierarchy")
+      ->excludes(tokens_option);
   app.add_option("--store", store_url,
                  "sqlite:PATH keeps every hierarchy (input, analysis, each edit's version) in an "
                  "SQLite database, written before each change is acknowledged, read back after "
@@ -64,7 +99,8 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(1) << 20));
   app.add_option("--max-hierarchies", limits.max_hierarchies,
-                 "most hierarchies held at once (List answers them all in one message)")
+                 "most hierarchies held at once, per tenant with --tokens (List answers them all "
+                 "in one message)")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(1) << 20));
   app.add_option("--memory-budget-mb", budget_mb,
@@ -74,7 +110,7 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(1) << 30));
   app.add_option("--max-streams", limits.max_concurrent_streams,
-                 "most concurrent level streams, followers included")
+                 "most concurrent level streams, followers included (per tenant with --tokens)")
       ->capture_default_str()
       ->check(CLI::Range(1, 1 << 16));
   CLI::Option* follow_option = app.add_option(
@@ -145,6 +181,41 @@ int main(int argc, char** argv) {
   }
   const std::string host = listen.substr(0, colon);
 
+  // Who may call: tokens, or nobody beyond this machine unless the operator says so.
+  std::shared_ptr<const mps::server::TokenTable> tokens;
+  if (!tokens_path.empty()) {
+    try {
+      tokens = std::make_shared<const mps::server::TokenTable>(
+          mps::server::TokenTable::load(tokens_path));
+    } catch (const std::invalid_argument& e) {
+      std::cerr << "mps-server: " << e.what() << "\n";
+      return 2;
+    }
+    struct stat info {};
+    if (stat(tokens_path.c_str(), &info) == 0 && (info.st_mode & S_IROTH) != 0) {
+      std::cerr << "mps-server: warning: the tokens file " << tokens_path
+                << " is readable by every user (chmod o-r)\n";
+    }
+    if (tls.cert.empty() && !mps::server::loopback_host(host)) {
+      std::cerr << "mps-server: warning: without --tls-cert, tokens travel unencrypted to "
+                << host << "\n";
+    }
+  } else if (!mps::server::loopback_host(host) && !insecure_no_auth) {
+    std::cerr << "mps-server: refusing to listen on " << host
+              << " without --tokens (anyone who reaches it could read, change and delete every "
+                 "hierarchy): give --tokens FILE, a loopback address, or --insecure-no-auth\n";
+    return 2;
+  }
+  std::shared_ptr<grpc::ServerCredentials> credentials = grpc::InsecureServerCredentials();
+  if (!tls.cert.empty()) {
+    try {
+      credentials = mps::server::tls_credentials(tls);
+    } catch (const std::invalid_argument& e) {
+      std::cerr << "mps-server: " << e.what() << "\n";
+      return 2;
+    }
+  }
+
   std::unique_ptr<mps::server::Store> store;
   if (!store_url.empty()) {
     try {
@@ -165,16 +236,19 @@ int main(int argc, char** argv) {
     return 1;
   }
   mps::server::Registry& registry = *registry_holder;
-  mps::server::MpsService service(registry);
+  mps::server::MpsService service(registry, mps::server::Access(tokens));
   grpc::EnableDefaultHealthCheckService(true);
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
   int port = 0;
-  builder.AddListeningPort(listen, grpc::InsecureServerCredentials(), &port);
+  builder.AddListeningPort(listen, credentials, &port);
   // No SO_REUSEPORT: with it gRPC 1.51 clones each listener, and a clone of HOST:0 binds a port of
   // its own that nobody is told of (issue 17); a second server on the same port would also take
   // half of this one's connections silently instead of failing to start.
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
+  // Request headers up to 64 KiB reach the handlers, which answer an authorization value over
+  // 4 KiB UNAUTHENTICATED (auth.h); beyond, gRPC answers RESOURCE_EXHAUSTED before any handler.
+  builder.AddChannelArgument(GRPC_ARG_MAX_METADATA_SIZE, 64 << 10);
   builder.SetMaxReceiveMessageSize(static_cast<int>(limits.max_message_bytes));
   builder.SetMaxSendMessageSize(static_cast<int>(limits.max_message_bytes));
   // Dead peers: a ping every 30 s on an idle connection, gone after 10 s without an answer, so a

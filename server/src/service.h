@@ -1,6 +1,8 @@
 #pragma once
-// The gRPC face of the server: a thin synchronous service. Each handler converts its request in
-// one place, calls the plain functions of logic.h and maps errors with to_status().
+// The gRPC face of the server: a thin synchronous service. Each handler first admits its caller
+// (admit(): the bearer token and the role its RPC needs, see auth.h, and the owner of the
+// hierarchy it names), converts its request in one place, calls the plain functions of logic.h
+// with the caller's tenant, and maps errors with to_status().
 //
 // Why the synchronous API rather than callback reactors: every long RPC (Analyze, StreamLevels)
 // is CPU-bound synthesis or analysis that needs a thread of its own anyway; in a sync handler it
@@ -11,6 +13,7 @@
 #include <condition_variable>
 #include <mutex>
 
+#include "auth.h"
 #include "mps/v1/mps.grpc.pb.h"
 #include "registry.h"
 #include "watchdog.h"
@@ -19,7 +22,9 @@ namespace mps::server {
 
 class MpsService final : public v1::Mps::Service {
  public:
-  explicit MpsService(Registry& registry) : registry_(registry) {}
+  /// Without an `access` of tokens, every caller is the default tenant's editor.
+  explicit MpsService(Registry& registry, Access access = Access())
+      : registry_(registry), access_(std::move(access)) {}
   /// Waits (up to `deadline`) for analyses still computing after their calls returned (a
   /// cancelled analysis stops at its next progress report). False if some still run: the caller
   /// must then not destroy the registry (exit the process instead).
@@ -45,7 +50,14 @@ class MpsService final : public v1::Mps::Service {
                            grpc::ServerWriter<v1::ExportLevelResponse>* writer) override;
 
  private:
+  /// The first step of every handler: the caller of this call of `method` (UNAUTHENTICATED,
+  /// PERMISSION_DENIED, see Access::admit) and, with an `id`, the owner of that hierarchy
+  /// (NOT_FOUND otherwise, as for an id never issued).
+  Caller admit(const grpc::ServerContext& context, std::string_view method,
+               const std::string* id = nullptr) const;
+
   Registry& registry_;
+  Access access_;
   CallWatchdog watchdog_;
   // Analyses run on threads of their own, so that their calls answer a cancellation or a
   // shutdown at once whatever the core is doing; counted here for wait_for_analyses.
