@@ -65,13 +65,44 @@ void check(const grpc::Status& status) {
   }
 }
 
-// One channel per process; every call gets its own context with the global deadline.
+std::string read_file(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw CommandError("cannot open '" + path + "'");
+  return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
+}
+
+// Plaintext, or TLS (--tls, --ca; --cert and --key for mutual TLS).
+std::shared_ptr<grpc::ChannelCredentials> channel_credentials(const GlobalOptions& g) {
+  if (g.cert.empty() != g.key.empty()) throw CommandError("--cert and --key go together");
+  if (!g.tls && g.ca.empty() && g.cert.empty()) return grpc::InsecureChannelCredentials();
+  // Empty roots: gRPC's default, $GRPC_DEFAULT_SSL_ROOTS_FILE_PATH or its roots.pem.
+  grpc::SslCredentialsOptions options;
+  if (!g.ca.empty()) options.pem_root_certs = read_file(g.ca);
+  if (!g.cert.empty()) {
+    options.pem_cert_chain = read_file(g.cert);
+    options.pem_private_key = read_file(g.key);
+  }
+  return grpc::SslCredentials(options);
+}
+
+// One channel per process; every call gets its own context with the global deadline and, with a
+// token, its authorization.
 class Connection {
  public:
   explicit Connection(const GlobalOptions& g) : timeout_(g.timeout_seconds) {
+    if (!g.token.empty()) {
+      // gRPC sends only printable ASCII in a text header; say so instead of failing the call.
+      for (const char c : g.token) {
+        if (c <= ' ' || c > '~') {
+          throw CommandError("the token (--token or $MPS_TOKEN) must be printable ASCII without "
+                             "spaces");
+        }
+      }
+      authorization_ = "Bearer " + g.token;
+    }
     grpc::ChannelArguments args;
     args.SetMaxReceiveMessageSize(8 << 20);
-    channel_ = grpc::CreateCustomChannel(g.server, grpc::InsecureChannelCredentials(), args);
+    channel_ = grpc::CreateCustomChannel(g.server, channel_credentials(g), args);
     stub_ = v1::Mps::NewStub(channel_);
   }
   v1::Mps::Stub& stub() { return *stub_; }
@@ -80,20 +111,16 @@ class Connection {
     auto context = std::make_unique<grpc::ClientContext>();
     context->set_deadline(std::chrono::system_clock::now() +
                           std::chrono::microseconds(static_cast<long long>(timeout_ * 1e6)));
+    if (!authorization_.empty()) context->AddMetadata("authorization", authorization_);
     return context;
   }
 
  private:
   double timeout_;
+  std::string authorization_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::Mps::Stub> stub_;
 };
-
-std::string read_file(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) throw CommandError("cannot open '" + path + "'");
-  return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
-}
 
 void write_file(const std::string& path, const std::string& bytes) {
   std::ofstream out(path, std::ios::binary);

@@ -20,6 +20,11 @@ struct GlobalOptions {
   std::string server = "127.0.0.1:50051";  ///< HOST:PORT (or $MPS_SERVER)
   double timeout_seconds = 60;             ///< deadline of every call
   bool json = false;                       ///< machine-readable output
+  /// Sent as "authorization: Bearer TOKEN" on every call when not empty (or $MPS_TOKEN).
+  std::string token;
+  bool tls = false;         ///< TLS with the system's roots (implied by ca, cert)
+  std::string ca;           ///< PEM roots to verify the server with (TLS)
+  std::string cert, key;    ///< PEM client certificate and key, for mutual TLS
 };
 
 struct UploadOptions {

@@ -1,9 +1,11 @@
 // mps: command-line client of mps-server.
 //
-//   mps [--server HOST:PORT] [--timeout S] [--json] <command> ...
+//   mps [--server HOST:PORT] [--timeout S] [--json] [--token T] [--tls | --ca FILE]
+//       [--cert FILE --key FILE] <command> ...
 //
-// Every call carries a deadline (--timeout). On any error the exit status is non-zero and one
-// line "mps: error: CODE: reason" goes to stderr.
+// Every call carries a deadline (--timeout) and, with --token (or $MPS_TOKEN), the header
+// "authorization: Bearer T". On any error the exit status is non-zero and one line
+// "mps: error: CODE: reason" goes to stderr.
 
 #include <CLI/CLI.hpp>
 #include <cstdlib>
@@ -27,6 +29,24 @@ int main(int argc, char** argv) {
       ->check(CLI::PositiveNumber)
       ->multi_option_policy(CLI::MultiOptionPolicy::TakeLast);
   app.add_flag("--json", g.json, "machine-readable output: one JSON object on stdout");
+  if (const char* env = std::getenv("MPS_TOKEN")) g.token = env;
+  app.add_option("--token", g.token,
+                 "send 'authorization: Bearer TOKEN' on every call, for a server with --tokens "
+                 "(default $MPS_TOKEN)")
+      ->multi_option_policy(CLI::MultiOptionPolicy::TakeLast);
+  app.add_flag("--tls", g.tls,
+               "connect with TLS, verifying the server with the system's roots (gRPC's "
+               "roots.pem, or $GRPC_DEFAULT_SSL_ROOTS_FILE_PATH)");
+  app.add_option("--ca", g.ca, "connect with TLS, verifying the server with these PEM roots")
+      ->check(CLI::ExistingFile);
+  CLI::Option* cert = app.add_option(
+      "--cert", g.cert, "mutual TLS: this PEM client certificate (implies TLS; needs --key)")
+      ->check(CLI::ExistingFile);
+  CLI::Option* key =
+      app.add_option("--key", g.key, "mutual TLS: the PEM private key of --cert")
+          ->check(CLI::ExistingFile);
+  cert->needs(key);
+  key->needs(cert);
 
   UploadOptions upload;
   auto* c_upload = app.add_subcommand("upload", "upload a point set (.ply .drc .obj .off .xyz)");
