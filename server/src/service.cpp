@@ -35,12 +35,14 @@ grpc::Status guarded(Body&& body) {
 
 }  // namespace
 
-Caller MpsService::admit(const grpc::ServerContext& context, std::string_view method,
+Caller MpsService::admit(const grpc::ServerContext* context, std::string_view method,
                          const std::string* id) const {
   std::vector<std::string_view> authorization;
-  const auto [first, last] = context.client_metadata().equal_range("authorization");
-  for (auto it = first; it != last; ++it) {
-    authorization.emplace_back(it->second.data(), it->second.size());
+  if (context != nullptr) {  // null: a test calling the handler directly, with no metadata
+    const auto [first, last] = context->client_metadata().equal_range("authorization");
+    for (auto it = first; it != last; ++it) {
+      authorization.emplace_back(it->second.data(), it->second.size());
+    }
   }
   Caller caller = access_.admit(method, authorization);
   if (id != nullptr) registry_.check_owner(*id, caller.tenant);
@@ -51,7 +53,7 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
                                 grpc::ServerReader<v1::UploadRequest>* reader,
                                 v1::UploadResponse* response) {
   return guarded([&] {
-    const Caller caller = admit(*context, "Upload");
+    const Caller caller = admit(context, "Upload");
     const Limits& limits = registry_.limits();
     // A client that sends too slowly holds this thread: the watchdog cancels it.
     const auto watch = watchdog_.watch(context, limits.upload_idle_timeout, limits.upload_timeout);
@@ -146,7 +148,7 @@ bool MpsService::wait_for_analyses(std::chrono::steady_clock::time_point deadlin
 grpc::Status MpsService::Analyze(grpc::ServerContext* context, const v1::AnalyzeRequest* request,
                                  grpc::ServerWriter<v1::AnalyzeResponse>* writer) {
   return guarded([&] {
-    admit(*context, "Analyze", &request->id());
+    admit(context, "Analyze", &request->id());
     const auto job = std::make_shared<AnalysisJob>();
     {
       std::lock_guard lock(analyses_mutex_);
@@ -255,7 +257,7 @@ grpc::Status MpsService::StreamLevels(grpc::ServerContext* context,
                                       const v1::StreamLevelsRequest* request,
                                       grpc::ServerWriter<v1::StreamLevelsResponse>* writer) {
   return guarded([&] {
-    const Caller caller = admit(*context, "StreamLevels", &request->id());
+    const Caller caller = admit(context, "StreamLevels", &request->id());
     const Registry::StreamSlot slot = registry_.acquire_stream(request->follow(), caller.tenant);
     // The snapshot is taken once: this part of the stream reads one version whatever lands.
     Snapshot snapshot = registry_.snapshot(request->id(), request->version());
@@ -290,7 +292,7 @@ grpc::Status MpsService::StreamLevels(grpc::ServerContext* context,
 grpc::Status MpsService::Edit(grpc::ServerContext* context, const v1::EditRequest* request,
                               v1::EditResponse* response) {
   return guarded([&] {
-    admit(*context, "Edit", &request->id());
+    admit(context, "Edit", &request->id());
     auto writer_lock = registry_.lock_writer(request->id());
     const Snapshot snapshot = registry_.snapshot(request->id());
     if (request->expected_version() != 0 && request->expected_version() != snapshot.version) {
@@ -329,7 +331,7 @@ grpc::Status MpsService::Edit(grpc::ServerContext* context, const v1::EditReques
 grpc::Status MpsService::GetInfo(grpc::ServerContext* context, const v1::GetInfoRequest* request,
                                  v1::HierarchyInfo* response) {
   return guarded([&] {
-    admit(*context, "GetInfo", &request->id());
+    admit(context, "GetInfo", &request->id());
     fill_info(registry_.view(request->id()), response);
     return grpc::Status::OK;
   });
@@ -338,7 +340,7 @@ grpc::Status MpsService::GetInfo(grpc::ServerContext* context, const v1::GetInfo
 grpc::Status MpsService::List(grpc::ServerContext* context, const v1::ListRequest* request,
                               v1::ListResponse* response) {
   return guarded([&] {
-    const Caller caller = admit(*context, "List");
+    const Caller caller = admit(context, "List");
     list_page(registry_.list(caller.tenant), *request, response);
     return grpc::Status::OK;
   });
@@ -347,7 +349,7 @@ grpc::Status MpsService::List(grpc::ServerContext* context, const v1::ListReques
 grpc::Status MpsService::Delete(grpc::ServerContext* context, const v1::DeleteRequest* request,
                                 v1::DeleteResponse* response) {
   return guarded([&] {
-    admit(*context, "Delete", &request->id());
+    admit(context, "Delete", &request->id());
     registry_.remove(request->id());
     response->set_id(request->id());
     return grpc::Status::OK;
@@ -358,7 +360,7 @@ grpc::Status MpsService::ExportLevel(grpc::ServerContext* context,
                                      const v1::ExportLevelRequest* request,
                                      grpc::ServerWriter<v1::ExportLevelResponse>* writer) {
   return guarded([&] {
-    admit(*context, "ExportLevel", &request->id());
+    admit(context, "ExportLevel", &request->id());
     const Snapshot snapshot = registry_.snapshot(request->id());
     const std::string ply = export_level(*snapshot.model, int(request->level()), request->ascii(),
                                          request->double_precision());

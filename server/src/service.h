@@ -52,8 +52,8 @@ class MpsService final : public v1::Mps::Service {
  private:
   /// The first step of every handler: the caller of this call of `method` (UNAUTHENTICATED,
   /// PERMISSION_DENIED, see Access::admit) and, with an `id`, the owner of that hierarchy
-  /// (NOT_FOUND otherwise, as for an id never issued).
-  Caller admit(const grpc::ServerContext& context, std::string_view method,
+  /// (NOT_FOUND otherwise, as for an id never issued). A null `context` carries no metadata.
+  Caller admit(const grpc::ServerContext* context, std::string_view method,
                const std::string* id = nullptr) const;
 
   Registry& registry_;
