@@ -33,3 +33,16 @@ add_dependencies(hardening_test mps mps-server)
 target_compile_definitions(hardening_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 17 §2: TLS (certificates made with openssl at setup), tokens, roles and tenants. Labelled
+# service like the others; the prefix picks them alone: ctest -R '^security\.'.
+add_executable(security_test security_test.cpp)
+target_link_libraries(security_test PRIVATE mps_server_lib mps_wire mps_test_support
+                                            GTest::gtest_main)
+gtest_discover_tests(security_test TEST_PREFIX "security." DISCOVERY_TIMEOUT 60
+                     PROPERTIES LABELS service TIMEOUT 120)
+add_dependencies(service_tests security_test)
+add_dependencies(security_test mps mps-server)
+target_compile_definitions(security_test PRIVATE
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")

@@ -259,14 +259,16 @@ class Server {
   std::unique_ptr<Child> child_;
 };
 
-/// Runs the client against `server` with --json, waits, captures output.
+/// Runs the client against `server` with --json, waits, captures output. `options` go before
+/// the subcommand on every run (--token T, --ca FILE ...).
 class Client {
  public:
-  Client(const Server& server, std::filesystem::path dir)
-      : address_(server.address()), dir_(std::move(dir)) {}
+  Client(const Server& server, std::filesystem::path dir, std::vector<std::string> options = {})
+      : address_(server.address()), dir_(std::move(dir)), options_(std::move(options)) {}
 
   std::unique_ptr<Child> start(const std::vector<std::string>& args, bool json = true) {
     std::vector<std::string> argv = {MPS_CLIENT_BIN, "--server", address_, "--timeout", "60"};
+    argv.insert(argv.end(), options_.begin(), options_.end());
     if (json) argv.push_back("--json");
     argv.insert(argv.end(), args.begin(), args.end());
     const std::string stem = (dir_ / ("client-" + std::to_string(next_++))).string();
@@ -295,6 +297,7 @@ class Client {
  private:
   std::string address_;
   std::filesystem::path dir_;
+  std::vector<std::string> options_;
   int next_ = 0;
 };
 
