@@ -1,12 +1,14 @@
 """The mps.v1 client: upload, analyse, stream levels into numpy arrays, edit.
 
-Every call has a deadline (the client's `timeout`, seconds, unless a call is given its own);
+Every call has a deadline (the client's `timeout`, seconds, unless a call is given its own) and,
+with a token, the metadata "authorization: Bearer TOKEN" that mps-server --tokens asks for;
 errors raise MpsError, which keeps the gRPC status code.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Callable, Iterator, Optional, Sequence
 
 import grpc
@@ -101,12 +103,39 @@ def _affine(transform) -> mps_pb2.AffineTransform:
 
 
 class Client:
-    """A connection to an mps-server, e.g. Client("127.0.0.1:50051")."""
+    """A connection to an mps-server, e.g. Client("127.0.0.1:50051").
 
-    def __init__(self, target: str, timeout: float = 60.0):
+    token: sent as "authorization: Bearer TOKEN" on every call (default: $MPS_TOKEN, if set).
+    ca: a PEM file of roots: TLS, verifying the server with them; tls=True: TLS with gRPC's
+    default roots. cert and key: PEM files of a client certificate, for mutual TLS (implies TLS).
+    """
+
+    def __init__(self, target: str, timeout: float = 60.0, token: Optional[str] = None,
+                 ca: Optional[str] = None, tls: bool = False, cert: Optional[str] = None,
+                 key: Optional[str] = None):
         self.timeout = timeout
-        self.channel = grpc.insecure_channel(
-            target, options=[("grpc.max_receive_message_length", 8 << 20)])
+        if token is None:
+            token = os.environ.get("MPS_TOKEN") or None
+        if token is not None and not all(" " < c <= "~" for c in token):
+            raise ValueError("the token must be printable ASCII without spaces")
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        if (cert is None) != (key is None):
+            raise ValueError("cert and key go together")
+        options = [("grpc.max_receive_message_length", 8 << 20)]
+        if tls or ca is not None or cert is not None:
+
+            def read(path):
+                if path is None:
+                    return None
+                with open(path, "rb") as f:
+                    return f.read()
+
+            credentials = grpc.ssl_channel_credentials(
+                root_certificates=read(ca), private_key=read(key),
+                certificate_chain=read(cert))
+            self.channel = grpc.secure_channel(target, credentials, options=options)
+        else:
+            self.channel = grpc.insecure_channel(target, options=options)
         self.stub = mps_pb2_grpc.MpsStub(self.channel)
 
     def close(self) -> None:
@@ -120,7 +149,7 @@ class Client:
 
     def _call(self, method, request, timeout: Optional[float] = None):
         try:
-            return method(request, timeout=timeout or self.timeout)
+            return method(request, timeout=timeout or self.timeout, metadata=self._metadata)
         except grpc.RpcError as e:
             raise MpsError.from_rpc(e) from None
 
@@ -166,7 +195,8 @@ class Client:
         summary = None
         try:
             for message in self.stub.Analyze(mps_pb2.AnalyzeRequest(id=id, options=options),
-                                             timeout=timeout or self.timeout):
+                                             timeout=timeout or self.timeout,
+                                             metadata=self._metadata):
                 if message.HasField("progress") and progress is not None:
                     progress(message.progress)
                 elif message.HasField("summary"):
@@ -223,7 +253,8 @@ class Client:
             band_factors=list(band_factors), accepted_encodings=[encoding])
         if target is not None:
             request.target_level = target
-        call = self.stub.StreamLevels(request, timeout=timeout or self.timeout)
+        call = self.stub.StreamLevels(request, timeout=timeout or self.timeout,
+                                      metadata=self._metadata)
         try:
             yield from _assemble(call)
         except grpc.RpcError as e:

@@ -1,6 +1,7 @@
 """Starts mps-server ($MPS_SERVER_BIN) on a free loopback port, as the C++ e2e tests do."""
 
 import os
+import shutil
 import signal
 import subprocess
 
@@ -44,3 +45,23 @@ def bumpy_sphere(n: int) -> np.ndarray:
     unit = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
     radius = 1 + 0.08 * np.sin(3 * unit[:, 0]) * np.cos(2 * unit[:, 1] + unit[:, 2])
     return unit * radius[:, None]
+
+
+def make_pki(folder: str) -> dict:
+    """A throwaway CA (ca.pem) and a server certificate it signs for 127.0.0.1 and localhost
+    (server.pem, server.key), made with openssl; raises FileNotFoundError without openssl."""
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        raise FileNotFoundError("openssl")
+    path = lambda name: os.path.join(folder, name)
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"]
+    run = lambda *args: subprocess.run([openssl, *args], check=True, capture_output=True)
+    run("req", "-x509", *ec, "-keyout", path("ca.key"), "-out", path("ca.pem"), "-days", "2",
+        "-subj", "/CN=mps test CA", "-addext", "basicConstraints=critical,CA:TRUE")
+    run("req", *ec, "-keyout", path("server.key"), "-out", path("server.csr"),
+        "-subj", "/CN=localhost")
+    with open(path("server.ext"), "w") as f:
+        f.write("subjectAltName=IP:127.0.0.1,DNS:localhost\nextendedKeyUsage=serverAuth\n")
+    run("x509", "-req", "-in", path("server.csr"), "-CA", path("ca.pem"), "-CAkey", path("ca.key"),
+        "-set_serial", "2", "-days", "2", "-out", path("server.pem"), "-extfile", path("server.ext"))
+    return {name: path(name) for name in ("ca.pem", "server.pem", "server.key")}

@@ -1,12 +1,14 @@
 """mps_client against a real mps-server: upload, analysis, levels as numpy arrays, edits."""
 
+import os
+import tempfile
 import unittest
 
 import grpc
 import numpy as np
 
 from mps_client import Client, MpsError, pb
-from server_process import ServerProcess, bumpy_sphere
+from server_process import ServerProcess, bumpy_sphere, make_pki
 
 POINTS = 3000
 
@@ -188,6 +190,64 @@ class Editing(unittest.TestCase):
         with self.assertRaises(MpsError) as e:
             self.client.list_page(page_token="not-a-token")
         self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
+
+
+class WithTokensAndTls(unittest.TestCase):
+    """Against mps-server --tokens over TLS: the token travels on every call, the role and the
+    tenant hold, health needs no token."""
+
+    EDITOR, READER, OTHER = "py-editor-token-0001", "py-reader-token-0002", "py-other-token-0003"
+
+    @classmethod
+    def setUpClass(cls):
+        cls.folder = tempfile.TemporaryDirectory()
+        try:
+            cls.pki = make_pki(cls.folder.name)
+        except FileNotFoundError:
+            raise unittest.SkipTest("openssl is not installed")
+        tokens = os.path.join(cls.folder.name, "tokens")
+        with open(tokens, "w") as f:
+            f.write(f"# tenant py\n{cls.EDITOR} py editor\n{cls.READER} py reader\n"
+                    f"{cls.OTHER} other editor\n")
+        os.chmod(tokens, 0o600)
+        cls.server = ServerProcess("--tokens", tokens, "--tls-cert", cls.pki["server.pem"],
+                                   "--tls-key", cls.pki["server.key"])
+
+    @classmethod
+    def tearDownClass(cls):
+        assert cls.server.stop() == 0, "the server did not stop cleanly"
+        cls.folder.cleanup()
+
+    def client(self, token=None) -> Client:
+        return Client(self.server.address, timeout=60, token=token, ca=self.pki["ca.pem"])
+
+    def test_tokens_roles_and_tenants(self):
+        points = bumpy_sphere(500)
+        with self.client(self.EDITOR) as editor, self.client(self.READER) as reader, \
+                self.client(self.OTHER) as other, self.client() as anonymous:
+            id = editor.upload(points, name="mine").id
+            editor.analyze(id, levels=2, min_level_points=50)
+            self.assertEqual([h.id for h in reader.list()], [id])
+            self.assertEqual(len(list(reader.stream_levels(id))), len(reader.info(id).levels))
+            with self.assertRaises(MpsError) as e:
+                reader.upload(points)
+            self.assertEqual(e.exception.code, grpc.StatusCode.PERMISSION_DENIED)
+            self.assertEqual(e.exception.info.reason, pb.ErrorInfo.ROLE_NOT_PERMITTED)
+            with self.assertRaises(MpsError) as e:
+                anonymous.list()
+            self.assertEqual(e.exception.code, grpc.StatusCode.UNAUTHENTICATED)
+            self.assertEqual(e.exception.info.reason, pb.ErrorInfo.AUTHENTICATION_REQUIRED)
+            self.assertTrue(anonymous.health())
+            # Another tenant neither lists nor reaches it.
+            self.assertEqual(other.list(), [])
+            with self.assertRaises(MpsError) as e:
+                other.info(id)
+            self.assertEqual(e.exception.code, grpc.StatusCode.NOT_FOUND)
+        # Without the CA, TLS does not verify.
+        with Client(self.server.address, timeout=5, token=self.EDITOR, tls=True) as untrusting:
+            with self.assertRaises(MpsError) as e:
+                untrusting.list()
+            self.assertEqual(e.exception.code, grpc.StatusCode.UNAVAILABLE)
 
 
 if __name__ == "__main__":
