@@ -5,24 +5,28 @@
 // ErrorInfo details) come back as the server sent them.
 //
 //   node bridge/bridge.mjs --server HOST:PORT [--listen 127.0.0.1:8080] [--token T] [--ca FILE]
+//                          [--cert FILE --key FILE]
 //
-// --token adds "authorization: Bearer T" to calls that carry no authorization of their own;
-// --ca makes the upstream connection TLS, verified against FILE. (mps-server has neither tokens
-// nor TLS yet: the header simply travels.) The first line on stdout is
-// "listening on http://HOST:PORT".
+// --token adds "authorization: Bearer T" to calls that carry no authorization of their own (for
+// mps-server --tokens, which answers UNAUTHENTICATED without one); --ca makes the upstream
+// connection TLS, verified against FILE (mps-server --tls-cert), and --cert/--key present a client
+// certificate (mps-server --tls-client-ca). The bridge checks no token itself: whoever reaches it
+// calls with its --token, so listen on loopback or give each user their own authorization header.
+// The first line on stdout is "listening on http://HOST:PORT".
 import { readFileSync } from "node:fs";
 import http from "node:http";
 import { dirname, join } from "node:path";
 import { fileURLToPath } from "node:url";
-import { createClient } from "@connectrpc/connect";
+import { ConnectError, createClient } from "@connectrpc/connect";
 import { connectNodeAdapter, createGrpcTransport } from "@connectrpc/connect-node";
 import { Mps } from "../gen/mps/v1/mps_pb.js";
 
 const usage =
-  "usage: bridge.mjs --server HOST:PORT [--listen HOST:PORT] [--token TOKEN] [--ca FILE]";
+  "usage: bridge.mjs --server HOST:PORT [--listen HOST:PORT] [--token TOKEN] [--ca FILE] " +
+  "[--cert FILE --key FILE]";
 
 function parseArgs(argv) {
-  const options = { server: "", listen: "127.0.0.1:8080", token: "", ca: "" };
+  const options = { server: "", listen: "127.0.0.1:8080", token: "", ca: "", cert: "", key: "" };
   for (let i = 0; i < argv.length; i++) {
     const name = argv[i].replace(/^--/, "");
     if (name === "help" || name === "h") {
@@ -37,6 +41,10 @@ function parseArgs(argv) {
   }
   if (!options.server) {
     console.error(`bridge: --server is required\n${usage}`);
+    process.exit(2);
+  }
+  if (!options.cert !== !options.key) {
+    console.error(`bridge: --cert and --key go together\n${usage}`);
     process.exit(2);
   }
   return options;
@@ -55,6 +63,19 @@ function callOptions(context, token) {
   return { headers, signal: context.signal, timeoutMs: context.timeoutMs() };
 }
 
+// An upstream error as the browser gets it: code, message and details, without the gRPC
+// response's own headers (content-type: application/grpc, grpc-status ...), which would replace
+// the Connect error's and leave a unary error unreadable ("HTTP 404").
+function relayed(error) {
+  const e = ConnectError.from(error);
+  for (const name of [...e.metadata.keys()]) {
+    if (name.startsWith("grpc-") || name.startsWith("content-") || name === "date") {
+      e.metadata.delete(name);
+    }
+  }
+  return e;
+}
+
 // One forwarding implementation per method of `service`, by its kind alone.
 export function forwarder(service, client, token) {
   const implementation = {};
@@ -63,13 +84,22 @@ export function forwarder(service, client, token) {
     switch (method.methodKind) {
       case "unary":
       case "client_streaming":
-        implementation[method.localName] = (input, context) =>
-          call(input, callOptions(context, token));
+        implementation[method.localName] = async (input, context) => {
+          try {
+            return await call(input, callOptions(context, token));
+          } catch (error) {
+            throw relayed(error);
+          }
+        };
         break;
       case "server_streaming":
       case "bidi_streaming":
         implementation[method.localName] = async function* (input, context) {
-          yield* call(input, callOptions(context, token));
+          try {
+            yield* call(input, callOptions(context, token));
+          } catch (error) {
+            throw relayed(error);
+          }
         };
         break;
     }
@@ -106,9 +136,16 @@ function serveStatic(request, response) {
 
 function main() {
   const options = parseArgs(process.argv.slice(2));
+  const tls = Boolean(options.ca || options.cert);
+  const nodeOptions = {};
+  if (options.ca) nodeOptions.ca = readFileSync(options.ca);
+  if (options.cert) {
+    nodeOptions.cert = readFileSync(options.cert);
+    nodeOptions.key = readFileSync(options.key);
+  }
   const transport = createGrpcTransport({
-    baseUrl: `${options.ca ? "https" : "http"}://${options.server}`,
-    nodeOptions: options.ca ? { ca: readFileSync(options.ca) } : {},
+    baseUrl: `${tls ? "https" : "http"}://${options.server}`,
+    nodeOptions,
   });
   const client = createClient(Mps, transport);
   const handler = connectNodeAdapter({

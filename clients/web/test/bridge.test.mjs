@@ -1,9 +1,13 @@
 // The bridge alone, against a stand-in gRPC upstream that reports what reached it: the
 // authorization header passes through (the caller's, else --token's), so do the deadline and the
-// messages, and an upstream error comes back with its code, message and ErrorInfo.
+// messages, and an upstream error comes back with its code, message and ErrorInfo. Then against a
+// real mps-server ($MPS_SERVER_BIN) with --tokens over TLS (a CA made here with openssl), reached
+// with --ca and --token.
 //
 //   node --test test/bridge.test.mjs
-import { spawn } from "node:child_process";
+import { execFileSync, spawn } from "node:child_process";
+import { existsSync, mkdtempSync, rmSync, writeFileSync } from "node:fs";
+import { tmpdir } from "node:os";
 import http2 from "node:http2";
 import { after, before, test } from "node:test";
 import assert from "node:assert/strict";
@@ -17,6 +21,21 @@ const web = join(dirname(fileURLToPath(import.meta.url)), "..");
 let upstream;
 let bridge;
 let client;
+
+// Starts a program whose first line on stdout is "listening on ADDRESS"; resolves to
+// [child, ADDRESS].
+function started(command, argv) {
+  const child = spawn(command, argv, { stdio: ["ignore", "pipe", "inherit"] });
+  return new Promise((resolve, reject) => {
+    let out = "";
+    child.stdout.on("data", (d) => {
+      out += d;
+      const m = out.match(/listening on (\S+)/);
+      if (m) resolve([child, m[1]]);
+    });
+    child.on("exit", (code) => reject(new Error(`${command} exited with ${code}`)));
+  });
+}
 
 before(async () => {
   upstream = http2.createServer(
@@ -87,4 +106,57 @@ test("a stream's messages, then its error with the ErrorInfo, come back", async 
     },
   );
   assert.deepEqual(received.map((m) => [m.id, m.version]), [["h3", 3n]]);
+});
+
+const serverBin = process.env.MPS_SERVER_BIN;
+let openssl = "";
+try {
+  execFileSync("openssl", ["version"], { stdio: "ignore" });
+  openssl = "openssl";
+} catch {}
+
+test("through --ca and --token to mps-server --tokens over TLS", {
+  skip: !serverBin || !existsSync(serverBin) ? "MPS_SERVER_BIN not set" : !openssl ? "no openssl" : false,
+}, async () => {
+  const dir = mkdtempSync(join(tmpdir(), "mps-bridge-"));
+  const path = (name) => join(dir, name);
+  const ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"];
+  const run = (...args) => execFileSync(openssl, args, { stdio: "ignore" });
+  run("req", "-x509", ...ec, "-keyout", path("ca.key"), "-out", path("ca.pem"), "-days", "2",
+    "-subj", "/CN=mps test CA", "-addext", "basicConstraints=critical,CA:TRUE");
+  run("req", ...ec, "-keyout", path("server.key"), "-out", path("server.csr"), "-subj", "/CN=localhost");
+  writeFileSync(path("server.ext"), "subjectAltName=IP:127.0.0.1,DNS:localhost\nextendedKeyUsage=serverAuth\n");
+  run("x509", "-req", "-in", path("server.csr"), "-CA", path("ca.pem"), "-CAkey", path("ca.key"),
+    "-set_serial", "2", "-days", "2", "-out", path("server.pem"), "-extfile", path("server.ext"));
+  writeFileSync(path("tokens"), "web-reader-token-0001 web reader\n", { mode: 0o600 });
+  const children = [];
+  try {
+    const [server, address] = await started(serverBin, ["--listen", "127.0.0.1:0", "--tokens", path("tokens"),
+      "--tls-cert", path("server.pem"), "--tls-key", path("server.key")]);
+    children.push(server);
+    const [secured, url] = await started(process.execPath, [join(web, "bridge", "bridge.mjs"), "--server", address,
+      "--listen", "127.0.0.1:0", "--ca", path("ca.pem"), "--token", "web-reader-token-0001"]);
+    children.push(secured);
+    const through = createClient(Mps, createConnectTransport({ baseUrl: url, httpVersion: "1.1", useBinaryFormat: true }));
+    // The bridge's token authenticates: the tenant's (empty) list, and NOT_FOUND for an id.
+    const list = await through.list({}, { timeoutMs: 30_000 });
+    assert.equal(list.hierarchies.length, 0);
+    await assert.rejects(through.getInfo({ id: "h1" }, { timeoutMs: 30_000 }), (error) => {
+      assert.equal(ConnectError.from(error).code, Code.NotFound, ConnectError.from(error).message);
+      return true;
+    });
+    // A caller's own authorization wins, and mps-server refuses an unknown token.
+    await assert.rejects(
+      through.list({}, { headers: { authorization: "Bearer not-a-token-of-this-server" }, timeoutMs: 30_000 }),
+      (error) => {
+        const e = ConnectError.from(error);
+        assert.equal(e.code, Code.Unauthenticated);
+        assert.equal(e.findDetails(ErrorInfoSchema)[0]?.reason, ErrorInfo_Reason.AUTHENTICATION_REQUIRED);
+        return true;
+      },
+    );
+  } finally {
+    for (const child of children) child.kill("SIGTERM");
+    rmSync(dir, { recursive: true, force: true });
+  }
 });
