@@ -33,17 +33,21 @@ int main(int argc, char** argv) {
   app.add_option("--token", g.token,
                  "send 'authorization: Bearer TOKEN' on every call, for a server with --tokens "
                  "(default $MPS_TOKEN)")
+      ->type_name("TOKEN")
       ->multi_option_policy(CLI::MultiOptionPolicy::TakeLast);
   app.add_flag("--tls", g.tls,
                "connect with TLS, verifying the server with the system's roots (gRPC's "
                "roots.pem, or $GRPC_DEFAULT_SSL_ROOTS_FILE_PATH)");
   app.add_option("--ca", g.ca, "connect with TLS, verifying the server with these PEM roots")
+      ->type_name("FILE")
       ->check(CLI::ExistingFile);
   CLI::Option* cert = app.add_option(
       "--cert", g.cert, "mutual TLS: this PEM client certificate (implies TLS; needs --key)")
+      ->type_name("FILE")
       ->check(CLI::ExistingFile);
   CLI::Option* key =
       app.add_option("--key", g.key, "mutual TLS: the PEM private key of --cert")
+          ->type_name("FILE")
           ->check(CLI::ExistingFile);
   cert->needs(key);
   key->needs(cert);
@@ -79,7 +83,8 @@ int main(int argc, char** argv) {
   auto* c_info = app.add_subcommand("info", "describe a hierarchy");
   c_info->add_option("ID", info_id, "hierarchy id")->required();
 
-  auto* c_list = app.add_subcommand("list", "list the server's hierarchies");
+  auto* c_list = app.add_subcommand(
+      "list", "list the server's hierarchies (with tokens, those of the token's tenant)");
 
   const auto add_transfer = [](CLI::App* c, TransferOptions& t) {
     c->add_option("--mode", t.mode, "points | details")->capture_default_str();

@@ -45,7 +45,10 @@ int main(int argc, char** argv) {
   app.footer(
       "At start the server re-executes itself once with GLIBC_TUNABLES=glibc.malloc.hugetlb=1 "
       "(malloc on transparent huge pages); GLIBC_TUNABLES=glibc.malloc.hugetlb=0 or "
-      "MPS_NO_HUGE_PAGES=1 keeps it from doing so.");
+      "MPS_NO_HUGE_PAGES=1 keeps it from doing so.\n\nSecurity: without --tokens every caller is "
+      "one tenant with every right, so the server listens on loopback only unless "
+      "--insecure-no-auth; with --tokens, --tls-cert and --tls-key, serve anything beyond loopback "
+      "(README.md, Security).");
   std::string listen = "127.0.0.1:50051";
   mps::server::Limits limits;
   std::size_t max_upload_mb = limits.max_upload_bytes >> 20;
@@ -67,14 +70,17 @@ int main(int argc, char** argv) {
   CLI::Option* cert_option =
       app.add_option("--tls-cert", tls.cert,
                      "serve TLS with this PEM certificate chain (the server's first); needs "
-                     "--tls-key");
+                     "--tls-key")
+          ->type_name("FILE");
   CLI::Option* key_option =
-      app.add_option("--tls-key", tls.key, "PEM private key of --tls-cert (unencrypted)");
+      app.add_option("--tls-key", tls.key, "PEM private key of --tls-cert (unencrypted)")
+          ->type_name("FILE");
   cert_option->needs(key_option);
   key_option->needs(cert_option);
   app.add_option("--tls-client-ca", tls.client_ca,
                  "mutual TLS: require a client certificate signed by these PEM roots (needs "
                  "--tls-cert)")
+      ->type_name("FILE")
       ->needs(cert_option);
   CLI::Option* tokens_option = app.add_option(
       "--tokens", tokens_path,
@@ -83,7 +89,7 @@ int main(int argc, char** argv) {
       "'authorization: Bearer TOKEN' (UNAUTHENTICATED otherwise); readers may not upload, "
       "analyse, edit or delete (PERMISSION_DENIED); a tenant sees only its own hierarchies, and "
       "--max-hierarchies, --max-streams and --max-follow-streams hold per tenant. Health and "
-      "reflection stay open");
+      "reflection stay open")->type_name("FILE");
   app.add_flag("--insecure-no-auth", insecure_no_auth,
                "without --tokens, listen on a non-loopback address all the same: anyone who "
                "reaches it may read, change and delete every hierarchy")
