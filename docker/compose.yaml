@@ -1,14 +1,39 @@
-# Runs mps-server on port 50051:  docker compose -f docker/compose.yaml up --build
-# Then, from the host:             build/client/mps --server 127.0.0.1:50051 list
+# Runs mps-server on port 50051, with TLS, tokens and a durable store:
+#   cp docker/tokens.example docker/tokens   # then write real tokens in it (git ignores it)
+#   docker compose -f docker/compose.yaml up --build
+# At the first start the entry point makes a self-signed certificate in the data volume (unless
+# the mps_tls_cert and mps_tls_key secrets below are uncommented and point to files of yours).
+# Then, from the host:
+#   docker compose -f docker/compose.yaml cp mps-server:/var/lib/mps/tls/server.pem .
+#   build/client/mps --server localhost:50051 --ca server.pem --token "$TOKEN" list
+# The image runs as a system user: the files behind the secrets must be readable by it (compose
+# mounts them with the host file's permissions).
 services:
   mps-server:
     build:
       context: ..
       dockerfile: docker/Dockerfile
     image: mps:latest
-    command: ["--listen", "0.0.0.0:50051", "--memory-budget-mb", "4096", "--max-streams", "64"]
+    command: ["--listen", "0.0.0.0:50051", "--tokens", "/run/secrets/mps_tokens",
+              "--store", "sqlite:/var/lib/mps/mps.db",
+              "--memory-budget-mb", "4096", "--max-streams", "64"]
+    secrets:
+      - mps_tokens
+      # - mps_tls_cert
+      # - mps_tls_key
+    volumes:
+      - mps-data:/var/lib/mps
     ports:
       - "50051:50051"
     stop_signal: SIGTERM
     stop_grace_period: 10s
     restart: unless-stopped
+secrets:
+  mps_tokens:
+    file: ./tokens
+  # mps_tls_cert:
+  #   file: ./tls/server.pem
+  # mps_tls_key:
+  #   file: ./tls/server.key
+volumes:
+  mps-data:
