@@ -10,7 +10,7 @@ packages=(
   libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   libeigen3-dev libnanoflann-dev libdraco-dev draco
   libgtest-dev libgmock-dev libbenchmark-dev
-  libcli11-dev libpng-dev libsqlite3-dev
+  libcli11-dev libpng-dev libsqlite3-dev libssl-dev openssl
   python3-grpcio python3-numpy python3-protobuf
   gnuplot-nox jq
 )
