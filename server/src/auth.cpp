@@ -22,11 +22,18 @@ struct RpcRole {
   std::string_view method;
   Role role;
 };
+// clang-format off
 constexpr RpcRole kRpcRoles[] = {
-    {"Upload", Role::kEditor}, {"Analyze", Role::kEditor},     {"StreamLevels", Role::kReader},
-    {"Edit", Role::kEditor},   {"GetInfo", Role::kReader},     {"List", Role::kReader},
-    {"Delete", Role::kEditor}, {"ExportLevel", Role::kReader},
+    {"Upload",       Role::kEditor},
+    {"Analyze",      Role::kEditor},
+    {"StreamLevels", Role::kReader},
+    {"Edit",         Role::kEditor},
+    {"GetInfo",      Role::kReader},
+    {"List",         Role::kReader},
+    {"Delete",       Role::kEditor},
+    {"ExportLevel",  Role::kReader},
 };
+// clang-format on
 
 bool permits(Role have, Role need) { return have == Role::kEditor || need == Role::kReader; }
 
