@@ -4,10 +4,11 @@
 # serves it until interrupted.
 #
 #   scripts/viewer.sh --server HOST:PORT [--listen 127.0.0.1:8080] [--token TOKEN] [--ca FILE]
+#                     [--cert FILE --key FILE]
 #
 # http://LISTEN/?id=ID opens hierarchy ID and streams it; &encoding=draco asks for Draco payloads.
 # --token sends "authorization: Bearer TOKEN" upstream on calls without their own authorization
-# header, --ca makes the upstream connection TLS (mps-server checks neither yet).
+# header (mps-server --tokens), --ca makes the upstream connection TLS, --cert/--key mutual TLS.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -18,8 +19,8 @@ while (($#)); do
   case $1 in
     --server) server=$2; shift 2 ;;
     --listen) listen=$2; shift 2 ;;
-    --token|--ca) bridge_args+=("$1" "$2"); shift 2 ;;
-    -h|--help) sed -n '2,11s/^# \{0,1\}//p' "$0"; exit 0 ;;
+    --token|--ca|--cert|--key) bridge_args+=("$1" "$2"); shift 2 ;;
+    -h|--help) sed -n '2,12s/^# \{0,1\}//p' "$0"; exit 0 ;;
     *) echo "viewer: unknown argument $1 (--help)" >&2; exit 2 ;;
   esac
 done
