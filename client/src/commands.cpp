@@ -193,6 +193,7 @@ v1::StreamLevelsRequest stream_request(const std::string& id, int start, int tar
   v1::StreamLevelsRequest request;
   request.set_id(id);
   request.set_version(t.version);
+  request.set_any_order(t.any_order);
   request.set_start_level(std::uint32_t(std::max(0, start)));
   if (target >= 0) request.set_target_level(std::uint32_t(target));
   if (t.mode == "points") {
@@ -204,6 +205,7 @@ v1::StreamLevelsRequest stream_request(const std::string& id, int start, int tar
   }
   request.mutable_quantization()->set_lossless(t.lossless);
   if (!t.lossless) request.mutable_quantization()->set_position_bits(t.bits);
+  request.mutable_quantization()->set_spacing_relative(t.spacing_bits);
   for (double f : t.scale) request.add_band_factors(f);
   // Draco is the default (an empty list); raw floats for points, details stay details.
   if (t.encoding == "raw32" || t.encoding == "raw64") {

@@ -53,6 +53,8 @@ struct TransferOptions {
   std::vector<double> scale;    ///< band factors for this transfer
   std::string encoding = "draco";  ///< draco | raw32 | raw64: levels sent as points
   std::uint64_t version = 0;    ///< version to read (0: the current one)
+  bool any_order = false;       ///< points mode: levels may arrive reordered (kd-tree Draco)
+  bool spacing_bits = false;    ///< points mode: coarser levels quantized relative to spacing
 };
 
 struct FetchOptions {

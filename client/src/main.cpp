@@ -75,6 +75,12 @@ int main(int argc, char** argv) {
         ->excludes(lossless);
     c->add_option("--scale", t.scale, "band factors f0,f1,... for this transfer")
         ->delimiter(',');
+    c->add_flag("--any-order", t.any_order,
+                "points mode: let each level's points arrive in any order (Draco's kd-tree "
+                "encoding, about 40 % fewer bytes when quantized); files then hold that order");
+    c->add_flag("--spacing-bits", t.spacing_bits,
+                "points mode: coarser levels get fewer position bits, the same error relative "
+                "to their point spacing as the finest level (--bits)");
     c->add_option("--version", t.version,
                   "version to read, the current one or an older one still held (default: the "
                   "current)");

@@ -57,9 +57,11 @@ int add_attribute(draco::PointCloud& pc, draco::GeometryAttribute::Type type, in
   return id;
 }
 
-std::string encode(const draco::PointCloud& pc, draco::ExpertEncoder& encoder, int speed) {
-  // Sequential encoding keeps point order; kd-tree encoding would reorder the points.
-  encoder.SetEncodingMethod(draco::POINT_CLOUD_SEQUENTIAL_ENCODING);
+std::string encode(const draco::PointCloud& pc, draco::ExpertEncoder& encoder, int speed,
+                   bool kd_tree = false) {
+  // Sequential encoding keeps point order; kd-tree encoding reorders the points.
+  encoder.SetEncodingMethod(kd_tree ? draco::POINT_CLOUD_KD_TREE_ENCODING
+                                    : draco::POINT_CLOUD_SEQUENTIAL_ENCODING);
   encoder.SetSpeedOptions(clamp_speed(speed), clamp_speed(speed));
   draco::EncoderBuffer buffer;
   const draco::Status status = encoder.EncodeToBuffer(&buffer);
@@ -252,7 +254,8 @@ std::string encode_points(const PointSet& points, const PointEncoding& encoding)
       encoder.SetAttributeQuantization(normal_id, clamp_bits(encoding.normal_bits, "normal"));
     }
   }
-  return encode(pc, encoder, encoding.speed);
+  return encode(pc, encoder, encoding.speed,
+                encoding.any_order && encoding.precision == Precision::kQuantized);
 }
 
 PointSet decode_points(std::string_view bytes) {

@@ -73,13 +73,20 @@ struct StreamRun {
   std::vector<wire::ReceivedLevel> levels;
 };
 
+// `progressive`: positions only, in any order, coarser levels quantized relative to their
+// spacing (what a viewer asks for; issue 16 §1).
 StreamRun stream(v1::Mps::Stub& stub, const std::string& id, v1::TransferMode mode, bool lossless,
-                 int bits) {
+                 int bits, bool progressive = false) {
   v1::StreamLevelsRequest request;
   request.set_id(id);
   request.set_mode(mode);
   request.mutable_quantization()->set_lossless(lossless);
   if (!lossless) request.mutable_quantization()->set_position_bits(std::uint32_t(bits));
+  if (progressive) {
+    request.set_positions_only(true);
+    request.set_any_order(true);
+    request.mutable_quantization()->set_spacing_relative(true);
+  }
   grpc::ClientContext context;
   context.set_deadline(std::chrono::system_clock::now() + std::chrono::minutes(5));
   StreamRun run;
@@ -371,6 +378,7 @@ int main(int argc, char** argv) {
     std::string name;
     v1::TransferMode mode;
     bool lossless;
+    bool progressive = false;
     double first_ms = 0, last_ms = 0;
     std::size_t bytes = 0;
     double rms_server = 0, rms_input = 0;
@@ -378,7 +386,9 @@ int main(int argc, char** argv) {
   std::vector<Row> rows = {{"points, quantized", v1::TRANSFER_MODE_POINTS, false},
                            {"details, quantized", v1::TRANSFER_MODE_DETAILS, false},
                            {"points, lossless", v1::TRANSFER_MODE_POINTS, true},
-                           {"details, lossless", v1::TRANSFER_MODE_DETAILS, true}};
+                           {"details, lossless", v1::TRANSFER_MODE_DETAILS, true},
+                           {"points, positions, any order, spacing bits", v1::TRANSFER_MODE_POINTS,
+                            false, true}};
   stream(*stub, id, v1::TRANSFER_MODE_POINTS, false, bits);  // warm the channel
   for (Row& row : rows) {
     std::vector<double> first, last;
@@ -388,7 +398,7 @@ int main(int argc, char** argv) {
       // so every stream measures a first viewer (encoding included), as before the cache.
       registry.install(id, version, outcome.model);
       ++version;
-      run = stream(*stub, id, row.mode, row.lossless, bits);
+      run = stream(*stub, id, row.mode, row.lossless, bits, row.progressive);
       first.push_back(run.first_ms);
       last.push_back(run.last_ms);
     }
@@ -396,9 +406,18 @@ int main(int argc, char** argv) {
     row.last_ms = median(last);
     row.bytes = run.bytes;
     const PointSet& got = run.levels.back().points;
+    if (row.progressive) continue;  // reordered: no point-to-point error (see the budget below)
     row.rms_server = point_error(got.positions, model.level(finest).positions, finest_side).rms;
     row.rms_input = point_error(got.positions, input.positions, finest_side).rms;
   }
+  // One download of the finest level at the same bits: draco_encoder -point_cloud -qp BITS -cl 7
+  // (positions, kd-tree), the reference of the progressive budget.
+  wire::PointEncoding single;
+  single.position_bits = bits;
+  single.with_normals = false;
+  single.any_order = true;
+  single.speed = 3;
+  const std::size_t single_shot = wire::encode_points(model.level(finest), single).size();
   server->Shutdown();
 
   const auto kd = draco_single_shot(input, true);
@@ -422,10 +441,14 @@ int main(int argc, char** argv) {
               bits, repeats);
   for (std::size_t i = 0; i < rows.size(); ++i) {
     const Row& r = rows[i];
+    char rms[96] = "\"finest_rms_vs_server\": null, \"finest_rms_vs_input\": null";  // reordered
+    if (!r.progressive) {
+      std::snprintf(rms, sizeof rms, "\"finest_rms_vs_server\": %.3g, \"finest_rms_vs_input\": %.3g",
+                    r.rms_server, r.rms_input);
+    }
     std::printf("    {\"stream\": \"%s\", \"first_level_ms\": %.2f, \"last_level_ms\": %.2f, "
-                "\"bytes\": %zu, \"finest_rms_vs_server\": %.3g, \"finest_rms_vs_input\": %.3g}%s\n",
-                r.name.c_str(), r.first_ms, r.last_ms, r.bytes, r.rms_server, r.rms_input,
-                i + 1 < rows.size() ? "," : "");
+                "\"bytes\": %zu, %s}%s\n",
+                r.name.c_str(), r.first_ms, r.last_ms, r.bytes, rms, i + 1 < rows.size() ? "," : "");
   }
   std::printf("  ],\n  \"server_cpu_per_viewer\": {\"viewers\": %d, \"rounds\": %d, "
               "\"cold_first_stream_ms\": %.2f, \"one_stream_ms\": %.2f, \"concurrent_ms\": %.2f, "
@@ -433,6 +456,11 @@ int main(int argc, char** argv) {
               viewer_cost.viewers, viewer_cost.rounds, viewer_cost.cold_first_ms,
               viewer_cost.one_ms, viewer_cost.many_ms, viewer_cost.per_viewer_ms,
               viewer_cost.many_wall_ms);
+  std::printf("  \"single_shot_finest_positions_bytes\": %zu, \"progressive_over_single_shot\": "
+              "%.3f, \"bits_per_point\": {\"single_shot\": %.2f, \"progressive_stream\": %.2f},\n",
+              single_shot, double(rows[4].bytes) / double(single_shot),
+              8.0 * double(single_shot) / double(model.level(finest).size()),
+              8.0 * double(rows[4].bytes) / double(model.level(finest).size()));
   std::printf("  \"draco_single_shot_at_details_error\": {\"kd_tree_bytes\": %.0f, "
               "\"sequential_bytes\": %.0f, \"details_over_kd_tree\": %.3f, "
               "\"details_over_sequential\": %.3f}\n}\n",
@@ -443,8 +471,20 @@ int main(int argc, char** argv) {
   std::printf("| stream (%d bits when quantized) | first level | last level decoded | bytes | "
               "finest RMS vs server | vs input |\n|---|---|---|---|---|---|\n", bits);
   for (const Row& r : rows) {
+    if (r.progressive) {
+      std::printf("| %s | %.1f ms | %.1f ms | %zu | reordered | reordered |\n", r.name.c_str(),
+                  r.first_ms, r.last_ms, r.bytes);
+      continue;
+    }
     std::printf("| %s | %.1f ms | %.1f ms | %zu | %.3g | %.3g |\n", r.name.c_str(), r.first_ms,
                 r.last_ms, r.bytes, r.rms_server, r.rms_input);
+  }
+  std::printf("\n| the whole stream against one download of the finest level (%d bits, positions, "
+              "kd-tree, -cl 7: %zu bytes, %.2f bits per point) | bytes | ratio |\n|---|---|---|\n",
+              bits, single_shot, 8.0 * double(single_shot) / double(model.level(finest).size()));
+  for (const Row& r : rows) {
+    std::printf("| %s | %zu | %.2f |\n", r.name.c_str(), r.bytes,
+                double(r.bytes) / double(single_shot));
   }
   std::printf("\n| Draco once over the input (positions) at details mode's RMS %.3g | bytes | "
               "details / Draco |\n|---|---|---|\n", details.rms_server);

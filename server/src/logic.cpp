@@ -125,8 +125,9 @@ std::size_t moved_points(const PointSet& before, const PointSet& after) {
 // Every parameter of an encoding, spelled out (doubles in hex: exact), as a cache key.
 std::string points_key(const wire::PointEncoding& e) {
   char buf[96];
-  std::snprintf(buf, sizeof buf, "points p%d b%d n%d s%d %s", int(e.precision), e.position_bits,
-                e.normal_bits, e.speed, e.with_normals ? "+normals" : "-normals");
+  std::snprintf(buf, sizeof buf, "points p%d b%d n%d s%d %s %s", int(e.precision),
+                e.position_bits, e.normal_bits, e.speed, e.with_normals ? "+normals" : "-normals",
+                e.any_order ? "any-order" : "ordered");
   return buf;
 }
 
@@ -413,6 +414,15 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
     }
     plan.points.with_normals = false;
   }
+  plan.spacing_relative = plan.mode == v1::TRANSFER_MODE_POINTS && !q.lossless() &&
+                          q.spacing_relative();
+  plan.quantization.set_spacing_relative(plan.spacing_relative);
+  if (request.any_order()) {
+    if (plan.mode != v1::TRANSFER_MODE_POINTS) {
+      throw InvalidInput("any_order needs points mode: details refer to the levels' order");
+    }
+    plan.points.any_order = true;
+  }
   plan.points_encoding = negotiate_points_encoding(request, plan.mode, q.lossless());
   plan.details.with_delta_tilde = plan.synthesis.variant == SynthesisVariant::kFast;
   constexpr std::size_t kMaxChunk = std::size_t(1) << 20;
@@ -542,6 +552,12 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
     if (level < plan.start_level) continue;
     const double ready_ms = ms_since(start);
     wire::PointEncoding encoding = plan.points;
+    if (plan.spacing_relative && level < plan.target_level) {
+      // Spacing grows as 1/sqrt(points) on a surface: half a bit less per doubling of it.
+      const double ratio = double(model.level(plan.target_level).size()) / double(points->size());
+      const int fewer = int(std::lround(0.5 * std::log2(std::max(ratio, 1.0))));
+      encoding.position_bits = std::max(1, encoding.position_bits - fewer);
+    }
     if (level == plan.last_points_level && budget.base_bits > 0) {
       encoding.position_bits = budget.base_bits;
       encoding.normal_bits = std::max(encoding.normal_bits, budget.normal_bits);

@@ -89,6 +89,8 @@ struct StreamPlan {
   /// the request's accepted encodings.
   v1::LevelEncoding points_encoding = v1::LEVEL_ENCODING_DRACO;
   wire::PointEncoding points;  ///< Draco's settings, when points_encoding is DRACO
+  /// Quantization.spacing_relative: coarser levels get fewer position bits (points mode).
+  bool spacing_relative = false;
   wire::DetailEncoding details;
   /// Bits of detail scalars over their range; 0 shares points mode's finest-level error over the
   /// levels (see DetailsBudget in logic.cpp).

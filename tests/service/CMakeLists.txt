@@ -40,3 +40,6 @@ add_dependencies(versions_test mps mps-server)
 target_compile_definitions(versions_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 16 §1: a progressive points stream against one download of the finest level.
+mps_service_test(byte_budget_test mps_server_lib mps_wire)

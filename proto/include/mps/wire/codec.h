@@ -35,9 +35,14 @@ struct PointEncoding {
   int speed = 5;
   /// Send the set's normals, when it has them.
   bool with_normals = true;
+  /// The points may come back in another order (kQuantized only): Draco's kd-tree encoding,
+  /// which codes positions as a spatial subdivision instead of one prediction per point, in
+  /// about 60 % of the sequential bytes. Sequential otherwise, keeping the order indices need.
+  bool any_order = false;
 };
 
-/// A Draco point cloud with POSITION and, when present and asked for, NORMAL, in point order.
+/// A Draco point cloud with POSITION and, when present and asked for, NORMAL, in point order
+/// (unless encoding.any_order).
 /// Deterministic: the same points and encoding give the same bytes.
 std::string encode_points(const PointSet& points, const PointEncoding& encoding = {});
 
