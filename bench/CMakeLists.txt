@@ -5,9 +5,33 @@
 add_executable(mps-bench
   main.cpp
   multiscale.cpp
+  pcl_peer.cpp
   report.cpp
   sysinfo.cpp
 )
+# The PCL peer (issue 15): one pcl::MovingLeastSquares pass beside our analysis and synthesis,
+# where libpcl-dev is installed. Optional: without it pcl_peer.cpp reports that it is absent, and
+# nothing else (build, tests) needs PCL. PCL's own package (find_package(PCL COMPONENTS common
+# search kdtree surface)) is not used: on Debian 12 it loads VTK's, whose VTK::mpi names an
+# MPI::MPI_C target that nothing defines, an error at generate time that would break every build
+# on a machine with libpcl-dev. The peer needs the headers and four libraries (the MLS and kd-tree
+# templates it uses are instantiated in them).
+find_path(MPS_PCL_INCLUDE_DIR pcl/surface/mls.h
+          PATH_SUFFIXES pcl-1.15 pcl-1.14 pcl-1.13 pcl-1.12 pcl-1.11 pcl-1.10)
+set(_mps_pcl_libraries)
+foreach(_component surface search kdtree common)
+  find_library(MPS_PCL_${_component}_LIBRARY pcl_${_component})
+  list(APPEND _mps_pcl_libraries ${MPS_PCL_${_component}_LIBRARY})
+endforeach()
+if(MPS_PCL_INCLUDE_DIR AND NOT _mps_pcl_libraries MATCHES "NOTFOUND")
+  message(STATUS "mps-bench: PCL found (${MPS_PCL_INCLUDE_DIR}), the PCL MLS peer is built")
+  set_source_files_properties(pcl_peer.cpp PROPERTIES COMPILE_DEFINITIONS MPS_HAVE_PCL=1)
+  # SYSTEM: PCL's headers are not held to our warnings.
+  target_include_directories(mps-bench SYSTEM PRIVATE ${MPS_PCL_INCLUDE_DIR})
+  target_link_libraries(mps-bench PRIVATE ${_mps_pcl_libraries})
+else()
+  message(STATUS "mps-bench: no PCL (libpcl-dev), the PCL MLS peer is left out")
+endif()
 # core/src for parallel.h (ScopedThreads): the baseline runs its loops like the core's.
 target_include_directories(mps-bench PRIVATE ${CMAKE_CURRENT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/core/src)
 target_link_libraries(mps-bench PRIVATE mps_core OpenMP::OpenMP_CXX Threads::Threads)

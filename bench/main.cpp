@@ -32,6 +32,7 @@
 #include "mps/knn.h"
 #include "mps/normals.h"
 #include "multiscale.h"
+#include "pcl_peer.h"
 #include "report.h"
 #include "sysinfo.h"
 
@@ -70,6 +71,10 @@ struct Options {
   int threads = 0;  ///< for everything but the threads table; 0 = every core
   int repeat = 3;
   bool quick = false;
+  /// Alternating pairs (ours, then one PCL MLS pass) on the Igea stand-in and happy-1m; 0: none.
+  int pcl_pairs = 3;
+  /// Models of the PCL peer: names of models in the run; "igea" is the Igea stand-in.
+  std::vector<std::string> pcl_models{"igea", "happy-1m"};
   std::string json_path;
   std::string markdown_path;
   std::string plot_dir;  ///< where time_vs_points.{dat,png} go; "" = no plot
@@ -98,6 +103,12 @@ R"(usage: mps-bench [options] [extra.ply ...]
   --threads N             threads of every other run (default 0 = every core)
   --repeat N              timed repetitions, best kept (default 3; 1 above 500k points)
   --quick                 repeat 1, no happy-1m full model, scaling fractions 0.3,1 only
+  --pcl-pairs N           alternating pairs of (our analysis and exact synthesis, one PCL
+                          MovingLeastSquares pass) on the Igea stand-in and happy-1m, medians
+                          of the ratios reported (default 3; 0 or --no-pcl: none; needs a build
+                          with PCL)
+  --pcl-models a,b        models of the PCL peer (default igea,happy-1m; "igea" = the stand-in)
+  --no-pcl                no PCL peer
   --json FILE             write the JSON results
   --markdown FILE         write the Markdown report (text after the notes marker is kept)
   --plot-dir DIR          write time_vs_points.dat/.png there (needs gnuplot)
@@ -160,6 +171,9 @@ Options parse(int argc, char** argv) {
     else if (a == "--threads") o.threads = std::stoi(need(i));
     else if (a == "--repeat") o.repeat = std::max(1, std::stoi(need(i)));
     else if (a == "--quick") o.quick = true;
+    else if (a == "--pcl-pairs") o.pcl_pairs = std::max(0, std::stoi(need(i)));
+    else if (a == "--no-pcl") o.pcl_pairs = 0;
+    else if (a == "--pcl-models") o.pcl_models = split_list(need(i));
     else if (a == "--json") o.json_path = need(i);
     else if (a == "--markdown") o.markdown_path = need(i);
     else if (a == "--plot-dir") o.plot_dir = need(i);
@@ -168,6 +182,7 @@ Options parse(int argc, char** argv) {
   }
   if (o.quick) {
     o.repeat = 1;
+    o.pcl_pairs = std::min(o.pcl_pairs, 1);
     o.igea6 = false;
     std::vector<double> kept;
     for (double f : o.scaling_fractions) if (f >= 0.3) kept.push_back(f);
@@ -700,6 +715,107 @@ double num(const KeyValues& kv, const std::string& key) {
 }
 
 // ---------------------------------------------------------------------------------------------
+// The PCL peer (issue 15): ratios to one pcl::MovingLeastSquares pass, measured side by side.
+
+double median(std::vector<double> v) {
+  if (v.empty()) return NAN;
+  std::sort(v.begin(), v.end());
+  const std::size_t h = v.size() / 2;
+  return v.size() % 2 ? v[h] : (v[h - 1] + v[h]) / 2;
+}
+
+struct PeerReport {
+  std::string name;
+  std::size_t points = 0;
+  Scalar spacing = 0, radius = 0;
+  std::vector<double> analysis, synthesis, pcl, normals;  ///< seconds, one per pair
+  double analysis_ratio = NAN, analysis_without_normals_ratio = NAN, synthesis_ratio = NAN;
+  std::string error_message;
+};
+
+/// `pairs` alternating pairs on the raw input, as a user brings it: our full analysis (normals
+/// estimated inside it when the file has none) and exact synthesis of every level, and one PCL
+/// MLS pass (order 1, radius 3.5 x the mean nearest-neighbour spacing, 2 threads). Ours runs on
+/// the same thread count. Even pairs run ours first, odd ones PCL first, so that a drift of the
+/// machine's speed over the run weighs on both sides alike; the ratios are the medians of the
+/// pairs' ratios.
+PeerReport run_pcl_peer(const ModelInput& model, int pairs, Json& out) {
+  PeerReport rep;
+  rep.name = model.name;
+  rep.points = model.points.size();
+  const PclMlsSettings settings;
+  out["model"] = model.name;
+  out["points"] = model.points.size();
+  out["pcl"] = pcl_version();
+  out["polynomial_order"] = settings.polynomial_order;
+  out["threads"] = settings.threads;
+  out["compute_normals"] = settings.compute_normals;
+  std::cerr << "[mps-bench] PCL peer on " << model.name << " (" << pairs << " pairs)\n";
+  try {
+    rep.spacing = mean_spacing(model.points);
+    rep.radius = settings.radius_in_spacings * rep.spacing;
+    out["mean_nearest_neighbour_spacing"] = rep.spacing;
+    out["search_radius"] = rep.radius;
+    AnalysisOptions ao = model.analysis;
+    ao.threads = settings.threads;
+    SynthesisOptions so;
+    so.threads = settings.threads;
+    Json runs = Json::array();
+    std::vector<double> analysis_ratio, bare_ratio, synthesis_ratio;
+    for (int pair = 0; pair < pairs; ++pair) {
+      double analysis = 0, synthesis = 0, normals = 0;
+      PclMlsRun pcl;
+      const auto ours = [&] {
+        auto start = Clock::now();
+        AnalysisResult a = analyze(model.points, ao);
+        analysis = seconds_since(start);
+        for (const StageTime& st : a.stats.stages) {
+          if (st.stage == "normals") normals = st.seconds;
+        }
+        Hierarchy h = std::move(a.hierarchy);
+        a = AnalysisResult{};
+        start = Clock::now();
+        (void)synthesize(h, so);
+        synthesis = seconds_since(start);
+      };
+      if (pair % 2 == 0) ours();
+      pcl = run_pcl_mls(model.points, rep.radius, settings);
+      if (pair % 2 == 1) ours();
+      rep.analysis.push_back(analysis);
+      rep.synthesis.push_back(synthesis);
+      rep.pcl.push_back(pcl.seconds);
+      rep.normals.push_back(normals);
+      analysis_ratio.push_back(analysis / pcl.seconds);
+      bare_ratio.push_back((analysis - normals) / pcl.seconds);
+      synthesis_ratio.push_back(synthesis / pcl.seconds);
+      Json j = Json::object();
+      j["order"] = pair % 2 == 0 ? "ours first" : "PCL first";
+      j["analysis_seconds"] = analysis;
+      j["analysis_normals_seconds"] = normals;
+      j["synthesis_exact_seconds"] = synthesis;
+      j["pcl_mls_seconds"] = pcl.seconds;
+      j["pcl_mls_cpu_seconds"] = pcl.cpu_seconds;
+      j["pcl_output_points"] = pcl.output_points;
+      runs.push(j);
+      std::cerr << "[mps-bench]   pair " << pair << ": analysis " << analysis << " s, synthesis "
+                << synthesis << " s, PCL MLS " << pcl.seconds << " s\n";
+    }
+    out["pairs"] = runs;
+    rep.analysis_ratio = median(analysis_ratio);
+    rep.analysis_without_normals_ratio = median(bare_ratio);
+    rep.synthesis_ratio = median(synthesis_ratio);
+    out["median_ratio_analysis"] = rep.analysis_ratio;
+    out["median_ratio_analysis_without_normal_estimation"] = rep.analysis_without_normals_ratio;
+    out["median_ratio_synthesis_exact"] = rep.synthesis_ratio;
+  } catch (const std::exception& e) {
+    rep.error_message = e.what();
+    out["error"] = e.what();
+    std::cerr << "[mps-bench]   failed: " << e.what() << "\n";
+  }
+  return rep;
+}
+
+// ---------------------------------------------------------------------------------------------
 // Markdown
 
 std::string stage_table(const std::vector<StageTime>& stages, std::size_t points) {
@@ -872,6 +988,25 @@ int main(int argc, char** argv) {
     }
   }
 
+  // The PCL peer on the Igea stand-in and happy-1m.
+  std::vector<PeerReport> peers;
+  if (o.pcl_pairs > 0 && !pcl_available()) {
+    root["pcl_peer"]["skipped"] = std::string("PCL: ") + pcl_version();
+  } else if (o.pcl_pairs > 0) {
+    Json arr = Json::array();
+    for (const ModelInput& m : models) {
+      const bool is_igea = igea_index >= 0 && &m == &models[static_cast<std::size_t>(igea_index)];
+      const auto wanted = [&](const std::string& name) {
+        return std::find(o.pcl_models.begin(), o.pcl_models.end(), name) != o.pcl_models.end();
+      };
+      if (!(is_igea && wanted("igea")) && !wanted(m.name)) continue;
+      Json j = Json::object();
+      peers.push_back(run_pcl_peer(m, o.pcl_pairs, j));
+      arr.push(j);
+    }
+    root["pcl_peer"]["models"] = arr;
+  }
+
   // Scaling.
   struct ScalingRow { double fraction; KeyValues kv; };
   std::vector<ScalingRow> scaling_rows;
@@ -987,6 +1122,29 @@ int main(int argc, char** argv) {
     }
     md << "Targets (issues 2 and 4): on 134k–200k points analysis ≤ 1.0 s and synthesis ≤ 0.25 s; "
           "ratio ours / multiscale ≤ 0.4 (analysis) and ≤ 0.5 (synthesis).\n\n";
+  }
+
+  if (!peers.empty()) {
+    md << "## Beside one PCL MovingLeastSquares pass (" << pcl_version() << ")\n\n"
+          "Alternating pairs on the raw input: our full analysis (normal estimation included when "
+          "the file has none) and exact synthesis of every level, then one `pcl::MovingLeastSquares` "
+          "pass (polynomial order 1, search radius 3.5 × the mean nearest-neighbour spacing, normals "
+          "computed, kd-tree build included); both on 2 threads, the order swapped every pair. "
+          "Ratios are medians of the pairs' ratios. Targets (issue 15): analysis ≤ 1.5, synthesis ≤ 0.5.\n\n";
+    MarkdownTable t({"model", "points", "radius", "pairs", "analysis s", "synthesis s", "PCL MLS s",
+                     "analysis / PCL", "(without normals)", "synthesis / PCL"});
+    auto list = [](const std::vector<double>& v) {
+      std::string s;
+      for (std::size_t i = 0; i < v.size(); ++i) s += (i ? ", " : "") + fmt("%.2f", v[i]);
+      return s;
+    };
+    for (const PeerReport& r : peers) {
+      if (!r.error_message.empty()) { t.add({r.name, thousands(r.points), "failed: " + r.error_message}); continue; }
+      t.add({r.name, thousands(r.points), fmt("%.3g", r.radius), std::to_string(r.pcl.size()), list(r.analysis),
+             list(r.synthesis), list(r.pcl), fmt("%.2f", r.analysis_ratio), fmt("%.2f", r.analysis_without_normals_ratio),
+             fmt("%.2f", r.synthesis_ratio)});
+    }
+    md << t.str() << "\n";
   }
 
   if (!scaling_rows.empty()) {

@@ -26,7 +26,7 @@ fi
 
 out="$(mktemp -d)"
 trap 'rm -rf "$out"' EXIT
-timeout 240 "$bench" "${models[@]}" --quick --threads-list 1,2 \
+timeout 240 "$bench" "${models[@]}" --quick --threads-list 1,2 --pcl-models fandisk,generated-bumpy-sphere --pcl-pairs 1 \
   --scaling-model generated --scaling-fractions 0.5,1 --generated=4000 \
   --json "$out/results.json" --markdown "$out/results.md" >"$out/stdout.md" 2>"$out/stderr.log" || {
   echo "bench-smoke: mps-bench failed" >&2; cat "$out/stderr.log" >&2; exit 1; }
@@ -65,6 +65,10 @@ checks='
   and all(.scaling.runs[]; (has("error") | not) and .points > 0 and .analysis_seconds > 0
       and .synthesis_exact_seconds > 0 and .peak_rss_analysis_bytes > 0)
   and (.scaling.runs[0].points < .scaling.runs[1].points)
+  and ((.pcl_peer | has("skipped"))
+       or ((.pcl_peer.models | length >= 1)
+           and all(.pcl_peer.models[]; (has("error") | not) and .median_ratio_analysis > 0
+               and .median_ratio_synthesis_exact > 0 and .pairs[0].pcl_output_points > 0)))
 '
 if command -v jq >/dev/null; then
   jq -e --argjson max_rms "$max_rms" "$checks" "$out/results.json" >/dev/null || {
@@ -92,6 +96,13 @@ assert len(r["threads_scaling"]["runs"]) == 2
 runs = r["scaling"]["runs"]
 assert len(runs) == 2 and all("error" not in s and s["peak_rss_analysis_bytes"] > 0 for s in runs)
 assert runs[0]["points"] < runs[1]["points"]
+peer = r["pcl_peer"]
+if "skipped" not in peer:
+    assert len(peer["models"]) >= 1, peer
+    for m in peer["models"]:
+        assert "error" not in m, m.get("error")
+        assert m["median_ratio_analysis"] > 0 and m["median_ratio_synthesis_exact"] > 0
+        assert m["pairs"][0]["pcl_output_points"] > 0
 PY
 else
   echo "bench-smoke: needs jq or python3 to check the JSON" >&2; exit 1
