@@ -7,9 +7,13 @@
 #include <limits>
 #include <mutex>
 #include <numeric>
+#include <iterator>
+#include <string>
 #include <utility>
 
 #include <nanoflann.hpp>
+
+#include "mps/error.h"
 
 // Query speed. nanoflann's leaves are ranges of its permutation vAcc; read through it, a leaf scan
 // jumps across the whole positions array (one cache miss per point on 10^5+ points). After the
@@ -25,6 +29,13 @@
 // traversal order. KnnResult orders by (squared distance, caller's index) and reports a worst
 // distance a hair above its k-th, so equidistant points still reach it: a query returns the k
 // lexicographically smallest (d2, index), whatever the tree's shape.
+//
+// Updates. An index of edited positions (the updating constructor) keeps the previous index's
+// tree, skips the points whose copy in it is stale, and searches a second, small tree built over
+// those points' new positions; both feed one result set, so a query returns the k smallest
+// (d2, index) over the current positions, as a fresh tree would (the same distances: the same
+// coordinates, summed alike). Incremental synthesis uses it: an edit of a region moves a few
+// percent of a level, and a fresh tree over 134k points costs more than synthesizing them.
 
 namespace mps {
 namespace {
@@ -59,23 +70,29 @@ inline Scalar tie_margin(Scalar d) {
   return d + d * Scalar(0x1p-40) + std::numeric_limits<Scalar>::min();
 }
 
-/// k nearest by (d2, original index), sorted; `original` maps tree order to the caller's indices.
+/// k nearest by (d2, original index), sorted, over one or more trees: before each tree's search,
+/// tree() names its map from tree order to the caller's indices and the points to skip (stale
+/// copies), if any.
 class KnnResult {
  public:
   /// `bound`: a squared distance within which at least `capacity` points are known to lie
   /// (infinity when nothing is known); the search prunes by it until the set is full.
-  KnnResult(std::size_t capacity, Index* indices, Scalar* d2, const Index* original,
+  KnnResult(std::size_t capacity, Index* indices, Scalar* d2,
             Scalar bound = std::numeric_limits<Scalar>::infinity())
       : indices_(indices),
         d2_(d2),
-        original_(original),
         capacity_(capacity),
         worst_(bound < std::numeric_limits<Scalar>::infinity() ? tie_margin(bound) : bound) {}
+  void tree(const Index* original, const std::uint8_t* skip) {
+    original_ = original;
+    skip_ = skip;
+  }
   std::size_t size() const { return count_; }
   bool full() const { return count_ == capacity_; }
   Scalar worstDist() const { return worst_; }
   bool addPoint(Scalar dist, Index tree_index) {
     const Index index = original_[tree_index];
+    if (skip_ != nullptr && skip_[index] != 0) return true;
     if (count_ == capacity_ &&
         !(dist < d2_[count_ - 1] || (dist == d2_[count_ - 1] && index < indices_[count_ - 1]))) {
       return true;
@@ -96,28 +113,30 @@ class KnnResult {
  private:
   Index* indices_;
   Scalar* d2_;
-  const Index* original_;
+  const Index* original_ = nullptr;
+  const std::uint8_t* skip_ = nullptr;
   std::size_t capacity_;
   std::size_t count_ = 0;
   Scalar worst_;
 };
 
-/// Every point with d2 <= radius2, in the caller's indices, in traversal order.
+/// Every point with d2 <= radius2, in the caller's indices, in traversal order (tree by tree, as
+/// KnnResult).
 class RadiusResult {
  public:
-  RadiusResult(Scalar radius2, std::vector<Index>& indices, std::vector<Scalar>& d2,
-               const Index* original)
-      : radius2_(radius2),
-        bound_(tie_margin(radius2)),
-        indices_(indices),
-        d2_(d2),
-        original_(original) {}
+  RadiusResult(Scalar radius2, std::vector<Index>& indices, std::vector<Scalar>& d2)
+      : radius2_(radius2), bound_(tie_margin(radius2)), indices_(indices), d2_(d2) {}
+  void tree(const Index* original, const std::uint8_t* skip) {
+    original_ = original;
+    skip_ = skip;
+  }
   std::size_t size() const { return indices_.size(); }
   bool full() const { return true; }
   Scalar worstDist() const { return bound_; }
   bool addPoint(Scalar dist, Index tree_index) {
-    if (dist <= radius2_) {
-      indices_.push_back(original_[tree_index]);
+    const Index index = original_[tree_index];
+    if (dist <= radius2_ && (skip_ == nullptr || skip_[index] == 0)) {
+      indices_.push_back(index);
       d2_.push_back(dist);
     }
     return true;
@@ -128,7 +147,8 @@ class RadiusResult {
   Scalar bound_;
   std::vector<Index>& indices_;
   std::vector<Scalar>& d2_;
-  const Index* original_;
+  const Index* original_ = nullptr;
+  const std::uint8_t* skip_ = nullptr;
 };
 
 /// Query counters without a shared cache line per query: each thread adds to one of kSlots
@@ -156,90 +176,77 @@ struct Counters {
 };
 Counters total_queries;
 
-}  // namespace
-
-struct KnnIndex::Impl {
-  Impl(const std::vector<Vec3>& p, const KnnOptions& options)
-      : positions(p),
-        adaptor{p.empty() ? nullptr : p.front().data(), p.size()},
-        tree(3, adaptor,
+/// One kd-tree over a list of points (all of a positions array, or some of them), immutable once
+/// built: queries read its own copy of the coordinates, never the caller's positions, so a tree
+/// outlives the array it was built from and can be shared by the indices of later versions.
+class PointTree {
+ public:
+  /// Over positions[ids[i]], or over every position when `ids` is null. original() maps tree
+  /// order to those caller's indices. Build it where it stays (make_shared): nanoflann's tree
+  /// holds a reference to the adaptor member.
+  PointTree(const std::vector<Vec3>& positions, const std::vector<Index>* ids,
+            std::size_t leaf_max_size)
+      : tree(3, adaptor,
              nanoflann::KDTreeSingleIndexAdaptorParams(
-                 std::max<std::size_t>(1, options.leaf_max_size),
+                 std::max<std::size_t>(1, leaf_max_size),
                  nanoflann::KDTreeSingleIndexAdaptorFlags::SkipInitialBuildIndex)) {
-    if (positions.empty()) return;
+    // The build reads the points through the adaptor: the caller's array, or a gathered copy.
+    std::vector<Vec3> gathered;
+    const Vec3* source = positions.data();
+    std::size_t n = positions.size();
+    if (ids != nullptr) {
+      gathered.resize(ids->size());
+      for (std::size_t i = 0; i < ids->size(); ++i) gathered[i] = positions[(*ids)[i]];
+      source = gathered.data();
+      n = gathered.size();
+    }
+    adaptor = {n == 0 ? nullptr : source->data(), n};
+    if (n == 0) return;
     build_tree();
     // Tree order: leaf [left, right) becomes coordinates[d][left .. right).
     std::vector<Index>& order = tree.vAcc;
     original.assign(order.begin(), order.end());
-    const std::size_t n = positions.size();
     ordered.resize(3 * n);
     for (int d = 0; d < 3; ++d) coordinates[d] = ordered.data() + std::size_t(d) * n;
 #pragma omp parallel for schedule(static) if (n > kParallelBuildMinPoints)
     for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
       const auto i = std::size_t(si);
-      const Vec3& x = positions[original[i]];
+      const Vec3& x = source[original[i]];
       ordered[i] = x.x();
       ordered[n + i] = x.y();
       ordered[2 * n + i] = x.z();
       order[i] = Index(i);
+      if (ids != nullptr) original[i] = (*ids)[original[i]];
     }
+    adaptor = {nullptr, n};  // the source may go now: nothing reads through the adaptor again
+  }
+  PointTree(const PointTree&) = delete;
+  PointTree& operator=(const PointTree&) = delete;
+
+  std::size_t size() const { return original.size(); }
+  /// Tree order -> caller's index.
+  const std::vector<Index>& order() const { return original; }
+  /// Heap bytes held (coordinates, maps, nodes; roughly).
+  std::size_t bytes() const {
+    return ordered.capacity() * sizeof(Scalar) +
+           (original.capacity() + tree.vAcc.capacity()) * sizeof(Index) +
+           size() / std::max<std::size_t>(1, tree.m_leaf_max_size / 2) * 2 * sizeof(Tree::Node);
   }
 
   /// nanoflann's findNeighbors (computeInitialDistances, then searchLevel with eps = 0) over the
   /// per-coordinate arrays. Distances are summed as L2_Simple_Adaptor sums them, so results are
   /// bit for bit those of nanoflann's search.
-  /// The min(k, size) nearest of `query` (one counted query), pruned from the start by `bound`
-  /// (a squared distance; infinity for none). False when fewer than that many lie within it.
-  bool nearest(const Vec3& query, std::size_t k, Scalar bound, std::vector<Index>& indices,
-               std::vector<Scalar>& squared_distances) {
-    queries.add();
-    total_queries.add();
-    const std::size_t count = std::min(k, positions.size());
-    indices.resize(count);
-    squared_distances.resize(count);
-    if (count == 0) return true;
-    KnnResult result(count, indices.data(), squared_distances.data(), original.data(), bound);
-    find(result, query);
-    if (result.size() == count) return true;
-    if (bound < std::numeric_limits<Scalar>::infinity()) {
-      // Fewer than k within the caller's bound: the caller asks again without one. Never leave
-      // the slots past the result holding what an earlier query put there.
-      indices.resize(result.size());
-      squared_distances.resize(result.size());
-      return false;
-    }
-    // Unbounded and still short: some squared distances are not finite (+inf when a coordinate
-    // difference overflows, NaN from a non-finite query), which the search's `d2 < worst` never
-    // admits. The slots past result.size() would keep stale indices of an earlier query, which
-    // callers then read positions through (a heap-use-after-free in MlsSurface's cache). Rank
-    // every point instead.
-    rank_all(query, count, indices, squared_distances);
-    return true;
-  }
-
-  /// The `count` smallest (d2, index) over every point, NaN distances ranked as +inf: what the
-  /// search returns when all distances are finite, and a full, valid result when some are not.
-  void rank_all(const Vec3& q, std::size_t count, std::vector<Index>& indices,
-                std::vector<Scalar>& squared_distances) const {
-    const std::size_t n = positions.size();
-    std::vector<std::pair<Scalar, Index>> ranked(n);
-    for (std::size_t i = 0; i < n; ++i) {
-      const Scalar dx = q[0] - coordinates[0][i], dy = q[1] - coordinates[1][i],
-                   dz = q[2] - coordinates[2][i];
-      const Scalar d2 = dx * dx + dy * dy + dz * dz;
-      ranked[i] = {std::isnan(d2) ? std::numeric_limits<Scalar>::infinity() : d2, original[i]};
-    }
-    std::partial_sort(ranked.begin(), ranked.begin() + std::ptrdiff_t(count), ranked.end());
-    indices.resize(count);
-    squared_distances.resize(count);
-    for (std::size_t i = 0; i < count; ++i) {
-      squared_distances[i] = ranked[i].first;
-      indices[i] = ranked[i].second;
-    }
-  }
-
   template <class Result>
   void find(Result& result, const Vec3& query) const {
+    if (original.empty()) return;
+    result.tree(original.data(), nullptr);
+    find_skipping(result, query, nullptr);
+  }
+  /// find() that never reports the points whose skip[caller's index] is non-zero.
+  template <class Result>
+  void find_skipping(Result& result, const Vec3& query, const std::uint8_t* skip) const {
+    if (original.empty()) return;
+    result.tree(original.data(), skip);
     Scalar dists[3] = {0, 0, 0};
     Scalar mindist = 0;
     for (int d = 0; d < 3; ++d) {
@@ -253,6 +260,7 @@ struct KnnIndex::Impl {
     search(tree.root_node, query.data(), mindist, dists, result);
   }
 
+ private:
   template <class Result>
   void search(const Tree::Node* node, const Scalar* q, Scalar mindist, Scalar* dists,
               Result& result) const {
@@ -312,11 +320,11 @@ struct KnnIndex::Impl {
   /// from one pool per task (nanoflann's PooledAllocator is not thread-safe); the tree's own pool
   /// stays empty.
   void build_tree() {
-    tree.m_size = positions.size();
+    tree.m_size = adaptor.count;
     tree.m_size_at_index_build = tree.m_size;
     tree.init_vind();
     tree.computeBoundingBox(tree.root_bbox);
-    const bool parallel = positions.size() > kParallelBuildMinPoints;
+    const bool parallel = adaptor.count > kParallelBuildMinPoints;
     pools.resize(parallel ? (std::size_t(1) << (kParallelBuildDepth + 1)) - 1 : 1);
     for (auto& pool : pools) pool = std::make_unique<nanoflann::PooledAllocator>();
     if (parallel) {
@@ -383,15 +391,124 @@ struct KnnIndex::Impl {
     return node;
   }
 
-  const std::vector<Vec3>& positions;
   std::vector<Scalar> ordered;  ///< positions in tree order: all x, then all y, then all z
   const Scalar* coordinates[3] = {nullptr, nullptr, nullptr};  ///< the three runs of `ordered`
-  std::vector<Index> original;  ///< tree order -> index into positions
-  FlatAdaptor adaptor;
+  std::vector<Index> original;  ///< tree order -> caller's index
+  FlatAdaptor adaptor;          ///< the build's source; empty afterwards
   /// The tree's nodes (see build_tree); declared before the tree, so they outlive it.
   std::vector<std::unique_ptr<nanoflann::PooledAllocator>> pools;
   Tree tree;
-  Counters queries;
+};
+
+/// An index updated with more than this fraction of its points stale gets a tree of its own: the
+/// skipped points slow the base tree's searches, and a large second tree costs nearly as much as
+/// a fresh one.
+constexpr std::size_t kMaxStaleFraction = 4;  // 1/4
+
+}  // namespace
+
+struct KnnIndex::Impl {
+  Impl(const std::vector<Vec3>& p, const KnnOptions& o) : positions(p), options(o) {
+    if (!p.empty()) base = std::make_shared<const PointTree>(p, nullptr, o.leaf_max_size);
+  }
+
+  /// The index of `p`, equal to previous.positions except at `changed`: shares previous's tree.
+  Impl(const std::vector<Vec3>& p, const Impl& previous, const std::vector<Index>& changed)
+      : positions(p), options(previous.options) {
+    const std::size_t n = p.size();
+    // Stale: changed now or at an earlier update of the same base tree (sorted, unique).
+    std::vector<Index> all;
+    all.reserve(previous.stale_ids.size() + changed.size());
+    std::merge(previous.stale_ids.begin(), previous.stale_ids.end(), changed.begin(),
+               changed.end(), std::back_inserter(all));
+    all.erase(std::unique(all.begin(), all.end()), all.end());
+    if (all.empty()) {
+      base = previous.base;
+      return;
+    }
+    if (!previous.base || all.size() * kMaxStaleFraction > n) {
+      if (n > 0) base = std::make_shared<const PointTree>(p, nullptr, options.leaf_max_size);
+      return;
+    }
+    base = previous.base;
+    auto mask = std::make_shared<std::vector<std::uint8_t>>(n, 0);
+    for (const Index i : all) (*mask)[i] = 1;
+    stale = std::move(mask);
+    stale_ids = std::move(all);
+    overlay = std::make_shared<const PointTree>(p, &stale_ids, options.leaf_max_size);
+  }
+
+  std::size_t size() const { return positions.size(); }
+
+  /// Every tree's search into one result: the base tree without its stale points, then the tree
+  /// of their current positions.
+  template <class Result>
+  void find(Result& result, const Vec3& query) const {
+    if (!base) return;
+    base->find_skipping(result, query, stale ? stale->data() : nullptr);
+    if (overlay) overlay->find(result, query);
+  }
+
+  /// The min(k, size) nearest of `query` (one counted query), pruned from the start by `bound`
+  /// (a squared distance; infinity for none). False when fewer than that many lie within it.
+  bool nearest(const Vec3& query, std::size_t k, Scalar bound, std::vector<Index>& indices,
+               std::vector<Scalar>& squared_distances) const {
+    queries.add();
+    total_queries.add();
+    const std::size_t count = std::min(k, size());
+    indices.resize(count);
+    squared_distances.resize(count);
+    if (count == 0) return true;
+    KnnResult result(count, indices.data(), squared_distances.data(), bound);
+    find(result, query);
+    if (result.size() == count) return true;
+    if (bound < std::numeric_limits<Scalar>::infinity()) {
+      // Fewer than k within the caller's bound: the caller asks again without one. Never leave
+      // the slots past the result holding what an earlier query put there.
+      indices.resize(result.size());
+      squared_distances.resize(result.size());
+      return false;
+    }
+    // Unbounded and still short: some squared distances are not finite (+inf when a coordinate
+    // difference overflows, NaN from a non-finite query), which the search's `d2 < worst` never
+    // admits. The slots past result.size() would keep stale indices of an earlier query, which
+    // callers then read positions through (a heap-use-after-free in MlsSurface's cache). Rank
+    // every point instead.
+    rank_all(query, count, indices, squared_distances);
+    return true;
+  }
+
+  /// The `count` smallest (d2, index) over every point, NaN distances ranked as +inf: what the
+  /// search returns when all distances are finite, and a full, valid result when some are not.
+  /// The current positions hold the same coordinates as the trees' copies, summed alike.
+  void rank_all(const Vec3& q, std::size_t count, std::vector<Index>& indices,
+                std::vector<Scalar>& squared_distances) const {
+    const std::size_t n = size();
+    std::vector<std::pair<Scalar, Index>> ranked(n);
+    for (std::size_t i = 0; i < n; ++i) {
+      const Vec3& x = positions[i];
+      const Scalar dx = q[0] - x[0], dy = q[1] - x[1], dz = q[2] - x[2];
+      const Scalar d2 = dx * dx + dy * dy + dz * dz;
+      ranked[i] = {std::isnan(d2) ? std::numeric_limits<Scalar>::infinity() : d2, Index(i)};
+    }
+    std::partial_sort(ranked.begin(), ranked.begin() + std::ptrdiff_t(count), ranked.end());
+    indices.resize(count);
+    squared_distances.resize(count);
+    for (std::size_t i = 0; i < count; ++i) {
+      squared_distances[i] = ranked[i].first;
+      indices[i] = ranked[i].second;
+    }
+  }
+
+  const std::vector<Vec3>& positions;
+  KnnOptions options;
+  std::shared_ptr<const PointTree> base;  ///< null when empty
+  /// Points whose copy in `base` is out of date (1 = stale), and their indices, sorted; null and
+  /// empty when base is current.
+  std::shared_ptr<const std::vector<std::uint8_t>> stale;
+  std::vector<Index> stale_ids;
+  std::shared_ptr<const PointTree> overlay;  ///< the stale points at their current positions
+  mutable Counters queries;
   /// mean_knn_radius results by k.
   mutable std::mutex memo_mutex;
   mutable std::vector<std::pair<std::size_t, Scalar>> mean_radius_memo;
@@ -417,6 +534,21 @@ struct KnnIndex::Impl {
 
 KnnIndex::KnnIndex(const std::vector<Vec3>& positions, const KnnOptions& options)
     : impl_(std::make_unique<Impl>(positions, options)) {}
+
+KnnIndex::KnnIndex(const std::vector<Vec3>& positions, const KnnIndex& previous,
+                   const std::vector<Index>& changed) {
+  if (positions.size() != previous.size()) {
+    throw InvalidInput("KnnIndex: an update of " + std::to_string(previous.size()) +
+                       " points to " + std::to_string(positions.size()));
+  }
+  for (std::size_t j = 0; j < changed.size(); ++j) {
+    if (changed[j] >= positions.size() || (j > 0 && changed[j] <= changed[j - 1])) {
+      throw InvalidInput("KnnIndex: changed indices must be ascending and in range");
+    }
+  }
+  impl_ = std::make_unique<Impl>(positions, *previous.impl_, changed);
+}
+
 KnnIndex::~KnnIndex() = default;
 KnnIndex::KnnIndex(KnnIndex&&) noexcept = default;
 KnnIndex& KnnIndex::operator=(KnnIndex&&) noexcept = default;
@@ -445,7 +577,7 @@ void KnnIndex::radius_unordered(const Vec3& query, Scalar radius, std::vector<In
   squared_distances.clear();
   if (impl_->positions.empty() || !(radius >= 0)) return;
   // L2_Simple_Adaptor compares squared distances.
-  RadiusResult result(radius * radius, indices, squared_distances, impl_->original.data());
+  RadiusResult result(radius * radius, indices, squared_distances);
   impl_->find(result, query);
 }
 
@@ -463,10 +595,22 @@ void KnnIndex::radius(const Vec3& query, Scalar radius, std::vector<Index>& indi
   }
 }
 
-std::size_t KnnIndex::size() const { return impl_->positions.size(); }
+std::size_t KnnIndex::size() const { return impl_->size(); }
 const std::vector<Vec3>& KnnIndex::positions() const { return impl_->positions; }
-const std::vector<Index>& KnnIndex::tree_order() const { return impl_->original; }
+const std::vector<Index>& KnnIndex::tree_order() const {
+  static const std::vector<Index> kEmpty;
+  return impl_->base ? impl_->base->order() : kEmpty;
+}
 std::size_t KnnIndex::query_count() const { return impl_->queries.total(); }
+std::size_t KnnIndex::stale_count() const { return impl_->stale_ids.size(); }
+
+std::size_t KnnIndex::bytes() const {
+  std::size_t bytes = sizeof(Impl);
+  if (impl_->base) bytes += impl_->base->bytes();
+  if (impl_->overlay) bytes += impl_->overlay->bytes();
+  if (impl_->stale) bytes += impl_->stale->capacity() + impl_->stale_ids.capacity() * sizeof(Index);
+  return bytes;
+}
 
 Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
   const std::size_t n = size();
@@ -474,6 +618,7 @@ Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
   Scalar mean = 0;
   if (impl_->recall(k, mean)) return mean;
   std::vector<Scalar> radii(n);
+  const std::vector<Index>& order = tree_order();
 #pragma omp parallel
   {
     std::vector<Index> idx;
@@ -481,7 +626,7 @@ Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
     // In tree order, for locality.
 #pragma omp for schedule(dynamic, 512)
     for (std::size_t t = 0; t < n; ++t) {
-      const Index i = impl_->original[t];
+      const Index i = order[t];
       knn(impl_->positions[i], k, idx, d2);
       radii[i] = d2.empty() ? 0 : std::sqrt(d2.back());
     }

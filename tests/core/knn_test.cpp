@@ -4,8 +4,10 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <memory>
 #include <random>
 
+#include "mps/error.h"
 #include "mps/knn.h"
 
 namespace mps {
@@ -243,6 +245,90 @@ TEST(KnnIndex, HugeCoordinatesGiveKValidIndices) {
     ASSERT_EQ(idx.size(), 24u);
     for (Index i : idx) ASSERT_LT(i, points.size());
   }
+}
+
+// An updated index (issue 16: incremental synthesis) answers every query as a fresh tree over the
+// edited positions, through successive updates, with moved points landing on exact ties (onto
+// other points) and far away; past a quarter of the points stale it builds a tree of its own.
+TEST(KnnIndex, UpdatedIndexAnswersAsAFreshOne) {
+  std::vector<Vec3> before = random_points(6000, 21);
+  auto original = std::make_unique<KnnIndex>(before);
+  std::mt19937_64 rng(22);
+  std::uniform_int_distribution<Index> pick(0, Index(before.size() - 1));
+  std::uniform_real_distribution<Scalar> small(-0.05, 0.05);
+  const auto edit = [&](std::vector<Vec3> p, std::size_t moves) {
+    for (std::size_t m = 0; m < moves; ++m) {
+      const Index i = pick(rng);
+      switch (m % 3) {
+        case 0: p[i] += Vec3(small(rng), small(rng), small(rng)); break;
+        case 1: p[i] = p[pick(rng)]; break;  // a tie with another point
+        default: p[i] = Vec3(3, 3, 3) + Vec3(small(rng), 0, 0); break;  // far off
+      }
+    }
+    return p;
+  };
+  const auto changed = [](const std::vector<Vec3>& a, const std::vector<Vec3>& b) {
+    std::vector<Index> out;
+    for (Index i = 0; i < a.size(); ++i) {
+      if (a[i] != b[i]) out.push_back(i);
+    }
+    return out;
+  };
+  const auto queries = random_points(150, 23);
+  const auto same_answers = [&](const KnnIndex& updated, const std::vector<Vec3>& p) {
+    const KnnIndex fresh(p);
+    ASSERT_EQ(updated.size(), p.size());
+    EXPECT_EQ(&updated.positions(), &p);
+    std::vector<Index> a, b;
+    std::vector<Scalar> da, db;
+    std::vector<Vec3> probes(queries.begin(), queries.end());
+    probes.push_back(Vec3(3, 3, 3));
+    probes.push_back(p[17]);
+    for (const Vec3& q : probes) {
+      for (const std::size_t k : {1u, 12u, 45u}) {
+        updated.knn(q, k, a, da);
+        fresh.knn(q, k, b, db);
+        ASSERT_EQ(a, b);
+        ASSERT_EQ(da, db);
+        updated.knn_within(q, k, db.back() * 0.5, a, da);  // a bound too tight: retried
+        ASSERT_EQ(a, b);
+        updated.knn_within(q, k, db.back(), a, da);
+        ASSERT_EQ(a, b);
+      }
+      updated.radius(q, 0.2, a, da);
+      fresh.radius(q, 0.2, b, db);
+      ASSERT_EQ(a, b);
+      ASSERT_EQ(da, db);
+    }
+    std::vector<Index> order = updated.tree_order();
+    std::sort(order.begin(), order.end());
+    for (Index i = 0; i < order.size(); ++i) ASSERT_EQ(order[i], i);
+  };
+
+  std::vector<Vec3> first = edit(before, 300);
+  auto updated = std::make_unique<KnnIndex>(first, *original, changed(before, first));
+  EXPECT_GT(updated->stale_count(), 200u);
+  same_answers(*updated, first);
+  // The original may go: the update holds what it shares.
+  original.reset();
+  const std::vector<Vec3> second = edit(first, 300);
+  const KnnIndex again(second, *updated, changed(first, second));
+  EXPECT_GE(again.stale_count(), updated->stale_count());
+  updated.reset();
+  same_answers(again, second);
+  // Unchanged: the same tree, nothing stale.
+  const KnnIndex same(second, again, {});
+  EXPECT_EQ(same.stale_count(), again.stale_count());
+  same_answers(same, second);
+  // Most points moved: a tree of its own.
+  const std::vector<Vec3> most = edit(second, 4000);
+  const KnnIndex rebuilt(most, again, changed(second, most));
+  EXPECT_EQ(rebuilt.stale_count(), 0u);
+  same_answers(rebuilt, most);
+
+  std::vector<Vec3> wrong(10);
+  EXPECT_THROW(KnnIndex(wrong, again, {}), InvalidInput);
+  EXPECT_THROW(KnnIndex(second, again, {5, 3}), InvalidInput);
 }
 
 }  // namespace

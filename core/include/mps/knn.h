@@ -30,6 +30,15 @@ struct KnnOptions {
 class KnnIndex {
  public:
   explicit KnnIndex(const std::vector<Vec3>& positions, const KnnOptions& options = {});
+  /// The index of `positions`, which equal previous.positions() except at `changed` (ascending
+  /// indices), built without a new tree over all of them: it shares `previous`'s tree, skips the
+  /// points stale in it, and searches a small tree over their current positions. Every query
+  /// answers exactly what KnnIndex(positions) answers (radius_unordered the same set; tree_order()
+  /// is some spatially coherent order). When the points stale since the shared tree was built
+  /// exceed a quarter of all, it builds a tree of its own. `previous` may be destroyed afterwards;
+  /// its options are kept. Throws InvalidInput on a size mismatch or unsorted `changed`.
+  KnnIndex(const std::vector<Vec3>& positions, const KnnIndex& previous,
+           const std::vector<Index>& changed);
   ~KnnIndex();
   KnnIndex(KnnIndex&&) noexcept;
   KnnIndex& operator=(KnnIndex&&) noexcept;
@@ -67,6 +76,10 @@ class KnnIndex {
 
   /// Count of queries answered since construction (for the benchmark's "kNN per point").
   std::size_t query_count() const;
+  /// Points served by the small tree of an updated index (0 for a tree of its own).
+  std::size_t stale_count() const;
+  /// Heap bytes held, roughly (coordinates, maps and nodes of its trees; shared trees included).
+  std::size_t bytes() const;
 
   /// Mean over the indexed points of the distance to their k-th nearest neighbour (the point
   /// itself is the first), summed in index order. Computed (in parallel) on the first call for a
