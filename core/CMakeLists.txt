@@ -16,6 +16,7 @@ add_library(mps_core
   src/synthesis.cpp
   src/hierarchy.cpp
   src/editing.cpp
+  src/incremental.cpp
   src/stats.cpp
   src/huge_pages.cpp
 )

@@ -4,11 +4,16 @@
 #include <Eigen/LU>
 #include <omp.h>
 
+#include <bit>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <string>
 #include <utility>
 
+#include "incremental.h"
 #include "mps/error.h"
+#include "parallel.h"
 
 // Editing (Sections 5 and 6): a deformation replaces the points of one level; synthesis carries
 // the stored details along on the deformed surface. Band scaling multiplies each level's delta.
@@ -61,12 +66,59 @@ void fill_normals(PointSet& points, const PointSet& old, std::size_t normal_k) {
   points.normals = covariance_normals(points.positions, index, old.normals, normal_k);
 }
 
-/// Appends to `levels` (which ends at the anchor) the levels synthesized above the anchor.
-void synthesize_above(const Hierarchy& hierarchy, const SynthesisOptions& options, int anchor,
-                      std::vector<std::shared_ptr<const PointSet>>& levels) {
-  std::vector<PointSet> finer =
-      synthesize_levels(hierarchy, anchor, *levels[static_cast<std::size_t>(anchor)], options);
-  for (PointSet& p : finer) levels.push_back(std::make_shared<const PointSet>(std::move(p)));
+/// Normalizes the normals of `points` that differ from those of `old` (the same level before the
+/// edit). The others are the model's own, unit already: normalizing them again can change their
+/// last bit, and with it, through the MLS surfaces, every finer level everywhere, so an edit of a
+/// region would no longer be one.
+void normalize_changed_normals(PointSet& points, const PointSet& old) {
+  const bool comparable = old.normals.size() == points.normals.size();
+  for (std::size_t i = 0; i < points.normals.size(); ++i) {
+    Vec3& n = points.normals[i];
+    if (comparable && std::memcmp(n.data(), old.normals[i].data(), sizeof(Vec3)) == 0) continue;
+    const Scalar len = n.norm();
+    if (len > 0) n /= len;
+  }
+}
+
+/// The options of the synthesis of level `level` (its band is level - 1; missing factors are 1).
+LevelSynthesisOptions level_options(const Hierarchy& hierarchy, const SynthesisOptions& options,
+                                    int level) {
+  LevelSynthesisOptions out;
+  out.variant = options.variant;
+  const std::size_t band = static_cast<std::size_t>(level - 1);
+  out.band_factor = band < options.band_factors.size() ? options.band_factors[band] : 1;
+  out.scaling = hierarchy.scaling;
+  out.normal_k = hierarchy.normal_k;
+  return out;
+}
+
+/// Whether two syntheses scale band `band` alike: the same factor, bit for bit (0 and -0 differ
+/// in what they make of a zero coordinate).
+bool same_band(const SynthesisOptions& a, const SynthesisOptions& b, std::size_t band) {
+  const Scalar fa = band < a.band_factors.size() ? a.band_factors[band] : 1;
+  const Scalar fb = band < b.band_factors.size() ? b.band_factors[band] : 1;
+  return std::bit_cast<std::uint64_t>(fa) == std::bit_cast<std::uint64_t>(fb);
+}
+
+/// What synthesize_levels checks of its start: a synthesis from `points` is possible.
+void check_start(const PointSet& points, const SynthesisOptions& options) {
+  if (!points.has_normals()) throw InvalidInput("synthesis: the start level needs normals");
+  validate_point_set(points, 1, "synthesis start level");
+  for (const Scalar f : options.band_factors) {
+    if (!std::isfinite(f)) throw InvalidInput("synthesis: non-finite band factor");
+  }
+}
+
+LevelResynthesis level_stats(int level, LevelOrigin origin, std::size_t points,
+                             std::size_t synthesized, std::size_t normals, std::size_t changed) {
+  LevelResynthesis out;
+  out.level = level;
+  out.origin = origin;
+  out.points = points;
+  out.synthesized = synthesized;
+  out.normals = normals;
+  out.changed = changed;
+  return out;
 }
 
 }  // namespace
@@ -144,8 +196,12 @@ void set_positions(PointSet& points, const std::vector<Index>& indices,
 Model::Model(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis)
     : hierarchy_(std::move(hierarchy)), synthesis_(std::move(synthesis)) {
   if (!hierarchy_ || hierarchy_->level_count() < 1) throw InvalidInput("Model: empty hierarchy");
-  levels_.push_back(std::make_shared<const PointSet>(hierarchy_->base));
-  synthesize_above(*hierarchy_, synthesis_, anchor_level_, levels_);
+  check_start(hierarchy_->base, synthesis_);
+  const detail::ScopedThreads threads(synthesis_.threads);
+  levels_.push_back(detail::given_level(hierarchy_->base, true));
+  resynthesis_.push_back(level_stats(0, LevelOrigin::kGiven, hierarchy_->base.size(), 0, 0,
+                                     hierarchy_->base.size()));
+  synthesize_from(1);
 }
 
 Model Model::restored(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis,
@@ -167,11 +223,29 @@ Model Model::restored(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptio
                          std::to_string(levels[l].size()) + " points, the hierarchy " +
                          std::to_string(out.hierarchy_->point_count(int(l))));
     }
-    out.levels_.push_back(std::make_shared<const PointSet>(std::move(levels[l])));
+  }
+  check_start(levels.back(), out.synthesis_);
+  const detail::ScopedThreads threads(out.synthesis_.threads);
+  for (std::size_t l = 0; l < levels.size(); ++l) {
+    const std::size_t n = levels[l].size();
+    // Only the anchor's tree is queried (by the next level's surface, and by its next edit).
+    out.levels_.push_back(detail::given_level(std::move(levels[l]), l + 1 == levels.size()));
+    out.resynthesis_.push_back(level_stats(int(l), LevelOrigin::kGiven, n, 0, 0, n));
   }
   out.anchor_level_ = int(out.levels_.size()) - 1;
-  synthesize_above(*out.hierarchy_, out.synthesis_, out.anchor_level_, out.levels_);
+  out.synthesize_from(out.anchor_level_ + 1);
   return out;
+}
+
+void Model::synthesize_from(int from) {
+  for (int l = from; l < hierarchy_->level_count(); ++l) {
+    const std::size_t ul = static_cast<std::size_t>(l);
+    levels_.push_back(detail::synthesize_level_state(*levels_[ul - 1], hierarchy_->details[ul],
+                                                     level_options(*hierarchy_, synthesis_, l),
+                                                     hierarchy_->mls));
+    const std::size_t n = levels_.back()->points.size();
+    resynthesis_.push_back(level_stats(l, LevelOrigin::kFull, n, n, n, n));
+  }
 }
 
 const PointSet& Model::level(int level) const { return *level_ptr(level); }
@@ -181,7 +255,14 @@ std::shared_ptr<const PointSet> Model::level_ptr(int level) const {
     throw InvalidInput("Model: level " + std::to_string(level) + " out of range 0.." +
                        std::to_string(level_count() - 1));
   }
-  return levels_[static_cast<std::size_t>(level)];
+  const auto& state = levels_[static_cast<std::size_t>(level)];
+  return std::shared_ptr<const PointSet>(state, &state->points);
+}
+
+std::size_t Model::index_bytes() const {
+  std::size_t bytes = 0;
+  for (const auto& state : levels_) bytes += state->bytes();
+  return bytes;
 }
 
 Model Model::deformed(int level, PointSet points) const {
@@ -195,13 +276,62 @@ Model Model::deformed(int level, PointSet points) const {
     throw InvalidInput("Model::deformed: normals and positions of different counts");
   }
   validate_point_set(points, 1, "deformed level");
-  fill_normals(points, *levels_[static_cast<std::size_t>(level)], hierarchy_->normal_k);
-  normalize_normals(points);
+  const std::size_t ulevel = static_cast<std::size_t>(level);
+  const detail::LevelState& old = *levels_[ulevel];
+  fill_normals(points, old.points, hierarchy_->normal_k);
+  normalize_changed_normals(points, old.points);
+  check_start(points, synthesis_);
+  const detail::ScopedThreads threads(synthesis_.threads);
+
+  // This model's finer levels were synthesized from this level when the anchor is at or below
+  // it: then each finer level only needs what depends on the change (detail::LevelChange).
+  const bool incremental = anchor_level_ <= level;
+  detail::LevelChange change = detail::level_change(old.points, points);
   Model out = *this;
-  out.levels_.resize(static_cast<std::size_t>(level));  // coarser levels are shared
-  out.levels_.push_back(std::make_shared<const PointSet>(std::move(points)));
+  out.levels_.resize(ulevel);  // coarser levels are shared
+  out.resynthesis_.clear();
+  for (int l = 0; l < level; ++l) {
+    const std::size_t n = levels_[std::size_t(l)]->points.size();
+    out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, n, 0, 0, 0));
+  }
+  out.resynthesis_.push_back(
+      level_stats(level, LevelOrigin::kGiven, points.size(), 0, 0, change.changed.size()));
+  out.levels_.push_back(detail::given_level(std::move(points), true, &old, &change));
   out.anchor_level_ = level;
-  synthesize_above(*hierarchy_, out.synthesis_, out.anchor_level_, out.levels_);
+  for (int l = level + 1; l < level_count(); ++l) {
+    const std::size_t ul = static_cast<std::size_t>(l);
+    const std::size_t n = levels_[ul]->points.size();
+    if (incremental && change.changed.empty()) {
+      // Nothing this level reads changed.
+      out.levels_.push_back(levels_[ul]);
+      out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, n, 0, 0, 0));
+      continue;
+    }
+    const LevelSynthesisOptions options = level_options(*hierarchy_, out.synthesis_, l);
+    const DetailLevel& details = hierarchy_->details[ul];
+    if (incremental) {
+      detail::LevelStep step = detail::resynthesize_level_state(
+          *levels_[ul - 1], *out.levels_[ul - 1], change, *levels_[ul], details, options,
+          hierarchy_->mls);
+      if (step.level) {
+        step.stats.level = l;
+        out.levels_.push_back(std::move(step.level));
+        out.resynthesis_.push_back(step.stats);
+        change = std::move(step.change);
+        continue;
+      }
+    }
+    // Most of the level depends on the change (a rigid motion of the whole coarser level, say),
+    // or this model's level was not synthesized from the edited one: in full, as a new model.
+    out.levels_.push_back(detail::synthesize_level_state(*out.levels_[ul - 1], details, options,
+                                                         hierarchy_->mls));
+    std::size_t changed = n;
+    if (incremental) {
+      change = detail::level_change(levels_[ul]->points, out.levels_.back()->points);
+      changed = change.changed.size();
+    }
+    out.resynthesis_.push_back(level_stats(l, LevelOrigin::kFull, n, n, n, changed));
+  }
   return out;
 }
 
@@ -209,10 +339,28 @@ Model Model::with_band_factors(std::vector<Scalar> factors) const {
   for (const Scalar f : factors) {
     if (!std::isfinite(f)) throw InvalidInput("Model::with_band_factors: non-finite factor");
   }
+  const detail::ScopedThreads threads(synthesis_.threads);
   Model out = *this;
   out.synthesis_.band_factors = std::move(factors);
-  out.levels_.resize(static_cast<std::size_t>(anchor_level_) + 1);
-  synthesize_above(*hierarchy_, out.synthesis_, out.anchor_level_, out.levels_);
+  const std::size_t anchor = static_cast<std::size_t>(anchor_level_);
+  out.levels_.resize(anchor + 1);
+  out.resynthesis_.clear();
+  for (std::size_t l = 0; l <= anchor; ++l) {
+    out.resynthesis_.push_back(
+        level_stats(int(l), LevelOrigin::kKept, levels_[l]->points.size(), 0, 0, 0));
+  }
+  // The levels up to the first band whose factor changed are this model's.
+  int first = level_count();
+  for (int l = anchor_level_ + 1; l < level_count(); ++l) {
+    if (!same_band(synthesis_, out.synthesis_, std::size_t(l - 1))) {
+      first = l;
+      break;
+    }
+    out.levels_.push_back(levels_[std::size_t(l)]);
+    out.resynthesis_.push_back(
+        level_stats(l, LevelOrigin::kKept, levels_[std::size_t(l)]->points.size(), 0, 0, 0));
+  }
+  out.synthesize_from(first);
   return out;
 }
 

@@ -440,13 +440,15 @@ struct KnnIndex::Impl {
 
   std::size_t size() const { return positions.size(); }
 
-  /// Every tree's search into one result: the base tree without its stale points, then the tree
-  /// of their current positions.
+  /// Every tree's search into one result: the tree of the stale points' current positions
+  /// first, then the base tree without them. In that order a query inside an edited region
+  /// finds its neighbours first and prunes the base tree by them; the other order would walk
+  /// the base tree far beyond the region for the k points it does not skip.
   template <class Result>
   void find(Result& result, const Vec3& query) const {
     if (!base) return;
-    base->find_skipping(result, query, stale ? stale->data() : nullptr);
     if (overlay) overlay->find(result, query);
+    base->find_skipping(result, query, stale ? stale->data() : nullptr);
   }
 
   /// The min(k, size) nearest of `query` (one counted query), pruned from the start by `bound`

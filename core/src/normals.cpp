@@ -358,6 +358,37 @@ std::vector<Vec3> covariance_normals(const std::vector<Vec3>& positions, const K
   return normals;
 }
 
+void detail::covariance_normals_at(const std::vector<Vec3>& positions, const KnnIndex& index,
+                                   const std::vector<Index>* which,
+                                   const std::vector<Vec3>& reference, std::size_t k,
+                                   std::vector<Vec3>& normals, std::vector<Scalar>* radii) {
+  const std::size_t count = which ? which->size() : positions.size();
+  if (index.size() != positions.size() || reference.size() != count ||
+      normals.size() != positions.size() || (radii && radii->size() != count)) {
+    throw InvalidInput("covariance_normals_at: arrays of inconsistent sizes");
+  }
+  // In the listed order (callers list points of a region, close together) or the tree's.
+  const std::vector<Index>& order = index.tree_order();
+#pragma omp parallel
+  {
+    std::vector<Index> idx;
+    std::vector<Scalar> d2;
+    std::vector<detail::Neighbour> nb;
+#pragma omp for schedule(dynamic, 256)
+    for (std::ptrdiff_t t = 0; t < std::ptrdiff_t(count); ++t) {
+      std::size_t j = std::size_t(t), i = j;
+      if (which) {
+        i = (*which)[j];
+      } else {
+        i = j = order[std::size_t(t)];
+      }
+      normals[i] = oriented(raw_covariance_normal(index, positions[i], k, idx, d2, nb),
+                            reference[j]);
+      if (radii) (*radii)[j] = d2.empty() ? 0 : std::sqrt(d2.back());
+    }
+  }
+}
+
 std::vector<Vec3> detail::orient_raw_normals(const std::vector<Vec3>& raw,
                                              const std::vector<Vec3>& reference) {
   if (reference.size() != raw.size()) {

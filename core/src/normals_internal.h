@@ -19,4 +19,13 @@ void estimate_normals(PointSet& points, const NormalEstimationOptions& options,
 std::vector<Vec3> orient_raw_normals(const std::vector<Vec3>& raw,
                                      const std::vector<Vec3>& reference);
 
+/// covariance_normals at the points `which` only (every point when null): normals[which[j]] (sized
+/// to the positions by the caller; the others are left alone) oriented like reference[j], and
+/// with `radii` (sized like `reference`) radii[j]: the distance to the k-th neighbour as the
+/// kd-tree reports it, the neighbourhood's radius. Without `which`, j is the point's index. Each normal is a function of its own
+/// neighbourhood, so it is the one covariance_normals gives.
+void covariance_normals_at(const std::vector<Vec3>& positions, const KnnIndex& index,
+                           const std::vector<Index>* which, const std::vector<Vec3>& reference,
+                           std::size_t k, std::vector<Vec3>& normals, std::vector<Scalar>* radii);
+
 }  // namespace mps::detail

@@ -30,6 +30,30 @@ struct Crossing {
   bool converged = false;
 };
 
+/// The coarse surface as one detail's synthesis reads it. Every frame goes through here; with a
+/// non-null `extent` it also widens *extent to the radius about `origin` of a ball holding every
+/// k-neighbourhood read so far (|x - origin| + the k-th neighbour's distance at x): the points
+/// of P^{l-1} that the synthesized point depends on, for incremental synthesis. NaN propagates.
+class TracedSurface {
+ public:
+  TracedSurface(const MlsSurface& surface, const Vec3& origin, Scalar* extent)
+      : surface_(surface), origin_(origin), extent_(extent) {}
+  LocalFrame frame(const Vec3& x) const {
+    const LocalFrame f = surface_.frame(x);
+    if (extent_ != nullptr) {
+      const Scalar e = (x - origin_).norm() + f.radius;
+      if (!(e <= *extent_)) *extent_ = e;
+    }
+    return f;
+  }
+  const MlsOptions& options() const { return surface_.options(); }
+
+ private:
+  const MlsSurface& surface_;
+  Vec3 origin_;
+  Scalar* extent_;
+};
+
 /// Beyond the paper: the fallback of Eq. 15 where its steps stall (the line nearly tangent to S,
 /// or n turning fast along it, as on noisy multi-layered scans): g(t) = n(x)^T (x - a(x)) at
 /// x = origin + t d is continuous (see mls.h), so a sign change of g brackets a crossing. The
@@ -37,8 +61,8 @@ struct Crossing {
 /// is the analysed q: the iteration starts at delta_tilde), by steps that double from the local
 /// estimate |g| / |n^T d| up to `reach` h, then narrowed by the Illinois variant of regula falsi
 /// until |g| < epsilon h. `t` and `f` (the frame at t) are updated to the best point found.
-bool bracketed_crossing(const MlsSurface& surface, const Vec3& origin, const Vec3& d, Scalar& t,
-                        LocalFrame& f, Scalar reach) {
+bool bracketed_crossing(const TracedSurface& surface, const Vec3& origin, const Vec3& d,
+                        Scalar& t, LocalFrame& f, Scalar reach) {
   const MlsOptions& options = surface.options();
   constexpr int kMaxExpansions = 48;
   constexpr int kMaxNarrowing = 200;
@@ -123,7 +147,7 @@ bool bracketed_crossing(const MlsSurface& surface, const Vec3& origin, const Vec
 /// the line with the plane through a(q_t) normal to n(q_t)), halved while it does not decrease
 /// |n^T (q - a)|: where the line is nearly tangent to S, or n turns quickly along it, the bare
 /// iteration walks off to another crossing even when it starts on S.
-Crossing intersect(const MlsSurface& surface, const Vec3& origin, const Vec3& d, Scalar t0) {
+Crossing intersect(const TracedSurface& surface, const Vec3& origin, const Vec3& d, Scalar t0) {
   const MlsOptions& options = surface.options();
   Crossing out;
   Scalar t = t0;
@@ -196,7 +220,8 @@ Mat3 detail::correction_frame(const Vec3& p0, const Vec3& p1, const Vec3& p2) {
 
 detail::SynthesizedPoint detail::synthesize_point(const MlsSurface& coarse,
                                                   const DetailLevel& details, std::size_t i,
-                                                  const LevelSynthesisOptions& options) {
+                                                  const LevelSynthesisOptions& options,
+                                                  bool traced) {
   const std::vector<Vec3>& coarse_positions = coarse.points().positions;
   const auto& t = details.triangles[i];
   const Vec3& p0 = coarse_positions[t[0]];
@@ -205,17 +230,21 @@ detail::SynthesizedPoint detail::synthesize_point(const MlsSurface& coarse,
   const Scalar beta1 = details.beta1[i];
   const Scalar beta2 = details.beta2[i];
   const Vec3 r = (1 - beta1 - beta2) * p0 + beta1 * p1 + beta2 * p2;
-  const Vec3 normal_r = coarse.frame(r).normal;
+  SynthesizedPoint out;
+  out.r = r;
+  // The triangle's vertices are read too (r, the scaling and the correction frame).
+  if (traced) out.extent = std::max({(p0 - r).norm(), (p1 - r).norm(), (p2 - r).norm()});
+  const TracedSurface surface(coarse, r, traced ? &out.extent : nullptr);
+  const Vec3 normal_r = surface.frame(r).normal;
   const bool fast = options.variant == SynthesisVariant::kFast;
 
-  SynthesizedPoint out;
   if (!fast) {
     // Eq. 15 on the line (r, n(r)). It starts from r + delta_tilde n(r) when delta_tilde is
     // stored rather than from r: the same line, but the iteration then settles on the crossing
     // of S near the analysed q, not on another sheet of a thin or multi-layered part. Under a
     // deformation it is still the crossing nearest the fast variant's estimate.
     const Scalar t0 = details.has_delta_tilde() ? Scalar(details.delta_tilde[i]) : 0;
-    const Crossing hit = intersect(coarse, r, normal_r, t0);
+    const Crossing hit = intersect(surface, r, normal_r, t0);
     out.q = hit.point;
     out.normal_q = hit.normal;
     out.converged = hit.converged;
@@ -224,7 +253,7 @@ detail::SynthesizedPoint detail::synthesize_point(const MlsSurface& coarse,
     // The fast variant, and the fallback of a diverged intersection (never a NaN).
     const Scalar offset = details.has_delta_tilde() ? Scalar(details.delta_tilde[i]) : 0;
     out.q = r + offset * normal_r;
-    out.normal_q = coarse.frame(out.q).normal;
+    out.normal_q = surface.frame(out.q).normal;
     if (!fast) out.converged = false;
   }
   const Scalar delta = Scalar(details.delta[i]) * options.band_factor *
@@ -233,11 +262,32 @@ detail::SynthesizedPoint detail::synthesize_point(const MlsSurface& coarse,
   return out;
 }
 
+float detail::rounded_up_reach(Scalar reach) {
+  // A relative margin far above the rounding of the distances that decide a k-neighbourhood
+  // (the kd-tree's and MlsSurface's sums differ in the last bits).
+  if (!(reach >= 0) || !std::isfinite(reach)) return std::numeric_limits<float>::infinity();
+  const Scalar widened = reach * (1 + Scalar(1e-6)) + std::numeric_limits<Scalar>::min();
+  float f = static_cast<float>(widened);
+  if (!(Scalar(f) >= widened)) f = std::nextafter(f, std::numeric_limits<float>::infinity());
+  return f;
+}
+
 std::size_t detail::synthesize_positions(const MlsSurface& coarse, const DetailLevel& details,
                                          const LevelSynthesisOptions& options,
                                          std::vector<Vec3>& positions,
                                          std::vector<Vec3>* base_points,
                                          std::vector<Vec3>& normals_q) {
+  positions.resize(details.size());
+  return synthesize_points(coarse, details, options, nullptr, positions, base_points, normals_q,
+                           nullptr);
+}
+
+std::size_t detail::synthesize_points(const MlsSurface& coarse, const DetailLevel& details,
+                                      const LevelSynthesisOptions& options,
+                                      const std::vector<Index>* which,
+                                      std::vector<Vec3>& positions,
+                                      std::vector<Vec3>* base_points,
+                                      std::vector<Vec3>& normals_q, std::vector<float>* reach) {
   const std::size_t n = details.size();
   const std::vector<Vec3>& coarse_positions = coarse.points().positions;
   if (details.beta1.size() != n || details.beta2.size() != n || details.delta.size() != n ||
@@ -265,29 +315,37 @@ std::size_t detail::synthesize_positions(const MlsSurface& coarse, const DetailL
     throw InvalidInput("synthesize_level: the fast variant needs its corrections");
   }
   const std::size_t coarse_size = coarse_positions.size();
-  for (const auto& t : details.triangles) {
+  const std::size_t count = which ? which->size() : n;
+  for (std::size_t j = 0; j < count; ++j) {
+    const std::size_t i = which ? (*which)[j] : j;
+    if (i >= n) throw InvalidInput("synthesize_level: detail index out of range");
+    const auto& t = details.triangles[i];
     if (t[0] >= coarse_size || t[1] >= coarse_size || t[2] >= coarse_size) {
       throw InvalidInput(
           "synthesize_level: triangle index " + std::to_string(std::max({t[0], t[1], t[2]})) +
           " out of range of the coarse level (" + std::to_string(coarse_size) + " points)");
     }
   }
+  if (positions.size() != n || (reach && reach->size() != n)) {
+    throw InvalidInput("synthesize_level: output arrays of another size than the level");
+  }
 
-  positions.resize(n);
   if (base_points) base_points->resize(n);
-  normals_q.resize(n);
-  std::vector<std::uint8_t> failed(n, 0);
+  normals_q.resize(count);
+  std::vector<std::uint8_t> failed(count, 0);
   const std::vector<std::array<DetailScalar, 3>>& corrections =
       fast ? details.fast_correction : details.correction;
 
   // Details grouped by their first base vertex: consecutive r are close, so MlsSurface's
   // neighbour cache often serves the next one without a kd-tree query.
-  const std::vector<Index> order = detail::grouped_order(
-      coarse_size, n, [&](std::size_t i) { return details.triangles[i][0]; });
+  const std::vector<Index> order = detail::grouped_order(coarse_size, count, [&](std::size_t j) {
+    return details.triangles[which ? (*which)[j] : j][0];
+  });
 #pragma omp parallel for schedule(dynamic, 512)
-  for (std::ptrdiff_t signed_i = 0; signed_i < static_cast<std::ptrdiff_t>(n); ++signed_i) {
-    const std::size_t i = order[static_cast<std::size_t>(signed_i)];
-    const SynthesizedPoint s = synthesize_point(coarse, details, i, options);
+  for (std::ptrdiff_t signed_j = 0; signed_j < static_cast<std::ptrdiff_t>(count); ++signed_j) {
+    const std::size_t j = order[static_cast<std::size_t>(signed_j)];
+    const std::size_t i = which ? (*which)[j] : j;
+    const SynthesizedPoint s = synthesize_point(coarse, details, i, options, reach != nullptr);
     positions[i] = s.p;
     if (m > 0) {
       const auto found = std::lower_bound(details.corrected.begin(), details.corrected.end(),
@@ -300,9 +358,11 @@ std::size_t detail::synthesize_positions(const MlsSurface& coarse, const DetailL
             corrections[std::size_t(found - details.corrected.begin())], options.band_factor);
       }
     }
+    // Every coarse point read lies within s.extent of r, so within this of p.
+    if (reach) (*reach)[i] = rounded_up_reach(s.extent + (positions[i] - s.r).norm());
     if (base_points) (*base_points)[i] = s.q;
-    normals_q[i] = s.normal_q;
-    failed[i] = s.converged ? 0 : 1;
+    normals_q[j] = s.normal_q;
+    failed[j] = s.converged ? 0 : 1;
   }
   std::size_t failures = 0;
   for (const std::uint8_t f : failed) failures += f;

@@ -7,8 +7,13 @@
 #include <vector>
 
 #include "mps/hierarchy.h"
+#include "mps/stats.h"
 
 namespace mps {
+
+namespace detail {
+struct LevelState;  // incremental.h
+}  // namespace detail
 
 /// x' = A x + t on every point; normals by the inverse transpose of A, renormalized.
 /// Throws InvalidInput if A is singular or not finite.
@@ -29,6 +34,12 @@ void set_positions(PointSet& points, const std::vector<Index>& indices,
 /// synthesis starts from (0, or the last deformed level), the committed band factors and every
 /// level's current points. Copies share everything that an edit did not change, so keeping one
 /// snapshot per version is cheap.
+///
+/// Edits are incremental: a model keeps each level's kd-tree and, per synthesized point, the
+/// reach of what its synthesis read, so that deformed() synthesizes again only the points of the
+/// finer levels that depend on a point the edit changed. Every level comes out bit for bit as a
+/// full synthesis of the edited level would make it; where most of a level depends on the change
+/// (a rigid motion of a whole level), that level is synthesized in full.
 class Model {
  public:
   Model(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis = {});
@@ -48,20 +59,34 @@ class Model {
   int anchor_level() const { return anchor_level_; }
   const SynthesisOptions& synthesis_options() const { return synthesis_; }
 
-  /// A new model whose level `level` is `points` (same count) and whose finer levels are
-  /// re-synthesized from it. Coarser levels are kept. An earlier deformation of a finer level is
-  /// replaced (its levels are re-synthesized from the stored details).
+  /// A new model whose level `level` is `points` (same count; normals are computed where missing
+  /// and normalized where they differ from this model's) and whose finer levels are
+  /// re-synthesized from it, incrementally where this model's finer levels were synthesized from
+  /// `level` (the anchor is at or below it). Coarser levels are kept. An earlier deformation of a
+  /// finer level is replaced (its levels are re-synthesized from the stored details, in full).
   Model deformed(int level, PointSet points) const;
   /// A new model with these committed band factors; the levels above the anchor are
-  /// re-synthesized (factors of bands below the anchor have no effect until it moves down).
+  /// re-synthesized from the first whose band factor changed (factors of bands below the anchor
+  /// have no effect until it moves down).
   Model with_band_factors(std::vector<Scalar> factors) const;
+
+  /// How each level of this model was made from the model it was derived from (every level
+  /// kGiven or kFull for a model built from a hierarchy), index = level.
+  const std::vector<LevelResynthesis>& resynthesis() const { return resynthesis_; }
+  /// Heap bytes beside the levels' points: the kd-trees and dependency radii kept for
+  /// incremental edits (trees shared with other versions counted here too).
+  std::size_t index_bytes() const;
 
  private:
   Model() = default;  // for restored()
+  /// Levels anchor_level_ + 1 .. finest synthesized in full from levels_[from - 1] on, from = the
+  /// first of them (levels_ holds from levels).
+  void synthesize_from(int from);
   std::shared_ptr<const Hierarchy> hierarchy_;
   SynthesisOptions synthesis_;
   int anchor_level_ = 0;
-  std::vector<std::shared_ptr<const PointSet>> levels_;
+  std::vector<std::shared_ptr<const detail::LevelState>> levels_;
+  std::vector<LevelResynthesis> resynthesis_;
 };
 
 }  // namespace mps

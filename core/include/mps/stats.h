@@ -70,4 +70,22 @@ struct SynthesisStats {
   double total_seconds = 0;
 };
 
+/// How a level of an edited Model (editing.h) came from the version it was made from.
+enum class LevelOrigin {
+  kKept,         ///< the previous version's level, shared: nothing it depends on changed
+  kGiven,        ///< the level the edit gave (the deformed level), or the hierarchy's base
+  kIncremental,  ///< only the points whose synthesis reads a changed coarser point were redone
+  kFull,         ///< synthesized in full (most of it depends on the change, or nothing to reuse)
+};
+
+struct LevelResynthesis {
+  int level = 0;
+  LevelOrigin origin = LevelOrigin::kFull;
+  std::size_t points = 0;       ///< of the level
+  std::size_t synthesized = 0;  ///< points whose position was synthesized
+  std::size_t normals = 0;      ///< points whose normal was computed
+  /// Points whose position or normal differ (bit for bit) from the previous version's.
+  std::size_t changed = 0;
+};
+
 }  // namespace mps
