@@ -12,6 +12,7 @@
 #include <utility>
 
 #include "incremental.h"
+#include "normals_internal.h"
 #include "mps/error.h"
 #include "parallel.h"
 
@@ -32,9 +33,8 @@ void refresh_normals(PointSet& points, const std::vector<std::uint8_t>& moved,
                      std::size_t normal_k) {
   if (!points.has_normals() || points.size() < 3) return;
   const KnnIndex index(points.positions);
-  const std::vector<Vec3> fresh =
-      covariance_normals(points.positions, index, points.normals, normal_k);
   const std::ptrdiff_t n = static_cast<std::ptrdiff_t>(points.size());
+  std::vector<std::uint8_t> affected(points.size(), 0);
 #pragma omp parallel
   {
     std::vector<Index> neighbours;
@@ -42,13 +42,28 @@ void refresh_normals(PointSet& points, const std::vector<std::uint8_t>& moved,
 #pragma omp for schedule(dynamic, 1024)
     for (std::ptrdiff_t si = 0; si < n; ++si) {
       const std::size_t i = static_cast<std::size_t>(si);
-      bool affected = moved[i] != 0;
-      if (!affected) {
+      bool hit = moved[i] != 0;
+      if (!hit) {
         index.knn(points.positions[i], normal_k, neighbours, d2);
-        for (const Index j : neighbours) affected = affected || moved[j] != 0;
+        for (const Index j : neighbours) hit = hit || moved[j] != 0;
       }
-      if (affected && fresh[i].allFinite()) points.normals[i] = fresh[i];
+      affected[i] = hit ? 1 : 0;
     }
+  }
+  // Covariance normals of the affected points only (each is a function of its neighbourhood:
+  // the same as covariance_normals gives), oriented like their old normals.
+  std::vector<Index> which;
+  std::vector<Vec3> reference;
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    if (affected[i] == 0) continue;
+    which.push_back(Index(i));
+    reference.push_back(points.normals[i]);
+  }
+  std::vector<Vec3> fresh = points.normals;
+  detail::covariance_normals_at(points.positions, index, &which, reference, normal_k, fresh,
+                                nullptr);
+  for (const Index i : which) {
+    if (fresh[i].allFinite()) points.normals[i] = fresh[i];
   }
 }
 

@@ -264,8 +264,9 @@ PointSet decode_upload(std::string_view bytes, v1::PayloadFormat format, const L
 
 std::size_t estimated_model_bytes(const PointSet& input) {
   // Levels shrink by about 3 each: sum ~1.5 N points of positions + normals (48 bytes), plus the
-  // structure (~28 bytes per point).
-  return input.size() * (3 * sizeof(Vec3) / 2 * 2 + 28);
+  // structure (~28 bytes per point) and the kd-trees and dependency radii that make edits
+  // incremental (~47 bytes a level point, 64 per input point measured on a bumpy sphere).
+  return input.size() * (3 * sizeof(Vec3) / 2 * 2 + 28 + 64);
 }
 
 std::size_t estimated_analysis_bytes(const PointSet& input) { return input.size() * 400; }

@@ -35,7 +35,7 @@ grpc::Status error_status(grpc::StatusCode code, const std::string& message,
 PointSet decode_upload(std::string_view bytes, v1::PayloadFormat format, const Limits& limits);
 
 /// Bytes an analysis of `input` will hold (for the memory budget): every level's points plus the
-/// structure, about 1.5x the input's points.
+/// structure, about 1.5x the input's points, and the Model's kd-trees (Model::index_bytes).
 std::size_t estimated_model_bytes(const PointSet& input);
 
 /// Working memory an analysis of `input` needs beside its result (for the memory budget): kd-trees,

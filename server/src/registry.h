@@ -167,7 +167,8 @@ class MemoryBudget {
   std::shared_ptr<State> state_;
 };
 
-/// Bytes a Model holds: every level's positions and normals as double, plus the stored structure.
+/// Bytes a Model holds: every level's positions and normals as double, the stored structure, and
+/// the kd-trees and dependency radii kept for incremental edits (Model::index_bytes).
 std::size_t model_bytes(const Model& model);
 
 struct Snapshot {

@@ -121,7 +121,7 @@ TEST_P(Incremental, RegionEditOfLevel0) {
     EXPECT_LE(r.synthesized, r.normals) << l;
   }
   // 5 % of a 531-point level 0 is a region 1.3 neighbourhoods wide: each finer level adds a
-  // neighbourhood's width of the coarser level around it (0.33 at 1e4d1ef).
+  // neighbourhood's width of the coarser level around it (0.33 when this was written).
   EXPECT_LT(synthesized_share(d, 0), 0.45);
 }
 
