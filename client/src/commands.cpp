@@ -501,6 +501,7 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
   const v1::StreamLevelsRequest request = [&] {
     v1::StreamLevelsRequest r = stream_request(o.id, o.start, o.target, o.transfer);
     r.set_follow(o.follow);
+    r.set_accept_deltas(o.follow && o.deltas);
     if (o.attributes == "positions") {
       if (o.transfer.mode != "points") {
         throw CommandError("--attributes positions needs --mode points (details mode "
@@ -569,6 +570,8 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
                       .set("server_ready_ms", received->ready_ms)
                       .set("server_synthesis_ms", received->server_synthesis_ms)
                       .set("client_synthesis_ms", received->client_synthesis_ms)
+                      .set("delta_base_version", received->delta_base_version)
+                      .set("delta_points", received->delta_points)
                       .set("file", file));
       if (!g.json) {
         std::printf("v%llu level %d: %8zu points  %10s  arrived %8.1f ms", 
@@ -581,12 +584,20 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
         if (received->client_synthesis_ms > 0) {
           std::printf("  (local synthesis %.1f ms)", received->client_synthesis_ms);
         }
+        if (received->delta_base_version > 0) {
+          std::printf("  (delta from v%llu: %zu points)",
+                      static_cast<unsigned long long>(received->delta_base_version),
+                      received->delta_points);
+        }
         std::printf("\n");
         std::fflush(stdout);
       }
-      // With --versions N, stop as soon as the N-th version's last level is in.
-      if (o.follow && o.versions > 0 && versions_seen == o.versions &&
-          received->level == int(assembler.header().target_level())) {
+      // With --versions N, stop as soon as the N-th version's last level is in; with
+      // --until-version V, as soon as that of V or a later version is.
+      const bool last_level = received->level == int(assembler.header().target_level());
+      if (o.follow && last_level &&
+          ((o.versions > 0 && versions_seen == o.versions) ||
+           (o.until_version > 0 && received->version >= o.until_version))) {
         stopped_by_us = true;
         context->TryCancel();
         break;

@@ -68,6 +68,11 @@ struct StreamOptions {
   int target = -1;              ///< -1: finest
   bool follow = false;
   unsigned versions = 0;        ///< with follow: stop after this many versions (0: never)
+  /// With follow: stop once a version at least this one is complete (0: never).
+  std::uint64_t until_version = 0;
+  /// With follow: accept deltas (StreamLevelsRequest.accept_deltas); each level is still written
+  /// whole, the delta applied to the level held.
+  bool deltas = true;
   bool no_write = false;        ///< measure only
   /// positions | positions,normals: points mode may leave the normals out.
   std::string attributes = "positions,normals";

@@ -97,6 +97,11 @@ int main(int argc, char** argv) {
                      "stay open and receive the levels again after each edit");
   c_stream->add_option("--versions", stream.versions,
                        "with --follow: stop after this many versions");
+  c_stream->add_option("--until-version", stream.until_version,
+                       "with --follow: stop once this version, or a later one, is complete");
+  c_stream->add_flag("!--no-deltas", stream.deltas,
+                     "with --follow: receive whole levels, not the changed points (deltas come "
+                     "with --lossless or --encoding raw32|raw64)");
   c_stream->add_flag("--no-write", stream.no_write, "do not write files (measure only)");
   c_stream->add_option("--attributes", stream.attributes,
                        "positions | positions,normals (positions alone: points mode only)")

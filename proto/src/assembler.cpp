@@ -7,6 +7,7 @@
 #include "mps/error.h"
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
+#include "mps/wire/delta.h"
 #include "mps/wire/raw.h"
 
 namespace mps::wire {
@@ -22,6 +23,13 @@ std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse
     from_proto(header_.synthesis(), &synthesis_hierarchy_, &synthesis_);
     last_level_ = -1;
     last_points_ = PointSet{};
+    if (!header_.deltas()) {
+      held_.clear();
+      held_version_.clear();
+    } else if (held_.size() != header_.level_count()) {
+      held_.assign(header_.level_count(), PointSet{});
+      held_version_.assign(header_.level_count(), 0);
+    }
     return std::nullopt;
   }
   if (!message.has_chunk()) throw InvalidInput("stream: empty message");
@@ -59,14 +67,40 @@ std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse
   out.payload_bytes = pending_.size();
   out.ready_ms = 1000 * seconds(chunk.ready_after());
   out.server_synthesis_ms = 1000 * seconds(chunk.synthesis_duration());
-  if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO) {
+  const auto raw_precision = [&] {
+    return chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64 ? RawPrecision::kFloat64
+                                                               : RawPrecision::kFloat32;
+  };
+  if (chunk.delta_base_version() != 0) {
+    // A delta against the level as this stream sent it for that version: held here.
+    const std::size_t ul = static_cast<std::size_t>(level);
+    if (ul >= held_.size() || held_version_[ul] != chunk.delta_base_version()) {
+      throw InvalidInput("stream: a delta of level " + std::to_string(level) +
+                         " against version " + std::to_string(chunk.delta_base_version()) +
+                         ", but the level held is of version " +
+                         std::to_string(ul < held_.size() ? held_version_[ul] : 0));
+    }
+    PointDelta delta;
+    if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO) {
+      delta = decode_delta(pending_, chunk.delta_points());
+    } else if (chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT32 ||
+               chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64) {
+      delta = decode_raw_delta(pending_, chunk.delta_points(), chunk.has_normals(),
+                               raw_precision());
+    } else {
+      throw InvalidInput("stream: a delta in an encoding that carries no points");
+    }
+    apply_point_delta(held_[ul], delta);
+    held_version_[ul] = version_;
+    out.points = held_[ul];
+    out.delta_base_version = chunk.delta_base_version();
+    out.delta_points = delta.size();
+  } else if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO) {
     out.points = decode_points(pending_);
   } else if (chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT32 ||
              chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64) {
-    out.points = decode_raw_points(pending_, chunk.point_count(), chunk.has_normals(),
-                                   chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64
-                                       ? RawPrecision::kFloat64
-                                       : RawPrecision::kFloat32);
+    out.points =
+        decode_raw_points(pending_, chunk.point_count(), chunk.has_normals(), raw_precision());
   } else if (chunk.encoding() == v1::LEVEL_ENCODING_DETAILS) {
     if (last_level_ != level - 1) {
       throw InvalidInput("stream: details of level " + std::to_string(level) +
@@ -99,6 +133,11 @@ std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse
   }
   last_level_ = level;
   last_points_ = out.points;
+  const std::size_t ul = static_cast<std::size_t>(level);
+  if (out.delta_base_version == 0 && ul < held_.size()) {
+    held_[ul] = out.points;
+    held_version_[ul] = version_;
+  }
   pending_.clear();
   return out;
 }

@@ -255,27 +255,94 @@ std::string encode_points(const PointSet& points, const PointEncoding& encoding)
   return encode(pc, encoder, encoding.speed);
 }
 
-PointSet decode_points(std::string_view bytes) {
-  const auto pc = decode_cloud(bytes, "point payload");
-  const draco::PointAttribute* position = pc->GetNamedAttribute(draco::GeometryAttribute::POSITION);
+namespace {
+
+// The points of a decoded cloud: POSITION, and NORMAL when it has 3 components.
+PointSet points_of(const draco::PointCloud& pc, const char* what) {
+  const draco::PointAttribute* position = pc.GetNamedAttribute(draco::GeometryAttribute::POSITION);
   if (position == nullptr || position->num_components() != 3) {
-    throw InvalidInput("point payload: Draco payload has no 3-component POSITION attribute");
+    throw InvalidInput(std::string(what) + ": Draco payload has no 3-component POSITION attribute");
   }
-  const draco::PointAttribute* normal = pc->GetNamedAttribute(draco::GeometryAttribute::NORMAL);
+  const draco::PointAttribute* normal = pc.GetNamedAttribute(draco::GeometryAttribute::NORMAL);
   if (normal != nullptr && normal->num_components() != 3) normal = nullptr;
 
   PointSet out;
-  const auto n = pc->num_points();
+  const auto n = pc.num_points();
   out.positions.resize(n);
   if (normal != nullptr) out.normals.resize(n);
   std::array<double, 3> v{};
   for (draco::PointIndex::ValueType i = 0; i < n; ++i) {
-    read_value(*position, i, 3, v.data(), "point payload");
+    read_value(*position, i, 3, v.data(), what);
     out.positions[i] = Vec3(v[0], v[1], v[2]);
     if (normal != nullptr) {
-      read_value(*normal, i, 3, v.data(), "point payload");
+      read_value(*normal, i, 3, v.data(), what);
       out.normals[i] = Vec3(v[0], v[1], v[2]);
     }
+  }
+  return out;
+}
+
+}  // namespace
+
+PointSet decode_points(std::string_view bytes) {
+  return points_of(*decode_cloud(bytes, "point payload"), "point payload");
+}
+
+std::string encode_delta(const PointDelta& delta, const PointEncoding& encoding) {
+  if (delta.indices.size() != delta.points.size()) {
+    throw InvalidInput("encode_delta: indices and points of different counts");
+  }
+  if (delta.indices.empty()) return {};
+  draco::PointCloud pc;
+  pc.set_num_points(static_cast<draco::PointIndex::ValueType>(delta.size()));
+  const bool doubles = encoding.precision == Precision::kFloat64;
+  const draco::DataType type = doubles ? draco::DT_FLOAT64 : draco::DT_FLOAT32;
+  auto add_vec3 = [&](draco::GeometryAttribute::Type role, const std::vector<Vec3>& values) {
+    if (doubles) {
+      return add_attribute<double>(pc, role, 3, type, role, [&](auto i, double* v) {
+        for (int c = 0; c < 3; ++c) v[c] = values[i][c];
+      });
+    }
+    return add_attribute<float>(pc, role, 3, type, role, [&](auto i, float* v) {
+      for (int c = 0; c < 3; ++c) v[c] = static_cast<float>(values[i][c]);
+    });
+  };
+  const int position_id = add_vec3(draco::GeometryAttribute::POSITION, delta.points.positions);
+  const int normal_id = delta.points.has_normals() && encoding.with_normals
+                            ? add_vec3(draco::GeometryAttribute::NORMAL, delta.points.normals)
+                            : -1;
+  add_attribute<std::uint32_t>(pc, draco::GeometryAttribute::GENERIC, 1, draco::DT_UINT32,
+                               draco::GeometryAttribute::GENERIC,
+                               [&](auto i, std::uint32_t* v) { v[0] = delta.indices[i]; });
+  draco::ExpertEncoder encoder(pc);
+  if (encoding.precision == Precision::kQuantized) {
+    encoder.SetAttributeQuantization(position_id, clamp_bits(encoding.position_bits, "position"));
+    if (normal_id >= 0) {
+      encoder.SetAttributeQuantization(normal_id, clamp_bits(encoding.normal_bits, "normal"));
+    }
+  }
+  return encode(pc, encoder, encoding.speed);
+}
+
+PointDelta decode_delta(std::string_view bytes, std::size_t delta_points) {
+  PointDelta out;
+  if (bytes.empty() && delta_points == 0) return out;
+  const auto pc = decode_cloud(bytes, "delta payload");
+  out.points = points_of(*pc, "delta payload");
+  const draco::PointAttribute* index = pc->GetNamedAttribute(draco::GeometryAttribute::GENERIC);
+  if (index == nullptr || index->num_components() != 1) {
+    throw InvalidInput("delta payload: no index attribute");
+  }
+  const auto n = pc->num_points();
+  if (n != delta_points || out.points.size() != n) {
+    throw InvalidInput("delta payload: " + std::to_string(n) + " points, expected " +
+                       std::to_string(delta_points));
+  }
+  out.indices.resize(n);
+  for (draco::PointIndex::ValueType i = 0; i < n; ++i) {
+    std::uint32_t v = 0;
+    read_value(*index, i, 1, &v, "delta payload");
+    out.indices[i] = v;
   }
   return out;
 }

@@ -94,4 +94,39 @@ PointSet decode_raw_points(std::string_view bytes, std::size_t point_count, bool
   return out;
 }
 
+std::string encode_raw_delta(const PointDelta& delta, RawPrecision precision) {
+  if (delta.indices.size() != delta.points.size()) {
+    throw InvalidInput("encode_raw_delta: indices and points of different counts");
+  }
+  std::string out(delta.indices.size() * 4, '\0');
+  for (std::size_t j = 0; j < delta.indices.size(); ++j) {
+    for (std::size_t b = 0; b < 4; ++b) {
+      out[4 * j + b] = static_cast<char>((delta.indices[j] >> (8 * b)) & 0xFF);
+    }
+  }
+  out += encode_raw_points(delta.points, precision);
+  return out;
+}
+
+PointDelta decode_raw_delta(std::string_view bytes, std::size_t delta_points, bool has_normals,
+                            RawPrecision precision) {
+  const std::size_t per_point = 4 + 3 * number_bytes(precision) * (has_normals ? 2 : 1);
+  if (bytes.size() % per_point != 0 || bytes.size() / per_point != delta_points) {
+    throw InvalidInput("raw delta of " + std::to_string(delta_points) + " points has " +
+                       std::to_string(bytes.size()) + " bytes");
+  }
+  PointDelta out;
+  out.indices.resize(delta_points);
+  for (std::size_t j = 0; j < delta_points; ++j) {
+    std::uint32_t v = 0;
+    for (std::size_t b = 0; b < 4; ++b) {
+      v |= std::uint32_t(static_cast<unsigned char>(bytes[4 * j + b])) << (8 * b);
+    }
+    out.indices[j] = v;
+  }
+  out.points = decode_raw_points(bytes.substr(4 * delta_points), delta_points, has_normals,
+                                 precision);
+  return out;
+}
+
 }  // namespace mps::wire

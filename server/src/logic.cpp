@@ -11,6 +11,7 @@
 #include "mps/error.h"
 #include "mps/io.h"
 #include "mps/wire/convert.h"
+#include "mps/wire/delta.h"
 #include "mps/wire/raw.h"
 
 namespace mps::server {
@@ -136,6 +137,32 @@ std::string details_key(const wire::DetailEncoding& e) {
                 e.beta_step, e.delta_step, e.tilde_step, e.with_delta_tilde ? "+tilde" : "-tilde");
   return buf;
 }
+
+// A delta's payload as the payload cache holds it: a tag byte (0: a delta, 1: the level goes
+// whole, most of it changed), the count of points it carries (8 bytes, little endian), then the
+// payload proper.
+class DeltaPayload {
+ public:
+  explicit DeltaPayload(PayloadCache::Payload framed) : framed_(std::move(framed)) {}
+  static std::string whole() { return std::string(1, '\1'); }
+  static std::string of(std::size_t points, const std::string& payload) {
+    std::string out(9, '\0');
+    for (int b = 0; b < 8; ++b) out[std::size_t(1 + b)] = char((points >> (8 * b)) & 0xFF);
+    return out + payload;
+  }
+  bool is_whole() const { return framed_->empty() || (*framed_)[0] != '\0'; }
+  std::size_t points() const {
+    std::size_t n = 0;
+    for (int b = 0; b < 8; ++b) {
+      n |= std::size_t(static_cast<unsigned char>((*framed_)[std::size_t(1 + b)])) << (8 * b);
+    }
+    return n;
+  }
+  std::string_view payload() const { return std::string_view(*framed_).substr(9); }
+
+ private:
+  PayloadCache::Payload framed_;
+};
 
 // Band factors equal as committed: missing entries are 1.
 bool same_factors(const std::vector<Scalar>& a, const std::vector<Scalar>& b) {
@@ -416,6 +443,11 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
   }
   plan.points_encoding = negotiate_points_encoding(request, plan.mode, q.lossless());
   plan.details.with_delta_tilde = plan.synthesis.variant == SynthesisVariant::kFast;
+  // Deltas only where the client's values are a function of each point's own values (see
+  // accept_deltas in mps.proto): quantized Draco quantizes over the level's box, which edits move.
+  plan.deltas = request.accept_deltas() && request.follow() &&
+                plan.mode == v1::TRANSFER_MODE_POINTS && !plan.live &&
+                (plan.points_encoding != v1::LEVEL_ENCODING_DRACO || q.lossless());
   constexpr std::size_t kMaxChunk = std::size_t(1) << 20;
   plan.chunk_bytes = request.max_chunk_bytes() == 0
                          ? kMaxChunk
@@ -440,7 +472,7 @@ std::size_t estimated_stream_bytes(const Model& model, const StreamPlan& plan) {
 
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
                     const Emit& emit, const std::function<bool()>& cancelled,
-                    PayloadCache* cache) {
+                    PayloadCache* cache, const Snapshot* base) {
   const Model& model = *snapshot.model;
   const Hierarchy& hierarchy = model.hierarchy();
   const auto start = Clock::now();
@@ -460,11 +492,22 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
   wire::to_proto(hierarchy, plan.synthesis, header->mutable_synthesis());
   *header->mutable_quantization() = plan.quantization;
   header->set_points_encoding(plan.points_encoding);
+  header->set_deltas(plan.deltas);
   if (!emit(message)) return false;
+  // Deltas need the levels the client holds: base's, of the same hierarchy (an analysis makes
+  // another one, with other levels).
+  const Model* before = plan.deltas && base != nullptr && base->model &&
+                                base->model->hierarchy_ptr() == model.hierarchy_ptr()
+                            ? base->model.get()
+                            : nullptr;
 
+  struct DeltaInfo {
+    std::uint64_t base_version = 0;
+    std::size_t points = 0;
+  };
   const auto send = [&](int level, v1::LevelEncoding encoding, std::size_t points,
-                        bool has_normals, const std::string& payload, double ready_ms,
-                        double synthesis_ms) {
+                        bool has_normals, std::string_view payload, double ready_ms,
+                        double synthesis_ms, DeltaInfo delta = {}) {
     const auto chunks = wire::split_chunks(payload, plan.chunk_bytes);
     v1::StreamLevelsResponse out;
     out.set_id(id);
@@ -476,6 +519,8 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
     chunk->set_chunk_count(std::uint32_t(chunks.size()));
     chunk->set_payload_bytes(payload.size());
     chunk->set_has_normals(has_normals);
+    chunk->set_delta_base_version(delta.base_version);
+    chunk->set_delta_points(delta.points);
     wire::to_proto(ready_ms / 1000, chunk->mutable_ready_after());
     wire::to_proto(synthesis_ms / 1000, chunk->mutable_synthesis_duration());
     for (std::size_t i = 0; i < chunks.size(); ++i) {
@@ -548,17 +593,41 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       encoding.normal_bits = std::max(encoding.normal_bits, budget.normal_bits);
     }
     const bool with_normals = points->has_normals() && encoding.with_normals;
+    const auto raw_precision = plan.points_encoding == v1::LEVEL_ENCODING_RAW_FLOAT64
+                                   ? wire::RawPrecision::kFloat64
+                                   : wire::RawPrecision::kFloat32;
+    if (before != nullptr) {
+      // The changed points only, against the level the client holds (the same object when the
+      // edit kept it: nothing to compare), encoded once per pair of versions and encoding.
+      const std::shared_ptr<const PointSet> held = before->level_ptr(level);
+      const auto encode_delta = [&] {
+        const wire::PointDelta delta =
+            held == points ? wire::PointDelta{} : wire::point_delta(*held, *points, with_normals);
+        if (delta.size() * 2 > points->size()) return DeltaPayload::whole();
+        return DeltaPayload::of(delta.size(), plan.points_encoding == v1::LEVEL_ENCODING_DRACO
+                                                  ? wire::encode_delta(delta, encoding)
+                                                  : wire::encode_raw_delta(delta, raw_precision));
+      };
+      const std::string key = points_key(encoding) + " e" +
+                              std::to_string(int(plan.points_encoding)) + " delta from v" +
+                              std::to_string(base->version);
+      const DeltaPayload delta{cached(level, key, encode_delta)};
+      if (!delta.is_whole()) {
+        if (!send(level, plan.points_encoding, points->size(), with_normals, delta.payload(),
+                  ready_ms, synthesis_ms, {base->version, delta.points()})) {
+          return false;
+        }
+        continue;
+      }
+    }
     const auto encode = [&] {
       if (plan.points_encoding == v1::LEVEL_ENCODING_DRACO) {
         return wire::encode_points(*points, encoding);
       }
-      const auto precision = plan.points_encoding == v1::LEVEL_ENCODING_RAW_FLOAT64
-                                 ? wire::RawPrecision::kFloat64
-                                 : wire::RawPrecision::kFloat32;
-      if (with_normals) return wire::encode_raw_points(*points, precision);
+      if (with_normals) return wire::encode_raw_points(*points, raw_precision);
       PointSet positions;
       positions.positions = points->positions;
-      return wire::encode_raw_points(positions, precision);
+      return wire::encode_raw_points(positions, raw_precision);
     };
     // Levels synthesized for this stream alone (live band factors) are its own.
     const std::string key =

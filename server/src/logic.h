@@ -95,6 +95,10 @@ struct StreamPlan {
   int detail_bits = 0;
   v1::Quantization quantization;  ///< defaults resolved
   std::size_t chunk_bytes = std::size_t(1) << 20;
+  /// Later versions of this stream go as deltas against the version it sent last: the request
+  /// follows and accepts them, points mode, no live band factors, and an encoding that maps each
+  /// number on its own (lossless Draco, RAW_FLOAT64, RAW_FLOAT32; see accept_deltas in mps.proto).
+  bool deltas = false;
 };
 StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& request);
 
@@ -113,10 +117,13 @@ inline constexpr int kMaxDetailBits = 20;
 /// snapshot's levels come from it (encoded once per version, level and encoding); levels
 /// synthesized for this stream alone (live band factors) are encoded for it. The bytes sent are
 /// the same either way.
+/// With plan.deltas and a `base` (the version this stream sent last, of the same hierarchy),
+/// each level goes as a delta against base's (LevelChunk.delta_base_version), unless more than
+/// half of its points changed.
 using Emit = std::function<bool(const v1::StreamLevelsResponse&)>;
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
                     const Emit& emit, const std::function<bool()>& cancelled,
-                    PayloadCache* cache = nullptr);
+                    PayloadCache* cache = nullptr, const Snapshot* base = nullptr);
 
 /// One page of List: at most page_size (0: 100, capped at 1000) of `views` (in creation order)
 /// after the one the token names. INVALID_ARGUMENT for a negative size or a token not issued here.

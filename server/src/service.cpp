@@ -246,15 +246,20 @@ grpc::Status MpsService::StreamLevels(grpc::ServerContext* context,
     Snapshot snapshot = registry_.snapshot(request->id(), request->version());
     const auto cancelled = [&] { return context->IsCancelled() || registry_.shutting_down(); };
     const Emit emit = [&](const v1::StreamLevelsResponse& m) { return writer->Write(m); };
+    std::optional<Snapshot> sent;  // the version this stream sent last, when it sends deltas
     for (;;) {
       const StreamPlan plan = plan_stream(*snapshot.model, *request);
       // Encoding memory is held for one version's part; a follower waiting holds none.
       const MemoryBudget::Reservation encoding = registry_.budget().reserve(
           estimated_stream_bytes(*snapshot.model, plan), "a stream of '" + request->id() + "'");
-      if (!stream_version(request->id(), snapshot, plan, emit, cancelled, &registry_.payloads())) {
+      if (!stream_version(request->id(), snapshot, plan, emit, cancelled, &registry_.payloads(),
+                          sent ? &*sent : nullptr)) {
         return grpc::Status(grpc::StatusCode::CANCELLED, "the stream was cancelled");
       }
       if (!request->follow()) return grpc::Status::OK;
+      // What the client now holds: the next version's deltas are against it, whichever versions
+      // it skips (the model stays alive here until then; edits share most of it).
+      if (plan.deltas) sent = snapshot;
       std::optional<Snapshot> next;
       while (!next) {
         if (cancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");

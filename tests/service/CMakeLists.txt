@@ -12,6 +12,8 @@ endfunction()
 
 mps_service_test(wire_codec_test mps_wire)
 mps_service_test(service_logic_test mps_server_lib mps_wire)
+# Issue 16: followers that accept deltas, under concurrent edits (an in-process server).
+mps_service_test(delta_stream_test mps_server_lib mps_wire)
 
 find_program(MPS_DRACO_ENCODER draco_encoder)
 find_program(MPS_DRACO_DECODER draco_decoder)

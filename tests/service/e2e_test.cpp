@@ -510,6 +510,56 @@ TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
   EXPECT_LE(normalized_rms(second, transformed(v1, shift), input), 1e-6);
 }
 
+// Issue 16: `stream --follow` takes deltas (the changed points) with --lossless and writes whole
+// levels as before; under edits landing back to back, the last version it writes is a fresh
+// lossless fetch's, bit for bit, and its deltas are against the version it held.
+TEST_F(ServiceE2E, FollowerAppliesDeltasAndEndsOnAFreshFetchBitForBit) {
+  const std::string id = prepare("bumps", 6000);
+  const std::string finest = std::to_string(levels_ - 1);
+  const PointSet level0 = fetch(id, {"--lossless", "--level", "0"}, "level0.ply");
+  constexpr int kEdits = 6;
+  auto follower = client_->start({"stream", id, "--out", path("f"), "--follow", "--lossless",
+                                  "--until-version", std::to_string(1 + kEdits)});
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(30);
+  while (!fs::exists(path("f/v1_level_" + finest + ".ply")) &&
+         std::chrono::steady_clock::now() < deadline) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  for (int e = 0; e < kEdits; ++e) {
+    const Vec3 c = level0.positions[std::size_t(41 * e) % level0.size()];
+    client_->ok({"deform", id, "--level", e % 2 == 0 ? "0" : "1", "--transform",
+                 "1,0,0,0,0,1,0,0,0,0,1,0.03", "--center", join({c.x(), c.y(), c.z()}),
+                 "--radius", "0.3", "--expect-version", std::to_string(1 + e)});
+  }
+  ASSERT_EQ(follower->wait(), 0) << follower->err();
+  const JsonValue j = JsonValue::parse(follower->out());
+  std::size_t deltas = 0;
+  long long previous = 0, held = 0;
+  for (const JsonValue& level : j["levels"].arr()) {
+    const long long version = level["version"].integer();
+    if (version != held) {
+      previous = held;
+      held = version;
+    }
+    const long long base = level["delta_base_version"].integer();
+    if (base != 0) {
+      ++deltas;
+      EXPECT_EQ(base, previous) << "a delta against a version the follower did not hold";
+      EXPECT_LE(level["delta_points"].integer() * 2, level["points"].integer());
+      EXPECT_LT(level["bytes"].integer(), level["points"].integer() * 48 / 2);
+    }
+  }
+  EXPECT_GT(deltas, 0u);
+  EXPECT_EQ(held, 1 + kEdits);
+  for (int l = 0; l < levels_; ++l) {
+    const std::string name = "level_" + std::to_string(l) + ".ply";
+    EXPECT_EQ(slurp(path("f/v" + std::to_string(held) + "_" + name)),
+              (fetch(id, {"--lossless", "--level", std::to_string(l)}, "fresh_" + name),
+               slurp(path("fresh_" + name))))
+        << "level " << l;
+  }
+}
+
 TEST_F(ServiceE2E, SixteenClientsStreamWhileAnotherEdits) {
   PointSet input;
   const std::string id = prepare("blob", 3000, &input, 3);

@@ -3,10 +3,15 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstring>
 #include <random>
 
 #include "mps/error.h"
+#include "mps/wire/assembler.h"
 #include "mps/wire/codec.h"
+#include "mps/wire/convert.h"
+#include "mps/wire/delta.h"
+#include "mps/wire/raw.h"
 #include "shapes.h"
 
 namespace mps::wire {
@@ -257,6 +262,154 @@ TEST(WireCodec, SplitChunksCoversThePayloadInOrder) {
   EXPECT_EQ(chunks[0].size(), 1000u);
   EXPECT_EQ(chunks[2].size(), 500u);
   EXPECT_EQ(split_chunks("", 1000).size(), 1u);
+}
+
+// --- deltas of followed streams (StreamLevelsRequest.accept_deltas) --------------------------
+
+bool same_bits(const std::vector<Vec3>& a, const std::vector<Vec3>& b) {
+  return a.size() == b.size() &&
+         (a.empty() || std::memcmp(a.data(), b.data(), a.size() * sizeof(Vec3)) == 0);
+}
+
+/// `level` with every seventh point moved and every eleventh normal turned (bit changes only).
+PointSet edited(const PointSet& level) {
+  PointSet out = level;
+  for (std::size_t i = 0; i < out.size(); i += 7) out.positions[i] += Vec3(1e-3, -2e-3, 0);
+  for (std::size_t i = 3; i < out.size(); i += 11) {
+    out.normals[i] = (out.normals[i] + Vec3(0, 0, 1e-9)).normalized();
+  }
+  return out;
+}
+
+TEST(WireDelta, ChangedPointsOnlyAndApplyingGivesTheNewLevelBitForBit) {
+  const PointSet before = test::sphere(3000, 1, Vec3(0.5, 0, -1), 0.01);
+  const PointSet after = edited(before);
+  const PointDelta delta = point_delta(before, after, true);
+  std::size_t expected = 0;
+  for (std::size_t i = 0; i < before.size(); ++i) {
+    expected += (i % 7 == 0 || i % 11 == 3) ? 1 : 0;
+  }
+  ASSERT_EQ(delta.size(), expected);
+  EXPECT_TRUE(std::is_sorted(delta.indices.begin(), delta.indices.end()));
+  // Through every payload a delta travels in.
+  const auto check = [&](const PointDelta& got, const char* what) {
+    PointSet level = before;
+    apply_point_delta(level, got);
+    EXPECT_TRUE(same_bits(level.positions, after.positions)) << what;
+    EXPECT_TRUE(same_bits(level.normals, after.normals)) << what;
+  };
+  check(delta, "in memory");
+  check(decode_delta(encode_delta(delta, {.precision = Precision::kFloat64}), delta.size()),
+        "Draco, float64");
+  check(decode_raw_delta(encode_raw_delta(delta, RawPrecision::kFloat64), delta.size(), true,
+                         RawPrecision::kFloat64),
+        "raw float64");
+  // float32: the level as a fresh RAW_FLOAT32 stream gives it, with the delta applied, is the new
+  // level as a fresh RAW_FLOAT32 stream gives it.
+  const auto raw32 = [](const PointSet& p) {
+    return decode_raw_points(encode_raw_points(p, RawPrecision::kFloat32), p.size(), true,
+                             RawPrecision::kFloat32);
+  };
+  PointSet held = raw32(before);
+  apply_point_delta(held, decode_raw_delta(encode_raw_delta(delta, RawPrecision::kFloat32),
+                                           delta.size(), true, RawPrecision::kFloat32));
+  const PointSet fresh = raw32(after);
+  EXPECT_TRUE(same_bits(held.positions, fresh.positions));
+  EXPECT_TRUE(same_bits(held.normals, fresh.normals));
+  // The indices cost little: Draco's integer coding of ascending indices beats 4 bytes each.
+  const std::string draco = encode_delta(delta, {.precision = Precision::kFloat64});
+  EXPECT_LT(draco.size(), delta.size() * (48 + 4));
+  // Positions only.
+  const PointDelta positions = point_delta(before, after, false);
+  EXPECT_EQ(positions.size(), (before.size() + 6) / 7);
+  EXPECT_FALSE(positions.points.has_normals());
+  // Nothing changed: an empty delta, an empty payload.
+  const PointDelta none = point_delta(after, after, true);
+  EXPECT_EQ(none.size(), 0u);
+  EXPECT_TRUE(encode_delta(none, {.precision = Precision::kFloat64}).empty());
+  EXPECT_EQ(decode_delta("", 0).size(), 0u);
+  EXPECT_EQ(decode_raw_delta("", 0, true, RawPrecision::kFloat64).size(), 0u);
+}
+
+TEST(WireDelta, DeltasThatDoNotFitTheLevelAreRefused) {
+  const PointSet level = test::sphere(100);
+  PointDelta delta = point_delta(level, edited(level), true);
+  PointSet target = level;
+  PointDelta out_of_range = delta;
+  out_of_range.indices.back() = 100;
+  EXPECT_THROW(apply_point_delta(target, out_of_range), InvalidInput);
+  PointDelta unsorted = delta;
+  std::swap(unsorted.indices[0], unsorted.indices[1]);
+  EXPECT_THROW(apply_point_delta(target, unsorted), InvalidInput);
+  PointSet bare;
+  bare.positions = level.positions;
+  EXPECT_THROW(apply_point_delta(bare, delta), InvalidInput);
+  EXPECT_THROW(point_delta(level, test::sphere(99), true), InvalidInput);
+  // Payloads that do not say what the chunk says.
+  const std::string raw = encode_raw_delta(delta, RawPrecision::kFloat64);
+  EXPECT_THROW(decode_raw_delta(raw, delta.size() + 1, true, RawPrecision::kFloat64),
+               InvalidInput);
+  EXPECT_THROW(decode_raw_delta(raw.substr(1), delta.size(), true, RawPrecision::kFloat64),
+               InvalidInput);
+  const std::string draco = encode_delta(delta, {.precision = Precision::kFloat64});
+  EXPECT_THROW(decode_delta(draco, delta.size() - 1), InvalidInput);
+  EXPECT_THROW(decode_delta(encode_points(level, {.precision = Precision::kFloat64}), 100),
+               InvalidInput);  // no index attribute
+  EXPECT_THROW(decode_delta(draco.substr(0, draco.size() / 2), delta.size()), InvalidInput);
+}
+
+// The assembler keeps the levels of a stream whose headers say deltas, applies each delta to the
+// level it holds, and refuses a delta against a version it does not hold.
+TEST(WireDelta, AssemblerAppliesDeltasToTheLevelsItHolds) {
+  const PointSet v1 = test::sphere(500, 2);
+  const PointSet v2 = edited(v1);
+  const PointSet v3 = edited(v2);
+  const auto header = [](std::uint64_t version) {
+    v1::StreamLevelsResponse m;
+    m.set_version(version);
+    m.mutable_header()->set_level_count(1);
+    m.mutable_header()->set_target_level(0);
+    m.mutable_header()->set_deltas(true);
+    to_proto(Hierarchy{}, SynthesisOptions{}, m.mutable_header()->mutable_synthesis());
+    return m;
+  };
+  const auto level = [](std::uint64_t version, const std::string& payload, std::uint64_t base,
+                        std::size_t delta_points) {
+    v1::StreamLevelsResponse m;
+    m.set_version(version);
+    v1::LevelChunk* c = m.mutable_chunk();
+    c->set_level(0);
+    c->set_encoding(v1::LEVEL_ENCODING_RAW_FLOAT64);
+    c->set_point_count(500);
+    c->set_chunk_count(1);
+    c->set_payload_bytes(payload.size());
+    c->set_has_normals(true);
+    c->set_delta_base_version(base);
+    c->set_delta_points(delta_points);
+    c->set_data(payload);
+    return m;
+  };
+  StreamAssembler assembler;
+  assembler.add(header(1));
+  const auto whole = assembler.add(level(1, encode_raw_points(v1, RawPrecision::kFloat64), 0, 0));
+  ASSERT_TRUE(whole);
+  EXPECT_EQ(whole->delta_base_version, 0u);
+  // Version 3 against 1 (2 skipped).
+  const PointDelta d13 = point_delta(v1, v3, true);
+  assembler.add(header(3));
+  const auto applied =
+      assembler.add(level(3, encode_raw_delta(d13, RawPrecision::kFloat64), 1, d13.size()));
+  ASSERT_TRUE(applied);
+  EXPECT_EQ(applied->delta_base_version, 1u);
+  EXPECT_EQ(applied->delta_points, d13.size());
+  EXPECT_TRUE(same_bits(applied->points.positions, v3.positions));
+  EXPECT_TRUE(same_bits(applied->points.normals, v3.normals));
+  // A delta against version 2, which this client never held.
+  const PointDelta d23 = point_delta(v2, v3, true);
+  assembler.add(header(4));
+  EXPECT_THROW(assembler.add(level(4, encode_raw_delta(d23, RawPrecision::kFloat64), 2,
+                                   d23.size())),
+               InvalidInput);
 }
 
 }  // namespace

@@ -1,12 +1,14 @@
 #pragma once
 // Client side of StreamLevels: reassembles each level's chunks, decodes the Draco payloads and,
 // in details mode, synthesizes the finer levels locally with mps_core, exactly as the server
-// would. Plain code without a network, so tests can feed it messages directly.
+// would; applies the deltas of a followed stream that accepts them to the levels it keeps.
+// Plain code without a network, so tests can feed it messages directly.
 
 #include <cstddef>
 #include <cstdint>
 #include <optional>
 #include <string>
+#include <vector>
 
 #include "mps/hierarchy.h"
 #include "mps/v1/mps.pb.h"
@@ -22,13 +24,18 @@ struct ReceivedLevel {
   double ready_ms = 0;             ///< server: level ready, since its part of the stream began
   double server_synthesis_ms = 0;  ///< server: time synthesizing it for this stream
   double client_synthesis_ms = 0;  ///< client: time synthesizing it from details
+  /// Non-zero: the level came as a delta against that version (the points are the whole level,
+  /// the delta applied); delta_points changed.
+  std::uint64_t delta_base_version = 0;
+  std::size_t delta_points = 0;
 };
 
 class StreamAssembler {
  public:
   /// Feeds the next message of a stream. Returns the level this message completed, if any.
   /// Throws InvalidInput on a message out of order, a level of a different version than its
-  /// header, or a payload that does not decode.
+  /// header, a payload that does not decode, or a delta against a version of the level other
+  /// than the one held. Levels are kept (for the deltas to come) while the headers say deltas.
   std::optional<ReceivedLevel> add(const v1::StreamLevelsResponse& message);
 
   /// The header of the version being received (default before the first one).
@@ -49,6 +56,9 @@ class StreamAssembler {
   std::uint32_t pending_chunks_ = 0;
   std::string pending_;
   std::size_t payload_bytes_ = 0;
+  // With deltas: every level as last received, and the version it belongs to (0: none).
+  std::vector<PointSet> held_;
+  std::vector<std::uint64_t> held_version_;
 };
 
 }  // namespace mps::wire

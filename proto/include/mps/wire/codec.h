@@ -14,6 +14,7 @@
 
 #include "mps/details.h"
 #include "mps/point_set.h"
+#include "mps/wire/delta.h"
 
 namespace mps::wire {
 
@@ -45,6 +46,17 @@ std::string encode_points(const PointSet& points, const PointEncoding& encoding 
 /// the payload has a 3-component NORMAL attribute. Does not check finiteness (callers that take
 /// untrusted input run validate_point_set).
 PointSet decode_points(std::string_view bytes);
+
+/// A delta as a Draco point cloud: POSITION and NORMAL (when the delta has normals) as
+/// encode_points writes them with `encoding`, plus a GENERIC attribute of one uint32 per point, its
+/// index in the level (Draco's integer coding compresses the ascending indices). Exact only with
+/// Precision::kFloat64 or kFloat32 (quantization would be over the delta's own box). An empty
+/// delta is an empty payload.
+std::string encode_delta(const PointDelta& delta, const PointEncoding& encoding);
+
+/// The inverse (an empty payload is an empty delta); InvalidInput on a payload without the index
+/// attribute or with `delta_points` other than its point count.
+PointDelta decode_delta(std::string_view bytes, std::size_t delta_points);
 
 struct DetailEncoding {
   /// Float32 scalars stored as they are: decoding gives back the stored tuples bit for bit.

@@ -8,6 +8,7 @@
 #include <string_view>
 
 #include "mps/point_set.h"
+#include "mps/wire/delta.h"
 
 namespace mps::wire {
 
@@ -27,5 +28,14 @@ std::string encode_raw_points(const PointSet& points, RawPrecision precision);
 /// finiteness.
 PointSet decode_raw_points(std::string_view bytes, std::size_t point_count, bool has_normals,
                            RawPrecision precision);
+
+/// A delta's raw payload: its indices as uint32 (little endian), then encode_raw_points of its
+/// points (empty for an empty delta).
+std::string encode_raw_delta(const PointDelta& delta, RawPrecision precision);
+
+/// The inverse. `delta_points` and `has_normals` come from the level's chunk; InvalidInput when
+/// the payload's size does not match them.
+PointDelta decode_raw_delta(std::string_view bytes, std::size_t delta_points, bool has_normals,
+                            RawPrecision precision);
 
 }  // namespace mps::wire

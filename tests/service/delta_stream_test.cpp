@@ -1,0 +1,300 @@
+// Followed streams that accept deltas (issue 16): under concurrent edits, every follower applies
+// every delta it gets and holds, for each version it completes, exactly that version's levels as
+// a fresh stream of its encoding gives them; a slow follower that skips versions gets deltas
+// against the version it holds. An in-process server on loopback, real channels.
+
+#include <gtest/gtest.h>
+#include <grpcpp/grpcpp.h>
+
+#include <atomic>
+#include <cstring>
+#include <map>
+#include <mutex>
+#include <thread>
+
+#include "logic.h"
+#include "mps/editing.h"
+#include "mps/v1/mps.grpc.pb.h"
+#include "mps/wire/assembler.h"
+#include "mps/wire/convert.h"
+#include "mps/wire/raw.h"
+#include "registry.h"
+#include "service.h"
+#include "shapes.h"
+
+namespace mps::server {
+namespace {
+
+bool same_bits(const std::vector<Vec3>& a, const std::vector<Vec3>& b) {
+  return a.size() == b.size() &&
+         (a.empty() || std::memcmp(a.data(), b.data(), a.size() * sizeof(Vec3)) == 0);
+}
+
+/// What a client of `encoding` holds of `level` after a fresh stream: the server's doubles, or
+/// each rounded to float32.
+PointSet as_received(const PointSet& level, v1::LevelEncoding encoding, bool positions_only) {
+  PointSet out = level;
+  if (positions_only) out.normals.clear();
+  if (encoding != v1::LEVEL_ENCODING_RAW_FLOAT32) return out;
+  return wire::decode_raw_points(wire::encode_raw_points(out, wire::RawPrecision::kFloat32),
+                                 out.size(), out.has_normals(), wire::RawPrecision::kFloat32);
+}
+
+struct FollowerSpec {
+  std::string name;
+  v1::LevelEncoding encoding;
+  bool lossless;
+  bool positions_only = false;
+  bool accept_deltas = true;
+  /// A follower that reads nothing after the first message until this many edits are done: the
+  /// server stalls on its first version (flow control), the edits pile up, and its next version
+  /// skips them.
+  int stall_until_edits = 0;
+  bool expect_deltas = true;
+};
+
+struct FollowerLog {
+  std::map<std::uint64_t, std::vector<PointSet>> versions;  // every version completed
+  std::size_t delta_levels = 0;
+  std::size_t whole_levels_after_first = 0;
+  std::vector<std::pair<std::uint64_t, std::uint64_t>> bases;  // (version, delta base)
+  std::string error;
+};
+
+class DeltaStreams : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    registry_ = std::make_unique<Registry>(Limits{});
+    service_ = std::make_unique<MpsService>(*registry_);
+    grpc::ServerBuilder builder;
+    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port_);
+    builder.RegisterService(service_.get());
+    server_ = builder.BuildAndStart();
+    ASSERT_NE(port_, 0);
+    const PointSet input = test::bumpy_sphere(20000, 0.05, 6);
+    v1::AnalysisOptions options;
+    options.set_levels(4);
+    outcome_ = run_analysis(input, options);
+    id_ = registry_->add("bumps", input);
+    registry_->install(id_, 0, outcome_.model, outcome_.stats);
+  }
+  void TearDown() override {
+    registry_->shutdown();
+    server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(1));
+    server_->Wait();
+  }
+  /// A stub on a connection of its own; `small_window`: HTTP/2 flow control holds the server to
+  /// 64 KiB ahead of what the client read (no window growth by bandwidth probes).
+  std::unique_ptr<v1::Mps::Stub> stub(bool small_window = false) const {
+    grpc::ChannelArguments args;
+    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);  // a connection each
+    args.SetMaxReceiveMessageSize(8 << 20);
+    if (small_window) {
+      args.SetInt(GRPC_ARG_HTTP2_BDP_PROBE, 0);
+      args.SetInt(GRPC_ARG_HTTP2_STREAM_LOOKAHEAD_BYTES, 64 << 10);
+    }
+    return v1::Mps::NewStub(grpc::CreateCustomChannel(
+        "127.0.0.1:" + std::to_string(port_), grpc::InsecureChannelCredentials(), args));
+  }
+
+  /// Follows until it has completed version `last` (or an error), logging every version.
+  void follow(const FollowerSpec& spec, const std::atomic<std::uint64_t>& last, FollowerLog& log,
+              std::atomic<int>& ready, const std::atomic<int>& edits) const {
+    try {
+      const auto s = stub(spec.stall_until_edits > 0);
+      v1::StreamLevelsRequest request;
+      request.set_id(id_);
+      request.set_follow(true);
+      request.set_accept_deltas(spec.accept_deltas);
+      request.mutable_quantization()->set_lossless(spec.lossless);
+      request.add_accepted_encodings(spec.encoding);
+      request.set_positions_only(spec.positions_only);
+      grpc::ClientContext context;
+      context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(120));
+      auto reader = s->StreamLevels(&context, request);
+      wire::StreamAssembler assembler;
+      v1::StreamLevelsResponse message;
+      std::vector<PointSet> levels;
+      bool first = true;
+      bool stalled = false;
+      while (reader->Read(&message)) {
+        if (spec.stall_until_edits > 0 && !stalled) {
+          stalled = true;
+          ready.fetch_add(1);
+          while (edits.load() < spec.stall_until_edits && last.load() > 1) {
+            std::this_thread::sleep_for(std::chrono::milliseconds(5));
+          }
+        }
+        if (message.has_header()) levels.clear();
+        auto level = assembler.add(message);
+        if (!level) continue;
+        if (level->delta_base_version != 0) {
+          ++log.delta_levels;
+          log.bases.emplace_back(level->version, level->delta_base_version);
+        } else if (!first) {
+          ++log.whole_levels_after_first;
+        }
+        levels.push_back(std::move(level->points));
+        if (int(levels.size()) == int(assembler.header().level_count())) {
+          log.versions[assembler.version()] = levels;
+          if (first && spec.stall_until_edits == 0) ready.fetch_add(1);
+          first = false;
+          if (assembler.version() == last.load()) {
+            context.TryCancel();
+            break;
+          }
+        }
+      }
+      reader->Finish();
+    } catch (const std::exception& e) {
+      log.error = e.what();
+      ready.fetch_add(1);
+    }
+  }
+
+  std::unique_ptr<Registry> registry_;
+  std::unique_ptr<MpsService> service_;
+  std::unique_ptr<grpc::Server> server_;
+  int port_ = 0;
+  AnalysisOutcome outcome_;
+  std::string id_;
+};
+
+TEST_F(DeltaStreams, FollowersUnderConcurrentEditsHoldEveryVersionExactly) {
+  const std::vector<FollowerSpec> specs = {
+      {"lossless draco", v1::LEVEL_ENCODING_DRACO, true},
+      {"raw64", v1::LEVEL_ENCODING_RAW_FLOAT64, false},
+      {"raw32", v1::LEVEL_ENCODING_RAW_FLOAT32, false},
+      {"raw32 positions only", v1::LEVEL_ENCODING_RAW_FLOAT32, false, true},
+      {"stalled lossless draco", v1::LEVEL_ENCODING_DRACO, true, false, true, 6},
+      // Quantized Draco quantizes over each level's box: whole levels, deltas or not.
+      {"quantized draco", v1::LEVEL_ENCODING_DRACO, false, false, true, 0, false},
+      {"raw64 without deltas", v1::LEVEL_ENCODING_RAW_FLOAT64, false, false, false, 0, false},
+  };
+  constexpr int kEdits = 12;
+  // Each edit below moves points, so each makes a version: the followers stop at 1 + kEdits (or
+  // at the version an edit failed on).
+  std::atomic<std::uint64_t> last{1 + kEdits};
+  std::atomic<int> ready{0};
+  std::atomic<int> edits{0};
+  std::vector<FollowerLog> logs(specs.size());
+  std::vector<std::thread> followers;
+  for (std::size_t f = 0; f < specs.size(); ++f) {
+    followers.emplace_back([&, f] { follow(specs[f], last, logs[f], ready, edits); });
+  }
+  while (ready.load() < int(specs.size())) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  }
+
+  // Region edits of level 0 and of level 1, back to back, with a record of every version made.
+  std::map<std::uint64_t, std::shared_ptr<const Model>> models;
+  models[1] = outcome_.model;
+  const auto editor = stub();
+  for (int e = 0; e < kEdits; ++e) {
+    const Snapshot current = registry_->snapshot(id_);
+    const int level = e % 3 == 2 ? 1 : 0;
+    const PointSet& points = current.model->level(level);
+    v1::EditRequest request;
+    request.set_id(id_);
+    request.set_expected_version(current.version);
+    v1::RegionEdit* region = request.mutable_region();
+    region->set_level(std::uint32_t(level));
+    Affine3x4 lift = identity_affine();
+    lift.col(3) = 0.04 * points.normals[std::size_t(37 * e) % points.size()];
+    wire::to_proto(lift, region->mutable_transform());
+    wire::to_proto(points.positions[std::size_t(37 * e) % points.size()], region->mutable_center());
+    region->set_radius(0.3);
+    grpc::ClientContext context;
+    context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+    v1::EditResponse response;
+    const grpc::Status status = editor->Edit(&context, request, &response);
+    const bool made = status.ok() && response.version() == current.version + 1;
+    EXPECT_TRUE(made) << status.error_message() << " (version " << response.version() << ")";
+    if (!made) {
+      last = current.version;
+      break;
+    }
+    models[response.version()] = registry_->snapshot(id_).model;
+    edits.fetch_add(1);
+  }
+  for (std::thread& t : followers) t.join();
+  ASSERT_EQ(models.size(), std::size_t(1 + kEdits));
+
+  const Model& final_model = *models.rbegin()->second;
+  for (std::size_t f = 0; f < specs.size(); ++f) {
+    const FollowerSpec& spec = specs[f];
+    const FollowerLog& log = logs[f];
+    SCOPED_TRACE(spec.name);
+    ASSERT_TRUE(log.error.empty()) << log.error;
+    ASSERT_FALSE(log.versions.empty());
+    EXPECT_EQ(log.versions.rbegin()->first, models.rbegin()->first) << "did not reach the last";
+    for (const auto& [version, levels] : log.versions) {
+      ASSERT_TRUE(models.count(version)) << version;
+      const Model& model = *models[version];
+      ASSERT_EQ(int(levels.size()), model.level_count());
+      for (int l = 0; l < model.level_count(); ++l) {
+        const PointSet expected = as_received(model.level(l), spec.encoding, spec.positions_only);
+        if (!spec.lossless && spec.encoding == v1::LEVEL_ENCODING_DRACO) {
+          EXPECT_EQ(levels[std::size_t(l)].size(), expected.size());
+          continue;  // quantized: not exact, and never a delta
+        }
+        EXPECT_TRUE(same_bits(levels[std::size_t(l)].positions, expected.positions))
+            << "version " << version << " level " << l;
+        EXPECT_TRUE(same_bits(levels[std::size_t(l)].normals, expected.normals))
+            << "version " << version << " level " << l;
+      }
+    }
+    if (spec.expect_deltas) {
+      EXPECT_GT(log.delta_levels, 0u);
+      // Every delta is against the version this follower completed before it.
+      std::uint64_t previous = 0;
+      for (const auto& [version, levels] : log.versions) {
+        for (const auto& [v, base] : log.bases) {
+          if (v == version) {
+            EXPECT_EQ(base, previous) << "version " << version;
+          }
+        }
+        previous = version;
+      }
+    } else {
+      EXPECT_EQ(log.delta_levels, 0u);
+    }
+    // The last version held is a fresh lossless fetch's, bit for bit (lossless followers).
+    if (spec.lossless || spec.encoding == v1::LEVEL_ENCODING_RAW_FLOAT64) {
+      const auto& held = log.versions.rbegin()->second;
+      for (int l = 0; l < final_model.level_count(); ++l) {
+        EXPECT_TRUE(same_bits(held[std::size_t(l)].positions, final_model.level(l).positions));
+      }
+    }
+  }
+  // The stalled follower skipped versions, and its deltas spanned them.
+  const FollowerLog& slow = logs[4];
+  EXPECT_LT(slow.versions.size(), models.size()) << "the stalled follower skipped nothing";
+  bool spanned = false;
+  for (const auto& [version, base] : slow.bases) spanned = spanned || version > base + 1;
+  EXPECT_TRUE(spanned);
+
+  // A fresh lossless stream of the final version against the lossless followers' last levels.
+  const auto s = stub();
+  v1::StreamLevelsRequest request;
+  request.set_id(id_);
+  request.mutable_quantization()->set_lossless(true);
+  grpc::ClientContext context;
+  context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+  auto reader = s->StreamLevels(&context, request);
+  wire::StreamAssembler assembler;
+  v1::StreamLevelsResponse message;
+  std::vector<PointSet> fresh;
+  while (reader->Read(&message)) {
+    if (auto level = assembler.add(message)) fresh.push_back(std::move(level->points));
+  }
+  ASSERT_TRUE(reader->Finish().ok());
+  ASSERT_EQ(fresh.size(), logs[0].versions.rbegin()->second.size());
+  for (std::size_t l = 0; l < fresh.size(); ++l) {
+    EXPECT_TRUE(same_bits(fresh[l].positions, logs[0].versions.rbegin()->second[l].positions));
+    EXPECT_TRUE(same_bits(fresh[l].normals, logs[0].versions.rbegin()->second[l].normals));
+  }
+}
+
+}  // namespace
+}  // namespace mps::server
