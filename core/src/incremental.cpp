@@ -7,8 +7,6 @@
 #include <limits>
 #include <utility>
 
-#include <omp.h>
-
 #include "mps/error.h"
 #include "normals_internal.h"
 #include "synthesis_internal.h"
@@ -152,23 +150,14 @@ Scalar typical_radius(const std::vector<float>& radii) {
   return sample[at];
 }
 
-/// The i in 0..n - 1 for which test(i) holds, ascending; the tests run in parallel (each thread
-/// one contiguous block, so the blocks join in order).
+/// The i in 0..n - 1 for which test(i) holds, ascending. On one thread: a test costs a few
+/// nanoseconds, less than a parallel region's barrier on a loaded machine.
 template <class Test>
 std::vector<Index> select(std::size_t n, const Test& test) {
-  std::vector<std::vector<Index>> parts;
-#pragma omp parallel
-  {
-#pragma omp single
-    parts.resize(std::size_t(omp_get_num_threads()));
-    std::vector<Index>& mine = parts[std::size_t(omp_get_thread_num())];
-#pragma omp for schedule(static)
-    for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
-      if (test(std::size_t(si))) mine.push_back(Index(si));
-    }
-  }
   std::vector<Index> out;
-  for (const std::vector<Index>& part : parts) out.insert(out.end(), part.begin(), part.end());
+  for (std::size_t i = 0; i < n; ++i) {
+    if (test(i)) out.push_back(Index(i));
+  }
   return out;
 }
 

@@ -367,9 +367,10 @@ void detail::covariance_normals_at(const std::vector<Vec3>& positions, const Knn
       normals.size() != positions.size() || (radii && radii->size() != count)) {
     throw InvalidInput("covariance_normals_at: arrays of inconsistent sizes");
   }
-  // In the listed order (callers list points of a region, close together) or the tree's.
+  // In the listed order (callers list points of a region, close together) or the tree's. A few
+  // hundred points take less than a parallel region costs on a loaded machine.
   const std::vector<Index>& order = index.tree_order();
-#pragma omp parallel
+#pragma omp parallel if (count > 1024)
   {
     std::vector<Index> idx;
     std::vector<Scalar> d2;

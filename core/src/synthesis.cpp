@@ -24,6 +24,9 @@
 namespace mps {
 namespace {
 
+/// Loops over fewer points run on one thread.
+constexpr std::size_t kParallelMinPoints = 1024;
+
 struct Crossing {
   Vec3 point;
   Vec3 normal;
@@ -341,7 +344,9 @@ std::size_t detail::synthesize_points(const MlsSurface& coarse, const DetailLeve
   const std::vector<Index> order = detail::grouped_order(coarse_size, count, [&](std::size_t j) {
     return details.triangles[which ? (*which)[j] : j][0];
   });
-#pragma omp parallel for schedule(dynamic, 512)
+  // A few hundred points (an incremental step's) take less than a parallel region costs on a
+  // loaded machine.
+#pragma omp parallel for schedule(dynamic, 512) if (count > kParallelMinPoints)
   for (std::ptrdiff_t signed_j = 0; signed_j < static_cast<std::ptrdiff_t>(count); ++signed_j) {
     const std::size_t j = order[static_cast<std::size_t>(signed_j)];
     const std::size_t i = which ? (*which)[j] : j;

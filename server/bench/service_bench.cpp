@@ -4,6 +4,12 @@
 // decoded), bytes per mode, and details-mode bytes against Draco-compressing the input once at
 // equal error. Prints JSON, then a Markdown table.
 //
+// With --edits N (default 20; issue 16 section 3), it measures edits: N region edits of level 0
+// that each move about --edit-share (5 %) of it, then N rigid motions of the whole level, each sent
+// as an Edit RPC while a follower (lossless, accepting deltas) streams: the RPC's latency, and the
+// time from sending the edit to the follower holding the new version's finest level; the same
+// with a follower of whole levels; and, in the core alone, incremental against full resynthesis.
+//
 // With --viewers N (default 16), it first measures what each additional viewer costs the server:
 // a forked child serves the model (nothing else runs in it), and the child's process CPU time is
 // read around one stream and around N concurrent streams (one channel each, points mode at
@@ -19,6 +25,11 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <condition_variable>
+#include <cstring>
+#include <map>
+#include <mutex>
+#include <numeric>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -31,7 +42,9 @@
 #include <draco/point_cloud/point_cloud_builder.h>
 
 #include "logic.h"
+#include "mps/editing.h"
 #include "mps/io.h"
+#include "mps/wire/convert.h"
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/assembler.h"
 #include "registry.h"
@@ -284,6 +297,247 @@ ViewerCost measure_viewers(const PointSet& input, const server::AnalysisOutcome&
   return cost;
 }
 
+// --- edits (issue 16 section 3) ---------------------------------------------------------------
+
+/// The value below which a share q of `v` lies (nearest rank).
+double percentile(std::vector<double> v, double q) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  const std::size_t rank = std::size_t(std::ceil(q * double(v.size())));
+  return v[std::min(v.size() - 1, rank > 0 ? rank - 1 : 0)];
+}
+
+/// splitmix64 and the seeded subset of bench/main.cpp (the Igea stand-in: 134,345 points of
+/// happy-1m, seed 20080528), repeated here so that this bench can run on the same model.
+std::uint64_t splitmix64(std::uint64_t& state) {
+  std::uint64_t z = (state += 0x9e3779b97f4a7c15ULL);
+  z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+  z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+  return z ^ (z >> 31);
+}
+PointSet random_subset(const PointSet& full, std::size_t count, std::uint64_t seed) {
+  const std::size_t n = full.size();
+  count = std::min(count, n);
+  std::vector<Index> order(n);
+  std::iota(order.begin(), order.end(), Index(0));
+  std::uint64_t state = seed;
+  for (std::size_t i = 0; i < count; ++i) {
+    const std::size_t j = i + static_cast<std::size_t>(splitmix64(state) % (n - i));
+    std::swap(order[i], order[j]);
+  }
+  order.resize(count);
+  std::sort(order.begin(), order.end());
+  PointSet out;
+  for (Index i : order) out.positions.push_back(full.positions[i]);
+  if (full.has_normals()) {
+    for (Index i : order) out.normals.push_back(full.normals[i]);
+  }
+  return out;
+}
+
+/// A follower on a channel of its own: streams every level, lossless, and records when it holds
+/// each version's finest level.
+class Follower {
+ public:
+  Follower(const std::string& address, const std::string& id, bool deltas) {
+    grpc::ChannelArguments args;
+    args.SetMaxReceiveMessageSize(64 << 20);
+    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
+    stub_ = v1::Mps::NewStub(
+        grpc::CreateCustomChannel(address, grpc::InsecureChannelCredentials(), args));
+    thread_ = std::thread([this, id, deltas] { run(id, deltas); });
+  }
+  ~Follower() {
+    context_.TryCancel();
+    thread_.join();
+  }
+  /// When the finest level of `version` (or a later one) was held; throws after 60 s.
+  Clock::time_point held(std::uint64_t version) {
+    std::unique_lock lock(mutex_);
+    if (!changed_.wait_for(lock, std::chrono::seconds(60), [&] {
+          return !held_.empty() && held_.rbegin()->first >= version;
+        })) {
+      throw std::runtime_error("the follower did not receive version " + std::to_string(version) +
+                               (error_.empty() ? "" : ": " + error_));
+    }
+    return held_.lower_bound(version)->second;
+  }
+  std::size_t delta_levels() const { return delta_levels_; }
+  std::size_t bytes() const { return bytes_; }
+
+ private:
+  void run(const std::string& id, bool deltas) {
+    v1::StreamLevelsRequest request;
+    request.set_id(id);
+    request.set_follow(true);
+    request.set_accept_deltas(deltas);
+    request.mutable_quantization()->set_lossless(true);
+    context_.set_deadline(std::chrono::system_clock::now() + std::chrono::hours(1));
+    auto reader = stub_->StreamLevels(&context_, request);
+    wire::StreamAssembler assembler;
+    v1::StreamLevelsResponse message;
+    try {
+      while (reader->Read(&message)) {
+        auto level = assembler.add(message);
+        if (!level) continue;
+        if (level->delta_base_version != 0) ++delta_levels_;
+        bytes_ += level->payload_bytes;
+        if (level->level + 1 == int(assembler.header().level_count())) {
+          const auto now = Clock::now();
+          std::lock_guard lock(mutex_);
+          held_[level->version] = now;
+          changed_.notify_all();
+        }
+      }
+    } catch (const std::exception& e) {
+      std::lock_guard lock(mutex_);
+      error_ = e.what();
+    }
+    reader->Finish();
+  }
+
+  std::unique_ptr<v1::Mps::Stub> stub_;
+  grpc::ClientContext context_;
+  std::thread thread_;
+  std::mutex mutex_;
+  std::condition_variable changed_;
+  std::map<std::uint64_t, Clock::time_point> held_;
+  std::string error_;
+  std::atomic<std::size_t> delta_levels_{0};
+  std::atomic<std::size_t> bytes_{0};
+};
+
+struct EditSeries {
+  std::string name;
+  std::vector<double> rpc_ms;           ///< client: Edit sent to its answer
+  std::vector<double> server_ms;        ///< EditResponse.resynthesis_duration
+  std::vector<double> follower_ms;      ///< Edit sent to the delta follower holding the finest level
+  std::vector<double> whole_follower_ms;  ///< the same, a follower of whole levels
+  std::vector<double> moved_share;      ///< of level 0
+  std::vector<double> synthesized_share;  ///< of the finer levels' points, synthesized again
+  std::size_t delta_bytes = 0, whole_bytes = 0;  ///< received by the followers
+};
+
+/// The i-th edit of a series: a region around a point of level 0 that holds about `share` of it,
+/// lifted along its normal by a tenth of the radius, or a small rotation of the whole level about
+/// its centre (alternating in sign, so the model stays in place).
+v1::EditRequest edit_request(const std::string& id, const Model& model, std::uint64_t version,
+                             int i, bool rigid, double share) {
+  v1::EditRequest request;
+  request.set_id(id);
+  request.set_expected_version(version);
+  const PointSet& level = model.level(0);
+  if (rigid) {
+    const Vec3 c = bounding_box(level.positions).center();
+    const double angle = (i % 2 == 0 ? 1 : -1) * 0.02;
+    Affine3x4 m = identity_affine();
+    m(0, 0) = std::cos(angle);
+    m(0, 1) = -std::sin(angle);
+    m(1, 0) = std::sin(angle);
+    m(1, 1) = std::cos(angle);
+    m.col(3) = c - m.leftCols<3>() * c;
+    request.mutable_affine()->set_level(0);
+    wire::to_proto(m, request.mutable_affine()->mutable_transform());
+    return request;
+  }
+  const std::size_t at = std::size_t(i) * 7919 % level.size();
+  const Vec3 center = level.positions[at];
+  std::vector<double> d(level.size());
+  for (std::size_t j = 0; j < level.size(); ++j) d[j] = (level.positions[j] - center).norm();
+  const std::size_t k = std::min(level.size() - 1, std::size_t(share * double(level.size())));
+  std::nth_element(d.begin(), d.begin() + std::ptrdiff_t(k), d.end());
+  const double radius = d[k];  // points strictly closer move: at most `share` of the level
+  Affine3x4 m = identity_affine();
+  m.col(3) = 0.1 * radius * level.normals[at];
+  v1::RegionEdit* region = request.mutable_region();
+  region->set_level(0);
+  wire::to_proto(m, region->mutable_transform());
+  wire::to_proto(center, region->mutable_center());
+  region->set_radius(radius);
+  return request;
+}
+
+/// `edits` edits through `stub`, each followed by both followers holding its finest level.
+EditSeries run_edits(const std::string& name, v1::Mps::Stub& stub, server::Registry& registry,
+                     const std::string& id, const std::string& address, int edits, bool rigid,
+                     double share) {
+  EditSeries out;
+  out.name = name;
+  for (const bool deltas : {true, false}) {
+    // One follower at a time: two would share the two cores with the edit they measure.
+    Follower follower(address, id, deltas);
+    follower.held(registry.snapshot(id).version);
+    for (int i = 0; i < edits; ++i) {
+      const server::Snapshot before = registry.snapshot(id);
+      const v1::EditRequest request =
+          edit_request(id, *before.model, before.version, i, rigid, share);
+      grpc::ClientContext context;
+      context.set_deadline(std::chrono::system_clock::now() + std::chrono::minutes(1));
+      v1::EditResponse response;
+      const auto sent = Clock::now();
+      const grpc::Status status = stub.Edit(&context, request, &response);
+      const double rpc = ms_since(sent);
+      if (!status.ok()) throw std::runtime_error("edit failed: " + status.error_message());
+      const double follower_ms =
+          std::chrono::duration<double, std::milli>(follower.held(response.version()) - sent)
+              .count();
+      if (!deltas) {
+        out.whole_follower_ms.push_back(follower_ms);
+        continue;
+      }
+      out.rpc_ms.push_back(rpc);
+      out.server_ms.push_back(1000 * wire::seconds(response.resynthesis_duration()));
+      out.follower_ms.push_back(follower_ms);
+      const Model& after = *registry.snapshot(id).model;
+      out.moved_share.push_back(double(response.points_moved()) / double(after.level(0).size()));
+      std::size_t synthesized = 0, points = 0;
+      for (const LevelResynthesis& r : after.resynthesis()) {
+        if (r.level == 0) continue;
+        synthesized += r.synthesized;
+        points += r.points;
+      }
+      out.synthesized_share.push_back(double(synthesized) / double(std::max<std::size_t>(points, 1)));
+    }
+    (deltas ? out.delta_bytes : out.whole_bytes) = follower.bytes();
+  }
+  return out;
+}
+
+struct CoreTimes {
+  std::vector<double> incremental_ms, full_ms;
+  bool identical = true;
+};
+
+/// The core alone: Model::deformed (incremental) against a full synthesis of the same edited
+/// level 0 (Model::restored from it), for `edits` region edits of `model`; checks they agree.
+CoreTimes core_resynthesis(const Model& model, int edits, double share) {
+  CoreTimes out;
+  for (int i = 0; i < edits; ++i) {
+    const v1::EditRequest request = edit_request("", model, 0, i, false, share);
+    PointSet level = model.level(0);
+    transform_region(level, wire::affine(request.region().transform()),
+                     wire::vec3(request.region().center(), true, "center"),
+                     request.region().radius(), model.hierarchy().normal_k);
+    auto t = Clock::now();
+    const Model incremental = model.deformed(0, level);
+    out.incremental_ms.push_back(ms_since(t));
+    t = Clock::now();
+    const Model full =
+        Model::restored(model.hierarchy_ptr(), model.synthesis_options(), {incremental.level(0)});
+    out.full_ms.push_back(ms_since(t));
+    for (int l = 0; l < model.level_count(); ++l) {
+      const PointSet& a = incremental.level(l);
+      const PointSet& b = full.level(l);
+      out.identical = out.identical && a.positions.size() == b.positions.size() &&
+                      std::memcmp(a.positions.data(), b.positions.data(),
+                                  a.positions.size() * sizeof(Vec3)) == 0 &&
+                      std::memcmp(a.normals.data(), b.normals.data(),
+                                  a.normals.size() * sizeof(Vec3)) == 0;
+    }
+  }
+  return out;
+}
+
 std::string cpu_model() {
   std::ifstream in("/proc/cpuinfo");
   std::string line;
@@ -318,18 +572,37 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--viewer-rounds", viewer_rounds, "rounds of that measurement (median)")
       ->capture_default_str();
+  int edits = 20;
+  double edit_share = 0.05;
+  bool igea = false;
+  bool streams = true;
+  app.add_option("--edits", edits,
+                 "edits per series of the edit measurement (region, then rigid; 0: skip it)")
+      ->capture_default_str();
+  app.add_option("--edit-share", edit_share, "share of level 0 a region edit moves (at most)")
+      ->capture_default_str();
+  app.add_flag("--igea", igea,
+               "the Igea stand-in of mps-bench (134,345 points of --model, seeded subset) "
+               "instead of every --every-th point");
+  app.add_flag("!--no-streams", streams, "skip the stream table (time to levels, bytes)");
   CLI11_PARSE(app, argc, argv);
 
   PointSet input;
   std::string model_name;
   if (std::filesystem::exists(model_path)) {
     const PointSet full = read_point_set(model_path);
-    for (std::size_t i = 0; i < full.size(); i += std::max<std::size_t>(every, 1)) {
-      input.positions.push_back(full.positions[i]);
-      if (full.has_normals()) input.normals.push_back(full.normals[i]);
+    if (igea) {
+      input = random_subset(full, 134345, 20080528);
+      model_name = std::filesystem::path(model_path).filename().string() +
+                   ", Igea stand-in (134,345-point seeded subset)";
+    } else {
+      for (std::size_t i = 0; i < full.size(); i += std::max<std::size_t>(every, 1)) {
+        input.positions.push_back(full.positions[i]);
+        if (full.has_normals()) input.normals.push_back(full.normals[i]);
+      }
+      model_name = std::filesystem::path(model_path).filename().string() + " every " +
+                   std::to_string(every) + "th point";
     }
-    model_name = std::filesystem::path(model_path).filename().string() + " every " +
-                 std::to_string(every) + "th point";
   } else {
     input = bumpy_sphere(generated);
     model_name = "generated bumpy sphere";
@@ -380,6 +653,7 @@ int main(int argc, char** argv) {
                            {"points, lossless", v1::TRANSFER_MODE_POINTS, true},
                            {"details, lossless", v1::TRANSFER_MODE_DETAILS, true}};
   stream(*stub, id, v1::TRANSFER_MODE_POINTS, false, bits);  // warm the channel
+  if (!streams) rows.clear();
   for (Row& row : rows) {
     std::vector<double> first, last;
     StreamRun run;
@@ -399,13 +673,27 @@ int main(int argc, char** argv) {
     row.rms_server = point_error(got.positions, model.level(finest).positions, finest_side).rms;
     row.rms_input = point_error(got.positions, input.positions, finest_side).rms;
   }
+  // Edits: the core alone first (on the analysed model), then through the server.
+  CoreTimes core;
+  std::vector<EditSeries> series;
+  if (edits > 0) {
+    std::fprintf(stderr, "core: %d region edits, incremental and full...\n", edits);
+    core = core_resynthesis(model, edits, edit_share);
+    const std::string address = "127.0.0.1:" + std::to_string(port);
+    std::fprintf(stderr, "edits through the server...\n");
+    series.push_back(run_edits("region, <= " + std::to_string(int(edit_share * 100 + 0.5)) +
+                                   " % of level 0",
+                               *stub, registry, id, address, edits, false, edit_share));
+    series.push_back(
+        run_edits("rigid, all of level 0", *stub, registry, id, address, edits, true, 0));
+  }
   server->Shutdown();
 
   const auto kd = draco_single_shot(input, true);
   const auto seq = draco_single_shot(input, false);
-  const Row& details = rows[1];
-  const double kd_eq = draco_bytes_at(kd, details.rms_server);
-  const double seq_eq = draco_bytes_at(seq, details.rms_server);
+  const Row details = rows.size() > 1 ? rows[1] : Row{};
+  const double kd_eq = rows.empty() ? 1 : draco_bytes_at(kd, details.rms_server);
+  const double seq_eq = rows.empty() ? 1 : draco_bytes_at(seq, details.rms_server);
 
   utsname un{};
   uname(&un);
@@ -435,8 +723,30 @@ int main(int argc, char** argv) {
               viewer_cost.many_wall_ms);
   std::printf("  \"draco_single_shot_at_details_error\": {\"kd_tree_bytes\": %.0f, "
               "\"sequential_bytes\": %.0f, \"details_over_kd_tree\": %.3f, "
-              "\"details_over_sequential\": %.3f}\n}\n",
+              "\"details_over_sequential\": %.3f},\n",
               kd_eq, seq_eq, double(details.bytes) / kd_eq, double(details.bytes) / seq_eq);
+  std::printf("  \"core_region_edit\": {\"edits\": %d, \"incremental_ms_p50\": %.1f, "
+              "\"incremental_ms_p95\": %.1f, \"full_ms_p50\": %.1f, \"full_ms_p95\": %.1f, "
+              "\"bit_identical\": %s},\n  \"edits\": [\n",
+              edits, percentile(core.incremental_ms, 0.5), percentile(core.incremental_ms, 0.95),
+              percentile(core.full_ms, 0.5), percentile(core.full_ms, 0.95),
+              core.identical ? "true" : "false");
+  for (std::size_t i = 0; i < series.size(); ++i) {
+    const EditSeries& e = series[i];
+    std::printf("    {\"edit\": \"%s\", \"count\": %zu, \"moved_share_p50\": %.4f, "
+                "\"synthesized_share_p50\": %.4f, \"rpc_ms_p50\": %.1f, \"rpc_ms_p95\": %.1f, "
+                "\"server_resynthesis_ms_p50\": %.1f, \"follower_ms_p50\": %.1f, "
+                "\"follower_ms_p95\": %.1f, \"whole_level_follower_ms_p50\": %.1f, "
+                "\"whole_level_follower_ms_p95\": %.1f, \"delta_follower_bytes\": %zu, "
+                "\"whole_level_follower_bytes\": %zu}%s\n",
+                e.name.c_str(), e.rpc_ms.size(), percentile(e.moved_share, 0.5),
+                percentile(e.synthesized_share, 0.5), percentile(e.rpc_ms, 0.5),
+                percentile(e.rpc_ms, 0.95), percentile(e.server_ms, 0.5),
+                percentile(e.follower_ms, 0.5), percentile(e.follower_ms, 0.95),
+                percentile(e.whole_follower_ms, 0.5), percentile(e.whole_follower_ms, 0.95),
+                e.delta_bytes, e.whole_bytes, i + 1 < series.size() ? "," : "");
+  }
+  std::printf("  ]\n}\n");
 
   std::printf("\n%s, %zu points, levels %s (analysis %.1f s, not part of the streams)\n\n",
               model_name.c_str(), input.size(), levels_md.c_str(), analysis_s);
@@ -451,6 +761,27 @@ int main(int argc, char** argv) {
   std::printf("| kd-tree (reorders points) | %.0f | %.2f |\n", kd_eq, double(details.bytes) / kd_eq);
   std::printf("| sequential (keeps order) | %.0f | %.2f |\n", seq_eq,
               double(details.bytes) / seq_eq);
+  if (!series.empty()) {
+    std::printf("\n| core, %d region edits of level 0 | p50 | p95 |\n|---|---|---|\n", edits);
+    std::printf("| incremental (Model::deformed) | %.1f ms | %.1f ms |\n",
+                percentile(core.incremental_ms, 0.5), percentile(core.incremental_ms, 0.95));
+    std::printf("| full synthesis of the same level 0 | %.1f ms | %.1f ms |\n",
+                percentile(core.full_ms, 0.5), percentile(core.full_ms, 0.95));
+    std::printf("| bit-identical | %s | |\n", core.identical ? "yes" : "NO");
+    std::printf("\n| edit, %d each | moved | synthesized again | edit RPC p50 / p95 | server "
+                "resynthesis p50 | follower (deltas) holds finest p50 / p95 | follower (whole "
+                "levels) p50 / p95 |\n|---|---|---|---|---|---|---|\n",
+                edits);
+    for (const EditSeries& e : series) {
+      std::printf("| %s | %.1f %% | %.1f %% | %.1f / %.1f ms | %.1f ms | %.1f / %.1f ms | %.1f / "
+                  "%.1f ms |\n",
+                  e.name.c_str(), 100 * percentile(e.moved_share, 0.5),
+                  100 * percentile(e.synthesized_share, 0.5), percentile(e.rpc_ms, 0.5),
+                  percentile(e.rpc_ms, 0.95), percentile(e.server_ms, 0.5),
+                  percentile(e.follower_ms, 0.5), percentile(e.follower_ms, 0.95),
+                  percentile(e.whole_follower_ms, 0.5), percentile(e.whole_follower_ms, 0.95));
+    }
+  }
   if (viewer_cost.viewers > 1) {
     std::printf("\n| server CPU, points mode at %d bits | first stream (cold) | one stream | %d "
                 "concurrent | per additional viewer | wall of the %d |\n"
