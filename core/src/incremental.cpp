@@ -7,6 +7,8 @@
 #include <limits>
 #include <utility>
 
+#include <omp.h>
+
 #include "mps/error.h"
 #include "normals_internal.h"
 #include "synthesis_internal.h"
@@ -150,14 +152,23 @@ Scalar typical_radius(const std::vector<float>& radii) {
   return sample[at];
 }
 
-/// The i in 0..n - 1 for which test(i) holds, ascending. On one thread: a test costs a few
-/// nanoseconds, less than a parallel region's barrier on a loaded machine.
+/// The i in 0..n - 1 for which test(i) holds, ascending. A test costs tens of nanoseconds: only
+/// a large level is worth a parallel region (each thread one contiguous block, so the blocks join
+/// in order).
 template <class Test>
 std::vector<Index> select(std::size_t n, const Test& test) {
-  std::vector<Index> out;
-  for (std::size_t i = 0; i < n; ++i) {
-    if (test(i)) out.push_back(Index(i));
+  constexpr std::size_t kParallelMinPoints = 32768;
+  std::vector<std::vector<Index>> parts(n > kParallelMinPoints ? omp_get_max_threads() : 1);
+#pragma omp parallel num_threads(int(parts.size())) if (parts.size() > 1)
+  {
+    std::vector<Index>& mine = parts[std::size_t(omp_get_thread_num())];
+#pragma omp for schedule(static)
+    for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
+      if (test(std::size_t(si))) mine.push_back(Index(si));
+    }
   }
+  std::vector<Index> out;
+  for (const std::vector<Index>& part : parts) out.insert(out.end(), part.begin(), part.end());
   return out;
 }
 
