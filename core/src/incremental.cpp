@@ -317,6 +317,25 @@ LevelStep resynthesize_level_state(const LevelState& old_coarse, const LevelStat
   }
   std::vector<Index> which = dirty;
   which.insert(which.end(), extra.begin(), extra.end());
+  {
+    // In the kd-tree's leaf order, as a full synthesis computes them: consecutive queries then
+    // read the same nodes (a quarter faster than in index order on the Igea stand-in).
+    std::vector<Index> rank(n);
+    const std::vector<Index>& order = fine->index->tree_order();
+    for (std::size_t t = 0; t < order.size(); ++t) rank[order[t]] = Index(t);
+    std::vector<Index> by_rank(which.size());
+    for (std::size_t j = 0; j < which.size(); ++j) by_rank[j] = Index(j);
+    std::sort(by_rank.begin(), by_rank.end(),
+              [&](Index a, Index b) { return rank[which[a]] < rank[which[b]]; });
+    std::vector<Index> sorted(which.size());
+    std::vector<Vec3> sorted_q(which.size());
+    for (std::size_t j = 0; j < which.size(); ++j) {
+      sorted[j] = which[by_rank[j]];
+      sorted_q[j] = normals_q[by_rank[j]];
+    }
+    which = std::move(sorted);
+    normals_q = std::move(sorted_q);
+  }
   std::vector<Scalar> radii(which.size());
   if (!which.empty()) {
     covariance_normals_at(points.positions, *fine->index, &which, normals_q, options.normal_k,

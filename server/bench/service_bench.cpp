@@ -505,6 +505,7 @@ EditSeries run_edits(const std::string& name, v1::Mps::Stub& stub, server::Regis
 
 struct CoreTimes {
   std::vector<double> incremental_ms, full_ms;
+  std::vector<double> speedup;  ///< full / incremental of each edit, measured back to back
   bool identical = true;
 };
 
@@ -525,6 +526,7 @@ CoreTimes core_resynthesis(const Model& model, int edits, double share) {
     const Model full =
         Model::restored(model.hierarchy_ptr(), model.synthesis_options(), {incremental.level(0)});
     out.full_ms.push_back(ms_since(t));
+    out.speedup.push_back(out.full_ms.back() / out.incremental_ms.back());
     for (int l = 0; l < model.level_count(); ++l) {
       const PointSet& a = incremental.level(l);
       const PointSet& b = full.level(l);
@@ -727,10 +729,10 @@ int main(int argc, char** argv) {
               kd_eq, seq_eq, double(details.bytes) / kd_eq, double(details.bytes) / seq_eq);
   std::printf("  \"core_region_edit\": {\"edits\": %d, \"incremental_ms_p50\": %.1f, "
               "\"incremental_ms_p95\": %.1f, \"full_ms_p50\": %.1f, \"full_ms_p95\": %.1f, "
-              "\"bit_identical\": %s},\n  \"edits\": [\n",
+              "\"speedup_p50\": %.2f, \"bit_identical\": %s},\n  \"edits\": [\n",
               edits, percentile(core.incremental_ms, 0.5), percentile(core.incremental_ms, 0.95),
               percentile(core.full_ms, 0.5), percentile(core.full_ms, 0.95),
-              core.identical ? "true" : "false");
+              percentile(core.speedup, 0.5), core.identical ? "true" : "false");
   for (std::size_t i = 0; i < series.size(); ++i) {
     const EditSeries& e = series[i];
     std::printf("    {\"edit\": \"%s\", \"count\": %zu, \"moved_share_p50\": %.4f, "
@@ -767,6 +769,7 @@ int main(int argc, char** argv) {
                 percentile(core.incremental_ms, 0.5), percentile(core.incremental_ms, 0.95));
     std::printf("| full synthesis of the same level 0 | %.1f ms | %.1f ms |\n",
                 percentile(core.full_ms, 0.5), percentile(core.full_ms, 0.95));
+    std::printf("| full / incremental, edit by edit | %.2f | |\n", percentile(core.speedup, 0.5));
     std::printf("| bit-identical | %s | |\n", core.identical ? "yes" : "NO");
     std::printf("\n| edit, %d each | moved | synthesized again | edit RPC p50 / p95 | server "
                 "resynthesis p50 | follower (deltas) holds finest p50 / p95 | follower (whole "

@@ -249,7 +249,7 @@ TEST(KnnIndex, HugeCoordinatesGiveKValidIndices) {
 
 // An updated index (issue 16: incremental synthesis) answers every query as a fresh tree over the
 // edited positions, through successive updates, with moved points landing on exact ties (onto
-// other points) and far away; past a quarter of the points stale it builds a tree of its own.
+// other points) and far away; past an eighth of the points stale it builds a tree of its own.
 TEST(KnnIndex, UpdatedIndexAnswersAsAFreshOne) {
   std::vector<Vec3> before = random_points(6000, 21);
   auto original = std::make_unique<KnnIndex>(before);

@@ -35,7 +35,7 @@ class KnnIndex {
   /// points stale in it, and searches a small tree over their current positions. Every query
   /// answers exactly what KnnIndex(positions) answers (radius_unordered the same set; tree_order()
   /// is some spatially coherent order). When the points stale since the shared tree was built
-  /// exceed a quarter of all, it builds a tree of its own. `previous` may be destroyed afterwards;
+  /// exceed an eighth of all, it builds a tree of its own. `previous` may be destroyed afterwards;
   /// its options are kept. Throws InvalidInput on a size mismatch or unsorted `changed`.
   KnnIndex(const std::vector<Vec3>& positions, const KnnIndex& previous,
            const std::vector<Index>& changed);
