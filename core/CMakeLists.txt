@@ -6,7 +6,6 @@ add_library(mps_core
   src/io_draco.cpp
   src/io.cpp
   src/knn.cpp
-  src/knn_tree.cpp
   src/mls.cpp
   src/normals.cpp
   src/normal_orientation.cpp
@@ -24,6 +23,7 @@ add_library(mps_core
   src/synthesis.cpp
   src/hierarchy.cpp
   src/editing.cpp
+  src/incremental.cpp
   src/stats.cpp
   src/huge_pages.cpp
 )
