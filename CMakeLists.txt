@@ -46,6 +46,7 @@ if(MPS_BUILD_SERVICE)
   find_package(gRPC REQUIRED)
   find_package(CLI11 REQUIRED)
   find_package(SQLite3 REQUIRED)
+  find_package(PostgreSQL REQUIRED)  # libpq (libpq-dev), for --store postgresql://
   add_subdirectory(proto)
   add_subdirectory(server)
   add_subdirectory(client)

@@ -6,10 +6,11 @@ add_library(mps_server_lib STATIC
   src/service.cpp
   src/watchdog.cpp
   src/store.cpp
+  src/store_postgres.cpp
 )
 target_include_directories(mps_server_lib PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(mps_server_lib PUBLIC mps_wire mps_proto mps_core gRPC::grpc++
-                                            SQLite::SQLite3)
+                                            SQLite::SQLite3 PRIVATE PostgreSQL::PostgreSQL)
 
 add_executable(mps-server src/main.cpp)
 target_link_libraries(mps-server PRIVATE mps_server_lib gRPC::grpc++_reflection CLI11::CLI11

@@ -56,7 +56,9 @@ int main(int argc, char** argv) {
   app.add_option("--store", store_url,
                  "sqlite:PATH keeps every hierarchy (input, analysis, each edit's version) in an "
                  "SQLite database, written before each change is acknowledged, read back after "
-                 "a restart; without it, nothing survives a restart");
+                 "a restart; postgresql://USER@HOST:PORT/DB keeps them in PostgreSQL, shared by "
+                 "every replica given the same URL (any replica serves any hierarchy); without "
+                 "it, nothing survives a restart");
   app.add_option("--max-upload-points", limits.max_upload_points, "most points per upload")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(16), std::size_t(1) << 32));

@@ -2,6 +2,8 @@
 
 #include <algorithm>
 #include <climits>
+#include <iostream>
+#include <set>
 #include <stdexcept>
 #include <utility>
 
@@ -150,31 +152,43 @@ void Registry::make_room(std::size_t extra) const {
   payloads_.trim(extra < limit && used < limit - extra ? limit - used - extra : 0);
 }
 
+Registry::Entry Registry::listed(const StoredEntry& stored) {
+  Entry entry;
+  entry.view.id = stored.id;
+  entry.view.name = stored.name;
+  entry.view.snapshot.version = stored.version;
+  entry.view.order = stored.order;
+  entry.order = stored.order;
+  entry.loaded = false;
+  entry.view.oldest_version = stored.version == 0 ? 0 : stored.version;  // set on load
+  return entry;
+}
+
 Registry::Registry(Limits limits, Store* store) : Registry(limits) {
   store_ = store;
   if (store_ == nullptr) return;
-  for (const StoredEntry& stored : store_->list()) {
-    Entry entry;
-    entry.view.id = stored.id;
-    entry.view.name = stored.name;
-    entry.view.snapshot.version = stored.version;
-    entry.view.order = stored.order;
-    entry.order = stored.order;
-    entry.loaded = false;
-    entry.view.oldest_version = stored.version == 0 ? 0 : stored.version;  // set on load
-    entries_.emplace(stored.id, std::move(entry));
-  }
-  next_id_ = store_->last_order() + 1;
+  shared_ = store_->shared();
+  for (const StoredEntry& stored : store_->list()) entries_.emplace(stored.id, listed(stored));
+  if (shared_) store_->watch([this](const StoreChange& change) { on_store_change(change); });
+}
+
+Registry::~Registry() {
+  // No notification may reach this registry once it is gone.
+  if (shared_) store_->watch({});
 }
 
 void Registry::load(Entry& entry) const {
   entry.last_used = ++use_clock_;
   if (entry.loaded) return;
   // Under the registry's lock: simple, and a first read costs one decode and one synthesis.
-  auto input = std::make_shared<const PointSet>(store_->load_input(entry.view.id));
-  std::optional<StoredVersion> latest = store_->load_version(entry.view.id, 0);
-  entry.view.input = input;
-  entry.input_bytes = budget_.adopt(input_bytes(*input));
+  if (!entry.view.input) {
+    auto input = std::make_shared<const PointSet>(store_->load_input(entry.view.id));
+    entry.view.input = input;
+    entry.input_bytes = budget_.adopt(input_bytes(*input));
+  }
+  std::optional<StoredVersion> latest =
+      store_->load_version(entry.view.id, 0, entry.known.model ? &entry.known : nullptr);
+  entry.known = {};
   entry.view.held_bytes = entry.input_bytes.bytes();
   if (latest) {
     const std::vector<std::uint64_t> held = store_->versions(entry.view.id);
@@ -204,16 +218,99 @@ void Registry::evict_locked(std::size_t extra, const Entry* pinned) const {
       if (victim == nullptr || e.last_used < victim->last_used) victim = &e;
     }
     if (victim == nullptr) return;
-    // Readers keep their snapshots; a writer's install() reads the entry again. The bytes held
-    // by readers of an evicted version leave the budget before they leave memory.
-    victim->view.input.reset();
-    victim->view.snapshot.model.reset();
-    victim->view.held_bytes = 0;
-    victim->input_bytes.release();
-    victim->model_bytes.release();
-    victim->loaded = false;
-    payloads_.drop(victim->view.id);
+    unload_locked(*victim);
   }
+}
+
+void Registry::unload_locked(Entry& entry) const {
+  // Readers keep their snapshots; a writer's install() reads the entry again. The bytes held
+  // by readers of an evicted version leave the budget before they leave memory.
+  entry.view.input.reset();
+  entry.view.snapshot.model.reset();
+  entry.known = {};
+  entry.view.held_bytes = 0;
+  entry.input_bytes.release();
+  entry.model_bytes.release();
+  entry.loaded = false;
+  payloads_.drop(entry.view.id);
+}
+
+void Registry::sync(const std::string& id) const {
+  if (!shared_) return;
+  const std::optional<StoredEntry> stored = store_->find(id);
+  bool changed = false;
+  {
+    std::lock_guard lock(mutex_);
+    changed = reconcile_locked(id, stored);
+  }
+  if (changed) changed_.notify_all();
+}
+
+bool Registry::reconcile_locked(const std::string& id, const std::optional<StoredEntry>& stored,
+                                bool only_known) const {
+  const auto it = entries_.find(id);
+  if (!stored) {
+    if (it == entries_.end()) return false;
+    // Deleted by another replica: readers keep their snapshots, writers' installs are ABORTED.
+    entries_.erase(it);
+    payloads_.drop(id);
+    return true;
+  }
+  if (it == entries_.end()) {
+    if (only_known) return false;
+    entries_.emplace(id, listed(*stored));
+    return true;
+  }
+  Entry& entry = it->second;
+  // Versions only grow: an older one read before this replica installed a newer one is no news.
+  if (stored->version <= entry.view.snapshot.version) return false;
+  // Another replica committed a newer version: read it on next use. The input never changes,
+  // and the version held lends its analysis to the reload (see Entry::known).
+  if (entry.loaded && entry.view.snapshot.model) {
+    entry.known = StoredVersion{entry.view.snapshot.version, entry.view.snapshot.model,
+                                entry.analysis_version};
+  }
+  entry.view.snapshot = Snapshot{nullptr, stored->version, nullptr};
+  entry.view.analysis.reset();
+  entry.loaded = false;
+  payloads_.set_current(id, stored->version);
+  return true;
+}
+
+void Registry::on_store_change(const StoreChange& change) {
+  bool changed = false;
+  if (change.id.empty()) {
+    // Notifications may have been missed: every entry held is checked against the store.
+    std::vector<StoredEntry> all;
+    try {
+      all = store_->list();
+    } catch (const StoreError& e) {
+      std::cerr << "mps-server: cannot check the hierarchies held against the store: " << e.what()
+                << "\n";
+      return;
+    }
+    std::map<std::string, StoredEntry> stored;
+    for (StoredEntry& s : all) stored.emplace(s.id, std::move(s));
+    std::lock_guard lock(mutex_);
+    std::vector<std::string> held;
+    for (const auto& [id, e] : entries_) held.push_back(id);
+    for (const std::string& id : held) {
+      const auto it = stored.find(id);
+      changed |= reconcile_locked(
+          id, it == stored.end() ? std::nullopt : std::optional<StoredEntry>(it->second), true);
+    }
+  } else {
+    std::lock_guard lock(mutex_);
+    const auto it = entries_.find(change.id);
+    if (it != entries_.end()) {
+      std::optional<StoredEntry> stored;
+      if (!change.deleted) {
+        stored = StoredEntry{change.id, it->second.view.name, it->second.order, change.version};
+      }
+      changed = reconcile_locked(change.id, stored, true);
+    }
+  }
+  if (changed) changed_.notify_all();
 }
 
 std::string Registry::add(std::string name, PointSet input) {
@@ -228,15 +325,26 @@ std::string Registry::add(std::string name, PointSet input) {
   // Reserved before mutex_ is taken: with a store, making room evicts other hierarchies.
   MemoryBudget::Reservation held = budget_.reserve(
       bytes, "an upload of " + std::to_string(input.size()) + " points");
-  std::lock_guard lock(mutex_);
-  if (entries_.size() >= limits_.max_hierarchies) {
+  const auto check_count = [&](std::size_t held_now) {
+    if (held_now < limits_.max_hierarchies) return;
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server holds its maximum of " +
                            std::to_string(limits_.max_hierarchies) +
                            " hierarchies; delete one first",
                        limit_info("max-hierarchies", limits_.max_hierarchies));
+  };
+  // With a shared store the limit counts what every replica added (checked before the insert, so
+  // replicas adding at the same moment may pass it together), and the store hands out the order.
+  std::uint64_t order = 0;
+  if (shared_) {
+    check_count(store_->list().size());
+    order = store_->next_order();
   }
-  const std::uint64_t order = next_id_++;
+  std::lock_guard lock(mutex_);
+  if (!shared_) {
+    check_count(entries_.size());
+    order = store_ != nullptr ? store_->next_order() : next_id_++;
+  }
   // Appended rather than "h" + std::to_string(order): GCC 12 warns about that form
   // (-Wrestrict, a false positive, GCC bug 105329).
   std::string id = "h";
@@ -267,25 +375,53 @@ Registry::Entry& Registry::find(const std::string& id) const {
 }
 
 EntryView Registry::view(const std::string& id) const {
+  sync(id);
   std::lock_guard lock(mutex_);
   return find(id).view;
 }
 
 std::vector<EntryView> Registry::list() const {
-  std::lock_guard lock(mutex_);
-  std::vector<const Entry*> ordered;
-  for (auto& [id, e] : entries_) {
-    load(e);
-    ordered.push_back(&e);
-  }
-  std::sort(ordered.begin(), ordered.end(),
-            [](const Entry* a, const Entry* b) { return a->order < b->order; });
+  // With a shared store, List answers what the store holds, whoever added it.
+  std::optional<std::vector<StoredEntry>> stored;
+  if (shared_) stored = store_->list();
+  bool changed = false;
   std::vector<EntryView> out;
-  for (const Entry* e : ordered) out.push_back(e->view);
+  {
+    std::lock_guard lock(mutex_);
+    if (stored) {
+      std::set<std::string> present;
+      std::uint64_t last = 0;
+      for (const StoredEntry& s : *stored) {
+        present.insert(s.id);
+        last = std::max(last, s.order);
+        changed |= reconcile_locked(s.id, s);
+      }
+      // Gone from the store (an entry added here after the listing was read stays).
+      for (auto it = entries_.begin(); it != entries_.end();) {
+        if (present.count(it->first) == 0 && it->second.order <= last) {
+          payloads_.drop(it->first);
+          it = entries_.erase(it);
+          changed = true;
+        } else {
+          ++it;
+        }
+      }
+    }
+    std::vector<const Entry*> ordered;
+    for (auto& [id, e] : entries_) {
+      load(e);
+      ordered.push_back(&e);
+    }
+    std::sort(ordered.begin(), ordered.end(),
+              [](const Entry* a, const Entry* b) { return a->order < b->order; });
+    for (const Entry* e : ordered) out.push_back(e->view);
+  }
+  if (changed) changed_.notify_all();
   return out;
 }
 
 Snapshot Registry::snapshot(const std::string& id, std::uint64_t version) const {
+  sync(id);
   std::unique_lock lock(mutex_);
   Entry& entry = find(id);
   const EntryView& e = entry.view;
@@ -351,6 +487,7 @@ EntryView Registry::view(const std::string& id, std::uint64_t version) const {
 
 Registry::WriterLock Registry::lock_writer(const std::string& id) {
   std::shared_ptr<std::mutex> writer;
+  sync(id);
   {
     std::lock_guard lock(mutex_);
     writer = find(id).writer;
@@ -403,7 +540,26 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
         analysis.has_value() || !previous || previous->hierarchy_ptr() != model->hierarchy_ptr();
     const std::uint64_t next = based_on + 1;
     if (store_ != nullptr) {
-      store_->put_version(id, next, *model, analysed, limits_.keep_versions);
+      try {
+        store_->put_version(id, next, *model, analysed, limits_.keep_versions);
+      } catch (const StoreConflict& conflict) {
+        // Another replica committed first, or deleted the hierarchy: what this one holds is
+        // stale, and this change is refused as a concurrent one.
+        const ServiceError refused =
+            conflict.deleted()
+                ? ServiceError(grpc::StatusCode::ABORTED,
+                               "hierarchy '" + id + "' was deleted while it was being changed",
+                               error_info(v1::ErrorInfo::CONCURRENT_CHANGE, id))
+                : ServiceError(grpc::StatusCode::ABORTED,
+                               "hierarchy '" + id + "' changed to version " +
+                                   std::to_string(conflict.current()) + " meanwhile",
+                               error_info(v1::ErrorInfo::CONCURRENT_CHANGE, id,
+                                          conflict.current()));
+        std::optional<StoredEntry> now;
+        if (!conflict.deleted()) now = StoredEntry{id, e.name, entry.order, conflict.current()};
+        if (reconcile_locked(id, now, true)) changed_.notify_all();
+        throw refused;
+      }
     } else if (previous) {
       // Without a store the replaced version stays as its own levels.
       VersionRecord record;
@@ -443,6 +599,7 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
 }
 
 void Registry::remove(const std::string& id) {
+  sync(id);
   {
     std::lock_guard lock(mutex_);
     if (entries_.count(id) == 0) find(id);  // NOT_FOUND
@@ -471,8 +628,22 @@ std::optional<Snapshot> Registry::wait_for_change(const std::string& id, std::ui
     throw ServiceError(grpc::StatusCode::NOT_FOUND, "hierarchy '" + id + "' was deleted",
                        error_info(v1::ErrorInfo::HIERARCHY_NOT_FOUND, id));
   }
-  if (it->second.view.snapshot.version != version) out = it->second.view.snapshot;
+  if (it->second.view.snapshot.version != version) {
+    load(it->second);  // a newer version another replica committed is read now
+    out = it->second.view.snapshot;
+  }
   return out;
+}
+
+std::unique_ptr<AnalysisClaim> Registry::claim_analysis(const std::string& id,
+                                                        const std::function<bool()>& give_up) {
+  if (store_ == nullptr) return std::make_unique<LocalClaim>();
+  try {
+    return store_->claim_analysis(id, give_up);
+  } catch (const StoreConflict&) {
+    throw ServiceError(grpc::StatusCode::NOT_FOUND, "hierarchy '" + id + "' was deleted",
+                       error_info(v1::ErrorInfo::HIERARCHY_NOT_FOUND, id));
+  }
 }
 
 void Registry::shutdown() {

@@ -203,7 +203,13 @@ class Registry {
   /// kept). Ids continue after the highest the store ever handed out. `store` must outlive this.
   /// Hierarchies the store holds are evicted from memory, least recently used first, when the
   /// memory budget needs their room, and read again on their next use.
+  /// A shared store (Store::shared(), PostgreSQL) is written by other replicas too: each read of
+  /// an entry checks the store's version (and reloads a newer one), List reads what the store
+  /// holds, and its change notifications wake followers and drop what went stale.
   Registry(Limits limits, Store* store);
+  ~Registry();
+  Registry(const Registry&) = delete;
+  Registry& operator=(const Registry&) = delete;
 
   const Limits& limits() const { return limits_; }
 
@@ -259,6 +265,12 @@ class Registry {
   /// NOT_FOUND for an unknown id. Readers keep their snapshots.
   void remove(const std::string& id);
 
+  /// Waits until this process may analyse `id` (with a shared store, one replica at a time per
+  /// hierarchy: Store::claim_analysis); null once `give_up` answers true first. NOT_FOUND if the
+  /// hierarchy is deleted.
+  std::unique_ptr<AnalysisClaim> claim_analysis(const std::string& id,
+                                                const std::function<bool()>& give_up);
+
   /// Waits up to `wait` for the version of `id` to differ from `version`. Returns the new
   /// snapshot, or nullopt on timeout; NOT_FOUND once the entry is deleted, CANCELLED on shutdown.
   std::optional<Snapshot> wait_for_change(const std::string& id, std::uint64_t version,
@@ -311,9 +323,28 @@ class Registry {
     std::uint64_t analysis_version = 0;  ///< with a store: see StoredVersion::analysis_version
     std::map<std::uint64_t, VersionRecord> history;  ///< without a store: the older versions
     std::uint64_t last_used = 0;  ///< for eviction, least recently used first
+    /// With a shared store, while unloaded because another replica committed a newer version: the
+    /// version held before (and its hold on the budget, in model_bytes), whose analysis the newer
+    /// one most often shares, so that the reload decodes only the newer version's own state.
+    StoredVersion known;
   };
+  /// An entry as a store lists it, not read yet.
+  static Entry listed(const StoredEntry& stored);
   Entry& find(const std::string& id) const;  // requires mutex_; reads a stored entry
   void load(Entry& entry) const;             // requires mutex_
+  /// Drops what `entry` holds in memory (it is read from the store on its next use). Requires
+  /// mutex_.
+  void unload_locked(Entry& entry) const;
+  /// With a shared store: reads `id` from the store (mutex_ not held) and brings the entry in
+  /// line (see reconcile_locked).
+  void sync(const std::string& id) const;
+  /// Applies what a shared store holds of `id` (nullopt: nothing): a newer version unloads the
+  /// entry, a deleted hierarchy erases it, an unknown one is added (unless `only_known`). True
+  /// when anything changed. Requires mutex_.
+  bool reconcile_locked(const std::string& id, const std::optional<StoredEntry>& stored,
+                        bool only_known = false) const;
+  /// The store's notification of a change by any replica (its listener's thread).
+  void on_store_change(const StoreChange& change);
   /// With a store, evicts least recently used entries other than `pinned` until `extra` more
   /// bytes fit the budget (or none is left to evict). Requires mutex_.
   void evict_locked(std::size_t extra, const Entry* pinned) const;
@@ -327,6 +358,7 @@ class Registry {
   mutable std::mutex mutex_;
   mutable std::condition_variable changed_;
   Store* store_ = nullptr;
+  bool shared_ = false;  // store_->shared()
   mutable std::map<std::string, Entry> entries_;  // mutable: lazily loaded
   std::uint64_t next_id_ = 1;
   mutable std::uint64_t use_clock_ = 0;

@@ -123,6 +123,19 @@ struct AnalysisJob {
   std::uint64_t version = 0;
 };
 
+// How an analysis that threw ended, for the store's record of its claim.
+std::string analysis_outcome(std::exception_ptr error) {
+  try {
+    std::rethrow_exception(std::move(error));
+  } catch (const Cancelled&) {
+    return "cancelled";
+  } catch (const std::exception& e) {
+    return std::string("failed: ") + e.what();
+  } catch (...) {
+    return "failed";
+  }
+}
+
 }  // namespace
 
 bool MpsService::wait_for_analyses(std::chrono::steady_clock::time_point deadline) {
@@ -150,9 +163,15 @@ grpc::Status MpsService::Analyze(grpc::ServerContext* context, const v1::Analyze
       }
     } uncount{this};
     std::thread([this, job, id = request->id(), options = request->options()] {
+      std::unique_ptr<AnalysisClaim> claim;
       try {
         auto writer_lock = registry_.lock_writer(id);
-        if (job->stop.load() || registry_.shutting_down()) throw Cancelled();
+        const auto give_up = [&] { return job->stop.load() || registry_.shutting_down(); };
+        if (give_up()) throw Cancelled();
+        // With a shared store, one replica at a time analyses a hierarchy: wait for the claim
+        // (held by a live replica's connection only), then read the version to analyse.
+        claim = registry_.claim_analysis(id, give_up);
+        if (!claim) throw Cancelled();
         const EntryView view = registry_.view(id);
         const std::size_t points = view.input->size();
         MemoryBudget::Reservation work = registry_.budget().reserve(
@@ -176,7 +195,9 @@ grpc::Status MpsService::Analyze(grpc::ServerContext* context, const v1::Analyze
         job->version = registry_.install(id, view.snapshot.version, outcome.model, outcome.stats,
                                          std::move(model));
         job->stats = std::move(outcome.stats);
+        claim->finish("done");
       } catch (...) {
+        if (claim) claim->finish(analysis_outcome(std::current_exception()));
         std::lock_guard lock(job->mutex);
         job->error = std::current_exception();
       }

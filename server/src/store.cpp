@@ -119,6 +119,10 @@ std::string encode_version_state(const Model& model) {
   return out;
 }
 
+std::string encode_input(const PointSet& input) { return wire::encode_points(input, kLossless); }
+
+PointSet decode_input(const std::string& bytes) { return wire::decode_points(bytes); }
+
 Model decode_version_state(const std::string& bytes, std::shared_ptr<const Hierarchy> hierarchy,
                            SynthesisOptions synthesis) {
   Reader in(bytes, kVersionMagic);
@@ -134,6 +138,33 @@ Model decode_version_state(const std::string& bytes, std::shared_ptr<const Hiera
   std::vector<PointSet> stored(levels);
   for (PointSet& level : stored) level = wire::decode_points(in.section());
   return Model::restored(std::move(hierarchy), std::move(synthesis), std::move(stored));
+}
+
+StoredVersion assemble_version(std::uint64_t version, std::uint64_t analysis_version,
+                               const std::string& state, const std::string& structure,
+                               const StoredVersion* known) {
+  StoredVersion out;
+  out.version = version;
+  out.analysis_version = analysis_version;
+  std::shared_ptr<const Hierarchy> hierarchy;
+  SynthesisOptions synthesis;
+  if (structure.empty()) {
+    if (known == nullptr || !known->model || known->analysis_version != analysis_version) {
+      throw StoreError("store: version " + std::to_string(version) + " lost its analysis");
+    }
+    hierarchy = known->model->hierarchy_ptr();
+    synthesis = known->model->synthesis_options();
+  } else {
+    hierarchy = decode_hierarchy(structure, &synthesis);
+  }
+  out.model = std::make_shared<const Model>(
+      decode_version_state(state, std::move(hierarchy), std::move(synthesis)));
+  return out;
+}
+
+std::unique_ptr<AnalysisClaim> Store::claim_analysis(const std::string&,
+                                                     const std::function<bool()>&) {
+  return std::make_unique<LocalClaim>();
 }
 
 namespace {
@@ -232,8 +263,32 @@ class SqliteStore final : public Store {
     return s.step() ? s.u64(0) : 0;
   }
 
+  std::uint64_t next_order() override {
+    std::lock_guard lock(mutex_);
+    Transaction t(*this);
+    Statement(db_,
+              "INSERT INTO counters(name, value) VALUES('last_order', 1) "
+              "ON CONFLICT(name) DO UPDATE SET value = value + 1")
+        .step();
+    Statement s(db_, "SELECT value FROM counters WHERE name = 'last_order'");
+    s.step();
+    const std::uint64_t order = s.u64(0);
+    t.commit();
+    return order;
+  }
+
+  std::optional<StoredEntry> find(const std::string& id) override {
+    std::lock_guard lock(mutex_);
+    Statement s(db_,
+                "SELECT h.id, h.name, h.ord, COALESCE(MAX(v.version), 0) FROM hierarchies h "
+                "LEFT JOIN versions v ON v.id = h.id WHERE h.id = ? GROUP BY h.id");
+    s.bind(1, id);
+    if (!s.step()) return std::nullopt;
+    return StoredEntry{s.text(0), s.text(1), s.u64(2), s.u64(3)};
+  }
+
   void put_input(const StoredEntry& entry, const PointSet& input) override {
-    const std::string bytes = wire::encode_points(input, kLossless);
+    const std::string bytes = encode_input(input);
     std::lock_guard lock(mutex_);
     Transaction t(*this);
     Statement(db_, "INSERT INTO hierarchies(id, ord, name, input) VALUES(?, ?, ?, ?)")
@@ -257,6 +312,18 @@ class SqliteStore final : public Store {
         analysed ? encode_hierarchy(model.hierarchy(), model.synthesis_options()) : std::string();
     std::lock_guard lock(mutex_);
     Transaction t(*this);
+    // The compare-and-set (BEGIN IMMEDIATE holds the database's write lock).
+    {
+      Statement held(db_,
+                     "SELECT COALESCE((SELECT MAX(version) FROM versions WHERE id = ?1), 0), "
+                     "EXISTS(SELECT 1 FROM hierarchies WHERE id = ?1)");
+      held.bind(1, id).step();
+      if (held.u64(1) == 0) throw StoreConflict("store: '" + id + "' was deleted", 0, true);
+      if (held.u64(0) + 1 != version) {
+        throw StoreConflict("store: '" + id + "' is at version " + std::to_string(held.u64(0)),
+                            held.u64(0), false);
+      }
+    }
     Statement s(db_, "INSERT INTO versions(id, version, structure, state) VALUES(?, ?, ?, ?)");
     s.bind(1, id).bind(2, version);
     if (analysed) {
@@ -300,7 +367,7 @@ class SqliteStore final : public Store {
     Statement s(db_, "SELECT input FROM hierarchies WHERE id = ?");
     s.bind(1, id);
     if (!s.step()) throw StoreError("store: no hierarchy '" + id + "'");
-    return wire::decode_points(s.text(0));
+    return decode_input(s.text(0));
   }
 
   std::vector<std::uint64_t> versions(const std::string& id) override {
@@ -316,7 +383,7 @@ class SqliteStore final : public Store {
   std::optional<StoredVersion> load_version(const std::string& id, std::uint64_t version,
                                             const StoredVersion* known) override {
     std::string state, structure;
-    StoredVersion out;
+    std::uint64_t found = 0, analysis_version = 0;
     {
       std::lock_guard lock(mutex_);
       Statement row(db_,
@@ -328,32 +395,22 @@ class SqliteStore final : public Store {
       row.bind(1, id).bind(2, oldest_held(id));
       if (version != 0) row.bind(3, version);
       if (!row.step()) return std::nullopt;
-      out.version = row.u64(0);
+      found = row.u64(0);
       state = row.text(1);
       Statement analysed(db_,
                          "SELECT version FROM versions WHERE id = ? AND version <= ? AND "
                          "structure IS NOT NULL ORDER BY version DESC LIMIT 1");
-      analysed.bind(1, id).bind(2, out.version);
+      analysed.bind(1, id).bind(2, found);
       if (!analysed.step()) throw StoreError("store: '" + id + "' has no analysed version");
-      out.analysis_version = analysed.u64(0);
-      if (known == nullptr || !known->model || known->analysis_version != out.analysis_version) {
+      analysis_version = analysed.u64(0);
+      if (known == nullptr || !known->model || known->analysis_version != analysis_version) {
         Statement blob(db_, "SELECT structure FROM versions WHERE id = ? AND version = ?");
-        blob.bind(1, id).bind(2, out.analysis_version);
+        blob.bind(1, id).bind(2, analysis_version);
         if (!blob.step()) throw StoreError("store: '" + id + "' lost its analysis");
         structure = blob.text(0);
       }
     }
-    std::shared_ptr<const Hierarchy> hierarchy;
-    SynthesisOptions synthesis;
-    if (structure.empty()) {
-      hierarchy = known->model->hierarchy_ptr();
-      synthesis = known->model->synthesis_options();
-    } else {
-      hierarchy = decode_hierarchy(structure, &synthesis);
-    }
-    out.model = std::make_shared<const Model>(
-        decode_version_state(state, std::move(hierarchy), std::move(synthesis)));
-    return out;
+    return assemble_version(found, analysis_version, state, structure, known);
   }
 
  private:
@@ -401,7 +458,11 @@ std::unique_ptr<Store> open_store(const std::string& url) {
   if (url.rfind(kSqlite, 0) == 0 && url.size() > kSqlite.size()) {
     return std::make_unique<SqliteStore>(url.substr(kSqlite.size()));
   }
-  throw std::invalid_argument("--store needs sqlite:PATH, got '" + url + "'");
+  for (const std::string_view scheme : {"postgresql://", "postgres://"}) {
+    if (url.rfind(scheme, 0) == 0) return open_postgres_store(url);
+  }
+  throw std::invalid_argument(
+      "--store needs sqlite:PATH or postgresql://USER@HOST:PORT/DB, got '" + url + "'");
 }
 
 }  // namespace mps::server

@@ -1,9 +1,10 @@
 #pragma once
 // Durable hierarchies: what the registry writes before it acknowledges a change, and reads back
-// after a restart. A small interface, so that a second backend (PostgreSQL, say) needs no change
-// to the registry or the RPC code; open_store() picks one by the --store URL's scheme.
+// after a restart. A small interface with two backends, SQLite (one server) and PostgreSQL
+// (several replicas sharing one store); open_store() picks one by the --store URL's scheme.
 
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <optional>
 #include <stdexcept>
@@ -18,6 +19,27 @@ namespace mps::server {
 class StoreError : public std::runtime_error {
  public:
   using std::runtime_error::runtime_error;
+};
+
+/// The store cannot be reached (a lost connection): the change did not happen, and a retry may
+/// succeed (UNAVAILABLE to clients).
+class StoreUnavailable : public StoreError {
+ public:
+  using StoreError::StoreError;
+};
+
+/// put_version's compare-and-set failed: another writer (a replica sharing the store) committed
+/// `current` first, or deleted the hierarchy. Nothing was written.
+class StoreConflict : public StoreError {
+ public:
+  StoreConflict(const std::string& what, std::uint64_t current, bool deleted)
+      : StoreError(what), current_(current), deleted_(deleted) {}
+  std::uint64_t current() const { return current_; }
+  bool deleted() const { return deleted_; }
+
+ private:
+  std::uint64_t current_;
+  bool deleted_;
 };
 
 /// One hierarchy as a store lists it at start (its data is read later, on first use).
@@ -37,6 +59,31 @@ struct StoredVersion {
   std::uint64_t analysis_version = 0;
 };
 
+/// A change some writer committed to a shared store (see Store::watch).
+struct StoreChange {
+  /// Empty: changes may have been missed (the store's connection was lost and is back); every
+  /// hierarchy must be checked again.
+  std::string id;
+  std::uint64_t version = 0;  ///< the new latest version (0: created, not analysed)
+  bool deleted = false;
+};
+
+/// This process's claim on the analysis of one hierarchy (Store::claim_analysis), held until it is
+/// destroyed; a process that dies releases it with its connection.
+class AnalysisClaim {
+ public:
+  virtual ~AnalysisClaim() = default;
+  /// Records how the analysis ended ("done", "failed: ...", "cancelled") before the claim goes.
+  virtual void finish(const std::string& outcome) = 0;
+};
+
+/// A claim no one contends for (no store, or one shared by no one: the registry's writer lock
+/// already serializes the analyses of one hierarchy).
+class LocalClaim final : public AnalysisClaim {
+ public:
+  void finish(const std::string&) override {}
+};
+
 class Store {
  public:
   virtual ~Store() = default;
@@ -45,13 +92,19 @@ class Store {
   virtual std::vector<StoredEntry> list() = 0;
   /// The highest order ever handed out (deleted ones included), so ids are never reused.
   virtual std::uint64_t last_order() = 0;
+  /// Hands out the next creation order (durably: never twice, to any process sharing the store).
+  virtual std::uint64_t next_order() = 0;
+  /// One hierarchy as the store holds it now; nullopt if it does not (deleted, or never was).
+  virtual std::optional<StoredEntry> find(const std::string& id) = 0;
 
   /// Each write is durable when it returns (it throws StoreError otherwise, having changed nothing).
   virtual void put_input(const StoredEntry& entry, const PointSet& input) = 0;
   /// `analysed` says whether `model`'s hierarchy is new (an analysis, or a revert to an older
   /// analysis) rather than the previous version's (an edit), so that an edit stores only its own
   /// state. Versions older than the newest `keep_versions` are dropped in the same transaction
-  /// (the structure they share with a kept version stays).
+  /// (the structure they share with a kept version stays). A compare-and-set: unless the latest
+  /// stored version is `version - 1`, StoreConflict (another writer was first) and nothing is
+  /// written.
   virtual void put_version(const std::string& id, std::uint64_t version, const Model& model,
                            bool analysed, std::uint64_t keep_versions) = 0;
   virtual void remove(const std::string& id) = 0;
@@ -65,11 +118,28 @@ class Store {
   virtual std::optional<StoredVersion> load_version(const std::string& id,
                                                     std::uint64_t version,
                                                     const StoredVersion* known = nullptr) = 0;
+
+  /// True when other processes write to this store too (PostgreSQL): what a registry holds in
+  /// memory may then be stale, and it checks it against the store (find, watch).
+  virtual bool shared() const { return false; }
+  /// Calls `on_change`, from a thread of the store's, soon after any process commits a version,
+  /// creates or deletes a hierarchy (a shared store; others never call it). An empty function
+  /// stops the calls: when watch() returns, none is running.
+  virtual void watch(std::function<void(const StoreChange&)> on_change) { (void)on_change; }
+  /// Waits until this process holds the claim on analysing `id` (one process at a time per
+  /// hierarchy), or returns null once `give_up` answers true (polled every 20 ms). A store shared
+  /// by no one grants it at once.
+  virtual std::unique_ptr<AnalysisClaim> claim_analysis(const std::string& id,
+                                                        const std::function<bool()>& give_up);
 };
 
 /// "sqlite:PATH": an embedded SQLite database (WAL, synchronous=FULL), created if absent.
+/// "postgresql://USER@HOST:PORT/DB" (any libpq connection URI): a PostgreSQL database shared by
+/// replicas, its tables created if absent (synchronous_commit on).
 /// Throws std::invalid_argument for an unknown scheme, StoreError if it cannot open.
 std::unique_ptr<Store> open_store(const std::string& url);
+/// The PostgreSQL backend (store_postgres.cpp); `url` is a libpq connection URI.
+std::unique_ptr<Store> open_postgres_store(const std::string& url);
 
 /// The byte forms a store keeps (independent of the backend): lossless, so that a restored
 /// version synthesizes bit for bit what the saved one held.
@@ -80,5 +150,17 @@ std::shared_ptr<const Hierarchy> decode_hierarchy(const std::string& bytes,
 std::string encode_version_state(const Model& model);
 Model decode_version_state(const std::string& bytes, std::shared_ptr<const Hierarchy> hierarchy,
                            SynthesisOptions synthesis);
+/// A point set in the lossless byte form a store keeps inputs in.
+std::string encode_input(const PointSet& input);
+PointSet decode_input(const std::string& bytes);
+/// load_version's last step in every backend: version `version` from its state and the structure
+/// of the analysis it reads (`structure`, or, when that is empty, `known`'s hierarchy).
+StoredVersion assemble_version(std::uint64_t version, std::uint64_t analysis_version,
+                               const std::string& state, const std::string& structure,
+                               const StoredVersion* known);
+/// The oldest version kept once `newest` is the latest and `keep` are kept (1 while newest <= keep).
+inline std::uint64_t oldest_kept_version(std::uint64_t newest, std::uint64_t keep) {
+  return keep > 0 && newest > keep ? newest - keep + 1 : 1;
+}
 
 }  // namespace mps::server

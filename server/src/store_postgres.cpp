@@ -1,0 +1,638 @@
+// The PostgreSQL store: one database shared by every replica.
+//
+// Why libpq rather than libpqxx: the listener needs the connection's socket, PQconsumeInput and
+// PQnotifies in its own poll loop, and the analysis claim an asynchronous query that can be
+// cancelled; libpq gives both directly, and its parameters and results in binary format move
+// bytea without the hex encoding of the text protocol (which doubles a 100 MiB structure).
+// libpqxx would wrap the same calls in a second dependency; the RAII this file needs is ~100 lines.
+//
+// Why bytea rather than large objects: a row's payloads then live and die with the row, in the
+// same transaction (a version deleted by pruning or a hierarchy deleted takes its bytes along;
+// large objects need lo_unlink or vacuumlo, or they leak), they are read in one query, and a
+// value may reach 1 GB, above anything the upload limits let in. Large objects would only pay for
+// reading a payload piecewise, which no caller does (every payload is decoded whole). The
+// columns are STORAGE EXTERNAL: out of line but not compressed, since lossless doubles and Draco
+// bytes do not compress and pglz would only cost time.
+//
+// What is serialized where: put_version locks the hierarchy's row (SELECT ... FOR UPDATE) and
+// compares its version, so of two replicas committing on the same version one wins and the other
+// gets StoreConflict; the transaction also sends NOTIFY mps_changes 'ID VERSION', which each
+// replica's listener (its own connection, LISTEN) hands to the registry as soon as the commit is
+// visible. An analysis holds a session-level advisory lock on a connection of its own: a replica
+// that dies closes that connection, and PostgreSQL releases the claim at once.
+
+#include <libpq-fe.h>
+#include <poll.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <cerrno>
+#include <chrono>
+#include <condition_variable>
+#include <cstring>
+#include <iostream>
+#include <mutex>
+#include <string_view>
+#include <thread>
+#include <utility>
+
+#include "store.h"
+
+namespace mps::server {
+namespace {
+
+constexpr const char* kChannel = "mps_changes";
+/// The first key of the analysis claims' advisory locks (the second is the hierarchy's order).
+constexpr int kClaimSpace = 7170342;
+/// Connections the store's queries share (the listener and each analysis claim have their own).
+constexpr std::size_t kPoolSize = 4;
+
+// --- libpq in RAII ----------------------------------------------------------------------------
+
+struct ResultFree {
+  void operator()(PGresult* r) const { PQclear(r); }
+};
+using ResultPtr = std::unique_ptr<PGresult, ResultFree>;
+
+/// A query's rows, in binary format.
+class Rows {
+ public:
+  explicit Rows(ResultPtr result) : result_(std::move(result)) {}
+  int count() const { return PQntuples(result_.get()); }
+  bool is_null(int row, int column) const { return PQgetisnull(result_.get(), row, column) != 0; }
+  std::string bytes(int row, int column) const {
+    return {PQgetvalue(result_.get(), row, column),
+            std::size_t(PQgetlength(result_.get(), row, column))};
+  }
+  /// int8, int4 or bool columns (network byte order in binary format).
+  std::uint64_t u64(int row, int column) const {
+    const auto* p = reinterpret_cast<const unsigned char*>(PQgetvalue(result_.get(), row, column));
+    const int n = PQgetlength(result_.get(), row, column);
+    std::uint64_t v = 0;
+    for (int i = 0; i < n; ++i) v = (v << 8) | p[i];
+    return v;
+  }
+
+ private:
+  ResultPtr result_;
+};
+
+/// Query parameters: numbers and text as text, payloads as binary (no escaping, no copy: the
+/// bytes must outlive the query).
+class Params {
+ public:
+  Params& text(std::string value) {
+    owned_.push_back(std::make_unique<std::string>(std::move(value)));
+    values_.push_back(owned_.back()->data());
+    lengths_.push_back(int(owned_.back()->size()));
+    formats_.push_back(0);
+    return *this;
+  }
+  Params& u64(std::uint64_t value) { return text(std::to_string(value)); }
+  Params& bytes(std::string_view value) {
+    values_.push_back(value.data());
+    lengths_.push_back(int(value.size()));
+    formats_.push_back(1);
+    return *this;
+  }
+  int size() const { return int(values_.size()); }
+  const char* const* values() const { return values_.data(); }
+  const int* lengths() const { return lengths_.data(); }
+  const int* formats() const { return formats_.data(); }
+
+ private:
+  std::vector<std::unique_ptr<std::string>> owned_;
+  std::vector<const char*> values_;
+  std::vector<int> lengths_;
+  std::vector<int> formats_;
+};
+
+std::string without_newline(const char* message) {
+  std::string s = message != nullptr ? message : "";
+  while (!s.empty() && (s.back() == '\n' || s.back() == ' ')) s.pop_back();
+  return s;
+}
+
+/// One session. Not thread-safe: the pool hands it to one thread at a time.
+class Connection {
+ public:
+  explicit Connection(const std::string& url) {
+    // The URL's own parameters first (expand_dbname), then ours on top.
+    const char* keys[] = {"dbname", "application_name", "connect_timeout", nullptr};
+    const char* values[] = {url.c_str(), "mps-server", "10", nullptr};
+    conn_ = PQconnectdbParams(keys, values, 1);
+    if (conn_ == nullptr || PQstatus(conn_) != CONNECTION_OK) {
+      const std::string why = conn_ ? without_newline(PQerrorMessage(conn_)) : "out of memory";
+      PQfinish(conn_);
+      conn_ = nullptr;
+      throw StoreUnavailable("store: cannot connect to PostgreSQL: " + why);
+    }
+    PQsetNoticeProcessor(conn_, [](void*, const char*) {}, nullptr);  // "already exists" notes
+    // An acknowledged write is committed: COMMIT returns once its WAL is flushed, whatever the
+    // server's default.
+    exec("SET synchronous_commit TO on");
+  }
+  ~Connection() { PQfinish(conn_); }
+  Connection(const Connection&) = delete;
+  Connection& operator=(const Connection&) = delete;
+
+  PGconn* raw() { return conn_; }
+  /// Usable for the next query: connected, and not inside a transaction left open.
+  bool healthy() const {
+    return PQstatus(conn_) == CONNECTION_OK && PQtransactionStatus(conn_) == PQTRANS_IDLE;
+  }
+
+  Rows exec(const char* sql, const Params& params = {}) {
+    ResultPtr r(PQexecParams(conn_, sql, params.size(), nullptr, params.values(),
+                             params.lengths(), params.formats(), 1));
+    check(r.get());
+    return Rows(std::move(r));
+  }
+
+  void check(PGresult* r) {
+    const ExecStatusType status = PQresultStatus(r);
+    if (status == PGRES_COMMAND_OK || status == PGRES_TUPLES_OK) return;
+    const std::string why = without_newline(r ? PQresultErrorMessage(r) : PQerrorMessage(conn_));
+    if (PQstatus(conn_) != CONNECTION_OK) {
+      throw StoreUnavailable("store: lost the connection to PostgreSQL: " + why);
+    }
+    throw StoreError("store: " + why);
+  }
+
+ private:
+  PGconn* conn_ = nullptr;
+};
+
+/// BEGIN .. COMMIT; rolled back if not committed.
+class Transaction {
+ public:
+  explicit Transaction(Connection& c, const char* begin = "BEGIN") : c_(c) { c_.exec(begin); }
+  ~Transaction() {
+    if (!done_) PQclear(PQexec(c_.raw(), "ROLLBACK"));
+  }
+  void commit() {
+    c_.exec("COMMIT");
+    done_ = true;
+  }
+
+ private:
+  Connection& c_;
+  bool done_ = false;
+};
+
+/// Up to kPoolSize connections, opened on demand; one that broke is dropped and replaced.
+class Pool {
+ public:
+  explicit Pool(std::string url) : url_(std::move(url)) {}
+
+  class Lease {
+   public:
+    Lease(Pool& pool, std::unique_ptr<Connection> c) : pool_(pool), c_(std::move(c)) {}
+    Lease(const Lease&) = delete;
+    Lease& operator=(const Lease&) = delete;
+    ~Lease() { pool_.give_back(std::move(c_)); }
+    Connection& operator*() { return *c_; }
+    Connection* operator->() { return c_.get(); }
+
+   private:
+    Pool& pool_;
+    std::unique_ptr<Connection> c_;
+  };
+
+  Lease acquire() {
+    std::unique_lock lock(mutex_);
+    available_.wait(lock, [&] { return !idle_.empty() || open_ < kPoolSize; });
+    if (!idle_.empty()) {
+      std::unique_ptr<Connection> c = std::move(idle_.back());
+      idle_.pop_back();
+      return Lease(*this, std::move(c));
+    }
+    ++open_;
+    lock.unlock();
+    try {
+      return Lease(*this, std::make_unique<Connection>(url_));
+    } catch (...) {
+      lock.lock();
+      --open_;
+      available_.notify_one();
+      throw;
+    }
+  }
+
+ private:
+  void give_back(std::unique_ptr<Connection> c) {
+    std::lock_guard lock(mutex_);
+    if (c && c->healthy()) {
+      idle_.push_back(std::move(c));
+    } else {
+      --open_;  // dropped; the next acquire opens a fresh one
+    }
+    available_.notify_one();
+  }
+
+  const std::string url_;
+  std::mutex mutex_;
+  std::condition_variable available_;
+  std::vector<std::unique_ptr<Connection>> idle_;
+  std::size_t open_ = 0;
+};
+
+std::string replica_name() {
+  char host[256] = {};
+  gethostname(host, sizeof host - 1);
+  return std::string(host) + ":" + std::to_string(getpid());
+}
+
+StoredEntry entry_of(const Rows& rows, int row) {
+  return {rows.bytes(row, 0), rows.bytes(row, 1), rows.u64(row, 2), rows.u64(row, 3)};
+}
+
+// --- the listener: LISTEN on a connection of its own, in a thread of its own -------------------
+
+class Listener {
+ public:
+  Listener(std::string url, std::function<void(const StoreChange&)> deliver)
+      : url_(std::move(url)), deliver_(std::move(deliver)) {
+    if (pipe(wake_) != 0) throw StoreError("store: cannot create the listener's pipe");
+    thread_ = std::thread([this] { run(); });
+  }
+  ~Listener() {
+    stop_.store(true);
+    const char byte = 0;
+    (void)!write(wake_[1], &byte, 1);
+    thread_.join();
+    close(wake_[0]);
+    close(wake_[1]);
+  }
+
+ private:
+  // Waits up to `ms` for the wake pipe; true when asked to stop.
+  bool pause(int ms) {
+    pollfd fd{wake_[0], POLLIN, 0};
+    poll(&fd, 1, ms);
+    return stop_.load();
+  }
+
+  void run() {
+    bool connected_before = false;
+    while (!stop_.load()) {
+      std::unique_ptr<Connection> c;
+      try {
+        c = std::make_unique<Connection>(url_);
+        c->exec((std::string("LISTEN ") + kChannel).c_str());
+      } catch (const StoreError& e) {
+        std::cerr << "mps-server: store listener: " << e.what() << "; retrying\n";
+        if (pause(500)) return;
+        continue;
+      }
+      // Changes committed while no connection listened were missed: check everything again.
+      if (connected_before) deliver_(StoreChange{});
+      connected_before = true;
+      while (!stop_.load()) {
+        pollfd fds[2] = {{PQsocket(c->raw()), POLLIN, 0}, {wake_[0], POLLIN, 0}};
+        if (poll(fds, 2, -1) < 0 && errno != EINTR) break;
+        if (stop_.load()) return;
+        if (fds[0].revents == 0) continue;
+        if (PQconsumeInput(c->raw()) == 0) break;  // the connection is gone: reconnect
+        while (PGnotify* n = PQnotifies(c->raw())) {
+          deliver_(parse(n->extra));
+          PQfreemem(n);
+        }
+      }
+      std::cerr << "mps-server: store listener lost its connection; reconnecting\n";
+      if (pause(100)) return;
+    }
+  }
+
+  // "ID VERSION" or "ID deleted".
+  static StoreChange parse(const char* payload) {
+    StoreChange change;
+    const std::string_view text(payload);
+    const auto space = text.find(' ');
+    change.id = std::string(text.substr(0, space));
+    const std::string_view rest = space == std::string_view::npos ? "" : text.substr(space + 1);
+    if (rest == "deleted") {
+      change.deleted = true;
+    } else {
+      for (char ch : rest) {
+        if (ch < '0' || ch > '9') break;
+        change.version = change.version * 10 + std::uint64_t(ch - '0');
+      }
+    }
+    return change;
+  }
+
+  const std::string url_;
+  const std::function<void(const StoreChange&)> deliver_;
+  int wake_[2] = {-1, -1};
+  std::atomic<bool> stop_{false};
+  std::thread thread_;
+};
+
+// --- the analysis claim -----------------------------------------------------------------------
+
+class PostgresClaim final : public AnalysisClaim {
+ public:
+  PostgresClaim(std::unique_ptr<Connection> c, std::string id)
+      : c_(std::move(c)), id_(std::move(id)) {}
+  // Closing the session releases the advisory lock.
+  ~PostgresClaim() override = default;
+
+  void finish(const std::string& outcome) override {
+    try {
+      c_->exec("UPDATE analysis_jobs SET state = $2, finished = now() WHERE id = $1",
+               Params().text(id_).text(outcome));
+    } catch (const StoreError& e) {
+      // The record is for people; the lock goes with the connection whatever happens here.
+      std::cerr << "mps-server: cannot record the end of the analysis of '" << id_
+                << "': " << e.what() << "\n";
+    }
+  }
+
+ private:
+  std::unique_ptr<Connection> c_;
+  std::string id_;
+};
+
+// --- the store --------------------------------------------------------------------------------
+
+class PostgresStore final : public Store {
+ public:
+  explicit PostgresStore(std::string url) : url_(std::move(url)), pool_(url_) {
+    auto c = pool_.acquire();
+    Transaction t(*c);
+    // Replicas that start together create the schema one at a time.
+    c->exec("SELECT pg_advisory_xact_lock(7170341)");
+    for (const char* sql : {
+             "CREATE SEQUENCE IF NOT EXISTS hierarchy_order",
+             // `version` is the latest version (the compare-and-set's), `oldest` the oldest one
+             // listed (0 until pruning starts): SQLite keeps the latter as 'oldest:ID' counters.
+             "CREATE TABLE IF NOT EXISTS hierarchies(id text PRIMARY KEY, ord bigint NOT NULL "
+             "UNIQUE, name text NOT NULL, input bytea NOT NULL, version bigint NOT NULL DEFAULT "
+             "0, oldest bigint NOT NULL DEFAULT 0)",
+             "ALTER TABLE hierarchies ALTER COLUMN input SET STORAGE EXTERNAL",
+             // One row per version; `structure` (the analysed hierarchy) only on versions an
+             // analysis made, an edit's row holds its own state.
+             "CREATE TABLE IF NOT EXISTS versions(id text NOT NULL REFERENCES hierarchies(id) ON "
+             "DELETE CASCADE, version bigint NOT NULL, structure bytea, state bytea NOT NULL, "
+             "PRIMARY KEY(id, version))",
+             "ALTER TABLE versions ALTER COLUMN structure SET STORAGE EXTERNAL, ALTER COLUMN "
+             "state SET STORAGE EXTERNAL",
+             // The last analysis of each hierarchy: who ran it and how it ended ('running' while
+             // the replica holds its claim).
+             "CREATE TABLE IF NOT EXISTS analysis_jobs(id text PRIMARY KEY REFERENCES "
+             "hierarchies(id) ON DELETE CASCADE, ord bigint NOT NULL, replica text NOT NULL, "
+             "state text NOT NULL, started timestamptz NOT NULL, finished timestamptz)",
+             // What a person reads: a 'running' job whose claim nobody holds any more is
+             // 'abandoned' (its replica died), never stuck.
+             "CREATE OR REPLACE VIEW analysis_job_states AS SELECT j.id, j.replica, j.started, "
+             "j.finished, CASE WHEN j.state <> 'running' THEN j.state WHEN EXISTS (SELECT 1 "
+             "FROM pg_locks l WHERE l.locktype = 'advisory' AND l.granted AND l.classid = "
+             "7170342::oid AND l.objid = (j.ord & 2147483647)::oid AND l.objsubid = 2) THEN "
+             "'running' ELSE 'abandoned' END AS state FROM analysis_jobs j",
+         }) {
+      c->exec(sql);
+    }
+    t.commit();
+  }
+
+  ~PostgresStore() override { watch({}); }
+
+  std::vector<StoredEntry> list() override {
+    auto c = pool_.acquire();
+    const Rows rows = c->exec("SELECT id, name, ord, version FROM hierarchies ORDER BY ord");
+    std::vector<StoredEntry> out;
+    for (int r = 0; r < rows.count(); ++r) out.push_back(entry_of(rows, r));
+    return out;
+  }
+
+  std::uint64_t last_order() override {
+    auto c = pool_.acquire();
+    return c->exec("SELECT CASE WHEN is_called THEN last_value ELSE 0 END FROM hierarchy_order")
+        .u64(0, 0);
+  }
+
+  std::uint64_t next_order() override {
+    auto c = pool_.acquire();
+    return c->exec("SELECT nextval('hierarchy_order')").u64(0, 0);
+  }
+
+  std::optional<StoredEntry> find(const std::string& id) override {
+    auto c = pool_.acquire();
+    const Rows rows =
+        c->exec("SELECT id, name, ord, version FROM hierarchies WHERE id = $1", Params().text(id));
+    if (rows.count() == 0) return std::nullopt;
+    return entry_of(rows, 0);
+  }
+
+  void put_input(const StoredEntry& entry, const PointSet& input) override {
+    const std::string bytes = encode_input(input);
+    auto c = pool_.acquire();
+    Transaction t(*c);
+    c->exec("INSERT INTO hierarchies(id, ord, name, input) VALUES($1, $2, $3, $4)",
+            Params().text(entry.id).u64(entry.order).text(entry.name).bytes(bytes));
+    notify(*c, entry.id + " 0");
+    t.commit();
+  }
+
+  void put_version(const std::string& id, std::uint64_t version, const Model& model,
+                   bool analysed, std::uint64_t keep_versions) override {
+    const std::string state = encode_version_state(model);
+    const std::string structure =
+        analysed ? encode_hierarchy(model.hierarchy(), model.synthesis_options()) : std::string();
+    auto c = pool_.acquire();
+    Transaction t(*c);
+    // The compare-and-set: the row lock makes a second writer wait for the first's commit, and
+    // then read the version it committed.
+    const Rows held =
+        c->exec("SELECT version FROM hierarchies WHERE id = $1 FOR UPDATE", Params().text(id));
+    if (held.count() == 0) throw StoreConflict("store: '" + id + "' was deleted", 0, true);
+    const std::uint64_t current = held.u64(0, 0);
+    if (current + 1 != version) {
+      throw StoreConflict("store: '" + id + "' is at version " + std::to_string(current), current,
+                          false);
+    }
+    Params row;
+    row.text(id).u64(version);
+    if (analysed) {
+      row.bytes(structure);
+      c->exec("INSERT INTO versions(id, version, structure, state) VALUES($1, $2, $3, $4)",
+              row.bytes(state));
+    } else {
+      c->exec("INSERT INTO versions(id, version, structure, state) VALUES($1, $2, NULL, $3)",
+              row.bytes(state));
+    }
+    // Keep the newest keep_versions, and the row whose structure the oldest of them reads (as
+    // the SQLite store does).
+    std::uint64_t oldest = 0;
+    if (keep_versions > 0 && version > keep_versions) {
+      oldest = oldest_kept_version(version, keep_versions);
+      c->exec("DELETE FROM versions WHERE id = $1 AND version < $2 AND version IS DISTINCT FROM "
+              "(SELECT MAX(version) FROM versions WHERE id = $1 AND version <= $2 AND "
+              "structure IS NOT NULL)",
+              Params().text(id).u64(oldest));
+    }
+    c->exec("UPDATE hierarchies SET version = $2, oldest = GREATEST(oldest, $3) WHERE id = $1",
+            Params().text(id).u64(version).u64(oldest));
+    notify(*c, id + " " + std::to_string(version));
+    t.commit();
+  }
+
+  void remove(const std::string& id) override {
+    auto c = pool_.acquire();
+    Transaction t(*c);
+    c->exec("DELETE FROM hierarchies WHERE id = $1", Params().text(id));  // versions cascade
+    notify(*c, id + " deleted");
+    t.commit();
+  }
+
+  PointSet load_input(const std::string& id) override {
+    std::string bytes;
+    {
+      auto c = pool_.acquire();
+      const Rows rows = c->exec("SELECT input FROM hierarchies WHERE id = $1", Params().text(id));
+      if (rows.count() == 0) throw StoreError("store: no hierarchy '" + id + "'");
+      bytes = rows.bytes(0, 0);
+    }
+    return decode_input(bytes);
+  }
+
+  std::vector<std::uint64_t> versions(const std::string& id) override {
+    auto c = pool_.acquire();
+    const Rows rows = c->exec(
+        "SELECT v.version FROM versions v JOIN hierarchies h ON h.id = v.id WHERE v.id = $1 AND "
+        "v.version >= h.oldest ORDER BY v.version",
+        Params().text(id));
+    std::vector<std::uint64_t> out;
+    for (int r = 0; r < rows.count(); ++r) out.push_back(rows.u64(r, 0));
+    return out;
+  }
+
+  std::optional<StoredVersion> load_version(const std::string& id, std::uint64_t version,
+                                            const StoredVersion* known) override {
+    std::string state, structure;
+    std::uint64_t found = 0, analysis_version = 0;
+    {
+      auto c = pool_.acquire();
+      // One snapshot for the three reads, so that a pruning commit between them cannot remove
+      // the analysis the version reads.
+      Transaction t(*c, "BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY");
+      Params p;
+      p.text(id);
+      if (version != 0) p.u64(version);
+      const Rows row = c->exec(
+          version == 0 ? "SELECT v.version, v.state FROM versions v JOIN hierarchies h ON h.id = "
+                         "v.id WHERE v.id = $1 AND v.version >= h.oldest ORDER BY v.version "
+                         "DESC LIMIT 1"
+                       : "SELECT v.version, v.state FROM versions v JOIN hierarchies h ON h.id = "
+                         "v.id WHERE v.id = $1 AND v.version >= h.oldest AND v.version = $2",
+          p);
+      if (row.count() == 0) return std::nullopt;
+      found = row.u64(0, 0);
+      state = row.bytes(0, 1);
+      const Rows analysed = c->exec(
+          "SELECT MAX(version) FROM versions WHERE id = $1 AND version <= $2 AND structure IS "
+          "NOT NULL",
+          Params().text(id).u64(found));
+      if (analysed.is_null(0, 0)) throw StoreError("store: '" + id + "' has no analysed version");
+      analysis_version = analysed.u64(0, 0);
+      if (known == nullptr || !known->model || known->analysis_version != analysis_version) {
+        const Rows blob =
+            c->exec("SELECT structure FROM versions WHERE id = $1 AND version = $2",
+                    Params().text(id).u64(analysis_version));
+        if (blob.count() == 0) throw StoreError("store: '" + id + "' lost its analysis");
+        structure = blob.bytes(0, 0);
+      }
+      t.commit();
+    }
+    return assemble_version(found, analysis_version, state, structure, known);
+  }
+
+  bool shared() const override { return true; }
+
+  void watch(std::function<void(const StoreChange&)> on_change) override {
+    std::lock_guard lock(watch_mutex_);
+    listener_.reset();  // joins its thread: no call runs once this returns
+    if (on_change) listener_ = std::make_unique<Listener>(url_, std::move(on_change));
+  }
+
+  std::unique_ptr<AnalysisClaim> claim_analysis(const std::string& id,
+                                                const std::function<bool()>& give_up) override {
+    // A session of its own: the advisory lock lives as long as it, and no longer.
+    auto c = std::make_unique<Connection>(url_);
+    const Rows ord = c->exec("SELECT ord FROM hierarchies WHERE id = $1", Params().text(id));
+    if (ord.count() == 0) throw StoreConflict("store: '" + id + "' was deleted", 0, true);
+    const std::uint64_t order = ord.u64(0, 0);
+    if (!wait_for_lock(*c, order, give_up)) return nullptr;
+    const Rows previous = c->exec(
+        "SELECT replica, state, started::text FROM analysis_jobs WHERE id = $1", Params().text(id));
+    if (previous.count() > 0 && previous.bytes(0, 1) == "running") {
+      // Its replica died holding the claim (the lock went with its connection).
+      std::cerr << "mps-server: the analysis of '" << id << "' that " << previous.bytes(0, 0)
+                << " started at " << previous.bytes(0, 2)
+                << " was abandoned (its replica is gone); running it here\n";
+    }
+    c->exec("INSERT INTO analysis_jobs(id, ord, replica, state, started) VALUES($1, $2, $3, "
+            "'running', now()) ON CONFLICT (id) DO UPDATE SET ord = excluded.ord, replica = "
+            "excluded.replica, state = 'running', started = now(), finished = NULL",
+            Params().text(id).u64(order).text(replica_));
+    return std::make_unique<PostgresClaim>(std::move(c), id);
+  }
+
+ private:
+  static void notify(Connection& c, const std::string& payload) {
+    c.exec("SELECT pg_notify($1, $2)", Params().text(kChannel).text(payload));
+  }
+
+  // pg_advisory_lock, sent asynchronously so that a call that gives up can cancel the wait; true
+  // once held.
+  static bool wait_for_lock(Connection& c, std::uint64_t order,
+                            const std::function<bool()>& give_up) {
+    const std::string key = std::to_string(order & 0x7fffffff);
+    const char* values[] = {key.c_str()};
+    const std::string sql =
+        "SELECT pg_advisory_lock(" + std::to_string(kClaimSpace) + ", $1::int4)";
+    if (PQsendQueryParams(c.raw(), sql.c_str(), 1, nullptr, values, nullptr, nullptr, 1) == 0) {
+      throw StoreUnavailable("store: " + without_newline(PQerrorMessage(c.raw())));
+    }
+    for (;;) {
+      pollfd fd{PQsocket(c.raw()), POLLIN, 0};
+      poll(&fd, 1, 20);
+      if (fd.revents != 0 && PQconsumeInput(c.raw()) == 0) {
+        throw StoreUnavailable("store: " + without_newline(PQerrorMessage(c.raw())));
+      }
+      if (PQisBusy(c.raw()) == 0) break;
+      if (give_up && give_up()) {
+        if (PGcancel* cancel = PQgetCancel(c.raw())) {
+          char error[256];
+          PQcancel(cancel, error, sizeof error);
+          PQfreeCancel(cancel);
+        }
+        while (PGresult* r = PQgetResult(c.raw())) PQclear(r);
+        return false;
+      }
+    }
+    bool ok = true;
+    while (PGresult* r = PQgetResult(c.raw())) {
+      if (PQresultStatus(r) != PGRES_TUPLES_OK) ok = false;
+      PQclear(r);
+    }
+    if (!ok) throw StoreError("store: cannot claim the analysis: " +
+                              without_newline(PQerrorMessage(c.raw())));
+    return true;
+  }
+
+  const std::string url_;
+  const std::string replica_ = replica_name();
+  Pool pool_;
+  std::mutex watch_mutex_;
+  std::unique_ptr<Listener> listener_;
+};
+
+}  // namespace
+
+std::unique_ptr<Store> open_postgres_store(const std::string& url) {
+  return std::make_unique<PostgresStore>(url);
+}
+
+}  // namespace mps::server
