@@ -13,6 +13,7 @@
 #include <map>
 #include <memory>
 #include <sstream>
+#include <thread>
 
 #include "generate.h"
 #include "grpc/health/v1/health.grpc.pb.h"
@@ -65,10 +66,28 @@ void check(const grpc::Status& status) {
   }
 }
 
-// One channel per process; every call gets its own context with the global deadline.
+// Whether a failed call may be tried again: the server could not be reached, or the connection
+// went away mid-call. Every error mps-server answers itself carries an ErrorInfo in its details;
+// an INTERNAL or UNKNOWN without one came from the transport (a proxy whose replica died while it
+// relayed the call), not from a server's judgement of the request.
+bool transient(const grpc::Status& status) {
+  switch (status.error_code()) {
+    case grpc::StatusCode::UNAVAILABLE: return true;
+    case grpc::StatusCode::INTERNAL:
+    case grpc::StatusCode::UNKNOWN: return status.error_details().empty();
+    default: return false;
+  }
+}
+
+// The metadata that names the hierarchy of a call, for a router in front of several replicas
+// (nginx: hash $http_mps_hierarchy consistent): a model's calls go to the replica that holds it.
+constexpr const char* kHierarchyHeader = "mps-hierarchy";
+
+// One channel per process; every call gets its own context with the global deadline, and the
+// hierarchy it names as metadata.
 class Connection {
  public:
-  explicit Connection(const GlobalOptions& g) : timeout_(g.timeout_seconds) {
+  explicit Connection(const GlobalOptions& g) : timeout_(g.timeout_seconds), retries_(g.retries) {
     grpc::ChannelArguments args;
     args.SetMaxReceiveMessageSize(8 << 20);
     channel_ = grpc::CreateCustomChannel(g.server, grpc::InsecureChannelCredentials(), args);
@@ -76,18 +95,55 @@ class Connection {
   }
   v1::Mps::Stub& stub() { return *stub_; }
   std::shared_ptr<grpc::Channel> channel() { return channel_; }
-  std::unique_ptr<grpc::ClientContext> context() const {
+  /// A context for one call: the deadline, and `id` (when the call names a hierarchy) as the
+  /// mps-hierarchy header.
+  std::unique_ptr<grpc::ClientContext> context(const std::string& id = {}) const {
     auto context = std::make_unique<grpc::ClientContext>();
     context->set_deadline(std::chrono::system_clock::now() +
                           std::chrono::microseconds(static_cast<long long>(timeout_ * 1e6)));
+    if (!id.empty()) context->AddMetadata(kHierarchyHeader, id);
     return context;
   }
 
+  /// Whether a call that failed with `status` after `attempt` retries may be tried again; if so,
+  /// says so on stderr and waits the backoff first.
+  bool retry(const grpc::Status& status, int attempt) {
+    if (!transient(status) || attempt >= retries_) return false;
+    const auto wait = std::chrono::milliseconds(100 << std::min(attempt, 6));
+    std::cerr << "mps: " << code_name(status.error_code()) << ": " << status.error_message()
+              << "; retrying in " << wait.count() << " ms (" << attempt + 1 << " of " << retries_
+              << ")\n";
+    std::this_thread::sleep_for(wait);
+    ++retried_;
+    return true;
+  }
+  /// Runs one unary call (`call(context)`) until it succeeds, fails for good, or the retries are
+  /// spent; returns its last status.
+  template <typename Call>
+  grpc::Status with_retries(const std::string& id, Call&& call) {
+    for (int attempt = 0;; ++attempt) {
+      auto context = this->context(id);
+      const grpc::Status status = call(context.get());
+      if (status.ok() || !retry(status, attempt)) return status;
+    }
+  }
+  /// Retries made so far (shown as "retries" in --json output).
+  int retried() const { return retried_; }
+
  private:
   double timeout_;
+  int retries_;
+  int retried_ = 0;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::Mps::Stub> stub_;
 };
+
+// The wall clock, ms since the epoch (when an answer was in hand).
+long long unix_ms() {
+  return std::chrono::duration_cast<std::chrono::milliseconds>(
+             std::chrono::system_clock::now().time_since_epoch())
+      .count();
+}
 
 std::string read_file(const std::string& path) {
   std::ifstream in(path, std::ios::binary);
@@ -241,8 +297,9 @@ int finest_level(Connection& connection, const std::string& id, std::uint64_t ve
   request.set_id(id);
   request.set_version(version);
   v1::HierarchyInfo info;
-  auto context = connection.context();
-  check(connection.stub().GetInfo(context.get(), request, &info));
+  check(connection.with_retries(id, [&](grpc::ClientContext* context) {
+    return connection.stub().GetInfo(context, request, &info);
+  }));
   if (info.levels_size() == 0) {
     throw CommandError("FAILED_PRECONDITION: hierarchy '" + id + "' is not analysed yet");
   }
@@ -337,28 +394,36 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
   else throw CommandError("--variant must be exact or fast");
 
   Connection connection(g);
-  auto context = connection.context();
-  auto reader = connection.stub().Analyze(context.get(), request);
   const bool bar = !g.json && isatty(STDERR_FILENO);
   v1::AnalyzeResponse message;
   v1::AnalysisSummary summary;
   bool have_summary = false;
-  while (reader->Read(&message)) {
-    if (message.has_progress() && bar) {
-      const auto& p = message.progress();
-      const int width = 30;
-      const int filled = std::clamp(int(p.fraction() * width + 0.5), 0, width);
-      std::fprintf(stderr, "\r[%s%s] %3.0f%%  %-12s level %d ", std::string(filled, '#').c_str(),
-                   std::string(width - filled, ' ').c_str(), 100 * p.fraction(),
-                   p.stage().c_str(), p.level());
-      std::fflush(stderr);
-    } else if (message.has_summary()) {
-      summary = message.summary();
-      have_summary = true;
+  // An analysis whose replica went away is asked for again: another replica runs it (the store
+  // lets one replica at a time analyse a hierarchy, and a dead one's claim goes with it).
+  for (int attempt = 0;; ++attempt) {
+    auto context = connection.context(o.id);
+    auto reader = connection.stub().Analyze(context.get(), request);
+    while (reader->Read(&message)) {
+      if (message.has_progress() && bar) {
+        const auto& p = message.progress();
+        const int width = 30;
+        const int filled = std::clamp(int(p.fraction() * width + 0.5), 0, width);
+        std::fprintf(stderr, "\r[%s%s] %3.0f%%  %-12s level %d ",
+                     std::string(filled, '#').c_str(), std::string(width - filled, ' ').c_str(),
+                     100 * p.fraction(), p.stage().c_str(), p.level());
+        std::fflush(stderr);
+      } else if (message.has_summary()) {
+        summary = message.summary();
+        have_summary = true;
+      }
+    }
+    if (bar) std::fprintf(stderr, "\r%*s\r", 70, "");
+    const grpc::Status status = reader->Finish();
+    if (status.ok() || have_summary || !connection.retry(status, attempt)) {
+      check(status);
+      break;
     }
   }
-  if (bar) std::fprintf(stderr, "\r%*s\r", 70, "");
-  check(reader->Finish());
   if (!have_summary) throw CommandError("INTERNAL: the analysis ended without a summary");
 
   Json levels = Json::array();
@@ -398,7 +463,8 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
             .set("structure_bytes", summary.structure_bytes())
             .set("outcomes", outcomes_json(summary.totals()))
             .set("stages", std::move(stages))
-            .set("seconds", wire::seconds(summary.total_duration())),
+            .set("seconds", wire::seconds(summary.total_duration()))
+            .set("retries", connection.retried()),
         text.str());
   return 0;
 }
@@ -409,8 +475,9 @@ int run_info(const GlobalOptions& g, const std::string& id, std::uint64_t versio
   request.set_id(id);
   request.set_version(version);
   v1::HierarchyInfo info;
-  auto context = connection.context();
-  check(connection.stub().GetInfo(context.get(), request, &info));
+  check(connection.with_retries(id, [&](grpc::ClientContext* context) {
+    return connection.stub().GetInfo(context, request, &info);
+  }));
   print(g, info_json(info), info_text(info));
   return 0;
 }
@@ -423,8 +490,9 @@ int run_list(const GlobalOptions& g) {
   v1::ListRequest request;
   do {  // every page
     v1::ListResponse response;
-    auto context = connection.context();
-    check(connection.stub().List(context.get(), request, &response));
+    check(connection.with_retries({}, [&](grpc::ClientContext* context) {
+      return connection.stub().List(context, request, &response);
+    }));
     for (const auto& info : response.hierarchies()) {
       all.push(info_json(info));
       text += info_text(info);
@@ -442,7 +510,7 @@ int run_delete(const GlobalOptions& g, const std::string& id) {
   v1::DeleteRequest request;
   request.set_id(id);
   v1::DeleteResponse response;
-  auto context = connection.context();
+  auto context = connection.context(id);
   check(connection.stub().Delete(context.get(), request, &response));
   print(g, Json::object().set("id", id).set("deleted", true), "deleted " + id + "\n");
   return 0;
@@ -453,37 +521,48 @@ int run_fetch(const GlobalOptions& g, const FetchOptions& o) {
   const int level = o.level >= 0 ? o.level : finest_level(connection, o.id, o.transfer.version);
   // Points mode needs the level alone; details mode starts from the coarsest level.
   const int start = o.transfer.mode == "details" ? 0 : level;
-  const v1::StreamLevelsRequest request = stream_request(o.id, start, level, o.transfer);
+  v1::StreamLevelsRequest request = stream_request(o.id, start, level, o.transfer);
   const auto begin = Clock::now();
-  auto context = connection.context();
-  auto reader = connection.stub().StreamLevels(context.get(), request);
-  wire::StreamAssembler assembler;
-  v1::StreamLevelsResponse message;
   std::optional<wire::ReceivedLevel> result;
   Json levels = Json::array();
-  try {
-    while (reader->Read(&message)) {
-      if (auto received = assembler.add(message)) {
-        levels.push(Json::object()
-                        .set("level", received->level)
-                        .set("points", received->points.size())
-                        .set("bytes", received->payload_bytes));
-        if (received->level == level) result = std::move(received);
+  std::size_t payload_bytes = 0;
+  // A stream cut off is asked for again, from its start, of the version it was reading.
+  for (int attempt = 0;; ++attempt) {
+    auto context = connection.context(o.id);
+    auto reader = connection.stub().StreamLevels(context.get(), request);
+    wire::StreamAssembler assembler;
+    v1::StreamLevelsResponse message;
+    levels = Json::array();
+    try {
+      while (reader->Read(&message)) {
+        if (auto received = assembler.add(message)) {
+          levels.push(Json::object()
+                          .set("level", received->level)
+                          .set("points", received->points.size())
+                          .set("bytes", received->payload_bytes));
+          if (received->level == level) result = std::move(received);
+        }
       }
+    } catch (const InvalidInput& e) {
+      context->TryCancel();
+      reader->Finish();
+      throw CommandError(std::string("DATA_LOSS: ") + e.what());
     }
-  } catch (const InvalidInput& e) {
-    context->TryCancel();
-    reader->Finish();
-    throw CommandError(std::string("DATA_LOSS: ") + e.what());
+    payload_bytes += assembler.payload_bytes();
+    const grpc::Status status = reader->Finish();
+    if (status.ok() || result || !connection.retry(status, attempt)) {
+      if (!result) check(status);
+      break;
+    }
+    if (assembler.version() != 0) request.set_version(assembler.version());
   }
-  check(reader->Finish());
   if (!result) throw CommandError("INTERNAL: the stream ended before level " +
                                   std::to_string(level));
   const double seconds = ms_since(begin) / 1000;
   write_points(o.out, result->points, o.transfer);
   std::ostringstream text;
   text << "level " << level << " of " << o.id << " version " << result->version << ": "
-       << result->points.size() << " points, " << human_bytes(double(assembler.payload_bytes()))
+       << result->points.size() << " points, " << human_bytes(double(payload_bytes))
        << " in " << o.transfer.mode << " mode, " << seconds * 1000 << " ms -> " << o.out << "\n";
   print(g,
         Json::object()
@@ -492,10 +571,11 @@ int run_fetch(const GlobalOptions& g, const FetchOptions& o) {
             .set("level", level)
             .set("points", result->points.size())
             .set("mode", o.transfer.mode)
-            .set("bytes", assembler.payload_bytes())
+            .set("bytes", payload_bytes)
             .set("seconds", seconds)
             .set("out", o.out)
-            .set("levels", std::move(levels)),
+            .set("levels", std::move(levels))
+            .set("retries", connection.retried()),
         text.str());
   return 0;
 }
@@ -519,10 +599,6 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
     return r;
   }();
   const auto begin = Clock::now();
-  auto context = connection.context();
-  auto reader = connection.stub().StreamLevels(context.get(), request);
-  wire::StreamAssembler assembler;
-  v1::StreamLevelsResponse message;
   Json levels = Json::array();
   Json versions = Json::array();
   double first_level_ms = -1;
@@ -530,85 +606,121 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
   unsigned versions_seen = 0;
   bool stopped_by_us = false;
   std::size_t level_count = 0;
-  try {
-    while (reader->Read(&message)) {
-      if (message.has_header()) {
-        // A new version starts: the previous one is complete.
-        if (o.follow && o.versions > 0 && versions_seen == o.versions) {
+  std::size_t payload_bytes = 0;
+  // Where a stream cut off resumes: the version it was reading, from the level after the last one
+  // in hand (`partial`); or, following, the newest version after the last complete one.
+  std::uint64_t partial = 0;
+  int next_level = o.start;
+  std::uint64_t complete = 0;
+  grpc::Status status;
+  for (int attempt = 0;; ++attempt) {
+    v1::StreamLevelsRequest r = request;
+    if (partial != 0) {
+      r.set_version(partial);
+      r.set_start_level(std::uint32_t(next_level));
+    }
+    auto context = connection.context(o.id);
+    auto reader = connection.stub().StreamLevels(context.get(), r);
+    wire::StreamAssembler assembler;
+    v1::StreamLevelsResponse message;
+    bool skipping = false;  // a version complete before the retry, sent again
+    try {
+      while (reader->Read(&message)) {
+        if (message.has_header()) {
+          skipping = message.version() <= complete;
+          if (skipping) continue;
+          if (message.version() != partial) {
+            // A new version starts: the previous one is complete.
+            if (o.follow && o.versions > 0 && versions_seen == o.versions) {
+              stopped_by_us = true;
+              context->TryCancel();
+              break;
+            }
+            ++versions_seen;
+            last_version = message.version();
+            versions.push(Json(message.version()));
+            partial = message.version();
+          }
+        }
+        if (skipping) continue;
+        auto received = assembler.add(message);
+        if (!received) continue;
+        const double arrival_ms = ms_since(begin);
+        // The wall clock at which this level is decoded and in hand (before it is written out).
+        const long long received_unix_ms = unix_ms();
+        if (first_level_ms < 0) first_level_ms = arrival_ms;
+        ++level_count;
+        next_level = received->level + 1;
+        if (received->level == int(assembler.header().target_level())) {
+          complete = received->version;
+          partial = 0;
+          next_level = o.start;
+        }
+        std::string file;
+        if (!o.no_write) {
+          const std::string name =
+              (o.follow ? "v" + std::to_string(received->version) + "_" : std::string()) +
+              "level_" + std::to_string(received->level) + ".ply";
+          file = (fs::path(o.out_dir) / name).string();
+          PlyWriteOptions options;
+          options.double_precision = o.transfer.lossless;
+          write_ply(file, received->points, options);
+        }
+        levels.push(Json::object()
+                        .set("version", received->version)
+                        .set("level", received->level)
+                        .set("points", received->points.size())
+                        .set("bytes", received->payload_bytes)
+                        .set("encoding", encoding_name(received->encoding))
+                        .set("arrival_ms", arrival_ms)
+                        .set("received_unix_ms", received_unix_ms)
+                        .set("server_ready_ms", received->ready_ms)
+                        .set("server_synthesis_ms", received->server_synthesis_ms)
+                        .set("client_synthesis_ms", received->client_synthesis_ms)
+                        .set("attempt", attempt)
+                        .set("file", file));
+        if (!g.json) {
+          std::printf("v%llu level %d: %8zu points  %10s  arrived %8.1f ms",
+                      static_cast<unsigned long long>(received->version), received->level,
+                      received->points.size(),
+                      human_bytes(double(received->payload_bytes)).c_str(), arrival_ms);
+          if (received->server_synthesis_ms > 0) {
+            std::printf("  (server synthesis %.1f ms)", received->server_synthesis_ms);
+          }
+          if (received->client_synthesis_ms > 0) {
+            std::printf("  (local synthesis %.1f ms)", received->client_synthesis_ms);
+          }
+          std::printf("\n");
+          std::fflush(stdout);
+        }
+        // With --versions N, stop as soon as the N-th version's last level is in.
+        if (o.follow && o.versions > 0 && versions_seen == o.versions &&
+            complete == received->version) {
           stopped_by_us = true;
           context->TryCancel();
           break;
         }
-        ++versions_seen;
-        last_version = message.version();
-        versions.push(Json(message.version()));
       }
-      auto received = assembler.add(message);
-      if (!received) continue;
-      const double arrival_ms = ms_since(begin);
-      // The wall clock at which this level is decoded and in hand (before it is written out).
-      const long long received_unix_ms =
-          std::chrono::duration_cast<std::chrono::milliseconds>(
-              std::chrono::system_clock::now().time_since_epoch())
-              .count();
-      if (first_level_ms < 0) first_level_ms = arrival_ms;
-      ++level_count;
-      std::string file;
-      if (!o.no_write) {
-        const std::string name =
-            (o.follow ? "v" + std::to_string(received->version) + "_" : std::string()) +
-            "level_" + std::to_string(received->level) + ".ply";
-        file = (fs::path(o.out_dir) / name).string();
-        PlyWriteOptions options;
-        options.double_precision = o.transfer.lossless;
-        write_ply(file, received->points, options);
-      }
-      levels.push(Json::object()
-                      .set("version", received->version)
-                      .set("level", received->level)
-                      .set("points", received->points.size())
-                      .set("bytes", received->payload_bytes)
-                      .set("encoding", encoding_name(received->encoding))
-                      .set("arrival_ms", arrival_ms)
-                      .set("received_unix_ms", received_unix_ms)
-                      .set("server_ready_ms", received->ready_ms)
-                      .set("server_synthesis_ms", received->server_synthesis_ms)
-                      .set("client_synthesis_ms", received->client_synthesis_ms)
-                      .set("file", file));
-      if (!g.json) {
-        std::printf("v%llu level %d: %8zu points  %10s  arrived %8.1f ms", 
-                    static_cast<unsigned long long>(received->version), received->level,
-                    received->points.size(), human_bytes(double(received->payload_bytes)).c_str(),
-                    arrival_ms);
-        if (received->server_synthesis_ms > 0) {
-          std::printf("  (server synthesis %.1f ms)", received->server_synthesis_ms);
-        }
-        if (received->client_synthesis_ms > 0) {
-          std::printf("  (local synthesis %.1f ms)", received->client_synthesis_ms);
-        }
-        std::printf("\n");
-        std::fflush(stdout);
-      }
-      // With --versions N, stop as soon as the N-th version's last level is in.
-      if (o.follow && o.versions > 0 && versions_seen == o.versions &&
-          received->level == int(assembler.header().target_level())) {
-        stopped_by_us = true;
-        context->TryCancel();
-        break;
-      }
+    } catch (const InvalidInput& e) {
+      context->TryCancel();
+      reader->Finish();
+      throw CommandError(std::string("DATA_LOSS: ") + e.what());
     }
-  } catch (const InvalidInput& e) {
-    context->TryCancel();
-    reader->Finish();
-    throw CommandError(std::string("DATA_LOSS: ") + e.what());
+    payload_bytes += assembler.payload_bytes();
+    status = reader->Finish();
+    if (stopped_by_us || status.ok()) break;
+    // Cut off after the last level was in hand: nothing is left to ask for.
+    if (!o.follow && complete != 0 && partial == 0) {
+      status = grpc::Status::OK;
+      break;
+    }
+    if (!connection.retry(status, attempt)) break;
   }
-  const grpc::Status status = reader->Finish();
   if (!stopped_by_us) check(status);
   const double seconds = ms_since(begin) / 1000;
   if (!g.json) {
     std::printf("%zu levels, %s in %.1f ms (first level after %.1f ms)\n", level_count,
-                human_bytes(double(assembler.payload_bytes())).c_str(), seconds * 1000,
-                first_level_ms);
+                human_bytes(double(payload_bytes)).c_str(), seconds * 1000, first_level_ms);
   }
   print(g,
         Json::object()
@@ -616,10 +728,11 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
             .set("version", last_version)
             .set("versions", std::move(versions))
             .set("mode", o.transfer.mode)
-            .set("bytes", assembler.payload_bytes())
+            .set("bytes", payload_bytes)
             .set("seconds", seconds)
             .set("first_level_ms", first_level_ms)
-            .set("levels", std::move(levels)),
+            .set("levels", std::move(levels))
+            .set("retries", connection.retried()),
         "");
   return 0;
 }
@@ -648,14 +761,15 @@ int run_deform(const GlobalOptions& g, const DeformOptions& o) {
   }
   Connection connection(g);
   v1::EditResponse response;
-  auto context = connection.context();
+  auto context = connection.context(o.id);
   check(connection.stub().Edit(context.get(), request, &response));
   print(g,
         Json::object()
             .set("id", response.id())
             .set("version", response.version())
             .set("points_moved", response.points_moved())
-            .set("seconds", wire::seconds(response.resynthesis_duration())),
+            .set("seconds", wire::seconds(response.resynthesis_duration()))
+            .set("answered_unix_ms", unix_ms()),
         response.id() + " version " + std::to_string(response.version()) + ": " +
             std::to_string(response.points_moved()) + " points moved\n");
   return 0;
@@ -669,13 +783,14 @@ int run_scale(const GlobalOptions& g, const ScaleOptions& o) {
   if (o.factors.empty()) request.mutable_band_scaling();
   Connection connection(g);
   v1::EditResponse response;
-  auto context = connection.context();
+  auto context = connection.context(o.id);
   check(connection.stub().Edit(context.get(), request, &response));
   print(g,
         Json::object()
             .set("id", response.id())
             .set("version", response.version())
-            .set("seconds", wire::seconds(response.resynthesis_duration())),
+            .set("seconds", wire::seconds(response.resynthesis_duration()))
+            .set("answered_unix_ms", unix_ms()),
         response.id() + " version " + std::to_string(response.version()) + "\n");
   return 0;
 }
@@ -687,13 +802,14 @@ int run_revert(const GlobalOptions& g, const RevertOptions& o) {
   request.set_expected_version(o.expect_version);
   Connection connection(g);
   v1::RevertResponse response;
-  auto context = connection.context();
+  auto context = connection.context(o.id);
   check(connection.stub().Revert(context.get(), request, &response));
   print(g,
         Json::object()
             .set("id", response.id())
             .set("version", response.version())
-            .set("reverted_to", o.to_version),
+            .set("reverted_to", o.to_version)
+            .set("answered_unix_ms", unix_ms()),
         response.id() + " version " + std::to_string(response.version()) + " (= version " +
             std::to_string(o.to_version) + ")\n");
   return 0;
@@ -707,18 +823,26 @@ int run_export(const GlobalOptions& g, const ExportOptions& o) {
   request.set_version(o.version);
   request.set_level(std::uint32_t(level));
   request.set_ascii(o.ascii);
-  auto context = connection.context();
-  auto reader = connection.stub().ExportLevel(context.get(), request);
   v1::ExportLevelResponse message;
   std::string ply;
   std::uint64_t version = 0;
   std::uint64_t points = 0;
-  while (reader->Read(&message)) {
-    ply += message.data();
-    version = message.version();
-    points = message.point_count();
+  for (int attempt = 0;; ++attempt) {  // a cut-off export is asked for again, whole
+    auto context = connection.context(o.id);
+    auto reader = connection.stub().ExportLevel(context.get(), request);
+    ply.clear();
+    while (reader->Read(&message)) {
+      ply += message.data();
+      version = message.version();
+      points = message.point_count();
+    }
+    const grpc::Status status = reader->Finish();
+    if (status.ok() || !connection.retry(status, attempt)) {
+      check(status);
+      break;
+    }
+    if (version != 0) request.set_version(version);
   }
-  check(reader->Finish());
   write_file(o.out, ply);
   print(g,
         Json::object()
@@ -757,8 +881,9 @@ int run_health(const GlobalOptions& g, const std::string& service) {
   grpc::health::v1::HealthCheckRequest request;
   request.set_service(service);
   grpc::health::v1::HealthCheckResponse response;
-  auto context = connection.context();
-  check(stub->Check(context.get(), request, &response));
+  check(connection.with_retries({}, [&](grpc::ClientContext* context) {
+    return stub->Check(context, request, &response);
+  }));
   const bool serving = response.status() == grpc::health::v1::HealthCheckResponse::SERVING;
   print(g, Json::object().set("serving", serving), serving ? "SERVING\n" : "NOT_SERVING\n");
   return serving ? 0 : 1;
@@ -789,24 +914,35 @@ int run_render(const GlobalOptions& g, const RenderCommandOptions& o) {
     const auto [lo, hi] = std::minmax_element(levels.begin(), levels.end());
     v1::StreamLevelsRequest request = stream_request(o.source, *lo, *hi, TransferOptions{});
     request.set_version(o.version);
-    auto context = connection.context();
-    auto reader = connection.stub().StreamLevels(context.get(), request);
-    wire::StreamAssembler assembler;
-    v1::StreamLevelsResponse message;
     std::map<int, PointSet> received;
-    try {
-      while (reader->Read(&message)) {
-        if (auto level = assembler.add(message)) {
-          version = level->version;
-          received[level->level] = std::move(level->points);
+    for (int attempt = 0;; ++attempt) {  // a stream cut off resumes after the levels in hand
+      auto context = connection.context(o.source);
+      auto reader = connection.stub().StreamLevels(context.get(), request);
+      wire::StreamAssembler assembler;
+      v1::StreamLevelsResponse message;
+      try {
+        while (reader->Read(&message)) {
+          if (auto level = assembler.add(message)) {
+            version = level->version;
+            received[level->level] = std::move(level->points);
+          }
         }
+      } catch (const InvalidInput& e) {
+        context->TryCancel();
+        reader->Finish();
+        throw CommandError(std::string("DATA_LOSS: ") + e.what());
       }
-    } catch (const InvalidInput& e) {
-      context->TryCancel();
-      reader->Finish();
-      throw CommandError(std::string("DATA_LOSS: ") + e.what());
+      const grpc::Status status = reader->Finish();
+      const bool all = !received.empty() && received.rbegin()->first == *hi;
+      if (status.ok() || all || !connection.retry(status, attempt)) {
+        if (!all) check(status);
+        break;
+      }
+      if (!received.empty()) {
+        request.set_version(version);
+        request.set_start_level(std::uint32_t(received.rbegin()->first + 1));
+      }
     }
-    check(reader->Finish());
     for (int l : levels) {
       const auto it = received.find(l);
       if (it == received.end()) {

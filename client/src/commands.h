@@ -20,6 +20,11 @@ struct GlobalOptions {
   std::string server = "127.0.0.1:50051";  ///< HOST:PORT (or $MPS_SERVER)
   double timeout_seconds = 60;             ///< deadline of every call
   bool json = false;                       ///< machine-readable output
+  /// Tries again after a transient failure (the server unreachable or gone mid-call: UNAVAILABLE,
+  /// or a transport error without the server's ErrorInfo), at most this many times, 0.1 s, 0.2 s,
+  /// 0.4 s ... apart. Reads and analyses only; a stream resumes where it stopped. Writes (upload,
+  /// edits, revert, delete) are never repeated: one may have committed before the failure.
+  int retries = 4;
 };
 
 struct UploadOptions {

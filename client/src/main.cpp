@@ -27,6 +27,12 @@ int main(int argc, char** argv) {
       ->check(CLI::PositiveNumber)
       ->multi_option_policy(CLI::MultiOptionPolicy::TakeLast);
   app.add_flag("--json", g.json, "machine-readable output: one JSON object on stdout");
+  app.add_option("--retries", g.retries,
+                 "tries again after the server was unreachable or went away mid-call (reads and "
+                 "analyses; a stream resumes where it stopped), at most N times")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 100))
+      ->multi_option_policy(CLI::MultiOptionPolicy::TakeLast);
 
   UploadOptions upload;
   auto* c_upload = app.add_subcommand("upload", "upload a point set (.ply .drc .obj .off .xyz)");
