@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Installs every Debian 12 package the project builds, tests and benchmarks with.
+# Installs every Debian 12 package the project builds, tests and benchmarks with (postgresql and
+# nginx-light for the scale-out topology the cluster tests start on loopback, scripts/cluster.sh).
 # Idempotent: packages already present are skipped, so a second run costs a dpkg query.
 # --web adds what the browser viewer needs (clients/web): chromium for its test, and Debian's
 # nodejs and npm unless a node is already installed (the viewer needs node >= 20; Debian 12 has 18).
@@ -10,7 +11,8 @@ packages=(
   libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   libeigen3-dev libnanoflann-dev libdraco-dev draco
   libgtest-dev libgmock-dev libbenchmark-dev
-  libcli11-dev libpng-dev libsqlite3-dev
+  libcli11-dev libpng-dev libsqlite3-dev libpq-dev
+  postgresql nginx-light
   python3-grpcio python3-numpy python3-protobuf
   gnuplot-nox jq
 )

@@ -2,7 +2,9 @@
 # Installs the Debian packages, builds everything (core, service, benchmark) and runs every
 # test with ctest: core algorithms, wire codec, end-to-end service tests against a real
 # mps-server on loopback (started by the tests themselves), the browser viewer in headless
-# chromium (ctest -L web; skipped without node 20 or chromium), and the benchmark smoke run.
+# chromium (ctest -L web; skipped without node 20 or chromium), the scale-out cluster on loopback
+# (ctest -L cluster: PostgreSQL, three replicas and nginx from scripts/cluster.sh), and the
+# benchmark smoke run.
 # Then a second build with AddressSanitizer and UBSan (-DMPS_SANITIZE=ON, in build-asan/) runs
 # the fuzz corpus replay and the core tests again; any sanitizer finding fails the run.
 #   BUILD_DIR            main build folder (default build)
@@ -14,6 +16,8 @@
 #                        scan, minutes under ASan; its every-8th subset runs)
 #   MPS_REQUIRE_SHARED_DATA=1   scan tests fail instead of skipping when ../shared/data exists
 #                        (.ci/run sets it)
+#   MPS_REQUIRE_CLUSTER=1       the cluster tests fail instead of skipping when postgresql or
+#                        nginx is missing (.ci/run sets it)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

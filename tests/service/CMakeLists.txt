@@ -40,3 +40,17 @@ add_dependencies(versions_test mps mps-server)
 target_compile_definitions(versions_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 18: replicas on a shared PostgreSQL store behind nginx, on loopback (scripts/cluster.sh).
+# One cluster serves the whole suite (initdb alone takes seconds), so the binary is one ctest,
+# labelled cluster; it reports skipped without postgresql or nginx, unless MPS_REQUIRE_CLUSTER=1.
+add_executable(cluster_test cluster_test.cpp)
+target_link_libraries(cluster_test PRIVATE mps_server_lib mps_wire mps_test_support GTest::gtest)
+add_dependencies(cluster_test mps mps-server)
+target_compile_definitions(cluster_test PRIVATE
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>"
+  MPS_CLUSTER_SCRIPT="${CMAKE_SOURCE_DIR}/scripts/cluster.sh")
+add_test(NAME cluster_test COMMAND cluster_test)
+set_tests_properties(cluster_test PROPERTIES LABELS cluster TIMEOUT 600
+                     SKIP_REGULAR_EXPRESSION "\\[  SKIPPED \\] [0-9]+ test")

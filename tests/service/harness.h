@@ -264,12 +264,16 @@ class Client {
  public:
   Client(const Server& server, std::filesystem::path dir)
       : address_(server.address()), dir_(std::move(dir)) {}
+  /// A client of any address (a replica, a proxy); `tag` keeps its output files apart from other
+  /// clients' in the same folder.
+  Client(std::string address, std::filesystem::path dir, std::string tag)
+      : address_(std::move(address)), dir_(std::move(dir)), tag_(std::move(tag) + "-") {}
 
   std::unique_ptr<Child> start(const std::vector<std::string>& args, bool json = true) {
     std::vector<std::string> argv = {MPS_CLIENT_BIN, "--server", address_, "--timeout", "60"};
     if (json) argv.push_back("--json");
     argv.insert(argv.end(), args.begin(), args.end());
-    const std::string stem = (dir_ / ("client-" + std::to_string(next_++))).string();
+    const std::string stem = (dir_ / ("client-" + tag_ + std::to_string(next_++))).string();
     return std::make_unique<Child>(argv, stem + ".out", stem + ".err");
   }
   Result run(const std::vector<std::string>& args, bool json = true) {
@@ -295,6 +299,7 @@ class Client {
  private:
   std::string address_;
   std::filesystem::path dir_;
+  std::string tag_;
   int next_ = 0;
 };
 

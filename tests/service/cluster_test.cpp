@@ -1,0 +1,541 @@
+// Scale-out (issue 18): three mps-server replicas sharing a PostgreSQL store behind nginx, on
+// loopback (scripts/cluster.sh). One cluster serves the whole suite (initdb alone takes seconds):
+// the e2e path through nginx, racing edits on two replicas, a follower on one replica seeing an
+// edit made on another (and how soon), kill -9 of the replica serving a stream, a replica dying
+// mid-analysis, a restart of everything; and the registry's version history on PostgreSQL, the
+// same suite the SQLite store passes.
+//
+// Without the binaries (Debian postgresql, nginx-light) every test skips, saying so; with
+// MPS_REQUIRE_CLUSTER=1 (CI) a missing binary is a failure.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <chrono>
+#include <csignal>
+#include <cstdlib>
+#include <fstream>
+#include <iostream>
+#include <map>
+#include <set>
+#include <sstream>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "harness.h"
+#include "logic.h"
+#include "registry.h"
+#include "shapes.h"
+#include "store.h"
+#include "versions_suite.h"
+
+namespace mps::server {
+namespace {
+
+using namespace std::chrono_literals;
+
+bool cluster_required() {
+  const char* v = std::getenv("MPS_REQUIRE_CLUSTER");
+  return v != nullptr && std::string(v) == "1";
+}
+
+/// Waits up to `timeout` for `ready`, polling every 10 ms.
+template <typename Ready>
+bool wait_until(Ready&& ready, std::chrono::milliseconds timeout) {
+  const auto end = std::chrono::steady_clock::now() + timeout;
+  while (std::chrono::steady_clock::now() < end) {
+    if (ready()) return true;
+    std::this_thread::sleep_for(10ms);
+  }
+  return ready();
+}
+
+/// scripts/cluster.sh driven from a test.
+class Cluster {
+ public:
+  explicit Cluster(fs::path dir) : dir_(std::move(dir)) {
+    const test::Result r = script({"up", "--dir", dir_.string(), "--server-bin", MPS_SERVER_BIN});
+    if (r.code == 3) {
+      missing_ = r.err;
+      return;
+    }
+    if (r.code != 0) throw std::runtime_error("cluster.sh up failed: " + r.err);
+    std::istringstream env(test::slurp((dir_ / "cluster.env").string()));
+    for (std::string line; std::getline(env, line);) {
+      const auto eq = line.find('=');
+      if (eq != std::string::npos) env_[line.substr(0, eq)] = line.substr(eq + 1);
+    }
+    for (int i = 1; env_.count("replica" + std::to_string(i)) > 0; ++i) {
+      replicas_.push_back(env_["replica" + std::to_string(i)]);
+    }
+    up_ = true;
+  }
+  ~Cluster() {
+    if (up_) script({"down", dir_.string()});
+  }
+
+  bool up() const { return up_; }
+  const std::string& missing() const { return missing_; }
+  std::string front() const { return env_.at("front"); }
+  std::string store() const { return env_.at("store"); }
+  /// Replica i, 1-based, as HOST:PORT.
+  const std::string& replica(int i) const { return replicas_.at(std::size_t(i - 1)); }
+  const fs::path& dir() const { return dir_; }
+
+  test::Result script(const std::vector<std::string>& args) {
+    std::vector<std::string> argv = {"/bin/bash", MPS_CLUSTER_SCRIPT};
+    argv.insert(argv.end(), args.begin(), args.end());
+    const std::string stem = (dir_.parent_path() / ("cluster-sh-" + std::to_string(calls_++)))
+                                 .string();
+    test::Child child(argv, stem + ".out", stem + ".err");
+    test::Result r;
+    r.code = child.wait();
+    r.out = child.out();
+    r.err = child.err();
+    return r;
+  }
+  void kill_replica(int i) { ASSERT_EQ(script({"kill-replica", std::to_string(i), dir_}).code, 0); }
+  void start_replica(int i) {
+    const test::Result r = script({"start-replica", std::to_string(i), dir_});
+    ASSERT_EQ(r.code, 0) << r.err;
+  }
+  pid_t replica_pid(int i) const {
+    return pid_t(std::stol(test::slurp((dir_ / ("replica" + std::to_string(i) + ".pid")).string())));
+  }
+  std::string replica_err(int i) const {
+    return test::slurp((dir_ / ("replica" + std::to_string(i) + ".err")).string());
+  }
+
+  /// The replica (1-based) nginx sent the last finished call naming `id` to; 0 if none.
+  int serving(const std::string& id) const {
+    const std::vector<std::string> all = upstreams(id);
+    for (std::size_t i = 0; !all.empty() && i < replicas_.size(); ++i) {
+      if (all.back() == replicas_[i]) return int(i + 1);
+    }
+    return 0;
+  }
+  /// The upstream that answered each finished call naming `id`, in order (nginx logs every
+  /// upstream it tried, "A, B": the last one answered).
+  std::vector<std::string> upstreams(const std::string& id) const {
+    std::istringstream log(test::slurp((dir_ / "nginx" / "access.log").string()));
+    std::vector<std::string> out;
+    for (std::string line; std::getline(log, line);) {
+      if (line.find(" hierarchy=" + id + " ") == std::string::npos) continue;
+      const auto from = line.find("upstream=") + 9;
+      std::string tried = line.substr(from, line.find(" status=", from) - from);
+      const auto comma = tried.rfind(", ");
+      out.push_back(comma == std::string::npos ? tried : tried.substr(comma + 2));
+    }
+    return out;
+  }
+
+  /// One value from the store's database (psql -At).
+  std::string sql(const std::string& query) {
+    test::Child child({"/usr/lib/postgresql/15/bin/psql", "-At", "-h", "127.0.0.1", "-p",
+                       env_.at("pg_port"), "-U", "mps", "-d", "mps", "-c", query},
+                      (dir_.parent_path() / "psql.out").string(),
+                      (dir_.parent_path() / "psql.err").string());
+    child.wait();
+    std::string out = child.out();
+    while (!out.empty() && out.back() == '\n') out.pop_back();
+    return out;
+  }
+
+ private:
+  fs::path dir_;
+  bool up_ = false;
+  std::string missing_;
+  std::map<std::string, std::string> env_;
+  std::vector<std::string> replicas_;
+  int calls_ = 0;
+};
+
+Cluster* g_cluster = nullptr;
+
+class ClusterEnvironment : public ::testing::Environment {
+ public:
+  void SetUp() override {
+    root_ = test::scratch_dir("cluster");
+    fs::create_directories(root_ / "c");
+    const auto start = std::chrono::steady_clock::now();
+    g_cluster = new Cluster(root_ / "c");
+    if (!g_cluster->up()) {
+      if (cluster_required()) {
+        // Every test fails rather than skips (the PostgreSQL ones when they ask for the URL).
+        postgres_store_url = []() -> std::string {
+          throw std::runtime_error("MPS_REQUIRE_CLUSTER=1, but: " + g_cluster->missing());
+        };
+      }
+      return;
+    }
+    std::cerr << "cluster up in "
+              << std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count()
+              << " s: front " << g_cluster->front() << ", store " << g_cluster->store() << "\n";
+    postgres_store_url = [] { return g_cluster->store(); };
+  }
+  void TearDown() override {
+    delete g_cluster;
+    g_cluster = nullptr;
+    fs::remove_all(root_);
+  }
+
+ private:
+  fs::path root_;
+};
+
+// Skips the test without a cluster, or fails it with MPS_REQUIRE_CLUSTER=1.
+#define NEED_CLUSTER()                                                                   \
+  do {                                                                                   \
+    if (g_cluster == nullptr || !g_cluster->up()) {                                      \
+      const std::string why =                                                            \
+          g_cluster ? g_cluster->missing() : std::string("the cluster did not start");   \
+      if (cluster_required()) FAIL() << "MPS_REQUIRE_CLUSTER=1, but: " << why;           \
+      GTEST_SKIP() << "no cluster: " << why << " (MPS_REQUIRE_CLUSTER=1 fails instead)"; \
+    }                                                                                    \
+  } while (0)
+
+class ClusterTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    NEED_CLUSTER();
+    dir_ = g_cluster->dir().parent_path() /
+           ::testing::UnitTest::GetInstance()->current_test_info()->name();
+    fs::create_directories(dir_);
+  }
+  /// A client of nginx (0) or of replica i directly.
+  test::Client client(int replica = 0) {
+    // Appended, not "r" + std::to_string(...): GCC 12 warns about that form (bug 105329).
+    std::string tag = "r";
+    tag += std::to_string(replica) + "-" + std::to_string(clients_++);
+    return test::Client(replica == 0 ? g_cluster->front() : g_cluster->replica(replica), dir_,
+                        tag);
+  }
+  std::string file(const std::string& name) const { return (dir_ / name).string(); }
+  /// A built-in model of about `points` points, uploaded and analysed into `levels` through
+  /// nginx; returns its id.
+  std::string analysed_model(int points, int levels, const std::string& shape = "blob") {
+    test::Client c = client();
+    const std::string ply = file(shape + std::to_string(points) + ".ply");
+    if (!fs::exists(ply)) {
+      c.ok({"generate", "--shape", shape, "--points", std::to_string(points), "--out", ply});
+    }
+    const std::string id = c.ok({"upload", ply})["id"].str();
+    c.ok({"analyze", id, "--levels", std::to_string(levels), "--min-points", "50"});
+    return id;
+  }
+
+  fs::path dir_;
+  int clients_ = 0;
+};
+
+// --- the e2e path through nginx --------------------------------------------------------------
+
+TEST_F(ClusterTest, TheWholePathThroughNginxAndAnyReplicaServesAnyHierarchy) {
+  test::Client front = client();
+  const std::string id = analysed_model(6000, 3);
+  // Every replica serves it, bit for bit the same, whichever analysed it.
+  front.ok({"fetch", id, "--out", file("front.drc"), "--lossless"});
+  for (int r = 1; r <= 3; ++r) {
+    std::string name = "r";  // appended: GCC 12 warns about "r" + std::to_string (bug 105329)
+    name += std::to_string(r) + ".drc";
+    client(r).ok({"fetch", id, "--out", file(name), "--lossless"});
+    EXPECT_TRUE(test::slurp(file("front.drc")) == test::slurp(file(name))) << "replica " << r;
+  }
+  const test::JsonValue stream = front.ok({"stream", id, "--out", file("levels")});
+  EXPECT_EQ(stream["levels"].size(), 3u);
+  // An edit through nginx is what every replica then reads (none keeps a stale copy).
+  EXPECT_EQ(front.ok({"deform", id, "--level", "0", "--transform", "1,0,0,0.1,0,1,0,0,0,0,1,0"})
+                ["version"].integer(),
+            2);
+  EXPECT_EQ(front.ok({"scale", id, "--factors", "1,1.5"})["version"].integer(), 3);
+  EXPECT_EQ(front.ok({"revert", id, "--to-version", "2"})["version"].integer(), 4);
+  for (int r = 1; r <= 3; ++r) {
+    const test::JsonValue info = client(r).ok({"info", id});
+    EXPECT_EQ(info["version"].integer(), 4) << "replica " << r;
+    EXPECT_EQ(info["oldest_version"].integer(), 1) << "replica " << r;
+  }
+  client(1).ok({"fetch", id, "--version", "2", "--out", file("v2.drc"), "--lossless"});
+  client(3).ok({"fetch", id, "--out", file("v4.drc"), "--lossless"});
+  EXPECT_TRUE(test::slurp(file("v2.drc")) == test::slurp(file("v4.drc")));
+  front.ok({"export", id, "--version", "1", "--out", file("v1.ply")});
+  // List reads the store: every replica lists it.
+  for (int r = 1; r <= 3; ++r) {
+    const test::JsonValue list = client(r).ok({"list"});
+    bool listed = false;
+    for (const auto& h : list["hierarchies"].arr()) listed |= h["id"].str() == id;
+    EXPECT_TRUE(listed) << "replica " << r;
+  }
+  // The calls naming the hierarchy all went to one replica (its copy stays warm).
+  const std::vector<std::string> upstreams = g_cluster->upstreams(id);
+  ASSERT_FALSE(upstreams.empty());
+  EXPECT_EQ(std::set<std::string>(upstreams.begin(), upstreams.end()).size(), 1u)
+      << "the mps-hierarchy header routes one hierarchy to one replica";
+  // A deletion through nginx is seen everywhere.
+  front.ok({"delete", id});
+  for (int r = 1; r <= 3; ++r) {
+    const test::Result gone = client(r).run({"info", id});
+    EXPECT_NE(gone.err.find("NOT_FOUND"), std::string::npos) << "replica " << r << ": " << gone.err;
+    const test::JsonValue list = client(r).ok({"list"});
+    for (const auto& h : list["hierarchies"].arr()) EXPECT_NE(h["id"].str(), id);
+  }
+}
+
+// --- racing edits --------------------------------------------------------------------------
+
+TEST_F(ClusterTest, RacingEditsOnTwoReplicasMakeExactlyOneVersion) {
+  const std::string id = analysed_model(3000, 3);
+  test::Client a = client(1), b = client(2);
+  for (int round = 1; round <= 3; ++round) {
+    const std::string expect = std::to_string(round);
+    const std::string dx = "0." + std::to_string(round);
+    auto first = a.start({"deform", id, "--level", "0", "--transform",
+                          "1,0,0," + dx + ",0,1,0,0,0,0,1,0", "--expect-version", expect});
+    auto second = b.start({"deform", id, "--level", "0", "--transform",
+                           "1,0,0,-" + dx + ",0,1,0,0,0,0,1,0", "--expect-version", expect});
+    const int ca = first->wait(), cb = second->wait();
+    EXPECT_EQ((ca == 0) + (cb == 0), 1) << "round " << round << ": exactly one edit wins\n"
+                                        << first->err() << second->err();
+    const std::string loser = ca == 0 ? second->err() : first->err();
+    EXPECT_NE(loser.find("ABORTED"), std::string::npos) << loser;
+    const std::string winner = ca == 0 ? first->out() : second->out();
+    EXPECT_EQ(test::JsonValue::parse(winner)["version"].integer(), round + 1);
+  }
+  EXPECT_EQ(client(3).ok({"info", id})["version"].integer(), 4);
+  // Uploads on every replica at once get distinct ids from the store's sequence.
+  std::vector<std::unique_ptr<test::Child>> uploads;
+  std::vector<test::Client> clients = {client(1), client(2), client(3)};
+  for (int i = 0; i < 6; ++i) {
+    uploads.push_back(clients[std::size_t(i % 3)].start({"upload", file("blob3000.ply")}));
+  }
+  std::set<std::string> ids;
+  for (auto& u : uploads) {
+    ASSERT_EQ(u->wait(), 0) << u->err();
+    ids.insert(test::JsonValue::parse(u->out())["id"].str());
+  }
+  EXPECT_EQ(ids.size(), 6u);
+  for (const std::string& i : ids) client().ok({"delete", i});
+}
+
+// The compare-and-set itself, without timing luck: two registries on two connections to the
+// store (two replicas) compute an edit on the same version; the second to commit is ABORTED
+// (CONCURRENT_CHANGE, naming the version that won) and then reads that version.
+TEST_F(ClusterTest, TheSecondCommitOnOneVersionIsAbortedAndSeesTheFirst) {
+  auto store_a = open_store(g_cluster->store());
+  auto store_b = open_store(g_cluster->store());
+  Limits limits;
+  Registry a(limits, store_a.get()), b(limits, store_b.get());
+  const PointSet input = test::height_field(30, 0.1);
+  v1::AnalysisOptions options;
+  options.set_levels(2);
+  options.set_min_level_points(100);
+  const AnalysisOutcome analysed = run_analysis(input, options);
+  const std::string id = a.add("race", input);
+  ASSERT_EQ(a.install(id, 0, analysed.model, analysed.stats), 1u);
+  const Snapshot seen_a = a.snapshot(id), seen_b = b.snapshot(id);
+  ASSERT_EQ(seen_b.version, 1u);
+  const auto edit_a = apply_edit(*seen_a.model, translation(0.1)).model;
+  const auto edit_b = apply_edit(*seen_b.model, translation(-0.1)).model;
+  EXPECT_EQ(a.install(id, 1, edit_a), 2u);
+  try {
+    b.install(id, 1, edit_b);
+    ADD_FAILURE() << "the second commit on version 1 was accepted";
+  } catch (const ServiceError& e) {
+    EXPECT_EQ(e.code(), grpc::StatusCode::ABORTED);
+    EXPECT_EQ(e.info().reason(), v1::ErrorInfo::CONCURRENT_CHANGE);
+    EXPECT_EQ(e.info().current_version(), 2u);
+  }
+  EXPECT_EQ(b.view(id).snapshot.version, 2u);
+  EXPECT_TRUE(same_levels(*b.snapshot(id).model, *edit_a));
+  // A deletion on one is seen by the other, and a change there is refused.
+  a.remove(id);
+  EXPECT_EQ(code_of([&] { b.view(id); }), grpc::StatusCode::NOT_FOUND);
+  EXPECT_EQ(code_of([&] { b.install(id, 2, edit_b); }), grpc::StatusCode::ABORTED);
+}
+
+// --- followers across replicas ---------------------------------------------------------------
+
+TEST_F(ClusterTest, AFollowerOnOneReplicaSeesEditsMadeOnAnother) {
+  const std::string id = analysed_model(3000, 3);
+  constexpr int kEdits = 5;
+  const fs::path out = dir_ / "follow";
+  auto follower = client(2).start({"stream", id, "--follow", "--versions",
+                                   std::to_string(kEdits + 1), "--out", out.string()});
+  const auto level_file = [&](int version, int level) {
+    std::string name = "v";
+    name += std::to_string(version) + "_level_" + std::to_string(level) + ".ply";
+    return out / name;
+  };
+  ASSERT_TRUE(wait_until([&] { return fs::exists(level_file(1, 2)); }, 20s)) << follower->err();
+  test::Client editor = client(1);
+  std::vector<long long> answered;
+  for (int k = 1; k <= kEdits; ++k) {
+    const std::string dx = "0.0" + std::to_string(k);
+    answered.push_back(editor.ok({"deform", id, "--level", "0", "--transform",
+                                  "1,0,0," + dx + ",0,1,0,0,0,0,1,0"})["answered_unix_ms"]
+                           .integer());
+    // Each version in hand before the next edit, so that the follower sees every one.
+    ASSERT_TRUE(wait_until([&] { return fs::exists(level_file(k + 1, 2)); }, 10s))
+        << "version " << k + 1 << " never reached the follower on replica 2";
+  }
+  ASSERT_EQ(follower->wait_for(20s), 0) << follower->err();
+  const test::JsonValue result = test::JsonValue::parse(follower->out());
+  std::vector<long long> latency;
+  for (const auto& level : result["levels"].arr()) {
+    const int version = int(level["version"].integer());
+    if (version >= 2 && level["level"].integer() == 0) {
+      latency.push_back(level["received_unix_ms"].integer() - answered[std::size_t(version - 2)]);
+    }
+  }
+  ASSERT_EQ(latency.size(), std::size_t(kEdits));
+  std::sort(latency.begin(), latency.end());
+  std::cerr << "edit answered on replica 1 -> its level 0 in hand through replica 2, ms:";
+  for (long long l : latency) std::cerr << " " << l;
+  std::cerr << " (median " << latency[kEdits / 2] << ")\n";
+  RecordProperty("follower_latency_median_ms", int(latency[kEdits / 2]));
+  RecordProperty("follower_latency_max_ms", int(latency.back()));
+  // 100 ms is the goal; a loaded 2-core CI machine runs five other builds beside this, and the
+  // follower's replica synthesizes the new version's finer levels before it sends any.
+  EXPECT_LE(latency[kEdits / 2], 100 + 50);
+  EXPECT_LE(latency.back(), 100 + 400);
+}
+
+// --- kill -9 of the replica serving a stream --------------------------------------------------
+
+TEST_F(ClusterTest, Kill9OfTheServingReplicaMidStreamTheRetryGetsTheRestElsewhere) {
+  const std::string id = analysed_model(20000, 4);
+  test::Client front = client();
+  // Acknowledged before the kill: version 2.
+  ASSERT_EQ(front.ok({"deform", id, "--level", "0", "--transform", "1,0,0,0.05,0,1,0,0,0,0,1,0"})
+                ["version"].integer(),
+            2);
+  front.ok({"fetch", id, "--out", file("before.drc"), "--lossless"});
+  const int serving = g_cluster->serving(id);
+  ASSERT_GE(serving, 1) << "nginx logged no call naming " << id;
+  const int other = serving % 3 + 1;
+  // The uninterrupted stream, from another replica: live band factors make the server
+  // synthesize every level above the anchor for this stream, so the kill lands mid-stream.
+  const std::vector<std::string> request = {"stream", id, "--lossless", "--scale", "1,1.5,1"};
+  std::vector<std::string> reference = request;
+  reference.insert(reference.end(), {"--out", file("reference")});
+  client(other).ok(reference);
+  std::vector<std::string> cut = request;
+  cut.insert(cut.end(), {"--out", file("cut")});
+  auto streaming = front.start(cut);
+  ASSERT_TRUE(wait_until([&] { return fs::exists(file("cut/level_0.ply")); }, 20s));
+  const auto killed_at = std::chrono::steady_clock::now();
+  g_cluster->kill_replica(serving);
+  ASSERT_EQ(streaming->wait(), 0) << streaming->err();
+  const double resumed_s =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - killed_at).count();
+  const test::JsonValue result = test::JsonValue::parse(streaming->out());
+  EXPECT_GE(result["retries"].integer(), 1) << "the stream ended before the kill";
+  std::cerr << "kill -9 of replica " << serving << " after level 0: " << streaming->err()
+            << "the rest in hand " << resumed_s << " s after the kill\n";
+  RecordProperty("kill9_rest_after_s", std::to_string(resumed_s));
+  std::set<int> levels;
+  int resumed = 0;
+  for (const auto& level : result["levels"].arr()) {
+    EXPECT_TRUE(levels.insert(int(level["level"].integer())).second) << "a level came twice";
+    resumed += level["attempt"].integer() > 0;
+  }
+  EXPECT_EQ(levels, (std::set<int>{0, 1, 2, 3}));
+  EXPECT_GE(resumed, 1);
+  for (int l = 0; l < 4; ++l) {
+    const std::string name = "/level_" + std::to_string(l) + ".ply";
+    EXPECT_TRUE(test::slurp(file("cut") + name) == test::slurp(file("reference") + name))
+        << "level " << l;
+  }
+  // Nothing acknowledged is lost.
+  EXPECT_EQ(front.ok({"info", id})["version"].integer(), 2);
+  front.ok({"fetch", id, "--out", file("after.drc"), "--lossless"});
+  EXPECT_TRUE(test::slurp(file("before.drc")) == test::slurp(file("after.drc")));
+  g_cluster->start_replica(serving);
+}
+
+// --- a replica dying mid-analysis --------------------------------------------------------------
+
+TEST_F(ClusterTest, AReplicaDyingMidAnalysisLeavesNoModelStuck) {
+  test::Client front = client();
+  const std::string ply = file("blob20000.ply");
+  front.ok({"generate", "--shape", "blob", "--points", "20000", "--out", ply});
+  const std::string id = front.ok({"upload", ply})["id"].str();
+  const std::string state_query =
+      "SELECT state FROM analysis_job_states WHERE id = '" + id + "'";
+  // Replica 1 analyses (its client does not retry), and dies once it holds the claim.
+  test::Client one = client(1);
+  auto analysing = one.start({"--retries", "0", "analyze", id, "--levels", "4"});
+  ASSERT_TRUE(wait_until([&] { return g_cluster->sql(state_query) == "running"; }, 30s))
+      << g_cluster->sql(state_query);
+  const std::string claimant = g_cluster->sql("SELECT replica FROM analysis_jobs WHERE id = '" +
+                                              id + "'");
+  EXPECT_NE(claimant.find(":" + std::to_string(g_cluster->replica_pid(1))), std::string::npos)
+      << claimant;
+  g_cluster->kill_replica(1);
+  EXPECT_NE(analysing->wait(), 0);
+  // Its claim went with its connection: the job is abandoned, not running.
+  EXPECT_TRUE(wait_until([&] { return g_cluster->sql(state_query) == "abandoned"; }, 5s))
+      << g_cluster->sql(state_query);
+  EXPECT_EQ(front.ok({"info", id})["version"].integer(), 0);
+  // Another replica runs it when asked again.
+  const test::JsonValue done = front.ok({"analyze", id, "--levels", "4"});
+  EXPECT_EQ(done["version"].integer(), 1);
+  EXPECT_EQ(g_cluster->sql(state_query), "done");
+  const int ran = g_cluster->serving(id);
+  ASSERT_GE(ran, 2);
+  EXPECT_NE(g_cluster->replica_err(ran).find("'" + id + "' that"), std::string::npos)
+      << "the replica that ran it did not report the abandoned job";
+  g_cluster->start_replica(1);
+  EXPECT_EQ(client(1).ok({"info", id})["version"].integer(), 1);
+}
+
+// Two analyses of one hierarchy on two replicas at once: the second waits for the first's claim,
+// then analyses the version the first committed; neither is lost.
+TEST_F(ClusterTest, AnalysesOfOneHierarchyOnTwoReplicasRunOneAfterTheOther) {
+  test::Client front = client();
+  const std::string ply = file("blob8000.ply");
+  front.ok({"generate", "--shape", "blob", "--points", "8000", "--out", ply});
+  const std::string id = front.ok({"upload", ply})["id"].str();
+  auto first = client(2).start({"analyze", id, "--levels", "3"});
+  auto second = client(3).start({"analyze", id, "--levels", "3"});
+  ASSERT_EQ(first->wait(), 0) << first->err();
+  ASSERT_EQ(second->wait(), 0) << second->err();
+  const std::set<long long> versions = {test::JsonValue::parse(first->out())["version"].integer(),
+                                        test::JsonValue::parse(second->out())["version"].integer()};
+  EXPECT_EQ(versions, (std::set<long long>{1, 2}));
+  EXPECT_EQ(client(1).ok({"info", id})["version"].integer(), 2);
+}
+
+// --- a restart of everything ---------------------------------------------------------------
+
+TEST_F(ClusterTest, ARestartOfTheWholeClusterKeepsTheData) {
+  test::Client front = client();
+  const std::string id = analysed_model(3000, 3);
+  front.ok({"deform", id, "--level", "0", "--transform", "1,0,0,0.1,0,1,0,0,0,0,1,0"});
+  front.ok({"fetch", id, "--out", file("v2.drc"), "--lossless"});
+  front.ok({"fetch", id, "--version", "1", "--out", file("v1.drc"), "--lossless"});
+  ASSERT_EQ(g_cluster->script({"stop", g_cluster->dir()}).code, 0);
+  const test::Result started = g_cluster->script({"start", g_cluster->dir()});
+  ASSERT_EQ(started.code, 0) << started.err;
+  EXPECT_EQ(front.ok({"info", id})["version"].integer(), 2);
+  front.ok({"fetch", id, "--out", file("v2again.drc"), "--lossless"});
+  front.ok({"fetch", id, "--version", "1", "--out", file("v1again.drc"), "--lossless"});
+  EXPECT_TRUE(test::slurp(file("v2.drc")) == test::slurp(file("v2again.drc")));
+  EXPECT_TRUE(test::slurp(file("v1.drc")) == test::slurp(file("v1again.drc")));
+  // Ids continue after the highest ever handed out.
+  const std::string next = front.ok({"upload", file("blob3000.ply")})["id"].str();
+  EXPECT_GT(std::stoull(next.substr(1)), std::stoull(id.substr(1)));
+}
+
+}  // namespace
+
+// The version history on PostgreSQL: the suite SQLite passes (versions_test.cpp).
+INSTANTIATE_TEST_SUITE_P(Backends, Versions, ::testing::Values("postgresql"),
+                         [](const auto& info) { return info.param; });
+
+}  // namespace mps::server
+
+int main(int argc, char** argv) {
+  ::testing::InitGoogleTest(&argc, argv);
+  ::testing::AddGlobalTestEnvironment(new mps::server::ClusterEnvironment);
+  return RUN_ALL_TESTS();
+}
