@@ -44,13 +44,18 @@ target_compile_definitions(versions_test PRIVATE
 # Issue 18: replicas on a shared PostgreSQL store behind nginx, on loopback (scripts/cluster.sh).
 # One cluster serves the whole suite (initdb alone takes seconds), so the binary is one ctest,
 # labelled cluster; it reports skipped without postgresql or nginx, unless MPS_REQUIRE_CLUSTER=1.
+find_program(MPS_CLUSTER_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
 add_executable(cluster_test cluster_test.cpp)
 target_link_libraries(cluster_test PRIVATE mps_server_lib mps_wire mps_test_support GTest::gtest)
 add_dependencies(cluster_test mps mps-server)
 target_compile_definitions(cluster_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>"
-  MPS_CLUSTER_SCRIPT="${CMAKE_SOURCE_DIR}/scripts/cluster.sh")
+  MPS_CLUSTER_SCRIPT="${CMAKE_SOURCE_DIR}/scripts/cluster.sh"
+  # The Python client's routing header is checked through nginx when its package is built
+  # (target mps_python, clients/python).
+  MPS_PYTHON3="${MPS_CLUSTER_PYTHON3}"
+  MPS_PYTHON_PACKAGE="${CMAKE_BINARY_DIR}/clients/python")
 add_test(NAME cluster_test COMMAND cluster_test)
 set_tests_properties(cluster_test PROPERTIES LABELS cluster TIMEOUT 600
                      SKIP_REGULAR_EXPRESSION "\\[  SKIPPED \\] [0-9]+ test")

@@ -280,6 +280,28 @@ TEST_F(ClusterTest, TheWholePathThroughNginxAndAnyReplicaServesAnyHierarchy) {
   }
 }
 
+// The Python client names the hierarchy too: nginx logs the header on each of its calls.
+TEST_F(ClusterTest, ThePythonClientSendsTheRoutingHeader) {
+  const fs::path package = fs::path(MPS_PYTHON_PACKAGE) / "mps_client" / "_pb" / "mps_pb2.py";
+  if (std::string(MPS_PYTHON3).empty() || !fs::exists(package)) {
+    GTEST_SKIP() << "the Python package is not built (cmake --build build --target mps_python)";
+  }
+  const std::string id = analysed_model(3000, 3);
+  const std::size_t before = g_cluster->upstreams(id).size();
+  const std::string script =
+      "from mps_client import Client\n"
+      "c = Client('" + g_cluster->front() + "')\n"
+      "assert c.info('" + id + "').version == 1\n"
+      "assert len(list(c.stream_levels('" + id + "'))) == 3\n"
+      "assert c.scale_bands('" + id + "', [1, 1.25]).version == 2\n";
+  std::ofstream(file("routing.py")) << script;
+  test::Child python({"/usr/bin/env", "PYTHONPATH=" + std::string(MPS_PYTHON_PACKAGE),
+                      MPS_PYTHON3, file("routing.py")},
+                     file("python.out"), file("python.err"));
+  ASSERT_EQ(python.wait(), 0) << python.err();
+  EXPECT_EQ(g_cluster->upstreams(id).size(), before + 3);
+}
+
 // --- racing edits --------------------------------------------------------------------------
 
 TEST_F(ClusterTest, RacingEditsOnTwoReplicasMakeExactlyOneVersion) {

@@ -1,7 +1,9 @@
 """The mps.v1 client: upload, analyse, stream levels into numpy arrays, edit.
 
 Every call has a deadline (the client's `timeout`, seconds, unless a call is given its own);
-errors raise MpsError, which keeps the gRPC status code.
+errors raise MpsError, which keeps the gRPC status code. Every call that names a hierarchy
+carries it as `mps-hierarchy` metadata, so that a router in front of several replicas (nginx,
+`hash $http_mps_hierarchy consistent`) sends a model's calls to one replica.
 """
 
 from __future__ import annotations
@@ -16,6 +18,15 @@ from ._pb import health_pb2, health_pb2_grpc, mps_pb2, mps_pb2_grpc
 
 #: Upload slice size: well under the server's message limit (--max-message-mb, default 4 MiB).
 UPLOAD_CHUNK_BYTES = 1 << 20
+
+#: The call metadata naming the hierarchy a call is about (for routing to its replica).
+HIERARCHY_HEADER = "mps-hierarchy"
+
+
+def _routing(request) -> tuple:
+    """The metadata of a call with `request`: its hierarchy id, when it names one."""
+    id = getattr(request, "id", "")
+    return ((HIERARCHY_HEADER, id),) if id else ()
 
 _SCALING = {
     "none": mps_pb2.DETAIL_SCALING_NONE,
@@ -120,7 +131,7 @@ class Client:
 
     def _call(self, method, request, timeout: Optional[float] = None):
         try:
-            return method(request, timeout=timeout or self.timeout)
+            return method(request, timeout=timeout or self.timeout, metadata=_routing(request))
         except grpc.RpcError as e:
             raise MpsError.from_rpc(e) from None
 
@@ -166,7 +177,8 @@ class Client:
         summary = None
         try:
             for message in self.stub.Analyze(mps_pb2.AnalyzeRequest(id=id, options=options),
-                                             timeout=timeout or self.timeout):
+                                             timeout=timeout or self.timeout,
+                                             metadata=((HIERARCHY_HEADER, id),)):
                 if message.HasField("progress") and progress is not None:
                     progress(message.progress)
                 elif message.HasField("summary"):
@@ -229,7 +241,8 @@ class Client:
             band_factors=list(band_factors), accepted_encodings=[encoding])
         if target is not None:
             request.target_level = target
-        call = self.stub.StreamLevels(request, timeout=timeout or self.timeout)
+        call = self.stub.StreamLevels(request, timeout=timeout or self.timeout,
+                                      metadata=((HIERARCHY_HEADER, id),))
         try:
             yield from _assemble(call)
         except grpc.RpcError as e:

@@ -1,7 +1,8 @@
 // The viewer's bridge: serves the page and translates the browser's Connect protocol (HTTP/1.1,
 // binary protobuf) into gRPC calls to mps-server. It holds no model logic: every method of
 // mps.v1.Mps is forwarded by one generic function built from the service descriptor, with the
-// caller's deadline, cancellation and authorization header; errors (code, message and the
+// caller's deadline, cancellation and authorization header, and the hierarchy a call names as
+// mps-hierarchy metadata (for a router in front of replicas); errors (code, message and the
 // ErrorInfo details) come back as the server sent them.
 //
 //   node bridge/bridge.mjs --server HOST:PORT [--listen 127.0.0.1:8080] [--token T] [--ca FILE]
@@ -43,15 +44,19 @@ function parseArgs(argv) {
 }
 
 // Headers that travel from the browser to mps-server.
-const forwardedHeaders = ["authorization"];
+const forwardedHeaders = ["authorization", "mps-hierarchy"];
 
-function callOptions(context, token) {
+function callOptions(context, token, input) {
   const headers = new Headers();
   for (const name of forwardedHeaders) {
     const value = context.requestHeader.get(name);
     if (value !== null) headers.set(name, value);
   }
   if (token && !headers.has("authorization")) headers.set("authorization", `Bearer ${token}`);
+  // Every request that names a hierarchy has it in `id` (an upload's stream names none).
+  if (typeof input?.id === "string" && input.id !== "" && !headers.has("mps-hierarchy")) {
+    headers.set("mps-hierarchy", input.id);
+  }
   return { headers, signal: context.signal, timeoutMs: context.timeoutMs() };
 }
 
@@ -64,12 +69,12 @@ export function forwarder(service, client, token) {
       case "unary":
       case "client_streaming":
         implementation[method.localName] = (input, context) =>
-          call(input, callOptions(context, token));
+          call(input, callOptions(context, token, input));
         break;
       case "server_streaming":
       case "bidi_streaming":
         implementation[method.localName] = async function* (input, context) {
-          yield* call(input, callOptions(context, token));
+          yield* call(input, callOptions(context, token, input));
         };
         break;
     }
