@@ -17,7 +17,7 @@ FROM debian:12 AS runtime
 ENV DEBIAN_FRONTEND=noninteractive
 # Runtime libraries only (the -dev packages of the build stage pull these in there).
 RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends \
-      libgrpc++1.51 libprotobuf32 libdraco7 libgomp1 libpng16-16 libsqlite3-0 \
+      libgrpc++1.51 libprotobuf32 libdraco7 libgomp1 libpng16-16 libsqlite3-0 libpq5 \
       ca-certificates \
     && rm -rf /var/lib/apt/lists/*
 COPY --from=build /opt/mps/bin/mps-server /opt/mps/bin/mps /usr/local/bin/

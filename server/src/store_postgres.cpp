@@ -46,6 +46,8 @@ constexpr const char* kChannel = "mps_changes";
 constexpr int kClaimSpace = 7170342;
 /// Connections the store's queries share (the listener and each analysis claim have their own).
 constexpr std::size_t kPoolSize = 4;
+/// How long a replica waits for PostgreSQL at start.
+constexpr std::chrono::seconds kStartupWait{30};
 
 // --- libpq in RAII ----------------------------------------------------------------------------
 
@@ -359,6 +361,28 @@ class PostgresClaim final : public AnalysisClaim {
 class PostgresStore final : public Store {
  public:
   explicit PostgresStore(std::string url) : url_(std::move(url)), pool_(url_) {
+    // A replica may start before its database (compose, an orchestrator): it waits a while.
+    const auto give_up = std::chrono::steady_clock::now() + kStartupWait;
+    for (bool said = false;;) {
+      try {
+        create_schema();
+        return;
+      } catch (const StoreUnavailable& e) {
+        if (std::chrono::steady_clock::now() > give_up) throw;
+        if (!said) {
+          std::cerr << "mps-server: waiting up to " << kStartupWait.count()
+                    << " s for PostgreSQL (" << e.what() << ")\n";
+          said = true;
+        }
+        std::this_thread::sleep_for(std::chrono::milliseconds(500));
+      }
+    }
+  }
+
+  ~PostgresStore() override { watch({}); }
+
+ private:
+  void create_schema() {
     auto c = pool_.acquire();
     Transaction t(*c);
     // Replicas that start together create the schema one at a time.
@@ -396,8 +420,7 @@ class PostgresStore final : public Store {
     t.commit();
   }
 
-  ~PostgresStore() override { watch({}); }
-
+ public:
   std::vector<StoredEntry> list() override {
     auto c = pool_.acquire();
     const Rows rows = c->exec("SELECT id, name, ord, version FROM hierarchies ORDER BY ord");
