@@ -11,6 +11,7 @@
 #   scripts/cluster.sh start [DIR]        # starts it again on the same data and ports
 #   scripts/cluster.sh kill-replica I [DIR]    # SIGKILL replica I (1..N)
 #   scripts/cluster.sh start-replica I [DIR]   # starts replica I again
+#   scripts/cluster.sh restart-store [DIR]     # restarts PostgreSQL alone (replicas keep running)
 #
 # `up` and `start` print key=value lines on stdout (front=HOST:PORT, the nginx address clients
 # use; store=postgresql://...; replicaI=HOST:PORT; dir=DIR), also kept in DIR/cluster.env. DIR
@@ -260,6 +261,12 @@ case $cmd in
     read -r -a ports <<<"$replica_ports"
     start_all
     ;;
+  restart-store)
+    dir=$(resolve_dir "${1:-}")
+    load_env "$dir"
+    stop_pg
+    start_pg
+    ;;
   kill-replica | start-replica)
     i=${1:?replica number}
     dir=$(resolve_dir "${2:-}")
@@ -269,7 +276,7 @@ case $cmd in
     if [[ $cmd == kill-replica ]]; then stop_replica "$i" KILL; else start_replica "$i"; fi
     ;;
   *)
-    sed -n '2,20p' "$0" >&2
+    sed -n '2,21p' "$0" >&2
     exit 2
     ;;
 esac

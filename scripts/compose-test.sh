@@ -92,6 +92,7 @@ run_topology() {  # NAME FILE FRONT [REPLICAS...]
     podman-compose -p "$project" -f "$file" logs 2>&1 | tail -40 >&2 || true
   fi
   podman-compose -p "$project" -f "$file" down -v >/dev/null 2>&1 || true
+  podman network rm "$network" >/dev/null 2>&1 || true  # podman-compose 1.0 leaves it
   trap - EXIT
   return "$status"
 }

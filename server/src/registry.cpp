@@ -214,7 +214,10 @@ void Registry::evict_locked(std::size_t extra, const Entry* pinned) const {
   while (!fits()) {
     Entry* victim = nullptr;
     for (auto& [id, e] : entries_) {
-      if (!e.loaded || &e == pinned) continue;
+      // Unloaded entries may still hold memory: the input and previous version of one that
+      // another replica's commit made stale (see Entry::known).
+      const bool holds = e.loaded || e.view.input || e.known.model;
+      if (!holds || &e == pinned) continue;
       if (victim == nullptr || e.last_used < victim->last_used) victim = &e;
     }
     if (victim == nullptr) return;

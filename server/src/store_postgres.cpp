@@ -139,6 +139,13 @@ class Connection {
   Connection& operator=(const Connection&) = delete;
 
   PGconn* raw() { return conn_; }
+  /// Still connected, as far as can be told without waiting: reads what the server sent while
+  /// the connection was idle (a server that shut down sends an error and closes it).
+  bool alive() {
+    // Twice: the first read may take the server's farewell message, the second its EOF.
+    for (int i = 0; i < 2 && PQstatus(conn_) == CONNECTION_OK; ++i) PQconsumeInput(conn_);
+    return PQstatus(conn_) == CONNECTION_OK;
+  }
   /// Usable for the next query: connected, and not inside a transaction left open.
   bool healthy() const {
     return PQstatus(conn_) == CONNECTION_OK && PQtransactionStatus(conn_) == PQTRANS_IDLE;
@@ -204,10 +211,11 @@ class Pool {
   Lease acquire() {
     std::unique_lock lock(mutex_);
     available_.wait(lock, [&] { return !idle_.empty() || open_ < kPoolSize; });
-    if (!idle_.empty()) {
+    while (!idle_.empty()) {
       std::unique_ptr<Connection> c = std::move(idle_.back());
       idle_.pop_back();
-      return Lease(*this, std::move(c));
+      if (c->alive()) return Lease(*this, std::move(c));
+      --open_;  // closed by the server meanwhile (a restart): replaced below
     }
     ++open_;
     lock.unlock();
@@ -227,9 +235,15 @@ class Pool {
     if (c && c->healthy()) {
       idle_.push_back(std::move(c));
     } else {
-      --open_;  // dropped; the next acquire opens a fresh one
+      // Dropped; the next acquire opens a fresh one. A lost connection most often means the
+      // server restarted: the idle ones are gone too.
+      --open_;
+      if (c && PQstatus(c->raw()) != CONNECTION_OK) {
+        open_ -= idle_.size();
+        idle_.clear();
+      }
     }
-    available_.notify_one();
+    available_.notify_all();
   }
 
   const std::string url_;

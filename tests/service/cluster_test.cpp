@@ -200,6 +200,7 @@ class ClusterTest : public ::testing::Test {
     NEED_CLUSTER();
     dir_ = g_cluster->dir().parent_path() /
            ::testing::UnitTest::GetInstance()->current_test_info()->name();
+    fs::remove_all(dir_);  // a repeated test (--gtest_repeat) starts afresh
     fs::create_directories(dir_);
   }
   /// A client of nginx (0) or of replica i directly.
@@ -525,6 +526,28 @@ TEST_F(ClusterTest, AnalysesOfOneHierarchyOnTwoReplicasRunOneAfterTheOther) {
                                         test::JsonValue::parse(second->out())["version"].integer()};
   EXPECT_EQ(versions, (std::set<long long>{1, 2}));
   EXPECT_EQ(client(1).ok({"info", id})["version"].integer(), 2);
+}
+
+// --- PostgreSQL restarting under running replicas ------------------------------------------
+
+TEST_F(ClusterTest, ReplicasRideOutARestartOfPostgreSQL) {
+  const std::string id = analysed_model(3000, 3);
+  const fs::path out = dir_ / "follow";
+  auto follower = client(2).start({"stream", id, "--follow", "--versions", "2", "--out",
+                                   out.string()});
+  ASSERT_TRUE(wait_until([&] { return fs::exists(out / "v1_level_2.ply"); }, 20s));
+  const test::Result restarted = g_cluster->script({"restart-store", g_cluster->dir()});
+  ASSERT_EQ(restarted.code, 0) << restarted.err;
+  // The first write after the restart goes through: the connections the server closed are
+  // replaced, not used (an edit is never retried by the client).
+  const test::Result edit = client(1).run(
+      {"deform", id, "--level", "0", "--transform", "1,0,0,0.2,0,1,0,0,0,0,1,0"});
+  ASSERT_EQ(edit.code, 0) << edit.err;
+  EXPECT_EQ(edit.json()["version"].integer(), 2);
+  // The follower's replica listens again (and checks what it may have missed meanwhile).
+  ASSERT_EQ(follower->wait_for(20s), 0) << follower->err();
+  EXPECT_TRUE(fs::exists(out / "v2_level_2.ply"));
+  EXPECT_EQ(client(3).ok({"info", id})["version"].integer(), 2);
 }
 
 // --- a restart of everything ---------------------------------------------------------------
