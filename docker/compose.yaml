@@ -1,16 +1,24 @@
 # The scale-out topology: PostgreSQL, three mps-server replicas sharing it as their store, and
-# nginx in front (gRPC on 8080, routed by the mps-hierarchy header so that a model's calls go to
-# one replica; calls without it go round robin). Every image builds from debian:12 locally.
+# nginx in front routing by the mps-hierarchy header (a model's calls go to one replica; calls
+# without it go round robin). Every image builds from debian:12 locally. TLS and tokens as in the
+# single server (docker/compose.single.yaml): nginx terminates TLS for clients on 8443 (its
+# self-signed certificate, made at its first start, or the mps_front_cert/mps_front_key secrets)
+# and passes each call, its authorization header included, to a replica over TLS; every replica
+# reads the same tokens (the mps_tokens secret).
 #
+#   cp docker/tokens.example docker/tokens   # then write real tokens in it (git ignores it)
 #   podman-compose -f docker/compose.yaml up -d --build     (docker compose alike)
-#   build/client/mps --server 127.0.0.1:8080 list
+#   podman cp "$(podman ps -qf name=nginx)":/var/lib/mps-nginx/tls/server.pem front.pem
+#   build/client/mps --server localhost:8443 --ca front.pem --token "$TOKEN" list
 #
-# The single server: docker/compose.single.yaml. scripts/compose-test.sh builds, starts and
-# tests both. (TLS and tokens come with the security work; this topology has neither yet, and
-# PostgreSQL trusts the compose network.)
+# Inside the compose network nginx does not verify the replicas' self-signed certificates, and
+# PostgreSQL trusts its clients: nothing but the replicas is on that network.
 x-replica: &replica
   image: ${MPS_IMAGE:-mps:latest}
-  command: ["--listen", "0.0.0.0:50051", "--store", "postgresql://mps@postgres:5432/mps"]
+  command: ["--listen", "0.0.0.0:50051", "--tokens", "/run/secrets/mps_tokens",
+            "--store", "postgresql://mps@postgres:5432/mps"]
+  secrets:
+    - mps_tokens
   depends_on: [postgres]
   # A replica waits up to 30 s for its store at start; past that it exits and comes back.
   restart: on-failure
@@ -32,8 +40,16 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-  mps2: *replica
-  mps3: *replica
+    environment:
+      MPS_TLS_NAME: mps1
+  mps2:
+    <<: *replica
+    environment:
+      MPS_TLS_NAME: mps2
+  mps3:
+    <<: *replica
+    environment:
+      MPS_TLS_NAME: mps3
   nginx:
     build:
       context: .
@@ -41,8 +57,19 @@ services:
     image: ${MPS_NGINX_IMAGE:-mps-nginx:latest}
     depends_on: [mps1, mps2, mps3]
     ports:
-      - "${MPS_FRONT:-127.0.0.1:8080}:8080"
+      - "${MPS_FRONT:-8443}:8443"
+    # secrets:
+    #   - mps_front_cert
+    #   - mps_front_key
     restart: on-failure
+
+secrets:
+  mps_tokens:
+    file: ${MPS_TOKENS_FILE:-./tokens}
+  # mps_front_cert:
+  #   file: ./tls/front.pem
+  # mps_front_key:
+  #   file: ./tls/front.key
 
 volumes:
   pgdata:

@@ -41,15 +41,14 @@ need_binaries() {
   fi
 }
 
-# Runs a command as the unprivileged user when we are root (PostgreSQL refuses root).
-as_user() {
-  if [[ $(id -u) -eq 0 ]]; then
-    local user=${MPS_CLUSTER_USER:-nobody}
-    setpriv --reuid="$user" --regid="$(id -g "$user")" --clear-groups -- "$@"
-  else
-    "$@"
-  fi
-}
+# The prefix that runs a command as the unprivileged user when we are root (PostgreSQL refuses
+# root); setpriv execs it, so a process started in the background keeps the pid $! names.
+as_user=()
+if [[ $(id -u) -eq 0 ]]; then
+  as_user=(setpriv --reuid="${MPS_CLUSTER_USER:-nobody}"
+           --regid="$(id -g "${MPS_CLUSTER_USER:-nobody}")" --clear-groups --)
+fi
+as_user() { "${as_user[@]}" "$@"; }
 
 own() {  # gives a path to the unprivileged user
   if [[ $(id -u) -eq 0 ]]; then chown -R "${MPS_CLUSTER_USER:-nobody}:" "$@"; fi
@@ -152,14 +151,16 @@ write_nginx_conf() {
     # goes to the next one at once, and a restarted replica gets its share back soon.
     servers+="    server 127.0.0.1:$p max_fails=1 fail_timeout=2s;"$'\n'
   done
-  sed -e "s|@DIR@|$dir/nginx|g" -e "s|@FRONT@|127.0.0.1:$front_port|g" \
-    "$here/docker/nginx.conf.in" | awk -v servers="$servers" '{ if ($0 ~ /@SERVERS@/) printf "%s", servers; else print }' \
+  sed -e "s|@DIR@|$dir/nginx|g" -e "s|@FRONT@|127.0.0.1:$front_port|g" -e "s|@LISTEN@|http2|" \
+    -e "/^@TLS@$/d" -e "s|@UPSTREAM@|grpc|" \
+    "$here/docker/nginx.conf.in" | awk -v servers="$servers" '{ if ($0 == "@SERVERS@") printf "%s", servers; else print }' \
     >"$dir/nginx/nginx.conf"
 }
 
 start_nginx() {
-  as_user "$nginx_bin" -p "$dir/nginx" -c "$dir/nginx/nginx.conf" -e "$dir/nginx/error.log" \
-    -g "daemon off; pid $dir/nginx/nginx.pid;" </dev/null >>"$dir/nginx/stdout.log" 2>&1 &
+  "${as_user[@]}" "$nginx_bin" -p "$dir/nginx" -c "$dir/nginx/nginx.conf" \
+    -e "$dir/nginx/error.log" -g "daemon off; pid $dir/nginx/nginx.pid;" \
+    </dev/null >>"$dir/nginx/stdout.log" 2>&1 &
   echo $! >"$dir/nginx.pid"
   local pid=$!
   for ((t = 0; t < 100; t++)); do
@@ -235,8 +236,11 @@ case $cmd in
     write_nginx_conf
     write_env
     echo "$dir" >"$last_file"
+    # A start that fails leaves nothing running (the folder stays, with the logs).
+    trap 'if (($? != 0)); then stop_all; fi' EXIT
     for ((i = 1; i <= replicas; i++)); do start_replica "$i"; done
     if ((replicas > 0)); then start_nginx; fi
+    trap - EXIT
     print_env
     echo "cluster: up; clients use --server 127.0.0.1:$front_port (nginx); 'scripts/cluster.sh down $dir' removes it" >&2
     ;;

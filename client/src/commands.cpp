@@ -66,6 +66,26 @@ void check(const grpc::Status& status) {
   }
 }
 
+std::string read_file(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw CommandError("cannot open '" + path + "'");
+  return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
+}
+
+// Plaintext, or TLS (--tls, --ca; --cert and --key for mutual TLS).
+std::shared_ptr<grpc::ChannelCredentials> channel_credentials(const GlobalOptions& g) {
+  if (g.cert.empty() != g.key.empty()) throw CommandError("--cert and --key go together");
+  if (!g.tls && g.ca.empty() && g.cert.empty()) return grpc::InsecureChannelCredentials();
+  // Empty roots: gRPC's default, $GRPC_DEFAULT_SSL_ROOTS_FILE_PATH or its roots.pem.
+  grpc::SslCredentialsOptions options;
+  if (!g.ca.empty()) options.pem_root_certs = read_file(g.ca);
+  if (!g.cert.empty()) {
+    options.pem_cert_chain = read_file(g.cert);
+    options.pem_private_key = read_file(g.key);
+  }
+  return grpc::SslCredentials(options);
+}
+
 // Whether a failed call may be tried again: the server could not be reached, or the connection
 // went away mid-call. Every error mps-server answers itself carries an ErrorInfo in its details;
 // an INTERNAL or UNKNOWN without one came from the transport (a proxy whose replica died while it
@@ -83,14 +103,24 @@ bool transient(const grpc::Status& status) {
 // (nginx: hash $http_mps_hierarchy consistent): a model's calls go to the replica that holds it.
 constexpr const char* kHierarchyHeader = "mps-hierarchy";
 
-// One channel per process; every call gets its own context with the global deadline, and the
-// hierarchy it names as metadata.
+// One channel per process; every call gets its own context with the global deadline, with a
+// token its authorization, and the hierarchy it names as metadata.
 class Connection {
  public:
   explicit Connection(const GlobalOptions& g) : timeout_(g.timeout_seconds), retries_(g.retries) {
+    if (!g.token.empty()) {
+      // gRPC sends only printable ASCII in a text header; say so instead of failing the call.
+      for (const char c : g.token) {
+        if (c <= ' ' || c > '~') {
+          throw CommandError("the token (--token or $MPS_TOKEN) must be printable ASCII without "
+                             "spaces");
+        }
+      }
+      authorization_ = "Bearer " + g.token;
+    }
     grpc::ChannelArguments args;
     args.SetMaxReceiveMessageSize(8 << 20);
-    channel_ = grpc::CreateCustomChannel(g.server, grpc::InsecureChannelCredentials(), args);
+    channel_ = grpc::CreateCustomChannel(g.server, channel_credentials(g), args);
     stub_ = v1::Mps::NewStub(channel_);
   }
   v1::Mps::Stub& stub() { return *stub_; }
@@ -101,6 +131,7 @@ class Connection {
     auto context = std::make_unique<grpc::ClientContext>();
     context->set_deadline(std::chrono::system_clock::now() +
                           std::chrono::microseconds(static_cast<long long>(timeout_ * 1e6)));
+    if (!authorization_.empty()) context->AddMetadata("authorization", authorization_);
     if (!id.empty()) context->AddMetadata(kHierarchyHeader, id);
     return context;
   }
@@ -134,6 +165,7 @@ class Connection {
   double timeout_;
   int retries_;
   int retried_ = 0;
+  std::string authorization_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::Mps::Stub> stub_;
 };
@@ -143,12 +175,6 @@ long long unix_ms() {
   return std::chrono::duration_cast<std::chrono::milliseconds>(
              std::chrono::system_clock::now().time_since_epoch())
       .count();
-}
-
-std::string read_file(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) throw CommandError("cannot open '" + path + "'");
-  return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
 }
 
 void write_file(const std::string& path, const std::string& bytes) {
@@ -249,6 +275,7 @@ v1::StreamLevelsRequest stream_request(const std::string& id, int start, int tar
   v1::StreamLevelsRequest request;
   request.set_id(id);
   request.set_version(t.version);
+  request.set_any_order(t.any_order);
   request.set_start_level(std::uint32_t(std::max(0, start)));
   if (target >= 0) request.set_target_level(std::uint32_t(target));
   if (t.mode == "points") {
@@ -260,6 +287,7 @@ v1::StreamLevelsRequest stream_request(const std::string& id, int start, int tar
   }
   request.mutable_quantization()->set_lossless(t.lossless);
   if (!t.lossless) request.mutable_quantization()->set_position_bits(t.bits);
+  request.mutable_quantization()->set_spacing_relative(t.spacing_bits);
   for (double f : t.scale) request.add_band_factors(f);
   // Draco is the default (an empty list); raw floats for points, details stay details.
   if (t.encoding == "raw32" || t.encoding == "raw64") {

@@ -20,6 +20,11 @@ struct GlobalOptions {
   std::string server = "127.0.0.1:50051";  ///< HOST:PORT (or $MPS_SERVER)
   double timeout_seconds = 60;             ///< deadline of every call
   bool json = false;                       ///< machine-readable output
+  /// Sent as "authorization: Bearer TOKEN" on every call when not empty (or $MPS_TOKEN).
+  std::string token;
+  bool tls = false;         ///< TLS with the system's roots (implied by ca, cert)
+  std::string ca;           ///< PEM roots to verify the server with (TLS)
+  std::string cert, key;    ///< PEM client certificate and key, for mutual TLS
   /// Tries again after a transient failure (the server unreachable or gone mid-call: UNAVAILABLE,
   /// or a transport error without the server's ErrorInfo), at most this many times, 0.1 s, 0.2 s,
   /// 0.4 s ... apart. Reads and analyses only; a stream resumes where it stopped. Writes (upload,
@@ -58,6 +63,8 @@ struct TransferOptions {
   std::vector<double> scale;    ///< band factors for this transfer
   std::string encoding = "draco";  ///< draco | raw32 | raw64: levels sent as points
   std::uint64_t version = 0;    ///< version to read (0: the current one)
+  bool any_order = false;       ///< points mode: levels may arrive reordered (kd-tree Draco)
+  bool spacing_bits = false;    ///< points mode: coarser levels quantized relative to spacing
 };
 
 struct FetchOptions {

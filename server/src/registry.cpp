@@ -127,6 +127,13 @@ ServiceError version_not_held(const std::string& id, std::uint64_t version,
                           std::to_string(view.snapshot.version),
                       error_info(v1::ErrorInfo::VERSION_NOT_HELD, id, view.snapshot.version));
 }
+
+// The one answer for an id that is not the caller's to see, whether it was never issued, was
+// deleted, or is another tenant's.
+ServiceError not_found(const std::string& id) {
+  return ServiceError(grpc::StatusCode::NOT_FOUND, "no hierarchy with id '" + id + "'",
+                      error_info(v1::ErrorInfo::HIERARCHY_NOT_FOUND, id));
+}
 }  // namespace
 
 Registry::Registry(Limits limits) : limits_(limits), budget_(limits.memory_budget_bytes) {
@@ -159,6 +166,7 @@ Registry::Entry Registry::listed(const StoredEntry& stored) {
   entry.view.snapshot.version = stored.version;
   entry.view.order = stored.order;
   entry.order = stored.order;
+  entry.tenant = stored.tenant;
   entry.loaded = false;
   entry.view.oldest_version = stored.version == 0 ? 0 : stored.version;  // set on load
   return entry;
@@ -308,7 +316,8 @@ void Registry::on_store_change(const StoreChange& change) {
     if (it != entries_.end()) {
       std::optional<StoredEntry> stored;
       if (!change.deleted) {
-        stored = StoredEntry{change.id, it->second.view.name, it->second.order, change.version};
+        stored = StoredEntry{change.id, it->second.view.name, it->second.order, change.version,
+                             it->second.tenant};
       }
       changed = reconcile_locked(change.id, stored, true);
     }
@@ -316,7 +325,7 @@ void Registry::on_store_change(const StoreChange& change) {
   if (changed) changed_.notify_all();
 }
 
-std::string Registry::add(std::string name, PointSet input) {
+std::string Registry::add(std::string name, PointSet input, std::string_view tenant) {
   if (name.size() > limits_.max_name_bytes) {
     throw ServiceError(grpc::StatusCode::INVALID_ARGUMENT,
                        "the name has " + std::to_string(name.size()) +
@@ -328,24 +337,28 @@ std::string Registry::add(std::string name, PointSet input) {
   // Reserved before mutex_ is taken: with a store, making room evicts other hierarchies.
   MemoryBudget::Reservation held = budget_.reserve(
       bytes, "an upload of " + std::to_string(input.size()) + " points");
-  const auto check_count = [&](std::size_t held_now) {
-    if (held_now < limits_.max_hierarchies) return;
+  const auto check_count = [&](std::size_t owned) {
+    if (owned < limits_.max_hierarchies) return;
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server holds its maximum of " +
-                           std::to_string(limits_.max_hierarchies) +
-                           " hierarchies; delete one first",
+                           std::to_string(limits_.max_hierarchies) + " hierarchies for tenant '" +
+                           std::string(tenant) + "'; delete one first",
                        limit_info("max-hierarchies", limits_.max_hierarchies));
   };
   // With a shared store the limit counts what every replica added (checked before the insert, so
   // replicas adding at the same moment may pass it together), and the store hands out the order.
   std::uint64_t order = 0;
   if (shared_) {
-    check_count(store_->list().size());
+    const std::vector<StoredEntry> stored = store_->list();
+    check_count(std::size_t(std::count_if(stored.begin(), stored.end(),
+                                          [&](const StoredEntry& e) { return e.tenant == tenant; })));
     order = store_->next_order();
   }
   std::lock_guard lock(mutex_);
   if (!shared_) {
-    check_count(entries_.size());
+    check_count(std::size_t(std::count_if(entries_.begin(), entries_.end(), [&](const auto& e) {
+      return e.second.tenant == tenant;
+    })));
     order = store_ != nullptr ? store_->next_order() : next_id_++;
   }
   // Appended rather than "h" + std::to_string(order): GCC 12 warns about that form
@@ -360,21 +373,28 @@ std::string Registry::add(std::string name, PointSet input) {
   entry.input_bytes = std::move(held);
   entry.view.order = order;
   entry.order = order;
+  entry.tenant = std::string(tenant);
   // Durable before it is acknowledged; a failed write leaves the registry as it was (the id is
   // spent, never reused).
-  if (store_ != nullptr) store_->put_input({id, entry.view.name, order, 0}, *entry.view.input);
+  if (store_ != nullptr) {
+    store_->put_input({id, entry.view.name, order, 0, entry.tenant}, *entry.view.input);
+  }
   entries_.emplace(id, std::move(entry));
   return id;
 }
 
 Registry::Entry& Registry::find(const std::string& id) const {
   const auto it = entries_.find(id);
-  if (it == entries_.end()) {
-    throw ServiceError(grpc::StatusCode::NOT_FOUND, "no hierarchy with id '" + id + "'",
-                       error_info(v1::ErrorInfo::HIERARCHY_NOT_FOUND, id));
-  }
+  if (it == entries_.end()) throw not_found(id);
   load(it->second);
   return it->second;
+}
+
+void Registry::check_owner(const std::string& id, std::string_view tenant) const {
+  sync(id);  // a shared store: another replica may have added it, or deleted it
+  std::lock_guard lock(mutex_);
+  const auto it = entries_.find(id);
+  if (it == entries_.end() || it->second.tenant != tenant) throw not_found(id);
 }
 
 EntryView Registry::view(const std::string& id) const {
@@ -383,7 +403,7 @@ EntryView Registry::view(const std::string& id) const {
   return find(id).view;
 }
 
-std::vector<EntryView> Registry::list() const {
+std::vector<EntryView> Registry::list(std::string_view tenant) const {
   // With a shared store, List answers what the store holds, whoever added it.
   std::optional<std::vector<StoredEntry>> stored;
   if (shared_) stored = store_->list();
@@ -412,6 +432,7 @@ std::vector<EntryView> Registry::list() const {
     }
     std::vector<const Entry*> ordered;
     for (auto& [id, e] : entries_) {
+      if (e.tenant != tenant) continue;
       load(e);
       ordered.push_back(&e);
     }
@@ -559,7 +580,9 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
                                error_info(v1::ErrorInfo::CONCURRENT_CHANGE, id,
                                           conflict.current()));
         std::optional<StoredEntry> now;
-        if (!conflict.deleted()) now = StoredEntry{id, e.name, entry.order, conflict.current()};
+        if (!conflict.deleted()) {
+          now = StoredEntry{id, e.name, entry.order, conflict.current(), entry.tenant};
+        }
         if (reconcile_locked(id, now, true)) changed_.notify_all();
         throw refused;
       }
@@ -657,22 +680,33 @@ void Registry::shutdown() {
   changed_.notify_all();
 }
 
-Registry::StreamSlot Registry::acquire_stream(bool follow) {
-  const int running = streams_.fetch_add(1);
-  const int following = follow ? followers_.fetch_add(1) : 0;
-  StreamSlot slot(&streams_, follow ? &followers_ : nullptr);
+Registry::StreamSlot Registry::acquire_stream(bool follow, std::string_view tenant) {
+  StreamCounts* counts = nullptr;
+  {
+    std::lock_guard lock(streams_mutex_);
+    auto it = streams_.find(tenant);
+    if (it == streams_.end()) {
+      it = streams_.emplace(std::string(tenant), std::make_unique<StreamCounts>()).first;
+    }
+    counts = it->second.get();
+  }
+  const int running = counts->streams.fetch_add(1);
+  const int following = follow ? counts->followers.fetch_add(1) : 0;
+  StreamSlot slot(&counts->streams, follow ? &counts->followers : nullptr);
   if (running >= limits_.max_concurrent_streams) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server already runs its maximum of " +
                            std::to_string(limits_.max_concurrent_streams) +
-                           " concurrent streams; try again later",
+                           " concurrent streams for tenant '" + std::string(tenant) +
+                           "'; try again later",
                        limit_info("max-streams", std::uint64_t(limits_.max_concurrent_streams)));
   }
   if (follow && following >= limits_.max_follow_streams) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                        "the server already runs its maximum of " +
                            std::to_string(limits_.max_follow_streams) +
-                           " following streams; try again later, or stream without follow",
+                           " following streams for tenant '" + std::string(tenant) +
+                           "'; try again later, or stream without follow",
                        limit_info("max-follow-streams", std::uint64_t(limits_.max_follow_streams)));
   }
   return slot;

@@ -36,6 +36,7 @@
 #include <thread>
 #include <utility>
 
+#include "auth.h"
 #include "store.h"
 
 namespace mps::server {
@@ -259,8 +260,10 @@ std::string replica_name() {
   return std::string(host) + ":" + std::to_string(getpid());
 }
 
+// A row of SELECT id, name, ord, version, tenant.
 StoredEntry entry_of(const Rows& rows, int row) {
-  return {rows.bytes(row, 0), rows.bytes(row, 1), rows.u64(row, 2), rows.u64(row, 3)};
+  return {rows.bytes(row, 0), rows.bytes(row, 1), rows.u64(row, 2), rows.u64(row, 3),
+          rows.bytes(row, 4)};
 }
 
 // --- the listener: LISTEN on a connection of its own, in a thread of its own -------------------
@@ -401,13 +404,22 @@ class PostgresStore final : public Store {
     Transaction t(*c);
     // Replicas that start together create the schema one at a time.
     c->exec("SELECT pg_advisory_xact_lock(7170341)");
+    // The owner's column, as the SQLite store keeps it: hierarchies stored before owners (none
+    // here yet) belong to the default tenant.
+    const std::string tenant_column =
+        std::string("tenant text NOT NULL DEFAULT '") + std::string(kDefaultTenant) + "'";
+    const std::string create_hierarchies =
+        "CREATE TABLE IF NOT EXISTS hierarchies(id text PRIMARY KEY, ord bigint NOT NULL UNIQUE, "
+        "name text NOT NULL, input bytea NOT NULL, version bigint NOT NULL DEFAULT 0, oldest "
+        "bigint NOT NULL DEFAULT 0, " + tenant_column + ")";
+    const std::string add_tenant =
+        "ALTER TABLE hierarchies ADD COLUMN IF NOT EXISTS " + tenant_column;
     for (const char* sql : {
              "CREATE SEQUENCE IF NOT EXISTS hierarchy_order",
              // `version` is the latest version (the compare-and-set's), `oldest` the oldest one
              // listed (0 until pruning starts): SQLite keeps the latter as 'oldest:ID' counters.
-             "CREATE TABLE IF NOT EXISTS hierarchies(id text PRIMARY KEY, ord bigint NOT NULL "
-             "UNIQUE, name text NOT NULL, input bytea NOT NULL, version bigint NOT NULL DEFAULT "
-             "0, oldest bigint NOT NULL DEFAULT 0)",
+             create_hierarchies.c_str(),
+             add_tenant.c_str(),
              "ALTER TABLE hierarchies ALTER COLUMN input SET STORAGE EXTERNAL",
              // One row per version; `structure` (the analysed hierarchy) only on versions an
              // analysis made, an edit's row holds its own state.
@@ -437,7 +449,8 @@ class PostgresStore final : public Store {
  public:
   std::vector<StoredEntry> list() override {
     auto c = pool_.acquire();
-    const Rows rows = c->exec("SELECT id, name, ord, version FROM hierarchies ORDER BY ord");
+    const Rows rows =
+        c->exec("SELECT id, name, ord, version, tenant FROM hierarchies ORDER BY ord");
     std::vector<StoredEntry> out;
     for (int r = 0; r < rows.count(); ++r) out.push_back(entry_of(rows, r));
     return out;
@@ -457,7 +470,8 @@ class PostgresStore final : public Store {
   std::optional<StoredEntry> find(const std::string& id) override {
     auto c = pool_.acquire();
     const Rows rows =
-        c->exec("SELECT id, name, ord, version FROM hierarchies WHERE id = $1", Params().text(id));
+        c->exec("SELECT id, name, ord, version, tenant FROM hierarchies WHERE id = $1",
+                Params().text(id));
     if (rows.count() == 0) return std::nullopt;
     return entry_of(rows, 0);
   }
@@ -466,8 +480,9 @@ class PostgresStore final : public Store {
     const std::string bytes = encode_input(input);
     auto c = pool_.acquire();
     Transaction t(*c);
-    c->exec("INSERT INTO hierarchies(id, ord, name, input) VALUES($1, $2, $3, $4)",
-            Params().text(entry.id).u64(entry.order).text(entry.name).bytes(bytes));
+    c->exec("INSERT INTO hierarchies(id, ord, name, input, tenant) VALUES($1, $2, $3, $4, $5)",
+            Params().text(entry.id).u64(entry.order).text(entry.name).bytes(bytes).text(
+                entry.tenant));
     notify(*c, entry.id + " 0");
     t.commit();
   }

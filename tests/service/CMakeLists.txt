@@ -41,6 +41,22 @@ target_compile_definitions(versions_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
 
+# Issue 17 §2: TLS (certificates made with openssl at setup), tokens, roles and tenants. Labelled
+# service like the others; the prefix picks them alone: ctest -R '^security\.'.
+add_executable(security_test security_test.cpp)
+target_link_libraries(security_test PRIVATE mps_server_lib mps_wire mps_test_support
+                                            GTest::gtest_main)
+gtest_discover_tests(security_test TEST_PREFIX "security." DISCOVERY_TIMEOUT 60
+                     PROPERTIES LABELS service TIMEOUT 120)
+add_dependencies(service_tests security_test)
+add_dependencies(security_test mps mps-server)
+target_compile_definitions(security_test PRIVATE
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 16 §1: a progressive points stream against one download of the finest level.
+mps_service_test(byte_budget_test mps_server_lib mps_wire)
+
 # Issue 18: replicas on a shared PostgreSQL store behind nginx, on loopback (scripts/cluster.sh).
 # One cluster serves the whole suite (initdb alone takes seconds), so the binary is one ctest,
 # labelled cluster; it reports skipped without postgresql or nginx, unless MPS_REQUIRE_CLUSTER=1.

@@ -259,18 +259,24 @@ class Server {
   std::unique_ptr<Child> child_;
 };
 
-/// Runs the client against `server` with --json, waits, captures output.
+/// Runs the client against `server` with --json, waits, captures output. `options` go before
+/// the subcommand on every run (--token T, --ca FILE ...).
 class Client {
  public:
-  Client(const Server& server, std::filesystem::path dir)
-      : address_(server.address()), dir_(std::move(dir)) {}
+  Client(const Server& server, std::filesystem::path dir, std::vector<std::string> options = {})
+      : address_(server.address()), dir_(std::move(dir)), options_(std::move(options)) {}
   /// A client of any address (a replica, a proxy); `tag` keeps its output files apart from other
   /// clients' in the same folder.
-  Client(std::string address, std::filesystem::path dir, std::string tag)
-      : address_(std::move(address)), dir_(std::move(dir)), tag_(std::move(tag) + "-") {}
+  Client(std::string address, std::filesystem::path dir, std::string tag,
+         std::vector<std::string> options = {})
+      : address_(std::move(address)),
+        dir_(std::move(dir)),
+        options_(std::move(options)),
+        tag_(std::move(tag) + "-") {}
 
   std::unique_ptr<Child> start(const std::vector<std::string>& args, bool json = true) {
     std::vector<std::string> argv = {MPS_CLIENT_BIN, "--server", address_, "--timeout", "60"};
+    argv.insert(argv.end(), options_.begin(), options_.end());
     if (json) argv.push_back("--json");
     argv.insert(argv.end(), args.begin(), args.end());
     const std::string stem = (dir_ / ("client-" + tag_ + std::to_string(next_++))).string();
@@ -299,6 +305,7 @@ class Client {
  private:
   std::string address_;
   std::filesystem::path dir_;
+  std::vector<std::string> options_;
   std::string tag_;
   int next_ = 0;
 };
