@@ -124,8 +124,9 @@ class Store {
   /// memory may then be stale, and it checks it against the store (find, watch).
   virtual bool shared() const { return false; }
   /// Calls `on_change`, from a thread of the store's, soon after any process commits a version,
-  /// creates or deletes a hierarchy (a shared store; others never call it). An empty function
-  /// stops the calls: when watch() returns, none is running.
+  /// creates or deletes a hierarchy (a shared store; others never call it). One watcher at a
+  /// time (a store serves one registry): a new function replaces the last, an empty one stops
+  /// the calls, and when watch() returns none of the previous function's is running.
   virtual void watch(std::function<void(const StoreChange&)> on_change) { (void)on_change; }
   /// Waits until this process holds the claim on analysing `id` (one process at a time per
   /// hierarchy), or returns null once `give_up` answers true (polled every 20 ms). A store shared
