@@ -1,39 +1,75 @@
-# Runs mps-server on port 50051, with TLS, tokens and a durable store:
+# The scale-out topology: PostgreSQL, three mps-server replicas sharing it as their store, and
+# nginx in front routing by the mps-hierarchy header (a model's calls go to one replica; calls
+# without it go round robin). Every image builds from debian:12 locally. TLS and tokens as in the
+# single server (docker/compose.single.yaml): nginx terminates TLS for clients on 8443 (its
+# self-signed certificate, made at its first start, or the mps_front_cert/mps_front_key secrets)
+# and passes each call, its authorization header included, to a replica over TLS; every replica
+# reads the same tokens (the mps_tokens secret).
+#
 #   cp docker/tokens.example docker/tokens   # then write real tokens in it (git ignores it)
-#   docker compose -f docker/compose.yaml up --build
-# At the first start the entry point makes a self-signed certificate in the data volume (unless
-# the mps_tls_cert and mps_tls_key secrets below are uncommented and point to files of yours).
-# Then, from the host:
-#   docker compose -f docker/compose.yaml cp mps-server:/var/lib/mps/tls/server.pem .
-#   build/client/mps --server localhost:50051 --ca server.pem --token "$TOKEN" list
-# The image runs as a system user: the files behind the secrets must be readable by it (compose
-# mounts them with the host file's permissions).
+#   podman-compose -f docker/compose.yaml up -d --build     (docker compose alike)
+#   podman cp "$(podman ps -qf name=nginx)":/var/lib/mps-nginx/tls/server.pem front.pem
+#   build/client/mps --server localhost:8443 --ca front.pem --token "$TOKEN" list
+#
+# Inside the compose network nginx does not verify the replicas' self-signed certificates, and
+# PostgreSQL trusts its clients: nothing but the replicas is on that network.
+x-replica: &replica
+  image: ${MPS_IMAGE:-mps:latest}
+  command: ["--listen", "0.0.0.0:50051", "--tokens", "/run/secrets/mps_tokens",
+            "--store", "postgresql://mps@postgres:5432/mps"]
+  secrets:
+    - mps_tokens
+  depends_on: [postgres]
+  # A replica waits up to 30 s for its store at start; past that it exits and comes back.
+  restart: on-failure
+  stop_signal: SIGTERM
+  stop_grace_period: 10s
+
 services:
-  mps-server:
+  postgres:
+    build:
+      context: .
+      dockerfile: Dockerfile.postgres
+    image: ${MPS_POSTGRES_IMAGE:-mps-postgres:latest}
+    volumes:
+      - pgdata:/var/lib/mps-postgres
+    stop_grace_period: 30s
+    restart: unless-stopped
+  mps1:
+    <<: *replica
     build:
       context: ..
       dockerfile: docker/Dockerfile
-    image: mps:latest
-    command: ["--listen", "0.0.0.0:50051", "--tokens", "/run/secrets/mps_tokens",
-              "--store", "sqlite:/var/lib/mps/mps.db",
-              "--memory-budget-mb", "4096", "--max-streams", "64"]
-    secrets:
-      - mps_tokens
-      # - mps_tls_cert
-      # - mps_tls_key
-    volumes:
-      - mps-data:/var/lib/mps
+    environment:
+      MPS_TLS_NAME: mps1
+  mps2:
+    <<: *replica
+    environment:
+      MPS_TLS_NAME: mps2
+  mps3:
+    <<: *replica
+    environment:
+      MPS_TLS_NAME: mps3
+  nginx:
+    build:
+      context: .
+      dockerfile: Dockerfile.nginx
+    image: ${MPS_NGINX_IMAGE:-mps-nginx:latest}
+    depends_on: [mps1, mps2, mps3]
     ports:
-      - "50051:50051"
-    stop_signal: SIGTERM
-    stop_grace_period: 10s
-    restart: unless-stopped
+      - "${MPS_FRONT:-8443}:8443"
+    # secrets:
+    #   - mps_front_cert
+    #   - mps_front_key
+    restart: on-failure
+
 secrets:
   mps_tokens:
-    file: ./tokens
-  # mps_tls_cert:
-  #   file: ./tls/server.pem
-  # mps_tls_key:
-  #   file: ./tls/server.key
+    file: ${MPS_TOKENS_FILE:-./tokens}
+  # mps_front_cert:
+  #   file: ./tls/front.pem
+  # mps_front_key:
+  #   file: ./tls/front.key
+
 volumes:
-  mps-data:
+  pgdata:

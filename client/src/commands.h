@@ -25,6 +25,11 @@ struct GlobalOptions {
   bool tls = false;         ///< TLS with the system's roots (implied by ca, cert)
   std::string ca;           ///< PEM roots to verify the server with (TLS)
   std::string cert, key;    ///< PEM client certificate and key, for mutual TLS
+  /// Tries again after a transient failure (the server unreachable or gone mid-call: UNAVAILABLE,
+  /// or a transport error without the server's ErrorInfo), at most this many times, 0.1 s, 0.2 s,
+  /// 0.4 s ... apart. Reads and analyses only; a stream resumes where it stopped. Writes (upload,
+  /// edits, revert, delete) are never repeated: one may have committed before the failure.
+  int retries = 4;
 };
 
 struct UploadOptions {

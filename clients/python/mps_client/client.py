@@ -2,7 +2,9 @@
 
 Every call has a deadline (the client's `timeout`, seconds, unless a call is given its own) and,
 with a token, the metadata "authorization: Bearer TOKEN" that mps-server --tokens asks for;
-errors raise MpsError, which keeps the gRPC status code.
+errors raise MpsError, which keeps the gRPC status code. Every call that names a hierarchy
+carries it as `mps-hierarchy` metadata, so that a router in front of several replicas (nginx,
+`hash $http_mps_hierarchy consistent`) sends a model's calls to one replica.
 """
 
 from __future__ import annotations
@@ -18,6 +20,15 @@ from ._pb import health_pb2, health_pb2_grpc, mps_pb2, mps_pb2_grpc
 
 #: Upload slice size: well under the server's message limit (--max-message-mb, default 4 MiB).
 UPLOAD_CHUNK_BYTES = 1 << 20
+
+#: The call metadata naming the hierarchy a call is about (for routing to its replica).
+HIERARCHY_HEADER = "mps-hierarchy"
+
+
+def _routing(request) -> tuple:
+    """The metadata of a call with `request`: its hierarchy id, when it names one."""
+    id = getattr(request, "id", "")
+    return ((HIERARCHY_HEADER, id),) if id else ()
 
 _SCALING = {
     "none": mps_pb2.DETAIL_SCALING_NONE,
@@ -149,7 +160,8 @@ class Client:
 
     def _call(self, method, request, timeout: Optional[float] = None):
         try:
-            return method(request, timeout=timeout or self.timeout, metadata=self._metadata)
+            return method(request, timeout=timeout or self.timeout,
+                          metadata=self._metadata + _routing(request))
         except grpc.RpcError as e:
             raise MpsError.from_rpc(e) from None
 
@@ -196,7 +208,8 @@ class Client:
         try:
             for message in self.stub.Analyze(mps_pb2.AnalyzeRequest(id=id, options=options),
                                              timeout=timeout or self.timeout,
-                                             metadata=self._metadata):
+                                             metadata=self._metadata +
+                                             ((HIERARCHY_HEADER, id),)):
                 if message.HasField("progress") and progress is not None:
                     progress(message.progress)
                 elif message.HasField("summary"):
@@ -260,7 +273,7 @@ class Client:
         if target is not None:
             request.target_level = target
         call = self.stub.StreamLevels(request, timeout=timeout or self.timeout,
-                                      metadata=self._metadata)
+                                      metadata=self._metadata + ((HIERARCHY_HEADER, id),))
         try:
             yield from _assemble(call)
         except grpc.RpcError as e:
