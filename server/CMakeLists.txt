@@ -23,3 +23,10 @@ target_link_libraries(mps-service-bench PRIVATE mps_server_lib draco::draco CLI1
                                                 Threads::Threads)
 target_compile_definitions(mps-service-bench PRIVATE
   MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")
+
+# mps-load: concurrent clients mixing every call against one mps-server (issue 17 §3); it starts
+# the mps-server beside it unless given --server.
+add_executable(mps-load bench/load.cpp)
+target_link_libraries(mps-load PRIVATE mps_client_lib mps_wire mps_proto CLI11::CLI11
+                                       Threads::Threads)
+add_dependencies(mps-load mps-server)
