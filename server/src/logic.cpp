@@ -577,6 +577,7 @@ void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis
   out->set_id(view.id);
   out->set_name(view.name);
   out->set_version(view.snapshot.version);
+  if (!view.input) return;  // a stored hierarchy that cannot be read (List shows it all the same)
   out->set_input_points(view.input->size());
   out->set_input_has_normals(view.input->has_normals());
   out->set_held_bytes(view.held_bytes);

@@ -161,7 +161,7 @@ int main(int argc, char** argv) {
   try {
     registry_holder = std::make_unique<mps::server::Registry>(limits, store.get());
   } catch (const std::exception& e) {
-    std::cerr << "mps-server: cannot read the store: " << e.what() << "\n";
+    std::cerr << "mps-server: cannot read the store " << store_url << ": " << e.what() << "\n";
     return 1;
   }
   mps::server::Registry& registry = *registry_holder;

@@ -144,8 +144,20 @@ Registry::Registry(Limits limits, Store* store) : Registry(limits) {
 void Registry::load(Entry& entry) const {
   if (entry.loaded) return;
   // Under the registry's lock: simple, and a first read costs one decode and one synthesis.
-  auto input = std::make_shared<const PointSet>(store_->load_input(entry.view.id));
-  std::optional<StoredVersion> latest = store_->load_latest(entry.view.id);
+  std::shared_ptr<const PointSet> input;
+  std::optional<StoredVersion> latest;
+  try {
+    input = std::make_shared<const PointSet>(store_->load_input(entry.view.id));
+    latest = store_->load_latest(entry.view.id);
+  } catch (const std::exception& e) {
+    // A checksum, SQLite or a decoder refused what the file holds: this hierarchy is lost (and
+    // stays listed, so that it can be deleted); the others are served as before.
+    std::string why = e.what();
+    if (why.rfind("store: ", 0) == 0) why.erase(0, 7);
+    throw ServiceError(grpc::StatusCode::DATA_LOSS,
+                       "hierarchy '" + entry.view.id + "' cannot be read from the store: " + why,
+                       error_info(v1::ErrorInfo::SERVER_ERROR, entry.view.id));
+  }
   entry.view.input = input;
   entry.input_bytes = budget_.adopt(input_bytes(*input));
   entry.view.held_bytes = entry.input_bytes.bytes();
@@ -217,7 +229,11 @@ std::vector<EntryView> Registry::list() const {
   std::lock_guard lock(mutex_);
   std::vector<const Entry*> ordered;
   for (auto& [id, e] : entries_) {
-    load(e);
+    try {
+      load(e);
+    } catch (const ServiceError&) {
+      // Listed unreadable (no input, no levels); Info and every other call answer DATA_LOSS.
+    }
     ordered.push_back(&e);
   }
   std::sort(ordered.begin(), ordered.end(),

@@ -11,6 +11,7 @@
 #include "mps/v1/mps.pb.h"
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
+#include "sealed.h"
 
 namespace mps::server {
 namespace {
@@ -202,6 +203,17 @@ class SqliteStore final : public Store {
       throw StoreError("store: cannot open " + path + ": " + why);
     }
     sqlite3_busy_timeout(db_, 5000);
+    try {
+      create_tables();
+    } catch (const StoreError& e) {
+      // "file is not a database", "database disk image is malformed": say which file.
+      sqlite3_close(db_);
+      std::string why = e.what();
+      if (why.rfind("store: ", 0) == 0) why.erase(0, 7);
+      throw StoreError("store: cannot open " + path + ": " + why);
+    }
+  }
+  void create_tables() {
     // WAL: a commit is one append to the log; synchronous=FULL: fsync'd before COMMIT returns,
     // so an acknowledged change survives kill -9 and power loss.
     exec("PRAGMA journal_mode=WAL");
@@ -240,7 +252,7 @@ class SqliteStore final : public Store {
         .bind(1, entry.id)
         .bind(2, entry.order)
         .bind(3, entry.name)
-        .blob(4, bytes)
+        .blob(4, seal(bytes))
         .step();
     Statement(db_,
               "INSERT INTO counters(name, value) VALUES('last_order', ?) "
@@ -260,11 +272,11 @@ class SqliteStore final : public Store {
     Statement s(db_, "INSERT INTO versions(id, version, structure, state) VALUES(?, ?, ?, ?)");
     s.bind(1, id).bind(2, version);
     if (analysed) {
-      s.blob(3, structure);
+      s.blob(3, seal(structure));
     } else {
       s.null(3);
     }
-    s.blob(4, state).step();
+    s.blob(4, seal(state)).step();
     t.commit();
   }
 
@@ -281,7 +293,7 @@ class SqliteStore final : public Store {
     Statement s(db_, "SELECT input FROM hierarchies WHERE id = ?");
     s.bind(1, id);
     if (!s.step()) throw StoreError("store: no hierarchy '" + id + "'");
-    return wire::decode_points(s.text(0));
+    return wire::decode_points(unseal(s.text(0), "the input of '" + id + "'"));
   }
 
   std::optional<StoredVersion> load_latest(const std::string& id) override {
@@ -304,11 +316,14 @@ class SqliteStore final : public Store {
       structure = analysed.text(0);
     }
     SynthesisOptions synthesis;
-    auto hierarchy = decode_hierarchy(structure, &synthesis);
+    auto hierarchy = decode_hierarchy(
+        std::string(unseal(structure, "the analysis of '" + id + "'")), &synthesis);
     StoredVersion out;
     out.version = version;
     out.model = std::make_shared<const Model>(
-        decode_version_state(state, std::move(hierarchy), std::move(synthesis)));
+        decode_version_state(std::string(unseal(state, "version " + std::to_string(version) +
+                                                            " of '" + id + "'")),
+                             std::move(hierarchy), std::move(synthesis)));
     return out;
   }
 

@@ -33,3 +33,10 @@ add_dependencies(hardening_test mps mps-server)
 target_compile_definitions(hardening_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 17 §3: the SQLite store under kill -9 at random moments, corrupt and truncated files.
+mps_service_test(durability_test mps_server_lib mps_wire)
+add_dependencies(durability_test mps-server)
+target_compile_definitions(durability_test PRIVATE
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")

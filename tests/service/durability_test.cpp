@@ -1,0 +1,664 @@
+// The SQLite store under faults (issue 17 §3): kill -9 at random moments of a stream of writes,
+// and store files corrupted or truncated on disk. The real mps-server binary on loopback, called
+// through the generated stub; the sealed-record checks without a network.
+
+#include <grpcpp/grpcpp.h>
+#include <gtest/gtest.h>
+#include <sqlite3.h>
+
+#include <algorithm>
+#include <atomic>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <mutex>
+#include <random>
+#include <shared_mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "calls.h"
+#include "harness.h"
+#include "logic.h"
+#include "mps/wire/convert.h"
+#include "registry.h"
+#include "sealed.h"
+#include "shapes.h"
+#include "store.h"
+
+namespace mps::server {
+namespace {
+
+namespace fs = std::filesystem;
+using test::Calls;
+
+v1::EditRequest translation(const std::string& id, double dx) {
+  v1::EditRequest edit;
+  edit.set_id(id);
+  edit.mutable_affine()->set_level(0);
+  Affine3x4 m = identity_affine();
+  m(0, 3) = dx;
+  wire::to_proto(m, edit.mutable_affine()->mutable_transform());
+  return edit;
+}
+
+v1::EditRequest band_scaling(const std::string& id, double factor) {
+  v1::EditRequest edit;
+  edit.set_id(id);
+  edit.mutable_band_scaling()->add_factors(factor);
+  edit.mutable_band_scaling()->add_factors(1 / factor);
+  return edit;
+}
+
+std::string code_name(grpc::StatusCode code) { return std::to_string(int(code)); }
+
+// --- sealed records ------------------------------------------------------------------------------
+
+TEST(SealedRecords, RoundTripAndEveryChangedByteIsCaught) {
+  std::mt19937_64 rng(11);
+  std::string bytes(1000, '\0');
+  for (char& c : bytes) c = char(rng());
+  const std::string record = seal(bytes);
+  EXPECT_EQ(unseal(record, "r"), bytes);
+  EXPECT_EQ(unseal(seal(""), "r"), "");
+  for (std::size_t i = 5; i < record.size(); ++i) {
+    std::string changed = record;
+    changed[i] = char(changed[i] ^ (1 << (i % 8)));
+    EXPECT_THROW(unseal(changed, "r"), StoreError) << "byte " << i;
+  }
+  EXPECT_THROW(unseal(record.substr(0, record.size() - 1), "r"), StoreError);
+  EXPECT_THROW(unseal(record.substr(0, 9), "r"), StoreError);
+  // Records written before sealing pass as they are (their own magic word is checked later).
+  EXPECT_EQ(unseal("MPSH1...", "r"), "MPSH1...");
+  try {
+    unseal(record.substr(0, 500), "the input of 'h3'");
+    ADD_FAILURE() << "a truncated record was read";
+  } catch (const StoreError& e) {
+    EXPECT_NE(std::string(e.what()).find("the input of 'h3'"), std::string::npos) << e.what();
+  }
+}
+
+// --- helpers for store files ---------------------------------------------------------------------
+
+// Opens `path` with SQLite, folds the WAL into the file and closes it, so that what the server
+// committed is in the main file alone (and the file can be edited or truncated).
+void checkpoint(const fs::path& path) {
+  sqlite3* db = nullptr;
+  ASSERT_EQ(sqlite3_open(path.c_str(), &db), SQLITE_OK);
+  ASSERT_EQ(sqlite3_exec(db, "PRAGMA wal_checkpoint(TRUNCATE)", nullptr, nullptr, nullptr),
+            SQLITE_OK);
+  sqlite3_close(db);
+  fs::remove(path.string() + "-wal");
+  fs::remove(path.string() + "-shm");
+}
+
+// Overwrites 16 bytes in the middle of one row's blob, or cuts the blob to half its length,
+// through SQLite (the file stays a valid database: only the payload changes, as a bad sector, a
+// stray write or a torn one would change it).
+void corrupt_blob(const fs::path& path, const std::string& table, const std::string& column,
+                  const std::string& where, bool shorten = false) {
+  sqlite3* db = nullptr;
+  ASSERT_EQ(sqlite3_open(path.c_str(), &db), SQLITE_OK);
+  sqlite3_stmt* stmt = nullptr;
+  const std::string sql =
+      "SELECT rowid, length(" + column + ") FROM " + table + " WHERE " + where;
+  ASSERT_EQ(sqlite3_prepare_v2(db, sql.c_str(), -1, &stmt, nullptr), SQLITE_OK) << sql;
+  ASSERT_EQ(sqlite3_step(stmt), SQLITE_ROW) << sql;
+  const sqlite3_int64 rowid = sqlite3_column_int64(stmt, 0);
+  const int length = sqlite3_column_int(stmt, 1);
+  sqlite3_finalize(stmt);
+  ASSERT_GT(length, 64);
+  if (shorten) {
+    const std::string update = "UPDATE " + table + " SET " + column + " = substr(" + column +
+                               ", 1, " + std::to_string(length / 2) + ") WHERE rowid = " +
+                               std::to_string(rowid);
+    ASSERT_EQ(sqlite3_exec(db, update.c_str(), nullptr, nullptr, nullptr), SQLITE_OK) << update;
+    sqlite3_close(db);
+    return;
+  }
+  sqlite3_blob* blob = nullptr;
+  ASSERT_EQ(sqlite3_blob_open(db, "main", table.c_str(), column.c_str(), rowid, 1, &blob),
+            SQLITE_OK);
+  const std::string garbage(16, '\x5a');
+  ASSERT_EQ(sqlite3_blob_write(blob, garbage.data(), int(garbage.size()), length / 2), SQLITE_OK);
+  sqlite3_blob_close(blob);
+  sqlite3_close(db);
+}
+
+// The code and message of a status, for assertions that print both.
+std::string describe(const grpc::Status& s) {
+  return code_name(s.error_code()) + " " + s.error_message();
+}
+
+// --- corrupt and truncated files -----------------------------------------------------------------
+
+// Two analysed hierarchies, the first edited once: "hurt" is h1, "kept" is h2.
+struct Stored {
+  std::string hurt, kept;
+  std::string kept_levels;  // h2's lossless levels
+  std::string hurt_levels;
+};
+
+Stored make_store(const fs::path& dir, const fs::path& db) {
+  Stored out;
+  test::Server server(dir, {"--store", "sqlite:" + db.string()}, "make");
+  Calls calls(server.address());
+  EXPECT_TRUE(calls.upload(test::height_field(40, 0.1), "hurt", &out.hurt).ok());
+  EXPECT_TRUE(calls.analyze(out.hurt).ok());
+  EXPECT_TRUE(calls.edit(translation(out.hurt, 0.1)).ok());
+  EXPECT_TRUE(calls.upload(test::sphere(1500), "kept", &out.kept).ok());
+  EXPECT_TRUE(calls.analyze(out.kept).ok());
+  EXPECT_TRUE(calls.lossless(out.kept, &out.kept_levels).ok());
+  EXPECT_TRUE(calls.lossless(out.hurt, &out.hurt_levels).ok());
+  EXPECT_EQ(server.stop(), 0);
+  return out;
+}
+
+// One row's payload overwritten on disk: that hierarchy answers DATA_LOSS, naming itself and the
+// damage, on every call that reads it; List still shows it (so it can be deleted), and every
+// other hierarchy serves as before, bit for bit, as do new uploads and analyses.
+TEST(CorruptStore, AnOverwrittenPayloadIsDataLossForThatHierarchyAlone) {
+  struct Case {
+    const char* table;
+    const char* column;
+    const char* where;
+    bool shorten = false;
+  };
+  const std::vector<Case> cases = {
+      {"hierarchies", "input", "id = 'h1'"},
+      {"versions", "structure", "id = 'h1' AND structure IS NOT NULL"},
+      {"versions", "state", "id = 'h1' ORDER BY version DESC LIMIT 1"},
+      {"versions", "state", "id = 'h1' ORDER BY version DESC LIMIT 1", true},
+  };
+  const fs::path dir = test::scratch_dir("corrupt");
+  const fs::path pristine = dir / "pristine.db";
+  const Stored stored = make_store(dir, pristine);
+  ASSERT_EQ(stored.hurt, "h1");
+  checkpoint(pristine);
+  for (const Case& c : cases) {
+    const std::string name =
+        std::string(c.table) + "." + c.column + (c.shorten ? " cut short" : " overwritten");
+    SCOPED_TRACE(name);
+    const fs::path db = dir / "mps.db";
+    for (const char* suffix : {"", "-wal", "-shm"}) fs::remove(db.string() + suffix);
+    fs::copy_file(pristine, db);
+    corrupt_blob(db, c.table, c.column, c.where, c.shorten);
+
+    test::Server server(dir, {"--store", "sqlite:" + db.string()}, "after");
+    Calls calls(server.address());
+    v1::ListResponse list;
+    ASSERT_TRUE(calls.list(&list).ok());
+    ASSERT_EQ(list.hierarchies_size(), 2);
+    EXPECT_EQ(list.hierarchies(0).id(), stored.hurt);
+
+    v1::HierarchyInfo info;
+    const grpc::Status s = calls.info(stored.hurt, &info);
+    EXPECT_EQ(s.error_code(), grpc::StatusCode::DATA_LOSS) << describe(s);
+    EXPECT_NE(s.error_message().find("'h1'"), std::string::npos) << s.error_message();
+    EXPECT_NE(s.error_message().find("corrupt"), std::string::npos) << s.error_message();
+    std::cerr << name << ": " << s.error_message() << "\n";
+    std::string levels;
+    EXPECT_EQ(calls.lossless(stored.hurt, &levels).error_code(), grpc::StatusCode::DATA_LOSS);
+    EXPECT_EQ(calls.edit(band_scaling(stored.hurt, 2)).error_code(),
+              grpc::StatusCode::DATA_LOSS);
+    EXPECT_EQ(calls.analyze(stored.hurt).error_code(), grpc::StatusCode::DATA_LOSS);
+
+    ASSERT_TRUE(calls.info(stored.kept, &info).ok());
+    EXPECT_EQ(info.version(), 1u);
+    ASSERT_TRUE(calls.lossless(stored.kept, &levels).ok());
+    EXPECT_TRUE(levels == stored.kept_levels);
+    std::string fresh;
+    ASSERT_TRUE(calls.upload(test::sphere(1500), "fresh", &fresh).ok());
+    EXPECT_TRUE(calls.analyze(fresh).ok());
+    // The lost hierarchy can be deleted; the server is still up and answering.
+    EXPECT_TRUE(calls.remove(stored.hurt).ok());
+    ASSERT_TRUE(calls.list(&list).ok());
+    EXPECT_EQ(list.hierarchies_size(), 2);
+    EXPECT_EQ(server.stop(), 0);
+  }
+}
+
+// The same in-process, through the registry alone: the DATA_LOSS status carries an ErrorInfo
+// naming the hierarchy.
+TEST(CorruptStore, TheRegistryAnswersDataLossWithTheHierarchyInItsErrorInfo) {
+  const fs::path dir = test::scratch_dir("corrupt-registry");
+  const fs::path db = dir / "mps.db";
+  {
+    const auto store = open_store("sqlite:" + db.string());
+    Registry registry(Limits{}, store.get());
+    registry.add("a", test::sphere(300));
+    registry.add("b", test::sphere(400));
+  }
+  checkpoint(db);
+  corrupt_blob(db, "hierarchies", "input", "id = 'h2'");
+  const auto store = open_store("sqlite:" + db.string());
+  Registry registry(Limits{}, store.get());
+  EXPECT_EQ(registry.view("h1").input->size(), 300u);
+  try {
+    registry.view("h2");
+    ADD_FAILURE() << "a corrupt input was read";
+  } catch (const ServiceError& e) {
+    EXPECT_EQ(e.code(), grpc::StatusCode::DATA_LOSS);
+    EXPECT_EQ(e.info().id(), "h2");
+    EXPECT_EQ(e.info().reason(), v1::ErrorInfo::SERVER_ERROR);
+  }
+  const std::vector<EntryView> list = registry.list();
+  ASSERT_EQ(list.size(), 2u);
+  EXPECT_EQ(list[1].input, nullptr);  // listed, unreadable
+  v1::HierarchyInfo info;
+  fill_info(list[1], &info, false);
+  EXPECT_EQ(info.id(), "h2");
+}
+
+// A store file cut short. With its write-ahead log gone (a clean stop folds it in), SQLite finds
+// the file shorter than its header says and refuses the whole database: mps-server exits 2 naming
+// the file. With the log of a killed server beside it, the log's pages read as before and the
+// pages cut from the file as corrupt: the hierarchies on them answer DATA_LOSS, the others serve
+// bit for bit. The server never crashes, and a started server keeps answering.
+TEST(CorruptStore, ATruncatedFileIsRefusedOrLosesTheHierarchiesOnTheLostPages) {
+  const fs::path dir = test::scratch_dir("truncated");
+  const fs::path pristine = dir / "pristine.db";
+  const Stored stored = make_store(dir, pristine);
+  checkpoint(pristine);
+  const auto size = fs::file_size(pristine);
+  const auto cut = [&](const fs::path& db, double keep) {
+    fs::resize_file(db, std::uintmax_t(double(size) * keep) / 4096 * 4096);
+  };
+  const auto copy = [&](const fs::path& from, const fs::path& to) {
+    for (const char* suffix : {"", "-wal"}) {
+      fs::remove(to.string() + suffix);
+      if (fs::exists(from.string() + suffix)) fs::copy_file(from.string() + suffix, to.string() + suffix);
+    }
+    fs::remove(to.string() + "-shm");
+  };
+  const std::vector<double> keeps = {0.9, 0.7, 0.5, 0.3, 0.1};
+
+  // No log: refused at start, with the reason.
+  for (const double keep : keeps) {
+    SCOPED_TRACE("no log, kept " + std::to_string(keep));
+    const fs::path db = dir / "cut.db";
+    copy(pristine, db);
+    cut(db, keep);
+    test::Child server({MPS_SERVER_BIN, "--listen", "127.0.0.1:0", "--store", "sqlite:" + db.string()},
+                       (dir / "cut.out").string(), (dir / "cut.err").string());
+    const int status = server.wait();
+    const std::string err = test::slurp((dir / "cut.err").string());
+    EXPECT_EQ(status, 2) << err;
+    EXPECT_NE(err.find("cut.db"), std::string::npos) << err;
+    EXPECT_NE(err.find("malformed"), std::string::npos) << err;
+  }
+
+  // A third hierarchy written, then kill -9: its pages and the tables' newest pages are in the log.
+  const fs::path crashed = dir / "crashed.db";
+  copy(pristine, crashed);
+  std::string third, third_levels;
+  {
+    test::Server server(dir, {"--store", "sqlite:" + crashed.string()}, "third");
+    Calls calls(server.address());
+    ASSERT_TRUE(calls.upload(test::sphere(1500), "third", &third).ok());
+    ASSERT_TRUE(calls.analyze(third).ok());
+    ASSERT_TRUE(calls.lossless(third, &third_levels).ok());
+    server.process().signal(SIGKILL);
+    server.process().wait();
+  }
+  ASSERT_TRUE(fs::exists(crashed.string() + "-wal"));
+  const std::vector<std::pair<std::string, std::string>> references = {
+      {stored.hurt, stored.hurt_levels}, {stored.kept, stored.kept_levels}, {third, third_levels}};
+  int refused = 0, served = 0, lost = 0, partial = 0;
+  for (const double keep : keeps) {
+    SCOPED_TRACE("with the log, kept " + std::to_string(keep));
+    const fs::path db = dir / "cut.db";
+    copy(crashed, db);
+    cut(db, keep);
+    std::unique_ptr<test::Server> server;
+    try {
+      server = std::make_unique<test::Server>(
+          dir, std::vector<std::string>{"--store", "sqlite:" + db.string()}, "cut");
+    } catch (const std::runtime_error& e) {
+      // Exited before listening: with a reason, not a signal.
+      const std::string why = e.what();
+      EXPECT_NE(why.find("cut.db"), std::string::npos) << why;
+      ++refused;
+      continue;
+    }
+    Calls calls(server->address());
+    v1::ListResponse list;
+    const grpc::Status listed = calls.list(&list);
+    EXPECT_TRUE(listed.ok()) << describe(listed);
+    int here_lost = 0, here_served = 0;
+    for (const auto& [id, reference] : references) {
+      std::string levels;
+      const grpc::Status s = calls.lossless(id, &levels);
+      if (s.ok()) {
+        EXPECT_TRUE(levels == reference) << id << " served other levels";
+        ++here_served;
+      } else {
+        EXPECT_EQ(s.error_code(), grpc::StatusCode::DATA_LOSS) << id << ": " << describe(s);
+        EXPECT_NE(s.error_message().find("'" + id + "'"), std::string::npos) << s.error_message();
+        ++here_lost;
+      }
+    }
+    v1::HierarchyInfo info;
+    const grpc::Status alive = calls.info(third, &info);
+    EXPECT_NE(alive.error_code(), grpc::StatusCode::UNAVAILABLE) << "the server is gone";
+    std::cerr << "kept " << keep << " of the file, with the log: " << here_served << " served, "
+              << here_lost << " DATA_LOSS\n";
+    served += here_served;
+    lost += here_lost;
+    partial += here_lost > 0 && here_served > 0;
+    EXPECT_EQ(server->stop(), 0);
+  }
+  std::cerr << "truncations with the log: " << refused << " refused at start, " << served
+            << " hierarchies served bit for bit, " << lost << " answered DATA_LOSS, " << partial
+            << " cuts lost some hierarchies and served the others\n";
+  EXPECT_GT(lost, 0);
+}
+
+// A file that is no SQLite database at all: mps-server exits 2 before it listens, naming the path
+// and the reason.
+TEST(CorruptStore, AnUnreadableDatabaseIsAClearStartUpError) {
+  const fs::path dir = test::scratch_dir("unreadable");
+  const fs::path db = dir / "garbage.db";
+  {
+    std::mt19937_64 rng(5);
+    std::ofstream out(db, std::ios::binary);
+    for (int i = 0; i < 8192; ++i) out.put(char(rng()));
+  }
+  // Also a real store whose first page (the schema) is overwritten after the header.
+  const fs::path damaged = dir / "schema.db";
+  make_store(dir, damaged);
+  checkpoint(damaged);
+  {
+    std::fstream f(damaged, std::ios::binary | std::ios::in | std::ios::out);
+    f.seekp(100);
+    for (int i = 100; i < 4096; ++i) f.put('\x5a');
+  }
+  for (const fs::path& path : {db, damaged, dir / "no-such-folder" / "mps.db"}) {
+    SCOPED_TRACE(path.string());
+    test::Child server({MPS_SERVER_BIN, "--listen", "127.0.0.1:0", "--store",
+                        "sqlite:" + path.string()},
+                       (dir / "out").string(), (dir / "err").string());
+    const int status = server.wait();
+    const std::string err = test::slurp((dir / "err").string());
+    EXPECT_TRUE(status == 1 || status == 2) << status << " " << err;
+    EXPECT_NE(err.find(path.filename().string()), std::string::npos) << err;
+    EXPECT_EQ(test::slurp((dir / "out").string()).find("listening"), std::string::npos);
+    std::cerr << path.filename() << ": exit " << status << ", " << err;
+  }
+}
+
+// --- kill -9 at random moments ------------------------------------------------------------------
+
+// What one writer was told (acknowledged) about one hierarchy.
+struct Held {
+  std::string id;
+  std::string name;
+  std::size_t points = 0;
+  std::uint64_t version = 0;  // last acknowledged version (0: not analysed)
+  std::string levels;         // its lossless levels, fetched right after the acknowledgement
+  bool levels_known = false;
+  bool deleted = false;       // a Delete was acknowledged
+  // A call in flight when the server died: its change may or may not have happened.
+  enum class Pending { kNone, kWrite, kDelete } pending = Pending::kNone;
+};
+
+struct Ledger {
+  std::vector<Held> held;
+  // Uploads in flight at the kill (name -> points): they may have become hierarchies.
+  std::map<std::string, std::size_t> pending_uploads;
+  std::uint64_t acked_uploads = 0, acked_analyses = 0, acked_edits = 0, acked_deletes = 0;
+  std::uint64_t landed_unacked = 0;  // writes in flight at a kill found done after the restart
+  std::uint64_t references_missed = 0;  // acknowledged just before a kill, levels not fetched
+};
+
+// One writer: uploads, analyses, edits and deletes its own hierarchies until the server dies.
+// `window` is held (shared) from an acknowledgement until its levels are fetched, so that the
+// killer (exclusive) never lands between the two; it lands anywhere else, mid-write included.
+class Writer {
+ public:
+  Writer(int index, std::uint64_t seed) : index_(index), rng_(seed) {}
+
+  void run(const std::string& address, std::shared_mutex& window, const std::atomic<bool>& killed,
+           std::vector<std::string>* faults) {
+    Calls calls(address, 20);
+    for (;;) {
+      std::vector<std::size_t> live;
+      for (std::size_t i = 0; i < ledger_.held.size(); ++i) {
+        if (!ledger_.held[i].deleted) live.push_back(i);
+      }
+      const auto failed = [&](const grpc::Status& s, const std::string& what) {
+        if (!killed.load()) faults->push_back(what + " failed while the server ran: " + describe(s));
+      };
+      const unsigned r = unsigned(rng_() % 10);
+      if (live.size() < 2 || (r < 2 && live.size() < 5)) {
+        Held h;
+        h.name = "w" + std::to_string(index_) + "-" + std::to_string(uploads_++);
+        const PointSet points = test::height_field(45 + rng_() % 15, 0.1, 3, rng_());
+        h.points = points.size();
+        ledger_.pending_uploads[h.name] = h.points;
+        const grpc::Status s = calls.upload(points, h.name, &h.id);
+        if (!s.ok()) return failed(s, "upload " + h.name);
+        std::shared_lock lock(window);
+        ledger_.pending_uploads.erase(h.name);
+        ledger_.held.push_back(h);
+        ++ledger_.acked_uploads;
+        continue;
+      }
+      Held& h = ledger_.held[live[rng_() % live.size()]];
+      if (r == 9 && live.size() > 3) {
+        h.pending = Held::Pending::kDelete;
+        const grpc::Status s = calls.remove(h.id);
+        if (!s.ok()) return failed(s, "delete " + h.id);
+        h.deleted = true;
+        h.pending = Held::Pending::kNone;
+        ++ledger_.acked_deletes;
+        continue;
+      }
+      const bool analysis = h.version == 0 || r < 4;
+      std::uint64_t version = 0;
+      h.pending = Held::Pending::kWrite;
+      const grpc::Status s =
+          analysis ? calls.analyze(h.id, &version)
+                   : calls.edit(r % 2 == 0 ? translation(h.id, 0.01 * double(1 + rng_() % 9))
+                                           : band_scaling(h.id, 1.1 + 0.1 * double(rng_() % 9)),
+                                &version);
+      if (!s.ok()) return failed(s, (analysis ? "analysis of " : "edit of ") + h.id);
+      std::shared_lock lock(window);
+      h.pending = Held::Pending::kNone;
+      if (version == h.version) continue;  // an edit that moved nothing
+      if (version != h.version + 1) {
+        faults->push_back(h.id + ": acknowledged version " + std::to_string(version) +
+                          " after " + std::to_string(h.version));
+      }
+      h.version = version;
+      h.levels_known = false;
+      ++(analysis ? ledger_.acked_analyses : ledger_.acked_edits);
+      if (killed.load()) {
+        // The kill came between the answer and this lock: acknowledged, levels not fetched (the
+        // restart's levels become the reference, the version is still checked).
+        ++ledger_.references_missed;
+        return;
+      }
+      const grpc::Status fetched = calls.lossless(h.id, &h.levels);
+      if (!fetched.ok()) return failed(fetched, "the levels of " + h.id);
+      h.levels_known = true;
+    }
+  }
+
+  Ledger& ledger() { return ledger_; }
+
+ private:
+  int index_;
+  std::mt19937_64 rng_;
+  Ledger ledger_;
+  int uploads_ = 0;
+};
+
+// After a restart: everything acknowledged is there, bit for bit; what was in flight is there
+// whole or not at all. Adopts what landed, so that the next round holds it to the same rule.
+void verify(Calls& calls, std::vector<Writer>& writers, std::vector<std::string>* faults) {
+  v1::ListResponse list;
+  const grpc::Status listed = calls.list(&list);
+  if (!listed.ok()) return faults->push_back("List failed: " + describe(listed));
+  std::map<std::string, const v1::HierarchyInfo*> present;
+  for (const v1::HierarchyInfo& h : list.hierarchies()) present[h.id()] = &h;
+  std::map<std::string, bool> claimed;
+  for (Writer& writer : writers) {
+    Ledger& ledger = writer.ledger();
+    for (Held& h : ledger.held) {
+      if (h.deleted) {
+        if (present.count(h.id)) faults->push_back(h.id + ": deleted, back after the restart");
+        continue;
+      }
+      claimed[h.id] = true;
+      const bool in_flight = h.pending != Held::Pending::kNone;
+      const auto it = present.find(h.id);
+      if (it == present.end()) {
+        if (h.pending == Held::Pending::kDelete) {
+          h.deleted = true;  // the delete landed
+          ++ledger.landed_unacked;
+        } else {
+          faults->push_back(h.id + ": acknowledged, missing after the restart");
+        }
+        h.pending = Held::Pending::kNone;
+        continue;
+      }
+      const v1::HierarchyInfo& info = *it->second;
+      if (info.name() != h.name || info.input_points() != h.points) {
+        faults->push_back(h.id + ": restored with another name or input");
+      }
+      const std::uint64_t version = info.version();
+      const bool landed = h.pending == Held::Pending::kWrite && version == h.version + 1;
+      if (version != h.version && !landed) {
+        faults->push_back(h.id + ": version " + std::to_string(version) + " after the restart, " +
+                          std::to_string(h.version) + " acknowledged" +
+                          (in_flight ? " (a write in flight)" : ""));
+      }
+      h.pending = Held::Pending::kNone;
+      if (version == 0) continue;
+      std::string levels;
+      std::uint64_t streamed = 0;
+      const grpc::Status s = calls.lossless(h.id, &levels, &streamed);
+      if (!s.ok()) {
+        faults->push_back(h.id + ": version " + std::to_string(version) +
+                          " unreadable after the restart: " + describe(s));
+        continue;
+      }
+      if (landed) {
+        h.version = version;
+        h.levels = levels;
+        h.levels_known = true;
+        ++ledger.landed_unacked;
+      } else if (h.levels_known && levels != h.levels) {
+        faults->push_back(h.id + ": version " + std::to_string(version) +
+                          " streams other bytes than when it was acknowledged");
+      } else if (!h.levels_known) {
+        h.levels = levels;
+        h.levels_known = true;
+      }
+    }
+  }
+  // Hierarchies nobody was told of: uploads in flight at the kill, whole (their name and size).
+  for (const auto& [id, info] : present) {
+    if (claimed.count(id)) continue;
+    bool adopted = false;
+    for (Writer& writer : writers) {
+      Ledger& ledger = writer.ledger();
+      const auto it = ledger.pending_uploads.find(info->name());
+      if (it == ledger.pending_uploads.end()) continue;
+      if (info->input_points() != it->second || info->version() != 0) {
+        faults->push_back(id + ": an upload in flight restored half (" +
+                          std::to_string(info->input_points()) + " points, version " +
+                          std::to_string(info->version()) + ")");
+      }
+      Held h;
+      h.id = id;
+      h.name = info->name();
+      h.points = it->second;
+      ledger.held.push_back(h);
+      ledger.pending_uploads.erase(it);
+      ++ledger.landed_unacked;
+      adopted = true;
+      break;
+    }
+    if (!adopted) faults->push_back(id + " (" + info->name() + "): nobody uploaded it");
+  }
+  for (Writer& writer : writers) writer.ledger().pending_uploads.clear();
+}
+
+// Uploads, analyses, edits and deletes from two writers against `mps-server --store sqlite:PATH`,
+// kill -9 at a random moment (fixed seed), restart on the same file, check, 25 times.
+TEST(CrashLoop, EveryAcknowledgedWriteSurvivesKill9AndNothingIsHalfWritten) {
+  constexpr int kKills = 25;
+  const fs::path dir = test::scratch_dir("crash-loop");
+  const std::vector<std::string> flags = {"--store", "sqlite:" + (dir / "mps.db").string(),
+                                          "--grace", "0.2"};
+  std::mt19937_64 rng(2026);
+  std::vector<Writer> writers;
+  for (int w = 0; w < 2; ++w) writers.emplace_back(w, 100 + std::uint64_t(w));
+  std::vector<std::string> faults;
+  std::map<std::string, std::string> names;  // every id ever handed out -> its upload's name
+  int survived = 0;
+  const auto start = std::chrono::steady_clock::now();
+  for (int round = 0; round <= kKills; ++round) {
+    test::Server server(dir, flags, "round-" + std::to_string(round));
+    Calls calls(server.address());
+    const std::size_t before = faults.size();
+    verify(calls, writers, &faults);
+    // Ids are never handed out twice, across restarts too.
+    for (Writer& w : writers) {
+      for (const Held& h : w.ledger().held) {
+        const auto [it, added] = names.emplace(h.id, h.name);
+        if (!added && it->second != h.name) faults.push_back(h.id + ": handed out twice");
+      }
+    }
+    if (round > 0 && faults.size() == before) ++survived;
+    if (round == kKills) break;
+    std::shared_mutex window;
+    std::atomic<bool> killed{false};
+    std::vector<std::vector<std::string>> writer_faults(writers.size());
+    std::vector<std::thread> threads;
+    for (std::size_t w = 0; w < writers.size(); ++w) {
+      threads.emplace_back([&, w] {
+        writers[w].run(server.address(), window, killed, &writer_faults[w]);
+      });
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(40 + rng() % 400));
+    {
+      std::unique_lock lock(window);
+      killed.store(true);
+      server.process().signal(SIGKILL);
+    }
+    for (std::thread& t : threads) t.join();
+    EXPECT_EQ(server.process().wait(), 128 + SIGKILL);
+    for (const auto& f : writer_faults) faults.insert(faults.end(), f.begin(), f.end());
+  }
+  const double seconds =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  Ledger total;
+  std::size_t live = 0;
+  for (Writer& w : writers) {
+    const Ledger& l = w.ledger();
+    total.acked_uploads += l.acked_uploads;
+    total.acked_analyses += l.acked_analyses;
+    total.acked_edits += l.acked_edits;
+    total.acked_deletes += l.acked_deletes;
+    total.landed_unacked += l.landed_unacked;
+    total.references_missed += l.references_missed;
+    for (const Held& h : l.held) live += !h.deleted;
+  }
+  std::cerr << "crash loop: " << survived << " of " << kKills << " kills survived in " << seconds
+            << " s; acknowledged " << total.acked_uploads << " uploads, " << total.acked_analyses
+            << " analyses, " << total.acked_edits << " edits, " << total.acked_deletes
+            << " deletes; " << total.landed_unacked
+            << " writes in flight at a kill were found done; " << total.references_missed
+            << " acknowledged just before a kill; " << live
+            << " hierarchies held at the end\n";
+  for (const std::string& f : faults) ADD_FAILURE() << f;
+  EXPECT_EQ(survived, kKills);
+  EXPECT_GT(total.acked_analyses + total.acked_edits, std::uint64_t(kKills));
+}
+
+}  // namespace
+}  // namespace mps::server
