@@ -40,3 +40,14 @@ add_dependencies(durability_test mps-server)
 target_compile_definitions(durability_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 17 §3: clients killed mid-upload, mid-analysis and mid-stream release what they held.
+add_executable(vanishing_client vanishing_client.cpp)
+target_link_libraries(vanishing_client PRIVATE mps_proto)
+mps_service_test(vanished_client_test mps_server_lib mps_wire)
+add_dependencies(vanished_client_test vanishing_client)
+add_dependencies(service_tests vanishing_client)
+target_compile_definitions(vanished_client_test PRIVATE
+  MPS_VANISHING_CLIENT_BIN="$<TARGET_FILE:vanishing_client>"
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
