@@ -397,6 +397,14 @@ std::string cpu_model() {
   return "unknown";
 }
 
+// The first field of /proc/loadavg (the 1-minute load average), or -1.
+double load_average() {
+  std::ifstream in("/proc/loadavg");
+  double v = -1;
+  in >> v;
+  return v;
+}
+
 double percentile(const std::vector<double>& sorted, double p) {
   if (sorted.empty()) return 0;
   const std::size_t i = std::min(sorted.size() - 1, std::size_t(p * double(sorted.size())));
@@ -478,6 +486,7 @@ int main(int argc, char** argv) {
     }
   }
   const long rss_before_kib = pid > 0 ? proc_status_kib(pid, "VmRSS") : -1;
+  const double load_before = load_average();
 
   std::fprintf(stderr, "mps-load: %d clients for %.1f s against %s...\n", o.clients, o.seconds,
                address.c_str());
@@ -494,6 +503,7 @@ int main(int argc, char** argv) {
   for (std::thread& t : threads) t.join();
   const double elapsed = std::chrono::duration<double>(Clock::now() - start).count();
   const long hwm_kib = pid > 0 ? proc_status_kib(pid, "VmHWM") : -1;
+  const double load_after = load_average();
   int server_exit = -1;
   if (started.pid > 0) server_exit = stop_server(started);
 
@@ -556,7 +566,9 @@ int main(int argc, char** argv) {
           .set("machine", Json::object()
                               .set("nproc", std::thread::hardware_concurrency())
                               .set("cpu", cpu_model())
-                              .set("kernel", un.release))
+                              .set("kernel", un.release)
+                              .set("loadavg_before", load_before)
+                              .set("loadavg_after", load_after))
           .set("clients", o.clients)
           .set("seconds", elapsed)
           .set("server", Json::object()

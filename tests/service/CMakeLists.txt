@@ -51,3 +51,12 @@ target_compile_definitions(vanished_client_test PRIVATE
   MPS_VANISHING_CLIENT_BIN="$<TARGET_FILE:vanishing_client>"
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 17 §3: mps-load for 3 s with 4 clients; only RESOURCE_EXHAUSTED, RSS within the budget.
+mps_service_test(load_smoke_test)
+add_dependencies(load_smoke_test mps-load mps-server)
+add_dependencies(service_tests mps-load)
+target_compile_definitions(load_smoke_test PRIVATE
+  MPS_LOAD_BIN="$<TARGET_FILE:mps-load>"
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
