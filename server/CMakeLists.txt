@@ -7,6 +7,7 @@ add_library(mps_server_lib STATIC
   src/watchdog.cpp
   src/store.cpp
   src/sealed.cpp
+  src/footprint.cpp
 )
 target_include_directories(mps_server_lib PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(mps_server_lib PUBLIC mps_wire mps_proto mps_core gRPC::grpc++

@@ -62,6 +62,8 @@ struct LoadOptions {
   double call_timeout = 60;             ///< deadline of every call, seconds
   std::uint64_t seed = 1;
   std::string json_path;                ///< also write the JSON here
+  /// Relative weights of the operations: stream, fetch, info, edit, upload + analyze + delete.
+  std::vector<double> mix = {30, 15, 25, 15, 15};
 };
 
 // --- what is measured --------------------------------------------------------------------------
@@ -246,8 +248,7 @@ void run_client(const LoadOptions& o, const std::string& address,
                 ClientStats* stats) {
   Caller caller(address, o.call_timeout);
   std::mt19937_64 rng(o.seed * 1000 + std::uint64_t(index));
-  // Weights: stream 30, fetch 15, info 25, edit 15, upload + analyze + delete 15.
-  std::discrete_distribution<int> pick({30, 15, 25, 15, 15});
+  std::discrete_distribution<int> pick(o.mix.begin(), o.mix.end());
   std::uniform_real_distribution<double> unit(0, 1);
   int uploads = 0;
   while (!stop.load()) {
@@ -447,6 +448,11 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--seed", o.seed, "seed of the clients' choices")->capture_default_str();
   app.add_option("--json", o.json_path, "also write the JSON to this file");
+  app.add_option("--mix", o.mix,
+                 "relative weights of stream, fetch, info, edit and upload+analyze+delete")
+      ->delimiter(',')
+      ->expected(5)
+      ->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 
   StartedServer started;
@@ -576,6 +582,12 @@ int main(int argc, char** argv) {
                              .set("started", started.pid > 0)
                              .set("args", args)
                              .set("exit_status", server_exit))
+          .set("mix", Json::object()
+                          .set("stream", o.mix[0])
+                          .set("fetch", o.mix[1])
+                          .set("info", o.mix[2])
+                          .set("edit", o.mix[3])
+                          .set("upload_analyze_delete", o.mix[4]))
           .set("model_points", o.points)
           .set("pool", o.pool)
           .set("calls", calls)

@@ -268,7 +268,12 @@ std::size_t estimated_model_bytes(const PointSet& input) {
   return input.size() * (3 * sizeof(Vec3) / 2 * 2 + 28);
 }
 
-std::size_t estimated_analysis_bytes(const PointSet& input) { return input.size() * 400; }
+std::size_t estimated_analysis_bytes(const PointSet& input) {
+  // Per point, and per analysis the thread it runs on, its OpenMP team and their malloc arenas
+  // (measured with mps-load: 32 concurrent analyses of ~3,000 points held ~1.5 MiB each beyond
+  // 400 bytes a point).
+  return input.size() * 400 + (std::size_t(2) << 20);
+}
 
 AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,
                              const ProgressCallback& progress) {

@@ -27,6 +27,7 @@
 #include <thread>
 
 #include "mps/huge_pages.h"
+#include "footprint.h"
 #include "registry.h"
 #include "service.h"
 #include "store.h"
@@ -202,6 +203,15 @@ int main(int argc, char** argv) {
   if (auto* health = server->GetHealthCheckService()) {
     health->SetServingStatus(mps::v1::Mps::service_full_name(), true);
   }
+  // The budget covers the server itself too: its footprint now, serving nothing yet, is held for
+  // good, and the work is admitted within what is left.
+  const std::size_t footprint = mps::server::resident_bytes();
+  if (footprint >= limits.memory_budget_bytes) {
+    std::cerr << "mps-server: the memory budget of " << budget_mb << " MiB does not cover the "
+              << "server's own footprint of " << ((footprint + (1 << 20) - 1) >> 20) << " MiB\n";
+    return 2;
+  }
+  const auto held_by_the_server = registry.budget().adopt(footprint);
   std::cout << "listening on " << host << ":" << port << std::endl;
 
   const auto grace = std::chrono::milliseconds(std::llround(grace_seconds * 1000));
