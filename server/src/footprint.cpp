@@ -1,8 +1,13 @@
 #include "footprint.h"
 
+#include <malloc.h>
 #include <unistd.h>
 
+#include <algorithm>
+#include <cstdlib>
+#include <cstring>
 #include <fstream>
+#include <thread>
 
 namespace mps::server {
 
@@ -11,6 +16,15 @@ std::size_t resident_bytes() {
   std::size_t size = 0, resident = 0;
   if (!(in >> size >> resident)) return 0;
   return resident * std::size_t(sysconf(_SC_PAGESIZE));
+}
+
+void limit_malloc_arenas() {
+  const char* tunables = std::getenv("GLIBC_TUNABLES");
+  if (std::getenv("MALLOC_ARENA_MAX") != nullptr ||
+      (tunables != nullptr && std::strstr(tunables, "glibc.malloc.arena_max") != nullptr)) {
+    return;
+  }
+  mallopt(M_ARENA_MAX, int(std::max(2u, std::thread::hardware_concurrency())));
 }
 
 }  // namespace mps::server

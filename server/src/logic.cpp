@@ -269,9 +269,9 @@ std::size_t estimated_model_bytes(const PointSet& input) {
 }
 
 std::size_t estimated_analysis_bytes(const PointSet& input) {
-  // Per point, and per analysis the thread it runs on, its OpenMP team and their malloc arenas
-  // (measured with mps-load: 32 concurrent analyses of ~3,000 points held ~1.5 MiB each beyond
-  // 400 bytes a point).
+  // Per point, and per analysis for the threads it runs on (its own and its OpenMP team) and
+  // what the call costs beside (measured with mps-load, 32 clients of ~3,000-point models at a
+  // 48 MiB budget: 1 MiB let the peak RSS reach 50.3 MiB, 2 MiB kept it at 46.4 MiB).
   return input.size() * 400 + (std::size_t(2) << 20);
 }
 

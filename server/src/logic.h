@@ -41,7 +41,7 @@ std::size_t estimated_model_bytes(const PointSet& input);
 /// Working memory an analysis of `input` needs beside its result (for the memory budget): kd-trees,
 /// normals, clusters and every level's scratch. Measured: 452 MiB peak for the 1.1M points of
 /// happy-1m, input and result included; 400 bytes per point covers it. Plus 2 MiB per analysis
-/// (its threads and their allocator arenas, which dominate below ~5,000 points).
+/// for its threads, which matters below ~5,000 points.
 std::size_t estimated_analysis_bytes(const PointSet& input);
 
 struct AnalysisOutcome {
