@@ -412,6 +412,19 @@ struct Ledger {
   std::uint64_t references_missed = 0;  // acknowledged just before a kill, levels not fetched
 };
 
+// How far the writers have come: acknowledged writes, and how long the last one took, so that the
+// killer lands in the middle of the writes whatever this build's speed (ASan: about 5x slower).
+struct Pace {
+  std::atomic<int> acks{0};
+  std::atomic<long> last_us{100'000};
+  void acked(std::chrono::steady_clock::time_point start) {
+    last_us.store(long(std::chrono::duration_cast<std::chrono::microseconds>(
+                           std::chrono::steady_clock::now() - start)
+                           .count()));
+    acks.fetch_add(1);
+  }
+};
+
 // One writer: uploads, analyses, edits and deletes its own hierarchies until the server dies.
 // `window` is held (shared) from an acknowledgement until its levels are fetched, so that the
 // killer (exclusive) never lands between the two; it lands anywhere else, mid-write included.
@@ -420,7 +433,7 @@ class Writer {
   Writer(int index, std::uint64_t seed) : index_(index), rng_(seed) {}
 
   void run(const std::string& address, std::shared_mutex& window, const std::atomic<bool>& killed,
-           std::vector<std::string>* faults) {
+           Pace& pace, std::vector<std::string>* faults) {
     Calls calls(address, 20);
     for (;;) {
       std::vector<std::size_t> live;
@@ -431,10 +444,11 @@ class Writer {
         if (!killed.load()) faults->push_back(what + " failed while the server ran: " + describe(s));
       };
       const unsigned r = unsigned(rng_() % 10);
-      if (live.size() < 2 || (r < 2 && live.size() < 5)) {
+      const auto start = std::chrono::steady_clock::now();
+      if (live.size() < 2 || (r < 2 && live.size() < 4)) {
         Held h;
         h.name = "w" + std::to_string(index_) + "-" + std::to_string(uploads_++);
-        const PointSet points = test::height_field(45 + rng_() % 15, 0.1, 3, rng_());
+        const PointSet points = test::height_field(40 + rng_() % 10, 0.1, 3, rng_());
         h.points = points.size();
         ledger_.pending_uploads[h.name] = h.points;
         const grpc::Status s = calls.upload(points, h.name, &h.id);
@@ -443,16 +457,18 @@ class Writer {
         ledger_.pending_uploads.erase(h.name);
         ledger_.held.push_back(h);
         ++ledger_.acked_uploads;
+        pace.acked(start);
         continue;
       }
       Held& h = ledger_.held[live[rng_() % live.size()]];
-      if (r == 9 && live.size() > 3) {
+      if (r == 9 && live.size() > 2) {
         h.pending = Held::Pending::kDelete;
         const grpc::Status s = calls.remove(h.id);
         if (!s.ok()) return failed(s, "delete " + h.id);
         h.deleted = true;
         h.pending = Held::Pending::kNone;
         ++ledger_.acked_deletes;
+        pace.acked(start);
         continue;
       }
       const bool analysis = h.version == 0 || r < 4;
@@ -465,6 +481,7 @@ class Writer {
                                 &version);
       if (!s.ok()) return failed(s, (analysis ? "analysis of " : "edit of ") + h.id);
       std::shared_lock lock(window);
+      pace.acked(start);
       h.pending = Held::Pending::kNone;
       if (version == h.version) continue;  // an edit that moved nothing
       if (version != h.version + 1) {
@@ -588,7 +605,8 @@ void verify(Calls& calls, std::vector<Writer>& writers, std::vector<std::string>
 }
 
 // Uploads, analyses, edits and deletes from two writers against `mps-server --store sqlite:PATH`,
-// kill -9 at a random moment (fixed seed), restart on the same file, check, 25 times.
+// kill -9 at a random moment (fixed seed: after 0..5 acknowledged writes, 0..1.5 times the last
+// one's time), restart on the same file, check, 25 times.
 TEST(CrashLoop, EveryAcknowledgedWriteSurvivesKill9AndNothingIsHalfWritten) {
   constexpr int kKills = 25;
   const fs::path dir = test::scratch_dir("crash-loop");
@@ -600,6 +618,7 @@ TEST(CrashLoop, EveryAcknowledgedWriteSurvivesKill9AndNothingIsHalfWritten) {
   std::vector<std::string> faults;
   std::map<std::string, std::string> names;  // every id ever handed out -> its upload's name
   int survived = 0;
+  Pace pace;
   const auto start = std::chrono::steady_clock::now();
   for (int round = 0; round <= kKills; ++round) {
     test::Server server(dir, flags, "round-" + std::to_string(round));
@@ -621,10 +640,18 @@ TEST(CrashLoop, EveryAcknowledgedWriteSurvivesKill9AndNothingIsHalfWritten) {
     std::vector<std::thread> threads;
     for (std::size_t w = 0; w < writers.size(); ++w) {
       threads.emplace_back([&, w] {
-        writers[w].run(server.address(), window, killed, &writer_faults[w]);
+        writers[w].run(server.address(), window, killed, pace, &writer_faults[w]);
       });
     }
-    std::this_thread::sleep_for(std::chrono::milliseconds(40 + rng() % 400));
+    // After 0..5 acknowledged writes, a random fraction (0..1.5) of the last one's time.
+    const int acks = pace.acks.load() + int(rng() % 6);
+    const auto give_up = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+    while (pace.acks.load() < acks && std::chrono::steady_clock::now() < give_up) {
+      std::this_thread::sleep_for(std::chrono::microseconds(200));
+    }
+    std::uniform_real_distribution<double> fraction(0, 1.5);
+    std::this_thread::sleep_for(
+        std::chrono::microseconds(std::llround(fraction(rng) * double(pace.last_us.load()))));
     {
       std::unique_lock lock(window);
       killed.store(true);
