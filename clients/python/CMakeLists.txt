@@ -57,6 +57,9 @@ add_custom_command(
   VERBATIM)
 list(APPEND generated ${package_out}/_pb/__init__.py)
 add_custom_target(mps_python ALL DEPENDS ${generated})
+if(TARGET service_tests)  # the python_* tests below are labelled service
+  add_dependencies(service_tests mps_python)
+endif()
 
 if(MPS_BUILD_TESTS)
   execute_process(COMMAND ${MPS_PYTHON3} -c "import grpc, numpy, google.protobuf"
