@@ -655,4 +655,12 @@ std::string export_level(const Model& model, int level, bool ascii, bool double_
   return encode_ply(model.level(level), options);
 }
 
+std::size_t estimated_export_bytes(const Model& model, std::int64_t level, bool ascii) {
+  if (level < 0 || level >= model.level_count()) return 0;
+  // encode_ply reserves 48 bytes a point (6 values) in binary; ASCII takes up to 26 characters a
+  // value, and the string may double its capacity once more as it grows.
+  const std::size_t ply = model.level(int(level)).size() * (ascii ? 2 * 6 * 26 : 48) + 4096;
+  return ply + 2 * std::min(ply, std::size_t(1) << 20);
+}
+
 }  // namespace mps::server

@@ -130,4 +130,9 @@ void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis
 /// One level of a model as a PLY file.
 std::string export_level(const Model& model, int level, bool ascii, bool double_precision);
 
+/// Memory an ExportLevel call holds (for the memory budget): the PLY of `level` (0 for a level
+/// the model lacks, which export_level refuses) and the copies of one chunk in its message and in
+/// gRPC's send buffer.
+std::size_t estimated_export_bytes(const Model& model, std::int64_t level, bool ascii);
+
 }  // namespace mps::server

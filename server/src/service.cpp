@@ -340,6 +340,9 @@ grpc::Status MpsService::ExportLevel(grpc::ServerContext* context,
                                      grpc::ServerWriter<v1::ExportLevelResponse>* writer) {
   return guarded([&] {
     const Snapshot snapshot = registry_.snapshot(request->id());
+    const MemoryBudget::Reservation held = registry_.budget().reserve(
+        estimated_export_bytes(*snapshot.model, request->level(), request->ascii()),
+        "an export of '" + request->id() + "'");
     const std::string ply = export_level(*snapshot.model, int(request->level()), request->ascii(),
                                          request->double_precision());
     const auto chunks = wire::split_chunks(ply, std::size_t(1) << 20);
