@@ -12,7 +12,9 @@
 #                        service_tests; service_tests builds the servers, clients and stubs)
 #   SANITIZE_LABELS      ctest label regex run there (default: core|fuzz|service)
 #   SANITIZE_EXCLUDE     ctest name regex left out there (default: HappyBuddhaFull, the 1.1M-point
-#                        scan, minutes under ASan; its every-8th subset runs)
+#                        scan, minutes under ASan, its every-8th subset runs; and CrashLoop, 25
+#                        kill -9 restarts, 100 s under ASan, a durability check the first stage
+#                        makes, whose restore paths the other store tests run under ASan)
 #   MPS_REQUIRE_SHARED_DATA=1   scan tests fail instead of skipping when ../shared/data exists
 #                        (.ci/run sets it)
 set -euo pipefail
@@ -28,7 +30,7 @@ if [[ "${SANITIZE:-1}" != 0 ]]; then
   SANITIZE_DIR=${SANITIZE_DIR:-build-asan}
   SANITIZE_TARGETS=${SANITIZE_TARGETS:-core_tests mps-fuzz-replay service_tests}
   SANITIZE_LABELS=${SANITIZE_LABELS:-core|fuzz|service}
-  SANITIZE_EXCLUDE=${SANITIZE_EXCLUDE-HappyBuddhaFull}
+  SANITIZE_EXCLUDE=${SANITIZE_EXCLUDE-HappyBuddhaFull|CrashLoop}
   cmake -S . -B "$SANITIZE_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DMPS_SANITIZE=ON \
     -DMPS_BUILD_BENCH=OFF
   # shellcheck disable=SC2086  # a list of targets
