@@ -6,14 +6,17 @@
 # (ctest -L cluster: PostgreSQL, three replicas and nginx from scripts/cluster.sh), and the
 # benchmark smoke run.
 # Then a second build with AddressSanitizer and UBSan (-DMPS_SANITIZE=ON, in build-asan/) runs
-# the fuzz corpus replay and the core tests again; any sanitizer finding fails the run.
+# the fuzz corpus replay, the core tests and the service tests again (mps-server, mps, mps-load
+# and the Python client's stubs built there too); any sanitizer finding fails the run.
 #   BUILD_DIR            main build folder (default build)
 #   SANITIZE_DIR         sanitizer build folder (default build-asan); SANITIZE=0 skips that stage
-#   SANITIZE_TARGETS     what the sanitizer build builds (default: core_tests mps-fuzz-replay;
-#                        add service_tests, and the label service below, for the service tests)
-#   SANITIZE_LABELS      ctest label regex run there (default: core|fuzz)
+#   SANITIZE_TARGETS     what the sanitizer build builds (default: core_tests mps-fuzz-replay
+#                        service_tests; service_tests builds the servers, clients and stubs)
+#   SANITIZE_LABELS      ctest label regex run there (default: core|fuzz|service)
 #   SANITIZE_EXCLUDE     ctest name regex left out there (default: HappyBuddhaFull, the 1.1M-point
-#                        scan, minutes under ASan; its every-8th subset runs)
+#                        scan, minutes under ASan, its every-8th subset runs; and CrashLoop, 25
+#                        kill -9 restarts, 100 s under ASan, a durability check the first stage
+#                        makes, whose restore paths the other store tests run under ASan)
 #   MPS_REQUIRE_SHARED_DATA=1   scan tests fail instead of skipping when ../shared/data exists
 #                        (.ci/run sets it)
 #   MPS_REQUIRE_CLUSTER=1       the cluster tests fail instead of skipping when postgresql or
@@ -29,9 +32,9 @@ ctest --test-dir "$BUILD_DIR" --output-on-failure -j"$(nproc)" --timeout 900
 
 if [[ "${SANITIZE:-1}" != 0 ]]; then
   SANITIZE_DIR=${SANITIZE_DIR:-build-asan}
-  SANITIZE_TARGETS=${SANITIZE_TARGETS:-core_tests mps-fuzz-replay}
-  SANITIZE_LABELS=${SANITIZE_LABELS:-core|fuzz}
-  SANITIZE_EXCLUDE=${SANITIZE_EXCLUDE-HappyBuddhaFull}
+  SANITIZE_TARGETS=${SANITIZE_TARGETS:-core_tests mps-fuzz-replay service_tests}
+  SANITIZE_LABELS=${SANITIZE_LABELS:-core|fuzz|service}
+  SANITIZE_EXCLUDE=${SANITIZE_EXCLUDE-HappyBuddhaFull|CrashLoop}
   cmake -S . -B "$SANITIZE_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DMPS_SANITIZE=ON \
     -DMPS_BUILD_BENCH=OFF
   # shellcheck disable=SC2086  # a list of targets

@@ -88,7 +88,8 @@ std::vector<Vec3> covariance_normals(const std::vector<Vec3>& positions, const K
 void detail::covariance_normals_at(const std::vector<Vec3>& positions, const KnnIndex& index,
                                    const std::vector<Index>* which,
                                    const std::vector<Vec3>& reference, std::size_t k,
-                                   std::vector<Vec3>& normals, std::vector<Scalar>* radii) {
+                                   std::vector<Vec3>& normals, std::vector<Scalar>* radii,
+                                   Scalar support_fraction) {
   const std::size_t count = which ? which->size() : positions.size();
   if (index.size() != positions.size() || reference.size() != count ||
       normals.size() != positions.size() || (radii && radii->size() != count)) {
@@ -110,8 +111,9 @@ void detail::covariance_normals_at(const std::vector<Vec3>& positions, const Knn
       } else {
         i = j = order[std::size_t(t)];
       }
-      normals[i] = oriented(raw_covariance_normal(index, positions[i], k, idx, d2, nb),
-                            reference[j]);
+      normals[i] = oriented(
+          raw_covariance_normal(index, positions[i], k, support_fraction, idx, d2, nb),
+          reference[j]);
       if (radii) (*radii)[j] = d2.empty() ? 0 : std::sqrt(d2.back());
     }
   }

@@ -34,6 +34,7 @@ void orient_consistently(const std::vector<Vec3>& positions, std::vector<Vec3>& 
 /// neighbourhood, so it is the one covariance_normals gives.
 void covariance_normals_at(const std::vector<Vec3>& positions, const KnnIndex& index,
                            const std::vector<Index>* which, const std::vector<Vec3>& reference,
-                           std::size_t k, std::vector<Vec3>& normals, std::vector<Scalar>* radii);
+                           std::size_t k, std::vector<Vec3>& normals, std::vector<Scalar>* radii,
+                           Scalar support_fraction = MlsOptions{}.support_fraction);
 
 }  // namespace mps::detail

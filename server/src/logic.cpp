@@ -303,7 +303,12 @@ std::size_t estimated_model_bytes(const PointSet& input) {
   return input.size() * (3 * sizeof(Vec3) / 2 * 2 + 28 + 64);
 }
 
-std::size_t estimated_analysis_bytes(const PointSet& input) { return input.size() * 400; }
+std::size_t estimated_analysis_bytes(const PointSet& input) {
+  // Per point, and per analysis for the threads it runs on (its own and its OpenMP team) and
+  // what the call costs beside (measured with mps-load, 32 clients of ~3,000-point models at a
+  // 48 MiB budget: 1 MiB let the peak RSS reach 50.3 MiB, 2 MiB kept it at 46.4 MiB).
+  return input.size() * 400 + (std::size_t(2) << 20);
+}
 
 AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,
                              const ProgressCallback& progress) {
@@ -670,6 +675,7 @@ void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis
   out->set_name(view.name);
   out->set_version(view.snapshot.version);
   out->set_oldest_version(view.oldest_version);
+  if (!view.input) return;  // a stored hierarchy that cannot be read (List shows it all the same)
   out->set_input_points(view.input->size());
   out->set_input_has_normals(view.input->has_normals());
   out->set_held_bytes(view.held_bytes);
@@ -740,6 +746,14 @@ std::string export_level(const Model& model, int level, bool ascii, bool double_
   options.binary = !ascii;
   options.double_precision = double_precision;
   return encode_ply(model.level(level), options);
+}
+
+std::size_t estimated_export_bytes(const Model& model, std::int64_t level, bool ascii) {
+  if (level < 0 || level >= model.level_count()) return 0;
+  // encode_ply reserves 48 bytes a point (6 values) in binary; ASCII takes up to 26 characters a
+  // value, and the string may double its capacity once more as it grows.
+  const std::size_t ply = model.level(int(level)).size() * (ascii ? 2 * 6 * 26 : 48) + 4096;
+  return ply + 2 * std::min(ply, std::size_t(1) << 20);
 }
 
 }  // namespace mps::server

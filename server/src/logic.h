@@ -40,7 +40,8 @@ std::size_t estimated_model_bytes(const PointSet& input);
 
 /// Working memory an analysis of `input` needs beside its result (for the memory budget): kd-trees,
 /// normals, clusters and every level's scratch. Measured: 452 MiB peak for the 1.1M points of
-/// happy-1m, input and result included; 400 bytes per point covers it.
+/// happy-1m, input and result included; 400 bytes per point covers it. Plus 2 MiB per analysis
+/// for its threads, which matters below ~5,000 points.
 std::size_t estimated_analysis_bytes(const PointSet& input);
 
 struct AnalysisOutcome {
@@ -137,5 +138,10 @@ void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis
 
 /// One level of a model as a PLY file.
 std::string export_level(const Model& model, int level, bool ascii, bool double_precision);
+
+/// Memory an ExportLevel call holds (for the memory budget): the PLY of `level` (0 for a level
+/// the model lacks, which export_level refuses) and the copies of one chunk in its message and in
+/// gRPC's send buffer.
+std::size_t estimated_export_bytes(const Model& model, std::int64_t level, bool ascii);
 
 }  // namespace mps::server

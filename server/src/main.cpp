@@ -32,6 +32,7 @@
 
 #include "auth.h"
 #include "mps/huge_pages.h"
+#include "footprint.h"
 #include "registry.h"
 #include "service.h"
 #include "store.h"
@@ -41,6 +42,7 @@ int main(int argc, char** argv) {
   // Analyses touch hundreds of MiB of fresh memory; on huge pages that costs a small fraction of
   // the page faults (see mps/huge_pages.h). Re-executes once, before any thread exists.
   mps::use_malloc_huge_pages(argv);
+  mps::server::limit_malloc_arenas();
   CLI::App app{"mps-server: multiresolution point-set surfaces over gRPC"};
   app.footer(
       "At start the server re-executes itself once with GLIBC_TUNABLES=glibc.malloc.hugetlb=1 "
@@ -245,7 +247,7 @@ int main(int argc, char** argv) {
   try {
     registry_holder = std::make_unique<mps::server::Registry>(limits, store.get());
   } catch (const std::exception& e) {
-    std::cerr << "mps-server: cannot read the store: " << e.what() << "\n";
+    std::cerr << "mps-server: cannot read the store " << store_url << ": " << e.what() << "\n";
     return 1;
   }
   mps::server::Registry& registry = *registry_holder;
@@ -289,6 +291,15 @@ int main(int argc, char** argv) {
   if (auto* health = server->GetHealthCheckService()) {
     health->SetServingStatus(mps::v1::Mps::service_full_name(), true);
   }
+  // The budget covers the server itself too: its footprint now, serving nothing yet, is held for
+  // good, and the work is admitted within what is left.
+  const std::size_t footprint = mps::server::resident_bytes();
+  if (footprint >= limits.memory_budget_bytes) {
+    std::cerr << "mps-server: the memory budget of " << budget_mb << " MiB does not cover the "
+              << "server's own footprint of " << ((footprint + (1 << 20) - 1) >> 20) << " MiB\n";
+    return 2;
+  }
+  const auto held_by_the_server = registry.budget().adopt(footprint);
   std::cout << "listening on " << host << ":" << port << std::endl;
 
   const auto grace = std::chrono::milliseconds(std::llround(grace_seconds * 1000));

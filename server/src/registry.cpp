@@ -129,6 +129,16 @@ ServiceError version_not_held(const std::string& id, std::uint64_t version,
                       error_info(v1::ErrorInfo::VERSION_NOT_HELD, id, view.snapshot.version));
 }
 
+// A hierarchy whose stored records a checksum, the database or a decoder refused: it is lost (and
+// stays listed, so that it can be deleted); the others are served as before.
+ServiceError unreadable(const std::string& id, const std::exception& e) {
+  std::string why = e.what();
+  if (why.rfind("store: ", 0) == 0) why.erase(0, 7);
+  return ServiceError(grpc::StatusCode::DATA_LOSS,
+                      "hierarchy '" + id + "' cannot be read from the store: " + why,
+                      error_info(v1::ErrorInfo::SERVER_ERROR, id));
+}
+
 // The one answer for an id that is not the caller's to see, whether it was never issued, was
 // deleted, or is another tenant's.
 ServiceError not_found(const std::string& id) {
@@ -190,13 +200,21 @@ void Registry::load(Entry& entry) const {
   entry.last_used = ++use_clock_;
   if (entry.loaded) return;
   // Under the registry's lock: simple, and a first read costs one decode and one synthesis.
-  if (!entry.view.input) {
-    auto input = std::make_shared<const PointSet>(store_->load_input(entry.view.id));
-    entry.view.input = input;
-    entry.input_bytes = budget_.adopt(input_bytes(*input));
+  try {
+    if (!entry.view.input) {
+      auto input = std::make_shared<const PointSet>(store_->load_input(entry.view.id));
+      entry.view.input = input;
+      entry.input_bytes = budget_.adopt(input_bytes(*input));
+    }
+  } catch (const std::exception& e) {
+    throw unreadable(entry.view.id, e);
   }
-  std::optional<StoredVersion> latest =
-      store_->load_version(entry.view.id, 0, entry.known.model ? &entry.known : nullptr);
+  std::optional<StoredVersion> latest;
+  try {
+    latest = store_->load_version(entry.view.id, 0, entry.known.model ? &entry.known : nullptr);
+  } catch (const std::exception& e) {
+    throw unreadable(entry.view.id, e);
+  }
   entry.known = {};
   entry.view.held_bytes = entry.input_bytes.bytes();
   if (latest) {
@@ -434,7 +452,11 @@ std::vector<EntryView> Registry::list(std::string_view tenant) const {
     std::vector<const Entry*> ordered;
     for (auto& [id, e] : entries_) {
       if (e.tenant != tenant) continue;
-      load(e);
+      try {
+        load(e);
+      } catch (const ServiceError&) {
+        // Listed unreadable (no input, no levels); Info and every other call answer DATA_LOSS.
+      }
       ordered.push_back(&e);
     }
     std::sort(ordered.begin(), ordered.end(),

@@ -420,6 +420,9 @@ grpc::Status MpsService::ExportLevel(grpc::ServerContext* context,
   return guarded([&] {
     admit(context, "ExportLevel", &request->id());
     const Snapshot snapshot = registry_.snapshot(request->id(), request->version());
+    const MemoryBudget::Reservation held = registry_.budget().reserve(
+        estimated_export_bytes(*snapshot.model, request->level(), request->ascii()),
+        "an export of '" + request->id() + "'");
     const std::string ply = export_level(*snapshot.model, int(request->level()), request->ascii(),
                                          request->double_precision());
     const auto chunks = wire::split_chunks(ply, std::size_t(1) << 20);

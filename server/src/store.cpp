@@ -12,6 +12,7 @@
 #include "mps/v1/mps.pb.h"
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
+#include "sealed.h"
 
 namespace mps::server {
 namespace {
@@ -234,6 +235,17 @@ class SqliteStore final : public Store {
       throw StoreError("store: cannot open " + path + ": " + why);
     }
     sqlite3_busy_timeout(db_, 5000);
+    try {
+      create_tables();
+    } catch (const StoreError& e) {
+      // "file is not a database", "database disk image is malformed": say which file.
+      sqlite3_close(db_);
+      std::string why = e.what();
+      if (why.rfind("store: ", 0) == 0) why.erase(0, 7);
+      throw StoreError("store: cannot open " + path + ": " + why);
+    }
+  }
+  void create_tables() {
     // WAL: a commit is one append to the log; synchronous=FULL: fsync'd before COMMIT returns,
     // so an acknowledged change survives kill -9 and power loss.
     exec("PRAGMA journal_mode=WAL");
@@ -291,7 +303,7 @@ class SqliteStore final : public Store {
         .bind(1, entry.id)
         .bind(2, entry.order)
         .bind(3, entry.name)
-        .blob(4, bytes)
+        .blob(4, seal(bytes))
         .bind(5, entry.tenant)
         .step();
     Statement(db_,
@@ -324,11 +336,11 @@ class SqliteStore final : public Store {
     Statement s(db_, "INSERT INTO versions(id, version, structure, state) VALUES(?, ?, ?, ?)");
     s.bind(1, id).bind(2, version);
     if (analysed) {
-      s.blob(3, structure);
+      s.blob(3, seal(structure));
     } else {
       s.null(3);
     }
-    s.blob(4, state).step();
+    s.blob(4, seal(state)).step();
     // Keep the newest keep_versions, and the row whose structure the oldest of them reads (its
     // own state is no longer listed: versions() starts at the oldest kept).
     if (keep_versions > 0 && version > keep_versions) {
@@ -364,7 +376,7 @@ class SqliteStore final : public Store {
     Statement s(db_, "SELECT input FROM hierarchies WHERE id = ?");
     s.bind(1, id);
     if (!s.step()) throw StoreError("store: no hierarchy '" + id + "'");
-    return decode_input(s.text(0));
+    return decode_input(std::string(unseal(s.text(0), "the input of '" + id + "'")));
   }
 
   std::vector<std::uint64_t> versions(const std::string& id) override {
@@ -393,7 +405,7 @@ class SqliteStore final : public Store {
       if (version != 0) row.bind(3, version);
       if (!row.step()) return std::nullopt;
       found = row.u64(0);
-      state = row.text(1);
+      state = std::string(unseal(row.text(1), "version " + std::to_string(found) + " of '" + id + "'"));
       Statement analysed(db_,
                          "SELECT version FROM versions WHERE id = ? AND version <= ? AND "
                          "structure IS NOT NULL ORDER BY version DESC LIMIT 1");
@@ -404,7 +416,7 @@ class SqliteStore final : public Store {
         Statement blob(db_, "SELECT structure FROM versions WHERE id = ? AND version = ?");
         blob.bind(1, id).bind(2, analysis_version);
         if (!blob.step()) throw StoreError("store: '" + id + "' lost its analysis");
-        structure = blob.text(0);
+        structure = std::string(unseal(blob.text(0), "the analysis of '" + id + "'"));
       }
     }
     return assemble_version(found, analysis_version, state, structure, known);

@@ -77,3 +77,30 @@ target_compile_definitions(cluster_test PRIVATE
 add_test(NAME cluster_test COMMAND cluster_test)
 set_tests_properties(cluster_test PROPERTIES LABELS cluster TIMEOUT 600
                      SKIP_REGULAR_EXPRESSION "\\[  SKIPPED \\] [0-9]+ test")
+
+# Issue 17 §3: the SQLite store under kill -9 at random moments, corrupt and truncated files.
+mps_service_test(durability_test mps_server_lib mps_wire)
+add_dependencies(durability_test mps-server)
+target_compile_definitions(durability_test PRIVATE
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 17 §3: clients killed mid-upload, mid-analysis and mid-stream release what they held.
+add_executable(vanishing_client vanishing_client.cpp)
+target_link_libraries(vanishing_client PRIVATE mps_proto)
+mps_service_test(vanished_client_test mps_server_lib mps_wire)
+add_dependencies(vanished_client_test vanishing_client)
+add_dependencies(service_tests vanishing_client)
+target_compile_definitions(vanished_client_test PRIVATE
+  MPS_VANISHING_CLIENT_BIN="$<TARGET_FILE:vanishing_client>"
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 17 §3: mps-load for 3 s with 4 clients; only RESOURCE_EXHAUSTED, RSS within the budget.
+mps_service_test(load_smoke_test)
+add_dependencies(load_smoke_test mps-load mps-server)
+add_dependencies(service_tests mps-load)
+target_compile_definitions(load_smoke_test PRIVATE
+  MPS_LOAD_BIN="$<TARGET_FILE:mps-load>"
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
