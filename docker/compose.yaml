@@ -42,14 +42,20 @@ services:
       dockerfile: docker/Dockerfile
     environment:
       MPS_TLS_NAME: mps1
+    volumes:
+      - mps1-data:/var/lib/mps  # its certificate
   mps2:
     <<: *replica
     environment:
       MPS_TLS_NAME: mps2
+    volumes:
+      - mps2-data:/var/lib/mps  # its certificate
   mps3:
     <<: *replica
     environment:
       MPS_TLS_NAME: mps3
+    volumes:
+      - mps3-data:/var/lib/mps  # its certificate
   nginx:
     build:
       context: .
@@ -73,3 +79,6 @@ secrets:
 
 volumes:
   pgdata:
+  mps1-data:
+  mps2-data:
+  mps3-data:

@@ -8,6 +8,7 @@
 #
 #   scripts/compose-test.sh [cluster|single|both]      (default both)
 #   MPS_TAG   the images' tag (default compose-test): mps:TAG, mps-postgres:TAG, mps-nginx:TAG
+#   MPS_SKIP_BUILD=1   use the images already built with that tag
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -22,6 +23,7 @@ fi
 say() { echo "compose-test: $*" >&2; }
 
 build() {
+  if [[ ${MPS_SKIP_BUILD:-} == 1 ]]; then return 0; fi
   say "podman build $*"
   podman build -q "$@" >/dev/null
 }
@@ -38,8 +40,18 @@ set -eu
 front=$1
 shift
 m() { mps --server "$front" --ca /certs/front.pem "$@"; }
-for i in $(seq 90); do m --timeout 2 health >/dev/null 2>&1 && break; sleep 1; done
+# Everything up first: the front, and each replica (one may still wait for PostgreSQL).
+started=$(date +%s)
+for i in $(seq 90); do m --timeout 2 --retries 0 health >/dev/null 2>&1 && break; sleep 1; done
 m health
+for replica in "$@"; do
+  for i in $(seq 90); do
+    mps --server "$replica" --ca "/certs/${replica%%:*}.pem" --timeout 2 --retries 0 health \
+      >/dev/null 2>&1 && break
+    sleep 1
+  done
+done
+echo "front and replicas serving after $(($(date +%s) - started)) s"
 cd /tmp
 mps generate --shape blob --points 6000 --out m.ply
 id=$(m upload m.ply)
