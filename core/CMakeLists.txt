@@ -8,14 +8,22 @@ add_library(mps_core
   src/knn.cpp
   src/mls.cpp
   src/normals.cpp
+  src/normal_orientation.cpp
   src/clustering.cpp
+  src/cluster_split.cpp
+  src/cluster_refinement.cpp
+  src/neighbourhood_condition.cpp
+  src/centroid_neighbours.cpp
+  src/boundary_centroids.cpp
   src/levels.cpp
   src/base_triangle.cpp
+  src/alternative_triangles.cpp
   src/base_point.cpp
   src/details.cpp
   src/synthesis.cpp
   src/hierarchy.cpp
   src/editing.cpp
+  src/incremental.cpp
   src/stats.cpp
   src/huge_pages.cpp
 )

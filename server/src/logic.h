@@ -35,7 +35,7 @@ grpc::Status error_status(grpc::StatusCode code, const std::string& message,
 PointSet decode_upload(std::string_view bytes, v1::PayloadFormat format, const Limits& limits);
 
 /// Bytes an analysis of `input` will hold (for the memory budget): every level's points plus the
-/// structure, about 1.5x the input's points.
+/// structure, about 1.5x the input's points, and the Model's kd-trees (Model::index_bytes).
 std::size_t estimated_model_bytes(const PointSet& input);
 
 /// Working memory an analysis of `input` needs beside its result (for the memory budget): kd-trees,
@@ -97,6 +97,10 @@ struct StreamPlan {
   int detail_bits = 0;
   v1::Quantization quantization;  ///< defaults resolved
   std::size_t chunk_bytes = std::size_t(1) << 20;
+  /// Later versions of this stream go as deltas against the version it sent last: the request
+  /// follows and accepts them, points mode, no live band factors, and an encoding that maps each
+  /// number on its own (lossless Draco, RAW_FLOAT64, RAW_FLOAT32; see accept_deltas in mps.proto).
+  bool deltas = false;
 };
 StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& request);
 
@@ -115,10 +119,13 @@ inline constexpr int kMaxDetailBits = 20;
 /// snapshot's levels come from it (encoded once per version, level and encoding); levels
 /// synthesized for this stream alone (live band factors) are encoded for it. The bytes sent are
 /// the same either way.
+/// With plan.deltas and a `base` (the version this stream sent last, of the same hierarchy),
+/// each level goes as a delta against base's (LevelChunk.delta_base_version), unless more than
+/// half of its points changed.
 using Emit = std::function<bool(const v1::StreamLevelsResponse&)>;
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
                     const Emit& emit, const std::function<bool()>& cancelled,
-                    PayloadCache* cache = nullptr);
+                    PayloadCache* cache = nullptr, const Snapshot* base = nullptr);
 
 /// One page of List: at most page_size (0: 100, capped at 1000) of `views` (in creation order)
 /// after the one the token names. INVALID_ARGUMENT for a negative size or a token not issued here.

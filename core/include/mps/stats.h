@@ -25,6 +25,9 @@ struct DetailOutcomeCounts {
   std::size_t robust_solve = 0;          ///< Eqs. 8-9 needed Newton's method or a continuation
   std::size_t alternative_triangle = 0;  ///< T replaced by a triangle whose plane passes near q
   std::size_t projection_rescued = 0;    ///< Psi needed damping, Newton or a continuation
+  /// T was found by the exhaustive search of an enclosing triangle (each point also counts in
+  /// `sphere_retry` when that search ran on a wider neighbourhood).
+  std::size_t exhaustive_triangle = 0;
   /// The synthesized detail missed p by more than DetailOptions::correction_tolerance: the tuple
   /// carries a correction (DetailLevel::corrected).
   std::size_t corrected = 0;
@@ -68,6 +71,24 @@ struct SynthesisStats {
   std::size_t intersection_failures = 0;  ///< Eq. 15 did not converge; last iterate used
   std::vector<StageTime> stages;
   double total_seconds = 0;
+};
+
+/// How a level of an edited Model (editing.h) came from the version it was made from.
+enum class LevelOrigin {
+  kKept,         ///< the previous version's level, shared: nothing it depends on changed
+  kGiven,        ///< the level the edit gave (the deformed level), or the hierarchy's base
+  kIncremental,  ///< only the points whose synthesis reads a changed coarser point were redone
+  kFull,         ///< synthesized in full (most of it depends on the change, or nothing to reuse)
+};
+
+struct LevelResynthesis {
+  int level = 0;
+  LevelOrigin origin = LevelOrigin::kFull;
+  std::size_t points = 0;       ///< of the level
+  std::size_t synthesized = 0;  ///< points whose position was synthesized
+  std::size_t normals = 0;      ///< points whose normal was computed
+  /// Points whose position or normal differ (bit for bit) from the previous version's.
+  std::size_t changed = 0;
 };
 
 }  // namespace mps
