@@ -8,6 +8,7 @@
 #include <cmath>
 #include <memory>
 #include <string>
+#include <string_view>
 
 #include "mps/point_set.h"
 #include "mps/v1/mps.grpc.pb.h"
@@ -32,7 +33,7 @@ class Calls {
   }
   v1::Mps::Stub& stub() { return *stub_; }
 
-  /// Uploads `points` losslessly (float64 Draco) in one chunk.
+  /// Uploads `points` losslessly (float64 Draco) in chunks of 1 MiB.
   grpc::Status upload(const PointSet& points, const std::string& name, std::string* id) {
     const std::string payload =
         wire::encode_points(points, {.precision = wire::Precision::kFloat64});
@@ -43,9 +44,11 @@ class Calls {
     v1::UploadRequest message;
     message.mutable_header()->set_name(name);
     message.mutable_header()->set_total_bytes(payload.size());
-    if (writer->Write(message)) {
-      message.set_chunk(payload);
-      writer->Write(message);
+    bool ok = writer->Write(message);
+    for (const std::string_view chunk : wire::split_chunks(payload, std::size_t(1) << 20)) {
+      if (!ok) break;
+      message.set_chunk(chunk.data(), chunk.size());
+      ok = writer->Write(message);
     }
     writer->WritesDone();
     const grpc::Status status = writer->Finish();

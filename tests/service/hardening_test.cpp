@@ -12,6 +12,7 @@
 #include <string>
 #include <thread>
 
+#include "calls.h"
 #include "harness.h"
 #include "logic.h"
 #include "mps/error.h"
@@ -461,16 +462,22 @@ TEST_F(InProcess, AnalysesAnswerCancellationAndShutdownAtOnce) {
 
 // SIGTERM while an analysis computes: its client gets CANCELLED (the proto's word for a
 // shutdown), and the process is gone within --grace plus scheduling slack (issue 17: 4.3 s
-// with --grace 1, answered UNAVAILABLE).
+// with --grace 1, answered UNAVAILABLE). The signal comes once the client has read the analysis's
+// first progress message (a fixed 700 ms after starting the `mps` client was not always enough
+// under ASan on a loaded machine: the client had not connected yet).
 TEST(ServerProcess, SigtermDuringAnAnalysisAnswersCancelledWithinTheGrace) {
   const auto dir = test::scratch_dir("sigterm");
-  const std::string model = (dir / "big.ply").string();
-  write_point_set(model, test::height_field(400, 0.1));  // 160k points: seconds of analysis
   test::Server server(dir, {"--grace", "0.5"});
-  test::Client client(server, dir);
-  const std::string id = client.ok({"upload", model})["id"].str();
-  auto analysis = client.start({"analyze", id});
-  std::this_thread::sleep_for(std::chrono::milliseconds(700));  // upload done, analysis running
+  test::Calls calls(server.address(), 60);
+  std::string id;
+  ASSERT_TRUE(calls.upload(test::height_field(400, 0.1), "big", &id).ok());  // 160k points
+  grpc::ClientContext context;
+  calls.deadline(context);
+  v1::AnalyzeRequest request;
+  request.set_id(id);
+  auto reader = calls.stub().Analyze(&context, request);
+  v1::AnalyzeResponse message;
+  ASSERT_TRUE(reader->Read(&message) && message.has_progress());  // computing: seconds to go
   const auto start = std::chrono::steady_clock::now();
   const int status = server.stop(std::chrono::seconds(10));
   const double took =
@@ -478,8 +485,10 @@ TEST(ServerProcess, SigtermDuringAnAnalysisAnswersCancelledWithinTheGrace) {
   std::cerr << "SIGTERM during an analysis: the server exited after " << took << " s\n";
   EXPECT_EQ(status, 0);
   EXPECT_LT(took, 0.5 + 0.7);
-  EXPECT_NE(analysis->wait(), 0);
-  EXPECT_NE(analysis->err().find("CANCELLED"), std::string::npos) << analysis->err();
+  while (reader->Read(&message)) {
+  }
+  const grpc::Status s = reader->Finish();
+  EXPECT_EQ(s.error_code(), grpc::StatusCode::CANCELLED) << s.error_code() << " " << s.error_message();
 }
 
 
