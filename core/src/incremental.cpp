@@ -16,7 +16,9 @@
 namespace mps::detail {
 namespace {
 
-bool same_bits(const Vec3& a, const Vec3& b) { return std::memcmp(a.data(), b.data(), sizeof(Vec3)) == 0; }
+bool same_bits(const Vec3& a, const Vec3& b) {
+  return std::memcmp(a.data(), b.data(), sizeof(Vec3)) == 0;
+}
 
 /// Where the changed points of one level were and are, bucketed in a uniform grid, for the one
 /// question of the dependency test: is any of them within r of x? The answer is never a false
@@ -67,7 +69,8 @@ class ChangedPoints {
     near_.assign(cells, 0);
     for (std::size_t c = 0; c < cells; ++c) {
       if (start_[c] == start_[c + 1]) continue;
-      const std::size_t cx = c % dims_[0], cy = c / dims_[0] % dims_[1], cz = c / dims_[0] / dims_[1];
+      const std::size_t cx = c % dims_[0], cy = c / dims_[0] % dims_[1],
+                        cz = c / dims_[0] / dims_[1];
       for (std::size_t z = cz > 0 ? cz - 1 : 0; z <= std::min(cz + 1, dims_[2] - 1); ++z) {
         for (std::size_t y = cy > 0 ? cy - 1 : 0; y <= std::min(cy + 1, dims_[1] - 1); ++y) {
           for (std::size_t x = cx > 0 ? cx - 1 : 0; x <= std::min(cx + 1, dims_[0] - 1); ++x) {
@@ -190,7 +193,8 @@ constexpr std::size_t kMaxIncrementalShare = 2;  // 1/2
 }  // namespace
 
 std::size_t LevelState::bytes() const {
-  return (index ? index->bytes() : 0) + (reach.capacity() + normal_reach.capacity()) * sizeof(float);
+  return (index ? index->bytes() : 0) +
+         (reach.capacity() + normal_reach.capacity()) * sizeof(float);
 }
 
 LevelChange level_change(const PointSet& before, const PointSet& after) {
@@ -217,8 +221,8 @@ std::shared_ptr<const LevelState> given_level(PointSet points, bool with_index,
   if (with_index) {
     if (previous != nullptr && previous->index && change != nullptr &&
         previous->points.size() == out->points.size()) {
-      out->index = std::make_shared<const KnnIndex>(out->points.positions, *previous->index,
-                                                    change->moved);
+      out->index =
+          std::make_shared<const KnnIndex>(out->points.positions, *previous->index, change->moved);
     } else {
       out->index = std::make_shared<const KnnIndex>(out->points.positions);
     }
@@ -230,8 +234,8 @@ std::shared_ptr<const LevelState> synthesize_level_state(const LevelState& coars
                                                          const DetailLevel& details,
                                                          const LevelSynthesisOptions& options,
                                                          const MlsOptions& mls) {
-  const MlsSurface surface = coarse.index ? MlsSurface(coarse.points, coarse.index, mls)
-                                          : MlsSurface(coarse.points, mls);
+  const MlsSurface surface =
+      coarse.index ? MlsSurface(coarse.points, coarse.index, mls) : MlsSurface(coarse.points, mls);
   auto out = std::make_shared<LevelState>();
   const std::size_t n = details.size();
   PointSet& points = out->points;
@@ -256,8 +260,8 @@ std::shared_ptr<const LevelState> synthesize_level_state(const LevelState& coars
 
 LevelStep resynthesize_level_state(const LevelState& old_coarse, const LevelState& new_coarse,
                                    const LevelChange& coarse_change, const LevelState& old_fine,
-                                   const DetailLevel& details,
-                                   const LevelSynthesisOptions& options, const MlsOptions& mls) {
+                                   const DetailLevel& details, const LevelSynthesisOptions& options,
+                                   const MlsOptions& mls) {
   LevelStep step;
   const std::size_t n = old_fine.points.size();
   if (!old_fine.synthesized() || !old_fine.index || old_fine.normal_reach.size() != n ||

@@ -81,7 +81,7 @@ struct LevelStep {
 /// whole coarser level, a band that changes everywhere).
 LevelStep resynthesize_level_state(const LevelState& old_coarse, const LevelState& new_coarse,
                                    const LevelChange& coarse_change, const LevelState& old_fine,
-                                   const DetailLevel& details,
-                                   const LevelSynthesisOptions& options, const MlsOptions& mls);
+                                   const DetailLevel& details, const LevelSynthesisOptions& options,
+                                   const MlsOptions& mls);
 
 }  // namespace mps::detail

@@ -35,7 +35,8 @@ PointDelta point_delta(const PointSet& before, const PointSet& after, bool with_
 
 void apply_point_delta(PointSet& level, const PointDelta& delta) {
   const std::size_t n = delta.indices.size();
-  if (delta.points.size() != n || (delta.points.has_normals() && delta.points.normals.size() != n)) {
+  if (delta.points.size() != n ||
+      (delta.points.has_normals() && delta.points.normals.size() != n)) {
     throw InvalidInput("delta: " + std::to_string(n) + " indices for " +
                        std::to_string(delta.points.size()) + " points");
   }

@@ -72,8 +72,7 @@ PointSet region_edit(const Model& model, int level, std::size_t at, double share
   std::nth_element(d.begin(), d.begin() + std::ptrdiff_t(k), d.end());
   const Scalar radius = d[k];
   Affine3x4 transform = rotation_about_z(0.2);
-  transform.col(3) = center - transform.leftCols<3>() * center +
-                     lift * radius * points.normals[at];
+  transform.col(3) = center - transform.leftCols<3>() * center + lift * radius * points.normals[at];
   const std::size_t count =
       transform_region(points, transform, center, radius, model.hierarchy().normal_k);
   if (moved) *moved = count;

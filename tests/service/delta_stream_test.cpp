@@ -3,8 +3,8 @@
 // a fresh stream of its encoding gives them; a slow follower that skips versions gets deltas
 // against the version it holds. An in-process server on loopback, real channels.
 
-#include <gtest/gtest.h>
 #include <grpcpp/grpcpp.h>
+#include <gtest/gtest.h>
 
 #include <atomic>
 #include <cstring>
@@ -93,8 +93,8 @@ class DeltaStreams : public ::testing::Test {
       args.SetInt(GRPC_ARG_HTTP2_BDP_PROBE, 0);
       args.SetInt(GRPC_ARG_HTTP2_STREAM_LOOKAHEAD_BYTES, 64 << 10);
     }
-    return v1::Mps::NewStub(grpc::CreateCustomChannel(
-        "127.0.0.1:" + std::to_string(port_), grpc::InsecureChannelCredentials(), args));
+    return v1::Mps::NewStub(grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(port_),
+                                                      grpc::InsecureChannelCredentials(), args));
   }
 
   /// Follows until it has completed version `last` (or an error), logging every version.
