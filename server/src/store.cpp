@@ -236,7 +236,7 @@ class SqliteStore final : public Store {
     }
     sqlite3_busy_timeout(db_, 5000);
     try {
-      create_tables();
+      create_tables(path);
     } catch (const StoreError& e) {
       // "file is not a database", "database disk image is malformed": say which file.
       sqlite3_close(db_);
@@ -245,7 +245,7 @@ class SqliteStore final : public Store {
       throw StoreError("store: cannot open " + path + ": " + why);
     }
   }
-  void create_tables() {
+  void create_tables(const std::string& path) {
     // WAL: a commit is one append to the log; synchronous=FULL: fsync'd before COMMIT returns,
     // so an acknowledged change survives kill -9 and power loss.
     exec("PRAGMA journal_mode=WAL");
