@@ -57,6 +57,19 @@ int add_attribute(draco::PointCloud& pc, draco::GeometryAttribute::Type type, in
   return id;
 }
 
+// A 3-component attribute of `values` (float64 or float32), its unique id its role.
+int add_vec3_attribute(draco::PointCloud& pc, draco::GeometryAttribute::Type role,
+                       const std::vector<Vec3>& values, bool doubles) {
+  if (doubles) {
+    return add_attribute<double>(pc, role, 3, draco::DT_FLOAT64, role, [&](auto i, double* v) {
+      for (int c = 0; c < 3; ++c) v[c] = values[i][c];
+    });
+  }
+  return add_attribute<float>(pc, role, 3, draco::DT_FLOAT32, role, [&](auto i, float* v) {
+    for (int c = 0; c < 3; ++c) v[c] = static_cast<float>(values[i][c]);
+  });
+}
+
 std::string encode(const draco::PointCloud& pc, draco::ExpertEncoder& encoder, int speed,
                    bool kd_tree = false) {
   // Sequential encoding keeps point order; kd-tree encoding reorders the points.
@@ -231,21 +244,12 @@ std::string encode_points(const PointSet& points, const PointEncoding& encoding)
   draco::PointCloud pc;
   pc.set_num_points(static_cast<draco::PointIndex::ValueType>(points.size()));
   const bool doubles = encoding.precision == Precision::kFloat64;
-  const draco::DataType type = doubles ? draco::DT_FLOAT64 : draco::DT_FLOAT32;
-  auto add_vec3 = [&](draco::GeometryAttribute::Type role, const std::vector<Vec3>& values) {
-    if (doubles) {
-      return add_attribute<double>(pc, role, 3, type, role, [&](auto i, double* v) {
-        for (int c = 0; c < 3; ++c) v[c] = values[i][c];
-      });
-    }
-    return add_attribute<float>(pc, role, 3, type, role, [&](auto i, float* v) {
-      for (int c = 0; c < 3; ++c) v[c] = static_cast<float>(values[i][c]);
-    });
-  };
-  const int position_id = add_vec3(draco::GeometryAttribute::POSITION, points.positions);
-  const int normal_id = points.has_normals() && encoding.with_normals
-                            ? add_vec3(draco::GeometryAttribute::NORMAL, points.normals)
-                            : -1;
+  const int position_id =
+      add_vec3_attribute(pc, draco::GeometryAttribute::POSITION, points.positions, doubles);
+  const int normal_id =
+      points.has_normals() && encoding.with_normals
+          ? add_vec3_attribute(pc, draco::GeometryAttribute::NORMAL, points.normals, doubles)
+          : -1;
 
   draco::ExpertEncoder encoder(pc);
   if (encoding.precision == Precision::kQuantized) {
@@ -299,21 +303,12 @@ std::string encode_delta(const PointDelta& delta, const PointEncoding& encoding)
   draco::PointCloud pc;
   pc.set_num_points(static_cast<draco::PointIndex::ValueType>(delta.size()));
   const bool doubles = encoding.precision == Precision::kFloat64;
-  const draco::DataType type = doubles ? draco::DT_FLOAT64 : draco::DT_FLOAT32;
-  auto add_vec3 = [&](draco::GeometryAttribute::Type role, const std::vector<Vec3>& values) {
-    if (doubles) {
-      return add_attribute<double>(pc, role, 3, type, role, [&](auto i, double* v) {
-        for (int c = 0; c < 3; ++c) v[c] = values[i][c];
-      });
-    }
-    return add_attribute<float>(pc, role, 3, type, role, [&](auto i, float* v) {
-      for (int c = 0; c < 3; ++c) v[c] = static_cast<float>(values[i][c]);
-    });
-  };
-  const int position_id = add_vec3(draco::GeometryAttribute::POSITION, delta.points.positions);
-  const int normal_id = delta.points.has_normals() && encoding.with_normals
-                            ? add_vec3(draco::GeometryAttribute::NORMAL, delta.points.normals)
-                            : -1;
+  const int position_id =
+      add_vec3_attribute(pc, draco::GeometryAttribute::POSITION, delta.points.positions, doubles);
+  const int normal_id =
+      delta.points.has_normals() && encoding.with_normals
+          ? add_vec3_attribute(pc, draco::GeometryAttribute::NORMAL, delta.points.normals, doubles)
+          : -1;
   add_attribute<std::uint32_t>(pc, draco::GeometryAttribute::GENERIC, 1, draco::DT_UINT32,
                                draco::GeometryAttribute::GENERIC,
                                [&](auto i, std::uint32_t* v) { v[0] = delta.indices[i]; });
