@@ -26,6 +26,9 @@ target_link_libraries(mps-levels-c PRIVATE mps_client_c)
 
 if(MPS_BUILD_TESTS)
   # The example against a port nobody serves: the C API reports UNAVAILABLE with a message.
+  if(TARGET service_tests)  # the test below is labelled service, so it is built with them
+    add_dependencies(service_tests mps-levels-c)
+  endif()
   add_test(NAME capi_example_unreachable COMMAND mps-levels-c 127.0.0.1:1 h1 details)
   set_tests_properties(capi_example_unreachable PROPERTIES
     LABELS service TIMEOUT 60 PASS_REGULAR_EXPRESSION "UNAVAILABLE")

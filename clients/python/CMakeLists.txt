@@ -69,6 +69,17 @@ if(MPS_BUILD_TESTS)
                    "(apt-get install python3-grpcio python3-numpy)")
     return()
   endif()
+  # Under -DMPS_SANITIZE=ON the C library is ASan-built, and python3 is not: the ASan runtime
+  # has to come first in the process, so the tests preload it (and leave leak checking to the
+  # C/C++ tests, since the interpreter itself never frees some of its memory).
+  set(python_sanitizer_env "")
+  if(MPS_SANITIZE)
+    execute_process(COMMAND ${CMAKE_CXX_COMPILER} -print-file-name=libasan.so
+                    OUTPUT_VARIABLE asan_runtime OUTPUT_STRIP_TRAILING_WHITESPACE)
+    execute_process(COMMAND ${CMAKE_CXX_COMPILER} -print-file-name=libubsan.so
+                    OUTPUT_VARIABLE ubsan_runtime OUTPUT_STRIP_TRAILING_WHITESPACE)
+    set(python_sanitizer_env ";LD_PRELOAD=${asan_runtime}:${ubsan_runtime};ASAN_OPTIONS=detect_leaks=0")
+  endif()
   foreach(test client reflection native)
     add_test(NAME python_${test}
              COMMAND ${MPS_PYTHON3} -m unittest -v test_${test}
@@ -76,7 +87,7 @@ if(MPS_BUILD_TESTS)
     set_tests_properties(python_${test} PROPERTIES
       LABELS service
       TIMEOUT 180
-      ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR};MPS_SERVER_BIN=$<TARGET_FILE:mps-server>;MPS_CLIENT_LIBRARY=$<TARGET_FILE:mps_client_c>;PYTHONDONTWRITEBYTECODE=1")
+      ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR};MPS_SERVER_BIN=$<TARGET_FILE:mps-server>;MPS_CLIENT_LIBRARY=$<TARGET_FILE:mps_client_c>;PYTHONDONTWRITEBYTECODE=1${python_sanitizer_env}")
   endforeach()
   # The ctypes module needs the C library built (clients/c).
   add_dependencies(mps_python mps_client_c)
