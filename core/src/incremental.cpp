@@ -25,7 +25,7 @@ bool same_bits(const Vec3& a, const Vec3& b) {
 /// "no"; it is exact (up to the rounding the callers' radii allow for).
 class ChangedPoints {
  public:
-  /// `cell`: the radius most queries ask about (a larger one is answered by testing every point).
+  /// `cell`: the radius most queries ask about (a larger one reads more cells).
   ChangedPoints(std::vector<Vec3> points, Scalar cell) : points_(std::move(points)) {
     if (points_.empty()) return;
     lo_ = hi_ = points_[0];
@@ -90,12 +90,6 @@ class ChangedPoints {
       if (x[d] < lo_[d] - r || x[d] > hi_[d] + r) return false;
     }
     const Scalar r2 = r * r;
-    if (r > cell_) {
-      for (const Vec3& p : points_) {
-        if (!((p - x).squaredNorm() > r2)) return true;
-      }
-      return false;
-    }
     std::size_t from[3], to[3], own[3];
     bool inside = true;
     for (int d = 0; d < 3; ++d) {
@@ -105,7 +99,20 @@ class ChangedPoints {
       from[d] = clamp_cell(u - r * inv_cell_, d);
       to[d] = clamp_cell(u + r * inv_cell_, d);
     }
-    if (inside && !near_[(own[2] * dims_[1] + own[1]) * dims_[0] + own[0]]) return false;
+    if (r > cell_) {
+      // A radius wider than a cell reads a block of rows of the grid (each row one contiguous
+      // run of points); only when the block has more rows than there are points is a scan of
+      // every point cheaper. Testing every point for every such query (a hundredth of a level,
+      // each against thousands of changed points) took as long as the rest of the test.
+      if ((to[1] - from[1] + 1) * (to[2] - from[2] + 1) > points_.size()) {
+        for (const Vec3& p : points_) {
+          if (!((p - x).squaredNorm() > r2)) return true;
+        }
+        return false;
+      }
+    } else if (inside && !near_[(own[2] * dims_[1] + own[1]) * dims_[0] + own[0]]) {
+      return false;
+    }
     for (std::size_t z = from[2]; z <= to[2]; ++z) {
       for (std::size_t y = from[1]; y <= to[1]; ++y) {
         const std::size_t row = (z * dims_[1] + y) * dims_[0];
@@ -120,7 +127,8 @@ class ChangedPoints {
  private:
   std::size_t clamp_cell(Scalar u, int d) const {
     if (!(u > 0)) return 0;
-    return std::min(std::size_t(u), dims_[d] - 1);
+    if (!(u < Scalar(dims_[d]))) return dims_[d] - 1;  // also where u is too large to convert
+    return std::size_t(u);
   }
   std::size_t cell_of(const Vec3& p) const {
     return (clamp_cell((p[2] - lo_[2]) * inv_cell_, 2) * dims_[1] +
