@@ -6,8 +6,11 @@
 
 #include <bit>
 #include <cmath>
+#include <condition_variable>
 #include <cstdint>
 #include <cstring>
+#include <exception>
+#include <mutex>
 #include <string>
 #include <utility>
 
@@ -263,24 +266,121 @@ void Model::synthesize_from(int from) {
   }
 }
 
-const PointSet& Model::level(int level) const { return *level_ptr(level); }
+/// The finer levels of a deferred model: made, coarsest first, by `job` (run once, by whoever
+/// claims it: finish() on the caller's thread, or the first reader), read by everyone else as
+/// they appear.
+struct Model::Pending {
+  std::mutex mutex;
+  std::condition_variable made;
+  int first = 0;  ///< the level of levels[0]
+  std::vector<std::shared_ptr<const detail::LevelState>> levels;
+  std::vector<LevelResynthesis> resynthesis;  ///< every level's, complete once done
+  std::vector<std::size_t> estimated_bytes;   ///< per level from `first`, until it is made
+  std::exception_ptr error;                   ///< of level first + levels.size(), once done
+  bool claimed = false;
+  bool done = false;
+  /// Appends the levels (publish) and returns their stats; throws where a level fails.
+  std::function<void(Pending&)> job;
 
-std::shared_ptr<const PointSet> Model::level_ptr(int level) const {
+  void publish(std::shared_ptr<const detail::LevelState> level, const LevelResynthesis& stats) {
+    {
+      std::lock_guard lock(mutex);
+      levels.push_back(std::move(level));
+      resynthesis.push_back(stats);
+    }
+    made.notify_all();
+  }
+  /// Runs the job if nobody has; then waits until level `level` is made or the job is done.
+  void run_or_wait(std::unique_lock<std::mutex>& lock, int level) {
+    if (!claimed) {
+      claimed = true;
+      std::function<void(Pending&)> work = std::move(job);
+      lock.unlock();
+      std::exception_ptr failed;
+      try {
+        work(*this);
+      } catch (...) {
+        failed = std::current_exception();
+      }
+      work = nullptr;  // what it captured (the model it derives from) goes now
+      lock.lock();
+      error = failed;
+      done = true;
+      made.notify_all();
+    }
+    made.wait(lock, [&] { return level - first < int(levels.size()) || done; });
+  }
+};
+
+std::shared_ptr<const detail::LevelState> Model::state(int level) const {
   if (level < 0 || level >= level_count()) {
     throw InvalidInput("Model: level " + std::to_string(level) + " out of range 0.." +
                        std::to_string(level_count() - 1));
   }
-  const auto& state = levels_[static_cast<std::size_t>(level)];
-  return std::shared_ptr<const PointSet>(state, &state->points);
+  const std::size_t ul = static_cast<std::size_t>(level);
+  if (ul < levels_.size()) return levels_[ul];
+  Pending& p = *pending_;
+  std::unique_lock lock(p.mutex);
+  p.run_or_wait(lock, level);
+  const std::size_t at = std::size_t(level - p.first);
+  if (at < p.levels.size()) return p.levels[at];
+  if (p.error) std::rethrow_exception(p.error);
+  throw std::logic_error("Model: a deferred level was never made");
+}
+
+void Model::finish() const {
+  if (!pending_) return;
+  std::unique_lock lock(pending_->mutex);
+  pending_->run_or_wait(lock, level_count());
+}
+
+bool Model::level_ready(int level) const {
+  if (level >= 0 && std::size_t(level) < levels_.size()) return true;
+  if (!pending_ || level < 0 || level >= level_count()) return false;
+  std::lock_guard lock(pending_->mutex);
+  return level - pending_->first < int(pending_->levels.size()) || pending_->done;
+}
+
+const std::vector<LevelResynthesis>& Model::resynthesis() const {
+  if (!pending_) return resynthesis_;
+  finish();
+  return pending_->resynthesis;  // complete: nobody appends any more
+}
+
+const PointSet& Model::level(int level) const { return *level_ptr(level); }
+
+std::shared_ptr<const PointSet> Model::level_ptr(int level) const {
+  std::shared_ptr<const detail::LevelState> s = state(level);
+  const PointSet* points = &s->points;
+  return std::shared_ptr<const PointSet>(std::move(s), points);
+}
+
+std::size_t Model::level_index_bytes(int level) const {
+  const std::size_t ul = static_cast<std::size_t>(level);
+  if (ul < levels_.size()) return levels_[ul]->bytes();
+  std::lock_guard lock(pending_->mutex);
+  const std::size_t at = std::size_t(level - pending_->first);
+  return at < pending_->levels.size() ? pending_->levels[at]->bytes()
+                                      : pending_->estimated_bytes[at];
 }
 
 std::size_t Model::index_bytes() const {
   std::size_t bytes = 0;
-  for (const auto& state : levels_) bytes += state->bytes();
+  for (int l = 0; l < level_count(); ++l) bytes += level_index_bytes(l);
   return bytes;
 }
 
 Model Model::deformed(int level, PointSet points) const {
+  Model out = deformed_deferred(level, std::move(points));
+  // The same work on this thread: the model comes out complete, or throws what it threw.
+  for (int l = level + 1; l < level_count(); ++l) out.levels_.push_back(out.state(l));
+  out.finish();
+  out.resynthesis_ = out.pending_->resynthesis;
+  out.pending_.reset();
+  return out;
+}
+
+Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) const {
   const std::size_t expected = hierarchy_->point_count(level);  // throws on a bad level
   if (points.size() != expected) {
     throw InvalidInput("Model::deformed: level " + std::to_string(level) + " has " +
@@ -291,62 +391,97 @@ Model Model::deformed(int level, PointSet points) const {
     throw InvalidInput("Model::deformed: normals and positions of different counts");
   }
   validate_point_set(points, 1, "deformed level");
-  const std::size_t ulevel = static_cast<std::size_t>(level);
-  const detail::LevelState& old = *levels_[ulevel];
-  fill_normals(points, old.points, hierarchy_->normal_k);
-  normalize_changed_normals(points, old.points);
+  const std::shared_ptr<const detail::LevelState> old = state(level);
+  fill_normals(points, old->points, hierarchy_->normal_k);
+  normalize_changed_normals(points, old->points);
   check_start(points, synthesis_);
   const detail::ScopedThreads threads(synthesis_.threads);
 
   // This model's finer levels were synthesized from this level when the anchor is at or below
   // it: then each finer level only needs what depends on the change (detail::LevelChange).
   const bool incremental = anchor_level_ <= level;
-  detail::LevelChange change = detail::level_change(old.points, points);
-  Model out = *this;
-  out.levels_.resize(ulevel);  // coarser levels are shared
-  out.resynthesis_.clear();
+  detail::LevelChange change = detail::level_change(old->points, points);
+  Model out;
+  out.hierarchy_ = hierarchy_;
+  out.synthesis_ = synthesis_;
   for (int l = 0; l < level; ++l) {
-    const std::size_t n = levels_[std::size_t(l)]->points.size();
-    out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, n, 0, 0, 0));
+    out.levels_.push_back(state(l));  // coarser levels are shared
+    out.resynthesis_.push_back(
+        level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
   out.resynthesis_.push_back(
       level_stats(level, LevelOrigin::kGiven, points.size(), 0, 0, change.changed.size()));
-  out.levels_.push_back(detail::given_level(std::move(points), true, &old, &change));
+  out.levels_.push_back(detail::given_level(std::move(points), true, old.get(), &change));
   out.anchor_level_ = level;
+  if (level + 1 == level_count()) return out;
+
+  auto pending = std::make_shared<Pending>();
+  pending->first = level + 1;
+  pending->resynthesis = out.resynthesis_;
   for (int l = level + 1; l < level_count(); ++l) {
-    const std::size_t ul = static_cast<std::size_t>(l);
-    const std::size_t n = levels_[ul]->points.size();
-    if (incremental && change.changed.empty()) {
-      // Nothing this level reads changed.
-      out.levels_.push_back(levels_[ul]);
-      out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, n, 0, 0, 0));
-      continue;
-    }
-    const LevelSynthesisOptions options = level_options(*hierarchy_, out.synthesis_, l);
-    const DetailLevel& details = hierarchy_->details[ul];
-    if (incremental) {
-      detail::LevelStep step = detail::resynthesize_level_state(
-          *levels_[ul - 1], *out.levels_[ul - 1], change, *levels_[ul], details, options,
-          hierarchy_->mls);
-      if (step.level) {
-        step.stats.level = l;
-        out.levels_.push_back(std::move(step.level));
-        out.resynthesis_.push_back(step.stats);
-        change = std::move(step.change);
-        continue;
-      }
-    }
-    // Most of the level depends on the change (a rigid motion of the whole coarser level, say),
-    // or this model's level was not synthesized from the edited one: in full, as a new model.
-    out.levels_.push_back(detail::synthesize_level_state(*out.levels_[ul - 1], details, options,
-                                                         hierarchy_->mls));
-    std::size_t changed = n;
-    if (incremental) {
-      change = detail::level_change(levels_[ul]->points, out.levels_.back()->points);
-      changed = change.changed.size();
-    }
-    out.resynthesis_.push_back(level_stats(l, LevelOrigin::kFull, n, n, n, changed));
+    pending->estimated_bytes.push_back(level_index_bytes(l));
   }
+  // The job holds a copy of this model (its levels are what the incremental steps read, made or
+  // deferred) and of the given level.
+  pending->job = [previous = *this, given = out.levels_.back(), level, incremental,
+                  change = std::move(change), check = std::move(check),
+                  synthesis = out.synthesis_](Pending& sink) mutable {
+    const detail::ScopedThreads job_threads(synthesis.threads);
+    const Hierarchy& hierarchy = *previous.hierarchy_;
+    std::shared_ptr<const detail::LevelState> coarse = given;
+    bool still_incremental = incremental;
+    for (int l = level + 1; l < previous.level_count(); ++l) {
+      const std::size_t ul = static_cast<std::size_t>(l);
+      const std::size_t n = hierarchy.point_count(l);
+      // The previous model's levels, when its levels are of use; one that failed (a deferred
+      // level whose check threw) leaves this level and the finer ones to full synthesis.
+      std::shared_ptr<const detail::LevelState> old_coarse, old_fine;
+      if (still_incremental) {
+        try {
+          old_coarse = previous.state(l - 1);
+          old_fine = previous.state(l);
+        } catch (...) {
+          still_incremental = false;
+        }
+      }
+      std::shared_ptr<const detail::LevelState> made;
+      LevelResynthesis stats;
+      if (still_incremental && change.changed.empty()) {
+        // Nothing this level reads changed.
+        made = old_fine;
+        stats = level_stats(l, LevelOrigin::kKept, n, 0, 0, 0);
+      } else {
+        const LevelSynthesisOptions options = level_options(hierarchy, synthesis, l);
+        const DetailLevel& details = hierarchy.details[ul];
+        if (still_incremental) {
+          detail::LevelStep step = detail::resynthesize_level_state(
+              *old_coarse, *coarse, change, *old_fine, details, options, hierarchy.mls);
+          if (step.level) {
+            step.stats.level = l;
+            made = std::move(step.level);
+            stats = step.stats;
+            change = std::move(step.change);
+          }
+        }
+        if (!made) {
+          // Most of the level depends on the change (a rigid motion of the whole coarser
+          // level, say), or the previous model's level was not synthesized from the edited
+          // one: in full, as a new model.
+          made = detail::synthesize_level_state(*coarse, details, options, hierarchy.mls);
+          std::size_t changed = n;
+          if (still_incremental) {
+            change = detail::level_change(old_fine->points, made->points);
+            changed = change.changed.size();
+          }
+          stats = level_stats(l, LevelOrigin::kFull, n, n, n, changed);
+        }
+      }
+      if (check) check(l, made->points);
+      sink.publish(made, stats);
+      coarse = std::move(made);
+    }
+  };
+  out.pending_ = std::move(pending);
   return out;
 }
 
@@ -355,14 +490,14 @@ Model Model::with_band_factors(std::vector<Scalar> factors) const {
     if (!std::isfinite(f)) throw InvalidInput("Model::with_band_factors: non-finite factor");
   }
   const detail::ScopedThreads threads(synthesis_.threads);
-  Model out = *this;
+  Model out;
+  out.hierarchy_ = hierarchy_;
+  out.synthesis_ = synthesis_;
+  out.anchor_level_ = anchor_level_;
   out.synthesis_.band_factors = std::move(factors);
-  const std::size_t anchor = static_cast<std::size_t>(anchor_level_);
-  out.levels_.resize(anchor + 1);
-  out.resynthesis_.clear();
-  for (std::size_t l = 0; l <= anchor; ++l) {
-    out.resynthesis_.push_back(
-        level_stats(int(l), LevelOrigin::kKept, levels_[l]->points.size(), 0, 0, 0));
+  for (int l = 0; l <= anchor_level_; ++l) {
+    out.levels_.push_back(state(l));
+    out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
   // The levels up to the first band whose factor changed are this model's.
   int first = level_count();
@@ -371,9 +506,8 @@ Model Model::with_band_factors(std::vector<Scalar> factors) const {
       first = l;
       break;
     }
-    out.levels_.push_back(levels_[std::size_t(l)]);
-    out.resynthesis_.push_back(
-        level_stats(l, LevelOrigin::kKept, levels_[std::size_t(l)]->points.size(), 0, 0, 0));
+    out.levels_.push_back(state(l));  // a deferred one is waited for
+    out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
   out.synthesize_from(first);
   return out;

@@ -5,10 +5,13 @@
 #include <gtest/gtest.h>
 
 #include <Eigen/Geometry>
+#include <atomic>
 #include <cstring>
 #include <memory>
+#include <thread>
 
 #include "mps/editing.h"
+#include "mps/error.h"
 #include "mps/io.h"
 #include "shapes.h"
 #include "shared_data.h"
@@ -205,6 +208,89 @@ TEST_P(Incremental, BandScalingAndEditsUnderBandFactors) {
   const Model r = Model::restored(u.hierarchy_ptr(), u.synthesis_options(), stored);
   const Model v = r.deformed(0, region_edit(r, 0, 41, 0.05));
   expect_full_synthesis(v, "edit of a restored model");
+}
+
+/// Every level of two models, bit for bit.
+void expect_same_levels(const Model& a, const Model& b, const std::string& what) {
+  ASSERT_EQ(a.level_count(), b.level_count()) << what;
+  for (int l = 0; l < a.level_count(); ++l) {
+    EXPECT_TRUE(same_bits(a.level(l).positions, b.level(l).positions)) << what << ", level " << l;
+    EXPECT_TRUE(same_bits(a.level(l).normals, b.level(l).normals)) << what << ", level " << l;
+  }
+}
+
+// A deferred edit (the server answers an Edit before the finer levels exist) makes, on another
+// thread, the levels deformed() makes, bit for bit; its coarser levels are there at once.
+TEST_P(Incremental, DeferredEditMakesTheLevelsOfDeformed) {
+  const Model m = fresh();
+  const PointSet edited = region_edit(m, 0, 17, 0.05);
+  const Model sync = m.deformed(0, edited);
+  const Model deferred = m.deformed_deferred(0, edited);
+  EXPECT_TRUE(deferred.level_ready(0));
+  EXPECT_FALSE(deferred.level_ready(m.level_count() - 1));  // nobody has made it yet
+  EXPECT_EQ(deferred.anchor_level(), 0);
+  EXPECT_EQ(deferred.point_count(m.level_count() - 1), m.level(m.level_count() - 1).size());
+  EXPECT_GT(deferred.index_bytes(), 0u);  // an estimate, without waiting
+  // Readers on two threads while a third makes the levels: each reader gets every level.
+  const Model copy = deferred;  // copies share the deferred work
+  std::thread maker([&] { deferred.finish(); });
+  std::atomic<int> read{0};
+  std::thread reader([&] {
+    for (int l = copy.level_count() - 1; l >= 0; --l) read += int(copy.level(l).size() > 0);
+  });
+  maker.join();
+  reader.join();
+  EXPECT_EQ(read.load(), m.level_count());
+  for (int l = 0; l < m.level_count(); ++l) EXPECT_TRUE(deferred.level_ready(l)) << l;
+  expect_same_levels(deferred, sync, "deferred against deformed");
+  ASSERT_EQ(deferred.resynthesis().size(), sync.resynthesis().size());
+  for (std::size_t l = 0; l < sync.resynthesis().size(); ++l) {
+    EXPECT_EQ(deferred.resynthesis()[l].origin, sync.resynthesis()[l].origin) << l;
+    EXPECT_EQ(deferred.resynthesis()[l].synthesized, sync.resynthesis()[l].synthesized) << l;
+  }
+  expect_full_synthesis(deferred, "deferred region edit");
+}
+
+// Edits of a deferred model before it is made (the next Edit while the finer levels of the last
+// are still being synthesized): a chain of deferred models, each made on its own thread, ends
+// as the chain of deformed() does, and as a full synthesis.
+TEST_P(Incremental, ChainedDeferredEditsMatchTheSynchronousChain) {
+  const Model m = fresh();
+  Model sync = m, deferred = m;
+  std::vector<std::thread> makers;
+  std::vector<Model> versions;
+  versions.reserve(3);
+  for (std::size_t i = 0; i < 3; ++i) {
+    const PointSet edited = region_edit(sync, 0, 11 + 37 * i, 0.04);
+    sync = sync.deformed(0, edited);
+    deferred = deferred.deformed_deferred(0, edited);
+    versions.push_back(deferred);
+    makers.emplace_back([model = versions.back()] { model.finish(); });
+  }
+  for (std::thread& t : makers) t.join();
+  expect_same_levels(deferred, sync, "three chained deferred edits");
+  expect_full_synthesis(deferred, "three chained deferred edits");
+}
+
+// What a deferred model's check throws at a level goes to the readers of that level and the
+// finer ones; the coarser ones read as usual, and an edit of that model still comes out right
+// (it synthesizes in full what it cannot take from the failed levels).
+TEST_P(Incremental, ADeferredCheckFailureGoesToTheReadersOfThatLevelAndFiner) {
+  const Model m = fresh();
+  const PointSet edited = region_edit(m, 0, 5, 0.05);
+  const int bad = 2;
+  const Model deferred = m.deformed_deferred(0, edited, [&](int level, const PointSet&) {
+    if (level == bad) throw InvalidInput("level 2 refused");
+  });
+  deferred.finish();  // never throws
+  EXPECT_NO_THROW(deferred.level(bad - 1));
+  for (int l = bad; l < deferred.level_count(); ++l) {
+    EXPECT_TRUE(deferred.level_ready(l)) << l;  // ready to answer, with the error
+    EXPECT_THROW(deferred.level(l), InvalidInput) << l;
+  }
+  const PointSet again = region_edit(m, 0, 40, 0.05);
+  const Model next = deferred.deformed(0, again);
+  expect_full_synthesis(next, "an edit of a model whose deferred levels failed");
 }
 
 INSTANTIATE_TEST_SUITE_P(Variants, Incremental,

@@ -3,6 +3,7 @@
 // (Sections 5 and 6: Figures 7c and 9), and band scaling.
 
 #include <cstddef>
+#include <functional>
 #include <memory>
 #include <vector>
 
@@ -52,9 +53,16 @@ class Model {
 
   const Hierarchy& hierarchy() const { return *hierarchy_; }
   std::shared_ptr<const Hierarchy> hierarchy_ptr() const { return hierarchy_; }
-  int level_count() const { return static_cast<int>(levels_.size()); }
+  int level_count() const { return hierarchy_->level_count(); }
+  /// Points of level `level` (never waits; throws InvalidInput on a level out of range).
+  std::size_t point_count(int level) const { return hierarchy_->point_count(level); }
+  /// The points of a level. On a deferred model (deformed_deferred) a level not made yet is
+  /// waited for (or made here, when nobody has started finish()); what its synthesis or check
+  /// threw is rethrown.
   const PointSet& level(int level) const;
   std::shared_ptr<const PointSet> level_ptr(int level) const;
+  /// Whether level(level) answers without waiting (always, but on a deferred model).
+  bool level_ready(int level) const;
   /// Level the current finer levels are synthesized from.
   int anchor_level() const { return anchor_level_; }
   const SynthesisOptions& synthesis_options() const { return synthesis_; }
@@ -65,28 +73,53 @@ class Model {
   /// `level` (the anchor is at or below it). Coarser levels are kept. An earlier deformation of a
   /// finer level is replaced (its levels are re-synthesized from the stored details, in full).
   Model deformed(int level, PointSet points) const;
+
+  /// Sees each level a deferred model makes, as it is made and before anyone can read it; what
+  /// it throws becomes the error of that level and of every finer one.
+  using LevelCheck = std::function<void(int level, const PointSet& points)>;
+  /// deformed(), deferred: the model returned holds levels 0..`level` (the coarser ones, the
+  /// given one and its kd-tree), its anchor and factors at once, and the finer levels are made,
+  /// coarsest first, by finish(), which the caller runs on a thread of its own. Readers of a
+  /// finer level wait for it (level by level: a reader of level l waits for level l only), or
+  /// run finish() themselves when nobody has started it. The levels are bit for bit those of
+  /// deformed(). Throws what deformed() throws about `points` (before anything is deferred);
+  /// errors of the synthesis itself, and what `check` throws, go to the readers of the level
+  /// where they happened and of every finer one. Copies share the deferred work.
+  Model deformed_deferred(int level, PointSet points, LevelCheck check = {}) const;
+  /// Makes the levels a deferred model still lacks: returns at once when there are none, waits
+  /// while another thread makes them. Never throws (errors go to the levels' readers).
+  void finish() const;
   /// A new model with these committed band factors; the levels above the anchor are
   /// re-synthesized from the first whose band factor changed (factors of bands below the anchor
   /// have no effect until it moves down).
   Model with_band_factors(std::vector<Scalar> factors) const;
 
   /// How each level of this model was made from the model it was derived from (every level
-  /// kGiven or kFull for a model built from a hierarchy), index = level.
-  const std::vector<LevelResynthesis>& resynthesis() const { return resynthesis_; }
+  /// kGiven or kFull for a model built from a hierarchy), index = level. Waits for a deferred
+  /// model's levels (the stats of a level that failed are absent).
+  const std::vector<LevelResynthesis>& resynthesis() const;
   /// Heap bytes beside the levels' points: the kd-trees and dependency radii kept for
-  /// incremental edits (trees shared with other versions counted here too).
+  /// incremental edits (trees shared with other versions counted here too). Never waits: a
+  /// deferred level not made yet counts as the level it replaces.
   std::size_t index_bytes() const;
 
  private:
+  struct Pending;  // editing.cpp: the deferred levels
   Model() = default;  // for restored()
+  /// Level `level`'s state, waiting for (or making) a deferred one.
+  std::shared_ptr<const detail::LevelState> state(int level) const;
+  /// Index bytes of one level, or the estimate of a deferred one (never waits).
+  std::size_t level_index_bytes(int level) const;
   /// Levels anchor_level_ + 1 .. finest synthesized in full from levels_[from - 1] on, from = the
   /// first of them (levels_ holds from levels).
   void synthesize_from(int from);
   std::shared_ptr<const Hierarchy> hierarchy_;
   SynthesisOptions synthesis_;
   int anchor_level_ = 0;
+  /// Levels 0..levels_.size() - 1; the finer ones are pending_'s (null when there are none).
   std::vector<std::shared_ptr<const detail::LevelState>> levels_;
   std::vector<LevelResynthesis> resynthesis_;
+  std::shared_ptr<Pending> pending_;
 };
 
 }  // namespace mps
