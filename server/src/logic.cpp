@@ -335,7 +335,27 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
   // on absurd coordinates), the result's every level after.
   const auto deform = [&](int level, PointSet points, const char* what) {
     check_edit_extent(points, reference, level, what);
-    return checked_model(model.deformed(level, std::move(points)), reference, what);
+    if (request.wait_for_levels()) {
+      return checked_model(model.deformed(level, std::move(points)), reference, what);
+    }
+    // The finer levels are checked as they are made; the version is already committed then, so
+    // the refusal names what a reader can do about it.
+    out.deferred = true;
+    return std::make_shared<const Model>(model.deformed_deferred(
+        level, std::move(points), [reference, what](int l, const PointSet& made) {
+          try {
+            check_edit_extent(made, reference, l, what);
+          } catch (const InvalidInput& e) {
+            std::string message = e.what();
+            const std::string unchanged = "; the hierarchy is unchanged";
+            if (const auto at = message.rfind(unchanged); at != std::string::npos) {
+              message.erase(at);
+            }
+            throw InvalidInput(message +
+                               "; this version was made before its finer levels were checked "
+                               "(revert it, or edit with wait_for_levels)");
+          }
+        }));
   };
   switch (request.operation_case()) {
     case v1::EditRequest::kAffine: {
@@ -479,7 +499,7 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
 std::size_t estimated_stream_bytes(const Model& model, const StreamPlan& plan) {
   std::size_t points = 0;
   for (int l = plan.start_level; l <= plan.target_level; ++l) {
-    points = std::max(points, model.level(l).size());
+    points = std::max(points, model.point_count(l));
   }
   // Payload and chunk copies (~64 bytes a point at most, lossless), a live level (48), slack.
   std::size_t bytes = points * 160;
@@ -507,7 +527,7 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
   header->set_start_level(std::uint32_t(plan.start_level));
   header->set_target_level(std::uint32_t(plan.target_level));
   header->set_mode(plan.mode);
-  for (int l = 0; l < model.level_count(); ++l) header->add_level_points(model.level(l).size());
+  for (int l = 0; l < model.level_count(); ++l) header->add_level_points(model.point_count(l));
   header->set_anchor_level(std::uint32_t(anchor));
   header->set_last_points_level(std::uint32_t(plan.last_points_level));
   wire::to_proto(hierarchy, plan.synthesis, header->mutable_synthesis());
@@ -686,7 +706,7 @@ void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis
     for (int l = 0; l < model->level_count(); ++l) {
       v1::LevelSummary* level = out->add_levels();
       level->set_level(std::uint32_t(l));
-      level->set_points(model->level(l).size());
+      level->set_points(model->point_count(l));
       if (view.analysis && std::size_t(l) < view.analysis->levels.size()) {
         wire::to_proto(view.analysis->levels[l].outcomes, level->mutable_outcomes());
       }
@@ -752,7 +772,7 @@ std::size_t estimated_export_bytes(const Model& model, std::int64_t level, bool 
   if (level < 0 || level >= model.level_count()) return 0;
   // encode_ply reserves 48 bytes a point (6 values) in binary; ASCII takes up to 26 characters a
   // value, and the string may double its capacity once more as it grows.
-  const std::size_t ply = model.level(int(level)).size() * (ascii ? 2 * 6 * 26 : 48) + 4096;
+  const std::size_t ply = model.point_count(int(level)) * (ascii ? 2 * 6 * 26 : 48) + 4096;
   return ply + 2 * std::min(ply, std::size_t(1) << 20);
 }
 

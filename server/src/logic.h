@@ -71,9 +71,15 @@ struct EditOutcome {
   std::shared_ptr<const Model> model;
   /// Points of the edited level whose position changed (0 for band scaling).
   std::size_t points_moved = 0;
+  /// The model's finer levels are deferred (Model::deformed_deferred): someone must run
+  /// model->finish(), on a thread of its own.
+  bool deferred = false;
 };
 /// The Model after one edit of `model`. INVALID_ARGUMENT for a bad level, transform or index, or
-/// a result that check_edit_extent refuses; `model` is never changed.
+/// an edited level that check_edit_extent refuses; `model` is never changed. A deformation
+/// without request.wait_for_levels() is deferred: its finer levels are checked as they are made,
+/// and one that check_edit_extent refuses answers its readers INVALID_ARGUMENT (see EditRequest
+/// in mps.proto); otherwise every level is made and checked here.
 EditOutcome apply_edit(const Model& model, const v1::EditRequest& request);
 
 /// A validated StreamLevels request against one Model.

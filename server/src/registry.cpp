@@ -102,10 +102,8 @@ std::size_t MemoryBudget::used() const {
 std::size_t model_bytes(const Model& model) {
   // The kd-trees and dependency radii that make its edits incremental, too.
   std::size_t bytes = model.hierarchy().structure_bytes() + model.index_bytes();
-  for (int l = 0; l < model.level_count(); ++l) {
-    const PointSet& level = model.level(l);
-    bytes += (level.positions.size() + level.normals.size()) * sizeof(Vec3);
-  }
+  // Every level has positions and normals; counted without waiting for a deferred one.
+  for (int l = 0; l < model.level_count(); ++l) bytes += 2 * model.point_count(l) * sizeof(Vec3);
   return bytes;
 }
 

@@ -155,7 +155,38 @@ std::string analysis_outcome(std::exception_ptr error) {
 
 bool MpsService::wait_for_analyses(std::chrono::steady_clock::time_point deadline) {
   std::unique_lock lock(analyses_mutex_);
-  return analyses_done_.wait_until(lock, deadline, [&] { return analyses_running_ == 0; });
+  return analyses_done_.wait_until(
+      lock, deadline, [&] { return analyses_running_ == 0 && deferred_running_ == 0; });
+}
+
+MpsService::~MpsService() {
+  // A deferred synthesis always ends (nothing cancels it), within the time of one synthesis.
+  std::unique_lock lock(analyses_mutex_);
+  analyses_done_.wait(lock, [&] { return deferred_running_ == 0; });
+}
+
+void MpsService::start_deferred(std::shared_ptr<const Model> model,
+                                MemoryBudget::Reservation work) {
+  {
+    std::lock_guard lock(analyses_mutex_);
+    ++deferred_running_;
+  }
+  try {
+    std::thread([this, model = std::move(model), work = std::move(work)]() mutable {
+      model->finish();  // never throws: errors go to the levels' readers
+      work.release();
+      model.reset();
+      {
+        std::lock_guard lock(analyses_mutex_);
+        --deferred_running_;
+      }
+      analyses_done_.notify_all();
+    }).detach();
+  } catch (...) {
+    // No thread: the first reader of a finer level makes them (Model::level).
+    std::lock_guard lock(analyses_mutex_);
+    --deferred_running_;
+  }
 }
 
 grpc::Status MpsService::Analyze(grpc::ServerContext* context, const v1::AnalyzeRequest* request,
@@ -335,20 +366,28 @@ grpc::Status MpsService::Edit(grpc::ServerContext* context, const v1::EditReques
     const std::size_t current = model_bytes(*snapshot.model);
     MemoryBudget::Reservation held = registry_.budget().reserve(
         current, "an edit of '" + request->id() + "'");
-    const MemoryBudget::Reservation work = registry_.budget().reserve(
+    MemoryBudget::Reservation work = registry_.budget().reserve(
         current, "an edit of '" + request->id() + "'");
     const auto start = Clock::now();
     EditOutcome outcome = apply_edit(*snapshot.model, *request);
     const double seconds = std::chrono::duration<double>(Clock::now() - start).count();
     // An edit that changes nothing is answered as what it is: the same version (and its
     // reservation goes back unused).
+    const std::shared_ptr<const Model> model = outcome.model;
     const std::uint64_t version =
-        outcome.model ? registry_.install(request->id(), snapshot.version,
-                                          std::move(outcome.model), std::nullopt, std::move(held))
-                      : snapshot.version;
+        model ? registry_.install(request->id(), snapshot.version, model, std::nullopt,
+                                  std::move(held))
+              : snapshot.version;
+    if (model && outcome.deferred) {
+      // Installed and durable: the finer levels are made now, on a thread of their own, while
+      // readers of the version wait for them level by level (Model::deformed_deferred). The
+      // synthesis keeps its working memory until it ends.
+      start_deferred(model, std::move(work));
+    }
     response->set_id(request->id());
     response->set_version(version);
     response->set_points_moved(outcome.points_moved);
+    response->set_levels_pending(model && outcome.deferred);
     wire::to_proto(seconds, response->mutable_resynthesis_duration());
     return grpc::Status::OK;
   });

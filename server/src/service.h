@@ -25,9 +25,14 @@ class MpsService final : public v1::Mps::Service {
   /// Without an `access` of tokens, every caller is the default tenant's editor.
   explicit MpsService(Registry& registry, Access access = Access())
       : registry_(registry), access_(std::move(access)) {}
+  /// Waits for the deferred syntheses of edits that answered (see EditRequest in mps.proto).
+  ~MpsService() override;
+  MpsService(const MpsService&) = delete;
+  MpsService& operator=(const MpsService&) = delete;
   /// Waits (up to `deadline`) for analyses still computing after their calls returned (a
-  /// cancelled analysis stops at its next progress report). False if some still run: the caller
-  /// must then not destroy the registry (exit the process instead).
+  /// cancelled analysis stops at its next progress report), and for the finer levels of edits
+  /// that answered before them. False if some still run: the caller must then not destroy the
+  /// registry (exit the process instead).
   bool wait_for_analyses(std::chrono::steady_clock::time_point deadline);
 
   grpc::Status Upload(grpc::ServerContext* context,
@@ -58,6 +63,10 @@ class MpsService final : public v1::Mps::Service {
   Caller admit(const grpc::ServerContext* context, std::string_view method,
                const std::string* id = nullptr) const;
 
+  /// Makes the finer levels of a deferred edit's `model` on a thread of its own, holding `work`
+  /// (its working memory) until they are made.
+  void start_deferred(std::shared_ptr<const Model> model, MemoryBudget::Reservation work);
+
   Registry& registry_;
   Access access_;
   CallWatchdog watchdog_;
@@ -66,6 +75,7 @@ class MpsService final : public v1::Mps::Service {
   std::mutex analyses_mutex_;
   std::condition_variable analyses_done_;
   int analyses_running_ = 0;
+  int deferred_running_ = 0;  ///< deferred edits' syntheses (start_deferred)
 };
 
 }  // namespace mps::server

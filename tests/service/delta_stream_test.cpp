@@ -219,6 +219,20 @@ TEST_F(DeltaStreams, FollowersUnderConcurrentEditsHoldEveryVersionExactly) {
   }
   for (std::thread& t : followers) t.join();
   ASSERT_EQ(models.size(), std::size_t(1 + kEdits));
+  // The edits answered before their finer levels were made (EditRequest in mps.proto): each
+  // version the server made is, bit for bit, a full synthesis of what the version stores.
+  for (const auto& [version, model] : models) {
+    std::vector<PointSet> stored;
+    for (int l = 0; l <= model->anchor_level(); ++l) stored.push_back(model->level(l));
+    const Model full =
+        Model::restored(model->hierarchy_ptr(), model->synthesis_options(), std::move(stored));
+    for (int l = 0; l < model->level_count(); ++l) {
+      EXPECT_TRUE(same_bits(model->level(l).positions, full.level(l).positions))
+          << "version " << version << " level " << l;
+      EXPECT_TRUE(same_bits(model->level(l).normals, full.level(l).normals))
+          << "version " << version << " level " << l;
+    }
+  }
 
   const Model& final_model = *models.rbegin()->second;
   for (std::size_t f = 0; f < specs.size(); ++f) {
@@ -293,6 +307,92 @@ TEST_F(DeltaStreams, FollowersUnderConcurrentEditsHoldEveryVersionExactly) {
   for (std::size_t l = 0; l < fresh.size(); ++l) {
     EXPECT_TRUE(same_bits(fresh[l].positions, logs[0].versions.rbegin()->second[l].positions));
     EXPECT_TRUE(same_bits(fresh[l].normals, logs[0].versions.rbegin()->second[l].normals));
+  }
+}
+
+/// Every level of a lossless stream of the current version of `id`.
+std::vector<PointSet> fetch(v1::Mps::Stub& stub, const std::string& id, std::uint64_t* version) {
+  v1::StreamLevelsRequest request;
+  request.set_id(id);
+  request.mutable_quantization()->set_lossless(true);
+  grpc::ClientContext context;
+  context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+  auto reader = stub.StreamLevels(&context, request);
+  wire::StreamAssembler assembler;
+  v1::StreamLevelsResponse message;
+  std::vector<PointSet> out;
+  while (reader->Read(&message)) {
+    if (auto level = assembler.add(message)) out.push_back(std::move(level->points));
+  }
+  EXPECT_TRUE(reader->Finish().ok());
+  *version = assembler.version();
+  return out;
+}
+
+// An Edit answers before its finer levels exist; a stream sent right after it gets exactly the
+// new version's levels, those a synchronous edit (wait_for_levels) makes, and those of a full
+// synthesis of the edited level.
+TEST_F(DeltaStreams, AFetchRightAfterAnEditGetsExactlyTheNewVersionsLevels) {
+  const auto s = stub();
+  const Model& before = *outcome_.model;
+  const PointSet& level0 = before.level(0);
+  v1::EditRequest request;
+  request.set_id(id_);
+  request.set_expected_version(1);
+  v1::RegionEdit* region = request.mutable_region();
+  region->set_level(0);
+  Affine3x4 lift = identity_affine();
+  lift.col(3) = 0.05 * level0.normals[11];
+  wire::to_proto(lift, region->mutable_transform());
+  wire::to_proto(level0.positions[11], region->mutable_center());
+  region->set_radius(0.3);
+  v1::EditResponse response;
+  {
+    grpc::ClientContext context;
+    context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+    ASSERT_TRUE(s->Edit(&context, request, &response).ok());
+  }
+  EXPECT_EQ(response.version(), 2u);
+  EXPECT_TRUE(response.levels_pending());
+  std::uint64_t version = 0;
+  const std::vector<PointSet> fetched = fetch(*s, id_, &version);
+  EXPECT_EQ(version, 2u);
+
+  // The same edit again from version 1, answered after every level (a revert to version 1
+  // first: version 3 equals 1), and a full synthesis of the edited level 0.
+  v1::RevertRequest revert;
+  revert.set_id(id_);
+  revert.set_to_version(1);
+  v1::RevertResponse reverted;
+  {
+    grpc::ClientContext context;
+    context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+    ASSERT_TRUE(s->Revert(&context, revert, &reverted).ok());
+  }
+  request.set_expected_version(reverted.version());
+  request.set_wait_for_levels(true);
+  v1::EditResponse waited;
+  {
+    grpc::ClientContext context;
+    context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+    ASSERT_TRUE(s->Edit(&context, request, &waited).ok());
+  }
+  EXPECT_FALSE(waited.levels_pending());
+  const std::shared_ptr<const Model> sync = registry_->snapshot(id_).model;
+  for (int l = 0; l < sync->level_count(); ++l) EXPECT_TRUE(sync->level_ready(l)) << l;
+  const Model full =
+      Model::restored(before.hierarchy_ptr(), before.synthesis_options(), {fetched[0]});
+  ASSERT_EQ(int(fetched.size()), before.level_count());
+  for (int l = 0; l < before.level_count(); ++l) {
+    SCOPED_TRACE("level " + std::to_string(l));
+    EXPECT_TRUE(same_bits(fetched[std::size_t(l)].positions, sync->level(l).positions));
+    EXPECT_TRUE(same_bits(fetched[std::size_t(l)].normals, sync->level(l).normals));
+    EXPECT_TRUE(same_bits(fetched[std::size_t(l)].positions, full.level(l).positions));
+    EXPECT_TRUE(same_bits(fetched[std::size_t(l)].normals, full.level(l).normals));
+  }
+  if (before.level_count() > 1) {
+    EXPECT_FALSE(same_bits(fetched.back().positions, before.level(before.level_count() - 1).positions))
+        << "the edit changed nothing of the finest level";
   }
 }
 
