@@ -783,6 +783,7 @@ int run_deform(const GlobalOptions& g, const DeformOptions& o) {
   v1::EditRequest request;
   request.set_id(o.id);
   request.set_expected_version(o.expect_version);
+  request.set_wait_for_levels(o.wait_for_levels);
   if (!o.center.empty() || o.radius > 0) {
     if (o.center.size() != 3 || !(o.radius > 0)) {
       throw CommandError("a region needs --center x,y,z and --radius r > 0");
@@ -806,6 +807,7 @@ int run_deform(const GlobalOptions& g, const DeformOptions& o) {
             .set("id", response.id())
             .set("version", response.version())
             .set("points_moved", response.points_moved())
+            .set("levels_pending", response.levels_pending())
             .set("seconds", wire::seconds(response.resynthesis_duration()))
             .set("answered_unix_ms", unix_ms()),
         response.id() + " version " + std::to_string(response.version()) + ": " +

@@ -101,6 +101,7 @@ struct DeformOptions {
   std::vector<double> center;     ///< with radius: region with fall-off
   double radius = 0;
   std::uint64_t expect_version = 0;
+  bool wait_for_levels = false;  ///< answer after every finer level is made (EditRequest)
 };
 int run_deform(const GlobalOptions& g, const DeformOptions& o);
 

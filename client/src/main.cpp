@@ -163,6 +163,10 @@ int main(int argc, char** argv) {
   c_deform->add_option("--radius", deform.radius, "region radius");
   c_deform->add_option("--expect-version", deform.expect_version,
                        "refuse (ABORTED) unless the current version is V");
+  c_deform->add_flag("--wait-for-levels", deform.wait_for_levels,
+                     "answer after the finer levels are synthesized and checked (refusing a "
+                     "deformation that would put one out of reach), not once the version is "
+                     "durable");
 
   ScaleOptions scale;
   auto* c_scale = app.add_subcommand("scale", "commit band-scaling factors");

@@ -7,7 +7,8 @@
 // With --edits N (default 20; issue 16 section 3), it measures edits: N region edits of level 0
 // that each move about --edit-share (5 %) of it, then N rigid motions of the whole level, each sent
 // as an Edit RPC while a follower (lossless, accepting deltas) streams: the RPC's latency, and the
-// time from sending the edit to the follower holding the new version's finest level; the same
+// time from sending the edit to the follower holding the new version's level 0 and its finest
+// level (--wait-for-levels: edits answer after their finer levels, as before 2026-12-18); the same
 // with a follower of whole levels; and, in the core alone, incremental against full resynthesis.
 //
 // With --viewers N (default 16), it first measures what each additional viewer costs the server:
@@ -369,6 +370,12 @@ class Follower {
     }
     return held_.lower_bound(version)->second;
   }
+  /// When level 0 of `version` was held (after held(version) returned).
+  Clock::time_point first_held(std::uint64_t version) {
+    std::lock_guard lock(mutex_);
+    const auto it = first_held_.find(version);
+    return it == first_held_.end() ? Clock::time_point{} : it->second;
+  }
   std::size_t delta_levels() const { return delta_levels_; }
   std::size_t bytes() const { return bytes_; }
 
@@ -389,6 +396,11 @@ class Follower {
         if (!level) continue;
         if (level->delta_base_version != 0) ++delta_levels_;
         bytes_ += level->payload_bytes;
+        if (level->level == 0) {
+          const auto now = Clock::now();
+          std::lock_guard lock(mutex_);
+          first_held_[level->version] = now;
+        }
         if (level->level + 1 == int(assembler.header().level_count())) {
           const auto now = Clock::now();
           std::lock_guard lock(mutex_);
@@ -409,6 +421,7 @@ class Follower {
   std::mutex mutex_;
   std::condition_variable changed_;
   std::map<std::uint64_t, Clock::time_point> held_;
+  std::map<std::uint64_t, Clock::time_point> first_held_;  ///< level 0 of each version
   std::string error_;
   std::atomic<std::size_t> delta_levels_{0};
   std::atomic<std::size_t> bytes_{0};
@@ -419,6 +432,7 @@ struct EditSeries {
   std::vector<double> rpc_ms;           ///< client: Edit sent to its answer
   std::vector<double> server_ms;        ///< EditResponse.resynthesis_duration
   std::vector<double> follower_ms;      ///< Edit sent to the delta follower holding the finest level
+  std::vector<double> follower_first_ms;  ///< the same, holding the edited level 0
   std::vector<double> whole_follower_ms;  ///< the same, a follower of whole levels
   std::vector<double> moved_share;      ///< of level 0
   std::vector<double> synthesized_share;  ///< of the finer levels' points, synthesized again
@@ -467,7 +481,7 @@ v1::EditRequest edit_request(const std::string& id, const Model& model, std::uin
 /// `edits` edits through `stub`, each followed by both followers holding its finest level.
 EditSeries run_edits(const std::string& name, v1::Mps::Stub& stub, server::Registry& registry,
                      const std::string& id, const std::string& address, int edits, bool rigid,
-                     double share) {
+                     double share, bool wait_for_levels) {
   EditSeries out;
   out.name = name;
   for (const bool deltas : {true, false}) {
@@ -476,8 +490,8 @@ EditSeries run_edits(const std::string& name, v1::Mps::Stub& stub, server::Regis
     follower.held(registry.snapshot(id).version);
     for (int i = 0; i < edits; ++i) {
       const server::Snapshot before = registry.snapshot(id);
-      const v1::EditRequest request =
-          edit_request(id, *before.model, before.version, i, rigid, share);
+      v1::EditRequest request = edit_request(id, *before.model, before.version, i, rigid, share);
+      request.set_wait_for_levels(wait_for_levels);
       grpc::ClientContext context;
       context.set_deadline(std::chrono::system_clock::now() + std::chrono::minutes(1));
       v1::EditResponse response;
@@ -495,6 +509,9 @@ EditSeries run_edits(const std::string& name, v1::Mps::Stub& stub, server::Regis
       out.rpc_ms.push_back(rpc);
       out.server_ms.push_back(1000 * wire::seconds(response.resynthesis_duration()));
       out.follower_ms.push_back(follower_ms);
+      out.follower_first_ms.push_back(
+          std::chrono::duration<double, std::milli>(follower.first_held(response.version()) - sent)
+              .count());
       const Model& after = *registry.snapshot(id).model;
       out.moved_share.push_back(double(response.points_moved()) / double(after.level(0).size()));
       std::size_t synthesized = 0, points = 0;
@@ -594,6 +611,9 @@ int main(int argc, char** argv) {
                "the Igea stand-in of mps-bench (134,345 points of --model, seeded subset) "
                "instead of every --every-th point");
   app.add_flag("!--no-streams", streams, "skip the stream table (time to levels, bytes)");
+  bool wait_for_levels = false;
+  app.add_flag("--wait-for-levels", wait_for_levels,
+               "edits answer after every level is made (EditRequest.wait_for_levels)");
   CLI11_PARSE(app, argc, argv);
 
   PointSet input;
@@ -705,9 +725,10 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "edits through the server...\n");
     series.push_back(run_edits("region, <= " + std::to_string(int(edit_share * 100 + 0.5)) +
                                    " % of level 0",
-                               *stub, registry, id, address, edits, false, edit_share));
-    series.push_back(
-        run_edits("rigid, all of level 0", *stub, registry, id, address, edits, true, 0));
+                               *stub, registry, id, address, edits, false, edit_share,
+                               wait_for_levels));
+    series.push_back(run_edits("rigid, all of level 0", *stub, registry, id, address, edits,
+                               true, 0, wait_for_levels));
   }
   server->Shutdown();
 
@@ -766,16 +787,17 @@ int main(int argc, char** argv) {
     const EditSeries& e = series[i];
     std::printf("    {\"edit\": \"%s\", \"count\": %zu, \"moved_share_p50\": %.4f, "
                 "\"synthesized_share_p50\": %.4f, \"rpc_ms_p50\": %.1f, \"rpc_ms_p95\": %.1f, "
-                "\"server_resynthesis_ms_p50\": %.1f, \"follower_ms_p50\": %.1f, "
+                "\"server_resynthesis_ms_p50\": %.1f, \"follower_level0_ms_p50\": %.1f, "
+                "\"follower_ms_p50\": %.1f, "
                 "\"follower_ms_p95\": %.1f, \"whole_level_follower_ms_p50\": %.1f, "
                 "\"whole_level_follower_ms_p95\": %.1f, \"delta_follower_bytes\": %zu, "
                 "\"whole_level_follower_bytes\": %zu}%s\n",
                 e.name.c_str(), e.rpc_ms.size(), percentile(e.moved_share, 0.5),
                 percentile(e.synthesized_share, 0.5), percentile(e.rpc_ms, 0.5),
                 percentile(e.rpc_ms, 0.95), percentile(e.server_ms, 0.5),
-                percentile(e.follower_ms, 0.5), percentile(e.follower_ms, 0.95),
-                percentile(e.whole_follower_ms, 0.5), percentile(e.whole_follower_ms, 0.95),
-                e.delta_bytes, e.whole_bytes, i + 1 < series.size() ? "," : "");
+                percentile(e.follower_first_ms, 0.5), percentile(e.follower_ms, 0.5),
+                percentile(e.follower_ms, 0.95), percentile(e.whole_follower_ms, 0.5),
+                percentile(e.whole_follower_ms, 0.95), e.delta_bytes, e.whole_bytes, i + 1 < series.size() ? "," : "");
   }
   std::printf("  ]\n}\n");
 
@@ -812,17 +834,19 @@ int main(int argc, char** argv) {
                 percentile(core.full_ms, 0.5), percentile(core.full_ms, 0.95));
     std::printf("| full / incremental, edit by edit | %.2f | |\n", percentile(core.speedup, 0.5));
     std::printf("| bit-identical | %s | |\n", core.identical ? "yes" : "NO");
-    std::printf("\n| edit, %d each | moved | synthesized again | edit RPC p50 / p95 | server "
-                "resynthesis p50 | follower (deltas) holds finest p50 / p95 | follower (whole "
-                "levels) p50 / p95 |\n|---|---|---|---|---|---|---|\n",
+    std::printf("\n| edit, %d each | moved | synthesized again | edit RPC p50 / p95 | server, "
+                "before answering, p50 | follower (deltas) holds level 0 p50 | follower (deltas) "
+                "holds finest p50 / p95 | follower (whole levels) p50 / p95 |\n"
+                "|---|---|---|---|---|---|---|---|\n",
                 edits);
     for (const EditSeries& e : series) {
-      std::printf("| %s | %.1f %% | %.1f %% | %.1f / %.1f ms | %.1f ms | %.1f / %.1f ms | %.1f / "
-                  "%.1f ms |\n",
+      std::printf("| %s | %.1f %% | %.1f %% | %.1f / %.1f ms | %.1f ms | %.1f ms | %.1f / %.1f ms "
+                  "| %.1f / %.1f ms |\n",
                   e.name.c_str(), 100 * percentile(e.moved_share, 0.5),
                   100 * percentile(e.synthesized_share, 0.5), percentile(e.rpc_ms, 0.5),
                   percentile(e.rpc_ms, 0.95), percentile(e.server_ms, 0.5),
-                  percentile(e.follower_ms, 0.5), percentile(e.follower_ms, 0.95),
+                  percentile(e.follower_first_ms, 0.5), percentile(e.follower_ms, 0.5),
+                  percentile(e.follower_ms, 0.95),
                   percentile(e.whole_follower_ms, 0.5), percentile(e.whole_follower_ms, 0.95));
     }
   }
