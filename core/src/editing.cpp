@@ -406,8 +406,7 @@ Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) con
   out.synthesis_ = synthesis_;
   for (int l = 0; l < level; ++l) {
     out.levels_.push_back(state(l));  // coarser levels are shared
-    out.resynthesis_.push_back(
-        level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
+    out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
   out.resynthesis_.push_back(
       level_stats(level, LevelOrigin::kGiven, points.size(), 0, 0, change.changed.size()));

@@ -391,7 +391,8 @@ TEST_F(DeltaStreams, AFetchRightAfterAnEditGetsExactlyTheNewVersionsLevels) {
     EXPECT_TRUE(same_bits(fetched[std::size_t(l)].normals, full.level(l).normals));
   }
   if (before.level_count() > 1) {
-    EXPECT_FALSE(same_bits(fetched.back().positions, before.level(before.level_count() - 1).positions))
+    EXPECT_FALSE(
+        same_bits(fetched.back().positions, before.level(before.level_count() - 1).positions))
         << "the edit changed nothing of the finest level";
   }
 }

@@ -104,7 +104,7 @@ class Model {
   std::size_t index_bytes() const;
 
  private:
-  struct Pending;  // editing.cpp: the deferred levels
+  struct Pending;     // editing.cpp: the deferred levels
   Model() = default;  // for restored()
   /// Level `level`'s state, waiting for (or making) a deferred one.
   std::shared_ptr<const detail::LevelState> state(int level) const;
