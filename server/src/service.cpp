@@ -184,8 +184,11 @@ void MpsService::start_deferred(std::shared_ptr<const Model> model,
     }).detach();
   } catch (...) {
     // No thread: the first reader of a finer level makes them (Model::level).
-    std::lock_guard lock(analyses_mutex_);
-    --deferred_running_;
+    {
+      std::lock_guard lock(analyses_mutex_);
+      --deferred_running_;
+    }
+    analyses_done_.notify_all();
   }
 }
 
