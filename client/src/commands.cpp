@@ -197,6 +197,17 @@ void print(const GlobalOptions& g, const Json& json, const std::string& text) {
   }
 }
 
+// What a call that makes a version (edit, scale, revert) prints: as JSON its id, the new version,
+// `fields` and when it was answered; as text "ID version V" and `text`.
+void print_new_version(const GlobalOptions& g, const std::string& id, std::uint64_t version,
+                       const Json::Object& fields, const std::string& text) {
+  Json json = Json::object();
+  json.set("id", id).set("version", version);
+  for (const auto& [key, value] : fields) json.set(key, value);
+  json.set("answered_unix_ms", unix_ms());
+  print(g, json, id + " version " + std::to_string(version) + text + "\n");
+}
+
 std::string human_bytes(double bytes) {
   char buf[32];
   if (bytes >= 1 << 20) {
@@ -801,15 +812,10 @@ int run_deform(const GlobalOptions& g, const DeformOptions& o) {
   v1::EditResponse response;
   auto context = connection.context(o.id);
   check(connection.stub().Edit(context.get(), request, &response));
-  print(g,
-        Json::object()
-            .set("id", response.id())
-            .set("version", response.version())
-            .set("points_moved", response.points_moved())
-            .set("seconds", wire::seconds(response.resynthesis_duration()))
-            .set("answered_unix_ms", unix_ms()),
-        response.id() + " version " + std::to_string(response.version()) + ": " +
-            std::to_string(response.points_moved()) + " points moved\n");
+  print_new_version(g, response.id(), response.version(),
+                    {{"points_moved", response.points_moved()},
+                     {"seconds", wire::seconds(response.resynthesis_duration())}},
+                    ": " + std::to_string(response.points_moved()) + " points moved");
   return 0;
 }
 
@@ -823,13 +829,8 @@ int run_scale(const GlobalOptions& g, const ScaleOptions& o) {
   v1::EditResponse response;
   auto context = connection.context(o.id);
   check(connection.stub().Edit(context.get(), request, &response));
-  print(g,
-        Json::object()
-            .set("id", response.id())
-            .set("version", response.version())
-            .set("seconds", wire::seconds(response.resynthesis_duration()))
-            .set("answered_unix_ms", unix_ms()),
-        response.id() + " version " + std::to_string(response.version()) + "\n");
+  print_new_version(g, response.id(), response.version(),
+                    {{"seconds", wire::seconds(response.resynthesis_duration())}}, "");
   return 0;
 }
 
@@ -842,14 +843,8 @@ int run_revert(const GlobalOptions& g, const RevertOptions& o) {
   v1::RevertResponse response;
   auto context = connection.context(o.id);
   check(connection.stub().Revert(context.get(), request, &response));
-  print(g,
-        Json::object()
-            .set("id", response.id())
-            .set("version", response.version())
-            .set("reverted_to", o.to_version)
-            .set("answered_unix_ms", unix_ms()),
-        response.id() + " version " + std::to_string(response.version()) + " (= version " +
-            std::to_string(o.to_version) + ")\n");
+  print_new_version(g, response.id(), response.version(), {{"reverted_to", o.to_version}},
+                    " (= version " + std::to_string(o.to_version) + ")");
   return 0;
 }
 
