@@ -35,4 +35,6 @@ target_compile_definitions(mps-service-bench PRIVATE
 add_executable(mps-load bench/load.cpp)
 target_link_libraries(mps-load PRIVATE mps_client_lib mps_wire mps_proto CLI11::CLI11
                                        Threads::Threads)
+# The calls it makes are the fault tests' (header-only).
+target_include_directories(mps-load PRIVATE ${CMAKE_SOURCE_DIR}/tests/support)
 add_dependencies(mps-load mps-server)

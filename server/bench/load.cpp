@@ -35,6 +35,7 @@
 #include <thread>
 #include <vector>
 
+#include "calls.h"
 #include "generate.h"
 #include "json.h"
 #include "mps/v1/mps.grpc.pb.h"
@@ -113,63 +114,16 @@ struct ClientStats {
 
 // --- one client's calls ----------------------------------------------------------------------
 
-class Caller {
+// The test's calls (tests/support/calls.h), and two that check a reply arrived whole.
+class Caller : public mps::test::Calls {
  public:
-  Caller(const std::string& address, double timeout) : timeout_(timeout) {
-    grpc::ChannelArguments args;
-    args.SetMaxReceiveMessageSize(8 << 20);
-    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);  // a connection of its own
-    stub_ = v1::Mps::NewStub(
-        grpc::CreateCustomChannel(address, grpc::InsecureChannelCredentials(), args));
-  }
-
-  void deadline(grpc::ClientContext& context) const {
-    context.set_deadline(std::chrono::system_clock::now() +
-                         std::chrono::milliseconds(std::llround(timeout_ * 1000)));
-  }
-
-  grpc::Status upload(const mps::PointSet& points, const std::string& name, std::string* id) {
-    const std::string payload =
-        mps::wire::encode_points(points, {.precision = mps::wire::Precision::kFloat64});
-    grpc::ClientContext context;
-    deadline(context);
-    v1::UploadResponse response;
-    auto writer = stub_->Upload(&context, &response);
-    v1::UploadRequest message;
-    message.mutable_header()->set_name(name);
-    message.mutable_header()->set_total_bytes(payload.size());
-    bool ok = writer->Write(message);
-    for (const std::string_view chunk : mps::wire::split_chunks(payload, std::size_t(1) << 20)) {
-      if (!ok) break;
-      message.set_chunk(chunk.data(), chunk.size());
-      ok = writer->Write(message);
-    }
-    writer->WritesDone();
-    const grpc::Status status = writer->Finish();
-    *id = response.id();
-    return status;
-  }
-
-  grpc::Status analyze(const std::string& id, std::uint64_t* version) {
-    v1::AnalyzeRequest request;
-    request.set_id(id);
-    request.mutable_options()->set_levels(3);
-    request.mutable_options()->set_min_level_points(100);
-    grpc::ClientContext context;
-    deadline(context);
-    auto reader = stub_->Analyze(&context, request);
-    v1::AnalyzeResponse message;
-    while (reader->Read(&message)) {
-      if (message.has_summary()) *version = message.summary().version();
-    }
-    return reader->Finish();
-  }
+  Caller(const std::string& address, double timeout) : Calls(address, timeout, 8 << 20) {}
 
   /// Every level from 0 to the finest; `complete` says whether each arrived whole.
   grpc::Status stream(const v1::StreamLevelsRequest& request, bool* complete) {
     grpc::ClientContext context;
     deadline(context);
-    auto reader = stub_->StreamLevels(&context, request);
+    auto reader = stub().StreamLevels(&context, request);
     v1::StreamLevelsResponse message;
     int levels = -1, done = 0;
     while (reader->Read(&message)) {
@@ -187,7 +141,7 @@ class Caller {
   grpc::Status fetch(const v1::ExportLevelRequest& request, bool* complete) {
     grpc::ClientContext context;
     deadline(context);
-    auto reader = stub_->ExportLevel(&context, request);
+    auto reader = stub().ExportLevel(&context, request);
     v1::ExportLevelResponse message;
     std::uint32_t chunks = 0, expected = 0;
     std::size_t bytes = 0;
@@ -199,34 +153,6 @@ class Caller {
     *complete = expected > 0 && chunks == expected && bytes > 0;
     return reader->Finish();
   }
-
-  grpc::Status info(const std::string& id, v1::HierarchyInfo* out) {
-    v1::GetInfoRequest request;
-    request.set_id(id);
-    grpc::ClientContext context;
-    deadline(context);
-    return stub_->GetInfo(&context, request, out);
-  }
-
-  grpc::Status edit(const v1::EditRequest& request) {
-    grpc::ClientContext context;
-    deadline(context);
-    v1::EditResponse response;
-    return stub_->Edit(&context, request, &response);
-  }
-
-  grpc::Status remove(const std::string& id) {
-    v1::DeleteRequest request;
-    request.set_id(id);
-    grpc::ClientContext context;
-    deadline(context);
-    v1::DeleteResponse response;
-    return stub_->Delete(&context, request, &response);
-  }
-
- private:
-  double timeout_;
-  std::unique_ptr<v1::Mps::Stub> stub_;
 };
 
 // A generated model of about `points` points (0.5x..1.5x): the blob or the bumpy surface.

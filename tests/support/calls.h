@@ -1,6 +1,7 @@
 #pragma once
-// The calls the fault tests make against a server on loopback, each with a deadline, straight
-// through the generated stub (no client binary in between), returning the gRPC status.
+// The calls the fault tests and mps-load (server/bench/load.cpp) make against a server, each with
+// a deadline, straight through the generated stub (no client binary in between), returning the
+// gRPC status. Header-only: it needs mps_proto and mps_wire.
 
 #include <grpcpp/grpcpp.h>
 
@@ -18,10 +19,13 @@ namespace mps::test {
 
 class Calls {
  public:
-  explicit Calls(const std::string& address, double timeout_seconds = 30)
+  /// A channel of its own to `address` (plaintext), each call's deadline `timeout_seconds` away,
+  /// replies up to `max_receive_bytes`.
+  explicit Calls(const std::string& address, double timeout_seconds = 30,
+                 int max_receive_bytes = 64 << 20)
       : timeout_(timeout_seconds) {
     grpc::ChannelArguments args;
-    args.SetMaxReceiveMessageSize(64 << 20);
+    args.SetMaxReceiveMessageSize(max_receive_bytes);
     args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);  // a connection of its own
     stub_ = v1::Mps::NewStub(
         grpc::CreateCustomChannel(address, grpc::InsecureChannelCredentials(), args));
