@@ -13,6 +13,7 @@
 #include <thread>
 
 #include "calls.h"
+#include "analysed.h"
 #include "harness.h"
 #include "logic.h"
 #include "mps/error.h"
@@ -40,15 +41,9 @@ grpc::Status status_of(const std::function<void()>& f) {
 class HostileEdits : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    input_ = new PointSet(test::height_field(50, 0.1));
-    v1::AnalysisOptions options;
-    options.set_levels(3);
-    options.set_min_level_points(100);
-    outcome_ = new AnalysisOutcome(run_analysis(*input_, options));
-  }
-  static void TearDownTestSuite() {
-    delete outcome_;
-    delete input_;
+    const test::AnalysedModel& shared = test::analysed_height_field(50);
+    input_ = &shared.input;
+    outcome_ = &shared.outcome;
   }
   static v1::EditRequest translation(double t) {
     v1::EditRequest edit;
@@ -58,11 +53,11 @@ class HostileEdits : public ::testing::Test {
     wire::to_proto(m, edit.mutable_affine()->mutable_transform());
     return edit;
   }
-  static PointSet* input_;
-  static AnalysisOutcome* outcome_;
+  static const PointSet* input_;
+  static const AnalysisOutcome* outcome_;
 };
-PointSet* HostileEdits::input_ = nullptr;
-AnalysisOutcome* HostileEdits::outcome_ = nullptr;
+const PointSet* HostileEdits::input_ = nullptr;
+const AnalysisOutcome* HostileEdits::outcome_ = nullptr;
 
 // Issue 17: translations of 1e300 then 1e308 read freed memory in the MLS (the kd-tree left stale
 // indices where squared distances overflowed). Each is refused on its own, with a reason.

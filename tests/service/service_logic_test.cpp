@@ -7,6 +7,7 @@
 #include <cstring>
 #include <thread>
 
+#include "analysed.h"
 #include "logic.h"
 #include "mps/error.h"
 #include "mps/wire/assembler.h"
@@ -160,15 +161,9 @@ TEST(DecodeUpload, RefusesBadPayloadsWithReasons) {
 class ServiceLogic : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    input_ = new PointSet(test::height_field(70, 0.1));
-    v1::AnalysisOptions options;
-    options.set_levels(3);
-    options.set_min_level_points(100);
-    outcome_ = new AnalysisOutcome(run_analysis(*input_, options));
-  }
-  static void TearDownTestSuite() {
-    delete outcome_;
-    delete input_;
+    const test::AnalysedModel& shared = test::analysed_height_field(70);
+    input_ = &shared.input;
+    outcome_ = &shared.outcome;
   }
 
   // Streams `snapshot` with `request` through the assembler; returns the received levels.
@@ -198,11 +193,11 @@ class ServiceLogic : public ::testing::Test {
     return levels;
   }
 
-  static PointSet* input_;
-  static AnalysisOutcome* outcome_;
+  static const PointSet* input_;
+  static const AnalysisOutcome* outcome_;
 };
-PointSet* ServiceLogic::input_ = nullptr;
-AnalysisOutcome* ServiceLogic::outcome_ = nullptr;
+const PointSet* ServiceLogic::input_ = nullptr;
+const AnalysisOutcome* ServiceLogic::outcome_ = nullptr;
 
 TEST_F(ServiceLogic, LosslessStreamsReproduceTheServersLevelsExactlyInBothModes) {
   const Model& model = *outcome_->model;

@@ -15,6 +15,7 @@
 #include <thread>
 
 #include "calls.h"
+#include "analysed.h"
 #include "harness.h"
 #include "logic.h"
 #include "registry.h"
@@ -39,16 +40,9 @@ bool eventually(const std::function<bool()>& done, double seconds) {
 class VanishedClient : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    // One analysed model for the streams: 14,400 points, 0.7 MB lossless at its finest level.
-    input_ = new PointSet(test::height_field(120, 0.1));
-    v1::AnalysisOptions options;
-    options.set_levels(3);
-    options.set_min_level_points(100);
-    outcome_ = new AnalysisOutcome(run_analysis(*input_, options));
-  }
-  static void TearDownTestSuite() {
-    delete outcome_;
-    delete input_;
+    const test::AnalysedModel& shared = test::analysed_height_field(120);
+    input_ = &shared.input;
+    outcome_ = &shared.outcome;
   }
 
   void SetUp() override {
@@ -102,8 +96,8 @@ class VanishedClient : public ::testing::Test {
     return calls_->lossless(id, &levels);
   }
 
-  static PointSet* input_;
-  static AnalysisOutcome* outcome_;
+  static const PointSet* input_;
+  static const AnalysisOutcome* outcome_;
   std::unique_ptr<Registry> registry_;
   std::unique_ptr<MpsService> service_;
   std::unique_ptr<grpc::Server> server_;
@@ -111,8 +105,8 @@ class VanishedClient : public ::testing::Test {
   std::unique_ptr<test::Calls> calls_;
   std::filesystem::path dir_;
 };
-PointSet* VanishedClient::input_ = nullptr;
-AnalysisOutcome* VanishedClient::outcome_ = nullptr;
+const PointSet* VanishedClient::input_ = nullptr;
+const AnalysisOutcome* VanishedClient::outcome_ = nullptr;
 
 TEST_F(VanishedClient, MidUploadReleasesTheUploadsReservation) {
   const std::size_t before = registry_->budget().used();

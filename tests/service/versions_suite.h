@@ -11,6 +11,7 @@
 #include <string>
 #include <vector>
 
+#include "analysed.h"
 #include "harness.h"
 #include "logic.h"
 #include "mps/wire/convert.h"
@@ -61,15 +62,9 @@ inline std::function<std::string()> postgres_store_url;
 class Versions : public ::testing::TestWithParam<std::string> {
  protected:
   static void SetUpTestSuite() {
-    input_ = new PointSet(test::height_field(40, 0.1));
-    v1::AnalysisOptions options;
-    options.set_levels(3);
-    options.set_min_level_points(100);
-    analysed_ = new AnalysisOutcome(run_analysis(*input_, options));
-  }
-  static void TearDownTestSuite() {
-    delete analysed_;
-    delete input_;
+    const test::AnalysedModel& shared = test::analysed_height_field(40);
+    input_ = &shared.input;
+    analysed_ = &shared.outcome;
   }
   void SetUp() override {
     dir_ = test::scratch_dir("versions-" + GetParam());
@@ -96,8 +91,8 @@ class Versions : public ::testing::TestWithParam<std::string> {
     return id;
   }
 
-  static inline PointSet* input_ = nullptr;
-  static inline AnalysisOutcome* analysed_ = nullptr;
+  static inline const PointSet* input_ = nullptr;
+  static inline const AnalysisOutcome* analysed_ = nullptr;
   fs::path dir_;
   std::unique_ptr<Store> store_;
   Limits limits_;
