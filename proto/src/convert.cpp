@@ -141,6 +141,44 @@ void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out) {
   out->set_depth(stats.depth);
 }
 
+DetailOutcomeCounts outcome_counts(const v1::OutcomeCounts& p) {
+  DetailOutcomeCounts c;
+  c.converged = p.converged();
+  c.damped = p.damped();
+  c.jittered = p.jittered();
+  c.gave_up = p.gave_up();
+  c.outside_triangle = p.outside_triangle();
+  c.boundary_case = p.boundary_case();
+  c.sphere_retry = p.sphere_retry();
+  c.projection_failed = p.projection_failed();
+  c.robust_solve = p.robust_solve();
+  c.alternative_triangle = p.alternative_triangle();
+  c.projection_rescued = p.projection_rescued();
+  c.corrected = p.corrected();
+  return c;
+}
+
+AnalysisStats analysis_stats(const v1::AnalysisSummary& proto) {
+  AnalysisStats stats;
+  for (const v1::LevelSummary& l : proto.levels()) {
+    LevelStats level;
+    level.level = int(l.level());
+    level.points = l.points();
+    level.outcomes = outcome_counts(l.outcomes());
+    level.failing_neighbourhoods = l.failing_neighbourhoods();
+    stats.levels.push_back(level);
+  }
+  stats.input_points = proto.input_points();
+  stats.input_bytes = proto.input_bytes();
+  stats.structure_bytes = proto.structure_bytes();
+  for (const v1::StageTiming& s : proto.stages()) {
+    stats.stages.push_back({s.stage(), seconds(s.duration())});
+  }
+  stats.total_seconds = seconds(proto.total_duration());
+  stats.depth = proto.depth();
+  return stats;
+}
+
 namespace {
 void require_finite(const google::protobuf::RepeatedField<double>& values, const char* what) {
   for (double v : values) {

@@ -671,14 +671,23 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
 }
 
 void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis) {
+  // Not read since the restart (or evicted): what the store keeps beside it tells the rest.
+  if (!view.input && view.summary) out->CopyFrom(*view.summary);
   out->set_id(view.id);
   out->set_name(view.name);
   out->set_version(view.snapshot.version);
+  out->set_stored_bytes(view.stored_bytes);
+  out->set_held_bytes(view.held_bytes);
+  if (!view.damage.empty()) out->set_damage(view.damage);
+  if (!view.input) {
+    // A stored hierarchy that cannot be read has only its id, name and versions (List shows it
+    // all the same).
+    if (!view.summary) out->set_oldest_version(view.oldest_version);
+    return;
+  }
   out->set_oldest_version(view.oldest_version);
-  if (!view.input) return;  // a stored hierarchy that cannot be read (List shows it all the same)
   out->set_input_points(view.input->size());
   out->set_input_has_normals(view.input->has_normals());
-  out->set_held_bytes(view.held_bytes);
   const BoundingBox box = bounding_box(view.input->positions);
   wire::to_proto(box.min, out->mutable_bounding_box()->mutable_min());
   wire::to_proto(box.max, out->mutable_bounding_box()->mutable_max());
@@ -702,7 +711,7 @@ void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis
 }
 
 void list_page(const std::vector<EntryView>& views, const v1::ListRequest& request,
-               v1::ListResponse* response) {
+               v1::ListResponse* response, std::size_t max_bytes) {
   constexpr int kDefaultPageSize = 100;
   constexpr int kMaxPageSize = 1000;
   if (request.page_size() < 0) throw InvalidInput("page_size must not be negative");
@@ -725,16 +734,22 @@ void list_page(const std::vector<EntryView>& views, const v1::ListRequest& reque
     if (!ok) throw InvalidInput("page_token '" + token + "' was not issued by this server");
   }
   int added = 0;
+  std::size_t bytes = 0;
   for (const EntryView& view : views) {
     if (view.order <= after) continue;
-    if (added == size) {
+    v1::HierarchyInfo info;
+    if (added < size) fill_info(view, &info, false);
+    // A hierarchy's entry and its field tag and length; the page token takes under 32 bytes.
+    const std::size_t entry = info.ByteSizeLong() + 16;
+    if (added == size || (added > 0 && bytes + entry + 32 > max_bytes)) {
       // Appended, not "p" + std::to_string(after): GCC 12's -Wrestrict false positive.
       std::string token = "p";
       token += std::to_string(after);
       response->set_next_page_token(token);
       return;
     }
-    fill_info(view, response->add_hierarchies(), false);
+    *response->add_hierarchies() = std::move(info);
+    bytes += entry;
     after = view.order;
     ++added;
   }

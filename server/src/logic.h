@@ -5,6 +5,7 @@
 #include <grpcpp/support/status.h>
 
 #include <cstdint>
+#include <cstddef>
 #include <exception>
 #include <functional>
 #include <memory>
@@ -129,9 +130,10 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
                     PayloadCache* cache = nullptr, const Snapshot* base = nullptr);
 
 /// One page of List: at most page_size (0: 100, capped at 1000) of `views` (in creation order)
-/// after the one the token names. INVALID_ARGUMENT for a negative size or a token not issued here.
+/// after the one the token names, and no more than fit `max_bytes` (the message limit; at least
+/// one). INVALID_ARGUMENT for a negative size or a token not issued here.
 void list_page(const std::vector<EntryView>& views, const v1::ListRequest& request,
-               v1::ListResponse* response);
+               v1::ListResponse* response, std::size_t max_bytes = SIZE_MAX);
 
 /// Fills Info's message from a registry view.
 void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis = true);

@@ -55,6 +55,7 @@ int main(int argc, char** argv) {
   mps::server::Limits limits;
   std::size_t max_upload_mb = limits.max_upload_bytes >> 20;
   std::size_t budget_mb = limits.memory_budget_bytes >> 20;
+  std::size_t tenant_mb = limits.max_tenant_bytes >> 20;
   std::size_t max_message_mb = limits.max_message_bytes >> 20;
   double upload_idle_s = double(limits.upload_idle_timeout.count()) / 1000;
   double upload_timeout_s = double(limits.upload_timeout.count()) / 1000;
@@ -90,7 +91,8 @@ int main(int argc, char** argv) {
       "blank lines and # comments skipped). Every call of mps.v1.Mps then needs "
       "'authorization: Bearer TOKEN' (UNAUTHENTICATED otherwise); readers may not upload, "
       "analyse, edit or delete (PERMISSION_DENIED); a tenant sees only its own hierarchies, and "
-      "--max-hierarchies, --max-streams and --max-follow-streams hold per tenant. Health and "
+      "--max-hierarchies, --max-tenant-mb, --max-streams and --max-follow-streams hold per "
+      "tenant. Health and "
       "reflection stay open")->type_name("FILE");
   app.add_flag("--insecure-no-auth", insecure_no_auth,
                "without --tokens, listen on a non-loopback address all the same: anyone who "
@@ -109,10 +111,17 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(1) << 20));
   app.add_option("--max-hierarchies", limits.max_hierarchies,
-                 "most hierarchies held at once, per tenant with --tokens (List answers them all "
-                 "in one message)")
+                 "most hierarchies held at once, per tenant with --tokens")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(1) << 20));
+  app.add_option("--max-tenant-mb", tenant_mb,
+                 "most bytes one tenant's hierarchies may keep, MiB (per tenant with --tokens): "
+                 "with --store what their records take in the store (input, every version kept), "
+                 "without it what they hold in memory; Info shows each one's as stored_bytes. An "
+                 "upload, analysis, edit or revert that would go over answers RESOURCE_EXHAUSTED "
+                 "and changes nothing")
+      ->capture_default_str()
+      ->check(CLI::Range(std::size_t(1), std::size_t(1) << 30));
   app.add_option("--memory-budget-mb", budget_mb,
                  "memory for everything held and in flight (stored hierarchies, uploads, "
                  "analyses, edits, stream encodings), MiB; work that does not fit answers "
@@ -172,6 +181,7 @@ int main(int argc, char** argv) {
   }
   limits.max_upload_bytes = max_upload_mb << 20;
   limits.memory_budget_bytes = budget_mb << 20;
+  limits.max_tenant_bytes = tenant_mb << 20;
   limits.max_message_bytes = max_message_mb << 20;
   limits.upload_idle_timeout = std::chrono::milliseconds(std::llround(upload_idle_s * 1000));
   limits.upload_timeout = std::chrono::milliseconds(std::llround(upload_timeout_s * 1000));

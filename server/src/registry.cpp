@@ -2,10 +2,13 @@
 
 #include <algorithm>
 #include <climits>
+#include <cstdio>
 #include <iostream>
 #include <set>
 #include <stdexcept>
 #include <utility>
+
+#include "logic.h"
 
 namespace mps::server {
 
@@ -14,6 +17,7 @@ void validate(const Limits& limits) {
   if (limits.max_upload_bytes == 0) fail("the upload limit must be at least 1 MiB");
   if (limits.max_upload_points < 16) fail("the upload point limit must be at least 16");
   if (limits.max_hierarchies == 0) fail("the hierarchy limit must be at least 1");
+  if (limits.max_tenant_bytes == 0) fail("the tenant byte quota must be at least 1 MiB");
   if (limits.memory_budget_bytes == 0) fail("the memory budget must be at least 1 MiB");
   if (limits.max_concurrent_streams < 1) fail("the stream limit must be at least 1");
   if (limits.max_follow_streams < 0 ||
@@ -28,16 +32,6 @@ void validate(const Limits& limits) {
   }
   if (limits.max_name_bytes == 0 || limits.max_name_bytes > 4096) {
     fail("the name limit must be in 1..4096 bytes");
-  }
-  // List answers every hierarchy in one message: it must fit for the most hierarchies held.
-  const std::size_t list_bytes =
-      limits.max_hierarchies * (kListEntryBytes + limits.max_name_bytes);
-  if (limits.max_hierarchies > limits.max_message_bytes ||
-      list_bytes > limits.max_message_bytes) {
-    fail("List's reply for " + std::to_string(limits.max_hierarchies) +
-         " hierarchies could reach " + std::to_string(list_bytes >> 10) +
-         " KiB, over the message limit of " + std::to_string(limits.max_message_bytes >> 20) +
-         " MiB: lower the hierarchy limit or raise the message limit");
   }
   if (limits.upload_idle_timeout.count() <= 0 || limits.upload_timeout.count() <= 0) {
     fail("upload timeouts must be positive");
@@ -139,6 +133,39 @@ ServiceError unreadable(const std::string& id, const std::exception& e) {
                       error_info(v1::ErrorInfo::SERVER_ERROR, id));
 }
 
+// MiB with one decimal, for messages.
+std::string mib(std::uint64_t bytes) {
+  char text[32];
+  std::snprintf(text, sizeof text, "%.1f", double(bytes) / double(1 << 20));
+  return text;
+}
+
+// A write that would take `tenant` over its byte quota: `stored` bytes kept now, `after` with it.
+ServiceError over_quota(const Limits& limits, std::string_view tenant, std::uint64_t stored,
+                        std::uint64_t after, const std::string& what) {
+  return ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                      "tenant '" + std::string(tenant) + "' would keep " + mib(after) +
+                          " MiB with " + what + ", over its quota of " +
+                          std::to_string(limits.max_tenant_bytes >> 20) +
+                          " MiB (--max-tenant-mb; " + mib(stored) +
+                          " MiB kept now); delete a hierarchy first",
+                      limit_info("max-tenant-mb", limits.max_tenant_bytes >> 20));
+}
+
+// What List shows of `view` (an entry that holds its input), as the store keeps it: without the
+// fields that are not the version's (name and id are columns of their own, the bytes change
+// without a new version).
+v1::HierarchyInfo summary_of(const EntryView& view) {
+  v1::HierarchyInfo info;
+  fill_info(view, &info, false);
+  info.clear_id();
+  info.clear_name();
+  info.clear_held_bytes();
+  info.clear_stored_bytes();
+  info.clear_damage();
+  return info;
+}
+
 // The one answer for an id that is not the caller's to see, whether it was never issued, was
 // deleted, or is another tenant's.
 ServiceError not_found(const std::string& id) {
@@ -180,7 +207,33 @@ Registry::Entry Registry::listed(const StoredEntry& stored) {
   entry.tenant = stored.tenant;
   entry.loaded = false;
   entry.view.oldest_version = stored.version == 0 ? 0 : stored.version;  // set on load
+  take_summary(entry, stored);
   return entry;
+}
+
+void Registry::take_summary(Entry& entry, const StoredEntry& stored) {
+  entry.view.stored_bytes = stored.stored_bytes;
+  entry.view.summary.reset();
+  if (stored.summary.empty() || stored.version != entry.view.snapshot.version) return;
+  auto info = std::make_shared<v1::HierarchyInfo>();
+  // A summary that does not parse (or is of another version) is not used: List reads the
+  // hierarchy instead.
+  if (info->ParseFromString(stored.summary) && info->version() == stored.version) {
+    entry.view.summary = std::move(info);
+  }
+}
+
+std::uint64_t Registry::tenant_bytes_locked(std::string_view tenant) const {
+  std::uint64_t bytes = 0;
+  for (const auto& [id, e] : entries_) {
+    if (e.tenant == tenant) bytes += e.view.stored_bytes;
+  }
+  return bytes;
+}
+
+std::uint64_t Registry::tenant_bytes(std::string_view tenant) const {
+  std::lock_guard lock(mutex_);
+  return tenant_bytes_locked(tenant);
 }
 
 Registry::Registry(Limits limits, Store* store) : Registry(limits) {
@@ -224,6 +277,7 @@ void Registry::load(Entry& entry) const {
     entry.view.snapshot = Snapshot{std::move(latest->model), latest->version, nullptr};
     entry.view.oldest_version = held.empty() ? latest->version : held.front();
     entry.analysis_version = latest->analysis_version;
+    entry.view.analysis = std::move(latest->analysis);
     // The cache's lock is never held while taking mutex_, so taking it here is safe.
     payloads_.set_current(entry.view.id, latest->version);
   }
@@ -293,6 +347,10 @@ bool Registry::reconcile_locked(const std::string& id, const std::optional<Store
   }
   Entry& entry = it->second;
   // Versions only grow: an older one read before this replica installed a newer one is no news.
+  if (stored->version == entry.view.snapshot.version && !stored->summary.empty()) {
+    entry.view.stored_bytes = stored->stored_bytes;
+    if (!entry.view.summary) take_summary(entry, *stored);
+  }
   if (stored->version <= entry.view.snapshot.version) return false;
   // Another replica committed a newer version: read it on next use. The input never changes,
   // and the version held lends its analysis to the reload (see Entry::known).
@@ -302,6 +360,7 @@ bool Registry::reconcile_locked(const std::string& id, const std::optional<Store
   }
   entry.view.snapshot = Snapshot{nullptr, stored->version, nullptr};
   entry.view.analysis.reset();
+  take_summary(entry, *stored);  // from a listing; a notification carries none
   entry.loaded = false;
   payloads_.set_current(id, stored->version);
   return true;
@@ -393,10 +452,26 @@ std::string Registry::add(std::string name, PointSet input, std::string_view ten
   entry.view.order = order;
   entry.order = order;
   entry.tenant = std::string(tenant);
+  const std::string what = "an upload of " + mib(bytes) + " MiB";
   // Durable before it is acknowledged; a failed write leaves the registry as it was (the id is
   // spent, never reused).
   if (store_ != nullptr) {
-    store_->put_input({id, entry.view.name, order, 0, entry.tenant}, *entry.view.input);
+    StoredEntry stored{id, entry.view.name, order, 0, entry.tenant};
+    auto summary = std::make_shared<v1::HierarchyInfo>(summary_of(entry.view));
+    stored.summary = summary->SerializeAsString();
+    entry.view.summary = std::move(summary);
+    try {
+      entry.view.stored_bytes = store_->put_input(
+          stored, *entry.view.input, ByteQuota{entry.tenant, limits_.max_tenant_bytes});
+    } catch (const QuotaExceeded& e) {
+      throw over_quota(limits_, tenant, e.stored(), e.after(), what);
+    }
+  } else {
+    entry.view.stored_bytes = bytes;
+    const std::uint64_t kept = tenant_bytes_locked(tenant);
+    if (kept + bytes > limits_.max_tenant_bytes) {
+      throw over_quota(limits_, tenant, kept, kept + bytes, what);
+    }
   }
   entries_.emplace(id, std::move(entry));
   return id;
@@ -449,21 +524,52 @@ std::vector<EntryView> Registry::list(std::string_view tenant) const {
         }
       }
     }
-    std::vector<const Entry*> ordered;
+    std::vector<Entry*> ordered;
     for (auto& [id, e] : entries_) {
-      if (e.tenant != tenant) continue;
-      try {
-        load(e);
-      } catch (const ServiceError&) {
-        // Listed unreadable (no input, no levels); Info and every other call answer DATA_LOSS.
-      }
-      ordered.push_back(&e);
+      if (e.tenant == tenant) ordered.push_back(&e);
     }
     std::sort(ordered.begin(), ordered.end(),
               [](const Entry* a, const Entry* b) { return a->order < b->order; });
-    for (const Entry* e : ordered) out.push_back(e->view);
+    for (Entry* e : ordered) out.push_back(listed_view(*e));
   }
   if (changed) changed_.notify_all();
+  return out;
+}
+
+EntryView Registry::listed_view(Entry& e) const {
+  // Loaded, or listed from the summary the store keeps: nothing to read.
+  if (!e.loaded && !e.view.summary) {
+    // Stored before summaries (or its summary is damaged): read once, and its summary written
+    // so that the next restart lists it without reading it.
+    try {
+      load(e);
+    } catch (const std::exception& error) {
+      // Listed with the reason (no input, no levels); Info and every other call that reads it
+      // answer DATA_LOSS.
+      EntryView out = e.view;
+      out.damage = dynamic_cast<const ServiceError*>(&error) != nullptr
+                       ? std::string(error.what())
+                       : std::string(unreadable(e.view.id, error).what());
+      return out;
+    }
+    auto summary = std::make_shared<v1::HierarchyInfo>(summary_of(e.view));
+    try {
+      store_->put_summary(e.view.id, e.view.snapshot.version, summary->SerializeAsString());
+    } catch (const StoreError& error) {
+      std::cerr << "mps-server: cannot write the summary of '" << e.view.id
+                << "': " << error.what() << "\n";
+    }
+    e.view.summary = std::move(summary);
+  }
+  EntryView out = e.view;
+  if (out.name.size() > limits_.max_name_bytes) {
+    // Stored by a server with a larger --max-name-bytes, or damaged: cut, so that it cannot
+    // crowd List's pages, and said so.
+    out.damage = "its stored name has " + std::to_string(out.name.size()) +
+                 " bytes, over the limit of " + std::to_string(limits_.max_name_bytes) +
+                 " (--max-name-bytes); listed cut short";
+    out.name.resize(limits_.max_name_bytes);
+  }
   return out;
 }
 
@@ -586,9 +692,31 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
     const bool analysed =
         analysis.has_value() || !previous || previous->hierarchy_ptr() != model->hierarchy_ptr();
     const std::uint64_t next = based_on + 1;
+    const std::uint64_t oldest =
+        std::max(e.oldest_version == 0 ? next : e.oldest_version,
+                 oldest_kept(next, limits_.keep_versions));
+    const std::string what = "version " + std::to_string(next) + " of '" + id + "'";
+    std::uint64_t stored_bytes = 0;
+    std::optional<VersionRecord> record;
+    std::size_t record_bytes = 0;
     if (store_ != nullptr) {
+      // The entry as it will be, for the summary List reads while the hierarchy is not loaded.
+      EntryView after = e;
+      after.snapshot = Snapshot{model, next, nullptr};
+      after.oldest_version = oldest;
+      if (analysis) {
+        after.analysis = analysis;
+      } else if (analysed) {
+        after.analysis.reset();
+      }
+      auto summary = std::make_shared<v1::HierarchyInfo>(summary_of(after));
       try {
-        store_->put_version(id, next, *model, analysed, limits_.keep_versions);
+        stored_bytes = store_->put_version(id, next, *model, analysed,
+                                           analysis ? &*analysis : nullptr, limits_.keep_versions,
+                                           summary->SerializeAsString(),
+                                           ByteQuota{entry.tenant, limits_.max_tenant_bytes});
+      } catch (const QuotaExceeded& q) {
+        throw over_quota(limits_, entry.tenant, q.stored(), q.after(), what);
       } catch (const StoreConflict& conflict) {
         // Another replica committed first, or deleted the hierarchy: what this one holds is
         // stale, and this change is refused as a concurrent one.
@@ -609,30 +737,42 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
         if (reconcile_locked(id, now, true)) changed_.notify_all();
         throw refused;
       }
-    } else if (previous) {
-      // Without a store the replaced version stays as its own levels.
-      VersionRecord record;
-      record.hierarchy = previous->hierarchy_ptr();
-      record.synthesis = previous->synthesis_options();
-      std::size_t held = 0;
-      for (int l = 0; l <= previous->anchor_level(); ++l) {
-        record.levels.push_back(previous->level_ptr(l));
-        held += input_bytes(previous->level(l));
+      e.summary = std::move(summary);
+    } else {
+      // Without a store the replaced version stays as its own levels (while it is among the
+      // newest keep_versions): the quota counts them before anything changes.
+      if (previous && based_on >= oldest) {
+        record.emplace();
+        record->hierarchy = previous->hierarchy_ptr();
+        record->synthesis = previous->synthesis_options();
+        for (int l = 0; l <= previous->anchor_level(); ++l) {
+          record->levels.push_back(previous->level_ptr(l));
+          record_bytes += input_bytes(previous->level(l));
+        }
       }
-      record.bytes = budget_.adopt(held);
-      entry.history.emplace(based_on, std::move(record));
+      stored_bytes = input_bytes(*e.input) + bytes + record_bytes;
+      for (auto h = entry.history.lower_bound(oldest); h != entry.history.end(); ++h) {
+        stored_bytes += h->second.bytes.bytes();
+      }
+      const std::uint64_t kept = tenant_bytes_locked(entry.tenant);
+      const std::uint64_t total = kept - e.stored_bytes + stored_bytes;
+      if (total > limits_.max_tenant_bytes && stored_bytes > e.stored_bytes) {
+        throw over_quota(limits_, entry.tenant, kept, total, what);
+      }
+    }
+    if (record) {
+      record->bytes = budget_.adopt(record_bytes);
+      entry.history.emplace(based_on, std::move(*record));
     }
     if (analysed) entry.analysis_version = next;
-    const std::uint64_t oldest =
-        std::max(e.oldest_version == 0 ? next : e.oldest_version,
-                 oldest_kept(next, limits_.keep_versions));
     e.oldest_version = oldest;
     entry.history.erase(entry.history.begin(), entry.history.lower_bound(oldest));
     reservation.resize(bytes);
     entry.model_bytes = std::move(reservation);
     std::size_t history_bytes = 0;
-    for (const auto& [v, record] : entry.history) history_bytes += record.bytes.bytes();
+    for (const auto& [v, held] : entry.history) history_bytes += held.bytes.bytes();
     e.held_bytes = input_bytes(*e.input) + bytes + history_bytes;
+    e.stored_bytes = stored_bytes;
     e.snapshot = Snapshot{std::move(model), next, nullptr};
     if (analysis) {
       e.analysis = std::move(analysis);

@@ -72,14 +72,18 @@ inline v1::ErrorInfo name_limit_info(std::size_t max_name_bytes) {
   return info;
 }
 
-/// Every count below (hierarchies, streams, followers) holds per tenant: without --tokens there is
-/// one tenant, so they bound the server; with tokens, one tenant cannot take another's share.
-/// The memory budget and the sizes are the server's.
+/// Every count below (hierarchies, streams, followers) and the byte quota hold per tenant: without
+/// --tokens there is one tenant, so they bound the server; with tokens, one tenant cannot take
+/// another's share. The memory budget and the sizes are the server's.
 struct Limits {
   /// Largest upload payload; also gRPC's receive limit is max_message_bytes per message.
   std::size_t max_upload_bytes = std::size_t(512) << 20;
   std::size_t max_upload_points = 5'000'000;
   std::size_t max_hierarchies = 64;  ///< per tenant
+  /// Per tenant: the most bytes its hierarchies may keep, EntryView::stored_bytes summed (with a
+  /// store, what its records take there; without, what they hold in memory). An upload, analysis,
+  /// edit or revert that would go over it answers RESOURCE_EXHAUSTED and changes nothing.
+  std::size_t max_tenant_bytes = std::size_t(16384) << 20;
   /// Bytes everything may hold at once: stored inputs and models, uploads in flight, the working
   /// memory of analyses and edits, and stream encodings, each reserved before the work starts.
   std::size_t memory_budget_bytes = std::size_t(4) << 30;
@@ -101,14 +105,14 @@ struct Limits {
   std::size_t keep_versions = 8;
 };
 
-/// A bound on the bytes one hierarchy adds to List's reply (a 256-byte name, up to 16 levels with
+/// A bound on the bytes one hierarchy adds to List's reply beside its name (up to 16 levels with
 /// their outcomes, the box and band factors take under 2 KiB).
 inline constexpr std::size_t kListEntryBytes = 4096;
 
 /// Throws std::invalid_argument, with a sentence naming the setting, unless `limits` are usable:
-/// every count at least 1, max_message_bytes within gRPC's int, List's largest reply (one
-/// tenant's hierarchies) within it,
-/// followers within the streams, timeouts positive.
+/// every count and size at least 1, max_message_bytes within gRPC's int, followers within the
+/// streams, timeouts positive. (List's pages are bounded by the message limit, not by how many
+/// hierarchies a tenant may hold.)
 void validate(const Limits& limits);
 
 /// Reservations of bytes against one limit, made before the work they cover starts (admission)
@@ -200,6 +204,14 @@ struct EntryView {
   /// Oldest version held (versions oldest_version .. snapshot.version can be read and reverted
   /// to); 0 before analysis.
   std::uint64_t oldest_version = 0;
+  /// With a store, for a hierarchy not read since the restart (or evicted): what List shows of it,
+  /// as the store keeps it beside the records (input is then null and held_bytes 0).
+  std::shared_ptr<const v1::HierarchyInfo> summary;
+  /// What the hierarchy's records take: the quota's count (Limits::max_tenant_bytes).
+  std::uint64_t stored_bytes = 0;
+  /// Set by list() for a hierarchy it cannot show in full: why (its records cannot be read, or
+  /// its stored name is over the name limit). Every other hierarchy is listed as before.
+  std::string damage;
 };
 
 /// Every hierarchy has an owner tenant, given at add() and kept by the store. The calls that take
@@ -230,7 +242,7 @@ class Registry {
   PayloadCache& payloads() { return payloads_; }
 
   /// Adds an uploaded point set owned by `tenant`; RESOURCE_EXHAUSTED over the tenant's
-  /// max_hierarchies or the memory budget.
+  /// max_hierarchies or max_tenant_bytes, or the memory budget.
   std::string add(std::string name, PointSet input, std::string_view tenant = kDefaultTenant);
 
   /// NOT_FOUND unless hierarchy `id` exists and belongs to `tenant`: the same answer (code,
@@ -239,8 +251,13 @@ class Registry {
 
   /// NOT_FOUND for an unknown id.
   EntryView view(const std::string& id) const;
-  /// The hierarchies of `tenant`, in creation order.
+  /// The hierarchies of `tenant`, in creation order. With a store, one not read since the restart
+  /// is listed from its stored summary (EntryView::summary), without reading its records; a
+  /// hierarchy stored without one (before schema 3) is read once and its summary written. One
+  /// that cannot be read is listed with EntryView::damage set.
   std::vector<EntryView> list(std::string_view tenant = kDefaultTenant) const;
+  /// Bytes `tenant`'s hierarchies keep (the quota's count, EntryView::stored_bytes summed).
+  std::uint64_t tenant_bytes(std::string_view tenant = kDefaultTenant) const;
 
   /// The current version (`version` 0), or an older one still held (EntryView::oldest_version
   /// on), rebuilt on demand: its levels are synthesized again from what the version stored, and
@@ -272,7 +289,8 @@ class Registry {
   /// hierarchy is not the current version's (an analysis, a revert past one) is stored with its
   /// structure. Versions older than the newest keep_versions go. `reservation`
   /// (made before the model was computed) becomes the entry's hold on the model's bytes, resized
-  /// to model_bytes(); without one, those bytes are adopted unchecked.
+  /// to model_bytes(); without one, those bytes are adopted unchecked. RESOURCE_EXHAUSTED, with
+  /// nothing changed, when the version would take the owner over max_tenant_bytes.
   std::uint64_t install(const std::string& id, std::uint64_t based_on,
                         std::shared_ptr<const Model> model,
                         std::optional<AnalysisStats> analysis = std::nullopt,
@@ -347,6 +365,13 @@ class Registry {
   };
   /// An entry as a store lists it, not read yet.
   static Entry listed(const StoredEntry& stored);
+  /// Takes a store's summary of the entry (kept while it matches the entry's version).
+  static void take_summary(Entry& entry, const StoredEntry& stored);
+  /// What list() shows of `entry` (requires mutex_): its view, read from the store only when no
+  /// summary stands in for it, with EntryView::damage set when it cannot be shown in full.
+  EntryView listed_view(Entry& entry) const;
+  /// Bytes the entries of `tenant` keep (requires mutex_).
+  std::uint64_t tenant_bytes_locked(std::string_view tenant) const;
   Entry& find(const std::string& id) const;  // requires mutex_; reads a stored entry
   void load(Entry& entry) const;             // requires mutex_
   /// Drops what `entry` holds in memory (it is read from the store on its next use). Requires

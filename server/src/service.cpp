@@ -367,7 +367,9 @@ grpc::Status MpsService::List(grpc::ServerContext* context, const v1::ListReques
                               v1::ListResponse* response) {
   return guarded([&] {
     const Caller caller = admit(context, "List");
-    list_page(registry_.list(caller.tenant), *request, response);
+    // Room for the reply's framing and status beside the entries.
+    const std::size_t max_bytes = registry_.limits().max_message_bytes - (std::size_t(64) << 10);
+    list_page(registry_.list(caller.tenant), *request, response, max_bytes);
     return grpc::Status::OK;
   });
 }

@@ -3,6 +3,7 @@
 #include <sqlite3.h>
 
 #include <cstring>
+#include <iostream>
 #include <mutex>
 #include <string_view>
 #include <utility>
@@ -122,6 +123,18 @@ std::string encode_version_state(const Model& model) {
 }
 
 std::string encode_input(const PointSet& input) { return wire::encode_points(input, kLossless); }
+
+std::string encode_analysis(const AnalysisStats& stats) {
+  v1::AnalysisSummary summary;
+  wire::to_proto(stats, &summary);
+  return summary.SerializeAsString();
+}
+
+AnalysisStats decode_analysis(const std::string& bytes) {
+  v1::AnalysisSummary summary;
+  if (!summary.ParseFromString(bytes)) throw StoreError("store: unreadable analysis statistics");
+  return wire::analysis_stats(summary);
+}
 
 PointSet decode_input(const std::string& bytes) { return wire::decode_points(bytes); }
 
@@ -256,12 +269,9 @@ class SqliteStore final : public Store {
 
   std::vector<StoredEntry> list() override {
     std::lock_guard lock(mutex_);
-    Statement s(db_,
-                "SELECT h.id, h.name, h.ord, COALESCE(MAX(v.version), 0), h.tenant "
-                "FROM hierarchies h LEFT JOIN versions v ON v.id = h.id GROUP BY h.id "
-                "ORDER BY h.ord");
+    Statement s(db_, (std::string(kEntrySql) + " GROUP BY h.id ORDER BY h.ord").c_str());
     std::vector<StoredEntry> out;
-    while (s.step()) out.push_back({s.text(0), s.text(1), s.u64(2), s.u64(3), s.text(4)});
+    while (s.step()) out.push_back(entry_of(s));
     return out;
   }
 
@@ -287,18 +297,15 @@ class SqliteStore final : public Store {
 
   std::optional<StoredEntry> find(const std::string& id) override {
     std::lock_guard lock(mutex_);
-    Statement s(db_,
-                "SELECT h.id, h.name, h.ord, COALESCE(MAX(v.version), 0), h.tenant FROM "
-                "hierarchies h LEFT JOIN versions v ON v.id = h.id WHERE h.id = ? GROUP BY h.id");
-    s.bind(1, id);
-    if (!s.step()) return std::nullopt;
-    return StoredEntry{s.text(0), s.text(1), s.u64(2), s.u64(3), s.text(4)};
+    return find_locked(id);
   }
 
-  void put_input(const StoredEntry& entry, const PointSet& input) override {
+  std::uint64_t put_input(const StoredEntry& entry, const PointSet& input,
+                          const ByteQuota& quota) override {
     const std::string bytes = encode_input(input);
     std::lock_guard lock(mutex_);
     Transaction t(*this);
+    const std::uint64_t before = quota.max_bytes > 0 ? tenant_bytes(quota.tenant) : 0;
     Statement(db_, "INSERT INTO hierarchies(id, ord, name, input, tenant) VALUES(?, ?, ?, ?, ?)")
         .bind(1, entry.id)
         .bind(2, entry.order)
@@ -306,21 +313,28 @@ class SqliteStore final : public Store {
         .blob(4, seal(bytes))
         .bind(5, entry.tenant)
         .step();
+    write_summary(entry.id, entry.summary);
+    check_quota(quota, before);
     Statement(db_,
               "INSERT INTO counters(name, value) VALUES('last_order', ?) "
               "ON CONFLICT(name) DO UPDATE SET value = MAX(value, excluded.value)")
         .bind(1, entry.order)
         .step();
+    const std::uint64_t stored = hierarchy_bytes(entry.id);
     t.commit();
+    return stored;
   }
 
-  void put_version(const std::string& id, std::uint64_t version, const Model& model,
-                   bool analysed, std::uint64_t keep_versions) override {
+  std::uint64_t put_version(const std::string& id, std::uint64_t version, const Model& model,
+                            bool analysed, const AnalysisStats* analysis,
+                            std::uint64_t keep_versions, const std::string& summary,
+                            const ByteQuota& quota) override {
     const std::string state = encode_version_state(model);
     const std::string structure =
         analysed ? encode_hierarchy(model.hierarchy(), model.synthesis_options()) : std::string();
     std::lock_guard lock(mutex_);
     Transaction t(*this);
+    const std::uint64_t before = quota.max_bytes > 0 ? tenant_bytes(quota.tenant) : 0;
     // The compare-and-set (BEGIN IMMEDIATE holds the database's write lock).
     {
       Statement held(db_,
@@ -333,14 +347,23 @@ class SqliteStore final : public Store {
                             held.u64(0), false);
       }
     }
-    Statement s(db_, "INSERT INTO versions(id, version, structure, state) VALUES(?, ?, ?, ?)");
+    Statement s(db_,
+                "INSERT INTO versions(id, version, structure, state, analysis) "
+                "VALUES(?, ?, ?, ?, ?)");
     s.bind(1, id).bind(2, version);
     if (analysed) {
       s.blob(3, seal(structure));
     } else {
       s.null(3);
     }
-    s.blob(4, seal(state)).step();
+    s.blob(4, seal(state));
+    if (analysis != nullptr) {
+      s.blob(5, seal(encode_analysis(*analysis)));
+    } else {
+      s.null(5);
+    }
+    s.step();
+    write_summary(id, summary);
     // Keep the newest keep_versions, and the row whose structure the oldest of them reads (its
     // own state is no longer listed: versions() starts at the oldest kept).
     if (keep_versions > 0 && version > keep_versions) {
@@ -359,6 +382,19 @@ class SqliteStore final : public Store {
           .bind(2, oldest)
           .step();
     }
+    // After the pruning: a version that replaces one of the same size adds nothing.
+    check_quota(quota, before);
+    const std::uint64_t stored = hierarchy_bytes(id);
+    t.commit();
+    return stored;
+  }
+
+  void put_summary(const std::string& id, std::uint64_t version,
+                   const std::string& summary) override {
+    std::lock_guard lock(mutex_);
+    Transaction t(*this);
+    const std::optional<StoredEntry> now = find_locked(id);
+    if (now && now->version == version) write_summary(id, summary);
     t.commit();
   }
 
@@ -368,6 +404,7 @@ class SqliteStore final : public Store {
     Statement(db_, "DELETE FROM versions WHERE id = ?").bind(1, id).step();
     Statement(db_, "DELETE FROM hierarchies WHERE id = ?").bind(1, id).step();
     Statement(db_, "DELETE FROM counters WHERE name = 'oldest:' || ?").bind(1, id).step();
+    Statement(db_, "DELETE FROM summaries WHERE id = ?").bind(1, id).step();
     t.commit();
   }
 
@@ -391,7 +428,7 @@ class SqliteStore final : public Store {
 
   std::optional<StoredVersion> load_version(const std::string& id, std::uint64_t version,
                                             const StoredVersion* known) override {
-    std::string state, structure;
+    std::string state, structure, stats;
     std::uint64_t found = 0, analysis_version = 0;
     {
       std::lock_guard lock(mutex_);
@@ -412,21 +449,108 @@ class SqliteStore final : public Store {
       analysed.bind(1, id).bind(2, found);
       if (!analysed.step()) throw StoreError("store: '" + id + "' has no analysed version");
       analysis_version = analysed.u64(0);
-      if (known == nullptr || !known->model || known->analysis_version != analysis_version) {
-        Statement blob(db_, "SELECT structure FROM versions WHERE id = ? AND version = ?");
-        blob.bind(1, id).bind(2, analysis_version);
-        if (!blob.step()) throw StoreError("store: '" + id + "' lost its analysis");
-        structure = std::string(unseal(blob.text(0), "the analysis of '" + id + "'"));
-      }
+      const bool decode =
+          known == nullptr || !known->model || known->analysis_version != analysis_version;
+      Statement blob(db_,
+                     decode ? "SELECT analysis, structure FROM versions WHERE id = ? AND "
+                              "version = ?"
+                            : "SELECT analysis FROM versions WHERE id = ? AND version = ?");
+      blob.bind(1, id).bind(2, analysis_version);
+      if (!blob.step()) throw StoreError("store: '" + id + "' lost its analysis");
+      if (!blob.is_null(0)) stats = blob.text(0);
+      if (decode) structure = std::string(unseal(blob.text(1), "the analysis of '" + id + "'"));
     }
-    return assemble_version(found, analysis_version, state, structure, known);
+    StoredVersion out = assemble_version(found, analysis_version, state, structure, known);
+    out.analysis = read_analysis(stats, id);
+    return out;
   }
 
  private:
+  // id, name, order, latest version, tenant, summary, stored bytes. length() of a blob reads the
+  // record's header, not the blob; the summaries have a table of their own, since reading a
+  // column after a blob of megabytes walks the blob's overflow pages.
+  static constexpr const char* kEntrySql =
+      "SELECT h.id, h.name, h.ord, COALESCE(MAX(v.version), 0), h.tenant, s.summary, "
+      "length(h.input) + COALESCE(SUM(length(v.state) + COALESCE(length(v.structure), 0) + "
+      "COALESCE(length(v.analysis), 0)), 0) FROM hierarchies h LEFT JOIN versions v ON v.id = "
+      "h.id LEFT JOIN summaries s ON s.id = h.id";
+
+  // A row of kEntrySql; a damaged summary is left out, with the reason (List reads the
+  // hierarchy itself instead).
+  static StoredEntry entry_of(const Statement& s) {
+    StoredEntry e{s.text(0), s.text(1), s.u64(2), s.u64(3), s.text(4)};
+    if (!s.is_null(5)) {
+      try {
+        e.summary = std::string(unseal(s.text(5), "the summary of '" + e.id + "'"));
+      } catch (const StoreError& error) {
+        std::string why = error.what();
+        if (why.rfind("store: ", 0) == 0) why.erase(0, 7);
+        e.damage = why;
+      }
+    }
+    e.stored_bytes = s.u64(6);
+    return e;
+  }
+
+  std::optional<StoredEntry> find_locked(const std::string& id) {
+    Statement s(db_, (std::string(kEntrySql) + " WHERE h.id = ? GROUP BY h.id").c_str());
+    s.bind(1, id);
+    if (!s.step()) return std::nullopt;
+    return entry_of(s);
+  }
+
+  void write_summary(const std::string& id, const std::string& summary) {
+    Statement(db_,
+              "INSERT INTO summaries(id, summary) VALUES(?, ?) ON CONFLICT(id) DO UPDATE SET "
+              "summary = excluded.summary")
+        .bind(1, id)
+        .blob(2, seal(summary))
+        .step();
+  }
+
+  // Bytes of every record of `tenant`'s hierarchies (requires mutex_).
+  std::uint64_t tenant_bytes(const std::string& tenant) {
+    Statement s(db_,
+                "SELECT COALESCE((SELECT SUM(length(input)) FROM hierarchies WHERE tenant = ?1), "
+                "0) + COALESCE((SELECT SUM(length(v.state) + COALESCE(length(v.structure), 0) + "
+                "COALESCE(length(v.analysis), 0)) FROM versions v JOIN hierarchies h ON h.id = "
+                "v.id WHERE h.tenant = ?1), 0)");
+    s.bind(1, tenant).step();
+    return s.u64(0);
+  }
+
+  std::uint64_t hierarchy_bytes(const std::string& id) {
+    const std::optional<StoredEntry> e = find_locked(id);
+    return e ? e->stored_bytes : 0;
+  }
+
+  // Inside the write's transaction, after its rows are in: QuotaExceeded (the transaction then
+  // rolls back) when the tenant went over its quota and grew.
+  void check_quota(const ByteQuota& quota, std::uint64_t before) {
+    if (quota.max_bytes == 0) return;
+    const std::uint64_t after = tenant_bytes(quota.tenant);
+    if (after > quota.max_bytes && after > before) throw QuotaExceeded(before, after);
+  }
+
+  // Statistics stored with an analysis; damaged ones are dropped with a note (they describe the
+  // analysis, they are not needed to serve it).
+  static std::optional<AnalysisStats> read_analysis(const std::string& record,
+                                                    const std::string& id) {
+    if (record.empty()) return std::nullopt;
+    try {
+      return decode_analysis(std::string(unseal(record, "the analysis statistics of '" + id + "'")));
+    } catch (const std::exception& e) {
+      std::cerr << "mps-server: " << e.what() << "; its Info leaves them out\n";
+      return std::nullopt;
+    }
+  }
+
   // The schema's version, in SQLite's user_version: 0 (files of servers before owners, and new
-  // files), 2 with hierarchies.tenant. An older file is upgraded in place, in one transaction:
-  // its hierarchies belong to the default tenant. A newer one is refused, not guessed at.
-  static constexpr std::uint64_t kSchemaVersion = 2;
+  // files), 2 with hierarchies.tenant, 3 with the summaries List reads and the analysis
+  // statistics beside each analysis. An older file is upgraded in place, in one transaction: its
+  // hierarchies belong to the default tenant, and have no statistics and no summaries (List
+  // reads each once and writes its summary). A newer one is refused, not guessed at.
+  static constexpr std::uint64_t kSchemaVersion = 3;
 
   void migrate(const std::string& path) {
     std::uint64_t found = 0;
@@ -453,7 +577,8 @@ class SqliteStore final : public Store {
     // One row per version; `structure` (the analysed hierarchy) only on versions an analysis
     // made, an edit's row holds its own state.
     exec("CREATE TABLE IF NOT EXISTS versions(id TEXT NOT NULL, version INTEGER NOT NULL, "
-         "structure BLOB, state BLOB NOT NULL, PRIMARY KEY(id, version))");
+         "structure BLOB, state BLOB NOT NULL, analysis BLOB, PRIMARY KEY(id, version))");
+    exec("CREATE TABLE IF NOT EXISTS summaries(id TEXT PRIMARY KEY, summary BLOB NOT NULL)");
     bool has_tenant = false;
     {
       Statement columns(db_, "SELECT 1 FROM pragma_table_info('hierarchies') "
@@ -465,6 +590,13 @@ class SqliteStore final : public Store {
       add += default_tenant;
       exec(add.c_str());
     }
+    bool has_analysis = false;
+    {
+      Statement columns(db_, "SELECT 1 FROM pragma_table_info('versions') "
+                             "WHERE name = 'analysis'");
+      has_analysis = columns.step();
+    }
+    if (!has_analysis) exec("ALTER TABLE versions ADD COLUMN analysis BLOB");
     std::string version = "PRAGMA user_version = ";
     version += std::to_string(kSchemaVersion);
     exec(version.c_str());

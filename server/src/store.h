@@ -9,9 +9,11 @@
 #include <optional>
 #include <stdexcept>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "mps/editing.h"
+#include "mps/stats.h"
 
 namespace mps::server {
 
@@ -42,22 +44,64 @@ class StoreConflict : public StoreError {
   bool deleted_;
 };
 
+/// A write would take its tenant's stored bytes over ByteQuota::max_bytes: nothing was written.
+class QuotaExceeded : public StoreError {
+ public:
+  QuotaExceeded(std::uint64_t stored, std::uint64_t after)
+      : StoreError("store: over the tenant's byte quota"), stored_(stored), after_(after) {}
+  std::uint64_t stored() const { return stored_; }  ///< the tenant's bytes before the write
+  std::uint64_t after() const { return after_; }    ///< and what they would have been after it
+
+ private:
+  std::uint64_t stored_;
+  std::uint64_t after_;
+};
+
+/// The most bytes one tenant's hierarchies may take in the store (StoredEntry::stored_bytes
+/// summed over them), checked inside the transaction of each write that adds bytes.
+struct ByteQuota {
+  std::string tenant;
+  std::uint64_t max_bytes = 0;  ///< 0: no quota
+};
+
 /// One hierarchy as a store lists it at start (its data is read later, on first use).
 struct StoredEntry {
+  StoredEntry() = default;
+  StoredEntry(std::string id, std::string name, std::uint64_t order, std::uint64_t version,
+              std::string tenant)
+      : id(std::move(id)), name(std::move(name)), order(order), version(version),
+        tenant(std::move(tenant)) {}
+
   std::string id;
   std::string name;
   std::uint64_t order = 0;    ///< creation order; ids are "h" + order
   std::uint64_t version = 0;  ///< latest stored version (0: not analysed)
   std::string tenant;         ///< the owner (kDefaultTenant for hierarchies stored before owners)
+  /// What List shows of the latest version, written with it by the registry (a serialized
+  /// v1::HierarchyInfo; the store does not read it). Empty when the hierarchy was stored before
+  /// summaries (schema 3), or when its record is damaged (then `damage` says why).
+  std::string summary;
+  std::string damage;
+  /// Bytes of its records in the store: the input and every version row kept (structure, state
+  /// and analysis statistics). Set by list() and find(); ignored by put_input().
+  std::uint64_t stored_bytes = 0;
 };
 
 /// A stored version: the hierarchy it reads (its analysis) and its own state.
 struct StoredVersion {
+  StoredVersion() = default;
+  StoredVersion(std::uint64_t version, std::shared_ptr<const Model> model,
+                std::uint64_t analysis_version)
+      : version(version), model(std::move(model)), analysis_version(analysis_version) {}
+
   std::uint64_t version = 0;
   std::shared_ptr<const Model> model;
   /// The version whose analysis `model` reads (the row that holds its structure): two versions
   /// with the same one share a hierarchy.
   std::uint64_t analysis_version = 0;
+  /// The statistics of that analysis, when it was stored with them (an analysis stores them, a
+  /// revert past one does not, nor did servers before schema 3).
+  std::optional<AnalysisStats> analysis;
 };
 
 /// A change some writer committed to a shared store (see Store::watch).
@@ -99,15 +143,26 @@ class Store {
   virtual std::optional<StoredEntry> find(const std::string& id) = 0;
 
   /// Each write is durable when it returns (it throws StoreError otherwise, having changed nothing).
-  virtual void put_input(const StoredEntry& entry, const PointSet& input) = 0;
+  /// Those that add bytes throw QuotaExceeded, writing nothing, when the tenant of `quota` would
+  /// hold more than its max_bytes after them; they return the hierarchy's stored_bytes after the
+  /// write. `entry.summary` is stored beside the input.
+  virtual std::uint64_t put_input(const StoredEntry& entry, const PointSet& input,
+                                  const ByteQuota& quota) = 0;
   /// `analysed` says whether `model`'s hierarchy is new (an analysis, or a revert to an older
   /// analysis) rather than the previous version's (an edit), so that an edit stores only its own
-  /// state. Versions older than the newest `keep_versions` are dropped in the same transaction
-  /// (the structure they share with a kept version stays). A compare-and-set: unless the latest
-  /// stored version is `version - 1`, StoreConflict (another writer was first) and nothing is
-  /// written.
-  virtual void put_version(const std::string& id, std::uint64_t version, const Model& model,
-                           bool analysed, std::uint64_t keep_versions) = 0;
+  /// state; `analysis`, the statistics of an analysis, is stored with it. `summary` replaces the
+  /// hierarchy's (StoredEntry::summary). Versions older than the newest `keep_versions` are
+  /// dropped in the same transaction (the structure they share with a kept version stays). A
+  /// compare-and-set: unless the latest stored version is `version - 1`, StoreConflict (another
+  /// writer was first) and nothing is written.
+  virtual std::uint64_t put_version(const std::string& id, std::uint64_t version,
+                                    const Model& model, bool analysed,
+                                    const AnalysisStats* analysis, std::uint64_t keep_versions,
+                                    const std::string& summary, const ByteQuota& quota) = 0;
+  /// Replaces the summary of `id` as of `version` (for hierarchies stored before summaries); a
+  /// no-op when the hierarchy is gone or at another version.
+  virtual void put_summary(const std::string& id, std::uint64_t version,
+                           const std::string& summary) = 0;
   virtual void remove(const std::string& id) = 0;
 
   virtual PointSet load_input(const std::string& id) = 0;
@@ -152,6 +207,9 @@ std::shared_ptr<const Hierarchy> decode_hierarchy(const std::string& bytes,
 std::string encode_version_state(const Model& model);
 Model decode_version_state(const std::string& bytes, std::shared_ptr<const Hierarchy> hierarchy,
                            SynthesisOptions synthesis);
+/// Analysis statistics as a store keeps them (a serialized v1::AnalysisSummary).
+std::string encode_analysis(const AnalysisStats& stats);
+AnalysisStats decode_analysis(const std::string& bytes);
 /// A point set in the lossless byte form a store keeps inputs in.
 std::string encode_input(const PointSet& input);
 PointSet decode_input(const std::string& bytes);

@@ -260,10 +260,21 @@ std::string replica_name() {
   return std::string(host) + ":" + std::to_string(getpid());
 }
 
-// A row of SELECT id, name, ord, version, tenant.
+// id, name, order, latest version, tenant, summary, stored bytes (octet_length of a TOASTed value
+// reads its pointer, not the value).
+constexpr const char* kEntrySql =
+    "SELECT h.id, h.name, h.ord, h.version, h.tenant, h.summary, (octet_length(h.input) + "
+    "COALESCE((SELECT SUM(octet_length(v.state) + COALESCE(octet_length(v.structure), 0) + "
+    "COALESCE(octet_length(v.analysis), 0)) FROM versions v WHERE v.id = h.id), 0))::bigint "
+    "FROM hierarchies h";
+
+// A row of kEntrySql.
 StoredEntry entry_of(const Rows& rows, int row) {
-  return {rows.bytes(row, 0), rows.bytes(row, 1), rows.u64(row, 2), rows.u64(row, 3),
-          rows.bytes(row, 4)};
+  StoredEntry e{rows.bytes(row, 0), rows.bytes(row, 1), rows.u64(row, 2), rows.u64(row, 3),
+                rows.bytes(row, 4)};
+  if (!rows.is_null(row, 5)) e.summary = rows.bytes(row, 5);
+  e.stored_bytes = rows.u64(row, 6);
+  return e;
 }
 
 // --- the listener: LISTEN on a connection of its own, in a thread of its own -------------------
@@ -414,6 +425,8 @@ class PostgresStore final : public Store {
         "bigint NOT NULL DEFAULT 0, " + tenant_column + ")";
     const std::string add_tenant =
         "ALTER TABLE hierarchies ADD COLUMN IF NOT EXISTS " + tenant_column;
+    // Added after the first release of this schema, as the SQLite store's schema 3: what List
+    // shows of the latest version, and the statistics beside each analysis (NULL in older rows).
     for (const char* sql : {
              "CREATE SEQUENCE IF NOT EXISTS hierarchy_order",
              // `version` is the latest version (the compare-and-set's), `oldest` the oldest one
@@ -428,6 +441,8 @@ class PostgresStore final : public Store {
              "PRIMARY KEY(id, version))",
              "ALTER TABLE versions ALTER COLUMN structure SET STORAGE EXTERNAL, ALTER COLUMN "
              "state SET STORAGE EXTERNAL",
+             "ALTER TABLE hierarchies ADD COLUMN IF NOT EXISTS summary bytea",
+             "ALTER TABLE versions ADD COLUMN IF NOT EXISTS analysis bytea",
              // The last analysis of each hierarchy: who ran it and how it ended ('running' while
              // the replica holds its claim).
              "CREATE TABLE IF NOT EXISTS analysis_jobs(id text PRIMARY KEY REFERENCES "
@@ -449,8 +464,7 @@ class PostgresStore final : public Store {
  public:
   std::vector<StoredEntry> list() override {
     auto c = pool_.acquire();
-    const Rows rows =
-        c->exec("SELECT id, name, ord, version, tenant FROM hierarchies ORDER BY ord");
+    const Rows rows = c->exec((std::string(kEntrySql) + " ORDER BY h.ord").c_str());
     std::vector<StoredEntry> out;
     for (int r = 0; r < rows.count(); ++r) out.push_back(entry_of(rows, r));
     return out;
@@ -470,30 +484,44 @@ class PostgresStore final : public Store {
   std::optional<StoredEntry> find(const std::string& id) override {
     auto c = pool_.acquire();
     const Rows rows =
-        c->exec("SELECT id, name, ord, version, tenant FROM hierarchies WHERE id = $1",
-                Params().text(id));
+        c->exec((std::string(kEntrySql) + " WHERE h.id = $1").c_str(), Params().text(id));
     if (rows.count() == 0) return std::nullopt;
     return entry_of(rows, 0);
   }
 
-  void put_input(const StoredEntry& entry, const PointSet& input) override {
+  std::uint64_t put_input(const StoredEntry& entry, const PointSet& input,
+                          const ByteQuota& quota) override {
     const std::string bytes = encode_input(input);
     auto c = pool_.acquire();
     Transaction t(*c);
-    c->exec("INSERT INTO hierarchies(id, ord, name, input, tenant) VALUES($1, $2, $3, $4, $5)",
-            Params().text(entry.id).u64(entry.order).text(entry.name).bytes(bytes).text(
-                entry.tenant));
+    const std::uint64_t before = tenant_bytes(*c, quota);
+    c->exec("INSERT INTO hierarchies(id, ord, name, input, tenant, summary) VALUES($1, $2, $3, "
+            "$4, $5, $6)",
+            Params()
+                .text(entry.id)
+                .u64(entry.order)
+                .text(entry.name)
+                .bytes(bytes)
+                .text(entry.tenant)
+                .bytes(entry.summary));
+    check_quota(*c, quota, before);
+    const std::uint64_t stored = hierarchy_bytes(*c, entry.id);
     notify(*c, entry.id + " 0");
     t.commit();
+    return stored;
   }
 
-  void put_version(const std::string& id, std::uint64_t version, const Model& model,
-                   bool analysed, std::uint64_t keep_versions) override {
+  std::uint64_t put_version(const std::string& id, std::uint64_t version, const Model& model,
+                            bool analysed, const AnalysisStats* analysis,
+                            std::uint64_t keep_versions, const std::string& summary,
+                            const ByteQuota& quota) override {
     const std::string state = encode_version_state(model);
     const std::string structure =
         analysed ? encode_hierarchy(model.hierarchy(), model.synthesis_options()) : std::string();
+    const std::string stats = analysis != nullptr ? encode_analysis(*analysis) : std::string();
     auto c = pool_.acquire();
     Transaction t(*c);
+    const std::uint64_t before = tenant_bytes(*c, quota);
     // The compare-and-set: the row lock makes a second writer wait for the first's commit, and
     // then read the version it committed.
     const Rows held =
@@ -505,15 +533,16 @@ class PostgresStore final : public Store {
                           false);
     }
     Params row;
-    row.text(id).u64(version);
-    if (analysed) {
-      row.bytes(structure);
-      c->exec("INSERT INTO versions(id, version, structure, state) VALUES($1, $2, $3, $4)",
-              row.bytes(state));
-    } else {
-      c->exec("INSERT INTO versions(id, version, structure, state) VALUES($1, $2, NULL, $3)",
-              row.bytes(state));
-    }
+    row.text(id).u64(version).bytes(state);
+    if (analysed) row.bytes(structure);
+    if (analysis != nullptr) row.bytes(stats);
+    // NULL for a structure an edit does not store and for statistics a revert does not have.
+    const std::string insert =
+        std::string("INSERT INTO versions(id, version, state, structure, analysis) VALUES($1, $2, "
+                    "$3, ") +
+        (analysed ? "$4" : "NULL") + ", " +
+        (analysis != nullptr ? (analysed ? "$5" : "$4") : "NULL") + ")";
+    c->exec(insert.c_str(), row);
     // Keep the newest keep_versions, and the row whose structure the oldest of them reads (as
     // the SQLite store does).
     std::uint64_t oldest = 0;
@@ -524,10 +553,21 @@ class PostgresStore final : public Store {
               "structure IS NOT NULL)",
               Params().text(id).u64(oldest));
     }
-    c->exec("UPDATE hierarchies SET version = $2, oldest = GREATEST(oldest, $3) WHERE id = $1",
-            Params().text(id).u64(version).u64(oldest));
+    c->exec("UPDATE hierarchies SET version = $2, oldest = GREATEST(oldest, $3), summary = $4 "
+            "WHERE id = $1",
+            Params().text(id).u64(version).u64(oldest).bytes(summary));
+    check_quota(*c, quota, before);  // after the pruning, as the SQLite store
+    const std::uint64_t stored = hierarchy_bytes(*c, id);
     notify(*c, id + " " + std::to_string(version));
     t.commit();
+    return stored;
+  }
+
+  void put_summary(const std::string& id, std::uint64_t version,
+                   const std::string& summary) override {
+    auto c = pool_.acquire();
+    c->exec("UPDATE hierarchies SET summary = $3 WHERE id = $1 AND version = $2",
+            Params().text(id).u64(version).bytes(summary));
   }
 
   void remove(const std::string& id) override {
@@ -562,7 +602,7 @@ class PostgresStore final : public Store {
 
   std::optional<StoredVersion> load_version(const std::string& id, std::uint64_t version,
                                             const StoredVersion* known) override {
-    std::string state, structure;
+    std::string state, structure, stats;
     std::uint64_t found = 0, analysis_version = 0;
     {
       auto c = pool_.acquire();
@@ -588,16 +628,29 @@ class PostgresStore final : public Store {
           Params().text(id).u64(found));
       if (analysed.is_null(0, 0)) throw StoreError("store: '" + id + "' has no analysed version");
       analysis_version = analysed.u64(0, 0);
-      if (known == nullptr || !known->model || known->analysis_version != analysis_version) {
-        const Rows blob =
-            c->exec("SELECT structure FROM versions WHERE id = $1 AND version = $2",
-                    Params().text(id).u64(analysis_version));
-        if (blob.count() == 0) throw StoreError("store: '" + id + "' lost its analysis");
-        structure = blob.bytes(0, 0);
-      }
+      const bool decode =
+          known == nullptr || !known->model || known->analysis_version != analysis_version;
+      const Rows blob = c->exec(decode ? "SELECT analysis, structure FROM versions WHERE id = $1 "
+                                         "AND version = $2"
+                                       : "SELECT analysis FROM versions WHERE id = $1 AND "
+                                         "version = $2",
+                                Params().text(id).u64(analysis_version));
+      if (blob.count() == 0) throw StoreError("store: '" + id + "' lost its analysis");
+      if (!blob.is_null(0, 0)) stats = blob.bytes(0, 0);
+      if (decode) structure = blob.bytes(0, 1);
       t.commit();
     }
-    return assemble_version(found, analysis_version, state, structure, known);
+    StoredVersion out = assemble_version(found, analysis_version, state, structure, known);
+    if (!stats.empty()) {
+      try {
+        out.analysis = decode_analysis(stats);
+      } catch (const StoreError& e) {
+        // They describe the analysis; serving it does not need them.
+        std::cerr << "mps-server: the analysis statistics of '" << id << "': " << e.what()
+                  << "; its Info leaves them out\n";
+      }
+    }
+    return out;
   }
 
   bool shared() const override { return true; }
@@ -632,6 +685,34 @@ class PostgresStore final : public Store {
   }
 
  private:
+  // Bytes of every record of the quota's tenant, inside the write's transaction; with a quota,
+  // the tenant's writes are serialized first (a transaction-level advisory lock), so that two
+  // replicas cannot both pass the check (0 without a quota).
+  static std::uint64_t tenant_bytes(Connection& c, const ByteQuota& quota) {
+    if (quota.max_bytes == 0) return 0;
+    c.exec("SELECT pg_advisory_xact_lock(7170343, hashtext($1))", Params().text(quota.tenant));
+    return c
+        .exec("SELECT (COALESCE((SELECT SUM(octet_length(input)) FROM hierarchies WHERE tenant = "
+              "$1), 0) + COALESCE((SELECT SUM(octet_length(v.state) + "
+              "COALESCE(octet_length(v.structure), 0) + COALESCE(octet_length(v.analysis), 0)) "
+              "FROM versions v JOIN hierarchies h ON h.id = v.id WHERE h.tenant = $1), 0))::bigint",
+              Params().text(quota.tenant))
+        .u64(0, 0);
+  }
+
+  // QuotaExceeded (the transaction rolls back) when the tenant went over its quota and grew.
+  static void check_quota(Connection& c, const ByteQuota& quota, std::uint64_t before) {
+    if (quota.max_bytes == 0) return;
+    const std::uint64_t after = tenant_bytes(c, quota);
+    if (after > quota.max_bytes && after > before) throw QuotaExceeded(before, after);
+  }
+
+  static std::uint64_t hierarchy_bytes(Connection& c, const std::string& id) {
+    const Rows rows =
+        c.exec((std::string(kEntrySql) + " WHERE h.id = $1").c_str(), Params().text(id));
+    return rows.count() > 0 ? rows.u64(0, 6) : 0;
+  }
+
   static void notify(Connection& c, const std::string& payload) {
     c.exec("SELECT pg_notify($1, $2)", Params().text(kChannel).text(payload));
   }

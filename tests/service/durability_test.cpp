@@ -219,6 +219,109 @@ TEST(CorruptStore, AnOverwrittenPayloadIsDataLossForThatHierarchyAlone) {
   }
 }
 
+// List answers from the summaries the store keeps beside the records, without reading them. One
+// bad record is that hierarchy's problem alone: a damaged summary makes List read the hierarchy
+// instead; a hierarchy whose summary and records are both damaged, or whose stored name is over
+// the name limit, is listed with the reason in `damage`; every other one is listed in full.
+TEST(CorruptStore, ABadRecordIsListedWithItsDamageAndTheOthersAsBefore) {
+  const fs::path dir = test::scratch_dir("bad-record");
+  const fs::path pristine = dir / "pristine.db";
+  const Stored stored = make_store(dir, pristine);
+  ASSERT_EQ(stored.hurt, "h1");
+  checkpoint(pristine);
+  const fs::path db = dir / "mps.db";
+  const auto fresh_copy = [&] {
+    for (const char* suffix : {"", "-wal", "-shm"}) fs::remove(db.string() + suffix);
+    fs::copy_file(pristine, db);
+  };
+  const auto list = [&](Calls& calls) {
+    v1::ListResponse response;
+    const grpc::Status s = calls.list(&response);
+    EXPECT_TRUE(s.ok()) << describe(s);
+    EXPECT_EQ(response.hierarchies_size(), 2);
+    return response;
+  };
+  // The intact one: listed in full from its summary, not read (nothing held in memory).
+  const auto kept_in_full = [&](const v1::HierarchyInfo& h) {
+    EXPECT_EQ(h.id(), stored.kept);
+    EXPECT_EQ(h.name(), "kept");
+    EXPECT_EQ(h.input_points(), 1500u);
+    EXPECT_EQ(h.levels_size(), 3);
+    EXPECT_EQ(h.held_bytes(), 0u);
+    EXPECT_GT(h.stored_bytes(), 0u);
+    EXPECT_TRUE(h.damage().empty()) << h.damage();
+  };
+  {
+    SCOPED_TRACE("a summary overwritten");
+    fresh_copy();
+    corrupt_blob(db, "summaries", "summary", "id = 'h1'");
+    test::Server server(dir, {"--store", "sqlite:" + db.string()}, "summary");
+    Calls calls(server.address());
+    const v1::ListResponse response = list(calls);
+    ASSERT_EQ(response.hierarchies_size(), 2);
+    const v1::HierarchyInfo& hurt = response.hierarchies(0);
+    EXPECT_TRUE(hurt.damage().empty()) << hurt.damage();
+    EXPECT_EQ(hurt.input_points(), 1600u);  // read from its records instead
+    EXPECT_GT(hurt.held_bytes(), 0u);
+    EXPECT_EQ(hurt.version(), 2u);
+    kept_in_full(response.hierarchies(1));
+    std::string levels;
+    ASSERT_TRUE(calls.lossless(stored.hurt, &levels).ok());
+    EXPECT_TRUE(levels == stored.hurt_levels);
+    EXPECT_EQ(server.stop(), 0);
+    // ... and List wrote it again: the next start lists it without reading it.
+    test::Server again(dir, {"--store", "sqlite:" + db.string()}, "summary-again");
+    Calls calls_again(again.address());
+    const v1::ListResponse relisted = list(calls_again);
+    ASSERT_EQ(relisted.hierarchies_size(), 2);
+    EXPECT_EQ(relisted.hierarchies(0).held_bytes(), 0u);
+    EXPECT_EQ(relisted.hierarchies(0).input_points(), 1600u);
+    EXPECT_EQ(again.stop(), 0);
+  }
+  {
+    SCOPED_TRACE("a summary and the input overwritten");
+    fresh_copy();
+    corrupt_blob(db, "summaries", "summary", "id = 'h1'");
+    corrupt_blob(db, "hierarchies", "input", "id = 'h1'");
+    test::Server server(dir, {"--store", "sqlite:" + db.string()}, "both");
+    Calls calls(server.address());
+    const v1::ListResponse response = list(calls);
+    ASSERT_EQ(response.hierarchies_size(), 2);
+    const v1::HierarchyInfo& hurt = response.hierarchies(0);
+    EXPECT_EQ(hurt.id(), stored.hurt);
+    EXPECT_EQ(hurt.name(), "hurt");
+    EXPECT_NE(hurt.damage().find("'h1'"), std::string::npos) << hurt.damage();
+    EXPECT_NE(hurt.damage().find("corrupt"), std::string::npos) << hurt.damage();
+    std::cerr << "listed with: " << hurt.damage() << "\n";
+    kept_in_full(response.hierarchies(1));
+    v1::HierarchyInfo info;
+    EXPECT_EQ(calls.info(stored.hurt, &info).error_code(), grpc::StatusCode::DATA_LOSS);
+    EXPECT_TRUE(calls.info(stored.kept, &info).ok());
+    EXPECT_EQ(server.stop(), 0);
+  }
+  {
+    SCOPED_TRACE("a name of 1.2 MB");
+    fresh_copy();
+    sqlite3* handle = nullptr;
+    ASSERT_EQ(sqlite3_open(db.c_str(), &handle), SQLITE_OK);
+    ASSERT_EQ(sqlite3_exec(handle,
+                           "UPDATE hierarchies SET name = hex(randomblob(600000)) WHERE id = 'h1'",
+                           nullptr, nullptr, nullptr),
+              SQLITE_OK);
+    sqlite3_close(handle);
+    test::Server server(dir, {"--store", "sqlite:" + db.string()}, "name");
+    Calls calls(server.address());
+    const v1::ListResponse response = list(calls);
+    ASSERT_EQ(response.hierarchies_size(), 2);
+    const v1::HierarchyInfo& hurt = response.hierarchies(0);
+    EXPECT_EQ(hurt.name().size(), 256u);
+    EXPECT_NE(hurt.damage().find("--max-name-bytes"), std::string::npos) << hurt.damage();
+    EXPECT_EQ(hurt.input_points(), 1600u);
+    kept_in_full(response.hierarchies(1));
+    EXPECT_EQ(server.stop(), 0);
+  }
+}
+
 // The same in-process, through the registry alone: the DATA_LOSS status carries an ErrorInfo
 // naming the hierarchy.
 TEST(CorruptStore, TheRegistryAnswersDataLossWithTheHierarchyInItsErrorInfo) {

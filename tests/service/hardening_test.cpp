@@ -157,9 +157,9 @@ TEST(Configuration, ValidateRefusesUnusableLimitsWithTheSettingNamed) {
                 .find("message"),
             std::string::npos);
   EXPECT_NE(refused([](Limits& l) { l.max_hierarchies = 0; }), "");
-  // List's one reply must fit one message for the most hierarchies held.
-  EXPECT_NE(refused([](Limits& l) { l.max_hierarchies = 100'000; }).find("List"),
-            std::string::npos);
+  EXPECT_NE(refused([](Limits& l) { l.max_tenant_bytes = 0; }).find("quota"), std::string::npos);
+  // List pages by bytes: many hierarchies are no reason to refuse a start.
+  EXPECT_EQ(refused([](Limits& l) { l.max_hierarchies = 100'000; }), "");
   EXPECT_NE(refused([](Limits& l) { l.memory_budget_bytes = 0; }), "");
   EXPECT_NE(refused([](Limits& l) { l.upload_idle_timeout = std::chrono::milliseconds(0); }), "");
 }
@@ -172,7 +172,7 @@ TEST(Configuration, TheServerRefusesBadFlagsAtStart) {
   const std::vector<std::vector<std::string>> bad = {
       {"--max-message-mb", "4096"}, {"--max-streams", "0"},      {"--max-streams", "-1"},
       {"--max-hierarchies", "0"},   {"--grace", "-1"},           {"--memory-budget-mb", "0"},
-      {"--max-follow-streams", "100"}, {"--max-hierarchies", "100000"}};
+      {"--max-follow-streams", "100"}, {"--max-tenant-mb", "0"}};
   for (const auto& flags : bad) {
     std::vector<std::string> argv = {MPS_SERVER_BIN, "--listen", "127.0.0.1:0"};
     argv.insert(argv.end(), flags.begin(), flags.end());
@@ -370,6 +370,33 @@ TEST_F(InProcess, LongNamesAreRefusedAndListStaysSmall) {
   ASSERT_TRUE(stub_->List(&context, v1::ListRequest{}, &list).ok());
   EXPECT_EQ(list.hierarchies_size(), 8);
   EXPECT_LE(list.ByteSizeLong(), 8 * kListEntryBytes);
+}
+
+// A page of List ends before its reply would pass the message limit, and the next page goes on
+// from there: however many hierarchies a tenant holds, however long their names, every one is
+// listed once.
+TEST(ListPages, EndBeforeTheMessageLimitAndListEveryHierarchyOnce) {
+  std::vector<EntryView> views(40);
+  for (std::size_t i = 0; i < views.size(); ++i) {
+    views[i].id = "h" + std::to_string(i + 1);
+    views[i].name = std::string(4096, char('a' + i % 26));
+    views[i].order = i + 1;
+  }
+  const std::size_t max_bytes = 20 << 10;
+  v1::ListRequest request;
+  request.set_page_size(1000);
+  std::vector<std::string> seen;
+  for (int page = 0; page < 40; ++page) {
+    v1::ListResponse response;
+    list_page(views, request, &response, max_bytes);
+    EXPECT_LE(response.ByteSizeLong(), max_bytes);
+    EXPECT_GE(response.hierarchies_size(), 1);
+    for (const auto& h : response.hierarchies()) seen.push_back(h.id());
+    if (response.next_page_token().empty()) break;
+    request.set_page_token(response.next_page_token());
+  }
+  ASSERT_EQ(seen.size(), views.size());
+  for (std::size_t i = 0; i < views.size(); ++i) EXPECT_EQ(seen[i], views[i].id);
 }
 
 // Two concurrent analyses that do not both fit the budget: one answers RESOURCE_EXHAUSTED at

@@ -32,6 +32,7 @@
 #include "auth.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "harness.h"
+#include "logic.h"
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
@@ -264,7 +265,7 @@ TEST(StoreOwners, AnOldDatabaseIsUpgradedAndItsHierarchiesBelongToTheDefaultTena
     EXPECT_EQ(listed[0].id, "h3");
     EXPECT_EQ(listed[0].tenant, server::kDefaultTenant);
     EXPECT_EQ(store->load_input("h3").size(), points.size());
-    store->put_input({"h4", "new", 4, 0, "alice"}, points);
+    store->put_input({"h4", "new", 4, 0, "alice"}, points, {});
   }
   {
     auto store = server::open_store("sqlite:" + path);  // opening again changes nothing
@@ -273,6 +274,41 @@ TEST(StoreOwners, AnOldDatabaseIsUpgradedAndItsHierarchiesBelongToTheDefaultTena
     EXPECT_EQ(listed[0].tenant, server::kDefaultTenant);
     EXPECT_EQ(listed[1].tenant, "alice");
     EXPECT_EQ(store->last_order(), 4u);
+    // Schema 3: the hierarchy from before summaries has none, and List reads it once.
+    EXPECT_TRUE(listed[0].summary.empty());
+    EXPECT_GT(listed[0].stored_bytes, 0u);
+    server::Registry registry(server::Limits{}, store.get());
+    const auto views = registry.list();
+    ASSERT_EQ(views.size(), 1u);
+    ASSERT_NE(views[0].input, nullptr);
+    EXPECT_EQ(views[0].input->size(), points.size());
+  }
+  {
+    // ... and wrote its summary: the next start lists it without reading it.
+    auto store = server::open_store("sqlite:" + path);
+    EXPECT_FALSE(store->list()[0].summary.empty());
+    server::Registry registry(server::Limits{}, store.get());
+    const auto views = registry.list();
+    ASSERT_EQ(views.size(), 1u);
+    EXPECT_EQ(views[0].input, nullptr);
+    EXPECT_EQ(registry.budget().used(), 0u);
+    v1::HierarchyInfo info;
+    server::fill_info(views[0], &info, false);
+    EXPECT_EQ(info.id(), "h3");
+    EXPECT_EQ(info.name(), "old");
+    EXPECT_EQ(info.input_points(), points.size());
+    EXPECT_GT(info.stored_bytes(), 0u);
+    EXPECT_TRUE(info.damage().empty());
+  }
+  {
+    sqlite3* db = nullptr;
+    ASSERT_EQ(sqlite3_open(path.c_str(), &db), SQLITE_OK);
+    sqlite3_stmt* version = nullptr;
+    ASSERT_EQ(sqlite3_prepare_v2(db, "PRAGMA user_version", -1, &version, nullptr), SQLITE_OK);
+    ASSERT_EQ(sqlite3_step(version), SQLITE_ROW);
+    EXPECT_EQ(sqlite3_column_int(version, 0), 3);
+    sqlite3_finalize(version);
+    sqlite3_close(db);
   }
   // A file of a newer schema is refused, not guessed at.
   sqlite3* db = nullptr;
@@ -1054,6 +1090,66 @@ TEST_F(Secured, OwnersSurviveARestartWithTheSqliteStore) {
   EXPECT_EQ(call("Delete", kBobEditor, alices).error_code(), grpc::StatusCode::NOT_FOUND);
   EXPECT_TRUE(call("StreamLevels", kAliceReader, alices).ok());
   EXPECT_EQ(listed(kAliceReader), std::vector<std::string>{alices});
+}
+
+// The byte quota of each tenant (--max-tenant-mb), counted from what the store keeps: alice fills
+// hers and is refused with the quota named, nothing written; bob still uploads; a delete frees
+// room; after a restart on the same store the quota holds as before.
+TEST_F(Secured, ATenantsByteQuotaRefusesItsWritesAloneAndHoldsAfterARestart) {
+  const std::vector<std::string> flags = {"--store", "sqlite:" + (dir_ / "mps.db").string(),
+                                          "--max-tenant-mb", "1"};
+  start(flags);
+  const auto stored = [&](const char* token) {
+    grpc::ClientContext context;
+    prepare(context, token);
+    v1::ListResponse response;
+    EXPECT_TRUE(stub_->List(&context, v1::ListRequest{}, &response).ok());
+    std::uint64_t bytes = 0;
+    for (const auto& h : response.hierarchies()) bytes += h.stored_bytes();
+    return bytes;
+  };
+  // Height fields of 60 x 60 points: about 170 KB each, losslessly.
+  std::vector<std::string> alices;
+  grpc::Status refused;
+  for (int i = 0; i < 16 && refused.ok(); ++i) {
+    std::string id;
+    refused = upload(kAliceEditor, &id, 60);
+    if (refused.ok()) alices.push_back(id);
+  }
+  ASSERT_EQ(refused.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << refused.error_message();
+  ASSERT_GE(alices.size(), 2u);
+  std::cerr << "alice's quota of 1 MiB took " << alices.size() << " uploads: "
+            << refused.error_message() << "\n";
+  EXPECT_NE(refused.error_message().find("tenant 'alice'"), std::string::npos);
+  EXPECT_NE(refused.error_message().find("--max-tenant-mb"), std::string::npos);
+  EXPECT_EQ(error_info_of(refused).limit(), "max-tenant-mb");
+  EXPECT_EQ(error_info_of(refused).limit_value(), 1u);
+  // Nothing of the refused upload is kept, and what is kept is within the quota.
+  EXPECT_EQ(listed(kAliceReader), alices);
+  const std::uint64_t full = stored(kAliceReader);
+  EXPECT_LE(full, std::uint64_t(1) << 20);
+  EXPECT_GT(full + full / alices.size(), std::uint64_t(1) << 20);
+
+  // Another tenant's quota is its own.
+  std::string bobs;
+  ASSERT_TRUE(upload(kBobEditor, &bobs, 60).ok());
+  // A delete frees its bytes: one more upload fits, and then no more.
+  ASSERT_TRUE(call("Delete", kAliceEditor, alices.back()).ok());
+  alices.pop_back();
+  std::string again;
+  ASSERT_TRUE(upload(kAliceEditor, &again, 60).ok());
+  alices.push_back(again);
+  EXPECT_EQ(upload(kAliceEditor, nullptr, 60).error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_EQ(stored(kAliceReader), full);
+
+  // After a restart the store's records are counted again: the same answers.
+  EXPECT_EQ(server_->stop(), 0);
+  server_.reset();
+  start(flags);
+  EXPECT_EQ(stored(kAliceReader), full);
+  EXPECT_EQ(upload(kAliceEditor, nullptr, 60).error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_EQ(listed(kAliceReader), alices);
+  EXPECT_TRUE(upload(kBobEditor, nullptr, 60).ok());
 }
 
 }  // namespace

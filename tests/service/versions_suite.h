@@ -78,8 +78,9 @@ class Versions : public ::testing::TestWithParam<std::string> {
   void TearDown() override { fs::remove_all(dir_); }
 
   // Analyses (version 1), then edits up to version `versions`; models[v] is version v.
-  std::string build(Registry& registry, int versions, std::vector<std::shared_ptr<const Model>>* models) {
-    const std::string id = registry.add("v", *input_);
+  std::string build(Registry& registry, int versions, std::vector<std::shared_ptr<const Model>>* models,
+                    std::string_view tenant = kDefaultTenant) {
+    const std::string id = registry.add("v", *input_, tenant);
     models->assign(1, nullptr);
     registry.install(id, 0, analysed_->model, analysed_->stats);
     models->push_back(analysed_->model);
@@ -157,6 +158,97 @@ TEST_P(Versions, ARevertPastAReanalysisBringsTheOldAnalysisBack) {
   EXPECT_EQ(registry.install(id, 5, apply_edit(*models[2], translation(0.6)).model), 6u);
   Registry restarted(limits_, store_.get());
   EXPECT_TRUE(same_levels(*restarted.snapshot(id, 4).model, *models[2]));
+}
+
+// A tenant of this test alone (the PostgreSQL store is shared by the suite's tests).
+inline std::string test_tenant() {
+  return ::testing::UnitTest::GetInstance()->current_test_info()->name();
+}
+
+// What Info and List answer of a view, without the bytes held in memory (which a restart resets).
+inline std::string described(const EntryView& view, bool with_analysis) {
+  v1::HierarchyInfo info;
+  fill_info(view, &info, with_analysis);
+  info.clear_held_bytes();
+  return info.DebugString();
+}
+
+// After a restart on a store, Info has the analysis statistics again, and List answers every
+// field it answered before from the stored summaries, without reading a model into memory.
+TEST_P(Versions, AfterARestartInfoHasTheStatisticsAndListReadsNoModel) {
+  if (!store_) GTEST_SKIP() << "memory only: nothing survives";
+  const std::string tenant = test_tenant();
+  std::vector<std::shared_ptr<const Model>> models;
+  std::string id;
+  std::vector<std::string> listed_before;
+  std::string info_before;
+  {
+    Registry registry(limits_, store_.get());
+    id = build(registry, 3, &models, tenant);
+    registry.add("raw", test::sphere(300), tenant);  // not analysed
+    for (const EntryView& v : registry.list(tenant)) listed_before.push_back(described(v, false));
+    info_before = described(registry.view(id), true);
+    ASSERT_NE(info_before.find("analysis {"), std::string::npos) << info_before;
+  }
+  Registry restarted(limits_, store_.get());
+  const std::vector<EntryView> listed = restarted.list(tenant);
+  EXPECT_EQ(restarted.budget().used(), 0u) << "List read models into memory";
+  ASSERT_EQ(listed.size(), listed_before.size());
+  for (std::size_t i = 0; i < listed.size(); ++i) {
+    EXPECT_EQ(listed[i].input, nullptr);
+    EXPECT_GT(listed[i].stored_bytes, 0u);
+    EXPECT_TRUE(listed[i].damage.empty()) << listed[i].damage;
+    EXPECT_EQ(described(listed[i], false), listed_before[i]);
+  }
+  // Info reads the hierarchy, statistics included, as they were.
+  EXPECT_EQ(described(restarted.view(id), true), info_before);
+  EXPECT_GT(restarted.budget().used(), 0u);
+  // Evicted again, List still answers from the summary.
+  EXPECT_EQ(described(restarted.list(tenant)[0], false), listed_before[0]);
+}
+
+// The byte quota at the registry: an analysis that would take the tenant over it is refused and
+// changes nothing; another tenant is not held by it; with a store, the count survives a restart.
+TEST_P(Versions, AByteQuotaRefusesAVersionOverItAndChangesNothing) {
+  const std::string tenant = test_tenant();
+  std::string id;
+  std::uint64_t kept = 0;
+  {
+    Registry measure(limits_, store_.get());
+    id = measure.add("v", *input_, tenant);
+    kept = measure.tenant_bytes(tenant);
+    ASSERT_GT(kept, 0u);
+  }
+  if (!store_) id.clear();  // memory only: the measure is gone, add it again below
+  Limits limits = limits_;
+  limits.max_tenant_bytes = kept + kept / 4;  // room for the input, not for its analysis
+  Registry registry(limits, store_.get());
+  if (id.empty()) id = registry.add("v", *input_, tenant);
+  EXPECT_EQ(registry.tenant_bytes(tenant), kept);
+  std::string message;
+  try {
+    registry.install(id, 0, analysed_->model, analysed_->stats);
+    ADD_FAILURE() << "an analysis over the quota was installed";
+  } catch (const ServiceError& e) {
+    EXPECT_EQ(e.code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+    EXPECT_EQ(e.info().limit(), "max-tenant-mb");
+    message = e.what();
+  }
+  EXPECT_NE(message.find("tenant '" + tenant + "'"), std::string::npos) << message;
+  EXPECT_NE(message.find("version 1 of '" + id + "'"), std::string::npos) << message;
+  EXPECT_EQ(registry.view(id).snapshot.version, 0u);
+  EXPECT_EQ(registry.tenant_bytes(tenant), kept);
+  EXPECT_EQ(code_of([&] { registry.add("w", *input_, tenant); }),
+            grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_EQ(registry.list(tenant).size(), 1u);
+  // Another tenant has its own quota.
+  EXPECT_NO_THROW(registry.add("w", *input_, tenant + "-other"));
+  if (!store_) return;
+  Registry restarted(limits, store_.get());
+  EXPECT_EQ(restarted.tenant_bytes(tenant), kept);
+  EXPECT_EQ(code_of([&] { restarted.install(id, 0, analysed_->model, analysed_->stats); }),
+            grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_EQ(restarted.view(id).snapshot.version, 0u);
 }
 
 }  // namespace mps::server

@@ -24,6 +24,10 @@ v1::DetailScaling to_proto(DetailScaling scaling);
 void to_proto(const DetailOutcomeCounts& counts, v1::OutcomeCounts* out);
 /// The summary of an analysis (levels, bytes, outcomes, timings).
 void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out);
+/// The inverse, for statistics kept in a store: what the summary carries (the outcome counts
+/// without a field in OutcomeCounts, exhaustive_triangle, read as 0).
+DetailOutcomeCounts outcome_counts(const v1::OutcomeCounts& proto);
+AnalysisStats analysis_stats(const v1::AnalysisSummary& proto);
 
 /// The affine [A | t] of a request: every row of A present, every number finite.
 Affine3x4 affine(const v1::AffineTransform& proto);
