@@ -259,8 +259,10 @@ Json info_json(const v1::HierarchyInfo& info) {
                  .set("band_factors", std::move(factors))
                  .set("structure_bytes", info.structure_bytes())
                  .set("held_bytes", info.held_bytes())
+                 .set("stored_bytes", info.stored_bytes())
                  .set("bbox", std::move(bbox));
   if (info.has_analysis()) out.set("outcomes", outcomes_json(info.analysis().totals()));
+  if (!info.damage().empty()) out.set("damage", info.damage());
   return out;
 }
 
@@ -277,6 +279,7 @@ std::string info_text(const v1::HierarchyInfo& info) {
   } else {
     s << "  (not analysed)";
   }
+  if (!info.damage().empty()) s << "  DAMAGED: " << info.damage();
   s << "\n";
   return s.str();
 }
