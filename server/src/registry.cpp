@@ -145,7 +145,8 @@ ServiceError over_quota(const Limits& limits, std::string_view tenant, std::uint
                         std::uint64_t after, const std::string& what) {
   return ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
                       "tenant '" + std::string(tenant) + "' would keep " + mib(after) +
-                          " MiB with " + what + ", over its quota of " +
+                          " MiB with " + what + " (" + mib(after - std::min(after, stored)) +
+                          " MiB more), over its quota of " +
                           std::to_string(limits.max_tenant_bytes >> 20) +
                           " MiB (--max-tenant-mb; " + mib(stored) +
                           " MiB kept now); delete a hierarchy first",
@@ -282,6 +283,11 @@ void Registry::load(Entry& entry) const {
     payloads_.set_current(entry.view.id, latest->version);
   }
   entry.loaded = true;
+  // What List shows once the entry is evicted again (with a shared store the listing may have
+  // carried none for this version).
+  if (!entry.view.summary) {
+    entry.view.summary = std::make_shared<const v1::HierarchyInfo>(summary_of(entry.view));
+  }
   // What was read adopted its bytes unchecked: others give way, least recently used first.
   evict_locked(0, &entry);
 }
@@ -452,7 +458,7 @@ std::string Registry::add(std::string name, PointSet input, std::string_view ten
   entry.view.order = order;
   entry.order = order;
   entry.tenant = std::string(tenant);
-  const std::string what = "an upload of " + mib(bytes) + " MiB";
+  const std::string what = "an upload";
   // Durable before it is acknowledged; a failed write leaves the registry as it was (the id is
   // spent, never reused).
   if (store_ != nullptr) {
@@ -552,14 +558,12 @@ EntryView Registry::listed_view(Entry& e) const {
                        : std::string(unreadable(e.view.id, error).what());
       return out;
     }
-    auto summary = std::make_shared<v1::HierarchyInfo>(summary_of(e.view));
     try {
-      store_->put_summary(e.view.id, e.view.snapshot.version, summary->SerializeAsString());
+      store_->put_summary(e.view.id, e.view.snapshot.version, e.view.summary->SerializeAsString());
     } catch (const StoreError& error) {
       std::cerr << "mps-server: cannot write the summary of '" << e.view.id
                 << "': " << error.what() << "\n";
     }
-    e.view.summary = std::move(summary);
   }
   EntryView out = e.view;
   if (out.name.size() > limits_.max_name_bytes) {
