@@ -4,8 +4,8 @@
 
 #include <grpcpp/support/status.h>
 
-#include <cstdint>
 #include <cstddef>
+#include <cstdint>
 #include <exception>
 #include <functional>
 #include <memory>

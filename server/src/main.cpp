@@ -92,8 +92,7 @@ int main(int argc, char** argv) {
       "'authorization: Bearer TOKEN' (UNAUTHENTICATED otherwise); readers may not upload, "
       "analyse, edit or delete (PERMISSION_DENIED); a tenant sees only its own hierarchies, and "
       "--max-hierarchies, --max-tenant-mb, --max-streams and --max-follow-streams hold per "
-      "tenant. Health and "
-      "reflection stay open")->type_name("FILE");
+      "tenant. Health and reflection stay open")->type_name("FILE");
   app.add_flag("--insecure-no-auth", insecure_no_auth,
                "without --tokens, listen on a non-loopback address all the same: anyone who "
                "reaches it may read, change and delete every hierarchy")

@@ -143,14 +143,13 @@ std::string mib(std::uint64_t bytes) {
 // A write that would take `tenant` over its byte quota: `stored` bytes kept now, `after` with it.
 ServiceError over_quota(const Limits& limits, std::string_view tenant, std::uint64_t stored,
                         std::uint64_t after, const std::string& what) {
-  return ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
-                      "tenant '" + std::string(tenant) + "' would keep " + mib(after) +
-                          " MiB with " + what + " (" + mib(after - std::min(after, stored)) +
-                          " MiB more), over its quota of " +
-                          std::to_string(limits.max_tenant_bytes >> 20) +
-                          " MiB (--max-tenant-mb; " + mib(stored) +
-                          " MiB kept now); delete a hierarchy first",
-                      limit_info("max-tenant-mb", limits.max_tenant_bytes >> 20));
+  return ServiceError(
+      grpc::StatusCode::RESOURCE_EXHAUSTED,
+      "tenant '" + std::string(tenant) + "' would keep " + mib(after) + " MiB with " + what + " (" +
+          mib(after - std::min(after, stored)) + " MiB more), over its quota of " +
+          std::to_string(limits.max_tenant_bytes >> 20) + " MiB (--max-tenant-mb; " + mib(stored) +
+          " MiB kept now); delete a hierarchy first",
+      limit_info("max-tenant-mb", limits.max_tenant_bytes >> 20));
 }
 
 // What List shows of `view` (an entry that holds its input), as the store keeps it: without the
@@ -561,8 +560,8 @@ EntryView Registry::listed_view(Entry& e) const {
     try {
       store_->put_summary(e.view.id, e.view.snapshot.version, e.view.summary->SerializeAsString());
     } catch (const StoreError& error) {
-      std::cerr << "mps-server: cannot write the summary of '" << e.view.id
-                << "': " << error.what() << "\n";
+      std::cerr << "mps-server: cannot write the summary of '" << e.view.id << "': " << error.what()
+                << "\n";
     }
   }
   EntryView out = e.view;
@@ -696,9 +695,8 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
     const bool analysed =
         analysis.has_value() || !previous || previous->hierarchy_ptr() != model->hierarchy_ptr();
     const std::uint64_t next = based_on + 1;
-    const std::uint64_t oldest =
-        std::max(e.oldest_version == 0 ? next : e.oldest_version,
-                 oldest_kept(next, limits_.keep_versions));
+    const std::uint64_t oldest = std::max(e.oldest_version == 0 ? next : e.oldest_version,
+                                          oldest_kept(next, limits_.keep_versions));
     const std::string what = "version " + std::to_string(next) + " of '" + id + "'";
     std::uint64_t stored_bytes = 0;
     std::optional<VersionRecord> record;
@@ -715,10 +713,9 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
       }
       auto summary = std::make_shared<v1::HierarchyInfo>(summary_of(after));
       try {
-        stored_bytes = store_->put_version(id, next, *model, analysed,
-                                           analysis ? &*analysis : nullptr, limits_.keep_versions,
-                                           summary->SerializeAsString(),
-                                           ByteQuota{entry.tenant, limits_.max_tenant_bytes});
+        stored_bytes = store_->put_version(
+            id, next, *model, analysed, analysis ? &*analysis : nullptr, limits_.keep_versions,
+            summary->SerializeAsString(), ByteQuota{entry.tenant, limits_.max_tenant_bytes});
       } catch (const QuotaExceeded& q) {
         throw over_quota(limits_, entry.tenant, q.stored(), q.after(), what);
       } catch (const StoreConflict& conflict) {

@@ -451,10 +451,9 @@ class SqliteStore final : public Store {
       analysis_version = analysed.u64(0);
       const bool decode =
           known == nullptr || !known->model || known->analysis_version != analysis_version;
-      Statement blob(db_,
-                     decode ? "SELECT analysis, structure FROM versions WHERE id = ? AND "
-                              "version = ?"
-                            : "SELECT analysis FROM versions WHERE id = ? AND version = ?");
+      Statement blob(db_, decode ? "SELECT analysis, structure FROM versions WHERE id = ? AND "
+                                   "version = ?"
+                                 : "SELECT analysis FROM versions WHERE id = ? AND version = ?");
       blob.bind(1, id).bind(2, analysis_version);
       if (!blob.step()) throw StoreError("store: '" + id + "' lost its analysis");
       if (!blob.is_null(0)) stats = blob.text(0);
@@ -538,7 +537,8 @@ class SqliteStore final : public Store {
                                                     const std::string& id) {
     if (record.empty()) return std::nullopt;
     try {
-      return decode_analysis(std::string(unseal(record, "the analysis statistics of '" + id + "'")));
+      return decode_analysis(
+          std::string(unseal(record, "the analysis statistics of '" + id + "'")));
     } catch (const std::exception& e) {
       std::cerr << "mps-server: " << e.what() << "; its Info leaves them out\n";
       return std::nullopt;
@@ -576,8 +576,9 @@ class SqliteStore final : public Store {
     exec(create.c_str());
     // One row per version; `structure` (the analysed hierarchy) only on versions an analysis
     // made, an edit's row holds its own state.
-    exec("CREATE TABLE IF NOT EXISTS versions(id TEXT NOT NULL, version INTEGER NOT NULL, "
-         "structure BLOB, state BLOB NOT NULL, analysis BLOB, PRIMARY KEY(id, version))");
+    exec(
+        "CREATE TABLE IF NOT EXISTS versions(id TEXT NOT NULL, version INTEGER NOT NULL, "
+        "structure BLOB, state BLOB NOT NULL, analysis BLOB, PRIMARY KEY(id, version))");
     exec("CREATE TABLE IF NOT EXISTS summaries(id TEXT PRIMARY KEY, summary BLOB NOT NULL)");
     bool has_tenant = false;
     {
@@ -592,8 +593,9 @@ class SqliteStore final : public Store {
     }
     bool has_analysis = false;
     {
-      Statement columns(db_, "SELECT 1 FROM pragma_table_info('versions') "
-                             "WHERE name = 'analysis'");
+      Statement columns(db_,
+                        "SELECT 1 FROM pragma_table_info('versions') "
+                        "WHERE name = 'analysis'");
       has_analysis = columns.step();
     }
     if (!has_analysis) exec("ALTER TABLE versions ADD COLUMN analysis BLOB");

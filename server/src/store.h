@@ -69,7 +69,10 @@ struct StoredEntry {
   StoredEntry() = default;
   StoredEntry(std::string id, std::string name, std::uint64_t order, std::uint64_t version,
               std::string tenant)
-      : id(std::move(id)), name(std::move(name)), order(order), version(version),
+      : id(std::move(id)),
+        name(std::move(name)),
+        order(order),
+        version(version),
         tenant(std::move(tenant)) {}
 
   std::string id;
@@ -142,10 +145,10 @@ class Store {
   /// One hierarchy as the store holds it now; nullopt if it does not (deleted, or never was).
   virtual std::optional<StoredEntry> find(const std::string& id) = 0;
 
-  /// Each write is durable when it returns (it throws StoreError otherwise, having changed nothing).
-  /// Those that add bytes throw QuotaExceeded, writing nothing, when the tenant of `quota` would
-  /// hold more than its max_bytes after them; they return the hierarchy's stored_bytes after the
-  /// write. `entry.summary` is stored beside the input.
+  /// Each write is durable when it returns (it throws StoreError otherwise, having changed
+  /// nothing). Those that add bytes throw QuotaExceeded, writing nothing, when the tenant of
+  /// `quota` would hold more than its max_bytes after them; they return the hierarchy's
+  /// stored_bytes after the write. `entry.summary` is stored beside the input.
   virtual std::uint64_t put_input(const StoredEntry& entry, const PointSet& input,
                                   const ByteQuota& quota) = 0;
   /// `analysed` says whether `model`'s hierarchy is new (an analysis, or a revert to an older

@@ -495,15 +495,16 @@ class PostgresStore final : public Store {
     auto c = pool_.acquire();
     Transaction t(*c);
     const std::uint64_t before = tenant_bytes(*c, quota);
-    c->exec("INSERT INTO hierarchies(id, ord, name, input, tenant, summary) VALUES($1, $2, $3, "
-            "$4, $5, $6)",
-            Params()
-                .text(entry.id)
-                .u64(entry.order)
-                .text(entry.name)
-                .bytes(bytes)
-                .text(entry.tenant)
-                .bytes(entry.summary));
+    c->exec(
+        "INSERT INTO hierarchies(id, ord, name, input, tenant, summary) VALUES($1, $2, $3, "
+        "$4, $5, $6)",
+        Params()
+            .text(entry.id)
+            .u64(entry.order)
+            .text(entry.name)
+            .bytes(bytes)
+            .text(entry.tenant)
+            .bytes(entry.summary));
     check_quota(*c, quota, before);
     const std::uint64_t stored = hierarchy_bytes(*c, entry.id);
     notify(*c, entry.id + " 0");
@@ -538,8 +539,9 @@ class PostgresStore final : public Store {
     if (analysis != nullptr) row.bytes(stats);
     // NULL for a structure an edit does not store and for statistics a revert does not have.
     const std::string insert =
-        std::string("INSERT INTO versions(id, version, state, structure, analysis) VALUES($1, $2, "
-                    "$3, ") +
+        std::string(
+            "INSERT INTO versions(id, version, state, structure, analysis) VALUES($1, $2, "
+            "$3, ") +
         (analysed ? "$4" : "NULL") + ", " +
         (analysis != nullptr ? (analysed ? "$5" : "$4") : "NULL") + ")";
     c->exec(insert.c_str(), row);
@@ -553,9 +555,10 @@ class PostgresStore final : public Store {
               "structure IS NOT NULL)",
               Params().text(id).u64(oldest));
     }
-    c->exec("UPDATE hierarchies SET version = $2, oldest = GREATEST(oldest, $3), summary = $4 "
-            "WHERE id = $1",
-            Params().text(id).u64(version).u64(oldest).bytes(summary));
+    c->exec(
+        "UPDATE hierarchies SET version = $2, oldest = GREATEST(oldest, $3), summary = $4 "
+        "WHERE id = $1",
+        Params().text(id).u64(version).u64(oldest).bytes(summary));
     check_quota(*c, quota, before);  // after the pruning, as the SQLite store
     const std::uint64_t stored = hierarchy_bytes(*c, id);
     notify(*c, id + " " + std::to_string(version));
@@ -692,11 +695,12 @@ class PostgresStore final : public Store {
     if (quota.max_bytes == 0) return 0;
     c.exec("SELECT pg_advisory_xact_lock(7170343, hashtext($1))", Params().text(quota.tenant));
     return c
-        .exec("SELECT (COALESCE((SELECT SUM(octet_length(input)) FROM hierarchies WHERE tenant = "
-              "$1), 0) + COALESCE((SELECT SUM(octet_length(v.state) + "
-              "COALESCE(octet_length(v.structure), 0) + COALESCE(octet_length(v.analysis), 0)) "
-              "FROM versions v JOIN hierarchies h ON h.id = v.id WHERE h.tenant = $1), 0))::bigint",
-              Params().text(quota.tenant))
+        .exec(
+            "SELECT (COALESCE((SELECT SUM(octet_length(input)) FROM hierarchies WHERE tenant = "
+            "$1), 0) + COALESCE((SELECT SUM(octet_length(v.state) + "
+            "COALESCE(octet_length(v.structure), 0) + COALESCE(octet_length(v.analysis), 0)) "
+            "FROM versions v JOIN hierarchies h ON h.id = v.id WHERE h.tenant = $1), 0))::bigint",
+            Params().text(quota.tenant))
         .u64(0, 0);
   }
 

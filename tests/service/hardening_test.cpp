@@ -12,8 +12,8 @@
 #include <string>
 #include <thread>
 
-#include "calls.h"
 #include "analysed.h"
+#include "calls.h"
 #include "harness.h"
 #include "logic.h"
 #include "mps/error.h"
@@ -170,8 +170,8 @@ TEST(Configuration, TheServerRefusesBadFlagsAtStart) {
   const auto dir = std::filesystem::temp_directory_path() / "mps_hardening_flags";
   std::filesystem::create_directories(dir);
   const std::vector<std::vector<std::string>> bad = {
-      {"--max-message-mb", "4096"}, {"--max-streams", "0"},      {"--max-streams", "-1"},
-      {"--max-hierarchies", "0"},   {"--grace", "-1"},           {"--memory-budget-mb", "0"},
+      {"--max-message-mb", "4096"},    {"--max-streams", "0"},  {"--max-streams", "-1"},
+      {"--max-hierarchies", "0"},      {"--grace", "-1"},       {"--memory-budget-mb", "0"},
       {"--max-follow-streams", "100"}, {"--max-tenant-mb", "0"}};
   for (const auto& flags : bad) {
     std::vector<std::string> argv = {MPS_SERVER_BIN, "--listen", "127.0.0.1:0"};

@@ -1118,8 +1118,8 @@ TEST_F(Secured, ATenantsByteQuotaRefusesItsWritesAloneAndHoldsAfterARestart) {
   }
   ASSERT_EQ(refused.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << refused.error_message();
   ASSERT_GE(alices.size(), 2u);
-  std::cerr << "alice's quota of 1 MiB took " << alices.size() << " uploads: "
-            << refused.error_message() << "\n";
+  std::cerr << "alice's quota of 1 MiB took " << alices.size()
+            << " uploads: " << refused.error_message() << "\n";
   EXPECT_NE(refused.error_message().find("tenant 'alice'"), std::string::npos);
   EXPECT_NE(refused.error_message().find("--max-tenant-mb"), std::string::npos);
   EXPECT_EQ(error_info_of(refused).limit(), "max-tenant-mb");

@@ -14,8 +14,8 @@
 #include <string>
 #include <thread>
 
-#include "calls.h"
 #include "analysed.h"
+#include "calls.h"
 #include "harness.h"
 #include "logic.h"
 #include "registry.h"

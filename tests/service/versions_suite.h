@@ -78,7 +78,8 @@ class Versions : public ::testing::TestWithParam<std::string> {
   void TearDown() override { fs::remove_all(dir_); }
 
   // Analyses (version 1), then edits up to version `versions`; models[v] is version v.
-  std::string build(Registry& registry, int versions, std::vector<std::shared_ptr<const Model>>* models,
+  std::string build(Registry& registry, int versions,
+                    std::vector<std::shared_ptr<const Model>>* models,
                     std::string_view tenant = kDefaultTenant) {
     const std::string id = registry.add("v", *input_, tenant);
     models->assign(1, nullptr);

@@ -31,8 +31,8 @@ inline const AnalysedModel& analysed_height_field(std::size_t n) {
     options.set_levels(3);
     options.set_min_level_points(100);
     server::AnalysisOutcome outcome = server::run_analysis(input, options);
-    model = std::make_unique<const AnalysedModel>(
-        AnalysedModel{std::move(input), std::move(outcome)});
+    model =
+        std::make_unique<const AnalysedModel>(AnalysedModel{std::move(input), std::move(outcome)});
   }
   return *model;
 }
