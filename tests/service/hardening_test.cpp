@@ -378,7 +378,8 @@ TEST_F(InProcess, LongNamesAreRefusedAndListStaysSmall) {
 TEST(ListPages, EndBeforeTheMessageLimitAndListEveryHierarchyOnce) {
   std::vector<EntryView> views(40);
   for (std::size_t i = 0; i < views.size(); ++i) {
-    views[i].id = "h" + std::to_string(i + 1);
+    views[i].id = "h";  // appended: GCC 12's -Wrestrict false positive on "h" + std::string
+    views[i].id += std::to_string(i + 1);
     views[i].name = std::string(4096, char('a' + i % 26));
     views[i].order = i + 1;
   }
