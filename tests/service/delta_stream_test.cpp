@@ -59,6 +59,7 @@ struct FollowerLog {
   std::size_t whole_levels_after_first = 0;
   std::vector<std::pair<std::uint64_t, std::uint64_t>> bases;  // (version, delta base)
   std::string error;
+  std::atomic<std::uint64_t> completed{0};  ///< the last version held, for the editor to wait on
 };
 
 class DeltaStreams : public ::testing::Test {
@@ -137,6 +138,7 @@ class DeltaStreams : public ::testing::Test {
         levels.push_back(std::move(level->points));
         if (int(levels.size()) == int(assembler.header().level_count())) {
           log.versions[assembler.version()] = levels;
+          log.completed.store(assembler.version());
           if (first && spec.stall_until_edits == 0) ready.fetch_add(1);
           first = false;
           if (assembler.version() == last.load()) {
@@ -161,12 +163,14 @@ class DeltaStreams : public ::testing::Test {
 };
 
 TEST_F(DeltaStreams, FollowersUnderConcurrentEditsHoldEveryVersionExactly) {
+  constexpr int kStallEdits = 6;  // the stalled follower reads on after this many edits
+  constexpr std::size_t kStalled = 4;
   const std::vector<FollowerSpec> specs = {
       {"lossless draco", v1::LEVEL_ENCODING_DRACO, true},
       {"raw64", v1::LEVEL_ENCODING_RAW_FLOAT64, false},
       {"raw32", v1::LEVEL_ENCODING_RAW_FLOAT32, false},
       {"raw32 positions only", v1::LEVEL_ENCODING_RAW_FLOAT32, false, true},
-      {"stalled lossless draco", v1::LEVEL_ENCODING_DRACO, true, false, true, 6},
+      {"stalled lossless draco", v1::LEVEL_ENCODING_DRACO, true, false, true, kStallEdits},
       // Quantized Draco quantizes over each level's box: whole levels, deltas or not.
       {"quantized draco", v1::LEVEL_ENCODING_DRACO, false, false, true, 0, false},
       {"raw64 without deltas", v1::LEVEL_ENCODING_RAW_FLOAT64, false, false, false, 0, false},
@@ -215,7 +219,16 @@ TEST_F(DeltaStreams, FollowersUnderConcurrentEditsHoldEveryVersionExactly) {
       break;
     }
     models[response.version()] = registry_->snapshot(id_).model;
-    edits.fetch_add(1);
+    if (edits.fetch_add(1) + 1 == kStallEdits) {
+      // Edits answer in milliseconds: let the stalled follower catch up once, across the versions
+      // it skipped, before the union of all edits moves more than half of a level (whole levels,
+      // no delta, then).
+      const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(30);
+      while (logs[kStalled].completed.load() < response.version() &&
+             std::chrono::steady_clock::now() < until) {
+        std::this_thread::sleep_for(std::chrono::milliseconds(2));
+      }
+    }
   }
   for (std::thread& t : followers) t.join();
   ASSERT_EQ(models.size(), std::size_t(1 + kEdits));
@@ -282,7 +295,7 @@ TEST_F(DeltaStreams, FollowersUnderConcurrentEditsHoldEveryVersionExactly) {
     }
   }
   // The stalled follower skipped versions, and its deltas spanned them.
-  const FollowerLog& slow = logs[4];
+  const FollowerLog& slow = logs[kStalled];
   EXPECT_LT(slow.versions.size(), models.size()) << "the stalled follower skipped nothing";
   bool spanned = false;
   for (const auto& [version, base] : slow.bases) spanned = spanned || version > base + 1;
