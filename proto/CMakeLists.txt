@@ -43,6 +43,7 @@ add_library(mps_wire STATIC
   src/assembler.cpp
   src/raw.cpp
   src/delta.cpp
+  src/detail_order.cpp
 )
 target_include_directories(mps_wire PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(mps_wire PUBLIC mps_core mps_proto PRIVATE draco::draco)

@@ -121,6 +121,11 @@ void read_value(const draco::PointAttribute& attribute, draco::PointIndex::Value
 // symbol streams, each a varint count and Draco's entropy coding (draco::EncodeSymbols: rANS
 // over a per-stream frequency table, tagged for wide alphabets).
 constexpr char kDetailMagic[4] = {'M', 'P', 'D', '2'};
+/// "MPD3": the same layout, the points grouped by t0 (non-decreasing), so that t0 travels as the
+/// number of points of each coarse point instead of a rank and an explicit index per point:
+/// after the point count, a varint G (1 + the last t0) and a stream of G counts replace t0's two
+/// streams. t1 and t2 follow as in MPD2.
+constexpr char kGroupedDetailMagic[4] = {'M', 'P', 'D', '3'};
 constexpr std::uint8_t kFlagLossless = 1;
 constexpr std::uint8_t kFlagTilde = 2;
 /// Corrections follow the scalars (DetailLevel::corrected): their count, the gaps between
@@ -345,7 +350,8 @@ PointDelta decode_delta(std::string_view bytes, std::size_t delta_points) {
   return out;
 }
 
-std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding) {
+std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding,
+                           DetailFieldBytes* field_bytes) {
   const std::size_t n = details.size();
   if (details.beta1.size() != n || details.beta2.size() != n || details.delta.size() != n) {
     throw InvalidInput("encode_details: detail arrays differ in size");
@@ -367,8 +373,14 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     if (tilde) check_step(encoding.tilde_step, "delta_tilde");
   }
 
+  // Grouped by t0 (the order a stream that accepts any order sends): t0 as counts per coarse point.
+  bool grouped = n > 0;
+  for (std::size_t i = 1; i < n && grouped; ++i) {
+    grouped = details.triangles[i - 1][0] <= details.triangles[i][0];
+  }
+  DetailFieldBytes sizes;
   draco::EncoderBuffer out;
-  out.Encode(kDetailMagic, sizeof kDetailMagic);
+  out.Encode(grouped ? kGroupedDetailMagic : kDetailMagic, sizeof kDetailMagic);
   const std::size_t corrected = details.corrected.size();
   if (details.correction.size() != corrected ||
       (tilde && corrected > 0 && details.fast_correction.size() != corrected)) {
@@ -405,9 +417,27 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     context.use(t);
     previous = t;
   }
-  for (int k = 0; k < 3; ++k) {
+  sizes.header = out.size();
+  std::size_t mark = out.size();
+  const auto measured = [&](std::size_t& field) {
+    field += out.size() - mark;
+    mark = out.size();
+  };
+  if (grouped) {
+    const Index groups = details.triangles[n - 1][0] + 1;
+    std::vector<std::uint32_t> counts(groups, 0);
+    for (const auto& t : details.triangles) ++counts[t[0]];
+    draco::EncodeVarint<std::uint64_t>(groups, &out);
+    write_stream(counts, out);
+  } else {
+    write_stream(ranks[0], out);
+    write_stream(explicit_values[0], out);
+  }
+  measured(sizes.t0);
+  for (int k = 1; k < 3; ++k) {
     write_stream(ranks[k], out);
     write_stream(explicit_values[k], out);
+    measured(k == 1 ? sizes.t1 : sizes.t2);
   }
 
   // Scalars: raw float bits split in two 16-bit symbols (lossless), or quantized and zigzagged.
@@ -434,9 +464,13 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     if (encoding.lossless) write_stream(b, out);
   };
   scalars(details.beta1, encoding.beta_step);
+  measured(sizes.beta1);
   scalars(details.beta2, encoding.beta_step);
+  measured(sizes.beta2);
   scalars(details.delta, encoding.delta_step);
+  measured(sizes.delta);
   if (tilde) scalars(details.delta_tilde, encoding.tilde_step);
+  measured(sizes.delta_tilde);
   if (corrected > 0) {
     draco::EncodeVarint<std::uint64_t>(corrected, &out);
     std::vector<std::uint32_t> gaps(corrected);
@@ -458,16 +492,22 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     components(details.correction);
     if (tilde) components(details.fast_correction);
   }
+  measured(sizes.corrections);
   // The payload's length closes it: a truncation the entropy decoder would not notice is refused.
   draco::EncodeVarint<std::uint64_t>(out.size(), &out);
+  sizes.header += out.size() - mark;
+  if (field_bytes != nullptr) *field_bytes = sizes;
   return std::string(out.data(), out.size());
 }
 
-DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
+DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
+                           DetailFieldBytes* field_bytes) {
   if (bytes.size() < sizeof kDetailMagic + 1 ||
-      std::memcmp(bytes.data(), kDetailMagic, sizeof kDetailMagic) != 0) {
+      (std::memcmp(bytes.data(), kDetailMagic, sizeof kDetailMagic) != 0 &&
+       std::memcmp(bytes.data(), kGroupedDetailMagic, sizeof kDetailMagic) != 0)) {
     throw InvalidInput("detail payload: not a detail payload (bad magic)");
   }
+  const bool grouped = std::memcmp(bytes.data(), kGroupedDetailMagic, sizeof kDetailMagic) == 0;
   draco::DecoderBuffer in;
   in.Init(bytes.data(), bytes.size());
   in.set_bitstream_version(draco::kDracoPointCloudBitstreamVersion);
@@ -493,11 +533,42 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
     check_step(delta_step, "delta");
     if (tilde) check_step(tilde_step, "delta_tilde");
   }
+  DetailFieldBytes sizes;
+  std::size_t mark = bytes.size() - in.remaining_size();
+  sizes.header = mark;
+  const auto measured = [&](std::size_t& field) {
+    const std::size_t at = bytes.size() - in.remaining_size();
+    field += at - mark;
+    mark = at;
+  };
   std::array<std::vector<std::uint32_t>, 3> ranks, explicit_values;
-  for (int k = 0; k < 3; ++k) {
+  std::vector<Index> grouped_t0;  // MPD3: t0 of each point, from the counts
+  if (grouped) {
+    std::uint64_t groups = 0;
+    if (!draco::DecodeVarint(&groups, &in) || groups == 0 || groups > coarse_points) {
+      throw InvalidInput("detail payload: grouped t0 beyond the coarser level (" +
+                         std::to_string(coarse_points) + " points)");
+    }
+    const std::vector<std::uint32_t> counts = read_stream(in, groups);
+    grouped_t0.reserve(n);
+    for (std::size_t g = 0; g < counts.size(); ++g) {
+      if (counts[g] > n - grouped_t0.size()) {
+        throw InvalidInput("detail payload: grouped t0 counts exceed the point count");
+      }
+      grouped_t0.insert(grouped_t0.end(), counts[g], static_cast<Index>(g));
+    }
+    if (grouped_t0.size() != n) {
+      throw InvalidInput("detail payload: grouped t0 counts do not add up to the point count");
+    }
+    measured(sizes.t0);
+  }
+  for (int k = grouped ? 1 : 0; k < 3; ++k) {
     ranks[k] = read_stream(in, n);
     const auto escapes = static_cast<std::uint64_t>(std::count(ranks[k].begin(), ranks[k].end(), 0u));
     explicit_values[k] = read_stream(in, escapes);
+    if (k == 0) measured(sizes.t0);
+    if (k == 1) measured(sizes.t1);
+    if (k == 2) measured(sizes.t2);
   }
 
   DetailLevel out;
@@ -515,14 +586,19 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
   };
   for (std::size_t i = 0; i < n; ++i) {
     std::array<Index, 3> t{};
-    const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
-    const std::uint32_t r0 = ranks[0][i];
-    if (r0 == 0) {
-      t[0] = checked(std::int64_t(previous[0]) + unzigzag(explicit_values[0][next_explicit[0]++]), i);
-    } else if (r0 <= candidates.size()) {
-      t[0] = candidates[r0 - 1];
+    if (grouped) {
+      t[0] = grouped_t0[i];
     } else {
-      throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
+      const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
+      const std::uint32_t r0 = ranks[0][i];
+      if (r0 == 0) {
+        t[0] = checked(std::int64_t(previous[0]) + unzigzag(explicit_values[0][next_explicit[0]++]),
+                       i);
+      } else if (r0 <= candidates.size()) {
+        t[0] = candidates[r0 - 1];
+      } else {
+        throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
+      }
     }
     for (int k = 1; k < 3; ++k) {
       const std::uint32_t r = ranks[k][i];
@@ -567,9 +643,13 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
     scalars_of(values, n, step, what);
   };
   scalars(out.beta1, beta_step, "beta1");
+  measured(sizes.beta1);
   scalars(out.beta2, beta_step, "beta2");
+  measured(sizes.beta2);
   scalars(out.delta, delta_step, "delta");
+  measured(sizes.delta);
   if (tilde) scalars(out.delta_tilde, tilde_step, "delta_tilde");
+  measured(sizes.delta_tilde);
   if ((flags & kFlagCorrections) != 0) {
     std::uint64_t corrected = 0;
     if (!draco::DecodeVarint(&corrected, &in) || corrected == 0 || corrected > n) {
@@ -594,11 +674,14 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
     components(out.correction);
     if (tilde) components(out.fast_correction);
   }
+  measured(sizes.corrections);
   const std::uint64_t body = bytes.size() - in.remaining_size();
   std::uint64_t length = 0;
   if (!draco::DecodeVarint(&length, &in) || length != body || in.remaining_size() != 0) {
     throw InvalidInput("detail payload: corrupted or truncated (length mismatch)");
   }
+  sizes.header += bytes.size() - body;
+  if (field_bytes != nullptr) *field_bytes = sizes;
   return out;
 }
 

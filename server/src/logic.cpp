@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstdio>
 #include <new>
+#include <optional>
 #include <string>
 #include <utility>
 
@@ -12,6 +13,7 @@
 #include "mps/io.h"
 #include "mps/wire/convert.h"
 #include "mps/wire/delta.h"
+#include "mps/wire/detail_order.h"
 #include "mps/wire/raw.h"
 
 namespace mps::server {
@@ -132,10 +134,11 @@ std::string points_key(const wire::PointEncoding& e) {
   return buf;
 }
 
-std::string details_key(const wire::DetailEncoding& e) {
+std::string details_key(const wire::DetailEncoding& e, bool grouped) {
   char buf[160];
-  std::snprintf(buf, sizeof buf, "details %s b%a d%a t%a %s", e.lossless ? "lossless" : "quantized",
-                e.beta_step, e.delta_step, e.tilde_step, e.with_delta_tilde ? "+tilde" : "-tilde");
+  std::snprintf(buf, sizeof buf, "details %s b%a d%a t%a %s%s",
+                e.lossless ? "lossless" : "quantized", e.beta_step, e.delta_step, e.tilde_step,
+                e.with_delta_tilde ? "+tilde" : "-tilde", grouped ? " grouped" : "");
   return buf;
 }
 
@@ -457,10 +460,13 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
                           q.spacing_relative();
   plan.quantization.set_spacing_relative(plan.spacing_relative);
   if (request.any_order()) {
-    if (plan.mode != v1::TRANSFER_MODE_POINTS) {
-      throw InvalidInput("any_order needs points mode: details refer to the levels' order");
+    // Details mode: the levels sent as points keep their order (the details refer to it); the
+    // detail levels come grouped by t0. Lossless levels keep their order in both modes.
+    if (plan.mode == v1::TRANSFER_MODE_POINTS) {
+      plan.points.any_order = true;
+    } else {
+      plan.grouped_details = !q.lossless();
     }
-    plan.points.any_order = true;
   }
   plan.points_encoding = negotiate_points_encoding(request, plan.mode, q.lossless());
   plan.details.with_delta_tilde = plan.synthesis.variant == SynthesisVariant::kFast;
@@ -566,17 +572,30 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
   // Live synthesis starts from the anchor (the last level the snapshot holds as such).
   const int first = plan.live ? std::min(plan.start_level, std::max(anchor, 0)) : plan.start_level;
   std::shared_ptr<const PointSet> previous;
+  // Grouped details: where each point of the last detail level sent went in the client's order.
+  std::vector<Index> coarse_new_index;
   for (int level = first; level <= plan.target_level; ++level) {
     if (cancelled()) return false;
     if (level > plan.last_points_level) {
-      const DetailLevel& details = hierarchy.details[std::size_t(level)];
+      std::optional<wire::GroupedDetails> grouped;
+      if (plan.grouped_details) {
+        grouped = wire::group_by_t0(hierarchy.details[std::size_t(level)], coarse_new_index);
+      }
+      const DetailLevel& details =
+          grouped ? grouped->details : hierarchy.details[std::size_t(level)];
+      // The coarser level in the order the details index (the client's).
+      std::optional<PointSet> coarse_reordered;
+      if (grouped && !coarse_new_index.empty()) {
+        coarse_reordered = wire::reordered(model.level(level - 1), coarse_new_index);
+      }
+      const PointSet& coarse = coarse_reordered ? *coarse_reordered : model.level(level - 1);
       wire::DetailEncoding encoding = plan.details;
       if (!encoding.lossless) {
         const wire::DetailEncoding steps =
             plan.detail_bits != 0
                 ? wire::detail_encoding_for_bits(details, plan.detail_bits)
-                : wire::matched_detail_encoding(details, model.level(level - 1),
-                                                hierarchy.scaling, budget.level_rms[level]);
+                : wire::matched_detail_encoding(details, coarse, hierarchy.scaling,
+                                                budget.level_rms[level]);
         encoding.beta_step = steps.beta_step;
         encoding.delta_step = steps.delta_step;
         encoding.tilde_step = steps.tilde_step;
@@ -584,12 +603,24 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       // The exact variant starts Eq. 15 from delta_tilde when it is stored: send it too, or the
       // client's intersection starts elsewhere (and may end on another sheet).
       encoding.with_delta_tilde = plan.details.with_delta_tilde || details.has_delta_tilde();
-      const auto encode = [&] { return wire::encode_details(details, encoding); };
-      const auto payload = cached(level, details_key(encoding), encode);
+      const auto encode = [&] {
+        if (!grouped || plan.synthesis.variant != SynthesisVariant::kExact) {
+          return wire::encode_details(details, encoding);
+        }
+        // delta_tilde only where Eq. 15 started at r would end elsewhere (on another sheet) than
+        // the server's level by more than delta's step.
+        DetailLevel pruned = details;
+        wire::drop_unneeded_delta_tilde(
+            pruned, coarse, wire::reordered(model.level(level), grouped->new_index).positions,
+            hierarchy, encoding.delta_step);
+        return wire::encode_details(pruned, encoding);
+      };
+      const auto payload = cached(level, details_key(encoding, grouped.has_value()), encode);
       if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), false, *payload,
                 ms_since(start), 0)) {
         return false;
       }
+      if (grouped) coarse_new_index = std::move(grouped->new_index);
       continue;
     }
     std::shared_ptr<const PointSet> points;

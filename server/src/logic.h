@@ -93,6 +93,9 @@ struct StreamPlan {
   /// Quantization.spacing_relative: coarser levels get fewer position bits (points mode).
   bool spacing_relative = false;
   wire::DetailEncoding details;
+  /// Details mode, quantized, any_order: each detail level's tuples grouped by t0 (MPD3) and the
+  /// client's levels in that order; delta_tilde only where Eq. 15 needs it.
+  bool grouped_details = false;
   /// Bits of detail scalars over their range; 0 shares points mode's finest-level error over the
   /// levels (see DetailsBudget in logic.cpp).
   int detail_bits = 0;

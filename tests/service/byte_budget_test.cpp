@@ -6,6 +6,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdio>
 #include <string>
 
 #include "logic.h"
@@ -98,6 +99,105 @@ void expect_within_budget(const PointSet& input, const std::string& name) {
   }
 }
 
+// Details mode: the base level as points, every finer level as detail tuples, quantized with the
+// error budget of the position bits; with any_order, grouped by t0 (MPD3). Prints the bytes per
+// field and level.
+Budget measure_details(const AnalysisOutcome& analysis, int bits, bool any_order,
+                       const std::string& name) {
+  const Model& model = *analysis.model;
+  const PointSet& finest = model.level(model.level_count() - 1);
+  v1::StreamLevelsRequest request;
+  request.set_mode(v1::TRANSFER_MODE_DETAILS);
+  request.set_any_order(any_order);
+  request.mutable_quantization()->set_position_bits(std::uint32_t(bits));
+  const StreamPlan plan = plan_stream(model, request);
+  Budget out;
+  wire::StreamAssembler assembler;
+  PointSet received;
+  std::string payload;
+  std::vector<std::size_t> level_points;
+  wire::DetailFieldBytes all;
+  const Emit emit = [&](const v1::StreamLevelsResponse& m) {
+    if (m.has_header()) level_points.assign(m.header().level_points().begin(),
+                                            m.header().level_points().end());
+    if (m.has_chunk()) {
+      out.stream_bytes += m.chunk().data().size();
+      payload += m.chunk().data();
+      if (m.chunk().chunk_index() + 1 == m.chunk().chunk_count()) {
+        const int l = int(m.chunk().level());
+        if (m.chunk().encoding() == v1::LEVEL_ENCODING_DETAILS) {
+          wire::DetailFieldBytes f;
+          wire::decode_details(payload, level_points[std::size_t(l - 1)], &f);
+          const double n = double(m.chunk().point_count()) / 8;
+          std::fprintf(stderr,
+                       "  %s %d bits level %d (%zu points), bits per point: t0 %.2f t1 %.2f t2 %.2f "
+                       "beta1 %.2f beta2 %.2f delta %.2f delta_tilde %.2f corrections %.2f header "
+                       "%.2f, total %.2f\n",
+                       name.c_str(), bits, l, std::size_t(m.chunk().point_count()), f.t0 / n,
+                       f.t1 / n, f.t2 / n, f.beta1 / n, f.beta2 / n, f.delta / n,
+                       f.delta_tilde / n, f.corrections / n, f.header / n, f.total() / n);
+          for (auto [a, b] : {std::pair{&all.t0, f.t0}, {&all.t1, f.t1}, {&all.t2, f.t2},
+                              {&all.beta1, f.beta1}, {&all.beta2, f.beta2}, {&all.delta, f.delta},
+                              {&all.delta_tilde, f.delta_tilde},
+                              {&all.corrections, f.corrections}, {&all.header, f.header}}) {
+            *a += b;
+          }
+        } else {
+          std::fprintf(stderr, "  %s %d bits level %d (%zu points) as points: %zu bytes\n",
+                       name.c_str(), bits, l, std::size_t(m.chunk().point_count()),
+                       payload.size());
+        }
+        payload.clear();
+      }
+    }
+    if (auto level = assembler.add(m)) {
+      if (level->level == model.level_count() - 1) received = std::move(level->points);
+    }
+    return true;
+  };
+  EXPECT_TRUE(stream_version("h1", Snapshot{analysis.model, 1}, plan, emit, [] { return false; }));
+  EXPECT_EQ(received.size(), finest.size());
+  out.stream_max_error = max_error_any_order(received, finest);
+  wire::PointEncoding single;
+  single.position_bits = bits;
+  single.with_normals = false;
+  single.any_order = true;
+  single.speed = 3;
+  const std::string shot = wire::encode_points(finest, single);
+  out.single_shot_bytes = shot.size();
+  out.single_shot_max_error = max_error_any_order(wire::decode_points(shot), finest);
+  const double fine = double(finest.size()) / 8;
+  std::fprintf(stderr,
+               "%s details mode%s at %d bits: %zu bytes, %.3fx one download (%zu); per finest "
+               "point, all detail levels: t0 %.2f t1 %.2f t2 %.2f beta1 %.2f beta2 %.2f delta %.2f "
+               "delta_tilde %.2f corrections %.2f header %.2f; finest max error %.3g against "
+               "%.3g\n",
+               name.c_str(), any_order ? ", any order" : "", bits, out.stream_bytes, out.ratio(),
+               out.single_shot_bytes, all.t0 / fine, all.t1 / fine, all.t2 / fine,
+               all.beta1 / fine, all.beta2 / fine, all.delta / fine, all.delta_tilde / fine,
+               all.corrections / fine, all.header / fine, out.stream_max_error,
+               out.single_shot_max_error);
+  return out;
+}
+
+TEST(ByteBudget, DetailsModeFieldByField) {
+  const AnalysisOutcome analysis = run_analysis(test::bumpy_sphere(60000), v1::AnalysisOptions{});
+  for (int bits : {11, 14}) {
+    for (bool any_order : {false, true}) measure_details(analysis, bits, any_order, "bumpy sphere");
+  }
+}
+
+TEST(ByteBudget, DetailsModeFieldByFieldOnTheIgeaStandIn) {
+  MPS_SHARED_DATA_FILE_OR_SKIP(path, "happy-1m.ply");
+  const PointSet full = read_point_set(path);
+  PointSet every8th;
+  for (std::size_t i = 0; i < full.size(); i += 8) every8th.positions.push_back(full.positions[i]);
+  const AnalysisOutcome analysis = run_analysis(every8th, v1::AnalysisOptions{});
+  for (int bits : {11, 14}) {
+    for (bool any_order : {false, true}) measure_details(analysis, bits, any_order, "happy/8");
+  }
+}
+
 TEST(ByteBudget, APointsStreamCostsAtMostOneAndAHalfDownloadsOfAGeneratedShape) {
   expect_within_budget(test::bumpy_sphere(60000), "bumpy sphere, 60k points");
 }
@@ -138,10 +238,12 @@ TEST(ByteBudget, ByDefaultEveryLevelKeepsItsOrderAndItsBits) {
   };
   EXPECT_TRUE(stream_version("h1", Snapshot{analysis.model, 1}, plan, emit, [] { return false; }));
   EXPECT_EQ(levels, analysis.model->level_count());
-  // Details mode reads the order of the levels: any_order is refused there.
+  // Details mode with any_order keeps the points levels' order and groups the detail levels.
   request.set_mode(v1::TRANSFER_MODE_DETAILS);
   request.set_any_order(true);
-  EXPECT_THROW(plan_stream(*analysis.model, request), InvalidInput);
+  const StreamPlan details = plan_stream(*analysis.model, request);
+  EXPECT_FALSE(details.points.any_order);
+  EXPECT_TRUE(details.grouped_details);
 }
 
 }  // namespace

@@ -78,6 +78,16 @@ struct DetailEncoding {
   bool with_delta_tilde = false;
 };
 
+/// Bytes of an encode_details payload per field (header: magic, flags, counts, steps and the
+/// closing length; t0 includes MPD3's group counts; corrections: their indices and components).
+struct DetailFieldBytes {
+  std::size_t header = 0, t0 = 0, t1 = 0, t2 = 0, beta1 = 0, beta2 = 0, delta = 0,
+              delta_tilde = 0, corrections = 0;
+  std::size_t total() const {
+    return header + t0 + t1 + t2 + beta1 + beta2 + delta + delta_tilde + corrections;
+  }
+};
+
 /// The tuples of one level: a small header ("MPD2", flags, point count, steps) and symbol streams
 /// entropy-coded by Draco's rANS symbol coder (draco::EncodeSymbols). Triangle indices go through
 /// a context replayed by the decoder: every coarse point keeps a move-to-front list of the coarse
@@ -86,11 +96,21 @@ struct DetailEncoding {
 /// explicit difference (t0 against the previous t0, t1 and t2 against t0). Indices are always
 /// exact and point order is kept. Scalars are quantized with the encoding's steps, or stored as
 /// their float32 bits when lossless.
-std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding = {});
+///
+/// Tuples whose t0 never decreases (grouped by t0, as group_by_t0 orders them) are written as
+/// "MPD3": t0 then travels as the number of tuples of each coarse point (about 2 bits per coarse
+/// point instead of about 11 per tuple in scan order); everything else is as in MPD2. Other
+/// orders are written as MPD2, byte for byte as before. A delta_tilde of 0 starts Eq. 15 at r,
+/// as if none were stored, and costs a fraction of a bit: a stream leaves out the ones it does
+/// not need by zeroing them. `field_bytes`, when given, receives the payload's bytes per field.
+std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding = {},
+                           DetailFieldBytes* field_bytes = nullptr);
 
-/// Decodes detail tuples; every triangle index must be below `coarse_points` (the size of the
-/// coarser level they reference).
-DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points);
+/// Decodes detail tuples (MPD2 or MPD3); every triangle index must be below `coarse_points` (the
+/// size of the coarser level they reference). `field_bytes`, when given, receives the payload's
+/// bytes per field.
+DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
+                           DetailFieldBytes* field_bytes = nullptr);
 
 /// Steps of 2^bits - 1 levels over each scalar's range (beta1 and beta2 together), 1..30 bits.
 DetailEncoding detail_encoding_for_bits(const DetailLevel& details, int bits);
