@@ -202,7 +202,7 @@ Crossing intersect(const TracedSurface& surface, const Vec3& origin, const Vec3&
 
 }  // namespace
 
-Mat3 detail::correction_frame(const Vec3& p0, const Vec3& p1, const Vec3& p2) {
+Mat3 correction_frame(const Vec3& p0, const Vec3& p1, const Vec3& p2) {
   const Vec3 a = p1 - p0, b = p2 - p0;
   const Scalar la = a.norm(), lb = b.norm(), lc = (p2 - p1).norm();
   const Vec3 c = a.cross(b);

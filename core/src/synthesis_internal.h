@@ -13,11 +13,7 @@
 
 namespace mps::detail {
 
-/// The frame of a detail's correction (DetailLevel::corrected) on base triangle (p0, p1, p2):
-/// columns e1 = (p1 - p0) / |p1 - p0|, n_T x e1 and n_T, each times the mean edge length, so that
-/// a correction follows the triangle through a deformation. A degenerate triangle (no n_T) gives
-/// the coordinate axes times its longest edge (times 1 when its vertices coincide).
-Mat3 correction_frame(const Vec3& p0, const Vec3& p1, const Vec3& p2);
+using ::mps::correction_frame;  // synthesis.h
 
 /// One detail synthesized by steps 2-4 of Section 5, its correction not yet added.
 struct SynthesizedPoint {

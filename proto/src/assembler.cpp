@@ -12,6 +12,23 @@
 
 namespace mps::wire {
 
+PointSet synthesize_received_level(const Hierarchy& synthesis, const SynthesisOptions& options,
+                                   int level, PointSet coarse, DetailLevel details) {
+  // Level l - 1 becomes the base of a two-level hierarchy; band factor l - 1 becomes band 0.
+  Hierarchy step = synthesis;
+  step.base = std::move(coarse);
+  step.details.assign(2, DetailLevel{});
+  step.details[1] = std::move(details);
+  SynthesisOptions band = options;
+  band.band_factors.clear();
+  if (level >= 1 && static_cast<std::size_t>(level - 1) < options.band_factors.size()) {
+    band.band_factors.push_back(options.band_factors[std::size_t(level - 1)]);
+  }
+  std::vector<PointSet> levels = synthesize_levels(step, 0, step.base, band, 1);
+  if (levels.size() != 1) throw InvalidInput("stream: local synthesis produced no level");
+  return std::move(levels.front());
+}
+
 std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse& message) {
   if (message.has_header()) {
     if (pending_level_ >= 0) throw InvalidInput("stream: header in the middle of a level");
@@ -107,19 +124,9 @@ std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse
                          " without level " + std::to_string(level - 1));
     }
     const auto start = std::chrono::steady_clock::now();
-    // Level l - 1 becomes the base of a two-level hierarchy; band factor l - 1 becomes band 0.
-    Hierarchy step = synthesis_hierarchy_;
-    step.base = std::move(last_points_);
-    step.details.resize(2);
-    step.details[1] = decode_details(pending_, step.base.size());
-    SynthesisOptions options = synthesis_;
-    options.band_factors.clear();
-    if (static_cast<std::size_t>(level - 1) < synthesis_.band_factors.size()) {
-      options.band_factors.push_back(synthesis_.band_factors[level - 1]);
-    }
-    std::vector<PointSet> levels = synthesize_levels(step, 0, step.base, options, 1);
-    if (levels.size() != 1) throw InvalidInput("stream: local synthesis produced no level");
-    out.points = std::move(levels.front());
+    DetailLevel details = decode_details(pending_, last_points_.size(), nullptr, &last_points_);
+    out.points = synthesize_received_level(synthesis_hierarchy_, synthesis_, level,
+                                           std::move(last_points_), std::move(details));
     out.client_synthesis_ms =
         std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
             .count();

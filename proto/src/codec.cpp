@@ -22,8 +22,11 @@
 #include <cstring>
 #include <limits>
 #include <memory>
+#include <optional>
+#include <utility>
 
 #include "mps/error.h"
+#include "mps/knn.h"
 
 namespace mps::wire {
 namespace {
@@ -132,6 +135,11 @@ constexpr std::uint8_t kFlagTilde = 2;
 /// ascending indices, then three component streams for the exact variant and, with kFlagTilde,
 /// three for the fast one. Components are in units of the base triangle's mean edge, as beta.
 constexpr std::uint8_t kFlagCorrections = 4;
+/// MPD3 only: t1 and t2 are ranks among the nearest points of t0 in the coarser level as the
+/// decoder holds it (NearestRanks), not in the move-to-front context; rank 0 still escapes.
+constexpr std::uint8_t kFlagNearestRanks = 8;
+/// MPD3 only: the corrections' components have a step of their own (a double after the others).
+constexpr std::uint8_t kFlagCorrectionStep = 16;
 
 std::uint32_t zigzag(std::int64_t v) {
   return static_cast<std::uint32_t>((static_cast<std::uint64_t>(v) << 1) ^
@@ -220,6 +228,55 @@ class TriangleContext {
   std::vector<std::array<Index, kNeighbours>> lists_;
   std::vector<std::size_t> sizes_;
   std::vector<Index> candidates_;
+};
+
+// t1 and t2 as ranks among geometric candidates, computed from the coarser level's positions as
+// the decoder holds them (so the encoder must be given exactly those): t1 among the kNearest
+// points nearest p_t0 (t0 left out), t2 among the same points without t1, ordered by their
+// squared distance to the midpoint of p_t0 and p_t1 (a fan triangle's third vertex lies near
+// both), ties by index. 1-based; 0: not a candidate (escape).
+class NearestRanks {
+ public:
+  static constexpr std::size_t kNearest = 16;
+  explicit NearestRanks(const PointSet& coarse) : coarse_(coarse), index_(coarse.positions) {}
+
+  /// Candidates for t1 around t0 (cached while t0 stays the same: grouped order).
+  const std::vector<Index>& first(Index t0) {
+    if (t0 != t0_) {
+      t0_ = t0;
+      index_.knn(coarse_.positions[t0], kNearest + 1, found_, distances_);
+      first_.clear();
+      for (Index c : found_) {
+        if (c != t0 && first_.size() < kNearest) first_.push_back(c);
+      }
+    }
+    return first_;
+  }
+  /// Candidates for t2 once t1 is known.
+  const std::vector<Index>& second(Index t0, Index t1) {
+    const std::vector<Index>& around = first(t0);
+    const Vec3 mid = 0.5 * (coarse_.positions[t0] + coarse_.positions[t1]);
+    keyed_.clear();
+    for (Index c : around) {
+      if (c != t1) keyed_.push_back({(coarse_.positions[c] - mid).squaredNorm(), c});
+    }
+    std::sort(keyed_.begin(), keyed_.end());
+    second_.clear();
+    for (const auto& k : keyed_) second_.push_back(k.second);
+    return second_;
+  }
+  static std::uint32_t rank_in(const std::vector<Index>& candidates, Index v) {
+    const auto it = std::find(candidates.begin(), candidates.end(), v);
+    return it == candidates.end() ? 0 : static_cast<std::uint32_t>(it - candidates.begin() + 1);
+  }
+
+ private:
+  const PointSet& coarse_;
+  KnnIndex index_;
+  Index t0_ = std::numeric_limits<Index>::max();
+  std::vector<Index> found_, first_, second_;
+  std::vector<Scalar> distances_;
+  std::vector<std::pair<Scalar, Index>> keyed_;
 };
 
 std::uint32_t float_bits(float v) {
@@ -351,7 +408,7 @@ PointDelta decode_delta(std::string_view bytes, std::size_t delta_points) {
 }
 
 std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding,
-                           DetailFieldBytes* field_bytes) {
+                           DetailFieldBytes* field_bytes, const PointSet* coarse) {
   const std::size_t n = details.size();
   if (details.beta1.size() != n || details.beta2.size() != n || details.delta.size() != n) {
     throw InvalidInput("encode_details: detail arrays differ in size");
@@ -378,6 +435,12 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
   for (std::size_t i = 1; i < n && grouped; ++i) {
     grouped = details.triangles[i - 1][0] <= details.triangles[i][0];
   }
+  const bool nearest = grouped && coarse != nullptr;
+  if (nearest && coarse_points > coarse->size()) {
+    throw InvalidInput("encode_details: triangle index outside the coarser level given");
+  }
+  const bool correction_step = grouped && !encoding.lossless && encoding.correction_step > 0;
+  if (correction_step) check_step(encoding.correction_step, "correction");
   DetailFieldBytes sizes;
   draco::EncoderBuffer out;
   out.Encode(grouped ? kGroupedDetailMagic : kDetailMagic, sizeof kDetailMagic);
@@ -387,34 +450,41 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     throw InvalidInput("encode_details: correction arrays differ in size");
   }
   const std::uint8_t flags = (encoding.lossless ? kFlagLossless : 0) | (tilde ? kFlagTilde : 0) |
-                             (corrected > 0 ? kFlagCorrections : 0);
+                             (corrected > 0 ? kFlagCorrections : 0) |
+                             (nearest ? kFlagNearestRanks : 0) |
+                             (correction_step ? kFlagCorrectionStep : 0);
   out.Encode(flags);
   draco::EncodeVarint<std::uint64_t>(n, &out);
   if (!encoding.lossless) {
     out.Encode(encoding.beta_step);
     out.Encode(encoding.delta_step);
     if (tilde) out.Encode(encoding.tilde_step);
+    if (correction_step) out.Encode(encoding.correction_step);
   }
 
   // Triangle indices: ranks in their contexts, and the explicit indices of rank 0.
   std::array<std::vector<std::uint32_t>, 3> ranks, explicit_values;
   for (auto& r : ranks) r.reserve(n);
-  TriangleContext context(coarse_points);
+  TriangleContext context(nearest ? 0 : coarse_points);
+  std::optional<NearestRanks> near;
+  if (nearest) near.emplace(*coarse);
   std::array<Index, 3> previous{0, 0, 0};
   for (std::size_t i = 0; i < n; ++i) {
     const auto& t = details.triangles[i];
-    const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
-    const auto found = std::find(candidates.begin(), candidates.end(), t[0]);
-    const std::uint32_t r0 =
-        found == candidates.end() ? 0 : static_cast<std::uint32_t>(found - candidates.begin() + 1);
-    ranks[0].push_back(r0);
-    if (r0 == 0) explicit_values[0].push_back(zigzag(std::int64_t(t[0]) - previous[0]));
+    if (!grouped) {
+      const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
+      ranks[0].push_back(NearestRanks::rank_in(candidates, t[0]));
+      if (ranks[0].back() == 0) explicit_values[0].push_back(zigzag(std::int64_t(t[0]) - previous[0]));
+    }
     for (int k = 1; k < 3; ++k) {
-      const std::uint32_t r = context.rank(t[0], t[k]);
+      const std::uint32_t r = nearest ? NearestRanks::rank_in(k == 1 ? near->first(t[0])
+                                                                     : near->second(t[0], t[1]),
+                                                              t[k])
+                                      : context.rank(t[0], t[k]);
       ranks[k].push_back(r);
       if (r == 0) explicit_values[k].push_back(zigzag(std::int64_t(t[k]) - t[0]));
     }
-    context.use(t);
+    if (!nearest) context.use(t);
     previous = t;
   }
   sizes.header = out.size();
@@ -486,7 +556,7 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
       for (int c = 0; c < 3; ++c) {
         std::vector<DetailScalar> column(corrected);
         for (std::size_t j = 0; j < corrected; ++j) column[j] = values[j][std::size_t(c)];
-        scalars(column, encoding.beta_step);
+        scalars(column, correction_step ? encoding.correction_step : encoding.beta_step);
       }
     };
     components(details.correction);
@@ -501,7 +571,7 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
 }
 
 DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
-                           DetailFieldBytes* field_bytes) {
+                           DetailFieldBytes* field_bytes, const PointSet* coarse) {
   if (bytes.size() < sizeof kDetailMagic + 1 ||
       (std::memcmp(bytes.data(), kDetailMagic, sizeof kDetailMagic) != 0 &&
        std::memcmp(bytes.data(), kGroupedDetailMagic, sizeof kDetailMagic) != 0)) {
@@ -514,9 +584,14 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
   in.Advance(sizeof kDetailMagic);
   std::uint8_t flags = 0;
   std::uint64_t n = 0;
-  if (!in.Decode(&flags) || (flags & ~(kFlagLossless | kFlagTilde | kFlagCorrections)) != 0 ||
-      !draco::DecodeVarint(&n, &in)) {
+  const std::uint8_t known = kFlagLossless | kFlagTilde | kFlagCorrections |
+                             (grouped ? kFlagNearestRanks | kFlagCorrectionStep : 0);
+  if (!in.Decode(&flags) || (flags & ~known) != 0 || !draco::DecodeVarint(&n, &in)) {
     throw InvalidInput("detail payload: corrupted or truncated header");
+  }
+  const bool nearest = (flags & kFlagNearestRanks) != 0;
+  if (nearest && (coarse == nullptr || coarse->size() != coarse_points)) {
+    throw InvalidInput("detail payload: ranks among nearest points need the coarser level");
   }
   // Every point costs at least a few bits: a count beyond the payload's size is corrupt.
   if (n > 8 * std::uint64_t(bytes.size()) + 64) {
@@ -524,15 +599,22 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
   }
   const bool lossless = (flags & kFlagLossless) != 0;
   const bool tilde = (flags & kFlagTilde) != 0;
-  Scalar beta_step = 0, delta_step = 0, tilde_step = 0;
+  Scalar beta_step = 0, delta_step = 0, tilde_step = 0, correction_step = 0;
+  const bool own_correction_step = (flags & kFlagCorrectionStep) != 0;
+  if (own_correction_step && lossless) {
+    throw InvalidInput("detail payload: corrupted header (a correction step when lossless)");
+  }
   if (!lossless) {
-    if (!in.Decode(&beta_step) || !in.Decode(&delta_step) || (tilde && !in.Decode(&tilde_step))) {
+    if (!in.Decode(&beta_step) || !in.Decode(&delta_step) || (tilde && !in.Decode(&tilde_step)) ||
+        (own_correction_step && !in.Decode(&correction_step))) {
       throw InvalidInput("detail payload: corrupted or truncated header");
     }
     check_step(beta_step, "beta");
     check_step(delta_step, "delta");
     if (tilde) check_step(tilde_step, "delta_tilde");
+    if (own_correction_step) check_step(correction_step, "correction");
   }
+  if (!own_correction_step) correction_step = beta_step;
   DetailFieldBytes sizes;
   std::size_t mark = bytes.size() - in.remaining_size();
   sizes.header = mark;
@@ -573,7 +655,9 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
 
   DetailLevel out;
   out.triangles.resize(n);
-  TriangleContext context(coarse_points);
+  TriangleContext context(nearest ? 0 : coarse_points);
+  std::optional<NearestRanks> near;
+  if (nearest) near.emplace(*coarse);
   std::array<Index, 3> previous{0, 0, 0};
   std::array<std::size_t, 3> next_explicit{0, 0, 0};
   const auto checked = [&](std::int64_t index, std::size_t i) {
@@ -604,6 +688,12 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
       const std::uint32_t r = ranks[k][i];
       if (r == 0) {
         t[k] = checked(std::int64_t(t[0]) + unzigzag(explicit_values[k][next_explicit[k]++]), i);
+      } else if (nearest) {
+        const std::vector<Index>& candidates = k == 1 ? near->first(t[0]) : near->second(t[0], t[1]);
+        if (r > candidates.size()) {
+          throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
+        }
+        t[k] = candidates[r - 1];
       } else if (r <= context.neighbour_count(t[0])) {
         t[k] = context.neighbour(t[0], r);
       } else {
@@ -611,7 +701,7 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
       }
     }
     out.triangles[i] = t;
-    context.use(t);
+    if (!nearest) context.use(t);
     previous = t;
   }
 
@@ -667,7 +757,7 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
       values.resize(corrected);
       std::vector<DetailScalar> column;
       for (int c = 0; c < 3; ++c) {
-        scalars_of(column, corrected, beta_step, "correction");
+        scalars_of(column, corrected, correction_step, "correction");
         for (std::size_t j = 0; j < corrected; ++j) values[j][std::size_t(c)] = column[j];
       }
     };

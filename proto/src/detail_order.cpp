@@ -1,10 +1,16 @@
 #include "mps/wire/detail_order.h"
 
+#include <Eigen/LU>
+
 #include <algorithm>
+#include <cmath>
+#include <iterator>
 #include <numeric>
 #include <string>
 
 #include "mps/error.h"
+#include "mps/synthesis.h"
+#include "mps/wire/assembler.h"
 
 namespace mps::wire {
 
@@ -95,6 +101,113 @@ std::size_t drop_unneeded_delta_tilde(DetailLevel& details, const PointSet& coar
     }
   }
   return kept;
+}
+
+namespace {
+
+Scalar max_coordinate_error(const Vec3& a, const Vec3& b) { return (a - b).cwiseAbs().maxCoeff(); }
+
+struct Replayed {
+  std::string payload;
+  DetailLevel decoded;
+  PointSet level;
+};
+
+}  // namespace
+
+BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet& client_coarse,
+                                      const std::vector<Vec3>& target, const Hierarchy& synthesis,
+                                      const SynthesisOptions& options, int level,
+                                      DetailEncoding encoding, Scalar bound) {
+  const std::size_t n = details.size();
+  if (target.size() != n) throw InvalidInput("encode_bounded_details: target of another size");
+  if (!(bound > 0)) throw InvalidInput("encode_bounded_details: the bound must be positive");
+  const Scalar factor = level >= 1 && std::size_t(level - 1) < options.band_factors.size()
+                            ? options.band_factors[std::size_t(level - 1)]
+                            : Scalar(1);
+  // Points within this share of the bound are left alone; the rest are corrected to well within.
+  constexpr Scalar kKeep = 0.9;
+  constexpr Scalar kCorrectedShare = 0.25;
+  const auto replay = [&](const DetailLevel& d) {
+    Replayed r;
+    r.payload = encode_details(d, encoding, nullptr, &client_coarse);
+    r.decoded = decode_details(r.payload, client_coarse.size(), nullptr, &client_coarse);
+    r.level = synthesize_received_level(synthesis, options, level, client_coarse, r.decoded);
+    return r;
+  };
+  const auto misses = [&](const Replayed& r) {
+    std::vector<Index> out;
+    for (std::size_t i = 0; i < n; ++i) {
+      if (max_coordinate_error(r.level.positions[i], target[i]) > kKeep * bound) {
+        out.push_back(static_cast<Index>(i));
+      }
+    }
+    return out;
+  };
+
+  BoundedDetails out;
+  DetailLevel d = details;
+  const bool exact = options.variant == SynthesisVariant::kExact;
+  Replayed r;
+  std::vector<Index> missed;
+  if (exact && d.has_delta_tilde()) {
+    // delta_tilde only seeds Eq. 15: send it where the crossing from r is not the right one.
+    std::fill(d.delta_tilde.begin(), d.delta_tilde.end(), 0.0f);
+    r = replay(d);
+    missed = misses(r);
+    for (const Index i : missed) d.delta_tilde[i] = details.delta_tilde[i];
+    out.tilde_kept = missed.size();
+    if (!missed.empty()) r = replay(d);
+  } else {
+    r = replay(d);
+  }
+  if (!d.has_delta_tilde()) encoding.with_delta_tilde = false;
+  missed = misses(r);
+
+  // Corrections: every point already corrected and every one still missing, c = F^-1 (target -
+  // p') / f with p' the point without its correction.
+  const std::vector<Index>& had = r.decoded.corrected;
+  std::vector<Index> corrected;
+  std::set_union(had.begin(), had.end(), missed.begin(), missed.end(),
+                 std::back_inserter(corrected));
+  if (!corrected.empty() && factor != 0 && std::isfinite(factor)) {
+    const auto& coarse = client_coarse.positions;
+    std::vector<std::array<DetailScalar, 3>> values(corrected.size());
+    Scalar largest_frame = 0;
+    std::vector<Vec3> wanted(corrected.size());
+    for (std::size_t j = 0; j < corrected.size(); ++j) {
+      const Index i = corrected[j];
+      const auto& t = d.triangles[i];
+      const Mat3 frame = correction_frame(coarse[t[0]], coarse[t[1]], coarse[t[2]]);
+      Vec3 without = r.level.positions[i];
+      const auto it = std::lower_bound(had.begin(), had.end(), i);
+      if (it != had.end() && *it == i) {
+        const auto& c = r.decoded.correction[std::size_t(it - had.begin())];
+        without -= factor * (frame * Vec3(Scalar(c[0]), Scalar(c[1]), Scalar(c[2])));
+      }
+      wanted[j] = frame.inverse() * ((target[i] - without) / factor);
+      largest_frame = std::max(largest_frame, frame.colwise().norm().maxCoeff());
+    }
+    // A component off by step / 2 moves the point by up to |f| |F| sqrt(3) / 2.
+    encoding.correction_step =
+        kCorrectedShare * bound / (std::abs(factor) * std::max(largest_frame, Scalar(1e-300)));
+    for (std::size_t j = 0; j < corrected.size(); ++j) {
+      for (int c = 0; c < 3; ++c) values[j][std::size_t(c)] = DetailScalar(wanted[j][c]);
+    }
+    d.corrected = corrected;
+    d.correction = values;
+    // The fast variant's corrections travel with delta_tilde; an exact stream does not use them.
+    if (encoding.with_delta_tilde) d.fast_correction = values;
+    else d.fast_correction.clear();
+    out.corrections_added = corrected.size() - had.size();
+    r = replay(d);
+  }
+  out.payload = std::move(r.payload);
+  out.client_level = std::move(r.level);
+  for (std::size_t i = 0; i < n; ++i) {
+    out.max_error = std::max(out.max_error, max_coordinate_error(out.client_level.positions[i], target[i]));
+  }
+  return out;
 }
 
 }  // namespace mps::wire

@@ -83,6 +83,30 @@ DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
   return out;
 }
 
+// Grouped details (details mode with any_order) are encoded in closed loop against the levels as
+// the client holds them (wire::encode_bounded_details), so a level's error does not ride on into
+// the next: each level gets a bound of its own. The target level's is what one Draco download at
+// position_bits has (half a quantization step of its box, per coordinate); a coarser level gets
+// the bits of points mode's spacing_relative (the same error relative to its point spacing).
+// The detail steps aim at an RMS of kGroupedStepShare of the bound; the points that miss it get
+// corrections.
+constexpr Scalar kGroupedStepShare = 0.5;
+// Position bits of the base level beyond its spacing bits.
+constexpr int kGroupedBaseExtraBits = 2;
+
+int spacing_bits(const Model& model, const StreamPlan& plan, int level) {
+  const double ratio =
+      double(model.level(plan.target_level).size()) / double(model.level(level).size());
+  return std::max(1, plan.points.position_bits -
+                         int(std::lround(0.5 * std::log2(std::max(ratio, 1.0)))));
+}
+
+Scalar grouped_bound(const Model& model, const StreamPlan& plan, int level) {
+  const int bits = spacing_bits(model, plan, level);
+  return 0.5 * bounding_box(model.level(level).positions).largest_side() /
+         Scalar((std::uint64_t(1) << bits) - 1);
+}
+
 // The encoding of the levels sent as points: the first accepted one that fits (see
 // StreamLevelsRequest.accepted_encodings in mps.proto).
 v1::LevelEncoding negotiate_points_encoding(const v1::StreamLevelsRequest& request,
@@ -572,8 +596,13 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
   // Live synthesis starts from the anchor (the last level the snapshot holds as such).
   const int first = plan.live ? std::min(plan.start_level, std::max(anchor, 0)) : plan.start_level;
   std::shared_ptr<const PointSet> previous;
-  // Grouped details: where each point of the last detail level sent went in the client's order.
+  // Grouped details: where each point of the last detail level sent went in the client's order,
+  // and that level as the client holds it; the synthesis parameters as the client reads them.
   std::vector<Index> coarse_new_index;
+  std::optional<PointSet> client_coarse;
+  Hierarchy client_synthesis;
+  SynthesisOptions client_options;
+  if (plan.grouped_details) wire::from_proto(header->synthesis(), &client_synthesis, &client_options);
   for (int level = first; level <= plan.target_level; ++level) {
     if (cancelled()) return false;
     if (level > plan.last_points_level) {
@@ -589,13 +618,14 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
         coarse_reordered = wire::reordered(model.level(level - 1), coarse_new_index);
       }
       const PointSet& coarse = coarse_reordered ? *coarse_reordered : model.level(level - 1);
+      const Scalar rms = grouped ? kGroupedStepShare * grouped_bound(model, plan, level)
+                                 : budget.level_rms[level];
       wire::DetailEncoding encoding = plan.details;
       if (!encoding.lossless) {
         const wire::DetailEncoding steps =
             plan.detail_bits != 0
                 ? wire::detail_encoding_for_bits(details, plan.detail_bits)
-                : wire::matched_detail_encoding(details, coarse, hierarchy.scaling,
-                                                budget.level_rms[level]);
+                : wire::matched_detail_encoding(details, coarse, hierarchy.scaling, rms);
         encoding.beta_step = steps.beta_step;
         encoding.delta_step = steps.delta_step;
         encoding.tilde_step = steps.tilde_step;
@@ -603,24 +633,43 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       // The exact variant starts Eq. 15 from delta_tilde when it is stored: send it too, or the
       // client's intersection starts elsewhere (and may end on another sheet).
       encoding.with_delta_tilde = plan.details.with_delta_tilde || details.has_delta_tilde();
-      const auto encode = [&] {
-        if (!grouped || plan.synthesis.variant != SynthesisVariant::kExact) {
-          return wire::encode_details(details, encoding);
+      if (!grouped) {
+        const auto encode = [&] { return wire::encode_details(details, encoding); };
+        const auto payload = cached(level, details_key(encoding, false), encode);
+        if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), false, *payload,
+                  ms_since(start), 0)) {
+          return false;
         }
-        // delta_tilde only where Eq. 15 started at r would end elsewhere (on another sheet) than
-        // the server's level by more than delta's step.
-        DetailLevel pruned = details;
-        wire::drop_unneeded_delta_tilde(
-            pruned, coarse, wire::reordered(model.level(level), grouped->new_index).positions,
-            hierarchy, encoding.delta_step);
-        return wire::encode_details(pruned, encoding);
+        continue;
+      }
+      // Closed loop: the payload is made against the coarser level as the client holds it, and
+      // that client's level is kept (cached as raw float64) for the next level's payload.
+      const std::string key = details_key(encoding, true);
+      std::optional<wire::BoundedDetails> made;
+      const auto make = [&] {
+        if (!made) {
+          if (!client_coarse) throw InvalidInput("stream: no coarser level for grouped details");
+          made = wire::encode_bounded_details(
+              details, *client_coarse,
+              wire::reordered(model.level(level), grouped->new_index).positions,
+              client_synthesis, client_options, level, encoding,
+              grouped_bound(model, plan, level));
+        }
+        return *made;
       };
-      const auto payload = cached(level, details_key(encoding, grouped.has_value()), encode);
+      const auto payload = cached(level, key, [&] { return make().payload; });
       if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), false, *payload,
                 ms_since(start), 0)) {
         return false;
       }
-      if (grouped) coarse_new_index = std::move(grouped->new_index);
+      if (level < plan.target_level) {
+        const auto held = cached(level, key + " client level", [&] {
+          return wire::encode_raw_points(make().client_level, wire::RawPrecision::kFloat64);
+        });
+        client_coarse = wire::decode_raw_points(*held, details.size(), true,
+                                                wire::RawPrecision::kFloat64);
+      }
+      coarse_new_index = std::move(grouped->new_index);
       continue;
     }
     std::shared_ptr<const PointSet> points;
@@ -646,9 +695,16 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       const int fewer = int(std::lround(0.5 * std::log2(std::max(ratio, 1.0))));
       encoding.position_bits = std::max(1, encoding.position_bits - fewer);
     }
-    if (level == plan.last_points_level && budget.base_bits > 0) {
+    if (level == plan.last_points_level && budget.base_bits > 0 && !plan.grouped_details) {
       encoding.position_bits = budget.base_bits;
       encoding.normal_bits = std::max(encoding.normal_bits, budget.normal_bits);
+    }
+    if (level == plan.last_points_level && plan.grouped_details &&
+        plan.target_level > plan.last_points_level) {
+      // The closed loop corrects what the base's error does to the next level, but a finer base
+      // leaves fewer points to correct; its normals weigh in every MLS surface built on it.
+      encoding.position_bits = std::min(30, spacing_bits(model, plan, level) + kGroupedBaseExtraBits);
+      encoding.normal_bits = std::max(encoding.normal_bits, std::min(encoding.position_bits - 2, 20));
     }
     const bool with_normals = points->has_normals() && encoding.with_normals;
     const auto raw_precision = plan.points_encoding == v1::LEVEL_ENCODING_RAW_FLOAT64
@@ -696,6 +752,12 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
     if (!send(level, plan.points_encoding, points->size(), with_normals, *payload, ready_ms,
               synthesis_ms)) {
       return false;
+    }
+    if (plan.grouped_details && level == plan.last_points_level) {
+      client_coarse = plan.points_encoding == v1::LEVEL_ENCODING_DRACO
+                          ? wire::decode_points(*payload)
+                          : wire::decode_raw_points(*payload, points->size(), with_normals,
+                                                    raw_precision);
     }
   }
   return true;

@@ -117,6 +117,7 @@ Budget measure_details(const AnalysisOutcome& analysis, int bits, bool any_order
   std::string payload;
   std::vector<std::size_t> level_points;
   wire::DetailFieldBytes all;
+  PointSet last_received;  // the coarser level of the next details, as the client holds it
   const Emit emit = [&](const v1::StreamLevelsResponse& m) {
     if (m.has_header()) level_points.assign(m.header().level_points().begin(),
                                             m.header().level_points().end());
@@ -127,7 +128,7 @@ Budget measure_details(const AnalysisOutcome& analysis, int bits, bool any_order
         const int l = int(m.chunk().level());
         if (m.chunk().encoding() == v1::LEVEL_ENCODING_DETAILS) {
           wire::DetailFieldBytes f;
-          wire::decode_details(payload, level_points[std::size_t(l - 1)], &f);
+          wire::decode_details(payload, level_points[std::size_t(l - 1)], &f, &last_received);
           const double n = double(m.chunk().point_count()) / 8;
           std::fprintf(stderr,
                        "  %s %d bits level %d (%zu points), bits per point: t0 %.2f t1 %.2f t2 %.2f "
@@ -151,6 +152,7 @@ Budget measure_details(const AnalysisOutcome& analysis, int bits, bool any_order
       }
     }
     if (auto level = assembler.add(m)) {
+      last_received = level->points;
       if (level->level == model.level_count() - 1) received = std::move(level->points);
     }
     return true;

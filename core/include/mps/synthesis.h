@@ -31,6 +31,13 @@ struct LevelSynthesis {
   std::size_t intersection_failures = 0;
 };
 
+/// The frame of a detail's correction (DetailLevel::corrected) on base triangle (p0, p1, p2):
+/// columns e1 = (p1 - p0) / |p1 - p0|, n_T x e1 and n_T, each times the mean edge length, so that
+/// a correction follows the triangle through a deformation. A degenerate triangle (no n_T) gives
+/// the coordinate axes times its longest edge (times 1 when its vertices coincide). Synthesis
+/// adds f F c to the point, f the band factor.
+Mat3 correction_frame(const Vec3& p0, const Vec3& p1, const Vec3& p2);
+
 /// P^l from S_{P^{l-1}} and D^l. Throws InvalidInput if a triangle index is out of range of the
 /// coarse level, or kFast is asked without stored delta_tilde.
 LevelSynthesis synthesize_level(const MlsSurface& coarse, const DetailLevel& details,

@@ -30,6 +30,13 @@ struct ReceivedLevel {
   std::size_t delta_points = 0;
 };
 
+/// Level `level` as a details-mode client synthesizes it from level - 1 as it holds it (`coarse`)
+/// and the level's decoded tuples: `synthesis` carries the stream's MLS options, scaling and normal
+/// k, `options` its variant and band factors (StreamHeader.synthesis through from_proto). The
+/// server replays it to know what the client holds.
+PointSet synthesize_received_level(const Hierarchy& synthesis, const SynthesisOptions& options,
+                                   int level, PointSet coarse, DetailLevel details);
+
 class StreamAssembler {
  public:
   /// Feeds the next message of a stream. Returns the level this message completed, if any.

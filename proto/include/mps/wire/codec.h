@@ -73,6 +73,9 @@ struct DetailEncoding {
   Scalar beta_step = 1.0 / 4096;
   Scalar delta_step = 1e-4;
   Scalar tilde_step = 1e-4;
+  /// Step of the corrections' components (units of the base triangle's mean edge); 0: beta_step.
+  /// Written only in MPD3 payloads (grouped by t0); MPD2 always uses beta_step.
+  Scalar correction_step = 0;
   /// Send delta_tilde (the fast variant needs it; the exact one starts Eq. 15's intersection
   /// from it, so lossless streams send it whenever it is stored).
   bool with_delta_tilde = false;
@@ -104,13 +107,15 @@ struct DetailFieldBytes {
 /// as if none were stored, and costs a fraction of a bit: a stream leaves out the ones it does
 /// not need by zeroing them. `field_bytes`, when given, receives the payload's bytes per field.
 std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding = {},
-                           DetailFieldBytes* field_bytes = nullptr);
+                           DetailFieldBytes* field_bytes = nullptr,
+                           const PointSet* coarse = nullptr);
 
 /// Decodes detail tuples (MPD2 or MPD3); every triangle index must be below `coarse_points` (the
 /// size of the coarser level they reference). `field_bytes`, when given, receives the payload's
 /// bytes per field.
 DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
-                           DetailFieldBytes* field_bytes = nullptr);
+                           DetailFieldBytes* field_bytes = nullptr,
+                           const PointSet* coarse = nullptr);
 
 /// Steps of 2^bits - 1 levels over each scalar's range (beta1 and beta2 together), 1..30 bits.
 DetailEncoding detail_encoding_for_bits(const DetailLevel& details, int bits);
