@@ -258,6 +258,10 @@ BaseTriangleOptions base_triangle_options(const DetailOptions& options, std::siz
   return o;
 }
 
+}  // namespace mps::detail
+
+namespace mps {
+
 Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScaling scaling) {
   if (scaling == DetailScaling::kNone) return 1;
   const Scalar longest2 =
@@ -267,6 +271,10 @@ Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScalin
   const Scalar area = std::max(Scalar(0.5) * (p1 - p0).cross(p2 - p0).norm(), floor * floor);
   return scaling == DetailScaling::kArea ? area : std::sqrt(area);
 }
+
+}  // namespace mps
+
+namespace mps::detail {
 
 BaseTriangle select_base_triangle(const MlsSurface& surface, const Vec3& q, const Vec3& n,
                                   const BaseTriangleOptions& options,

@@ -90,11 +90,7 @@ inline bool by_distance(const BaseTriangleScratch::Candidate& a,
 }
 using Candidate = BaseTriangleScratch::Candidate;
 
-/// The factor the stored delta is divided by at analysis and multiplied by at synthesis (Section 5,
-/// step 4): 1, the area of T, or its square root (kLength). The area is floored at
-/// (1e-6 * longest edge)^2 so that a sliver never divides by zero; a triangle collapsed to a
-/// point gives 1. The same function of the vertices on both sides keeps reconstruction exact.
-Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScaling scaling);
+using ::mps::detail_scale;  // details.h
 
 /// Selects T for q with reference normal n (unit) among the points of `surface` (P^{l-1}). N(q)
 /// is surface.neighbourhood(q): right after Psi(p) = q, the MLS neighbour cache holds it, and no

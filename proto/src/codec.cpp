@@ -27,6 +27,7 @@
 
 #include "mps/error.h"
 #include "mps/knn.h"
+#include "mps/synthesis.h"
 
 namespace mps::wire {
 namespace {
@@ -140,6 +141,37 @@ constexpr std::uint8_t kFlagCorrections = 4;
 constexpr std::uint8_t kFlagNearestRanks = 8;
 /// MPD3 only: the corrections' components have a step of their own (a double after the others).
 constexpr std::uint8_t kFlagCorrectionStep = 16;
+/// MPD3 with kFlagNearestRanks only: beta_step is a length, and point i's beta1 and beta2 travel
+/// as round(beta * l_i / beta_step), l_i = |p_t1 - p_t0| + |p_t2 - p_t0| in the coarser level (1
+/// where that is 0): r is then within beta_step / 2 of its place whatever the triangle's size.
+constexpr std::uint8_t kFlagRelativeBeta = 32;
+
+// The scale of each corrected point's frame (correction_frame: the mean edge), for
+// kFlagRelativeBeta's corrections, which travel in lengths of correction_step.
+std::vector<Scalar> frame_scales(const DetailLevel& details, const PointSet& coarse) {
+  std::vector<Scalar> out(details.corrected.size());
+  for (std::size_t j = 0; j < out.size(); ++j) {
+    const auto& t = details.triangles[details.corrected[j]];
+    const Scalar s = correction_frame(coarse.positions[t[0]], coarse.positions[t[1]],
+                                      coarse.positions[t[2]])
+                         .col(0)
+                         .norm();
+    out[j] = s > 0 && std::isfinite(s) ? s : Scalar(1);
+  }
+  return out;
+}
+
+// l_i of kFlagRelativeBeta.
+std::vector<Scalar> triangle_spans(const DetailLevel& details, const PointSet& coarse) {
+  std::vector<Scalar> out(details.size());
+  for (std::size_t i = 0; i < details.size(); ++i) {
+    const auto& t = details.triangles[i];
+    const Vec3& p0 = coarse.positions[t[0]];
+    const Scalar l = (coarse.positions[t[1]] - p0).norm() + (coarse.positions[t[2]] - p0).norm();
+    out[i] = l > 0 && std::isfinite(l) ? l : Scalar(1);
+  }
+  return out;
+}
 
 std::uint32_t zigzag(std::int64_t v) {
   return static_cast<std::uint32_t>((static_cast<std::uint64_t>(v) << 1) ^
@@ -440,6 +472,7 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     throw InvalidInput("encode_details: triangle index outside the coarser level given");
   }
   const bool correction_step = grouped && !encoding.lossless && encoding.correction_step > 0;
+  const bool relative_beta = nearest && !encoding.lossless && encoding.relative_beta;
   if (correction_step) check_step(encoding.correction_step, "correction");
   DetailFieldBytes sizes;
   draco::EncoderBuffer out;
@@ -452,7 +485,8 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
   const std::uint8_t flags = (encoding.lossless ? kFlagLossless : 0) | (tilde ? kFlagTilde : 0) |
                              (corrected > 0 ? kFlagCorrections : 0) |
                              (nearest ? kFlagNearestRanks : 0) |
-                             (correction_step ? kFlagCorrectionStep : 0);
+                             (correction_step ? kFlagCorrectionStep : 0) |
+                             (relative_beta ? kFlagRelativeBeta : 0);
   out.Encode(flags);
   draco::EncodeVarint<std::uint64_t>(n, &out);
   if (!encoding.lossless) {
@@ -511,7 +545,8 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
   }
 
   // Scalars: raw float bits split in two 16-bit symbols (lossless), or quantized and zigzagged.
-  const auto scalars = [&](const std::vector<DetailScalar>& values, Scalar step) {
+  const auto scalars = [&](const std::vector<DetailScalar>& values, Scalar step,
+                           const std::vector<Scalar>* scale = nullptr) {
     const std::size_t count = values.size();
     std::vector<std::uint32_t> a(count), b;
     if (encoding.lossless) {
@@ -523,7 +558,7 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
       }
     } else {
       for (std::size_t i = 0; i < count; ++i) {
-        const Scalar q = std::round(Scalar(values[i]) / step);
+        const Scalar q = std::round(Scalar(values[i]) * (scale ? (*scale)[i] : 1) / step);
         if (!(std::abs(q) < Scalar(1 << 30))) {
           throw InvalidInput("encode_details: quantization step too small for the values");
         }
@@ -533,9 +568,11 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     write_stream(a, out);
     if (encoding.lossless) write_stream(b, out);
   };
-  scalars(details.beta1, encoding.beta_step);
+  const std::vector<Scalar> spans =
+      relative_beta ? triangle_spans(details, *coarse) : std::vector<Scalar>{};
+  scalars(details.beta1, encoding.beta_step, relative_beta ? &spans : nullptr);
   measured(sizes.beta1);
-  scalars(details.beta2, encoding.beta_step);
+  scalars(details.beta2, encoding.beta_step, relative_beta ? &spans : nullptr);
   measured(sizes.beta2);
   scalars(details.delta, encoding.delta_step);
   measured(sizes.delta);
@@ -552,11 +589,14 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
       gaps[j] = j == 0 ? i : i - details.corrected[j - 1] - 1;
     }
     write_stream(gaps, out);
+    const std::vector<Scalar> scales =
+        relative_beta ? frame_scales(details, *coarse) : std::vector<Scalar>{};
     const auto components = [&](const std::vector<std::array<DetailScalar, 3>>& values) {
       for (int c = 0; c < 3; ++c) {
         std::vector<DetailScalar> column(corrected);
         for (std::size_t j = 0; j < corrected; ++j) column[j] = values[j][std::size_t(c)];
-        scalars(column, correction_step ? encoding.correction_step : encoding.beta_step);
+        scalars(column, correction_step ? encoding.correction_step : encoding.beta_step,
+                relative_beta ? &scales : nullptr);
       }
     };
     components(details.correction);
@@ -585,11 +625,16 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
   std::uint8_t flags = 0;
   std::uint64_t n = 0;
   const std::uint8_t known = kFlagLossless | kFlagTilde | kFlagCorrections |
-                             (grouped ? kFlagNearestRanks | kFlagCorrectionStep : 0);
+                             (grouped ? kFlagNearestRanks | kFlagCorrectionStep | kFlagRelativeBeta
+                                      : 0);
   if (!in.Decode(&flags) || (flags & ~known) != 0 || !draco::DecodeVarint(&n, &in)) {
     throw InvalidInput("detail payload: corrupted or truncated header");
   }
   const bool nearest = (flags & kFlagNearestRanks) != 0;
+  const bool relative_beta = (flags & kFlagRelativeBeta) != 0;
+  if (relative_beta && (!nearest || (flags & kFlagLossless) != 0)) {
+    throw InvalidInput("detail payload: corrupted header (relative beta without nearest ranks)");
+  }
   if (nearest && (coarse == nullptr || coarse->size() != coarse_points)) {
     throw InvalidInput("detail payload: ranks among nearest points need the coarser level");
   }
@@ -706,7 +751,7 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
   }
 
   const auto scalars_of = [&](std::vector<DetailScalar>& values, std::size_t count, Scalar step,
-                              const char* what) {
+                              const char* what, const std::vector<Scalar>* scale = nullptr) {
     const std::vector<std::uint32_t> a = read_stream(in, count);
     values.resize(count);
     if (lossless) {
@@ -719,7 +764,8 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
       }
     } else {
       for (std::size_t i = 0; i < count; ++i) {
-        values[i] = static_cast<DetailScalar>(Scalar(unzigzag(a[i])) * step);
+        values[i] =
+            static_cast<DetailScalar>(Scalar(unzigzag(a[i])) * step / (scale ? (*scale)[i] : 1));
       }
     }
     for (std::size_t i = 0; i < count; ++i) {
@@ -729,12 +775,15 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
       }
     }
   };
-  const auto scalars = [&](std::vector<DetailScalar>& values, Scalar step, const char* what) {
-    scalars_of(values, n, step, what);
+  const auto scalars = [&](std::vector<DetailScalar>& values, Scalar step, const char* what,
+                           const std::vector<Scalar>* scale = nullptr) {
+    scalars_of(values, n, step, what, scale);
   };
-  scalars(out.beta1, beta_step, "beta1");
+  const std::vector<Scalar> spans =
+      relative_beta ? triangle_spans(out, *coarse) : std::vector<Scalar>{};
+  scalars(out.beta1, beta_step, "beta1", relative_beta ? &spans : nullptr);
   measured(sizes.beta1);
-  scalars(out.beta2, beta_step, "beta2");
+  scalars(out.beta2, beta_step, "beta2", relative_beta ? &spans : nullptr);
   measured(sizes.beta2);
   scalars(out.delta, delta_step, "delta");
   measured(sizes.delta);
@@ -753,11 +802,14 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
       if (at >= n) throw InvalidInput("detail payload: corrected index beyond the level");
       out.corrected[j] = static_cast<Index>(at);
     }
+    const std::vector<Scalar> scales =
+        relative_beta ? frame_scales(out, *coarse) : std::vector<Scalar>{};
     const auto components = [&](std::vector<std::array<DetailScalar, 3>>& values) {
       values.resize(corrected);
       std::vector<DetailScalar> column;
       for (int c = 0; c < 3; ++c) {
-        scalars_of(column, corrected, correction_step, "correction");
+        scalars_of(column, corrected, correction_step, "correction",
+                   relative_beta ? &scales : nullptr);
         for (std::size_t j = 0; j < corrected; ++j) values[j][std::size_t(c)] = column[j];
       }
     };

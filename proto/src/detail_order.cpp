@@ -76,33 +76,6 @@ PointSet reordered(const PointSet& points, const std::vector<Index>& new_index) 
   return out;
 }
 
-std::size_t drop_unneeded_delta_tilde(DetailLevel& details, const PointSet& coarse,
-                                      const std::vector<Vec3>& expected,
-                                      const Hierarchy& synthesis, Scalar tolerance) {
-  if (!details.has_delta_tilde()) return 0;
-  if (expected.size() != details.size()) {
-    throw InvalidInput("drop_unneeded_delta_tilde: expected positions of another level size");
-  }
-  Hierarchy step;
-  step.scaling = synthesis.scaling;
-  step.mls = synthesis.mls;
-  step.normal_k = synthesis.normal_k;
-  step.base = coarse;
-  step.details.resize(2);
-  step.details[1] = details;
-  std::fill(step.details[1].delta_tilde.begin(), step.details[1].delta_tilde.end(), 0.0f);
-  const std::vector<PointSet> from_r = synthesize_levels(step, 0, step.base, {}, 1);
-  std::size_t kept = 0;
-  for (std::size_t i = 0; i < details.size(); ++i) {
-    if ((from_r.front().positions[i] - expected[i]).norm() <= tolerance) {
-      details.delta_tilde[i] = 0;
-    } else {
-      ++kept;
-    }
-  }
-  return kept;
-}
-
 namespace {
 
 Scalar max_coordinate_error(const Vec3& a, const Vec3& b) { return (a - b).cwiseAbs().maxCoeff(); }
@@ -112,6 +85,50 @@ struct Replayed {
   DetailLevel decoded;
   PointSet level;
 };
+
+}  // namespace
+
+namespace {
+
+// Moves each tuple so that synthesis on `surface` (the client's coarser level) lands at its
+// target: beta by the tangential miss (r moves q along the surface about one to one), quantized
+// on the payload's grid (relative_beta: a length step over the triangle's span), then delta by
+// the miss along n(q) with beta fixed. What is left is the quantization of delta and beta.
+void fit_to_client(DetailLevel& d, const MlsSurface& surface, const std::vector<Vec3>& target,
+                   const LevelSynthesisOptions& options, Scalar beta_step) {
+  const std::vector<Vec3>& coarse = surface.points().positions;
+  const std::size_t n = d.size();
+  const LevelSynthesis first = synthesize_level(surface, d, options);
+  for (std::size_t i = 0; i < n; ++i) {
+    const auto& t = d.triangles[i];
+    const Vec3 normal = surface.frame(first.base_points[i]).normal;
+    const auto tangent = [&](const Vec3& v) { return Vec3(v - normal * normal.dot(v)); };
+    const Vec3 miss = tangent(target[i] - first.points.positions[i]);
+    const Vec3 e1 = coarse[t[1]] - coarse[t[0]], e2 = coarse[t[2]] - coarse[t[0]];
+    const Vec3 a = tangent(e1), b = tangent(e2);
+    const Scalar aa = a.dot(a), ab = a.dot(b), bb = b.dot(b);
+    const Scalar det = aa * bb - ab * ab;
+    Scalar b1 = d.beta1[i], b2 = d.beta2[i];
+    if (det > 1e-12 * aa * bb && std::isfinite(det) && miss.allFinite()) {
+      b1 += (bb * a.dot(miss) - ab * b.dot(miss)) / det;
+      b2 += (aa * b.dot(miss) - ab * a.dot(miss)) / det;
+    }
+    Scalar span = e1.norm() + e2.norm();
+    if (!(span > 0) || !std::isfinite(span)) span = 1;
+    d.beta1[i] = DetailScalar(std::round(b1 * span / beta_step) * beta_step / span);
+    d.beta2[i] = DetailScalar(std::round(b2 * span / beta_step) * beta_step / span);
+  }
+  const LevelSynthesis second = synthesize_level(surface, d, options);
+  for (std::size_t i = 0; i < n; ++i) {
+    const auto& t = d.triangles[i];
+    const Vec3& q = second.base_points[i];
+    const Vec3 normal = surface.frame(q).normal;
+    const Scalar k = options.band_factor *
+                     detail_scale(coarse[t[0]], coarse[t[1]], coarse[t[2]], options.scaling);
+    const Scalar delta = normal.dot(target[i] - q) / k;
+    if (k != 0 && std::isfinite(delta) && q.allFinite()) d.delta[i] = DetailScalar(delta);
+  }
+}
 
 }  // namespace
 
@@ -128,6 +145,21 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
   // Points within this share of the bound are left alone; the rest are corrected to well within.
   constexpr Scalar kKeep = 0.9;
   constexpr Scalar kCorrectedShare = 0.25;
+  // r within beta_step / 2 and p within |f| delta_step / 2 of where the fit put them: together
+  // within 0.71 of the bound, the rest of kKeep for what the fit leaves.
+  encoding.lossless = false;
+  encoding.relative_beta = true;
+  encoding.beta_step = bound;
+  Scalar scale2 = 0;
+  for (const auto& t : details.triangles) {
+    const Scalar k = detail_scale(client_coarse.positions[t[0]], client_coarse.positions[t[1]],
+                                  client_coarse.positions[t[2]], synthesis.scaling);
+    scale2 += k * k;
+  }
+  const Scalar scale = n > 0 && scale2 > 0 ? std::sqrt(scale2 / Scalar(n)) : Scalar(1);
+  encoding.delta_step = bound / (scale * std::max(std::abs(factor), Scalar(1e-6)));
+  encoding.tilde_step = encoding.delta_step * kTildeStepFactor;
+
   const auto replay = [&](const DetailLevel& d) {
     Replayed r;
     r.payload = encode_details(d, encoding, nullptr, &client_coarse);
@@ -138,7 +170,7 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
   const auto misses = [&](const Replayed& r) {
     std::vector<Index> out;
     for (std::size_t i = 0; i < n; ++i) {
-      if (max_coordinate_error(r.level.positions[i], target[i]) > kKeep * bound) {
+      if (!(max_coordinate_error(r.level.positions[i], target[i]) <= kKeep * bound)) {
         out.push_back(static_cast<Index>(i));
       }
     }
@@ -148,21 +180,28 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
   BoundedDetails out;
   DetailLevel d = details;
   const bool exact = options.variant == SynthesisVariant::kExact;
-  Replayed r;
-  std::vector<Index> missed;
-  if (exact && d.has_delta_tilde()) {
-    // delta_tilde only seeds Eq. 15: send it where the crossing from r is not the right one.
-    std::fill(d.delta_tilde.begin(), d.delta_tilde.end(), 0.0f);
-    r = replay(d);
-    missed = misses(r);
+  // delta_tilde only seeds Eq. 15 (exact variant): none, except where the crossing from r is not
+  // the right one.
+  if (exact && d.has_delta_tilde()) std::fill(d.delta_tilde.begin(), d.delta_tilde.end(), 0.0f);
+  {
+    const MlsSurface surface(client_coarse, synthesis.mls);
+    LevelSynthesisOptions lo;
+    lo.variant = options.variant;
+    lo.band_factor = factor;
+    lo.scaling = synthesis.scaling;
+    lo.normal_k = synthesis.normal_k;
+    if (factor != 0 && std::isfinite(factor)) {
+      fit_to_client(d, surface, target, lo, encoding.beta_step);
+    }
+  }
+  Replayed r = replay(d);
+  std::vector<Index> missed = misses(r);
+  if (exact && d.has_delta_tilde() && !missed.empty()) {
     for (const Index i : missed) d.delta_tilde[i] = details.delta_tilde[i];
     out.tilde_kept = missed.size();
-    if (!missed.empty()) r = replay(d);
-  } else {
     r = replay(d);
+    missed = misses(r);
   }
-  if (!d.has_delta_tilde()) encoding.with_delta_tilde = false;
-  missed = misses(r);
 
   // Corrections: every point already corrected and every one still missing, c = F^-1 (target -
   // p') / f with p' the point without its correction.
@@ -173,8 +212,6 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
   if (!corrected.empty() && factor != 0 && std::isfinite(factor)) {
     const auto& coarse = client_coarse.positions;
     std::vector<std::array<DetailScalar, 3>> values(corrected.size());
-    Scalar largest_frame = 0;
-    std::vector<Vec3> wanted(corrected.size());
     for (std::size_t j = 0; j < corrected.size(); ++j) {
       const Index i = corrected[j];
       const auto& t = d.triangles[i];
@@ -185,19 +222,16 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
         const auto& c = r.decoded.correction[std::size_t(it - had.begin())];
         without -= factor * (frame * Vec3(Scalar(c[0]), Scalar(c[1]), Scalar(c[2])));
       }
-      wanted[j] = frame.inverse() * ((target[i] - without) / factor);
-      largest_frame = std::max(largest_frame, frame.colwise().norm().maxCoeff());
+      const Vec3 wanted = frame.inverse() * ((target[i] - without) / factor);
+      for (int c = 0; c < 3; ++c) values[j][std::size_t(c)] = DetailScalar(wanted[c]);
     }
-    // A component off by step / 2 moves the point by up to |f| |F| sqrt(3) / 2.
-    encoding.correction_step =
-        kCorrectedShare * bound / (std::abs(factor) * std::max(largest_frame, Scalar(1e-300)));
-    for (std::size_t j = 0; j < corrected.size(); ++j) {
-      for (int c = 0; c < 3; ++c) values[j][std::size_t(c)] = DetailScalar(wanted[j][c]);
-    }
+    // relative_beta: components in lengths of correction_step, each off by at most half of it,
+    // the point by sqrt(3) / 2 |f| correction_step.
+    encoding.correction_step = kCorrectedShare * bound / std::abs(factor);
     d.corrected = corrected;
     d.correction = values;
     // The fast variant's corrections travel with delta_tilde; an exact stream does not use them.
-    if (encoding.with_delta_tilde) d.fast_correction = values;
+    if (encoding.with_delta_tilde && d.has_delta_tilde()) d.fast_correction = values;
     else d.fast_correction.clear();
     out.corrections_added = corrected.size() - had.size();
     r = replay(d);
@@ -205,7 +239,8 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
   out.payload = std::move(r.payload);
   out.client_level = std::move(r.level);
   for (std::size_t i = 0; i < n; ++i) {
-    out.max_error = std::max(out.max_error, max_coordinate_error(out.client_level.positions[i], target[i]));
+    out.max_error =
+        std::max(out.max_error, max_coordinate_error(out.client_level.positions[i], target[i]));
   }
   return out;
 }

@@ -203,6 +203,12 @@ struct DetailExtraction {
   DetailOutcomeCounts counts;
 };
 
+/// The factor the stored delta is divided by at analysis and multiplied by at synthesis (Section 5,
+/// step 4): 1, the area of T, or its square root (kLength). The area is floored at
+/// (1e-6 * longest edge)^2 so that a sliver never divides by zero; a triangle collapsed to a
+/// point gives 1. The same function of the vertices on both sides keeps reconstruction exact.
+Scalar detail_scale(const Vec3& p0, const Vec3& p1, const Vec3& p2, DetailScaling scaling);
+
 /// D^l = P^l (-) P^{l-1}. `coarse` is S_{P^{l-1}}; `fine` the points of P^l. Parallel, and the
 /// result is identical for any thread count.
 DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface& coarse,

@@ -76,6 +76,9 @@ struct DetailEncoding {
   /// Step of the corrections' components (units of the base triangle's mean edge); 0: beta_step.
   /// Written only in MPD3 payloads (grouped by t0); MPD2 always uses beta_step.
   Scalar correction_step = 0;
+  /// MPD3 with the coarser level given: beta_step is a length, each point's beta step that
+  /// divided by |p_t1 - p_t0| + |p_t2 - p_t0| (r within beta_step / 2 on any triangle).
+  bool relative_beta = false;
   /// Send delta_tilde (the fast variant needs it; the exact one starts Eq. 15's intersection
   /// from it, so lossless streams send it whenever it is stored).
   bool with_delta_tilde = false;

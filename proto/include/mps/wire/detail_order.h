@@ -30,15 +30,6 @@ GroupedDetails group_by_t0(const DetailLevel& details, const std::vector<Index>&
 /// `points` in a new order: out[new_index[i]] = points[i] (normals too).
 PointSet reordered(const PointSet& points, const std::vector<Index>& new_index);
 
-/// Zeroes delta_tilde wherever it is not needed (exact variant): where exact synthesis on
-/// `coarse`, Eq. 15 started at r instead of at delta_tilde, still lands within `tolerance` of
-/// `expected` (the level as synthesized with delta_tilde, in the details' order). A zero
-/// delta_tilde costs a fraction of a bit (encode_details). `synthesis` gives the MLS options,
-/// scaling and normal k. Returns how many points keep theirs.
-std::size_t drop_unneeded_delta_tilde(DetailLevel& details, const PointSet& coarse,
-                                      const std::vector<Vec3>& expected,
-                                      const Hierarchy& synthesis, Scalar tolerance);
-
 /// What encode_bounded_details made.
 struct BoundedDetails {
   std::string payload;    ///< MPD3, t1 and t2 as ranks among the client's nearest coarse points
