@@ -141,10 +141,44 @@ constexpr std::uint8_t kFlagCorrections = 4;
 constexpr std::uint8_t kFlagNearestRanks = 8;
 /// MPD3 only: the corrections' components have a step of their own (a double after the others).
 constexpr std::uint8_t kFlagCorrectionStep = 16;
-/// MPD3 with kFlagNearestRanks only: beta_step is a length, and point i's beta1 and beta2 travel
-/// as round(beta * l_i / beta_step), l_i = |p_t1 - p_t0| + |p_t2 - p_t0| in the coarser level (1
-/// where that is 0): r is then within beta_step / 2 of its place whatever the triangle's size.
+/// MPD3 with kFlagNearestRanks only: beta_step is a length g, and point i's beta1 and beta2
+/// travel as the coordinates (a, b) of r - p_t0 on a square grid of side g in the plane of its
+/// triangle (TangentGrid), so that r is within g / sqrt(2) of its place whatever the triangle's
+/// size and shape. The corrections' components then travel in lengths of correction_step.
 constexpr std::uint8_t kFlagRelativeBeta = 32;
+
+// The grid of kFlagRelativeBeta on triangle (p0, p1, p2), computed alike by both sides from the
+// coarser level as the decoder holds it: u along p1 - p0, v = n_T x u, r - p0 = g (a u + b v),
+// and beta from r - p0 = beta1 e1 + beta2 e2. A degenerate triangle (no n_T) takes
+// a = beta1 l / g, b = beta2 l / g instead, l = |e1| + |e2| (1 when 0).
+struct TangentGrid {
+  Vec3 e1, e2, u, v;
+  Scalar span = 1;
+  bool plane = false;
+  TangentGrid(const Vec3& p0, const Vec3& p1, const Vec3& p2) : e1(p1 - p0), e2(p2 - p0) {
+    const Scalar l1 = e1.norm(), l2 = e2.norm();
+    span = l1 + l2 > 0 && std::isfinite(l1 + l2) ? l1 + l2 : Scalar(1);
+    const Vec3 c = e1.cross(e2);
+    const Scalar cn = c.norm();
+    plane = l1 > 0 && l2 > 0 && cn > 1e-9 * l1 * l2 && std::isfinite(cn);
+    if (plane) {
+      u = e1 / l1;
+      v = (c / cn).cross(u);
+    }
+  }
+  std::array<Scalar, 2> coordinates(Scalar beta1, Scalar beta2, Scalar g) const {
+    if (!plane) return {beta1 * span / g, beta2 * span / g};
+    const Vec3 d = beta1 * e1 + beta2 * e2;
+    return {d.dot(u) / g, d.dot(v) / g};
+  }
+  std::array<Scalar, 2> betas(Scalar a, Scalar b, Scalar g) const {
+    if (!plane) return {a * g / span, b * g / span};
+    const Vec3 d = g * (a * u + b * v);
+    const Scalar aa = e1.dot(e1), ab = e1.dot(e2), bb = e2.dot(e2);
+    const Scalar det = aa * bb - ab * ab;
+    return {(bb * e1.dot(d) - ab * e2.dot(d)) / det, (aa * e2.dot(d) - ab * e1.dot(d)) / det};
+  }
+};
 
 // The scale of each corrected point's frame (correction_frame: the mean edge), for
 // kFlagRelativeBeta's corrections, which travel in lengths of correction_step.
@@ -161,17 +195,6 @@ std::vector<Scalar> frame_scales(const DetailLevel& details, const PointSet& coa
   return out;
 }
 
-// l_i of kFlagRelativeBeta.
-std::vector<Scalar> triangle_spans(const DetailLevel& details, const PointSet& coarse) {
-  std::vector<Scalar> out(details.size());
-  for (std::size_t i = 0; i < details.size(); ++i) {
-    const auto& t = details.triangles[i];
-    const Vec3& p0 = coarse.positions[t[0]];
-    const Scalar l = (coarse.positions[t[1]] - p0).norm() + (coarse.positions[t[2]] - p0).norm();
-    out[i] = l > 0 && std::isfinite(l) ? l : Scalar(1);
-  }
-  return out;
-}
 
 std::uint32_t zigzag(std::int64_t v) {
   return static_cast<std::uint32_t>((static_cast<std::uint64_t>(v) << 1) ^
@@ -568,12 +591,32 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     write_stream(a, out);
     if (encoding.lossless) write_stream(b, out);
   };
-  const std::vector<Scalar> spans =
-      relative_beta ? triangle_spans(details, *coarse) : std::vector<Scalar>{};
-  scalars(details.beta1, encoding.beta_step, relative_beta ? &spans : nullptr);
-  measured(sizes.beta1);
-  scalars(details.beta2, encoding.beta_step, relative_beta ? &spans : nullptr);
-  measured(sizes.beta2);
+  if (relative_beta) {
+    std::array<std::vector<std::uint32_t>, 2> grid;
+    for (auto& g : grid) g.resize(n);
+    for (std::size_t i = 0; i < n; ++i) {
+      const auto& t = details.triangles[i];
+      const TangentGrid tangent(coarse->positions[t[0]], coarse->positions[t[1]],
+                                coarse->positions[t[2]]);
+      const auto ab = tangent.coordinates(details.beta1[i], details.beta2[i], encoding.beta_step);
+      for (int k = 0; k < 2; ++k) {
+        const Scalar q = std::round(ab[std::size_t(k)]);
+        if (!(std::abs(q) < Scalar(1 << 30))) {
+          throw InvalidInput("encode_details: quantization step too small for the values");
+        }
+        grid[std::size_t(k)][i] = zigzag(static_cast<std::int64_t>(q));
+      }
+    }
+    write_stream(grid[0], out);
+    measured(sizes.beta1);
+    write_stream(grid[1], out);
+    measured(sizes.beta2);
+  } else {
+    scalars(details.beta1, encoding.beta_step);
+    measured(sizes.beta1);
+    scalars(details.beta2, encoding.beta_step);
+    measured(sizes.beta2);
+  }
   scalars(details.delta, encoding.delta_step);
   measured(sizes.delta);
   if (tilde) scalars(details.delta_tilde, encoding.tilde_step);
@@ -779,11 +822,29 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
                            const std::vector<Scalar>* scale = nullptr) {
     scalars_of(values, n, step, what, scale);
   };
-  const std::vector<Scalar> spans =
-      relative_beta ? triangle_spans(out, *coarse) : std::vector<Scalar>{};
-  scalars(out.beta1, beta_step, "beta1", relative_beta ? &spans : nullptr);
-  measured(sizes.beta1);
-  scalars(out.beta2, beta_step, "beta2", relative_beta ? &spans : nullptr);
+  if (relative_beta) {
+    const std::vector<std::uint32_t> a = read_stream(in, n);
+    measured(sizes.beta1);
+    const std::vector<std::uint32_t> b = read_stream(in, n);
+    out.beta1.resize(n);
+    out.beta2.resize(n);
+    for (std::size_t i = 0; i < n; ++i) {
+      const auto& t = out.triangles[i];
+      const TangentGrid tangent(coarse->positions[t[0]], coarse->positions[t[1]],
+                                coarse->positions[t[2]]);
+      const auto betas =
+          tangent.betas(Scalar(unzigzag(a[i])), Scalar(unzigzag(b[i])), beta_step);
+      out.beta1[i] = static_cast<DetailScalar>(betas[0]);
+      out.beta2[i] = static_cast<DetailScalar>(betas[1]);
+      if (!std::isfinite(out.beta1[i]) || !std::isfinite(out.beta2[i])) {
+        throw InvalidInput("detail payload: non-finite beta at point " + std::to_string(i));
+      }
+    }
+  } else {
+    scalars(out.beta1, beta_step, "beta1");
+    measured(sizes.beta1);
+    scalars(out.beta2, beta_step, "beta2");
+  }
   measured(sizes.beta2);
   scalars(out.delta, delta_step, "delta");
   measured(sizes.delta);

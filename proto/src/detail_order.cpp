@@ -1,14 +1,17 @@
 #include "mps/wire/detail_order.h"
 
+#include <Eigen/Geometry>
 #include <Eigen/LU>
 
 #include <algorithm>
 #include <cmath>
 #include <iterator>
+#include <limits>
 #include <numeric>
 #include <string>
 
 #include "mps/error.h"
+#include "mps/knn.h"
 #include "mps/synthesis.h"
 #include "mps/wire/assembler.h"
 
@@ -95,7 +98,7 @@ namespace {
 // on the payload's grid (relative_beta: a length step over the triangle's span), then delta by
 // the miss along n(q) with beta fixed. What is left is the quantization of delta and beta.
 void fit_to_client(DetailLevel& d, const MlsSurface& surface, const std::vector<Vec3>& target,
-                   const LevelSynthesisOptions& options, Scalar beta_step) {
+                   const LevelSynthesisOptions& options, const DetailEncoding& encoding) {
   const std::vector<Vec3>& coarse = surface.points().positions;
   const std::size_t n = d.size();
   const LevelSynthesis first = synthesize_level(surface, d, options);
@@ -113,11 +116,15 @@ void fit_to_client(DetailLevel& d, const MlsSurface& surface, const std::vector<
       b1 += (bb * a.dot(miss) - ab * b.dot(miss)) / det;
       b2 += (aa * b.dot(miss) - ab * a.dot(miss)) / det;
     }
-    Scalar span = e1.norm() + e2.norm();
-    if (!(span > 0) || !std::isfinite(span)) span = 1;
-    d.beta1[i] = DetailScalar(std::round(b1 * span / beta_step) * beta_step / span);
-    d.beta2[i] = DetailScalar(std::round(b2 * span / beta_step) * beta_step / span);
+    d.beta1[i] = DetailScalar(b1);
+    d.beta2[i] = DetailScalar(b2);
   }
+  // beta as the client will decode it.
+  const PointSet& coarse_points = surface.points();
+  const DetailLevel decoded = decode_details(encode_details(d, encoding, nullptr, &coarse_points),
+                                             coarse_points.size(), nullptr, &coarse_points);
+  d.beta1 = decoded.beta1;
+  d.beta2 = decoded.beta2;
   const LevelSynthesis second = synthesize_level(surface, d, options);
   for (std::size_t i = 0; i < n; ++i) {
     const auto& t = d.triangles[i];
@@ -127,6 +134,57 @@ void fit_to_client(DetailLevel& d, const MlsSurface& surface, const std::vector<
                      detail_scale(coarse[t[0]], coarse[t[1]], coarse[t[2]], options.scaling);
     const Scalar delta = normal.dot(target[i] - q) / k;
     if (k != 0 && std::isfinite(delta) && q.allFinite()) d.delta[i] = DetailScalar(delta);
+  }
+}
+
+// The client needs r, not the triangle the analysis chose: each point gets the triangle of its
+// t0 and t0's two nearest coarse points (rank 1 in both of the payload's candidate lists, so t1
+// and t2 cost almost nothing), r expressed in it, where that triangle is well shaped and faces
+// along the surface; the original one elsewhere.
+void canonical_triangles(DetailLevel& d, const MlsSurface& surface) {
+  const std::vector<Vec3>& coarse = surface.points().positions;
+  const KnnIndex& index = surface.index();
+  constexpr std::size_t kNearest = 16;  // as the payload's candidate lists
+  std::vector<Index> found;
+  std::vector<Scalar> distances;
+  Index t0 = std::numeric_limits<Index>::max();
+  Index c1 = 0, c2 = 0;
+  bool usable = false;
+  for (std::size_t i = 0; i < d.size(); ++i) {
+    auto& t = d.triangles[i];
+    if (t[0] != t0) {
+      t0 = t[0];
+      index.knn(coarse[t0], kNearest + 1, found, distances);
+      std::vector<Index> around;
+      for (Index c : found) {
+        if (c != t0 && around.size() < kNearest) around.push_back(c);
+      }
+      usable = around.size() >= 2;
+      if (usable) {
+        c1 = around[0];
+        const Vec3 mid = 0.5 * (coarse[t0] + coarse[c1]);
+        Scalar best = std::numeric_limits<Scalar>::infinity();
+        for (std::size_t k = 1; k < around.size(); ++k) {
+          const Scalar dist = (coarse[around[k]] - mid).squaredNorm();
+          if (dist < best || (dist == best && around[k] < c2)) best = dist, c2 = around[k];
+        }
+        const Vec3 e1 = coarse[c1] - coarse[t0], e2 = coarse[c2] - coarse[t0];
+        const Vec3 cross = e1.cross(e2);
+        const Vec3 normal = surface.frame(coarse[t0]).normal;
+        usable = cross.norm() > 0.3 * e1.norm() * e2.norm() &&
+                 std::abs(cross.normalized().dot(normal)) > 0.7;
+      }
+    }
+    if (!usable || (t[1] == c1 && t[2] == c2)) continue;
+    const Vec3& p0 = coarse[t[0]];
+    const Vec3 r = (1 - Scalar(d.beta1[i]) - Scalar(d.beta2[i])) * p0 +
+                   Scalar(d.beta1[i]) * coarse[t[1]] + Scalar(d.beta2[i]) * coarse[t[2]];
+    const Vec3 a = coarse[c1] - p0, b = coarse[c2] - p0, v = r - p0;
+    const Scalar aa = a.dot(a), ab = a.dot(b), bb = b.dot(b), det = aa * bb - ab * ab;
+    d.beta1[i] = DetailScalar((bb * a.dot(v) - ab * b.dot(v)) / det);
+    d.beta2[i] = DetailScalar((aa * b.dot(v) - ab * a.dot(v)) / det);
+    t[1] = c1;
+    t[2] = c2;
   }
 }
 
@@ -145,11 +203,13 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
   // Points within this share of the bound are left alone; the rest are corrected to well within.
   constexpr Scalar kKeep = 0.9;
   constexpr Scalar kCorrectedShare = 0.25;
-  // r within beta_step / 2 and p within |f| delta_step / 2 of where the fit put them: together
-  // within 0.71 of the bound, the rest of kKeep for what the fit leaves.
+  constexpr Scalar kTangentStep = 1.0;
+  constexpr Scalar kNormalStep = 1.0;
+  // r within beta_step / sqrt(2) (a square grid) and p within |f| delta_step / 2 of where the fit
+  // put them; the few points that miss kKeep of the bound get corrections.
   encoding.lossless = false;
   encoding.relative_beta = true;
-  encoding.beta_step = bound;
+  encoding.beta_step = kTangentStep * bound;
   Scalar scale2 = 0;
   for (const auto& t : details.triangles) {
     const Scalar k = detail_scale(client_coarse.positions[t[0]], client_coarse.positions[t[1]],
@@ -157,7 +217,7 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
     scale2 += k * k;
   }
   const Scalar scale = n > 0 && scale2 > 0 ? std::sqrt(scale2 / Scalar(n)) : Scalar(1);
-  encoding.delta_step = bound / (scale * std::max(std::abs(factor), Scalar(1e-6)));
+  encoding.delta_step = kNormalStep * bound / (scale * std::max(std::abs(factor), Scalar(1e-6)));
   encoding.tilde_step = encoding.delta_step * kTildeStepFactor;
 
   const auto replay = [&](const DetailLevel& d) {
@@ -191,7 +251,8 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
     lo.scaling = synthesis.scaling;
     lo.normal_k = synthesis.normal_k;
     if (factor != 0 && std::isfinite(factor)) {
-      fit_to_client(d, surface, target, lo, encoding.beta_step);
+      canonical_triangles(d, surface);
+      fit_to_client(d, surface, target, lo, encoding);
     }
   }
   Replayed r = replay(d);
