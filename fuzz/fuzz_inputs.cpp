@@ -1,5 +1,6 @@
 // Fuzz entry point for everything that decodes bytes from outside: the point-set readers (PLY,
-// OBJ, OFF, XYZ, Draco) and the wire decoders (Draco and raw point payloads, detail payloads).
+// OBJ, OFF, XYZ, Draco) and the wire decoders (Draco and raw point payloads, detail payloads, MPD2
+// and MPD3, the latter also against a fixed coarser level for its nearest ranks).
 // The first byte picks the decoder; the rest is the payload. The raw decoder shares Draco's case
 // (so the corpus keeps its mapping): its point count, from a chunk, is the payload's first 8
 // bytes, and that byte's low bits pick the precision and the normals. A decoder may only return or throw
@@ -28,6 +29,21 @@ void decode_raw(std::string_view bytes, std::uint8_t selector) {
   }
 }
 
+// The coarser level MPD3 payloads with nearest ranks are decoded against: 1,000 points on a
+// wavy 40 x 25 grid (fuzz/corpus/wire_details_mpd3 was encoded against it).
+const mps::PointSet& fuzz_coarse_level() {
+  static const mps::PointSet level = [] {
+    mps::PointSet p;
+    for (int y = 0; y < 25; ++y) {
+      for (int x = 0; x < 40; ++x) {
+        p.positions.emplace_back(0.1 * x, 0.1 * y, 0.02 * ((x * 7 + y * 3) % 5));
+      }
+    }
+    return p;
+  }();
+  return level;
+}
+
 }  // namespace
 
 extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
@@ -44,7 +60,13 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
         decode_raw(bytes, data[0]);
         mps::wire::decode_points(bytes);
         break;
-      case 6: mps::wire::decode_details(bytes, 1000); break;
+      case 6:
+        try {
+          mps::wire::decode_details(bytes, 1000);
+        } catch (const mps::InvalidInput&) {
+        }
+        mps::wire::decode_details(bytes, 1000, nullptr, &fuzz_coarse_level());
+        break;
     }
   } catch (const mps::InvalidInput&) {
     // The expected answer to a malformed input.

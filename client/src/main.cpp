@@ -107,8 +107,10 @@ int main(int argc, char** argv) {
     c->add_option("--scale", t.scale, "band factors f0,f1,... for this transfer")
         ->delimiter(',');
     c->add_flag("--any-order", t.any_order,
-                "points mode: let each level's points arrive in any order (Draco's kd-tree "
-                "encoding, about 40 % fewer bytes when quantized); files then hold that order");
+                "let each level's points arrive in any order (points mode: Draco's kd-tree "
+                "encoding, about 40 % fewer bytes when quantized; quantized details mode: tuples "
+                "grouped by base vertex, in closed loop, about half the bytes); files then hold "
+                "that order");
     c->add_flag("--spacing-bits", t.spacing_bits,
                 "points mode: coarser levels get fewer position bits, the same error relative "
                 "to their point spacing as the finest level (--bits)");

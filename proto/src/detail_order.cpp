@@ -203,8 +203,10 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
   // Points within this share of the bound are left alone; the rest are corrected to well within.
   constexpr Scalar kKeep = 0.9;
   constexpr Scalar kCorrectedShare = 0.25;
-  constexpr Scalar kTangentStep = 1.0;
-  constexpr Scalar kNormalStep = 1.0;
+  // Steps in units of the bound, the cheapest on the bumpy sphere at 11 and 14 bits (1.0 / 1.0:
+  // 1.50x; 1.25 / 1.25: 1.43-1.45x; 1.5 / 1.25: 1.43-1.46x with three times the corrections).
+  constexpr Scalar kTangentStep = 1.25;
+  constexpr Scalar kNormalStep = 1.25;
   // r within beta_step / sqrt(2) (a square grid) and p within |f| delta_step / 2 of where the fit
   // put them; the few points that miss kKeep of the bound get corrections.
   encoding.lossless = false;
@@ -252,6 +254,8 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
     lo.normal_k = synthesis.normal_k;
     if (factor != 0 && std::isfinite(factor)) {
       canonical_triangles(d, surface);
+      // Twice: the second pass starts where the first left the points that moved far.
+      fit_to_client(d, surface, target, lo, encoding);
       fit_to_client(d, surface, target, lo, encoding);
     }
   }

@@ -92,7 +92,7 @@ DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
 // corrections.
 constexpr Scalar kGroupedStepShare = 0.5;
 // Position bits of the base level beyond its spacing bits.
-constexpr int kGroupedBaseExtraBits = 2;
+constexpr int kGroupedBaseExtraBits = 1;
 
 int spacing_bits(const Model& model, const StreamPlan& plan, int level) {
   const double ratio =

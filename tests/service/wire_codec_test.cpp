@@ -2,11 +2,14 @@
 
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <random>
 
 #include "mps/error.h"
+#include "mps/knn.h"
+#include "mps/synthesis.h"
 #include "mps/wire/assembler.h"
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
@@ -229,6 +232,151 @@ TEST(WireCodec, TruncatedAndCorruptedDetailPayloadsRaiseInvalidInput) {
       }
     }
   }
+}
+
+// MPD3: tuples grouped by t0 (t0 as counts), t1 and t2 as ranks among the coarser level's nearest
+// points, r on a square grid of the triangle's plane, corrections with a step of their own.
+struct GroupedCase {
+  PointSet coarse;
+  DetailLevel details;
+};
+
+GroupedCase grouped_case(std::size_t n, std::uint64_t seed) {
+  GroupedCase c;
+  c.coarse = test::sphere(400, 1.0, Vec3(0.2, 0.1, -0.3));
+  std::mt19937_64 rng(seed);
+  std::uniform_int_distribution<Index> index(0, Index(c.coarse.size() - 1));
+  std::uniform_real_distribution<float> beta(-0.3f, 1.1f);
+  std::normal_distribution<float> delta(0, 0.01f);
+  for (std::size_t i = 0; i < n; ++i) {
+    // t1 and t2 mostly near t0 (ranks), now and then anywhere (escapes).
+    const Index t0 = index(rng);
+    std::vector<Index> near;
+    std::vector<Scalar> d2;
+    KnnIndex(c.coarse.positions).knn(c.coarse.positions[t0], 6, near, d2);
+    const Index t1 = i % 7 == 3 ? index(rng) : near[1 + i % 3];
+    const Index t2 = i % 11 == 5 ? index(rng) : near[2 + i % 4];
+    c.details.triangles.push_back({t0, t1, t2});
+    c.details.beta1.push_back(beta(rng));
+    c.details.beta2.push_back(beta(rng));
+    c.details.delta.push_back(delta(rng));
+    c.details.delta_tilde.push_back(i % 4 == 0 ? delta(rng) : 0.0f);
+  }
+  std::vector<std::size_t> order(n);
+  for (std::size_t i = 0; i < n; ++i) order[i] = i;
+  std::stable_sort(order.begin(), order.end(), [&](std::size_t a, std::size_t b) {
+    return c.details.triangles[a][0] < c.details.triangles[b][0];
+  });
+  DetailLevel sorted;
+  for (std::size_t i : order) {
+    sorted.triangles.push_back(c.details.triangles[i]);
+    sorted.beta1.push_back(c.details.beta1[i]);
+    sorted.beta2.push_back(c.details.beta2[i]);
+    sorted.delta.push_back(c.details.delta[i]);
+    sorted.delta_tilde.push_back(c.details.delta_tilde[i]);
+  }
+  for (Index i = 3; i < n; i += 97) {
+    sorted.corrected.push_back(i);
+    sorted.correction.push_back({0.01f * float(i % 5), -0.02f, 0.003f});
+    sorted.fast_correction.push_back({0.0f, 0.01f, -0.01f});
+  }
+  c.details = std::move(sorted);
+  return c;
+}
+
+TEST(WireCodec, GroupedDetailsRoundTripAsMpd3) {
+  const GroupedCase c = grouped_case(3000, 21);
+  // Lossless and without the coarser level: grouped t0, everything else as MPD2, bit for bit.
+  const std::string lossless = encode_details(c.details, {.lossless = true, .with_delta_tilde = true});
+  ASSERT_EQ(lossless.substr(0, 4), "MPD3");
+  const DetailLevel exact = decode_details(lossless, c.coarse.size());
+  EXPECT_EQ(exact.triangles, c.details.triangles);
+  EXPECT_EQ(exact.beta1, c.details.beta1);
+  EXPECT_EQ(exact.delta_tilde, c.details.delta_tilde);
+  EXPECT_EQ(exact.correction, c.details.correction);
+  // Quantized, nearest ranks and the tangent grid: indices exact, r within g / sqrt(2), delta
+  // within its step / 2, corrections within correction_step / 2 in lengths.
+  DetailEncoding e;
+  e.beta_step = 1e-3;
+  e.delta_step = 1e-4;
+  e.tilde_step = 1e-4;
+  e.correction_step = 1e-5;
+  e.relative_beta = true;
+  e.with_delta_tilde = true;
+  DetailFieldBytes sizes;
+  const std::string bytes = encode_details(c.details, e, &sizes, &c.coarse);
+  ASSERT_EQ(bytes.substr(0, 4), "MPD3");
+  EXPECT_EQ(sizes.total(), bytes.size());
+  DetailFieldBytes read;
+  const DetailLevel out = decode_details(bytes, c.coarse.size(), &read, &c.coarse);
+  EXPECT_EQ(read.total(), bytes.size());
+  EXPECT_EQ(read.t0, sizes.t0);
+  EXPECT_EQ(read.beta2, sizes.beta2);
+  EXPECT_EQ(out.triangles, c.details.triangles);
+  EXPECT_EQ(out.corrected, c.details.corrected);
+  const auto& p = c.coarse.positions;
+  for (std::size_t i = 0; i < c.details.size(); ++i) {
+    const auto& t = c.details.triangles[i];
+    const auto r = [&](const DetailLevel& d) {
+      return Vec3(p[t[0]] + Scalar(d.beta1[i]) * (p[t[1]] - p[t[0]]) +
+                  Scalar(d.beta2[i]) * (p[t[2]] - p[t[0]]));
+    };
+    if (t[1] != t[0] && t[2] != t[0] && t[1] != t[2]) {
+      ASSERT_LE((r(out) - r(c.details)).norm(), e.beta_step / std::sqrt(2.0) + 1e-6) << i;
+    }
+    ASSERT_LE(std::abs(out.delta[i] - c.details.delta[i]), e.delta_step / 2 + 1e-7) << i;
+    if (c.details.delta_tilde[i] == 0) ASSERT_EQ(out.delta_tilde[i], 0) << i;  // r: none sent
+  }
+  for (std::size_t j = 0; j < c.details.corrected.size(); ++j) {
+    const auto& t = c.details.triangles[c.details.corrected[j]];
+    const Scalar edge = correction_frame(p[t[0]], p[t[1]], p[t[2]]).col(0).norm();
+    for (int k = 0; k < 3; ++k) {
+      ASSERT_LE(std::abs(out.correction[j][k] - c.details.correction[j][k]) * edge,
+                e.correction_step / 2 * (1 + 1e-5) + 1e-9);
+    }
+  }
+  // Tuples not grouped by t0 stay MPD2.
+  const std::string mpd2 = encode_details(random_details(10, 400, true, 1), e);
+  EXPECT_EQ(mpd2.substr(0, 4), "MPD2");
+}
+
+TEST(WireCodec, HostileMpd3PayloadsRaiseInvalidInput) {
+  const GroupedCase c = grouped_case(800, 22);
+  DetailEncoding e = detail_encoding_for_bits(c.details, 12);
+  e.relative_beta = true;
+  e.correction_step = 1e-4;
+  e.with_delta_tilde = true;
+  const std::string good = encode_details(c.details, e, nullptr, &c.coarse);
+  ASSERT_NO_THROW(decode_details(good, c.coarse.size(), nullptr, &c.coarse));
+  // Nearest ranks need the coarser level, of the size the payload is decoded against.
+  EXPECT_THROW(decode_details(good, c.coarse.size()), InvalidInput);
+  PointSet smaller = c.coarse;
+  smaller.positions.resize(100);
+  EXPECT_THROW(decode_details(good, smaller.size(), nullptr, &smaller), InvalidInput);
+  // Groups beyond the coarser level.
+  EXPECT_THROW(decode_details(good, 10, nullptr, nullptr), InvalidInput);
+  for (std::size_t cut = 0; cut < good.size(); cut += 3) {
+    EXPECT_THROW(decode_details(std::string_view(good).substr(0, cut), c.coarse.size(), nullptr,
+                                &c.coarse),
+                 InvalidInput)
+        << cut;
+  }
+  for (std::size_t i = 4; i < good.size(); i += 13) {
+    for (const char flip : {char(0x5a), char(0x01), char(0x80)}) {
+      std::string bad = good;
+      bad[i] = char(bad[i] ^ flip);
+      try {
+        const DetailLevel out = decode_details(bad, c.coarse.size(), nullptr, &c.coarse);
+        for (const auto& t : out.triangles) ASSERT_LT(std::max({t[0], t[1], t[2]}), 400u);
+        for (float b : out.beta1) ASSERT_TRUE(std::isfinite(b));
+      } catch (const InvalidInput&) {
+      }
+    }
+  }
+  // MPD3's flags in an MPD2 payload are unknown there.
+  std::string relabelled = good;
+  relabelled[3] = '2';
+  EXPECT_THROW(decode_details(relabelled, c.coarse.size(), nullptr, &c.coarse), InvalidInput);
 }
 
 TEST(WireCodec, DetailIndicesOutsideTheCoarseLevelAreRefused) {

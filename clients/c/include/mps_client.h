@@ -32,7 +32,7 @@
 extern "C" {
 #endif
 
-#define MPS_CLIENT_API_VERSION 1
+#define MPS_CLIENT_API_VERSION 2
 
 #if defined(MPS_CLIENT_BUILDING)
 #define MPS_CLIENT_EXPORT __attribute__((visibility("default")))
@@ -63,6 +63,9 @@ typedef struct mps_stream_options {
   const char* ca_file;      /* NULL: plaintext; else TLS trusting this PEM root certificate */
   const double* band_factors; /* NULL or band_factor_count live band factors for this stream */
   size_t band_factor_count;
+  int32_t any_order;        /* non-zero: each level may arrive in another order than the server's
+                               (points mode: kd-tree Draco; quantized details mode: tuples grouped
+                               by base vertex, MPD3, about half the bytes). API version 2. */
 } mps_stream_options;
 
 /* One level, owned by the stream: valid until the next mps_stream_next() or mps_stream_close(). */

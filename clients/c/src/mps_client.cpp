@@ -87,6 +87,7 @@ bool build_request(const char* id, const mps_stream_options& o,
                                                : mps::v1::TRANSFER_MODE_POINTS);
   request->mutable_quantization()->set_lossless(o.lossless != 0);
   if (!o.lossless) request->mutable_quantization()->set_position_bits(o.position_bits);
+  request->set_any_order(o.any_order != 0);
   request->set_version(o.version);
   for (std::size_t i = 0; i < o.band_factor_count; ++i) request->add_band_factors(o.band_factors[i]);
   return true;

@@ -17,7 +17,7 @@ import numpy as np
 
 from .client import Level, MpsError
 
-API_VERSION = 1
+API_VERSION = 2
 
 
 class _Options(ctypes.Structure):
@@ -33,6 +33,7 @@ class _Options(ctypes.Structure):
         ("ca_file", ctypes.c_char_p),
         ("band_factors", ctypes.POINTER(ctypes.c_double)),
         ("band_factor_count", ctypes.c_size_t),
+        ("any_order", ctypes.c_int32),
     ]
 
 
@@ -82,7 +83,8 @@ def stream_levels(address: str, id: str, mode: str = "details", lossless: bool =
                   position_bits: int = 14, version: int = 0, start: int = 0,
                   target: Optional[int] = None, band_factors: Sequence[float] = (),
                   token: Optional[str] = None, ca_file: Optional[str] = None,
-                  timeout: float = 60, library: Optional[str] = None) -> Iterator[Level]:
+                  timeout: float = 60, library: Optional[str] = None,
+                  any_order: bool = False) -> Iterator[Level]:
     """Yields each level, coarse to fine (float64 arrays, copied out of the library's buffers).
     Raises MpsError with the stream's status code on failure."""
     if mode not in ("points", "details"):
@@ -102,6 +104,7 @@ def stream_levels(address: str, id: str, mode: str = "details", lossless: bool =
     factors = (ctypes.c_double * len(band_factors))(*band_factors)
     options.band_factors = factors if band_factors else None
     options.band_factor_count = len(band_factors)
+    options.any_order = int(any_order)
     stream = ctypes.c_void_p()
     try:
         if lib.mps_stream_open(address.encode(), id.encode(), ctypes.byref(options),
