@@ -88,8 +88,9 @@ struct StreamRun {
 
 // `progressive`: positions only, in any order, coarser levels quantized relative to their
 // spacing (what a viewer asks for; issue 16 §1).
+// `grouped`: details mode with any_order (tuples grouped by t0, encoded in closed loop).
 StreamRun stream(v1::Mps::Stub& stub, const std::string& id, v1::TransferMode mode, bool lossless,
-                 int bits, bool progressive = false) {
+                 int bits, bool progressive = false, bool grouped = false) {
   v1::StreamLevelsRequest request;
   request.set_id(id);
   request.set_mode(mode);
@@ -100,6 +101,7 @@ StreamRun stream(v1::Mps::Stub& stub, const std::string& id, v1::TransferMode mo
     request.set_any_order(true);
     request.mutable_quantization()->set_spacing_relative(true);
   }
+  if (grouped) request.set_any_order(true);
   grpc::ClientContext context;
   context.set_deadline(std::chrono::system_clock::now() + std::chrono::minutes(5));
   StreamRun run;
@@ -654,6 +656,7 @@ int main(int argc, char** argv) {
     v1::TransferMode mode;
     bool lossless;
     bool progressive = false;
+    bool grouped = false;
     double first_ms = 0, last_ms = 0;
     std::size_t bytes = 0;
     double rms_server = 0, rms_input = 0;
@@ -663,7 +666,9 @@ int main(int argc, char** argv) {
                            {"points, lossless", v1::TRANSFER_MODE_POINTS, true},
                            {"details, lossless", v1::TRANSFER_MODE_DETAILS, true},
                            {"points, positions, any order, spacing bits", v1::TRANSFER_MODE_POINTS,
-                            false, true}};
+                            false, true},
+                           {"details, quantized, any order (grouped, closed loop)",
+                            v1::TRANSFER_MODE_DETAILS, false, false, true}};
   stream(*stub, id, v1::TRANSFER_MODE_POINTS, false, bits);  // warm the channel
   if (!streams) rows.clear();
   for (Row& row : rows) {
@@ -674,7 +679,7 @@ int main(int argc, char** argv) {
       // so every stream measures a first viewer (encoding included), as before the cache.
       registry.install(id, version, outcome.model);
       ++version;
-      run = stream(*stub, id, row.mode, row.lossless, bits, row.progressive);
+      run = stream(*stub, id, row.mode, row.lossless, bits, row.progressive, row.grouped);
       first.push_back(run.first_ms);
       last.push_back(run.last_ms);
     }
@@ -682,7 +687,8 @@ int main(int argc, char** argv) {
     row.last_ms = median(last);
     row.bytes = run.bytes;
     const PointSet& got = run.levels.back().points;
-    if (row.progressive) continue;  // reordered: no point-to-point error (see the budget below)
+    // Reordered: no point-to-point error (see the budget below and tests/service/byte_budget_test).
+    if (row.progressive || row.grouped) continue;
     row.rms_server = point_error(got.positions, model.level(finest).positions, finest_side).rms;
     row.rms_input = point_error(got.positions, input.positions, finest_side).rms;
   }

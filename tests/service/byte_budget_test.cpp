@@ -182,22 +182,41 @@ Budget measure_details(const AnalysisOutcome& analysis, int bits, bool any_order
   return out;
 }
 
-TEST(ByteBudget, DetailsModeFieldByField) {
-  const AnalysisOutcome analysis = run_analysis(test::bumpy_sphere(60000), v1::AnalysisOptions{});
+// Quantized details mode with any_order (grouped by t0, closed loop): at most `ratio` times one
+// download of the finest level (measured: bench/SERVICE_RESULTS.md; the bar of issue 16 is
+// 1.33), and the finest level's max error no larger than that download's, at 11 and 14 bits.
+void expect_grouped_details_within(const AnalysisOutcome& analysis, const std::string& name,
+                                   double ratio) {
   for (int bits : {11, 14}) {
-    for (bool any_order : {false, true}) measure_details(analysis, bits, any_order, "bumpy sphere");
+    const Budget b = measure_details(analysis, bits, true, name);
+    EXPECT_LE(b.ratio(), ratio) << name << " at " << bits << " bits";
+    EXPECT_LE(b.stream_max_error, b.single_shot_max_error) << name << " at " << bits << " bits";
   }
 }
 
-TEST(ByteBudget, DetailsModeFieldByFieldOnTheIgeaStandIn) {
+TEST(ByteBudget, AGroupedDetailsStreamOfAGeneratedShapeCostsUnderOneAndAHalfDownloads) {
+  const AnalysisOutcome analysis = run_analysis(test::bumpy_sphere(60000), v1::AnalysisOptions{});
+  expect_grouped_details_within(analysis, "bumpy sphere, 60k points", 1.45);
+  // Against the order-keeping stream of before (MPD2, errors adding up over the levels).
+  const Budget ordered = measure_details(analysis, 14, false, "bumpy sphere, 60k points");
+  const Budget grouped = measure_details(analysis, 14, true, "bumpy sphere, 60k points");
+  EXPECT_LE(grouped.stream_bytes, 0.6 * double(ordered.stream_bytes));
+  EXPECT_LT(grouped.stream_max_error, ordered.stream_max_error);
+}
+
+TEST(ByteBudget, AGroupedDetailsStreamOfTheIgeaStandInStaysWithinItsMeasuredBytes) {
   MPS_SHARED_DATA_FILE_OR_SKIP(path, "happy-1m.ply");
   const PointSet full = read_point_set(path);
   PointSet every8th;
   for (std::size_t i = 0; i < full.size(); i += 8) every8th.positions.push_back(full.positions[i]);
-  const AnalysisOutcome analysis = run_analysis(every8th, v1::AnalysisOptions{});
-  for (int bits : {11, 14}) {
-    for (bool any_order : {false, true}) measure_details(analysis, bits, any_order, "happy/8");
-  }
+  expect_grouped_details_within(run_analysis(every8th, v1::AnalysisOptions{}),
+                                "happy-1m every 8th point", 2.22);
+}
+
+TEST(ByteBudget, AGroupedDetailsStreamOfTheBunnyStaysWithinItsMeasuredBytes) {
+  MPS_SHARED_DATA_FILE_OR_SKIP(path, "bunny.ply");
+  expect_grouped_details_within(run_analysis(read_point_set(path), v1::AnalysisOptions{}),
+                                "bunny", 1.72);
 }
 
 TEST(ByteBudget, APointsStreamCostsAtMostOneAndAHalfDownloadsOfAGeneratedShape) {
