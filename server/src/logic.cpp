@@ -518,6 +518,9 @@ std::size_t estimated_stream_bytes(const Model& model, const StreamPlan& plan) {
     const int bits = plan.detail_bits != 0 ? plan.detail_bits : 16;
     bytes += std::size_t(16) << (bits + 1);
   }
+  // Grouped details replay the client's synthesis of a level (its tuples, the level twice, the
+  // kd-tree and MLS caches of its coarser level): about as much a point as an analysis.
+  if (plan.grouped_details) bytes += points * 400;
   return bytes;
 }
 
