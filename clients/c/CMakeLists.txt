@@ -5,8 +5,8 @@ set_target_properties(mps_core mps_proto mps_wire PROPERTIES POSITION_INDEPENDEN
 add_library(mps_client_c SHARED src/mps_client.cpp)
 set_target_properties(mps_client_c PROPERTIES
   OUTPUT_NAME mps_client
-  VERSION 1.0.0
-  SOVERSION 1
+  VERSION 2.0.0
+  SOVERSION 2
   C_VISIBILITY_PRESET hidden
   CXX_VISIBILITY_PRESET hidden
   VISIBILITY_INLINES_HIDDEN ON)

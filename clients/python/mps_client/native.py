@@ -4,7 +4,7 @@ Details mode sends the finer levels as detail tuples that only the paper's synth
 turns into points. Instead of re-implementing it, this module loads the C library with ctypes:
 levels arrive as numpy arrays, bit for bit what the C++ client synthesizes. Points mode works too.
 
-The library is found from `library=`, else $MPS_CLIENT_LIBRARY, else "libmps_client.so.1" on the
+The library is found from `library=`, else $MPS_CLIENT_LIBRARY, else "libmps_client.so.2" on the
 loader's path.
 """
 
@@ -51,7 +51,7 @@ class _Level(ctypes.Structure):
 
 def load(library: Optional[str] = None) -> ctypes.CDLL:
     """The C library, with its functions' signatures declared."""
-    lib = ctypes.CDLL(library or os.environ.get("MPS_CLIENT_LIBRARY") or "libmps_client.so.1")
+    lib = ctypes.CDLL(library or os.environ.get("MPS_CLIENT_LIBRARY") or "libmps_client.so.2")
     lib.mps_client_api_version.restype = ctypes.c_int
     if lib.mps_client_api_version() != API_VERSION:
         raise RuntimeError(f"libmps_client has API version {lib.mps_client_api_version()}, "
