@@ -739,7 +739,7 @@ int main(int argc, char** argv) {
   for (std::size_t i = 0; i < rows.size(); ++i) {
     const Row& r = rows[i];
     char rms[96] = "\"finest_rms_vs_server\": null, \"finest_rms_vs_input\": null";  // reordered
-    if (!r.progressive) {
+    if (!r.progressive && !r.grouped) {
       std::snprintf(rms, sizeof rms, "\"finest_rms_vs_server\": %.3g, \"finest_rms_vs_input\": %.3g",
                     r.rms_server, r.rms_input);
     }
@@ -790,7 +790,7 @@ int main(int argc, char** argv) {
   std::printf("| stream (%d bits when quantized) | first level | last level decoded | bytes | "
               "finest RMS vs server | vs input |\n|---|---|---|---|---|---|\n", bits);
   for (const Row& r : rows) {
-    if (r.progressive) {
+    if (r.progressive || r.grouped) {
       std::printf("| %s | %.1f ms | %.1f ms | %zu | reordered | reordered |\n", r.name.c_str(),
                   r.first_ms, r.last_ms, r.bytes);
       continue;

@@ -88,9 +88,6 @@ DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
 // the next: each level gets a bound of its own. The target level's is what one Draco download at
 // position_bits has (half a quantization step of its box, per coordinate); a coarser level gets
 // the bits of points mode's spacing_relative (the same error relative to its point spacing).
-// The detail steps aim at an RMS of kGroupedStepShare of the bound; the points that miss it get
-// corrections.
-constexpr Scalar kGroupedStepShare = 0.5;
 // Position bits of the base level beyond its spacing bits.
 constexpr int kGroupedBaseExtraBits = 1;
 
@@ -158,11 +155,10 @@ std::string points_key(const wire::PointEncoding& e) {
   return buf;
 }
 
-std::string details_key(const wire::DetailEncoding& e, bool grouped) {
+std::string details_key(const wire::DetailEncoding& e) {
   char buf[160];
-  std::snprintf(buf, sizeof buf, "details %s b%a d%a t%a %s%s",
-                e.lossless ? "lossless" : "quantized", e.beta_step, e.delta_step, e.tilde_step,
-                e.with_delta_tilde ? "+tilde" : "-tilde", grouped ? " grouped" : "");
+  std::snprintf(buf, sizeof buf, "details %s b%a d%a t%a %s", e.lossless ? "lossless" : "quantized",
+                e.beta_step, e.delta_step, e.tilde_step, e.with_delta_tilde ? "+tilde" : "-tilde");
   return buf;
 }
 
@@ -605,7 +601,9 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
   std::optional<PointSet> client_coarse;
   Hierarchy client_synthesis;
   SynthesisOptions client_options;
-  if (plan.grouped_details) wire::from_proto(header->synthesis(), &client_synthesis, &client_options);
+  if (plan.grouped_details) {
+    wire::from_proto(header->synthesis(), &client_synthesis, &client_options);
+  }
   for (int level = first; level <= plan.target_level; ++level) {
     if (cancelled()) return false;
     if (level > plan.last_points_level) {
@@ -615,20 +613,13 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       }
       const DetailLevel& details =
           grouped ? grouped->details : hierarchy.details[std::size_t(level)];
-      // The coarser level in the order the details index (the client's).
-      std::optional<PointSet> coarse_reordered;
-      if (grouped && !coarse_new_index.empty()) {
-        coarse_reordered = wire::reordered(model.level(level - 1), coarse_new_index);
-      }
-      const PointSet& coarse = coarse_reordered ? *coarse_reordered : model.level(level - 1);
-      const Scalar rms = grouped ? kGroupedStepShare * grouped_bound(model, plan, level)
-                                 : budget.level_rms[level];
       wire::DetailEncoding encoding = plan.details;
-      if (!encoding.lossless) {
+      if (!encoding.lossless && !grouped) {  // grouped: steps from the level's bound
         const wire::DetailEncoding steps =
             plan.detail_bits != 0
                 ? wire::detail_encoding_for_bits(details, plan.detail_bits)
-                : wire::matched_detail_encoding(details, coarse, hierarchy.scaling, rms);
+                : wire::matched_detail_encoding(details, model.level(level - 1),
+                                                hierarchy.scaling, budget.level_rms[level]);
         encoding.beta_step = steps.beta_step;
         encoding.delta_step = steps.delta_step;
         encoding.tilde_step = steps.tilde_step;
@@ -638,7 +629,7 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       encoding.with_delta_tilde = plan.details.with_delta_tilde || details.has_delta_tilde();
       if (!grouped) {
         const auto encode = [&] { return wire::encode_details(details, encoding); };
-        const auto payload = cached(level, details_key(encoding, false), encode);
+        const auto payload = cached(level, details_key(encoding), encode);
         if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), false, *payload,
                   ms_since(start), 0)) {
           return false;
@@ -647,16 +638,18 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       }
       // Closed loop: the payload is made against the coarser level as the client holds it, and
       // that client's level is kept (cached as raw float64) for the next level's payload.
-      const std::string key = details_key(encoding, true);
+      const Scalar bound = grouped_bound(model, plan, level);
+      char key[96];
+      std::snprintf(key, sizeof key, "details grouped bound %a %s", bound,
+                    encoding.with_delta_tilde ? "+tilde" : "-tilde");
       std::optional<wire::BoundedDetails> made;
-      const auto make = [&] {
+      const auto make = [&]() -> const wire::BoundedDetails& {
         if (!made) {
           if (!client_coarse) throw InvalidInput("stream: no coarser level for grouped details");
           made = wire::encode_bounded_details(
               details, *client_coarse,
               wire::reordered(model.level(level), grouped->new_index).positions,
-              client_synthesis, client_options, level, encoding,
-              grouped_bound(model, plan, level));
+              client_synthesis, client_options, level, encoding, bound);
         }
         return *made;
       };
@@ -666,7 +659,7 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
         return false;
       }
       if (level < plan.target_level) {
-        const auto held = cached(level, key + " client level", [&] {
+        const auto held = cached(level, std::string(key) + " client level", [&] {
           return wire::encode_raw_points(make().client_level, wire::RawPrecision::kFloat64);
         });
         client_coarse = wire::decode_raw_points(*held, details.size(), true,
