@@ -57,7 +57,14 @@ target_compile_definitions(security_test PRIVATE
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
 
 # Issue 16 §1: a progressive points stream against one download of the finest level.
-mps_service_test(byte_budget_test mps_server_lib mps_wire)
+# Not mps_service_test: a grouped details stream of happy/8 encodes in closed loop (the server
+# replays the client's synthesis of every level, several times), 30-60 s a stream on the loaded
+# 2-core VM.
+add_executable(byte_budget_test byte_budget_test.cpp)
+target_link_libraries(byte_budget_test PRIVATE mps_server_lib mps_wire mps_test_support
+                      GTest::gtest_main)
+gtest_discover_tests(byte_budget_test DISCOVERY_TIMEOUT 60 PROPERTIES LABELS service TIMEOUT 480)
+add_dependencies(service_tests byte_budget_test)
 
 # Issue 18: replicas on a shared PostgreSQL store behind nginx, on loopback (scripts/cluster.sh).
 # One cluster serves the whole suite (initdb alone takes seconds), so the binary is one ctest,
