@@ -186,15 +186,14 @@ std::vector<Scalar> frame_scales(const DetailLevel& details, const PointSet& coa
   std::vector<Scalar> out(details.corrected.size());
   for (std::size_t j = 0; j < out.size(); ++j) {
     const auto& t = details.triangles[details.corrected[j]];
-    const Scalar s = correction_frame(coarse.positions[t[0]], coarse.positions[t[1]],
-                                      coarse.positions[t[2]])
-                         .col(0)
-                         .norm();
+    const Scalar s =
+        correction_frame(coarse.positions[t[0]], coarse.positions[t[1]], coarse.positions[t[2]])
+            .col(0)
+            .norm();
     out[j] = s > 0 && std::isfinite(s) ? s : Scalar(1);
   }
   return out;
 }
-
 
 std::uint32_t zigzag(std::int64_t v) {
   return static_cast<std::uint32_t>((static_cast<std::uint64_t>(v) << 1) ^
@@ -505,11 +504,10 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
       (tilde && corrected > 0 && details.fast_correction.size() != corrected)) {
     throw InvalidInput("encode_details: correction arrays differ in size");
   }
-  const std::uint8_t flags = (encoding.lossless ? kFlagLossless : 0) | (tilde ? kFlagTilde : 0) |
-                             (corrected > 0 ? kFlagCorrections : 0) |
-                             (nearest ? kFlagNearestRanks : 0) |
-                             (correction_step ? kFlagCorrectionStep : 0) |
-                             (relative_beta ? kFlagRelativeBeta : 0);
+  const std::uint8_t flags =
+      (encoding.lossless ? kFlagLossless : 0) | (tilde ? kFlagTilde : 0) |
+      (corrected > 0 ? kFlagCorrections : 0) | (nearest ? kFlagNearestRanks : 0) |
+      (correction_step ? kFlagCorrectionStep : 0) | (relative_beta ? kFlagRelativeBeta : 0);
   out.Encode(flags);
   draco::EncodeVarint<std::uint64_t>(n, &out);
   if (!encoding.lossless) {
@@ -531,13 +529,14 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     if (!grouped) {
       const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
       ranks[0].push_back(NearestRanks::rank_in(candidates, t[0]));
-      if (ranks[0].back() == 0) explicit_values[0].push_back(zigzag(std::int64_t(t[0]) - previous[0]));
+      if (ranks[0].back() == 0)
+        explicit_values[0].push_back(zigzag(std::int64_t(t[0]) - previous[0]));
     }
     for (int k = 1; k < 3; ++k) {
-      const std::uint32_t r = nearest ? NearestRanks::rank_in(k == 1 ? near->first(t[0])
-                                                                     : near->second(t[0], t[1]),
-                                                              t[k])
-                                      : context.rank(t[0], t[k]);
+      const std::uint32_t r =
+          nearest
+              ? NearestRanks::rank_in(k == 1 ? near->first(t[0]) : near->second(t[0], t[1]), t[k])
+              : context.rank(t[0], t[k]);
       ranks[k].push_back(r);
       if (r == 0) explicit_values[k].push_back(zigzag(std::int64_t(t[k]) - t[0]));
     }
@@ -667,9 +666,9 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
   in.Advance(sizeof kDetailMagic);
   std::uint8_t flags = 0;
   std::uint64_t n = 0;
-  const std::uint8_t known = kFlagLossless | kFlagTilde | kFlagCorrections |
-                             (grouped ? kFlagNearestRanks | kFlagCorrectionStep | kFlagRelativeBeta
-                                      : 0);
+  const std::uint8_t known =
+      kFlagLossless | kFlagTilde | kFlagCorrections |
+      (grouped ? kFlagNearestRanks | kFlagCorrectionStep | kFlagRelativeBeta : 0);
   if (!in.Decode(&flags) || (flags & ~known) != 0 || !draco::DecodeVarint(&n, &in)) {
     throw InvalidInput("detail payload: corrupted or truncated header");
   }
@@ -777,7 +776,8 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
       if (r == 0) {
         t[k] = checked(std::int64_t(t[0]) + unzigzag(explicit_values[k][next_explicit[k]++]), i);
       } else if (nearest) {
-        const std::vector<Index>& candidates = k == 1 ? near->first(t[0]) : near->second(t[0], t[1]);
+        const std::vector<Index>& candidates =
+            k == 1 ? near->first(t[0]) : near->second(t[0], t[1]);
         if (r > candidates.size()) {
           throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
         }
@@ -832,8 +832,7 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
       const auto& t = out.triangles[i];
       const TangentGrid tangent(coarse->positions[t[0]], coarse->positions[t[1]],
                                 coarse->positions[t[2]]);
-      const auto betas =
-          tangent.betas(Scalar(unzigzag(a[i])), Scalar(unzigzag(b[i])), beta_step);
+      const auto betas = tangent.betas(Scalar(unzigzag(a[i])), Scalar(unzigzag(b[i])), beta_step);
       out.beta1[i] = static_cast<DetailScalar>(betas[0]);
       out.beta2[i] = static_cast<DetailScalar>(betas[1]);
       if (!std::isfinite(out.beta1[i]) || !std::isfinite(out.beta2[i])) {

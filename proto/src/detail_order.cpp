@@ -17,8 +17,7 @@
 
 namespace mps::wire {
 
-GroupedDetails group_by_t0(const DetailLevel& details,
-                           const std::vector<Index>& coarse_new_index) {
+GroupedDetails group_by_t0(const DetailLevel& details, const std::vector<Index>& coarse_new_index) {
   const std::size_t n = details.size();
   std::vector<std::array<Index, 3>> triangles = details.triangles;
   if (!coarse_new_index.empty()) {
@@ -296,8 +295,10 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
     d.corrected = corrected;
     d.correction = values;
     // The fast variant's corrections travel with delta_tilde; an exact stream does not use them.
-    if (encoding.with_delta_tilde && d.has_delta_tilde()) d.fast_correction = values;
-    else d.fast_correction.clear();
+    if (encoding.with_delta_tilde && d.has_delta_tilde())
+      d.fast_correction = values;
+    else
+      d.fast_correction.clear();
     out.corrections_added = corrected.size() - had.size();
     r = replay(d);
   }

@@ -94,8 +94,8 @@ constexpr int kGroupedBaseExtraBits = 1;
 int spacing_bits(const Model& model, const StreamPlan& plan, int level) {
   const double ratio =
       double(model.level(plan.target_level).size()) / double(model.level(level).size());
-  return std::max(1, plan.points.position_bits -
-                         int(std::lround(0.5 * std::log2(std::max(ratio, 1.0)))));
+  return std::max(
+      1, plan.points.position_bits - int(std::lround(0.5 * std::log2(std::max(ratio, 1.0)))));
 }
 
 Scalar grouped_bound(const Model& model, const StreamPlan& plan, int level) {
@@ -648,8 +648,8 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
           if (!client_coarse) throw InvalidInput("stream: no coarser level for grouped details");
           made = wire::encode_bounded_details(
               details, *client_coarse,
-              wire::reordered(model.level(level), grouped->new_index).positions,
-              client_synthesis, client_options, level, encoding, bound);
+              wire::reordered(model.level(level), grouped->new_index).positions, client_synthesis,
+              client_options, level, encoding, bound);
         }
         return *made;
       };
@@ -662,8 +662,8 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
         const auto held = cached(level, std::string(key) + " client level", [&] {
           return wire::encode_raw_points(make().client_level, wire::RawPrecision::kFloat64);
         });
-        client_coarse = wire::decode_raw_points(*held, details.size(), true,
-                                                wire::RawPrecision::kFloat64);
+        client_coarse =
+            wire::decode_raw_points(*held, details.size(), true, wire::RawPrecision::kFloat64);
       }
       coarse_new_index = std::move(grouped->new_index);
       continue;
@@ -699,8 +699,10 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
         plan.target_level > plan.last_points_level) {
       // The closed loop corrects what the base's error does to the next level, but a finer base
       // leaves fewer points to correct; its normals weigh in every MLS surface built on it.
-      encoding.position_bits = std::min(30, spacing_bits(model, plan, level) + kGroupedBaseExtraBits);
-      encoding.normal_bits = std::max(encoding.normal_bits, std::min(encoding.position_bits - 2, 20));
+      encoding.position_bits =
+          std::min(30, spacing_bits(model, plan, level) + kGroupedBaseExtraBits);
+      encoding.normal_bits =
+          std::max(encoding.normal_bits, std::min(encoding.position_bits - 2, 20));
     }
     const bool with_normals = points->has_normals() && encoding.with_normals;
     const auto raw_precision = plan.points_encoding == v1::LEVEL_ENCODING_RAW_FLOAT64
@@ -750,10 +752,10 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       return false;
     }
     if (plan.grouped_details && level == plan.last_points_level) {
-      client_coarse = plan.points_encoding == v1::LEVEL_ENCODING_DRACO
-                          ? wire::decode_points(*payload)
-                          : wire::decode_raw_points(*payload, points->size(), with_normals,
-                                                    raw_precision);
+      client_coarse =
+          plan.points_encoding == v1::LEVEL_ENCODING_DRACO
+              ? wire::decode_points(*payload)
+              : wire::decode_raw_points(*payload, points->size(), with_normals, raw_precision);
     }
   }
   return true;

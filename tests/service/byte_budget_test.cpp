@@ -119,8 +119,8 @@ Budget measure_details(const AnalysisOutcome& analysis, int bits, bool any_order
   wire::DetailFieldBytes all;
   PointSet last_received;  // the coarser level of the next details, as the client holds it
   const Emit emit = [&](const v1::StreamLevelsResponse& m) {
-    if (m.has_header()) level_points.assign(m.header().level_points().begin(),
-                                            m.header().level_points().end());
+    if (m.has_header())
+      level_points.assign(m.header().level_points().begin(), m.header().level_points().end());
     if (m.has_chunk()) {
       out.stream_bytes += m.chunk().data().size();
       payload += m.chunk().data();
@@ -130,23 +130,28 @@ Budget measure_details(const AnalysisOutcome& analysis, int bits, bool any_order
           wire::DetailFieldBytes f;
           wire::decode_details(payload, level_points[std::size_t(l - 1)], &f, &last_received);
           const double n = double(m.chunk().point_count()) / 8;
-          std::fprintf(stderr,
-                       "  %s %d bits level %d (%zu points), bits per point: t0 %.2f t1 %.2f t2 %.2f "
-                       "beta1 %.2f beta2 %.2f delta %.2f delta_tilde %.2f corrections %.2f header "
-                       "%.2f, total %.2f\n",
-                       name.c_str(), bits, l, std::size_t(m.chunk().point_count()), f.t0 / n,
-                       f.t1 / n, f.t2 / n, f.beta1 / n, f.beta2 / n, f.delta / n,
-                       f.delta_tilde / n, f.corrections / n, f.header / n, f.total() / n);
-          for (auto [a, b] : {std::pair{&all.t0, f.t0}, {&all.t1, f.t1}, {&all.t2, f.t2},
-                              {&all.beta1, f.beta1}, {&all.beta2, f.beta2}, {&all.delta, f.delta},
+          std::fprintf(
+              stderr,
+              "  %s %d bits level %d (%zu points), bits per point: t0 %.2f t1 %.2f t2 %.2f "
+              "beta1 %.2f beta2 %.2f delta %.2f delta_tilde %.2f corrections %.2f header "
+              "%.2f, total %.2f\n",
+              name.c_str(), bits, l, std::size_t(m.chunk().point_count()), f.t0 / n, f.t1 / n,
+              f.t2 / n, f.beta1 / n, f.beta2 / n, f.delta / n, f.delta_tilde / n, f.corrections / n,
+              f.header / n, f.total() / n);
+          for (auto [a, b] : {std::pair{&all.t0, f.t0},
+                              {&all.t1, f.t1},
+                              {&all.t2, f.t2},
+                              {&all.beta1, f.beta1},
+                              {&all.beta2, f.beta2},
+                              {&all.delta, f.delta},
                               {&all.delta_tilde, f.delta_tilde},
-                              {&all.corrections, f.corrections}, {&all.header, f.header}}) {
+                              {&all.corrections, f.corrections},
+                              {&all.header, f.header}}) {
             *a += b;
           }
         } else {
           std::fprintf(stderr, "  %s %d bits level %d (%zu points) as points: %zu bytes\n",
-                       name.c_str(), bits, l, std::size_t(m.chunk().point_count()),
-                       payload.size());
+                       name.c_str(), bits, l, std::size_t(m.chunk().point_count()), payload.size());
         }
         payload.clear();
       }
@@ -175,10 +180,9 @@ Budget measure_details(const AnalysisOutcome& analysis, int bits, bool any_order
                "delta_tilde %.2f corrections %.2f header %.2f; finest max error %.3g against "
                "%.3g\n",
                name.c_str(), any_order ? ", any order" : "", bits, out.stream_bytes, out.ratio(),
-               out.single_shot_bytes, all.t0 / fine, all.t1 / fine, all.t2 / fine,
-               all.beta1 / fine, all.beta2 / fine, all.delta / fine, all.delta_tilde / fine,
-               all.corrections / fine, all.header / fine, out.stream_max_error,
-               out.single_shot_max_error);
+               out.single_shot_bytes, all.t0 / fine, all.t1 / fine, all.t2 / fine, all.beta1 / fine,
+               all.beta2 / fine, all.delta / fine, all.delta_tilde / fine, all.corrections / fine,
+               all.header / fine, out.stream_max_error, out.single_shot_max_error);
   return out;
 }
 
@@ -215,8 +219,8 @@ TEST(ByteBudget, AGroupedDetailsStreamOfTheIgeaStandInStaysWithinItsMeasuredByte
 
 TEST(ByteBudget, AGroupedDetailsStreamOfTheBunnyStaysWithinItsMeasuredBytes) {
   MPS_SHARED_DATA_FILE_OR_SKIP(path, "bunny.ply");
-  expect_grouped_details_within(run_analysis(read_point_set(path), v1::AnalysisOptions{}),
-                                "bunny", 1.72);
+  expect_grouped_details_within(run_analysis(read_point_set(path), v1::AnalysisOptions{}), "bunny",
+                                1.72);
 }
 
 TEST(ByteBudget, APointsStreamCostsAtMostOneAndAHalfDownloadsOfAGeneratedShape) {

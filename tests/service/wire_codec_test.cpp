@@ -287,7 +287,8 @@ GroupedCase grouped_case(std::size_t n, std::uint64_t seed) {
 TEST(WireCodec, GroupedDetailsRoundTripAsMpd3) {
   const GroupedCase c = grouped_case(3000, 21);
   // Lossless and without the coarser level: grouped t0, everything else as MPD2, bit for bit.
-  const std::string lossless = encode_details(c.details, {.lossless = true, .with_delta_tilde = true});
+  const std::string lossless =
+      encode_details(c.details, {.lossless = true, .with_delta_tilde = true});
   ASSERT_EQ(lossless.substr(0, 4), "MPD3");
   const DetailLevel exact = decode_details(lossless, c.coarse.size());
   EXPECT_EQ(exact.triangles, c.details.triangles);
@@ -356,9 +357,9 @@ TEST(WireCodec, HostileMpd3PayloadsRaiseInvalidInput) {
   // Groups beyond the coarser level.
   EXPECT_THROW(decode_details(good, 10, nullptr, nullptr), InvalidInput);
   for (std::size_t cut = 0; cut < good.size(); cut += 3) {
-    EXPECT_THROW(decode_details(std::string_view(good).substr(0, cut), c.coarse.size(), nullptr,
-                                &c.coarse),
-                 InvalidInput)
+    EXPECT_THROW(
+        decode_details(std::string_view(good).substr(0, cut), c.coarse.size(), nullptr, &c.coarse),
+        InvalidInput)
         << cut;
   }
   for (std::size_t i = 4; i < good.size(); i += 13) {

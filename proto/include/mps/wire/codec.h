@@ -87,8 +87,8 @@ struct DetailEncoding {
 /// Bytes of an encode_details payload per field (header: magic, flags, counts, steps and the
 /// closing length; t0 includes MPD3's group counts; corrections: their indices and components).
 struct DetailFieldBytes {
-  std::size_t header = 0, t0 = 0, t1 = 0, t2 = 0, beta1 = 0, beta2 = 0, delta = 0,
-              delta_tilde = 0, corrections = 0;
+  std::size_t header = 0, t0 = 0, t1 = 0, t2 = 0, beta1 = 0, beta2 = 0, delta = 0, delta_tilde = 0,
+              corrections = 0;
   std::size_t total() const {
     return header + t0 + t1 + t2 + beta1 + beta2 + delta + delta_tilde + corrections;
   }
