@@ -22,8 +22,12 @@
 #include <cstring>
 #include <limits>
 #include <memory>
+#include <optional>
+#include <utility>
 
 #include "mps/error.h"
+#include "mps/knn.h"
+#include "mps/synthesis.h"
 
 namespace mps::wire {
 namespace {
@@ -121,12 +125,75 @@ void read_value(const draco::PointAttribute& attribute, draco::PointIndex::Value
 // symbol streams, each a varint count and Draco's entropy coding (draco::EncodeSymbols: rANS
 // over a per-stream frequency table, tagged for wide alphabets).
 constexpr char kDetailMagic[4] = {'M', 'P', 'D', '2'};
+/// "MPD3": the same layout, the points grouped by t0 (non-decreasing), so that t0 travels as the
+/// number of points of each coarse point instead of a rank and an explicit index per point:
+/// after the point count, a varint G (1 + the last t0) and a stream of G counts replace t0's two
+/// streams. t1 and t2 follow as in MPD2.
+constexpr char kGroupedDetailMagic[4] = {'M', 'P', 'D', '3'};
 constexpr std::uint8_t kFlagLossless = 1;
 constexpr std::uint8_t kFlagTilde = 2;
 /// Corrections follow the scalars (DetailLevel::corrected): their count, the gaps between
 /// ascending indices, then three component streams for the exact variant and, with kFlagTilde,
 /// three for the fast one. Components are in units of the base triangle's mean edge, as beta.
 constexpr std::uint8_t kFlagCorrections = 4;
+/// MPD3 only: t1 and t2 are ranks among the nearest points of t0 in the coarser level as the
+/// decoder holds it (NearestRanks), not in the move-to-front context; rank 0 still escapes.
+constexpr std::uint8_t kFlagNearestRanks = 8;
+/// MPD3 only: the corrections' components have a step of their own (a double after the others).
+constexpr std::uint8_t kFlagCorrectionStep = 16;
+/// MPD3 with kFlagNearestRanks only: beta_step is a length g, and point i's beta1 and beta2
+/// travel as the coordinates (a, b) of r - p_t0 on a square grid of side g in the plane of its
+/// triangle (TangentGrid), so that r is within g / sqrt(2) of its place whatever the triangle's
+/// size and shape. The corrections' components then travel in lengths of correction_step.
+constexpr std::uint8_t kFlagRelativeBeta = 32;
+
+// The grid of kFlagRelativeBeta on triangle (p0, p1, p2), computed alike by both sides from the
+// coarser level as the decoder holds it: u along p1 - p0, v = n_T x u, r - p0 = g (a u + b v),
+// and beta from r - p0 = beta1 e1 + beta2 e2. A degenerate triangle (no n_T) takes
+// a = beta1 l / g, b = beta2 l / g instead, l = |e1| + |e2| (1 when 0).
+struct TangentGrid {
+  Vec3 e1, e2, u, v;
+  Scalar span = 1;
+  bool plane = false;
+  TangentGrid(const Vec3& p0, const Vec3& p1, const Vec3& p2) : e1(p1 - p0), e2(p2 - p0) {
+    const Scalar l1 = e1.norm(), l2 = e2.norm();
+    span = l1 + l2 > 0 && std::isfinite(l1 + l2) ? l1 + l2 : Scalar(1);
+    const Vec3 c = e1.cross(e2);
+    const Scalar cn = c.norm();
+    plane = l1 > 0 && l2 > 0 && cn > 1e-9 * l1 * l2 && std::isfinite(cn);
+    if (plane) {
+      u = e1 / l1;
+      v = (c / cn).cross(u);
+    }
+  }
+  std::array<Scalar, 2> coordinates(Scalar beta1, Scalar beta2, Scalar g) const {
+    if (!plane) return {beta1 * span / g, beta2 * span / g};
+    const Vec3 d = beta1 * e1 + beta2 * e2;
+    return {d.dot(u) / g, d.dot(v) / g};
+  }
+  std::array<Scalar, 2> betas(Scalar a, Scalar b, Scalar g) const {
+    if (!plane) return {a * g / span, b * g / span};
+    const Vec3 d = g * (a * u + b * v);
+    const Scalar aa = e1.dot(e1), ab = e1.dot(e2), bb = e2.dot(e2);
+    const Scalar det = aa * bb - ab * ab;
+    return {(bb * e1.dot(d) - ab * e2.dot(d)) / det, (aa * e2.dot(d) - ab * e1.dot(d)) / det};
+  }
+};
+
+// The scale of each corrected point's frame (correction_frame: the mean edge), for
+// kFlagRelativeBeta's corrections, which travel in lengths of correction_step.
+std::vector<Scalar> frame_scales(const DetailLevel& details, const PointSet& coarse) {
+  std::vector<Scalar> out(details.corrected.size());
+  for (std::size_t j = 0; j < out.size(); ++j) {
+    const auto& t = details.triangles[details.corrected[j]];
+    const Scalar s =
+        correction_frame(coarse.positions[t[0]], coarse.positions[t[1]], coarse.positions[t[2]])
+            .col(0)
+            .norm();
+    out[j] = s > 0 && std::isfinite(s) ? s : Scalar(1);
+  }
+  return out;
+}
 
 std::uint32_t zigzag(std::int64_t v) {
   return static_cast<std::uint32_t>((static_cast<std::uint64_t>(v) << 1) ^
@@ -215,6 +282,55 @@ class TriangleContext {
   std::vector<std::array<Index, kNeighbours>> lists_;
   std::vector<std::size_t> sizes_;
   std::vector<Index> candidates_;
+};
+
+// t1 and t2 as ranks among geometric candidates, computed from the coarser level's positions as
+// the decoder holds them (so the encoder must be given exactly those): t1 among the kNearest
+// points nearest p_t0 (t0 left out), t2 among the same points without t1, ordered by their
+// squared distance to the midpoint of p_t0 and p_t1 (a fan triangle's third vertex lies near
+// both), ties by index. 1-based; 0: not a candidate (escape).
+class NearestRanks {
+ public:
+  static constexpr std::size_t kNearest = 16;
+  explicit NearestRanks(const PointSet& coarse) : coarse_(coarse), index_(coarse.positions) {}
+
+  /// Candidates for t1 around t0 (cached while t0 stays the same: grouped order).
+  const std::vector<Index>& first(Index t0) {
+    if (t0 != t0_) {
+      t0_ = t0;
+      index_.knn(coarse_.positions[t0], kNearest + 1, found_, distances_);
+      first_.clear();
+      for (Index c : found_) {
+        if (c != t0 && first_.size() < kNearest) first_.push_back(c);
+      }
+    }
+    return first_;
+  }
+  /// Candidates for t2 once t1 is known.
+  const std::vector<Index>& second(Index t0, Index t1) {
+    const std::vector<Index>& around = first(t0);
+    const Vec3 mid = 0.5 * (coarse_.positions[t0] + coarse_.positions[t1]);
+    keyed_.clear();
+    for (Index c : around) {
+      if (c != t1) keyed_.push_back({(coarse_.positions[c] - mid).squaredNorm(), c});
+    }
+    std::sort(keyed_.begin(), keyed_.end());
+    second_.clear();
+    for (const auto& k : keyed_) second_.push_back(k.second);
+    return second_;
+  }
+  static std::uint32_t rank_in(const std::vector<Index>& candidates, Index v) {
+    const auto it = std::find(candidates.begin(), candidates.end(), v);
+    return it == candidates.end() ? 0 : static_cast<std::uint32_t>(it - candidates.begin() + 1);
+  }
+
+ private:
+  const PointSet& coarse_;
+  KnnIndex index_;
+  Index t0_ = std::numeric_limits<Index>::max();
+  std::vector<Index> found_, first_, second_;
+  std::vector<Scalar> distances_;
+  std::vector<std::pair<Scalar, Index>> keyed_;
 };
 
 std::uint32_t float_bits(float v) {
@@ -345,7 +461,8 @@ PointDelta decode_delta(std::string_view bytes, std::size_t delta_points) {
   return out;
 }
 
-std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding) {
+std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding,
+                           DetailFieldBytes* field_bytes, const PointSet* coarse) {
   const std::size_t n = details.size();
   if (details.beta1.size() != n || details.beta2.size() != n || details.delta.size() != n) {
     throw InvalidInput("encode_details: detail arrays differ in size");
@@ -367,51 +484,91 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     if (tilde) check_step(encoding.tilde_step, "delta_tilde");
   }
 
+  // Grouped by t0 (the order a stream that accepts any order sends): t0 as counts per coarse point.
+  bool grouped = n > 0;
+  for (std::size_t i = 1; i < n && grouped; ++i) {
+    grouped = details.triangles[i - 1][0] <= details.triangles[i][0];
+  }
+  const bool nearest = grouped && coarse != nullptr;
+  if (nearest && coarse_points > coarse->size()) {
+    throw InvalidInput("encode_details: triangle index outside the coarser level given");
+  }
+  const bool correction_step = grouped && !encoding.lossless && encoding.correction_step > 0;
+  const bool relative_beta = nearest && !encoding.lossless && encoding.relative_beta;
+  if (correction_step) check_step(encoding.correction_step, "correction");
+  DetailFieldBytes sizes;
   draco::EncoderBuffer out;
-  out.Encode(kDetailMagic, sizeof kDetailMagic);
+  out.Encode(grouped ? kGroupedDetailMagic : kDetailMagic, sizeof kDetailMagic);
   const std::size_t corrected = details.corrected.size();
   if (details.correction.size() != corrected ||
       (tilde && corrected > 0 && details.fast_correction.size() != corrected)) {
     throw InvalidInput("encode_details: correction arrays differ in size");
   }
-  const std::uint8_t flags = (encoding.lossless ? kFlagLossless : 0) | (tilde ? kFlagTilde : 0) |
-                             (corrected > 0 ? kFlagCorrections : 0);
+  const std::uint8_t flags =
+      (encoding.lossless ? kFlagLossless : 0) | (tilde ? kFlagTilde : 0) |
+      (corrected > 0 ? kFlagCorrections : 0) | (nearest ? kFlagNearestRanks : 0) |
+      (correction_step ? kFlagCorrectionStep : 0) | (relative_beta ? kFlagRelativeBeta : 0);
   out.Encode(flags);
   draco::EncodeVarint<std::uint64_t>(n, &out);
   if (!encoding.lossless) {
     out.Encode(encoding.beta_step);
     out.Encode(encoding.delta_step);
     if (tilde) out.Encode(encoding.tilde_step);
+    if (correction_step) out.Encode(encoding.correction_step);
   }
 
   // Triangle indices: ranks in their contexts, and the explicit indices of rank 0.
   std::array<std::vector<std::uint32_t>, 3> ranks, explicit_values;
   for (auto& r : ranks) r.reserve(n);
-  TriangleContext context(coarse_points);
+  TriangleContext context(nearest ? 0 : coarse_points);
+  std::optional<NearestRanks> near;
+  if (nearest) near.emplace(*coarse);
   std::array<Index, 3> previous{0, 0, 0};
   for (std::size_t i = 0; i < n; ++i) {
     const auto& t = details.triangles[i];
-    const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
-    const auto found = std::find(candidates.begin(), candidates.end(), t[0]);
-    const std::uint32_t r0 =
-        found == candidates.end() ? 0 : static_cast<std::uint32_t>(found - candidates.begin() + 1);
-    ranks[0].push_back(r0);
-    if (r0 == 0) explicit_values[0].push_back(zigzag(std::int64_t(t[0]) - previous[0]));
+    if (!grouped) {
+      const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
+      ranks[0].push_back(NearestRanks::rank_in(candidates, t[0]));
+      if (ranks[0].back() == 0)
+        explicit_values[0].push_back(zigzag(std::int64_t(t[0]) - previous[0]));
+    }
     for (int k = 1; k < 3; ++k) {
-      const std::uint32_t r = context.rank(t[0], t[k]);
+      const std::uint32_t r =
+          nearest
+              ? NearestRanks::rank_in(k == 1 ? near->first(t[0]) : near->second(t[0], t[1]), t[k])
+              : context.rank(t[0], t[k]);
       ranks[k].push_back(r);
       if (r == 0) explicit_values[k].push_back(zigzag(std::int64_t(t[k]) - t[0]));
     }
-    context.use(t);
+    if (!nearest) context.use(t);
     previous = t;
   }
-  for (int k = 0; k < 3; ++k) {
+  sizes.header = out.size();
+  std::size_t mark = out.size();
+  const auto measured = [&](std::size_t& field) {
+    field += out.size() - mark;
+    mark = out.size();
+  };
+  if (grouped) {
+    const Index groups = details.triangles[n - 1][0] + 1;
+    std::vector<std::uint32_t> counts(groups, 0);
+    for (const auto& t : details.triangles) ++counts[t[0]];
+    draco::EncodeVarint<std::uint64_t>(groups, &out);
+    write_stream(counts, out);
+  } else {
+    write_stream(ranks[0], out);
+    write_stream(explicit_values[0], out);
+  }
+  measured(sizes.t0);
+  for (int k = 1; k < 3; ++k) {
     write_stream(ranks[k], out);
     write_stream(explicit_values[k], out);
+    measured(k == 1 ? sizes.t1 : sizes.t2);
   }
 
   // Scalars: raw float bits split in two 16-bit symbols (lossless), or quantized and zigzagged.
-  const auto scalars = [&](const std::vector<DetailScalar>& values, Scalar step) {
+  const auto scalars = [&](const std::vector<DetailScalar>& values, Scalar step,
+                           const std::vector<Scalar>* scale = nullptr) {
     const std::size_t count = values.size();
     std::vector<std::uint32_t> a(count), b;
     if (encoding.lossless) {
@@ -423,7 +580,7 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
       }
     } else {
       for (std::size_t i = 0; i < count; ++i) {
-        const Scalar q = std::round(Scalar(values[i]) / step);
+        const Scalar q = std::round(Scalar(values[i]) * (scale ? (*scale)[i] : 1) / step);
         if (!(std::abs(q) < Scalar(1 << 30))) {
           throw InvalidInput("encode_details: quantization step too small for the values");
         }
@@ -433,10 +590,36 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
     write_stream(a, out);
     if (encoding.lossless) write_stream(b, out);
   };
-  scalars(details.beta1, encoding.beta_step);
-  scalars(details.beta2, encoding.beta_step);
+  if (relative_beta) {
+    std::array<std::vector<std::uint32_t>, 2> grid;
+    for (auto& g : grid) g.resize(n);
+    for (std::size_t i = 0; i < n; ++i) {
+      const auto& t = details.triangles[i];
+      const TangentGrid tangent(coarse->positions[t[0]], coarse->positions[t[1]],
+                                coarse->positions[t[2]]);
+      const auto ab = tangent.coordinates(details.beta1[i], details.beta2[i], encoding.beta_step);
+      for (int k = 0; k < 2; ++k) {
+        const Scalar q = std::round(ab[std::size_t(k)]);
+        if (!(std::abs(q) < Scalar(1 << 30))) {
+          throw InvalidInput("encode_details: quantization step too small for the values");
+        }
+        grid[std::size_t(k)][i] = zigzag(static_cast<std::int64_t>(q));
+      }
+    }
+    write_stream(grid[0], out);
+    measured(sizes.beta1);
+    write_stream(grid[1], out);
+    measured(sizes.beta2);
+  } else {
+    scalars(details.beta1, encoding.beta_step);
+    measured(sizes.beta1);
+    scalars(details.beta2, encoding.beta_step);
+    measured(sizes.beta2);
+  }
   scalars(details.delta, encoding.delta_step);
+  measured(sizes.delta);
   if (tilde) scalars(details.delta_tilde, encoding.tilde_step);
+  measured(sizes.delta_tilde);
   if (corrected > 0) {
     draco::EncodeVarint<std::uint64_t>(corrected, &out);
     std::vector<std::uint32_t> gaps(corrected);
@@ -448,35 +631,54 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
       gaps[j] = j == 0 ? i : i - details.corrected[j - 1] - 1;
     }
     write_stream(gaps, out);
+    const std::vector<Scalar> scales =
+        relative_beta ? frame_scales(details, *coarse) : std::vector<Scalar>{};
     const auto components = [&](const std::vector<std::array<DetailScalar, 3>>& values) {
       for (int c = 0; c < 3; ++c) {
         std::vector<DetailScalar> column(corrected);
         for (std::size_t j = 0; j < corrected; ++j) column[j] = values[j][std::size_t(c)];
-        scalars(column, encoding.beta_step);
+        scalars(column, correction_step ? encoding.correction_step : encoding.beta_step,
+                relative_beta ? &scales : nullptr);
       }
     };
     components(details.correction);
     if (tilde) components(details.fast_correction);
   }
+  measured(sizes.corrections);
   // The payload's length closes it: a truncation the entropy decoder would not notice is refused.
   draco::EncodeVarint<std::uint64_t>(out.size(), &out);
+  sizes.header += out.size() - mark;
+  if (field_bytes != nullptr) *field_bytes = sizes;
   return std::string(out.data(), out.size());
 }
 
-DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
+DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
+                           DetailFieldBytes* field_bytes, const PointSet* coarse) {
   if (bytes.size() < sizeof kDetailMagic + 1 ||
-      std::memcmp(bytes.data(), kDetailMagic, sizeof kDetailMagic) != 0) {
+      (std::memcmp(bytes.data(), kDetailMagic, sizeof kDetailMagic) != 0 &&
+       std::memcmp(bytes.data(), kGroupedDetailMagic, sizeof kDetailMagic) != 0)) {
     throw InvalidInput("detail payload: not a detail payload (bad magic)");
   }
+  const bool grouped = std::memcmp(bytes.data(), kGroupedDetailMagic, sizeof kDetailMagic) == 0;
   draco::DecoderBuffer in;
   in.Init(bytes.data(), bytes.size());
   in.set_bitstream_version(draco::kDracoPointCloudBitstreamVersion);
   in.Advance(sizeof kDetailMagic);
   std::uint8_t flags = 0;
   std::uint64_t n = 0;
-  if (!in.Decode(&flags) || (flags & ~(kFlagLossless | kFlagTilde | kFlagCorrections)) != 0 ||
-      !draco::DecodeVarint(&n, &in)) {
+  const std::uint8_t known =
+      kFlagLossless | kFlagTilde | kFlagCorrections |
+      (grouped ? kFlagNearestRanks | kFlagCorrectionStep | kFlagRelativeBeta : 0);
+  if (!in.Decode(&flags) || (flags & ~known) != 0 || !draco::DecodeVarint(&n, &in)) {
     throw InvalidInput("detail payload: corrupted or truncated header");
+  }
+  const bool nearest = (flags & kFlagNearestRanks) != 0;
+  const bool relative_beta = (flags & kFlagRelativeBeta) != 0;
+  if (relative_beta && (!nearest || (flags & kFlagLossless) != 0)) {
+    throw InvalidInput("detail payload: corrupted header (relative beta without nearest ranks)");
+  }
+  if (nearest && (coarse == nullptr || coarse->size() != coarse_points)) {
+    throw InvalidInput("detail payload: ranks among nearest points need the coarser level");
   }
   // Every point costs at least a few bits: a count beyond the payload's size is corrupt.
   if (n > 8 * std::uint64_t(bytes.size()) + 64) {
@@ -484,25 +686,65 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
   }
   const bool lossless = (flags & kFlagLossless) != 0;
   const bool tilde = (flags & kFlagTilde) != 0;
-  Scalar beta_step = 0, delta_step = 0, tilde_step = 0;
+  Scalar beta_step = 0, delta_step = 0, tilde_step = 0, correction_step = 0;
+  const bool own_correction_step = (flags & kFlagCorrectionStep) != 0;
+  if (own_correction_step && lossless) {
+    throw InvalidInput("detail payload: corrupted header (a correction step when lossless)");
+  }
   if (!lossless) {
-    if (!in.Decode(&beta_step) || !in.Decode(&delta_step) || (tilde && !in.Decode(&tilde_step))) {
+    if (!in.Decode(&beta_step) || !in.Decode(&delta_step) || (tilde && !in.Decode(&tilde_step)) ||
+        (own_correction_step && !in.Decode(&correction_step))) {
       throw InvalidInput("detail payload: corrupted or truncated header");
     }
     check_step(beta_step, "beta");
     check_step(delta_step, "delta");
     if (tilde) check_step(tilde_step, "delta_tilde");
+    if (own_correction_step) check_step(correction_step, "correction");
   }
+  if (!own_correction_step) correction_step = beta_step;
+  DetailFieldBytes sizes;
+  std::size_t mark = bytes.size() - in.remaining_size();
+  sizes.header = mark;
+  const auto measured = [&](std::size_t& field) {
+    const std::size_t at = bytes.size() - in.remaining_size();
+    field += at - mark;
+    mark = at;
+  };
   std::array<std::vector<std::uint32_t>, 3> ranks, explicit_values;
-  for (int k = 0; k < 3; ++k) {
+  std::vector<Index> grouped_t0;  // MPD3: t0 of each point, from the counts
+  if (grouped) {
+    std::uint64_t groups = 0;
+    if (!draco::DecodeVarint(&groups, &in) || groups == 0 || groups > coarse_points) {
+      throw InvalidInput("detail payload: grouped t0 beyond the coarser level (" +
+                         std::to_string(coarse_points) + " points)");
+    }
+    const std::vector<std::uint32_t> counts = read_stream(in, groups);
+    grouped_t0.reserve(n);
+    for (std::size_t g = 0; g < counts.size(); ++g) {
+      if (counts[g] > n - grouped_t0.size()) {
+        throw InvalidInput("detail payload: grouped t0 counts exceed the point count");
+      }
+      grouped_t0.insert(grouped_t0.end(), counts[g], static_cast<Index>(g));
+    }
+    if (grouped_t0.size() != n) {
+      throw InvalidInput("detail payload: grouped t0 counts do not add up to the point count");
+    }
+    measured(sizes.t0);
+  }
+  for (int k = grouped ? 1 : 0; k < 3; ++k) {
     ranks[k] = read_stream(in, n);
     const auto escapes = static_cast<std::uint64_t>(std::count(ranks[k].begin(), ranks[k].end(), 0u));
     explicit_values[k] = read_stream(in, escapes);
+    if (k == 0) measured(sizes.t0);
+    if (k == 1) measured(sizes.t1);
+    if (k == 2) measured(sizes.t2);
   }
 
   DetailLevel out;
   out.triangles.resize(n);
-  TriangleContext context(coarse_points);
+  TriangleContext context(nearest ? 0 : coarse_points);
+  std::optional<NearestRanks> near;
+  if (nearest) near.emplace(*coarse);
   std::array<Index, 3> previous{0, 0, 0};
   std::array<std::size_t, 3> next_explicit{0, 0, 0};
   const auto checked = [&](std::int64_t index, std::size_t i) {
@@ -515,19 +757,31 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
   };
   for (std::size_t i = 0; i < n; ++i) {
     std::array<Index, 3> t{};
-    const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
-    const std::uint32_t r0 = ranks[0][i];
-    if (r0 == 0) {
-      t[0] = checked(std::int64_t(previous[0]) + unzigzag(explicit_values[0][next_explicit[0]++]), i);
-    } else if (r0 <= candidates.size()) {
-      t[0] = candidates[r0 - 1];
+    if (grouped) {
+      t[0] = grouped_t0[i];
     } else {
-      throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
+      const std::vector<Index>& candidates = context.t0_candidates(previous, i == 0);
+      const std::uint32_t r0 = ranks[0][i];
+      if (r0 == 0) {
+        t[0] = checked(std::int64_t(previous[0]) + unzigzag(explicit_values[0][next_explicit[0]++]),
+                       i);
+      } else if (r0 <= candidates.size()) {
+        t[0] = candidates[r0 - 1];
+      } else {
+        throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
+      }
     }
     for (int k = 1; k < 3; ++k) {
       const std::uint32_t r = ranks[k][i];
       if (r == 0) {
         t[k] = checked(std::int64_t(t[0]) + unzigzag(explicit_values[k][next_explicit[k]++]), i);
+      } else if (nearest) {
+        const std::vector<Index>& candidates =
+            k == 1 ? near->first(t[0]) : near->second(t[0], t[1]);
+        if (r > candidates.size()) {
+          throw InvalidInput("detail payload: bad index rank at point " + std::to_string(i));
+        }
+        t[k] = candidates[r - 1];
       } else if (r <= context.neighbour_count(t[0])) {
         t[k] = context.neighbour(t[0], r);
       } else {
@@ -535,12 +789,12 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
       }
     }
     out.triangles[i] = t;
-    context.use(t);
+    if (!nearest) context.use(t);
     previous = t;
   }
 
   const auto scalars_of = [&](std::vector<DetailScalar>& values, std::size_t count, Scalar step,
-                              const char* what) {
+                              const char* what, const std::vector<Scalar>* scale = nullptr) {
     const std::vector<std::uint32_t> a = read_stream(in, count);
     values.resize(count);
     if (lossless) {
@@ -553,7 +807,8 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
       }
     } else {
       for (std::size_t i = 0; i < count; ++i) {
-        values[i] = static_cast<DetailScalar>(Scalar(unzigzag(a[i])) * step);
+        values[i] =
+            static_cast<DetailScalar>(Scalar(unzigzag(a[i])) * step / (scale ? (*scale)[i] : 1));
       }
     }
     for (std::size_t i = 0; i < count; ++i) {
@@ -563,13 +818,37 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
       }
     }
   };
-  const auto scalars = [&](std::vector<DetailScalar>& values, Scalar step, const char* what) {
-    scalars_of(values, n, step, what);
+  const auto scalars = [&](std::vector<DetailScalar>& values, Scalar step, const char* what,
+                           const std::vector<Scalar>* scale = nullptr) {
+    scalars_of(values, n, step, what, scale);
   };
-  scalars(out.beta1, beta_step, "beta1");
-  scalars(out.beta2, beta_step, "beta2");
+  if (relative_beta) {
+    const std::vector<std::uint32_t> a = read_stream(in, n);
+    measured(sizes.beta1);
+    const std::vector<std::uint32_t> b = read_stream(in, n);
+    out.beta1.resize(n);
+    out.beta2.resize(n);
+    for (std::size_t i = 0; i < n; ++i) {
+      const auto& t = out.triangles[i];
+      const TangentGrid tangent(coarse->positions[t[0]], coarse->positions[t[1]],
+                                coarse->positions[t[2]]);
+      const auto betas = tangent.betas(Scalar(unzigzag(a[i])), Scalar(unzigzag(b[i])), beta_step);
+      out.beta1[i] = static_cast<DetailScalar>(betas[0]);
+      out.beta2[i] = static_cast<DetailScalar>(betas[1]);
+      if (!std::isfinite(out.beta1[i]) || !std::isfinite(out.beta2[i])) {
+        throw InvalidInput("detail payload: non-finite beta at point " + std::to_string(i));
+      }
+    }
+  } else {
+    scalars(out.beta1, beta_step, "beta1");
+    measured(sizes.beta1);
+    scalars(out.beta2, beta_step, "beta2");
+  }
+  measured(sizes.beta2);
   scalars(out.delta, delta_step, "delta");
+  measured(sizes.delta);
   if (tilde) scalars(out.delta_tilde, tilde_step, "delta_tilde");
+  measured(sizes.delta_tilde);
   if ((flags & kFlagCorrections) != 0) {
     std::uint64_t corrected = 0;
     if (!draco::DecodeVarint(&corrected, &in) || corrected == 0 || corrected > n) {
@@ -583,22 +862,28 @@ DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points) {
       if (at >= n) throw InvalidInput("detail payload: corrected index beyond the level");
       out.corrected[j] = static_cast<Index>(at);
     }
+    const std::vector<Scalar> scales =
+        relative_beta ? frame_scales(out, *coarse) : std::vector<Scalar>{};
     const auto components = [&](std::vector<std::array<DetailScalar, 3>>& values) {
       values.resize(corrected);
       std::vector<DetailScalar> column;
       for (int c = 0; c < 3; ++c) {
-        scalars_of(column, corrected, beta_step, "correction");
+        scalars_of(column, corrected, correction_step, "correction",
+                   relative_beta ? &scales : nullptr);
         for (std::size_t j = 0; j < corrected; ++j) values[j][std::size_t(c)] = column[j];
       }
     };
     components(out.correction);
     if (tilde) components(out.fast_correction);
   }
+  measured(sizes.corrections);
   const std::uint64_t body = bytes.size() - in.remaining_size();
   std::uint64_t length = 0;
   if (!draco::DecodeVarint(&length, &in) || length != body || in.remaining_size() != 0) {
     throw InvalidInput("detail payload: corrupted or truncated (length mismatch)");
   }
+  sizes.header += bytes.size() - body;
+  if (field_bytes != nullptr) *field_bytes = sizes;
   return out;
 }
 
