@@ -6,6 +6,7 @@ add_library(mps_core
   src/io_draco.cpp
   src/io.cpp
   src/knn.cpp
+  src/knn_tree.cpp
   src/mls.cpp
   src/normals.cpp
   src/normal_orientation.cpp
