@@ -22,6 +22,7 @@ add_library(mps_core
   src/base_point.cpp
   src/details.cpp
   src/synthesis.cpp
+  src/line_intersection.cpp
   src/hierarchy.cpp
   src/editing.cpp
   src/incremental.cpp

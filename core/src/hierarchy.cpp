@@ -79,6 +79,7 @@ AnalysisOptions paper_analysis_options() {
   o.details.wide_neighbourhood_k = 0;
   o.details.fallbacks = false;
   o.details.correction_tolerance = -1;
+  o.mls.intersection_fallback.enabled = false;
   return o;
 }
 

@@ -1,6 +1,7 @@
 #include "mps/mls.h"
 
 #include "anderson.h"
+#include "line_intersection.h"
 #include "mps/error.h"
 #include "weighted_covariance.h"
 
@@ -343,37 +344,15 @@ ProjectionResult MlsSurface::project(const Vec3& p, ProjectionKind kind) const {
   return result;
 }
 
-IntersectionResult MlsSurface::intersect_line(const Vec3& origin, const Vec3& direction) const {
-  IntersectionResult result;
-  result.point = origin;
+IntersectionResult MlsSurface::intersect_line(const Vec3& origin, const Vec3& direction,
+                                              Scalar t0) const {
   if (impl_->points.empty() || !origin.allFinite() || !(direction.squaredNorm() > 0)) {
+    IntersectionResult result;
+    result.point = origin;
     return result;
   }
-  const Vec3 d = direction.normalized();
-  Impl::NeighbourCache& cache = impl_->thread_cache();
-  Scalar t = 0;
-  Vec3 x = origin;
-  LocalFrame f = impl_->frame(cache, x, false, Vec3::Zero());
-  const int max_iterations = std::max(1, impl_->options.max_intersection_iterations);
-  for (int it = 1; it <= max_iterations; ++it) {
-    // Eq. 15: intersect the line with the plane through a(q_t) normal to n(q_t).
-    const Scalar denom = f.normal.dot(d);
-    if (std::abs(denom) < 1e-8) break;  // line parallel to the local plane: no intersection here
-    const Scalar next_t = f.normal.dot(f.centroid - origin) / denom;
-    const Scalar step = std::abs(next_t - t);
-    t = next_t;
-    x = origin + t * d;
-    f = impl_->frame(cache, x, false, Vec3::Zero());
-    result.iterations = it;
-    if (step <= impl_->options.intersection_tolerance * std::max(f.h, Scalar(1e-300))) {
-      result.converged = true;
-      break;
-    }
-  }
-  result.point = x;
-  result.normal = f.normal;
-  result.t = t;
-  return result;
+  return detail::intersect_line(detail::TracedSurface(*this, origin, nullptr), origin,
+                                direction.normalized(), t0);
 }
 
 const PointSet& MlsSurface::points() const { return impl_->points; }

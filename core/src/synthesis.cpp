@@ -8,6 +8,7 @@
 #include <string>
 
 #include "base_triangle.h"
+#include "line_intersection.h"
 #include "spatial_order.h"
 #include "mps/error.h"
 #include "mps/normals.h"
@@ -22,185 +23,7 @@
 // the loop is parallel and the result does not depend on the thread count.
 
 namespace mps {
-namespace {
 
-/// Loops over fewer points run on one thread.
-constexpr std::size_t kParallelMinPoints = 1024;
-
-struct Crossing {
-  Vec3 point;
-  Vec3 normal;
-  bool converged = false;
-};
-
-/// The coarse surface as one detail's synthesis reads it. Every frame goes through here; with a
-/// non-null `extent` it also widens *extent to the radius about `origin` of a ball holding every
-/// k-neighbourhood read so far (|x - origin| + the k-th neighbour's distance at x): the points
-/// of P^{l-1} that the synthesized point depends on, for incremental synthesis. NaN propagates.
-class TracedSurface {
- public:
-  TracedSurface(const MlsSurface& surface, const Vec3& origin, Scalar* extent)
-      : surface_(surface), origin_(origin), extent_(extent) {}
-  LocalFrame frame(const Vec3& x) const {
-    const LocalFrame f = surface_.frame(x);
-    if (extent_ != nullptr) {
-      const Scalar e = (x - origin_).norm() + f.radius;
-      if (!(e <= *extent_)) *extent_ = e;
-    }
-    return f;
-  }
-  const MlsOptions& options() const { return surface_.options(); }
-
- private:
-  const MlsSurface& surface_;
-  Vec3 origin_;
-  Scalar* extent_;
-};
-
-/// Beyond the paper: the fallback of Eq. 15 where its steps stall (the line nearly tangent to S,
-/// or n turning fast along it, as on noisy multi-layered scans): g(t) = n(x)^T (x - a(x)) at
-/// x = origin + t d is continuous (see mls.h), so a sign change of g brackets a crossing. The
-/// bracket is searched outwards from the best t of the iteration (the crossing nearest it, which
-/// is the analysed q: the iteration starts at delta_tilde), by steps that double from the local
-/// estimate |g| / |n^T d| up to `reach` h, then narrowed by the Illinois variant of regula falsi
-/// until |g| < epsilon h. `t` and `f` (the frame at t) are updated to the best point found.
-bool bracketed_crossing(const TracedSurface& surface, const Vec3& origin, const Vec3& d,
-                        Scalar& t, LocalFrame& f, Scalar reach) {
-  const MlsOptions& options = surface.options();
-  constexpr int kMaxExpansions = 48;
-  constexpr int kMaxNarrowing = 200;
-  constexpr Scalar kNarrowingFactor = 1e-3;
-  const Scalar h0 = f.h;
-  if (!(h0 > 0) || !std::isfinite(f.implicit)) return false;
-  auto done = [&](const LocalFrame& frame) {
-    return std::abs(frame.implicit) <= options.intersection_tolerance * frame.h;
-  };
-  // The narrowing aims lower than epsilon: here the line is nearly tangent to S, and an error
-  // of g moves the crossing by g / |n^T d|.
-  auto close = [&](const LocalFrame& frame) {
-    return std::abs(frame.implicit) <= kNarrowingFactor * options.intersection_tolerance * frame.h;
-  };
-  Scalar a = t, b = t;
-  LocalFrame fa = f, fb = f;
-  const Scalar slope = std::max(std::abs(f.normal.dot(d)), Scalar(1e-3));
-  Scalar step = std::clamp(2 * std::abs(f.implicit) / slope, Scalar(1e-12) * h0, reach * h0);
-  bool bracketed = false;
-  for (int e = 0; e < kMaxExpansions && step <= reach * h0 && !bracketed; ++e, step *= 2) {
-    for (const Scalar sign : {Scalar(1), Scalar(-1)}) {
-      const Scalar u = t + sign * step;
-      const LocalFrame fu = surface.frame(origin + u * d);
-      if (!std::isfinite(fu.implicit)) continue;
-      if (done(fu)) {
-        t = u;
-        f = fu;
-        return true;
-      }
-      if ((fu.implicit > 0) != (f.implicit > 0)) {
-        b = u;
-        fb = fu;
-        bracketed = true;
-        break;
-      }
-    }
-  }
-  if (!bracketed) return false;
-  // Illinois: regula falsi, halving the weight of an end that is kept twice in a row.
-  Scalar ga = fa.implicit, gb = fb.implicit;
-  int kept = 0;
-  for (int it = 0; it < kMaxNarrowing; ++it) {
-    Scalar c = (a * gb - b * ga) / (gb - ga);
-    if (!std::isfinite(c) || c <= std::min(a, b) || c >= std::max(a, b)) c = (a + b) / 2;
-    const LocalFrame fc = surface.frame(origin + c * d);
-    if (!std::isfinite(fc.implicit)) return false;
-    if (close(fc)) {
-      t = c;
-      f = fc;
-      return true;
-    }
-    if ((fc.implicit > 0) == (gb > 0)) {
-      b = c;
-      gb = fc.implicit;
-      fb = fc;
-      if (kept == -1) ga *= 0.5;
-      kept = -1;
-    } else {
-      a = c;
-      ga = fc.implicit;
-      fa = fc;
-      if (kept == 1) gb *= 0.5;
-      kept = 1;
-    }
-    if (std::abs(b - a) <= std::numeric_limits<Scalar>::epsilon() * (std::abs(a) + std::abs(b))) {
-      break;
-    }
-  }
-  // Out of iterations or a bracket at the resolution of t: the better end.
-  if (std::abs(fa.implicit) <= std::abs(fb.implicit)) {
-    t = a;
-    f = fa;
-  } else {
-    t = b;
-    f = fb;
-  }
-  return done(f);
-}
-
-/// Eq. 15 on the line {origin + t d}, from t = t0, stopping as the paper says when
-/// |n(q)^T (q - a(q))| < epsilon (relative to h). Each step is the Eq. 15 step (the crossing of
-/// the line with the plane through a(q_t) normal to n(q_t)), halved while it does not decrease
-/// |n^T (q - a)|: where the line is nearly tangent to S, or n turns quickly along it, the bare
-/// iteration walks off to another crossing even when it starts on S.
-Crossing intersect(const TracedSurface& surface, const Vec3& origin, const Vec3& d, Scalar t0) {
-  const MlsOptions& options = surface.options();
-  Crossing out;
-  Scalar t = t0;
-  Vec3 x = origin + t * d;
-  LocalFrame f = surface.frame(x);
-  Scalar g = std::abs(f.implicit);
-  for (int it = 0; it < options.max_intersection_iterations; ++it) {
-    if (g <= options.intersection_tolerance * f.h) {
-      out.converged = true;
-      break;
-    }
-    const Scalar denominator = f.normal.dot(d);
-    if (!(std::abs(denominator) > 1e-8)) break;
-    Scalar step = -f.implicit / denominator;
-    bool improved = false;
-    for (int halving = 0; halving < 12 && !improved; ++halving, step *= 0.5) {
-      const Vec3 y = origin + (t + step) * d;
-      const LocalFrame fy = surface.frame(y);
-      if (std::abs(fy.implicit) < g) {
-        t += step;
-        x = y;
-        f = fy;
-        g = std::abs(fy.implicit);
-        improved = true;
-      }
-    }
-    if (!improved) break;
-  }
-  if (!out.converged) {
-    // A crossing within h / 20 first, then one up to 4 h away (a deformed coarse level moves it).
-    // 4 h at once walked to other sheets on the full happy-1m (errors up to 1e-3 of the bbox).
-    // Analysis synthesizes every detail with this very code and corrects what it misses, so
-    // this only matters for the quality of deformed levels.
-    constexpr Scalar kNearReach = 0.05, kFarReach = 4;
-    const Scalar t_best = t;
-    const LocalFrame f_best = f;
-    out.converged = bracketed_crossing(surface, origin, d, t, f, kNearReach);
-    if (!out.converged) {
-      t = t_best;
-      f = f_best;
-      out.converged = bracketed_crossing(surface, origin, d, t, f, kFarReach);
-    }
-    x = origin + t * d;
-  }
-  out.point = x;
-  out.normal = f.normal;
-  return out;
-}
-
-}  // namespace
 
 Mat3 detail::correction_frame(const Vec3& p0, const Vec3& p1, const Vec3& p2) {
   const Vec3 a = p1 - p0, b = p2 - p0;
@@ -237,7 +60,7 @@ detail::SynthesizedPoint detail::synthesize_point(const MlsSurface& coarse,
   out.r = r;
   // The triangle's vertices are read too (r, the scaling and the correction frame).
   if (traced) out.extent = std::max({(p0 - r).norm(), (p1 - r).norm(), (p2 - r).norm()});
-  const TracedSurface surface(coarse, r, traced ? &out.extent : nullptr);
+  const detail::TracedSurface surface(coarse, r, traced ? &out.extent : nullptr);
   const Vec3 normal_r = surface.frame(r).normal;
   const bool fast = options.variant == SynthesisVariant::kFast;
 
@@ -247,7 +70,7 @@ detail::SynthesizedPoint detail::synthesize_point(const MlsSurface& coarse,
     // of S near the analysed q, not on another sheet of a thin or multi-layered part. Under a
     // deformation it is still the crossing nearest the fast variant's estimate.
     const Scalar t0 = details.has_delta_tilde() ? Scalar(details.delta_tilde[i]) : 0;
-    const Crossing hit = intersect(surface, r, normal_r, t0);
+    const IntersectionResult hit = detail::intersect_line(surface, r, normal_r, t0);
     out.q = hit.point;
     out.normal_q = hit.normal;
     out.converged = hit.converged;
@@ -346,7 +169,7 @@ std::size_t detail::synthesize_points(const MlsSurface& coarse, const DetailLeve
   });
   // A few hundred points (an incremental step's) take less than a parallel region costs on a
   // loaded machine.
-#pragma omp parallel for schedule(dynamic, 512) if (count > kParallelMinPoints)
+#pragma omp parallel for schedule(dynamic, 512) if (count > options.parallel_min_points)
   for (std::ptrdiff_t signed_j = 0; signed_j < static_cast<std::ptrdiff_t>(count); ++signed_j) {
     const std::size_t j = order[static_cast<std::size_t>(signed_j)];
     const std::size_t i = which ? (*which)[j] : j;

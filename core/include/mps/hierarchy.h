@@ -92,8 +92,9 @@ using ProgressCallback = std::function<bool(const Progress&)>;
 
 /// The paper's algorithm alone: clusters split by size only, refinement without a budget on every
 /// failing cluster of 2+ points, plain centroids, the base triangle of Section 4.2.2 without the
-/// exhaustive search or the wide retry, no fallbacks beyond Sections 4.2.1-4.2.3 and no
-/// corrections (DetailOptions::correction_tolerance < 0). For comparisons: on noisy scans it
+/// exhaustive search or the wide retry, no fallbacks beyond Sections 4.2.1-4.2.3, Eq. 15 without
+/// its fallback (MlsOptions::intersection_fallback, kept in the hierarchy for its synthesis) and
+/// no corrections (DetailOptions::correction_tolerance < 0). For comparisons: on noisy scans it
 /// reconstructs only to the paper's tolerance, and it gives shallower hierarchies.
 AnalysisOptions paper_analysis_options();
 

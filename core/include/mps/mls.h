@@ -25,6 +25,30 @@ enum class NormalMode {
   kWeightedAverage,  ///< Eq. 2: normalized weighted average of the points' normals
 };
 
+/// Beyond the paper: how Eq. 15 (MlsSurface::intersect_line, and so synthesis) proceeds where
+/// its plain iteration stalls: the line nearly tangent to S, or n turning fast along it, as on
+/// noisy multi-layered scans. Part of MlsOptions, so a hierarchy synthesizes with what its
+/// analysis used (mps-server's wire carries the defaults only).
+struct IntersectionFallback {
+  /// false: the paper's iteration alone, every step whole, no bracketed search.
+  bool enabled = true;
+  /// A step that does not decrease |n^T (x - a)| is halved up to this many times.
+  int max_step_halvings = 12;
+  /// Where the steps stall: a sign change of g(t) = n^T (x - a) is searched within near_reach h
+  /// of the best t, then within far_reach h (a deformed coarse level moves the crossing; 4 h at
+  /// once walked to other sheets of the full happy-1m).
+  Scalar near_reach = 0.05;
+  Scalar far_reach = 4;
+  /// Doublings of the bracket's search step, and regula falsi iterations narrowing it.
+  int max_expansions = 48;
+  int max_narrowing = 200;
+  /// The narrowing stops at |g| < narrowing_factor epsilon h: near tangency an error of g moves
+  /// the crossing by g / |n^T d|.
+  Scalar narrowing_factor = 1e-3;
+  /// The paper's iteration stops where |n^T d| is below this (the line parallel to the plane).
+  Scalar min_slope = 1e-8;
+};
+
 struct MlsOptions {
   /// Neighbourhood size k of N_P(x) (at most 256).
   std::size_t k = 12;
@@ -49,6 +73,7 @@ struct MlsOptions {
   /// 0.265 -> 0.252 s), 8 % on happy-1m, at the same RMS.
   int max_intersection_iterations = 100;
   Scalar intersection_tolerance = 1e-8;
+  IntersectionFallback intersection_fallback = {};
 };
 
 /// a(x), n(x) and the neighbourhood statistics at one query point.
@@ -123,8 +148,12 @@ class MlsSurface {
   ProjectionResult project(const Vec3& x,
                            ProjectionKind kind = ProjectionKind::kAlmostOrthogonal) const;
 
-  /// Eq. 15: intersection of the line {origin + t direction} with S_P, starting from t = 0.
-  IntersectionResult intersect_line(const Vec3& origin, const Vec3& direction) const;
+  /// Eq. 15: intersection of the line {origin + t direction} with S_P, iterated from
+  /// origin + t0 direction (unit direction) until |n(q)^T (q - a(q))| < intersection_tolerance h,
+  /// with MlsOptions::intersection_fallback. Synthesis starts from t0 = delta_tilde: the
+  /// crossing of S near the analysed q, not another sheet of a thin or multi-layered part.
+  IntersectionResult intersect_line(const Vec3& origin, const Vec3& direction,
+                                    Scalar t0 = 0) const;
 
   const PointSet& points() const;
   const KnnIndex& index() const;

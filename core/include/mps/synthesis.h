@@ -11,7 +11,8 @@
 namespace mps {
 
 enum class SynthesisVariant {
-  kExact,  ///< q by intersecting the line (r, n(r)) with S_{P^{l-1}} (Eq. 15)
+  kExact,  ///< q by intersecting the line (r, n(r)) with S_{P^{l-1}} (Eq. 15,
+           ///< MlsSurface::intersect_line from r + delta_tilde n(r))
   kFast,   ///< q = r + delta_tilde n(r) (needs stored delta_tilde)
 };
 
@@ -23,6 +24,9 @@ struct LevelSynthesisOptions {
   DetailScaling scaling = DetailScaling::kNone;
   /// k of the covariance normals computed on the synthesized points.
   std::size_t normal_k = 12;
+  /// Levels of fewer details are synthesized on one thread: a few hundred points (an incremental
+  /// step's) take less than a parallel region costs on a loaded machine.
+  std::size_t parallel_min_points = 1024;
 };
 
 struct LevelSynthesis {
