@@ -30,6 +30,7 @@
 #include "mps/huge_pages.h"
 #include "mps/io.h"
 #include "mps/knn.h"
+#include "knn_internal.h"
 #include "mps/normals.h"
 #include "multiscale.h"
 #include "pcl_peer.h"
@@ -363,11 +364,11 @@ OursRun run_ours(const Prepared& p, AnalysisOptions ao, int threads, int repeat,
   OursRun run;
   ao.threads = threads;
   for (int r = 0; r < repeat; ++r) {
-    reset_total_knn_query_count();
+    detail::reset_total_knn_query_count();
     const Stopwatch watch;
     AnalysisResult result = analyze(p.input, ao);
     run.analysis_time.add(watch);
-    run.analysis_knn = total_knn_query_count();
+    run.analysis_knn = detail::total_knn_query_count();
     if (r + 1 == repeat) run.analysis = std::move(result);
   }
   for (int v = 0; v < 2; ++v) {
@@ -375,12 +376,12 @@ OursRun run_ours(const Prepared& p, AnalysisOptions ao, int threads, int repeat,
     so.variant = v == 0 ? SynthesisVariant::kExact : SynthesisVariant::kFast;
     so.threads = threads;
     for (int r = 0; r < repeat; ++r) {
-      reset_total_knn_query_count();
+      detail::reset_total_knn_query_count();
       SynthesisStats stats;
       const Stopwatch watch;
       std::vector<PointSet> levels = synthesize(run.analysis.hierarchy, so, -1, &stats);
       run.synthesis_time[v].add(watch);
-      run.synthesis_knn[v] = total_knn_query_count();
+      run.synthesis_knn[v] = detail::total_knn_query_count();
       if (r + 1 == repeat) {
         run.synthesis_stats[v] = stats;
         run.error[v] = point_error(p.input.positions, levels.back().positions, p.unit);
@@ -415,20 +416,20 @@ MultiscaleOptions baseline_options(const Hierarchy& h, const AnalysisOptions& ao
 BaselineRun run_baseline(const Prepared& p, const MultiscaleOptions& mo, int repeat) {
   BaselineRun run;
   for (int r = 0; r < repeat; ++r) {
-    reset_total_knn_query_count();
+    detail::reset_total_knn_query_count();
     const Stopwatch watch;
     MultiscaleAnalysis a = analyze_multiscale(p.input, mo);
     run.analysis_time.add(watch);
-    run.analysis_knn = total_knn_query_count();
+    run.analysis_knn = detail::total_knn_query_count();
     if (r + 1 == repeat) run.analysis = std::move(a);
   }
   for (int r = 0; r < repeat; ++r) {
-    reset_total_knn_query_count();
+    detail::reset_total_knn_query_count();
     std::vector<StageTime> stages;
     const Stopwatch watch;
     PointSet finest = synthesize_multiscale(run.analysis.representation, mo, &stages);
     run.synthesis_time.add(watch);
-    run.synthesis_knn = total_knn_query_count();
+    run.synthesis_knn = detail::total_knn_query_count();
     if (r + 1 == repeat) {
       run.synthesis_stages = stages;
       run.error = point_error(p.input.positions, finest.positions, p.unit);
@@ -670,12 +671,12 @@ int child_scaling(const std::string& spec, double fraction, int threads) {
   std::cout << "normal_estimation_seconds " << p.normals_seconds << "\n";
   AnalysisOptions ao;
   ao.threads = threads;
-  reset_total_knn_query_count();
+  detail::reset_total_knn_query_count();
   auto start = Clock::now();
   AnalysisResult a = analyze(p.input, ao);
   std::cout << "analysis_seconds " << seconds_since(start) << "\n";
   std::cout << "analysis_knn_queries_per_input_point "
-            << double(total_knn_query_count()) / double(p.input.size()) << "\n";
+            << double(detail::total_knn_query_count()) / double(p.input.size()) << "\n";
   std::cout << "peak_rss_analysis_bytes " << peak_rss_bytes() << "\n";
   std::cout << "levels " << a.hierarchy.level_count() << "\n";
   Hierarchy h = std::move(a.hierarchy);

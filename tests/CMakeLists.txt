@@ -15,6 +15,8 @@ add_custom_target(core_tests)
 function(mps_core_test name)
   add_executable(${name} core/${name}.cpp)
   target_link_libraries(${name} PRIVATE mps_test_support mps_core GTest::gtest_main)
+  # core/src: the internal headers some tests read (knn_internal.h's counters).
+  target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/core/src)
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES LABELS core)
   add_dependencies(core_tests ${name})
 endfunction()

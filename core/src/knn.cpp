@@ -11,6 +11,7 @@
 #include <string>
 #include <utility>
 
+#include "knn_internal.h"
 #include "knn_tree.h"
 #include "mps/error.h"
 
@@ -343,8 +344,6 @@ const std::vector<Index>& KnnIndex::tree_order() const {
   static const std::vector<Index> kEmpty;
   return impl_->base ? impl_->base->order() : kEmpty;
 }
-std::size_t KnnIndex::query_count() const { return impl_->queries.total(); }
-std::size_t KnnIndex::stale_count() const { return impl_->stale_ids.size(); }
 
 std::size_t KnnIndex::bytes() const {
   std::size_t bytes = sizeof(Impl);
@@ -379,11 +378,18 @@ Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
   return mean;
 }
 
-void detail::remember_mean_knn_radius(const KnnIndex& index, std::size_t k, Scalar mean) {
+std::size_t detail::KnnIndexAccess::query_count(const KnnIndex& index) {
+  return index.impl_->queries.total();
+}
+std::size_t detail::KnnIndexAccess::stale_count(const KnnIndex& index) {
+  return index.impl_->stale_ids.size();
+}
+void detail::KnnIndexAccess::remember_mean_knn_radius(const KnnIndex& index, std::size_t k,
+                                                      Scalar mean) {
   if (index.size() > 0) index.impl_->remember(k, mean);
 }
 
-std::size_t total_knn_query_count() { return total_queries.total(); }
-void reset_total_knn_query_count() { total_queries.reset(); }
+std::size_t detail::total_knn_query_count() { return total_queries.total(); }
+void detail::reset_total_knn_query_count() { total_queries.reset(); }
 
 }  // namespace mps

@@ -14,6 +14,7 @@
 #include <utility>
 #include <vector>
 
+#include "knn_internal.h"
 #include "mps/error.h"
 #include "normals_internal.h"
 #include "weighted_covariance.h"

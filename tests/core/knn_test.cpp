@@ -8,6 +8,7 @@
 #include <random>
 
 #include "mps/error.h"
+#include "knn_internal.h"
 #include "mps/knn.h"
 
 namespace mps {
@@ -45,7 +46,7 @@ TEST(KnnIndex, MatchesBruteForceKnn) {
       }
     }
   }
-  EXPECT_EQ(index.query_count(), 800u);
+  EXPECT_EQ(detail::query_count(index), 800u);
 }
 
 TEST(KnnIndex, TiesResolvedByLowestIndex) {
@@ -307,23 +308,23 @@ TEST(KnnIndex, UpdatedIndexAnswersAsAFreshOne) {
 
   std::vector<Vec3> first = edit(before, 300);
   auto updated = std::make_unique<KnnIndex>(first, *original, changed(before, first));
-  EXPECT_GT(updated->stale_count(), 200u);
+  EXPECT_GT(detail::stale_count(*updated), 200u);
   same_answers(*updated, first);
   // The original may go: the update holds what it shares.
   original.reset();
   const std::vector<Vec3> second = edit(first, 300);
   const KnnIndex again(second, *updated, changed(first, second));
-  EXPECT_GE(again.stale_count(), updated->stale_count());
+  EXPECT_GE(detail::stale_count(again), detail::stale_count(*updated));
   updated.reset();
   same_answers(again, second);
   // Unchanged: the same tree, nothing stale.
   const KnnIndex same(second, again, {});
-  EXPECT_EQ(same.stale_count(), again.stale_count());
+  EXPECT_EQ(detail::stale_count(same), detail::stale_count(again));
   same_answers(same, second);
   // Most points moved: a tree of its own.
   const std::vector<Vec3> most = edit(second, 4000);
   const KnnIndex rebuilt(most, again, changed(second, most));
-  EXPECT_EQ(rebuilt.stale_count(), 0u);
+  EXPECT_EQ(detail::stale_count(rebuilt), 0u);
   same_answers(rebuilt, most);
 
   std::vector<Vec3> wrong(10);

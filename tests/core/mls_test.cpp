@@ -7,6 +7,7 @@
 #include <random>
 
 #include "mps/error.h"
+#include "knn_internal.h"
 #include "mps/mls.h"
 #include "mps/normals.h"
 #include "shapes.h"
@@ -213,12 +214,12 @@ TEST(MlsSurface, MeanKnnRadiusIsRememberedExactly) {
   // covariance_normals runs the same queries and records the mean in its index.
   const KnnIndex index(s.positions);
   covariance_normals(s.positions, index, s.normals, 12);
-  const std::size_t before = index.query_count();
+  const std::size_t before = detail::query_count(index);
   EXPECT_EQ(mean_knn_radius(index, 12), expected);
-  EXPECT_EQ(index.query_count(), before);
+  EXPECT_EQ(detail::query_count(index), before);
   // Another k is computed, not recalled.
   EXPECT_EQ(mean_knn_radius(index, 8), mean_knn_radius(fresh, 8));
-  EXPECT_EQ(index.query_count(), before + s.size());
+  EXPECT_EQ(detail::query_count(index), before + s.size());
 }
 
 }  // namespace

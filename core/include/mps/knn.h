@@ -9,11 +9,8 @@
 
 namespace mps {
 
-class KnnIndex;
 namespace detail {
-/// Records mean_knn_radius(k) of `index` computed elsewhere, bit-identical to what it would
-/// compute (covariance_normals runs the same queries). Internal to mps_core.
-void remember_mean_knn_radius(const KnnIndex& index, std::size_t k, Scalar mean);
+struct KnnIndexAccess;  // mps_core's own reach into an index (knn_internal.h)
 }  // namespace detail
 
 struct KnnOptions {
@@ -74,10 +71,6 @@ class KnnIndex {
   /// stay in cache); results do not depend on it.
   const std::vector<Index>& tree_order() const;
 
-  /// Count of queries answered since construction (for the benchmark's "kNN per point").
-  std::size_t query_count() const;
-  /// Points served by the small tree of an updated index (0 for a tree of its own).
-  std::size_t stale_count() const;
   /// Heap bytes held, roughly (coordinates, maps and nodes of its trees; shared trees included).
   std::size_t bytes() const;
 
@@ -87,15 +80,9 @@ class KnnIndex {
   Scalar mean_knn_radius(std::size_t k) const;
 
  private:
-  friend void detail::remember_mean_knn_radius(const KnnIndex&, std::size_t, Scalar);
+  friend struct detail::KnnIndexAccess;
   struct Impl;
   std::unique_ptr<Impl> impl_;
 };
-
-/// Queries answered by every KnnIndex of this process (kNN and radius) since start or the last
-/// reset. Lets a profiler count the queries of computations whose indices are internal (analyze,
-/// synthesize); the benchmark reports it as "kNN queries per input point".
-std::size_t total_knn_query_count();
-void reset_total_knn_query_count();
 
 }  // namespace mps
