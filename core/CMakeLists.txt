@@ -2,6 +2,7 @@
 add_library(mps_core
   src/point_set.cpp
   src/io_ply.cpp
+  src/io_ply_write.cpp
   src/io_text.cpp
   src/io_draco.cpp
   src/io.cpp
