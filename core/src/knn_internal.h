@@ -15,13 +15,9 @@ struct KnnIndexAccess {
 };
 
 /// Queries answered by `index` since construction (knn, knn_within, radius).
-inline std::size_t query_count(const KnnIndex& index) {
-  return KnnIndexAccess::query_count(index);
-}
+inline std::size_t query_count(const KnnIndex& index) { return KnnIndexAccess::query_count(index); }
 /// Points served by the small tree of an updated index (0 for a tree of its own).
-inline std::size_t stale_count(const KnnIndex& index) {
-  return KnnIndexAccess::stale_count(index);
-}
+inline std::size_t stale_count(const KnnIndex& index) { return KnnIndexAccess::stale_count(index); }
 /// Records mean_knn_radius(k) of `index` computed elsewhere, bit-identical to what it would
 /// compute (covariance_normals runs the same queries).
 inline void remember_mean_knn_radius(const KnnIndex& index, std::size_t k, Scalar mean) {

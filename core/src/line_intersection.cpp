@@ -20,8 +20,8 @@ namespace {
 /// estimate |g| / |n^T d| up to `reach` h, then narrowed by the Illinois variant of regula falsi
 /// until |g| < narrowing_factor epsilon h. `t` and `f` (the frame at t) are updated to the best
 /// point found.
-bool bracketed_crossing(const TracedSurface& surface, const Vec3& origin, const Vec3& d,
-                        Scalar& t, LocalFrame& f, Scalar reach) {
+bool bracketed_crossing(const TracedSurface& surface, const Vec3& origin, const Vec3& d, Scalar& t,
+                        LocalFrame& f, Scalar reach) {
   const MlsOptions& options = surface.options();
   const IntersectionFallback& fallback = options.intersection_fallback;
   const Scalar h0 = f.h;
@@ -40,8 +40,7 @@ bool bracketed_crossing(const TracedSurface& surface, const Vec3& origin, const 
   const Scalar slope = std::max(std::abs(f.normal.dot(d)), Scalar(1e-3));
   Scalar step = std::clamp(2 * std::abs(f.implicit) / slope, Scalar(1e-12) * h0, reach * h0);
   bool bracketed = false;
-  for (int e = 0; e < fallback.max_expansions && step <= reach * h0 && !bracketed;
-       ++e, step *= 2) {
+  for (int e = 0; e < fallback.max_expansions && step <= reach * h0 && !bracketed; ++e, step *= 2) {
     for (const Scalar sign : {Scalar(1), Scalar(-1)}) {
       const Scalar u = t + sign * step;
       const LocalFrame fu = surface.frame(origin + u * d);
