@@ -2,10 +2,12 @@
 add_library(mps_core
   src/point_set.cpp
   src/io_ply.cpp
+  src/io_ply_write.cpp
   src/io_text.cpp
   src/io_draco.cpp
   src/io.cpp
   src/knn.cpp
+  src/knn_tree.cpp
   src/mls.cpp
   src/normals.cpp
   src/normal_orientation.cpp
@@ -21,6 +23,7 @@ add_library(mps_core
   src/base_point.cpp
   src/details.cpp
   src/synthesis.cpp
+  src/line_intersection.cpp
   src/hierarchy.cpp
   src/editing.cpp
   src/incremental.cpp

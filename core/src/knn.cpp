@@ -11,19 +11,10 @@
 #include <string>
 #include <utility>
 
-#include <nanoflann.hpp>
-
+#include "knn_internal.h"
+#include "knn_tree.h"
 #include "mps/error.h"
 
-// Query speed. nanoflann's leaves are ranges of its permutation vAcc; read through it, a leaf scan
-// jumps across the whole positions array (one cache miss per point on 10^5+ points). After the
-// build we copy the positions in tree order, one array per coordinate, so a leaf is three
-// contiguous runs of doubles whose distances the compiler computes two at a time; results are
-// mapped back to the caller's indices by the result sets below. The tree itself (its splits and
-// leaves) is nanoflann's, unchanged; Impl::search walks it as nanoflann's searchLevel does, but
-// over that layout and with the result set's bound re-read after each insertion (k = 20 on
-// happy-1m: 1.32 -> 1.16 us per query, the same answers).
-//
 // Ties. nanoflann's own KNNResultSet keeps the first point met at the k-th distance (its leaf
 // test is dist < worst), so which of several equidistant points is returned would depend on the
 // traversal order. KnnResult orders by (squared distance, caller's index) and reports a worst
@@ -40,35 +31,8 @@
 namespace mps {
 namespace {
 
-/// nanoflann dataset adaptor over a flat array of xyz doubles: the caller's positions, which only
-/// the build reads (through vAcc). Searches run in Impl::find over the tree-order copy; nanoflann's
-/// own findNeighbors must not be called once vAcc is the identity.
-struct FlatAdaptor {
-  const Scalar* xyz = nullptr;
-  std::size_t count = 0;
-  std::size_t kdtree_get_point_count() const { return count; }
-  Scalar kdtree_get_pt(std::size_t i, std::size_t dim) const { return xyz[3 * i + dim]; }
-  template <class BBox>
-  bool kdtree_get_bbox(BBox& /*bb*/) const {
-    return false;
-  }
-};
-static_assert(sizeof(Vec3) == 3 * sizeof(Scalar), "Vec3 must be three packed scalars");
-
-using Tree = nanoflann::KDTreeSingleIndexAdaptor<
-    nanoflann::L2_Simple_Adaptor<Scalar, FlatAdaptor, Scalar, Index>, FlatAdaptor, 3, Index>;
-
-/// Trees over fewer points are built on one thread (a task costs more than it saves there).
-constexpr std::size_t kParallelBuildMinPoints = 16384;
-/// Levels of the tree whose two subtrees are built as separate tasks (up to 2^depth of them).
-constexpr int kParallelBuildDepth = 4;
-
-/// Upper bound nanoflann compares candidates and cells against: a little above the k-th squared
-/// distance d (2^-40 relative, thousands of ulps), so that a point at exactly d (a tie) is still
-/// offered to addPoint, and a cell that rounding puts a few ulps beyond d is still visited.
-inline Scalar tie_margin(Scalar d) {
-  return d + d * Scalar(0x1p-40) + std::numeric_limits<Scalar>::min();
-}
+using detail::PointTree;
+using detail::tie_margin;
 
 /// k nearest by (d2, original index), sorted, over one or more trees: before each tree's search,
 /// tree() names its map from tree order to the caller's indices and the points to skip (stale
@@ -175,230 +139,6 @@ struct Counters {
   }
 };
 Counters total_queries;
-
-/// One kd-tree over a list of points (all of a positions array, or some of them), immutable once
-/// built: queries read its own copy of the coordinates, never the caller's positions, so a tree
-/// outlives the array it was built from and can be shared by the indices of later versions.
-class PointTree {
- public:
-  /// Over positions[ids[i]], or over every position when `ids` is null. original() maps tree
-  /// order to those caller's indices. Build it where it stays (make_shared): nanoflann's tree
-  /// holds a reference to the adaptor member.
-  PointTree(const std::vector<Vec3>& positions, const std::vector<Index>* ids,
-            std::size_t leaf_max_size)
-      : tree(3, adaptor,
-             nanoflann::KDTreeSingleIndexAdaptorParams(
-                 std::max<std::size_t>(1, leaf_max_size),
-                 nanoflann::KDTreeSingleIndexAdaptorFlags::SkipInitialBuildIndex)) {
-    // The build reads the points through the adaptor: the caller's array, or a gathered copy.
-    std::vector<Vec3> gathered;
-    const Vec3* source = positions.data();
-    std::size_t n = positions.size();
-    if (ids != nullptr) {
-      gathered.resize(ids->size());
-      for (std::size_t i = 0; i < ids->size(); ++i) gathered[i] = positions[(*ids)[i]];
-      source = gathered.data();
-      n = gathered.size();
-    }
-    adaptor = {n == 0 ? nullptr : source->data(), n};
-    if (n == 0) return;
-    build_tree();
-    // Tree order: leaf [left, right) becomes coordinates[d][left .. right).
-    std::vector<Index>& order = tree.vAcc;
-    original.assign(order.begin(), order.end());
-    ordered.resize(3 * n);
-    for (int d = 0; d < 3; ++d) coordinates[d] = ordered.data() + std::size_t(d) * n;
-#pragma omp parallel for schedule(static) if (n > kParallelBuildMinPoints)
-    for (std::ptrdiff_t si = 0; si < std::ptrdiff_t(n); ++si) {
-      const auto i = std::size_t(si);
-      const Vec3& x = source[original[i]];
-      ordered[i] = x.x();
-      ordered[n + i] = x.y();
-      ordered[2 * n + i] = x.z();
-      order[i] = Index(i);
-      if (ids != nullptr) original[i] = (*ids)[original[i]];
-    }
-    adaptor = {nullptr, n};  // the source may go now: nothing reads through the adaptor again
-  }
-  PointTree(const PointTree&) = delete;
-  PointTree& operator=(const PointTree&) = delete;
-
-  std::size_t size() const { return original.size(); }
-  /// Tree order -> caller's index.
-  const std::vector<Index>& order() const { return original; }
-  /// Heap bytes held (coordinates, maps, nodes; roughly).
-  std::size_t bytes() const {
-    return ordered.capacity() * sizeof(Scalar) +
-           (original.capacity() + tree.vAcc.capacity()) * sizeof(Index) +
-           size() / std::max<std::size_t>(1, tree.m_leaf_max_size / 2) * 2 * sizeof(Tree::Node);
-  }
-
-  /// nanoflann's findNeighbors (computeInitialDistances, then searchLevel with eps = 0) over the
-  /// per-coordinate arrays. Distances are summed as L2_Simple_Adaptor sums them, so results are
-  /// bit for bit those of nanoflann's search.
-  template <class Result>
-  void find(Result& result, const Vec3& query) const {
-    if (original.empty()) return;
-    result.tree(original.data(), nullptr);
-    find_skipping(result, query, nullptr);
-  }
-  /// find() that never reports the points whose skip[caller's index] is non-zero.
-  template <class Result>
-  void find_skipping(Result& result, const Vec3& query, const std::uint8_t* skip) const {
-    if (original.empty()) return;
-    result.tree(original.data(), skip);
-    Scalar dists[3] = {0, 0, 0};
-    Scalar mindist = 0;
-    for (int d = 0; d < 3; ++d) {
-      const Scalar v = query[d];
-      if (v < tree.root_bbox[d].low)
-        dists[d] = (v - tree.root_bbox[d].low) * (v - tree.root_bbox[d].low);
-      if (v > tree.root_bbox[d].high)
-        dists[d] = (v - tree.root_bbox[d].high) * (v - tree.root_bbox[d].high);
-      mindist += dists[d];
-    }
-    search(tree.root_node, query.data(), mindist, dists, result);
-  }
-
- private:
-  template <class Result>
-  void search(const Tree::Node* node, const Scalar* q, Scalar mindist, Scalar* dists,
-              Result& result) const {
-    if (node->child1 == nullptr && node->child2 == nullptr) {
-      // Distances of a whole chunk first (a loop the compiler vectorizes), then the few below
-      // the bound go to the result set, whose bound tightens as they arrive.
-      constexpr std::size_t kChunk = 32;
-      Scalar d2[kChunk];
-      for (std::size_t begin = node->node_type.lr.left; begin < node->node_type.lr.right;
-           begin += kChunk) {
-        const std::size_t count = std::min(kChunk, node->node_type.lr.right - begin);
-        const Scalar* x = coordinates[0] + begin;
-        const Scalar* y = coordinates[1] + begin;
-        const Scalar* z = coordinates[2] + begin;
-        for (std::size_t j = 0; j < count; ++j) {
-          const Scalar dx = q[0] - x[j], dy = q[1] - y[j], dz = q[2] - z[j];
-          d2[j] = dx * dx + dy * dy + dz * dz;
-        }
-        Scalar worst = result.worstDist();
-        for (std::size_t j = 0; j < count; ++j) {
-          if (d2[j] < worst) {
-            result.addPoint(d2[j], Index(begin + j));
-            worst = result.worstDist();
-          }
-        }
-      }
-      return;
-    }
-    const int cut = node->node_type.sub.divfeat;
-    const Scalar v = q[cut];
-    const Scalar diff_low = v - node->node_type.sub.divlow;
-    const Scalar diff_high = v - node->node_type.sub.divhigh;
-    const Tree::Node* near_child;
-    const Tree::Node* far_child;
-    Scalar cut_distance;
-    if (diff_low + diff_high < 0) {
-      near_child = node->child1;
-      far_child = node->child2;
-      cut_distance = diff_high * diff_high;
-    } else {
-      near_child = node->child2;
-      far_child = node->child1;
-      cut_distance = diff_low * diff_low;
-    }
-    search(near_child, q, mindist, dists, result);
-    const Scalar saved = dists[cut];
-    mindist = mindist + cut_distance - saved;
-    dists[cut] = cut_distance;
-    if (mindist <= result.worstDist()) search(far_child, q, mindist, dists, result);
-    dists[cut] = saved;
-  }
-
-  /// nanoflann's buildIndex(), with the subtrees of the first kParallelBuildDepth levels built as
-  /// OpenMP tasks. divide() repeats nanoflann 1.4's divideTree step for step (middleSplit_ on the
-  /// node's own range of vAcc, the same leaf and bounding-box rules), and a subtree depends only
-  /// on its range, so the tree is the one buildIndex() builds, for any thread count. Nodes come
-  /// from one pool per task (nanoflann's PooledAllocator is not thread-safe); the tree's own pool
-  /// stays empty.
-  void build_tree() {
-    tree.m_size = adaptor.count;
-    tree.m_size_at_index_build = tree.m_size;
-    tree.init_vind();
-    tree.computeBoundingBox(tree.root_bbox);
-    const bool parallel = adaptor.count > kParallelBuildMinPoints;
-    pools.resize(parallel ? (std::size_t(1) << (kParallelBuildDepth + 1)) - 1 : 1);
-    for (auto& pool : pools) pool = std::make_unique<nanoflann::PooledAllocator>();
-    if (parallel) {
-#pragma omp parallel
-#pragma omp single
-      tree.root_node = divide(0, tree.m_size, tree.root_bbox, 0, 0);
-    } else {
-      tree.root_node = divide(0, tree.m_size, tree.root_bbox, kParallelBuildDepth, 0);
-    }
-  }
-
-  /// divideTree of nanoflann 1.4 over vAcc[left, right). While depth < kParallelBuildDepth,
-  /// `slot` numbers the node in a complete binary tree (children 2 slot + 1 and 2 slot + 2) and
-  /// picks the pool of its task; deeper nodes stay in their ancestor's pool. A serial build starts
-  /// at that depth, with one pool.
-  Tree::Node* divide(std::size_t left, std::size_t right, Tree::BoundingBox& bbox, int depth,
-                     std::size_t slot) {
-    nanoflann::PooledAllocator& pool = *pools[slot];
-    Tree::Node* node = pool.template allocate<Tree::Node>();
-    const std::vector<Index>& vacc = tree.vAcc;
-    if (right - left <= tree.m_leaf_max_size) {
-      node->child1 = node->child2 = nullptr;
-      node->node_type.lr.left = left;
-      node->node_type.lr.right = right;
-      for (int d = 0; d < 3; ++d) {
-        bbox[d].low = bbox[d].high = tree.dataset_get(tree, vacc[left], d);
-      }
-      for (std::size_t k = left + 1; k < right; ++k) {
-        for (int d = 0; d < 3; ++d) {
-          const Scalar v = tree.dataset_get(tree, vacc[k], d);
-          if (bbox[d].low > v) bbox[d].low = v;
-          if (bbox[d].high < v) bbox[d].high = v;
-        }
-      }
-      return node;
-    }
-    Tree::Offset idx = 0;
-    Tree::Dimension cutfeat = 0;
-    Scalar cutval = 0;
-    tree.middleSplit_(tree, left, right - left, idx, cutfeat, cutval, bbox);
-    node->node_type.sub.divfeat = cutfeat;
-    Tree::BoundingBox left_bbox(bbox);
-    left_bbox[cutfeat].high = cutval;
-    Tree::BoundingBox right_bbox(bbox);
-    right_bbox[cutfeat].low = cutval;
-    const bool spawn = depth < kParallelBuildDepth;
-    const std::size_t left_slot = spawn ? 2 * slot + 1 : slot;
-    const std::size_t right_slot = spawn ? 2 * slot + 2 : slot;
-    if (spawn && right - left > kParallelBuildMinPoints) {
-#pragma omp task default(shared)
-      node->child1 = divide(left, left + idx, left_bbox, depth + 1, left_slot);
-      node->child2 = divide(left + idx, right, right_bbox, depth + 1, right_slot);
-#pragma omp taskwait
-    } else {
-      node->child1 = divide(left, left + idx, left_bbox, depth + 1, left_slot);
-      node->child2 = divide(left + idx, right, right_bbox, depth + 1, right_slot);
-    }
-    node->node_type.sub.divlow = left_bbox[cutfeat].high;
-    node->node_type.sub.divhigh = right_bbox[cutfeat].low;
-    for (int d = 0; d < 3; ++d) {
-      bbox[d].low = std::min(left_bbox[d].low, right_bbox[d].low);
-      bbox[d].high = std::max(left_bbox[d].high, right_bbox[d].high);
-    }
-    return node;
-  }
-
-  std::vector<Scalar> ordered;  ///< positions in tree order: all x, then all y, then all z
-  const Scalar* coordinates[3] = {nullptr, nullptr, nullptr};  ///< the three runs of `ordered`
-  std::vector<Index> original;  ///< tree order -> caller's index
-  FlatAdaptor adaptor;          ///< the build's source; empty afterwards
-  /// The tree's nodes (see build_tree); declared before the tree, so they outlive it.
-  std::vector<std::unique_ptr<nanoflann::PooledAllocator>> pools;
-  Tree tree;
-};
 
 /// An index updated with more than this fraction of its points stale gets a tree of its own. A
 /// query in the edited region searches both trees, scanning the stale points' old leaves too:
@@ -604,8 +344,6 @@ const std::vector<Index>& KnnIndex::tree_order() const {
   static const std::vector<Index> kEmpty;
   return impl_->base ? impl_->base->order() : kEmpty;
 }
-std::size_t KnnIndex::query_count() const { return impl_->queries.total(); }
-std::size_t KnnIndex::stale_count() const { return impl_->stale_ids.size(); }
 
 std::size_t KnnIndex::bytes() const {
   std::size_t bytes = sizeof(Impl);
@@ -640,11 +378,18 @@ Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
   return mean;
 }
 
-void detail::remember_mean_knn_radius(const KnnIndex& index, std::size_t k, Scalar mean) {
+std::size_t detail::KnnIndexAccess::query_count(const KnnIndex& index) {
+  return index.impl_->queries.total();
+}
+std::size_t detail::KnnIndexAccess::stale_count(const KnnIndex& index) {
+  return index.impl_->stale_ids.size();
+}
+void detail::KnnIndexAccess::remember_mean_knn_radius(const KnnIndex& index, std::size_t k,
+                                                      Scalar mean) {
   if (index.size() > 0) index.impl_->remember(k, mean);
 }
 
-std::size_t total_knn_query_count() { return total_queries.total(); }
-void reset_total_knn_query_count() { total_queries.reset(); }
+std::size_t detail::total_knn_query_count() { return total_queries.total(); }
+void detail::reset_total_knn_query_count() { total_queries.reset(); }
 
 }  // namespace mps
