@@ -52,6 +52,18 @@ struct Budget {
   double ratio() const { return double(stream_bytes) / double(single_shot_bytes); }
 };
 
+/// The reference: one Draco download of the finest level, positions only, any order, at `bits`.
+void measure_single_shot(const PointSet& finest, int bits, Budget& out) {
+  wire::PointEncoding single;
+  single.position_bits = bits;
+  single.with_normals = false;
+  single.any_order = true;
+  single.speed = 3;  // draco_encoder -cl 7
+  const std::string shot = wire::encode_points(finest, single);
+  out.single_shot_bytes = shot.size();
+  out.single_shot_max_error = max_error_any_order(wire::decode_points(shot), finest);
+}
+
 Budget measure(const AnalysisOutcome& analysis, int bits) {
   const Model& model = *analysis.model;
   const PointSet& finest = model.level(model.level_count() - 1);
@@ -75,14 +87,7 @@ Budget measure(const AnalysisOutcome& analysis, int bits) {
   EXPECT_EQ(received.size(), finest.size());
   out.stream_max_error = max_error_any_order(received, finest);
 
-  wire::PointEncoding single;
-  single.position_bits = bits;
-  single.with_normals = false;
-  single.any_order = true;
-  single.speed = 3;  // draco_encoder -cl 7
-  const std::string shot = wire::encode_points(finest, single);
-  out.single_shot_bytes = shot.size();
-  out.single_shot_max_error = max_error_any_order(wire::decode_points(shot), finest);
+  measure_single_shot(finest, bits, out);
   return out;
 }
 
@@ -165,14 +170,7 @@ Budget measure_details(const AnalysisOutcome& analysis, int bits, bool any_order
   EXPECT_TRUE(stream_version("h1", Snapshot{analysis.model, 1}, plan, emit, [] { return false; }));
   EXPECT_EQ(received.size(), finest.size());
   out.stream_max_error = max_error_any_order(received, finest);
-  wire::PointEncoding single;
-  single.position_bits = bits;
-  single.with_normals = false;
-  single.any_order = true;
-  single.speed = 3;
-  const std::string shot = wire::encode_points(finest, single);
-  out.single_shot_bytes = shot.size();
-  out.single_shot_max_error = max_error_any_order(wire::decode_points(shot), finest);
+  measure_single_shot(finest, bits, out);
   const double fine = double(finest.size()) / 8;
   std::fprintf(stderr,
                "%s details mode%s at %d bits: %zu bytes, %.3fx one download (%zu); per finest "
