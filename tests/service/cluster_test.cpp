@@ -356,8 +356,8 @@ TEST_F(ClusterTest, TheSecondCommitOnOneVersionIsAbortedAndSeesTheFirst) {
   ASSERT_EQ(a.install(id, 0, analysed.model, analysed.stats), 1u);
   const Snapshot seen_a = a.snapshot(id), seen_b = b.snapshot(id);
   ASSERT_EQ(seen_b.version, 1u);
-  const auto edit_a = apply_edit(*seen_a.model, translation(0.1)).model;
-  const auto edit_b = apply_edit(*seen_b.model, translation(-0.1)).model;
+  const auto edit_a = apply_edit(*seen_a.model, test::translation_of_level0(0.1)).model;
+  const auto edit_b = apply_edit(*seen_b.model, test::translation_of_level0(-0.1)).model;
   EXPECT_EQ(a.install(id, 1, edit_a), 2u);
   try {
     b.install(id, 1, edit_b);

@@ -45,14 +45,6 @@ class HostileEdits : public ::testing::Test {
     input_ = &shared.input;
     outcome_ = &shared.outcome;
   }
-  static v1::EditRequest translation(double t) {
-    v1::EditRequest edit;
-    edit.mutable_affine()->set_level(0);
-    Affine3x4 m = identity_affine();
-    m(0, 3) = t;
-    wire::to_proto(m, edit.mutable_affine()->mutable_transform());
-    return edit;
-  }
   static const PointSet* input_;
   static const AnalysisOutcome* outcome_;
 };
@@ -64,7 +56,7 @@ const AnalysisOutcome* HostileEdits::outcome_ = nullptr;
 TEST_F(HostileEdits, HugeTranslationsAreInvalidArgumentWithAReason) {
   const Model& model = *outcome_->model;
   for (double t : {1e300, 1e308, -1e308}) {
-    const grpc::Status s = status_of([&] { apply_edit(model, translation(t)); });
+    const grpc::Status s = status_of([&] { apply_edit(model, test::translation_of_level0(t)); });
     EXPECT_EQ(s.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << t;
     EXPECT_NE(s.error_message().find("diagonals"), std::string::npos) << s.error_message();
   }
@@ -82,7 +74,7 @@ TEST_F(HostileEdits, HugeTranslationsAreInvalidArgumentWithAReason) {
   const Model farther = moved.deformed(0, far);
   EXPECT_EQ(farther.level_count(), model.level_count());
   // A sane translation, well inside the reach, is accepted.
-  const EditOutcome ok = apply_edit(model, translation(3.0));
+  const EditOutcome ok = apply_edit(model, test::translation_of_level0(3.0));
   EXPECT_EQ(ok.model->level(0).size(), model.level(0).size());
 }
 
@@ -124,7 +116,8 @@ TEST_F(HostileEdits, ARefusedEditLeavesTheStoredHierarchyStreamable) {
   const std::string id = registry.add("h", *input_);
   registry.install(id, 0, outcome_->model);
   const Snapshot before = registry.snapshot(id);
-  EXPECT_FALSE(status_of([&] { apply_edit(*before.model, translation(1e300)); }).ok());
+  EXPECT_FALSE(
+      status_of([&] { apply_edit(*before.model, test::translation_of_level0(1e300)); }).ok());
   const Snapshot after = registry.snapshot(id);
   EXPECT_EQ(after.version, before.version);
   EXPECT_EQ(after.model, before.model);

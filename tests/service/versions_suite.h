@@ -46,15 +46,6 @@ inline grpc::StatusCode code_of(const std::function<void()>& f) {
   return grpc::StatusCode::OK;
 }
 
-inline v1::EditRequest translation(double t) {
-  v1::EditRequest edit;
-  edit.mutable_affine()->set_level(0);
-  Affine3x4 m = identity_affine();
-  m(0, 3) = t;
-  wire::to_proto(m, edit.mutable_affine()->mutable_transform());
-  return edit;
-}
-
 /// The store a Versions test runs on: "memory" (none), "sqlite", or "postgresql" (at the URL
 /// postgres_store_url() answers, set by the binary that instantiates it).
 inline std::function<std::string()> postgres_store_url;
@@ -86,7 +77,7 @@ class Versions : public ::testing::TestWithParam<std::string> {
     registry.install(id, 0, analysed_->model, analysed_->stats);
     models->push_back(analysed_->model);
     for (int v = 2; v <= versions; ++v) {
-      EditOutcome edit = apply_edit(*models->back(), translation(0.01 * v));
+      EditOutcome edit = apply_edit(*models->back(), test::translation_of_level0(0.01 * v));
       models->push_back(edit.model);
       EXPECT_EQ(registry.install(id, std::uint64_t(v - 1), edit.model), std::uint64_t(v));
     }
@@ -155,8 +146,10 @@ TEST_P(Versions, ARevertPastAReanalysisBringsTheOldAnalysisBack) {
   EXPECT_FALSE(registry.view(id).analysis.has_value());  // the statistics were of the other one
   if (!store_) return;
   // With a store, the reverted version carries its analysis, so the first one may go.
-  EXPECT_EQ(registry.install(id, 4, apply_edit(*models[2], translation(0.5)).model), 5u);
-  EXPECT_EQ(registry.install(id, 5, apply_edit(*models[2], translation(0.6)).model), 6u);
+  EXPECT_EQ(registry.install(id, 4, apply_edit(*models[2], test::translation_of_level0(0.5)).model),
+            5u);
+  EXPECT_EQ(registry.install(id, 5, apply_edit(*models[2], test::translation_of_level0(0.6)).model),
+            6u);
   Registry restarted(limits_, store_.get());
   EXPECT_TRUE(same_levels(*restarted.snapshot(id, 4).model, *models[2]));
 }

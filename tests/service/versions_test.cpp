@@ -44,7 +44,7 @@ TEST(Eviction, HierarchiesTheBudgetHasNoRoomForReloadFromTheStore) {
     name += std::to_string(i);
     ids.push_back(registry.add(name, input));
     const std::shared_ptr<const Model> model =
-        apply_edit(*analysed.model, translation(0.1 * (i + 1))).model;
+        apply_edit(*analysed.model, test::translation_of_level0(0.1 * (i + 1))).model;
     models.push_back(model);
     registry.install(ids.back(), 0, model,
                      std::nullopt, registry.budget().reserve(model_bytes(*model), "a model"));

@@ -9,6 +9,7 @@
 
 #include "logic.h"
 #include "mps/point_set.h"
+#include "mps/wire/convert.h"
 #include "shapes.h"
 
 namespace mps::test {
@@ -35,6 +36,16 @@ inline const AnalysedModel& analysed_height_field(std::size_t n) {
         std::make_unique<const AnalysedModel>(AnalysedModel{std::move(input), std::move(outcome)});
   }
   return *model;
+}
+
+/// An Edit (id and expected version left to the caller) translating level 0 by `t` along x.
+inline v1::EditRequest translation_of_level0(double t) {
+  v1::EditRequest edit;
+  edit.mutable_affine()->set_level(0);
+  Affine3x4 m = identity_affine();
+  m(0, 3) = t;
+  wire::to_proto(m, edit.mutable_affine()->mutable_transform());
+  return edit;
 }
 
 }  // namespace mps::test
