@@ -27,6 +27,8 @@ install(TARGETS mps-server RUNTIME DESTINATION bin)
 add_executable(mps-service-bench bench/service_bench.cpp)
 target_link_libraries(mps-service-bench PRIVATE mps_server_lib draco::draco CLI11::CLI11
                                                 Threads::Threads)
+# bench/igea_stand_in.h: the same Igea stand-in as mps-bench.
+target_include_directories(mps-service-bench PRIVATE ${PROJECT_SOURCE_DIR}/bench)
 target_compile_definitions(mps-service-bench PRIVATE
   MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")
 

@@ -42,12 +42,13 @@
 #include <draco/compression/encode.h>
 #include <draco/point_cloud/point_cloud_builder.h>
 
+#include "igea_stand_in.h"
 #include "logic.h"
 #include "mps/editing.h"
 #include "mps/io.h"
-#include "mps/wire/convert.h"
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/assembler.h"
+#include "mps/wire/convert.h"
 #include "registry.h"
 #include "service.h"
 
@@ -315,34 +316,6 @@ double percentile(std::vector<double> v, double q) {
   std::sort(v.begin(), v.end());
   const std::size_t rank = std::size_t(std::ceil(q * double(v.size())));
   return v[std::min(v.size() - 1, rank > 0 ? rank - 1 : 0)];
-}
-
-/// splitmix64 and the seeded subset of bench/main.cpp (the Igea stand-in: 134,345 points of
-/// happy-1m, seed 20080528), repeated here so that this bench can run on the same model.
-std::uint64_t splitmix64(std::uint64_t& state) {
-  std::uint64_t z = (state += 0x9e3779b97f4a7c15ULL);
-  z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
-  z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
-  return z ^ (z >> 31);
-}
-PointSet random_subset(const PointSet& full, std::size_t count, std::uint64_t seed) {
-  const std::size_t n = full.size();
-  count = std::min(count, n);
-  std::vector<Index> order(n);
-  std::iota(order.begin(), order.end(), Index(0));
-  std::uint64_t state = seed;
-  for (std::size_t i = 0; i < count; ++i) {
-    const std::size_t j = i + static_cast<std::size_t>(splitmix64(state) % (n - i));
-    std::swap(order[i], order[j]);
-  }
-  order.resize(count);
-  std::sort(order.begin(), order.end());
-  PointSet out;
-  for (Index i : order) out.positions.push_back(full.positions[i]);
-  if (full.has_normals()) {
-    for (Index i : order) out.normals.push_back(full.normals[i]);
-  }
-  return out;
 }
 
 /// A follower on a channel of its own: streams every level, lossless, and records when it holds
@@ -623,7 +596,7 @@ int main(int argc, char** argv) {
   if (std::filesystem::exists(model_path)) {
     const PointSet full = read_point_set(model_path);
     if (igea) {
-      input = random_subset(full, 134345, 20080528);
+      input = bench::random_subset(full, bench::kIgeaPoints, bench::kSubsetSeed);
       model_name = std::filesystem::path(model_path).filename().string() +
                    ", Igea stand-in (134,345-point seeded subset)";
     } else {
