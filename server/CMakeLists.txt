@@ -11,6 +11,7 @@ add_library(mps_server_lib STATIC
   src/tls.cpp
   src/sealed.cpp
   src/footprint.cpp
+  src/fault_points.cpp
 )
 target_include_directories(mps_server_lib PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(mps_server_lib PUBLIC mps_wire mps_proto mps_core gRPC::grpc++

@@ -9,6 +9,7 @@
 #include <string>
 #include <utility>
 
+#include "fault_points.h"
 #include "mps/error.h"
 #include "mps/io.h"
 #include "mps/wire/convert.h"
@@ -598,6 +599,7 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       chunk->set_data(chunks[i].data(), chunks[i].size());
       if (!emit(out)) return false;
     }
+    if (fault::any_armed()) fault::hit("stream.sent-level-" + std::to_string(level), cancelled);
     return true;
   };
 

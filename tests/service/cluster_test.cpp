@@ -82,8 +82,12 @@ class Cluster {
   const std::string& replica(int i) const { return replicas_.at(std::size_t(i - 1)); }
   const fs::path& dir() const { return dir_; }
 
-  test::Result script(const std::vector<std::string>& args) {
-    std::vector<std::string> argv = {"/bin/bash", MPS_CLUSTER_SCRIPT};
+  /// Runs scripts/cluster.sh with `args`; `environment` (NAME=VALUE) is added to its own.
+  test::Result script(const std::vector<std::string>& args,
+                      const std::vector<std::string>& environment = {}) {
+    std::vector<std::string> argv = {"/usr/bin/env"};
+    argv.insert(argv.end(), environment.begin(), environment.end());
+    argv.insert(argv.end(), {"/bin/bash", MPS_CLUSTER_SCRIPT});
     argv.insert(argv.end(), args.begin(), args.end());
     const std::string stem = (dir_.parent_path() / ("cluster-sh-" + std::to_string(calls_++)))
                                  .string();
@@ -95,8 +99,11 @@ class Cluster {
     return r;
   }
   void kill_replica(int i) { ASSERT_EQ(script({"kill-replica", std::to_string(i), dir_}).code, 0); }
-  void start_replica(int i) {
-    const test::Result r = script({"start-replica", std::to_string(i), dir_});
+  /// Starts replica i again; `fault_points` arms server/src/fault_points.h's points in it alone.
+  void start_replica(int i, const std::string& fault_points = "") {
+    std::vector<std::string> environment;
+    if (!fault_points.empty()) environment.push_back("MPS_FAULT_POINTS=" + fault_points);
+    const test::Result r = script({"start-replica", std::to_string(i), dir_}, environment);
     ASSERT_EQ(r.code, 0) << r.err;
   }
   pid_t replica_pid(int i) const {
@@ -432,62 +439,53 @@ TEST_F(ClusterTest, Kill9OfTheServingReplicaMidStreamTheRetryGetsTheRestElsewher
                 ["version"].integer(),
             2);
   front.ok({"fetch", id, "--out", file("before.drc"), "--lossless"});
-  // The uninterrupted stream, from a replica directly: live band factors make the server
-  // synthesize every level above the anchor for this stream, so a kill after level 0 lands while
-  // it still computes.
+  // The uninterrupted stream, from a replica directly (before any replica holds streams).
   const std::vector<std::string> request = {"stream", id, "--lossless", "--scale", "1,1.5,1"};
   std::vector<std::string> reference = request;
   reference.insert(reference.end(), {"--out", file("reference")});
   client(1).ok(reference);
-  // A client starved of CPU may hold level 0 only when the server has sent everything (the rest
-  // waits in its buffers): such a round proves nothing, and runs again.
-  bool mid_stream = false;
-  for (int round = 0; round < 3 && !mid_stream; ++round) {
-    front.ok({"info", id});  // the replica nginx picks for it now, in its log
-    const int serving = g_cluster->serving(id);
-    ASSERT_GE(serving, 1) << "nginx logged no call naming " << id;
-    std::string out = "cut";  // appended: GCC 12 warns about "cut" + to_string (bug 105329)
-    out += std::to_string(round);
-    std::vector<std::string> cut = request;
-    cut.insert(cut.end(), {"--out", file(out)});
-    auto streaming = front.start(cut);
-    ASSERT_TRUE(wait_until([&] { return fs::exists(file(out + "/level_0.ply")); }, 20s));
-    const auto killed_at = std::chrono::steady_clock::now();
-    g_cluster->kill_replica(serving);
-    ASSERT_EQ(streaming->wait(), 0) << streaming->err();
-    const double rest_s =
-        std::chrono::duration<double>(std::chrono::steady_clock::now() - killed_at).count();
-    const test::JsonValue result = test::JsonValue::parse(streaming->out());
-    mid_stream = result["retries"].integer() >= 1;
-    if (mid_stream) {
-      std::cerr << "kill -9 of replica " << serving << " after level 0: " << streaming->err()
-                << "the rest in hand " << rest_s << " s after the kill\n";
-      RecordProperty("kill9_rest_after_s", std::to_string(rest_s));
-      std::set<int> levels;
-      int resumed = 0;
-      for (const auto& level : result["levels"].arr()) {
-        EXPECT_TRUE(levels.insert(int(level["level"].integer())).second) << "a level came twice";
-        resumed += level["attempt"].integer() > 0;
-      }
-      EXPECT_EQ(levels, (std::set<int>{0, 1, 2, 3}));
-      EXPECT_GE(resumed, 1);
-      for (int l = 0; l < 4; ++l) {
-        const std::string name = "/level_" + std::to_string(l) + ".ply";
-        EXPECT_TRUE(test::slurp(file(out) + name) == test::slurp(file("reference") + name))
-            << "level " << l;
-      }
-    } else {
-      std::cerr << "round " << round << ": the stream was all sent before the kill landed\n";
-    }
-    // Nothing acknowledged is lost.
-    EXPECT_EQ(front.ok({"info", id})["version"].integer(), 2);
-    front.ok({"fetch", id, "--out", file("after.drc"), "--lossless"});
-    EXPECT_TRUE(test::slurp(file("before.drc")) == test::slurp(file("after.drc")));
-    g_cluster->start_replica(serving);
-    // nginx takes a failed replica back after fail_timeout (2 s): the next round's is serving.
-    if (!mid_stream) std::this_thread::sleep_for(2500ms);
+  // The replica nginx routes this hierarchy to, restarted with a fault point that holds every
+  // stream once it has sent level 0, until the process dies: the kill lands mid-stream on
+  // purpose, however fast or slow the machine (the rest of the stream is not yet made, so no
+  // buffer between the replica and the client can hold it).
+  front.ok({"info", id});  // the replica nginx picks for it now, in its log
+  const int serving = g_cluster->serving(id);
+  ASSERT_GE(serving, 1) << "nginx logged no call naming " << id;
+  g_cluster->kill_replica(serving);
+  g_cluster->start_replica(serving, "stream.sent-level-0=hold");
+  std::vector<std::string> cut = request;
+  cut.insert(cut.end(), {"--out", file("cut")});
+  auto streaming = front.start(cut);
+  ASSERT_TRUE(wait_until([&] { return fs::exists(file("cut/level_0.ply")); }, 60s))
+      << streaming->err();
+  const auto killed_at = std::chrono::steady_clock::now();
+  g_cluster->kill_replica(serving);
+  ASSERT_EQ(streaming->wait(), 0) << streaming->err();
+  const double rest_s =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - killed_at).count();
+  std::cerr << "kill -9 of replica " << serving << " after level 0: " << streaming->err()
+            << "the rest in hand " << rest_s << " s after the kill\n";
+  RecordProperty("kill9_rest_after_s", std::to_string(rest_s));
+  const test::JsonValue result = test::JsonValue::parse(streaming->out());
+  EXPECT_GE(result["retries"].integer(), 1);
+  std::set<int> levels;
+  int resumed = 0;
+  for (const auto& level : result["levels"].arr()) {
+    EXPECT_TRUE(levels.insert(int(level["level"].integer())).second) << "a level came twice";
+    resumed += level["attempt"].integer() > 0;
   }
-  EXPECT_TRUE(mid_stream) << "no kill landed mid-stream in 3 rounds";
+  EXPECT_EQ(levels, (std::set<int>{0, 1, 2, 3}));
+  EXPECT_GE(resumed, 1);
+  for (int l = 0; l < 4; ++l) {
+    const std::string name = "/level_" + std::to_string(l) + ".ply";
+    EXPECT_TRUE(test::slurp(file("cut") + name) == test::slurp(file("reference") + name))
+        << "level " << l;
+  }
+  // Nothing acknowledged is lost.
+  EXPECT_EQ(front.ok({"info", id})["version"].integer(), 2);
+  front.ok({"fetch", id, "--out", file("after.drc"), "--lossless"});
+  EXPECT_TRUE(test::slurp(file("before.drc")) == test::slurp(file("after.drc")));
+  g_cluster->start_replica(serving);  // without the fault point
 }
 
 // --- a replica dying mid-analysis --------------------------------------------------------------
