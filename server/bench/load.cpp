@@ -155,10 +155,18 @@ class Caller : public mps::test::Calls {
   }
 };
 
-// A generated model of about `points` points (0.5x..1.5x): the blob or the bumpy surface.
+// The fewest points of a generated model. Every upload is analysed into 3 levels of at least
+// 100 points (tests/support/calls.h), and Lambda reduces these shapes about 3.8x per level: 1,250
+// points gave a 77-point coarsest level, which the analysis rightly refuses; 2,000 points gave
+// 127 at least over 42 models.
+constexpr std::size_t kMinModelPoints = 2000;
+
+// A generated model of about `points` points (0.5x..1.5x, at least kMinModelPoints): the blob or
+// the bumpy surface.
 mps::PointSet model(std::mt19937_64& rng, std::size_t points) {
   std::uniform_real_distribution<double> size(0.5, 1.5);
-  const std::size_t n = std::max<std::size_t>(200, std::size_t(double(points) * size(rng)));
+  const std::size_t n =
+      std::max<std::size_t>(kMinModelPoints, std::size_t(double(points) * size(rng)));
   return rng() % 2 == 0 ? mps::client::detailed_blob(n)
                         : mps::client::bumpy_surface(n, rng() % 1000);
 }
@@ -364,7 +372,7 @@ int main(int argc, char** argv) {
   app.add_option("--server-arg", o.server_args,
                  "a further flag for the server started (repeat: --server-arg=--max-streams "
                  "--server-arg=8)");
-  app.add_option("--points", o.points, "points of the generated models (each 0.5x..1.5x)")
+  app.add_option("--points", o.points, "points of the generated models (each 0.5x..1.5x, at least 2,000: each is analysed into 3 levels of 100 points or more)")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(200), std::size_t(1) << 22));
   app.add_option("--pool", o.pool, "analysed models shared by streams, fetches, info and edits")
