@@ -3,9 +3,10 @@
 # position-independent for it.
 set_target_properties(mps_core mps_proto mps_wire PROPERTIES POSITION_INDEPENDENT_CODE ON)
 add_library(mps_client_c SHARED src/mps_client.cpp)
+set(mps_client_version 2.0.0)  # its major is MPS_CLIENT_API_VERSION and the soname's
 set_target_properties(mps_client_c PROPERTIES
   OUTPUT_NAME mps_client
-  VERSION 2.0.0
+  VERSION ${mps_client_version}
   SOVERSION 2
   C_VISIBILITY_PRESET hidden
   CXX_VISIBILITY_PRESET hidden
@@ -23,6 +24,35 @@ add_executable(mps-levels-c examples/levels.c)
 set_target_properties(mps-levels-c PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
 target_compile_options(mps-levels-c PRIVATE -Wall -Wextra -pedantic)
 target_link_libraries(mps-levels-c PRIVATE mps_client_c)
+
+# Runs where it was built and where it is installed, with no LD_LIBRARY_PATH: it looks in ../lib
+# relative to itself (installed: bin/ and lib/ under one prefix, so cmake --install --prefix DIR
+# works anywhere), then in its own folder (the build tree, where the library lies beside it; the
+# capi tests below run it there without LD_LIBRARY_PATH). One rpath for both, so that CMake does
+# not rewrite it at install: the build rpath it pads for that rewrite ends in an empty entry,
+# which the loader reads as the current directory.
+include(GNUInstallDirs)
+file(RELATIVE_PATH bin_to_lib ${CMAKE_INSTALL_FULL_BINDIR} ${CMAKE_INSTALL_FULL_LIBDIR})
+set_target_properties(mps-levels-c PROPERTIES
+  INSTALL_RPATH "$ORIGIN/${bin_to_lib}:$ORIGIN"
+  BUILD_WITH_INSTALL_RPATH ON)
+set_target_properties(mps_client_c PROPERTIES PUBLIC_HEADER include/mps_client.h)
+
+# cmake --install build [--prefix DIR] --component mps_client: the library (with its soname
+# link and the development link), the header, the example (its binary and its source) and
+# mps_client.pc for pkg-config.
+install(TARGETS mps_client_c
+        LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR} COMPONENT mps_client
+        PUBLIC_HEADER DESTINATION ${CMAKE_INSTALL_INCLUDEDIR} COMPONENT mps_client)
+install(TARGETS mps-levels-c RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR} COMPONENT mps_client)
+install(FILES examples/levels.c
+        DESTINATION ${CMAKE_INSTALL_DOCDIR}/examples COMPONENT mps_client)
+# The prefix is the install's (${pcfiledir}/../..), not the configure-time one, so that
+# cmake --install --prefix DIR gives a .pc that points into DIR.
+file(RELATIVE_PATH pc_to_prefix ${CMAKE_INSTALL_FULL_LIBDIR}/pkgconfig ${CMAKE_INSTALL_PREFIX})
+configure_file(mps_client.pc.in ${CMAKE_CURRENT_BINARY_DIR}/mps_client.pc @ONLY)
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/mps_client.pc
+        DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig COMPONENT mps_client)
 
 if(MPS_BUILD_TESTS)
   # The example against a port nobody serves: the C API reports UNAVAILABLE with a message.
