@@ -57,6 +57,11 @@ add_custom_command(
   VERBATIM)
 list(APPEND generated ${package_out}/_pb/__init__.py)
 add_custom_target(mps_python ALL DEPENDS ${generated})
+# mps_client.native loads the C library (clients/c) that this build makes: the package records
+# its path, and building the package builds the library, so that the README's one step suffices.
+file(GENERATE OUTPUT ${package_out}/_build_info.py CONTENT
+  "\"\"\"Written by clients/python/CMakeLists.txt at build time: where this build put things.\"\"\"\n\nCLIENT_LIBRARY = \"$<TARGET_FILE:mps_client_c>\"\n")
+add_dependencies(mps_python mps_client_c)
 if(TARGET service_tests)  # the python_* tests below are labelled service
   add_dependencies(service_tests mps_python)
 endif()
@@ -80,6 +85,8 @@ if(MPS_BUILD_TESTS)
                     OUTPUT_VARIABLE ubsan_runtime OUTPUT_STRIP_TRAILING_WHITESPACE)
     set(python_sanitizer_env ";LD_PRELOAD=${asan_runtime}:${ubsan_runtime};ASAN_OPTIONS=detect_leaks=0")
   endif()
+  # No MPS_CLIENT_LIBRARY: test_native finds the C library from the path the package records,
+  # as a user's script does after the README's one build step.
   foreach(test client reflection native)
     add_test(NAME python_${test}
              COMMAND ${MPS_PYTHON3} -m unittest -v test_${test}
@@ -87,8 +94,6 @@ if(MPS_BUILD_TESTS)
     set_tests_properties(python_${test} PROPERTIES
       LABELS service
       TIMEOUT 180
-      ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR};MPS_SERVER_BIN=$<TARGET_FILE:mps-server>;MPS_CLIENT_LIBRARY=$<TARGET_FILE:mps_client_c>;PYTHONDONTWRITEBYTECODE=1${python_sanitizer_env}")
+      ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR};MPS_SERVER_BIN=$<TARGET_FILE:mps-server>;PYTHONDONTWRITEBYTECODE=1${python_sanitizer_env}")
   endforeach()
-  # The ctypes module needs the C library built (clients/c).
-  add_dependencies(mps_python mps_client_c)
 endif()

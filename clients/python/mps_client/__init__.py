@@ -8,8 +8,9 @@ libmps_client with `mps_client.native` (ctypes).
 """
 
 from ._pb import mps_pb2 as pb
-from .client import Client, Level, MpsError, UploadResult
+from .client import Client, ErrorInfo, Level, MpsError, UploadResult
 from . import native
 from .reflection import ReflectionClient
 
-__all__ = ["Client", "Level", "MpsError", "UploadResult", "ReflectionClient", "native", "pb"]
+__all__ = ["Client", "ErrorInfo", "Level", "MpsError", "UploadResult", "ReflectionClient",
+           "native", "pb"]

@@ -42,12 +42,40 @@ _RAW = {
 }
 
 
+@dataclasses.dataclass(frozen=True)
+class ErrorInfo:
+    """The server's mps.v1.ErrorInfo, with the reason by name.
+
+    reason: the ErrorInfo.Reason enum's name ("HIERARCHY_NOT_FOUND", "VERSION_MISMATCH", ...);
+    reason_code: its number (mps_pb2.ErrorInfo.HIERARCHY_NOT_FOUND ...), also for reasons newer
+    than this client's stubs, whose name is then "REASON_<number>". The other fields as in
+    mps.proto: id, current_version, limit (an mps-server option) and limit_value.
+    """
+
+    reason: str
+    reason_code: int
+    id: str = ""
+    current_version: int = 0
+    limit: str = ""
+    limit_value: int = 0
+
+    @classmethod
+    def from_proto(cls, message: mps_pb2.ErrorInfo) -> "ErrorInfo":
+        code = int(message.reason)
+        try:
+            name = mps_pb2.ErrorInfo.Reason.Name(code)
+        except ValueError:  # a reason newer than these stubs
+            name = f"REASON_{code}"
+        return cls(name, code, message.id, message.current_version, message.limit,
+                   message.limit_value)
+
+
 class MpsError(Exception):
     """A failed call: `code` is the grpc.StatusCode, `details` the server's one-line reason,
-    `info` the server's mps.v1.ErrorInfo (reason, id, current_version, limit) or None."""
+    `info` the server's ErrorInfo (reason by name, reason_code, id, current_version, limit,
+    limit_value) or None."""
 
-    def __init__(self, code: grpc.StatusCode, details: str,
-                 info: Optional[mps_pb2.ErrorInfo] = None):
+    def __init__(self, code: grpc.StatusCode, details: str, info: Optional[ErrorInfo] = None):
         super().__init__(f"{code.name}: {details}")
         self.code = code
         self.details = details
@@ -63,7 +91,7 @@ class MpsError(Exception):
                 for detail in mps_pb2.RpcStatus.FromString(value).details:
                     candidate = mps_pb2.ErrorInfo()
                     if detail.Unpack(candidate):
-                        info = candidate
+                        info = ErrorInfo.from_proto(candidate)
         return cls(error.code(), error.details(), info)
 
 
@@ -86,18 +114,24 @@ class UploadResult:
 
 
 def _ply_bytes(positions: np.ndarray, normals: Optional[np.ndarray]) -> bytes:
-    """A binary little-endian PLY with float64 x y z (and nx ny nz): exact, and no Draco."""
+    """A binary little-endian PLY of x y z (and nx ny nz), float32 when both arrays are float32
+    and float64 otherwise: exact either way, and no Draco."""
+    single = positions.dtype == np.float32 and (normals is None or normals.dtype == np.float32)
+    kind, dtype = ("float", "<f4") if single else ("double", "<f8")
     columns = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals is not None else [])
     header = "ply\nformat binary_little_endian 1.0\n"
     header += f"element vertex {len(positions)}\n"
-    header += "".join(f"property double {c}\n" for c in columns)
+    header += "".join(f"property {kind} {c}\n" for c in columns)
     header += "end_header\n"
     table = positions if normals is None else np.hstack([positions, normals])
-    return header.encode("ascii") + np.ascontiguousarray(table, dtype="<f8").tobytes()
+    return header.encode("ascii") + np.ascontiguousarray(table, dtype=dtype).tobytes()
 
 
-def _points_array(values, name: str) -> np.ndarray:
-    array = np.asarray(values, dtype=np.float64)
+def _points_array(values, name: str, keep_float32: bool = False) -> np.ndarray:
+    """`values` as an (n, 3) float64 array; with keep_float32, a float32 array stays float32."""
+    array = np.asarray(values)
+    dtype = np.float32 if keep_float32 and array.dtype == np.float32 else np.float64
+    array = array.astype(dtype, copy=False)
     if array.ndim != 2 or array.shape[1] != 3:
         raise ValueError(f"{name} must have shape (n, 3), got {array.shape}")
     return array
@@ -111,6 +145,88 @@ def _affine(transform) -> mps_pb2.AffineTransform:
     t = m[:, 3]
     return mps_pb2.AffineTransform(row_x=rows[0], row_y=rows[1], row_z=rows[2],
                                    translation=mps_pb2.Vector3(x=t[0], y=t[1], z=t[2]))
+
+
+#: Files the server parses itself, sent as their bytes.
+_FILE_FORMATS = {".ply": mps_pb2.PAYLOAD_FORMAT_PLY, ".drc": mps_pb2.PAYLOAD_FORMAT_DRACO}
+
+
+def _text_lines(data: bytes, format: str):
+    """(line number, words) of each line with content, '#' comments stripped."""
+    try:
+        text = data.decode("ascii")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{format}: not an ASCII text file ({e.reason} at byte {e.start})")
+    for number, line in enumerate(text.split("\n"), start=1):
+        words = line.split("#", 1)[0].split()
+        if words:
+            yield number, words
+
+
+def _numbers(words, format: str, number: int) -> list:
+    try:
+        return [float(w) for w in words]
+    except ValueError:
+        raise ValueError(f"{format}: line {number}: bad number in {' '.join(words)[:40]!r}")
+
+
+def _read_obj(data: bytes):
+    """OBJ `v` lines, and `vn` lines as normals when there is one for each vertex (as mps_core)."""
+    positions, normals = [], []
+    for number, words in _text_lines(data, "OBJ"):
+        if words[0] not in ("v", "vn"):
+            continue  # faces, vt, vp, groups: not ours
+        if len(words) < 4:
+            raise ValueError(f"OBJ: line {number}: expected three coordinates")
+        (positions if words[0] == "v" else normals).append(_numbers(words[1:4], "OBJ", number))
+    if not positions:
+        raise ValueError("OBJ: no vertex ('v') line")
+    return np.array(positions), (np.array(normals) if len(normals) == len(positions) else None)
+
+
+def _read_off(data: bytes):
+    """OFF, COFF, NOFF, CNOFF: the vertices (with normals for N), faces skipped."""
+    lines = _text_lines(data, "OFF")
+    number, words = next(lines, (0, None))
+    if words is None:
+        raise ValueError("OFF: the input has no header")
+    keyword = words[0]
+    prefix = keyword[:-3]
+    if not keyword.endswith("OFF") or prefix.strip("CN"):
+        raise ValueError(f"OFF: not an OFF file (the header is {keyword[:40]!r})")
+    counts = words[1:] or next(lines, (0, []))[1]
+    if len(counts) < 2 or not counts[0].isdigit():
+        raise ValueError(f"OFF: line {number}: expected 'vertices faces [edges]'")
+    columns = 6 if "N" in prefix else 3
+    rows = []
+    for _ in range(int(counts[0])):
+        number, words = next(lines, (0, None))
+        if words is None:
+            raise ValueError(f"OFF: the file is truncated after {len(rows)} of {counts[0]} "
+                             "vertices")
+        if len(words) < columns:
+            raise ValueError(f"OFF: line {number}: expected {columns} numbers")
+        rows.append(_numbers(words[:columns], "OFF", number))
+    table = np.array(rows).reshape(-1, columns)
+    return table[:, :3], (table[:, 3:] if columns == 6 else None)
+
+
+def _read_xyz(data: bytes):
+    """XYZ: three columns (x y z) or six (x y z nx ny nz) on every line."""
+    rows = []
+    for number, words in _text_lines(data, "XYZ"):
+        if len(words) not in (3, 6) or (rows and len(words) != len(rows[0])):
+            raise ValueError(f"XYZ: line {number}: {len(words)} columns; expected 3 or 6, the "
+                             "same on every line")
+        rows.append(_numbers(words, "XYZ", number))
+    if not rows:
+        raise ValueError("XYZ: no point")
+    table = np.array(rows)
+    return table[:, :3], (table[:, 3:] if table.shape[1] == 6 else None)
+
+
+#: Files parsed here (the server takes only PLY and Draco).
+_TEXT_FORMATS = {".obj": _read_obj, ".off": _read_off, ".xyz": _read_xyz}
 
 
 class Client:
@@ -176,19 +292,51 @@ class Client:
     # --- upload and analysis ---------------------------------------------------------------
 
     def upload(self, positions, normals=None, name: str = "") -> UploadResult:
-        """Uploads points (n, 3) and optional normals (n, 3) as float64 PLY; version 0."""
-        positions = _points_array(positions, "positions")
+        """Uploads points (n, 3) and optional normals (n, 3) as binary PLY; version 0. float32
+        arrays travel as float32 (both arrays float32), anything else as float64: exact."""
+        positions = _points_array(positions, "positions", keep_float32=True)
         if normals is not None:
-            normals = _points_array(normals, "normals")
+            normals = _points_array(normals, "normals", keep_float32=True)
             if normals.shape != positions.shape:
                 raise ValueError("normals must match positions")
         payload = _ply_bytes(positions, normals)
+        chunks = (payload[start:start + UPLOAD_CHUNK_BYTES]
+                  for start in range(0, len(payload), UPLOAD_CHUNK_BYTES))
+        return self._upload(mps_pb2.UploadHeader(name=name, format=mps_pb2.PAYLOAD_FORMAT_PLY,
+                                                 total_bytes=len(payload)), chunks)
 
+    def upload_file(self, path, name: Optional[str] = None) -> UploadResult:
+        """Uploads a point-set file, as `mps upload FILE --raw` does: a .ply (ascii or binary)
+        or .drc (Draco) file goes as its bytes, read in slices, so the server parses exactly
+        what is on disk (float32 stays float32); a .obj, .off or .xyz file is parsed here (the
+        server takes only PLY and Draco) and goes as float64 PLY, exact for its decimal numbers.
+        name: default the file's stem, as the CLI names it."""
+        path = os.fspath(path)
+        stem, ext = os.path.splitext(os.path.basename(path))
+        ext = ext.lower()
+        if name is None:
+            name = stem
+        if ext in _TEXT_FORMATS:
+            with open(path, "rb") as f:
+                positions, normals = _TEXT_FORMATS[ext](f.read())
+            return self.upload(positions, normals, name=name)
+        if ext not in _FILE_FORMATS:
+            raise ValueError(f"'{path}': the extension must be one of .ply .drc .obj .off .xyz")
+        total = os.path.getsize(path)
+
+        def chunks():
+            with open(path, "rb") as f:
+                while chunk := f.read(UPLOAD_CHUNK_BYTES):
+                    yield chunk
+
+        return self._upload(mps_pb2.UploadHeader(name=name, format=_FILE_FORMATS[ext],
+                                                 total_bytes=total), chunks())
+
+    def _upload(self, header: mps_pb2.UploadHeader, chunks) -> UploadResult:
         def messages():
-            yield mps_pb2.UploadRequest(header=mps_pb2.UploadHeader(
-                name=name, format=mps_pb2.PAYLOAD_FORMAT_PLY, total_bytes=len(payload)))
-            for start in range(0, len(payload), UPLOAD_CHUNK_BYTES):
-                yield mps_pb2.UploadRequest(chunk=payload[start:start + UPLOAD_CHUNK_BYTES])
+            yield mps_pb2.UploadRequest(header=header)
+            for chunk in chunks:
+                yield mps_pb2.UploadRequest(chunk=chunk)
 
         r = self._call(self.stub.Upload, messages())
         return UploadResult(r.id, r.points, r.has_normals, r.bytes_received)

@@ -4,8 +4,10 @@ Details mode sends the finer levels as detail tuples that only the paper's synth
 turns into points. Instead of re-implementing it, this module loads the C library with ctypes:
 levels arrive as numpy arrays, bit for bit what the C++ client synthesizes. Points mode works too.
 
-The library is found from `library=`, else $MPS_CLIENT_LIBRARY, else "libmps_client.so.2" on the
-loader's path.
+The library is found from `library=`, else $MPS_CLIENT_LIBRARY, else the libmps_client that the
+build which made this package built (its path is recorded in `_build_info.py` at build time, by
+clients/python/CMakeLists.txt), else "libmps_client.so.2" on the loader's path (an installed
+one). Where none loads, LibraryNotFound names what was tried, what to build and what to set.
 """
 
 import ctypes
@@ -49,9 +51,54 @@ class _Level(ctypes.Structure):
     ]
 
 
+SONAME = "libmps_client.so.2"
+
+
+class LibraryNotFound(OSError):
+    """No libmps_client could be loaded; the message says what was tried and what to do."""
+
+
+def _built_library() -> Optional[str]:
+    """The path of the library built beside this package, recorded at build time, or None."""
+    try:
+        from . import _build_info
+    except ImportError:  # a package copied without the build's record
+        return None
+    return _build_info.CLIENT_LIBRARY
+
+
+def _candidates(library: Optional[str]) -> list:
+    """(where it came from, path or name) in the order they are tried."""
+    if library:
+        return [("library=", library)]
+    if os.environ.get("MPS_CLIENT_LIBRARY"):
+        return [("$MPS_CLIENT_LIBRARY", os.environ["MPS_CLIENT_LIBRARY"])]
+    out = []
+    built = _built_library()
+    if built:
+        out.append(("the build that made this package", built))
+    out.append(("the loader's path", SONAME))
+    return out
+
+
+def _open(library: Optional[str]) -> ctypes.CDLL:
+    tried = []
+    for origin, path in _candidates(library):
+        try:
+            return ctypes.CDLL(path)
+        except OSError as e:
+            tried.append(f"{path} ({origin}): {e}")
+    raise LibraryNotFound(
+        "libmps_client (the C API that mps_client.native loads) was not found; tried " +
+        "; ".join(tried) + ". Build it with `cmake --build build --target mps_python` (which "
+        "builds clients/c's mps_client_c too and records its path in this package), or install "
+        "it with `cmake --install build --component mps_client` and run ldconfig, or point "
+        "MPS_CLIENT_LIBRARY at a libmps_client.so.2")
+
+
 def load(library: Optional[str] = None) -> ctypes.CDLL:
-    """The C library, with its functions' signatures declared."""
-    lib = ctypes.CDLL(library or os.environ.get("MPS_CLIENT_LIBRARY") or "libmps_client.so.2")
+    """The C library, with its functions' signatures declared. Raises LibraryNotFound."""
+    lib = _open(library)
     lib.mps_client_api_version.restype = ctypes.c_int
     if lib.mps_client_api_version() != API_VERSION:
         raise RuntimeError(f"libmps_client has API version {lib.mps_client_api_version()}, "

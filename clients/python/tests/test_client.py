@@ -1,13 +1,16 @@
 """mps_client against a real mps-server: upload, analysis, levels as numpy arrays, edits."""
 
 import os
+import shutil
+import subprocess
 import tempfile
 import unittest
 
 import grpc
 import numpy as np
 
-from mps_client import Client, MpsError, pb
+from mps_client import Client, ErrorInfo, MpsError, pb
+from mps_client.client import _ply_bytes
 from server_process import ServerProcess, bumpy_sphere, make_pki
 
 POINTS = 3000
@@ -76,12 +79,13 @@ class ClientAgainstServer(unittest.TestCase):
         with self.assertRaises(MpsError) as e:
             self.client.info("h999")
         self.assertEqual(e.exception.code, grpc.StatusCode.NOT_FOUND)
-        self.assertEqual(e.exception.info.reason, pb.ErrorInfo.HIERARCHY_NOT_FOUND)
+        self.assertEqual(e.exception.info.reason, "HIERARCHY_NOT_FOUND")
+        self.assertEqual(e.exception.info.reason_code, pb.ErrorInfo.HIERARCHY_NOT_FOUND)
         self.assertEqual(e.exception.info.id, "h999")
         with self.assertRaises(MpsError) as e:
             list(self.client.stream_levels(self.id, start=42))
         self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
-        self.assertEqual(e.exception.info.reason, pb.ErrorInfo.INVALID_REQUEST)
+        self.assertEqual(e.exception.info.reason, "INVALID_REQUEST")
 
     def test_limits_name_their_option(self):
         limited = ServerProcess("--max-hierarchies", "1")
@@ -93,7 +97,7 @@ class ClientAgainstServer(unittest.TestCase):
         finally:
             self.assertEqual(limited.stop(), 0)
         self.assertEqual(e.exception.code, grpc.StatusCode.RESOURCE_EXHAUSTED)
-        self.assertEqual(e.exception.info.reason, pb.ErrorInfo.LIMIT_EXCEEDED)
+        self.assertEqual(e.exception.info.reason, "LIMIT_EXCEEDED")
         self.assertEqual(e.exception.info.limit, "max-hierarchies")
         self.assertEqual(e.exception.info.limit_value, 1)
 
@@ -134,7 +138,7 @@ class Editing(unittest.TestCase):
         self.assertIn("current version is 2", e.exception.details)
         # ... with the structured cause in the status details.
         info = e.exception.info
-        self.assertEqual(info.reason, pb.ErrorInfo.VERSION_MISMATCH)
+        self.assertEqual(info.reason, "VERSION_MISMATCH")
         self.assertEqual(info.id, id)
         self.assertEqual(info.current_version, 2)
         self.assertEqual(self.client.info(id).version, 2)
@@ -197,6 +201,135 @@ class Editing(unittest.TestCase):
         self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
 
 
+def bounding_box(info) -> np.ndarray:
+    box = info.bounding_box
+    return np.array([[box.min.x, box.min.y, box.min.z], [box.max.x, box.max.y, box.max.z]])
+
+
+class Uploads(unittest.TestCase):
+    """Arrays keep their precision; files go as the server reads them (PLY, Draco) or are parsed
+    here (OBJ, OFF, XYZ). The input's bounding box in GetInfo shows the values the server got."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.server = ServerProcess()
+        cls.client = Client(cls.server.address, timeout=60)
+        cls.folder = tempfile.TemporaryDirectory()
+        cls.points = bumpy_sphere(500)
+        cls.normals = cls.points / np.linalg.norm(cls.points, axis=1)[:, None]
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.client.close()
+        cls.folder.cleanup()
+        assert cls.server.stop() == 0, "the server did not stop cleanly"
+
+    def path(self, name: str) -> str:
+        return os.path.join(self.folder.name, name)
+
+    def assert_received(self, up, positions, has_normals: bool):
+        self.assertEqual(up.points, len(positions))
+        self.assertEqual(up.has_normals, has_normals)
+        expected = np.array([positions.min(axis=0), positions.max(axis=0)], dtype=np.float64)
+        np.testing.assert_array_equal(bounding_box(self.client.info(up.id)), expected)
+
+    def test_float32_arrays_travel_as_float32_and_others_as_float64(self):
+        single = self.points.astype(np.float32)
+        up = self.client.upload(single, self.normals.astype(np.float32))
+        # 24 bytes a point: six float32 (float64 would be 48), plus the PLY header.
+        self.assertLess(up.bytes_received, 500 * 24 + 200)
+        self.assertGreaterEqual(up.bytes_received, 500 * 24)
+        self.assert_received(up, single, True)
+        up = self.client.upload(self.points)
+        self.assertGreaterEqual(up.bytes_received, 500 * 24)  # three float64
+        self.assert_received(up, self.points, False)
+        # float32 positions with float64 normals: both as float64, nothing rounded.
+        up = self.client.upload(single, self.normals)
+        self.assertGreaterEqual(up.bytes_received, 500 * 48)
+        self.assert_received(up, single, True)
+
+    def test_a_ply_file_goes_as_its_bytes_named_after_the_file(self):
+        path = self.path("Sphere.PLY")
+        with open(path, "wb") as f:
+            header = ("ply\nformat ascii 1.0\nelement vertex 500\nproperty float x\n"
+                      "property float y\nproperty float z\nend_header\n")
+            f.write(header.encode() + "".join(
+                "%r %r %r\n" % tuple(map(float, p)) for p in self.points.astype(np.float32)
+            ).encode())
+        up = self.client.upload_file(path)
+        self.assertEqual(up.bytes_received, os.path.getsize(path))
+        self.assert_received(up, self.points.astype(np.float32), False)
+        self.assertEqual([h.name for h in self.client.list() if h.id == up.id], ["Sphere"])
+        up = self.client.upload_file(path, name="renamed")
+        self.assertEqual([h.name for h in self.client.list() if h.id == up.id], ["renamed"])
+
+    def test_a_draco_file_goes_as_its_bytes(self):
+        encoder = shutil.which("draco_encoder")
+        if encoder is None:
+            self.skipTest("draco_encoder (Debian's draco) is not installed")
+        ply, drc = self.path("for-draco.ply"), self.path("sphere.drc")
+        with open(ply, "wb") as f:
+            f.write(_ply_bytes(self.points.astype(np.float32), None))
+        subprocess.run([encoder, "-point_cloud", "-i", ply, "-o", drc, "-qp", "0"],
+                       check=True, capture_output=True)
+        up = self.client.upload_file(drc)
+        self.assertEqual(up.bytes_received, os.path.getsize(drc))
+        self.assert_received(up, self.points.astype(np.float32), False)
+
+    def test_obj_off_and_xyz_files_are_parsed_here(self):
+        rows = lambda table: "".join(" ".join(repr(float(v)) for v in row) + "\n"
+                                     for row in table)
+        obj = "# OBJ\n" + "".join("v " + line for line in rows(self.points).splitlines(True))
+        obj += "".join("vn " + line for line in rows(self.normals).splitlines(True))
+        obj += "f 1 2 3\n"
+        off = "NOFF\n# comment\n500 1 0\n" + rows(np.hstack([self.points, self.normals]))
+        off += "3 0 1 2\n"
+        xyz = rows(self.points)
+        for name, text, has_normals in (("sphere.obj", obj, True), ("sphere.off", off, True),
+                                        ("sphere.xyz", xyz, False)):
+            with self.subTest(name):
+                with open(self.path(name), "w") as f:
+                    f.write(text)
+                up = self.client.upload_file(self.path(name))
+                self.assert_received(up, self.points, has_normals)
+
+    def test_bad_files_raise_before_anything_is_sent(self):
+        path = self.path("bad.xyz")
+        with open(path, "w") as f:
+            f.write("0 0 0\n1 1\n")
+        with self.assertRaisesRegex(ValueError, "XYZ: line 2"):
+            self.client.upload_file(path)
+        with open(self.path("bad.off"), "w") as f:
+            f.write("OFF\n3 0 0\n0 0 0\n")
+        with self.assertRaisesRegex(ValueError, "truncated after 1 of 3"):
+            self.client.upload_file(self.path("bad.off"))
+        with self.assertRaisesRegex(ValueError, "extension"):
+            self.client.upload_file(self.path("points.txt"))
+        with self.assertRaises(FileNotFoundError):
+            self.client.upload_file(self.path("absent.ply"))
+
+    def test_the_server_refuses_a_malformed_ply_with_a_named_reason(self):
+        path = self.path("broken.ply")
+        with open(path, "wb") as f:
+            f.write(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n")
+        with self.assertRaises(MpsError) as e:
+            self.client.upload_file(path)
+        self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
+        self.assertEqual(e.exception.info.reason, "INVALID_REQUEST")
+
+
+class ErrorInfoNames(unittest.TestCase):
+    def test_a_reason_is_named_and_keeps_its_number(self):
+        info = ErrorInfo.from_proto(pb.ErrorInfo(reason=pb.ErrorInfo.LIMIT_EXCEEDED,
+                                                 limit="max-streams", limit_value=4))
+        self.assertEqual((info.reason, info.reason_code), ("LIMIT_EXCEEDED", 7))
+        self.assertEqual((info.limit, info.limit_value), ("max-streams", 4))
+
+    def test_a_reason_newer_than_the_stubs_keeps_its_number_in_the_name(self):
+        info = ErrorInfo.from_proto(pb.ErrorInfo(reason=99))
+        self.assertEqual((info.reason, info.reason_code), ("REASON_99", 99))
+
+
 class WithTokensAndTls(unittest.TestCase):
     """Against mps-server --tokens over TLS: the token travels on every call, the role and the
     tenant hold, health needs no token."""
@@ -237,11 +370,11 @@ class WithTokensAndTls(unittest.TestCase):
             with self.assertRaises(MpsError) as e:
                 reader.upload(points)
             self.assertEqual(e.exception.code, grpc.StatusCode.PERMISSION_DENIED)
-            self.assertEqual(e.exception.info.reason, pb.ErrorInfo.ROLE_NOT_PERMITTED)
+            self.assertEqual(e.exception.info.reason, "ROLE_NOT_PERMITTED")
             with self.assertRaises(MpsError) as e:
                 anonymous.list()
             self.assertEqual(e.exception.code, grpc.StatusCode.UNAUTHENTICATED)
-            self.assertEqual(e.exception.info.reason, pb.ErrorInfo.AUTHENTICATION_REQUIRED)
+            self.assertEqual(e.exception.info.reason, "AUTHENTICATION_REQUIRED")
             self.assertTrue(anonymous.health())
             # Another tenant neither lists nor reaches it.
             self.assertEqual(other.list(), [])

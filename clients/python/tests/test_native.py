@@ -12,7 +12,48 @@ from server_process import ServerProcess, bumpy_sphere
 POINTS = 3000
 
 
-@unittest.skipUnless(os.environ.get("MPS_CLIENT_LIBRARY"), "MPS_CLIENT_LIBRARY is not set")
+class FindingTheLibrary(unittest.TestCase):
+    """ctest runs these without MPS_CLIENT_LIBRARY: the package finds the library its build made."""
+
+    def setUp(self):
+        self.saved = os.environ.pop("MPS_CLIENT_LIBRARY", None)
+
+    def tearDown(self):
+        os.environ.pop("MPS_CLIENT_LIBRARY", None)
+        if self.saved is not None:
+            os.environ["MPS_CLIENT_LIBRARY"] = self.saved
+
+    def test_the_built_library_is_found_without_the_environment(self):
+        lib = native.load()
+        self.assertEqual(lib._name, native._built_library())
+        self.assertTrue(os.path.isfile(lib._name), lib._name)
+        self.assertEqual(lib.mps_client_api_version(), native.API_VERSION)
+
+    def test_a_missing_library_says_what_to_build_and_what_to_set(self):
+        os.environ["MPS_CLIENT_LIBRARY"] = "/nonexistent/libmps_client.so.2"
+        with self.assertRaises(native.LibraryNotFound) as e:
+            native.load()
+        message = str(e.exception)
+        self.assertIn("/nonexistent/libmps_client.so.2 ($MPS_CLIENT_LIBRARY)", message)
+        self.assertIn("cmake --build build --target mps_python", message)
+        self.assertIn("MPS_CLIENT_LIBRARY", message)
+        self.assertIsInstance(e.exception, OSError)  # what ctypes raised before
+
+    def test_without_a_recorded_build_the_loader_path_is_tried_and_named(self):
+        original = (native._built_library, native.SONAME)
+        native._built_library = lambda: "/nonexistent/build/libmps_client.so.2.0.0"
+        native.SONAME = "libmps_client_absent_for_the_test.so.2"
+        try:
+            with self.assertRaises(native.LibraryNotFound) as e:
+                native.load()
+        finally:
+            native._built_library, native.SONAME = original
+        message = str(e.exception)
+        self.assertIn("/nonexistent/build/libmps_client.so.2.0.0 (the build that made this "
+                      "package)", message)
+        self.assertIn("libmps_client_absent_for_the_test.so.2 (the loader's path)", message)
+
+
 class NativeDetailsMode(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
