@@ -14,7 +14,7 @@
 // certificate (mps-server --tls-client-ca). The bridge checks no token itself: whoever reaches it
 // calls with its --token, so listen on loopback or give each user their own authorization header.
 // The first line on stdout is "listening on http://HOST:PORT".
-import { readFileSync } from "node:fs";
+import { readFileSync, realpathSync } from "node:fs";
 import http from "node:http";
 import { dirname, join } from "node:path";
 import { fileURLToPath } from "node:url";
@@ -175,4 +175,6 @@ function main() {
   process.on("SIGINT", stop);
 }
 
-if (process.argv[1] === fileURLToPath(import.meta.url)) main();
+// Run as a program (not imported by a test): node resolves the module's symlinks, so the path it
+// was started by is compared resolved too; else a bridge started through a link exits 0 unheard.
+if (process.argv[1] && realpathSync(process.argv[1]) === fileURLToPath(import.meta.url)) main();
