@@ -96,4 +96,29 @@ if(MPS_BUILD_TESTS)
       TIMEOUT 180
       ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR};MPS_SERVER_BIN=$<TARGET_FILE:mps-server>;PYTHONDONTWRITEBYTECODE=1${python_sanitizer_env}")
   endforeach()
+
+  # The README's Python, C API and browser examples, read from README.md and run as written
+  # against a real mps-server (tests/readme_examples.py says what it substitutes). They run the
+  # README's `cmake --build build` lines on this build tree, hence the lock; the browser one
+  # shares clients/web/node_modules with the web tests. Not under MPS_SANITIZE: they check the
+  # README's words, which the build that users follow is the plain one for (and python3 would
+  # need the ASan runtime preloaded into every command of the README).
+  if(NOT MPS_SANITIZE)
+    foreach(example python c browser)
+      add_test(NAME readme_${example}
+               COMMAND ${MPS_PYTHON3} ${PROJECT_SOURCE_DIR}/tests/readme_examples.py
+                       --source ${PROJECT_SOURCE_DIR} --build ${PROJECT_BINARY_DIR}
+                       --server-bin $<TARGET_FILE:mps-server> --keep ${CMAKE_CURRENT_BINARY_DIR}
+                       ${example})
+      set_tests_properties(readme_${example} PROPERTIES
+        TIMEOUT 600 SKIP_RETURN_CODE 77 RESOURCE_LOCK mps_build_tree
+        ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
+    endforeach()
+    set_tests_properties(readme_python readme_c PROPERTIES LABELS service)
+    set_tests_properties(readme_browser PROPERTIES LABELS web
+                         RESOURCE_LOCK "mps_build_tree;mps_web_node_modules")
+    if(TARGET service_tests)
+      add_dependencies(service_tests mps-levels-c)
+    endif()
+  endif()
 endif()
