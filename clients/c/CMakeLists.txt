@@ -50,6 +50,7 @@ install(FILES examples/levels.c
 # The prefix is the install's (${pcfiledir}/../..), not the configure-time one, so that
 # cmake --install --prefix DIR gives a .pc that points into DIR.
 file(RELATIVE_PATH pc_to_prefix ${CMAKE_INSTALL_FULL_LIBDIR}/pkgconfig ${CMAKE_INSTALL_PREFIX})
+string(REGEX REPLACE "/$" "" pc_to_prefix "${pc_to_prefix}")
 configure_file(mps_client.pc.in ${CMAKE_CURRENT_BINARY_DIR}/mps_client.pc @ONLY)
 install(FILES ${CMAKE_CURRENT_BINARY_DIR}/mps_client.pc
         DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig COMPONENT mps_client)

@@ -101,8 +101,8 @@ if(MPS_BUILD_TESTS)
   # against a real mps-server (tests/readme_examples.py says what it substitutes). They run the
   # README's `cmake --build build` lines on this build tree, hence the lock; the browser one
   # shares clients/web/node_modules with the web tests. Not under MPS_SANITIZE: they check the
-  # README's words, which the build that users follow is the plain one for (and python3 would
-  # need the ASan runtime preloaded into every command of the README).
+  # README's words, for the plain build that users follow (and python3 would need the ASan
+  # runtime preloaded into every command of the README).
   if(NOT MPS_SANITIZE)
     foreach(example python c browser)
       add_test(NAME readme_${example}
