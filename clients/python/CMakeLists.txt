@@ -57,6 +57,11 @@ add_custom_command(
   VERBATIM)
 list(APPEND generated ${package_out}/_pb/__init__.py)
 add_custom_target(mps_python ALL DEPENDS ${generated})
+# mps_client.native loads the C library (clients/c) that this build makes: the package records
+# its path, and building the package builds the library, so that the README's one step suffices.
+file(GENERATE OUTPUT ${package_out}/_build_info.py CONTENT
+  "\"\"\"Written by clients/python/CMakeLists.txt at build time: where this build put things.\"\"\"\n\nCLIENT_LIBRARY = \"$<TARGET_FILE:mps_client_c>\"\n")
+add_dependencies(mps_python mps_client_c)
 if(TARGET service_tests)  # the python_* tests below are labelled service
   add_dependencies(service_tests mps_python)
 endif()
@@ -80,6 +85,8 @@ if(MPS_BUILD_TESTS)
                     OUTPUT_VARIABLE ubsan_runtime OUTPUT_STRIP_TRAILING_WHITESPACE)
     set(python_sanitizer_env ";LD_PRELOAD=${asan_runtime}:${ubsan_runtime};ASAN_OPTIONS=detect_leaks=0")
   endif()
+  # No MPS_CLIENT_LIBRARY: test_native finds the C library from the path the package records,
+  # as a user's script does after the README's one build step.
   foreach(test client reflection native)
     add_test(NAME python_${test}
              COMMAND ${MPS_PYTHON3} -m unittest -v test_${test}
@@ -87,8 +94,31 @@ if(MPS_BUILD_TESTS)
     set_tests_properties(python_${test} PROPERTIES
       LABELS service
       TIMEOUT 180
-      ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR};MPS_SERVER_BIN=$<TARGET_FILE:mps-server>;MPS_CLIENT_LIBRARY=$<TARGET_FILE:mps_client_c>;PYTHONDONTWRITEBYTECODE=1${python_sanitizer_env}")
+      ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR};MPS_SERVER_BIN=$<TARGET_FILE:mps-server>;PYTHONDONTWRITEBYTECODE=1${python_sanitizer_env}")
   endforeach()
-  # The ctypes module needs the C library built (clients/c).
-  add_dependencies(mps_python mps_client_c)
+
+  # The README's Python, C API and browser examples, read from README.md and run as written
+  # against a real mps-server (tests/readme_examples.py says what it substitutes). They run the
+  # README's `cmake --build build` lines on this build tree, hence the lock; the browser one
+  # shares clients/web/node_modules with the web tests. Not under MPS_SANITIZE: they check the
+  # README's words, for the plain build that users follow (and python3 would need the ASan
+  # runtime preloaded into every command of the README).
+  if(NOT MPS_SANITIZE)
+    foreach(example python c browser)
+      add_test(NAME readme_${example}
+               COMMAND ${MPS_PYTHON3} ${PROJECT_SOURCE_DIR}/tests/readme_examples.py
+                       --source ${PROJECT_SOURCE_DIR} --build ${PROJECT_BINARY_DIR}
+                       --server-bin $<TARGET_FILE:mps-server> --keep ${CMAKE_CURRENT_BINARY_DIR}
+                       ${example})
+      set_tests_properties(readme_${example} PROPERTIES
+        TIMEOUT 600 SKIP_RETURN_CODE 77 RESOURCE_LOCK mps_build_tree
+        ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
+    endforeach()
+    set_tests_properties(readme_python readme_c PROPERTIES LABELS service)
+    set_tests_properties(readme_browser PROPERTIES LABELS web
+                         RESOURCE_LOCK "mps_build_tree;mps_web_node_modules")
+    if(TARGET service_tests)
+      add_dependencies(service_tests mps-levels-c)
+    endif()
+  endif()
 endif()
