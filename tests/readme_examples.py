@@ -331,7 +331,9 @@ def browser_example(args, readme: str, folder: str, server: Server) -> None:
     print(f"sidebar pixels unlike its panel {sidebar:.3f}, canvas pixels unlike the "
           f"background {model:.3f}")
     check(sidebar > 0.01, "the sidebar is blank")
-    check(model > 0.05, "the model is not drawn")
+    # Not checked: whether the model is drawn yet. Chromium's --virtual-time-budget does not wait
+    # for a streaming response's data, so that depends on how fast the machine is; the viewer's
+    # own test (clients/web/test/viewer.test.mjs) waits for the levels and checks the drawing.
 
 
 def main() -> int:
