@@ -280,14 +280,9 @@ Json stages_json(const std::vector<StageTime>& stages, std::size_t points) {
 
 Json outcomes_json(const DetailOutcomeCounts& c) {
   Json j = Json::object();
-  j["converged"] = c.converged;
-  j["damped"] = c.damped;
-  j["jittered"] = c.jittered;
-  j["gave_up"] = c.gave_up;
-  j["outside_triangle"] = c.outside_triangle;
-  j["boundary_case"] = c.boundary_case;
-  j["sphere_retry"] = c.sphere_retry;
-  j["projection_failed"] = c.projection_failed;
+#define MPS_OUTCOME_JSON(name) j[#name] = c.name;
+  MPS_DETAIL_OUTCOMES(MPS_OUTCOME_JSON)
+#undef MPS_OUTCOME_JSON
   return j;
 }
 

@@ -220,21 +220,17 @@ std::string human_bytes(double bytes) {
   return buf;
 }
 
+}  // namespace
+
 Json outcomes_json(const v1::OutcomeCounts& c) {
-  return Json::object()
-      .set("converged", c.converged())
-      .set("damped", c.damped())
-      .set("jittered", c.jittered())
-      .set("gave_up", c.gave_up())
-      .set("outside_triangle", c.outside_triangle())
-      .set("boundary_case", c.boundary_case())
-      .set("sphere_retry", c.sphere_retry())
-      .set("projection_failed", c.projection_failed())
-      .set("robust_solve", c.robust_solve())
-      .set("alternative_triangle", c.alternative_triangle())
-      .set("projection_rescued", c.projection_rescued())
-      .set("corrected", c.corrected());
+  Json out = Json::object();
+#define MPS_OUTCOME_JSON(name) out.set(#name, c.name());
+  MPS_DETAIL_OUTCOMES(MPS_OUTCOME_JSON)
+#undef MPS_OUTCOME_JSON
+  return out;
 }
+
+namespace {
 
 Json info_json(const v1::HierarchyInfo& info) {
   Json levels = Json::array();

@@ -9,7 +9,17 @@
 #include <string>
 #include <vector>
 
+namespace mps::v1 {
+class OutcomeCounts;
+}
+
 namespace mps::client {
+
+class Json;
+
+/// The outcome counts as `--json` prints them: one key per name of MPS_DETAIL_OUTCOMES
+/// (mps/stats.h), which are OutcomeCounts' field names.
+Json outcomes_json(const v1::OutcomeCounts& counts);
 
 class CommandError : public std::runtime_error {
  public:

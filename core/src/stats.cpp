@@ -3,19 +3,9 @@
 namespace mps {
 
 DetailOutcomeCounts& DetailOutcomeCounts::operator+=(const DetailOutcomeCounts& o) {
-  converged += o.converged;
-  damped += o.damped;
-  jittered += o.jittered;
-  gave_up += o.gave_up;
-  outside_triangle += o.outside_triangle;
-  boundary_case += o.boundary_case;
-  sphere_retry += o.sphere_retry;
-  projection_failed += o.projection_failed;
-  robust_solve += o.robust_solve;
-  alternative_triangle += o.alternative_triangle;
-  projection_rescued += o.projection_rescued;
-  exhaustive_triangle += o.exhaustive_triangle;
-  corrected += o.corrected;
+#define MPS_OUTCOME_ADD(name) name += o.name;
+  MPS_DETAIL_OUTCOMES(MPS_OUTCOME_ADD)
+#undef MPS_OUTCOME_ADD
   return *this;
 }
 

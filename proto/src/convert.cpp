@@ -102,18 +102,9 @@ double seconds(const google::protobuf::Duration& duration) {
 }
 
 void to_proto(const DetailOutcomeCounts& c, v1::OutcomeCounts* out) {
-  out->set_converged(c.converged);
-  out->set_damped(c.damped);
-  out->set_jittered(c.jittered);
-  out->set_gave_up(c.gave_up);
-  out->set_outside_triangle(c.outside_triangle);
-  out->set_boundary_case(c.boundary_case);
-  out->set_sphere_retry(c.sphere_retry);
-  out->set_projection_failed(c.projection_failed);
-  out->set_robust_solve(c.robust_solve);
-  out->set_alternative_triangle(c.alternative_triangle);
-  out->set_projection_rescued(c.projection_rescued);
-  out->set_corrected(c.corrected);
+#define MPS_OUTCOME_TO_PROTO(name) out->set_##name(c.name);
+  MPS_DETAIL_OUTCOMES(MPS_OUTCOME_TO_PROTO)
+#undef MPS_OUTCOME_TO_PROTO
 }
 
 void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out) {
@@ -143,18 +134,9 @@ void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out) {
 
 DetailOutcomeCounts outcome_counts(const v1::OutcomeCounts& p) {
   DetailOutcomeCounts c;
-  c.converged = p.converged();
-  c.damped = p.damped();
-  c.jittered = p.jittered();
-  c.gave_up = p.gave_up();
-  c.outside_triangle = p.outside_triangle();
-  c.boundary_case = p.boundary_case();
-  c.sphere_retry = p.sphere_retry();
-  c.projection_failed = p.projection_failed();
-  c.robust_solve = p.robust_solve();
-  c.alternative_triangle = p.alternative_triangle();
-  c.projection_rescued = p.projection_rescued();
-  c.corrected = p.corrected();
+#define MPS_OUTCOME_FROM_PROTO(name) c.name = p.name();
+  MPS_DETAIL_OUTCOMES(MPS_OUTCOME_FROM_PROTO)
+#undef MPS_OUTCOME_FROM_PROTO
   return c;
 }
 

@@ -17,6 +17,7 @@
 #include "mps/io.h"
 #include "mps/mls.h"
 #include "mps/point_set.h"
+#include "mps/v1/mps.pb.h"
 #include "mps/wire/codec.h"
 #include "shapes.h"
 
@@ -337,7 +338,14 @@ TEST_F(ServiceE2E, AnEditThatMovesNothingAnswersTheSameVersion) {
                                      "--radius", "1"});
   EXPECT_EQ(far["version"].integer(), 1);
   EXPECT_EQ(far["points_moved"].integer(), 0);
-  EXPECT_EQ(client_->ok({"info", id})["version"].integer(), 1);
+  // The CLI's JSON carries every outcome of the wire's OutcomeCounts (MPS_DETAIL_OUTCOMES).
+  const JsonValue info = client_->ok({"info", id});
+  EXPECT_EQ(info["version"].integer(), 1);
+  const auto& outcomes = info["outcomes"].obj();
+  EXPECT_EQ(int(outcomes.size()), v1::OutcomeCounts::descriptor()->field_count());
+  for (int f = 0; f < v1::OutcomeCounts::descriptor()->field_count(); ++f) {
+    EXPECT_EQ(outcomes.count(v1::OutcomeCounts::descriptor()->field(f)->name()), 1u);
+  }
   const JsonValue moved = client_->ok(
       {"deform", id, "--level", "0", "--transform", "1,0,0,0,0,1,0,0,0,0,1,0.5"});
   EXPECT_EQ(moved["version"].integer(), 2);

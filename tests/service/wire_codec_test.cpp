@@ -6,6 +6,8 @@
 #include <cmath>
 #include <cstring>
 #include <random>
+#include <set>
+#include <string>
 
 #include "mps/error.h"
 #include "mps/knn.h"
@@ -34,6 +36,41 @@ DetailLevel random_details(std::size_t n, std::size_t coarse, bool tilde, std::u
     if (tilde) d.delta_tilde.push_back(delta(rng));
   }
   return d;
+}
+
+// One table of outcomes (MPS_DETAIL_OUTCOMES): every counter reaches the wire and comes back, and
+// the wire has no field the table lacks (the wire once dropped exhaustive_triangle).
+TEST(OutcomeTable, EveryOutcomeReachesTheWireAndBack) {
+  DetailOutcomeCounts counts;
+  std::size_t next = 1;
+#define MPS_OUTCOME_DISTINCT(name) counts.name = next++;
+  MPS_DETAIL_OUTCOMES(MPS_OUTCOME_DISTINCT)
+#undef MPS_OUTCOME_DISTINCT
+  v1::OutcomeCounts proto;
+  wire::to_proto(counts, &proto);
+  const DetailOutcomeCounts back = wire::outcome_counts(proto);
+#define MPS_OUTCOME_SAME(name) EXPECT_EQ(back.name, counts.name) << #name;
+  MPS_DETAIL_OUTCOMES(MPS_OUTCOME_SAME)
+#undef MPS_OUTCOME_SAME
+  EXPECT_TRUE(back == counts);
+
+  const google::protobuf::Descriptor* wire_fields = v1::OutcomeCounts::descriptor();
+  EXPECT_EQ(wire_fields->field_count(), kDetailOutcomeCount);
+  std::set<std::string> names;
+#define MPS_OUTCOME_NAME(name) names.insert(#name);
+  MPS_DETAIL_OUTCOMES(MPS_OUTCOME_NAME)
+#undef MPS_OUTCOME_NAME
+  for (int f = 0; f < wire_fields->field_count(); ++f) {
+    EXPECT_EQ(names.count(wire_fields->field(f)->name()), 1u)
+        << wire_fields->field(f)->name() << " is on the wire but not in MPS_DETAIL_OUTCOMES";
+  }
+
+  // The sum adds every counter.
+  DetailOutcomeCounts twice = counts;
+  twice += counts;
+#define MPS_OUTCOME_DOUBLED(name) EXPECT_EQ(twice.name, 2 * counts.name) << #name;
+  MPS_DETAIL_OUTCOMES(MPS_OUTCOME_DOUBLED)
+#undef MPS_OUTCOME_DOUBLED
 }
 
 TEST(WireCodec, Float64PointsAreBitExactAndKeepOrder) {

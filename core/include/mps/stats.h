@@ -8,32 +8,61 @@
 
 namespace mps {
 
-/// Outcome of extracting one detail (Section 4.2). A point can carry several flags; each is
-/// counted separately.
+/// The outcomes of extracting one detail (Section 4.2), one X(name) each. This list is the only
+/// place they are written out: the struct below, its sum, the wire's OutcomeCounts (whose field
+/// names are these), the CLI's JSON and the bench all expand it, and a test checks that every
+/// one reaches the wire and back (wire_codec_test, OutcomeTable). Each name's meaning:
+///   converged            non-orthogonal projection met Eq. 14's tolerance
+///   damped               needed the backtracking of Case 1
+///   jittered             needed at least one jitter restart (Case 2)
+///   gave_up              no restart met the tolerance; best iterate kept
+///   outside_triangle     r has a negative barycentric coordinate
+///   boundary_case        base triangle chosen by the boundary rule
+///   sphere_retry         the regular case succeeded only on a wider neighbourhood: the sphere of
+///                        the paper, or DetailOptions::wide_neighbourhood_k nearest points
+///   projection_failed    Psi did not converge; q is its last iterate
+/// Beyond the paper (each point also counts in `converged` or `gave_up`):
+///   robust_solve         Eqs. 8-9 needed Newton's method or a continuation
+///   alternative_triangle T replaced by a triangle whose plane passes near q
+///   projection_rescued   Psi needed damping, Newton or a continuation
+///   exhaustive_triangle  T was found by the exhaustive search of an enclosing triangle (each
+///                        point also counts in `sphere_retry` when that search ran on a wider
+///                        neighbourhood)
+///   corrected            the synthesized detail missed p by more than
+///                        DetailOptions::correction_tolerance: the tuple carries a correction
+///                        (DetailLevel::corrected)
+#define MPS_DETAIL_OUTCOMES(X) \
+  X(converged)                 \
+  X(damped)                    \
+  X(jittered)                  \
+  X(gave_up)                   \
+  X(outside_triangle)          \
+  X(boundary_case)             \
+  X(sphere_retry)              \
+  X(projection_failed)         \
+  X(robust_solve)              \
+  X(alternative_triangle)      \
+  X(projection_rescued)        \
+  X(exhaustive_triangle)       \
+  X(corrected)
+
+/// Outcome counts of extracting details. A point can carry several flags; each is counted
+/// separately.
 struct DetailOutcomeCounts {
-  std::size_t converged = 0;         ///< non-orthogonal projection met Eq. 14's tolerance
-  std::size_t damped = 0;            ///< needed the backtracking of Case 1
-  std::size_t jittered = 0;          ///< needed at least one jitter restart (Case 2)
-  std::size_t gave_up = 0;           ///< no restart met the tolerance; best iterate kept
-  std::size_t outside_triangle = 0;  ///< r has a negative barycentric coordinate
-  std::size_t boundary_case = 0;     ///< base triangle chosen by the boundary rule
-  /// The regular case succeeded only on a wider neighbourhood: the sphere of the paper, or
-  /// DetailOptions::wide_neighbourhood_k nearest points.
-  std::size_t sphere_retry = 0;
-  std::size_t projection_failed = 0; ///< Psi did not converge; q is its last iterate
-  // Beyond the paper (each point also counts in `converged` or `gave_up` above):
-  std::size_t robust_solve = 0;          ///< Eqs. 8-9 needed Newton's method or a continuation
-  std::size_t alternative_triangle = 0;  ///< T replaced by a triangle whose plane passes near q
-  std::size_t projection_rescued = 0;    ///< Psi needed damping, Newton or a continuation
-  /// T was found by the exhaustive search of an enclosing triangle (each point also counts in
-  /// `sphere_retry` when that search ran on a wider neighbourhood).
-  std::size_t exhaustive_triangle = 0;
-  /// The synthesized detail missed p by more than DetailOptions::correction_tolerance: the tuple
-  /// carries a correction (DetailLevel::corrected).
-  std::size_t corrected = 0;
+#define MPS_OUTCOME_FIELD(name) std::size_t name = 0;
+  MPS_DETAIL_OUTCOMES(MPS_OUTCOME_FIELD)
+#undef MPS_OUTCOME_FIELD
 
   DetailOutcomeCounts& operator+=(const DetailOutcomeCounts& o);
+  bool operator==(const DetailOutcomeCounts&) const = default;
 };
+
+/// The number of outcomes in MPS_DETAIL_OUTCOMES.
+inline constexpr int kDetailOutcomeCount = 0
+#define MPS_OUTCOME_ONE(name) +1
+    MPS_DETAIL_OUTCOMES(MPS_OUTCOME_ONE)
+#undef MPS_OUTCOME_ONE
+    ;
 
 /// Wall-clock seconds of one named stage.
 struct StageTime {

@@ -24,8 +24,9 @@ v1::DetailScaling to_proto(DetailScaling scaling);
 void to_proto(const DetailOutcomeCounts& counts, v1::OutcomeCounts* out);
 /// The summary of an analysis (levels, bytes, outcomes, timings).
 void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out);
-/// The inverse, for statistics kept in a store: what the summary carries (the outcome counts
-/// without a field in OutcomeCounts, exhaustive_triangle, read as 0).
+/// The inverse, for statistics kept in a store: what the summary carries (every outcome of
+/// MPS_DETAIL_OUTCOMES; exhaustive_triangle reads as 0 from statistics stored before it had a
+/// field).
 DetailOutcomeCounts outcome_counts(const v1::OutcomeCounts& proto);
 AnalysisStats analysis_stats(const v1::AnalysisSummary& proto);
 
