@@ -213,7 +213,9 @@ TEST(Clustering, ClustersRespectTheTargetSize) {
     const ClusteringResult r = cluster_downsample(p, o);
     std::vector<std::size_t> members(r.centroids.size(), 0);
     for (const Index c : r.cluster_of) ++members[c];
-    EXPECT_LE(*std::max_element(members.begin(), members.end()), size);
+    // At most the target, and exactly it somewhere: a cluster of the target size is not split
+    // (the criterion is "more than", so `>=` would halve every cluster of that size).
+    EXPECT_EQ(*std::max_element(members.begin(), members.end()), size);
     if (size == 1) {
       EXPECT_EQ(r.centroids.size(), p.size());
     }

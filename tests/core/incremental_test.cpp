@@ -7,6 +7,7 @@
 #include <Eigen/Geometry>
 #include <atomic>
 #include <cstring>
+#include <limits>
 #include <memory>
 #include <thread>
 
@@ -183,6 +184,45 @@ TEST_P(Incremental, AFarMoveReachesWhereThePointLands) {
   const Model d = m.deformed(0, points);
   expect_full_synthesis(d, "far move of one point");
   EXPECT_EQ(d.resynthesis()[1].origin, LevelOrigin::kIncremental);
+}
+
+// Each base-triangle vertex is part of what a point reads, t2 included: on each level, the
+// detail whose t2 lies farthest from its point, beyond its t0 and t1, is the one a reach built
+// from t0 and t1 alone would miss (measured: 2, 6 and 5 details of levels 1-3 then have t2
+// outside it). Moving only that coarse vertex, slightly along its normal, must redo the point.
+TEST_P(Incremental, MovingOnlyAFarT2VertexRedoesItsPoint) {
+  const Model m = fresh();
+  for (int l = 1; l < m.level_count(); ++l) {
+    SCOPED_TRACE("level " + std::to_string(l));
+    const DetailLevel& details = m.hierarchy().details[std::size_t(l)];
+    const PointSet& fine = m.level(l);
+    const PointSet& coarse = m.level(l - 1);
+    std::size_t farthest = 0;
+    Scalar beyond = -std::numeric_limits<Scalar>::infinity();
+    for (std::size_t i = 0; i < details.size(); ++i) {
+      const auto& t = details.triangles[i];
+      const Vec3& p = fine.positions[i];
+      const Scalar d2 = (coarse.positions[t[2]] - p).norm();
+      const Scalar d01 = std::max((coarse.positions[t[0]] - p).norm(),
+                                  (coarse.positions[t[1]] - p).norm());
+      if (d2 - d01 > beyond) {
+        beyond = d2 - d01;
+        farthest = i;
+      }
+    }
+    ASSERT_GT(beyond, 0) << "no detail has t2 beyond t0 and t1";
+    const Index vertex = details.triangles[farthest][2];
+    PointSet points = coarse;
+    const Scalar spacing = (coarse.positions[details.triangles[farthest][0]] -
+                            coarse.positions[vertex]).norm();
+    set_positions(points, {vertex},
+                  {points.positions[vertex] + 1e-3 * spacing * points.normals[vertex]},
+                  m.hierarchy().normal_k);
+    const Model d = m.deformed(l - 1, points);
+    expect_full_synthesis(d, "t2 vertex of level " + std::to_string(l) + " moved");
+    EXPECT_FALSE(same_bits({d.level(l).positions[farthest]}, {fine.positions[farthest]}))
+        << "the point whose t2 moved kept its position";
+  }
 }
 
 TEST_P(Incremental, BandScalingAndEditsUnderBandFactors) {

@@ -219,6 +219,25 @@ TEST(Exactness, InnerLevelsAreWhatSynthesisRebuildsBitForBit) {
   }
 }
 
+// The correction decision itself: at the default tolerance the generated shapes need none, so a
+// tiny tolerance makes analysis store them, and the finest level then misses the input by no more
+// than what they leave (measured on torus(160, 60): 11,944 corrections, max 4.5e-11 of the box;
+// the probe of a tolerance 1000x the request: none stored, a miss of 4.9e-9).
+TEST(Exactness, ATinyCorrectionToleranceStoresCorrectionsAndHoldsTheError) {
+  const PointSet input = test::torus(160, 60);
+  AnalysisOptions options;
+  options.details.correction_tolerance = 1e-9;
+  const AnalysisResult a = analyze(input, options);
+  const std::size_t corrected = a.stats.totals().corrected;
+  std::printf("torus, correction tolerance 1e-9: %zu corrections\n", corrected);
+  EXPECT_GT(corrected, 1000u);
+  const std::vector<PointSet> levels = synthesize(a.hierarchy);
+  const PointError err =
+      point_error(levels.back().positions, input.positions, unit_of(input));
+  std::printf("torus, correction tolerance 1e-9: max %.3g, RMS %.3g\n", err.max, err.rms);
+  EXPECT_LE(err.max, 1e-9);
+}
+
 // A stored correction is the residual in its base triangle's frame: synthesis adds it, scaled by
 // the band factor, and it rides on a rigid motion of the coarser level like the rest of the detail.
 TEST(Exactness, CorrectionsAreAddedInTheTrianglesFrameAndFollowItsMotion) {
