@@ -26,7 +26,10 @@ if(CCACHE_PROGRAM)
 endif()
 
 add_compile_options(-Wall -Wextra -Wpedantic)
+# MPS_ASSERT (core/include/mps/check.h) is checked in Debug and sanitizer builds.
+add_compile_definitions($<$<CONFIG:Debug>:MPS_CHECK_INVARIANTS>)
 if(MPS_SANITIZE)
+  add_compile_definitions(MPS_CHECK_INVARIANTS)
   # No recovery: a UBSan finding ends the process, so a test that hits one fails.
   add_compile_options(-fsanitize=address,undefined -fno-sanitize-recover=undefined
                       -fno-omit-frame-pointer)

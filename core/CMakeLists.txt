@@ -28,6 +28,7 @@ add_library(mps_core
   src/editing.cpp
   src/incremental.cpp
   src/stats.cpp
+  src/check.cpp
   src/huge_pages.cpp
 )
 target_include_directories(mps_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include

@@ -7,6 +7,7 @@
 #include <string>
 #include <utility>
 
+#include "mps/check.h"
 #include "mps/error.h"
 #include "normals_internal.h"
 #include "parallel.h"
@@ -35,6 +36,28 @@ std::size_t Hierarchy::structure_bytes() const {
 }
 
 namespace {
+
+// What analysis hands on to be stored: each detail level as long as its level, every base vertex
+// in the coarser level, every position finite. Checked always (MPS_CHECK): a hierarchy that broke
+// one would be stored and fail every later read, far from the cause.
+void check_analysed(const Hierarchy& hierarchy, const std::vector<PointSet>& levels) {
+  MPS_CHECK(hierarchy.details.size() == levels.size(), "one detail level per level");
+  for (std::size_t l = 0; l < levels.size(); ++l) {
+    for (const Vec3& p : levels[l].positions) {
+      MPS_CHECK(p.allFinite(), "level " + std::to_string(l) + " has a non-finite point");
+    }
+    if (l == 0) continue;
+    const DetailLevel& details = hierarchy.details[l];
+    MPS_CHECK(details.size() == levels[l].size(),
+              "level " + std::to_string(l) + ": " + std::to_string(details.size()) +
+                  " details for " + std::to_string(levels[l].size()) + " points");
+    const std::size_t coarse = levels[l - 1].size();
+    for (const auto& t : details.triangles) {
+      MPS_CHECK(t[0] < coarse && t[1] < coarse && t[2] < coarse,
+                "level " + std::to_string(l) + ": a base vertex beyond the coarser level");
+    }
+  }
+}
 
 using Clock = std::chrono::steady_clock;
 
@@ -270,6 +293,7 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     extracted += double(levels[ul].size());
   }
   hierarchy.base = levels[0];
+  check_analysed(hierarchy, levels);
 
   stats.structure_bytes = hierarchy.structure_bytes();
   stats.total_seconds = seconds_since(start);

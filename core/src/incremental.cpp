@@ -9,6 +9,7 @@
 
 #include <omp.h>
 
+#include "mps/check.h"
 #include "mps/error.h"
 #include "normals_internal.h"
 #include "synthesis_internal.h"
@@ -325,6 +326,13 @@ LevelStep resynthesize_level_state(const LevelState& old_coarse, const LevelStat
     std::vector<Vec3> extra_q;
     synthesize_points(surface, details, options, &extra, points.positions, nullptr, extra_q,
                       nullptr);
+    // The dependency of the top of incremental.h: nothing these points read changed, so their
+    // positions come out bit for bit as they were. One that moved would make this level differ
+    // from a full synthesis (and be stored so): always checked, a compare per point redone.
+    for (const Index i : extra) {
+      MPS_CHECK(same_bits(points.positions[i], old_positions[i]),
+                "point " + std::to_string(i) + " outside the edit's reach moved");
+    }
     normals_q.insert(normals_q.end(), extra_q.begin(), extra_q.end());
   }
   std::vector<Index> which = dirty;

@@ -13,6 +13,7 @@
 
 #include "knn_internal.h"
 #include "knn_tree.h"
+#include "mps/check.h"
 #include "mps/error.h"
 
 // Ties. nanoflann's own KNNResultSet keeps the first point met at the k-th distance (its leaf
@@ -299,6 +300,9 @@ KnnIndex& KnnIndex::operator=(KnnIndex&&) noexcept = default;
 void KnnIndex::knn(const Vec3& query, std::size_t k, std::vector<Index>& indices,
                    std::vector<Scalar>& squared_distances) const {
   impl_->nearest(query, k, std::numeric_limits<Scalar>::infinity(), indices, squared_distances);
+  // Callers take the last entry as the k-th neighbour's distance (the MLS support radius).
+  MPS_ASSERT(std::is_sorted(squared_distances.begin(), squared_distances.end()),
+             "k nearest not in ascending distance");
 }
 
 void KnnIndex::knn_within(const Vec3& query, std::size_t k, Scalar bound_squared,

@@ -14,6 +14,13 @@ class InvalidInput : public std::runtime_error {
   explicit InvalidInput(const std::string& what) : std::runtime_error(what) {}
 };
 
+/// A broken invariant of the code itself (MPS_ASSERT, MPS_CHECK in mps/check.h): a bug, never
+/// the user's input. The message names the file, the line and the condition.
+class InvariantViolation : public std::logic_error {
+ public:
+  explicit InvariantViolation(const std::string& what) : std::logic_error(what) {}
+};
+
 /// A file that could not be opened or written.
 class IoError : public std::runtime_error {
  public:
