@@ -55,6 +55,7 @@ if(MPS_BUILD_SERVICE)
   add_subdirectory(proto)
   add_subdirectory(server)
   add_subdirectory(client)
+  add_subdirectory(tools)
 endif()
 
 if(MPS_BUILD_TESTS)

@@ -60,3 +60,15 @@ if(MPS_BUILD_TESTS)
            COMMAND ${CMAKE_SOURCE_DIR}/scripts/bench-smoke.sh $<TARGET_FILE:mps-bench>)
   set_tests_properties(bench_smoke PROPERTIES LABELS bench TIMEOUT 300)
 endif()
+
+# mps-service-bench: streaming figures of the service (time to first level, full stream, bytes
+# against Draco, edits to view); a benchmark, not a test. It runs the service in process
+# (mps_server_lib), beside igea_stand_in.h, which mps-bench shares.
+if(MPS_BUILD_SERVICE)
+  add_executable(mps-service-bench service_bench.cpp)
+  target_link_libraries(mps-service-bench PRIVATE mps_server_lib draco::draco CLI11::CLI11
+                                                  Threads::Threads)
+  target_include_directories(mps-service-bench PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+  target_compile_definitions(mps-service-bench PRIVATE
+    MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")
+endif()

@@ -2,6 +2,8 @@
 # tests that drive the `mps` client binary against a real `mps-server` process on loopback.
 
 add_custom_target(service_tests)  # every test labelled service (see core_tests)
+# calls.h: the calls the fault tests make, as mps-load does (tools/mps-load).
+include_directories(${PROJECT_SOURCE_DIR}/tools/mps-load)
 
 function(mps_service_test name)
   add_executable(${name} ${name}.cpp)

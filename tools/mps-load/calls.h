@@ -1,5 +1,5 @@
 #pragma once
-// The calls the fault tests and mps-load (server/bench/load.cpp) make against a server, each with
+// The calls mps-load (load.cpp, beside it) and the fault tests make against a server, each with
 // a deadline, straight through the generated stub (no client binary in between), returning the
 // gRPC status. Header-only: it needs mps_proto and mps_wire.
 
