@@ -250,13 +250,12 @@ TEST(WireCodec, MatchedStepsGiveTheRequestedError) {
 TEST(WireCodec, TruncatedAndCorruptedDetailPayloadsRaiseInvalidInput) {
   const DetailLevel in = random_details(500, 200, true, 14);
   for (bool lossless : {true, false}) {
-    DetailEncoding encoding = lossless ? DetailEncoding{.lossless = true}
-                                       : detail_encoding_for_bits(in, 10);
+    DetailEncoding encoding =
+        lossless ? DetailEncoding{.lossless = true} : detail_encoding_for_bits(in, 10);
     encoding.with_delta_tilde = true;
     const std::string good = encode_details(in, encoding);
     for (std::size_t cut = 0; cut < good.size(); cut += 5) {
-      EXPECT_THROW(decode_details(std::string_view(good).substr(0, cut), 200), InvalidInput)
-          << cut;
+      EXPECT_THROW(decode_details(std::string_view(good).substr(0, cut), 200), InvalidInput) << cut;
     }
     // Flipped bytes either decode to in-range tuples or raise InvalidInput, never crash.
     for (std::size_t i = 4; i < good.size(); i += 37) {
@@ -319,6 +318,81 @@ GroupedCase grouped_case(std::size_t n, std::uint64_t seed) {
   }
   c.details = std::move(sorted);
   return c;
+}
+
+// The detail payloads' bytes, pinned: FNV-1a digests of every variant of encode_details, made
+// before its stages were split out (2026-12-25), so that a change of layout cannot pass as a
+// refactoring. Inputs are built from fixed seeds without exp or other functions whose last bits
+// may differ between CPUs. A deliberate change of the format updates the digests and says why.
+std::uint64_t fnv1a(std::string_view bytes) {
+  std::uint64_t h = 1469598103934665603ull;
+  for (const char c : bytes) {
+    h ^= std::uint8_t(c);
+    h *= 1099511628211ull;
+  }
+  return h;
+}
+
+TEST(WireCodec, DetailPayloadsAreByteForByteThePinnedOnes) {
+  DetailLevel scan = random_details(2000, 700, true, 31);
+  for (Index i = 5; i < 2000; i += 61) {
+    scan.corrected.push_back(i);
+    scan.correction.push_back({0.001f * float(i % 7), -0.002f, 0.0005f});
+    scan.fast_correction.push_back({0.0f, 0.001f, -0.001f});
+  }
+  const GroupedCase grouped = grouped_case(2500, 32);
+  DetailEncoding quantized;
+  quantized.beta_step = 1.0 / 2048;
+  quantized.delta_step = 2e-4;
+  quantized.tilde_step = 3e-4;
+  DetailEncoding quantized_tilde = quantized;
+  quantized_tilde.with_delta_tilde = true;
+  DetailEncoding relative = quantized_tilde;
+  relative.relative_beta = true;
+  relative.beta_step = 1e-3;
+  relative.correction_step = 5e-4;
+  struct Case {
+    const char* name;
+    std::string bytes;
+    std::uint64_t digest;
+  };
+  DetailFieldBytes sizes;
+  const std::vector<Case> cases = {
+      {"MPD2 lossless", encode_details(scan, {.lossless = true}), 0x757aecd1f4541f50ull},
+      {"MPD2 lossless tilde", encode_details(scan, {.lossless = true, .with_delta_tilde = true}),
+       0xb6afb9be585cd73eull},
+      {"MPD2 quantized", encode_details(scan, quantized), 0xa62741125984edf9ull},
+      {"MPD2 quantized tilde", encode_details(scan, quantized_tilde, &sizes),
+       0xc6f6922b20552f58ull},
+      {"MPD3 lossless",
+       encode_details(grouped.details, {.lossless = true, .with_delta_tilde = true}),
+       0x45621ebeb6a675ddull},
+      {"MPD3 nearest", encode_details(grouped.details, quantized_tilde, nullptr, &grouped.coarse),
+       0xd2d6641c62726eb0ull},
+      {"MPD3 relative", encode_details(grouped.details, relative, nullptr, &grouped.coarse),
+       0xd9ce3024496c2cfcull},
+  };
+  for (const Case& c : cases) {
+    std::printf("%s: %zu bytes, digest 0x%016llxull\n", c.name, c.bytes.size(),
+                static_cast<unsigned long long>(fnv1a(c.bytes)));
+    EXPECT_EQ(fnv1a(c.bytes), c.digest) << c.name;
+  }
+  // The decoder reads each back into what encodes to the same bytes again.
+  const auto again = [](const std::string& bytes, const DetailEncoding& e, const PointSet* coarse,
+                        std::size_t coarse_points) {
+    return encode_details(decode_details(bytes, coarse_points, nullptr, coarse), e, nullptr,
+                          coarse);
+  };
+  EXPECT_EQ(again(cases[1].bytes, {.lossless = true, .with_delta_tilde = true}, nullptr, 700),
+            cases[1].bytes);
+  EXPECT_EQ(again(cases[3].bytes, quantized_tilde, nullptr, 700), cases[3].bytes);
+  EXPECT_EQ(again(cases[5].bytes, quantized_tilde, &grouped.coarse, grouped.coarse.size()),
+            cases[5].bytes);
+  EXPECT_EQ(again(cases[6].bytes, relative, &grouped.coarse, grouped.coarse.size()),
+            cases[6].bytes);
+  EXPECT_EQ(sizes.header + sizes.t0 + sizes.t1 + sizes.t2 + sizes.beta1 + sizes.beta2 +
+                sizes.delta + sizes.delta_tilde + sizes.corrections,
+            cases[3].bytes.size());
 }
 
 TEST(WireCodec, GroupedDetailsRoundTripAsMpd3) {
@@ -533,8 +607,7 @@ TEST(WireDelta, DeltasThatDoNotFitTheLevelAreRefused) {
   EXPECT_THROW(point_delta(level, test::sphere(99), true), InvalidInput);
   // Payloads that do not say what the chunk says.
   const std::string raw = encode_raw_delta(delta, RawPrecision::kFloat64);
-  EXPECT_THROW(decode_raw_delta(raw, delta.size() + 1, true, RawPrecision::kFloat64),
-               InvalidInput);
+  EXPECT_THROW(decode_raw_delta(raw, delta.size() + 1, true, RawPrecision::kFloat64), InvalidInput);
   EXPECT_THROW(decode_raw_delta(raw.substr(1), delta.size(), true, RawPrecision::kFloat64),
                InvalidInput);
   const std::string draco = encode_delta(delta, {.precision = Precision::kFloat64});
@@ -593,9 +666,9 @@ TEST(WireDelta, AssemblerAppliesDeltasToTheLevelsItHolds) {
   // A delta against version 2, which this client never held.
   const PointDelta d23 = point_delta(v2, v3, true);
   assembler.add(header(4));
-  EXPECT_THROW(assembler.add(level(4, encode_raw_delta(d23, RawPrecision::kFloat64), 2,
-                                   d23.size())),
-               InvalidInput);
+  EXPECT_THROW(
+      assembler.add(level(4, encode_raw_delta(d23, RawPrecision::kFloat64), 2, d23.size())),
+      InvalidInput);
 }
 
 }  // namespace
