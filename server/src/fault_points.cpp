@@ -2,6 +2,7 @@
 
 #include <atomic>
 #include <chrono>
+#include <condition_variable>
 #include <cstdlib>
 #include <map>
 #include <mutex>
@@ -12,25 +13,37 @@
 
 // The names in use, and the test that arms each:
 //   stream.sent-level-L   after a stream wrote level L of a version (cluster_test: a replica
-//                         killed mid-stream)
+//                         killed mid-stream; e2e_test: level 0 arrives before the finest is made)
+//   analysis.reserved     after an analysis reserved its memory, before it computes
+//                         (hardening_test: a second analysis refused while the first holds it)
+//   analysis.progress     after an analysis published a progress report; a hold ends when its
+//                         call is abandoned (cancelled, client gone) or the server shuts down
+//                         (hardening_test, vanished_client_test, cluster_test: an analysis
+//                         certainly still computing when the test cancels, kills or stops)
+//   registry.waiting-for-change
+//                         a follower about to wait for a new version, holding the registry's
+//                         lock: arm it with pause(0) only, to count (service_logic_test)
 namespace mps::server::fault {
 namespace {
 
-struct Armed {
+struct Action {
   enum class Kind { hold, pause, error } kind = Kind::hold;
   long milliseconds = 0;
+  std::size_t hits = 0;
 };
 
 std::mutex g_mutex;
-std::map<std::string, Armed, std::less<>> g_points;
+std::condition_variable g_hit;  // a point was reached, or the points were armed again
+std::map<std::string, Action, std::less<>> g_points;
+std::uint64_t g_generation = 0;  // arm() calls: a hold or pause of an earlier one ends
 std::atomic<bool> g_any{false};
 std::once_flag g_from_environment;
 
-Armed parse_action(const std::string& entry, const std::string& action) {
-  Armed armed;
+Action parse_action(const std::string& entry, const std::string& action) {
+  Action armed;
   if (action == "hold") return armed;
   if (action == "error") {
-    armed.kind = Armed::Kind::error;
+    armed.kind = Action::Kind::error;
     return armed;
   }
   if (action.rfind("pause(", 0) == 0 && action.size() > 7 && action.back() == ')') {
@@ -38,7 +51,7 @@ Armed parse_action(const std::string& entry, const std::string& action) {
     char* end = nullptr;
     const long ms = std::strtol(digits.c_str(), &end, 10);
     if (!digits.empty() && *end == '\0' && ms >= 0 && ms <= 3'600'000) {
-      armed.kind = Armed::Kind::pause;
+      armed.kind = Action::Kind::pause;
       armed.milliseconds = ms;
       return armed;
     }
@@ -49,6 +62,8 @@ Armed parse_action(const std::string& entry, const std::string& action) {
 
 void arm_locked(const std::string& spec) {
   g_points.clear();
+  ++g_generation;
+  g_hit.notify_all();
   std::size_t from = 0;
   while (from <= spec.size()) {
     std::size_t to = spec.find(';', from);
@@ -89,22 +104,47 @@ void arm(const std::string& spec) {
 
 void hit(std::string_view name, const std::function<bool()>& cancelled) {
   if (!any_armed()) return;
-  Armed armed;
+  Action action;
+  std::uint64_t generation = 0;
   {
     std::lock_guard lock(g_mutex);
     const auto it = g_points.find(name);
     if (it == g_points.end()) return;
-    armed = it->second;
+    ++it->second.hits;
+    action = it->second;
+    generation = g_generation;
   }
-  if (armed.kind == Armed::Kind::error) {
+  g_hit.notify_all();
+  if (action.kind == Action::Kind::error) {
     throw ServiceError(grpc::StatusCode::INTERNAL,
                        "fault point '" + std::string(name) + "' (MPS_FAULT_POINTS)");
   }
-  const auto until = std::chrono::steady_clock::now() + std::chrono::milliseconds(armed.milliseconds);
-  while (armed.kind == Armed::Kind::hold || std::chrono::steady_clock::now() < until) {
+  const auto until = std::chrono::steady_clock::now() + std::chrono::milliseconds(action.milliseconds);
+  while (action.kind == Action::Kind::hold || std::chrono::steady_clock::now() < until) {
     if (cancelled && cancelled()) return;
-    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+    {
+      std::unique_lock lock(g_mutex);
+      if (g_generation != generation) return;  // armed again: released
+      g_hit.wait_for(lock, std::chrono::milliseconds(10));
+      if (g_generation != generation) return;
+    }
   }
+}
+
+std::size_t hits(std::string_view name) {
+  from_environment();
+  std::lock_guard lock(g_mutex);
+  const auto it = g_points.find(name);
+  return it == g_points.end() ? 0 : it->second.hits;
+}
+
+bool wait_for_hits(std::string_view name, std::size_t count, std::chrono::milliseconds timeout) {
+  from_environment();
+  std::unique_lock lock(g_mutex);
+  return g_hit.wait_for(lock, timeout, [&] {
+    const auto it = g_points.find(name);
+    return it != g_points.end() && it->second.hits >= count;
+  });
 }
 
 }  // namespace mps::server::fault

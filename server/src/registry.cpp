@@ -8,6 +8,7 @@
 #include <stdexcept>
 #include <utility>
 
+#include "fault_points.h"
 #include "logic.h"
 
 namespace mps::server {
@@ -807,6 +808,7 @@ std::optional<Snapshot> Registry::wait_for_change(const std::string& id, std::ui
     const auto it = entries_.find(id);
     return it == entries_.end() || it->second.view.snapshot.version != version;
   };
+  if (!ready()) fault::hit("registry.waiting-for-change");  // under the lock: pause(0) only
   changed_.wait_for(lock, wait, ready);
   if (shutdown_.load()) {
     throw ServiceError(grpc::StatusCode::CANCELLED, "the server is shutting down");

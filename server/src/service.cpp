@@ -10,6 +10,7 @@
 #include <string>
 #include <thread>
 
+#include "fault_points.h"
 #include "logic.h"
 #include "mps/wire/codec.h"
 #include "mps/error.h"
@@ -230,13 +231,17 @@ grpc::Status MpsService::Analyze(grpc::ServerContext* context, const v1::Analyze
         MemoryBudget::Reservation model = registry_.budget().reserve(
             estimated_model_bytes(*view.input),
             "the hierarchy of " + std::to_string(points) + " points");
+        fault::hit("analysis.reserved", give_up);
         const ProgressCallback progress = [&](const Progress& p) {
-          if (job->stop.load() || registry_.shutting_down()) return false;
-          std::lock_guard lock(job->mutex);
-          job->progress = p;
-          job->fresh = true;
-          job->changed.notify_all();
-          return true;
+          if (give_up()) return false;
+          {
+            std::lock_guard lock(job->mutex);
+            job->progress = p;
+            job->fresh = true;
+            job->changed.notify_all();
+          }
+          fault::hit("analysis.progress", give_up);
+          return !give_up();
         };
         AnalysisOutcome outcome = run_analysis(*view.input, options, progress);
         work.release();

@@ -220,14 +220,21 @@ TEST_F(DeltaStreams, FollowersUnderConcurrentEditsHoldEveryVersionExactly) {
     }
     models[response.version()] = registry_->snapshot(id_).model;
     if (edits.fetch_add(1) + 1 == kStallEdits) {
-      // Edits answer in milliseconds: let the stalled follower catch up once, across the versions
-      // it skipped, before the union of all edits moves more than half of a level (whole levels,
-      // no delta, then).
-      const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(30);
-      while (logs[kStalled].completed.load() < response.version() &&
-             std::chrono::steady_clock::now() < until) {
+      // Edits answer in milliseconds: let every follower catch up once (the stalled one across
+      // the versions it skipped) before the union of all edits moves more than half of a level
+      // (whole levels, no delta, then). Every follower, not only the stalled one: on a loaded
+      // machine another could otherwise fall behind all the edits and get no delta at all.
+      const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(120);
+      const auto caught_up = [&] {
+        for (const FollowerLog& log : logs) {
+          if (log.completed.load() < response.version()) return false;
+        }
+        return true;
+      };
+      while (!caught_up() && std::chrono::steady_clock::now() < until) {
         std::this_thread::sleep_for(std::chrono::milliseconds(2));
       }
+      EXPECT_TRUE(caught_up()) << "a follower did not reach version " << response.version();
     }
   }
   for (std::thread& t : followers) t.join();

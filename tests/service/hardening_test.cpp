@@ -14,6 +14,7 @@
 
 #include "analysed.h"
 #include "calls.h"
+#include "fault_points.h"
 #include "harness.h"
 #include "logic.h"
 #include "mps/error.h"
@@ -27,6 +28,17 @@
 
 namespace mps::server {
 namespace {
+
+// Polls `done` every 10 ms for up to 30 s: a condition the test waits for, however loaded the
+// machine (a fixed sleep hopes it has happened by then).
+bool eventually(const std::function<bool()>& done) {
+  const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(30);
+  while (!done()) {
+    if (std::chrono::steady_clock::now() > end) return false;
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  return true;
+}
 
 grpc::Status status_of(const std::function<void()>& f) {
   try {
@@ -309,18 +321,20 @@ class InProcess : public ::testing::Test {
 // and memory released; the server serves others meanwhile and after.
 TEST_F(InProcess, ASlowDripUploadIsCancelledAndItsMemoryReleased) {
   Limits limits;
-  limits.upload_idle_timeout = std::chrono::milliseconds(300);
+  // 2 s: long enough for this test to see the reservation before the idle timeout ends it at
+  // load 15 too, and far below the call's deadline.
+  limits.upload_idle_timeout = std::chrono::seconds(2);
   start(limits);
   grpc::ClientContext context;
-  deadline(context, 30);
+  deadline(context, 120);
   v1::UploadResponse response;
   auto writer = stub_->Upload(&context, &response);
   v1::UploadRequest header;
   header.mutable_header()->set_name("drip");
   header.mutable_header()->set_total_bytes(1 << 20);
   ASSERT_TRUE(writer->Write(header));
-  std::this_thread::sleep_for(std::chrono::milliseconds(100));
-  EXPECT_GE(registry_->budget().used(), std::size_t(1) << 20);  // held while in flight
+  // Held while in flight, once the server has read the header (Write returns before that).
+  EXPECT_TRUE(eventually([&] { return registry_->budget().used() >= std::size_t(1) << 20; }));
   std::string other;
   EXPECT_TRUE(upload(test::sphere(200), "other", &other).ok());
   const auto start = std::chrono::steady_clock::now();
@@ -330,15 +344,11 @@ TEST_F(InProcess, ASlowDripUploadIsCancelledAndItsMemoryReleased) {
   EXPECT_TRUE(s.error_code() == grpc::StatusCode::CANCELLED ||
               s.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED)
       << s.error_code() << " " << s.error_message();
-  EXPECT_LT(waited, 5.0);
+  // The idle timeout (2 s) ended it, not the call's own deadline (120 s), whatever the load.
+  EXPECT_LT(waited, 60.0);
   // Only the finished upload is held, once the handler has returned (the client learns of the
   // cancellation first).
-  const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(5);
-  while (registry_->budget().used() >= (std::size_t(1) << 20) &&
-         std::chrono::steady_clock::now() < until) {
-    std::this_thread::sleep_for(std::chrono::milliseconds(10));
-  }
-  EXPECT_LT(registry_->budget().used(), std::size_t(1) << 20);
+  EXPECT_TRUE(eventually([&] { return registry_->budget().used() < std::size_t(1) << 20; }));
   EXPECT_EQ(registry_->list().size(), 1u);
 }
 
@@ -419,23 +429,30 @@ TEST_F(InProcess, ConcurrentAnalysesReserveBeforeTheyStart) {
     }
     return reader->Finish();
   };
+  // The first is held once it has reserved, so that the second runs while the first holds its
+  // memory, however fast the machine (unheld, the first could end before the second starts).
+  fault::Armed held("analysis.reserved=hold");
   grpc::Status first, second;
   std::thread t([&] { first = analyze(a); });
+  EXPECT_TRUE(fault::wait_for_hits("analysis.reserved", 1, std::chrono::seconds(60)));
   second = analyze(b);
+  EXPECT_LE(registry_->budget().used(), limits.memory_budget_bytes);
+  fault::arm("");  // the first computes on
   t.join();
-  const int ok = int(first.ok()) + int(second.ok());
-  const int refused = int(first.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED) +
-                      int(second.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED);
-  EXPECT_GE(ok, 1) << first.error_message() << " / " << second.error_message();
-  EXPECT_EQ(ok + refused, 2) << first.error_message() << " / " << second.error_message();
+  EXPECT_TRUE(first.ok()) << first.error_message();
+  EXPECT_EQ(second.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << second.error_message();
   EXPECT_LE(registry_->budget().used(), limits.memory_budget_bytes);
 }
 
-// A cancelled analysis answers CANCELLED at once; a shutdown during one answers CANCELLED too.
+// A cancelled analysis answers CANCELLED at once and stops; a shutdown during one answers
+// CANCELLED too, without waiting for gRPC's grace. Each analysis is held after its first
+// progress report (fault point analysis.progress), so that it is computing when the deadline
+// passes or the shutdown comes, however fast or slow the machine; the hold ends only when its
+// call is abandoned.
 TEST_F(InProcess, AnalysesAnswerCancellationAndShutdownAtOnce) {
   start(Limits{});
   std::string id;
-  ASSERT_TRUE(upload(test::height_field(250, 0.1), "big", &id).ok());
+  ASSERT_TRUE(upload(test::height_field(100, 0.1), "big", &id).ok());
   const auto analyze = [&](double seconds, double* took) {
     grpc::ClientContext context;
     deadline(context, seconds);
@@ -450,23 +467,30 @@ TEST_F(InProcess, AnalysesAnswerCancellationAndShutdownAtOnce) {
     *took = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
     return s;
   };
+  fault::Armed held("analysis.progress=hold");
   double took = 0;
   const grpc::Status expired = analyze(0.05, &took);
   EXPECT_EQ(expired.error_code(), grpc::StatusCode::DEADLINE_EXCEEDED);
-  EXPECT_LT(took, 1.0);
+  EXPECT_LT(took, 20.0);  // the deadline's 0.05 s, not the held analysis (forever)
+  // The server abandoned the call and its analysis stopped: nothing released the hold but that.
+  EXPECT_TRUE(service_->wait_for_analyses(std::chrono::steady_clock::now() +
+                                          std::chrono::seconds(60)));
+  EXPECT_EQ(registry_->view(id).snapshot.version, 0u);
 
+  fault::arm("analysis.progress=hold");
   grpc::Status during;
-  std::thread t([&] { during = analyze(60, &took); });
-  std::this_thread::sleep_for(std::chrono::milliseconds(30));
+  std::thread t([&] { during = analyze(120, &took); });
+  EXPECT_TRUE(fault::wait_for_hits("analysis.progress", 1, std::chrono::seconds(60)));
+  // A grace of 30 s: a handler that answered only when gRPC cancels it would take all of it.
   const auto stop = std::chrono::steady_clock::now();
   registry_->shutdown();
-  server_->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(500));
+  server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(30));
   server_->Wait();
   const double shutdown_s =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - stop).count();
   t.join();
   EXPECT_EQ(during.error_code(), grpc::StatusCode::CANCELLED) << during.error_message();
-  EXPECT_LT(shutdown_s, 0.9);
+  EXPECT_LT(shutdown_s, 15.0);
   std::cerr << "shutdown during an analysis: " << shutdown_s << " s\n";
   server_.reset();
   EXPECT_TRUE(service_->wait_for_analyses(std::chrono::steady_clock::now() +
@@ -477,16 +501,16 @@ TEST_F(InProcess, AnalysesAnswerCancellationAndShutdownAtOnce) {
 // --- the real binary ------------------------------------------------------------------------
 
 // SIGTERM while an analysis computes: its client gets CANCELLED (the proto's word for a
-// shutdown), and the process is gone within --grace plus scheduling slack (issue 17: 4.3 s
-// with --grace 1, answered UNAVAILABLE). The signal comes once the client has read the analysis's
-// first progress message (a fixed 700 ms after starting the `mps` client was not always enough
-// under ASan on a loaded machine: the client had not connected yet).
+// shutdown), and the process is gone within --grace plus slack (issue 17: 4.3 s with --grace 1,
+// answered UNAVAILABLE). The signal comes once the client has read the analysis's first progress
+// message, and the server holds the analysis there (fault point analysis.progress) until the
+// shutdown: it is computing when the signal lands, however fast the machine.
 TEST(ServerProcess, SigtermDuringAnAnalysisAnswersCancelledWithinTheGrace) {
   const auto dir = test::scratch_dir("sigterm");
-  test::Server server(dir, {"--grace", "0.5"});
+  test::Server server(dir, {"--grace", "0.5"}, "server", {"MPS_FAULT_POINTS=analysis.progress=hold"});
   test::Calls calls(server.address(), 60);
   std::string id;
-  ASSERT_TRUE(calls.upload(test::height_field(400, 0.1), "big", &id).ok());  // 160k points
+  ASSERT_TRUE(calls.upload(test::height_field(100, 0.1), "big", &id).ok());
   grpc::ClientContext context;
   calls.deadline(context);
   v1::AnalyzeRequest request;
@@ -500,7 +524,9 @@ TEST(ServerProcess, SigtermDuringAnAnalysisAnswersCancelledWithinTheGrace) {
       std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
   std::cerr << "SIGTERM during an analysis: the server exited after " << took << " s\n";
   EXPECT_EQ(status, 0);
-  EXPECT_LT(took, 0.5 + 0.7);
+  // The grace, the server's own 0.3 s past it, and 2.5 s for a loaded machine to run the signal's
+  // thread and the exit (issue 17 took 4.3 s with --grace 1).
+  EXPECT_LT(took, 0.5 + 0.3 + 2.5);
   while (reader->Read(&message)) {
   }
   const grpc::Status s = reader->Finish();

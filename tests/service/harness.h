@@ -146,8 +146,9 @@ inline std::string slurp(const std::string& path) {
 /// A child process with stdout and stderr redirected to files.
 class Child {
  public:
+  /// `environment` (NAME=VALUE) is added to this process's own.
   Child(const std::vector<std::string>& argv, const std::string& out_path,
-        const std::string& err_path)
+        const std::string& err_path, const std::vector<std::string>& environment = {})
       : out_path_(out_path), err_path_(err_path) {
     posix_spawn_file_actions_t actions;
     posix_spawn_file_actions_init(&actions);
@@ -158,7 +159,11 @@ class Child {
     std::vector<char*> args;
     for (const std::string& a : argv) args.push_back(const_cast<char*>(a.c_str()));
     args.push_back(nullptr);
-    if (posix_spawn(&pid_, args[0], &actions, nullptr, args.data(), environ) != 0) {
+    std::vector<char*> env;
+    for (char** e = environ; *e != nullptr; ++e) env.push_back(*e);
+    for (const std::string& e : environment) env.push_back(const_cast<char*>(e.c_str()));
+    env.push_back(nullptr);
+    if (posix_spawn(&pid_, args[0], &actions, nullptr, args.data(), env.data()) != 0) {
       posix_spawn_file_actions_destroy(&actions);
       throw std::runtime_error("cannot start " + argv[0]);
     }
@@ -222,12 +227,14 @@ inline std::filesystem::path scratch_dir(const std::string& name) {
 /// mps-server on 127.0.0.1, port 0; the address is read from its first stdout line.
 class Server {
  public:
+  /// `environment` (NAME=VALUE) is added to the server's: MPS_FAULT_POINTS=... for instance.
   explicit Server(const std::filesystem::path& dir, std::vector<std::string> extra = {},
-                  const std::string& tag = "server") {
+                  const std::string& tag = "server",
+                  const std::vector<std::string>& environment = {}) {
     std::vector<std::string> argv = {MPS_SERVER_BIN, "--listen", "127.0.0.1:0"};
     argv.insert(argv.end(), extra.begin(), extra.end());
     out_ = (dir / (tag + ".out")).string();
-    child_ = std::make_unique<Child>(argv, out_, (dir / (tag + ".err")).string());
+    child_ = std::make_unique<Child>(argv, out_, (dir / (tag + ".err")).string(), environment);
     const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(20);
     while (std::chrono::steady_clock::now() < end) {
       const std::string text = slurp(out_);

@@ -8,6 +8,7 @@
 #include <thread>
 
 #include "analysed.h"
+#include "fault_points.h"
 #include "logic.h"
 #include "mps/error.h"
 #include "mps/wire/assembler.h"
@@ -466,11 +467,16 @@ TEST_F(ServiceLogic, FollowersWakeOnANewVersionAndOnDelete) {
   const std::string id = registry.add("h", *input_);
   registry.install(id, 0, outcome_->model);
   EXPECT_FALSE(registry.wait_for_change(id, 1, std::chrono::milliseconds(1)).has_value());
+  // The install comes once the follower waits (fault point registry.waiting-for-change, reached
+  // under the registry's lock): it wakes a waiting follower, whatever the scheduling (a sleep
+  // before the install hoped the follower would be waiting by then).
+  fault::Armed counted("registry.waiting-for-change=pause(0)");
   std::thread editor([&] {
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    registry.install(id, 1, outcome_->model);
+    if (fault::wait_for_hits("registry.waiting-for-change", 1, std::chrono::seconds(60))) {
+      registry.install(id, 1, outcome_->model);
+    }
   });
-  const auto next = registry.wait_for_change(id, 1, std::chrono::seconds(10));
+  const auto next = registry.wait_for_change(id, 1, std::chrono::seconds(120));
   editor.join();
   ASSERT_TRUE(next.has_value());
   EXPECT_EQ(next->version, 2u);

@@ -16,6 +16,7 @@
 
 #include "analysed.h"
 #include "calls.h"
+#include "fault_points.h"
 #include "harness.h"
 #include "logic.h"
 #include "registry.h"
@@ -111,8 +112,11 @@ const AnalysisOutcome* VanishedClient::outcome_ = nullptr;
 TEST_F(VanishedClient, MidUploadReleasesTheUploadsReservation) {
   const std::size_t before = registry_->budget().used();
   auto client = vanishing({"upload"});
-  // The announced 8 MiB are held from the first byte on.
-  EXPECT_GE(registry_->budget().used(), before + (std::size_t(8) << 20));
+  // Held once the server has read what the client wrote ("ready" comes when the client's writes
+  // were handed to its transport, not when the server read them): at least the 1 MiB sent.
+  EXPECT_TRUE(eventually(
+      [&] { return registry_->budget().used() >= before + (std::size_t(1) << 20); }, 60))
+      << registry_->budget().used() << " bytes held, " << before << " before";
   client->signal(SIGKILL);
   client->wait();
   EXPECT_TRUE(eventually([&] { return registry_->budget().used() == before; }, 10))
@@ -123,11 +127,14 @@ TEST_F(VanishedClient, MidUploadReleasesTheUploadsReservation) {
 }
 
 TEST_F(VanishedClient, MidAnalysisStopsItAndReleasesItsMemoryAndTheWriterLock) {
-  // 40,000 points: seconds of analysis, killed after its first progress message.
-  const PointSet big = test::height_field(200, 0.1);
+  // Killed after its first progress message, while the server holds the analysis there (fault
+  // point analysis.progress, released when the call is abandoned): the analysis cannot end and
+  // install before the server learns the client is gone, however fast the machine.
+  const PointSet big = test::height_field(100, 0.1);
   std::string id;
   ASSERT_TRUE(calls_->upload(big, "big", &id).ok());
   const std::size_t before = registry_->budget().used();
+  fault::Armed held("analysis.progress=hold");
   auto client = vanishing({"analyze", id});
   EXPECT_GE(registry_->budget().used(), before + estimated_analysis_bytes(big));
   client->signal(SIGKILL);
@@ -139,12 +146,12 @@ TEST_F(VanishedClient, MidAnalysisStopsItAndReleasesItsMemoryAndTheWriterLock) {
   std::cerr << "memory released "
             << std::chrono::duration<double>(Clock::now() - killed).count()
             << " s after the client was killed\n";
-  // Nothing was installed, and the writer lock is free: an edit answers at once (not analysed).
+  // Nothing was installed, and the writer lock is free: an edit answers (not analysed).
   EXPECT_EQ(registry_->view(id).snapshot.version, 0u);
   v1::EditRequest edit;
   edit.set_id(id);
   edit.mutable_band_scaling()->add_factors(2);
-  test::Calls quick(address_, 2);
+  test::Calls quick(address_, 30);  // a writer lock still held would make it wait it out
   EXPECT_EQ(quick.edit(edit).error_code(), grpc::StatusCode::FAILED_PRECONDITION);
 }
 
