@@ -162,7 +162,8 @@ int main(int argc, char** argv) {
       ->check(CLI::Range(16, 1 << 16));
   app.add_option("--drain", drain_seconds,
                  "seconds between SIGTERM and the grace during which calls are still served and "
-                 "health answers NOT_SERVING (for load balancers to move traffic away)")
+                 "health answers NOT_SERVING (for load balancers to move traffic away); a second "
+                 "SIGTERM or SIGINT ends it")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 600.0));
   app.add_option("--grace", grace_seconds,
@@ -329,8 +330,20 @@ int main(int argc, char** argv) {
     // Every service NOT_SERVING first, so that health checks and watchers learn of the drain;
     // during --drain every call is still served.
     if (auto* health = server->GetHealthCheckService()) health->Shutdown();
+    // A second SIGTERM or SIGINT ends the drain at once (an operator who will not wait, a test).
     if (drain_seconds > 0) {
-      std::this_thread::sleep_for(std::chrono::milliseconds(std::llround(drain_seconds * 1000)));
+      const auto drain_end = std::chrono::steady_clock::now() +
+                             std::chrono::milliseconds(std::llround(drain_seconds * 1000));
+      for (;;) {
+        const auto left = drain_end - std::chrono::steady_clock::now();
+        if (left <= std::chrono::steady_clock::duration::zero()) break;
+        const auto ns = std::chrono::duration_cast<std::chrono::nanoseconds>(left).count();
+        const timespec wait{time_t(ns / 1'000'000'000), long(ns % 1'000'000'000)};
+        if (sigtimedwait(&signals, nullptr, &wait) >= 0) {
+          std::cerr << "mps-server: a second signal ends the drain\n";
+          break;
+        }
+      }
     }
     stop_by = std::chrono::steady_clock::now() + grace;
     // Followers and analyses answer CANCELLED at once (they poll this flag); the rest get the

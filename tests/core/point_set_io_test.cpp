@@ -180,7 +180,11 @@ TEST(PlyIo, HugeClaimedCountFailsFastWithoutAllocating) {
     ply.append(64, '\0');
     const auto start = std::chrono::steady_clock::now();
     EXPECT_THROW(read_point_set(ply, FileFormat::kPly), InvalidInput);
-    EXPECT_LT(std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count(), 0.5);
+    // Microseconds when the count is checked against the bytes first; a reader that allocated
+    // or walked the claimed 10^12 points would throw bad_alloc or take hours. 10 s holds on a
+    // loaded machine too.
+    EXPECT_LT(std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count(),
+              10.0);
   }
   // A face element claiming 2^63 faces after the vertices, and a list claiming 200 items.
   std::string ply =

@@ -148,22 +148,27 @@ TEST_F(ServiceE2E, HealthAnswersForMpsV1AndTurnsNotServingOnShutdown) {
   server_.reset();  // stopped: TearDown must not signal it again
 }
 
-// With --drain, a Check during the drain answers NOT_SERVING, and other calls are still served.
+// With --drain, a Check during the drain answers NOT_SERVING, and other calls are still served;
+// a second SIGTERM ends the drain. The drain is long (10 minutes) and the test ends it, so that
+// what it checks happens within the drain however slow the machine (a 2 s drain did not always
+// cover the polls and the `mps list` process on a loaded one).
 TEST_F(ServiceE2E, HealthChecksAnswerNotServingDuringTheDrain) {
   using grpc::health::v1::Health;
   using grpc::health::v1::HealthCheckRequest;
   using grpc::health::v1::HealthCheckResponse;
   server_.reset();
-  server_ = std::make_unique<Server>(dir_, std::vector<std::string>{"--drain", "2"});
+  server_ = std::make_unique<Server>(dir_, std::vector<std::string>{"--drain", "600"});
   client_ = std::make_unique<Client>(*server_, dir_);
   auto channel = grpc::CreateChannel(server_->address(), grpc::InsecureChannelCredentials());
   auto stub = Health::NewStub(channel);
   server_->process().signal(SIGTERM);
+  // The signal is handled on a thread of the server's: Check until it has been.
   HealthCheckResponse response;
   grpc::Status status;
-  for (int attempt = 0; attempt < 40; ++attempt) {
+  const auto give_up = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+  while (std::chrono::steady_clock::now() < give_up) {
     grpc::ClientContext context;
-    context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
+    context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
     HealthCheckRequest request;
     request.set_service("mps.v1.Mps");
     status = stub->Check(&context, request, &response);
@@ -174,7 +179,10 @@ TEST_F(ServiceE2E, HealthChecksAnswerNotServingDuringTheDrain) {
   EXPECT_EQ(response.status(), HealthCheckResponse::NOT_SERVING);
   const Result listed = client_->run({"list"});  // still served during the drain
   EXPECT_EQ(listed.code, 0) << listed.err;
-  EXPECT_EQ(server_->stop(), 0) << "server did not stop cleanly";
+  // The second SIGTERM: the server stops now, not in 10 minutes.
+  EXPECT_EQ(server_->stop(std::chrono::seconds(60)), 0) << "server did not stop cleanly";
+  EXPECT_NE(server_->process().err().find("a second signal ends the drain"), std::string::npos)
+      << server_->process().err();
   server_.reset();
 }
 
@@ -234,7 +242,16 @@ TEST_F(ServiceE2E, DetailsModeMovesFewerBytesThanPointsMode) {
   }
 }
 
+// The server pauses 3 s after it has sent level 0 (fault point stream.sent-level-0), before it
+// synthesizes the finer levels: level 0 arrives before the finest is made on any machine (a fast
+// server could otherwise make every level before a loaded client reads the first), unless the
+// server holds level 0 back until the end.
 TEST_F(ServiceE2E, LevelsArriveCoarseToFineAndTheCoarsestBeforeTheFinestIsSynthesized) {
+  server_.reset();
+  server_ = std::make_unique<Server>(dir_, std::vector<std::string>{}, "paused",
+                                     std::vector<std::string>{
+                                         "MPS_FAULT_POINTS=stream.sent-level-0=pause(3000)"});
+  client_ = std::make_unique<Client>(*server_, dir_);
   const std::string id = prepare("bumps", 16000);
   // Band factors make the server synthesize every level live for this stream.
   ASSERT_GE(levels_, 3);
@@ -260,6 +277,7 @@ TEST_F(ServiceE2E, LevelsArriveCoarseToFineAndTheCoarsestBeforeTheFinestIsSynthe
               first, finest_ready, levels[finest]["server_synthesis_ms"].num(),
               s["seconds"].num() * 1000);
   EXPECT_GT(levels[finest]["server_synthesis_ms"].num(), 0);
+  EXPECT_GE(finest_ready, 3000);  // after the pause
   EXPECT_LT(first, finest_ready);
 }
 
@@ -700,19 +718,18 @@ TEST_F(ServiceE2E, LimitsAnswerResourceExhausted) {
   EXPECT_NE(r.err.find("RESOURCE_EXHAUSTED"), std::string::npos) << r.err;
   EXPECT_NE(r.err.find("hierarchies"), std::string::npos) << r.err;
   client.ok({"analyze", id, "--levels", "3", "--min-points", "50"});
-  const std::vector<std::string> follow = {"stream", id, "--out", path("one"), "--follow",
-                                           "--no-write"};
-  auto follower = client.start(follow);
-  // Once the follower holds the only stream slot, another stream is refused. On a loaded machine
-  // a probe can take the slot before the follower connects, and the follower is refused and
-  // exits: it is started again, and the next probe waits a little longer for it.
-  Result second;
-  for (int attempt = 0; attempt < 200; ++attempt) {
-    if (follower->wait_for(std::chrono::milliseconds(1)) != -1) follower = client.start(follow);
-    std::this_thread::sleep_for(std::chrono::milliseconds(20 + 5 * std::min(attempt, 20)));
-    second = client.run({"stream", id, "--out", path("two"), "--no-write"});
-    if (second.code != 0) break;
+  auto follower = client.start({"stream", id, "--out", path("one"), "--follow"});
+  // Once the follower holds the only stream slot (it has written its first version's finest
+  // level), another stream is refused: one probe, once that is so (probes that hoped the
+  // follower had connected by then could take the slot first).
+  const std::string held = path("one/v1_level_2.ply");
+  const auto give_up = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+  while (!fs::exists(held) && std::chrono::steady_clock::now() < give_up &&
+         follower->wait_for(std::chrono::milliseconds(10)) == -1) {
   }
+  ASSERT_TRUE(fs::exists(held)) << follower->err();
+  const Result second = client.run({"stream", id, "--out", path("two"), "--no-write"});
+  EXPECT_NE(second.code, 0);
   EXPECT_NE(second.err.find("RESOURCE_EXHAUSTED"), std::string::npos) << second.err;
   // SIGTERM with a followed stream open: the server cancels it and exits cleanly.
   EXPECT_EQ(limited.stop(), 0);

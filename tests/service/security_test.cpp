@@ -19,6 +19,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <functional>
@@ -545,10 +546,15 @@ std::string raw_grpc_call(int port, const std::string& path,
       send(fd, request.data(), request.size(), MSG_NOSIGNAL) == ssize_t(request.size())) {
     timeval timeout{0, 100'000};
     setsockopt(fd, SOL_SOCKET, SO_RCVTIMEO, &timeout, sizeof timeout);
-    const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(5);
+    // Until the status's value has come (its name and two digits: a read can end anywhere in
+    // the frame), or the server hangs up; 60 s holds on a loaded machine.
+    const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+    const auto has_status = [&] {
+      const std::size_t at = reply.find("grpc-status");
+      return at != std::string::npos && reply.size() >= at + std::strlen("grpc-status") + 3;
+    };
     char buffer[4096];
-    while (std::chrono::steady_clock::now() < end &&
-           reply.find("grpc-status") == std::string::npos) {
+    while (std::chrono::steady_clock::now() < end && !has_status()) {
       const ssize_t n = recv(fd, buffer, sizeof buffer, 0);
       if (n == 0) break;
       if (n > 0) reply.append(buffer, std::size_t(n));
