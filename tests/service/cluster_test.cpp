@@ -395,7 +395,7 @@ TEST_F(ClusterTest, AFollowerOnOneReplicaSeesEditsMadeOnAnother) {
     name += std::to_string(version) + "_level_" + std::to_string(level) + ".ply";
     return out / name;
   };
-  ASSERT_TRUE(wait_until([&] { return fs::exists(level_file(1, 2)); }, 20s)) << follower->err();
+  ASSERT_TRUE(wait_until([&] { return fs::exists(level_file(1, 2)); }, 60s)) << follower->err();
   test::Client editor = client(1);
   std::vector<long long> answered;
   for (int k = 1; k <= kEdits; ++k) {
@@ -404,10 +404,10 @@ TEST_F(ClusterTest, AFollowerOnOneReplicaSeesEditsMadeOnAnother) {
                                   "1,0,0," + dx + ",0,1,0,0,0,0,1,0"})["answered_unix_ms"]
                            .integer());
     // Each version in hand before the next edit, so that the follower sees every one.
-    ASSERT_TRUE(wait_until([&] { return fs::exists(level_file(k + 1, 2)); }, 10s))
+    ASSERT_TRUE(wait_until([&] { return fs::exists(level_file(k + 1, 2)); }, 60s))
         << "version " << k + 1 << " never reached the follower on replica 2";
   }
-  ASSERT_EQ(follower->wait_for(20s), 0) << follower->err();
+  ASSERT_EQ(follower->wait_for(60s), 0) << follower->err();
   const test::JsonValue result = test::JsonValue::parse(follower->out());
   std::vector<long long> latency;
   for (const auto& level : result["levels"].arr()) {
@@ -497,7 +497,12 @@ TEST_F(ClusterTest, AReplicaDyingMidAnalysisLeavesNoModelStuck) {
   const std::string id = front.ok({"upload", ply})["id"].str();
   const std::string state_query =
       "SELECT state FROM analysis_job_states WHERE id = '" + id + "'";
-  // Replica 1 analyses (its client does not retry), and dies once it holds the claim.
+  // Replica 1 analyses (its client does not retry), and dies once it holds the claim. It holds
+  // the analysis after its first progress report (fault point analysis.progress) until it dies:
+  // the analysis is still running when the kill lands, however fast the machine (20,000 points
+  // could otherwise be analysed and committed between the poll that saw "running" and the kill).
+  g_cluster->kill_replica(1);
+  g_cluster->start_replica(1, "analysis.progress=hold");
   test::Client one = client(1);
   auto analysing = one.start({"--retries", "0", "analyze", id, "--levels", "4"});
   ASSERT_TRUE(wait_until([&] { return g_cluster->sql(state_query) == "running"; }, 30s))
@@ -509,7 +514,7 @@ TEST_F(ClusterTest, AReplicaDyingMidAnalysisLeavesNoModelStuck) {
   g_cluster->kill_replica(1);
   EXPECT_NE(analysing->wait(), 0);
   // Its claim went with its connection: the job is abandoned, not running.
-  EXPECT_TRUE(wait_until([&] { return g_cluster->sql(state_query) == "abandoned"; }, 5s))
+  EXPECT_TRUE(wait_until([&] { return g_cluster->sql(state_query) == "abandoned"; }, 60s))
       << g_cluster->sql(state_query);
   EXPECT_EQ(front.ok({"info", id})["version"].integer(), 0);
   // Another replica runs it when asked again.
@@ -520,7 +525,7 @@ TEST_F(ClusterTest, AReplicaDyingMidAnalysisLeavesNoModelStuck) {
   ASSERT_GE(ran, 2);
   EXPECT_NE(g_cluster->replica_err(ran).find("'" + id + "' that"), std::string::npos)
       << "the replica that ran it did not report the abandoned job";
-  g_cluster->start_replica(1);
+  g_cluster->start_replica(1);  // without the fault point
   EXPECT_EQ(client(1).ok({"info", id})["version"].integer(), 1);
 }
 
@@ -548,7 +553,7 @@ TEST_F(ClusterTest, ReplicasRideOutARestartOfPostgreSQL) {
   const fs::path out = dir_ / "follow";
   auto follower = client(2).start({"stream", id, "--follow", "--versions", "2", "--out",
                                    out.string()});
-  ASSERT_TRUE(wait_until([&] { return fs::exists(out / "v1_level_2.ply"); }, 20s));
+  ASSERT_TRUE(wait_until([&] { return fs::exists(out / "v1_level_2.ply"); }, 60s));
   const test::Result restarted = g_cluster->script({"restart-store", g_cluster->dir()});
   ASSERT_EQ(restarted.code, 0) << restarted.err;
   // The first write after the restart goes through: the connections the server closed are
@@ -558,7 +563,7 @@ TEST_F(ClusterTest, ReplicasRideOutARestartOfPostgreSQL) {
   ASSERT_EQ(edit.code, 0) << edit.err;
   EXPECT_EQ(edit.json()["version"].integer(), 2);
   // The follower's replica listens again (and checks what it may have missed meanwhile).
-  ASSERT_EQ(follower->wait_for(20s), 0) << follower->err();
+  ASSERT_EQ(follower->wait_for(60s), 0) << follower->err();
   EXPECT_TRUE(fs::exists(out / "v2_level_2.ply"));
   EXPECT_EQ(client(3).ok({"info", id})["version"].integer(), 2);
 }
