@@ -530,20 +530,30 @@ TEST_F(ClusterTest, AReplicaDyingMidAnalysisLeavesNoModelStuck) {
 }
 
 // Two analyses of one hierarchy on two replicas at once: the second waits for the first's claim,
-// then analyses the version the first committed; neither is lost.
+// then analyses the version the first committed; neither is lost. Replica 2 pauses 3 s once its
+// analysis has reserved (fault point analysis.reserved), and the second starts once the first
+// holds the claim: the second comes while the first runs, in that order, on any machine (both
+// started at once, either could claim first, or the first end before the second came).
 TEST_F(ClusterTest, AnalysesOfOneHierarchyOnTwoReplicasRunOneAfterTheOther) {
   test::Client front = client();
   const std::string ply = file("blob8000.ply");
   front.ok({"generate", "--shape", "blob", "--points", "8000", "--out", ply});
   const std::string id = front.ok({"upload", ply})["id"].str();
+  g_cluster->kill_replica(2);
+  g_cluster->start_replica(2, "analysis.reserved=pause(3000)");
   auto first = client(2).start({"analyze", id, "--levels", "3"});
+  const std::string state_query =
+      "SELECT state FROM analysis_job_states WHERE id = '" + id + "'";
+  EXPECT_TRUE(wait_until([&] { return g_cluster->sql(state_query) == "running"; }, 60s))
+      << g_cluster->sql(state_query);
   auto second = client(3).start({"analyze", id, "--levels", "3"});
   ASSERT_EQ(first->wait(), 0) << first->err();
   ASSERT_EQ(second->wait(), 0) << second->err();
-  const std::set<long long> versions = {test::JsonValue::parse(first->out())["version"].integer(),
-                                        test::JsonValue::parse(second->out())["version"].integer()};
-  EXPECT_EQ(versions, (std::set<long long>{1, 2}));
+  EXPECT_EQ(test::JsonValue::parse(first->out())["version"].integer(), 1);
+  EXPECT_EQ(test::JsonValue::parse(second->out())["version"].integer(), 2);
   EXPECT_EQ(client(1).ok({"info", id})["version"].integer(), 2);
+  g_cluster->kill_replica(2);
+  g_cluster->start_replica(2);  // without the fault point
 }
 
 // --- PostgreSQL restarting under running replicas ------------------------------------------
