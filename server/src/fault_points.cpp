@@ -23,6 +23,9 @@
 //   registry.waiting-for-change
 //                         a follower about to wait for a new version, holding the registry's
 //                         lock: arm it with pause(0) only, to count (service_logic_test)
+//   payload.waiting       a stream about to wait for (or make) a cached payload (count it)
+//   payload.encoding      the one stream encoding a cached payload, holding its slot: others
+//                         wait (service_logic_test: concurrent first demands encode once)
 namespace mps::server::fault {
 namespace {
 

@@ -4,6 +4,8 @@
 #include <limits>
 #include <utility>
 
+#include "fault_points.h"
+
 namespace mps::server {
 
 PayloadCache::Payload PayloadCache::get(const Key& key,
@@ -27,6 +29,7 @@ PayloadCache::Payload PayloadCache::get(const Key& key,
   }
   if (!slot) return std::make_shared<const std::string>(encode());  // not the current version
 
+  fault::hit("payload.waiting");  // about to wait for (or make) the slot's payload
   std::lock_guard fill(slot->mutex);
   if (slot->payload) {
     std::lock_guard lock(mutex_);
@@ -35,6 +38,7 @@ PayloadCache::Payload PayloadCache::get(const Key& key,
   }
   Payload payload;
   try {
+    fault::hit("payload.encoding");  // the slot's one encoder, holding its lock
     payload = std::make_shared<const std::string>(encode());
   } catch (...) {
     std::lock_guard lock(mutex_);

@@ -607,17 +607,24 @@ TEST_F(ServiceLogic, CachedPayloadsAreTheBytesAStreamEncodesItself) {
   EXPECT_GT(cache.hits(), 0u);
   EXPECT_GT(cache.bytes(), 0u);
 
-  // Concurrent first demands encode once.
+  // Concurrent first demands encode once. The first encoder of level 0 is held (fault point
+  // payload.encoding) until all 8 streams have come to the cache for it: the other 7 wait for
+  // its payload on any machine (unheld, each might come after the last one finished).
   Registry crowd_registry(Limits{});
   const std::string crowd_id = crowd_registry.add("h", *input_);
   crowd_registry.install(crowd_id, 0, outcome_->model);
   std::vector<std::thread> viewers;
-  for (int v = 0; v < 8; ++v) {
-    viewers.emplace_back([&] {
-      receive(crowd_registry.snapshot(crowd_id), requests[0], nullptr, {},
-              &crowd_registry.payloads());
-    });
-  }
+  {
+    fault::Armed held("payload.encoding=hold;payload.waiting=pause(0)");
+    for (int v = 0; v < 8; ++v) {
+      viewers.emplace_back([&] {
+        receive(crowd_registry.snapshot(crowd_id), requests[0], nullptr, {},
+                &crowd_registry.payloads());
+      });
+    }
+    EXPECT_TRUE(fault::wait_for_hits("payload.waiting", 8, std::chrono::seconds(60)));
+    EXPECT_EQ(fault::hits("payload.encoding"), 1u);
+  }  // released
   for (auto& t : viewers) t.join();
   EXPECT_EQ(crowd_registry.payloads().encoded(), std::uint64_t(outcome_->model->level_count()));
 
