@@ -519,6 +519,7 @@ struct Ledger {
 // killer lands in the middle of the writes whatever this build's speed (ASan: about 5x slower).
 struct Pace {
   std::atomic<int> acks{0};
+  std::atomic<int> changes{0};  ///< acknowledged analyses and edits that made a version
   std::atomic<long> last_us{100'000};
   void acked(std::chrono::steady_clock::time_point start) {
     last_us.store(long(std::chrono::duration_cast<std::chrono::microseconds>(
@@ -537,7 +538,7 @@ class Writer {
 
   void run(const std::string& address, std::shared_mutex& window, const std::atomic<bool>& killed,
            Pace& pace, std::vector<std::string>* faults) {
-    Calls calls(address, 20);
+    Calls calls(address, 120);  // a loaded machine is no fault: only the kill ends calls
     for (;;) {
       std::vector<std::size_t> live;
       for (std::size_t i = 0; i < ledger_.held.size(); ++i) {
@@ -594,6 +595,7 @@ class Writer {
       h.version = version;
       h.levels_known = false;
       ++(analysis ? ledger_.acked_analyses : ledger_.acked_edits);
+      pace.changes.fetch_add(1);
       if (killed.load()) {
         // The kill came between the answer and this lock: acknowledged, levels not fetched (the
         // restart's levels become the reference, the version is still checked).
@@ -708,8 +710,8 @@ void verify(Calls& calls, std::vector<Writer>& writers, std::vector<std::string>
 }
 
 // Uploads, analyses, edits and deletes from two writers against `mps-server --store sqlite:PATH`,
-// kill -9 at a random moment (fixed seed: after 0..5 acknowledged writes, 0..1.5 times the last
-// one's time), restart on the same file, check, 25 times.
+// kill -9 at a random moment (fixed seed: after 1..5 acknowledged analyses or edits, 0..1.5 times
+// the last write's time), restart on the same file, check, 25 times.
 TEST(CrashLoop, EveryAcknowledgedWriteSurvivesKill9AndNothingIsHalfWritten) {
   constexpr int kKills = 25;
   const fs::path dir = test::scratch_dir("crash-loop");
@@ -721,6 +723,7 @@ TEST(CrashLoop, EveryAcknowledgedWriteSurvivesKill9AndNothingIsHalfWritten) {
   std::vector<std::string> faults;
   std::map<std::string, std::string> names;  // every id ever handed out -> its upload's name
   int survived = 0;
+  int waited_for = 0;  // versions the killer waited for, in all
   Pace pace;
   const auto start = std::chrono::steady_clock::now();
   for (int round = 0; round <= kKills; ++round) {
@@ -746,12 +749,17 @@ TEST(CrashLoop, EveryAcknowledgedWriteSurvivesKill9AndNothingIsHalfWritten) {
         writers[w].run(server.address(), window, killed, pace, &writer_faults[w]);
       });
     }
-    // After 0..5 acknowledged writes, a random fraction (0..1.5) of the last one's time.
-    const int acks = pace.acks.load() + int(rng() % 6);
-    const auto give_up = std::chrono::steady_clock::now() + std::chrono::seconds(60);
-    while (pace.acks.load() < acks && std::chrono::steady_clock::now() < give_up) {
+    // After 1..5 acknowledged analyses or edits (each made a version; uploads and deletes come
+    // between), a random fraction (0..1.5) of the last write's time. Counted in versions made,
+    // so that what the writers have done by the end is the same on any machine.
+    const int target = 1 + int(rng() % 5);
+    waited_for += target;
+    const int changes = pace.changes.load() + target;
+    const auto give_up = std::chrono::steady_clock::now() + std::chrono::seconds(120);
+    while (pace.changes.load() < changes && std::chrono::steady_clock::now() < give_up) {
       std::this_thread::sleep_for(std::chrono::microseconds(200));
     }
+    EXPECT_GE(pace.changes.load(), changes) << "round " << round << ": the writers stalled";
     std::uniform_real_distribution<double> fraction(0, 1.5);
     std::this_thread::sleep_for(
         std::chrono::microseconds(std::llround(fraction(rng) * double(pace.last_us.load()))));
@@ -787,7 +795,8 @@ TEST(CrashLoop, EveryAcknowledgedWriteSurvivesKill9AndNothingIsHalfWritten) {
             << " hierarchies held at the end\n";
   for (const std::string& f : faults) ADD_FAILURE() << f;
   EXPECT_EQ(survived, kKills);
-  EXPECT_GT(total.acked_analyses + total.acked_edits, std::uint64_t(kKills));
+  EXPECT_GE(total.acked_analyses + total.acked_edits, std::uint64_t(waited_for));
+  EXPECT_GT(waited_for, kKills);
 }
 
 }  // namespace
