@@ -19,7 +19,8 @@
 //   analysis.progress     after an analysis published a progress report; a hold ends when its
 //                         call is abandoned (cancelled, client gone) or the server shuts down
 //                         (hardening_test, vanished_client_test, cluster_test: an analysis
-//                         certainly still computing when the test cancels, kills or stops)
+//                         certainly still computing when the test cancels, kills or stops);
+//                         a stall there never ends (hardening_test: the grace bounds the exit)
 //   registry.waiting-for-change
 //                         a follower about to wait for a new version, holding the registry's
 //                         lock: arm it with pause(0) only, to count (service_logic_test)
@@ -30,7 +31,7 @@ namespace mps::server::fault {
 namespace {
 
 struct Action {
-  enum class Kind { hold, pause, error } kind = Kind::hold;
+  enum class Kind { hold, stall, pause, error } kind = Kind::hold;
   long milliseconds = 0;
   std::size_t hits = 0;
 };
@@ -45,6 +46,10 @@ std::once_flag g_from_environment;
 Action parse_action(const std::string& entry, const std::string& action) {
   Action armed;
   if (action == "hold") return armed;
+  if (action == "stall") {
+    armed.kind = Action::Kind::stall;
+    return armed;
+  }
   if (action == "error") {
     armed.kind = Action::Kind::error;
     return armed;
@@ -60,7 +65,7 @@ Action parse_action(const std::string& entry, const std::string& action) {
     }
   }
   throw std::invalid_argument("MPS_FAULT_POINTS: '" + entry +
-                              "': the action is hold, pause(MS) or error");
+                              "': the action is hold, stall, pause(MS) or error");
 }
 
 void arm_locked(const std::string& spec) {
@@ -123,8 +128,9 @@ void hit(std::string_view name, const std::function<bool()>& cancelled) {
                        "fault point '" + std::string(name) + "' (MPS_FAULT_POINTS)");
   }
   const auto until = std::chrono::steady_clock::now() + std::chrono::milliseconds(action.milliseconds);
-  while (action.kind == Action::Kind::hold || std::chrono::steady_clock::now() < until) {
-    if (cancelled && cancelled()) return;
+  const bool waits = action.kind == Action::Kind::hold || action.kind == Action::Kind::stall;
+  while (waits || std::chrono::steady_clock::now() < until) {
+    if (action.kind != Action::Kind::stall && cancelled && cancelled()) return;
     {
       std::unique_lock lock(g_mutex);
       if (g_generation != generation) return;  // armed again: released

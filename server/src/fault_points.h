@@ -10,6 +10,8 @@
 //   ACTION: hold          wait until the caller's `cancelled` answers true (a stream's client
 //                         gone, shutdown), the points are armed again (in process) or the
 //                         process is killed
+//           stall         a hold that ignores `cancelled`: work that never looks at its
+//                         cancellation (the server's grace must bound the exit)
 //           pause(MS)     wait MS milliseconds (cut short as a hold is); pause(0) only counts
 //           error         throw a ServiceError INTERNAL naming the point
 //

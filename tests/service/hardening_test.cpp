@@ -503,34 +503,46 @@ TEST_F(InProcess, AnalysesAnswerCancellationAndShutdownAtOnce) {
 // SIGTERM while an analysis computes: its client gets CANCELLED (the proto's word for a
 // shutdown), and the process is gone within --grace plus slack (issue 17: 4.3 s with --grace 1,
 // answered UNAVAILABLE). The signal comes once the client has read the analysis's first progress
-// message, and the server holds the analysis there (fault point analysis.progress) until the
-// shutdown: it is computing when the signal lands, however fast the machine.
+// message, and the server holds the analysis there (fault point analysis.progress): it is
+// computing when the signal lands, however fast the machine. Held ("hold") it stops at the
+// shutdown; stalled ("stall") it never looks at its cancellation, and the grace alone ends the
+// process.
 TEST(ServerProcess, SigtermDuringAnAnalysisAnswersCancelledWithinTheGrace) {
-  const auto dir = test::scratch_dir("sigterm");
-  test::Server server(dir, {"--grace", "0.5"}, "server", {"MPS_FAULT_POINTS=analysis.progress=hold"});
-  test::Calls calls(server.address(), 60);
-  std::string id;
-  ASSERT_TRUE(calls.upload(test::height_field(100, 0.1), "big", &id).ok());
-  grpc::ClientContext context;
-  calls.deadline(context);
-  v1::AnalyzeRequest request;
-  request.set_id(id);
-  auto reader = calls.stub().Analyze(&context, request);
-  v1::AnalyzeResponse message;
-  ASSERT_TRUE(reader->Read(&message) && message.has_progress());  // computing: seconds to go
-  const auto start = std::chrono::steady_clock::now();
-  const int status = server.stop(std::chrono::seconds(10));
-  const double took =
-      std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
-  std::cerr << "SIGTERM during an analysis: the server exited after " << took << " s\n";
-  EXPECT_EQ(status, 0);
-  // The grace, the server's own 0.3 s past it, and 2.5 s for a loaded machine to run the signal's
-  // thread and the exit (issue 17 took 4.3 s with --grace 1).
-  EXPECT_LT(took, 0.5 + 0.3 + 2.5);
-  while (reader->Read(&message)) {
+  for (const std::string action : {"hold", "stall"}) {
+    SCOPED_TRACE(action);
+    const auto dir = test::scratch_dir("sigterm-" + action);
+    test::Server server(dir, {"--grace", "0.5"}, "server",
+                        {"MPS_FAULT_POINTS=analysis.progress=" + action});
+    test::Calls calls(server.address(), 60);
+    std::string id;
+    ASSERT_TRUE(calls.upload(test::height_field(100, 0.1), "big", &id).ok());
+    grpc::ClientContext context;
+    calls.deadline(context);
+    v1::AnalyzeRequest request;
+    request.set_id(id);
+    auto reader = calls.stub().Analyze(&context, request);
+    v1::AnalyzeResponse message;
+    ASSERT_TRUE(reader->Read(&message) && message.has_progress());  // computing, held
+    const auto start = std::chrono::steady_clock::now();
+    const int status = server.stop(std::chrono::seconds(30));
+    const double took =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    std::cerr << "SIGTERM during an analysis (" << action << "): the server exited after "
+              << took << " s\n";
+    EXPECT_EQ(status, 0);  // -1: still running after 30 s
+    // The grace, the server's own 0.3 s past it, and 2.5 s for a loaded machine to run the
+    // signal's thread and the exit (issue 17 took 4.3 s with --grace 1).
+    EXPECT_LT(took, 0.5 + 0.3 + 2.5);
+    if (action == "stall") {
+      EXPECT_NE(server.process().err().find("not waited for"), std::string::npos)
+          << server.process().err();
+    }
+    while (reader->Read(&message)) {
+    }
+    const grpc::Status s = reader->Finish();
+    EXPECT_EQ(s.error_code(), grpc::StatusCode::CANCELLED)
+        << s.error_code() << " " << s.error_message();
   }
-  const grpc::Status s = reader->Finish();
-  EXPECT_EQ(s.error_code(), grpc::StatusCode::CANCELLED) << s.error_code() << " " << s.error_message();
 }
 
 

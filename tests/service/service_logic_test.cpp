@@ -5,6 +5,7 @@
 
 #include <cmath>
 #include <cstring>
+#include <atomic>
 #include <thread>
 
 #include "analysed.h"
@@ -674,6 +675,63 @@ TEST_F(ServiceLogic, PayloadCacheStaysWithinTheMemoryBudget) {
   const MemoryBudget::Reservation held = registry.budget().reserve(10'000, "a test");
   EXPECT_LE(registry.payloads().bytes(), 40'000u - 1000 * sizeof(Vec3) - 10'000);
   EXPECT_LE(registry.budget().used() + registry.payloads().bytes(), limits.memory_budget_bytes);
+}
+
+// The fault points tests use to make a moment happen on purpose (fault_points.h): counts, a
+// hold its caller's cancellation ends, a hold arming again ends, a stall that never asks, an
+// error, and malformed specifications refused with the entry named.
+TEST(FaultPoints, CountHoldStallErrorAndMalformedSpecifications) {
+  using namespace std::chrono_literals;
+  fault::arm("counted=pause(0)");
+  fault::hit("counted");
+  fault::hit("counted");
+  fault::hit("not armed");
+  EXPECT_EQ(fault::hits("counted"), 2u);
+  EXPECT_EQ(fault::hits("not armed"), 0u);
+  EXPECT_TRUE(fault::wait_for_hits("counted", 2, 0ms));
+  EXPECT_FALSE(fault::wait_for_hits("counted", 3, 0ms));
+
+  // A hold ends when its caller's cancellation answers true ...
+  fault::arm("held=hold");
+  std::atomic<bool> cancel{false};
+  std::thread until_cancelled([&] { fault::hit("held", [&] { return cancel.load(); }); });
+  ASSERT_TRUE(fault::wait_for_hits("held", 1, 60s));
+  cancel = true;
+  until_cancelled.join();
+  // ... or when the points are armed again (in process), which resets the counts.
+  std::thread until_rearmed([] { fault::hit("held"); });
+  ASSERT_TRUE(fault::wait_for_hits("held", 2, 60s));
+  fault::arm("");
+  until_rearmed.join();
+  EXPECT_EQ(fault::hits("held"), 0u);
+
+  // A stall never asks its caller whether to stop: only arming again ends it.
+  fault::arm("stalled=stall");
+  std::atomic<int> asked{0};
+  std::thread stalled([&] { fault::hit("stalled", [&] { return ++asked > 0; }); });
+  ASSERT_TRUE(fault::wait_for_hits("stalled", 1, 60s));
+  fault::arm("");
+  stalled.join();
+  EXPECT_EQ(asked.load(), 0);
+
+  fault::arm("failing=error");
+  try {
+    fault::hit("failing");
+    ADD_FAILURE() << "no error";
+  } catch (const ServiceError& e) {
+    EXPECT_EQ(e.code(), grpc::StatusCode::INTERNAL);
+    EXPECT_NE(std::string(e.what()).find("failing"), std::string::npos) << e.what();
+  }
+  for (const std::string bad : {"no-action", "=hold", "x=pause(abc)", "x=pause(-1)", "x=wait"}) {
+    try {
+      fault::arm(bad);
+      ADD_FAILURE() << bad << " accepted";
+    } catch (const std::invalid_argument& e) {
+      EXPECT_NE(std::string(e.what()).find(bad), std::string::npos) << e.what();
+    }
+  }
+  fault::arm("");
+  fault::hit("failing");  // disarmed: nothing happens
 }
 
 }  // namespace
