@@ -186,9 +186,11 @@ TEST_F(DeltaStreams, FollowersUnderConcurrentEditsHoldEveryVersionExactly) {
   for (std::size_t f = 0; f < specs.size(); ++f) {
     followers.emplace_back([&, f] { follow(specs[f], last, logs[f], ready, edits); });
   }
-  while (ready.load() < int(specs.size())) {
+  const auto give_up = std::chrono::steady_clock::now() + std::chrono::seconds(120);
+  while (ready.load() < int(specs.size()) && std::chrono::steady_clock::now() < give_up) {
     std::this_thread::sleep_for(std::chrono::milliseconds(5));
   }
+  EXPECT_EQ(ready.load(), int(specs.size())) << "followers not under way after 120 s";
 
   // Region edits of level 0 and of level 1, back to back, with a record of every version made.
   std::map<std::uint64_t, std::shared_ptr<const Model>> models;

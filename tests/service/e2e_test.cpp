@@ -509,11 +509,12 @@ TEST_F(ServiceE2E, FollowedStreamStaysOnEachVersionAndReceivesTheNext) {
   auto follower = client_->start(
       {"stream", id, "--out", path("f"), "--follow", "--versions", "2", "--lossless"});
   // Wait for the follower's first version to be complete before editing.
-  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(30);
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(120);
   const std::string last = "level_" + std::to_string(levels_ - 1) + ".ply";
   while (!fs::exists(path("f/v1_" + last)) && std::chrono::steady_clock::now() < deadline) {
     std::this_thread::sleep_for(std::chrono::milliseconds(10));
   }
+  ASSERT_TRUE(fs::exists(path("f/v1_" + last))) << follower->err();
   client_->ok({"deform", id, "--level", "0", "--transform", "1,0,0,2,0,1,0,0,0,0,1,0"});
   ASSERT_EQ(follower->wait(), 0) << follower->err();
   const JsonValue j = JsonValue::parse(follower->out());
@@ -538,11 +539,12 @@ TEST_F(ServiceE2E, FollowerAppliesDeltasAndEndsOnAFreshFetchBitForBit) {
   constexpr int kEdits = 6;
   auto follower = client_->start({"stream", id, "--out", path("f"), "--follow", "--lossless",
                                   "--until-version", std::to_string(1 + kEdits)});
-  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(30);
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(120);
   while (!fs::exists(path("f/v1_level_" + finest + ".ply")) &&
          std::chrono::steady_clock::now() < deadline) {
     std::this_thread::sleep_for(std::chrono::milliseconds(10));
   }
+  ASSERT_TRUE(fs::exists(path("f/v1_level_" + finest + ".ply"))) << follower->err();
   for (int e = 0; e < kEdits; ++e) {
     const Vec3 c = level0.positions[std::size_t(41 * e) % level0.size()];
     client_->ok({"deform", id, "--level", e % 2 == 0 ? "0" : "1", "--transform",
