@@ -3,11 +3,13 @@
 
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <cmath>
 #include <cstring>
 #include <thread>
 
 #include "analysed.h"
+#include "fault_points.h"
 #include "logic.h"
 #include "mps/error.h"
 #include "mps/wire/assembler.h"
@@ -466,11 +468,16 @@ TEST_F(ServiceLogic, FollowersWakeOnANewVersionAndOnDelete) {
   const std::string id = registry.add("h", *input_);
   registry.install(id, 0, outcome_->model);
   EXPECT_FALSE(registry.wait_for_change(id, 1, std::chrono::milliseconds(1)).has_value());
+  // The install comes once the follower waits (fault point registry.waiting-for-change, reached
+  // under the registry's lock): it wakes a waiting follower, whatever the scheduling (a sleep
+  // before the install hoped the follower would be waiting by then).
+  fault::Armed counted("registry.waiting-for-change=pause(0)");
   std::thread editor([&] {
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    registry.install(id, 1, outcome_->model);
+    if (fault::wait_for_hits("registry.waiting-for-change", 1, std::chrono::seconds(60))) {
+      registry.install(id, 1, outcome_->model);
+    }
   });
-  const auto next = registry.wait_for_change(id, 1, std::chrono::seconds(10));
+  const auto next = registry.wait_for_change(id, 1, std::chrono::seconds(120));
   editor.join();
   ASSERT_TRUE(next.has_value());
   EXPECT_EQ(next->version, 2u);
@@ -601,17 +608,24 @@ TEST_F(ServiceLogic, CachedPayloadsAreTheBytesAStreamEncodesItself) {
   EXPECT_GT(cache.hits(), 0u);
   EXPECT_GT(cache.bytes(), 0u);
 
-  // Concurrent first demands encode once.
+  // Concurrent first demands encode once. The first encoder of level 0 is held (fault point
+  // payload.encoding) until all 8 streams have come to the cache for it: the other 7 wait for
+  // its payload on any machine (unheld, each might come after the last one finished).
   Registry crowd_registry(Limits{});
   const std::string crowd_id = crowd_registry.add("h", *input_);
   crowd_registry.install(crowd_id, 0, outcome_->model);
   std::vector<std::thread> viewers;
-  for (int v = 0; v < 8; ++v) {
-    viewers.emplace_back([&] {
-      receive(crowd_registry.snapshot(crowd_id), requests[0], nullptr, {},
-              &crowd_registry.payloads());
-    });
-  }
+  {
+    fault::Armed held("payload.encoding=hold;payload.waiting=pause(0)");
+    for (int v = 0; v < 8; ++v) {
+      viewers.emplace_back([&] {
+        receive(crowd_registry.snapshot(crowd_id), requests[0], nullptr, {},
+                &crowd_registry.payloads());
+      });
+    }
+    EXPECT_TRUE(fault::wait_for_hits("payload.waiting", 8, std::chrono::seconds(60)));
+    EXPECT_EQ(fault::hits("payload.encoding"), 1u);
+  }  // released
   for (auto& t : viewers) t.join();
   EXPECT_EQ(crowd_registry.payloads().encoded(), std::uint64_t(outcome_->model->level_count()));
 
@@ -661,6 +675,63 @@ TEST_F(ServiceLogic, PayloadCacheStaysWithinTheMemoryBudget) {
   const MemoryBudget::Reservation held = registry.budget().reserve(10'000, "a test");
   EXPECT_LE(registry.payloads().bytes(), 40'000u - 1000 * sizeof(Vec3) - 10'000);
   EXPECT_LE(registry.budget().used() + registry.payloads().bytes(), limits.memory_budget_bytes);
+}
+
+// The fault points tests use to make a moment happen on purpose (fault_points.h): counts, a
+// hold its caller's cancellation ends, a hold arming again ends, a stall that never asks, an
+// error, and malformed specifications refused with the entry named.
+TEST(FaultPoints, CountHoldStallErrorAndMalformedSpecifications) {
+  using namespace std::chrono_literals;
+  fault::arm("counted=pause(0)");
+  fault::hit("counted");
+  fault::hit("counted");
+  fault::hit("not armed");
+  EXPECT_EQ(fault::hits("counted"), 2u);
+  EXPECT_EQ(fault::hits("not armed"), 0u);
+  EXPECT_TRUE(fault::wait_for_hits("counted", 2, 0ms));
+  EXPECT_FALSE(fault::wait_for_hits("counted", 3, 0ms));
+
+  // A hold ends when its caller's cancellation answers true ...
+  fault::arm("held=hold");
+  std::atomic<bool> cancel{false};
+  std::thread until_cancelled([&] { fault::hit("held", [&] { return cancel.load(); }); });
+  ASSERT_TRUE(fault::wait_for_hits("held", 1, 60s));
+  cancel = true;
+  until_cancelled.join();
+  // ... or when the points are armed again (in process), which resets the counts.
+  std::thread until_rearmed([] { fault::hit("held"); });
+  ASSERT_TRUE(fault::wait_for_hits("held", 2, 60s));
+  fault::arm("");
+  until_rearmed.join();
+  EXPECT_EQ(fault::hits("held"), 0u);
+
+  // A stall never asks its caller whether to stop: only arming again ends it.
+  fault::arm("stalled=stall");
+  std::atomic<int> asked{0};
+  std::thread stalled([&] { fault::hit("stalled", [&] { return ++asked > 0; }); });
+  ASSERT_TRUE(fault::wait_for_hits("stalled", 1, 60s));
+  fault::arm("");
+  stalled.join();
+  EXPECT_EQ(asked.load(), 0);
+
+  fault::arm("failing=error");
+  try {
+    fault::hit("failing");
+    ADD_FAILURE() << "no error";
+  } catch (const ServiceError& e) {
+    EXPECT_EQ(e.code(), grpc::StatusCode::INTERNAL);
+    EXPECT_NE(std::string(e.what()).find("failing"), std::string::npos) << e.what();
+  }
+  for (const std::string bad : {"no-action", "=hold", "x=pause(abc)", "x=pause(-1)", "x=wait"}) {
+    try {
+      fault::arm(bad);
+      ADD_FAILURE() << bad << " accepted";
+    } catch (const std::invalid_argument& e) {
+      EXPECT_NE(std::string(e.what()).find(bad), std::string::npos) << e.what();
+    }
+  }
+  fault::arm("");
+  fault::hit("failing");  // disarmed: nothing happens
 }
 
 }  // namespace
