@@ -264,7 +264,7 @@ Json info_json(const v1::HierarchyInfo& info) {
 
 std::string info_text(const v1::HierarchyInfo& info) {
   std::ostringstream s;
-  s << info.id() << "  " << (info.name().empty() ? "-" : info.name()) << "  version "
+  s << info.id() << "  " << (info.name().empty() ? "-" : printable(info.name())) << "  version "
     << info.version() << "  input " << info.input_points() << " points";
   if (info.levels_size() > 0) {
     s << "  levels";
@@ -275,7 +275,7 @@ std::string info_text(const v1::HierarchyInfo& info) {
   } else {
     s << "  (not analysed)";
   }
-  if (!info.damage().empty()) s << "  DAMAGED: " << info.damage();
+  if (!info.damage().empty()) s << "  DAMAGED: " << printable(info.damage());
   s << "\n";
   return s.str();
 }
@@ -1030,6 +1030,27 @@ int run_render(const GlobalOptions& g, const RenderCommandOptions& o) {
   if (!local) json.set("version", version).set("levels", std::move(level_list));
   print(g, json, text.str());
   return 0;
+}
+
+std::string printable(std::string_view text) {
+  std::string out;
+  out.reserve(text.size());
+  for (std::size_t i = 0; i < text.size(); ++i) {
+    const auto c = static_cast<unsigned char>(text[i]);
+    const bool c1 = c == 0xC2 && i + 1 < text.size() &&
+                    (static_cast<unsigned char>(text[i + 1]) & 0xE0) == 0x80;
+    if (c < 0x20 || c == 0x7F || c1) {
+      char code[8];
+      std::snprintf(code, sizeof code, "\\x%02x",
+                    c1 ? unsigned(static_cast<unsigned char>(text[++i])) : unsigned(c));
+      out += code;
+    } else if (c == '\\') {
+      out += "\\\\";
+    } else {
+      out += char(c);
+    }
+  }
+  return out;
 }
 
 }  // namespace mps::client

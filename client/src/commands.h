@@ -7,6 +7,7 @@
 #include <optional>
 #include <stdexcept>
 #include <string>
+#include <string_view>
 #include <vector>
 
 namespace mps::v1 {
@@ -64,6 +65,9 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o);
 /// `version` 0: the current one.
 int run_info(const GlobalOptions& g, const std::string& id, std::uint64_t version = 0);
 int run_list(const GlobalOptions& g);
+/// `text` as a terminal may show it: control characters (C0, DEL, C1) as \xHH, a backslash as
+/// two. Names stored before the server refused control characters are printed this way.
+std::string printable(std::string_view text);
 int run_delete(const GlobalOptions& g, const std::string& id);
 
 struct TransferOptions {

@@ -8,6 +8,7 @@
 #include <cmath>
 #include <condition_variable>
 #include <cstdint>
+#include <cstdio>
 #include <cstring>
 #include <exception>
 #include <mutex>
@@ -147,6 +148,14 @@ void transform_points(PointSet& points, const Affine3x4& transform) {
   const Vec3 t = transform.col(3);
   const Scalar scale = a.norm();
   const Scalar det = a.determinant();
+  // 1e300 I read as "singular": its cubed norm and determinant overflow to infinity.
+  if (!std::isfinite(det) || !std::isfinite(scale * scale * scale)) {
+    char norm[32];
+    std::snprintf(norm, sizeof norm, "%.6g", scale);
+    throw InvalidInput(std::string("transform_points: the transform's scale is out of range (its "
+                                   "matrix norm is ") +
+                       norm + "; its determinant overflows)");
+  }
   if (!(std::abs(det) > 1e-12 * scale * scale * scale)) {
     throw InvalidInput("transform_points: singular transform");
   }
@@ -255,12 +264,13 @@ Model Model::restored(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptio
   return out;
 }
 
-void Model::synthesize_from(int from) {
+void Model::synthesize_from(int from, const LevelCheck& check) {
   for (int l = from; l < hierarchy_->level_count(); ++l) {
     const std::size_t ul = static_cast<std::size_t>(l);
     levels_.push_back(detail::synthesize_level_state(*levels_[ul - 1], hierarchy_->details[ul],
                                                      level_options(*hierarchy_, synthesis_, l),
                                                      hierarchy_->mls));
+    if (check) check(l, levels_.back()->points);
     const std::size_t n = levels_.back()->points.size();
     resynthesis_.push_back(level_stats(l, LevelOrigin::kFull, n, n, n, n));
   }
@@ -484,7 +494,7 @@ Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) con
   return out;
 }
 
-Model Model::with_band_factors(std::vector<Scalar> factors) const {
+Model Model::with_band_factors(std::vector<Scalar> factors, const LevelCheck& check) const {
   for (const Scalar f : factors) {
     if (!std::isfinite(f)) throw InvalidInput("Model::with_band_factors: non-finite factor");
   }
@@ -508,7 +518,7 @@ Model Model::with_band_factors(std::vector<Scalar> factors) const {
     out.levels_.push_back(state(l));  // a deferred one is waited for
     out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
-  out.synthesize_from(first);
+  out.synthesize_from(first, check);
   return out;
 }
 

@@ -3,6 +3,8 @@
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <chrono>
+#include <cstdint>
+#include <cstdio>
 #include <memory>
 #include <string>
 #include <utility>
@@ -47,9 +49,62 @@ void report(const ProgressCallback& progress, const std::string& stage, int leve
   if (progress && !progress({stage, level, std::clamp(fraction, 0.0, 1.0)})) throw Cancelled();
 }
 
+std::string short_number(double v) {
+  char text[32];
+  std::snprintf(text, sizeof text, "%.6g", v);
+  return text;
+}
+
+std::string point_text(const std::vector<Vec3>& positions, std::size_t i) {
+  const Vec3& p = positions[i];
+  return "point " + std::to_string(i) + " at (" + short_number(p.x()) + ", " +
+         short_number(p.y()) + ", " + short_number(p.z()) + ")";
+}
+
+/// Largest coordinate magnitude an input may have: the analysis squares distances and sums them
+/// over neighbourhoods, which overflow past about 1e150 (a sphere scaled by 1e300 read as "all
+/// points coincide").
+constexpr Scalar kMaxInputCoordinate = 1e100;
+
+/// A point far outside the rest, when there is one: its index, or SIZE_MAX. Far: over a million
+/// times the points' median distance from their coordinate-wise median.
+std::size_t far_outlier(const std::vector<Vec3>& positions) {
+  const std::size_t n = positions.size();
+  Vec3 median;
+  std::vector<Scalar> values(n);
+  for (int c = 0; c < 3; ++c) {
+    for (std::size_t i = 0; i < n; ++i) values[i] = positions[i][c];
+    std::nth_element(values.begin(), values.begin() + std::ptrdiff_t(n / 2), values.end());
+    median[c] = values[n / 2];
+  }
+  std::size_t farthest = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    values[i] = (positions[i] - median).norm();
+    if (values[i] > values[farthest]) farthest = i;
+  }
+  const Scalar largest = values[farthest];
+  std::nth_element(values.begin(), values.begin() + std::ptrdiff_t(n / 2), values.end());
+  const Scalar typical = values[n / 2];
+  return typical > 0 && largest > 1e6 * typical ? farthest : SIZE_MAX;
+}
+
 /// Collinear or coincident inputs have no surface: no normal, no base triangle. Coplanar ones are
-/// fine (a flat surface).
+/// fine (a flat surface). The messages tell these apart from coordinates too large to compute
+/// with and from one point far outside the rest, which look the same to the covariance.
 void check_spans_a_surface(const std::vector<Vec3>& positions) {
+  std::size_t largest = 0;
+  for (std::size_t i = 0; i < positions.size(); ++i) {
+    if (positions[i].lpNorm<Eigen::Infinity>() >
+        positions[largest].lpNorm<Eigen::Infinity>()) {
+      largest = i;
+    }
+  }
+  if (!positions.empty() && positions[largest].lpNorm<Eigen::Infinity>() > kMaxInputCoordinate) {
+    throw InvalidInput("input: " + point_text(positions, largest) +
+                       " has coordinates too large to compute with (beyond " +
+                       short_number(kMaxInputCoordinate) +
+                       " their squared distances overflow); scale the model down");
+  }
   Vec3 mean = Vec3::Zero();
   for (const Vec3& p : positions) mean += p;
   mean /= Scalar(positions.size());
@@ -59,6 +114,12 @@ void check_spans_a_surface(const std::vector<Vec3>& positions) {
   const Vec3 lambda = eig.eigenvalues();  // ascending
   if (!(lambda(2) > 0)) throw InvalidInput("input: all points coincide");
   if (!(lambda(1) > 1e-12 * lambda(2))) {
+    if (const std::size_t far = far_outlier(positions); far != SIZE_MAX) {
+      throw InvalidInput("input: " + point_text(positions, far) +
+                         " lies far outside the rest (over a million times their median "
+                         "distance from their centre): the coordinates span too many orders of "
+                         "magnitude to find a surface; remove the outlier");
+    }
     throw InvalidInput("input: the points are collinear (they span no surface)");
   }
 }

@@ -69,12 +69,12 @@ DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
   const Scalar base_side = bounding_box(base.positions).largest_side();
   const Scalar base_rms = std::sqrt(variance * Scalar(base.size()) / total);
   int bits = plan.points.position_bits;
-  while (bits < 30 && half_step(base_side, bits) > base_rms) ++bits;
+  while (bits < kMaxQuantizationBits && half_step(base_side, bits) > base_rms) ++bits;
   out.base_bits = bits;
   // The MLS surfaces of synthesis weigh the base's normals: an angular error theta moves the
   // surface by about theta times the neighbourhood's size, so normals get about the position
   // precision too (measured: 10-bit normals tripled the error of the first detail level).
-  out.normal_bits = std::min(bits - 2, 20);
+  out.normal_bits = std::min(bits - 2, kMaxQuantizationBits);
   const Scalar base_error = half_step(base_side, bits);
   const Scalar left = std::max(variance - base_error * base_error, 0.01 * variance);
   const Scalar detail_points = total - Scalar(base.size());
@@ -215,11 +215,16 @@ grpc::Status error_status(grpc::StatusCode code, const std::string& message,
       default: info.set_reason(Info::SERVER_ERROR); break;
     }
   }
+  // A safety net under the messages that echo an input short (echoed): whatever a message
+  // quotes, the trailers stay far below the client's metadata limit.
+  constexpr std::size_t kMaxMessageBytes = 1024;
+  const std::string text = echoed(message, kMaxMessageBytes);
+  info.set_id(echoed(info.id()));
   v1::RpcStatus status;
   status.set_code(static_cast<int>(code));
-  status.set_message(message);
+  status.set_message(text);
   status.add_details()->PackFrom(info);
-  return {code, message, status.SerializeAsString()};
+  return {code, text, status.SerializeAsString()};
 }
 
 namespace {
@@ -352,7 +357,47 @@ AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& o
   return out;
 }
 
-EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
+void check_band_reach(const Model& model, const std::vector<Scalar>& factors, const char* what) {
+  const BoundingBox reference = edit_reference(model);
+  const Scalar reach =
+      kEditReachDiagonals * std::max(reference.extent().norm(), Scalar(1));
+  const Hierarchy& hierarchy = model.hierarchy();
+  for (std::size_t band = 0; band < factors.size(); ++band) {
+    const int level = int(band) + 1;
+    if (level >= model.level_count()) break;
+    const Scalar f = std::abs(factors[band]);
+    if (!std::isfinite(f)) {
+      throw InvalidInput(std::string(what) + ": the factor of band " + std::to_string(band) +
+                         " is not finite; the hierarchy is unchanged");
+    }
+    if (f <= 1) continue;  // no farther than the details as analysed
+    // The band's largest detail, scaled as synthesis scales it on the coarser level as it is.
+    const DetailLevel& details = hierarchy.details[std::size_t(level)];
+    const PointSet& coarse = model.level(level - 1);
+    Scalar largest = 0;
+    for (std::size_t i = 0; i < details.size(); ++i) {
+      const auto& t = details.triangles[i];
+      if (t[0] >= coarse.size() || t[1] >= coarse.size() || t[2] >= coarse.size()) continue;
+      const Scalar d = std::abs(Scalar(details.delta[i]) *
+                                detail_scale(coarse.positions[t[0]], coarse.positions[t[1]],
+                                             coarse.positions[t[2]], hierarchy.scaling));
+      if (std::isfinite(d)) largest = std::max(largest, d);
+    }
+    if (largest > 0 && f * largest > 4 * reach) {
+      throw InvalidInput(std::string(what) + ": factor " + short_number(factors[band]) +
+                         " of band " + std::to_string(band) + " would move points of level " +
+                         std::to_string(level) + " " + short_number(f * largest) +
+                         " from the coarser surface, farther than " +
+                         std::to_string(int(kEditReachDiagonals)) +
+                         " bounding-box diagonals from the model's centre (this band's factors "
+                         "must stay within +-" +
+                         short_number(4 * reach / largest) + "); the hierarchy is unchanged");
+    }
+  }
+}
+
+EditOutcome apply_edit(const Model& model, const v1::EditRequest& request,
+                       const EditControl& control) {
   EditOutcome out;
   const BoundingBox reference = edit_reference(model);
   // The edited level is checked before the finer levels are synthesized from it (no synthesis
@@ -428,8 +473,15 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
       std::vector<Scalar> factors = wire::band_factors(
           request.band_scaling().factors(), static_cast<std::size_t>(model.level_count() - 1));
       if (!same_factors(factors, model.synthesis_options().band_factors)) {
-        out.model = checked_model(model.with_band_factors(std::move(factors)), reference,
-                                  "the band factors");
+        check_band_reach(model, factors, "the band factors");
+        // Each level is checked as it is made, and the caller's presence between levels: a
+        // refused or abandoned scale stops there (and its caller releases the writer lock).
+        const auto check = [&](int level, const PointSet& made) {
+          check_edit_extent(made, reference, level, "the band factors");
+          if (control.level_made) control.level_made(level);
+          if (control.cancelled && control.cancelled()) throw Cancelled();
+        };
+        out.model = std::make_shared<const Model>(model.with_band_factors(std::move(factors), check));
       }
       break;
     }
@@ -439,7 +491,16 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request) {
   return out;
 }
 
-StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& request) {
+std::size_t max_chunk_data(std::size_t max_message_bytes, std::size_t id_bytes) {
+  constexpr std::size_t kMaxChunk = std::size_t(1) << 20;
+  const std::size_t framing = kChunkFramingBytes + id_bytes;
+  // Validated limits are at least 1 MiB, far above the framing; 1 KiB keeps a floor regardless.
+  if (max_message_bytes <= framing + 1024) return 1024;
+  return std::min(kMaxChunk, max_message_bytes - framing);
+}
+
+StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& request,
+                       std::size_t max_message_bytes) {
   StreamPlan plan;
   plan.start_level = checked_level(model, request.start_level(), "start level");
   plan.target_level = request.has_target_level()
@@ -468,6 +529,7 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
     std::vector<Scalar>& f = plan.synthesis.band_factors;
     f.resize(std::max(f.size(), requested.size()), Scalar(1));
     for (std::size_t i = 0; i < requested.size(); ++i) f[i] *= requested[i];
+    check_band_reach(model, f, "the requested band factors");
   }
 
   const v1::Quantization& q = request.quantization();
@@ -480,8 +542,14 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
     plan.points.position_bits = q.position_bits() != 0 ? int(q.position_bits()) : 14;
     plan.points.normal_bits = q.normal_bits() != 0 ? int(q.normal_bits()) : 10;
     plan.detail_bits = int(q.detail_bits());
-    for (int bits : {plan.points.position_bits, plan.points.normal_bits}) {
-      if (bits < 1 || bits > 30) throw InvalidInput("quantization bits must be in 1..30");
+    for (const auto& [bits, name] : {std::pair{plan.points.position_bits, "position_bits"},
+                                     std::pair{plan.points.normal_bits, "normal_bits"}}) {
+      if (bits < 1 || bits > kMaxQuantizationBits) {
+        throw InvalidInput(std::string("quantization ") + name + " " + std::to_string(bits) +
+                           " is out of range: the server's limit is 1.." +
+                           std::to_string(kMaxQuantizationBits) +
+                           " (0: the default; lossless for the stored values)");
+      }
     }
     if (plan.detail_bits < 0 || plan.detail_bits > kMaxDetailBits) {
       throw InvalidInput("detail bits must be in 0.." + std::to_string(kMaxDetailBits) +
@@ -516,34 +584,47 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
   plan.deltas = request.accept_deltas() && request.follow() &&
                 plan.mode == v1::TRANSFER_MODE_POINTS && !plan.live &&
                 (plan.points_encoding != v1::LEVEL_ENCODING_DRACO || q.lossless());
-  constexpr std::size_t kMaxChunk = std::size_t(1) << 20;
+  // 1 MiB of data plus the message's other fields passed --max-message-mb 1 (1048614 bytes).
+  const std::size_t max_chunk = max_chunk_data(max_message_bytes, request.id().size());
   plan.chunk_bytes = request.max_chunk_bytes() == 0
-                         ? kMaxChunk
-                         : std::clamp<std::size_t>(request.max_chunk_bytes(), 1024, kMaxChunk);
+                         ? max_chunk
+                         : std::clamp<std::size_t>(request.max_chunk_bytes(), 1024, max_chunk);
   return plan;
 }
 
-std::size_t estimated_stream_bytes(const Model& model, const StreamPlan& plan) {
-  std::size_t points = 0;
-  for (int l = plan.start_level; l <= plan.target_level; ++l) {
-    points = std::max(points, model.point_count(l));
-  }
-  // Payload and chunk copies (~64 bytes a point at most, lossless), a live level (48), slack.
+std::size_t stream_base_bytes(const StreamPlan& plan) {
+  // A chunk in the message and its copy in gRPC's send buffer, and the header.
+  return 2 * plan.chunk_bytes + (std::size_t(64) << 10);
+}
+
+std::size_t level_encoding_bytes(const StreamPlan& plan, std::size_t points, bool details) {
+  // The encoder's copy of the level, its quantized values and residuals, its output: 160 bytes a
+  // point at most (lossless).
   std::size_t bytes = points * 160;
-  if (plan.mode == v1::TRANSFER_MODE_DETAILS && !plan.details.lossless) {
+  const bool quantized = !plan.quantization.lossless();
+  if (!details && quantized && plan.points_encoding == v1::LEVEL_ENCODING_DRACO) {
+    // Draco's rANS frequency tables (see kMaxQuantizationBits); details mode may raise its base
+    // level's bits up to the cap.
+    const int bits = plan.mode == v1::TRANSFER_MODE_DETAILS
+                         ? kMaxQuantizationBits
+                         : std::max(plan.points.position_bits, plan.points.normal_bits);
+    bytes += std::size_t(8) << bits;
+  }
+  if (details && quantized) {
     // Symbols of up to 2^(bits + 1) after zigzag; matched steps stay near 16 bits.
     const int bits = plan.detail_bits != 0 ? plan.detail_bits : 16;
     bytes += std::size_t(16) << (bits + 1);
   }
   // Grouped details replay the client's synthesis of a level (its tuples, the level twice, the
   // kd-tree and MLS caches of its coarser level): about as much a point as an analysis.
-  if (plan.grouped_details) bytes += points * 400;
+  if (details && plan.grouped_details) bytes += points * 400;
   return bytes;
 }
 
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
                     const Emit& emit, const std::function<bool()>& cancelled,
-                    PayloadCache* cache, const Snapshot* base) {
+                    PayloadCache* cache, const Snapshot* base,
+                    MemoryBudget::Reservation* reservation) {
   const Model& model = *snapshot.model;
   const Hierarchy& hierarchy = model.hierarchy();
   const auto start = Clock::now();
@@ -608,10 +689,39 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
 
   // Payloads of the snapshot's own levels are the same bytes for every stream that asks for the
   // same encoding: encoded once, shared through the cache (encoding is deterministic).
-  const auto cached = [&](int level, std::string key,
+  //
+  // The stream's hold on the memory budget follows what it holds (a reservation of 160 bytes a
+  // point of the largest level made every happy-1m stream hold 168 MiB for 5 MB payloads): its
+  // message buffers always; a level's encoding work while it encodes (a cache miss, or a level
+  // made for this stream alone); then the payload it sends, shared with the cache or its own;
+  // and across levels what the next one is made from (`kept`: a live level, the client's level
+  // of grouped details).
+  std::size_t kept = 0;
+  const auto hold = [&](std::size_t bytes) {
+    if (reservation == nullptr) return;
+    const std::size_t want = stream_base_bytes(plan) + kept + bytes;
+    if (want > reservation->bytes()) {
+      reservation->grow(want - reservation->bytes(), "a stream of '" + id + "'");
+    } else {
+      reservation->resize(want);
+    }
+  };
+  const auto own = [&](std::size_t work, const std::function<std::string()>& encode) {
+    hold(work);
+    auto payload = std::make_shared<const std::string>(encode());
+    hold(payload->size());
+    return PayloadCache::Payload(std::move(payload));
+  };
+  const auto cached = [&](int level, std::string key, std::size_t work,
                           const std::function<std::string()>& encode) -> PayloadCache::Payload {
-    if (cache == nullptr) return std::make_shared<const std::string>(encode());
-    return cache->get({id, snapshot.version, level, std::move(key)}, encode);
+    if (cache == nullptr) return own(work, encode);
+    PayloadCache::Payload payload =
+        cache->get({id, snapshot.version, level, std::move(key)}, [&] {
+          hold(work);
+          return encode();
+        });
+    hold(payload->size());
+    return payload;
   };
 
   // Live synthesis starts from the anchor (the last level the snapshot holds as such).
@@ -651,7 +761,8 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       encoding.with_delta_tilde = plan.details.with_delta_tilde || details.has_delta_tilde();
       if (!grouped) {
         const auto encode = [&] { return wire::encode_details(details, encoding); };
-        const auto payload = cached(level, details_key(encoding), encode);
+        const auto payload = cached(level, details_key(encoding),
+                                    level_encoding_bytes(plan, details.size(), true), encode);
         if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), false, *payload,
                   ms_since(start), 0)) {
           return false;
@@ -675,17 +786,21 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
         }
         return *made;
       };
-      const auto payload = cached(level, key, [&] { return make().payload; });
+      const auto payload = cached(level, key, level_encoding_bytes(plan, details.size(), true),
+                                  [&] { return make().payload; });
       if (!send(level, v1::LEVEL_ENCODING_DETAILS, details.size(), false, *payload,
                 ms_since(start), 0)) {
         return false;
       }
       if (level < plan.target_level) {
-        const auto held = cached(level, std::string(key) + " client level", [&] {
-          return wire::encode_raw_points(make().client_level, wire::RawPrecision::kFloat64);
-        });
-        client_coarse =
-            wire::decode_raw_points(*held, details.size(), true, wire::RawPrecision::kFloat64);
+        const auto client_level = cached(
+            level, std::string(key) + " client level",
+            level_encoding_bytes(plan, details.size(), true), [&] {
+              return wire::encode_raw_points(make().client_level, wire::RawPrecision::kFloat64);
+            });
+        client_coarse = wire::decode_raw_points(*client_level, details.size(), true,
+                                                wire::RawPrecision::kFloat64);
+        kept = details.size() * 2 * sizeof(Vec3);
       }
       coarse_new_index = std::move(grouped->new_index);
       continue;
@@ -696,6 +811,8 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       points = model.level_ptr(level);
     } else {
       const auto t = Clock::now();
+      // The synthesis's working memory: the level, its kd-tree and the coarser one's MLS.
+      hold(model.point_count(level) * 160);
       std::vector<PointSet> next =
           synthesize_levels(hierarchy, level - 1, *previous, plan.synthesis, level);
       points = std::make_shared<const PointSet>(std::move(next.back()));
@@ -704,6 +821,7 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       check_edit_extent(*points, edit_reference(model), level, "the requested band factors");
     }
     previous = points;
+    if (plan.live && level > anchor) kept = points->size() * 2 * sizeof(Vec3);
     if (level < plan.start_level) continue;
     const double ready_ms = ms_since(start);
     wire::PointEncoding encoding = plan.points;
@@ -722,7 +840,7 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       // The closed loop corrects what the base's error does to the next level, but a finer base
       // leaves fewer points to correct; its normals weigh in every MLS surface built on it.
       encoding.position_bits =
-          std::min(30, spacing_bits(model, plan, level) + kGroupedBaseExtraBits);
+          std::min(kMaxQuantizationBits, spacing_bits(model, plan, level) + kGroupedBaseExtraBits);
       encoding.normal_bits =
           std::max(encoding.normal_bits, std::min(encoding.position_bits - 2, 20));
     }
@@ -745,7 +863,8 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
       const std::string key = points_key(encoding) + " e" +
                               std::to_string(int(plan.points_encoding)) + " delta from v" +
                               std::to_string(base->version);
-      const DeltaPayload delta{cached(level, key, encode_delta)};
+      const DeltaPayload delta{
+          cached(level, key, level_encoding_bytes(plan, points->size(), false), encode_delta)};
       if (!delta.is_whole()) {
         if (!send(level, plan.points_encoding, points->size(), with_normals, delta.payload(),
                   ready_ms, synthesis_ms, {base->version, delta.points()})) {
@@ -766,9 +885,9 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
     // Levels synthesized for this stream alone (live band factors) are its own.
     const std::string key =
         points_key(encoding) + " e" + std::to_string(int(plan.points_encoding));
-    const auto payload = plan.live && level > anchor
-                             ? std::make_shared<const std::string>(encode())
-                             : cached(level, key, encode);
+    const std::size_t work = level_encoding_bytes(plan, points->size(), false);
+    const auto payload =
+        plan.live && level > anchor ? own(work, encode) : cached(level, key, work, encode);
     if (!send(level, plan.points_encoding, points->size(), with_normals, *payload, ready_ms,
               synthesis_ms)) {
       return false;
@@ -778,6 +897,7 @@ bool stream_version(const std::string& id, const Snapshot& snapshot, const Strea
           plan.points_encoding == v1::LEVEL_ENCODING_DRACO
               ? wire::decode_points(*payload)
               : wire::decode_raw_points(*payload, points->size(), with_normals, raw_precision);
+      kept += points->size() * 2 * sizeof(Vec3);
     }
   }
   return true;
@@ -844,7 +964,9 @@ void list_page(const std::vector<EntryView>& views, const v1::ListRequest& reque
         ok = false;
       }
     }
-    if (!ok) throw InvalidInput("page_token '" + token + "' was not issued by this server");
+    if (!ok) {
+      throw InvalidInput("page_token '" + echoed(token) + "' was not issued by this server");
+    }
   }
   int added = 0;
   std::size_t bytes = 0;

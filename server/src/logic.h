@@ -81,7 +81,25 @@ struct EditOutcome {
 /// without request.wait_for_levels() is deferred: its finer levels are checked as they are made,
 /// and one that check_edit_extent refuses answers its readers INVALID_ARGUMENT (see EditRequest
 /// in mps.proto); otherwise every level is made and checked here.
-EditOutcome apply_edit(const Model& model, const v1::EditRequest& request);
+/// What the caller of an edit controls of its work.
+struct EditControl {
+  /// Polled between the levels a band scaling synthesizes: true (the caller has gone, its
+  /// deadline passed, the server shuts down) stops the work with mps::Cancelled.
+  std::function<bool()> cancelled;
+  /// Called after each level a band scaling synthesizes, before `cancelled` is polled (tests
+  /// pause a scale mid-way here).
+  std::function<void(int level)> level_made;
+};
+EditOutcome apply_edit(const Model& model, const v1::EditRequest& request,
+                       const EditControl& control = {});
+
+/// INVALID_ARGUMENT (mps::InvalidInput, naming `what`, the band and the factors it allows) when a
+/// band factor surely takes points out of the edit reach (kEditReachDiagonals), before anything
+/// is synthesized: a point moves f times its detail from the coarser surface, so a factor f whose
+/// |f| times the band's largest detail exceeds 4 reaches cannot keep it (band factors of 1e300
+/// ran for 17 minutes on happy-1m). Factors that pass are still checked level by level as they
+/// are made (check_edit_extent).
+void check_band_reach(const Model& model, const std::vector<Scalar>& factors, const char* what);
 
 /// A validated StreamLevels request against one Model.
 struct StreamPlan {
@@ -113,16 +131,38 @@ struct StreamPlan {
   /// number on its own (lossless Draco, RAW_FLOAT64, RAW_FLOAT32; see accept_deltas in mps.proto).
   bool deltas = false;
 };
-StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& request);
+/// `max_message_bytes` is the server's message limit (--max-message-mb): chunks are cut so that a
+/// whole message, the chunk with its other fields, fits it.
+StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& request,
+                       std::size_t max_message_bytes = SIZE_MAX);
 
-/// Memory one version's part of a stream holds while it encodes (for the memory budget): a level's
-/// payload and its chunks, a live-synthesized level, and the entropy coder's symbol tables, which
-/// grow with 2^detail_bits.
-std::size_t estimated_stream_bytes(const Model& model, const StreamPlan& plan);
+/// Room a streamed or exported message takes beside its chunk's data: the id, the version and
+/// the chunk's other fields with their tags and lengths (under 200 bytes), rounded up.
+inline constexpr std::size_t kChunkFramingBytes = 4096;
+
+/// The most data a chunk of a message may carry: 1 MiB, or less where the message limit less
+/// the framing (and the id the message repeats) is smaller.
+std::size_t max_chunk_data(std::size_t max_message_bytes, std::size_t id_bytes);
+
+/// What a stream holds beside its levels (for the memory budget): one chunk in its message and
+/// one in gRPC's send buffer, and the header.
+std::size_t stream_base_bytes(const StreamPlan& plan);
+
+/// Working memory of encoding one level of `points` points for a stream (for the memory budget),
+/// held only while the level is encoded: the encoder's copy of the level and its output, and the
+/// entropy coder's symbol tables, which grow with 2^bits (points) or 2^detail_bits (details).
+std::size_t level_encoding_bytes(const StreamPlan& plan, std::size_t points, bool details);
 
 /// Most detail_bits a stream may ask for: the entropy coder's frequency table takes 16 bytes per
 /// symbol of the range (detail_bits 30 cost 8 GiB for one stream).
 inline constexpr int kMaxDetailBits = 20;
+
+/// Most position_bits and normal_bits a stream may ask for, and the most the server gives a level
+/// itself (details mode's base level). Draco's rANS coder holds a frequency table of every
+/// prediction residual's value, about 4 bytes times 2^bits on a sparse level (bits 30 took
+/// 4.26 GB for 537 points, measured; 24: 64 MiB, 20: 4 MiB). 20 bits are a millionth of the
+/// level's box, finer than any scanner: lossless streams carry the stored doubles.
+inline constexpr int kMaxQuantizationBits = 20;
 
 /// Sends one version's part of a stream: header, then each level's chunks, coarse to fine, each
 /// level as soon as it is ready. `emit` returns false when the client is gone; `cancelled` is
@@ -134,9 +174,14 @@ inline constexpr int kMaxDetailBits = 20;
 /// each level goes as a delta against base's (LevelChunk.delta_base_version), unless more than
 /// half of its points changed.
 using Emit = std::function<bool(const v1::StreamLevelsResponse&)>;
+/// With a `reservation`, the stream's hold on the memory budget follows what it holds: its
+/// message buffers (stream_base_bytes), a level's encoding work while it encodes, then the
+/// payload it sends (its own, or shared with the cache); RESOURCE_EXHAUSTED when that does not
+/// fit.
 bool stream_version(const std::string& id, const Snapshot& snapshot, const StreamPlan& plan,
                     const Emit& emit, const std::function<bool()>& cancelled,
-                    PayloadCache* cache = nullptr, const Snapshot* base = nullptr);
+                    PayloadCache* cache = nullptr, const Snapshot* base = nullptr,
+                    MemoryBudget::Reservation* reservation = nullptr);
 
 /// One page of List: at most page_size (0: 100, capped at 1000) of `views` (in creation order)
 /// after the one the token names, and no more than fit `max_bytes` (the message limit; at least

@@ -67,7 +67,7 @@ int main(int argc, char** argv) {
   std::string tokens_path;
   bool insecure_no_auth = false;
   app.add_option("--listen", listen,
-                 "HOST:PORT to listen on; port 0 picks a free port. Without --tokens only a "
+                 "HOST:PORT to listen on (port 0..65535; 0 picks a free port). Without --tokens only a "
                  "loopback address (127.0.0.0/8, ::1, localhost) unless --insecure-no-auth")
       ->capture_default_str();
   CLI::Option* cert_option =
@@ -204,6 +204,15 @@ int main(int argc, char** argv) {
     return 2;
   }
   const std::string host = listen.substr(0, colon);
+  // Strictly: gRPC reads the port modulo 2^16 (4294967297 listened on port 1, 99999 on 34463).
+  const std::string port_text = listen.substr(colon + 1);
+  if (port_text.empty() || port_text.size() > 5 ||
+      port_text.find_first_not_of("0123456789") != std::string::npos ||
+      std::stoul(port_text) > 65535) {
+    std::cerr << "mps-server: --listen needs a port in 0..65535 after the last ':', got '"
+              << port_text.substr(0, 64) << (port_text.size() > 64 ? "...'" : "'") << "\n";
+    return 2;
+  }
 
   // Who may call: tokens, or nobody beyond this machine unless the operator says so.
   std::shared_ptr<const mps::server::TokenTable> tokens;

@@ -9,6 +9,7 @@
 #include <utility>
 
 #include "logic.h"
+#include "mps/error.h"
 
 namespace mps::server {
 
@@ -114,7 +115,7 @@ std::uint64_t oldest_kept(std::uint64_t version, std::size_t keep) {
 ServiceError version_not_held(const std::string& id, std::uint64_t version,
                               const EntryView& view) {
   return ServiceError(grpc::StatusCode::FAILED_PRECONDITION,
-                      "version " + std::to_string(version) + " of '" + id +
+                      "version " + std::to_string(version) + " of '" + echoed(id) +
                           "' is not held; the server holds versions " +
                           std::to_string(view.oldest_version) + " to " +
                           std::to_string(view.snapshot.version),
@@ -164,10 +165,32 @@ v1::HierarchyInfo summary_of(const EntryView& view) {
   return info;
 }
 
+}  // namespace
+
+void check_name_characters(std::string_view name) {
+  for (std::size_t i = 0; i < name.size(); ++i) {
+    const auto c = static_cast<unsigned char>(name[i]);
+    // C1 controls U+0080..U+009F are 0xC2 0x80..0x9F in UTF-8.
+    const bool c1 = c == 0xC2 && i + 1 < name.size() &&
+                    (static_cast<unsigned char>(name[i + 1]) & 0xE0) == 0x80;
+    if (c < 0x20 || c == 0x7F || c1) {
+      char code[8];
+      std::snprintf(code, sizeof code, "0x%02X",
+                    c1 ? unsigned(static_cast<unsigned char>(name[i + 1])) : unsigned(c));
+      throw InvalidInput(std::string("the name has a control character (") +
+                         (c1 ? "U+00" + std::string(code + 2) : std::string(code)) +
+                         ") at byte " + std::to_string(i) +
+                         "; names are printable text (no ESC, BEL, newline or tab)");
+    }
+  }
+}
+
+namespace {
+
 // The one answer for an id that is not the caller's to see, whether it was never issued, was
 // deleted, or is another tenant's.
 ServiceError not_found(const std::string& id) {
-  return ServiceError(grpc::StatusCode::NOT_FOUND, "no hierarchy with id '" + id + "'",
+  return ServiceError(grpc::StatusCode::NOT_FOUND, "no hierarchy with id '" + echoed(id) + "'",
                       error_info(v1::ErrorInfo::HIERARCHY_NOT_FOUND, id));
 }
 }  // namespace
@@ -414,6 +437,7 @@ std::string Registry::add(std::string name, PointSet input, std::string_view ten
                            std::to_string(limits_.max_name_bytes),
                        name_limit_info(limits_.max_name_bytes));
   }
+  check_name_characters(name);
   const std::size_t bytes = input_bytes(input);
   // Reserved before mutex_ is taken: with a store, making room evicts other hierarchies.
   MemoryBudget::Reservation held = budget_.reserve(

@@ -45,12 +45,27 @@ class ServiceError : public std::runtime_error {
   v1::ErrorInfo info_;
 };
 
+/// A caller's input as an error message or ErrorInfo echoes it: at most its first `keep` bytes
+/// (cut at a UTF-8 character boundary), then "..." and its length. A 3 MiB id echoed whole into
+/// the message and the ErrorInfo made 6 MiB of trailers, which the client refused as
+/// RESOURCE_EXHAUSTED instead of reading NOT_FOUND.
+inline std::string echoed(std::string_view input, std::size_t keep = 64) {
+  if (input.size() <= keep) return std::string(input);
+  std::size_t cut = keep;
+  while (cut > 0 && (static_cast<unsigned char>(input[cut]) & 0xC0) == 0x80) --cut;
+  return std::string(input.substr(0, cut)) + "... (" + std::to_string(input.size()) + " bytes)";
+}
+
+/// INVALID_ARGUMENT (mps::InvalidInput) unless `name` is free of control characters (C0, DEL
+/// and C1): a name with ESC or BEL would drive the terminal of whoever lists it.
+void check_name_characters(std::string_view name);
+
 /// ErrorInfo of a reason, with the hierarchy and its current version when they matter.
 inline v1::ErrorInfo error_info(v1::ErrorInfo::Reason reason, const std::string& id = {},
                                 std::uint64_t current_version = 0) {
   v1::ErrorInfo info;
   info.set_reason(reason);
-  info.set_id(id);
+  info.set_id(echoed(id));
   info.set_current_version(current_version);
   return info;
 }

@@ -320,12 +320,14 @@ grpc::Status MpsService::StreamLevels(grpc::ServerContext* context,
     const Emit emit = [&](const v1::StreamLevelsResponse& m) { return writer->Write(m); };
     std::optional<Snapshot> sent;  // the version this stream sent last, when it sends deltas
     for (;;) {
-      const StreamPlan plan = plan_stream(*snapshot.model, *request);
-      // Encoding memory is held for one version's part; a follower waiting holds none.
-      const MemoryBudget::Reservation encoding = registry_.budget().reserve(
-          estimated_stream_bytes(*snapshot.model, plan), "a stream of '" + request->id() + "'");
+      const StreamPlan plan =
+          plan_stream(*snapshot.model, *request, registry_.limits().max_message_bytes);
+      // Encoding memory is held for one version's part, level by level as it is made and sent
+      // (stream_version); a follower waiting holds none.
+      MemoryBudget::Reservation encoding =
+          registry_.budget().reserve(stream_base_bytes(plan), "a stream of '" + request->id() + "'");
       if (!stream_version(request->id(), snapshot, plan, emit, cancelled, &registry_.payloads(),
-                          sent ? &*sent : nullptr)) {
+                          sent ? &*sent : nullptr, &encoding)) {
         return grpc::Status(grpc::StatusCode::CANCELLED, "the stream was cancelled");
       }
       if (!request->follow()) return grpc::Status::OK;
@@ -372,7 +374,16 @@ grpc::Status MpsService::Edit(grpc::ServerContext* context, const v1::EditReques
     MemoryBudget::Reservation work = registry_.budget().reserve(
         current, "an edit of '" + request->id() + "'");
     const auto start = Clock::now();
-    EditOutcome outcome = apply_edit(*snapshot.model, *request);
+    // A scale synthesizes its levels here, holding the writer lock: it stops between levels
+    // once its caller has gone (cancelled, past its deadline) or the server shuts down.
+    EditControl control;
+    control.cancelled = [&] {
+      return (context != nullptr && context->IsCancelled()) || registry_.shutting_down();
+    };
+    if (faults_.scale_level) {
+      control.level_made = [&](int level) { faults_.scale_level(level, control.cancelled); };
+    }
+    EditOutcome outcome = apply_edit(*snapshot.model, *request, control);
     const double seconds = std::chrono::duration<double>(Clock::now() - start).count();
     // An edit that changes nothing is answered as what it is: the same version (and its
     // reservation goes back unused).
@@ -469,7 +480,8 @@ grpc::Status MpsService::ExportLevel(grpc::ServerContext* context,
         "an export of '" + request->id() + "'");
     const std::string ply = export_level(*snapshot.model, int(request->level()), request->ascii(),
                                          request->double_precision());
-    const auto chunks = wire::split_chunks(ply, std::size_t(1) << 20);
+    const auto chunks = wire::split_chunks(
+        ply, max_chunk_data(registry_.limits().max_message_bytes, request->id().size()));
     v1::ExportLevelResponse message;
     message.set_id(request->id());
     message.set_version(snapshot.version);

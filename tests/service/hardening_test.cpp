@@ -99,9 +99,10 @@ TEST_F(HostileEdits, AbsurdBandFactorsAndPositionsAreRefused) {
   v1::StreamLevelsRequest stream;
   stream.add_band_factors(1e100);
   stream.add_band_factors(1e100);
-  const StreamPlan plan = plan_stream(model, stream);
+  // Refused by the plan already, before any level is synthesized (check_band_reach).
   const Snapshot snapshot{outcome_->model, 1};
   EXPECT_EQ(status_of([&] {
+              const StreamPlan plan = plan_stream(model, stream);
               stream_version(
                   "h1", snapshot, plan, [](const v1::StreamLevelsResponse&) { return true; },
                   [] { return false; });
@@ -245,7 +246,8 @@ TEST_F(HostileEdits, DetailBitsAreCapped) {
             grpc::StatusCode::INVALID_ARGUMENT);
   stream.mutable_quantization()->set_detail_bits(std::uint32_t(kMaxDetailBits));
   const StreamPlan plan = plan_stream(*outcome_->model, stream);
-  EXPECT_LE(estimated_stream_bytes(*outcome_->model, plan), std::size_t(64) << 20);
+  EXPECT_LE(level_encoding_bytes(plan, outcome_->model->point_count(0), true),
+            std::size_t(64) << 20);
 }
 
 // --- an in-process server on loopback --------------------------------------------------------

@@ -64,8 +64,8 @@ bool build_request(const char* id, const mps_stream_options& o,
     *why = "mode must be MPS_MODE_POINTS or MPS_MODE_DETAILS";
     return false;
   }
-  if (!o.lossless && (o.position_bits < 1 || o.position_bits > 30)) {
-    *why = "position_bits must be in 1..30";
+  if (!o.lossless && (o.position_bits < 1 || o.position_bits > 20)) {
+    *why = "position_bits must be in 1..20 (the server's limit)";
     return false;
   }
   if (o.target_level < -1) {

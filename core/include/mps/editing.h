@@ -91,8 +91,10 @@ class Model {
   void finish() const;
   /// A new model with these committed band factors; the levels above the anchor are
   /// re-synthesized from the first whose band factor changed (factors of bands below the anchor
-  /// have no effect until it moves down).
-  Model with_band_factors(std::vector<Scalar> factors) const;
+  /// have no effect until it moves down). `check`, when given, sees each re-synthesized level
+  /// as it is made, before the next one: what it throws (a level out of reach, a caller gone)
+  /// stops the synthesis and propagates.
+  Model with_band_factors(std::vector<Scalar> factors, const LevelCheck& check = {}) const;
 
   /// How each level of this model was made from the model it was derived from (every level
   /// kGiven or kFull for a model built from a hierarchy), index = level. Waits for a deferred
@@ -112,7 +114,7 @@ class Model {
   std::size_t level_index_bytes(int level) const;
   /// Levels anchor_level_ + 1 .. finest synthesized in full from levels_[from - 1] on, from = the
   /// first of them (levels_ holds from levels).
-  void synthesize_from(int from);
+  void synthesize_from(int from, const LevelCheck& check = {});
   std::shared_ptr<const Hierarchy> hierarchy_;
   SynthesisOptions synthesis_;
   int anchor_level_ = 0;
