@@ -392,7 +392,8 @@ int run_upload(const GlobalOptions& g, const UploadOptions& o) {
   v1::UploadRequest message;
   *message.mutable_header() = header;
   bool ok = writer->Write(message);
-  for (const std::string_view chunk : wire::split_chunks(payload, std::size_t(1) << 20)) {
+  // 1 MiB less room for the framing: the message fits the smallest --max-message-mb (1).
+  for (const std::string_view chunk : wire::split_chunks(payload, (std::size_t(1) << 20) - 4096)) {
     if (!ok) break;
     message.set_chunk(chunk.data(), chunk.size());
     ok = writer->Write(message);

@@ -111,3 +111,11 @@ target_compile_definitions(load_smoke_test PRIVATE
   MPS_LOAD_BIN="$<TARGET_FILE:mps-load>"
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 23: limits that did not hold (quantization bits, band factors, stream reservations and
+# chunks under --max-message-mb, the listen port, echoed inputs, messages, names).
+mps_service_test(limits_test mps_server_lib mps_wire mps_client_lib)
+add_dependencies(limits_test mps mps-server)
+target_compile_definitions(limits_test PRIVATE
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")

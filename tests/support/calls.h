@@ -49,7 +49,8 @@ class Calls {
     message.mutable_header()->set_name(name);
     message.mutable_header()->set_total_bytes(payload.size());
     bool ok = writer->Write(message);
-    for (const std::string_view chunk : wire::split_chunks(payload, std::size_t(1) << 20)) {
+    for (const std::string_view chunk :
+         wire::split_chunks(payload, (std::size_t(1) << 20) - 4096)) {
       if (!ok) break;
       message.set_chunk(chunk.data(), chunk.size());
       ok = writer->Write(message);

@@ -18,8 +18,9 @@ import numpy as np
 
 from ._pb import health_pb2, health_pb2_grpc, mps_pb2, mps_pb2_grpc
 
-#: Upload slice size: well under the server's message limit (--max-message-mb, default 4 MiB).
-UPLOAD_CHUNK_BYTES = 1 << 20
+#: Upload slice size: under the server's smallest message limit (--max-message-mb 1) with the
+#: message's framing.
+UPLOAD_CHUNK_BYTES = (1 << 20) - 4096
 
 #: The call metadata naming the hierarchy a call is about (for routing to its replica).
 HIERARCHY_HEADER = "mps-hierarchy"
