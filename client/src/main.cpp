@@ -100,7 +100,7 @@ int main(int argc, char** argv) {
     auto* lossless = c->add_flag("--lossless", t.lossless,
                                  "exact values (float64 on the wire; .drc files are float32, "
                                  "which Debian's draco_decoder turns into PLY)");
-    c->add_option("--bits", t.bits, "position quantization bits")
+    c->add_option("--bits", t.bits, "position quantization bits (the server's limit is 20)")
         ->capture_default_str()
         ->check(CLI::Range(1, 30))
         ->excludes(lossless);

@@ -42,8 +42,6 @@ grpc::Status status_of(const std::function<void()>& f) {
 
 const AnalysisOutcome& model_50() { return test::analysed_height_field(50).outcome; }
 
-bool emit_all(const v1::StreamLevelsResponse&) { return true; }
-
 // The peak resident memory of a process, in bytes (VmHWM).
 std::size_t peak_rss(pid_t pid) {
   std::ifstream in("/proc/" + std::to_string(pid) + "/status");
@@ -332,7 +330,9 @@ TEST(MessageLimit, TheServerWithOneMiBStreamsALevelOverOneMiB) {
     }
     const grpc::Status s = reader->Finish();
     EXPECT_TRUE(s.ok()) << (details ? "details: " : "points: ") << s.error_message();
-    if (!details) EXPECT_GT(largest_payload, std::size_t(1) << 20);
+    if (!details) {
+      EXPECT_GT(largest_payload, std::size_t(1) << 20);
+    }
   }
 }
 
@@ -340,7 +340,7 @@ TEST(MessageLimit, TheServerWithOneMiBStreamsALevelOverOneMiB) {
 
 TEST(ListenPort, OutOfRangePortsExitTwoWithAReason) {
   const auto dir = test::scratch_dir("limits-listen");
-  for (const std::string address :
+  for (const char* address :
        {"127.0.0.1:4294967297", "127.0.0.1:99999", "127.0.0.1:65536", "127.0.0.1:", "127.0.0.1:-1",
         "127.0.0.1:12ab"}) {
     test::Child server({MPS_SERVER_BIN, "--listen", address}, (dir / "out").string(),
@@ -433,7 +433,7 @@ TEST(Messages, AFarOutlierHugeCoordinatesAndAHugeTransformSayWhatTheyAre) {
 
 TEST(Names, ControlCharactersAreRefused) {
   Registry registry(Limits{});
-  for (const std::string name : {std::string("a\x1b[31mred"), std::string("bell\a"),
+  for (const std::string& name : {std::string("a\x1b[31mred"), std::string("bell\a"),
                                  std::string("two\nlines"), std::string("c1 \xC2\x9B" "31m"),
                                  std::string("del\x7F")}) {
     const grpc::Status s = status_of([&] { registry.add(name, test::sphere(100)); });
