@@ -13,6 +13,8 @@
 // The names in use, and the test that arms each:
 //   stream.sent-level-L   after a stream wrote level L of a version (cluster_test: a replica
 //                         killed mid-stream)
+//   edit.scaled-level-L   after a band scaling (Edit) synthesized level L, before it checks
+//                         whether its caller has gone (limits_test: a cancelled scale)
 namespace mps::server::fault {
 namespace {
 

@@ -10,6 +10,7 @@
 #include <string>
 #include <thread>
 
+#include "fault_points.h"
 #include "logic.h"
 #include "mps/wire/codec.h"
 #include "mps/error.h"
@@ -380,8 +381,10 @@ grpc::Status MpsService::Edit(grpc::ServerContext* context, const v1::EditReques
     control.cancelled = [&] {
       return (context != nullptr && context->IsCancelled()) || registry_.shutting_down();
     };
-    if (faults_.scale_level) {
-      control.level_made = [&](int level) { faults_.scale_level(level, control.cancelled); };
+    if (fault::any_armed()) {
+      control.level_made = [&](int level) {
+        fault::hit("edit.scaled-level-" + std::to_string(level), control.cancelled);
+      };
     }
     EditOutcome outcome = apply_edit(*snapshot.model, *request, control);
     const double seconds = std::chrono::duration<double>(Clock::now() - start).count();

@@ -11,7 +11,6 @@
 
 #include <chrono>
 #include <condition_variable>
-#include <functional>
 #include <mutex>
 
 #include "auth.h"
@@ -35,14 +34,6 @@ class MpsService final : public v1::Mps::Service {
   /// that answered before them. False if some still run: the caller must then not destroy the
   /// registry (exit the process instead).
   bool wait_for_analyses(std::chrono::steady_clock::time_point deadline);
-
-  /// Named points where tests make a case happen on purpose (set before serving).
-  struct FaultPoints {
-    /// Called by Edit after each level a band scaling synthesizes, with the call's own
-    /// cancellation poll: a test pauses the scale mid-way until its client has cancelled.
-    std::function<void(int level, const std::function<bool()>& cancelled)> scale_level;
-  };
-  void set_fault_points(FaultPoints points) { faults_ = std::move(points); }
 
   grpc::Status Upload(grpc::ServerContext* context,
                       grpc::ServerReader<v1::UploadRequest>* reader,
@@ -79,7 +70,6 @@ class MpsService final : public v1::Mps::Service {
   Registry& registry_;
   Access access_;
   CallWatchdog watchdog_;
-  FaultPoints faults_;
   // Analyses run on threads of their own, so that their calls answer a cancellation or a
   // shutdown at once whatever the core is doing; counted here for wait_for_analyses.
   std::mutex analyses_mutex_;

@@ -7,7 +7,6 @@
 #include <gtest/gtest.h>
 #include <sqlite3.h>
 
-#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <fstream>
@@ -18,6 +17,7 @@
 #include "analysed.h"
 #include "calls.h"
 #include "commands.h"
+#include "fault_points.h"
 #include "harness.h"
 #include "logic.h"
 #include "mps/error.h"
@@ -155,29 +155,16 @@ TEST(BandFactors, HugeFactorsAreRefusedBeforeSynthesisAndTheNextEditWorks) {
 }
 
 // A scale whose caller has gone stops between levels and installs nothing; the writer lock is
-// free for the next edit. The scale pauses at a fault point until the server sees the client's
-// cancellation, so the case happens whatever the machine's speed.
+// free for the next edit. The scale holds at a fault point after its first level until the
+// server sees the client's cancellation, so the case happens whatever the machine's speed.
 TEST(BandFactors, ACancelledScaleStopsAndReleasesTheWriterLock) {
   Registry registry(Limits{});
   MpsService service(registry);
-  std::promise<void> paused;
-  std::atomic<bool> pause_once{true};
-  std::atomic<bool> saw_cancel{false};
-  MpsService::FaultPoints faults;
-  faults.scale_level = [&](int, const std::function<bool()>& cancelled) {
-    if (!pause_once.exchange(false)) return;
-    paused.set_value();
-    const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(30);
-    while (!cancelled() && std::chrono::steady_clock::now() < until) {
-      std::this_thread::sleep_for(std::chrono::milliseconds(5));
-    }
-    saw_cancel = cancelled();
-  };
-  service.set_fault_points(std::move(faults));
   const test::AnalysedModel& shared = test::analysed_height_field(50);
   const std::string id = registry.add("scaled", shared.input);
   registry.install(id, 0, shared.outcome.model);
   const std::uint64_t before = registry.snapshot(id).version;
+  const std::size_t idle = registry.budget().used();
 
   grpc::ServerBuilder builder;
   int port = 0;
@@ -195,18 +182,26 @@ TEST(BandFactors, ACancelledScaleStopsAndReleasesTheWriterLock) {
     v1::EditResponse response;
     return stub->Edit(&context, request, &response);
   };
+  fault::arm("edit.scaled-level-1=hold");
   grpc::ClientContext first;
   std::future<grpc::Status> cancelled = std::async(std::launch::async, [&] {
     return scale(2, first);
   });
-  ASSERT_EQ(paused.get_future().wait_for(std::chrono::seconds(60)), std::future_status::ready);
+  // The edit is under way once it has reserved its next version and working memory (it does so
+  // holding the writer lock, just before it synthesizes); it then holds until cancelled.
+  const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+  while (registry.budget().used() < idle + 2 * model_bytes(*shared.outcome.model) &&
+         std::chrono::steady_clock::now() < until) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(2));
+  }
+  ASSERT_GE(registry.budget().used(), idle + 2 * model_bytes(*shared.outcome.model));
   first.TryCancel();
   EXPECT_EQ(cancelled.get().error_code(), grpc::StatusCode::CANCELLED);
+  fault::arm("");
 
   grpc::ClientContext second;
   const grpc::Status next = scale(1.5, second);
   EXPECT_TRUE(next.ok()) << next.error_code() << " " << next.error_message();
-  EXPECT_TRUE(saw_cancel.load());
   // Only the second scale made a version.
   EXPECT_EQ(registry.snapshot(id).version, before + 1);
   registry.shutdown();
