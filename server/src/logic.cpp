@@ -481,7 +481,8 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request,
           if (control.level_made) control.level_made(level);
           if (control.cancelled && control.cancelled()) throw Cancelled();
         };
-        out.model = std::make_shared<const Model>(model.with_band_factors(std::move(factors), check));
+        out.model =
+            std::make_shared<const Model>(model.with_band_factors(std::move(factors), check));
       }
       break;
     }

@@ -67,8 +67,8 @@ int main(int argc, char** argv) {
   std::string tokens_path;
   bool insecure_no_auth = false;
   app.add_option("--listen", listen,
-                 "HOST:PORT to listen on (port 0..65535; 0 picks a free port). Without --tokens only a "
-                 "loopback address (127.0.0.0/8, ::1, localhost) unless --insecure-no-auth")
+                 "HOST:PORT to listen on (port 0..65535; 0 picks a free port). Without --tokens "
+                 "only a loopback address (127.0.0.0/8, ::1, localhost) unless --insecure-no-auth")
       ->capture_default_str();
   CLI::Option* cert_option =
       app.add_option("--tls-cert", tls.cert,

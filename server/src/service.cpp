@@ -325,8 +325,8 @@ grpc::Status MpsService::StreamLevels(grpc::ServerContext* context,
           plan_stream(*snapshot.model, *request, registry_.limits().max_message_bytes);
       // Encoding memory is held for one version's part, level by level as it is made and sent
       // (stream_version); a follower waiting holds none.
-      MemoryBudget::Reservation encoding =
-          registry_.budget().reserve(stream_base_bytes(plan), "a stream of '" + request->id() + "'");
+      MemoryBudget::Reservation encoding = registry_.budget().reserve(
+          stream_base_bytes(plan), "a stream of '" + request->id() + "'");
       if (!stream_version(request->id(), snapshot, plan, emit, cancelled, &registry_.payloads(),
                           sent ? &*sent : nullptr, &encoding)) {
         return grpc::Status(grpc::StatusCode::CANCELLED, "the stream was cancelled");

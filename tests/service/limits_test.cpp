@@ -120,7 +120,8 @@ TEST(QuantizationBits, TheServerAnswersThirtyBitsAtOnceAndItsMemoryStaysBounded)
     const grpc::Status s = stream(p, n);
     EXPECT_EQ(s.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << s.error_message();
   }
-  EXPECT_TRUE(stream(std::uint32_t(kMaxQuantizationBits), std::uint32_t(kMaxQuantizationBits)).ok());
+  const auto cap = std::uint32_t(kMaxQuantizationBits);
+  EXPECT_TRUE(stream(cap, cap).ok());
   const std::size_t after = peak_rss(server.process().pid());
   std::cerr << "server peak RSS " << (before >> 20) << " MiB before, " << (after >> 20)
             << " MiB after\n";
