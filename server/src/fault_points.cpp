@@ -27,6 +27,8 @@
 //   payload.waiting       a stream about to wait for (or make) a cached payload (count it)
 //   payload.encoding      the one stream encoding a cached payload, holding its slot: others
 //                         wait (service_logic_test: concurrent first demands encode once)
+//   edit.scaled-level-L   after a band scaling (Edit) synthesized level L, before it checks
+//                         whether its caller has gone (limits_test: a cancelled scale)
 namespace mps::server::fault {
 namespace {
 
