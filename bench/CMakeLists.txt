@@ -34,7 +34,7 @@ else()
 endif()
 # core/src for parallel.h (ScopedThreads): the baseline runs its loops like the core's.
 target_include_directories(mps-bench PRIVATE ${CMAKE_CURRENT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/core/src)
-target_link_libraries(mps-bench PRIVATE mps_core OpenMP::OpenMP_CXX Threads::Threads)
+target_link_libraries(mps-bench PRIVATE mps_core mps_huge_pages OpenMP::OpenMP_CXX Threads::Threads)
 
 # The results file names the compiler and the flags it was built with, and the commit configured
 # (the program prefers `git rev-parse HEAD` at run time, which cannot go stale).

@@ -29,7 +29,7 @@
 #include "knn_internal.h"
 #include "mps/error.h"
 #include "mps/hierarchy.h"
-#include "mps/huge_pages.h"
+#include "huge_pages.h"
 #include "mps/io.h"
 #include "mps/knn.h"
 #include "mps/normals.h"
@@ -822,7 +822,7 @@ void write_markdown_file(const std::string& path, const std::string& generated) 
 }  // namespace
 
 int main(int argc, char** argv) {
-  // As mps-server does: malloc on transparent huge pages (see mps/huge_pages.h). The scaling
+  // As mps-server does: malloc on transparent huge pages (see core/process/huge_pages.h). The scaling
   // children inherit the setting.
   const bool huge_pages = mps::use_malloc_huge_pages(argv);
   if (argc == 5 && std::string(argv[1]) == "--child-scaling") {
@@ -1019,7 +1019,7 @@ int main(int argc, char** argv) {
   {
     const char* wait_policy = std::getenv("OMP_WAIT_POLICY");
     md << "| OMP_WAIT_POLICY | " << (wait_policy != nullptr ? wait_policy : "unset") << " |\n";
-    md << "| malloc on transparent huge pages (mps/huge_pages.h) | "
+    md << "| malloc on transparent huge pages (core/process/huge_pages.h) | "
        << (huge_pages ? "yes" : "no") << " |\n\n";
   }
 

@@ -29,7 +29,6 @@ add_library(mps_core
   src/incremental.cpp
   src/stats.cpp
   src/check.cpp
-  src/huge_pages.cpp
 )
 target_include_directories(mps_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                     PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
@@ -52,3 +51,8 @@ if(MPS_HAVE_LIBMVEC)
 endif()
 # Draco's exported include dir.
 target_compile_features(mps_core PUBLIC cxx_std_20)
+
+# mps_huge_pages: malloc on transparent huge pages for the executables that run analyses
+# (process/huge_pages.h); a setting of the process, so not in mps_core's API.
+add_library(mps_huge_pages STATIC process/huge_pages.cpp)
+target_include_directories(mps_huge_pages PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/process)

@@ -19,6 +19,6 @@ target_link_libraries(mps_server_lib PUBLIC mps_wire mps_proto mps_core gRPC::gr
                                      PRIVATE PostgreSQL::PostgreSQL)
 
 add_executable(mps-server src/main.cpp)
-target_link_libraries(mps-server PRIVATE mps_server_lib gRPC::grpc++_reflection CLI11::CLI11
+target_link_libraries(mps-server PRIVATE mps_server_lib mps_huge_pages gRPC::grpc++_reflection CLI11::CLI11
                                          Threads::Threads)
 install(TARGETS mps-server RUNTIME DESTINATION bin)

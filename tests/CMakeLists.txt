@@ -35,7 +35,7 @@ mps_core_test(incremental_test)
 mps_core_test(check_test)
 # Its own main: run with --probe, the binary is the process that use_malloc_huge_pages re-executes.
 add_executable(huge_pages_test core/huge_pages_test.cpp)
-target_link_libraries(huge_pages_test PRIVATE mps_core GTest::gtest)
+target_link_libraries(huge_pages_test PRIVATE mps_huge_pages GTest::gtest)
 gtest_discover_tests(huge_pages_test DISCOVERY_TIMEOUT 60 PROPERTIES LABELS core)
 add_dependencies(core_tests huge_pages_test)
 

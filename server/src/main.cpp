@@ -31,7 +31,7 @@
 #include <thread>
 
 #include "auth.h"
-#include "mps/huge_pages.h"
+#include "huge_pages.h"
 #include "footprint.h"
 #include "registry.h"
 #include "service.h"
@@ -40,7 +40,7 @@
 
 int main(int argc, char** argv) {
   // Analyses touch hundreds of MiB of fresh memory; on huge pages that costs a small fraction of
-  // the page faults (see mps/huge_pages.h). Re-executes once, before any thread exists.
+  // the page faults (see core/process/huge_pages.h). Re-executes once, before any thread exists.
   mps::use_malloc_huge_pages(argv);
   mps::server::limit_malloc_arenas();
   CLI::App app{"mps-server: multiresolution point-set surfaces over gRPC"};

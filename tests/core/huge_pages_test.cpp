@@ -9,7 +9,7 @@
 #include <cstring>
 #include <string>
 
-#include "mps/huge_pages.h"
+#include "huge_pages.h"
 
 namespace {
 

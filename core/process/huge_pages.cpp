@@ -1,4 +1,4 @@
-#include "mps/huge_pages.h"
+#include "huge_pages.h"
 
 #include <unistd.h>
 

@@ -1,10 +1,10 @@
 #pragma once
-// Transparent huge pages for glibc's malloc, for the executables that run analyses.
+// Transparent huge pages for glibc's malloc, for the executables that run analyses (mps-server,
+// mps-bench): a process setting, not part of mps_core's algorithms (target mps_huge_pages).
 //
-// Why: a first touch of fresh memory costs a page fault per 4 KiB page, and on virtual machines a
-// fault is dear (about 14 us on the 2-core VM of bench/RESULTS.md, so 36 MiB of new vector cost
-// 130 ms against 8 ms with 2 MiB pages). An analysis of happy-1m touches about 400 MiB of fresh
-// memory (~100k faults) as its levels, kd-trees and clustering rounds come and go. glibc 2.35+
+// Why: a first touch of fresh memory costs a page fault per 4 KiB page, dear on virtual machines
+// (bench/RESULTS.md has the figures), and an analysis touches hundreds of MiB of fresh memory as
+// its levels, kd-trees and clustering rounds come and go. glibc 2.35+
 // makes malloc advise the kernel to back its heaps with huge pages (madvise(MADV_HUGEPAGE), which
 // works where /sys/kernel/mm/transparent_hugepage/enabled is "madvise" or "always") when the
 // tunable glibc.malloc.hugetlb=1 is set; tunables are read from the environment at exec only.
