@@ -188,16 +188,18 @@ TEST(BandFactors, ACancelledScaleStopsAndReleasesTheWriterLock) {
   std::future<grpc::Status> cancelled = std::async(std::launch::async, [&] {
     return scale(2, first);
   });
-  // The edit is under way once it has reserved its next version and working memory (it does so
-  // holding the writer lock, just before it synthesizes); it then holds until cancelled.
-  const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(60);
-  while (registry.budget().used() < idle + 2 * model_bytes(*shared.outcome.model) &&
-         std::chrono::steady_clock::now() < until) {
-    std::this_thread::sleep_for(std::chrono::milliseconds(2));
-  }
-  ASSERT_GE(registry.budget().used(), idle + 2 * model_bytes(*shared.outcome.model));
+  // The edit is under way, holding the writer lock, once it reaches the point.
+  ASSERT_TRUE(fault::wait_for_hits("edit.scaled-level-1", 1, std::chrono::seconds(60)));
   first.TryCancel();
   EXPECT_EQ(cancelled.get().error_code(), grpc::StatusCode::CANCELLED);
+  // The client's status comes at once; the hold ends when the server has seen the cancellation
+  // (disarming now would release it before the server knows, and the scale would go on). Its
+  // reservations go back when its handler returns.
+  const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+  while (registry.budget().used() > idle && std::chrono::steady_clock::now() < until) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(2));
+  }
+  ASSERT_LE(registry.budget().used(), idle) << "the cancelled scale did not return";
   fault::arm("");
 
   grpc::ClientContext second;
