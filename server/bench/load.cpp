@@ -270,6 +270,13 @@ StartedServer start_server(const LoadOptions& o) {
   argv.push_back("--memory-budget-mb");
   argv.push_back(std::to_string(o.memory_budget_mb));
   argv.insert(argv.end(), o.server_args.begin(), o.server_args.end());
+  // A throwaway server: in memory unless the arguments name a store.
+  if (std::none_of(o.server_args.begin(), o.server_args.end(), [](const std::string& a) {
+        return a.rfind("--store", 0) == 0 || a.rfind("--data-dir", 0) == 0;
+      })) {
+    argv.push_back("--store");
+    argv.push_back("memory");
+  }
   int pipe_fds[2];
   if (pipe(pipe_fds) != 0) throw std::runtime_error("pipe failed");
   posix_spawn_file_actions_t actions;

@@ -288,6 +288,10 @@ grpc::Status to_status(std::exception_ptr error) {
     return error_status(grpc::StatusCode::INVALID_ARGUMENT, e.what());
   } catch (const std::bad_alloc&) {
     return error_status(grpc::StatusCode::RESOURCE_EXHAUSTED, "the server ran out of memory");
+  } catch (const StoreCorrupt& e) {
+    // A damaged database: no retry helps; the message names the file and what to do.
+    return error_status(grpc::StatusCode::DATA_LOSS, e.what(),
+                        error_info(v1::ErrorInfo::SERVER_ERROR));
   } catch (const StoreUnavailable& e) {
     // A lost store connection is transient: the change did not happen, and a retry may succeed.
     return error_status(grpc::StatusCode::UNAVAILABLE, e.what(),

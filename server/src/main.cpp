@@ -35,6 +35,7 @@
 #include "footprint.h"
 #include "registry.h"
 #include "service.h"
+#include "data_dir.h"
 #include "store.h"
 #include "tls.h"
 
@@ -97,12 +98,20 @@ int main(int argc, char** argv) {
                "without --tokens, listen on a non-loopback address all the same: anyone who "
                "reaches it may read, change and delete every hierarchy")
       ->excludes(tokens_option);
-  app.add_option("--store", store_url,
-                 "sqlite:PATH keeps every hierarchy (input, analysis, each edit's version) in an "
-                 "SQLite database, written before each change is acknowledged, read back after "
-                 "a restart; postgresql://USER@HOST:PORT/DB keeps them in PostgreSQL, shared by "
-                 "every replica given the same URL (any replica serves any hierarchy); without "
-                 "it, nothing survives a restart");
+  std::string data_dir;
+  CLI::Option* store_option = app.add_option(
+      "--store", store_url,
+      "where hierarchies are kept (input, analysis, each edit's version), written before each "
+      "change is acknowledged and read back after a restart: sqlite:PATH an SQLite database; "
+      "postgresql://USER@HOST:PORT/DB PostgreSQL, shared by every replica given the same URL "
+      "(any replica serves any hierarchy); memory nowhere (nothing survives a restart, nothing "
+      "is written). Default: SQLite in --data-dir");
+  app.add_option("--data-dir", data_dir,
+                 "the folder of the default store (DIR/mps.db, created with mode 0700; one "
+                 "server at a time, guarded by DIR/mps.lock). Default: $MPS_DATA_DIR, else "
+                 "${XDG_DATA_HOME:-$HOME/.local/share}/mps")
+      ->type_name("DIR")
+      ->excludes(store_option);
   app.add_option("--max-upload-points", limits.max_upload_points, "most points per upload")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(16), std::size_t(1) << 32));
@@ -149,13 +158,25 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(1000)));
   app.add_option("--upload-idle-timeout", upload_idle_s,
-                 "seconds an upload may send nothing before it is cancelled")
+                 "seconds an upload may send nothing, while its payload arrives, before it is cancelled "
+                 "(the server's decoding and storing after the last chunk is not timed)")
       ->capture_default_str()
       ->check(CLI::Range(0.01, 86400.0));
   app.add_option("--upload-timeout", upload_timeout_s,
-                 "seconds an upload may take in all before it is cancelled")
+                 "seconds an upload's payload may take to arrive in all before it is cancelled")
       ->capture_default_str()
       ->check(CLI::Range(0.01, 86400.0));
+  std::size_t upload_min_rate_kb = limits.upload_min_rate >> 10;
+  app.add_option("--upload-min-rate-kb", upload_min_rate_kb,
+                 "KiB a second an upload must send at least, averaged over each period of "
+                 "--upload-idle-timeout while its payload arrives (0: no minimum)")
+      ->capture_default_str()
+      ->check(CLI::Range(std::size_t(0), std::size_t(1) << 20));
+  app.add_option("--max-tenant-uploads", limits.max_tenant_uploads,
+                 "most uploads in flight at once, per tenant with --tokens (each holds a thread "
+                 "while it arrives); beyond, RESOURCE_EXHAUSTED")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1 << 16));
   app.add_option("--max-threads", max_threads,
                  "most threads serving calls; calls beyond answer RESOURCE_EXHAUSTED")
       ->capture_default_str()
@@ -184,6 +205,7 @@ int main(int argc, char** argv) {
   limits.max_message_bytes = max_message_mb << 20;
   limits.upload_idle_timeout = std::chrono::milliseconds(std::llround(upload_idle_s * 1000));
   limits.upload_timeout = std::chrono::milliseconds(std::llround(upload_timeout_s * 1000));
+  limits.upload_min_rate = upload_min_rate_kb << 10;
   try {
     mps::server::validate(limits);
   } catch (const std::invalid_argument& e) {
@@ -240,8 +262,21 @@ int main(int argc, char** argv) {
     }
   }
 
+  // The store: the data directory's SQLite file unless --store says otherwise.
+  std::unique_ptr<mps::server::DataDir> data_dir_lock;
+  if (store_url.empty()) {
+    try {
+      if (data_dir.empty()) data_dir = mps::server::default_data_dir();
+      data_dir_lock = std::make_unique<mps::server::DataDir>(data_dir);
+    } catch (const std::exception& e) {
+      std::cerr << "mps-server: " << e.what() << "\n";
+      return 2;
+    }
+    store_url = "sqlite:" + data_dir_lock->store_path();
+    std::cerr << "mps-server: keeping hierarchies in " << data_dir_lock->store_path() << "\n";
+  }
   std::unique_ptr<mps::server::Store> store;
-  if (!store_url.empty()) {
+  if (store_url != "memory") {
     try {
       store = mps::server::open_store(store_url);
     } catch (const std::exception& e) {
@@ -249,8 +284,8 @@ int main(int argc, char** argv) {
       return 2;
     }
   } else {
-    std::cerr << "mps-server: no --store: hierarchies are held in memory only, and nothing will "
-                 "survive a restart\n";
+    std::cerr << "mps-server: --store memory: hierarchies are held in memory only, and nothing "
+                 "will survive a restart\n";
   }
   std::unique_ptr<mps::server::Registry> registry_holder;
   try {

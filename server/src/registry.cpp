@@ -36,6 +36,7 @@ void validate(const Limits& limits) {
   if (limits.upload_idle_timeout.count() <= 0 || limits.upload_timeout.count() <= 0) {
     fail("upload timeouts must be positive");
   }
+  if (limits.max_tenant_uploads < 1) fail("the upload limit per tenant must be at least 1");
   if (limits.keep_versions < 1 || limits.keep_versions > 1000) {
     fail("the versions kept must be in 1..1000");
   }
@@ -251,6 +252,12 @@ void Registry::load(Entry& entry) const {
   entry.last_used = ++use_clock_;
   if (entry.loaded) return;
   // Under the registry's lock: simple, and a first read costs one decode and one synthesis.
+  // Records found damaged are remembered: List shows why (EntryView::damage) from then on.
+  const auto lost = [&](const std::exception& e) {
+    ServiceError error = unreadable(entry.view.id, e);
+    entry.view.damage = error.what();
+    return error;
+  };
   try {
     if (!entry.view.input) {
       auto input = std::make_shared<const PointSet>(store_->load_input(entry.view.id));
@@ -258,14 +265,15 @@ void Registry::load(Entry& entry) const {
       entry.input_bytes = budget_.adopt(input_bytes(*input));
     }
   } catch (const std::exception& e) {
-    throw unreadable(entry.view.id, e);
+    throw lost(e);
   }
   std::optional<StoredVersion> latest;
   try {
     latest = store_->load_version(entry.view.id, 0, entry.known.model ? &entry.known : nullptr);
   } catch (const std::exception& e) {
-    throw unreadable(entry.view.id, e);
+    throw lost(e);
   }
+  entry.view.damage.clear();
   entry.known = {};
   entry.view.held_bytes = entry.input_bytes.bytes();
   if (latest) {

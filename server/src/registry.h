@@ -96,10 +96,15 @@ struct Limits {
   std::size_t max_message_bytes = std::size_t(4) << 20;
   /// Longest hierarchy name, bytes.
   std::size_t max_name_bytes = 256;
-  /// An upload that receives nothing for this long, or is not complete after upload_timeout, is
-  /// cancelled and its memory released.
+  /// While its payload arrives (header to last chunk), an upload that receives nothing for
+  /// upload_idle_timeout, less than upload_min_rate bytes a second averaged over each period of
+  /// upload_idle_timeout, or is not complete after upload_timeout, is cancelled and its memory
+  /// released. Once the last chunk is in, none of them applies (the server decodes and stores).
   std::chrono::milliseconds upload_idle_timeout{10'000};
   std::chrono::milliseconds upload_timeout{600'000};
+  std::size_t upload_min_rate = std::size_t(16) << 10;  ///< bytes a second; 0: none
+  /// Most uploads of one tenant in flight at once (each holds a thread while it arrives).
+  int max_tenant_uploads = 4;
   /// Versions of each hierarchy held for reading and revert: the newest keep_versions (in the
   /// store with --store, in memory as each version's own levels otherwise).
   std::size_t keep_versions = 8;
@@ -209,8 +214,9 @@ struct EntryView {
   std::shared_ptr<const v1::HierarchyInfo> summary;
   /// What the hierarchy's records take: the quota's count (Limits::max_tenant_bytes).
   std::uint64_t stored_bytes = 0;
-  /// Set by list() for a hierarchy it cannot show in full: why (its records cannot be read, or
-  /// its stored name is over the name limit). Every other hierarchy is listed as before.
+  /// Set for a hierarchy List cannot show in full, or whose records a read found damaged (it then
+  /// answers DATA_LOSS): why (its records cannot be read, or its stored name is over the name
+  /// limit). Every other hierarchy is listed as before.
   std::string damage;
 };
 
@@ -234,6 +240,8 @@ class Registry {
   Registry& operator=(const Registry&) = delete;
 
   const Limits& limits() const { return limits_; }
+  /// Whether changes are written to a store (which then holds copies while it writes).
+  bool has_store() const { return store_ != nullptr; }
 
   /// Encoded payloads of the current versions, shared by every stream. It holds at most what the
   /// memory budget leaves beside its reservations (budget().used()), and gives way to them: an

@@ -4,11 +4,15 @@
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
+#include <cstdlib>
+#include <cstring>
+#include <iostream>
 #include <memory>
 #include <mutex>
 #include <optional>
 #include <string>
 #include <thread>
+#include <utility>
 
 #include "logic.h"
 #include "mps/wire/codec.h"
@@ -49,21 +53,116 @@ Caller MpsService::admit(const grpc::ServerContext* context, std::string_view me
   return caller;
 }
 
+namespace {
+
+// Bytes decoding a payload of `payload` bytes may hold beside it, at its peak: the decoder's own
+// copy of the points (Draco's point cloud, as large as a raw payload) and the PointSet made from
+// it, whose doubles take up to twice what a float32 payload does. A quantized Draco payload
+// decodes to more than that, but never to more points than --max-upload-points allows.
+std::size_t decode_bytes(std::size_t payload, const Limits& limits) {
+  const std::size_t most_points = limits.max_upload_points * 2 * sizeof(Vec3);
+  return std::min(3 * payload, 2 * most_points);
+}
+
+// An upload's payload as it arrives: one buffer grown with realloc, which moves a block of glibc's
+// mmap'd sizes (kRemappedBytes and up, its largest threshold) by remapping its pages rather than
+// copying them, so a large payload is never held twice.
+constexpr std::size_t kRemappedBytes = std::size_t(32) << 20;
+
+class UploadBuffer {
+ public:
+  UploadBuffer() = default;
+  UploadBuffer(UploadBuffer&& o) noexcept
+      : data_(std::exchange(o.data_, nullptr)),
+        size_(std::exchange(o.size_, 0)),
+        capacity_(std::exchange(o.capacity_, 0)) {}
+  UploadBuffer& operator=(UploadBuffer&& o) noexcept {
+    std::swap(data_, o.data_);
+    std::swap(size_, o.size_);
+    std::swap(capacity_, o.capacity_);
+    return *this;
+  }
+  ~UploadBuffer() { std::free(data_); }
+
+  std::size_t size() const { return size_; }
+  std::size_t capacity() const { return capacity_; }
+  std::string_view view() const { return {data_, size_}; }
+  /// To at least `capacity` bytes (std::bad_alloc if it cannot).
+  void grow(std::size_t capacity) {
+    if (capacity <= capacity_) return;
+    void* grown = std::realloc(data_, capacity);
+    if (grown == nullptr) throw std::bad_alloc();
+    data_ = static_cast<char*>(grown);
+    capacity_ = capacity;
+  }
+  /// Within the capacity.
+  void append(std::string_view bytes) {
+    std::memcpy(data_ + size_, bytes.data(), bytes.size());
+    size_ += bytes.size();
+  }
+
+ private:
+  char* data_ = nullptr;
+  std::size_t size_ = 0;
+  std::size_t capacity_ = 0;
+};
+
+// What writing an upload's input to a store holds beside the PointSet: its encoding and the
+// sealed record made from it (the store binds the record without a copy).
+std::size_t store_write_bytes(const PointSet& points) {
+  return 2 * (points.positions.size() + points.normals.size()) * sizeof(Vec3) + (1 << 16);
+}
+
+}  // namespace
+
+MpsService::UploadSlot::~UploadSlot() {
+  if (service_ == nullptr) return;
+  std::lock_guard lock(service_->uploads_mutex_);
+  const auto it = service_->uploads_.find(tenant_);
+  if (it != service_->uploads_.end() && --it->second == 0) service_->uploads_.erase(it);
+}
+
+MpsService::UploadSlot MpsService::acquire_upload(const std::string& tenant) {
+  const int most = registry_.limits().max_tenant_uploads;
+  std::lock_guard lock(uploads_mutex_);
+  int& running = uploads_[tenant];
+  if (running >= most) {
+    if (running == 0) uploads_.erase(tenant);
+    throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                       "tenant '" + tenant + "' has " + std::to_string(most) +
+                           " uploads in flight already, the server's limit; try again when one "
+                           "has finished",
+                       limit_info("max-tenant-uploads", std::uint64_t(most)));
+  }
+  ++running;
+  return UploadSlot(this, tenant);
+}
+
 grpc::Status MpsService::Upload(grpc::ServerContext* context,
                                 grpc::ServerReader<v1::UploadRequest>* reader,
                                 v1::UploadResponse* response) {
   return guarded([&] {
     const Caller caller = admit(context, "Upload");
     const Limits& limits = registry_.limits();
-    // A client that sends too slowly holds this thread: the watchdog cancels it.
-    const auto watch = watchdog_.watch(context, limits.upload_idle_timeout, limits.upload_timeout);
+    // Each upload holds a thread while it arrives: a tenant may run only a few at once.
+    const UploadSlot slot = acquire_upload(caller.tenant);
+    // The timeouts hold while the payload arrives, the client's to keep (see UploadRequest in
+    // mps.proto): a client that sends too slowly holds this thread, the watchdog cancels it.
+    auto watch = watchdog_.watch(context, limits.upload_idle_timeout, limits.upload_timeout,
+                                 limits.upload_min_rate);
     const auto timed_out = [&] {
-      return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED,
-                          std::string("the upload was cancelled: ") + watch->expired_reason() +
-                              " (the server's upload timeouts are " +
-                              std::to_string(limits.upload_idle_timeout.count() / 1000.0) +
-                              " s idle, " + std::to_string(limits.upload_timeout.count() / 1000.0) +
-                              " s in all)");
+      // The client sees CANCELLED ("Cancelled on the server side"): the watchdog's TryCancel is
+      // the only way to end a blocked Read, and a cancelled call's status never reaches it.
+      std::cerr << "mps-server: an upload of tenant '" << caller.tenant
+                << "' was cancelled: " << watch->expired_reason() << "\n";
+      return error_status(
+          grpc::StatusCode::DEADLINE_EXCEEDED,
+          std::string("the upload was cancelled: ") + watch->expired_reason() +
+              " (the server's upload limits, while the payload arrives: " +
+              std::to_string(limits.upload_idle_timeout.count() / 1000.0) + " s idle, " +
+              std::to_string(limits.upload_min_rate >> 10) + " KiB/s at least, " +
+              std::to_string(limits.upload_timeout.count() / 1000.0) + " s in all)",
+          limit_info("upload-timeout", std::uint64_t(limits.upload_timeout.count() / 1000)));
     };
     v1::UploadRequest message;
     if (!reader->Read(&message) || !message.has_header()) {
@@ -71,7 +170,7 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
       return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
                           "an upload must start with its header");
     }
-    watch->touch();
+    watch->touch(message.ByteSizeLong());
     const v1::UploadHeader header = message.header();
     if (header.name().size() > limits.max_name_bytes) {
       return error_status(grpc::StatusCode::INVALID_ARGUMENT,
@@ -87,36 +186,70 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
                               std::to_string(limits.max_upload_bytes),
                           limit_info("max-upload-mb", limits.max_upload_bytes >> 20));
     }
-    // The payload in flight is held against the memory budget from its first byte, as it
-    // arrives: a client that announces 512 MiB and then drips holds only what it sent (and
-    // total_bytes is only a capacity hint, up to 16 MiB ahead).
+    // The payload is held against the memory budget as it arrives, for what it really holds (the
+    // buffer's capacity): a client that announces 512 MiB and then drips holds only what it sent.
+    // total_bytes is a capacity hint the buffer grows to at once only when half of it is in.
     const std::string what = "an upload of " + std::to_string(header.total_bytes()) + " bytes";
-    const std::size_t ahead = std::min<std::size_t>(header.total_bytes(), std::size_t(16) << 20);
-    MemoryBudget::Reservation held = registry_.budget().reserve(ahead, what);
-    std::string payload;
-    payload.reserve(ahead);
+    MemoryBudget::Reservation held = registry_.budget().reserve(0, what);
+    UploadBuffer payload;
     while (reader->Read(&message)) {
-      watch->touch();
+      watch->touch(message.ByteSizeLong());
       if (!message.has_chunk()) {
         return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "a second upload header");
       }
-      if (payload.size() + message.chunk().size() > limits.max_upload_bytes) {
+      const std::size_t size = payload.size() + message.chunk().size();
+      if (size > limits.max_upload_bytes) {
         return error_status(grpc::StatusCode::RESOURCE_EXHAUSTED,
                             "the upload exceeds the server's limit of " +
                                 std::to_string(limits.max_upload_bytes) + " bytes",
                             limit_info("max-upload-mb", limits.max_upload_bytes >> 20));
       }
-      const std::size_t size = payload.size() + message.chunk().size();
-      if (size > held.bytes()) held.grow(size - held.bytes(), "an upload of more bytes");
-      payload += message.chunk();
+      if (size > payload.capacity()) {
+        std::size_t capacity = std::max(size, 2 * payload.capacity());
+        if (header.total_bytes() >= size && 2 * size >= header.total_bytes()) {
+          capacity = std::max<std::size_t>(size, header.total_bytes());
+        }
+        capacity = std::min(capacity, limits.max_upload_bytes);
+        // A small buffer is copied into the larger one (both held for a moment); a large one is
+        // remapped in place (glibc's realloc of an mmap'd block).
+        const std::size_t moving = payload.capacity() < kRemappedBytes ? payload.capacity() : 0;
+        held.grow(moving + capacity - held.bytes(), what);
+        payload.grow(capacity);
+        held.resize(capacity);
+      }
+      payload.append(message.chunk());
     }
     if (*watch->expired_reason() != '\0') return timed_out();
-    if (context->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
-    PointSet points = decode_upload(payload, header.format(), limits);
+    // The last chunk is in: from here on the work is the server's, and no upload timeout applies
+    // (the client's deadline does; a call cancelled before its reply leaves nothing behind).
+    watch.reset();
+    if (context->IsCancelled()) {
+      return grpc::Status(grpc::StatusCode::CANCELLED, "the upload was cancelled");
+    }
+    held.grow(decode_bytes(payload.size(), limits), what + " being decoded");
+    PointSet points = decode_upload(payload.view(), header.format(), limits);
     response->set_points(points.size());
     response->set_has_normals(points.has_normals());
     response->set_bytes_received(payload.size());
-    response->set_id(registry_.add(header.name(), std::move(points), caller.tenant));
+    payload = UploadBuffer();
+    // The payload is gone; the points are reserved by add() (the input's hold), the store's
+    // write of them here.
+    held.resize(registry_.has_store() ? store_write_bytes(points) : 0);
+    const std::string id = registry_.add(header.name(), std::move(points), caller.tenant);
+    held.release();
+    if (upload_stored_hook_) upload_stored_hook_(context);
+    if (context->IsCancelled()) {
+      // The client is gone or its deadline passed: it will not learn the id, so nothing stays.
+      try {
+        registry_.remove(id);
+      } catch (const std::exception& e) {
+        std::cerr << "mps-server: cannot undo the cancelled upload '" << id << "': " << e.what()
+                  << "\n";
+      }
+      return grpc::Status(grpc::StatusCode::CANCELLED,
+                          "the upload was cancelled before its reply; nothing was kept");
+    }
+    response->set_id(id);
     return grpc::Status::OK;
   });
 }

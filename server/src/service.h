@@ -11,6 +11,10 @@
 
 #include <chrono>
 #include <condition_variable>
+#include <functional>
+#include <map>
+#include <string>
+#include <utility>
 #include <mutex>
 
 #include "auth.h"
@@ -34,6 +38,19 @@ class MpsService final : public v1::Mps::Service {
   /// that answered before them. False if some still run: the caller must then not destroy the
   /// registry (exit the process instead).
   bool wait_for_analyses(std::chrono::steady_clock::time_point deadline);
+
+  /// For tests: called in every upload after its hierarchy is added, before the call looks at
+  /// its cancellation and answers (a test may hold it there, as a slow store would).
+  void set_upload_stored_hook(std::function<void(grpc::ServerContext*)> hook) {
+    upload_stored_hook_ = std::move(hook);
+  }
+
+  /// Uploads of `tenant` in flight now (holding one of its Limits::max_tenant_uploads).
+  int uploads_in_flight(const std::string& tenant) {
+    std::lock_guard lock(uploads_mutex_);
+    const auto it = uploads_.find(tenant);
+    return it == uploads_.end() ? 0 : it->second;
+  }
 
   grpc::Status Upload(grpc::ServerContext* context,
                       grpc::ServerReader<v1::UploadRequest>* reader,
@@ -63,12 +80,35 @@ class MpsService final : public v1::Mps::Service {
   Caller admit(const grpc::ServerContext* context, std::string_view method,
                const std::string* id = nullptr) const;
 
+  /// One of a tenant's uploads in flight (Limits::max_tenant_uploads), released on destruction.
+  class UploadSlot {
+   public:
+    UploadSlot(MpsService* service, std::string tenant)
+        : service_(service), tenant_(std::move(tenant)) {}
+    UploadSlot(UploadSlot&& o) noexcept
+        : service_(std::exchange(o.service_, nullptr)), tenant_(std::move(o.tenant_)) {}
+    UploadSlot(const UploadSlot&) = delete;
+    UploadSlot& operator=(const UploadSlot&) = delete;
+    UploadSlot& operator=(UploadSlot&&) = delete;
+    ~UploadSlot();
+
+   private:
+    MpsService* service_;
+    std::string tenant_;
+  };
+  /// RESOURCE_EXHAUSTED (ErrorInfo max-tenant-uploads) when `tenant` has
+  /// Limits::max_tenant_uploads uploads in flight already.
+  UploadSlot acquire_upload(const std::string& tenant);
+
   /// Makes the finer levels of a deferred edit's `model` on a thread of its own, holding `work`
   /// (its working memory) until they are made.
   void start_deferred(std::shared_ptr<const Model> model, MemoryBudget::Reservation work);
 
   Registry& registry_;
   Access access_;
+  std::function<void(grpc::ServerContext*)> upload_stored_hook_;
+  std::mutex uploads_mutex_;
+  std::map<std::string, int, std::less<>> uploads_;  ///< uploads in flight per tenant
   CallWatchdog watchdog_;
   // Analyses run on threads of their own, so that their calls answer a cancellation or a
   // shutdown at once whatever the core is doing; counted here for wait_for_analyses.

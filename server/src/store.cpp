@@ -3,6 +3,7 @@
 #include <sqlite3.h>
 
 #include <cstring>
+#include <filesystem>
 #include <iostream>
 #include <mutex>
 #include <string_view>
@@ -186,12 +187,25 @@ namespace {
 
 // --- SQLite ---------------------------------------------------------------------------------
 
+// The error of a failed SQLite call: StoreCorrupt, naming the file and what to do, when the
+// database is damaged (every later write would fail the same way), StoreError otherwise.
+[[noreturn]] void throw_sqlite_error(sqlite3* db, int rc, std::string why = {}) {
+  if (why.empty()) why = sqlite3_errmsg(db);
+  const int primary = rc & 0xff;
+  if (primary != SQLITE_CORRUPT && primary != SQLITE_NOTADB) throw StoreError("store: " + why);
+  const char* name = sqlite3_db_filename(db, "main");
+  const std::string file = name != nullptr && *name != '\0' ? name : "the store";
+  throw StoreCorrupt("store: the database " + file + " is damaged (" + why +
+                     "): stop mps-server and restore the file from a backup, or recover what "
+                     "it still holds with `sqlite3 " + file + " .recover | sqlite3 NEW.db` and "
+                     "serve NEW.db");
+}
+
 class Statement {
  public:
   Statement(sqlite3* db, const char* sql) : db_(db) {
-    if (sqlite3_prepare_v2(db, sql, -1, &stmt_, nullptr) != SQLITE_OK) {
-      throw StoreError(std::string("store: ") + sqlite3_errmsg(db));
-    }
+    const int rc = sqlite3_prepare_v2(db, sql, -1, &stmt_, nullptr);
+    if (rc != SQLITE_OK) throw_sqlite_error(db, rc);
   }
   ~Statement() { sqlite3_finalize(stmt_); }
   Statement(const Statement&) = delete;
@@ -201,8 +215,10 @@ class Statement {
     check(sqlite3_bind_text(stmt_, i, text.data(), int(text.size()), SQLITE_TRANSIENT));
     return *this;
   }
-  Statement& blob(int i, std::string_view bytes) {
-    check(sqlite3_bind_blob64(stmt_, i, bytes.data(), bytes.size(), SQLITE_TRANSIENT));
+  /// Without `copy`, `bytes` must outlive the statement's step().
+  Statement& blob(int i, std::string_view bytes, bool copy = true) {
+    check(sqlite3_bind_blob64(stmt_, i, bytes.data(), bytes.size(),
+                              copy ? SQLITE_TRANSIENT : SQLITE_STATIC));
     return *this;
   }
   Statement& null(int i) {
@@ -218,7 +234,7 @@ class Statement {
     const int rc = sqlite3_step(stmt_);
     if (rc == SQLITE_ROW) return true;
     if (rc == SQLITE_DONE) return false;
-    throw StoreError(std::string("store: ") + sqlite3_errmsg(db_));
+    throw_sqlite_error(db_, rc);
   }
   std::uint64_t u64(int column) const {
     return std::uint64_t(sqlite3_column_int64(stmt_, column));
@@ -231,7 +247,7 @@ class Statement {
 
  private:
   void check(int rc) const {
-    if (rc != SQLITE_OK) throw StoreError(std::string("store: ") + sqlite3_errmsg(db_));
+    if (rc != SQLITE_OK) throw_sqlite_error(db_, rc);
   }
   sqlite3* db_;
   sqlite3_stmt* stmt_ = nullptr;
@@ -240,6 +256,7 @@ class Statement {
 class SqliteStore final : public Store {
  public:
   explicit SqliteStore(const std::string& path) {
+    refuse_empty_file(path);
     if (sqlite3_open_v2(path.c_str(), &db_,
                         SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE | SQLITE_OPEN_FULLMUTEX,
                         nullptr) != SQLITE_OK) {
@@ -257,6 +274,19 @@ class SqliteStore final : public Store {
       if (why.rfind("store: ", 0) == 0) why.erase(0, 7);
       throw StoreError("store: cannot open " + path + ": " + why);
     }
+  }
+  // SQLite takes a 0-byte file for a new database: an empty file this server did not create (a
+  // truncated copy, a botched restore) would start as an empty store, with ids from h1 again.
+  // A brand-new store has no file yet; one with its log beside it holds what the log holds.
+  static void refuse_empty_file(const std::string& path) {
+    std::error_code error;
+    if (!std::filesystem::is_regular_file(path, error)) return;
+    if (std::filesystem::file_size(path, error) != 0 || error) return;
+    const std::string wal = path + "-wal";
+    if (std::filesystem::exists(wal, error) && std::filesystem::file_size(wal, error) > 0) return;
+    throw StoreError("store: cannot open " + path +
+                     ": the file is empty (0 bytes), which no store this server made is: "
+                     "restore it from a backup, or remove it to start an empty store");
   }
   void create_tables(const std::string& path) {
     // WAL: a commit is one append to the log; synchronous=FULL: fsync'd before COMMIT returns,
@@ -302,7 +332,9 @@ class SqliteStore final : public Store {
 
   std::uint64_t put_input(const StoredEntry& entry, const PointSet& input,
                           const ByteQuota& quota) override {
-    const std::string bytes = encode_input(input);
+    // The encoding goes as soon as it is sealed, and the record is bound without a copy: the
+    // write holds the input's bytes twice at most beside the PointSet (the upload reserves that).
+    std::string record = seal(encode_input(input));
     std::lock_guard lock(mutex_);
     Transaction t(*this);
     const std::uint64_t before = quota.max_bytes > 0 ? tenant_bytes(quota.tenant) : 0;
@@ -310,7 +342,7 @@ class SqliteStore final : public Store {
         .bind(1, entry.id)
         .bind(2, entry.order)
         .bind(3, entry.name)
-        .blob(4, seal(bytes))
+        .blob(4, record, /*copy=*/false)
         .bind(5, entry.tenant)
         .step();
     write_summary(entry.id, entry.summary);
@@ -400,11 +432,25 @@ class SqliteStore final : public Store {
 
   void remove(const std::string& id) override {
     std::lock_guard lock(mutex_);
+    try {
+      Transaction t(*this);
+      Statement(db_, "DELETE FROM versions WHERE id = ?").bind(1, id).step();
+      Statement(db_, "DELETE FROM hierarchies WHERE id = ?").bind(1, id).step();
+      Statement(db_, "DELETE FROM counters WHERE name = 'oldest:' || ?").bind(1, id).step();
+      Statement(db_, "DELETE FROM summaries WHERE id = ?").bind(1, id).step();
+      t.commit();
+      return;
+    } catch (const StoreCorrupt& e) {
+      // Its rows sit on malformed pages that SQLite cannot free: the hierarchy is marked deleted
+      // instead (a row of its own, on other pages), and list() and find() no longer see it.
+      std::cerr << "mps-server: " << e.what() << "; '" << id << "' is marked deleted instead\n";
+    }
     Transaction t(*this);
-    Statement(db_, "DELETE FROM versions WHERE id = ?").bind(1, id).step();
-    Statement(db_, "DELETE FROM hierarchies WHERE id = ?").bind(1, id).step();
-    Statement(db_, "DELETE FROM counters WHERE name = 'oldest:' || ?").bind(1, id).step();
-    Statement(db_, "DELETE FROM summaries WHERE id = ?").bind(1, id).step();
+    Statement(db_,
+              "INSERT INTO counters(name, value) VALUES('deleted:' || ?, 1) "
+              "ON CONFLICT(name) DO NOTHING")
+        .bind(1, id)
+        .step();
     t.commit();
   }
 
@@ -472,7 +518,8 @@ class SqliteStore final : public Store {
       "SELECT h.id, h.name, h.ord, COALESCE(MAX(v.version), 0), h.tenant, s.summary, "
       "length(h.input) + COALESCE(SUM(length(v.state) + COALESCE(length(v.structure), 0) + "
       "COALESCE(length(v.analysis), 0)), 0) FROM hierarchies h LEFT JOIN versions v ON v.id = "
-      "h.id LEFT JOIN summaries s ON s.id = h.id";
+      "h.id LEFT JOIN summaries s ON s.id = h.id WHERE NOT EXISTS(SELECT 1 FROM counters c "
+      "WHERE c.name = 'deleted:' || h.id)";
 
   // A row of kEntrySql; a damaged summary is left out, with the reason (List reads the
   // hierarchy itself instead).
@@ -492,7 +539,7 @@ class SqliteStore final : public Store {
   }
 
   std::optional<StoredEntry> find_locked(const std::string& id) {
-    Statement s(db_, (std::string(kEntrySql) + " WHERE h.id = ? GROUP BY h.id").c_str());
+    Statement s(db_, (std::string(kEntrySql) + " AND h.id = ? GROUP BY h.id").c_str());
     s.bind(1, id);
     if (!s.step()) return std::nullopt;
     return entry_of(s);
@@ -510,10 +557,12 @@ class SqliteStore final : public Store {
   // Bytes of every record of `tenant`'s hierarchies (requires mutex_).
   std::uint64_t tenant_bytes(const std::string& tenant) {
     Statement s(db_,
-                "SELECT COALESCE((SELECT SUM(length(input)) FROM hierarchies WHERE tenant = ?1), "
+                "SELECT COALESCE((SELECT SUM(length(input)) FROM hierarchies h WHERE tenant = ?1 "
+                "AND NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = 'deleted:' || h.id)), "
                 "0) + COALESCE((SELECT SUM(length(v.state) + COALESCE(length(v.structure), 0) + "
                 "COALESCE(length(v.analysis), 0)) FROM versions v JOIN hierarchies h ON h.id = "
-                "v.id WHERE h.tenant = ?1), 0)");
+                "v.id WHERE h.tenant = ?1 AND NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = "
+                "'deleted:' || h.id)), 0)");
     s.bind(1, tenant).step();
     return s.u64(0);
   }
@@ -631,10 +680,11 @@ class SqliteStore final : public Store {
 
   void exec(const char* sql) {
     char* error = nullptr;
-    if (sqlite3_exec(db_, sql, nullptr, nullptr, &error) != SQLITE_OK) {
+    const int rc = sqlite3_exec(db_, sql, nullptr, nullptr, &error);
+    if (rc != SQLITE_OK) {
       const std::string why = error ? error : "unknown error";
       sqlite3_free(error);
-      throw StoreError(std::string("store: ") + why);
+      throw_sqlite_error(db_, rc, why);
     }
   }
 

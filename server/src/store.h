@@ -23,6 +23,14 @@ class StoreError : public std::runtime_error {
   using std::runtime_error::runtime_error;
 };
 
+/// The store's database is damaged (SQLite found malformed pages, or a file that is no
+/// database): the change did not happen, and retrying will not help (DATA_LOSS to clients). The
+/// message names the file and what to do about it.
+class StoreCorrupt : public StoreError {
+ public:
+  using StoreError::StoreError;
+};
+
 /// The store cannot be reached (a lost connection): the change did not happen, and a retry may
 /// succeed (UNAVAILABLE to clients).
 class StoreUnavailable : public StoreError {
@@ -193,7 +201,9 @@ class Store {
                                                         const std::function<bool()>& give_up);
 };
 
-/// "sqlite:PATH": an embedded SQLite database (WAL, synchronous=FULL), created if absent.
+/// "sqlite:PATH": an embedded SQLite database (WAL, synchronous=FULL), created if absent; an
+/// empty file there (0 bytes, no log beside it) is refused with StoreError: a store this server
+/// did not create, or one whose creation was cut short, is not taken for an empty store.
 /// "postgresql://USER@HOST:PORT/DB" (any libpq connection URI): a PostgreSQL database shared by
 /// replicas, its tables created if absent (synchronous_commit on).
 /// Throws std::invalid_argument for an unknown scheme, StoreError if it cannot open.

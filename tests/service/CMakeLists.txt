@@ -14,6 +14,8 @@ mps_service_test(wire_codec_test mps_wire)
 mps_service_test(service_logic_test mps_server_lib mps_wire)
 # Issue 16: followers that accept deltas, under concurrent edits (an in-process server).
 mps_service_test(delta_stream_test mps_server_lib mps_wire)
+# Issue 23: the upload rule, the bounds on slow uploads, what an upload holds of the budget.
+mps_service_test(upload_test mps_server_lib mps_wire)
 
 find_program(MPS_DRACO_ENCODER draco_encoder)
 find_program(MPS_DRACO_DECODER draco_decoder)

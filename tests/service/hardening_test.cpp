@@ -320,7 +320,8 @@ TEST_F(InProcess, ASlowDripUploadIsCancelledAndItsMemoryReleased) {
   header.mutable_header()->set_total_bytes(1 << 20);
   ASSERT_TRUE(writer->Write(header));
   std::this_thread::sleep_for(std::chrono::milliseconds(100));
-  EXPECT_GE(registry_->budget().used(), std::size_t(1) << 20);  // held while in flight
+  // What it claims is not held: only what arrived (issue 23; it was 1 MiB ahead before).
+  EXPECT_LT(registry_->budget().used(), std::size_t(1) << 10);
   std::string other;
   EXPECT_TRUE(upload(test::sphere(200), "other", &other).ok());
   const auto start = std::chrono::steady_clock::now();

@@ -219,12 +219,28 @@ inline std::filesystem::path scratch_dir(const std::string& name) {
   return dir;
 }
 
-/// mps-server on 127.0.0.1, port 0; the address is read from its first stdout line.
+/// `args` of mps-server with `--store memory` added unless they name a store or a data directory:
+/// a test's server never writes to (or locks) the user's default data directory.
+inline std::vector<std::string> with_own_store(std::vector<std::string> args) {
+  for (const std::string& a : args) {
+    if (a == "--store" || a == "--data-dir" || a.rfind("--store=", 0) == 0 ||
+        a.rfind("--data-dir=", 0) == 0) {
+      return args;
+    }
+  }
+  args.push_back("--store");
+  args.push_back("memory");
+  return args;
+}
+
+/// mps-server on 127.0.0.1, port 0; the address is read from its first stdout line. Without a
+/// --store or --data-dir in `extra`, it holds its hierarchies in memory (with_own_store).
 class Server {
  public:
   explicit Server(const std::filesystem::path& dir, std::vector<std::string> extra = {},
                   const std::string& tag = "server") {
     std::vector<std::string> argv = {MPS_SERVER_BIN, "--listen", "127.0.0.1:0"};
+    extra = with_own_store(std::move(extra));
     argv.insert(argv.end(), extra.begin(), extra.end());
     out_ = (dir / (tag + ".out")).string();
     child_ = std::make_unique<Child>(argv, out_, (dir / (tag + ".err")).string());

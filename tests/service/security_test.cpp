@@ -897,7 +897,8 @@ struct Started {
 // Runs mps-server with `args` until it exits or says it listens (then SIGTERM).
 Started run_server(const fs::path& dir, const std::vector<std::string>& args) {
   std::vector<std::string> argv = {MPS_SERVER_BIN};
-  argv.insert(argv.end(), args.begin(), args.end());
+  const std::vector<std::string> own = test::with_own_store(args);
+  argv.insert(argv.end(), own.begin(), own.end());
   Child child(argv, (dir / "start.out").string(), (dir / "start.err").string());
   Started s;
   const auto end = std::chrono::steady_clock::now() + std::chrono::seconds(20);

@@ -1,0 +1,332 @@
+// Uploads (issue 23): the rule of what times an upload (the payload's arrival, not the server's
+// work after it), an upload cancelled before its reply leaving nothing behind, the bound on a
+// tenant's uploads in flight and on slow ones, and what an upload holds of the memory budget.
+// An in-process server, called through the generated stub; every case is made to happen by the
+// test (a hook that holds the handler, writes the test paces), not by the machine's speed.
+
+#include <grpcpp/grpcpp.h>
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <chrono>
+#include <future>
+#include <memory>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "mps/v1/mps.grpc.pb.h"
+#include "mps/wire/codec.h"
+#include "registry.h"
+#include "service.h"
+#include "shapes.h"
+
+namespace mps::server {
+namespace {
+
+using namespace std::chrono_literals;
+
+const std::string kAlice = "alice-editor-token-0001";
+const std::string kBob = "bob-editor-token-000001";
+
+// A server of `limits` on loopback, with two tenants' editor tokens.
+class Uploads {
+ public:
+  explicit Uploads(const Limits& limits) : registry_(limits) {
+    const std::string tokens = kAlice + " alice editor\n" + kBob + " bob editor\n";
+    service_ = std::make_unique<MpsService>(
+        registry_, Access(std::make_shared<const TokenTable>(TokenTable::parse(tokens))));
+    grpc::ServerBuilder builder;
+    int port = 0;
+    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+    builder.RegisterService(service_.get());
+    server_ = builder.BuildAndStart();
+    EXPECT_NE(port, 0);
+    grpc::ChannelArguments args;
+    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
+    stub_ = v1::Mps::NewStub(grpc::CreateCustomChannel(
+        "127.0.0.1:" + std::to_string(port), grpc::InsecureChannelCredentials(), args));
+  }
+  ~Uploads() { server_->Shutdown(std::chrono::system_clock::now() + 2s); }
+
+  Registry& registry() { return registry_; }
+  MpsService& service() { return *service_; }
+  v1::Mps::Stub& stub() { return *stub_; }
+
+  static void prepare(grpc::ClientContext& context, const std::string& token,
+                      std::chrono::seconds deadline = 60s) {
+    context.set_deadline(std::chrono::system_clock::now() + deadline);
+    context.AddMetadata("authorization", "Bearer " + token);
+  }
+
+  /// A whole upload of `points` (float64 Draco, chunks of 1 MiB).
+  grpc::Status upload(const PointSet& points, const std::string& token = kAlice,
+                      std::string* id = nullptr, grpc::ClientContext* given = nullptr) {
+    const std::string payload =
+        wire::encode_points(points, {.precision = wire::Precision::kFloat64});
+    grpc::ClientContext own;
+    grpc::ClientContext& context = given != nullptr ? *given : own;
+    if (given == nullptr) prepare(context, token);
+    v1::UploadResponse response;
+    auto writer = stub_->Upload(&context, &response);
+    v1::UploadRequest message;
+    message.mutable_header()->set_name("up");
+    message.mutable_header()->set_total_bytes(payload.size());
+    bool ok = writer->Write(message);
+    for (const std::string_view chunk : wire::split_chunks(payload, std::size_t(1) << 20)) {
+      if (!ok) break;
+      message.set_chunk(chunk.data(), chunk.size());
+      ok = writer->Write(message);
+    }
+    writer->WritesDone();
+    const grpc::Status status = writer->Finish();
+    if (id != nullptr) *id = response.id();
+    return status;
+  }
+
+  /// Hierarchies `token`'s tenant holds, as List answers.
+  int listed(const std::string& token = kAlice) {
+    grpc::ClientContext context;
+    prepare(context, token);
+    v1::ListRequest request;
+    v1::ListResponse response;
+    EXPECT_TRUE(stub_->List(&context, request, &response).ok());
+    return response.hierarchies_size();
+  }
+
+  /// Waits (up to 30 s) until `tenant` has `count` uploads in flight on the server.
+  bool wait_for_uploads(const std::string& tenant, int count) {
+    const auto end = std::chrono::steady_clock::now() + 30s;
+    while (service_->uploads_in_flight(tenant) != count) {
+      if (std::chrono::steady_clock::now() > end) return false;
+      std::this_thread::sleep_for(5ms);
+    }
+    return true;
+  }
+
+ private:
+  Registry registry_;
+  std::unique_ptr<MpsService> service_;
+  std::unique_ptr<grpc::Server> server_;
+  std::unique_ptr<v1::Mps::Stub> stub_;
+};
+
+// An upload held open by the test: its header sent, then chunks when the test says.
+struct OpenUpload {
+  grpc::ClientContext context;
+  v1::UploadResponse response;
+  std::unique_ptr<grpc::ClientWriter<v1::UploadRequest>> writer;
+
+  OpenUpload(v1::Mps::Stub& stub, const std::string& token, std::uint64_t claimed) {
+    Uploads::prepare(context, token);
+    writer = stub.Upload(&context, &response);
+    v1::UploadRequest header;
+    header.mutable_header()->set_name("open");
+    header.mutable_header()->set_total_bytes(claimed);
+    writer->Write(header);
+  }
+  bool send(std::string_view bytes) {
+    v1::UploadRequest chunk;
+    chunk.set_chunk(bytes.data(), bytes.size());
+    return writer->Write(chunk);
+  }
+  grpc::Status finish() {
+    writer->WritesDone();
+    return writer->Finish();
+  }
+};
+
+v1::ErrorInfo info_of(const grpc::Status& s) {
+  v1::RpcStatus status;
+  v1::ErrorInfo info;
+  if (status.ParseFromString(s.error_details()) && status.details_size() == 1) {
+    status.details(0).UnpackTo(&info);
+  }
+  return info;
+}
+
+Limits quick_limits() {
+  Limits limits;
+  limits.upload_idle_timeout = 200ms;
+  limits.upload_min_rate = 0;
+  return limits;
+}
+
+// --- the upload rule ---------------------------------------------------------------------------
+
+// The timeouts hold while the payload arrives: the server's own work after the last chunk (held
+// here for five idle timeouts, as a slow store or a large decode would) is not the client's to be
+// timed, and the upload is acknowledged. Before, the watchdog went on and cancelled the call while
+// the handler stored the hierarchy: CANCELLED, yet kept.
+TEST(UploadRule, TheServersWorkAfterTheLastChunkIsNotTimed) {
+  Uploads server(quick_limits());
+  std::atomic<int> held{0};
+  server.service().set_upload_stored_hook([&](grpc::ServerContext*) {
+    ++held;
+    std::this_thread::sleep_for(5 * server.registry().limits().upload_idle_timeout);
+  });
+  std::string id;
+  const grpc::Status status = server.upload(test::sphere(2000), kAlice, &id);
+  EXPECT_TRUE(status.ok()) << status.error_code() << " " << status.error_message();
+  EXPECT_EQ(held.load(), 1);
+  EXPECT_FALSE(id.empty());
+  EXPECT_EQ(server.listed(), 1);
+}
+
+// A client that gives up before the reply (cancels, or its deadline passes) while the server
+// stores its upload: it sees an error, and the hierarchy it will never learn the id of is removed.
+TEST(UploadRule, AnUploadCancelledBeforeItsReplyLeavesNothingBehind) {
+  Uploads server(quick_limits());
+  std::promise<void> reached;
+  std::atomic<bool> saw_cancel{false};
+  server.service().set_upload_stored_hook([&](grpc::ServerContext* context) {
+    reached.set_value();
+    // Held until the client's cancellation reaches the server.
+    const auto end = std::chrono::steady_clock::now() + 30s;
+    while (!context->IsCancelled() && std::chrono::steady_clock::now() < end) {
+      std::this_thread::sleep_for(5ms);
+    }
+    saw_cancel = context->IsCancelled();
+  });
+  grpc::ClientContext context;
+  Uploads::prepare(context, kAlice);
+  auto done = std::async(std::launch::async, [&] {
+    return server.upload(test::sphere(2000), kAlice, nullptr, &context);
+  });
+  reached.get_future().wait();
+  EXPECT_EQ(server.registry().list("alice").size(), 1u);  // stored, not acknowledged yet
+  context.TryCancel();
+  const grpc::Status status = done.get();
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::CANCELLED) << status.error_message();
+  // The handler removes it once it sees the cancellation (it may still be doing so).
+  const auto end = std::chrono::steady_clock::now() + 30s;
+  while (!server.registry().list("alice").empty() && std::chrono::steady_clock::now() < end) {
+    std::this_thread::sleep_for(5ms);
+  }
+  EXPECT_TRUE(saw_cancel.load());
+  EXPECT_EQ(server.listed(), 0);
+  // The next upload is stored as usual.
+  server.service().set_upload_stored_hook(nullptr);
+  EXPECT_TRUE(server.upload(test::sphere(2000)).ok());
+  EXPECT_EQ(server.listed(), 1);
+}
+
+// --- slow uploads --------------------------------------------------------------------------------
+
+// Each upload holds a thread while it arrives: a tenant may have max_tenant_uploads in flight, the
+// next answers RESOURCE_EXHAUSTED naming the limit, and another tenant uploads meanwhile. Before,
+// 255 dripping uploads of one tenant took every thread from every other tenant.
+TEST(UploadLimits, ATenantHasAtMostMaxTenantUploadsInFlight) {
+  Limits limits;
+  limits.max_tenant_uploads = 2;
+  limits.upload_min_rate = 0;
+  Uploads server(limits);
+  std::vector<std::unique_ptr<OpenUpload>> open;
+  for (int i = 0; i < 2; ++i) {
+    open.push_back(std::make_unique<OpenUpload>(server.stub(), kAlice, 1000));
+  }
+  ASSERT_TRUE(server.wait_for_uploads("alice", 2));
+  const grpc::Status refused = server.upload(test::sphere(500), kAlice);
+  EXPECT_EQ(refused.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << refused.error_message();
+  EXPECT_EQ(info_of(refused).reason(), v1::ErrorInfo::LIMIT_EXCEEDED);
+  EXPECT_EQ(info_of(refused).limit(), "max-tenant-uploads");
+  EXPECT_EQ(info_of(refused).limit_value(), 2u);
+  std::cerr << "refused: " << refused.error_message() << "\n";
+  // Another tenant is not held up.
+  EXPECT_TRUE(server.upload(test::sphere(500), kBob).ok());
+  // The open ones end (an empty payload is refused, and frees the slot all the same).
+  for (auto& upload : open) {
+    EXPECT_EQ(upload->finish().error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+  }
+  ASSERT_TRUE(server.wait_for_uploads("alice", 0));
+  EXPECT_TRUE(server.upload(test::sphere(500), kAlice).ok());
+}
+
+// An upload that trickles in, never idle for the idle timeout but under the minimum rate over a
+// window of it, is cancelled then, not after --upload-timeout.
+TEST(UploadLimits, AnUploadUnderTheMinimumRateIsCancelled) {
+  Limits limits;
+  limits.upload_idle_timeout = 1s;
+  limits.upload_min_rate = 1 << 10;
+  Uploads server(limits);
+  OpenUpload upload(server.stub(), kAlice, 1 << 20);
+  const auto start = std::chrono::steady_clock::now();
+  // 10 bytes every 20 ms: 500 bytes a second, never idle for 1 s.
+  const std::string drip(10, 'x');
+  while (std::chrono::steady_clock::now() - start < 60s && upload.send(drip)) {
+    std::this_thread::sleep_for(20ms);
+  }
+  const grpc::Status status = upload.finish();
+  const double seconds =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  // The watchdog cancels the call (the only way to end a blocked Read): the client sees
+  // CANCELLED, the server's log says why. Never idle for 1 s, it was the rate that ended it.
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::CANCELLED) << status.error_message();
+  EXPECT_LT(seconds, 60);
+  EXPECT_TRUE(server.wait_for_uploads("alice", 0));
+  std::cerr << "cancelled after " << seconds << " s: " << status.error_message() << "\n";
+  // An upload at a normal pace meets the minimum.
+  EXPECT_TRUE(server.upload(test::sphere(20000)).ok());
+}
+
+// --- the memory budget ---------------------------------------------------------------------------
+
+// Uploads that claim 512 MiB and send a few bytes hold those bytes of the budget, not what they
+// claim (before: 16 MiB each from the first byte), and a legitimate upload fits meanwhile.
+TEST(UploadBudget, UploadsThatClaimMuchAndSendLittleHoldWhatTheySent) {
+  Limits limits;
+  limits.memory_budget_bytes = std::size_t(40) << 20;
+  limits.upload_min_rate = 0;
+  limits.max_tenant_uploads = 8;
+  Uploads server(limits);
+  const std::size_t before = server.registry().budget().used();
+  std::vector<std::unique_ptr<OpenUpload>> open;
+  for (int i = 0; i < 3; ++i) {
+    open.push_back(std::make_unique<OpenUpload>(server.stub(), kAlice, std::size_t(512) << 20));
+    open.back()->send(std::string(100, 'x'));
+  }
+  // Every chunk has been read (and reserved) on the server.
+  const auto end = std::chrono::steady_clock::now() + 30s;
+  while (server.registry().budget().used() < before + 300 &&
+         std::chrono::steady_clock::now() < end) {
+    std::this_thread::sleep_for(5ms);
+  }
+  const std::size_t held = server.registry().budget().used() - before;
+  std::cerr << "3 uploads claiming 512 MiB, 100 bytes sent each, hold " << held << " bytes\n";
+  EXPECT_GE(held, 300u);
+  EXPECT_LE(held, 3u * 1024);
+  // A real upload of 4.8 MB (about 20 MiB at its peak) fits beside them.
+  EXPECT_TRUE(server.upload(test::sphere(100000), kBob).ok());
+  for (auto& upload : open) upload->context.TryCancel();
+}
+
+// What an upload holds at its peak (payload, the decoder's copy and the points it makes) is
+// reserved before the decoding: an upload whose peak would not fit is refused, holding nothing
+// after, rather than taking the server past its budget; the same upload fits a larger budget.
+TEST(UploadBudget, AnUploadWhosePeakWouldNotFitIsRefused) {
+  const PointSet points = test::sphere(200000);  // 9.6 MB of float64 Draco
+  for (const std::size_t budget_mb : {28, 64}) {
+    SCOPED_TRACE(std::to_string(budget_mb) + " MiB");
+    Limits limits;
+    limits.memory_budget_bytes = budget_mb << 20;
+    Uploads server(limits);
+    const grpc::Status status = server.upload(points);
+    if (budget_mb == 28) {
+      EXPECT_EQ(status.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED)
+          << status.error_message();
+      EXPECT_EQ(info_of(status).limit(), "memory-budget-mb");
+      std::cerr << "refused: " << status.error_message() << "\n";
+      EXPECT_EQ(server.listed(), 0);
+    } else {
+      EXPECT_TRUE(status.ok()) << status.error_message();
+      EXPECT_EQ(server.listed(), 1);
+    }
+    ASSERT_TRUE(server.wait_for_uploads("alice", 0));
+    // Nothing of the upload itself is held after it (only the stored input, if it was stored).
+    const std::size_t input = status.ok() ? points.size() * 2 * sizeof(Vec3) : 0;
+    EXPECT_EQ(server.registry().budget().used(), input);
+  }
+}
+
+}  // namespace
+}  // namespace mps::server
