@@ -414,7 +414,8 @@ void Registry::on_store_change(const StoreChange& change) {
   if (changed) changed_.notify_all();
 }
 
-std::string Registry::add(std::string name, PointSet input, std::string_view tenant) {
+std::string Registry::add(std::string name, PointSet input, std::string_view tenant,
+                          MemoryBudget::Reservation reserved) {
   if (name.size() > limits_.max_name_bytes) {
     throw ServiceError(grpc::StatusCode::INVALID_ARGUMENT,
                        "the name has " + std::to_string(name.size()) +
@@ -424,8 +425,11 @@ std::string Registry::add(std::string name, PointSet input, std::string_view ten
   }
   const std::size_t bytes = input_bytes(input);
   // Reserved before mutex_ is taken: with a store, making room evicts other hierarchies.
-  MemoryBudget::Reservation held = budget_.reserve(
-      bytes, "an upload of " + std::to_string(input.size()) + " points");
+  MemoryBudget::Reservation held =
+      reserved.bytes() > 0
+          ? std::move(reserved)
+          : budget_.reserve(bytes, "an upload of " + std::to_string(input.size()) + " points");
+  held.resize(bytes);
   const auto check_count = [&](std::size_t owned) {
     if (owned < limits_.max_hierarchies) return;
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,

@@ -250,8 +250,10 @@ class Registry {
   PayloadCache& payloads() { return payloads_; }
 
   /// Adds an uploaded point set owned by `tenant`; RESOURCE_EXHAUSTED over the tenant's
-  /// max_hierarchies or max_tenant_bytes, or the memory budget.
-  std::string add(std::string name, PointSet input, std::string_view tenant = kDefaultTenant);
+  /// max_hierarchies or max_tenant_bytes, or the memory budget. `reserved`, when not empty, is
+  /// the input's hold on the budget made already by the caller (resized to its bytes unchecked).
+  std::string add(std::string name, PointSet input, std::string_view tenant = kDefaultTenant,
+                  MemoryBudget::Reservation reserved = {});
 
   /// NOT_FOUND unless hierarchy `id` exists and belongs to `tenant`: the same answer (code,
   /// message, ErrorInfo) for another tenant's id as for one never issued, so ids do not leak.

@@ -107,10 +107,13 @@ class UploadBuffer {
   std::size_t capacity_ = 0;
 };
 
-// What writing an upload's input to a store holds beside the PointSet: its encoding and the
-// sealed record made from it (the store binds the record without a copy).
+// What writing an upload's input to a store holds beside the PointSet, at its peak: the lossless
+// encoding's Draco point cloud, its buffer and the string copied from it (then the sealed record
+// made from that string, bound without a copy): three times the points' bytes, measured (a
+// 1M-point upload peaked at 222 MB over the server's footprint with the SQLite store, 102 MB
+// without a store).
 std::size_t store_write_bytes(const PointSet& points) {
-  return 2 * (points.positions.size() + points.normals.size()) * sizeof(Vec3) + (1 << 16);
+  return 3 * (points.positions.size() + points.normals.size()) * sizeof(Vec3) + (1 << 20);
 }
 
 }  // namespace
@@ -232,10 +235,19 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
     response->set_has_normals(points.has_normals());
     response->set_bytes_received(payload.size());
     payload = UploadBuffer();
-    // The payload is gone; the points are reserved by add() (the input's hold), the store's
-    // write of them here.
-    held.resize(registry_.has_store() ? store_write_bytes(points) : 0);
-    const std::string id = registry_.add(header.name(), std::move(points), caller.tenant);
+    // The payload is gone: what is held now is the points (their reservation becomes the
+    // input's hold in add) and, with a store, what writing them takes.
+    const std::size_t input = (points.positions.size() + points.normals.size()) * sizeof(Vec3);
+    const std::size_t writing = registry_.has_store() ? store_write_bytes(points) : 0;
+    if (input + writing > held.bytes()) {
+      held.grow(input + writing - held.bytes(), what + " being stored");
+    } else {
+      held.resize(input + writing);
+    }
+    held.resize(writing);
+    MemoryBudget::Reservation points_held = registry_.budget().adopt(input);
+    const std::string id =
+        registry_.add(header.name(), std::move(points), caller.tenant, std::move(points_held));
     held.release();
     if (upload_stored_hook_) upload_stored_hook_(context);
     if (context->IsCancelled()) {
