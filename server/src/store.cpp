@@ -299,9 +299,34 @@ class SqliteStore final : public Store {
 
   std::vector<StoredEntry> list() override {
     std::lock_guard lock(mutex_);
-    Statement s(db_, (std::string(kEntrySql) + " GROUP BY h.id ORDER BY h.ord").c_str());
+    try {
+      Statement s(db_, (std::string(kEntrySql) + " GROUP BY h.id ORDER BY h.ord").c_str());
+      std::vector<StoredEntry> out;
+      while (s.step()) out.push_back(entry_of(s));
+      return out;
+    } catch (const StoreCorrupt& e) {
+      std::cerr << "mps-server: " << e.what() << "; listing the hierarchies one by one\n";
+    }
+    // Malformed pages under some rows (the owner is stored after the input, so reading it walks
+    // the input's pages): the listing index names every hierarchy without reading its row, and
+    // each row that cannot be read is listed with its damage (every call that reads it answers
+    // DATA_LOSS; Delete removes it).
+    Statement s(db_,
+                "SELECT id, ord, name, tenant FROM hierarchies INDEXED BY hierarchies_listing "
+                "WHERE NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = 'deleted:' || id) "
+                "ORDER BY ord");
     std::vector<StoredEntry> out;
-    while (s.step()) out.push_back(entry_of(s));
+    while (s.step()) {
+      StoredEntry listed{s.text(0), s.text(2), s.u64(1), 0, s.text(3)};
+      try {
+        if (std::optional<StoredEntry> found = find_locked(listed.id)) listed = std::move(*found);
+      } catch (const StoreCorrupt& e) {
+        std::string why = e.what();
+        if (why.rfind("store: ", 0) == 0) why.erase(0, 7);
+        listed.damage = why;
+      }
+      out.push_back(std::move(listed));
+    }
     return out;
   }
 
@@ -556,13 +581,14 @@ class SqliteStore final : public Store {
 
   // Bytes of every record of `tenant`'s hierarchies (requires mutex_).
   std::uint64_t tenant_bytes(const std::string& tenant) {
+    // The owners from the listing index: reading a row's tenant walks its input's pages, which
+    // for one row on malformed pages would fail every write of the tenant.
     Statement s(db_,
-                "SELECT COALESCE((SELECT SUM(length(input)) FROM hierarchies h WHERE tenant = ?1 "
-                "AND NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = 'deleted:' || h.id)), "
-                "0) + COALESCE((SELECT SUM(length(v.state) + COALESCE(length(v.structure), 0) + "
-                "COALESCE(length(v.analysis), 0)) FROM versions v JOIN hierarchies h ON h.id = "
-                "v.id WHERE h.tenant = ?1 AND NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = "
-                "'deleted:' || h.id)), 0)");
+                "WITH owned AS (SELECT id FROM hierarchies INDEXED BY hierarchies_listing WHERE "
+                "tenant = ?1 AND NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = 'deleted:' "
+                "|| id)) SELECT COALESCE((SELECT SUM(length(input)) FROM hierarchies WHERE id IN "
+                "owned), 0) + COALESCE((SELECT SUM(length(state) + COALESCE(length(structure), "
+                "0) + COALESCE(length(analysis), 0)) FROM versions WHERE id IN owned), 0)");
     s.bind(1, tenant).step();
     return s.u64(0);
   }
@@ -648,6 +674,9 @@ class SqliteStore final : public Store {
       has_analysis = columns.step();
     }
     if (!has_analysis) exec("ALTER TABLE versions ADD COLUMN analysis BLOB");
+    // What list() reads of a hierarchy whose row sits on malformed pages (a covering index: the
+    // owner without the row); built from the rows when a file without it is opened.
+    exec("CREATE INDEX IF NOT EXISTS hierarchies_listing ON hierarchies(id, ord, name, tenant)");
     std::string version = "PRAGMA user_version = ";
     version += std::to_string(kSchemaVersion);
     exec(version.c_str());

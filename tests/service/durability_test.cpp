@@ -12,6 +12,7 @@
 #include <fstream>
 #include <map>
 #include <mutex>
+#include <optional>
 #include <random>
 #include <shared_mutex>
 #include <string>
@@ -489,6 +490,271 @@ TEST(CorruptStore, AnUnreadableDatabaseIsAClearStartUpError) {
     EXPECT_EQ(test::slurp((dir / "out").string()).find("listening"), std::string::npos);
     std::cerr << path.filename() << ": exit " << status << ", " << err;
   }
+}
+
+// Malformed pages under one hierarchy's input (the pointer to the next page of its blob
+// overwritten, as a stray write would): its summary still lists it, the first read answers
+// DATA_LOSS and from then on List shows why in `damage`; Delete removes it (SQLite cannot free
+// the pages, so the store marks it deleted), across a restart too, and the others serve as before.
+// Before (issue 23): Delete answered INTERNAL, and List showed damage ''.
+TEST(CorruptStore, AHierarchyOnMalformedPagesIsListedDamagedAndCanBeDeleted) {
+  const fs::path dir = test::scratch_dir("malformed");
+  const fs::path db = dir / "mps.db";
+  const Stored stored = make_store(dir, db);
+  ASSERT_EQ(stored.hurt, "h1");
+  checkpoint(db);
+  // Where a slice of h1's input lies in the file: on one of its overflow pages.
+  std::string slice;
+  {
+    sqlite3* handle = nullptr;
+    ASSERT_EQ(sqlite3_open(db.c_str(), &handle), SQLITE_OK);
+    sqlite3_stmt* stmt = nullptr;
+    ASSERT_EQ(sqlite3_prepare_v2(handle, "SELECT input FROM hierarchies WHERE id = 'h1'", -1,
+                                 &stmt, nullptr),
+              SQLITE_OK);
+    ASSERT_EQ(sqlite3_step(stmt), SQLITE_ROW);
+    const auto* blob = static_cast<const char*>(sqlite3_column_blob(stmt, 0));
+    const int length = sqlite3_column_bytes(stmt, 0);
+    ASSERT_GT(length, 16384);
+    slice.assign(blob + length / 2, 48);
+    sqlite3_finalize(stmt);
+    sqlite3_close(handle);
+  }
+  std::string file = test::slurp(db.string());
+  const std::size_t at = file.find(slice);
+  ASSERT_NE(at, std::string::npos);
+  const std::size_t page = at / 4096 * 4096;
+  ASSERT_GT(page, 0u);
+  for (std::size_t i = 0; i < 4; ++i) file[page + i] = '\x7f';  // the next overflow page: far off
+  std::ofstream(db, std::ios::binary | std::ios::trunc) << file;
+
+  {
+    test::Server server(dir, {"--store", "sqlite:" + db.string()}, "malformed");
+    Calls calls(server.address());
+    v1::ListResponse list;
+    ASSERT_TRUE(calls.list(&list).ok());
+    ASSERT_EQ(list.hierarchies_size(), 2);
+    v1::HierarchyInfo info;
+    const grpc::Status read = calls.info(stored.hurt, &info);
+    EXPECT_EQ(read.error_code(), grpc::StatusCode::DATA_LOSS) << describe(read);
+    std::cerr << "read: " << read.error_message() << "\n";
+    ASSERT_TRUE(calls.list(&list).ok());
+    ASSERT_EQ(list.hierarchies_size(), 2);
+    EXPECT_EQ(list.hierarchies(0).id(), stored.hurt);
+    EXPECT_NE(list.hierarchies(0).damage().find("'h1'"), std::string::npos)
+        << "damage '" << list.hierarchies(0).damage() << "'";
+    EXPECT_TRUE(list.hierarchies(1).damage().empty()) << list.hierarchies(1).damage();
+    const grpc::Status removed = calls.remove(stored.hurt);
+    EXPECT_TRUE(removed.ok()) << describe(removed);
+    ASSERT_TRUE(calls.list(&list).ok());
+    ASSERT_EQ(list.hierarchies_size(), 1);
+    EXPECT_EQ(list.hierarchies(0).id(), stored.kept);
+    std::string levels;
+    ASSERT_TRUE(calls.lossless(stored.kept, &levels).ok());
+    EXPECT_TRUE(levels == stored.kept_levels);
+    std::string fresh;
+    const grpc::Status uploaded = calls.upload(test::sphere(1500), "fresh", &fresh);
+    ASSERT_TRUE(uploaded.ok()) << describe(uploaded);
+    EXPECT_EQ(fresh, "h3");
+    EXPECT_EQ(server.stop(), 0);
+  }
+  test::Server again(dir, {"--store", "sqlite:" + db.string()}, "malformed-again");
+  Calls calls(again.address());
+  v1::ListResponse list;
+  ASSERT_TRUE(calls.list(&list).ok());
+  ASSERT_EQ(list.hierarchies_size(), 2);
+  EXPECT_EQ(list.hierarchies(0).id(), stored.kept);
+  EXPECT_EQ(list.hierarchies(1).id(), "h3");
+  v1::HierarchyInfo info;
+  EXPECT_EQ(calls.info(stored.hurt, &info).error_code(), grpc::StatusCode::NOT_FOUND);
+  EXPECT_EQ(again.stop(), 0);
+}
+
+// Random bytes over the store's second page (a table every write touches): the server starts
+// (the schema page is intact) or refuses to, but a write never answers INTERNAL: DATA_LOSS,
+// naming the file and what to do (restore a backup, or sqlite3's .recover).
+TEST(CorruptStore, RandomBytesInPageTwoAnswerDataLossNamingTheFileAndTheWayOut) {
+  const fs::path dir = test::scratch_dir("page-two");
+  const fs::path db = dir / "mps.db";
+  make_store(dir, db);
+  checkpoint(db);
+  {
+    std::mt19937_64 rng(23);
+    std::fstream f(db, std::ios::binary | std::ios::in | std::ios::out);
+    f.seekp(4096);
+    for (int i = 0; i < 4096; ++i) f.put(char(rng()));
+  }
+  std::unique_ptr<test::Server> server;
+  try {
+    server = std::make_unique<test::Server>(
+        dir, std::vector<std::string>{"--store", "sqlite:" + db.string()}, "page-two");
+  } catch (const std::runtime_error& e) {
+    const std::string why = e.what();
+    EXPECT_NE(why.find(db.string()), std::string::npos) << why;
+    std::cerr << "refused at start: " << why << "\n";
+    return;
+  }
+  Calls calls(server->address());
+  std::string id;
+  const grpc::Status s = calls.upload(test::sphere(1500), "after", &id);
+  EXPECT_EQ(s.error_code(), grpc::StatusCode::DATA_LOSS) << describe(s);
+  EXPECT_NE(s.error_message().find(db.string()), std::string::npos) << s.error_message();
+  EXPECT_NE(s.error_message().find(".recover"), std::string::npos) << s.error_message();
+  EXPECT_NE(s.error_message().find("backup"), std::string::npos) << s.error_message();
+  std::cerr << "upload: " << s.error_message() << "\n";
+  // Still up, and saying the same.
+  EXPECT_EQ(calls.upload(test::sphere(1500), "again", &id).error_code(),
+            grpc::StatusCode::DATA_LOSS);
+  EXPECT_EQ(server->stop(), 0);
+}
+
+// A 0-byte database file is not a store (SQLite would take it for a new one, and ids would start
+// at h1 again): mps-server exits 2 naming it, whether given as --store or found in --data-dir.
+TEST(CorruptStore, AnEmptyDatabaseFileIsRefused) {
+  const fs::path dir = test::scratch_dir("empty-file");
+  fs::create_directories(dir / "data");
+  std::ofstream(dir / "empty.db").close();
+  std::ofstream(dir / "data" / "mps.db").close();
+  for (const auto& args : std::vector<std::vector<std::string>>{
+           {"--store", "sqlite:" + (dir / "empty.db").string()},
+           {"--data-dir", (dir / "data").string()}}) {
+    SCOPED_TRACE(args[0]);
+    std::vector<std::string> argv = {MPS_SERVER_BIN, "--listen", "127.0.0.1:0"};
+    argv.insert(argv.end(), args.begin(), args.end());
+    test::Child server(argv, (dir / "out").string(), (dir / "err").string());
+    const int status = server.wait();
+    const std::string err = test::slurp((dir / "err").string());
+    EXPECT_EQ(status, 2) << err;
+    EXPECT_NE(err.find(".db"), std::string::npos) << err;
+    EXPECT_NE(err.find("empty"), std::string::npos) << err;
+    EXPECT_EQ(test::slurp((dir / "out").string()).find("listening"), std::string::npos);
+    std::cerr << err;
+  }
+  EXPECT_EQ(fs::file_size(dir / "empty.db"), 0u);  // left as it was
+}
+
+// --- the data directory (issue 23) -------------------------------------------------------------
+
+// mps-server with `args` and the environment `env` (name, value; an empty value unsets it).
+std::unique_ptr<test::Server> start_with_env(const fs::path& dir,
+                                             const std::vector<std::string>& args,
+                                             const std::vector<std::pair<std::string, std::string>>& env,
+                                             const std::string& tag) {
+  std::vector<std::pair<std::string, std::optional<std::string>>> saved;
+  for (const auto& [name, value] : env) {
+    const char* old = std::getenv(name.c_str());
+    saved.emplace_back(name, old ? std::optional<std::string>(old) : std::nullopt);
+    if (value.empty()) {
+      unsetenv(name.c_str());
+    } else {
+      setenv(name.c_str(), value.c_str(), 1);
+    }
+  }
+  std::unique_ptr<test::Server> server;
+  std::string failure;
+  try {
+    server = std::make_unique<test::Server>(dir, args, tag, /*default_store=*/true);
+  } catch (const std::exception& e) {
+    failure = e.what();
+  }
+  for (const auto& [name, value] : saved) {
+    if (value) {
+      setenv(name.c_str(), value->c_str(), 1);
+    } else {
+      unsetenv(name.c_str());
+    }
+  }
+  if (!server) throw std::runtime_error(failure);
+  return server;
+}
+
+// Started with nothing but --data-dir (or nothing at all: $MPS_DATA_DIR, else
+// $XDG_DATA_HOME/mps, else $HOME/.local/share/mps), the server keeps an upload across a restart,
+// in DIR/mps.db, DIR made with mode 0700.
+TEST(DataDir, AServerStartedWithADataDirKeepsAnUploadAcrossARestart) {
+  const fs::path dir = test::scratch_dir("data-dir");
+  struct Case {
+    std::string what;
+    std::vector<std::string> args;
+    std::vector<std::pair<std::string, std::string>> env;
+    fs::path expected;
+  };
+  const std::vector<Case> cases = {
+      {"--data-dir", {"--data-dir", (dir / "given").string()}, {}, dir / "given"},
+      {"$MPS_DATA_DIR", {}, {{"MPS_DATA_DIR", (dir / "env").string()}}, dir / "env"},
+      {"$XDG_DATA_HOME",
+       {},
+       {{"MPS_DATA_DIR", ""}, {"XDG_DATA_HOME", (dir / "xdg").string()}},
+       dir / "xdg" / "mps"},
+      {"$HOME",
+       {},
+       {{"MPS_DATA_DIR", ""}, {"XDG_DATA_HOME", ""}, {"HOME", (dir / "home").string()}},
+       dir / "home" / ".local" / "share" / "mps"},
+  };
+  for (const Case& c : cases) {
+    SCOPED_TRACE(c.what);
+    std::string id;
+    {
+      auto server = start_with_env(dir, c.args, c.env, "first");
+      Calls calls(server->address());
+      ASSERT_TRUE(calls.upload(test::sphere(1500), "kept", &id).ok());
+      EXPECT_EQ(server->stop(), 0);
+    }
+    ASSERT_TRUE(fs::exists(c.expected / "mps.db"));
+    EXPECT_EQ(fs::status(c.expected).permissions() & fs::perms::all, fs::perms::owner_all);
+    auto server = start_with_env(dir, c.args, c.env, "second");
+    Calls calls(server->address());
+    v1::ListResponse list;
+    ASSERT_TRUE(calls.list(&list).ok());
+    ASSERT_EQ(list.hierarchies_size(), 1);
+    EXPECT_EQ(list.hierarchies(0).id(), id);
+    EXPECT_EQ(list.hierarchies(0).input_points(), 1500u);
+    EXPECT_EQ(server->stop(), 0);
+  }
+}
+
+// One server at a time on a data directory: a second exits 2 naming the directory and the pid
+// of the first, and starts once the first has stopped.
+TEST(DataDir, ASecondServerOnTheSameDataDirExits2) {
+  const fs::path dir = test::scratch_dir("data-dir-lock");
+  const std::string data = (dir / "data").string();
+  auto first = std::make_unique<test::Server>(dir, std::vector<std::string>{"--data-dir", data},
+                                              "first");
+  test::Child second({MPS_SERVER_BIN, "--listen", "127.0.0.1:0", "--data-dir", data},
+                     (dir / "second.out").string(), (dir / "second.err").string());
+  const int status = second.wait();
+  const std::string err = test::slurp((dir / "second.err").string());
+  EXPECT_EQ(status, 2) << err;
+  EXPECT_NE(err.find(data), std::string::npos) << err;
+  EXPECT_NE(err.find("in use by another mps-server (pid "), std::string::npos) << err;
+  EXPECT_EQ(test::slurp((dir / "second.out").string()).find("listening"), std::string::npos);
+  std::cerr << err;
+  EXPECT_EQ(first->stop(), 0);
+  first.reset();
+  test::Server third(dir, {"--data-dir", data}, "third");
+  EXPECT_EQ(third.stop(), 0);
+}
+
+// --store memory keeps nothing across a restart and writes nothing (not in the default data
+// directory either).
+TEST(DataDir, StoreMemoryKeepsNothingAndWritesNothing) {
+  const fs::path dir = test::scratch_dir("store-memory");
+  const fs::path data = dir / "data";
+  const std::vector<std::pair<std::string, std::string>> env = {
+      {"MPS_DATA_DIR", data.string()}, {"HOME", (dir / "home").string()}};
+  for (const char* tag : {"first", "second"}) {
+    auto server = start_with_env(dir, {"--store", "memory"}, env, tag);
+    Calls calls(server->address());
+    v1::ListResponse list;
+    ASSERT_TRUE(calls.list(&list).ok());
+    EXPECT_EQ(list.hierarchies_size(), 0);
+    std::string id;
+    ASSERT_TRUE(calls.upload(test::sphere(1500), "gone", &id).ok());
+    EXPECT_EQ(server->stop(), 0);
+    EXPECT_NE(server->process().err().find("--store memory"), std::string::npos);
+  }
+  EXPECT_FALSE(fs::exists(data));
+  EXPECT_FALSE(fs::exists(dir / "home"));
 }
 
 // --- kill -9 at random moments ------------------------------------------------------------------

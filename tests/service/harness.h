@@ -234,13 +234,14 @@ inline std::vector<std::string> with_own_store(std::vector<std::string> args) {
 }
 
 /// mps-server on 127.0.0.1, port 0; the address is read from its first stdout line. Without a
-/// --store or --data-dir in `extra`, it holds its hierarchies in memory (with_own_store).
+/// --store or --data-dir in `extra`, it holds its hierarchies in memory (with_own_store), unless
+/// `default_store` asks for the server's default (the data directory its environment names).
 class Server {
  public:
   explicit Server(const std::filesystem::path& dir, std::vector<std::string> extra = {},
-                  const std::string& tag = "server") {
+                  const std::string& tag = "server", bool default_store = false) {
     std::vector<std::string> argv = {MPS_SERVER_BIN, "--listen", "127.0.0.1:0"};
-    extra = with_own_store(std::move(extra));
+    if (!default_store) extra = with_own_store(std::move(extra));
     argv.insert(argv.end(), extra.begin(), extra.end());
     out_ = (dir / (tag + ".out")).string();
     child_ = std::make_unique<Child>(argv, out_, (dir / (tag + ".err")).string());
