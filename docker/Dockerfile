@@ -36,4 +36,4 @@ EXPOSE 50051
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["mps-entrypoint"]
 CMD ["--listen", "0.0.0.0:50051", "--tokens", "/run/secrets/mps_tokens", \
-     "--store", "sqlite:/var/lib/mps/mps.db"]
+     "--data-dir", "/var/lib/mps"]

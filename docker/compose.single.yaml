@@ -19,7 +19,7 @@ services:
       # The self-signed certificate's name (a client on the compose network dials mps-server).
       MPS_TLS_NAME: mps-server
     command: ["--listen", "0.0.0.0:50051", "--tokens", "/run/secrets/mps_tokens",
-              "--store", "sqlite:/var/lib/mps/mps.db",
+              "--data-dir", "/var/lib/mps",
               "--memory-budget-mb", "4096", "--max-streams", "64"]
     secrets:
       - mps_tokens

@@ -12,7 +12,10 @@
 #                  mps --server localhost:50051 --ca server.pem --token T list
 #   MPS_NO_TLS=1 serves plaintext (mps-server still refuses a non-loopback address without
 #                --tokens).
+#   MPS_SERVER_DATA_DIR: the data directory of the default store (default /var/lib/mps, the data
+#                volume: its mps.db), used when the arguments give no --store or --data-dir.
 set -eu
+export MPS_SERVER_DATA_DIR="${MPS_SERVER_DATA_DIR:-/var/lib/mps}"
 if [ "${MPS_NO_TLS:-}" = 1 ]; then exec mps-server "$@"; fi
 cert=${MPS_TLS_CERT:-/run/secrets/mps_tls_cert}
 key=${MPS_TLS_KEY:-/run/secrets/mps_tls_key}

@@ -19,11 +19,11 @@ std::string default_data_dir() {
     const char* value = std::getenv(name);
     return value != nullptr && *value != '\0' ? std::string(value) : std::string();
   };
-  if (std::string dir = set("MPS_DATA_DIR"); !dir.empty()) return dir;
+  if (std::string dir = set("MPS_SERVER_DATA_DIR"); !dir.empty()) return dir;
   if (std::string xdg = set("XDG_DATA_HOME"); !xdg.empty()) return xdg + "/mps";
   if (std::string home = set("HOME"); !home.empty()) return home + "/.local/share/mps";
   throw std::invalid_argument(
-      "no data directory: set --data-dir, $MPS_DATA_DIR or $HOME (or give --store)");
+      "no data directory: set --data-dir, $MPS_SERVER_DATA_DIR or $HOME (or give --store)");
 }
 
 DataDir::DataDir(std::string path) : path_(std::move(path)) {

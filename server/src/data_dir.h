@@ -6,8 +6,8 @@
 
 namespace mps::server {
 
-/// $MPS_DATA_DIR, else ${XDG_DATA_HOME:-$HOME/.local/share}/mps. std::invalid_argument when
-/// none of them is set.
+/// $MPS_SERVER_DATA_DIR, else ${XDG_DATA_HOME:-$HOME/.local/share}/mps. std::invalid_argument
+/// when none of them is set. (Not $MPS_DATA_DIR: that names the folder of scans mps-bench reads.)
 std::string default_data_dir();
 
 /// A data directory held by this process: created (mode 0700) if absent, and locked (flock on

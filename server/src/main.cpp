@@ -108,7 +108,7 @@ int main(int argc, char** argv) {
       "is written). Default: SQLite in --data-dir");
   app.add_option("--data-dir", data_dir,
                  "the folder of the default store (DIR/mps.db, created with mode 0700; one "
-                 "server at a time, guarded by DIR/mps.lock). Default: $MPS_DATA_DIR, else "
+                 "server at a time, guarded by DIR/mps.lock). Default: $MPS_SERVER_DATA_DIR, else "
                  "${XDG_DATA_HOME:-$HOME/.local/share}/mps")
       ->type_name("DIR")
       ->excludes(store_option);

@@ -668,7 +668,7 @@ std::unique_ptr<test::Server> start_with_env(const fs::path& dir,
   return server;
 }
 
-// Started with nothing but --data-dir (or nothing at all: $MPS_DATA_DIR, else
+// Started with nothing but --data-dir (or nothing at all: $MPS_SERVER_DATA_DIR, else
 // $XDG_DATA_HOME/mps, else $HOME/.local/share/mps), the server keeps an upload across a restart,
 // in DIR/mps.db, DIR made with mode 0700.
 TEST(DataDir, AServerStartedWithADataDirKeepsAnUploadAcrossARestart) {
@@ -681,14 +681,14 @@ TEST(DataDir, AServerStartedWithADataDirKeepsAnUploadAcrossARestart) {
   };
   const std::vector<Case> cases = {
       {"--data-dir", {"--data-dir", (dir / "given").string()}, {}, dir / "given"},
-      {"$MPS_DATA_DIR", {}, {{"MPS_DATA_DIR", (dir / "env").string()}}, dir / "env"},
+      {"$MPS_SERVER_DATA_DIR", {}, {{"MPS_SERVER_DATA_DIR", (dir / "env").string()}}, dir / "env"},
       {"$XDG_DATA_HOME",
        {},
-       {{"MPS_DATA_DIR", ""}, {"XDG_DATA_HOME", (dir / "xdg").string()}},
+       {{"MPS_SERVER_DATA_DIR", ""}, {"XDG_DATA_HOME", (dir / "xdg").string()}},
        dir / "xdg" / "mps"},
       {"$HOME",
        {},
-       {{"MPS_DATA_DIR", ""}, {"XDG_DATA_HOME", ""}, {"HOME", (dir / "home").string()}},
+       {{"MPS_SERVER_DATA_DIR", ""}, {"XDG_DATA_HOME", ""}, {"HOME", (dir / "home").string()}},
        dir / "home" / ".local" / "share" / "mps"},
   };
   for (const Case& c : cases) {
@@ -741,7 +741,7 @@ TEST(DataDir, StoreMemoryKeepsNothingAndWritesNothing) {
   const fs::path dir = test::scratch_dir("store-memory");
   const fs::path data = dir / "data";
   const std::vector<std::pair<std::string, std::string>> env = {
-      {"MPS_DATA_DIR", data.string()}, {"HOME", (dir / "home").string()}};
+      {"MPS_SERVER_DATA_DIR", data.string()}, {"HOME", (dir / "home").string()}};
   for (const char* tag : {"first", "second"}) {
     auto server = start_with_env(dir, {"--store", "memory"}, env, tag);
     Calls calls(server->address());

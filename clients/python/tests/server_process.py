@@ -13,6 +13,9 @@ class ServerProcess:
         binary = os.environ.get("MPS_SERVER_BIN")
         if not binary:
             raise RuntimeError("set MPS_SERVER_BIN to the mps-server binary")
+        # A throwaway server: in memory, never the user's default data directory.
+        if not any(a.startswith(("--store", "--data-dir")) for a in extra):
+            extra = (*extra, "--store", "memory")
         self.process = subprocess.Popen([binary, "--listen", "127.0.0.1:0", *extra],
                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         line = self.process.stdout.readline().decode().strip()

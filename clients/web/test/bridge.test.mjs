@@ -131,7 +131,7 @@ test("through --ca and --token to mps-server --tokens over TLS", {
   writeFileSync(path("tokens"), "web-reader-token-0001 web reader\n", { mode: 0o600 });
   const children = [];
   try {
-    const [server, address] = await started(serverBin, ["--listen", "127.0.0.1:0", "--tokens", path("tokens"),
+    const [server, address] = await started(serverBin, ["--listen", "127.0.0.1:0", "--store", "memory", "--tokens", path("tokens"),
       "--tls-cert", path("server.pem"), "--tls-key", path("server.key")]);
     children.push(server);
     const [secured, url] = await started(process.execPath, [join(web, "bridge", "bridge.mjs"), "--server", address,

@@ -128,7 +128,8 @@ const waitFor = (page, predicate, arg, timeout = 120_000) =>
 async function main() {
   for (const b of [serverBin, clientBin])
     if (!existsSync(b)) throw new Error(`${b} not built (cmake --build build --target mps-server mps)`);
-  const address = await startListening(serverBin, ["--listen", "127.0.0.1:0"]);
+  // A throwaway server: in memory, never the user's default data directory.
+  const address = await startListening(serverBin, ["--listen", "127.0.0.1:0", "--store", "memory"]);
   let model = args.model;
   if (model && args.subset) {
     const out = join(work, "subset.ply");
