@@ -6,7 +6,8 @@
 // followers are woken, in-flight calls get a short grace period and are then cancelled.
 // --tls-cert/--tls-key serve TLS (--tls-client-ca: mutual TLS), --tokens turns on bearer tokens,
 // tenants and roles; without --tokens only a loopback address is served unless
-// --insecure-no-auth says otherwise.
+// --insecure-no-auth says otherwise. Hierarchies are kept in the data directory's SQLite file
+// (--data-dir, see data_dir.h) unless --store names another store, or memory.
 
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
@@ -124,10 +125,10 @@ int main(int argc, char** argv) {
       ->check(CLI::Range(std::size_t(1), std::size_t(1) << 20));
   app.add_option("--max-tenant-mb", tenant_mb,
                  "most bytes one tenant's hierarchies may keep, MiB (per tenant with --tokens): "
-                 "with --store what their records take in the store (input, every version kept), "
-                 "without it what they hold in memory; Info shows each one's as stored_bytes. An "
-                 "upload, analysis, edit or revert that would go over answers RESOURCE_EXHAUSTED "
-                 "and changes nothing")
+                 "with a store what their records take there (input, every version kept), with "
+                 "--store memory what they hold in memory; Info shows each one's as stored_bytes. "
+                 "An upload, analysis, edit or revert that would go over answers "
+                 "RESOURCE_EXHAUSTED and changes nothing")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(1) << 30));
   app.add_option("--memory-budget-mb", budget_mb,
@@ -153,13 +154,13 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(4096)));
   app.add_option("--keep-versions", limits.keep_versions,
-                 "versions of each hierarchy held for reading and revert (in the store with "
-                 "--store, else in memory)")
+                 "versions of each hierarchy held for reading and revert (in the store, or in "
+                 "memory with --store memory)")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(1000)));
   app.add_option("--upload-idle-timeout", upload_idle_s,
-                 "seconds an upload may send nothing, while its payload arrives, before it is cancelled "
-                 "(the server's decoding and storing after the last chunk is not timed)")
+                 "seconds an upload may send nothing, while its payload arrives, before it is "
+                 "cancelled (the server's decoding and storing after the last chunk is not timed)")
       ->capture_default_str()
       ->check(CLI::Range(0.01, 86400.0));
   app.add_option("--upload-timeout", upload_timeout_s,

@@ -636,10 +636,11 @@ TEST(CorruptStore, AnEmptyDatabaseFileIsRefused) {
 // --- the data directory (issue 23) -------------------------------------------------------------
 
 // mps-server with `args` and the environment `env` (name, value; an empty value unsets it).
+using Environment = std::vector<std::pair<std::string, std::string>>;
+
 std::unique_ptr<test::Server> start_with_env(const fs::path& dir,
                                              const std::vector<std::string>& args,
-                                             const std::vector<std::pair<std::string, std::string>>& env,
-                                             const std::string& tag) {
+                                             const Environment& env, const std::string& tag) {
   std::vector<std::pair<std::string, std::optional<std::string>>> saved;
   for (const auto& [name, value] : env) {
     const char* old = std::getenv(name.c_str());
