@@ -27,4 +27,13 @@ void limit_malloc_arenas() {
   mallopt(M_ARENA_MAX, int(std::max(2u, std::thread::hardware_concurrency())));
 }
 
+void return_large_blocks() {
+  const char* tunables = std::getenv("GLIBC_TUNABLES");
+  if (std::getenv("MALLOC_MMAP_THRESHOLD_") != nullptr ||
+      (tunables != nullptr && std::strstr(tunables, "glibc.malloc.mmap_threshold") != nullptr)) {
+    return;
+  }
+  mallopt(M_MMAP_THRESHOLD, 4 << 20);
+}
+
 }  // namespace mps::server

@@ -16,4 +16,12 @@ std::size_t resident_bytes();
 /// little for fewer arenas. Call before any thread starts.
 void limit_malloc_arenas();
 
+/// Fixes glibc's mmap threshold at 4 MiB (its default rises with every large block freed, up to
+/// 32 MiB), unless the environment sets it (MALLOC_MMAP_THRESHOLD_, or glibc.malloc.mmap_threshold
+/// in GLIBC_TUNABLES): every block of 4 MiB and more is then mapped on its own and goes back to
+/// the system when freed. With the rising threshold, the payloads and points of uploads the budget
+/// refused stayed resident in the heap after they were freed: 6 concurrent uploads of 1M points
+/// against a 256 MiB budget peaked at 277-338 MiB of RSS, and at 230-255 MiB with it fixed.
+void return_large_blocks();
+
 }  // namespace mps::server

@@ -45,6 +45,7 @@ int main(int argc, char** argv) {
   // the page faults (see mps/huge_pages.h). Re-executes once, before any thread exists.
   mps::use_malloc_huge_pages(argv);
   mps::server::limit_malloc_arenas();
+  mps::server::return_large_blocks();
   CLI::App app{"mps-server: multiresolution point-set surfaces over gRPC"};
   app.footer(
       "At start the server re-executes itself once with GLIBC_TUNABLES=glibc.malloc.hugetlb=1 "

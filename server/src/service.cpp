@@ -56,12 +56,14 @@ Caller MpsService::admit(const grpc::ServerContext* context, std::string_view me
 namespace {
 
 // Bytes decoding a payload of `payload` bytes may hold beside it, at its peak: the decoder's own
-// copy of the points (Draco's point cloud, as large as a raw payload) and the PointSet made from
-// it, whose doubles take up to twice what a float32 payload does. A quantized Draco payload
-// decodes to more than that, but never to more points than --max-upload-points allows.
+// copy of the points (Draco's point cloud, as large as a raw payload), the PointSet made from it,
+// whose doubles take up to twice what a float32 payload does, and the decoder's buffers: 3.5 times
+// the payload, measured (a float32 upload of 1M points with normals, 24 MB, peaked at 102 MB over
+// the server's footprint without a store). A quantized Draco payload decodes to more than that,
+// but never to more points than --max-upload-points allows.
 std::size_t decode_bytes(std::size_t payload, const Limits& limits) {
   const std::size_t most_points = limits.max_upload_points * 2 * sizeof(Vec3);
-  return std::min(3 * payload, 2 * most_points);
+  return std::min(3 * payload + payload / 2, 2 * most_points);
 }
 
 // An upload's payload as it arrives: one buffer grown with realloc, which moves a block of glibc's
@@ -108,12 +110,12 @@ class UploadBuffer {
 };
 
 // What writing an upload's input to a store holds beside the PointSet, at its peak: the lossless
-// encoding's Draco point cloud, its buffer and the string copied from it (then the sealed record
-// made from that string, bound without a copy): three times the points' bytes, measured (a
-// 1M-point upload peaked at 222 MB over the server's footprint with the SQLite store, 102 MB
-// without a store).
+// encoding's Draco point cloud, its buffer (grown by doubling) and the string copied from it, then
+// the sealed record made from that string: four times the points' bytes, measured (with the SQLite
+// store, 1M points with normals peaked at 222 MB over the server's footprint, 2M without at
+// 218 MB: 4.6 and 4.5 times the points' 48 MB).
 std::size_t store_write_bytes(const PointSet& points) {
-  return 3 * (points.positions.size() + points.normals.size()) * sizeof(Vec3) + (1 << 20);
+  return 4 * (points.positions.size() + points.normals.size()) * sizeof(Vec3) + (1 << 20);
 }
 
 }  // namespace
