@@ -94,8 +94,8 @@ int main(int argc, char** argv) {
       "blank lines and # comments skipped). Every call of mps.v1.Mps then needs "
       "'authorization: Bearer TOKEN' (UNAUTHENTICATED otherwise); readers may not upload, "
       "analyse, edit or delete (PERMISSION_DENIED); a tenant sees only its own hierarchies, and "
-      "--max-hierarchies, --max-tenant-mb, --max-streams and --max-follow-streams hold per "
-      "tenant. Health and reflection stay open")->type_name("FILE");
+      "--max-hierarchies, --max-tenant-mb, --max-streams, --max-follow-streams and "
+      "--max-tenant-uploads hold per tenant. Health and reflection stay open")->type_name("FILE");
   app.add_flag("--insecure-no-auth", insecure_no_auth,
                "without --tokens, listen on a non-loopback address all the same: anyone who "
                "reaches it may read, change and delete every hierarchy")
