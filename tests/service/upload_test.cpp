@@ -211,6 +211,28 @@ TEST(UploadRule, AnUploadCancelledBeforeItsReplyLeavesNothingBehind) {
   EXPECT_EQ(server.listed(), 1);
 }
 
+// The same with a deadline that passes while the handler is held: DEADLINE_EXCEEDED, and nothing
+// kept. The deadline is 3 s for a payload of 96 KB on loopback, so the hook is reached (it checks
+// that it was): the case is the hold, not the machine's speed.
+TEST(UploadRule, AnUploadWhoseDeadlinePassesBeforeItsReplyLeavesNothingBehind) {
+  Uploads server(quick_limits());
+  std::atomic<bool> saw_cancel{false};
+  server.service().set_upload_stored_hook([&](grpc::ServerContext* context) {
+    const auto end = std::chrono::steady_clock::now() + 60s;
+    while (!context->IsCancelled() && std::chrono::steady_clock::now() < end) {
+      std::this_thread::sleep_for(5ms);
+    }
+    saw_cancel = context->IsCancelled();
+  });
+  grpc::ClientContext context;
+  Uploads::prepare(context, kAlice, 3s);
+  const grpc::Status status = server.upload(test::sphere(2000), kAlice, nullptr, &context);
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::DEADLINE_EXCEEDED) << status.error_message();
+  ASSERT_TRUE(server.wait_for_uploads("alice", 0));  // the handler has returned
+  EXPECT_TRUE(saw_cancel.load());
+  EXPECT_EQ(server.listed(), 0);
+}
+
 // --- slow uploads --------------------------------------------------------------------------------
 
 // Each upload holds a thread while it arrives: a tenant may have max_tenant_uploads in flight, the
