@@ -99,6 +99,7 @@ class UploadBuffer {
   }
   /// Within the capacity.
   void append(std::string_view bytes) {
+    if (bytes.empty()) return;  // data_ may still be null
     std::memcpy(data_ + size_, bytes.data(), bytes.size());
     size_ += bytes.size();
   }
