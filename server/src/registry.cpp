@@ -38,6 +38,7 @@ void validate(const Limits& limits) {
   if (limits.upload_idle_timeout.count() <= 0 || limits.upload_timeout.count() <= 0) {
     fail("upload timeouts must be positive");
   }
+  if (limits.max_tenant_uploads < 1) fail("the upload limit per tenant must be at least 1");
   if (limits.keep_versions < 1 || limits.keep_versions > 1000) {
     fail("the versions kept must be in 1..1000");
   }
@@ -275,6 +276,12 @@ void Registry::load(Entry& entry) const {
   entry.last_used = ++use_clock_;
   if (entry.loaded) return;
   // Under the registry's lock: simple, and a first read costs one decode and one synthesis.
+  // Records found damaged are remembered: List shows why (EntryView::damage) from then on.
+  const auto lost = [&](const std::exception& e) {
+    ServiceError error = unreadable(entry.view.id, e);
+    entry.view.damage = error.what();
+    return error;
+  };
   try {
     if (!entry.view.input) {
       auto input = std::make_shared<const PointSet>(store_->load_input(entry.view.id));
@@ -282,14 +289,15 @@ void Registry::load(Entry& entry) const {
       entry.input_bytes = budget_.adopt(input_bytes(*input));
     }
   } catch (const std::exception& e) {
-    throw unreadable(entry.view.id, e);
+    throw lost(e);
   }
   std::optional<StoredVersion> latest;
   try {
     latest = store_->load_version(entry.view.id, 0, entry.known.model ? &entry.known : nullptr);
   } catch (const std::exception& e) {
-    throw unreadable(entry.view.id, e);
+    throw lost(e);
   }
+  entry.view.damage.clear();
   entry.known = {};
   entry.view.held_bytes = entry.input_bytes.bytes();
   if (latest) {
@@ -430,7 +438,8 @@ void Registry::on_store_change(const StoreChange& change) {
   if (changed) changed_.notify_all();
 }
 
-std::string Registry::add(std::string name, PointSet input, std::string_view tenant) {
+std::string Registry::add(std::string name, PointSet input, std::string_view tenant,
+                          MemoryBudget::Reservation reserved) {
   if (name.size() > limits_.max_name_bytes) {
     throw ServiceError(grpc::StatusCode::INVALID_ARGUMENT,
                        "the name has " + std::to_string(name.size()) +
@@ -441,8 +450,11 @@ std::string Registry::add(std::string name, PointSet input, std::string_view ten
   check_name_characters(name);
   const std::size_t bytes = input_bytes(input);
   // Reserved before mutex_ is taken: with a store, making room evicts other hierarchies.
-  MemoryBudget::Reservation held = budget_.reserve(
-      bytes, "an upload of " + std::to_string(input.size()) + " points");
+  MemoryBudget::Reservation held =
+      reserved.bytes() > 0
+          ? std::move(reserved)
+          : budget_.reserve(bytes, "an upload of " + std::to_string(input.size()) + " points");
+  held.resize(bytes);
   const auto check_count = [&](std::size_t owned) {
     if (owned < limits_.max_hierarchies) return;
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,

@@ -249,7 +249,7 @@ TEST_F(ServiceE2E, DetailsModeMovesFewerBytesThanPointsMode) {
 // server holds level 0 back until the end.
 TEST_F(ServiceE2E, LevelsArriveCoarseToFineAndTheCoarsestBeforeTheFinestIsSynthesized) {
   server_.reset();
-  server_ = std::make_unique<Server>(dir_, std::vector<std::string>{}, "paused",
+  server_ = std::make_unique<Server>(dir_, std::vector<std::string>{}, "paused", false,
                                      std::vector<std::string>{
                                          "MPS_FAULT_POINTS=stream.sent-level-0=pause(3000)"});
   client_ = std::make_unique<Client>(*server_, dir_);

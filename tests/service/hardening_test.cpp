@@ -335,8 +335,13 @@ TEST_F(InProcess, ASlowDripUploadIsCancelledAndItsMemoryReleased) {
   header.mutable_header()->set_name("drip");
   header.mutable_header()->set_total_bytes(1 << 20);
   ASSERT_TRUE(writer->Write(header));
-  // Held while in flight, once the server has read the header (Write returns before that).
-  EXPECT_TRUE(eventually([&] { return registry_->budget().used() >= std::size_t(1) << 20; }));
+  // What it claims is not held, only what arrived (issue 23; it was the claimed 1 MiB ahead):
+  // once the server holds a 4 KiB chunk's bytes, it holds far less than the claim.
+  v1::UploadRequest chunk;
+  chunk.set_chunk(std::string(4096, 'x'));
+  ASSERT_TRUE(writer->Write(chunk));
+  EXPECT_TRUE(eventually([&] { return registry_->budget().used() >= std::size_t(4096); }));
+  EXPECT_LT(registry_->budget().used(), std::size_t(256) << 10);
   std::string other;
   EXPECT_TRUE(upload(test::sphere(200), "other", &other).ok());
   const auto start = std::chrono::steady_clock::now();
@@ -513,7 +518,7 @@ TEST(ServerProcess, SigtermDuringAnAnalysisAnswersCancelledWithinTheGrace) {
   for (const std::string action : {"hold", "stall"}) {
     SCOPED_TRACE(action);
     const auto dir = test::scratch_dir("sigterm-" + action);
-    test::Server server(dir, {"--grace", "0.5"}, "server",
+    test::Server server(dir, {"--grace", "0.5"}, "server", false,
                         {"MPS_FAULT_POINTS=analysis.progress=" + action});
     test::Calls calls(server.address(), 60);
     std::string id;
