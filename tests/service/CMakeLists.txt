@@ -123,3 +123,7 @@ add_dependencies(limits_test mps mps-server)
 target_compile_definitions(limits_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
   MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
+
+# Issue 24: golden digests of every stream mode through the logic layer (the stream's
+# refactoring keeps every byte).
+mps_service_test(stream_golden_test mps_server_lib mps_wire)
