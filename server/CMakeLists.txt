@@ -3,6 +3,16 @@ add_library(mps_server_lib STATIC
   src/registry.cpp
   src/payload_cache.cpp
   src/logic.cpp
+  # StreamLevels (issue 24): the plan, the pipeline, and one payload source per way a level travels.
+  src/stream_plan.cpp
+  src/stream.cpp
+  src/stream_sender.cpp
+  src/stream_payloads.cpp
+  src/stream_level_encoding.cpp
+  src/stream_points.cpp
+  src/stream_deltas.cpp
+  src/stream_details.cpp
+  src/stream_grouped.cpp
   src/service.cpp
   src/watchdog.cpp
   src/store.cpp
