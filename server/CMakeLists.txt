@@ -4,6 +4,8 @@ add_library(mps_server_lib STATIC
   src/payload_cache.cpp
   src/logic.cpp
   src/service.cpp
+  src/upload_receiver.cpp
+  src/analysis_job.cpp
   src/watchdog.cpp
   src/store.cpp
   src/data_dir.cpp

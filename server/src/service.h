@@ -12,14 +12,17 @@
 #include <chrono>
 #include <condition_variable>
 #include <functional>
-#include <map>
+#include <memory>
 #include <string>
 #include <utility>
 #include <mutex>
 
+#include "analysis_job.h"
 #include "auth.h"
+#include "logic.h"
 #include "mps/v1/mps.grpc.pb.h"
 #include "registry.h"
+#include "upload_receiver.h"
 #include "watchdog.h"
 
 namespace mps::server {
@@ -46,11 +49,7 @@ class MpsService final : public v1::Mps::Service {
   }
 
   /// Uploads of `tenant` in flight now (holding one of its Limits::max_tenant_uploads).
-  int uploads_in_flight(const std::string& tenant) {
-    std::lock_guard lock(uploads_mutex_);
-    const auto it = uploads_.find(tenant);
-    return it == uploads_.end() ? 0 : it->second;
-  }
+  int uploads_in_flight(const std::string& tenant) { return uploads_.in_flight(tenant); }
 
   grpc::Status Upload(grpc::ServerContext* context,
                       grpc::ServerReader<v1::UploadRequest>* reader,
@@ -80,25 +79,13 @@ class MpsService final : public v1::Mps::Service {
   Caller admit(const grpc::ServerContext* context, std::string_view method,
                const std::string* id = nullptr) const;
 
-  /// One of a tenant's uploads in flight (Limits::max_tenant_uploads), released on destruction.
-  class UploadSlot {
-   public:
-    UploadSlot(MpsService* service, std::string tenant)
-        : service_(service), tenant_(std::move(tenant)) {}
-    UploadSlot(UploadSlot&& o) noexcept
-        : service_(std::exchange(o.service_, nullptr)), tenant_(std::move(o.tenant_)) {}
-    UploadSlot(const UploadSlot&) = delete;
-    UploadSlot& operator=(const UploadSlot&) = delete;
-    UploadSlot& operator=(UploadSlot&&) = delete;
-    ~UploadSlot();
+  /// Starts the analysis `request` asks for on a thread of its own, counted in
+  /// analyses_running_ until it ends (see run_analysis_job): the job its call relays.
+  std::shared_ptr<AnalysisJob> start_analysis(const v1::AnalyzeRequest& request);
 
-   private:
-    MpsService* service_;
-    std::string tenant_;
-  };
-  /// RESOURCE_EXHAUSTED (ErrorInfo max-tenant-uploads) when `tenant` has
-  /// Limits::max_tenant_uploads uploads in flight already.
-  UploadSlot acquire_upload(const std::string& tenant);
+  /// What an edit of this call may do: stop between levels once its caller has gone (cancelled,
+  /// past its deadline) or the server shuts down; with a fault armed, report each level made.
+  EditControl edit_control(const grpc::ServerContext* context) const;
 
   /// Makes the finer levels of a deferred edit's `model` on a thread of its own, holding `work`
   /// (its working memory) until they are made.
@@ -107,8 +94,7 @@ class MpsService final : public v1::Mps::Service {
   Registry& registry_;
   Access access_;
   std::function<void(grpc::ServerContext*)> upload_stored_hook_;
-  std::mutex uploads_mutex_;
-  std::map<std::string, int, std::less<>> uploads_;  ///< uploads in flight per tenant
+  TenantUploads uploads_;
   CallWatchdog watchdog_;
   // Analyses run on threads of their own, so that their calls answer a cancellation or a
   // shutdown at once whatever the core is doing; counted here for wait_for_analyses.
