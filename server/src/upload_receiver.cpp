@@ -90,6 +90,8 @@ grpc::Status check_header(const v1::UploadHeader& header, const Limits& limits) 
                             std::to_string(limits.max_upload_bytes),
                         limit_info("max-upload-mb", limits.max_upload_bytes >> 20));
   }
+  // The refusal Registry::add would give, before the client sends its payload for nothing.
+  check_name_characters(header.name());
   return grpc::Status::OK;
 }
 

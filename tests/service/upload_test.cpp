@@ -15,6 +15,7 @@
 #include <thread>
 #include <vector>
 
+#include "logic.h"
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/codec.h"
 #include "registry.h"
@@ -230,6 +231,42 @@ TEST(UploadRule, AnUploadWhoseDeadlinePassesBeforeItsReplyLeavesNothingBehind) {
   EXPECT_EQ(status.error_code(), grpc::StatusCode::DEADLINE_EXCEEDED) << status.error_message();
   ASSERT_TRUE(server.wait_for_uploads("alice", 0));  // the handler has returned
   EXPECT_TRUE(saw_cancel.load());
+  EXPECT_EQ(server.listed(), 0);
+}
+
+// --- the header --------------------------------------------------------------------------------
+
+// A name with a control character is refused as soon as the header is read, with Registry::add's
+// own INVALID_ARGUMENT and message: the client has sent its header only and holds the stream
+// open, so the answer cannot come from the end of the upload (before the fix this call waited for
+// a payload, the idle timeout of an hour, until its deadline: DEADLINE_EXCEEDED).
+TEST(UploadHeader, AControlCharacterInTheNameIsRefusedBeforeAnyChunk) {
+  Limits limits;
+  limits.upload_idle_timeout = 3600s;
+  limits.upload_timeout = 3600s;
+  limits.upload_min_rate = 0;
+  Uploads server(limits);
+  const std::string name = "evil\x1b[2J";
+  grpc::Status expected;
+  try {
+    check_name_characters(name);
+  } catch (...) {
+    expected = to_status(std::current_exception());
+  }
+  ASSERT_EQ(expected.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+  grpc::ClientContext context;
+  Uploads::prepare(context, kAlice, 30s);
+  v1::UploadResponse response;
+  auto writer = server.stub().Upload(&context, &response);
+  v1::UploadRequest header;
+  header.mutable_header()->set_name(name);
+  header.mutable_header()->set_total_bytes(1 << 20);
+  writer->Write(header);
+  // No chunk and no WritesDone: only a refusal of the header itself ends this call.
+  const grpc::Status status = writer->Finish();
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << status.error_message();
+  EXPECT_EQ(status.error_message(), expected.error_message());
+  EXPECT_NE(status.error_message().find("control character"), std::string::npos);
   EXPECT_EQ(server.listed(), 0);
 }
 
