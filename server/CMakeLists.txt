@@ -21,7 +21,9 @@ target_link_libraries(mps_server_lib PUBLIC mps_wire mps_proto mps_core gRPC::gr
                                             SQLite::SQLite3 OpenSSL::Crypto
                                      PRIVATE PostgreSQL::PostgreSQL)
 
-add_executable(mps-server src/main.cpp)
+# The executable's own units: its flags (CLI11), the server assembled from them, the signals.
+add_executable(mps-server src/main.cpp src/server_options.cpp src/server.cpp
+                          src/shutdown_signals.cpp)
 target_link_libraries(mps-server PRIVATE mps_server_lib mps_huge_pages gRPC::grpc++_reflection CLI11::CLI11
                                          Threads::Threads)
 install(TARGETS mps-server RUNTIME DESTINATION bin)
