@@ -19,6 +19,11 @@ option(MPS_BUILD_TESTS "Build the GoogleTest suites" ON)
 option(MPS_BUILD_BENCH "Build the benchmark program" ON)
 option(MPS_SANITIZE "Build with AddressSanitizer and UBSan" OFF)
 option(MPS_BUILD_FUZZERS "Build the libFuzzer target mps-fuzz (clang only)" OFF)
+option(MPS_THREAD_SAFETY
+       "Check the server's lock annotations (clang -Wthread-safety -Werror on mps_server_lib)" OFF)
+if(MPS_THREAD_SAFETY AND NOT CMAKE_CXX_COMPILER_ID MATCHES "Clang")
+  message(FATAL_ERROR "MPS_THREAD_SAFETY needs clang (-DCMAKE_CXX_COMPILER=clang++)")
+endif()
 
 find_program(CCACHE_PROGRAM ccache)
 if(CCACHE_PROGRAM)

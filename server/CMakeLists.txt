@@ -1,6 +1,12 @@
 # server: the gRPC service (mps_server_lib, testable without a network) and mps-server.
 add_library(mps_server_lib STATIC
   src/registry.cpp
+  src/registry_residency.cpp
+  src/memory_budget.cpp
+  src/server_limits.cpp
+  src/stream_admission.cpp
+  src/tenant_quota.cpp
+  src/hierarchy_names.cpp
   src/payload_cache.cpp
   src/logic.cpp
   src/service.cpp
@@ -15,6 +21,11 @@ add_library(mps_server_lib STATIC
   src/fault_points.cpp
 )
 target_include_directories(mps_server_lib PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
+if(MPS_THREAD_SAFETY)
+  # The MPS_GUARDED_BY / MPS_REQUIRES annotations (src/thread_annotations.h), checked: an access
+  # without its mutex fails the build. Any other warning there fails it too.
+  target_compile_options(mps_server_lib PRIVATE -Wthread-safety -Werror)
+endif()
 target_link_libraries(mps_server_lib PUBLIC mps_wire mps_proto mps_core gRPC::grpc++
                                             SQLite::SQLite3 OpenSSL::Crypto
                                      PRIVATE PostgreSQL::PostgreSQL)

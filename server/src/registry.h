@@ -4,7 +4,12 @@
 // however many edits land meanwhile; a writer (analysis, edit) builds the next Model outside the
 // lock and installs it.
 
-#include <grpcpp/support/status.h>
+//
+// The hierarchies and their versions are here (registry.cpp); which of them are in memory, and
+// in line with a store, in registry_residency.cpp. The pieces it is built of each have their own
+// file: server_limits.h (the limits), memory_budget.h (reservations), stream_admission.h (stream
+// slots), tenant_quota.h and hierarchy_names.h (what a tenant may keep and name),
+// service_error.h (the errors every call answers with).
 
 #include <atomic>
 #include <chrono>
@@ -15,190 +20,25 @@
 #include <memory>
 #include <mutex>
 #include <optional>
-#include <stdexcept>
 #include <string>
 #include <string_view>
-#include <utility>
 #include <vector>
 
 #include "auth.h"
+#include "hierarchy_names.h"
+#include "memory_budget.h"
 #include "mps/editing.h"
 #include "mps/stats.h"
 #include "mps/v1/mps.pb.h"
+#include "mutex.h"
 #include "payload_cache.h"
+#include "server_limits.h"
+#include "service_error.h"
 #include "store.h"
+#include "stream_admission.h"
+#include "thread_annotations.h"
 
 namespace mps::server {
-
-/// An error that carries its gRPC status code (not-found, limits, version conflicts) and the
-/// ErrorInfo a client reads from the status details (a REASON_UNSPECIFIED one gets the code's
-/// usual reason in to_status).
-class ServiceError : public std::runtime_error {
- public:
-  ServiceError(grpc::StatusCode code, const std::string& message, v1::ErrorInfo info = {})
-      : std::runtime_error(message), code_(code), info_(std::move(info)) {}
-  grpc::StatusCode code() const { return code_; }
-  const v1::ErrorInfo& info() const { return info_; }
-
- private:
-  grpc::StatusCode code_;
-  v1::ErrorInfo info_;
-};
-
-/// A caller's input as an error message or ErrorInfo echoes it: at most its first `keep` bytes
-/// (cut at a UTF-8 character boundary), then "..." and its length. A 3 MiB id echoed whole into
-/// the message and the ErrorInfo made 6 MiB of trailers, which the client refused as
-/// RESOURCE_EXHAUSTED instead of reading NOT_FOUND.
-inline std::string echoed(std::string_view input, std::size_t keep = 64) {
-  if (input.size() <= keep) return std::string(input);
-  std::size_t cut = keep;
-  while (cut > 0 && (static_cast<unsigned char>(input[cut]) & 0xC0) == 0x80) --cut;
-  return std::string(input.substr(0, cut)) + "... (" + std::to_string(input.size()) + " bytes)";
-}
-
-/// INVALID_ARGUMENT (mps::InvalidInput) unless `name` is free of control characters (C0, DEL
-/// and C1): a name with ESC or BEL would drive the terminal of whoever lists it.
-void check_name_characters(std::string_view name);
-
-/// ErrorInfo of a reason, with the hierarchy and its current version when they matter.
-inline v1::ErrorInfo error_info(v1::ErrorInfo::Reason reason, const std::string& id = {},
-                                std::uint64_t current_version = 0) {
-  v1::ErrorInfo info;
-  info.set_reason(reason);
-  info.set_id(echoed(id));
-  info.set_current_version(current_version);
-  return info;
-}
-
-/// ErrorInfo of an exceeded limit: its mps-server option and value.
-inline v1::ErrorInfo limit_info(const std::string& option, std::uint64_t value) {
-  v1::ErrorInfo info;
-  info.set_reason(v1::ErrorInfo::LIMIT_EXCEEDED);
-  info.set_limit(option);
-  info.set_limit_value(value);
-  return info;
-}
-
-/// ErrorInfo of a name over --max-name-bytes (INVALID_ARGUMENT: the request is wrong, not the
-/// server full), naming the limit all the same.
-inline v1::ErrorInfo name_limit_info(std::size_t max_name_bytes) {
-  v1::ErrorInfo info = limit_info("max-name-bytes", max_name_bytes);
-  info.set_reason(v1::ErrorInfo::INVALID_REQUEST);
-  return info;
-}
-
-/// Every count below (hierarchies, streams, followers) and the byte quota hold per tenant: without
-/// --tokens there is one tenant, so they bound the server; with tokens, one tenant cannot take
-/// another's share. The memory budget and the sizes are the server's.
-struct Limits {
-  /// Largest upload payload; also gRPC's receive limit is max_message_bytes per message.
-  std::size_t max_upload_bytes = std::size_t(512) << 20;
-  std::size_t max_upload_points = 5'000'000;
-  std::size_t max_hierarchies = 64;  ///< per tenant
-  /// Per tenant: the most bytes its hierarchies may keep, EntryView::stored_bytes summed (with a
-  /// store, what its records take there; without, what they hold in memory). An upload, analysis,
-  /// edit or revert that would go over it answers RESOURCE_EXHAUSTED and changes nothing.
-  std::size_t max_tenant_bytes = std::size_t(16384) << 20;
-  /// Bytes everything may hold at once: stored inputs and models, uploads in flight, the working
-  /// memory of analyses and edits, and stream encodings, each reserved before the work starts.
-  std::size_t memory_budget_bytes = std::size_t(4) << 30;
-  /// Most concurrent StreamLevels calls of one tenant, followers included.
-  int max_concurrent_streams = 64;
-  /// Most of those that follow (stay open for new versions); at most max_concurrent_streams, so
-  /// followers cannot take every slot.
-  int max_follow_streams = 16;
-  /// Largest single gRPC message either way.
-  std::size_t max_message_bytes = std::size_t(4) << 20;
-  /// Longest hierarchy name, bytes.
-  std::size_t max_name_bytes = 256;
-  /// While its payload arrives (header to last chunk), an upload that receives nothing for
-  /// upload_idle_timeout, less than upload_min_rate bytes a second averaged over each period of
-  /// upload_idle_timeout, or is not complete after upload_timeout, is cancelled and its memory
-  /// released. Once the last chunk is in, none of them applies (the server decodes and stores).
-  std::chrono::milliseconds upload_idle_timeout{10'000};
-  std::chrono::milliseconds upload_timeout{600'000};
-  std::size_t upload_min_rate = std::size_t(16) << 10;  ///< bytes a second; 0: none
-  /// Most uploads of one tenant in flight at once (each holds a thread while it arrives).
-  int max_tenant_uploads = 4;
-  /// Versions of each hierarchy held for reading and revert: the newest keep_versions (in the
-  /// store with --store, in memory as each version's own levels otherwise).
-  std::size_t keep_versions = 8;
-};
-
-/// A bound on the bytes one hierarchy adds to List's reply beside its name (up to 16 levels with
-/// their outcomes, the box and band factors take under 2 KiB).
-inline constexpr std::size_t kListEntryBytes = 4096;
-
-/// Throws std::invalid_argument, with a sentence naming the setting, unless `limits` are usable:
-/// every count and size at least 1, max_message_bytes within gRPC's int, followers within the
-/// streams, timeouts positive. (List's pages are bounded by the message limit, not by how many
-/// hierarchies a tenant may hold.)
-void validate(const Limits& limits);
-
-/// Reservations of bytes against one limit, made before the work they cover starts (admission)
-/// and released when it ends (RAII). The only admission point is reserve(); a reservation may be
-/// resized to what the work turned out to hold without a check (an estimate was corrected).
-class MemoryBudget {
-  struct State {
-    std::mutex mutex;
-    std::size_t limit = 0;
-    std::size_t used = 0;
-    /// Called (outside `mutex`) before every checked growth by `extra` bytes: what holds memory
-    /// outside the reservations (the payload cache) gives way first.
-    std::function<void(std::size_t extra)> make_room;
-  };
-
- public:
-  explicit MemoryBudget(std::size_t limit) : state_(std::make_shared<State>()) {
-    state_->limit = limit;
-  }
-
-  class Reservation {
-   public:
-    Reservation() = default;
-    Reservation(Reservation&& o) noexcept
-        : state_(std::move(o.state_)), bytes_(std::exchange(o.bytes_, 0)) {}
-    Reservation& operator=(Reservation&& o) noexcept {
-      if (this != &o) {
-        release();
-        state_ = std::move(o.state_);
-        bytes_ = std::exchange(o.bytes_, 0);
-      }
-      return *this;
-    }
-    Reservation(const Reservation&) = delete;
-    Reservation& operator=(const Reservation&) = delete;
-    ~Reservation() { release(); }
-
-    std::size_t bytes() const { return bytes_; }
-    /// Grows by `extra` bytes if they fit: RESOURCE_EXHAUSTED otherwise (naming `what`).
-    void grow(std::size_t extra, const std::string& what);
-    /// Sets the reservation to `bytes` without a check.
-    void resize(std::size_t bytes);
-    void release();
-
-   private:
-    friend class MemoryBudget;
-    std::shared_ptr<State> state_;
-    std::size_t bytes_ = 0;
-  };
-
-  /// Reserves `bytes` for `what` ("an analysis of 137000 points"), or RESOURCE_EXHAUSTED.
-  Reservation reserve(std::size_t bytes, const std::string& what);
-  /// A reservation of `bytes` made without a check (for what is already held).
-  Reservation adopt(std::size_t bytes);
-
-  std::size_t used() const;
-  std::size_t limit() const { return state_->limit; }
-  /// Sets the hook every reserve()/grow() calls first (see State::make_room); set it once, before
-  /// any reservation.
-  void set_make_room(std::function<void(std::size_t extra)> hook) {
-    state_->make_room = std::move(hook);
-  }
-
- private:
-  std::shared_ptr<State> state_;
-};
 
 /// Bytes a Model holds: every level's positions and normals as double, the stored structure, and
 /// the kd-trees and dependency radii kept for incremental edits (Model::index_bytes).
@@ -268,37 +108,39 @@ class Registry {
   /// max_hierarchies or max_tenant_bytes, or the memory budget. `reserved`, when not empty, is
   /// the input's hold on the budget made already by the caller (resized to its bytes unchecked).
   std::string add(std::string name, PointSet input, std::string_view tenant = kDefaultTenant,
-                  MemoryBudget::Reservation reserved = {});
+                  MemoryBudget::Reservation reserved = {}) MPS_EXCLUDES(mutex_);
 
   /// NOT_FOUND unless hierarchy `id` exists and belongs to `tenant`: the same answer (code,
   /// message, ErrorInfo) for another tenant's id as for one never issued, so ids do not leak.
-  void check_owner(const std::string& id, std::string_view tenant) const;
+  void check_owner(const std::string& id, std::string_view tenant) const MPS_EXCLUDES(mutex_);
 
   /// NOT_FOUND for an unknown id.
-  EntryView view(const std::string& id) const;
+  EntryView view(const std::string& id) const MPS_EXCLUDES(mutex_);
   /// The hierarchies of `tenant`, in creation order. With a store, one not read since the restart
   /// is listed from its stored summary (EntryView::summary), without reading its records; a
   /// hierarchy stored without one (before schema 3) is read once and its summary written. One
   /// that cannot be read is listed with EntryView::damage set.
-  std::vector<EntryView> list(std::string_view tenant = kDefaultTenant) const;
+  std::vector<EntryView> list(std::string_view tenant = kDefaultTenant) const MPS_EXCLUDES(mutex_);
   /// Bytes `tenant`'s hierarchies keep (the quota's count, EntryView::stored_bytes summed).
-  std::uint64_t tenant_bytes(std::string_view tenant = kDefaultTenant) const;
+  std::uint64_t tenant_bytes(std::string_view tenant = kDefaultTenant) const MPS_EXCLUDES(mutex_);
 
   /// The current version (`version` 0), or an older one still held (EntryView::oldest_version
   /// on), rebuilt on demand: its levels are synthesized again from what the version stored, and
   /// their bytes reserved (RESOURCE_EXHAUSTED if they do not fit). FAILED_PRECONDITION before
   /// analysis, and VERSION_NOT_HELD for a version not held.
-  Snapshot snapshot(const std::string& id, std::uint64_t version = 0) const;
+  Snapshot snapshot(const std::string& id, std::uint64_t version = 0) const MPS_EXCLUDES(mutex_);
   /// view() of an older version (0: the current one), as snapshot() reads it.
-  EntryView view(const std::string& id, std::uint64_t version) const;
+  EntryView view(const std::string& id, std::uint64_t version) const MPS_EXCLUDES(mutex_);
 
   /// Serializes the writers (analysis, edits) of one hierarchy; hold it while computing the next
   /// version. NOT_FOUND for an unknown id.
   struct WriterLock {
+    // A plain std::mutex: it guards no member, it orders whole analyses and edits, and it is held
+    // across calls (returned to the caller), which the annotations cannot follow.
     std::shared_ptr<std::mutex> mutex;  // outlives the lock even if the entry is deleted
     std::unique_lock<std::mutex> lock;
   };
-  WriterLock lock_writer(const std::string& id);
+  WriterLock lock_writer(const std::string& id) MPS_EXCLUDES(mutex_);
 
   /// The budget everything reserves against (see MemoryBudget).
   MemoryBudget& budget() { return budget_; }
@@ -319,10 +161,10 @@ class Registry {
   std::uint64_t install(const std::string& id, std::uint64_t based_on,
                         std::shared_ptr<const Model> model,
                         std::optional<AnalysisStats> analysis = std::nullopt,
-                        MemoryBudget::Reservation reservation = {});
+                        MemoryBudget::Reservation reservation = {}) MPS_EXCLUDES(mutex_);
 
   /// NOT_FOUND for an unknown id. Readers keep their snapshots.
-  void remove(const std::string& id);
+  void remove(const std::string& id) MPS_EXCLUDES(mutex_);
 
   /// Waits until this process may analyse `id` (with a shared store, one replica at a time per
   /// hierarchy: Store::claim_analysis); null once `give_up` answers true first. NOT_FOUND if the
@@ -333,35 +175,20 @@ class Registry {
   /// Waits up to `wait` for the version of `id` to differ from `version`. Returns the new
   /// snapshot, or nullopt on timeout; NOT_FOUND once the entry is deleted, CANCELLED on shutdown.
   std::optional<Snapshot> wait_for_change(const std::string& id, std::uint64_t version,
-                                          std::chrono::milliseconds wait) const;
+                                          std::chrono::milliseconds wait) const
+      MPS_EXCLUDES(mutex_);
 
   /// Wakes every waiter; afterwards waits answer CANCELLED.
-  void shutdown();
+  void shutdown() MPS_EXCLUDES(mutex_);
   bool shutting_down() const { return shutdown_.load(); }
 
-  /// A slot of the concurrent-stream limit (and of the followers' one), released on destruction.
-  class StreamSlot {
-   public:
-    StreamSlot(std::atomic<int>* counter, std::atomic<int>* followers)
-        : counter_(counter), followers_(followers) {}
-    StreamSlot(StreamSlot&& o) noexcept
-        : counter_(std::exchange(o.counter_, nullptr)),
-          followers_(std::exchange(o.followers_, nullptr)) {}
-    StreamSlot(const StreamSlot&) = delete;
-    StreamSlot& operator=(const StreamSlot&) = delete;
-    StreamSlot& operator=(StreamSlot&&) = delete;
-    ~StreamSlot() {
-      if (counter_ != nullptr) counter_->fetch_sub(1);
-      if (followers_ != nullptr) followers_->fetch_sub(1);
-    }
-
-   private:
-    std::atomic<int>* counter_;
-    std::atomic<int>* followers_;
-  };
+  /// A slot of the tenant's concurrent-stream limit (see StreamAdmission).
+  using StreamSlot = server::StreamSlot;
   /// RESOURCE_EXHAUSTED when `tenant` runs max_concurrent_streams streams already, or, for a
   /// follower, max_follow_streams followers.
-  StreamSlot acquire_stream(bool follow = false, std::string_view tenant = kDefaultTenant);
+  StreamSlot acquire_stream(bool follow = false, std::string_view tenant = kDefaultTenant) {
+    return streams_.acquire(follow, tenant);
+  }
 
  private:
   /// An older version without a store: what it held as its own (levels 0..anchor, the factors
@@ -373,7 +200,7 @@ class Registry {
     MemoryBudget::Reservation bytes;
   };
   struct Entry {
-    EntryView view;  ///< what Info and List copy out
+    EntryView view;      ///< what Info and List copy out
     std::string tenant;  ///< the owner (kept when the entry is evicted)
     bool loaded = true;  ///< false: listed from the store (or evicted), not read yet
     MemoryBudget::Reservation input_bytes;  ///< the input's hold on the budget
@@ -382,7 +209,7 @@ class Registry {
     std::uint64_t order = 0;
     std::uint64_t analysis_version = 0;  ///< with a store: see StoredVersion::analysis_version
     std::map<std::uint64_t, VersionRecord> history;  ///< without a store: the older versions
-    std::uint64_t last_used = 0;  ///< for eviction, least recently used first
+    std::uint64_t last_used = 0;                     ///< for eviction, least recently used first
     /// With a shared store, while unloaded because another replica committed a newer version: the
     /// version held before (and its hold on the budget, in model_bytes), whose analysis the newer
     /// one most often shares, so that the reload decodes only the newer version's own state.
@@ -392,51 +219,98 @@ class Registry {
   static Entry listed(const StoredEntry& stored);
   /// Takes a store's summary of the entry (kept while it matches the entry's version).
   static void take_summary(Entry& entry, const StoredEntry& stored);
-  /// What list() shows of `entry` (requires mutex_): its view, read from the store only when no
-  /// summary stands in for it, with EntryView::damage set when it cannot be shown in full.
-  EntryView listed_view(Entry& entry) const;
-  /// Bytes the entries of `tenant` keep (requires mutex_).
-  std::uint64_t tenant_bytes_locked(std::string_view tenant) const;
-  Entry& find(const std::string& id) const;  // requires mutex_; reads a stored entry
-  void load(Entry& entry) const;             // requires mutex_
-  /// Drops what `entry` holds in memory (it is read from the store on its next use). Requires
-  /// mutex_.
-  void unload_locked(Entry& entry) const;
-  /// With a shared store: reads `id` from the store (mutex_ not held) and brings the entry in
-  /// line (see reconcile_locked).
-  void sync(const std::string& id) const;
+  /// What list() shows of `entry`: its view, read from the store only when no summary stands in
+  /// for it, with EntryView::damage set when it cannot be shown in full.
+  EntryView listed_view(Entry& entry) const MPS_REQUIRES(mutex_);
+  /// Bytes the entries of `tenant` keep.
+  std::uint64_t tenant_bytes_locked(std::string_view tenant) const MPS_REQUIRES(mutex_);
+  /// The entry of `id`, read from the store if it is not in memory; NOT_FOUND for an unknown id.
+  Entry& find(const std::string& id) const MPS_REQUIRES(mutex_);
+  /// Reads `entry` from the store if it is not in memory, and marks it used.
+  void load(Entry& entry) const MPS_REQUIRES(mutex_);
+  /// Drops what `entry` holds in memory (it is read from the store on its next use).
+  void unload_locked(Entry& entry) const MPS_REQUIRES(mutex_);
+  /// With a shared store: reads `id` from the store and brings the entry in line (see
+  /// reconcile_locked).
+  void sync(const std::string& id) const MPS_EXCLUDES(mutex_);
   /// Applies what a shared store holds of `id` (nullopt: nothing): a newer version unloads the
   /// entry, a deleted hierarchy erases it, an unknown one is added (unless `only_known`). True
-  /// when anything changed. Requires mutex_.
+  /// when anything changed.
   bool reconcile_locked(const std::string& id, const std::optional<StoredEntry>& stored,
-                        bool only_known = false) const;
+                        bool only_known = false) const MPS_REQUIRES(mutex_);
   /// The store's notification of a change by any replica (its listener's thread).
-  void on_store_change(const StoreChange& change);
+  void on_store_change(const StoreChange& change) MPS_EXCLUDES(mutex_);
   /// With a store, evicts least recently used entries other than `pinned` until `extra` more
-  /// bytes fit the budget (or none is left to evict). Requires mutex_.
-  void evict_locked(std::size_t extra, const Entry* pinned) const;
-  /// An older version of `entry` (mutex_ held by `lock`, released while it is rebuilt).
-  Snapshot older_version(std::unique_lock<std::mutex>& lock, Entry& entry,
-                         std::uint64_t version) const;
-  struct StreamCounts {
-    std::atomic<int> streams{0};
-    std::atomic<int> followers{0};
+  /// bytes fit the budget (or none is left to evict).
+  void evict_locked(std::size_t extra, const Entry* pinned) const MPS_REQUIRES(mutex_);
+
+  /// What rebuilding an older version reads, copied from its entry under mutex_.
+  struct OlderVersion {
+    std::string id;
+    std::uint64_t version = 0;
+    std::size_t bytes = 0;  ///< reserved before it is rebuilt: the current version's
+    EntryView held;         ///< the entry as it was (for VERSION_NOT_HELD)
+    StoredVersion known;    ///< with a store: the current version, lent to the decoder
+    std::optional<VersionRecord> record;  ///< without one: what the version kept
   };
+  /// What rebuilding `version` of `entry` reads; VERSION_NOT_HELD for one not held.
+  OlderVersion plan_older_version(const Entry& entry, std::uint64_t version) const
+      MPS_REQUIRES(mutex_);
+  /// Rebuilds an older version (without mutex_: it decodes and synthesizes).
+  Snapshot rebuild(const OlderVersion& plan) const MPS_EXCLUDES(mutex_);
+
+  /// What install() decided about the version it installs.
+  struct InstallStep {
+    std::uint64_t based_on = 0;  ///< the version it replaces
+    std::uint64_t next = 0;      ///< the version installed
+    std::uint64_t oldest = 0;    ///< the oldest version kept once it is
+    bool analysed = false;       ///< a hierarchy of its own (stored with its structure)
+    std::string what;            ///< "version 3 of 'h1'", for messages
+  };
+  /// The entry `id` at version `based_on`, read in; ABORTED if it was deleted or changed.
+  Entry& entry_to_change(const std::string& id, std::uint64_t based_on) const MPS_REQUIRES(mutex_);
+  /// With a store: writes the version (and the summary List reads) before anything changes in
+  /// memory; answers its stored bytes. Over the quota, or after a replica's conflicting commit,
+  /// it throws with the entry as it was (reconciled with the store after a conflict).
+  std::uint64_t store_version(Entry& entry, const InstallStep& step,
+                              const std::shared_ptr<const Model>& model,
+                              const std::optional<AnalysisStats>& analysis) MPS_REQUIRES(mutex_);
+  /// Without a store: the version replaced, kept as its own levels while it is among the newest
+  /// (nullopt when it is not, or there is none), and its bytes in `record_bytes`.
+  std::optional<VersionRecord> record_of_replaced(const Entry& entry, const InstallStep& step,
+                                                  std::size_t* record_bytes) const
+      MPS_REQUIRES(mutex_);
+  /// Without a store: the bytes `entry` keeps with the new version (`model_bytes` of model,
+  /// `record_bytes` of the replaced one); over the owner's quota, throws with nothing changed.
+  std::uint64_t check_memory_quota(const Entry& entry, const InstallStep& step,
+                                   std::size_t model_bytes, std::size_t record_bytes) const
+      MPS_REQUIRES(mutex_);
+  /// What install() changes in memory once every check has passed (nothing here can fail).
+  struct Commit {
+    std::shared_ptr<const Model> model;
+    std::size_t bytes = 0;  ///< model_bytes(*model)
+    std::optional<AnalysisStats> analysis;
+    MemoryBudget::Reservation reservation;  ///< becomes the entry's hold on the model
+    std::uint64_t stored_bytes = 0;
+    std::optional<VersionRecord> record;  ///< the replaced version, kept (without a store)
+    std::size_t record_bytes = 0;
+  };
+  /// Makes the version current in `entry`, keeps the replaced one (if recorded) and lets the
+  /// versions older than step.oldest go.
+  void commit_version(Entry& entry, const InstallStep& step, Commit commit) MPS_REQUIRES(mutex_);
 
   Limits limits_;
-  mutable MemoryBudget budget_;  // before entries_: their reservations release into it
+  mutable MemoryBudget budget_;    // before entries_: their reservations release into it
   mutable PayloadCache payloads_;  // its lock is never held while taking mutex_ or the budget's
-  mutable std::mutex mutex_;
-  mutable std::condition_variable changed_;
-  Store* store_ = nullptr;
-  bool shared_ = false;  // store_->shared()
-  mutable std::map<std::string, Entry> entries_;  // mutable: lazily loaded
-  std::uint64_t next_id_ = 1;
-  mutable std::uint64_t use_clock_ = 0;
+  mutable Mutex mutex_;
+  mutable std::condition_variable changed_;  // waits with mutex_
+  Store* store_ = nullptr;                   // set by the constructor, then only read
+  bool shared_ = false;                      // store_->shared()
+  mutable std::map<std::string, Entry> entries_ MPS_GUARDED_BY(mutex_);  // mutable: lazily loaded
+  std::uint64_t next_id_ MPS_GUARDED_BY(mutex_) = 1;
+  mutable std::uint64_t use_clock_ MPS_GUARDED_BY(mutex_) = 0;
   std::atomic<bool> shutdown_{false};
-  // Per tenant; a tenant's counts live as long as the registry (their slots point at them).
-  std::mutex streams_mutex_;
-  std::map<std::string, std::unique_ptr<StreamCounts>, std::less<>> streams_;
+  StreamAdmission streams_;
 };
 
 }  // namespace mps::server
