@@ -15,6 +15,7 @@ packages=(
   postgresql nginx-light
   python3-grpcio python3-numpy python3-protobuf
   gnuplot-nox jq
+  clang libomp-dev  # scripts/test.sh's thread-safety stage (clang -Wthread-safety)
 )
 
 if [[ ${1:-} == --web ]]; then

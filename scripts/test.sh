@@ -8,6 +8,10 @@
 # Then a second build with AddressSanitizer and UBSan (-DMPS_SANITIZE=ON, in build-asan/) runs
 # the fuzz corpus replay, the core tests and the service tests again (mps-server, mps, mps-load
 # and the Python client's stubs built there too); any sanitizer finding fails the run.
+# Then the server library alone is built with clang++ and -DMPS_THREAD_SAFETY=ON (in build-tsa/,
+# no tests run there): -Wthread-safety -Werror checks every MPS_GUARDED_BY / MPS_REQUIRES
+# annotation of server/src (thread_annotations.h), so a member read without its mutex fails the
+# run (about 7 minutes on 2 loaded cores from an empty ccache, 1 minute after a change).
 #   BUILD_DIR            main build folder (default build)
 #   SANITIZE_DIR         sanitizer build folder (default build-asan); SANITIZE=0 skips that stage
 #   SANITIZE_TARGETS     what the sanitizer build builds (default: core_tests mps-fuzz-replay
@@ -17,6 +21,7 @@
 #                        scan, minutes under ASan, its every-8th subset runs; and CrashLoop, 25
 #                        kill -9 restarts, 100 s under ASan, a durability check the first stage
 #                        makes, whose restore paths the other store tests run under ASan)
+#   THREAD_SAFETY=0      skips the clang thread-safety stage; TSA_DIR its build folder (build-tsa)
 #   MPS_REQUIRE_SHARED_DATA=1   scan tests fail instead of skipping when ../shared/data exists
 #                        (.ci/run sets it)
 #   MPS_REQUIRE_CLUSTER=1       the cluster tests fail instead of skipping when postgresql or
@@ -43,4 +48,13 @@ if [[ "${SANITIZE:-1}" != 0 ]]; then
   ASAN_OPTIONS=${ASAN_OPTIONS:-detect_leaks=1} UBSAN_OPTIONS=${UBSAN_OPTIONS:-print_stacktrace=1} \
     ctest --test-dir "$SANITIZE_DIR" --output-on-failure -j"$(nproc)" --timeout 900 \
       -L "$SANITIZE_LABELS" ${SANITIZE_EXCLUDE:+-E "$SANITIZE_EXCLUDE"}
+fi
+
+if [[ "${THREAD_SAFETY:-1}" != 0 ]]; then
+  # Only mps_server_lib (and what it links): the annotations are there, and nothing else is
+  # needed to check them.
+  TSA_DIR=${TSA_DIR:-build-tsa}
+  cmake -S . -B "$TSA_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DCMAKE_C_COMPILER=clang \
+    -DCMAKE_CXX_COMPILER=clang++ -DMPS_THREAD_SAFETY=ON -DMPS_BUILD_TESTS=OFF -DMPS_BUILD_BENCH=OFF
+  cmake --build "$TSA_DIR" -j"$(nproc)" --target mps_server_lib
 fi

@@ -9,6 +9,7 @@
 #include <stdexcept>
 #include <thread>
 
+#include "mutex.h"
 #include "registry.h"
 
 // The names in use, and the test that arms each:
@@ -38,10 +39,11 @@ struct Action {
   std::size_t hits = 0;
 };
 
-std::mutex g_mutex;
-std::condition_variable g_hit;  // a point was reached, or the points were armed again
-std::map<std::string, Action, std::less<>> g_points;
-std::uint64_t g_generation = 0;  // arm() calls: a hold or pause of an earlier one ends
+Mutex g_mutex;
+std::condition_variable g_hit;  // a point was reached, or the points were armed again; g_mutex
+std::map<std::string, Action, std::less<>> g_points MPS_GUARDED_BY(g_mutex);
+// arm() calls: a hold or pause of an earlier one ends
+std::uint64_t g_generation MPS_GUARDED_BY(g_mutex) = 0;
 std::atomic<bool> g_any{false};
 std::once_flag g_from_environment;
 
@@ -70,7 +72,7 @@ Action parse_action(const std::string& entry, const std::string& action) {
                               "': the action is hold, stall, pause(MS) or error");
 }
 
-void arm_locked(const std::string& spec) {
+void arm_locked(const std::string& spec) MPS_REQUIRES(g_mutex) {
   g_points.clear();
   ++g_generation;
   g_hit.notify_all();
@@ -94,7 +96,7 @@ void from_environment() {
   std::call_once(g_from_environment, [] {
     const char* spec = std::getenv("MPS_FAULT_POINTS");
     if (spec == nullptr) return;
-    std::lock_guard lock(g_mutex);
+    MutexLock lock(g_mutex);
     arm_locked(spec);
   });
 }
@@ -108,7 +110,7 @@ bool any_armed() {
 
 void arm(const std::string& spec) {
   from_environment();
-  std::lock_guard lock(g_mutex);
+  MutexLock lock(g_mutex);
   arm_locked(spec);
 }
 
@@ -117,7 +119,7 @@ void hit(std::string_view name, const std::function<bool()>& cancelled) {
   Action action;
   std::uint64_t generation = 0;
   {
-    std::lock_guard lock(g_mutex);
+    MutexLock lock(g_mutex);
     const auto it = g_points.find(name);
     if (it == g_points.end()) return;
     ++it->second.hits;
@@ -134,9 +136,9 @@ void hit(std::string_view name, const std::function<bool()>& cancelled) {
   while (waits || std::chrono::steady_clock::now() < until) {
     if (action.kind != Action::Kind::stall && cancelled && cancelled()) return;
     {
-      std::unique_lock lock(g_mutex);
+      MutexLock lock(g_mutex);
       if (g_generation != generation) return;  // armed again: released
-      g_hit.wait_for(lock, std::chrono::milliseconds(10));
+      g_hit.wait_for(lock.native(), std::chrono::milliseconds(10));
       if (g_generation != generation) return;
     }
   }
@@ -144,15 +146,16 @@ void hit(std::string_view name, const std::function<bool()>& cancelled) {
 
 std::size_t hits(std::string_view name) {
   from_environment();
-  std::lock_guard lock(g_mutex);
+  MutexLock lock(g_mutex);
   const auto it = g_points.find(name);
   return it == g_points.end() ? 0 : it->second.hits;
 }
 
 bool wait_for_hits(std::string_view name, std::size_t count, std::chrono::milliseconds timeout) {
   from_environment();
-  std::unique_lock lock(g_mutex);
-  return g_hit.wait_for(lock, timeout, [&] {
+  MutexLock lock(g_mutex);
+  return g_hit.wait_for(lock.native(), timeout, [&] {
+    g_mutex.assert_held();  // the wait calls it with g_mutex held
     const auto it = g_points.find(name);
     return it != g_points.end() && it->second.hits >= count;
   });

@@ -12,7 +12,7 @@ PayloadCache::Payload PayloadCache::get(const Key& key,
                                         const std::function<std::string()>& encode) {
   std::shared_ptr<Slot> slot;
   {
-    std::lock_guard lock(mutex_);
+    MutexLock lock(mutex_);
     const auto current = current_.find(key.id);
     if (current == current_.end() || current->second != key.version) {
       ++encoded_;
@@ -30,9 +30,9 @@ PayloadCache::Payload PayloadCache::get(const Key& key,
   if (!slot) return std::make_shared<const std::string>(encode());  // not the current version
 
   fault::hit("payload.waiting");  // about to wait for (or make) the slot's payload
-  std::lock_guard fill(slot->mutex);
+  MutexLock fill(slot->mutex);
   if (slot->payload) {
-    std::lock_guard lock(mutex_);
+    MutexLock lock(mutex_);
     ++hits_;
     return slot->payload;
   }
@@ -41,7 +41,7 @@ PayloadCache::Payload PayloadCache::get(const Key& key,
     fault::hit("payload.encoding");  // the slot's one encoder, holding its lock
     payload = std::make_shared<const std::string>(encode());
   } catch (...) {
-    std::lock_guard lock(mutex_);
+    MutexLock lock(mutex_);
     const auto it = entries_.find(key);
     if (it != entries_.end() && it->second.slot == slot) erase_locked(it);
     throw;
@@ -50,7 +50,7 @@ PayloadCache::Payload PayloadCache::get(const Key& key,
   // Asked before taking the cache's lock: room() reads the registry, which calls into the cache
   // only outside its own lock, so neither lock is ever taken inside the other.
   const std::size_t room = room_ ? room_() : std::numeric_limits<std::size_t>::max();
-  std::lock_guard lock(mutex_);
+  MutexLock lock(mutex_);
   ++encoded_;
   const auto it = entries_.find(key);
   if (it == entries_.end() || it->second.slot != slot) return payload;  // dropped meanwhile
@@ -68,12 +68,12 @@ PayloadCache::Payload PayloadCache::get(const Key& key,
 }
 
 void PayloadCache::set_room(std::function<std::size_t()> room) {
-  std::lock_guard lock(mutex_);
+  MutexLock lock(mutex_);
   room_ = std::move(room);
 }
 
 void PayloadCache::set_current(const std::string& id, std::uint64_t version) {
-  std::lock_guard lock(mutex_);
+  MutexLock lock(mutex_);
   current_[id] = version;
   for (auto it = entries_.lower_bound(Key{id, 0, 0, {}});
        it != entries_.end() && it->first.id == id;) {
@@ -84,7 +84,7 @@ void PayloadCache::set_current(const std::string& id, std::uint64_t version) {
 }
 
 void PayloadCache::drop(const std::string& id) {
-  std::lock_guard lock(mutex_);
+  MutexLock lock(mutex_);
   current_.erase(id);
   for (auto it = entries_.lower_bound(Key{id, 0, 0, {}});
        it != entries_.end() && it->first.id == id;) {
@@ -95,7 +95,7 @@ void PayloadCache::drop(const std::string& id) {
 }
 
 void PayloadCache::trim(std::size_t bytes) {
-  std::lock_guard lock(mutex_);
+  MutexLock lock(mutex_);
   trim_locked(bytes);
 }
 
@@ -119,22 +119,22 @@ void PayloadCache::trim_locked(std::size_t bytes) {
 }
 
 std::size_t PayloadCache::bytes() const {
-  std::lock_guard lock(mutex_);
+  MutexLock lock(mutex_);
   return bytes_;
 }
 
 std::size_t PayloadCache::entries() const {
-  std::lock_guard lock(mutex_);
+  MutexLock lock(mutex_);
   return entries_.size();
 }
 
 std::uint64_t PayloadCache::encoded() const {
-  std::lock_guard lock(mutex_);
+  MutexLock lock(mutex_);
   return encoded_;
 }
 
 std::uint64_t PayloadCache::hits() const {
-  std::lock_guard lock(mutex_);
+  MutexLock lock(mutex_);
   return hits_;
 }
 

@@ -13,6 +13,8 @@
 #include <string>
 #include <tuple>
 
+#include "mutex.h"
+
 namespace mps::server {
 
 class PayloadCache {
@@ -56,25 +58,27 @@ class PayloadCache {
 
  private:
   struct Slot {
-    std::mutex mutex;  ///< held while the first demand encodes
-    Payload payload;
+    Mutex mutex;  ///< held while the first demand encodes
+    Payload payload MPS_GUARDED_BY(mutex);
   };
   struct Entry {
     std::shared_ptr<Slot> slot;
     std::size_t bytes = 0;  ///< 0 while not yet filled
     std::list<Key>::iterator lru;
   };
-  void erase_locked(std::map<Key, Entry>::iterator it);
-  void trim_locked(std::size_t bytes);
+  void erase_locked(std::map<Key, Entry>::iterator it) MPS_REQUIRES(mutex_);
+  void trim_locked(std::size_t bytes) MPS_REQUIRES(mutex_);
 
-  mutable std::mutex mutex_;
-  std::map<Key, Entry> entries_;
-  std::list<Key> lru_;  ///< front: most recently used
-  std::map<std::string, std::uint64_t> current_;
+  mutable Mutex mutex_;
+  std::map<Key, Entry> entries_ MPS_GUARDED_BY(mutex_);
+  std::list<Key> lru_ MPS_GUARDED_BY(mutex_);  ///< front: most recently used
+  std::map<std::string, std::uint64_t> current_ MPS_GUARDED_BY(mutex_);
+  /// Set once (set_room) before the first get(), which calls it without mutex_: it reads the
+  /// registry, which takes its own locks (see get()).
   std::function<std::size_t()> room_;
-  std::size_t bytes_ = 0;
-  std::uint64_t encoded_ = 0;
-  std::uint64_t hits_ = 0;
+  std::size_t bytes_ MPS_GUARDED_BY(mutex_) = 0;
+  std::uint64_t encoded_ MPS_GUARDED_BY(mutex_) = 0;
+  std::uint64_t hits_ MPS_GUARDED_BY(mutex_) = 0;
 };
 
 }  // namespace mps::server

@@ -6,7 +6,7 @@ CallWatchdog::CallWatchdog() : thread_([this] { run(); }) {}
 
 CallWatchdog::~CallWatchdog() {
   {
-    std::lock_guard lock(mutex_);
+    MutexLock lock(mutex_);
     stop_ = true;
   }
   wake_.notify_all();
@@ -17,7 +17,7 @@ std::unique_ptr<CallWatchdog::Watch> CallWatchdog::watch(grpc::ServerContext* co
                                                          std::chrono::milliseconds idle,
                                                          std::chrono::milliseconds total,
                                                          std::size_t min_rate) {
-  std::lock_guard lock(mutex_);
+  MutexLock lock(mutex_);
   calls_.emplace_back();
   Call& call = calls_.back();
   call.context = context;
@@ -31,7 +31,7 @@ std::unique_ptr<CallWatchdog::Watch> CallWatchdog::watch(grpc::ServerContext* co
 }
 
 CallWatchdog::Watch::~Watch() {
-  std::lock_guard lock(owner_->mutex_);
+  MutexLock lock(owner_->mutex_);
   owner_->calls_.erase(call_);
 }
 
@@ -50,10 +50,10 @@ const char* CallWatchdog::Watch::expired_reason() const {
 }
 
 void CallWatchdog::run() {
-  std::unique_lock lock(mutex_);
+  MutexLock lock(mutex_);
   while (!stop_) {
     // A tenth of a second: timeouts are seconds, so they are kept to within 100 ms.
-    wake_.wait_for(lock, std::chrono::milliseconds(100));
+    wake_.wait_for(lock.native(), std::chrono::milliseconds(100));
     const auto now = Clock::now();
     for (Call& call : calls_) {
       if (call.expired.load() != 0) continue;

@@ -15,6 +15,8 @@
 #include <mutex>
 #include <thread>
 
+#include "mutex.h"
+
 namespace mps::server {
 
 class CallWatchdog {
@@ -63,12 +65,12 @@ class CallWatchdog {
                                std::chrono::milliseconds total, std::size_t min_rate = 0);
 
  private:
-  void run();
+  void run() MPS_EXCLUDES(mutex_);
 
-  std::mutex mutex_;
-  std::condition_variable wake_;
-  std::list<Call> calls_;
-  bool stop_ = false;
+  Mutex mutex_;
+  std::condition_variable wake_;  // waits with mutex_
+  std::list<Call> calls_ MPS_GUARDED_BY(mutex_);
+  bool stop_ MPS_GUARDED_BY(mutex_) = false;
   std::thread thread_;  // last: starts after the members it reads exist
 };
 
