@@ -3,7 +3,6 @@
 // mps::Model snapshot). A reader grabs the snapshot's shared_ptr and keeps reading that version
 // however many edits land meanwhile; a writer (analysis, edit) builds the next Model outside the
 // lock and installs it.
-
 //
 // The hierarchies and their versions are here (registry.cpp); which of them are in memory, and
 // in line with a store, in registry_residency.cpp. The pieces it is built of each have their own
