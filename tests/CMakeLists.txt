@@ -42,3 +42,9 @@ add_dependencies(core_tests huge_pages_test)
 if(MPS_BUILD_SERVICE)
   add_subdirectory(service)
 endif()
+
+# The include graph's rule (docs/ARCHITECTURE.md): server/src and proto/src include nothing from
+# client/, tests/, tools/ or bench/, core includes neither server nor proto.
+add_test(NAME include_graph COMMAND python3 ${CMAKE_CURRENT_SOURCE_DIR}/tools/include_graph.py
+                                    ${PROJECT_SOURCE_DIR})
+set_tests_properties(include_graph PROPERTIES LABELS core)
