@@ -30,6 +30,9 @@
 //                         wait (service_logic_test: concurrent first demands encode once)
 //   edit.scaled-level-L   after a band scaling (Edit) synthesized level L, before it checks
 //                         whether its caller has gone (limits_test: a cancelled scale)
+//   upload.stored         after an upload's hierarchy is added, before the call looks at its
+//                         cancellation and answers (upload_test: work after the last chunk is
+//                         not timed; a client gone before the reply leaves nothing behind)
 namespace mps::server::fault {
 namespace {
 

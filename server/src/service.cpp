@@ -118,7 +118,7 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
       return grpc::Status(grpc::StatusCode::CANCELLED, "the upload was cancelled");
     }
     const std::string id = add_upload(registry_, std::move(upload), caller.tenant, response);
-    if (upload_stored_hook_) upload_stored_hook_(context);
+    fault::hit("upload.stored", [&] { return context->IsCancelled(); });
     if (context->IsCancelled()) {
       // The client is gone or its deadline passed: it will not learn the id, so nothing stays.
       try {

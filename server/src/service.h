@@ -42,12 +42,6 @@ class MpsService final : public v1::Mps::Service {
   /// registry (exit the process instead).
   bool wait_for_analyses(std::chrono::steady_clock::time_point deadline);
 
-  /// For tests: called in every upload after its hierarchy is added, before the call looks at
-  /// its cancellation and answers (a test may hold it there, as a slow store would).
-  void set_upload_stored_hook(std::function<void(grpc::ServerContext*)> hook) {
-    upload_stored_hook_ = std::move(hook);
-  }
-
   /// Uploads of `tenant` in flight now (holding one of its Limits::max_tenant_uploads).
   int uploads_in_flight(const std::string& tenant) { return uploads_.in_flight(tenant); }
 
@@ -93,7 +87,6 @@ class MpsService final : public v1::Mps::Service {
 
   Registry& registry_;
   Access access_;
-  std::function<void(grpc::ServerContext*)> upload_stored_hook_;
   TenantUploads uploads_;
   CallWatchdog watchdog_;
   // Analyses run on threads of their own, so that their calls answer a cancellation or a

@@ -15,6 +15,7 @@
 #include <thread>
 #include <vector>
 
+#include "fault_points.h"
 #include "logic.h"
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/codec.h"
@@ -161,15 +162,12 @@ Limits quick_limits() {
 // the handler stored the hierarchy: CANCELLED, yet kept.
 TEST(UploadRule, TheServersWorkAfterTheLastChunkIsNotTimed) {
   Uploads server(quick_limits());
-  std::atomic<int> held{0};
-  server.service().set_upload_stored_hook([&](grpc::ServerContext*) {
-    ++held;
-    std::this_thread::sleep_for(5 * server.registry().limits().upload_idle_timeout);
-  });
+  // Five idle timeouts (5 x 200 ms) after the upload is stored, before the reply.
+  const fault::Armed armed("upload.stored=pause(1000)");
   std::string id;
   const grpc::Status status = server.upload(test::sphere(2000), kAlice, &id);
   EXPECT_TRUE(status.ok()) << status.error_code() << " " << status.error_message();
-  EXPECT_EQ(held.load(), 1);
+  EXPECT_EQ(fault::hits("upload.stored"), 1u);
   EXPECT_FALSE(id.empty());
   EXPECT_EQ(server.listed(), 1);
 }
@@ -178,59 +176,39 @@ TEST(UploadRule, TheServersWorkAfterTheLastChunkIsNotTimed) {
 // stores its upload: it sees an error, and the hierarchy it will never learn the id of is removed.
 TEST(UploadRule, AnUploadCancelledBeforeItsReplyLeavesNothingBehind) {
   Uploads server(quick_limits());
-  std::promise<void> reached;
-  std::atomic<bool> saw_cancel{false};
-  server.service().set_upload_stored_hook([&](grpc::ServerContext* context) {
-    reached.set_value();
-    // Held until the client's cancellation reaches the server.
-    const auto end = std::chrono::steady_clock::now() + 30s;
-    while (!context->IsCancelled() && std::chrono::steady_clock::now() < end) {
-      std::this_thread::sleep_for(5ms);
-    }
-    saw_cancel = context->IsCancelled();
-  });
+  // Held after the store, until the client's cancellation reaches the server.
+  fault::Armed armed("upload.stored=hold");
   grpc::ClientContext context;
   Uploads::prepare(context, kAlice);
   auto done = std::async(std::launch::async, [&] {
     return server.upload(test::sphere(2000), kAlice, nullptr, &context);
   });
-  reached.get_future().wait();
+  ASSERT_TRUE(fault::wait_for_hits("upload.stored", 1, 60s));
   EXPECT_EQ(server.registry().list("alice").size(), 1u);  // stored, not acknowledged yet
   context.TryCancel();
   const grpc::Status status = done.get();
   EXPECT_EQ(status.error_code(), grpc::StatusCode::CANCELLED) << status.error_message();
   // The handler removes it once it sees the cancellation (it may still be doing so).
-  const auto end = std::chrono::steady_clock::now() + 30s;
-  while (!server.registry().list("alice").empty() && std::chrono::steady_clock::now() < end) {
-    std::this_thread::sleep_for(5ms);
-  }
-  EXPECT_TRUE(saw_cancel.load());
+  ASSERT_TRUE(server.wait_for_uploads("alice", 0));  // the handler has returned
   EXPECT_EQ(server.listed(), 0);
   // The next upload is stored as usual.
-  server.service().set_upload_stored_hook(nullptr);
+  fault::arm("");
   EXPECT_TRUE(server.upload(test::sphere(2000)).ok());
   EXPECT_EQ(server.listed(), 1);
 }
 
 // The same with a deadline that passes while the handler is held: DEADLINE_EXCEEDED, and nothing
-// kept. The deadline is 3 s for a payload of 96 KB on loopback, so the hook is reached (it checks
-// that it was): the case is the hold, not the machine's speed.
+// kept. The deadline is 3 s for a payload of 96 KB on loopback, so the point is reached (the test
+// checks that it was): the case is the hold, not the machine's speed.
 TEST(UploadRule, AnUploadWhoseDeadlinePassesBeforeItsReplyLeavesNothingBehind) {
   Uploads server(quick_limits());
-  std::atomic<bool> saw_cancel{false};
-  server.service().set_upload_stored_hook([&](grpc::ServerContext* context) {
-    const auto end = std::chrono::steady_clock::now() + 60s;
-    while (!context->IsCancelled() && std::chrono::steady_clock::now() < end) {
-      std::this_thread::sleep_for(5ms);
-    }
-    saw_cancel = context->IsCancelled();
-  });
+  const fault::Armed armed("upload.stored=hold");
   grpc::ClientContext context;
   Uploads::prepare(context, kAlice, 3s);
   const grpc::Status status = server.upload(test::sphere(2000), kAlice, nullptr, &context);
   EXPECT_EQ(status.error_code(), grpc::StatusCode::DEADLINE_EXCEEDED) << status.error_message();
   ASSERT_TRUE(server.wait_for_uploads("alice", 0));  // the handler has returned
-  EXPECT_TRUE(saw_cancel.load());
+  EXPECT_EQ(fault::hits("upload.stored"), 1u);
   EXPECT_EQ(server.listed(), 0);
 }
 
