@@ -16,6 +16,7 @@
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
 #include "mps/wire/delta.h"
+#include "mps/wire/detail_order.h"
 #include "mps/wire/raw.h"
 #include "shapes.h"
 
@@ -393,6 +394,132 @@ TEST(WireCodec, DetailPayloadsAreByteForByteThePinnedOnes) {
   EXPECT_EQ(sizes.header + sizes.t0 + sizes.t1 + sizes.t2 + sizes.beta1 + sizes.beta2 +
                 sizes.delta + sizes.delta_tilde + sizes.corrections,
             cases[3].bytes.size());
+}
+
+// encode_bounded_details' payloads (MPD3 closed loop), pinned before the function was split into
+// steps (2026-12-25). The inputs use only arithmetic and sqrt (correctly rounded): a jittered grid
+// on z = 0.3 (x^2 - y^2) with its exact normals, tuples on grid triangles, targets off r along the
+// surface's normal. The MLS inside the loop weighs by exp, whose last bits may differ between
+// libms: where a probe of exp differs from this machine's, the payload digests cannot hold and
+// the test is skipped.
+struct BoundedCase {
+  PointSet coarse;
+  DetailLevel details;
+  std::vector<Vec3> target;
+};
+
+Vec3 saddle_normal(const Vec3& p) { return Vec3(-0.6 * p.x(), 0.6 * p.y(), 1.0).normalized(); }
+
+BoundedCase bounded_case() {
+  constexpr int kSide = 24;
+  BoundedCase c;
+  std::mt19937_64 rng(41);
+  std::uniform_real_distribution<Scalar> jitter(-0.02, 0.02);
+  for (int y = 0; y < kSide; ++y) {
+    for (int x = 0; x < kSide; ++x) {
+      const Scalar px = Scalar(x) / kSide - 0.5 + jitter(rng);
+      const Scalar py = Scalar(y) / kSide - 0.5 + jitter(rng);
+      const Vec3 p(px, py, 0.3 * (px * px - py * py));
+      c.coarse.positions.push_back(p);
+      c.coarse.normals.push_back(saddle_normal(p));
+    }
+  }
+  std::uniform_real_distribution<float> beta(0.05f, 0.45f);
+  std::uniform_real_distribution<Scalar> offset(-0.004, 0.004);
+  DetailLevel d;
+  std::vector<Vec3> target;
+  for (int y = 1; y + 1 < kSide; ++y) {
+    for (int x = 1; x + 1 < kSide; ++x) {
+      const Index t0 = Index(y * kSide + x);
+      for (int k = 0; k < 3; ++k) {
+        const Index t1 = k == 1 ? t0 - 1 : t0 + 1;
+        const Index t2 = k == 2 ? t0 - kSide : t0 + kSide;
+        const float b1 = beta(rng), b2 = beta(rng);
+        const auto& p = c.coarse.positions;
+        const Vec3 r = (1 - Scalar(b1) - Scalar(b2)) * p[t0] + Scalar(b1) * p[t1] +
+                       Scalar(b2) * p[t2];
+        const Scalar along = offset(rng);
+        d.triangles.push_back({t0, t1, t2});
+        d.beta1.push_back(b1);
+        d.beta2.push_back(b2);
+        d.delta.push_back(float(along));
+        d.delta_tilde.push_back(float(along));
+        target.push_back(r + along * saddle_normal(r));
+      }
+    }
+  }
+  const GroupedDetails grouped = group_by_t0(d, {});
+  c.details = grouped.details;
+  c.target.resize(target.size());
+  for (std::size_t i = 0; i < target.size(); ++i) c.target[grouped.new_index[i]] = target[i];
+  return c;
+}
+
+template <typename T>
+void append_bits(std::string& out, const std::vector<T>& values) {
+  out.append(reinterpret_cast<const char*>(values.data()), values.size() * sizeof(T));
+}
+
+std::uint64_t inputs_digest(const BoundedCase& c) {
+  std::string bits;
+  append_bits(bits, c.coarse.positions);
+  append_bits(bits, c.coarse.normals);
+  append_bits(bits, c.details.triangles);
+  append_bits(bits, c.details.beta1);
+  append_bits(bits, c.details.beta2);
+  append_bits(bits, c.details.delta);
+  append_bits(bits, c.details.delta_tilde);
+  append_bits(bits, c.target);
+  return fnv1a(bits);
+}
+
+std::uint64_t exp_probe() {
+  std::string bits;
+  for (int i = 0; i < 4000; ++i) {
+    const double v = std::exp(-Scalar(i) * 0.00337);
+    bits.append(reinterpret_cast<const char*>(&v), sizeof v);
+  }
+  return fnv1a(bits);
+}
+
+TEST(WireCodec, BoundedDetailPayloadsAreByteForByteThePinnedOnes) {
+  const BoundedCase c = bounded_case();
+  Hierarchy synthesis;
+  synthesis.base = c.coarse;
+  struct Case {
+    const char* name;
+    SynthesisVariant variant;
+    Scalar bound;
+    std::uint64_t digest;
+  };
+  const std::vector<Case> cases = {
+      {"exact 2e-3", SynthesisVariant::kExact, 2e-3, 0x90281b7c3c49a47bull},
+      {"exact 2e-4", SynthesisVariant::kExact, 2e-4, 0xe8a518e4974970aaull},
+      {"fast 5e-4", SynthesisVariant::kFast, 5e-4, 0x56d0a73fb75cef05ull},
+  };
+  const std::uint64_t probe = exp_probe(), inputs = inputs_digest(c);
+  std::printf("exp probe 0x%016llxull, inputs 0x%016llxull\n",
+              static_cast<unsigned long long>(probe), static_cast<unsigned long long>(inputs));
+  const bool pinned = probe == 0x3b88f077f4ca4d7full && inputs == 0x8d312cca93579ae8ull;
+  for (const Case& k : cases) {
+    SynthesisOptions options;
+    options.variant = k.variant;
+    options.threads = 1;
+    const BoundedDetails made =
+        encode_bounded_details(c.details, c.coarse, c.target, synthesis, options, 1,
+                               {.with_delta_tilde = true}, k.bound);
+    std::printf("%s: %zu bytes, %zu tilde kept, %zu corrections added, max error %g, digest "
+                "0x%016llxull\n",
+                k.name, made.payload.size(), made.tilde_kept, made.corrections_added,
+                made.max_error, static_cast<unsigned long long>(fnv1a(made.payload)));
+    EXPECT_LE(made.max_error, k.bound) << k.name;
+    // Every branch of the loop taken: delta_tilde kept, corrections added.
+    EXPECT_GT(made.corrections_added, 0u) << k.name;
+    if (pinned) EXPECT_EQ(fnv1a(made.payload), k.digest) << k.name;
+  }
+  if (!pinned) {
+    GTEST_SKIP() << "the inputs or this libm's exp differ from those the digests were made with";
+  }
 }
 
 TEST(WireCodec, GroupedDetailsRoundTripAsMpd3) {
