@@ -31,22 +31,7 @@ PointSet synthesize_received_level(const Hierarchy& synthesis, const SynthesisOp
 
 std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse& message) {
   if (message.has_header()) {
-    if (pending_level_ >= 0) throw InvalidInput("stream: header in the middle of a level");
-    header_ = message.header();
-    version_ = message.version();
-    have_header_ = true;
-    synthesis_hierarchy_ = Hierarchy{};
-    synthesis_ = SynthesisOptions{};
-    from_proto(header_.synthesis(), &synthesis_hierarchy_, &synthesis_);
-    last_level_ = -1;
-    last_points_ = PointSet{};
-    if (!header_.deltas()) {
-      held_.clear();
-      held_version_.clear();
-    } else if (held_.size() != header_.level_count()) {
-      held_.assign(header_.level_count(), PointSet{});
-      held_version_.assign(header_.level_count(), 0);
-    }
+    start_version(message);
     return std::nullopt;
   }
   if (!message.has_chunk()) throw InvalidInput("stream: empty message");
@@ -56,6 +41,32 @@ std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse
                        " inside version " + std::to_string(version_));
   }
   const v1::LevelChunk& chunk = message.chunk();
+  if (!append_chunk(chunk)) return std::nullopt;
+  ReceivedLevel out = decode_level(chunk);
+  keep_level(out);
+  return out;
+}
+
+void StreamAssembler::start_version(const v1::StreamLevelsResponse& message) {
+  if (pending_level_ >= 0) throw InvalidInput("stream: header in the middle of a level");
+  header_ = message.header();
+  version_ = message.version();
+  have_header_ = true;
+  synthesis_hierarchy_ = Hierarchy{};
+  synthesis_ = SynthesisOptions{};
+  from_proto(header_.synthesis(), &synthesis_hierarchy_, &synthesis_);
+  last_level_ = -1;
+  last_points_ = PointSet{};
+  if (!header_.deltas()) {
+    held_.clear();
+    held_version_.clear();
+  } else if (held_.size() != header_.level_count()) {
+    held_.assign(header_.level_count(), PointSet{});
+    held_version_.assign(header_.level_count(), 0);
+  }
+}
+
+bool StreamAssembler::append_chunk(const v1::LevelChunk& chunk) {
   const int level = static_cast<int>(chunk.level());
   if (chunk.chunk_index() == 0) {
     if (pending_level_ >= 0) throw InvalidInput("stream: a level started before the last ended");
@@ -69,7 +80,7 @@ std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse
   pending_.append(chunk.data());
   payload_bytes_ += chunk.data().size();
   ++pending_chunks_;
-  if (pending_chunks_ < chunk.chunk_count()) return std::nullopt;
+  if (pending_chunks_ < chunk.chunk_count()) return false;
 
   pending_level_ = -1;
   if (pending_.size() != chunk.payload_bytes()) {
@@ -77,6 +88,25 @@ std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse
                        std::to_string(pending_.size()) + " bytes, expected " +
                        std::to_string(chunk.payload_bytes()));
   }
+  return true;
+}
+
+namespace {
+
+bool is_raw(const v1::LevelChunk& chunk) {
+  return chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT32 ||
+         chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64;
+}
+
+RawPrecision raw_precision(const v1::LevelChunk& chunk) {
+  return chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64 ? RawPrecision::kFloat64
+                                                             : RawPrecision::kFloat32;
+}
+
+}  // namespace
+
+ReceivedLevel StreamAssembler::decode_level(const v1::LevelChunk& chunk) {
+  const int level = static_cast<int>(chunk.level());
   ReceivedLevel out;
   out.version = version_;
   out.level = level;
@@ -84,52 +114,15 @@ std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse
   out.payload_bytes = pending_.size();
   out.ready_ms = 1000 * seconds(chunk.ready_after());
   out.server_synthesis_ms = 1000 * seconds(chunk.synthesis_duration());
-  const auto raw_precision = [&] {
-    return chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64 ? RawPrecision::kFloat64
-                                                               : RawPrecision::kFloat32;
-  };
   if (chunk.delta_base_version() != 0) {
-    // A delta against the level as this stream sent it for that version: held here.
-    const std::size_t ul = static_cast<std::size_t>(level);
-    if (ul >= held_.size() || held_version_[ul] != chunk.delta_base_version()) {
-      throw InvalidInput("stream: a delta of level " + std::to_string(level) +
-                         " against version " + std::to_string(chunk.delta_base_version()) +
-                         ", but the level held is of version " +
-                         std::to_string(ul < held_.size() ? held_version_[ul] : 0));
-    }
-    PointDelta delta;
-    if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO) {
-      delta = decode_delta(pending_, chunk.delta_points());
-    } else if (chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT32 ||
-               chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64) {
-      delta = decode_raw_delta(pending_, chunk.delta_points(), chunk.has_normals(),
-                               raw_precision());
-    } else {
-      throw InvalidInput("stream: a delta in an encoding that carries no points");
-    }
-    apply_point_delta(held_[ul], delta);
-    held_version_[ul] = version_;
-    out.points = held_[ul];
-    out.delta_base_version = chunk.delta_base_version();
-    out.delta_points = delta.size();
+    apply_delta(chunk, out);
   } else if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO) {
     out.points = decode_points(pending_);
-  } else if (chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT32 ||
-             chunk.encoding() == v1::LEVEL_ENCODING_RAW_FLOAT64) {
+  } else if (is_raw(chunk)) {
     out.points =
-        decode_raw_points(pending_, chunk.point_count(), chunk.has_normals(), raw_precision());
+        decode_raw_points(pending_, chunk.point_count(), chunk.has_normals(), raw_precision(chunk));
   } else if (chunk.encoding() == v1::LEVEL_ENCODING_DETAILS) {
-    if (last_level_ != level - 1) {
-      throw InvalidInput("stream: details of level " + std::to_string(level) +
-                         " without level " + std::to_string(level - 1));
-    }
-    const auto start = std::chrono::steady_clock::now();
-    DetailLevel details = decode_details(pending_, last_points_.size(), nullptr, &last_points_);
-    out.points = synthesize_received_level(synthesis_hierarchy_, synthesis_, level,
-                                           std::move(last_points_), std::move(details));
-    out.client_synthesis_ms =
-        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
-            .count();
+    synthesize_details(out);
   } else {
     throw InvalidInput("stream: unknown level encoding");
   }
@@ -138,15 +131,60 @@ std::optional<ReceivedLevel> StreamAssembler::add(const v1::StreamLevelsResponse
                        std::to_string(out.points.size()) + " points, expected " +
                        std::to_string(chunk.point_count()));
   }
-  last_level_ = level;
-  last_points_ = out.points;
+  return out;
+}
+
+// A delta against the level as this stream sent it for that version: held here.
+void StreamAssembler::apply_delta(const v1::LevelChunk& chunk, ReceivedLevel& out) {
+  const int level = out.level;
   const std::size_t ul = static_cast<std::size_t>(level);
+  if (ul >= held_.size() || held_version_[ul] != chunk.delta_base_version()) {
+    throw InvalidInput("stream: a delta of level " + std::to_string(level) + " against version " +
+                       std::to_string(chunk.delta_base_version()) +
+                       ", but the level held is of version " +
+                       std::to_string(ul < held_.size() ? held_version_[ul] : 0));
+  }
+  PointDelta delta;
+  if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO) {
+    delta = decode_delta(pending_, chunk.delta_points());
+  } else if (is_raw(chunk)) {
+    delta = decode_raw_delta(pending_, chunk.delta_points(), chunk.has_normals(),
+                             raw_precision(chunk));
+  } else {
+    throw InvalidInput("stream: a delta in an encoding that carries no points");
+  }
+  apply_point_delta(held_[ul], delta);
+  held_version_[ul] = version_;
+  out.points = held_[ul];
+  out.delta_base_version = chunk.delta_base_version();
+  out.delta_points = delta.size();
+}
+
+// Details build on the level just before, as this stream delivered it.
+void StreamAssembler::synthesize_details(ReceivedLevel& out) {
+  const int level = out.level;
+  if (last_level_ != level - 1) {
+    throw InvalidInput("stream: details of level " + std::to_string(level) + " without level " +
+                       std::to_string(level - 1));
+  }
+  const auto start = std::chrono::steady_clock::now();
+  DetailLevel details = decode_details(pending_, last_points_.size(), nullptr, &last_points_);
+  out.points = synthesize_received_level(synthesis_hierarchy_, synthesis_, level,
+                                         std::move(last_points_), std::move(details));
+  out.client_synthesis_ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+}
+
+// The coarse level of the next details, and with deltas the level the next delta applies to.
+void StreamAssembler::keep_level(const ReceivedLevel& out) {
+  last_level_ = out.level;
+  last_points_ = out.points;
+  const std::size_t ul = static_cast<std::size_t>(out.level);
   if (out.delta_base_version == 0 && ul < held_.size()) {
     held_[ul] = out.points;
     held_version_[ul] = version_;
   }
   pending_.clear();
-  return out;
 }
 
 }  // namespace mps::wire

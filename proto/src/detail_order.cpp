@@ -189,6 +189,138 @@ void canonical_triangles(DetailLevel& d, const MlsSurface& surface) {
 
 }  // namespace
 
+namespace {
+
+// Points within this share of the bound are left alone; the rest are corrected to well within.
+constexpr Scalar kKeep = 0.9;
+constexpr Scalar kCorrectedShare = 0.25;
+// Steps in units of the bound, the cheapest on the bumpy sphere at 11 and 14 bits (1.0 / 1.0:
+// 1.50x; 1.25 / 1.25: 1.43-1.45x; 1.5 / 1.25: 1.43-1.46x with three times the corrections).
+constexpr Scalar kTangentStep = 1.25;
+constexpr Scalar kNormalStep = 1.25;
+
+// The band factor of the details that build `level` (band level - 1), as the client applies it.
+Scalar band_factor_of(const SynthesisOptions& options, int level) {
+  return level >= 1 && std::size_t(level - 1) < options.band_factors.size()
+             ? options.band_factors[std::size_t(level - 1)]
+             : Scalar(1);
+}
+
+// r within beta_step / sqrt(2) (a square grid) and p within |f| delta_step / 2 of where the fit
+// put them; the few points that miss kKeep of the bound get corrections.
+void set_bounded_steps(DetailEncoding& encoding, const DetailLevel& details,
+                       const PointSet& client_coarse, DetailScaling scaling, Scalar factor,
+                       Scalar bound) {
+  const std::size_t n = details.size();
+  encoding.lossless = false;
+  encoding.relative_beta = true;
+  encoding.beta_step = kTangentStep * bound;
+  Scalar scale2 = 0;
+  for (const auto& t : details.triangles) {
+    const Scalar k = detail_scale(client_coarse.positions[t[0]], client_coarse.positions[t[1]],
+                                  client_coarse.positions[t[2]], scaling);
+    scale2 += k * k;
+  }
+  const Scalar scale = n > 0 && scale2 > 0 ? std::sqrt(scale2 / Scalar(n)) : Scalar(1);
+  encoding.delta_step = kNormalStep * bound / (scale * std::max(std::abs(factor), Scalar(1e-6)));
+  encoding.tilde_step = encoding.delta_step * kTildeStepFactor;
+}
+
+// The client's side of the loop: what it decodes and synthesizes from a payload, and which
+// points land farther than kKeep of the bound from their targets.
+struct ClosedLoop {
+  const PointSet& client_coarse;
+  const std::vector<Vec3>& target;
+  const Hierarchy& synthesis;
+  const SynthesisOptions& options;
+  int level;
+  Scalar bound;
+  DetailEncoding encoding;
+
+  Replayed replay(const DetailLevel& d) const {
+    Replayed r;
+    r.payload = encode_details(d, encoding, nullptr, &client_coarse);
+    r.decoded = decode_details(r.payload, client_coarse.size(), nullptr, &client_coarse);
+    r.level = synthesize_received_level(synthesis, options, level, client_coarse, r.decoded);
+    return r;
+  }
+  std::vector<Index> misses(const Replayed& r) const {
+    std::vector<Index> out;
+    for (std::size_t i = 0; i < target.size(); ++i) {
+      if (!(max_coordinate_error(r.level.positions[i], target[i]) <= kKeep * bound)) {
+        out.push_back(static_cast<Index>(i));
+      }
+    }
+    return out;
+  }
+};
+
+// canonical_triangles, then fit_to_client twice: the second pass starts where the first left
+// the points that moved far.
+void fit_on_client_surface(DetailLevel& d, const ClosedLoop& loop, Scalar factor) {
+  if (!(factor != 0 && std::isfinite(factor))) return;
+  const MlsSurface surface(loop.client_coarse, loop.synthesis.mls);
+  LevelSynthesisOptions lo;
+  lo.variant = loop.options.variant;
+  lo.band_factor = factor;
+  lo.scaling = loop.synthesis.scaling;
+  lo.normal_k = loop.synthesis.normal_k;
+  canonical_triangles(d, surface);
+  fit_to_client(d, surface, loop.target, lo, loop.encoding);
+  fit_to_client(d, surface, loop.target, lo, loop.encoding);
+}
+
+// c = F^-1 (target - p') / f for each point of `corrected`, with p' the point as `r` synthesized
+// it without its correction (`r` already held one for the points of r.decoded.corrected).
+std::vector<std::array<DetailScalar, 3>> corrections_for(const DetailLevel& d, const Replayed& r,
+                                                         const std::vector<Index>& corrected,
+                                                         const ClosedLoop& loop, Scalar factor) {
+  const auto& coarse = loop.client_coarse.positions;
+  const std::vector<Index>& had = r.decoded.corrected;
+  std::vector<std::array<DetailScalar, 3>> values(corrected.size());
+  for (std::size_t j = 0; j < corrected.size(); ++j) {
+    const Index i = corrected[j];
+    const auto& t = d.triangles[i];
+    const Mat3 frame = correction_frame(coarse[t[0]], coarse[t[1]], coarse[t[2]]);
+    Vec3 without = r.level.positions[i];
+    const auto it = std::lower_bound(had.begin(), had.end(), i);
+    if (it != had.end() && *it == i) {
+      const auto& c = r.decoded.correction[std::size_t(it - had.begin())];
+      without -= factor * (frame * Vec3(Scalar(c[0]), Scalar(c[1]), Scalar(c[2])));
+    }
+    const Vec3 wanted = frame.inverse() * ((loop.target[i] - without) / factor);
+    for (int c = 0; c < 3; ++c) values[j][std::size_t(c)] = DetailScalar(wanted[c]);
+  }
+  return values;
+}
+
+// Corrections for every point already corrected and every one still missing; `r` becomes the
+// replay with them. Returns how many points gained one.
+std::size_t add_corrections(DetailLevel& d, Replayed& r, const std::vector<Index>& missed,
+                            ClosedLoop& loop, Scalar factor) {
+  const std::vector<Index>& had = r.decoded.corrected;
+  std::vector<Index> corrected;
+  std::set_union(had.begin(), had.end(), missed.begin(), missed.end(),
+                 std::back_inserter(corrected));
+  if (corrected.empty() || !(factor != 0 && std::isfinite(factor))) return 0;
+  std::vector<std::array<DetailScalar, 3>> values = corrections_for(d, r, corrected, loop, factor);
+  // relative_beta: components in lengths of correction_step, each off by at most half of it,
+  // the point by sqrt(3) / 2 |f| correction_step.
+  loop.encoding.correction_step = kCorrectedShare * loop.bound / std::abs(factor);
+  d.corrected = corrected;
+  d.correction = values;
+  // The fast variant's corrections travel with delta_tilde; an exact stream does not use them.
+  if (loop.encoding.with_delta_tilde && d.has_delta_tilde())
+    d.fast_correction = std::move(values);
+  else
+    d.fast_correction.clear();
+  const std::size_t added = corrected.size() - had.size();
+  r = loop.replay(d);
+  return added;
+}
+
+}  // namespace
+
 BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet& client_coarse,
                                       const std::vector<Vec3>& target, const Hierarchy& synthesis,
                                       const SynthesisOptions& options, int level,
@@ -196,47 +328,9 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
   const std::size_t n = details.size();
   if (target.size() != n) throw InvalidInput("encode_bounded_details: target of another size");
   if (!(bound > 0)) throw InvalidInput("encode_bounded_details: the bound must be positive");
-  const Scalar factor = level >= 1 && std::size_t(level - 1) < options.band_factors.size()
-                            ? options.band_factors[std::size_t(level - 1)]
-                            : Scalar(1);
-  // Points within this share of the bound are left alone; the rest are corrected to well within.
-  constexpr Scalar kKeep = 0.9;
-  constexpr Scalar kCorrectedShare = 0.25;
-  // Steps in units of the bound, the cheapest on the bumpy sphere at 11 and 14 bits (1.0 / 1.0:
-  // 1.50x; 1.25 / 1.25: 1.43-1.45x; 1.5 / 1.25: 1.43-1.46x with three times the corrections).
-  constexpr Scalar kTangentStep = 1.25;
-  constexpr Scalar kNormalStep = 1.25;
-  // r within beta_step / sqrt(2) (a square grid) and p within |f| delta_step / 2 of where the fit
-  // put them; the few points that miss kKeep of the bound get corrections.
-  encoding.lossless = false;
-  encoding.relative_beta = true;
-  encoding.beta_step = kTangentStep * bound;
-  Scalar scale2 = 0;
-  for (const auto& t : details.triangles) {
-    const Scalar k = detail_scale(client_coarse.positions[t[0]], client_coarse.positions[t[1]],
-                                  client_coarse.positions[t[2]], synthesis.scaling);
-    scale2 += k * k;
-  }
-  const Scalar scale = n > 0 && scale2 > 0 ? std::sqrt(scale2 / Scalar(n)) : Scalar(1);
-  encoding.delta_step = kNormalStep * bound / (scale * std::max(std::abs(factor), Scalar(1e-6)));
-  encoding.tilde_step = encoding.delta_step * kTildeStepFactor;
-
-  const auto replay = [&](const DetailLevel& d) {
-    Replayed r;
-    r.payload = encode_details(d, encoding, nullptr, &client_coarse);
-    r.decoded = decode_details(r.payload, client_coarse.size(), nullptr, &client_coarse);
-    r.level = synthesize_received_level(synthesis, options, level, client_coarse, r.decoded);
-    return r;
-  };
-  const auto misses = [&](const Replayed& r) {
-    std::vector<Index> out;
-    for (std::size_t i = 0; i < n; ++i) {
-      if (!(max_coordinate_error(r.level.positions[i], target[i]) <= kKeep * bound)) {
-        out.push_back(static_cast<Index>(i));
-      }
-    }
-    return out;
-  };
+  const Scalar factor = band_factor_of(options, level);
+  set_bounded_steps(encoding, details, client_coarse, synthesis.scaling, factor, bound);
+  ClosedLoop loop{client_coarse, target, synthesis, options, level, bound, encoding};
 
   BoundedDetails out;
   DetailLevel d = details;
@@ -244,64 +338,16 @@ BoundedDetails encode_bounded_details(const DetailLevel& details, const PointSet
   // delta_tilde only seeds Eq. 15 (exact variant): none, except where the crossing from r is not
   // the right one.
   if (exact && d.has_delta_tilde()) std::fill(d.delta_tilde.begin(), d.delta_tilde.end(), 0.0f);
-  {
-    const MlsSurface surface(client_coarse, synthesis.mls);
-    LevelSynthesisOptions lo;
-    lo.variant = options.variant;
-    lo.band_factor = factor;
-    lo.scaling = synthesis.scaling;
-    lo.normal_k = synthesis.normal_k;
-    if (factor != 0 && std::isfinite(factor)) {
-      canonical_triangles(d, surface);
-      // Twice: the second pass starts where the first left the points that moved far.
-      fit_to_client(d, surface, target, lo, encoding);
-      fit_to_client(d, surface, target, lo, encoding);
-    }
-  }
-  Replayed r = replay(d);
-  std::vector<Index> missed = misses(r);
+  fit_on_client_surface(d, loop, factor);
+  Replayed r = loop.replay(d);
+  std::vector<Index> missed = loop.misses(r);
   if (exact && d.has_delta_tilde() && !missed.empty()) {
     for (const Index i : missed) d.delta_tilde[i] = details.delta_tilde[i];
     out.tilde_kept = missed.size();
-    r = replay(d);
-    missed = misses(r);
+    r = loop.replay(d);
+    missed = loop.misses(r);
   }
-
-  // Corrections: every point already corrected and every one still missing, c = F^-1 (target -
-  // p') / f with p' the point without its correction.
-  const std::vector<Index>& had = r.decoded.corrected;
-  std::vector<Index> corrected;
-  std::set_union(had.begin(), had.end(), missed.begin(), missed.end(),
-                 std::back_inserter(corrected));
-  if (!corrected.empty() && factor != 0 && std::isfinite(factor)) {
-    const auto& coarse = client_coarse.positions;
-    std::vector<std::array<DetailScalar, 3>> values(corrected.size());
-    for (std::size_t j = 0; j < corrected.size(); ++j) {
-      const Index i = corrected[j];
-      const auto& t = d.triangles[i];
-      const Mat3 frame = correction_frame(coarse[t[0]], coarse[t[1]], coarse[t[2]]);
-      Vec3 without = r.level.positions[i];
-      const auto it = std::lower_bound(had.begin(), had.end(), i);
-      if (it != had.end() && *it == i) {
-        const auto& c = r.decoded.correction[std::size_t(it - had.begin())];
-        without -= factor * (frame * Vec3(Scalar(c[0]), Scalar(c[1]), Scalar(c[2])));
-      }
-      const Vec3 wanted = frame.inverse() * ((target[i] - without) / factor);
-      for (int c = 0; c < 3; ++c) values[j][std::size_t(c)] = DetailScalar(wanted[c]);
-    }
-    // relative_beta: components in lengths of correction_step, each off by at most half of it,
-    // the point by sqrt(3) / 2 |f| correction_step.
-    encoding.correction_step = kCorrectedShare * bound / std::abs(factor);
-    d.corrected = corrected;
-    d.correction = values;
-    // The fast variant's corrections travel with delta_tilde; an exact stream does not use them.
-    if (encoding.with_delta_tilde && d.has_delta_tilde())
-      d.fast_correction = values;
-    else
-      d.fast_correction.clear();
-    out.corrections_added = corrected.size() - had.size();
-    r = replay(d);
-  }
+  out.corrections_added = add_corrections(d, r, missed, loop, factor);
   out.payload = std::move(r.payload);
   out.client_level = std::move(r.level);
   for (std::size_t i = 0; i < n; ++i) {

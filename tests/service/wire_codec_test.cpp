@@ -515,7 +515,9 @@ TEST(WireCodec, BoundedDetailPayloadsAreByteForByteThePinnedOnes) {
     EXPECT_LE(made.max_error, k.bound) << k.name;
     // Every branch of the loop taken: delta_tilde kept, corrections added.
     EXPECT_GT(made.corrections_added, 0u) << k.name;
-    if (pinned) EXPECT_EQ(fnv1a(made.payload), k.digest) << k.name;
+    if (pinned) {
+      EXPECT_EQ(fnv1a(made.payload), k.digest) << k.name;
+    }
   }
   if (!pinned) {
     GTEST_SKIP() << "the inputs or this libm's exp differ from those the digests were made with";

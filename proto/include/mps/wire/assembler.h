@@ -52,6 +52,16 @@ class StreamAssembler {
   std::size_t payload_bytes() const { return payload_bytes_; }
 
  private:
+  // add's steps: a header starts a version; chunks gather into a level's payload (true once it
+  // is whole); the payload decodes into the level's points (a delta, points, or details
+  // synthesized on the level before); the level is kept for what comes next.
+  void start_version(const v1::StreamLevelsResponse& message);
+  bool append_chunk(const v1::LevelChunk& chunk);
+  ReceivedLevel decode_level(const v1::LevelChunk& chunk);
+  void apply_delta(const v1::LevelChunk& chunk, ReceivedLevel& out);
+  void synthesize_details(ReceivedLevel& out);
+  void keep_level(const ReceivedLevel& out);
+
   v1::StreamHeader header_;
   std::uint64_t version_ = 0;
   bool have_header_ = false;
