@@ -6,6 +6,7 @@ add_library(mps_server_lib STATIC
   src/service.cpp
   src/watchdog.cpp
   src/store.cpp
+  src/store_records.cpp
   src/data_dir.cpp
   src/store_postgres.cpp
   src/auth.cpp

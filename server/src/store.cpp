@@ -1,8 +1,8 @@
 #include "store.h"
+#include "store_records.h"
 
 #include <sqlite3.h>
 
-#include <cstring>
 #include <filesystem>
 #include <iostream>
 #include <mutex>
@@ -11,173 +11,9 @@
 
 #include "auth.h"
 #include "mps/error.h"
-#include "mps/v1/mps.pb.h"
-#include "mps/wire/codec.h"
-#include "mps/wire/convert.h"
 #include "sealed.h"
 
 namespace mps::server {
-namespace {
-
-// --- byte forms: length-prefixed sections after a magic word --------------------------------
-
-void put_u64(std::string& out, std::uint64_t v) {
-  char b[8];
-  std::memcpy(b, &v, 8);
-  out.append(b, 8);
-}
-void put_section(std::string& out, std::string_view bytes) {
-  put_u64(out, bytes.size());
-  out.append(bytes);
-}
-
-class Reader {
- public:
-  Reader(std::string_view bytes, std::string_view magic) : bytes_(bytes) {
-    if (bytes_.substr(0, magic.size()) != magic) {
-      throw StoreError("store: a record is not a " + std::string(magic) + " record");
-    }
-    at_ = magic.size();
-  }
-  std::uint64_t u64() {
-    need(8);
-    std::uint64_t v = 0;
-    std::memcpy(&v, bytes_.data() + at_, 8);
-    at_ += 8;
-    return v;
-  }
-  std::string_view section() {
-    const std::uint64_t n = u64();
-    need(n);
-    const std::string_view s = bytes_.substr(at_, n);
-    at_ += n;
-    return s;
-  }
-
- private:
-  void need(std::uint64_t n) const {
-    if (n > bytes_.size() - at_) throw StoreError("store: a record is truncated");
-  }
-  std::string_view bytes_;
-  std::size_t at_ = 0;
-};
-
-constexpr std::string_view kHierarchyMagic = "MPSH1";
-constexpr std::string_view kVersionMagic = "MPSV1";
-
-const wire::PointEncoding kLossless{.precision = wire::Precision::kFloat64};
-
-}  // namespace
-
-std::string encode_hierarchy(const Hierarchy& hierarchy, const SynthesisOptions& synthesis) {
-  std::string out(kHierarchyMagic);
-  v1::SynthesisParameters parameters;
-  wire::to_proto(hierarchy, synthesis, &parameters);
-  put_section(out, parameters.SerializeAsString());
-  put_section(out, wire::encode_points(hierarchy.base, kLossless));
-  put_u64(out, hierarchy.details.size());
-  for (std::size_t l = 1; l < hierarchy.details.size(); ++l) {
-    wire::DetailEncoding encoding;
-    encoding.lossless = true;
-    encoding.with_delta_tilde = hierarchy.details[l].has_delta_tilde();
-    put_section(out, wire::encode_details(hierarchy.details[l], encoding));
-  }
-  return out;
-}
-
-std::shared_ptr<const Hierarchy> decode_hierarchy(const std::string& bytes,
-                                                  SynthesisOptions* synthesis) {
-  Reader in(bytes, kHierarchyMagic);
-  auto hierarchy = std::make_shared<Hierarchy>();
-  v1::SynthesisParameters parameters;
-  const std::string_view p = in.section();
-  if (!parameters.ParseFromArray(p.data(), int(p.size()))) {
-    throw StoreError("store: unreadable synthesis parameters");
-  }
-  wire::from_proto(parameters, hierarchy.get(), synthesis);
-  hierarchy->base = wire::decode_points(in.section());
-  const std::uint64_t levels = in.u64();
-  if (levels < 1 || levels > 64) throw StoreError("store: a hierarchy with a bad level count");
-  hierarchy->details.resize(levels);
-  std::size_t coarse = hierarchy->base.size();
-  for (std::size_t l = 1; l < levels; ++l) {
-    hierarchy->details[l] = wire::decode_details(in.section(), coarse);
-    coarse = hierarchy->details[l].size();
-  }
-  return hierarchy;
-}
-
-std::string encode_version_state(const Model& model) {
-  std::string out(kVersionMagic);
-  const std::vector<Scalar>& factors = model.synthesis_options().band_factors;
-  put_u64(out, factors.size());
-  for (Scalar f : factors) {
-    std::uint64_t bits = 0;
-    std::memcpy(&bits, &f, 8);
-    put_u64(out, bits);
-  }
-  put_u64(out, std::uint64_t(model.anchor_level()) + 1);
-  for (int l = 0; l <= model.anchor_level(); ++l) {
-    put_section(out, wire::encode_points(model.level(l), kLossless));
-  }
-  return out;
-}
-
-std::string encode_input(const PointSet& input) { return wire::encode_points(input, kLossless); }
-
-std::string encode_analysis(const AnalysisStats& stats) {
-  v1::AnalysisSummary summary;
-  wire::to_proto(stats, &summary);
-  return summary.SerializeAsString();
-}
-
-AnalysisStats decode_analysis(const std::string& bytes) {
-  v1::AnalysisSummary summary;
-  if (!summary.ParseFromString(bytes)) throw StoreError("store: unreadable analysis statistics");
-  return wire::analysis_stats(summary);
-}
-
-PointSet decode_input(const std::string& bytes) { return wire::decode_points(bytes); }
-
-Model decode_version_state(const std::string& bytes, std::shared_ptr<const Hierarchy> hierarchy,
-                           SynthesisOptions synthesis) {
-  Reader in(bytes, kVersionMagic);
-  const std::uint64_t count = in.u64();
-  if (count > 64) throw StoreError("store: a version with a bad band factor count");
-  synthesis.band_factors.resize(count);
-  for (Scalar& f : synthesis.band_factors) {
-    const std::uint64_t bits = in.u64();
-    std::memcpy(&f, &bits, 8);
-  }
-  const std::uint64_t levels = in.u64();
-  if (levels < 1 || levels > 64) throw StoreError("store: a version with a bad level count");
-  std::vector<PointSet> stored(levels);
-  for (PointSet& level : stored) level = wire::decode_points(in.section());
-  return Model::restored(std::move(hierarchy), std::move(synthesis), std::move(stored));
-}
-
-StoredVersion assemble_version(std::uint64_t version, std::uint64_t analysis_version,
-                               const std::string& state, const std::string& structure,
-                               const StoredVersion* known) {
-  StoredVersion out;
-  out.version = version;
-  out.analysis_version = analysis_version;
-  std::shared_ptr<const Hierarchy> hierarchy;
-  SynthesisOptions synthesis;
-  if (structure.empty()) {
-    if (known == nullptr || !known->model || known->analysis_version != analysis_version) {
-      throw StoreError("store: version " + std::to_string(version) + " lost its analysis");
-    }
-    hierarchy = known->model->hierarchy_ptr();
-    synthesis = known->model->synthesis_options();
-  } else {
-    hierarchy = decode_hierarchy(structure, &synthesis);
-  }
-  out.model = std::make_shared<const Model>(
-      decode_version_state(state, std::move(hierarchy), std::move(synthesis)));
-  return out;
-}
-
 std::unique_ptr<AnalysisClaim> Store::claim_analysis(const std::string&,
                                                      const std::function<bool()>&) {
   return std::make_unique<LocalClaim>();
@@ -270,9 +106,7 @@ class SqliteStore final : public Store {
     } catch (const StoreError& e) {
       // "file is not a database", "database disk image is malformed": say which file.
       sqlite3_close(db_);
-      std::string why = e.what();
-      if (why.rfind("store: ", 0) == 0) why.erase(0, 7);
-      throw StoreError("store: cannot open " + path + ": " + why);
+      throw StoreError("store: cannot open " + path + ": " + reason_of(e));
     }
   }
   // SQLite takes a 0-byte file for a new database: an empty file this server did not create (a
@@ -300,7 +134,7 @@ class SqliteStore final : public Store {
   std::vector<StoredEntry> list() override {
     std::lock_guard lock(mutex_);
     try {
-      Statement s(db_, (std::string(kEntrySql) + " GROUP BY h.id ORDER BY h.ord").c_str());
+      Statement s(db_, (kEntrySql + " GROUP BY h.id ORDER BY h.ord").c_str());
       std::vector<StoredEntry> out;
       while (s.step()) out.push_back(entry_of(s));
       return out;
@@ -321,9 +155,7 @@ class SqliteStore final : public Store {
       try {
         if (std::optional<StoredEntry> found = find_locked(listed.id)) listed = std::move(*found);
       } catch (const StoreCorrupt& e) {
-        std::string why = e.what();
-        if (why.rfind("store: ", 0) == 0) why.erase(0, 7);
-        listed.damage = why;
+        listed.damage = reason_of(e);
       }
       out.push_back(std::move(listed));
     }
@@ -371,7 +203,7 @@ class SqliteStore final : public Store {
         .bind(5, entry.tenant)
         .step();
     write_summary(entry.id, entry.summary);
-    check_quota(quota, before);
+    check_quota(quota, before, [&] { return tenant_bytes(quota.tenant); });
     Statement(db_,
               "INSERT INTO counters(name, value) VALUES('last_order', ?) "
               "ON CONFLICT(name) DO UPDATE SET value = MAX(value, excluded.value)")
@@ -386,9 +218,7 @@ class SqliteStore final : public Store {
                             bool analysed, const AnalysisStats* analysis,
                             std::uint64_t keep_versions, const std::string& summary,
                             const ByteQuota& quota) override {
-    const std::string state = encode_version_state(model);
-    const std::string structure =
-        analysed ? encode_hierarchy(model.hierarchy(), model.synthesis_options()) : std::string();
+    const VersionRecord record = encode_version_record(model, analysed, analysis);
     std::lock_guard lock(mutex_);
     Transaction t(*this);
     const std::uint64_t before = quota.max_bytes > 0 ? tenant_bytes(quota.tenant) : 0;
@@ -398,33 +228,14 @@ class SqliteStore final : public Store {
                      "SELECT COALESCE((SELECT MAX(version) FROM versions WHERE id = ?1), 0), "
                      "EXISTS(SELECT 1 FROM hierarchies WHERE id = ?1)");
       held.bind(1, id).step();
-      if (held.u64(1) == 0) throw StoreConflict("store: '" + id + "' was deleted", 0, true);
-      if (held.u64(0) + 1 != version) {
-        throw StoreConflict("store: '" + id + "' is at version " + std::to_string(held.u64(0)),
-                            held.u64(0), false);
-      }
+      check_next_version(id, held.u64(1) != 0, held.u64(0), version);
     }
-    Statement s(db_,
-                "INSERT INTO versions(id, version, structure, state, analysis) "
-                "VALUES(?, ?, ?, ?, ?)");
-    s.bind(1, id).bind(2, version);
-    if (analysed) {
-      s.blob(3, seal(structure));
-    } else {
-      s.null(3);
-    }
-    s.blob(4, seal(state));
-    if (analysis != nullptr) {
-      s.blob(5, seal(encode_analysis(*analysis)));
-    } else {
-      s.null(5);
-    }
-    s.step();
+    insert_version(id, version, record);
     write_summary(id, summary);
     // Keep the newest keep_versions, and the row whose structure the oldest of them reads (its
     // own state is no longer listed: versions() starts at the oldest kept).
-    if (keep_versions > 0 && version > keep_versions) {
-      const std::uint64_t oldest = version - keep_versions + 1;
+    if (prunes_versions(version, keep_versions)) {
+      const std::uint64_t oldest = oldest_kept_version(version, keep_versions);
       Statement(db_,
                 "DELETE FROM versions WHERE id = ?1 AND version < ?2 AND version IS NOT "
                 "(SELECT MAX(version) FROM versions WHERE id = ?1 AND version <= ?2 AND "
@@ -440,7 +251,7 @@ class SqliteStore final : public Store {
           .step();
     }
     // After the pruning: a version that replaces one of the same size adds nothing.
-    check_quota(quota, before);
+    check_quota(quota, before, [&] { return tenant_bytes(quota.tenant); });
     const std::uint64_t stored = hierarchy_bytes(id);
     t.commit();
     return stored;
@@ -520,8 +331,7 @@ class SqliteStore final : public Store {
       analysed.bind(1, id).bind(2, found);
       if (!analysed.step()) throw StoreError("store: '" + id + "' has no analysed version");
       analysis_version = analysed.u64(0);
-      const bool decode =
-          known == nullptr || !known->model || known->analysis_version != analysis_version;
+      const bool decode = needs_structure(known, analysis_version);
       Statement blob(db_, decode ? "SELECT analysis, structure FROM versions WHERE id = ? AND "
                                    "version = ?"
                                  : "SELECT analysis FROM versions WHERE id = ? AND version = ?");
@@ -531,7 +341,9 @@ class SqliteStore final : public Store {
       if (decode) structure = std::string(unseal(blob.text(1), "the analysis of '" + id + "'"));
     }
     StoredVersion out = assemble_version(found, analysis_version, state, structure, known);
-    out.analysis = read_analysis(stats, id);
+    out.analysis = read_analysis(stats, id, [](std::string_view record, const std::string& what) {
+      return std::string(unseal(record, what));
+    });
     return out;
   }
 
@@ -539,12 +351,11 @@ class SqliteStore final : public Store {
   // id, name, order, latest version, tenant, summary, stored bytes. length() of a blob reads the
   // record's header, not the blob; the summaries have a table of their own, since reading a
   // column after a blob of megabytes walks the blob's overflow pages.
-  static constexpr const char* kEntrySql =
+  static inline const std::string kEntrySql =
       "SELECT h.id, h.name, h.ord, COALESCE(MAX(v.version), 0), h.tenant, s.summary, "
-      "length(h.input) + COALESCE(SUM(length(v.state) + COALESCE(length(v.structure), 0) + "
-      "COALESCE(length(v.analysis), 0)), 0) FROM hierarchies h LEFT JOIN versions v ON v.id = "
-      "h.id LEFT JOIN summaries s ON s.id = h.id WHERE NOT EXISTS(SELECT 1 FROM counters c "
-      "WHERE c.name = 'deleted:' || h.id)";
+      "length(h.input) + COALESCE(SUM(" + version_bytes_sql("length", "v.") + "), 0) FROM "
+      "hierarchies h LEFT JOIN versions v ON v.id = h.id LEFT JOIN summaries s ON s.id = h.id "
+      "WHERE NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = 'deleted:' || h.id)";
 
   // A row of kEntrySql; a damaged summary is left out, with the reason (List reads the
   // hierarchy itself instead).
@@ -554,9 +365,7 @@ class SqliteStore final : public Store {
       try {
         e.summary = std::string(unseal(s.text(5), "the summary of '" + e.id + "'"));
       } catch (const StoreError& error) {
-        std::string why = error.what();
-        if (why.rfind("store: ", 0) == 0) why.erase(0, 7);
-        e.damage = why;
+        e.damage = reason_of(error);
       }
     }
     e.stored_bytes = s.u64(6);
@@ -564,7 +373,7 @@ class SqliteStore final : public Store {
   }
 
   std::optional<StoredEntry> find_locked(const std::string& id) {
-    Statement s(db_, (std::string(kEntrySql) + " AND h.id = ? GROUP BY h.id").c_str());
+    Statement s(db_, (kEntrySql + " AND h.id = ? GROUP BY h.id").c_str());
     s.bind(1, id);
     if (!s.step()) return std::nullopt;
     return entry_of(s);
@@ -583,12 +392,13 @@ class SqliteStore final : public Store {
   std::uint64_t tenant_bytes(const std::string& tenant) {
     // The owners from the listing index: reading a row's tenant walks its input's pages, which
     // for one row on malformed pages would fail every write of the tenant.
-    Statement s(db_,
-                "WITH owned AS (SELECT id FROM hierarchies INDEXED BY hierarchies_listing WHERE "
-                "tenant = ?1 AND NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = 'deleted:' "
-                "|| id)) SELECT COALESCE((SELECT SUM(length(input)) FROM hierarchies WHERE id IN "
-                "owned), 0) + COALESCE((SELECT SUM(length(state) + COALESCE(length(structure), "
-                "0) + COALESCE(length(analysis), 0)) FROM versions WHERE id IN owned), 0)");
+    static const std::string sql =
+        "WITH owned AS (SELECT id FROM hierarchies INDEXED BY hierarchies_listing WHERE tenant = "
+        "?1 AND NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = 'deleted:' || id)) SELECT "
+        "COALESCE((SELECT SUM(length(input)) FROM hierarchies WHERE id IN owned), 0) + "
+        "COALESCE((SELECT SUM(" + version_bytes_sql("length", "") + ") FROM versions WHERE id IN "
+        "owned), 0)";
+    Statement s(db_, sql.c_str());
     s.bind(1, tenant).step();
     return s.u64(0);
   }
@@ -598,26 +408,25 @@ class SqliteStore final : public Store {
     return e ? e->stored_bytes : 0;
   }
 
-  // Inside the write's transaction, after its rows are in: QuotaExceeded (the transaction then
-  // rolls back) when the tenant went over its quota and grew.
-  void check_quota(const ByteQuota& quota, std::uint64_t before) {
-    if (quota.max_bytes == 0) return;
-    const std::uint64_t after = tenant_bytes(quota.tenant);
-    if (after > quota.max_bytes && after > before) throw QuotaExceeded(before, after);
-  }
-
-  // Statistics stored with an analysis; damaged ones are dropped with a note (they describe the
-  // analysis, they are not needed to serve it).
-  static std::optional<AnalysisStats> read_analysis(const std::string& record,
-                                                    const std::string& id) {
-    if (record.empty()) return std::nullopt;
-    try {
-      return decode_analysis(
-          std::string(unseal(record, "the analysis statistics of '" + id + "'")));
-    } catch (const std::exception& e) {
-      std::cerr << "mps-server: " << e.what() << "; its Info leaves them out\n";
-      return std::nullopt;
+  // Every record sealed; NULL for a structure an edit does not store and for statistics a
+  // revert does not have.
+  void insert_version(const std::string& id, std::uint64_t version, const VersionRecord& record) {
+    Statement s(db_,
+                "INSERT INTO versions(id, version, structure, state, analysis) "
+                "VALUES(?, ?, ?, ?, ?)");
+    s.bind(1, id).bind(2, version);
+    if (record.analysed) {
+      s.blob(3, seal(record.structure));
+    } else {
+      s.null(3);
     }
+    s.blob(4, seal(record.state));
+    if (record.has_analysis) {
+      s.blob(5, seal(record.analysis));
+    } else {
+      s.null(5);
+    }
+    s.step();
   }
 
   // The schema's version, in SQLite's user_version: 0 (files of servers before owners, and new

@@ -211,29 +211,4 @@ std::unique_ptr<Store> open_store(const std::string& url);
 /// The PostgreSQL backend (store_postgres.cpp); `url` is a libpq connection URI.
 std::unique_ptr<Store> open_postgres_store(const std::string& url);
 
-/// The byte forms a store keeps (independent of the backend): lossless, so that a restored
-/// version synthesizes bit for bit what the saved one held.
-std::string encode_hierarchy(const Hierarchy& hierarchy, const SynthesisOptions& synthesis);
-std::shared_ptr<const Hierarchy> decode_hierarchy(const std::string& bytes,
-                                                  SynthesisOptions* synthesis);
-/// A version's own state: its band factors and levels 0..anchor (what edits changed).
-std::string encode_version_state(const Model& model);
-Model decode_version_state(const std::string& bytes, std::shared_ptr<const Hierarchy> hierarchy,
-                           SynthesisOptions synthesis);
-/// Analysis statistics as a store keeps them (a serialized v1::AnalysisSummary).
-std::string encode_analysis(const AnalysisStats& stats);
-AnalysisStats decode_analysis(const std::string& bytes);
-/// A point set in the lossless byte form a store keeps inputs in.
-std::string encode_input(const PointSet& input);
-PointSet decode_input(const std::string& bytes);
-/// load_version's last step in every backend: version `version` from its state and the structure
-/// of the analysis it reads (`structure`, or, when that is empty, `known`'s hierarchy).
-StoredVersion assemble_version(std::uint64_t version, std::uint64_t analysis_version,
-                               const std::string& state, const std::string& structure,
-                               const StoredVersion* known);
-/// The oldest version kept once `newest` is the latest and `keep` are kept (1 while newest <= keep).
-inline std::uint64_t oldest_kept_version(std::uint64_t newest, std::uint64_t keep) {
-  return keep > 0 && newest > keep ? newest - keep + 1 : 1;
-}
-
 }  // namespace mps::server

@@ -38,6 +38,7 @@
 
 #include "auth.h"
 #include "store.h"
+#include "store_records.h"
 
 namespace mps::server {
 namespace {
@@ -262,11 +263,10 @@ std::string replica_name() {
 
 // id, name, order, latest version, tenant, summary, stored bytes (octet_length of a TOASTed value
 // reads its pointer, not the value).
-constexpr const char* kEntrySql =
+const std::string kEntrySql =
     "SELECT h.id, h.name, h.ord, h.version, h.tenant, h.summary, (octet_length(h.input) + "
-    "COALESCE((SELECT SUM(octet_length(v.state) + COALESCE(octet_length(v.structure), 0) + "
-    "COALESCE(octet_length(v.analysis), 0)) FROM versions v WHERE v.id = h.id), 0))::bigint "
-    "FROM hierarchies h";
+    "COALESCE((SELECT SUM(" + version_bytes_sql("octet_length", "v.") + ") FROM versions v "
+    "WHERE v.id = h.id), 0))::bigint FROM hierarchies h";
 
 // A row of kEntrySql.
 StoredEntry entry_of(const Rows& rows, int row) {
@@ -464,7 +464,7 @@ class PostgresStore final : public Store {
  public:
   std::vector<StoredEntry> list() override {
     auto c = pool_.acquire();
-    const Rows rows = c->exec((std::string(kEntrySql) + " ORDER BY h.ord").c_str());
+    const Rows rows = c->exec((kEntrySql + " ORDER BY h.ord").c_str());
     std::vector<StoredEntry> out;
     for (int r = 0; r < rows.count(); ++r) out.push_back(entry_of(rows, r));
     return out;
@@ -484,7 +484,7 @@ class PostgresStore final : public Store {
   std::optional<StoredEntry> find(const std::string& id) override {
     auto c = pool_.acquire();
     const Rows rows =
-        c->exec((std::string(kEntrySql) + " WHERE h.id = $1").c_str(), Params().text(id));
+        c->exec((kEntrySql + " WHERE h.id = $1").c_str(), Params().text(id));
     if (rows.count() == 0) return std::nullopt;
     return entry_of(rows, 0);
   }
@@ -505,7 +505,7 @@ class PostgresStore final : public Store {
             .bytes(bytes)
             .text(entry.tenant)
             .bytes(entry.summary));
-    check_quota(*c, quota, before);
+    check_quota(quota, before, [&] { return tenant_bytes(*c, quota); });
     const std::uint64_t stored = hierarchy_bytes(*c, entry.id);
     notify(*c, entry.id + " 0");
     t.commit();
@@ -516,10 +516,7 @@ class PostgresStore final : public Store {
                             bool analysed, const AnalysisStats* analysis,
                             std::uint64_t keep_versions, const std::string& summary,
                             const ByteQuota& quota) override {
-    const std::string state = encode_version_state(model);
-    const std::string structure =
-        analysed ? encode_hierarchy(model.hierarchy(), model.synthesis_options()) : std::string();
-    const std::string stats = analysis != nullptr ? encode_analysis(*analysis) : std::string();
+    const VersionRecord record = encode_version_record(model, analysed, analysis);
     auto c = pool_.acquire();
     Transaction t(*c);
     const std::uint64_t before = tenant_bytes(*c, quota);
@@ -527,28 +524,12 @@ class PostgresStore final : public Store {
     // then read the version it committed.
     const Rows held =
         c->exec("SELECT version FROM hierarchies WHERE id = $1 FOR UPDATE", Params().text(id));
-    if (held.count() == 0) throw StoreConflict("store: '" + id + "' was deleted", 0, true);
-    const std::uint64_t current = held.u64(0, 0);
-    if (current + 1 != version) {
-      throw StoreConflict("store: '" + id + "' is at version " + std::to_string(current), current,
-                          false);
-    }
-    Params row;
-    row.text(id).u64(version).bytes(state);
-    if (analysed) row.bytes(structure);
-    if (analysis != nullptr) row.bytes(stats);
-    // NULL for a structure an edit does not store and for statistics a revert does not have.
-    const std::string insert =
-        std::string(
-            "INSERT INTO versions(id, version, state, structure, analysis) VALUES($1, $2, "
-            "$3, ") +
-        (analysed ? "$4" : "NULL") + ", " +
-        (analysis != nullptr ? (analysed ? "$5" : "$4") : "NULL") + ")";
-    c->exec(insert.c_str(), row);
+    check_next_version(id, held.count() != 0, held.count() != 0 ? held.u64(0, 0) : 0, version);
+    insert_version(*c, id, version, record);
     // Keep the newest keep_versions, and the row whose structure the oldest of them reads (as
     // the SQLite store does).
     std::uint64_t oldest = 0;
-    if (keep_versions > 0 && version > keep_versions) {
+    if (prunes_versions(version, keep_versions)) {
       oldest = oldest_kept_version(version, keep_versions);
       c->exec("DELETE FROM versions WHERE id = $1 AND version < $2 AND version IS DISTINCT FROM "
               "(SELECT MAX(version) FROM versions WHERE id = $1 AND version <= $2 AND "
@@ -559,7 +540,8 @@ class PostgresStore final : public Store {
         "UPDATE hierarchies SET version = $2, oldest = GREATEST(oldest, $3), summary = $4 "
         "WHERE id = $1",
         Params().text(id).u64(version).u64(oldest).bytes(summary));
-    check_quota(*c, quota, before);  // after the pruning, as the SQLite store
+    // After the pruning, as the SQLite store.
+    check_quota(quota, before, [&] { return tenant_bytes(*c, quota); });
     const std::uint64_t stored = hierarchy_bytes(*c, id);
     notify(*c, id + " " + std::to_string(version));
     t.commit();
@@ -631,8 +613,7 @@ class PostgresStore final : public Store {
           Params().text(id).u64(found));
       if (analysed.is_null(0, 0)) throw StoreError("store: '" + id + "' has no analysed version");
       analysis_version = analysed.u64(0, 0);
-      const bool decode =
-          known == nullptr || !known->model || known->analysis_version != analysis_version;
+      const bool decode = needs_structure(known, analysis_version);
       const Rows blob = c->exec(decode ? "SELECT analysis, structure FROM versions WHERE id = $1 "
                                          "AND version = $2"
                                        : "SELECT analysis FROM versions WHERE id = $1 AND "
@@ -644,15 +625,9 @@ class PostgresStore final : public Store {
       t.commit();
     }
     StoredVersion out = assemble_version(found, analysis_version, state, structure, known);
-    if (!stats.empty()) {
-      try {
-        out.analysis = decode_analysis(stats);
-      } catch (const StoreError& e) {
-        // They describe the analysis; serving it does not need them.
-        std::cerr << "mps-server: the analysis statistics of '" << id << "': " << e.what()
-                  << "; its Info leaves them out\n";
-      }
-    }
+    out.analysis = read_analysis(stats, id, [](std::string_view record, const std::string&) {
+      return std::string(record);
+    });
     return out;
   }
 
@@ -694,26 +669,32 @@ class PostgresStore final : public Store {
   static std::uint64_t tenant_bytes(Connection& c, const ByteQuota& quota) {
     if (quota.max_bytes == 0) return 0;
     c.exec("SELECT pg_advisory_xact_lock(7170343, hashtext($1))", Params().text(quota.tenant));
-    return c
-        .exec(
-            "SELECT (COALESCE((SELECT SUM(octet_length(input)) FROM hierarchies WHERE tenant = "
-            "$1), 0) + COALESCE((SELECT SUM(octet_length(v.state) + "
-            "COALESCE(octet_length(v.structure), 0) + COALESCE(octet_length(v.analysis), 0)) "
-            "FROM versions v JOIN hierarchies h ON h.id = v.id WHERE h.tenant = $1), 0))::bigint",
-            Params().text(quota.tenant))
-        .u64(0, 0);
+    static const std::string sql =
+        "SELECT (COALESCE((SELECT SUM(octet_length(input)) FROM hierarchies WHERE tenant = $1), "
+        "0) + COALESCE((SELECT SUM(" + version_bytes_sql("octet_length", "v.") + ") FROM "
+        "versions v JOIN hierarchies h ON h.id = v.id WHERE h.tenant = $1), 0))::bigint";
+    return c.exec(sql.c_str(), Params().text(quota.tenant)).u64(0, 0);
   }
 
-  // QuotaExceeded (the transaction rolls back) when the tenant went over its quota and grew.
-  static void check_quota(Connection& c, const ByteQuota& quota, std::uint64_t before) {
-    if (quota.max_bytes == 0) return;
-    const std::uint64_t after = tenant_bytes(c, quota);
-    if (after > quota.max_bytes && after > before) throw QuotaExceeded(before, after);
+  // NULL for a structure an edit does not store and for statistics a revert does not have.
+  static void insert_version(Connection& c, const std::string& id, std::uint64_t version,
+                             const VersionRecord& record) {
+    Params row;
+    row.text(id).u64(version).bytes(record.state);
+    if (record.analysed) row.bytes(record.structure);
+    if (record.has_analysis) row.bytes(record.analysis);
+    const std::string insert =
+        std::string(
+            "INSERT INTO versions(id, version, state, structure, analysis) VALUES($1, $2, "
+            "$3, ") +
+        (record.analysed ? "$4" : "NULL") + ", " +
+        (record.has_analysis ? (record.analysed ? "$5" : "$4") : "NULL") + ")";
+    c.exec(insert.c_str(), row);
   }
 
   static std::uint64_t hierarchy_bytes(Connection& c, const std::string& id) {
     const Rows rows =
-        c.exec((std::string(kEntrySql) + " WHERE h.id = $1").c_str(), Params().text(id));
+        c.exec((kEntrySql + " WHERE h.id = $1").c_str(), Params().text(id));
     return rows.count() > 0 ? rows.u64(0, 6) : 0;
   }
 
