@@ -52,7 +52,8 @@ VersionRecord encode_version_record(const Model& model, bool analysed,
 void check_next_version(const std::string& id, bool exists, std::uint64_t latest,
                         std::uint64_t version);
 
-/// The oldest version kept once `newest` is the latest and `keep` are kept (1 while newest <= keep).
+/// The oldest version kept once `newest` is the latest and `keep` are kept (1 while newest <=
+/// keep).
 inline std::uint64_t oldest_kept_version(std::uint64_t newest, std::uint64_t keep) {
   return keep > 0 && newest > keep ? newest - keep + 1 : 1;
 }
@@ -78,7 +79,7 @@ void check_quota(const ByteQuota& quota, std::uint64_t before, CountBytes&& afte
   if (now > quota.max_bytes && now > before) throw QuotaExceeded(before, now);
 }
 
-// --- load_version and list -------------------------------------------------------------------------------
+// --- load_version -------------------------------------------------------------------------------
 
 /// Whether load_version must read and decode the structure of `analysis_version`: unless `known`
 /// (a version already in memory) reads the same analysis, whose hierarchy it then shares.
