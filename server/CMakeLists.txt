@@ -24,6 +24,7 @@ add_library(mps_server_lib STATIC
   src/analysis_job.cpp
   src/watchdog.cpp
   src/store.cpp
+  src/store_records.cpp
   src/data_dir.cpp
   src/store_postgres.cpp
   src/auth.cpp

@@ -4,7 +4,8 @@
 // PQnotifies in its own poll loop, and the analysis claim an asynchronous query that can be
 // cancelled; libpq gives both directly, and its parameters and results in binary format move
 // bytea without the hex encoding of the text protocol (which doubles a 100 MiB structure).
-// libpqxx would wrap the same calls in a second dependency; the RAII this file needs is ~100 lines.
+// libpqxx would wrap the same calls in a second dependency; the RAII this store needs is
+// postgres_session.h.
 //
 // Why bytea rather than large objects: a row's payloads then live and die with the row, in the
 // same transaction (a version deleted by pruning or a hierarchy deleted takes its bytes along;
@@ -37,7 +38,9 @@
 #include <utility>
 
 #include "auth.h"
+#include "postgres_session.h"
 #include "store.h"
+#include "store_records.h"
 
 namespace mps::server {
 namespace {
@@ -50,209 +53,12 @@ constexpr std::size_t kPoolSize = 4;
 /// How long a replica waits for PostgreSQL at start.
 constexpr std::chrono::seconds kStartupWait{30};
 
-// --- libpq in RAII ----------------------------------------------------------------------------
-
-struct ResultFree {
-  void operator()(PGresult* r) const { PQclear(r); }
-};
-using ResultPtr = std::unique_ptr<PGresult, ResultFree>;
-
-/// A query's rows, in binary format.
-class Rows {
- public:
-  explicit Rows(ResultPtr result) : result_(std::move(result)) {}
-  int count() const { return PQntuples(result_.get()); }
-  bool is_null(int row, int column) const { return PQgetisnull(result_.get(), row, column) != 0; }
-  std::string bytes(int row, int column) const {
-    return {PQgetvalue(result_.get(), row, column),
-            std::size_t(PQgetlength(result_.get(), row, column))};
-  }
-  /// int8, int4 or bool columns (network byte order in binary format).
-  std::uint64_t u64(int row, int column) const {
-    const auto* p = reinterpret_cast<const unsigned char*>(PQgetvalue(result_.get(), row, column));
-    const int n = PQgetlength(result_.get(), row, column);
-    std::uint64_t v = 0;
-    for (int i = 0; i < n; ++i) v = (v << 8) | p[i];
-    return v;
-  }
-
- private:
-  ResultPtr result_;
-};
-
-/// Query parameters: numbers and text as text, payloads as binary (no escaping, no copy: the
-/// bytes must outlive the query).
-class Params {
- public:
-  Params& text(std::string value) {
-    owned_.push_back(std::make_unique<std::string>(std::move(value)));
-    values_.push_back(owned_.back()->data());
-    lengths_.push_back(int(owned_.back()->size()));
-    formats_.push_back(0);
-    return *this;
-  }
-  Params& u64(std::uint64_t value) { return text(std::to_string(value)); }
-  Params& bytes(std::string_view value) {
-    values_.push_back(value.data());
-    lengths_.push_back(int(value.size()));
-    formats_.push_back(1);
-    return *this;
-  }
-  int size() const { return int(values_.size()); }
-  const char* const* values() const { return values_.data(); }
-  const int* lengths() const { return lengths_.data(); }
-  const int* formats() const { return formats_.data(); }
-
- private:
-  std::vector<std::unique_ptr<std::string>> owned_;
-  std::vector<const char*> values_;
-  std::vector<int> lengths_;
-  std::vector<int> formats_;
-};
-
-std::string without_newline(const char* message) {
-  std::string s = message != nullptr ? message : "";
-  while (!s.empty() && (s.back() == '\n' || s.back() == ' ')) s.pop_back();
-  return s;
-}
-
-/// One session. Not thread-safe: the pool hands it to one thread at a time.
-class Connection {
- public:
-  explicit Connection(const std::string& url) {
-    // The URL's own parameters first (expand_dbname), then ours on top.
-    const char* keys[] = {"dbname", "application_name", "connect_timeout", nullptr};
-    const char* values[] = {url.c_str(), "mps-server", "10", nullptr};
-    conn_ = PQconnectdbParams(keys, values, 1);
-    if (conn_ == nullptr || PQstatus(conn_) != CONNECTION_OK) {
-      const std::string why = conn_ ? without_newline(PQerrorMessage(conn_)) : "out of memory";
-      PQfinish(conn_);
-      conn_ = nullptr;
-      throw StoreUnavailable("store: cannot connect to PostgreSQL: " + why);
-    }
-    PQsetNoticeProcessor(conn_, [](void*, const char*) {}, nullptr);  // "already exists" notes
-    // An acknowledged write is committed: COMMIT returns once its WAL is flushed, whatever the
-    // server's default.
-    exec("SET synchronous_commit TO on");
-  }
-  ~Connection() { PQfinish(conn_); }
-  Connection(const Connection&) = delete;
-  Connection& operator=(const Connection&) = delete;
-
-  PGconn* raw() { return conn_; }
-  /// Still connected, as far as can be told without waiting: reads what the server sent while
-  /// the connection was idle (a server that shut down sends an error and closes it).
-  bool alive() {
-    // Twice: the first read may take the server's farewell message, the second its EOF.
-    for (int i = 0; i < 2 && PQstatus(conn_) == CONNECTION_OK; ++i) PQconsumeInput(conn_);
-    return PQstatus(conn_) == CONNECTION_OK;
-  }
-  /// Usable for the next query: connected, and not inside a transaction left open.
-  bool healthy() const {
-    return PQstatus(conn_) == CONNECTION_OK && PQtransactionStatus(conn_) == PQTRANS_IDLE;
-  }
-
-  Rows exec(const char* sql, const Params& params = {}) {
-    ResultPtr r(PQexecParams(conn_, sql, params.size(), nullptr, params.values(),
-                             params.lengths(), params.formats(), 1));
-    check(r.get());
-    return Rows(std::move(r));
-  }
-
-  void check(PGresult* r) {
-    const ExecStatusType status = PQresultStatus(r);
-    if (status == PGRES_COMMAND_OK || status == PGRES_TUPLES_OK) return;
-    const std::string why = without_newline(r ? PQresultErrorMessage(r) : PQerrorMessage(conn_));
-    if (PQstatus(conn_) != CONNECTION_OK) {
-      throw StoreUnavailable("store: lost the connection to PostgreSQL: " + why);
-    }
-    throw StoreError("store: " + why);
-  }
-
- private:
-  PGconn* conn_ = nullptr;
-};
-
-/// BEGIN .. COMMIT; rolled back if not committed.
-class Transaction {
- public:
-  explicit Transaction(Connection& c, const char* begin = "BEGIN") : c_(c) { c_.exec(begin); }
-  ~Transaction() {
-    if (!done_) PQclear(PQexec(c_.raw(), "ROLLBACK"));
-  }
-  void commit() {
-    c_.exec("COMMIT");
-    done_ = true;
-  }
-
- private:
-  Connection& c_;
-  bool done_ = false;
-};
-
-/// Up to kPoolSize connections, opened on demand; one that broke is dropped and replaced.
-class Pool {
- public:
-  explicit Pool(std::string url) : url_(std::move(url)) {}
-
-  class Lease {
-   public:
-    Lease(Pool& pool, std::unique_ptr<Connection> c) : pool_(pool), c_(std::move(c)) {}
-    Lease(const Lease&) = delete;
-    Lease& operator=(const Lease&) = delete;
-    ~Lease() { pool_.give_back(std::move(c_)); }
-    Connection& operator*() { return *c_; }
-    Connection* operator->() { return c_.get(); }
-
-   private:
-    Pool& pool_;
-    std::unique_ptr<Connection> c_;
-  };
-
-  Lease acquire() {
-    std::unique_lock lock(mutex_);
-    available_.wait(lock, [&] { return !idle_.empty() || open_ < kPoolSize; });
-    while (!idle_.empty()) {
-      std::unique_ptr<Connection> c = std::move(idle_.back());
-      idle_.pop_back();
-      if (c->alive()) return Lease(*this, std::move(c));
-      --open_;  // closed by the server meanwhile (a restart): replaced below
-    }
-    ++open_;
-    lock.unlock();
-    try {
-      return Lease(*this, std::make_unique<Connection>(url_));
-    } catch (...) {
-      lock.lock();
-      --open_;
-      available_.notify_one();
-      throw;
-    }
-  }
-
- private:
-  void give_back(std::unique_ptr<Connection> c) {
-    std::lock_guard lock(mutex_);
-    if (c && c->healthy()) {
-      idle_.push_back(std::move(c));
-    } else {
-      // Dropped; the next acquire opens a fresh one. A lost connection most often means the
-      // server restarted: the idle ones are gone too.
-      --open_;
-      if (c && PQstatus(c->raw()) != CONNECTION_OK) {
-        open_ -= idle_.size();
-        idle_.clear();
-      }
-    }
-    available_.notify_all();
-  }
-
-  const std::string url_;
-  std::mutex mutex_;
-  std::condition_variable available_;
-  std::vector<std::unique_ptr<Connection>> idle_;
-  std::size_t open_ = 0;
-};
+using pg::Connection;
+using pg::Params;
+using pg::Pool;
+using pg::Rows;
+using pg::Transaction;
+using pg::without_newline;
 
 std::string replica_name() {
   char host[256] = {};
@@ -262,11 +68,10 @@ std::string replica_name() {
 
 // id, name, order, latest version, tenant, summary, stored bytes (octet_length of a TOASTed value
 // reads its pointer, not the value).
-constexpr const char* kEntrySql =
+const std::string kEntrySql =
     "SELECT h.id, h.name, h.ord, h.version, h.tenant, h.summary, (octet_length(h.input) + "
-    "COALESCE((SELECT SUM(octet_length(v.state) + COALESCE(octet_length(v.structure), 0) + "
-    "COALESCE(octet_length(v.analysis), 0)) FROM versions v WHERE v.id = h.id), 0))::bigint "
-    "FROM hierarchies h";
+    "COALESCE((SELECT SUM(" + version_bytes_sql("octet_length", "v.") + ") FROM versions v "
+    "WHERE v.id = h.id), 0))::bigint FROM hierarchies h";
 
 // A row of kEntrySql.
 StoredEntry entry_of(const Rows& rows, int row) {
@@ -388,7 +193,7 @@ class PostgresClaim final : public AnalysisClaim {
 
 class PostgresStore final : public Store {
  public:
-  explicit PostgresStore(std::string url) : url_(std::move(url)), pool_(url_) {
+  explicit PostgresStore(std::string url) : url_(std::move(url)), pool_(url_, kPoolSize) {
     // A replica may start before its database (compose, an orchestrator): it waits a while.
     const auto give_up = std::chrono::steady_clock::now() + kStartupWait;
     for (bool said = false;;) {
@@ -464,7 +269,7 @@ class PostgresStore final : public Store {
  public:
   std::vector<StoredEntry> list() override {
     auto c = pool_.acquire();
-    const Rows rows = c->exec((std::string(kEntrySql) + " ORDER BY h.ord").c_str());
+    const Rows rows = c->exec((kEntrySql + " ORDER BY h.ord").c_str());
     std::vector<StoredEntry> out;
     for (int r = 0; r < rows.count(); ++r) out.push_back(entry_of(rows, r));
     return out;
@@ -484,7 +289,7 @@ class PostgresStore final : public Store {
   std::optional<StoredEntry> find(const std::string& id) override {
     auto c = pool_.acquire();
     const Rows rows =
-        c->exec((std::string(kEntrySql) + " WHERE h.id = $1").c_str(), Params().text(id));
+        c->exec((kEntrySql + " WHERE h.id = $1").c_str(), Params().text(id));
     if (rows.count() == 0) return std::nullopt;
     return entry_of(rows, 0);
   }
@@ -505,7 +310,7 @@ class PostgresStore final : public Store {
             .bytes(bytes)
             .text(entry.tenant)
             .bytes(entry.summary));
-    check_quota(*c, quota, before);
+    check_quota(quota, before, [&] { return tenant_bytes(*c, quota); });
     const std::uint64_t stored = hierarchy_bytes(*c, entry.id);
     notify(*c, entry.id + " 0");
     t.commit();
@@ -516,10 +321,7 @@ class PostgresStore final : public Store {
                             bool analysed, const AnalysisStats* analysis,
                             std::uint64_t keep_versions, const std::string& summary,
                             const ByteQuota& quota) override {
-    const std::string state = encode_version_state(model);
-    const std::string structure =
-        analysed ? encode_hierarchy(model.hierarchy(), model.synthesis_options()) : std::string();
-    const std::string stats = analysis != nullptr ? encode_analysis(*analysis) : std::string();
+    const VersionRecord record = encode_version_record(model, analysed, analysis);
     auto c = pool_.acquire();
     Transaction t(*c);
     const std::uint64_t before = tenant_bytes(*c, quota);
@@ -527,28 +329,12 @@ class PostgresStore final : public Store {
     // then read the version it committed.
     const Rows held =
         c->exec("SELECT version FROM hierarchies WHERE id = $1 FOR UPDATE", Params().text(id));
-    if (held.count() == 0) throw StoreConflict("store: '" + id + "' was deleted", 0, true);
-    const std::uint64_t current = held.u64(0, 0);
-    if (current + 1 != version) {
-      throw StoreConflict("store: '" + id + "' is at version " + std::to_string(current), current,
-                          false);
-    }
-    Params row;
-    row.text(id).u64(version).bytes(state);
-    if (analysed) row.bytes(structure);
-    if (analysis != nullptr) row.bytes(stats);
-    // NULL for a structure an edit does not store and for statistics a revert does not have.
-    const std::string insert =
-        std::string(
-            "INSERT INTO versions(id, version, state, structure, analysis) VALUES($1, $2, "
-            "$3, ") +
-        (analysed ? "$4" : "NULL") + ", " +
-        (analysis != nullptr ? (analysed ? "$5" : "$4") : "NULL") + ")";
-    c->exec(insert.c_str(), row);
+    check_next_version(id, held.count() != 0, held.count() != 0 ? held.u64(0, 0) : 0, version);
+    insert_version(*c, id, version, record);
     // Keep the newest keep_versions, and the row whose structure the oldest of them reads (as
     // the SQLite store does).
     std::uint64_t oldest = 0;
-    if (keep_versions > 0 && version > keep_versions) {
+    if (prunes_versions(version, keep_versions)) {
       oldest = oldest_kept_version(version, keep_versions);
       c->exec("DELETE FROM versions WHERE id = $1 AND version < $2 AND version IS DISTINCT FROM "
               "(SELECT MAX(version) FROM versions WHERE id = $1 AND version <= $2 AND "
@@ -559,7 +345,8 @@ class PostgresStore final : public Store {
         "UPDATE hierarchies SET version = $2, oldest = GREATEST(oldest, $3), summary = $4 "
         "WHERE id = $1",
         Params().text(id).u64(version).u64(oldest).bytes(summary));
-    check_quota(*c, quota, before);  // after the pruning, as the SQLite store
+    // After the pruning, as the SQLite store.
+    check_quota(quota, before, [&] { return tenant_bytes(*c, quota); });
     const std::uint64_t stored = hierarchy_bytes(*c, id);
     notify(*c, id + " " + std::to_string(version));
     t.commit();
@@ -631,8 +418,7 @@ class PostgresStore final : public Store {
           Params().text(id).u64(found));
       if (analysed.is_null(0, 0)) throw StoreError("store: '" + id + "' has no analysed version");
       analysis_version = analysed.u64(0, 0);
-      const bool decode =
-          known == nullptr || !known->model || known->analysis_version != analysis_version;
+      const bool decode = needs_structure(known, analysis_version);
       const Rows blob = c->exec(decode ? "SELECT analysis, structure FROM versions WHERE id = $1 "
                                          "AND version = $2"
                                        : "SELECT analysis FROM versions WHERE id = $1 AND "
@@ -644,15 +430,9 @@ class PostgresStore final : public Store {
       t.commit();
     }
     StoredVersion out = assemble_version(found, analysis_version, state, structure, known);
-    if (!stats.empty()) {
-      try {
-        out.analysis = decode_analysis(stats);
-      } catch (const StoreError& e) {
-        // They describe the analysis; serving it does not need them.
-        std::cerr << "mps-server: the analysis statistics of '" << id << "': " << e.what()
-                  << "; its Info leaves them out\n";
-      }
-    }
+    out.analysis = read_analysis(stats, id, [](std::string_view record, const std::string&) {
+      return std::string(record);
+    });
     return out;
   }
 
@@ -694,26 +474,32 @@ class PostgresStore final : public Store {
   static std::uint64_t tenant_bytes(Connection& c, const ByteQuota& quota) {
     if (quota.max_bytes == 0) return 0;
     c.exec("SELECT pg_advisory_xact_lock(7170343, hashtext($1))", Params().text(quota.tenant));
-    return c
-        .exec(
-            "SELECT (COALESCE((SELECT SUM(octet_length(input)) FROM hierarchies WHERE tenant = "
-            "$1), 0) + COALESCE((SELECT SUM(octet_length(v.state) + "
-            "COALESCE(octet_length(v.structure), 0) + COALESCE(octet_length(v.analysis), 0)) "
-            "FROM versions v JOIN hierarchies h ON h.id = v.id WHERE h.tenant = $1), 0))::bigint",
-            Params().text(quota.tenant))
-        .u64(0, 0);
+    static const std::string sql =
+        "SELECT (COALESCE((SELECT SUM(octet_length(input)) FROM hierarchies WHERE tenant = $1), "
+        "0) + COALESCE((SELECT SUM(" + version_bytes_sql("octet_length", "v.") + ") FROM "
+        "versions v JOIN hierarchies h ON h.id = v.id WHERE h.tenant = $1), 0))::bigint";
+    return c.exec(sql.c_str(), Params().text(quota.tenant)).u64(0, 0);
   }
 
-  // QuotaExceeded (the transaction rolls back) when the tenant went over its quota and grew.
-  static void check_quota(Connection& c, const ByteQuota& quota, std::uint64_t before) {
-    if (quota.max_bytes == 0) return;
-    const std::uint64_t after = tenant_bytes(c, quota);
-    if (after > quota.max_bytes && after > before) throw QuotaExceeded(before, after);
+  // NULL for a structure an edit does not store and for statistics a revert does not have.
+  static void insert_version(Connection& c, const std::string& id, std::uint64_t version,
+                             const VersionRecord& record) {
+    Params row;
+    row.text(id).u64(version).bytes(record.state);
+    if (record.analysed) row.bytes(record.structure);
+    if (record.has_analysis) row.bytes(record.analysis);
+    const std::string insert =
+        std::string(
+            "INSERT INTO versions(id, version, state, structure, analysis) VALUES($1, $2, "
+            "$3, ") +
+        (record.analysed ? "$4" : "NULL") + ", " +
+        (record.has_analysis ? (record.analysed ? "$5" : "$4") : "NULL") + ")";
+    c.exec(insert.c_str(), row);
   }
 
   static std::uint64_t hierarchy_bytes(Connection& c, const std::string& id) {
     const Rows rows =
-        c.exec((std::string(kEntrySql) + " WHERE h.id = $1").c_str(), Params().text(id));
+        c.exec((kEntrySql + " WHERE h.id = $1").c_str(), Params().text(id));
     return rows.count() > 0 ? rows.u64(0, 6) : 0;
   }
 
