@@ -84,7 +84,13 @@ TEST(QuantizationBits, BeyondTheCapAreInvalidArgumentNamingTheLimit) {
 // 537-point level), and the cap streams a sparse level within a few MiB more.
 TEST(QuantizationBits, TheServerAnswersThirtyBitsAtOnceAndItsMemoryStaysBounded) {
   const auto dir = test::scratch_dir("limits-bits");
-  test::Server server(dir, {"--memory-budget-mb", "64"});
+#ifdef __SANITIZE_ADDRESS__
+  // ASan's shadow and quarantine put the server's own footprint (70 MiB) above the 64.
+  const std::string budget_mb = "256";
+#else
+  const std::string budget_mb = "64";
+#endif
+  test::Server server(dir, {"--memory-budget-mb", budget_mb});
   test::Calls calls(server.address(), 60);
   std::string id;
   ASSERT_TRUE(calls.upload(test::height_field(40, 0.1), "bits", &id).ok());
