@@ -25,6 +25,7 @@
 #include "registry.h"
 #include "service.h"
 #include "shapes.h"
+#include "status_of.h"
 
 namespace mps::server {
 namespace {
@@ -38,15 +39,6 @@ bool eventually(const std::function<bool()>& done) {
     std::this_thread::sleep_for(std::chrono::milliseconds(10));
   }
   return true;
-}
-
-grpc::Status status_of(const std::function<void()>& f) {
-  try {
-    f();
-  } catch (...) {
-    return to_status(std::current_exception());
-  }
-  return grpc::Status::OK;
 }
 
 // One analysed model shared by the edit tests (analysis is the slow part).

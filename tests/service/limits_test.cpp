@@ -27,18 +27,10 @@
 #include "registry.h"
 #include "service.h"
 #include "shapes.h"
+#include "status_of.h"
 
 namespace mps::server {
 namespace {
-
-grpc::Status status_of(const std::function<void()>& f) {
-  try {
-    f();
-  } catch (...) {
-    return to_status(std::current_exception());
-  }
-  return grpc::Status::OK;
-}
 
 const AnalysisOutcome& model_50() { return test::analysed_height_field(50).outcome; }
 
@@ -95,17 +87,8 @@ TEST(QuantizationBits, TheServerAnswersThirtyBitsAtOnceAndItsMemoryStaysBounded)
   std::string id;
   ASSERT_TRUE(calls.upload(test::height_field(40, 0.1), "bits", &id).ok());
   {
-    grpc::ClientContext context;
-    calls.deadline(context);
-    v1::AnalyzeRequest request;
-    request.set_id(id);
-    request.mutable_options()->set_levels(2);
-    request.mutable_options()->set_min_level_points(100);
-    auto reader = calls.stub().Analyze(&context, request);
-    v1::AnalyzeResponse message;
-    while (reader->Read(&message)) {
-    }
-    ASSERT_TRUE(reader->Finish().ok());
+    const grpc::Status s = calls.analyze(id, nullptr, 2);
+    ASSERT_TRUE(s.ok()) << s.error_message();
   }
   const auto stream = [&](std::uint32_t position_bits, std::uint32_t normal_bits) {
     grpc::ClientContext context;
@@ -300,17 +283,7 @@ TEST(MessageLimit, TheServerWithOneMiBStreamsALevelOverOneMiB) {
   // 25,600 points: the finest level is 1.2 MB lossless (48 bytes a point).
   ASSERT_TRUE(calls.upload(test::height_field(160, 0.1), "big", &id).ok());
   {
-    grpc::ClientContext context;
-    calls.deadline(context);
-    v1::AnalyzeRequest request;
-    request.set_id(id);
-    request.mutable_options()->set_levels(2);
-    request.mutable_options()->set_min_level_points(100);
-    auto reader = calls.stub().Analyze(&context, request);
-    v1::AnalyzeResponse message;
-    while (reader->Read(&message)) {
-    }
-    const grpc::Status s = reader->Finish();
+    const grpc::Status s = calls.analyze(id, nullptr, 2);
     ASSERT_TRUE(s.ok()) << s.error_message();
   }
   for (const bool details : {false, true}) {

@@ -18,6 +18,7 @@
 #include "registry.h"
 #include "service.h"
 #include "shapes.h"
+#include "status_of.h"
 
 namespace mps::server {
 namespace {
@@ -64,15 +65,6 @@ v1::ErrorInfo info_of(const grpc::Status& s) {
     EXPECT_TRUE(status.details(0).UnpackTo(&info));
   }
   return info;
-}
-
-grpc::Status status_of(const std::function<void()>& f) {
-  try {
-    f();
-  } catch (...) {
-    return to_status(std::current_exception());
-  }
-  return grpc::Status::OK;
 }
 
 TEST(ErrorMapping, EveryErrorCarriesAnErrorInfoInItsDetails) {

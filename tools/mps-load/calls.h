@@ -61,11 +61,11 @@ class Calls {
     return status;
   }
 
-  /// Three levels, at least 100 points each; `version` is the one the analysis installed.
-  grpc::Status analyze(const std::string& id, std::uint64_t* version = nullptr) {
+  /// `levels` levels, at least 100 points each; `version` is the one the analysis installed.
+  grpc::Status analyze(const std::string& id, std::uint64_t* version = nullptr, int levels = 3) {
     v1::AnalyzeRequest request;
     request.set_id(id);
-    request.mutable_options()->set_levels(3);
+    request.mutable_options()->set_levels(levels);
     request.mutable_options()->set_min_level_points(100);
     grpc::ClientContext context;
     deadline(context);
