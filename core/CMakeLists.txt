@@ -22,6 +22,8 @@ add_library(mps_core
   src/alternative_triangles.cpp
   src/base_point.cpp
   src/details.cpp
+  src/tiled_analysis.cpp
+  src/tiling.cpp
   src/synthesis.cpp
   src/line_intersection.cpp
   src/hierarchy.cpp

@@ -82,6 +82,26 @@ bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& 
 
 }  // namespace
 
+DetailOutcomeCounts detail::count_outcomes(const std::vector<std::uint16_t>& outcome) {
+  DetailOutcomeCounts c;
+  for (const std::uint16_t flags : outcome) {
+    c.corrected += (flags & kOutcomeCorrected) != 0;
+    c.converged += (flags & kOutcomeConverged) != 0;
+    c.damped += (flags & kOutcomeDamped) != 0;
+    c.jittered += (flags & kOutcomeJittered) != 0;
+    c.gave_up += (flags & kOutcomeGaveUp) != 0;
+    c.outside_triangle += (flags & kOutcomeOutsideTriangle) != 0;
+    c.boundary_case += (flags & kOutcomeBoundaryCase) != 0;
+    c.sphere_retry += (flags & kOutcomeSphereRetry) != 0;
+    c.projection_failed += (flags & kOutcomeProjectionFailed) != 0;
+    c.robust_solve += (flags & kOutcomeRobustSolve) != 0;
+    c.alternative_triangle += (flags & kOutcomeAlternativeTriangle) != 0;
+    c.projection_rescued += (flags & kOutcomeProjectionRescued) != 0;
+    c.exhaustive_triangle += (flags & kOutcomeExhaustiveTriangle) != 0;
+  }
+  return c;
+}
+
 DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface& coarse,
                                  const DetailOptions& options) {
   return detail::extract_details(fine, coarse, coarse, options);
@@ -89,8 +109,11 @@ DetailExtraction extract_details(const std::vector<Vec3>& fine, const MlsSurface
 
 DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const MlsSurface& coarse,
                                          const MlsSurface& fast_coarse,
-                                         const DetailOptions& options) {
+                                         const DetailOptions& options,
+                                         std::vector<float>* reach) {
   const std::size_t n = fine.size();
+  if (reach) reach->assign(n, 0);
+  const bool traced = reach != nullptr;
   const std::vector<Vec3>& coarse_positions = coarse.points().positions;
   if (coarse_positions.empty()) throw InvalidInput("extract_details: the coarse level is empty");
   for (const Vec3& p : fine) {
@@ -234,7 +257,7 @@ DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const Ml
       // Exactness by construction: the tuple as synthesis will read it (float32), synthesized by
       // the same code, and a correction where it misses p.
       const detail::SynthesizedPoint rebuilt =
-          detail::synthesize_point(coarse, details, i, exact_synthesis);
+          detail::synthesize_point(coarse, details, i, exact_synthesis, traced);
       const auto misses = [&](const Vec3& rebuilt_p, const Mat3& frame) {
         return options.correction_tolerance >= 0 &&
                !((p - rebuilt_p).norm() <= options.correction_tolerance * frame.col(0).norm());
@@ -245,7 +268,7 @@ DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const Ml
       detail::SynthesizedPoint rebuilt_fast;
       Mat3 fast_frame;
       if (options.store_delta_tilde) {
-        rebuilt_fast = detail::synthesize_point(fast_coarse, details, i, fast_synthesis);
+        rebuilt_fast = detail::synthesize_point(fast_coarse, details, i, fast_synthesis, traced);
         const auto& t = best.vertices;
         fast_frame = detail::correction_frame(fast_positions[t[0]], fast_positions[t[1]],
                                               fast_positions[t[2]]);
@@ -267,6 +290,13 @@ DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const Ml
         out.fast_synthesized[i] = fast_synthesized;
         out.fast_projected_normals[i] = rebuilt_fast.normal_q;
       }
+      if (traced) {
+        Scalar ball = rebuilt.extent + (rebuilt.r - p).norm();
+        if (options.store_delta_tilde) {
+          ball = std::max(ball, rebuilt_fast.extent + (rebuilt_fast.r - p).norm());
+        }
+        (*reach)[i] = detail::rounded_up_reach(ball);
+      }
       out.synthesized[i] = synthesized;
       out.projected[i] = rebuilt.q;
       out.projected_normals[i] = rebuilt.normal_q;
@@ -280,22 +310,7 @@ DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const Ml
     details.correction.push_back(correction[i]);
     if (options.store_delta_tilde) details.fast_correction.push_back(fast_correction[i]);
   }
-  for (const std::uint16_t flags : out.outcome) {
-    DetailOutcomeCounts& c = out.counts;
-    c.corrected += (flags & kOutcomeCorrected) != 0;
-    c.converged += (flags & kOutcomeConverged) != 0;
-    c.damped += (flags & kOutcomeDamped) != 0;
-    c.jittered += (flags & kOutcomeJittered) != 0;
-    c.gave_up += (flags & kOutcomeGaveUp) != 0;
-    c.outside_triangle += (flags & kOutcomeOutsideTriangle) != 0;
-    c.boundary_case += (flags & kOutcomeBoundaryCase) != 0;
-    c.sphere_retry += (flags & kOutcomeSphereRetry) != 0;
-    c.projection_failed += (flags & kOutcomeProjectionFailed) != 0;
-    c.robust_solve += (flags & kOutcomeRobustSolve) != 0;
-    c.alternative_triangle += (flags & kOutcomeAlternativeTriangle) != 0;
-    c.projection_rescued += (flags & kOutcomeProjectionRescued) != 0;
-    c.exhaustive_triangle += (flags & kOutcomeExhaustiveTriangle) != 0;
-  }
+  out.counts = detail::count_outcomes(out.outcome);
   return out;
 }
 

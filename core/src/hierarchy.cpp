@@ -15,6 +15,7 @@
 #include "parallel.h"
 #include "details_internal.h"
 #include "synthesis_internal.h"
+#include "tiled_analysis.h"
 
 // Full analysis (Section 4, Eqs. 4-5, for l = L .. 1) and full synthesis (Section 5, for
 // l = 1 .. L). Analysis assigns every level 1..L the normals that synthesis will compute for it
@@ -242,15 +243,34 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
   };
   const auto count = [](std::size_t v) { return std::to_string(v); };
   std::vector<std::size_t> failing_neighbourhoods{0};
+  // Tiles (tiling.h): each level's, finest first like fine_first.
+  const std::size_t tile_points = options.tiling.tile_points;
+  const bool tiled = tile_points > 0 && input.size() > tile_points;
+  std::vector<detail::TileCut> cuts;
+  if (tiled) {
+    result.tiles.root = root_cube(input.positions);
+    cuts.push_back(detail::finest_tiles(input.positions, result.tiles.root, tile_points));
+  }
   double coarsened = 0;
   while (more()) {
     report(progress, "coarsen", static_cast<int>(fine_first.size()),
            normals_share + coarsen_share * std::min(1.0, coarsened / total_points));
     const Clock::time_point t = Clock::now();
-    CoarseningResult step = coarsen(fine_first.back(), options.coarsening);
+    PointSet coarse;
+    std::size_t failing = 0;
+    if (tiled) {
+      detail::TiledCoarsening step = detail::tiled_coarsen(
+          fine_first.back(), cuts.back(), options.coarsening, options.tiling, tile_points);
+      coarse = std::move(step.coarse);
+      failing = step.failing_after_refinement;
+      cuts.push_back(std::move(step.tiles));
+    } else {
+      CoarseningResult step = coarsen(fine_first.back(), options.coarsening);
+      coarse = std::move(step.coarse.centroids);
+      failing = step.coarse.failing_after_refinement;
+    }
     add_stage(stats.stages, "coarsen", seconds_since(t));
     coarsened += double(fine_first.back().size());
-    PointSet& coarse = step.coarse.centroids;
     const std::size_t fine_size = fine_first.back().size();
     std::string stop;
     if (coarse.size() < options.min_level_points) {
@@ -269,9 +289,10 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
       stats.depth = "stopped before the target of " + count(target) + " points: " + stop;
       break;
     }
-    failing_neighbourhoods.push_back(step.coarse.failing_after_refinement);
+    failing_neighbourhoods.push_back(failing);
     fine_first.push_back(std::move(coarse));
   }
+  if (tiled) cuts.resize(fine_first.size());  // a refused last coarsening made no level
   if (stats.depth.empty()) {
     stats.depth = requested ? std::to_string(options.levels) + " levels, as requested"
                   : fine_first.back().size() <= target
@@ -307,25 +328,42 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     report(progress, "details", l,
            normals_share + coarsen_share + details_share * extracted / total_points);
     Clock::time_point t = Clock::now();
-    const MlsSurface coarse = previous_index
-                                  ? MlsSurface(levels[ul - 1], std::move(previous_index), options.mls)
-                                  : MlsSurface(levels[ul - 1], options.mls);
-    previous_index = nullptr;
-    // The fast variant is checked over the coarser level as it rebuilds it (level 0 is the same
-    // for both variants).
-    std::unique_ptr<MlsSurface> fast_surface;
-    if (fast_chain && l > 1) {
-      fast_surface = std::make_unique<MlsSurface>(fast_previous, std::move(fast_index), options.mls);
-    }
-    fast_index = nullptr;
-    DetailExtraction extraction = detail::extract_details(
-        levels[ul].positions, coarse, fast_surface ? *fast_surface : coarse, options.details);
-    fast_surface = nullptr;  // it references fast_previous
-    if (fast_chain && l < level_count - 1) {
-      // The kd-tree references the positions where they stay, in fast_previous.
-      fast_previous.positions = std::move(extraction.fast_synthesized);
-      fast_index = detail::synthesized_normals(fast_previous, extraction.fast_projected_normals,
-                                               hierarchy.normal_k);
+    DetailExtraction extraction;
+    if (tiled) {
+      // Tiles of level l and l - 1 (cuts is finest first).
+      const detail::TileCut& fine_tiles = cuts[std::size_t(level_count - 1 - l)];
+      const detail::TileCut& coarse_tiles = cuts[std::size_t(level_count - l)];
+      extraction = detail::tiled_extract_details(
+          levels[ul].positions, fine_tiles, levels[ul - 1], coarse_tiles,
+          fast_chain && l > 1 ? &fast_previous : nullptr, options.mls, options.details,
+          options.tiling, result.tiles);
+      if (fast_chain && l < level_count - 1) {
+        fast_previous.positions = std::move(extraction.fast_synthesized);
+        detail::tiled_normals(fast_previous, extraction.fast_projected_normals, fine_tiles,
+                              hierarchy.normal_k, options.tiling, result.tiles);
+      }
+    } else {
+      const MlsSurface coarse =
+          previous_index ? MlsSurface(levels[ul - 1], std::move(previous_index), options.mls)
+                         : MlsSurface(levels[ul - 1], options.mls);
+      previous_index = nullptr;
+      // The fast variant is checked over the coarser level as it rebuilds it (level 0 is the
+      // same for both variants).
+      std::unique_ptr<MlsSurface> fast_surface;
+      if (fast_chain && l > 1) {
+        fast_surface =
+            std::make_unique<MlsSurface>(fast_previous, std::move(fast_index), options.mls);
+      }
+      fast_index = nullptr;
+      extraction = detail::extract_details(levels[ul].positions, coarse,
+                                           fast_surface ? *fast_surface : coarse, options.details);
+      fast_surface = nullptr;  // it references fast_previous
+      if (fast_chain && l < level_count - 1) {
+        // The kd-tree references the positions where they stay, in fast_previous.
+        fast_previous.positions = std::move(extraction.fast_synthesized);
+        fast_index = detail::synthesized_normals(fast_previous, extraction.fast_projected_normals,
+                                                 hierarchy.normal_k);
+      }
     }
     add_stage(stats.stages, "details", seconds_since(t));
     stats.levels[ul] = {l, levels[ul].size(), extraction.counts,
@@ -345,6 +383,11 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
       input_raw_normals = {};
     } else if (l == level_count - 1 && !options.synthesize_input_normals) {
       // The input's own (normalized) normals stay: nothing is built on the finest level.
+    } else if (tiled) {
+      // The same normals, tile by tile.
+      detail::tiled_normals(levels[ul], extraction.projected_normals,
+                            cuts[std::size_t(level_count - 1 - l)], hierarchy.normal_k,
+                            options.tiling, result.tiles);
     } else {
       // The very computation synthesis runs for this level.
       previous_index =
@@ -355,6 +398,12 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
   }
   hierarchy.base = levels[0];
   check_analysed(hierarchy, levels);
+  if (tiled) {
+    for (int l = 0; l < level_count; ++l) {
+      result.tiles.levels.push_back(detail::summarize_tiles(
+          cuts[std::size_t(level_count - 1 - l)], levels[std::size_t(l)].positions));
+    }
+  }
 
   stats.structure_bytes = hierarchy.structure_bytes();
   stats.total_seconds = seconds_since(start);

@@ -12,6 +12,7 @@
 #include "mps/normals.h"
 #include "mps/stats.h"
 #include "mps/synthesis.h"
+#include "mps/tiling.h"
 
 namespace mps {
 
@@ -60,6 +61,9 @@ struct AnalysisOptions {
   /// Inputs without normals always get the synthesized ones, at no cost (the estimate's own fits).
   bool synthesize_input_normals = false;
   DetailOptions details;
+  /// Tiles (tiling.h): an input of more than tiling.tile_points points is analysed tile by tile.
+  /// The default, 0, analyses the whole model at once.
+  TilingOptions tiling;
   /// Worker threads; 0 uses every core. Results do not depend on it.
   int threads = 0;
 };
@@ -108,6 +112,8 @@ struct AnalysisResult {
   /// normals of levels.back() (the input positions), see AnalysisOptions::synthesize_input_normals.
   std::vector<PointSet> levels;
   AnalysisStats stats;
+  /// How the analysis was tiled; empty when it ran on the whole model (one tile).
+  TileLayout tiles;
 };
 
 /// Analyses `input` (normals optional: estimated when absent). Throws InvalidInput on NaN/Inf,

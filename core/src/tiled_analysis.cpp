@@ -1,0 +1,363 @@
+// The steps of a tiled analysis, tile after tile (tiled_analysis.h). Each tile's computation
+// reads only its context: its own points and its neighbours' within a halo, in the level's index
+// order. Its result is therefore a function of the level and the tile alone, whatever the order
+// the tiles run in or the thread count.
+
+#include "tiled_analysis.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <memory>
+
+#include "details_internal.h"
+#include "mps/knn.h"
+#include "normals_internal.h"
+#include "synthesis_internal.h"
+
+namespace mps::detail {
+
+namespace {
+
+constexpr Index kNoIndex = std::numeric_limits<Index>::max();
+
+BoundingBox bounds_of(const std::vector<Vec3>& positions, const std::vector<Index>& which) {
+  BoundingBox box;
+  if (which.empty()) return box;
+  box.min = box.max = positions[which[0]];
+  for (const Index i : which) {
+    box.min = box.min.cwiseMin(positions[i]);
+    box.max = box.max.cwiseMax(positions[i]);
+  }
+  return box;
+}
+
+BoundingBox expanded(const BoundingBox& box, Scalar by) {
+  return {box.min - Vec3::Constant(by), box.max + Vec3::Constant(by)};
+}
+
+bool intersects(const BoundingBox& a, const BoundingBox& b) {
+  return (a.min.array() <= b.max.array()).all() && (b.min.array() <= a.max.array()).all();
+}
+
+bool contains(const BoundingBox& box, const Vec3& p) {
+  return (box.min.array() <= p.array()).all() && (p.array() <= box.max.array()).all();
+}
+
+/// The ball about `center` of radius `radius` lies strictly inside `box`: every point of the level
+/// within it is in a context cut by the box.
+bool ball_inside(const BoundingBox& box, const Vec3& center, Scalar radius) {
+  return std::isfinite(radius) && ((center.array() - radius) > box.min.array()).all() &&
+         ((center.array() + radius) < box.max.array()).all();
+}
+
+std::vector<BoundingBox> tile_bounds(const TileCut& tiles, const std::vector<Vec3>& positions) {
+  std::vector<BoundingBox> out(tiles.size());
+  for (std::size_t t = 0; t < tiles.size(); ++t) out[t] = bounds_of(positions, tiles[t].points);
+  return out;
+}
+
+/// The points of the level inside `box`, ascending: a context keeps the level's order, so that
+/// its k-neighbourhoods break ties as the whole level's do.
+std::vector<Index> context(const TileCut& tiles, const std::vector<BoundingBox>& bounds,
+                           const std::vector<Vec3>& positions, const BoundingBox& box) {
+  std::vector<Index> out;
+  for (std::size_t t = 0; t < tiles.size(); ++t) {
+    if (tiles[t].points.empty() || !intersects(bounds[t], box)) continue;
+    for (const Index i : tiles[t].points) {
+      if (contains(box, positions[i])) out.push_back(i);
+    }
+  }
+  std::sort(out.begin(), out.end());
+  return out;
+}
+
+PointSet subset(const PointSet& points, const std::vector<Index>& which) {
+  PointSet out;
+  out.positions.reserve(which.size());
+  for (const Index i : which) out.positions.push_back(points.positions[i]);
+  if (points.has_normals()) {
+    out.normals.reserve(which.size());
+    for (const Index i : which) out.normals.push_back(points.normals[i]);
+  }
+  return out;
+}
+
+/// Mean distance from the tile's points to their 16th nearest among them (sampled), or the side
+/// of its cell when it has too few points for that.
+Scalar tile_spacing(const std::vector<Vec3>& positions, const Tile& tile, Scalar cell_side) {
+  constexpr std::size_t k = 17;  // the point itself and 16 neighbours
+  if (tile.points.size() < k) return cell_side;
+  std::vector<Vec3> own;
+  own.reserve(tile.points.size());
+  for (const Index i : tile.points) own.push_back(positions[i]);
+  const KnnIndex index(own);
+  const std::size_t stride = std::max<std::size_t>(1, own.size() / 4096);
+  std::vector<Index> idx;
+  std::vector<Scalar> d2;
+  Scalar sum = 0;
+  std::size_t count = 0;
+  for (std::size_t i = 0; i < own.size(); i += stride, ++count) {
+    index.knn(own[i], k, idx, d2);
+    sum += std::sqrt(d2.back());
+  }
+  return sum / Scalar(count);
+}
+
+/// The centroids of a context's coarsening that its tile keeps: those whose nearest cluster
+/// member (ties: the first) is one of the tile's points. Neighbouring tiles cluster their shared
+/// halo each on its own, and this rule lets each keep its side of the border.
+void keep_own_centroids(const CoarseningResult& step, const std::vector<Index>& ctx,
+                        const std::vector<std::uint32_t>& tile_of, std::uint32_t tile,
+                        PointSet& kept) {
+  const PointSet& centroids = step.coarse.centroids;
+  std::vector<Index> nearest(centroids.size(), kNoIndex);
+  std::vector<Scalar> best(centroids.size(), std::numeric_limits<Scalar>::infinity());
+  for (std::size_t j = 0; j < ctx.size(); ++j) {
+    const Index c = step.coarse.cluster_of[j];
+    const Scalar d2 = (step.smoothed.positions[j] - centroids.positions[c]).squaredNorm();
+    if (d2 < best[c]) {
+      best[c] = d2;
+      nearest[c] = Index(j);
+    }
+  }
+  for (std::size_t c = 0; c < centroids.size(); ++c) {
+    if (nearest[c] == kNoIndex || tile_of[ctx[nearest[c]]] != tile) continue;
+    kept.positions.push_back(centroids.positions[c]);
+    kept.normals.push_back(centroids.normals[c]);
+  }
+}
+
+}  // namespace
+
+TiledCoarsening tiled_coarsen(const PointSet& fine, TileCut& tiles,
+                              const CoarseningOptions& options, const TilingOptions& tiling,
+                              std::size_t tile_points) {
+  const std::vector<BoundingBox> bounds = tile_bounds(tiles, fine.positions);
+  std::vector<std::uint32_t> tile_of(fine.size());
+  for (std::size_t t = 0; t < tiles.size(); ++t) {
+    for (const Index i : tiles[t].points) tile_of[i] = std::uint32_t(t);
+  }
+  const Scalar root_side = [&] {
+    Scalar side = 0;
+    for (const BoundingBox& b : bounds) side = std::max(side, b.largest_side());
+    return side;
+  }();
+  std::vector<PointSet> kept(tiles.size());
+  std::vector<double> failing(tiles.size(), 0);
+  for (const std::size_t t : tile_run_order(tiles.size(), tiling)) {
+    Tile& tile = tiles[t];
+    if (tile.points.empty()) continue;
+    const Scalar cell_side = std::max(bounds[t].largest_side(), root_side * Scalar(1e-9));
+    tile.spacing = tile_spacing(fine.positions, tile, cell_side);
+    const BoundingBox box = expanded(bounds[t], tiling.coarsening_halo * tile.spacing);
+    const std::vector<Index> ctx = context(tiles, bounds, fine.positions, box);
+    const CoarseningResult step = coarsen(subset(fine, ctx), options);
+    keep_own_centroids(step, ctx, tile_of, std::uint32_t(t), kept[t]);
+    const std::size_t made = step.coarse.centroids.size();
+    failing[t] = made == 0 ? 0
+                           : double(step.coarse.failing_after_refinement) *
+                                 double(kept[t].size()) / double(made);
+  }
+  TiledCoarsening out;
+  double failing_sum = 0;
+  for (std::size_t t = 0; t < tiles.size(); ++t) {
+    Tile coarse_tile{tiles[t].cell, {}, 0};
+    for (std::size_t j = 0; j < kept[t].size(); ++j) {
+      coarse_tile.points.push_back(Index(out.coarse.positions.size()));
+      out.coarse.positions.push_back(kept[t].positions[j]);
+      out.coarse.normals.push_back(kept[t].normals[j]);
+    }
+    out.tiles.push_back(std::move(coarse_tile));
+    failing_sum += failing[t];
+  }
+  out.failing_after_refinement = std::size_t(std::llround(failing_sum));
+  merge_siblings(out.tiles, tile_points);
+  return out;
+}
+
+namespace {
+
+/// A tile's extraction, copied into the level's arrays at its points' indices.
+struct LevelArrays {
+  DetailExtraction& out;
+  std::vector<std::array<DetailScalar, 3>> correction, fast_correction;
+  bool fast = false;
+
+  void copy(const DetailExtraction& local, std::size_t j, Index i, const std::vector<Index>& ctx,
+            const std::vector<std::ptrdiff_t>& corrected_at) {
+    DetailLevel& d = out.details;
+    const DetailLevel& l = local.details;
+    for (int v = 0; v < 3; ++v) d.triangles[i][std::size_t(v)] = ctx[l.triangles[j][std::size_t(v)]];
+    d.beta1[i] = l.beta1[j];
+    d.beta2[i] = l.beta2[j];
+    d.delta[i] = l.delta[j];
+    if (fast) d.delta_tilde[i] = l.delta_tilde[j];
+    if (corrected_at[j] >= 0) {
+      correction[i] = l.correction[std::size_t(corrected_at[j])];
+      if (fast) fast_correction[i] = l.fast_correction[std::size_t(corrected_at[j])];
+    }
+    out.projected[i] = local.projected[j];
+    out.projected_normals[i] = local.projected_normals[j];
+    out.synthesized[i] = local.synthesized[j];
+    if (fast) {
+      out.fast_synthesized[i] = local.fast_synthesized[j];
+      out.fast_projected_normals[i] = local.fast_projected_normals[j];
+    }
+    out.outcome[i] = local.outcome[j];
+  }
+
+  /// The extraction of `which` (points of the level) into the arrays; `ctx` maps its coarse
+  /// indices to the level's.
+  void copy_all(const DetailExtraction& local, const std::vector<Index>& which,
+                const std::vector<Index>& ctx, const std::vector<std::uint8_t>* keep) {
+    std::vector<std::ptrdiff_t> corrected_at(which.size(), -1);
+    for (std::size_t c = 0; c < local.details.corrected.size(); ++c) {
+      corrected_at[local.details.corrected[c]] = std::ptrdiff_t(c);
+    }
+    for (std::size_t j = 0; j < which.size(); ++j) {
+      if (!keep || (*keep)[j]) copy(local, j, which[j], ctx, corrected_at);
+    }
+  }
+};
+
+DetailExtraction sized_extraction(std::size_t n, bool fast) {
+  DetailExtraction out;
+  DetailLevel& d = out.details;
+  d.triangles.resize(n);
+  d.beta1.resize(n);
+  d.beta2.resize(n);
+  d.delta.resize(n);
+  if (fast) d.delta_tilde.resize(n);
+  out.projected.resize(n);
+  out.projected_normals.resize(n);
+  out.synthesized.resize(n);
+  if (fast) {
+    out.fast_synthesized.resize(n);
+    out.fast_projected_normals.resize(n);
+  }
+  out.outcome.assign(n, 0);
+  return out;
+}
+
+std::vector<Vec3> positions_of(const std::vector<Vec3>& positions, const std::vector<Index>& which) {
+  std::vector<Vec3> out;
+  out.reserve(which.size());
+  for (const Index i : which) out.push_back(positions[i]);
+  return out;
+}
+
+}  // namespace
+
+DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const TileCut& fine_tiles,
+                                       const PointSet& coarse, const TileCut& coarse_tiles,
+                                       const PointSet* fast_coarse, const MlsOptions& mls,
+                                       const DetailOptions& options, const TilingOptions& tiling,
+                                       TileLayout& layout) {
+  const bool fast = options.store_delta_tilde;
+  DetailExtraction out = sized_extraction(fine.size(), fast);
+  LevelArrays arrays{out, {}, {}, fast};
+  arrays.correction.resize(fine.size());
+  if (fast) arrays.fast_correction.resize(fine.size());
+  const std::vector<BoundingBox> coarse_bounds = tile_bounds(coarse_tiles, coarse.positions);
+  std::vector<Index> escaped;
+  for (const std::size_t t : tile_run_order(fine_tiles.size(), tiling)) {
+    const Tile& tile = fine_tiles[t];
+    if (tile.points.empty()) continue;
+    const BoundingBox box =
+        expanded(bounds_of(fine, tile.points), tiling.detail_halo * tile.spacing);
+    const std::vector<Index> ctx = context(coarse_tiles, coarse_bounds, coarse.positions, box);
+    if (ctx.empty()) {
+      escaped.insert(escaped.end(), tile.points.begin(), tile.points.end());
+      continue;
+    }
+    const PointSet local = subset(coarse, ctx);
+    const MlsSurface surface(local, mls);
+    PointSet fast_local;
+    std::unique_ptr<MlsSurface> fast_surface;
+    if (fast && fast_coarse) {
+      fast_local = subset(*fast_coarse, ctx);
+      fast_surface = std::make_unique<MlsSurface>(fast_local, mls);
+    }
+    const std::vector<Vec3> own = positions_of(fine, tile.points);
+    std::vector<float> reach;
+    const DetailExtraction extraction = detail::extract_details(
+        own, surface, fast_surface ? *fast_surface : surface, options, &reach);
+    std::vector<std::uint8_t> keep(own.size(), 0);
+    for (std::size_t j = 0; j < own.size(); ++j) {
+      keep[j] = ball_inside(box, own[j], Scalar(reach[j]));
+      if (keep[j]) {
+        ++layout.tile_computed;
+      } else {
+        escaped.push_back(tile.points[j]);
+      }
+    }
+    arrays.copy_all(extraction, tile.points, ctx, &keep);
+  }
+  if (!escaped.empty()) {
+    // Their synthesis reads beyond their tile's context: extracted over the whole coarser level.
+    std::sort(escaped.begin(), escaped.end());
+    layout.recomputed_whole += escaped.size();
+    const MlsSurface surface(coarse, mls);
+    std::unique_ptr<MlsSurface> fast_surface;
+    if (fast && fast_coarse) fast_surface = std::make_unique<MlsSurface>(*fast_coarse, mls);
+    const DetailExtraction extraction = detail::extract_details(
+        positions_of(fine, escaped), surface, fast_surface ? *fast_surface : surface, options);
+    std::vector<Index> identity(coarse.size());
+    for (std::size_t i = 0; i < identity.size(); ++i) identity[i] = Index(i);
+    arrays.copy_all(extraction, escaped, identity, nullptr);
+  }
+  for (std::size_t i = 0; i < fine.size(); ++i) {
+    if (!(out.outcome[i] & kOutcomeCorrected)) continue;
+    out.details.corrected.push_back(Index(i));
+    out.details.correction.push_back(arrays.correction[i]);
+    if (fast) out.details.fast_correction.push_back(arrays.fast_correction[i]);
+  }
+  out.counts = count_outcomes(out.outcome);
+  return out;
+}
+
+void tiled_normals(PointSet& level, const std::vector<Vec3>& reference, const TileCut& tiles,
+                   std::size_t k, const TilingOptions& tiling, TileLayout& layout) {
+  const std::vector<Vec3>& positions = level.positions;
+  level.normals.assign(positions.size(), Vec3::UnitZ());
+  const std::vector<BoundingBox> bounds = tile_bounds(tiles, positions);
+  std::vector<Index> escaped;
+  for (const std::size_t t : tile_run_order(tiles.size(), tiling)) {
+    const Tile& tile = tiles[t];
+    if (tile.points.empty()) continue;
+    const BoundingBox box = expanded(bounds[t], tiling.detail_halo * tile.spacing);
+    const std::vector<Index> ctx = context(tiles, bounds, positions, box);
+    const std::vector<Vec3> local = positions_of(positions, ctx);
+    const KnnIndex index(local);
+    // The tile's points among the context (all of them lie in it).
+    std::vector<Index> which;
+    std::vector<Vec3> own_reference;
+    which.reserve(tile.points.size());
+    for (const Index i : tile.points) {
+      which.push_back(Index(std::lower_bound(ctx.begin(), ctx.end(), i) - ctx.begin()));
+      own_reference.push_back(reference[i]);
+    }
+    std::vector<Vec3> normals(local.size(), Vec3::UnitZ());
+    std::vector<Scalar> radii(which.size());
+    covariance_normals_at(local, index, &which, own_reference, k, normals, &radii);
+    for (std::size_t j = 0; j < which.size(); ++j) {
+      const Index i = tile.points[j];
+      if (ball_inside(box, positions[i], Scalar(rounded_up_reach(radii[j])))) {
+        level.normals[i] = normals[which[j]];
+        ++layout.tile_computed;
+      } else {
+        escaped.push_back(i);
+      }
+    }
+  }
+  if (escaped.empty()) return;
+  std::sort(escaped.begin(), escaped.end());
+  layout.recomputed_whole += escaped.size();
+  const KnnIndex index(positions);
+  std::vector<Vec3> escaped_reference;
+  for (const Index i : escaped) escaped_reference.push_back(reference[i]);
+  covariance_normals_at(positions, index, &escaped, escaped_reference, k, level.normals, nullptr);
+}
+
+}  // namespace mps::detail

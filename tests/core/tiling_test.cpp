@@ -1,0 +1,202 @@
+// Tiled analysis (tiling.h): a model smaller than a tile is analysed as before; a larger one,
+// tile by tile, gives one hierarchy whose global synthesis rebuilds every analysed level bit for
+// bit, whose finest level is the input, with no seams at tile borders, the same for any thread
+// count and tile order, and tiles that merge up to one root.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <map>
+#include <numeric>
+
+#include "mps/hierarchy.h"
+#include "mps/knn.h"
+#include "mps/tiling.h"
+#include "shapes.h"
+
+namespace mps {
+namespace {
+
+AnalysisOptions tiled(std::size_t tile_points, int threads = 0, std::uint64_t shuffle = 0) {
+  AnalysisOptions o;
+  o.tiling.tile_points = tile_points;
+  o.tiling.shuffle_seed = shuffle;
+  o.threads = threads;
+  return o;
+}
+
+bool same_bits(const std::vector<Vec3>& a, const std::vector<Vec3>& b) {
+  return a.size() == b.size() &&
+         (a.empty() || std::memcmp(a.data(), b.data(), a.size() * sizeof(Vec3)) == 0);
+}
+
+template <typename T>
+bool same_bits(const std::vector<T>& a, const std::vector<T>& b) {
+  return a.size() == b.size() &&
+         (a.empty() || std::memcmp(a.data(), b.data(), a.size() * sizeof(T)) == 0);
+}
+
+void expect_same_hierarchy(const Hierarchy& a, const Hierarchy& b) {
+  ASSERT_EQ(a.level_count(), b.level_count());
+  EXPECT_TRUE(same_bits(a.base.positions, b.base.positions));
+  EXPECT_TRUE(same_bits(a.base.normals, b.base.normals));
+  for (int l = 1; l < a.level_count(); ++l) {
+    const DetailLevel& x = a.details[std::size_t(l)];
+    const DetailLevel& y = b.details[std::size_t(l)];
+    EXPECT_TRUE(same_bits(x.triangles, y.triangles)) << "level " << l;
+    EXPECT_TRUE(same_bits(x.beta1, y.beta1)) << "level " << l;
+    EXPECT_TRUE(same_bits(x.beta2, y.beta2)) << "level " << l;
+    EXPECT_TRUE(same_bits(x.delta, y.delta)) << "level " << l;
+    EXPECT_TRUE(same_bits(x.delta_tilde, y.delta_tilde)) << "level " << l;
+    EXPECT_TRUE(same_bits(x.corrected, y.corrected)) << "level " << l;
+    EXPECT_TRUE(same_bits(x.correction, y.correction)) << "level " << l;
+  }
+}
+
+TEST(Tiling, AModelSmallerThanATileIsAnalysedAsBefore) {
+  const PointSet input = test::height_field(60);
+  const AnalysisResult whole = analyze(input);
+  const AnalysisResult one_tile = analyze(input, tiled(input.size()));
+  EXPECT_TRUE(one_tile.tiles.empty());
+  expect_same_hierarchy(whole.hierarchy, one_tile.hierarchy);
+}
+
+TEST(Tiling, FinestTilesSplitTheOctreeUntilEachFits) {
+  const PointSet input = test::sphere(20000);
+  const AnalysisResult r = analyze(input, tiled(3000));
+  ASSERT_FALSE(r.tiles.empty());
+  ASSERT_EQ(r.tiles.levels.size(), r.levels.size());
+  std::size_t total = 0;
+  for (const LevelTile& t : r.tiles.levels.back()) {
+    EXPECT_LE(t.points, 3000u);
+    total += t.points;
+  }
+  EXPECT_EQ(total, input.size());
+  EXPECT_GT(r.tiles.finest_tiles(), 6u);
+  // Every level's tiles hold its points once; the coarser ones are fewer, up to a single root.
+  for (std::size_t l = 0; l < r.levels.size(); ++l) {
+    std::size_t sum = 0;
+    for (const LevelTile& t : r.tiles.levels[l]) sum += t.points;
+    EXPECT_EQ(sum, r.levels[l].size()) << "level " << l;
+    if (l > 0) {
+      EXPECT_LE(r.tiles.levels[l - 1].size(), r.tiles.levels[l].size());
+    }
+  }
+  EXPECT_EQ(r.tiles.levels.front().size(), 1u);
+  EXPECT_EQ(r.tiles.levels.front()[0].cell.depth, 0);
+}
+
+/// Synthesis is the same global computation as for an untiled hierarchy, and it rebuilds every
+/// level analysis made, bit for bit; the finest level is the input (its order too).
+TEST(Tiling, GlobalSynthesisRebuildsEveryTiledLevelBitForBit) {
+  const PointSet input = test::height_field(150);
+  const AnalysisResult r = analyze(input, tiled(4000));
+  ASSERT_GT(r.tiles.finest_tiles(), 3u);
+  ASSERT_GE(r.hierarchy.level_count(), 3);
+  EXPECT_TRUE(same_bits(r.levels.back().positions, input.positions));
+  const std::vector<PointSet> rebuilt = synthesize(r.hierarchy);
+  ASSERT_EQ(rebuilt.size(), r.levels.size());
+  for (std::size_t l = 1; l + 1 < rebuilt.size(); ++l) {
+    EXPECT_TRUE(same_bits(rebuilt[l].positions, r.levels[l].positions)) << "level " << l;
+    EXPECT_TRUE(same_bits(rebuilt[l].normals, r.levels[l].normals)) << "level " << l;
+  }
+  const PointError finest = point_error(rebuilt.back().positions, input.positions,
+                                        bounding_box(input.positions).largest_side());
+  EXPECT_LT(finest.max, 1e-6);
+  // Nearly every detail and normal came from its tile's context.
+  EXPECT_GT(r.tiles.tile_computed, 50 * r.tiles.recomputed_whole);
+  std::printf("tile-computed %zu, recomputed over the whole level %zu\n", r.tiles.tile_computed,
+              r.tiles.recomputed_whole);
+}
+
+TEST(Tiling, TheResultDoesNotDependOnThreadsOrTileOrder) {
+  const PointSet input = test::torus(240, 90);
+  const AnalysisResult one = analyze(input, tiled(3000, 1));
+  const AnalysisResult two = analyze(input, tiled(3000, 2));
+  const AnalysisResult shuffled = analyze(input, tiled(3000, 2, 77));
+  ASSERT_GT(one.tiles.finest_tiles(), 4u);
+  expect_same_hierarchy(one.hierarchy, two.hierarchy);
+  expect_same_hierarchy(one.hierarchy, shuffled.hierarchy);
+}
+
+/// The tile of each point of a level: coarser levels hold their tiles' points one tile after
+/// another; the finest level (the input, in its order) by the cell each point lies in.
+std::vector<std::size_t> tile_of_points(const AnalysisResult& r, std::size_t level) {
+  const std::vector<LevelTile>& tiles = r.tiles.levels[level];
+  const std::vector<Vec3>& positions = r.levels[level].positions;
+  std::vector<std::size_t> out(positions.size());
+  if (level + 1 < r.levels.size()) {
+    std::size_t i = 0;
+    for (std::size_t t = 0; t < tiles.size(); ++t) {
+      for (std::size_t j = 0; j < tiles[t].points; ++j) out[i++] = t;
+    }
+    return out;
+  }
+  for (std::size_t i = 0; i < positions.size(); ++i) {
+    for (std::size_t t = 0; t < tiles.size(); ++t) {
+      const BoundingBox box = cell_box(r.tiles.root, tiles[t].cell);
+      if ((positions[i].array() >= box.min.array()).all() &&
+          (positions[i].array() < box.max.array()).all()) {
+        out[i] = t;
+        break;
+      }
+    }
+  }
+  return out;
+}
+
+/// No seams, on every level: a point whose nearest neighbour lies in another tile is as far from
+/// it as points are from their nearest within a tile (no doubled band), and two tiles that meet
+/// come as close as neighbours inside a tile do (no gap), within 1.5x.
+TEST(Tiling, NoSeamsAtTileBorders) {
+  const PointSet input = test::height_field(170, 0.1, 3, 5);
+  const AnalysisResult r = analyze(input, tiled(4000));
+  ASSERT_GT(r.tiles.finest_tiles(), 3u);
+  for (std::size_t l = 0; l < r.levels.size(); ++l) {
+    if (r.tiles.levels[l].size() < 2) continue;
+    const std::vector<Vec3>& p = r.levels[l].positions;
+    const std::vector<std::size_t> tile = tile_of_points(r, l);
+    const KnnIndex index(p);
+    std::vector<Index> idx;
+    std::vector<Scalar> d2;
+    double within = 0, across = 0;
+    std::size_t within_n = 0, across_n = 0;
+    // The closest approach of each pair of tiles that meet.
+    std::map<std::pair<std::size_t, std::size_t>, Scalar> approach;
+    for (std::size_t i = 0; i < p.size(); ++i) {
+      index.knn(p[i], 24, idx, d2);
+      const Scalar nearest = std::sqrt(d2[1]);
+      if (tile[idx[1]] == tile[i]) {
+        within += nearest;
+        ++within_n;
+      } else {
+        across += nearest;
+        ++across_n;
+      }
+      for (std::size_t j = 1; j < idx.size(); ++j) {
+        if (tile[idx[j]] == tile[i]) continue;
+        const auto key = std::minmax(tile[i], tile[idx[j]]);
+        const auto [it, fresh] = approach.try_emplace(key, std::sqrt(d2[j]));
+        if (!fresh) it->second = std::min(it->second, std::sqrt(d2[j]));
+        break;
+      }
+    }
+    ASSERT_GT(within_n, 0u);
+    ASSERT_GT(across_n, 0u) << "no tile meets another at level " << l;
+    std::vector<Scalar> closest;
+    for (const auto& [pair, d] : approach) closest.push_back(d);
+    std::sort(closest.begin(), closest.end());
+    const double spacing = within / double(within_n);
+    const double across_mean = across / double(across_n);
+    const double median_approach = closest[closest.size() / 2];
+    std::printf("level %zu: %zu tiles, nearest-neighbour spacing within tiles %.4g, across "
+                "borders %.4g (%zu points), median closest approach of tiles that meet %.4g\n",
+                l, r.tiles.levels[l].size(), spacing, across_mean, across_n, median_approach);
+    EXPECT_GT(across_mean, spacing / 1.5) << "a doubled band at level " << l;
+    EXPECT_LT(median_approach, spacing * 1.5) << "a gap at level " << l;
+  }
+}
+
+}  // namespace
+}  // namespace mps
