@@ -232,6 +232,47 @@ Json outcomes_json(const v1::OutcomeCounts& c) {
 
 namespace {
 
+Json box_json(const v1::BoundingBox& box) {  // min x y z, max x y z
+  Json out = Json::array();
+  for (const v1::Vector3& v : {box.min(), box.max()}) out.push(v.x()).push(v.y()).push(v.z());
+  return out;
+}
+
+Json numbers_json(const google::protobuf::RepeatedField<std::uint64_t>& values) {
+  Json out = Json::array();
+  for (const std::uint64_t v : values) out.push(v);
+  return out;
+}
+
+/// A tiled analysis's tiles: each one's cell (depth, x, y, z), boxes, points per level (coarsest
+/// first) and the server that analysed it.
+Json tiles_json(const v1::AnalysisSummary& summary) {
+  Json tiles = Json::array();
+  for (const v1::TileSummary& t : summary.tiles()) {
+    google::protobuf::RepeatedField<std::uint64_t> cell;
+    for (const std::uint32_t c : {t.depth(), t.x(), t.y(), t.z()}) cell.Add(c);
+    tiles.push(Json::object()
+                   .set("cell", numbers_json(cell))
+                   .set("box", box_json(t.box()))
+                   .set("bounds", box_json(t.bounds()))
+                   .set("points", numbers_json(t.points()))
+                   .set("analysed_by", t.analysed_by()));
+  }
+  return tiles;
+}
+
+std::string tiles_text(const v1::AnalysisSummary& summary) {
+  if (summary.tiles_size() == 0) return {};
+  std::size_t finest = 0;
+  for (const v1::TileSummary& t : summary.tiles()) {
+    finest += t.points_size() > 0 && t.points(t.points_size() - 1) > 0;
+  }
+  return "  tiles: " + std::to_string(summary.tiles_size()) + " (" + std::to_string(finest) +
+         " on the finest level, target " + std::to_string(summary.tile_points()) +
+         " points); " + std::to_string(summary.recomputed_whole()) +
+         " details and normals recomputed over their whole level\n";
+}
+
 Json info_json(const v1::HierarchyInfo& info) {
   Json levels = Json::array();
   for (const auto& l : info.levels()) {
@@ -257,7 +298,10 @@ Json info_json(const v1::HierarchyInfo& info) {
                  .set("held_bytes", info.held_bytes())
                  .set("stored_bytes", info.stored_bytes())
                  .set("bbox", std::move(bbox));
-  if (info.has_analysis()) out.set("outcomes", outcomes_json(info.analysis().totals()));
+  if (info.has_analysis()) {
+    out.set("outcomes", outcomes_json(info.analysis().totals()));
+    out.set("tiles", tiles_json(info.analysis()));
+  }
   if (!info.damage().empty()) out.set("damage", info.damage());
   return out;
 }
@@ -277,6 +321,7 @@ std::string info_text(const v1::HierarchyInfo& info) {
   }
   if (!info.damage().empty()) s << "  DAMAGED: " << printable(info.damage());
   s << "\n";
+  if (info.has_analysis()) s << tiles_text(info.analysis());
   return s.str();
 }
 
@@ -424,6 +469,7 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
   options->set_coarsest_points(o.coarsest);
   options->set_min_level_points(o.min_points);
   options->set_mls_k(o.k);
+  options->set_tile_points(o.tile_points);
   if (o.scaling == "none") options->set_scaling(v1::DETAIL_SCALING_NONE);
   else if (o.scaling == "area") options->set_scaling(v1::DETAIL_SCALING_AREA);
   else if (o.scaling == "length") options->set_scaling(v1::DETAIL_SCALING_LENGTH);
@@ -490,7 +536,7 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
   text << "  structure " << human_bytes(double(summary.structure_bytes())) << " for input "
        << human_bytes(double(summary.input_bytes())) << "; outside triangle "
        << summary.totals().outside_triangle() << ", corrected " << summary.totals().corrected()
-       << "\n  depth: " << summary.depth() << "\n";
+       << "\n  depth: " << summary.depth() << "\n" << tiles_text(summary);
   print(g,
         Json::object()
             .set("id", summary.id())
@@ -502,6 +548,7 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
             .set("structure_bytes", summary.structure_bytes())
             .set("outcomes", outcomes_json(summary.totals()))
             .set("stages", std::move(stages))
+            .set("tiles", tiles_json(summary))
             .set("seconds", wire::seconds(summary.total_duration()))
             .set("retries", connection.retried()),
         text.str());

@@ -59,6 +59,7 @@ struct AnalyzeOptions {
   unsigned k = 0;
   std::string scaling = "none";   ///< none | area | length
   std::string variant = "exact";  ///< exact | fast
+  std::uint64_t tile_points = 0;  ///< 0: server default
 };
 int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o);
 

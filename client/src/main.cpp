@@ -84,6 +84,9 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   c_analyze->add_option("--variant", analyze.variant, "synthesis: exact | fast")
       ->capture_default_str();
+  c_analyze->add_option("--tile-points", analyze.tile_points,
+                        "target points of a finest-level tile: a larger input is analysed tile "
+                        "by tile (default: the server's, 1000000; at least 1000)");
 
   std::string info_id;
   std::uint64_t info_version = 0;

@@ -248,8 +248,9 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
   const bool tiled = tile_points > 0 && input.size() > tile_points;
   std::vector<detail::TileCut> cuts;
   if (tiled) {
-    result.tiles.root = root_cube(input.positions);
-    cuts.push_back(detail::finest_tiles(input.positions, result.tiles.root, tile_points));
+    result.stats.tiles.root = root_cube(input.positions);
+    result.stats.tiles.tile_points = tile_points;
+    cuts.push_back(detail::finest_tiles(input.positions, result.stats.tiles.root, tile_points));
   }
   double coarsened = 0;
   while (more()) {
@@ -336,11 +337,11 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
       extraction = detail::tiled_extract_details(
           levels[ul].positions, fine_tiles, levels[ul - 1], coarse_tiles,
           fast_chain && l > 1 ? &fast_previous : nullptr, options.mls, options.details,
-          options.tiling, result.tiles);
+          options.tiling, result.stats.tiles);
       if (fast_chain && l < level_count - 1) {
         fast_previous.positions = std::move(extraction.fast_synthesized);
         detail::tiled_normals(fast_previous, extraction.fast_projected_normals, fine_tiles,
-                              hierarchy.normal_k, options.tiling, result.tiles);
+                              hierarchy.normal_k, options.tiling, result.stats.tiles);
       }
     } else {
       const MlsSurface coarse =
@@ -387,7 +388,7 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
       // The same normals, tile by tile.
       detail::tiled_normals(levels[ul], extraction.projected_normals,
                             cuts[std::size_t(level_count - 1 - l)], hierarchy.normal_k,
-                            options.tiling, result.tiles);
+                            options.tiling, result.stats.tiles);
     } else {
       // The very computation synthesis runs for this level.
       previous_index =
@@ -400,7 +401,7 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
   check_analysed(hierarchy, levels);
   if (tiled) {
     for (int l = 0; l < level_count; ++l) {
-      result.tiles.levels.push_back(detail::summarize_tiles(
+      result.stats.tiles.levels.push_back(detail::summarize_tiles(
           cuts[std::size_t(level_count - 1 - l)], levels[std::size_t(l)].positions));
     }
   }

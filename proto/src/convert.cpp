@@ -28,6 +28,11 @@ AnalysisOptions analysis_options(const v1::AnalysisOptions& proto) {
     options.mls.k = proto.mls_k();
   }
   options.details.scaling = detail_scaling(proto.scaling());
+  if (proto.tile_points() != 0 && proto.tile_points() < kMinTilePoints) {
+    throw InvalidInput("tile_points must be at least " + std::to_string(kMinTilePoints) +
+                       " (0: the server's default), got " + std::to_string(proto.tile_points()));
+  }
+  options.tiling.tile_points = proto.tile_points();
   // The fast variant needs delta_tilde; it is stored either way (DetailOptions' default).
   return options;
 }
@@ -130,6 +135,88 @@ void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out) {
   }
   to_proto(stats.total_seconds, out->mutable_total_duration());
   out->set_depth(stats.depth);
+  to_proto(stats.tiles, out);
+}
+
+namespace {
+
+void box_to_proto(const BoundingBox& box, v1::BoundingBox* out) {
+  to_proto(box.min, out->mutable_min());
+  to_proto(box.max, out->mutable_max());
+}
+
+BoundingBox bounding_box_of(const v1::BoundingBox& proto) {
+  return {Vec3(proto.min().x(), proto.min().y(), proto.min().z()),
+          Vec3(proto.max().x(), proto.max().y(), proto.max().z())};
+}
+
+BoundingBox merged(const BoundingBox& a, const BoundingBox& b) {
+  return {a.min.cwiseMin(b.min), a.max.cwiseMax(b.max)};
+}
+
+}  // namespace
+
+void to_proto(const TileLayout& tiles, v1::AnalysisSummary* out) {
+  out->clear_tiles();
+  if (tiles.empty()) return;
+  out->set_tile_points(tiles.tile_points);
+  box_to_proto(tiles.root, out->mutable_tile_root());
+  out->set_tile_computed(tiles.tile_computed);
+  out->set_recomputed_whole(tiles.recomputed_whole);
+  // One entry per cell that holds points on some level, finest level's cells first.
+  const std::size_t levels = tiles.levels.size();
+  std::vector<const LevelTile*> first;  // the cell's finest appearance
+  std::vector<std::vector<std::uint64_t>> points;
+  std::vector<BoundingBox> bounds;
+  const auto find = [&](const TileCell& cell) {
+    for (std::size_t i = 0; i < first.size(); ++i) {
+      if (first[i]->cell == cell) return i;
+    }
+    return first.size();
+  };
+  for (std::size_t l = levels; l-- > 0;) {
+    for (const LevelTile& t : tiles.levels[l]) {
+      if (t.points == 0) continue;
+      const std::size_t i = find(t.cell);
+      if (i == first.size()) {
+        first.push_back(&t);
+        points.emplace_back(levels, 0);
+        bounds.push_back(t.bounds);
+      }
+      points[i][l] = t.points;
+      bounds[i] = merged(bounds[i], t.bounds);
+    }
+  }
+  for (std::size_t i = 0; i < first.size(); ++i) {
+    v1::TileSummary* t = out->add_tiles();
+    t->set_depth(std::uint32_t(first[i]->cell.depth));
+    t->set_x(first[i]->cell.x);
+    t->set_y(first[i]->cell.y);
+    t->set_z(first[i]->cell.z);
+    box_to_proto(cell_box(tiles.root, first[i]->cell), t->mutable_box());
+    box_to_proto(bounds[i], t->mutable_bounds());
+    for (const std::uint64_t p : points[i]) t->add_points(p);
+    t->set_analysed_by(first[i]->analysed_by);
+  }
+}
+
+TileLayout tile_layout(const v1::AnalysisSummary& proto) {
+  TileLayout tiles;
+  if (proto.tiles_size() == 0) return tiles;
+  tiles.tile_points = proto.tile_points();
+  tiles.root = bounding_box_of(proto.tile_root());
+  tiles.tile_computed = proto.tile_computed();
+  tiles.recomputed_whole = proto.recomputed_whole();
+  tiles.levels.resize(std::size_t(proto.levels_size()));
+  for (const v1::TileSummary& t : proto.tiles()) {
+    const TileCell cell{int(t.depth()), t.x(), t.y(), t.z()};
+    for (int l = 0; l < t.points_size() && l < proto.levels_size(); ++l) {
+      if (t.points(l) == 0) continue;
+      tiles.levels[std::size_t(l)].push_back(
+          {cell, t.points(l), bounding_box_of(t.bounds()), t.analysed_by()});
+    }
+  }
+  return tiles;
 }
 
 DetailOutcomeCounts outcome_counts(const v1::OutcomeCounts& p) {
@@ -158,6 +245,7 @@ AnalysisStats analysis_stats(const v1::AnalysisSummary& proto) {
   }
   stats.total_seconds = seconds(proto.total_duration());
   stats.depth = proto.depth();
+  stats.tiles = tile_layout(proto);
   return stats;
 }
 

@@ -58,8 +58,14 @@ void analyse_and_install(Registry& registry, const std::string& id,
     fault::hit("analysis.progress", give_up);
     return !give_up();
   };
-  AnalysisOutcome outcome = run_analysis(*view.input, options, progress);
+  v1::AnalysisOptions effective = options;
+  if (effective.tile_points() == 0) effective.set_tile_points(registry.limits().tile_points);
+  AnalysisOutcome outcome = run_analysis(*view.input, effective, progress);
   work.release();
+  const std::string name = registry.replica_name();
+  for (auto& level : outcome.stats.tiles.levels) {
+    for (LevelTile& tile : level) tile.analysed_by = name;
+  }
   std::lock_guard lock(job.mutex);
   if (job.abandoned) throw Cancelled();
   job.version = registry.install(id, view.snapshot.version, outcome.model, outcome.stats,

@@ -94,6 +94,16 @@ Registry::Registry(Limits limits, Store* store) : Registry(limits) {
   if (shared_) store_->watch([this](const StoreChange& change) { on_store_change(change); });
 }
 
+void Registry::set_replica_name(std::string name) {
+  MutexLock lock(name_mutex_);
+  replica_name_ = std::move(name);
+}
+
+std::string Registry::replica_name() const {
+  MutexLock lock(name_mutex_);
+  return replica_name_;
+}
+
 Registry::~Registry() {
   // No notification may reach this registry once it is gone.
   if (shared_) store_->watch({});

@@ -94,6 +94,10 @@ class Registry {
   Registry& operator=(const Registry&) = delete;
 
   const Limits& limits() const { return limits_; }
+  /// This server's name among replicas (ServerOptions::name, or the address it listens on): the
+  /// analysed_by of the tiles it analyses. Set once serving starts.
+  void set_replica_name(std::string name);
+  std::string replica_name() const;
   /// Whether changes are written to a store (which then holds copies while it writes).
   bool has_store() const { return store_ != nullptr; }
 
@@ -302,6 +306,8 @@ class Registry {
   mutable MemoryBudget budget_;    // before entries_: their reservations release into it
   mutable PayloadCache payloads_;  // its lock is never held while taking mutex_ or the budget's
   mutable Mutex mutex_;
+  mutable Mutex name_mutex_;
+  std::string replica_name_ MPS_GUARDED_BY(name_mutex_);
   mutable std::condition_variable changed_;  // waits with mutex_
   Store* store_ = nullptr;                   // set by the constructor, then only read
   bool shared_ = false;                      // store_->shared()

@@ -85,6 +85,8 @@ std::unique_ptr<Server> Server::start(const ServerOptions& options) {
   server->service_ = std::make_unique<MpsService>(*server->registry_, Access(tokens));
   server->build(std::move(creds));
   server->hold_footprint();
+  server->registry_->set_replica_name(
+      options.name.empty() ? options.host() + ":" + std::to_string(server->port_) : options.name);
   std::cout << "listening on " << options.host() << ":" << server->port_ << std::endl;
   return server;
 }

@@ -42,6 +42,9 @@ struct Limits {
   /// Versions of each hierarchy held for reading and revert: the newest keep_versions (in the
   /// store with --store, in memory as each version's own levels otherwise).
   std::size_t keep_versions = 8;
+  /// Target points of a finest tile for analyses that do not ask (AnalysisOptions.tile_points):
+  /// larger inputs are analysed tile by tile.
+  std::size_t tile_points = 1'000'000;
 };
 
 /// A bound on the bytes one hierarchy adds to List's reply beside its name (up to 16 levels with

@@ -48,6 +48,9 @@ void add_access_options(CLI::App& app, ServerOptions& o) {
                  "HOST:PORT to listen on (port 0..65535; 0 picks a free port). Without --tokens "
                  "only a loopback address (127.0.0.0/8, ::1, localhost) unless --insecure-no-auth")
       ->capture_default_str();
+  app.add_option("--name", o.name,
+                 "this server's name among replicas, shown as the analysed_by of the tiles it "
+                 "analyses (default: HOST:PORT it listens on)");
   CLI::Option* cert_option =
       app.add_option("--tls-cert", o.tls.cert,
                      "serve TLS with this PEM certificate chain (the server's first); needs "
@@ -142,6 +145,11 @@ CLI::Option* add_size_options(CLI::App& app, Limits& limits, Units& units) {
                  "memory with --store memory)")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1), std::size_t(1000)));
+  app.add_option("--tile-points", limits.tile_points,
+                 "analysis: target points of a finest-level tile when the request does not say; "
+                 "a larger input is analysed tile by tile")
+      ->capture_default_str()
+      ->check(CLI::Range(std::size_t(1000), std::size_t(1) << 32));
   return follow_option;
 }
 

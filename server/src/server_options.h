@@ -13,6 +13,7 @@ namespace mps::server {
 
 struct ServerOptions {
   std::string listen = "127.0.0.1:50051";  ///< HOST:PORT
+  std::string name;                        ///< empty: HOST:PORT as bound
   TlsFiles tls;                            ///< empty cert: plaintext
   std::string tokens_path;                 ///< empty: no authentication
   bool insecure_no_auth = false;           ///< without tokens, beyond loopback all the same

@@ -58,33 +58,33 @@ TEST(Tiling, AModelSmallerThanATileIsAnalysedAsBefore) {
   const PointSet input = test::height_field(60);
   const AnalysisResult whole = analyze(input);
   const AnalysisResult one_tile = analyze(input, tiled(input.size()));
-  EXPECT_TRUE(one_tile.tiles.empty());
+  EXPECT_TRUE(one_tile.stats.tiles.empty());
   expect_same_hierarchy(whole.hierarchy, one_tile.hierarchy);
 }
 
 TEST(Tiling, FinestTilesSplitTheOctreeUntilEachFits) {
   const PointSet input = test::sphere(20000);
   const AnalysisResult r = analyze(input, tiled(3000));
-  ASSERT_FALSE(r.tiles.empty());
-  ASSERT_EQ(r.tiles.levels.size(), r.levels.size());
+  ASSERT_FALSE(r.stats.tiles.empty());
+  ASSERT_EQ(r.stats.tiles.levels.size(), r.levels.size());
   std::size_t total = 0;
-  for (const LevelTile& t : r.tiles.levels.back()) {
+  for (const LevelTile& t : r.stats.tiles.levels.back()) {
     EXPECT_LE(t.points, 3000u);
     total += t.points;
   }
   EXPECT_EQ(total, input.size());
-  EXPECT_GT(r.tiles.finest_tiles(), 6u);
+  EXPECT_GT(r.stats.tiles.finest_tiles(), 6u);
   // Every level's tiles hold its points once; the coarser ones are fewer, up to a single root.
   for (std::size_t l = 0; l < r.levels.size(); ++l) {
     std::size_t sum = 0;
-    for (const LevelTile& t : r.tiles.levels[l]) sum += t.points;
+    for (const LevelTile& t : r.stats.tiles.levels[l]) sum += t.points;
     EXPECT_EQ(sum, r.levels[l].size()) << "level " << l;
     if (l > 0) {
-      EXPECT_LE(r.tiles.levels[l - 1].size(), r.tiles.levels[l].size());
+      EXPECT_LE(r.stats.tiles.levels[l - 1].size(), r.stats.tiles.levels[l].size());
     }
   }
-  EXPECT_EQ(r.tiles.levels.front().size(), 1u);
-  EXPECT_EQ(r.tiles.levels.front()[0].cell.depth, 0);
+  EXPECT_EQ(r.stats.tiles.levels.front().size(), 1u);
+  EXPECT_EQ(r.stats.tiles.levels.front()[0].cell.depth, 0);
 }
 
 /// Synthesis is the same global computation as for an untiled hierarchy, and it rebuilds every
@@ -92,7 +92,7 @@ TEST(Tiling, FinestTilesSplitTheOctreeUntilEachFits) {
 TEST(Tiling, GlobalSynthesisRebuildsEveryTiledLevelBitForBit) {
   const PointSet input = test::height_field(150);
   const AnalysisResult r = analyze(input, tiled(4000));
-  ASSERT_GT(r.tiles.finest_tiles(), 3u);
+  ASSERT_GT(r.stats.tiles.finest_tiles(), 3u);
   ASSERT_GE(r.hierarchy.level_count(), 3);
   EXPECT_TRUE(same_bits(r.levels.back().positions, input.positions));
   const std::vector<PointSet> rebuilt = synthesize(r.hierarchy);
@@ -105,9 +105,9 @@ TEST(Tiling, GlobalSynthesisRebuildsEveryTiledLevelBitForBit) {
                                         bounding_box(input.positions).largest_side());
   EXPECT_LT(finest.max, 1e-6);
   // Nearly every detail and normal came from its tile's context.
-  EXPECT_GT(r.tiles.tile_computed, 50 * r.tiles.recomputed_whole);
-  std::printf("tile-computed %zu, recomputed over the whole level %zu\n", r.tiles.tile_computed,
-              r.tiles.recomputed_whole);
+  EXPECT_GT(r.stats.tiles.tile_computed, 50 * r.stats.tiles.recomputed_whole);
+  std::printf("tile-computed %zu, recomputed over the whole level %zu\n", r.stats.tiles.tile_computed,
+              r.stats.tiles.recomputed_whole);
 }
 
 TEST(Tiling, TheResultDoesNotDependOnThreadsOrTileOrder) {
@@ -115,7 +115,7 @@ TEST(Tiling, TheResultDoesNotDependOnThreadsOrTileOrder) {
   const AnalysisResult one = analyze(input, tiled(3000, 1));
   const AnalysisResult two = analyze(input, tiled(3000, 2));
   const AnalysisResult shuffled = analyze(input, tiled(3000, 2, 77));
-  ASSERT_GT(one.tiles.finest_tiles(), 4u);
+  ASSERT_GT(one.stats.tiles.finest_tiles(), 4u);
   expect_same_hierarchy(one.hierarchy, two.hierarchy);
   expect_same_hierarchy(one.hierarchy, shuffled.hierarchy);
 }
@@ -123,7 +123,7 @@ TEST(Tiling, TheResultDoesNotDependOnThreadsOrTileOrder) {
 /// The tile of each point of a level: coarser levels hold their tiles' points one tile after
 /// another; the finest level (the input, in its order) by the cell each point lies in.
 std::vector<std::size_t> tile_of_points(const AnalysisResult& r, std::size_t level) {
-  const std::vector<LevelTile>& tiles = r.tiles.levels[level];
+  const std::vector<LevelTile>& tiles = r.stats.tiles.levels[level];
   const std::vector<Vec3>& positions = r.levels[level].positions;
   std::vector<std::size_t> out(positions.size());
   if (level + 1 < r.levels.size()) {
@@ -135,7 +135,7 @@ std::vector<std::size_t> tile_of_points(const AnalysisResult& r, std::size_t lev
   }
   for (std::size_t i = 0; i < positions.size(); ++i) {
     for (std::size_t t = 0; t < tiles.size(); ++t) {
-      const BoundingBox box = cell_box(r.tiles.root, tiles[t].cell);
+      const BoundingBox box = cell_box(r.stats.tiles.root, tiles[t].cell);
       if ((positions[i].array() >= box.min.array()).all() &&
           (positions[i].array() < box.max.array()).all()) {
         out[i] = t;
@@ -152,9 +152,9 @@ std::vector<std::size_t> tile_of_points(const AnalysisResult& r, std::size_t lev
 TEST(Tiling, NoSeamsAtTileBorders) {
   const PointSet input = test::height_field(170, 0.1, 3, 5);
   const AnalysisResult r = analyze(input, tiled(4000));
-  ASSERT_GT(r.tiles.finest_tiles(), 3u);
+  ASSERT_GT(r.stats.tiles.finest_tiles(), 3u);
   for (std::size_t l = 0; l < r.levels.size(); ++l) {
-    if (r.tiles.levels[l].size() < 2) continue;
+    if (r.stats.tiles.levels[l].size() < 2) continue;
     const std::vector<Vec3>& p = r.levels[l].positions;
     const std::vector<std::size_t> tile = tile_of_points(r, l);
     const KnnIndex index(p);
@@ -192,7 +192,7 @@ TEST(Tiling, NoSeamsAtTileBorders) {
     const double median_approach = closest[closest.size() / 2];
     std::printf("level %zu: %zu tiles, nearest-neighbour spacing within tiles %.4g, across "
                 "borders %.4g (%zu points), median closest approach of tiles that meet %.4g\n",
-                l, r.tiles.levels[l].size(), spacing, across_mean, across_n, median_approach);
+                l, r.stats.tiles.levels[l].size(), spacing, across_mean, across_n, median_approach);
     EXPECT_GT(across_mean, spacing / 1.5) << "a doubled band at level " << l;
     EXPECT_LT(median_approach, spacing * 1.5) << "a gap at level " << l;
   }

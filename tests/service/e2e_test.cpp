@@ -653,6 +653,44 @@ TEST_F(ServiceE2E, RequestedDepthIsHonouredOrRefusedWithTheReason) {
   EXPECT_EQ(client_->ok({"info", id})["levels"].size(), automatic["levels"].size());
 }
 
+/// A tiled analysis (--tile-points): one hierarchy, streamed losslessly back to the input, whose
+/// info lists each tile with its points per level and the server that analysed it.
+TEST_F(ServiceE2E, TiledAnalysisListsItsTilesAndStreamsTheInputBack) {
+  PointSet input;
+  const std::string file = path("tiled.ply");
+  client_->ok({"generate", "--shape", "bumps", "--points", "12000", "--out", file});
+  input = read_point_set(file);
+  const std::string id = client_->ok({"upload", file})["id"].str();
+  const JsonValue an = client_->ok({"analyze", id, "--tile-points", "2000", "--coarsest", "300"});
+  const JsonValue& tiles = an["tiles"];
+  ASSERT_GT(tiles.size(), 4u);
+  const std::size_t levels = an["levels"].size();
+  std::vector<long long> per_level(levels, 0);
+  for (const JsonValue& t : tiles.arr()) {
+    EXPECT_EQ(t["analysed_by"].str(), server_->address());
+    ASSERT_EQ(t["points"].size(), levels);
+    for (std::size_t l = 0; l < levels; ++l) per_level[l] += t["points"][l].integer();
+  }
+  for (std::size_t l = 0; l < levels; ++l) {
+    EXPECT_EQ(per_level[l], an["levels"][l]["points"].integer()) << "level " << l;
+  }
+  EXPECT_EQ(per_level.back(), an["input_points"].integer());
+  EXPECT_EQ(per_level.back(), (long long)input.size());
+  // The coarsest level is one tile, the root.
+  long long roots = 0;
+  for (const JsonValue& t : tiles.arr()) roots += t["points"][0].integer() > 0;
+  EXPECT_EQ(roots, 1);
+  // Info shows the same tiles; the finest level streams back to the input.
+  EXPECT_EQ(client_->ok({"info", id})["tiles"].size(), tiles.size());
+  const PointSet finest = fetch(id, {"--mode", "details", "--lossless"}, "tiled-finest.ply");
+  EXPECT_LE(normalized_rms(finest, input, input), 1e-6);
+  // Tiles smaller than the floor are refused with the reason.
+  const Result small = client_->run({"analyze", id, "--tile-points", "500"});
+  EXPECT_NE(small.code, 0);
+  EXPECT_NE(small.err.find("INVALID_ARGUMENT"), std::string::npos) << small.err;
+  EXPECT_NE(small.err.find("tile_points must be at least 1000"), std::string::npos) << small.err;
+}
+
 TEST_F(ServiceE2E, BadInputGetsTheRightStatusAndTheServerServesOthersUnchanged) {
   const std::string good = prepare("bumps", 3000);
   const PointSet before = fetch(good, {"--lossless"}, "before.ply");

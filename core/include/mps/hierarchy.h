@@ -112,8 +112,6 @@ struct AnalysisResult {
   /// normals of levels.back() (the input positions), see AnalysisOptions::synthesize_input_normals.
   std::vector<PointSet> levels;
   AnalysisStats stats;
-  /// How the analysis was tiled; empty when it ran on the whole model (one tile).
-  TileLayout tiles;
 };
 
 /// Analyses `input` (normals optional: estimated when absent). Throws InvalidInput on NaN/Inf,

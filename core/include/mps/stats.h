@@ -6,6 +6,8 @@
 #include <string>
 #include <vector>
 
+#include "mps/tiling.h"
+
 namespace mps {
 
 /// The outcomes of extracting one detail (Section 4.2), one X(name) each. This list is the only
@@ -92,6 +94,8 @@ struct AnalysisStats {
   double total_seconds = 0;
   /// Why the hierarchy has the depth it has, in one sentence.
   std::string depth;
+  /// How the analysis was tiled (tiling.h); empty when it ran on the whole model as one tile.
+  TileLayout tiles;
   DetailOutcomeCounts totals() const;
 };
 

@@ -9,6 +9,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <string>
 #include <vector>
 
 #include "mps/point_set.h"
@@ -45,6 +46,8 @@ struct LevelTile {
   TileCell cell;
   std::size_t points = 0;   ///< of the level, in this tile
   BoundingBox bounds;       ///< of those points (a zero box when there are none)
+  /// Who analysed it: empty in core; a server names the replica that ran it.
+  std::string analysed_by;
 };
 
 /// How an analysis was tiled: the root cube and, for each level (0 coarsest), its tiles in octree
@@ -57,6 +60,8 @@ struct TileLayout {
   std::size_t tile_computed = 0;
   std::size_t recomputed_whole = 0;
   bool empty() const { return levels.empty(); }
+  /// The target size of a finest tile the analysis ran with.
+  std::size_t tile_points = 0;
   /// Tiles of the finest level that hold points.
   std::size_t finest_tiles() const;
 };

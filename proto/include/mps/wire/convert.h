@@ -24,6 +24,13 @@ v1::DetailScaling to_proto(DetailScaling scaling);
 void to_proto(const DetailOutcomeCounts& counts, v1::OutcomeCounts* out);
 /// The summary of an analysis (levels, bytes, outcomes, timings).
 void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out);
+/// The tiles of AnalysisSummary, one entry per cell that holds points on some level; and back
+/// (each level's tiles in the summary's order, each with the points' box over all its levels).
+void to_proto(const TileLayout& tiles, v1::AnalysisSummary* out);
+TileLayout tile_layout(const v1::AnalysisSummary& proto);
+/// The smallest AnalysisOptions.tile_points a request may ask for: smaller tiles would be mostly
+/// halo.
+inline constexpr std::uint64_t kMinTilePoints = 1000;
 /// The inverse, for statistics kept in a store: what the summary carries (every outcome of
 /// MPS_DETAIL_OUTCOMES; exhaustive_triangle reads as 0 from statistics stored before it had a
 /// field).
