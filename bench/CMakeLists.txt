@@ -72,3 +72,16 @@ if(MPS_BUILD_SERVICE)
   target_compile_definitions(mps-service-bench PRIVATE
     MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")
 endif()
+
+# mps-tiling-bench: tiled analysis at 1M, 4M and 16M points beside untiled (issue 29), each run in
+# a child process so that its peak RSS is its own. See bench/RESULTS.md.
+add_executable(mps-tiling-bench tiling_bench.cpp sysinfo.cpp)
+target_include_directories(mps-tiling-bench PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(mps-tiling-bench PRIVATE mps_core Threads::Threads)
+target_compile_definitions(mps-tiling-bench PRIVATE
+  MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data"
+  MPS_BENCH_COMPILER="${CMAKE_CXX_COMPILER_ID} ${CMAKE_CXX_COMPILER_VERSION}"
+  MPS_BENCH_CXX_FLAGS="${_mps_bench_flags}"
+  MPS_BENCH_BUILD_TYPE="${CMAKE_BUILD_TYPE}"
+  MPS_BENCH_CONFIGURED_COMMIT="${_mps_bench_commit}"
+  MPS_BENCH_SOURCE_DIR="${CMAKE_SOURCE_DIR}")

@@ -23,11 +23,11 @@ struct TilingOptions {
   std::size_t tile_points = 0;
   /// Halo of a tile's coarsening, in units of the tile's mean distance to the 16th neighbour:
   /// the clustering and smoothing near a border see the neighbours' points as the inside does.
-  Scalar coarsening_halo = 4;
+  Scalar coarsening_halo = 2;
   /// Halo of a tile's details and normals (the coarser level around the tile's points), in the
   /// same unit. Points whose synthesis reads beyond it are recomputed over the whole level
   /// (AnalysisStats' tile figures count them).
-  Scalar detail_halo = 8;
+  Scalar detail_halo = 3;
   /// For tests: tiles run in an order shuffled by this seed (0: octree order). The result must
   /// not depend on it.
   std::uint64_t shuffle_seed = 0;
