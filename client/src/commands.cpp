@@ -496,6 +496,10 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
         std::fprintf(stderr, "\r[%s%s] %3.0f%%  %-12s level %d ",
                      std::string(filled, '#').c_str(), std::string(width - filled, ' ').c_str(),
                      100 * p.fraction(), p.stage().c_str(), p.level());
+        if (p.tiles() > 0) {
+          std::fprintf(stderr, "tile %llu of %llu ", (unsigned long long)(p.tiles_done() + 1),
+                       (unsigned long long)p.tiles());
+        }
         std::fflush(stderr);
       } else if (message.has_summary()) {
         summary = message.summary();

@@ -69,8 +69,11 @@ double seconds_since(Clock::time_point start) {
 }
 
 void report(const ProgressCallback& progress, const std::string& stage, int level,
-            double fraction) {
-  if (progress && !progress({stage, level, std::clamp(fraction, 0.0, 1.0)})) throw Cancelled();
+            double fraction, std::size_t tiles_done = 0, std::size_t tiles = 0) {
+  if (progress &&
+      !progress({stage, level, std::clamp(fraction, 0.0, 1.0), tiles_done, tiles})) {
+    throw Cancelled();
+  }
 }
 
 std::string short_number(double v) {
@@ -260,8 +263,15 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     PointSet coarse;
     std::size_t failing = 0;
     if (tiled) {
+      const int built = static_cast<int>(fine_first.size());
+      const double at = normals_share + coarsen_share * std::min(1.0, coarsened / total_points);
+      const double share = coarsen_share * double(fine_first.back().size()) / total_points;
       detail::TiledCoarsening step = detail::tiled_coarsen(
-          fine_first.back(), cuts.back(), options.coarsening, options.tiling, tile_points);
+          fine_first.back(), cuts.back(), options.coarsening, options.tiling, tile_points,
+          [&](std::size_t done, std::size_t total) {
+            report(progress, "coarsen", built, at + share * double(done) / double(total), done,
+                   total);
+          });
       coarse = std::move(step.coarse);
       failing = step.failing_after_refinement;
       cuts.push_back(std::move(step.tiles));
@@ -334,10 +344,15 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
       // Tiles of level l and l - 1 (cuts is finest first).
       const detail::TileCut& fine_tiles = cuts[std::size_t(level_count - 1 - l)];
       const detail::TileCut& coarse_tiles = cuts[std::size_t(level_count - l)];
+      const double at = normals_share + coarsen_share + details_share * extracted / total_points;
+      const double share = details_share * double(levels[ul].size()) / total_points;
       extraction = detail::tiled_extract_details(
           levels[ul].positions, fine_tiles, levels[ul - 1], coarse_tiles,
           fast_chain && l > 1 ? &fast_previous : nullptr, options.mls, options.details,
-          options.tiling, result.stats.tiles);
+          options.tiling, result.stats.tiles, [&](std::size_t done, std::size_t total) {
+            report(progress, "details", l, at + share * double(done) / double(total), done,
+                   total);
+          });
       if (fast_chain && l < level_count - 1) {
         fast_previous.positions = std::move(extraction.fast_synthesized);
         detail::tiled_normals(fast_previous, extraction.fast_projected_normals, fine_tiles,

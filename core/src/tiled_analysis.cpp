@@ -51,6 +51,12 @@ bool ball_inside(const BoundingBox& box, const Vec3& center, Scalar radius) {
          ((center.array() + radius) < box.max.array()).all();
 }
 
+std::size_t tiles_with_points(const TileCut& tiles) {
+  std::size_t n = 0;
+  for (const Tile& t : tiles) n += !t.points.empty();
+  return n;
+}
+
 std::vector<BoundingBox> tile_bounds(const TileCut& tiles, const std::vector<Vec3>& positions) {
   std::vector<BoundingBox> out(tiles.size());
   for (std::size_t t = 0; t < tiles.size(); ++t) out[t] = bounds_of(positions, tiles[t].points);
@@ -132,7 +138,7 @@ void keep_own_centroids(const CoarseningResult& step, const std::vector<Index>& 
 
 TiledCoarsening tiled_coarsen(const PointSet& fine, TileCut& tiles,
                               const CoarseningOptions& options, const TilingOptions& tiling,
-                              std::size_t tile_points) {
+                              std::size_t tile_points, const TileProgress& on_tile) {
   const std::vector<BoundingBox> bounds = tile_bounds(tiles, fine.positions);
   std::vector<std::uint32_t> tile_of(fine.size());
   for (std::size_t t = 0; t < tiles.size(); ++t) {
@@ -145,9 +151,12 @@ TiledCoarsening tiled_coarsen(const PointSet& fine, TileCut& tiles,
   }();
   std::vector<PointSet> kept(tiles.size());
   std::vector<double> failing(tiles.size(), 0);
+  const std::size_t to_do = tiles_with_points(tiles);
+  std::size_t done = 0;
   for (const std::size_t t : tile_run_order(tiles.size(), tiling)) {
     Tile& tile = tiles[t];
     if (tile.points.empty()) continue;
+    if (on_tile) on_tile(done++, to_do);
     const Scalar cell_side = std::max(bounds[t].largest_side(), root_side * Scalar(1e-9));
     tile.spacing = tile_spacing(fine.positions, tile, cell_side);
     const BoundingBox box = expanded(bounds[t], tiling.coarsening_halo * tile.spacing);
@@ -253,7 +262,7 @@ DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const Tile
                                        const PointSet& coarse, const TileCut& coarse_tiles,
                                        const PointSet* fast_coarse, const MlsOptions& mls,
                                        const DetailOptions& options, const TilingOptions& tiling,
-                                       TileLayout& layout) {
+                                       TileLayout& layout, const TileProgress& on_tile) {
   const bool fast = options.store_delta_tilde;
   DetailExtraction out = sized_extraction(fine.size(), fast);
   LevelArrays arrays{out, {}, {}, fast};
@@ -261,9 +270,12 @@ DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const Tile
   if (fast) arrays.fast_correction.resize(fine.size());
   const std::vector<BoundingBox> coarse_bounds = tile_bounds(coarse_tiles, coarse.positions);
   std::vector<Index> escaped;
+  const std::size_t to_do = tiles_with_points(fine_tiles);
+  std::size_t done = 0;
   for (const std::size_t t : tile_run_order(fine_tiles.size(), tiling)) {
     const Tile& tile = fine_tiles[t];
     if (tile.points.empty()) continue;
+    if (on_tile) on_tile(done++, to_do);
     const BoundingBox box =
         expanded(bounds_of(fine, tile.points), tiling.detail_halo * tile.spacing);
     const std::vector<Index> ctx = context(coarse_tiles, coarse_bounds, coarse.positions, box);

@@ -5,6 +5,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <functional>
 #include <vector>
 
 #include "mps/details.h"
@@ -26,6 +27,10 @@ struct Tile {
 /// One level's tiles in octree order; together they hold each point of the level once.
 using TileCut = std::vector<Tile>;
 
+/// Called after each tile with the tiles done and the tiles to do (those that hold points) of
+/// the step; it may throw (Cancelled) to stop the analysis between tiles.
+using TileProgress = std::function<void(std::size_t done, std::size_t total)>;
+
 /// The finest level's tiles: octree cells under `root`, split while they hold more than
 /// `tile_points` positions (all eight children of a split cell are tiles, empty ones too).
 TileCut finest_tiles(const std::vector<Vec3>& positions, const BoundingBox& root,
@@ -46,7 +51,7 @@ struct TiledCoarsening {
 /// cluster member is its own. Sets each tile's spacing.
 TiledCoarsening tiled_coarsen(const PointSet& fine, TileCut& tiles,
                               const CoarseningOptions& options, const TilingOptions& tiling,
-                              std::size_t tile_points);
+                              std::size_t tile_points, const TileProgress& on_tile = {});
 
 /// extract_details (details_internal.h) tile by tile, over the coarser level within detail_halo
 /// of each tile's points. A detail whose synthesis read beyond its context is extracted again over
@@ -56,7 +61,7 @@ DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const Tile
                                        const PointSet& coarse, const TileCut& coarse_tiles,
                                        const PointSet* fast_coarse, const MlsOptions& mls,
                                        const DetailOptions& options, const TilingOptions& tiling,
-                                       TileLayout& layout);
+                                       TileLayout& layout, const TileProgress& on_tile = {});
 
 /// synthesized_normals (synthesis_internal.h) tile by tile: the covariance normals of `level`'s
 /// positions, oriented like `reference`, bit for bit the whole level's.

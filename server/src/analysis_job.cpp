@@ -80,6 +80,8 @@ void write_progress(const Progress& p, grpc::ServerWriter<v1::AnalyzeResponse>* 
   out->set_stage(p.stage);
   out->set_level(p.level);
   out->set_fraction(p.fraction);
+  out->set_tiles_done(p.tiles_done);
+  out->set_tiles(p.tiles);
   writer->Write(message);
 }
 

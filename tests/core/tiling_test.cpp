@@ -10,6 +10,7 @@
 #include <map>
 #include <numeric>
 
+#include "mps/error.h"
 #include "mps/hierarchy.h"
 #include "mps/knn.h"
 #include "mps/tiling.h"
@@ -118,6 +119,29 @@ TEST(Tiling, TheResultDoesNotDependOnThreadsOrTileOrder) {
   ASSERT_GT(one.stats.tiles.finest_tiles(), 4u);
   expect_same_hierarchy(one.hierarchy, two.hierarchy);
   expect_same_hierarchy(one.hierarchy, shuffled.hierarchy);
+}
+
+/// Progress counts tiles, stage by stage, and a cancel between two tiles stops the analysis.
+TEST(Tiling, ProgressCountsTilesAndACancelStopsBetweenTiles) {
+  const PointSet input = test::height_field(120);
+  std::size_t most_tiles = 0, reports = 0;
+  bool reached_the_last = false;
+  const AnalysisResult r = analyze(input, tiled(3000), [&](const Progress& p) {
+    if (p.tiles == 0) return true;
+    EXPECT_LT(p.tiles_done, p.tiles);
+    most_tiles = std::max(most_tiles, p.tiles);
+    reached_the_last = reached_the_last || p.tiles_done + 1 == p.tiles;
+    ++reports;
+    return true;
+  });
+  EXPECT_EQ(most_tiles, r.stats.tiles.finest_tiles());
+  EXPECT_TRUE(reached_the_last);
+  EXPECT_GT(reports, most_tiles);
+  std::size_t seen = 0;
+  EXPECT_THROW(analyze(input, tiled(3000),
+                       [&](const Progress& p) { return p.tiles == 0 || ++seen < 3; }),
+               Cancelled);
+  EXPECT_EQ(seen, 3u);
 }
 
 /// The tile of each point of a level: coarser levels hold their tiles' points one tile after

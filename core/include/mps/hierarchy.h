@@ -91,6 +91,10 @@ struct Progress {
   std::string stage;  ///< e.g. "normals", "coarsen", "details", "synthesize"
   int level = 0;
   double fraction = 0;  ///< of the whole computation, 0..1
+  /// A tiled analysis (tiling.h): the tiles of this stage and level done so far, of `tiles`
+  /// (0 and 0 otherwise).
+  std::size_t tiles_done = 0;
+  std::size_t tiles = 0;
 };
 using ProgressCallback = std::function<bool(const Progress&)>;
 
