@@ -714,6 +714,45 @@ TEST(DataDir, AServerStartedWithADataDirKeepsAnUploadAcrossARestart) {
   }
 }
 
+// A tiled analysis's tiles are kept with its summary: after a restart, GetInfo lists the same
+// tiles, with the name of the server that analysed them (--name).
+TEST(DataDir, TheTilesOfATiledAnalysisSurviveARestart) {
+  const fs::path dir = test::scratch_dir("tiles-kept");
+  const std::vector<std::string> args = {"--data-dir", (dir / "data").string(), "--name",
+                                         "replica-a"};
+  std::string id;
+  v1::AnalysisSummary analysed;
+  {
+    auto server = start_with_env(dir, args, {}, "first");
+    Calls calls(server->address());
+    ASSERT_TRUE(calls.upload(test::sphere(8000), "tiled", &id).ok());
+    v1::AnalyzeRequest request;
+    request.set_id(id);
+    request.mutable_options()->set_tile_points(1500);
+    request.mutable_options()->set_coarsest_points(500);
+    ASSERT_TRUE(calls.analyze(request, &analysed).ok());
+    EXPECT_EQ(server->stop(), 0);
+  }
+  ASSERT_GT(analysed.tiles_size(), 4);
+  for (const v1::TileSummary& t : analysed.tiles()) EXPECT_EQ(t.analysed_by(), "replica-a");
+  auto server = start_with_env(dir, args, {}, "second");
+  Calls calls(server->address());
+  v1::HierarchyInfo info;
+  ASSERT_TRUE(calls.info(id, &info).ok());
+  ASSERT_EQ(info.analysis().tiles_size(), analysed.tiles_size());
+  for (int i = 0; i < analysed.tiles_size(); ++i) {
+    const v1::TileSummary& a = analysed.tiles(i);
+    const v1::TileSummary& b = info.analysis().tiles(i);
+    EXPECT_EQ(b.analysed_by(), "replica-a");
+    EXPECT_EQ(std::vector<std::uint64_t>(b.points().begin(), b.points().end()),
+              std::vector<std::uint64_t>(a.points().begin(), a.points().end()));
+    EXPECT_EQ(b.depth(), a.depth());
+    EXPECT_EQ(b.box().max().x(), a.box().max().x());
+  }
+  EXPECT_EQ(info.analysis().tile_points(), 1500u);
+  EXPECT_EQ(server->stop(), 0);
+}
+
 // One server at a time on a data directory: a second exits 2 naming the directory and the pid
 // of the first, and starts once the first has stopped.
 TEST(DataDir, ASecondServerOnTheSameDataDirExits2) {

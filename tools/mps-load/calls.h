@@ -77,6 +77,18 @@ class Calls {
     return reader->Finish();
   }
 
+  /// An analysis as `request` asks; its summary into `summary` (when not null).
+  grpc::Status analyze(const v1::AnalyzeRequest& request, v1::AnalysisSummary* summary) {
+    grpc::ClientContext context;
+    deadline(context);
+    auto reader = stub_->Analyze(&context, request);
+    v1::AnalyzeResponse message;
+    while (reader->Read(&message)) {
+      if (message.has_summary() && summary != nullptr) *summary = message.summary();
+    }
+    return reader->Finish();
+  }
+
   grpc::Status edit(const v1::EditRequest& request, std::uint64_t* version = nullptr) {
     grpc::ClientContext context;
     deadline(context);
