@@ -1,10 +1,12 @@
 # mps_core: the algorithms of the paper. Knows nothing of gRPC; uses Draco only for file io.
 add_library(mps_core
   src/point_set.cpp
+  src/attributes.cpp
   src/io_ply.cpp
   src/io_ply_write.cpp
   src/io_text.cpp
   src/io_draco.cpp
+  src/io_draco_attributes.cpp
   src/io.cpp
   src/knn.cpp
   src/knn_tree.cpp
@@ -12,6 +14,7 @@ add_library(mps_core
   src/normals.cpp
   src/normal_orientation.cpp
   src/clustering.cpp
+  src/cluster_attributes.cpp
   src/cluster_split.cpp
   src/cluster_refinement.cpp
   src/neighbourhood_condition.cpp
@@ -22,6 +25,7 @@ add_library(mps_core
   src/alternative_triangles.cpp
   src/base_point.cpp
   src/details.cpp
+  src/attribute_details.cpp
   src/synthesis.cpp
   src/line_intersection.cpp
   src/hierarchy.cpp

@@ -22,6 +22,8 @@ function(mps_core_test name)
 endfunction()
 
 mps_core_test(point_set_io_test)
+mps_core_test(attributes_test)
+mps_core_test(attribute_levels_test)
 mps_core_test(knn_test)
 mps_core_test(mls_test)
 mps_core_test(normals_test)

@@ -39,7 +39,14 @@ std::size_t DetailLevel::bytes() const {
   return triangles.size() * sizeof(std::array<Index, 3>) +
          (beta1.size() + beta2.size() + delta.size() + delta_tilde.size()) * sizeof(DetailScalar) +
          corrected.size() * sizeof(Index) +
-         (correction.size() + fast_correction.size()) * sizeof(std::array<DetailScalar, 3>);
+         (correction.size() + fast_correction.size()) * sizeof(std::array<DetailScalar, 3>) +
+         attribute_bytes();
+}
+
+std::size_t DetailLevel::attribute_bytes() const {
+  std::size_t n = 0;
+  for (const std::vector<double>& r : attribute_residuals) n += r.size() * sizeof(double);
+  return n;
 }
 
 namespace {

@@ -106,6 +106,7 @@ LevelSynthesisOptions level_options(const Hierarchy& hierarchy, const SynthesisO
   out.variant = options.variant;
   const std::size_t band = static_cast<std::size_t>(level - 1);
   out.band_factor = band < options.band_factors.size() ? options.band_factors[band] : 1;
+  out.scale_attributes = options.scale_attributes;
   out.scaling = hierarchy.scaling;
   out.normal_k = hierarchy.normal_k;
   return out;
@@ -404,6 +405,8 @@ Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) con
   const std::shared_ptr<const detail::LevelState> old = state(level);
   fill_normals(points, old->points, hierarchy_->normal_k);
   normalize_changed_normals(points, old->points);
+  // A deformation moves points; what they carry stays (issue 26), unless the caller sets it.
+  if (points.attributes.empty()) points.attributes = old->points.attributes;
   check_start(points, synthesis_);
   const detail::ScopedThreads threads(synthesis_.threads);
 

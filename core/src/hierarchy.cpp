@@ -9,6 +9,7 @@
 #include <string>
 #include <utility>
 
+#include "mps/attribute_details.h"
 #include "mps/check.h"
 #include "mps/error.h"
 #include "normals_internal.h"
@@ -251,6 +252,7 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     add_stage(stats.stages, "coarsen", seconds_since(t));
     coarsened += double(fine_first.back().size());
     PointSet& coarse = step.coarse.centroids;
+    coarse.attributes = cluster_attribute_means(fine_first.back().attributes, step.coarse);
     const std::size_t fine_size = fine_first.back().size();
     std::string stop;
     if (coarse.size() < options.min_level_points) {
@@ -335,6 +337,8 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     // synthesis will see.
     if (l < level_count - 1) levels[ul].positions = std::move(extraction.synthesized);
     hierarchy.details[ul] = std::move(extraction.details);
+    hierarchy.details[ul].attribute_residuals = attribute_residuals(
+        levels[ul - 1].attributes, levels[ul].attributes, hierarchy.details[ul]);
 
     // Section 5's normals of a synthesized level, so that the next level's details are taken
     // over the surface synthesis will rebuild.
@@ -417,6 +421,9 @@ std::vector<PointSet> synthesize_levels(const Hierarchy& hierarchy, int start_le
       failures = detail::synthesize_positions(coarse, hierarchy.details[static_cast<std::size_t>(l)],
                                               level_options, level.positions, nullptr, normals_q);
     }
+    level.attributes = synthesize_attributes(
+        current->attributes, hierarchy.details[static_cast<std::size_t>(l)],
+        options.scale_attributes ? level_options.band_factor : 1);
     current_index = detail::synthesized_normals(level, normals_q, level_options.normal_k);
     current = &level;
     if (stats) {

@@ -9,6 +9,7 @@
 
 #include <omp.h>
 
+#include "mps/attribute_details.h"
 #include "mps/check.h"
 #include "mps/error.h"
 #include "normals_internal.h"
@@ -253,6 +254,8 @@ std::shared_ptr<const LevelState> synthesize_level_state(const LevelState& coars
   std::vector<Vec3> normals_q;
   synthesize_points(surface, details, options, nullptr, points.positions, nullptr, normals_q,
                     &out->reach);
+  points.attributes = synthesize_attributes(coarse.points.attributes, details,
+                                            options.scale_attributes ? options.band_factor : 1);
   // Section 5: normals by covariance (Eq. 1) on the new points, oriented like n(q); the tree
   // stays with the level (the next level's MLS surface and later edits query it).
   out->index = std::make_shared<const KnnIndex>(points.positions);
@@ -294,6 +297,9 @@ LevelStep resynthesize_level_state(const LevelState& old_coarse, const LevelStat
 
   auto fine = std::make_shared<LevelState>();
   fine->points = old_fine.points;
+  // Attributes depend on the coarser level's attributes and the band factor, not on positions.
+  fine->points.attributes = synthesize_attributes(
+      new_coarse.points.attributes, details, options.scale_attributes ? options.band_factor : 1);
   fine->reach = old_fine.reach;
   fine->normal_reach = old_fine.normal_reach;
   PointSet& points = fine->points;

@@ -61,6 +61,7 @@ void finish_read(PointSet& points, const char* format) {
     }
     n /= len;
   }
+  validate_attributes(points.attributes, points.positions.size(), format);
 }
 
 }  // namespace io_detail

@@ -15,6 +15,7 @@
 #include <string>
 #include <vector>
 
+#include "io_draco_attributes.h"
 #include "io_internal.h"
 #include "mps/error.h"
 #include "mps/io.h"
@@ -64,7 +65,7 @@ std::string encode_draco(const PointSet& points, const DracoWriteOptions& option
     throw InvalidInput("Draco output: too many points");
   }
   if (options.position_bits < 0 || options.position_bits > 30 || options.normal_bits < 0 ||
-      options.normal_bits > 30) {
+      options.normal_bits > 30 || options.attribute_bits < 0 || options.attribute_bits > 30) {
     throw InvalidInput("Draco output: quantization bits must be within 0..30");
   }
   if (options.speed < 0 || options.speed > 10) {
@@ -79,6 +80,7 @@ std::string encode_draco(const PointSet& points, const DracoWriteOptions& option
   if (points.has_normals()) {
     normal_id = builder.AddAttribute(draco::GeometryAttribute::NORMAL, 3, draco::DT_FLOAT32);
   }
+  io_detail::add_draco_attributes(points.attributes, n, builder);
   std::vector<float> buffer(std::size_t(n) * 3);
   const auto fill = [&](const std::vector<Vec3>& values, int id) {
     for (std::size_t i = 0; i < n; ++i) {
@@ -99,6 +101,11 @@ std::string encode_draco(const PointSet& points, const DracoWriteOptions& option
     encoder.SetAttributeQuantization(draco::GeometryAttribute::POSITION, options.position_bits);
     if (options.normal_bits > 0) {
       encoder.SetAttributeQuantization(draco::GeometryAttribute::NORMAL, options.normal_bits);
+    }
+    // Draco quantizes float attributes only; integer ones (8-bit colour) stay exact.
+    if (options.attribute_bits > 0) {
+      encoder.SetAttributeQuantization(draco::GeometryAttribute::GENERIC, options.attribute_bits);
+      encoder.SetAttributeQuantization(draco::GeometryAttribute::COLOR, options.attribute_bits);
     }
   }
   draco::EncoderBuffer out;
@@ -174,6 +181,7 @@ PointSet decode_draco(std::string_view bytes) {
     throw InvalidInput("Draco: the payload has no POSITION attribute");
   }
   read_attribute(*cloud, draco::GeometryAttribute::NORMAL, out.normals);
+  out.attributes = io_detail::read_draco_attributes(*cloud);
   io_detail::finish_read(out, "Draco");
   return out;
 }

@@ -290,6 +290,113 @@ void check_counts_fit(const Header& header, std::size_t body_bytes) {
   }
 }
 
+bool is_geometry_name(const std::string& name) {
+  return name == "x" || name == "y" || name == "z" || name == "nx" || name == "ny" || name == "nz";
+}
+
+/// Names whose list form is an error rather than a property to skip: a list cannot be a colour
+/// or an intensity.
+bool is_attribute_name(const std::string& name) {
+  return name == "red" || name == "green" || name == "blue" || name == "alpha" ||
+         name == "intensity";
+}
+
+/// Where one vertex property's value goes among PointSet::attributes: channel and component, or
+/// channel -1 (a geometry property, a list, a repeated name).
+struct AttributeSlot {
+  int channel = -1;
+  int component = 0;
+};
+
+AttributeType attribute_type(PlyType t) {
+  switch (t) {
+    case PlyType::kInt8:
+      return AttributeType::kInt8;
+    case PlyType::kUint8:
+      return AttributeType::kUint8;
+    case PlyType::kInt16:
+      return AttributeType::kInt16;
+    case PlyType::kUint16:
+      return AttributeType::kUint16;
+    case PlyType::kInt32:
+      return AttributeType::kInt32;
+    case PlyType::kUint32:
+      return AttributeType::kUint32;
+    case PlyType::kFloat32:
+      return AttributeType::kFloat32;
+    case PlyType::kFloat64:
+      return AttributeType::kFloat64;
+  }
+  return AttributeType::kFloat64;
+}
+
+/// A property name as an attribute name: characters other than letters, digits and '_' become
+/// '_' (validate_attributes' rule), so that every file that loaded before still loads.
+std::string attribute_name(const std::string& name) {
+  std::string out = name.substr(0, 64);
+  for (char& c : out) {
+    const bool ok = (c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9');
+    if (!ok) c = '_';
+  }
+  return out == std::string(kColorAttribute) ? "color_" : out;
+}
+
+/// The colour channel's properties (red, green, blue and alpha when present), or empty: red,
+/// green and blue must all be present, scalar, and all uchar or all float; otherwise they are
+/// scalar channels of their own. Alpha joins when it has the type of the others.
+std::vector<int> colour_properties(const Element& vertex, AttributeType& type) {
+  std::vector<int> found(4, -1);
+  const char* names[4] = {"red", "green", "blue", "alpha"};
+  for (std::size_t i = 0; i < vertex.properties.size(); ++i) {
+    for (int c = 0; c < 4; ++c) {
+      if (vertex.properties[i].name == names[c] && found[std::size_t(c)] < 0) {
+        found[std::size_t(c)] = static_cast<int>(i);
+      }
+    }
+  }
+  const auto kind = [&](int c) {  // 0 uchar, 1 float, 2 other
+    const PlyType t = vertex.properties[std::size_t(found[std::size_t(c)])].type;
+    return t == PlyType::kUint8 ? 0 : (t == PlyType::kFloat32 || t == PlyType::kFloat64) ? 1 : 2;
+  };
+  if (found[0] < 0 || found[1] < 0 || found[2] < 0) return {};
+  if (kind(0) == 2 || kind(1) != kind(0) || kind(2) != kind(0)) return {};
+  if (found[3] >= 0 && kind(3) != kind(0)) found.pop_back();
+  if (found.size() == 4 && found[3] < 0) found.pop_back();
+  type = kind(0) == 0 ? AttributeType::kUint8 : AttributeType::kFloat32;
+  for (int p : found) {
+    if (vertex.properties[std::size_t(p)].type == PlyType::kFloat64) type = AttributeType::kFloat64;
+  }
+  return found;
+}
+
+/// The vertex properties' channels (colour first, then every other scalar in header order), with
+/// room for `count` points; slots[i] says where property i goes.
+std::vector<AttributeSlot> plan_attributes(const Element& vertex, std::size_t count,
+                                           PointAttributes& channels) {
+  std::vector<AttributeSlot> slots(vertex.properties.size());
+  for (const Property& p : vertex.properties) {
+    if (p.is_list && is_attribute_name(p.name)) {
+      fail("vertex property '" + p.name + "' is a list; an attribute must be a scalar");
+    }
+  }
+  AttributeType colour_type = AttributeType::kUint8;
+  const std::vector<int> colour = colour_properties(vertex, colour_type);
+  if (!colour.empty()) {
+    channels.push_back({std::string(kColorAttribute), colour_type, int(colour.size()), {}});
+    for (std::size_t c = 0; c < colour.size(); ++c) slots[std::size_t(colour[c])] = {0, int(c)};
+  }
+  for (std::size_t i = 0; i < vertex.properties.size(); ++i) {
+    const Property& p = vertex.properties[i];
+    if (p.is_list || is_geometry_name(p.name) || slots[i].channel >= 0) continue;
+    const std::string name = attribute_name(p.name);
+    if (find_attribute(channels, name) != nullptr) continue;  // a repeated name: the first wins
+    slots[i] = {static_cast<int>(channels.size()), 0};
+    channels.push_back({name, attribute_type(p.type), 1, {}});
+  }
+  for (PointAttribute& a : channels) a.values.resize(count * std::size_t(a.components));
+  return slots;
+}
+
 template <class Cursor>
 void read_body(const Header& header, Cursor& cursor, PointSet& out) {
   bool have_vertices = false;
@@ -297,6 +404,7 @@ void read_body(const Header& header, Cursor& cursor, PointSet& out) {
     if (element.properties.empty()) continue;  // nothing stored, whatever the count
     const bool is_vertex = element.name == "vertex" && !have_vertices;
     int px = -1, py = -1, pz = -1, pnx = -1, pny = -1, pnz = -1;
+    std::vector<AttributeSlot> slots;
     if (is_vertex) {
       for (std::size_t i = 0; i < element.properties.size(); ++i) {
         const Property& p = element.properties[i];
@@ -316,6 +424,7 @@ void read_body(const Header& header, Cursor& cursor, PointSet& out) {
       const bool normals = pnx >= 0 && pny >= 0 && pnz >= 0;
       out.positions.resize(static_cast<std::size_t>(element.count));
       if (normals) out.normals.resize(static_cast<std::size_t>(element.count));
+      slots = plan_attributes(element, static_cast<std::size_t>(element.count), out.attributes);
     }
     const bool normals = is_vertex && !out.normals.empty();
     const std::string what = "element '" + element.name + "'";
@@ -346,6 +455,10 @@ void read_body(const Header& header, Cursor& cursor, PointSet& out) {
         if (k == pnx) values[3] = v;
         if (k == pny) values[4] = v;
         if (k == pnz) values[5] = v;
+        if (const AttributeSlot slot = slots[i]; slot.channel >= 0) {
+          PointAttribute& a = out.attributes[std::size_t(slot.channel)];
+          a.values[std::size_t(n) * std::size_t(a.components) + std::size_t(slot.component)] = v;
+        }
       }
       if (is_vertex) {
         const auto idx = static_cast<std::size_t>(n);

@@ -1,9 +1,11 @@
 // PLY writer (encode_ply, io.h): ascii or binary little endian, float32 or float64, positions and
-// normals; ascii values in their shortest exact form, so that ascii round trips are exact.
+// normals, then each attribute in its own type (colour as red green blue [alpha]); ascii values in
+// their shortest exact form, so that ascii round trips are exact.
 
 #include <algorithm>
 #include <bit>
 #include <charconv>
+#include <cstdint>
 #include <cstring>
 #include <string>
 #include <string_view>
@@ -31,6 +33,90 @@ void append_ascii(std::string& out, T value) {
   out.append(buf, r.ptr);
 }
 
+const char* ply_type(AttributeType type) {
+  switch (type) {
+    case AttributeType::kUint8:
+      return "uchar";
+    case AttributeType::kInt8:
+      return "char";
+    case AttributeType::kUint16:
+      return "ushort";
+    case AttributeType::kInt16:
+      return "short";
+    case AttributeType::kUint32:
+      return "uint";
+    case AttributeType::kInt32:
+      return "int";
+    case AttributeType::kFloat32:
+      return "float";
+    case AttributeType::kFloat64:
+      return "double";
+  }
+  return "double";
+}
+
+void append_attribute_header(std::string& out, const PointAttribute& a) {
+  static const char* const kColourNames[4] = {"red", "green", "blue", "alpha"};
+  for (int c = 0; c < a.components; ++c) {
+    append(out, "property ");
+    append(out, ply_type(a.type));
+    append(out, " ");
+    if (a.is_color()) {
+      append(out, kColourNames[c]);
+    } else {
+      append(out, a.name);
+      if (a.components > 1) append(out, "_" + std::to_string(c));
+    }
+    append(out, "\n");
+  }
+}
+
+template <class T>
+void append_value(std::string& out, T value, bool binary) {
+  if (binary) {
+    append_binary(out, value);
+  } else {
+    out.push_back(' ');
+    append_ascii(out, value);
+  }
+}
+
+/// Point i's attribute values, each in its channel's type (validated: integral and in range).
+void append_attribute_values(std::string& out, const PointAttributes& attributes, std::size_t i,
+                             bool binary) {
+  for (const PointAttribute& a : attributes) {
+    for (int c = 0; c < a.components; ++c) {
+      const double v = a.values[i * std::size_t(a.components) + std::size_t(c)];
+      switch (a.type) {
+        case AttributeType::kUint8:
+          append_value(out, static_cast<std::uint8_t>(v), binary);
+          break;
+        case AttributeType::kInt8:
+          append_value(out, static_cast<std::int8_t>(v), binary);
+          break;
+        case AttributeType::kUint16:
+          append_value(out, static_cast<std::uint16_t>(v), binary);
+          break;
+        case AttributeType::kInt16:
+          append_value(out, static_cast<std::int16_t>(v), binary);
+          break;
+        case AttributeType::kUint32:
+          append_value(out, static_cast<std::uint32_t>(v), binary);
+          break;
+        case AttributeType::kInt32:
+          append_value(out, static_cast<std::int32_t>(v), binary);
+          break;
+        case AttributeType::kFloat32:
+          append_value(out, static_cast<float>(v), binary);
+          break;
+        case AttributeType::kFloat64:
+          append_value(out, v, binary);
+          break;
+      }
+    }
+  }
+}
+
 }  // namespace
 
 std::string encode_ply(const PointSet& points, const PlyWriteOptions& options) {
@@ -51,6 +137,7 @@ std::string encode_ply(const PointSet& points, const PlyWriteOptions& options) {
     append(out, name);
     append(out, "\n");
   }
+  for (const PointAttribute& a : points.attributes) append_attribute_header(out, a);
   append(out, "end_header\n");
   const std::size_t per_point = normals ? 6 : 3;
   out.reserve(out.size() + points.size() * per_point * (options.binary ? 8 : 16));
@@ -76,6 +163,7 @@ std::string encode_ply(const PointSet& points, const PlyWriteOptions& options) {
         }
       }
     }
+    append_attribute_values(out, points.attributes, i, options.binary);
     if (!options.binary) out.push_back('\n');
   }
   return out;

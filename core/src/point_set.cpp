@@ -29,6 +29,7 @@ void validate_point_set(const PointSet& points, std::size_t min_points, const st
       throw InvalidInput(what + ": point " + std::to_string(i) + " has a non-finite coordinate");
     }
   }
+  validate_attributes(points.attributes, points.size(), what);
   if (!points.has_normals()) return;
   if (points.normals.size() != points.size()) {
     throw InvalidInput(what + " has " + std::to_string(points.normals.size()) + " normals for " +

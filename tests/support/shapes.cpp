@@ -1,5 +1,6 @@
 #include "shapes.h"
 
+#include <algorithm>
 #include <cmath>
 #include <cstdlib>
 #include <filesystem>
@@ -112,6 +113,21 @@ PointSet bumpy_sphere(std::size_t n, Scalar amplitude, int frequency) {
     out.positions.push_back(r * d);
   }
   return out;  // no normals: exercises estimation
+}
+
+void add_test_attributes(PointSet& points, std::uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::uniform_int_distribution<int> jitter(-6, 6);
+  PointAttribute colour{"color", AttributeType::kUint8, 3, {}};
+  PointAttribute intensity{"intensity", AttributeType::kFloat32, 1, {}};
+  for (const Vec3& p : points.positions) {
+    for (int c = 0; c < 3; ++c) {
+      const Scalar wave = 0.5 + 0.5 * std::sin(3 * p[c] + 2 * c);
+      colour.values.push_back(std::clamp(std::round(255 * wave) + jitter(rng), 0.0, 255.0));
+    }
+    intensity.values.push_back(double(float(p.norm() + 0.01 * jitter(rng))));
+  }
+  points.attributes = {std::move(colour), std::move(intensity)};
 }
 
 std::string shared_data_file(const std::string& name) {

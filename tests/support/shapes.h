@@ -35,6 +35,10 @@ PointSet facing_sheets(std::size_t n, Scalar gap, std::uint64_t seed = 4);
 /// Bumpy sphere: radius 1 + amplitude * product of sines (a closed detailed shape).
 PointSet bumpy_sphere(std::size_t n, Scalar amplitude = 0.05, int frequency = 6);
 
+/// Adds a colour channel (uint8 RGB, a smooth function of position plus a fixed-seed jitter of
+/// a few levels, so that neighbours differ) and a float32 `intensity` to `points`.
+void add_test_attributes(PointSet& points, std::uint64_t seed = 5);
+
 /// Path of a file in ../shared/data, or empty if the folder or the file is absent.
 std::string shared_data_file(const std::string& name);
 

@@ -90,6 +90,18 @@ struct ClusteringResult {
 /// or has no normals.
 ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOptions& options = {});
 
+/// The attributes of Lambda(P)'s centroids (issue 26): each the mean of its cluster's members'
+/// values, every member weighing 1 / |cluster| as in the centroid's position. Colour is averaged
+/// in linear light (sRGB decoded, alpha as it is) and encoded back; every mean is rounded to its
+/// channel's type (integers to the nearest, so a class label's mean is a number, not a vote).
+/// `fine` are P's attributes (validated against cluster_of's size). Throws InvalidInput on a
+/// cluster index out of range or an empty cluster.
+PointAttributes cluster_attribute_means(const PointAttributes& fine,
+                                        const std::vector<Index>& cluster_of,
+                                        std::size_t clusters);
+PointAttributes cluster_attribute_means(const PointAttributes& fine,
+                                        const ClusteringResult& clustering);
+
 /// The refinement condition of Section 4.1 evaluated on one centroid's neighbourhood: true when
 /// min normal agreement > tau or lambda0/lambda1 < nu. Exposed for tests.
 bool neighbourhood_condition_holds(const PointSet& centroids, Index i, std::size_t k,

@@ -38,12 +38,18 @@ struct DetailLevel {
   std::vector<std::array<DetailScalar, 3>> correction;  ///< exact variant, one per corrected
   /// Fast variant (q = r + delta_tilde n(r)), one per corrected; empty without delta_tilde.
   std::vector<std::array<DetailScalar, 3>> fast_correction;
+  /// Issue 26: one vector per attribute channel of the levels (in their order), each
+  /// size() * components residuals over the base triangle's beta interpolation, times two for
+  /// float channels (mps/attribute_details.h); empty when the levels have no attributes.
+  std::vector<std::vector<double>> attribute_residuals;
 
   std::size_t size() const { return triangles.size(); }
   bool has_delta_tilde() const { return !delta_tilde.empty(); }
   std::size_t corrected_count() const { return corrected.size(); }
-  /// Bytes as stored in memory.
+  /// Bytes as stored in memory (attribute residuals included).
   std::size_t bytes() const;
+  /// Bytes of attribute_residuals.
+  std::size_t attribute_bytes() const;
 };
 
 /// Bits of the per-point outcome flags.

@@ -120,6 +120,9 @@ struct SynthesisOptions {
   /// Band scaling, coarsest band first: band_factors[i] multiplies delta of the details that build
   /// level i + 1 from level i. Missing entries are 1.
   std::vector<Scalar> band_factors;
+  /// Issue 26: band_factors also multiply the attribute residuals (a band scaling of colour
+  /// detail). false: attributes are rebuilt exactly, whatever the band factors.
+  bool scale_attributes = false;
   /// Worker threads; 0 uses every core.
   int threads = 0;
 };

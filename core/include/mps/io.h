@@ -17,9 +17,12 @@ enum class FileFormat { kPly, kObj, kOff, kXyz, kDraco };
 /// Throws InvalidInput on an unknown extension.
 FileFormat format_from_path(const std::string& path);
 
-/// Reads a point set from a file, choosing the format by extension. Faces, colours and other
-/// properties are ignored; `nx ny nz` (PLY/XYZ with six columns/OBJ `vn` when counts match)
-/// become normals. Throws IoError if the file cannot be opened, InvalidInput if malformed.
+/// Reads a point set from a file, choosing the format by extension. Faces are ignored; `nx ny nz`
+/// (PLY/XYZ with six columns/OBJ `vn` when counts match) become normals. PLY vertex properties
+/// become attributes (mps/attributes.h): `red green blue` (all uchar or all float 0..1, with
+/// `alpha` of their type) the colour channel, every other scalar property a channel of its name
+/// and type (lists are skipped, but a list named red, green, blue, alpha or intensity is an
+/// error); Draco's COLOR attribute the colour, its GENERIC ones generic0, generic1, ... Throws IoError if the file cannot be opened, InvalidInput if malformed.
 PointSet read_point_set(const std::string& path);
 
 /// Same, from bytes in memory (for uploads).
@@ -37,6 +40,9 @@ struct DracoWriteOptions {
   int position_bits = 0;
   /// Quantization bits for normals (ignored when position_bits is 0: lossless then too).
   int normal_bits = 12;
+  /// Quantization bits for float attributes (GENERIC, float colour) when position_bits > 0;
+  /// 0 keeps them lossless. Integer attributes (8-bit colour) are always exact.
+  int attribute_bits = 0;
   /// Draco speed 0 (best) .. 10 (fastest).
   int speed = 5;
 };

@@ -1,10 +1,12 @@
 #pragma once
-// A point set: positions plus optional unit normals, the unit of every level of a hierarchy.
+// A point set: positions plus optional unit normals and per-point attributes (colour, intensity;
+// mps/attributes.h), the unit of every level of a hierarchy.
 
 #include <cstddef>
 #include <string>
 #include <vector>
 
+#include "mps/attributes.h"
 #include "mps/types.h"
 
 namespace mps {
@@ -13,10 +15,14 @@ struct PointSet {
   std::vector<Vec3> positions;
   /// Empty, or one unit normal per position.
   std::vector<Vec3> normals;
+  /// Per-point channels (colour, intensity, ...), each with size() * components values; empty
+  /// when the input had none.
+  PointAttributes attributes;
 
   std::size_t size() const { return positions.size(); }
   bool empty() const { return positions.empty(); }
   bool has_normals() const { return !normals.empty(); }
+  bool has_attributes() const { return !attributes.empty(); }
 };
 
 struct BoundingBox {
@@ -32,7 +38,8 @@ struct BoundingBox {
 BoundingBox bounding_box(const std::vector<Vec3>& positions);
 
 /// Throws InvalidInput unless: at least `min_points` positions; every coordinate finite; normals
-/// empty or of the same count, finite and of non-zero length. `what` names the set in the message.
+/// empty or of the same count, finite and of non-zero length; attributes as validate_attributes.
+/// `what` names the set in the message.
 void validate_point_set(const PointSet& points, std::size_t min_points,
                         const std::string& what = "point set");
 

@@ -21,6 +21,9 @@ struct LevelSynthesisOptions {
   /// Band scaling: multiplies delta of this level (1 reproduces the input, 0 puts the points on
   /// the coarser MLS surface).
   Scalar band_factor = 1;
+  /// Issue 26: band_factor also multiplies this level's attribute residuals (false: attributes
+  /// are rebuilt as stored, whatever the band factor).
+  bool scale_attributes = false;
   DetailScaling scaling = DetailScaling::kNone;
   /// k of the covariance normals computed on the synthesized points.
   std::size_t normal_k = 12;
