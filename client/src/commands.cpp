@@ -259,6 +259,16 @@ Json info_json(const v1::HierarchyInfo& info) {
                  .set("bbox", std::move(bbox));
   if (info.has_analysis()) out.set("outcomes", outcomes_json(info.analysis().totals()));
   if (!info.damage().empty()) out.set("damage", info.damage());
+  if (info.attributes_size() > 0) {
+    Json attributes = Json::array();
+    for (const v1::AttributeSummary& a : info.attributes()) {
+      attributes.push(Json::object()
+                          .set("name", a.name())
+                          .set("type", a.type())
+                          .set("components", a.components()));
+    }
+    out.set("attributes", std::move(attributes));
+  }
   return out;
 }
 
@@ -274,6 +284,13 @@ std::string info_text(const v1::HierarchyInfo& info) {
     if (info.oldest_version() != 0) s << "  versions held from " << info.oldest_version();
   } else {
     s << "  (not analysed)";
+  }
+  if (info.attributes_size() > 0) {
+    s << "  attributes";
+    for (const v1::AttributeSummary& a : info.attributes()) {
+      s << " " << printable(a.name()) << " " << printable(a.type());
+      if (a.components() > 1) s << "x" << a.components();
+    }
   }
   if (!info.damage().empty()) s << "  DAMAGED: " << printable(info.damage());
   s << "\n";
@@ -377,11 +394,18 @@ int run_upload(const GlobalOptions& g, const UploadOptions& o) {
     throw CommandError("--raw needs a .ply or .drc file");
   } else {
     const PointSet points = read_point_set(o.file);
-    wire::PointEncoding encoding;
-    encoding.precision = o.bits > 0 ? wire::Precision::kQuantized : wire::Precision::kFloat32;
-    encoding.position_bits = o.bits > 0 ? o.bits : 14;
-    payload = wire::encode_points(points, encoding);
-    header.set_format(v1::PAYLOAD_FORMAT_DRACO);
+    if (points.has_attributes()) {
+      // The wire's Draco point payload carries positions and normals only: an input with
+      // attributes (colour, intensity) goes as binary PLY, lossless, so that they travel.
+      payload = encode_ply(points, {.binary = true});
+      header.set_format(v1::PAYLOAD_FORMAT_PLY);
+    } else {
+      wire::PointEncoding encoding;
+      encoding.precision = o.bits > 0 ? wire::Precision::kQuantized : wire::Precision::kFloat32;
+      encoding.position_bits = o.bits > 0 ? o.bits : 14;
+      payload = wire::encode_points(points, encoding);
+      header.set_format(v1::PAYLOAD_FORMAT_DRACO);
+    }
   }
   header.set_total_bytes(payload.size());
 

@@ -64,8 +64,11 @@ int main(int argc, char** argv) {
   c_upload->add_option("--name", upload.name, "name shown by list (default: the file's stem)");
   c_upload->add_flag("--raw", upload.raw,
                      "send a .ply or .drc file's bytes unchanged (default: read it here and send "
-                     "lossless Draco; .drc files always go unchanged)");
-  c_upload->add_option("--bits", upload.bits, "quantize positions to B bits (default lossless)")
+                     "lossless Draco, or binary PLY when it has colours or other attributes; "
+                     ".drc files always go unchanged)");
+  c_upload->add_option("--bits", upload.bits,
+                       "quantize positions to B bits (default lossless; not for a file with "
+                       "attributes, which goes as lossless PLY)")
       ->check(CLI::Range(0, 30));
 
   AnalyzeOptions analyze;

@@ -22,19 +22,19 @@ double interpolate(const PointAttribute& coarse, const DetailLevel& details, std
          b2 * coarse.values[std::size_t(t[2]) * m + c];
 }
 
-/// Integer channels store one residual per value: base + r lies within 1e-12 of the integer, and
-/// rounding to the type absorbs that. Float channels store two, (r, e): s = base + r lands within
-/// an ulp of the value, and e = value - s is then exact (Sterbenz), so s + e is the value itself
-/// wherever base and value are not orders of magnitude apart; where that still fails, e is +inf
-/// and r the value itself.
+/// Integer channels store one residual per value, an integer: the value minus the interpolation
+/// rounded to the nearest (exact, and small where neighbours agree: what an entropy coder wants).
+/// Float channels store two, (r, e): s = base + r lands within an ulp of the value, and
+/// e = value - s is then exact (Sterbenz), so s + e is the value itself wherever base and value
+/// are not orders of magnitude apart; where that still fails, e is +inf and r the value itself.
 std::size_t slots(AttributeType type) { return is_float_type(type) ? 2 : 1; }
 
 void store_residual(double value, double base, AttributeType type, double* out) {
-  const double r = value - base;
   if (!is_float_type(type)) {
-    out[0] = to_storage(base + r, type) == value ? r : value - base;
+    out[0] = value - std::round(base);
     return;
   }
+  const double r = value - base;
   const double s = base + r;
   double e = value - s;
   for (int i = 0; i < 3 && to_storage(s + e, type) != value; ++i) e += value - (s + e);
@@ -48,7 +48,7 @@ void store_residual(double value, double base, AttributeType type, double* out) 
 }
 
 double rebuild(double base, const double* residual, AttributeType type, double factor) {
-  if (!is_float_type(type)) return to_storage(base + factor * residual[0], type);
+  if (!is_float_type(type)) return to_storage(std::round(base) + factor * residual[0], type);
   if (std::isinf(residual[1])) return to_storage(residual[0], type);
   return to_storage((base + factor * residual[0]) + factor * residual[1], type);
 }
@@ -119,6 +119,10 @@ PointAttributes synthesize_attributes(const PointAttributes& coarse, const Detai
       for (std::size_t c = 0; c < m; ++c) {
         const double base = interpolate(coarse[k], details, i, c);
         double v = rebuild(base, &residuals[(i * m + c) * w], coarse[k].type, factor);
+        if (!std::isfinite(v)) {
+          throw InvalidInput("attribute details: channel '" + coarse[k].name + "' of point " +
+                             std::to_string(i) + " is not finite");
+        }
         if (coarse[k].is_color() && is_float_type(coarse[k].type)) v = std::clamp(v, 0.0, 1.0);
         out[k].values[i * m + c] = v;
       }

@@ -366,6 +366,12 @@ void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis
   out->set_oldest_version(view.oldest_version);
   out->set_input_points(view.input->size());
   out->set_input_has_normals(view.input->has_normals());
+  for (const PointAttribute& a : view.input->attributes) {
+    v1::AttributeSummary* summary = out->add_attributes();
+    summary->set_name(a.name);
+    summary->set_type(std::string(attribute_type_name(a.type)));
+    summary->set_components(std::uint32_t(a.components));
+  }
   const BoundingBox box = bounding_box(view.input->positions);
   wire::to_proto(box.min, out->mutable_bounding_box()->mutable_min());
   wire::to_proto(box.max, out->mutable_bounding_box()->mutable_max());

@@ -6,7 +6,9 @@
 #include <iostream>
 #include <string_view>
 #include <utility>
+#include <vector>
 
+#include "mps/error.h"
 #include "mps/v1/mps.pb.h"
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
@@ -41,6 +43,14 @@ class Reader {
     at_ += 8;
     return v;
   }
+  bool at_end() const { return at_ == bytes_.size(); }
+  /// `n` bytes that follow, without a length of their own.
+  std::string_view section_of(std::uint64_t n) {
+    need(n);
+    const std::string_view s = bytes_.substr(at_, n);
+    at_ += n;
+    return s;
+  }
   std::string_view section() {
     const std::uint64_t n = u64();
     need(n);
@@ -58,9 +68,71 @@ class Reader {
 };
 
 constexpr std::string_view kHierarchyMagic = "MPSH1";
+// An input with attributes (issue 26): the magic, then its points (wire::encode_points) and its
+// attributes. An input without them stays the bare points, as every input before issue 26.
+constexpr std::string_view kAttributedInputMagic = "MPSI1";
 constexpr std::string_view kVersionMagic = "MPSV1";
 
 const wire::PointEncoding kLossless{.precision = wire::Precision::kFloat64};
+
+// --- attributes (issue 26): appended after what a record held before, and only when there are
+// any, so that a record without them keeps its bytes and every older record still reads --------
+
+void put_doubles(std::string& out, const std::vector<double>& values) {
+  put_u64(out, values.size());
+  out.append(reinterpret_cast<const char*>(values.data()), values.size() * sizeof(double));
+}
+
+std::vector<double> read_doubles(Reader& in) {
+  const std::uint64_t n = in.u64();
+  if (n > (std::uint64_t(1) << 40)) throw StoreError("store: a record has a bad value count");
+  const std::string_view bytes = in.section_of(n * sizeof(double));
+  std::vector<double> out(n);
+  std::memcpy(out.data(), bytes.data(), bytes.size());
+  return out;
+}
+
+std::string encode_attributes(const PointAttributes& attributes) {
+  std::string out;
+  put_u64(out, attributes.size());
+  for (const PointAttribute& a : attributes) {
+    put_section(out, a.name);
+    put_u64(out, std::uint64_t(a.type));
+    put_u64(out, std::uint64_t(a.components));
+    put_doubles(out, a.values);
+  }
+  return out;
+}
+
+PointAttributes read_attributes(Reader& in, std::size_t points) {
+  const std::uint64_t count = in.u64();
+  if (count > 256) throw StoreError("store: a record has a bad attribute count");
+  PointAttributes out(count);
+  for (PointAttribute& a : out) {
+    a.name = std::string(in.section());
+    const std::uint64_t type = in.u64();
+    const std::uint64_t components = in.u64();
+    if (type > std::uint64_t(AttributeType::kFloat64) || components < 1 || components > 4) {
+      throw StoreError("store: a record has a bad attribute channel");
+    }
+    a.type = AttributeType(type);
+    a.components = int(components);
+    a.values = read_doubles(in);
+  }
+  try {
+    validate_attributes(out, points, "store: stored attributes");
+  } catch (const InvalidInput& e) {
+    throw StoreError(e.what());
+  }
+  return out;
+}
+
+bool any_attributes(const std::vector<PointSet>& levels) {
+  for (const PointSet& level : levels) {
+    if (level.has_attributes()) return true;
+  }
+  return false;
+}
 
 }  // namespace
 
@@ -76,6 +148,14 @@ std::string encode_hierarchy(const Hierarchy& hierarchy, const SynthesisOptions&
     encoding.lossless = true;
     encoding.with_delta_tilde = hierarchy.details[l].has_delta_tilde();
     put_section(out, wire::encode_details(hierarchy.details[l], encoding));
+  }
+  if (hierarchy.base.has_attributes()) {
+    out += encode_attributes(hierarchy.base.attributes);
+    for (std::size_t l = 1; l < hierarchy.details.size(); ++l) {
+      const std::vector<std::vector<double>>& residuals = hierarchy.details[l].attribute_residuals;
+      put_u64(out, residuals.size());
+      for (const std::vector<double>& r : residuals) put_doubles(out, r);
+    }
   }
   return out;
 }
@@ -99,6 +179,17 @@ std::shared_ptr<const Hierarchy> decode_hierarchy(const std::string& bytes,
     hierarchy->details[l] = wire::decode_details(in.section(), coarse);
     coarse = hierarchy->details[l].size();
   }
+  if (!in.at_end()) {  // a hierarchy with attributes (issue 26); older records end here
+    hierarchy->base.attributes = read_attributes(in, hierarchy->base.size());
+    for (std::size_t l = 1; l < levels; ++l) {
+      const std::uint64_t channels = in.u64();
+      if (channels != hierarchy->base.attributes.size()) {
+        throw StoreError("store: a hierarchy's attribute details do not fit its attributes");
+      }
+      auto& residuals = hierarchy->details[l].attribute_residuals;
+      for (std::uint64_t k = 0; k < channels; ++k) residuals.push_back(read_doubles(in));
+    }
+  }
   return hierarchy;
 }
 
@@ -112,13 +203,24 @@ std::string encode_version_state(const Model& model) {
     put_u64(out, bits);
   }
   put_u64(out, std::uint64_t(model.anchor_level()) + 1);
+  std::vector<PointSet> levels;
   for (int l = 0; l <= model.anchor_level(); ++l) {
     put_section(out, wire::encode_points(model.level(l), kLossless));
+    levels.push_back(model.level(l));
+  }
+  if (any_attributes(levels)) {
+    for (const PointSet& level : levels) out += encode_attributes(level.attributes);
   }
   return out;
 }
 
-std::string encode_input(const PointSet& input) { return wire::encode_points(input, kLossless); }
+std::string encode_input(const PointSet& input) {
+  if (!input.has_attributes()) return wire::encode_points(input, kLossless);
+  std::string out(kAttributedInputMagic);
+  put_section(out, wire::encode_points(input, kLossless));
+  out += encode_attributes(input.attributes);
+  return out;
+}
 
 std::string encode_analysis(const AnalysisStats& stats) {
   v1::AnalysisSummary summary;
@@ -132,7 +234,15 @@ AnalysisStats decode_analysis(const std::string& bytes) {
   return wire::analysis_stats(summary);
 }
 
-PointSet decode_input(const std::string& bytes) { return wire::decode_points(bytes); }
+PointSet decode_input(const std::string& bytes) {
+  if (bytes.substr(0, kAttributedInputMagic.size()) != kAttributedInputMagic) {
+    return wire::decode_points(bytes);
+  }
+  Reader in(bytes, kAttributedInputMagic);
+  PointSet out = wire::decode_points(in.section());
+  out.attributes = read_attributes(in, out.size());
+  return out;
+}
 
 Model decode_version_state(const std::string& bytes, std::shared_ptr<const Hierarchy> hierarchy,
                            SynthesisOptions synthesis) {
@@ -148,6 +258,9 @@ Model decode_version_state(const std::string& bytes, std::shared_ptr<const Hiera
   if (levels < 1 || levels > 64) throw StoreError("store: a version with a bad level count");
   std::vector<PointSet> stored(levels);
   for (PointSet& level : stored) level = wire::decode_points(in.section());
+  if (!in.at_end()) {  // levels with attributes (issue 26)
+    for (PointSet& level : stored) level.attributes = read_attributes(in, level.size());
+  }
   return Model::restored(std::move(hierarchy), std::move(synthesis), std::move(stored));
 }
 

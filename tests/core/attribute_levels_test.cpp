@@ -170,6 +170,10 @@ TEST(AttributeDetails, HostileResidualsAreInvalidInput) {
   details = result.hierarchy.details[1];
   details.attribute_residuals.pop_back();
   EXPECT_THROW(synthesize_attributes(result.levels[0].attributes, details), InvalidInput);
+  details = result.hierarchy.details[1];
+  details.attribute_residuals[1][5] = std::nan("");
+  EXPECT_THROW(synthesize_attributes(result.levels[0].attributes, details), InvalidInput);
+  details = result.hierarchy.details[1];
   // Details stored before attributes existed: no residuals, no attributes, no error.
   details.attribute_residuals.clear();
   EXPECT_TRUE(synthesize_attributes(result.levels[0].attributes, details).empty());

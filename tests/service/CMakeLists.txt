@@ -18,6 +18,8 @@ mps_service_test(service_logic_test mps_server_lib mps_wire)
 mps_service_test(delta_stream_test mps_server_lib mps_wire)
 # Issue 23: the upload rule, the bounds on slow uploads, what an upload holds of the budget.
 mps_service_test(upload_test mps_server_lib mps_wire)
+# Issue 26: attributes through the upload, GetInfo and the store's records.
+mps_service_test(attribute_store_test mps_server_lib mps_wire)
 
 find_program(MPS_DRACO_ENCODER draco_encoder)
 find_program(MPS_DRACO_DECODER draco_decoder)

@@ -343,6 +343,25 @@ TEST_F(ServiceE2E, RenderDrawsLevelsOfAHierarchyAndLocalFiles) {
   }
 }
 
+TEST_F(ServiceE2E, ColouredUploadKeepsItsAttributesAndInfoListsThem) {
+  PointSet model = test::bumpy_sphere(3000, 0.05, 6);
+  test::add_test_attributes(model);
+  const std::string file = path("coloured.ply");
+  write_ply(file, model);
+  const std::string id = client_->ok({"upload", file})["id"].str();
+  client_->ok({"analyze", id, "--levels", "3"});
+  const JsonValue info = client_->ok({"info", id});
+  ASSERT_EQ(info["attributes"].size(), 2u);
+  EXPECT_EQ(info["attributes"][std::size_t(0)]["name"].str(), "color");
+  EXPECT_EQ(info["attributes"][std::size_t(0)]["type"].str(), "uint8");
+  EXPECT_EQ(info["attributes"][std::size_t(0)]["components"].integer(), 3);
+  EXPECT_EQ(info["attributes"][std::size_t(1)]["name"].str(), "intensity");
+  EXPECT_EQ(info["attributes"][std::size_t(1)]["type"].str(), "float32");
+  // A hierarchy without attributes lists none.
+  const std::string plain = prepare("bumps", 2000, nullptr, 3);
+  EXPECT_FALSE(client_->ok({"info", plain}).has("attributes"));
+}
+
 TEST_F(ServiceE2E, AnEditThatMovesNothingAnswersTheSameVersion) {
   const std::string id = prepare("bumps", 3000, nullptr, 3);
   const JsonValue same = client_->ok(
