@@ -72,3 +72,7 @@ if(MPS_BUILD_SERVICE)
   target_compile_definitions(mps-service-bench PRIVATE
     MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")
 endif()
+
+# mps-attribute-bench (issue 26): bytes per point of colour beside draco_encoder's single shot.
+add_executable(mps-attribute-bench attribute_bench.cpp)
+target_link_libraries(mps-attribute-bench PRIVATE mps_core)
