@@ -87,13 +87,15 @@ int main(int argc, char** argv) {
     hierarchy_colour += channel_bytes(residual);
   }
 
-  std::printf("%s: %zu points, %d levels\n", fs::path(scan).filename().c_str(), n,
-              h.level_count());
+  // The claim the residuals' bytes stand for: synthesis gives the input's colours back.
+  const bool exact = synthesize(h).back().attributes[0].values == colour->values;
+  std::printf("%s: %zu points, %d levels, finest colours synthesized bit for bit: %s\n",
+              fs::path(scan).filename().c_str(), n, h.level_count(), exact ? "yes" : "NO");
   std::printf("  draco_encoder -qp 14 -cl 7: positions %.3f B/pt, colour %.3f B/pt\n",
               per_point(draco_without, n), per_point(draco_with - draco_without, n));
   std::printf("  mps single shot (14 bits):  positions %.3f B/pt, colour %.3f B/pt\n",
               per_point(mps_without, n), per_point(mps_with - mps_without, n));
   std::printf("  mps hierarchy, lossless:    colour %.3f B/pt (coarsest colours + residuals)\n",
               per_point(hierarchy_colour, n));
-  return 0;
+  return exact ? 0 : 1;
 }

@@ -387,7 +387,17 @@ int run_upload(const GlobalOptions& g, const UploadOptions& o) {
   v1::UploadHeader header;
   header.set_name(o.name.empty() ? fs::path(o.file).stem().string() : o.name);
   std::string payload;
-  if (ext == ".drc" || (o.raw && ext == ".ply")) {
+  // A .drc file with COLOR or GENERIC attributes goes as PLY like any other file with attributes
+  // (the server reads Draco uploads' positions and normals only); without them, unchanged.
+  bool drc_with_attributes = false;
+  if (ext == ".drc" && !o.raw) {
+    try {
+      drc_with_attributes = read_point_set(o.file).has_attributes();
+    } catch (const std::exception&) {
+      // Sent as it is: the server's (or read_file's) reason for refusing it is the one given.
+    }
+  }
+  if ((ext == ".drc" && !drc_with_attributes) || (o.raw && ext == ".ply")) {
     payload = read_file(o.file);
     header.set_format(ext == ".drc" ? v1::PAYLOAD_FORMAT_DRACO : v1::PAYLOAD_FORMAT_PLY);
   } else if (o.raw) {

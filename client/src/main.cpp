@@ -65,7 +65,7 @@ int main(int argc, char** argv) {
   c_upload->add_flag("--raw", upload.raw,
                      "send a .ply or .drc file's bytes unchanged (default: read it here and send "
                      "lossless Draco, or binary PLY when it has colours or other attributes; "
-                     ".drc files always go unchanged)");
+                     ".drc files go unchanged unless they have attributes)");
   c_upload->add_option("--bits", upload.bits,
                        "quantize positions to B bits (default lossless; not for a file with "
                        "attributes, which goes as lossless PLY)")

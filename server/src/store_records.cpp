@@ -127,13 +127,6 @@ PointAttributes read_attributes(Reader& in, std::size_t points) {
   return out;
 }
 
-bool any_attributes(const std::vector<PointSet>& levels) {
-  for (const PointSet& level : levels) {
-    if (level.has_attributes()) return true;
-  }
-  return false;
-}
-
 }  // namespace
 
 std::string encode_hierarchy(const Hierarchy& hierarchy, const SynthesisOptions& synthesis) {
@@ -203,13 +196,15 @@ std::string encode_version_state(const Model& model) {
     put_u64(out, bits);
   }
   put_u64(out, std::uint64_t(model.anchor_level()) + 1);
-  std::vector<PointSet> levels;
+  bool attributes = false;
   for (int l = 0; l <= model.anchor_level(); ++l) {
     put_section(out, wire::encode_points(model.level(l), kLossless));
-    levels.push_back(model.level(l));
+    attributes = attributes || model.level(l).has_attributes();
   }
-  if (any_attributes(levels)) {
-    for (const PointSet& level : levels) out += encode_attributes(level.attributes);
+  if (attributes) {
+    for (int l = 0; l <= model.anchor_level(); ++l) {
+      out += encode_attributes(model.level(l).attributes);
+    }
   }
   return out;
 }

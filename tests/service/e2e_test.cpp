@@ -357,6 +357,14 @@ TEST_F(ServiceE2E, ColouredUploadKeepsItsAttributesAndInfoListsThem) {
   EXPECT_EQ(info["attributes"][std::size_t(0)]["components"].integer(), 3);
   EXPECT_EQ(info["attributes"][std::size_t(1)]["name"].str(), "intensity");
   EXPECT_EQ(info["attributes"][std::size_t(1)]["type"].str(), "float32");
+  // A Draco file with a COLOR attribute too (mps upload sends it as PLY).
+  const std::string drc = path("coloured.drc");
+  write_draco(drc, model);
+  const std::string from_drc = client_->ok({"upload", drc})["id"].str();
+  const JsonValue drc_info = client_->ok({"info", from_drc});
+  ASSERT_EQ(drc_info["attributes"].size(), 2u);
+  EXPECT_EQ(drc_info["attributes"][std::size_t(0)]["name"].str(), "color");
+  EXPECT_EQ(drc_info["attributes"][std::size_t(1)]["name"].str(), "generic0");
   // A hierarchy without attributes lists none.
   const std::string plain = prepare("bumps", 2000, nullptr, 3);
   EXPECT_FALSE(client_->ok({"info", plain}).has("attributes"));
