@@ -85,3 +85,6 @@ target_compile_definitions(mps-tiling-bench PRIVATE
   MPS_BENCH_BUILD_TYPE="${CMAKE_BUILD_TYPE}"
   MPS_BENCH_CONFIGURED_COMMIT="${_mps_bench_commit}"
   MPS_BENCH_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
+# mps-attribute-bench (issue 26): bytes per point of colour beside draco_encoder's single shot.
+add_executable(mps-attribute-bench attribute_bench.cpp)
+target_link_libraries(mps-attribute-bench PRIVATE mps_core)

@@ -9,6 +9,7 @@
 #include <string>
 #include <utility>
 
+#include "mps/attribute_details.h"
 #include "mps/check.h"
 #include "mps/error.h"
 #include "normals_internal.h"
@@ -277,7 +278,9 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
       cuts.push_back(std::move(step.tiles));
     } else {
       CoarseningResult step = coarsen(fine_first.back(), options.coarsening);
+      PointAttributes means = cluster_attribute_means(fine_first.back().attributes, step.coarse);
       coarse = std::move(step.coarse.centroids);
+      coarse.attributes = std::move(means);
       failing = step.coarse.failing_after_refinement;
     }
     add_stage(stats.stages, "coarsen", seconds_since(t));
@@ -389,6 +392,8 @@ AnalysisResult analyze(const PointSet& input, const AnalysisOptions& options,
     // synthesis will see.
     if (l < level_count - 1) levels[ul].positions = std::move(extraction.synthesized);
     hierarchy.details[ul] = std::move(extraction.details);
+    hierarchy.details[ul].attribute_residuals = attribute_residuals(
+        levels[ul - 1].attributes, levels[ul].attributes, hierarchy.details[ul]);
 
     // Section 5's normals of a synthesized level, so that the next level's details are taken
     // over the surface synthesis will rebuild.
@@ -482,6 +487,9 @@ std::vector<PointSet> synthesize_levels(const Hierarchy& hierarchy, int start_le
       failures = detail::synthesize_positions(coarse, hierarchy.details[static_cast<std::size_t>(l)],
                                               level_options, level.positions, nullptr, normals_q);
     }
+    level.attributes = synthesize_attributes(
+        current->attributes, hierarchy.details[static_cast<std::size_t>(l)],
+        options.scale_attributes ? level_options.band_factor : 1);
     current_index = detail::synthesized_normals(level, normals_q, level_options.normal_k);
     current = &level;
     if (stats) {

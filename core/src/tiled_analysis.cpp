@@ -78,6 +78,18 @@ std::vector<Index> context(const TileCut& tiles, const std::vector<BoundingBox>&
   return out;
 }
 
+/// Appends row `i` of each channel of `from` to the same channel of `to` (same layout).
+void append_attribute_rows(const PointAttributes& from, const std::vector<Index>& rows,
+                           PointAttributes& to) {
+  for (std::size_t k = 0; k < from.size(); ++k) {
+    const std::size_t m = std::size_t(from[k].components);
+    for (const Index i : rows) {
+      const auto first = from[k].values.begin() + std::ptrdiff_t(std::size_t(i) * m);
+      to[k].values.insert(to[k].values.end(), first, first + std::ptrdiff_t(m));
+    }
+  }
+}
+
 PointSet subset(const PointSet& points, const std::vector<Index>& which) {
   PointSet out;
   out.positions.reserve(which.size());
@@ -86,6 +98,8 @@ PointSet subset(const PointSet& points, const std::vector<Index>& which) {
     out.normals.reserve(which.size());
     for (const Index i : which) out.normals.push_back(points.normals[i]);
   }
+  out.attributes = attribute_layout(points.attributes);
+  append_attribute_rows(points.attributes, which, out.attributes);
   return out;
 }
 
@@ -113,9 +127,9 @@ Scalar tile_spacing(const std::vector<Vec3>& positions, const Tile& tile, Scalar
 /// The centroids of a context's coarsening that its tile keeps: those whose nearest cluster
 /// member (ties: the first) is one of the tile's points. Neighbouring tiles cluster their shared
 /// halo each on its own, and this rule lets each keep its side of the border.
-void keep_own_centroids(const CoarseningResult& step, const std::vector<Index>& ctx,
-                        const std::vector<std::uint32_t>& tile_of, std::uint32_t tile,
-                        PointSet& kept) {
+void keep_own_centroids(const CoarseningResult& step, const PointAttributes& means,
+                        const std::vector<Index>& ctx, const std::vector<std::uint32_t>& tile_of,
+                        std::uint32_t tile, PointSet& kept) {
   const PointSet& centroids = step.coarse.centroids;
   std::vector<Index> nearest(centroids.size(), kNoIndex);
   std::vector<Scalar> best(centroids.size(), std::numeric_limits<Scalar>::infinity());
@@ -127,11 +141,15 @@ void keep_own_centroids(const CoarseningResult& step, const std::vector<Index>& 
       nearest[c] = Index(j);
     }
   }
+  std::vector<Index> own;
   for (std::size_t c = 0; c < centroids.size(); ++c) {
     if (nearest[c] == kNoIndex || tile_of[ctx[nearest[c]]] != tile) continue;
     kept.positions.push_back(centroids.positions[c]);
     kept.normals.push_back(centroids.normals[c]);
+    own.push_back(Index(c));
   }
+  if (kept.attributes.empty()) kept.attributes = attribute_layout(means);
+  append_attribute_rows(means, own, kept.attributes);
 }
 
 }  // namespace
@@ -161,22 +179,29 @@ TiledCoarsening tiled_coarsen(const PointSet& fine, TileCut& tiles,
     tile.spacing = tile_spacing(fine.positions, tile, cell_side);
     const BoundingBox box = expanded(bounds[t], tiling.coarsening_halo * tile.spacing);
     const std::vector<Index> ctx = context(tiles, bounds, fine.positions, box);
-    const CoarseningResult step = coarsen(subset(fine, ctx), options);
-    keep_own_centroids(step, ctx, tile_of, std::uint32_t(t), kept[t]);
+    const PointSet local = subset(fine, ctx);
+    const CoarseningResult step = coarsen(local, options);
+    // A coarse point's attributes are its cluster's means (issue 26), as without tiles.
+    const PointAttributes means = cluster_attribute_means(local.attributes, step.coarse);
+    keep_own_centroids(step, means, ctx, tile_of, std::uint32_t(t), kept[t]);
     const std::size_t made = step.coarse.centroids.size();
     failing[t] = made == 0 ? 0
                            : double(step.coarse.failing_after_refinement) *
                                  double(kept[t].size()) / double(made);
   }
   TiledCoarsening out;
+  out.coarse.attributes = attribute_layout(fine.attributes);
   double failing_sum = 0;
   for (std::size_t t = 0; t < tiles.size(); ++t) {
     Tile coarse_tile{tiles[t].cell, {}, 0};
+    std::vector<Index> rows;
     for (std::size_t j = 0; j < kept[t].size(); ++j) {
       coarse_tile.points.push_back(Index(out.coarse.positions.size()));
       out.coarse.positions.push_back(kept[t].positions[j]);
       out.coarse.normals.push_back(kept[t].normals[j]);
+      rows.push_back(Index(j));
     }
+    if (!kept[t].attributes.empty()) append_attribute_rows(kept[t].attributes, rows, out.coarse.attributes);
     out.tiles.push_back(std::move(coarse_tile));
     failing_sum += failing[t];
   }

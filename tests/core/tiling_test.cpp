@@ -144,6 +144,25 @@ TEST(Tiling, ProgressCountsTilesAndACancelStopsBetweenTiles) {
   EXPECT_EQ(seen, 3u);
 }
 
+/// Colours travel through a tiled analysis: each coarse point's are its cluster's means (taken in
+/// its tile's context), and synthesis rebuilds every level's, and the input's bit for bit.
+TEST(Tiling, AttributesTravelThroughTiles) {
+  PointSet input = test::height_field(110);
+  test::add_test_attributes(input);
+  const AnalysisResult r = analyze(input, tiled(2500));
+  ASSERT_GT(r.stats.tiles.finest_tiles(), 3u);
+  const std::vector<PointSet> rebuilt = synthesize(r.hierarchy);
+  for (std::size_t l = 0; l < rebuilt.size(); ++l) {
+    ASSERT_EQ(rebuilt[l].attributes.size(), input.attributes.size()) << "level " << l;
+    ASSERT_EQ(r.levels[l].attributes[0].point_count(), r.levels[l].size()) << "level " << l;
+    for (std::size_t k = 0; k < input.attributes.size(); ++k) {
+      EXPECT_EQ(rebuilt[l].attributes[k].values, r.levels[l].attributes[k].values) << l;
+    }
+  }
+  EXPECT_EQ(rebuilt.back().attributes[0].values, input.attributes[0].values);
+  EXPECT_EQ(rebuilt.back().attributes[1].values, input.attributes[1].values);
+}
+
 /// The tile of each point of a level: coarser levels hold their tiles' points one tile after
 /// another; the finest level (the input, in its order) by the cell each point lies in.
 std::vector<std::size_t> tile_of_points(const AnalysisResult& r, std::size_t level) {
