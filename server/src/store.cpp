@@ -19,6 +19,31 @@ std::unique_ptr<AnalysisClaim> Store::claim_analysis(const std::string&,
   return std::make_unique<LocalClaim>();
 }
 
+std::uint64_t Store::put_input(const StoredEntry& entry, const PointSet& input,
+                               const ByteQuota& quota) {
+  const std::unique_ptr<InputWriter> writer = begin_input(entry.id);
+  for (std::size_t first = 0; first < input.size(); first += kInputChunkPoints) {
+    writer->append(input_slice(input, first, kInputChunkPoints));
+  }
+  return writer->commit(entry, quota);
+}
+
+PointSet Store::load_input(const std::string& id) {
+  PointSet out;
+  read_input(id, [&](PointSet chunk) {
+    if (out.empty()) {
+      out = std::move(chunk);
+      return;
+    }
+    if (chunk.has_normals() != out.has_normals()) {
+      throw StoreError("store: the input of '" + id + "' has chunks with and without normals");
+    }
+    out.positions.insert(out.positions.end(), chunk.positions.begin(), chunk.positions.end());
+    out.normals.insert(out.normals.end(), chunk.normals.begin(), chunk.normals.end());
+  });
+  return out;
+}
+
 namespace {
 
 // --- SQLite ---------------------------------------------------------------------------------
@@ -187,33 +212,9 @@ class SqliteStore final : public Store {
     return find_locked(id);
   }
 
-  std::uint64_t put_input(const StoredEntry& entry, const PointSet& input,
-                          const ByteQuota& quota) override {
-    // The encoding goes as soon as it is sealed, and the record is bound without a copy: the
-    // write holds the input's bytes twice at most beside the PointSet (the upload reserves that).
-    std::string record = seal(encode_input(input));
-    std::lock_guard lock(mutex_);
-    Transaction t(*this);
-    const std::uint64_t before = quota.max_bytes > 0 ? tenant_bytes(quota.tenant) : 0;
-    Statement(db_, "INSERT INTO hierarchies(id, ord, name, input, tenant) VALUES(?, ?, ?, ?, ?)")
-        .bind(1, entry.id)
-        .bind(2, entry.order)
-        .bind(3, entry.name)
-        .blob(4, record, /*copy=*/false)
-        .bind(5, entry.tenant)
-        .step();
-    write_summary(entry.id, entry.summary);
-    check_quota(quota, before, [&] { return tenant_bytes(quota.tenant); });
-    Statement(db_,
-              "INSERT INTO counters(name, value) VALUES('last_order', ?) "
-              "ON CONFLICT(name) DO UPDATE SET value = MAX(value, excluded.value)")
-        .bind(1, entry.order)
-        .step();
-    const std::uint64_t stored = hierarchy_bytes(entry.id);
-    t.commit();
-    return stored;
+  std::unique_ptr<InputWriter> begin_input(const std::string& id) override {
+    return std::make_unique<Writer>(*this, id);
   }
-
   std::uint64_t put_version(const std::string& id, std::uint64_t version, const Model& model,
                             bool analysed, const AnalysisStats* analysis,
                             std::uint64_t keep_versions, const std::string& summary,
@@ -271,6 +272,7 @@ class SqliteStore final : public Store {
     try {
       Transaction t(*this);
       Statement(db_, "DELETE FROM versions WHERE id = ?").bind(1, id).step();
+      Statement(db_, "DELETE FROM input_chunks WHERE id = ?").bind(1, id).step();
       Statement(db_, "DELETE FROM hierarchies WHERE id = ?").bind(1, id).step();
       Statement(db_, "DELETE FROM counters WHERE name = 'oldest:' || ?").bind(1, id).step();
       Statement(db_, "DELETE FROM summaries WHERE id = ?").bind(1, id).step();
@@ -290,12 +292,46 @@ class SqliteStore final : public Store {
     t.commit();
   }
 
-  PointSet load_input(const std::string& id) override {
+  void read_input(const std::string& id,
+                  const std::function<void(PointSet chunk)>& chunk) override {
+    std::uint64_t chunks = 0;
+    std::string whole;
+    {
+      std::lock_guard lock(mutex_);
+      Statement s(db_,
+                  "SELECT input, (SELECT COUNT(*) FROM input_chunks c WHERE c.id = h.id) FROM "
+                  "hierarchies h WHERE id = ?");
+      s.bind(1, id);
+      if (!s.step()) throw StoreError("store: no hierarchy '" + id + "'");
+      whole = s.text(0);
+      chunks = s.u64(1);
+    }
+    // An input stored before chunks (schema 3) is its one record; a chunked one's is empty.
+    if (!whole.empty()) {
+      chunk(decode_input(std::string(unseal(whole, "the input of '" + id + "'"))));
+      return;
+    }
+    // One chunk at a time, each under the lock for its read only.
+    for (std::uint64_t seq = 0; seq < chunks; ++seq) {
+      std::string record;
+      {
+        std::lock_guard lock(mutex_);
+        Statement s(db_, "SELECT data FROM input_chunks WHERE id = ? AND seq = ?");
+        s.bind(1, id).bind(2, seq);
+        if (!s.step()) throw StoreError("store: the input of '" + id + "' was deleted");
+        record = s.text(0);
+      }
+      const std::string what =
+          "chunk " + std::to_string(seq) + " of the input of '" + id + "'";
+      chunk(decode_input(std::string(unseal(record, what))));
+    }
+  }
+
+  std::uint64_t input_chunk_rows() override {
     std::lock_guard lock(mutex_);
-    Statement s(db_, "SELECT input FROM hierarchies WHERE id = ?");
-    s.bind(1, id);
-    if (!s.step()) throw StoreError("store: no hierarchy '" + id + "'");
-    return decode_input(std::string(unseal(s.text(0), "the input of '" + id + "'")));
+    Statement s(db_, "SELECT COUNT(*) FROM input_chunks");
+    s.step();
+    return s.u64(0);
   }
 
   std::vector<std::uint64_t> versions(const std::string& id) override {
@@ -353,7 +389,8 @@ class SqliteStore final : public Store {
   // column after a blob of megabytes walks the blob's overflow pages.
   static inline const std::string kEntrySql =
       "SELECT h.id, h.name, h.ord, COALESCE(MAX(v.version), 0), h.tenant, s.summary, "
-      "length(h.input) + COALESCE(SUM(" + version_bytes_sql("length", "v.") + "), 0) FROM "
+      "length(h.input) + COALESCE(SUM(" + version_bytes_sql("length", "v.") + "), 0) + "
+      "(SELECT COALESCE(SUM(length(c.data)), 0) FROM input_chunks c WHERE c.id = h.id) FROM "
       "hierarchies h LEFT JOIN versions v ON v.id = h.id LEFT JOIN summaries s ON s.id = h.id "
       "WHERE NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = 'deleted:' || h.id)";
 
@@ -397,7 +434,8 @@ class SqliteStore final : public Store {
         "?1 AND NOT EXISTS(SELECT 1 FROM counters c WHERE c.name = 'deleted:' || id)) SELECT "
         "COALESCE((SELECT SUM(length(input)) FROM hierarchies WHERE id IN owned), 0) + "
         "COALESCE((SELECT SUM(" + version_bytes_sql("length", "") + ") FROM versions WHERE id IN "
-        "owned), 0)";
+        "owned), 0) + COALESCE((SELECT SUM(length(data)) FROM input_chunks WHERE id IN owned), "
+        "0)";
     Statement s(db_, sql.c_str());
     s.bind(1, tenant).step();
     return s.u64(0);
@@ -431,10 +469,12 @@ class SqliteStore final : public Store {
 
   // The schema's version, in SQLite's user_version: 0 (files of servers before owners, and new
   // files), 2 with hierarchies.tenant, 3 with the summaries List reads and the analysis
-  // statistics beside each analysis. An older file is upgraded in place, in one transaction: its
-  // hierarchies belong to the default tenant, and have no statistics and no summaries (List
-  // reads each once and writes its summary). A newer one is refused, not guessed at.
-  static constexpr std::uint64_t kSchemaVersion = 3;
+  // statistics beside each analysis, 4 with inputs in chunks (input_chunks; an input stored
+  // before keeps its one record in hierarchies.input, a chunked one has an empty record there).
+  // An older file is upgraded in place, in one transaction: its hierarchies belong to the default
+  // tenant, and have no statistics and no summaries (List reads each once and writes its
+  // summary). A newer one is refused, not guessed at.
+  static constexpr std::uint64_t kSchemaVersion = 4;
 
   void migrate(const std::string& path) {
     std::uint64_t found = 0;
@@ -464,6 +504,13 @@ class SqliteStore final : public Store {
         "CREATE TABLE IF NOT EXISTS versions(id TEXT NOT NULL, version INTEGER NOT NULL, "
         "structure BLOB, state BLOB NOT NULL, analysis BLOB, PRIMARY KEY(id, version))");
     exec("CREATE TABLE IF NOT EXISTS summaries(id TEXT PRIMARY KEY, summary BLOB NOT NULL)");
+    // An input's chunks, numbered from 0 (kInputChunkPoints points each, sealed). An upload
+    // writes them before its hierarchy's row (InputWriter): chunks without a row are an upload
+    // under way or one cut short by a crash. One server opens a file (--data-dir's lock), so at
+    // its open they are the latter, and go.
+    exec("CREATE TABLE IF NOT EXISTS input_chunks(id TEXT NOT NULL, seq INTEGER NOT NULL, "
+         "data BLOB NOT NULL, PRIMARY KEY(id, seq))");
+    exec("DELETE FROM input_chunks WHERE id NOT IN (SELECT id FROM hierarchies)");
     bool has_tenant = false;
     {
       Statement columns(db_, "SELECT 1 FROM pragma_table_info('hierarchies') "
@@ -491,6 +538,72 @@ class SqliteStore final : public Store {
     exec(version.c_str());
     t.commit();
   }
+
+  // An input as it arrives: each chunk committed on its own (a transaction held for the whole
+  // upload would hold the database's write lock as long as a slow client sends), under the id
+  // of a hierarchy whose row does not exist yet, so that nothing lists or counts it; commit()
+  // writes the row. Abandoned, it deletes its chunks (or the next open does, after a crash).
+  class Writer final : public InputWriter {
+   public:
+    Writer(SqliteStore& store, std::string id) : store_(store), id_(std::move(id)) {}
+    ~Writer() override {
+      if (committed_ || next_ == 0) return;
+      try {
+        std::lock_guard lock(store_.mutex_);
+        Transaction t(store_);
+        Statement(store_.db_, "DELETE FROM input_chunks WHERE id = ?").bind(1, id_).step();
+        t.commit();
+      } catch (const std::exception& e) {
+        std::cerr << "mps-server: cannot remove the chunks of the abandoned upload '" << id_
+                  << "' (the next start removes them): " << e.what() << "\n";
+      }
+    }
+
+    void append(const PointSet& chunk) override {
+      const std::string record = seal(encode_input(chunk));
+      std::lock_guard lock(store_.mutex_);
+      Transaction t(store_);
+      Statement(store_.db_, "INSERT INTO input_chunks(id, seq, data) VALUES(?, ?, ?)")
+          .bind(1, id_)
+          .bind(2, next_)
+          .blob(3, record, /*copy=*/false)
+          .step();
+      t.commit();
+      ++next_;
+    }
+
+    std::uint64_t commit(const StoredEntry& entry, const ByteQuota& quota) override {
+      if (entry.id != id_ || committed_) throw StoreError("store: a misused input writer");
+      std::lock_guard lock(store_.mutex_);
+      Transaction t(store_);
+      const std::uint64_t before = quota.max_bytes > 0 ? store_.tenant_bytes(quota.tenant) : 0;
+      Statement(store_.db_,
+                "INSERT INTO hierarchies(id, ord, name, input, tenant) VALUES(?, ?, ?, ?, ?)")
+          .bind(1, entry.id)
+          .bind(2, entry.order)
+          .bind(3, entry.name)
+          .blob(4, std::string_view("", 0))  // not null: a null pointer binds NULL
+          .bind(5, entry.tenant)
+          .step();
+      store_.write_summary(entry.id, entry.summary);
+      check_quota(quota, before, [&] { return store_.tenant_bytes(quota.tenant); });
+      Statement(store_.db_,
+                "INSERT INTO counters(name, value) VALUES('last_order', ?) "
+                "ON CONFLICT(name) DO UPDATE SET value = MAX(value, excluded.value)")
+          .bind(1, entry.order)
+          .step();
+      const std::uint64_t stored = store_.hierarchy_bytes(entry.id);
+      t.commit();
+      committed_ = true;
+      return stored;
+    }
+
+   private:
+    SqliteStore& store_;
+    const std::string id_;
+    std::uint64_t next_ = 0;
+    bool committed_ = false;
+  };
 
   // BEGIN IMMEDIATE .. COMMIT; rolled back if not committed.
   class Transaction {

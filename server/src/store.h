@@ -140,6 +140,25 @@ class LocalClaim final : public AnalysisClaim {
   void finish(const std::string&) override {}
 };
 
+/// Points per chunk of a stored input (Store::begin_input): 3 MiB with normals in the lossless
+/// encoding (48 bytes a point), so that writing or reading an input holds one chunk, never the
+/// whole model.
+inline constexpr std::size_t kInputChunkPoints = 65536;
+
+/// An input being written chunk by chunk (Store::begin_input). Nothing of it is visible, or
+/// counts, until commit(); destroying the writer before then removes what it wrote (a process
+/// that dies meanwhile leaves rows that only the next open of the store can see, and removes:
+/// SQLite, or that were never committed: PostgreSQL).
+class InputWriter {
+ public:
+  virtual ~InputWriter() = default;
+  /// Writes the next chunk of the input (points in order, at most kInputChunkPoints of them).
+  virtual void append(const PointSet& chunk) = 0;
+  /// Makes the hierarchy `entry` of the chunks written, in one transaction, as put_input does:
+  /// QuotaExceeded (nothing stored) over the quota; the hierarchy's stored_bytes. Once only.
+  virtual std::uint64_t commit(const StoredEntry& entry, const ByteQuota& quota) = 0;
+};
+
 class Store {
  public:
   virtual ~Store() = default;
@@ -157,8 +176,12 @@ class Store {
   /// nothing). Those that add bytes throw QuotaExceeded, writing nothing, when the tenant of
   /// `quota` would hold more than its max_bytes after them; they return the hierarchy's
   /// stored_bytes after the write. `entry.summary` is stored beside the input.
-  virtual std::uint64_t put_input(const StoredEntry& entry, const PointSet& input,
-                                  const ByteQuota& quota) = 0;
+  /// The input is stored in chunks (begin_input), whatever its size.
+  std::uint64_t put_input(const StoredEntry& entry, const PointSet& input,
+                          const ByteQuota& quota);
+  /// An input written as it arrives, for hierarchy `id` (an id next_order() handed out): see
+  /// InputWriter.
+  virtual std::unique_ptr<InputWriter> begin_input(const std::string& id) = 0;
   /// `analysed` says whether `model`'s hierarchy is new (an analysis, or a revert to an older
   /// analysis) rather than the previous version's (an edit), so that an edit stores only its own
   /// state; `analysis`, the statistics of an analysis, is stored with it. `summary` replaces the
@@ -176,7 +199,16 @@ class Store {
                            const std::string& summary) = 0;
   virtual void remove(const std::string& id) = 0;
 
-  virtual PointSet load_input(const std::string& id) = 0;
+  /// The input of `id`, whole (read_input's chunks in one point set).
+  PointSet load_input(const std::string& id);
+  /// Calls `chunk` with each chunk of the input of `id`, in order, one held at a time. An input
+  /// stored whole (before chunks, schema 3) is one chunk. StoreError if the hierarchy is not
+  /// stored, or is deleted while it is read.
+  virtual void read_input(const std::string& id,
+                          const std::function<void(PointSet chunk)>& chunk) = 0;
+  /// Rows of input chunks held, committed or not (what a failed or cancelled upload must not
+  /// leave behind; for tests).
+  virtual std::uint64_t input_chunk_rows() = 0;
   /// The versions held, oldest first (empty before analysis).
   virtual std::vector<std::uint64_t> versions(const std::string& id) = 0;
   /// One held version (0: the latest), or nullopt when it is not held. With `known` (a version

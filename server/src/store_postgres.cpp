@@ -71,7 +71,8 @@ std::string replica_name() {
 const std::string kEntrySql =
     "SELECT h.id, h.name, h.ord, h.version, h.tenant, h.summary, (octet_length(h.input) + "
     "COALESCE((SELECT SUM(" + version_bytes_sql("octet_length", "v.") + ") FROM versions v "
-    "WHERE v.id = h.id), 0))::bigint FROM hierarchies h";
+    "WHERE v.id = h.id), 0) + COALESCE((SELECT SUM(octet_length(c.data)) FROM input_chunks c "
+    "WHERE c.id = h.id), 0))::bigint FROM hierarchies h";
 
 // A row of kEntrySql.
 StoredEntry entry_of(const Rows& rows, int row) {
@@ -189,9 +190,38 @@ class PostgresClaim final : public AnalysisClaim {
   std::string id_;
 };
 
+// --- an input as it arrives -------------------------------------------------------------------
+
+// One transaction on a connection of its own (a slow upload must not hold one of the pool's) for
+// the whole upload: its chunks, then the hierarchy's row. Nothing is visible to another session
+// before the commit, and a writer abandoned, or a replica that dies, rolls it all back.
+class Writer final : public InputWriter {
+ public:
+  Writer(const std::string& url, std::string id)
+      : c_(std::make_unique<Connection>(url)), t_(*c_), id_(std::move(id)) {}
+
+  void append(const PointSet& chunk) override {
+    const std::string bytes = encode_input(chunk);
+    c_->exec("INSERT INTO input_chunks(id, seq, data) VALUES($1, $2, $3)",
+             Params().text(id_).u64(next_).bytes(bytes));
+    ++next_;
+  }
+
+  std::uint64_t commit(const StoredEntry& entry, const ByteQuota& quota) override;
+
+ private:
+  std::unique_ptr<Connection> c_;
+  Transaction t_;
+  const std::string id_;
+  std::uint64_t next_ = 0;
+  bool committed_ = false;
+};
+
 // --- the store --------------------------------------------------------------------------------
 
 class PostgresStore final : public Store {
+  friend class Writer;  // its commit writes the hierarchy's row as put_input did
+
  public:
   explicit PostgresStore(std::string url) : url_(std::move(url)), pool_(url_, kPoolSize) {
     // A replica may start before its database (compose, an orchestrator): it waits a while.
@@ -247,6 +277,13 @@ class PostgresStore final : public Store {
              "ALTER TABLE versions ALTER COLUMN structure SET STORAGE EXTERNAL, ALTER COLUMN "
              "state SET STORAGE EXTERNAL",
              "ALTER TABLE hierarchies ADD COLUMN IF NOT EXISTS summary bytea",
+             // An input's chunks, numbered from 0 (kInputChunkPoints points each); a chunked
+             // input's hierarchies.input is empty, one stored before chunks keeps its record
+             // there. The key is checked at commit: an upload writes its chunks first.
+             "CREATE TABLE IF NOT EXISTS input_chunks(id text NOT NULL REFERENCES "
+             "hierarchies(id) ON DELETE CASCADE DEFERRABLE INITIALLY DEFERRED, seq bigint NOT "
+             "NULL, data bytea NOT NULL, PRIMARY KEY(id, seq))",
+             "ALTER TABLE input_chunks ALTER COLUMN data SET STORAGE EXTERNAL",
              "ALTER TABLE versions ADD COLUMN IF NOT EXISTS analysis bytea",
              // The last analysis of each hierarchy: who ran it and how it ended ('running' while
              // the replica holds its claim).
@@ -292,29 +329,6 @@ class PostgresStore final : public Store {
         c->exec((kEntrySql + " WHERE h.id = $1").c_str(), Params().text(id));
     if (rows.count() == 0) return std::nullopt;
     return entry_of(rows, 0);
-  }
-
-  std::uint64_t put_input(const StoredEntry& entry, const PointSet& input,
-                          const ByteQuota& quota) override {
-    const std::string bytes = encode_input(input);
-    auto c = pool_.acquire();
-    Transaction t(*c);
-    const std::uint64_t before = tenant_bytes(*c, quota);
-    c->exec(
-        "INSERT INTO hierarchies(id, ord, name, input, tenant, summary) VALUES($1, $2, $3, "
-        "$4, $5, $6)",
-        Params()
-            .text(entry.id)
-            .u64(entry.order)
-            .text(entry.name)
-            .bytes(bytes)
-            .text(entry.tenant)
-            .bytes(entry.summary));
-    check_quota(quota, before, [&] { return tenant_bytes(*c, quota); });
-    const std::uint64_t stored = hierarchy_bytes(*c, entry.id);
-    notify(*c, entry.id + " 0");
-    t.commit();
-    return stored;
   }
 
   std::uint64_t put_version(const std::string& id, std::uint64_t version, const Model& model,
@@ -368,15 +382,47 @@ class PostgresStore final : public Store {
     t.commit();
   }
 
-  PointSet load_input(const std::string& id) override {
-    std::string bytes;
+  void read_input(const std::string& id,
+                  const std::function<void(PointSet chunk)>& chunk) override {
+    std::string whole;
+    std::uint64_t chunks = 0;
     {
       auto c = pool_.acquire();
-      const Rows rows = c->exec("SELECT input FROM hierarchies WHERE id = $1", Params().text(id));
+      const Rows rows = c->exec(
+          "SELECT input, (SELECT COUNT(*) FROM input_chunks c WHERE c.id = h.id) FROM "
+          "hierarchies h WHERE id = $1",
+          Params().text(id));
       if (rows.count() == 0) throw StoreError("store: no hierarchy '" + id + "'");
-      bytes = rows.bytes(0, 0);
+      whole = rows.bytes(0, 0);
+      chunks = rows.u64(0, 1);
     }
-    return decode_input(bytes);
+    // An input stored before chunks is its one record; a chunked one's is empty.
+    if (!whole.empty()) {
+      chunk(decode_input(whole));
+      return;
+    }
+    // Committed chunks never change (they go with their hierarchy): one query, and one pooled
+    // connection, per chunk, none held while the caller works on a chunk.
+    for (std::uint64_t seq = 0; seq < chunks; ++seq) {
+      std::string bytes;
+      {
+        auto c = pool_.acquire();
+        const Rows rows = c->exec("SELECT data FROM input_chunks WHERE id = $1 AND seq = $2",
+                                  Params().text(id).u64(seq));
+        if (rows.count() == 0) throw StoreError("store: the input of '" + id + "' was deleted");
+        bytes = rows.bytes(0, 0);
+      }
+      chunk(decode_input(bytes));
+    }
+  }
+
+  std::uint64_t input_chunk_rows() override {
+    auto c = pool_.acquire();
+    return c->exec("SELECT COUNT(*) FROM input_chunks").u64(0, 0);
+  }
+
+  std::unique_ptr<InputWriter> begin_input(const std::string& id) override {
+    return std::make_unique<Writer>(url_, id);
   }
 
   std::vector<std::uint64_t> versions(const std::string& id) override {
@@ -477,7 +523,9 @@ class PostgresStore final : public Store {
     static const std::string sql =
         "SELECT (COALESCE((SELECT SUM(octet_length(input)) FROM hierarchies WHERE tenant = $1), "
         "0) + COALESCE((SELECT SUM(" + version_bytes_sql("octet_length", "v.") + ") FROM "
-        "versions v JOIN hierarchies h ON h.id = v.id WHERE h.tenant = $1), 0))::bigint";
+        "versions v JOIN hierarchies h ON h.id = v.id WHERE h.tenant = $1), 0) + "
+        "COALESCE((SELECT SUM(octet_length(c.data)) FROM input_chunks c JOIN hierarchies h ON "
+        "h.id = c.id WHERE h.tenant = $1), 0))::bigint";
     return c.exec(sql.c_str(), Params().text(quota.tenant)).u64(0, 0);
   }
 
@@ -551,6 +599,26 @@ class PostgresStore final : public Store {
   std::mutex watch_mutex_;
   std::unique_ptr<Listener> listener_;
 };
+
+std::uint64_t Writer::commit(const StoredEntry& entry, const ByteQuota& quota) {
+  if (entry.id != id_ || committed_) throw StoreError("store: a misused input writer");
+  const std::uint64_t before = PostgresStore::tenant_bytes(*c_, quota);
+  c_->exec(
+      "INSERT INTO hierarchies(id, ord, name, input, tenant, summary) VALUES($1, $2, $3, "
+      "''::bytea, $4, $5)",
+      Params()
+          .text(entry.id)
+          .u64(entry.order)
+          .text(entry.name)
+          .text(entry.tenant)
+          .bytes(entry.summary));
+  check_quota(quota, before, [&] { return PostgresStore::tenant_bytes(*c_, quota); });
+  const std::uint64_t stored = PostgresStore::hierarchy_bytes(*c_, entry.id);
+  PostgresStore::notify(*c_, entry.id + " 0");
+  t_.commit();
+  committed_ = true;
+  return stored;
+}
 
 }  // namespace
 

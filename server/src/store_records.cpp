@@ -2,6 +2,7 @@
 
 #include "store_records.h"
 
+#include <algorithm>
 #include <cstring>
 #include <iostream>
 #include <string_view>
@@ -133,6 +134,19 @@ AnalysisStats decode_analysis(const std::string& bytes) {
 }
 
 PointSet decode_input(const std::string& bytes) { return wire::decode_points(bytes); }
+
+PointSet input_slice(const PointSet& points, std::size_t first, std::size_t count) {
+  PointSet out;
+  const std::size_t end = std::min(points.size(), first + count);
+  if (first >= end) return out;
+  out.positions.assign(points.positions.begin() + std::ptrdiff_t(first),
+                       points.positions.begin() + std::ptrdiff_t(end));
+  if (points.has_normals()) {
+    out.normals.assign(points.normals.begin() + std::ptrdiff_t(first),
+                       points.normals.begin() + std::ptrdiff_t(end));
+  }
+  return out;
+}
 
 Model decode_version_state(const std::string& bytes, std::shared_ptr<const Hierarchy> hierarchy,
                            SynthesisOptions synthesis) {

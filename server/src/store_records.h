@@ -32,6 +32,8 @@ AnalysisStats decode_analysis(const std::string& bytes);
 /// A point set in the lossless byte form a store keeps inputs in.
 std::string encode_input(const PointSet& input);
 PointSet decode_input(const std::string& bytes);
+/// Points first .. first + count of `points` (fewer at its end).
+PointSet input_slice(const PointSet& points, std::size_t first, std::size_t count);
 
 // --- put_version --------------------------------------------------------------------------------
 
