@@ -21,6 +21,8 @@ add_library(mps_server_lib STATIC
   src/stream_grouped.cpp
   src/service.cpp
   src/upload_receiver.cpp
+  src/upload_stream.cpp
+  src/ply_stream.cpp
   src/analysis_job.cpp
   src/watchdog.cpp
   src/store.cpp

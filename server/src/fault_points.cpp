@@ -33,6 +33,11 @@
 //   upload.stored         after an upload's hierarchy is added, before the call looks at its
 //                         cancellation and answers (upload_test: work after the last chunk is
 //                         not timed; a client gone before the reply leaves nothing behind)
+//   upload.chunk_stored   an upload stored as it arrives (binary PLY, with a store) has written
+//                         one more chunk of its input (upload_test: a failure, or the client
+//                         gone, in the middle of the chunks leaves no hierarchy and no chunk)
+//   upload.before_commit  every chunk of such an upload is written, its hierarchy not yet made
+//                         (upload_test: a cancel at that moment leaves nothing)
 namespace mps::server::fault {
 namespace {
 

@@ -11,6 +11,7 @@
 #include "fault_points.h"
 #include "logic.h"
 #include "mps/error.h"
+#include "mps/wire/convert.h"
 #include "registry_internal.h"
 #include "tenant_quota.h"
 
@@ -167,6 +168,65 @@ std::string Registry::add(std::string name, PointSet input, std::string_view ten
   }
   entries_.emplace(id, std::move(entry));
   return id;
+}
+
+PendingUpload Registry::begin_upload(std::string name, std::string_view tenant) {
+  if (store_ == nullptr) throw std::logic_error("begin_upload needs a store");
+  check_name(name, limits_.max_name_bytes);
+  PendingUpload out;
+  out.name = std::move(name);
+  out.tenant = std::string(tenant);
+  if (shared_) {
+    const std::vector<StoredEntry> stored = store_->list();
+    check_hierarchy_count(
+        limits_,
+        std::size_t(std::count_if(stored.begin(), stored.end(),
+                                  [&](const StoredEntry& e) { return e.tenant == tenant; })),
+        tenant);
+  } else {
+    MutexLock lock(mutex_);
+    check_hierarchy_count(limits_, tenant_entries_locked(tenant), tenant);
+  }
+  out.order = store_->next_order();
+  out.id = "h";  // appended: see add()
+  out.id += std::to_string(out.order);
+  out.writer = store_->begin_input(out.id);
+  return out;
+}
+
+std::string Registry::commit_upload(PendingUpload pending, const InputSummary& input) {
+  Entry entry;
+  entry.view.id = pending.id;
+  entry.view.name = pending.name;
+  entry.view.order = pending.order;
+  entry.order = pending.order;
+  entry.tenant = pending.tenant;
+  entry.loaded = false;  // read from the store on first use
+  auto summary = std::make_shared<v1::HierarchyInfo>();
+  summary->set_input_points(input.points);
+  summary->set_input_has_normals(input.has_normals);
+  wire::to_proto(input.box.min, summary->mutable_bounding_box()->mutable_min());
+  wire::to_proto(input.box.max, summary->mutable_bounding_box()->mutable_max());
+  StoredEntry stored{pending.id, pending.name, pending.order, 0, pending.tenant};
+  stored.summary = summary->SerializeAsString();
+  entry.view.summary = std::move(summary);
+  MutexLock lock(mutex_);
+  // Uploads of one tenant that began together each passed the count: the first to end wins.
+  if (!shared_) check_hierarchy_count(limits_, tenant_entries_locked(pending.tenant), pending.tenant);
+  try {
+    entry.view.stored_bytes = pending.writer->commit(
+        stored, ByteQuota{pending.tenant, limits_.max_tenant_bytes});
+  } catch (const QuotaExceeded& e) {
+    throw over_quota(limits_, pending.tenant, e.stored(), e.after(), "an upload");
+  }
+  const std::string id = pending.id;
+  entries_.emplace(id, std::move(entry));
+  return id;
+}
+
+std::size_t Registry::tenant_entries_locked(std::string_view tenant) const {
+  return std::size_t(std::count_if(entries_.begin(), entries_.end(),
+                                   [&](const auto& e) { return e.second.tenant == tenant; }));
 }
 
 Registry::Entry& Registry::find(const std::string& id) const {

@@ -74,6 +74,24 @@ struct EntryView {
   std::string damage;
 };
 
+/// An upload being written to the store as it arrives (Registry::begin_upload): its id is handed
+/// out, its chunks go through `writer`, and nothing is listed or counted until
+/// Registry::commit_upload. Dropped before then, it leaves nothing stored (the id is spent).
+struct PendingUpload {
+  std::string id;
+  std::uint64_t order = 0;
+  std::string name;
+  std::string tenant;
+  std::unique_ptr<InputWriter> writer;
+};
+
+/// What List and Info show of an input that was never whole in memory.
+struct InputSummary {
+  std::uint64_t points = 0;
+  bool has_normals = false;
+  BoundingBox box;
+};
+
 /// Every hierarchy has an owner tenant, given at add() and kept by the store. The calls that take
 /// an id do not check it: the service calls check_owner() first (ids are never reused and an
 /// owner never changes, so the check holds for the rest of the call).
@@ -108,6 +126,15 @@ class Registry {
   /// the input's hold on the budget made already by the caller (resized to its bytes unchecked).
   std::string add(std::string name, PointSet input, std::string_view tenant = kDefaultTenant,
                   MemoryBudget::Reservation reserved = {}) MPS_EXCLUDES(mutex_);
+
+  /// With a store: the first step of an upload stored as it arrives. The refusals add() gives
+  /// before it writes (the name, the tenant's max_hierarchies), then an id and a writer.
+  PendingUpload begin_upload(std::string name, std::string_view tenant) MPS_EXCLUDES(mutex_);
+  /// Its last: the hierarchy made of the chunks written, in one transaction (the tenant's limits
+  /// checked again, and its byte quota), and listed from `input`; its id. The input is read from
+  /// the store on first use.
+  std::string commit_upload(PendingUpload pending, const InputSummary& input)
+      MPS_EXCLUDES(mutex_);
 
   /// NOT_FOUND unless hierarchy `id` exists and belongs to `tenant`: the same answer (code,
   /// message, ErrorInfo) for another tenant's id as for one never issued, so ids do not leak.
@@ -225,6 +252,8 @@ class Registry {
   std::uint64_t tenant_bytes_locked(std::string_view tenant) const MPS_REQUIRES(mutex_);
   /// The entry of `id`, read from the store if it is not in memory; NOT_FOUND for an unknown id.
   Entry& find(const std::string& id) const MPS_REQUIRES(mutex_);
+  /// Hierarchies of `tenant` held here.
+  std::size_t tenant_entries_locked(std::string_view tenant) const MPS_REQUIRES(mutex_);
   /// Reads `entry` from the store if it is not in memory, and marks it used.
   void load(Entry& entry) const MPS_REQUIRES(mutex_);
   /// Drops what `entry` holds in memory (it is read from the store on its next use).

@@ -29,6 +29,7 @@ void validate(const Limits& limits) {
   if (limits.upload_idle_timeout.count() <= 0 || limits.upload_timeout.count() <= 0) {
     fail("upload timeouts must be positive");
   }
+  if (limits.upload_chunk_points < 1) fail("the upload chunk must hold at least 1 point");
   if (limits.max_tenant_uploads < 1) fail("the upload limit per tenant must be at least 1");
   if (limits.keep_versions < 1 || limits.keep_versions > 1000) {
     fail("the versions kept must be in 1..1000");

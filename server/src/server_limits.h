@@ -37,6 +37,10 @@ struct Limits {
   std::chrono::milliseconds upload_idle_timeout{10'000};
   std::chrono::milliseconds upload_timeout{600'000};
   std::size_t upload_min_rate = std::size_t(16) << 10;  ///< bytes a second; 0: none
+  /// Points in each chunk an upload stored as it arrives writes (a binary PLY payload with a
+  /// store): what it holds of the model at a time. Store::put_input's kInputChunkPoints; smaller
+  /// in tests, to make several chunks of a small model.
+  std::size_t upload_chunk_points = 65536;
   /// Most uploads of one tenant in flight at once (each holds a thread while it arrives).
   int max_tenant_uploads = 4;
   /// Versions of each hierarchy held for reading and revert: the newest keep_versions (in the

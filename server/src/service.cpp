@@ -100,6 +100,27 @@ std::string add_upload(Registry& registry, ReceivedUpload upload, const std::str
   return id;
 }
 
+// Ends an upload stored as it arrived: its last chunk, its checks, then, unless the client has
+// gone meanwhile, the commit that makes its hierarchy: the id. Until the commit nothing of it is
+// listed, counted or kept (dropped, its writer removes its chunks).
+std::string commit_stored_upload(grpc::ServerContext* context, Registry& registry,
+                                 ReceivedUpload upload, v1::UploadResponse* response) {
+  StoredUpload& stored = *upload.stored;
+  stored.finish();
+  response->set_points(stored.summary().points);
+  response->set_has_normals(stored.summary().has_normals);
+  response->set_bytes_received(upload.received);
+  const auto cancelled = [&] { return context->IsCancelled(); };
+  // A test's moment: every chunk stored, the hierarchy not yet made.
+  fault::hit("upload.before_commit", cancelled);
+  if (cancelled()) {
+    throw ServiceError(grpc::StatusCode::CANCELLED,
+                       "the upload was cancelled before it was committed; nothing was kept");
+  }
+  const InputSummary summary = stored.summary();
+  return registry.commit_upload(stored.take_pending(), summary);
+}
+
 }  // namespace
 
 grpc::Status MpsService::Upload(grpc::ServerContext* context,
@@ -117,7 +138,9 @@ grpc::Status MpsService::Upload(grpc::ServerContext* context,
     if (context->IsCancelled()) {
       return grpc::Status(grpc::StatusCode::CANCELLED, "the upload was cancelled");
     }
-    const std::string id = add_upload(registry_, std::move(upload), caller.tenant, response);
+    const std::string id =
+        upload.stored ? commit_stored_upload(context, registry_, std::move(upload), response)
+                      : add_upload(registry_, std::move(upload), caller.tenant, response);
     fault::hit("upload.stored", [&] { return context->IsCancelled(); });
     if (context->IsCancelled()) {
       // The client is gone or its deadline passed: it will not learn the id, so nothing stays.

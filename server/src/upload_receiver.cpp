@@ -6,6 +6,7 @@
 #include <iostream>
 #include <memory>
 #include <new>
+#include <optional>
 
 #include "logic.h"
 
@@ -125,6 +126,35 @@ grpc::Status append_chunk(std::string_view chunk, const Limits& limits, Received
   return grpc::Status::OK;
 }
 
+// The most bytes of a PLY payload's start read for its header before it is left to core's
+// reader whole (a header of comments that long is odd, not wrong).
+constexpr std::size_t kMostHeaderBytes = std::size_t(64) << 10;
+
+// Once a PLY payload's header is in, with a store: whether the rest is stored as it arrives
+// (a binary payload the stream reads), and if so starts it with the body bytes already here.
+// `decided` once that is known either way.
+void maybe_stream(grpc::ServerContext* context, Registry& registry, const std::string& tenant,
+                  ReceivedUpload* out, bool* decided) {
+  bool complete = false;
+  std::optional<PlyLayout> layout = read_ply_layout(out->payload.view(), &complete);
+  if (!complete) {
+    *decided = out->payload.size() > kMostHeaderBytes;
+    return;
+  }
+  *decided = true;
+  if (!layout) return;
+  const Limits& limits = registry.limits();
+  const std::size_t streaming = StoredUpload::held_bytes(limits);
+  if (streaming > out->held.bytes()) out->held.grow(streaming - out->held.bytes(), out->what);
+  const std::size_t body = layout->body_offset;
+  out->stored = std::make_unique<StoredUpload>(
+      registry.begin_upload(out->header.name(), tenant), std::move(*layout), limits,
+      [context] { return context->IsCancelled(); });
+  out->stored->feed(out->payload.view().substr(body));
+  out->payload = UploadBuffer();
+  out->held.resize(streaming);
+}
+
 }  // namespace
 
 grpc::Status receive_upload(grpc::ServerContext* context,
@@ -147,14 +177,29 @@ grpc::Status receive_upload(grpc::ServerContext* context,
   if (grpc::Status refused = check_header(out->header, limits); !refused.ok()) return refused;
   out->what = "an upload of " + std::to_string(out->header.total_bytes()) + " bytes";
   out->held = registry.budget().reserve(0, out->what);
+  // Stored as it arrives: a binary PLY payload, with a store to write it to.
+  bool decided = !registry.has_store() || out->header.format() != v1::PAYLOAD_FORMAT_PLY;
   while (reader->Read(&message)) {
     watch->touch(message.ByteSizeLong());
     if (!message.has_chunk()) {
       return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "a second upload header");
     }
+    out->received += message.chunk().size();
+    if (out->received > limits.max_upload_bytes) {
+      return error_status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                          "the upload exceeds the server's limit of " +
+                              std::to_string(limits.max_upload_bytes) + " bytes",
+                          limit_info("max-upload-mb", limits.max_upload_bytes >> 20));
+    }
+    if (out->stored) {
+      out->stored->feed(message.chunk());
+      watch->touch(0);  // the store's time is not the client's
+      continue;
+    }
     if (grpc::Status refused = append_chunk(message.chunk(), limits, out); !refused.ok()) {
       return refused;
     }
+    if (!decided) maybe_stream(context, registry, tenant, out, &decided);
   }
   if (*watch->expired_reason() != '\0') return timed_out(*watch, limits, tenant);
   // The last chunk is in: from here on the work is the server's, and no upload timeout applies
