@@ -17,7 +17,7 @@ mps_service_test(service_logic_test mps_server_lib mps_wire)
 # Issue 16: followers that accept deltas, under concurrent edits (an in-process server).
 mps_service_test(delta_stream_test mps_server_lib mps_wire)
 # Issue 23: the upload rule, the bounds on slow uploads, what an upload holds of the budget.
-mps_service_test(upload_test mps_server_lib mps_wire)
+mps_service_test(upload_test mps_server_lib mps_wire PostgreSQL::PostgreSQL)
 
 find_program(MPS_DRACO_ENCODER draco_encoder)
 find_program(MPS_DRACO_DECODER draco_decoder)
@@ -75,7 +75,8 @@ add_dependencies(service_tests byte_budget_test)
 # labelled cluster; it reports skipped without postgresql or nginx, unless MPS_REQUIRE_CLUSTER=1.
 find_program(MPS_CLUSTER_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
 add_executable(cluster_test cluster_test.cpp)
-target_link_libraries(cluster_test PRIVATE mps_server_lib mps_wire mps_test_support GTest::gtest)
+target_link_libraries(cluster_test PRIVATE mps_server_lib mps_wire mps_test_support GTest::gtest
+                                           PostgreSQL::PostgreSQL)
 add_dependencies(cluster_test mps mps-server)
 target_compile_definitions(cluster_test PRIVATE
   MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"

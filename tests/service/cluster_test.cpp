@@ -27,6 +27,7 @@
 #include "registry.h"
 #include "shapes.h"
 #include "store.h"
+#include "upload_store_suite.h"
 #include "versions_suite.h"
 
 namespace mps::server {
@@ -172,6 +173,7 @@ class ClusterEnvironment : public ::testing::Environment {
         postgres_store_url = []() -> std::string {
           throw std::runtime_error("MPS_REQUIRE_CLUSTER=1, but: " + g_cluster->missing());
         };
+        stored_upload_postgres_url = postgres_store_url;
       }
       return;
     }
@@ -179,6 +181,7 @@ class ClusterEnvironment : public ::testing::Environment {
               << std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count()
               << " s: front " << g_cluster->front() << ", store " << g_cluster->store() << "\n";
     postgres_store_url = [] { return g_cluster->store(); };
+    stored_upload_postgres_url = [] { return g_cluster->store(); };
   }
   void TearDown() override {
     delete g_cluster;
@@ -605,6 +608,8 @@ TEST_F(ClusterTest, ARestartOfTheWholeClusterKeepsTheData) {
 }  // namespace
 
 // The version history on PostgreSQL: the suite SQLite passes (versions_test.cpp).
+INSTANTIATE_TEST_SUITE_P(Backends, StoredUploads, ::testing::Values("postgresql"),
+                         [](const auto& info) { return info.param; });
 INSTANTIATE_TEST_SUITE_P(Backends, Versions, ::testing::Values("postgresql"),
                          [](const auto& info) { return info.param; });
 

@@ -7,7 +7,10 @@
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <atomic>
+#include <cstring>
+#include <optional>
 #include <chrono>
 #include <future>
 #include <memory>
@@ -17,135 +20,22 @@
 
 #include "fault_points.h"
 #include "logic.h"
+#include "mps/error.h"
+#include "mps/io.h"
+#include "ply_stream.h"
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/codec.h"
 #include "registry.h"
 #include "service.h"
+#include "store.h"
 #include "shapes.h"
+#include "upload_server.h"
+#include "upload_store_suite.h"
 
 namespace mps::server {
 namespace {
 
 using namespace std::chrono_literals;
-
-const std::string kAlice = "alice-editor-token-0001";
-const std::string kBob = "bob-editor-token-000001";
-
-// A server of `limits` on loopback, with two tenants' editor tokens.
-class Uploads {
- public:
-  explicit Uploads(const Limits& limits) : registry_(limits) {
-    const std::string tokens = kAlice + " alice editor\n" + kBob + " bob editor\n";
-    service_ = std::make_unique<MpsService>(
-        registry_, Access(std::make_shared<const TokenTable>(TokenTable::parse(tokens))));
-    grpc::ServerBuilder builder;
-    int port = 0;
-    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
-    builder.RegisterService(service_.get());
-    server_ = builder.BuildAndStart();
-    EXPECT_NE(port, 0);
-    grpc::ChannelArguments args;
-    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
-    stub_ = v1::Mps::NewStub(grpc::CreateCustomChannel(
-        "127.0.0.1:" + std::to_string(port), grpc::InsecureChannelCredentials(), args));
-  }
-  ~Uploads() { server_->Shutdown(std::chrono::system_clock::now() + 2s); }
-
-  Registry& registry() { return registry_; }
-  MpsService& service() { return *service_; }
-  v1::Mps::Stub& stub() { return *stub_; }
-
-  static void prepare(grpc::ClientContext& context, const std::string& token,
-                      std::chrono::seconds deadline = 60s) {
-    context.set_deadline(std::chrono::system_clock::now() + deadline);
-    context.AddMetadata("authorization", "Bearer " + token);
-  }
-
-  /// A whole upload of `points` (float64 Draco, chunks of 1 MiB).
-  grpc::Status upload(const PointSet& points, const std::string& token = kAlice,
-                      std::string* id = nullptr, grpc::ClientContext* given = nullptr) {
-    const std::string payload =
-        wire::encode_points(points, {.precision = wire::Precision::kFloat64});
-    grpc::ClientContext own;
-    grpc::ClientContext& context = given != nullptr ? *given : own;
-    if (given == nullptr) prepare(context, token);
-    v1::UploadResponse response;
-    auto writer = stub_->Upload(&context, &response);
-    v1::UploadRequest message;
-    message.mutable_header()->set_name("up");
-    message.mutable_header()->set_total_bytes(payload.size());
-    bool ok = writer->Write(message);
-    for (const std::string_view chunk : wire::split_chunks(payload, std::size_t(1) << 20)) {
-      if (!ok) break;
-      message.set_chunk(chunk.data(), chunk.size());
-      ok = writer->Write(message);
-    }
-    writer->WritesDone();
-    const grpc::Status status = writer->Finish();
-    if (id != nullptr) *id = response.id();
-    return status;
-  }
-
-  /// Hierarchies `token`'s tenant holds, as List answers.
-  int listed(const std::string& token = kAlice) {
-    grpc::ClientContext context;
-    prepare(context, token);
-    v1::ListRequest request;
-    v1::ListResponse response;
-    EXPECT_TRUE(stub_->List(&context, request, &response).ok());
-    return response.hierarchies_size();
-  }
-
-  /// Waits (up to 30 s) until `tenant` has `count` uploads in flight on the server.
-  bool wait_for_uploads(const std::string& tenant, int count) {
-    const auto end = std::chrono::steady_clock::now() + 30s;
-    while (service_->uploads_in_flight(tenant) != count) {
-      if (std::chrono::steady_clock::now() > end) return false;
-      std::this_thread::sleep_for(5ms);
-    }
-    return true;
-  }
-
- private:
-  Registry registry_;
-  std::unique_ptr<MpsService> service_;
-  std::unique_ptr<grpc::Server> server_;
-  std::unique_ptr<v1::Mps::Stub> stub_;
-};
-
-// An upload held open by the test: its header sent, then chunks when the test says.
-struct OpenUpload {
-  grpc::ClientContext context;
-  v1::UploadResponse response;
-  std::unique_ptr<grpc::ClientWriter<v1::UploadRequest>> writer;
-
-  OpenUpload(v1::Mps::Stub& stub, const std::string& token, std::uint64_t claimed) {
-    Uploads::prepare(context, token);
-    writer = stub.Upload(&context, &response);
-    v1::UploadRequest header;
-    header.mutable_header()->set_name("open");
-    header.mutable_header()->set_total_bytes(claimed);
-    writer->Write(header);
-  }
-  bool send(std::string_view bytes) {
-    v1::UploadRequest chunk;
-    chunk.set_chunk(bytes.data(), bytes.size());
-    return writer->Write(chunk);
-  }
-  grpc::Status finish() {
-    writer->WritesDone();
-    return writer->Finish();
-  }
-};
-
-v1::ErrorInfo info_of(const grpc::Status& s) {
-  v1::RpcStatus status;
-  v1::ErrorInfo info;
-  if (status.ParseFromString(s.error_details()) && status.details_size() == 1) {
-    status.details(0).UnpackTo(&info);
-  }
-  return info;
-}
 
 Limits quick_limits() {
   Limits limits;
@@ -363,6 +253,102 @@ TEST(UploadBudget, AnUploadWhosePeakWouldNotFitIsRefused) {
     const std::size_t input = status.ok() ? points.size() * 2 * sizeof(Vec3) : 0;
     EXPECT_EQ(server.registry().budget().used(), input);
   }
+}
+
+// --- uploads stored as they arrive ----------------------------------------------------------------
+
+INSTANTIATE_TEST_SUITE_P(Sqlite, StoredUploads, ::testing::Values("sqlite"),
+                         [](const auto& info) { return info.param; });
+
+// A binary PLY with a list element before its vertices and faces after them, big endian.
+std::string ply_with_other_elements(const PointSet& points) {
+  std::string out =
+      "ply\nformat binary_big_endian 1.0\ncomment made by upload_test\nelement meta 2\n"
+      "property list uchar int idx\nelement vertex " + std::to_string(points.size()) +
+      "\nproperty double x\nproperty double y\nproperty double z\nproperty uchar red\n"
+      "property double nx\nproperty double ny\nproperty double nz\nelement face 1\n"
+      "property list uchar int vertex_indices\nend_header\n";
+  const auto put = [&](auto v) {
+    char raw[sizeof v];
+    std::memcpy(raw, &v, sizeof v);
+    std::reverse(raw, raw + sizeof v);  // big endian (the test machine is little endian)
+    out.append(raw, sizeof v);
+  };
+  for (std::uint8_t n : {std::uint8_t(3), std::uint8_t(0)}) {
+    put(n);
+    for (int i = 0; i < n; ++i) put(std::int32_t(i));
+  }
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    for (int c = 0; c < 3; ++c) put(double(points.positions[i][c]));
+    put(std::uint8_t(7));
+    for (int c = 0; c < 3; ++c) put(double(points.normals[i][c]));
+  }
+  put(std::uint8_t(3));
+  for (std::int32_t v : {0, 1, 2}) put(v);
+  return out;
+}
+
+// The stream reads what core's reader reads, bit for bit, however the payload is cut into
+// messages (one byte at a time included), in batches of the size asked for.
+TEST(PlyStream, ReadsWhatCoresReaderReadsWhereverTheMessagesEnd) {
+  const PointSet points = test::sphere(300);
+  const std::string ply = ply_with_other_elements(points);
+  const PointSet expected = read_point_set(std::string_view(ply), FileFormat::kPly);
+  ASSERT_EQ(expected.size(), 300u);
+  for (const std::size_t cut : {std::size_t(1), std::size_t(5), std::size_t(61), ply.size()}) {
+    bool complete = false;
+    std::optional<PlyLayout> layout = read_ply_layout(ply, &complete);
+    ASSERT_TRUE(complete);
+    ASSERT_TRUE(layout);
+    const std::size_t body = layout->body_offset;
+    PointSet read;
+    std::vector<std::size_t> batches;
+    PlyStream stream(std::move(*layout), 64, [&](PointSet& batch) {
+      batches.push_back(batch.size());
+      read.positions.insert(read.positions.end(), batch.positions.begin(), batch.positions.end());
+      read.normals.insert(read.normals.end(), batch.normals.begin(), batch.normals.end());
+    });
+    for (std::size_t at = body; at < ply.size(); at += cut) {
+      stream.feed(std::string_view(ply).substr(at, cut));
+    }
+    stream.finish();
+    EXPECT_EQ(batches, (std::vector<std::size_t>{64, 64, 64, 64, 44})) << cut;
+    EXPECT_TRUE(read.positions == expected.positions) << cut;
+    // Core's reader normalizes normals; the upload's checks do too (not the stream).
+    ASSERT_EQ(read.normals.size(), expected.normals.size());
+  }
+}
+
+// A truncated body is refused at the end, as core's reader refuses it; an ascii PLY and a header
+// the stream does not take are left to core's reader.
+TEST(PlyStream, ATruncatedBodyIsRefusedAndOtherHeadersAreLeftToCoresReader) {
+  const std::string ply = ply_with_other_elements(test::sphere(100));
+  bool complete = false;
+  std::optional<PlyLayout> layout = read_ply_layout(ply, &complete);
+  ASSERT_TRUE(layout);
+  const std::size_t body = layout->body_offset;
+  PlyStream stream(std::move(*layout), 64, [](PointSet&) {});
+  stream.feed(std::string_view(ply).substr(body, ply.size() - body - 3));
+  EXPECT_THROW(stream.finish(), InvalidInput);
+
+  EXPECT_FALSE(read_ply_layout("ply\nformat binary_little_endian 1.0\nelem", &complete));
+  EXPECT_FALSE(complete);
+  const std::string ascii = encode_ply(test::sphere(20), {.binary = false});
+  EXPECT_FALSE(read_ply_layout(ascii, &complete));
+  EXPECT_TRUE(complete);
+  EXPECT_FALSE(read_ply_layout("ply\nformat binary_little_endian 1.0\nelement vertex 3\n"
+                               "property float x\nproperty float y\nend_header\n",
+                               &complete));
+  EXPECT_TRUE(complete);
+}
+
+// Without a store, and for Draco, the payload is read whole as before.
+TEST(StoredUploadsNotTaken, APlyUploadWithoutAStoreIsAddedAsBefore) {
+  Uploads server(quick_limits());
+  const std::string ply = encode_ply(test::sphere(2000), {.binary = true});
+  std::string id;
+  ASSERT_TRUE(server.send(ply, v1::PAYLOAD_FORMAT_PLY, kAlice, &id).ok());
+  EXPECT_EQ(server.registry().view(id).input->size(), 2000u);
 }
 
 }  // namespace
