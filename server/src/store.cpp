@@ -153,6 +153,19 @@ class SqliteStore final : public Store {
     exec("PRAGMA journal_mode=WAL");
     exec("PRAGMA synchronous=FULL");
     migrate(path);
+    remove_orphan_chunks();
+  }
+  // Chunks with no hierarchy row are an upload a crash cut short (one server opens a file,
+  // --data-dir's lock): they go. On malformed pages they cannot, and stay, unlisted and
+  // uncounted (the store serves the rest).
+  void remove_orphan_chunks() {
+    try {
+      Transaction t(*this);
+      exec("DELETE FROM input_chunks WHERE id NOT IN (SELECT id FROM hierarchies)");
+      t.commit();
+    } catch (const StoreCorrupt& e) {
+      std::cerr << "mps-server: " << e.what() << "; the chunks of uploads cut short stay\n";
+    }
   }
   ~SqliteStore() override { sqlite3_close(db_); }
 
@@ -510,7 +523,6 @@ class SqliteStore final : public Store {
     // its open they are the latter, and go.
     exec("CREATE TABLE IF NOT EXISTS input_chunks(id TEXT NOT NULL, seq INTEGER NOT NULL, "
          "data BLOB NOT NULL, PRIMARY KEY(id, seq))");
-    exec("DELETE FROM input_chunks WHERE id NOT IN (SELECT id FROM hierarchies)");
     bool has_tenant = false;
     {
       Statement columns(db_, "SELECT 1 FROM pragma_table_info('hierarchies') "

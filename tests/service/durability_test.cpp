@@ -167,7 +167,7 @@ TEST(CorruptStore, AnOverwrittenPayloadIsDataLossForThatHierarchyAlone) {
     bool shorten = false;
   };
   const std::vector<Case> cases = {
-      {"hierarchies", "input", "id = 'h1'"},
+      {"input_chunks", "data", "id = 'h1' AND seq = 0"},
       {"versions", "structure", "id = 'h1' AND structure IS NOT NULL"},
       {"versions", "state", "id = 'h1' ORDER BY version DESC LIMIT 1"},
       {"versions", "state", "id = 'h1' ORDER BY version DESC LIMIT 1", true},
@@ -283,7 +283,7 @@ TEST(CorruptStore, ABadRecordIsListedWithItsDamageAndTheOthersAsBefore) {
     SCOPED_TRACE("a summary and the input overwritten");
     fresh_copy();
     corrupt_blob(db, "summaries", "summary", "id = 'h1'");
-    corrupt_blob(db, "hierarchies", "input", "id = 'h1'");
+    corrupt_blob(db, "input_chunks", "data", "id = 'h1' AND seq = 0");
     test::Server server(dir, {"--store", "sqlite:" + db.string()}, "both");
     Calls calls(server.address());
     const v1::ListResponse response = list(calls);
@@ -335,7 +335,7 @@ TEST(CorruptStore, TheRegistryAnswersDataLossWithTheHierarchyInItsErrorInfo) {
     registry.add("b", test::sphere(400));
   }
   checkpoint(db);
-  corrupt_blob(db, "hierarchies", "input", "id = 'h2'");
+  corrupt_blob(db, "input_chunks", "data", "id = 'h2' AND seq = 0");
   const auto store = open_store("sqlite:" + db.string());
   Registry registry(Limits{}, store.get());
   EXPECT_EQ(registry.view("h1").input->size(), 300u);
@@ -509,7 +509,9 @@ TEST(CorruptStore, AHierarchyOnMalformedPagesIsListedDamagedAndCanBeDeleted) {
     sqlite3* handle = nullptr;
     ASSERT_EQ(sqlite3_open(db.c_str(), &handle), SQLITE_OK);
     sqlite3_stmt* stmt = nullptr;
-    ASSERT_EQ(sqlite3_prepare_v2(handle, "SELECT input FROM hierarchies WHERE id = 'h1'", -1,
+    // (The input's first chunk: inputs are stored in chunks since issue 29.)
+    ASSERT_EQ(sqlite3_prepare_v2(handle,
+                                 "SELECT data FROM input_chunks WHERE id = 'h1' AND seq = 0", -1,
                                  &stmt, nullptr),
               SQLITE_OK);
     ASSERT_EQ(sqlite3_step(stmt), SQLITE_ROW);

@@ -7,7 +7,11 @@
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 
+#include <sqlite3.h>
+#include <unistd.h>
+
 #include <algorithm>
+#include <filesystem>
 #include <atomic>
 #include <cstring>
 #include <optional>
@@ -340,6 +344,31 @@ TEST(PlyStream, ATruncatedBodyIsRefusedAndOtherHeadersAreLeftToCoresReader) {
                                "property float x\nproperty float y\nend_header\n",
                                &complete));
   EXPECT_TRUE(complete);
+}
+
+// Chunks a crashed SQLite server left (an upload under way: no hierarchy row) are removed when the
+// store is opened again; a committed hierarchy's stay.
+TEST(StoredUploadsAfterACrash, OrphanChunksGoWhenTheSqliteStoreOpens) {
+  const std::filesystem::path dir = std::filesystem::temp_directory_path() /
+                                    ("mps-orphan-chunks-" + std::to_string(getpid()));
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  const std::string path = (dir / "mps.db").string();
+  {
+    const std::unique_ptr<Store> store = open_store("sqlite:" + path);
+    store->put_input({"h1", "kept", 1, 0, "alice"}, test::sphere(100), {});
+  }
+  sqlite3* db = nullptr;
+  ASSERT_EQ(sqlite3_open(path.c_str(), &db), SQLITE_OK);
+  ASSERT_EQ(sqlite3_exec(db, "INSERT INTO input_chunks(id, seq, data) VALUES('h2', 0, x'00'), "
+                             "('h2', 1, x'00')",
+                         nullptr, nullptr, nullptr),
+            SQLITE_OK);
+  sqlite3_close(db);
+  const std::unique_ptr<Store> store = open_store("sqlite:" + path);
+  EXPECT_EQ(store->input_chunk_rows(), 1u);  // h1's one chunk
+  EXPECT_EQ(store->load_input("h1").size(), 100u);
+  std::filesystem::remove_all(dir);
 }
 
 // Without a store, and for Draco, the payload is read whole as before.
