@@ -12,7 +12,6 @@ bench/SERVICE_RESULTS.md, not a timed test.
       --points 5000000 --budget-mb 64 [--draco] [--keep-model PATH]
 """
 import argparse
-import array
 import math
 import os
 import subprocess
@@ -21,24 +20,13 @@ import tempfile
 import time
 
 
-def write_sphere_ply(path, n):
-    golden = math.pi * (3 - math.sqrt(5))
-    header = ("ply\nformat binary_little_endian 1.0\nelement vertex %d\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property float nx\nproperty float ny\nproperty float nz\nend_header\n" % n)
+def write_sphere_ply(path, n, scratch):
+    """bench/sphere_ply.c, compiled here (little-endian machines)."""
+    source = os.path.join(os.path.dirname(os.path.abspath(__file__)), "sphere_ply.c")
+    binary = os.path.join(scratch, "sphere_ply")
+    subprocess.run(["cc", "-O2", "-o", binary, source, "-lm"], check=True)
     with open(path, "wb") as f:
-        f.write(header.encode())
-        step = 1 << 18
-        for first in range(0, n, step):
-            values = array.array("f")
-            for i in range(first, min(n, first + step)):
-                z = 1 - 2 * (i + 0.5) / n
-                r = math.sqrt(max(0.0, 1 - z * z))
-                x, y = r * math.cos(golden * i), r * math.sin(golden * i)
-                values.extend((x, y, z, x, y, z))
-            if sys.byteorder != "little":
-                values.byteswap()
-            values.tofile(f)
+        subprocess.run([binary, str(n)], stdout=f, check=True)
 
 
 def peak_rss_kib(pid):
@@ -61,7 +49,7 @@ def main():
     with tempfile.TemporaryDirectory(prefix="mps-upload-rss-") as tmp:
         model = a.keep_model or os.path.join(tmp, "model.ply")
         if not os.path.exists(model):
-            write_sphere_ply(model, a.points)
+            write_sphere_ply(model, a.points, tmp)
         server = subprocess.Popen(
             [a.server, "--listen", "127.0.0.1:0", "--store", "sqlite:" + os.path.join(tmp, "mps.db"),
              "--memory-budget-mb", str(a.budget_mb),
