@@ -144,6 +144,7 @@ std::optional<PlyLayout> read_ply_layout(std::string_view bytes, bool* complete)
   PlyLayout layout;
   layout.body_offset = eol + 1;
   bool have_format = false;
+  bool ended = false;
   std::size_t pos = 0;
   for (int line_number = 1; pos < layout.body_offset; ++line_number) {
     const std::size_t next = bytes.find('\n', pos);
@@ -159,11 +160,12 @@ std::optional<PlyLayout> read_ply_layout(std::string_view bytes, bool* complete)
     if (w[0] == "end_header") {
       // end_header found first inside a comment or a name: the line must be end_header itself.
       if (pos != layout.body_offset) return std::nullopt;
+      ended = true;
       break;
     }
     if (!take_line(w, layout, have_format)) return std::nullopt;
   }
-  if (!have_format || !find_vertices(layout)) return std::nullopt;
+  if (!ended || !have_format || !find_vertices(layout)) return std::nullopt;
   return layout;
 }
 

@@ -72,7 +72,7 @@ void add_channel_arguments(grpc::ServerBuilder& builder, const Limits& limits) {
   // What a client may have sent of a call that the handler has not read yet: with BDP probing,
   // gRPC grows each stream's receive window toward the link's bandwidth-delay product, tens of
   // MiB on loopback, held outside the memory budget while an upload's handler writes its chunks
-  // to the store (a 5M-point PLY upload at a 64 MiB budget peaked at 90-129 MiB). A fixed window
+  // to the store (a 5M-point PLY upload at a 64 MiB budget peaked at 87-129 MiB). A fixed window
   // of one message keeps it to that (issue 29); at 4 MiB a link of 10 ms still carries 400 MB/s.
   builder.AddChannelArgument(GRPC_ARG_HTTP2_BDP_PROBE, 0);
   builder.AddChannelArgument(GRPC_ARG_HTTP2_STREAM_LOOKAHEAD_BYTES,

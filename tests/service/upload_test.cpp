@@ -344,6 +344,11 @@ TEST(PlyStream, ATruncatedBodyIsRefusedAndOtherHeadersAreLeftToCoresReader) {
                                "property float x\nproperty float y\nend_header\n",
                                &complete));
   EXPECT_TRUE(complete);
+  // "end_header" inside a comment is not the header's end: core's reader reads that one.
+  EXPECT_FALSE(read_ply_layout("ply\nformat binary_little_endian 1.0\ncomment no end_header\n"
+                               "element vertex 3\nproperty float x\nproperty float y\n"
+                               "property float z\nend_header\n",
+                               &complete));
 }
 
 // Chunks a crashed SQLite server left (an upload under way: no hierarchy row) are removed when the
