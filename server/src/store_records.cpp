@@ -2,6 +2,7 @@
 
 #include "store_records.h"
 
+#include <algorithm>
 #include <cstring>
 #include <iostream>
 #include <string_view>
@@ -236,6 +237,27 @@ PointSet decode_input(const std::string& bytes) {
   Reader in(bytes, kAttributedInputMagic);
   PointSet out = wire::decode_points(in.section());
   out.attributes = read_attributes(in, out.size());
+  return out;
+}
+
+PointSet input_slice(const PointSet& points, std::size_t first, std::size_t count) {
+  PointSet out;
+  const std::size_t end = std::min(points.size(), first + count);
+  if (first >= end) return out;
+  out.positions.assign(points.positions.begin() + std::ptrdiff_t(first),
+                       points.positions.begin() + std::ptrdiff_t(end));
+  if (points.has_normals()) {
+    out.normals.assign(points.normals.begin() + std::ptrdiff_t(first),
+                       points.normals.begin() + std::ptrdiff_t(end));
+  }
+  // Attributes too (issue 26): a chunk is a point set of its own.
+  out.attributes = attribute_layout(points.attributes);
+  for (std::size_t k = 0; k < points.attributes.size(); ++k) {
+    const auto m = std::ptrdiff_t(points.attributes[k].components);
+    const auto& values = points.attributes[k].values;
+    out.attributes[k].values.assign(values.begin() + std::ptrdiff_t(first) * m,
+                                    values.begin() + std::ptrdiff_t(end) * m);
+  }
   return out;
 }
 
