@@ -3,6 +3,7 @@
 
 #include <gtest/gtest.h>
 
+#include <cstdio>
 #include <memory>
 #include <string>
 
@@ -13,6 +14,7 @@
 #include "mps/wire/codec.h"
 #include "registry.h"
 #include "shapes.h"
+#include "store.h"
 #include "store_records.h"
 
 namespace mps::server {
@@ -68,6 +70,30 @@ TEST(AttributeStore, InputRecordsKeepAttributesAndOldOnesStayBare) {
   const std::string record = encode_input(bare);
   EXPECT_EQ(record, wire::encode_points(bare, {.precision = wire::Precision::kFloat64}));
   EXPECT_TRUE(decode_input(record).attributes.empty());
+}
+
+// An input of several chunks (kInputChunkPoints each) keeps its attributes in every chunk, and
+// reads back whole, bit for bit.
+TEST(AttributeStore, AnInputOfSeveralChunksKeepsItsAttributes) {
+  PointSet input = test::sphere(kInputChunkPoints * 2 + 1000);
+  test::add_test_attributes(input);
+  const std::string path = ::testing::TempDir() + "/attribute-chunks.db";
+  std::remove(path.c_str());
+  const std::unique_ptr<Store> store = open_store("sqlite:" + path);
+  const StoredEntry entry("h1", "coloured", 1, 0, "");
+  store->put_input(entry, input, {});
+  std::size_t chunks = 0;
+  store->read_input("h1", [&](const PointSet& chunk) {
+    ++chunks;
+    ASSERT_EQ(chunk.attributes.size(), 2u);
+    EXPECT_EQ(chunk.attributes[0].point_count(), chunk.size());
+  });
+  EXPECT_EQ(chunks, 3u);
+  const PointSet back = store->load_input("h1");
+  ASSERT_EQ(back.attributes.size(), 2u);
+  EXPECT_EQ(back.attributes[0].values, input.attributes[0].values);
+  EXPECT_EQ(back.attributes[1].values, input.attributes[1].values);
+  EXPECT_EQ(back.positions, input.positions);
 }
 
 TEST(AttributeStore, HierarchyRecordsKeepAttributesBitForBit) {
