@@ -69,7 +69,9 @@ PointAttributes cluster_attribute_means(const PointAttributes& fine,
   }
   PointAttributes out;
   out.reserve(fine.size());
-  for (const PointAttribute& a : fine) out.push_back(channel_means(a, cluster_of, members, clusters));
+  for (const PointAttribute& a : fine) {
+    out.push_back(channel_means(a, cluster_of, members, clusters));
+  }
   return out;
 }
 

@@ -15,10 +15,10 @@ namespace mps {
 
 /// The residuals of channel k of `fine` (m components) over the beta interpolation of `coarse`'s
 /// channel k on details.triangles[i]: one per value (i * m + c) for integer types (an integer:
-/// the value minus the rounded interpolation), two for float types (the residual and what its sum with the interpolation still misses, so that float
-/// values too come back bit for bit; attribute_details.cpp). `coarse` and `fine` must have
-/// the same layout (attribute_layout) and `details` one entry per fine point. Throws InvalidInput
-/// otherwise.
+/// the value minus the rounded interpolation), two for float types (the residual and what its
+/// sum with the interpolation still misses, so that float values too come back bit for bit;
+/// attribute_details.cpp). `coarse` and `fine` must have the same layout (attribute_layout) and
+/// `details` one entry per fine point. Throws InvalidInput otherwise.
 std::vector<std::vector<double>> attribute_residuals(const PointAttributes& coarse,
                                                      const PointAttributes& fine,
                                                      const DetailLevel& details);

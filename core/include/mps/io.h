@@ -22,7 +22,8 @@ FileFormat format_from_path(const std::string& path);
 /// become attributes (mps/attributes.h): `red green blue` (all uchar or all float 0..1, with
 /// `alpha` of their type) the colour channel, every other scalar property a channel of its name
 /// and type (lists are skipped, but a list named red, green, blue, alpha or intensity is an
-/// error); Draco's COLOR attribute the colour, its GENERIC ones generic0, generic1, ... Throws IoError if the file cannot be opened, InvalidInput if malformed.
+/// error); Draco's COLOR attribute the colour, its GENERIC ones generic0, generic1, ...
+/// Throws IoError if the file cannot be opened, InvalidInput if malformed.
 PointSet read_point_set(const std::string& path);
 
 /// Same, from bytes in memory (for uploads).
