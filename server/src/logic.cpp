@@ -181,18 +181,33 @@ PointSet decode_upload(std::string_view bytes, v1::PayloadFormat format, const L
   return points;
 }
 
+namespace {
+
+/// Bytes of the attribute values of `points` (8 per value, as PointAttribute holds them).
+std::size_t attribute_bytes(const PointSet& points) {
+  std::size_t values = 0;
+  for (const PointAttribute& a : points.attributes) values += a.values.size();
+  return values * sizeof(double);
+}
+
+}  // namespace
+
 std::size_t estimated_model_bytes(const PointSet& input) {
   // Levels shrink by about 3 each: sum ~1.5 N points of positions + normals (48 bytes), plus the
   // structure (~28 bytes per point) and the kd-trees and dependency radii that make edits
   // incremental (~47 bytes a level point, 64 per input point measured on a bumpy sphere).
-  return input.size() * (3 * sizeof(Vec3) / 2 * 2 + 28 + 64);
+  // Attributes (issue 26): ~1.5 N points' values in the levels and ~1.5 N residuals (two per
+  // value for float channels): 4x the input's attribute bytes, an estimate not measured.
+  return input.size() * (3 * sizeof(Vec3) / 2 * 2 + 28 + 64) + 4 * attribute_bytes(input);
 }
 
 std::size_t estimated_analysis_bytes(const PointSet& input) {
   // Per point, and per analysis for the threads it runs on (its own and its OpenMP team) and
   // what the call costs beside (measured with mps-load, 32 clients of ~3,000-point models at a
   // 48 MiB budget: 1 MiB let the peak RSS reach 50.3 MiB, 2 MiB kept it at 46.4 MiB).
-  return input.size() * 400 + (std::size_t(2) << 20);
+  // Attributes (issue 26): the levels' copies and their means and residuals while they are made,
+  // 4x the input's attribute bytes (an estimate, not measured).
+  return input.size() * 400 + 4 * attribute_bytes(input) + (std::size_t(2) << 20);
 }
 
 AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,

@@ -54,6 +54,12 @@ TEST(AttributeUpload, PlyUploadKeepsAttributesAndInfoListsThem) {
       "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
       "property float z\nproperty float intensity\nend_header\n0 0 0 nan\n";
   EXPECT_THROW(decode_upload(nan_ply, v1::PAYLOAD_FORMAT_PLY, Limits{}), InvalidInput);
+  // The memory budget's estimates count the attributes (and nothing more without them).
+  PointSet bare = uploaded;
+  bare.attributes.clear();
+  const std::size_t values = 4 * uploaded.size() * sizeof(double);  // RGB + intensity
+  EXPECT_EQ(estimated_model_bytes(uploaded), estimated_model_bytes(bare) + 4 * values);
+  EXPECT_EQ(estimated_analysis_bytes(uploaded), estimated_analysis_bytes(bare) + 4 * values);
 }
 
 TEST(AttributeStore, InputRecordsKeepAttributesAndOldOnesStayBare) {
