@@ -264,12 +264,14 @@ TEST(UploadBudget, AnUploadWhosePeakWouldNotFitIsRefused) {
 INSTANTIATE_TEST_SUITE_P(Sqlite, StoredUploads, ::testing::Values("sqlite"),
                          [](const auto& info) { return info.param; });
 
-// A binary PLY with a list element before its vertices and faces after them, big endian.
-std::string ply_with_other_elements(const PointSet& points) {
+// A binary PLY with a list element before its vertices and faces after them, big endian; with
+// `red`, a vertex property beyond positions and normals (an attribute core's reader keeps).
+std::string ply_with_other_elements(const PointSet& points, bool red = false) {
   std::string out =
       "ply\nformat binary_big_endian 1.0\ncomment made by upload_test\nelement meta 2\n"
       "property list uchar int idx\nelement vertex " + std::to_string(points.size()) +
-      "\nproperty double x\nproperty double y\nproperty double z\nproperty uchar red\n"
+      "\nproperty double x\nproperty double y\nproperty double z\n" +
+      std::string(red ? "property uchar red\n" : "") +
       "property double nx\nproperty double ny\nproperty double nz\nelement face 1\n"
       "property list uchar int vertex_indices\nend_header\n";
   const auto put = [&](auto v) {
@@ -284,7 +286,7 @@ std::string ply_with_other_elements(const PointSet& points) {
   }
   for (std::size_t i = 0; i < points.size(); ++i) {
     for (int c = 0; c < 3; ++c) put(double(points.positions[i][c]));
-    put(std::uint8_t(7));
+    if (red) put(std::uint8_t(7));
     for (int c = 0; c < 3; ++c) put(double(points.normals[i][c]));
   }
   put(std::uint8_t(3));
@@ -337,6 +339,9 @@ TEST(PlyStream, ATruncatedBodyIsRefusedAndOtherHeadersAreLeftToCoresReader) {
 
   EXPECT_FALSE(read_ply_layout("ply\nformat binary_little_endian 1.0\nelem", &complete));
   EXPECT_FALSE(complete);
+  // A vertex property beyond x y z nx ny nz is an attribute (issue 26): core's reader keeps it.
+  EXPECT_FALSE(read_ply_layout(ply_with_other_elements(test::sphere(10), true), &complete));
+  EXPECT_TRUE(complete);
   const std::string ascii = encode_ply(test::sphere(20), {.binary = false});
   EXPECT_FALSE(read_ply_layout(ascii, &complete));
   EXPECT_TRUE(complete);
