@@ -197,7 +197,6 @@ struct KnnIndex::Impl {
   /// (a squared distance; infinity for none). False when fewer than that many lie within it.
   bool nearest(const Vec3& query, std::size_t k, Scalar bound, std::vector<Index>& indices,
                std::vector<Scalar>& squared_distances) const {
-    queries.add();
     total_queries.add();
     const std::size_t count = std::min(k, size());
     indices.resize(count);
@@ -252,7 +251,6 @@ struct KnnIndex::Impl {
   std::shared_ptr<const std::vector<std::uint8_t>> stale;
   std::vector<Index> stale_ids;
   std::shared_ptr<const PointTree> overlay;  ///< the stale points at their current positions
-  mutable Counters queries;
   /// mean_knn_radius results by k.
   mutable std::mutex memo_mutex;
   mutable std::vector<std::pair<std::size_t, Scalar>> mean_radius_memo;
@@ -318,7 +316,6 @@ void KnnIndex::knn_within(const Vec3& query, std::size_t k, Scalar bound_squared
 
 void KnnIndex::radius_unordered(const Vec3& query, Scalar radius, std::vector<Index>& indices,
                                 std::vector<Scalar>& squared_distances) const {
-  impl_->queries.add();
   total_queries.add();
   indices.clear();
   squared_distances.clear();
@@ -382,16 +379,11 @@ Scalar KnnIndex::mean_knn_radius(std::size_t k) const {
   return mean;
 }
 
-std::size_t detail::KnnIndexAccess::query_count(const KnnIndex& index) {
-  return index.impl_->queries.total();
+void KnnIndex::remember_mean_knn_radius(std::size_t k, Scalar mean) const {
+  if (size() > 0) impl_->remember(k, mean);
 }
-std::size_t detail::KnnIndexAccess::stale_count(const KnnIndex& index) {
-  return index.impl_->stale_ids.size();
-}
-void detail::KnnIndexAccess::remember_mean_knn_radius(const KnnIndex& index, std::size_t k,
-                                                      Scalar mean) {
-  if (index.size() > 0) index.impl_->remember(k, mean);
-}
+
+std::size_t KnnIndex::stale_count() const { return impl_->stale_ids.size(); }
 
 std::size_t detail::total_knn_query_count() { return total_queries.total(); }
 void detail::reset_total_knn_query_count() { total_queries.reset(); }

@@ -14,7 +14,6 @@
 #include <utility>
 #include <vector>
 
-#include "knn_internal.h"
 #include "mps/error.h"
 #include "normals_internal.h"
 #include "weighted_covariance.h"
@@ -80,8 +79,8 @@ std::vector<Vec3> covariance_normals(const std::vector<Vec3>& positions, const K
   }
   if (record_radius) {
     // Summed in index order, as KnnIndex::mean_knn_radius.
-    detail::remember_mean_knn_radius(
-        index, k, std::accumulate(radii.begin(), radii.end(), Scalar(0)) / Scalar(n));
+    index.remember_mean_knn_radius(
+        k, std::accumulate(radii.begin(), radii.end(), Scalar(0)) / Scalar(n));
   }
   return normals;
 }

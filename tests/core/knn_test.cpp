@@ -35,6 +35,7 @@ TEST(KnnIndex, MatchesBruteForceKnn) {
   const auto queries = random_points(200, 8);
   std::vector<Index> idx;
   std::vector<Scalar> d2;
+  const std::size_t queries_before = detail::total_knn_query_count();
   for (const Vec3& q : queries) {
     for (std::size_t k : {1, 5, 12, 40}) {
       index.knn(q, k, idx, d2);
@@ -46,7 +47,7 @@ TEST(KnnIndex, MatchesBruteForceKnn) {
       }
     }
   }
-  EXPECT_EQ(detail::query_count(index), 800u);
+  EXPECT_EQ(detail::total_knn_query_count() - queries_before, 800u);
 }
 
 TEST(KnnIndex, TiesResolvedByLowestIndex) {
@@ -308,23 +309,23 @@ TEST(KnnIndex, UpdatedIndexAnswersAsAFreshOne) {
 
   std::vector<Vec3> first = edit(before, 300);
   auto updated = std::make_unique<KnnIndex>(first, *original, changed(before, first));
-  EXPECT_GT(detail::stale_count(*updated), 200u);
+  EXPECT_GT(updated->stale_count(), 200u);
   same_answers(*updated, first);
   // The original may go: the update holds what it shares.
   original.reset();
   const std::vector<Vec3> second = edit(first, 300);
   const KnnIndex again(second, *updated, changed(first, second));
-  EXPECT_GE(detail::stale_count(again), detail::stale_count(*updated));
+  EXPECT_GE(again.stale_count(), updated->stale_count());
   updated.reset();
   same_answers(again, second);
   // Unchanged: the same tree, nothing stale.
   const KnnIndex same(second, again, {});
-  EXPECT_EQ(detail::stale_count(same), detail::stale_count(again));
+  EXPECT_EQ(same.stale_count(), again.stale_count());
   same_answers(same, second);
   // Most points moved: a tree of its own.
   const std::vector<Vec3> most = edit(second, 4000);
   const KnnIndex rebuilt(most, again, changed(second, most));
-  EXPECT_EQ(detail::stale_count(rebuilt), 0u);
+  EXPECT_EQ(rebuilt.stale_count(), 0u);
   same_answers(rebuilt, most);
 
   std::vector<Vec3> wrong(10);

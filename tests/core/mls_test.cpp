@@ -214,12 +214,14 @@ TEST(MlsSurface, MeanKnnRadiusIsRememberedExactly) {
   // covariance_normals runs the same queries and records the mean in its index.
   const KnnIndex index(s.positions);
   covariance_normals(s.positions, index, s.normals, 12);
-  const std::size_t before = detail::query_count(index);
+  // (The process-wide count: nothing else queries during this test.)
+  const std::size_t before = detail::total_knn_query_count();
   EXPECT_EQ(mean_knn_radius(index, 12), expected);
-  EXPECT_EQ(detail::query_count(index), before);
+  EXPECT_EQ(detail::total_knn_query_count(), before);
   // Another k is computed, not recalled.
-  EXPECT_EQ(mean_knn_radius(index, 8), mean_knn_radius(fresh, 8));
-  EXPECT_EQ(detail::query_count(index), before + s.size());
+  const Scalar at_8 = mean_knn_radius(index, 8);
+  EXPECT_EQ(detail::total_knn_query_count(), before + s.size());
+  EXPECT_EQ(at_8, mean_knn_radius(fresh, 8));
 }
 
 }  // namespace

@@ -9,14 +9,9 @@
 
 namespace mps {
 
-namespace detail {
-struct KnnIndexAccess;  // mps_core's own reach into an index (knn_internal.h)
-}  // namespace detail
-
 struct KnnOptions {
-  /// Maximum points per kd-tree leaf. Results do not depend on it. On 137k scan points 24 builds
-  /// 20% faster than 10 and answers k = 12..24 queries as fast (the traversal, not the leaf scans,
-  /// is the cost); much smaller leaves are slower for both.
+  /// Maximum points per kd-tree leaf. Results do not depend on it; 24 builds faster than smaller
+  /// leaves and queries as fast (bench/RESULTS.md, "Why the defaults are what they are").
   std::size_t leaf_max_size = 24;
 };
 
@@ -78,9 +73,19 @@ class KnnIndex {
   /// itself is the first), summed in index order. Computed (in parallel) on the first call for a
   /// given k, then remembered, so that stages sharing an index pay for it once. Thread-safe.
   Scalar mean_knn_radius(std::size_t k) const;
+  /// Records `mean` as mean_knn_radius(k), for a caller that has run those very queries (knn at
+  /// every indexed point, the k-th distance's square root summed in index order, divided by
+  /// size()), as covariance_normals does, so that a later mean_knn_radius(k) costs no query. The
+  /// value must be bit-identical to what mean_knn_radius(k) would compute; a k already known
+  /// keeps its value. Thread-safe.
+  void remember_mean_knn_radius(std::size_t k, Scalar mean) const;
+
+  /// Points whose copy in the shared tree of an updated index is out of date, served by its
+  /// small tree instead (the count the updating constructor compares with an eighth of all); 0 for
+  /// an index with a tree of its own.
+  std::size_t stale_count() const;
 
  private:
-  friend struct detail::KnnIndexAccess;
   struct Impl;
   std::unique_ptr<Impl> impl_;
 };
