@@ -76,6 +76,7 @@ if(MPS_BUILD_SERVICE)
   add_subdirectory(clients/web)
 endif()
 
-if(MPS_BUILD_BENCH)
+# bench/ holds mps_sysinfo (the machine a figure was taken on), which mps-load links too.
+if(MPS_BUILD_BENCH OR MPS_BUILD_SERVICE)
   add_subdirectory(bench)
 endif()

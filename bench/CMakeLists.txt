@@ -2,12 +2,37 @@
 # representation it compares against (Pauly, Kobbelt, Gross 2006), plus scaling, threads and a
 # per-stage breakdown. See bench/RESULTS.md.
 
+# What names the machine, the build and the commit of a figure (sysinfo.h): mps-bench,
+# mps-service-bench and mps-load (tools/) share it, so bench/ is added whenever the service is.
+add_library(mps_sysinfo STATIC sysinfo.cpp)
+target_include_directories(mps_sysinfo PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(mps_sysinfo PRIVATE Threads::Threads)
+
+# The results file names the compiler and the flags it was built with, and the commit configured
+# (the program prefers `git rev-parse HEAD` at run time, which cannot go stale).
+string(TOUPPER "${CMAKE_BUILD_TYPE}" _mps_bench_build_type)
+set(_mps_bench_flags "${CMAKE_CXX_FLAGS} ${CMAKE_CXX_FLAGS_${_mps_bench_build_type}}")
+string(STRIP "${_mps_bench_flags}" _mps_bench_flags)
+execute_process(COMMAND git rev-parse HEAD
+                WORKING_DIRECTORY ${CMAKE_SOURCE_DIR}
+                OUTPUT_VARIABLE _mps_bench_commit OUTPUT_STRIP_TRAILING_WHITESPACE
+                ERROR_QUIET)
+target_compile_definitions(mps_sysinfo PRIVATE
+  MPS_BENCH_COMPILER="${CMAKE_CXX_COMPILER_ID} ${CMAKE_CXX_COMPILER_VERSION}"
+  MPS_BENCH_CXX_FLAGS="${_mps_bench_flags}"
+  MPS_BENCH_BUILD_TYPE="${CMAKE_BUILD_TYPE}"
+  MPS_BENCH_CONFIGURED_COMMIT="${_mps_bench_commit}"
+  MPS_BENCH_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
+
+if(NOT MPS_BUILD_BENCH)
+  return()
+endif()
+
 add_executable(mps-bench
   main.cpp
   multiscale.cpp
   pcl_peer.cpp
   report.cpp
-  sysinfo.cpp
 )
 # The PCL peer (issue 15): one pcl::MovingLeastSquares pass beside our analysis and synthesis,
 # where libpcl-dev is installed. Optional: without it pcl_peer.cpp reports that it is absent, and
@@ -34,22 +59,10 @@ else()
 endif()
 # core/src for parallel.h (ScopedThreads): the baseline runs its loops like the core's.
 target_include_directories(mps-bench PRIVATE ${CMAKE_CURRENT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/core/src)
-target_link_libraries(mps-bench PRIVATE mps_core mps_huge_pages OpenMP::OpenMP_CXX Threads::Threads)
+target_link_libraries(mps-bench PRIVATE mps_core mps_huge_pages mps_sysinfo OpenMP::OpenMP_CXX
+                                        Threads::Threads)
 
-# The results file names the compiler and the flags it was built with, and the commit configured
-# (the program prefers `git rev-parse HEAD` at run time, which cannot go stale).
-string(TOUPPER "${CMAKE_BUILD_TYPE}" _mps_bench_build_type)
-set(_mps_bench_flags "${CMAKE_CXX_FLAGS} ${CMAKE_CXX_FLAGS_${_mps_bench_build_type}}")
-string(STRIP "${_mps_bench_flags}" _mps_bench_flags)
-execute_process(COMMAND git rev-parse HEAD
-                WORKING_DIRECTORY ${CMAKE_SOURCE_DIR}
-                OUTPUT_VARIABLE _mps_bench_commit OUTPUT_STRIP_TRAILING_WHITESPACE
-                ERROR_QUIET)
 target_compile_definitions(mps-bench PRIVATE
-  MPS_BENCH_COMPILER="${CMAKE_CXX_COMPILER_ID} ${CMAKE_CXX_COMPILER_VERSION}"
-  MPS_BENCH_CXX_FLAGS="${_mps_bench_flags}"
-  MPS_BENCH_BUILD_TYPE="${CMAKE_BUILD_TYPE}"
-  MPS_BENCH_CONFIGURED_COMMIT="${_mps_bench_commit}"
   MPS_BENCH_SOURCE_DIR="${CMAKE_SOURCE_DIR}"
   MPS_BENCH_DEFAULT_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")
 
@@ -66,8 +79,8 @@ endif()
 # (mps_server_lib), beside igea_stand_in.h, which mps-bench shares.
 if(MPS_BUILD_SERVICE)
   add_executable(mps-service-bench service_bench.cpp)
-  target_link_libraries(mps-service-bench PRIVATE mps_server_lib draco::draco CLI11::CLI11
-                                                  Threads::Threads)
+  target_link_libraries(mps-service-bench PRIVATE mps_server_lib mps_sysinfo draco::draco
+                                                  CLI11::CLI11 Threads::Threads)
   target_include_directories(mps-service-bench PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
   target_compile_definitions(mps-service-bench PRIVATE
     MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")

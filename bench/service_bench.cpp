@@ -51,6 +51,7 @@
 #include "mps/wire/convert.h"
 #include "registry.h"
 #include "service.h"
+#include "sysinfo.h"
 
 namespace {
 
@@ -539,15 +540,6 @@ CoreTimes core_resynthesis(const Model& model, int edits, double share) {
   return out;
 }
 
-std::string cpu_model() {
-  std::ifstream in("/proc/cpuinfo");
-  std::string line;
-  while (std::getline(in, line)) {
-    if (line.rfind("model name", 0) == 0) return line.substr(line.find(':') + 2);
-  }
-  return "unknown";
-}
-
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -728,7 +720,7 @@ int main(int argc, char** argv) {
               model_name.c_str(), input.size(), levels_json.c_str(), analysis_s);
   std::printf("  \"machine\": {\"nproc\": %u, \"cpu\": \"%s\", \"kernel\": \"%s\", "
               "\"compiler\": \"%s\"},\n  \"bits\": %d, \"repeats\": %d,\n  \"streams\": [\n",
-              std::thread::hardware_concurrency(), cpu_model().c_str(), un.release, __VERSION__,
+              std::thread::hardware_concurrency(), mps::bench::cpu_model().c_str(), un.release, __VERSION__,
               bits, repeats);
   for (std::size_t i = 0; i < rows.size(); ++i) {
     const Row& r = rows[i];

@@ -48,18 +48,18 @@ std::string run_command(const std::string& command) {
   return out;
 }
 
+std::string cpu_model() {
+  std::ifstream cpuinfo("/proc/cpuinfo");
+  std::string line;
+  while (std::getline(cpuinfo, line)) {
+    if (line.rfind("model name", 0) == 0) return trim(line.substr(line.find(':') + 1));
+  }
+  return "unknown";
+}
+
 SystemInfo collect_system_info() {
   SystemInfo info;
-  {
-    std::ifstream cpuinfo("/proc/cpuinfo");
-    std::string line;
-    while (std::getline(cpuinfo, line)) {
-      if (line.rfind("model name", 0) == 0) {
-        info.cpu_model = trim(line.substr(line.find(':') + 1));
-        break;
-      }
-    }
-  }
+  info.cpu_model = cpu_model();
   const long online = sysconf(_SC_NPROCESSORS_ONLN);
   info.logical_cpus = online > 0 ? static_cast<unsigned>(online) : std::thread::hardware_concurrency();
   info.memory_bytes = proc_kib_field("/proc/meminfo", "MemTotal");

@@ -23,6 +23,10 @@ struct SystemInfo {
 
 SystemInfo collect_system_info();
 
+/// The "model name" of /proc/cpuinfo's first CPU, "unknown" where it has none (the benchmarks and
+/// mps-load name the machine by it).
+std::string cpu_model();
+
 /// 1-, 5- and 15-minute load averages from /proc/loadavg ("" if unreadable).
 std::string load_average();
 

@@ -41,6 +41,7 @@
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
+#include "sysinfo.h"
 
 extern char** environ;
 
@@ -330,15 +331,6 @@ long proc_status_kib(long pid, const std::string& field) {
   return -1;
 }
 
-std::string cpu_model() {
-  std::ifstream in("/proc/cpuinfo");
-  std::string line;
-  while (std::getline(in, line)) {
-    if (line.rfind("model name", 0) == 0) return line.substr(line.find(':') + 2);
-  }
-  return "unknown";
-}
-
 // The first field of /proc/loadavg (the 1-minute load average), or -1.
 double load_average() {
   std::ifstream in("/proc/loadavg");
@@ -512,7 +504,7 @@ int main(int argc, char** argv) {
           .set("date", date)
           .set("machine", Json::object()
                               .set("nproc", std::thread::hardware_concurrency())
-                              .set("cpu", cpu_model())
+                              .set("cpu", mps::bench::cpu_model())
                               .set("kernel", un.release)
                               .set("loadavg_before", load_before)
                               .set("loadavg_after", load_after))
