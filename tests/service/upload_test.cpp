@@ -15,10 +15,10 @@
 #include <thread>
 #include <vector>
 
+#include "calls.h"
 #include "fault_points.h"
 #include "logic.h"
 #include "mps/v1/mps.grpc.pb.h"
-#include "mps/wire/codec.h"
 #include "registry.h"
 #include "service.h"
 #include "shapes.h"
@@ -61,29 +61,13 @@ class Uploads {
     context.AddMetadata("authorization", "Bearer " + token);
   }
 
-  /// A whole upload of `points` (float64 Draco, chunks of 1 MiB).
+  /// A whole upload of `points`, as Calls makes it (float64 Draco, chunks of about 1 MiB).
   grpc::Status upload(const PointSet& points, const std::string& token = kAlice,
                       std::string* id = nullptr, grpc::ClientContext* given = nullptr) {
-    const std::string payload =
-        wire::encode_points(points, {.precision = wire::Precision::kFloat64});
     grpc::ClientContext own;
     grpc::ClientContext& context = given != nullptr ? *given : own;
     if (given == nullptr) prepare(context, token);
-    v1::UploadResponse response;
-    auto writer = stub_->Upload(&context, &response);
-    v1::UploadRequest message;
-    message.mutable_header()->set_name("up");
-    message.mutable_header()->set_total_bytes(payload.size());
-    bool ok = writer->Write(message);
-    for (const std::string_view chunk : wire::split_chunks(payload, std::size_t(1) << 20)) {
-      if (!ok) break;
-      message.set_chunk(chunk.data(), chunk.size());
-      ok = writer->Write(message);
-    }
-    writer->WritesDone();
-    const grpc::Status status = writer->Finish();
-    if (id != nullptr) *id = response.id();
-    return status;
+    return test::Calls::upload_on(*stub_, context, points, "up", id);
   }
 
   /// Hierarchies `token`'s tenant holds, as List answers.

@@ -37,14 +37,22 @@ class Calls {
   }
   v1::Mps::Stub& stub() { return *stub_; }
 
-  /// Uploads `points` losslessly (float64 Draco) in chunks of 1 MiB.
+  /// Uploads `points` losslessly (float64 Draco) in chunks of about 1 MiB.
   grpc::Status upload(const PointSet& points, const std::string& name, std::string* id) {
-    const std::string payload =
-        wire::encode_points(points, {.precision = wire::Precision::kFloat64});
     grpc::ClientContext context;
     deadline(context);
+    return upload_on(*stub_, context, points, name, id);
+  }
+
+  /// The same upload through any stub, on a context the caller prepared (its deadline, its
+  /// metadata: a bearer token, say): for tests that run a server of their own.
+  static grpc::Status upload_on(v1::Mps::Stub& stub, grpc::ClientContext& context,
+                                const PointSet& points, const std::string& name,
+                                std::string* id) {
+    const std::string payload =
+        wire::encode_points(points, {.precision = wire::Precision::kFloat64});
     v1::UploadResponse response;
-    auto writer = stub_->Upload(&context, &response);
+    auto writer = stub.Upload(&context, &response);
     v1::UploadRequest message;
     message.mutable_header()->set_name(name);
     message.mutable_header()->set_total_bytes(payload.size());
