@@ -48,8 +48,9 @@ struct ClusteringOptions {
   /// keep r inside their base triangle (Section 4.2.3) instead of beyond it. Only centroids that
   /// pass the refinement test, in a patch whose normals all agree within acos(tau), move; a move
   /// that would make any centroid fail the test where refinement left none is undone, so the
-  /// neighbourhood condition holds as without the moves. 0: plain centroids. 5 pi / 6 moved about
-  /// as many as 2 pi / 3 on the open scans and fewer in happy-1m's noise.
+  /// neighbourhood condition holds as without the moves. 0: plain centroids. 5 pi / 6: the open
+  /// scans' boundaries, fewer false ones in noise (bench/RESULTS.md, "Why the defaults are what
+  /// they are").
   Scalar boundary_gap = Scalar(2.6179938779914944);  // 5 pi / 6
   /// Rounds of boundary_gap's recheck (each undoes the moves around the centroids the round
   /// before found broken, and rechecks around those). Only a cap for pathological cascades: undoing

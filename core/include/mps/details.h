@@ -142,21 +142,17 @@ struct DetailOptions {
   /// search at 2,024 triangles. Counted in DetailOutcomeCounts::exhaustive_triangle.
   std::size_t exhaustive_candidates = 24;
   /// Eq. 14 tolerance epsilon on the non-orthogonal projection, relative to the kernel width h.
-  /// 1e-8: r's barycentric coordinates are stored as float32 (~6e-8 of an edge, about 1e-7 h),
-  /// so synthesis starts from an r uncertain by ten times this anyway. Against 1e-10, happy-1m
-  /// needs 4,470 robust solves instead of 5,029 and 3.2 % fewer MLS evaluations in analysis and
-  /// synthesis, for an RMS of 1.751e-8 instead of 1.750e-8. (With 1e-12, and Psi and Eq. 15 at
-  /// 1e-10, it had needed 18,679 robust solves instead of 14,412.)
+  /// 1e-8: r's barycentric coordinates are stored as float32, so synthesis starts from an r
+  /// uncertain by ten times this anyway (bench/RESULTS.md, "Why the defaults are what they are").
   Scalar tolerance = 1e-8;
   int max_iterations = 32;  ///< main iterations of Eq. 12 per (re)start
   /// Anderson acceleration of Eq. 11 over one previous iterate (the same fixed point; a step is
   /// kept only where it lowers the error of Eq. 14).
   bool accelerate = true;
   int max_backtracks = 8;   ///< Case 1: extra bisections of the damped direction
-  /// Case 2: restarts from a jittered r. One, not more: on happy-1m the eight restarts of
-  /// before converged 1,869 of the 26,783 points that reached them, at 6 of its 31 million MLS
-  /// evaluations; the robust solve and the alternative triangles that follow converge the same
-  /// points anyway (identical converged count and RMS, analysis 15.6 -> 14.7 s).
+  /// Case 2: restarts from a jittered r. One, not more: the robust solve and the alternative
+  /// triangles that follow converge the points more restarts would (bench/RESULTS.md, "Why the
+  /// defaults are what they are").
   int max_jitters = 1;
   /// Jitter amplitude relative to the triangle's mean edge length; seeded per point, so the
   /// result does not depend on the thread count.

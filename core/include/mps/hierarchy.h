@@ -55,9 +55,10 @@ struct AnalysisOptions {
   NormalEstimationOptions normal_estimation;
   /// The normals of AnalysisResult::levels.back() (the input level) when the input comes with
   /// normals: false keeps them (normalized); true replaces them by the covariance normals that
-  /// synthesis computes for the finest level (one more kNN pass over the input, ~9% of analysis on
-  /// 134k points). No level is built on the finest one, so the hierarchy is the same either way.
-  /// Inputs without normals always get the synthesized ones, at no cost (the estimate's own fits).
+  /// synthesis computes for the finest level (one more kNN pass over the input; its cost in
+  /// bench/RESULTS.md, "Why the defaults are what they are"). No level is built on the finest one,
+  /// so the hierarchy is the same either way. Inputs without normals always get the synthesized
+  /// ones, at no cost (the estimate's own fits).
   bool synthesize_input_normals = false;
   DetailOptions details;
   /// Worker threads; 0 uses every core. Results do not depend on it.

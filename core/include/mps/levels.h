@@ -10,14 +10,12 @@ namespace mps {
 
 struct CoarseningOptions {
   ClusteringOptions clustering;
-  /// Phi: every point of P^l is projected onto the MLS surface of Lambda(P^l) with this k (a
-  /// larger kernel than the detail MLS, so each level removes a frequency band). Smoothing only
-  /// feeds Lambda, so its projection is three plane iterations (or 1e-6 h) instead of the detail
-  /// MLS's convergence to 1e-8 h: exact reconstruction depends on the details, not on how the
-  /// coarser level was found. On noisy scans Psi does not converge anyway (happy-1m: 12 iterations
-  /// on average and 56% converged within 16); three move a point most of the way, and the levels
-  /// keep their sizes and refinement outcome (happy-1m/8: 44383 / 17113 points against 44424 /
-  /// 17250 with 16 iterations).
+  /// Phi: every point of P^l is projected onto the MLS surface of Lambda(P^l) with this k (a larger
+  /// kernel than the detail MLS, so each level removes a frequency band). Smoothing only feeds
+  /// Lambda, so its projection is three plane iterations (or 1e-6 h) instead of the detail MLS's
+  /// convergence to 1e-8 h: exact reconstruction depends on the details, not on how the coarser
+  /// level was found, and three move a point most of the way (bench/RESULTS.md, "Why the defaults
+  /// are what they are").
   MlsOptions smoothing{.k = 16,
                        .max_projection_iterations = 3,
                        .projection_tolerance = 1e-6,

@@ -55,22 +55,19 @@ struct MlsOptions {
   /// h = support_fraction * (distance to the k-th neighbour); the paper uses 1/3.
   Scalar support_fraction = Scalar(1) / 3;
   NormalMode normal_mode = NormalMode::kAuto;
-  /// Projection Psi: iterations and stop tolerance on the step length, relative to h. The
-  /// details are stored as float32 (2^-24 ~ 6e-8 relative), which bounds reconstruction far more
-  /// than 1e-8 h does: 1e-10 gave the same RMS (Igea stand-in 2.44e-10 against 2.43e-10) at more
-  /// iterations.
+  /// Projection Psi: iterations and stop tolerance on the step length, relative to h. 1e-8: the
+  /// details' float32 storage bounds reconstruction far more than that (bench/RESULTS.md, "Why the
+  /// defaults are what they are").
   int max_projection_iterations = 100;
   Scalar projection_tolerance = 1e-8;
   /// Anderson acceleration of the almost-orthogonal Psi (same fixed point, fewer iterations).
   bool accelerate_projection = true;
-  /// Previous iterates the acceleration combines, 1 or 2. Two: on happy-1m 39 % fewer points
-  /// needed Psi's rescue than with one (10,775 -> 6,522) and detail extraction took 4 % less; on
-  /// the Igea stand-in the same time.
+  /// Previous iterates the acceleration combines, 1 or 2. Two: fewer points need Psi's rescue,
+  /// at no extra time (bench/RESULTS.md, "Why the defaults are what they are").
   int anderson_memory = 2;
-  /// Eq. 15 line intersection: iterations and tolerance on |n^T(q - a)|, relative to h. 1e-8 for
-  /// the same reason: synthesis starts from r = sum beta_i p_ti with float32 betas, already
-  /// uncertain by ~6e-8 h. Exact synthesis took 5 % less time than at 1e-10 (Igea stand-in,
-  /// 0.265 -> 0.252 s), 8 % on happy-1m, at the same RMS.
+  /// Eq. 15 line intersection: iterations and tolerance on |n^T(q - a)|, relative to h. 1e-8:
+  /// synthesis starts from float32 betas, uncertain by more (bench/RESULTS.md, "Why the defaults
+  /// are what they are").
   int max_intersection_iterations = 100;
   Scalar intersection_tolerance = 1e-8;
   IntersectionFallback intersection_fallback = {};
