@@ -5,11 +5,13 @@
 // (so the corpus keeps its mapping): its point count, from a chunk, is the payload's first 8
 // bytes, and that byte's low bits pick the precision and the normals. A decoder may only return or throw
 // mps::InvalidInput: a crash, a hang, a sanitizer report or another exception is a bug.
+// fuzz_detail_stages.cpp reaches each stage of the detail decoder on its own.
 
 #include <cstddef>
 #include <cstdint>
 #include <string_view>
 
+#include "detail_fuzz.h"
 #include "mps/error.h"
 #include "mps/io.h"
 #include "mps/wire/codec.h"
@@ -27,21 +29,6 @@ void decode_raw(std::string_view bytes, std::uint8_t selector) {
                                                       : mps::wire::RawPrecision::kFloat32);
   } catch (const mps::InvalidInput&) {
   }
-}
-
-// The coarser level MPD3 payloads with nearest ranks are decoded against: 1,000 points on a
-// wavy 40 x 25 grid (fuzz/corpus/wire_details_mpd3 was encoded against it).
-const mps::PointSet& fuzz_coarse_level() {
-  static const mps::PointSet level = [] {
-    mps::PointSet p;
-    for (int y = 0; y < 25; ++y) {
-      for (int x = 0; x < 40; ++x) {
-        p.positions.emplace_back(0.1 * x, 0.1 * y, 0.02 * ((x * 7 + y * 3) % 5));
-      }
-    }
-    return p;
-  }();
-  return level;
 }
 
 }  // namespace
@@ -65,7 +52,7 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
           mps::wire::decode_details(bytes, 1000);
         } catch (const mps::InvalidInput&) {
         }
-        mps::wire::decode_details(bytes, 1000, nullptr, &fuzz_coarse_level());
+        mps::wire::decode_details(bytes, 1000, nullptr, &mps::fuzz::coarse_level());
         break;
     }
   } catch (const mps::InvalidInput&) {

@@ -26,6 +26,7 @@
 
 #include "codec_internal.h"
 #include "detail_format.h"
+#include "detail_stages.h"
 #include "mps/error.h"
 #include "mps/knn.h"
 #include "mps/synthesis.h"
@@ -35,28 +36,13 @@ namespace mps::wire {
 namespace {
 
 using namespace detail_format;  // NOLINT(google-build-using-namespace): this file is its user
+using detail_stages::DetailHeader;
+using detail_stages::TriangleSymbols;
 
 // --- the stages of a detail payload ------------------------------------------------------------
 // Both directions run the same stages in the same order: the header, the triangle indices, the
 // barycentric coordinates, delta and delta_tilde, the corrections, the closing length. Each
 // decoding stage checks its own bounds and throws InvalidInput naming what it found wrong.
-
-/// The header, as both sides know it once it is written or read.
-struct DetailHeader {
-  bool grouped = false;  ///< MPD3: t0 non-decreasing, travelling as counts per coarse point
-  std::uint8_t flags = 0;
-  std::uint64_t points = 0;
-  Scalar beta_step = 0, delta_step = 0, tilde_step = 0;
-  /// The corrections' step: their own (kFlagCorrectionStep) or beta_step.
-  Scalar correction_step = 0;
-
-  bool lossless() const { return (flags & kFlagLossless) != 0; }
-  bool tilde() const { return (flags & kFlagTilde) != 0; }
-  bool corrections() const { return (flags & kFlagCorrections) != 0; }
-  bool nearest() const { return (flags & kFlagNearestRanks) != 0; }
-  bool own_correction_step() const { return (flags & kFlagCorrectionStep) != 0; }
-  bool relative_beta() const { return (flags & kFlagRelativeBeta) != 0; }
-};
 
 /// Bytes per field as a payload is written or read: each stage marks where its field ends.
 class FieldMeter {
@@ -69,12 +55,6 @@ class FieldMeter {
 
  private:
   std::size_t last_;
-};
-
-/// The triangle indices as symbols: per vertex k, its ranks (0: escape) and the explicit values
-/// of the escapes. Grouped payloads have no t0 ranks: t0 travels as counts.
-struct TriangleSymbols {
-  std::array<std::vector<std::uint32_t>, 3> ranks, explicit_values;
 };
 
 // -- encoding --
@@ -298,7 +278,13 @@ void write_corrections(const DetailLevel& details, const DetailHeader& h, const 
   if (h.tilde()) components(details.fast_correction);
 }
 
-// -- decoding --
+}  // namespace
+
+// -- decoding: the stages of detail_stages.h --
+
+namespace detail_stages {
+
+using namespace detail_format;  // NOLINT(google-build-using-namespace)
 
 DetailHeader read_header(std::string_view bytes, draco::DecoderBuffer& in,
                          std::size_t coarse_points, const PointSet* coarse) {
@@ -442,10 +428,9 @@ std::vector<std::array<Index, 3>> decode_triangles(const TriangleSymbols& s,
   return triangles;
 }
 
-/// `count` scalars as write_scalars wrote them, each checked finite.
 std::vector<DetailScalar> read_scalars(draco::DecoderBuffer& in, std::size_t count, bool lossless,
                                        Scalar step, const char* what,
-                                       const std::vector<Scalar>* scale = nullptr) {
+                                       const std::vector<Scalar>* scale) {
   const std::vector<std::uint32_t> a = read_stream(in, count);
   std::vector<DetailScalar> values(count);
   if (lossless) {
@@ -531,7 +516,7 @@ void read_corrections(draco::DecoderBuffer& in, const DetailHeader& h, const Poi
   if (h.tilde()) components(out.fast_correction);
 }
 
-}  // namespace
+}  // namespace detail_stages
 
 std::string encode_details(const DetailLevel& details, const DetailEncoding& encoding,
                            DetailFieldBytes* field_bytes, const PointSet* coarse) {
@@ -560,6 +545,7 @@ std::string encode_details(const DetailLevel& details, const DetailEncoding& enc
 
 DetailLevel decode_details(std::string_view bytes, std::size_t coarse_points,
                            DetailFieldBytes* field_bytes, const PointSet* coarse) {
+  using namespace detail_stages;  // NOLINT(google-build-using-namespace): its stages, in order
   draco::DecoderBuffer in;
   in.Init(bytes.data(), bytes.size());
   in.set_bitstream_version(draco::kDracoPointCloudBitstreamVersion);
