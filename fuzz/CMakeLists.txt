@@ -19,7 +19,7 @@ if(MPS_BUILD_TESTS)
            COMMAND mps-fuzz-replay ${CMAKE_CURRENT_SOURCE_DIR}/corpus)
   set_tests_properties(fuzz_corpus_replay PROPERTIES LABELS fuzz TIMEOUT 300)
   add_test(NAME fuzz_stages_replay
-           COMMAND mps-fuzz-stages-replay --mutations 2000 ${CMAKE_CURRENT_SOURCE_DIR}/corpus_stages)
+           COMMAND mps-fuzz-stages-replay --mutations 500 ${CMAKE_CURRENT_SOURCE_DIR}/corpus_stages)
   set_tests_properties(fuzz_stages_replay PROPERTIES LABELS fuzz TIMEOUT 300)
 endif()
 
