@@ -6,7 +6,10 @@
 # the mps_tls_cert and mps_tls_key secrets below are uncommented and point to files of yours).
 # Then, from the host:
 #   docker compose -f docker/compose.single.yaml cp mps-server:/var/lib/mps/tls/server.pem .
+#   (podman-compose has no cp: podman cp "$(podman ps -qf name=mps-server)":/var/lib/mps/tls/server.pem .)
 #   build/client/mps --server localhost:50051 --ca server.pem --token "$TOKEN" list
+# The server keeps its store in the volume (--data-dir /var/lib/mps: mps.db, beside tls/):
+# `down` and `up` again serve the same hierarchies with the same certificate; `down -v` drops both.
 # The image runs as a system user: the files behind the secrets must be readable by it (compose
 # mounts them with the host file's permissions).
 services:

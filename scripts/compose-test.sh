@@ -115,8 +115,11 @@ run_topology() {  # NAME FILE FRONT FRONT_SERVICE FRONT_CERT [REPLICAS...]
   podman-compose -p "$project" -f "$file" up -d >"$work/up.log" 2>&1 ||
     { cat "$work/up.log" >&2; return 1; }
   local network status=0
-  network=$(podman network ls --format '{{.Name}}' | grep -m1 "^${project}") ||
-    { say "no network for $project"; return 1; }
+  # Listed first, matched after: a grep -m1 in the pipe could end it early, and pipefail would
+  # read podman's broken pipe as no network.
+  local networks
+  networks=$(podman network ls --format '{{.Name}}')
+  network=$(grep -m1 "^${project}" <<<"$networks") || { say "no network for $project"; return 1; }
   fetch_cert "$project" "$front_service" "$front_cert" "$work/front.pem" || status=1
   for replica in "$@"; do
     ((status == 0)) || break
