@@ -10,6 +10,7 @@
 #include <string>
 #include <thread>
 
+#include "calls.h"
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/codec.h"
 #include "registry.h"
@@ -68,22 +69,7 @@ class Uploads {
     grpc::ClientContext own;
     grpc::ClientContext& context = given != nullptr ? *given : own;
     if (given == nullptr) prepare(context, token);
-    v1::UploadResponse response;
-    auto writer = stub_->Upload(&context, &response);
-    v1::UploadRequest message;
-    message.mutable_header()->set_name("up");
-    message.mutable_header()->set_format(format);
-    message.mutable_header()->set_total_bytes(payload.size());
-    bool ok = writer->Write(message);
-    for (const std::string_view chunk : wire::split_chunks(payload, chunk_bytes)) {
-      if (!ok) break;
-      message.set_chunk(chunk.data(), chunk.size());
-      ok = writer->Write(message);
-    }
-    writer->WritesDone();
-    const grpc::Status status = writer->Finish();
-    if (id != nullptr) *id = response.id();
-    return status;
+    return test::Calls::send_on(*stub_, context, payload, format, "up", id, chunk_bytes);
   }
 
   /// Hierarchies `token`'s tenant holds, as List answers.

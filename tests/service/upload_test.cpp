@@ -22,13 +22,13 @@
 #include <thread>
 #include <vector>
 
+#include "calls.h"
 #include "fault_points.h"
 #include "logic.h"
 #include "mps/error.h"
 #include "mps/io.h"
 #include "ply_stream.h"
 #include "mps/v1/mps.grpc.pb.h"
-#include "mps/wire/codec.h"
 #include "registry.h"
 #include "service.h"
 #include "store.h"

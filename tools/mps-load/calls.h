@@ -37,20 +37,36 @@ class Calls {
   }
   v1::Mps::Stub& stub() { return *stub_; }
 
-  /// Uploads `points` losslessly (float64 Draco) in chunks of 1 MiB.
+  /// Uploads `points` losslessly (float64 Draco) in chunks of about 1 MiB.
   grpc::Status upload(const PointSet& points, const std::string& name, std::string* id) {
-    const std::string payload =
-        wire::encode_points(points, {.precision = wire::Precision::kFloat64});
     grpc::ClientContext context;
     deadline(context);
+    return upload_on(*stub_, context, points, name, id);
+  }
+
+  /// The same upload through any stub, on a context the caller prepared (its deadline, its
+  /// metadata: a bearer token, say): for tests that run a server of their own.
+  static grpc::Status upload_on(v1::Mps::Stub& stub, grpc::ClientContext& context,
+                                const PointSet& points, const std::string& name,
+                                std::string* id) {
+    return send_on(stub, context,
+                   wire::encode_points(points, {.precision = wire::Precision::kFloat64}),
+                   v1::PAYLOAD_FORMAT_DRACO, name, id);
+  }
+
+  /// An upload of `payload` in `format`, its chunks of at most `chunk_bytes`.
+  static grpc::Status send_on(v1::Mps::Stub& stub, grpc::ClientContext& context,
+                              const std::string& payload, v1::PayloadFormat format,
+                              const std::string& name, std::string* id,
+                              std::size_t chunk_bytes = (std::size_t(1) << 20) - 4096) {
     v1::UploadResponse response;
-    auto writer = stub_->Upload(&context, &response);
+    auto writer = stub.Upload(&context, &response);
     v1::UploadRequest message;
     message.mutable_header()->set_name(name);
+    message.mutable_header()->set_format(format);
     message.mutable_header()->set_total_bytes(payload.size());
     bool ok = writer->Write(message);
-    for (const std::string_view chunk :
-         wire::split_chunks(payload, (std::size_t(1) << 20) - 4096)) {
+    for (const std::string_view chunk : wire::split_chunks(payload, chunk_bytes)) {
       if (!ok) break;
       message.set_chunk(chunk.data(), chunk.size());
       ok = writer->Write(message);
