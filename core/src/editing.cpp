@@ -111,12 +111,25 @@ LevelSynthesisOptions level_options(const Hierarchy& hierarchy, const SynthesisO
   return out;
 }
 
+/// The positions of `points` alone.
+PointSet positions_of(const PointSet& points) {
+  PointSet out;
+  out.positions = points.positions;
+  return out;
+}
+
 /// Whether two syntheses scale band `band` alike: the same factor, bit for bit (0 and -0 differ
 /// in what they make of a zero coordinate).
 bool same_band(const SynthesisOptions& a, const SynthesisOptions& b, std::size_t band) {
   const Scalar fa = band < a.band_factors.size() ? a.band_factors[band] : 1;
   const Scalar fb = band < b.band_factors.size() ? b.band_factors[band] : 1;
   return std::bit_cast<std::uint64_t>(fa) == std::bit_cast<std::uint64_t>(fb);
+}
+
+/// Whether level `level` is synthesized with lazy normals: the finest, which no finer level's
+/// synthesis reads, when asked for.
+bool lazy_normals(const SynthesisOptions& options, const Hierarchy& hierarchy, int level) {
+  return options.lazy_normals && level == hierarchy.finest_level();
 }
 
 /// What synthesize_levels checks of its start: a synthesis from `points` is possible.
@@ -220,66 +233,12 @@ void set_positions(PointSet& points, const std::vector<Index>& indices,
   if (!indices.empty()) refresh_normals(points, moved, normal_k);
 }
 
-Model::Model(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis)
-    : hierarchy_(std::move(hierarchy)), synthesis_(std::move(synthesis)) {
-  if (!hierarchy_ || hierarchy_->level_count() < 1) throw InvalidInput("Model: empty hierarchy");
-  check_start(hierarchy_->base, synthesis_);
-  const detail::ScopedThreads threads(synthesis_.threads);
-  levels_.push_back(detail::given_level(hierarchy_->base, true));
-  resynthesis_.push_back(level_stats(0, LevelOrigin::kGiven, hierarchy_->base.size(), 0, 0,
-                                     hierarchy_->base.size()));
-  synthesize_from(1);
-}
-
-Model Model::restored(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis,
-                      std::vector<PointSet> levels) {
-  if (!hierarchy || hierarchy->level_count() < 1) {
-    throw InvalidInput("Model::restored: empty hierarchy");
-  }
-  if (levels.empty() || int(levels.size()) > hierarchy->level_count()) {
-    throw InvalidInput("Model::restored: " + std::to_string(levels.size()) +
-                       " stored levels for a hierarchy of " +
-                       std::to_string(hierarchy->level_count()));
-  }
-  Model out;
-  out.hierarchy_ = std::move(hierarchy);
-  out.synthesis_ = std::move(synthesis);
-  for (std::size_t l = 0; l < levels.size(); ++l) {
-    if (levels[l].size() != out.hierarchy_->point_count(int(l))) {
-      throw InvalidInput("Model::restored: level " + std::to_string(l) + " has " +
-                         std::to_string(levels[l].size()) + " points, the hierarchy " +
-                         std::to_string(out.hierarchy_->point_count(int(l))));
-    }
-  }
-  check_start(levels.back(), out.synthesis_);
-  const detail::ScopedThreads threads(out.synthesis_.threads);
-  for (std::size_t l = 0; l < levels.size(); ++l) {
-    const std::size_t n = levels[l].size();
-    // Only the anchor's tree is queried (by the next level's surface, and by its next edit).
-    out.levels_.push_back(detail::given_level(std::move(levels[l]), l + 1 == levels.size()));
-    out.resynthesis_.push_back(level_stats(int(l), LevelOrigin::kGiven, n, 0, 0, n));
-  }
-  out.anchor_level_ = int(out.levels_.size()) - 1;
-  out.synthesize_from(out.anchor_level_ + 1);
-  return out;
-}
-
-void Model::synthesize_from(int from, const LevelCheck& check) {
-  for (int l = from; l < hierarchy_->level_count(); ++l) {
-    const std::size_t ul = static_cast<std::size_t>(l);
-    levels_.push_back(detail::synthesize_level_state(*levels_[ul - 1], hierarchy_->details[ul],
-                                                     level_options(*hierarchy_, synthesis_, l),
-                                                     hierarchy_->mls));
-    if (check) check(l, levels_.back()->points);
-    const std::size_t n = levels_.back()->points.size();
-    resynthesis_.push_back(level_stats(l, LevelOrigin::kFull, n, n, n, n));
-  }
-}
+namespace detail {
 
 /// The finer levels of a deferred model: made, coarsest first, by `job` (run once, by whoever
 /// claims it: finish() on the caller's thread, or the first reader), read by everyone else as
 /// they appear.
-struct Model::Pending {
+struct PendingLevels {
   std::mutex mutex;
   std::condition_variable made;
   int first = 0;  ///< the level of levels[0]
@@ -290,7 +249,7 @@ struct Model::Pending {
   bool claimed = false;
   bool done = false;
   /// Appends the levels (publish) and returns their stats; throws where a level fails.
-  std::function<void(Pending&)> job;
+  std::function<void(PendingLevels&)> job;
 
   void publish(std::shared_ptr<const detail::LevelState> level, const LevelResynthesis& stats) {
     {
@@ -304,7 +263,7 @@ struct Model::Pending {
   void run_or_wait(std::unique_lock<std::mutex>& lock, int level) {
     if (!claimed) {
       claimed = true;
-      std::function<void(Pending&)> work = std::move(job);
+      std::function<void(PendingLevels&)> work = std::move(job);
       lock.unlock();
       std::exception_ptr failed;
       try {
@@ -322,14 +281,113 @@ struct Model::Pending {
   }
 };
 
-std::shared_ptr<const detail::LevelState> Model::state(int level) const {
+}  // namespace detail
+
+struct Model::State {
+  std::shared_ptr<const Hierarchy> hierarchy;
+  SynthesisOptions synthesis;
+  int anchor_level = 0;
+  /// Levels 0..levels.size() - 1; the finer ones are pending's (null when there are none).
+  std::vector<std::shared_ptr<const detail::LevelState>> levels;
+  std::vector<LevelResynthesis> resynthesis;
+  std::shared_ptr<detail::PendingLevels> pending;
+
+  int level_count() const { return hierarchy->level_count(); }
+  std::size_t point_count(int level) const { return hierarchy->point_count(level); }
+  /// Level `level`'s state, waiting for (or making) a deferred one.
+  std::shared_ptr<const detail::LevelState> state(int level) const;
+  /// Index bytes of one level, or the estimate of a deferred one (never waits).
+  std::size_t level_index_bytes(int level) const;
+  /// Levels anchor_level + 1 .. finest synthesized in full from levels[from - 1] on, from = the
+  /// first of them (levels holds from levels).
+  void synthesize_from(int from, const LevelCheck& check = {});
+};
+
+Model::Model(std::unique_ptr<State> state) : s_(std::move(state)) {}
+Model::Model(const Model& other) : s_(std::make_unique<State>(*other.s_)) {}
+Model::Model(Model&& other) noexcept = default;
+Model& Model::operator=(const Model& other) {
+  if (this != &other) s_ = std::make_unique<State>(*other.s_);
+  return *this;
+}
+Model& Model::operator=(Model&& other) noexcept = default;
+Model::~Model() = default;
+
+const Hierarchy& Model::hierarchy() const { return *s_->hierarchy; }
+std::shared_ptr<const Hierarchy> Model::hierarchy_ptr() const { return s_->hierarchy; }
+int Model::level_count() const { return s_->level_count(); }
+std::size_t Model::point_count(int level) const { return s_->point_count(level); }
+int Model::anchor_level() const { return s_->anchor_level; }
+const SynthesisOptions& Model::synthesis_options() const { return s_->synthesis; }
+
+Model::Model(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis)
+    : s_(std::make_unique<State>()) {
+  s_->hierarchy = std::move(hierarchy);
+  s_->synthesis = std::move(synthesis);
+  if (!s_->hierarchy || s_->hierarchy->level_count() < 1) {
+    throw InvalidInput("Model: empty hierarchy");
+  }
+  check_start(s_->hierarchy->base, s_->synthesis);
+  const detail::ScopedThreads threads(s_->synthesis.threads);
+  s_->levels.push_back(detail::given_level(s_->hierarchy->base, true));
+  s_->resynthesis.push_back(level_stats(0, LevelOrigin::kGiven, s_->hierarchy->base.size(), 0, 0,
+                                        s_->hierarchy->base.size()));
+  s_->synthesize_from(1);
+}
+
+Model Model::restored(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis,
+                      std::vector<PointSet> levels) {
+  if (!hierarchy || hierarchy->level_count() < 1) {
+    throw InvalidInput("Model::restored: empty hierarchy");
+  }
+  if (levels.empty() || int(levels.size()) > hierarchy->level_count()) {
+    throw InvalidInput("Model::restored: " + std::to_string(levels.size()) +
+                       " stored levels for a hierarchy of " +
+                       std::to_string(hierarchy->level_count()));
+  }
+  Model out(std::make_unique<State>());
+  out.s_->hierarchy = std::move(hierarchy);
+  out.s_->synthesis = std::move(synthesis);
+  for (std::size_t l = 0; l < levels.size(); ++l) {
+    if (levels[l].size() != out.s_->hierarchy->point_count(int(l))) {
+      throw InvalidInput("Model::restored: level " + std::to_string(l) + " has " +
+                         std::to_string(levels[l].size()) + " points, the hierarchy " +
+                         std::to_string(out.s_->hierarchy->point_count(int(l))));
+    }
+  }
+  check_start(levels.back(), out.s_->synthesis);
+  const detail::ScopedThreads threads(out.s_->synthesis.threads);
+  for (std::size_t l = 0; l < levels.size(); ++l) {
+    const std::size_t n = levels[l].size();
+    // Only the anchor's tree is queried (by the next level's surface, and by its next edit).
+    out.s_->levels.push_back(detail::given_level(std::move(levels[l]), l + 1 == levels.size()));
+    out.s_->resynthesis.push_back(level_stats(int(l), LevelOrigin::kGiven, n, 0, 0, n));
+  }
+  out.s_->anchor_level = int(out.s_->levels.size()) - 1;
+  out.s_->synthesize_from(out.s_->anchor_level + 1);
+  return out;
+}
+
+void Model::State::synthesize_from(int from, const LevelCheck& check) {
+  for (int l = from; l < hierarchy->level_count(); ++l) {
+    const std::size_t ul = static_cast<std::size_t>(l);
+    levels.push_back(detail::synthesize_level_state(
+        *levels[ul - 1], hierarchy->details[ul], level_options(*hierarchy, synthesis, l),
+        hierarchy->mls, lazy_normals(synthesis, *hierarchy, l)));
+    if (check) check(l, levels.back()->points);  // a lazy level: positions only
+    const std::size_t n = levels.back()->points.size();
+    resynthesis.push_back(level_stats(l, LevelOrigin::kFull, n, n, n, n));
+  }
+}
+
+std::shared_ptr<const detail::LevelState> Model::State::state(int level) const {
   if (level < 0 || level >= level_count()) {
     throw InvalidInput("Model: level " + std::to_string(level) + " out of range 0.." +
                        std::to_string(level_count() - 1));
   }
   const std::size_t ul = static_cast<std::size_t>(level);
-  if (ul < levels_.size()) return levels_[ul];
-  Pending& p = *pending_;
+  if (ul < levels.size()) return levels[ul];
+  detail::PendingLevels& p = *pending;
   std::unique_lock lock(p.mutex);
   p.run_or_wait(lock, level);
   const std::size_t at = std::size_t(level - p.first);
@@ -339,59 +397,73 @@ std::shared_ptr<const detail::LevelState> Model::state(int level) const {
 }
 
 void Model::finish() const {
-  if (!pending_) return;
-  std::unique_lock lock(pending_->mutex);
-  pending_->run_or_wait(lock, level_count());
+  if (!s_->pending) return;
+  std::unique_lock lock(s_->pending->mutex);
+  s_->pending->run_or_wait(lock, level_count());
 }
 
 bool Model::level_ready(int level) const {
-  if (level >= 0 && std::size_t(level) < levels_.size()) return true;
-  if (!pending_ || level < 0 || level >= level_count()) return false;
-  std::lock_guard lock(pending_->mutex);
-  return level - pending_->first < int(pending_->levels.size()) || pending_->done;
+  if (level >= 0 && std::size_t(level) < s_->levels.size()) return true;
+  if (!s_->pending || level < 0 || level >= level_count()) return false;
+  std::lock_guard lock(s_->pending->mutex);
+  return level - s_->pending->first < int(s_->pending->levels.size()) || s_->pending->done;
 }
 
 const std::vector<LevelResynthesis>& Model::resynthesis() const {
-  if (!pending_) return resynthesis_;
+  if (!s_->pending) return s_->resynthesis;
   finish();
-  return pending_->resynthesis;  // complete: nobody appends any more
+  return s_->pending->resynthesis;  // complete: nobody appends any more
 }
 
 const PointSet& Model::level(int level) const { return *level_ptr(level); }
 
 std::shared_ptr<const PointSet> Model::level_ptr(int level) const {
-  std::shared_ptr<const detail::LevelState> s = state(level);
-  const PointSet* points = &s->points;
+  std::shared_ptr<const detail::LevelState> s = s_->state(level);
+  const PointSet* points = &s->with_normals();
   return std::shared_ptr<const PointSet>(std::move(s), points);
 }
 
-std::size_t Model::level_index_bytes(int level) const {
+std::shared_ptr<const std::vector<Vec3>> Model::positions_ptr(int level) const {
+  std::shared_ptr<const detail::LevelState> s = s_->state(level);
+  const std::vector<Vec3>* positions = &s->points.positions;
+  return std::shared_ptr<const std::vector<Vec3>>(std::move(s), positions);
+}
+
+bool Model::normals_ready(int level) const {
+  if (!level_ready(level)) return false;
+  return s_->state(level)->normals_ready();
+}
+
+std::size_t Model::lazy_normals_made() { return detail::lazy_normals_made(); }
+
+std::size_t Model::State::level_index_bytes(int level) const {
   const std::size_t ul = static_cast<std::size_t>(level);
-  if (ul < levels_.size()) return levels_[ul]->bytes();
-  std::lock_guard lock(pending_->mutex);
-  const std::size_t at = std::size_t(level - pending_->first);
-  return at < pending_->levels.size() ? pending_->levels[at]->bytes()
-                                      : pending_->estimated_bytes[at];
+  if (ul < levels.size()) return levels[ul]->bytes();
+  std::lock_guard lock(pending->mutex);
+  const std::size_t at = std::size_t(level - pending->first);
+  return at < pending->levels.size() ? pending->levels[at]->bytes()
+                                      : pending->estimated_bytes[at];
 }
 
 std::size_t Model::index_bytes() const {
   std::size_t bytes = 0;
-  for (int l = 0; l < level_count(); ++l) bytes += level_index_bytes(l);
+  for (int l = 0; l < level_count(); ++l) bytes += s_->level_index_bytes(l);
   return bytes;
 }
 
 Model Model::deformed(int level, PointSet points) const {
   Model out = deformed_deferred(level, std::move(points));
   // The same work on this thread: the model comes out complete, or throws what it threw.
-  for (int l = level + 1; l < level_count(); ++l) out.levels_.push_back(out.state(l));
+  for (int l = level + 1; l < level_count(); ++l) out.s_->levels.push_back(out.s_->state(l));
+  if (!out.s_->pending) return out;  // the finest level was edited: nothing finer to make
   out.finish();
-  out.resynthesis_ = out.pending_->resynthesis;
-  out.pending_.reset();
+  out.s_->resynthesis = out.s_->pending->resynthesis;
+  out.s_->pending.reset();
   return out;
 }
 
 Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) const {
-  const std::size_t expected = hierarchy_->point_count(level);  // throws on a bad level
+  const std::size_t expected = s_->hierarchy->point_count(level);  // throws on a bad level
   if (points.size() != expected) {
     throw InvalidInput("Model::deformed: level " + std::to_string(level) + " has " +
                        std::to_string(expected) + " points, got " +
@@ -401,42 +473,43 @@ Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) con
     throw InvalidInput("Model::deformed: normals and positions of different counts");
   }
   validate_point_set(points, 1, "deformed level");
-  const std::shared_ptr<const detail::LevelState> old = state(level);
-  fill_normals(points, old->points, hierarchy_->normal_k);
-  normalize_changed_normals(points, old->points);
-  check_start(points, synthesis_);
-  const detail::ScopedThreads threads(synthesis_.threads);
+  const std::shared_ptr<const detail::LevelState> old = s_->state(level);
+  const PointSet& old_points = old->with_normals();
+  fill_normals(points, old_points, s_->hierarchy->normal_k);
+  normalize_changed_normals(points, old_points);
+  check_start(points, s_->synthesis);
+  const detail::ScopedThreads threads(s_->synthesis.threads);
 
   // This model's finer levels were synthesized from this level when the anchor is at or below
   // it: then each finer level only needs what depends on the change (detail::LevelChange).
-  const bool incremental = anchor_level_ <= level;
-  detail::LevelChange change = detail::level_change(old->points, points);
-  Model out;
-  out.hierarchy_ = hierarchy_;
-  out.synthesis_ = synthesis_;
+  const bool incremental = s_->anchor_level <= level;
+  detail::LevelChange change = detail::level_change(old_points, points);
+  Model out(std::make_unique<State>());
+  out.s_->hierarchy = s_->hierarchy;
+  out.s_->synthesis = s_->synthesis;
   for (int l = 0; l < level; ++l) {
-    out.levels_.push_back(state(l));  // coarser levels are shared
-    out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
+    out.s_->levels.push_back(s_->state(l));  // coarser levels are shared
+    out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
-  out.resynthesis_.push_back(
+  out.s_->resynthesis.push_back(
       level_stats(level, LevelOrigin::kGiven, points.size(), 0, 0, change.changed.size()));
-  out.levels_.push_back(detail::given_level(std::move(points), true, old.get(), &change));
-  out.anchor_level_ = level;
+  out.s_->levels.push_back(detail::given_level(std::move(points), true, old.get(), &change));
+  out.s_->anchor_level = level;
   if (level + 1 == level_count()) return out;
 
-  auto pending = std::make_shared<Pending>();
+  auto pending = std::make_shared<detail::PendingLevels>();
   pending->first = level + 1;
-  pending->resynthesis = out.resynthesis_;
+  pending->resynthesis = out.s_->resynthesis;
   for (int l = level + 1; l < level_count(); ++l) {
-    pending->estimated_bytes.push_back(level_index_bytes(l));
+    pending->estimated_bytes.push_back(s_->level_index_bytes(l));
   }
   // The job holds a copy of this model (its levels are what the incremental steps read, made or
   // deferred) and of the given level.
-  pending->job = [previous = *this, given = out.levels_.back(), level, incremental,
+  pending->job = [previous = *this, given = out.s_->levels.back(), level, incremental,
                   change = std::move(change), check = std::move(check),
-                  synthesis = out.synthesis_](Pending& sink) mutable {
+                  synthesis = out.s_->synthesis](detail::PendingLevels& sink) mutable {
     const detail::ScopedThreads job_threads(synthesis.threads);
-    const Hierarchy& hierarchy = *previous.hierarchy_;
+    const Hierarchy& hierarchy = *previous.s_->hierarchy;
     std::shared_ptr<const detail::LevelState> coarse = given;
     bool still_incremental = incremental;
     for (int l = level + 1; l < previous.level_count(); ++l) {
@@ -447,8 +520,8 @@ Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) con
       std::shared_ptr<const detail::LevelState> old_coarse, old_fine;
       if (still_incremental) {
         try {
-          old_coarse = previous.state(l - 1);
-          old_fine = previous.state(l);
+          old_coarse = previous.s_->state(l - 1);
+          old_fine = previous.s_->state(l);
         } catch (...) {
           still_incremental = false;
         }
@@ -461,10 +534,12 @@ Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) con
         stats = level_stats(l, LevelOrigin::kKept, n, 0, 0, 0);
       } else {
         const LevelSynthesisOptions options = level_options(hierarchy, synthesis, l);
+        const bool lazy = lazy_normals(synthesis, hierarchy, l);
         const DetailLevel& details = hierarchy.details[ul];
         if (still_incremental) {
-          detail::LevelStep step = detail::resynthesize_level_state(
-              *old_coarse, *coarse, change, *old_fine, details, options, hierarchy.mls);
+          detail::LevelStep step =
+              detail::resynthesize_level_state(*old_coarse, *coarse, change, old_fine, details,
+                                               options, hierarchy.mls, lazy);
           if (step.level) {
             step.stats.level = l;
             made = std::move(step.level);
@@ -476,21 +551,24 @@ Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) con
           // Most of the level depends on the change (a rigid motion of the whole coarser
           // level, say), or the previous model's level was not synthesized from the edited
           // one: in full, as a new model.
-          made = detail::synthesize_level_state(*coarse, details, options, hierarchy.mls);
+          made = detail::synthesize_level_state(*coarse, details, options, hierarchy.mls, lazy);
           std::size_t changed = n;
           if (still_incremental) {
-            change = detail::level_change(old_fine->points, made->points);
+            // A lazy level's change is of its positions alone: nothing finer reads it.
+            change = lazy ? detail::level_change(positions_of(old_fine->points),
+                                                 positions_of(made->points))
+                          : detail::level_change(old_fine->points, made->points);
             changed = change.changed.size();
           }
           stats = level_stats(l, LevelOrigin::kFull, n, n, n, changed);
         }
       }
-      if (check) check(l, made->points);
+      if (check) check(l, made->points);  // a lazy level: positions only (unpublished yet)
       sink.publish(made, stats);
       coarse = std::move(made);
     }
   };
-  out.pending_ = std::move(pending);
+  out.s_->pending = std::move(pending);
   return out;
 }
 
@@ -498,27 +576,27 @@ Model Model::with_band_factors(std::vector<Scalar> factors, const LevelCheck& ch
   for (const Scalar f : factors) {
     if (!std::isfinite(f)) throw InvalidInput("Model::with_band_factors: non-finite factor");
   }
-  const detail::ScopedThreads threads(synthesis_.threads);
-  Model out;
-  out.hierarchy_ = hierarchy_;
-  out.synthesis_ = synthesis_;
-  out.anchor_level_ = anchor_level_;
-  out.synthesis_.band_factors = std::move(factors);
-  for (int l = 0; l <= anchor_level_; ++l) {
-    out.levels_.push_back(state(l));
-    out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
+  const detail::ScopedThreads threads(s_->synthesis.threads);
+  Model out(std::make_unique<State>());
+  out.s_->hierarchy = s_->hierarchy;
+  out.s_->synthesis = s_->synthesis;
+  out.s_->anchor_level = s_->anchor_level;
+  out.s_->synthesis.band_factors = std::move(factors);
+  for (int l = 0; l <= s_->anchor_level; ++l) {
+    out.s_->levels.push_back(s_->state(l));
+    out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
   // The levels up to the first band whose factor changed are this model's.
   int first = level_count();
-  for (int l = anchor_level_ + 1; l < level_count(); ++l) {
-    if (!same_band(synthesis_, out.synthesis_, std::size_t(l - 1))) {
+  for (int l = s_->anchor_level + 1; l < level_count(); ++l) {
+    if (!same_band(s_->synthesis, out.s_->synthesis, std::size_t(l - 1))) {
       first = l;
       break;
     }
-    out.levels_.push_back(state(l));  // a deferred one is waited for
-    out.resynthesis_.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
+    out.s_->levels.push_back(s_->state(l));  // a deferred one is waited for
+    out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
-  out.synthesize_from(first, check);
+  out.s_->synthesize_from(first, check);
   return out;
 }
 

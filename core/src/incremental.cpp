@@ -199,11 +199,110 @@ std::vector<Vec3> where_they_are(const PointSet& before, const PointSet& after,
 /// A level is worth an incremental step while at most this fraction of it depends on the change.
 constexpr std::size_t kMaxIncrementalShare = 2;  // 1/2
 
+std::atomic<std::size_t> lazy_normals_count{0};
+
+/// `which` and its references in the kd-tree's leaf order, as a full synthesis computes them:
+/// consecutive queries then read the same nodes (a quarter faster than in index order on the
+/// Igea stand-in).
+void sort_in_tree_order(const KnnIndex& index, std::vector<Index>& which,
+                        std::vector<Vec3>& reference) {
+  const std::vector<Index>& order = index.tree_order();
+  std::vector<Index> rank(order.size());
+  for (std::size_t t = 0; t < order.size(); ++t) rank[order[t]] = Index(t);
+  std::vector<Index> by_rank(which.size());
+  for (std::size_t j = 0; j < which.size(); ++j) by_rank[j] = Index(j);
+  std::sort(by_rank.begin(), by_rank.end(),
+            [&](Index a, Index b) { return rank[which[a]] < rank[which[b]]; });
+  std::vector<Index> sorted(which.size());
+  std::vector<Vec3> sorted_q(which.size());
+  for (std::size_t j = 0; j < which.size(); ++j) {
+    sorted[j] = which[by_rank[j]];
+    sorted_q[j] = reference[by_rank[j]];
+  }
+  which = std::move(sorted);
+  reference = std::move(sorted_q);
+}
+
+/// The points of `fine` (positions already new, `old` the same level before) whose normal must be
+/// computed again: those synthesized again (`dirty`), and those whose k-neighbourhood held or
+/// holds a moved point (radius old.normal_reach). Ascending within each of the two parts.
+std::vector<Index> normals_to_redo(const PointSet& old, const std::vector<float>& old_normal_reach,
+                                   const PointSet& fine, const std::vector<Index>& dirty,
+                                   const std::vector<Index>& moved) {
+  std::vector<Index> which = dirty;
+  if (moved.empty()) return which;
+  const ChangedPoints moved_points(where_they_are(old, fine, moved),
+                                   typical_radius(old_normal_reach));
+  std::vector<std::uint8_t> is_dirty(old.size(), 0);
+  for (const Index i : dirty) is_dirty[i] = 1;
+  const std::vector<Index> extra = select(old.size(), [&](std::size_t i) {
+    return is_dirty[i] == 0 &&
+           moved_points.within(old.positions[i], Scalar(old_normal_reach[i]));
+  });
+  which.insert(which.end(), extra.begin(), extra.end());
+  return which;
+}
+
 }  // namespace
 
+std::size_t lazy_normals_made() { return lazy_normals_count.load(); }
+
 std::size_t LevelState::bytes() const {
-  return (index ? index->bytes() : 0) +
-         (reach.capacity() + normal_reach.capacity()) * sizeof(float);
+  // A lazy level's normal_reach and tree are made by with_normals(): read once made. Its normals
+  // are counted with the points (Model's caller counts positions and normals of every level).
+  const bool made = normals_ready();
+  const std::size_t normal_radii = made ? normal_reach.capacity() : 0;
+  return (made && index ? index->bytes() : 0) + (reach.capacity() + normal_radii) * sizeof(float) +
+         normals_q.capacity() * sizeof(Vec3);
+}
+
+const PointSet& LevelState::with_normals() const {
+  if (!lazy) return points;
+  // Made once, on an object nobody reads the normals of before: make_shared built it non-const.
+  std::call_once(once_, [this] {
+    const_cast<LevelState*>(this)->make_normals();
+    made_.store(true, std::memory_order_release);
+  });
+  return points;
+}
+
+void LevelState::make_normals() {
+  const std::size_t n = points.size();
+  const std::shared_ptr<const LevelState> old = previous.lock();
+  std::vector<Index> which;
+  std::vector<Vec3> reference;
+  const bool incremental = old && old->normals_ready() && old->points.size() == n &&
+                           old->normal_reach.size() == n && old->points.normals.size() == n;
+  // The tree: the previous version's updated (it answers as a fresh one), or a fresh one.
+  if (incremental && old->index) {
+    index = std::make_shared<const KnnIndex>(points.positions, *old->index, moved);
+  } else if (!index) {
+    index = std::make_shared<const KnnIndex>(points.positions);
+  }
+  if (incremental) {
+    points.normals = old->points.normals;
+    normal_reach = old->normal_reach;
+    which = normals_to_redo(old->points, old->normal_reach, points, dirty, moved);
+    reference.reserve(which.size());
+    for (const Index i : which) reference.push_back(normals_q[i]);
+    sort_in_tree_order(*index, which, reference);
+  } else {
+    points.normals.resize(n);
+    normal_reach.resize(n);
+  }
+  const std::size_t count = incremental ? which.size() : n;
+  if (count > 0) {
+    std::vector<Scalar> radii(count);
+    covariance_normals_at(points.positions, *index, incremental ? &which : nullptr,
+                          incremental ? reference : normals_q, normal_k, points.normals, &radii);
+    for (std::size_t j = 0; j < count; ++j) {
+      normal_reach[incremental ? which[j] : j] = rounded_up_reach(radii[j]);
+    }
+  }
+  lazy_normals_count += count;
+  previous.reset();
+  std::vector<Index>().swap(moved);
+  std::vector<Index>().swap(dirty);
 }
 
 LevelChange level_change(const PointSet& before, const PointSet& after) {
@@ -242,9 +341,11 @@ std::shared_ptr<const LevelState> given_level(PointSet points, bool with_index,
 std::shared_ptr<const LevelState> synthesize_level_state(const LevelState& coarse,
                                                          const DetailLevel& details,
                                                          const LevelSynthesisOptions& options,
-                                                         const MlsOptions& mls) {
+                                                         const MlsOptions& mls,
+                                                         bool lazy_normals) {
+  const PointSet& coarse_points = coarse.with_normals();
   const MlsSurface surface =
-      coarse.index ? MlsSurface(coarse.points, coarse.index, mls) : MlsSurface(coarse.points, mls);
+      coarse.index ? MlsSurface(coarse_points, coarse.index, mls) : MlsSurface(coarse_points, mls);
   auto out = std::make_shared<LevelState>();
   const std::size_t n = details.size();
   PointSet& points = out->points;
@@ -253,6 +354,13 @@ std::shared_ptr<const LevelState> synthesize_level_state(const LevelState& coars
   std::vector<Vec3> normals_q;
   synthesize_points(surface, details, options, nullptr, points.positions, nullptr, normals_q,
                     &out->reach);
+  if (lazy_normals) {
+    // Its tree too: only its normals query it.
+    out->lazy = true;
+    out->normal_k = options.normal_k;
+    out->normals_q = std::move(normals_q);
+    return out;
+  }
   // Section 5: normals by covariance (Eq. 1) on the new points, oriented like n(q); the tree
   // stays with the level (the next level's MLS surface and later edits query it).
   out->index = std::make_shared<const KnnIndex>(points.positions);
@@ -267,14 +375,62 @@ std::shared_ptr<const LevelState> synthesize_level_state(const LevelState& coars
   return out;
 }
 
+namespace {
+
+/// The normals of the eager step: of the points synthesized again, and of those whose
+/// k-neighbourhood held or holds a moved point; the latter need their n(q), which synthesizing
+/// them again gives (their position comes out the same: nothing they read changed). Returns the
+/// points whose normal was computed, ascending.
+std::vector<Index> redo_normals(const MlsSurface& surface, const DetailLevel& details,
+                                const LevelSynthesisOptions& options, const LevelState& old_fine,
+                                const std::vector<Index>& dirty, const std::vector<Index>& moved,
+                                std::vector<Vec3> normals_q, LevelState& fine) {
+  PointSet& points = fine.points;
+  const std::vector<Vec3>& old_positions = old_fine.points.positions;
+  std::vector<Index> which =
+      normals_to_redo(old_fine.points, old_fine.normal_reach, points, dirty, moved);
+  const std::vector<Index> extra(which.begin() + std::ptrdiff_t(dirty.size()), which.end());
+  if (!extra.empty()) {
+    std::vector<Vec3> extra_q;
+    synthesize_points(surface, details, options, &extra, points.positions, nullptr, extra_q,
+                      nullptr);
+    // The dependency of the top of incremental.h: nothing these points read changed, so their
+    // positions come out bit for bit as they were. One that moved would make this level differ
+    // from a full synthesis (and be stored so): always checked, a compare per point redone.
+    for (const Index i : extra) {
+      MPS_CHECK(same_bits(points.positions[i], old_positions[i]),
+                "point " + std::to_string(i) + " outside the edit's reach moved");
+    }
+    normals_q.insert(normals_q.end(), extra_q.begin(), extra_q.end());
+  }
+  sort_in_tree_order(*fine.index, which, normals_q);
+  std::vector<Scalar> radii(which.size());
+  if (!which.empty()) {
+    covariance_normals_at(points.positions, *fine.index, &which, normals_q, options.normal_k,
+                          points.normals, &radii);
+  }
+  for (std::size_t j = 0; j < which.size(); ++j) {
+    fine.normal_reach[which[j]] = rounded_up_reach(radii[j]);
+  }
+  std::sort(which.begin(), which.end());
+  return which;
+}
+
+}  // namespace
+
 LevelStep resynthesize_level_state(const LevelState& old_coarse, const LevelState& new_coarse,
-                                   const LevelChange& coarse_change, const LevelState& old_fine,
+                                   const LevelChange& coarse_change,
+                                   const std::shared_ptr<const LevelState>& old_fine_ptr,
                                    const DetailLevel& details, const LevelSynthesisOptions& options,
-                                   const MlsOptions& mls) {
+                                   const MlsOptions& mls, bool lazy_normals) {
   LevelStep step;
+  const LevelState& old_fine = *old_fine_ptr;
   const std::size_t n = old_fine.points.size();
-  if (!old_fine.synthesized() || !old_fine.index || old_fine.normal_reach.size() != n ||
-      details.size() != n || old_coarse.points.size() != new_coarse.points.size() ||
+  const bool usable = lazy_normals ? old_fine.lazy && old_fine.normals_q.size() == n
+                                   : !old_fine.lazy && old_fine.normal_reach.size() == n;
+  if (!usable || !old_fine.synthesized() || (!lazy_normals && !old_fine.index) ||
+      details.size() != n ||
+      old_coarse.points.size() != new_coarse.points.size() ||
       coarse_change.changed.size() * kMaxIncrementalShare > old_coarse.points.size()) {
     return step;
   }
@@ -293,12 +449,12 @@ LevelStep resynthesize_level_state(const LevelState& old_coarse, const LevelStat
   if (dirty.size() * kMaxIncrementalShare > n) return step;
 
   auto fine = std::make_shared<LevelState>();
-  fine->points = old_fine.points;
+  fine->points.positions = old_positions;
   fine->reach = old_fine.reach;
-  fine->normal_reach = old_fine.normal_reach;
   PointSet& points = fine->points;
-  const MlsSurface surface = new_coarse.index ? MlsSurface(new_coarse.points, new_coarse.index, mls)
-                                              : MlsSurface(new_coarse.points, mls);
+  const PointSet& coarse_points = new_coarse.with_normals();
+  const MlsSurface surface = new_coarse.index ? MlsSurface(coarse_points, new_coarse.index, mls)
+                                              : MlsSurface(coarse_points, mls);
   std::vector<Vec3> normals_q;
   synthesize_points(surface, details, options, &dirty, points.positions, nullptr, normals_q,
                     &fine->reach);
@@ -306,76 +462,39 @@ LevelStep resynthesize_level_state(const LevelState& old_coarse, const LevelStat
   for (const Index i : dirty) {
     if (!same_bits(points.positions[i], old_positions[i])) moved.push_back(i);
   }
+  step.stats.origin = LevelOrigin::kIncremental;
+  step.stats.points = n;
+  step.stats.synthesized = dirty.size();
+
+  if (lazy_normals) {
+    // n(q) of the others is the previous version's: nothing their synthesis reads changed. The
+    // kd-tree waits for the normals too (the only ones to query it).
+    fine->lazy = true;
+    fine->normal_k = options.normal_k;
+    fine->normals_q = old_fine.normals_q;
+    for (std::size_t j = 0; j < dirty.size(); ++j) fine->normals_q[dirty[j]] = normals_q[j];
+    fine->previous = old_fine_ptr;
+    fine->moved = moved;
+    fine->dirty = std::move(dirty);
+    step.change.changed = moved;
+    step.change.moved = std::move(moved);
+    step.stats.changed = step.change.changed.size();
+    step.level = std::move(fine);
+    return step;
+  }
+
   fine->index = std::make_shared<const KnnIndex>(points.positions, *old_fine.index, moved);
-
-  // Normals: of the points synthesized again, and of those whose k-neighbourhood held or holds a
-  // moved point; the latter need their n(q), which synthesizing them again gives (their position
-  // comes out the same: nothing they read changed).
-  std::vector<Index> extra;
-  if (!moved.empty()) {
-    const ChangedPoints moved_points(where_they_are(old_fine.points, points, moved),
-                                     typical_radius(old_fine.normal_reach));
-    std::vector<std::uint8_t> is_dirty(n, 0);
-    for (const Index i : dirty) is_dirty[i] = 1;
-    extra = select(n, [&](std::size_t i) {
-      return is_dirty[i] == 0 &&
-             moved_points.within(old_positions[i], Scalar(old_fine.normal_reach[i]));
-    });
-  }
-  if (!extra.empty()) {
-    std::vector<Vec3> extra_q;
-    synthesize_points(surface, details, options, &extra, points.positions, nullptr, extra_q,
-                      nullptr);
-    // The dependency of the top of incremental.h: nothing these points read changed, so their
-    // positions come out bit for bit as they were. One that moved would make this level differ
-    // from a full synthesis (and be stored so): always checked, a compare per point redone.
-    for (const Index i : extra) {
-      MPS_CHECK(same_bits(points.positions[i], old_positions[i]),
-                "point " + std::to_string(i) + " outside the edit's reach moved");
-    }
-    normals_q.insert(normals_q.end(), extra_q.begin(), extra_q.end());
-  }
-  std::vector<Index> which = dirty;
-  which.insert(which.end(), extra.begin(), extra.end());
-  {
-    // In the kd-tree's leaf order, as a full synthesis computes them: consecutive queries then
-    // read the same nodes (a quarter faster than in index order on the Igea stand-in).
-    std::vector<Index> rank(n);
-    const std::vector<Index>& order = fine->index->tree_order();
-    for (std::size_t t = 0; t < order.size(); ++t) rank[order[t]] = Index(t);
-    std::vector<Index> by_rank(which.size());
-    for (std::size_t j = 0; j < which.size(); ++j) by_rank[j] = Index(j);
-    std::sort(by_rank.begin(), by_rank.end(),
-              [&](Index a, Index b) { return rank[which[a]] < rank[which[b]]; });
-    std::vector<Index> sorted(which.size());
-    std::vector<Vec3> sorted_q(which.size());
-    for (std::size_t j = 0; j < which.size(); ++j) {
-      sorted[j] = which[by_rank[j]];
-      sorted_q[j] = normals_q[by_rank[j]];
-    }
-    which = std::move(sorted);
-    normals_q = std::move(sorted_q);
-  }
-  std::vector<Scalar> radii(which.size());
-  if (!which.empty()) {
-    covariance_normals_at(points.positions, *fine->index, &which, normals_q, options.normal_k,
-                          points.normals, &radii);
-  }
-  for (std::size_t j = 0; j < which.size(); ++j) {
-    fine->normal_reach[which[j]] = rounded_up_reach(radii[j]);
-  }
-
+  points.normals = old_fine.points.normals;
+  fine->normal_reach = old_fine.normal_reach;
+  const std::vector<Index> which =
+      redo_normals(surface, details, options, old_fine, dirty, moved, std::move(normals_q), *fine);
   step.change.moved = std::move(moved);
-  std::sort(which.begin(), which.end());
   for (const Index i : which) {
     if (!same_bits(points.positions[i], old_positions[i]) ||
         !same_bits(points.normals[i], old_fine.points.normals[i])) {
       step.change.changed.push_back(i);
     }
   }
-  step.stats.origin = LevelOrigin::kIncremental;
-  step.stats.points = n;
-  step.stats.synthesized = dirty.size();
   step.stats.normals = which.size();
   step.stats.changed = step.change.changed.size();
   step.level = std::move(fine);

@@ -21,8 +21,10 @@
 //    position comes out as it was).
 // Level l + 1 then depends on the points of level l whose position or normal changed.
 
+#include <atomic>
 #include <cstddef>
 #include <memory>
+#include <mutex>
 #include <vector>
 
 #include "mps/details.h"
@@ -34,19 +36,55 @@ namespace mps::detail {
 
 /// One level of a Model: its points, the kd-tree of their positions (null for a level below the
 /// anchor, which nothing queries), and, for a synthesized level, the dependency radii.
+///
+/// A level made with lazy normals (the finest, under SynthesisOptions::lazy_normals) holds
+/// positions and, per point, n(q) of its synthesis; its covariance normals (normal_reach, tree) are
+/// made by the first with_normals(), from the previous version's normals where that version is
+/// still held and has made them (only the points that depend on the edit), else in full. Either
+/// way bit for bit what an eager synthesis computes: each normal is a function of its
+/// k-neighbourhood and its n(q).
 struct LevelState {
+  LevelState() = default;
+  LevelState(const LevelState&) = delete;
+  LevelState& operator=(const LevelState&) = delete;
+
+  /// Positions; normals too, but on a lazy level until with_normals() made them: only
+  /// with_normals() may read points.normals there.
   PointSet points;
-  std::shared_ptr<const KnnIndex> index;  ///< over points.positions
+  /// Over points.positions; on a lazy level made with its normals (only they query it), and
+  /// only with_normals() may read it there.
+  std::shared_ptr<const KnnIndex> index;
   /// Per point, rounded up: the radius about it of a ball holding every point of the coarser
   /// level its synthesis read (+inf where a distance was not finite). Empty for a given level.
   std::vector<float> reach;
   /// Per point, rounded up: the radius of its covariance normal's k-neighbourhood in this level.
-  /// Empty for a given level.
+  /// Empty for a given level (and for a lazy one until its normals are made).
   std::vector<float> normal_reach;
+  /// A lazy level's n(q) of every point (the normals' orientation references); empty otherwise.
+  std::vector<Vec3> normals_q;
+  std::size_t normal_k = 12;  ///< of a lazy level's normals
+  /// A lazy level made incrementally: the previous version's level (while someone holds it), the
+  /// points that moved against it and those synthesized again. Read and dropped by with_normals.
+  std::weak_ptr<const LevelState> previous;
+  std::vector<Index> moved, dirty;
 
+  bool lazy = false;  ///< normals made by with_normals()
+  /// The points with their normals, made here on a lazy level's first call (thread-safe).
+  const PointSet& with_normals() const;
+  /// Whether points.normals may be read without with_normals() (never waits).
+  bool normals_ready() const { return !lazy || made_.load(std::memory_order_acquire); }
   bool synthesized() const { return reach.size() == points.size() && !points.empty(); }
   std::size_t bytes() const;
+
+ private:
+  void make_normals();
+  mutable std::once_flag once_;
+  mutable std::atomic<bool> made_{false};
 };
+
+/// Points whose normals a lazy level made, in this process (for tests: what a stream that did
+/// not ask for normals must not have added to).
+std::size_t lazy_normals_made();
 
 /// What differs, bit for bit, between two versions of one level (ascending indices).
 struct LevelChange {
@@ -62,11 +100,13 @@ std::shared_ptr<const LevelState> given_level(PointSet points, bool with_index,
                                               const LevelState* previous = nullptr,
                                               const LevelChange* change = nullptr);
 
-/// Level l synthesized in full from `coarse` (level l - 1, with its index) and D^l.
+/// Level l synthesized in full from `coarse` (level l - 1, with its index and normals) and D^l;
+/// its normals made lazily when `lazy_normals`.
 std::shared_ptr<const LevelState> synthesize_level_state(const LevelState& coarse,
                                                          const DetailLevel& details,
                                                          const LevelSynthesisOptions& options,
-                                                         const MlsOptions& mls);
+                                                         const MlsOptions& mls,
+                                                         bool lazy_normals = false);
 
 struct LevelStep {
   std::shared_ptr<const LevelState> level;  ///< null: the caller synthesizes the level in full
@@ -78,10 +118,13 @@ struct LevelStep {
 /// points that depend on a changed point are synthesized again (see the top of this file). Null
 /// when old_fine holds no dependency radii, or when more than half of the level depends on the
 /// change: then a full synthesis costs less than this one's bookkeeping (a rigid motion of the
-/// whole coarser level, a band that changes everywhere).
+/// whole coarser level, a band that changes everywhere). With `lazy_normals` (old_fine must be
+/// lazy too, else null) the level's normals are left to its with_normals(): change.changed then
+/// lists the moved points only, and stats.normals is 0.
 LevelStep resynthesize_level_state(const LevelState& old_coarse, const LevelState& new_coarse,
-                                   const LevelChange& coarse_change, const LevelState& old_fine,
+                                   const LevelChange& coarse_change,
+                                   const std::shared_ptr<const LevelState>& old_fine,
                                    const DetailLevel& details, const LevelSynthesisOptions& options,
-                                   const MlsOptions& mls);
+                                   const MlsOptions& mls, bool lazy_normals = false);
 
 }  // namespace mps::detail

@@ -15,7 +15,10 @@ bool same_bits(const Vec3& a, const Vec3& b) {
 }  // namespace
 
 PointDelta point_delta(const PointSet& before, const PointSet& after, bool with_normals) {
-  if (before.size() != after.size() || before.has_normals() != after.has_normals()) {
+  // Without normals only the positions are compared: a positions-only stream may hold a level
+  // whose normals were made (another client asked) against one whose normals were not yet.
+  if (before.size() != after.size() ||
+      (with_normals && before.has_normals() != after.has_normals())) {
     throw InvalidInput("point_delta: levels of " + std::to_string(before.size()) + " and " +
                        std::to_string(after.size()) + " points, or normals on one side only");
   }

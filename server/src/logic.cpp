@@ -200,6 +200,9 @@ AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& o
   const AnalysisOptions core_options = wire::analysis_options(options);
   SynthesisOptions synthesis;
   synthesis.variant = wire::synthesis_variant(options.variant());
+  // The finest level's normals are made when a stream, fetch or export first asks for them: a
+  // positions-only follower never waits for them (issue 28).
+  synthesis.lazy_normals = true;
   const auto start = Clock::now();
   AnalysisResult result = analyze(input, core_options, progress);
   auto hierarchy = std::make_shared<const Hierarchy>(std::move(result.hierarchy));

@@ -167,6 +167,7 @@ StoredVersion assemble_version(std::uint64_t version, std::uint64_t analysis_ver
     synthesis = known->model->synthesis_options();
   } else {
     hierarchy = decode_hierarchy(structure, &synthesis);
+    synthesis.lazy_normals = true;  // as run_analysis makes its models (logic.cpp)
   }
   out.model = std::make_shared<const Model>(
       decode_version_state(state, std::move(hierarchy), std::move(synthesis)));

@@ -45,7 +45,7 @@ std::optional<LevelPayload> DeltaSource::payload(int level) {
   const PointSet& points = *prepared->points;
   // The changed points only, against the level the client holds (the same object when the edit
   // kept it: nothing to compare), encoded once per pair of versions and encoding.
-  const std::shared_ptr<const PointSet> held = before_.level_ptr(level);
+  const std::shared_ptr<const PointSet> held = held_points(before_, level, plan.points.with_normals);
   const auto encode_delta = [&] {
     const wire::PointDelta delta = held == prepared->points
                                        ? wire::PointDelta{}

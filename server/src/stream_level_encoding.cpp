@@ -24,7 +24,7 @@ constexpr int kGroupedBaseExtraBits = 1;
 
 int spacing_bits(const Model& model, const StreamPlan& plan, int level) {
   const double ratio =
-      double(model.level(plan.target_level).size()) / double(model.level(level).size());
+      double(model.point_count(plan.target_level)) / double(model.point_count(level));
   return std::max(
       1, plan.points.position_bits - int(std::lround(0.5 * std::log2(std::max(ratio, 1.0)))));
 }
@@ -39,12 +39,12 @@ DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
     return out;
   }
   const Scalar target =
-      half_step(bounding_box(model.level(plan.target_level).positions).largest_side(),
+      half_step(bounding_box(*model.positions_ptr(plan.target_level)).largest_side(),
                 plan.points.position_bits);
   const Scalar variance = target * target;
   Scalar total = 0;
   for (int l = plan.last_points_level; l <= plan.target_level; ++l) {
-    total += Scalar(model.level(l).size());
+    total += Scalar(model.point_count(l));
   }
   const PointSet& base = model.level(plan.last_points_level);
   const Scalar base_side = bounding_box(base.positions).largest_side();
@@ -60,7 +60,7 @@ DetailsBudget details_budget(const Model& model, const StreamPlan& plan) {
   const Scalar left = std::max(variance - base_error * base_error, 0.01 * variance);
   const Scalar detail_points = total - Scalar(base.size());
   for (int l = plan.last_points_level + 1; l <= plan.target_level; ++l) {
-    out.level_rms[std::size_t(l)] = std::sqrt(left * Scalar(model.level(l).size()) / detail_points);
+    out.level_rms[std::size_t(l)] = std::sqrt(left * Scalar(model.point_count(l)) / detail_points);
   }
   return out;
 }
@@ -71,7 +71,7 @@ wire::PointEncoding points_level_encoding(const Model& model, const StreamPlan& 
   wire::PointEncoding encoding = plan.points;
   if (plan.spacing_relative && level < plan.target_level) {
     // Spacing grows as 1/sqrt(points) on a surface: half a bit less per doubling of it.
-    const double ratio = double(model.level(plan.target_level).size()) / double(points);
+    const double ratio = double(model.point_count(plan.target_level)) / double(points);
     const int fewer = int(std::lround(0.5 * std::log2(std::max(ratio, 1.0))));
     encoding.position_bits = std::max(1, encoding.position_bits - fewer);
   }
@@ -112,7 +112,7 @@ wire::DetailEncoding ordered_details_encoding(const Model& model, const StreamPl
 
 Scalar grouped_bound(const Model& model, const StreamPlan& plan, int level) {
   const int bits = spacing_bits(model, plan, level);
-  return half_step(bounding_box(model.level(level).positions).largest_side(), bits);
+  return half_step(bounding_box(*model.positions_ptr(level)).largest_side(), bits);
 }
 
 std::string points_key(const wire::PointEncoding& e) {

@@ -23,13 +23,23 @@ std::shared_ptr<const PointSet> PointsSource::synthesize(int level, double* synt
   return points;
 }
 
+std::shared_ptr<const PointSet> held_points(const Model& model, int level, bool with_normals) {
+  if (with_normals || model.normals_ready(level)) return model.level_ptr(level);
+  // A positions-only stream never waits for normals that a model makes lazily (the finest
+  // level's, SynthesisOptions::lazy_normals): it reads a copy of the positions instead, which
+  // takes the room the model's footprint counts for the normals not made yet.
+  auto out = std::make_shared<PointSet>();
+  out->positions = *model.positions_ptr(level);
+  return out;
+}
+
 std::optional<PointsLevel> PointsSource::prepare(int level) {
   const StreamPlan& plan = context_.plan;
   const bool live = plan.live && level > context_.model.anchor_level();
   PointsLevel out;
   out.level = level;
   out.own = live;
-  out.points = live ? synthesize(level, &out.synthesis_ms) : context_.model.level_ptr(level);
+  out.points = live ? synthesize(level, &out.synthesis_ms) : held_points(context_.model, level, plan.points.with_normals);
   previous_ = out.points;
   if (live) context_.payloads.set_kept(out.points->size() * 2 * sizeof(Vec3));
   if (level < plan.start_level) return std::nullopt;

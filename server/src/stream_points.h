@@ -23,6 +23,10 @@ struct PointsLevel {
   bool own = false;  ///< synthesized for this stream: not cached
 };
 
+/// Level `level` of `model`; without normals where they are not wanted and the model has not made
+/// them (a positions-only stream never waits for lazily made normals).
+std::shared_ptr<const PointSet> held_points(const Model& model, int level, bool with_normals);
+
 class PointsSource : public LevelPayloadSource {
  public:
   /// `closed_loop`: the grouped details that start from the last points level, as the client

@@ -419,5 +419,69 @@ TEST_F(DeltaStreams, AFetchRightAfterAnEditGetsExactlyTheNewVersionsLevels) {
   }
 }
 
+/// The levels of one stream of the newest version (raw float64, lossless).
+std::vector<PointSet> stream_once(v1::Mps::Stub& stub, const std::string& id,
+                                  bool positions_only) {
+  v1::StreamLevelsRequest request;
+  request.set_id(id);
+  request.add_accepted_encodings(v1::LEVEL_ENCODING_RAW_FLOAT64);
+  request.set_positions_only(positions_only);
+  grpc::ClientContext context;
+  context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+  auto reader = stub.StreamLevels(&context, request);
+  wire::StreamAssembler assembler;
+  v1::StreamLevelsResponse message;
+  std::vector<PointSet> levels;
+  while (reader->Read(&message)) {
+    if (auto level = assembler.add(message)) levels.push_back(std::move(level->points));
+  }
+  const grpc::Status status = reader->Finish();
+  EXPECT_TRUE(status.ok()) << status.error_message();
+  return levels;
+}
+
+// Issue 28: the finest level's normals are made when a client first asks for them. A
+// positions-only stream, of the analysed version and of an edited one, computes none (the
+// process's count of lazily made normals stays put); a stream with normals then makes them.
+TEST_F(DeltaStreams, PositionsOnlyStreamsComputeNoNormals) {
+  const auto s = stub();
+  const int finest = outcome_.model->level_count() - 1;
+  const std::size_t before = Model::lazy_normals_made();
+  ASSERT_FALSE(registry_->snapshot(id_).model->normals_ready(finest));
+  std::vector<PointSet> levels = stream_once(*s, id_, true);
+  ASSERT_EQ(int(levels.size()), finest + 1);
+  EXPECT_TRUE(same_bits(levels.back().positions, *outcome_.model->positions_ptr(finest)));
+  EXPECT_FALSE(levels.back().has_normals());
+
+  // A region edit of level 0: its finer levels are made incrementally, the finest without
+  // normals.
+  const PointSet& coarse = outcome_.model->level(0);
+  v1::EditRequest request;
+  request.set_id(id_);
+  request.set_expected_version(1);
+  Affine3x4 lift = identity_affine();
+  lift.col(3) = 0.04 * coarse.normals[5];
+  wire::to_proto(lift, request.mutable_region()->mutable_transform());
+  wire::to_proto(coarse.positions[5], request.mutable_region()->mutable_center());
+  request.mutable_region()->set_radius(0.3);
+  grpc::ClientContext context;
+  v1::EditResponse response;
+  ASSERT_TRUE(s->Edit(&context, request, &response).ok());
+  ASSERT_EQ(response.version(), 2u);
+  levels = stream_once(*s, id_, true);
+  const std::shared_ptr<const Model> edited = registry_->snapshot(id_).model;
+  ASSERT_EQ(int(levels.size()), finest + 1);
+  EXPECT_TRUE(same_bits(levels.back().positions, *edited->positions_ptr(finest)));
+  EXPECT_EQ(Model::lazy_normals_made(), before);
+  EXPECT_FALSE(edited->normals_ready(finest));
+  EXPECT_FALSE(outcome_.model->normals_ready(finest));
+
+  // Asked for, they are made: the edited version's in full (its previous version made none).
+  levels = stream_once(*s, id_, false);
+  ASSERT_EQ(int(levels.size()), finest + 1);
+  EXPECT_EQ(Model::lazy_normals_made(), before + edited->point_count(finest));
+  EXPECT_TRUE(same_bits(levels.back().normals, edited->level(finest).normals));
+}
+
 }  // namespace
 }  // namespace mps::server

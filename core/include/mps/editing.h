@@ -12,10 +12,6 @@
 
 namespace mps {
 
-namespace detail {
-struct LevelState;  // incremental.h
-}  // namespace detail
-
 /// x' = A x + t on every point; normals by the inverse transpose of A, renormalized.
 /// Throws InvalidInput if A is singular or not finite.
 void transform_points(PointSet& points, const Affine3x4& transform);
@@ -44,6 +40,12 @@ void set_positions(PointSet& points, const std::vector<Index>& indices,
 class Model {
  public:
   Model(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis = {});
+  /// Copies share the levels (each copy holds its own small table of them).
+  Model(const Model& other);
+  Model(Model&& other) noexcept;
+  Model& operator=(const Model& other);
+  Model& operator=(Model&& other) noexcept;
+  ~Model();
   /// The model whose levels 0..levels.size() - 1 are `levels` (the anchor is the last of them, as
   /// level(0..anchor_level()) of a model read them) and whose finer levels are synthesized with
   /// `synthesis`: what a store needs to bring a saved version back. Throws InvalidInput on a
@@ -51,21 +53,29 @@ class Model {
   static Model restored(std::shared_ptr<const Hierarchy> hierarchy, SynthesisOptions synthesis,
                         std::vector<PointSet> levels);
 
-  const Hierarchy& hierarchy() const { return *hierarchy_; }
-  std::shared_ptr<const Hierarchy> hierarchy_ptr() const { return hierarchy_; }
-  int level_count() const { return hierarchy_->level_count(); }
+  const Hierarchy& hierarchy() const;
+  std::shared_ptr<const Hierarchy> hierarchy_ptr() const;
+  int level_count() const;
   /// Points of level `level` (never waits; throws InvalidInput on a level out of range).
-  std::size_t point_count(int level) const { return hierarchy_->point_count(level); }
+  std::size_t point_count(int level) const;
   /// The points of a level. On a deferred model (deformed_deferred) a level not made yet is
   /// waited for (or made here, when nobody has started finish()); what its synthesis or check
   /// threw is rethrown.
   const PointSet& level(int level) const;
   std::shared_ptr<const PointSet> level_ptr(int level) const;
+  /// The positions of a level, without its normals: waits for a deferred level's positions but
+  /// never for normals made lazily (SynthesisOptions::lazy_normals).
+  std::shared_ptr<const std::vector<Vec3>> positions_ptr(int level) const;
+  /// Whether level(level) would answer without computing normals (false for a deferred level
+  /// not made yet; never waits).
+  bool normals_ready(int level) const;
+  /// Points whose normals were computed lazily, in this process: a counter for tests.
+  static std::size_t lazy_normals_made();
   /// Whether level(level) answers without waiting (always, but on a deferred model).
   bool level_ready(int level) const;
   /// Level the current finer levels are synthesized from.
-  int anchor_level() const { return anchor_level_; }
-  const SynthesisOptions& synthesis_options() const { return synthesis_; }
+  int anchor_level() const;
+  const SynthesisOptions& synthesis_options() const;
 
   /// A new model whose level `level` is `points` (same count; normals are computed where missing
   /// and normalized where they differ from this model's) and whose finer levels are
@@ -75,7 +85,8 @@ class Model {
   Model deformed(int level, PointSet points) const;
 
   /// Sees each level a deferred model makes, as it is made and before anyone can read it; what
-  /// it throws becomes the error of that level and of every finer one.
+  /// it throws becomes the error of that level and of every finer one. A level whose normals are
+  /// made lazily (SynthesisOptions::lazy_normals) is seen with its positions alone.
   using LevelCheck = std::function<void(int level, const PointSet& points)>;
   /// deformed(), deferred: the model returned holds levels 0..`level` (the coarser ones, the
   /// given one and its kd-tree), its anchor and factors at once, and the finer levels are made,
@@ -106,22 +117,10 @@ class Model {
   std::size_t index_bytes() const;
 
  private:
-  struct Pending;     // editing.cpp: the deferred levels
-  Model() = default;  // for restored()
-  /// Level `level`'s state, waiting for (or making) a deferred one.
-  std::shared_ptr<const detail::LevelState> state(int level) const;
-  /// Index bytes of one level, or the estimate of a deferred one (never waits).
-  std::size_t level_index_bytes(int level) const;
-  /// Levels anchor_level_ + 1 .. finest synthesized in full from levels_[from - 1] on, from = the
-  /// first of them (levels_ holds from levels).
-  void synthesize_from(int from, const LevelCheck& check = {});
-  std::shared_ptr<const Hierarchy> hierarchy_;
-  SynthesisOptions synthesis_;
-  int anchor_level_ = 0;
-  /// Levels 0..levels_.size() - 1; the finer ones are pending_'s (null when there are none).
-  std::vector<std::shared_ptr<const detail::LevelState>> levels_;
-  std::vector<LevelResynthesis> resynthesis_;
-  std::shared_ptr<Pending> pending_;
+  /// editing.cpp: the levels, their kd-trees and dependency radii, and the deferred work.
+  struct State;
+  explicit Model(std::unique_ptr<State> state);
+  std::unique_ptr<State> s_;
 };
 
 }  // namespace mps

@@ -122,6 +122,10 @@ struct SynthesisOptions {
   std::vector<Scalar> band_factors;
   /// Worker threads; 0 uses every core.
   int threads = 0;
+  /// Model (editing.h) only: the finest level's normals are computed when someone first asks
+  /// for them (Model::level), not as it is synthesized; positions-only readers
+  /// (Model::positions_ptr) never wait for them. The normals are the same bit for bit.
+  bool lazy_normals = false;
 };
 
 /// Called with each synthesized level, coarse to fine; return false to stop early.

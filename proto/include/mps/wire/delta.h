@@ -19,7 +19,8 @@ struct PointDelta {
 
 /// The points of `after` whose position, or (with `with_normals`) normal, differs bit for bit
 /// from `before`'s; the delta carries normals when `with_normals` and `after` has them.
-/// InvalidInput unless both have the same size (and both or neither have normals).
+/// InvalidInput unless both have the same size (and, with `with_normals`, both or neither have
+/// normals: without, only positions are read).
 PointDelta point_delta(const PointSet& before, const PointSet& after, bool with_normals);
 
 /// Replaces the delta's points of `level`. InvalidInput on an index out of range or not
