@@ -33,6 +33,7 @@ mps_core_test(reconstruction_test)
 mps_core_test(editing_test)
 mps_core_test(incremental_test)
 mps_core_test(lazy_normals_test)
+mps_core_test(edit_dependants_test)
 mps_core_test(check_test)
 # Its own main: run with --probe, the binary is the process that use_malloc_huge_pages re-executes.
 add_executable(huge_pages_test core/huge_pages_test.cpp)
