@@ -9,7 +9,9 @@
 // as an Edit RPC while a follower (lossless, accepting deltas) streams: the RPC's latency, and the
 // time from sending the edit to the follower holding the new version's level 0 and its finest
 // level (--wait-for-levels: edits answer after their finer levels, as before 2026-12-18); the same
-// with a follower of whole levels; and, in the core alone, incremental against full resynthesis.
+// with a follower of whole levels; the same with a positions-only follower accepting deltas (it
+// never waits for the finest level's normals, which the server makes lazily: issue 28); and, in
+// the core alone, incremental against full resynthesis.
 //
 // With --viewers N (default 16), it first measures what each additional viewer costs the server:
 // a forked child serves the model (nothing else runs in it), and the child's process CPU time is
@@ -322,13 +324,14 @@ double percentile(std::vector<double> v, double q) {
 /// each version's finest level.
 class Follower {
  public:
-  Follower(const std::string& address, const std::string& id, bool deltas) {
+  Follower(const std::string& address, const std::string& id, bool deltas,
+           bool positions_only = false) {
     grpc::ChannelArguments args;
     args.SetMaxReceiveMessageSize(64 << 20);
     args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
     stub_ = v1::Mps::NewStub(
         grpc::CreateCustomChannel(address, grpc::InsecureChannelCredentials(), args));
-    thread_ = std::thread([this, id, deltas] { run(id, deltas); });
+    thread_ = std::thread([this, id, deltas, positions_only] { run(id, deltas, positions_only); });
   }
   ~Follower() {
     context_.TryCancel();
@@ -355,11 +358,12 @@ class Follower {
   std::size_t bytes() const { return bytes_; }
 
  private:
-  void run(const std::string& id, bool deltas) {
+  void run(const std::string& id, bool deltas, bool positions_only) {
     v1::StreamLevelsRequest request;
     request.set_id(id);
     request.set_follow(true);
     request.set_accept_deltas(deltas);
+    request.set_positions_only(positions_only);
     request.mutable_quantization()->set_lossless(true);
     context_.set_deadline(std::chrono::system_clock::now() + std::chrono::hours(1));
     auto reader = stub_->StreamLevels(&context_, request);
@@ -409,6 +413,9 @@ struct EditSeries {
   std::vector<double> follower_ms;      ///< Edit sent to the delta follower holding the finest level
   std::vector<double> follower_first_ms;  ///< the same, holding the edited level 0
   std::vector<double> whole_follower_ms;  ///< the same, a follower of whole levels
+  /// The same, a positions-only follower with deltas (never waits for the finest level's
+  /// normals, which the server makes lazily).
+  std::vector<double> positions_follower_ms;
   std::vector<double> moved_share;      ///< of level 0
   std::vector<double> synthesized_share;  ///< of the finer levels' points, synthesized again
   std::size_t delta_bytes = 0, whole_bytes = 0;  ///< received by the followers
@@ -459,9 +466,10 @@ EditSeries run_edits(const std::string& name, v1::Mps::Stub& stub, server::Regis
                      double share, bool wait_for_levels) {
   EditSeries out;
   out.name = name;
-  for (const bool deltas : {true, false}) {
+  for (const int kind : {0, 1, 2}) {  // deltas, whole levels, positions only with deltas
+    const bool deltas = kind != 1;
     // One follower at a time: two would share the two cores with the edit they measure.
-    Follower follower(address, id, deltas);
+    Follower follower(address, id, deltas, kind == 2);
     follower.held(registry.snapshot(id).version);
     for (int i = 0; i < edits; ++i) {
       const server::Snapshot before = registry.snapshot(id);
@@ -477,8 +485,8 @@ EditSeries run_edits(const std::string& name, v1::Mps::Stub& stub, server::Regis
       const double follower_ms =
           std::chrono::duration<double, std::milli>(follower.held(response.version()) - sent)
               .count();
-      if (!deltas) {
-        out.whole_follower_ms.push_back(follower_ms);
+      if (kind != 0) {
+        (kind == 1 ? out.whole_follower_ms : out.positions_follower_ms).push_back(follower_ms);
         continue;
       }
       out.rpc_ms.push_back(rpc);
@@ -497,7 +505,7 @@ EditSeries run_edits(const std::string& name, v1::Mps::Stub& stub, server::Regis
       }
       out.synthesized_share.push_back(double(synthesized) / double(std::max<std::size_t>(points, 1)));
     }
-    (deltas ? out.delta_bytes : out.whole_bytes) = follower.bytes();
+    if (kind != 2) (deltas ? out.delta_bytes : out.whole_bytes) = follower.bytes();
   }
   return out;
 }
@@ -769,14 +777,18 @@ int main(int argc, char** argv) {
                 "\"server_resynthesis_ms_p50\": %.1f, \"follower_level0_ms_p50\": %.1f, "
                 "\"follower_ms_p50\": %.1f, "
                 "\"follower_ms_p95\": %.1f, \"whole_level_follower_ms_p50\": %.1f, "
-                "\"whole_level_follower_ms_p95\": %.1f, \"delta_follower_bytes\": %zu, "
+                "\"whole_level_follower_ms_p95\": %.1f, "
+                "\"positions_only_follower_ms_p50\": %.1f, "
+                "\"positions_only_follower_ms_p95\": %.1f, \"delta_follower_bytes\": %zu, "
                 "\"whole_level_follower_bytes\": %zu}%s\n",
                 e.name.c_str(), e.rpc_ms.size(), percentile(e.moved_share, 0.5),
                 percentile(e.synthesized_share, 0.5), percentile(e.rpc_ms, 0.5),
                 percentile(e.rpc_ms, 0.95), percentile(e.server_ms, 0.5),
                 percentile(e.follower_first_ms, 0.5), percentile(e.follower_ms, 0.5),
                 percentile(e.follower_ms, 0.95), percentile(e.whole_follower_ms, 0.5),
-                percentile(e.whole_follower_ms, 0.95), e.delta_bytes, e.whole_bytes, i + 1 < series.size() ? "," : "");
+                percentile(e.whole_follower_ms, 0.95), percentile(e.positions_follower_ms, 0.5),
+                percentile(e.positions_follower_ms, 0.95), e.delta_bytes, e.whole_bytes,
+                i + 1 < series.size() ? "," : "");
   }
   std::printf("  ]\n}\n");
 
@@ -815,18 +827,21 @@ int main(int argc, char** argv) {
     std::printf("| bit-identical | %s | |\n", core.identical ? "yes" : "NO");
     std::printf("\n| edit, %d each | moved | synthesized again | edit RPC p50 / p95 | server, "
                 "before answering, p50 | follower (deltas) holds level 0 p50 | follower (deltas) "
-                "holds finest p50 / p95 | follower (whole levels) p50 / p95 |\n"
-                "|---|---|---|---|---|---|---|---|\n",
+                "holds finest p50 / p95 | follower (whole levels) p50 / p95 | positions-only "
+                "follower (deltas) p50 / p95 |\n"
+                "|---|---|---|---|---|---|---|---|---|\n",
                 edits);
     for (const EditSeries& e : series) {
       std::printf("| %s | %.1f %% | %.1f %% | %.1f / %.1f ms | %.1f ms | %.1f ms | %.1f / %.1f ms "
-                  "| %.1f / %.1f ms |\n",
+                  "| %.1f / %.1f ms | %.1f / %.1f ms |\n",
                   e.name.c_str(), 100 * percentile(e.moved_share, 0.5),
                   100 * percentile(e.synthesized_share, 0.5), percentile(e.rpc_ms, 0.5),
                   percentile(e.rpc_ms, 0.95), percentile(e.server_ms, 0.5),
                   percentile(e.follower_first_ms, 0.5), percentile(e.follower_ms, 0.5),
                   percentile(e.follower_ms, 0.95),
-                  percentile(e.whole_follower_ms, 0.5), percentile(e.whole_follower_ms, 0.95));
+                  percentile(e.whole_follower_ms, 0.5), percentile(e.whole_follower_ms, 0.95),
+                  percentile(e.positions_follower_ms, 0.5),
+                  percentile(e.positions_follower_ms, 0.95));
     }
   }
   if (viewer_cost.viewers > 1) {
