@@ -20,11 +20,13 @@
 namespace mps::bench {
 namespace {
 
+#ifdef MPS_HAVE_PCL
 double cpu_seconds() {
   timespec t{};
   clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
   return double(t.tv_sec) + 1e-9 * double(t.tv_nsec);
 }
+#endif
 
 }  // namespace
 
