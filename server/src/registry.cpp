@@ -125,21 +125,12 @@ std::string Registry::add(std::string name, PointSet input, std::string_view ten
   // replicas adding at the same moment may pass it together), and the store hands out the order.
   std::uint64_t order = 0;
   if (shared_) {
-    const std::vector<StoredEntry> stored = store_->list();
-    check_hierarchy_count(
-        limits_,
-        std::size_t(std::count_if(stored.begin(), stored.end(),
-                                  [&](const StoredEntry& e) { return e.tenant == tenant; })),
-        tenant);
+    check_hierarchy_count(limits_, stored_hierarchies_of(tenant), tenant);
     order = store_->next_order();
   }
   MutexLock lock(mutex_);
   if (!shared_) {
-    check_hierarchy_count(
-        limits_,
-        std::size_t(std::count_if(entries_.begin(), entries_.end(),
-                                  [&](const auto& e) { return e.second.tenant == tenant; })),
-        tenant);
+    check_hierarchy_count(limits_, tenant_entries_locked(tenant), tenant);
     order = store_ != nullptr ? store_->next_order() : next_id_++;
   }
   // Appended rather than "h" + std::to_string(order): GCC 12 warns about that form
@@ -187,12 +178,7 @@ PendingUpload Registry::begin_upload(std::string name, std::string_view tenant) 
   out.name = std::move(name);
   out.tenant = std::string(tenant);
   if (shared_) {
-    const std::vector<StoredEntry> stored = store_->list();
-    check_hierarchy_count(
-        limits_,
-        std::size_t(std::count_if(stored.begin(), stored.end(),
-                                  [&](const StoredEntry& e) { return e.tenant == tenant; })),
-        tenant);
+    check_hierarchy_count(limits_, stored_hierarchies_of(tenant), tenant);
   } else {
     MutexLock lock(mutex_);
     check_hierarchy_count(limits_, tenant_entries_locked(tenant), tenant);
@@ -232,6 +218,12 @@ std::string Registry::commit_upload(PendingUpload pending, const InputSummary& i
   const std::string id = pending.id;
   entries_.emplace(id, std::move(entry));
   return id;
+}
+
+std::size_t Registry::stored_hierarchies_of(std::string_view tenant) const {
+  const std::vector<StoredEntry> stored = store_->list();
+  return std::size_t(std::count_if(stored.begin(), stored.end(),
+                                   [&](const StoredEntry& e) { return e.tenant == tenant; }));
 }
 
 std::size_t Registry::tenant_entries_locked(std::string_view tenant) const {

@@ -258,6 +258,8 @@ class Registry {
   Entry& find(const std::string& id) const MPS_REQUIRES(mutex_);
   /// Hierarchies of `tenant` held here.
   std::size_t tenant_entries_locked(std::string_view tenant) const MPS_REQUIRES(mutex_);
+  /// Hierarchies of `tenant` in the shared store, every replica's (one list() of the store).
+  std::size_t stored_hierarchies_of(std::string_view tenant) const;
   /// Reads `entry` from the store if it is not in memory, and marks it used.
   void load(Entry& entry) const MPS_REQUIRES(mutex_);
   /// Drops what `entry` holds in memory (it is read from the store on its next use).
