@@ -9,6 +9,7 @@
 #include <memory>
 
 #include "mps/editing.h"
+#include "region_edit.h"
 #include "shapes.h"
 
 namespace mps {
@@ -22,16 +23,7 @@ bool same_bits(const std::vector<Vec3>& a, const std::vector<Vec3>& b) {
 /// Level 0 with the region around point `at` holding about `share` of it lifted along the
 /// normal there.
 PointSet region_edit(const Model& model, std::size_t at, double share) {
-  PointSet points = model.level(0);
-  const Vec3 center = points.positions[at];
-  std::vector<Scalar> d;
-  for (const Vec3& p : points.positions) d.push_back((p - center).norm());
-  const std::size_t k = std::size_t(share * double(d.size()));
-  std::nth_element(d.begin(), d.begin() + std::ptrdiff_t(k), d.end());
-  Affine3x4 transform = identity_affine();
-  transform.col(3) = 0.15 * d[k] * points.normals[at];
-  transform_region(points, transform, center, d[k], model.hierarchy().normal_k);
-  return points;
+  return test::lifted_region(model, 0, at, share, 0.15);
 }
 
 class LazyNormals : public ::testing::Test {
