@@ -89,6 +89,25 @@ bool damped_projection(const MlsSurface& surface, const Vec3& p, Vec3& q, Vec3& 
 
 }  // namespace
 
+DetailExtraction detail::sized_extraction(std::size_t n, bool fast) {
+  DetailExtraction out;
+  DetailLevel& d = out.details;
+  d.triangles.resize(n);
+  d.beta1.resize(n);
+  d.beta2.resize(n);
+  d.delta.resize(n);
+  if (fast) d.delta_tilde.resize(n);
+  out.projected.resize(n);
+  out.projected_normals.resize(n);
+  out.synthesized.resize(n);
+  if (fast) {
+    out.fast_synthesized.resize(n);
+    out.fast_projected_normals.resize(n);
+  }
+  out.outcome.assign(n, 0);
+  return out;
+}
+
 DetailOutcomeCounts detail::count_outcomes(const std::vector<std::uint16_t>& outcome) {
   DetailOutcomeCounts c;
   for (const std::uint16_t flags : outcome) {
@@ -127,21 +146,8 @@ DetailExtraction detail::extract_details(const std::vector<Vec3>& fine, const Ml
     if (!p.allFinite()) throw InvalidInput("extract_details: non-finite fine point");
   }
 
-  DetailExtraction out;
+  DetailExtraction out = detail::sized_extraction(n, options.store_delta_tilde);
   DetailLevel& details = out.details;
-  details.triangles.resize(n);
-  details.beta1.resize(n);
-  details.beta2.resize(n);
-  details.delta.resize(n);
-  if (options.store_delta_tilde) details.delta_tilde.resize(n);
-  out.projected.resize(n);
-  out.projected_normals.resize(n);
-  out.synthesized.resize(n);
-  if (options.store_delta_tilde) {
-    out.fast_synthesized.resize(n);
-    out.fast_projected_normals.resize(n);
-  }
-  out.outcome.assign(n, 0);
   const std::vector<Vec3>& fast_positions = fast_coarse.points().positions;
   if (fast_positions.size() != coarse_positions.size()) {
     throw InvalidInput("extract_details: the fast variant's coarse level differs in size");

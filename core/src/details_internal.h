@@ -11,6 +11,10 @@
 
 namespace mps::detail {
 
+/// An extraction of `n` details with every per-point array sized (the fast variant's too when
+/// `fast`), the corrections empty.
+DetailExtraction sized_extraction(std::size_t n, bool fast);
+
 /// The counts of each outcome flag (DetailOutcomeFlag) over the points.
 DetailOutcomeCounts count_outcomes(const std::vector<std::uint16_t>& outcome);
 

@@ -17,10 +17,6 @@
 
 namespace mps::detail {
 
-namespace {
-
-constexpr Index kNoIndex = std::numeric_limits<Index>::max();
-
 BoundingBox bounds_of(const std::vector<Vec3>& positions, const std::vector<Index>& which) {
   BoundingBox box;
   if (which.empty()) return box;
@@ -31,6 +27,10 @@ BoundingBox bounds_of(const std::vector<Vec3>& positions, const std::vector<Inde
   }
   return box;
 }
+
+namespace {
+
+constexpr Index kNoIndex = std::numeric_limits<Index>::max();
 
 BoundingBox expanded(const BoundingBox& box, Scalar by) {
   return {box.min - Vec3::Constant(by), box.max + Vec3::Constant(by)};
@@ -254,25 +254,6 @@ struct LevelArrays {
     }
   }
 };
-
-DetailExtraction sized_extraction(std::size_t n, bool fast) {
-  DetailExtraction out;
-  DetailLevel& d = out.details;
-  d.triangles.resize(n);
-  d.beta1.resize(n);
-  d.beta2.resize(n);
-  d.delta.resize(n);
-  if (fast) d.delta_tilde.resize(n);
-  out.projected.resize(n);
-  out.projected_normals.resize(n);
-  out.synthesized.resize(n);
-  if (fast) {
-    out.fast_synthesized.resize(n);
-    out.fast_projected_normals.resize(n);
-  }
-  out.outcome.assign(n, 0);
-  return out;
-}
 
 std::vector<Vec3> positions_of(const std::vector<Vec3>& positions, const std::vector<Index>& which) {
   std::vector<Vec3> out;

@@ -71,6 +71,9 @@ void tiled_normals(PointSet& level, const std::vector<Vec3>& reference, const Ti
 /// The order tiles run in: octree order, or shuffled by tiling.shuffle_seed.
 std::vector<std::size_t> tile_run_order(std::size_t tiles, const TilingOptions& tiling);
 
+/// The box of positions[which] (a zero box when `which` is empty).
+BoundingBox bounds_of(const std::vector<Vec3>& positions, const std::vector<Index>& which);
+
 /// The level's tiles as the layout reports them.
 std::vector<LevelTile> summarize_tiles(const TileCut& tiles, const std::vector<Vec3>& positions);
 

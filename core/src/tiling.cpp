@@ -142,15 +142,7 @@ std::vector<LevelTile> summarize_tiles(const TileCut& tiles, const std::vector<V
   std::vector<LevelTile> out;
   out.reserve(tiles.size());
   for (const Tile& tile : tiles) {
-    LevelTile t{tile.cell, tile.points.size(), {}};
-    if (!tile.points.empty()) {
-      t.bounds.min = t.bounds.max = positions[tile.points[0]];
-      for (const Index i : tile.points) {
-        t.bounds.min = t.bounds.min.cwiseMin(positions[i]);
-        t.bounds.max = t.bounds.max.cwiseMax(positions[i]);
-      }
-    }
-    out.push_back(t);
+    out.push_back({tile.cell, tile.points.size(), bounds_of(positions, tile.points), {}});
   }
   return out;
 }
