@@ -33,6 +33,7 @@
 #include <map>
 #include <mutex>
 #include <numeric>
+#include <optional>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -53,6 +54,7 @@
 #include "mps/wire/convert.h"
 #include "registry.h"
 #include "service.h"
+#include "stream_preparer.h"
 #include "sysinfo.h"
 
 namespace {
@@ -650,6 +652,10 @@ int main(int argc, char** argv) {
     bool lossless;
     bool progressive = false;
     bool grouped = false;
+    /// Its payloads were prepared in the background (StreamPreparer) before it asked; prepare_ms
+    /// is the time from the version's install to the preparation's end (median).
+    bool prepared = false;
+    double prepare_ms = 0;
     double first_ms = 0, last_ms = 0;
     std::size_t bytes = 0;
     double rms_server = 0, rms_input = 0;
@@ -661,23 +667,33 @@ int main(int argc, char** argv) {
                            {"points, positions, any order, spacing bits", v1::TRANSFER_MODE_POINTS,
                             false, true},
                            {"details, quantized, any order (grouped, closed loop)",
-                            v1::TRANSFER_MODE_DETAILS, false, false, true}};
+                            v1::TRANSFER_MODE_DETAILS, false, false, true},
+                           {"the same, prepared in the background (--prepare-streams)",
+                            v1::TRANSFER_MODE_DETAILS, false, false, true, true}};
   stream(*stub, id, v1::TRANSFER_MODE_POINTS, false, bits);  // warm the channel
   if (!streams) rows.clear();
   for (Row& row : rows) {
-    std::vector<double> first, last;
+    std::vector<double> first, last, prepare;
     StreamRun run;
+    std::optional<server::StreamPreparer> preparer;
+    if (row.prepared) preparer.emplace(registry, server::prepared_stream_requests({"any-order-details"}));
     for (int r = 0; r < std::max(repeats, 1); ++r) {
       // A new version of the same model before each stream: its payloads are not cached yet,
       // so every stream measures a first viewer (encoding included), as before the cache.
+      const auto installed = Clock::now();
       registry.install(id, version, outcome.model);
       ++version;
+      if (preparer) {
+        preparer->wait_idle();
+        prepare.push_back(std::chrono::duration<double, std::milli>(Clock::now() - installed).count());
+      }
       run = stream(*stub, id, row.mode, row.lossless, bits, row.progressive, row.grouped);
       first.push_back(run.first_ms);
       last.push_back(run.last_ms);
     }
     row.first_ms = median(first);
     row.last_ms = median(last);
+    if (!prepare.empty()) row.prepare_ms = median(prepare);
     row.bytes = run.bytes;
     const PointSet& got = run.levels.back().points;
     // Reordered: no point-to-point error (see the budget below and tests/service/byte_budget_test).
@@ -738,8 +754,9 @@ int main(int argc, char** argv) {
                     r.rms_server, r.rms_input);
     }
     std::printf("    {\"stream\": \"%s\", \"first_level_ms\": %.2f, \"last_level_ms\": %.2f, "
-                "\"bytes\": %zu, %s}%s\n",
-                r.name.c_str(), r.first_ms, r.last_ms, r.bytes, rms, i + 1 < rows.size() ? "," : "");
+                "\"bytes\": %zu, \"prepared_in_ms\": %.1f, %s}%s\n",
+                r.name.c_str(), r.first_ms, r.last_ms, r.bytes, r.prepare_ms, rms,
+                i + 1 < rows.size() ? "," : "");
   }
   std::printf("  ],\n  \"server_cpu_per_viewer\": {\"viewers\": %d, \"rounds\": %d, "
               "\"cold_first_stream_ms\": %.2f, \"one_stream_ms\": %.2f, \"concurrent_ms\": %.2f, "
@@ -792,6 +809,10 @@ int main(int argc, char** argv) {
     if (r.progressive || r.grouped) {
       std::printf("| %s | %.1f ms | %.1f ms | %zu | reordered | reordered |\n", r.name.c_str(),
                   r.first_ms, r.last_ms, r.bytes);
+      if (r.prepared) {
+        std::printf("| (its preparation, from the version's install) | | %.1f ms | | | |\n",
+                    r.prepare_ms);
+      }
       continue;
     }
     std::printf("| %s | %.1f ms | %.1f ms | %zu | %.3g | %.3g |\n", r.name.c_str(), r.first_ms,

@@ -13,6 +13,7 @@ add_library(mps_server_lib STATIC
   src/stream_plan.cpp
   src/stream.cpp
   src/stream_sender.cpp
+  src/stream_preparer.cpp
   src/stream_payloads.cpp
   src/stream_level_encoding.cpp
   src/stream_points.cpp

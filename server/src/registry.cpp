@@ -457,6 +457,7 @@ std::uint64_t Registry::install(const std::string& id, std::uint64_t based_on,
   }
   payloads_.set_current(id, version);
   changed_.notify_all();
+  if (on_install_) on_install_(id, version);
   return version;
 }
 

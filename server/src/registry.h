@@ -193,6 +193,12 @@ class Registry {
                         std::optional<AnalysisStats> analysis = std::nullopt,
                         MemoryBudget::Reservation reservation = {}) MPS_EXCLUDES(mutex_);
 
+  /// Called after every install() (outside the registry's locks) with the id and the version
+  /// installed: the stream preparer's cue (stream_preparer.h). Set it once, before serving.
+  void on_install(std::function<void(const std::string& id, std::uint64_t version)> hook) {
+    on_install_ = std::move(hook);
+  }
+
   /// NOT_FOUND for an unknown id. Readers keep their snapshots.
   void remove(const std::string& id) MPS_EXCLUDES(mutex_);
 
@@ -347,6 +353,7 @@ class Registry {
   mutable std::uint64_t use_clock_ MPS_GUARDED_BY(mutex_) = 0;
   std::atomic<bool> shutdown_{false};
   StreamAdmission streams_;
+  std::function<void(const std::string&, std::uint64_t)> on_install_;  // set before serving
 };
 
 }  // namespace mps::server

@@ -90,6 +90,10 @@ std::unique_ptr<Server> Server::start(const ServerOptions& options) {
   const std::shared_ptr<const TokenTable> tokens = load_tokens(options);
   std::shared_ptr<grpc::ServerCredentials> creds = credentials(options.tls);
   server->open_store();
+  if (!options.prepare_streams.empty()) {
+    server->preparer_ = std::make_unique<StreamPreparer>(
+        *server->registry_, prepared_stream_requests(options.prepare_streams));
+  }
   server->service_ = std::make_unique<MpsService>(*server->registry_, Access(tokens));
   server->build(std::move(creds));
   server->hold_footprint();

@@ -22,6 +22,7 @@
 #include "server_options.h"
 #include "service.h"
 #include "store.h"
+#include "stream_preparer.h"
 
 namespace mps::server {
 
@@ -68,6 +69,7 @@ class Server {
   std::unique_ptr<Store> store_;  ///< null with --store memory
   std::unique_ptr<Registry> registry_;
   std::unique_ptr<MpsService> service_;
+  std::unique_ptr<StreamPreparer> preparer_;  ///< null without --prepare-streams; before registry_ dies
   grpc::ResourceQuota quota_{"mps-server"};  ///< gRPC's first object: after the signals' block
   std::unique_ptr<grpc::Server> server_;
   int port_ = 0;

@@ -190,6 +190,18 @@ void add_time_options(CLI::App& app, ServerOptions& o, Units& units) {
       ->check(CLI::Range(0.0, 3600.0));
 }
 
+// What the server does in the background.
+void add_background_options(CLI::App& app, ServerOptions& o) {
+  app.add_option("--prepare-streams", o.prepare_streams,
+                 "streams encoded into the payload cache right after each analysis, edit and "
+                 "revert, so that their first viewer waits no longer than later ones: "
+                 "any-order-details (the closed loop of `mps stream --mode details --any-order`, "
+                 "the costly one), any-order-points, or none")
+      ->capture_default_str()
+      ->delimiter(',')
+      ->check(CLI::IsMember({"any-order-details", "any-order-points", "none"}));
+}
+
 // `port` is 0..65535 in decimal. Strictly: gRPC reads the port modulo 2^16 (4294967297 listened
 // on port 1, 99999 on 34463).
 bool valid_port(const std::string& port) {
@@ -214,6 +226,7 @@ std::optional<int> parse_server_options(int argc, char** argv, ServerOptions* op
   add_store_options(app, *options);
   const CLI::Option* follow_option = add_size_options(app, limits, units);
   add_time_options(app, *options, units);
+  add_background_options(app, *options);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
@@ -224,6 +237,7 @@ std::optional<int> parse_server_options(int argc, char** argv, ServerOptions* op
     limits.max_follow_streams = std::min(limits.max_follow_streams, limits.max_concurrent_streams);
   }
   units.apply(limits);
+  std::erase(options->prepare_streams, "none");
   return std::nullopt;
 }
 

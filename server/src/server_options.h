@@ -5,6 +5,7 @@
 
 #include <optional>
 #include <string>
+#include <vector>
 
 #include "registry.h"
 #include "tls.h"
@@ -23,6 +24,9 @@ struct ServerOptions {
   int max_threads = 256;                   ///< gRPC's threads serving calls
   double drain_seconds = 0;                ///< SIGTERM to the grace, still serving
   double grace_seconds = 1.0;              ///< in-flight calls' time on shutdown
+  /// Streams encoded in the background for each new version (stream_preparer.h), by name; empty:
+  /// none.
+  std::vector<std::string> prepare_streams = {"any-order-details"};
 
   /// The host of `listen`: what comes before its last ':'.
   std::string host() const;

@@ -239,9 +239,22 @@ inline std::vector<std::string> with_own_store(std::vector<std::string> args) {
   return args;
 }
 
+/// `args` of mps-server with `--prepare-streams none` added unless they name it: a test's server
+/// encodes in the background only where the test asks, so that nothing beside the test's own calls
+/// holds the memory budget or fills the payload cache (the preparer's own tests turn it on).
+inline std::vector<std::string> without_preparation(std::vector<std::string> args) {
+  for (const std::string& a : args) {
+    if (a == "--prepare-streams" || a.rfind("--prepare-streams=", 0) == 0) return args;
+  }
+  args.push_back("--prepare-streams");
+  args.push_back("none");
+  return args;
+}
+
 /// mps-server on 127.0.0.1, port 0; the address is read from its first stdout line. Without a
 /// --store or --data-dir in `extra`, it holds its hierarchies in memory (with_own_store), unless
 /// `default_store` asks for the server's default (the data directory its environment names).
+/// It prepares no streams unless `extra` names --prepare-streams (without_preparation).
 class Server {
  public:
   /// `environment` (NAME=VALUE) is added to the server's: MPS_FAULT_POINTS=... for instance.
@@ -250,6 +263,7 @@ class Server {
                   const std::vector<std::string>& environment = {}) {
     std::vector<std::string> argv = {MPS_SERVER_BIN, "--listen", "127.0.0.1:0"};
     if (!default_store) extra = with_own_store(std::move(extra));
+    extra = without_preparation(std::move(extra));
     argv.insert(argv.end(), extra.begin(), extra.end());
     out_ = (dir / (tag + ".out")).string();
     child_ = std::make_unique<Child>(argv, out_, (dir / (tag + ".err")).string(), environment);

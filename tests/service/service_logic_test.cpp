@@ -19,6 +19,7 @@
 #include "service.h"
 #include "shapes.h"
 #include "status_of.h"
+#include "stream_preparer.h"
 
 namespace mps::server {
 namespace {
@@ -633,6 +634,59 @@ TEST_F(ServiceLogic, CachedPayloadsAreTheBytesAStreamEncodesItself) {
   registry.remove(id);
   EXPECT_EQ(cache.entries(), 0u);
   EXPECT_EQ(cache.bytes(), 0u);
+}
+
+// Issue 28: the first viewer of a version reads prepared payloads. A preparer encodes the
+// any-order details stream of every installed version in the background; the viewer's stream then
+// encodes nothing, and its bytes are those a stream made on demand (on a registry without a
+// preparer) sends.
+TEST_F(ServiceLogic, PreparedPayloadsAreTheBytesOfAStreamMadeOnDemand) {
+  v1::StreamLevelsRequest request;
+  request.set_mode(v1::TRANSFER_MODE_DETAILS);
+  request.set_any_order(true);
+  const std::vector<v1::StreamLevelsRequest> prepared_requests =
+      prepared_stream_requests({"any-order-details"});
+  ASSERT_EQ(prepared_requests.size(), 1u);
+  EXPECT_TRUE(prepared_stream_requests({"any-order-details", "no-such-stream"}).empty());
+
+  Registry on_demand(Limits{});
+  ASSERT_EQ(on_demand.add("h", *input_), "h1");  // receive() streams as "h1"
+  on_demand.install("h1", 0, outcome_->model);
+  std::string made_on_demand;
+  receive(on_demand.snapshot("h1"), request, nullptr, {}, &on_demand.payloads(), &made_on_demand);
+
+  Registry registry(Limits{});
+  StreamPreparer preparer(registry, prepared_requests);
+  ASSERT_EQ(registry.add("h", *input_), "h1");
+  for (std::uint64_t version = 1; version <= 2; ++version) {
+    // Version 2 is an edit's: the same hierarchy, installed again.
+    registry.install("h1", version - 1, outcome_->model);
+    preparer.wait_idle();
+    EXPECT_EQ(preparer.prepared(), version);
+    const std::uint64_t encoded = registry.payloads().encoded();
+    EXPECT_GT(encoded, 0u);
+    std::string first_viewer;
+    receive(registry.snapshot("h1"), request, nullptr, {}, &registry.payloads(), &first_viewer);
+    EXPECT_EQ(registry.payloads().encoded(), encoded) << "the first viewer encoded a payload";
+    EXPECT_EQ(first_viewer, made_on_demand);
+  }
+}
+
+// A preparation gives way: a version replaced while it is prepared stops between levels (the
+// preparation is held at its first level's encoding until the next version is queued), and only
+// the newest is prepared to its end.
+TEST_F(ServiceLogic, APreparationStopsForANewerVersion) {
+  Registry registry(Limits{});
+  StreamPreparer preparer(registry, prepared_stream_requests({"any-order-details"}));
+  const std::string id = registry.add("h", *input_);
+  {
+    fault::Armed held("payload.encoding=hold");
+    registry.install(id, 0, outcome_->model);
+    ASSERT_TRUE(fault::wait_for_hits("payload.encoding", 1, std::chrono::seconds(60)));
+    registry.install(id, 1, outcome_->model);
+  }  // released
+  preparer.wait_idle();
+  EXPECT_EQ(preparer.prepared(), 1u);
 }
 
 TEST_F(ServiceLogic, PayloadCacheStaysWithinTheMemoryBudget) {
