@@ -91,6 +91,7 @@ struct StreamRun {
   double last_ms = 0;   // request to last level decoded
   std::size_t bytes = 0;
   std::vector<wire::ReceivedLevel> levels;
+  std::map<int, std::string> payloads;  // level -> its payload as it came (chunks joined)
 };
 
 // `progressive`: positions only, in any order, coarser levels quantized relative to their
@@ -117,6 +118,7 @@ StreamRun stream(v1::Mps::Stub& stub, const std::string& id, v1::TransferMode mo
   wire::StreamAssembler assembler;
   v1::StreamLevelsResponse message;
   while (reader->Read(&message)) {
+    if (message.has_chunk()) run.payloads[int(message.chunk().level())] += message.chunk().data();
     if (auto level = assembler.add(message)) {
       run.last_ms = ms_since(start);
       if (run.levels.empty()) run.first_ms = run.last_ms;
@@ -127,6 +129,55 @@ StreamRun stream(v1::Mps::Stub& stub, const std::string& id, v1::TransferMode mo
   if (!status.ok()) throw std::runtime_error("stream failed: " + status.error_message());
   run.bytes = assembler.payload_bytes();
   return run;
+}
+
+// Bits per point of each field of each detail level a details-mode run received (issue 28: what
+// each field costs), decoded again from the payloads against the coarser level as the client held
+// it; levels sent as points show their total alone.
+struct LevelFieldBits {
+  int level = 0;
+  std::size_t points = 0;
+  bool details = false;
+  wire::DetailFieldBytes fields;
+  std::size_t bytes = 0;
+};
+std::vector<LevelFieldBits> field_bits(const StreamRun& run) {
+  std::vector<LevelFieldBits> out;
+  for (std::size_t i = 0; i < run.levels.size(); ++i) {
+    const wire::ReceivedLevel& received = run.levels[i];
+    LevelFieldBits row;
+    row.level = received.level;
+    row.points = received.points.size();
+    row.bytes = received.payload_bytes;
+    const auto payload = run.payloads.find(received.level);
+    if (received.encoding == v1::LEVEL_ENCODING_DETAILS && i > 0 && payload != run.payloads.end()) {
+      const PointSet& coarse = run.levels[i - 1].points;
+      wire::decode_details(payload->second, coarse.size(), &row.fields, &coarse);
+      row.details = true;
+    }
+    out.push_back(row);
+  }
+  return out;
+}
+
+void print_field_bits(const std::string& name, const std::vector<LevelFieldBits>& rows) {
+  std::printf("\n%s: bits per point of each field, per level\n\n| level | points | total | header "
+              "| t0 | t1 | t2 | beta1 | beta2 | delta | delta_tilde | corrections |\n"
+              "|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+              name.c_str());
+  for (const LevelFieldBits& r : rows) {
+    const double per = r.points ? 8.0 / double(r.points) : 0;
+    if (!r.details) {
+      std::printf("| %d | %zu | %.2f | (points) | | | | | | | | |\n", r.level, r.points,
+                  per * double(r.bytes));
+      continue;
+    }
+    const wire::DetailFieldBytes& f = r.fields;
+    std::printf("| %d | %zu | %.2f | %.3f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.3f |\n",
+                r.level, r.points, per * double(f.total()), per * double(f.header), per * double(f.t0),
+                per * double(f.t1), per * double(f.t2), per * double(f.beta1), per * double(f.beta2),
+                per * double(f.delta), per * double(f.delta_tilde), per * double(f.corrections));
+  }
 }
 
 struct DracoPoint {
@@ -659,6 +710,8 @@ int main(int argc, char** argv) {
     double first_ms = 0, last_ms = 0;
     std::size_t bytes = 0;
     double rms_server = 0, rms_input = 0;
+    std::vector<LevelFieldBits> fields = {};  // details mode: per level and field
+    std::vector<double> later_ms = {};        // later viewers of the same version (cached)
   };
   std::vector<Row> rows = {{"points, quantized", v1::TRANSFER_MODE_POINTS, false},
                            {"details, quantized", v1::TRANSFER_MODE_DETAILS, false},
@@ -691,6 +744,12 @@ int main(int argc, char** argv) {
       first.push_back(run.first_ms);
       last.push_back(run.last_ms);
     }
+    // Later viewers of the last version: every payload comes from the cache.
+    for (int r = 0; r < std::max(repeats, 1); ++r) {
+      row.later_ms.push_back(
+          stream(*stub, id, row.mode, row.lossless, bits, row.progressive, row.grouped).last_ms);
+    }
+    if (row.mode == v1::TRANSFER_MODE_DETAILS) row.fields = field_bits(run);
     row.first_ms = median(first);
     row.last_ms = median(last);
     if (!prepare.empty()) row.prepare_ms = median(prepare);
@@ -754,8 +813,10 @@ int main(int argc, char** argv) {
                     r.rms_server, r.rms_input);
     }
     std::printf("    {\"stream\": \"%s\", \"first_level_ms\": %.2f, \"last_level_ms\": %.2f, "
-                "\"bytes\": %zu, \"prepared_in_ms\": %.1f, %s}%s\n",
-                r.name.c_str(), r.first_ms, r.last_ms, r.bytes, r.prepare_ms, rms,
+                "\"bytes\": %zu, \"later_viewer_last_level_ms\": %.2f, \"prepared_in_ms\": %.1f, "
+                "%s}%s\n",
+                r.name.c_str(), r.first_ms, r.last_ms, r.bytes, median(r.later_ms), r.prepare_ms,
+                rms,
                 i + 1 < rows.size() ? "," : "");
   }
   std::printf("  ],\n  \"server_cpu_per_viewer\": {\"viewers\": %d, \"rounds\": %d, "
@@ -803,20 +864,24 @@ int main(int argc, char** argv) {
 
   std::printf("\n%s, %zu points, levels %s (analysis %.1f s, not part of the streams)\n\n",
               model_name.c_str(), input.size(), levels_md.c_str(), analysis_s);
-  std::printf("| stream (%d bits when quantized) | first level | last level decoded | bytes | "
-              "finest RMS vs server | vs input |\n|---|---|---|---|---|---|\n", bits);
+  std::printf("| stream (%d bits when quantized) | first level | last level decoded | later viewer, "
+              "last level | bytes | finest RMS vs server | vs input |\n"
+              "|---|---|---|---|---|---|---|\n", bits);
   for (const Row& r : rows) {
     if (r.progressive || r.grouped) {
-      std::printf("| %s | %.1f ms | %.1f ms | %zu | reordered | reordered |\n", r.name.c_str(),
-                  r.first_ms, r.last_ms, r.bytes);
+      std::printf("| %s | %.1f ms | %.1f ms | %.1f ms | %zu | reordered | reordered |\n",
+                  r.name.c_str(), r.first_ms, r.last_ms, median(r.later_ms), r.bytes);
       if (r.prepared) {
-        std::printf("| (its preparation, from the version's install) | | %.1f ms | | | |\n",
+        std::printf("| (its preparation, from the version's install) | | %.1f ms | | | | |\n",
                     r.prepare_ms);
       }
       continue;
     }
-    std::printf("| %s | %.1f ms | %.1f ms | %zu | %.3g | %.3g |\n", r.name.c_str(), r.first_ms,
-                r.last_ms, r.bytes, r.rms_server, r.rms_input);
+    std::printf("| %s | %.1f ms | %.1f ms | %.1f ms | %zu | %.3g | %.3g |\n", r.name.c_str(),
+                r.first_ms, r.last_ms, median(r.later_ms), r.bytes, r.rms_server, r.rms_input);
+  }
+  for (const Row& r : rows) {
+    if (!r.fields.empty() && !r.prepared) print_field_bits(r.name, r.fields);
   }
   std::printf("\n| the whole stream against one download of the finest level (%d bits, positions, "
               "kd-tree, -cl 7: %zu bytes, %.2f bits per point) | bytes | ratio |\n|---|---|---|\n",
