@@ -626,6 +626,12 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--viewer-rounds", viewer_rounds, "rounds of that measurement (median)")
       ->capture_default_str();
+  std::size_t max_cluster_size = 0;
+  app.add_option("--max-cluster-size", max_cluster_size,
+                 "clusters of the analysis end between about half this and this size (0: the "
+                 "default, 5, about 1/3 of the points per level; 8 gives about 1/4): what the "
+                 "level ratio costs in bytes (issue 28)")
+      ->capture_default_str();
   int edits = 20;
   double edit_share = 0.05;
   bool igea = false;
@@ -667,7 +673,10 @@ int main(int argc, char** argv) {
   std::fprintf(stderr, "%s: %zu points; analysing...\n", model_name.c_str(), input.size());
 
   const auto analysis_start = Clock::now();
-  server::AnalysisOutcome outcome = server::run_analysis(input, v1::AnalysisOptions{});
+  AnalysisOptions analysis_options = wire::analysis_options(v1::AnalysisOptions{});
+  if (max_cluster_size > 0) analysis_options.coarsening.clustering.max_cluster_size = max_cluster_size;
+  server::AnalysisOutcome outcome = server::run_analysis(
+      input, analysis_options, wire::synthesis_variant(v1::SYNTHESIS_VARIANT_UNSPECIFIED));
   const double analysis_s = ms_since(analysis_start) / 1000;
   const Model& model = *outcome.model;
   const int finest = model.level_count() - 1;

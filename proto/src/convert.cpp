@@ -1,7 +1,10 @@
 #include "mps/wire/convert.h"
 
 #include <cmath>
+#include <map>
 #include <string>
+#include <tuple>
+#include <vector>
 
 #include "mps/error.h"
 
@@ -168,17 +171,15 @@ void to_proto(const TileLayout& tiles, v1::AnalysisSummary* out) {
   std::vector<const LevelTile*> first;  // the cell's finest appearance
   std::vector<std::vector<std::uint64_t>> points;
   std::vector<BoundingBox> bounds;
-  const auto find = [&](const TileCell& cell) {
-    for (std::size_t i = 0; i < first.size(); ++i) {
-      if (first[i]->cell == cell) return i;
-    }
-    return first.size();
-  };
+  // Each cell's entry by its coordinates: a model of 10^4 tiles lists them in n log n.
+  std::map<std::tuple<int, std::uint32_t, std::uint32_t, std::uint32_t>, std::size_t> index;
   for (std::size_t l = levels; l-- > 0;) {
     for (const LevelTile& t : tiles.levels[l]) {
       if (t.points == 0) continue;
-      const std::size_t i = find(t.cell);
-      if (i == first.size()) {
+      const auto [it, added] =
+          index.try_emplace(std::tuple(t.cell.depth, t.cell.x, t.cell.y, t.cell.z), first.size());
+      const std::size_t i = it->second;
+      if (added) {
         first.push_back(&t);
         points.emplace_back(levels, 0);
         bounds.push_back(t.bounds);

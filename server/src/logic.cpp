@@ -212,9 +212,14 @@ std::size_t estimated_analysis_bytes(const PointSet& input) {
 
 AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,
                              const ProgressCallback& progress) {
-  const AnalysisOptions core_options = wire::analysis_options(options);
+  return run_analysis(input, wire::analysis_options(options),
+                      wire::synthesis_variant(options.variant()), progress);
+}
+
+AnalysisOutcome run_analysis(const PointSet& input, const AnalysisOptions& core_options,
+                             SynthesisVariant variant, const ProgressCallback& progress) {
   SynthesisOptions synthesis;
-  synthesis.variant = wire::synthesis_variant(options.variant());
+  synthesis.variant = variant;
   // The finest level's normals are made when a stream, fetch or export first asks for them: a
   // positions-only follower never waits for them (issue 28).
   synthesis.lazy_normals = true;

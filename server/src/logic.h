@@ -55,6 +55,10 @@ struct AnalysisOutcome {
 /// returns false.
 AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,
                              const ProgressCallback& progress = {});
+/// The same with core options, including those the contract does not expose (benchmarks try
+/// other clusterings with it).
+AnalysisOutcome run_analysis(const PointSet& input, const AnalysisOptions& options,
+                             SynthesisVariant variant, const ProgressCallback& progress = {});
 
 /// `level` as an int: INVALID_ARGUMENT (mps::InvalidInput, naming `what` and the model's levels)
 /// unless the model has it.
