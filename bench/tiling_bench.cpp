@@ -3,7 +3,7 @@
 // height field is analysed tiled and, up to --whole-max-points, as one tile; each run in a child
 // process of its own, so that its peak RSS is its own. Prints a table and JSON: seconds, time
 // per point, peak RSS, tiles, tiles per second per core, and the points whose details or normals
-// were recomputed over their whole level.
+// were recomputed over a wider context or over their whole level.
 
 #include <sys/resource.h>
 #include <sys/wait.h>
@@ -48,6 +48,7 @@ struct Run {
   std::size_t finest_tiles = 0;
   std::size_t all_tiles = 0;
   std::size_t recomputed = 0;
+  std::size_t recomputed_wider = 0;
   std::size_t tile_computed = 0;
   int levels = 0;
   std::string error;
@@ -111,6 +112,7 @@ Run analyse_once(const Options& o, std::size_t n, bool tiled) {
     for (const LevelTile& t : level) run.all_tiles += t.points > 0;
   }
   run.recomputed = tiles.recomputed_whole;
+  run.recomputed_wider = tiles.recomputed_wider;
   run.tile_computed = tiles.tile_computed;
   return run;
 }
@@ -131,7 +133,7 @@ Run run_in_child(const Options& o, std::size_t n, bool tiled) {
     }
     std::ostringstream s;
     s << r.seconds << ' ' << r.finest_tiles << ' ' << r.all_tiles << ' ' << r.recomputed << ' '
-      << r.tile_computed << ' ' << r.levels << ' ' << (r.error.empty() ? "-" : r.error);
+      << r.recomputed_wider << ' ' << r.tile_computed << ' ' << r.levels << ' ' << (r.error.empty() ? "-" : r.error);
     const std::string text = s.str();
     if (write(fds[1], text.data(), text.size()) < 0) _exit(3);
     _exit(0);
@@ -148,7 +150,8 @@ Run run_in_child(const Options& o, std::size_t n, bool tiled) {
   r.points = n;
   r.tiled = tiled;
   std::istringstream s(text);
-  s >> r.seconds >> r.finest_tiles >> r.all_tiles >> r.recomputed >> r.tile_computed >> r.levels;
+  s >> r.seconds >> r.finest_tiles >> r.all_tiles >> r.recomputed >> r.recomputed_wider >>
+      r.tile_computed >> r.levels;
   std::getline(s >> std::ws, r.error);
   if (r.error == "-") r.error.clear();
   if (text.empty()) r.error = "the child ended with status " + std::to_string(status);
@@ -240,7 +243,8 @@ int main(int argc, char** argv) {
            << ",\"us_per_point\":" << per_point
            << ",\"peak_rss_mib\":" << r.peak_rss_mib << ",\"finest_tiles\":" << r.finest_tiles
            << ",\"tiles\":" << r.all_tiles << ",\"tiles_per_second_per_core\":" << tiles_per_core
-           << ",\"recomputed_whole\":" << r.recomputed << ",\"tile_computed\":" << r.tile_computed
+           << ",\"recomputed_whole\":" << r.recomputed << ",\"recomputed_wider\":"
+           << r.recomputed_wider << ",\"tile_computed\":" << r.tile_computed
            << ",\"levels\":" << r.levels << "}";
       first = false;
     }

@@ -269,8 +269,9 @@ std::string tiles_text(const v1::AnalysisSummary& summary) {
   }
   return "  tiles: " + std::to_string(summary.tiles_size()) + " (" + std::to_string(finest) +
          " on the finest level, target " + std::to_string(summary.tile_points()) +
-         " points); " + std::to_string(summary.recomputed_whole()) +
-         " details and normals recomputed over their whole level\n";
+         " points); details and normals recomputed over a wider context " +
+         std::to_string(summary.recomputed_wider()) + ", over their whole level " +
+         std::to_string(summary.recomputed_whole()) + "\n";
 }
 
 Json info_json(const v1::HierarchyInfo& info) {

@@ -262,6 +262,63 @@ std::vector<Vec3> positions_of(const std::vector<Vec3>& positions, const std::ve
   return out;
 }
 
+/// Points whose computation read beyond the context it ran in (level indices, ascending), how far
+/// each one read, and the unit of their tile's halos.
+struct Escapes {
+  std::vector<Index> points;
+  std::vector<Scalar> reach;
+  Scalar spacing = 0;
+};
+
+/// Times a tile's escaped points are computed again over a wider context (their reach balls with
+/// a margin doubled each time) before the whole level: the first wider context holds nearly all
+/// of them (a neighbourhood reads farther only where a clipped context made it wrong), and no
+/// point needs the whole level's index, whose build at 10^7 points dwarfed the tiles' own work.
+constexpr int kWiderContexts = 3;
+
+/// The box that holds each escaped point's reach ball, expanded by `margin`.
+BoundingBox reach_box(const std::vector<Vec3>& positions, const Escapes& escapes, Scalar margin) {
+  BoundingBox box;
+  box.min = Vec3::Constant(std::numeric_limits<Scalar>::infinity());
+  box.max = -box.min;
+  for (std::size_t j = 0; j < escapes.points.size(); ++j) {
+    const Vec3& p = positions[escapes.points[j]];
+    box.min = box.min.cwiseMin(p - Vec3::Constant(escapes.reach[j]));
+    box.max = box.max.cwiseMax(p + Vec3::Constant(escapes.reach[j]));
+  }
+  return expanded(box, margin);
+}
+
+bool finite(const BoundingBox& box) { return box.min.allFinite() && box.max.allFinite(); }
+
+/// Runs `compute(box, points, escapes)` on every tile's escaped points over wider contexts
+/// (kWiderContexts rounds, the margin doubled each round), and returns those still escaping, for
+/// the whole level. `compute` keeps what it can and appends the rest, with their reach, to its
+/// third argument.
+template <class Compute>
+std::vector<Index> widen(const std::vector<Vec3>& positions, std::vector<Escapes> groups,
+                         Scalar halo, const Compute& compute) {
+  std::vector<Index> left;
+  for (int round = 0; round < kWiderContexts && !groups.empty(); ++round) {
+    std::vector<Escapes> next;
+    for (const Escapes& group : groups) {
+      const BoundingBox box =
+          reach_box(positions, group, halo * group.spacing * Scalar(2 << round));
+      if (!finite(box)) {
+        left.insert(left.end(), group.points.begin(), group.points.end());
+        continue;
+      }
+      Escapes still{{}, {}, group.spacing};
+      compute(box, group.points, still);
+      if (!still.points.empty()) next.push_back(std::move(still));
+    }
+    groups = std::move(next);
+  }
+  for (const Escapes& group : groups) left.insert(left.end(), group.points.begin(), group.points.end());
+  std::sort(left.begin(), left.end());
+  return left;
+}
+
 }  // namespace
 
 DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const TileCut& fine_tiles,
@@ -275,19 +332,15 @@ DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const Tile
   arrays.correction.resize(fine.size());
   if (fast) arrays.fast_correction.resize(fine.size());
   const std::vector<BoundingBox> coarse_bounds = tile_bounds(coarse_tiles, coarse.positions);
-  std::vector<Index> escaped;
-  const std::size_t to_do = tiles_with_points(fine_tiles);
-  std::size_t done = 0;
-  for (const std::size_t t : tile_run_order(fine_tiles.size(), tiling)) {
-    const Tile& tile = fine_tiles[t];
-    if (tile.points.empty()) continue;
-    if (on_tile) on_tile(done++, to_do);
-    const BoundingBox box =
-        expanded(bounds_of(fine, tile.points), tiling.detail_halo * tile.spacing);
+  // Extracts `points` over the coarser level inside `box`, keeps the details whose synthesis read
+  // only inside it, and hands the others on with how far they read. Returns those kept.
+  const auto extract_in = [&](const BoundingBox& box, const std::vector<Index>& points,
+                              Escapes& escaped) {
     const std::vector<Index> ctx = context(coarse_tiles, coarse_bounds, coarse.positions, box);
     if (ctx.empty()) {
-      escaped.insert(escaped.end(), tile.points.begin(), tile.points.end());
-      continue;
+      escaped.points.insert(escaped.points.end(), points.begin(), points.end());
+      escaped.reach.resize(escaped.points.size(), std::numeric_limits<Scalar>::infinity());
+      return std::size_t(0);
     }
     const PointSet local = subset(coarse, ctx);
     const MlsSurface surface(local, mls);
@@ -297,33 +350,52 @@ DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const Tile
       fast_local = subset(*fast_coarse, ctx);
       fast_surface = std::make_unique<MlsSurface>(fast_local, mls);
     }
-    const std::vector<Vec3> own = positions_of(fine, tile.points);
+    const std::vector<Vec3> own = positions_of(fine, points);
     std::vector<float> reach;
     const DetailExtraction extraction = detail::extract_details(
         own, surface, fast_surface ? *fast_surface : surface, options, &reach);
     std::vector<std::uint8_t> keep(own.size(), 0);
+    std::size_t kept = 0;
     for (std::size_t j = 0; j < own.size(); ++j) {
       keep[j] = ball_inside(box, own[j], Scalar(reach[j]));
-      if (keep[j]) {
-        ++layout.tile_computed;
-      } else {
-        escaped.push_back(tile.points[j]);
+      kept += keep[j];
+      if (!keep[j]) {
+        escaped.points.push_back(points[j]);
+        escaped.reach.push_back(Scalar(reach[j]));
       }
     }
-    arrays.copy_all(extraction, tile.points, ctx, &keep);
+    arrays.copy_all(extraction, points, ctx, &keep);
+    return kept;
+  };
+  std::vector<Escapes> escaped;
+  const std::size_t to_do = tiles_with_points(fine_tiles);
+  std::size_t done = 0;
+  for (const std::size_t t : tile_run_order(fine_tiles.size(), tiling)) {
+    const Tile& tile = fine_tiles[t];
+    if (tile.points.empty()) continue;
+    if (on_tile) on_tile(done++, to_do);
+    const BoundingBox box =
+        expanded(bounds_of(fine, tile.points), tiling.detail_halo * tile.spacing);
+    Escapes escapes{{}, {}, tile.spacing};
+    layout.tile_computed += extract_in(box, tile.points, escapes);
+    if (!escapes.points.empty()) escaped.push_back(std::move(escapes));
   }
-  if (!escaped.empty()) {
-    // Their synthesis reads beyond their tile's context: extracted over the whole coarser level.
-    std::sort(escaped.begin(), escaped.end());
-    layout.recomputed_whole += escaped.size();
+  const std::vector<Index> left =
+      widen(fine, std::move(escaped), tiling.detail_halo,
+            [&](const BoundingBox& box, const std::vector<Index>& points, Escapes& still) {
+              layout.recomputed_wider += extract_in(box, points, still);
+            });
+  if (!left.empty()) {
+    // Their synthesis reads beyond every wider context: extracted over the whole coarser level.
+    layout.recomputed_whole += left.size();
     const MlsSurface surface(coarse, mls);
     std::unique_ptr<MlsSurface> fast_surface;
     if (fast && fast_coarse) fast_surface = std::make_unique<MlsSurface>(*fast_coarse, mls);
     const DetailExtraction extraction = detail::extract_details(
-        positions_of(fine, escaped), surface, fast_surface ? *fast_surface : surface, options);
+        positions_of(fine, left), surface, fast_surface ? *fast_surface : surface, options);
     std::vector<Index> identity(coarse.size());
     for (std::size_t i = 0; i < identity.size(); ++i) identity[i] = Index(i);
-    arrays.copy_all(extraction, escaped, identity, nullptr);
+    arrays.copy_all(extraction, left, identity, nullptr);
   }
   for (std::size_t i = 0; i < fine.size(); ++i) {
     if (!(out.outcome[i] & kOutcomeCorrected)) continue;
@@ -340,42 +412,58 @@ void tiled_normals(PointSet& level, const std::vector<Vec3>& reference, const Ti
   const std::vector<Vec3>& positions = level.positions;
   level.normals.assign(positions.size(), Vec3::UnitZ());
   const std::vector<BoundingBox> bounds = tile_bounds(tiles, positions);
-  std::vector<Index> escaped;
-  for (const std::size_t t : tile_run_order(tiles.size(), tiling)) {
-    const Tile& tile = tiles[t];
-    if (tile.points.empty()) continue;
-    const BoundingBox box = expanded(bounds[t], tiling.detail_halo * tile.spacing);
+  // The normals of `points` over the level inside `box` (which holds them); keeps those whose
+  // neighbourhood lies inside it and hands the others on. Returns those kept.
+  const auto normals_in = [&](const BoundingBox& box, const std::vector<Index>& points,
+                              Escapes& escaped) {
     const std::vector<Index> ctx = context(tiles, bounds, positions, box);
     const std::vector<Vec3> local = positions_of(positions, ctx);
     const KnnIndex index(local);
-    // The tile's points among the context (all of them lie in it).
+    // The points among the context (all of them lie in it).
     std::vector<Index> which;
     std::vector<Vec3> own_reference;
-    which.reserve(tile.points.size());
-    for (const Index i : tile.points) {
+    which.reserve(points.size());
+    for (const Index i : points) {
       which.push_back(Index(std::lower_bound(ctx.begin(), ctx.end(), i) - ctx.begin()));
       own_reference.push_back(reference[i]);
     }
     std::vector<Vec3> normals(local.size(), Vec3::UnitZ());
     std::vector<Scalar> radii(which.size());
     covariance_normals_at(local, index, &which, own_reference, k, normals, &radii);
+    std::size_t kept = 0;
     for (std::size_t j = 0; j < which.size(); ++j) {
-      const Index i = tile.points[j];
-      if (ball_inside(box, positions[i], Scalar(rounded_up_reach(radii[j])))) {
+      const Index i = points[j];
+      const Scalar reach = Scalar(rounded_up_reach(radii[j]));
+      if (ball_inside(box, positions[i], reach)) {
         level.normals[i] = normals[which[j]];
-        ++layout.tile_computed;
+        ++kept;
       } else {
-        escaped.push_back(i);
+        escaped.points.push_back(i);
+        escaped.reach.push_back(reach);
       }
     }
+    return kept;
+  };
+  std::vector<Escapes> escaped;
+  for (const std::size_t t : tile_run_order(tiles.size(), tiling)) {
+    const Tile& tile = tiles[t];
+    if (tile.points.empty()) continue;
+    const BoundingBox box = expanded(bounds[t], tiling.detail_halo * tile.spacing);
+    Escapes escapes{{}, {}, tile.spacing};
+    layout.tile_computed += normals_in(box, tile.points, escapes);
+    if (!escapes.points.empty()) escaped.push_back(std::move(escapes));
   }
-  if (escaped.empty()) return;
-  std::sort(escaped.begin(), escaped.end());
-  layout.recomputed_whole += escaped.size();
+  const std::vector<Index> left =
+      widen(positions, std::move(escaped), tiling.detail_halo,
+            [&](const BoundingBox& box, const std::vector<Index>& points, Escapes& still) {
+              layout.recomputed_wider += normals_in(box, points, still);
+            });
+  if (left.empty()) return;
+  layout.recomputed_whole += left.size();
   const KnnIndex index(positions);
-  std::vector<Vec3> escaped_reference;
-  for (const Index i : escaped) escaped_reference.push_back(reference[i]);
-  covariance_normals_at(positions, index, &escaped, escaped_reference, k, level.normals, nullptr);
+  std::vector<Vec3> left_reference;
+  for (const Index i : left) left_reference.push_back(reference[i]);
+  covariance_normals_at(positions, index, &left, left_reference, k, level.normals, nullptr);
 }
 
 }  // namespace mps::detail

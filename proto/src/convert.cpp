@@ -165,6 +165,7 @@ void to_proto(const TileLayout& tiles, v1::AnalysisSummary* out) {
   out->set_tile_points(tiles.tile_points);
   box_to_proto(tiles.root, out->mutable_tile_root());
   out->set_tile_computed(tiles.tile_computed);
+  out->set_recomputed_wider(tiles.recomputed_wider);
   out->set_recomputed_whole(tiles.recomputed_whole);
   // One entry per cell that holds points on some level, finest level's cells first.
   const std::size_t levels = tiles.levels.size();
@@ -207,6 +208,7 @@ TileLayout tile_layout(const v1::AnalysisSummary& proto) {
   tiles.tile_points = proto.tile_points();
   tiles.root = bounding_box_of(proto.tile_root());
   tiles.tile_computed = proto.tile_computed();
+  tiles.recomputed_wider = proto.recomputed_wider();
   tiles.recomputed_whole = proto.recomputed_whole();
   tiles.levels.resize(std::size_t(proto.levels_size()));
   for (const v1::TileSummary& t : proto.tiles()) {

@@ -111,6 +111,28 @@ TEST(Tiling, GlobalSynthesisRebuildsEveryTiledLevelBitForBit) {
               r.stats.tiles.recomputed_whole);
 }
 
+/// A halo too narrow for many details and normals: those that read beyond their tile's context are
+/// computed again over a wider one around them, not over the whole level, and the levels stay what
+/// global synthesis rebuilds, bit for bit.
+TEST(Tiling, EscapedDetailsAreComputedAgainOverAWiderContextNotTheWholeLevel) {
+  const PointSet input = test::height_field(150);
+  AnalysisOptions options = tiled(4000);
+  options.tiling.detail_halo = 0.5;
+  const AnalysisResult r = analyze(input, options);
+  ASSERT_GT(r.stats.tiles.finest_tiles(), 3u);
+  EXPECT_GT(r.stats.tiles.recomputed_wider, 1000u);
+  EXPECT_LT(r.stats.tiles.recomputed_whole, r.stats.tiles.recomputed_wider / 100 + 1);
+  const std::vector<PointSet> rebuilt = synthesize(r.hierarchy);
+  ASSERT_EQ(rebuilt.size(), r.levels.size());
+  for (std::size_t l = 1; l + 1 < rebuilt.size(); ++l) {
+    EXPECT_TRUE(same_bits(rebuilt[l].positions, r.levels[l].positions)) << "level " << l;
+    EXPECT_TRUE(same_bits(rebuilt[l].normals, r.levels[l].normals)) << "level " << l;
+  }
+  std::printf("tile-computed %zu, over a wider context %zu, over the whole level %zu\n",
+              r.stats.tiles.tile_computed, r.stats.tiles.recomputed_wider,
+              r.stats.tiles.recomputed_whole);
+}
+
 TEST(Tiling, TheResultDoesNotDependOnThreadsOrTileOrder) {
   const PointSet input = test::torus(240, 90);
   const AnalysisResult one = analyze(input, tiled(3000, 1));

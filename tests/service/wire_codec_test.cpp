@@ -566,7 +566,9 @@ TEST(WireCodec, GroupedDetailsRoundTripAsMpd3) {
       ASSERT_LE((r(out) - r(c.details)).norm(), e.beta_step / std::sqrt(2.0) + 1e-6) << i;
     }
     ASSERT_LE(std::abs(out.delta[i] - c.details.delta[i]), e.delta_step / 2 + 1e-7) << i;
-    if (c.details.delta_tilde[i] == 0) ASSERT_EQ(out.delta_tilde[i], 0) << i;  // r: none sent
+    if (c.details.delta_tilde[i] == 0) {
+      ASSERT_EQ(out.delta_tilde[i], 0) << i;  // r: none sent
+    }
   }
   for (std::size_t j = 0; j < c.details.corrected.size(); ++j) {
     const auto& t = c.details.triangles[c.details.corrected[j]];

@@ -55,9 +55,11 @@ struct LevelTile {
 struct TileLayout {
   BoundingBox root;  ///< a cube
   std::vector<std::vector<LevelTile>> levels;
-  /// Details and normals computed over a tile's context, and those recomputed over the whole
-  /// level because their neighbourhoods reached beyond it.
+  /// Details and normals computed over a tile's context; those computed again over a wider
+  /// context around them because their neighbourhoods reached beyond their tile's; and those
+  /// computed over the whole level because they reached beyond every wider context too.
   std::size_t tile_computed = 0;
+  std::size_t recomputed_wider = 0;
   std::size_t recomputed_whole = 0;
   bool empty() const { return levels.empty(); }
   /// The target size of a finest tile the analysis ran with.
