@@ -35,6 +35,7 @@ add_library(mps_core
   src/incremental.cpp
   src/stats.cpp
   src/check.cpp
+  src/points_change.cpp
 )
 target_include_directories(mps_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                     PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)

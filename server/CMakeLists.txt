@@ -20,6 +20,8 @@ add_library(mps_server_lib STATIC
   src/stream_details.cpp
   src/stream_grouped.cpp
   src/service.cpp
+  src/points_change.cpp
+  src/points_change_service.cpp
   src/upload_receiver.cpp
   src/upload_stream.cpp
   src/ply_stream.cpp

@@ -136,6 +136,8 @@ void to_proto(const AnalysisStats& stats, v1::AnalysisSummary* out) {
   to_proto(stats.total_seconds, out->mutable_total_duration());
   out->set_depth(stats.depth);
   to_proto(stats.tiles, out);
+  out->set_points_added(stats.points_added);
+  out->set_points_removed(stats.points_removed);
 }
 
 namespace {
@@ -246,6 +248,8 @@ AnalysisStats analysis_stats(const v1::AnalysisSummary& proto) {
   stats.total_seconds = seconds(proto.total_duration());
   stats.depth = proto.depth();
   stats.tiles = tile_layout(proto);
+  stats.points_added = proto.points_added();
+  stats.points_removed = proto.points_removed();
   return stats;
 }
 

@@ -33,6 +33,8 @@ constexpr RpcRole kRpcRoles[] = {
     {"Delete",       Role::kEditor},
     {"Revert",       Role::kEditor},
     {"ExportLevel",  Role::kReader},
+    {"AddPoints",    Role::kEditor},
+    {"ErasePoints",  Role::kEditor},
 };
 // clang-format on
 

@@ -50,8 +50,6 @@ Caller MpsService::admit(const grpc::ServerContext* context, std::string_view me
   return caller;
 }
 
-namespace {
-
 // Bytes decoding a payload of `payload` bytes may hold beside it, at its peak: the decoder's own
 // copy of the points (Draco's point cloud, as large as a raw payload), the PointSet made from it,
 // whose doubles take up to twice what a float32 payload does, and the decoder's buffers: 3.5 times
@@ -62,6 +60,8 @@ std::size_t decode_bytes(std::size_t payload, const Limits& limits) {
   const std::size_t most_points = limits.max_upload_points * 2 * sizeof(Vec3);
   return std::min(3 * payload + payload / 2, 2 * most_points);
 }
+
+namespace {
 
 // What writing an upload's input to a store holds beside the PointSet, at its peak: the lossless
 // encoding's Draco point cloud, its buffer (grown by doubling) and the string copied from it, then

@@ -65,6 +65,12 @@ class MpsService final : public v1::Mps::Service {
                       v1::RevertResponse* response) override;
   grpc::Status ExportLevel(grpc::ServerContext* context, const v1::ExportLevelRequest* request,
                            grpc::ServerWriter<v1::ExportLevelResponse>* writer) override;
+  /// Issue 27 (points_change.h).
+  grpc::Status AddPoints(grpc::ServerContext* context,
+                         grpc::ServerReader<v1::UploadRequest>* reader,
+                         v1::PointsChangeResponse* response) override;
+  grpc::Status ErasePoints(grpc::ServerContext* context, const v1::ErasePointsRequest* request,
+                           v1::PointsChangeResponse* response) override;
 
  private:
   /// The first step of every handler: the caller of this call of `method` (UNAUTHENTICATED,

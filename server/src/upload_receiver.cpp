@@ -160,7 +160,7 @@ void maybe_stream(grpc::ServerContext* context, Registry& registry, const std::s
 grpc::Status receive_upload(grpc::ServerContext* context,
                             grpc::ServerReader<v1::UploadRequest>* reader, Registry& registry,
                             CallWatchdog& watchdog, const std::string& tenant,
-                            ReceivedUpload* out) {
+                            ReceivedUpload* out, bool adding) {
   const Limits& limits = registry.limits();
   // The timeouts hold while the payload arrives, the client's to keep (see UploadRequest in
   // mps.proto): a client that sends too slowly holds this thread, the watchdog cancels it.
@@ -175,10 +175,16 @@ grpc::Status receive_upload(grpc::ServerContext* context,
   watch->touch(message.ByteSizeLong());
   out->header = message.header();
   if (grpc::Status refused = check_header(out->header, limits); !refused.ok()) return refused;
+  if (adding != !out->header.add_to().empty()) {
+    return error_status(grpc::StatusCode::INVALID_ARGUMENT,
+                        adding ? "AddPoints needs the hierarchy to add to (UploadHeader.add_to)"
+                               : "an Upload makes a new hierarchy: add_to is for AddPoints");
+  }
   out->what = "an upload of " + std::to_string(out->header.total_bytes()) + " bytes";
   out->held = registry.budget().reserve(0, out->what);
   // Stored as it arrives: a binary PLY payload, with a store to write it to.
-  bool decided = !registry.has_store() || out->header.format() != v1::PAYLOAD_FORMAT_PLY;
+  bool decided =
+      adding || !registry.has_store() || out->header.format() != v1::PAYLOAD_FORMAT_PLY;
   while (reader->Read(&message)) {
     watch->touch(message.ByteSizeLong());
     if (!message.has_chunk()) {

@@ -106,9 +106,16 @@ struct ReceivedUpload {
 /// INVALID_ARGUMENT (no header first, a second header, a name too long or with a control
 /// character), RESOURCE_EXHAUSTED (over max_upload_bytes or the budget), DEADLINE_EXCEEDED for
 /// the log when the watchdog cancelled the call.
+/// Bytes decoding a received payload of `payload` bytes may hold beside it, at its peak
+/// (service.cpp says how it was measured).
+std::size_t decode_bytes(std::size_t payload, const Limits& limits);
+
+/// `adding` (AddPoints, issue 27): the header must name the hierarchy (UploadHeader.add_to), and
+/// the payload is held whole, never stored as it arrives (it joins a level in memory); otherwise
+/// (Upload) a header with add_to is INVALID_ARGUMENT.
 grpc::Status receive_upload(grpc::ServerContext* context,
                             grpc::ServerReader<v1::UploadRequest>* reader, Registry& registry,
                             CallWatchdog& watchdog, const std::string& tenant,
-                            ReceivedUpload* out);
+                            ReceivedUpload* out, bool adding = false);
 
 }  // namespace mps::server

@@ -20,6 +20,8 @@ mps_service_test(delta_stream_test mps_server_lib mps_wire)
 mps_service_test(upload_test mps_server_lib mps_wire PostgreSQL::PostgreSQL)
 # Issue 26: attributes through the upload, GetInfo and the store's records.
 mps_service_test(attribute_store_test mps_server_lib mps_wire)
+# Issue 27: AddPoints and ErasePoints (in-process server, no store and SQLite).
+mps_service_test(points_change_test mps_server_lib mps_wire)
 
 find_program(MPS_DRACO_ENCODER draco_encoder)
 find_program(MPS_DRACO_DECODER draco_decoder)

@@ -96,6 +96,10 @@ struct AnalysisStats {
   std::string depth;
   /// How the analysis was tiled (tiling.h); empty when it ran on the whole model as one tile.
   TileLayout tiles;
+  /// A re-analysis after points were added or erased (points_change.h, issue 27): the points the
+  /// change added to, and removed from, the finest level it started from (0 and 0 otherwise).
+  std::size_t points_added = 0;
+  std::size_t points_removed = 0;
   DetailOutcomeCounts totals() const;
 };
 
