@@ -301,6 +301,9 @@ Json info_json(const v1::HierarchyInfo& info) {
   if (info.has_analysis()) {
     out.set("outcomes", outcomes_json(info.analysis().totals()));
     out.set("tiles", tiles_json(info.analysis()));
+    // Issue 27: what the change that made this version's analysis added and removed.
+    out.set("points_added", info.analysis().points_added());
+    out.set("points_removed", info.analysis().points_removed());
   }
   if (!info.damage().empty()) out.set("damage", info.damage());
   if (info.attributes_size() > 0) {
@@ -339,6 +342,11 @@ std::string info_text(const v1::HierarchyInfo& info) {
   if (!info.damage().empty()) s << "  DAMAGED: " << printable(info.damage());
   s << "\n";
   if (info.has_analysis()) s << tiles_text(info.analysis());
+  if (info.has_analysis() &&
+      (info.analysis().points_added() > 0 || info.analysis().points_removed() > 0)) {
+    s << "  change: +" << info.analysis().points_added() << " -"
+      << info.analysis().points_removed() << " points (add / erase)\n";
+  }
   return s.str();
 }
 
@@ -427,10 +435,12 @@ void write_points(const std::string& path, const PointSet& points, const Transfe
 
 }  // namespace
 
-int run_upload(const GlobalOptions& g, const UploadOptions& o) {
+namespace {
+
+// The payload of an upload (or of a scan added to a hierarchy) of `o.file`, its format set in
+// `header`.
+std::string upload_payload(const UploadOptions& o, v1::UploadHeader& header) {
   const std::string ext = lower_extension(o.file);
-  v1::UploadHeader header;
-  header.set_name(o.name.empty() ? fs::path(o.file).stem().string() : o.name);
   std::string payload;
   // A .drc file with COLOR or GENERIC attributes goes as PLY like any other file with attributes
   // (the server reads Draco uploads' positions and normals only); without them, unchanged.
@@ -463,22 +473,36 @@ int run_upload(const GlobalOptions& g, const UploadOptions& o) {
     }
   }
   header.set_total_bytes(payload.size());
+  return payload;
+}
 
-  Connection connection(g);
-  auto context = connection.context();
-  v1::UploadResponse response;
-  auto writer = connection.stub().Upload(context.get(), &response);
+// Sends `header`, then `payload` in chunks, on an Upload or AddPoints stream; the call's status.
+grpc::Status send_upload(grpc::ClientWriter<v1::UploadRequest>& writer,
+                         const v1::UploadHeader& header, const std::string& payload) {
   v1::UploadRequest message;
   *message.mutable_header() = header;
-  bool ok = writer->Write(message);
+  bool ok = writer.Write(message);
   // 1 MiB less room for the framing: the message fits the smallest --max-message-mb (1).
   for (const std::string_view chunk : wire::split_chunks(payload, (std::size_t(1) << 20) - 4096)) {
     if (!ok) break;
     message.set_chunk(chunk.data(), chunk.size());
-    ok = writer->Write(message);
+    ok = writer.Write(message);
   }
-  writer->WritesDone();
-  check(writer->Finish());
+  writer.WritesDone();
+  return writer.Finish();
+}
+
+}  // namespace
+
+int run_upload(const GlobalOptions& g, const UploadOptions& o) {
+  v1::UploadHeader header;
+  header.set_name(o.name.empty() ? fs::path(o.file).stem().string() : o.name);
+  const std::string payload = upload_payload(o, header);
+  Connection connection(g);
+  auto context = connection.context();
+  v1::UploadResponse response;
+  auto writer = connection.stub().Upload(context.get(), &response);
+  check(send_upload(*writer, header, payload));
   print(g,
         Json::object()
             .set("id", response.id())
@@ -932,6 +956,76 @@ int run_revert(const GlobalOptions& g, const RevertOptions& o) {
   check(connection.stub().Revert(context.get(), request, &response));
   print_new_version(g, response.id(), response.version(), {{"reverted_to", o.to_version}},
                     " (= version " + std::to_string(o.to_version) + ")");
+  return 0;
+}
+
+namespace {
+
+// What AddPoints and ErasePoints answered, as `mps add` and `mps erase` print it.
+void print_points_change(const GlobalOptions& g, const v1::PointsChangeResponse& r) {
+  Json out = Json::object()
+                 .set("id", r.id())
+                 .set("version", r.version())
+                 .set("points_added", r.points_added())
+                 .set("points_removed", r.points_removed())
+                 .set("finest_points", r.finest_points())
+                 .set("points_outside_model", r.points_outside_model())
+                 .set("seconds", wire::seconds(r.duration()))
+                 .set("levels", std::uint64_t(r.analysis().levels_size()))
+                 .set("tiles", std::uint64_t(r.analysis().tiles_size()));
+  std::string text = r.id() + " version " + std::to_string(r.version()) + ": +" +
+                     std::to_string(r.points_added()) + " -" +
+                     std::to_string(r.points_removed()) + " points, " +
+                     std::to_string(r.finest_points()) + " in the finest level\n";
+  if (r.points_outside_model() > 0) {
+    text += std::to_string(r.points_outside_model()) +
+            " added points lie outside the model's bounding box (allowed: the model grows there)\n";
+  }
+  print(g, out, text);
+}
+
+}  // namespace
+
+int run_add(const GlobalOptions& g, const AddOptions& o) {
+  UploadOptions upload;
+  upload.file = o.file;
+  upload.raw = o.raw;
+  v1::UploadHeader header;
+  header.set_add_to(o.id);
+  header.set_expected_version(o.expect_version);
+  const std::string payload = upload_payload(upload, header);
+  Connection connection(g);
+  auto context = connection.context(o.id);
+  v1::PointsChangeResponse response;
+  auto writer = connection.stub().AddPoints(context.get(), &response);
+  check(send_upload(*writer, header, payload));
+  print_points_change(g, response);
+  return 0;
+}
+
+int run_erase(const GlobalOptions& g, const EraseOptions& o) {
+  v1::ErasePointsRequest request;
+  request.set_id(o.id);
+  request.set_expected_version(o.expect_version);
+  const auto set = [](v1::Vector3* v, const std::vector<double>& c, std::size_t at) {
+    v->set_x(c[at]);
+    v->set_y(c[at + 1]);
+    v->set_z(c[at + 2]);
+  };
+  if (o.box.size() == 6 && o.sphere.empty()) {
+    set(request.mutable_box()->mutable_min(), o.box, 0);
+    set(request.mutable_box()->mutable_max(), o.box, 3);
+  } else if (o.sphere.size() == 4 && o.box.empty()) {
+    set(request.mutable_sphere()->mutable_center(), o.sphere, 0);
+    request.mutable_sphere()->set_radius(o.sphere[3]);
+  } else {
+    throw CommandError("erase needs one region: --box x0,y0,z0,x1,y1,z1 or --sphere cx,cy,cz,r");
+  }
+  Connection connection(g);
+  auto context = connection.context(o.id);
+  v1::PointsChangeResponse response;
+  check(connection.stub().ErasePoints(context.get(), request, &response));
+  print_points_change(g, response);
   return 0;
 }
 

@@ -135,6 +135,24 @@ struct RevertOptions {
 /// Makes a new version equal to an older one (undo).
 int run_revert(const GlobalOptions& g, const RevertOptions& o);
 
+/// Issue 27: adds a scan (any file upload reads) to an analysed hierarchy: a new version.
+struct AddOptions {
+  std::string id;
+  std::string file;
+  bool raw = false;  ///< send a .ply or .drc file's bytes unchanged
+  std::uint64_t expect_version = 0;
+};
+int run_add(const GlobalOptions& g, const AddOptions& o);
+
+/// Issue 27: erases the finest level's points inside a box or a sphere: a new version.
+struct EraseOptions {
+  std::string id;
+  std::vector<double> box;     ///< x0,y0,z0,x1,y1,z1
+  std::vector<double> sphere;  ///< cx,cy,cz,r
+  std::uint64_t expect_version = 0;
+};
+int run_erase(const GlobalOptions& g, const EraseOptions& o);
+
 struct ExportOptions {
   std::string id;
   std::uint64_t version = 0;  ///< 0: the current one

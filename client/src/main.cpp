@@ -193,6 +193,32 @@ int main(int argc, char** argv) {
   c_revert->add_option("--expect-version", revert.expect_version,
                        "refuse (ABORTED) unless the current version is V");
 
+  AddOptions add;
+  auto* c_add = app.add_subcommand(
+      "add", "add a scan to an analysed hierarchy: its finest level plus the file's points, "
+             "analysed again, as a new version (revert undoes it)");
+  c_add->add_option("ID", add.id, "hierarchy id")->required();
+  c_add->add_option("FILE", add.file, "the scan: .ply, .drc, .xyz, .pts, .txt (as upload)")
+      ->required();
+  c_add->add_flag("--raw", add.raw, "send a .ply or .drc file's bytes unchanged");
+  c_add->add_option("--expect-version", add.expect_version,
+                    "refuse (ABORTED) unless the current version is V");
+
+  EraseOptions erase;
+  auto* c_erase = app.add_subcommand(
+      "erase", "erase the finest level's points inside a box or a sphere (a point on its "
+               "boundary is inside), analysed again as a new version (revert undoes it)");
+  c_erase->add_option("ID", erase.id, "hierarchy id")->required();
+  auto* erase_box = c_erase->add_option("--box", erase.box, "x0,y0,z0,x1,y1,z1: min and max corners")
+                        ->delimiter(',')
+                        ->expected(6);
+  c_erase->add_option("--sphere", erase.sphere, "cx,cy,cz,r: centre and radius")
+      ->delimiter(',')
+      ->expected(4)
+      ->excludes(erase_box);
+  c_erase->add_option("--expect-version", erase.expect_version,
+                      "refuse (ABORTED) unless the current version is V");
+
   std::string delete_id;
   auto* c_delete = app.add_subcommand("delete", "delete a hierarchy");
   c_delete->add_option("ID", delete_id, "hierarchy id")->required();
@@ -269,6 +295,8 @@ int main(int argc, char** argv) {
     if (c_scale->parsed()) return run_scale(g, scale);
     if (c_delete->parsed()) return run_delete(g, delete_id);
     if (c_revert->parsed()) return run_revert(g, revert);
+    if (c_add->parsed()) return run_add(g, add);
+    if (c_erase->parsed()) return run_erase(g, erase);
     if (c_export->parsed()) return run_export(g, export_options);
     if (c_generate->parsed()) return run_generate(g, generate);
     if (c_health->parsed()) return run_health(g, health_service);

@@ -875,5 +875,44 @@ TEST_F(ServiceE2E, RawEncodingsMatchDracoLosslessAndRefuseLosslessFloat32) {
   EXPECT_EQ(details.positions, draco.positions);
 }
 
+// Issue 27: `mps add` and `mps erase` make versions that info describes and revert undoes; the
+// refusals answer their statuses and change nothing.
+TEST_F(ServiceE2E, AddAndEraseMakeVersionsAndTheirRefusalsChangeNothing) {
+  const std::string id = prepare("bumps", 4000);
+  const auto finest_points = [&] {
+    const JsonValue info = client_->ok({"info", id});
+    return info["levels"][info["levels"].size() - 1]["points"].integer();
+  };
+  const std::int64_t original = finest_points();
+  const std::string scan = path("scan.ply");
+  client_->ok({"generate", "--shape", "blob", "--points", "1000", "--out", scan});
+  const std::int64_t scan_points = std::int64_t(read_point_set(scan).size());
+  const JsonValue added = client_->ok({"add", id, scan});
+  EXPECT_EQ(added["version"].integer(), 2);
+  EXPECT_EQ(added["points_added"].integer(), scan_points);
+  EXPECT_EQ(added["finest_points"].integer(), original + scan_points);
+  const JsonValue info = client_->ok({"info", id});
+  EXPECT_EQ(info["points_added"].integer(), scan_points);
+
+  // Far away: nothing to erase, no version.
+  EXPECT_EQ(client_->ok({"erase", id, "--sphere", "50,50,50,1"})["version"].integer(), 2);
+  const Result everything = client_->run({"erase", id, "--box", "-99,-99,-99,99,99,99"});
+  EXPECT_NE(everything.code, 0);
+  EXPECT_NE(everything.err.find("FAILED_PRECONDITION"), std::string::npos) << everything.err;
+  const Result inverted = client_->run({"erase", id, "--box", "1,0,0,0,1,1"});
+  EXPECT_NE(inverted.err.find("INVALID_ARGUMENT"), std::string::npos) << inverted.err;
+  const Result both = client_->run({"erase", id, "--box", "0,0,0,1,1,1", "--sphere", "0,0,0,1"});
+  EXPECT_NE(both.code, 0);
+  EXPECT_EQ(client_->ok({"info", id})["version"].integer(), 2);
+
+  const JsonValue erased = client_->ok({"erase", id, "--sphere", "0,0,0,0.25"});
+  EXPECT_EQ(erased["version"].integer(), 3);
+  EXPECT_GT(erased["points_removed"].integer(), 0);
+  EXPECT_EQ(client_->ok({"info", id})["points_removed"].integer(),
+            erased["points_removed"].integer());
+  client_->ok({"revert", id, "--to-version", "1"});
+  EXPECT_EQ(finest_points(), original);
+}
+
 }  // namespace
 }  // namespace mps::test
