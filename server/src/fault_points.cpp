@@ -38,6 +38,9 @@
 //                         gone, in the middle of the chunks leaves no hierarchy and no chunk)
 //   upload.before_commit  every chunk of such an upload is written, its hierarchy not yet made
 //                         (upload_test: a cancel at that moment leaves nothing)
+//   change.progress       an AddPoints or ErasePoints re-analysis published progress (issue 27)
+//   change.before_install such a change is analysed, its version not yet installed
+//                         (hardening_test: a kill -9 there loses nothing acknowledged)
 namespace mps::server::fault {
 namespace {
 

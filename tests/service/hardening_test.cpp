@@ -589,5 +589,100 @@ TEST(ServerProcess, AStoreKeepsEveryAcknowledgedChangeThroughKill9) {
   EXPECT_EQ(client.ok({"scale", id, "--factors", "1,1"})["version"].integer(), 4);
 }
 
+// --- issue 27: kill -9 during an add ---------------------------------------------------------------
+
+// Starts an AddPoints of `scan` to `id` on `calls` and sends all of it (the answer not read).
+std::unique_ptr<grpc::ClientWriter<v1::UploadRequest>> start_add(
+    test::Calls& calls, grpc::ClientContext& context, const std::string& id, const PointSet& scan,
+    v1::PointsChangeResponse* response) {
+  calls.deadline(context);
+  auto writer = calls.stub().AddPoints(&context, response);
+  const std::string payload =
+      wire::encode_points(scan, {.precision = wire::Precision::kFloat64});
+  v1::UploadRequest message;
+  message.mutable_header()->set_add_to(id);
+  message.mutable_header()->set_total_bytes(payload.size());
+  writer->Write(message);
+  for (const std::string_view chunk : wire::split_chunks(payload, std::size_t(1) << 18)) {
+    message.set_chunk(chunk.data(), chunk.size());
+    writer->Write(message);
+  }
+  writer->WritesDone();
+  return writer;
+}
+
+// A patch of points above the height field (whose z stays within +-0.1).
+PointSet patch_above(std::size_t n, double z) {
+  PointSet out;
+  for (std::size_t i = 0; i < n; ++i) {
+    for (std::size_t j = 0; j < n; ++j) {
+      out.positions.emplace_back(-0.3 + 0.6 * double(i) / double(n - 1),
+                                 -0.3 + 0.6 * double(j) / double(n - 1), z);
+    }
+  }
+  return out;
+}
+
+// With --store sqlite, an acknowledged add and erase survive kill -9 bit for bit, and a kill -9
+// in the middle of an add (held before its install by the fault point change.before_install, so
+// the kill lands while it is surely unanswered, whatever the machine's speed) leaves the
+// hierarchy as the last acknowledged version, which takes the next add as before.
+TEST(ServerProcess, Kill9DuringAnAddLosesNothingAcknowledged) {
+  const auto dir = test::scratch_dir("add-kill9");
+  const std::vector<std::string> store = {"--store", "sqlite:" + (dir / "mps.db").string()};
+  std::string id, acknowledged;
+  std::uint64_t version = 0;
+  {
+    test::Server server(dir, store, "first");
+    test::Calls calls(server.address(), 120);
+    ASSERT_TRUE(calls.upload(test::height_field(40, 0.1), "room", &id).ok());
+    ASSERT_TRUE(calls.analyze(id).ok());
+    grpc::ClientContext context;
+    v1::PointsChangeResponse added;
+    auto writer = start_add(calls, context, id, patch_above(12, 0.5), &added);
+    ASSERT_TRUE(writer->Finish().ok());
+    v1::ErasePointsRequest erase;
+    erase.set_id(id);
+    erase.mutable_sphere()->mutable_center()->set_z(0.5);
+    erase.mutable_sphere()->set_radius(0.1);
+    grpc::ClientContext erase_context;
+    calls.deadline(erase_context);
+    v1::PointsChangeResponse erased;
+    ASSERT_TRUE(calls.stub().ErasePoints(&erase_context, erase, &erased).ok());
+    ASSERT_EQ(erased.version(), 3u);
+    ASSERT_GT(erased.points_removed(), 0u);
+    ASSERT_TRUE(calls.lossless(id, &acknowledged, &version).ok());
+    ASSERT_EQ(version, 3u);
+    server.process().signal(SIGKILL);  // at once after the acknowledgement
+    server.process().wait();
+  }
+  {
+    test::Server server(dir, store, "held", false,
+                        {"MPS_FAULT_POINTS=change.before_install=hold"});
+    test::Calls calls(server.address(), 120);
+    std::string bytes;
+    ASSERT_TRUE(calls.lossless(id, &bytes, &version).ok());
+    EXPECT_EQ(version, 3u);
+    EXPECT_TRUE(bytes == acknowledged) << "the acknowledged erase came back otherwise";
+    grpc::ClientContext context;
+    v1::PointsChangeResponse never;
+    auto writer = start_add(calls, context, id, patch_above(12, -0.5), &never);
+    server.process().signal(SIGKILL);  // the add sent, not answered (held before its install)
+    server.process().wait();
+    EXPECT_FALSE(writer->Finish().ok());
+  }
+  test::Server server(dir, store, "after");
+  test::Calls calls(server.address(), 120);
+  std::string bytes;
+  ASSERT_TRUE(calls.lossless(id, &bytes, &version).ok());
+  EXPECT_EQ(version, 3u);
+  EXPECT_TRUE(bytes == acknowledged) << "the unacknowledged add changed the hierarchy";
+  grpc::ClientContext context;
+  v1::PointsChangeResponse added;
+  auto writer = start_add(calls, context, id, patch_above(12, -0.5), &added);
+  ASSERT_TRUE(writer->Finish().ok());
+  EXPECT_EQ(added.version(), 4u);
+}
+
 }  // namespace
 }  // namespace mps::server
