@@ -44,7 +44,6 @@ AnalysisOutcome analyse_exactly(const PointSet& points, const v1::AnalysisOption
   AnalysisResult result = analyze(points, core_options, progress);
   const auto build = Clock::now();
   auto hierarchy = std::make_shared<const Hierarchy>(std::move(result.hierarchy));
-  result.levels.back().positions = points.positions;  // the analysis kept them; say so here
   AnalysisOutcome out;
   out.model = std::make_shared<const Model>(
       Model::restored(std::move(hierarchy), synthesis, std::move(result.levels)));

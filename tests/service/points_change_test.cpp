@@ -389,6 +389,33 @@ TEST_P(PointsChange, TheByteQuotaCountsAddedPoints) {
   EXPECT_EQ(registry().view(id).snapshot.version, version);
 }
 
+TEST_P(PointsChange, AColouredScanJoinsAColouredHierarchyWithItsAttributes) {
+  PointSet input = test::height_field(40);
+  test::add_test_attributes(input);
+  std::string id;
+  ASSERT_TRUE(server_->send(encode_ply(input, {.binary = true}), v1::PAYLOAD_FORMAT_PLY, kAlice,
+                            &id)
+                  .ok());
+  AnalysisOutcome outcome = run_analysis(*registry().view(id).input, {});
+  registry().install(id, 0, outcome.model, outcome.stats);
+  const PointSet before = finest(id);
+  ASSERT_TRUE(before.has_attributes());
+  PointSet scan = patch(10, 1.5, 0);
+  test::add_test_attributes(scan, 9);
+  v1::PointsChangeResponse out;
+  ASSERT_TRUE(send_add(id, encode_ply(scan, {.binary = true}), v1::PAYLOAD_FORMAT_PLY, &out).ok());
+  const PointSet& after = finest(id);
+  ASSERT_EQ(after.attributes.size(), before.attributes.size());
+  for (std::size_t c = 0; c < after.attributes.size(); ++c) {
+    std::vector<double> expected = before.attributes[c].values;
+    expected.insert(expected.end(), scan.attributes[c].values.begin(),
+                    scan.attributes[c].values.end());
+    EXPECT_EQ(after.attributes[c].values, expected) << after.attributes[c].name;
+  }
+  // Without attributes, a scan cannot join it.
+  EXPECT_EQ(add(id, patch(10, 0, 0.3), &out).error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+}
+
 TEST_P(PointsChange, ATiledHierarchyIsAnalysedAgainWithItsTileSize) {
   const std::string id = analysed(60, 1000);  // 3,600 points in tiles of about 1,000
   v1::PointsChangeResponse out;

@@ -168,7 +168,8 @@ TEST(TokenFile, HostileAuthorizationValuesAreUnauthenticated) {
 TEST(Roles, EveryMethodOfTheServiceHasARoleAndReadersOnlyRead) {
   const auto* service = v1::UploadRequest::descriptor()->file()->FindServiceByName("Mps");
   ASSERT_NE(service, nullptr);
-  const std::set<std::string> writing = {"Upload", "Analyze", "Edit", "Delete", "Revert"};
+  const std::set<std::string> writing = {"Upload", "Analyze",   "Edit",       "Delete",
+                                         "Revert", "AddPoints", "ErasePoints"};
   for (int i = 0; i < service->method_count(); ++i) {
     const std::string method = service->method(i)->name();
     const auto role = server::required_role(method);

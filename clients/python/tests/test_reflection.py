@@ -33,7 +33,7 @@ class Reflection(unittest.TestCase):
         self.assertEqual(
             sorted(m.name for m in service.methods),
             sorted(["Upload", "Analyze", "StreamLevels", "Edit", "GetInfo", "List", "Delete",
-                    "Revert", "ExportLevel"]))
+                    "Revert", "ExportLevel", "AddPoints", "ErasePoints"]))
         stream = service.methods_by_name["StreamLevels"]
         self.assertTrue(stream.server_streaming)
         self.assertFalse(stream.client_streaming)
