@@ -27,6 +27,7 @@
 #include "registry.h"
 #include "shapes.h"
 #include "store.h"
+#include "points_change_suite.h"
 #include "upload_store_suite.h"
 #include "versions_suite.h"
 
@@ -174,6 +175,7 @@ class ClusterEnvironment : public ::testing::Environment {
           throw std::runtime_error("MPS_REQUIRE_CLUSTER=1, but: " + g_cluster->missing());
         };
         stored_upload_postgres_url = postgres_store_url;
+        points_change_postgres_url = postgres_store_url;
       }
       return;
     }
@@ -182,6 +184,7 @@ class ClusterEnvironment : public ::testing::Environment {
               << " s: front " << g_cluster->front() << ", store " << g_cluster->store() << "\n";
     postgres_store_url = [] { return g_cluster->store(); };
     stored_upload_postgres_url = [] { return g_cluster->store(); };
+    points_change_postgres_url = [] { return g_cluster->store(); };
   }
   void TearDown() override {
     delete g_cluster;
@@ -611,6 +614,10 @@ TEST_F(ClusterTest, ARestartOfTheWholeClusterKeepsTheData) {
 INSTANTIATE_TEST_SUITE_P(Backends, StoredUploads, ::testing::Values("postgresql"),
                          [](const auto& info) { return info.param; });
 INSTANTIATE_TEST_SUITE_P(Backends, Versions, ::testing::Values("postgresql"),
+                         [](const auto& info) { return info.param; });
+// Issue 27: AddPoints and ErasePoints on PostgreSQL (points_change_test.cpp: none, SQLite).
+using points_change_test::PointsChange;
+INSTANTIATE_TEST_SUITE_P(Backends, PointsChange, ::testing::Values("postgresql"),
                          [](const auto& info) { return info.param; });
 
 }  // namespace mps::server
