@@ -89,6 +89,11 @@ class PointsChange : public ::testing::TestWithParam<std::string> {
     open();
   }
   void TearDown() override {
+    // The shared PostgreSQL store outlives the test: leave none of its hierarchies there for the
+    // suites that follow (they count the tenant's).
+    if (server_ && GetParam() == "postgresql") {
+      for (const EntryView& view : registry().list("alice")) registry().remove(view.id);
+    }
     server_.reset();
     store_.reset();
     fs::remove_all(dir_);
@@ -383,14 +388,15 @@ TEST_P(PointsChange, RefusalsLeaveTheHierarchyUnchanged) {
 }
 
 TEST_P(PointsChange, TheByteQuotaCountsAddedPoints) {
-  // The shared PostgreSQL store holds the other suites' hierarchies of the same tenant.
-  if (GetParam() == "postgresql") GTEST_SKIP() << "the quota is counted per tenant, store-wide";
   const std::string measured = analysed();
   const std::uint64_t stored = registry().view(measured).stored_bytes;
   registry().remove(measured);
+  // What the tenant keeps besides (a shared PostgreSQL store holds the other suites' hierarchies;
+  // memory and SQLite start empty here).
+  const std::uint64_t others = store_ ? registry().tenant_bytes("alice") : 0;
   // Room for the version of a small scan, not for the version of a large one.
   // (Without a store the count is what the versions hold in memory, their levels included.)
-  limits_.max_tenant_bytes = stored * (store_ ? 3 : 6);
+  limits_.max_tenant_bytes = others + stored * (store_ ? 3 : 6);
   open();
   const std::string id = analysed();
   v1::PointsChangeResponse out;
