@@ -19,6 +19,9 @@ add_library(mps_server_lib STATIC
   src/stream_deltas.cpp
   src/stream_details.cpp
   src/stream_grouped.cpp
+  # Region streams (issue 25): the region, its margins, its payload source.
+  src/stream_region.cpp
+  src/stream_region_source.cpp
   src/service.cpp
   src/upload_receiver.cpp
   src/upload_stream.cpp

@@ -116,6 +116,9 @@ ReceivedLevel StreamAssembler::decode_level(const v1::LevelChunk& chunk) {
   out.server_synthesis_ms = 1000 * seconds(chunk.synthesis_duration());
   if (chunk.delta_base_version() != 0) {
     apply_delta(chunk, out);
+  } else if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO && pending_.empty() &&
+             chunk.point_count() == 0) {
+    // A region stream's level with no point in the region (mps.proto StreamRegion).
   } else if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO) {
     out.points = decode_points(pending_);
   } else if (is_raw(chunk)) {

@@ -25,6 +25,8 @@
 //   registry.waiting-for-change
 //                         a follower about to wait for a new version, holding the registry's
 //                         lock: arm it with pause(0) only, to count (service_logic_test)
+//   stream.region-skipped a region follower skipped a version that does not reach its region
+//                         (region_stream_test: the outside edit was seen, and not sent)
 //   payload.waiting       a stream about to wait for (or make) a cached payload (count it)
 //   payload.encoding      the one stream encoding a cached payload, holding its slot: others
 //                         wait (service_logic_test: concurrent first demands encode once)

@@ -15,6 +15,7 @@
 #include "mps/error.h"
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
+#include "stream_region_source.h"
 
 namespace mps::server {
 namespace {
@@ -269,6 +270,12 @@ grpc::Status MpsService::StreamLevels(grpc::ServerContext* context,
           // A followed hierarchy that disappears ends the stream normally.
           if (e.code() == grpc::StatusCode::NOT_FOUND) return grpc::Status::OK;
           throw;
+        }
+        // i25-regions: a version that changes nothing in a region follower's region is skipped
+        // (StreamRegion in mps.proto); the next one is compared with it.
+        if (next && next->model && !reaches_region(*snapshot.model, *next->model, plan)) {
+          snapshot = *std::exchange(next, std::nullopt);
+          if (fault::any_armed()) fault::hit("stream.region-skipped", cancelled);
         }
       }
       snapshot = *next;

@@ -9,6 +9,7 @@
 #include "stream_details.h"
 #include "stream_grouped.h"
 #include "stream_points.h"
+#include "stream_region_source.h"
 #include "stream_source.h"
 
 namespace mps::server {
@@ -27,6 +28,7 @@ v1::StreamHeader stream_header(const Model& model, const StreamPlan& plan) {
   *header.mutable_quantization() = plan.quantization;
   header.set_points_encoding(plan.points_encoding);
   header.set_deltas(plan.deltas);
+  for (const Scalar margin : plan.region_margins) header.add_region_margins(margin);
   return header;
 }
 
@@ -49,12 +51,14 @@ class StreamSources {
         base->model->hierarchy_ptr() == model.hierarchy_ptr()) {
       deltas_ = std::make_unique<DeltaSource>(context, *points_, *base->model, base->version);
     }
+    if (plan.region) region_ = std::make_unique<RegionPointsSource>(context, *points_);
   }
 
   LevelPayloadSource& source_of(const StreamPlan& plan, int level) {
     if (level > plan.last_points_level) {
       return grouped_ ? static_cast<LevelPayloadSource&>(*grouped_) : *ordered_;
     }
+    if (region_) return *region_;
     return deltas_ ? static_cast<LevelPayloadSource&>(*deltas_) : *points_;
   }
 
@@ -63,6 +67,7 @@ class StreamSources {
   std::unique_ptr<OrderedDetailsSource> ordered_;
   std::unique_ptr<PointsSource> points_;
   std::unique_ptr<DeltaSource> deltas_;
+  std::unique_ptr<RegionPointsSource> region_;
 };
 
 // The levels a stream makes, coarse to fine: from the start level, or with live band factors

@@ -137,6 +137,18 @@ v1::LevelEncoding negotiate_points_encoding(const v1::StreamLevelsRequest& reque
   return chosen;
 }
 
+// i25-regions: the region, points mode only (see StreamRegion in mps.proto).
+void plan_region(const Model& model, const v1::StreamLevelsRequest& request, StreamPlan& plan) {
+  plan.region = checked_region(request);
+  if (!plan.region) return;
+  if (plan.mode != v1::TRANSFER_MODE_POINTS) {
+    throw InvalidInput("a stream region needs points mode: the details of a region name base "
+                       "triangles of coarser points outside it");
+  }
+  plan.deltas = false;
+  plan.region_margins = region_margins(model);
+}
+
 }  // namespace
 
 std::size_t max_chunk_data(std::size_t max_message_bytes, std::size_t id_bytes) {
@@ -162,6 +174,7 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
   plan.deltas = request.accept_deltas() && request.follow() &&
                 plan.mode == v1::TRANSFER_MODE_POINTS && !plan.live &&
                 (plan.points_encoding != v1::LEVEL_ENCODING_DRACO || q.lossless());
+  plan_region(model, request, plan);
   // 1 MiB of data plus the message's other fields passed --max-message-mb 1 (1048614 bytes).
   const std::size_t max_chunk = max_chunk_data(max_message_bytes, request.id().size());
   plan.chunk_bytes = request.max_chunk_bytes() == 0

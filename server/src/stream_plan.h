@@ -5,10 +5,13 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <optional>
+#include <vector>
 
 #include "mps/editing.h"
 #include "mps/v1/mps.pb.h"
 #include "mps/wire/codec.h"
+#include "stream_region.h"
 
 namespace mps::server {
 
@@ -41,6 +44,10 @@ struct StreamPlan {
   /// follows and accepts them, points mode, no live band factors, and an encoding that maps each
   /// number on its own (lossless Draco, RAW_FLOAT64, RAW_FLOAT32; see accept_deltas in mps.proto).
   bool deltas = false;
+  /// i25-regions: only the points inside this region (StreamLevelsRequest.region), each level
+  /// with its margin (region_margins, index = level); points mode only, never deltas.
+  std::optional<StreamRegion> region;
+  std::vector<Scalar> region_margins;
 };
 /// `max_message_bytes` is the server's message limit (--max-message-mb): chunks are cut so that a
 /// whole message, the chunk with its other fields, fits it.

@@ -50,19 +50,22 @@ std::optional<PointsLevel> PointsSource::prepare(int level) {
   return out;
 }
 
+std::string encode_level_points(const StreamPlan& plan, const PointsLevel& level,
+                                const PointSet& points) {
+  if (plan.points_encoding == v1::LEVEL_ENCODING_DRACO) {
+    return wire::encode_points(points, level.encoding);
+  }
+  const wire::RawPrecision precision = raw_precision(plan.points_encoding);
+  if (level.with_normals) return wire::encode_raw_points(points, precision);
+  PointSet positions;
+  positions.positions = points.positions;
+  return wire::encode_raw_points(positions, precision);
+}
+
 LevelPayload PointsSource::encode(const PointsLevel& level) {
   const StreamPlan& plan = context_.plan;
   const PointSet& points = *level.points;
-  const auto encode = [&] {
-    if (plan.points_encoding == v1::LEVEL_ENCODING_DRACO) {
-      return wire::encode_points(points, level.encoding);
-    }
-    const wire::RawPrecision precision = raw_precision(plan.points_encoding);
-    if (level.with_normals) return wire::encode_raw_points(points, precision);
-    PointSet positions;
-    positions.positions = points.positions;
-    return wire::encode_raw_points(positions, precision);
-  };
+  const auto encode = [&] { return encode_level_points(plan, level, points); };
   // Levels synthesized for this stream alone (live band factors) are its own.
   const std::string key =
       points_key(level.encoding) + " e" + std::to_string(int(plan.points_encoding));

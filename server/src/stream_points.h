@@ -5,6 +5,7 @@
 #include <cstddef>
 #include <memory>
 #include <optional>
+#include <string>
 
 #include "stream_source.h"
 
@@ -26,6 +27,11 @@ struct PointsLevel {
 /// Level `level` of `model`; without normals where they are not wanted and the model has not made
 /// them (a positions-only stream never waits for lazily made normals).
 std::shared_ptr<const PointSet> held_points(const Model& model, int level, bool with_normals);
+
+/// `points` (the level's, or a region's part of them: stream_region_source.h) in the plan's
+/// points encoding, with the level's settings.
+std::string encode_level_points(const StreamPlan& plan, const PointsLevel& level,
+                                const PointSet& points);
 
 class PointsSource : public LevelPayloadSource {
  public:

@@ -130,3 +130,6 @@ target_compile_definitions(limits_test PRIVATE
 # Issue 24: golden digests of every stream mode through the logic layer (the stream's
 # refactoring keeps every byte).
 mps_service_test(stream_golden_test mps_server_lib mps_wire)
+
+# Issue 25: region streams (StreamLevelsRequest.region), in process and with followers.
+mps_service_test(region_stream_test mps_server_lib mps_wire)

@@ -1,0 +1,154 @@
+#include "stream_region.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <utility>
+
+#include "mps/error.h"
+
+namespace mps::server {
+namespace {
+
+bool finite(const Vec3& v) { return v.allFinite(); }
+
+Vec3 vec(const v1::Vector3& v) { return Vec3(v.x(), v.y(), v.z()); }
+
+// Level 0's points that the margin is measured over (see StreamRegion in mps.proto).
+constexpr std::size_t kMarginSamples = 64;
+
+// The median, over kMarginSamples points of `base` (evenly by index), of the distance to the k-th
+// nearest neighbour in `base`, by brute force: level 0 is the smallest level (2,000 points, or
+// 1 % of a large input), and the result is remembered per hierarchy. The median: points on a
+// boundary of the scan have far neighbours, and would set a margin several spacings wide.
+Scalar sampled_knn_radius(const std::vector<Vec3>& base, std::size_t k) {
+  if (base.size() < 2 || k == 0) return 0;
+  k = std::min(k, base.size() - 1);
+  const std::size_t samples = std::min(kMarginSamples, base.size());
+  std::vector<Scalar> d2(base.size());
+  std::vector<Scalar> radii;
+  for (std::size_t s = 0; s < samples; ++s) {
+    const Vec3& p = base[s * base.size() / samples];
+    for (std::size_t i = 0; i < base.size(); ++i) d2[i] = (base[i] - p).squaredNorm();
+    // Index k: the point itself is at distance 0, index 0.
+    std::nth_element(d2.begin(), d2.begin() + std::ptrdiff_t(k), d2.end());
+    radii.push_back(d2[k]);
+  }
+  std::nth_element(radii.begin(), radii.begin() + std::ptrdiff_t(samples / 2), radii.end());
+  return std::sqrt(radii[samples / 2]);
+}
+
+// r0 of each hierarchy, while it lives: a stream of a repeated region costs no pass over level 0.
+Scalar base_radius(const std::shared_ptr<const Hierarchy>& hierarchy) {
+  static std::mutex mutex;
+  static std::map<const Hierarchy*, std::pair<std::weak_ptr<const Hierarchy>, Scalar>> known;
+  {
+    const std::lock_guard lock(mutex);
+    const auto it = known.find(hierarchy.get());
+    if (it != known.end() && !it->second.first.expired()) return it->second.second;
+  }
+  const Scalar r0 = sampled_knn_radius(hierarchy->base.positions, hierarchy->mls.k);
+  const std::lock_guard lock(mutex);
+  std::erase_if(known, [](const auto& entry) { return entry.second.first.expired(); });
+  known[hierarchy.get()] = {hierarchy, r0};
+  return r0;
+}
+
+}  // namespace
+
+std::optional<StreamRegion> checked_region(const v1::StreamLevelsRequest& request) {
+  if (!request.has_region()) return std::nullopt;
+  const v1::StreamRegion& r = request.region();
+  if (!r.has_box() || !r.box().has_min() || !r.box().has_max()) {
+    throw InvalidInput("a stream region needs a box with min and max");
+  }
+  StreamRegion region;
+  region.min = vec(r.box().min());
+  region.max = vec(r.box().max());
+  if (!finite(region.min) || !finite(region.max)) {
+    throw InvalidInput("the region's box has a coordinate that is not finite");
+  }
+  for (int a = 0; a < 3; ++a) {
+    if (region.min[a] > region.max[a]) {
+      throw InvalidInput("the region's box has min > max on axis " + std::string(1, "xyz"[a]));
+    }
+  }
+  if (r.planes_size() > kMaxRegionPlanes) {
+    throw InvalidInput("a stream region has at most " + std::to_string(kMaxRegionPlanes) +
+                       " planes, not " + std::to_string(r.planes_size()));
+  }
+  for (const v1::RegionPlane& p : r.planes()) {
+    RegionPlane plane{vec(p.normal()), p.offset()};
+    if (!finite(plane.normal) || !std::isfinite(plane.offset) || plane.normal.squaredNorm() == 0) {
+      throw InvalidInput("a region plane needs a finite, non-zero normal and a finite offset");
+    }
+    region.planes.push_back(plane);
+  }
+  return region;
+}
+
+std::vector<Scalar> region_margins(const Model& model) {
+  const std::shared_ptr<const Hierarchy> hierarchy = model.hierarchy_ptr();
+  const Scalar r0 = base_radius(hierarchy);
+  const int levels = model.level_count();
+  std::vector<Scalar> margins(std::size_t(levels), 0);
+  const Scalar n0 = Scalar(std::max<std::size_t>(model.point_count(0), 1));
+  for (int l = 0; l + 1 < levels; ++l) {
+    const Scalar nl = Scalar(std::max<std::size_t>(model.point_count(l), 1));
+    margins[std::size_t(l)] = r0 * std::sqrt(n0 / nl);
+  }
+  return margins;
+}
+
+bool in_region(const Vec3& p, const StreamRegion& region, Scalar margin) {
+  for (int a = 0; a < 3; ++a) {
+    if (!(p[a] >= region.min[a] - margin && p[a] <= region.max[a] + margin)) return false;
+  }
+  for (const RegionPlane& plane : region.planes) {
+    if (!(plane.normal.dot(p) + plane.offset >= -margin * plane.normal.norm())) return false;
+  }
+  return true;
+}
+
+PointSet points_in_region(const PointSet& points, const StreamRegion& region, Scalar margin) {
+  PointSet out;
+  out.attributes = attribute_layout(points.attributes);
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    if (!in_region(points.positions[i], region, margin)) continue;
+    out.positions.push_back(points.positions[i]);
+    if (points.has_normals()) out.normals.push_back(points.normals[i]);
+    for (std::size_t a = 0; a < points.attributes.size(); ++a) {
+      const PointAttribute& from = points.attributes[a];
+      const auto c = std::size_t(from.components);
+      out.attributes[a].values.insert(out.attributes[a].values.end(),
+                                      from.values.begin() + std::ptrdiff_t(i * c),
+                                      from.values.begin() + std::ptrdiff_t((i + 1) * c));
+    }
+  }
+  return out;
+}
+
+std::string region_key(const StreamRegion& region, Scalar margin) {
+  std::string key = "region";
+  char buf[64];
+  const auto add = [&](Scalar v) {
+    std::snprintf(buf, sizeof buf, " %a", v);
+    key += buf;
+  };
+  for (int a = 0; a < 3; ++a) add(region.min[a]);
+  for (int a = 0; a < 3; ++a) add(region.max[a]);
+  for (const RegionPlane& p : region.planes) {
+    key += " plane";
+    for (int a = 0; a < 3; ++a) add(p.normal[a]);
+    add(p.offset);
+  }
+  key += " margin";
+  add(margin);
+  return key;
+}
+
+}  // namespace mps::server

@@ -1,0 +1,50 @@
+#pragma once
+// Region streams (StreamLevelsRequest.region, mps.proto StreamRegion): the region checked, each
+// level's margin, and the points of a level inside the region. The source that sends them and the
+// follower's test are in stream_region_source.h.
+
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "mps/editing.h"
+#include "mps/v1/mps.pb.h"
+
+namespace mps::server {
+
+/// A half-space: dot(normal, p) + offset >= -margin * |normal|.
+struct RegionPlane {
+  Vec3 normal = Vec3::Zero();
+  Scalar offset = 0;
+};
+
+/// A checked StreamRegion.
+struct StreamRegion {
+  Vec3 min = Vec3::Zero();
+  Vec3 max = Vec3::Zero();
+  std::vector<RegionPlane> planes;
+};
+
+/// Most planes a region may have (a frustum has 6).
+inline constexpr int kMaxRegionPlanes = 16;
+
+/// The request's region, checked (InvalidInput: no box, a coordinate not finite, min > max, a
+/// zero or non-finite plane normal, too many planes); nothing without one.
+std::optional<StreamRegion> checked_region(const v1::StreamLevelsRequest& request);
+
+/// Each level's margin, coarsest first (see StreamRegion in mps.proto): 0 for the finest level,
+/// r0 * sqrt(n0 / n_l) for a coarser one. A function of the hierarchy alone, remembered per
+/// hierarchy (it reads level 0 once).
+std::vector<Scalar> region_margins(const Model& model);
+
+/// Whether `p` is inside `region` grown by `margin`.
+bool in_region(const Vec3& p, const StreamRegion& region, Scalar margin);
+
+/// The points of `points` inside `region` grown by `margin`, in their order, with their normals
+/// and attributes.
+PointSet points_in_region(const PointSet& points, const StreamRegion& region, Scalar margin);
+
+/// The region and margin spelled out exactly (doubles in hex), for cache keys.
+std::string region_key(const StreamRegion& region, Scalar margin);
+
+}  // namespace mps::server

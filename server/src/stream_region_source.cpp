@@ -1,0 +1,104 @@
+#include "stream_region_source.h"
+
+#include <cstdint>
+#include <cstring>
+#include <memory>
+#include <string>
+#include <utility>
+
+#include "stream_points.h"
+
+namespace mps::server {
+namespace {
+
+// A cached region payload: the point count (8 bytes, little endian) and the encoded level.
+constexpr std::size_t kCountBytes = 8;
+
+std::string with_count(std::uint64_t count, const std::string& payload) {
+  std::string out(kCountBytes, '\0');
+  for (std::size_t b = 0; b < kCountBytes; ++b) out[b] = char((count >> (8 * b)) & 0xff);
+  return out + payload;
+}
+
+std::uint64_t count_of(const std::string& stored) {
+  std::uint64_t count = 0;
+  for (std::size_t b = 0; b < kCountBytes; ++b) {
+    count |= std::uint64_t(static_cast<unsigned char>(stored[b])) << (8 * b);
+  }
+  return count;
+}
+
+// Whether point i of a level changed between `a` and `b` inside the region.
+bool changed_inside(const std::vector<Vec3>& a, const std::vector<Vec3>& b, std::size_t i,
+                    const StreamRegion& region, Scalar margin) {
+  return in_region(a[i], region, margin) || in_region(b[i], region, margin);
+}
+
+// Whether level `level` of `next` differs from `last`'s inside the region (positions, and normals
+// when `normals`).
+bool level_reaches(const Model& last, const Model& next, int level, const StreamRegion& region,
+                   Scalar margin, bool normals) {
+  const auto a = last.positions_ptr(level);
+  const auto b = next.positions_ptr(level);
+  if (a->size() != b->size()) return true;
+  const bool same_positions = a == b;
+  for (std::size_t i = 0; i < a->size() && !same_positions; ++i) {
+    if ((*a)[i] != (*b)[i] && changed_inside(*a, *b, i, region, margin)) return true;
+  }
+  if (!normals) return false;
+  const auto pa = last.level_ptr(level);
+  const auto pb = next.level_ptr(level);
+  if (pa == pb || pa->normals.size() != pb->normals.size()) return pa != pb;
+  for (std::size_t i = 0; i < pa->size(); ++i) {
+    if (pa->normals[i] != pb->normals[i] && changed_inside(*a, *b, i, region, margin)) return true;
+  }
+  return false;
+}
+
+}  // namespace
+
+bool reaches_region(const Model& last, const Model& next, const StreamPlan& plan) {
+  if (!plan.region) return true;
+  if (last.hierarchy_ptr() != next.hierarchy_ptr() ||
+      last.level_count() != next.level_count()) {
+    return true;
+  }
+  for (int level = plan.start_level; level <= plan.target_level; ++level) {
+    if (level_reaches(last, next, level, *plan.region, plan.region_margins[std::size_t(level)],
+                      plan.points.with_normals)) {
+      return true;
+    }
+  }
+  return false;
+}
+
+std::optional<LevelPayload> RegionPointsSource::payload(int level) {
+  const std::optional<PointsLevel> prepared = points_.prepare(level);
+  if (!prepared) return std::nullopt;
+  const StreamPlan& plan = context_.plan;
+  const Scalar margin = plan.region_margins[std::size_t(level)];
+  const auto encode = [&] {
+    const PointSet inside = points_in_region(*prepared->points, *plan.region, margin);
+    // No points: an empty payload, in every encoding (Draco has no empty point cloud).
+    if (inside.empty()) return with_count(0, std::string());
+    return with_count(inside.size(), encode_level_points(plan, *prepared, inside));
+  };
+  const std::string key = points_key(prepared->encoding) + " e" +
+                          std::to_string(int(plan.points_encoding)) + " " +
+                          region_key(*plan.region, margin);
+  // The whole level's work bounds the region's.
+  const std::size_t work = level_encoding_bytes(plan, prepared->points->size(), false);
+  LevelPayload out;
+  out.level = level;
+  out.encoding = plan.points_encoding;
+  out.has_normals = prepared->with_normals;
+  out.owner = prepared->own ? context_.payloads.own(work, encode)
+                            : context_.payloads.cached(level, key, work, encode);
+  out.points = count_of(*out.owner);
+  out.data = std::string_view(*out.owner).substr(kCountBytes);
+  out.ready_ms = prepared->ready_ms;
+  out.synthesis_ms = prepared->synthesis_ms;
+  return out;
+}
+
+}  // namespace mps::server
