@@ -372,6 +372,17 @@ v1::StreamLevelsRequest stream_request(const std::string& id, int start, int tar
   return request;
 }
 
+// --box x0,y0,z0,x1,y1,z1 as StreamLevelsRequest.region (the server checks the numbers).
+void set_region_box(v1::StreamLevelsRequest& request, const std::vector<double>& box) {
+  if (box.size() != 6) {
+    throw CommandError("--box takes 6 numbers x0,y0,z0,x1,y1,z1, got " +
+                       std::to_string(box.size()));
+  }
+  v1::BoundingBox* b = request.mutable_region()->mutable_box();
+  wire::to_proto(Vec3(box[0], box[1], box[2]), b->mutable_min());
+  wire::to_proto(Vec3(box[3], box[4], box[5]), b->mutable_max());
+}
+
 const char* encoding_name(v1::LevelEncoding encoding) {
   switch (encoding) {
     case v1::LEVEL_ENCODING_DRACO: return "draco";
@@ -721,6 +732,7 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
       throw CommandError("--attributes must be positions or positions,normals, got '" +
                          o.attributes + "'");
     }
+    if (!o.box.empty()) set_region_box(r, o.box);
     return r;
   }();
   const auto begin = Clock::now();

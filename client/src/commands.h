@@ -105,6 +105,9 @@ struct StreamOptions {
   bool no_write = false;        ///< measure only
   /// positions | positions,normals: points mode may leave the normals out.
   std::string attributes = "positions,normals";
+  /// x0,y0,z0,x1,y1,z1: only the points inside this box (StreamLevelsRequest.region); empty:
+  /// whole levels.
+  std::vector<double> box;
   TransferOptions transfer;
 };
 int run_stream(const GlobalOptions& g, const StreamOptions& o);

@@ -157,6 +157,11 @@ int main(int argc, char** argv) {
   c_stream->add_option("--attributes", stream.attributes,
                        "positions | positions,normals (positions alone: points mode only)")
       ->capture_default_str();
+  c_stream->add_option("--box", stream.box,
+                       "x0,y0,z0,x1,y1,z1: only the points inside this box (points mode; the "
+                       "finest level exactly, coarser ones with a margin of their MLS support; "
+                       "with --follow, only the versions whose edit reaches the box)")
+      ->delimiter(',');
   add_transfer(c_stream, stream.transfer);
 
   DeformOptions deform;

@@ -875,5 +875,61 @@ TEST_F(ServiceE2E, RawEncodingsMatchDracoLosslessAndRefuseLosslessFloat32) {
   EXPECT_EQ(details.positions, draco.positions);
 }
 
+// Issue 25: `stream --box` on a tiled hierarchy. The finest level of a lossless region stream is
+// exactly the points of a lossless fetch inside the box (which cuts through tiles); --any-order
+// and --bits keep the same points; --version composes; a box outside the model streams empty
+// levels; a malformed box is INVALID_ARGUMENT.
+TEST_F(ServiceE2E, RegionStreamsCutTiledLevelsToTheBox) {
+  const std::string file = path("region.ply");
+  client_->ok({"generate", "--shape", "bumps", "--points", "12000", "--out", file});
+  const std::string id = client_->ok({"upload", file})["id"].str();
+  const JsonValue an = client_->ok({"analyze", id, "--tile-points", "2000", "--coarsest", "300"});
+  ASSERT_GT(an["tiles"].size(), 4u);
+  const int levels = int(an["levels"].size());
+  const PointSet whole = fetch(id, {"--lossless"}, "whole.ply");
+  const BoundingBox all = bounding_box(whole.positions);
+  // A box over a corner of the model: about a quarter of each axis's range, off the tiles' cuts.
+  const Vec3 min = all.min + 0.31 * all.extent(), max = all.min + 0.77 * all.extent();
+  std::vector<Vec3> expected;
+  for (const Vec3& p : whole.positions) {
+    if ((p.array() >= min.array()).all() && (p.array() <= max.array()).all()) expected.push_back(p);
+  }
+  ASSERT_GT(expected.size(), 100u);
+  ASSERT_LT(expected.size(), whole.size() / 2);
+  std::string box;
+  for (const Vec3& v : {min, max}) {
+    for (int a = 0; a < 3; ++a) {
+      char buf[40];
+      std::snprintf(buf, sizeof buf, "%.17g", v[a]);
+      box += (box.empty() ? "" : ",") + std::string(buf);
+    }
+  }
+  const std::string last = "level_" + std::to_string(levels - 1) + ".ply";
+  const JsonValue lossless =
+      client_->ok({"stream", id, "--out", path("r"), "--box", box, "--lossless", "--version", "1"});
+  ASSERT_EQ(int(lossless["levels"].size()), levels);
+  EXPECT_EQ(read_point_set(path("r/" + last)).positions, expected);
+  const JsonValue quantized =
+      client_->ok({"stream", id, "--out", path("q"), "--box", box, "--any-order", "--bits", "12"});
+  EXPECT_EQ(quantized["levels"][levels - 1]["points"].integer(), (long long)expected.size());
+  // The region holds fewer coarse points than the whole level.
+  const JsonValue full = client_->ok({"stream", id, "--out", path("f"), "--no-write"});
+  EXPECT_LT(lossless["levels"][0]["points"].integer(), full["levels"][0]["points"].integer());
+  const JsonValue outside = client_->ok(
+      {"stream", id, "--out", path("o"), "--box", "100,100,100,101,101,101", "--lossless"});
+  ASSERT_EQ(int(outside["levels"].size()), levels);
+  for (const JsonValue& l : outside["levels"].arr()) EXPECT_EQ(l["points"].integer(), 0);
+  EXPECT_EQ(read_point_set(path("o/" + last)).size(), 0u);
+  for (const std::string& bad : {"1,1,1,0,2,2", "nan,0,0,1,1,1", "1,2,3"}) {
+    const Result refused = client_->run({"stream", id, "--out", path("b"), "--box", bad});
+    EXPECT_NE(refused.code, 0) << bad;
+  }
+  const Result inverted = client_->run({"stream", id, "--out", path("b"), "--box", "1,1,1,0,2,2"});
+  EXPECT_NE(inverted.err.find("INVALID_ARGUMENT"), std::string::npos) << inverted.err;
+  const Result details =
+      client_->run({"stream", id, "--out", path("b"), "--box", box, "--mode", "details"});
+  EXPECT_NE(details.err.find("INVALID_ARGUMENT"), std::string::npos) << details.err;
+}
+
 }  // namespace
 }  // namespace mps::test

@@ -94,6 +94,17 @@ MPS_CLIENT_EXPORT void mps_stream_options_init(mps_stream_options* options);
 MPS_CLIENT_EXPORT int mps_stream_open(const char* address, const char* id,
                                       const mps_stream_options* options, mps_stream** out);
 
+/* As mps_stream_open, streaming only the points inside the box `box` = {x0, y0, z0, x1, y1, z1}
+ * (StreamLevelsRequest.region in mps.proto: the finest level exactly the points inside it,
+ * coarser levels with a small margin; a box outside the model gives levels of 0 points).
+ * Points mode only; a malformed box (not finite, x0 > x1 ...) or details mode fails with
+ * INVALID_ARGUMENT through mps_stream_next(). Present where MPS_CLIENT_HAS_REGION is defined
+ * (a symbol added to API version 2: mps_stream_options is unchanged). */
+#define MPS_CLIENT_HAS_REGION 1
+MPS_CLIENT_EXPORT int mps_stream_open_region(const char* address, const char* id,
+                                             const mps_stream_options* options,
+                                             const double box[6], mps_stream** out);
+
 /* Waits for the next level. Returns 1 with `*level` filled, 0 at the end of the stream (then
  * mps_stream_status() says whether it ended well), or -1 on an error. */
 MPS_CLIENT_EXPORT int mps_stream_next(mps_stream* stream, mps_level* level);

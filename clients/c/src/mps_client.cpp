@@ -108,8 +108,13 @@ void mps_stream_options_init(mps_stream_options* options) {
   options->timeout_seconds = 60;
 }
 
-int mps_stream_open(const char* address, const char* id, const mps_stream_options* options,
-                    mps_stream** out) {
+}  // extern "C"
+
+namespace {
+
+// mps_stream_open, and with `region` mps_stream_open_region (`box`: x0 y0 z0 x1 y1 z1).
+int open_stream(const char* address, const char* id, const mps_stream_options* options,
+                bool region, const double* box, mps_stream** out) {
   if (out == nullptr) return MPS_ERROR_INVALID_ARGUMENT;
   *out = nullptr;
   mps_stream* stream = new (std::nothrow) mps_stream;
@@ -126,6 +131,19 @@ int mps_stream_open(const char* address, const char* id, const mps_stream_option
     std::string why;
     if (!build_request(id, o, &request, &why)) {
       return fail(stream, MPS_ERROR_INVALID_ARGUMENT, "INVALID_ARGUMENT: " + why);
+    }
+    if (region && box == nullptr) {
+      return fail(stream, MPS_ERROR_INVALID_ARGUMENT, "INVALID_ARGUMENT: box is NULL");
+    }
+    if (region) {
+      // The server checks the numbers (finite, min <= max): INVALID_ARGUMENT from the stream.
+      mps::v1::BoundingBox* b = request.mutable_region()->mutable_box();
+      b->mutable_min()->set_x(box[0]);
+      b->mutable_min()->set_y(box[1]);
+      b->mutable_min()->set_z(box[2]);
+      b->mutable_max()->set_x(box[3]);
+      b->mutable_max()->set_y(box[4]);
+      b->mutable_max()->set_z(box[5]);
     }
     std::shared_ptr<grpc::ChannelCredentials> credentials = grpc::InsecureChannelCredentials();
     if (o.ca_file != nullptr) {
@@ -151,6 +169,20 @@ int mps_stream_open(const char* address, const char* id, const mps_stream_option
   } catch (const std::exception& e) {
     return fail(stream, 13, std::string("INTERNAL: ") + e.what());
   }
+}
+
+}  // namespace
+
+extern "C" {
+
+int mps_stream_open(const char* address, const char* id, const mps_stream_options* options,
+                    mps_stream** out) {
+  return open_stream(address, id, options, false, nullptr, out);
+}
+
+int mps_stream_open_region(const char* address, const char* id, const mps_stream_options* options,
+                           const double box[6], mps_stream** out) {
+  return open_stream(address, id, options, true, box, out);
 }
 
 int mps_stream_next(mps_stream* stream, mps_level* level) {

@@ -400,13 +400,16 @@ class Client:
 
     def stream_levels(self, id: str, start: int = 0, target: Optional[int] = None,
                       dtype=np.float64, follow: bool = False, band_factors: Sequence[float] = (),
-                      timeout: Optional[float] = None) -> Iterator[Level]:
+                      timeout: Optional[float] = None,
+                      box: Optional[Sequence[float]] = None) -> Iterator[Level]:
         """Yields levels start..target (default: the finest), coarse to fine, as they arrive.
 
         float64 asks for a lossless stream (RAW_FLOAT64: the server's values exactly), float32
         for RAW_FLOAT32 (rounded to nearest). With `follow`, the stream goes on with the newest
         version after each one; versions created meanwhile are skipped (see mps.proto).
-        Closing the generator cancels the call.
+        `box` (x0, y0, z0, x1, y1, z1): only the points inside it (StreamLevelsRequest.region:
+        the finest level exactly, coarser levels with a small margin; a follower gets only the
+        versions that change something inside it). Closing the generator cancels the call.
         """
         dtype = np.dtype(dtype)
         if dtype == np.float64:
@@ -421,6 +424,8 @@ class Client:
             band_factors=list(band_factors), accepted_encodings=[encoding])
         if target is not None:
             request.target_level = target
+        if box is not None:
+            request.region.box.CopyFrom(_box(box))
         call = self.stub.StreamLevels(request, timeout=timeout or self.timeout,
                                       metadata=self._metadata + ((HIERARCHY_HEADER, id),))
         try:
@@ -474,6 +479,15 @@ class Client:
         request = mps_pb2.EditRequest(id=id, expected_version=expected_version)
         request.band_scaling.factors.extend(float(f) for f in factors)
         return self._call(self.stub.Edit, request)
+
+
+def _box(box) -> "mps_pb2.BoundingBox":
+    """(x0, y0, z0, x1, y1, z1) as a BoundingBox (the server checks the numbers)."""
+    b = [float(v) for v in box]
+    if len(b) != 6:
+        raise ValueError("box takes 6 numbers x0, y0, z0, x1, y1, z1")
+    return mps_pb2.BoundingBox(min=mps_pb2.Vector3(x=b[0], y=b[1], z=b[2]),
+                               max=mps_pb2.Vector3(x=b[3], y=b[4], z=b[5]))
 
 
 def _assemble(messages) -> Iterator[Level]:

@@ -107,6 +107,11 @@ def load(library: Optional[str] = None) -> ctypes.CDLL:
     lib.mps_stream_open.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.POINTER(_Options),
                                     ctypes.POINTER(ctypes.c_void_p)]
     lib.mps_stream_open.restype = ctypes.c_int
+    lib.mps_stream_open_region.argtypes = [ctypes.c_char_p, ctypes.c_char_p,
+                                           ctypes.POINTER(_Options),
+                                           ctypes.POINTER(ctypes.c_double),
+                                           ctypes.POINTER(ctypes.c_void_p)]
+    lib.mps_stream_open_region.restype = ctypes.c_int
     lib.mps_stream_next.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Level)]
     lib.mps_stream_next.restype = ctypes.c_int
     lib.mps_stream_status.argtypes = [ctypes.c_void_p]
@@ -131,9 +136,11 @@ def stream_levels(address: str, id: str, mode: str = "details", lossless: bool =
                   target: Optional[int] = None, band_factors: Sequence[float] = (),
                   token: Optional[str] = None, ca_file: Optional[str] = None,
                   timeout: float = 60, library: Optional[str] = None,
-                  any_order: bool = False) -> Iterator[Level]:
+                  any_order: bool = False,
+                  box: Optional[Sequence[float]] = None) -> Iterator[Level]:
     """Yields each level, coarse to fine (float64 arrays, copied out of the library's buffers).
-    Raises MpsError with the stream's status code on failure."""
+    `box` (x0, y0, z0, x1, y1, z1): only the points inside it (points mode; see
+    mps_stream_open_region). Raises MpsError with the stream's status code on failure."""
     if mode not in ("points", "details"):
         raise ValueError("mode must be 'points' or 'details'")
     lib = load(library)
@@ -154,8 +161,18 @@ def stream_levels(address: str, id: str, mode: str = "details", lossless: bool =
     options.any_order = int(any_order)
     stream = ctypes.c_void_p()
     try:
-        if lib.mps_stream_open(address.encode(), id.encode(), ctypes.byref(options),
-                               ctypes.byref(stream)) != 0:
+        if box is not None:
+            corners = [float(v) for v in box]
+            if len(corners) != 6:
+                raise ValueError("box takes 6 numbers x0, y0, z0, x1, y1, z1")
+            opened = lib.mps_stream_open_region(address.encode(), id.encode(),
+                                                ctypes.byref(options),
+                                                (ctypes.c_double * 6)(*corners),
+                                                ctypes.byref(stream))
+        else:
+            opened = lib.mps_stream_open(address.encode(), id.encode(), ctypes.byref(options),
+                                         ctypes.byref(stream))
+        if opened != 0:
             raise _error(lib, stream)
         level = _Level()
         while True:
@@ -165,9 +182,11 @@ def stream_levels(address: str, id: str, mode: str = "details", lossless: bool =
             if got < 0:
                 raise _error(lib, stream)
             n = level.point_count
-            positions = np.ctypeslib.as_array(level.positions, shape=(n, 3)).copy()
+            # A region's empty level has no arrays to point at (NULL).
+            positions = (np.ctypeslib.as_array(level.positions, shape=(n, 3)).copy() if n > 0
+                         else np.zeros((0, 3)))
             normals = (np.ctypeslib.as_array(level.normals, shape=(n, 3)).copy()
-                       if level.normals else None)
+                       if level.normals and n > 0 else None)
             yield Level(level.version, level.level, positions, normals)
     finally:
         lib.mps_stream_close(stream)

@@ -68,6 +68,24 @@ class ClientAgainstServer(unittest.TestCase):
         # exact synthesis; the C++ tests hold it to the same 1e-6 of the bounding box).
         self.assertLessEqual(normalized_rms(levels[-1].positions, self.input, self.input), 1e-6)
 
+    def test_a_box_streams_the_points_inside_it(self):
+        levels = list(self.client.stream_levels(self.id))
+        box = (-2, -0.25, -2, 2, 0.4, 0.1)
+        region = list(self.client.stream_levels(self.id, box=box))
+        self.assertEqual(len(region), len(levels))
+        finest = levels[-1].positions
+        inside = np.all((finest >= box[:3]) & (finest <= box[3:]), axis=1)
+        np.testing.assert_array_equal(region[-1].positions, finest[inside])
+        np.testing.assert_array_equal(region[-1].normals, levels[-1].normals[inside])
+        self.assertEqual([len(l.positions) for l in
+                          self.client.stream_levels(self.id, box=(5, 5, 5, 6, 6, 6))],
+                         [0] * len(levels))
+        with self.assertRaises(MpsError) as e:
+            list(self.client.stream_levels(self.id, box=(0, 0, float("nan"), 1, 1, 1)))
+        self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
+        with self.assertRaises(ValueError):
+            list(self.client.stream_levels(self.id, box=(0, 0, 0)))
+
     def test_float32_is_the_float64_level_rounded(self):
         exact = self.client.fetch_level(self.id, 1)
         rounded = self.client.fetch_level(self.id, 1, dtype=np.float32)

@@ -94,6 +94,26 @@ class NativeDetailsMode(unittest.TestCase):
         np.testing.assert_array_equal(got[0].positions,
                                       self.client.fetch_level(self.id, 1).positions)
 
+    def test_a_box_streams_the_points_inside_it(self):
+        # The finest level exactly the points inside the box (lossless), as the gRPC client
+        # streams them; a box outside the model gives empty levels; a bad box INVALID_ARGUMENT.
+        finest = self.client.fetch_level(self.id).positions
+        box = (-0.3, -2, -2, 0.5, 0.2, 2)
+        inside = finest[np.all((finest >= box[:3]) & (finest <= box[3:]), axis=1)]
+        got = list(native.stream_levels(self.server.address, self.id, mode="points",
+                                        lossless=True, box=box))
+        np.testing.assert_array_equal(got[-1].positions, inside)
+        via_grpc = list(self.client.stream_levels(self.id, box=box))
+        for g, e in zip(got, via_grpc):
+            np.testing.assert_array_equal(g.positions, e.positions)
+        outside = list(native.stream_levels(self.server.address, self.id, mode="points",
+                                            box=(9, 9, 9, 10, 10, 10)))
+        self.assertEqual([len(l.positions) for l in outside], [0, 0, 0])
+        with self.assertRaises(MpsError) as e:
+            list(native.stream_levels(self.server.address, self.id, mode="points",
+                                      box=(1, 0, 0, 0, 1, 1)))
+        self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
+
     def test_errors_keep_their_status_codes(self):
         with self.assertRaises(MpsError) as e:
             list(native.stream_levels(self.server.address, "h999", mode="details"))
