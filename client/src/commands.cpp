@@ -383,6 +383,29 @@ void set_region_box(v1::StreamLevelsRequest& request, const std::vector<double>&
   wire::to_proto(Vec3(box[3], box[4], box[5]), b->mutable_max());
 }
 
+// --spacing, --camera and --budget as StreamLevelsRequest.detail (the server checks them).
+void set_level_of_detail(v1::StreamLevelsRequest& request, const StreamOptions& o) {
+  if (o.spacing == 0 && o.camera.empty()) {
+    if (o.budget != 0) throw CommandError("--budget needs --spacing or --camera");
+    return;
+  }
+  v1::StreamLevelOfDetail* d = request.mutable_detail();
+  d->set_target_spacing(o.spacing);
+  d->set_point_budget(o.budget);
+  if (o.camera.empty()) return;
+  if (o.camera.size() != 6) {
+    throw CommandError("--camera takes 6 numbers x,y,z,fov_degrees,viewport_height_px,"
+                       "max_error_px, got " + std::to_string(o.camera.size()));
+  }
+  wire::to_proto(Vec3(o.camera[0], o.camera[1], o.camera[2]), d->mutable_camera_position());
+  d->set_vertical_fov_degrees(o.camera[3]);
+  if (!(o.camera[4] >= 1 && o.camera[4] <= 1e6)) {
+    throw CommandError("--camera's viewport height must be 1..1000000 pixels");
+  }
+  d->set_viewport_height_px(std::uint32_t(o.camera[4]));
+  d->set_max_screen_error_px(o.camera[5]);
+}
+
 const char* encoding_name(v1::LevelEncoding encoding) {
   switch (encoding) {
     case v1::LEVEL_ENCODING_DRACO: return "draco";
@@ -733,6 +756,7 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
                          o.attributes + "'");
     }
     if (!o.box.empty()) set_region_box(r, o.box);
+    set_level_of_detail(r, o);
     return r;
   }();
   const auto begin = Clock::now();

@@ -108,6 +108,11 @@ struct StreamOptions {
   /// x0,y0,z0,x1,y1,z1: only the points inside this box (StreamLevelsRequest.region); empty:
   /// whole levels.
   std::vector<double> box;
+  /// Level of detail (StreamLevelsRequest.detail): a target spacing, or a camera
+  /// x,y,z,fov_degrees,viewport_height_px,max_error_px; a point budget (0: none).
+  double spacing = 0;
+  std::vector<double> camera;
+  std::uint64_t budget = 0;
   TransferOptions transfer;
 };
 int run_stream(const GlobalOptions& g, const StreamOptions& o);

@@ -162,6 +162,17 @@ int main(int argc, char** argv) {
                        "finest level exactly, coarser ones with a margin of their MLS support; "
                        "with --follow, only the versions whose edit reaches the box)")
       ->delimiter(',');
+  c_stream->add_option("--spacing", stream.spacing,
+                       "level of detail: each level only where the coarser one's point spacing "
+                       "exceeds this length (whole levels up to the first fine enough)");
+  c_stream->add_option("--camera", stream.camera,
+                       "x,y,z,fov_degrees,viewport_height_px,max_error_px: level of detail for "
+                       "a camera there, finer levels only where a coarser one's spacing would "
+                       "exceed max_error_px on screen (mps.proto StreamLevelOfDetail)")
+      ->delimiter(',');
+  c_stream->add_option("--budget", stream.budget,
+                       "with --spacing or --camera: at most this many points in all; levels "
+                       "past it come empty");
   add_transfer(c_stream, stream.transfer);
 
   DeformOptions deform;

@@ -29,6 +29,10 @@ v1::StreamHeader stream_header(const Model& model, const StreamPlan& plan) {
   header.set_points_encoding(plan.points_encoding);
   header.set_deltas(plan.deltas);
   for (const Scalar margin : plan.region_margins) header.add_region_margins(margin);
+  if (plan.detail) {
+    for (const Scalar s : plan.detail->spacings) header.add_level_spacings(s);
+    for (const Scalar r : plan.detail->radii) header.add_lod_radii(r);
+  }
   return header;
 }
 
@@ -51,7 +55,9 @@ class StreamSources {
         base->model->hierarchy_ptr() == model.hierarchy_ptr()) {
       deltas_ = std::make_unique<DeltaSource>(context, *points_, *base->model, base->version);
     }
-    if (plan.region) region_ = std::make_unique<RegionPointsSource>(context, *points_);
+    if (plan.region || plan.detail) {
+      region_ = std::make_unique<RegionPointsSource>(context, *points_);
+    }
   }
 
   LevelPayloadSource& source_of(const StreamPlan& plan, int level) {

@@ -137,16 +137,19 @@ v1::LevelEncoding negotiate_points_encoding(const v1::StreamLevelsRequest& reque
   return chosen;
 }
 
-// i25-regions: the region, points mode only (see StreamRegion in mps.proto).
+// i25-regions: the region and the level of detail, points mode only (see StreamRegion and
+// StreamLevelOfDetail in mps.proto).
 void plan_region(const Model& model, const v1::StreamLevelsRequest& request, StreamPlan& plan) {
   plan.region = checked_region(request);
-  if (!plan.region) return;
+  plan.detail = checked_detail(model, request);
+  if (!plan.region && !plan.detail) return;
   if (plan.mode != v1::TRANSFER_MODE_POINTS) {
-    throw InvalidInput("a stream region needs points mode: the details of a region name base "
+    throw InvalidInput(std::string(plan.region ? "a stream region" : "a level of detail") +
+                       " needs points mode: the details of a part of a level name base "
                        "triangles of coarser points outside it");
   }
   plan.deltas = false;
-  plan.region_margins = region_margins(model);
+  if (plan.region) plan.region_margins = region_margins(model);
 }
 
 }  // namespace

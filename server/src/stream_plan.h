@@ -48,6 +48,8 @@ struct StreamPlan {
   /// with its margin (region_margins, index = level); points mode only, never deltas.
   std::optional<StreamRegion> region;
   std::vector<Scalar> region_margins;
+  /// i25-regions: detail by need (StreamLevelsRequest.detail); points mode only, never deltas.
+  std::optional<LevelOfDetail> detail;
 };
 /// `max_message_bytes` is the server's message limit (--max-message-mb): chunks are cut so that a
 /// whole message, the chunk with its other fields, fits it.

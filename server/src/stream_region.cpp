@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <cstdio>
 #include <map>
 #include <memory>
@@ -42,20 +43,45 @@ Scalar sampled_knn_radius(const std::vector<Vec3>& base, std::size_t k) {
   return std::sqrt(radii[samples / 2]);
 }
 
-// r0 of each hierarchy, while it lives: a stream of a repeated region costs no pass over level 0.
-Scalar base_radius(const std::shared_ptr<const Hierarchy>& hierarchy) {
+// Of one hierarchy's level 0: r0 (the median distance to the k-th neighbour, the margins') and
+// s0 (to the nearest, the spacings').
+struct BaseRadii {
+  Scalar knn = 0;
+  Scalar nearest = 0;
+};
+
+// Each hierarchy's, while it lives: a stream of a repeated region costs no pass over level 0.
+BaseRadii base_radii(const std::shared_ptr<const Hierarchy>& hierarchy) {
   static std::mutex mutex;
-  static std::map<const Hierarchy*, std::pair<std::weak_ptr<const Hierarchy>, Scalar>> known;
+  static std::map<const Hierarchy*, std::pair<std::weak_ptr<const Hierarchy>, BaseRadii>> known;
   {
     const std::lock_guard lock(mutex);
     const auto it = known.find(hierarchy.get());
     if (it != known.end() && !it->second.first.expired()) return it->second.second;
   }
-  const Scalar r0 = sampled_knn_radius(hierarchy->base.positions, hierarchy->mls.k);
+  const BaseRadii radii{sampled_knn_radius(hierarchy->base.positions, hierarchy->mls.k),
+                        sampled_knn_radius(hierarchy->base.positions, 1)};
   const std::lock_guard lock(mutex);
   std::erase_if(known, [](const auto& entry) { return entry.second.first.expired(); });
-  known[hierarchy.get()] = {hierarchy, r0};
-  return r0;
+  known[hierarchy.get()] = {hierarchy, radii};
+  return radii;
+}
+
+// r * sqrt(n0 / n_l) for each level: a length of level 0 carried to level l (spacing grows as
+// 1/sqrt(points) on a surface).
+std::vector<Scalar> scaled_to_levels(const Model& model, Scalar r) {
+  std::vector<Scalar> out(std::size_t(model.level_count()), 0);
+  const Scalar n0 = Scalar(std::max<std::size_t>(model.point_count(0), 1));
+  for (int l = 0; l < model.level_count(); ++l) {
+    out[std::size_t(l)] = r * std::sqrt(n0 / Scalar(std::max<std::size_t>(model.point_count(l), 1)));
+  }
+  return out;
+}
+
+void add_hex(std::string& key, Scalar v) {
+  char buf[40];
+  std::snprintf(buf, sizeof buf, " %a", v);
+  key += buf;
 }
 
 }  // namespace
@@ -92,16 +118,45 @@ std::optional<StreamRegion> checked_region(const v1::StreamLevelsRequest& reques
 }
 
 std::vector<Scalar> region_margins(const Model& model) {
-  const std::shared_ptr<const Hierarchy> hierarchy = model.hierarchy_ptr();
-  const Scalar r0 = base_radius(hierarchy);
-  const int levels = model.level_count();
-  std::vector<Scalar> margins(std::size_t(levels), 0);
-  const Scalar n0 = Scalar(std::max<std::size_t>(model.point_count(0), 1));
-  for (int l = 0; l + 1 < levels; ++l) {
-    const Scalar nl = Scalar(std::max<std::size_t>(model.point_count(l), 1));
-    margins[std::size_t(l)] = r0 * std::sqrt(n0 / nl);
-  }
+  std::vector<Scalar> margins = scaled_to_levels(model, base_radii(model.hierarchy_ptr()).knn);
+  margins.back() = 0;
   return margins;
+}
+
+std::optional<LevelOfDetail> checked_detail(const Model& model,
+                                            const v1::StreamLevelsRequest& request) {
+  if (!request.has_detail()) return std::nullopt;
+  const v1::StreamLevelOfDetail& d = request.detail();
+  const bool spacing = d.target_spacing() != 0;
+  const bool camera = d.has_camera_position();
+  if (spacing == camera) {
+    throw InvalidInput("a level of detail needs either a target spacing or a camera");
+  }
+  LevelOfDetail out;
+  out.point_budget = d.point_budget();
+  out.spacings = scaled_to_levels(model, base_radii(model.hierarchy_ptr()).nearest);
+  const Scalar inf = std::numeric_limits<Scalar>::infinity();
+  out.radii.assign(out.spacings.size(), inf);
+  if (spacing) {
+    if (!(std::isfinite(d.target_spacing()) && d.target_spacing() > 0)) {
+      throw InvalidInput("the target spacing must be positive and finite");
+    }
+    for (std::size_t l = 1; l < out.radii.size(); ++l) {
+      out.radii[l] = out.spacings[l - 1] > d.target_spacing() ? inf : 0;
+    }
+    return out;
+  }
+  out.camera = vec(d.camera_position());
+  const double fov = d.vertical_fov_degrees() * M_PI / 180;
+  if (!finite(out.camera) || !(fov > 0 && fov < M_PI) || d.viewport_height_px() == 0 ||
+      !(std::isfinite(d.max_screen_error_px()) && d.max_screen_error_px() > 0)) {
+    throw InvalidInput("a camera needs a finite position, a field of view in (0, 180) degrees, "
+                       "a viewport height and a positive screen-space error");
+  }
+  const Scalar per_length =
+      Scalar(d.viewport_height_px()) / (2 * std::tan(fov / 2) * d.max_screen_error_px());
+  for (std::size_t l = 1; l < out.radii.size(); ++l) out.radii[l] = out.spacings[l - 1] * per_length;
+  return out;
 }
 
 bool in_region(const Vec3& p, const StreamRegion& region, Scalar margin) {
@@ -114,11 +169,17 @@ bool in_region(const Vec3& p, const StreamRegion& region, Scalar margin) {
   return true;
 }
 
-PointSet points_in_region(const PointSet& points, const StreamRegion& region, Scalar margin) {
+bool LevelFilter::keeps(const Vec3& p) const {
+  if (region != nullptr && !in_region(p, *region, margin)) return false;
+  return radius == std::numeric_limits<Scalar>::infinity() || (p - center).norm() <= radius;
+}
+
+PointSet points_in_region(const PointSet& points, const LevelFilter& filter) {
   PointSet out;
   out.attributes = attribute_layout(points.attributes);
+  if (filter.keeps_nothing()) return out;
   for (std::size_t i = 0; i < points.size(); ++i) {
-    if (!in_region(points.positions[i], region, margin)) continue;
+    if (!filter.keeps(points.positions[i])) continue;
     out.positions.push_back(points.positions[i]);
     if (points.has_normals()) out.normals.push_back(points.normals[i]);
     for (std::size_t a = 0; a < points.attributes.size(); ++a) {
@@ -132,22 +193,23 @@ PointSet points_in_region(const PointSet& points, const StreamRegion& region, Sc
   return out;
 }
 
-std::string region_key(const StreamRegion& region, Scalar margin) {
+std::string region_key(const LevelFilter& filter) {
   std::string key = "region";
-  char buf[64];
-  const auto add = [&](Scalar v) {
-    std::snprintf(buf, sizeof buf, " %a", v);
-    key += buf;
-  };
-  for (int a = 0; a < 3; ++a) add(region.min[a]);
-  for (int a = 0; a < 3; ++a) add(region.max[a]);
-  for (const RegionPlane& p : region.planes) {
-    key += " plane";
-    for (int a = 0; a < 3; ++a) add(p.normal[a]);
-    add(p.offset);
+  if (filter.region != nullptr) {
+    const StreamRegion& region = *filter.region;
+    for (int a = 0; a < 3; ++a) add_hex(key, region.min[a]);
+    for (int a = 0; a < 3; ++a) add_hex(key, region.max[a]);
+    for (const RegionPlane& p : region.planes) {
+      key += " plane";
+      for (int a = 0; a < 3; ++a) add_hex(key, p.normal[a]);
+      add_hex(key, p.offset);
+    }
+    key += " margin";
+    add_hex(key, filter.margin);
   }
-  key += " margin";
-  add(margin);
+  key += " ball";
+  for (int a = 0; a < 3; ++a) add_hex(key, filter.center[a]);
+  add_hex(key, filter.radius);
   return key;
 }
 

@@ -2,6 +2,7 @@
 // The payload source of region streams, and whether a new version reaches a follower's region
 // (mps.proto StreamRegion).
 
+#include <cstdint>
 #include <optional>
 
 #include "stream_region.h"
@@ -17,7 +18,10 @@ class PointsSource;
 /// true when `next` is another hierarchy (analysed again).
 bool reaches_region(const Model& last, const Model& next, const StreamPlan& plan);
 
-/// Levels sent as points, cut to the plan's region: each level as PointsSource prepares it
+/// What the plan's region and level of detail keep of `level`.
+LevelFilter level_filter(const StreamPlan& plan, int level);
+
+/// Levels sent as points, cut to the plan's region and level of detail: each level as PointsSource prepares it
 /// (live synthesis included), its points inside the region encoded like a whole level's. The
 /// payloads of the snapshot's levels are cached under the region's key (with the point count in
 /// front of the bytes, so a hit needs no pass over the level).
@@ -30,6 +34,8 @@ class RegionPointsSource : public LevelPayloadSource {
  private:
   const StreamContext& context_;
   PointsSource& points_;
+  std::uint64_t sent_points_ = 0;  ///< StreamLevelOfDetail.point_budget
+  bool over_budget_ = false;
 };
 
 }  // namespace mps::server

@@ -931,5 +931,30 @@ TEST_F(ServiceE2E, RegionStreamsCutTiledLevelsToTheBox) {
   EXPECT_NE(details.err.find("INVALID_ARGUMENT"), std::string::npos) << details.err;
 }
 
+// Issue 25: `stream --camera` sends finer levels only near the camera, `--spacing` whole levels
+// up to the first fine enough, `--budget` bounds the points.
+TEST_F(ServiceE2E, LevelOfDetailStreamsRefineOnlyWhereAsked) {
+  const std::string id = prepare("bumps", 6000);
+  const JsonValue full = client_->ok({"stream", id, "--out", path("full"), "--no-write"});
+  const auto points = [](const JsonValue& j, int l) { return j["levels"][l]["points"].integer(); };
+  const int finest = levels_ - 1;
+  // A camera just outside the model on +x, with a tight error: the finest level near it only.
+  const JsonValue near = client_->ok(
+      {"stream", id, "--out", path("near"), "--no-write", "--camera", "1.3,0,0,60,1000,40"});
+  EXPECT_EQ(points(near, 0), points(full, 0));
+  EXPECT_GT(points(near, finest), 0);
+  EXPECT_LT(points(near, finest), points(full, finest) / 2);
+  const JsonValue coarse = client_->ok(
+      {"stream", id, "--out", path("coarse"), "--no-write", "--spacing", "1000"});
+  EXPECT_EQ(points(coarse, 0), points(full, 0));
+  for (int l = 1; l <= finest; ++l) EXPECT_EQ(points(coarse, l), 0) << l;
+  const JsonValue budget = client_->ok({"stream", id, "--out", path("b"), "--no-write",
+                                        "--spacing", "1e-9", "--budget",
+                                        std::to_string(points(full, 0))});
+  EXPECT_EQ(points(budget, 0), points(full, 0));
+  EXPECT_EQ(points(budget, 1), 0);
+  EXPECT_NE(client_->run({"stream", id, "--out", path("x"), "--camera", "1,2,3"}).code, 0);
+}
+
 }  // namespace
 }  // namespace mps::test

@@ -401,5 +401,105 @@ TEST_F(RegionStreams, ReachesRegionLooksOnlyAtChangesInsideTheRegionAndItsMargin
   EXPECT_TRUE(reaches_region(model, model, plan_stream(model, v1::StreamLevelsRequest())));
 }
 
+// Level of detail (StreamLevelsRequest.detail).
+TEST_F(RegionStreams, ATargetSpacingSendsWholeLevelsUpToTheFirstFineEnough) {
+  const Model& model = *outcome_->model;
+  const Snapshot snapshot{outcome_->model, 1};
+  v1::StreamLevelsRequest probe;
+  probe.mutable_detail()->set_target_spacing(1e9);
+  const Received coarse = receive(snapshot, probe);
+  ASSERT_EQ(coarse.header.level_spacings_size(), 3);
+  const double s0 = coarse.header.level_spacings(0), s1 = coarse.header.level_spacings(1);
+  EXPECT_GT(s0, s1);
+  EXPECT_GT(s1, coarse.header.level_spacings(2));
+  // Level 0 already meets a huge spacing: the finer levels come empty.
+  EXPECT_EQ(coarse.levels[0].points.size(), model.point_count(0));
+  EXPECT_EQ(coarse.levels[1].points.size(), 0u);
+  EXPECT_EQ(coarse.levels[2].points.size(), 0u);
+  v1::StreamLevelsRequest request;
+  request.mutable_quantization()->set_lossless(true);
+  request.mutable_detail()->set_target_spacing(0.5 * (s0 + s1));
+  const Received got = receive(snapshot, request);
+  EXPECT_EQ(got.levels[0].points.positions, model.level(0).positions);
+  EXPECT_EQ(got.levels[1].points.positions, model.level(1).positions);
+  EXPECT_EQ(got.levels[2].points.size(), 0u);
+  // A point budget short of levels 0 and 1: level 1 (and 2) come empty.
+  request.mutable_detail()->set_point_budget(model.point_count(0) + model.point_count(1) - 1);
+  const Received budget = receive(snapshot, request);
+  EXPECT_EQ(budget.levels[0].points.size(), model.point_count(0));
+  EXPECT_EQ(budget.levels[1].points.size(), 0u);
+  EXPECT_EQ(budget.levels[2].points.size(), 0u);
+}
+
+TEST_F(RegionStreams, ACameraGetsFinerLevelsOnlyNearIt) {
+  const Model& model = *outcome_->model;
+  const Snapshot snapshot{outcome_->model, 1};
+  const Vec3 camera(-1.1, -1.1, 0.3);
+  v1::StreamLevelsRequest request;
+  request.mutable_quantization()->set_lossless(true);
+  v1::StreamLevelOfDetail* d = request.mutable_detail();
+  wire::to_proto(camera, d->mutable_camera_position());
+  d->set_vertical_fov_degrees(60);
+  d->set_viewport_height_px(1000);
+  d->set_max_screen_error_px(60);
+  const Received got = receive(snapshot, request);
+  ASSERT_EQ(got.header.lod_radii_size(), 3);
+  EXPECT_TRUE(std::isinf(got.header.lod_radii(0)));
+  const double per_length = 1000 / (2 * std::tan(M_PI / 6) * 60);
+  EXPECT_EQ(got.levels[0].points.positions, model.level(0).positions);
+  for (int l = 1; l < 3; ++l) {
+    const double radius = got.header.lod_radii(l);
+    EXPECT_DOUBLE_EQ(radius, got.header.level_spacings(l - 1) * per_length);
+    std::vector<Vec3> near;
+    for (const Vec3& p : model.level(l).positions) {
+      if ((p - camera).norm() <= radius) near.push_back(p);
+    }
+    EXPECT_EQ(got.levels[l].points.positions, near) << "level " << l;
+    // Finer levels go only where asked: some, not all, and fewer for the finer level.
+    EXPECT_GT(near.size(), 0u) << "level " << l;
+    EXPECT_LT(near.size(), model.point_count(l) / 2) << "level " << l;
+  }
+  EXPECT_LT(got.header.lod_radii(2), got.header.lod_radii(1));
+  // With a box too, both apply.
+  set_box(request, Vec3(-1, -1, -1), Vec3(-0.5, 1, 1));
+  const Received boxed = receive(snapshot, request);
+  for (const Vec3& p : boxed.levels[2].points.positions) {
+    EXPECT_LE(p.x(), -0.5);
+    EXPECT_LE((p - camera).norm(), got.header.lod_radii(2));
+  }
+}
+
+TEST_F(RegionStreams, MalformedLevelsOfDetailAreInvalidArgument) {
+  const Model& model = *outcome_->model;
+  const auto code = [&](const v1::StreamLevelsRequest& request) {
+    return status_of([&] { plan_stream(model, request); }).error_code();
+  };
+  v1::StreamLevelsRequest neither;
+  neither.mutable_detail()->set_point_budget(10);
+  EXPECT_EQ(code(neither), grpc::StatusCode::INVALID_ARGUMENT);
+  v1::StreamLevelsRequest camera;
+  v1::StreamLevelOfDetail* d = camera.mutable_detail();
+  wire::to_proto(Vec3(0, 0, 1), d->mutable_camera_position());
+  d->set_vertical_fov_degrees(60);
+  d->set_viewport_height_px(800);
+  d->set_max_screen_error_px(2);
+  EXPECT_NO_THROW(plan_stream(model, camera));
+  v1::StreamLevelsRequest both = camera;
+  both.mutable_detail()->set_target_spacing(0.1);
+  EXPECT_EQ(code(both), grpc::StatusCode::INVALID_ARGUMENT);
+  v1::StreamLevelsRequest wide = camera;
+  wide.mutable_detail()->set_vertical_fov_degrees(180);
+  EXPECT_EQ(code(wide), grpc::StatusCode::INVALID_ARGUMENT);
+  v1::StreamLevelsRequest no_viewport = camera;
+  no_viewport.mutable_detail()->set_viewport_height_px(0);
+  EXPECT_EQ(code(no_viewport), grpc::StatusCode::INVALID_ARGUMENT);
+  v1::StreamLevelsRequest negative;
+  negative.mutable_detail()->set_target_spacing(-1);
+  EXPECT_EQ(code(negative), grpc::StatusCode::INVALID_ARGUMENT);
+  v1::StreamLevelsRequest details = camera;
+  details.set_mode(v1::TRANSFER_MODE_DETAILS);
+  EXPECT_EQ(code(details), grpc::StatusCode::INVALID_ARGUMENT);
+}
+
 }  // namespace
 }  // namespace mps::server
