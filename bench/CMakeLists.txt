@@ -86,6 +86,13 @@ if(MPS_BUILD_SERVICE)
     MPS_SHARED_DATA_DIR="${CMAKE_SOURCE_DIR}/../shared/data")
 endif()
 
+# mps-region-bench (issue 25): a region stream of one object of a generated scene against the
+# whole stream and the object analysed alone. See bench/RESULTS.md.
+if(MPS_BUILD_SERVICE)
+  add_executable(mps-region-bench region_bench.cpp)
+  target_link_libraries(mps-region-bench PRIVATE mps_server_lib mps_sysinfo Threads::Threads)
+endif()
+
 # mps-tiling-bench: tiled analysis at 1M, 4M and 16M points beside untiled (issue 29), each run in
 # a child process so that its peak RSS is its own. See bench/RESULTS.md.
 add_executable(mps-tiling-bench tiling_bench.cpp sysinfo.cpp)
