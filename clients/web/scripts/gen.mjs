@@ -6,7 +6,8 @@ import { dirname, join } from "node:path";
 import { fileURLToPath } from "node:url";
 
 const web = join(dirname(fileURLToPath(import.meta.url)), "..");
-const protoRoot = join(web, "..", "..", "proto");
+// MPS_PROTO_ROOT: the checkout's proto/ when this runs from a staged copy (npm-install.sh STAGE).
+const protoRoot = process.env.MPS_PROTO_ROOT || join(web, "..", "..", "proto");
 const out = join(web, "gen");
 mkdirSync(out, { recursive: true });
 execFileSync(

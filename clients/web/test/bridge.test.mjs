@@ -6,7 +6,7 @@
 //
 //   node --test test/bridge.test.mjs
 import { execFileSync, spawn } from "node:child_process";
-import { existsSync, mkdtempSync, rmSync, writeFileSync } from "node:fs";
+import { cpSync, existsSync, mkdirSync, mkdtempSync, readdirSync, realpathSync, rmSync, statSync, writeFileSync } from "node:fs";
 import { tmpdir } from "node:os";
 import http2 from "node:http2";
 import { after, before, test } from "node:test";
@@ -160,3 +160,66 @@ test("through --ca and --token to mps-server --tokens over TLS", {
     rmSync(dir, { recursive: true, force: true });
   }
 });
+
+// scripts/viewer.sh from a copy of the checkout's files it uses: it writes nothing into that copy
+// (a read-only checkout runs), and with --listen 127.0.0.1:0 prints the URL with the port the
+// bridge got, which serves the page. apt-get and sudo are stand-ins that refuse: a test installs
+// nothing, and skips where install-deps.sh finds packages missing.
+const source = process.env.MPS_SOURCE_DIR;
+test("scripts/viewer.sh writes nothing into its checkout and prints the real URL for port 0", {
+  timeout: 180_000,
+  skip: !source ? "MPS_SOURCE_DIR not set (test/run.sh sets it)" : false,
+}, async (t) => {
+  const dir = mkdtempSync(join(tmpdir(), "mps-viewer-sh-"));
+  const checkout = join(dir, "checkout");
+  const copy = (path) => cpSync(join(source, path), join(checkout, path), {
+    recursive: true,
+    filter: (p) => !/\/(node_modules|gen|dist)$/.test(p),
+  });
+  ["scripts/viewer.sh", "scripts/install-deps.sh", "clients/web", "proto"].forEach(copy);
+  const stubs = join(dir, "stubs");
+  mkdirSync(stubs);
+  for (const name of ["apt-get", "sudo"]) writeFileSync(join(stubs, name), "#!/bin/sh\nexit 100\n", { mode: 0o755 });
+  const before = listing(checkout);
+  const viewer = spawn("bash", [join(checkout, "scripts", "viewer.sh"), "--server", "127.0.0.1:1", "--listen", "127.0.0.1:0"], {
+    stdio: ["ignore", "pipe", "inherit"],
+    detached: true,
+    env: {
+      ...process.env,
+      PATH: `${stubs}:${process.env.PATH}`,
+      MPS_WEB_STAGE: join(dir, "stage"),
+      // This run's packages, not a second npm install.
+      MPS_WEB_NODE_MODULES: realpathSync(join(web, "node_modules")),
+    },
+  });
+  try {
+    const url = await new Promise((resolve, reject) => {
+      let out = "";
+      viewer.stdout.on("data", (d) => {
+        out += d;
+        const m = out.match(/^viewer: serving for \S+; open (http:\/\/\S+)\/ /m);
+        if (m) resolve(m[1]);
+      });
+      viewer.on("exit", (code) => reject(new Error(`viewer.sh exited with ${code}: ${out}`)));
+    }).catch((error) => {
+      if (/exited with 100/.test(error.message)) t.skip("install-deps.sh finds packages missing");
+      else throw error;
+    });
+    if (!url) return;
+    assert.match(url, /^http:\/\/127\.0\.0\.1:[1-9]\d*$/);
+    const page = await (await fetch(`${url}/`)).text();
+    assert.match(page, /<title>mps viewer<\/title>/);
+    assert.deepEqual(listing(checkout), before);
+  } finally {
+    process.kill(-viewer.pid, "SIGTERM");
+    rmSync(dir, { recursive: true, force: true });
+  }
+});
+
+// Every file and folder under `root` with its size and modification time.
+function listing(root) {
+  return readdirSync(root, { recursive: true }).sort().map((p) => {
+    const s = statSync(join(root, p));
+    return `${p} ${s.size} ${s.mtimeMs}`;
+  });
+}

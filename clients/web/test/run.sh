@@ -4,8 +4,15 @@
 # installs (cached), builds the page and runs
 #   test/run.sh --bridge        node --test test/bridge.test.mjs (the bridge, no browser)
 #   test/run.sh [ARGS...]       test/viewer.test.mjs ARGS (the page in chromium, a real server)
+# With $MPS_WEB_STAGE (ctest sets build/clients/web/stage) everything is built and run from
+# there (scripts/npm-install.sh STAGE), nothing written into the source tree; else in clients/web.
 set -uo pipefail
 cd "$(dirname "$0")/.."
+repo=$(cd ../.. && pwd)
+export MPS_SERVER_BIN=${MPS_SERVER_BIN:-$repo/build/server/mps-server}
+export MPS_CLIENT_BIN=${MPS_CLIENT_BIN:-$repo/build/client/mps}
+export MPS_SOURCE_DIR=$repo
+stage=${MPS_WEB_STAGE:-$PWD}
 skip() { echo "SKIP: $*"; exit 77; }
 command -v node >/dev/null || skip "node not installed (scripts/install-deps.sh --web)"
 command -v npm >/dev/null || skip "npm not installed"
@@ -15,6 +22,7 @@ major=$(node -p 'process.versions.node.split(".")[0]')
 if [[ ${1:-} != --bridge ]]; then
   command -v "${CHROMIUM:-chromium}" >/dev/null || skip "chromium not installed (scripts/install-deps.sh --web)"
 fi
-bash scripts/npm-install.sh || skip "npm packages could not be installed"
+bash scripts/npm-install.sh "$stage" || skip "npm packages could not be installed"
+cd "$stage"
 if [[ ${1:-} == --bridge ]]; then exec node --test test/bridge.test.mjs; fi
 exec node test/viewer.test.mjs "$@"
