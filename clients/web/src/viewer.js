@@ -1,21 +1,29 @@
-// The mps viewer page: lists the server's hierarchies, streams one coarse to fine (showing each
-// level as it arrives) and follows every later version, whoever made it; shift-drag on the model
-// sends a region edit of level 0, and the band sliders preview band scaling through the stream's
-// band_factors. It talks Connect (binary) to the bridge, which forwards to mps-server.
+// The mps viewer page: lists the server's hierarchies (with their ids), streams one coarse to fine
+// (showing each level as it arrives) up to the finest level within the point budget, or the level
+// picked, and follows every later version, whoever made it; shift-drag on the model sends a region
+// edit of level 0, and the band sliders preview band scaling through the stream's band_factors. A
+// new level, budget or hierarchy cancels the stream before and opens one for it. It talks Connect
+// (binary) to the bridge, which forwards to mps-server.
 //
-// URL: ?id=ID opens that hierarchy; &encoding=draco asks for Draco payloads instead of raw
-// float32; &probe=1 keeps a small digest of the canvas after each level (for the browser test).
-// window.mpsViewer exposes the state the test reads.
+// URL: ?id=ID opens that hierarchy (without it the page asks for one); payloads are Draco (in any
+// order: kd-tree coded, the fewest bytes) unless &encoding=raw32 asks for raw float32;
+// &budget=N sets the point budget (default 2,000,000); &level=L picks a level; &shading=edl|
+// normals|colour; &edl=S the EDL strength (default 1, Potree's); &orient=1 gives the splats the
+// depth of their tangent planes (smoother where normals are clean, noisier on a scan's finest
+// level, so off by default); &probe=1 keeps a small digest of the canvas after each level (for the browser
+// test). window.mpsViewer exposes the state the test reads.
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 import { Code, ConnectError, createClient } from "@connectrpc/connect";
 import { createConnectTransport } from "@connectrpc/connect-web";
-import createDracoDecoderModule from "draco3d/draco_decoder_nodejs.js";
 import { ErrorInfoSchema, ErrorInfo_Reason, LevelEncoding, Mps } from "../gen/mps/v1/mps_pb.js";
+import { decodeLevel, loadDraco } from "./decode.js";
+import { PointRenderer, createPointMaterial, shadings } from "./shading.js";
 
 const params = new URLSearchParams(location.search);
-const encoding = params.get("encoding") === "draco" ? LevelEncoding.DRACO : LevelEncoding.RAW_FLOAT32;
+const encoding = params.get("encoding") === "raw32" ? LevelEncoding.RAW_FLOAT32 : LevelEncoding.DRACO;
 const probe = params.get("probe") === "1";
+const defaultBudget = 2_000_000;
 const client = createClient(
   Mps,
   createConnectTransport({ baseUrl: location.origin, useBinaryFormat: true }),
@@ -28,9 +36,14 @@ const $ = (id) => document.getElementById(id);
 const state = {
   id: params.get("id") ?? "",
   encoding: encoding === LevelEncoding.DRACO ? "draco" : "raw32",
+  budget: positiveOr(params.get("budget"), defaultBudget), // points
+  levelChoice: params.get("level") ?? "auto", // "auto" (the finest within the budget) or a level
+  target: null, // the level the open stream refines to
   version: 0, // version of the levels being shown
   levelCount: 0,
-  shown: null, // { version, level, points }
+  levelPoints: [], // points of each level, from the hierarchy's info
+  shown: null, // { version, level, points, bytes, encoding, shading }
+  streams: [], // { id, start, target, outcome: "open" | "cancelled" | "ended" | "failed", levels: [] }
   finest: null, // { version, points, bandFactors } of the last finest level shown
   timings: {}, // ms since navigation of the first stream: streamStartMs, headerMs,
   // firstLevelMs (first level decoded), firstPixelsMs (drawn), finestMs
@@ -40,6 +53,11 @@ const state = {
   bandFactors: [],
 };
 window.mpsViewer = state;
+
+function positiveOr(text, fallback) {
+  const n = Math.floor(Number(text));
+  return Number.isFinite(n) && n > 0 ? n : fallback;
+}
 
 // ---------------------------------------------------------------------------------------------
 // Rendering
@@ -55,30 +73,11 @@ const camera = new THREE.PerspectiveCamera(35, 1, 1e-3, 1e3);
 const controls = new OrbitControls(camera, canvas);
 controls.addEventListener("change", () => requestRender());
 
-// Splats shaded by their normals; world-space size, so coarse levels look filled too.
-const material = new THREE.ShaderMaterial({
-  uniforms: { size: { value: 0.01 }, scale: { value: 1 } },
-  vertexShader: `
-    uniform float size;
-    uniform float scale;
-    varying vec3 viewNormal;
-    void main() {
-      vec4 mv = modelViewMatrix * vec4(position, 1.0);
-      viewNormal = normalize(normalMatrix * normal);
-      gl_Position = projectionMatrix * mv;
-      gl_PointSize = clamp(size * scale / -mv.z, 1.5, 64.0);
-    }`,
-  fragmentShader: `
-    varying vec3 viewNormal;
-    void main() {
-      vec2 c = gl_PointCoord * 2.0 - 1.0;
-      if (dot(c, c) > 1.0) discard;
-      vec3 n = normalize(viewNormal);
-      float light = abs(dot(n, normalize(vec3(0.35, 0.55, 1.0))));
-      vec3 base = vec3(0.85, 0.78, 0.62);
-      gl_FragColor = vec4(base * (0.35 + 0.65 * light), 1.0);
-    }`,
-});
+const material = createPointMaterial();
+const pointRenderer = new PointRenderer(renderer, material, backgroundRgb);
+pointRenderer.edl.uniforms.strength.value = positiveOr(Number(params.get("edl")) * 1000, 1000) / 1000;
+pointRenderer.orientation = params.get("orient") === "1" ? 1 : 0;
+pointRenderer.shading = shadings.includes(params.get("shading")) ? params.get("shading") : "edl";
 const points = new THREE.Points(new THREE.BufferGeometry(), material);
 points.frustumCulled = false;
 scene.add(points);
@@ -94,6 +93,10 @@ regionTo.material.color.set(0xffa050);
 regionFrom.visible = regionTo.visible = false;
 scene.add(regionFrom, regionTo);
 
+function draw() {
+  pointRenderer.render(scene, camera, points.geometry);
+}
+
 let renderQueued = false;
 let afterRender = [];
 function requestRender(callback) {
@@ -102,7 +105,7 @@ function requestRender(callback) {
   renderQueued = true;
   requestAnimationFrame(() => {
     renderQueued = false;
-    renderer.render(scene, camera);
+    draw();
     const callbacks = afterRender;
     afterRender = [];
     for (const f of callbacks) f();
@@ -112,6 +115,7 @@ function requestRender(callback) {
 function resize() {
   const { clientWidth: w, clientHeight: h } = canvas.parentElement;
   renderer.setSize(w, h, false);
+  pointRenderer.setSize(Math.max(1, Math.round(w * renderer.getPixelRatio())), Math.max(1, Math.round(h * renderer.getPixelRatio())));
   camera.aspect = w / Math.max(h, 1);
   camera.updateProjectionMatrix();
   material.uniforms.scale.value =
@@ -124,6 +128,7 @@ resize();
 // request), not when it is to be drawn.
 setTimeout(() => {
   const begun = performance.now();
+  if (encoding === LevelEncoding.DRACO) loadDraco();
   renderer.compileAsync(scene, camera).then(() => {
     state.timings.compileMs = performance.now() - begun;
   });
@@ -165,66 +170,27 @@ function canvasDigest() {
   return { nonBlank: covered / (data.length / 4), digest };
 }
 
-// ---------------------------------------------------------------------------------------------
-// Decoding levels
-// ---------------------------------------------------------------------------------------------
-
-function decodeRaw(bytes, count, hasNormals) {
-  // A fresh copy is 4-byte aligned; the payload is little endian, as every browser's floats.
-  const all = new Float32Array(bytes.slice().buffer);
-  if (all.length !== count * (hasNormals ? 6 : 3)) throw new Error("raw payload size mismatch");
-  return { positions: all.subarray(0, count * 3), normals: hasNormals ? all.subarray(count * 3) : null };
-}
-
-let dracoModule = null;
-function draco() {
-  dracoModule ??= fetch("draco_decoder.wasm")
-    .then((r) => r.arrayBuffer())
-    .then((wasmBinary) => createDracoDecoderModule({ wasmBinary }));
-  return dracoModule;
-}
-
-async function decodeDraco(bytes) {
-  const m = await draco();
-  const decoder = new m.Decoder();
-  const buffer = new m.DecoderBuffer();
-  const cloud = new m.PointCloud();
-  try {
-    buffer.Init(new Int8Array(bytes.buffer, bytes.byteOffset, bytes.byteLength), bytes.byteLength);
-    const status = decoder.DecodeBufferToPointCloud(buffer, cloud);
-    if (!status.ok()) throw new Error(`draco: ${status.error_msg()}`);
-    const n = cloud.num_points();
-    const read = (type) => {
-      const id = decoder.GetAttributeId(cloud, m[type]);
-      if (id < 0) return null;
-      const attribute = decoder.GetAttribute(cloud, id);
-      const byteLength = n * 3 * 4;
-      const pointer = m._malloc(byteLength);
-      try {
-        decoder.GetAttributeDataArrayForAllPoints(cloud, attribute, m.DT_FLOAT32, byteLength, pointer);
-        return new Float32Array(m.HEAPF32.buffer, pointer, n * 3).slice();
-      } finally {
-        m._free(pointer);
-      }
-    };
-    return { positions: read("POSITION"), normals: read("NORMAL") };
-  } finally {
-    m.destroy(cloud);
-    m.destroy(buffer);
-    m.destroy(decoder);
-  }
-}
-
-function decodeLevel(chunk, bytes) {
-  const count = Number(chunk.pointCount);
-  switch (chunk.encoding) {
-    case LevelEncoding.RAW_FLOAT32:
-      return decodeRaw(bytes, count, chunk.hasNormals);
-    case LevelEncoding.DRACO:
-      return decodeDraco(bytes);
-    default:
-      throw new Error(`level ${chunk.level}: encoding ${LevelEncoding[chunk.encoding]} not decoded here`);
-  }
+// Speckle: the mean grey difference between horizontally adjacent pixels where both show the model,
+// at the canvas's full resolution (noise from splat to splat raises it; a smooth surface does not).
+function canvasRoughness() {
+  const full = document.createElement("canvas");
+  full.width = canvas.width;
+  full.height = canvas.height;
+  const context = full.getContext("2d", { willReadFrequently: true });
+  context.drawImage(canvas, 0, 0);
+  const { data } = context.getImageData(0, 0, full.width, full.height);
+  const covered = (i) => Math.abs(data[i] - backgroundRgb[0]) + Math.abs(data[i + 1] - backgroundRgb[1]) + Math.abs(data[i + 2] - backgroundRgb[2]) > 24;
+  const grey = (i) => (data[i] + data[i + 1] + data[i + 2]) / 3;
+  let sum = 0;
+  let pairs = 0;
+  for (let y = 0; y < full.height; y++)
+    for (let x = 0; x + 1 < full.width; x++) {
+      const i = 4 * (y * full.width + x);
+      if (!covered(i) || !covered(i + 4)) continue;
+      sum += Math.abs(grey(i) - grey(i + 4));
+      pairs++;
+    }
+  return pairs ? sum / pairs : 0;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -233,13 +199,23 @@ function decodeLevel(chunk, bytes) {
 
 let level0 = null; // positions of the current version's level 0, for picking
 let shownPositions = null; // positions of the level on screen, before any drag preview
+// Decoded levels of one version, by level: a level picked again is shown at once, and a stream
+// opened again for a finer target starts after the finest one held.
+let held = { version: -1, levels: new Map() };
 
-function show(version, level, decoded) {
-  state.timings.firstLevelMs ??= performance.now();
+function geometryOf(decoded) {
   const geometry = new THREE.BufferGeometry();
   geometry.setAttribute("position", new THREE.BufferAttribute(decoded.positions, 3));
-  if (decoded.normals) geometry.setAttribute("normal", new THREE.BufferAttribute(decoded.normals, 3));
-  else geometry.setAttribute("normal", new THREE.BufferAttribute(new Float32Array(decoded.positions.length).fill(0.577), 3));
+  const normals = decoded.normals ?? new Float32Array(decoded.positions.length).fill(0.577);
+  geometry.setAttribute("normal", new THREE.BufferAttribute(normals, 3));
+  geometry.userData.hasNormals = Boolean(decoded.normals);
+  if (decoded.colours) geometry.setAttribute("color", new THREE.BufferAttribute(decoded.colours, 3));
+  return geometry;
+}
+
+function show(version, level, decoded, bytes) {
+  state.timings.firstLevelMs ??= performance.now();
+  const geometry = geometryOf(decoded);
   if (!cameraFitted) fitCamera(geometry);
   const n = decoded.positions.length / 3;
   material.uniforms.size.value = (2 * diagonal) / Math.sqrt(n);
@@ -247,27 +223,38 @@ function show(version, level, decoded) {
   points.geometry = geometry;
   shownPositions = decoded.positions.slice();
   if (level === 0) level0 = decoded.positions;
-  const finest = level === state.levelCount - 1;
-  state.shown = { version, level, points: n };
+  if (held.version !== version) held = { version, levels: new Map() };
+  held.levels.set(level, { decoded, bytes });
+  const finest = level === state.target;
+  state.shown = { version, level, points: n, bytes, encoding: state.encoding, shading: pointRenderer.effective(geometry) };
   const presented = () => {
     const at = performance.now();
     state.timings.firstPixelsMs ??= at;
     if (finest) {
       state.timings.finestMs ??= at;
-      state.finest = { version, points: n, bandFactors: [...state.bandFactors] };
+      state.finest = { version, level, points: n, bandFactors: [...state.bandFactors] };
     }
     showTimings();
   };
   if (probe) {
     // Every level drawn at once and read back, even when several arrive within one frame; the
     // time is taken at the next animation frame, the one that presents it.
-    renderer.render(scene, camera);
+    draw();
     state.frames.push({ version, level, points: n, ...canvasDigest() });
     requestAnimationFrame(presented);
   } else {
     requestRender(presented); // at the next frame, with whatever finer level came meanwhile
   }
+  showCounts();
   for (const row of $("levels").tBodies[0].rows) row.classList.toggle("shown", Number(row.dataset.level) === level);
+}
+
+// The point count on screen against the budget, and which level it is.
+function showCounts() {
+  const s = state.shown;
+  const last = state.levelPoints.length - 1;
+  const of = state.target === null ? "" : ` (level ${s?.level ?? "–"}, refining to ${state.target} of 0–${last})`;
+  $("count").textContent = `${(s?.points ?? 0).toLocaleString()} points${of} · budget ${state.budget.toLocaleString()}`;
 }
 
 function showTimings() {
@@ -293,6 +280,7 @@ function describeError(error) {
 // ---------------------------------------------------------------------------------------------
 
 let streamAbort = null;
+let streamRecord = null;
 
 function levelRow(level, points) {
   const row = document.createElement("tr");
@@ -323,66 +311,61 @@ function scheduleBandPreview() {
   bandTimer = setTimeout(() => {
     const factors = [...$("bands").querySelectorAll("input")].map((i) => Number(i.value));
     state.bandFactors = factors.every((f) => f === 1) ? [] : factors;
+    held = { version: -1, levels: new Map() }; // levels of other factors
     startStream();
   }, 200);
 }
 
+// The level to refine to: the one picked, else the finest whose points fit the budget (level 0
+// even where it does not: something is shown).
+function plannedTarget(levelPoints) {
+  const last = levelPoints.length - 1;
+  if (state.levelChoice !== "auto") return Math.min(Math.max(0, Number(state.levelChoice) || 0), last);
+  let target = 0;
+  while (target < last && levelPoints[target + 1] <= state.budget) target++;
+  return target;
+}
+
+function buildLevelPicker(levelPoints) {
+  const picker = $("level");
+  const options = [["auto", `auto: finest within the budget`]];
+  levelPoints.forEach((p, l) => options.push([String(l), `level ${l}: ${p.toLocaleString()} points${p > state.budget ? " (over budget)" : ""}`]));
+  picker.replaceChildren(...options.map(([value, text]) => new Option(text, value, false, value === state.levelChoice)));
+}
+
+// Ends the open stream, if any: the server stops sending it.
+function cancelStream() {
+  if (streamRecord?.outcome === "open") streamRecord.outcome = "cancelled";
+  streamAbort?.abort();
+  streamAbort = null;
+}
+
 async function startStream() {
   state.timings.streamStartMs ??= performance.now();
-  streamAbort?.abort();
+  cancelStream();
   const abort = new AbortController();
   streamAbort = abort;
-  const request = {
-    id: state.id,
-    follow: true,
-    acceptedEncodings: [encoding],
-    bandFactors: state.bandFactors,
-  };
-  let versionStart = 0;
-  let expectedPoints = 0;
-  let donePoints = 0;
-  let pieces = [];
+  const record = { id: state.id, start: 0, target: null, outcome: "open", levels: [] };
+  streamRecord = record;
+  state.streams.push(record);
   try {
-    for await (const message of client.streamLevels(request, { signal: abort.signal, timeoutMs: followTimeoutMs })) {
-      if (message.kind.case === "header") {
-        const header = message.kind.value;
-        versionStart = performance.now();
-        state.timings.headerMs ??= versionStart;
-        state.levelCount = header.levelCount;
-        const sent = header.levelPoints.slice(header.startLevel, header.targetLevel + 1);
-        expectedPoints = sent.reduce((a, b) => a + Number(b), 0);
-        donePoints = 0;
-        $("progress").value = 0;
-        $("version").textContent = `version ${message.version}`;
-        $("levels").tBodies[0].replaceChildren(
-          ...header.levelPoints.map((p, l) => levelRow(l, Number(p))),
-        );
-        buildBandSliders(header.levelCount - 1);
-        listHierarchies(); // the list shows every hierarchy's current version
-        continue;
-      }
-      const chunk = message.kind.value;
-      pieces.push(chunk.data);
-      const row = $("levels").tBodies[0].rows[chunk.level];
-      const fraction = (chunk.chunkIndex + 1) / chunk.chunkCount;
-      $("progress").value = (donePoints + fraction * Number(chunk.pointCount)) / Math.max(expectedPoints, 1);
-      if (chunk.chunkIndex + 1 < chunk.chunkCount) continue;
-      const bytes = concat(pieces);
-      pieces = [];
-      donePoints += Number(chunk.pointCount);
-      const decoded = await decodeLevel(chunk, bytes);
-      if (abort.signal.aborted) return;
-      if (row) {
-        row.cells[2].textContent = bytes.byteLength.toLocaleString();
-        row.cells[3].textContent = (performance.now() - versionStart).toFixed(0);
-      }
-      state.version = Number(message.version);
-      show(state.version, chunk.level, decoded);
+    // The level counts first (one small call), to plan the target within the budget.
+    const info = await client.getInfo({ id: state.id }, { signal: abort.signal, timeoutMs: callTimeoutMs });
+    if (abort.signal.aborted) return;
+    state.levelPoints = info.levels.map((l) => Number(l.points));
+    state.target = record.target = plannedTarget(state.levelPoints);
+    record.start = firstLevelToSend(record.target);
+    buildLevelPicker(state.levelPoints);
+    showCounts();
+    await receive(abort, record);
+    if (!abort.signal.aborted) {
+      record.outcome = "ended";
+      setStatus("stream ended (the hierarchy was deleted?)");
     }
-    if (!abort.signal.aborted) setStatus("stream ended (the hierarchy was deleted?)");
   } catch (error) {
     if (abort.signal.aborted) return;
     const e = ConnectError.from(error);
+    record.outcome = "failed";
     if (e.code === Code.DeadlineExceeded) return startStream();
     if (e.code === Code.Unavailable) {
       // The server or the bridge restarting: follow again once it answers.
@@ -392,6 +375,69 @@ async function startStream() {
     }
     state.errors.push(describeError(e));
     setStatus(`stream: ${describeError(e)}`, true);
+  }
+}
+
+// The coarsest level a stream to `target` must send: every level from 0 for a version not held,
+// else the target itself where it is held (a coarser level picked), else the level after the
+// finest held below it. Later versions of the followed stream start there too.
+function firstLevelToSend(target) {
+  if (held.version !== state.version || state.bandFactors.length) return 0;
+  if (held.levels.has(target)) return target;
+  let start = 0;
+  while (start < target && held.levels.has(start)) start++;
+  return start;
+}
+
+// Reads one followed stream, levels 0 to record.target of each version, and shows each level.
+async function receive(abort, record) {
+  const request = {
+    id: state.id,
+    follow: true,
+    startLevel: record.start,
+    targetLevel: record.target,
+    acceptedEncodings: [encoding],
+    anyOrder: encoding === LevelEncoding.DRACO, // the viewer needs no point order
+    bandFactors: state.bandFactors,
+  };
+  let versionStart = 0;
+  let expectedPoints = 0;
+  let donePoints = 0;
+  let pieces = [];
+  for await (const message of client.streamLevels(request, { signal: abort.signal, timeoutMs: followTimeoutMs })) {
+    if (message.kind.case === "header") {
+      const header = message.kind.value;
+      versionStart = performance.now();
+      state.timings.headerMs ??= versionStart;
+      state.levelCount = header.levelCount;
+      const sent = header.levelPoints.slice(header.startLevel, header.targetLevel + 1);
+      expectedPoints = sent.reduce((a, b) => a + Number(b), 0);
+      donePoints = 0;
+      $("progress").value = 0;
+      $("version").textContent = `version ${message.version}`;
+      $("levels").tBodies[0].replaceChildren(...header.levelPoints.map((p, l) => levelRow(l, Number(p))));
+      buildBandSliders(header.levelCount - 1);
+      listHierarchies(); // the list shows every hierarchy's current version
+      continue;
+    }
+    const chunk = message.kind.value;
+    pieces.push(chunk.data);
+    const row = $("levels").tBodies[0].rows[chunk.level];
+    const fraction = (chunk.chunkIndex + 1) / chunk.chunkCount;
+    $("progress").value = (donePoints + fraction * Number(chunk.pointCount)) / Math.max(expectedPoints, 1);
+    if (chunk.chunkIndex + 1 < chunk.chunkCount) continue;
+    const bytes = concat(pieces);
+    pieces = [];
+    donePoints += Number(chunk.pointCount);
+    const decoded = await decodeLevel(chunk, bytes);
+    if (abort.signal.aborted) return;
+    if (row) {
+      row.cells[2].textContent = bytes.byteLength.toLocaleString();
+      row.cells[3].textContent = (performance.now() - versionStart).toFixed(0);
+    }
+    state.version = Number(message.version);
+    record.levels.push({ version: state.version, level: chunk.level, bytes: bytes.byteLength });
+    show(state.version, chunk.level, decoded, bytes.byteLength);
   }
 }
 
@@ -406,40 +452,70 @@ function concat(pieces) {
   return out;
 }
 
+// A new level or budget: the level is shown at once where this version's is held, and the stream
+// is opened again for the new target (the one before is cancelled).
+function replan() {
+  if (!state.id) return;
+  const target = plannedTarget(state.levelPoints);
+  const cached = held.version === state.version && held.levels.get(target);
+  if (cached && state.levelPoints.length) {
+    state.target = target;
+    show(state.version, target, cached.decoded, cached.bytes);
+  }
+  startStream();
+}
+
 // ---------------------------------------------------------------------------------------------
 // Hierarchies
 // ---------------------------------------------------------------------------------------------
 
+function hierarchyRow(h) {
+  const row = document.createElement("tr");
+  row.title = h.id;
+  row.dataset.id = h.id;
+  row.classList.toggle("current", h.id === state.id);
+  row.innerHTML = `<td class="id"></td><td></td><td>${Number(h.inputPoints).toLocaleString()}</td><td>${h.version}</td>`;
+  row.cells[0].textContent = h.id;
+  row.cells[1].textContent = h.name;
+  row.addEventListener("click", () => open(h.id));
+  return row;
+}
+
 async function listHierarchies() {
-  const rows = [];
+  const found = [];
   let pageToken = "";
   try {
     do {
       const page = await client.list({ pageSize: 100, pageToken }, { timeoutMs: callTimeoutMs });
-      for (const h of page.hierarchies) {
-        const row = document.createElement("tr");
-        row.title = h.id;
-        row.classList.toggle("current", h.id === state.id);
-        row.innerHTML = `<td></td><td>${Number(h.inputPoints).toLocaleString()}</td><td>${h.version}</td>`;
-        row.cells[0].textContent = h.name || h.id.slice(0, 8);
-        row.addEventListener("click", () => open(h.id));
-        rows.push(row);
-      }
+      found.push(...page.hierarchies);
       pageToken = page.nextPageToken;
-    } while (pageToken && rows.length < 1000);
+    } while (pageToken && found.length < 1000);
   } catch (error) {
     setStatus(`list: ${describeError(error)}`, true);
   }
-  $("hierarchies").tBodies[0].replaceChildren(...rows);
+  state.listed = found.map((h) => ({ id: h.id, name: h.name }));
+  $("hierarchies").tBodies[0].replaceChildren(...found.map(hierarchyRow));
+  $("ask-list").tBodies[0].replaceChildren(...found.map(hierarchyRow));
+  $("ask-none").hidden = found.length > 0;
+}
+
+// Without an id the canvas asks for one: the list to pick from, or an id typed in.
+function showAsk() {
+  $("ask").hidden = Boolean(state.id);
 }
 
 function open(id) {
+  if (!id) return;
   state.id = id;
   state.bandFactors = [];
+  state.levelPoints = [];
+  held = { version: -1, levels: new Map() };
   $("bands").replaceChildren();
   cameraFitted = false;
   history.replaceState(null, "", `?${new URLSearchParams({ ...Object.fromEntries(params), id })}`);
-  for (const row of $("hierarchies").tBodies[0].rows) row.classList.toggle("current", row.title === id);
+  for (const table of ["hierarchies", "ask-list"])
+    for (const row of $(table).tBodies[0].rows) row.classList.toggle("current", row.dataset.id === id);
+  showAsk();
   startStream();
 }
 
@@ -511,6 +587,16 @@ function previewRegion(centre, translation, rad) {
 // For the browser test: CSS pixel position of the level-0 point projected nearest the canvas
 // centre (the drag picks the one nearest the eye there).
 if (probe) {
+  // The shading's speckle on the level shown, drawn now with `shading`.
+  state.roughness = (shading) => {
+    const before = pointRenderer.shading;
+    pointRenderer.shading = shading;
+    draw();
+    const r = canvasRoughness();
+    pointRenderer.shading = before;
+    draw();
+    return r;
+  };
   state.level0OnScreen = () => {
     const r = canvas.getBoundingClientRect();
     const p = new THREE.Vector3();
@@ -608,6 +694,31 @@ $("bands-reset").addEventListener("click", () => {
   scheduleBandPreview();
 });
 
+$("level").addEventListener("change", (event) => {
+  state.levelChoice = event.target.value;
+  replan();
+});
+$("budget").value = state.budget;
+$("budget").addEventListener("change", (event) => {
+  state.budget = positiveOr(event.target.value, defaultBudget);
+  event.target.value = state.budget;
+  if (state.levelPoints.length) buildLevelPicker(state.levelPoints);
+  if (state.levelChoice === "auto") replan();
+  else showCounts();
+});
+$("shading").value = pointRenderer.shading;
+$("shading").addEventListener("change", (event) => {
+  pointRenderer.shading = event.target.value;
+  if (state.shown) state.shown.shading = pointRenderer.effective(points.geometry);
+  requestRender();
+});
+$("ask-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  open($("ask-id").value.trim());
+});
+
 // The stream first: the list is not needed to show the model.
+showAsk();
+showCounts();
 if (state.id) startStream();
 listHierarchies();

@@ -1,9 +1,14 @@
 // The viewer in a real browser: starts mps-server on loopback, uploads and analyses a model with
 // the mps CLI, starts the bridge, and drives Debian's chromium headless with puppeteer-core.
-// Checks: the finest level arrives; the canvas is not blank and changes from level to level; a
-// shift-drag on one page sends a region edit of level 0, and a second page (the follower) shows
-// the new version; a band-factor slider previews a different finest level; Draco payloads
-// decode as raw ones do. Prints the browser's time to first pixels and to the finest level.
+// Checks: the finest level arrives, as Draco payloads by default; the canvas is not blank and
+// changes from level to level; the hierarchy list shows ids; a shift-drag on one page sends a
+// region edit of level 0, and a second page (the follower) shows the new version; a band-factor
+// slider previews a different finest level; raw float32 payloads (&encoding=raw32) decode to the
+// same points; the default shading (eye-dome lighting) is not more speckled on the finest level
+// than on level 1, where shading by normals is; the level picker shows a held level at once and
+// cancels the stream before; a point budget stops the stream at the finest level within it; a
+// page without ?id= asks for one and opens the one clicked. Prints the browser's time to first
+// pixels and to the finest level.
 //
 //   node test/viewer.test.mjs [--model FILE.ply [--subset N]] [--screenshot OUT.png]
 //
@@ -122,6 +127,53 @@ async function openViewer(browser, url) {
   return page;
 }
 
+// Shading, the level picker, the budget and a page without an id, on the hierarchy `id`.
+async function viewChecks(browser, bridge, id, info) {
+  const levelPoints = info.levels.map((l) => l.points);
+  const last = levelPoints.length - 1;
+  const page = await openViewer(browser, `${bridge}/?id=${id}&probe=1`);
+  await waitFor(page, () => window.mpsViewer.finest !== null);
+  // Speckle (mean grey step between adjacent model pixels) of the finest level and of level 1,
+  // each with the default shading and with shading by normals.
+  const fine = await page.evaluate(() => ({ shading: window.mpsViewer.shown.shading, edl: window.mpsViewer.roughness("edl"), normals: window.mpsViewer.roughness("normals") }));
+  const streamsBefore = await page.evaluate(() => window.mpsViewer.streams.length);
+  await page.select("#level", "1");
+  const picked = await page.evaluate(() => ({ shown: window.mpsViewer.shown, streams: window.mpsViewer.streams }));
+  check(picked.shown.level === 1, `the level picker shows level 1 at once (${picked.shown.points} points, held)`);
+  await waitFor(page, (n) => window.mpsViewer.streams.length > n && window.mpsViewer.streams.at(-1).target === 1, streamsBefore);
+  const streams = await page.evaluate(() => window.mpsViewer.streams);
+  check(streams.at(-2).outcome === "cancelled" && streams.at(-1).outcome === "open" && streams.at(-1).start === 1,
+    `the stream to level ${last} is cancelled, one to level 1 opened from level 1 (${JSON.stringify(streams.map(({ start, target, outcome }) => ({ start, target, outcome })))})`);
+  const coarse = await page.evaluate(() => ({ edl: window.mpsViewer.roughness("edl"), normals: window.mpsViewer.roughness("normals") }));
+  const growth = (s) => fine[s] / Math.max(coarse[s], 1e-9);
+  check(fine.shading === "edl" && growth("edl") <= 1.5,
+    `the default shading, eye-dome lighting, is about as smooth on level ${last} as on level 1 (speckle ${coarse.edl.toFixed(2)} -> ${fine.edl.toFixed(2)}, ` +
+    `x${growth("edl").toFixed(2)}; shading by normals ${coarse.normals.toFixed(2)} -> ${fine.normals.toFixed(2)}, x${growth("normals").toFixed(2)})`);
+  const count = await page.evaluate(() => document.getElementById("count").textContent);
+  check(/^[\d,]+ points \(level 1, refining to 1 of 0–\d+\) · budget 2,000,000$/.test(count), `the point count and the budget on screen ("${count}")`);
+  await page.close();
+
+  // A budget between level 1's and level 2's points: levels 0 and 1 are streamed, not finer.
+  const budget = Math.floor((levelPoints[1] + levelPoints[2]) / 2);
+  const budgeted = await openViewer(browser, `${bridge}/?id=${id}&probe=1&budget=${budget}`);
+  await waitFor(budgeted, () => window.mpsViewer.finest !== null);
+  await new Promise((resolve) => setTimeout(resolve, 300)); // a finer level would come now
+  const b = await budgeted.evaluate(() => ({ frames: window.mpsViewer.frames.map((f) => f.level), target: window.mpsViewer.target }));
+  check(b.target === 1 && b.frames.join() === "0,1", `a budget of ${budget} points streams levels ${b.frames} (target ${b.target})`);
+  await budgeted.close();
+
+  // No id: the page asks, lists the hierarchy with its id, and opens it when clicked.
+  const ask = await openViewer(browser, `${bridge}/?probe=1`);
+  await waitFor(ask, (i) => [...document.querySelectorAll("#ask-list tbody tr")].some((r) => r.dataset.id === i), id, 30_000);
+  const asked = await ask.evaluate(() => ({ visible: !document.getElementById("ask").hidden, streams: window.mpsViewer.streams.length }));
+  check(asked.visible && asked.streams === 0, `a page without ?id= asks for one and streams nothing (${JSON.stringify(asked)})`);
+  await ask.click(`#ask-list tbody tr[data-id="${id}"]`);
+  await waitFor(ask, () => window.mpsViewer.finest !== null);
+  const opened = await ask.evaluate(() => ({ hidden: document.getElementById("ask").hidden, search: location.search, level: window.mpsViewer.finest.level }));
+  check(opened.hidden && opened.search.includes(`id=${id}`) && opened.level === last, `the one clicked opens (${JSON.stringify(opened)})`);
+  await ask.close();
+}
+
 const waitFor = (page, predicate, arg, timeout = 120_000) =>
   page.waitForFunction(predicate, { timeout, polling: 50 }, arg);
 
@@ -165,6 +217,10 @@ async function main() {
     const changes = first.frames.slice(1).map((f, i) => meanAbsDiff(f.digest, first.frames[i].digest));
     check(changes.every((d) => d > 0), `the canvas changes between levels (mean grey change ${changes.map((d) => d.toFixed(2)).join(", ")})`);
     check(first.errors.length === 0, `no errors (${first.errors})`);
+    check(first.shown.encoding === "draco" && first.streams[0].levels.every((l) => l.bytes > 0),
+      `Draco payloads by default (finest level ${first.shown.bytes} bytes)`);
+    const listed = await editor.evaluate(() => [...document.querySelectorAll("#hierarchies tbody tr")].map((r) => [r.cells[0].textContent, r.cells[1].textContent]));
+    check(listed.some(([i, name]) => i === id && name === "web-test"), `the list shows the id and the name (${JSON.stringify(listed)})`);
 
     const follower = await openViewer(browser, url);
     await waitFor(follower, () => window.mpsViewer.finest?.version === 1);
@@ -205,11 +261,15 @@ async function main() {
     check(scaled.finest.bandFactors.at(-1) === 3 && meanAbsDiff(scaled.digest, plain) > 0.05,
       `band slider previews factors ${scaled.finest.bandFactors} (mean grey change ${meanAbsDiff(scaled.digest, plain).toFixed(2)})`);
 
-    const dracoPage = await openViewer(browser, `${url}&encoding=draco`);
-    await waitFor(dracoPage, () => window.mpsViewer.finest?.version === 2);
-    const viaDraco = await dracoPage.evaluate(() => window.mpsViewer.frames.at(-1));
-    check(viaDraco.points === info.levels.at(-1).points && viaDraco.nonBlank > 0.02,
-      `Draco payloads decoded by draco3d (${viaDraco.points} points)`);
+    const rawPage = await openViewer(browser, `${url}&encoding=raw32`);
+    await waitFor(rawPage, () => window.mpsViewer.finest?.version === 2);
+    const viaRaw = await rawPage.evaluate(() => ({ ...window.mpsViewer.frames.at(-1), shown: window.mpsViewer.shown }));
+    const dracoShown = await editor.evaluate(() => window.mpsViewer.shown);
+    check(viaRaw.points === info.levels.at(-1).points && viaRaw.nonBlank > 0.02 && viaRaw.shown.encoding === "raw32",
+      `raw float32 payloads on request (${viaRaw.points} points, ${viaRaw.shown.bytes} bytes against Draco's ${dracoShown.bytes})`);
+    await rawPage.close();
+
+    await viewChecks(browser, bridge, id, info);
 
     // Errors travel through the bridge with their ErrorInfo.
     const missing = await openViewer(browser, `${bridge}/?id=no-such-id`);
@@ -227,7 +287,7 @@ async function main() {
     const ms = (x) => `${x.toFixed(0)} ms`;
     console.log(`timing: first pixels ${ms(t.firstPixelsMs)}, finest level ${ms(t.finestMs)} after navigation; ` +
       `${ms(t.firstPixelsMs - t.streamStartMs)} and ${ms(t.finestMs - t.streamStartMs)} after the page called StreamLevels ` +
-      `(${info.levels.at(-1).points} points, ${levels} levels, raw float32; the browser's first page, every level drawn and read back)`);
+      `(${info.levels.at(-1).points} points, ${levels} levels, Draco; the browser's first page, every level drawn and read back)`);
     console.log(`timing: first pixels ${ms(warm.firstPixelsMs)}, finest level ${ms(warm.finestMs)} after navigation; ` +
       `${ms(warm.firstPixelsMs - warm.streamStartMs)} and ${ms(warm.finestMs - warm.streamStartMs)} after StreamLevels (a later page, as users get it)`);
     console.log(JSON.stringify({ model, points: info.levels.map((l) => l.points), first: t, later: warm }));
