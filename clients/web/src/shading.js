@@ -75,7 +75,10 @@ export function createPointMaterial() {
 
 // Potree's EDL pass: for each pixel, the mean over 8 neighbours at `radius` pixels of how much
 // nearer they are (in log2 of view depth); shade = exp(-300 * strength * that). Background pixels
-// next to points count as far behind them: a dark outline.
+// next to points count as far behind them: a dark outline. Unlike Potree's few-pixel points, our
+// splats are large and overlap, so a step of up to `splat` (world units, splatStep times the
+// splat size) is not shaded: without that, each disc's rim drew a circle, clearly so zoomed in
+// (the Igea stand-in's level 4 zoomed in: speckle 27.8 without, 9.5 with half a splat).
 function createEdlMaterial(colour, depth) {
   return new THREE.ShaderMaterial({
     uniforms: {
@@ -87,6 +90,7 @@ function createEdlMaterial(colour, depth) {
       radius: { value: 1.4 },
       strength: { value: 1.0 },
       background: { value: new THREE.Vector3() },
+      splat: { value: 0 },
     },
     vertexShader: `
       varying vec2 vUv;
@@ -100,6 +104,7 @@ function createEdlMaterial(colour, depth) {
       uniform float radius;
       uniform float strength;
       uniform vec3 background;
+      uniform float splat;
       varying vec2 vUv;
       // log2 of the view depth at uv; 0 for background.
       float logDepth(vec2 uv) {
@@ -110,11 +115,14 @@ function createEdlMaterial(colour, depth) {
       }
       void main() {
         float centre = logDepth(vUv);
+        // Depth steps up to a splat's size are where overlapping discs of one surface meet, not
+        // where the surface folds: not shaded (log2 of 1 + size / depth, about 1.44 size / depth).
+        float step = centre == 0.0 ? 0.0 : 1.4427 * splat / exp2(centre);
         float sum = 0.0;
         for (int i = 0; i < 8; i++) {
           float a = float(i) * 0.78539816;
           float neighbour = logDepth(vUv + radius * texel * vec2(cos(a), sin(a)));
-          if (neighbour != 0.0) sum += centre == 0.0 ? 100.0 : max(0.0, centre - neighbour);
+          if (neighbour != 0.0) sum += centre == 0.0 ? 100.0 : max(0.0, centre - neighbour - step);
         }
         float shade = exp(-(sum / 8.0) * 300.0 * strength);
         vec3 c = centre == 0.0 ? background : texture2D(colour, vUv).rgb;
@@ -135,6 +143,7 @@ export class PointRenderer {
     this.material = material;
     this.shading = "edl";
     this.orientation = 0; // 0..1: how far splats take their tangent plane's depth
+    this.splatStep = 0.5; // depth steps under this many splat sizes are not shaded
     this.target = new THREE.WebGLRenderTarget(1, 1, { depthTexture: new THREE.DepthTexture(1, 1) });
     this.target.depthTexture.type = THREE.UnsignedIntType;
     this.edl = createEdlMaterial(this.target.texture, this.target.depthTexture);
@@ -169,6 +178,7 @@ export class PointRenderer {
       this.renderer.render(scene, camera);
       return;
     }
+    this.edl.uniforms.splat.value = this.material.uniforms.size.value * this.splatStep;
     this.edl.uniforms.near.value = camera.near;
     this.edl.uniforms.far.value = camera.far;
     this.renderer.setRenderTarget(this.target);

@@ -8,7 +8,8 @@
 // URL: ?id=ID opens that hierarchy (without it the page asks for one); payloads are Draco (in any
 // order: kd-tree coded, the fewest bytes) unless &encoding=raw32 asks for raw float32;
 // &budget=N sets the point budget (default 2,000,000); &level=L picks a level; &shading=edl|
-// normals|colour; &edl=S the EDL strength (default 1, Potree's); &orient=1 gives the splats the
+// normals|colour; &edl=S the EDL strength (default 1, Potree's); &step=K leaves depth steps under K
+// splat sizes unshaded (default 0.5); &orient=1 gives the splats the
 // depth of their tangent planes (smoother where normals are clean, noisier on a scan's finest
 // level, so off by default); &probe=1 keeps a small digest of the canvas after each level (for the browser
 // test). window.mpsViewer exposes the state the test reads.
@@ -76,6 +77,7 @@ controls.addEventListener("change", () => requestRender());
 const material = createPointMaterial();
 const pointRenderer = new PointRenderer(renderer, material, backgroundRgb);
 pointRenderer.edl.uniforms.strength.value = positiveOr(Number(params.get("edl")) * 1000, 1000) / 1000;
+pointRenderer.splatStep = params.has("step") ? Number(params.get("step")) : 0.5;
 pointRenderer.orientation = params.get("orient") === "1" ? 1 : 0;
 pointRenderer.shading = shadings.includes(params.get("shading")) ? params.get("shading") : "edl";
 const points = new THREE.Points(new THREE.BufferGeometry(), material);
@@ -587,6 +589,11 @@ function previewRegion(centre, translation, rad) {
 // For the browser test: CSS pixel position of the level-0 point projected nearest the canvas
 // centre (the drag picks the one nearest the eye there).
 if (probe) {
+  // The share of the canvas the model covers, drawn now.
+  state.coverage = () => {
+    draw();
+    return canvasDigest().nonBlank;
+  };
   // The shading's speckle on the level shown, drawn now with `shading`.
   state.roughness = (shading) => {
     const before = pointRenderer.shading;
