@@ -43,7 +43,7 @@ const state = {
   version: 0, // version of the levels being shown
   levelCount: 0,
   levelPoints: [], // points of each level, from the hierarchy's info
-  shown: null, // { version, level, points, bytes, encoding, shading }
+  shown: null, // { version, level, points, bytes, encoding, normals, shading }
   streams: [], // { id, start, target, outcome: "open" | "cancelled" | "ended" | "failed", levels: [] }
   finest: null, // { version, points, bandFactors } of the last finest level shown
   timings: {}, // ms since navigation of the first stream: streamStartMs, headerMs,
@@ -228,7 +228,10 @@ function show(version, level, decoded, bytes) {
   if (held.version !== version) held = { version, levels: new Map() };
   held.levels.set(level, { decoded, bytes });
   const finest = level === state.target;
-  state.shown = { version, level, points: n, bytes, encoding: state.encoding, shading: pointRenderer.effective(geometry) };
+  state.shown = {
+    version, level, points: n, bytes, encoding: state.encoding,
+    normals: Boolean(decoded.normals), shading: pointRenderer.effective(geometry),
+  };
   const presented = () => {
     const at = performance.now();
     state.timings.firstPixelsMs ??= at;
@@ -391,6 +394,12 @@ function firstLevelToSend(target) {
   return start;
 }
 
+// Normals cost bytes (happy-1m's finest level: 6.4 MB with them, in Draco): asked for only where
+// the shading uses them.
+function needsNormals() {
+  return pointRenderer.shading === "normals" || pointRenderer.orientation > 0;
+}
+
 // Reads one followed stream, levels 0 to record.target of each version, and shows each level.
 async function receive(abort, record) {
   const request = {
@@ -400,6 +409,7 @@ async function receive(abort, record) {
     targetLevel: record.target,
     acceptedEncodings: [encoding],
     anyOrder: encoding === LevelEncoding.DRACO, // the viewer needs no point order
+    positionsOnly: !needsNormals(), // EDL draws from depth alone
     bandFactors: state.bandFactors,
   };
   let versionStart = 0;
@@ -715,9 +725,15 @@ $("budget").addEventListener("change", (event) => {
 });
 $("shading").value = pointRenderer.shading;
 $("shading").addEventListener("change", (event) => {
+  const hadNormals = needsNormals();
   pointRenderer.shading = event.target.value;
   if (state.shown) state.shown.shading = pointRenderer.effective(points.geometry);
   requestRender();
+  if (needsNormals() !== hadNormals && state.id) {
+    // The levels again, with normals or without.
+    held = { version: -1, levels: new Map() };
+    startStream();
+  }
 });
 $("ask-form").addEventListener("submit", (event) => {
   event.preventDefault();

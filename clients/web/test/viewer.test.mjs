@@ -134,11 +134,11 @@ async function openViewer(browser, url) {
 async function viewChecks(browser, bridge, id, info) {
   const levelPoints = info.levels.map((l) => l.points);
   const last = levelPoints.length - 1;
-  const page = await openViewer(browser, `${bridge}/?id=${id}&probe=1`);
+  const page = await openViewer(browser, `${bridge}/?id=${id}&probe=1&shading=normals`);
   await waitFor(page, () => window.mpsViewer.finest !== null);
   // Speckle (mean grey step between adjacent model pixels) of the finest level and of level 1,
   // each with the default shading and with shading by normals.
-  const fine = await page.evaluate(() => ({ shading: window.mpsViewer.shown.shading, edl: window.mpsViewer.roughness("edl"), normals: window.mpsViewer.roughness("normals") }));
+  const fine = await page.evaluate(() => ({ hasNormals: window.mpsViewer.shown.normals, edl: window.mpsViewer.roughness("edl"), normals: window.mpsViewer.roughness("normals") }));
   const streamsBefore = await page.evaluate(() => window.mpsViewer.streams.length);
   await page.select("#level", "1");
   const picked = await page.evaluate(() => ({ shown: window.mpsViewer.shown, streams: window.mpsViewer.streams }));
@@ -149,8 +149,8 @@ async function viewChecks(browser, bridge, id, info) {
     `the stream to level ${last} is cancelled, one to level 1 opened from level 1 (${JSON.stringify(streams.map(({ start, target, outcome }) => ({ start, target, outcome })))})`);
   const coarse = await page.evaluate(() => ({ edl: window.mpsViewer.roughness("edl"), normals: window.mpsViewer.roughness("normals") }));
   const growth = (s) => fine[s] / Math.max(coarse[s], 1e-9);
-  check(fine.shading === "edl" && growth("edl") < growth("normals"),
-    `the default shading, eye-dome lighting, gains less speckle from level 1 to level ${last} than shading by normals (${coarse.edl.toFixed(2)} -> ${fine.edl.toFixed(2)}, ` +
+  check(fine.hasNormals && growth("edl") < growth("normals"),
+    `eye-dome lighting gains less speckle from level 1 to level ${last} than shading by normals (${coarse.edl.toFixed(2)} -> ${fine.edl.toFixed(2)}, ` +
     `x${growth("edl").toFixed(2)}; shading by normals ${coarse.normals.toFixed(2)} -> ${fine.normals.toFixed(2)}, x${growth("normals").toFixed(2)})`);
   const count = await page.evaluate(() => document.getElementById("count").textContent);
   check(/^[\d,]+ points \(level 1, refining to 1 of 0–\d+\) · budget 2,000,000$/.test(count), `the point count and the budget on screen ("${count}")`);
@@ -239,6 +239,7 @@ async function main() {
     check(first.errors.length === 0, `no errors (${first.errors})`);
     check(first.shown.encoding === "draco" && first.streams[0].levels.every((l) => l.bytes > 0),
       `Draco payloads by default (finest level ${first.shown.bytes} bytes)`);
+    check(first.shown.shading === "edl" && !first.shown.normals, `eye-dome lighting by default, positions only (${JSON.stringify(first.shown)})`);
     const listed = await editor.evaluate(() => [...document.querySelectorAll("#hierarchies tbody tr")].map((r) => [r.cells[0].textContent, r.cells[1].textContent]));
     check(listed.some(([i, name]) => i === id && name === "web-test"), `the list shows the id and the name (${JSON.stringify(listed)})`);
 
