@@ -130,6 +130,25 @@ async function openViewer(browser, url) {
   return page;
 }
 
+// Zoom in with the mouse wheel on a page of `id`: the model covers more of the canvas.
+async function zoomCheck(browser, bridge, id) {
+  const zoom = await openViewer(browser, `${bridge}/?id=${id}&probe=1`);
+  await waitFor(zoom, () => window.mpsViewer.finest !== null);
+  const before = await zoom.evaluate(() => window.mpsViewer.frames.at(-1).nonBlank);
+  if (args.zoomed) await zoom.screenshot({ path: args.zoomed.replace(/\.png$/, "-before.png") });
+  const box = await (await zoom.$("#view")).boundingBox();
+  await zoom.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
+  for (let i = 0; i < 20; i++) await zoom.mouse.wheel({ deltaY: -120 });
+  await new Promise((resolve) => setTimeout(resolve, 500));
+  const after = await zoom.evaluate(() => new Promise((resolve) => requestAnimationFrame(() => resolve(window.mpsViewer.coverage()))));
+  check(after > 1.5 * before, `zooming in with the wheel: the model covers ${(100 * before).toFixed(1)} % of the canvas, then ${(100 * after).toFixed(1)} %`);
+  if (args.zoomed) {
+    await zoom.screenshot({ path: args.zoomed });
+    console.log(`screenshots ${args.zoomed.replace(/\.png$/, "-before.png")} ${args.zoomed}`);
+  }
+  await zoom.close();
+}
+
 // Shading, the level picker, the budget and a page without an id, on the hierarchy `id`.
 async function viewChecks(browser, bridge, id, info) {
   const levelPoints = info.levels.map((l) => l.points);
@@ -155,23 +174,6 @@ async function viewChecks(browser, bridge, id, info) {
   const count = await page.evaluate(() => document.getElementById("count").textContent);
   check(/^[\d,]+ points \(level 1, refining to 1 of 0–\d+\) · budget 2,000,000$/.test(count), `the point count and the budget on screen ("${count}")`);
   await page.close();
-
-  // Zoom in with the mouse wheel: the model covers more of the canvas.
-  const zoom = await openViewer(browser, `${bridge}/?id=${id}&probe=1`);
-  await waitFor(zoom, () => window.mpsViewer.finest !== null);
-  const before = await zoom.evaluate(() => window.mpsViewer.frames.at(-1).nonBlank);
-  if (args.zoomed) await zoom.screenshot({ path: args.zoomed.replace(/\.png$/, "-before.png") });
-  const box = await (await zoom.$("#view")).boundingBox();
-  await zoom.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
-  for (let i = 0; i < 20; i++) await zoom.mouse.wheel({ deltaY: -120 });
-  await new Promise((resolve) => setTimeout(resolve, 500));
-  const after = await zoom.evaluate(() => new Promise((resolve) => requestAnimationFrame(() => resolve(window.mpsViewer.coverage()))));
-  check(after > 1.5 * before, `zooming in with the wheel: the model covers ${(100 * before).toFixed(1)} % of the canvas, then ${(100 * after).toFixed(1)} %`);
-  if (args.zoomed) {
-    await zoom.screenshot({ path: args.zoomed });
-    console.log(`screenshots ${args.zoomed.replace(/\.png$/, "-before.png")} ${args.zoomed}`);
-  }
-  await zoom.close();
 
   // A budget between level 1's and level 2's points: levels 0 and 1 are streamed, not finer.
   const budget = Math.floor((levelPoints[1] + levelPoints[2]) / 2);
@@ -242,6 +244,8 @@ async function main() {
     check(first.shown.shading === "edl" && !first.shown.normals, `eye-dome lighting by default, positions only (${JSON.stringify(first.shown)})`);
     const listed = await editor.evaluate(() => [...document.querySelectorAll("#hierarchies tbody tr")].map((r) => [r.cells[0].textContent, r.cells[1].textContent]));
     check(listed.some(([i, name]) => i === id && name === "web-test"), `the list shows the id and the name (${JSON.stringify(listed)})`);
+
+    await zoomCheck(browser, bridge, id); // before the edit: the model as uploaded
 
     const follower = await openViewer(browser, url);
     await waitFor(follower, () => window.mpsViewer.finest?.version === 1);
