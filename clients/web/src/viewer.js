@@ -2,8 +2,10 @@
 // (showing each level as it arrives) up to the finest level within the point budget, or the level
 // picked, and follows every later version, whoever made it; shift-drag on the model sends a region
 // edit of level 0, and the band sliders preview band scaling through the stream's band_factors. A
-// new level, budget or hierarchy cancels the stream before and opens one for it. It talks Connect
-// (binary) to the bridge, which forwards to mps-server.
+// new level, budget or hierarchy cancels the stream before and opens one for it. A tiled hierarchy
+// is drawn tile by tile instead (tiles.js): region streams of the tiles in the view frustum, finer
+// near the camera, within the budget, re-planned when the camera rests (&tiles=0: whole levels).
+// It talks Connect (binary) to the bridge, which forwards to mps-server.
 //
 // URL: ?id=ID opens that hierarchy (without it the page asks for one); payloads are Draco (in any
 // order: kd-tree coded, the fewest bytes) unless &encoding=raw32 asks for raw float32;
@@ -11,7 +13,8 @@
 // normals|colour; &edl=S the EDL strength (default 1, Potree's); &step=K leaves depth steps under K
 // splat sizes unshaded (default 0.5); &orient=1 gives the splats the
 // depth of their tangent planes (smoother where normals are clean, noisier on a scan's finest
-// level, so off by default); &probe=1 keeps a small digest of the canvas after each level (for the browser
+// level, so off by default); &spacing=PX the most pixels between a tile's points on screen
+// (default 2); &probe=1 keeps a small digest of the canvas after each level (for the browser
 // test). window.mpsViewer exposes the state the test reads.
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
@@ -20,6 +23,7 @@ import { createConnectTransport } from "@connectrpc/connect-web";
 import { ErrorInfoSchema, ErrorInfo_Reason, LevelEncoding, Mps } from "../gen/mps/v1/mps_pb.js";
 import { decodeLevel, loadDraco } from "./decode.js";
 import { PointRenderer, createPointMaterial, shadings } from "./shading.js";
+import { leafTiles, planTiles } from "./tiles.js";
 
 const params = new URLSearchParams(location.search);
 const encoding = params.get("encoding") === "raw32" ? LevelEncoding.RAW_FLOAT32 : LevelEncoding.DRACO;
@@ -140,7 +144,10 @@ let diagonal = 1;
 let cameraFitted = false;
 function fitCamera(geometry) {
   geometry.computeBoundingBox();
-  const box = geometry.boundingBox;
+  fitBox(geometry.boundingBox);
+}
+
+function fitBox(box) {
   const centre = box.getCenter(new THREE.Vector3());
   diagonal = box.getSize(new THREE.Vector3()).length() || 1;
   const distance = (0.62 * diagonal) / Math.tan(THREE.MathUtils.degToRad(camera.fov) / 2);
@@ -340,6 +347,7 @@ function buildLevelPicker(levelPoints) {
 
 // Ends the open stream, if any: the server stops sending it.
 function cancelStream() {
+  stopTiles();
   if (streamRecord?.outcome === "open") streamRecord.outcome = "cancelled";
   streamAbort?.abort();
   streamAbort = null;
@@ -358,6 +366,13 @@ async function startStream() {
     const info = await client.getInfo({ id: state.id }, { signal: abort.signal, timeoutMs: callTimeoutMs });
     if (abort.signal.aborted) return;
     state.levelPoints = info.levels.map((l) => Number(l.points));
+    const tiles = params.get("tiles") === "0" ? [] : leafTiles(info);
+    if (tiles.length >= 2) {
+      // A tiled hierarchy: region streams of the tiles in view instead of whole levels.
+      record.target = "tiles";
+      startTiles(info, tiles);
+      return;
+    }
     state.target = record.target = plannedTarget(state.levelPoints);
     record.start = firstLevelToSend(record.target);
     buildLevelPicker(state.levelPoints);
@@ -476,6 +491,152 @@ function replan() {
   }
   startStream();
 }
+
+// ---------------------------------------------------------------------------------------------
+// Tiles (a tiled hierarchy): region streams of the tiles the camera sees, finer near it
+// ---------------------------------------------------------------------------------------------
+
+const tileGroup = new THREE.Group();
+scene.add(tileGroup);
+const spacingPx = positiveOr(params.get("spacing"), 2); // most pixels between points on screen
+const tileLoadsInFlight = 4; // Potree's; followed streams would hold the browser's 6 connections
+let tileMode = null; // { tiles, entries: Map(key -> { tile, target, shown, object, abort }), loading }
+// state.tiles: { key, target, shown, points, bounds } per tile, for the test.
+
+function tileMaterial(level) {
+  const m = material.clone();
+  for (const name of ["scale", "lit", "oriented", "base"]) m.uniforms[name] = material.uniforms[name];
+  m.uniforms.size = { value: (2 * diagonal) / Math.sqrt(state.levelPoints[level]) };
+  return m;
+}
+
+function startTiles(info, tiles) {
+  tileMode = { tiles, entries: new Map(), loading: new Set() };
+  points.visible = false;
+  const b = info.boundingBox;
+  if (!cameraFitted && b) fitBox(new THREE.Box3(new THREE.Vector3(b.min.x, b.min.y, b.min.z), new THREE.Vector3(b.max.x, b.max.y, b.max.z)));
+  for (const tile of tiles) tileMode.entries.set(tile.key, { tile, target: -1, shown: -1, object: null, abort: null });
+  replanTiles();
+}
+
+function stopTiles() {
+  if (!tileMode) return;
+  for (const entry of tileMode.entries.values()) entry.abort?.abort();
+  tileGroup.clear();
+  tileMode = null;
+  points.visible = true;
+}
+
+function replanTiles() {
+  if (!tileMode) return;
+  camera.updateMatrixWorld();
+  const plan = planTiles(tileMode.tiles, {
+    camera, levelPoints: state.levelPoints, diagonal, pixelScale: material.uniforms.scale.value / renderer.getPixelRatio(), spacingPx, budget: state.budget,
+  });
+  for (const [key, level] of plan) {
+    const entry = tileMode.entries.get(key);
+    if (level === entry.target) continue;
+    entry.abort?.abort(); // a stream no longer needed
+    entry.abort = null;
+    tileMode.loading.delete(entry);
+    entry.target = level;
+    if (level < 0 && entry.object) {
+      tileGroup.remove(entry.object);
+      entry.object = null;
+      entry.shown = -1;
+    }
+  }
+  pumpTiles();
+  publishTiles();
+  requestRender();
+}
+
+// Opens streams for tiles whose target differs from what they show, nearest first, at most
+// tileLoadsInFlight at once.
+function pumpTiles() {
+  if (!tileMode) return;
+  const waiting = [...tileMode.entries.values()]
+    .filter((e) => e.target >= 0 && e.shown !== e.target && !e.abort)
+    .sort((a, b) => a.tile.bounds.distanceToPoint(camera.position) - b.tile.bounds.distanceToPoint(camera.position));
+  for (const entry of waiting) {
+    if (tileMode.loading.size >= tileLoadsInFlight) break;
+    loadTile(entry);
+  }
+}
+
+async function loadTile(entry) {
+  const mode = tileMode;
+  const abort = new AbortController();
+  entry.abort = abort;
+  mode.loading.add(entry);
+  const target = entry.target;
+  const start = entry.shown >= 0 && entry.shown < target ? entry.shown + 1 : target;
+  const request = {
+    id: state.id, startLevel: start, targetLevel: target, acceptedEncodings: [encoding],
+    anyOrder: encoding === LevelEncoding.DRACO, positionsOnly: !needsNormals(), region: { box: entry.tile.box },
+  };
+  let pieces = [];
+  try {
+    for await (const message of client.streamLevels(request, { signal: abort.signal, timeoutMs: callTimeoutMs })) {
+      if (message.kind.case !== "chunk") continue;
+      const chunk = message.kind.value;
+      pieces.push(chunk.data);
+      if (chunk.chunkIndex + 1 < chunk.chunkCount) continue;
+      const bytes = concat(pieces);
+      pieces = [];
+      const decoded = Number(chunk.pointCount) > 0 ? await decodeLevel(chunk, bytes) : { positions: new Float32Array(0), normals: null, colours: null };
+      if (abort.signal.aborted) return;
+      showTile(entry, chunk.level, decoded);
+    }
+  } catch (error) {
+    if (!abort.signal.aborted) {
+      state.errors.push(`tile ${entry.tile.key}: ${describeError(error)}`);
+      setStatus(`tile ${entry.tile.key}: ${describeError(error)}`, true);
+    }
+  } finally {
+    mode.loading.delete(entry);
+    if (entry.abort === abort) entry.abort = null;
+    if (tileMode === mode) {
+      pumpTiles();
+      publishTiles();
+    }
+  }
+}
+
+function showTile(entry, level, decoded) {
+  const object = new THREE.Points(geometryOf(decoded), tileMaterial(level));
+  object.frustumCulled = false;
+  if (entry.object) {
+    tileGroup.remove(entry.object);
+    entry.object.geometry.dispose();
+  }
+  entry.object = object;
+  entry.shown = level;
+  tileGroup.add(object);
+  state.timings.firstPixelsMs ??= performance.now();
+  requestRender();
+  publishTiles();
+}
+
+function publishTiles() {
+  if (!tileMode) return;
+  state.tiles = [...tileMode.entries.values()].map((e) => ({
+    key: e.tile.key, target: e.target, shown: e.shown,
+    points: e.object ? e.object.geometry.getAttribute("position").count : 0,
+    bounds: [e.tile.bounds.min.toArray(), e.tile.bounds.max.toArray()],
+  }));
+  state.tilesIdle = tileMode.loading.size === 0 && state.tiles.every((t) => t.shown === t.target);
+  const drawn = state.tiles.reduce((s, t) => s + (t.target >= 0 ? t.points : 0), 0);
+  const seen = state.tiles.filter((t) => t.target >= 0).length;
+  $("count").textContent = `${drawn.toLocaleString()} points in ${seen} of ${state.tiles.length} tiles · budget ${state.budget.toLocaleString()}`;
+}
+
+let replanTimer = 0;
+controls.addEventListener("change", () => {
+  if (!tileMode) return;
+  clearTimeout(replanTimer);
+  replanTimer = setTimeout(replanTiles, 150); // re-plan once the camera rests
+});
 
 // ---------------------------------------------------------------------------------------------
 // Hierarchies
@@ -599,6 +760,13 @@ function previewRegion(centre, translation, rad) {
 // For the browser test: CSS pixel position of the level-0 point projected nearest the canvas
 // centre (the drag picks the one nearest the eye there).
 if (probe) {
+  // Puts the camera `distance` in front of (+z) `target` looking at it; the tiles re-plan.
+  state.lookAt = (target, distance) => {
+    controls.target.set(...target);
+    camera.position.set(target[0], target[1], target[2] + distance);
+    controls.update();
+    controls.dispatchEvent({ type: "change" });
+  };
   // The share of the canvas the model covers, drawn now.
   state.coverage = () => {
     draw();

@@ -7,7 +7,9 @@
 // same points; the default shading (eye-dome lighting) gains less speckle from level 1 to the
 // finest level than shading by normals (whose noisy normals speckle the finest level); the level picker shows a held level at once and
 // cancels the stream before; a point budget stops the stream at the finest level within it; a
-// page without ?id= asks for one and opens the one clicked. Prints the browser's time to first
+// page without ?id= asks for one and opens the one clicked; on a tiled scene of two blobs far apart
+// (region streams of the tiles in view), a camera move close to one blob refines its tiles and not
+// the far blob's. Prints the browser's time to first
 // pixels and to the finest level.
 //
 //   node test/viewer.test.mjs [--model FILE.ply [--subset N]] [--screenshot OUT.png]
@@ -147,6 +149,67 @@ async function zoomCheck(browser, bridge, id) {
     console.log(`screenshots ${args.zoomed.replace(/\.png$/, "-before.png")} ${args.zoomed}`);
   }
   await zoom.close();
+}
+
+// Two copies of the PLY `path` (binary little endian, doubles or floats), the second moved along x
+// by `gap` times the model's extent, as one PLY: a scene of two objects.
+function twoObjects(path, gap, out) {
+  const bytes = readFileSync(path);
+  const end = bytes.indexOf("end_header\n") + "end_header\n".length;
+  const header = bytes.subarray(0, end).toString();
+  const count = Number(header.match(/element vertex (\d+)/)[1]);
+  const types = [...header.matchAll(/^property (double|float) (\w+)$/gm)].map((m) => m[1]);
+  const size = types[0] === "double" ? 8 : 4;
+  const stride = types.length * size;
+  const body = Buffer.from(bytes.subarray(end, end + count * stride));
+  const read = (b, i) => (size === 8 ? b.readDoubleLE(i) : b.readFloatLE(i));
+  let [lo, hi] = [Infinity, -Infinity];
+  for (let i = 0; i < count; i++) {
+    const x = read(body, i * stride);
+    [lo, hi] = [Math.min(lo, x), Math.max(hi, x)];
+  }
+  const moved = Buffer.from(body);
+  for (let i = 0; i < count; i++) {
+    const x = read(moved, i * stride) + gap * (hi - lo);
+    if (size === 8) moved.writeDoubleLE(x, i * stride);
+    else moved.writeFloatLE(x, i * stride);
+  }
+  writeFileSync(out, Buffer.concat([Buffer.from(header.replace(/element vertex \d+/, `element vertex ${2 * count}`)), body, moved]));
+  return { near: [lo, hi], far: [lo + gap * (hi - lo), hi + gap * (hi - lo)] };
+}
+
+// A tiled scene of two blobs far apart: the page streams the tiles in view; after the camera
+// moves close to the first blob, its tiles are finer than before and the far blob's are not.
+async function tileCheck(browser, bridge, address) {
+  const blob = join(work, "tile-blob.ply");
+  mps(address, "generate", "--shape", "blob", "--points", "12000", "--out", blob);
+  const scene = join(work, "two-blobs.ply");
+  const { near } = twoObjects(blob, 6, scene);
+  const id = mps(address, "upload", scene, "--name", "two-blobs");
+  mps(address, "analyze", id, "--tile-points", "1000");
+  const info = JSON.parse(mps(address, "--json", "info", id));
+  const last = info.levels.length - 1;
+  const page = await openViewer(browser, `${bridge}/?id=${id}&probe=1&spacing=12`);
+  await waitFor(page, () => window.mpsViewer.tilesIdle === true && window.mpsViewer.tiles?.some((t) => t.shown >= 0));
+  const before = await page.evaluate(() => window.mpsViewer.tiles);
+  const inNear = (t) => (t.bounds[0][0] + t.bounds[1][0]) / 2 < near[1] + (near[1] - near[0]);
+  const centre = [(near[0] + near[1]) / 2, 0, 0];
+  await page.evaluate((c, d) => window.mpsViewer.lookAt(c, d), centre, 1.2 * (near[1] - near[0]));
+  await waitFor(page, (n) => window.mpsViewer.tilesIdle === true && JSON.stringify(window.mpsViewer.tiles.map((t) => t.target)) !== n,
+    JSON.stringify(before.map((t) => t.target)));
+  const after = await page.evaluate(() => window.mpsViewer.tiles);
+  const levels = (tiles, f) => tiles.filter(f).map((t) => t.target);
+  const nearBefore = levels(before, inNear);
+  const nearAfter = levels(after, inNear);
+  const farBefore = levels(before, (t) => !inNear(t));
+  const farAfter = levels(after, (t) => !inNear(t));
+  const max = (a) => Math.max(-1, ...a);
+  // "46 at 1" or "27 at 2, 1 culled": how many tiles refine to each level.
+  const histogram = (a) => [...new Set(a)].sort().map((l) => `${a.filter((x) => x === l).length} ${l < 0 ? "culled" : `at ${l}`}`).join(", ");
+  const errors = await page.evaluate(() => window.mpsViewer.errors);
+  check(before.length >= 4 && max(nearAfter) > max(nearBefore) && max(farAfter) <= max(farBefore) && max(farAfter) < max(nearAfter) && errors.length === 0,
+    `tiles (${before.length}, levels 0-${last}): the camera moved to the near blob refines its tiles (${histogram(nearBefore)} -> ${histogram(nearAfter)}) and not the far ones (${histogram(farBefore)} -> ${histogram(farAfter)})${errors.length ? `; errors ${errors}` : ""}`);
+  await page.close();
 }
 
 // Shading, the level picker, the budget and a page without an id, on the hierarchy `id`.
@@ -295,6 +358,7 @@ async function main() {
     await rawPage.close();
 
     await viewChecks(browser, bridge, id, info);
+    await tileCheck(browser, bridge, address);
 
     // Errors travel through the bridge with their ErrorInfo.
     const missing = await openViewer(browser, `${bridge}/?id=no-such-id`);
