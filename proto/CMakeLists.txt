@@ -39,7 +39,9 @@ target_compile_options(mps_proto PRIVATE -w)
 # --- mps_wire: Draco and raw codecs of levels and details, proto <-> core conversions ---------------------
 add_library(mps_wire STATIC
   src/codec.cpp
+  src/codec_attributes.cpp
   src/detail_codec.cpp
+  src/detail_attributes.cpp
   src/convert.cpp
   src/assembler.cpp
   src/raw.cpp

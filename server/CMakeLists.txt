@@ -11,6 +11,7 @@ add_library(mps_server_lib STATIC
   src/logic.cpp
   # StreamLevels (issue 24): the plan, the pipeline, and one payload source per way a level travels.
   src/stream_plan.cpp
+  src/stream_attributes.cpp
   src/stream.cpp
   src/stream_sender.cpp
   src/stream_payloads.cpp

@@ -342,6 +342,35 @@ std::string info_text(const v1::HierarchyInfo& info) {
   return s.str();
 }
 
+// --attributes: "positions,normals" is the request of before, "positions" positions_only;
+// any other list goes as StreamLevelsRequest.attributes.
+void set_attributes(const TransferOptions& t, v1::StreamLevelsRequest& request) {
+  std::vector<std::string> names;
+  std::stringstream list(t.attributes);
+  for (std::string name; std::getline(list, name, ',');) {
+    if (!name.empty()) names.push_back(name);
+  }
+  std::vector<std::string> sorted = names;
+  std::sort(sorted.begin(), sorted.end());
+  sorted.erase(std::unique(sorted.begin(), sorted.end()), sorted.end());
+  request.set_attribute_bits(t.attribute_bits);
+  if (sorted == std::vector<std::string>{"normals", "positions"}) return;
+  if (sorted == std::vector<std::string>{"positions"}) {
+    if (t.mode != "points") {
+      throw CommandError("--attributes positions needs --mode points (details mode "
+                         "synthesizes from normals)");
+    }
+    request.set_positions_only(true);
+    return;
+  }
+  // Positions always travel: a list without them (or all) is a mistake, not a request.
+  if (std::find(sorted.begin(), sorted.end(), "positions") == sorted.end() &&
+      std::find(sorted.begin(), sorted.end(), "all") == sorted.end()) {
+    throw CommandError("--attributes must name positions (or be all), got '" + t.attributes + "'");
+  }
+  for (const std::string& name : names) request.add_attributes(name);
+}
+
 v1::StreamLevelsRequest stream_request(const std::string& id, int start, int target,
                                        const TransferOptions& t) {
   v1::StreamLevelsRequest request;
@@ -361,6 +390,7 @@ v1::StreamLevelsRequest stream_request(const std::string& id, int start, int tar
   if (!t.lossless) request.mutable_quantization()->set_position_bits(t.bits);
   request.mutable_quantization()->set_spacing_relative(t.spacing_bits);
   for (double f : t.scale) request.add_band_factors(f);
+  set_attributes(t, request);
   // Draco is the default (an empty list); raw floats for points, details stay details.
   if (t.encoding == "raw32" || t.encoding == "raw64") {
     request.add_accepted_encodings(t.encoding == "raw64" ? v1::LEVEL_ENCODING_RAW_FLOAT64
@@ -419,6 +449,9 @@ void write_points(const std::string& path, const PointSet& points, const Transfe
     wire::PointEncoding encoding;
     encoding.precision = t.lossless ? wire::Precision::kFloat32 : wire::Precision::kQuantized;
     encoding.position_bits = int(t.bits);
+    // The level's attribute channels as COLOR and GENERIC attributes (8-bit colour exact).
+    for (const PointAttribute& a : points.attributes) encoding.attributes.push_back(a.name);
+    encoding.attribute_bits = int(t.attribute_bits);
     write_file(path, wire::encode_points(points, encoding));
   } else {
     throw CommandError("--out must end in .ply or .drc, got '" + path + "'");
@@ -711,16 +744,6 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
     v1::StreamLevelsRequest r = stream_request(o.id, o.start, o.target, o.transfer);
     r.set_follow(o.follow);
     r.set_accept_deltas(o.follow && o.deltas);
-    if (o.attributes == "positions") {
-      if (o.transfer.mode != "points") {
-        throw CommandError("--attributes positions needs --mode points (details mode "
-                           "synthesizes from normals)");
-      }
-      r.set_positions_only(true);
-    } else if (o.attributes != "positions,normals") {
-      throw CommandError("--attributes must be positions or positions,normals, got '" +
-                         o.attributes + "'");
-    }
     return r;
   }();
   const auto begin = Clock::now();

@@ -80,6 +80,11 @@ struct TransferOptions {
   std::uint64_t version = 0;    ///< version to read (0: the current one)
   bool any_order = false;       ///< points mode: levels may arrive reordered (kd-tree Draco)
   bool spacing_bits = false;    ///< points mode: coarser levels quantized relative to spacing
+  /// What travels beside positions (StreamLevelsRequest.attributes): positions,normals is the
+  /// stream of before; positions alone leaves the normals out (points mode); otherwise a list of
+  /// positions, normals, colors, a channel's name or all.
+  std::string attributes = "positions,normals";
+  unsigned attribute_bits = 0;  ///< float channels' quantization bits (0: exact)
 };
 
 struct FetchOptions {
@@ -103,8 +108,6 @@ struct StreamOptions {
   /// whole, the delta applied to the level held.
   bool deltas = true;
   bool no_write = false;        ///< measure only
-  /// positions | positions,normals: points mode may leave the normals out.
-  std::string attributes = "positions,normals";
   TransferOptions transfer;
 };
 int run_stream(const GlobalOptions& g, const StreamOptions& o);

@@ -128,6 +128,17 @@ int main(int argc, char** argv) {
                   "float64, little endian; raw32 cannot be lossless)")
         ->capture_default_str()
         ->check(CLI::IsMember({"draco", "raw32", "raw64"}));
+    c->add_option("--attributes", t.attributes,
+                  "what travels beside positions, comma-separated: positions, normals, colors, "
+                  "a channel's name (mps info lists them) or all; positions alone leaves the "
+                  "normals out (points mode only). Channels travel in Draco points mode; the "
+                  "files written carry them (PLY red green blue uchar for 8-bit colour)")
+        ->capture_default_str();
+    c->add_option("--attribute-bits", t.attribute_bits,
+                  "quantization bits of float channels such as intensity (0: exact; 8-bit "
+                  "colour is always exact; the server's limit is 20)")
+        ->capture_default_str()
+        ->check(CLI::Range(0, 30));
   };
 
   FetchOptions fetch;
@@ -154,9 +165,6 @@ int main(int argc, char** argv) {
                      "with --follow: receive whole levels, not the changed points (deltas come "
                      "with --lossless or --encoding raw32|raw64)");
   c_stream->add_flag("--no-write", stream.no_write, "do not write files (measure only)");
-  c_stream->add_option("--attributes", stream.attributes,
-                       "positions | positions,normals (positions alone: points mode only)")
-      ->capture_default_str();
   add_transfer(c_stream, stream.transfer);
 
   DeformOptions deform;

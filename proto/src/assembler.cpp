@@ -8,6 +8,7 @@
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
 #include "mps/wire/delta.h"
+#include "mps/wire/detail_attributes.h"
 #include "mps/wire/raw.h"
 
 namespace mps::wire {
@@ -55,6 +56,7 @@ void StreamAssembler::start_version(const v1::StreamLevelsResponse& message) {
   synthesis_hierarchy_ = Hierarchy{};
   synthesis_ = SynthesisOptions{};
   from_proto(header_.synthesis(), &synthesis_hierarchy_, &synthesis_);
+  attributes_ = attribute_layout(header_.attributes());
   last_level_ = -1;
   last_points_ = PointSet{};
   if (!header_.deltas()) {
@@ -117,11 +119,12 @@ ReceivedLevel StreamAssembler::decode_level(const v1::LevelChunk& chunk) {
   if (chunk.delta_base_version() != 0) {
     apply_delta(chunk, out);
   } else if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO) {
-    out.points = decode_points(pending_);
+    out.points = attributes_.empty() ? decode_points(pending_) : decode_points(pending_, attributes_);
   } else if (is_raw(chunk)) {
     out.points =
         decode_raw_points(pending_, chunk.point_count(), chunk.has_normals(), raw_precision(chunk));
   } else if (chunk.encoding() == v1::LEVEL_ENCODING_DETAILS) {
+    pending_attribute_bytes_ = chunk.attribute_bytes();
     synthesize_details(out);
   } else {
     throw InvalidInput("stream: unknown level encoding");
@@ -168,9 +171,25 @@ void StreamAssembler::synthesize_details(ReceivedLevel& out) {
                        std::to_string(level - 1));
   }
   const auto start = std::chrono::steady_clock::now();
-  DetailLevel details = decode_details(pending_, last_points_.size(), nullptr, &last_points_);
+  // With attribute channels, the payload ends in their residuals (LevelChunk.attribute_bytes).
+  const std::string_view payload(pending_);
+  const std::size_t attribute_bytes = attributes_.empty() ? 0 : pending_attribute_bytes_;
+  if (!attributes_.empty() && (attribute_bytes == 0 || attribute_bytes > payload.size())) {
+    throw InvalidInput("stream: details of level " + std::to_string(level) +
+                       " without the attribute residuals the header announces");
+  }
+  const std::string_view tuples = payload.substr(0, payload.size() - attribute_bytes);
+  DetailLevel details = decode_details(tuples, last_points_.size(), nullptr, &last_points_);
+  if (!attributes_.empty()) {
+    details.attribute_residuals = decode_attribute_residuals(
+        payload.substr(tuples.size()), attributes_, details.size());
+  }
   out.points = synthesize_received_level(synthesis_hierarchy_, synthesis_, level,
                                          std::move(last_points_), std::move(details));
+  if (out.points.attributes.size() != attributes_.size()) {
+    throw InvalidInput("stream: details of level " + std::to_string(level) +
+                       " build on a level without the header's attribute channels");
+  }
   out.client_synthesis_ms =
       std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
 }

@@ -25,6 +25,7 @@
 #include <optional>
 #include <utility>
 
+#include "codec_attributes.h"
 #include "codec_internal.h"
 #include "mps/error.h"
 #include "mps/knn.h"
@@ -129,15 +130,26 @@ std::string encode_points(const PointSet& points, const PointEncoding& encoding)
           ? add_vec3_attribute(pc, draco::GeometryAttribute::NORMAL, points.normals, doubles)
           : -1;
 
+  const bool quantized = encoding.precision == Precision::kQuantized;
+  const bool quantize_floats = quantized && encoding.attribute_bits > 0;
+  std::vector<int> float_ids;
+  detail::add_attributes(pc, points, encoding.attributes, quantize_floats, &float_ids);
+
   draco::ExpertEncoder encoder(pc);
-  if (encoding.precision == Precision::kQuantized) {
+  if (quantized) {
     encoder.SetAttributeQuantization(position_id, clamp_bits(encoding.position_bits, "position"));
     if (normal_id >= 0) {
       encoder.SetAttributeQuantization(normal_id, clamp_bits(encoding.normal_bits, "normal"));
     }
+    for (const int id : float_ids) {
+      if (quantize_floats) {
+        encoder.SetAttributeQuantization(id, clamp_bits(encoding.attribute_bits, "attribute"));
+      }
+    }
   }
-  return encode(pc, encoder, encoding.speed,
-                encoding.any_order && encoding.precision == Precision::kQuantized);
+  // Draco's kd-tree encoding takes integer or quantized values only.
+  const bool kd_tree = encoding.any_order && quantized && (float_ids.empty() || quantize_floats);
+  return encode(pc, encoder, encoding.speed, kd_tree);
 }
 
 namespace {
@@ -171,6 +183,13 @@ PointSet points_of(const draco::PointCloud& pc, const char* what) {
 
 PointSet decode_points(std::string_view bytes) {
   return points_of(*decode_cloud(bytes, "point payload"), "point payload");
+}
+
+PointSet decode_points(std::string_view bytes, const PointAttributes& layout) {
+  const auto pc = decode_cloud(bytes, "point payload");
+  PointSet out = points_of(*pc, "point payload");
+  out.attributes = detail::read_attributes(*pc, layout, "point payload");
+  return out;
 }
 
 std::string encode_delta(const PointDelta& delta, const PointEncoding& encoding) {

@@ -1,6 +1,8 @@
 #include "mps/wire/convert.h"
 
+#include <algorithm>
 #include <cmath>
+#include <iterator>
 #include <string>
 
 #include "mps/error.h"
@@ -340,6 +342,36 @@ void from_proto(const v1::SynthesisParameters& proto, Hierarchy* hierarchy,
   hierarchy->normal_k = proto.normal_k();
   synthesis->variant = synthesis_variant(proto.variant());
   synthesis->band_factors.assign(proto.band_factors().begin(), proto.band_factors().end());
+}
+
+void to_proto(const PointAttribute& attribute, v1::AttributeSummary* out) {
+  out->set_name(attribute.name);
+  out->set_type(std::string(attribute_type_name(attribute.type)));
+  out->set_components(std::uint32_t(attribute.components));
+}
+
+PointAttributes attribute_layout(
+    const google::protobuf::RepeatedPtrField<v1::AttributeSummary>& proto) {
+  constexpr AttributeType kTypes[] = {
+      AttributeType::kUint8,  AttributeType::kInt8,  AttributeType::kUint16,
+      AttributeType::kInt16,  AttributeType::kUint32, AttributeType::kInt32,
+      AttributeType::kFloat32, AttributeType::kFloat64};
+  PointAttributes out;
+  for (const v1::AttributeSummary& a : proto) {
+    const AttributeType* type = std::find_if(std::begin(kTypes), std::end(kTypes),
+                                             [&](AttributeType t) { return attribute_type_name(t) == a.type(); });
+    if (type == std::end(kTypes)) {
+      throw InvalidInput("stream header: attribute '" + a.name() + "' has an unknown type '" +
+                         a.type() + "'");
+    }
+    if (a.components() < 1 || a.components() > 4) {
+      throw InvalidInput("stream header: attribute '" + a.name() + "' has " +
+                         std::to_string(a.components()) + " components");
+    }
+    out.push_back(PointAttribute{a.name(), *type, int(a.components()), {}});
+  }
+  validate_attributes(out, 0, "stream header");
+  return out;
 }
 
 }  // namespace mps::wire

@@ -5,6 +5,7 @@
 #include <vector>
 
 #include "mps/wire/convert.h"
+#include "stream_attributes.h"
 #include "stream_deltas.h"
 #include "stream_details.h"
 #include "stream_grouped.h"
@@ -27,6 +28,7 @@ v1::StreamHeader stream_header(const Model& model, const StreamPlan& plan) {
   *header.mutable_quantization() = plan.quantization;
   header.set_points_encoding(plan.points_encoding);
   header.set_deltas(plan.deltas);
+  header_attributes(model, plan, &header);
   return header;
 }
 

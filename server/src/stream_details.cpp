@@ -1,5 +1,7 @@
 #include "stream_details.h"
 
+#include "stream_attributes.h"
+
 namespace mps::server {
 
 std::optional<LevelPayload> OrderedDetailsSource::payload(int level) {
@@ -11,9 +13,18 @@ std::optional<LevelPayload> OrderedDetailsSource::payload(int level) {
   out.level = level;
   out.encoding = v1::LEVEL_ENCODING_DETAILS;
   out.points = details.size();
-  out.owner = context_.payloads.cached(level, details_key(encoding),
-                                       level_encoding_bytes(plan, details.size(), true),
+  const std::size_t work = level_encoding_bytes(plan, details.size(), true);
+  out.owner = context_.payloads.cached(level, details_key(encoding), work,
                                        [&] { return wire::encode_details(details, encoding); });
+  if (!plan.points.attributes.empty()) {
+    // The tuples, then the residuals of the channels over them as the client decodes them.
+    const PayloadCache::Payload tuples = out.owner;
+    out.owner = context_.payloads.cached(
+        level, details_key(encoding) + attributes_key(plan.points.attributes), work, [&] {
+          return *tuples + detail_attribute_block(context_.model, plan, level, *tuples);
+        });
+    out.attribute_bytes = out.owner->size() - tuples->size();
+  }
   out.data = *out.owner;
   out.ready_ms = context_.ms_since_start();
   return out;

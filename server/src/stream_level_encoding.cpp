@@ -120,7 +120,12 @@ std::string points_key(const wire::PointEncoding& e) {
   std::snprintf(buf, sizeof buf, "points p%d b%d n%d s%d %s %s", int(e.precision), e.position_bits,
                 e.normal_bits, e.speed, e.with_normals ? "+normals" : "-normals",
                 e.any_order ? "any-order" : "ordered");
-  return buf;
+  std::string key = buf;
+  if (!e.attributes.empty()) {
+    key += " a" + std::to_string(e.attribute_bits);
+    for (const std::string& name : e.attributes) key += " " + name;
+  }
+  return key;
 }
 
 std::string details_key(const wire::DetailEncoding& e) {

@@ -8,6 +8,7 @@
 #include "logic.h"
 #include "mps/error.h"
 #include "mps/wire/convert.h"
+#include "stream_attributes.h"
 
 namespace mps::server {
 namespace {
@@ -156,12 +157,14 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
   plan_quantization(q, plan);
   plan_contents(request, plan);
   plan.points_encoding = negotiate_points_encoding(request, plan.mode, q.lossless());
+  plan_attributes(model, request, plan);
   plan.details.with_delta_tilde = plan.synthesis.variant == SynthesisVariant::kFast;
   // Deltas only where the client's values are a function of each point's own values (see
   // accept_deltas in mps.proto): quantized Draco quantizes over the level's box, which edits move.
   plan.deltas = request.accept_deltas() && request.follow() &&
                 plan.mode == v1::TRANSFER_MODE_POINTS && !plan.live &&
-                (plan.points_encoding != v1::LEVEL_ENCODING_DRACO || q.lossless());
+                (plan.points_encoding != v1::LEVEL_ENCODING_DRACO || q.lossless()) &&
+                plan.points.attributes.empty();  // deltas carry no attributes (issue 26)
   // 1 MiB of data plus the message's other fields passed --max-message-mb 1 (1048614 bytes).
   const std::size_t max_chunk = max_chunk_data(max_message_bytes, request.id().size());
   plan.chunk_bytes = request.max_chunk_bytes() == 0

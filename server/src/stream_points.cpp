@@ -23,8 +23,12 @@ std::shared_ptr<const PointSet> PointsSource::synthesize(int level, double* synt
   return points;
 }
 
-std::shared_ptr<const PointSet> held_points(const Model& model, int level, bool with_normals) {
-  if (with_normals || model.normals_ready(level)) return model.level_ptr(level);
+std::shared_ptr<const PointSet> held_points(const Model& model, int level, bool with_normals,
+                                            bool with_attributes) {
+  // Attributes come with the level (a lazily made finest level makes them with its normals).
+  if (with_normals || with_attributes || model.normals_ready(level)) {
+    return model.level_ptr(level);
+  }
   // A positions-only stream never waits for normals that a model makes lazily (the finest
   // level's, SynthesisOptions::lazy_normals): it reads a copy of the positions instead, which
   // takes the room the model's footprint counts for the normals not made yet.
@@ -39,7 +43,8 @@ std::optional<PointsLevel> PointsSource::prepare(int level) {
   PointsLevel out;
   out.level = level;
   out.own = live;
-  out.points = live ? synthesize(level, &out.synthesis_ms) : held_points(context_.model, level, plan.points.with_normals);
+  out.points = live ? synthesize(level, &out.synthesis_ms) : held_points(context_.model, level, plan.points.with_normals,
+                                 !plan.points.attributes.empty());
   previous_ = out.points;
   if (live) context_.payloads.set_kept(out.points->size() * 2 * sizeof(Vec3));
   if (level < plan.start_level) return std::nullopt;

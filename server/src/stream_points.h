@@ -24,8 +24,10 @@ struct PointsLevel {
 };
 
 /// Level `level` of `model`; without normals where they are not wanted and the model has not made
-/// them (a positions-only stream never waits for lazily made normals).
-std::shared_ptr<const PointSet> held_points(const Model& model, int level, bool with_normals);
+/// them (a positions-only stream never waits for lazily made normals, unless it carries
+/// attribute channels).
+std::shared_ptr<const PointSet> held_points(const Model& model, int level, bool with_normals,
+                                            bool with_attributes = false);
 
 class PointsSource : public LevelPayloadSource {
  public:

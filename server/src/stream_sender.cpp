@@ -28,6 +28,7 @@ bool StreamSender::send_level(const LevelPayload& payload) const {
   chunk->set_has_normals(payload.has_normals);
   chunk->set_delta_base_version(payload.delta_base_version);
   chunk->set_delta_points(payload.delta_points);
+  chunk->set_attribute_bytes(payload.attribute_bytes);
   wire::to_proto(payload.ready_ms / 1000, chunk->mutable_ready_after());
   wire::to_proto(payload.synthesis_ms / 1000, chunk->mutable_synthesis_duration());
   for (std::size_t i = 0; i < chunks.size(); ++i) {

@@ -30,6 +30,8 @@ struct LevelPayload {
   /// A delta: the version it applies to (0: the level whole) and the points it carries.
   std::uint64_t delta_base_version = 0;
   std::size_t delta_points = 0;
+  /// Issue 26, details mode: bytes at the end of `data` that are the level's attribute residuals.
+  std::size_t attribute_bytes = 0;
 };
 
 class StreamSender {

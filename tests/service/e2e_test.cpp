@@ -370,6 +370,96 @@ TEST_F(ServiceE2E, ColouredUploadKeepsItsAttributesAndInfoListsThem) {
   EXPECT_FALSE(client_->ok({"info", plain}).has("attributes"));
 }
 
+// Issue 26, streams: --attributes carries colour (Draco COLOR, 8-bit exact) and the float
+// intensity (GENERIC, exact, or quantized at --attribute-bits) in every level; the PLY and DRC
+// files written carry them, colour as uchar red green blue. The finest level is the input's.
+TEST_F(ServiceE2E, ColoursComeBackExactAtTheFinestLevelLosslessAndQuantized) {
+  PointSet model = test::bumpy_sphere(3000, 0.05, 6);
+  test::add_test_attributes(model);
+  const std::string file = path("coloured.ply");
+  write_ply(file, model);
+  const std::string id = client_->ok({"upload", file})["id"].str();
+  client_->ok({"analyze", id, "--levels", "3"});
+  const PointAttribute& colour = model.attributes[0];
+  const PointAttribute& intensity = model.attributes[1];
+  for (const std::string out : {"lossless.ply", "lossless.drc", "quantized.ply", "quantized.drc"}) {
+    std::vector<std::string> options = {"--attributes", "all"};
+    if (out.rfind("lossless", 0) == 0) options.push_back("--lossless");
+    const PointSet back = fetch(id, options, out);
+    ASSERT_EQ(back.size(), model.size()) << out;
+    ASSERT_EQ(back.attributes.size(), 2u) << out;
+    EXPECT_EQ(back.attributes[0].type, AttributeType::kUint8) << out;
+    EXPECT_EQ(back.attributes[0].values, colour.values) << out;  // bit for bit
+    EXPECT_EQ(back.attributes[1].values, intensity.values) << out;  // float32 exact
+    EXPECT_TRUE(back.has_normals()) << out;
+  }
+  std::ifstream ply(path("quantized.ply"), std::ios::binary);
+  std::string head(600, '\0');
+  ply.read(head.data(), std::streamsize(head.size()));
+  EXPECT_NE(head.find("property uchar red"), std::string::npos);
+  // 8 bits of the intensity's range: within half a step; colour still exact.
+  const PointSet eight = fetch(id, {"--attributes", "all", "--attribute-bits", "8"}, "eight.ply");
+  ASSERT_EQ(eight.attributes.size(), 2u);
+  EXPECT_EQ(eight.attributes[0].values, colour.values);
+  const auto [lo, hi] = std::minmax_element(intensity.values.begin(), intensity.values.end());
+  double worst = 0;
+  for (std::size_t i = 0; i < intensity.values.size(); ++i) {
+    worst = std::max(worst, std::abs(eight.attributes[1].values[i] - intensity.values[i]));
+  }
+  EXPECT_LE(worst, 0.5 * (*hi - *lo) / 255 * 1.01);
+  EXPECT_GT(worst, 0);  // quantized indeed
+  // A stream of colours alone: every level has colour, no normals, no intensity.
+  const JsonValue j = client_->ok(
+      {"stream", id, "--out", path("colours"), "--attributes", "positions,colors"});
+  ASSERT_EQ(j["levels"].size(), 3u);
+  for (int l = 0; l < 3; ++l) {
+    const PointSet level = read_point_set(path("colours/level_" + std::to_string(l) + ".ply"));
+    EXPECT_FALSE(level.has_normals());
+    ASSERT_EQ(level.attributes.size(), 1u);
+    EXPECT_EQ(level.attributes[0].name, "color");
+    if (l == 2) {
+      EXPECT_EQ(level.attributes[0].values, colour.values);
+    }
+  }
+  // What the hierarchy lacks, and raw encodings, are refused with the reason.
+  const Result unknown = client_->run({"fetch", id, "--out", path("x.ply"), "--attributes",
+                                       "positions,albedo"});
+  EXPECT_NE(unknown.code, 0);
+  EXPECT_NE(unknown.err.find("albedo"), std::string::npos) << unknown.err;
+  EXPECT_NE(unknown.err.find("INVALID_ARGUMENT"), std::string::npos) << unknown.err;
+  const Result raw = client_->run({"fetch", id, "--out", path("x.ply"), "--attributes",
+                                   "positions,colors", "--encoding", "raw64", "--lossless"});
+  EXPECT_NE(raw.code, 0);
+  EXPECT_NE(raw.err.find("LEVEL_ENCODING_DRACO"), std::string::npos) << raw.err;
+  // Without a selection the levels carry no attributes (the streams of before).
+  EXPECT_TRUE(fetch(id, {}, "plain.ply").attributes.empty());
+  // Details mode: the base level's channels, then each detail level's residuals; the client's
+  // synthesis rebuilds every level's values bit for bit, lossless and quantized.
+  for (const bool lossless : {true, false}) {
+    std::vector<std::string> args = {"stream", id, "--out", path(lossless ? "dl" : "dq"),
+                                     "--mode", "details", "--attributes", "all"};
+    if (lossless) args.push_back("--lossless");
+    const JsonValue d = client_->ok(args);
+    ASSERT_EQ(d["levels"].size(), 3u);
+    EXPECT_EQ(d["levels"][std::size_t(2)]["encoding"].str(), "details");
+    const std::vector<std::string> levels = {"level_0.ply", "level_1.ply", "level_2.ply"};
+    for (int l = 0; l < 3; ++l) {
+      const PointSet got = read_point_set(path((lossless ? "dl/" : "dq/") + levels[l]));
+      const PointSet want = read_point_set(path("colours/" + levels[l]));
+      ASSERT_EQ(got.attributes.size(), 2u) << l;
+      EXPECT_EQ(got.attributes[0].values, want.attributes[0].values) << l << lossless;
+      if (l == 2) {
+        EXPECT_EQ(got.attributes[1].values, intensity.values) << lossless;
+      }
+    }
+  }
+  // Grouped details are fitted to the client's levels: no residuals of stored ones there.
+  const Result grouped = client_->run({"stream", id, "--out", path("g"), "--mode", "details",
+                                       "--any-order", "--attributes", "all"});
+  EXPECT_NE(grouped.code, 0);
+  EXPECT_NE(grouped.err.find("grouped"), std::string::npos) << grouped.err;
+}
+
 TEST_F(ServiceE2E, AnEditThatMovesNothingAnswersTheSameVersion) {
   const std::string id = prepare("bumps", 3000, nullptr, 3);
   const JsonValue same = client_->ok(

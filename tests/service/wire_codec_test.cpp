@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <limits>
 #include <random>
 #include <set>
 #include <string>
@@ -16,6 +17,7 @@
 #include "mps/wire/codec.h"
 #include "mps/wire/convert.h"
 #include "mps/wire/delta.h"
+#include "mps/wire/detail_attributes.h"
 #include "mps/wire/detail_order.h"
 #include "mps/wire/raw.h"
 #include "shapes.h"
@@ -111,6 +113,100 @@ TEST(WireCodec, QuantizedPointsWithinTheStatedBound) {
       EXPECT_NEAR(out.normals[i].dot(in.normals[i]), 1, 1e-3);
     }
   }
+}
+
+// Issue 26: attribute channels travel after POSITION and NORMAL, colour as COLOR (8-bit exact
+// in every precision), a float channel as GENERIC (exact, or within half a step of its range at
+// attribute_bits); the decoder names and types them from the stream header's layout.
+TEST(WireCodec, AttributeChannelsTravelExactOrWithinTheirStep) {
+  PointSet in = test::sphere(1500, 1.5, Vec3(0.1, -2, 3), 0.01);
+  test::add_test_attributes(in);
+  const PointAttributes layout = attribute_layout(in.attributes);
+  const std::vector<double>& colour = in.attributes[0].values;
+  const std::vector<double>& intensity = in.attributes[1].values;
+  for (Precision p : {Precision::kFloat64, Precision::kFloat32, Precision::kQuantized}) {
+    const PointSet out = decode_points(
+        encode_points(in, {.precision = p, .attributes = {"color", "intensity"}}), layout);
+    ASSERT_EQ(out.attributes.size(), 2u);
+    EXPECT_EQ(out.attributes[0].name, "color");
+    EXPECT_EQ(out.attributes[0].values, colour) << int(p);
+    EXPECT_EQ(out.attributes[1].values, intensity) << int(p);  // float32 exact
+  }
+  const auto [lo, hi] = std::minmax_element(intensity.begin(), intensity.end());
+  for (bool any_order : {false, true}) {
+    const std::string bytes = encode_points(
+        in, {.any_order = any_order, .attributes = {"color", "intensity"}, .attribute_bits = 10});
+    const PointSet out = decode_points(bytes, layout);
+    ASSERT_EQ(out.size(), in.size());
+    // Sequential order is kept; the kd-tree reorders, so match each point by its position.
+    for (std::size_t i = 0; i < in.size(); ++i) {
+      std::size_t j = i;
+      if (any_order) {
+        j = std::size_t(std::min_element(in.positions.begin(), in.positions.end(),
+                                         [&](const Vec3& a, const Vec3& b) {
+                                           return (a - out.positions[i]).norm() <
+                                                  (b - out.positions[i]).norm();
+                                         }) -
+                        in.positions.begin());
+      }
+      for (int c = 0; c < 3; ++c) {
+        ASSERT_EQ(out.attributes[0].values[3 * i + c], colour[3 * j + c]) << i;
+      }
+      ASSERT_LE(std::abs(out.attributes[1].values[i] - intensity[j]),
+                0.5 * (*hi - *lo) / 1023 * 1.01)
+          << i;
+    }
+  }
+  // The colour alone, and no channel at all: the payload of before, byte for byte.
+  EXPECT_EQ(decode_points(encode_points(in, {.attributes = {"color"}}), {layout[0]})
+                .attributes[0]
+                .values,
+            colour);
+  PointSet bare = in;
+  bare.attributes.clear();
+  EXPECT_EQ(encode_points(in), encode_points(bare));
+  // A layout the payload does not carry, and a channel the set lacks, are refused.
+  const std::string both = encode_points(in, {.attributes = {"color", "intensity"}});
+  EXPECT_THROW(decode_points(both, {layout[0]}), InvalidInput);
+  EXPECT_THROW(decode_points(both, {layout[1], layout[0]}), InvalidInput);
+  EXPECT_THROW(encode_points(in, {.attributes = {"albedo"}}), InvalidInput);
+  for (std::size_t cut = 0; cut < both.size(); cut += 97) {
+    EXPECT_THROW(decode_points(std::string_view(both).substr(0, cut), layout), InvalidInput);
+  }
+}
+
+// Issue 26, details mode: a level's attribute residuals ("MPA1") round trip exactly, integer
+// ones as symbols or (large) varints, float pairs with their +inf fallback; hostile blocks are
+// refused.
+TEST(WireCodec, AttributeResidualsRoundTripAndHostileBlocksAreRefused) {
+  const PointAttributes layout = {{"color", AttributeType::kUint8, 3, {}},
+                                  {"count", AttributeType::kUint32, 1, {}},
+                                  {"intensity", AttributeType::kFloat32, 1, {}}};
+  const std::size_t n = 400;
+  std::vector<std::vector<double>> residuals(3);
+  for (std::size_t i = 0; i < n; ++i) {
+    for (int c = 0; c < 3; ++c) residuals[0].push_back(double(int(i % 7) - 3 + c));
+    residuals[1].push_back(i % 2 ? 4e9 : -3e9);  // beyond the symbols' range: varints
+    residuals[2].push_back(1e-3 * double(i));
+    residuals[2].push_back(i % 5 ? 1e-12 : std::numeric_limits<double>::infinity());
+  }
+  const std::string block = encode_attribute_residuals(residuals, layout, n);
+  EXPECT_EQ(decode_attribute_residuals(block, layout, n), residuals);
+  EXPECT_THROW(decode_attribute_residuals(block, layout, n + 1), InvalidInput);
+  EXPECT_THROW(decode_attribute_residuals(block, {layout[0], layout[1]}, n), InvalidInput);
+  EXPECT_THROW(decode_attribute_residuals(block, {layout[2], layout[1], layout[0]}, n),
+               InvalidInput);
+  for (std::size_t cut = 0; cut < block.size(); cut += 13) {
+    EXPECT_THROW(decode_attribute_residuals(std::string_view(block).substr(0, cut), layout, n),
+                 InvalidInput)
+        << cut;
+  }
+  EXPECT_THROW(decode_attribute_residuals(block + "x", layout, n), InvalidInput);
+  std::vector<std::vector<double>> nan = residuals;
+  nan[2][0] = std::numeric_limits<double>::quiet_NaN();
+  EXPECT_THROW(decode_attribute_residuals(encode_attribute_residuals(nan, layout, n), layout, n),
+               InvalidInput);
+  EXPECT_THROW(encode_attribute_residuals({residuals[0]}, layout, n), InvalidInput);
 }
 
 TEST(WireCodec, DuplicatesAreNeverMerged) {

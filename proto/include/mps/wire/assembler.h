@@ -67,11 +67,13 @@ class StreamAssembler {
   bool have_header_ = false;
   Hierarchy synthesis_hierarchy_;  // MLS parameters, scaling and normal k of the stream
   SynthesisOptions synthesis_;
+  PointAttributes attributes_;     // the channels the header lists (no values)
   int last_level_ = -1;            // last completed level of this version
   PointSet last_points_;           // its points (the coarse level of the next details)
   int pending_level_ = -1;
   std::uint32_t pending_chunks_ = 0;
   std::string pending_;
+  std::uint64_t pending_attribute_bytes_ = 0;  // the level's LevelChunk.attribute_bytes
   std::size_t payload_bytes_ = 0;
   // With deltas: every level as last received, and the version it belongs to (0: none).
   std::vector<PointSet> held_;

@@ -40,6 +40,14 @@ struct PointEncoding {
   /// which codes positions as a spatial subdivision instead of one prediction per point, in
   /// about 60 % of the sequential bytes. Sequential otherwise, keeping the order indices need.
   bool any_order = false;
+  /// Issue 26: the set's attribute channels to send, by name, in payload order after POSITION and
+  /// NORMAL: colour as COLOR, every other channel as GENERIC, in its storage type (integers
+  /// exact). Empty: none, the payloads of before byte for byte.
+  std::vector<std::string> attributes = {};
+  /// kQuantized: bits of Draco's quantization of float channels over their range (1..30; float64
+  /// ones travel as float32); 0 sends them exact. With any_order, a set with an unquantized float
+  /// channel keeps the sequential encoding (Draco's kd-tree takes integers or quantized values).
+  int attribute_bits = 0;
 };
 
 /// A Draco point cloud with POSITION and, when present and asked for, NORMAL, in point order
@@ -51,6 +59,10 @@ std::string encode_points(const PointSet& points, const PointEncoding& encoding 
 /// the payload has a 3-component NORMAL attribute. Does not check finiteness (callers that take
 /// untrusted input run validate_point_set).
 PointSet decode_points(std::string_view bytes);
+/// Same, with the attribute channels `layout` lists (names, types, components; values ignored),
+/// which the payload must carry in that order (encode_points with PointEncoding::attributes):
+/// InvalidInput when its channels do not match.
+PointSet decode_points(std::string_view bytes, const PointAttributes& layout);
 
 /// A delta as a Draco point cloud: POSITION and NORMAL (when the delta has normals) as
 /// encode_points writes them with `encoding`, plus a GENERIC attribute of one uint32 per point, its

@@ -63,4 +63,11 @@ void to_proto(const Hierarchy& hierarchy, const SynthesisOptions& synthesis,
 void from_proto(const v1::SynthesisParameters& proto, Hierarchy* hierarchy,
                 SynthesisOptions* synthesis);
 
+/// Issue 26: an attribute channel's name, type and components (its values are not sent).
+void to_proto(const PointAttribute& attribute, v1::AttributeSummary* out);
+/// The layout (channels without values) of a stream header's attributes; InvalidInput on a type,
+/// component count or name no channel can have.
+PointAttributes attribute_layout(
+    const google::protobuf::RepeatedPtrField<v1::AttributeSummary>& proto);
+
 }  // namespace mps::wire
