@@ -104,6 +104,31 @@ MPS_CLIENT_EXPORT int mps_stream_status(const mps_stream* stream);
 /* A readable message for the status ("" when OK). Valid until the stream is closed. */
 MPS_CLIENT_EXPORT const char* mps_stream_error(const mps_stream* stream);
 
+/* Issue 26, per-point attributes (added functions, same API version and soname).
+ * mps_stream_open with StreamLevelsRequest.attributes: `attributes` is a comma-separated list of
+ * positions, normals, colors, a channel's name (HierarchyInfo.attributes) or all; NULL or ""
+ * opens as mps_stream_open does. Channels travel in Draco points mode and in details mode (where
+ * this library rebuilds them bit for bit); the server refuses what it cannot carry. */
+MPS_CLIENT_EXPORT int mps_stream_open_with_attributes(const char* address, const char* id,
+                                                      const mps_stream_options* options,
+                                                      const char* attributes, mps_stream** out);
+
+/* One attribute channel of the level mps_stream_next() handed out last, owned by the stream and
+ * valid as long as that level. */
+typedef struct mps_attribute {
+  const char* name;       /* "color" (RGB or RGBA), "intensity", ... */
+  const char* type;       /* storage type: uint8, int8, uint16, int16, uint32, int32, float32,
+                             float64 (8-bit colour is 0..255, float colour 0..1) */
+  uint32_t components;    /* values per point */
+  const double* values;   /* point_count * components, point-major; every value is exact */
+} mps_attribute;
+
+/* Channels of the level handed out last (0 without a selection, or before the first level). */
+MPS_CLIENT_EXPORT size_t mps_stream_attribute_count(const mps_stream* stream);
+/* Fills `*out` with channel k of that level: 0, or MPS_ERROR_INVALID_ARGUMENT when k is out of
+ * range or an argument is NULL. */
+MPS_CLIENT_EXPORT int mps_stream_attribute(const mps_stream* stream, size_t k, mps_attribute* out);
+
 /* Cancels the stream if it is still running and frees it. NULL is allowed. */
 MPS_CLIENT_EXPORT void mps_stream_close(mps_stream* stream);
 

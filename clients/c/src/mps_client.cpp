@@ -25,6 +25,8 @@ struct mps_stream {
   mps::wire::StreamAssembler assembler;
   std::vector<double> positions;  // the level handed out last, as flat arrays
   std::vector<double> normals;
+  mps::PointAttributes attributes;            // its attribute channels (issue 26)
+  std::vector<std::string> attribute_types;   // their type names, for mps_attribute::type
   int status = 0;
   std::string error;
   bool finished = false;
@@ -93,6 +95,21 @@ bool build_request(const char* id, const mps_stream_options& o,
   return true;
 }
 
+// The comma-separated selection, as StreamLevelsRequest.attributes (NULL or "": none).
+void add_attributes(const char* attributes, mps::v1::StreamLevelsRequest* request) {
+  if (attributes == nullptr) return;
+  std::string name;
+  for (const char* c = attributes;; ++c) {
+    if (*c == ',' || *c == '\0') {
+      if (!name.empty()) request->add_attributes(name);
+      name.clear();
+      if (*c == '\0') return;
+    } else {
+      name += *c;
+    }
+  }
+}
+
 }  // namespace
 
 extern "C" {
@@ -110,6 +127,12 @@ void mps_stream_options_init(mps_stream_options* options) {
 
 int mps_stream_open(const char* address, const char* id, const mps_stream_options* options,
                     mps_stream** out) {
+  return mps_stream_open_with_attributes(address, id, options, nullptr, out);
+}
+
+int mps_stream_open_with_attributes(const char* address, const char* id,
+                                    const mps_stream_options* options, const char* attributes,
+                                    mps_stream** out) {
   if (out == nullptr) return MPS_ERROR_INVALID_ARGUMENT;
   *out = nullptr;
   mps_stream* stream = new (std::nothrow) mps_stream;
@@ -127,6 +150,7 @@ int mps_stream_open(const char* address, const char* id, const mps_stream_option
     if (!build_request(id, o, &request, &why)) {
       return fail(stream, MPS_ERROR_INVALID_ARGUMENT, "INVALID_ARGUMENT: " + why);
     }
+    add_attributes(attributes, &request);
     std::shared_ptr<grpc::ChannelCredentials> credentials = grpc::InsecureChannelCredentials();
     if (o.ca_file != nullptr) {
       grpc::SslCredentialsOptions ssl;
@@ -178,6 +202,11 @@ int mps_stream_next(mps_stream* stream, mps_level* level) {
       level->normals = points.has_normals() ? stream->normals.data() : nullptr;
       level->payload_bytes = received->payload_bytes;
       level->client_synthesis_ms = received->client_synthesis_ms;
+      stream->attributes = std::move(received->points.attributes);
+      stream->attribute_types.clear();
+      for (const mps::PointAttribute& a : stream->attributes) {
+        stream->attribute_types.emplace_back(mps::attribute_type_name(a.type));
+      }
       return 1;
     }
     const grpc::Status status = stream->reader->Finish();
@@ -205,6 +234,22 @@ int mps_stream_status(const mps_stream* stream) {
 
 const char* mps_stream_error(const mps_stream* stream) {
   return stream == nullptr ? "INVALID_ARGUMENT: no stream" : stream->error.c_str();
+}
+
+size_t mps_stream_attribute_count(const mps_stream* stream) {
+  return stream == nullptr ? 0 : stream->attributes.size();
+}
+
+int mps_stream_attribute(const mps_stream* stream, size_t k, mps_attribute* out) {
+  if (stream == nullptr || out == nullptr || k >= stream->attributes.size()) {
+    return MPS_ERROR_INVALID_ARGUMENT;
+  }
+  const mps::PointAttribute& a = stream->attributes[k];
+  out->name = a.name.c_str();
+  out->type = stream->attribute_types[k].c_str();
+  out->components = std::uint32_t(a.components);
+  out->values = a.values.data();
+  return 0;
 }
 
 void mps_stream_close(mps_stream* stream) {

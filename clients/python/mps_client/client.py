@@ -98,12 +98,15 @@ class MpsError(Exception):
 
 @dataclasses.dataclass
 class Level:
-    """One level of one version: positions (n, 3) and normals (n, 3) or None, in level order."""
+    """One level of one version: positions (n, 3) and normals (n, 3) or None, in level order;
+    attributes: each channel the stream carried (native.stream_levels with `attributes`), by
+    name, an (n, components) array in its storage type ("color": uint8 0..255 or float 0..1)."""
 
     version: int
     level: int
     positions: np.ndarray
     normals: Optional[np.ndarray]
+    attributes: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass

@@ -51,6 +51,15 @@ class _Level(ctypes.Structure):
     ]
 
 
+class _Attribute(ctypes.Structure):
+    _fields_ = [
+        ("name", ctypes.c_char_p),
+        ("type", ctypes.c_char_p),
+        ("components", ctypes.c_uint32),
+        ("values", ctypes.POINTER(ctypes.c_double)),
+    ]
+
+
 SONAME = "libmps_client.so.2"
 
 
@@ -114,7 +123,31 @@ def load(library: Optional[str] = None) -> ctypes.CDLL:
     lib.mps_stream_error.argtypes = [ctypes.c_void_p]
     lib.mps_stream_error.restype = ctypes.c_char_p
     lib.mps_stream_close.argtypes = [ctypes.c_void_p]
+    lib.mps_stream_open_with_attributes.argtypes = [
+        ctypes.c_char_p, ctypes.c_char_p, ctypes.POINTER(_Options), ctypes.c_char_p,
+        ctypes.POINTER(ctypes.c_void_p)]
+    lib.mps_stream_open_with_attributes.restype = ctypes.c_int
+    lib.mps_stream_attribute_count.argtypes = [ctypes.c_void_p]
+    lib.mps_stream_attribute_count.restype = ctypes.c_size_t
+    lib.mps_stream_attribute.argtypes = [ctypes.c_void_p, ctypes.c_size_t,
+                                         ctypes.POINTER(_Attribute)]
+    lib.mps_stream_attribute.restype = ctypes.c_int
     return lib
+
+
+def _attributes(lib, stream, n: int) -> dict:
+    """The level's channels as (n, components) arrays in their storage type (exact: the
+    library's doubles hold every value of every type)."""
+    out = {}
+    channel = _Attribute()
+    for k in range(lib.mps_stream_attribute_count(stream)):
+        if lib.mps_stream_attribute(stream, k, ctypes.byref(channel)) != 0:
+            raise MpsError(grpc.StatusCode.INTERNAL, f"attribute {k} could not be read")
+        m = channel.components
+        values = (np.ctypeslib.as_array(channel.values, shape=(n, m)) if n > 0
+                  else np.zeros((0, m)))
+        out[channel.name.decode()] = values.astype(np.dtype(channel.type.decode()))
+    return out
 
 
 def _error(lib, stream) -> MpsError:
@@ -131,9 +164,12 @@ def stream_levels(address: str, id: str, mode: str = "details", lossless: bool =
                   target: Optional[int] = None, band_factors: Sequence[float] = (),
                   token: Optional[str] = None, ca_file: Optional[str] = None,
                   timeout: float = 60, library: Optional[str] = None,
-                  any_order: bool = False) -> Iterator[Level]:
+                  any_order: bool = False, attributes=None) -> Iterator[Level]:
     """Yields each level, coarse to fine (float64 arrays, copied out of the library's buffers).
-    Raises MpsError with the stream's status code on failure."""
+    `attributes`: what travels beside positions (StreamLevelsRequest.attributes), a list or a
+    comma-separated string of positions, normals, colors, a channel's name or "all"; each
+    level's channels then come in Level.attributes. Raises MpsError with the stream's status
+    code on failure."""
     if mode not in ("points", "details"):
         raise ValueError("mode must be 'points' or 'details'")
     lib = load(library)
@@ -154,8 +190,12 @@ def stream_levels(address: str, id: str, mode: str = "details", lossless: bool =
     options.any_order = int(any_order)
     stream = ctypes.c_void_p()
     try:
-        if lib.mps_stream_open(address.encode(), id.encode(), ctypes.byref(options),
-                               ctypes.byref(stream)) != 0:
+        if attributes is not None and not isinstance(attributes, str):
+            attributes = ",".join(attributes)
+        if lib.mps_stream_open_with_attributes(address.encode(), id.encode(),
+                                               ctypes.byref(options),
+                                               attributes.encode() if attributes else None,
+                                               ctypes.byref(stream)) != 0:
             raise _error(lib, stream)
         level = _Level()
         while True:
@@ -168,6 +208,7 @@ def stream_levels(address: str, id: str, mode: str = "details", lossless: bool =
             positions = np.ctypeslib.as_array(level.positions, shape=(n, 3)).copy()
             normals = (np.ctypeslib.as_array(level.normals, shape=(n, 3)).copy()
                        if level.normals else None)
-            yield Level(level.version, level.level, positions, normals)
+            yield Level(level.version, level.level, positions, normals,
+                        _attributes(lib, stream, n))
     finally:
         lib.mps_stream_close(stream)

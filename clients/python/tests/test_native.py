@@ -1,6 +1,8 @@
 """Details mode from Python through libmps_client (ctypes), against a real mps-server."""
 
 import os
+import shutil
+import tempfile
 import unittest
 
 import grpc
@@ -103,6 +105,56 @@ class NativeDetailsMode(unittest.TestCase):
         self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
         with self.assertRaises(ValueError):
             list(native.stream_levels(self.server.address, self.id, mode="nothing"))
+
+
+
+class NativeAttributes(unittest.TestCase):
+    """Issue 26: colour through the C API into numpy, in both modes, bit for bit at every level."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.server = ServerProcess()
+        cls.client = Client(cls.server.address, timeout=60)
+        positions = bumpy_sphere(POINTS)
+        # 8-bit colour, a smooth function of position with a jitter so neighbours differ.
+        jitter = (np.arange(POINTS) * 7919) % 9
+        cls.colour = np.clip((positions + 1.2) * 100 + jitter[:, None], 0, 255).astype(np.uint8)
+        cls.folder = tempfile.mkdtemp()
+        path = os.path.join(cls.folder, "coloured.ply")
+        with open(path, "w") as f:
+            f.write("ply\nformat ascii 1.0\nelement vertex %d\n" % POINTS)
+            f.write("property double x\nproperty double y\nproperty double z\n")
+            f.write("property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+            for p, c in zip(positions, cls.colour):
+                f.write("%r %r %r %d %d %d\n" % (p[0], p[1], p[2], c[0], c[1], c[2]))
+        cls.id = cls.client.upload_file(path).id
+        cls.client.analyze(cls.id, levels=3)
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.client.close()
+        shutil.rmtree(cls.folder, ignore_errors=True)
+        assert cls.server.stop() == 0, "the server did not stop cleanly"
+
+    def test_colours_arrive_as_uint8_arrays_and_details_rebuild_them(self):
+        points = list(native.stream_levels(self.server.address, self.id, mode="points",
+                                           lossless=True, attributes=["positions", "colors"]))
+        details = list(native.stream_levels(self.server.address, self.id, mode="details",
+                                            attributes="all"))
+        self.assertEqual([l.level for l in points], [0, 1, 2])
+        for p, d in zip(points, details):
+            self.assertEqual(list(p.attributes), ["color"])
+            self.assertEqual(p.attributes["color"].dtype, np.uint8)
+            self.assertEqual(p.attributes["color"].shape, (len(p.positions), 3))
+            self.assertIsNone(p.normals)
+            np.testing.assert_array_equal(d.attributes["color"], p.attributes["color"])
+        np.testing.assert_array_equal(points[-1].attributes["color"], self.colour)
+        # Without a selection, no channel; a channel the hierarchy lacks keeps its status.
+        plain = next(native.stream_levels(self.server.address, self.id, mode="points"))
+        self.assertEqual(plain.attributes, {})
+        with self.assertRaises(MpsError) as e:
+            list(native.stream_levels(self.server.address, self.id, attributes="positions,albedo"))
+        self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
 
 
 if __name__ == "__main__":
