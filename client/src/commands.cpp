@@ -436,6 +436,21 @@ int finest_level(Connection& connection, const std::string& id, std::uint64_t ve
   return info.levels_size() - 1;
 }
 
+// Whether the hierarchy's points carry a colour channel (HierarchyInfo.attributes).
+bool has_colour(Connection& connection, const std::string& id, std::uint64_t version) {
+  v1::GetInfoRequest request;
+  request.set_id(id);
+  request.set_version(version);
+  v1::HierarchyInfo info;
+  check(connection.with_retries(id, [&](grpc::ClientContext* context) {
+    return connection.stub().GetInfo(context, request, &info);
+  }));
+  for (const v1::AttributeSummary& a : info.attributes()) {
+    if (a.name() == kColorAttribute) return true;
+  }
+  return false;
+}
+
 // Writes a point set by extension: .ply (float64 when lossless) or .drc (float32 when lossless,
 // else quantized). Never float64 Draco: Debian's draco_decoder (1.5.5) writes no valid PLY from
 // float64 attributes.
@@ -1055,7 +1070,12 @@ int run_render(const GlobalOptions& g, const RenderCommandOptions& o) {
       if (l < 0) throw CommandError("--level must be >= 0, got " + std::to_string(l));
     }
     const auto [lo, hi] = std::minmax_element(levels.begin(), levels.end());
-    v1::StreamLevelsRequest request = stream_request(o.source, *lo, *hi, TransferOptions{});
+    TransferOptions transfer;
+    // Colours travel only when asked for, and only a hierarchy that has them can be asked.
+    if (!o.shaded && has_colour(connection, o.source, o.version)) {
+      transfer.attributes = "positions,normals,colors";
+    }
+    v1::StreamLevelsRequest request = stream_request(o.source, *lo, *hi, transfer);
     request.set_version(o.version);
     std::map<int, PointSet> received;
     for (int attempt = 0;; ++attempt) {  // a stream cut off resumes after the levels in hand
@@ -1106,6 +1126,7 @@ int run_render(const GlobalOptions& g, const RenderCommandOptions& o) {
     throw CommandError("--up must be x, y or z, got '" + o.up + "'");
   }
   options.up_axis = o.up[0] - 'x';
+  options.colour = !o.shaded;
   // One frame for every picture of a strip, so that the levels line up.
   std::vector<const PointSet*> pointers;
   for (const PointSet& s : sets) pointers.push_back(&s);

@@ -169,6 +169,7 @@ struct RenderCommandOptions {
   double azimuth = -60;       ///< degrees about the up axis (from +x when z is up)
   double elevation = 35;      ///< degrees above the plane normal to the up axis
   std::string up = "z";       ///< x | y | z
+  bool shaded = false;        ///< clay even where the points have colours
 };
 /// Draws levels (or a local file) as shaded splats into a PNG (render.h).
 int run_render(const GlobalOptions& g, const RenderCommandOptions& o);

@@ -230,7 +230,8 @@ int main(int argc, char** argv) {
 
   RenderCommandOptions render;
   auto* c_render = app.add_subcommand(
-      "render", "draw levels of a hierarchy, or a local point-set file, as shaded splats (PNG)");
+      "render", "draw levels of a hierarchy, or a local point-set file, as shaded splats (PNG), in their "
+      "colours where they have them");
   c_render->add_option("SOURCE", render.source,
                        "hierarchy id, or a point-set file (.ply .drc .obj .off .xyz)")
       ->required();
@@ -254,6 +255,9 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   c_render->add_option("--up", render.up, "axis that points up on the screen: x | y | z")
       ->capture_default_str();
+  c_render->add_flag("--shaded", render.shaded,
+                     "shaded clay even where the points have colours (drawn in their colours "
+                     "otherwise)");
 
   try {
     app.parse(argc, argv);

@@ -60,6 +60,42 @@ void write_bytes(png_structp png, png_bytep data, png_size_t length) {
   out->append(reinterpret_cast<const char*>(data), length);
 }
 
+// The picture from each pixel's shade and point: clay, or the point's colour (issue 26).
+Image compose(const PointSet& points, const RenderOptions& o, const std::vector<float>& shade,
+              const std::vector<std::size_t>& drawn) {
+  const Vec3 clay(0.86, 0.78, 0.66);
+  const PointAttribute* colour = o.colour ? find_attribute(points.attributes, kColorAttribute)
+                                          : nullptr;
+  if (colour != nullptr && colour->point_count() != points.size()) colour = nullptr;
+  // 8-bit colour is 0..255, float colour 0..1.
+  const Scalar unit = colour != nullptr && !is_float_type(colour->type) ? Scalar(1) / 255 : 1;
+  Image image;
+  image.width = o.width;
+  image.height = o.height;
+  image.rgb.resize(shade.size() * 3);
+  for (std::size_t at = 0; at < shade.size(); ++at) {
+    if (shade[at] < 0) {
+      std::fill_n(image.rgb.begin() + std::ptrdiff_t(3 * at), 3, o.background);
+      continue;
+    }
+    ++image.covered;
+    Vec3 base = clay;
+    Scalar light = shade[at];
+    if (colour != nullptr) {
+      const std::size_t m = std::size_t(colour->components);
+      for (int c = 0; c < 3; ++c) base[c] = unit * colour->values[drawn[at] * m + std::size_t(c)];
+      // shade = ambient + (1 - ambient) lambert: the same lambert under the colour's ambient.
+      const Scalar lambert = (light - o.ambient) / std::max(Scalar(1e-9), 1 - o.ambient);
+      light = o.colour_ambient + (1 - o.colour_ambient) * lambert;
+    }
+    for (int c = 0; c < 3; ++c) {
+      const Scalar value = std::clamp(light * base[c], Scalar(0), Scalar(1));
+      image.rgb[3 * at + std::size_t(c)] = std::uint8_t(std::lround(255 * value));
+    }
+  }
+  return image;
+}
+
 }  // namespace
 
 RenderFrame fit_frame(const std::vector<const PointSet*>& sets) {
@@ -125,12 +161,12 @@ Image render_splats(const PointSet& input, const RenderOptions& o) {
   const Scalar cx = Scalar(o.width) / 2, cy = Scalar(o.height) / 2;
   const Vec3 light =
       (Scalar(-0.45) * cam.right + Scalar(0.55) * cam.up + Scalar(0.7) * cam.eye).normalized();
-  const Vec3 base(0.86, 0.78, 0.66);  // clay
 
   const std::vector<Scalar> radii = splat_radii(*points, o, frame.radius / 200);
   const std::size_t pixels = std::size_t(o.width) * std::size_t(o.height);
   std::vector<Scalar> depth(pixels, -std::numeric_limits<Scalar>::infinity());
   std::vector<float> shade(pixels, -1.0f);
+  std::vector<std::size_t> drawn(pixels, 0);  // the point each pixel shows
 
   for (std::size_t i = 0; i < points->size(); ++i) {
     const Vec3 p = points->positions[i] - frame.center;
@@ -161,27 +197,13 @@ Image render_splats(const PointSet& input, const RenderOptions& o) {
         if (z > depth[at]) {
           depth[at] = z;
           shade[at] = intensity;
+          drawn[at] = i;
         }
       }
     }
   }
 
-  Image image;
-  image.width = o.width;
-  image.height = o.height;
-  image.rgb.resize(pixels * 3);
-  for (std::size_t at = 0; at < pixels; ++at) {
-    if (shade[at] < 0) {
-      std::fill_n(image.rgb.begin() + std::ptrdiff_t(3 * at), 3, o.background);
-      continue;
-    }
-    ++image.covered;
-    for (int c = 0; c < 3; ++c) {
-      const Scalar value = std::clamp(Scalar(shade[at]) * base[c], Scalar(0), Scalar(1));
-      image.rgb[3 * at + std::size_t(c)] = std::uint8_t(std::lround(255 * value));
-    }
-  }
-  return image;
+  return compose(input, o, shade, drawn);
 }
 
 Image hstack(const std::vector<Image>& images) {

@@ -36,6 +36,11 @@ struct RenderOptions {
   /// sides). A point set without normals gets covariance normals (mps::covariance_normals, k 12).
   Scalar ambient = 0.15;
   std::uint8_t background = 255;  ///< grey level of pixels no splat covers
+  /// Issue 26: a set with a colour channel is drawn in its colours, shaded with
+  /// colour_ambient + (1 - colour_ambient) max(0, n . l) (lighter than the clay's, so that the
+  /// colours read); false draws shaded clay whatever the set carries.
+  bool colour = true;
+  Scalar colour_ambient = 0.45;
 };
 
 /// An 8-bit RGB image, rows top to bottom.

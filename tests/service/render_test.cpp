@@ -143,6 +143,44 @@ TEST(Render, ShadingFollowsTheNormalsAndTheViewChangesThePicture) {
   EXPECT_NEAR(Scalar(render_splats(bare, o).covered) / Scalar(a.covered), 1, 0.01);
 }
 
+// Issue 26: a set with colour draws in it (8-bit and float colour alike), the clay picture stays
+// the one of before without colour or with RenderOptions::colour off.
+TEST(Render, ColouredPointsDrawInTheirColoursAndClayStaysAsItWas) {
+  const PointSet sphere = fibonacci_sphere(5000);
+  PointSet coloured = sphere;
+  PointAttribute colour{"color", AttributeType::kUint8, 3, {}};
+  for (const Vec3& p : sphere.positions) {
+    // Red where the camera's right is (y > 0 seen from azimuth -60), blue elsewhere.
+    const bool red = p.y() > 0;
+    colour.values.insert(colour.values.end(), {red ? 230.0 : 20.0, 20.0, red ? 20.0 : 230.0});
+  }
+  coloured.attributes.push_back(colour);
+  RenderOptions o = framed(128, 1.4);
+  o.azimuth_deg = 0;  // looking from +x: +y is on the right
+  o.elevation_deg = 0;
+  const Image clay = render_splats(sphere, o);
+  const Image drawn = render_splats(coloured, o);
+  EXPECT_EQ(drawn.covered, clay.covered);
+  const auto pixel = [&](const Image& im, int x, int y, int c) {
+    return int(im.rgb[3 * (std::size_t(y) * std::size_t(im.width) + std::size_t(x)) + c]);
+  };
+  // A pixel right of the centre is red, one left of it blue; clay has red > green > blue both.
+  EXPECT_GT(pixel(drawn, 84, 64, 0), 3 * pixel(drawn, 84, 64, 2));
+  EXPECT_GT(pixel(drawn, 44, 64, 2), 3 * pixel(drawn, 44, 64, 0));
+  EXPECT_GT(pixel(clay, 44, 64, 0), pixel(clay, 44, 64, 2));
+  RenderOptions off = o;
+  off.colour = false;
+  EXPECT_EQ(render_splats(coloured, off).rgb, clay.rgb);
+  // Float colour 0..1 draws as its 8-bit equal.
+  PointSet floats = coloured;
+  floats.attributes[0].type = AttributeType::kFloat32;
+  for (double& v : floats.attributes[0].values) v /= 255;
+  const Image f = render_splats(floats, o);
+  for (std::size_t i = 0; i < f.rgb.size(); ++i) {
+    ASSERT_NEAR(int(f.rgb[i]), int(drawn.rgb[i]), 1) << i;
+  }
+}
+
 TEST(Render, TheFrameIgnoresStrayPointsAndTheUpAxisPointsUp) {
   PointSet sphere = fibonacci_sphere(5000);
   sphere.positions.push_back(Vec3(100, 0, 0));  // a stray point of a scan
