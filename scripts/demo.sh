@@ -2,7 +2,8 @@
 # The main job: start mps-server on a free loopback port, generate the two built-in models (a
 # bumpy surface with a boundary, a closed detailed blob), upload, analyse, stream every level,
 # deform one and band-scale the other, write the levels as PLY files, draw each as a PNG beside
-# it (and one strip of levels per model and result), and print a summary.
+# it (and one strip of levels per model and result), stream and draw a coloured model's levels
+# in colour, and print a summary.
 #
 #   scripts/demo.sh [BUILD_DIR] [OUT_DIR]      (defaults: build, mps-demo-output)
 #
@@ -77,6 +78,19 @@ factors=$(awk -v n=$((levels - 1)) 'BEGIN{for(i=0;i<n;i++){f=(i==n-1)?2:(i==n-2?
 mps scale "${ids[blob]}" --factors "$factors" --expect-version 1
 mps stream "${ids[blob]}" --out "$out/blob/scaled"
 
+# Colours (issue 26): a coloured bumpy surface, its levels streamed with their colours in details
+# mode (the colours rebuilt here bit for bit from the residuals), drawn in colour.
+"$mps_bin" generate --shape bumps --points 40000 --colors --out "$out/bumps-rgb.ply" >/dev/null
+ids[bumps-rgb]=$(mps upload "$out/bumps-rgb.ply" --name bumps-rgb 2>/dev/null)
+echo "== bumps-rgb: uploaded as ${ids[bumps-rgb]}; analysing"
+mps analyze "${ids[bumps-rgb]}"
+echo "== bumps-rgb: streaming every level with its colours (details mode)"
+mps stream "${ids[bumps-rgb]}" --out "$out/bumps-rgb/colours" --mode details --attributes all
+n=$(mps --json info "${ids[bumps-rgb]}" | grep -o '"level":' | wc -l)
+strip_levels[bumps-rgb]=$(seq -s, 0 $((n - 1)))
+mps render "${ids[bumps-rgb]}" --level "${strip_levels[bumps-rgb]}" --width 256 --height 256 \
+  --out "$out/bumps-rgb/colours/strip.png"
+
 # A picture beside every PLY file, and a strip of the levels of every result: the levels of both
 # models (the paper's Figures 6-7), the deformed bumps and the band-scaled blob (Figures 8-9).
 echo "== drawing every level (PNG beside each PLY)"
@@ -90,7 +104,7 @@ mps render "${ids[blob]}" --level "${strip_levels[blob]}" --width 256 --height 2
 
 echo "== summary"
 mps list
-for model in bumps blob; do
+for model in bumps blob bumps-rgb; do
   for d in "$out/$model"/*/; do
     printf '%-28s %s\n' "$d" "$(ls "$d" | tr '\n' ' ')"
   done

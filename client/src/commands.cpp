@@ -1015,7 +1015,8 @@ int run_export(const GlobalOptions& g, const ExportOptions& o) {
 }
 
 int run_generate(const GlobalOptions& g, const GenerateOptions& o) {
-  const PointSet points = generate_shape(o.shape, o.points);
+  PointSet points = generate_shape(o.shape, o.points);
+  if (o.colours) add_colour_bands(points);
   const std::string ext = lower_extension(o.out);
   if (ext == ".ply") {
     PlyWriteOptions options;
@@ -1024,6 +1025,7 @@ int run_generate(const GlobalOptions& g, const GenerateOptions& o) {
   } else if (ext == ".drc") {
     wire::PointEncoding encoding;
     encoding.precision = wire::Precision::kFloat32;
+    for (const PointAttribute& a : points.attributes) encoding.attributes.push_back(a.name);
     write_file(o.out, wire::encode_points(points, encoding));
   } else {
     throw CommandError("--out must end in .ply or .drc");

@@ -151,6 +151,7 @@ struct GenerateOptions {
   std::string shape = "bumps";  ///< bumps | blob
   std::size_t points = 20000;
   std::string out;              ///< .ply or .drc
+  bool colours = false;         ///< add an 8-bit colour channel (add_colour_bands)
 };
 int run_generate(const GlobalOptions& g, const GenerateOptions& o);
 

@@ -72,6 +72,24 @@ PointSet detailed_blob(std::size_t points) {
   return out;
 }
 
+void add_colour_bands(PointSet& points) {
+  const BoundingBox box = bounding_box(points.positions);
+  const Vec3 size = (box.max - box.min).cwiseMax(Vec3::Constant(1e-12));
+  PointAttribute colour{std::string(kColorAttribute), AttributeType::kUint8, 3, {}};
+  colour.values.reserve(3 * points.size());
+  for (const Vec3& p : points.positions) {
+    const Vec3 u = (p - box.min).cwiseQuotient(size);
+    // Red across x, green across y, blue along the diagonal: smooth on any shape (z would follow
+    // the bumps' detail).
+    const Scalar along[3] = {u.x(), u.y(), 0.5 * (u.x() + u.y())};
+    for (int c = 0; c < 3; ++c) {
+      const Scalar band = 0.5 + 0.5 * std::sin(2 * kPi * (2 * along[c] + Scalar(c) / 3));
+      colour.values.push_back(std::round(30 + 200 * band));
+    }
+  }
+  points.attributes.push_back(std::move(colour));
+}
+
 PointSet generate_shape(const std::string& shape, std::size_t points) {
   if (points < 64) throw InvalidInput("generate needs at least 64 points");
   if (shape == "bumps") return bumpy_surface(points);

@@ -221,6 +221,8 @@ int main(int argc, char** argv) {
   c_generate->add_option("--points", generate.points, "about this many points")
       ->capture_default_str();
   c_generate->add_option("--out", generate.out, "FILE.ply or FILE.drc")->required();
+  c_generate->add_flag("--colors", generate.colours,
+                       "add 8-bit colour (red green blue): bands across the model's box");
 
   auto* c_health = app.add_subcommand("health", "query the server's standard health service");
   std::string health_service = "mps.v1.Mps";

@@ -343,6 +343,33 @@ TEST_F(ServiceE2E, RenderDrawsLevelsOfAHierarchyAndLocalFiles) {
   }
 }
 
+// Issue 26: `generate --colors` makes a coloured built-in model, and `render` of its hierarchy
+// draws its colours (the server sends them), `--shaded` the clay of before.
+TEST_F(ServiceE2E, RenderDrawsTheColoursOfAColouredHierarchy) {
+  const std::string file = path("rgb.ply");
+  client_->ok({"generate", "--shape", "bumps", "--points", "3000", "--colors", "--out", file});
+  const PointSet model = read_point_set(file);
+  ASSERT_EQ(model.attributes.size(), 1u);
+  EXPECT_EQ(model.attributes[0].name, "color");
+  const std::string id = client_->ok({"upload", file})["id"].str();
+  client_->ok({"analyze", id, "--levels", "3"});
+  const std::vector<std::string> size = {"--width", "96", "--height", "96"};
+  const auto render = [&](std::vector<std::string> args) {
+    args.insert(args.end(), size.begin(), size.end());
+    client_->ok(args);
+  };
+  render({"render", id, "--out", path("remote.png")});
+  render({"render", id, "--out", path("remote-clay.png"), "--shaded"});
+  render({"render", file, "--out", path("local-clay.png"), "--shaded"});
+  PointSet plain = model;
+  plain.attributes.clear();
+  write_ply(path("plain.ply"), plain);
+  render({"render", path("plain.ply"), "--out", path("plain.png")});
+  // Byte comparisons of the PNGs (EXPECT_TRUE: a failure would print them otherwise).
+  EXPECT_TRUE(slurp(path("remote.png")) != slurp(path("remote-clay.png")));
+  EXPECT_TRUE(slurp(path("local-clay.png")) == slurp(path("plain.png")));
+}
+
 TEST_F(ServiceE2E, ColouredUploadKeepsItsAttributesAndInfoListsThem) {
   PointSet model = test::bumpy_sphere(3000, 0.05, 6);
   test::add_test_attributes(model);
