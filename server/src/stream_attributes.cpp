@@ -16,6 +16,8 @@ namespace {
 // Most attribute_bits a stream may ask for (the rANS tables grow with 2^bits, see
 // kMaxQuantizationBits).
 constexpr int kMaxAttributeBits = kMaxQuantizationBits;
+// Draco speed of points levels that carry channels: draco_encoder's -cl 7.
+constexpr int kAttributeSpeed = 3;
 
 std::string channel_list(const PointAttributes& channels) {
   std::string out;
@@ -87,6 +89,10 @@ void plan_attributes(const Model& model, const v1::StreamLevelsRequest& request,
                        "the client's levels, not the stored ones the residuals build on");
   }
   plan.points.attributes = channels;
+  // Draco's kd-tree coder (any_order) codes colour far better at lower speeds: office1-rgb at
+  // draco_encoder -qp 14 -cl 5 took 1.31 MB, at -cl 7 (speed 3) 0.99 MB. Streams with channels
+  // take speed 3; streams without keep theirs (and their bytes).
+  plan.points.speed = std::min(plan.points.speed, kAttributeSpeed);
   // Details mode rebuilds the channels from the base level's values exactly: they travel exact.
   plan.points.attribute_bits = plan.mode == v1::TRANSFER_MODE_POINTS ? bits : 0;
 }
