@@ -351,6 +351,35 @@ std::string info_text(const v1::HierarchyInfo& info) {
   return s.str();
 }
 
+// --attributes: "positions,normals" is the request of before, "positions" positions_only;
+// any other list goes as StreamLevelsRequest.attributes.
+void set_attributes(const TransferOptions& t, v1::StreamLevelsRequest& request) {
+  std::vector<std::string> names;
+  std::stringstream list(t.attributes);
+  for (std::string name; std::getline(list, name, ',');) {
+    if (!name.empty()) names.push_back(name);
+  }
+  std::vector<std::string> sorted = names;
+  std::sort(sorted.begin(), sorted.end());
+  sorted.erase(std::unique(sorted.begin(), sorted.end()), sorted.end());
+  request.set_attribute_bits(t.attribute_bits);
+  if (sorted == std::vector<std::string>{"normals", "positions"}) return;
+  if (sorted == std::vector<std::string>{"positions"}) {
+    if (t.mode != "points") {
+      throw CommandError("--attributes positions needs --mode points (details mode "
+                         "synthesizes from normals)");
+    }
+    request.set_positions_only(true);
+    return;
+  }
+  // Positions always travel: a list without them (or all) is a mistake, not a request.
+  if (std::find(sorted.begin(), sorted.end(), "positions") == sorted.end() &&
+      std::find(sorted.begin(), sorted.end(), "all") == sorted.end()) {
+    throw CommandError("--attributes must name positions (or be all), got '" + t.attributes + "'");
+  }
+  for (const std::string& name : names) request.add_attributes(name);
+}
+
 v1::StreamLevelsRequest stream_request(const std::string& id, int start, int target,
                                        const TransferOptions& t) {
   v1::StreamLevelsRequest request;
@@ -370,6 +399,7 @@ v1::StreamLevelsRequest stream_request(const std::string& id, int start, int tar
   if (!t.lossless) request.mutable_quantization()->set_position_bits(t.bits);
   request.mutable_quantization()->set_spacing_relative(t.spacing_bits);
   for (double f : t.scale) request.add_band_factors(f);
+  set_attributes(t, request);
   // Draco is the default (an empty list); raw floats for points, details stay details.
   if (t.encoding == "raw32" || t.encoding == "raw64") {
     request.add_accepted_encodings(t.encoding == "raw64" ? v1::LEVEL_ENCODING_RAW_FLOAT64
@@ -449,6 +479,21 @@ int finest_level(Connection& connection, const std::string& id, std::uint64_t ve
   return info.levels_size() - 1;
 }
 
+// Whether the hierarchy's points carry a colour channel (HierarchyInfo.attributes).
+bool has_colour(Connection& connection, const std::string& id, std::uint64_t version) {
+  v1::GetInfoRequest request;
+  request.set_id(id);
+  request.set_version(version);
+  v1::HierarchyInfo info;
+  check(connection.with_retries(id, [&](grpc::ClientContext* context) {
+    return connection.stub().GetInfo(context, request, &info);
+  }));
+  for (const v1::AttributeSummary& a : info.attributes()) {
+    if (a.name() == kColorAttribute) return true;
+  }
+  return false;
+}
+
 // Writes a point set by extension: .ply (float64 when lossless) or .drc (float32 when lossless,
 // else quantized). Never float64 Draco: Debian's draco_decoder (1.5.5) writes no valid PLY from
 // float64 attributes.
@@ -462,6 +507,9 @@ void write_points(const std::string& path, const PointSet& points, const Transfe
     wire::PointEncoding encoding;
     encoding.precision = t.lossless ? wire::Precision::kFloat32 : wire::Precision::kQuantized;
     encoding.position_bits = int(t.bits);
+    // The level's attribute channels as COLOR and GENERIC attributes (8-bit colour exact).
+    for (const PointAttribute& a : points.attributes) encoding.attributes.push_back(a.name);
+    encoding.attribute_bits = int(t.attribute_bits);
     write_file(path, wire::encode_points(points, encoding));
   } else {
     throw CommandError("--out must end in .ply or .drc, got '" + path + "'");
@@ -770,16 +818,6 @@ int run_stream(const GlobalOptions& g, const StreamOptions& o) {
     v1::StreamLevelsRequest r = stream_request(o.id, o.start, o.target, o.transfer);
     r.set_follow(o.follow);
     r.set_accept_deltas(o.follow && o.deltas);
-    if (o.attributes == "positions") {
-      if (o.transfer.mode != "points") {
-        throw CommandError("--attributes positions needs --mode points (details mode "
-                           "synthesizes from normals)");
-      }
-      r.set_positions_only(true);
-    } else if (o.attributes != "positions,normals") {
-      throw CommandError("--attributes must be positions or positions,normals, got '" +
-                         o.attributes + "'");
-    }
     if (!o.box.empty()) set_region_box(r, o.box);
     set_level_of_detail(r, o);
     return r;
@@ -1108,7 +1146,8 @@ int run_export(const GlobalOptions& g, const ExportOptions& o) {
 }
 
 int run_generate(const GlobalOptions& g, const GenerateOptions& o) {
-  const PointSet points = generate_shape(o.shape, o.points);
+  PointSet points = generate_shape(o.shape, o.points);
+  if (o.colours) add_colour_bands(points);
   const std::string ext = lower_extension(o.out);
   if (ext == ".ply") {
     PlyWriteOptions options;
@@ -1117,6 +1156,7 @@ int run_generate(const GlobalOptions& g, const GenerateOptions& o) {
   } else if (ext == ".drc") {
     wire::PointEncoding encoding;
     encoding.precision = wire::Precision::kFloat32;
+    for (const PointAttribute& a : points.attributes) encoding.attributes.push_back(a.name);
     write_file(o.out, wire::encode_points(points, encoding));
   } else {
     throw CommandError("--out must end in .ply or .drc");
@@ -1163,7 +1203,12 @@ int run_render(const GlobalOptions& g, const RenderCommandOptions& o) {
       if (l < 0) throw CommandError("--level must be >= 0, got " + std::to_string(l));
     }
     const auto [lo, hi] = std::minmax_element(levels.begin(), levels.end());
-    v1::StreamLevelsRequest request = stream_request(o.source, *lo, *hi, TransferOptions{});
+    TransferOptions transfer;
+    // Colours travel only when asked for, and only a hierarchy that has them can be asked.
+    if (!o.shaded && has_colour(connection, o.source, o.version)) {
+      transfer.attributes = "positions,normals,colors";
+    }
+    v1::StreamLevelsRequest request = stream_request(o.source, *lo, *hi, transfer);
     request.set_version(o.version);
     std::map<int, PointSet> received;
     for (int attempt = 0;; ++attempt) {  // a stream cut off resumes after the levels in hand
@@ -1214,6 +1259,7 @@ int run_render(const GlobalOptions& g, const RenderCommandOptions& o) {
     throw CommandError("--up must be x, y or z, got '" + o.up + "'");
   }
   options.up_axis = o.up[0] - 'x';
+  options.colour = !o.shaded;
   // One frame for every picture of a strip, so that the levels line up.
   std::vector<const PointSet*> pointers;
   for (const PointSet& s : sets) pointers.push_back(&s);

@@ -80,6 +80,11 @@ struct TransferOptions {
   std::uint64_t version = 0;    ///< version to read (0: the current one)
   bool any_order = false;       ///< points mode: levels may arrive reordered (kd-tree Draco)
   bool spacing_bits = false;    ///< points mode: coarser levels quantized relative to spacing
+  /// What travels beside positions (StreamLevelsRequest.attributes): positions,normals is the
+  /// stream of before; positions alone leaves the normals out (points mode); otherwise a list of
+  /// positions, normals, colors, a channel's name or all.
+  std::string attributes = "positions,normals";
+  unsigned attribute_bits = 0;  ///< float channels' quantization bits (0: exact)
 };
 
 struct FetchOptions {
@@ -103,8 +108,6 @@ struct StreamOptions {
   /// whole, the delta applied to the level held.
   bool deltas = true;
   bool no_write = false;        ///< measure only
-  /// positions | positions,normals: points mode may leave the normals out.
-  std::string attributes = "positions,normals";
   /// x0,y0,z0,x1,y1,z1: only the points inside this box (StreamLevelsRequest.region); empty:
   /// whole levels.
   std::vector<double> box;
@@ -174,6 +177,7 @@ struct GenerateOptions {
   std::string shape = "bumps";  ///< bumps | blob
   std::size_t points = 20000;
   std::string out;              ///< .ply or .drc
+  bool colours = false;         ///< add an 8-bit colour channel (add_colour_bands)
 };
 int run_generate(const GlobalOptions& g, const GenerateOptions& o);
 
@@ -192,6 +196,7 @@ struct RenderCommandOptions {
   double azimuth = -60;       ///< degrees about the up axis (from +x when z is up)
   double elevation = 35;      ///< degrees above the plane normal to the up axis
   std::string up = "z";       ///< x | y | z
+  bool shaded = false;        ///< clay even where the points have colours
 };
 /// Draws levels (or a local file) as shaded splats into a PNG (render.h).
 int run_render(const GlobalOptions& g, const RenderCommandOptions& o);

@@ -128,6 +128,17 @@ int main(int argc, char** argv) {
                   "float64, little endian; raw32 cannot be lossless)")
         ->capture_default_str()
         ->check(CLI::IsMember({"draco", "raw32", "raw64"}));
+    c->add_option("--attributes", t.attributes,
+                  "what travels beside positions, comma-separated: positions, normals, colors, "
+                  "a channel's name (mps info lists them) or all; positions alone leaves the "
+                  "normals out (points mode only). Channels travel in Draco points mode; the "
+                  "files written carry them (PLY red green blue uchar for 8-bit colour)")
+        ->capture_default_str();
+    c->add_option("--attribute-bits", t.attribute_bits,
+                  "quantization bits of float channels such as intensity (0: exact; 8-bit "
+                  "colour is always exact; the server's limit is 20)")
+        ->capture_default_str()
+        ->check(CLI::Range(0, 30));
   };
 
   FetchOptions fetch;
@@ -154,9 +165,6 @@ int main(int argc, char** argv) {
                      "with --follow: receive whole levels, not the changed points (deltas come "
                      "with --lossless or --encoding raw32|raw64)");
   c_stream->add_flag("--no-write", stream.no_write, "do not write files (measure only)");
-  c_stream->add_option("--attributes", stream.attributes,
-                       "positions | positions,normals (positions alone: points mode only)")
-      ->capture_default_str();
   c_stream->add_option("--box", stream.box,
                        "x0,y0,z0,x1,y1,z1: only the points inside this box (points mode; the "
                        "finest level exactly, coarser ones with a margin of their MLS support; "
@@ -255,6 +263,8 @@ int main(int argc, char** argv) {
   c_generate->add_option("--points", generate.points, "about this many points")
       ->capture_default_str();
   c_generate->add_option("--out", generate.out, "FILE.ply or FILE.drc")->required();
+  c_generate->add_flag("--colors", generate.colours,
+                       "add 8-bit colour (red green blue): bands across the model's box");
 
   auto* c_health = app.add_subcommand("health", "query the server's standard health service");
   std::string health_service = "mps.v1.Mps";
@@ -264,7 +274,8 @@ int main(int argc, char** argv) {
 
   RenderCommandOptions render;
   auto* c_render = app.add_subcommand(
-      "render", "draw levels of a hierarchy, or a local point-set file, as shaded splats (PNG)");
+      "render", "draw levels of a hierarchy, or a local point-set file, as shaded splats (PNG), in their "
+      "colours where they have them");
   c_render->add_option("SOURCE", render.source,
                        "hierarchy id, or a point-set file (.ply .drc .obj .off .xyz)")
       ->required();
@@ -288,6 +299,9 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   c_render->add_option("--up", render.up, "axis that points up on the screen: x | y | z")
       ->capture_default_str();
+  c_render->add_flag("--shaded", render.shaded,
+                     "shaded clay even where the points have colours (drawn in their colours "
+                     "otherwise)");
 
   try {
     app.parse(argc, argv);

@@ -271,7 +271,7 @@ grpc::Status MpsService::StreamLevels(grpc::ServerContext* context,
           if (e.code() == grpc::StatusCode::NOT_FOUND) return grpc::Status::OK;
           throw;
         }
-        // i25-regions: a version that changes nothing in a region follower's region is skipped
+        // A version that changes nothing in a region follower's region is skipped
         // (StreamRegion in mps.proto); the next one is compared with it.
         if (next && next->model && !reaches_region(*snapshot.model, *next->model, plan)) {
           snapshot = *std::exchange(next, std::nullopt);

@@ -5,6 +5,7 @@
 #include <vector>
 
 #include "mps/wire/convert.h"
+#include "stream_attributes.h"
 #include "stream_deltas.h"
 #include "stream_details.h"
 #include "stream_grouped.h"
@@ -33,6 +34,7 @@ v1::StreamHeader stream_header(const Model& model, const StreamPlan& plan) {
     for (const Scalar s : plan.detail->spacings) header.add_level_spacings(s);
     for (const Scalar r : plan.detail->radii) header.add_lod_radii(r);
   }
+  header_attributes(model, plan, &header);
   return header;
 }
 

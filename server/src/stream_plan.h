@@ -44,11 +44,11 @@ struct StreamPlan {
   /// follows and accepts them, points mode, no live band factors, and an encoding that maps each
   /// number on its own (lossless Draco, RAW_FLOAT64, RAW_FLOAT32; see accept_deltas in mps.proto).
   bool deltas = false;
-  /// i25-regions: only the points inside this region (StreamLevelsRequest.region), each level
+  /// Only the points inside this region (StreamLevelsRequest.region), each level
   /// with its margin (region_margins, index = level); points mode only, never deltas.
   std::optional<StreamRegion> region;
   std::vector<Scalar> region_margins;
-  /// i25-regions: detail by need (StreamLevelsRequest.detail); points mode only, never deltas.
+  /// Detail by need (StreamLevelsRequest.detail); points mode only, never deltas.
   std::optional<LevelOfDetail> detail;
 };
 /// `max_message_bytes` is the server's message limit (--max-message-mb): chunks are cut so that a
