@@ -47,7 +47,8 @@ const state = {
   version: 0, // version of the levels being shown
   levelCount: 0,
   levelPoints: [], // points of each level, from the hierarchy's info
-  shown: null, // { version, level, points, bytes, encoding, normals, shading }
+  shown: null, // { version, level, points, bytes, encoding, normals, colours, shading }
+  hasColours: false, // the hierarchy has a colour channel (HierarchyInfo.attributes)
   streams: [], // { id, start, target, outcome: "open" | "cancelled" | "ended" | "failed", levels: [] }
   finest: null, // { version, points, bandFactors } of the last finest level shown
   timings: {}, // ms since navigation of the first stream: streamStartMs, headerMs,
@@ -237,7 +238,8 @@ function show(version, level, decoded, bytes) {
   const finest = level === state.target;
   state.shown = {
     version, level, points: n, bytes, encoding: state.encoding,
-    normals: Boolean(decoded.normals), shading: pointRenderer.effective(geometry),
+    normals: Boolean(decoded.normals), colours: Boolean(decoded.colours),
+    shading: pointRenderer.effective(geometry),
   };
   const presented = () => {
     const at = performance.now();
@@ -366,6 +368,7 @@ async function startStream() {
     const info = await client.getInfo({ id: state.id }, { signal: abort.signal, timeoutMs: callTimeoutMs });
     if (abort.signal.aborted) return;
     state.levelPoints = info.levels.map((l) => Number(l.points));
+    state.hasColours = info.attributes.some((a) => a.name === "color");
     const tiles = params.get("tiles") === "0" ? [] : leafTiles(info);
     if (tiles.length >= 2) {
       // A tiled hierarchy: region streams of the tiles in view instead of whole levels.
@@ -415,6 +418,14 @@ function needsNormals() {
   return pointRenderer.shading === "normals" || pointRenderer.orientation > 0;
 }
 
+// What a stream's levels carry (StreamLevelsRequest): positions, normals where the shading needs
+// them, and the colours where the hierarchy has them (issue 26; Draco COLOR, 8-bit exact), which
+// the colour shading draws. Raw encodings carry no attributes: positions (and normals) only.
+function contents() {
+  if (!state.hasColours || encoding !== LevelEncoding.DRACO) return { positionsOnly: !needsNormals() };
+  return { attributes: needsNormals() ? ["positions", "normals", "colors"] : ["positions", "colors"] };
+}
+
 // Reads one followed stream, levels 0 to record.target of each version, and shows each level.
 async function receive(abort, record) {
   const request = {
@@ -424,7 +435,7 @@ async function receive(abort, record) {
     targetLevel: record.target,
     acceptedEncodings: [encoding],
     anyOrder: encoding === LevelEncoding.DRACO, // the viewer needs no point order
-    positionsOnly: !needsNormals(), // EDL draws from depth alone
+    ...contents(), // EDL draws from depth alone: normals only where the shading needs them
     bandFactors: state.bandFactors,
   };
   let versionStart = 0;
@@ -573,7 +584,7 @@ async function loadTile(entry) {
   const start = entry.shown >= 0 && entry.shown < target ? entry.shown + 1 : target;
   const request = {
     id: state.id, startLevel: start, targetLevel: target, acceptedEncodings: [encoding],
-    anyOrder: encoding === LevelEncoding.DRACO, positionsOnly: !needsNormals(), region: { box: entry.tile.box },
+    anyOrder: encoding === LevelEncoding.DRACO, ...contents(), region: { box: entry.tile.box },
   };
   let pieces = [];
   try {

@@ -212,6 +212,35 @@ async function tileCheck(browser, bridge, address) {
   await page.close();
 }
 
+// A coloured hierarchy (issue 26): its levels come with their colours (Draco COLOR), which the
+// colour shading draws, with more chroma on the canvas than the grey eye-dome lighting.
+async function colourCheck(browser, bridge, address) {
+  const file = join(work, "coloured-blob.ply");
+  mps(address, "generate", "--shape", "blob", "--points", "8000", "--colors", "--out", file);
+  const id = mps(address, "upload", file, "--name", "coloured");
+  mps(address, "analyze", id);
+  const page = await openViewer(browser, `${bridge}/?id=${id}&probe=1&shading=colour&tiles=0`);
+  await waitFor(page, () => window.mpsViewer.finest?.version === 1);
+  const shown = await page.evaluate(() => window.mpsViewer.shown);
+  // Mean spread between a pixel's largest and smallest channel: 0 for grey.
+  const chroma = await page.evaluate(() => {
+    const canvas = document.getElementById("view");
+    const copy = document.createElement("canvas");
+    copy.width = canvas.width;
+    copy.height = canvas.height;
+    const c = copy.getContext("2d");
+    c.drawImage(canvas, 0, 0);
+    const d = c.getImageData(0, 0, copy.width, copy.height).data;
+    let sum = 0;
+    for (let i = 0; i < d.length; i += 4) sum += Math.max(d[i], d[i + 1], d[i + 2]) - Math.min(d[i], d[i + 1], d[i + 2]);
+    return sum / (d.length / 4);
+  });
+  const errors = await page.evaluate(() => window.mpsViewer.errors);
+  check(shown.colours && shown.shading === "colour" && chroma > 2 && errors.length === 0,
+    `a coloured hierarchy is drawn in its colours (${JSON.stringify(shown)}, mean chroma ${chroma.toFixed(1)})${errors.length ? `; errors ${errors}` : ""}`);
+  await page.close();
+}
+
 // Shading, the level picker, the budget and a page without an id, on the hierarchy `id`.
 async function viewChecks(browser, bridge, id, info) {
   const levelPoints = info.levels.map((l) => l.points);
@@ -359,6 +388,7 @@ async function main() {
 
     await viewChecks(browser, bridge, id, info);
     await tileCheck(browser, bridge, address);
+    await colourCheck(browser, bridge, address);
 
     // Errors travel through the bridge with their ErrorInfo.
     const missing = await openViewer(browser, `${bridge}/?id=no-such-id`);
