@@ -272,8 +272,9 @@ struct Escapes {
 
 /// Times a tile's escaped points are computed again over a wider context (their reach balls with
 /// a margin doubled each time) before the whole level: the first wider context holds nearly all
-/// of them (a neighbourhood reads farther only where a clipped context made it wrong), and no
-/// point needs the whole level's index, whose build at 10^7 points dwarfed the tiles' own work.
+/// of them (a neighbourhood reads farther only where a clipped context made it wrong). So no step
+/// of a tiled analysis reads a whole level for a few points, which analysing out of core needs;
+/// it is not faster (mps-tiling-bench, bench/RESULTS.md: 4M and 16M points within 1-4 %).
 constexpr int kWiderContexts = 3;
 
 /// The box that holds each escaped point's reach ball, expanded by `margin`.
