@@ -1076,7 +1076,7 @@ TEST_F(ServiceE2E, RegionStreamsCutTiledLevelsToTheBox) {
   ASSERT_EQ(int(outside["levels"].size()), levels);
   for (const JsonValue& l : outside["levels"].arr()) EXPECT_EQ(l["points"].integer(), 0);
   EXPECT_EQ(read_point_set(path("o/" + last)).size(), 0u);
-  for (const std::string& bad : {"1,1,1,0,2,2", "nan,0,0,1,1,1", "1,2,3"}) {
+  for (const char* bad : {"1,1,1,0,2,2", "nan,0,0,1,1,1", "1,2,3"}) {
     const Result refused = client_->run({"stream", id, "--out", path("b"), "--box", bad});
     EXPECT_NE(refused.code, 0) << bad;
   }

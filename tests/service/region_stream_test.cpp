@@ -118,7 +118,9 @@ TEST_F(RegionStreams, FinestLevelIsExactlyThePointsInsideTheBoxAndCoarserOnesWit
       EXPECT_EQ(got.header.region_margins(finest), 0.0);
       for (int l = 0; l < model.level_count(); ++l) {
         const Scalar margin = got.header.region_margins(l);
-        if (l < finest) EXPECT_GT(margin, 0.0);
+        if (l < finest) {
+          EXPECT_GT(margin, 0.0);
+        }
         // Small: under an eighth of the model's side (2) on these levels of hundreds of points.
         EXPECT_LT(margin, 0.25);
         const PointSet expected = inside_box(model.level(l), min, max, margin);
