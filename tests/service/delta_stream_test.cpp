@@ -13,6 +13,7 @@
 #include <thread>
 
 #include "logic.h"
+#include "loopback_server.h"
 #include "mps/editing.h"
 #include "mps/v1/mps.grpc.pb.h"
 #include "mps/wire/assembler.h"
@@ -67,10 +68,7 @@ class DeltaStreams : public ::testing::Test {
   void SetUp() override {
     registry_ = std::make_unique<Registry>(Limits{});
     service_ = std::make_unique<MpsService>(*registry_);
-    grpc::ServerBuilder builder;
-    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port_);
-    builder.RegisterService(service_.get());
-    server_ = builder.BuildAndStart();
+    server_ = test::serve_on_loopback(*service_, &port_);
     ASSERT_NE(port_, 0);
     const PointSet input = test::bumpy_sphere(20000, 0.05, 6);
     v1::AnalysisOptions options;

@@ -17,6 +17,7 @@
 #include "fault_points.h"
 #include "harness.h"
 #include "logic.h"
+#include "loopback_server.h"
 #include "mps/error.h"
 #include "mps/io.h"
 #include "mps/v1/mps.grpc.pb.h"
@@ -261,10 +262,7 @@ class InProcess : public ::testing::Test {
   void start(const Limits& limits) {
     registry_ = std::make_unique<Registry>(limits);
     service_ = std::make_unique<MpsService>(*registry_);
-    grpc::ServerBuilder builder;
-    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port_);
-    builder.RegisterService(service_.get());
-    server_ = builder.BuildAndStart();
+    server_ = test::serve_on_loopback(*service_, &port_);
     ASSERT_NE(port_, 0);
     channel_ = grpc::CreateChannel("127.0.0.1:" + std::to_string(port_),
                                    grpc::InsecureChannelCredentials());

@@ -15,6 +15,7 @@
 
 #include "analysed.h"
 #include "logic.h"
+#include "loopback_server.h"
 #include "mps/wire/assembler.h"
 #include "mps/wire/convert.h"
 #include "payload_cache.h"
@@ -266,10 +267,7 @@ class RegionFollowers : public RegionStreams {
   void SetUp() override {
     registry_ = std::make_unique<Registry>(Limits{});
     service_ = std::make_unique<MpsService>(*registry_);
-    grpc::ServerBuilder builder;
-    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port_);
-    builder.RegisterService(service_.get());
-    server_ = builder.BuildAndStart();
+    server_ = test::serve_on_loopback(*service_, &port_);
     ASSERT_NE(port_, 0);
     id_ = registry_->add("field", test::height_field(80, 0.1));
     registry_->install(id_, 0, outcome_->model, outcome_->stats);
