@@ -25,6 +25,7 @@ add_library(mps_core
   src/alternative_triangles.cpp
   src/base_point.cpp
   src/details.cpp
+  src/tile_job_format.cpp
   src/tiled_analysis.cpp
   src/tiling.cpp
   src/attribute_details.cpp

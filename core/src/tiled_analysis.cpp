@@ -11,6 +11,9 @@
 #include <memory>
 
 #include "details_internal.h"
+#include "mps/error.h"
+#include "mps/tile_jobs.h"
+#include "tile_job_format.h"
 #include "mps/knn.h"
 #include "normals_internal.h"
 #include "synthesis_internal.h"
@@ -30,8 +33,6 @@ BoundingBox bounds_of(const std::vector<Vec3>& positions, const std::vector<Inde
 
 namespace {
 
-constexpr Index kNoIndex = std::numeric_limits<Index>::max();
-
 BoundingBox expanded(const BoundingBox& box, Scalar by) {
   return {box.min - Vec3::Constant(by), box.max + Vec3::Constant(by)};
 }
@@ -49,12 +50,6 @@ bool contains(const BoundingBox& box, const Vec3& p) {
 bool ball_inside(const BoundingBox& box, const Vec3& center, Scalar radius) {
   return std::isfinite(radius) && ((center.array() - radius) > box.min.array()).all() &&
          ((center.array() + radius) < box.max.array()).all();
-}
-
-std::size_t tiles_with_points(const TileCut& tiles) {
-  std::size_t n = 0;
-  for (const Tile& t : tiles) n += !t.points.empty();
-  return n;
 }
 
 std::vector<BoundingBox> tile_bounds(const TileCut& tiles, const std::vector<Vec3>& positions) {
@@ -103,6 +98,18 @@ PointSet subset(const PointSet& points, const std::vector<Index>& which) {
   return out;
 }
 
+/// positions[which] and normals[which], without the attributes (which MLS does not read).
+PointSet geometry_subset(const PointSet& points, const std::vector<Index>& which) {
+  PointSet out;
+  out.positions.reserve(which.size());
+  for (const Index i : which) out.positions.push_back(points.positions[i]);
+  if (points.has_normals()) {
+    out.normals.reserve(which.size());
+    for (const Index i : which) out.normals.push_back(points.normals[i]);
+  }
+  return out;
+}
+
 /// Mean distance from the tile's points to their 16th nearest among them (sampled), or the side
 /// of its cell when it has too few points for that.
 Scalar tile_spacing(const std::vector<Vec3>& positions, const Tile& tile, Scalar cell_side) {
@@ -124,32 +131,18 @@ Scalar tile_spacing(const std::vector<Vec3>& positions, const Tile& tile, Scalar
   return sum / Scalar(count);
 }
 
-/// The centroids of a context's coarsening that its tile keeps: those whose nearest cluster
-/// member (ties: the first) is one of the tile's points. Neighbouring tiles cluster their shared
-/// halo each on its own, and this rule lets each keep its side of the border.
-void keep_own_centroids(const CoarseningResult& step, const PointAttributes& means,
-                        const std::vector<Index>& ctx, const std::vector<std::uint32_t>& tile_of,
-                        std::uint32_t tile, PointSet& kept) {
-  const PointSet& centroids = step.coarse.centroids;
-  std::vector<Index> nearest(centroids.size(), kNoIndex);
-  std::vector<Scalar> best(centroids.size(), std::numeric_limits<Scalar>::infinity());
-  for (std::size_t j = 0; j < ctx.size(); ++j) {
-    const Index c = step.coarse.cluster_of[j];
-    const Scalar d2 = (step.smoothed.positions[j] - centroids.positions[c]).squaredNorm();
-    if (d2 < best[c]) {
-      best[c] = d2;
-      nearest[c] = Index(j);
-    }
+/// The tiles that hold points, in the order their jobs are made (octree order, or shuffled).
+std::vector<std::size_t> job_tiles(const TileCut& tiles, const TilingOptions& tiling) {
+  std::vector<std::size_t> out;
+  for (const std::size_t t : tile_run_order(tiles.size(), tiling)) {
+    if (!tiles[t].points.empty()) out.push_back(t);
   }
-  std::vector<Index> own;
-  for (std::size_t c = 0; c < centroids.size(); ++c) {
-    if (nearest[c] == kNoIndex || tile_of[ctx[nearest[c]]] != tile) continue;
-    kept.positions.push_back(centroids.positions[c]);
-    kept.normals.push_back(centroids.normals[c]);
-    own.push_back(Index(c));
-  }
-  if (kept.attributes.empty()) kept.attributes = attribute_layout(means);
-  append_attribute_rows(means, own, kept.attributes);
+  return out;
+}
+
+TileJobRunner& runner_of(const TilingOptions& tiling) {
+  static LocalTileJobRunner local;
+  return tiling.runner ? *tiling.runner : local;
 }
 
 }  // namespace
@@ -169,31 +162,37 @@ TiledCoarsening tiled_coarsen(const PointSet& fine, TileCut& tiles,
   }();
   std::vector<PointSet> kept(tiles.size());
   std::vector<double> failing(tiles.size(), 0);
-  const std::size_t to_do = tiles_with_points(tiles);
-  std::size_t done = 0;
-  for (const std::size_t t : tile_run_order(tiles.size(), tiling)) {
+  const std::vector<std::size_t> order = job_tiles(tiles, tiling);
+  // Job i coarsens tile order[i]'s context: its points and the finer level's within
+  // coarsening_halo of them, in the level's order.
+  const auto make = [&](std::size_t i) {
+    const std::size_t t = order[i];
     Tile& tile = tiles[t];
-    if (tile.points.empty()) continue;
-    if (on_tile) on_tile(done++, to_do);
     const Scalar cell_side = std::max(bounds[t].largest_side(), root_side * Scalar(1e-9));
     tile.spacing = tile_spacing(fine.positions, tile, cell_side);
     const BoundingBox box = expanded(bounds[t], tiling.coarsening_halo * tile.spacing);
     const std::vector<Index> ctx = context(tiles, bounds, fine.positions, box);
-    const PointSet local = subset(fine, ctx);
-    const CoarseningResult step = coarsen(local, options);
-    // A coarse point's attributes are its cluster's means (issue 26), as without tiles.
-    const PointAttributes means = cluster_attribute_means(local.attributes, step.coarse);
-    keep_own_centroids(step, means, ctx, tile_of, std::uint32_t(t), kept[t]);
-    const std::size_t made = step.coarse.centroids.size();
-    failing[t] = made == 0 ? 0
-                           : double(step.coarse.failing_after_refinement) *
-                                 double(kept[t].size()) / double(made);
-  }
+    CoarsenJob job{options, subset(fine, ctx), std::vector<std::uint8_t>(ctx.size(), 0)};
+    for (std::size_t j = 0; j < ctx.size(); ++j) job.own[j] = tile_of[ctx[j]] == t;
+    return TileJob{TileJobKind::kCoarsen, encode(job)};
+  };
+  const auto take = [&](std::size_t i, std::vector<std::uint8_t> bytes, const std::string& ran_by) {
+    const std::size_t t = order[i];
+    CoarsenOutput output = decode_coarsen_output(bytes);
+    kept[t] = std::move(output.kept);
+    tiles[t].analysed_by = ran_by;
+    failing[t] = output.made == 0 ? 0
+                                  : double(output.failing) * double(kept[t].size()) /
+                                        double(output.made);
+  };
+  runner_of(tiling).run(order.size(), make, take, [&](std::size_t done) {
+    if (on_tile) on_tile(done, order.size());
+  });
   TiledCoarsening out;
   out.coarse.attributes = attribute_layout(fine.attributes);
   double failing_sum = 0;
   for (std::size_t t = 0; t < tiles.size(); ++t) {
-    Tile coarse_tile{tiles[t].cell, {}, 0};
+    Tile coarse_tile{tiles[t].cell, {}, 0, tiles[t].analysed_by};
     std::vector<Index> rows;
     for (std::size_t j = 0; j < kept[t].size(); ++j) {
       coarse_tile.points.push_back(Index(out.coarse.positions.size()));
@@ -333,54 +332,90 @@ DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const Tile
   arrays.correction.resize(fine.size());
   if (fast) arrays.fast_correction.resize(fine.size());
   const std::vector<BoundingBox> coarse_bounds = tile_bounds(coarse_tiles, coarse.positions);
-  // Extracts `points` over the coarser level inside `box`, keeps the details whose synthesis read
-  // only inside it, and hands the others on with how far they read. Returns those kept.
-  const auto extract_in = [&](const BoundingBox& box, const std::vector<Index>& points,
-                              Escapes& escaped) {
-    const std::vector<Index> ctx = context(coarse_tiles, coarse_bounds, coarse.positions, box);
-    if (ctx.empty()) {
-      escaped.points.insert(escaped.points.end(), points.begin(), points.end());
-      escaped.reach.resize(escaped.points.size(), std::numeric_limits<Scalar>::infinity());
-      return std::size_t(0);
+  const bool separate_fast = fast && fast_coarse;
+  // The job of `points` over the coarser level's points `ctx` (those inside `box`).
+  const auto job_for = [&](const BoundingBox& box, const std::vector<Index>& points,
+                           const std::vector<Index>& ctx) {
+    DetailsJob job;
+    job.mls = mls;
+    job.options = options;
+    job.box = box;
+    job.coarse = geometry_subset(coarse, ctx);
+    job.separate_fast = separate_fast;
+    if (separate_fast) job.fast_coarse = geometry_subset(*fast_coarse, ctx);
+    job.fine = positions_of(fine, points);
+    return job;
+  };
+  // Keeps the details of `points` whose synthesis read only inside the job's box, and hands the
+  // others on with how far they read. Returns those kept.
+  const auto keep = [&](const DetailsOutput& output, const BoundingBox& box,
+                        const std::vector<Index>& points, const std::vector<Index>& ctx,
+                        Escapes& escaped) {
+    if (output.reach.size() != points.size() || output.extraction.outcome.size() != points.size()) {
+      throw InvalidInput("tile job: a details output of another job");
     }
-    const PointSet local = subset(coarse, ctx);
-    const MlsSurface surface(local, mls);
-    PointSet fast_local;
-    std::unique_ptr<MlsSurface> fast_surface;
-    if (fast && fast_coarse) {
-      fast_local = subset(*fast_coarse, ctx);
-      fast_surface = std::make_unique<MlsSurface>(fast_local, mls);
-    }
-    const std::vector<Vec3> own = positions_of(fine, points);
-    std::vector<float> reach;
-    const DetailExtraction extraction = detail::extract_details(
-        own, surface, fast_surface ? *fast_surface : surface, options, &reach);
-    std::vector<std::uint8_t> keep(own.size(), 0);
+    std::vector<std::uint8_t> kept_here(points.size(), 0);
     std::size_t kept = 0;
-    for (std::size_t j = 0; j < own.size(); ++j) {
-      keep[j] = ball_inside(box, own[j], Scalar(reach[j]));
-      kept += keep[j];
-      if (!keep[j]) {
+    for (std::size_t j = 0; j < points.size(); ++j) {
+      kept_here[j] = ball_inside(box, fine[points[j]], Scalar(output.reach[j]));
+      kept += kept_here[j];
+      if (!kept_here[j]) {
         escaped.points.push_back(points[j]);
-        escaped.reach.push_back(Scalar(reach[j]));
+        escaped.reach.push_back(Scalar(output.reach[j]));
       }
     }
-    arrays.copy_all(extraction, points, ctx, &keep);
+    arrays.copy_all(output.extraction, points, ctx, &kept_here);
     return kept;
   };
+  // Escapes with no coarse point in their box at all: they read beyond it, however far.
+  const auto escape_all = [](const std::vector<Index>& points, Escapes& escaped) {
+    escaped.points.insert(escaped.points.end(), points.begin(), points.end());
+    escaped.reach.resize(escaped.points.size(), std::numeric_limits<Scalar>::infinity());
+  };
+  // The first pass, one job per tile: its points over the coarser level within detail_halo.
   std::vector<Escapes> escaped;
-  const std::size_t to_do = tiles_with_points(fine_tiles);
-  std::size_t done = 0;
-  for (const std::size_t t : tile_run_order(fine_tiles.size(), tiling)) {
+  std::vector<std::size_t> order;
+  std::vector<BoundingBox> boxes(fine_tiles.size());
+  std::vector<std::vector<Index>> contexts(fine_tiles.size());
+  for (const std::size_t t : job_tiles(fine_tiles, tiling)) {
     const Tile& tile = fine_tiles[t];
-    if (tile.points.empty()) continue;
-    if (on_tile) on_tile(done++, to_do);
-    const BoundingBox box =
-        expanded(bounds_of(fine, tile.points), tiling.detail_halo * tile.spacing);
-    Escapes escapes{{}, {}, tile.spacing};
-    layout.tile_computed += extract_in(box, tile.points, escapes);
-    if (!escapes.points.empty()) escaped.push_back(std::move(escapes));
+    boxes[t] = expanded(bounds_of(fine, tile.points), tiling.detail_halo * tile.spacing);
+    contexts[t] = context(coarse_tiles, coarse_bounds, coarse.positions, boxes[t]);
+    if (!contexts[t].empty()) {
+      order.push_back(t);
+    } else {
+      escaped.push_back({{}, {}, tile.spacing});
+      escape_all(tile.points, escaped.back());
+    }
   }
+  runner_of(tiling).run(
+      order.size(),
+      [&](std::size_t i) {
+        const std::size_t t = order[i];
+        return TileJob{TileJobKind::kDetails,
+                       encode(job_for(boxes[t], fine_tiles[t].points, contexts[t]))};
+      },
+      [&](std::size_t i, std::vector<std::uint8_t> bytes, const std::string&) {
+        const std::size_t t = order[i];
+        Escapes escapes{{}, {}, fine_tiles[t].spacing};
+        layout.tile_computed += keep(decode_details_output(bytes), boxes[t], fine_tiles[t].points,
+                                     contexts[t], escapes);
+        contexts[t] = {};
+        if (!escapes.points.empty()) escaped.push_back(std::move(escapes));
+      },
+      [&](std::size_t done) {
+        if (on_tile) on_tile(done, order.size());
+      });
+  // The escapes, here: their jobs are few and small.
+  const auto extract_in = [&](const BoundingBox& box, const std::vector<Index>& points,
+                              Escapes& still) {
+    const std::vector<Index> ctx = context(coarse_tiles, coarse_bounds, coarse.positions, box);
+    if (ctx.empty()) {
+      escape_all(points, still);
+      return std::size_t(0);
+    }
+    return keep(run(job_for(box, points, ctx)), box, points, ctx, still);
+  };
   const std::vector<Index> left =
       widen(fine, std::move(escaped), tiling.detail_halo,
             [&](const BoundingBox& box, const std::vector<Index>& points, Escapes& still) {

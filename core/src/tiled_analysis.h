@@ -6,6 +6,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <functional>
+#include <string>
 #include <vector>
 
 #include "mps/details.h"
@@ -22,6 +23,8 @@ struct Tile {
   /// Mean distance from the tile's points to their 16th nearest among them: the unit of its
   /// halos. Set when the tile is coarsened (every level but the coarsest is).
   Scalar spacing = 0;
+  /// Who ran the tile's coarsening job (empty: this process).
+  std::string analysed_by;
 };
 
 /// One level's tiles in octree order; together they hold each point of the level once.

@@ -4,6 +4,7 @@
 #include "mps/tiling.h"
 
 #include <algorithm>
+#include <cmath>
 #include <numeric>
 #include <random>
 
@@ -38,11 +39,26 @@ BoundingBox cell_box(const BoundingBox& root, const TileCell& cell) {
 
 BoundingBox root_cube(const std::vector<Vec3>& positions) {
   const BoundingBox box = bounding_box(positions);
+  // A cell of one global grid of cubes of side 2^k, the smallest that holds the box. So the cells
+  // of a model stay where they are when points are added within its cube (and most of them when
+  // the cube must grow): the tiles a change does not touch keep their points, and their jobs the
+  // same bytes (mps/tile_jobs.h).
+  const Scalar largest = std::max(box.largest_side(), Scalar(1e-300));
+  Scalar side = std::exp2(std::ceil(std::log2(largest)));
   BoundingBox cube;
-  cube.min = box.min;
-  // A little larger than the largest side, so that the maximum falls inside the last cell.
-  const Scalar side = std::max(box.largest_side(), Scalar(1e-300)) * (1 + Scalar(1e-9));
-  cube.max = cube.min + Vec3::Constant(side);
+  for (int grow = 0; grow < 64; ++grow, side *= 2) {
+    cube.min = (box.min / side).array().floor().matrix() * side;
+    cube.max = cube.min + Vec3::Constant(side);
+    // The maximum must lie inside the last cell: strictly below the cube's far faces.
+    if ((box.max.array() < cube.max.array()).all()) break;
+  }
+  if (!cube.min.allFinite() || !cube.max.allFinite() || !(box.min.array() >= cube.min.array()).all() ||
+      !(box.max.array() < cube.max.array()).all()) {
+    // Coordinates the grid cannot hold at this scale (a box far smaller than its distance from
+    // the origin, by 2^50 and more): the box's own cube, a little larger than its largest side.
+    cube.min = box.min;
+    cube.max = cube.min + Vec3::Constant(largest * (1 + Scalar(1e-9)));
+  }
   return cube;
 }
 
@@ -57,7 +73,7 @@ struct GridPoint {
 void split_cell(const std::vector<GridPoint>& grid, const TileCell& cell, std::vector<Index> points,
                 std::size_t tile_points, TileCut& out) {
   if (points.size() <= tile_points || cell.depth >= kMaxDepth) {
-    out.push_back({cell, std::move(points), 0});
+    out.push_back({cell, std::move(points), 0, {}});
     return;
   }
   std::vector<Index> children[8];
@@ -111,7 +127,9 @@ void merge_siblings(TileCut& cut, std::size_t tile_points) {
         total += cut[i + c].points.size();
       }
       if (siblings && total <= tile_points) {
-        Tile parent{parent_of(cut[i].cell), {}, 0};
+        // Until its own coarsening job runs (the coarsest level's never does), the tile is
+        // credited to whoever made its first sibling's points.
+        Tile parent{parent_of(cut[i].cell), {}, 0, cut[i].analysed_by};
         parent.points.reserve(total);
         for (std::size_t c = 0; c < 8; ++c) {
           parent.points.insert(parent.points.end(), cut[i + c].points.begin(),
@@ -142,7 +160,7 @@ std::vector<LevelTile> summarize_tiles(const TileCut& tiles, const std::vector<V
   std::vector<LevelTile> out;
   out.reserve(tiles.size());
   for (const Tile& tile : tiles) {
-    out.push_back({tile.cell, tile.points.size(), bounds_of(positions, tile.points), {}});
+    out.push_back({tile.cell, tile.points.size(), bounds_of(positions, tile.points), tile.analysed_by});
   }
   return out;
 }

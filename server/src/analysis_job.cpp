@@ -64,7 +64,9 @@ void analyse_and_install(Registry& registry, const std::string& id,
   work.release();
   const std::string name = registry.replica_name();
   for (auto& level : outcome.stats.tiles.levels) {
-    for (LevelTile& tile : level) tile.analysed_by = name;
+    for (LevelTile& tile : level) {
+      if (tile.analysed_by.empty()) tile.analysed_by = name;  // run here, not by another replica
+    }
   }
   std::lock_guard lock(job.mutex);
   if (job.abandoned) throw Cancelled();

@@ -135,7 +135,9 @@ void apply_points_change(Registry& registry, const PointsChange& change,
   outcome.stats.points_removed = out->points_removed();
   const std::string name = registry.replica_name();
   for (auto& level : outcome.stats.tiles.levels) {
-    for (LevelTile& tile : level) tile.analysed_by = name;
+    for (LevelTile& tile : level) {
+      if (tile.analysed_by.empty()) tile.analysed_by = name;  // run here, not by another replica
+    }
   }
   fault::hit("change.before_install", give_up);
   if (give_up()) throw Cancelled();

@@ -8,11 +8,14 @@
 #include <cmath>
 #include <cstring>
 #include <map>
+#include <mutex>
 #include <numeric>
+#include <thread>
 
 #include "mps/error.h"
 #include "mps/hierarchy.h"
 #include "mps/knn.h"
+#include "mps/tile_jobs.h"
 #include "mps/tiling.h"
 #include "shapes.h"
 
@@ -141,6 +144,103 @@ TEST(Tiling, TheResultDoesNotDependOnThreadsOrTileOrder) {
   ASSERT_GT(one.stats.tiles.finest_tiles(), 4u);
   expect_same_hierarchy(one.hierarchy, two.hierarchy);
   expect_same_hierarchy(one.hierarchy, shuffled.hierarchy);
+}
+
+/// Stands for replicas that claim a step's jobs from a store: all the inputs are made first, then
+/// two threads ("replica-a", "replica-b") run them last first, each from a copy of the bytes
+/// alone, and hand the outputs back in the order they finish.
+class ReplicasRunner final : public TileJobRunner {
+ public:
+  std::size_t jobs = 0;
+  void run(std::size_t count, const MakeJob& make, const TakeOutput& take,
+           const Progress& progress) override {
+    std::vector<TileJob> made;
+    for (std::size_t i = 0; i < count; ++i) made.push_back(make(i));
+    jobs += count;
+    std::mutex mutex;
+    std::size_t next = count, done = 0;
+    const auto replica = [&](const std::string name) {
+      for (;;) {
+        std::size_t i;
+        {
+          std::lock_guard lock(mutex);
+          if (next == 0) return;
+          i = --next;
+        }
+        const std::vector<std::uint8_t> input = made[i].input;
+        std::vector<std::uint8_t> output = run_tile_job(made[i].kind, input);
+        std::lock_guard lock(mutex);
+        take(i, std::move(output), name);
+        if (++done < count && progress) progress(done);
+      }
+    };
+    std::thread a(replica, "replica-a"), b(replica, "replica-b");
+    a.join();
+    b.join();
+  }
+};
+
+/// A step's jobs may run anywhere, in any order: the hierarchy is the same bit for bit as the one
+/// this process computes alone, and each tile names who ran it.
+TEST(Tiling, TileJobsRunElsewhereGiveTheSameHierarchy) {
+  const PointSet input = test::torus(240, 90);
+  const AnalysisResult here = analyze(input, tiled(3000));
+  AnalysisOptions options = tiled(3000);
+  auto replicas = std::make_shared<ReplicasRunner>();
+  options.tiling.runner = replicas;
+  const AnalysisResult there = analyze(input, options);
+  ASSERT_GT(here.stats.tiles.finest_tiles(), 4u);
+  expect_same_hierarchy(here.hierarchy, there.hierarchy);
+  EXPECT_GT(replicas->jobs, 2 * here.stats.tiles.finest_tiles());
+  std::map<std::string, std::size_t> by;
+  for (const auto& level : there.stats.tiles.levels) {
+    for (const LevelTile& tile : level) {
+      if (tile.points > 0) ++by[tile.analysed_by];
+    }
+  }
+  EXPECT_EQ(by.count(""), 0u) << "a tile that nobody ran";
+  EXPECT_GT(by["replica-a"] + by["replica-b"], 0u);
+  for (const auto& level : here.stats.tiles.levels) {
+    for (const LevelTile& tile : level) EXPECT_EQ(tile.analysed_by, "");
+  }
+}
+
+/// A job's bytes come from a store that other processes write: bytes that are not a job of this
+/// build are refused with InvalidInput, not read out of bounds.
+TEST(Tiling, MalformedTileJobBytesAreRefused) {
+  const PointSet input = test::height_field(60);
+  std::vector<TileJob> jobs;
+  class Recorder final : public TileJobRunner {
+   public:
+    explicit Recorder(std::vector<TileJob>& jobs) : jobs_(jobs) {}
+    void run(std::size_t count, const MakeJob& make, const TakeOutput& take,
+             const Progress&) override {
+      for (std::size_t i = 0; i < count; ++i) {
+        jobs_.push_back(make(i));
+        take(i, run_tile_job(jobs_.back().kind, jobs_.back().input), {});
+      }
+    }
+   private:
+    std::vector<TileJob>& jobs_;
+  };
+  AnalysisOptions options = tiled(1500);
+  options.tiling.runner = std::make_shared<Recorder>(jobs);
+  analyze(input, options);
+  ASSERT_GE(jobs.size(), 2u);
+  for (const TileJob& job : jobs) {
+    const std::vector<std::uint8_t>& bytes = job.input;
+    for (const std::size_t cut : {std::size_t(0), std::size_t(3), bytes.size() / 2, bytes.size() - 1}) {
+      const std::vector<std::uint8_t> truncated(bytes.begin(), bytes.begin() + std::ptrdiff_t(cut));
+      EXPECT_THROW(run_tile_job(job.kind, truncated), InvalidInput) << cut;
+    }
+    std::vector<std::uint8_t> longer = bytes;
+    longer.push_back(0);
+    EXPECT_THROW(run_tile_job(job.kind, longer), InvalidInput);
+    std::vector<std::uint8_t> other_build = bytes;
+    other_build[0] ^= 1;
+    EXPECT_THROW(run_tile_job(job.kind, other_build), InvalidInput);
+    EXPECT_THROW(run_tile_job(TileJobKind(9), bytes), InvalidInput) << "an unknown kind";
+  }
 }
 
 /// Progress counts tiles, stage by stage, and a cancel between two tiles stops the analysis.

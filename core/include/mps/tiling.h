@@ -9,6 +9,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -16,6 +17,8 @@
 #include "mps/types.h"
 
 namespace mps {
+
+class TileJobRunner;
 
 struct TilingOptions {
   /// Target size of a finest-level tile: an octree cell is split while it holds more input
@@ -31,6 +34,9 @@ struct TilingOptions {
   /// For tests: tiles run in an order shuffled by this seed (0: octree order). The result must
   /// not depend on it.
   std::uint64_t shuffle_seed = 0;
+  /// Where each step's tile jobs run (mps/tile_jobs.h); null: in this process, one after another.
+  /// The result does not depend on it.
+  std::shared_ptr<TileJobRunner> runner;
 };
 
 /// An octree cell under the model's root cube: depth 0 is the cube, and x, y, z count cells of
@@ -71,8 +77,9 @@ struct TileLayout {
 /// The box of `cell` under `root`.
 BoundingBox cell_box(const BoundingBox& root, const TileCell& cell);
 
-/// The cube analysis tiles `positions` under: their bounding box's largest side on every axis,
-/// from its minimum corner (a little larger, so that the maximum lies inside).
+/// The cube analysis tiles `positions` under: the smallest cube of a global grid of cubes of side
+/// 2^k (aligned at multiples of its side) that holds their bounding box, with the maximum strictly
+/// inside. Adding points within it leaves it, and the cells of the untouched tiles, where they are.
 BoundingBox root_cube(const std::vector<Vec3>& positions);
 
 }  // namespace mps

@@ -1,0 +1,63 @@
+#pragma once
+// Tile jobs: each tile's step of a tiled analysis (tiling.h) as bytes. A job's input holds
+// everything its computation reads (the tile's context, the options), and its output is a
+// function of those bytes alone, the same on any machine that runs this build, for any thread
+// count. So a runner may run a step's jobs anywhere: one after another in this process, on other
+// replicas that claim them from a shared store, or not at all when it has an output for the same
+// input bytes already (the tiles a change of the model did not touch).
+
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <span>
+#include <string>
+#include <vector>
+
+namespace mps {
+
+enum class TileJobKind : std::uint8_t {
+  kCoarsen = 1,  ///< Eq. 4 over a tile's context; the centroids the tile keeps
+  kDetails = 2,  ///< Eq. 5 for a tile's points over the coarser level around them
+};
+
+struct TileJob {
+  TileJobKind kind = TileJobKind::kCoarsen;
+  std::vector<std::uint8_t> input;
+};
+
+/// What a replica that runs a job computes. Throws InvalidInput for bytes that are not a job of
+/// this build (a version tag leads every input).
+std::vector<std::uint8_t> run_tile_job(TileJobKind kind, std::span<const std::uint8_t> input);
+
+/// "coarsen" or "details".
+const char* tile_job_kind_name(TileJobKind kind);
+
+/// Where the jobs of one step run. Implementations: LocalTileJobRunner here; the server's runners
+/// that share jobs with other replicas through PostgreSQL and reuse outputs it already has.
+class TileJobRunner {
+ public:
+  virtual ~TileJobRunner() = default;
+  /// Makes job i (called once for each i, in order; it may be called on any thread, one call at
+  /// a time).
+  using MakeJob = std::function<TileJob(std::size_t i)>;
+  /// Takes job i's output and the name of who ran it (empty: this process). Called once for each
+  /// job, in any order, one call at a time.
+  using TakeOutput =
+      std::function<void(std::size_t i, std::vector<std::uint8_t> output, const std::string& ran_by)>;
+  /// Reports that `done` of the jobs are done and the others not yet (0 <= done < count); it may
+  /// throw (Cancelled) to stop the step.
+  using Progress = std::function<void(std::size_t done)>;
+  /// Runs `count` jobs and returns when every output is taken; an exception from a job, `take`
+  /// or `progress` stops it and propagates.
+  virtual void run(std::size_t count, const MakeJob& make, const TakeOutput& take,
+                   const Progress& progress) = 0;
+};
+
+/// Runs each job in this process, one after another (each job on every core).
+class LocalTileJobRunner final : public TileJobRunner {
+ public:
+  void run(std::size_t count, const MakeJob& make, const TakeOutput& take,
+           const Progress& progress) override;
+};
+
+}  // namespace mps
