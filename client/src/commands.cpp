@@ -271,7 +271,9 @@ std::string tiles_text(const v1::AnalysisSummary& summary) {
          " on the finest level, target " + std::to_string(summary.tile_points()) +
          " points); details and normals recomputed over a wider context " +
          std::to_string(summary.recomputed_wider()) + ", over their whole level " +
-         std::to_string(summary.recomputed_whole()) + "\n";
+         std::to_string(summary.recomputed_whole()) + "; tile jobs " +
+         std::to_string(summary.tile_jobs()) + " (" + std::to_string(summary.tile_jobs_reused()) +
+         " reused)\n";
 }
 
 Json info_json(const v1::HierarchyInfo& info) {

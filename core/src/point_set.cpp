@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <string>
 
 #include "mps/error.h"
@@ -47,7 +48,13 @@ void validate_point_set(const PointSet& points, std::size_t min_points, const st
 }
 
 void normalize_normals(PointSet& points) {
+  // Idempotent: a normal within a few ulps of unit length (one this function made) is left as it
+  // is. Dividing it again could change its last bits, and a model analysed again from its own
+  // finest level (an add or erase) must give the same tile jobs, bit for bit, as the analysis
+  // before it (mps/tile_jobs.h).
+  constexpr Scalar kUnit = 8 * std::numeric_limits<Scalar>::epsilon();
   for (Vec3& n : points.normals) {
+    if (std::abs(n.squaredNorm() - 1) <= kUnit) continue;
     const Scalar len = n.norm();
     if (len > 0) n /= len;
   }

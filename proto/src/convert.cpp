@@ -171,6 +171,8 @@ void to_proto(const TileLayout& tiles, v1::AnalysisSummary* out) {
   out->set_tile_computed(tiles.tile_computed);
   out->set_recomputed_wider(tiles.recomputed_wider);
   out->set_recomputed_whole(tiles.recomputed_whole);
+  out->set_tile_jobs(tiles.jobs);
+  out->set_tile_jobs_reused(tiles.jobs_reused);
   // One entry per cell that holds points on some level, finest level's cells first.
   const std::size_t levels = tiles.levels.size();
   std::vector<const LevelTile*> first;  // the cell's finest appearance
@@ -214,6 +216,8 @@ TileLayout tile_layout(const v1::AnalysisSummary& proto) {
   tiles.tile_computed = proto.tile_computed();
   tiles.recomputed_wider = proto.recomputed_wider();
   tiles.recomputed_whole = proto.recomputed_whole();
+  tiles.jobs = proto.tile_jobs();
+  tiles.jobs_reused = proto.tile_jobs_reused();
   tiles.levels.resize(std::size_t(proto.levels_size()));
   for (const v1::TileSummary& t : proto.tiles()) {
     const TileCell cell{int(t.depth()), t.x(), t.y(), t.z()};

@@ -8,6 +8,7 @@
 #include "logic.h"
 #include "mps/error.h"
 #include "mps/wire/convert.h"
+#include "tile_outputs.h"
 
 namespace mps::server {
 namespace {
@@ -60,7 +61,10 @@ void analyse_and_install(Registry& registry, const std::string& id,
   };
   v1::AnalysisOptions effective = options;
   if (effective.tile_points() == 0) effective.set_tile_points(registry.limits().tile_points);
-  AnalysisOutcome outcome = run_analysis(*view.input, effective, progress);
+  const auto runner = std::make_shared<ReusingTileJobRunner>(registry.tile_outputs());
+  AnalysisOutcome outcome = run_analysis(*view.input, effective, progress, runner);
+  outcome.stats.tiles.jobs = runner->jobs();
+  outcome.stats.tiles.jobs_reused = runner->reused();
   work.release();
   const std::string name = registry.replica_name();
   for (auto& level : outcome.stats.tiles.levels) {

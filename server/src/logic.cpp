@@ -211,9 +211,11 @@ std::size_t estimated_analysis_bytes(const PointSet& input) {
 }
 
 AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,
-                             const ProgressCallback& progress) {
-  return run_analysis(input, wire::analysis_options(options),
-                      wire::synthesis_variant(options.variant()), progress);
+                             const ProgressCallback& progress,
+                             std::shared_ptr<TileJobRunner> runner) {
+  AnalysisOptions core_options = wire::analysis_options(options);
+  core_options.tiling.runner = std::move(runner);
+  return run_analysis(input, core_options, wire::synthesis_variant(options.variant()), progress);
 }
 
 AnalysisOutcome run_analysis(const PointSet& input, const AnalysisOptions& core_options,

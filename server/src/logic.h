@@ -14,6 +14,7 @@
 
 #include "mps/editing.h"
 #include "mps/hierarchy.h"
+#include "mps/tile_jobs.h"
 #include "mps/v1/mps.pb.h"
 #include "mps/wire/codec.h"
 #include "registry.h"
@@ -53,8 +54,10 @@ struct AnalysisOutcome {
 };
 /// Analyses `input` and builds version's Model. Throws InvalidInput, or Cancelled when `progress`
 /// returns false.
+/// `runner` runs its tile jobs (null: in this process, computing each one).
 AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,
-                             const ProgressCallback& progress = {});
+                             const ProgressCallback& progress = {},
+                             std::shared_ptr<TileJobRunner> runner = nullptr);
 /// The same with core options, including those the contract does not expose (benchmarks try
 /// other clusterings with it).
 AnalysisOutcome run_analysis(const PointSet& input, const AnalysisOptions& options,

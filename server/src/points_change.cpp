@@ -10,6 +10,7 @@
 #include "mps/error.h"
 #include "mps/hierarchy.h"
 #include "mps/wire/convert.h"
+#include "tile_outputs.h"
 
 namespace mps::server {
 namespace {
@@ -35,8 +36,12 @@ void check_expected(const std::string& id, std::uint64_t expected, std::uint64_t
 // level as the analysis made it is given to the model (the anchor is the finest level), rather
 // than the finest synthesized again, which reproduces it only to ~1e-9 of the model's size.
 AnalysisOutcome analyse_exactly(const PointSet& points, const v1::AnalysisOptions& options,
-                                const ProgressCallback& progress) {
-  const AnalysisOptions core_options = wire::analysis_options(options);
+                                const ProgressCallback& progress, TileOutputs& outputs) {
+  AnalysisOptions core_options = wire::analysis_options(options);
+  // The tiles the change did not touch give the jobs of the last analysis again, whose outputs
+  // are taken instead of computed (tile_outputs.h).
+  const auto runner = std::make_shared<ReusingTileJobRunner>(outputs);
+  core_options.tiling.runner = runner;
   SynthesisOptions synthesis;
   synthesis.variant = wire::synthesis_variant(options.variant());
   synthesis.lazy_normals = true;
@@ -48,6 +53,8 @@ AnalysisOutcome analyse_exactly(const PointSet& points, const v1::AnalysisOption
   out.model = std::make_shared<const Model>(
       Model::restored(std::move(hierarchy), synthesis, std::move(result.levels)));
   out.stats = std::move(result.stats);
+  out.stats.tiles.jobs = runner->jobs();
+  out.stats.tiles.jobs_reused = runner->reused();
   out.stats.stages.push_back({"build version", seconds_since(build)});
   out.stats.total_seconds = seconds_since(start);
   return out;
@@ -129,7 +136,7 @@ void apply_points_change(Registry& registry, const PointsChange& change,
     fault::hit("change.progress", give_up);
     return !give_up();
   };
-  AnalysisOutcome outcome = analyse_exactly(points, options, progress);
+  AnalysisOutcome outcome = analyse_exactly(points, options, progress, registry.tile_outputs());
   work.release();
   outcome.stats.points_added = out->points_added();
   outcome.stats.points_removed = out->points_removed();

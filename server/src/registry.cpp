@@ -72,6 +72,12 @@ void Registry::make_room(std::size_t extra) const {
   const std::size_t used = budget_.used();
   const std::size_t limit = budget_.limit();
   payloads_.trim(extra < limit && used < limit - extra ? limit - used - extra : 0);
+  // The tile outputs are reserved: they give back what the new reservation still lacks.
+  if (extra > limit) {
+    tile_outputs_.free(extra);
+  } else if (used > limit - extra) {
+    tile_outputs_.free(used - (limit - extra));
+  }
 }
 
 std::uint64_t Registry::tenant_bytes_locked(std::string_view tenant) const {

@@ -31,6 +31,7 @@
 #include "mps/v1/mps.pb.h"
 #include "mutex.h"
 #include "payload_cache.h"
+#include "tile_outputs.h"
 #include "server_limits.h"
 #include "service_error.h"
 #include "store.h"
@@ -124,6 +125,8 @@ class Registry {
   /// upload, analysis or edit that needs the room evicts payloads first. A version's payloads go
   /// when the version is replaced, a hierarchy's when it is deleted.
   PayloadCache& payloads() { return payloads_; }
+  /// Outputs of the tile jobs analyses ran here, for the next analysis of a changed model.
+  TileOutputs& tile_outputs() { return tile_outputs_; }
 
   /// Adds an uploaded point set owned by `tenant`; RESOURCE_EXHAUSTED over the tenant's
   /// max_hierarchies or max_tenant_bytes, or the memory budget. `reserved`, when not empty, is
@@ -342,6 +345,7 @@ class Registry {
   Limits limits_;
   mutable MemoryBudget budget_;    // before entries_: their reservations release into it
   mutable PayloadCache payloads_;  // its lock is never held while taking mutex_ or the budget's
+  mutable TileOutputs tile_outputs_{budget_, limits_.tile_cache_bytes};  // after budget_
   mutable Mutex mutex_;
   mutable Mutex name_mutex_;
   std::string replica_name_ MPS_GUARDED_BY(name_mutex_);

@@ -9,6 +9,9 @@ namespace mps::server {
 /// Every count below (hierarchies, streams, followers) and the byte quota hold per tenant: without
 /// --tokens there is one tenant, so they bound the server; with tokens, one tenant cannot take
 /// another's share. The memory budget and the sizes are the server's.
+/// Limits::tile_cache_bytes until the options are read: an eighth of the memory budget.
+inline constexpr std::size_t kTileCacheDefault = std::size_t(512) << 20;
+
 struct Limits {
   /// Largest upload payload; also gRPC's receive limit is max_message_bytes per message.
   std::size_t max_upload_bytes = std::size_t(512) << 20;
@@ -49,6 +52,8 @@ struct Limits {
   /// Target points of a finest tile for analyses that do not ask (AnalysisOptions.tile_points):
   /// larger inputs are analysed tile by tile.
   std::size_t tile_points = 1'000'000;
+  /// Bytes of tile job outputs kept for reuse (tile_outputs.h), within the memory budget.
+  std::size_t tile_cache_bytes = kTileCacheDefault;
 };
 
 /// A bound on the bytes one hierarchy adds to List's reply beside its name (up to 16 levels with

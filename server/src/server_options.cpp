@@ -21,7 +21,9 @@ struct Units {
         max_message_mb(limits.max_message_bytes >> 20),
         upload_idle_s(double(limits.upload_idle_timeout.count()) / 1000),
         upload_timeout_s(double(limits.upload_timeout.count()) / 1000),
-        upload_min_rate_kb(limits.upload_min_rate >> 10) {}
+        upload_min_rate_kb(limits.upload_min_rate >> 10),
+        tile_cache_mb(limits.tile_cache_bytes == kTileCacheDefault ? -1
+                                                                   : std::int64_t(limits.tile_cache_bytes >> 20)) {}
 
   void apply(Limits& limits) const {
     limits.max_upload_bytes = max_upload_mb << 20;
@@ -31,6 +33,8 @@ struct Units {
     limits.upload_idle_timeout = std::chrono::milliseconds(std::llround(upload_idle_s * 1000));
     limits.upload_timeout = std::chrono::milliseconds(std::llround(upload_timeout_s * 1000));
     limits.upload_min_rate = upload_min_rate_kb << 10;
+    limits.tile_cache_bytes = tile_cache_mb < 0 ? limits.memory_budget_bytes / 8
+                                                : std::size_t(tile_cache_mb) << 20;
   }
 
   std::size_t max_upload_mb;
@@ -40,6 +44,7 @@ struct Units {
   double upload_idle_s;
   double upload_timeout_s;
   std::size_t upload_min_rate_kb;
+  std::int64_t tile_cache_mb;  ///< -1: an eighth of the memory budget
 };
 
 // Where the server listens and who may call it.
@@ -150,6 +155,12 @@ CLI::Option* add_size_options(CLI::App& app, Limits& limits, Units& units) {
                  "a larger input is analysed tile by tile")
       ->capture_default_str()
       ->check(CLI::Range(std::size_t(1000), std::size_t(1) << 32));
+  app.add_option("--tile-cache-mb", units.tile_cache_mb,
+                 "analysis: outputs of tile jobs kept, by the digest of their inputs, so that "
+                 "an add or erase computes only the tiles it touches (their halos and the "
+                 "coarser tiles above them); MiB within the memory budget, which takes them back "
+                 "when it needs room (default: an eighth of the budget; 0: none)")
+      ->check(CLI::Range(std::int64_t(0), std::int64_t(1) << 30));
   return follow_option;
 }
 

@@ -22,6 +22,8 @@
 #include <vector>
 
 #include "logic.h"
+#include "points_change.h"
+#include "tile_outputs.h"
 #include "mps/hierarchy.h"
 #include "mps/io.h"
 #include "mps/wire/codec.h"
@@ -440,6 +442,64 @@ TEST_P(PointsChange, ATiledHierarchyIsAnalysedAgainWithItsTileSize) {
   ASSERT_TRUE(add(id, patch(30, 1.5, 0), &out).ok());
   EXPECT_EQ(out.analysis().tile_points(), 1000u);
   EXPECT_GT(out.analysis().tiles_size(), 1);
+  expect_exact_and_deep(id);
+}
+
+/// Issue 27's locality: a change re-analyses the whole model, but the tiles it does not touch give
+/// the jobs of the change before it byte for byte, and the server takes their outputs instead of
+/// computing them. The version is still bit for bit what a fresh analysis of the same finest
+/// points gives. (The first change after an Analyze computes every job: that version's finest
+/// level is the one synthesis rebuilds, within 1e-9 of the input, not the input's bits.)
+TEST_P(PointsChange, AnAddComputesOnlyTheTilesItTouches) {
+  const std::string id = analysed(120, 1000);  // 14,400 points in tiles of about 1,000
+  // 100-point scans over two corners of the field, in its box.
+  const auto scan = [](double x0, double y0) {
+    PointSet out;
+    for (int i = 0; i < 10; ++i) {
+      for (int j = 0; j < 10; ++j) {
+        out.positions.emplace_back(x0 + 0.01 * i, y0 + 0.01 * j, 0.05);
+        out.normals.emplace_back(0, 0, 1);
+      }
+    }
+    return out;
+  };
+  v1::PointsChangeResponse out;
+  ASSERT_TRUE(add(id, scan(-0.95, -0.95), &out).ok());
+  ASSERT_GT(out.analysis().tile_jobs(), 20u);
+  EXPECT_EQ(out.analysis().tile_jobs_reused(), 0u);
+  ASSERT_TRUE(add(id, scan(0.85, 0.85), &out).ok());
+  const v1::AnalysisSummary& summary = out.analysis();
+  EXPECT_GT(summary.tile_jobs(), 20u);
+  // On this small model the coarser levels' halos span most of it, so the change reaches every
+  // tile there; the finest level's untouched tiles are reused (29 of 58 jobs, 18 of 22 finest
+  // coarsenings, when this was written).
+  EXPECT_GT(summary.tile_jobs_reused(), summary.tile_jobs() / 3)
+      << summary.tile_jobs_reused() << " of " << summary.tile_jobs() << " reused";
+  std::printf("tile jobs %llu, reused %llu\n", (unsigned long long)summary.tile_jobs(),
+              (unsigned long long)summary.tile_jobs_reused());
+
+  // A fresh analysis of the new finest points, in their order, computing every job.
+  const Snapshot changed = registry().snapshot(id);
+  const Model& model = *changed.model;
+  const PointSet& points = model.level(model.level_count() - 1);
+  const AnalysisOutcome fresh = run_analysis(
+      points, reanalysis_options(model, registry().view(id).analysis, limits_.tile_points));
+  const Hierarchy& a = model.hierarchy();
+  const Hierarchy& b = fresh.model->hierarchy();
+  ASSERT_EQ(a.level_count(), b.level_count());
+  ASSERT_EQ(a.base.size(), b.base.size());
+  EXPECT_EQ(0, std::memcmp(a.base.positions.data(), b.base.positions.data(),
+                           a.base.size() * sizeof(Vec3)));
+  for (int l = 1; l < a.level_count(); ++l) {
+    const DetailLevel& x = a.details[std::size_t(l)];
+    const DetailLevel& y = b.details[std::size_t(l)];
+    ASSERT_EQ(x.size(), y.size()) << "level " << l;
+    EXPECT_EQ(0, std::memcmp(x.triangles.data(), y.triangles.data(), x.size() * sizeof(x.triangles[0])))
+        << "level " << l;
+    EXPECT_EQ(0, std::memcmp(x.delta.data(), y.delta.data(), x.size() * sizeof(x.delta[0])))
+        << "level " << l;
+    EXPECT_EQ(x.corrected, y.corrected) << "level " << l;
+  }
   expect_exact_and_deep(id);
 }
 

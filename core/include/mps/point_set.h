@@ -43,7 +43,8 @@ BoundingBox bounding_box(const std::vector<Vec3>& positions);
 void validate_point_set(const PointSet& points, std::size_t min_points,
                         const std::string& what = "point set");
 
-/// Normalizes each normal in place (zero vectors are left untouched).
+/// Normalizes each normal in place (zero vectors are left untouched, and so are those within a
+/// few ulps of unit length: normalizing twice gives the bits of normalizing once).
 void normalize_normals(PointSet& points);
 
 /// Root-mean-square and maximum of |a_i - b_i|, divided by `unit` (e.g. a bbox largest side).

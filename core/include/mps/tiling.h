@@ -67,6 +67,10 @@ struct TileLayout {
   std::size_t tile_computed = 0;
   std::size_t recomputed_wider = 0;
   std::size_t recomputed_whole = 0;
+  /// Tile jobs of the analysis, and those whose output a server's runner had from an earlier
+  /// analysis of the same input bytes (tile_jobs.h); counted by the server, 0 in core.
+  std::size_t jobs = 0;
+  std::size_t jobs_reused = 0;
   bool empty() const { return levels.empty(); }
   /// The target size of a finest tile the analysis ran with.
   std::size_t tile_points = 0;
