@@ -9,6 +9,7 @@ add_library(mps_server_lib STATIC
   src/hierarchy_names.cpp
   src/payload_cache.cpp
   src/tile_outputs.cpp
+  src/shared_tile_jobs.cpp
   src/logic.cpp
   # StreamLevels (issue 24): the plan, the pipeline, and one payload source per way a level travels.
   src/stream_plan.cpp

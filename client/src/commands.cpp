@@ -307,6 +307,8 @@ Json info_json(const v1::HierarchyInfo& info) {
     // Issue 27: what the change that made this version's analysis added and removed.
     out.set("points_added", info.analysis().points_added());
     out.set("points_removed", info.analysis().points_removed());
+    out.set("tile_jobs", info.analysis().tile_jobs());
+    out.set("tile_jobs_reused", info.analysis().tile_jobs_reused());
   }
   if (!info.damage().empty()) out.set("damage", info.damage());
   if (info.attributes_size() > 0) {
@@ -696,6 +698,8 @@ int run_analyze(const GlobalOptions& g, const AnalyzeOptions& o) {
             .set("outcomes", outcomes_json(summary.totals()))
             .set("stages", std::move(stages))
             .set("tiles", tiles_json(summary))
+            .set("tile_jobs", summary.tile_jobs())
+            .set("tile_jobs_reused", summary.tile_jobs_reused())
             .set("seconds", wire::seconds(summary.total_duration()))
             .set("retries", connection.retried()),
         text.str());

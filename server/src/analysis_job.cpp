@@ -61,7 +61,7 @@ void analyse_and_install(Registry& registry, const std::string& id,
   };
   v1::AnalysisOptions effective = options;
   if (effective.tile_points() == 0) effective.set_tile_points(registry.limits().tile_points);
-  const auto runner = std::make_shared<ReusingTileJobRunner>(registry.tile_outputs());
+  const auto runner = registry.tile_runner();
   AnalysisOutcome outcome = run_analysis(*view.input, effective, progress, runner);
   outcome.stats.tiles.jobs = runner->jobs();
   outcome.stats.tiles.jobs_reused = runner->reused();

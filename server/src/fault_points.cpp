@@ -40,6 +40,9 @@
 //                         gone, in the middle of the chunks leaves no hierarchy and no chunk)
 //   upload.before_commit  every chunk of such an upload is written, its hierarchy not yet made
 //                         (upload_test: a cancel at that moment leaves nothing)
+//   tile_job.before_claim a tile worker (shared_tile_jobs.cpp) is about to look for a job; a
+//                         hold keeps it from claiming any (ClusterTest.Kill9OfATileWorker...)
+//   tile_job.claimed      a tile worker holds the claim of a job it has not run yet
 //   change.progress       an AddPoints or ErasePoints re-analysis published progress (issue 27)
 //   change.before_install such a change is analysed, its version not yet installed
 //                         (hardening_test: a kill -9 there loses nothing acknowledged)

@@ -36,11 +36,11 @@ void check_expected(const std::string& id, std::uint64_t expected, std::uint64_t
 // level as the analysis made it is given to the model (the anchor is the finest level), rather
 // than the finest synthesized again, which reproduces it only to ~1e-9 of the model's size.
 AnalysisOutcome analyse_exactly(const PointSet& points, const v1::AnalysisOptions& options,
-                                const ProgressCallback& progress, TileOutputs& outputs) {
+                                const ProgressCallback& progress,
+                                const std::shared_ptr<CountedTileJobRunner>& runner) {
   AnalysisOptions core_options = wire::analysis_options(options);
   // The tiles the change did not touch give the jobs of the last analysis again, whose outputs
   // are taken instead of computed (tile_outputs.h).
-  const auto runner = std::make_shared<ReusingTileJobRunner>(outputs);
   core_options.tiling.runner = runner;
   SynthesisOptions synthesis;
   synthesis.variant = wire::synthesis_variant(options.variant());
@@ -136,7 +136,7 @@ void apply_points_change(Registry& registry, const PointsChange& change,
     fault::hit("change.progress", give_up);
     return !give_up();
   };
-  AnalysisOutcome outcome = analyse_exactly(points, options, progress, registry.tile_outputs());
+  AnalysisOutcome outcome = analyse_exactly(points, options, progress, registry.tile_runner());
   work.release();
   outcome.stats.points_added = out->points_added();
   outcome.stats.points_removed = out->points_removed();

@@ -68,6 +68,11 @@ Registry::Registry(Limits limits)
   });
 }
 
+std::shared_ptr<CountedTileJobRunner> Registry::tile_runner() {
+  if (shared_tile_jobs_ != nullptr) return shared_tile_jobs_->runner(tile_outputs_);
+  return std::make_shared<ReusingTileJobRunner>(tile_outputs_);
+}
+
 void Registry::make_room(std::size_t extra) const {
   const std::size_t used = budget_.used();
   const std::size_t limit = budget_.limit();

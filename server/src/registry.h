@@ -31,6 +31,7 @@
 #include "mps/v1/mps.pb.h"
 #include "mutex.h"
 #include "payload_cache.h"
+#include "shared_tile_jobs.h"
 #include "tile_outputs.h"
 #include "server_limits.h"
 #include "service_error.h"
@@ -127,6 +128,10 @@ class Registry {
   PayloadCache& payloads() { return payloads_; }
   /// Outputs of the tile jobs analyses ran here, for the next analysis of a changed model.
   TileOutputs& tile_outputs() { return tile_outputs_; }
+  /// Where an analysis's tile jobs run: through the shared store's table when set (every
+  /// replica's workers claim them), else in this process; both reuse tile_outputs().
+  void set_shared_tile_jobs(SharedTileJobs* jobs) { shared_tile_jobs_ = jobs; }
+  std::shared_ptr<CountedTileJobRunner> tile_runner();
 
   /// Adds an uploaded point set owned by `tenant`; RESOURCE_EXHAUSTED over the tenant's
   /// max_hierarchies or max_tenant_bytes, or the memory budget. `reserved`, when not empty, is
@@ -346,6 +351,7 @@ class Registry {
   mutable MemoryBudget budget_;    // before entries_: their reservations release into it
   mutable PayloadCache payloads_;  // its lock is never held while taking mutex_ or the budget's
   mutable TileOutputs tile_outputs_{budget_, limits_.tile_cache_bytes};  // after budget_
+  SharedTileJobs* shared_tile_jobs_ = nullptr;  // set before serving starts, then only read
   mutable Mutex mutex_;
   mutable Mutex name_mutex_;
   std::string replica_name_ MPS_GUARDED_BY(name_mutex_);

@@ -90,6 +90,16 @@ std::unique_ptr<Server> Server::start(const ServerOptions& options) {
   const std::shared_ptr<const TokenTable> tokens = load_tokens(options);
   std::shared_ptr<grpc::ServerCredentials> creds = credentials(options.tls);
   server->open_store();
+  if (server->store_ && server->store_->shared()) {
+    Registry* registry = server->registry_.get();
+    try {
+      server->tile_jobs_ = std::make_unique<SharedTileJobs>(
+          server->store_url_, options.tile_workers, [registry] { return registry->replica_name(); });
+    } catch (const std::exception& e) {
+      throw StartError(std::string("cannot prepare the shared tile jobs: ") + e.what(), 1);
+    }
+    server->registry_->set_shared_tile_jobs(server->tile_jobs_.get());
+  }
   if (!options.prepare_streams.empty()) {
     server->preparer_ = std::make_unique<StreamPreparer>(
         *server->registry_, prepared_stream_requests(options.prepare_streams));

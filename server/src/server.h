@@ -19,6 +19,7 @@
 #include "auth.h"
 #include "data_dir.h"
 #include "registry.h"
+#include "shared_tile_jobs.h"
 #include "server_options.h"
 #include "service.h"
 #include "store.h"
@@ -69,6 +70,7 @@ class Server {
   std::unique_ptr<Store> store_;  ///< null with --store memory
   std::unique_ptr<Registry> registry_;
   std::unique_ptr<MpsService> service_;
+  std::unique_ptr<SharedTileJobs> tile_jobs_;  ///< with a PostgreSQL store; before registry_ dies
   std::unique_ptr<StreamPreparer> preparer_;  ///< null without --prepare-streams; before registry_ dies
   grpc::ResourceQuota quota_{"mps-server"};  ///< gRPC's first object: after the signals' block
   std::unique_ptr<grpc::Server> server_;

@@ -211,6 +211,12 @@ void add_background_options(CLI::App& app, ServerOptions& o) {
       ->capture_default_str()
       ->delimiter(',')
       ->check(CLI::IsMember({"any-order-details", "any-order-points", "none"}));
+  app.add_option("--tile-workers", o.tile_workers,
+                 "with a PostgreSQL store: threads that claim and run the tile jobs of every "
+                 "replica's tiled analyses (each job on every core); an analysis's jobs go "
+                 "through the store, so all replicas run them; 0: this replica runs none")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 64));
 }
 
 // `port` is 0..65535 in decimal. Strictly: gRPC reads the port modulo 2^16 (4294967297 listened

@@ -27,6 +27,9 @@ struct ServerOptions {
   /// Streams encoded in the background for each new version (stream_preparer.h), by name; empty:
   /// none.
   std::vector<std::string> prepare_streams = {"any-order-details"};
+  /// With a PostgreSQL store: threads that claim the tile jobs of any replica's analysis
+  /// (shared_tile_jobs.h); 0 leaves them to the other replicas.
+  int tile_workers = 1;
 
   /// The host of `listen`: what comes before its last ':'.
   std::string host() const;

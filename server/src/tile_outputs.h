@@ -69,20 +69,26 @@ class TileOutputs {
   Counts counts_ MPS_GUARDED_BY(mutex_);
 };
 
+/// A runner of one analysis that counts its jobs, and those whose output it had already.
+class CountedTileJobRunner : public TileJobRunner {
+ public:
+  std::size_t jobs() const { return jobs_; }
+  std::size_t reused() const { return reused_; }
+
+ protected:
+  std::size_t jobs_ = 0, reused_ = 0;  // run() is called by one analysis, one step at a time
+};
+
 /// Runs jobs in this process, one after another, and takes the outputs `outputs` has for the same
 /// input bytes; those it computes go into `outputs`.
-class ReusingTileJobRunner final : public TileJobRunner {
+class ReusingTileJobRunner final : public CountedTileJobRunner {
  public:
   explicit ReusingTileJobRunner(TileOutputs& outputs) : outputs_(outputs) {}
   void run(std::size_t count, const MakeJob& make, const TakeOutput& take,
            const Progress& progress) override;
-  /// Jobs run through this runner, and those of them whose output was taken from `outputs`.
-  std::size_t jobs() const { return jobs_; }
-  std::size_t reused() const { return reused_; }
 
  private:
   TileOutputs& outputs_;
-  std::size_t jobs_ = 0, reused_ = 0;  // run() is called by one analysis, one step at a time
 };
 
 }  // namespace mps::server

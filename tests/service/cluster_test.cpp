@@ -538,6 +538,61 @@ TEST_F(ClusterTest, AReplicaDyingMidAnalysisLeavesNoModelStuck) {
   EXPECT_EQ(client(1).ok({"info", id})["version"].integer(), 1);
 }
 
+// Issue 29: the tile jobs of one analysis run on other replicas, claimed from the store, and a
+// replica killed while it holds a job's claim leaves it to be claimed again. Replica 1 analyses
+// and runs no job (its worker is held before it claims one); replica 2 claims a job and holds it
+// (fault point tile_job.claimed) until it is killed; replica 3 starts after the kill and runs
+// every job. The result is bit for bit what one replica running every job alone made.
+TEST_F(ClusterTest, TileJobsRunOnOtherReplicasAndAKill9OfOneLosesNone) {
+  test::Client front = client();
+  const std::string ply = file("blob30000.ply");
+  front.ok({"generate", "--shape", "blob", "--points", "30000", "--out", ply});
+  const std::string single = front.ok({"upload", ply})["id"].str();
+  const std::string shared = front.ok({"upload", ply})["id"].str();
+  g_cluster->kill_replica(2);
+  g_cluster->kill_replica(3);
+  client(1).ok({"analyze", single, "--tile-points", "3000"});
+
+  g_cluster->kill_replica(1);
+  g_cluster->start_replica(1, "tile_job.before_claim=hold");
+  g_cluster->start_replica(2, "tile_job.claimed=hold");
+  test::Client one = client(1);
+  auto analysing = one.start({"--retries", "0", "analyze", shared, "--tile-points", "3000"});
+  const std::string holding =
+      "SELECT count(*) FROM pg_stat_activity WHERE application_name = "
+      "'mps tile worker: running'";
+  ASSERT_TRUE(wait_until([&] { return g_cluster->sql(holding) == "1"; }, 60s))
+      << g_cluster->sql(holding);
+  g_cluster->kill_replica(2);
+  g_cluster->start_replica(3);
+  ASSERT_EQ(analysing->wait(), 0) << analysing->err();
+
+  // Every tile names replica 3, which ran every job; replica 1 ran those of `single`.
+  const test::JsonValue info = front.ok({"info", shared});
+  const test::JsonValue alone = front.ok({"info", single});
+  ASSERT_GT(info["tiles"].size(), 4u);
+  for (std::size_t t = 0; t < info["tiles"].size(); ++t) {
+    EXPECT_EQ(info["tiles"][t]["analysed_by"].str(), g_cluster->replica(3)) << "tile " << t;
+  }
+  for (std::size_t t = 0; t < alone["tiles"].size(); ++t) {
+    EXPECT_EQ(alone["tiles"][t]["analysed_by"].str(), g_cluster->replica(1)) << "tile " << t;
+  }
+  // Every level the same, bit for bit.
+  const std::int64_t levels = info["levels"].size();
+  ASSERT_EQ(levels, std::int64_t(alone["levels"].size()));
+  for (std::int64_t l = 0; l < levels; ++l) {
+    const std::string a = file("single-" + std::to_string(l) + ".ply");
+    const std::string b = file("shared-" + std::to_string(l) + ".ply");
+    front.ok({"fetch", single, "--level", std::to_string(l), "--lossless", "--out", a});
+    front.ok({"fetch", shared, "--level", std::to_string(l), "--lossless", "--out", b});
+    EXPECT_EQ(test::slurp(a), test::slurp(b)) << "level " << l;
+  }
+  EXPECT_EQ(g_cluster->sql("SELECT count(*) FROM tile_jobs"), "0");
+  g_cluster->kill_replica(1);
+  g_cluster->start_replica(1);  // without the fault points
+  g_cluster->start_replica(2);
+}
+
 // Two analyses of one hierarchy on two replicas at once: the second waits for the first's claim,
 // then analyses the version the first committed; neither is lost. Replica 2 pauses 3 s once its
 // analysis has reserved (fault point analysis.reserved), and the second starts once the first

@@ -22,7 +22,6 @@
 #include <vector>
 
 #include "logic.h"
-#include "points_change.h"
 #include "tile_outputs.h"
 #include "mps/hierarchy.h"
 #include "mps/io.h"
@@ -33,6 +32,11 @@
 #include "upload_server.h"
 
 namespace mps::server {
+
+// points_change.h's (not included: its struct PointsChange would clash with the fixture's name).
+v1::AnalysisOptions reanalysis_options(const Model& model,
+                                       const std::optional<AnalysisStats>& stats,
+                                       std::uint64_t default_tile_points);
 
 /// The PostgreSQL store's URL for a PointsChange test on "postgresql" (set by cluster_test).
 inline std::function<std::string()> points_change_postgres_url;
