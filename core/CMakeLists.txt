@@ -36,6 +36,7 @@ add_library(mps_core
   src/stats.cpp
   src/check.cpp
   src/points_change.cpp
+  src/attribute_edit.cpp
 )
 target_include_directories(mps_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                     PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)

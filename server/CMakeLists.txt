@@ -9,6 +9,7 @@ add_library(mps_server_lib STATIC
   src/hierarchy_names.cpp
   src/payload_cache.cpp
   src/logic.cpp
+  src/attribute_edit.cpp
   # StreamLevels (issue 24): the plan, the pipeline, and one payload source per way a level travels.
   src/stream_plan.cpp
   src/stream_attributes.cpp

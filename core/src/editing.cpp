@@ -4,6 +4,7 @@
 #include <Eigen/LU>
 #include <omp.h>
 
+#include <algorithm>
 #include <bit>
 #include <cmath>
 #include <condition_variable>
@@ -16,6 +17,7 @@
 #include <utility>
 
 #include "incremental.h"
+#include "mps/attribute_details.h"
 #include "normals_internal.h"
 #include "mps/error.h"
 #include "parallel.h"
@@ -430,6 +432,12 @@ std::shared_ptr<const std::vector<Vec3>> Model::positions_ptr(int level) const {
   return std::shared_ptr<const std::vector<Vec3>>(std::move(s), positions);
 }
 
+std::shared_ptr<const PointAttributes> Model::attributes_ptr(int level) const {
+  std::shared_ptr<const detail::LevelState> s = s_->state(level);
+  const PointAttributes* attributes = &s->points.attributes;  // set before the level is published
+  return std::shared_ptr<const PointAttributes>(std::move(s), attributes);
+}
+
 bool Model::normals_ready(int level) const {
   if (!level_ready(level)) return false;
   return s_->state(level)->normals_ready();
@@ -600,6 +608,50 @@ Model Model::with_band_factors(std::vector<Scalar> factors, const LevelCheck& ch
     out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
   out.s_->synthesize_from(first, check);
+  return out;
+}
+
+namespace {
+
+// Throws unless `given` has the layout of `level`'s attributes and values it can hold.
+void check_attribute_layout(const PointAttributes& level, const PointAttributes& given,
+                            std::size_t points) {
+  bool same = level.size() == given.size();
+  for (std::size_t k = 0; same && k < level.size(); ++k) {
+    same = level[k].name == given[k].name && level[k].type == given[k].type &&
+           level[k].components == given[k].components;
+  }
+  if (!same) {
+    throw InvalidInput("Model::with_attributes: the attributes' channels differ from the level's");
+  }
+  validate_attributes(given, points, "Model::with_attributes");
+}
+
+}  // namespace
+
+Model Model::with_attributes(int level, PointAttributes attributes) const {
+  const std::size_t n = s_->hierarchy->point_count(level);  // throws on a bad level
+  const std::shared_ptr<const detail::LevelState> edited = s_->state(level);
+  check_attribute_layout(edited->points.attributes, attributes, n);
+  Model out(std::make_unique<State>());
+  out.s_->hierarchy = s_->hierarchy;
+  out.s_->synthesis = s_->synthesis;
+  out.s_->anchor_level = std::max(s_->anchor_level, level);
+  for (int l = 0; l < level; ++l) {
+    out.s_->levels.push_back(s_->state(l));  // coarser levels are shared
+    out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
+  }
+  out.s_->levels.push_back(detail::with_level_attributes(edited, std::move(attributes)));
+  out.s_->resynthesis.push_back(level_stats(level, LevelOrigin::kGiven, n, 0, 0, 0));
+  for (int l = level + 1; l < level_count(); ++l) {
+    // Attributes depend on the coarser level's and the residuals alone, not on positions.
+    const LevelSynthesisOptions options = level_options(*s_->hierarchy, s_->synthesis, l);
+    PointAttributes made = synthesize_attributes(
+        out.s_->levels.back()->points.attributes, s_->hierarchy->details[std::size_t(l)],
+        options.scale_attributes ? options.band_factor : 1);
+    out.s_->levels.push_back(detail::with_level_attributes(s_->state(l), std::move(made)));
+    out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
+  }
   return out;
 }
 

@@ -339,6 +339,30 @@ std::shared_ptr<const LevelState> given_level(PointSet points, bool with_index,
   return out;
 }
 
+std::shared_ptr<const LevelState> with_level_attributes(
+    const std::shared_ptr<const LevelState>& old, PointAttributes attributes) {
+  auto out = std::make_shared<LevelState>();
+  out->reach = old->reach;
+  out->normal_k = old->normal_k;
+  out->points.attributes = std::move(attributes);
+  if (old->lazy) {
+    // Positions only may be read before the normals are made: the new level makes its own from
+    // old (make_normals copies a made level's, nothing moved) or as old would.
+    out->lazy = true;
+    out->points.positions = old->points.positions;
+    out->normals_q = old->normals_q;
+    out->previous = old;
+    return out;
+  }
+  out->points.positions = old->points.positions;
+  out->points.normals = old->points.normals;
+  out->normal_reach = old->normal_reach;
+  // The tree is shared: nothing moved (the index reads out's positions, equal to old's).
+  if (old->index) out->index = std::make_shared<const KnnIndex>(out->points.positions, *old->index,
+                                                                std::vector<Index>{});
+  return out;
+}
+
 std::shared_ptr<const LevelState> synthesize_level_state(const LevelState& coarse,
                                                          const DetailLevel& details,
                                                          const LevelSynthesisOptions& options,

@@ -100,6 +100,13 @@ std::shared_ptr<const LevelState> given_level(PointSet points, bool with_index,
                                               const LevelState* previous = nullptr,
                                               const LevelChange* change = nullptr);
 
+/// The level `old` with `attributes` in place of its own (issue 26, attribute edits): its
+/// positions, normals, kd-tree (shared) and dependency radii are old's, bit for bit. A lazy level
+/// stays lazy: its normals are then old's once old has made them, else made as old would make
+/// them.
+std::shared_ptr<const LevelState> with_level_attributes(
+    const std::shared_ptr<const LevelState>& old, PointAttributes attributes);
+
 /// Level l synthesized in full from `coarse` (level l - 1, with its index and normals) and D^l;
 /// its normals made lazily when `lazy_normals`.
 std::shared_ptr<const LevelState> synthesize_level_state(const LevelState& coarse,

@@ -9,6 +9,7 @@
 #include <string>
 #include <utility>
 
+#include "attribute_edit.h"
 #include "mps/error.h"
 #include "mps/io.h"
 #include "mps/wire/convert.h"
@@ -363,6 +364,13 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request,
         out.model =
             std::make_shared<const Model>(model.with_band_factors(std::move(factors), check));
       }
+      break;
+    }
+    case v1::EditRequest::kAttributes: {
+      // Issue 26: values alone; every level's positions stay (nothing is deferred or checked).
+      AttributeEditOutcome edit = apply_attribute_edit(model, request.attributes());
+      out.model = std::move(edit.model);
+      out.attribute_points_changed = edit.changed;
       break;
     }
     case v1::EditRequest::OPERATION_NOT_SET:

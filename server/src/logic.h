@@ -87,6 +87,8 @@ struct EditOutcome {
   std::shared_ptr<const Model> model;
   /// Points of the edited level whose position changed (0 for band scaling).
   std::size_t points_moved = 0;
+  /// An attribute edit (issue 26): selected points whose values changed.
+  std::size_t attribute_points_changed = 0;
   /// The model's finer levels are deferred (Model::deformed_deferred): someone must run
   /// model->finish(), on a thread of its own.
   bool deferred = false;

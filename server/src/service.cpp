@@ -348,6 +348,7 @@ grpc::Status MpsService::Edit(grpc::ServerContext* context, const v1::EditReques
     response->set_id(request->id());
     response->set_version(version);
     response->set_points_moved(outcome.points_moved);
+    response->set_attribute_points_changed(outcome.attribute_points_changed);
     response->set_levels_pending(model && outcome.deferred);
     wire::to_proto(seconds, response->mutable_resynthesis_duration());
     return grpc::Status::OK;

@@ -7,6 +7,7 @@
 #include <memory>
 #include <vector>
 
+#include "mps/attributes.h"
 #include "mps/hierarchy.h"
 #include "mps/stats.h"
 
@@ -66,6 +67,8 @@ class Model {
   /// The positions of a level, without its normals: waits for a deferred level's positions but
   /// never for normals made lazily (SynthesisOptions::lazy_normals).
   std::shared_ptr<const std::vector<Vec3>> positions_ptr(int level) const;
+  /// The attributes of a level, as positions_ptr: never waits for lazily made normals.
+  std::shared_ptr<const PointAttributes> attributes_ptr(int level) const;
   /// Whether level(level) would answer without computing normals (false for a deferred level
   /// not made yet; never waits).
   bool normals_ready(int level) const;
@@ -106,6 +109,19 @@ class Model {
   /// as it is made, before the next one: what it throws (a level out of reach, a caller gone)
   /// stops the synthesis and propagates.
   Model with_band_factors(std::vector<Scalar> factors, const LevelCheck& check = {}) const;
+
+  /// Issue 26, attribute edits: a new model whose level `level` carries `attributes` (the
+  /// level's own layout: the same channels with the same names, types and components, and
+  /// values validate_attributes accepts) and whose finer levels' attributes are synthesized again
+  /// from it with the stored attribute residuals (synthesize_attributes; the band factors scale
+  /// them where SynthesisOptions::scale_attributes says so). Positions and normals of every level
+  /// are this model's, bit for bit (kd-trees shared): nothing but attributes is computed. The
+  /// anchor becomes max(anchor, level), so that the levels a version keeps (0..anchor) hold the
+  /// edited values; an earlier attribute edit of a finer level gives way to what the residuals
+  /// make of this one, as an earlier deformation of a finer level gives way to a deformation.
+  /// Throws InvalidInput on a bad level or layout (the model is unchanged); waits for a
+  /// deferred model's levels (and rethrows what one threw).
+  Model with_attributes(int level, PointAttributes attributes) const;
 
   /// How each level of this model was made from the model it was derived from (every level
   /// kGiven or kFull for a model built from a hierarchy), index = level. Waits for a deferred
