@@ -20,6 +20,8 @@ mps_service_test(delta_stream_test mps_server_lib mps_wire)
 mps_service_test(upload_test mps_server_lib mps_wire PostgreSQL::PostgreSQL)
 # Issue 26: attributes through the upload, GetInfo and the store's records.
 mps_service_test(attribute_store_test mps_server_lib mps_wire)
+# Issue 26: attribute edits (versions, followers, revert, a restart on SQLite, refusals).
+mps_service_test(attribute_edit_service_test mps_server_lib mps_wire)
 # Issue 27: AddPoints and ErasePoints (in-process server, no store and SQLite).
 mps_service_test(points_change_test mps_server_lib mps_wire)
 
