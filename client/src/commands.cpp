@@ -1020,6 +1020,44 @@ int run_scale(const GlobalOptions& g, const ScaleOptions& o) {
   return 0;
 }
 
+int run_set_attribute(const GlobalOptions& g, const SetAttributeOptions& o) {
+  v1::EditRequest request;
+  request.set_id(o.id);
+  request.set_expected_version(o.expect_version);
+  v1::AttributeEdit& edit = *request.mutable_attributes();
+  edit.set_name(o.name);
+  if (o.level >= 0) edit.set_level(std::uint32_t(o.level));
+  for (const double v : o.values) edit.add_values(v);
+  const auto set = [](v1::Vector3* v, const std::vector<double>& c, std::size_t at) {
+    v->set_x(c[at]);
+    v->set_y(c[at + 1]);
+    v->set_z(c[at + 2]);
+  };
+  const int regions = int(!o.box.empty()) + int(!o.sphere.empty()) + int(!o.indices.empty());
+  if (regions != 1) {
+    throw CommandError("set-attribute needs one selection: --box x0,y0,z0,x1,y1,z1, --sphere "
+                       "cx,cy,cz,r or --indices i,j,...");
+  }
+  if (o.box.size() == 6) {
+    set(edit.mutable_box()->mutable_min(), o.box, 0);
+    set(edit.mutable_box()->mutable_max(), o.box, 3);
+  } else if (o.sphere.size() == 4) {
+    set(edit.mutable_sphere()->mutable_center(), o.sphere, 0);
+    edit.mutable_sphere()->set_radius(o.sphere[3]);
+  } else {
+    for (const std::uint32_t i : o.indices) edit.mutable_indices()->add_indices(i);
+  }
+  Connection connection(g);
+  v1::EditResponse response;
+  auto context = connection.context(o.id);
+  check(connection.stub().Edit(context.get(), request, &response));
+  print_new_version(g, response.id(), response.version(),
+                    {{"points_changed", response.attribute_points_changed()}},
+                    ": " + std::to_string(response.attribute_points_changed()) +
+                        " points changed");
+  return 0;
+}
+
 int run_revert(const GlobalOptions& g, const RevertOptions& o) {
   v1::RevertRequest request;
   request.set_id(o.id);

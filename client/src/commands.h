@@ -138,6 +138,19 @@ struct ScaleOptions {
 };
 int run_scale(const GlobalOptions& g, const ScaleOptions& o);
 
+/// Issue 26: sets one attribute channel's values at chosen points of a level: a new version.
+struct SetAttributeOptions {
+  std::string id;
+  std::string name;            ///< the channel ("color", "intensity", ...)
+  std::vector<double> values;  ///< one tuple for every point, or one per listed index
+  int level = -1;              ///< -1: the finest
+  std::vector<double> box;     ///< x0,y0,z0,x1,y1,z1
+  std::vector<double> sphere;  ///< cx,cy,cz,r
+  std::vector<std::uint32_t> indices;
+  std::uint64_t expect_version = 0;
+};
+int run_set_attribute(const GlobalOptions& g, const SetAttributeOptions& o);
+
 struct RevertOptions {
   std::string id;
   std::uint64_t to_version = 0;

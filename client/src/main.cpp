@@ -209,6 +209,41 @@ int main(int argc, char** argv) {
   c_scale->add_option("--expect-version", scale.expect_version,
                       "refuse (ABORTED) unless the current version is V");
 
+  SetAttributeOptions set_attribute;
+  auto* c_set_attribute = app.add_subcommand(
+      "set-attribute",
+      "set one attribute channel's values at chosen points of a level, as a new version "
+      "(positions untouched; finer levels follow through the stored residuals; revert undoes "
+      "it)");
+  c_set_attribute->add_option("ID", set_attribute.id, "hierarchy id")->required();
+  c_set_attribute->add_option("NAME", set_attribute.name,
+                              "the channel, as info lists it: color, intensity, ...")
+      ->required();
+  c_set_attribute->add_option("VALUES", set_attribute.values,
+                              "v0,v1,...: one tuple of the channel's components (3 or 4 for "
+                              "colour, 0..255 for 8-bit) for every selected point, or one "
+                              "tuple per --indices entry")
+      ->delimiter(',')
+      ->required();
+  auto* set_box = c_set_attribute
+                      ->add_option("--box", set_attribute.box,
+                                   "x0,y0,z0,x1,y1,z1: the points inside (boundary included)")
+                      ->delimiter(',')
+                      ->expected(6);
+  auto* set_sphere = c_set_attribute
+                         ->add_option("--sphere", set_attribute.sphere,
+                                      "cx,cy,cz,r: the points inside (boundary included)")
+                         ->delimiter(',')
+                         ->expected(4)
+                         ->excludes(set_box);
+  c_set_attribute->add_option("--indices", set_attribute.indices, "i,j,...: these points")
+      ->delimiter(',')
+      ->excludes(set_box)
+      ->excludes(set_sphere);
+  c_set_attribute->add_option("--level", set_attribute.level, "level to edit (default: the finest)");
+  c_set_attribute->add_option("--expect-version", set_attribute.expect_version,
+                              "refuse (ABORTED) unless the current version is V");
+
   RevertOptions revert;
   auto* c_revert = app.add_subcommand(
       "revert", "make a new version equal to an older one still held (undo)");
@@ -325,6 +360,7 @@ int main(int argc, char** argv) {
     if (c_scale->parsed()) return run_scale(g, scale);
     if (c_delete->parsed()) return run_delete(g, delete_id);
     if (c_revert->parsed()) return run_revert(g, revert);
+    if (c_set_attribute->parsed()) return run_set_attribute(g, set_attribute);
     if (c_add->parsed()) return run_add(g, add);
     if (c_erase->parsed()) return run_erase(g, erase);
     if (c_export->parsed()) return run_export(g, export_options);

@@ -397,6 +397,46 @@ TEST_F(ServiceE2E, ColouredUploadKeepsItsAttributesAndInfoListsThem) {
   EXPECT_FALSE(client_->ok({"info", plain}).has("attributes"));
 }
 
+// Issue 26, attribute edits: `mps set-attribute` over a box, then for listed indices (negative
+// values too), changes exactly those values as new versions; a value the channel cannot hold is
+// refused; `mps revert` gives the colours back bit for bit.
+TEST_F(ServiceE2E, SetAttributeChangesTheNamedValuesAndRevertGivesThemBack) {
+  PointSet model = test::bumpy_sphere(3000, 0.05, 6);
+  test::add_test_attributes(model);
+  const std::string file = path("coloured.ply");
+  write_ply(file, model);
+  const std::string id = client_->ok({"upload", file})["id"].str();
+  client_->ok({"analyze", id, "--levels", "3"});
+  const PointSet before = fetch(id, {"--attributes", "all", "--lossless"}, "before.ply");
+  const JsonValue red =
+      client_->ok({"set-attribute", id, "color", "255,0,0", "--box", "0,-2,-2,2,2,2"});
+  EXPECT_EQ(red["version"].integer(), 2);
+  EXPECT_GT(red["points_changed"].integer(), 0);
+  const JsonValue dim = client_->ok(
+      {"set-attribute", id, "intensity", "-1.5,0.25", "--indices", "3,7", "--level", "2"});
+  EXPECT_EQ(dim["version"].integer(), 3);
+  const PointSet after = fetch(id, {"--attributes", "all", "--lossless"}, "after.ply");
+  ASSERT_EQ(after.size(), before.size());
+  EXPECT_EQ(after.positions, before.positions);
+  for (std::size_t i = 0; i < before.size(); ++i) {
+    const bool inside = before.positions[i].x() >= 0;
+    for (std::size_t c = 0; c < 3; ++c) {
+      const double want = inside ? (c == 0 ? 255 : 0) : before.attributes[0].values[3 * i + c];
+      ASSERT_EQ(after.attributes[0].values[3 * i + c], want) << i;
+    }
+    const double intensity = i == 3 ? -1.5 : i == 7 ? 0.25 : before.attributes[1].values[i];
+    ASSERT_EQ(after.attributes[1].values[i], intensity) << i;
+  }
+  const Result refused =
+      client_->run({"set-attribute", id, "color", "300,0,0", "--indices", "1"});
+  EXPECT_NE(refused.code, 0);
+  EXPECT_NE(refused.err.find("INVALID_ARGUMENT"), std::string::npos) << refused.err;
+  client_->ok({"revert", id, "--to-version", "1"});
+  const PointSet back = fetch(id, {"--attributes", "all", "--lossless"}, "back.ply");
+  EXPECT_EQ(back.attributes[0].values, before.attributes[0].values);
+  EXPECT_EQ(back.attributes[1].values, before.attributes[1].values);
+}
+
 // Issue 26, streams: --attributes carries colour (Draco COLOR, 8-bit exact) and the float
 // intensity (GENERIC, exact, or quantized at --attribute-bits) in every level; the PLY and DRC
 // files written carry them, colour as uchar red green blue. The finest level is the input's.
