@@ -295,6 +295,7 @@ Json info_json(const v1::HierarchyInfo& info) {
                  .set("levels", std::move(levels))
                  .set("anchor_level", info.anchor_level())
                  .set("band_factors", std::move(factors))
+                 .set("band_scaling_scales_attributes", info.band_scaling_scales_attributes())
                  .set("structure_bytes", info.structure_bytes())
                  .set("held_bytes", info.held_bytes())
                  .set("stored_bytes", info.stored_bytes())
@@ -1011,6 +1012,7 @@ int run_scale(const GlobalOptions& g, const ScaleOptions& o) {
   request.set_expected_version(o.expect_version);
   for (double f : o.factors) request.mutable_band_scaling()->add_factors(f);
   if (o.factors.empty()) request.mutable_band_scaling();
+  request.mutable_band_scaling()->set_scale_attributes(o.scale_attributes);
   Connection connection(g);
   v1::EditResponse response;
   auto context = connection.context(o.id);

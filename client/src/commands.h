@@ -134,6 +134,7 @@ int run_deform(const GlobalOptions& g, const DeformOptions& o);
 struct ScaleOptions {
   std::string id;
   std::vector<double> factors;
+  bool scale_attributes = false;  ///< issue 26: the factors scale the attribute residuals too
   std::uint64_t expect_version = 0;
 };
 int run_scale(const GlobalOptions& g, const ScaleOptions& o);

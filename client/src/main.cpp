@@ -206,6 +206,9 @@ int main(int argc, char** argv) {
   c_scale->add_option("--factors", scale.factors, "f0,f1,... coarsest band first")
       ->delimiter(',')
       ->required();
+  c_scale->add_flag("--scale-attributes", scale.scale_attributes,
+                    "the factors scale the attribute details too (colour detail); without it "
+                    "attributes are rebuilt exactly");
   c_scale->add_option("--expect-version", scale.expect_version,
                       "refuse (ABORTED) unless the current version is V");
 

@@ -122,11 +122,14 @@ PointSet positions_of(const PointSet& points) {
 }
 
 /// Whether two syntheses scale band `band` alike: the same factor, bit for bit (0 and -0 differ
-/// in what they make of a zero coordinate).
+/// in what they make of a zero coordinate), and, unless it is 1, the same scaling of the
+/// attribute residuals (issue 26).
 bool same_band(const SynthesisOptions& a, const SynthesisOptions& b, std::size_t band) {
   const Scalar fa = band < a.band_factors.size() ? a.band_factors[band] : 1;
   const Scalar fb = band < b.band_factors.size() ? b.band_factors[band] : 1;
-  return std::bit_cast<std::uint64_t>(fa) == std::bit_cast<std::uint64_t>(fb);
+  if (std::bit_cast<std::uint64_t>(fa) != std::bit_cast<std::uint64_t>(fb)) return false;
+  return a.scale_attributes == b.scale_attributes ||
+         std::bit_cast<std::uint64_t>(fa) == std::bit_cast<std::uint64_t>(Scalar(1));
 }
 
 /// Whether level `level` is synthesized with lazy normals: the finest, which no finer level's
@@ -584,6 +587,11 @@ Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) con
 }
 
 Model Model::with_band_factors(std::vector<Scalar> factors, const LevelCheck& check) const {
+  return with_band_scaling(std::move(factors), s_->synthesis.scale_attributes, check);
+}
+
+Model Model::with_band_scaling(std::vector<Scalar> factors, bool scale_attributes,
+                               const LevelCheck& check) const {
   for (const Scalar f : factors) {
     if (!std::isfinite(f)) throw InvalidInput("Model::with_band_factors: non-finite factor");
   }
@@ -593,6 +601,7 @@ Model Model::with_band_factors(std::vector<Scalar> factors, const LevelCheck& ch
   out.s_->synthesis = s_->synthesis;
   out.s_->anchor_level = s_->anchor_level;
   out.s_->synthesis.band_factors = std::move(factors);
+  out.s_->synthesis.scale_attributes = scale_attributes;
   for (int l = 0; l <= s_->anchor_level; ++l) {
     out.s_->levels.push_back(s_->state(l));
     out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));

@@ -352,7 +352,11 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request,
     case v1::EditRequest::kBandScaling: {
       std::vector<Scalar> factors = wire::band_factors(
           request.band_scaling().factors(), static_cast<std::size_t>(model.level_count() - 1));
-      if (!same_factors(factors, model.synthesis_options().band_factors)) {
+      // Issue 26: only a hierarchy with attributes has residuals to scale.
+      const bool scale_attributes =
+          request.band_scaling().scale_attributes() && model.hierarchy().base.has_attributes();
+      if (!same_factors(factors, model.synthesis_options().band_factors) ||
+          scale_attributes != model.synthesis_options().scale_attributes) {
         check_band_reach(model, factors, "the band factors");
         // Each level is checked as it is made, and the caller's presence between levels: a
         // refused or abandoned scale stops there (and its caller releases the writer lock).
@@ -361,8 +365,8 @@ EditOutcome apply_edit(const Model& model, const v1::EditRequest& request,
           if (control.level_made) control.level_made(level);
           if (control.cancelled && control.cancelled()) throw Cancelled();
         };
-        out.model =
-            std::make_shared<const Model>(model.with_band_factors(std::move(factors), check));
+        out.model = std::make_shared<const Model>(
+            model.with_band_scaling(std::move(factors), scale_attributes, check));
       }
       break;
     }
@@ -417,6 +421,7 @@ void fill_info(const EntryView& view, v1::HierarchyInfo* out, bool with_analysis
     }
     out->set_anchor_level(std::uint32_t(model->anchor_level()));
     for (Scalar f : model->synthesis_options().band_factors) out->add_band_factors(f);
+    out->set_band_scaling_scales_attributes(model->synthesis_options().scale_attributes);
     out->set_structure_bytes(model->hierarchy().structure_bytes());
   }
   if (with_analysis && view.analysis) {

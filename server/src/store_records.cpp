@@ -73,6 +73,10 @@ constexpr std::string_view kHierarchyMagic = "MPSH1";
 // attributes. An input without them stays the bare points, as every input before issue 26.
 constexpr std::string_view kAttributedInputMagic = "MPSI1";
 constexpr std::string_view kVersionMagic = "MPSV1";
+// After a version's attributes (issue 26): its band factors scale the attribute residuals too
+// (SynthesisOptions::scale_attributes). No channel count comes near it, and records without it
+// end after the attributes, as every record before it.
+constexpr std::uint64_t kScaleAttributesTag = 0x5343414C45415454;  // "SCALEATT"
 
 const wire::PointEncoding kLossless{.precision = wire::Precision::kFloat64};
 
@@ -206,6 +210,7 @@ std::string encode_version_state(const Model& model) {
     for (int l = 0; l <= model.anchor_level(); ++l) {
       out += encode_attributes(model.level(l).attributes);
     }
+    if (model.synthesis_options().scale_attributes) put_u64(out, kScaleAttributesTag);
   }
   return out;
 }
@@ -275,8 +280,16 @@ Model decode_version_state(const std::string& bytes, std::shared_ptr<const Hiera
   if (levels < 1 || levels > 64) throw StoreError("store: a version with a bad level count");
   std::vector<PointSet> stored(levels);
   for (PointSet& level : stored) level = wire::decode_points(in.section());
+  // The record says whether its factors scale attributes; `synthesis` may come from another
+  // version of the hierarchy (assemble_version's `known`).
+  synthesis.scale_attributes = false;
   if (!in.at_end()) {  // levels with attributes (issue 26)
     for (PointSet& level : stored) level.attributes = read_attributes(in, level.size());
+    if (!in.at_end()) {
+      if (in.u64() != kScaleAttributesTag) throw StoreError("store: a version with a bad tail");
+      synthesis.scale_attributes = true;
+      if (!in.at_end()) throw StoreError("store: a version with a bad tail");
+    }
   }
   return Model::restored(std::move(hierarchy), std::move(synthesis), std::move(stored));
 }

@@ -210,5 +210,35 @@ TEST(AttributeEdit, NothingSelectedOrTheSameValuesChangeNothing) {
   EXPECT_EQ(set_attribute_values(zeroed, "color", {1}, {-0.0, 0, 0}, "edit").changed, 0u);
 }
 
+// Issue 26, band scaling of attribute details: without scale_attributes the colours stay bit for
+// bit whatever the factors; with it the residuals of each band scale by its factor (a band of
+// factor 1 stays); positions are the same either way.
+TEST(AttributeBandScaling, TheFactorsScaleAttributeResidualsOnlyWhenAsked) {
+  const Model model(coloured_hierarchy());
+  ASSERT_EQ(model.level_count(), 3);
+  const Model plain = model.with_band_scaling({1, 2}, false);
+  const Model scaled = model.with_band_scaling({1, 2}, true);
+  EXPECT_TRUE(scaled.synthesis_options().scale_attributes);
+  expect_same_geometry(plain, scaled);
+  for (int l = 0; l < 3; ++l) {
+    for (std::size_t k = 0; k < 2; ++k) {
+      EXPECT_TRUE(same_bits(plain.level(l).attributes[k].values,
+                            model.level(l).attributes[k].values));
+    }
+  }
+  EXPECT_TRUE(same_bits(scaled.level(1).attributes[0].values, model.level(1).attributes[0].values));
+  const PointAttributes want =
+      synthesize_attributes(scaled.level(1).attributes, coloured_hierarchy()->details[2], 2);
+  for (std::size_t k = 0; k < 2; ++k) {
+    EXPECT_TRUE(same_bits(scaled.level(2).attributes[k].values, want[k].values));
+    EXPECT_FALSE(same_bits(scaled.level(2).attributes[k].values,
+                           model.level(2).attributes[k].values));
+  }
+  // Turning it off again rebuilds the colours exactly; a model derived by an edit keeps it.
+  const Model back = scaled.with_band_scaling({1, 2}, false);
+  EXPECT_TRUE(same_bits(back.level(2).attributes[0].values, model.level(2).attributes[0].values));
+  EXPECT_TRUE(scaled.with_band_factors({1, 2}).synthesis_options().scale_attributes);
+}
+
 }  // namespace
 }  // namespace mps

@@ -328,6 +328,46 @@ TEST_P(AttributeEdits, HostileEditsAreRefusedAndChangeNothing) {
   EXPECT_EQ(version(), 1u);
 }
 
+// Issue 26: BandScalingEdit.scale_attributes scales the attribute residuals (without it colours
+// stay bit for bit), is shown by GetInfo, kept across a restart and undone by Revert.
+TEST_P(AttributeEdits, BandScalingScalesAttributeDetailsOnlyWhenAsked) {
+  const std::shared_ptr<const Model> before = model();
+  const auto scale = [&](bool attributes) {
+    grpc::ClientContext context;
+    Uploads::prepare(context, kAlice);
+    v1::EditRequest request;
+    request.set_id(id_);
+    request.mutable_band_scaling()->add_factors(1);
+    request.mutable_band_scaling()->add_factors(2);
+    request.mutable_band_scaling()->set_scale_attributes(attributes);
+    v1::EditResponse response;
+    EXPECT_TRUE(server_->stub().Edit(&context, request, &response).ok());
+    return response.version();
+  };
+  EXPECT_EQ(scale(false), 2u);
+  const std::shared_ptr<const Model> plain = model();
+  EXPECT_TRUE(same_bits(plain->level(2).attributes[0].values, before->level(2).attributes[0].values));
+  EXPECT_EQ(scale(true), 3u);  // the same factors, now scaling the colours: a new version
+  const std::shared_ptr<const Model> scaled = model();
+  expect_same_levels(*plain, *scaled, false);
+  EXPECT_FALSE(same_bits(scaled->level(2).attributes[0].values,
+                         before->level(2).attributes[0].values));
+  EXPECT_EQ(scale(true), 3u);  // unchanged: no version
+  v1::HierarchyInfo info;
+  fill_info(registry().view(id_), &info);
+  EXPECT_TRUE(info.band_scaling_scales_attributes());
+  if (GetParam() == "sqlite") {
+    open();
+    expect_same_levels(*scaled, *model(3), true);
+    EXPECT_TRUE(model(3)->synthesis_options().scale_attributes);
+    expect_same_levels(*plain, *model(2), true);
+    EXPECT_FALSE(model(2)->synthesis_options().scale_attributes);
+  }
+  ASSERT_TRUE(revert(1).ok());
+  expect_same_levels(*before, *model(), true);
+  EXPECT_FALSE(model()->synthesis_options().scale_attributes);
+}
+
 INSTANTIATE_TEST_SUITE_P(Stores, AttributeEdits, ::testing::Values("memory", "sqlite"));
 
 }  // namespace

@@ -150,5 +150,28 @@ TEST(AttributeStore, VersionStatesKeepTheAnchorLevelsAttributes) {
   }
 }
 
+// Issue 26: a version whose band factors scale attributes says so after its attributes; one
+// that does not is the record of before, byte for byte.
+TEST(AttributeStore, VersionStatesKeepWhetherTheirFactorsScaleAttributes) {
+  const auto hierarchy = std::make_shared<const Hierarchy>(analysed().hierarchy);
+  const Model m(hierarchy);
+  const Model plain = m.with_band_scaling({1, 3}, false);
+  const Model scaled = m.with_band_scaling({1, 3}, true);
+  const std::string plain_record = encode_version_state(plain);
+  const std::string scaled_record = encode_version_state(scaled);
+  EXPECT_EQ(scaled_record.substr(0, plain_record.size()), plain_record);
+  EXPECT_EQ(scaled_record.size(), plain_record.size() + 8);
+  SynthesisOptions known;
+  known.scale_attributes = true;  // what another version of the hierarchy may hand over
+  const Model back = decode_version_state(plain_record, hierarchy, known);
+  EXPECT_FALSE(back.synthesis_options().scale_attributes);
+  const Model scaled_back = decode_version_state(scaled_record, hierarchy, {});
+  EXPECT_TRUE(scaled_back.synthesis_options().scale_attributes);
+  const int finest = m.level_count() - 1;
+  EXPECT_EQ(scaled_back.level(finest).attributes[0].values,
+            scaled.level(finest).attributes[0].values);
+  EXPECT_THROW(decode_version_state(scaled_record + "x", hierarchy, {}), StoreError);
+}
+
 }  // namespace
 }  // namespace mps::server

@@ -109,6 +109,11 @@ class Model {
   /// as it is made, before the next one: what it throws (a level out of reach, a caller gone)
   /// stops the synthesis and propagates.
   Model with_band_factors(std::vector<Scalar> factors, const LevelCheck& check = {}) const;
+  /// with_band_factors() that also sets SynthesisOptions::scale_attributes (issue 26): with it
+  /// the factors scale the attribute residuals too. A band whose factor is 1 is the same either
+  /// way; the others above the anchor are synthesized again where the flag changes.
+  Model with_band_scaling(std::vector<Scalar> factors, bool scale_attributes,
+                          const LevelCheck& check = {}) const;
 
   /// Issue 26, attribute edits: a new model whose level `level` carries `attributes` (the
   /// level's own layout: the same channels with the same names, types and components, and
