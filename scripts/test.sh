@@ -15,7 +15,7 @@
 #   BUILD_DIR            main build folder (default build)
 #   SANITIZE_DIR         sanitizer build folder (default build-asan); SANITIZE=0 skips that stage
 #   SANITIZE_TARGETS     what the sanitizer build builds (default: core_tests mps-fuzz-replay
-#                        mps-fuzz-stages-replay service_tests; service_tests builds the servers,
+#                        mps-fuzz-stages-replay mps-fuzz-attributes-replay service_tests; service_tests builds the servers,
 #                        clients and stubs)
 #   SANITIZE_LABELS      ctest label regex run there (default: core|fuzz|service)
 #   SANITIZE_EXCLUDE     ctest name regex left out there (default: HappyBuddhaFull, the 1.1M-point
@@ -38,7 +38,7 @@ ctest --test-dir "$BUILD_DIR" --output-on-failure -j"$(nproc)" --timeout 900
 
 if [[ "${SANITIZE:-1}" != 0 ]]; then
   SANITIZE_DIR=${SANITIZE_DIR:-build-asan}
-  SANITIZE_TARGETS=${SANITIZE_TARGETS:-core_tests mps-fuzz-replay mps-fuzz-stages-replay service_tests}
+  SANITIZE_TARGETS=${SANITIZE_TARGETS:-core_tests mps-fuzz-replay mps-fuzz-stages-replay mps-fuzz-attributes-replay service_tests}
   SANITIZE_LABELS=${SANITIZE_LABELS:-core|fuzz|service}
   SANITIZE_EXCLUDE=${SANITIZE_EXCLUDE-HappyBuddhaFull|CrashLoop}
   cmake -S . -B "$SANITIZE_DIR" -G Ninja -DCMAKE_BUILD_TYPE=Release -DMPS_SANITIZE=ON \
