@@ -152,7 +152,7 @@ void StreamAssembler::apply_delta(const v1::LevelChunk& chunk, ReceivedLevel& ou
   }
   PointDelta delta;
   if (chunk.encoding() == v1::LEVEL_ENCODING_DRACO) {
-    delta = decode_delta(pending_, chunk.delta_points());
+    delta = decode_delta(pending_, chunk.delta_points(), attributes_);
   } else if (is_raw(chunk)) {
     delta = decode_raw_delta(pending_, chunk.delta_points(), chunk.has_normals(),
                              raw_precision(chunk));

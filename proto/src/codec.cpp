@@ -209,6 +209,10 @@ std::string encode_delta(const PointDelta& delta, const PointEncoding& encoding)
   add_attribute<std::uint32_t>(pc, draco::GeometryAttribute::GENERIC, 1, draco::DT_UINT32,
                                draco::GeometryAttribute::GENERIC,
                                [&](auto i, std::uint32_t* v) { v[0] = delta.indices[i]; });
+  // Channels after the index (its GENERIC comes first: decode_delta finds it by type).
+  if (!encoding.attributes.empty()) {
+    detail::add_attributes(pc, delta.points, encoding.attributes, false, nullptr);
+  }
   draco::ExpertEncoder encoder(pc);
   if (encoding.precision == Precision::kQuantized) {
     encoder.SetAttributeQuantization(position_id, clamp_bits(encoding.position_bits, "position"));
@@ -219,16 +223,17 @@ std::string encode_delta(const PointDelta& delta, const PointEncoding& encoding)
   return encode(pc, encoder, encoding.speed);
 }
 
-PointDelta decode_delta(std::string_view bytes, std::size_t delta_points) {
+namespace {
+
+// The delta of a decoded payload (without its channels).
+PointDelta delta_of(const draco::PointCloud& pc, std::size_t delta_points) {
   PointDelta out;
-  if (bytes.empty() && delta_points == 0) return out;
-  const auto pc = decode_cloud(bytes, "delta payload");
-  out.points = points_of(*pc, "delta payload");
-  const draco::PointAttribute* index = pc->GetNamedAttribute(draco::GeometryAttribute::GENERIC);
+  out.points = points_of(pc, "delta payload");
+  const draco::PointAttribute* index = pc.GetNamedAttribute(draco::GeometryAttribute::GENERIC);
   if (index == nullptr || index->num_components() != 1) {
     throw InvalidInput("delta payload: no index attribute");
   }
-  const auto n = pc->num_points();
+  const auto n = pc.num_points();
   if (n != delta_points || out.points.size() != n) {
     throw InvalidInput("delta payload: " + std::to_string(n) + " points, expected " +
                        std::to_string(delta_points));
@@ -239,6 +244,27 @@ PointDelta decode_delta(std::string_view bytes, std::size_t delta_points) {
     read_value(*index, i, 1, &v, "delta payload");
     out.indices[i] = v;
   }
+  return out;
+}
+
+}  // namespace
+
+PointDelta decode_delta(std::string_view bytes, std::size_t delta_points) {
+  if (bytes.empty() && delta_points == 0) return {};
+  return delta_of(*decode_cloud(bytes, "delta payload"), delta_points);
+}
+
+PointDelta decode_delta(std::string_view bytes, std::size_t delta_points,
+                        const PointAttributes& layout) {
+  if (layout.empty()) return decode_delta(bytes, delta_points);
+  PointDelta out;
+  if (bytes.empty() && delta_points == 0) {
+    out.points.attributes = attribute_layout(layout);
+    return out;
+  }
+  const auto pc = decode_cloud(bytes, "delta payload");
+  out = delta_of(*pc, delta_points);
+  out.points.attributes = detail::read_attributes(*pc, layout, "delta payload");
   return out;
 }
 

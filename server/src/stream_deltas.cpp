@@ -45,11 +45,15 @@ std::optional<LevelPayload> DeltaSource::payload(int level) {
   const PointSet& points = *prepared->points;
   // The changed points only, against the level the client holds (the same object when the edit
   // kept it: nothing to compare), encoded once per pair of versions and encoding.
-  const std::shared_ptr<const PointSet> held = held_points(before_, level, plan.points.with_normals);
+  // With channels (issue 26) a point whose values changed is in the delta too, with them.
+  const std::vector<std::string>& channels = plan.points.attributes;
+  const std::shared_ptr<const PointSet> held =
+      held_points(before_, level, plan.points.with_normals, !channels.empty());
   const auto encode_delta = [&] {
-    const wire::PointDelta delta = held == prepared->points
-                                       ? wire::PointDelta{}
-                                       : wire::point_delta(*held, points, prepared->with_normals);
+    wire::PointDelta delta =
+        held == prepared->points
+            ? wire::PointDelta{}
+            : wire::point_delta(*held, points, prepared->with_normals, channels);
     if (delta.size() * 2 > points.size()) return DeltaPayload::whole();
     return DeltaPayload::of(
         delta.size(), plan.points_encoding == v1::LEVEL_ENCODING_DRACO

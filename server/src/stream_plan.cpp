@@ -179,7 +179,9 @@ StreamPlan plan_stream(const Model& model, const v1::StreamLevelsRequest& reques
   plan.deltas = request.accept_deltas() && request.follow() &&
                 plan.mode == v1::TRANSFER_MODE_POINTS && !plan.live &&
                 (plan.points_encoding != v1::LEVEL_ENCODING_DRACO || q.lossless()) &&
-                plan.points.attributes.empty();  // deltas carry no attributes (issue 26)
+                // Deltas carry channels exact (issue 26); quantized float channels would be
+                // quantized over the delta's own range.
+                plan.points.attribute_bits == 0;
   plan_region(model, request, plan);
   // 1 MiB of data plus the message's other fields passed --max-message-mb 1 (1048614 bytes).
   const std::size_t max_chunk = max_chunk_data(max_message_bytes, request.id().size());

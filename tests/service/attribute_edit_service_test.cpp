@@ -6,20 +6,26 @@
 #include <gtest/gtest.h>
 
 #include <condition_variable>
+#include <cstdio>
 #include <cstring>
 #include <filesystem>
+#include <functional>
 #include <limits>
 #include <map>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <string>
 #include <thread>
 #include <unistd.h>
 #include <vector>
 
 #include "logic.h"
+#include "mps/error.h"
 #include "mps/io.h"
 #include "mps/wire/assembler.h"
+#include "mps/wire/codec.h"
+#include "mps/wire/delta.h"
 #include "registry.h"
 #include "shapes.h"
 #include "store.h"
@@ -64,16 +70,19 @@ v1::Vector3 vector(double x, double y, double z) {
 }
 
 // A follower of `id` that asks for colour, from the finest level only: the finest level of every
-// version it completes, as decoded.
+// version it completes, as decoded. With `deltas`, a lossless one that accepts deltas.
 class ColourFollower {
  public:
-  ColourFollower(v1::Mps::Stub& stub, const std::string& id, std::uint32_t finest) {
+  ColourFollower(v1::Mps::Stub& stub, const std::string& id, std::uint32_t finest,
+                 bool deltas = false) {
     Uploads::prepare(context_, kAlice);
     v1::StreamLevelsRequest request;
     request.set_id(id);
     request.set_follow(true);
     request.set_start_level(finest);
     request.add_attributes("color");
+    request.set_accept_deltas(deltas);
+    request.mutable_quantization()->set_lossless(deltas);
     thread_ = std::thread([this, &stub, request] {
       auto reader = stub.StreamLevels(&context_, request);
       wire::StreamAssembler assembler;
@@ -81,6 +90,9 @@ class ColourFollower {
       while (reader->Read(&message)) {
         if (std::optional<wire::ReceivedLevel> level = assembler.add(message)) {
           std::lock_guard lock(mutex_);
+          delta_points_[level->version] =
+              level->delta_base_version != 0 ? std::optional(level->delta_points) : std::nullopt;
+          payload_bytes_[level->version] = level->payload_bytes;
           received_[level->version] = std::move(level->points);
           changed_.notify_all();
         }
@@ -100,6 +112,11 @@ class ColourFollower {
     const auto it = received_.find(version);
     return it == received_.end() ? PointSet{} : it->second;
   }
+  // The points of the delta `version` came as (none: it came whole).
+  std::optional<std::size_t> delta_points(std::uint64_t version) {
+    std::lock_guard lock(mutex_);
+    return delta_points_[version];
+  }
 
  private:
   grpc::ClientContext context_;
@@ -107,6 +124,15 @@ class ColourFollower {
   std::mutex mutex_;
   std::condition_variable changed_;
   std::map<std::uint64_t, PointSet> received_;
+  std::map<std::uint64_t, std::optional<std::size_t>> delta_points_;
+  std::map<std::uint64_t, std::size_t> payload_bytes_;
+
+ public:
+  // The bytes of `version`'s finest level on the wire.
+  std::size_t payload_bytes(std::uint64_t version) {
+    std::lock_guard lock(mutex_);
+    return payload_bytes_[version];
+  }
 };
 
 class AttributeEdits : public ::testing::TestWithParam<std::string> {
@@ -366,6 +392,96 @@ TEST_P(AttributeEdits, BandScalingScalesAttributeDetailsOnlyWhenAsked) {
   ASSERT_TRUE(revert(1).ok());
   expect_same_levels(*before, *model(), true);
   EXPECT_FALSE(model()->synthesis_options().scale_attributes);
+}
+
+// Issue 26, deltas with channels: a point whose values alone changed is in the delta with them;
+// the Draco delta carries the channels exact (8-bit colour, float32, float64) after its index,
+// and applying it gives the new level bit for bit; a delta whose channels do not fit the level,
+// or a payload read with another layout, is refused.
+TEST(AttributeDelta, ValuesTravelInDeltasAndApplyBitForBit) {
+  PointSet before = test::sphere(500);
+  test::add_test_attributes(before);
+  before.attributes.push_back({"depth", AttributeType::kFloat64, 1, {}});
+  for (std::size_t i = 0; i < before.size(); ++i) {
+    before.attributes[2].values.push_back(0.1 * double(i) + 1e-12);
+  }
+  PointSet after = before;
+  after.positions[3] += Vec3(1e-3, 0, 0);          // moved
+  after.attributes[0].values[3 * 10 + 1] = 77;     // colour
+  after.attributes[1].values[20] = double(0.3f);   // intensity
+  after.attributes[2].values[30] = -5.25e-7;       // depth
+  const std::vector<std::string> names = {"color", "intensity", "depth"};
+  const wire::PointDelta delta = wire::point_delta(before, after, true, names);
+  EXPECT_EQ(delta.indices, (std::vector<Index>{3, 10, 20, 30}));
+  ASSERT_EQ(delta.points.attributes.size(), 3u);
+  // Only colour named: the intensity and depth edits are not its changes.
+  EXPECT_EQ(wire::point_delta(before, after, true, {"color"}).indices,
+            (std::vector<Index>{3, 10}));
+  EXPECT_EQ(wire::point_delta(before, after, true).indices, (std::vector<Index>{3}));
+  wire::PointEncoding encoding{.precision = wire::Precision::kFloat64};
+  encoding.attributes = names;
+  const std::string payload = wire::encode_delta(delta, encoding);
+  const wire::PointDelta back =
+      wire::decode_delta(payload, delta.size(), attribute_layout(before.attributes));
+  PointSet level = before;
+  wire::apply_point_delta(level, back);
+  EXPECT_TRUE(same_bits(level.positions, after.positions));
+  for (std::size_t k = 0; k < 3; ++k) {
+    EXPECT_TRUE(same_bits(level.attributes[k].values, after.attributes[k].values)) << k;
+  }
+  // Without channels the payload is the delta of before, byte for byte.
+  wire::PointDelta bare = delta;
+  bare.points.attributes.clear();
+  EXPECT_EQ(wire::encode_delta(delta, {.precision = wire::Precision::kFloat64}),
+            wire::encode_delta(bare, {.precision = wire::Precision::kFloat64}));
+  // Hostile: another layout, a channel the level lacks, a channel of another type.
+  PointAttributes two = attribute_layout(before.attributes);
+  two.pop_back();
+  EXPECT_THROW(wire::decode_delta(payload, delta.size(), two), InvalidInput);
+  PointAttributes retyped = attribute_layout(before.attributes);
+  retyped[0].components = 4;
+  EXPECT_THROW(wire::decode_delta(payload, delta.size(), retyped), InvalidInput);
+  PointSet lacking = before;
+  lacking.attributes.pop_back();
+  EXPECT_THROW(wire::apply_point_delta(lacking, back), InvalidInput);
+  EXPECT_THROW(wire::point_delta(lacking, after, true, names), InvalidInput);
+}
+
+// Issue 26: a lossless follower that asks for colour and accepts deltas gets an attribute edit
+// of a few points as a delta of those points, and holds the version's colours bit for bit; an
+// edit of most of the level comes whole.
+TEST_P(AttributeEdits, AFollowerWithColourGetsAnAttributeEditAsADelta) {
+  const std::shared_ptr<const Model> before = model();
+  const int finest = before->level_count() - 1;
+  ColourFollower follower(server_->stub(), id_, std::uint32_t(finest), true);
+  ASSERT_FALSE(follower.wait_for(1).empty());
+  v1::AttributeEdit few;
+  few.set_name("color");
+  for (const std::uint32_t i : {2u, 30u, 31u, 400u, 1999u}) few.mutable_indices()->add_indices(i);
+  for (const double v : {1.0, 2.0, 3.0}) few.add_values(v);
+  v1::EditResponse response;
+  ASSERT_TRUE(edit(few, &response).ok());
+  ASSERT_EQ(response.attribute_points_changed(), 5u);
+  const PointSet second = follower.wait_for(2);
+  EXPECT_EQ(follower.delta_points(2), std::optional<std::size_t>(5));
+  // The figure (bytes do not depend on load): the delta against the whole level.
+  std::printf("attribute edit of 5 points: delta %zu bytes, whole level %zu bytes\n",
+              follower.payload_bytes(2), follower.payload_bytes(1));
+  EXPECT_LT(follower.payload_bytes(2) * 20, follower.payload_bytes(1));
+  ASSERT_EQ(second.attributes.size(), 1u);
+  EXPECT_EQ(second.attributes[0].values, model()->level(finest).attributes[0].values);
+  EXPECT_TRUE(same_bits(second.positions, before->level(finest).positions));
+  // Most of the level: whole.
+  v1::AttributeEdit most = red_half();
+  *most.mutable_box()->mutable_min() = vector(-2, -2, -2);
+  ASSERT_TRUE(edit(most, &response).ok());
+  const PointSet third = follower.wait_for(3);
+  EXPECT_EQ(follower.delta_points(3), std::nullopt);
+  EXPECT_EQ(third.attributes[0].values, model()->level(finest).attributes[0].values);
+  // Reverted to version 2: a delta again, of what differs from the version it holds.
+  ASSERT_TRUE(revert(2).ok());
+  const PointSet fourth = follower.wait_for(4);
+  EXPECT_EQ(fourth.attributes[0].values, second.attributes[0].values);
 }
 
 INSTANTIATE_TEST_SUITE_P(Stores, AttributeEdits, ::testing::Values("memory", "sqlite"));

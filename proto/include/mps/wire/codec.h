@@ -68,12 +68,19 @@ PointSet decode_points(std::string_view bytes, const PointAttributes& layout);
 /// encode_points writes them with `encoding`, plus a GENERIC attribute of one uint32 per point, its
 /// index in the level (Draco's integer coding compresses the ascending indices). Exact only with
 /// Precision::kFloat64 or kFloat32 (quantization would be over the delta's own box). An empty
-/// delta is an empty payload.
+/// delta is an empty payload. Issue 26: the channels `encoding.attributes` names follow the index,
+/// from delta.points.attributes (float channels exact; a delta with none is the payload of
+/// before, byte for byte).
 std::string encode_delta(const PointDelta& delta, const PointEncoding& encoding);
 
 /// The inverse (an empty payload is an empty delta); InvalidInput on a payload without the index
 /// attribute or with `delta_points` other than its point count.
 PointDelta decode_delta(std::string_view bytes, std::size_t delta_points);
+/// Issue 26: a delta whose payload carries the channels `layout` lists (encode_delta with
+/// PointEncoding::attributes naming them: after the index, as encode_points writes them), read
+/// into delta.points.attributes as decode_points reads them. An empty layout is decode_delta.
+PointDelta decode_delta(std::string_view bytes, std::size_t delta_points,
+                        const PointAttributes& layout);
 
 struct DetailEncoding {
   /// Float32 scalars stored as they are: decoding gives back the stored tuples bit for bit.
