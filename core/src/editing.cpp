@@ -636,6 +636,19 @@ void check_attribute_layout(const PointAttributes& level, const PointAttributes&
   validate_attributes(given, points, "Model::with_attributes");
 }
 
+// Whether two levels' channels hold the same values, bit for bit.
+bool same_values(const PointAttributes& a, const PointAttributes& b) {
+  if (a.size() != b.size()) return false;
+  for (std::size_t k = 0; k < a.size(); ++k) {
+    if (a[k].values.size() != b[k].values.size() ||
+        std::memcmp(a[k].values.data(), b[k].values.data(),
+                    a[k].values.size() * sizeof(double)) != 0) {
+      return false;
+    }
+  }
+  return true;
+}
+
 }  // namespace
 
 Model Model::with_attributes(int level, PointAttributes attributes) const {
@@ -658,7 +671,11 @@ Model Model::with_attributes(int level, PointAttributes attributes) const {
     PointAttributes made = synthesize_attributes(
         out.s_->levels.back()->points.attributes, s_->hierarchy->details[std::size_t(l)],
         options.scale_attributes ? options.band_factor : 1);
-    out.s_->levels.push_back(detail::with_level_attributes(s_->state(l), std::move(made)));
+    std::shared_ptr<const detail::LevelState> old = s_->state(l);
+    // A level whose values come out as they were (no point of it reads an edited one) is shared.
+    out.s_->levels.push_back(same_values(old->points.attributes, made)
+                                 ? std::move(old)
+                                 : detail::with_level_attributes(old, std::move(made)));
     out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
   return out;

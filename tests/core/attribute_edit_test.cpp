@@ -123,6 +123,22 @@ TEST(AttributeEdit, ACoarseEditCarriesToTheFinerLevelsThroughTheResiduals) {
   EXPECT_EQ(changed_finer, model.level_count() - 2);
 }
 
+TEST(AttributeEdit, FinerLevelsWhoseValuesStayAreShared) {
+  const Model model(coloured_hierarchy());
+  const int finest = model.level_count() - 1;
+  // Level 1 given its own values: the finer levels come out as they were, and are shared.
+  const Model edited = model.with_attributes(1, model.level(1).attributes);
+  EXPECT_EQ(edited.level_ptr(finest).get(), model.level_ptr(finest).get());
+  // An edit of the finest level shares every coarser level.
+  PointAttributes fine = model.level(finest).attributes;
+  fine[0].values[0] = fine[0].values[0] == 0 ? 1 : 0;
+  const Model painted = model.with_attributes(finest, fine);
+  for (int l = 0; l < finest; ++l) {
+    EXPECT_EQ(painted.level_ptr(l).get(), model.level_ptr(l).get()) << l;
+  }
+  EXPECT_NE(painted.level_ptr(finest).get(), model.level_ptr(finest).get());
+}
+
 TEST(AttributeEdit, EditingBackGivesTheOriginalBitForBit) {
   const Model model(coloured_hierarchy());
   const int finest = model.level_count() - 1;
