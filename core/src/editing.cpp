@@ -4,6 +4,7 @@
 #include <Eigen/LU>
 #include <omp.h>
 
+#include <algorithm>
 #include <bit>
 #include <cmath>
 #include <condition_variable>
@@ -16,6 +17,7 @@
 #include <utility>
 
 #include "incremental.h"
+#include "mps/attribute_details.h"
 #include "normals_internal.h"
 #include "mps/error.h"
 #include "parallel.h"
@@ -120,11 +122,14 @@ PointSet positions_of(const PointSet& points) {
 }
 
 /// Whether two syntheses scale band `band` alike: the same factor, bit for bit (0 and -0 differ
-/// in what they make of a zero coordinate).
+/// in what they make of a zero coordinate), and, unless it is 1, the same scaling of the
+/// attribute residuals (issue 26).
 bool same_band(const SynthesisOptions& a, const SynthesisOptions& b, std::size_t band) {
   const Scalar fa = band < a.band_factors.size() ? a.band_factors[band] : 1;
   const Scalar fb = band < b.band_factors.size() ? b.band_factors[band] : 1;
-  return std::bit_cast<std::uint64_t>(fa) == std::bit_cast<std::uint64_t>(fb);
+  if (std::bit_cast<std::uint64_t>(fa) != std::bit_cast<std::uint64_t>(fb)) return false;
+  return a.scale_attributes == b.scale_attributes ||
+         std::bit_cast<std::uint64_t>(fa) == std::bit_cast<std::uint64_t>(Scalar(1));
 }
 
 /// Whether level `level` is synthesized with lazy normals: the finest, which no finer level's
@@ -430,6 +435,12 @@ std::shared_ptr<const std::vector<Vec3>> Model::positions_ptr(int level) const {
   return std::shared_ptr<const std::vector<Vec3>>(std::move(s), positions);
 }
 
+std::shared_ptr<const PointAttributes> Model::attributes_ptr(int level) const {
+  std::shared_ptr<const detail::LevelState> s = s_->state(level);
+  const PointAttributes* attributes = &s->points.attributes;  // set before the level is published
+  return std::shared_ptr<const PointAttributes>(std::move(s), attributes);
+}
+
 bool Model::normals_ready(int level) const {
   if (!level_ready(level)) return false;
   return s_->state(level)->normals_ready();
@@ -576,6 +587,11 @@ Model Model::deformed_deferred(int level, PointSet points, LevelCheck check) con
 }
 
 Model Model::with_band_factors(std::vector<Scalar> factors, const LevelCheck& check) const {
+  return with_band_scaling(std::move(factors), s_->synthesis.scale_attributes, check);
+}
+
+Model Model::with_band_scaling(std::vector<Scalar> factors, bool scale_attributes,
+                               const LevelCheck& check) const {
   for (const Scalar f : factors) {
     if (!std::isfinite(f)) throw InvalidInput("Model::with_band_factors: non-finite factor");
   }
@@ -585,6 +601,7 @@ Model Model::with_band_factors(std::vector<Scalar> factors, const LevelCheck& ch
   out.s_->synthesis = s_->synthesis;
   out.s_->anchor_level = s_->anchor_level;
   out.s_->synthesis.band_factors = std::move(factors);
+  out.s_->synthesis.scale_attributes = scale_attributes;
   for (int l = 0; l <= s_->anchor_level; ++l) {
     out.s_->levels.push_back(s_->state(l));
     out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
@@ -600,6 +617,67 @@ Model Model::with_band_factors(std::vector<Scalar> factors, const LevelCheck& ch
     out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
   }
   out.s_->synthesize_from(first, check);
+  return out;
+}
+
+namespace {
+
+// Throws unless `given` has the layout of `level`'s attributes and values it can hold.
+void check_attribute_layout(const PointAttributes& level, const PointAttributes& given,
+                            std::size_t points) {
+  bool same = level.size() == given.size();
+  for (std::size_t k = 0; same && k < level.size(); ++k) {
+    same = level[k].name == given[k].name && level[k].type == given[k].type &&
+           level[k].components == given[k].components;
+  }
+  if (!same) {
+    throw InvalidInput("Model::with_attributes: the attributes' channels differ from the level's");
+  }
+  validate_attributes(given, points, "Model::with_attributes");
+}
+
+// Whether two levels' channels hold the same values, bit for bit.
+bool same_values(const PointAttributes& a, const PointAttributes& b) {
+  if (a.size() != b.size()) return false;
+  for (std::size_t k = 0; k < a.size(); ++k) {
+    if (a[k].values.size() != b[k].values.size() ||
+        std::memcmp(a[k].values.data(), b[k].values.data(),
+                    a[k].values.size() * sizeof(double)) != 0) {
+      return false;
+    }
+  }
+  return true;
+}
+
+}  // namespace
+
+Model Model::with_attributes(int level, PointAttributes attributes) const {
+  const std::size_t n = s_->hierarchy->point_count(level);  // throws on a bad level
+  const std::shared_ptr<const detail::LevelState> edited = s_->state(level);
+  check_attribute_layout(edited->points.attributes, attributes, n);
+  Model out(std::make_unique<State>());
+  out.s_->hierarchy = s_->hierarchy;
+  out.s_->synthesis = s_->synthesis;
+  out.s_->anchor_level = std::max(s_->anchor_level, level);
+  for (int l = 0; l < level; ++l) {
+    out.s_->levels.push_back(s_->state(l));  // coarser levels are shared
+    out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
+  }
+  out.s_->levels.push_back(detail::with_level_attributes(edited, std::move(attributes)));
+  out.s_->resynthesis.push_back(level_stats(level, LevelOrigin::kGiven, n, 0, 0, 0));
+  for (int l = level + 1; l < level_count(); ++l) {
+    // Attributes depend on the coarser level's and the residuals alone, not on positions.
+    const LevelSynthesisOptions options = level_options(*s_->hierarchy, s_->synthesis, l);
+    PointAttributes made = synthesize_attributes(
+        out.s_->levels.back()->points.attributes, s_->hierarchy->details[std::size_t(l)],
+        options.scale_attributes ? options.band_factor : 1);
+    std::shared_ptr<const detail::LevelState> old = s_->state(l);
+    // A level whose values come out as they were (no point of it reads an edited one) is shared.
+    out.s_->levels.push_back(same_values(old->points.attributes, made)
+                                 ? std::move(old)
+                                 : detail::with_level_attributes(old, std::move(made)));
+    out.s_->resynthesis.push_back(level_stats(l, LevelOrigin::kKept, point_count(l), 0, 0, 0));
+  }
   return out;
 }
 
