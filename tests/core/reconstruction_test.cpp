@@ -74,8 +74,11 @@ TEST(Reconstruction, InputNormalsOnRequestAreTheSynthesizedOnes) {
   const AnalysisResult synthesized_normals = analyze(input, options);
   const int finest = kept.hierarchy.finest_level();
   const auto uf = static_cast<std::size_t>(finest);
+  PointSet normalized = input;
+  normalize_normals(normalized);
   for (std::size_t i = 0; i < input.size(); ++i) {
-    ASSERT_EQ(kept.levels[uf].normals[i], input.normals[i].normalized()) << i;
+    ASSERT_EQ(kept.levels[uf].normals[i], normalized.normals[i]) << i;
+    ASSERT_LT((normalized.normals[i] - input.normals[i].normalized()).norm(), 1e-15) << i;
   }
   const std::vector<PointSet> levels = synthesize(synthesized_normals.hierarchy);
   for (std::size_t i = 0; i < input.size(); ++i) {

@@ -230,17 +230,17 @@ std::vector<Case> cases() {
 }
 
 // Pinned on the machine the digests were made on (x86-64, Debian 12's glibc); see the header.
-constexpr std::uint64_t kModelDigest = 0x10990a3c832d2608ull;
-constexpr std::uint64_t kEditedDigest = 0x3fb5fe7a58024527ull;
+constexpr std::uint64_t kModelDigest = 0x92c9c302eb492abaull;
+constexpr std::uint64_t kEditedDigest = 0x631080651611c665ull;
 const std::map<std::string, std::vector<std::uint64_t>>& pinned() {
   // Per case: the header's digest, then each level's.
   static const std::map<std::string, std::vector<std::uint64_t>> table = {
       {"points lossless draco",
-       {0x8096a2e012adb0beull, 0x7c71253e7de04f74ull, 0x31fa5b798bc0f1edull,
-        0xd1ba6cd7a0d31a24ull}},
+       {0x8096a2e012adb0beull, 0xf7f6cbc6db2ddba7ull, 0xf0cdddc1bc1ff71full,
+        0xf4544fdecb67beffull}},
       {"points lossless raw64",
-       {0x8096a7e012adb93dull, 0x1c63ff751064e568ull, 0x804a9f89deac4f97ull,
-        0x5356545f295f38ecull}},
+       {0x8096a7e012adb93dull, 0x0509edc358218f4bull, 0x60dd36b85f08d761ull,
+        0xa29b0f54c0d438e7ull}},
       {"points raw32",
        {0x15c82b2e06ca87e9ull, 0x659096f379341a06ull, 0x8eecc0a815dbb563ull,
         0xd605b44d7432426full}},
@@ -254,13 +254,13 @@ const std::map<std::string, std::vector<std::uint64_t>>& pinned() {
        {0x62ceb545d07792b6ull, 0xef593fc7bb5a11a8ull, 0xcbc549ba8c9b9265ull,
         0x344ca95b1365dd96ull}},
       {"points raw64 positions only",
-       {0x8096a7e012adb93dull, 0x0b44ac0fa2967286ull, 0xc1132f4772c832d7ull,
-        0x107788531e2067a0ull}},
+       {0x8096a7e012adb93dull, 0x5c280265837b618aull, 0x69f3ff9ba107553eull,
+        0x125e618547521c1full}},
       {"points draco positions only",
        {0x15c8292e06ca8483ull, 0xaa0e46c37bf7cc31ull, 0xa7e9e4ffd948f0c0ull,
         0xc03e3dab62fc17d2ull}},
       {"details lossless",
-       {0x6c9e5afc45e697fbull, 0x7c71253e7de04f74ull, 0x21b0d64f186312e7ull,
+       {0x6c9e5afc45e697fbull, 0xf7f6cbc6db2ddba7ull, 0x21b0d64f186312e7ull,
         0x7b4f4439744ced37ull}},
       {"details quantized matched",
        {0x64c2aa910ce31efeull, 0xde998bf35ce25b8full, 0x4b4f086ee50fe981ull,
@@ -275,27 +275,28 @@ const std::map<std::string, std::vector<std::uint64_t>>& pinned() {
        {0x64c2a8910ce31b98ull, 0x659096f379341a06ull, 0xce2031188586a472ull,
         0x379355d2d8f784e4ull}},
       {"points live band factors",
-       {0x6e8522752aa37176ull, 0x7c71253e7de04f74ull, 0xf0c1a2da7f4c8f1bull,
-        0xa437afbef6a1e99eull}},
+       {0x6e8522752aa37176ull, 0xf7f6cbc6db2ddba7ull, 0xe4bddadbe5944dc5ull,
+        0x4ec91e256ea73e95ull}},
       {"details live band factors",
-       {0xb85a0bf63f173de3ull, 0x7c71253e7de04f74ull, 0x21b0d64f186312e7ull,
+       {0xb85a0bf63f173de3ull, 0xf7f6cbc6db2ddba7ull, 0x21b0d64f186312e7ull,
         0x7b4f4439744ced37ull}},
       {"points live band factors quantized",
        {0xaa073693ad194fceull, 0x6576bcdb217c123bull, 0x54bfb6702f272437ull,
         0x265deaf741ff0430ull}},
-      {"points start 1 target 1", {0xc8c8b146762e26a7ull, 0x31fa5b798bc0f1edull}},
+      {"points start 1 target 1",
+       {0xc8c8b146762e26a7ull, 0xf0cdddc1bc1ff71full}},
       {"deltas raw64",
-       {0x6b942c6ed9ecf29full, 0xb3ca4b14c6f893a0ull, 0x7d7a8c96e2adb3ffull,
-        0xa2b339866857ef4full}},
+       {0x6b942c6ed9ecf29full, 0xb3ca4b14c6f893a0ull, 0x60d68f0387787ef5ull,
+        0x1ae8ec47ac194c50ull}},
       {"deltas raw32",
        {0xc984afa085b2f433ull, 0x76095d444a753c65ull, 0xbed57f89c63d2067ull,
         0x08c84eecf5021591ull}},
       {"deltas lossless draco",
-       {0x5314596ecc785528ull, 0x5e185f76799605ffull, 0x68606f5853ec3116ull,
-        0x5898813742d5b5eaull}},
+       {0x5314596ecc785528ull, 0x5e185f76799605ffull, 0xa3868125f194c4f0ull,
+        0x0563e215d8448f9dull}},
       {"edited version without deltas",
-       {0x317e5bf4a1844e3bull, 0x7c71253e7de04f74ull, 0xd065e1a770442639ull,
-        0x26767e91ed14e093ull}},
+       {0x317e5bf4a1844e3bull, 0xf7f6cbc6db2ddba7ull, 0xb55cc12884cdfddbull,
+        0xd1ed3ee893fcd5f8ull}},
   };
   return table;
 }
