@@ -136,6 +136,30 @@ int main(int argc, char** argv) {
   row("scene, whole stream", whole_f, alone_f);
   row("scene, region of the object (no cache: filtered and encoded)", region_cold, alone_f);
   row("scene, region of the object (repeated: cached payloads)", region_warm, alone_f);
+  // Details mode (quantized, the default steps; and lossless): the region's closure.
+  for (const bool lossless : {false, true}) {
+    v1::StreamLevelsRequest details;
+    details.set_mode(v1::TRANSFER_MODE_DETAILS);
+    details.mutable_quantization()->set_lossless(lossless);
+    v1::StreamLevelsRequest details_region = details;
+    *details_region.mutable_region() = region.region();
+    const Figures d_alone = best_of_three(alone.model, details, nullptr);
+    const Figures d_whole = best_of_three(whole.model, details, nullptr);
+    const Figures d_region = best_of_three(whole.model, details_region, nullptr);
+    const Figures p_region = [&] {
+      v1::StreamLevelsRequest r = region;
+      r.mutable_quantization()->set_lossless(lossless);
+      return best_of_three(whole.model, r, nullptr);
+    }();
+    std::printf("\n%s (bytes / alone: against the object's whole stream in the same mode; "
+                "finest points: the last level's details or points sent, before the client's "
+                "cut to the box)\n",
+                lossless ? "lossless" : "quantized (default bits)");
+    row("object analysed alone, whole details stream", d_alone, d_alone);
+    row("scene, whole details stream", d_whole, d_alone);
+    row("scene, details region of the object", d_region, d_alone);
+    row("scene, points region of the object (same quantization)", p_region, d_alone);
+  }
   std::printf("\nload after: %s\n", bench::load_average().c_str());
   return 0;
 }

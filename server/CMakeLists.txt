@@ -24,6 +24,7 @@ add_library(mps_server_lib STATIC
   # Region streams (issue 25): the region, its margins, its payload source.
   src/stream_region.cpp
   src/stream_region_source.cpp
+  src/stream_region_details.cpp
   src/service.cpp
   src/points_change.cpp
   src/points_change_service.cpp

@@ -166,9 +166,11 @@ int main(int argc, char** argv) {
                      "with --lossless or --encoding raw32|raw64)");
   c_stream->add_flag("--no-write", stream.no_write, "do not write files (measure only)");
   c_stream->add_option("--box", stream.box,
-                       "x0,y0,z0,x1,y1,z1: only the points inside this box (points mode; the "
-                       "finest level exactly, coarser ones with a margin of their MLS support; "
-                       "with --follow, only the versions whose edit reaches the box)")
+                       "x0,y0,z0,x1,y1,z1: only the points inside this box (the finest level "
+                       "exactly; points mode: coarser ones with a margin of their MLS support, "
+                       "with --follow only the versions whose edit reaches the box; --mode "
+                       "details: each level's closure, what synthesizing the box reads, without "
+                       "--any-order)")
       ->delimiter(',');
   c_stream->add_option("--spacing", stream.spacing,
                        "level of detail: each level only where the coarser one's point spacing "

@@ -430,6 +430,19 @@ std::shared_ptr<const std::vector<Vec3>> Model::positions_ptr(int level) const {
   return std::shared_ptr<const std::vector<Vec3>>(std::move(s), positions);
 }
 
+std::shared_ptr<const std::vector<float>> Model::synthesis_reach(int level) const {
+  std::shared_ptr<const detail::LevelState> s = s_->state(level);
+  const std::vector<float>* reach = &s->reach;
+  return std::shared_ptr<const std::vector<float>>(std::move(s), reach);
+}
+
+std::shared_ptr<const std::vector<float>> Model::normal_reach(int level) const {
+  std::shared_ptr<const detail::LevelState> s = s_->state(level);
+  s->with_normals();  // a lazy level makes its normal_reach with its normals
+  const std::vector<float>* reach = &s->normal_reach;
+  return std::shared_ptr<const std::vector<float>>(std::move(s), reach);
+}
+
 bool Model::normals_ready(int level) const {
   if (!level_ready(level)) return false;
   return s_->state(level)->normals_ready();

@@ -105,7 +105,40 @@ RawPrecision raw_precision(const v1::LevelChunk& chunk) {
                                                              : RawPrecision::kFloat32;
 }
 
+Vec3 vec(const v1::Vector3& v) { return Vec3(v.x(), v.y(), v.z()); }
+
+bool inside_region(const Vec3& p, const v1::StreamRegion& region) {
+  const Vec3 lo = vec(region.box().min());
+  const Vec3 hi = vec(region.box().max());
+  for (int a = 0; a < 3; ++a) {
+    if (!(p[a] >= lo[a] && p[a] <= hi[a])) return false;
+  }
+  for (const v1::RegionPlane& plane : region.planes()) {
+    if (!(vec(plane.normal()).dot(p) + plane.offset() >= 0)) return false;
+  }
+  return true;
+}
+
 }  // namespace
+
+// The points of `points` inside `region` (margin 0), in their order (StreamHeader.details_region).
+PointSet inside_region(const PointSet& points, const v1::StreamRegion& region) {
+  PointSet out;
+  out.attributes = attribute_layout(points.attributes);
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    if (!inside_region(points.positions[i], region)) continue;
+    out.positions.push_back(points.positions[i]);
+    if (points.has_normals()) out.normals.push_back(points.normals[i]);
+    for (std::size_t a = 0; a < points.attributes.size(); ++a) {
+      const PointAttribute& from = points.attributes[a];
+      const auto c = std::size_t(from.components);
+      out.attributes[a].values.insert(out.attributes[a].values.end(),
+                                      from.values.begin() + std::ptrdiff_t(i * c),
+                                      from.values.begin() + std::ptrdiff_t((i + 1) * c));
+    }
+  }
+  return out;
+}
 
 ReceivedLevel StreamAssembler::decode_level(const v1::LevelChunk& chunk) {
   const int level = static_cast<int>(chunk.level());
@@ -126,6 +159,9 @@ ReceivedLevel StreamAssembler::decode_level(const v1::LevelChunk& chunk) {
   } else if (is_raw(chunk)) {
     out.points =
         decode_raw_points(pending_, chunk.point_count(), chunk.has_normals(), raw_precision(chunk));
+  } else if (chunk.encoding() == v1::LEVEL_ENCODING_DETAILS && pending_.empty() &&
+             chunk.point_count() == 0) {
+    // A details region stream's level with nothing of the region's closure (StreamRegion).
   } else if (chunk.encoding() == v1::LEVEL_ENCODING_DETAILS) {
     pending_attribute_bytes_ = chunk.attribute_bytes();
     synthesize_details(out);
@@ -136,6 +172,10 @@ ReceivedLevel StreamAssembler::decode_level(const v1::LevelChunk& chunk) {
     throw InvalidInput("stream: level " + std::to_string(level) + " has " +
                        std::to_string(out.points.size()) + " points, expected " +
                        std::to_string(chunk.point_count()));
+  }
+  if (header_.has_details_region() && chunk.encoding() == v1::LEVEL_ENCODING_DETAILS &&
+      chunk.level() == header_.target_level()) {
+    out.points = inside_region(out.points, header_.details_region());
   }
   return out;
 }

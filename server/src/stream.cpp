@@ -10,6 +10,7 @@
 #include "stream_details.h"
 #include "stream_grouped.h"
 #include "stream_points.h"
+#include "stream_region_details.h"
 #include "stream_region_source.h"
 #include "stream_source.h"
 
@@ -30,6 +31,9 @@ v1::StreamHeader stream_header(const Model& model, const StreamPlan& plan) {
   header.set_points_encoding(plan.points_encoding);
   header.set_deltas(plan.deltas);
   for (const Scalar margin : plan.region_margins) header.add_region_margins(margin);
+  if (plan.region && plan.mode == v1::TRANSFER_MODE_DETAILS) {
+    *header.mutable_details_region() = request_region(*plan.region);
+  }
   if (plan.detail) {
     for (const Scalar s : plan.detail->spacings) header.add_level_spacings(s);
     for (const Scalar r : plan.detail->radii) header.add_lod_radii(r);
@@ -60,9 +64,15 @@ class StreamSources {
     if (plan.region || plan.detail) {
       region_ = std::make_unique<RegionPointsSource>(context, *points_);
     }
+    if (plan.region && plan.mode == v1::TRANSFER_MODE_DETAILS) {
+      region_details_ = std::make_unique<RegionDetailsSource>(context, *points_);
+    }
   }
 
   LevelPayloadSource& source_of(const StreamPlan& plan, int level) {
+    // Details over a region: the closure from the last points level on (levels below it go as
+    // a points region stream's: nothing is synthesized from them).
+    if (region_details_ && level >= plan.last_points_level) return *region_details_;
     if (level > plan.last_points_level) {
       return grouped_ ? static_cast<LevelPayloadSource&>(*grouped_) : *ordered_;
     }
@@ -76,6 +86,7 @@ class StreamSources {
   std::unique_ptr<PointsSource> points_;
   std::unique_ptr<DeltaSource> deltas_;
   std::unique_ptr<RegionPointsSource> region_;
+  std::unique_ptr<RegionDetailsSource> region_details_;
 };
 
 // The levels a stream makes, coarse to fine: from the start level, or with live band factors

@@ -138,17 +138,30 @@ v1::LevelEncoding negotiate_points_encoding(const v1::StreamLevelsRequest& reque
   return chosen;
 }
 
-// The region and the level of detail, points mode only (see StreamRegion and
+// Details mode over a region sends the region's closure (see StreamRegion in mps.proto): what
+// it does not cover yet is refused here.
+void check_region_details(const StreamPlan& plan) {
+  const auto refuse = [](const std::string& what) {
+    throw InvalidInput("details mode over a region: " + what);
+  };
+  if (plan.detail) {
+    refuse("a level of detail needs points mode (its details name base triangles of coarser "
+           "points outside the levels it keeps)");
+  }
+  if (plan.grouped_details) {
+    refuse("any_order (grouped details) is not supported over a region: ask without it");
+  }
+  if (plan.live) refuse("band_factors are not supported over a region (live synthesis)");
+  if (!plan.points.attributes.empty()) refuse("attribute channels are not supported yet");
+}
+
+// The region and the level of detail (details mode: a region alone) (see StreamRegion and
 // StreamLevelOfDetail in mps.proto).
 void plan_region(const Model& model, const v1::StreamLevelsRequest& request, StreamPlan& plan) {
   plan.region = checked_region(request);
   plan.detail = checked_detail(model, request);
   if (!plan.region && !plan.detail) return;
-  if (plan.mode != v1::TRANSFER_MODE_POINTS) {
-    throw InvalidInput(std::string(plan.region ? "a stream region" : "a level of detail") +
-                       " needs points mode: the details of a part of a level name base "
-                       "triangles of coarser points outside it");
-  }
+  if (plan.mode != v1::TRANSFER_MODE_POINTS) check_region_details(plan);
   plan.deltas = false;
   if (plan.region) plan.region_margins = region_margins(model);
 }

@@ -117,6 +117,23 @@ std::optional<StreamRegion> checked_region(const v1::StreamLevelsRequest& reques
   return region;
 }
 
+v1::StreamRegion request_region(const StreamRegion& region) {
+  const auto set = [](const Vec3& v, v1::Vector3* out) {
+    out->set_x(v.x());
+    out->set_y(v.y());
+    out->set_z(v.z());
+  };
+  v1::StreamRegion out;
+  set(region.min, out.mutable_box()->mutable_min());
+  set(region.max, out.mutable_box()->mutable_max());
+  for (const RegionPlane& p : region.planes) {
+    v1::RegionPlane* plane = out.add_planes();
+    set(p.normal, plane->mutable_normal());
+    plane->set_offset(p.offset);
+  }
+  return out;
+}
+
 std::vector<Scalar> region_margins(const Model& model) {
   std::vector<Scalar> margins = scaled_to_levels(model, base_radii(model.hierarchy_ptr()).knn);
   margins.back() = 0;
@@ -191,6 +208,20 @@ PointSet points_in_region(const PointSet& points, const LevelFilter& filter) {
     }
   }
   return out;
+}
+
+std::string with_point_count(std::uint64_t count, const std::string& payload) {
+  std::string out(kPointCountBytes, '\0');
+  for (std::size_t b = 0; b < kPointCountBytes; ++b) out[b] = char((count >> (8 * b)) & 0xff);
+  return out + payload;
+}
+
+std::uint64_t point_count_of(const std::string& stored) {
+  std::uint64_t count = 0;
+  for (std::size_t b = 0; b < kPointCountBytes; ++b) {
+    count |= std::uint64_t(static_cast<unsigned char>(stored[b])) << (8 * b);
+  }
+  return count;
 }
 
 std::string region_key(const LevelFilter& filter) {

@@ -34,6 +34,9 @@ inline constexpr int kMaxRegionPlanes = 16;
 /// zero or non-finite plane normal, too many planes); nothing without one.
 std::optional<StreamRegion> checked_region(const v1::StreamLevelsRequest& request);
 
+/// `region` as a request spells it (StreamHeader.details_region).
+v1::StreamRegion request_region(const StreamRegion& region);
+
 /// Each level's margin, coarsest first (see StreamRegion in mps.proto): 0 for the finest level,
 /// r0 * sqrt(n0 / n_l) for a coarser one. A function of the hierarchy alone, remembered per
 /// hierarchy (it reads level 0 once, as checked_detail's spacings do).
@@ -70,6 +73,12 @@ struct LevelFilter {
 /// The points of `points` that `filter` keeps, in their order, with their normals and
 /// attributes.
 PointSet points_in_region(const PointSet& points, const LevelFilter& filter);
+
+/// A cached region payload: its point count (kPointCountBytes, little endian), then the encoded
+/// level, so that a cache hit needs no pass over the level.
+inline constexpr std::size_t kPointCountBytes = 8;
+std::string with_point_count(std::uint64_t count, const std::string& payload);
+std::uint64_t point_count_of(const std::string& stored);
 
 /// The filter spelled out exactly (doubles in hex), for cache keys.
 std::string region_key(const LevelFilter& filter);

@@ -11,23 +11,6 @@
 namespace mps::server {
 namespace {
 
-// A cached region payload: the point count (8 bytes, little endian) and the encoded level.
-constexpr std::size_t kCountBytes = 8;
-
-std::string with_count(std::uint64_t count, const std::string& payload) {
-  std::string out(kCountBytes, '\0');
-  for (std::size_t b = 0; b < kCountBytes; ++b) out[b] = char((count >> (8 * b)) & 0xff);
-  return out + payload;
-}
-
-std::uint64_t count_of(const std::string& stored) {
-  std::uint64_t count = 0;
-  for (std::size_t b = 0; b < kCountBytes; ++b) {
-    count |= std::uint64_t(static_cast<unsigned char>(stored[b])) << (8 * b);
-  }
-  return count;
-}
-
 // Whether point i of a level changed between `a` and `b` where the filter keeps points.
 bool changed_inside(const std::vector<Vec3>& a, const std::vector<Vec3>& b, std::size_t i,
                     const LevelFilter& filter) {
@@ -73,6 +56,8 @@ LevelFilter level_filter(const StreamPlan& plan, int level) {
 
 bool reaches_region(const Model& last, const Model& next, const StreamPlan& plan) {
   if (!plan.region && !plan.detail) return true;
+  // Details mode sends the region's closure, wider than the margins compared here.
+  if (plan.mode == v1::TRANSFER_MODE_DETAILS) return true;
   if (last.hierarchy_ptr() != next.hierarchy_ptr() ||
       last.level_count() != next.level_count()) {
     return true;
@@ -94,8 +79,8 @@ std::optional<LevelPayload> RegionPointsSource::payload(int level) {
   const auto encode = [&] {
     const PointSet inside = points_in_region(*prepared->points, filter);
     // No points: an empty payload, in every encoding (Draco has no empty point cloud).
-    if (inside.empty()) return with_count(0, std::string());
-    return with_count(inside.size(), encode_level_points(plan, *prepared, inside));
+    if (inside.empty()) return with_point_count(0, std::string());
+    return with_point_count(inside.size(), encode_level_points(plan, *prepared, inside));
   };
   const std::string key = points_key(prepared->encoding) + " e" +
                           std::to_string(int(plan.points_encoding)) + " " + region_key(filter);
@@ -107,16 +92,16 @@ std::optional<LevelPayload> RegionPointsSource::payload(int level) {
   out.has_normals = prepared->with_normals;
   out.owner = prepared->own ? context_.payloads.own(work, encode)
                             : context_.payloads.cached(level, key, work, encode);
-  out.points = count_of(*out.owner);
+  out.points = point_count_of(*out.owner);
   const std::uint64_t budget = plan.detail ? plan.detail->point_budget : 0;
   if (budget != 0 && (over_budget_ || sent_points_ + out.points > budget)) {
     // This level and every finer one come empty (StreamLevelOfDetail.point_budget).
     over_budget_ = true;
-    out.owner = std::make_shared<const std::string>(with_count(0, std::string()));
+    out.owner = std::make_shared<const std::string>(with_point_count(0, std::string()));
     out.points = 0;
   }
   sent_points_ += out.points;
-  out.data = std::string_view(*out.owner).substr(kCountBytes);
+  out.data = std::string_view(*out.owner).substr(kPointCountBytes);
   out.ready_ms = prepared->ready_ms;
   out.synthesis_ms = prepared->synthesis_ms;
   return out;

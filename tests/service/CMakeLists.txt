@@ -135,3 +135,6 @@ mps_service_test(stream_golden_test mps_server_lib mps_wire)
 
 # Issue 25: region streams (StreamLevelsRequest.region), in process and with followers.
 mps_service_test(region_stream_test mps_server_lib mps_wire)
+
+# Issue 25: details mode over a region (the region's closure, StreamRegion in mps.proto).
+mps_service_test(region_details_test mps_server_lib mps_wire)

@@ -225,6 +225,7 @@ TEST_F(RegionStreams, MalformedRegionsAreInvalidArgument) {
   v1::StreamLevelsRequest details;
   set_box(details, Vec3(0, 0, 0), Vec3(1, 1, 1));
   details.set_mode(v1::TRANSFER_MODE_DETAILS);
+  details.set_any_order(true);  // grouped details: not over a region (plain details are)
   EXPECT_EQ(code(details), grpc::StatusCode::INVALID_ARGUMENT);
   v1::StreamLevelsRequest zero_plane;
   set_box(zero_plane, Vec3(0, 0, 0), Vec3(1, 1, 1));

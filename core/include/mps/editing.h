@@ -66,6 +66,15 @@ class Model {
   /// The positions of a level, without its normals: waits for a deferred level's positions but
   /// never for normals made lazily (SynthesisOptions::lazy_normals).
   std::shared_ptr<const std::vector<Vec3>> positions_ptr(int level) const;
+  /// Per point of a level synthesized from the one below it (those above the anchor), rounded up:
+  /// the radius about the point of a ball that holds every point of level - 1 its synthesis read
+  /// (base triangle, MLS neighbourhoods); +inf where a distance was not finite. Empty for a level
+  /// given as such (the anchor and below). Region streams of details (mps.proto StreamRegion)
+  /// send the coarser points these balls hold.
+  std::shared_ptr<const std::vector<float>> synthesis_reach(int level) const;
+  /// Per point of a synthesized level, rounded up: the radius of its covariance normal's
+  /// k-neighbourhood in the level (makes a lazy level's normals first); empty for a given level.
+  std::shared_ptr<const std::vector<float>> normal_reach(int level) const;
   /// Whether level(level) would answer without computing normals (false for a deferred level
   /// not made yet; never waits).
   bool normals_ready(int level) const;

@@ -30,6 +30,10 @@ struct ReceivedLevel {
   std::size_t delta_points = 0;
 };
 
+/// The points of `points` inside `region` with margin 0, in their order: what a client keeps of
+/// the target level of a details region stream (StreamHeader.details_region).
+PointSet inside_region(const PointSet& points, const v1::StreamRegion& region);
+
 /// Level `level` as a details-mode client synthesizes it from level - 1 as it holds it (`coarse`)
 /// and the level's decoded tuples: `synthesis` carries the stream's MLS options, scaling and normal
 /// k, `options` its variant and band factors (StreamHeader.synthesis through from_proto). The

@@ -1,0 +1,57 @@
+#pragma once
+// Details mode over a region (mps.proto StreamRegion): the region's closure, level by level, and
+// the source that sends the points level and the detail levels cut to it.
+
+#include <cstdint>
+#include <optional>
+#include <vector>
+
+#include "stream_region.h"
+#include "stream_source.h"
+
+namespace mps::server {
+
+class PointsSource;
+
+/// How much a quantized stream grows the closure's balls: its synthesis reads near the stored
+/// one's points, not exactly them (see StreamRegion in mps.proto).
+inline constexpr Scalar kQuantizedReachGrowth = 1.5;
+
+/// The points of levels first..target a details region stream sends (mps.proto StreamRegion):
+/// kept[l - first], ascending indices of level l.
+struct RegionClosure {
+  int first = 0;
+  std::vector<std::vector<Index>> kept;
+  const std::vector<Index>& level(int l) const { return kept[std::size_t(l - first)]; }
+};
+
+/// The closure of `region` over `model`'s levels first..target (levels above first synthesized:
+/// first at or above the anchor), each ball's radius times `growth`.
+RegionClosure region_closure(const Model& model, const StreamRegion& region, int first, int target,
+                             Scalar growth);
+
+/// The details of `details` whose points are `kept` (ascending), with triangle indices into
+/// `coarse_kept` (ascending, holding every vertex they name) and corrections into `kept`:
+/// positions in those lists. Throws std::logic_error on a vertex outside `coarse_kept`.
+DetailLevel details_subset(const DetailLevel& details, const std::vector<Index>& kept,
+                           const std::vector<Index>& coarse_kept);
+
+/// The levels of a details region stream: the last points level and the detail levels, each cut
+/// to the closure (computed on the first payload the cache lacks), cached under the region's key.
+class RegionDetailsSource : public LevelPayloadSource {
+ public:
+  RegionDetailsSource(const StreamContext& context, PointsSource& points)
+      : context_(context), points_(points) {}
+  std::optional<LevelPayload> payload(int level) override;
+
+ private:
+  const RegionClosure& closure();
+  std::optional<LevelPayload> points_payload(int level);
+  LevelPayload details_payload(int level);
+
+  const StreamContext& context_;
+  PointsSource& points_;
+  std::optional<RegionClosure> closure_;
+};
+
+}  // namespace mps::server
