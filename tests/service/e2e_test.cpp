@@ -1082,9 +1082,24 @@ TEST_F(ServiceE2E, RegionStreamsCutTiledLevelsToTheBox) {
   }
   const Result inverted = client_->run({"stream", id, "--out", path("b"), "--box", "1,1,1,0,2,2"});
   EXPECT_NE(inverted.err.find("INVALID_ARGUMENT"), std::string::npos) << inverted.err;
-  const Result details =
-      client_->run({"stream", id, "--out", path("b"), "--box", box, "--mode", "details"});
-  EXPECT_NE(details.err.find("INVALID_ARGUMENT"), std::string::npos) << details.err;
+  // Details mode over a region: the client synthesizes the box's closure and keeps the target
+  // level's points inside the box, those of the lossless points stream bit for bit.
+  const JsonValue details = client_->ok({"stream", id, "--out", path("d"), "--box", box, "--mode",
+                                         "details", "--lossless", "--version", "1"});
+  ASSERT_EQ(int(details["levels"].size()), levels);
+  const PointSet synthesized = read_point_set(path("d/" + last));
+  EXPECT_EQ(synthesized.positions, expected);
+  EXPECT_EQ(synthesized.normals, read_point_set(path("r/" + last)).normals);
+  const JsonValue whole_details = client_->ok(
+      {"stream", id, "--out", path("wd"), "--no-write", "--mode", "details", "--lossless"});
+  EXPECT_LT(details["bytes"].integer(), whole_details["bytes"].integer());
+  const JsonValue details_outside = client_->ok({"stream", id, "--out", path("do"), "--box",
+                                                 "100,100,100,101,101,101", "--mode", "details"});
+  for (const JsonValue& l : details_outside["levels"].arr()) EXPECT_EQ(l["points"].integer(), 0);
+  // Grouped details (--any-order) are not sent over a region.
+  const Result grouped = client_->run(
+      {"stream", id, "--out", path("b"), "--box", box, "--mode", "details", "--any-order"});
+  EXPECT_NE(grouped.err.find("INVALID_ARGUMENT"), std::string::npos) << grouped.err;
 }
 
 // Issue 25: `stream --camera` sends finer levels only near the camera, `--spacing` whole levels
