@@ -97,8 +97,10 @@ MPS_CLIENT_EXPORT int mps_stream_open(const char* address, const char* id,
 /* As mps_stream_open, streaming only the points inside the box `box` = {x0, y0, z0, x1, y1, z1}
  * (StreamLevelsRequest.region in mps.proto: the finest level exactly the points inside it,
  * coarser levels with a small margin; a box outside the model gives levels of 0 points).
- * Points mode only; a malformed box (not finite, x0 > x1 ...) or details mode fails with
- * INVALID_ARGUMENT through mps_stream_next(). `attributes` as in mps_stream_open_with_attributes
+ * In details mode the server sends the box's closure (what synthesizing it reads) and the
+ * library keeps the target level's synthesized points inside the box: lossless, exactly the
+ * hierarchy's. A malformed box (not finite, x0 > x1 ...), or details mode with any_order, fails
+ * with INVALID_ARGUMENT through mps_stream_next(). `attributes` as in mps_stream_open_with_attributes
  * (NULL: none). Present where MPS_CLIENT_HAS_REGION is defined (a symbol added to API version 2:
  * mps_stream_options is unchanged). */
 #define MPS_CLIENT_HAS_REGION 1

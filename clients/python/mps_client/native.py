@@ -175,7 +175,8 @@ def stream_levels(address: str, id: str, mode: str = "details", lossless: bool =
     `attributes`: what travels beside positions (StreamLevelsRequest.attributes), a list or a
     comma-separated string of positions, normals, colors, a channel's name or "all"; each
     level's channels then come in Level.attributes. `box` (x0, y0, z0, x1, y1, z1): only the
-    points inside it (points mode; see mps_stream_open_region). Raises MpsError with the
+    points inside it (see mps_stream_open_region; in details mode the finest level is
+    synthesized from the box's closure, not with any_order). Raises MpsError with the
     stream's status code on failure."""
     if mode not in ("points", "details"):
         raise ValueError("mode must be 'points' or 'details'")

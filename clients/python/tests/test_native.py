@@ -116,6 +116,23 @@ class NativeDetailsMode(unittest.TestCase):
                                       box=(1, 0, 0, 0, 1, 1)))
         self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
 
+    def test_a_box_in_details_mode_synthesizes_the_points_inside_it(self):
+        # The C library's synthesis of a lossless details region stream keeps the finest level's
+        # points inside the box: exactly the hierarchy's (mps.proto StreamRegion).
+        finest = self.client.fetch_level(self.id).positions
+        box = (-0.3, -2, -2, 0.5, 0.2, 2)
+        inside = finest[np.all((finest >= box[:3]) & (finest <= box[3:]), axis=1)]
+        got = list(native.stream_levels(self.server.address, self.id, mode="details",
+                                        lossless=True, box=box))
+        np.testing.assert_array_equal(got[-1].positions, inside)
+        outside = list(native.stream_levels(self.server.address, self.id, mode="details",
+                                            box=(9, 9, 9, 10, 10, 10)))
+        self.assertEqual([len(l.positions) for l in outside], [0, 0, 0])
+        with self.assertRaises(MpsError) as e:
+            list(native.stream_levels(self.server.address, self.id, mode="details",
+                                      any_order=True, box=box))
+        self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
+
     def test_errors_keep_their_status_codes(self):
         with self.assertRaises(MpsError) as e:
             list(native.stream_levels(self.server.address, "h999", mode="details"))
