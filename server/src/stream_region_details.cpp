@@ -157,6 +157,23 @@ DetailLevel details_subset(const DetailLevel& details, const std::vector<Index>&
   return out;
 }
 
+bool reaches_region_details(const Model& last, const Model& next, const StreamPlan& plan) {
+  if (!plan.quantization.lossless() || last.anchor_level() != next.anchor_level()) return true;
+  const int first = plan.last_points_level;
+  const RegionClosure a = region_closure(last, *plan.region, first, plan.target_level, 1);
+  const RegionClosure b = region_closure(next, *plan.region, first, plan.target_level, 1);
+  if (a.kept != b.kept) return true;
+  for (int l = first; l <= plan.target_level; ++l) {
+    const auto pa = last.level_ptr(l);
+    const auto pb = next.level_ptr(l);
+    if (pa == pb) continue;
+    for (const Index i : a.level(l)) {
+      if (pa->positions[i] != pb->positions[i] || pa->normals[i] != pb->normals[i]) return true;
+    }
+  }
+  return false;
+}
+
 const RegionClosure& RegionDetailsSource::closure() {
   if (!closure_) {
     const StreamPlan& plan = context_.plan;

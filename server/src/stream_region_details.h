@@ -36,6 +36,13 @@ RegionClosure region_closure(const Model& model, const StreamRegion& region, int
 DetailLevel details_subset(const DetailLevel& details, const std::vector<Index>& kept,
                            const std::vector<Index>& coarse_kept);
 
+/// Whether version `next` changes what the closure levels of a details region stream of `plan`
+/// make at the client (its follower's test, mps.proto StreamRegion): always for a quantized
+/// stream (its steps and Draco box are the whole levels') and for another anchor; else when the
+/// closures differ, or a point of one, at some level first..target, has another position or
+/// normal. Same hierarchy (the caller checks): the details are the same.
+bool reaches_region_details(const Model& last, const Model& next, const StreamPlan& plan);
+
 /// The levels of a details region stream: the last points level and the detail levels, each cut
 /// to the closure (computed on the first payload the cache lacks), cached under the region's key.
 class RegionDetailsSource : public LevelPayloadSource {

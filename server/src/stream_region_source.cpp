@@ -7,6 +7,7 @@
 #include <utility>
 
 #include "stream_points.h"
+#include "stream_region_details.h"
 
 namespace mps::server {
 namespace {
@@ -56,13 +57,15 @@ LevelFilter level_filter(const StreamPlan& plan, int level) {
 
 bool reaches_region(const Model& last, const Model& next, const StreamPlan& plan) {
   if (!plan.region && !plan.detail) return true;
-  // Details mode sends the region's closure, wider than the margins compared here.
-  if (plan.mode == v1::TRANSFER_MODE_DETAILS) return true;
   if (last.hierarchy_ptr() != next.hierarchy_ptr() ||
       last.level_count() != next.level_count()) {
     return true;
   }
-  for (int level = plan.start_level; level <= plan.target_level; ++level) {
+  // Details mode: the levels from the last points level on are the region's closure.
+  const bool details = plan.mode == v1::TRANSFER_MODE_DETAILS;
+  if (details && reaches_region_details(last, next, plan)) return true;
+  const int last_level = details ? plan.last_points_level - 1 : plan.target_level;
+  for (int level = plan.start_level; level <= last_level; ++level) {
     if (level_reaches(last, next, level, level_filter(plan, level), plan.points.with_normals)) {
       return true;
     }

@@ -15,7 +15,8 @@ class PointsSource;
 /// Whether version `next` changes what a region stream of `plan` sends (see StreamRegion in
 /// mps.proto): a point of a streamed level that moved (or whose normal changed, when the stream
 /// carries normals) and lies inside the region, with its level's margin, before or after. Always
-/// true when `next` is another hierarchy (analysed again).
+/// true when `next` is another hierarchy (analysed again). In details mode the levels from the
+/// last points level on are compared over the region's closure (reaches_region_details).
 bool reaches_region(const Model& last, const Model& next, const StreamPlan& plan);
 
 /// What the plan's region and level of detail keep of `level`.

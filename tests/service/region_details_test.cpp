@@ -18,6 +18,7 @@
 #include "stream.h"
 #include "stream_plan.h"
 #include "stream_region_details.h"
+#include "stream_region_source.h"
 
 namespace mps::server {
 namespace {
@@ -214,6 +215,41 @@ TEST_F(RegionDetails, ClosureCoversTheReadsAndKeepsTheLevelsOrder) {
     EXPECT_NO_THROW(details_subset(model.hierarchy().details[std::size_t(l)], closure.level(l),
                                    closure.level(l - 1)));
   }
+}
+
+// A follower of a details region (StreamRegion in mps.proto): a lossless one gets the versions
+// that change what its closure makes, a quantized one every version.
+TEST_F(RegionDetails, AFollowerGetsTheEditsThatReachTheClosureAndNotTheOthers) {
+  const Model& model = *outcome_->model;
+  v1::StreamLevelsRequest request = details_request(true);
+  request.set_follow(true);
+  set_box(request, Vec3(0.4, 0.4, -1), Vec3(1.2, 1.2, 1));
+  const StreamPlan plan = plan_stream(model, request);
+  const auto lifted = [&](const Vec3& center) {
+    PointSet level = model.level(0);
+    Affine3x4 m = identity_affine();
+    m(2, 3) = 0.05;
+    transform_region(level, m, center, 0.25);
+    return model.deformed(0, std::move(level));
+  };
+  const Model far = lifted(Vec3(-0.7, -0.7, 0));
+  const Model near = lifted(Vec3(0.8, 0.8, 0));
+  EXPECT_FALSE(reaches_region(model, model, plan));
+  EXPECT_FALSE(reaches_region(model, far, plan));
+  EXPECT_TRUE(reaches_region(model, near, plan));
+  // What the follower skipped is what it holds: the far edit's stream is the same bytes.
+  const Received before = receive(Snapshot{outcome_->model, 1}, request);
+  const Received after = receive(Snapshot{std::make_shared<const Model>(far), 2}, request);
+  ASSERT_EQ(before.levels.size(), after.levels.size());
+  for (std::size_t l = 0; l < before.levels.size(); ++l) {
+    EXPECT_EQ(before.levels[l].points.positions, after.levels[l].points.positions) << l;
+    EXPECT_EQ(before.levels[l].points.normals, after.levels[l].points.normals) << l;
+  }
+  const Received moved = receive(Snapshot{std::make_shared<const Model>(near), 3}, request);
+  EXPECT_NE(moved.levels.back().points.positions, before.levels.back().points.positions);
+  v1::StreamLevelsRequest quantized = request;
+  quantized.mutable_quantization()->set_lossless(false);
+  EXPECT_TRUE(reaches_region(model, far, plan_stream(model, quantized)));
 }
 
 TEST_F(RegionDetails, WhatIsNotSupportedOverARegionIsInvalidArgument) {
