@@ -133,6 +133,30 @@ TEST_F(RegionDetails, LosslessTargetLevelIsExactlyTheHierarchysPointsInsideTheBo
   }
 }
 
+// After an edit of level 1 the details start from there (the anchor): levels 0 and 1 go as
+// points (level 0 with its margin, level 1 cut to the closure), the finer ones as details.
+TEST_F(RegionDetails, AnEditedModelSynthesizesFromItsAnchor) {
+  PointSet level = outcome_->model->level(1);
+  Affine3x4 m = identity_affine();
+  m(2, 3) = 0.05;
+  transform_region(level, m, Vec3(0.1, -0.2, 0), 0.4);
+  const auto edited = std::make_shared<const Model>(outcome_->model->deformed(1, std::move(level)));
+  ASSERT_EQ(edited->anchor_level(), 1);
+  const Snapshot snapshot{edited, 2};
+  const int finest = edited->level_count() - 1;
+  for (const auto& [min, max] : cutting_boxes()) {
+    v1::StreamLevelsRequest request = details_request(true);
+    set_box(request, min, max);
+    const Received got = receive(snapshot, request);
+    ASSERT_EQ(int(got.levels.size()), finest + 1);
+    EXPECT_EQ(got.header.last_points_level(), 1u);
+    EXPECT_NE(got.levels[1].encoding, v1::LEVEL_ENCODING_DETAILS);
+    const PointSet expected = inside_box(edited->level(finest), min, max);
+    EXPECT_EQ(got.levels[finest].points.positions, expected.positions);
+    EXPECT_EQ(got.levels[finest].points.normals, expected.normals);
+  }
+}
+
 TEST_F(RegionDetails, TheWholeBoxGivesTheWholeTargetLevel) {
   const Model& model = *outcome_->model;
   const Snapshot snapshot{outcome_->model, 1};
