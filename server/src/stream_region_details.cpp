@@ -127,7 +127,8 @@ RegionClosure region_closure(const Model& model, const StreamRegion& region, int
     kept = sorted_union(kept, within_balls(*positions, centres, radius));
     // A_(l-1): what the synthesis of C_l reads.
     balls_of(*positions, *model.synthesis_reach(l), kept, growth, centres, radius);
-    out.kept[std::size_t(l - 1 - first)] = within_balls(*model.positions_ptr(l - 1), centres, radius);
+    out.kept[std::size_t(l - 1 - first)] =
+        within_balls(*model.positions_ptr(l - 1), centres, radius);
   }
   return out;
 }
@@ -198,8 +199,8 @@ std::optional<LevelPayload> RegionDetailsSource::points_payload(int level) {
     const std::vector<Index>& kept = closure().level(level);
     if (kept.empty()) return with_point_count(0, std::string());
     if (lossless) {
-      return with_point_count(kept.size(),
-                              encode_level_points(plan, *prepared, points_at(*prepared->points, kept)));
+      const PointSet part = points_at(*prepared->points, kept);
+      return with_point_count(kept.size(), encode_level_points(plan, *prepared, part));
     }
     // The values the whole stream's quantization gives the level, exactly: decoded from its
     // payload, sent as float64 Draco (or raw, as decoded).

@@ -100,9 +100,9 @@ MPS_CLIENT_EXPORT int mps_stream_open(const char* address, const char* id,
  * In details mode the server sends the box's closure (what synthesizing it reads) and the
  * library keeps the target level's synthesized points inside the box: lossless, exactly the
  * hierarchy's. A malformed box (not finite, x0 > x1 ...), or details mode with any_order, fails
- * with INVALID_ARGUMENT through mps_stream_next(). `attributes` as in mps_stream_open_with_attributes
- * (NULL: none). Present where MPS_CLIENT_HAS_REGION is defined (a symbol added to API version 2:
- * mps_stream_options is unchanged). */
+ * with INVALID_ARGUMENT through mps_stream_next(). `attributes` as in
+ * mps_stream_open_with_attributes (NULL: none). Present where MPS_CLIENT_HAS_REGION is defined
+ * (a symbol added to API version 2: mps_stream_options is unchanged). */
 #define MPS_CLIENT_HAS_REGION 1
 MPS_CLIENT_EXPORT int mps_stream_open_region(const char* address, const char* id,
                                              const mps_stream_options* options,
