@@ -29,9 +29,11 @@ std::vector<Index> within_balls(const std::vector<Vec3>& level, const std::vecto
     hi = hi.cwiseMax(centres[c]);
     largest = std::max(largest, radius[c]);
   }
-  std::vector<Index> all(level.size());
-  for (std::size_t i = 0; i < level.size(); ++i) all[i] = Index(i);
-  if (!std::isfinite(largest)) return all;
+  if (!std::isfinite(largest)) {
+    std::vector<Index> all(level.size());
+    for (std::size_t i = 0; i < level.size(); ++i) all[i] = Index(i);
+    return all;
+  }
   std::vector<Index> candidates;
   std::vector<Vec3> positions;
   for (std::size_t i = 0; i < level.size(); ++i) {

@@ -157,6 +157,30 @@ TEST_F(RegionDetails, AnEditedModelSynthesizesFromItsAnchor) {
   }
 }
 
+TEST_F(RegionDetails, PlanesCutTheTargetLevelToo) {
+  const Model& model = *outcome_->model;
+  const Snapshot snapshot{outcome_->model, 1};
+  v1::StreamLevelsRequest request = details_request(true);
+  set_box(request, Vec3(-1, -1, -1), Vec3(1, 1, 1));
+  // x + y >= 0.3: a diagonal cut through the tiles.
+  v1::RegionPlane* plane = request.mutable_region()->add_planes();
+  wire::to_proto(Vec3(1, 1, 0), plane->mutable_normal());
+  plane->set_offset(-0.3);
+  const Received got = receive(snapshot, request);
+  const int finest = model.level_count() - 1;
+  const PointSet in_box = inside_box(model.level(finest), Vec3(-1, -1, -1), Vec3(1, 1, 1));
+  PointSet expected;
+  for (std::size_t i = 0; i < in_box.size(); ++i) {
+    if (in_box.positions[i].x() + in_box.positions[i].y() - 0.3 < 0) continue;
+    expected.positions.push_back(in_box.positions[i]);
+    expected.normals.push_back(in_box.normals[i]);
+  }
+  ASSERT_GT(expected.size(), 0u);
+  ASSERT_LT(expected.size(), in_box.size());
+  EXPECT_EQ(got.levels[finest].points.positions, expected.positions);
+  EXPECT_EQ(got.levels[finest].points.normals, expected.normals);
+}
+
 TEST_F(RegionDetails, TheWholeBoxGivesTheWholeTargetLevel) {
   const Model& model = *outcome_->model;
   const Snapshot snapshot{outcome_->model, 1};
