@@ -15,7 +15,7 @@
 namespace mps::server {
 namespace {
 
-// The points of `level` within radius[c] * growth of centres[c] (ascending indices). One pass
+// The points of `level` within radius[c] of centres[c] (ascending indices). One pass
 // over the level keeps the candidates in the centres' box grown by the largest radius; a kd-tree
 // over those alone answers the balls. An infinite radius (a distance that was not finite) keeps
 // the whole level.
@@ -59,15 +59,15 @@ std::vector<Index> within_balls(const std::vector<Vec3>& level, const std::vecto
   return out;
 }
 
-// The positions of `which` in `positions`, and their radii (times `growth`).
+// The positions of `which` in `positions`, and their radii.
 void balls_of(const std::vector<Vec3>& positions, const std::vector<float>& reach,
-              const std::vector<Index>& which, Scalar growth, std::vector<Vec3>& centres,
+              const std::vector<Index>& which, std::vector<Vec3>& centres,
               std::vector<Scalar>& radius) {
   centres.clear();
   radius.clear();
   for (const Index i : which) {
     centres.push_back(positions[i]);
-    radius.push_back(Scalar(reach[i]) * growth);
+    radius.push_back(Scalar(reach[i]));
   }
 }
 
@@ -97,17 +97,17 @@ PointSet points_at(const PointSet& points, const std::vector<Index>& kept) {
 }
 
 // What a cached payload of the closure depends on beside the encoding: the region, the levels it
-// spans (the target's region sets every coarser level's closure) and the balls' growth.
+// spans (the target's region sets every coarser level's closure) and whose levels it is of.
 std::string closure_key(const StreamPlan& plan) {
   return region_key(LevelFilter{&*plan.region}) + " closure " +
          std::to_string(plan.last_points_level) + ".." + std::to_string(plan.target_level) +
-         (plan.quantization.lossless() ? " exact" : " grown");
+         (plan.quantization.lossless() ? " stored" : " quantized");
 }
 
 }  // namespace
 
-RegionClosure region_closure(const Model& model, const StreamRegion& region, int first, int target,
-                             Scalar growth) {
+RegionClosure region_closure(const Model& model, const StreamRegion& region, int first,
+                             int target) {
   RegionClosure out;
   out.first = first;
   out.kept.resize(std::size_t(target - first + 1));
@@ -125,10 +125,10 @@ RegionClosure region_closure(const Model& model, const StreamRegion& region, int
     // kept holds A_l (the points whose normals must come out right): add their normals'
     // neighbourhoods, C_l.
     const auto positions = model.positions_ptr(l);
-    balls_of(*positions, *model.normal_reach(l), kept, growth, centres, radius);
+    balls_of(*positions, *model.normal_reach(l), kept, centres, radius);
     kept = sorted_union(kept, within_balls(*positions, centres, radius));
     // A_(l-1): what the synthesis of C_l reads.
-    balls_of(*positions, *model.synthesis_reach(l), kept, growth, centres, radius);
+    balls_of(*positions, *model.synthesis_reach(l), kept, centres, radius);
     out.kept[std::size_t(l - 1 - first)] =
         within_balls(*model.positions_ptr(l - 1), centres, radius);
   }
@@ -163,8 +163,8 @@ DetailLevel details_subset(const DetailLevel& details, const std::vector<Index>&
 bool reaches_region_details(const Model& last, const Model& next, const StreamPlan& plan) {
   if (!plan.quantization.lossless() || last.anchor_level() != next.anchor_level()) return true;
   const int first = plan.last_points_level;
-  const RegionClosure a = region_closure(last, *plan.region, first, plan.target_level, 1);
-  const RegionClosure b = region_closure(next, *plan.region, first, plan.target_level, 1);
+  const RegionClosure a = region_closure(last, *plan.region, first, plan.target_level);
+  const RegionClosure b = region_closure(next, *plan.region, first, plan.target_level);
   if (a.kept != b.kept) return true;
   for (int l = first; l <= plan.target_level; ++l) {
     const auto pa = last.level_ptr(l);
@@ -177,13 +177,63 @@ bool reaches_region_details(const Model& last, const Model& next, const StreamPl
   return false;
 }
 
-const RegionClosure& RegionDetailsSource::closure() {
-  if (!closure_) {
-    const StreamPlan& plan = context_.plan;
-    const Scalar growth = plan.quantization.lossless() ? 1 : kQuantizedReachGrowth;
-    closure_ = region_closure(context_.model, *plan.region, plan.last_points_level,
-                              plan.target_level, growth);
+Model quantized_client_model(const Model& model, const StreamPlan& plan,
+                             const DetailsBudget& budget, PointSet first_level) {
+  const Hierarchy& stored = model.hierarchy();
+  auto h = std::make_shared<Hierarchy>();
+  h->base = std::move(first_level);
+  h->scaling = stored.scaling;
+  h->mls = stored.mls;
+  h->normal_k = stored.normal_k;
+  h->details.resize(1);
+  for (int l = plan.last_points_level + 1; l <= plan.target_level; ++l) {
+    const DetailLevel& d = stored.details[std::size_t(l)];
+    const wire::DetailEncoding e = ordered_details_encoding(model, plan, budget, d, l);
+    h->details.push_back(
+        wire::decode_details(wire::encode_details(d, e), model.point_count(l - 1)));
   }
+  // Band b of the model is band b - first of this one (as StreamAssembler renumbers each level).
+  SynthesisOptions options = plan.synthesis;
+  std::vector<Scalar>& f = options.band_factors;
+  f.erase(f.begin(), f.begin() + std::ptrdiff_t(std::min(
+                                     std::size_t(plan.last_points_level), f.size())));
+  return Model(std::move(h), std::move(options));
+}
+
+const PointSet& RegionDetailsSource::quantized_first_level(const PointsLevel& prepared) {
+  if (!quantized_first_) {
+    const StreamPlan& plan = context_.plan;
+    const LevelPayload whole = points_.encode(prepared);
+    quantized_first_ =
+        plan.points_encoding == v1::LEVEL_ENCODING_DRACO
+            ? wire::decode_points(whole.data)
+            : wire::decode_raw_points(whole.data, whole.points, whole.has_normals,
+                                      raw_precision(plan.points_encoding));
+  }
+  return *quantized_first_;
+}
+
+const RegionClosure& RegionDetailsSource::closure(const PointsLevel& prepared) {
+  if (closure_) return *closure_;
+  const StreamPlan& plan = context_.plan;
+  const int first = plan.last_points_level;
+  if (plan.quantization.lossless()) {
+    closure_ = region_closure(context_.model, *plan.region, first, plan.target_level);
+    return *closure_;
+  }
+  // The client's synthesis reads its quantized levels: the closure of those, made as it makes
+  // them (a synthesis of levels first..target, held in the budget meanwhile).
+  PointSet first_level = quantized_first_level(prepared);
+  // The levels, their kd-trees and MLS caches, as an analysis holds them, beside the points
+  // level's encoding that waits for the closure; the next payload's hold releases it.
+  std::size_t points = 0;
+  for (int l = first; l <= plan.target_level; ++l) points += context_.model.point_count(l);
+  context_.payloads.hold(points * 400 +
+                         level_encoding_bytes(plan, context_.model.point_count(first), false));
+  const Model client =
+      quantized_client_model(context_.model, plan, context_.budget, std::move(first_level));
+  closure_ = region_closure(client, *plan.region, 0, plan.target_level - first);
+  closure_->first = first;
   return *closure_;
 }
 
@@ -195,24 +245,18 @@ std::optional<LevelPayload> RegionDetailsSource::payload(int level) {
 std::optional<LevelPayload> RegionDetailsSource::points_payload(int level) {
   const std::optional<PointsLevel> prepared = points_.prepare(level);
   if (!prepared) return std::nullopt;
+  prepared_ = *prepared;
   const StreamPlan& plan = context_.plan;
-  const bool lossless = plan.quantization.lossless();
   const auto encode = [&] {
-    const std::vector<Index>& kept = closure().level(level);
+    const std::vector<Index>& kept = closure(*prepared).level(level);
     if (kept.empty()) return with_point_count(0, std::string());
-    if (lossless) {
+    if (plan.quantization.lossless()) {
       const PointSet part = points_at(*prepared->points, kept);
       return with_point_count(kept.size(), encode_level_points(plan, *prepared, part));
     }
     // The values the whole stream's quantization gives the level, exactly: decoded from its
     // payload, sent as float64 Draco (or raw, as decoded).
-    const LevelPayload whole = points_.encode(*prepared);
-    const PointSet decoded =
-        plan.points_encoding == v1::LEVEL_ENCODING_DRACO
-            ? wire::decode_points(whole.data)
-            : wire::decode_raw_points(whole.data, whole.points, whole.has_normals,
-                                      raw_precision(plan.points_encoding));
-    const PointSet part = points_at(decoded, kept);
+    const PointSet part = points_at(quantized_first_level(*prepared), kept);
     if (plan.points_encoding != v1::LEVEL_ENCODING_DRACO) {
       return with_point_count(kept.size(), encode_level_points(plan, *prepared, part));
     }
@@ -242,7 +286,7 @@ LevelPayload RegionDetailsSource::details_payload(int level) {
   const wire::DetailEncoding encoding =
       ordered_details_encoding(context_.model, plan, context_.budget, details, level);
   const auto encode = [&] {
-    const RegionClosure& c = closure();
+    const RegionClosure& c = closure(*prepared_);
     const DetailLevel part = details_subset(details, c.level(level), c.level(level - 1));
     if (part.size() == 0) return with_point_count(0, std::string());
     return with_point_count(part.size(), wire::encode_details(part, encoding));

@@ -6,16 +6,13 @@
 #include <optional>
 #include <vector>
 
+#include "stream_points.h"
 #include "stream_region.h"
 #include "stream_source.h"
 
 namespace mps::server {
 
 class PointsSource;
-
-/// How much a quantized stream grows the closure's balls: its synthesis reads near the stored
-/// one's points, not exactly them (see StreamRegion in mps.proto).
-inline constexpr Scalar kQuantizedReachGrowth = 1.5;
 
 /// The points of levels first..target a details region stream sends (mps.proto StreamRegion):
 /// kept[l - first], ascending indices of level l.
@@ -26,9 +23,17 @@ struct RegionClosure {
 };
 
 /// The closure of `region` over `model`'s levels first..target (levels above first synthesized:
-/// first at or above the anchor), each ball's radius times `growth`.
-RegionClosure region_closure(const Model& model, const StreamRegion& region, int first, int target,
-                             Scalar growth);
+/// first at or above the anchor).
+RegionClosure region_closure(const Model& model, const StreamRegion& region, int first,
+                             int target);
+
+/// What a client of the whole quantized ordered details stream of `plan` makes of levels
+/// first..target (first = plan.last_points_level), as a model whose level 0 is `first_level`
+/// (the points level as that client decodes it) and whose level i is level first + i
+/// synthesized from the details as they decode: its reach balls are those of the client's
+/// synthesis. A synthesis of those levels.
+Model quantized_client_model(const Model& model, const StreamPlan& plan,
+                             const DetailsBudget& budget, PointSet first_level);
 
 /// The details of `details` whose points are `kept` (ascending), with triangle indices into
 /// `coarse_kept` (ascending, holding every vertex they name) and corrections into `kept`:
@@ -44,7 +49,8 @@ DetailLevel details_subset(const DetailLevel& details, const std::vector<Index>&
 bool reaches_region_details(const Model& last, const Model& next, const StreamPlan& plan);
 
 /// The levels of a details region stream: the last points level and the detail levels, each cut
-/// to the closure (computed on the first payload the cache lacks), cached under the region's key.
+/// to the closure (computed on the first payload the cache lacks: of the stored levels when
+/// lossless, of the quantized client's otherwise), cached under the region's key.
 class RegionDetailsSource : public LevelPayloadSource {
  public:
   RegionDetailsSource(const StreamContext& context, PointsSource& points)
@@ -52,13 +58,16 @@ class RegionDetailsSource : public LevelPayloadSource {
   std::optional<LevelPayload> payload(int level) override;
 
  private:
-  const RegionClosure& closure();
+  const RegionClosure& closure(const PointsLevel& prepared);
+  const PointSet& quantized_first_level(const PointsLevel& prepared);
   std::optional<LevelPayload> points_payload(int level);
   LevelPayload details_payload(int level);
 
   const StreamContext& context_;
   PointsSource& points_;
+  std::optional<PointsLevel> prepared_;  ///< the points level's, for the details' closure
   std::optional<RegionClosure> closure_;
+  std::optional<PointSet> quantized_first_;  ///< the whole points level as the client decodes it
 };
 
 }  // namespace mps::server

@@ -2,7 +2,8 @@
 // lossless details region stream gives, at the target level, exactly the hierarchy's points inside
 // the box (positions and normals, bit for bit), for boxes that cut through the tiles of a tiled
 // hierarchy; a box outside the model gives empty levels; a quantized one gives the whole quantized
-// details stream's points inside the box; what is not supported yet is INVALID_ARGUMENT.
+// details stream's points inside the box (its closure taken over the levels that client makes);
+// what is not supported yet is INVALID_ARGUMENT.
 
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
@@ -208,9 +209,14 @@ TEST_F(RegionDetails, QuantizedIsTheWholeQuantizedStreamInsideTheBox) {
   const Model& model = *outcome_->model;
   const Snapshot snapshot{outcome_->model, 1};
   const int finest = model.level_count() - 1;
-  for (const int bits : {0, 12}) {
+  for (const int bits : {0, 12, -1}) {
     v1::StreamLevelsRequest base = details_request(false);
-    base.mutable_quantization()->set_detail_bits(std::uint32_t(bits));
+    base.mutable_quantization()->set_detail_bits(std::uint32_t(std::max(bits, 0)));
+    if (bits < 0) {  // raw float32 points level
+      base.clear_accepted_encodings();
+      base.add_accepted_encodings(v1::LEVEL_ENCODING_RAW_FLOAT32);
+      base.add_accepted_encodings(v1::LEVEL_ENCODING_DETAILS);
+    }
     const Received whole = receive(snapshot, base);
     for (const auto& [min, max] : cutting_boxes()) {
       v1::StreamLevelsRequest request = base;
@@ -251,7 +257,7 @@ TEST_F(RegionDetails, ClosureCoversTheReadsAndKeepsTheLevelsOrder) {
   region.min = cutting_boxes()[0].first;
   region.max = cutting_boxes()[0].second;
   const int finest = model.level_count() - 1;
-  const RegionClosure closure = region_closure(model, region, 0, finest, 1);
+  const RegionClosure closure = region_closure(model, region, 0, finest);
   for (int l = 0; l <= finest; ++l) {
     const std::vector<Index>& kept = closure.level(l);
     EXPECT_TRUE(std::is_sorted(kept.begin(), kept.end()));
