@@ -1093,6 +1093,27 @@ TEST_F(ServiceE2E, RegionStreamsCutTiledLevelsToTheBox) {
   const JsonValue whole_details = client_->ok(
       {"stream", id, "--out", path("wd"), "--no-write", "--mode", "details", "--lossless"});
   EXPECT_LT(details["bytes"].integer(), whole_details["bytes"].integer());
+  // Quantized: the whole quantized details stream's finest points inside the box.
+  client_->ok({"stream", id, "--out", path("dq"), "--box", box, "--mode", "details", "--version",
+               "1"});
+  client_->ok({"stream", id, "--out", path("wq"), "--mode", "details", "--version", "1"});
+  // The files hold float32: the region's points are, in order, the whole stream's points in the
+  // box (a point within float32 rounding of a face may go either way, so none is asked of those).
+  const std::vector<Vec3> region_q = read_point_set(path("dq/" + last)).positions;
+  const Vec3 slack = 1e-5 * all.extent();
+  std::size_t next = 0, inside = 0;
+  for (const Vec3& p : read_point_set(path("wq/" + last)).positions) {
+    if (next < region_q.size() && region_q[next] == p) {
+      ++next;
+      ++inside;
+    } else {
+      EXPECT_FALSE((p.array() >= (min + slack).array()).all() &&
+                   (p.array() <= (max - slack).array()).all())
+          << "a point inside the box is missing";
+    }
+  }
+  EXPECT_EQ(next, region_q.size());  // every point of the region is one of the whole stream's
+  EXPECT_GT(inside, 100u);
   const JsonValue details_outside = client_->ok({"stream", id, "--out", path("do"), "--box",
                                                  "100,100,100,101,101,101", "--mode", "details"});
   for (const JsonValue& l : details_outside["levels"].arr()) EXPECT_EQ(l["points"].integer(), 0);
