@@ -245,10 +245,21 @@ TEST_F(RegionDetails, RepeatedRegionsComeFromTheCacheAsTheSameBytes) {
   EXPECT_GE(cache.hits(), std::uint64_t(outcome_->model->level_count()));
   EXPECT_EQ(first.bytes, uncached.bytes);
   EXPECT_EQ(second.levels.back().points.positions, uncached.levels.back().points.positions);
+  // Quantized: the points level's payload is made from the whole level's (a second cache entry,
+  // made while the first is), and a repeat encodes nothing either.
+  v1::StreamLevelsRequest quantized = details_request(false);
+  set_box(quantized, cutting_boxes()[0].first, cutting_boxes()[0].second);
+  const Received q_first = receive(snapshot, quantized, &cache);
+  const std::uint64_t q_encoded = cache.encoded();
+  const Received q_second = receive(snapshot, quantized, &cache);
+  EXPECT_EQ(cache.encoded(), q_encoded);
+  EXPECT_EQ(q_first.bytes, q_second.bytes);
+  EXPECT_EQ(q_first.levels.back().points.positions, q_second.levels.back().points.positions);
   // Another target level is another closure, so other entries.
+  const std::uint64_t before_target = cache.encoded();
   request.set_target_level(2);
   receive(snapshot, request, &cache);
-  EXPECT_GT(cache.encoded(), encoded);
+  EXPECT_GT(cache.encoded(), before_target);
 }
 
 TEST_F(RegionDetails, ClosureCoversTheReadsAndKeepsTheLevelsOrder) {
