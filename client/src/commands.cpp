@@ -1093,7 +1093,14 @@ void print_points_change(const GlobalOptions& g, const v1::PointsChangeResponse&
                  .set("points_outside_model", r.points_outside_model())
                  .set("seconds", wire::seconds(r.duration()))
                  .set("levels", std::uint64_t(r.analysis().levels_size()))
-                 .set("tiles", std::uint64_t(r.analysis().tiles_size()));
+                 .set("tiles", std::uint64_t(r.analysis().tiles_size()))
+                 .set("tile_jobs", r.analysis().tile_jobs())
+                 .set("tile_jobs_reused", r.analysis().tile_jobs_reused());
+  Json stages = Json::array();
+  for (const auto& s : r.analysis().stages()) {
+    stages.push(Json::object().set("stage", s.stage()).set("seconds", wire::seconds(s.duration())));
+  }
+  out.set("stages", std::move(stages));
   std::string text = r.id() + " version " + std::to_string(r.version()) + ": +" +
                      std::to_string(r.points_added()) + " -" +
                      std::to_string(r.points_removed()) + " points, " +

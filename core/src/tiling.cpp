@@ -42,15 +42,22 @@ BoundingBox root_cube(const std::vector<Vec3>& positions) {
   // A cell of one global grid of cubes of side 2^k, the smallest that holds the box. So the cells
   // of a model stay where they are when points are added within its cube (and most of them when
   // the cube must grow): the tiles a change does not touch keep their points, and their jobs the
-  // same bytes (mps/tile_jobs.h).
+  // same bytes (mps/tile_jobs.h). The grid of side s has its faces at s (n + phi): with faces at
+  // multiples of s, the origin would be a face at every scale, and no cube would hold a model
+  // around it; phi (the golden ratio's fractional part, so that no scale lines up with another)
+  // puts the origin inside a cell at every scale.
+  constexpr Scalar kPhi = Scalar(0.6180339887498949);
   const Scalar largest = std::max(box.largest_side(), Scalar(1e-300));
   Scalar side = std::exp2(std::ceil(std::log2(largest)));
   BoundingBox cube;
   for (int grow = 0; grow < 64; ++grow, side *= 2) {
-    cube.min = (box.min / side).array().floor().matrix() * side;
+    const Vec3 cell = (box.min / side - Vec3::Constant(kPhi)).array().floor().matrix();
+    cube.min = (cell + Vec3::Constant(kPhi)) * side;
     cube.max = cube.min + Vec3::Constant(side);
     // The maximum must lie inside the last cell: strictly below the cube's far faces.
-    if ((box.max.array() < cube.max.array()).all()) break;
+    if ((box.min.array() >= cube.min.array()).all() && (box.max.array() < cube.max.array()).all()) {
+      break;
+    }
   }
   if (!cube.min.allFinite() || !cube.max.allFinite() || !(box.min.array() >= cube.min.array()).all() ||
       !(box.max.array() < cube.max.array()).all()) {

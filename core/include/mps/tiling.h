@@ -82,8 +82,9 @@ struct TileLayout {
 BoundingBox cell_box(const BoundingBox& root, const TileCell& cell);
 
 /// The cube analysis tiles `positions` under: the smallest cube of a global grid of cubes of side
-/// 2^k (aligned at multiples of its side) that holds their bounding box, with the maximum strictly
-/// inside. Adding points within it leaves it, and the cells of the untouched tiles, where they are.
+/// 2^k (faces at 2^k (n + 0.618...), so that no scale has a face through the origin) that holds
+/// their bounding box, with the maximum strictly inside. Adding points within it leaves it, and
+/// the cells of the untouched tiles, where they are.
 BoundingBox root_cube(const std::vector<Vec3>& positions);
 
 }  // namespace mps
