@@ -438,6 +438,50 @@ TEST_F(ClusterTest, AFollowerOnOneReplicaSeesEditsMadeOnAnother) {
   EXPECT_LE(latency.back(), 10000);
 }
 
+// Issue 27: an add and an erase committed on replica 1 reach a follower on replica 2, each as a
+// version whose finest level has the points it added or lost.
+TEST_F(ClusterTest, AFollowerOnOneReplicaSeesAddsAndErasesMadeOnAnother) {
+  const std::string id = analysed_model(3000, 3);
+  const std::string scan = file("scan500.ply");
+  client().ok({"generate", "--shape", "blob", "--points", "500", "--out", scan});
+  const fs::path out = dir_ / "follow-changes";
+  auto follower = client(2).start(
+      {"stream", id, "--follow", "--versions", "3", "--lossless", "--out", out.string()});
+  // The finest level's file of a version (a change re-analyses at automatic depth: its levels
+  // may differ from the analysis's), or an empty path while none is there.
+  const auto finest = [&](int version) {
+    fs::path best;
+    int most = -1;
+    const std::string prefix = "v" + std::to_string(version) + "_level_";
+    if (!fs::exists(out)) return best;
+    for (const auto& entry : fs::directory_iterator(out)) {
+      const std::string name = entry.path().filename().string();
+      if (name.rfind(prefix, 0) != 0) continue;
+      const int level = std::stoi(name.substr(prefix.size()));
+      if (level > most) most = level, best = entry.path();
+    }
+    return best;
+  };
+  ASSERT_TRUE(wait_until([&] { return fs::exists(out / "v1_level_2.ply"); }, 60s))
+      << follower->err();
+  test::Client changer = client(1);
+  const test::JsonValue added = changer.ok({"add", id, scan});
+  EXPECT_EQ(added["version"].integer(), 2);
+  ASSERT_TRUE(wait_until([&] { return !finest(2).empty(); }, 60s))
+      << "the add never reached the follower on replica 2: " << follower->err();
+  const test::JsonValue erased = changer.ok({"erase", id, "--sphere", "1,0,0,0.5"});
+  ASSERT_EQ(erased["version"].integer(), 3) << "the erase removed nothing";
+  ASSERT_EQ(follower->wait_for(60s), 0) << follower->err();
+  EXPECT_GT(erased["points_removed"].integer(), 0);
+  const auto count = [](const fs::path& ply) {
+    const std::string text = test::slurp(ply.string());
+    const auto at = text.find("element vertex ");
+    return at == std::string::npos ? -1 : std::stoll(text.substr(at + 15));
+  };
+  EXPECT_EQ(count(finest(2)), added["finest_points"].integer());
+  EXPECT_EQ(count(finest(3)), erased["finest_points"].integer());
+}
+
 // --- kill -9 of the replica serving a stream --------------------------------------------------
 
 TEST_F(ClusterTest, Kill9OfTheServingReplicaMidStreamTheRetryGetsTheRestElsewhere) {
