@@ -68,6 +68,7 @@ class Reader {
     value(n);
     if (n > (bytes_.size() - at_) / sizeof(T)) fail();
     v.resize(std::size_t(n));
+    if (n == 0) return;  // an empty vector's data() may be null, which memcpy must not get
     std::memcpy(static_cast<void*>(v.data()), bytes_.data() + at_, std::size_t(n) * sizeof(T));
     at_ += std::size_t(n) * sizeof(T);
   }

@@ -85,19 +85,6 @@ void append_attribute_rows(const PointAttributes& from, const std::vector<Index>
   }
 }
 
-PointSet subset(const PointSet& points, const std::vector<Index>& which) {
-  PointSet out;
-  out.positions.reserve(which.size());
-  for (const Index i : which) out.positions.push_back(points.positions[i]);
-  if (points.has_normals()) {
-    out.normals.reserve(which.size());
-    for (const Index i : which) out.normals.push_back(points.normals[i]);
-  }
-  out.attributes = attribute_layout(points.attributes);
-  append_attribute_rows(points.attributes, which, out.attributes);
-  return out;
-}
-
 /// positions[which] and normals[which], without the attributes (which MLS does not read).
 PointSet geometry_subset(const PointSet& points, const std::vector<Index>& which) {
   PointSet out;
@@ -107,6 +94,14 @@ PointSet geometry_subset(const PointSet& points, const std::vector<Index>& which
     out.normals.reserve(which.size());
     for (const Index i : which) out.normals.push_back(points.normals[i]);
   }
+  return out;
+}
+
+/// The points `which` with every channel.
+PointSet subset(const PointSet& points, const std::vector<Index>& which) {
+  PointSet out = geometry_subset(points, which);
+  out.attributes = attribute_layout(points.attributes);
+  append_attribute_rows(points.attributes, which, out.attributes);
   return out;
 }
 
