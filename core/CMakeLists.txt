@@ -26,6 +26,7 @@ add_library(mps_core
   src/base_point.cpp
   src/details.cpp
   src/tile_job_format.cpp
+  src/tile_job_threads.cpp
   src/tiled_analysis.cpp
   src/tiling.cpp
   src/attribute_details.cpp

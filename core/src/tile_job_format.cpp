@@ -295,13 +295,4 @@ const char* tile_job_kind_name(TileJobKind kind) {
   return kind == TileJobKind::kCoarsen ? "coarsen" : kind == TileJobKind::kDetails ? "details" : "?";
 }
 
-void LocalTileJobRunner::run(std::size_t count, const MakeJob& make, const TakeOutput& take,
-                             const Progress& progress) {
-  for (std::size_t i = 0; i < count; ++i) {
-    if (progress) progress(i);
-    const TileJob job = make(i);
-    take(i, run_tile_job(job.kind, job.input), {});
-  }
-}
-
 }  // namespace mps

@@ -135,9 +135,9 @@ std::vector<std::size_t> job_tiles(const TileCut& tiles, const TilingOptions& ti
   return out;
 }
 
-TileJobRunner& runner_of(const TilingOptions& tiling) {
-  static LocalTileJobRunner local;
-  return tiling.runner ? *tiling.runner : local;
+std::shared_ptr<TileJobRunner> runner_of(const TilingOptions& tiling) {
+  if (tiling.runner) return tiling.runner;
+  return std::make_shared<LocalTileJobRunner>(tiling.tile_threads);
 }
 
 }  // namespace
@@ -180,7 +180,7 @@ TiledCoarsening tiled_coarsen(const PointSet& fine, TileCut& tiles,
                                   : double(output.failing) * double(kept[t].size()) /
                                         double(output.made);
   };
-  runner_of(tiling).run(order.size(), make, take, [&](std::size_t done) {
+  runner_of(tiling)->run(order.size(), make, take, [&](std::size_t done) {
     if (on_tile) on_tile(done, order.size());
   });
   TiledCoarsening out;
@@ -383,7 +383,7 @@ DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const Tile
       escape_all(tile.points, escaped.back());
     }
   }
-  runner_of(tiling).run(
+  runner_of(tiling)->run(
       order.size(),
       [&](std::size_t i) {
         const std::size_t t = order[i];

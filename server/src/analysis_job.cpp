@@ -41,9 +41,11 @@ void analyse_and_install(Registry& registry, const std::string& id,
   if (!claim) throw Cancelled();
   const EntryView view = registry.view(id);
   const std::size_t points = view.input->size();
-  MemoryBudget::Reservation work =
-      registry.budget().reserve(estimated_analysis_bytes(*view.input),
-                                "an analysis of " + std::to_string(points) + " points");
+  const std::size_t tile_points =
+      options.tile_points() != 0 ? options.tile_points() : registry.limits().tile_points;
+  MemoryBudget::Reservation work = registry.budget().reserve(
+      estimated_analysis_bytes(*view.input, tile_points, registry.limits().tile_threads),
+      "an analysis of " + std::to_string(points) + " points");
   MemoryBudget::Reservation model =
       registry.budget().reserve(estimated_model_bytes(*view.input),
                                 "the hierarchy of " + std::to_string(points) + " points");
@@ -60,7 +62,7 @@ void analyse_and_install(Registry& registry, const std::string& id,
     return !give_up();
   };
   v1::AnalysisOptions effective = options;
-  if (effective.tile_points() == 0) effective.set_tile_points(registry.limits().tile_points);
+  effective.set_tile_points(tile_points);
   const auto runner = registry.tile_runner();
   AnalysisOutcome outcome = run_analysis(*view.input, effective, progress, runner);
   outcome.stats.tiles.jobs = runner->jobs();

@@ -202,13 +202,19 @@ std::size_t estimated_model_bytes(const PointSet& input) {
   return input.size() * (3 * sizeof(Vec3) / 2 * 2 + 28 + 64) + 4 * attribute_bytes(input);
 }
 
-std::size_t estimated_analysis_bytes(const PointSet& input) {
+std::size_t estimated_analysis_bytes(const PointSet& input, std::size_t tile_points,
+                                     int tile_threads) {
   // Per point, and per analysis for the threads it runs on (its own and its OpenMP team) and
   // what the call costs beside (measured with mps-load, 32 clients of ~3,000-point models at a
   // 48 MiB budget: 1 MiB let the peak RSS reach 50.3 MiB, 2 MiB kept it at 46.4 MiB).
   // Attributes (issue 26): the levels' copies and their means and residuals while they are made,
   // 4x the input's attribute bytes (an estimate, not measured).
-  return input.size() * 400 + 4 * attribute_bytes(input) + (std::size_t(2) << 20);
+  const std::size_t whole = input.size() * 400 + 4 * attribute_bytes(input) + (std::size_t(2) << 20);
+  // Each tile job beyond the first that runs at once holds its tile's working set too: 86 MiB
+  // more peak RSS for a second 250,000-point tile of happy-1m (mps-tiling-bench --tile-threads 2),
+  // about 350 bytes a tile point.
+  if (tile_points == 0 || input.size() <= tile_points || tile_threads <= 1) return whole;
+  return whole + std::size_t(tile_threads - 1) * tile_points * 350;
 }
 
 AnalysisOutcome run_analysis(const PointSet& input, const v1::AnalysisOptions& options,

@@ -46,7 +46,10 @@ std::size_t estimated_model_bytes(const PointSet& input);
 /// normals, clusters and every level's scratch. Measured: 452 MiB peak for the 1.1M points of
 /// happy-1m, input and result included; 400 bytes per point covers it. Plus 2 MiB per analysis
 /// for its threads, which matters below ~5,000 points.
-std::size_t estimated_analysis_bytes(const PointSet& input);
+/// `tile_threads` tiles of `tile_points` analysed at once (Limits::tile_threads) hold a working
+/// set each.
+std::size_t estimated_analysis_bytes(const PointSet& input, std::size_t tile_points = 0,
+                                     int tile_threads = 1);
 
 struct AnalysisOutcome {
   std::shared_ptr<const Model> model;

@@ -126,12 +126,13 @@ void apply_points_change(Registry& registry, const PointsChange& change,
                            " points; a hierarchy needs at least " + std::to_string(fewest) +
                            " (delete it instead); the hierarchy is unchanged");
   }
-  MemoryBudget::Reservation work = registry.budget().reserve(
-      estimated_analysis_bytes(points), "the re-analysis of " + change.what);
-  MemoryBudget::Reservation held = registry.budget().reserve(
-      estimated_model_bytes(points), "the new version of " + change.what);
   const v1::AnalysisOptions options = reanalysis_options(
       model, registry.view(change.id).analysis, registry.limits().tile_points);
+  MemoryBudget::Reservation work = registry.budget().reserve(
+      estimated_analysis_bytes(points, options.tile_points(), registry.limits().tile_threads),
+      "the re-analysis of " + change.what);
+  MemoryBudget::Reservation held = registry.budget().reserve(
+      estimated_model_bytes(points), "the new version of " + change.what);
   const ProgressCallback progress = [&](const Progress&) {
     fault::hit("change.progress", give_up);
     return !give_up();

@@ -70,7 +70,7 @@ Registry::Registry(Limits limits)
 
 std::shared_ptr<CountedTileJobRunner> Registry::tile_runner() {
   if (shared_tile_jobs_ != nullptr) return shared_tile_jobs_->runner(tile_outputs_);
-  return std::make_shared<ReusingTileJobRunner>(tile_outputs_);
+  return std::make_shared<ReusingTileJobRunner>(tile_outputs_, limits_.tile_threads);
 }
 
 void Registry::make_room(std::size_t extra) const {

@@ -54,6 +54,9 @@ struct Limits {
   std::size_t tile_points = 1'000'000;
   /// Bytes of tile job outputs kept for reuse (tile_outputs.h), within the memory budget.
   std::size_t tile_cache_bytes = kTileCacheDefault;
+  /// Tile jobs of one analysis run at once in this process, sharing its threads (each job on
+  /// max(1, cores / tile_threads) of them). The result does not depend on it.
+  int tile_threads = 1;
 };
 
 /// A bound on the bytes one hierarchy adds to List's reply beside its name (up to 16 levels with

@@ -161,6 +161,11 @@ CLI::Option* add_size_options(CLI::App& app, Limits& limits, Units& units) {
                  "coarser tiles above them); MiB within the memory budget, which takes them back "
                  "when it needs room (default: an eighth of the budget; 0: none)")
       ->check(CLI::Range(std::int64_t(0), std::int64_t(1) << 30));
+  app.add_option("--tile-threads", limits.tile_threads,
+                 "analysis: tile jobs of one analysis run at once in this server, sharing its "
+                 "cores (each job on cores / N of them); the result does not depend on it")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 256));
   return follow_option;
 }
 

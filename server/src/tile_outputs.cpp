@@ -80,21 +80,20 @@ TileOutputs::Counts TileOutputs::counts() const {
 
 void ReusingTileJobRunner::run(std::size_t count, const MakeJob& make, const TakeOutput& take,
                                const Progress& progress) {
-  for (std::size_t i = 0; i < count; ++i) {
-    if (progress) progress(i);
-    const TileJob job = make(i);
+  const auto compute = [this](const TileJob& job) {
     ++jobs_;
     const TileOutputs::Digest key = TileOutputs::digest(job);
     if (const auto kept = outputs_.find(key)) {
       ++reused_;
-      take(i, kept->bytes, kept->ran_by);
-      continue;
+      return TileJobResult{kept->bytes, kept->ran_by};
     }
     auto output = std::make_shared<TileOutputs::Output>();
     output->bytes = run_tile_job(job.kind, job.input);
-    take(i, output->bytes, {});
+    TileJobResult result{output->bytes, {}};
     outputs_.put(key, std::move(output));
-  }
+    return result;
+  };
+  run_tile_jobs_on_threads(count, threads_, make, compute, take, progress);
 }
 
 }  // namespace mps::server

@@ -10,6 +10,7 @@
 // from here after the payload cache (Registry::make_room).
 
 #include <array>
+#include <atomic>
 #include <cstddef>
 #include <cstdint>
 #include <list>
@@ -76,19 +77,21 @@ class CountedTileJobRunner : public TileJobRunner {
   std::size_t reused() const { return reused_; }
 
  protected:
-  std::size_t jobs_ = 0, reused_ = 0;  // run() is called by one analysis, one step at a time
+  // run() is called by one analysis, one step at a time; its jobs may run on several threads.
+  std::atomic<std::size_t> jobs_ = 0, reused_ = 0;
 };
 
-/// Runs jobs in this process, one after another, and takes the outputs `outputs` has for the same
-/// input bytes; those it computes go into `outputs`.
+/// Runs jobs in this process, `threads` tiles at once (run_tile_jobs_on_threads), and takes the
+/// outputs `outputs` has for the same input bytes; those it computes go into `outputs`.
 class ReusingTileJobRunner final : public CountedTileJobRunner {
  public:
-  explicit ReusingTileJobRunner(TileOutputs& outputs) : outputs_(outputs) {}
+  ReusingTileJobRunner(TileOutputs& outputs, int threads) : outputs_(outputs), threads_(threads) {}
   void run(std::size_t count, const MakeJob& make, const TakeOutput& take,
            const Progress& progress) override;
 
  private:
   TileOutputs& outputs_;
+  const int threads_;
 };
 
 }  // namespace mps::server

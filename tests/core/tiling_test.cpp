@@ -146,6 +146,40 @@ TEST(Tiling, TheResultDoesNotDependOnThreadsOrTileOrder) {
   expect_same_hierarchy(one.hierarchy, shuffled.hierarchy);
 }
 
+/// Tiles analysed side by side on the analysis's threads (TilingOptions::tile_threads) give the
+/// hierarchy one after another gives, bit for bit, with attributes; progress still reaches the
+/// last tile of each stage, and a cancel stops them.
+TEST(Tiling, TilesAnalysedAtOnceGiveTheSameHierarchy) {
+  PointSet input = test::torus(240, 90);
+  test::add_test_attributes(input);
+  const AnalysisResult one = analyze(input, tiled(3000, 2));
+  ASSERT_GT(one.stats.tiles.finest_tiles(), 4u);
+  for (const int tile_threads : {2, 3}) {
+    AnalysisOptions options = tiled(3000, 2, tile_threads == 3 ? 77 : 0);
+    options.tiling.tile_threads = tile_threads;
+    bool reached_the_last = false;
+    const AnalysisResult at_once = analyze(input, options, [&](const Progress& p) {
+      if (p.tiles == 0) return true;
+      EXPECT_LT(p.tiles_done, p.tiles);
+      reached_the_last = reached_the_last || p.tiles_done + 1 == p.tiles;
+      return true;
+    });
+    expect_same_hierarchy(one.hierarchy, at_once.hierarchy);
+    for (std::size_t l = 0; l < one.levels.size(); ++l) {
+      for (std::size_t k = 0; k < input.attributes.size(); ++k) {
+        EXPECT_EQ(one.levels[l].attributes[k].values, at_once.levels[l].attributes[k].values) << l;
+      }
+    }
+    EXPECT_EQ(at_once.stats.tiles.tile_computed, one.stats.tiles.tile_computed);
+    EXPECT_TRUE(reached_the_last) << tile_threads;
+    std::size_t seen = 0;
+    EXPECT_THROW(analyze(input, options,
+                         [&](const Progress& p) { return p.tiles == 0 || ++seen < 3; }),
+                 Cancelled);
+    EXPECT_EQ(seen, 3u);
+  }
+}
+
 /// Stands for replicas that claim a step's jobs from a store: all the inputs are made first, then
 /// two threads ("replica-a", "replica-b") run them last first, each from a copy of the bytes
 /// alone, and hand the outputs back in the order they finish.

@@ -89,6 +89,9 @@ class PointsChange : public ::testing::TestWithParam<std::string> {
   void SetUp() override {
     dir_ = scratch("points-change-" + GetParam());
     limits_.keep_versions = 8;
+    // Two tiles at once: a change's result must still be bit for bit a fresh analysis's, which
+    // AnAddComputesOnlyTheTilesItTouches makes one tile after another.
+    limits_.tile_threads = 2;
     if (GetParam() == "postgresql" && !points_change_postgres_url) {
       GTEST_SKIP() << "no PostgreSQL (see cluster_test)";
     }

@@ -53,11 +53,35 @@ class TileJobRunner {
                    const Progress& progress) = 0;
 };
 
-/// Runs each job in this process, one after another (each job on every core).
+/// What computing one job gave: its output and who ran it (empty: this process).
+struct TileJobResult {
+  std::vector<std::uint8_t> output;
+  std::string ran_by;
+};
+
+/// Runs the jobs of one step on `threads` threads of this process, several tiles at once: each
+/// thread makes a job, computes it with `compute` and hands its output to `take`. `make`, `take`
+/// and `progress` are called one at a time (make in order of i, take in any order), as
+/// TileJobRunner::run promises its caller. The OpenMP threads of the calling thread are shared out
+/// among the jobs (each job's parallel regions run on max(1, threads of the caller / `threads`)),
+/// so a step uses the cores an analysis was given and no more. The first exception stops the
+/// making of jobs; the jobs under way finish, and it propagates. 1 thread: one job after
+/// another on the calling thread, each on every core.
+void run_tile_jobs_on_threads(std::size_t count, int threads, const TileJobRunner::MakeJob& make,
+                              const std::function<TileJobResult(const TileJob&)>& compute,
+                              const TileJobRunner::TakeOutput& take,
+                              const TileJobRunner::Progress& progress);
+
+/// Runs each job in this process: `threads` tiles at once (run_tile_jobs_on_threads); 1, one
+/// after another, each job on every core.
 class LocalTileJobRunner final : public TileJobRunner {
  public:
+  explicit LocalTileJobRunner(int threads = 1) : threads_(threads) {}
   void run(std::size_t count, const MakeJob& make, const TakeOutput& take,
            const Progress& progress) override;
+
+ private:
+  int threads_;
 };
 
 }  // namespace mps

@@ -34,9 +34,13 @@ struct TilingOptions {
   /// For tests: tiles run in an order shuffled by this seed (0: octree order). The result must
   /// not depend on it.
   std::uint64_t shuffle_seed = 0;
-  /// Where each step's tile jobs run (mps/tile_jobs.h); null: in this process, one after another.
-  /// The result does not depend on it.
+  /// Where each step's tile jobs run (mps/tile_jobs.h); null: in this process, `tile_threads`
+  /// tiles at once. The result does not depend on it.
   std::shared_ptr<TileJobRunner> runner;
+  /// Tiles analysed at once when `runner` is null, sharing the analysis's threads (each job on
+  /// max(1, threads / tile_threads) of them). 1: one after another, each on every thread. The
+  /// result does not depend on it.
+  int tile_threads = 1;
 };
 
 /// An octree cell under the model's root cube: depth 0 is the cube, and x, y, z count cells of
