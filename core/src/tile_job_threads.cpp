@@ -92,6 +92,10 @@ void run_tile_jobs_on_threads(std::size_t count, int threads, const TileJobRunne
   if (step.error) std::rethrow_exception(step.error);
 }
 
+void share_cores_among_tile_workers(int workers) {
+  omp_set_num_threads(std::max(1, omp_get_num_procs() / std::max(workers, 1)));
+}
+
 void LocalTileJobRunner::run(std::size_t count, const MakeJob& make, const TakeOutput& take,
                              const Progress& progress) {
   run_tile_jobs_on_threads(

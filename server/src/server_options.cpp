@@ -218,7 +218,7 @@ void add_background_options(CLI::App& app, ServerOptions& o) {
       ->check(CLI::IsMember({"any-order-details", "any-order-points", "none"}));
   app.add_option("--tile-workers", o.tile_workers,
                  "with a PostgreSQL store: threads that claim and run the tile jobs of every "
-                 "replica's tiled analyses (each job on every core); an analysis's jobs go "
+                 "replica's tiled analyses (sharing the cores: each job on cores / N); an analysis's jobs go "
                  "through the store, so all replicas run them; 0: this replica runs none")
       ->capture_default_str()
       ->check(CLI::Range(0, 64));

@@ -118,7 +118,12 @@ SharedTileJobs::SharedTileJobs(std::string url, int workers, std::function<std::
     : url_(std::move(url)), name_(std::move(name)) {
   pg::Connection c(url_);
   create_tables(c);
-  for (int i = 0; i < workers; ++i) workers_.emplace_back([this] { work(); });
+  for (int i = 0; i < workers; ++i) {
+    workers_.emplace_back([this, workers] {
+      share_cores_among_tile_workers(workers);
+      work();
+    });
+  }
 }
 
 SharedTileJobs::~SharedTileJobs() {

@@ -72,6 +72,11 @@ void run_tile_jobs_on_threads(std::size_t count, int threads, const TileJobRunne
                               const TileJobRunner::TakeOutput& take,
                               const TileJobRunner::Progress& progress);
 
+/// For a thread of its own that runs tile jobs beside `workers - 1` others (a server's shared
+/// tile workers): the parallel regions of its jobs use max(1, cores / workers) threads, so that
+/// the workers together use every core once.
+void share_cores_among_tile_workers(int workers);
+
 /// Runs each job in this process: `threads` tiles at once (run_tile_jobs_on_threads); 1, one
 /// after another, each job on every core.
 class LocalTileJobRunner final : public TileJobRunner {
