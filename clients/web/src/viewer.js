@@ -374,6 +374,8 @@ async function startStream() {
       // A tiled hierarchy: region streams of the tiles in view instead of whole levels.
       record.target = "tiles";
       startTiles(info, tiles);
+      await watchTiles(abort, record);
+      if (!abort.signal.aborted) record.outcome = "ended";
       return;
     }
     state.target = record.target = plannedTarget(state.levelPoints);
@@ -511,8 +513,8 @@ const tileGroup = new THREE.Group();
 scene.add(tileGroup);
 const spacingPx = positiveOr(params.get("spacing"), 2); // most pixels between points on screen
 const tileLoadsInFlight = 4; // Potree's; followed streams would hold the browser's 6 connections
-let tileMode = null; // { tiles, entries: Map(key -> { tile, target, shown, object, abort }), loading }
-// state.tiles: { key, target, shown, points, bounds } per tile, for the test.
+let tileMode = null; // { tiles, version, entries: Map(key -> { tile, target, shown, version, stale, object, abort }), loading }
+// state.tiles: { key, target, shown, version, points, bounds } per tile, for the test.
 
 function tileMaterial(level) {
   const m = material.clone();
@@ -522,11 +524,51 @@ function tileMaterial(level) {
 }
 
 function startTiles(info, tiles) {
-  tileMode = { tiles, entries: new Map(), loading: new Set() };
+  tileMode = { tiles, version: Number(info.version), entries: new Map(), loading: new Set() };
   points.visible = false;
   const b = info.boundingBox;
   if (!cameraFitted && b) fitBox(new THREE.Box3(new THREE.Vector3(b.min.x, b.min.y, b.min.z), new THREE.Vector3(b.max.x, b.max.y, b.max.z)));
-  for (const tile of tiles) tileMode.entries.set(tile.key, { tile, target: -1, shown: -1, object: null, abort: null });
+  for (const tile of tiles) tileMode.entries.set(tile.key, { tile, target: -1, shown: -1, version: 0, stale: false, object: null, abort: null });
+  replanTiles();
+}
+
+// Tile streams are not followed (each would hold one of the browser's 6 connections): one
+// followed stream of the coarsest level, positions only, tells of every later version, whoever
+// made it. The tiles then show it: with the same tiles (an edit, band scaling), each tile drawn
+// streams its planned level again and keeps its points on screen until they come; with other
+// tiles (an add or erase analyses again), the tiles start over.
+async function watchTiles(abort, record) {
+  const request = { id: state.id, follow: true, startLevel: 0, targetLevel: 0, acceptedEncodings: [LevelEncoding.RAW_FLOAT32], positionsOnly: true };
+  for await (const message of client.streamLevels(request, { signal: abort.signal, timeoutMs: followTimeoutMs })) {
+    if (message.kind.case !== "header" || !tileMode || Number(message.version) <= tileMode.version) continue;
+    const info = await client.getInfo({ id: state.id }, { signal: abort.signal, timeoutMs: callTimeoutMs });
+    if (abort.signal.aborted || !tileMode) return;
+    record.levels.push({ version: Number(info.version), level: "tiles" });
+    showTilesOf(info);
+  }
+}
+
+function showTilesOf(info) {
+  const tiles = leafTiles(info);
+  state.levelPoints = info.levels.map((l) => Number(l.points));
+  state.version = Number(info.version);
+  $("version").textContent = `version ${state.version}`;
+  const same = tiles.length === tileMode.tiles.length && tiles.every((t) => tileMode.entries.has(t.key));
+  if (!same) {
+    stopTiles();
+    startTiles(info, tiles);
+    return;
+  }
+  tileMode.version = state.version;
+  tileMode.tiles = tiles;
+  for (const tile of tiles) {
+    const entry = tileMode.entries.get(tile.key);
+    entry.tile = tile;
+    entry.abort?.abort(); // a stream of the version before
+    entry.abort = null;
+    tileMode.loading.delete(entry);
+    entry.stale = entry.shown >= 0;
+  }
   replanTiles();
 }
 
@@ -555,6 +597,7 @@ function replanTiles() {
       tileGroup.remove(entry.object);
       entry.object = null;
       entry.shown = -1;
+      entry.stale = false;
     }
   }
   pumpTiles();
@@ -567,7 +610,7 @@ function replanTiles() {
 function pumpTiles() {
   if (!tileMode) return;
   const waiting = [...tileMode.entries.values()]
-    .filter((e) => e.target >= 0 && e.shown !== e.target && !e.abort)
+    .filter((e) => e.target >= 0 && (e.shown !== e.target || e.stale) && !e.abort)
     .sort((a, b) => a.tile.bounds.distanceToPoint(camera.position) - b.tile.bounds.distanceToPoint(camera.position));
   for (const entry of waiting) {
     if (tileMode.loading.size >= tileLoadsInFlight) break;
@@ -581,7 +624,8 @@ async function loadTile(entry) {
   entry.abort = abort;
   mode.loading.add(entry);
   const target = entry.target;
-  const start = entry.shown >= 0 && entry.shown < target ? entry.shown + 1 : target;
+  // A stale tile (a later version) gets its planned level alone: each level replaces the last.
+  const start = !entry.stale && entry.shown >= 0 && entry.shown < target ? entry.shown + 1 : target;
   const request = {
     id: state.id, startLevel: start, targetLevel: target, acceptedEncodings: [encoding],
     anyOrder: encoding === LevelEncoding.DRACO, ...contents(), region: { box: entry.tile.box },
@@ -597,7 +641,7 @@ async function loadTile(entry) {
       pieces = [];
       const decoded = Number(chunk.pointCount) > 0 ? await decodeLevel(chunk, bytes) : { positions: new Float32Array(0), normals: null, colours: null };
       if (abort.signal.aborted) return;
-      showTile(entry, chunk.level, decoded);
+      showTile(entry, chunk.level, decoded, Number(message.version));
     }
   } catch (error) {
     if (!abort.signal.aborted) {
@@ -614,7 +658,7 @@ async function loadTile(entry) {
   }
 }
 
-function showTile(entry, level, decoded) {
+function showTile(entry, level, decoded, version) {
   const object = new THREE.Points(geometryOf(decoded), tileMaterial(level));
   object.frustumCulled = false;
   if (entry.object) {
@@ -623,6 +667,8 @@ function showTile(entry, level, decoded) {
   }
   entry.object = object;
   entry.shown = level;
+  entry.version = version;
+  if (level === entry.target) entry.stale = false;
   tileGroup.add(object);
   state.timings.firstPixelsMs ??= performance.now();
   requestRender();
@@ -632,11 +678,11 @@ function showTile(entry, level, decoded) {
 function publishTiles() {
   if (!tileMode) return;
   state.tiles = [...tileMode.entries.values()].map((e) => ({
-    key: e.tile.key, target: e.target, shown: e.shown,
+    key: e.tile.key, target: e.target, shown: e.shown, version: e.version, stale: e.stale,
     points: e.object ? e.object.geometry.getAttribute("position").count : 0,
     bounds: [e.tile.bounds.min.toArray(), e.tile.bounds.max.toArray()],
   }));
-  state.tilesIdle = tileMode.loading.size === 0 && state.tiles.every((t) => t.shown === t.target);
+  state.tilesIdle = tileMode.loading.size === 0 && state.tiles.every((t) => t.shown === t.target && !t.stale);
   const drawn = state.tiles.reduce((s, t) => s + (t.target >= 0 ? t.points : 0), 0);
   const seen = state.tiles.filter((t) => t.target >= 0).length;
   $("count").textContent = `${drawn.toLocaleString()} points in ${seen} of ${state.tiles.length} tiles · budget ${state.budget.toLocaleString()}`;

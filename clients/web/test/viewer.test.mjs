@@ -9,7 +9,9 @@
 // cancels the stream before; a point budget stops the stream at the finest level within it; a
 // page without ?id= asks for one and opens the one clicked; on a tiled scene of two blobs far apart
 // (region streams of the tiles in view), a camera move close to one blob refines its tiles and not
-// the far blob's. Prints the browser's time to first
+// the far blob's, and the tiles follow a band scaling (the same tiles, each streamed again at the
+// new version) and an erase of the far blob (other tiles) made with the CLI. Prints the browser's
+// time to first
 // pixels and to the finest level.
 //
 //   node test/viewer.test.mjs [--model FILE.ply [--subset N]] [--screenshot OUT.png]
@@ -184,7 +186,7 @@ async function tileCheck(browser, bridge, address) {
   const blob = join(work, "tile-blob.ply");
   mps(address, "generate", "--shape", "blob", "--points", "12000", "--out", blob);
   const scene = join(work, "two-blobs.ply");
-  const { near } = twoObjects(blob, 6, scene);
+  const { near, far } = twoObjects(blob, 6, scene);
   const id = mps(address, "upload", scene, "--name", "two-blobs");
   mps(address, "analyze", id, "--tile-points", "1000");
   const info = JSON.parse(mps(address, "--json", "info", id));
@@ -209,7 +211,30 @@ async function tileCheck(browser, bridge, address) {
   const errors = await page.evaluate(() => window.mpsViewer.errors);
   check(before.length >= 4 && max(nearAfter) > max(nearBefore) && max(farAfter) <= max(farBefore) && max(farAfter) < max(nearAfter) && errors.length === 0,
     `tiles (${before.length}, levels 0-${last}): the camera moved to the near blob refines its tiles (${histogram(nearBefore)} -> ${histogram(nearAfter)}) and not the far ones (${histogram(farBefore)} -> ${histogram(farAfter)})${errors.length ? `; errors ${errors}` : ""}`);
+  await tilesFollowCheck(page, address, id, info, after, far);
   await page.close();
+}
+
+// The tiles follow later versions made elsewhere: band scaling (the same tiles) has every drawn
+// tile stream its level of version 2; an erase of the far blob (analysed again: other tiles) has
+// the page start over with version 3's tiles, none of them over the far blob.
+async function tilesFollowCheck(page, address, id, info, shown, far) {
+  const drawn = (tiles) => tiles.filter((t) => t.target >= 0);
+  const factors = info.levels.slice(1).map((_, i, a) => (i + 1 === a.length ? 1.5 : 1));
+  mps(address, "scale", id, "--factors", factors.join(","));
+  await waitFor(page, () => window.mpsViewer.tilesIdle === true && window.mpsViewer.tiles.filter((t) => t.target >= 0).every((t) => t.version === 2));
+  const scaled = await page.evaluate(() => window.mpsViewer.tiles);
+  const sameTiles = JSON.stringify(scaled.map((t) => t.key)) === JSON.stringify(shown.map((t) => t.key));
+  check(sameTiles && drawn(scaled).length === drawn(shown).length && drawn(scaled).length > 0,
+    `tiles follow band scaling: ${drawn(scaled).length} drawn tiles of ${scaled.length} show version 2 (the same tiles: ${sameTiles})`);
+  const span = far[1] - far[0];
+  mps(address, "erase", id, "--box", [far[0] - 0.1 * span, -1e3, -1e3, far[1] + 0.1 * span, 1e3, 1e3].join(","));
+  await waitFor(page, () => window.mpsViewer.tilesIdle === true && window.mpsViewer.tiles.length > 0 && window.mpsViewer.tiles.every((t) => t.target < 0 || t.version === 3));
+  const erased = await page.evaluate(() => window.mpsViewer.tiles);
+  const overFar = erased.filter((t) => t.bounds[1][0] > far[0] - 0.05 * span).length;
+  const errors = await page.evaluate(() => window.mpsViewer.errors);
+  check(erased.length < scaled.length && overFar === 0 && drawn(erased).length > 0 && errors.length === 0,
+    `tiles follow an erase of the far blob: ${scaled.length} -> ${erased.length} tiles, ${overFar} over the far blob, ${drawn(erased).length} drawn at version 3${errors.length ? `; errors ${errors}` : ""}`);
 }
 
 // A coloured hierarchy (issue 26): its levels come with their colours (Draco COLOR), which the
