@@ -185,15 +185,18 @@ Options parse(int argc, char** argv) {
     else if (a == "--generated") o.generated = true;
     else if (a == "--threads") o.threads = std::stoi(value());
     else if (a == "--tile-threads") o.tiling.tile_threads = std::stoi(value());
+    else if (a == "--clustering-grid") o.tiling.clustering_grid = std::stod(value());
     else if (a == "--json") o.json_path = value();
     else if (a == "--help" || a == "-h") {
       std::printf(
           "mps-tiling-bench [--points N,N,...] [--tile-points N] [--whole-max-points N]\n"
           "                 [--model FILE | --generated] [--threads N] [--tile-threads N]\n"
           "                 [--json FILE] [--coarsening-halo H] [--detail-halo H]\n"
+          "                 [--clustering-grid G]\n"
           "Tiled analysis of models of each size (copies of FILE, default happy-1m, or a\n"
           "generated height field), and untiled up to --whole-max-points (default 4000000).\n"
-          "--tile-threads: tiles analysed at once, sharing the threads (default 1).\n");
+          "--tile-threads: tiles analysed at once, sharing the threads (default 1).\n"
+          "--clustering-grid: TilingOptions::clustering_grid (default 8; 0: top-down).\n");
       std::exit(0);
     } else {
       throw std::invalid_argument("unknown option " + a + " (see --help)");
@@ -222,7 +225,7 @@ int main(int argc, char** argv) {
   std::ostringstream json;
   json << "{\"machine\":\"" << system.cpu_model << "\",\"cpus\":" << system.logical_cpus
        << ",\"commit\":\"" << system.commit << "\",\"date\":\"" << system.date_utc
-       << "\",\"tile_points\":" << o.tile_points << ",\"tile_threads\":" << o.tiling.tile_threads << ",\"input\":\""
+       << "\",\"tile_points\":" << o.tile_points << ",\"tile_threads\":" << o.tiling.tile_threads << ",\"clustering_grid\":" << o.tiling.clustering_grid << ",\"input\":\""
        << (o.generated ? "generated height field" : o.model) << "\",\"runs\":[";
   bool first = true;
   for (const std::size_t n : o.sizes) {

@@ -8,11 +8,15 @@
 
 #include <Eigen/Eigenvalues>
 #include <algorithm>
+#include <array>
+#include <cmath>
 #include <cstddef>
+#include <cstdint>
 #include <utility>
 #include <vector>
 
 #include "clustering_internal.h"
+#include "mps/error.h"
 
 namespace mps::detail {
 namespace {
@@ -127,13 +131,40 @@ ClusterSplit split_cluster(ClusterItems& items, const std::vector<Vec3>& normals
   return {ClusterRange{r.begin, mid}, ClusterRange{mid, r.end}, by_normals};
 }
 
+/// The items reordered cell by cell of the grid of side `cell` (cells in the order of their
+/// integer coordinates, z, y, x; each cell's items in their order before), and the cells' ranges.
+std::vector<ClusterRange> grid_cells(ClusterItems& items, Scalar cell) {
+  using Key = std::array<std::int64_t, 3>;
+  std::vector<std::pair<Key, std::size_t>> keyed(items.size());
+  for (std::size_t i = 0; i < items.size(); ++i) {
+    const Vec3 c = (items[i].p / cell).array().floor();
+    if (!(c.cwiseAbs().maxCoeff() < Scalar(1e15))) {
+      throw InvalidInput("clustering: grid_cell is too small for the points' coordinates");
+    }
+    keyed[i] = {Key{std::int64_t(c.z()), std::int64_t(c.y()), std::int64_t(c.x())}, i};
+  }
+  std::sort(keyed.begin(), keyed.end());  // by cell, then by the order before: stable
+  ClusterItems sorted(items.size());
+  std::vector<ClusterRange> out;
+  for (std::size_t i = 0; i < keyed.size(); ++i) {
+    sorted[i] = items[keyed[i].second];
+    if (i == 0 || keyed[i].first != keyed[i - 1].first) out.push_back(ClusterRange{i, i});
+    out.back().end = i + 1;
+  }
+  items = std::move(sorted);
+  return out;
+}
+
 HierarchicalClustering hierarchical_clustering(ClusterItems& items,
                                                const std::vector<Vec3>& normals,
                                                const ClusteringOptions& o) {
   // Split breadth first until there is enough independent work for every thread, then finish
   // each range in parallel; leaves are concatenated in range order. Ranges of more than
   // 4 max_cluster_size points never split by normals, so all of those splits happen below.
-  std::vector<ClusterRange> frontier{ClusterRange{0, items.size()}};
+  // With a grid, its cells are the first ranges.
+  std::vector<ClusterRange> frontier =
+      o.grid_cell > 0 && std::isfinite(o.grid_cell) ? grid_cells(items, o.grid_cell)
+                                                     : std::vector{ClusterRange{0, items.size()}};
   constexpr std::size_t kTasks = 64;
   for (int depth = 0; depth < 16 && frontier.size() < kTasks; ++depth) {
     // The ranges of one depth are disjoint: split them in parallel, assemble in order.

@@ -23,6 +23,9 @@ ClusteringResult cluster_downsample(const PointSet& points, const ClusteringOpti
   if (options.max_cluster_size < 1) {
     throw InvalidInput("cluster_downsample: max_cluster_size must be at least 1");
   }
+  if (!(options.grid_cell >= 0)) {
+    throw InvalidInput("cluster_downsample: grid_cell must be 0 or positive");
+  }
   const std::size_t n = points.size();
   detail::ClusterItems items(n);
 #pragma omp parallel for schedule(static)

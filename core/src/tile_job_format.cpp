@@ -20,7 +20,7 @@ namespace {
 // Leads every job and output; bumped whenever a layout below or a computation's result changes,
 // so that a replica of another build refuses the bytes instead of misreading them (and a stored
 // output of an older computation is never taken for a new one's).
-constexpr std::uint32_t kFormat = 0x314a504d;  // "MPJ1"
+constexpr std::uint32_t kFormat = 0x324a504d;  // "MPJ2": ClusteringOptions' split_incoherent, grid_cell
 
 // Values copied as their bytes: trivially copyable types, and Eigen's fixed-size vectors (three
 // doubles, no more).
@@ -99,11 +99,13 @@ void fields(IO& io, T& o) = delete;
 
 template <class IO>
 void fields(IO& io, ClusteringOptions& o) {
-  static_assert(sizeof(ClusteringOptions) == 80, "list the new field of ClusteringOptions");
+  static_assert(sizeof(ClusteringOptions) == 88, "list the new field of ClusteringOptions");
   io.value(o.max_cluster_size), io.value(o.k), io.value(o.support_fraction);
   io.value(o.normal_agreement), io.value(o.flatness), io.value(o.max_refinement_rounds);
   io.value(o.max_centroids), io.value(o.refine_only_where_input_holds);
   io.value(o.boundary_gap), io.value(o.max_boundary_passes);
+  // split_incoherent sits in padding, so the size check above never asked for it.
+  io.value(o.split_incoherent), io.value(o.grid_cell);
 }
 
 template <class IO>
@@ -121,7 +123,7 @@ void fields(IO& io, MlsOptions& o) {
 
 template <class IO>
 void fields(IO& io, CoarseningOptions& o) {
-  static_assert(sizeof(CoarseningOptions) == 80 + 104 + 8, "list the new field of CoarseningOptions");
+  static_assert(sizeof(CoarseningOptions) == 88 + 104 + 8, "list the new field of CoarseningOptions");
   fields(io, o.clustering);
   fields(io, o.smoothing);
   io.value(o.min_reduction);

@@ -73,6 +73,16 @@ std::vector<Index> context(const TileCut& tiles, const std::vector<BoundingBox>&
   return out;
 }
 
+/// `box` grown to whole cells of the grid of side `cell` (faces at its multiples; 0: `box`). A
+/// context cut by it changes only when a point in it does, or when its box crosses a face: not
+/// when the tile's spacing moves its halo by a little (issue 27).
+BoundingBox snapped(const BoundingBox& box, Scalar cell) {
+  if (!(cell > 0)) return box;
+  const Vec3 lo = (box.min / cell).array().floor();
+  const Vec3 hi = (box.max / cell).array().floor();
+  return {lo * cell, (hi + Vec3::Ones()) * cell};
+}
+
 /// Appends row `i` of each channel of `from` to the same channel of `to` (same layout).
 void append_attribute_rows(const PointAttributes& from, const std::vector<Index>& rows,
                            PointAttributes& to) {
@@ -105,11 +115,17 @@ PointSet subset(const PointSet& points, const std::vector<Index>& which) {
   return out;
 }
 
-/// Mean distance from the tile's points to their 16th nearest among them (sampled), or the side
-/// of its cell when it has too few points for that.
-Scalar tile_spacing(const std::vector<Vec3>& positions, const Tile& tile, Scalar cell_side) {
+/// Distances from the tile's points to their 16th nearest among them (sampled): their mean, the
+/// unit of the tile's halos, and their median, the unit of its clustering grid (a patch of new
+/// points, denser or sparser than the rest, moves it less, so that the grid's power of two stays).
+/// The side of its cell when it has too few points for that.
+struct TileSpacing {
+  Scalar mean = 0, median = 0;
+};
+
+TileSpacing tile_spacing(const std::vector<Vec3>& positions, const Tile& tile, Scalar cell_side) {
   constexpr std::size_t k = 17;  // the point itself and 16 neighbours
-  if (tile.points.size() < k) return cell_side;
+  if (tile.points.size() < k) return {cell_side, cell_side};
   std::vector<Vec3> own;
   own.reserve(tile.points.size());
   for (const Index i : tile.points) own.push_back(positions[i]);
@@ -118,12 +134,15 @@ Scalar tile_spacing(const std::vector<Vec3>& positions, const Tile& tile, Scalar
   std::vector<Index> idx;
   std::vector<Scalar> d2;
   Scalar sum = 0;
-  std::size_t count = 0;
-  for (std::size_t i = 0; i < own.size(); i += stride, ++count) {
+  std::vector<Scalar> distances;
+  for (std::size_t i = 0; i < own.size(); i += stride) {
     index.knn(own[i], k, idx, d2);
-    sum += std::sqrt(d2.back());
+    distances.push_back(std::sqrt(d2.back()));
+    sum += distances.back();
   }
-  return sum / Scalar(count);
+  const auto middle = distances.begin() + std::ptrdiff_t(distances.size() / 2);
+  std::nth_element(distances.begin(), middle, distances.end());
+  return {sum / Scalar(distances.size()), *middle};
 }
 
 /// The tiles that hold points, in the order their jobs are made (octree order, or shuffled).
@@ -133,6 +152,13 @@ std::vector<std::size_t> job_tiles(const TileCut& tiles, const TilingOptions& ti
     if (!tiles[t].points.empty()) out.push_back(t);
   }
   return out;
+}
+
+/// The power of two at or above `side` (0 for 0): a grid cell that a small change of the tile's
+/// spacing leaves as it is.
+Scalar grid_cell(Scalar side) {
+  if (!(side > 0) || !std::isfinite(side)) return 0;
+  return std::exp2(std::ceil(std::log2(side)));
 }
 
 std::shared_ptr<TileJobRunner> runner_of(const TilingOptions& tiling) {
@@ -164,10 +190,17 @@ TiledCoarsening tiled_coarsen(const PointSet& fine, TileCut& tiles,
     const std::size_t t = order[i];
     Tile& tile = tiles[t];
     const Scalar cell_side = std::max(bounds[t].largest_side(), root_side * Scalar(1e-9));
-    tile.spacing = tile_spacing(fine.positions, tile, cell_side);
-    const BoundingBox box = expanded(bounds[t], tiling.coarsening_halo * tile.spacing);
+    const TileSpacing spacing = tile_spacing(fine.positions, tile, cell_side);
+    tile.spacing = spacing.mean;
+    // The halo snapped outward to a grid of a quarter of it (a power of two), so that the job's
+    // bytes stay when the tile's spacing moves the halo by a little; the clustering grid keeps a
+    // change of the points within the cells it touches (issue 27).
+    const Scalar halo = tiling.coarsening_halo * tile.spacing;
+    const Scalar cell = grid_cell(tiling.clustering_grid * spacing.median);
+    const BoundingBox box = snapped(expanded(bounds[t], halo), cell > 0 ? grid_cell(halo / 4) : 0);
     const std::vector<Index> ctx = context(tiles, bounds, fine.positions, box);
     CoarsenJob job{options, subset(fine, ctx), std::vector<std::uint8_t>(ctx.size(), 0)};
+    job.options.clustering.grid_cell = cell;
     for (std::size_t j = 0; j < ctx.size(); ++j) job.own[j] = tile_of[ctx[j]] == t;
     return TileJob{TileJobKind::kCoarsen, encode(job)};
   };
@@ -374,7 +407,11 @@ DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const Tile
   std::vector<std::vector<Index>> contexts(fine_tiles.size());
   for (const std::size_t t : job_tiles(fine_tiles, tiling)) {
     const Tile& tile = fine_tiles[t];
-    boxes[t] = expanded(bounds_of(fine, tile.points), tiling.detail_halo * tile.spacing);
+    // Snapped to a grid of a quarter of the halo (a power of two), so that the job's bytes stay
+    // when the tile's spacing moves the halo by a little, for at most a quarter more halo.
+    const Scalar halo = tiling.detail_halo * tile.spacing;
+    boxes[t] = snapped(expanded(bounds_of(fine, tile.points), halo),
+                       tiling.clustering_grid > 0 ? grid_cell(halo / 4) : 0);
     contexts[t] = context(coarse_tiles, coarse_bounds, coarse.positions, boxes[t]);
     if (!contexts[t].empty()) {
       order.push_back(t);

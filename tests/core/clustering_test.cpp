@@ -5,6 +5,9 @@
 #include <omp.h>
 
 #include <algorithm>
+#include <array>
+#include <cstring>
+#include <set>
 #include <cmath>
 #include <cstdio>
 #include <limits>
@@ -404,6 +407,43 @@ TEST(NeighbourhoodCondition, FlatPassesOpposedCurvedFails) {
   EXPECT_TRUE(neighbourhood_condition_holds(ridge, 44, 12, -1, 0.0));  // tau = -1: always agrees
   ridge.normals[45] = -ridge.normals[45];
   EXPECT_FALSE(neighbourhood_condition_holds(ridge, 44, 12, 0.5, 0.0));
+}
+
+/// ClusteringOptions::grid_cell: a patch added in one corner moves only the clusters of the cells
+/// it touches and their neighbours' (refinement reads k-neighbourhoods across cell faces); the
+/// centroids farther than two cells from it are the same, bit for bit.
+TEST(Clustering, AGridKeepsAChangeWithinTheCellsItTouches) {
+  const PointSet before = test::height_field(150);
+  PointSet after = before;
+  const Vec3 patch(-0.9, -0.9, 0);
+  for (int i = 0; i < 10; ++i) {
+    for (int j = 0; j < 10; ++j) {
+      after.positions.emplace_back(patch.x() + 0.004 * i + 0.001, patch.y() + 0.004 * j + 0.001, 0.0);
+      after.normals.emplace_back(0, 0, 1);
+    }
+  }
+  ClusteringOptions options;
+  options.grid_cell = 0.25;
+  const Scalar cell = options.grid_cell;
+  const ClusteringResult a = cluster_downsample(before, options);
+  const ClusteringResult b = cluster_downsample(after, options);
+  std::set<std::array<std::uint64_t, 3>> theirs;
+  for (const Vec3& p : a.centroids.positions) {
+    std::array<std::uint64_t, 3> key{};
+    std::memcpy(key.data(), p.data(), sizeof(key));
+    theirs.insert(key);
+  }
+  std::size_t far = 0, same = 0;
+  for (const Vec3& p : b.centroids.positions) {
+    if ((p - patch).head<2>().norm() < 4 * cell) continue;
+    ++far;
+    std::array<std::uint64_t, 3> key{};
+    std::memcpy(key.data(), p.data(), sizeof(key));
+    same += theirs.count(key);
+  }
+  std::printf("%zu centroids far from the patch, %zu unchanged\n", far, same);
+  EXPECT_GT(far, a.centroids.size() / 2);
+  EXPECT_EQ(same, far);
 }
 
 }  // namespace

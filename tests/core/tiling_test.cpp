@@ -7,7 +7,9 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <array>
 #include <map>
+#include <set>
 #include <mutex>
 #include <numeric>
 #include <thread>
@@ -394,6 +396,58 @@ TEST(Tiling, NoSeamsAtTileBorders) {
                 l, r.stats.tiles.levels[l].size(), spacing, across_mean, across_n, median_approach);
     EXPECT_GT(across_mean, spacing / 1.5) << "a doubled band at level " << l;
     EXPECT_LT(median_approach, spacing * 1.5) << "a gap at level " << l;
+  }
+}
+
+
+/// Bit patterns of a level's positions.
+std::set<std::array<std::uint64_t, 3>> position_bits(const std::vector<Vec3>& positions) {
+  std::set<std::array<std::uint64_t, 3>> out;
+  for (const Vec3& p : positions) {
+    std::array<std::uint64_t, 3> key{};
+    std::memcpy(key.data(), p.data(), sizeof(key));
+    out.insert(key);
+  }
+  return out;
+}
+
+/// Issue 27's locality, in core: a patch added in one corner leaves the levels far from it bit
+/// for bit as they were. Of each level's points farther than half the model from the patch, at
+/// least 90 % are found, with the same bits, in the same level of the analysis without it (98 to
+/// 100 % when this was written, against 36 to 61 % with the paper's top-down splitting of whole
+/// contexts, TilingOptions::clustering_grid 0: a change there moves clusters everywhere, and
+/// synthesis carries them into every finer level). Not all: refinement and the boundary moves
+/// read k-neighbourhoods across cell faces, so a change ripples a few cells along the coarse
+/// levels.
+TEST(Tiling, ALocalChangeLeavesTheLevelsFarFromItAsTheyWere) {
+  const PointSet before = test::height_field(200);
+  PointSet after = before;
+  const Vec3 patch(-0.9, -0.9, 0);
+  for (int i = 0; i < 10; ++i) {
+    for (int j = 0; j < 10; ++j) {
+      after.positions.emplace_back(patch.x() + 0.004 * i + 0.001, patch.y() + 0.004 * j + 0.001,
+                                   0.0);
+      after.normals.emplace_back(0, 0, 1);
+    }
+  }
+  const AnalysisOptions options = tiled(2000);
+  const AnalysisResult a = analyze(before, options);
+  const AnalysisResult b = analyze(after, options);
+  ASSERT_EQ(a.levels.size(), b.levels.size());
+  for (std::size_t l = 0; l < a.levels.size(); ++l) {
+    const auto theirs = position_bits(a.levels[l].positions);
+    std::size_t far = 0, same = 0;
+    for (const Vec3& p : b.levels[l].positions) {
+      if ((p - patch).head<2>().norm() < 1.0) continue;
+      ++far;
+      std::array<std::uint64_t, 3> key{};
+      std::memcpy(key.data(), p.data(), sizeof(key));
+      same += theirs.count(key);
+    }
+    std::printf("level %zu: %zu points, %zu far from the patch, %zu of them unchanged, %zu tiles\n", l,
+                b.levels[l].size(), far, same, b.stats.tiles.levels[l].size());
+    EXPECT_GT(far, b.levels[l].size() / 2) << "level " << l;
+    EXPECT_GE(double(same), 0.9 * double(far)) << "level " << l;
   }
 }
 

@@ -478,8 +478,8 @@ TEST_P(PointsChange, AnAddComputesOnlyTheTilesItTouches) {
   const v1::AnalysisSummary& summary = out.analysis();
   EXPECT_GT(summary.tile_jobs(), 20u);
   // On this small model the coarser levels' halos span most of it, so the change reaches every
-  // tile there; the finest level's untouched tiles are reused (29 of 58 jobs, 18 of 22 finest
-  // coarsenings, when this was written).
+  // tile there; the finest level's untouched tiles are reused (28 of 78 jobs when this was
+  // written; bench/add_erase.sh measures a 1M-point model).
   EXPECT_GT(summary.tile_jobs_reused(), summary.tile_jobs() / 3)
       << summary.tile_jobs_reused() << " of " << summary.tile_jobs() << " reused";
   std::printf("tile jobs %llu, reused %llu\n", (unsigned long long)summary.tile_jobs(),

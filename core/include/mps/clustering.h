@@ -62,6 +62,12 @@ struct ClusteringOptions {
   /// normalized average of such normals means nothing, zero for two facing sheets, Figure 2a).
   /// false: the paper's rule (a cluster small enough is a leaf; refinement alone splits it).
   bool split_incoherent = true;
+  /// Beyond the paper (tiled analyses, TilingOptions::clustering_grid): the hierarchical splitting
+  /// starts from the cells of a global grid of cubes of this side (faces at multiples of it), each
+  /// cell's points split top down on their own, instead of from the whole set. A change of the
+  /// points then moves only the clusters of the cells it touches; from the whole set, one new
+  /// point moves the first splitting planes and so every cluster (issue 27). 0: the whole set.
+  Scalar grid_cell = 0;
 };
 
 struct ClusteringResult {

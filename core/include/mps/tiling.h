@@ -31,6 +31,12 @@ struct TilingOptions {
   /// same unit. Points whose synthesis reads beyond it are recomputed over the whole level
   /// (AnalysisStats' tile figures count them).
   Scalar detail_halo = 3;
+  /// Each tile's clustering starts from a global grid of cubes (ClusteringOptions::grid_cell) of
+  /// side this many of the tile's median 16-neighbour distance, rounded up to a power of two, so
+  /// that a change of the model moves only the clusters of the cells it touches and the tiles
+  /// around it keep their jobs' bytes (issue 27). 0: the paper's top-down splitting of the whole
+  /// context.
+  Scalar clustering_grid = 8;
   /// For tests: tiles run in an order shuffled by this seed (0: octree order). The result must
   /// not depend on it.
   std::uint64_t shuffle_seed = 0;
