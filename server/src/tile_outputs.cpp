@@ -1,5 +1,3 @@
-#include <cstdio>
-#include <cstdlib>
 #include "tile_outputs.h"
 
 #include <openssl/evp.h>
@@ -85,7 +83,6 @@ void ReusingTileJobRunner::run(std::size_t count, const MakeJob& make, const Tak
   const auto compute = [this](const TileJob& job) {
     ++jobs_;
     const TileOutputs::Digest key = TileOutputs::digest(job);
-    if (std::getenv("MPS_DEBUG_TILES")) std::fprintf(stderr, "TILEJOB %s %zu %d\n", tile_job_kind_name(job.kind), job.input.size(), outputs_.find(key) ? 1 : 0);
     if (const auto kept = outputs_.find(key)) {
       ++reused_;
       return TileJobResult{kept->bytes, kept->ran_by};
