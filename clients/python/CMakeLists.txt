@@ -87,7 +87,7 @@ if(MPS_BUILD_TESTS)
   endif()
   # No MPS_CLIENT_LIBRARY: test_native finds the C library from the path the package records,
   # as a user's script does after the README's one build step.
-  foreach(test client reflection native)
+  foreach(test client reflection native details)
     add_test(NAME python_${test}
              COMMAND ${MPS_PYTHON3} -m unittest -v test_${test}
              WORKING_DIRECTORY ${CMAKE_CURRENT_SOURCE_DIR}/tests)

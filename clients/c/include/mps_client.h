@@ -144,6 +144,23 @@ MPS_CLIENT_EXPORT size_t mps_stream_attribute_count(const mps_stream* stream);
  * range or an argument is NULL. */
 MPS_CLIENT_EXPORT int mps_stream_attribute(const mps_stream* stream, size_t k, mps_attribute* out);
 
+/* Issue 25, a decoder without a call (added functions, same API version and soname): for a client
+ * that makes the StreamLevels call itself, on its own channel, with its own credentials, metadata
+ * and options (Python's Client.stream_levels(mode="details") over grpcio, a followed stream
+ * included), and hands each message here serialized. It decodes as mps_stream_next does (Draco
+ * and raw levels, details synthesized with mps_core, a details region's cut, each followed
+ * version's header). mps_decoder_open sets `*out` to a decoder (0), or returns a status;
+ * mps_stream_status, mps_stream_error, the attribute functions and mps_stream_close take it;
+ * mps_stream_next refuses it. Present where MPS_CLIENT_HAS_DECODER is defined. */
+#define MPS_CLIENT_HAS_DECODER 1
+MPS_CLIENT_EXPORT int mps_decoder_open(mps_stream** out);
+/* Feeds the next message of the call (a serialized mps.v1.StreamLevelsResponse, `size` bytes).
+ * Returns 1 with `*level` filled (valid until the next call or close) when the message completed
+ * a level, 0 when it did not, or -1 on an error: DATA_LOSS for a message that does not parse, comes
+ * out of order or does not decode; the decoder then keeps its status and refuses what follows. */
+MPS_CLIENT_EXPORT int mps_decoder_add(mps_stream* decoder, const void* message, size_t size,
+                                      mps_level* level);
+
 /* Cancels the stream if it is still running and frees it. NULL is allowed. */
 MPS_CLIENT_EXPORT void mps_stream_close(mps_stream* stream);
 

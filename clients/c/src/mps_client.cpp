@@ -8,6 +8,7 @@
 #include <exception>
 #include <fstream>
 #include <iterator>
+#include <limits>
 #include <memory>
 #include <new>
 #include <string>
@@ -190,6 +191,33 @@ int open_stream(const char* address, const char* id, const mps_stream_options* o
   }
 }
 
+// Hands `received` out as `*level`: the stream keeps its arrays (and its attribute channels)
+// until the next level or the stream's end.
+void hand_out(mps_stream* stream, mps::wire::ReceivedLevel&& received, mps_level* level) {
+  const mps::PointSet& points = received.points;
+  stream->positions.resize(3 * points.size());
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    for (int k = 0; k < 3; ++k) stream->positions[3 * i + std::size_t(k)] = points.positions[i][k];
+  }
+  stream->normals.resize(3 * points.normals.size());
+  for (std::size_t i = 0; i < points.normals.size(); ++i) {
+    for (int k = 0; k < 3; ++k) stream->normals[3 * i + std::size_t(k)] = points.normals[i][k];
+  }
+  *level = mps_level{};
+  level->level = std::uint32_t(received.level);
+  level->version = received.version;
+  level->point_count = points.size();
+  level->positions = stream->positions.data();
+  level->normals = points.has_normals() ? stream->normals.data() : nullptr;
+  level->payload_bytes = received.payload_bytes;
+  level->client_synthesis_ms = received.client_synthesis_ms;
+  stream->attributes = std::move(received.points.attributes);
+  stream->attribute_types.clear();
+  for (const mps::PointAttribute& a : stream->attributes) {
+    stream->attribute_types.emplace_back(mps::attribute_type_name(a.type));
+  }
+}
+
 }  // namespace
 
 extern "C" {
@@ -213,33 +241,17 @@ int mps_stream_open_with_attributes(const char* address, const char* id,
 int mps_stream_next(mps_stream* stream, mps_level* level) {
   if (stream == nullptr || level == nullptr) return -1;
   if (stream->finished) return stream->status == 0 ? 0 : -1;
+  if (!stream->reader) {  // a decoder (mps_decoder_open) has no call to read
+    fail(stream, MPS_ERROR_INVALID_ARGUMENT,
+         "INVALID_ARGUMENT: a decoder has no call; feed it with mps_decoder_add");
+    return -1;
+  }
   try {
     mps::v1::StreamLevelsResponse message;
     while (stream->reader->Read(&message)) {
       std::optional<mps::wire::ReceivedLevel> received = stream->assembler.add(message);
       if (!received) continue;
-      const mps::PointSet& points = received->points;
-      stream->positions.resize(3 * points.size());
-      for (std::size_t i = 0; i < points.size(); ++i) {
-        for (int k = 0; k < 3; ++k) stream->positions[3 * i + std::size_t(k)] = points.positions[i][k];
-      }
-      stream->normals.resize(3 * points.normals.size());
-      for (std::size_t i = 0; i < points.normals.size(); ++i) {
-        for (int k = 0; k < 3; ++k) stream->normals[3 * i + std::size_t(k)] = points.normals[i][k];
-      }
-      *level = mps_level{};
-      level->level = std::uint32_t(received->level);
-      level->version = received->version;
-      level->point_count = points.size();
-      level->positions = stream->positions.data();
-      level->normals = points.has_normals() ? stream->normals.data() : nullptr;
-      level->payload_bytes = received->payload_bytes;
-      level->client_synthesis_ms = received->client_synthesis_ms;
-      stream->attributes = std::move(received->points.attributes);
-      stream->attribute_types.clear();
-      for (const mps::PointAttribute& a : stream->attributes) {
-        stream->attribute_types.emplace_back(mps::attribute_type_name(a.type));
-      }
+      hand_out(stream, std::move(*received), level);
       return 1;
     }
     const grpc::Status status = stream->reader->Finish();
@@ -257,6 +269,44 @@ int mps_stream_next(mps_stream* stream, mps_level* level) {
   } catch (const std::exception& e) {
     stream->context.TryCancel();
     fail(stream, 13, std::string("INTERNAL: ") + e.what());
+    return -1;
+  }
+}
+
+int mps_decoder_open(mps_stream** out) {
+  if (out == nullptr) return MPS_ERROR_INVALID_ARGUMENT;
+  *out = new (std::nothrow) mps_stream;
+  return *out == nullptr ? 8 : 0;  // RESOURCE_EXHAUSTED
+}
+
+int mps_decoder_add(mps_stream* decoder, const void* message, size_t size, mps_level* level) {
+  if (decoder == nullptr || level == nullptr) return -1;
+  if (decoder->finished) return -1;  // only an error finishes a decoder
+  if (decoder->reader || decoder->stub) {
+    fail(decoder, MPS_ERROR_INVALID_ARGUMENT,
+         "INVALID_ARGUMENT: a stream with a call is read with mps_stream_next");
+    return -1;
+  }
+  if ((message == nullptr && size > 0) || size > std::size_t(std::numeric_limits<int>::max())) {
+    fail(decoder, MPS_ERROR_INVALID_ARGUMENT, "INVALID_ARGUMENT: no message, or one over 2 GiB");
+    return -1;
+  }
+  try {
+    mps::v1::StreamLevelsResponse parsed;
+    if (!parsed.ParseFromArray(message, int(size))) {
+      fail(decoder, MPS_ERROR_DATA_LOSS,
+           "DATA_LOSS: the message does not parse as an mps.v1.StreamLevelsResponse");
+      return -1;
+    }
+    std::optional<mps::wire::ReceivedLevel> received = decoder->assembler.add(parsed);
+    if (!received) return 0;
+    hand_out(decoder, std::move(*received), level);
+    return 1;
+  } catch (const mps::InvalidInput& e) {
+    fail(decoder, MPS_ERROR_DATA_LOSS, std::string("DATA_LOSS: ") + e.what());
+    return -1;
+  } catch (const std::exception& e) {
+    fail(decoder, 13, std::string("INTERNAL: ") + e.what());
     return -1;
   }
 }

@@ -404,39 +404,92 @@ class Client:
     def stream_levels(self, id: str, start: int = 0, target: Optional[int] = None,
                       dtype=np.float64, follow: bool = False, band_factors: Sequence[float] = (),
                       timeout: Optional[float] = None,
-                      box: Optional[Sequence[float]] = None) -> Iterator[Level]:
+                      box: Optional[Sequence[float]] = None, mode: str = "points",
+                      bits: Optional[int] = None, any_order: bool = False,
+                      version: int = 0, library: Optional[str] = None) -> Iterator[Level]:
         """Yields levels start..target (default: the finest), coarse to fine, as they arrive.
 
-        float64 asks for a lossless stream (RAW_FLOAT64: the server's values exactly), float32
-        for RAW_FLOAT32 (rounded to nearest). With `follow`, the stream goes on with the newest
-        version after each one; versions created meanwhile are skipped (see mps.proto).
+        Points mode without `bits`: float64 asks for a lossless stream (RAW_FLOAT64: the
+        server's values exactly), float32 for RAW_FLOAT32 (rounded to nearest), decoded here.
+        mode="details" (the finer levels as detail tuples, synthesized into points by mps_core)
+        and `bits` (Quantization.position_bits: quantized, else lossless) go through
+        libmps_client's decoder (native.Decoder; `library` as native.load takes it) over this
+        client's channel, and yield float64 arrays: bit for bit what the C API and
+        `mps stream --mode details` make. `any_order` as StreamLevelsRequest.any_order there.
+        With `follow`, the stream goes on with the newest version after each one; versions
+        created meanwhile are skipped (see mps.proto), in either mode.
         `box` (x0, y0, z0, x1, y1, z1): only the points inside it (StreamLevelsRequest.region:
-        the finest level exactly, coarser levels with a small margin; a follower gets only the
-        versions that change something inside it). Closing the generator cancels the call.
+        the finest level exactly, coarser levels with a small margin; in details mode the
+        finest level is synthesized from the box's closure and cut to the box; a follower gets
+        only the versions that change something inside it). Closing the generator cancels the
+        call. `version`: 0 the current one, else an older one still held (with `follow`, the
+        stream goes on with the current version after it).
         """
+        if mode not in ("points", "details"):
+            raise ValueError("mode must be 'points' or 'details'")
         dtype = np.dtype(dtype)
-        if dtype == np.float64:
-            encoding, lossless = mps_pb2.LEVEL_ENCODING_RAW_FLOAT64, True
-        elif dtype == np.float32:
-            encoding, lossless = mps_pb2.LEVEL_ENCODING_RAW_FLOAT32, False
-        else:
+        if dtype not in (np.float64, np.float32):
             raise ValueError("dtype must be float64 or float32")
+        decoded = mode == "details" or bits is not None or any_order
+        if decoded and dtype != np.float64:
+            raise ValueError("dtype float32 is the RAW_FLOAT32 encoding of points mode; details "
+                             "mode and bits give float64 arrays")
         request = mps_pb2.StreamLevelsRequest(
-            id=id, start_level=start, mode=mps_pb2.TRANSFER_MODE_POINTS,
-            quantization=mps_pb2.Quantization(lossless=lossless), follow=follow,
-            band_factors=list(band_factors), accepted_encodings=[encoding])
+            id=id, start_level=start, follow=follow, band_factors=list(band_factors),
+            any_order=any_order, version=version)
         if target is not None:
             request.target_level = target
         if box is not None:
             request.region.box.CopyFrom(_box(box))
+        if decoded:
+            return self._decoded_levels(request, mode, bits, timeout, library)
+        return self._raw_levels(request, dtype, timeout)
+
+    def _raw_levels(self, request, dtype: np.dtype, timeout) -> Iterator[Level]:
+        """Points mode in raw floats, decoded here (no Draco, no mps_core)."""
+        lossless = dtype == np.float64
+        request.mode = mps_pb2.TRANSFER_MODE_POINTS
+        request.quantization.CopyFrom(mps_pb2.Quantization(lossless=lossless))
+        request.accepted_encodings.append(mps_pb2.LEVEL_ENCODING_RAW_FLOAT64 if lossless
+                                          else mps_pb2.LEVEL_ENCODING_RAW_FLOAT32)
         call = self.stub.StreamLevels(request, timeout=timeout or self.timeout,
-                                      metadata=self._metadata + ((HIERARCHY_HEADER, id),))
+                                      metadata=self._metadata + _routing(request))
         try:
             yield from _assemble(call)
         except grpc.RpcError as e:
             raise MpsError.from_rpc(e) from None
         finally:
             call.cancel()
+
+    def _decoded_levels(self, request, mode: str, bits: Optional[int], timeout,
+                        library: Optional[str]) -> Iterator[Level]:
+        """Details mode, or quantized points: the messages go to libmps_client's decoder as
+        the bytes they came in (the default encodings, Draco and details, which it decodes)."""
+        from .native import Decoder  # native imports this module; ctypes only when asked
+
+        request.mode = (mps_pb2.TRANSFER_MODE_DETAILS if mode == "details"
+                        else mps_pb2.TRANSFER_MODE_POINTS)
+        request.quantization.lossless = bits is None
+        if bits is not None:
+            request.quantization.position_bits = bits
+        decoder = Decoder(library)
+        # No response deserializer: grpcio hands out each message's bytes, which the decoder
+        # parses itself (no Python protobuf of every chunk).
+        method = self.channel.unary_stream(
+            "/mps.v1.Mps/StreamLevels",
+            request_serializer=mps_pb2.StreamLevelsRequest.SerializeToString)
+        call = method(request, timeout=timeout or self.timeout,
+                      metadata=self._metadata + _routing(request))
+        try:
+            for message in call:
+                level = decoder.add(message)
+                if level is not None:
+                    yield level
+        except grpc.RpcError as e:
+            raise MpsError.from_rpc(e) from None
+        finally:
+            call.cancel()
+            decoder.close()
 
     def fetch_level(self, id: str, level: Optional[int] = None, dtype=np.float64) -> Level:
         """One level (default: the finest) of the current version."""

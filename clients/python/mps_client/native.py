@@ -137,6 +137,12 @@ def load(library: Optional[str] = None) -> ctypes.CDLL:
     lib.mps_stream_attribute.argtypes = [ctypes.c_void_p, ctypes.c_size_t,
                                          ctypes.POINTER(_Attribute)]
     lib.mps_stream_attribute.restype = ctypes.c_int
+    if hasattr(lib, "mps_decoder_open"):  # issue 25's decoder; a library before it lacks it
+        lib.mps_decoder_open.argtypes = [ctypes.POINTER(ctypes.c_void_p)]
+        lib.mps_decoder_open.restype = ctypes.c_int
+        lib.mps_decoder_add.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_size_t,
+                                        ctypes.POINTER(_Level)]
+        lib.mps_decoder_add.restype = ctypes.c_int
     return lib
 
 
@@ -222,13 +228,57 @@ def stream_levels(address: str, id: str, mode: str = "details", lossless: bool =
                 return
             if got < 0:
                 raise _error(lib, stream)
-            n = level.point_count
-            # A region's empty level has no arrays to point at (NULL).
-            positions = (np.ctypeslib.as_array(level.positions, shape=(n, 3)).copy() if n > 0
-                         else np.zeros((0, 3)))
-            normals = (np.ctypeslib.as_array(level.normals, shape=(n, 3)).copy()
-                       if level.normals and n > 0 else None)
-            yield Level(level.version, level.level, positions, normals,
-                        _attributes(lib, stream, n))
+            yield _copied(lib, stream, level)
     finally:
         lib.mps_stream_close(stream)
+
+
+def _copied(lib, stream, level: _Level) -> Level:
+    """The level the library handed out, copied into numpy arrays (its buffers are reused)."""
+    n = level.point_count
+    # A region's empty level has no arrays to point at (NULL).
+    positions = (np.ctypeslib.as_array(level.positions, shape=(n, 3)).copy() if n > 0
+                 else np.zeros((0, 3)))
+    normals = (np.ctypeslib.as_array(level.normals, shape=(n, 3)).copy()
+               if level.normals and n > 0 else None)
+    return Level(level.version, level.level, positions, normals, _attributes(lib, stream, n))
+
+
+class Decoder:
+    """Turns the messages of a StreamLevels call that the caller makes itself (each a serialized
+    mps.v1.StreamLevelsResponse) into levels, with the library's decoding and synthesis
+    (mps_decoder_add): Draco and raw points, details synthesized with mps_core, a details
+    region's cut to its box, and each version of a followed stream. Client.stream_levels uses it
+    for details mode and quantized points, over its own channel. Raises LibraryNotFound without
+    a library, or with one from before the decoder (API version 2 without mps_decoder_open)."""
+
+    def __init__(self, library: Optional[str] = None):
+        self._lib = load(library)
+        if not hasattr(self._lib, "mps_decoder_open"):
+            raise LibraryNotFound(f"{self._lib._name} has no mps_decoder_open (a libmps_client "
+                                  "from before it): rebuild it with `cmake --build build "
+                                  "--target mps_python`")
+        self._stream = ctypes.c_void_p()
+        if self._lib.mps_decoder_open(ctypes.byref(self._stream)) != 0:
+            raise MemoryError("mps_decoder_open failed")
+        self._level = _Level()
+
+    def add(self, message: bytes) -> Optional[Level]:
+        """The level `message` completed, or None. Raises MpsError (DATA_LOSS for a message
+        that does not parse, comes out of order or does not decode)."""
+        got = self._lib.mps_decoder_add(self._stream, message, len(message),
+                                        ctypes.byref(self._level))
+        if got < 0:
+            raise _error(self._lib, self._stream)
+        return _copied(self._lib, self._stream, self._level) if got == 1 else None
+
+    def close(self) -> None:
+        if self._stream:
+            self._lib.mps_stream_close(self._stream)
+            self._stream = ctypes.c_void_p()
+
+    def __enter__(self) -> "Decoder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

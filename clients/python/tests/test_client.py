@@ -399,6 +399,13 @@ class WithTokensAndTls(unittest.TestCase):
             with self.assertRaises(MpsError) as e:
                 other.info(id)
             self.assertEqual(e.exception.code, grpc.StatusCode.NOT_FOUND)
+            # Details mode goes over the same channel, with its TLS and its token (issue 25).
+            details = list(reader.stream_levels(id, mode="details"))
+            self.assertEqual(len(details), len(reader.info(id).levels))
+            np.testing.assert_array_equal(details[-1].positions, reader.fetch_level(id).positions)
+            with self.assertRaises(MpsError) as e:
+                list(anonymous.stream_levels(id, mode="details"))
+            self.assertEqual(e.exception.code, grpc.StatusCode.UNAUTHENTICATED)
         # Without the CA, TLS does not verify.
         with Client(self.server.address, timeout=5, token=self.EDITOR, tls=True) as untrusting:
             with self.assertRaises(MpsError) as e:
