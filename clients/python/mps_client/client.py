@@ -406,7 +406,8 @@ class Client:
                       timeout: Optional[float] = None,
                       box: Optional[Sequence[float]] = None, mode: str = "points",
                       bits: Optional[int] = None, any_order: bool = False,
-                      version: int = 0, library: Optional[str] = None) -> Iterator[Level]:
+                      version: int = 0, attributes=None,
+                      library: Optional[str] = None) -> Iterator[Level]:
         """Yields levels start..target (default: the finest), coarse to fine, as they arrive.
 
         Points mode without `bits`: float64 asks for a lossless stream (RAW_FLOAT64: the
@@ -422,7 +423,9 @@ class Client:
         the finest level exactly, coarser levels with a small margin; in details mode the
         finest level is synthesized from the box's closure and cut to the box; a follower gets
         only the versions that change something inside it). Closing the generator cancels the
-        call. `version`: 0 the current one, else an older one still held (with `follow`, the
+        call. `attributes` (StreamLevelsRequest.attributes: a list or a comma-separated string
+        of positions, normals, colors, a channel's name or "all") travel in Draco or details,
+        decoded by the library too, into Level.attributes. `version`: 0 the current one, else an older one still held (with `follow`, the
         stream goes on with the current version after it).
         """
         if mode not in ("points", "details"):
@@ -430,13 +433,15 @@ class Client:
         dtype = np.dtype(dtype)
         if dtype not in (np.float64, np.float32):
             raise ValueError("dtype must be float64 or float32")
-        decoded = mode == "details" or bits is not None or any_order
+        if isinstance(attributes, str):
+            attributes = [a for a in attributes.split(",") if a]
+        decoded = mode == "details" or bits is not None or any_order or bool(attributes)
         if decoded and dtype != np.float64:
             raise ValueError("dtype float32 is the RAW_FLOAT32 encoding of points mode; details "
-                             "mode and bits give float64 arrays")
+                             "mode, bits, any_order and attributes give float64 arrays")
         request = mps_pb2.StreamLevelsRequest(
             id=id, start_level=start, follow=follow, band_factors=list(band_factors),
-            any_order=any_order, version=version)
+            any_order=any_order, version=version, attributes=list(attributes or ()))
         if target is not None:
             request.target_level = target
         if box is not None:

@@ -3,6 +3,9 @@ own gRPC channel and its messages to libmps_client's decoder (native.Decoder), s
 levels are the C API's, bit for bit, with or without a box, lossless or quantized, followed."""
 
 import ctypes
+import os
+import shutil
+import tempfile
 import unittest
 
 import grpc
@@ -118,6 +121,50 @@ class DetailsOverTheClientsChannel(unittest.TestCase):
             self.client.stream_levels(self.id, mode="details", dtype=np.float32)
         with self.assertRaises(ValueError):
             self.client.stream_levels(self.id, mode="nothing")
+
+
+class Attributes(unittest.TestCase):
+    """Channels travel through the client's decoded path too (issue 26's selection)."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.server = ServerProcess()
+        cls.client = Client(cls.server.address, timeout=60)
+        positions = bumpy_sphere(POINTS)
+        jitter = (np.arange(POINTS) * 7919) % 9  # so that neighbours differ
+        cls.colour = np.clip((positions + 1.2) * 100 + jitter[:, None], 0, 255).astype(np.uint8)
+        cls.folder = tempfile.mkdtemp()
+        path = os.path.join(cls.folder, "coloured.ply")
+        with open(path, "w") as f:
+            f.write("ply\nformat ascii 1.0\nelement vertex %d\n" % POINTS)
+            f.write("property double x\nproperty double y\nproperty double z\n")
+            f.write("property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+            for p, c in zip(positions, cls.colour):
+                f.write("%r %r %r %d %d %d\n" % (p[0], p[1], p[2], c[0], c[1], c[2]))
+        cls.id = cls.client.upload_file(path).id
+        cls.client.analyze(cls.id, levels=3)
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.client.close()
+        shutil.rmtree(cls.folder, ignore_errors=True)
+        assert cls.server.stop() == 0, "the server did not stop cleanly"
+
+    def test_colours_arrive_in_both_modes_as_the_c_api_gives_them(self):
+        points = list(self.client.stream_levels(self.id, attributes="positions,colors"))
+        np.testing.assert_array_equal(points[-1].attributes["color"], self.colour)
+        self.assertEqual(points[-1].attributes["color"].dtype, np.uint8)
+        details = list(self.client.stream_levels(self.id, mode="details", attributes=["all"]))
+        expected = list(native.stream_levels(self.server.address, self.id, mode="details",
+                                             lossless=True, attributes="all"))
+        assert_same_levels(self, details, expected)
+        for p, d, e in zip(points, details, expected):
+            self.assertEqual(list(d.attributes), ["color"])
+            np.testing.assert_array_equal(d.attributes["color"], e.attributes["color"])
+            np.testing.assert_array_equal(d.attributes["color"], p.attributes["color"])
+        with self.assertRaises(MpsError) as e:
+            list(self.client.stream_levels(self.id, attributes="albedo"))
+        self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
 
 
 class FollowingInDetailsMode(unittest.TestCase):
