@@ -168,7 +168,8 @@ int main(int argc, char** argv) {
   c_stream->add_option("--box", stream.box,
                        "x0,y0,z0,x1,y1,z1: only the points inside this box (the finest level "
                        "exactly; points mode: coarser ones with a margin of their MLS support, "
-                       "with --follow only the versions whose edit reaches the box; --mode "
+                       "with --follow only the versions whose edit reaches the box, as deltas "
+                       "of the box's part of each level where deltas apply; --mode "
                        "details: each level's closure, what synthesizing the box reads, without "
                        "--any-order)")
       ->delimiter(',');

@@ -62,7 +62,10 @@ class StreamSources {
       deltas_ = std::make_unique<DeltaSource>(context, *points_, *base->model, base->version);
     }
     if (plan.region || plan.detail) {
-      region_ = std::make_unique<RegionPointsSource>(context, *points_);
+      // A region follower's deltas are against the region's part of the levels it holds.
+      region_ = deltas_ ? std::make_unique<RegionPointsSource>(context, *points_, base->model.get(),
+                                                               base->version)
+                        : std::make_unique<RegionPointsSource>(context, *points_);
     }
     if (plan.region && plan.mode == v1::TRANSFER_MODE_DETAILS) {
       region_details_ = std::make_unique<RegionDetailsSource>(context, *points_);

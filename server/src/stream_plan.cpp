@@ -162,7 +162,9 @@ void plan_region(const Model& model, const v1::StreamLevelsRequest& request, Str
   plan.detail = checked_detail(model, request);
   if (!plan.region && !plan.detail) return;
   if (plan.mode != v1::TRANSFER_MODE_POINTS) check_region_details(plan);
-  plan.deltas = false;
+  // A region follower in points mode takes deltas against the region's part of each level
+  // (RegionPointsSource); a level of detail's budget and radii, and details mode, send whole.
+  if (plan.detail) plan.deltas = false;
   if (plan.region) plan.region_margins = region_margins(model);
 }
 

@@ -45,7 +45,8 @@ struct StreamPlan {
   /// number on its own (lossless Draco, RAW_FLOAT64, RAW_FLOAT32; see accept_deltas in mps.proto).
   bool deltas = false;
   /// Only the points inside this region (StreamLevelsRequest.region), each level
-  /// with its margin (region_margins, index = level); never deltas. In details mode the levels
+  /// with its margin (region_margins, index = level); in points mode a follower's deltas are
+  /// against the region's part of each level (RegionPointsSource). In details mode the levels
   /// are cut to the region's closure instead (stream_region_details.h).
   std::optional<StreamRegion> region;
   std::vector<Scalar> region_margins;

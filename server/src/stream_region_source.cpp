@@ -6,6 +6,7 @@
 #include <string>
 #include <utility>
 
+#include "stream_deltas.h"
 #include "stream_points.h"
 #include "stream_region_details.h"
 
@@ -87,6 +88,9 @@ std::optional<LevelPayload> RegionPointsSource::payload(int level) {
   };
   const std::string key = points_key(prepared->encoding) + " e" +
                           std::to_string(int(plan.points_encoding)) + " " + region_key(filter);
+  if (before_ != nullptr) {
+    if (std::optional<LevelPayload> out = delta(*prepared, filter, key)) return out;
+  }
   // The whole level's work bounds the region's.
   const std::size_t work = level_encoding_bytes(plan, prepared->points->size(), false);
   LevelPayload out;
@@ -108,6 +112,30 @@ std::optional<LevelPayload> RegionPointsSource::payload(int level) {
   out.ready_ms = prepared->ready_ms;
   out.synthesis_ms = prepared->synthesis_ms;
   return out;
+}
+
+// The region's part of the level against the same part of the level the client holds (their
+// points in level order, each filtered by its own position: a point that moved across the
+// border changes the count, and the level goes whole).
+std::optional<LevelPayload> RegionPointsSource::delta(const PointsLevel& prepared,
+                                                      const LevelFilter& filter,
+                                                      const std::string& key) {
+  const StreamPlan& plan = context_.plan;
+  const std::vector<std::string>& channels = plan.points.attributes;
+  const auto make = [&]() -> std::optional<LevelDelta> {
+    const std::shared_ptr<const PointSet> held =
+        held_points(*before_, prepared.level, plan.points.with_normals, !channels.empty());
+    const PointSet then = points_in_region(*held, filter);
+    const PointSet now = points_in_region(*prepared.points, filter);
+    if (then.size() != now.size()) return std::nullopt;
+    LevelDelta change;
+    change.level_points = now.size();
+    if (held != prepared.points) {
+      change.delta = wire::point_delta(then, now, prepared.with_normals, channels);
+    }
+    return change;
+  };
+  return delta_payload(context_, prepared, key, base_version_, make);
 }
 
 }  // namespace mps::server

@@ -11,6 +11,7 @@
 namespace mps::server {
 
 class PointsSource;
+struct PointsLevel;
 
 /// Whether version `next` changes what a region stream of `plan` sends (see StreamRegion in
 /// mps.proto): a point of a streamed level that moved (or whose normal changed, when the stream
@@ -26,15 +27,25 @@ LevelFilter level_filter(const StreamPlan& plan, int level);
 /// (live synthesis included), its points inside the region encoded like a whole level's. The
 /// payloads of the snapshot's levels are cached under the region's key (with the point count in
 /// front of the bytes, so a hit needs no pass over the level).
+/// With `before` (a follower that accepts deltas, plan.deltas: a region without a level of
+/// detail), a level goes as a delta against the region's part of `before`'s level, which the
+/// client holds, when both parts have as many points (point i of one against point i of the
+/// other: applied, the client's level is the fresh region's, bit for bit); else whole.
 class RegionPointsSource : public LevelPayloadSource {
  public:
-  RegionPointsSource(const StreamContext& context, PointsSource& points)
-      : context_(context), points_(points) {}
+  RegionPointsSource(const StreamContext& context, PointsSource& points,
+                     const Model* before = nullptr, std::uint64_t base_version = 0)
+      : context_(context), points_(points), before_(before), base_version_(base_version) {}
   std::optional<LevelPayload> payload(int level) override;
 
  private:
+  std::optional<LevelPayload> delta(const PointsLevel& prepared, const LevelFilter& filter,
+                                    const std::string& key);
+
   const StreamContext& context_;
   PointsSource& points_;
+  const Model* before_;
+  std::uint64_t base_version_;
   std::uint64_t sent_points_ = 0;  ///< StreamLevelOfDetail.point_budget
   bool over_budget_ = false;
 };

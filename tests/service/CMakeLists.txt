@@ -140,3 +140,6 @@ mps_service_test(region_stream_test mps_server_lib mps_wire)
 
 # Issue 25: details mode over a region (the region's closure, StreamRegion in mps.proto).
 mps_service_test(region_details_test mps_server_lib mps_wire)
+
+# Issue 25: region followers that accept deltas (the region's part of each level).
+mps_service_test(region_delta_test mps_server_lib mps_wire)
