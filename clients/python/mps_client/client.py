@@ -100,13 +100,15 @@ class MpsError(Exception):
 class Level:
     """One level of one version: positions (n, 3) and normals (n, 3) or None, in level order;
     attributes: each channel the stream carried (native.stream_levels with `attributes`), by
-    name, an (n, components) array in its storage type ("color": uint8 0..255 or float 0..1)."""
+    name, an (n, components) array in its storage type ("color": uint8 0..255 or float 0..1).
+    payload_bytes: what the level took on the wire (a delta's bytes when it came as one)."""
 
     version: int
     level: int
     positions: np.ndarray
     normals: Optional[np.ndarray]
     attributes: dict = dataclasses.field(default_factory=dict)
+    payload_bytes: int = 0
 
 
 @dataclasses.dataclass
@@ -406,7 +408,7 @@ class Client:
                       timeout: Optional[float] = None,
                       box: Optional[Sequence[float]] = None, mode: str = "points",
                       bits: Optional[int] = None, any_order: bool = False,
-                      version: int = 0, attributes=None,
+                      version: int = 0, attributes=None, deltas: bool = False,
                       library: Optional[str] = None) -> Iterator[Level]:
         """Yields levels start..target (default: the finest), coarse to fine, as they arrive.
 
@@ -418,7 +420,10 @@ class Client:
         client's channel, and yield float64 arrays: bit for bit what the C API and
         `mps stream --mode details` make. `any_order` as StreamLevelsRequest.any_order there.
         With `follow`, the stream goes on with the newest version after each one; versions
-        created meanwhile are skipped (see mps.proto), in either mode.
+        created meanwhile are skipped (see mps.proto), in either mode. `deltas` (with follow):
+        later versions' levels may come as the points that changed (accept_deltas: lossless or
+        raw points mode, a box's part of each level included), applied by the library's decoder,
+        so every level is still yielded whole; Level.payload_bytes says what it cost.
         `box` (x0, y0, z0, x1, y1, z1): only the points inside it (StreamLevelsRequest.region:
         the finest level exactly, coarser levels with a small margin; in details mode the
         finest level is synthesized from the box's closure and cut to the box; a follower gets
@@ -435,13 +440,17 @@ class Client:
             raise ValueError("dtype must be float64 or float32")
         if isinstance(attributes, str):
             attributes = [a for a in attributes.split(",") if a]
-        decoded = mode == "details" or bits is not None or any_order or bool(attributes)
+        if deltas and not follow:
+            raise ValueError("deltas go with follow (the versions after the first)")
+        decoded = (mode == "details" or bits is not None or any_order or bool(attributes) or
+                   deltas)
         if decoded and dtype != np.float64:
             raise ValueError("dtype float32 is the RAW_FLOAT32 encoding of points mode; details "
-                             "mode, bits, any_order and attributes give float64 arrays")
+                             "mode, bits, any_order, attributes and deltas give float64 arrays")
         request = mps_pb2.StreamLevelsRequest(
             id=id, start_level=start, follow=follow, band_factors=list(band_factors),
-            any_order=any_order, version=version, attributes=list(attributes or ()))
+            any_order=any_order, version=version, attributes=list(attributes or ()),
+            accept_deltas=deltas)
         if target is not None:
             request.target_level = target
         if box is not None:
@@ -586,4 +595,4 @@ def _assemble(messages) -> Iterator[Level]:
         positions = numbers[:block].reshape(n, 3).astype(dtype.newbyteorder("="))
         normals = (numbers[block:].reshape(n, 3).astype(dtype.newbyteorder("="))
                    if chunk.has_normals else None)
-        yield Level(version, chunk.level, positions, normals)
+        yield Level(version, chunk.level, positions, normals, payload_bytes=len(payload))

@@ -241,7 +241,8 @@ def _copied(lib, stream, level: _Level) -> Level:
                  else np.zeros((0, 3)))
     normals = (np.ctypeslib.as_array(level.normals, shape=(n, 3)).copy()
                if level.normals and n > 0 else None)
-    return Level(level.version, level.level, positions, normals, _attributes(lib, stream, n))
+    return Level(level.version, level.level, positions, normals, _attributes(lib, stream, n),
+                 level.payload_bytes)
 
 
 class Decoder:

@@ -222,6 +222,28 @@ class FollowingInDetailsMode(unittest.TestCase):
         np.testing.assert_array_equal(last[-1].positions, inside(finest, box))
 
 
+    def test_a_box_follower_with_deltas_holds_each_version_for_fewer_bytes(self):
+        # Issue 25: a region follower's deltas are the changed points of the box's part of each
+        # level (region_delta_test); the library applies them, so the levels yielded are whole.
+        id = self.analysed()
+        box = (-0.2, -2, -2, 2, 2, 2)
+        stream = self.client.stream_levels(id, box=box, follow=True, deltas=True)
+        first = [next(stream) for _ in range(3)]
+        # An edit of the finest level inside the box moves a few of its points, nothing else.
+        self.client.deform(id, 2, np.hstack([np.eye(3), [[0], [0], [0.03]]]), center=[1, 0, 0],
+                           radius=0.2, expected_version=1)
+        second = [next(stream) for _ in range(3)]
+        stream.close()
+        fresh = list(self.client.stream_levels(id, box=box))
+        self.assertEqual([l.version for l in second], [2, 2, 2])
+        assert_same_levels(self, second, fresh)
+        self.assertFalse(np.array_equal(second[-1].positions, first[-1].positions))
+        sent = sum(l.payload_bytes for l in second)
+        self.assertLess(2 * sent, sum(l.payload_bytes for l in first))
+        with self.assertRaises(ValueError):
+            self.client.stream_levels(id, deltas=True)  # without follow
+
+
 class TheDecoder(unittest.TestCase):
     """native.Decoder (mps_decoder_add) refuses what does not decode, and keeps refusing."""
 
