@@ -179,6 +179,19 @@ TEST_F(RegionDeltas, AnEditAcrossTheBorderSendsTheLevelsItChangesTheCountOfWhole
   EXPECT_EQ(after.levels.back().delta_base_version, 2u);
 }
 
+TEST_F(RegionDeltas, ABoxOutsideTheModelGetsEmptyDeltasOfEmptyLevels) {
+  v1::StreamLevelsRequest request = follower(v1::LEVEL_ENCODING_DRACO, true);
+  v1::BoundingBox* box = request.mutable_region()->mutable_box();
+  wire::to_proto(Vec3(5, 5, 5), box->mutable_min());
+  wire::to_proto(Vec3(6, 6, 6), box->mutable_max());
+  wire::StreamAssembler assembler;
+  receive(assembler, v1(), request);
+  const Part second = receive(assembler, inside_edit(), request, &v1());
+  EXPECT_EQ(second.delta_levels, second.levels.size());
+  EXPECT_EQ(second.bytes, 0u);
+  for (const wire::ReceivedLevel& level : second.levels) EXPECT_TRUE(level.points.empty());
+}
+
 TEST_F(RegionDeltas, RepeatedFollowersGetTheCachedDeltaAsTheSameBytes) {
   PayloadCache cache;
   cache.set_room([] { return std::size_t(1) << 30; });

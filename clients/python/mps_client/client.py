@@ -414,24 +414,25 @@ class Client:
 
         Points mode without `bits`: float64 asks for a lossless stream (RAW_FLOAT64: the
         server's values exactly), float32 for RAW_FLOAT32 (rounded to nearest), decoded here.
-        mode="details" (the finer levels as detail tuples, synthesized into points by mps_core)
-        and `bits` (Quantization.position_bits: quantized, else lossless) go through
-        libmps_client's decoder (native.Decoder; `library` as native.load takes it) over this
-        client's channel, and yield float64 arrays: bit for bit what the C API and
-        `mps stream --mode details` make. `any_order` as StreamLevelsRequest.any_order there.
-        With `follow`, the stream goes on with the newest version after each one; versions
-        created meanwhile are skipped (see mps.proto), in either mode. `deltas` (with follow):
-        later versions' levels may come as the points that changed (accept_deltas: lossless or
-        raw points mode, a box's part of each level included), applied by the library's decoder,
-        so every level is still yielded whole; Level.payload_bytes says what it cost.
-        `box` (x0, y0, z0, x1, y1, z1): only the points inside it (StreamLevelsRequest.region:
+        mode="details" (the finer levels as detail tuples, synthesized into points by mps_core),
+        `bits` (Quantization.position_bits: quantized, else lossless), `any_order`,
+        `attributes` and `deltas` go through libmps_client's decoder (native.Decoder; `library`
+        as native.load takes it) over this client's channel, and yield float64 arrays: bit for
+        bit what the C API and `mps stream --mode details` make.
+
+        follow: the stream goes on with the newest version after each one; versions created
+        meanwhile are skipped (see mps.proto), in either mode. deltas (with follow): later
+        versions' levels may come as the points that changed (accept_deltas: lossless or raw
+        points mode, a box's part of each level included), applied by the decoder, so every
+        level is still yielded whole; Level.payload_bytes says what it cost.
+        box (x0, y0, z0, x1, y1, z1): only the points inside it (StreamLevelsRequest.region:
         the finest level exactly, coarser levels with a small margin; in details mode the
         finest level is synthesized from the box's closure and cut to the box; a follower gets
-        only the versions that change something inside it). Closing the generator cancels the
-        call. `attributes` (StreamLevelsRequest.attributes: a list or a comma-separated string
-        of positions, normals, colors, a channel's name or "all") travel in Draco or details,
-        decoded by the library too, into Level.attributes. `version`: 0 the current one, else an older one still held (with `follow`, the
-        stream goes on with the current version after it).
+        only the versions that change something inside it).
+        attributes (StreamLevelsRequest.attributes: a list or a comma-separated string of
+        positions, normals, colors, a channel's name or "all"): into Level.attributes.
+        version: 0 the current one, else an older one still held (with follow, the stream goes
+        on with the current version after it). Closing the generator cancels the call.
         """
         if mode not in ("points", "details"):
             raise ValueError("mode must be 'points' or 'details'")
