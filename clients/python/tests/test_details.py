@@ -121,6 +121,11 @@ class DetailsOverTheClientsChannel(unittest.TestCase):
             self.client.stream_levels(self.id, mode="details", dtype=np.float32)
         with self.assertRaises(ValueError):
             self.client.stream_levels(self.id, mode="nothing")
+        # Without the library, details mode says what to build (raw points mode needs none).
+        with self.assertRaises(native.LibraryNotFound) as e:
+            list(self.client.stream_levels(self.id, mode="details",
+                                           library="/nonexistent/libmps_client.so.2"))
+        self.assertIn("cmake --build build --target mps_python", str(e.exception))
 
 
 class Attributes(unittest.TestCase):
