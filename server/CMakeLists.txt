@@ -34,6 +34,8 @@ add_library(mps_server_lib STATIC
   src/upload_receiver.cpp
   src/upload_stream.cpp
   src/ply_stream.cpp
+  src/ply_stream_layout.cpp
+  src/upload_stream_checks.cpp
   src/analysis_job.cpp
   src/watchdog.cpp
   src/store.cpp

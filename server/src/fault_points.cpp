@@ -35,7 +35,9 @@
 //   upload.stored         after an upload's hierarchy is added, before the call looks at its
 //                         cancellation and answers (upload_test: work after the last chunk is
 //                         not timed; a client gone before the reply leaves nothing behind)
-//   upload.chunk_stored   an upload stored as it arrives (binary PLY, with a store) has written
+//   upload.streamed       an upload's PLY header is in and its body is stored as it arrives
+//                         (count it: streamed_upload_test shows its case was not read whole)
+//   upload.chunk_stored   an upload stored as it arrives (PLY, with a store) has written
 //                         one more chunk of its input (upload_test: a failure, or the client
 //                         gone, in the middle of the chunks leaves no hierarchy and no chunk)
 //   upload.before_commit  every chunk of such an upload is written, its hierarchy not yet made

@@ -1,4 +1,7 @@
-#include "ply_stream.h"
+// The body of a PLY payload read as it arrives (ply_stream.h): value by value, so that what is
+// held between messages is at most one value's bytes, whatever the elements hold (a list of a
+// million items is read, or skipped, as it comes). Each value is read as core's reader reads it
+// (io_ply.cpp: BinaryCursor, AsciiCursor, read_body), and each refusal has its message.
 
 #include <algorithm>
 #include <bit>
@@ -7,22 +10,16 @@
 #include <utility>
 
 #include "mps/error.h"
+#include "ply_stream.h"
 
 namespace mps::server {
 namespace {
 
 using Type = PlyLayout::Type;
 
-std::optional<Type> type_of(std::string_view s) {
-  if (s == "char" || s == "int8") return Type::kInt8;
-  if (s == "uchar" || s == "uint8") return Type::kUint8;
-  if (s == "short" || s == "int16") return Type::kInt16;
-  if (s == "ushort" || s == "uint16") return Type::kUint16;
-  if (s == "int" || s == "int32") return Type::kInt32;
-  if (s == "uint" || s == "uint32") return Type::kUint32;
-  if (s == "float" || s == "float32") return Type::kFloat32;
-  if (s == "double" || s == "float64") return Type::kFloat64;
-  return std::nullopt;
+// Core's is_space: the whitespace of ascii PLY (std::isspace without its locale).
+bool is_space(char c) {
+  return c == ' ' || c == '\t' || c == '\r' || c == '\n' || c == '\v' || c == '\f';
 }
 
 std::size_t size_of(Type t) {
@@ -36,86 +33,7 @@ std::size_t size_of(Type t) {
   }
 }
 
-std::vector<std::string_view> words(std::string_view line) {
-  std::vector<std::string_view> out;
-  std::size_t i = 0;
-  const auto space = [](char c) { return c == ' ' || c == '\t' || c == '\r' || c == '\v' || c == '\f'; };
-  while (i < line.size()) {
-    while (i < line.size() && space(line[i])) ++i;
-    const std::size_t start = i;
-    while (i < line.size() && !space(line[i])) ++i;
-    if (i > start) out.push_back(line.substr(start, i - start));
-  }
-  return out;
-}
-
-// One header line into `layout`; false for anything core's reader might read otherwise or refuse.
-bool take_line(const std::vector<std::string_view>& w, PlyLayout& layout, bool& have_format) {
-  if (w[0] == "comment" || w[0] == "obj_info") return true;
-  if (w[0] == "format") {
-    if (w.size() != 3 || have_format) return false;
-    have_format = true;
-    if (w[1] == "binary_little_endian") return (layout.big_endian = false, true);
-    if (w[1] == "binary_big_endian") return (layout.big_endian = true, true);
-    return false;  // ascii, or unknown
-  }
-  if (w[0] == "element") {
-    if (w.size() != 3) return false;
-    PlyLayout::Element element;
-    element.name = std::string(w[1]);
-    const auto [ptr, ec] = std::from_chars(w[2].data(), w[2].data() + w[2].size(), element.count);
-    if (ec != std::errc() || ptr != w[2].data() + w[2].size()) return false;
-    layout.elements.push_back(std::move(element));
-    return true;
-  }
-  if (w[0] != "property" || layout.elements.empty()) return false;
-  PlyLayout::Property property;
-  if (w.size() == 5 && w[1] == "list") {
-    const auto count = type_of(w[2]);
-    const auto item = type_of(w[3]);
-    if (!count || !item || *count == Type::kFloat32 || *count == Type::kFloat64) return false;
-    property.is_list = true;
-    property.count_type = *count;
-    property.type = *item;
-    property.name = std::string(w[4]);
-  } else if (w.size() == 3) {
-    const auto type = type_of(w[1]);
-    if (!type) return false;
-    property.type = *type;
-    property.name = std::string(w[2]);
-  } else {
-    return false;
-  }
-  layout.elements.back().properties.push_back(std::move(property));
-  return true;
-}
-
-// The vertex element (the first named "vertex") and its x y z nx ny nz; false when core's reader
-// would refuse it (no vertex element, a coordinate missing or a list), and when the vertex has
-// other properties: core's reader keeps them as attributes (colour, intensity; issue 26), which
-// this stream does not decode yet.
-bool find_vertices(PlyLayout& layout) {
-  static const char* const kNames[6] = {"x", "y", "z", "nx", "ny", "nz"};
-  for (std::size_t e = 0; e < layout.elements.size(); ++e) {
-    const PlyLayout::Element& element = layout.elements[e];
-    if (element.name != "vertex" || element.properties.empty()) continue;
-    layout.vertex_element = e;
-    for (std::size_t i = 0; i < element.properties.size(); ++i) {
-      bool known = false;
-      for (int s = 0; s < 6; ++s) {
-        if (element.properties[i].name != kNames[s]) continue;
-        if (element.properties[i].is_list) return false;
-        if (layout.slots[s] < 0) layout.slots[s] = int(i);
-        known = true;
-      }
-      if (!known) return false;
-    }
-    return layout.slots[0] >= 0 && layout.slots[1] >= 0 && layout.slots[2] >= 0;
-  }
-  return false;
-}
-
-double value_at(const char* p, Type type, bool swap) {
+double binary_at(const char* p, Type type, bool swap) {
   unsigned char raw[8];
   const std::size_t n = size_of(type);
   std::memcpy(raw, p, n);
@@ -137,46 +55,40 @@ double value_at(const char* p, Type type, bool swap) {
   return 0;
 }
 
-}  // namespace
-
-std::optional<PlyLayout> read_ply_layout(std::string_view bytes, bool* complete) {
-  *complete = false;
-  const std::size_t end = bytes.find("end_header");
-  if (end == std::string_view::npos) return std::nullopt;
-  const std::size_t eol = bytes.find('\n', end);
-  if (eol == std::string_view::npos) return std::nullopt;
-  *complete = true;
-  PlyLayout layout;
-  layout.body_offset = eol + 1;
-  bool have_format = false;
-  bool ended = false;
-  std::size_t pos = 0;
-  for (int line_number = 1; pos < layout.body_offset; ++line_number) {
-    const std::size_t next = bytes.find('\n', pos);
-    std::string_view line = bytes.substr(pos, next - pos);
-    pos = next + 1;
-    if (!line.empty() && line.back() == '\r') line.remove_suffix(1);
-    if (line_number == 1) {
-      if (line != "ply") return std::nullopt;
-      continue;
-    }
-    const std::vector<std::string_view> w = words(line);
-    if (w.empty()) continue;
-    if (w[0] == "end_header") {
-      // end_header found first inside a comment or a name: the line must be end_header itself.
-      if (pos != layout.body_offset) return std::nullopt;
-      ended = true;
-      break;
-    }
-    if (!take_line(w, layout, have_format)) return std::nullopt;
+// Core's AsciiCursor::read of one whole token: nullopt for a bad number.
+std::optional<double> ascii_number(std::string_view token, Type type) {
+  const char* first = token.data();
+  const char* last = token.data() + token.size();
+  if (*first == '+') ++first;  // from_chars does not take a leading '+'
+  double value = 0;
+  std::from_chars_result r{};
+  if (type == Type::kFloat32) {
+    float f = 0;
+    r = std::from_chars(first, last, f);
+    value = f;
+  } else if (type == Type::kFloat64) {
+    r = std::from_chars(first, last, value);
+  } else {
+    std::int64_t i = 0;
+    r = std::from_chars(first, last, i);
+    value = double(i);
   }
-  if (!ended || !have_format || !find_vertices(layout)) return std::nullopt;
-  return layout;
+  if (r.ec != std::errc() || r.ptr != last) return std::nullopt;
+  return value;
 }
+
+}  // namespace
 
 PlyStream::PlyStream(PlyLayout layout, std::size_t batch_points,
                      std::function<void(PointSet&)> batch)
     : layout_(std::move(layout)), batch_points_(batch_points), batch_(std::move(batch)) {
+  std::size_t values = 0;
+  for (const PointAttribute& a : layout_.channels) {
+    channel_start_.push_back(values);
+    values += std::size_t(a.components);
+  }
+  attributes_.assign(values, 0);
+  points_.attributes = attribute_layout(layout_.channels);
   advance();
 }
 
@@ -190,43 +102,152 @@ void PlyStream::advance() {
   }
 }
 
-std::size_t PlyStream::instance(std::string_view bytes) {
-  const PlyLayout::Element& element = layout_.elements[element_];
+void PlyStream::take(std::string_view& bytes, std::size_t n) {
+  bytes.remove_prefix(n);
+  offset_ += n;
+}
+
+void PlyStream::fail(std::string message) {
+  error_ = "PLY: " + std::move(message);
+  error_in_list_ = in_list_;
+}
+
+void PlyStream::truncated() {
+  fail("the file is truncated (in element '" + layout_.elements[element_].name + "')");
+}
+
+bool PlyStream::binary_value(std::string_view& bytes, Type type, bool at_end, double* out) {
+  const std::size_t n = size_of(type);
   const bool swap = layout_.big_endian != (std::endian::native == std::endian::big);
-  const bool vertex = element_ == layout_.vertex_element;
-  double values[6] = {0, 0, 0, 0, 0, 0};
-  std::size_t at = 0;
-  for (std::size_t i = 0; i < element.properties.size(); ++i) {
-    const PlyLayout::Property& p = element.properties[i];
-    if (p.is_list) {
-      const std::size_t n = size_of(p.count_type);
-      if (bytes.size() - at < n) return 0;
-      const double count = value_at(bytes.data() + at, p.count_type, swap);
-      at += n;
-      if (!(count >= 0)) {
-        throw InvalidInput("PLY: bad list length " + std::to_string(count) + " in element '" +
-                           element.name + "'");
-      }
-      const double items = count * double(size_of(p.type));
-      if (items > double(bytes.size() - at)) return 0;
-      at += std::size_t(items);
-      continue;
-    }
-    const std::size_t n = size_of(p.type);
-    if (bytes.size() - at < n) return 0;
-    if (vertex) {
-      for (int s = 0; s < 6; ++s) {
-        if (layout_.slots[s] == int(i)) values[s] = value_at(bytes.data() + at, p.type, swap);
-      }
-    }
-    at += n;
+  if (carry_.empty() && bytes.size() >= n) {
+    *out = binary_at(bytes.data(), type, swap);
+    take(bytes, n);
+    return true;
   }
-  if (vertex) {
-    points_.positions.emplace_back(values[0], values[1], values[2]);
-    if (layout_.has_normals()) points_.normals.emplace_back(values[3], values[4], values[5]);
+  const std::size_t part = std::min(n - carry_.size(), bytes.size());
+  carry_.append(bytes.substr(0, part));
+  take(bytes, part);
+  if (carry_.size() < n) {
+    if (at_end) truncated();
+    return false;
+  }
+  *out = binary_at(carry_.data(), type, swap);
+  carry_.clear();
+  return true;
+}
+
+bool PlyStream::ascii_value(std::string_view& bytes, Type type, bool at_end, double* out) {
+  if (carry_.empty()) {
+    std::size_t blank = 0;
+    while (blank < bytes.size() && is_space(bytes[blank])) ++blank;
+    take(bytes, blank);
+  }
+  std::size_t end = 0;
+  while (end < bytes.size() && !is_space(bytes[end])) ++end;
+  if (end == bytes.size() && !at_end) {  // the token may go on in the next message
+    carry_.append(bytes);
+    take(bytes, bytes.size());
+    return false;
+  }
+  std::string_view token = bytes.substr(0, end);
+  if (!carry_.empty()) {
+    carry_.append(token);
+    token = carry_;
+  }
+  if (token.empty()) {
+    truncated();
+    return false;
+  }
+  const std::optional<double> number = ascii_number(token, type);
+  if (!number) {
+    fail("bad number '" + std::string(token.substr(0, 40)) + "' in element '" +
+         layout_.elements[element_].name + "'");
+  }
+  take(bytes, end);
+  carry_.clear();
+  if (!number) return false;
+  *out = *number;
+  return true;
+}
+
+bool PlyStream::value(std::string_view& bytes, Type type, bool at_end, double* out) {
+  return layout_.ascii ? ascii_value(bytes, type, at_end, out)
+                       : binary_value(bytes, type, at_end, out);
+}
+
+bool PlyStream::list_items(std::string_view& bytes, bool at_end) {
+  const PlyLayout::Property& p = layout_.elements[element_].properties[property_];
+  if (!layout_.ascii) {  // skipped as they come
+    const std::size_t n = std::size_t(std::min<std::uint64_t>(list_left_, bytes.size()));
+    take(bytes, n);
+    list_left_ -= n;
+    if (list_left_ > 0 && at_end) truncated();
+    return list_left_ == 0;
+  }
+  double item = 0;
+  while (list_left_ > 0) {
+    if (!value(bytes, p.type, at_end, &item)) return false;
+    --list_left_;
+  }
+  return true;
+}
+
+void PlyStream::parse(std::string_view& bytes, bool at_end) {
+  while (element_ < layout_.elements.size() && !error_) {
+    if (!at_end && bytes.empty()) return;
+    const PlyLayout::Element& element = layout_.elements[element_];
+    const PlyLayout::Property& p = element.properties[property_];
+    if (in_list_) {
+      if (!list_items(bytes, at_end)) return;
+      in_list_ = false;
+      ++property_;
+    } else if (p.is_list) {
+      double count = 0;
+      if (!value(bytes, p.count_type, at_end, &count)) return;
+      // Core's reader refuses a count above the bytes left after it: known here only when the
+      // list does not end before the body does (finish() then decides).
+      if (!(count >= 0)) {
+        fail("bad list length " + std::to_string(count) + " in element '" + element.name + "'");
+        return;
+      }
+      in_list_ = true;
+      list_count_ = count;
+      list_at_ = offset_;
+      list_left_ = std::uint64_t(count) * (layout_.ascii ? 1 : size_of(p.type));
+    } else {
+      double v = 0;
+      if (!value(bytes, p.type, at_end, &v)) return;
+      if (element_ == layout_.vertex_element) {
+        for (int s = 0; s < 6; ++s) {
+          if (layout_.slots[s] == int(property_)) values_[s] = v;
+        }
+        const PlyLayout::AttributeSlot slot = layout_.attribute_slots[property_];
+        if (slot.channel >= 0) {
+          attributes_[channel_start_[std::size_t(slot.channel)] + std::size_t(slot.component)] = v;
+        }
+      }
+      ++property_;
+    }
+    if (property_ == element.properties.size()) end_instance();
+  }
+  // Bytes after the last element are ignored, as core's reader does.
+  if (element_ == layout_.elements.size()) take(bytes, bytes.size());
+}
+
+void PlyStream::end_instance() {
+  if (element_ == layout_.vertex_element) {
+    points_.positions.emplace_back(values_[0], values_[1], values_[2]);
+    if (layout_.has_normals()) points_.normals.emplace_back(values_[3], values_[4], values_[5]);
+    for (std::size_t k = 0; k < points_.attributes.size(); ++k) {
+      const auto first = attributes_.begin() + std::ptrdiff_t(channel_start_[k]);
+      points_.attributes[k].values.insert(points_.attributes[k].values.end(), first,
+                                          first + points_.attributes[k].components);
+    }
     if (points_.size() >= batch_points_) flush();
   }
-  return at;
+  property_ = 0;
+  ++done_;
+  advance();
 }
 
 void PlyStream::flush() {
@@ -234,41 +255,32 @@ void PlyStream::flush() {
   batch_(points_);
   points_.positions.clear();
   points_.normals.clear();
+  for (PointAttribute& a : points_.attributes) a.values.clear();
 }
 
 void PlyStream::feed(std::string_view bytes) {
-  // An instance cut by the end of the last message: completed from the front of this one (a
-  // list instance may span several messages; it is then kept whole until it is in).
-  if (!pending_.empty()) {
-    pending_.append(bytes);
-    std::string carried = std::move(pending_);
-    pending_.clear();
-    std::string_view rest(carried);
-    while (element_ < layout_.elements.size()) {
-      const std::size_t used = instance(rest);
-      if (used == 0) break;
-      rest.remove_prefix(used);
-      ++done_;
-      advance();
-    }
-    if (element_ < layout_.elements.size()) pending_.assign(rest);
+  if (error_) {  // read no further: only the body's size still counts
+    offset_ += bytes.size();
     return;
   }
-  while (element_ < layout_.elements.size() && !bytes.empty()) {
-    const std::size_t used = instance(bytes);
-    if (used == 0) break;
-    bytes.remove_prefix(used);
-    ++done_;
-    advance();
-  }
-  // Bytes after the last element are ignored, as core's reader does.
-  if (element_ < layout_.elements.size()) pending_.assign(bytes);
+  parse(bytes, false);
+  if (error_) offset_ += bytes.size();  // what the refused value left of the message
 }
 
 void PlyStream::finish() {
-  if (element_ < layout_.elements.size()) {
-    throw InvalidInput("PLY: the file is truncated (in element '" +
-                       layout_.elements[element_].name + "')");
+  check_ply_counts_fit(layout_, offset_);
+  if (!error_) {
+    std::string_view none;
+    parse(none, true);
+  }
+  if (error_) {
+    // A list whose count is above the bytes that were left after it: core's reader refuses its
+    // count before it reads an item.
+    if (error_in_list_ && list_count_ > double(offset_ - list_at_)) {
+      throw InvalidInput("PLY: bad list length " + std::to_string(list_count_) + " in element '" +
+                         layout_.elements[element_].name + "'");
+    }
+    throw InvalidInput(*error_);
   }
   flush();
 }

@@ -212,6 +212,12 @@ std::string Registry::commit_upload(PendingUpload pending, const InputSummary& i
   auto summary = std::make_shared<v1::HierarchyInfo>();
   summary->set_input_points(input.points);
   summary->set_input_has_normals(input.has_normals);
+  for (const PointAttribute& a : input.attributes) {  // as fill_info lists a loaded input's
+    v1::AttributeSummary* attribute = summary->add_attributes();
+    attribute->set_name(a.name);
+    attribute->set_type(std::string(attribute_type_name(a.type)));
+    attribute->set_components(std::uint32_t(a.components));
+  }
   wire::to_proto(input.box.min, summary->mutable_bounding_box()->mutable_min());
   wire::to_proto(input.box.max, summary->mutable_bounding_box()->mutable_max());
   StoredEntry stored{pending.id, pending.name, pending.order, 0, pending.tenant};

@@ -92,6 +92,8 @@ struct InputSummary {
   std::uint64_t points = 0;
   bool has_normals = false;
   BoundingBox box;
+  /// The attribute channels (names, types, components; no values), as Info lists them.
+  PointAttributes attributes;
 };
 
 /// Every hierarchy has an owner tenant, given at add() and kept by the store. The calls that take

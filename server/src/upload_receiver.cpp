@@ -8,6 +8,7 @@
 #include <new>
 #include <optional>
 
+#include "fault_points.h"
 #include "logic.h"
 
 namespace mps::server {
@@ -131,7 +132,8 @@ grpc::Status append_chunk(std::string_view chunk, const Limits& limits, Received
 constexpr std::size_t kMostHeaderBytes = std::size_t(64) << 10;
 
 // Once a PLY payload's header is in, with a store: whether the rest is stored as it arrives
-// (a binary payload the stream reads), and if so starts it with the body bytes already here.
+// (a header the stream takes: binary or ascii, attributes or not), and if so starts it with the
+// body bytes already here.
 // `decided` once that is known either way.
 void maybe_stream(grpc::ServerContext* context, Registry& registry, const std::string& tenant,
                   ReceivedUpload* out, bool* decided) {
@@ -144,15 +146,28 @@ void maybe_stream(grpc::ServerContext* context, Registry& registry, const std::s
   *decided = true;
   if (!layout) return;
   const Limits& limits = registry.limits();
-  const std::size_t streaming = StoredUpload::held_bytes(limits);
+  const std::size_t streaming = StoredUpload::held_bytes(*layout, limits);
   if (streaming > out->held.bytes()) out->held.grow(streaming - out->held.bytes(), out->what);
   const std::size_t body = layout->body_offset;
   out->stored = std::make_unique<StoredUpload>(
       registry.begin_upload(out->header.name(), tenant), std::move(*layout), limits,
       [context] { return context->IsCancelled(); });
+  fault::hit("upload.streamed");  // a test counts the uploads read this way
   out->stored->feed(out->payload.view().substr(body));
   out->payload = UploadBuffer();
   out->held.resize(streaming);
+  out->streaming = streaming;
+}
+
+// An upload stored as it arrives holds a value cut between messages beside its chunk: a few
+// bytes, but an ascii number has no length limit, and a client could send one as long as the
+// upload. Held against the budget for what it holds (RESOURCE_EXHAUSTED past it), as the whole
+// payload would be.
+void hold_carried(const Limits& limits, ReceivedUpload* out) {
+  const std::size_t carried = out->stored->carried_bytes();
+  if (carried <= limits.max_message_bytes) return;  // within what held_bytes counts
+  const std::size_t needed = out->streaming + carried;
+  if (needed > out->held.bytes()) out->held.grow(needed - out->held.bytes(), out->what);
 }
 
 }  // namespace
@@ -182,7 +197,7 @@ grpc::Status receive_upload(grpc::ServerContext* context,
   }
   out->what = "an upload of " + std::to_string(out->header.total_bytes()) + " bytes";
   out->held = registry.budget().reserve(0, out->what);
-  // Stored as it arrives: a binary PLY payload, with a store to write it to.
+  // Stored as it arrives: a PLY payload, with a store to write it to (ply_stream.h: which).
   bool decided =
       adding || !registry.has_store() || out->header.format() != v1::PAYLOAD_FORMAT_PLY;
   while (reader->Read(&message)) {
@@ -199,6 +214,7 @@ grpc::Status receive_upload(grpc::ServerContext* context,
     }
     if (out->stored) {
       out->stored->feed(message.chunk());
+      hold_carried(registry.limits(), out);
       watch->touch(0);  // the store's time is not the client's
       continue;
     }

@@ -86,20 +86,22 @@ class TenantUploads {
   std::map<std::string, int, std::less<>> running_;
 };
 
-/// What an upload's stream delivered: its header, and either its whole payload or, for a binary
-/// PLY payload with a store, the upload stored as it arrived (`stored`, the payload then empty);
-/// the reservation that holds the buffers (named `what` in the budget's refusals).
+/// What an upload's stream delivered: its header, and either its whole payload or, for a PLY
+/// payload the stream reads (binary or ascii) with a store, the upload stored as it arrived
+/// (`stored`, the payload then empty); the reservation that holds the buffers (named `what` in
+/// the budget's refusals).
 struct ReceivedUpload {
   v1::UploadHeader header;
   UploadBuffer payload;
   std::unique_ptr<StoredUpload> stored;
   std::size_t received = 0;  ///< payload bytes received
+  std::size_t streaming = 0;  ///< what `stored` holds at most beside a carried value
   MemoryBudget::Reservation held;
   std::string what;
 };
 
 /// Reads the header and then every chunk of an upload of `tenant` from `reader` into `out` (a
-/// binary PLY payload with a store: into the store, as it arrives, once its header is in),
+/// PLY payload with a store: into the store, as it arrives, once its header is in),
 /// under the registry's limits, while `watchdog` times the arrival (upload_idle_timeout,
 /// upload_min_rate, upload_timeout). OK once the last chunk is in, and the watch has ended (the
 /// server's work after that is not the client's to be timed); otherwise the status to answer:

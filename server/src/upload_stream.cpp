@@ -12,7 +12,9 @@ namespace mps::server {
 
 StoredUpload::StoredUpload(PendingUpload pending, PlyLayout layout, const Limits& limits,
                            std::function<bool()> cancelled)
-    : pending_(std::move(pending)), cancelled_(std::move(cancelled)) {
+    : pending_(std::move(pending)),
+      cancelled_(std::move(cancelled)),
+      checks_(layout.channels.size()) {
   // decode_upload's refusal, before any of the points is read.
   if (layout.vertex_count() > limits.max_upload_points) {
     throw ServiceError(grpc::StatusCode::RESOURCE_EXHAUSTED,
@@ -22,36 +24,33 @@ StoredUpload::StoredUpload(PendingUpload pending, PlyLayout layout, const Limits
                        limit_info("max-upload-points", limits.max_upload_points));
   }
   summary_.has_normals = layout.has_normals();
-  stream_ = std::make_unique<PlyStream>(std::move(layout), limits.upload_chunk_points,
+  summary_.attributes = attribute_layout(layout.channels);
+  const std::size_t points = chunk_points(layout, limits);
+  stream_ = std::make_unique<PlyStream>(std::move(layout), points,
                                         [this](PointSet& chunk) { store(chunk); });
 }
 
-std::size_t StoredUpload::held_bytes(const Limits& limits) {
-  const std::size_t chunk = limits.upload_chunk_points * 2 * sizeof(Vec3);
+std::size_t StoredUpload::chunk_points(const PlyLayout& layout, const Limits& limits) {
+  const std::size_t point = layout.values_per_point() * sizeof(double);
+  return std::clamp<std::size_t>(kMostChunkBytes / point, 1, limits.upload_chunk_points);
+}
+
+std::size_t StoredUpload::held_bytes(const PlyLayout& layout, const Limits& limits) {
+  // A chunk of positions and normals (48 bytes a point) was measured at 4.6 times its bytes at
+  // its peak (service.cpp's store_write_bytes); attributes are doubles too.
+  const std::size_t chunk =
+      chunk_points(layout, limits) * std::max<std::size_t>(6, layout.values_per_point()) *
+      sizeof(double);
   return 5 * chunk + limits.max_message_bytes;
 }
 
-// Core's reader's checks (finish_read), with the point's index in the whole payload.
+// Checked as the whole payload would be (upload_stream_checks.h), then written, until a point is
+// refused: the upload then fails at its end, and what is written goes with it.
 void StoredUpload::store(PointSet& chunk) {
   const std::uint64_t first = summary_.points;
-  for (std::size_t i = 0; i < chunk.size(); ++i) {
-    if (!chunk.positions[i].allFinite()) {
-      throw InvalidInput("PLY: point " + std::to_string(first + i) +
-                         " has a non-finite coordinate (NaN or Inf)");
-    }
-  }
-  for (std::size_t i = 0; i < chunk.normals.size(); ++i) {
-    Vec3& n = chunk.normals[i];
-    if (!n.allFinite()) {
-      throw InvalidInput("PLY: normal " + std::to_string(first + i) +
-                         " has a non-finite component (NaN or Inf)");
-    }
-    const Scalar length = n.norm();
-    if (!(length > 0)) {
-      throw InvalidInput("PLY: normal " + std::to_string(first + i) + " has zero length");
-    }
-    n /= length;
-  }
+  checks_.check(chunk, first);
+  summary_.points += chunk.size();
+  if (checks_.failed()) return;
   const BoundingBox box = bounding_box(chunk.positions);
   if (first == 0) {
     summary_.box = box;
@@ -59,7 +58,6 @@ void StoredUpload::store(PointSet& chunk) {
     summary_.box.min = summary_.box.min.cwiseMin(box.min);
     summary_.box.max = summary_.box.max.cwiseMax(box.max);
   }
-  summary_.points += chunk.size();
   pending_.writer->append(chunk);
   // A test's moment with some of the input stored and the upload not yet committed.
   fault::hit("upload.chunk_stored", cancelled_);
@@ -67,10 +65,7 @@ void StoredUpload::store(PointSet& chunk) {
 
 void StoredUpload::finish() {
   stream_->finish();
-  if (summary_.points < 16) {
-    throw InvalidInput("uploaded point set has " + std::to_string(summary_.points) +
-                       " points; at least 16 are needed");
-  }
+  checks_.finish(summary_.points);
 }
 
 }  // namespace mps::server

@@ -18,6 +18,13 @@ mps_service_test(service_logic_test mps_server_lib mps_wire)
 mps_service_test(delta_stream_test mps_server_lib mps_wire)
 # Issue 23: the upload rule, the bounds on slow uploads, what an upload holds of the budget.
 mps_service_test(upload_test mps_server_lib mps_wire PostgreSQL::PostgreSQL)
+# Issue 29: attribute and ascii PLY uploads stored as they arrive, against the whole reading
+# (in-process servers), and a server process's peak RSS over them.
+mps_service_test(streamed_upload_test mps_server_lib mps_wire)
+add_dependencies(streamed_upload_test mps-server)
+target_compile_definitions(streamed_upload_test PRIVATE
+  MPS_SERVER_BIN="$<TARGET_FILE:mps-server>"
+  MPS_CLIENT_BIN="$<TARGET_FILE:mps>")
 # Issue 26: attributes through the upload, GetInfo and the store's records.
 mps_service_test(attribute_store_test mps_server_lib mps_wire)
 # Issue 26: attribute edits (versions, followers, revert, a restart on SQLite, refusals).

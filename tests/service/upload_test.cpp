@@ -325,8 +325,8 @@ TEST(PlyStream, ReadsWhatCoresReaderReadsWhereverTheMessagesEnd) {
   }
 }
 
-// A truncated body is refused at the end, as core's reader refuses it; an ascii PLY and a header
-// the stream does not take are left to core's reader.
+// A truncated body is refused at the end, as core's reader refuses it; a header the stream does
+// not take is left to core's reader.
 TEST(PlyStream, ATruncatedBodyIsRefusedAndOtherHeadersAreLeftToCoresReader) {
   const std::string ply = ply_with_other_elements(test::sphere(100));
   bool complete = false;
@@ -339,11 +339,12 @@ TEST(PlyStream, ATruncatedBodyIsRefusedAndOtherHeadersAreLeftToCoresReader) {
 
   EXPECT_FALSE(read_ply_layout("ply\nformat binary_little_endian 1.0\nelem", &complete));
   EXPECT_FALSE(complete);
-  // A vertex property beyond x y z nx ny nz is an attribute (issue 26): core's reader keeps it.
-  EXPECT_FALSE(read_ply_layout(ply_with_other_elements(test::sphere(10), true), &complete));
+  // A vertex property beyond x y z nx ny nz is an attribute (issue 26), and ascii is read too:
+  // both are streamed now (streamed_upload_test compares them with core's reader).
+  EXPECT_TRUE(read_ply_layout(ply_with_other_elements(test::sphere(10), true), &complete));
   EXPECT_TRUE(complete);
   const std::string ascii = encode_ply(test::sphere(20), {.binary = false});
-  EXPECT_FALSE(read_ply_layout(ascii, &complete));
+  EXPECT_TRUE(read_ply_layout(ascii, &complete));
   EXPECT_TRUE(complete);
   EXPECT_FALSE(read_ply_layout("ply\nformat binary_little_endian 1.0\nelement vertex 3\n"
                                "property float x\nproperty float y\nend_header\n",
