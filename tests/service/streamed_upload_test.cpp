@@ -360,7 +360,33 @@ TEST_F(StreamedPly, DracoAndRefusedHeadersAreStillReadWhole) {
   EXPECT_EQ(store_->load_input(id).size(), 3000u);
 }
 
-// --- memory
+// --- memory ------------------------------------------------------------------------------------
+
+// An ascii number has no length limit: one cut between messages is carried whole, and a long one
+// is held against the budget (RESOURCE_EXHAUSTED past it, as its payload read whole would be)
+// rather than beside it. Not held, this 4 MiB number would be read, and refused as a bad one.
+TEST(StreamedPlyMemory, ALongAsciiNumberIsHeldAgainstTheBudget) {
+  const auto dir = test::scratch_dir("streamed-ply-token");
+  const std::unique_ptr<Store> store = open_store("sqlite:" + (dir / "mps.db").string());
+  Limits limits;
+  limits.upload_idle_timeout = 60s;
+  limits.upload_min_rate = 0;
+  limits.upload_chunk_points = 700;
+  limits.max_message_bytes = std::size_t(64) << 10;
+  limits.memory_budget_bytes = std::size_t(2) << 20;
+  Uploads server(limits, store.get());
+  std::string ply = encode_ply(test::sphere(100), {.binary = false});
+  ply.insert(ply.find("end_header\n") + 11, std::string(std::size_t(4) << 20, '1'));
+  const fault::Armed counted("upload.streamed=pause(0)");
+  const grpc::Status s =
+      server.send(ply, v1::PAYLOAD_FORMAT_PLY, kAlice, nullptr, nullptr, std::size_t(32) << 10);
+  EXPECT_EQ(fault::hits("upload.streamed"), 1u);
+  EXPECT_EQ(s.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << s.error_message();
+  ASSERT_TRUE(server.wait_for_uploads("alice", 0));
+  EXPECT_EQ(server.registry().budget().used(), 0u);
+  EXPECT_EQ(store->input_chunk_rows(), 0u);
+  std::filesystem::remove_all(dir);
+}
 // ----------------------------------------------------------------------------------------
 
 std::size_t peak_rss(pid_t pid) {
