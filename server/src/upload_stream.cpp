@@ -31,8 +31,11 @@ StoredUpload::StoredUpload(PendingUpload pending, PlyLayout layout, const Limits
 }
 
 std::size_t StoredUpload::chunk_points(const PlyLayout& layout, const Limits& limits) {
+  // No more than the header declares: a small upload holds (and reserves) what it is.
   const std::size_t point = layout.values_per_point() * sizeof(double);
-  return std::clamp<std::size_t>(kMostChunkBytes / point, 1, limits.upload_chunk_points);
+  const std::size_t most = std::min<std::uint64_t>(
+      limits.upload_chunk_points, std::max<std::uint64_t>(layout.vertex_count(), 1));
+  return std::clamp<std::size_t>(kMostChunkBytes / point, 1, most);
 }
 
 std::size_t StoredUpload::held_bytes(const PlyLayout& layout, const Limits& limits) {

@@ -35,7 +35,7 @@ class StoredUpload {
   PendingUpload take_pending() { return std::move(pending_); }
 
   /// Points in a chunk of `layout`: Limits::upload_chunk_points, fewer for a vertex of many
-  /// attributes (a chunk's values stay within kMostChunkBytes).
+  /// attributes (a chunk's values stay within kMostChunkBytes) or a header that declares fewer.
   static std::size_t chunk_points(const PlyLayout& layout, const Limits& limits);
   /// What one holds of the memory budget at most beside its message: a chunk's values (as
   /// doubles), their lossless encoding and the sealed record (about 4 times the values), and a
