@@ -43,20 +43,25 @@ void UploadChecks::check(PointSet& chunk, std::uint64_t first) {
 void UploadChecks::check_attribute(const PointAttribute& a, std::size_t k, std::uint64_t first) {
   const bool integral = !is_float_type(a.type);
   const bool unit = a.is_color() && !integral;
-  const std::string prefix = "PLY: attribute '" + a.name + "' ";
   for (std::size_t v = 0; v < a.values.size(); ++v) {
     const double x = a.values[v];
+    const bool finite = std::isfinite(x);
+    const bool typed = !integral || to_storage(x, a.type) == x;  // integral and within range
+    const bool within = !unit || (x >= 0 && x <= 1);
+    if (finite && typed && within) continue;
+    // The message is made only for the value refused.
+    const std::string prefix = "PLY: attribute '" + a.name + "' ";
     const std::string at = "point " + std::to_string(first + v / std::size_t(a.components));
-    if (!std::isfinite(x)) {
+    if (!finite) {
       channels_[k] = prefix + "is not finite (NaN or Inf) at " + at;
-    } else if (integral && to_storage(x, a.type) != x) {  // not integral, or out of range
+    } else if (!typed) {
       channels_[k] = prefix + "at " + at + " holds " + std::to_string(x) + ", not a " +
                      std::string(attribute_type_name(a.type)) + " value";
-    } else if (unit && (x < 0 || x > 1)) {
+    } else {
       channels_[k] =
           prefix + "at " + at + " holds " + std::to_string(x) + "; float colour lies within 0..1";
     }
-    if (channels_[k]) return;
+    return;
   }
 }
 
