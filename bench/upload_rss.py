@@ -9,7 +9,7 @@ VmHWM (/proc/PID/status) before and after, the upload's outcome and its wall tim
 bench/SERVICE_RESULTS.md, not a timed test.
 
   bench/upload_rss.py --server build/server/mps-server --client build/client/mps \
-      --points 5000000 --budget-mb 64 [--draco] [--keep-model PATH]
+      --points 5000000 --budget-mb 64 [--draco] [--attributes] [--keep-model PATH]
 """
 import argparse
 import math
@@ -20,13 +20,14 @@ import tempfile
 import time
 
 
-def write_sphere_ply(path, n, scratch):
+def write_sphere_ply(path, n, scratch, attributes=False):
     """bench/sphere_ply.c, compiled here (little-endian machines)."""
     source = os.path.join(os.path.dirname(os.path.abspath(__file__)), "sphere_ply.c")
     binary = os.path.join(scratch, "sphere_ply")
     subprocess.run(["cc", "-O2", "-o", binary, source, "-lm"], check=True)
     with open(path, "wb") as f:
-        subprocess.run([binary, str(n)], stdout=f, check=True)
+        subprocess.run([binary, str(n)] + (["attributes"] if attributes else []), stdout=f,
+                       check=True)
 
 
 def peak_rss_kib(pid):
@@ -44,12 +45,14 @@ def main():
     p.add_argument("--points", type=int, default=5_000_000)
     p.add_argument("--budget-mb", type=int, default=64)
     p.add_argument("--draco", action="store_true", help="upload the CLI's Draco, not --raw PLY")
+    p.add_argument("--attributes", action="store_true",
+                   help="each vertex with a colour (uchar RGB) and a float intensity too")
     p.add_argument("--keep-model", help="generate the model here once, and reuse it")
     a = p.parse_args()
     with tempfile.TemporaryDirectory(prefix="mps-upload-rss-") as tmp:
         model = a.keep_model or os.path.join(tmp, "model.ply")
         if not os.path.exists(model):
-            write_sphere_ply(model, a.points, tmp)
+            write_sphere_ply(model, a.points, tmp, a.attributes)
         server = subprocess.Popen(
             [a.server, "--listen", "127.0.0.1:0", "--store", "sqlite:" + os.path.join(tmp, "mps.db"),
              "--memory-budget-mb", str(a.budget_mb),
@@ -72,7 +75,8 @@ def main():
             outcome = done.stdout.strip() or done.stderr.strip().splitlines()[-1]
             print("points %d, %s, %.1f MB, budget %d MiB: server peak RSS %.1f MiB (%.1f at "
                   "start), %.1f s, rc %d: %s" %
-                  (a.points, "Draco (CLI)" if a.draco else "binary PLY (--raw)",
+                  (a.points, ("Draco (CLI)" if a.draco else "binary PLY (--raw)") +
+                   (" with colour and intensity" if a.attributes else ""),
                    os.path.getsize(model) / 1e6, a.budget_mb, peak / 1024, at_start / 1024,
                    seconds, done.returncode, outcome))
         finally:
