@@ -1,10 +1,11 @@
 #pragma once
 // Uploads stored as they arrive (issue 29), on each store backend: a binary PLY upload is written
-// in chunks and listed once committed; a failure in the middle of its chunks, a client's cancel
-// while they are written, and one just before the commit leave no hierarchy and no chunk; an
-// input stored whole by an older server still loads. upload_test instantiates it on SQLite,
-// cluster_test on its PostgreSQL (set stored_upload_postgres_url there). Every moment is a fault
-// point the test arms, never the machine's speed.
+// in chunks and listed once committed, as is an ascii one with attributes; a failure in the
+// middle of its chunks, a client's cancel while they are written, and one just before the commit
+// leave no hierarchy and no chunk; an input stored whole by an older server still loads.
+// upload_test instantiates it on SQLite, cluster_test on its PostgreSQL (set
+// stored_upload_postgres_url there). Every moment is a fault point the test arms, never the
+// machine's speed.
 
 #include <gtest/gtest.h>
 #include <sqlite3.h>
@@ -136,6 +137,31 @@ TEST_P(StoredUploads, ABinaryPlyIsStoredInChunksAndListedOnceCommitted) {
   ASSERT_TRUE(view.input);
   EXPECT_EQ(view.input->size(), 5000u);
   EXPECT_EQ(view.stored_bytes, store_->find(id)->stored_bytes);
+  server.registry().remove(id);
+  EXPECT_EQ(chunks_added(), 0u);
+}
+
+// An ascii PLY with attributes (colour and intensity) is stored as it arrives too (issue 29):
+// its chunks carry the channels, and it reads back as core's reader reads the whole payload.
+TEST_P(StoredUploads, AnAsciiPlyWithAttributesIsStoredInChunks) {
+  Uploads server(limits(), store_.get());
+  PointSet points = test::sphere(3000);
+  test::add_test_attributes(points);
+  const std::string ply = encode_ply(points, {.binary = false});
+  std::string id;
+  const grpc::Status status =
+      server.send(ply, v1::PAYLOAD_FORMAT_PLY, kAlice, &id, nullptr, kSmallMessages);
+  ASSERT_TRUE(status.ok()) << status.error_message();
+  EXPECT_EQ(chunks_added(), 3u);
+  const PointSet expected = read_point_set(std::string_view(ply), FileFormat::kPly);
+  const PointSet loaded = store_->load_input(id);
+  EXPECT_TRUE(loaded.positions == expected.positions);
+  EXPECT_TRUE(loaded.normals == expected.normals);
+  ASSERT_EQ(loaded.attributes.size(), 2u);
+  for (std::size_t k = 0; k < 2; ++k) {
+    EXPECT_EQ(loaded.attributes[k].name, expected.attributes[k].name);
+    EXPECT_TRUE(loaded.attributes[k].values == expected.attributes[k].values);
+  }
   server.registry().remove(id);
   EXPECT_EQ(chunks_added(), 0u);
 }
