@@ -109,6 +109,9 @@ std::unique_ptr<Server> Server::start(const ServerOptions& options) {
   server->hold_footprint();
   server->registry_->set_replica_name(
       options.name.empty() ? options.host() + ":" + std::to_string(server->port_) : options.name);
+  // A worker that ran a job before the name was set would have written it nameless, and the
+  // analysing replica would then have named the tile after itself.
+  if (server->tile_jobs_) server->tile_jobs_->start();
   std::cout << "listening on " << options.host() << ":" << server->port_ << std::endl;
   return server;
 }

@@ -115,12 +115,15 @@ class SharedRunner final : public CountedTileJobRunner {
 }  // namespace
 
 SharedTileJobs::SharedTileJobs(std::string url, int workers, std::function<std::string()> name)
-    : url_(std::move(url)), name_(std::move(name)) {
+    : url_(std::move(url)), name_(std::move(name)), worker_count_(workers) {
   pg::Connection c(url_);
   create_tables(c);
-  for (int i = 0; i < workers; ++i) {
-    workers_.emplace_back([this, workers] {
-      share_cores_among_tile_workers(workers);
+}
+
+void SharedTileJobs::start() {
+  for (int i = 0; i < worker_count_; ++i) {
+    workers_.emplace_back([this] {
+      share_cores_among_tile_workers(worker_count_);
       work();
     });
   }

@@ -26,9 +26,12 @@ class CountedTileJobRunner;
 
 class SharedTileJobs {
  public:
-  /// Creates the tables if needed and starts `workers` threads that claim jobs; `name` gives the
-  /// replica's name for the outputs they write (asked at each job).
+  /// Creates the tables if needed; `name` gives the replica's name for the outputs its workers
+  /// write (asked at each job).
   SharedTileJobs(std::string url, int workers, std::function<std::string()> name);
+  /// Starts the `workers` threads that claim jobs: once the replica's name is known (the port it
+  /// listens on), so that no output is written without it.
+  void start();
   /// Stops the workers (a job under way is finished first).
   ~SharedTileJobs();
   SharedTileJobs(const SharedTileJobs&) = delete;
@@ -44,6 +47,7 @@ class SharedTileJobs {
 
   const std::string url_;
   const std::function<std::string()> name_;
+  const int worker_count_;
   std::mutex mutex_;
   std::condition_variable wake_;
   bool stop_ = false;  // with mutex_
