@@ -192,9 +192,9 @@ TiledCoarsening tiled_coarsen(const PointSet& fine, TileCut& tiles,
     const Scalar cell_side = std::max(bounds[t].largest_side(), root_side * Scalar(1e-9));
     const TileSpacing spacing = tile_spacing(fine.positions, tile, cell_side);
     tile.spacing = spacing.mean;
-    // The halo snapped outward to a grid of a quarter of it (a power of two), so that the job's
-    // bytes stay when the tile's spacing moves the halo by a little; the clustering grid keeps a
-    // change of the points within the cells it touches (issue 27).
+    // The halo snapped outward to a grid of a quarter of it or more (the power of two at or above
+    // it), so that the job's bytes stay when the tile's spacing moves the halo by a little; the
+    // clustering grid keeps a change of the points within the cells it touches (issue 27).
     const Scalar halo = tiling.coarsening_halo * tile.spacing;
     const Scalar cell = grid_cell(tiling.clustering_grid * spacing.median);
     const BoundingBox box = snapped(expanded(bounds[t], halo), cell > 0 ? grid_cell(halo / 4) : 0);
@@ -407,8 +407,9 @@ DetailExtraction tiled_extract_details(const std::vector<Vec3>& fine, const Tile
   std::vector<std::vector<Index>> contexts(fine_tiles.size());
   for (const std::size_t t : job_tiles(fine_tiles, tiling)) {
     const Tile& tile = fine_tiles[t];
-    // Snapped to a grid of a quarter of the halo (a power of two), so that the job's bytes stay
-    // when the tile's spacing moves the halo by a little, for at most a quarter more halo.
+    // Snapped outward to a grid of a quarter of the halo or more (the power of two at or above
+    // it), so that the job's bytes stay when the tile's spacing moves the halo by a little; the
+    // box grows by less than half a halo a side.
     const Scalar halo = tiling.detail_halo * tile.spacing;
     boxes[t] = snapped(expanded(bounds_of(fine, tile.points), halo),
                        tiling.clustering_grid > 0 ? grid_cell(halo / 4) : 0);
