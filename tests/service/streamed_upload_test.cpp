@@ -467,9 +467,19 @@ TEST(StreamedPlyMemory, AnAttributeUploadsPeakDoesNotGrowWithTheModel) {
   // 2M points with normals and attributes are 176 MiB as the doubles the whole path holds, and
   // its payload 104 MiB more. What grows here is the allocator's: another thread's arena, huge
   // pages (measured 5 to 12 MiB).
+#ifdef __SANITIZE_ADDRESS__
+  // ASan's quarantine keeps what was freed (up to 256 MiB), so its RSS grows with the bytes an
+  // upload passes through, whatever it holds at once (285 MiB after 0.25M, 388 after 2M): the
+  // uploads above are checked for memory errors only.
+  (void)start;
+  (void)big;
+  (void)ascii;
+  (void)small;
+#else
   EXPECT_LT(big, small + (std::size_t(32) << 20));
   EXPECT_LT(ascii, small + (std::size_t(32) << 20));
   EXPECT_LT(big, start + (std::size_t(64) << 20));
+#endif
 }
 
 }  // namespace
