@@ -217,6 +217,16 @@ struct Result {
 };
 
 /// A per-test scratch folder.
+/// The peak resident memory of a process, in bytes (VmHWM of /proc/PID/status; 0 if unreadable).
+inline std::size_t peak_rss(pid_t pid) {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
+  std::string line;
+  while (std::getline(in, line)) {
+    if (line.rfind("VmHWM:", 0) == 0) return std::stoull(line.substr(6)) * 1024;
+  }
+  return 0;
+}
+
 inline std::filesystem::path scratch_dir(const std::string& name) {
   const auto dir = std::filesystem::temp_directory_path() /
                    ("mps-service-" + std::to_string(getpid()) + "-" + name);

@@ -34,16 +34,6 @@ namespace {
 
 const AnalysisOutcome& model_50() { return test::analysed_height_field(50).outcome; }
 
-// The peak resident memory of a process, in bytes (VmHWM).
-std::size_t peak_rss(pid_t pid) {
-  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
-  std::string line;
-  while (std::getline(in, line)) {
-    if (line.rfind("VmHWM:", 0) == 0) return std::stoull(line.substr(6)) * 1024;
-  }
-  return 0;
-}
-
 // --- 1. quantization bits -------------------------------------------------------------------
 
 TEST(QuantizationBits, BeyondTheCapAreInvalidArgumentNamingTheLimit) {
@@ -104,14 +94,14 @@ TEST(QuantizationBits, TheServerAnswersThirtyBitsAtOnceAndItsMemoryStaysBounded)
     }
     return reader->Finish();
   };
-  const std::size_t before = peak_rss(server.process().pid());
+  const std::size_t before = test::peak_rss(server.process().pid());
   for (const auto& [p, n] : {std::pair{30u, 10u}, std::pair{14u, 30u}, std::pair{28u, 10u}}) {
     const grpc::Status s = stream(p, n);
     EXPECT_EQ(s.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << s.error_message();
   }
   const auto cap = std::uint32_t(kMaxQuantizationBits);
   EXPECT_TRUE(stream(cap, cap).ok());
-  const std::size_t after = peak_rss(server.process().pid());
+  const std::size_t after = test::peak_rss(server.process().pid());
   std::cerr << "server peak RSS " << (before >> 20) << " MiB before, " << (after >> 20)
             << " MiB after\n";
   EXPECT_LT(after, before + (std::size_t(64) << 20));

@@ -423,15 +423,6 @@ TEST(StreamedPlyMemory, ALongAsciiNumberIsHeldAgainstTheBudget) {
 }
 // ----------------------------------------------------------------------------------------
 
-std::size_t peak_rss(pid_t pid) {
-  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
-  std::string line;
-  while (std::getline(in, line)) {
-    if (line.rfind("VmHWM:", 0) == 0) return std::stoull(line.substr(6)) * 1024;
-  }
-  return 0;
-}
-
 // An mps-server at --memory-budget-mb 64 stores a binary attribute PLY of 2M points (110 MB of
 // float64: whole, its payload alone would not fit the budget), and its peak RSS over that upload is
 // what it was over one of 0.25M points, and over an ascii one of 0.5M: what it holds is one chunk
@@ -453,9 +444,9 @@ TEST(StreamedPlyMemory, AnAttributeUploadsPeakDoesNotGrowWithTheModel) {
     const grpc::Status s =
         test::Calls::send_on(calls.stub(), context, ply, v1::PAYLOAD_FORMAT_PLY, "big", &id);
     EXPECT_TRUE(s.ok()) << s.error_message();
-    return peak_rss(server.process().pid());
+    return test::peak_rss(server.process().pid());
   };
-  const std::size_t start = peak_rss(server.process().pid());
+  const std::size_t start = test::peak_rss(server.process().pid());
   const std::size_t small = upload(written_ply(250'000, {.binary = true}));
   const std::string big_ply = written_ply(2'000'000, {.binary = true, .double_precision = true});
   ASSERT_GT(big_ply.size(), std::size_t(64) << 20);
